@@ -1,0 +1,31 @@
+# Quick start: `make reproduce` (the paper study) and `make test` (the test suite).
+# Both create and use a virtual environment at .venv in the repository root.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup test test-all reproduce bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --upgrade pip >/dev/null
+	$(BIN)/python -m pip install -e ".[test]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -q -m "slow or not slow"
+
+reproduce: $(STAMP)
+	$(BIN)/ergodic-sddp reproduce
+
+bench: $(STAMP)
+	$(BIN)/ergodic-sddp bench --json BENCHMARKS.json
+
+clean:
+	rm -rf $(VENV) results

@@ -1,0 +1,26 @@
+"""ergodic_sddp: ergodic exploration under stochastic sensor dynamics.
+
+Trajectory optimization by stochastic DDP (S-DDP) and DDP, after De La Torre,
+Flaßkamp, Prabhakar and Murphey, "Ergodic Exploration with Stochastic Sensor
+Dynamics". Importing the package enables JAX float64 (``jax_enable_x64``): the
+solver's Riccati-type recursions and the 1e-8 accuracy targets need it.
+"""
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from .basis import FourierBasis  # noqa: E402
+from .densities import Gaussian, GaussianMixture, GridDensity, Uniform  # noqa: E402
+from .dynamics import StochasticSystem, unicycle  # noqa: E402
+from .ergodic import ergodic_metric  # noqa: E402
+from .problem import BlockForm, ControlProblem, ErgodicProblem  # noqa: E402
+from .simulate import SimulationResult, simulate  # noqa: E402
+from .solver import IterationRecord, Solution, rollout, solve  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BlockForm", "ControlProblem", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
+    "GridDensity", "IterationRecord", "SimulationResult", "Solution", "StochasticSystem", "Uniform",
+    "ergodic_metric", "rollout", "simulate", "solve", "unicycle",
+]

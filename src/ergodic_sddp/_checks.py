@@ -1,0 +1,56 @@
+"""Input validation helpers: every message names the parameter and what is allowed."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def as_float_array(value, name: str, shape: tuple | None = None, ndim: int | None = None) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name}: expected an array of numbers, got {type(value).__name__}") from exc
+    if ndim is not None and arr.ndim != ndim:
+        raise ValueError(f"{name}: expected {ndim} dimension(s), got shape {arr.shape}")
+    if shape is not None and arr.shape != tuple(shape):
+        raise ValueError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: all entries must be finite (no NaN or inf)")
+    return arr
+
+
+def positive_float(value, name: str, allow_zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name}: expected a number, got {type(value).__name__}") from exc
+    ok = v >= 0 if allow_zero else v > 0
+    if not np.isfinite(v) or not ok:
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name}: must be a finite number {bound}, got {value!r}")
+    return v
+
+
+def positive_int(value, name: str, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name}: must be an integer >= {minimum}, got {value}")
+    return int(value)
+
+
+def spd_matrix(value, name: str, size: int | None = None) -> np.ndarray:
+    arr = as_float_array(value, name, ndim=2)
+    if arr.shape[0] != arr.shape[1] or (size is not None and arr.shape[0] != size):
+        want = f"({size}, {size})" if size is not None else "square"
+        raise ValueError(f"{name}: expected a {want} matrix, got shape {arr.shape}")
+    if not np.allclose(arr, arr.T, rtol=1e-10, atol=1e-12):
+        raise ValueError(f"{name}: must be symmetric positive definite (it is not symmetric)")
+    if np.linalg.eigvalsh(arr).min() <= 0:
+        raise ValueError(f"{name}: must be symmetric positive definite (smallest eigenvalue <= 0)")
+    return arr
+
+
+def choice(value, name: str, allowed) -> str:
+    if value not in allowed:
+        raise ValueError(f"{name}: must be one of {sorted(allowed)}, got {value!r}")
+    return value

@@ -1,0 +1,247 @@
+"""Backward passes of S-DDP (§II): the Q-function expansion and the value recursion.
+
+Column-vector form of eqs. (6)–(12) with the corrections of paper-notes.md (typos 1, 2).
+With the discrete noise columns F_i (already multiplied by sqrt(dt) or dt, so the
+dt of the script-letter terms is inside them) and V' = V(x_{k+1}):
+
+    Q_x  = l_x + A^T V'_x + S,        S = sum_i F_ix^T V'_xx F_i
+    Q_u  = l_u + B^T V'_x + U,        U = sum_i F_iu^T V'_xx F_i
+    Q_xx = l_xx + A^T V'_xx A + F,    F = sum_i F_ix^T V'_xx F_ix
+    Q_uu = l_uu + B^T V'_xx B + Z,    Z = sum_i F_iu^T V'_xx F_iu
+    Q_ux = l_ux + B^T V'_xx A + L^T,  L = sum_i F_ix^T V'_xx F_iu
+    T    = sum_i F_i^T V'_xx F_i      (enters the value as 1/2 T, eq. 10)
+
+k = -(Q_uu + mu I)^-1 Q_u and K = -(Q_uu + mu I)^-1 Q_ux (eq. 7), and the value update in
+the expanded form of note 2, which stays right when Q_uu is regularized:
+
+    V_x  = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k
+    V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K   (symmetrized)
+
+Dynamics are linearized to first order, as in eq. (4) (no second derivatives of f).
+Two implementations: ``dense_backward`` for any problem, and ``structured_backward``
+for problems that declare the accumulator :class:`~ergodic_sddp.problem.BlockForm`.
+They give the same gains (tests/test_solver.py, ``ergodic-sddp bench``).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._small import SMALL, cholesky_solve, mm, mv, tmm, vm
+
+
+class BackwardResult(NamedTuple):
+    k: jnp.ndarray          # (N, p) feedforward steps
+    K: jnp.ndarray          # (N, p, n) feedback gains
+    noise_hessian: jnp.ndarray  # (N, r, r) V_xx(k+1) on the rows the noise can reach
+    descent: jnp.ndarray    # sum_k k^T Q_u (first-order change of the merit; < 0 is descent)
+    curvature: jnp.ndarray  # sum_k 1/2 k^T Q_uu k
+    ok: jnp.ndarray         # True when every Q_uu + mu I was positive definite
+    value_gradient: jnp.ndarray  # (n,) V_x at k = 0
+
+
+def _min_eig(M):
+    if M.shape[0] == 1:
+        return M[0, 0]
+    if M.shape[0] == 2:
+        half_tr, half_diff = 0.5 * (M[0, 0] + M[1, 1]), 0.5 * (M[0, 0] - M[1, 1])
+        return half_tr - jnp.sqrt(half_diff**2 + M[0, 1] ** 2)
+    return jnp.linalg.eigvalsh(M)[0]
+
+
+def _gains(Quu, Qu, Qux, mu, floor=None):
+    """k = -(Q_uu + mu I)^-1 Q_u and K = -(Q_uu + mu I)^-1 Q_ux (eq. 7), and whether it was PD.
+
+    With ``floor`` (a positive curvature), the shift is raised per step to
+    max(mu, floor - lambda_min(Q_uu)) so that every step's Q_uu + shift I has eigenvalues
+    >= floor: the full second-order expansion can make Q_uu indefinite at a few steps,
+    and a per-step shift keeps the other steps' Newton curvature intact.
+    """
+    p = Quu.shape[0]
+    Quu = 0.5 * (Quu + Quu.T)
+    if floor is not None:
+        mu = jnp.maximum(mu, floor - _min_eig(Quu))
+    rhs = jnp.concatenate([Qu[:, None], Qux], axis=1)
+    X, ok = cholesky_solve(Quu + mu * jnp.eye(p), rhs)
+    return -X[:, 0], -X[:, 1:], ok
+
+
+def _noise_products(V, F, Fx, Fu):
+    """The script-letter terms of §II for noise columns F (r, m), Fx (r, m, n), Fu (r, m, p)."""
+    if V.shape[0] > SMALL:  # large: library matrix products win
+        VF = V @ F
+        VFx = jnp.einsum("ab,bin->ain", V, Fx)
+        VFu = jnp.einsum("ab,bip->aip", V, Fu)
+        return {
+            "S": jnp.einsum("ain,ai->n", Fx, VF),
+            "U": jnp.einsum("aip,ai->p", Fu, VF),
+            "F": jnp.einsum("aim,ain->mn", Fx, VFx),
+            "Z": jnp.einsum("aip,aiq->pq", Fu, VFu),
+            "Lt": jnp.einsum("aip,ain->pn", Fu, VFx),
+            "T": jnp.sum(F * VF),
+        }
+    VF = mm(V, F)                                              # (r, m)
+    VFx = jnp.sum(V[:, :, None, None] * Fx[None], axis=1)      # (r, m, n)
+    VFu = jnp.sum(V[:, :, None, None] * Fu[None], axis=1)      # (r, m, p)
+    return {
+        "S": jnp.sum(Fx * VF[:, :, None], axis=(0, 1)),
+        "U": jnp.sum(Fu * VF[:, :, None], axis=(0, 1)),
+        "F": jnp.sum(Fx[:, :, :, None] * VFx[:, :, None, :], axis=(0, 1)),
+        "Z": jnp.sum(Fu[:, :, :, None] * VFu[:, :, None, :], axis=(0, 1)),
+        "Lt": jnp.sum(Fu[:, :, :, None] * VFx[:, :, None, :], axis=(0, 1)),
+        "T": jnp.sum(F * VF),
+    }
+
+
+CURVATURE_FLOOR = 1e-3
+
+
+def _floor(luu):
+    """Curvature floor for the second-order expansion: 1e-3 of the smallest control-cost
+    curvature (and at least 1e-12)."""
+    return jnp.maximum(CURVATURE_FLOOR * _min_eig(0.5 * (luu + luu.T)), 1e-12)
+
+
+def _psd_part(hxx, hux, huu):
+    """The positive semidefinite part of the (x, u) Hessian [[hxx, hux^T], [hux, huu]].
+
+    The second-order dynamics terms V'_x . f_(xu)(xu) are indefinite in general; keeping
+    their positive part keeps every Q_uu positive definite and V_xx positive semidefinite
+    (so the recursion cannot blow up), while adding the curvature the first-order
+    expansion of eq. (4) misses.
+    """
+    n = hxx.shape[0]
+    H = jnp.block([[hxx, hux.T], [hux, huu]])
+    w, Q = jnp.linalg.eigh(0.5 * (H + H.T))
+    Hp = (Q * jnp.maximum(w, 0.0)) @ Q.T
+    return Hp[:n, :n], Hp[n:, :n], Hp[n:, n:]
+
+
+def _sym(M):
+    return 0.5 * (M + M.T)
+
+
+def _stage_derivatives(cost, x, u, k):
+    lx, lu = jax.grad(cost, argnums=(0, 1))(x, u, k)
+    (lxx, _), (lux, luu) = jax.hessian(cost, argnums=(0, 1))(x, u, k)
+    return lx, lu, lxx, luu, lux
+
+
+def _dynamics_derivatives(step_mean, noise_columns, x, u):
+    A, B = jax.jacfwd(step_mean, argnums=(0, 1))(x, u)
+    F = noise_columns(x, u)
+    Fx, Fu = jax.jacfwd(noise_columns, argnums=(0, 1))(x, u)
+    return A, B, F, Fx, Fu
+
+
+def dense_backward(problem, xs, us, mu, noise_gain, second_order=False) -> BackwardResult:
+    """Generic S-DDP backward pass with dense (n, n) value Hessians. O(n^3) per step.
+
+    ``second_order=True`` adds V'_x . (second derivatives of the mean step) to Q_xx, Q_ux,
+    Q_uu (full DDP); the default is the first-order linearization of eq. (4).
+    """
+    noise = lambda x, u: noise_gain * problem.noise_columns(x, u)
+    steps = jnp.arange(problem.horizon)
+    dyn = jax.vmap(lambda x, u: _dynamics_derivatives(problem.step_mean, noise, x, u))(xs[:-1], us)
+    cost = jax.vmap(lambda x, u, k: _stage_derivatives(problem.stage_cost, x, u, k))(xs[:-1], us, steps)
+    vx = jax.grad(problem.final_cost)(xs[-1])
+    Vxx = jax.hessian(problem.final_cost)(xs[-1])
+
+    def step(carry, inputs):
+        vx, Vxx = carry
+        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), x, u = inputs
+        if second_order:
+            (hxx, _), (hux, huu) = jax.hessian(lambda x_, u_: vx @ problem.step_mean(x_, u_), argnums=(0, 1))(x, u)
+            hxx, hux, huu = _psd_part(hxx, hux, huu)
+            lxx, lux, luu = lxx + hxx, lux + hux, luu + huu
+        nz = _noise_products(Vxx, F, Fx, Fu)
+        VA, VB = Vxx @ A, Vxx @ B
+        Qx = lx + A.T @ vx + nz["S"]
+        Qu = lu + B.T @ vx + nz["U"]
+        Qxx = lxx + A.T @ VA + nz["F"]
+        Quu = luu + B.T @ VB + nz["Z"]
+        Qux = lux + B.T @ VA + nz["Lt"]
+        k, K, ok = _gains(Quu, Qu, Qux, mu, _floor(luu) if second_order else None)
+        vx_new = Qx + K.T @ (Quu @ k) + K.T @ Qu + Qux.T @ k
+        Vxx_new = _sym(Qxx + K.T @ (Quu @ K + Qux) + Qux.T @ K)
+        out = (k, K, Vxx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok)
+        return (vx_new, Vxx_new), out
+
+    (vx0, _), (k, K, Vn, d1, d2, ok) = jax.lax.scan(step, (vx, Vxx), (dyn, cost, xs[:-1], us), reverse=True)
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), vx0)
+
+
+def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> BackwardResult:
+    """S-DDP backward pass exploiting the accumulator block form (problem.BlockForm).
+
+    With s = [x; z]: A = I + D with D = [[A_x - I, 0], [G_x, 0]] non-zero only in the n_x
+    sensor columns, B = [[B_x], [0]], noise only on x, and a cost separable in z with a
+    diagonal weight. Then A^T V A = V + C E^T + E C^T + E (D_c^T C) E^T with C = V D_c
+    (n, n_x) and E the embedding of the sensor coordinates, and the value update is a
+    rank-p correction, so a step costs O(n^2 (n_x + p)) with n = n_x + n_z instead of the
+    O(n^3) of :func:`dense_backward`, and a handful of matrix products instead of dozens.
+    Gains equal those of :func:`dense_backward` (to rounding).
+    """
+    bf = problem.block_form()
+    nx = bf.n_sensor
+    noise = lambda x, u: noise_gain * bf.sensor_noise_columns(x, u)
+    steps = jnp.arange(problem.horizon)
+    x_nom, z_nom = xs[:, :nx], xs[:, nx:]
+    dyn = jax.vmap(lambda x, u: _dynamics_derivatives(bf.sensor_step_mean, noise, x, u))(x_nom[:-1], us)
+    cost = jax.vmap(lambda x, u, k: _stage_derivatives(bf.sensor_stage_cost, x, u, k))(x_nom[:-1], us, steps)
+    Gx = jax.vmap(jax.jacfwd(bf.accumulator_step))(x_nom[:-1])
+    wz = bf.z_stage_weight
+    n = xs.shape[1]
+    eye_x = jnp.eye(nx)
+    vN = jnp.concatenate([jax.grad(bf.sensor_final_cost)(x_nom[-1]), bf.z_final_weight * z_nom[-1]])
+    VN = jnp.zeros((n, n)).at[:nx, :nx].set(jax.hessian(bf.sensor_final_cost)(x_nom[-1]))
+    VN = VN + jnp.diag(jnp.concatenate([jnp.zeros(nx), bf.z_final_weight]))
+    w_full = jnp.concatenate([jnp.zeros(nx), wz])
+
+    def step(carry, inputs):
+        v, V = carry
+        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, s, u = inputs
+        Vx = V[:nx, :nx]
+        nz = _noise_products(Vx, F, Fx, Fu)
+        Dc = jnp.concatenate([A - eye_x, G])            # (n, nx): the non-trivial columns of A
+        C = V @ Dc                                       # (n, nx): the O(n^2 nx) product
+        pad_c = jnp.pad(C, ((0, 0), (0, n - nx)))        # C E^T
+        VA_x = V[:nx] + pad_c[:nx]                       # the sensor rows of V A
+        Qs = v + w_full * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
+        Qu = lu + vm(v[:nx], B) + nz["U"]
+        block = tmm(Dc, C) + lxx + nz["F"]
+        Qus = tmm(B, VA_x) + jnp.pad(lux + nz["Lt"], ((0, 0), (0, n - nx)))   # (p, n)
+        Quu = luu + tmm(B, mm(Vx, B)) + nz["Z"]
+        if second_order:
+            # Full DDP: add V'_x . (second derivatives of the mean step), sensor and accumulator.
+            hvp = lambda x_, u_: v[:nx] @ bf.sensor_step_mean(x_, u_) + v[nx:] @ bf.accumulator_step(x_)
+            (hxx, _), (hux, huu) = jax.hessian(hvp, argnums=(0, 1))(s[:nx], u)
+            hxx, hux, huu = _psd_part(hxx, hux, huu)
+            block = block + hxx
+            Qus = Qus + jnp.pad(hux, ((0, 0), (0, n - nx)))
+            Quu = Quu + huu
+        k, K, ok = _gains(Quu, Qu, Qus, mu, _floor(luu) if second_order else None)
+        v_new = Qs + vm(mv(Quu, k), K) + vm(Qu, K) + vm(k, Qus)
+        # V_new = Q_ss + K^T Q_uu K + K^T Q_us + Q_us^T K, Q_ss = V + diag(w) + C E^T + E C^T
+        # + E block E^T (E embeds the sensor coordinates). The C and block terms touch only the
+        # n_x sensor rows and columns; the rest is a rank-2p update K^T W + Q_us^T K with
+        # W = Q_uu K + Q_us, written as fused outer products (XLA runs it as one loop).
+        W = mm(Quu, K) + Qus
+        low_rank = sum(K[a][:, None] * W[a][None, :] + Qus[a][:, None] * K[a][None, :] for a in range(K.shape[0]))
+        V_new = V + jnp.diag(w_full) + low_rank
+        V_new = V_new.at[:, :nx].add(C).at[:nx, :].add(C.T).at[:nx, :nx].add(_sym(block))
+        out = (k, K, Vx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok)
+        return (v_new, V_new), out
+
+    (v0, _), (k, K, Vn, d1, d2, ok) = jax.lax.scan(step, (vN, VN), (dyn, cost, Gx, xs[:-1], us), reverse=True)
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), v0)
+
+
+def noise_rows(problem, structured: bool, noise_gain):
+    """The noise columns on the rows that ``noise_hessian`` covers (for the merit)."""
+    if structured:
+        bf = problem.block_form()
+        return lambda x, u: noise_gain * bf.sensor_noise_columns(x[: bf.n_sensor], u)
+    return lambda x, u: noise_gain * problem.noise_columns(x, u)

@@ -1,0 +1,143 @@
+"""The cosine Fourier basis of §III-A and the Fourier coefficients phi_k (eq. 16).
+
+G_k(chi) = (1/h_k) prod_i cos(k_i pi chi_i / L_i) on M = [0, L_1] x ... x [0, L_N],
+with h_k^2 = prod_i L_i * (1 if k_i = 0 else 1/2), which makes {G_k} orthonormal on M
+(paper-notes.md, "Ergodic metric"). Multi-indices 0 <= k_j <= K in every dimension
+(eq. 15): (K+1)^N functions, ordered lexicographically with the last dimension fastest.
+
+Weights Lambda_k (eq. 14): ``"sobolev"`` (default) is (1 + |k|^2)^(-s) of Mathew & Mezić
+(the paper's reference [5]); ``"paper"`` is the printed 1 / (1 + |k|^s); s = (N+1)/2.
+"""
+from __future__ import annotations
+
+import itertools
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import as_float_array, choice, positive_int
+from ._pytree import pytree_dataclass
+
+WEIGHT_KINDS = ("sobolev", "paper")
+
+# Composite Gauss–Legendre quadrature used for phi_k when no closed form is used:
+# QUADRATURE_ORDER nodes on each of `panels` equal sub-intervals per axis.
+QUADRATURE_ORDER = 16
+QUADRATURE_PANELS = {1: 256, 2: 64, 3: 16}  # N >= 4: 6 panels
+
+
+def _weights(indices: np.ndarray, kind: str) -> np.ndarray:
+    dim = indices.shape[1]
+    s = (dim + 1) / 2.0
+    norm2 = np.sum(indices.astype(np.float64) ** 2, axis=1)
+    if kind == "sobolev":
+        return (1.0 + norm2) ** (-s)
+    return 1.0 / (1.0 + np.sqrt(norm2) ** s)
+
+
+@pytree_dataclass(static=("K", "weight_kind"))
+class FourierBasis:
+    """Cosine basis on a box; see the module docstring.
+
+    Attributes:
+        lengths: (N,) side lengths L_i of the domain [0, L_i].
+        K: highest index per dimension (K >= 1).
+        indices: ((K+1)^N, N) integer multi-indices k.
+        weights: ((K+1)^N,) the Lambda_k of eq. (14).
+        norms: ((K+1)^N,) the normalizers h_k.
+    """
+
+    lengths: jnp.ndarray
+    K: int
+    weight_kind: str = "sobolev"
+    indices: jnp.ndarray | None = None
+    weights: jnp.ndarray | None = None
+    norms: jnp.ndarray | None = None
+
+    def __post_init__(self):
+        lengths = as_float_array(self.lengths, "lengths", ndim=1)
+        if lengths.size < 1 or np.any(lengths <= 0):
+            raise ValueError("lengths: need at least one side length, each > 0")
+        K = positive_int(self.K, "K", minimum=1)
+        choice(self.weight_kind, "weights", WEIGHT_KINDS)
+        idx = np.array(list(itertools.product(range(K + 1), repeat=lengths.size)), dtype=np.int64)
+        h2 = np.prod(np.where(idx == 0, 1.0, 0.5) * lengths, axis=1)
+        object.__setattr__(self, "lengths", jnp.asarray(lengths))
+        object.__setattr__(self, "indices", jnp.asarray(idx))
+        object.__setattr__(self, "weights", jnp.asarray(_weights(idx, self.weight_kind)))
+        object.__setattr__(self, "norms", jnp.asarray(np.sqrt(h2)))
+
+    @property
+    def dim(self) -> int:
+        return int(self.indices.shape[1])
+
+    @property
+    def size(self) -> int:
+        return int(self.indices.shape[0])
+
+    def evaluate(self, points):
+        """G_k at ``points`` of shape (..., N); returns (..., (K+1)^N)."""
+        points = jnp.asarray(points)
+        ks = jnp.arange(self.K + 1)
+        # cos(k pi x_i / L_i) for every axis and k: (..., N, K+1)
+        cos = jnp.cos(points[..., :, None] * (jnp.pi * ks / self.lengths[:, None]))
+        out = None
+        for axis in range(self.dim):
+            factor = cos[..., axis, :][..., self.indices[:, axis]]
+            out = factor if out is None else out * factor
+        return out / self.norms
+
+    def reconstruct(self, coefficients, points):
+        """sum_k a_k G_k(points): the function with coefficients ``a`` (shape (..., (K+1)^N))."""
+        return jnp.sum(self.evaluate(points) * coefficients, axis=-1)
+
+    def coefficients(self, density) -> jnp.ndarray:
+        """phi_k of eq. (16) for ``density`` renormalized on the domain (paper-notes.md).
+
+        A density may supply exact coefficients through a ``coefficients_on(basis)``
+        method (``GridDensity`` does); otherwise composite Gauss–Legendre quadrature is
+        used: 16 nodes on each of 64 panels per axis in 2-D (256 in 1-D, 16 in 3-D,
+        6 beyond). For Gaussians whose standard deviations are at least L/100 the
+        error is below 1e-10 relative to max |phi_k| (tests/test_ergodic.py checks
+        1e-8 against the closed form).
+
+        Raises:
+            ValueError: if the density is negative somewhere on the quadrature grid or
+                has no mass on the domain.
+        """
+        raw = getattr(density, "coefficients_on", None)
+        if raw is not None:
+            unnormalized, mass = raw(self)
+        else:
+            unnormalized, mass = self._quadrature(density)
+        if not np.isfinite(mass) or mass <= 1e-300:
+            raise ValueError(
+                f"density: has no mass on the domain [0, L] with L = {np.asarray(self.lengths).tolist()}; "
+                "move it inside the domain or enlarge the domain")
+        return jnp.asarray(unnormalized / mass)
+
+    def _quadrature(self, density):
+        panels = QUADRATURE_PANELS.get(self.dim, 6)
+        g, w = np.polynomial.legendre.leggauss(QUADRATURE_ORDER)
+        axes_nodes, axes_weights = [], []
+        for L in np.asarray(self.lengths):
+            edges = np.linspace(0.0, L, panels + 1)
+            half = np.diff(edges)[:, None] / 2.0
+            axes_nodes.append(((edges[:-1, None] + half) + half * g).ravel())
+            axes_weights.append((half * w).ravel())
+        mesh = np.stack(np.meshgrid(*axes_nodes, indexing="ij"), axis=-1)
+        values = np.asarray(density.pdf(jnp.asarray(mesh)), dtype=np.float64)
+        if not np.all(np.isfinite(values)) or values.min() < 0:
+            raise ValueError("density: pdf must be finite and >= 0 everywhere on the domain")
+        return self._contract(values, axes_nodes, axes_weights)
+
+    def _contract(self, values, axes_nodes, axes_weights):
+        """Separable integral of values * prod_i cos(k_i pi x_i / L_i) over the tensor grid."""
+        tensor = values
+        for axis, (nodes, wts, L) in enumerate(zip(axes_nodes, axes_weights, np.asarray(self.lengths))):
+            cos = np.cos(np.outer(nodes, np.arange(self.K + 1)) * np.pi / L) * wts[:, None]
+            tensor = np.tensordot(tensor, cos, axes=([axis], [0]))
+            tensor = np.moveaxis(tensor, -1, axis)
+        mass = float(tensor[(0,) * self.dim])
+        flat = tensor[tuple(np.asarray(self.indices).T)]
+        return flat / np.asarray(self.norms), mass

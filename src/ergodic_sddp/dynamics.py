@@ -1,0 +1,101 @@
+"""Stochastic sensor dynamics: dx = f(x, u) dt + sum_i F_i(x, u) dw_i  (eq. 1).
+
+A :class:`StochasticSystem` holds the drift ``f(x, u) -> (n,)`` and the diffusion
+``F(x, u) -> (n, m)`` whose columns are the F_i of eq. (1), written as plain
+``jax.numpy`` functions. ``noise_scale`` multiplies every F_i (it is a pytree leaf,
+so systems that differ only in noise intensity share one compiled solver).
+
+Discretization (paper-notes.md, "Discretization"), Euler–Maruyama as in eq. (4):
+
+    x_{k+1} = x_k + f(x_k, u_k) dt + sum_i F_i(x_k, u_k) xi_i * c,   xi ~ N(0, I_m)
+
+with ``c = sqrt(dt)`` for ``noise="brownian"`` (Brownian motions of intensity F,
+consistent with eqs. (1) and (4)) and ``c = dt`` for ``noise="per-step"`` (the
+literal reading of §IV: a fresh omega ~ N(0, sigma^2) each step multiplying dt;
+see paper-notes.md, typo 5).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax.numpy as jnp
+
+from ._checks import choice, positive_float
+from ._pytree import pytree_dataclass
+
+NOISE_READINGS = ("brownian", "per-step")
+
+
+@pytree_dataclass(static=("drift", "diffusion", "noise", "name"))
+class StochasticSystem:
+    """A controlled SDE, eq. (1).
+
+    Args:
+        drift: ``f(x, u) -> (n,)``.
+        diffusion: ``F(x, u) -> (n, m)``; column i is F_i. ``None`` means deterministic.
+        noise_scale: scalar multiplying F (e.g. the sigma_s of §IV); >= 0.
+        noise: ``"brownian"`` or ``"per-step"`` (see the module docstring).
+        name: a label used in reports.
+    """
+
+    drift: Callable
+    diffusion: Callable | None = None
+    noise_scale: float = 1.0
+    noise: str = "brownian"
+    name: str = "system"
+
+    def __post_init__(self):
+        if not callable(self.drift):
+            raise TypeError("drift: expected a function f(x, u) -> (n,)")
+        if self.diffusion is not None and not callable(self.diffusion):
+            raise TypeError("diffusion: expected a function F(x, u) -> (n, m) or None")
+        positive_float(self.noise_scale, "noise_scale", allow_zero=True)
+        choice(self.noise, "noise", NOISE_READINGS)
+
+    def diffusion_matrix(self, x, u):
+        """``noise_scale * F(x, u)``, shape (n, m); a zero (n, 1) column if deterministic."""
+        if self.diffusion is None:
+            return jnp.zeros((x.shape[0], 1))
+        return self.noise_scale * jnp.asarray(self.diffusion(x, u))
+
+    def noise_factor(self, dt):
+        """The factor c of the module docstring: sqrt(dt) or dt."""
+        return jnp.sqrt(dt) if self.noise == "brownian" else dt
+
+
+# --- the §IV sensor, eqs. (24)-(27) -------------------------------------------------
+# State x = [X, Y, V, theta], input u = [u1, u2] (paper-notes.md, "The §IV example").
+_TURN_GAIN = 10.0  # eq. (26): d(theta) = 10 u1 dt + ...
+
+
+def _unicycle_drift(x, u):
+    _, _, v, th = x
+    return jnp.stack([v * jnp.cos(th), v * jnp.sin(th), u[1], _TURN_GAIN * u[0]])
+
+
+def _unicycle_diffusion(x, u):
+    # F_1 = V^2 e_theta (eq. 26, with d(omega) read as d(theta), typo 3); F_2 = V^2 e_V (eq. 27).
+    v2 = x[2] ** 2
+    zero = jnp.zeros_like(v2)
+    return jnp.stack([
+        jnp.stack([zero, zero]),
+        jnp.stack([zero, zero]),
+        jnp.stack([zero, v2]),
+        jnp.stack([v2, zero]),
+    ])
+
+
+def unicycle(sigma: float = 0.0, noise: str = "brownian") -> StochasticSystem:
+    """The stochastic unicycle of §IV, eqs. (24)–(27), with noise intensity ``sigma``.
+
+    dX = V cos(theta) dt, dY = V sin(theta) dt, d(theta) = 10 u1 dt + sigma V^2 dw1,
+    dV = u2 dt + sigma V^2 dw2. State [X, Y, V, theta], input [u1, u2].
+    ``noise`` selects the reading of the noise (module docstring; paper-notes.md typo 5).
+    """
+    return StochasticSystem(
+        drift=_unicycle_drift,
+        diffusion=_unicycle_diffusion,
+        noise_scale=positive_float(sigma, "sigma", allow_zero=True),
+        noise=choice(noise, "noise", NOISE_READINGS),
+        name="unicycle",
+    )

@@ -1,0 +1,270 @@
+"""Problem assembly: the discrete-time Bolza problems that the solver accepts.
+
+Discretization (paper-notes.md): x_{k+1} = x_k + f(x_k, u_k) dt + F(x_k, u_k) xi c with
+xi ~ N(0, I_m) and c = sqrt(dt) (Brownian) or dt (per-step reading), and cost
+
+    J = sum_{k<N} l(x_k, u_k, k dt) dt + h(x_N).
+
+Every problem exposes the same small interface to the solver and the simulator:
+``step_mean``, ``noise_columns``, ``stage_cost``, ``final_cost``, ``stage_terms``,
+``final_terms``, ``initial_state``, ``horizon``, ``dt`` and ``block_form()``.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import as_float_array, positive_float, positive_int, spd_matrix
+from ._pytree import pytree_dataclass
+from .basis import FourierBasis
+from .dynamics import StochasticSystem
+
+
+@dataclasses.dataclass(frozen=True)
+class BlockForm:
+    """The block structure of an accumulator-augmented problem (state s = [x; z]).
+
+    A problem declares this form when (i) z enters neither the dynamics nor the noise
+    of x, (ii) z_{k+1} = z_k + a(x_k) with a depending on x only, and (iii) the cost is
+    separable: stage c(x, u, k) + 1/2 z^T diag(w_stage) z, final c_f(x) + 1/2 z^T diag(w_final) z.
+    The ergodic problem of eqs. (20)-(23) has exactly this form, with a(x) = dt (G(chi) - phi).
+    The structured backward pass (solver.py) then costs O(n_z^2 (n_x + p)) per step.
+    """
+
+    n_sensor: int
+    sensor_step_mean: Callable      # (x, u) -> (n_x,)
+    sensor_noise_columns: Callable  # (x, u) -> (n_x, m), already scaled by the noise factor
+    sensor_stage_cost: Callable     # (x, u, k) -> scalar, already multiplied by dt
+    sensor_final_cost: Callable     # x -> scalar
+    accumulator_step: Callable      # x -> (n_z,)
+    z_stage_weight: jnp.ndarray     # (n_z,), already multiplied by dt
+    z_final_weight: jnp.ndarray     # (n_z,)
+
+
+class _ProblemInterface:
+    """Shared discrete-time interface; subclasses supply the continuous-time pieces."""
+
+    def noise_columns(self, x, u):
+        """The discrete noise columns F(x, u) c, shape (n, m) (module docstring)."""
+        return self.diffusion(x, u) * self.system.noise_factor(self.dt)
+
+    def step_mean(self, x, u):
+        return x + self.drift(x, u) * self.dt
+
+    def stage_cost(self, x, u, k):
+        return sum(self.stage_terms(x, u, k).values())
+
+    def final_cost(self, x):
+        return sum(self.final_terms(x).values())
+
+    @property
+    def duration(self) -> float:
+        return float(self.horizon * self.dt)
+
+    def block_form(self) -> BlockForm | None:
+        return None
+
+
+def _check_dt_horizon(dt, horizon):
+    positive_float(dt, "dt")
+    positive_int(horizon, "horizon", minimum=1)
+
+
+@pytree_dataclass(static=("running_cost", "terminal_cost", "horizon"))
+class ControlProblem(_ProblemInterface):
+    """A stochastic optimal control problem, eq. (2), in discrete time.
+
+    Args:
+        system: the :class:`StochasticSystem`.
+        running_cost: ``l(x, u, t) -> scalar``.
+        terminal_cost: ``h(x) -> scalar``.
+        x0: (n,) initial state.
+        dt: time step (> 0).
+        horizon: number of steps N (>= 1).
+    """
+
+    system: StochasticSystem
+    running_cost: Callable
+    terminal_cost: Callable
+    x0: jnp.ndarray
+    dt: float
+    horizon: int
+
+    def __post_init__(self):
+        if not isinstance(self.system, StochasticSystem):
+            raise TypeError("system: expected an ergodic_sddp.StochasticSystem")
+        for name in ("running_cost", "terminal_cost"):
+            if not callable(getattr(self, name)):
+                raise TypeError(f"{name}: expected a function")
+        x0 = as_float_array(self.x0, "x0", ndim=1)
+        _check_dt_horizon(self.dt, self.horizon)
+        object.__setattr__(self, "x0", jnp.asarray(x0))
+        object.__setattr__(self, "dt", float(self.dt))
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.x0.shape[0])
+
+    @property
+    def initial_state(self):
+        return self.x0
+
+    def drift(self, x, u):
+        return self.system.drift(x, u)
+
+    def diffusion(self, x, u):
+        return self.system.diffusion_matrix(x, u)
+
+    def stage_terms(self, x, u, k):
+        return {"cost": self.running_cost(x, u, k * self.dt) * self.dt}
+
+    def final_terms(self, x):
+        return {"cost": self.terminal_cost(x)}
+
+    @property
+    def default_feedback_states(self):
+        return tuple(range(self.state_dim))
+
+
+@pytree_dataclass(static=("explored", "horizon"))
+class ErgodicProblem(_ProblemInterface):
+    """The ergodic exploration problem of eqs. (18)–(23) on the augmented state [x; z].
+
+    Cost (eq. 22 discretized, paper-notes.md):
+        sum_{k<N} [q/2 z_k^T Lambda z_k + 1/2 u_k^T R u_k + b(chi_k)] dt + qf/2 z_N^T Lambda z_N
+    with z_{k+1} = z_k + (G(chi_k) - phi) dt, z_0 = 0 (eq. 20), so that with q = 0,
+    qf = 2/T^2 the metric equals eq. (14) with c_k = (1/N) sum_k G_k(chi_k) exactly.
+
+    Boundary penalty b (paper-notes.md, "Leaving the domain"): the cosine basis cannot
+    tell a point outside M from its mirror image inside, so we add
+        b(chi) = boundary/2 * sum_i [max(0, -chi_i)^2 + max(0, chi_i - L_i)^2],
+    zero inside M and quadratic outside; ``boundary = 0`` gives the paper's cost exactly.
+
+    Args:
+        system: the sensor's :class:`StochasticSystem` (state x of size n_x).
+        basis: a :class:`FourierBasis` on the domain.
+        density: a density with ``.pdf``; renormalized on the domain.
+        explored: indices of x that form chi (one per basis dimension).
+        q, qf: running and terminal weights of eq. (21), >= 0.
+        R: (p, p) symmetric positive definite control weight.
+        x0: (n_x,) initial sensor state (z starts at 0).
+        dt, horizon: step and number of steps (T = horizon * dt).
+        boundary: weight of the boundary penalty (>= 0; default 100).
+    """
+
+    system: StochasticSystem
+    basis: FourierBasis
+    density: object
+    explored: tuple = (0, 1)
+    q: float = 100.0
+    qf: float = 1000.0
+    R: jnp.ndarray = None
+    x0: jnp.ndarray = None
+    dt: float = 0.01
+    horizon: int = 1000
+    boundary: float = 100.0
+    phi: jnp.ndarray = None
+
+    def __post_init__(self):
+        if not isinstance(self.system, StochasticSystem):
+            raise TypeError("system: expected an ergodic_sddp.StochasticSystem")
+        if not isinstance(self.basis, FourierBasis):
+            raise TypeError("basis: expected an ergodic_sddp.FourierBasis")
+        if not hasattr(self.density, "pdf"):
+            raise TypeError("density: expected a density with a .pdf(points) method")
+        if self.x0 is None:
+            raise ValueError("x0: the initial sensor state is required")
+        x0 = as_float_array(self.x0, "x0", ndim=1)
+        explored = tuple(int(i) for i in np.atleast_1d(self.explored))
+        if len(explored) != self.basis.dim:
+            raise ValueError(f"explored: need {self.basis.dim} state indices (one per basis dimension), got {explored}")
+        if any(i < 0 or i >= x0.size for i in explored) or len(set(explored)) != len(explored):
+            raise ValueError(f"explored: indices must be distinct and in [0, {x0.size - 1}], got {explored}")
+        if self.R is None:
+            raise ValueError("R: the control weight matrix is required")
+        R = spd_matrix(self.R, "R")
+        q = positive_float(self.q, "q", allow_zero=True)
+        qf = positive_float(self.qf, "qf", allow_zero=True)
+        boundary = positive_float(self.boundary, "boundary", allow_zero=True)
+        _check_dt_horizon(self.dt, self.horizon)
+        phi = self.basis.coefficients(self.density)
+        for name, value in (("x0", jnp.asarray(x0)), ("explored", explored), ("R", jnp.asarray(R)), ("q", q),
+                            ("qf", qf), ("boundary", boundary), ("dt", float(self.dt)), ("phi", phi)):
+            object.__setattr__(self, name, value)
+
+    # --- sizes -------------------------------------------------------------------
+    @property
+    def sensor_dim(self) -> int:
+        return int(self.x0.shape[0])
+
+    @property
+    def control_dim(self) -> int:
+        return int(self.R.shape[0])
+
+    @property
+    def state_dim(self) -> int:
+        return self.sensor_dim + self.basis.size
+
+    @property
+    def initial_state(self):
+        return jnp.concatenate([self.x0, jnp.zeros(self.basis.size)])
+
+    @property
+    def default_feedback_states(self):
+        """The paper's closed loop uses the gains on the sensor states only (§IV)."""
+        return tuple(range(self.sensor_dim))
+
+    # --- pieces ------------------------------------------------------------------
+    def chi(self, x):
+        return x[..., jnp.array(self.explored)]
+
+    def boundary_penalty(self, chi):
+        below = jnp.maximum(-chi, 0.0)
+        above = jnp.maximum(chi - self.basis.lengths, 0.0)
+        return 0.5 * self.boundary * jnp.sum(below**2 + above**2, axis=-1)
+
+    def accumulator_rate(self, x):
+        """dz/dt = G(chi) - phi, eq. (20)."""
+        return self.basis.evaluate(self.chi(x)) - self.phi
+
+    def _split(self, s):
+        return s[: self.sensor_dim], s[self.sensor_dim:]
+
+    def drift(self, s, u):
+        x, _ = self._split(s)
+        return jnp.concatenate([self.system.drift(x, u), self.accumulator_rate(x)])
+
+    def diffusion(self, s, u):
+        # eq. (23): the noise acts on x only.
+        x, _ = self._split(s)
+        F = self.system.diffusion_matrix(x, u)
+        return jnp.concatenate([F, jnp.zeros((self.basis.size, F.shape[1]))])
+
+    def _sensor_stage(self, x, u):
+        return (0.5 * u @ self.R @ u, self.boundary_penalty(self.chi(x)))
+
+    def stage_terms(self, s, u, k):
+        x, z = self._split(s)
+        control, boundary = self._sensor_stage(x, u)
+        metric = 0.5 * self.q * jnp.sum(self.basis.weights * z**2)
+        return {"metric": metric * self.dt, "control": control * self.dt, "boundary": boundary * self.dt}
+
+    def final_terms(self, s):
+        _, z = self._split(s)
+        return {"metric": 0.5 * self.qf * jnp.sum(self.basis.weights * z**2)}
+
+    def block_form(self) -> BlockForm:
+        factor = self.system.noise_factor(self.dt)
+        return BlockForm(
+            n_sensor=self.sensor_dim,
+            sensor_step_mean=lambda x, u: x + self.system.drift(x, u) * self.dt,
+            sensor_noise_columns=lambda x, u: self.system.diffusion_matrix(x, u) * factor,
+            sensor_stage_cost=lambda x, u, k: sum(self._sensor_stage(x, u)) * self.dt,
+            sensor_final_cost=lambda x: jnp.zeros(()),
+            accumulator_step=lambda x: self.accumulator_rate(x) * self.dt,
+            z_stage_weight=self.q * self.basis.weights * self.dt,
+            z_final_weight=self.qf * self.basis.weights,
+        )

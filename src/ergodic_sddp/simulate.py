@@ -1,0 +1,188 @@
+"""Closed-loop Monte Carlo: batched Euler–Maruyama rollouts of the noisy system.
+
+The input is eq. (9), held constant over each control interval [k dt, (k+1) dt):
+    v_k = u_k + K_k (x(t_k) - x_k),
+with the columns of K outside ``feedback_states`` set to zero (the paper keeps the gains
+on the sensor states only and drops those on z, §IV). With ``substeps = s`` the SDE is
+integrated on the finer grid h = dt / s while the input is held (the paper's piecewise
+constant input); the cost and the metric are integrated on the same grid.
+
+Noise increments per integration step of length h: ``"brownian"``: F(x, v) xi sqrt(h),
+xi ~ N(0, I) (eq. 1); ``"per-step"``: F(x, v) omega h with one omega ~ N(0, I) per control
+step, held over its substeps (the literal §IV reading; paper-notes.md typo 5).
+
+Divergence: Euler–Maruyama with a diffusion growing like V^2 can blow up. A rollout whose
+state becomes non-finite or leaves the box |x_i| <= ``divergence_bound`` (default 1e6) is
+marked diverged; its state is frozen at the last good value and its cost and metric are
++inf, so no statistic averages them silently (see :meth:`SimulationResult.summary`).
+
+Random numbers: rollout r uses the key ``fold_in(PRNGKey(seed), r)``, so results do not
+depend on the batch size, and two policies simulated with the same seed see the same
+noise histories (common random numbers).
+"""
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import choice, positive_float, positive_int
+from .dynamics import NOISE_READINGS
+
+FEEDBACK = ("full", "none", "states")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulationResult:
+    """Monte Carlo rollouts; arrays are numpy.
+
+    Attributes:
+        states: (R, N+1, n_s) states at the control instants (the sensor states for an
+            ergodic problem, the full state otherwise), or None if not stored.
+        controls: (R, N, p) applied inputs, or None.
+        cost: (R,) total cost of each rollout (+inf if diverged).
+        terms: dict of (R,) arrays, the cost split by term (e.g. "metric", "control", "boundary").
+        metric: (R,) the ergodic metric (21) for ergodic problems, else None.
+        diverged: (R,) bool mask.
+    """
+
+    states: np.ndarray | None
+    controls: np.ndarray | None
+    cost: np.ndarray
+    terms: dict
+    metric: np.ndarray | None
+    diverged: np.ndarray
+    seed: int
+    noise: str
+    substeps: int
+    feedback_states: tuple
+
+    @property
+    def n_rollouts(self) -> int:
+        return int(self.cost.shape[0])
+
+    def summary(self, values: np.ndarray | None = None) -> dict:
+        """Statistics of ``values`` (default: cost). Mean and std over the finite rollouts;
+        median and quartiles counting diverged rollouts as +inf (None where infinite)."""
+        return summarize(self.cost if values is None else values)
+
+
+def summarize(values) -> dict:
+    values = np.asarray(values, dtype=np.float64)
+    finite = values[np.isfinite(values)]
+    q1, med, q3 = np.quantile(np.where(np.isfinite(values), values, np.inf), [0.25, 0.5, 0.75], method="linear")
+    as_json = lambda v: float(v) if np.isfinite(v) else None
+    return {
+        "mean": as_json(finite.mean()) if finite.size else None,
+        "std": as_json(finite.std(ddof=1)) if finite.size > 1 else None,
+        "q1": as_json(q1), "median": as_json(med), "q3": as_json(q3),
+        "finite": int(finite.size), "diverged": int(values.size - finite.size),
+    }
+
+
+def _rollout(problem, xs_nom, us_nom, K, key, noise, substeps, bound, n_store):
+    dt = problem.dt
+    h = dt / substeps
+    m = problem.diffusion(xs_nom[0], us_nom[0]).shape[1]
+    xi = jax.random.normal(key, (problem.horizon, substeps, m))
+    names = tuple(problem.stage_terms(xs_nom[0], us_nom[0], 0).keys())
+    zero_terms = {n: jnp.zeros(()) for n in names}
+
+    def control_step(carry, inp):
+        x, dead, acc = carry
+        xb, ub, Kk, xik, k = inp
+        u = ub + Kk @ (x - xb)
+
+        def substep(c, j):
+            x, acc = c
+            terms = problem.stage_terms(x, u, k + j / substeps)
+            acc = {n: acc[n] + terms[n] / substeps for n in acc}
+            F = problem.diffusion(x, u)
+            incr = F @ xik[j] * jnp.sqrt(h) if noise == "brownian" else F @ xik[0] * h
+            return (x + problem.drift(x, u) * h + incr, acc), None
+
+        (x_new, acc_new), _ = jax.lax.scan(substep, (x, acc), jnp.arange(substeps))
+        bad = ~jnp.all(jnp.isfinite(x_new)) | (jnp.max(jnp.abs(x_new)) > bound)
+        bad = bad | ~jnp.all(jnp.array([jnp.isfinite(v) for v in acc_new.values()]))
+        dead_new = dead | bad
+        x_keep = jnp.where(dead_new, x, x_new)
+        acc_keep = {n: jnp.where(dead_new, acc[n], acc_new[n]) for n in acc}
+        return (x_keep, dead_new, acc_keep), (x[:n_store], u)
+
+    carry0 = (problem.initial_state, jnp.array(False), zero_terms)
+    idx = jnp.arange(problem.horizon, dtype=jnp.float64)
+    (xN, dead, acc), (xs, us) = jax.lax.scan(control_step, carry0, (xs_nom[:-1], us_nom, K, xi, idx))
+    final = problem.final_terms(xN)
+    acc = {n: acc[n] + final.get(n, 0.0) for n in acc}
+    acc = {n: jnp.where(dead, jnp.inf, v) for n, v in acc.items()}
+    return jnp.concatenate([xs, xN[None, :n_store]]), us, acc, dead
+
+
+@partial(jax.jit, static_argnames=("noise", "substeps", "n_store", "store"))
+def _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, bound, n_store, store):
+    run = lambda key: _rollout(problem, xs_nom, us_nom, K, key, noise, substeps, bound, n_store)
+    xs, us, terms, dead = jax.vmap(run)(keys)
+    if not store:
+        xs, us = None, None
+    return xs, us, terms, dead
+
+
+def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "states", feedback_states=None,
+             substeps: int = 1, noise: str | None = None, divergence_bound: float = 1e6,
+             batch_size: int = 1000, store_states: bool = True, progress=None) -> SimulationResult:
+    """Closed-loop Monte Carlo of ``sol``'s policy on ``problem``'s noisy system.
+
+    Args:
+        problem: the problem that was solved (its system's ``noise_scale`` sets the noise).
+        sol: a :class:`~ergodic_sddp.Solution` (or anything with ``x``, ``u``, ``K``).
+        n_rollouts: number of rollouts R (>= 1).
+        seed: integer seed; same seed, same numbers.
+        feedback: ``"full"`` (all gains), ``"none"`` (open loop) or ``"states"`` (gains on
+            ``feedback_states`` only; default: the sensor states of an ergodic problem).
+        substeps: integration steps per control step (>= 1).
+        noise: ``"brownian"`` or ``"per-step"``; default: the system's own reading.
+        divergence_bound: a rollout with any |x_i| above this is marked diverged.
+        batch_size: rollouts per compiled batch; progress: optional callable(done, total).
+    """
+    n_rollouts = positive_int(n_rollouts, "n_rollouts")
+    substeps = positive_int(substeps, "substeps")
+    batch_size = positive_int(batch_size, "batch_size")
+    positive_float(divergence_bound, "divergence_bound")
+    choice(feedback, "feedback", FEEDBACK)
+    noise = choice(problem.system.noise if noise is None else noise, "noise", NOISE_READINGS)
+    if not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed: expected an integer, got {seed!r}")
+    n = problem.state_dim
+    K = np.asarray(sol.K, dtype=np.float64)
+    if K.shape[0] != problem.horizon or K.shape[2] != n:
+        raise ValueError(f"sol: gains of shape {K.shape} do not fit the problem (horizon {problem.horizon}, state {n})")
+    if feedback == "none":
+        keep = ()
+    elif feedback == "full":
+        keep = tuple(range(n))
+    else:
+        keep = tuple(problem.default_feedback_states if feedback_states is None else feedback_states)
+        if any(not 0 <= i < n for i in keep):
+            raise ValueError(f"feedback_states: indices must be in [0, {n - 1}], got {keep}")
+    mask = np.zeros(n)
+    mask[list(keep)] = 1.0
+    K = jnp.asarray(K * mask)
+    n_store = int(getattr(problem, "sensor_dim", n))
+    base = jax.random.PRNGKey(int(seed))
+    pieces = []
+    for start in range(0, n_rollouts, batch_size):
+        stop = min(start + batch_size, n_rollouts)
+        keys = jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.arange(start, stop))
+        out = _batch(problem, jnp.asarray(sol.x), jnp.asarray(sol.u), K, keys, noise, substeps,
+                     float(divergence_bound), n_store, bool(store_states))
+        pieces.append(jax.tree_util.tree_map(np.asarray, out))
+        if progress is not None:
+            progress(stop, n_rollouts)
+    cat = lambda i: None if pieces[0][i] is None else np.concatenate([p[i] for p in pieces])
+    terms = {name: np.concatenate([p[2][name] for p in pieces]) for name in pieces[0][2]}
+    cost = sum(terms.values())
+    return SimulationResult(states=cat(0), controls=cat(1), cost=cost, terms=terms, metric=terms.get("metric"),
+                            diverged=cat(3), seed=int(seed), noise=noise, substeps=substeps, feedback_states=keep)
