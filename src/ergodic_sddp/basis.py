@@ -39,9 +39,13 @@ def _weights(indices: np.ndarray, kind: str) -> np.ndarray:
 class FourierBasis:
     """Cosine basis on a box; see the module docstring.
 
-    Attributes:
+    Args:
         lengths: (N,) side lengths L_i of the domain [0, L_i].
         K: highest index per dimension (K >= 1).
+        weights: ``"sobolev"`` (default) or ``"paper"``, see the module docstring.
+
+    Attributes:
+        weight_kind: the weight formula's name.
         indices: ((K+1)^N, N) integer multi-indices k.
         weights: ((K+1)^N,) the Lambda_k of eq. (14).
         norms: ((K+1)^N,) the normalizers h_k.
@@ -49,9 +53,9 @@ class FourierBasis:
 
     lengths: jnp.ndarray
     K: int
-    weight_kind: str = "sobolev"
+    weights: object = "sobolev"  # the kind at construction; the (K+1)^N array afterwards
+    weight_kind: str | None = None
     indices: jnp.ndarray | None = None
-    weights: jnp.ndarray | None = None
     norms: jnp.ndarray | None = None
 
     def __post_init__(self):
@@ -59,7 +63,8 @@ class FourierBasis:
         if lengths.size < 1 or np.any(lengths <= 0):
             raise ValueError("lengths: need at least one side length, each > 0")
         K = positive_int(self.K, "K", minimum=1)
-        choice(self.weight_kind, "weights", WEIGHT_KINDS)
+        kind = self.weights if isinstance(self.weights, str) else self.weight_kind
+        object.__setattr__(self, "weight_kind", choice(kind, "weights", WEIGHT_KINDS))
         idx = np.array(list(itertools.product(range(K + 1), repeat=lengths.size)), dtype=np.int64)
         h2 = np.prod(np.where(idx == 0, 1.0, 0.5) * lengths, axis=1)
         object.__setattr__(self, "lengths", jnp.asarray(lengths))

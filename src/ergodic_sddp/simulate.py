@@ -70,10 +70,23 @@ class SimulationResult:
         return summarize(self.cost if values is None else values)
 
 
+def _quantile(sorted_values, q):
+    """Linear-interpolation quantile that treats +inf as a value (numpy's gives NaN there)."""
+    pos = q * (sorted_values.size - 1)
+    lo, frac = int(np.floor(pos)), pos - np.floor(pos)
+    a = sorted_values[lo]
+    if frac == 0.0:
+        return a
+    b = sorted_values[lo + 1]
+    return np.inf if np.isinf(b) else a + frac * (b - a)
+
+
 def summarize(values) -> dict:
+    """Mean and std over the finite values; quartiles with non-finite values counted as +inf."""
     values = np.asarray(values, dtype=np.float64)
     finite = values[np.isfinite(values)]
-    q1, med, q3 = np.quantile(np.where(np.isfinite(values), values, np.inf), [0.25, 0.5, 0.75], method="linear")
+    ranked = np.sort(np.where(np.isfinite(values), values, np.inf))
+    q1, med, q3 = (_quantile(ranked, q) for q in (0.25, 0.5, 0.75))
     as_json = lambda v: float(v) if np.isfinite(v) else None
     return {
         "mean": as_json(finite.mean()) if finite.size else None,

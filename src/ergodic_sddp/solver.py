@@ -221,15 +221,15 @@ def solve(problem, u_init, method: str = "sddp", *, max_iterations: int = 500, t
           verbose: bool = False) -> Solution:
     """Solve ``problem`` by S-DDP (``method="sddp"``) or DDP (``"ddp"``) from ``u_init`` (N, p).
 
-    Expansion: ``second_order=True`` (default) adds the positive semidefinite part of the
+    Expansion: ``second_order=True`` (default) adds the convexified (|H|)
     second-order dynamics terms V'_x . f_(xu)(xu) to the Q-function (see
-    ``backward._psd_part``); on the ergodic problem the z dynamics G(chi) are strongly
+    ``backward._convexify``); on the ergodic problem the z dynamics G(chi) are strongly
     curved and the first-order expansion of eq. (4) (``second_order=False``, the paper's
     literal algorithm, iLQR-like) takes step sizes of 1/16–1/32 and many more iterations.
     For linear dynamics the two are identical.
 
-    Stopping (any one means converged): relative merit change of an accepted step below
-    ``tolerance``; first-order expected decrease below ``decrease_tolerance * (1 + |merit|)``;
+    Stopping (any one means converged): relative merit change of an accepted step and
+    the relative first-order predicted decrease both below ``tolerance``; first-order expected decrease below ``decrease_tolerance * (1 + |merit|)``;
     largest feedforward step below ``gradient_tolerance * (1 + max|u|)``. Otherwise the solve
     ends at ``max_iterations`` or when mu exceeds ``mu_max`` (``status`` says which).
     """
@@ -285,8 +285,10 @@ def solve(problem, u_init, method: str = "sddp", *, max_iterations: int = 500, t
         xs, us = out.xs, out.us
         rho = min(1.0 / rho0, rho / rho0)
         mu = mu * rho if mu * rho >= mu_min else 0.0
-        if rel < tolerance:
-            status, converged = f"converged: relative merit change {rel:.2e} < tolerance {tolerance:g}", True
+        predicted = -descent / max(abs(float(out.merit_before)), 1e-300)
+        if rel < tolerance and predicted < tolerance:
+            status, converged = (f"converged: relative merit change {rel:.2e} and predicted decrease "
+                                 f"{predicted:.2e} < tolerance {tolerance:g}"), True
             break
     if status is None:
         status = f"max_iterations={max_iterations} reached before convergence"

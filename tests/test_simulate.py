@@ -1,0 +1,78 @@
+"""Closed-loop Monte Carlo: determinism, common random numbers, divergence, options."""
+import numpy as np
+import pytest
+
+import ergodic_sddp as es
+from ergodic_sddp.simulate import summarize
+from helpers import paper_guess, paper_problem
+
+
+@pytest.fixture(scope="module")
+def solved():
+    prob = paper_problem(sigma=0.3, horizon=200, dt=0.05, K=4)
+    return prob, es.solve(prob, paper_guess(200), max_iterations=40)
+
+
+def test_same_seed_same_numbers_and_batch_independence(solved):
+    prob, sol = solved
+    a = es.simulate(prob, sol, 50, seed=4)
+    again = es.simulate(prob, sol, 50, seed=4)
+    np.testing.assert_array_equal(a.cost, again.cost)
+    np.testing.assert_array_equal(a.states, again.states)
+    # another batch size draws the same noise; only the vectorized rounding order changes
+    b = es.simulate(prob, sol, 50, seed=4, batch_size=16)
+    np.testing.assert_allclose(a.cost, b.cost, rtol=1e-9)
+    np.testing.assert_allclose(a.states, b.states, rtol=1e-9, atol=1e-8)
+    c = es.simulate(prob, sol, 50, seed=5)
+    assert not np.allclose(a.cost, c.cost)
+    assert a.states.shape == (50, 201, 4) and a.controls.shape == (50, 200, 2)
+    np.testing.assert_allclose(a.cost, a.terms["metric"] + a.terms["control"] + a.terms["boundary"])
+
+
+def test_zero_noise_reproduces_the_nominal(solved):
+    prob, sol = solved
+    quiet = paper_problem(sigma=0.0, horizon=200, dt=0.05, K=4)
+    mc = es.simulate(quiet, sol, 3, seed=0, feedback="full")
+    np.testing.assert_allclose(mc.states[0], sol.x[:, :4], atol=1e-10)
+    assert mc.cost[0] == pytest.approx(sol.cost, rel=1e-10)
+    assert 0 < mc.metric[0] < mc.cost[0]
+
+
+def test_feedback_modes_differ_and_sensor_feedback_helps(solved):
+    prob, sol = solved
+    none = es.simulate(prob, sol, 200, seed=1, feedback="none")
+    states = es.simulate(prob, sol, 200, seed=1, feedback="states")
+    assert states.feedback_states == (0, 1, 2, 3) and none.feedback_states == ()
+    assert np.median(states.metric) < np.median(none.metric)
+
+
+def test_divergence_is_marked_and_never_averaged():
+    prob = paper_problem(sigma=3.0, horizon=200, dt=0.05, K=4)
+    u = paper_guess(200)
+    u[:, 1] = 1.0  # fast: V grows to ~10, noise ~ sigma V^2
+    sol = es.solve(prob, u, max_iterations=0)
+    mc = es.simulate(prob, sol, 200, seed=0, feedback="none", divergence_bound=1e3)
+    assert mc.diverged.any() and not mc.diverged.all()
+    assert np.all(np.isinf(mc.cost[mc.diverged])) and np.all(np.isfinite(mc.cost[~mc.diverged]))
+    stats = mc.summary()
+    assert stats["diverged"] == mc.diverged.sum()
+    assert stats["mean"] == pytest.approx(mc.cost[~mc.diverged].mean())
+    assert np.all(np.isfinite(mc.states))  # frozen at the last good state
+
+
+def test_summary_counts_divergence_as_infinite():
+    s = summarize([1.0, 2.0, np.inf, np.inf, np.inf])
+    assert s["mean"] == 1.5 and s["median"] is None and s["q1"] == 2.0 and s["diverged"] == 3
+
+
+def test_substeps_and_per_step_noise(solved):
+    prob, sol = solved
+    fine = es.simulate(prob, sol, 400, seed=2, substeps=4)
+    coarse = es.simulate(prob, sol, 400, seed=2)
+    per_step = es.simulate(prob, sol, 400, seed=2, noise="per-step")
+    assert fine.substeps == 4 and per_step.noise == "per-step"
+    # same noise intensity: finer integration changes the statistics only a little
+    assert np.median(fine.metric) == pytest.approx(np.median(coarse.metric), rel=0.3)
+    # the per-step reading has effective intensity sigma sqrt(dt): much less spread
+    assert summarize(per_step.metric)["std"] < summarize(coarse.metric)["std"]
+    assert per_step.diverged.sum() <= coarse.diverged.sum()

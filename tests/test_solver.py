@@ -1,0 +1,115 @@
+"""Solver: autodiff derivatives, structured vs dense backward pass, line search, paper problem."""
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+
+import ergodic_sddp as es
+from ergodic_sddp import backward
+from helpers import paper_guess, paper_problem
+
+
+def central_jacobian(f, x, eps=1e-6):
+    x = np.asarray(x, float)
+    cols = []
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e[i] = eps
+        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.4])
+def test_unicycle_derivatives_match_finite_differences(sigma):
+    sys_ = es.unicycle(sigma)
+    x, u = np.array([3.0, 4.0, 1.3, 0.7]), np.array([0.2, -0.4])
+    for fn in (sys_.drift, sys_.diffusion_matrix):
+        Jx = jax.jacfwd(fn, argnums=0)(jnp.asarray(x), jnp.asarray(u))
+        Ju = jax.jacfwd(fn, argnums=1)(jnp.asarray(x), jnp.asarray(u))
+        np.testing.assert_allclose(Jx, central_jacobian(lambda y: fn(jnp.asarray(y), jnp.asarray(u)), x), atol=1e-8)
+        np.testing.assert_allclose(Ju, central_jacobian(lambda v: fn(jnp.asarray(x), jnp.asarray(v)), u), atol=1e-8)
+
+
+def test_ergodic_augmentation_derivatives_match_finite_differences():
+    prob = paper_problem(sigma=0.3, horizon=10)
+    rng = np.random.default_rng(1)
+    s = np.concatenate([[4.2, 6.1, 0.8, 0.3], 0.05 * rng.standard_normal(prob.basis.size)])
+    u = np.array([0.1, 0.2])
+    A = jax.jacfwd(prob.step_mean, argnums=0)(jnp.asarray(s), jnp.asarray(u))
+    A_fd = central_jacobian(lambda y: prob.step_mean(jnp.asarray(y), jnp.asarray(u)), s)
+    np.testing.assert_allclose(A, A_fd, atol=1e-8)
+    # stage cost gradient, including the boundary penalty outside the domain
+    s_out = s.copy()
+    s_out[0] = -0.7
+    grad = jax.grad(prob.stage_cost)(jnp.asarray(s_out), jnp.asarray(u), 0)
+    grad_fd = central_jacobian(lambda y: np.array(prob.stage_cost(jnp.asarray(y), jnp.asarray(u), 0)), s_out)
+    np.testing.assert_allclose(grad, grad_fd, atol=1e-7)
+    assert abs(grad[0]) > 0.1  # the penalty acts
+
+
+@pytest.mark.parametrize("second_order", [False, True])
+def test_structured_backward_equals_dense(second_order):
+    prob = paper_problem(sigma=0.5, horizon=60, dt=0.05, K=4)
+    xs, _ = es.rollout(prob, paper_guess(60) + 0.3)
+    xs, us = jnp.asarray(xs), jnp.asarray(paper_guess(60) + 0.3)
+    fast = backward.structured_backward(prob, xs, us, 1e-4, 1.0, second_order)
+    slow = backward.dense_backward(prob, xs, us, 1e-4, 1.0, second_order)
+    for a, b in ((fast.K, slow.K), (fast.k, slow.k), (fast.value_gradient, slow.value_gradient)):
+        assert np.max(np.abs(a - b)) / np.max(np.abs(b)) < 1e-9
+    np.testing.assert_allclose(fast.noise_hessian, slow.noise_hessian[:, :4, :4], rtol=1e-9, atol=1e-12)
+    assert float(fast.descent) == pytest.approx(float(slow.descent), rel=1e-9)
+
+
+@pytest.fixture(scope="module")
+def paper_solutions():
+    prob = paper_problem(sigma=0.3)
+    return prob, {m: es.solve(prob, paper_guess(), method=m, max_iterations=1500) for m in ("ddp", "sddp")}
+
+
+@pytest.mark.parametrize("method", ["ddp", "sddp"])
+def test_paper_problem_converges_inside_domain(paper_solutions, method):
+    prob, sols = paper_solutions
+    sol = sols[method]
+    assert sol.converged, sol.status
+    assert np.all(sol.x[:, :2] > -0.05) and np.all(sol.x[:, :2] < 10.05)
+    assert sol.x.shape == (1001, 85) and sol.u.shape == (1000, 2) and sol.K.shape == (1000, 2, 85)
+    # each accepted iteration lowers the merit (both evaluated with the same V_xx)
+    accepted = [r for r in sol.history if r.accepted]
+    assert accepted and all(r.merit < r.merit_before for r in accepted)
+    # the nominal reported is the rollout of the returned controls
+    xs, cost = es.rollout(prob, sol.u)
+    np.testing.assert_allclose(xs, sol.x, atol=1e-10)
+    assert cost == pytest.approx(sol.cost, rel=1e-10)
+
+
+def test_sddp_accounts_for_noise(paper_solutions):
+    prob, sols = paper_solutions
+    ddp, sddp = sols["ddp"], sols["sddp"]
+    assert ddp.expected_cost == pytest.approx(ddp.cost)
+    assert sddp.expected_cost > sddp.cost          # the 1/2 T noise terms are positive
+    assert sddp.cost > ddp.cost                    # DDP is optimal for the noise-free cost
+    # S-DDP lowers the speed, where the noise (~V^2) is generated (Fig. 6)
+    assert np.mean(np.abs(sddp.x[:, 2])) < np.mean(np.abs(ddp.x[:, 2]))
+
+
+def test_first_order_expansion_also_descends():
+    prob = paper_problem(sigma=0.3, horizon=200, dt=0.05, K=4)
+    sol = es.solve(prob, paper_guess(200), method="sddp", second_order=False, max_iterations=30)
+    accepted = [r for r in sol.history if r.accepted]
+    assert len(accepted) >= 10 and all(r.merit < r.merit_before for r in accepted)
+    assert accepted[-1].merit < 0.5 * accepted[0].merit_before
+
+
+def test_failure_is_reported_not_nan():
+    drift = lambda x, u: jnp.exp(40.0 * x) + u   # blows up from the first rollout
+    prob = es.ControlProblem(system=es.StochasticSystem(drift=drift), running_cost=lambda x, u, t: x @ x + u @ u,
+                             terminal_cost=lambda x: x @ x, x0=[30.0], dt=0.1, horizon=5)
+    sol = es.solve(prob, np.zeros((5, 1)))
+    assert not sol.converged and sol.status.startswith("failed")
+
+
+def test_max_iterations_status():
+    prob = paper_problem(sigma=0.3, horizon=100, dt=0.1, K=3)
+    sol = es.solve(prob, paper_guess(100), max_iterations=2)
+    assert not sol.converged and "max_iterations" in sol.status and sol.iterations == 2
+    assert np.all(np.isfinite(sol.K))
