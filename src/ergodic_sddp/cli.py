@@ -1,0 +1,86 @@
+"""Command-line interface: ``ergodic-sddp reproduce | bench | ...``. A thin layer over the library."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _sigmas(text: str):
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--sigmas: expected comma-separated numbers, got {text!r}")
+    if not values or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError("--sigmas: need one or more noise intensities >= 0")
+    return values
+
+
+def _add_reproduce(sub):
+    p = sub.add_parser("reproduce", help="run the paper's §IV study (DDP vs S-DDP, Figs. 2-6, claims table)",
+                       description="Run the study of §IV end to end. Defaults are the paper's (see "
+                                   "paper-notes.md). Results are resumable: rerun with the same --out to continue.")
+    p.add_argument("--out", type=Path, default=Path("results"), help="results directory (default: results/)")
+    p.add_argument("--rollouts", type=int, default=None, help="Monte Carlo rollouts per (sigma, algorithm) (default 1000)")
+    p.add_argument("--sigmas", type=_sigmas, default=None, help="comma-separated noise intensities (default 0,0.1,...,0.7)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the Monte Carlo (default 0)")
+    p.add_argument("--dt", type=float, default=0.01, help="time step in s (default 0.01, T = 10 s)")
+    p.add_argument("--substeps", type=int, default=1,
+                   help="Euler-Maruyama steps per control step in the Monte Carlo, input held (default 1)")
+    p.add_argument("--boundary", type=float, default=100.0,
+                   help="weight of the penalty on leaving the domain; 0 gives the paper's cost exactly (default 100)")
+    p.add_argument("--weights", choices=["sobolev", "paper"], default="sobolev",
+                   help="Lambda_k: Sobolev (1+|k|^2)^-s of ref. [5] (default) or the printed 1/(1+|k|^s)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--density-std", type=float, default=None, help="standard deviation of the Gaussian (default 0.5)")
+    g.add_argument("--density-var", type=float, default=None, help="variance of the Gaussian (the text's literal 0.5)")
+    p.add_argument("--noise", choices=["brownian", "per-step"], default="brownian",
+                   help="noise reading: Brownian intensity sigma (eq. 1, default) or the literal per-step "
+                        "omega ~ N(0, sigma^2) multiplying dt (§IV)")
+    p.add_argument("--warm-start", action="store_true", help="start every S-DDP solve from the DDP solution")
+    p.add_argument("--max-iterations", type=int, default=1000, help="solver iteration limit (default 1000)")
+    p.add_argument("--quick", action="store_true", help="smoke run: 64 rollouts, sigmas 0, 0.3, 0.6")
+    p.add_argument("--force", action="store_true", help="discard results of a different configuration in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _reproduce(args) -> int:
+    from .study import ConfigMismatch, StudyConfig, run_study
+
+    std = args.density_std if args.density_std is not None else (
+        args.density_var**0.5 if args.density_var is not None else 0.5)
+    rollouts = args.rollouts if args.rollouts is not None else (64 if args.quick else 1000)
+    sigmas = args.sigmas if args.sigmas is not None else ((0.0, 0.3, 0.6) if args.quick else None)
+    kw = dict(rollouts=rollouts, seed=args.seed, dt=args.dt, substeps=args.substeps, boundary=args.boundary,
+              weights=args.weights, density_std=std, noise=args.noise, warm_start=args.warm_start,
+              max_iterations=args.max_iterations)
+    if sigmas is not None:
+        kw["sigmas"] = sigmas
+    try:
+        config = StudyConfig(**kw)
+        summary = run_study(config, args.out, force=args.force, progress=not args.no_progress)
+    except (ValueError, ConfigMismatch) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"\nresults in {args.out}/ ({summary['wall_seconds']:.1f} s)")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="ergodic-sddp",
+                                     description="Ergodic exploration under stochastic sensor dynamics (S-DDP / DDP).")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_reproduce(sub)
+    from . import bench
+    bench.add_parser(sub)
+    args = parser.parse_args(argv)
+    if args.command == "reproduce":
+        return _reproduce(args)
+    if args.command == "bench":
+        return bench.main(args)
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,179 @@
+"""Figures. Every function reads finished results (arrays or files) and recomputes nothing."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Circle  # noqa: E402
+
+from .simulate import _quantile  # noqa: E402
+
+COLORS = {"ddp": "#4C72B0", "sddp": "#DD8452"}
+LABELS = {"ddp": "DDP", "sddp": "S-DDP"}
+plt.rcParams.update({"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 11, "legend.fontsize": 10,
+                     "figure.dpi": 110, "savefig.dpi": 150})
+
+
+def save(fig, out: Path, name: str) -> list[Path]:
+    paths = []
+    for ext in ("png", "pdf"):
+        path = Path(out) / f"{name}.{ext}"
+        fig.savefig(path, bbox_inches="tight")
+        paths.append(path)
+    plt.close(fig)
+    return paths
+
+
+def box_stats(values: np.ndarray) -> dict:
+    """Box-plot statistics counting non-finite values (diverged rollouts) as +inf.
+
+    Whiskers: the most extreme data within 1.5 IQR of the box (Tukey); outliers are not
+    drawn. The mean (over the finite values) is kept for the circle marker."""
+    v = np.asarray(values, dtype=np.float64)
+    ranked = np.sort(np.where(np.isfinite(v), v, np.inf))
+    q1, med, q3 = (_quantile(ranked, q) for q in (0.25, 0.5, 0.75))
+    finite = ranked[np.isfinite(ranked)]
+    iqr = q3 - q1
+    lo = finite[finite >= q1 - 1.5 * iqr].min() if finite.size else np.nan
+    hi_pool = finite[finite <= q3 + 1.5 * iqr] if np.isfinite(iqr) else finite
+    hi = hi_pool.max() if hi_pool.size else np.nan
+    return {"med": med, "q1": q1, "q3": q3, "whislo": lo, "whishi": hi,
+            "mean": finite.mean() if finite.size else np.nan, "diverged": int(v.size - finite.size)}
+
+
+def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | None = None):
+    """``data[(sigma, algorithm)]`` -> per-rollout values. DDP beside S-DDP at each sigma."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    stats, positions, colors = [], [], []
+    for i, s in enumerate(sigmas):
+        for j, alg in enumerate(("ddp", "sddp")):
+            st = box_stats(data[(s, alg)])
+            stats.append(st)
+            positions.append(i + (j - 0.5) * 0.36)
+            colors.append(COLORS[alg])
+    finite_tops = [x for st in stats for x in (st["whishi"], st["q3"]) if np.isfinite(x)]
+    finite_bottoms = [x for st in stats for x in (st["whislo"], st["q1"]) if np.isfinite(x) and x > 0]
+    top = max(finite_tops) if finite_tops else 1.0
+    if log is None:
+        log = bool(finite_bottoms) and top / min(finite_bottoms) > 30
+    cap = top * (3.0 if log else 1.15)
+    drawn = []
+    for st in stats:  # an infinite quartile is drawn up to the top of the axes
+        drawn.append({k: (min(st[k], cap) if k in ("med", "q1", "q3", "whislo", "whishi") else st[k])
+                      for k in ("med", "q1", "q3", "whislo", "whishi", "mean")})
+    parts = ax.bxp(drawn, positions=positions, widths=0.3, showfliers=False, showmeans=True, patch_artist=True,
+                   meanprops={"marker": "o", "markerfacecolor": "white", "markeredgecolor": "black", "markersize": 5},
+                   medianprops={"color": "black"})
+    for patch, c in zip(parts["boxes"], colors):
+        patch.set_facecolor(c)
+        patch.set_alpha(0.85)
+    for st, x in zip(stats, positions):
+        if st["diverged"]:
+            ax.annotate(f"{st['diverged']}\ndiv.", (x, cap), xytext=(0, -3), textcoords="offset points",
+                        ha="center", va="top", fontsize=7, color="0.25")
+    ax.set_xticks(range(len(sigmas)), [f"{s:g}" for s in sigmas])
+    ax.set_xlabel(r"noise intensity $\sigma_s$")
+    ax.set_ylabel(ylabel)
+    if log:
+        ax.set_yscale("log")
+    ax.set_ylim(top=cap)
+    ax.set_title(title)
+    if any(st["diverged"] for st in stats):
+        ax.text(1.0, -0.16, "n div.: rollouts that diverged (counted as +inf in the quartiles)",
+                transform=ax.transAxes, ha="right", va="top", fontsize=8, color="0.3")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=COLORS[a]) for a in ("ddp", "sddp")]
+    handles.append(plt.Line2D([], [], marker="o", ls="", markerfacecolor="white", markeredgecolor="black"))
+    ax.legend(handles, ["DDP", "S-DDP", "mean"], loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    return fig
+
+
+def path_figure(density_pdf, lengths, paths: dict, mean=None, std=None, title="S-DDP trajectories"):
+    """Paths ``{label: (N, 2) array}`` over the density, with gray discs at 1 and 2 std."""
+    fig, ax = plt.subplots(figsize=(5.6, 4.8))
+    gx = np.linspace(0, lengths[0], 200)
+    gy = np.linspace(0, lengths[1], 200)
+    X, Y = np.meshgrid(gx, gy, indexing="xy")
+    pdf = np.asarray(density_pdf(np.stack([X, Y], -1)))
+    im = ax.imshow(pdf, origin="lower", extent=(0, lengths[0], 0, lengths[1]), cmap="Greens", alpha=0.8)
+    fig.colorbar(im, ax=ax, label=r"target density $\phi$")
+    if mean is not None and std is not None:
+        for r, a in ((2, 0.25), (1, 0.45)):
+            ax.add_patch(Circle(mean, r * std, color="0.5", alpha=a, lw=0))
+    styles = ["-", "--", ":", "-."]
+    for i, (label, xy) in enumerate(paths.items()):
+        ax.plot(xy[:, 0], xy[:, 1], styles[i % 4], lw=1.6, label=label)
+        ax.plot(xy[0, 0], xy[0, 1], "k^", ms=6)
+    ax.set_xlim(0, lengths[0])
+    ax.set_ylim(0, lengths[1])
+    ax.set_xlabel("X (m)")
+    ax.set_ylabel("Y (m)")
+    ax.set_aspect("equal")
+    ax.legend(loc="lower left", fontsize=9)
+    ax.set_title(title)
+    return fig
+
+
+def velocity_figure(t, speeds: dict):
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    styles = ["-", "--", ":", "-."]
+    for i, (label, v) in enumerate(speeds.items()):
+        ax.plot(t, v, styles[i % 4], lw=1.6, label=label)
+    ax.axhline(0, color="0.6", lw=0.8)
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("speed V(t) (m/s)")
+    ax.set_title("S-DDP velocity profiles")
+    ax.legend(frameon=False)
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def _three(sigmas):
+    sigmas = sorted(sigmas)
+    if len(sigmas) <= 3:
+        return sigmas
+    return [sigmas[0], sigmas[len(sigmas) // 2], sigmas[-1]]
+
+
+def study_figures(out: Path) -> list[Path]:
+    """Draw Figs. 2-6 of a finished (or partly finished) study directory."""
+    from .study import StudyConfig, _cell_paths, _solution_path, build_problem, load_nominal
+
+    out = Path(out)
+    summary = json.loads((out / "summary.json").read_text())
+    fields = {f for f in StudyConfig.__dataclass_fields__}
+    config = StudyConfig(**{k: tuple(v) if isinstance(v, list) else v
+                            for k, v in summary["config"].items() if k in fields})
+    sigmas = sorted({c["sigma"] for c in summary["cells"]})
+    metric, cost = {}, {}
+    for s in sigmas:
+        for alg in ("ddp", "sddp"):
+            with np.load(_cell_paths(out, s, alg)[1]) as d:
+                metric[(s, alg)], cost[(s, alg)] = d["metric"], d["cost"]
+    written = []
+    low = [s for s in sigmas if s <= 0.3 + 1e-12]
+    high = [s for s in sigmas if s > 0.3 + 1e-12]
+    if low:
+        written += save(box_figure(metric, low, "ergodic metric (21)", r"Ergodic metric, $\sigma_s \leq 0.3$"),
+                        out, "fig2_metric_low")
+    if high:
+        written += save(box_figure(metric, high, "ergodic metric (21)", r"Ergodic metric, $\sigma_s \geq 0.4$"),
+                        out, "fig3_metric_high")
+    written += save(box_figure(cost, sigmas, "closed-loop cost (22)", "Closed-loop cost with the input of eq. (9)"),
+                    out, "fig4_cost")
+    chosen = _three(sigmas)
+    problem = build_problem(config, chosen[0])
+    nominals = {s: load_nominal(_solution_path(out, "sddp", s)) for s in chosen}
+    paths = {rf"$\sigma_s$ = {s:g}": nominals[s].x[:, :2] for s in chosen}
+    written += save(path_figure(problem.density.pdf, np.asarray(problem.basis.lengths), paths,
+                                mean=config.density_mean, std=config.density_std,
+                                title="S-DDP trajectories (discs: 1 and 2 std of $\\phi$)"), out, "fig5_trajectories")
+    t = np.arange(config.horizon + 1) * config.dt
+    written += save(velocity_figure(t, {rf"$\sigma_s$ = {s:g}": nominals[s].x[:, 2] for s in chosen}),
+                    out, "fig6_velocity")
+    return written

@@ -1,0 +1,103 @@
+"""The paper study end to end through the CLI, at reduced scale, and its resumability."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ergodic_sddp.cli import main
+
+SMALL = ["--dt", "0.05", "--rollouts", "48", "--no-progress"]
+FIGURES = ["fig2_metric_low", "fig3_metric_high", "fig4_cost", "fig5_trajectories", "fig6_velocity"]
+
+
+def cli(*args):
+    return subprocess.Popen([sys.executable, "-m", "ergodic_sddp.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def strip_timing(cells):
+    for c in cells:
+        c["nominal"].pop("solve_seconds")
+    return cells
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study") / "res"
+    assert main(["reproduce", "--out", str(out), "--sigmas", "0,0.5", *SMALL]) == 0
+    return out
+
+
+def test_outputs_and_schema(finished):
+    out = finished
+    summary = json.loads((out / "summary.json").read_text())
+    cfg = summary["config"]
+    for key in ("sigmas", "rollouts", "seed", "dt", "K", "q", "qf", "R", "x0", "weights", "noise", "boundary",
+                "density_std", "substeps", "versions"):
+        assert key in cfg
+    assert cfg["versions"]["jax"] and cfg["sigmas"] == [0.0, 0.5]
+    cells = summary["cells"]
+    assert {(c["sigma"], c["algorithm"]) for c in cells} == {(0.0, "ddp"), (0.0, "sddp"), (0.5, "ddp"), (0.5, "sddp")}
+    for c in cells:
+        assert c["rollouts"] == 48 and 0 <= c["diverged"] <= 48
+        for q in ("metric", "cost"):
+            assert set(c[q]) == {"mean", "std", "q1", "median", "q3"}
+        assert set(c["nominal"]) >= {"metric", "cost", "max_speed", "mean_speed", "iterations", "converged",
+                                     "solve_seconds"}
+        assert isinstance(c["expected_cost"], float)
+    # DDP's single solution is evaluated at every sigma
+    ddp = [c for c in cells if c["algorithm"] == "ddp"]
+    assert ddp[0]["nominal"]["cost"] == ddp[1]["nominal"]["cost"]
+    assert summary["claims"] and all(set(c) == {"claim", "measured", "holds"} for c in summary["claims"])
+    rows = (out / "rollouts.csv").read_text().strip().splitlines()
+    assert rows[0] == "sigma,algorithm,rollout,metric,cost,diverged" and len(rows) == 1 + 4 * 48
+    for name in ("ddp.npz", "sddp_sigma0.npz", "sddp_sigma0p5.npz"):
+        with np.load(out / "solutions" / name) as d:
+            assert d["x"].shape == (201, 85) and d["u"].shape == (200, 2) and d["K"].shape == (200, 2, 85)
+    for fig in FIGURES:
+        assert (out / f"{fig}.png").stat().st_size > 10_000 and (out / f"{fig}.pdf").exists()
+
+
+def test_different_configuration_is_refused(finished, capsys):
+    assert main(["reproduce", "--out", str(finished), "--sigmas", "0,0.5", "--seed", "3", *SMALL]) == 2
+    assert "different configuration" in capsys.readouterr().err
+
+
+def test_sigkill_then_resume_gives_identical_results(tmp_path):
+    args = ["--sigmas", "0,0.3,0.6", *SMALL]
+    killed = tmp_path / "killed"
+    proc = cli("reproduce", "--out", str(killed), *args)
+    deadline = time.time() + 300
+    while time.time() < deadline:  # kill once some but not all work is on disk
+        if len(list((killed / "cells").glob("*.json"))) >= 1 if (killed / "cells").exists() else False:
+            break
+        if proc.poll() is not None:
+            pytest.fail("the run finished before it could be killed:\n" + proc.stdout.read())
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "summary.json").exists()
+    assert len(list((killed / "cells").glob("*.json"))) < 6
+    assert main(["reproduce", "--out", str(killed), *args]) == 0
+    clean = tmp_path / "clean"
+    assert main(["reproduce", "--out", str(clean), *args]) == 0
+    a = json.loads((killed / "summary.json").read_text())
+    b = json.loads((clean / "summary.json").read_text())
+    assert strip_timing(a["cells"]) == strip_timing(b["cells"])
+    assert a["claims"] == b["claims"]
+    assert (killed / "rollouts.csv").read_text() == (clean / "rollouts.csv").read_text()
+    assert not list(killed.rglob("*.tmp*"))  # no half-written file is left behind
+
+
+def test_help_explains_options():
+    out = subprocess.run([sys.executable, "-m", "ergodic_sddp.cli", "reproduce", "--help"], capture_output=True,
+                         text=True).stdout
+    for flag in ("--out", "--rollouts", "--sigmas", "--seed", "--dt", "--quick", "--substeps", "--boundary",
+                 "--weights", "--density-std", "--density-var", "--noise", "--force"):
+        assert flag in out
