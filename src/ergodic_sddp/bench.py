@@ -1,13 +1,196 @@
-"""``ergodic-sddp bench``: speed benchmarks (see BENCHMARKS.md)."""
+"""``ergodic-sddp bench``: speed benchmarks (the numbers in BENCHMARKS.md).
+
+Every timing is the median of ``--repeats`` runs in this process, with min and max;
+compilation is timed separately. Parts: (1) the paper problem at sigma = 0.5, S-DDP and
+DDP to convergence; (2) structured versus dense backward pass on one iterate; (3) closed-
+loop Monte Carlo throughput; (4) scaling of the iteration time in K and N with fitted
+exponents; (5) wall time of the full default ``ergodic-sddp reproduce`` (a subprocess).
+"""
 from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
 
 
 def add_parser(sub):
-    p = sub.add_parser("bench", help="speed benchmarks: solver, backward passes, Monte Carlo, scaling")
+    p = sub.add_parser("bench", help="speed benchmarks: solver, backward passes, Monte Carlo, scaling, reproduce")
     p.add_argument("--json", default=None, help="write the numbers to this JSON file")
-    p.add_argument("--repeats", type=int, default=5, help="repetitions per timing (median, min-max)")
+    p.add_argument("--repeats", type=int, default=5, help="repetitions per timing (median, min-max; default 5)")
+    p.add_argument("--solve-repeats", type=int, default=2, help="repetitions of the full solves (default 2)")
     p.add_argument("--skip-reproduce", action="store_true", help="do not time the full default reproduce")
 
 
+def _stats(samples):
+    a = np.asarray(samples, dtype=float)
+    return {"median": float(np.median(a)), "min": float(a.min()), "max": float(a.max()), "n": int(a.size)}
+
+
+def _time(fn, repeats):
+    import jax
+    jax.block_until_ready(fn())  # warm (compiled)
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        out.append(time.perf_counter() - t)
+    return _stats(out)
+
+
+def _problem(sigma=0.5, K=8, horizon=1000, dt=0.01):
+    from .study import StudyConfig, build_problem
+    cfg = StudyConfig(K=K, dt=dt, duration=horizon * dt)
+    return build_problem(cfg, sigma)
+
+
+def _guess(horizon):
+    u = np.zeros((horizon, 2))
+    u[:, 0], u[:, 1] = 0.05, 0.1
+    return u
+
+
+def bench_solves(repeats, log):
+    import jax.numpy as jnp
+    from . import solver
+    from .solve_api import iteration_args
+    prob = _problem()
+    res = {}
+    args = iteration_args(prob, _guess(prob.horizon), "sddp")
+    t = time.perf_counter()
+    solver._iteration.lower(*args["positional"], **args["static"]).compile()
+    res["compile_seconds"] = time.perf_counter() - t
+    for method in ("sddp", "ddp"):
+        solver.solve(prob, _guess(prob.horizon), method=method, max_iterations=3)  # warm the cache
+        walls, per_it, its = [], [], []
+        for _ in range(repeats):
+            sol = solver.solve(prob, _guess(prob.horizon), method=method, max_iterations=2000)
+            walls.append(sol.solve_seconds)
+            its.append(sol.iterations)
+            per_it.append(sol.solve_seconds / max(sol.iterations, 1))
+        res[method] = {"wall_seconds": _stats(walls), "iteration_ms": _stats(np.array(per_it) * 1e3),
+                       "iterations": int(np.median(its)), "converged": bool(sol.converged), "status": sol.status,
+                       "cost": sol.cost, "expected_cost": sol.expected_cost}
+        log(f"  {method}: {res[method]['iterations']} iterations, {res[method]['wall_seconds']['median']:.2f} s, "
+            f"{res[method]['iteration_ms']['median']:.1f} ms/iteration, cost {sol.cost:.4f}, "
+            f"expected {sol.expected_cost:.4f}")
+    del jnp
+    return res
+
+
+def bench_backward(repeats, log):
+    import jax
+    import jax.numpy as jnp
+    from .backward import dense_backward, structured_backward
+    from .solver import rollout
+    prob = _problem()
+    u = _guess(prob.horizon)
+    xs, _ = rollout(prob, u)
+    xs, us = jnp.asarray(xs), jnp.asarray(u)
+    fast = jax.jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, True))
+    slow = jax.jit(lambda p, x, v: dense_backward(p, x, v, 0.0, 1.0, True))
+    tf = _time(lambda: fast(prob, xs, us), repeats)
+    ts = _time(lambda: slow(prob, xs, us), max(2, repeats // 2))
+    a, b = fast(prob, xs, us), slow(prob, xs, us)
+    diff = float(jnp.max(jnp.abs(a.K - b.K)) / jnp.max(jnp.abs(b.K)))
+    log(f"  structured {tf['median'] * 1e3:.1f} ms, dense {ts['median'] * 1e3:.1f} ms, "
+        f"ratio {ts['median'] / tf['median']:.1f}x, max rel gain difference {diff:.1e}")
+    return {"structured_ms": {k: (v * 1e3 if k != "n" else v) for k, v in tf.items()},
+            "dense_ms": {k: (v * 1e3 if k != "n" else v) for k, v in ts.items()},
+            "ratio": ts["median"] / tf["median"], "gain_rel_diff": diff}
+
+
+def bench_monte_carlo(repeats, log):
+    from .simulate import simulate
+    from .solver import solve
+    prob = _problem()
+    sol = solve(prob, _guess(prob.horizon), max_iterations=5)
+    simulate(prob, sol, 1000, seed=0, store_states=False)
+    times = []
+    for r in range(repeats):
+        t = time.perf_counter()
+        simulate(prob, sol, 1000, seed=r, store_states=False)
+        times.append(time.perf_counter() - t)
+    st = _stats(times)
+    rate = 1000 * prob.horizon / st["median"]
+    log(f"  1000 rollouts x {prob.horizon} steps: {st['median']:.2f} s ({rate:.3g} rollout-steps/s)")
+    return {"seconds": st, "rollout_steps_per_s": rate}
+
+
+def bench_scaling(repeats, log):
+    import jax
+    from . import solver
+    from .solve_api import iteration_args
+    table = []
+
+    def iteration_time(K, N):
+        prob = _problem(K=K, horizon=N, dt=10.0 / N)
+        args = iteration_args(prob, _guess(N), "sddp")
+        call = lambda: solver._iteration(*args["positional"], **args["static"])
+        return _time(call, repeats)
+
+    for K in (4, 8, 12, 16):
+        st = iteration_time(K, 1000)
+        table.append({"K": K, "N": 1000, "n": 4 + (K + 1) ** 2, "iteration_ms": st["median"] * 1e3})
+        log(f"  K={K:2d} N=1000: {st['median'] * 1e3:.1f} ms")
+    for N in (500, 2000, 4000):
+        st = iteration_time(8, N)
+        table.append({"K": 8, "N": N, "n": 85, "iteration_ms": st["median"] * 1e3})
+        log(f"  K= 8 N={N}: {st['median'] * 1e3:.1f} ms")
+    byN = sorted((r["N"], r["iteration_ms"]) for r in table if r["K"] == 8)
+    byK = sorted((r["n"], r["iteration_ms"]) for r in table if r["N"] == 1000)
+    exp_N = float(np.polyfit(np.log([a for a, _ in byN]), np.log([b for _, b in byN]), 1)[0])
+    exp_n = float(np.polyfit(np.log([a for a, _ in byK]), np.log([b for _, b in byK]), 1)[0])
+    log(f"  fitted growth: time ~ N^{exp_N:.2f}, time ~ n^{exp_n:.2f} (n = 4 + (K+1)^2)")
+    del jax
+    return {"table": table, "exponent_N": exp_N, "exponent_state_dim": exp_n}
+
+
+def bench_reproduce(log):
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "ergodic_sddp.cli", "reproduce", "--out", os.path.join(tmp, "r"),
+                        "--no-progress"], check=True, stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - t
+    log(f"  full default reproduce: {wall:.1f} s")
+    return wall
+
+
 def main(args) -> int:
-    raise SystemExit("bench: not implemented yet")
+    import jax
+    log = lambda m: print(m, flush=True)
+    info = {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "processor": platform.processor(),
+            "cpus": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0])}
+    log(f"machine: {info['machine']}, {info['cpus']} cpus, device {info['device']}")
+    log("1. paper problem, sigma = 0.5 (n = 85, p = 2, N = 1000)")
+    solves = bench_solves(args.solve_repeats, log)
+    log(f"  compile (one iteration function): {solves['compile_seconds']:.2f} s")
+    log("2. structured vs dense backward pass")
+    bw = bench_backward(args.repeats, log)
+    log("3. closed-loop Monte Carlo")
+    mc = bench_monte_carlo(args.repeats, log)
+    log("4. scaling (time of one S-DDP iteration)")
+    sc = bench_scaling(args.repeats, log)
+    reproduce = None
+    if not args.skip_reproduce:
+        log("5. full default reproduce (subprocess, compilation included)")
+        reproduce = bench_reproduce(log)
+    result = {**info,
+              "sddp_iteration_ms": solves["sddp"]["iteration_ms"]["median"],
+              "ddp_iteration_ms": solves["ddp"]["iteration_ms"]["median"],
+              "sddp_iterations": solves["sddp"]["iterations"], "ddp_iterations": solves["ddp"]["iterations"],
+              "sddp_solve_seconds": solves["sddp"]["wall_seconds"]["median"],
+              "ddp_solve_seconds": solves["ddp"]["wall_seconds"]["median"],
+              "compile_seconds": solves["compile_seconds"], "structured_speedup": bw["ratio"],
+              "gain_rel_diff": bw["gain_rel_diff"], "mc_rollout_steps_per_s": mc["rollout_steps_per_s"],
+              "reproduce_seconds": reproduce, "scaling": sc, "details": {"solves": solves, "backward": bw, "mc": mc}}
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(result, fh, indent=2)
+        log(f"wrote {args.json}")
+    return 0

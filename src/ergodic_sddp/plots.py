@@ -75,7 +75,8 @@ def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | No
     for st, x in zip(stats, positions):
         if st["diverged"]:
             ax.annotate(f"{st['diverged']}\ndiv.", (x, cap), xytext=(0, -3), textcoords="offset points",
-                        ha="center", va="top", fontsize=7, color="0.25")
+                        ha="center", va="top", fontsize=7, color="0.2",
+                        bbox={"fc": "white", "ec": "none", "alpha": 0.8, "pad": 0.5})
     ax.set_xticks(range(len(sigmas)), [f"{s:g}" for s in sigmas])
     ax.set_xlabel(r"noise intensity $\sigma_s$")
     ax.set_ylabel(ylabel)

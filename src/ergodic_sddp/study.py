@@ -252,6 +252,12 @@ def evaluate_claims(cells: list[dict], config: StudyConfig) -> list[dict]:
         claims.append({"claim": f"similar DDP and S-DDP mean metric at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
                        "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
                        "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs)})
+        # The same claim on the median, reported beside (not instead of) the mean: a few
+        # rollouts that nearly diverge dominate the means of heavy-tailed metrics.
+        diffs = [_rel_diff(by[(s, "sddp")]["metric"]["median"], by[(s, "ddp")]["metric"]["median"]) for s in low]
+        claims.append({"claim": f"similar DDP and S-DDP median metric at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
+                       "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
+                       "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs)})
     high = [s for s in sigmas if s >= 0.4 - 1e-12]
     for quantity in ("metric", "cost"):
         for stat, word in (("mean", "mean"), ("std", "variance")):
