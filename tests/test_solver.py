@@ -113,3 +113,19 @@ def test_max_iterations_status():
     sol = es.solve(prob, paper_guess(100), max_iterations=2)
     assert not sol.converged and "max_iterations" in sol.status and sol.iterations == 2
     assert np.all(np.isfinite(sol.K))
+
+
+@pytest.mark.parametrize("make,n,p", [
+    (lambda: es.models.single_integrator(3, 0.3, kind="control"), 3, 3),
+    (lambda: es.models.double_integrator(2, 0.3, kind="state"), 4, 2),
+    (lambda: es.models.diff_drive(0.1, 0.5, 0.2), 3, 2),
+])
+def test_builtin_model_derivatives_match_finite_differences(make, n, p):
+    sys_ = make()
+    rng = np.random.default_rng(0)
+    x, u = rng.standard_normal(n), rng.standard_normal(p)
+    for fn in (sys_.drift, sys_.diffusion_matrix):
+        Jx = jax.jacfwd(fn, argnums=0)(jnp.asarray(x), jnp.asarray(u))
+        Ju = jax.jacfwd(fn, argnums=1)(jnp.asarray(x), jnp.asarray(u))
+        np.testing.assert_allclose(Jx, central_jacobian(lambda y: fn(jnp.asarray(y), jnp.asarray(u)), x), atol=1e-8)
+        np.testing.assert_allclose(Ju, central_jacobian(lambda v: fn(jnp.asarray(x), jnp.asarray(v)), u), atol=1e-8)

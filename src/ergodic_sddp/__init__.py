@@ -12,6 +12,7 @@ jax.config.update("jax_enable_x64", True)
 from .basis import FourierBasis  # noqa: E402
 from .densities import Gaussian, GaussianMixture, GridDensity, Uniform  # noqa: E402
 from .dynamics import StochasticSystem, unicycle  # noqa: E402
+from . import models  # noqa: E402
 from .ergodic import ergodic_metric  # noqa: E402
 from .problem import BlockForm, ControlProblem, ErgodicProblem  # noqa: E402
 from .simulate import SimulationResult, simulate  # noqa: E402

@@ -66,11 +66,70 @@ def _reproduce(args) -> int:
     return 0
 
 
+def _add_user_commands(sub):
+    p = sub.add_parser("solve", help="solve one ergodic problem described by a TOML file",
+                       description="Solve the problem in FILE and write the solution, a summary and figures to "
+                                   "--out. Sections: [domain] [density] [dynamics] [noise] [cost] [horizon] "
+                                   "[initial] [solver]; `ergodic-sddp init` writes a commented example.")
+    p.add_argument("file", type=Path, help="problem file (TOML)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
+    p.add_argument("--rollouts", type=int, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")
+    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
+    p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
+    p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    p = sub.add_parser("plot", help="redraw the figures of a finished `solve` or `reproduce` folder")
+    p.add_argument("dir", type=Path)
+    p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up")
+    p.add_argument("dir", type=Path)
+    p.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
+
+
+def _user_command(args) -> int:
+    from . import problem_file, runs
+    try:
+        if args.command == "init":
+            if args.file.exists() and not args.force:
+                print(f"error: {args.file} exists (use --force to overwrite)", file=sys.stderr)
+                return 2
+            args.file.write_text(problem_file.EXAMPLE)
+            print(f"wrote {args.file}; run: ergodic-sddp solve {args.file}")
+            return 0
+        if args.command == "solve":
+            if args.rollouts < 0:
+                raise ValueError(f"--rollouts: must be >= 0, got {args.rollouts}")
+            loaded = problem_file.load(args.file)
+            out = args.out or args.file.with_suffix("")
+            runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed)
+            print(f"results in {out}/")
+            return 0
+        if args.command == "plot":
+            if (args.dir / "cells").exists():
+                from .plots import study_figures
+                written = study_figures(args.dir)
+            elif (args.dir / "solution.npz").exists():
+                written = runs.draw(args.dir)
+            else:
+                raise ValueError(f"dir: {args.dir} holds neither a `solve` nor a `reproduce` result")
+            print("\n".join(str(w) for w in written))
+            return 0
+        if args.command == "animate":
+            if not (args.dir / "solution.npz").exists():
+                raise ValueError(f"dir: {args.dir} holds no `solve` result (solution.npz)")
+            print(runs.animate(args.dir, frames=args.frames))
+            return 0
+    except ValueError as exc:  # ProblemFileError is a ValueError: one line, no traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 2
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="ergodic-sddp",
                                      description="Ergodic exploration under stochastic sensor dynamics (S-DDP / DDP).")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_reproduce(sub)
+    _add_user_commands(sub)
     from . import bench
     bench.add_parser(sub)
     args = parser.parse_args(argv)
@@ -78,6 +137,8 @@ def main(argv=None) -> int:
         return _reproduce(args)
     if args.command == "bench":
         return bench.main(args)
+    if args.command in ("solve", "init", "plot", "animate"):
+        return _user_command(args)
     parser.error(f"unknown command {args.command}")
     return 2
 

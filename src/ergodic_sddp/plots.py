@@ -178,3 +178,91 @@ def study_figures(out: Path) -> list[Path]:
     written += save(velocity_figure(t, {rf"$\sigma_s$ = {s:g}": nominals[s].x[:, 2] for s in chosen}),
                     out, "fig6_velocity")
     return written
+
+
+def history_figure(t, x, u, state_names=None, control_names=None):
+    """State and control histories of a nominal."""
+    n, p = x.shape[1], u.shape[1]
+    state_names = state_names or [f"$x_{i}$" for i in range(n)]
+    control_names = control_names or [f"$u_{i + 1}$" for i in range(p)]
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.4, 5.2), sharex=True)
+    for i in range(n):
+        a1.plot(t, x[:, i], lw=1.4, label=state_names[i])
+    for i in range(p):
+        a2.step(t[:-1], u[:, i], where="post", lw=1.4, label=control_names[i])
+    a1.set_ylabel("state (model units)")
+    a2.set_ylabel("input (model units)")
+    a2.set_xlabel("time t (s)")
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+        a.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    a1.set_title("Nominal state and control histories")
+    return fig
+
+
+def rollouts_figure(density_pdf, lengths, nominal_xy, paths_xy, metric):
+    """Sampled closed-loop paths over the density, and the distribution of their metric."""
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.5, 4.4), gridspec_kw={"width_ratios": [1.25, 1]})
+    gx, gy = np.linspace(0, lengths[0], 160), np.linspace(0, lengths[1], 160)
+    X, Y = np.meshgrid(gx, gy, indexing="xy")
+    im = a1.imshow(np.asarray(density_pdf(np.stack([X, Y], -1))), origin="lower",
+                   extent=(0, lengths[0], 0, lengths[1]), cmap="Greens", alpha=0.8)
+    fig.colorbar(im, ax=a1, label=r"target density $\phi$")
+    for p in paths_xy:
+        a1.plot(p[:, 0], p[:, 1], color="0.3", lw=0.5, alpha=0.35)
+    a1.plot(nominal_xy[:, 0], nominal_xy[:, 1], color=COLORS["sddp"], lw=1.8, label="nominal")
+    a1.set_xlim(0, lengths[0])
+    a1.set_ylim(0, lengths[1])
+    a1.set_aspect("equal")
+    a1.set_xlabel("$x_1$ (domain units)")
+    a1.set_ylabel("$x_2$ (domain units)")
+    a1.legend(loc="lower left")
+    a1.set_title(f"{len(paths_xy)} sampled closed-loop paths")
+    finite = metric[np.isfinite(metric)]
+    a2.hist(finite, bins=40, color=COLORS["ddp"], alpha=0.85)
+    a2.set_xlabel("ergodic metric (21)")
+    a2.set_ylabel("rollouts")
+    a2.set_title(f"metric over {metric.size} rollouts ({metric.size - finite.size} diverged)")
+    return fig
+
+
+def coverage_animation(problem, x, t, path, frames=60, fps=12):
+    """GIF: the path drawing itself over phi, beside sum_k c_k(t) G_k, c_k(t) = (1/t) int G_k(chi)."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    basis = problem.basis
+    lengths = np.asarray(basis.lengths)
+    chi = x[:, list(problem.explored)]
+    G = np.asarray(basis.evaluate(chi[:-1]))                    # (N, M)
+    running = np.cumsum(G, axis=0) / np.arange(1, G.shape[0] + 1)[:, None]
+    gx, gy = np.linspace(0, lengths[0], 90), np.linspace(0, lengths[1], 90)
+    grid = np.stack(np.meshgrid(gx, gy, indexing="xy"), -1)
+    Ggrid = np.asarray(basis.evaluate(grid))                    # (90, 90, M)
+    phi = np.asarray(problem.density.pdf(grid))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.4, 4.4))
+    extent = (0, lengths[0], 0, lengths[1])
+    im1 = a1.imshow(phi, origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=phi.max())
+    fig.colorbar(im1, ax=a1, label=r"target density $\phi$")
+    line, = a1.plot([], [], color=COLORS["sddp"], lw=1.6)
+    dot, = a1.plot([], [], "ko", ms=4)
+    a1.set_title(r"path over the target density $\phi$")
+    img = a2.imshow(np.zeros_like(phi), origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=phi.max())
+    fig.colorbar(img, ax=a2, label=r"$\sum_k c_k(t)\, G_k$")
+    a2.set_title("time average of the path")
+    for a in (a1, a2):
+        a.set_xlabel("$x_1$")
+        a.set_ylabel("$x_2$")
+    steps = np.linspace(1, G.shape[0], frames).astype(int)
+
+    def update(i):
+        k = steps[i]
+        line.set_data(chi[:k, 0], chi[:k, 1])
+        dot.set_data([chi[k - 1, 0]], [chi[k - 1, 1]])
+        img.set_data(np.clip(Ggrid @ running[k - 1], 0, None))
+        fig.suptitle(f"t = {t[k]:.2f} s")
+        return line, dot, img
+
+    anim = FuncAnimation(fig, update, frames=len(steps), blit=False)
+    anim.save(path, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    return Path(path)

@@ -53,6 +53,7 @@ class IterationRecord:
     step: float             # accepted step size (0 when rejected)
     regularization: float   # mu used in the backward pass
     accepted: bool
+    note: str = ""          # why a rejected iteration was rejected
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,6 +113,15 @@ def _rollout_terms(problem, xs_nom, us_nom, k, K, Vn, alpha, noise_fn):
     return xs, us, cost, jnp.sum(T)
 
 
+def _nominal_terms(problem, xs, us, Vn, noise_fn):
+    """Cost and 1/2 T terms of the current nominal (states known: a vmap, not a rollout)."""
+    idx = jnp.arange(problem.horizon)
+    costs = jax.vmap(problem.stage_cost)(xs[:-1], us, idx)
+    F = jax.vmap(noise_fn)(xs[:-1], us)
+    T = 0.5 * jnp.sum(F * jnp.einsum("kab,kbi->kai", Vn, F))
+    return jnp.sum(costs) + problem.final_cost(xs[-1]), T
+
+
 def _backward(problem, xs, us, mu, noise_gain, structured, second_order):
     fn = structured_backward if structured else dense_backward
     return fn(problem, xs, us, mu, noise_gain, second_order)
@@ -121,8 +131,7 @@ def _backward(problem, xs, us, mu, noise_gain, structured, second_order):
 def _iteration(problem, xs, us, mu, noise_gain, armijo, backtrack, structured, second_order, max_backtracks):
     bw = _backward(problem, xs, us, mu, noise_gain, structured, second_order)
     noise_fn = noise_rows(problem, structured, noise_gain)
-    # Merit of the current nominal with the new V_xx: a rollout with alpha = 0 reproduces it.
-    _, _, cost0, T0 = _rollout_terms(problem, xs, us, jnp.zeros_like(bw.k), bw.K, bw.noise_hessian, 0.0, noise_fn)
+    cost0, T0 = _nominal_terms(problem, xs, us, bw.noise_hessian, noise_fn)
     merit0 = cost0 + T0
 
     def trial(j):
@@ -156,8 +165,7 @@ def _final_policy(problem, xs, us, mu, noise_gain, structured, second_order):
     # Gains and V_xx of the same expansion the iterations used, so that expected_cost
     # is the merit the solver minimized.
     bw = _backward(problem, xs, us, mu, noise_gain, structured, second_order)
-    noise_fn = noise_rows(problem, structured, noise_gain)
-    _, _, cost, T = _rollout_terms(problem, xs, us, jnp.zeros_like(bw.k), bw.K, bw.noise_hessian, 0.0, noise_fn)
+    cost, T = _nominal_terms(problem, xs, us, bw.noise_hessian, noise_rows(problem, structured, noise_gain))
     return bw.K, cost, cost + T, bw.ok
 
 
@@ -306,9 +314,14 @@ def solve(problem, u_init, method: str = "sddp", *, max_iterations: int = 500, t
 
 
 def _record(it, out, mu, accepted):
-    return IterationRecord(iteration=it, cost=float(out.cost), merit=float(out.merit),
-                           merit_before=float(out.merit_before), expected_decrease=-float(out.descent),
-                           step=float(out.step), regularization=float(mu), accepted=accepted)
+    ok = bool(out.backward_ok)
+    note = "" if accepted else ("Q_uu not positive definite" if not ok else "no step size decreased the merit")
+    # a failed backward pass has no V_xx, hence no noise terms: report the cost as the merit
+    merit = float(out.merit) if ok else float(out.cost)
+    before = float(out.merit_before) if ok else float(out.cost)
+    return IterationRecord(iteration=it, cost=float(out.cost), merit=merit, merit_before=before,
+                           expected_decrease=-float(out.descent) if ok else 0.0, step=float(out.step),
+                           regularization=float(mu), accepted=accepted, note=note)
 
 
 def _failed(problem, xs, us, method, start, status):

@@ -1,0 +1,129 @@
+"""One user problem end to end: solve, optional Monte Carlo, files and figures in a folder.
+
+Written by ``ergodic-sddp solve FILE --out DIR``:
+
+    DIR/problem.toml      a copy of the problem file (so ``plot`` and ``animate`` need nothing else)
+    DIR/solution.npz      x (N+1, n), u (N, p), K (N, p, n), t (N+1,)
+    DIR/summary.json      cost, expected cost, metric, iterations, status, timings (+ Monte Carlo)
+    DIR/path.png|pdf      the path over the density
+    DIR/histories.png|pdf the state and control histories
+    DIR/rollouts.npz, DIR/rollouts.png|pdf   with --rollouts: per-rollout metric/cost and sampled paths
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import plots, problem_file
+from .simulate import simulate
+from .solver import solve
+from .study import write_json, write_npz
+
+
+def _metric_of(problem, x):
+    nz = problem.sensor_dim
+    z = x[:, nz:]
+    w = np.asarray(problem.basis.weights)
+    return float(0.5 * problem.qf * np.sum(w * z[-1] ** 2) + 0.5 * problem.q * problem.dt * np.sum(w * z[:-1] ** 2))
+
+
+def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if loaded.path is not None:
+        shutil.copyfile(loaded.path, out / "problem.toml")
+    prob, s = loaded.problem, loaded.solver
+    t = time.perf_counter()
+    sol = solve(prob, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
+                tolerance=s.tolerance, second_order=s.second_order)
+    wall = time.perf_counter() - t
+    times = np.arange(prob.horizon + 1) * prob.dt
+    write_npz(out / "solution.npz", x=sol.x, u=sol.u, K=sol.K, t=times)
+    summary = {"method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
+               "metric": _metric_of(prob, sol.x), "iterations": sol.iterations, "converged": sol.converged,
+               "status": sol.status, "solve_seconds": wall,
+               "history": [{"iteration": r.iteration, "cost": r.cost, "merit": r.merit, "step": r.step,
+                            "regularization": r.regularization, "accepted": r.accepted, "note": r.note}
+                           for r in sol.history]}
+    log(f"{s.method}: {sol.iterations} iterations in {wall:.1f} s, cost {sol.cost:.5g}, "
+        f"expected {sol.expected_cost:.5g}, metric {summary['metric']:.5g} ({sol.status})")
+    if rollouts:
+        t = time.perf_counter()
+        mc = simulate(prob, sol, rollouts, seed=seed)
+        summary["monte_carlo"] = {"rollouts": rollouts, "seed": seed, "diverged": int(mc.diverged.sum()),
+                                  "metric": mc.summary(mc.metric), "cost": mc.summary(mc.cost),
+                                  "seconds": time.perf_counter() - t}
+        write_npz(out / "rollouts.npz", metric=mc.metric, cost=mc.cost, diverged=mc.diverged,
+                  paths=mc.states[: min(rollouts, 50)])
+        m = summary["monte_carlo"]["metric"]
+        log(f"Monte Carlo: {rollouts} rollouts, metric mean {m['mean']:.4g}, median {m['median']}, "
+            f"diverged {summary['monte_carlo']['diverged']}")
+    write_json(out / "summary.json", summary)
+    draw(out, loaded)
+    return summary
+
+
+def _load_dir(out: Path):
+    loaded = problem_file.load(out / "problem.toml")
+    with np.load(out / "solution.npz") as d:
+        sol = {k: d[k] for k in d.files}
+    return loaded, sol
+
+
+def draw(out: Path, loaded=None) -> list[Path]:
+    """(Re)draw the figures of a solve directory from its files."""
+    out = Path(out)
+    if loaded is None:
+        loaded, _ = _load_dir(out)
+    with np.load(out / "solution.npz") as d:
+        x, u, t = d["x"], d["u"], d["t"]
+    prob = loaded.problem
+    lengths = np.asarray(prob.basis.lengths)
+    ex = list(prob.explored)
+    written = []
+    if prob.basis.dim >= 2:
+        pdf = _pdf_2d(prob)
+        written += plots.save(plots.path_figure(pdf, lengths[:2], {"nominal path": x[:, ex[:2]]},
+                                                title=f"{ {'sddp': 'S-DDP', 'ddp': 'DDP'}[loaded.solver.method]} path over the density"),
+                              out, "path")
+    written += plots.save(plots.history_figure(t, x[:, : prob.sensor_dim], u), out, "histories")
+    if (out / "rollouts.npz").exists() and prob.basis.dim >= 2:
+        with np.load(out / "rollouts.npz") as d:
+            paths, metric = d["paths"], d["metric"]
+        written += plots.save(plots.rollouts_figure(_pdf_2d(prob), lengths[:2], x[:, ex[:2]], paths[:, :, ex[:2]],
+                                                    metric), out, "rollouts")
+    return written
+
+
+def _pdf_2d(prob):
+    """The density on the first two explored coordinates (other coordinates at mid-domain)."""
+    lengths = np.asarray(prob.basis.lengths)
+
+    def pdf(points):
+        if prob.basis.dim == 2:
+            return prob.density.pdf(points)
+        rest = np.broadcast_to(lengths[2:] / 2, points.shape[:-1] + (lengths.size - 2,))
+        return prob.density.pdf(jnp.concatenate([jnp.asarray(points), jnp.asarray(rest)], -1))
+
+    return pdf
+
+
+def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
+    """A GIF of the path drawing itself beside the time-averaged distribution from c_k(t)."""
+    out = Path(out)
+    loaded, sol = _load_dir(out)
+    prob = loaded.problem
+    if prob.basis.dim != 2:
+        raise ValueError("animate: only 2-D domains can be animated")
+    path = plots.coverage_animation(prob, sol["x"], sol["t"], out / "coverage.gif", frames=frames, fps=fps)
+    return path
+
+
+def summary_line(out: Path) -> str:
+    s = json.loads((Path(out) / "summary.json").read_text())
+    return f"cost {s['cost']:.5g}, metric {s['metric']:.5g}, {s['iterations']} iterations ({s['status']})"

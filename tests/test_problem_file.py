@@ -1,0 +1,147 @@
+"""Problem files: validation messages, built-in models, images, and the user commands."""
+import copy
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ergodic_sddp as es
+from ergodic_sddp import problem_file
+from ergodic_sddp.cli import main
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+BASE = tomllib.loads(problem_file.EXAMPLE)
+
+
+def broken(**changes):
+    raw = copy.deepcopy(BASE)
+    for dotted, value in changes.items():
+        section, _, key = dotted.partition(".")
+        if value is DELETE:
+            raw[section].pop(key)
+        else:
+            raw.setdefault(section, {})[key] = value
+    return raw
+
+
+DELETE = object()
+
+CASES = [
+    ({"domain.colour": 3}, "domain.colour: unknown key"),
+    ({"domain.K": "eight"}, "domain.K: expected int"),
+    ({"domain.K": 0}, "domain.K: must be an integer >= 1"),
+    ({"domain.lengths": DELETE}, "domain.lengths: missing"),
+    ({"domain.weights": "flat"}, "domain.weights: must be one of"),
+    ({"density.cov": [[1.0, 2.0], [2.0, 1.0]]}, "density.cov: must be symmetric positive definite"),
+    ({"density.type": "cloud"}, "density.type: must be one of"),
+    ({"density.mean": [50.0, 50.0], "density.cov": [[0.01, 0], [0, 0.01]]}, "density: has no mass on the domain"),
+    ({"density.type": "image", "density.file": "missing.png"}, "density.file: cannot read"),
+    ({"density.type": "mixture"}, "density.weights: missing"),
+    ({"dynamics.model": "boat"}, "dynamics.model: must be one of"),
+    ({"dynamics.model": "nosuchmodule:robot"}, "dynamics.model: cannot import"),
+    ({"dynamics.dim": 3}, "dynamics.dim: not a parameter of model"),
+    ({"noise.sigma": -1.0}, "noise.sigma: must be >= 0"),
+    ({"noise.reading": "white"}, "noise.reading: must be"),
+    ({"cost.R": [0.1, -0.1]}, "cost.R: must be symmetric positive definite"),
+    ({"cost.R": [0.1, 0.1, 0.1]}, "cost.R: expected 2 diagonal entries"),
+    ({"cost.q": -3.0}, "cost.q: must be a finite number >= 0"),
+    ({"horizon.dt": 0.0}, "horizon.dt: must be in (0, T"),
+    ({"horizon.dt": 0.03}, "horizon.dt: must divide T"),
+    ({"initial.x0": [1.0, 2.0]}, "initial.x0: expected 4 numbers"),
+    ({"solver.method": "ilqr"}, "solver.method: must be"),
+    ({"solver.guess": [0.1]}, "solver.guess: expected 2 numbers"),
+    ({"dynamics.explored": [0, 9]}, "cost.explored: indices must be distinct and in [0, 3]"),
+]
+
+
+@pytest.mark.parametrize("changes,message", CASES, ids=[m.split(":")[0] + str(i) for i, (_, m) in enumerate(CASES)])
+def test_broken_files_report_one_line_naming_the_key(changes, message):
+    with pytest.raises(problem_file.ProblemFileError) as info:
+        problem_file.parse(broken(**changes))
+    text = str(info.value)
+    assert message in text and "\n" not in text
+
+
+def test_cli_reports_errors_without_traceback(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(problem_file.EXAMPLE.replace("K = 8", "K = -2"))
+    assert main(["solve", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == "error: domain.K: must be an integer >= 1, got -2"
+    notoml = tmp_path / "x.toml"
+    notoml.write_text("[domain\n")
+    assert main(["solve", str(notoml)]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+    garbage = tmp_path / "garbage.png"
+    garbage.write_bytes(b"not a png")
+    img = tmp_path / "img.toml"
+    img.write_text(problem_file.EXAMPLE.replace('type = "gaussian"', 'type = "image"\nfile = "garbage.png"'))
+    assert main(["solve", str(img)]) == 2
+    assert "density.file: cannot read" in capsys.readouterr().err
+
+
+def test_image_density_orientation(tmp_path):
+    """A bright spot in the top-left of a picture is high density at small x, large y."""
+    import matplotlib.pyplot as plt
+    pic = np.zeros((40, 60))
+    pic[2:8, 3:9] = 1.0  # rows from the top, columns from the left
+    plt.imsave(tmp_path / "map.png", pic, cmap="gray")
+    values = problem_file.load_image(tmp_path / "map.png", [6.0, 4.0])
+    dens = es.GridDensity(values, [6.0, 4.0])
+    assert float(dens.pdf(np.array([0.6, 3.5]))) > 10 * float(dens.pdf(np.array([5.0, 0.5])))
+    pic = np.zeros((40, 60))
+    pic[15:21, 25:31] = 1.0
+    plt.imsave(tmp_path / "center.png", pic, cmap="gray")
+    blurred = problem_file.load_image(tmp_path / "center.png", [6.0, 4.0], blur=0.5)
+    assert blurred.max() < 0.5  # spread out
+    assert np.unravel_index(blurred.argmax(), blurred.shape) == pytest.approx((27.5, 21.5), abs=1)
+
+
+def test_user_model_from_module(tmp_path, monkeypatch):
+    (tmp_path / "my_robot.py").write_text(
+        "import jax.numpy as jnp\nimport ergodic_sddp as es\n"
+        "def robot(sigma=0.0, noise='brownian'):\n"
+        "    return es.StochasticSystem(drift=lambda x, u: u, diffusion=lambda x, u: jnp.eye(2), noise_scale=sigma,"
+        " noise=noise)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    raw = broken(**{"dynamics.model": "my_robot:robot", "initial.x0": [1.0, 1.0]})
+    with pytest.raises(problem_file.ProblemFileError, match="dynamics.state_dim: missing"):
+        problem_file.parse(raw)
+    raw["dynamics"].update(state_dim=2, control_dim=2, explored=[0, 1])
+    loaded = problem_file.parse(raw)
+    assert loaded.problem.sensor_dim == 2
+
+
+def reduced(path: Path) -> dict:
+    raw = tomllib.loads(path.read_text())
+    raw["horizon"]["T"] = raw["horizon"]["dt"] * 80
+    raw.setdefault("solver", {})["max_iterations"] = 15
+    return raw
+
+
+@pytest.mark.parametrize("example", sorted(p.name for p in EXAMPLES.glob("*.toml")))
+def test_examples_run_at_reduced_size(example, tmp_path):
+    from ergodic_sddp import runs
+    loaded = problem_file.parse(reduced(EXAMPLES / example), EXAMPLES)
+    summary = runs.solve_to_directory(loaded, tmp_path / "out", rollouts=16, log=lambda m: None)
+    assert np.isfinite(summary["cost"]) and summary["iterations"] >= 1
+    assert summary["monte_carlo"]["rollouts"] == 16
+    for name in ("solution.npz", "summary.json", "path.png", "histories.png", "rollouts.png"):
+        assert (tmp_path / "out" / name).exists()
+
+
+def test_init_solve_plot_animate(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["init"]) == 0
+    assert main(["init"]) == 2  # refuses to overwrite
+    text = Path("problem.toml").read_text().replace("dt = 0.01 ", "dt = 0.1 ").replace("max_iterations = 1000",
+                                                                                      "max_iterations = 20")
+    Path("problem.toml").write_text(text)
+    assert main(["solve", "problem.toml", "--rollouts", "8"]) == 0
+    out = tmp_path / "problem"
+    with np.load(out / "solution.npz") as d:
+        assert d["x"].shape == (101, 85) and d["K"].shape == (100, 2, 85)
+    (out / "path.png").unlink()
+    assert main(["plot", str(out)]) == 0 and (out / "path.png").exists()
+    assert main(["animate", str(out), "--frames", "5"]) == 0 and (out / "coverage.gif").stat().st_size > 1000
