@@ -42,27 +42,10 @@ class BackwardResult(NamedTuple):
     value_gradient: jnp.ndarray  # (n,) V_x at k = 0
 
 
-def _min_eig(M):
-    if M.shape[0] == 1:
-        return M[0, 0]
-    if M.shape[0] == 2:
-        half_tr, half_diff = 0.5 * (M[0, 0] + M[1, 1]), 0.5 * (M[0, 0] - M[1, 1])
-        return half_tr - jnp.sqrt(half_diff**2 + M[0, 1] ** 2)
-    return jnp.linalg.eigvalsh(M)[0]
-
-
-def _gains(Quu, Qu, Qux, mu, floor=None):
-    """k = -(Q_uu + mu I)^-1 Q_u and K = -(Q_uu + mu I)^-1 Q_ux (eq. 7), and whether it was PD.
-
-    With ``floor`` (a positive curvature), the shift is raised per step to
-    max(mu, floor - lambda_min(Q_uu)) so that every step's Q_uu + shift I has eigenvalues
-    >= floor: the full second-order expansion can make Q_uu indefinite at a few steps,
-    and a per-step shift keeps the other steps' Newton curvature intact.
-    """
+def _gains(Quu, Qu, Qux, mu):
+    """k = -(Q_uu + mu I)^-1 Q_u and K = -(Q_uu + mu I)^-1 Q_ux (eq. 7), and whether it was PD."""
     p = Quu.shape[0]
     Quu = 0.5 * (Quu + Quu.T)
-    if floor is not None:
-        mu = jnp.maximum(mu, floor - _min_eig(Quu))
     rhs = jnp.concatenate([Qu[:, None], Qux], axis=1)
     X, ok = cholesky_solve(Quu + mu * jnp.eye(p), rhs)
     return -X[:, 0], -X[:, 1:], ok
@@ -95,15 +78,6 @@ def _noise_products(V, F, Fx, Fu):
     }
 
 
-CURVATURE_FLOOR = 1e-3
-
-
-def _floor(luu):
-    """Curvature floor for the second-order expansion: 1e-3 of the smallest control-cost
-    curvature (and at least 1e-12)."""
-    return jnp.maximum(CURVATURE_FLOOR * _min_eig(0.5 * (luu + luu.T)), 1e-12)
-
-
 def _convexify(hxx, hux, huu):
     """|H| for the (x, u) Hessian H = [[hxx, hux^T], [hux, huu]] of the second-order terms.
 
@@ -121,6 +95,43 @@ def _convexify(hxx, hux, huu):
     w, Q = jnp.linalg.eigh(0.5 * (H + H.T))
     Hp = (Q * jnp.abs(w)) @ Q.T
     return Hp[:n, :n], Hp[n:, :n], Hp[n:, n:]
+
+
+def costate(problem, xs, us):
+    """lambda_{k+1} for k < N: the gradient of the cost-to-go at x_{k+1} along the nominal with
+    the controls held (the open-loop adjoint: lambda_N = h_x, lambda_k = l_x + A_k^T lambda_{k+1})."""
+    steps = jnp.arange(problem.horizon)
+
+    def step(lam, inputs):
+        x, u, k = inputs
+        _, pullback = jax.vjp(lambda y: problem.step_mean(y, u), x)
+        return jax.grad(problem.stage_cost)(x, u, k) + pullback(lam)[0], lam
+
+    _, lam_next = jax.lax.scan(step, jax.grad(problem.final_cost)(xs[-1]), (xs[:-1], us, steps), reverse=True)
+    return lam_next
+
+
+def second_order_terms(hvp, xs, us, lam):
+    """Convexified second-order dynamics terms for every step, computed in one batch.
+
+    Full DDP adds V'_x . f_(xu)(xu) (the second derivatives of the mean step, weighted by the
+    value gradient at the next state) to the Q-function; eq. (4) drops them. We weight them by
+    the costate lambda_{k+1} of the nominal (:func:`costate`), which equals DDP's V'_x at a
+    converged DDP solution (Q_u = 0 there) and lets all N Hessians be formed and convexified
+    outside the sequential backward recursion, and replace the Hessian H by |H|
+    (:func:`_convexify`). ``hvp(x, u, lam)`` is lam . step_mean(x, u) on the relevant rows.
+    """
+    def one(x, u, l):
+        (hxx, _), (hux, huu) = jax.hessian(hvp, argnums=(0, 1))(x, u, l)
+        return _convexify(hxx, hux, huu)
+
+    return jax.vmap(one)(xs, us, lam)
+
+
+def _add_curvature(cost, terms):
+    lx, lu, lxx, luu, lux = cost
+    hxx, hux, huu = terms
+    return lx, lu, lxx + hxx, luu + huu, lux + hux
 
 
 def _sym(M):
@@ -143,8 +154,8 @@ def _dynamics_derivatives(step_mean, noise_columns, x, u):
 def dense_backward(problem, xs, us, mu, noise_gain, second_order=False) -> BackwardResult:
     """Generic S-DDP backward pass with dense (n, n) value Hessians. O(n^3) per step.
 
-    ``second_order=True`` adds V'_x . (second derivatives of the mean step) to Q_xx, Q_ux,
-    Q_uu (full DDP); the default is the first-order linearization of eq. (4).
+    ``second_order=True`` adds the convexified second-order terms of :func:`second_order_terms`
+    to Q_xx, Q_ux, Q_uu; ``False`` is the first-order linearization of eq. (4).
     """
     noise = lambda x, u: noise_gain * problem.noise_columns(x, u)
     steps = jnp.arange(problem.horizon)
@@ -153,13 +164,14 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False) -> Backw
     vx = jax.grad(problem.final_cost)(xs[-1])
     Vxx = jax.hessian(problem.final_cost)(xs[-1])
 
+    if second_order:
+        lam = costate(problem, xs, us)
+        hvp = lambda x, u, l: l @ problem.step_mean(x, u)
+        cost = _add_curvature(cost, second_order_terms(hvp, xs[:-1], us, lam))
+
     def step(carry, inputs):
         vx, Vxx = carry
         (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), x, u = inputs
-        if second_order:
-            (hxx, _), (hux, huu) = jax.hessian(lambda x_, u_: vx @ problem.step_mean(x_, u_), argnums=(0, 1))(x, u)
-            hxx, hux, huu = _convexify(hxx, hux, huu)
-            lxx, lux, luu = lxx + hxx, lux + hux, luu + huu
         nz = _noise_products(Vxx, F, Fx, Fu)
         VA, VB = Vxx @ A, Vxx @ B
         Qx = lx + A.T @ vx + nz["S"]
@@ -167,7 +179,7 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False) -> Backw
         Qxx = lxx + A.T @ VA + nz["F"]
         Quu = luu + B.T @ VB + nz["Z"]
         Qux = lux + B.T @ VA + nz["Lt"]
-        k, K, ok = _gains(Quu, Qu, Qux, mu, _floor(luu) if second_order else None)
+        k, K, ok = _gains(Quu, Qu, Qux, mu)
         vx_new = Qx + K.T @ (Quu @ k) + K.T @ Qu + Qux.T @ k
         Vxx_new = _sym(Qxx + K.T @ (Quu @ K + Qux) + Qux.T @ K)
         out = (k, K, Vxx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok)
@@ -196,6 +208,10 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> 
     dyn = jax.vmap(lambda x, u: _dynamics_derivatives(bf.sensor_step_mean, noise, x, u))(x_nom[:-1], us)
     cost = jax.vmap(lambda x, u, k: _stage_derivatives(bf.sensor_stage_cost, x, u, k))(x_nom[:-1], us, steps)
     Gx = jax.vmap(jax.jacfwd(bf.accumulator_step))(x_nom[:-1])
+    if second_order:
+        lam = costate(problem, xs, us)
+        hvp = lambda x, u, l: l[:nx] @ bf.sensor_step_mean(x, u) + l[nx:] @ bf.accumulator_step(x)
+        cost = _add_curvature(cost, second_order_terms(hvp, x_nom[:-1], us, lam))
     wz = bf.z_stage_weight
     n = xs.shape[1]
     eye_x = jnp.eye(nx)
@@ -218,15 +234,7 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> 
         block = tmm(Dc, C) + lxx + nz["F"]
         Qus = tmm(B, VA_x) + jnp.pad(lux + nz["Lt"], ((0, 0), (0, n - nx)))   # (p, n)
         Quu = luu + tmm(B, mm(Vx, B)) + nz["Z"]
-        if second_order:
-            # Full DDP: add V'_x . (second derivatives of the mean step), sensor and accumulator.
-            hvp = lambda x_, u_: v[:nx] @ bf.sensor_step_mean(x_, u_) + v[nx:] @ bf.accumulator_step(x_)
-            (hxx, _), (hux, huu) = jax.hessian(hvp, argnums=(0, 1))(s[:nx], u)
-            hxx, hux, huu = _convexify(hxx, hux, huu)
-            block = block + hxx
-            Qus = Qus + jnp.pad(hux, ((0, 0), (0, n - nx)))
-            Quu = Quu + huu
-        k, K, ok = _gains(Quu, Qu, Qus, mu, _floor(luu) if second_order else None)
+        k, K, ok = _gains(Quu, Qu, Qus, mu)
         v_new = Qs + vm(mv(Quu, k), K) + vm(Qu, K) + vm(k, Qus)
         # V_new = Q_ss + K^T Q_uu K + K^T Q_us + Q_us^T K, Q_ss = V + diag(w) + C E^T + E C^T
         # + E block E^T (E embeds the sensor coordinates). The C and block terms touch only the

@@ -86,10 +86,11 @@ class FourierBasis:
         ks = jnp.arange(self.K + 1)
         # cos(k pi x_i / L_i) for every axis and k: (..., N, K+1)
         cos = jnp.cos(points[..., :, None] * (jnp.pi * ks / self.lengths[:, None]))
-        out = None
-        for axis in range(self.dim):
-            factor = cos[..., axis, :][..., self.indices[:, axis]]
-            out = factor if out is None else out * factor
+        # Outer products axis by axis (first axis slowest) give the lexicographic order of
+        # ``indices`` without gathers, which are slow on the CPU.
+        out = cos[..., 0, :]
+        for axis in range(1, self.dim):
+            out = (out[..., :, None] * cos[..., axis, None, :]).reshape(out.shape[:-1] + (-1,))
         return out / self.norms
 
     def reconstruct(self, coefficients, points):

@@ -221,7 +221,7 @@ def run_cell(out: Path, config: StudyConfig, sigma: float, sigma_index: int, alg
     # Common random numbers: both algorithms at the same sigma use the same seed.
     seed = int(config.seed) * 1000 + sigma_index
     mc = simulate(problem, nominal, config.rollouts, seed=seed, feedback="states", substeps=config.substeps,
-                  store_states=False, batch_size=min(config.rollouts, 500), progress=progress)
+                  store_states=False, batch_size=min(config.rollouts, 1000), progress=progress)
     metric = mc.terms["metric"]
     cost = mc.terms["metric"] + mc.terms["control"]  # eq. (22): metric (21) + control cost
     write_npz(npz_path, metric=metric, cost=cost, diverged=mc.diverged)
