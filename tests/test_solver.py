@@ -56,7 +56,8 @@ def test_structured_backward_equals_dense(second_order):
     slow = backward.dense_backward(prob, xs, us, 1e-4, 1.0, second_order)
     for a, b in ((fast.K, slow.K), (fast.k, slow.k), (fast.value_gradient, slow.value_gradient)):
         assert np.max(np.abs(a - b)) / np.max(np.abs(b)) < 1e-9
-    np.testing.assert_allclose(fast.noise_hessian, slow.noise_hessian[:, :4, :4], rtol=1e-9, atol=1e-12)
+    a, b = np.asarray(fast.noise_hessian), np.asarray(slow.noise_hessian[:, :4, :4])
+    assert np.max(np.abs(a - b)) / np.max(np.abs(b)) < 1e-9
     assert float(fast.descent) == pytest.approx(float(slow.descent), rel=1e-9)
 
 

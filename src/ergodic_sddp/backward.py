@@ -42,13 +42,68 @@ class BackwardResult(NamedTuple):
     value_gradient: jnp.ndarray  # (n,) V_x at k = 0
 
 
-def _gains(Quu, Qu, Qux, mu):
-    """k = -(Q_uu + mu I)^-1 Q_u and K = -(Q_uu + mu I)^-1 Q_ux (eq. 7), and whether it was PD."""
+def _gains(Quu, Qu, Qux, mu, box=None):
+    """k = -(Q_uu + mu I)^-1 Q_u and K = -(Q_uu + mu I)^-1 Q_ux (eq. 7), and whether it was PD.
+
+    With ``box = (lower, upper)`` on the step du (the control limits minus the nominal input),
+    k solves the box-constrained QP min 1/2 du^T H du + Q_u^T du and the rows of K of the
+    inputs clamped at a limit are zero (Tassa, Mansard & Todorov 2014).
+    """
     p = Quu.shape[0]
-    Quu = 0.5 * (Quu + Quu.T)
+    H = 0.5 * (Quu + Quu.T) + mu * jnp.eye(p)
     rhs = jnp.concatenate([Qu[:, None], Qux], axis=1)
-    X, ok = cholesky_solve(Quu + mu * jnp.eye(p), rhs)
-    return -X[:, 0], -X[:, 1:], ok
+    X, ok = cholesky_solve(H, rhs)
+    if box is None:
+        return -X[:, 0], -X[:, 1:], ok
+    k_free = -X[:, 0]
+    inside = jnp.all((k_free > box[0]) & (k_free < box[1]))
+    k, free = box_qp(H, Qu, box[0], box[1], k_free)
+    Hf = jnp.where(free[:, None] & free[None, :], H, jnp.eye(p))
+    Kf, _ = cholesky_solve(Hf, jnp.where(free[:, None], Qux, 0.0))
+    # Where no limit binds, the unconstrained gains are the QP's solution: return them exactly.
+    return jnp.where(inside, k_free, k), jnp.where(inside, -X[:, 1:], -Kf), ok
+
+
+BOX_QP_ITERATIONS = 12
+
+
+def box_qp(H, g, lower, upper, x0):
+    """min 1/2 x^T H x + g^T x subject to lower <= x <= upper, H positive definite.
+
+    Projected Newton (Bertsekas 1982, as in Tassa et al. 2014): Newton steps on the inputs
+    not held at a limit, a projected backtracking search over 8 step sizes evaluated at once,
+    a fixed number of iterations (enough for the few inputs of a robot; exact once the active
+    set is found). Returns x and the mask of free (not clamped) inputs.
+    """
+    p = H.shape[0]
+    Hx = lambda x: jnp.sum(H * x[..., None, :], axis=-1)       # H @ x for x of shape (..., p)
+    f = lambda x: 0.5 * jnp.sum(x * Hx(x), axis=-1) + jnp.sum(g * x, axis=-1)
+    alphas = 0.5 ** jnp.arange(8.0)
+
+    def clamped_set(x):
+        grad = g + Hx(x)
+        return ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0)), grad
+
+    def body(_, x):
+        clamped, grad = clamped_set(x)
+        free = ~clamped
+        Hf = jnp.where(free[:, None] & free[None, :], H, jnp.eye(p))
+        step, _ = cholesky_solve(Hf, jnp.where(free, -grad, 0.0))
+        cands = jnp.clip(x[None] + alphas[:, None] * step[None], lower, upper)
+        vals = f(cands)
+        best = jnp.argmin(vals)
+        return jnp.where(vals[best] < f(x), cands[best], x)
+
+    x = jax.lax.fori_loop(0, BOX_QP_ITERATIONS, body, jnp.clip(x0, lower, upper))
+    return x, ~clamped_set(x)[0]
+
+
+def _box(problem, u):
+    """Bounds on the step du at nominal input u, or None."""
+    if getattr(problem, "control_bounds", None) is None:
+        return None
+    lo, hi = problem.control_bounds
+    return lo - u, hi - u
 
 
 def _noise_products(V, F, Fx, Fu):
@@ -179,7 +234,7 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False) -> Backw
         Qxx = lxx + A.T @ VA + nz["F"]
         Quu = luu + B.T @ VB + nz["Z"]
         Qux = lux + B.T @ VA + nz["Lt"]
-        k, K, ok = _gains(Quu, Qu, Qux, mu)
+        k, K, ok = _gains(Quu, Qu, Qux, mu, _box(problem, u))
         vx_new = Qx + K.T @ (Quu @ k) + K.T @ Qu + Qux.T @ k
         Vxx_new = _sym(Qxx + K.T @ (Quu @ K + Qux) + Qux.T @ K)
         out = (k, K, Vxx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok)
@@ -234,7 +289,7 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> 
         block = tmm(Dc, C) + lxx + nz["F"]
         Qus = tmm(B, VA_x) + jnp.pad(lux + nz["Lt"], ((0, 0), (0, n - nx)))   # (p, n)
         Quu = luu + tmm(B, mm(Vx, B)) + nz["Z"]
-        k, K, ok = _gains(Quu, Qu, Qus, mu)
+        k, K, ok = _gains(Quu, Qu, Qus, mu, _box(problem, u))
         v_new = Qs + vm(mv(Quu, k), K) + vm(Qu, K) + vm(k, Qus)
         # V_new = Q_ss + K^T Q_uu K + K^T Q_us + Q_us^T K, Q_ss = V + diag(w) + C E^T + E C^T
         # + E block E^T (E embeds the sensor coordinates). The C and block terms touch only the
@@ -244,6 +299,7 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> 
         low_rank = sum(K[a][:, None] * W[a][None, :] + Qus[a][:, None] * K[a][None, :] for a in range(K.shape[0]))
         V_new = V + jnp.diag(w_full) + low_rank
         V_new = V_new.at[:, :nx].add(C).at[:nx, :].add(C.T).at[:nx, :nx].add(_sym(block))
+        V_new = _sym(V_new)
         out = (k, K, Vx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok)
         return (v_new, V_new), out
 

@@ -67,6 +67,29 @@ class _ProblemInterface:
     def block_form(self) -> BlockForm | None:
         return None
 
+    def clip_control(self, u):
+        """The input the actuator applies: u clipped to ``control_bounds`` (if any)."""
+        if self.control_bounds is None:
+            return u
+        lo, hi = self.control_bounds
+        return jnp.clip(u, lo, hi)
+
+
+def _check_bounds(bounds, p=None):
+    """(lower, upper) arrays with lower < upper (entries may be -inf / inf), or None."""
+    if bounds is None:
+        return None
+    try:
+        lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
+    except (TypeError, ValueError):
+        raise ValueError("control_bounds: expected (lower, upper), two arrays of length p") from None
+    if lo.ndim != 1 or lo.shape != hi.shape or (p is not None and lo.size != p):
+        want = f"length {p}" if p is not None else "equal length"
+        raise ValueError(f"control_bounds: lower and upper must be 1-D of {want}, got {lo.shape} and {hi.shape}")
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo >= hi):
+        raise ValueError("control_bounds: need lower < upper in every entry (use -inf/inf for no limit)")
+    return (jnp.asarray(lo), jnp.asarray(hi))
+
 
 def _check_dt_horizon(dt, horizon):
     positive_float(dt, "dt")
@@ -84,6 +107,7 @@ class ControlProblem(_ProblemInterface):
         x0: (n,) initial state.
         dt: time step (> 0).
         horizon: number of steps N (>= 1).
+        control_bounds: optional (lower, upper) box on u, handled inside the solver.
     """
 
     system: StochasticSystem
@@ -92,6 +116,7 @@ class ControlProblem(_ProblemInterface):
     x0: jnp.ndarray
     dt: float
     horizon: int
+    control_bounds: tuple | None = None
 
     def __post_init__(self):
         if not isinstance(self.system, StochasticSystem):
@@ -103,6 +128,7 @@ class ControlProblem(_ProblemInterface):
         _check_dt_horizon(self.dt, self.horizon)
         object.__setattr__(self, "x0", jnp.asarray(x0))
         object.__setattr__(self, "dt", float(self.dt))
+        object.__setattr__(self, "control_bounds", _check_bounds(self.control_bounds))
 
     @property
     def state_dim(self) -> int:
@@ -153,6 +179,7 @@ class ErgodicProblem(_ProblemInterface):
         x0: (n_x,) initial sensor state (z starts at 0).
         dt, horizon: step and number of steps (T = horizon * dt).
         boundary: weight of the boundary penalty (>= 0; default 100).
+        control_bounds: optional (lower, upper) box on u, handled inside the solver.
     """
 
     system: StochasticSystem
@@ -166,6 +193,7 @@ class ErgodicProblem(_ProblemInterface):
     dt: float = 0.01
     horizon: int = 1000
     boundary: float = 100.0
+    control_bounds: tuple | None = None
     phi: jnp.ndarray = None
 
     def __post_init__(self):
@@ -191,6 +219,7 @@ class ErgodicProblem(_ProblemInterface):
         boundary = positive_float(self.boundary, "boundary", allow_zero=True)
         _check_dt_horizon(self.dt, self.horizon)
         phi = self.basis.coefficients(self.density)
+        object.__setattr__(self, "control_bounds", _check_bounds(self.control_bounds, R.shape[0]))
         for name, value in (("x0", jnp.asarray(x0)), ("explored", explored), ("R", jnp.asarray(R)), ("q", q),
                             ("qf", qf), ("boundary", boundary), ("dt", float(self.dt)), ("phi", phi)):
             object.__setattr__(self, name, value)

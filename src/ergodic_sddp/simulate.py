@@ -1,7 +1,7 @@
 """Closed-loop Monte Carlo: batched Euler–Maruyama rollouts of the noisy system.
 
 The input is eq. (9), held constant over each control interval [k dt, (k+1) dt):
-    v_k = u_k + K_k (x(t_k) - x_k),
+    v_k = u_k + K_k (x(t_k) - x_k)   (clipped to the problem's control bounds, if any),
 with the columns of K outside ``feedback_states`` set to zero (the paper keeps the gains
 on the sensor states only and drops those on z, §IV). With ``substeps = s`` the SDE is
 integrated on the finer grid h = dt / s while the input is held (the paper's piecewise
@@ -107,7 +107,7 @@ def _rollout(problem, xs_nom, us_nom, K, key, noise, substeps, bound, n_store):
     def control_step(carry, inp):
         x, dead, acc = carry
         xb, ub, Kk, xik, k = inp
-        u = ub + Kk @ (x - xb)
+        u = problem.clip_control(ub + Kk @ (x - xb))
 
         def substep(c, j):
             x, acc = c

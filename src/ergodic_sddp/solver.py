@@ -102,7 +102,7 @@ def _rollout_terms(problem, xs_nom, us_nom, k, K, Vn, alpha, noise_fn):
 
     def step(x, inp):
         xb, ub, kk, KK, V, idx = inp
-        u = ub + alpha * kk + KK @ (x - xb)
+        u = problem.clip_control(ub + alpha * kk + KK @ (x - xb))
         F = noise_fn(x, u)
         return problem.step_mean(x, u), (x, u, problem.stage_cost(x, u, idx), 0.5 * jnp.sum(F * (V @ F)))
 
@@ -198,6 +198,9 @@ def _check_controls(problem, u):
     if p_expected is not None and u.shape[1] != p_expected:
         raise ValueError(f"u_init: expected {p_expected} control inputs per step (R is {p_expected}x{p_expected}), "
                          f"got shape {u.shape}")
+    bounds = getattr(problem, "control_bounds", None)
+    if bounds is not None and bounds[0].shape[0] != u.shape[1]:
+        raise ValueError(f"control_bounds: have {bounds[0].shape[0]} entries but u_init has {u.shape[1]} inputs")
     x0 = problem.initial_state
     try:
         f = jax.eval_shape(problem.drift, x0, jnp.asarray(u[0]))
@@ -252,6 +255,9 @@ def solve(problem, u_init, method: str = "sddp", *, max_iterations: int = 500, t
     if not 0 < backtrack < 1:
         raise ValueError(f"backtrack: must be in (0, 1), got {backtrack}")
     u = _check_controls(problem, u_init)
+    if problem.control_bounds is not None:  # start inside the box
+        lo, hi = (np.asarray(b) for b in problem.control_bounds)
+        u = np.clip(u, lo, hi)
     structured = _structured_choice(problem, backward)
     noise_gain = 1.0 if method == "sddp" else 0.0
     start = time.perf_counter()
