@@ -11,10 +11,11 @@ jax.config.update("jax_enable_x64", True)
 
 from .basis import FourierBasis  # noqa: E402
 from .densities import Gaussian, GaussianMixture, GridDensity, Uniform  # noqa: E402
-from .dynamics import StochasticSystem, unicycle  # noqa: E402
+from .dynamics import StochasticSystem, team, unicycle  # noqa: E402
 from . import models  # noqa: E402
 from .ergodic import ergodic_metric  # noqa: E402
 from .problem import BlockForm, ControlProblem, ErgodicProblem  # noqa: E402
+from .receding import receding_horizon  # noqa: E402
 from .simulate import SimulationResult, simulate  # noqa: E402
 from .solver import IterationRecord, Solution, rollout, solve  # noqa: E402
 
@@ -23,5 +24,5 @@ __version__ = "0.1.0"
 __all__ = [
     "BlockForm", "ControlProblem", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
     "GridDensity", "IterationRecord", "SimulationResult", "Solution", "StochasticSystem", "Uniform",
-    "ergodic_metric", "rollout", "simulate", "solve", "unicycle",
+    "ergodic_metric", "receding_horizon", "rollout", "simulate", "solve", "team", "unicycle",
 ]

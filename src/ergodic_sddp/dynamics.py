@@ -99,3 +99,43 @@ def unicycle(sigma: float = 0.0, noise: str = "brownian") -> StochasticSystem:
         noise=choice(noise, "noise", NOISE_READINGS),
         name="unicycle",
     )
+
+
+def team(systems, state_dims, control_dims) -> StochasticSystem:
+    """Several agents as one system: stacked states and inputs, block-diagonal noise.
+
+    Agent j has state size ``state_dims[j]``, input size ``control_dims[j]`` and its own
+    dynamics and noise (its own ``noise_scale``); all agents must share one noise reading.
+    Use it with :class:`~ergodic_sddp.ErgodicProblem` and ``explored`` given per agent
+    (indices into the stacked state), so that the time average covers all agents together.
+    """
+    systems = list(systems)
+    if not systems or len(systems) != len(state_dims) or len(systems) != len(control_dims):
+        raise ValueError("systems: need one state_dims and one control_dims entry per system (at least one system)")
+    readings = {s.noise for s in systems}
+    if len(readings) != 1:
+        raise ValueError(f"systems: all agents must use one noise reading, got {sorted(readings)}")
+    xs = [0]
+    us = [0]
+    for n, p in zip(state_dims, control_dims):
+        xs.append(xs[-1] + int(n))
+        us.append(us[-1] + int(p))
+
+    def split(x, u, j):
+        return x[xs[j]:xs[j + 1]], u[us[j]:us[j + 1]]
+
+    def drift(x, u):
+        return jnp.concatenate([s.drift(*split(x, u, j)) for j, s in enumerate(systems)])
+
+    def diffusion(x, u):
+        blocks = [s.diffusion_matrix(*split(x, u, j)) for j, s in enumerate(systems)]
+        m = [b.shape[1] for b in blocks]
+        out = jnp.zeros((xs[-1], sum(m)))
+        col = 0
+        for j, b in enumerate(blocks):
+            out = out.at[xs[j]:xs[j + 1], col:col + m[j]].set(b)
+            col += m[j]
+        return out
+
+    return StochasticSystem(drift=drift, diffusion=diffusion, noise_scale=1.0, noise=readings.pop(),
+                            name="team(" + ", ".join(s.name for s in systems) + ")")

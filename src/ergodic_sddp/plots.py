@@ -232,8 +232,8 @@ def coverage_animation(problem, x, t, path, frames=60, fps=12):
 
     basis = problem.basis
     lengths = np.asarray(basis.lengths)
-    chi = x[:, list(problem.explored)]
-    G = np.asarray(basis.evaluate(chi[:-1]))                    # (N, M)
+    chis = [x[:, list(g)] for g in problem.agent_explored]
+    G = np.mean([np.asarray(basis.evaluate(c[:-1])) for c in chis], axis=0)   # (N, M), averaged over agents
     running = np.cumsum(G, axis=0) / np.arange(1, G.shape[0] + 1)[:, None]
     gx, gy = np.linspace(0, lengths[0], 90), np.linspace(0, lengths[1], 90)
     grid = np.stack(np.meshgrid(gx, gy, indexing="xy"), -1)
@@ -243,8 +243,8 @@ def coverage_animation(problem, x, t, path, frames=60, fps=12):
     extent = (0, lengths[0], 0, lengths[1])
     im1 = a1.imshow(phi, origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=phi.max())
     fig.colorbar(im1, ax=a1, label=r"target density $\phi$")
-    line, = a1.plot([], [], color=COLORS["sddp"], lw=1.6)
-    dot, = a1.plot([], [], "ko", ms=4)
+    lines = [a1.plot([], [], lw=1.6)[0] for _ in chis]
+    dots = [a1.plot([], [], "ko", ms=4)[0] for _ in chis]
     a1.set_title(r"path over the target density $\phi$")
     img = a2.imshow(np.zeros_like(phi), origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=phi.max())
     fig.colorbar(img, ax=a2, label=r"$\sum_k c_k(t)\, G_k$")
@@ -256,11 +256,12 @@ def coverage_animation(problem, x, t, path, frames=60, fps=12):
 
     def update(i):
         k = steps[i]
-        line.set_data(chi[:k, 0], chi[:k, 1])
-        dot.set_data([chi[k - 1, 0]], [chi[k - 1, 1]])
+        for line, dot, c in zip(lines, dots, chis):
+            line.set_data(c[:k, 0], c[:k, 1])
+            dot.set_data([c[k - 1, 0]], [c[k - 1, 1]])
         img.set_data(np.clip(Ggrid @ running[k - 1], 0, None))
         fig.suptitle(f"t = {t[k]:.2f} s")
-        return line, dot, img
+        return (*lines, *dots, img)
 
     anim = FuncAnimation(fig, update, frames=len(steps), blit=False)
     anim.save(path, writer=PillowWriter(fps=fps))

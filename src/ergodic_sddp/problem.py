@@ -91,6 +91,19 @@ def _check_bounds(bounds, p=None):
     return (jnp.asarray(lo), jnp.asarray(hi))
 
 
+def _check_explored(explored, dim, n):
+    """A tuple of ``dim`` state indices, or (several agents) a tuple of such tuples."""
+    multi = len(explored) > 0 and all(isinstance(e, (tuple, list, np.ndarray)) for e in explored)
+    groups = [tuple(int(i) for i in np.atleast_1d(e)) for e in explored] if multi else \
+        [tuple(int(i) for i in np.atleast_1d(explored))]
+    flat = [i for g in groups for i in g]
+    if any(len(g) != dim for g in groups):
+        raise ValueError(f"explored: need {dim} state indices (one per basis dimension) per agent, got {explored}")
+    if any(i < 0 or i >= n for i in flat) or len(set(flat)) != len(flat):
+        raise ValueError(f"explored: indices must be distinct and in [0, {n - 1}], got {explored}")
+    return tuple(groups) if multi else groups[0]
+
+
 def _check_dt_horizon(dt, horizon):
     positive_float(dt, "dt")
     positive_int(horizon, "horizon", minimum=1)
@@ -173,19 +186,22 @@ class ErgodicProblem(_ProblemInterface):
         system: the sensor's :class:`StochasticSystem` (state x of size n_x).
         basis: a :class:`FourierBasis` on the domain.
         density: a density with ``.pdf``; renormalized on the domain.
-        explored: indices of x that form chi (one per basis dimension).
+        explored: indices of x that form chi (one per basis dimension); for a team of agents
+            (:func:`~ergodic_sddp.dynamics.team`) one such tuple per agent.
         q, qf: running and terminal weights of eq. (21), >= 0.
         R: (p, p) symmetric positive definite control weight.
         x0: (n_x,) initial sensor state (z starts at 0).
         dt, horizon: step and number of steps (T = horizon * dt).
         boundary: weight of the boundary penalty (>= 0; default 100).
         control_bounds: optional (lower, upper) box on u, handled inside the solver.
+        z0: optional initial auxiliary state (default 0, eq. 20); a re-plan from a measured state
+            mid-run starts from the z accumulated so far.
     """
 
     system: StochasticSystem
     basis: FourierBasis
     density: object
-    explored: tuple = (0, 1)
+    explored: tuple = (0, 1)  # or, for several agents, one such tuple per agent
     q: float = 100.0
     qf: float = 1000.0
     R: jnp.ndarray = None
@@ -194,6 +210,7 @@ class ErgodicProblem(_ProblemInterface):
     horizon: int = 1000
     boundary: float = 100.0
     control_bounds: tuple | None = None
+    z0: jnp.ndarray | None = None
     phi: jnp.ndarray = None
 
     def __post_init__(self):
@@ -206,11 +223,7 @@ class ErgodicProblem(_ProblemInterface):
         if self.x0 is None:
             raise ValueError("x0: the initial sensor state is required")
         x0 = as_float_array(self.x0, "x0", ndim=1)
-        explored = tuple(int(i) for i in np.atleast_1d(self.explored))
-        if len(explored) != self.basis.dim:
-            raise ValueError(f"explored: need {self.basis.dim} state indices (one per basis dimension), got {explored}")
-        if any(i < 0 or i >= x0.size for i in explored) or len(set(explored)) != len(explored):
-            raise ValueError(f"explored: indices must be distinct and in [0, {x0.size - 1}], got {explored}")
+        explored = _check_explored(self.explored, self.basis.dim, x0.size)
         if self.R is None:
             raise ValueError("R: the control weight matrix is required")
         R = spd_matrix(self.R, "R")
@@ -220,6 +233,8 @@ class ErgodicProblem(_ProblemInterface):
         _check_dt_horizon(self.dt, self.horizon)
         phi = self.basis.coefficients(self.density)
         object.__setattr__(self, "control_bounds", _check_bounds(self.control_bounds, R.shape[0]))
+        if self.z0 is not None:
+            object.__setattr__(self, "z0", jnp.asarray(as_float_array(self.z0, "z0", shape=(self.basis.size,))))
         for name, value in (("x0", jnp.asarray(x0)), ("explored", explored), ("R", jnp.asarray(R)), ("q", q),
                             ("qf", qf), ("boundary", boundary), ("dt", float(self.dt)), ("phi", phi)):
             object.__setattr__(self, name, value)
@@ -239,7 +254,8 @@ class ErgodicProblem(_ProblemInterface):
 
     @property
     def initial_state(self):
-        return jnp.concatenate([self.x0, jnp.zeros(self.basis.size)])
+        z0 = jnp.zeros(self.basis.size) if self.z0 is None else self.z0
+        return jnp.concatenate([self.x0, z0])
 
     @property
     def default_feedback_states(self):
@@ -247,17 +263,28 @@ class ErgodicProblem(_ProblemInterface):
         return tuple(range(self.sensor_dim))
 
     # --- pieces ------------------------------------------------------------------
+    @property
+    def agent_explored(self) -> tuple:
+        """One tuple of explored indices per agent (a single agent: one tuple)."""
+        return self.explored if isinstance(self.explored[0], tuple) else (self.explored,)
+
+    @property
+    def agents(self) -> int:
+        return len(self.agent_explored)
+
     def chi(self, x):
-        return x[..., jnp.array(self.explored)]
+        """(..., agents, dim) explored coordinates of every agent."""
+        return x[..., jnp.array(self.agent_explored)]
 
     def boundary_penalty(self, chi):
         below = jnp.maximum(-chi, 0.0)
         above = jnp.maximum(chi - self.basis.lengths, 0.0)
-        return 0.5 * self.boundary * jnp.sum(below**2 + above**2, axis=-1)
+        return 0.5 * self.boundary * jnp.sum(below**2 + above**2, axis=(-2, -1))
 
     def accumulator_rate(self, x):
-        """dz/dt = G(chi) - phi, eq. (20)."""
-        return self.basis.evaluate(self.chi(x)) - self.phi
+        """dz/dt = G(chi) - phi, eq. (20); with several agents the time average is over all of
+        them: (1/M) sum_j G(chi_j) - phi."""
+        return jnp.mean(self.basis.evaluate(self.chi(x)), axis=-2) - self.phi
 
     def _split(self, s):
         return s[: self.sensor_dim], s[self.sensor_dim:]

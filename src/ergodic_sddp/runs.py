@@ -84,18 +84,21 @@ def draw(out: Path, loaded=None) -> list[Path]:
         x, u, t = d["x"], d["u"], d["t"]
     prob = loaded.problem
     lengths = np.asarray(prob.basis.lengths)
-    ex = list(prob.explored)
+    groups = [list(g[:2]) for g in prob.agent_explored]
+    ex = groups[0]
     written = []
     if prob.basis.dim >= 2:
         pdf = _pdf_2d(prob)
-        written += plots.save(plots.path_figure(pdf, lengths[:2], {"nominal path": x[:, ex[:2]]},
+        named = {"nominal path": x[:, ex]} if len(groups) == 1 else \
+            {f"agent {j + 1}": x[:, g] for j, g in enumerate(groups)}
+        written += plots.save(plots.path_figure(pdf, lengths[:2], named,
                                                 title=f"{ {'sddp': 'S-DDP', 'ddp': 'DDP'}[loaded.solver.method]} path over the density"),
                               out, "path")
     written += plots.save(plots.history_figure(t, x[:, : prob.sensor_dim], u), out, "histories")
     if (out / "rollouts.npz").exists() and prob.basis.dim >= 2:
         with np.load(out / "rollouts.npz") as d:
             paths, metric = d["paths"], d["metric"]
-        written += plots.save(plots.rollouts_figure(_pdf_2d(prob), lengths[:2], x[:, ex[:2]], paths[:, :, ex[:2]],
+        written += plots.save(plots.rollouts_figure(_pdf_2d(prob), lengths[:2], x[:, ex], paths[:, :, ex],
                                                     metric), out, "rollouts")
     return written
 

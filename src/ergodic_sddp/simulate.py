@@ -96,11 +96,13 @@ def summarize(values) -> dict:
     }
 
 
-def _rollout(problem, xs_nom, us_nom, K, key, noise, substeps, bound, n_store):
+def _segment(problem, xs_nom, us_nom, K, s0, xi, k0, noise, substeps, bound, n_store):
+    """Closed-loop Euler–Maruyama over len(us_nom) control steps from s0 with noise xi.
+
+    Returns the end state, the divergence flag, the stage terms accumulated (no final
+    terms), the stored states at the control instants before each step, and the inputs."""
     dt = problem.dt
     h = dt / substeps
-    m = problem.diffusion(xs_nom[0], us_nom[0]).shape[1]
-    xi = jax.random.normal(key, (problem.horizon, substeps, m))
     names = tuple(problem.stage_terms(xs_nom[0], us_nom[0], 0).keys())
     zero_terms = {n: jnp.zeros(()) for n in names}
 
@@ -125,13 +127,24 @@ def _rollout(problem, xs_nom, us_nom, K, key, noise, substeps, bound, n_store):
         acc_keep = {n: jnp.where(dead_new, acc[n], acc_new[n]) for n in acc}
         return (x_keep, dead_new, acc_keep), (x[:n_store], u)
 
-    carry0 = (problem.initial_state, jnp.array(False), zero_terms)
-    idx = jnp.arange(problem.horizon, dtype=jnp.float64)
-    (xN, dead, acc), (xs, us) = jax.lax.scan(control_step, carry0, (xs_nom[:-1], us_nom, K, xi, idx))
-    final = problem.final_terms(xN)
+    idx = k0 + jnp.arange(us_nom.shape[0], dtype=jnp.float64)
+    (s_end, dead, acc), (xs, us) = jax.lax.scan(control_step, (s0, jnp.array(False), zero_terms),
+                                                (xs_nom[:-1], us_nom, K, xi, idx))
+    return s_end, dead, acc, xs, us
+
+
+def _finish(problem, s_end, dead, acc):
+    final = problem.final_terms(s_end)
     acc = {n: acc[n] + final.get(n, 0.0) for n in acc}
-    acc = {n: jnp.where(dead, jnp.inf, v) for n, v in acc.items()}
-    return jnp.concatenate([xs, xN[None, :n_store]]), us, acc, dead
+    return {n: jnp.where(dead, jnp.inf, v) for n, v in acc.items()}
+
+
+def _rollout(problem, xs_nom, us_nom, K, key, noise, substeps, bound, n_store):
+    m = problem.diffusion(xs_nom[0], us_nom[0]).shape[1]
+    xi = jax.random.normal(key, (problem.horizon, substeps, m))
+    s_end, dead, acc, xs, us = _segment(problem, xs_nom, us_nom, K, problem.initial_state, xi, 0, noise, substeps,
+                                        bound, n_store)
+    return jnp.concatenate([xs, s_end[None, :n_store]]), us, _finish(problem, s_end, dead, acc), dead
 
 
 @partial(jax.jit, static_argnames=("noise", "substeps", "n_store", "store"))

@@ -1,0 +1,92 @@
+"""Beyond the paper: several agents on one density, and receding-horizon replanning."""
+import numpy as np
+import pytest
+
+import ergodic_sddp as es
+from helpers import paper_guess, paper_problem
+
+BASIS = es.FourierBasis([10.0, 10.0], 6)
+TWO_PEAKS = es.GaussianMixture([0.5, 0.5], [[3.0, 6.0], [7.0, 6.0]], [np.eye(2) * 0.4] * 2)
+
+
+def team_problem(starts, sigma=0.1):
+    agents = [es.models.double_integrator(2, sigma) for _ in starts]
+    system = es.team(agents, [4] * len(starts), [2] * len(starts))
+    explored = tuple((4 * j, 4 * j + 1) for j in range(len(starts))) if len(starts) > 1 else (0, 1)
+    x0 = np.concatenate([[x, y, 0.0, 0.0] for x, y in starts])
+    return es.ErgodicProblem(system, BASIS, TWO_PEAKS, explored=explored, q=100.0, qf=1000.0,
+                             R=np.eye(2 * len(starts)) * 0.05, x0=x0, dt=0.05, horizon=160)
+
+
+@pytest.fixture(scope="module")
+def team_solution():
+    prob = team_problem([(4.0, 1.0), (6.0, 1.0)])
+    u0 = np.tile([-0.05, 0.1, 0.05, 0.1], (160, 1))   # mirror-symmetric guess
+    return prob, es.solve(prob, u0, max_iterations=300)
+
+
+def test_two_agents_split_the_work(team_solution):
+    prob, sol = team_solution
+    assert sol.converged, sol.status
+    left, right = sol.x[:, 0], sol.x[:, 4]
+    # each agent spends most of its time on its own side of the symmetry line x = 5
+    assert np.mean(left < 5.0) > 0.8 and np.mean(right > 5.0) > 0.8
+    # the mirror symmetry of the problem is kept by the solution
+    np.testing.assert_allclose(left, 10.0 - right, atol=1e-4)
+    np.testing.assert_allclose(sol.x[:, 1], sol.x[:, 5], atol=1e-4)
+
+
+def test_team_covers_better_than_one_agent(team_solution):
+    prob, sol = team_solution
+    single = team_problem([(5.0, 1.0)])
+    one = es.solve(single, np.tile([0.05, 0.1], (160, 1)), max_iterations=300)
+    assert metric21(prob, sol.x) < metric21(single, one.x)
+
+
+def test_team_monte_carlo_runs(team_solution):
+    prob, sol = team_solution
+    mc = es.simulate(prob, sol, 32, seed=1)
+    assert mc.states.shape == (32, 161, 8) and np.all(np.isfinite(mc.metric))
+
+
+def test_team_validation():
+    with pytest.raises(ValueError, match="state_dims"):
+        es.team([es.unicycle(0.1)], [4, 4], [2])
+    with pytest.raises(ValueError, match="noise reading"):
+        es.team([es.unicycle(0.1), es.unicycle(0.1, noise="per-step")], [4, 4], [2, 2])
+    with pytest.raises(ValueError, match="explored"):
+        es.ErgodicProblem(es.team([es.unicycle(0.1)] * 2, [4, 4], [2, 2]), BASIS, TWO_PEAKS,
+                          explored=((0, 1), (0, 5)), R=np.eye(4), x0=np.zeros(8))
+
+
+def metric21(prob, x):
+    """Eq. (21) along a nominal: qf/2 z_N^T Lambda z_N + q/2 sum_k z_k^T Lambda z_k dt."""
+    w = np.asarray(prob.basis.weights)
+    z = x[:, prob.sensor_dim:]
+    return 0.5 * prob.qf * np.sum(w * z[-1] ** 2) + 0.5 * prob.q * prob.dt * np.sum(w * z[:-1] ** 2)
+
+
+def small_paper(sigma):
+    return paper_problem(sigma=sigma, horizon=120, dt=0.1, K=4)
+
+
+def test_receding_horizon_without_noise_keeps_the_plan():
+    prob = small_paper(0.0)
+    sol = es.solve(prob, paper_guess(120), tolerance=1e-10, max_iterations=400)
+    rh, info = es.receding_horizon(prob, sol, replan_every=40, n_rollouts=2, seed=0)
+    assert info["replans"] == 4
+    np.testing.assert_allclose(rh.metric, metric21(prob, sol.x), rtol=1e-4)
+    np.testing.assert_allclose(rh.states[0], sol.x[:, :4], atol=1e-3)
+
+
+def test_receding_horizon_under_noise_matches_simulate_noise():
+    prob = small_paper(0.3)
+    sol = es.solve(prob, paper_guess(120), max_iterations=200)
+    rh, info = es.receding_horizon(prob, sol, replan_every=60, n_rollouts=6, seed=3)
+    ol = es.simulate(prob, sol, 6, seed=3)
+    assert rh.states.shape == ol.states.shape
+    # same noise: before the first re-plan the two runs are the same rollouts
+    np.testing.assert_allclose(rh.states[:, :61], ol.states[:, :61], atol=1e-9)
+    assert info["replans"] == 6 and np.all(np.isfinite(rh.metric[~rh.diverged]))
+    with pytest.raises(ValueError, match="replan_every"):
+        es.receding_horizon(prob, sol, replan_every=120, n_rollouts=1)
