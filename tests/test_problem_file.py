@@ -51,7 +51,11 @@ CASES = [
     ({"initial.x0": [1.0, 2.0]}, "initial.x0: expected 4 numbers"),
     ({"solver.method": "ilqr"}, "solver.method: must be"),
     ({"solver.guess": [0.1]}, "solver.guess: expected 2 numbers"),
-    ({"dynamics.explored": [0, 9]}, "cost.explored: indices must be distinct and in [0, 3]"),
+    ({"dynamics.explored": [0, 9]}, "dynamics.explored: indices must be distinct and in [0, 3]"),
+    ({"limits.lower": [0.0, 0.0]}, "limits.upper: missing"),
+    ({"limits.lower": [1.0, 0.0], "limits.upper": [0.0, 1.0]}, "limits: need lower < upper"),
+    ({"limits.lower": [0.0], "limits.upper": [1.0]}, "limits: lower and upper need 2 entries"),
+    ({"receding.replan_every": 5000}, "receding.replan_every: must be in [1, 999]"),
 ]
 
 
@@ -61,6 +65,27 @@ def test_broken_files_report_one_line_naming_the_key(changes, message):
         problem_file.parse(broken(**changes))
     text = str(info.value)
     assert message in text and "\n" not in text
+
+
+def test_agents_tables_are_checked():
+    raw = copy.deepcopy(BASE)
+    raw.pop("dynamics")
+    raw.pop("initial")
+    raw["agents"] = [{"model": "unicycle", "x0": [1.0, 1.0, 0.0, 0.0]}, {"model": "unicycle", "x0": [1.0, 2.0]}]
+    with pytest.raises(problem_file.ProblemFileError, match=r"agents\[1\].x0: expected 4 numbers"):
+        problem_file.parse(raw)
+    raw["agents"][1] = {"model": "unicycle", "x0": [9.0, 1.0, 0.0, 0.0], "speed": 3}
+    with pytest.raises(problem_file.ProblemFileError, match=r"agents\[1\].speed: unknown key"):
+        problem_file.parse(raw)
+    raw["agents"][1].pop("speed")
+    raw["solver"]["guess"] = [0.05, 0.1, 0.05, 0.1]
+    raw["cost"]["R"] = [0.1] * 4
+    loaded = problem_file.parse(raw)
+    assert loaded.problem.agent_explored == ((0, 1), (4, 5)) and loaded.problem.control_dim == 4
+    with_dyn = copy.deepcopy(raw)
+    with_dyn["dynamics"] = {"model": "unicycle"}
+    with pytest.raises(problem_file.ProblemFileError, match="dynamics: not allowed together"):
+        problem_file.parse(with_dyn)
 
 
 def test_cli_reports_errors_without_traceback(tmp_path, capsys):
@@ -117,6 +142,8 @@ def reduced(path: Path) -> dict:
     raw = tomllib.loads(path.read_text())
     raw["horizon"]["T"] = raw["horizon"]["dt"] * 80
     raw.setdefault("solver", {})["max_iterations"] = 15
+    if "receding" in raw:
+        raw["receding"].update(replan_every=40, max_iterations=5)
     return raw
 
 

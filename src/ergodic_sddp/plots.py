@@ -46,7 +46,8 @@ def box_stats(values: np.ndarray) -> dict:
             "mean": finite.mean() if finite.size else np.nan, "diverged": int(v.size - finite.size)}
 
 
-def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | None = None):
+def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | None = None,
+               labels=("DDP", "S-DDP")):
     """``data[(sigma, algorithm)]`` -> per-rollout values. DDP beside S-DDP at each sigma."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     stats, positions, colors = [], [], []
@@ -77,8 +78,11 @@ def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | No
             ax.annotate(f"{st['diverged']}\ndiv.", (x, cap), xytext=(0, -3), textcoords="offset points",
                         ha="center", va="top", fontsize=7, color="0.2",
                         bbox={"fc": "white", "ec": "none", "alpha": 0.8, "pad": 0.5})
-    ax.set_xticks(range(len(sigmas)), [f"{s:g}" for s in sigmas])
-    ax.set_xlabel(r"noise intensity $\sigma_s$")
+    if labels == ("DDP", "S-DDP"):
+        ax.set_xticks(range(len(sigmas)), [f"{s:g}" for s in sigmas])
+        ax.set_xlabel(r"noise intensity $\sigma_s$")
+    else:
+        ax.set_xticks([])
     ax.set_ylabel(ylabel)
     if log:
         ax.set_yscale("log")
@@ -89,7 +93,7 @@ def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | No
                 transform=ax.transAxes, ha="right", va="top", fontsize=8, color="0.3")
     handles = [plt.Rectangle((0, 0), 1, 1, color=COLORS[a]) for a in ("ddp", "sddp")]
     handles.append(plt.Line2D([], [], marker="o", ls="", markerfacecolor="white", markeredgecolor="black"))
-    ax.legend(handles, ["DDP", "S-DDP", "mean"], loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    ax.legend(handles, [*labels, "mean"], loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax.grid(axis="y", alpha=0.3)
     return fig
 

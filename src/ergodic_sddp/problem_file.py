@@ -14,6 +14,11 @@ out-of-range value is reported as one line ``section.key: what is wrong``):
     [horizon]  T (> 0), dt (> 0, divides T)
     [initial]  x0 (list, the sensor state)
     [solver]   method ("sddp" | "ddp"), max_iterations, tolerance, second_order, guess (list: a constant input)
+    [limits]   lower, upper (lists: box bounds on the input, handled inside the solver)
+    [[agents]] several agents covering the density together, instead of [dynamics] and [initial]:
+               one table each with model, x0 and the model's parameters (built-in models only)
+    [receding] replan_every (control steps), max_iterations: with --rollouts, also run a
+               receding-horizon Monte Carlo and compare it with the fixed-gains policy
 
 Paths in the file (the image) are relative to the file's folder.
 """
@@ -48,7 +53,10 @@ SCHEMA = {
     "horizon": {"T": float, "dt": float},
     "initial": {"x0": list},
     "solver": {"method": str, "max_iterations": int, "tolerance": float, "second_order": bool, "guess": list},
+    "limits": {"lower": list, "upper": list},
+    "receding": {"replan_every": int, "max_iterations": int},
 }
+AGENT_KEYS = {"model": str, "x0": list, "dim": int, "kind": str, "radius": float, "axle": float}
 REQUIRED = {"domain": ("lengths", "K"), "density": ("type",), "dynamics": ("model",), "horizon": ("T", "dt"),
             "initial": ("x0",)}
 DENSITY_KEYS = {"gaussian": ("mean", "cov"), "mixture": ("weights", "means", "covs"), "image": ("file",),
@@ -71,6 +79,10 @@ class LoadedProblem:
     raw: dict
     path: Path | None
 
+    @property
+    def receding(self) -> dict | None:
+        return self.raw.get("receding")
+
     def initial_guess(self) -> np.ndarray:
         p = self.problem.control_dim
         guess = np.asarray(self.solver.guess, dtype=float) if self.solver.guess else np.full(p, 0.05)
@@ -84,6 +96,22 @@ def _err(key, msg):
 
 
 def _check_types(raw: dict) -> None:
+    if "agents" in raw:
+        agents = raw["agents"]
+        if not isinstance(agents, list) or not agents or not all(isinstance(a, dict) for a in agents):
+            raise _err("agents", "must be an array of tables ([[agents]]), one per agent")
+        for section in ("dynamics", "initial"):
+            if section in raw:
+                raise _err(section, "not allowed together with [[agents]] (give model and x0 per agent)")
+        for j, agent in enumerate(agents):
+            for key, v in agent.items():
+                if key not in AGENT_KEYS:
+                    raise _err(f"agents[{j}].{key}", f"unknown key (allowed: {', '.join(AGENT_KEYS)})")
+            for key in ("model", "x0"):
+                if key not in agent:
+                    raise _err(f"agents[{j}].{key}", "missing (required)")
+        raw = {k: v for k, v in raw.items() if k != "agents"}
+        raw = {**raw, "dynamics": {"model": "team"}, "initial": {"x0": []}}
     for section, value in raw.items():
         if section not in SCHEMA:
             raise _err(section, f"unknown section (allowed: {', '.join(SCHEMA)})")
@@ -104,6 +132,11 @@ def _check_types(raw: dict) -> None:
                 raise _err(f"{section}.{key}", "missing (required)")
 
 
+# where a parameter of the problem constructor lives in the file
+_FILE_KEY = {"explored": "dynamics.explored", "x0": "initial.x0", "control_bounds": "limits", "R": "cost.R",
+             "q": "cost.q", "qf": "cost.qf", "boundary": "cost.boundary", "dt": "horizon.dt"}
+
+
 def _library(key_prefix: str, build):
     """Run a library constructor; re-raise its error as one line under ``key_prefix``."""
     try:
@@ -112,6 +145,8 @@ def _library(key_prefix: str, build):
         msg = str(exc)
         name, _, rest = msg.partition(": ")
         if rest and " " not in name:
+            if key_prefix == "cost" and name in _FILE_KEY:
+                raise _err(_FILE_KEY[name], rest) from None
             raise _err(f"{key_prefix}.{name.split('[')[0]}" if "." not in name else name, rest) from None
         raise _err(key_prefix, msg) from None
 
@@ -197,6 +232,32 @@ def _density(d: dict, lengths, base: Path):
     return _library("density", lambda: GridDensity(values, lengths))
 
 
+def _team(agents: list, sigma: float, reading: str):
+    """Stack the built-in models of [[agents]] into one team system."""
+    from .dynamics import team
+    systems, ns, ps, explored, x0s = [], [], [], [], []
+    offset = 0
+    for j, agent in enumerate(agents):
+        model = agent["model"]
+        if model not in MODELS:
+            raise _err(f"agents[{j}].model", f"must be one of {', '.join(MODELS)}, got {model!r}")
+        make, accepted, n_state, n_control, expl = MODELS[model]
+        params = {k: agent[k] for k in ("dim", "kind", "radius", "axle") if k in agent}
+        for k in params:
+            if k not in accepted:
+                raise _err(f"agents[{j}].{k}", f"not a parameter of model \"{model}\"")
+        systems.append(_library(f"agents[{j}]", lambda: make(sigma=sigma, noise=reading, **params)))
+        ns.append(n_state(params))
+        ps.append(n_control(params))
+        x0 = _numbers(f"agents[{j}].x0", agent["x0"], 1)
+        if x0.size != ns[-1]:
+            raise _err(f"agents[{j}].x0", f"expected {ns[-1]} numbers (the state of {model}), got {x0.size}")
+        x0s.append(x0)
+        explored.append(tuple(offset + i for i in expl(params)))
+        offset += ns[-1]
+    return team(systems, ns, ps), offset, sum(ps), tuple(explored), np.concatenate(x0s)
+
+
 def _system(d: dict, sigma: float, reading: str):
     model = d["model"]
     params = {k: d[k] for k in ("dim", "kind", "radius", "axle") if k in d}
@@ -240,11 +301,15 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     reading = noise.get("reading", "brownian")
     if reading not in ("brownian", "per-step"):
         raise _err("noise.reading", f"must be \"brownian\" or \"per-step\", got {reading!r}")
-    system, n_state, n_control, explored = _system(raw["dynamics"], sigma, reading)
-    explored = tuple(raw["dynamics"].get("explored", explored))
-    x0 = _numbers("initial.x0", raw["initial"]["x0"], 1)
-    if x0.size != n_state:
-        raise _err("initial.x0", f"expected {n_state} numbers (the state of {raw['dynamics']['model']}), got {x0.size}")
+    if "agents" in raw:
+        system, n_state, n_control, explored, x0 = _team(raw["agents"], sigma, reading)
+    else:
+        system, n_state, n_control, explored = _system(raw["dynamics"], sigma, reading)
+        explored = tuple(raw["dynamics"].get("explored", explored))
+        x0 = _numbers("initial.x0", raw["initial"]["x0"], 1)
+        if x0.size != n_state:
+            raise _err("initial.x0", f"expected {n_state} numbers (the state of {raw['dynamics']['model']}), "
+                                     f"got {x0.size}")
     hor = raw["horizon"]
     T, dt = float(hor["T"]), float(hor["dt"])
     if T <= 0:
@@ -259,9 +324,21 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     R = np.diag(R) if R.ndim == 1 else R
     if R.shape != (n_control, n_control):
         raise _err("cost.R", f"expected {n_control} diagonal entries or a {n_control}x{n_control} matrix, got shape {R.shape}")
+    bounds = None
+    if "limits" in raw:
+        lim = raw["limits"]
+        for key in ("lower", "upper"):
+            if key not in lim:
+                raise _err(f"limits.{key}", "missing (give both lower and upper)")
+        bounds = (_numbers("limits.lower", lim["lower"], 1), _numbers("limits.upper", lim["upper"], 1))
+        if bounds[0].size != n_control or bounds[1].size != n_control:
+            raise _err("limits", f"lower and upper need {n_control} entries (one per input)")
     problem = _library("cost", lambda: ErgodicProblem(
         system, basis, density, explored=explored, q=cost.get("q", 100.0), qf=cost.get("qf", 1000.0), R=R, x0=x0,
-        dt=dt, horizon=int(round(steps)), boundary=cost.get("boundary", 100.0)))
+        dt=dt, horizon=int(round(steps)), boundary=cost.get("boundary", 100.0), control_bounds=bounds))
+    rec = raw.get("receding", {})
+    if "replan_every" in rec and not 1 <= rec["replan_every"] < problem.horizon:
+        raise _err("receding.replan_every", f"must be in [1, {problem.horizon - 1}], got {rec['replan_every']}")
     s = raw.get("solver", {})
     method = s.get("method", "sddp")
     if method not in ("sddp", "ddp"):

@@ -63,6 +63,19 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
         m = summary["monte_carlo"]["metric"]
         log(f"Monte Carlo: {rollouts} rollouts, metric mean {m['mean']:.4g}, median {m['median']}, "
             f"diverged {summary['monte_carlo']['diverged']}")
+        if loaded.receding and "replan_every" in loaded.receding:
+            from .receding import receding_horizon
+            t = time.perf_counter()
+            rh, info = receding_horizon(prob, sol, loaded.receding["replan_every"], rollouts, seed=seed,
+                                        method=s.method, max_iterations=loaded.receding.get("max_iterations", 30))
+            summary["receding_horizon"] = {**info, "rollouts": rollouts, "diverged": int(rh.diverged.sum()),
+                                           "metric": rh.summary(rh.metric), "cost": rh.summary(rh.cost),
+                                           "seconds": time.perf_counter() - t}
+            write_npz(out / "receding.npz", metric=rh.metric, cost=rh.cost, diverged=rh.diverged,
+                      paths=rh.states[: min(rollouts, 50)])
+            r = summary["receding_horizon"]["metric"]
+            log(f"receding horizon (re-plan every {info['replan_every']} steps): metric mean {r['mean']:.4g}, "
+                f"median {r['median']}, {info['replans']} re-plans in {info['solve_seconds']:.1f} s")
     write_json(out / "summary.json", summary)
     draw(out, loaded)
     return summary
@@ -100,6 +113,12 @@ def draw(out: Path, loaded=None) -> list[Path]:
             paths, metric = d["paths"], d["metric"]
         written += plots.save(plots.rollouts_figure(_pdf_2d(prob), lengths[:2], x[:, ex], paths[:, :, ex],
                                                     metric), out, "rollouts")
+    if (out / "receding.npz").exists() and (out / "rollouts.npz").exists():
+        with np.load(out / "rollouts.npz") as a, np.load(out / "receding.npz") as b:
+            data = {(0, "ddp"): a["metric"], (0, "sddp"): b["metric"]}
+        fig = plots.box_figure(data, [0], "ergodic metric (21)", "Fixed gains vs receding-horizon re-planning",
+                               labels=("fixed gains", "re-planning"))
+        written += plots.save(fig, out, "receding")
     return written
 
 
