@@ -74,6 +74,9 @@ def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | No
         patch.set_facecolor(c)
         patch.set_alpha(0.85)
     for st, x in zip(stats, positions):
+        if np.isfinite(st["mean"]) and st["mean"] > cap:  # a mean beyond the axes is written, not hidden
+            ax.annotate(f"mean\n{st['mean']:.3g} ↑", (x, cap), xytext=(0, -3 if not st["diverged"] else -24),
+                        textcoords="offset points", ha="center", va="top", fontsize=7, color="0.2")
         if st["diverged"]:
             ax.annotate(f"{st['diverged']}\ndiv.", (x, cap), xytext=(0, -3), textcoords="offset points",
                         ha="center", va="top", fontsize=7, color="0.2",
