@@ -55,11 +55,7 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
     if rollouts:
         t = time.perf_counter()
         mc = simulate(prob, sol, rollouts, seed=seed)
-        summary["monte_carlo"] = {"rollouts": rollouts, "seed": seed, "diverged": int(mc.diverged.sum()),
-                                  "metric": mc.summary(mc.metric), "cost": mc.summary(mc.cost),
-                                  "seconds": time.perf_counter() - t}
-        write_npz(out / "rollouts.npz", metric=mc.metric, cost=mc.cost, diverged=mc.diverged,
-                  paths=mc.states[: min(rollouts, 50)])
+        summary["monte_carlo"] = _record_runs(out / "rollouts.npz", mc, time.perf_counter() - t, seed=seed)
         m = summary["monte_carlo"]["metric"]
         log(f"Monte Carlo: {rollouts} rollouts, metric mean {m['mean']:.4g}, median {m['median']}, "
             f"diverged {summary['monte_carlo']['diverged']}")
@@ -68,17 +64,21 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
             t = time.perf_counter()
             rh, info = receding_horizon(prob, sol, loaded.receding["replan_every"], rollouts, seed=seed,
                                         method=s.method, max_iterations=loaded.receding.get("max_iterations", 30))
-            summary["receding_horizon"] = {**info, "rollouts": rollouts, "diverged": int(rh.diverged.sum()),
-                                           "metric": rh.summary(rh.metric), "cost": rh.summary(rh.cost),
-                                           "seconds": time.perf_counter() - t}
-            write_npz(out / "receding.npz", metric=rh.metric, cost=rh.cost, diverged=rh.diverged,
-                      paths=rh.states[: min(rollouts, 50)])
+            summary["receding_horizon"] = _record_runs(out / "receding.npz", rh, time.perf_counter() - t, **info)
             r = summary["receding_horizon"]["metric"]
             log(f"receding horizon (re-plan every {info['replan_every']} steps): metric mean {r['mean']:.4g}, "
                 f"median {r['median']}, {info['replans']} re-plans in {info['solve_seconds']:.1f} s")
     write_json(out / "summary.json", summary)
     draw(out, loaded)
     return summary
+
+
+def _record_runs(path: Path, result, seconds: float, **extra) -> dict:
+    """Store a Monte Carlo result (per-rollout metric and cost, up to 50 paths) and summarize it."""
+    write_npz(path, metric=result.metric, cost=result.cost, diverged=result.diverged,
+              paths=result.states[: min(result.n_rollouts, 50)])
+    return {**extra, "rollouts": result.n_rollouts, "diverged": int(result.diverged.sum()),
+            "metric": result.summary(result.metric), "cost": result.summary(result.cost), "seconds": seconds}
 
 
 def _load_dir(out: Path):
