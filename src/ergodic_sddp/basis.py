@@ -83,9 +83,14 @@ class FourierBasis:
     def evaluate(self, points):
         """G_k at ``points`` of shape (..., N); returns (..., (K+1)^N)."""
         points = jnp.asarray(points)
-        ks = jnp.arange(self.K + 1)
-        # cos(k pi x_i / L_i) for every axis and k: (..., N, K+1)
-        cos = jnp.cos(points[..., :, None] * (jnp.pi * ks / self.lengths[:, None]))
+        # cos(k t) for k = 0..K by the Chebyshev recurrence cos(k t) = 2 cos(t) cos((k-1) t) - cos((k-2) t):
+        # one cosine per coordinate instead of K+1 (float64 cosines dominate the cost of the
+        # Monte Carlo); the recurrence's rounding error grows like k * eps (< 1e-14 for K <= 64).
+        c1 = jnp.cos(points * (jnp.pi / self.lengths))
+        terms = [jnp.ones_like(c1), c1]
+        for _ in range(2, self.K + 1):
+            terms.append(2.0 * c1 * terms[-1] - terms[-2])
+        cos = jnp.stack(terms[: self.K + 1], axis=-1)                      # (..., N, K+1)
         # Outer products axis by axis (first axis slowest) give the lexicographic order of
         # ``indices`` without gathers, which are slow on the CPU.
         out = cos[..., 0, :]
