@@ -4,7 +4,6 @@ import jax.numpy as jnp
 import pytest
 
 import ergodic_sddp as es
-from helpers import paper_guess, paper_problem
 
 BASIS = es.FourierBasis([10.0, 10.0], 3)
 GAUSS = es.Gaussian([5.0, 5.0], np.eye(2))

@@ -22,7 +22,7 @@ from .solver import IterationRecord, Solution, rollout, solve  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
-    "BlockForm", "ControlProblem", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
+    "BlockForm", "ControlProblem", "models", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
     "GridDensity", "IterationRecord", "SimulationResult", "Solution", "StochasticSystem", "Uniform",
     "ergodic_metric", "receding_horizon", "rollout", "simulate", "solve", "team", "unicycle",
 ]
