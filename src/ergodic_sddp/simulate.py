@@ -156,16 +156,6 @@ def _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, bound, n_store, st
     return xs, us, terms, dead
 
 
-IN_FLIGHT = 2  # batches dispatched ahead of the one being collected
-
-
-def _collect(launched, pieces, progress, total):
-    stop, out = launched.pop(0)
-    pieces.append(jax.tree_util.tree_map(np.asarray, out))
-    if progress is not None:
-        progress(stop, total)
-
-
 def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "states", feedback_states=None,
              substeps: int = 1, noise: str | None = None, divergence_bound: float = 1e6,
              batch_size: int = 1000, store_states: bool = True, progress=None) -> SimulationResult:
@@ -209,19 +199,15 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     n_store = int(getattr(problem, "sensor_dim", n))
     base = jax.random.PRNGKey(int(seed))
     xs_nom, us_nom = jnp.asarray(sol.x), jnp.asarray(sol.u)
-    launched = []
-    # Dispatch a couple of batches ahead (JAX runs them asynchronously, so independent batches
-    # overlap on the CPU's cores) and collect them in order.
     pieces = []
     for start in range(0, n_rollouts, batch_size):
         stop = min(start + batch_size, n_rollouts)
         keys = jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.arange(start, stop))
-        launched.append((stop, _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, float(divergence_bound),
-                                      n_store, bool(store_states))))
-        if len(launched) > IN_FLIGHT:
-            _collect(launched, pieces, progress, n_rollouts)
-    while launched:
-        _collect(launched, pieces, progress, n_rollouts)
+        out = _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, float(divergence_bound), n_store,
+                     bool(store_states))
+        pieces.append(jax.tree_util.tree_map(np.asarray, out))
+        if progress is not None:
+            progress(stop, n_rollouts)
     cat = lambda i: None if pieces[0][i] is None else np.concatenate([p[i] for p in pieces])
     terms = {name: np.concatenate([p[2][name] for p in pieces]) for name in pieces[0][2]}
     cost = sum(terms.values())
