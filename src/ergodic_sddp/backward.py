@@ -17,7 +17,10 @@ the expanded form of note 2, which stays right when Q_uu is regularized:
     V_x  = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k
     V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K   (symmetrized)
 
-Dynamics are linearized to first order, as in eq. (4) (no second derivatives of f).
+With ``second_order=False`` the dynamics are linearized to first order, exactly as in
+eq. (4); with ``second_order=True`` (the solver's default) the convexified second-order
+dynamics terms of :func:`second_order_terms` are added to l_xx, l_ux, l_uu first.
+With control limits, k and K come from a box-constrained QP (:func:`box_qp`).
 Two implementations: ``dense_backward`` for any problem, and ``structured_backward``
 for problems that declare the accumulator :class:`~ergodic_sddp.problem.BlockForm`.
 They give the same gains (tests/test_solver.py, ``ergodic-sddp bench``).
