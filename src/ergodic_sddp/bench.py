@@ -27,6 +27,17 @@ def add_parser(sub):
     p.add_argument("--skip-reproduce", action="store_true", help="do not time the full default reproduce")
 
 
+def iteration_args(problem, u_init, method="sddp"):
+    """The arguments solver._iteration takes at the rollout of ``u_init`` (one iteration timed alone)."""
+    import jax.numpy as jnp
+    from .solver import _check_controls, _open_loop, _structured_choice
+    u = _check_controls(problem, u_init)
+    xs, _ = _open_loop(problem, jnp.asarray(u))
+    noise_gain = 1.0 if method == "sddp" else 0.0
+    return {"positional": (problem, xs, jnp.asarray(u), 0.0, noise_gain, 1e-4, 0.5),
+            "static": {"structured": _structured_choice(problem, "auto"), "second_order": True, "max_backtracks": 30}}
+
+
 def _stats(samples):
     a = np.asarray(samples, dtype=float)
     return {"median": float(np.median(a)), "min": float(a.min()), "max": float(a.max()), "n": int(a.size)}
@@ -56,9 +67,7 @@ def _guess(horizon):
 
 
 def bench_solves(repeats, log):
-    import jax.numpy as jnp
     from . import solver
-    from .solve_api import iteration_args
     prob = _problem()
     res = {}
     args = iteration_args(prob, _guess(prob.horizon), "sddp")
@@ -79,7 +88,6 @@ def bench_solves(repeats, log):
         log(f"  {method}: {res[method]['iterations']} iterations, {res[method]['wall_seconds']['median']:.2f} s, "
             f"{res[method]['iteration_ms']['median']:.1f} ms/iteration, cost {sol.cost:.4f}, "
             f"expected {sol.expected_cost:.4f}")
-    del jnp
     return res
 
 
@@ -123,9 +131,7 @@ def bench_monte_carlo(repeats, log):
 
 
 def bench_scaling(repeats, log):
-    import jax
     from . import solver
-    from .solve_api import iteration_args
     table = []
 
     def iteration_time(K, N):
@@ -147,7 +153,6 @@ def bench_scaling(repeats, log):
     exp_N = float(np.polyfit(np.log([a for a, _ in byN]), np.log([b for _, b in byN]), 1)[0])
     exp_n = float(np.polyfit(np.log([a for a, _ in byK]), np.log([b for _, b in byK]), 1)[0])
     log(f"  fitted growth: time ~ N^{exp_N:.2f}, time ~ n^{exp_n:.2f} (n = 4 + (K+1)^2)")
-    del jax
     return {"table": table, "exponent_N": exp_N, "exponent_state_dim": exp_n}
 
 

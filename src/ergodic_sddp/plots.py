@@ -150,7 +150,7 @@ def _three(sigmas):
 
 def study_figures(out: Path) -> list[Path]:
     """Draw Figs. 2-6 of a finished (or partly finished) study directory."""
-    from .study import StudyConfig, _cell_paths, _solution_path, build_problem, load_nominal
+    from .study import StudyConfig, _cell_paths, _solution_path, build_problem, load_solution
 
     out = Path(out)
     summary = json.loads((out / "summary.json").read_text())
@@ -176,7 +176,7 @@ def study_figures(out: Path) -> list[Path]:
                     out, "fig4_cost")
     chosen = _three(sigmas)
     problem = build_problem(config, chosen[0])
-    nominals = {s: load_nominal(_solution_path(out, "sddp", s)) for s in chosen}
+    nominals = {s: load_solution(_solution_path(out, "sddp", s)) for s in chosen}
     paths = {rf"$\sigma_s$ = {s:g}": nominals[s].x[:, :2] for s in chosen}
     written += save(path_figure(problem.density.pdf, np.asarray(problem.basis.lengths), paths,
                                 mean=config.density_mean, std=config.density_std,

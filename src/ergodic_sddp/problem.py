@@ -312,6 +312,13 @@ class ErgodicProblem(_ProblemInterface):
         _, z = self._split(s)
         return {"metric": 0.5 * self.qf * jnp.sum(self.basis.weights * z**2)}
 
+    def metric_along(self, x) -> float:
+        """Eq. (21) along a state trajectory x of shape (N+1, n): qf/2 z_N^T Lambda z_N +
+        q/2 sum_{k<N} z_k^T Lambda z_k dt (the z columns are read from x)."""
+        z = np.asarray(x)[:, self.sensor_dim:]
+        w = np.asarray(self.basis.weights)
+        return float(0.5 * self.qf * np.sum(w * z[-1] ** 2) + 0.5 * self.q * self.dt * np.sum(w * z[:-1] ** 2))
+
     def block_form(self) -> BlockForm:
         factor = self.system.noise_factor(self.dt)
         return BlockForm(

@@ -232,42 +232,43 @@ def _density(d: dict, lengths, base: Path):
     return _library("density", lambda: GridDensity(values, lengths))
 
 
+def _builtin(d: dict, key: str, sigma: float, reading: str):
+    """A built-in model from its table ``d`` (``key``: where the table is, for messages)."""
+    model = d["model"]
+    make, accepted, n_state, n_control, explored = MODELS[model]
+    params = {k: d[k] for k in ("dim", "kind", "radius", "axle") if k in d}
+    for k in params:
+        if k not in accepted:
+            raise _err(f"{key}.{k}", f"not a parameter of model \"{model}\" (it takes: {', '.join(accepted) or 'none'})")
+    system = _library(key, lambda: make(sigma=sigma, noise=reading, **params))
+    return system, n_state(params), n_control(params), explored(params)
+
+
 def _team(agents: list, sigma: float, reading: str):
     """Stack the built-in models of [[agents]] into one team system."""
     from .dynamics import team
     systems, ns, ps, explored, x0s = [], [], [], [], []
     offset = 0
     for j, agent in enumerate(agents):
-        model = agent["model"]
-        if model not in MODELS:
-            raise _err(f"agents[{j}].model", f"must be one of {', '.join(MODELS)}, got {model!r}")
-        make, accepted, n_state, n_control, expl = MODELS[model]
-        params = {k: agent[k] for k in ("dim", "kind", "radius", "axle") if k in agent}
-        for k in params:
-            if k not in accepted:
-                raise _err(f"agents[{j}].{k}", f"not a parameter of model \"{model}\"")
-        systems.append(_library(f"agents[{j}]", lambda: make(sigma=sigma, noise=reading, **params)))
-        ns.append(n_state(params))
-        ps.append(n_control(params))
+        if agent["model"] not in MODELS:
+            raise _err(f"agents[{j}].model", f"must be one of {', '.join(MODELS)}, got {agent['model']!r}")
+        system, n, p, expl = _builtin(agent, f"agents[{j}]", sigma, reading)
         x0 = _numbers(f"agents[{j}].x0", agent["x0"], 1)
-        if x0.size != ns[-1]:
-            raise _err(f"agents[{j}].x0", f"expected {ns[-1]} numbers (the state of {model}), got {x0.size}")
+        if x0.size != n:
+            raise _err(f"agents[{j}].x0", f"expected {n} numbers (the state of {agent['model']}), got {x0.size}")
+        systems.append(system)
+        ns.append(n)
+        ps.append(p)
         x0s.append(x0)
-        explored.append(tuple(offset + i for i in expl(params)))
-        offset += ns[-1]
+        explored.append(tuple(offset + i for i in expl))
+        offset += n
     return team(systems, ns, ps), offset, sum(ps), tuple(explored), np.concatenate(x0s)
 
 
 def _system(d: dict, sigma: float, reading: str):
     model = d["model"]
-    params = {k: d[k] for k in ("dim", "kind", "radius", "axle") if k in d}
     if model in MODELS:
-        make, accepted, n_state, n_control, explored = MODELS[model]
-        for k in params:
-            if k not in accepted:
-                raise _err(f"dynamics.{k}", f"not a parameter of model \"{model}\" (it takes: {', '.join(accepted) or 'none'})")
-        system = _library("dynamics", lambda: make(sigma=sigma, noise=reading, **params))
-        return system, n_state(params), n_control(params), explored(params)
+        return _builtin(d, "dynamics", sigma, reading)
     if ":" not in model:
         raise _err("dynamics.model", f"must be one of {', '.join(MODELS)} or \"module:function\", got {model!r}")
     module_name, _, func_name = model.partition(":")

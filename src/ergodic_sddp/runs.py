@@ -25,13 +25,6 @@ from .solver import solve
 from .study import write_json, write_npz
 
 
-def _metric_of(problem, x):
-    nz = problem.sensor_dim
-    z = x[:, nz:]
-    w = np.asarray(problem.basis.weights)
-    return float(0.5 * problem.qf * np.sum(w * z[-1] ** 2) + 0.5 * problem.q * problem.dt * np.sum(w * z[:-1] ** 2))
-
-
 def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -45,7 +38,7 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
     times = np.arange(prob.horizon + 1) * prob.dt
     write_npz(out / "solution.npz", x=sol.x, u=sol.u, K=sol.K, t=times)
     summary = {"method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
-               "metric": _metric_of(prob, sol.x), "iterations": sol.iterations, "converged": sol.converged,
+               "metric": prob.metric_along(sol.x), "iterations": sol.iterations, "converged": sol.converged,
                "status": sol.status, "solve_seconds": wall,
                "history": [{"iteration": r.iteration, "cost": r.cost, "merit": r.merit, "step": r.step,
                             "regularization": r.regularization, "accepted": r.accepted, "note": r.note}

@@ -32,7 +32,7 @@ from .densities import Gaussian
 from .dynamics import unicycle
 from .problem import ErgodicProblem
 from .simulate import simulate, summarize
-from .solver import solve
+from .solver import Solution, solve
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
@@ -153,17 +153,13 @@ def _tag(sigma: float) -> str:
 
 
 # --- solves ---------------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class Nominal:
-    x: np.ndarray
-    u: np.ndarray
-    K: np.ndarray
-    cost: float
-    expected_cost: float
-    iterations: int
-    converged: bool
-    status: str
-    solve_seconds: float
+# What a solution file keeps of a Solution (the iteration history stays out).
+_SOLUTION_FIELDS = ("x", "u", "K", "cost", "expected_cost", "iterations", "converged", "status", "method",
+                    "solve_seconds")
+
+
+def save_solution(path: Path, sol: Solution) -> None:
+    write_npz(path, **{k: np.asarray(getattr(sol, k)) for k in _SOLUTION_FIELDS})
 
 
 def _solution_path(out: Path, algorithm: str, sigma: float | None) -> Path:
@@ -171,27 +167,24 @@ def _solution_path(out: Path, algorithm: str, sigma: float | None) -> Path:
     return Path(out) / "solutions" / name
 
 
-def load_nominal(path: Path) -> Nominal:
+def load_solution(path: Path) -> Solution:
     with np.load(path) as d:
-        return Nominal(x=d["x"], u=d["u"], K=d["K"], cost=float(d["cost"]), expected_cost=float(d["expected_cost"]),
-                       iterations=int(d["iterations"]), converged=bool(d["converged"]), status=str(d["status"]),
-                       solve_seconds=float(d["solve_seconds"]))
+        return Solution(x=d["x"], u=d["u"], K=d["K"], cost=float(d["cost"]), expected_cost=float(d["expected_cost"]),
+                        iterations=int(d["iterations"]), converged=bool(d["converged"]), status=str(d["status"]),
+                        history=[], method=str(d["method"]), solve_seconds=float(d["solve_seconds"]))
 
 
-def solve_or_load(out: Path, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print) -> Nominal:
+def solve_or_load(out: Path, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print) -> Solution:
     path = _solution_path(out, algorithm, sigma if algorithm == "sddp" else None)
     if path.exists():
-        return load_nominal(path)
+        return load_solution(path)
     problem = build_problem(config, sigma)
     sol = solve(problem, u_init, method=algorithm, max_iterations=config.max_iterations, tolerance=config.tolerance)
-    nominal = Nominal(x=sol.x, u=sol.u, K=sol.K, cost=sol.cost, expected_cost=sol.expected_cost,
-                      iterations=sol.iterations, converged=sol.converged, status=sol.status,
-                      solve_seconds=sol.solve_seconds)
-    write_npz(path, **{k: np.asarray(v) for k, v in dataclasses.asdict(nominal).items()})
+    save_solution(path, sol)
     label = "DDP" if algorithm == "ddp" else f"S-DDP sigma={sigma:g}"
     log(f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
         f"expected {sol.expected_cost:.4f} ({sol.status})")
-    return nominal
+    return sol
 
 
 # --- cells ----------------------------------------------------------------------------
@@ -200,11 +193,8 @@ def _cell_paths(out: Path, sigma: float, algorithm: str):
     return stem.with_suffix(".json"), stem.with_suffix(".npz")
 
 
-def nominal_stats(problem: ErgodicProblem, nominal: Nominal) -> dict:
-    z_final = nominal.x[-1, problem.sensor_dim:]
-    weights = np.asarray(problem.basis.weights)
-    z = nominal.x[:-1, problem.sensor_dim:]
-    metric = 0.5 * problem.qf * np.sum(weights * z_final**2) + 0.5 * problem.q * problem.dt * np.sum(weights * z**2)
+def nominal_stats(problem: ErgodicProblem, nominal: Solution) -> dict:
+    metric = problem.metric_along(nominal.x)
     control = 0.5 * problem.dt * np.einsum("ki,ij,kj->", nominal.u, np.asarray(problem.R), nominal.u)
     speed = np.abs(nominal.x[:, 2])
     return {"metric": float(metric), "cost": float(metric + control), "max_speed": float(speed.max()),
@@ -212,7 +202,7 @@ def nominal_stats(problem: ErgodicProblem, nominal: Nominal) -> dict:
             "status": nominal.status, "solve_seconds": nominal.solve_seconds}
 
 
-def run_cell(out: Path, config: StudyConfig, sigma: float, sigma_index: int, algorithm: str, nominal: Nominal,
+def run_cell(out: Path, config: StudyConfig, sigma: float, sigma_index: int, algorithm: str, nominal: Solution,
              progress=None) -> dict:
     json_path, npz_path = _cell_paths(out, sigma, algorithm)
     if json_path.exists() and npz_path.exists():
@@ -322,7 +312,7 @@ def run_study(config: StudyConfig, out: Path, force: bool = False, progress: boo
             # With sigma = 0 the S-DDP iteration is the DDP iteration, step for step (the noise
             # columns vanish), so the DDP solution is reused instead of recomputed.
             nominals[s] = ddp
-            write_npz(_solution_path(out, "sddp", s), **{k: np.asarray(v) for k, v in dataclasses.asdict(ddp).items()})
+            save_solution(_solution_path(out, "sddp", s), ddp)
         else:
             u0 = ddp.u if config.warm_start else guess
             nominals[s] = solve_or_load(out, config, "sddp", s, u0, log=write)
