@@ -47,9 +47,10 @@ def test_ergodic_augmentation_derivatives_match_finite_differences():
     assert abs(grad[0]) > 0.1  # the penalty acts
 
 
+@pytest.mark.parametrize("normalization", ["orthonormal", "area"])
 @pytest.mark.parametrize("second_order", [False, True])
-def test_structured_backward_equals_dense(second_order):
-    prob = paper_problem(sigma=0.5, horizon=60, dt=0.05, K=4)
+def test_structured_backward_equals_dense(second_order, normalization):
+    prob = paper_problem(sigma=0.5, horizon=60, dt=0.05, K=4, normalization=normalization)
     xs, _ = es.rollout(prob, paper_guess(60) + 0.3)
     xs, us = jnp.asarray(xs), jnp.asarray(paper_guess(60) + 0.3)
     fast = backward.structured_backward(prob, xs, us, 1e-4, 1.0, second_order)

@@ -1,9 +1,18 @@
 """The cosine Fourier basis of §III-A and the Fourier coefficients phi_k (eq. 16).
 
-G_k(chi) = (1/h_k) prod_i cos(k_i pi chi_i / L_i) on M = [0, L_1] x ... x [0, L_N],
-with h_k^2 = prod_i L_i * (1 if k_i = 0 else 1/2), which makes {G_k} orthonormal on M
-(paper-notes.md, "Ergodic metric"). Multi-indices 0 <= k_j <= K in every dimension
-(eq. 15): (K+1)^N functions, ordered lexicographically with the last dimension fastest.
+G_k(chi) = (1/h_k) prod_i cos(k_i pi chi_i / L_i) on M = [0, L_1] x ... x [0, L_N].
+The paper leaves the normaliser h_k open; two are offered (docs/decisions.md, "The Fourier
+normaliser"):
+
+* ``"orthonormal"`` (the default): h_k^2 = prod_i L_i * (1 if k_i = 0 else 1/2), which
+  makes {G_k} orthonormal on M;
+* ``"area"``: h_k = |M| = prod_i L_i for every k, so that phi_k and c_k are averages over
+  the domain. This is the scale at which the paper's §IV numbers come out.
+
+The choice rescales every coefficient, hence the weight of the ergodic metric against the
+control cost: it changes the optimal trajectory, not only the printed numbers.
+Multi-indices 0 <= k_j <= K in every dimension (eq. 15): (K+1)^N functions, ordered
+lexicographically with the last dimension fastest.
 
 Weights Lambda_k (eq. 14): ``"sobolev"`` (default) is (1 + |k|^2)^(-s) of Mathew & Mezić
 (the paper's reference [5]); ``"paper"`` is the printed 1 / (1 + |k|^s); s = (N+1)/2.
@@ -19,6 +28,7 @@ from ._checks import as_float_array, choice, positive_int
 from ._pytree import pytree_dataclass
 
 WEIGHT_KINDS = ("sobolev", "paper")
+NORMALIZATIONS = ("orthonormal", "area")
 
 # Composite Gauss–Legendre quadrature used for phi_k when no closed form is used:
 # QUADRATURE_ORDER nodes on each of `panels` equal sub-intervals per axis.
@@ -35,7 +45,14 @@ def _weights(indices: np.ndarray, kind: str) -> np.ndarray:
     return 1.0 / (1.0 + np.sqrt(norm2) ** s)
 
 
-@pytree_dataclass(static=("K", "weight_kind"))
+def _normalizers(indices: np.ndarray, lengths: np.ndarray, kind: str) -> np.ndarray:
+    """h_k for every multi-index (module docstring)."""
+    if kind == "area":
+        return np.full(indices.shape[0], float(np.prod(lengths)))
+    return np.sqrt(np.prod(np.where(indices == 0, 1.0, 0.5) * lengths, axis=1))
+
+
+@pytree_dataclass(static=("K", "weight_kind", "normalization"))
 class FourierBasis:
     """Cosine basis on a box; see the module docstring.
 
@@ -43,17 +60,21 @@ class FourierBasis:
         lengths: (N,) side lengths L_i of the domain [0, L_i].
         K: highest index per dimension (K >= 1).
         weights: ``"sobolev"`` (default) or ``"paper"``, see the module docstring.
+        normalization: the normaliser h_k, ``"orthonormal"`` (default) or ``"area"``
+            (module docstring; the study of §IV uses ``"area"``).
 
     Attributes:
         weight_kind: the weight formula's name.
         indices: ((K+1)^N, N) integer multi-indices k.
         weights: ((K+1)^N,) the Lambda_k of eq. (14).
         norms: ((K+1)^N,) the normalizers h_k.
+        squared_norms: ((K+1)^N,) int_M G_k^2 (all ones when orthonormal).
     """
 
     lengths: jnp.ndarray
     K: int
     weights: object = "sobolev"  # the kind at construction; the (K+1)^N array afterwards
+    normalization: str = "orthonormal"
     weight_kind: str | None = None
     indices: jnp.ndarray | None = None
     norms: jnp.ndarray | None = None
@@ -65,12 +86,12 @@ class FourierBasis:
         K = positive_int(self.K, "K", minimum=1)
         kind = self.weights if isinstance(self.weights, str) else self.weight_kind
         object.__setattr__(self, "weight_kind", choice(kind, "weights", WEIGHT_KINDS))
+        object.__setattr__(self, "normalization", choice(self.normalization, "normalization", NORMALIZATIONS))
         idx = np.array(list(itertools.product(range(K + 1), repeat=lengths.size)), dtype=np.int64)
-        h2 = np.prod(np.where(idx == 0, 1.0, 0.5) * lengths, axis=1)
         object.__setattr__(self, "lengths", jnp.asarray(lengths))
         object.__setattr__(self, "indices", jnp.asarray(idx))
         object.__setattr__(self, "weights", jnp.asarray(_weights(idx, self.weight_kind)))
-        object.__setattr__(self, "norms", jnp.asarray(np.sqrt(h2)))
+        object.__setattr__(self, "norms", jnp.asarray(_normalizers(idx, lengths, self.normalization)))
 
     @property
     def dim(self) -> int:
@@ -98,12 +119,21 @@ class FourierBasis:
             out = (out[..., :, None] * cos[..., axis, None, :]).reshape(out.shape[:-1] + (-1,))
         return out / self.norms
 
+    @property
+    def squared_norms(self) -> jnp.ndarray:
+        """int_M G_k^2 = prod_i L_i (1 if k_i = 0 else 1/2) / h_k^2: one for every k when
+        orthonormal, prod_i (1 or 1/2) / |M| for ``"area"``."""
+        lengths = np.asarray(self.lengths)
+        cos2 = np.prod(np.where(np.asarray(self.indices) == 0, 1.0, 0.5) * lengths, axis=1)
+        return jnp.asarray(cos2 / np.asarray(self.norms) ** 2)
+
     def reconstruct(self, coefficients, points):
-        """sum_k a_k G_k(points): the function with coefficients ``a`` (shape (..., (K+1)^N))."""
-        return jnp.sum(self.evaluate(points) * coefficients, axis=-1)
+        """The function whose coefficients int_M f G_k are ``a`` (shape (..., (K+1)^N)), at ``points``:
+        sum_k a_k G_k / int_M G_k^2 (the division is by one when orthonormal)."""
+        return jnp.sum(self.evaluate(points) * (coefficients / self.squared_norms), axis=-1)
 
     def coefficients(self, density) -> jnp.ndarray:
-        """phi_k of eq. (16) for ``density`` renormalized on the domain (paper-notes.md).
+        """phi_k of eq. (16) for ``density`` renormalized on the domain (docs/decisions.md).
 
         A density may supply exact coefficients through a ``coefficients_on(basis)``
         method (``GridDensity`` does); otherwise composite Gauss–Legendre quadrature is

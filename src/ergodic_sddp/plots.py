@@ -245,6 +245,7 @@ def coverage_animation(problem, x, t, path, frames=60, fps=12):
     gx, gy = np.linspace(0, lengths[0], 90), np.linspace(0, lengths[1], 90)
     grid = np.stack(np.meshgrid(gx, gy, indexing="xy"), -1)
     Ggrid = np.asarray(basis.evaluate(grid))                    # (90, 90, M)
+    squared_norms = np.asarray(basis.squared_norms)
     phi = np.asarray(problem.density.pdf(grid))
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.4, 4.4))
     extent = (0, lengths[0], 0, lengths[1])
@@ -266,7 +267,8 @@ def coverage_animation(problem, x, t, path, frames=60, fps=12):
         for line, dot, c in zip(lines, dots, chis):
             line.set_data(c[:k, 0], c[:k, 1])
             dot.set_data([c[k - 1, 0]], [c[k - 1, 1]])
-        img.set_data(np.clip(Ggrid @ running[k - 1], 0, None))
+        # the reconstruction divides by int G_k^2 (one for an orthonormal basis, not for "area")
+        img.set_data(np.clip(Ggrid @ (running[k - 1] / squared_norms), 0, None))
         fig.suptitle(f"t = {t[k]:.2f} s")
         return (*lines, *dots, img)
 

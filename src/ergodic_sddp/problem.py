@@ -1,6 +1,6 @@
 """Problem assembly: the discrete-time Bolza problems that the solver accepts.
 
-Discretization (paper-notes.md): x_{k+1} = x_k + f(x_k, u_k) dt + F(x_k, u_k) xi c with
+Discretization (docs/decisions.md): x_{k+1} = x_k + f(x_k, u_k) dt + F(x_k, u_k) xi c with
 xi ~ N(0, I_m) and c = sqrt(dt) (Brownian) or dt (per-step reading), and cost
 
     J = sum_{k<N} l(x_k, u_k, k dt) dt + h(x_N).
@@ -172,12 +172,12 @@ class ControlProblem(_ProblemInterface):
 class ErgodicProblem(_ProblemInterface):
     """The ergodic exploration problem of eqs. (18)–(23) on the augmented state [x; z].
 
-    Cost (eq. 22 discretized, paper-notes.md):
+    Cost (eq. 22 discretized, docs/decisions.md):
         sum_{k<N} [q/2 z_k^T Lambda z_k + 1/2 u_k^T R u_k + b(chi_k)] dt + qf/2 z_N^T Lambda z_N
     with z_{k+1} = z_k + (G(chi_k) - phi) dt, z_0 = 0 (eq. 20), so that with q = 0,
     qf = 2/T^2 the metric equals eq. (14) with c_k = (1/N) sum_k G_k(chi_k) exactly.
 
-    Boundary penalty b (paper-notes.md, "Leaving the domain"): the cosine basis cannot
+    Boundary penalty b (docs/decisions.md, "Leaving the domain"): the cosine basis cannot
     tell a point outside M from its mirror image inside, so we add
         b(chi) = boundary/2 * sum_i [max(0, -chi_i)^2 + max(0, chi_i - L_i)^2],
     zero inside M and quadratic outside; ``boundary = 0`` gives the paper's cost exactly.
