@@ -33,6 +33,8 @@ CASES = [
     ({"domain.K": 0}, "domain.K: must be an integer >= 1"),
     ({"domain.lengths": DELETE}, "domain.lengths: missing"),
     ({"domain.weights": "flat"}, "domain.weights: must be one of"),
+    ({"domain.normalization": "unit"}, "domain.normalization: must be one of"),
+    ({"domain.normalization": 1}, "domain.normalization: expected str"),
     ({"density.cov": [[1.0, 2.0], [2.0, 1.0]]}, "density.cov: must be symmetric positive definite"),
     ({"density.type": "cloud"}, "density.type: must be one of"),
     ({"density.mean": [50.0, 50.0], "density.cov": [[0.01, 0], [0, 0.01]]}, "density: has no mass on the domain"),
@@ -172,3 +174,12 @@ def test_init_solve_plot_animate(tmp_path, monkeypatch):
     (out / "path.png").unlink()
     assert main(["plot", str(out)]) == 0 and (out / "path.png").exists()
     assert main(["animate", str(out), "--frames", "5"]) == 0 and (out / "coverage.gif").stat().st_size > 1000
+
+
+def test_init_writes_the_paper_convention_and_the_key_defaults_to_orthonormal():
+    loaded = problem_file.parse(copy.deepcopy(BASE))
+    assert loaded.problem.basis.normalization == "area"
+    assert "docs/decisions.md" in problem_file.EXAMPLE.split("normalization =")[0].split("[domain]")[1]
+    raw = copy.deepcopy(BASE)
+    raw["domain"].pop("normalization")
+    assert problem_file.parse(raw).problem.basis.normalization == "orthonormal"

@@ -37,10 +37,10 @@ def test_outputs_and_schema(finished):
     out = finished
     summary = json.loads((out / "summary.json").read_text())
     cfg = summary["config"]
-    for key in ("sigmas", "rollouts", "seed", "dt", "K", "q", "qf", "R", "x0", "weights", "noise", "boundary",
-                "density_std", "substeps", "versions"):
+    for key in ("sigmas", "rollouts", "seed", "dt", "K", "q", "qf", "R", "x0", "weights", "normalization", "noise",
+                "boundary", "density_std", "substeps", "versions"):
         assert key in cfg
-    assert cfg["versions"]["jax"] and cfg["sigmas"] == [0.0, 0.5]
+    assert cfg["versions"]["jax"] and cfg["sigmas"] == [0.0, 0.5] and cfg["normalization"] == "area"
     cells = summary["cells"]
     assert {(c["sigma"], c["algorithm"]) for c in cells} == {(0.0, "ddp"), (0.0, "sddp"), (0.5, "ddp"), (0.5, "sddp")}
     for c in cells:
@@ -61,6 +61,46 @@ def test_outputs_and_schema(finished):
             assert d["x"].shape == (201, 85) and d["u"].shape == (200, 2) and d["K"].shape == (200, 2, 85)
     for fig in FIGURES:
         assert (out / f"{fig}.png").stat().st_size > 10_000 and (out / f"{fig}.pdf").exists()
+
+
+def test_paper_comparison_and_unconditional_statistics(finished):
+    summary = json.loads((finished / "summary.json").read_text())
+    rows = {r["quantity"]: r for r in summary["paper_comparison"]}
+    assert rows["metric"]["paper"] == 0.22 and rows["cost"]["paper"] == 0.40
+    for r in rows.values():
+        ours = r["ours"]["sddp"]
+        assert r["relative_difference"]["sddp"] == pytest.approx((ours - r["paper"]) / r["paper"])
+    assert (finished / "fig_paper_vs_ours.png").stat().st_size > 10_000
+    comp = {c["sigma"]: c for c in summary["comparison"]["sigmas"]}
+    assert set(comp) == {0.0, 0.5} and "cap" in summary["comparison"]["note"]
+    # recomputed from the per-rollout file (independent of compare.py): capped means and the paired difference
+    rows_csv = np.genfromtxt(finished / "rollouts.csv", delimiter=",", names=True, dtype=None, encoding=None)
+    at = {alg: rows_csv[(rows_csv["sigma"] == 0.5) & (rows_csv["algorithm"] == alg)] for alg in ("ddp", "sddp")}
+    for q in ("metric", "cost"):
+        vals = {alg: np.asarray(at[alg][q], float) for alg in at}
+        finite = np.concatenate([v[np.isfinite(v)] for v in vals.values()])
+        cap = finite.max()
+        filled = {alg: np.where(np.isfinite(v), v, cap) for alg, v in vals.items()}
+        c = comp[0.5]
+        assert c["cap"][q] == pytest.approx(cap, rel=1e-12)
+        for alg in ("ddp", "sddp"):
+            assert c[alg][q]["mean_capped"] == pytest.approx(filled[alg].mean(), rel=1e-12)
+            assert c[alg][q]["median"] == pytest.approx(np.median(np.where(np.isfinite(vals[alg]), vals[alg], np.inf)))
+        d = filled["sddp"] - filled["ddp"]
+        lo, hi = c["paired"][q]["ci95"]
+        assert c["paired"][q]["mean"] == pytest.approx(d.mean(), rel=1e-12)
+        assert hi - lo == pytest.approx(2 * 1.96 * d.std(ddof=1) / np.sqrt(d.size), rel=1e-3)
+    # at sigma = 0 both algorithms run the same nominal: paired difference exactly 0
+    assert comp[0.0]["paired"]["metric"]["mean"] == 0.0
+
+
+def test_adding_a_sigma_leaves_the_noise_of_the_others(finished, tmp_path):
+    """Seeds are keyed by the value of sigma: 0.5 alone (first place) sees the noise it saw second in 0,0.5."""
+    out = tmp_path / "alone"
+    assert main(["reproduce", "--out", str(out), "--sigmas", "0.5", *SMALL]) == 0
+    alone = json.loads((out / "summary.json").read_text())["cells"]
+    both = [c for c in json.loads((finished / "summary.json").read_text())["cells"] if c["sigma"] == 0.5]
+    assert strip_timing(alone) == strip_timing(both)
 
 
 def test_different_configuration_is_refused(finished, capsys):
@@ -98,5 +138,5 @@ def test_help_explains_options():
     out = subprocess.run([sys.executable, "-m", "ergodic_sddp.cli", "reproduce", "--help"], capture_output=True,
                          text=True).stdout
     for flag in ("--out", "--rollouts", "--sigmas", "--seed", "--dt", "--quick", "--substeps", "--boundary",
-                 "--weights", "--density-std", "--density-var", "--noise", "--force"):
+                 "--weights", "--normalization", "--density-std", "--density-var", "--noise", "--force"):
         assert flag in out

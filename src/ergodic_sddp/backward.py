@@ -1,6 +1,6 @@
 """Backward passes of S-DDP (§II): the Q-function expansion and the value recursion.
 
-Column-vector form of eqs. (6)–(12) with the corrections of paper-notes.md (typos 1, 2).
+Column-vector form of eqs. (6)–(12) with the corrections of docs/decisions.md (typos 1, 2).
 With the discrete noise columns F_i (already multiplied by sqrt(dt) or dt, so the
 dt of the script-letter terms is inside them) and V' = V(x_{k+1}):
 

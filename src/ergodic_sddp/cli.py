@@ -18,8 +18,9 @@ def _sigmas(text: str):
 
 def _add_reproduce(sub):
     p = sub.add_parser("reproduce", help="run the paper's §IV study (DDP vs S-DDP, Figs. 2-6, claims table)",
-                       description="Run the study of §IV end to end. Defaults are the paper's (see "
-                                   "paper-notes.md). Results are resumable: rerun with the same --out to continue.")
+                       description="Run the study of §IV end to end. Defaults are the paper's; where the paper "
+                                   "is silent or has typos, docs/decisions.md in the repository says what we chose "
+                                   "and why. Results are resumable: rerun with the same --out to continue.")
     p.add_argument("--out", type=Path, default=Path("results"), help="results directory (default: results/)")
     p.add_argument("--rollouts", type=int, default=None, help="Monte Carlo rollouts per (sigma, algorithm) (default 1000)")
     p.add_argument("--sigmas", type=_sigmas, default=None, help="comma-separated noise intensities (default 0,0.1,...,0.7)")
@@ -31,6 +32,10 @@ def _add_reproduce(sub):
                    help="weight of the penalty on leaving the domain; 0 gives the paper's cost exactly (default 100)")
     p.add_argument("--weights", choices=["sobolev", "paper"], default="sobolev",
                    help="Lambda_k: Sobolev (1+|k|^2)^-s of ref. [5] (default) or the printed 1/(1+|k|^s)")
+    p.add_argument("--normalization", choices=["area", "orthonormal"], default="area",
+                   help="Fourier normaliser h_k: 'area' (h_k = |M|, coefficients are domain averages: the scale "
+                        "of the paper's numbers, default) or 'orthonormal' (the library's default for your own "
+                        "problems); docs/decisions.md")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--density-std", type=float, default=None, help="standard deviation of the Gaussian (default 0.5)")
     g.add_argument("--density-var", type=float, default=None, help="variance of the Gaussian (the text's literal 0.5)")
@@ -52,7 +57,7 @@ def _reproduce(args) -> int:
     rollouts = args.rollouts if args.rollouts is not None else (64 if args.quick else 1000)
     sigmas = args.sigmas if args.sigmas is not None else ((0.0, 0.3, 0.6) if args.quick else None)
     kw = dict(rollouts=rollouts, seed=args.seed, dt=args.dt, substeps=args.substeps, boundary=args.boundary,
-              weights=args.weights, density_std=std, noise=args.noise, warm_start=args.warm_start,
+              weights=args.weights, normalization=args.normalization, density_std=std, noise=args.noise, warm_start=args.warm_start,
               max_iterations=args.max_iterations)
     if sigmas is not None:
         kw["sigmas"] = sigmas

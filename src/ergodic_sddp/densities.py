@@ -1,7 +1,7 @@
 """Target information densities phi on the domain M (§III).
 
 Each density has ``.pdf(points)`` mapping (..., N) to (...). The ergodic problem
-renormalizes the density on M (paper-notes.md: a Gaussian whose mass leaks past the
+renormalizes the density on M (docs/decisions.md: a Gaussian whose mass leaks past the
 edges is renormalized on M), so ``pdf`` need not integrate to one on M.
 """
 from __future__ import annotations

@@ -5,14 +5,14 @@ A :class:`StochasticSystem` holds the drift ``f(x, u) -> (n,)`` and the diffusio
 ``jax.numpy`` functions. ``noise_scale`` multiplies every F_i (it is a pytree leaf,
 so systems that differ only in noise intensity share one compiled solver).
 
-Discretization (paper-notes.md, "Discretization"), Euler–Maruyama as in eq. (4):
+Discretization (docs/decisions.md, "Discretization"), Euler–Maruyama as in eq. (4):
 
     x_{k+1} = x_k + f(x_k, u_k) dt + sum_i F_i(x_k, u_k) xi_i * c,   xi ~ N(0, I_m)
 
 with ``c = sqrt(dt)`` for ``noise="brownian"`` (Brownian motions of intensity F,
 consistent with eqs. (1) and (4)) and ``c = dt`` for ``noise="per-step"`` (the
 literal reading of §IV: a fresh omega ~ N(0, sigma^2) each step multiplying dt;
-see paper-notes.md, typo 5).
+see docs/decisions.md, typo 5).
 """
 from __future__ import annotations
 
@@ -64,7 +64,7 @@ class StochasticSystem:
 
 
 # --- the §IV sensor, eqs. (24)-(27) -------------------------------------------------
-# State x = [X, Y, V, theta], input u = [u1, u2] (paper-notes.md, "The §IV example").
+# State x = [X, Y, V, theta], input u = [u1, u2] (docs/decisions.md, "The §IV example").
 _TURN_GAIN = 10.0  # eq. (26): d(theta) = 10 u1 dt + ...
 
 
@@ -90,7 +90,7 @@ def unicycle(sigma: float = 0.0, noise: str = "brownian") -> StochasticSystem:
 
     dX = V cos(theta) dt, dY = V sin(theta) dt, d(theta) = 10 u1 dt + sigma V^2 dw1,
     dV = u2 dt + sigma V^2 dw2. State [X, Y, V, theta], input [u1, u2].
-    ``noise`` selects the reading of the noise (module docstring; paper-notes.md typo 5).
+    ``noise`` selects the reading of the noise (module docstring; docs/decisions.md typo 5).
     """
     return StochasticSystem(
         drift=_unicycle_drift,

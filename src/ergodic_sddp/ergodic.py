@@ -10,7 +10,7 @@ def ergodic_metric(chi, basis, phi):
 
     Args:
         chi: (N, dim) samples of the explored coordinates at equal time steps
-            (the discrete form of eq. 17, paper-notes.md "Discretization").
+            (the discrete form of eq. 17, docs/decisions.md "Discretization").
         basis: a :class:`~ergodic_sddp.FourierBasis`.
         phi: a density (with ``.pdf``) or its coefficient vector ((K+1)^dim,).
     """

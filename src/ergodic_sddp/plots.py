@@ -141,6 +141,29 @@ def velocity_figure(t, speeds: dict):
     return fig
 
 
+def paper_figure(rows: list[dict]):
+    """The values read from the paper beside ours (``summary["paper_comparison"]``)."""
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.2 * len(rows) + 0.6, 3.6), squeeze=False)
+    for ax, r in zip(axes[0], rows):
+        names = ["paper", LABELS["ddp"], LABELS["sddp"]]
+        values = [r["paper"], r["ours"]["ddp"], r["ours"]["sddp"]]
+        colors = ["0.55", COLORS["ddp"], COLORS["sddp"]]
+        bars = ax.bar(names, [np.nan if v is None else v for v in values], color=colors, alpha=0.9)
+        for bar, key in zip(bars[1:], ("ddp", "sddp")):
+            rel = r["relative_difference"][key]
+            if rel is not None:
+                ax.annotate(f"{100 * rel:+.1f} %", (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                            xytext=(0, 2), textcoords="offset points", ha="center", va="bottom", fontsize=9)
+        ax.axhspan(r["paper"] * 0.9, r["paper"] * 1.1, color="0.85", zorder=0, lw=0)
+        label = "ergodic metric (21)" if r["quantity"] == "metric" else "closed-loop cost (22)"
+        ax.set_title(rf"{label}, $\sigma_s$ = {r['sigma']:g}", fontsize=10)
+        ax.set_ylim(0, max(v for v in values if v is not None) * 1.25)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle("The paper (read from Figs. 2 and 4) beside ours; band: paper ± 10 %", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
 def _three(sigmas):
     sigmas = sorted(sigmas)
     if len(sigmas) <= 3:
@@ -184,6 +207,8 @@ def study_figures(out: Path) -> list[Path]:
     t = np.arange(config.horizon + 1) * config.dt
     written += save(velocity_figure(t, {rf"$\sigma_s$ = {s:g}": nominals[s].x[:, 2] for s in chosen}),
                     out, "fig6_velocity")
+    if summary.get("paper_comparison"):
+        written += save(paper_figure(summary["paper_comparison"]), out, "fig_paper_vs_ours")
     return written
 
 

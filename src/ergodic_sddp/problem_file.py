@@ -3,7 +3,8 @@
 Sections and keys (every key is checked; an unknown key, a wrong type, a missing field or an
 out-of-range value is reported as one line ``section.key: what is wrong``):
 
-    [domain]   lengths (list), K (int >= 1), weights ("sobolev" | "paper")
+    [domain]   lengths (list), K (int >= 1), weights ("sobolev" | "paper"),
+               normalization ("orthonormal" | "area", the Fourier normaliser h_k; docs/decisions.md)
     [density]  type = "gaussian" (mean, cov) | "mixture" (weights, means, covs)
                | "image" (file: PNG or .npy, blur: std in domain units, invert: bool) | "uniform"
     [dynamics] model = "unicycle" | "single_integrator" | "double_integrator" | "diff_drive"
@@ -43,7 +44,7 @@ class ProblemFileError(ValueError):
 
 
 SCHEMA = {
-    "domain": {"lengths": list, "K": int, "weights": str},
+    "domain": {"lengths": list, "K": int, "weights": str, "normalization": str},
     "density": {"type": str, "mean": list, "cov": list, "weights": list, "means": list, "covs": list,
                 "file": str, "blur": float, "invert": bool},
     "dynamics": {"model": str, "explored": list, "dim": int, "kind": str, "radius": float, "axle": float,
@@ -293,7 +294,8 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     _check_types(raw)
     dom = raw["domain"]
     lengths = _numbers("domain.lengths", dom["lengths"], 1)
-    basis = _library("domain", lambda: FourierBasis(lengths, dom["K"], weights=dom.get("weights", "sobolev")))
+    basis = _library("domain", lambda: FourierBasis(lengths, dom["K"], weights=dom.get("weights", "sobolev"),
+                                                    normalization=dom.get("normalization", "orthonormal")))
     density = _density(raw["density"], lengths, base)
     noise = raw.get("noise", {})
     sigma = float(noise.get("sigma", 0.0))
@@ -378,6 +380,11 @@ EXAMPLE = """\
 lengths = [10.0, 10.0]   # the box [0, L1] x [0, L2]
 K = 8                    # Fourier modes 0..K per dimension ((K+1)^2 = 81 here)
 weights = "sobolev"      # Lambda_k: "sobolev" (1+|k|^2)^-s, or "paper" 1/(1+|k|^s)
+# The paper's convention: Fourier coefficients are averages over the domain (h_k = |M|).
+# Only at this scale does this problem give the paper's numbers (metric ~0.22, cost ~0.40
+# at sigma 0); "orthonormal" (the default when the key is left out) weighs the metric
+# ~24x more against R and gives another trajectory. See docs/decisions.md.
+normalization = "area"   # "area" (h_k = |M|) or "orthonormal"
 
 [density]                # the information map phi, renormalized on the domain
 type = "gaussian"        # "gaussian" | "mixture" | "image" | "uniform"

@@ -9,7 +9,7 @@ constant input); the cost and the metric are integrated on the same grid.
 
 Noise increments per integration step of length h: ``"brownian"``: F(x, v) xi sqrt(h),
 xi ~ N(0, I) (eq. 1); ``"per-step"``: F(x, v) omega h with one omega ~ N(0, I) per control
-step, held over its substeps (the literal §IV reading; paper-notes.md typo 5).
+step, held over its substeps (the literal §IV reading; docs/decisions.md typo 5).
 
 Divergence: Euler–Maruyama with a diffusion growing like V^2 can blow up. A rollout whose
 state becomes non-finite or leaves the box |x_i| <= ``divergence_bound`` (default 1e6) is

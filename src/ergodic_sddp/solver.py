@@ -9,7 +9,7 @@ functions (problems are pytrees, their numbers are traced).
 DDP is the same code with the noise switched off (F = 0, §II: "deterministic dynamics
 can be considered by removing the diffusion vector fields").
 
-Merit (paper-notes.md, "S-DDP line search"): the cost is an expectation (eq. 2), so a
+Merit (docs/decisions.md, "S-DDP line search"): the cost is an expectation (eq. 2), so a
 step is judged by the deterministic cost of the closed-loop rollout plus the 1/2 T
 noise terms of eq. (10) accumulated along it, with V_xx from the current backward pass:
 

@@ -1,7 +1,7 @@
 """The §IV study: DDP versus S-DDP on the stochastic unicycle, with a resumable store.
 
 A thin layer over the library: it builds the paper's problem (defaults from §IV and
-paper-notes.md), solves DDP once and S-DDP once per noise intensity, runs closed-loop
+docs/decisions.md), solves DDP once and S-DDP once per noise intensity, runs closed-loop
 Monte Carlo with common random numbers, and writes plain files:
 
     DIR/config.json            every parameter, the seed and package versions
@@ -27,7 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .basis import FourierBasis
+from ._checks import choice
+from . import compare
+from .basis import NORMALIZATIONS, FourierBasis
 from .densities import Gaussian
 from .dynamics import unicycle
 from .problem import ErgodicProblem
@@ -39,7 +41,7 @@ PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
 @dataclasses.dataclass(frozen=True)
 class StudyConfig:
-    """Parameters of the study; defaults are the paper's (§IV, paper-notes.md)."""
+    """Parameters of the study; defaults are the paper's (§IV, docs/decisions.md)."""
 
     sigmas: tuple = PAPER_SIGMAS
     rollouts: int = 1000
@@ -54,12 +56,15 @@ class StudyConfig:
     density_mean: tuple = (5.0, 5.0)
     density_std: float = 0.5
     weights: str = "sobolev"
+    # The Fourier normaliser h_k: "area" (h_k = |M|) is the scale of the paper's numbers
+    # (docs/decisions.md, "The Fourier normaliser"); the library's default is "orthonormal".
+    normalization: str = "area"
     noise: str = "brownian"
     boundary: float = 100.0
     substeps: int = 1
     max_iterations: int = 1000
     tolerance: float = 1e-6
-    # Initial guess (paper-notes.md: u = 0 leaves V = 0, where the gradient in u1 vanishes):
+    # Initial guess (docs/decisions.md: u = 0 leaves V = 0, where the gradient in u1 vanishes):
     # constant u1 = 0.05 (a slow turn) and u2 = 0.1 (a slow acceleration).
     guess: tuple = (0.05, 0.1)
     warm_start: bool = False  # start S-DDP from the DDP solution instead of the guess
@@ -76,6 +81,7 @@ class StudyConfig:
             raise ValueError(f"dt: must be > 0 and divide the duration {self.duration} into whole steps, got {self.dt}")
         if self.density_std <= 0:
             raise ValueError(f"density_std: must be > 0, got {self.density_std}")
+        choice(self.normalization, "normalization", NORMALIZATIONS)
 
     @property
     def horizon(self) -> int:
@@ -87,7 +93,7 @@ class StudyConfig:
 
 
 def build_problem(config: StudyConfig, sigma: float) -> ErgodicProblem:
-    basis = FourierBasis([10.0, 10.0], config.K, weights=config.weights)
+    basis = FourierBasis([10.0, 10.0], config.K, weights=config.weights, normalization=config.normalization)
     density = Gaussian(list(config.density_mean), np.eye(2) * config.density_std**2)
     return ErgodicProblem(unicycle(sigma, noise=config.noise), basis, density, explored=(0, 1), q=config.q,
                           qf=config.qf, R=np.diag(config.R), x0=list(config.x0), dt=config.dt,
@@ -202,14 +208,22 @@ def nominal_stats(problem: ErgodicProblem, nominal: Solution) -> dict:
             "status": nominal.status, "solve_seconds": nominal.solve_seconds}
 
 
-def run_cell(out: Path, config: StudyConfig, sigma: float, sigma_index: int, algorithm: str, nominal: Solution,
+def noise_seed(seed: int, sigma: float) -> int:
+    """The Monte Carlo seed of one noise intensity, keyed by the value of sigma (its float64
+    bits), not by its place in ``sigmas``: adding or reordering intensities leaves the noise
+    of the others unchanged. Both algorithms at one sigma share it (common random numbers)."""
+    bits = int(np.float64(float(sigma) + 0.0).view(np.uint64))  # + 0.0 turns -0.0 into 0.0
+    state = np.random.SeedSequence([int(seed), bits & 0xFFFFFFFF, bits >> 32]).generate_state(1)[0]
+    return int(state) & 0x7FFFFFFF
+
+
+def run_cell(out: Path, config: StudyConfig, sigma: float, algorithm: str, nominal: Solution,
              progress=None) -> dict:
     json_path, npz_path = _cell_paths(out, sigma, algorithm)
     if json_path.exists() and npz_path.exists():
         return json.loads(json_path.read_text())
     problem = build_problem(config, sigma)
-    # Common random numbers: both algorithms at the same sigma use the same seed.
-    seed = int(config.seed) * 1000 + sigma_index
+    seed = noise_seed(config.seed, sigma)
     mc = simulate(problem, nominal, config.rollouts, seed=seed, feedback="states", substeps=config.substeps,
                   store_states=False, batch_size=min(config.rollouts, 1000), progress=progress)
     metric = mc.terms["metric"]
@@ -232,10 +246,16 @@ def _stats(values) -> dict:
 SIMILAR_LOW_NOISE = 0.25  # "similar": S-DDP and DDP mean metrics within 25 % of each other
 
 
-def evaluate_claims(cells: list[dict], config: StudyConfig) -> list[dict]:
+def evaluate_claims(cells: list[dict], config: StudyConfig, comparisons: list[dict] = (),
+                    paper: list[dict] = ()) -> list[dict]:
     by = {(c["sigma"], c["algorithm"]): c for c in cells}
     sigmas = sorted(config.sigmas)
     claims = []
+    for row in paper:
+        claims.append({"claim": f"the {row['quantity']} at sigma = {row['sigma']:g} is the paper's ≈ {row['paper']:g} "
+                                f"({row['source']}) within {compare.PAPER_TOLERANCE:.0%}",
+                       "measured": f"DDP {_fmt(row['ours']['ddp'])}, S-DDP {_fmt(row['ours']['sddp'])}",
+                       "holds": row["within_tolerance"]})
     low = [s for s in sigmas if s <= 0.1 + 1e-12]
     if low:
         diffs = [_rel_diff(by[(s, "sddp")]["metric"]["mean"], by[(s, "ddp")]["metric"]["mean"]) for s in low]
@@ -259,6 +279,7 @@ def evaluate_claims(cells: list[dict], config: StudyConfig) -> list[dict]:
             claims.append({"claim": f"S-DDP has a lower {word} of the {name} at sigma >= 0.4",
                            "measured": "; ".join(f"sigma={s:g}: S-DDP {_fmt(a)} vs DDP {_fmt(b)}" for s, a, b in pairs),
                            "holds": holds})
+    claims += _unconditional_claims([c for c in comparisons if c["sigma"] >= 0.4 - 1e-12])
     if len(sigmas) >= 2:
         speeds = [by[(s, "sddp")]["nominal"]["mean_speed"] for s in sigmas]
         steps = np.diff(speeds)
@@ -266,6 +287,25 @@ def evaluate_claims(cells: list[dict], config: StudyConfig) -> list[dict]:
         claims.append({"claim": "the S-DDP speed (mean abs V over the horizon) shrinks as sigma grows (Fig. 6)",
                        "measured": "mean abs V: " + ", ".join(f"{s:g}: {v:.3f}" for s, v in zip(sigmas, speeds)),
                        "holds": holds})
+    return claims
+
+
+def _unconditional_claims(high: list[dict]) -> list[dict]:
+    """The high-noise claims on every rollout (compare.py): capped means and paired differences."""
+    claims = []
+    for quantity in (compare.QUANTITIES if high else ()):
+        name = "metric (21)" if quantity == "metric" else "closed-loop cost (22)"
+        pairs = [(c["sigma"], c["sddp"][quantity]["mean_capped"], c["ddp"][quantity]["mean_capped"]) for c in high]
+        claims.append({"claim": f"S-DDP has a lower mean of the {name} at sigma >= 0.4, diverged rollouts "
+                                "counted at the cap",
+                       "measured": "; ".join(f"sigma={s:g}: S-DDP {_fmt(a)} vs DDP {_fmt(b)}" for s, a, b in pairs),
+                       "holds": all(a is not None and b is not None and a < b for _, a, b in pairs)})
+        paired = [(c["sigma"], c["paired"][quantity]) for c in high]
+        claims.append({"claim": f"paired on the same noise, S-DDP - DDP of the {name} is < 0 at sigma >= 0.4 "
+                                "(95 % interval below 0)",
+                       "measured": "; ".join(f"sigma={s:g}: {_fmt(p['mean'])} [{_fmt(p['ci95'][0])}, "
+                                             f"{_fmt(p['ci95'][1])}]" for s, p in paired),
+                       "holds": all(p["ci95"][1] is not None and p["ci95"][1] < 0 for _, p in paired)})
     return claims
 
 
@@ -282,7 +322,7 @@ def _pct(d):
 def _fmt(v):
     if v is None:
         return "n/a"
-    return f"{v:.4g}" if v < 1e3 else f"{v:.3e}"
+    return f"{v:.4g}" if abs(v) < 1e3 else f"{v:.3e}"
 
 
 def claims_table(claims: list[dict]) -> str:
@@ -321,7 +361,7 @@ def run_study(config: StudyConfig, out: Path, force: bool = False, progress: boo
     cells = []
     total = 2 * len(sigmas) * config.rollouts
     bar = tqdm(total=total, desc="rollouts", unit="rollout", disable=not progress)
-    for i, s in enumerate(sigmas):
+    for s in sigmas:
         for algorithm, nominal in (("ddp", ddp), ("sddp", nominals[s])):
             done = [0]
 
@@ -329,26 +369,47 @@ def run_study(config: StudyConfig, out: Path, force: bool = False, progress: boo
                 bar.update(d - done[0])
                 done[0] = d
 
-            cell = run_cell(out, config, s, i, algorithm, nominal, progress=tick)
+            cell = run_cell(out, config, s, algorithm, nominal, progress=tick)
             bar.update(config.rollouts - done[0])
             cells.append(cell)
             m, c = cell["metric"], cell["cost"]
             write(f"sigma={s:<4g} {algorithm:>4}: metric mean {_fmt(m['mean'])} std {_fmt(m['std'])} "
                   f"median {_fmt(m['median'])} | cost mean {_fmt(c['mean'])} | diverged {cell['diverged']}/{cell['rollouts']}")
     bar.close()
-    claims = evaluate_claims(cells, config)
+    comparisons = [compare.compare_sigma(s, cell_values(out, s)) for s in sigmas]
+    paper = compare.paper_comparison(cells)
+    claims = evaluate_claims(cells, config, comparisons, paper)
     config_json = json.loads((out / "config.json").read_text())
     summary = {"config": {**config_json["study"], "versions": config_json["versions"],
                           "horizon": config.horizon, "machine": platform.platform()},
-               "cells": cells, "claims": claims}
+               "cells": cells, "claims": claims, "paper_comparison": paper,
+               "comparison": {"note": CAP_NOTE, "sigmas": comparisons}}
     write_json(out / "summary.json", summary)
     write_rollouts_csv(out, cells)
     if figures:
         from . import plots
         plots.study_figures(out)
     summary["wall_seconds"] = time.perf_counter() - start
+    log("\nThe paper's numbers beside ours (docs/decisions.md, \"The Fourier normaliser\"):\n"
+        + (compare.paper_table(paper) if paper else "(sigma_s = 0 was not run: nothing to compare)"))
+    log(f"\nDDP and S-DDP on the same rollouts ({CAP_NOTE}):\n" + compare.paired_table(comparisons))
     log("\n" + claims_table(claims))
     return summary
+
+
+CAP_NOTE = ("means over all rollouts, a diverged rollout counted at the cap = the worst finite value at that "
+            "sigma_s (either algorithm); medians count diverged rollouts as +inf; S-DDP - DDP is paired per "
+            "rollout on common random numbers, 95 % interval by the normal approximation")
+
+
+def cell_values(out: Path, sigma: float) -> dict:
+    """Per-rollout metric and cost of both algorithms at ``sigma``, read from the cells."""
+    values = {}
+    for algorithm in compare.ALGORITHMS:
+        with np.load(_cell_paths(out, sigma, algorithm)[1]) as d:
+            for q in compare.QUANTITIES:
+                values[(algorithm, q)] = d[q]
+    return values
 
 
 def write_rollouts_csv(out: Path, cells: list[dict]) -> None:
