@@ -1,4 +1,4 @@
-"""Full-scale study (marked slow: `make test-all` or `pytest -m slow`, about 90 s on 2 cores)."""
+"""Full-scale study (marked slow: `make test-all` or `pytest -m slow`, a few minutes on 2 cores)."""
 import json
 
 import pytest
@@ -7,7 +7,7 @@ from ergodic_sddp.cli import main
 
 
 @pytest.mark.slow
-def test_full_default_study_reproduces_the_high_noise_claims(tmp_path):
+def test_full_default_study_reproduces_the_papers_numbers_and_claims(tmp_path):
     out = tmp_path / "full"
     assert main(["reproduce", "--out", str(out), "--no-progress"]) == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -17,3 +17,14 @@ def test_full_default_study_reproduces_the_high_noise_claims(tmp_path):
     assert len(high) == 4 and all(claims[name] for name in high)
     assert claims["the S-DDP speed (mean abs V over the horizon) shrinks as sigma grows (Fig. 6)"]
     assert all(c["nominal"]["converged"] for c in summary["cells"])
+    # the paper's numbers at sigma = 0, read from Figs. 2 and 4: metric ~0.22, cost ~0.40 (within 10 %)
+    at0 = {c["algorithm"]: c for c in summary["cells"] if c["sigma"] == 0.0}
+    for alg in ("ddp", "sddp"):
+        assert abs(at0[alg]["metric"]["mean"] - 0.22) <= 0.022
+        assert abs(at0[alg]["cost"]["mean"] - 0.40) <= 0.040
+    assert at0["ddp"]["nominal"]["iterations"] < 200  # the orthonormal scale needed 646
+    assert {r["quantity"] for r in summary["paper_comparison"]} == {"metric", "cost"}
+    # on the same noise S-DDP is better at high noise: paired 95 % intervals below zero
+    for c in summary["comparison"]["sigmas"]:
+        if c["sigma"] >= 0.4:
+            assert c["paired"]["metric"]["ci95"][1] < 0 and c["paired"]["cost"]["ci95"][1] < 0
