@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from ergodic_sddp.cli import main
+from ergodic_sddp.study import cell_values
 
 SMALL = ["--dt", "0.05", "--rollouts", "48", "--no-progress"]
 FIGURES = ["fig2_metric_low", "fig3_metric_high", "fig4_cost", "fig5_trajectories", "fig6_velocity"]
@@ -73,11 +74,10 @@ def test_paper_comparison_and_unconditional_statistics(finished):
     assert (finished / "fig_paper_vs_ours.png").stat().st_size > 10_000
     comp = {c["sigma"]: c for c in summary["comparison"]["sigmas"]}
     assert set(comp) == {0.0, 0.5} and "cap" in summary["comparison"]["note"]
-    # recomputed from the per-rollout file (independent of compare.py): capped means and the paired difference
-    rows_csv = np.genfromtxt(finished / "rollouts.csv", delimiter=",", names=True, dtype=None, encoding=None)
-    at = {alg: rows_csv[(rows_csv["sigma"] == 0.5) & (rows_csv["algorithm"] == alg)] for alg in ("ddp", "sddp")}
+    # recomputed from the per-rollout values (independently of compare.py): capped means and the paired difference
+    values = cell_values(finished, 0.5)
     for q in ("metric", "cost"):
-        vals = {alg: np.asarray(at[alg][q], float) for alg in at}
+        vals = {alg: np.asarray(values[(alg, q)], float) for alg in ("ddp", "sddp")}
         finite = np.concatenate([v[np.isfinite(v)] for v in vals.values()])
         cap = finite.max()
         filled = {alg: np.where(np.isfinite(v), v, cap) for alg, v in vals.items()}

@@ -383,7 +383,7 @@ weights = "sobolev"      # Lambda_k: "sobolev" (1+|k|^2)^-s, or "paper" 1/(1+|k|
 # The paper's convention: Fourier coefficients are averages over the domain (h_k = |M|).
 # Only at this scale does this problem give the paper's numbers (metric ~0.22, cost ~0.40
 # at sigma 0); "orthonormal" (the default when the key is left out) weighs the metric
-# ~24x more against R and gives another trajectory. See docs/decisions.md.
+# 100-400x more against R and gives another trajectory. See docs/decisions.md.
 normalization = "area"   # "area" (h_k = |M|) or "orthonormal"
 
 [density]                # the information map phi, renormalized on the domain
