@@ -56,8 +56,9 @@ def test_outputs_and_schema(finished):
     assert summary["claims"] and all(set(c) == {"claim", "measured", "holds"} for c in summary["claims"])
     rows = (out / "rollouts.csv").read_text().strip().splitlines()
     assert rows[0] == "sigma,algorithm,rollout,metric,cost,diverged" and len(rows) == 1 + 4 * 48
-    for name in ("ddp.npz", "sddp_sigma0.npz", "sddp_sigma0p5.npz"):
-        with np.load(out / "solutions" / name) as d:
+    for pattern in ("ddp_*.npz", "sddp_sigma0p0_*.npz", "sddp_sigma0p5_*.npz"):
+        [path] = (out / "solutions").glob(pattern)
+        with np.load(path) as d:
             assert d["x"].shape == (201, 85) and d["u"].shape == (200, 2) and d["K"].shape == (200, 2, 85)
     for fig in FIGURES:
         assert (out / f"{fig}.png").stat().st_size > 10_000 and (out / f"{fig}.pdf").exists()
@@ -91,7 +92,7 @@ def test_sigkill_then_resume_gives_identical_results(tmp_path):
     assert strip_timing(a["cells"]) == strip_timing(b["cells"])
     assert a["claims"] == b["claims"]
     assert (killed / "rollouts.csv").read_text() == (clean / "rollouts.csv").read_text()
-    assert not list(killed.rglob("*.tmp*"))  # no half-written file is left behind
+    assert not list(killed.rglob("*tmp*"))  # no half-written file is left behind
 
 
 def test_help_explains_options():

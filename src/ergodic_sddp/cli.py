@@ -2,8 +2,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
+
+MAX_SEED = 2**53  # the study derives per-cell seeds seed * 1000 + i, which must fit in 64 bits
+DEBUG_ENV = "ERGODIC_SDDP_DEBUG"
 
 
 def _sigmas(text: str):
@@ -16,14 +20,53 @@ def _sigmas(text: str):
     return values
 
 
+def _count(text: str) -> int:
+    """A whole number of things, also written as 1e6."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not value.is_integer() or value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return int(value)
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= value < MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2^53), got {text}")
+    return value
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage mistakes as one line (argparse would print the whole usage first)."""
+
+    def error(self, message):
+        print(f"error: {message} (see `{self.prog} --help`)", file=sys.stderr)
+        sys.exit(2)
+
+
 def _add_reproduce(sub):
     p = sub.add_parser("reproduce", help="run the paper's §IV study (DDP vs S-DDP, Figs. 2-6, claims table)",
                        description="Run the study of §IV end to end. Defaults are the paper's (see "
                                    "paper-notes.md). Results are resumable: rerun with the same --out to continue.")
     p.add_argument("--out", type=Path, default=Path("results"), help="results directory (default: results/)")
-    p.add_argument("--rollouts", type=int, default=None, help="Monte Carlo rollouts per (sigma, algorithm) (default 1000)")
+    p.add_argument("--rollouts", type=_count, default=None, help="Monte Carlo rollouts per (sigma, algorithm) (default 1000)")
     p.add_argument("--sigmas", type=_sigmas, default=None, help="comma-separated noise intensities (default 0,0.1,...,0.7)")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the Monte Carlo (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed of the Monte Carlo, in [0, 2^53) (default 0)")
     p.add_argument("--dt", type=float, default=0.01, help="time step in s (default 0.01, T = 10 s)")
     p.add_argument("--substeps", type=int, default=1,
                    help="Euler-Maruyama steps per control step in the Monte Carlo, input held (default 1)")
@@ -32,15 +75,16 @@ def _add_reproduce(sub):
     p.add_argument("--weights", choices=["sobolev", "paper"], default="sobolev",
                    help="Lambda_k: Sobolev (1+|k|^2)^-s of ref. [5] (default) or the printed 1/(1+|k|^s)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--density-std", type=float, default=None, help="standard deviation of the Gaussian (default 0.5)")
-    g.add_argument("--density-var", type=float, default=None, help="variance of the Gaussian (the text's literal 0.5)")
+    g.add_argument("--density-std", type=_positive, default=None, help="standard deviation of the Gaussian (default 0.5)")
+    g.add_argument("--density-var", type=_positive, default=None, help="variance of the Gaussian (the text's literal 0.5)")
     p.add_argument("--noise", choices=["brownian", "per-step"], default="brownian",
                    help="noise reading: Brownian intensity sigma (eq. 1, default) or the literal per-step "
                         "omega ~ N(0, sigma^2) multiplying dt (§IV)")
     p.add_argument("--warm-start", action="store_true", help="start every S-DDP solve from the DDP solution")
     p.add_argument("--max-iterations", type=int, default=1000, help="solver iteration limit (default 1000)")
     p.add_argument("--quick", action="store_true", help="smoke run: 64 rollouts, sigmas 0, 0.3, 0.6")
-    p.add_argument("--force", action="store_true", help="discard results of a different configuration in --out")
+    p.add_argument("--force", action="store_true",
+                   help="discard results of a different configuration in --out (only files the store wrote)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -73,8 +117,8 @@ def _add_user_commands(sub):
                                    "[initial] [solver]; `ergodic-sddp init` writes a commented example.")
     p.add_argument("file", type=Path, help="problem file (TOML)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
-    p.add_argument("--rollouts", type=int, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")
-    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
+    p.add_argument("--rollouts", type=_count, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")
+    p.add_argument("--seed", type=_seed, default=0, help="Monte Carlo seed, in [0, 2^53) (default 0)")
     p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
     p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
@@ -96,26 +140,30 @@ def _user_command(args) -> int:
             print(f"wrote {args.file}; run: ergodic-sddp solve {args.file}")
             return 0
         if args.command == "solve":
-            if args.rollouts < 0:
-                raise ValueError(f"--rollouts: must be >= 0, got {args.rollouts}")
-            loaded = problem_file.load(args.file)
+            if args.file.suffix != ".toml":
+                raise ValueError(f"file: expected a problem file ending in .toml, got {args.file}")
             out = args.out or args.file.with_suffix("")
+            if args.file.resolve().parent == out.resolve() or out.resolve() in args.file.resolve().parents:
+                raise ValueError(f"--out: {out} holds the problem file {args.file}; choose a folder beside it")
+            loaded = problem_file.load(args.file)
             runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed)
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
-            if (args.dir / "cells").exists():
-                from .plots import study_figures
-                written = study_figures(args.dir)
-            elif (args.dir / "solution.npz").exists():
+            from .store import MANIFEST, read_json
+            kind = read_json(args.dir / MANIFEST).get("kind") if (args.dir / MANIFEST).is_file() else None
+            if kind == "study":
+                from .study import draw_figures
+                written = draw_figures(args.dir)
+            elif kind == "solve":
                 written = runs.draw(args.dir)
             else:
-                raise ValueError(f"dir: {args.dir} holds neither a `solve` nor a `reproduce` result")
+                raise ValueError(f"dir: {args.dir} holds neither a `solve` nor a `reproduce` result ({MANIFEST})")
             print("\n".join(str(w) for w in written))
             return 0
         if args.command == "animate":
-            if not (args.dir / "solution.npz").exists():
-                raise ValueError(f"dir: {args.dir} holds no `solve` result (solution.npz)")
+            if args.frames < 1:
+                raise ValueError(f"--frames: must be >= 1, got {args.frames}")
             print(runs.animate(args.dir, frames=args.frames))
             return 0
     except ValueError as exc:  # ProblemFileError is a ValueError: one line, no traceback
@@ -125,7 +173,27 @@ def _user_command(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="ergodic-sddp",
+    """The CLI: every failure is one line on stderr and a non-zero exit, never a traceback
+    (set ERGODIC_SDDP_DEBUG=1 to see the traceback of an unexpected error)."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("interrupted: files already finished are kept; rerun the same command to resume", file=sys.stderr)
+        return 130
+    except OSError as exc:  # a folder or file the system refuses: say which and why
+        print(f"error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # the catch-all: anything unforeseen is still one line
+        if os.environ.get(DEBUG_ENV):
+            raise
+        text = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"error: {type(exc).__name__}: {text} (unexpected; rerun with {DEBUG_ENV}=1 for the traceback)",
+              file=sys.stderr)
+        return 1
+
+
+def _main(argv=None) -> int:
+    parser = _Parser(prog="ergodic-sddp",
                                      description="Ergodic exploration under stochastic sensor dynamics (S-DDP / DDP).")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_reproduce(sub)

@@ -1,7 +1,6 @@
 """Figures. Every function reads finished results (arrays or files) and recomputes nothing."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
@@ -12,6 +11,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
 from .simulate import _quantile  # noqa: E402
+from .store import atomic_path, atomic_write  # noqa: E402
 
 COLORS = {"ddp": "#4C72B0", "sddp": "#DD8452"}
 LABELS = {"ddp": "DDP", "sddp": "S-DDP"}
@@ -20,13 +20,26 @@ plt.rcParams.update({"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 11
 
 
 def save(fig, out: Path, name: str) -> list[Path]:
+    """Write ``out/name.png`` and ``.pdf`` atomically (a link at either name is replaced, not followed)."""
     paths = []
     for ext in ("png", "pdf"):
         path = Path(out) / f"{name}.{ext}"
-        fig.savefig(path, bbox_inches="tight")
+        atomic_write(path, lambda fh, ext=ext: fig.savefig(fh, format=ext, bbox_inches="tight"))
         paths.append(path)
     plt.close(fig)
     return paths
+
+
+def density_grid(density_pdf, lengths, n: int = 200) -> np.ndarray:
+    """The density on an n x n grid of cell centres over [0, L1] x [0, L2] (rows: y)."""
+    gx, gy = np.linspace(0, lengths[0], n), np.linspace(0, lengths[1], n)
+    X, Y = np.meshgrid(gx, gy, indexing="xy")
+    return np.asarray(density_pdf(np.stack([X, Y], -1)))
+
+
+def _grid(density, lengths, n):
+    """``density`` is a pdf (called on a grid) or a grid of values already computed."""
+    return density_grid(density, lengths, n) if callable(density) else np.asarray(density)
 
 
 def box_stats(values: np.ndarray) -> dict:
@@ -102,12 +115,10 @@ def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | No
 
 
 def path_figure(density_pdf, lengths, paths: dict, mean=None, std=None, title="S-DDP trajectories"):
-    """Paths ``{label: (N, 2) array}`` over the density, with gray discs at 1 and 2 std."""
+    """Paths ``{label: (N, 2) array}`` over the density (a pdf or a grid of its values), with gray
+    discs at 1 and 2 std."""
     fig, ax = plt.subplots(figsize=(5.6, 4.8))
-    gx = np.linspace(0, lengths[0], 200)
-    gy = np.linspace(0, lengths[1], 200)
-    X, Y = np.meshgrid(gx, gy, indexing="xy")
-    pdf = np.asarray(density_pdf(np.stack([X, Y], -1)))
+    pdf = _grid(density_pdf, lengths, 200)
     im = ax.imshow(pdf, origin="lower", extent=(0, lengths[0], 0, lengths[1]), cmap="Greens", alpha=0.8)
     fig.colorbar(im, ax=ax, label=r"target density $\phi$")
     if mean is not None and std is not None:
@@ -148,21 +159,12 @@ def _three(sigmas):
     return [sigmas[0], sigmas[len(sigmas) // 2], sigmas[-1]]
 
 
-def study_figures(out: Path) -> list[Path]:
-    """Draw Figs. 2-6 of a finished (or partly finished) study directory."""
-    from .study import StudyConfig, _cell_paths, _solution_path, build_problem, load_solution
-
-    out = Path(out)
-    summary = json.loads((out / "summary.json").read_text())
-    fields = {f for f in StudyConfig.__dataclass_fields__}
-    config = StudyConfig(**{k: tuple(v) if isinstance(v, list) else v
-                            for k, v in summary["config"].items() if k in fields})
-    sigmas = sorted({c["sigma"] for c in summary["cells"]})
-    metric, cost = {}, {}
-    for s in sigmas:
-        for alg in ("ddp", "sddp"):
-            with np.load(_cell_paths(out, s, alg)[1]) as d:
-                metric[(s, alg)], cost[(s, alg)] = d["metric"], d["cost"]
+def study_figures(out: Path, metric: dict, cost: dict, nominal_x: dict, t, density_pdf, lengths, mean,
+                  std) -> list[Path]:
+    """Draw Figs. 2-6 into ``out`` from the study's numbers: per-rollout ``metric`` and ``cost``
+    keyed by (sigma, algorithm), the S-DDP nominal states ``nominal_x[sigma]`` at times ``t``,
+    and the target density (pdf, side lengths, mean and std of the Gaussian)."""
+    sigmas = sorted({s for s, _ in metric})
     written = []
     low = [s for s in sigmas if s <= 0.3 + 1e-12]
     high = [s for s in sigmas if s > 0.3 + 1e-12]
@@ -175,14 +177,10 @@ def study_figures(out: Path) -> list[Path]:
     written += save(box_figure(cost, sigmas, "closed-loop cost (22)", "Closed-loop cost with the input of eq. (9)"),
                     out, "fig4_cost")
     chosen = _three(sigmas)
-    problem = build_problem(config, chosen[0])
-    nominals = {s: load_solution(_solution_path(out, "sddp", s)) for s in chosen}
-    paths = {rf"$\sigma_s$ = {s:g}": nominals[s].x[:, :2] for s in chosen}
-    written += save(path_figure(problem.density.pdf, np.asarray(problem.basis.lengths), paths,
-                                mean=config.density_mean, std=config.density_std,
+    paths = {rf"$\sigma_s$ = {s:g}": nominal_x[s][:, :2] for s in chosen}
+    written += save(path_figure(density_pdf, lengths, paths, mean=mean, std=std,
                                 title="S-DDP trajectories (discs: 1 and 2 std of $\\phi$)"), out, "fig5_trajectories")
-    t = np.arange(config.horizon + 1) * config.dt
-    written += save(velocity_figure(t, {rf"$\sigma_s$ = {s:g}": nominals[s].x[:, 2] for s in chosen}),
+    written += save(velocity_figure(t, {rf"$\sigma_s$ = {s:g}": nominal_x[s][:, 2] for s in chosen}),
                     out, "fig6_velocity")
     return written
 
@@ -210,9 +208,7 @@ def history_figure(t, x, u, state_names=None, control_names=None):
 def rollouts_figure(density_pdf, lengths, nominal_xy, paths_xy, metric):
     """Sampled closed-loop paths over the density, and the distribution of their metric."""
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.5, 4.4), gridspec_kw={"width_ratios": [1.25, 1]})
-    gx, gy = np.linspace(0, lengths[0], 160), np.linspace(0, lengths[1], 160)
-    X, Y = np.meshgrid(gx, gy, indexing="xy")
-    im = a1.imshow(np.asarray(density_pdf(np.stack([X, Y], -1))), origin="lower",
+    im = a1.imshow(_grid(density_pdf, lengths, 160), origin="lower",
                    extent=(0, lengths[0], 0, lengths[1]), cmap="Greens", alpha=0.8)
     fig.colorbar(im, ax=a1, label=r"target density $\phi$")
     for p in paths_xy:
@@ -233,19 +229,21 @@ def rollouts_figure(density_pdf, lengths, nominal_xy, paths_xy, metric):
     return fig
 
 
-def coverage_animation(problem, x, t, path, frames=60, fps=12):
-    """GIF: the path drawing itself over phi, beside sum_k c_k(t) G_k, c_k(t) = (1/t) int G_k(chi)."""
+def coverage_animation(basis, explored, phi, x, t, path, frames=60, fps=12):
+    """GIF: the path drawing itself over phi, beside sum_k c_k(t) G_k, c_k(t) = (1/t) int G_k(chi).
+
+    ``basis``: the 2-D FourierBasis; ``explored``: per agent, the state indices of its
+    explored coordinates; ``phi``: the density on a grid over the domain (rows: y)."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
-    basis = problem.basis
     lengths = np.asarray(basis.lengths)
-    chis = [x[:, list(g)] for g in problem.agent_explored]
+    chis = [x[:, list(g)] for g in explored]
     G = np.mean([np.asarray(basis.evaluate(c[:-1])) for c in chis], axis=0)   # (N, M), averaged over agents
     running = np.cumsum(G, axis=0) / np.arange(1, G.shape[0] + 1)[:, None]
     gx, gy = np.linspace(0, lengths[0], 90), np.linspace(0, lengths[1], 90)
     grid = np.stack(np.meshgrid(gx, gy, indexing="xy"), -1)
     Ggrid = np.asarray(basis.evaluate(grid))                    # (90, 90, M)
-    phi = np.asarray(problem.density.pdf(grid))
+    phi = np.asarray(phi)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.4, 4.4))
     extent = (0, lengths[0], 0, lengths[1])
     im1 = a1.imshow(phi, origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=phi.max())
@@ -253,7 +251,7 @@ def coverage_animation(problem, x, t, path, frames=60, fps=12):
     lines = [a1.plot([], [], lw=1.6)[0] for _ in chis]
     dots = [a1.plot([], [], "ko", ms=4)[0] for _ in chis]
     a1.set_title(r"path over the target density $\phi$")
-    img = a2.imshow(np.zeros_like(phi), origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=phi.max())
+    img = a2.imshow(np.zeros(grid.shape[:2]), origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=phi.max())
     fig.colorbar(img, ax=a2, label=r"$\sum_k c_k(t)\, G_k$")
     a2.set_title("time average of the path")
     for a in (a1, a2):
@@ -271,6 +269,7 @@ def coverage_animation(problem, x, t, path, frames=60, fps=12):
         return (*lines, *dots, img)
 
     anim = FuncAnimation(fig, update, frames=len(steps), blit=False)
-    anim.save(path, writer=PillowWriter(fps=fps))
+    with atomic_path(path) as tmp:  # the writer wants a file name: a temporary one, then renamed
+        anim.save(tmp, writer=PillowWriter(fps=fps))
     plt.close(fig)
     return Path(path)

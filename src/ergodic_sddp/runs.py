@@ -2,41 +2,75 @@
 
 Written by ``ergodic-sddp solve FILE --out DIR``:
 
-    DIR/problem.toml      a copy of the problem file (so ``plot`` and ``animate`` need nothing else)
+    DIR/manifest.json     the files of the current result set (see ``store``)
+    DIR/problem.toml      a copy of the problem file, for the record (never read back)
     DIR/solution.npz      x (N+1, n), u (N, p), K (N, p, n), t (N+1,)
     DIR/summary.json      cost, expected cost, metric, iterations, status, timings (+ Monte Carlo)
+    DIR/figure.json, DIR/density.npz   what the figures need, as data: domain, explored
+                          coordinates, and the density on a grid over the first two of them
     DIR/path.png|pdf      the path over the density
     DIR/histories.png|pdf the state and control histories
     DIR/rollouts.npz, DIR/rollouts.png|pdf   with --rollouts: per-rollout metric/cost and sampled paths
+
+``solve`` builds the problem from the file, and so imports and calls a ``dynamics.model =
+"module:function"`` it names. ``plot`` and ``animate`` read only the data files above: opening
+a results folder never imports or runs user code. A new solve writes its whole result set into
+a staging folder and then switches to it, so a failed solve leaves the previous set intact and
+no file of an earlier run (rollouts, re-planning) survives beside a new solution.
 """
 from __future__ import annotations
 
-import json
-import shutil
 import time
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
-from . import plots, problem_file
+from . import plots
+from .basis import FourierBasis
 from .simulate import simulate
 from .solver import solve
-from .study import write_json, write_npz
+from .store import Folder, StoreError, check_fits, copy_file, read_json, read_npz, write_json, write_npz
+
+N_PATHS = 50  # sampled closed-loop paths kept for the figure
+
+
+def check_resources(loaded, rollouts: int) -> None:
+    """Refuse, before any work, a Monte Carlo that would not fit in memory.
+
+    Per rollout ~250 bytes (metric, cost terms and their statistics), plus one batch of up to
+    1000 rollouts' states inside the simulation; a receding-horizon run also keeps every
+    rollout's states and inputs (twice, while they are stacked)."""
+    if not rollouts:
+        return
+    prob = loaded.problem
+    N, n, p = prob.horizon, prob.state_dim, prob.control_dim
+    need = rollouts * 250.0 + min(rollouts, 1000) * (N + 1) * (n + p) * 8 * 2 + N_PATHS * (N + 1) * n * 8
+    if loaded.receding and "replan_every" in loaded.receding:
+        need += rollouts * ((N + 1) * prob.sensor_dim + N * p) * 8 * 2
+    check_fits("--rollouts", memory=need)
 
 
 def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print) -> dict:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    """Solve ``loaded`` and replace the result set in ``out`` with the new one, completely."""
+    check_resources(loaded, rollouts)
+    with Folder.open(out, "solve", label="--out") as folder:
+        with folder.staging() as stage:
+            summary = _solve_into(stage, loaded, rollouts, seed, log)
+            folder.switch(stage)
+    return summary
+
+
+def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log) -> dict:
     if loaded.path is not None:
-        shutil.copyfile(loaded.path, out / "problem.toml")
+        copy_file(loaded.path, stage / "problem.toml")
     prob, s = loaded.problem, loaded.solver
     t = time.perf_counter()
     sol = solve(prob, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
                 tolerance=s.tolerance, second_order=s.second_order)
     wall = time.perf_counter() - t
     times = np.arange(prob.horizon + 1) * prob.dt
-    write_npz(out / "solution.npz", x=sol.x, u=sol.u, K=sol.K, t=times)
+    write_npz(stage / "solution.npz", x=sol.x, u=sol.u, K=sol.K, t=times)
+    _write_figure_data(stage, prob, s.method)
     summary = {"method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
                "metric": prob.metric_along(sol.x), "iterations": sol.iterations, "converged": sol.converged,
                "status": sol.status, "solve_seconds": wall,
@@ -47,8 +81,11 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
         f"expected {sol.expected_cost:.5g}, metric {summary['metric']:.5g} ({sol.status})")
     if rollouts:
         t = time.perf_counter()
-        mc = simulate(prob, sol, rollouts, seed=seed)
-        summary["monte_carlo"] = _record_runs(out / "rollouts.npz", mc, time.perf_counter() - t, seed=seed)
+        # Per-rollout numbers for all rollouts; states only for the few paths that are drawn
+        # (rollout r uses the same random numbers in both calls).
+        mc = simulate(prob, sol, rollouts, seed=seed, store_states=False)
+        paths = simulate(prob, sol, min(rollouts, N_PATHS), seed=seed).states
+        summary["monte_carlo"] = _record_runs(stage / "rollouts.npz", mc, paths, time.perf_counter() - t, seed=seed)
         m = summary["monte_carlo"]["metric"]
         log(f"Monte Carlo: {rollouts} rollouts, metric mean {m['mean']:.4g}, median {m['median']}, "
             f"diverged {summary['monte_carlo']['diverged']}")
@@ -57,66 +94,37 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
             t = time.perf_counter()
             rh, info = receding_horizon(prob, sol, loaded.receding["replan_every"], rollouts, seed=seed,
                                         method=s.method, max_iterations=loaded.receding.get("max_iterations", 30))
-            summary["receding_horizon"] = _record_runs(out / "receding.npz", rh, time.perf_counter() - t, **info)
+            summary["receding_horizon"] = _record_runs(stage / "receding.npz", rh, rh.states[:N_PATHS],
+                                                       time.perf_counter() - t, **info)
             r = summary["receding_horizon"]["metric"]
             log(f"receding horizon (re-plan every {info['replan_every']} steps): metric mean {r['mean']:.4g}, "
                 f"median {r['median']}, {info['replans']} re-plans in {info['solve_seconds']:.1f} s")
-    write_json(out / "summary.json", summary)
-    draw(out, loaded)
+    write_json(stage / "summary.json", summary)
+    _draw_into(stage, set(p.name for p in stage.iterdir()))
     return summary
 
 
-def _record_runs(path: Path, result, seconds: float, **extra) -> dict:
-    """Store a Monte Carlo result (per-rollout metric and cost, up to 50 paths) and summarize it."""
-    write_npz(path, metric=result.metric, cost=result.cost, diverged=result.diverged,
-              paths=result.states[: min(result.n_rollouts, 50)])
+def _record_runs(path: Path, result, paths, seconds: float, **extra) -> dict:
+    """Store a Monte Carlo result (per-rollout metric and cost, a few paths) and summarize it."""
+    write_npz(path, metric=result.metric, cost=result.cost, diverged=result.diverged, paths=paths)
     return {**extra, "rollouts": result.n_rollouts, "diverged": int(result.diverged.sum()),
             "metric": result.summary(result.metric), "cost": result.summary(result.cost), "seconds": seconds}
 
 
-def _load_dir(out: Path):
-    loaded = problem_file.load(out / "problem.toml")
-    with np.load(out / "solution.npz") as d:
-        sol = {k: d[k] for k in d.files}
-    return loaded, sol
-
-
-def draw(out: Path, loaded=None) -> list[Path]:
-    """(Re)draw the figures of a solve directory from its files."""
-    out = Path(out)
-    if loaded is None:
-        loaded, _ = _load_dir(out)
-    with np.load(out / "solution.npz") as d:
-        x, u, t = d["x"], d["u"], d["t"]
-    prob = loaded.problem
+def _write_figure_data(stage: Path, prob, method: str) -> None:
+    """What drawing needs, as plain data, so that ``plot``/``animate`` never rebuild the problem
+    (which would import a user's model module) and need no image file beside the folder."""
     lengths = np.asarray(prob.basis.lengths)
-    groups = [list(g[:2]) for g in prob.agent_explored]
-    ex = groups[0]
-    written = []
+    info = {"method": method, "lengths": lengths.tolist(), "K": int(prob.basis.K), "dim": int(prob.basis.dim),
+            "explored": [list(map(int, g)) for g in prob.agent_explored], "sensor_dim": int(prob.sensor_dim)}
+    write_json(stage / "figure.json", info)
     if prob.basis.dim >= 2:
-        pdf = _pdf_2d(prob)
-        named = {"nominal path": x[:, ex]} if len(groups) == 1 else \
-            {f"agent {j + 1}": x[:, g] for j, g in enumerate(groups)}
-        written += plots.save(plots.path_figure(pdf, lengths[:2], named,
-                                                title=f"{ {'sddp': 'S-DDP', 'ddp': 'DDP'}[loaded.solver.method]} path over the density"),
-                              out, "path")
-    written += plots.save(plots.history_figure(t, x[:, : prob.sensor_dim], u), out, "histories")
-    if (out / "rollouts.npz").exists() and prob.basis.dim >= 2:
-        with np.load(out / "rollouts.npz") as d:
-            paths, metric = d["paths"], d["metric"]
-        written += plots.save(plots.rollouts_figure(_pdf_2d(prob), lengths[:2], x[:, ex], paths[:, :, ex],
-                                                    metric), out, "rollouts")
-    if (out / "receding.npz").exists() and (out / "rollouts.npz").exists():
-        with np.load(out / "rollouts.npz") as a, np.load(out / "receding.npz") as b:
-            data = {(0, "ddp"): a["metric"], (0, "sddp"): b["metric"]}
-        fig = plots.box_figure(data, [0], "ergodic metric (21)", "Fixed gains vs receding-horizon re-planning",
-                               labels=("fixed gains", "re-planning"))
-        written += plots.save(fig, out, "receding")
-    return written
+        write_npz(stage / "density.npz", grid=plots.density_grid(_pdf_2d(prob), lengths[:2]))
 
 
 def _pdf_2d(prob):
     """The density on the first two explored coordinates (other coordinates at mid-domain)."""
+    import jax.numpy as jnp
     lengths = np.asarray(prob.basis.lengths)
 
     def pdf(points):
@@ -128,17 +136,69 @@ def _pdf_2d(prob):
     return pdf
 
 
+def _open(out: Path) -> Folder:
+    folder = Folder.open(out, "solve", label="dir", create=False)
+    try:
+        folder.require_complete()
+        for name in ("solution.npz", "figure.json"):
+            if not folder.has(name):
+                raise StoreError(f"dir: {folder.path} lacks {name}; run solve again")
+    except BaseException:
+        folder.close()
+        raise
+    return folder
+
+
+def draw(out: Path) -> list[Path]:
+    """(Re)draw the figures of a solve folder from its data files (no user code runs)."""
+    with _open(out) as folder:
+        written = _draw_into(folder.path, set(folder.files))
+        folder.record(*written)
+    return written
+
+
+def _draw_into(out: Path, files: set) -> list[Path]:
+    info = read_json(out / "figure.json")
+    sol = read_npz(out / "solution.npz", ("x", "u", "t"))
+    x, u, t = sol["x"], sol["u"], sol["t"]
+    lengths = np.asarray(info["lengths"])
+    groups = [g[:2] for g in info["explored"]]
+    ex = groups[0]
+    density = read_npz(out / "density.npz", ("grid",))["grid"] if info["dim"] >= 2 else None
+    written = []
+    if density is not None:
+        named = {"nominal path": x[:, ex]} if len(groups) == 1 else \
+            {f"agent {j + 1}": x[:, g] for j, g in enumerate(groups)}
+        title = f"{ {'sddp': 'S-DDP', 'ddp': 'DDP'}.get(info['method'], info['method'])} path over the density"
+        written += plots.save(plots.path_figure(density, lengths[:2], named, title=title), out, "path")
+    written += plots.save(plots.history_figure(t, x[:, : info["sensor_dim"]], u), out, "histories")
+    if "rollouts.npz" in files and density is not None:
+        d = read_npz(out / "rollouts.npz", ("paths", "metric"))
+        written += plots.save(plots.rollouts_figure(density, lengths[:2], x[:, ex], d["paths"][:, :, ex],
+                                                    d["metric"]), out, "rollouts")
+    if "receding.npz" in files and "rollouts.npz" in files:
+        data = {(0, "ddp"): read_npz(out / "rollouts.npz", ("metric",))["metric"],
+                (0, "sddp"): read_npz(out / "receding.npz", ("metric",))["metric"]}
+        fig = plots.box_figure(data, [0], "ergodic metric (21)", "Fixed gains vs receding-horizon re-planning",
+                               labels=("fixed gains", "re-planning"))
+        written += plots.save(fig, out, "receding")
+    return written
+
+
 def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
     """A GIF of the path drawing itself beside the time-averaged distribution from c_k(t)."""
-    out = Path(out)
-    loaded, sol = _load_dir(out)
-    prob = loaded.problem
-    if prob.basis.dim != 2:
-        raise ValueError("animate: only 2-D domains can be animated")
-    path = plots.coverage_animation(prob, sol["x"], sol["t"], out / "coverage.gif", frames=frames, fps=fps)
+    with _open(out) as folder:
+        info = read_json(folder.path / "figure.json")
+        if info["dim"] != 2:
+            raise ValueError("animate: only 2-D domains can be animated")
+        sol = read_npz(folder.path / "solution.npz", ("x", "t"))
+        density = read_npz(folder.path / "density.npz", ("grid",))["grid"]
+        basis = FourierBasis(info["lengths"], info["K"])
+        path = plots.coverage_animation(basis, info["explored"], density, sol["x"], sol["t"],
+                                        folder.file("coverage.gif"), frames=frames, fps=fps)
     return path
 
 
 def summary_line(out: Path) -> str:
-    s = json.loads((Path(out) / "summary.json").read_text())
+    s = read_json(Path(out) / "summary.json")
     return f"cost {s['cost']:.5g}, metric {s['metric']:.5g}, {s['iterations']} iterations ({s['status']})"

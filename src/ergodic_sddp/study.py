@@ -18,10 +18,7 @@ finished solves and cells. A different configuration in a used DIR is refused.
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 import platform
-import shutil
 import time
 from pathlib import Path
 
@@ -33,6 +30,7 @@ from .dynamics import unicycle
 from .problem import ErgodicProblem
 from .simulate import simulate, summarize
 from .solver import Solution, solve
+from .store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
@@ -98,25 +96,7 @@ def initial_guess(config: StudyConfig) -> np.ndarray:
     return np.tile(np.asarray(config.guess, dtype=np.float64), (config.horizon, 1))
 
 
-# --- atomic files ---------------------------------------------------------------------
-def _atomic(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        write(fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def write_json(path: Path, data) -> None:
-    _atomic(Path(path), lambda fh: fh.write(json.dumps(data, indent=2, allow_nan=False).encode()))
-
-
-def write_npz(path: Path, **arrays) -> None:
-    _atomic(Path(path), lambda fh: np.savez(fh, **arrays))
-
-
+# --- the store ------------------------------------------------------------------------
 def versions() -> dict:
     import jax
     import matplotlib
@@ -125,31 +105,57 @@ def versions() -> dict:
             "matplotlib": matplotlib.__version__, "python": platform.python_version()}
 
 
+def _code_versions() -> dict:
+    """The versions that can change a number (not matplotlib's, not Python's)."""
+    v = versions()
+    return {k: v[k] for k in ("ergodic_sddp", "jax", "numpy")}
+
+
 class ConfigMismatch(RuntimeError):
     pass
 
 
-def prepare_directory(out: Path, config: StudyConfig, force: bool) -> None:
-    """Create DIR or check that it holds a run of the same configuration."""
-    out = Path(out)
-    cfg_path = out / "config.json"
-    if cfg_path.exists():
-        old = json.loads(cfg_path.read_text())
-        if old.get("study") != config.to_json():
+def prepare_directory(out: Path, config: StudyConfig, force: bool) -> Folder:
+    """Open (and lock) the study store ``out``: new, empty, or one this study wrote.
+
+    A store holding another configuration is refused, or with ``force`` emptied of the files
+    its manifest lists (nothing else). A folder that is not a study store is always refused."""
+    folder = Folder.open(out, "study", label="--out")
+    try:
+        cfg = {"study": config.to_json(), "versions": versions()}
+        old = read_json(folder.path / "config.json") if folder.has("config.json") else None
+        if old is not None and old.get("study") != cfg["study"]:
             if not force:
-                changed = sorted(k for k in config.to_json() if old.get("study", {}).get(k) != config.to_json()[k])
+                changed = sorted(k for k in cfg["study"] if old.get("study", {}).get(k) != cfg["study"][k])
                 raise ConfigMismatch(
                     f"{out} holds results of a different configuration (differs in: {', '.join(changed)}); "
                     "use another --out or pass --force to discard them")
-            shutil.rmtree(out)
-    if not cfg_path.exists():
-        write_json(cfg_path, {"study": config.to_json(), "versions": versions()})
-    for stale in out.rglob(".*.tmp*"):  # left by a run killed while writing
-        stale.unlink()
+            folder.remove_all()
+        folder.write_json("config.json", cfg)
+    except BaseException:
+        folder.close()
+        raise
+    return folder
 
 
 def _tag(sigma: float) -> str:
-    return f"{sigma:.4f}".rstrip("0").rstrip(".").replace(".", "p")
+    """A readable, exact name for sigma: 0.3 -> 0p3, 0.30001 -> 0p30001 (repr round-trips)."""
+    return repr(float(sigma)).replace(".", "p").replace("-", "m").replace("+", "")
+
+
+# Configuration fields that only the Monte Carlo reads: a solve does not depend on them.
+_MONTE_CARLO_FIELDS = ("sigmas", "rollouts", "seed", "substeps")
+
+
+def _solution_key(config: StudyConfig, algorithm: str, sigma: float | None) -> str:
+    fields = {k: v for k, v in config.to_json().items() if k not in _MONTE_CARLO_FIELDS}
+    return digest({"config": fields, "algorithm": algorithm, "sigma": sigma, "versions": _code_versions()})
+
+
+def _solution_name(config: StudyConfig, algorithm: str, sigma: float | None) -> str:
+    """Named by what produced it, so a changed configuration never finds an old file."""
+    stem = "ddp" if algorithm == "ddp" else f"sddp_sigma{_tag(sigma)}"
+    return f"solutions/{stem}_{_solution_key(config, algorithm, sigma)}.npz"
 
 
 # --- solves ---------------------------------------------------------------------------
@@ -162,25 +168,20 @@ def save_solution(path: Path, sol: Solution) -> None:
     write_npz(path, **{k: np.asarray(getattr(sol, k)) for k in _SOLUTION_FIELDS})
 
 
-def _solution_path(out: Path, algorithm: str, sigma: float | None) -> Path:
-    name = "ddp.npz" if algorithm == "ddp" else f"sddp_sigma{_tag(sigma)}.npz"
-    return Path(out) / "solutions" / name
-
-
 def load_solution(path: Path) -> Solution:
-    with np.load(path) as d:
-        return Solution(x=d["x"], u=d["u"], K=d["K"], cost=float(d["cost"]), expected_cost=float(d["expected_cost"]),
-                        iterations=int(d["iterations"]), converged=bool(d["converged"]), status=str(d["status"]),
-                        history=[], method=str(d["method"]), solve_seconds=float(d["solve_seconds"]))
+    d = read_npz(path, _SOLUTION_FIELDS)
+    return Solution(x=d["x"], u=d["u"], K=d["K"], cost=float(d["cost"]), expected_cost=float(d["expected_cost"]),
+                    iterations=int(d["iterations"]), converged=bool(d["converged"]), status=str(d["status"]),
+                    history=[], method=str(d["method"]), solve_seconds=float(d["solve_seconds"]))
 
 
-def solve_or_load(out: Path, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print) -> Solution:
-    path = _solution_path(out, algorithm, sigma if algorithm == "sddp" else None)
-    if path.exists():
-        return load_solution(path)
+def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print) -> Solution:
+    name = _solution_name(config, algorithm, sigma if algorithm == "sddp" else None)
+    if folder.has(name):
+        return load_solution(folder.path / name)
     problem = build_problem(config, sigma)
     sol = solve(problem, u_init, method=algorithm, max_iterations=config.max_iterations, tolerance=config.tolerance)
-    save_solution(path, sol)
+    save_solution(folder.file(name), sol)
     label = "DDP" if algorithm == "ddp" else f"S-DDP sigma={sigma:g}"
     log(f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
         f"expected {sol.expected_cost:.4f} ({sol.status})")
@@ -188,9 +189,19 @@ def solve_or_load(out: Path, config: StudyConfig, algorithm: str, sigma: float, 
 
 
 # --- cells ----------------------------------------------------------------------------
-def _cell_paths(out: Path, sigma: float, algorithm: str):
-    stem = Path(out) / "cells" / f"sigma{_tag(sigma)}_{algorithm}"
-    return stem.with_suffix(".json"), stem.with_suffix(".npz")
+def _cell_names(config: StudyConfig, sigma: float, seed: int, algorithm: str):
+    """A cell is named by a hash of everything that produced it: the configuration, sigma
+    exactly, the seed it used, the algorithm and the code's versions."""
+    fields = {k: v for k, v in config.to_json().items() if k != "sigmas"}
+    key = digest({"config": fields, "sigma": sigma, "seed": seed, "algorithm": algorithm,
+                  "versions": _code_versions()})
+    stem = f"cells/sigma{_tag(sigma)}_{algorithm}_{key}"
+    return f"{stem}.json", f"{stem}.npz"
+
+
+def _cell_seed(config: StudyConfig, sigma_index: int) -> int:
+    # Common random numbers: both algorithms at the same sigma use the same seed.
+    return int(config.seed) * 1000 + sigma_index
 
 
 def nominal_stats(problem: ErgodicProblem, nominal: Solution) -> dict:
@@ -202,24 +213,24 @@ def nominal_stats(problem: ErgodicProblem, nominal: Solution) -> dict:
             "status": nominal.status, "solve_seconds": nominal.solve_seconds}
 
 
-def run_cell(out: Path, config: StudyConfig, sigma: float, sigma_index: int, algorithm: str, nominal: Solution,
-             progress=None) -> dict:
-    json_path, npz_path = _cell_paths(out, sigma, algorithm)
-    if json_path.exists() and npz_path.exists():
-        return json.loads(json_path.read_text())
+def run_cell(folder: Folder, config: StudyConfig, sigma: float, sigma_index: int, algorithm: str,
+             nominal: Solution, progress=None) -> dict:
+    seed = _cell_seed(config, sigma_index)
+    json_name, npz_name = _cell_names(config, sigma, seed, algorithm)
+    if folder.has(json_name) and folder.has(npz_name):
+        read_npz(folder.path / npz_name, ("metric", "cost", "diverged"))  # a damaged file is reported here
+        return read_json(folder.path / json_name)
     problem = build_problem(config, sigma)
-    # Common random numbers: both algorithms at the same sigma use the same seed.
-    seed = int(config.seed) * 1000 + sigma_index
     mc = simulate(problem, nominal, config.rollouts, seed=seed, feedback="states", substeps=config.substeps,
                   store_states=False, batch_size=min(config.rollouts, 1000), progress=progress)
     metric = mc.terms["metric"]
     cost = mc.terms["metric"] + mc.terms["control"]  # eq. (22): metric (21) + control cost
-    write_npz(npz_path, metric=metric, cost=cost, diverged=mc.diverged)
-    cell = {"sigma": sigma, "algorithm": algorithm, "rollouts": config.rollouts, "seed": seed,
+    folder.write_npz(npz_name, metric=metric, cost=cost, diverged=mc.diverged)
+    cell = {"sigma": sigma, "algorithm": algorithm, "rollouts": config.rollouts, "seed": seed, "file": npz_name,
             "diverged": int(mc.diverged.sum()),
             "metric": _stats(metric), "cost": _stats(cost), "expected_cost": nominal.expected_cost,
             "nominal": nominal_stats(problem, nominal)}
-    write_json(json_path, cell)
+    folder.write_json(json_name, cell)
     return cell
 
 
@@ -292,19 +303,34 @@ def claims_table(claims: list[dict]) -> str:
 
 
 # --- the run --------------------------------------------------------------------------
+def check_resources(config: StudyConfig, out: Path) -> None:
+    """Refuse, before any work, a study whose rollouts would not fit in memory or on disk.
+
+    Per rollout and cell: ~250 bytes of memory while a cell runs (per-rollout terms, their
+    concatenation and the sorted copies of the statistics), 16 bytes per cell kept for the
+    figures, and ~80 bytes of disk (17 in the cell file, ~60 in rollouts.csv)."""
+    cells = 2 * len(config.sigmas)
+    check_fits("--rollouts", memory=config.rollouts * (250 + 16 * cells) + 200e6,
+               disk=config.rollouts * cells * 80, folder=out)
+
+
 def run_study(config: StudyConfig, out: Path, force: bool = False, progress: bool = True, figures: bool = True,
               log=print) -> dict:
     """Run (or resume) the study in ``out``; returns the summary dictionary."""
+    check_resources(config, out)
+    with prepare_directory(out, config, force) as folder:
+        return _run(folder, config, progress, figures, log)
+
+
+def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log) -> dict:
     from tqdm.auto import tqdm
 
-    out = Path(out)
     start = time.perf_counter()
-    prepare_directory(out, config, force)
     sigmas = list(config.sigmas)
     guess = initial_guess(config)
     bar = tqdm(total=1 + len(sigmas), desc="solves", unit="solve", disable=not progress)
     write = bar.write if progress else log
-    ddp = solve_or_load(out, config, "ddp", 0.0, guess, log=write)
+    ddp = solve_or_load(folder, config, "ddp", 0.0, guess, log=write)
     bar.update()
     nominals = {}
     for s in sigmas:
@@ -312,10 +338,10 @@ def run_study(config: StudyConfig, out: Path, force: bool = False, progress: boo
             # With sigma = 0 the S-DDP iteration is the DDP iteration, step for step (the noise
             # columns vanish), so the DDP solution is reused instead of recomputed.
             nominals[s] = ddp
-            save_solution(_solution_path(out, "sddp", s), ddp)
+            save_solution(folder.file(_solution_name(config, "sddp", s)), ddp)
         else:
             u0 = ddp.u if config.warm_start else guess
-            nominals[s] = solve_or_load(out, config, "sddp", s, u0, log=write)
+            nominals[s] = solve_or_load(folder, config, "sddp", s, u0, log=write)
         bar.update()
     bar.close()
     cells = []
@@ -329,7 +355,7 @@ def run_study(config: StudyConfig, out: Path, force: bool = False, progress: boo
                 bar.update(d - done[0])
                 done[0] = d
 
-            cell = run_cell(out, config, s, i, algorithm, nominal, progress=tick)
+            cell = run_cell(folder, config, s, i, algorithm, nominal, progress=tick)
             bar.update(config.rollouts - done[0])
             cells.append(cell)
             m, c = cell["metric"], cell["cost"]
@@ -337,25 +363,58 @@ def run_study(config: StudyConfig, out: Path, force: bool = False, progress: boo
                   f"median {_fmt(m['median'])} | cost mean {_fmt(c['mean'])} | diverged {cell['diverged']}/{cell['rollouts']}")
     bar.close()
     claims = evaluate_claims(cells, config)
-    config_json = json.loads((out / "config.json").read_text())
+    config_json = read_json(folder.path / "config.json")
     summary = {"config": {**config_json["study"], "versions": config_json["versions"],
                           "horizon": config.horizon, "machine": platform.platform()},
-               "cells": cells, "claims": claims}
-    write_json(out / "summary.json", summary)
-    write_rollouts_csv(out, cells)
+               "cells": cells, "claims": claims,
+               "nominals": {repr(float(s)): _solution_name(config, "sddp", s) for s in sigmas}}
+    folder.write_json("summary.json", summary)
+    write_rollouts_csv(folder, cells)
     if figures:
-        from . import plots
-        plots.study_figures(out)
+        _draw(folder)
     summary["wall_seconds"] = time.perf_counter() - start
     log("\n" + claims_table(claims))
     return summary
 
 
-def write_rollouts_csv(out: Path, cells: list[dict]) -> None:
-    rows = ["sigma,algorithm,rollout,metric,cost,diverged"]
-    for cell in cells:
-        _, npz = _cell_paths(out, cell["sigma"], cell["algorithm"])
-        with np.load(npz) as d:
-            for r, (m, c, dv) in enumerate(zip(d["metric"], d["cost"], d["diverged"])):
-                rows.append(f"{cell['sigma']:g},{cell['algorithm']},{r},{m!r},{c!r},{int(dv)}")
-    _atomic(Path(out) / "rollouts.csv", lambda fh: fh.write(("\n".join(rows) + "\n").encode()))
+def write_rollouts_csv(folder: Folder, cells: list[dict]) -> None:
+    """One row per rollout, plain decimal numbers (``repr`` of a Python float reads back exactly),
+    written cell by cell so that memory does not grow with the number of rows."""
+    def write(fh):
+        fh.write(b"sigma,algorithm,rollout,metric,cost,diverged\n")
+        for cell in cells:
+            d = read_npz(folder.path / cell["file"], ("metric", "cost", "diverged"))
+            label = f"{float(cell['sigma']):g},{cell['algorithm']}"
+            fh.write("".join(f"{label},{r},{float(m)!r},{float(c)!r},{int(dv)}\n"
+                             for r, (m, c, dv) in enumerate(zip(d["metric"].tolist(), d["cost"].tolist(),
+                                                                 d["diverged"].tolist()))).encode())
+    folder.write_with("rollouts.csv", write)
+
+
+# --- figures --------------------------------------------------------------------------
+def draw_figures(out: Path) -> list[Path]:
+    """Redraw Figs. 2-6 of a finished study store from its files (``ergodic-sddp plot``)."""
+    with Folder.open(out, "study", label="dir", create=False) as folder:
+        return _draw(folder)
+
+
+def _draw(folder: Folder) -> list[Path]:
+    from . import plots
+
+    if not folder.has("summary.json"):
+        raise StoreError(f"dir: {folder.path} holds no finished study (no summary.json); run reproduce first")
+    summary = read_json(folder.path / "summary.json")
+    fields = set(StudyConfig.__dataclass_fields__)
+    config = StudyConfig(**{k: tuple(v) if isinstance(v, list) else v
+                            for k, v in summary["config"].items() if k in fields})
+    metric, cost = {}, {}
+    for c in summary["cells"]:
+        d = read_npz(folder.path / c["file"], ("metric", "cost"))
+        metric[(c["sigma"], c["algorithm"])], cost[(c["sigma"], c["algorithm"])] = d["metric"], d["cost"]
+    nominal_x = {float(s): load_solution(folder.path / name).x for s, name in summary["nominals"].items()}
+    problem = build_problem(config, 0.0)
+    t = np.arange(config.horizon + 1) * config.dt
+    written = plots.study_figures(folder.path, metric, cost, nominal_x, t, problem.density.pdf,
+                                  np.asarray(problem.basis.lengths), config.density_mean, config.density_std)
+    folder.record(*written)
+    return written

@@ -1,0 +1,357 @@
+"""Files on disk, in one place: atomic writes, safe reads, and result folders we own.
+
+Every file is written under a temporary name in its own folder and then renamed over the
+target (``os.replace``). A reader therefore sees the old file or the new one, never half of
+one, a run killed while writing leaves only a temporary file, and a symbolic link at the
+target is replaced by the new file instead of being followed (the file it pointed to is not
+touched).
+
+A result folder (the study store of ``reproduce``, the folder of ``solve``) carries a
+manifest, ``manifest.json``, listing every file ergodic-sddp wrote there. Only those files are
+ever removed; a folder that is neither new, empty nor ours is refused. A lock file
+(``.lock``, via :mod:`filelock`) keeps a second process out while one works in the folder.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import secrets
+import shutil
+import socket
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+MANIFEST = "manifest.json"
+LOCK = ".lock"
+_TMP = ".ergodic-tmp"        # suffix of our temporary files
+_STAGING = ".staging-"       # prefix of our staging folders
+FORMAT = 1
+
+
+class StoreError(ValueError):
+    """A result folder or file that cannot be used; the message is one line for the user."""
+
+
+# --- atomic files ---------------------------------------------------------------------
+def _owner() -> str:
+    """A random token, then who writes: ``token.pid@host`` (parsed by :func:`_owner_alive`)."""
+    return f"{secrets.token_hex(4)}.{os.getpid()}@{socket.gethostname()}"
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """Yield a temporary path beside ``path``; on success rename it over ``path``.
+
+    For writers that want a file name (matplotlib's animation writer); on an error the
+    temporary file is removed and ``path`` is left as it was."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # The suffix is kept last: some writers pick the format from it (Pillow for a .gif).
+    tmp = path.with_name(f".{path.stem}.{_owner()}{_TMP}{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def atomic_write(path, write) -> None:
+    """Write ``path`` atomically: ``write(fh)`` fills a new binary file, which then replaces it."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "xb") as fh:  # "x": a fresh file, never an existing one or a link's target
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def write_text(path, text: str) -> None:
+    atomic_write(path, lambda fh: fh.write(text.encode()))
+
+
+def write_json(path, data) -> None:
+    write_text(path, json.dumps(data, indent=2, allow_nan=False))
+
+
+def write_npz(path, **arrays) -> None:
+    atomic_write(path, lambda fh: np.savez(fh, **arrays))
+
+
+def copy_file(source, path) -> None:
+    atomic_write(path, lambda fh: fh.write(Path(source).read_bytes()))
+
+
+# --- safe reads -----------------------------------------------------------------------
+def read_json(path):
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise StoreError(f"{path}: unreadable ({_reason(exc)}); delete it or use another folder") from None
+
+
+def read_npz(path, keys=None) -> dict:
+    """All arrays of an ``.npz`` file (or ``keys`` of them), without pickles; a damaged file is one line."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            missing = [k for k in (keys or ()) if k not in d.files]
+            if missing:
+                raise StoreError(f"{path}: lacks {', '.join(missing)}; delete it to recompute")
+            return {k: d[k] for k in (keys or d.files)}
+    except StoreError:
+        raise
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+        raise StoreError(f"{path}: empty, truncated or not an .npz file ({_reason(exc)}); "
+                         "delete it to recompute") from None
+
+
+def _reason(exc) -> str:
+    text = getattr(exc, "strerror", None) or str(exc)
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def digest(data) -> str:
+    """A short hash of JSON-able ``data``: floats enter exactly (0.3 and 0.30001 differ)."""
+    text = json.dumps(data, sort_keys=True, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+# --- what fits on this machine --------------------------------------------------------
+def _available_memory() -> int:
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
+
+
+def size_text(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return ""
+
+
+def check_fits(option: str, memory: float, disk: float = 0.0, folder=None) -> None:
+    """Refuse, before allocating anything, work whose estimated memory or disk use does not fit."""
+    free = _available_memory()
+    if memory > free:
+        raise ValueError(f"{option}: needs about {size_text(memory)} of memory, more than the "
+                         f"{size_text(free)} available; ask for less")
+    if disk and folder is not None:
+        existing = Path(folder)
+        while not existing.exists():
+            existing = existing.parent
+        room = shutil.disk_usage(existing).free
+        if disk > room:
+            raise ValueError(f"{option}: needs about {size_text(disk)} of disk, more than the "
+                             f"{size_text(room)} free at {existing}; ask for less")
+
+
+# --- result folders -------------------------------------------------------------------
+def _owner_alive(name: str) -> bool:
+    """Our temporary names end in ``pid@host``; one of this host whose process is gone is stale."""
+    stem = name.split(_TMP)[0]
+    pid_part, _, host = stem.rpartition("@")
+    pid = pid_part.rpartition(".")[2]
+    if host != socket.gethostname() or not pid.isdigit():
+        return True  # another machine's, or not one of ours: leave it alone
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class Folder:
+    """A result folder of one ``kind`` (``"study"`` or ``"solve"``), held under its lock.
+
+    Use as a context manager: ``with Folder.open(path, "study", label="--out") as folder:``.
+    ``label`` names the folder in error messages in the user's terms.
+    """
+
+    def __init__(self, path: Path, kind: str, label: str):
+        self.path, self.kind, self.label = Path(path), kind, label
+        self._lock = None
+        self._manifest = None
+
+    # -- opening -------------------------------------------------------------------
+    @classmethod
+    def open(cls, path, kind: str, label: str = "folder", create: bool = True) -> "Folder":
+        folder = cls(path, kind, label)
+        folder._check(create)
+        folder._acquire()
+        try:
+            folder._load_or_create()
+            folder._remove_stale()
+        except BaseException:
+            folder.close()
+            raise
+        return folder
+
+    def _check(self, create: bool) -> None:
+        p = self.path
+        if p.exists() and not p.is_dir():
+            raise StoreError(f"{self.label}: {p} is a file, not a folder")
+        if not p.exists():
+            if not create:
+                raise StoreError(f"{self.label}: {p} does not exist")
+            p.mkdir(parents=True)
+            return
+        if (p / MANIFEST).exists():
+            return
+        foreign = [c.name for c in p.iterdir() if c.name != LOCK and _TMP not in c.name]
+        if foreign or not create:
+            raise StoreError(f"{self.label}: {p} was not written by ergodic-sddp (no {MANIFEST}) and is not "
+                             "empty; nothing there is touched: choose a new or empty folder")
+
+    def _acquire(self) -> None:
+        from filelock import FileLock, Timeout
+        lock = FileLock(str(self.path / LOCK))
+        try:
+            lock.acquire(timeout=0)
+        except Timeout:
+            raise StoreError(f"{self.label}: {self.path} is in use by another ergodic-sddp process; "
+                             "wait for it to finish or choose another folder") from None
+        self._lock = lock
+
+    def _load_or_create(self) -> None:
+        path = self.path / MANIFEST
+        if not path.exists():
+            self._manifest = {"format": "ergodic-sddp", "version": FORMAT, "kind": self.kind, "complete": True,
+                              "files": []}
+            self._save()
+            return
+        m = read_json(path)
+        if not isinstance(m, dict) or m.get("format") != "ergodic-sddp" or not isinstance(m.get("files"), list):
+            raise StoreError(f"{self.label}: {path} is not an ergodic-sddp manifest; nothing was touched")
+        if m.get("kind") != self.kind:
+            raise StoreError(f"{self.label}: {self.path} holds a `{m.get('kind')}` result, not a `{self.kind}` one; "
+                             "choose another folder")
+        if m.get("version") != FORMAT:
+            raise StoreError(f"{self.label}: {self.path} was written by another version of ergodic-sddp "
+                             f"(store format {m.get('version')}); choose another folder")
+        self._manifest = m
+
+    def _remove_stale(self) -> None:
+        """Temporary files and staging folders of runs that were killed (never those of a live run)."""
+        for p in list(self.path.rglob(f"*{_TMP}*")) + list(self.path.glob(f"{_STAGING}*")):
+            if _owner_alive(p.name):
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink(missing_ok=True)
+
+    def close(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- the manifest --------------------------------------------------------------
+    @property
+    def files(self) -> list[str]:
+        return list(self._manifest["files"])
+
+    @property
+    def complete(self) -> bool:
+        return bool(self._manifest.get("complete", True))
+
+    def _save(self) -> None:
+        write_json(self.path / MANIFEST, self._manifest)
+
+    def record(self, *paths) -> None:
+        """Add files (absolute or relative to the folder) to the manifest: they are ours."""
+        names = set(self._manifest["files"])
+        new = {str(Path(p).resolve().relative_to(self.path.resolve())) if Path(p).is_absolute() else str(p)
+               for p in paths} - names
+        if new:
+            self._manifest["files"] = sorted(names | new)
+            self._save()
+
+    def has(self, name: str) -> bool:
+        return name in self._manifest["files"] and (self.path / name).exists()
+
+    def file(self, name: str) -> Path:
+        """The path of ``name``, recorded first: a run killed after this leaves nothing unlisted."""
+        self.record(name)
+        return self.path / name
+
+    # -- writers that record -------------------------------------------------------
+    def write_json(self, name: str, data) -> Path:
+        write_json(self.file(name), data)
+        return self.path / name
+
+    def write_npz(self, name: str, **arrays) -> Path:
+        write_npz(self.file(name), **arrays)
+        return self.path / name
+
+    def write_with(self, name: str, write) -> Path:
+        atomic_write(self.file(name), write)
+        return self.path / name
+
+    # -- removing our own files ----------------------------------------------------
+    def remove_all(self) -> None:
+        """Delete every file of the manifest (links themselves, never what they point to), then
+        the folders they leave empty. Nothing unlisted is touched."""
+        for name in self._manifest["files"]:
+            p = self.path / name
+            if p.is_symlink() or p.is_file():
+                p.unlink()
+        for name in sorted({str(Path(n).parent) for n in self._manifest["files"]}, key=len, reverse=True):
+            if name != ".":
+                with contextlib.suppress(OSError):  # not empty (a file of the user's): kept
+                    (self.path / name).rmdir()
+        self._manifest["files"] = []
+        self._manifest["complete"] = True
+        self._save()
+
+    # -- replacing a whole result set ----------------------------------------------
+    @contextlib.contextmanager
+    def staging(self):
+        """A fresh staging folder inside this one; yields its path. Fill it, then :meth:`switch`.
+        If the block fails, the staging folder is removed and the current set stays as it was."""
+        stage = self.path / f"{_STAGING}{_owner()}"
+        stage.mkdir()
+        try:
+            yield stage
+        finally:
+            if stage.exists():
+                shutil.rmtree(stage)
+
+    def switch(self, stage: Path) -> None:
+        """Make the files of ``stage`` the folder's result set; files of the old set not in the
+        new one are removed. Marked incomplete while the renames run, so a kill in between is
+        detected instead of showing a mixed set."""
+        new = sorted(str(p.relative_to(stage)) for p in stage.rglob("*") if p.is_file())
+        old = self.files
+        self._manifest.update(files=sorted(set(old) | set(new)), complete=False)
+        self._save()
+        for name in new:
+            (self.path / name).parent.mkdir(parents=True, exist_ok=True)
+            os.replace(stage / name, self.path / name)
+        for name in set(old) - set(new):
+            p = self.path / name
+            if p.is_symlink() or p.is_file():
+                p.unlink()
+        self._manifest.update(files=new, complete=True)
+        self._save()
+
+    def require_complete(self) -> None:
+        if not self.complete:
+            raise StoreError(f"{self.label}: {self.path} holds an incomplete result set (a run was interrupted "
+                             "while replacing it); run it again")
