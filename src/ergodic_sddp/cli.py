@@ -114,7 +114,9 @@ def _add_user_commands(sub):
     p = sub.add_parser("solve", help="solve one ergodic problem described by a TOML file",
                        description="Solve the problem in FILE and write the solution, a summary and figures to "
                                    "--out. Sections: [domain] [density] [dynamics] [noise] [cost] [horizon] "
-                                   "[initial] [solver]; `ergodic-sddp init` writes a commented example.")
+                                   "[initial] [solver]; `ergodic-sddp init` writes a commented example. A "
+                                   "dynamics.model = \"module:function\" is imported and called: run only files "
+                                   "you trust. --out must be new, empty or an earlier solve folder.")
     p.add_argument("file", type=Path, help="problem file (TOML)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
     p.add_argument("--rollouts", type=_count, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")

@@ -51,8 +51,10 @@ def box_stats(values: np.ndarray) -> dict:
     ranked = np.sort(np.where(np.isfinite(v), v, np.inf))
     q1, med, q3 = (_quantile(ranked, q) for q in (0.25, 0.5, 0.75))
     finite = ranked[np.isfinite(ranked)]
-    iqr = q3 - q1
-    lo = finite[finite >= q1 - 1.5 * iqr].min() if finite.size else np.nan
+    with np.errstate(invalid="ignore"):  # inf - inf when both quartiles are infinite
+        iqr = q3 - q1
+    lo_pool = finite[finite >= q1 - 1.5 * iqr] if np.isfinite(iqr) else finite  # > 75 % diverged: no IQR
+    lo = lo_pool.min() if lo_pool.size else np.nan
     hi_pool = finite[finite <= q3 + 1.5 * iqr] if np.isfinite(iqr) else finite
     hi = hi_pool.max() if hi_pool.size else np.nan
     return {"med": med, "q1": q1, "q3": q3, "whislo": lo, "whishi": hi,

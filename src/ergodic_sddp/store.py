@@ -208,10 +208,12 @@ class Folder:
             return
         if (p / MANIFEST).exists():
             return
+        if not create:
+            raise StoreError(f"{self.label}: {p} is not an ergodic-sddp {self.kind} folder (no {MANIFEST})")
         foreign = [c.name for c in p.iterdir() if c.name != LOCK and _TMP not in c.name]
-        if foreign or not create:
-            raise StoreError(f"{self.label}: {p} was not written by ergodic-sddp (no {MANIFEST}) and is not "
-                             "empty; nothing there is touched: choose a new or empty folder")
+        if foreign:
+            raise StoreError(f"{self.label}: {p} is not empty and is not an ergodic-sddp {self.kind} folder "
+                             f"(no {MANIFEST}); nothing there was touched: choose a new or empty folder")
 
     def _acquire(self) -> None:
         from filelock import FileLock, Timeout

@@ -4,6 +4,7 @@ A thin layer over the library: it builds the paper's problem (defaults from §IV
 paper-notes.md), solves DDP once and S-DDP once per noise intensity, runs closed-loop
 Monte Carlo with common random numbers, and writes plain files:
 
+    DIR/manifest.json          the files this store wrote (``--force`` removes only those)
     DIR/config.json            every parameter, the seed and package versions
     DIR/solutions/*.npz        each nominal x, u, K (+ solve info)
     DIR/cells/*.json, *.npz    one finished (sigma, algorithm) cell each
@@ -11,9 +12,11 @@ Monte Carlo with common random numbers, and writes plain files:
     DIR/rollouts.csv           one row per rollout
     DIR/fig*.png, fig*.pdf     Figs. 2-6
 
-Every file is written atomically (temporary file, then rename), so a run killed at any
-point resumes from what was finished: rerunning with the same DIR and configuration skips
-finished solves and cells. A different configuration in a used DIR is refused.
+Every file is written atomically (``store``), so a run killed at any point resumes from what
+was finished. Solutions and cells are named by a hash of everything that produced them (the
+configuration, sigma exactly, the algorithm, the code's versions), so a changed configuration
+never finds an old file, even if ``config.json`` was deleted. A different configuration in a
+used DIR is refused (``force``: its files are removed first). A lock keeps a second process out.
 """
 from __future__ import annotations
 
