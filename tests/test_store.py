@@ -61,9 +61,10 @@ def test_force_refuses_a_folder_that_is_not_a_store(tmp_path, monkeypatch, capsy
     assert tree(repo) == before
 
 
-def test_force_keeps_files_the_store_did_not_write(study, tmp_path, capsys):
+def test_force_keeps_files_the_store_did_not_write(study, tmp_path, monkeypatch, capsys):
     import shutil
-    out = tmp_path / "copy"
+    monkeypatch.chdir(tmp_path)
+    out = Path("copy")  # relative, as users type it
     shutil.copytree(study, out)
     (out / "my_notes.txt").write_text("keep me")
     (out / "cells" / "my_cell_notes.txt").write_text("keep me too")
@@ -74,6 +75,8 @@ def test_force_keeps_files_the_store_did_not_write(study, tmp_path, capsys):
     assert (out / "cells" / "my_cell_notes.txt").read_text() == "keep me too"
     assert json.loads((out / "config.json").read_text())["study"]["seed"] == 5
     assert not list((out / "cells").glob("sigma0p3_*"))  # the old configuration's cells are gone
+    listed = json.loads((out / "manifest.json").read_text())["files"]
+    assert all((out / name).is_file() for name in listed) and "fig2_metric_low.png" in listed
 
 
 # --- 2: never write through a link ------------------------------------------------------
@@ -324,3 +327,30 @@ def test_box_stats_when_most_rollouts_diverge():
     from ergodic_sddp.plots import box_stats
     st = box_stats(np.array([2.0, 3.0, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf]))
     assert st["whislo"] == 2.0 and st["whishi"] == 3.0 and st["diverged"] == 7 and st["q3"] == np.inf
+
+
+def test_interrupted_switch_is_detected_not_mixed(tmp_path, monkeypatch, capsys):
+    """A kill between the renames of a new result set must not pass for a complete set."""
+    from ergodic_sddp import store
+    with store.Folder.open(tmp_path / "f", "solve") as folder:
+        with folder.staging() as stage:
+            store.write_json(stage / "a.json", 1)
+            folder.switch(stage)
+        with folder.staging() as stage:
+            for name in ("a.json", "b.json"):
+                store.write_json(stage / name, 2)
+            calls = []
+            real = os.replace
+
+            def dies_on_second(src, dst):
+                calls.append(dst)
+                if len(calls) == 2:
+                    raise KeyboardInterrupt
+                real(src, dst)
+
+            monkeypatch.setattr(store.os, "replace", dies_on_second)
+            with pytest.raises(KeyboardInterrupt):
+                folder.switch(stage)
+            monkeypatch.setattr(store.os, "replace", real)
+    assert main(["plot", str(tmp_path / "f")]) == 2
+    assert "incomplete result set" in one_line_error(capsys)

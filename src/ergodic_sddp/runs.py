@@ -153,7 +153,7 @@ def draw(out: Path) -> list[Path]:
     """(Re)draw the figures of a solve folder from its data files (no user code runs)."""
     with _open(out) as folder:
         written = _draw_into(folder.path, set(folder.files))
-        folder.record(*written)
+        folder.adopt(*written)
     return written
 
 

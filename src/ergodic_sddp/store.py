@@ -276,14 +276,18 @@ class Folder:
     def _save(self) -> None:
         write_json(self.path / MANIFEST, self._manifest)
 
-    def record(self, *paths) -> None:
-        """Add files (absolute or relative to the folder) to the manifest: they are ours."""
-        names = set(self._manifest["files"])
-        new = {str(Path(p).resolve().relative_to(self.path.resolve())) if Path(p).is_absolute() else str(p)
-               for p in paths} - names
+    def record(self, *names) -> None:
+        """Add files, named relative to the folder, to the manifest: they are ours."""
+        known = set(self._manifest["files"])
+        new = {str(Path(n)) for n in names} - known
         if new:
-            self._manifest["files"] = sorted(names | new)
+            self._manifest["files"] = sorted(known | new)
             self._save()
+
+    def adopt(self, *paths) -> None:
+        """:meth:`record` for paths inside the folder (as returned by a figure writer)."""
+        root = os.path.abspath(self.path)
+        self.record(*(os.path.relpath(os.path.abspath(p), root) for p in paths))
 
     def has(self, name: str) -> bool:
         return name in self._manifest["files"] and (self.path / name).exists()

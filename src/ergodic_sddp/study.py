@@ -419,5 +419,5 @@ def _draw(folder: Folder) -> list[Path]:
     t = np.arange(config.horizon + 1) * config.dt
     written = plots.study_figures(folder.path, metric, cost, nominal_x, t, problem.density.pdf,
                                   np.asarray(problem.basis.lengths), config.density_mean, config.density_std)
-    folder.record(*written)
+    folder.adopt(*written)
     return written
