@@ -4,7 +4,17 @@ from __future__ import annotations
 import numpy as np
 
 
+def _dtype_kind(value) -> str:
+    try:
+        return np.asarray(value).dtype.kind
+    except (TypeError, ValueError):  # ragged lists: the float conversion below reports them
+        return "O"
+
+
 def as_float_array(value, name: str, shape: tuple | None = None, ndim: int | None = None) -> np.ndarray:
+    if isinstance(value, (str, bytes)) or _dtype_kind(value) in "USb":
+        # numpy would turn "5" into 5.0 and True into 1.0: neither is a number the user meant
+        raise TypeError(f"{name}: expected an array of numbers, got {type(value).__name__} {value!r:.60}")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:

@@ -67,14 +67,17 @@ def _reproduce(args) -> int:
 
 
 def _add_user_commands(sub):
+    from .problem_schema import FILE_HELP
     p = sub.add_parser("solve", help="solve one ergodic problem described by a TOML file",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=FILE_HELP,
                        description="Solve the problem in FILE and write the solution, a summary and figures to "
-                                   "--out. Sections: [domain] [density] [dynamics] [noise] [cost] [horizon] "
-                                   "[initial] [solver]; `ergodic-sddp init` writes a commented example.")
+                                   "--out; `ergodic-sddp init` writes a commented example. Ctrl-C stops the solve.")
     p.add_argument("file", type=Path, help="problem file (TOML)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
     p.add_argument("--rollouts", type=int, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
+    p.add_argument("--verbose", action="store_true", help="one line per solver iteration (cost, merit, step, mu)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
     p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
@@ -87,6 +90,7 @@ def _add_user_commands(sub):
 
 def _user_command(args) -> int:
     from . import problem_file, runs
+    from .progress import SolveProgress
     try:
         if args.command == "init":
             if args.file.exists() and not args.force:
@@ -100,7 +104,13 @@ def _user_command(args) -> int:
                 raise ValueError(f"--rollouts: must be >= 0, got {args.rollouts}")
             loaded = problem_file.load(args.file)
             out = args.out or args.file.with_suffix("")
-            runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed)
+            mode = "lines" if args.verbose else ("off" if args.no_progress else "bar")
+            with SolveProgress(loaded.solver.max_iterations, loaded.solver.method, mode) as progress:
+                summary = runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed,
+                                                  callback=progress)
+            if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
+                print(f"interrupted: the best iterate so far is in {out}/", file=sys.stderr)
+                return 130
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
@@ -127,15 +137,30 @@ def _user_command(args) -> int:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="ergodic-sddp",
                                      description="Ergodic exploration under stochastic sensor dynamics (S-DDP / DDP).")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_reproduce(sub)
     _add_user_commands(sub)
     from . import bench
     bench.add_parser(sub)
     args = parser.parse_args(argv)
+    try:
+        return _dispatch(parser, args)
+    except KeyboardInterrupt:  # Ctrl-C: one line; a study resumes from its finished cells
+        print(f"interrupted: {args.command} stopped (Ctrl-C)", file=sys.stderr)
+        return 130
+
+
+def _version() -> str:
+    from . import __version__
+    return __version__
+
+
+def _dispatch(parser, args) -> int:
     if args.command == "reproduce":
         return _reproduce(args)
     if args.command == "bench":
+        from . import bench
         return bench.main(args)
     if args.command in ("solve", "init", "plot", "animate"):
         return _user_command(args)

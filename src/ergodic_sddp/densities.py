@@ -47,7 +47,8 @@ class Gaussian:
 
 @pytree_dataclass()
 class GaussianMixture:
-    """sum_j w_j N(mean_j, cov_j); weights >= 0 (normalized to sum 1)."""
+    """sum_j w_j N(mean_j, cov_j); weights >= 0 that sum to 1 (within 1e-6; weights that do not
+    are refused rather than silently rescaled, so a typo cannot change the map)."""
 
     weights: jnp.ndarray
     means: jnp.ndarray
@@ -57,6 +58,8 @@ class GaussianMixture:
         w = as_float_array(self.weights, "weights", ndim=1)
         if w.size < 1 or np.any(w < 0) or w.sum() <= 0:
             raise ValueError("weights: need at least one weight, all >= 0 with a positive sum")
+        if abs(w.sum() - 1.0) > 1e-6:
+            raise ValueError(f"weights: must sum to 1, got {w.sum():.6g}; divide them by their sum")
         means = as_float_array(self.means, "means", ndim=2)
         if means.shape[0] != w.size:
             raise ValueError(f"means: expected {w.size} rows (one per weight), got shape {means.shape}")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -21,6 +22,7 @@ from ._checks import as_float_array, positive_float, positive_int, spd_matrix
 from ._pytree import pytree_dataclass
 from .basis import FourierBasis
 from .dynamics import StochasticSystem
+from .sizes import check_solver_memory
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +96,9 @@ def _check_bounds(bounds, p=None):
 def _check_explored(explored, dim, n):
     """A tuple of ``dim`` state indices, or (several agents) a tuple of such tuples."""
     multi = len(explored) > 0 and all(isinstance(e, (tuple, list, np.ndarray)) for e in explored)
+    leaves = [i for e in explored for i in np.atleast_1d(e)] if multi else list(np.atleast_1d(explored))
+    if any(isinstance(i, (bool, np.bool_)) or not float(i).is_integer() for i in leaves):
+        raise ValueError(f"explored: expected integer state indices (not booleans or fractions), got {explored}")
     groups = [tuple(int(i) for i in np.atleast_1d(e)) for e in explored] if multi else \
         [tuple(int(i) for i in np.atleast_1d(explored))]
     flat = [i for g in groups for i in g]
@@ -102,6 +107,42 @@ def _check_explored(explored, dim, n):
     if any(i < 0 or i >= n for i in flat) or len(set(flat)) != len(flat):
         raise ValueError(f"explored: indices must be distinct and in [0, {n - 1}], got {explored}")
     return tuple(groups) if multi else groups[0]
+
+
+def _check_sensor_system(system, x0, n_controls):
+    """Shapes of f and F in the user's sizes (sensor state x0, inputs = size of R), and no phantom input.
+
+    An input that moves neither the drift nor the diffusion at x0 and at two random points would
+    only be penalized by R: it is almost surely an R larger than the model's input."""
+    n = x0.size
+    u0 = jnp.zeros(n_controls)
+    try:
+        f = jax.eval_shape(system.drift, jnp.asarray(x0), u0)
+        F = jax.eval_shape(system.diffusion_matrix, jnp.asarray(x0), u0)
+    except Exception as exc:  # user functions: name the sizes they were given
+        raise ValueError(f"x0: the system could not be evaluated at x0 of length {n} and u of length {n_controls} "
+                         f"(the size of R): {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                         ) from None
+    if f.shape != (n,):
+        raise ValueError(f"drift: f(x, u) returned shape {f.shape}; it must be ({n},), the length of x0 "
+                         f"(u has {n_controls} entries)")
+    if len(F.shape) != 2 or F.shape[0] != n:
+        raise ValueError(f"diffusion: F(x, u) returned shape {F.shape}; it needs {n} rows (one per entry of x0) "
+                         "and one column per noise input")
+    rng = np.random.default_rng(0)
+    points = [(x0, np.full(n_controls, 0.1))] + [(x0 + rng.normal(size=n), rng.normal(size=n_controls))
+                                                 for _ in range(2)]
+    diffusion = system.diffusion or (lambda x, u: jnp.zeros((n, 1)))
+    moved = np.zeros(n_controls, dtype=bool)
+    for x, u in points:
+        jf = np.asarray(jax.jacfwd(system.drift, argnums=1)(jnp.asarray(x), jnp.asarray(u)))
+        jF = np.asarray(jax.jacfwd(lambda x, u: jnp.asarray(diffusion(x, u)), argnums=1)(jnp.asarray(x), jnp.asarray(u)))
+        moved |= np.any(jf != 0, axis=0) | np.any(jF.reshape(-1, n_controls) != 0, axis=0)
+    if not moved.all():
+        idle = [int(j) for j in np.flatnonzero(~moved)]
+        raise ValueError(f"R: is {n_controls}x{n_controls}, so the system would have {n_controls} inputs, but "
+                         f"input {', '.join(map(str, idle))} (counting from 0) moves neither the drift nor the "
+                         "diffusion; give R the size of the model's input")
 
 
 def _check_dt_horizon(dt, horizon):
@@ -227,10 +268,15 @@ class ErgodicProblem(_ProblemInterface):
         if self.R is None:
             raise ValueError("R: the control weight matrix is required")
         R = spd_matrix(self.R, "R")
+        density_dim = getattr(self.density, "dim", self.basis.dim)
+        if density_dim != self.basis.dim:
+            raise ValueError(f"density: is {density_dim}-D but the basis (the domain) is {self.basis.dim}-D")
+        _check_dt_horizon(self.dt, self.horizon)
+        check_solver_memory(x0.size, R.shape[0], self.basis.size, self.horizon)
+        _check_sensor_system(self.system, x0, R.shape[0])
         q = positive_float(self.q, "q", allow_zero=True)
         qf = positive_float(self.qf, "qf", allow_zero=True)
         boundary = positive_float(self.boundary, "boundary", allow_zero=True)
-        _check_dt_horizon(self.dt, self.horizon)
         phi = self.basis.coefficients(self.density)
         object.__setattr__(self, "control_bounds", _check_bounds(self.control_bounds, R.shape[0]))
         if self.z0 is not None:

@@ -25,7 +25,7 @@ from .solver import solve
 from .study import write_json, write_npz
 
 
-def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print) -> dict:
+def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print, callback=None) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if loaded.path is not None:
@@ -33,7 +33,7 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
     prob, s = loaded.problem, loaded.solver
     t = time.perf_counter()
     sol = solve(prob, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
-                tolerance=s.tolerance, second_order=s.second_order)
+                tolerance=s.tolerance, second_order=s.second_order, callback=callback)
     wall = time.perf_counter() - t
     times = np.arange(prob.horizon + 1) * prob.dt
     write_npz(out / "solution.npz", x=sol.x, u=sol.u, K=sol.K, t=times)

@@ -174,12 +174,14 @@ def load_solution(path: Path) -> Solution:
                         history=[], method=str(d["method"]), solve_seconds=float(d["solve_seconds"]))
 
 
-def solve_or_load(out: Path, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print) -> Solution:
+def solve_or_load(out: Path, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print,
+                  callback=None) -> Solution:
     path = _solution_path(out, algorithm, sigma if algorithm == "sddp" else None)
     if path.exists():
         return load_solution(path)
     problem = build_problem(config, sigma)
-    sol = solve(problem, u_init, method=algorithm, max_iterations=config.max_iterations, tolerance=config.tolerance)
+    sol = solve(problem, u_init, method=algorithm, max_iterations=config.max_iterations, tolerance=config.tolerance,
+                callback=callback)
     save_solution(path, sol)
     label = "DDP" if algorithm == "ddp" else f"S-DDP sigma={sigma:g}"
     log(f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
@@ -304,7 +306,11 @@ def run_study(config: StudyConfig, out: Path, force: bool = False, progress: boo
     guess = initial_guess(config)
     bar = tqdm(total=1 + len(sigmas), desc="solves", unit="solve", disable=not progress)
     write = bar.write if progress else log
-    ddp = solve_or_load(out, config, "ddp", 0.0, guess, log=write)
+    # per-iteration progress on the solves bar: iteration, cost, mu, step of the solve under way
+    iteration = (lambda r: bar.set_postfix(it=int(r.iteration), cost=f"{float(r.cost):.5g}",
+                                           mu=f"{float(r.regularization):.1e}", step=f"{float(r.step):.3g}")
+                 ) if progress else None
+    ddp = solve_or_load(out, config, "ddp", 0.0, guess, log=write, callback=iteration)
     bar.update()
     nominals = {}
     for s in sigmas:
@@ -315,7 +321,7 @@ def run_study(config: StudyConfig, out: Path, force: bool = False, progress: boo
             save_solution(_solution_path(out, "sddp", s), ddp)
         else:
             u0 = ddp.u if config.warm_start else guess
-            nominals[s] = solve_or_load(out, config, "sddp", s, u0, log=write)
+            nominals[s] = solve_or_load(out, config, "sddp", s, u0, log=write, callback=iteration)
         bar.update()
     bar.close()
     cells = []

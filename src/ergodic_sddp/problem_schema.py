@@ -1,0 +1,193 @@
+"""The problem file's schema: which sections and keys exist, their types, and one-line errors.
+
+Every message is ``section.key: what is wrong``, in the file's terms (never a library
+parameter name or the solver's augmented [x; z] sizes).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+FILE_HELP = """\
+Sections and keys of a problem file (every key is checked; an unknown key, a wrong type, a
+missing field or an out-of-range value is reported as one line `section.key: what is wrong`):
+
+  [domain]   lengths (list of side lengths), K (int >= 1: modes 0..K per side),
+             weights ("sobolev" | "paper")
+  [density]  type = "gaussian" (mean, cov) | "mixture" (weights summing to 1, means, covs)
+             | "image" (file: a picture or .npy array, at most 4096 x 4096 pixels; blur: std in
+             domain units; invert: bool; brightness times opacity = information) | "uniform"
+  [dynamics] model = "unicycle" | "single_integrator" (dim, kind) | "double_integrator" (dim, kind)
+             | "diff_drive" (radius, axle) | "module:function": your own model, imported with the
+             problem file's folder first on the import path and called once with sigma and noise
+             (if it takes them) and every other key of [dynamics] as keyword arguments, e.g.
+             drag = 0.2; it returns an ergodic_sddp.StochasticSystem; then also state_dim,
+             control_dim, explored. explored: indices of the state that are explored.
+             solve runs this function; plot and animate do not.
+  [noise]    sigma (>= 0), reading ("brownian" | "per-step")
+  [cost]     q, qf (>= 0), R (list: diagonal, or matrix; one row per input), boundary (>= 0)
+  [horizon]  T (> 0, seconds), dt (> 0, divides T)
+  [initial]  x0 (list, the sensor state)
+  [solver]   method ("sddp" | "ddp"), max_iterations, tolerance, second_order (bool),
+             guess (list: a constant input)
+  [limits]   lower, upper (lists: box bounds on the input, handled inside the solver)
+  [[agents]] several agents covering the density together, instead of [dynamics] and [initial]:
+             one table each with model, x0 and the model's parameters (built-in models only)
+  [receding] replan_every (control steps), max_iterations: with --rollouts, also run a
+             receding-horizon Monte Carlo and compare it with the fixed-gains policy
+
+Numbers are numbers: strings ("5") and booleans (true) are refused in number lists and indices.
+A problem whose solver would need more memory than the machine has (large K or T / dt) is
+refused before anything is allocated ($ERGODIC_SDDP_MEMORY_GB sets the limit, in GiB).
+Paths in the file (the image) are relative to the file's folder.
+"""
+
+
+class ProblemFileError(ValueError):
+    """A problem file is invalid; the message is one line naming the key."""
+
+
+SCHEMA = {
+    "domain": {"lengths": list, "K": int, "weights": str},
+    "density": {"type": str, "mean": list, "cov": list, "weights": list, "means": list, "covs": list,
+                "file": str, "blur": float, "invert": bool},
+    "dynamics": {"model": str, "explored": list, "dim": int, "kind": str, "radius": float, "axle": float,
+                 "state_dim": int, "control_dim": int},
+    "noise": {"sigma": float, "reading": str},
+    "cost": {"q": float, "qf": float, "R": list, "boundary": float},
+    "horizon": {"T": float, "dt": float},
+    "initial": {"x0": list},
+    "solver": {"method": str, "max_iterations": int, "tolerance": float, "second_order": bool, "guess": list},
+    "limits": {"lower": list, "upper": list},
+    "receding": {"replan_every": int, "max_iterations": int},
+}
+AGENT_KEYS = {"model": str, "x0": list, "dim": int, "kind": str, "radius": float, "axle": float}
+REQUIRED = {"domain": ("lengths", "K"), "density": ("type",), "dynamics": ("model",), "horizon": ("T", "dt"),
+            "initial": ("x0",)}
+DENSITY_KEYS = {"gaussian": ("mean", "cov"), "mixture": ("weights", "means", "covs"), "image": ("file",),
+                "uniform": ()}
+# Keys of [dynamics] that the file itself reads; any other key of a user model's table is passed to
+# its function as a keyword argument.
+USER_MODEL_KEYS = ("model", "state_dim", "control_dim", "explored")
+
+
+def err(key, msg) -> ProblemFileError:
+    return ProblemFileError(f"{key}: {msg}")
+
+
+def is_user_model(model) -> bool:
+    return isinstance(model, str) and ":" in model
+
+
+def _check_agents(raw: dict) -> dict:
+    """Check [[agents]]; return ``raw`` with them replaced by stand-in [dynamics]/[initial] tables."""
+    agents = raw["agents"]
+    if not isinstance(agents, list) or not agents or not all(isinstance(a, dict) for a in agents):
+        raise err("agents", "must be an array of tables ([[agents]]), one per agent")
+    for section in ("dynamics", "initial"):
+        if section in raw:
+            raise err(section, "not allowed together with [[agents]] (give model and x0 per agent)")
+    for j, agent in enumerate(agents):
+        for key, v in agent.items():
+            if key not in AGENT_KEYS:
+                raise err(f"agents[{j}].{key}", f"unknown key (allowed: {', '.join(AGENT_KEYS)})")
+            _check_type(f"agents[{j}].{key}", v, AGENT_KEYS[key])
+        for key in ("model", "x0"):
+            if key not in agent:
+                raise err(f"agents[{j}].{key}", "missing (required)")
+    raw = {k: v for k, v in raw.items() if k != "agents"}
+    return {**raw, "dynamics": {"model": "team"}, "initial": {"x0": []}}
+
+
+def _check_type(key, v, want) -> None:
+    if want is float:
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+    else:
+        ok = isinstance(v, want) and not (want is int and isinstance(v, bool))
+    if not ok:
+        raise err(key, f"expected {want.__name__}, got {type(v).__name__} ({v!r})")
+
+
+def check_types(raw: dict) -> None:
+    """Sections, keys and value types; required keys present."""
+    if "agents" in raw:
+        raw = _check_agents(raw)
+    for section, value in raw.items():
+        if section not in SCHEMA:
+            raise err(section, f"unknown section (allowed: {', '.join(SCHEMA)})")
+        if not isinstance(value, dict):
+            raise err(section, "must be a table ([section])")
+        user_model = section == "dynamics" and is_user_model(value.get("model"))
+        for key, v in value.items():
+            if key in SCHEMA[section]:
+                _check_type(f"{section}.{key}", v, SCHEMA[section][key])
+            elif not user_model:  # a user model's own parameters are checked against its signature
+                raise err(f"{section}.{key}", f"unknown key (allowed: {', '.join(SCHEMA[section])})")
+    for section, keys in REQUIRED.items():
+        for key in keys:
+            if key not in raw.get(section, {}):
+                raise err(f"{section}.{key}", "missing (required)")
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def numbers(key, value, ndim=None) -> np.ndarray:
+    """A list (of lists) of numbers as a float array; booleans and strings are refused
+    (numpy would read True as 1 and "5" as 5)."""
+    def leaves(v):
+        return [x for e in v for x in leaves(e)] if isinstance(v, list) else [v]
+    if not isinstance(value, list) or not all(_is_number(v) for v in leaves(value)):
+        raise err(key, f"must be a list of numbers (no strings or booleans), got {value!r:.80}")
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise err(key, "must contain only numbers (and equal-length rows)") from None
+    if ndim is not None and arr.ndim != ndim:
+        raise err(key, f"expected {ndim} dimension(s), got shape {arr.shape}")
+    return arr
+
+
+def integers(key, value) -> tuple:
+    """A list of integer indices (booleans refused)."""
+    if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+        raise err(key, f"must be a list of integer indices, got {value!r:.80}")
+    return tuple(value)
+
+
+def finite(key, value, low=None, allow_equal=False) -> float:
+    """A finite float, optionally > low (>= low with allow_equal)."""
+    v = float(value)
+    if not math.isfinite(v):
+        raise err(key, f"must be a finite number, got {value!r}")
+    if low is not None and (v < low or (v == low and not allow_equal)):
+        raise err(key, f"must be {'>=' if allow_equal else '>'} {low:g}, got {value!r}")
+    return v
+
+
+# where a parameter of a library constructor lives in the file
+LIBRARY_KEY = {"explored": "dynamics.explored", "x0": "initial.x0", "control_bounds": "limits", "R": "cost.R",
+               "q": "cost.q", "qf": "cost.qf", "boundary": "cost.boundary", "dt": "horizon.dt",
+               "horizon": "horizon.T", "K": "domain.K", "density": "density", "drift": "dynamics.model",
+               "diffusion": "dynamics.model", "sigma": "noise.sigma", "noise": "noise.reading"}
+
+
+def library(key_prefix: str, build):
+    """Run a library constructor; re-raise its error as one line in the file's terms.
+
+    A message ``name: text`` becomes ``<file key of name>: text`` when ``name`` is a known
+    constructor parameter (``LIBRARY_KEY``), else ``key_prefix.name: text``."""
+    try:
+        return build()
+    except (ValueError, TypeError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        name, _, rest = msg.partition(": ")
+        if rest and " " not in name:
+            base = name.split("[")[0]
+            if base in LIBRARY_KEY:
+                raise err(LIBRARY_KEY[base], rest) from None
+            raise err(f"{key_prefix}.{base}" if "." not in name else name, rest) from None
+        raise err(key_prefix, msg) from None

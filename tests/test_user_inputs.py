@@ -1,0 +1,271 @@
+"""Issue 11 (validation half): bad input is refused in the user's terms, before anything large is allocated."""
+import copy
+import re
+import struct
+import tomllib
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ergodic_sddp as es
+from ergodic_sddp import problem_file
+from ergodic_sddp.cli import main
+
+BASE = tomllib.loads(problem_file.EXAMPLE)
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def edited(**sections):
+    raw = copy.deepcopy(BASE)
+    for section, values in sections.items():
+        raw.setdefault(section, {}).update(values)
+    return raw
+
+
+def refused(raw, key, base=Path(".")):
+    with pytest.raises(problem_file.ProblemFileError) as info:
+        problem_file.parse(raw, base)
+    text = str(info.value)
+    assert text.startswith(f"{key}:") and "\n" not in text, text
+    return text
+
+
+# --- item 6: sizes are estimated before anything is allocated -------------------------------
+def test_huge_basis_is_refused_naming_domain_K_and_the_estimate(monkeypatch):
+    monkeypatch.setenv("ERGODIC_SDDP_MEMORY_GB", "4")
+    text = refused(edited(domain={"K": 300}), "domain.K")
+    assert "GiB" in text and "limit 4" in text
+
+
+def test_long_horizon_is_refused_naming_horizon_T(monkeypatch):
+    monkeypatch.setenv("ERGODIC_SDDP_MEMORY_GB", "4")
+    text = refused(edited(horizon={"T": 1e5}), "horizon.T")
+    assert "GiB" in text
+
+
+def test_library_constructor_refuses_before_allocating(monkeypatch):
+    monkeypatch.setenv("ERGODIC_SDDP_MEMORY_GB", "4")
+    basis = es.FourierBasis([10.0, 10.0], 4)
+    with pytest.raises(ValueError, match=r"^horizon: .*GiB"):
+        es.ErgodicProblem(es.unicycle(0.1), basis, es.Gaussian([5.0, 5.0], np.eye(2)), R=np.eye(2) * 0.1,
+                          x0=[1.0, 1.0, 0.0, 0.0], dt=0.01, horizon=10**9)
+
+
+def _png(width, height, payload=b"\x00" * 64):
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    header = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)  # 8-bit grayscale
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(payload)) + chunk(b"IEND", b"")
+
+
+@pytest.mark.parametrize("side", [50000, 8000])
+def test_decompression_bomb_is_refused_from_the_header(tmp_path, side):
+    (tmp_path / "bomb.png").write_bytes(_png(side, side))
+    assert (tmp_path / "bomb.png").stat().st_size < 3000
+    raw = edited(density={"type": "image", "file": "bomb.png"})
+    text = refused(raw, "density.file", tmp_path)
+    from ergodic_sddp.images import MAX_PIXELS
+    assert f"{side * side} pixels" in text or f"{side} x {side} pixels" in text
+    assert f"the limit is {MAX_PIXELS} pixels" in text
+
+
+# --- item 7: user models --------------------------------------------------------------------
+ROBOT = """\
+import jax.numpy as jnp
+import ergodic_sddp as es
+CALLS = []
+def car(sigma=0.3, drag=0.0):
+    CALLS.append((sigma, drag))
+    return es.StochasticSystem(drift=lambda x, u: u - drag * x, diffusion=lambda x, u: jnp.eye(2),
+                               noise_scale=sigma)
+"""
+
+
+def write_toml(path, raw):
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return f'"{v}"'
+        if isinstance(v, list):
+            return "[" + ", ".join(value(e) for e in v) + "]"
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    lines = []
+    for section, table in raw.items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {value(v)}" for k, v in table.items()]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def robot_problem(tmp_path, module_text=ROBOT, name="robots_i11", func="car", **dynamics):
+    (tmp_path / f"{name}.py").write_text(module_text)
+    raw = edited(dynamics={"model": f"{name}:{func}", "state_dim": 2, "control_dim": 2, "explored": [0, 1],
+                           **dynamics}, initial={"x0": [1.0, 1.0]}, noise={"sigma": 0.0})
+    raw["noise"].pop("reading")
+    raw["solver"]["guess"] = [0.1, 0.1]
+    write_toml(tmp_path / "problem.toml", raw)
+    return tmp_path / "problem.toml"
+
+
+def test_user_model_gets_the_files_sigma_and_extra_keys_once(tmp_path, monkeypatch):
+    import sys
+    monkeypatch.chdir("/")  # the module is found next to the problem file, not in the working directory
+    path = robot_problem(tmp_path, name="robots_i11a", drag=0.2)
+    loaded = problem_file.load(path)
+    assert float(loaded.problem.system.noise_scale) == 0.0  # [noise] sigma = 0, not the default 0.3
+    assert sys.modules["robots_i11a"].CALLS == [(0.0, 0.2)]  # called once, with drag
+    drift = loaded.problem.system.drift(np.array([1.0, 2.0]), np.zeros(2))
+    np.testing.assert_allclose(drift, [-0.2, -0.4])
+
+
+def test_user_model_unknown_parameter_names_the_key(tmp_path):
+    path = robot_problem(tmp_path, name="robots_i11b", wheels=4)
+    with pytest.raises(problem_file.ProblemFileError, match=r"^dynamics.wheels: not a parameter of robots_i11b:car"):
+        problem_file.load(path)
+
+
+@pytest.mark.parametrize("text,what", [
+    ("raise RuntimeError('no licence')\n", "RuntimeError: no licence"),
+    ("def car(:\n", "SyntaxError"),
+    ("def car(sigma=0.0):\n    return 1 / 0\n", "ZeroDivisionError"),
+    ("def car(sigma=0.0, noise='brownian'):\n    raise TypeError('bad wheel')\n", "TypeError: bad wheel"),
+])
+def test_user_module_failures_are_one_line_naming_dynamics_model(tmp_path, monkeypatch, text, what):
+    monkeypatch.syspath_prepend(str(tmp_path))  # also on sys.path: the failure itself must be reported
+    name = f"robots_fail{abs(hash(text)) % 10**6}"
+    path = robot_problem(tmp_path, module_text=text, name=name)
+    with pytest.raises(problem_file.ProblemFileError) as info:
+        problem_file.load(path)
+    msg = str(info.value)
+    assert msg.startswith("dynamics.model:") and what in msg and "\n" not in msg, msg
+
+
+# --- item 9: phantom inputs, booleans, strings, transparency, mixture weights ----------------
+def unicycle_problem(**kw):
+    args = dict(system=es.unicycle(0.1), basis=es.FourierBasis([10.0, 10.0], 3),
+                density=es.Gaussian([5.0, 5.0], np.eye(2)), R=np.eye(2), x0=[1.0, 1.0, 0.0, 0.0], dt=0.1, horizon=10)
+    args.update(kw)
+    return es.ErgodicProblem(**args)
+
+
+def test_control_weight_for_a_phantom_input_is_refused():
+    with pytest.raises(ValueError, match=r"^R: .*3 inputs.*input 2"):
+        unicycle_problem(R=np.eye(3))
+
+
+def test_booleans_are_not_indices_or_numbers():
+    with pytest.raises((ValueError, TypeError), match="^explored:"):
+        unicycle_problem(explored=(True, False))
+    refused(edited(dynamics={"explored": [True, False]}), "dynamics.explored")
+    refused(edited(cost={"R": [True, 0.1]}), "cost.R")
+
+
+def test_strings_in_number_lists_are_refused():
+    refused(edited(initial={"x0": ["8", 8.0, 0.0, 1.0]}), "initial.x0")
+    refused(edited(density={"mean": ["5", "5"]}), "density.mean")
+    with pytest.raises(TypeError, match="^mean:"):
+        es.Gaussian(["5", "5"], np.eye(2))
+
+
+def test_transparent_pixels_carry_no_information(tmp_path):
+    from PIL import Image
+    rgba = np.zeros((20, 40, 4), dtype=np.uint8)
+    rgba[:, :20] = (255, 255, 255, 0)    # left half: white but fully transparent
+    rgba[:, 20:] = (128, 128, 128, 255)  # right half: opaque grey
+    Image.fromarray(rgba, "RGBA").save(tmp_path / "map.png")
+    values = problem_file.load_image(tmp_path / "map.png", [4.0, 2.0])
+    assert values.shape == (40, 20)
+    assert values[:20].max() == 0.0 and values[20:].min() > 0
+
+
+def test_mixture_weights_must_sum_to_one():
+    with pytest.raises(ValueError, match=r"^weights: must sum to 1"):
+        es.GaussianMixture([0.6, 0.6], [[1.0, 1.0], [2.0, 2.0]], [np.eye(2), np.eye(2)])
+    raw = edited(density={"type": "mixture", "weights": [1.0, 2.0], "means": [[3.0, 3.0], [6.0, 6.0]],
+                          "covs": [np.eye(2).tolist()] * 2})
+    refused(raw, "density.weights")
+
+
+# --- item 11: messages in the user's terms ----------------------------------------------------
+def test_drift_of_wrong_shape_reports_the_users_sizes():
+    bad = es.StochasticSystem(drift=lambda x, u: x[:3], diffusion=lambda x, u: np.eye(4)[:, :2])
+    with pytest.raises(ValueError) as info:
+        unicycle_problem(system=bad)
+    msg = str(info.value)
+    assert msg.startswith("drift:") and "(3,)" in msg and "4" in msg and "20" not in msg, msg
+
+
+def test_diffusion_of_wrong_shape_reports_the_users_sizes():
+    bad = es.StochasticSystem(drift=lambda x, u: es.unicycle().drift(x, u), diffusion=lambda x, u: np.ones((3, 2)))
+    with pytest.raises(ValueError, match=r"^diffusion: .*\(3, 2\).*4 rows"):
+        unicycle_problem(system=bad)
+
+
+def test_x0_of_wrong_length_fails_in_the_constructor():
+    with pytest.raises(ValueError, match="^x0:"):
+        unicycle_problem(x0=[1.0, 1.0, 0.0])
+
+
+def test_density_dimension_must_match_the_basis():
+    with pytest.raises(ValueError, match=r"^density: .*3-D.*2-D"):
+        unicycle_problem(density=es.Gaussian([1.0, 1.0, 1.0], np.eye(3)))
+
+
+def test_file_errors_name_the_files_keys():
+    refused(edited(noise={"sigma": float("inf")}), "noise.sigma")
+    refused(edited(noise={"sigma": float("nan")}), "noise.sigma")
+    refused(edited(density={"mean": [50.0, 50.0], "cov": [[0.01, 0.0], [0.0, 0.01]]}), "density")
+    refused(edited(density={"mean": [5.0, 5.0, 5.0], "cov": np.eye(3).tolist()}), "density")
+    refused(edited(horizon={"T": float("inf")}), "horizon.T")
+    refused(edited(horizon={"dt": float("nan")}), "horizon.dt")
+
+
+def test_cli_reports_user_module_errors_in_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.syspath_prepend(str(tmp_path))
+    path = robot_problem(tmp_path, module_text="raise RuntimeError('broken')\n", name="robots_cli_i11")
+    assert main(["solve", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: dynamics.model:") and "\n" not in err
+
+
+# --- item 15: the init file, --help and the README agree with the schema -----------------------
+def commented_assignments(text):
+    """(section, key) of every `key = value` shown in a comment of the init file."""
+    found, section = [], None
+    for line in text.splitlines():
+        head = re.match(r"^\[(\w+)\]", line)
+        if head:
+            section = head.group(1)
+        code, _, comment = line.partition("#")
+        for part in comment.split(";"):
+            m = re.match(r"\s*(\w+)\s*=\s*\S", part)
+            if m and section:
+                found.append((section, m.group(1)))
+    return found
+
+
+def test_init_file_parses_and_every_documented_key_is_accepted():
+    from ergodic_sddp.problem_schema import SCHEMA
+    assert problem_file.parse(tomllib.loads(problem_file.EXAMPLE)).problem.horizon == 1000
+    shown = commented_assignments(problem_file.EXAMPLE)
+    assert ("density", "file") in shown and ("dynamics", "dim") in shown
+    for section, key in shown:
+        assert key in SCHEMA[section], f"the init file documents {section}.{key}, which the schema refuses"
+
+
+def test_readme_and_help_name_only_accepted_keys(capsys):
+    from ergodic_sddp.problem_schema import SCHEMA
+    readme = README.read_text()
+    part = readme[readme.index("## Your own problems"):readme.index("## Beyond the paper")]
+    for section, key in re.findall(r"`\[?(\w+)\]?\.(\w+)", part):
+        if section in SCHEMA:
+            assert key in SCHEMA[section] or section == "dynamics", f"README names {section}.{key}"
+    with pytest.raises(SystemExit):
+        main(["solve", "--help"])
+    help_text = capsys.readouterr().out
+    for section, keys in SCHEMA.items():
+        assert f"[{section}]" in help_text, f"solve --help does not mention [{section}]"
+        for key in keys:
+            assert re.search(rf"\b{key}\b", help_text), f"solve --help does not document {section}.{key}"
