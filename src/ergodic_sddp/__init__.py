@@ -18,11 +18,13 @@ from .problem import BlockForm, ControlProblem, ErgodicProblem  # noqa: E402
 from .receding import receding_horizon  # noqa: E402
 from .simulate import SimulationResult, simulate  # noqa: E402
 from .solver import IterationRecord, Solution, rollout, solve  # noqa: E402
+from .solution_io import load_solution  # noqa: E402
+from .policy import Policy  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BlockForm", "ControlProblem", "models", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
-    "GridDensity", "IterationRecord", "SimulationResult", "Solution", "StochasticSystem", "Uniform",
-    "ergodic_metric", "receding_horizon", "rollout", "simulate", "solve", "team", "unicycle",
+    "GridDensity", "IterationRecord", "Policy", "SimulationResult", "Solution", "StochasticSystem", "Uniform",
+    "ergodic_metric", "load_solution", "receding_horizon", "rollout", "simulate", "solve", "team", "unicycle",
 ]

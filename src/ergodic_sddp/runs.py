@@ -3,7 +3,7 @@
 Written by ``ergodic-sddp solve FILE --out DIR``:
 
     DIR/problem.toml      a copy of the problem file (so ``plot`` and ``animate`` need nothing else)
-    DIR/solution.npz      x (N+1, n), u (N, p), K (N, p, n), t (N+1,)
+    DIR/solution.npz      every field of the Solution (es.load_solution reads it) and t (N+1,)
     DIR/summary.json      cost, expected cost, metric, iterations, status, timings (+ Monte Carlo)
     DIR/path.png|pdf      the path over the density
     DIR/histories.png|pdf the state and control histories
@@ -36,7 +36,7 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
                 tolerance=s.tolerance, second_order=s.second_order, callback=callback)
     wall = time.perf_counter() - t
     times = np.arange(prob.horizon + 1) * prob.dt
-    write_npz(out / "solution.npz", x=sol.x, u=sol.u, K=sol.K, t=times)
+    sol.save(out / "solution.npz", t=times)  # every field of the Solution, plus the time grid
     summary = {"method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
                "metric": prob.metric_along(sol.x), "iterations": sol.iterations, "converged": sol.converged,
                "status": sol.status, "solve_seconds": wall,

@@ -83,6 +83,11 @@ class Solution:
     method: str
     solve_seconds: float
 
+    def save(self, path, **arrays) -> None:
+        """Every field, history included, to ``path`` (.npz, no pickle; ``es.load_solution`` reads it)."""
+        from .solution_io import save_solution
+        save_solution(self, path, **arrays)
+
 
 class _IterationOut(NamedTuple):
     xs: jnp.ndarray
