@@ -12,6 +12,7 @@ Every problem exposes the same small interface to the solver and the simulator:
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import Callable
 
 import jax
@@ -109,6 +110,18 @@ def _check_explored(explored, dim, n):
     return tuple(groups) if multi else groups[0]
 
 
+@partial(jax.jit, static_argnums=(0, 1))
+def _inputs_moved(drift, diffusion, xs, us):
+    """(points, p): which inputs change f or F at each (x, u); compiled once per pair of functions."""
+    def moves(x, u):
+        jf = jax.jacfwd(drift, argnums=1)(x, u)
+        if diffusion is None:
+            return jnp.any(jf != 0, axis=0)
+        jF = jax.jacfwd(lambda x, u: jnp.asarray(diffusion(x, u)), argnums=1)(x, u)
+        return jnp.any(jf != 0, axis=0) | jnp.any(jF.reshape(-1, u.shape[0]) != 0, axis=0)
+    return jax.vmap(moves)(xs, us)
+
+
 def _check_sensor_system(system, x0, n_controls):
     """Shapes of f and F in the user's sizes (sensor state x0, inputs = size of R), and no phantom input.
 
@@ -130,14 +143,9 @@ def _check_sensor_system(system, x0, n_controls):
         raise ValueError(f"diffusion: F(x, u) returned shape {F.shape}; it needs {n} rows (one per entry of x0) "
                          "and one column per noise input")
     rng = np.random.default_rng(0)
-    points = [(x0, np.full(n_controls, 0.1))] + [(x0 + rng.normal(size=n), rng.normal(size=n_controls))
-                                                 for _ in range(2)]
-    diffusion = system.diffusion or (lambda x, u: jnp.zeros((n, 1)))
-    moved = np.zeros(n_controls, dtype=bool)
-    for x, u in points:
-        jf = np.asarray(jax.jacfwd(system.drift, argnums=1)(jnp.asarray(x), jnp.asarray(u)))
-        jF = np.asarray(jax.jacfwd(lambda x, u: jnp.asarray(diffusion(x, u)), argnums=1)(jnp.asarray(x), jnp.asarray(u)))
-        moved |= np.any(jf != 0, axis=0) | np.any(jF.reshape(-1, n_controls) != 0, axis=0)
+    xs = np.stack([x0, x0 + rng.normal(size=n), x0 + rng.normal(size=n)])
+    us = np.stack([np.full(n_controls, 0.1), rng.normal(size=n_controls), rng.normal(size=n_controls)])
+    moved = np.asarray(_inputs_moved(system.drift, system.diffusion, jnp.asarray(xs), jnp.asarray(us))).any(axis=0)
     if not moved.all():
         idle = [int(j) for j in np.flatnonzero(~moved)]
         raise ValueError(f"R: is {n_controls}x{n_controls}, so the system would have {n_controls} inputs, but "

@@ -25,7 +25,7 @@ missing field or an out-of-range value is reported as one line `section.key: wha
              (if it takes them) and every other key of [dynamics] as keyword arguments, e.g.
              drag = 0.2; it returns an ergodic_sddp.StochasticSystem; then also state_dim,
              control_dim, explored. explored: indices of the state that are explored.
-             solve runs this function; plot and animate do not.
+             Solving the file runs this function: solve only files whose code you trust.
   [noise]    sigma (>= 0), reading ("brownian" | "per-step")
   [cost]     q, qf (>= 0), R (list: diagonal, or matrix; one row per input), boundary (>= 0)
   [horizon]  T (> 0, seconds), dt (> 0, divides T)
