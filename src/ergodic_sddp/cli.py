@@ -116,16 +116,21 @@ def _reproduce(args) -> int:
 
 
 def _add_user_commands(sub):
+    from .problem_schema import FILE_HELP
     p = sub.add_parser("solve", help="solve one ergodic problem described by a TOML file",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=FILE_HELP,
                        description="Solve the problem in FILE and write the solution, a summary and figures to "
                                    "--out. Sections: [domain] [density] [dynamics] [noise] [cost] [horizon] "
                                    "[initial] [solver]; `ergodic-sddp init` writes a commented example. A "
                                    "dynamics.model = \"module:function\" is imported and called: run only files "
-                                   "you trust. --out must be new, empty or an earlier solve folder.")
+                                   "you trust. --out must be new, empty or an earlier solve folder. Ctrl-C stops the solve "
+                                   "and keeps the best iterate so far.")
     p.add_argument("file", type=Path, help="problem file (TOML)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
     p.add_argument("--rollouts", type=_count, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")
     p.add_argument("--seed", type=_seed, default=0, help="Monte Carlo seed, in [0, 2^53) (default 0)")
+    p.add_argument("--verbose", action="store_true", help="one line per solver iteration (cost, merit, step, mu)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
     p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
@@ -138,12 +143,14 @@ def _add_user_commands(sub):
 
 def _user_command(args) -> int:
     from . import problem_file, runs
+    from .progress import SolveProgress
     try:
         if args.command == "init":
             if args.file.exists() and not args.force:
                 print(f"error: {args.file} exists (use --force to overwrite)", file=sys.stderr)
                 return 2
-            args.file.write_text(problem_file.EXAMPLE)
+            from .store import write_text
+            write_text(args.file, problem_file.EXAMPLE)  # temporary name, then rename: never through a link
             print(f"wrote {args.file}; run: ergodic-sddp solve {args.file}")
             return 0
         if args.command == "solve":
@@ -153,7 +160,13 @@ def _user_command(args) -> int:
             if args.file.resolve().parent == out.resolve() or out.resolve() in args.file.resolve().parents:
                 raise ValueError(f"--out: {out} holds the problem file {args.file}; choose a folder beside it")
             loaded = problem_file.load(args.file)
-            runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed)
+            mode = "lines" if args.verbose else ("off" if args.no_progress else "bar")
+            with SolveProgress(loaded.solver.max_iterations, loaded.solver.method, mode) as progress:
+                summary = runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed,
+                                                  callback=progress)
+            if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
+                print(f"interrupted: the best iterate so far is in {out}/", file=sys.stderr)
+                return 130
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
@@ -202,15 +215,30 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     parser = _Parser(prog="ergodic-sddp",
                                      description="Ergodic exploration under stochastic sensor dynamics (S-DDP / DDP).")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_reproduce(sub)
     _add_user_commands(sub)
     from . import bench
     bench.add_parser(sub)
     args = parser.parse_args(argv)
+    try:
+        return _dispatch(parser, args)
+    except KeyboardInterrupt:  # Ctrl-C: one line; a study resumes from its finished cells
+        print(f"interrupted: {args.command} stopped (Ctrl-C)", file=sys.stderr)
+        return 130
+
+
+def _version() -> str:
+    from . import __version__
+    return __version__
+
+
+def _dispatch(parser, args) -> int:
     if args.command == "reproduce":
         return _reproduce(args)
     if args.command == "bench":
+        from . import bench
         return bench.main(args)
     if args.command in ("solve", "init", "plot", "animate"):
         return _user_command(args)

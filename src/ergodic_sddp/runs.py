@@ -4,7 +4,7 @@ Written by ``ergodic-sddp solve FILE --out DIR``:
 
     DIR/manifest.json     the files of the current result set (see ``store``)
     DIR/problem.toml      a copy of the problem file, for the record (never read back)
-    DIR/solution.npz      x (N+1, n), u (N, p), K (N, p, n), t (N+1,)
+    DIR/solution.npz      every field of the Solution (es.load_solution reads it) and t (N+1,)
     DIR/summary.json      cost, expected cost, metric, iterations, status, timings (+ Monte Carlo)
     DIR/figure.json, DIR/density.npz   what the figures need, as data: domain, explored
                           coordinates, and the density on a grid over the first two of them
@@ -50,26 +50,26 @@ def check_resources(loaded, rollouts: int) -> None:
     check_fits("--rollouts", memory=need)
 
 
-def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print) -> dict:
+def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print, callback=None) -> dict:
     """Solve ``loaded`` and replace the result set in ``out`` with the new one, completely."""
     check_resources(loaded, rollouts)
     with Folder.open(out, "solve", label="--out") as folder:
         with folder.staging() as stage:
-            summary = _solve_into(stage, loaded, rollouts, seed, log)
+            summary = _solve_into(stage, loaded, rollouts, seed, log, callback)
             folder.switch(stage)
     return summary
 
 
-def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log) -> dict:
+def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) -> dict:
     if loaded.path is not None:
         copy_file(loaded.path, stage / "problem.toml")
     prob, s = loaded.problem, loaded.solver
     t = time.perf_counter()
     sol = solve(prob, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
-                tolerance=s.tolerance, second_order=s.second_order)
+                tolerance=s.tolerance, second_order=s.second_order, callback=callback)
     wall = time.perf_counter() - t
     times = np.arange(prob.horizon + 1) * prob.dt
-    write_npz(stage / "solution.npz", x=sol.x, u=sol.u, K=sol.K, t=times)
+    sol.save(stage / "solution.npz", t=times)  # every field of the Solution, plus the time grid
     _write_figure_data(stage, prob, s.method)
     summary = {"method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
                "metric": prob.metric_along(sol.x), "iterations": sol.iterations, "converged": sol.converged,

@@ -184,12 +184,14 @@ def load_solution(path: Path) -> Solution:
                     history=[], method=str(d["method"]), solve_seconds=float(d["solve_seconds"]))
 
 
-def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print) -> Solution:
+def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print,
+                  callback=None) -> Solution:
     name = _solution_name(config, algorithm, sigma if algorithm == "sddp" else None)
     if folder.has(name):
         return load_solution(folder.path / name)
     problem = build_problem(config, sigma)
-    sol = solve(problem, u_init, method=algorithm, max_iterations=config.max_iterations, tolerance=config.tolerance)
+    sol = solve(problem, u_init, method=algorithm, max_iterations=config.max_iterations, tolerance=config.tolerance,
+                callback=callback)
     save_solution(folder.file(name), sol)
     label = "DDP" if algorithm == "ddp" else f"S-DDP sigma={sigma:g}"
     log(f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
@@ -369,7 +371,11 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
     guess = initial_guess(config)
     bar = tqdm(total=1 + len(sigmas), desc="solves", unit="solve", disable=not progress)
     write = bar.write if progress else log
-    ddp = solve_or_load(folder, config, "ddp", 0.0, guess, log=write)
+    # per-iteration progress on the solves bar: iteration, cost, mu, step of the solve under way
+    iteration = (lambda r: bar.set_postfix(it=int(r.iteration), cost=f"{float(r.cost):.5g}",
+                                           mu=f"{float(r.regularization):.1e}", step=f"{float(r.step):.3g}")
+                 ) if progress else None
+    ddp = solve_or_load(folder, config, "ddp", 0.0, guess, log=write, callback=iteration)
     bar.update()
     nominals = {}
     for s in sigmas:
@@ -380,7 +386,7 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
             save_solution(folder.file(_solution_name(config, "sddp", s)), ddp)
         else:
             u0 = ddp.u if config.warm_start else guess
-            nominals[s] = solve_or_load(folder, config, "sddp", s, u0, log=write)
+            nominals[s] = solve_or_load(folder, config, "sddp", s, u0, log=write, callback=iteration)
         bar.update()
     bar.close()
     cells = []
