@@ -12,6 +12,11 @@ EXAMPLE = """\
 lengths = [10.0, 10.0]   # the box [0, L1] x [0, L2]
 K = 8                    # Fourier modes 0..K per dimension ((K+1)^2 = 81 here)
 weights = "sobolev"      # Lambda_k: "sobolev" (1+|k|^2)^-s, or "paper" 1/(1+|k|^s)
+# The paper's convention: Fourier coefficients are averages over the domain (h_k = |M|).
+# Only at this scale does this problem give the paper's numbers (metric ~0.22, cost ~0.40
+# at sigma 0); "orthonormal" (the default when the key is left out) weighs the metric
+# 100-400x more against R and gives another trajectory. See docs/decisions.md.
+normalization = "area"   # "area" (h_k = |M|) or "orthonormal"
 
 [density]                # the information map phi, renormalized on the domain
 type = "gaussian"        # "gaussian" | "mixture" | "image" | "uniform"

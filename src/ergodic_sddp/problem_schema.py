@@ -15,7 +15,8 @@ Sections and keys of a problem file (every key is checked; an unknown key, a wro
 missing field or an out-of-range value is reported as one line `section.key: what is wrong`):
 
   [domain]   lengths (list of side lengths), K (int >= 1: modes 0..K per side),
-             weights ("sobolev" | "paper")
+             weights ("sobolev" | "paper"), normalization ("orthonormal" | "area": the Fourier
+             normaliser h_k; docs/decisions.md)
   [density]  type = "gaussian" (mean, cov) | "mixture" (weights summing to 1, means, covs)
              | "image" (file: a picture or .npy array, at most 4096 x 4096 pixels; blur: std in
              domain units; invert: bool; brightness times opacity = information) | "uniform"
@@ -50,7 +51,7 @@ class ProblemFileError(ValueError):
 
 
 SCHEMA = {
-    "domain": {"lengths": list, "K": int, "weights": str},
+    "domain": {"lengths": list, "K": int, "weights": str, "normalization": str},
     "density": {"type": str, "mean": list, "cov": list, "weights": list, "means": list, "covs": list,
                 "file": str, "blur": float, "invert": bool},
     "dynamics": {"model": str, "explored": list, "dim": int, "kind": str, "radius": float, "axle": float,
