@@ -7,9 +7,10 @@ Monte Carlo with common random numbers, and writes plain files:
     DIR/config.json            every parameter, the seed and package versions
     DIR/solutions/*.npz        each nominal x, u, K (+ solve info)
     DIR/cells/*.json, *.npz    one finished (sigma, algorithm) cell each
-    DIR/summary.json           config, cells and claims
+    DIR/summary.json           config, cells, claims, paper_comparison (the paper's values beside
+                               ours) and comparison (every rollout: capped means, paired differences)
     DIR/rollouts.csv           one row per rollout
-    DIR/fig*.png, fig*.pdf     Figs. 2-6
+    DIR/fig*.png, fig*.pdf     Figs. 2-6 and fig_paper_vs_ours
 
 Every file is written atomically (temporary file, then rename), so a run killed at any
 point resumes from what was finished: rerunning with the same DIR and configuration skips
