@@ -14,7 +14,7 @@ def test_full_default_study_reproduces_the_papers_numbers_and_claims(tmp_path):
     assert len(summary["cells"]) == 16 and all(c["rollouts"] == 1000 for c in summary["cells"])
     claims = {c["claim"]: c["holds"] for c in summary["claims"]}
     high = [name for name in claims if "sigma >= 0.4" in name]
-    assert len(high) == 4 and all(claims[name] for name in high)
+    assert len(high) == 8 and all(claims[name] for name in high)  # finite-only, capped and paired
     assert claims["the S-DDP speed (mean abs V over the horizon) shrinks as sigma grows (Fig. 6)"]
     assert all(c["nominal"]["converged"] for c in summary["cells"])
     # the paper's numbers at sigma = 0, read from Figs. 2 and 4: metric ~0.22, cost ~0.40 (within 10 %)
