@@ -79,6 +79,20 @@ def test_force_keeps_files_the_store_did_not_write(study, tmp_path, monkeypatch,
     assert all((out / name).is_file() for name in listed) and "fig2_metric_low.png" in listed
 
 
+def test_a_manifest_naming_outside_files_is_refused(study, tmp_path, capsys):
+    import shutil
+    out = tmp_path / "crafted"
+    shutil.copytree(study, out)
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["files"].append("../victim.txt")
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["reproduce", "--out", str(out), "--force", "--sigmas", "0", "--seed", "9", *TINY]) == 2
+    assert "outside the folder" in one_line_error(capsys)
+    assert victim.read_text() == "precious"
+
+
 # --- 2: never write through a link ------------------------------------------------------
 def test_plot_replaces_a_link_instead_of_writing_through_it(problem, tmp_path):
     out = tmp_path / "out"
@@ -93,6 +107,14 @@ def test_plot_replaces_a_link_instead_of_writing_through_it(problem, tmp_path):
     assert victim.read_text() == "do not touch"
     assert not (out / "path.png").is_symlink() and (out / "path.png").read_bytes()[:4] == b"\x89PNG"
     assert not (out / "coverage.gif").is_symlink() and (out / "coverage.gif").read_bytes()[:3] == b"GIF"
+
+
+def test_init_force_replaces_a_link(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    (tmp_path / "problem.toml").symlink_to(victim)
+    assert main(["init", str(tmp_path / "problem.toml"), "--force"]) == 0
+    assert victim.read_text() == "precious" and not (tmp_path / "problem.toml").is_symlink()
 
 
 def test_atomic_writers_replace_links(tmp_path):

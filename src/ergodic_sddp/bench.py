@@ -195,7 +195,7 @@ def main(args) -> int:
               "gain_rel_diff": bw["gain_rel_diff"], "mc_rollout_steps_per_s": mc["rollout_steps_per_s"],
               "reproduce_seconds": reproduce, "scaling": sc, "details": {"solves": solves, "backward": bw, "mc": mc}}
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(result, fh, indent=2)
+        from .store import write_text
+        write_text(args.json, json.dumps(result, indent=2))  # atomic: never half a file, never through a link
         log(f"wrote {args.json}")
     return 0

@@ -138,7 +138,8 @@ def _user_command(args) -> int:
             if args.file.exists() and not args.force:
                 print(f"error: {args.file} exists (use --force to overwrite)", file=sys.stderr)
                 return 2
-            args.file.write_text(problem_file.EXAMPLE)
+            from .store import write_text
+            write_text(args.file, problem_file.EXAMPLE)
             print(f"wrote {args.file}; run: ergodic-sddp solve {args.file}")
             return 0
         if args.command == "solve":
@@ -152,8 +153,8 @@ def _user_command(args) -> int:
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
-            from .store import MANIFEST, read_json
-            kind = read_json(args.dir / MANIFEST).get("kind") if (args.dir / MANIFEST).is_file() else None
+            from .store import MANIFEST, folder_kind
+            kind = folder_kind(args.dir)
             if kind == "study":
                 from .study import draw_figures
                 written = draw_figures(args.dir)

@@ -171,6 +171,21 @@ def _owner_alive(name: str) -> bool:
     return True
 
 
+def folder_kind(path) -> str | None:
+    """``"study"``, ``"solve"``, or None for a folder that is not one of ours."""
+    manifest = Path(path) / MANIFEST
+    m = read_json(manifest) if manifest.is_file() else None
+    return m.get("kind") if isinstance(m, dict) else None
+
+
+def _inside(name) -> bool:
+    """A plain relative name below the folder: not absolute, no ``..``, no empty parts."""
+    if not isinstance(name, str) or not name:
+        return False
+    p = Path(name)
+    return not p.is_absolute() and ".." not in p.parts and name not in (".", MANIFEST, LOCK)
+
+
 class Folder:
     """A result folder of one ``kind`` (``"study"`` or ``"solve"``), held under its lock.
 
@@ -235,6 +250,9 @@ class Folder:
         m = read_json(path)
         if not isinstance(m, dict) or m.get("format") != "ergodic-sddp" or not isinstance(m.get("files"), list):
             raise StoreError(f"{self.label}: {path} is not an ergodic-sddp manifest; nothing was touched")
+        outside = [n for n in m["files"] if not _inside(n)]
+        if outside:  # a manifest naming files outside the folder is not ours: never act on it
+            raise StoreError(f"{self.label}: {path} names files outside the folder ({outside[0]}); nothing was touched")
         if m.get("kind") != self.kind:
             raise StoreError(f"{self.label}: {self.path} holds a `{m.get('kind')}` result, not a `{self.kind}` one; "
                              "choose another folder")
