@@ -170,8 +170,8 @@ def _user_command(args) -> int:
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
-            from .store import MANIFEST, read_json
-            kind = read_json(args.dir / MANIFEST).get("kind") if (args.dir / MANIFEST).is_file() else None
+            from .store import MANIFEST, folder_kind
+            kind = folder_kind(args.dir)
             if kind == "study":
                 from .study import draw_figures
                 written = draw_figures(args.dir)
