@@ -78,7 +78,7 @@ def _add_user_commands(sub):
     p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
     p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
-    p = sub.add_parser("plot", help="redraw the figures of a finished `solve` or `reproduce` folder")
+    p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce` or `sweep` folder")
     p.add_argument("dir", type=Path)
     p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up")
     p.add_argument("dir", type=Path)
@@ -104,7 +104,10 @@ def _user_command(args) -> int:
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
-            if (args.dir / "cells").exists():
+            if (args.dir / "sweep.json").exists():
+                from .sweep_plot import sweep_figure
+                written = sweep_figure(args.dir)
+            elif (args.dir / "cells").exists():
                 from .plots import study_figures
                 written = study_figures(args.dir)
             elif (args.dir / "solution.npz").exists():
@@ -132,11 +135,15 @@ def main(argv=None) -> int:
     _add_user_commands(sub)
     from . import bench
     bench.add_parser(sub)
+    from . import sweep
+    sweep.add_parser(sub)
     args = parser.parse_args(argv)
     if args.command == "reproduce":
         return _reproduce(args)
     if args.command == "bench":
         return bench.main(args)
+    if args.command == "sweep":
+        return sweep.main(args)
     if args.command in ("solve", "init", "plot", "animate"):
         return _user_command(args)
     parser.error(f"unknown command {args.command}")

@@ -1,0 +1,276 @@
+"""Sweep files: a base problem file plus axes over its keys (``ergodic-sddp sweep FILE``).
+
+    base = "problem.toml"        # any problem file; the path is relative to the sweep file
+    mode = "grid"                # every combination (default), or "list": point j takes value j of every axis
+    [montecarlo]                 # optional defaults of the closed-loop Monte Carlo of every point
+    rollouts = 200
+    seed = 0
+    [sweep]                      # axis name = list of values; the name is a problem-file key in dotted form
+    "noise.sigma" = [0.0, 0.3, 0.6]
+    "solver.method" = ["ddp", "sddp"]
+    "initial.x0" = [[8.0, 8.0, 0.0, 1.57], [2.0, 2.0, 0.0, 0.0]]
+    "montecarlo.seed" = [0, 1, 2]
+
+An axis replaces one value of the base problem's TOML; a path component that is a number indexes an
+array of tables (``"agents.1.x0"``). ``montecarlo.rollouts`` and ``montecarlo.seed`` are the two keys
+that are not in a problem file. Unquoted dotted names (``noise.sigma = [...]``) are read the same way.
+
+Validation is as strict as for problem files and every message is one line naming the key: unknown
+top-level keys, an axis that is not a non-empty list, unequal lengths in list mode, a value that
+appears twice, and any value the problem file would reject. The last one is checked by building the
+problems of the points where one axis moves from the first point (every value of every axis is
+built at least once); a point that is invalid only in combination fails alone when the sweep runs.
+
+Each point is keyed by :func:`point_key`: a hash of its whole problem (the merged TOML), its rollouts
+and its seed, so a rerun finds the points it has already finished whatever the order of the file.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import itertools
+import json
+import tomllib
+from pathlib import Path
+
+from . import problem_file
+
+TOP_KEYS = ("base", "mode", "montecarlo", "sweep")
+MODES = ("grid", "list")
+MONTECARLO_KEYS = ("rollouts", "seed")
+DEFAULT_ROLLOUTS = 200
+
+
+class SweepFileError(ValueError):
+    """A sweep file is invalid; the message is one line naming the key."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Point:
+    """One point of a sweep: its swept values, its full problem (TOML dictionary) and its Monte Carlo."""
+
+    index: int
+    values: dict          # axis name -> value, in the file's order
+    raw: dict             # the merged problem-file dictionary
+    rollouts: int
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return point_key(self.raw, self.rollouts, self.seed)
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    path: Path | None
+    base_path: Path
+    base_raw: dict
+    mode: str
+    axes: dict            # axis name -> list of values, in the file's order
+    points: list
+
+    @property
+    def base_dir(self) -> Path:
+        return self.base_path.parent
+
+
+def point_key(raw: dict, rollouts: int, seed: int) -> str:
+    """A 16-hex-digit hash of the canonical JSON of the point's problem, rollouts and seed."""
+    text = json.dumps({"problem": raw, "rollouts": rollouts, "seed": seed}, sort_keys=True,
+                      separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _err(key: str, msg: str) -> SweepFileError:
+    return SweepFileError(f"{key}: {msg}")
+
+
+def _axis(name: str) -> str:
+    return f'sweep."{name}"'
+
+
+def _flatten(table: dict, prefix: str = "") -> dict:
+    """Unquoted dotted names (``noise.sigma = [...]``) arrive as nested tables: join them back."""
+    out = {}
+    for k, v in table.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, name + "."))
+        else:
+            out[name] = v
+    return out
+
+
+def set_key(raw: dict, name: str, value) -> None:
+    """Set the problem-file key ``name`` (dotted; numbers index arrays of tables) to ``value`` in place."""
+    parts = name.split(".")
+    node = raw
+    for depth, part in enumerate(parts[:-1]):
+        where = ".".join(parts[: depth + 1])
+        if isinstance(node, list):
+            node = _list_item(node, part, where)
+        else:
+            child = node.setdefault(part, {})
+            if not isinstance(child, (dict, list)):
+                raise _err(_axis(name), f"{where} is a value in the base problem, not a table")
+            node = child
+    last = parts[-1]
+    if isinstance(node, list):
+        index = int(last) if last.isdigit() else None
+        if index is None or index >= len(node):
+            raise _err(_axis(name), f"{last!r} is not an index of the {len(node)} tables of {'.'.join(parts[:-1])}")
+        node[index] = value
+    else:
+        node[last] = value
+
+
+def _list_item(node: list, part: str, where: str):
+    if not part.isdigit() or int(part) >= len(node):
+        raise SweepFileError(f"{where}: not an index of the {len(node)} tables in the base problem")
+    return node[int(part)]
+
+
+def _check_montecarlo(key: str, value) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise _err(key, f"must be an integer >= 0, got {value!r}")
+    return value
+
+
+def _read_toml(path: Path, what: str) -> dict:
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise _err(what, f"cannot read {path} ({exc.strerror})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise _err(what, f"{path} is not valid TOML ({exc})") from None
+
+
+def load(path, rollouts: int | None = None) -> Sweep:
+    """Read and validate a sweep file; ``rollouts`` (the CLI's --rollouts) overrides the file's."""
+    path = Path(path)
+    return parse(_read_toml(path, str(path)), path.parent, path=path, rollouts=rollouts)
+
+
+def parse(data: dict, folder: Path, path: Path | None = None, rollouts: int | None = None) -> Sweep:
+    for key in data:
+        if key not in TOP_KEYS:
+            raise _err(key, f"unknown key (allowed: {', '.join(TOP_KEYS)})")
+    if "base" not in data:
+        raise _err("base", "missing (required: the problem file the axes change)")
+    if not isinstance(data["base"], str):
+        raise _err("base", f"expected a path (string), got {data['base']!r}")
+    base_path = (Path(folder) / data["base"]).expanduser()
+    base_raw = _read_toml(base_path, "base")
+    mode = data.get("mode", "grid")
+    if mode not in MODES:
+        raise _err("mode", f'must be "grid" or "list", got {mode!r}')
+    defaults = _montecarlo_defaults(data.get("montecarlo", {}), rollouts)
+    axes = _axes(data.get("sweep"), mode)
+    sweep = Sweep(path, base_path, base_raw, mode, axes, _points(base_raw, axes, mode, defaults))
+    _validate(sweep)
+    return sweep
+
+
+def _montecarlo_defaults(table, rollouts) -> dict:
+    if not isinstance(table, dict):
+        raise _err("montecarlo", "must be a table ([montecarlo])")
+    for key in table:
+        if key not in MONTECARLO_KEYS:
+            raise _err(f"montecarlo.{key}", f"unknown key (allowed: {', '.join(MONTECARLO_KEYS)})")
+    out = {"rollouts": DEFAULT_ROLLOUTS, "seed": 0}
+    out.update({k: _check_montecarlo(f"montecarlo.{k}", v) for k, v in table.items()})
+    if rollouts is not None:
+        out["rollouts"] = _check_montecarlo("--rollouts", rollouts)
+    return out
+
+
+def _axes(table, mode: str) -> dict:
+    if table is None:
+        raise _err("sweep", "missing (give at least one axis: [sweep] \"section.key\" = [values])")
+    if not isinstance(table, dict):
+        raise _err("sweep", "must be a table ([sweep])")
+    axes = _flatten(table)
+    if not axes:
+        raise _err("sweep", "has no axis (give at least one: \"section.key\" = [values])")
+    for name, values in axes.items():
+        if not isinstance(values, list) or not values:
+            raise _err(_axis(name), f"must be a non-empty list of values, got {values!r}")
+        seen = []
+        for v in values:
+            if v in seen and mode == "grid":
+                raise _err(_axis(name), f"the value {v!r} appears twice")
+            seen.append(v)
+        if name.startswith("montecarlo."):
+            if name[len("montecarlo."):] not in MONTECARLO_KEYS:
+                raise _err(_axis(name), f"unknown key (montecarlo allows: {', '.join(MONTECARLO_KEYS)})")
+            for v in values:
+                _check_montecarlo(_axis(name), v)
+    if mode == "list":
+        first, n = next(iter(axes.items()))[0], len(next(iter(axes.values())))
+        for name, values in axes.items():
+            if len(values) != n:
+                raise _err(_axis(name), f'has {len(values)} values but "{first}" has {n} '
+                                         f'(mode = "list" needs one value per point on every axis)')
+    return axes
+
+
+def _points(base_raw: dict, axes: dict, mode: str, defaults: dict) -> list:
+    names = list(axes)
+    combos = itertools.product(*axes.values()) if mode == "grid" else zip(*axes.values())
+    points = []
+    for index, combo in enumerate(combos):
+        raw = copy.deepcopy(base_raw)
+        mc = dict(defaults)
+        for name, value in zip(names, combo):
+            if name.startswith("montecarlo."):
+                mc[name.split(".", 1)[1]] = value
+            else:
+                set_key(raw, name, copy.deepcopy(value))
+        points.append(Point(index, dict(zip(names, combo)), raw, mc["rollouts"], mc["seed"]))
+    return points
+
+
+def _cross_indices(axes: dict, mode: str) -> list[int]:
+    """Indices of the points that differ from point 0 in one axis only (all points in list mode)."""
+    if mode == "list":
+        return list(range(len(next(iter(axes.values())))))
+    sizes = [len(v) for v in axes.values()]
+    strides = [1] * len(sizes)
+    for i in range(len(sizes) - 2, -1, -1):
+        strides[i] = strides[i + 1] * sizes[i + 1]
+    problem_axes = [i for i, name in enumerate(axes) if not name.startswith("montecarlo.")]
+    return [0] + [j * strides[i] for i in problem_axes for j in range(1, sizes[i])]
+
+
+def _validate(sweep: Sweep) -> None:
+    keys = {}
+    for p in sweep.points:
+        if p.key in keys:
+            raise _err("sweep", f"points {keys[p.key]} and {p.index} are the same problem "
+                                f"({_describe(p.values)})")
+        keys[p.key] = p.index
+    for i in _cross_indices(sweep.axes, sweep.mode):
+        check_point(sweep.points[i], sweep.base_dir)
+
+
+def check_point(point: Point, base_dir: Path):
+    """Build the point's problem (a LoadedProblem); a rejection names the swept key it comes from."""
+    try:
+        return problem_file.parse(copy.deepcopy(point.raw), base_dir)
+    except problem_file.ProblemFileError as exc:
+        raise SweepFileError(_blame(str(exc), point.values)) from None
+
+
+def _blame(message: str, values: dict) -> str:
+    key, _, rest = message.partition(": ")
+    for name, value in values.items():
+        if key == name or key.startswith(name + ".") or name.startswith(key + "."):
+            return f"{_axis(name)} = {json.dumps(value)}: {message}"
+    return f"{message} (at the point {_describe(values)})"
+
+
+def _describe(values: dict) -> str:
+    return ", ".join(f"{k} = {json.dumps(v)}" for k, v in values.items())
