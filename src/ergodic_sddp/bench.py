@@ -25,6 +25,8 @@ def add_parser(sub):
     p.add_argument("--repeats", type=int, default=5, help="repetitions per timing (median, min-max; default 5)")
     p.add_argument("--solve-repeats", type=int, default=2, help="repetitions of the full solves (default 2)")
     p.add_argument("--skip-reproduce", action="store_true", help="do not time the full default reproduce")
+    p.add_argument("--sweep", nargs="?", const="examples/sweep_noise_spread.toml", default=None, metavar="FILE",
+                   help="instead: throughput of `ergodic-sddp sweep` on FILE (default: the example sweep)")
 
 
 def iteration_args(problem, u_init, method="sddp"):
@@ -167,6 +169,9 @@ def bench_reproduce(log):
 
 
 def main(args) -> int:
+    if args.sweep:
+        from .sweep_bench import main as sweep_bench
+        return sweep_bench(args)
     import jax
     log = lambda m: print(m, flush=True)
     info = {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "processor": platform.processor(),

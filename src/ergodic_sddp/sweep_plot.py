@@ -79,15 +79,19 @@ def sweep_figure(out) -> list[Path]:
     for col, f in enumerate(facets):
         for row, which in enumerate(("metric", "cost")):
             ax = axs[row, col]
-            for (gf, method), by_x in sorted(groups.items()):
-                if gf != f:
-                    continue
-                pts = sorted((xs[lab], *_band(out, recs, which)) for lab, recs in by_x.items())
-                x, mid, lo, hi, mc = (np.array(c) for c in zip(*pts))
+            series = {method: [np.array(c) for c in zip(*sorted((xs[lab], *_band(out, recs, which))
+                                                                  for lab, recs in by_x.items()))]
+                      for (gf, method), by_x in sorted(groups.items()) if gf == f}
+            finite = np.concatenate([np.concatenate(v[1:4]) for v in series.values()])
+            finite = finite[np.isfinite(finite)]
+            top = 2.0 * finite.max() if finite.size else 1.0  # where +inf (diverged rollouts) is drawn
+            for method, (x, mid, lo, hi, mc) in series.items():
                 from_rollouts = from_rollouts or bool(mc.any())
                 color = plots.COLORS.get(method)
-                ax.plot(x, mid, "o-", color=color, label=plots.LABELS.get(method, method))
-                ax.fill_between(x, lo, np.where(np.isfinite(hi), hi, np.nan), color=color, alpha=0.25, linewidth=0)
+                gone = ~np.isfinite(mid)
+                ax.plot(x, np.where(gone, top, mid), "o-", color=color, label=plots.LABELS.get(method, method))
+                ax.plot(x[gone], np.full(gone.sum(), top), "^", color=color, markersize=11, markerfacecolor="white")
+                ax.fill_between(x, lo, np.where(np.isfinite(hi), hi, top), color=color, alpha=0.25, linewidth=0)
             _log_if_wide(ax)
             if row == 0 and facet:
                 ax.set_title(f"{facet} = {f}")
@@ -100,7 +104,7 @@ def sweep_figure(out) -> list[Path]:
     axs[0, 0].legend()
     band = "median, band: quartiles of the pooled rollouts" if from_rollouts else "mean, band: min-max of the points"
     over = f"{x_axis} and {facet}" if facet else x_axis
-    fig.suptitle(f"Sweep over {over} (line: {band})", fontsize=11)
+    fig.suptitle(f"Sweep over {over} (line: {band}; open triangle: median diverged)", fontsize=11)
     fig.tight_layout()
     return plots.save(fig, out, "sweep")
 
