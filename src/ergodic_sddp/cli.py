@@ -134,7 +134,7 @@ def _add_user_commands(sub):
     p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
     p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
-    p = sub.add_parser("plot", help="redraw the figures of a finished `solve` or `reproduce` folder")
+    p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce` or `sweep` folder")
     p.add_argument("dir", type=Path)
     p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up")
     p.add_argument("dir", type=Path)
@@ -172,7 +172,10 @@ def _user_command(args) -> int:
         if args.command == "plot":
             from .store import MANIFEST, folder_kind
             kind = folder_kind(args.dir)
-            if kind == "study":
+            if (args.dir / "sweep.json").is_file():
+                from .sweep_plot import sweep_figure
+                written = sweep_figure(args.dir)
+            elif kind == "study":
                 from .study import draw_figures
                 written = draw_figures(args.dir)
             elif kind == "solve":
@@ -221,6 +224,8 @@ def _main(argv=None) -> int:
     _add_user_commands(sub)
     from . import bench
     bench.add_parser(sub)
+    from . import sweep
+    sweep.add_parser(sub)
     args = parser.parse_args(argv)
     try:
         return _dispatch(parser, args)
@@ -240,6 +245,8 @@ def _dispatch(parser, args) -> int:
     if args.command == "bench":
         from . import bench
         return bench.main(args)
+    if args.command == "sweep":
+        return sweep.main(args)
     if args.command in ("solve", "init", "plot", "animate"):
         return _user_command(args)
     parser.error(f"unknown command {args.command}")
