@@ -1,4 +1,9 @@
 """Shared problem builders for the tests."""
+import contextlib
+import logging
+import re
+
+import jax
 import numpy as np
 
 import ergodic_sddp as es
@@ -16,3 +21,24 @@ def paper_guess(horizon=1000):
     u = np.zeros((horizon, 2))
     u[:, 0], u[:, 1] = 0.05, 0.1
     return u
+
+
+@contextlib.contextmanager
+def compiled_programs():
+    """Collect the names of the jitted functions XLA compiles inside the block (JAX's own log)."""
+    names = []
+
+    class Catch(logging.Handler):
+        def emit(self, record):
+            match = re.match(r"Compiling jit\((\w+)\)", record.getMessage())
+            if match:
+                names.append(match.group(1))
+
+    handler = Catch()
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            yield names
+    finally:
+        logger.removeHandler(handler)

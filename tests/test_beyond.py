@@ -1,9 +1,10 @@
 """Beyond the paper: several agents on one density, and receding-horizon replanning."""
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from helpers import paper_guess, paper_problem
+from helpers import compiled_programs, paper_guess, paper_problem
 
 BASIS = es.FourierBasis([10.0, 10.0], 6)
 TWO_PEAKS = es.GaussianMixture([0.5, 0.5], [[3.0, 6.0], [7.0, 6.0]], [np.eye(2) * 0.4] * 2)
@@ -90,3 +91,28 @@ def test_receding_horizon_under_noise_matches_simulate_noise():
     assert info["replans"] == 6 and np.all(np.isfinite(rh.metric[~rh.diverged]))
     with pytest.raises(ValueError, match="replan_every"):
         es.receding_horizon(prob, sol, replan_every=120, n_rollouts=1)
+
+
+def test_second_team_of_the_same_agents_does_not_recompile():
+    def agent(sigma):
+        return es.models.double_integrator(2, sigma)
+
+    def build(sigmas):
+        system = es.team([agent(s) for s in sigmas], [4, 4], [2, 2])
+        return es.ErgodicProblem(system, BASIS, TWO_PEAKS, explored=((0, 1), (4, 5)), R=np.eye(4),
+                                 x0=[3.0, 6.0, 0.0, 0.0, 7.0, 6.0, 0.0, 0.0], dt=0.05, horizon=20)
+
+    u = np.zeros((20, 4))
+    with compiled_programs() as first:
+        es.rollout(build([0.1, 0.2]), u)
+    assert "_open_loop" in first
+    with compiled_programs() as again:
+        es.rollout(build([0.1, 0.2]), u)
+        es.rollout(build([0.3, 0.0]), u)   # other noise intensities: numbers, not a new program
+    assert "_open_loop" not in again, again
+    # each agent's own scale still acts on its own noise columns only
+    F = np.asarray(build([0.3, 0.0]).system.diffusion_matrix(jnp.ones(8), jnp.ones(4)))
+    own = 0.3 * np.asarray(agent(1.0).diffusion(jnp.ones(4), jnp.ones(2)))
+    m = own.shape[1]
+    assert np.any(own != 0) and np.all(F[:4, :m] == own)
+    assert np.all(F[:4, m:] == 0.0) and np.all(F[4:] == 0.0)

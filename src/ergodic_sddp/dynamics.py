@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 
 from ._checks import choice, positive_float
@@ -33,7 +34,8 @@ class StochasticSystem:
     Args:
         drift: ``f(x, u) -> (n,)``.
         diffusion: ``F(x, u) -> (n, m)``; column i is F_i. ``None`` means deterministic.
-        noise_scale: scalar multiplying F (e.g. the sigma_s of §IV); >= 0.
+        noise_scale: scalar multiplying F (e.g. the sigma_s of §IV); >= 0. A vector of
+            length m scales each column of F (a :func:`team`: one entry per agent's column).
         noise: ``"brownian"`` or ``"per-step"`` (see the module docstring).
         name: a label used in reports.
     """
@@ -49,7 +51,10 @@ class StochasticSystem:
             raise TypeError("drift: expected a function f(x, u) -> (n,)")
         if self.diffusion is not None and not callable(self.diffusion):
             raise TypeError("diffusion: expected a function F(x, u) -> (n, m) or None")
-        positive_float(self.noise_scale, "noise_scale", allow_zero=True)
+        if jnp.ndim(self.noise_scale) == 0:
+            positive_float(self.noise_scale, "noise_scale", allow_zero=True)
+        elif not bool(jnp.all(jnp.asarray(self.noise_scale) >= 0)):  # a team: one scale per noise column
+            raise ValueError("noise_scale: every entry must be >= 0")
         choice(self.noise, "noise", NOISE_READINGS)
 
     def diffusion_matrix(self, x, u):
@@ -101,6 +106,47 @@ def unicycle(sigma: float = 0.0, noise: str = "brownian") -> StochasticSystem:
     )
 
 
+class _TeamDrift:
+    """Stacked drift of a team; equal (same hash) for equal agents and sizes, so that a second
+    ``team()`` of the same agents reuses every compiled function (the drift is a static field)."""
+
+    def __init__(self, drifts, x_offsets, u_offsets):
+        self.key = (tuple(drifts), tuple(x_offsets), tuple(u_offsets))
+
+    def __eq__(self, other):
+        return type(other) is type(self) and other.key == self.key
+
+    def __hash__(self):
+        return hash((type(self), self.key))
+
+    def pieces(self, x, u):
+        xo, uo = self.key[1], self.key[2]
+        return [(x[xo[j]:xo[j + 1]], u[uo[j]:uo[j + 1]]) for j in range(len(xo) - 1)]
+
+    def __call__(self, x, u):
+        return jnp.concatenate([f(*xu) for f, xu in zip(self.key[0], self.pieces(x, u))])
+
+
+class _TeamDiffusion(_TeamDrift):
+    """Block-diagonal diffusion of a team, *unscaled*: the agents' noise scales are the team's
+    ``noise_scale`` vector (one entry per noise column), a pytree leaf, so teams that differ only
+    in their agents' noise intensities share one compiled solver."""
+
+    def __init__(self, diffusions, x_offsets, u_offsets, widths):
+        super().__init__(diffusions, x_offsets, u_offsets)
+        self.key = self.key + (tuple(widths),)
+
+    def __call__(self, x, u):
+        diffusions, xo, _, widths = self.key
+        out = jnp.zeros((xo[-1], sum(widths)))
+        col = 0
+        for j, (F, xu) in enumerate(zip(diffusions, self.pieces(x, u))):
+            block = jnp.zeros((xo[j + 1] - xo[j], 1)) if F is None else jnp.asarray(F(*xu))
+            out = out.at[xo[j]:xo[j + 1], col:col + widths[j]].set(block)
+            col += widths[j]
+        return out
+
+
 def team(systems, state_dims, control_dims) -> StochasticSystem:
     """Several agents as one system: stacked states and inputs, block-diagonal noise.
 
@@ -108,6 +154,7 @@ def team(systems, state_dims, control_dims) -> StochasticSystem:
     dynamics and noise (its own ``noise_scale``); all agents must share one noise reading.
     Use it with :class:`~ergodic_sddp.ErgodicProblem` and ``explored`` given per agent
     (indices into the stacked state), so that the time average covers all agents together.
+    The team's ``noise_scale`` is the vector of the agents' scales, one per noise column.
     """
     systems = list(systems)
     if not systems or len(systems) != len(state_dims) or len(systems) != len(control_dims):
@@ -120,22 +167,11 @@ def team(systems, state_dims, control_dims) -> StochasticSystem:
     for n, p in zip(state_dims, control_dims):
         xs.append(xs[-1] + int(n))
         us.append(us[-1] + int(p))
-
-    def split(x, u, j):
-        return x[xs[j]:xs[j + 1]], u[us[j]:us[j + 1]]
-
-    def drift(x, u):
-        return jnp.concatenate([s.drift(*split(x, u, j)) for j, s in enumerate(systems)])
-
-    def diffusion(x, u):
-        blocks = [s.diffusion_matrix(*split(x, u, j)) for j, s in enumerate(systems)]
-        m = [b.shape[1] for b in blocks]
-        out = jnp.zeros((xs[-1], sum(m)))
-        col = 0
-        for j, b in enumerate(blocks):
-            out = out.at[xs[j]:xs[j + 1], col:col + m[j]].set(b)
-            col += m[j]
-        return out
-
-    return StochasticSystem(drift=drift, diffusion=diffusion, noise_scale=1.0, noise=readings.pop(),
+    widths = [jax.eval_shape(s.diffusion_matrix, jnp.zeros(xs[j + 1] - xs[j]), jnp.zeros(us[j + 1] - us[j])).shape[1]
+              for j, s in enumerate(systems)]
+    scales = jnp.concatenate([jnp.full(w, s.noise_scale if s.diffusion is not None else 0.0)
+                              for w, s in zip(widths, systems)])
+    return StochasticSystem(drift=_TeamDrift([s.drift for s in systems], xs, us),
+                            diffusion=_TeamDiffusion([s.diffusion for s in systems], xs, us, widths),
+                            noise_scale=scales, noise=readings.pop(),
                             name="team(" + ", ".join(s.name for s in systems) + ")")
