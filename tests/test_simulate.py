@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp.simulate import summarize
-from helpers import paper_guess, paper_problem
+from ergodic_sddp.montecarlo import summarize
+from helpers import compiled_programs, paper_guess, paper_problem
 
 
 @pytest.fixture(scope="module")
@@ -27,6 +27,18 @@ def test_same_seed_same_numbers_and_batch_independence(solved):
     assert not np.allclose(a.cost, c.cost)
     assert a.states.shape == (50, 201, 4) and a.controls.shape == (50, 200, 2)
     np.testing.assert_allclose(a.cost, a.terms["metric"] + a.terms["control"] + a.terms["boundary"])
+
+
+def test_no_rollout_count_recompiles(solved):
+    prob, sol = solved
+    es.simulate(prob, sol, 64, seed=0, batch_size=32)
+    with compiled_programs() as names:
+        odd = es.simulate(prob, sol, 45, seed=0, batch_size=32)    # one full batch and a short one
+        more = es.simulate(prob, sol, 1000, seed=0, batch_size=32)
+    assert "_batch" not in names, names
+    # the padded last batch changes no rollout: the first 45 of 1000 are the same rollouts
+    np.testing.assert_allclose(odd.cost, more.cost[:45], rtol=1e-12)
+    assert odd.n_rollouts == 45 and odd.states.shape[0] == 45
 
 
 def test_zero_noise_reproduces_the_nominal(solved):

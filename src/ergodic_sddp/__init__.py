@@ -16,7 +16,7 @@ from . import models  # noqa: E402
 from .ergodic import ergodic_metric  # noqa: E402
 from .problem import BlockForm, ControlProblem, ErgodicProblem  # noqa: E402
 from .receding import receding_horizon  # noqa: E402
-from .simulate import SimulationResult, simulate  # noqa: E402
+from .montecarlo import SimulationResult, simulate  # noqa: E402
 from .solver import IterationRecord, Solution, rollout, solve  # noqa: E402
 
 __version__ = "0.1.0"

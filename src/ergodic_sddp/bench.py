@@ -114,7 +114,7 @@ def bench_backward(repeats, log):
 
 
 def bench_monte_carlo(repeats, log):
-    from .simulate import simulate
+    from .montecarlo import simulate
     from .solver import solve
     prob = _problem()
     sol = solve(prob, _guess(prob.horizon), max_iterations=5)

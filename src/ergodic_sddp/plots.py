@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
-from .simulate import _quantile  # noqa: E402
+from .montecarlo import quantile as _quantile  # noqa: E402
 
 COLORS = {"ddp": "#4C72B0", "sddp": "#DD8452"}
 LABELS = {"ddp": "DDP", "sddp": "S-DDP"}

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import positive_int
-from .simulate import SimulationResult, _finish, _segment
+from .montecarlo import SimulationResult, finish as _finish, segment as _segment
 from .solver import solve
 
 

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import plots, problem_file
-from .simulate import simulate
+from .montecarlo import simulate
 from .solver import solve
 from .study import write_json, write_npz
 

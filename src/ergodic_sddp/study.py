@@ -31,7 +31,7 @@ from .basis import FourierBasis
 from .densities import Gaussian
 from .dynamics import unicycle
 from .problem import ErgodicProblem
-from .simulate import simulate, summarize
+from .montecarlo import simulate, summarize
 from .solver import Solution, solve
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)

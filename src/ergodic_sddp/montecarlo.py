@@ -70,8 +70,9 @@ class SimulationResult:
         return summarize(self.cost if values is None else values)
 
 
-def _quantile(sorted_values, q):
-    """Linear-interpolation quantile that treats +inf as a value (numpy's gives NaN there)."""
+def quantile(sorted_values, q):
+    """Linear-interpolation quantile of an ascending array that treats +inf as a value
+    (numpy's gives NaN there)."""
     pos = q * (sorted_values.size - 1)
     lo, frac = int(np.floor(pos)), pos - np.floor(pos)
     a = sorted_values[lo]
@@ -86,7 +87,7 @@ def summarize(values) -> dict:
     values = np.asarray(values, dtype=np.float64)
     finite = values[np.isfinite(values)]
     ranked = np.sort(np.where(np.isfinite(values), values, np.inf))
-    q1, med, q3 = (_quantile(ranked, q) for q in (0.25, 0.5, 0.75))
+    q1, med, q3 = (quantile(ranked, q) for q in (0.25, 0.5, 0.75))
     as_json = lambda v: float(v) if np.isfinite(v) else None
     return {
         "mean": as_json(finite.mean()) if finite.size else None,
@@ -96,64 +97,98 @@ def summarize(values) -> dict:
     }
 
 
-def _segment(problem, xs_nom, us_nom, K, s0, xi, k0, noise, substeps, bound, n_store):
-    """Closed-loop Euler–Maruyama over len(us_nom) control steps from s0 with noise xi.
-
-    Returns the end state, the divergence flag, the stage terms accumulated (no final
-    terms), the stored states at the control instants before each step, and the inputs."""
-    dt = problem.dt
-    h = dt / substeps
-    names = tuple(problem.stage_terms(xs_nom[0], us_nom[0], 0).keys())
-    zero_terms = {n: jnp.zeros(()) for n in names}
+def _control_step(problem, noise, substeps, bound, n_store, feedback_states):
+    """One control step of the closed loop for one rollout: ``(carry, inputs) -> (carry, stored)``
+    with carry (state, diverged, accumulated stage terms), for use in a ``lax.scan``."""
+    h = problem.dt / substeps
+    # With a block form the noise reaches the sensor rows only: integrate it there alone.
+    block = problem.block_form()
+    noisy = problem.state_dim if block is None else block.n_sensor
+    if feedback_states is None:
+        read = lambda x: x
+    elif tuple(feedback_states) == tuple(range(len(feedback_states))):
+        read = lambda x: x[: len(feedback_states)]          # a slice, not a gather
+    else:
+        read = lambda x: x[jnp.array(feedback_states, dtype=int)]
 
     def control_step(carry, inp):
         x, dead, acc = carry
         xb, ub, Kk, xik, k = inp
-        u = problem.clip_control(ub + Kk @ (x - xb))
+        u = problem.clip_control(ub + Kk @ read(x - xb))
 
         def substep(c, j):
             x, acc = c
             terms = problem.stage_terms(x, u, k + j / substeps)
             acc = {n: acc[n] + terms[n] / substeps for n in acc}
-            F = problem.diffusion(x, u)
+            F = problem.diffusion(x, u)[:noisy]
             incr = F @ xik[j] * jnp.sqrt(h) if noise == "brownian" else F @ xik[0] * h
-            return (x + problem.drift(x, u) * h + incr, acc), None
+            return ((x + problem.drift(x, u) * h).at[:noisy].add(incr), acc), None
 
         (x_new, acc_new), _ = jax.lax.scan(substep, (x, acc), jnp.arange(substeps))
-        bad = ~jnp.all(jnp.isfinite(x_new)) | (jnp.max(jnp.abs(x_new)) > bound)
-        bad = bad | ~jnp.all(jnp.array([jnp.isfinite(v) for v in acc_new.values()]))
+        # one reduction each: NaN fails the comparison, so this also catches non-finite states
+        bad = ~(jnp.max(jnp.abs(x_new)) <= bound) | ~jnp.isfinite(sum(acc_new.values()))
         dead_new = dead | bad
         x_keep = jnp.where(dead_new, x, x_new)
         acc_keep = {n: jnp.where(dead_new, acc[n], acc_new[n]) for n in acc}
         return (x_keep, dead_new, acc_keep), (x[:n_store], u)
 
+    return control_step
+
+
+def _zero_terms(problem, xs_nom, us_nom):
+    return {n: jnp.zeros(()) for n in problem.stage_terms(xs_nom[0], us_nom[0], 0)}
+
+
+def segment(problem, xs_nom, us_nom, K, s0, xi, k0, noise, substeps, bound, n_store, feedback_states=None):
+    """Closed-loop Euler–Maruyama over len(us_nom) control steps from s0 with noise xi (steps, substeps, m).
+
+    ``K`` is (steps, p, n), or (steps, p, len(feedback_states)) when ``feedback_states`` (a
+    tuple of state indices) is given: the input then reads only those states, which saves
+    the (p, n) product per step when the gains act on a few sensor states (the paper's loop).
+    Returns the end state, the divergence flag, the stage terms accumulated (no final
+    terms), the stored states at the control instants before each step, and the inputs."""
+    step = _control_step(problem, noise, substeps, bound, n_store, feedback_states)
     idx = k0 + jnp.arange(us_nom.shape[0], dtype=jnp.float64)
-    (s_end, dead, acc), (xs, us) = jax.lax.scan(control_step, (s0, jnp.array(False), zero_terms),
+    (s_end, dead, acc), (xs, us) = jax.lax.scan(step, (s0, jnp.array(False), _zero_terms(problem, xs_nom, us_nom)),
                                                 (xs_nom[:-1], us_nom, K, xi, idx))
     return s_end, dead, acc, xs, us
 
 
-def _finish(problem, s_end, dead, acc):
+def finish(problem, s_end, dead, acc):
+    """The accumulated stage terms plus the final terms at s_end; +inf for a diverged rollout."""
     final = problem.final_terms(s_end)
     acc = {n: acc[n] + final.get(n, 0.0) for n in acc}
     return {n: jnp.where(dead, jnp.inf, v) for n, v in acc.items()}
 
 
-def _rollout(problem, xs_nom, us_nom, K, key, noise, substeps, bound, n_store):
+@partial(jax.jit, static_argnames=("noise", "substeps", "n_store", "store", "keep"))
+def _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, bound, n_store, store, keep):
+    """All rollouts of ``keys`` at once: one scan over time whose body is the control step
+    vmapped over the rollouts. The noise is laid out time-major (steps, rollouts, ...), so that
+    each step reads one contiguous slice instead of one strided element per rollout."""
     m = problem.diffusion(xs_nom[0], us_nom[0]).shape[1]
-    xi = jax.random.normal(key, (problem.horizon, substeps, m))
-    s_end, dead, acc, xs, us = _segment(problem, xs_nom, us_nom, K, problem.initial_state, xi, 0, noise, substeps,
-                                        bound, n_store)
-    return jnp.concatenate([xs, s_end[None, :n_store]]), us, _finish(problem, s_end, dead, acc), dead
-
-
-@partial(jax.jit, static_argnames=("noise", "substeps", "n_store", "store"))
-def _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, bound, n_store, store):
-    run = lambda key: _rollout(problem, xs_nom, us_nom, K, key, noise, substeps, bound, n_store)
-    xs, us, terms, dead = jax.vmap(run)(keys)
+    xi = jax.vmap(lambda key: jax.random.normal(key, (problem.horizon, substeps, m)))(keys)
+    xi = jnp.moveaxis(xi, 0, 1)
+    step = jax.vmap(_control_step(problem, noise, substeps, bound, n_store, keep),
+                    in_axes=(0, (None, None, None, 0, None)))
+    batch = keys.shape[0]
+    s0 = jnp.broadcast_to(problem.initial_state, (batch, problem.state_dim))
+    acc0 = {n: jnp.zeros(batch) for n in _zero_terms(problem, xs_nom, us_nom)}
+    idx = jnp.arange(problem.horizon, dtype=jnp.float64)
+    (s_end, dead, acc), (xs, us) = jax.lax.scan(step, (s0, jnp.zeros(batch, bool), acc0),
+                                                (xs_nom[:-1], us_nom, K, xi, idx))
+    terms = jax.vmap(lambda s, d, a: finish(problem, s, d, a))(s_end, dead, acc)
     if not store:
-        xs, us = None, None
-    return xs, us, terms, dead
+        return None, None, terms, dead
+    xs = jnp.concatenate([jnp.moveaxis(xs, 0, 1), s_end[:, None, :n_store]], axis=1)
+    return xs, jnp.moveaxis(us, 0, 1), terms, dead
+
+
+def batch_shape(n_rollouts: int, batch_size: int) -> int:
+    """Rollouts per compiled batch: ``batch_size``, or for fewer rollouts the next power of two
+    (at least 16). A short last batch is padded to this shape, so one program serves every
+    ``n_rollouts`` of the same power-of-two class and every count beyond ``batch_size``."""
+    return min(batch_size, max(16, 1 << (int(n_rollouts) - 1).bit_length()))
 
 
 def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "states", feedback_states=None,
@@ -171,7 +206,8 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
         substeps: integration steps per control step (>= 1).
         noise: ``"brownian"`` or ``"per-step"``; default: the system's own reading.
         divergence_bound: a rollout with any |x_i| above this is marked diverged.
-        batch_size: rollouts per compiled batch; progress: optional callable(done, total).
+        batch_size: rollouts per compiled batch (see :func:`batch_shape`: no count of rollouts
+            recompiles a batch size once compiled); progress: optional callable(done, total).
     """
     n_rollouts = positive_int(n_rollouts, "n_rollouts")
     substeps = positive_int(substeps, "substeps")
@@ -190,22 +226,22 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     elif feedback == "full":
         keep = tuple(range(n))
     else:
-        keep = tuple(problem.default_feedback_states if feedback_states is None else feedback_states)
+        keep = tuple(int(i) for i in (problem.default_feedback_states if feedback_states is None else feedback_states))
         if any(not 0 <= i < n for i in keep):
             raise ValueError(f"feedback_states: indices must be in [0, {n - 1}], got {keep}")
-    mask = np.zeros(n)
-    mask[list(keep)] = 1.0
-    K = jnp.asarray(K * mask)
+    K = jnp.asarray(K[:, :, list(keep)])   # only the gains that act
     n_store = int(getattr(problem, "sensor_dim", n))
     base = jax.random.PRNGKey(int(seed))
     xs_nom, us_nom = jnp.asarray(sol.x), jnp.asarray(sol.u)
+    shape = batch_shape(n_rollouts, batch_size)
     pieces = []
-    for start in range(0, n_rollouts, batch_size):
-        stop = min(start + batch_size, n_rollouts)
-        keys = jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.arange(start, stop))
+    for start in range(0, n_rollouts, shape):
+        stop = min(start + shape, n_rollouts)
+        # Every batch has the compiled shape; the rollouts past n_rollouts of the last one are dropped.
+        keys = jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.arange(start, start + shape))
         out = _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, float(divergence_bound), n_store,
-                     bool(store_states))
-        pieces.append(jax.tree_util.tree_map(np.asarray, out))
+                     bool(store_states), keep)
+        pieces.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: stop - start], out))
         if progress is not None:
             progress(stop, n_rollouts)
     cat = lambda i: None if pieces[0][i] is None else np.concatenate([p[i] for p in pieces])
