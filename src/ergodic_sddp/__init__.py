@@ -16,7 +16,7 @@ from . import models  # noqa: E402
 from .ergodic import ergodic_metric  # noqa: E402
 from .problem import BlockForm, ControlProblem, ErgodicProblem  # noqa: E402
 from .receding import receding_horizon  # noqa: E402
-from .simulate import SimulationResult, simulate  # noqa: E402
+from .montecarlo import SimulationResult, simulate  # noqa: E402
 from .solver import IterationRecord, Solution, rollout, solve  # noqa: E402
 from .solution_io import load_solution  # noqa: E402
 from .policy import Policy  # noqa: E402

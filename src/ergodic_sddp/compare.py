@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .simulate import summarize
+from .montecarlo import summarize
 
 Z95 = 1.959963984540054  # two-sided 95 % quantile of the standard normal
 ALGORITHMS = ("ddp", "sddp")

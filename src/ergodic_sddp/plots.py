@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
-from .simulate import _quantile  # noqa: E402
+from .montecarlo import quantile  # noqa: E402
 from .store import atomic_path, atomic_write  # noqa: E402
 
 COLORS = {"ddp": "#4C72B0", "sddp": "#DD8452"}
@@ -49,7 +49,7 @@ def box_stats(values: np.ndarray) -> dict:
     drawn. The mean (over the finite values) is kept for the circle marker."""
     v = np.asarray(values, dtype=np.float64)
     ranked = np.sort(np.where(np.isfinite(v), v, np.inf))
-    q1, med, q3 = (_quantile(ranked, q) for q in (0.25, 0.5, 0.75))
+    q1, med, q3 = (quantile(ranked, q) for q in (0.25, 0.5, 0.75))
     finite = ranked[np.isfinite(ranked)]
     with np.errstate(invalid="ignore"):  # inf - inf when both quartiles are infinite
         iqr = q3 - q1

@@ -27,7 +27,7 @@ import numpy as np
 
 from . import plots
 from .basis import FourierBasis
-from .simulate import simulate
+from .montecarlo import simulate
 from .solver import solve
 from .store import Folder, StoreError, check_fits, copy_file, read_json, read_npz, write_json, write_npz
 

@@ -34,7 +34,7 @@ from .basis import NORMALIZATIONS, FourierBasis
 from .densities import Gaussian
 from .dynamics import unicycle
 from .problem import ErgodicProblem
-from .simulate import simulate, summarize
+from .montecarlo import simulate, summarize
 from .solver import Solution, solve
 from .store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
 
