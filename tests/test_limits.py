@@ -47,6 +47,13 @@ def test_box_qp_matches_enumeration(seed, p):
     np.testing.assert_allclose(x, ref, atol=1e-6)
 
 
+@pytest.mark.parametrize("seed,p", [(79543, 3), (2871, 2), (2966, 3)])
+def test_box_qp_does_not_stall_when_a_newton_step_crosses_a_near_limit(seed, p):
+    """Cases where the old projected Newton stalled away from the optimum (the projection of a
+    Newton step over a nearby limit did not descend): found by the random test above."""
+    test_box_qp_matches_enumeration.hypothesis.inner_test(seed=seed, p=p)
+
+
 def small_problem(bounds=None, sigma=0.3):
     prob = paper_problem(sigma=sigma, horizon=200, dt=0.05, K=4)
     return es.ErgodicProblem(prob.system, prob.basis, prob.density, explored=(0, 1), q=prob.q, qf=prob.qf, R=prob.R,

@@ -67,32 +67,41 @@ def _gains(Quu, Qu, Qux, mu, box=None):
     return jnp.where(inside, k_free, k), jnp.where(inside, -X[:, 1:], -Kf), ok
 
 
-BOX_QP_ITERATIONS = 12
+BOX_QP_ITERATIONS = 20
 
 
 def box_qp(H, g, lower, upper, x0):
     """min 1/2 x^T H x + g^T x subject to lower <= x <= upper, H positive definite.
 
-    Projected Newton (Bertsekas 1982, as in Tassa et al. 2014): Newton steps on the inputs
-    not held at a limit, a projected backtracking search over 8 step sizes evaluated at once,
-    a fixed number of iterations (enough for the few inputs of a robot; exact once the active
-    set is found). Returns x and the mask of free (not clamped) inputs.
+    Projected Newton (Bertsekas 1982, as in Tassa et al. 2014) with Bertsekas' epsilon-active
+    set: an input within eps of a limit that the gradient pushes against is held, where eps
+    shrinks with the projected-gradient residual. Without it, the projection of a Newton step
+    that crosses a nearby limit need not descend, and the search can stall at a non-optimal
+    point. Each iteration evaluates, at once, 8 step sizes along the projected Newton arc and 8
+    along the projected gradient arc (which always descends unless x is optimal) and keeps the
+    best; a fixed number of iterations (enough for the few inputs of a robot; exact once the
+    active set is found). Returns x and the mask of free (not clamped) inputs.
     """
     p = H.shape[0]
     Hx = lambda x: jnp.sum(H * x[..., None, :], axis=-1)       # H @ x for x of shape (..., p)
     f = lambda x: 0.5 * jnp.sum(x * Hx(x), axis=-1) + jnp.sum(g * x, axis=-1)
     alphas = 0.5 ** jnp.arange(8.0)
+    # gradient steps from 1/L down: L = a bound on the largest eigenvalue of H
+    betas = alphas / jnp.maximum(jnp.max(jnp.sum(jnp.abs(H), axis=1)), 1e-300)
 
-    def clamped_set(x):
+    def clamped_set(x, eps=0.0):
         grad = g + Hx(x)
-        return ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0)), grad
+        return ((x <= lower + eps) & (grad > 0)) | ((x >= upper - eps) & (grad < 0)), grad
 
     def body(_, x):
-        clamped, grad = clamped_set(x)
+        residual = jnp.linalg.norm(x - jnp.clip(x - (g + Hx(x)), lower, upper))
+        clamped, grad = clamped_set(x, jnp.minimum(residual, 1e-3 * jnp.min(upper - lower)))
         free = ~clamped
         Hf = jnp.where(free[:, None] & free[None, :], H, jnp.eye(p))
         step, _ = cholesky_solve(Hf, jnp.where(free, -grad, 0.0))
-        cands = jnp.clip(x[None] + alphas[:, None] * step[None], lower, upper)
+        newton = jnp.clip(x[None] + alphas[:, None] * step[None], lower, upper)
+        gradient = jnp.clip(x[None] - betas[:, None] * grad[None], lower, upper)
+        cands = jnp.concatenate([newton, gradient])
         vals = f(cands)
         best = jnp.argmin(vals)
         return jnp.where(vals[best] < f(x), cands[best], x)
