@@ -298,16 +298,34 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> 
         # + E block E^T (E embeds the sensor coordinates). The C and block terms touch only the
         # n_x sensor rows and columns; the rest is a rank-2p update K^T W + Q_us^T K with
         # W = Q_uu K + Q_us, written as fused outer products (XLA runs it as one loop).
-        W = mm(Quu, K) + Qus
-        low_rank = sum(K[a][:, None] * W[a][None, :] + Qus[a][:, None] * K[a][None, :] for a in range(K.shape[0]))
-        V_new = V + jnp.diag(w_full) + low_rank
-        V_new = V_new.at[:, :nx].add(C).at[:nx, :].add(C.T).at[:nx, :nx].add(_sym(block))
-        V_new = _sym(V_new)
-        out = (k, K, Vx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok)
-        return (v_new, V_new), out
+        V_new = _value_update(V, w_full, K, 0.5 * mm(Quu, K) + Qus, C, _sym(block))
+        return (v_new, V_new), (k, K, Vx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok)
 
-    (v0, _), (k, K, Vn, d1, d2, ok) = jax.lax.scan(step, (vN, VN), (dyn, cost, Gx, xs[:-1], us), reverse=True)
+    (v0, _), (k, K, Vn, d1, d2, ok) = jax.lax.scan(step, (vN, _sym(VN)), (dyn, cost, Gx, xs[:-1], us),
+                                                   reverse=True, unroll=SCAN_UNROLL)
     return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), v0)
+
+
+SCAN_UNROLL = 1  # steps per loop iteration of the structured pass (BENCHMARKS.md: unrolling did not help)
+
+
+def _value_update(V, w, K, W, C, block):
+    """V_new = V + diag(w) + K^T W + W^T K + C E^T + E C^T + E block E^T for the structured pass.
+
+    W = 1/2 Q_uu K + Q_us, so that K^T W + W^T K = K^T Q_uu K + K^T Q_us + Q_us^T K; E embeds
+    the n_x sensor coordinates. Every term is exactly symmetric as computed (element (j, i) adds
+    the same products in the same order as (i, j)), so V stays exactly symmetric without a
+    symmetrizing pass (a transposed read of all of V, the slowest pass of a step on the CPU).
+    The rank-2p part is one elementwise loop over V; the C and block terms touch only the n_x
+    sensor rows and columns and are added in place.
+    """
+    nx = C.shape[1]
+    n = V.shape[0]
+    on_diagonal = jnp.arange(n)[:, None] == jnp.arange(n)[None, :]
+    low_rank = sum(K[a][:, None] * W[a][None, :] + W[a][:, None] * K[a][None, :] for a in range(K.shape[0]))
+    V = V + jnp.where(on_diagonal, w[:, None], 0.0) + low_rank
+    corner = C[:nx] + C[:nx].T + block
+    return V.at[nx:, :nx].add(C[nx:]).at[:nx, nx:].add(C[nx:].T).at[:nx, :nx].add(corner)
 
 
 def noise_rows(problem, structured: bool, noise_gain):

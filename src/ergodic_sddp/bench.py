@@ -3,7 +3,7 @@
 Every timing is the median of ``--repeats`` runs in this process, with min and max;
 compilation is timed separately. Parts: (1) the paper problem at sigma = 0.5, S-DDP and
 DDP to convergence; (2) structured versus dense backward pass on one iterate; (3) closed-
-loop Monte Carlo throughput; (4) scaling of the iteration time in K and N with fitted
+loop Monte Carlo throughput; (3b) one line-search candidate versus a batch of them; (4) scaling of the iteration time in K and N with fitted
 exponents; (5) wall time of the full default ``ergodic-sddp reproduce`` (a subprocess).
 """
 from __future__ import annotations
@@ -82,6 +82,7 @@ def bench_solves(repeats, log):
             walls.append(sol.solve_seconds)
             its.append(sol.iterations)
             per_it.append(sol.solve_seconds / max(sol.iterations, 1))
+        res[f"{method}_history"] = sol.history
         res[method] = {"wall_seconds": _stats(walls), "iteration_ms": _stats(np.array(per_it) * 1e3),
                        "iterations": int(np.median(its)), "converged": bool(sol.converged), "status": sol.status,
                        "cost": sol.cost, "expected_cost": sol.expected_cost}
@@ -128,6 +129,33 @@ def bench_monte_carlo(repeats, log):
     rate = 1000 * prob.horizon / st["median"]
     log(f"  1000 rollouts x {prob.horizon} steps: {st['median']:.2f} s ({rate:.3g} rollout-steps/s)")
     return {"seconds": st, "rollout_steps_per_s": rate}
+
+
+def bench_linesearch(repeats, log, history=None):
+    """One trial rollout versus the batched candidates of linesearch.py (4 and 8 step sizes),
+    and the mean number of trials a sequential backtrack made per iteration of a solve."""
+    import jax
+    import jax.numpy as jnp
+    from .backward import noise_rows, structured_backward
+    from .linesearch import trial_rollout, trial_rollouts
+    from .solver import rollout
+    prob = _problem()
+    u = _guess(prob.horizon)
+    xs, _ = rollout(prob, u)
+    xs, us = jnp.asarray(xs), jnp.asarray(u)
+    bw = jax.jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, True))(prob, xs, us)
+    noise_fn = noise_rows(prob, True, 1.0)
+    one = jax.jit(lambda p, a: trial_rollout(p, xs, us, bw.k, bw.K, bw.noise_hessian, a, noise_fn).merit)
+    many = jax.jit(lambda p, a: trial_rollouts(p, xs, us, bw.k, bw.K, bw.noise_hessian, a, noise_fn).merit)
+    res = {"one_ms": _time(lambda: one(prob, 1.0), repeats)["median"] * 1e3}
+    for count in (4, 8):
+        res[f"batch{count}_ms"] = _time(lambda: many(prob, 0.5 ** jnp.arange(float(count))), repeats)["median"] * 1e3
+    if history:
+        trials = [1 - np.log2(r.step) if r.accepted else 30 for r in history]
+        res["mean_sequential_trials"] = float(np.mean(trials))
+    log(f"  one trial rollout {res['one_ms']:.2f} ms; 4 candidates at once {res['batch4_ms']:.2f} ms, "
+        f"8 at once {res['batch8_ms']:.2f} ms; sequential trials per iteration {res.get('mean_sequential_trials', 0):.2f}")
+    return res
 
 
 def bench_scaling(repeats, log):
@@ -179,6 +207,9 @@ def main(args) -> int:
     bw = bench_backward(args.repeats, log)
     log("3. closed-loop Monte Carlo")
     mc = bench_monte_carlo(args.repeats, log)
+    log("3b. line search: one candidate versus a batch of candidates")
+    ls = bench_linesearch(args.repeats, log, solves.pop("sddp_history"))
+    solves.pop("ddp_history")
     log("4. scaling (time of one S-DDP iteration)")
     sc = bench_scaling(args.repeats, log)
     reproduce = None
@@ -193,7 +224,8 @@ def main(args) -> int:
               "ddp_solve_seconds": solves["ddp"]["wall_seconds"]["median"],
               "compile_seconds": solves["compile_seconds"], "structured_speedup": bw["ratio"],
               "gain_rel_diff": bw["gain_rel_diff"], "mc_rollout_steps_per_s": mc["rollout_steps_per_s"],
-              "reproduce_seconds": reproduce, "scaling": sc, "details": {"solves": solves, "backward": bw, "mc": mc}}
+              "reproduce_seconds": reproduce, "scaling": sc, "linesearch": ls,
+              "details": {"solves": solves, "backward": bw, "mc": mc}}
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(result, fh, indent=2)

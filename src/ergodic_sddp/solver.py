@@ -36,6 +36,7 @@ import numpy as np
 
 from ._checks import as_float_array, choice, positive_float, positive_int
 from .backward import dense_backward, noise_rows, structured_backward
+from .linesearch import trial_rollout
 
 METHODS = ("sddp", "ddp")
 BACKWARDS = ("auto", "structured", "dense")
@@ -99,18 +100,8 @@ class _IterationOut(NamedTuple):
 
 def _rollout_terms(problem, xs_nom, us_nom, k, K, Vn, alpha, noise_fn):
     """Closed-loop deterministic rollout u = u_nom + alpha k + K (x - x_nom); cost and 1/2 T terms."""
-
-    def step(x, inp):
-        xb, ub, kk, KK, V, idx = inp
-        u = problem.clip_control(ub + alpha * kk + KK @ (x - xb))
-        F = noise_fn(x, u)
-        return problem.step_mean(x, u), (x, u, problem.stage_cost(x, u, idx), 0.5 * jnp.sum(F * (V @ F)))
-
-    idx = jnp.arange(problem.horizon)
-    xN, (xs, us, c, T) = jax.lax.scan(step, problem.initial_state, (xs_nom[:-1], us_nom, k, K, Vn, idx))
-    xs = jnp.concatenate([xs, xN[None]])
-    cost = jnp.sum(c) + problem.final_cost(xN)
-    return xs, us, cost, jnp.sum(T)
+    trial = trial_rollout(problem, xs_nom, us_nom, k, K, Vn, alpha, noise_fn)
+    return trial.xs, trial.us, trial.cost, trial.noise
 
 
 def _nominal_terms(problem, xs, us, Vn, noise_fn):

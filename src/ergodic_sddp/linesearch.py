@@ -1,0 +1,57 @@
+"""Line-search candidates evaluated as one batch: the trial rollouts of several step sizes at once.
+
+A backtracking search (Algorithm 1) tries a = 1, beta, beta^2, ... one after the other, each
+a sequential closed-loop rollout of N steps. The rollouts for different step sizes are
+independent, so they can run as one ``vmap`` over the step sizes: one pass of N steps whose
+operations work on a batch of candidates instead of N steps per candidate. On a GPU, or
+whenever the search backtracks several times, that saves sequential steps; on the CPU the
+batch costs more than the first candidate alone (BENCHMARKS.md measures both).
+
+The trial step (the same as the solver's): u = clip(u_nom + a k + K (x - x_nom)), x' =
+step_mean(x, u), and the merit cost + 1/2 sum_k sum_i F_i(x_k, u_k)^T V_xx(k+1) F_i(x_k, u_k)
+with ``noise_hessian`` from the backward pass on the rows ``noise_fn`` covers.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Trials(NamedTuple):
+    xs: jnp.ndarray     # (A, N+1, n) states of each candidate's rollout
+    us: jnp.ndarray     # (A, N, p) its applied inputs
+    cost: jnp.ndarray   # (A,) deterministic cost
+    merit: jnp.ndarray  # (A,) cost + noise
+    noise: jnp.ndarray  # (A,) the 1/2 T noise terms summed along the rollout
+
+
+def trial_rollout(problem, xs_nom, us_nom, k, K, noise_hessian, alpha, noise_fn):
+    """The closed-loop rollout of one step size ``alpha``: states, inputs, cost and merit."""
+
+    def step(x, inp):
+        xb, ub, kk, KK, V, idx = inp
+        u = problem.clip_control(ub + alpha * kk + KK @ (x - xb))
+        F = noise_fn(x, u)
+        return problem.step_mean(x, u), (x, u, problem.stage_cost(x, u, idx), 0.5 * jnp.sum(F * (V @ F)))
+
+    idx = jnp.arange(problem.horizon)
+    xN, (xs, us, c, T) = jax.lax.scan(step, problem.initial_state, (xs_nom[:-1], us_nom, k, K, noise_hessian, idx))
+    cost = jnp.sum(c) + problem.final_cost(xN)
+    return Trials(jnp.concatenate([xs, xN[None]]), us, cost, cost + jnp.sum(T), jnp.sum(T))
+
+
+def trial_rollouts(problem, xs_nom, us_nom, k, K, noise_hessian, alphas, noise_fn) -> Trials:
+    """:func:`trial_rollout` for every entry of ``alphas`` (shape (A,)) in one batched call."""
+    one = lambda a: trial_rollout(problem, xs_nom, us_nom, k, K, noise_hessian, a, noise_fn)
+    return jax.vmap(one)(jnp.asarray(alphas))
+
+
+def first_accepted(trials: Trials, alphas, merit0, descent, armijo):
+    """Index of the first candidate (in the order of ``alphas``, largest step first for a
+    backtracking search) that passes the Armijo test merit <= merit0 + armijo a descent with a
+    finite rollout, and whether there is one. Same choice as trying them one after the other."""
+    finite = jnp.isfinite(trials.merit) & jnp.all(jnp.isfinite(trials.xs), axis=(1, 2))
+    ok = finite & (trials.merit <= merit0 + armijo * jnp.asarray(alphas) * descent)
+    return jnp.argmax(ok), jnp.any(ok)

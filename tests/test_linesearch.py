@@ -1,0 +1,69 @@
+"""Line-search candidates as one batch (linesearch.py) against one-by-one evaluation."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ergodic_sddp as es
+from ergodic_sddp import backward, linesearch
+from helpers import paper_guess, paper_problem
+
+
+one_step = jax.jit(linesearch.trial_rollout, static_argnames=("noise_fn",))
+batched = jax.jit(linesearch.trial_rollouts, static_argnames=("noise_fn",))
+noise_columns = jax.jit(lambda prob, xs, us: jax.vmap(prob.noise_columns)(xs, us))
+
+
+@functools.lru_cache(maxsize=1)
+def _setup():
+    prob = paper_problem(sigma=0.5, horizon=60, dt=0.05, K=4)
+    u = paper_guess(60) + 0.2
+    xs, cost = es.rollout(prob, u)
+    xs, us = jnp.asarray(xs), jnp.asarray(u)
+    bw = jax.jit(backward.structured_backward, static_argnames=("second_order",))(prob, xs, us, 1e-4, 1.0, True)
+    return prob, xs, us, cost, bw, backward.noise_rows(prob, True, 1.0)
+
+
+def test_batched_candidates_equal_sequential_rollouts():
+    prob, xs, us, cost0, bw, noise_fn = _setup()
+    alphas = jnp.array([1.0, 0.25, 0.0])
+    batch = batched(prob, xs, us, bw.k, bw.K, bw.noise_hessian, alphas, noise_fn)
+    assert batch.xs.shape == (3, 61, prob.state_dim)
+    for a, alpha in enumerate(alphas):
+        one = one_step(prob, xs, us, bw.k, bw.K, bw.noise_hessian, alpha, noise_fn)
+        np.testing.assert_allclose(batch.xs[a], one.xs, rtol=1e-12, atol=1e-12)
+        assert abs(float(batch.merit[a]) - float(one.merit)) < 1e-10 * (1 + abs(float(one.merit)))
+        # independent truth: the open-loop rollout of the inputs the closed loop applied
+        x_open, c_open = es.rollout(prob, np.asarray(batch.us[a]))
+        np.testing.assert_allclose(batch.xs[a], x_open, rtol=1e-11, atol=1e-11)
+        assert abs(float(batch.cost[a]) - c_open) < 1e-10 * (1 + abs(c_open))
+        # the merit adds 1/2 F^T V' F on the sensor rows, here summed with numpy
+        F = np.asarray(noise_columns(prob, batch.xs[a][:-1], batch.us[a]))[:, :4]
+        T = 0.5 * np.einsum("kai,kab,kbi->", F, np.asarray(bw.noise_hessian), F)
+        assert abs(float(batch.merit[a]) - (c_open + T)) < 1e-10 * (1 + abs(c_open + T))
+    # a zero step with the gains follows the nominal exactly (the nominal is a rollout of us)
+    np.testing.assert_allclose(batch.xs[-1], xs, atol=1e-12)
+    assert abs(float(batch.cost[-1]) - cost0) < 1e-12 * (1 + abs(cost0))
+
+
+def test_first_accepted_is_the_sequential_backtrack():
+    prob, xs, us, _, bw, noise_fn = _setup()
+    alphas = 0.5 ** jnp.arange(8.0)
+    trials = batched(prob, xs, us, bw.k, bw.K, bw.noise_hessian, alphas, noise_fn)
+    merit0 = float(one_step(prob, xs, us, bw.k, bw.K, bw.noise_hessian, 0.0, noise_fn).merit)
+    assert float(bw.descent) < 0
+    for armijo in (1e-4, 0.5, 0.9, 0.999):   # stricter tests push the choice to shorter steps
+        sequential = None
+        for j, alpha in enumerate(alphas):    # Algorithm 1 one candidate after the other
+            m = float(one_step(prob, xs, us, bw.k, bw.K, bw.noise_hessian, alpha, noise_fn).merit)
+            if np.isfinite(m) and m <= merit0 + armijo * float(alpha) * float(bw.descent):
+                sequential = j
+                break
+        index, found = linesearch.first_accepted(trials, alphas, merit0, bw.descent, armijo)
+        assert bool(found) == (sequential is not None)
+        if sequential is not None:
+            assert int(index) == sequential
+    # a test nothing passes says so
+    _, found = linesearch.first_accepted(trials, alphas, merit0 - 1e6, bw.descent, 1e-4)
+    assert not bool(found)
