@@ -167,6 +167,10 @@ def test_strings_in_number_lists_are_refused():
     refused(edited(density={"mean": ["5", "5"]}), "density.mean")
     with pytest.raises(TypeError, match="^mean:"):
         es.Gaussian(["5", "5"], np.eye(2))
+    with pytest.raises(TypeError, match="^q:"):
+        unicycle_problem(q="5")
+    with pytest.raises(TypeError, match="^boundary:"):
+        unicycle_problem(boundary=True)
 
 
 def test_transparent_pixels_carry_no_information(tmp_path):

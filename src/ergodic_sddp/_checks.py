@@ -29,6 +29,8 @@ def as_float_array(value, name: str, shape: tuple | None = None, ndim: int | Non
 
 
 def positive_float(value, name: str, allow_zero: bool = False) -> float:
+    if isinstance(value, (str, bytes, bool, np.bool_)):
+        raise TypeError(f"{name}: expected a number, got {type(value).__name__} {value!r}")
     try:
         v = float(value)
     except (TypeError, ValueError) as exc:

@@ -18,8 +18,9 @@ def _sigmas(text: str):
 
 def _add_reproduce(sub):
     p = sub.add_parser("reproduce", help="run the paper's §IV study (DDP vs S-DDP, Figs. 2-6, claims table)",
-                       description="Run the study of §IV end to end. Defaults are the paper's (see "
-                                   "paper-notes.md). Results are resumable: rerun with the same --out to continue.")
+                       description="Run the study of §IV end to end. Defaults are the paper's (README, "
+                                   "'The paper's study'). Results are resumable: rerun with the same --out to "
+                                   "continue (also after Ctrl-C).")
     p.add_argument("--out", type=Path, default=Path("results"), help="results directory (default: results/)")
     p.add_argument("--rollouts", type=int, default=None, help="Monte Carlo rollouts per (sigma, algorithm) (default 1000)")
     p.add_argument("--sigmas", type=_sigmas, default=None, help="comma-separated noise intensities (default 0,0.1,...,0.7)")

@@ -137,8 +137,8 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     dom = raw["domain"]
     lengths = numbers("domain.lengths", dom["lengths"], 1)
     horizon = _horizon(raw["horizon"])
-    # before the basis is built: (K+1)^N coefficients may not fit (the full check follows below)
-    library("domain", lambda: check_solver_memory(0, 0, (dom["K"] + 1) ** lengths.size, horizon))
+    # before the basis is built: (K+1)^N coefficients alone may not fit (ErgodicProblem checks the rest)
+    library("domain", lambda: check_solver_memory(0, 0, (dom["K"] + 1) ** lengths.size, 1))
     basis = library("domain", lambda: FourierBasis(lengths, dom["K"], weights=dom.get("weights", "sobolev")))
     density = _density(raw["density"], lengths, base)
     sigma, reading = _noise(raw.get("noise", {}))
