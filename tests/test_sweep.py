@@ -74,9 +74,8 @@ def files(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    from distributed import LocalCluster
-    env = {**sweep.worker_environment(2), "JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("jaxcache"))}
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, env=env) as c:
+    env = {"JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("jaxcache"))}
+    with sweep.local_cluster(2, dashboard_address=None, env=env) as c:
         yield c.scheduler_address
 
 

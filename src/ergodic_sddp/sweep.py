@@ -338,15 +338,27 @@ def worker_environment(n_workers: int) -> dict:
             "OMP_NUM_THREADS": str(threads), "OPENBLAS_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
 
 
+def local_cluster(n_workers: int, dashboard_address=":0", env: dict | None = None):
+    """A LocalCluster of ``n_workers`` single-threaded worker processes set up for the solver.
+
+    Dask's statistical profiler samples every worker thread each 10 ms, holding the GIL that the
+    solver's Python (tracing, op-by-op dispatch) needs, so it is off in these workers (the
+    dashboard's profile page stays empty). Workers copy the config when they are created."""
+    import dask
+    import logging
+    from distributed import LocalCluster
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                            dashboard_address=dashboard_address, silence_logs=logging.ERROR,
+                            env={**worker_environment(n_workers), **(env or {})})
+
+
 def connect(workers: int | None = None, scheduler: str | None = None):
     """A Dask client: to ``scheduler`` if given, else to a new LocalCluster of ``workers`` processes."""
-    import logging
-    from distributed import Client, LocalCluster
+    from distributed import Client
     if scheduler:
         return Client(scheduler, timeout="30s"), None
-    n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                           silence_logs=logging.ERROR, env=worker_environment(n))
+    cluster = local_cluster(workers or os.cpu_count() or 1)
     return Client(cluster), cluster
 
 
@@ -468,6 +480,10 @@ def main(args) -> int:
     except KeyboardInterrupt:
         print(f"\ninterrupted: finished points are kept in {args.out}/points; rerun to continue", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001  (the cluster went away, a scheduler refused...: one line)
+        print(f"error: the sweep stopped ({_one_line(exc)}); finished points are kept in {args.out}/points, "
+              f"rerun to continue", file=sys.stderr)
+        return 1
     print(f"results in {args.out}/table.csv ({summary['ran']} points run in {summary['wall_seconds']:.1f} s)")
     if summary["failed"]:
         print(f"error: {summary['failed']} of {summary['points']} points failed (their one-line errors are in "

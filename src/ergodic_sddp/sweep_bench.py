@@ -6,7 +6,8 @@
    2 workers, tasks of one problem (``--batch 1``) and of up to 8 (``--batch 8``: batched by
    ``es.solve_many`` when the library has it, else solved one by one inside the task).
 2. Dask's overhead per task: the same small point (K = 4, N = 20, 16 rollouts) run M times by
-   ``solve_points`` in a plain loop here and as M tasks on a warm 1-worker LocalCluster.
+   ``solve_points`` in a plain loop here and as M tasks on a warm 1-worker LocalCluster, in
+   alternating rounds; and the round trip of an empty task.
 """
 from __future__ import annotations
 
@@ -15,6 +16,8 @@ import os
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from . import sweep, sweep_file
 
@@ -39,29 +42,33 @@ def points_per_minute(example: Path, workers: int, batch: int, log) -> dict:
             "wall_seconds": wall, "points_per_minute": rate}
 
 
-def dask_overhead(tasks: int, log) -> dict:
-    from distributed import Client, LocalCluster
+def dask_overhead(tasks: int, rounds: int, log) -> dict:
+    """Per-point time of the same small point in a plain loop here and as Dask tasks on a warm
+    1-worker cluster, in alternating rounds (medians), and the round trip of an empty task."""
+    from distributed import Client
     item = {"key": "bench", "raw": SMALL_POINT, "rollouts": 16, "seed": 0}
     sweep.solve_points([item], ".")  # compile here
-    t = time.perf_counter()
-    for _ in range(tasks):
-        sweep.solve_points([item], ".")
-    loop = time.perf_counter() - t
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
-                      env=sweep.worker_environment(1)) as cluster, Client(cluster) as client:
+    loop, dask = [], []
+    with sweep.local_cluster(1, dashboard_address=None) as cluster, Client(cluster) as client:
         client.submit(sweep.solve_points, [item], ".", pure=False).result()  # compile there
+        for _ in range(rounds):
+            t = time.perf_counter()
+            for _ in range(tasks):
+                sweep.solve_points([item], ".")
+            loop.append((time.perf_counter() - t) / tasks)
+            t = time.perf_counter()
+            client.gather([client.submit(sweep.solve_points, [item], ".", pure=False) for _ in range(tasks)])
+            dask.append((time.perf_counter() - t) / tasks)
         t = time.perf_counter()
-        futures = [client.submit(sweep.solve_points, [item], ".", pure=False) for _ in range(tasks)]
-        client.gather(futures)
-        dask = time.perf_counter() - t
-        t = time.perf_counter()
-        client.gather(client.map(len, [[i] for i in range(tasks)], pure=False))
-        empty = time.perf_counter() - t
-    per_task = (dask - loop) / tasks
-    log(f"  {tasks} small points: plain loop {loop / tasks * 1e3:.1f} ms each, on Dask {dask / tasks * 1e3:.1f} ms "
-        f"each: overhead {per_task * 1e3:.1f} ms per task (an empty task: {empty / tasks * 1e3:.2f} ms)")
-    return {"tasks": tasks, "loop_ms": loop / tasks * 1e3, "dask_ms": dask / tasks * 1e3,
-            "overhead_ms": per_task * 1e3, "empty_task_ms": empty / tasks * 1e3}
+        client.gather(client.map(len, [[i] for i in range(200)], pure=False))
+        empty = (time.perf_counter() - t) / 200
+    loop_ms, dask_ms = float(np.median(loop)) * 1e3, float(np.median(dask)) * 1e3
+    log(f"  small point (K = 4, N = 20, 16 rollouts), median of {rounds} alternating rounds of {tasks}: plain loop "
+        f"{loop_ms:.1f} ms, on Dask {dask_ms:.1f} ms per point (difference {dask_ms - loop_ms:.1f} ms); "
+        f"an empty task: {empty * 1e3:.2f} ms")
+    return {"tasks": tasks, "rounds": rounds, "loop_ms": loop_ms, "dask_ms": dask_ms,
+            "overhead_ms": dask_ms - loop_ms, "empty_task_ms": empty * 1e3,
+            "loop_rounds_ms": [v * 1e3 for v in loop], "dask_rounds_ms": [v * 1e3 for v in dask]}
 
 
 def main(args) -> int:
@@ -71,7 +78,7 @@ def main(args) -> int:
     log(f"1. {example}: fresh cluster and folder each run, compilation included")
     runs = [points_per_minute(example, w, b, log) for w, b in ((1, 1), (2, 1), (2, 8))]
     log("2. Dask overhead per task")
-    overhead = dask_overhead(40, log)
+    overhead = dask_overhead(10, 3, log)
     result = {"date": time.strftime("%Y-%m-%d"), "cpus": os.cpu_count(), "example": str(example),
               "runs": runs, "overhead": overhead}
     if args.json:

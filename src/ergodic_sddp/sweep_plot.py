@@ -82,6 +82,9 @@ def sweep_figure(out) -> list[Path]:
             series = {method: [np.array(c) for c in zip(*sorted((xs[lab], *_band(out, recs, which))
                                                                   for lab, recs in by_x.items()))]
                       for (gf, method), by_x in sorted(groups.items()) if gf == f}
+            if not series:  # every point of this facet failed or is not done yet
+                ax.text(0.5, 0.5, "no finished point", ha="center", va="center", transform=ax.transAxes)
+                continue
             finite = np.concatenate([np.concatenate(v[1:4]) for v in series.values()])
             finite = finite[np.isfinite(finite)]
             top = 2.0 * finite.max() if finite.size else 1.0  # where +inf (diverged rollouts) is drawn
