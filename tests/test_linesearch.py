@@ -53,14 +53,15 @@ def test_first_accepted_is_the_sequential_backtrack():
     trials = batched(prob, xs, us, bw.k, bw.K, bw.noise_hessian, alphas, noise_fn)
     merit0 = float(one_step(prob, xs, us, bw.k, bw.K, bw.noise_hessian, 0.0, noise_fn).merit)
     assert float(bw.descent) < 0
-    for armijo in (1e-4, 0.5, 0.9, 0.999):   # stricter tests push the choice to shorter steps
+    merits = [float(one_step(prob, xs, us, bw.k, bw.K, bw.noise_hessian, a, noise_fn).merit) for a in alphas]
+    for armijo, curv in ((1e-4, 0.0), (0.5, 0.0), (0.9, 0.0), (0.999, 0.0), (0.5, float(bw.curvature))):
         sequential = None
-        for j, alpha in enumerate(alphas):    # Algorithm 1 one candidate after the other
-            m = float(one_step(prob, xs, us, bw.k, bw.K, bw.noise_hessian, alpha, noise_fn).merit)
-            if np.isfinite(m) and m <= merit0 + armijo * float(alpha) * float(bw.descent):
+        for j, alpha in enumerate(np.asarray(alphas)):    # Algorithm 1 one candidate after the other
+            predicted = alpha * float(bw.descent) + alpha**2 * curv
+            if np.isfinite(merits[j]) and merits[j] <= merit0 + armijo * predicted:
                 sequential = j
                 break
-        index, found = linesearch.first_accepted(trials, alphas, merit0, bw.descent, armijo)
+        index, found = linesearch.first_accepted(trials, alphas, merit0, bw.descent, armijo, curv)
         assert bool(found) == (sequential is not None)
         if sequential is not None:
             assert int(index) == sequential

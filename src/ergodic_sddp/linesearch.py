@@ -48,10 +48,16 @@ def trial_rollouts(problem, xs_nom, us_nom, k, K, noise_hessian, alphas, noise_f
     return jax.vmap(one)(jnp.asarray(alphas))
 
 
-def first_accepted(trials: Trials, alphas, merit0, descent, armijo):
+def first_accepted(trials: Trials, alphas, merit0, descent, armijo, curvature=0.0):
     """Index of the first candidate (in the order of ``alphas``, largest step first for a
-    backtracking search) that passes the Armijo test merit <= merit0 + armijo a descent with a
-    finite rollout, and whether there is one. Same choice as trying them one after the other."""
+    backtracking search) with a finite rollout whose merit passes merit <= merit0 + armijo *
+    predicted, and whether there is one; the same choice as trying them one after the other.
+
+    predicted = a descent + a^2 curvature: with the default ``curvature=0`` the first-order
+    Armijo test of Algorithm 1; with ``curvature`` = BackwardResult.curvature (1/2 sum k^T Q_uu k)
+    the quadratic model a (d1 + a d2 / 2) that Crocoddyl accepts against.
+    """
+    a = jnp.asarray(alphas)
     finite = jnp.isfinite(trials.merit) & jnp.all(jnp.isfinite(trials.xs), axis=(1, 2))
-    ok = finite & (trials.merit <= merit0 + armijo * jnp.asarray(alphas) * descent)
+    ok = finite & (trials.merit <= merit0 + armijo * (a * descent + a**2 * curvature))
     return jnp.argmax(ok), jnp.any(ok)
