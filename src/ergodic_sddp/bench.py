@@ -25,7 +25,7 @@ def add_parser(sub):
     p.add_argument("--repeats", type=int, default=5, help="repetitions per timing (median, min-max; default 5)")
     p.add_argument("--solve-repeats", type=int, default=2, help="repetitions of the full solves (default 2)")
     p.add_argument("--skip-reproduce", action="store_true", help="do not time the full default reproduce")
-    p.add_argument("--sweep", nargs="?", const="examples/sweep_noise_spread.toml", default=None, metavar="FILE",
+    p.add_argument("--sweep", nargs="?", const="examples/sweeps/noise_spread.toml", default=None, metavar="FILE",
                    help="instead: throughput of `ergodic-sddp sweep` on FILE (default: the example sweep)")
 
 

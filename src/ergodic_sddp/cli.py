@@ -113,7 +113,7 @@ def _user_command(args) -> int:
             elif (args.dir / "solution.npz").exists():
                 written = runs.draw(args.dir)
             else:
-                raise ValueError(f"dir: {args.dir} holds neither a `solve` nor a `reproduce` result")
+                raise ValueError(f"dir: {args.dir} holds no `solve`, `reproduce` or `sweep` result")
             print("\n".join(str(w) for w in written))
             return 0
         if args.command == "animate":

@@ -451,7 +451,7 @@ def add_parser(sub):
                                    "keys) on Dask distributed and write DIR/table.csv and DIR/points/. "
                                    "Resumable: rerun the same command to finish an interrupted sweep.")
     p.add_argument("file", type=Path, help="sweep file (TOML: base, mode, [montecarlo], [sweep])")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--workers", type=int, default=None,
                    help="worker processes of the local cluster (default: the number of cores)")

@@ -1,6 +1,6 @@
 """``ergodic-sddp bench --sweep``: throughput of ``ergodic-sddp sweep`` (the numbers in BENCHMARKS.md).
 
-1. Points per minute for the sweep file given to ``--sweep`` (default ``examples/sweep_noise_spread.toml``,
+1. Points per minute for the sweep file given to ``--sweep`` (default ``examples/sweeps/noise_spread.toml``,
    48 points, 16 solves; run from the repository root), each run in a
    fresh output folder on a fresh LocalCluster (worker start and compilation included), with 1 and
    2 workers, tasks of one problem (``--batch 1``) and of up to 8 (``--batch 8``: batched by

@@ -252,8 +252,12 @@ def _validate(sweep: Sweep) -> None:
             raise _err("sweep", f"points {keys[p.key]} and {p.index} are the same problem "
                                 f"({_describe(p.values)})")
         keys[p.key] = p.index
+    built = set()
     for i in _cross_indices(sweep.axes, sweep.mode):
-        check_point(sweep.points[i], sweep.base_dir)
+        problem = point_key(sweep.points[i].raw, 0, 0)
+        if problem not in built:  # points that differ only in montecarlo.* are one problem
+            check_point(sweep.points[i], sweep.base_dir)
+            built.add(problem)
 
 
 def check_point(point: Point, base_dir: Path):
