@@ -182,7 +182,7 @@ def _user_command(args) -> int:
             elif kind == "solve":
                 written = runs.draw(args.dir)
             else:
-                raise ValueError(f"dir: {args.dir} holds neither a `solve` nor a `reproduce` result ({MANIFEST})")
+                raise ValueError(f"dir: {args.dir} holds no `solve`, `reproduce` or `sweep` result ({MANIFEST})")
             print("\n".join(str(w) for w in written))
             return 0
         if args.command == "animate":
