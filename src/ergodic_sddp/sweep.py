@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from . import sweep_file
-from .store import write_json, write_npz
+from .store import Folder, atomic_write, write_json, write_npz, write_text
 
 RESULT_COLUMNS = ("point", "status", "error", "converged", "iterations", "solve_seconds", "nominal_metric",
                   "nominal_cost", "expected_cost", "rollouts", "seed", "metric_mean", "metric_std",
@@ -270,7 +270,8 @@ def write_table(out: Path, sweep) -> list[Path]:
     writer.writerow(columns)
     for row in rows:
         writer.writerow([_cell(row.get(c)) for c in columns])
-    written = [_write_text(out / "table.csv", text.getvalue())]
+    write_text(out / "table.csv", text.getvalue())
+    written = [out / "table.csv"]
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -278,21 +279,8 @@ def write_table(out: Path, sweep) -> list[Path]:
         return written
     data = {c: [json.dumps(r.get(c)) if isinstance(r.get(c), (list, dict)) else r.get(c) for r in rows]
             for c in columns}
-    tmp = out / f".table.parquet.tmp{os.getpid()}"
-    pq.write_table(pa.table(data), tmp)
-    os.replace(tmp, out / "table.parquet")
+    atomic_write(out / "table.parquet", lambda fh: pq.write_table(pa.table(data), fh))
     return written + [out / "table.parquet"]
-
-
-def _write_text(path: Path, text: str) -> Path:
-    # atomic like store.write_json (store has no text writer yet)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    return path
 
 
 def read_table(out: Path) -> list[dict]:
@@ -318,13 +306,6 @@ def _write_manifest(out: Path, sweep) -> None:
         "axes": sweep.axes, "columns": list(sweep.axes) + list(RESULT_COLUMNS),
         "points": [{"key": p.key, "values": p.values, "rollouts": p.rollouts, "seed": p.seed}
                    for p in sweep.points]})
-
-
-def _remove_stale_temporaries(out: Path) -> None:
-    """Temporary files of a writer that was killed (only our own .NAME.tmpPID pattern, only in DIR)."""
-    for folder in (out, out / "points"):
-        for tmp in folder.glob(".*.tmp[0-9]*"):
-            tmp.unlink(missing_ok=True)
 
 
 # --- client side: the cluster ---------------------------------------------------------------
@@ -380,10 +361,20 @@ def dashboard_link(client, local: bool) -> str | None:
 def run_sweep(sweep, out, workers: int | None = None, scheduler: str | None = None, batch: int | None = None,
               retry_failed: bool = False, progress: bool = True, log=print) -> dict:
     """Solve every unfinished point of ``sweep`` on Dask and write DIR (see the module docstring)."""
+    # A store folder (store.Folder): only a new, empty or earlier sweep folder is used, one
+    # process at a time, and the temporary files of a killed run are removed.
+    with Folder.open(out, "sweep", label="--out") as folder:
+        summary = _run_sweep(sweep, folder.path, workers, scheduler, batch, retry_failed, progress, log)
+        folder.record("sweep.json", "table.csv", *(str(p.relative_to(folder.path))
+                                                   for p in sorted((folder.path / "points").iterdir())))
+        if (folder.path / "table.parquet").exists():
+            folder.record("table.parquet")
+    return summary
+
+
+def _run_sweep(sweep, out: Path, workers, scheduler, batch, retry_failed, progress, log) -> dict:
     import ergodic_sddp as es
-    out = Path(out)
     (out / "points").mkdir(parents=True, exist_ok=True)
-    _remove_stale_temporaries(out)
     _write_manifest(out, sweep)
     done = finished(out, sweep.points, retry_failed)
     todo = [p for p in sweep.points if p.key not in done]
