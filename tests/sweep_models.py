@@ -1,15 +1,12 @@
-"""A user model for the sweep tests: the unicycle, except that its drift raises for sigma > 0.5
-(a user function that fails inside a worker, after the problem file has been accepted)."""
+"""A user model for the sweep tests: the unicycle, except that for sigma > 0.5 it raises when it
+is built inside a Dask worker (a user function that fails in a worker after the client has
+accepted the problem file: the client checks every point's file before submitting it)."""
+import multiprocessing
+
 import ergodic_sddp as es
 
 
 def fragile(sigma=0.0, noise="brownian"):
-    system = es.unicycle(sigma, noise=noise)
-    if sigma <= 0.5:
-        return system
-
-    def drift(x, u):
+    if sigma > 0.5 and multiprocessing.current_process().name != "MainProcess":
         raise ValueError(f"fragile model: no drift for sigma = {sigma}")
-
-    return es.StochasticSystem(drift=drift, diffusion=system.diffusion, noise_scale=system.noise_scale,
-                               noise=system.noise, name="fragile")
+    return es.unicycle(sigma, noise=noise)

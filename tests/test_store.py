@@ -203,7 +203,8 @@ def test_deleted_config_does_not_reuse_cells_of_another_seed(study, tmp_path):
     assert main(["reproduce", "--out", str(clean), *args]) == 0
     a = json.loads((reused / "summary.json").read_text())["cells"]
     b = json.loads((clean / "summary.json").read_text())["cells"]
-    assert [c["seed"] for c in a] == [7000, 7000, 7001, 7001]
+    from ergodic_sddp.study import noise_seed
+    assert [c["seed"] for c in a] == [noise_seed(7, s) for s in (0.0, 0.0, 0.3, 0.3)]
     assert [(c["metric"], c["cost"]) for c in a] == [(c["metric"], c["cost"]) for c in b]
 
 

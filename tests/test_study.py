@@ -76,7 +76,7 @@ def test_paper_comparison_and_unconditional_statistics(finished):
     comp = {c["sigma"]: c for c in summary["comparison"]["sigmas"]}
     assert set(comp) == {0.0, 0.5} and "cap" in summary["comparison"]["note"]
     # recomputed from the per-rollout values (independently of compare.py): capped means and the paired difference
-    values = cell_values(finished, 0.5)
+    values = cell_values(finished, summary["cells"], 0.5)
     for q in ("metric", "cost"):
         vals = {alg: np.asarray(values[(alg, q)], float) for alg in ("ddp", "sddp")}
         finite = np.concatenate([v[np.isfinite(v)] for v in vals.values()])

@@ -264,7 +264,7 @@ def test_readme_and_help_name_only_accepted_keys(capsys):
     readme = README.read_text()
     part = readme[readme.index("## Your own problems"):readme.index("## Beyond the paper")]
     for section, key in re.findall(r"`\[?(\w+)\]?\.(\w+)", part):
-        if section in SCHEMA:
+        if section in SCHEMA and key not in ("npz", "json", "toml", "png", "csv"):  # file names, not keys
             assert key in SCHEMA[section] or section == "dynamics", f"README names {section}.{key}"
     with pytest.raises(SystemExit):
         main(["solve", "--help"])

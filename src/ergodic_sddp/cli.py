@@ -161,7 +161,9 @@ def _user_command(args) -> int:
             if args.file.resolve().parent == out.resolve() or out.resolve() in args.file.resolve().parents:
                 raise ValueError(f"--out: {out} holds the problem file {args.file}; choose a folder beside it")
             loaded = problem_file.load(args.file)
-            mode = "lines" if args.verbose else ("off" if args.no_progress else "bar")
+            # the bar only on a terminal: in a log or a pipe it would bury the one-line messages
+            bar = not args.no_progress and sys.stderr.isatty()
+            mode = "lines" if args.verbose else ("bar" if bar else "off")
             with SolveProgress(loaded.solver.max_iterations, loaded.solver.method, mode) as progress:
                 summary = runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed,
                                                   callback=progress)
@@ -247,6 +249,7 @@ def _dispatch(parser, args) -> int:
         from . import bench
         return bench.main(args)
     if args.command == "sweep":
+        from . import sweep
         return sweep.main(args)
     if args.command in ("solve", "init", "plot", "animate"):
         return _user_command(args)

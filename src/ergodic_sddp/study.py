@@ -408,7 +408,7 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
             write(f"sigma={s:<4g} {algorithm:>4}: metric mean {_fmt(m['mean'])} std {_fmt(m['std'])} "
                   f"median {_fmt(m['median'])} | cost mean {_fmt(c['mean'])} | diverged {cell['diverged']}/{cell['rollouts']}")
     bar.close()
-    comparisons = [compare.compare_sigma(s, cell_values(folder, cells, s)) for s in sigmas]
+    comparisons = [compare.compare_sigma(s, cell_values(folder.path, cells, s)) for s in sigmas]
     paper = compare.paper_comparison(cells)
     claims = evaluate_claims(cells, config, comparisons, paper)
     config_json = read_json(folder.path / "config.json")
@@ -434,12 +434,13 @@ CAP_NOTE = ("means over all rollouts, a diverged rollout counted at the cap = th
             "rollout on common random numbers, 95 % interval by the normal approximation")
 
 
-def cell_values(folder: Folder, cells: list[dict], sigma: float) -> dict:
-    """Per-rollout metric and cost of both algorithms at ``sigma``, read from the cells."""
+def cell_values(out: Path, cells: list[dict], sigma: float) -> dict:
+    """Per-rollout metric and cost of both algorithms at ``sigma``, read from the cell files of
+    the study store ``out`` (``cells``: the summary's cells)."""
     values = {}
     for cell in cells:
         if cell["sigma"] == sigma and cell["algorithm"] in compare.ALGORITHMS:
-            d = read_npz(folder.path / cell["file"], compare.QUANTITIES)
+            d = read_npz(Path(out) / cell["file"], compare.QUANTITIES)
             for q in compare.QUANTITIES:
                 values[(cell["algorithm"], q)] = d[q]
     return values
