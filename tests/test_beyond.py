@@ -90,3 +90,14 @@ def test_receding_horizon_under_noise_matches_simulate_noise():
     assert info["replans"] == 6 and np.all(np.isfinite(rh.metric[~rh.diverged]))
     with pytest.raises(ValueError, match="replan_every"):
         es.receding_horizon(prob, sol, replan_every=120, n_rollouts=1)
+
+
+def test_receding_replans_share_one_compilation():
+    from ergodic_sddp import solver
+    prob = small_paper(0.3)
+    sol = es.solve(prob, paper_guess(120), max_iterations=100)
+    es.receding_horizon(prob, sol, replan_every=40, n_rollouts=2, seed=0, max_iterations=5)
+    before = solver._advance_many._cache_size()
+    # re-plans over 90, 60 and 30 remaining steps, another batch size would not matter either
+    rh, info = es.receding_horizon(prob, sol, replan_every=30, n_rollouts=2, seed=1, max_iterations=5)
+    assert info["replans"] == 6 and solver._advance_many._cache_size() == before

@@ -17,12 +17,13 @@ from .ergodic import ergodic_metric  # noqa: E402
 from .problem import BlockForm, ControlProblem, ErgodicProblem  # noqa: E402
 from .receding import receding_horizon  # noqa: E402
 from .simulate import SimulationResult, simulate  # noqa: E402
-from .solver import IterationRecord, Solution, rollout, solve  # noqa: E402
+from .solver import IterationRecord, Solution, SolveInterrupted, Status, rollout, solve, solve_many  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BlockForm", "ControlProblem", "models", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
-    "GridDensity", "IterationRecord", "SimulationResult", "Solution", "StochasticSystem", "Uniform",
-    "ergodic_metric", "receding_horizon", "rollout", "simulate", "solve", "team", "unicycle",
+    "GridDensity", "IterationRecord", "SimulationResult", "Solution", "SolveInterrupted", "Status",
+    "StochasticSystem", "Uniform", "ergodic_metric", "receding_horizon", "rollout", "simulate", "solve",
+    "solve_many", "team", "unicycle",
 ]

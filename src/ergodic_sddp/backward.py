@@ -43,6 +43,7 @@ class BackwardResult(NamedTuple):
     curvature: jnp.ndarray  # sum_k 1/2 k^T Q_uu k
     ok: jnp.ndarray         # True when every Q_uu + mu I was positive definite
     value_gradient: jnp.ndarray  # (n,) V_x at k = 0
+    Qu: jnp.ndarray         # (N, p) Q_u, the gradient of the expansion in u (mu enters only through V_x)
 
 
 def _gains(Quu, Qu, Qux, mu, box=None):
@@ -155,6 +156,28 @@ def _convexify(hxx, hux, huu):
     return Hp[:n, :n], Hp[n:, :n], Hp[n:, n:]
 
 
+def step_mask(problem):
+    """(N,) bool, False on padding steps (``problem.step_mask``: a re-plan over a shorter horizon
+    padded to a fixed length so that it reuses one compilation, receding.py), or None.
+
+    A padding step is skipped: x_{k+1} = x_k, no cost, no noise (its input has no effect)."""
+    mask = getattr(problem, "step_mask", None)
+    return None if mask is None else mask > 0
+
+
+def _skip_padding(mask, dyn, cost):
+    """Derivatives with the padding steps made inert (identity dynamics, zero cost, Q_uu = I)."""
+    if mask is None:
+        return dyn, cost
+    on = lambda a: jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0.0)
+    A, B, F, Fx, Fu = dyn
+    lx, lu, lxx, luu, lux = cost
+    eye = lambda a: jnp.broadcast_to(jnp.eye(a.shape[-1]), a.shape)
+    A = jnp.where(mask[:, None, None], A, eye(A))
+    luu = jnp.where(mask[:, None, None], luu, eye(luu))
+    return (A, on(B), on(F), on(Fx), on(Fu)), (on(lx), on(lu), on(lxx), luu, on(lux))
+
+
 def costate(problem, xs, us):
     """lambda_{k+1} for k < N: the gradient of the cost-to-go at x_{k+1} along the nominal with
     the controls held (the open-loop adjoint: lambda_N = h_x, lambda_k = l_x + A_k^T lambda_{k+1})."""
@@ -163,8 +186,10 @@ def costate(problem, xs, us):
     def step(lam, inputs):
         x, u, k = inputs
         _, pullback = jax.vjp(lambda y: problem.step_mean(y, u), x)
-        return jax.grad(problem.stage_cost)(x, u, k) + pullback(lam)[0], lam
+        new = jax.grad(problem.stage_cost)(x, u, k) + pullback(lam)[0]
+        return (new if mask is None else jnp.where(mask[k], new, lam)), lam
 
+    mask = step_mask(problem)
     _, lam_next = jax.lax.scan(step, jax.grad(problem.final_cost)(xs[-1]), (xs[:-1], us, steps), reverse=True)
     return lam_next
 
@@ -226,6 +251,7 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False) -> Backw
         lam = costate(problem, xs, us)
         hvp = lambda x, u, l: l @ problem.step_mean(x, u)
         cost = _add_curvature(cost, second_order_terms(hvp, xs[:-1], us, lam))
+    dyn, cost = _skip_padding(step_mask(problem), dyn, cost)
 
     def step(carry, inputs):
         vx, Vxx = carry
@@ -240,11 +266,11 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False) -> Backw
         k, K, ok = _gains(Quu, Qu, Qux, mu, _box(problem, u))
         vx_new = Qx + K.T @ (Quu @ k) + K.T @ Qu + Qux.T @ k
         Vxx_new = _sym(Qxx + K.T @ (Quu @ K + Qux) + Qux.T @ K)
-        out = (k, K, Vxx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok)
+        out = (k, K, Vxx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
         return (vx_new, Vxx_new), out
 
-    (vx0, _), (k, K, Vn, d1, d2, ok) = jax.lax.scan(step, (vx, Vxx), (dyn, cost, xs[:-1], us), reverse=True)
-    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), vx0)
+    (vx0, _), (k, K, Vn, d1, d2, ok, Qu) = jax.lax.scan(step, (vx, Vxx), (dyn, cost, xs[:-1], us), reverse=True)
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), vx0, Qu)
 
 
 def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> BackwardResult:
@@ -270,6 +296,10 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> 
         lam = costate(problem, xs, us)
         hvp = lambda x, u, l: l[:nx] @ bf.sensor_step_mean(x, u) + l[nx:] @ bf.accumulator_step(x)
         cost = _add_curvature(cost, second_order_terms(hvp, x_nom[:-1], us, lam))
+    mask = step_mask(problem)
+    dyn, cost = _skip_padding(mask, dyn, cost)
+    if mask is not None:
+        Gx = jnp.where(mask[:, None, None], Gx, 0.0)
     wz = bf.z_stage_weight
     n = xs.shape[1]
     eye_x = jnp.eye(nx)
@@ -277,17 +307,19 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> 
     VN = jnp.zeros((n, n)).at[:nx, :nx].set(jax.hessian(bf.sensor_final_cost)(x_nom[-1]))
     VN = VN + jnp.diag(jnp.concatenate([jnp.zeros(nx), bf.z_final_weight]))
     w_full = jnp.concatenate([jnp.zeros(nx), wz])
+    on_steps = jnp.ones(problem.horizon) if mask is None else mask.astype(w_full.dtype)
 
     def step(carry, inputs):
         v, V = carry
-        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, s, u = inputs
+        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, s, u, on = inputs
+        w_step = w_full * on
         Vx = V[:nx, :nx]
         nz = _noise_products(Vx, F, Fx, Fu)
         Dc = jnp.concatenate([A - eye_x, G])            # (n, nx): the non-trivial columns of A
         C = V @ Dc                                       # (n, nx): the O(n^2 nx) product
         pad_c = jnp.pad(C, ((0, 0), (0, n - nx)))        # C E^T
         VA_x = V[:nx] + pad_c[:nx]                       # the sensor rows of V A
-        Qs = v + w_full * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
+        Qs = v + w_step * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
         Qu = lu + vm(v[:nx], B) + nz["U"]
         block = tmm(Dc, C) + lxx + nz["F"]
         Qus = tmm(B, VA_x) + jnp.pad(lux + nz["Lt"], ((0, 0), (0, n - nx)))   # (p, n)
@@ -300,14 +332,15 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> 
         # W = Q_uu K + Q_us, written as fused outer products (XLA runs it as one loop).
         W = mm(Quu, K) + Qus
         low_rank = sum(K[a][:, None] * W[a][None, :] + Qus[a][:, None] * K[a][None, :] for a in range(K.shape[0]))
-        V_new = V + jnp.diag(w_full) + low_rank
+        V_new = V + jnp.diag(w_step) + low_rank
         V_new = V_new.at[:, :nx].add(C).at[:nx, :].add(C.T).at[:nx, :nx].add(_sym(block))
         V_new = _sym(V_new)
-        out = (k, K, Vx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok)
+        out = (k, K, Vx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
         return (v_new, V_new), out
 
-    (v0, _), (k, K, Vn, d1, d2, ok) = jax.lax.scan(step, (vN, VN), (dyn, cost, Gx, xs[:-1], us), reverse=True)
-    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), v0)
+    (v0, _), (k, K, Vn, d1, d2, ok, Qu) = jax.lax.scan(step, (vN, VN), (dyn, cost, Gx, xs[:-1], us, on_steps),
+                                                          reverse=True)
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), v0, Qu)
 
 
 def noise_rows(problem, structured: bool, noise_gain):

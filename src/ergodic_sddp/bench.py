@@ -27,15 +27,13 @@ def add_parser(sub):
     p.add_argument("--skip-reproduce", action="store_true", help="do not time the full default reproduce")
 
 
-def iteration_args(problem, u_init, method="sddp"):
-    """The arguments solver._iteration takes at the rollout of ``u_init`` (one iteration timed alone)."""
-    import jax.numpy as jnp
-    from .solver import _check_controls, _open_loop, _structured_choice
-    u = _check_controls(problem, u_init)
-    xs, _ = _open_loop(problem, jnp.asarray(u))
-    noise_gain = 1.0 if method == "sddp" else 0.0
-    return {"positional": (problem, xs, jnp.asarray(u), 0.0, noise_gain, 1e-4, 0.5),
-            "static": {"structured": _structured_choice(problem, "auto"), "second_order": True, "max_backtracks": 30}}
+def iteration_seconds(problem, u_init, method="sddp", iterations=10):
+    """Time of one solver iteration: (solve of 1 + n iterations - solve of 1) / n, both compiled,
+    so the rollout of u_init and the final gains cancel out."""
+    from .solver import solve
+    run = lambda n: solve(problem, u_init, method=method, max_iterations=n).solve_seconds
+    run(1)
+    return (run(1 + iterations) - run(1)) / iterations
 
 
 def _stats(samples):
@@ -70,10 +68,8 @@ def bench_solves(repeats, log):
     from . import solver
     prob = _problem()
     res = {}
-    args = iteration_args(prob, _guess(prob.horizon), "sddp")
-    t = time.perf_counter()
-    solver._iteration.lower(*args["positional"], **args["static"]).compile()
-    res["compile_seconds"] = time.perf_counter() - t
+    first = solver.solve(prob, _guess(prob.horizon), max_iterations=1).solve_seconds
+    res["compile_seconds"] = first - solver.solve(prob, _guess(prob.horizon), max_iterations=1).solve_seconds
     for method in ("sddp", "ddp"):
         solver.solve(prob, _guess(prob.horizon), method=method, max_iterations=3)  # warm the cache
         walls, per_it, its = [], [], []
@@ -131,14 +127,11 @@ def bench_monte_carlo(repeats, log):
 
 
 def bench_scaling(repeats, log):
-    from . import solver
     table = []
 
     def iteration_time(K, N):
         prob = _problem(K=K, horizon=N, dt=10.0 / N)
-        args = iteration_args(prob, _guess(N), "sddp")
-        call = lambda: solver._iteration(*args["positional"], **args["static"])
-        return _time(call, repeats)
+        return _stats([iteration_seconds(prob, _guess(N)) for _ in range(repeats)])
 
     for K in (4, 8, 12, 16):
         st = iteration_time(K, 1000)
@@ -154,6 +147,48 @@ def bench_scaling(repeats, log):
     exp_n = float(np.polyfit(np.log([a for a, _ in byK]), np.log([b for _, b in byK]), 1)[0])
     log(f"  fitted growth: time ~ N^{exp_N:.2f}, time ~ n^{exp_n:.2f} (n = 4 + (K+1)^2)")
     return {"table": table, "exponent_N": exp_N, "exponent_state_dim": exp_n}
+
+
+def bench_batch(log):
+    """8 S-DDP solves of the paper problem (sigma = 0 ... 0.7): one solve_many against one by one."""
+    from .solver import solve, solve_many
+    sigmas = [0.1 * i for i in range(8)]
+    probs = [_problem(sigma=s) for s in sigmas]
+    guesses = [_guess(probs[0].horizon)] * len(probs)
+    solve(probs[0], guesses[0], max_iterations=1)
+    solve_many(probs, guesses, max_iterations=1)  # both compiled before timing
+    t = time.perf_counter()
+    singles = [solve(p, g, max_iterations=1000) for p, g in zip(probs, guesses)]
+    one_by_one = time.perf_counter() - t
+    t = time.perf_counter()
+    batch = solve_many(probs, guesses, max_iterations=1000)
+    batched = time.perf_counter() - t
+    same = max(float(np.max(np.abs(a.u - b.u))) for a, b in zip(singles, batch))
+    log(f"  one by one {one_by_one:.1f} s, batched {batched:.1f} s: {one_by_one / batched:.2f}x "
+        f"(iterations {[s.iterations for s in singles]}, max |u difference| {same:.1e})")
+    return {"one_by_one_seconds": one_by_one, "batched_seconds": batched, "speedup": one_by_one / batched,
+            "iterations": [s.iterations for s in singles], "max_u_difference": same}
+
+
+def bench_receding(log):
+    """examples/receding_unicycle.toml end to end (solve, Monte Carlo, receding horizon) as the CLI runs it."""
+    from pathlib import Path
+    example = Path(__file__).resolve().parents[2] / "examples" / "receding_unicycle.toml"
+    if not example.exists():
+        log("  examples/receding_unicycle.toml not found (installed package): skipped")
+        return None
+    from .problem_file import load
+    from .receding import receding_horizon
+    from .solver import solve
+    loaded = load(example)
+    prob = loaded.problem
+    sol = solve(prob, loaded.initial_guess(), method=loaded.solver.method, max_iterations=loaded.solver.max_iterations)
+    t = time.perf_counter()
+    _, info = receding_horizon(prob, sol, loaded.receding["replan_every"], 20, seed=0, method=loaded.solver.method,
+                               max_iterations=loaded.receding.get("max_iterations", 30))
+    wall = time.perf_counter() - t
+    log(f"  20 rollouts, {info['replans']} re-plans: {wall:.1f} s (compilation included)")
+    return wall
 
 
 def bench_reproduce(log):
@@ -181,6 +216,10 @@ def main(args) -> int:
     mc = bench_monte_carlo(args.repeats, log)
     log("4. scaling (time of one S-DDP iteration)")
     sc = bench_scaling(args.repeats, log)
+    log("6. batched solves: 8 S-DDP sigmas, solve_many vs one by one")
+    batch = bench_batch(log)
+    log("7. receding horizon example")
+    receding = bench_receding(log)
     reproduce = None
     if not args.skip_reproduce:
         log("5. full default reproduce (subprocess, compilation included)")
@@ -193,7 +232,8 @@ def main(args) -> int:
               "ddp_solve_seconds": solves["ddp"]["wall_seconds"]["median"],
               "compile_seconds": solves["compile_seconds"], "structured_speedup": bw["ratio"],
               "gain_rel_diff": bw["gain_rel_diff"], "mc_rollout_steps_per_s": mc["rollout_steps_per_s"],
-              "reproduce_seconds": reproduce, "scaling": sc, "details": {"solves": solves, "backward": bw, "mc": mc}}
+              "reproduce_seconds": reproduce, "batch_speedup": batch["speedup"], "receding_seconds": receding,
+              "scaling": sc, "details": {"solves": solves, "backward": bw, "mc": mc, "batch": batch}}
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(result, fh, indent=2)

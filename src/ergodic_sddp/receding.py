@@ -7,13 +7,16 @@ accumulated so far), warm-started from the rest of the current plan, and continu
 new plan's feedforward and gains. With the same seed it sees the same noise as
 ``simulate`` (common random numbers), so the two policies compare rollout by rollout.
 
-Each rollout replans on its own (solves cannot be batched across rollouts), so this costs
-about (N / replan_every - 1) warm-started solves per rollout; the solver compiles once per
-remaining-horizon length.
+All rollouts advance together: each segment between re-plans is one ``vmap``-ed simulation,
+and each round of re-plans is one :func:`~ergodic_sddp.solve_many` call over the rollouts.
+A re-plan over the remaining N - k steps is posed on the full horizon N with the last k steps
+marked as padding (``step_mask``: the state is held, no cost, no noise; see
+``backward.step_mask``), so every re-plan has the same shapes and reuses one compiled solver
+instead of compiling once per remaining length. The price is that a re-plan always iterates
+over N steps.
 """
 from __future__ import annotations
 
-import copy
 import time
 from functools import partial
 
@@ -22,23 +25,41 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import positive_int
-from .simulate import SimulationResult, _finish, _segment
-from .solver import solve
+from ._pytree import pytree_dataclass
+from .problem import ErgodicProblem
+from .simulate import SimulationResult, closed_loop_segment, finish_terms
+from .solver import solve_many
 
 
-def _restart(problem, state, horizon):
-    """The problem from ``state`` over ``horizon`` steps (no re-validation, no re-quadrature)."""
-    new = copy.copy(problem)
+@pytree_dataclass(static=("explored", "horizon"))
+class _Replan(ErgodicProblem):
+    """An ErgodicProblem whose last steps are padding (step_mask = 0)."""
+
+    step_mask: jnp.ndarray = None
+
+
+def _replan_problem(problem, state, remaining):
+    """The problem from ``state`` over the ``remaining`` first of N steps (no re-validation, no re-quadrature)."""
+    new = object.__new__(_Replan)
+    for field in problem.__dataclass_fields__:
+        object.__setattr__(new, field, getattr(problem, field))
     nx = problem.sensor_dim
     object.__setattr__(new, "x0", jnp.asarray(state[:nx]))
     object.__setattr__(new, "z0", jnp.asarray(state[nx:]))
-    object.__setattr__(new, "horizon", int(horizon))
+    object.__setattr__(new, "step_mask", jnp.asarray(np.arange(problem.horizon) < remaining, dtype=float))
     return new
 
 
 @partial(jax.jit, static_argnames=("noise",))
-def _run_segment(problem, xs_nom, us_nom, K, s0, xi, k0, noise):
-    return _segment(problem, xs_nom, us_nom, K, s0, xi, k0, noise, 1, 1e6, problem.sensor_dim)
+def _run_segments(problem, xs_nom, us_nom, K, s0, xi, k0, noise):
+    """One segment for every rollout at once (all arrays have a leading rollout axis)."""
+    run = lambda x, u, g, s, e: closed_loop_segment(problem, x, u, g, s, e, k0, noise, 1, 1e6, problem.sensor_dim)
+    return jax.vmap(run)(xs_nom, us_nom, K, s0, xi)
+
+
+@jax.jit
+def _finish_all(problem, states, dead, terms):
+    return jax.vmap(lambda s, d, t: finish_terms(problem, s, d, t))(states, dead, terms)
 
 
 def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int = 0, method: str = "sddp",
@@ -53,6 +74,7 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
         n_rollouts, seed: as for :func:`~ergodic_sddp.simulate` (same seed, same noise).
         method, max_iterations, tolerance: settings of every re-plan.
         feedback_states: gains used between re-plans (default: the sensor states).
+        progress: optional callable(done, total) called after each round of re-plans (in steps).
 
     Returns:
         (result, info): a :class:`~ergodic_sddp.SimulationResult` (states are the sensor
@@ -62,55 +84,60 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
     replan_every = positive_int(replan_every, "replan_every")
     if replan_every >= N:
         raise ValueError(f"replan_every: must be < horizon = {N}, got {replan_every}")
-    n_rollouts = positive_int(n_rollouts, "n_rollouts")
+    R = positive_int(n_rollouts, "n_rollouts")
     keep = tuple(problem.default_feedback_states if feedback_states is None else feedback_states)
     mask = np.zeros(problem.state_dim)
     mask[list(keep)] = 1.0
     base = jax.random.PRNGKey(int(seed))
     m = np.asarray(problem.diffusion(jnp.asarray(sol.x[0]), jnp.asarray(sol.u[0]))).shape[1]
+    xi = jax.vmap(lambda r: jax.random.normal(jax.random.fold_in(base, r), (N, 1, m)))(jnp.arange(R))
     noise = problem.system.noise
-    nx = problem.sensor_dim
-    records, solve_time, replans, not_converged = [], 0.0, 0, 0
-    for r in range(n_rollouts):
-        xi = np.asarray(jax.random.normal(jax.random.fold_in(base, r), (N, 1, m)))
-        plan_x, plan_u, plan_K = np.asarray(sol.x), np.asarray(sol.u), np.asarray(sol.K) * mask
-        state = np.asarray(problem.initial_state)
-        k0, dead, terms, xs_all, us_all = 0, False, None, [], []
-        while k0 < N:
-            seg = min(replan_every, N - k0)
-            out = _run_segment(problem, jnp.asarray(plan_x[: seg + 1]), jnp.asarray(plan_u[:seg]),
-                               jnp.asarray(plan_K[:seg]), jnp.asarray(state), jnp.asarray(xi[k0:k0 + seg]),
-                               float(k0), noise)
-            s_end, seg_dead, acc, xs, us = jax.tree_util.tree_map(np.asarray, out)
-            terms = acc if terms is None else {n: terms[n] + acc[n] for n in terms}
-            xs_all.append(xs)
-            us_all.append(us)
-            dead = dead or bool(seg_dead)
-            state, k0 = s_end, k0 + seg
-            if k0 >= N or dead:
-                break
-            t = time.perf_counter()
-            new = solve(_restart(problem, state, N - k0), plan_u[seg:], method=method, max_iterations=max_iterations,
-                        tolerance=tolerance)
-            solve_time += time.perf_counter() - t
+    # every rollout's current plan, in absolute time
+    plan_x = np.repeat(np.asarray(sol.x)[None], R, 0)
+    plan_u = np.repeat(np.asarray(sol.u)[None], R, 0)
+    plan_K = np.repeat((np.asarray(sol.K) * mask)[None], R, 0)
+    states = np.repeat(np.asarray(problem.initial_state)[None], R, 0)
+    dead = np.zeros(R, bool)
+    terms, xs_all, us_all = None, [], []
+    solve_time, replans, not_converged, k0 = 0.0, 0, 0, 0
+    while k0 < N:
+        seg = min(replan_every, N - k0)
+        out = _run_segments(problem, jnp.asarray(plan_x[:, k0:k0 + seg + 1]), jnp.asarray(plan_u[:, k0:k0 + seg]),
+                            jnp.asarray(plan_K[:, k0:k0 + seg]), jnp.asarray(states), xi[:, k0:k0 + seg],
+                            float(k0), noise)
+        s_end, seg_dead, acc, xs, us = jax.tree_util.tree_map(np.asarray, out)
+        terms = acc if terms is None else {n: terms[n] + acc[n] for n in terms}
+        xs_all.append(xs)
+        us_all.append(us)
+        dead, states, k0 = dead | seg_dead, s_end, k0 + seg
+        if k0 >= N or dead.all():
+            break
+        t = time.perf_counter()
+        remaining = N - k0
+        problems = [_replan_problem(problem, states[r], remaining) for r in range(R)]
+        guesses = [np.concatenate([plan_u[r, k0:], np.repeat(plan_u[r, -1:], k0, 0)]) for r in range(R)]
+        # dead rollouts are solved too (their results are dropped) so that the batch keeps its size
+        sols = solve_many(problems, guesses, method=method, max_iterations=max_iterations, tolerance=tolerance)
+        solve_time += time.perf_counter() - t
+        for r in np.flatnonzero(~dead):
+            plan_x[r, k0:] = sols[r].x[:remaining + 1]
+            plan_u[r, k0:] = sols[r].u[:remaining]
+            plan_K[r, k0:] = sols[r].K[:remaining] * mask
             replans += 1
-            not_converged += int(not new.converged)
-            plan_x, plan_u, plan_K = new.x, new.u, new.K * mask
-        final = jax.tree_util.tree_map(np.asarray, _finish(problem, jnp.asarray(state), jnp.asarray(dead),
-                                                             {n: jnp.asarray(v) for n, v in terms.items()}))
-        states = np.concatenate(xs_all + [state[None, :nx]])
-        controls = np.concatenate(us_all)
-        if dead:  # pad a rollout that diverged before the end with its last state
-            states = np.concatenate([states, np.repeat(states[-1:], N + 1 - len(states), 0)])
-            controls = np.concatenate([controls, np.repeat(controls[-1:], N - len(controls), 0)])
-        records.append((states, controls, final, dead))
+            not_converged += int(not sols[r].converged)
         if progress is not None:
-            progress(r + 1, n_rollouts)
-    terms = {n: np.array([rec[2][n] for rec in records]) for n in records[0][2]}
-    result = SimulationResult(states=np.stack([rec[0] for rec in records]),
-                              controls=np.stack([rec[1] for rec in records]), cost=sum(terms.values()), terms=terms,
-                              metric=terms.get("metric"), diverged=np.array([rec[3] for rec in records]),
-                              seed=int(seed), noise=noise, substeps=1, feedback_states=keep)
+            progress(k0, N)
+    final = jax.tree_util.tree_map(np.asarray, _finish_all(problem, jnp.asarray(states), jnp.asarray(dead),
+                                                           {n: jnp.asarray(v) for n, v in terms.items()}))
+    nx = problem.sensor_dim
+    paths = np.concatenate(xs_all + [states[:, None, :nx]], axis=1)
+    controls = np.concatenate(us_all, axis=1)
+    if paths.shape[1] < N + 1:  # every rollout diverged before the end: pad with the last state
+        paths = np.concatenate([paths, np.repeat(paths[:, -1:], N + 1 - paths.shape[1], 1)], axis=1)
+        controls = np.concatenate([controls, np.repeat(controls[:, -1:], N - controls.shape[1], 1)], axis=1)
+    result = SimulationResult(states=paths, controls=controls, cost=sum(final.values()), terms=final,
+                              metric=final.get("metric"), diverged=dead, seed=int(seed), noise=noise, substeps=1,
+                              feedback_states=keep)
     info = {"replans": replans, "replans_not_converged": not_converged, "solve_seconds": solve_time,
             "replan_every": replan_every}
     return result, info

@@ -96,7 +96,7 @@ def summarize(values) -> dict:
     }
 
 
-def _segment(problem, xs_nom, us_nom, K, s0, xi, k0, noise, substeps, bound, n_store):
+def closed_loop_segment(problem, xs_nom, us_nom, K, s0, xi, k0, noise, substeps, bound, n_store):
     """Closed-loop Euler–Maruyama over len(us_nom) control steps from s0 with noise xi.
 
     Returns the end state, the divergence flag, the stage terms accumulated (no final
@@ -133,7 +133,7 @@ def _segment(problem, xs_nom, us_nom, K, s0, xi, k0, noise, substeps, bound, n_s
     return s_end, dead, acc, xs, us
 
 
-def _finish(problem, s_end, dead, acc):
+def finish_terms(problem, s_end, dead, acc):
     final = problem.final_terms(s_end)
     acc = {n: acc[n] + final.get(n, 0.0) for n in acc}
     return {n: jnp.where(dead, jnp.inf, v) for n, v in acc.items()}
@@ -142,9 +142,9 @@ def _finish(problem, s_end, dead, acc):
 def _rollout(problem, xs_nom, us_nom, K, key, noise, substeps, bound, n_store):
     m = problem.diffusion(xs_nom[0], us_nom[0]).shape[1]
     xi = jax.random.normal(key, (problem.horizon, substeps, m))
-    s_end, dead, acc, xs, us = _segment(problem, xs_nom, us_nom, K, problem.initial_state, xi, 0, noise, substeps,
-                                        bound, n_store)
-    return jnp.concatenate([xs, s_end[None, :n_store]]), us, _finish(problem, s_end, dead, acc), dead
+    s_end, dead, acc, xs, us = closed_loop_segment(problem, xs_nom, us_nom, K, problem.initial_state, xi, 0, noise,
+                                                   substeps, bound, n_store)
+    return jnp.concatenate([xs, s_end[None, :n_store]]), us, finish_terms(problem, s_end, dead, acc), dead
 
 
 @partial(jax.jit, static_argnames=("noise", "substeps", "n_store", "store"))

@@ -1,31 +1,37 @@
-"""S-DDP and DDP with an Armijo line search (§II, Algorithm 1).
+"""S-DDP and DDP (§II, Algorithm 1) as one compiled program.
 
-One compiled function per solver iteration (:func:`_iteration`): derivatives along the
-nominal, the backward pass, and the backtracking line search as a ``lax.while_loop``.
-The Python loop around it only handles regularization and stopping, and records the
-history. Compilation is cached across solves of problems with the same shapes and
-functions (problems are pytrees, their numbers are traced).
+A solve is a ``lax.while_loop`` over a :class:`SolverState` (the nominal, mu, counters, a
+status code and the history in fixed-length arrays). Each pass of the loop is one iteration,
+built from pieces with one job each (as Crocoddyl splits its solver):
 
-DDP is the same code with the noise switched off (F = 0, §II: "deterministic dynamics
-can be considered by removing the diffusion vector fields").
+* the *direction* (:mod:`~ergodic_sddp.direction`): backward pass -> k, K, Q_u, d1, d2, V_xx;
+* the *trial step* (:func:`_line_search`): closed-loop rollouts u = u_nom + a k + K (x - x_nom)
+  judged by the merit below against the model a (d1 + a d2 / 2);
+* the *regularization policy* (:mod:`~ergodic_sddp.regularization`), driven by the step length;
+* the *stopping rule* (:mod:`~ergodic_sddp.stopping`): unregularized gradient, mu <= mu_min and
+  a settled merit.
 
-Merit (paper-notes.md, "S-DDP line search"): the cost is an expectation (eq. 2), so a
-step is judged by the deterministic cost of the closed-loop rollout plus the 1/2 T
-noise terms of eq. (10) accumulated along it, with V_xx from the current backward pass:
+Because the whole solve is one pure function of the problem's numbers, problems that share
+shapes and functions share one compilation, and :func:`solve_many` runs a batch of them as one
+``vmap``-ed program. DDP is the same code with the noise switched off (F = 0, §II).
+
+Merit: the cost is an expectation (eq. 2), so a step is judged by the deterministic cost of the
+closed-loop rollout plus the 1/2 T noise terms of eq. (10) along it, with V_xx of the current
+backward pass (the nominal's merit uses the same V_xx, so the two compare):
 
     M(x, u) = sum_k l(x_k, u_k) dt + h(x_N) + 1/2 sum_k sum_i F_i(x_k, u_k)^T V_xx(k+1) F_i(x_k, u_k).
 
-For DDP, M is the deterministic cost. Armijo test of Algorithm 1 with the first-order
-model: accept step size a = beta^j when M_new <= M_old + c a sum_k k^T Q_u.
+For DDP, M is the deterministic cost. A step size a = backtrack^j is accepted when
+M_new - M_old <= armijo * a (d1 + a d2 / 2), the quadratic model of the backward pass.
 
-Regularization (Levenberg–Marquardt on Q_uu): mu starts at ``mu_init``; when a Q_uu + mu I
-is not positive definite or no step size passes the test, mu <- max(mu_min, mu * rho)
-with rho growing geometrically (rho <- max(rho0, rho * rho0), rho0 = 2; Tassa et al. 2012);
-after an accepted step rho <- min(1/rho0, rho / rho0) and mu <- mu * rho, set to 0 below mu_min.
+Interrupting (Ctrl-C): the loop runs in chunks of iterations from Python, carrying the state; a
+KeyboardInterrupt raises :class:`SolveInterrupted`, a KeyboardInterrupt that carries the partial
+:class:`Solution` (status ``Status.INTERRUPTED``, the last accepted nominal and its gains).
 """
 from __future__ import annotations
 
 import dataclasses
+import enum
 import time
 from functools import partial
 from typing import Callable, NamedTuple
@@ -34,11 +40,55 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import regularization, stopping
 from ._checks import as_float_array, choice, positive_float, positive_int
-from .backward import dense_backward, noise_rows, structured_backward
+from .direction import direction, noise_rows, step_mask
 
 METHODS = ("sddp", "ddp")
 BACKWARDS = ("auto", "structured", "dense")
+CHUNK = 25  # iterations per compiled call: how long a Ctrl-C may wait
+
+
+class Status(enum.IntEnum):
+    """Why a solve ended (``Solution.result``); ``.message`` says it in words."""
+
+    RUNNING = 0
+    CONVERGED = 1
+    MAX_ITERATIONS = 2
+    REGULARIZATION_LIMIT = 3
+    NONFINITE_START = 4
+    NONFINITE_RESULT = 5
+    INDEFINITE_GAINS = 6
+    INTERRUPTED = 7
+    REGULARIZED_GAINS = 8
+    STALLED = 9
+
+    @property
+    def message(self) -> str:
+        return _MESSAGES[self]
+
+    @property
+    def failed(self) -> bool:
+        return self in (Status.REGULARIZATION_LIMIT, Status.NONFINITE_START, Status.NONFINITE_RESULT,
+                        Status.INDEFINITE_GAINS)
+
+
+_MESSAGES = {
+    Status.RUNNING: "running",
+    Status.CONVERGED: "converged: gradient, regularization and merit change below tolerance",
+    Status.MAX_ITERATIONS: "max_iterations reached before convergence",
+    Status.REGULARIZATION_LIMIT: "failed: regularization exceeded mu_max",
+    Status.NONFINITE_START: "failed: the rollout of u_init is not finite",
+    Status.NONFINITE_RESULT: "failed: non-finite result",
+    Status.INDEFINITE_GAINS: "failed: Q_uu is not positive definite at the returned nominal for any mu <= mu_max",
+    Status.INTERRUPTED: "interrupted: the last accepted iterate is returned",
+    Status.REGULARIZED_GAINS: "stopped where Q_uu is not positive definite: the gains are regularized",
+    Status.STALLED: "stalled: no step decreases the merit (rounding level) but the gradient is above "
+                    "gradient_tolerance",
+}
+
+# why an iteration was rejected (IterationRecord.note)
+_NOTES = ("", "Q_uu not positive definite", "no step size decreased the merit", "nothing to gain")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,9 +101,10 @@ class IterationRecord:
     merit_before: float     # merit of the previous nominal, same V_xx (so the two compare)
     expected_decrease: float  # -sum k^T Q_u (first-order model decrease for a full step)
     step: float             # accepted step size (0 when rejected)
-    regularization: float   # mu used in the backward pass
+    regularization: float   # mu the iteration's backward pass ran with
     accepted: bool
     note: str = ""          # why a rejected iteration was rejected
+    gradient: float = float("nan")  # sqrt(sum_k |Q_u|^2) at the nominal the iteration started from
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,9 +117,10 @@ class Solution:
         cost: deterministic cost of the nominal.
         expected_cost: predicted expected cost of the policy: cost + 1/2 sum_k T_k (eq. 10);
             for DDP the noise-free value (= cost).
-        iterations, converged, status: how the solve ended; ``status`` says why.
+        iterations, converged, status: how the solve ended; ``status`` says why in words.
         history: list of :class:`IterationRecord`.
         method: "sddp" or "ddp"; solve_seconds: wall time of the solve (compilation included).
+        result: the :class:`Status` code (None for solutions stored before it existed).
     """
 
     x: np.ndarray
@@ -82,32 +134,87 @@ class Solution:
     history: list
     method: str
     solve_seconds: float
+    result: Status | None = None
 
 
-class _IterationOut(NamedTuple):
-    xs: jnp.ndarray
-    us: jnp.ndarray
+class SolveInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`solve`: ``.solution`` is the partial :class:`Solution` (best iterate so far)."""
+
+    def __init__(self, solution):
+        super().__init__("solve interrupted; the partial solution is in .solution")
+        self.solution = solution
+
+
+# --- the compiled program --------------------------------------------------------------------
+
+class Settings(NamedTuple):
+    """The numbers of a solve (traced: changing them does not recompile)."""
+
+    noise_gain: float
+    max_iterations: int
+    tolerance: float
+    decrease_tolerance: float
+    gradient_tolerance: float
+    armijo: float
+    backtrack: float
+    mu_init: float
+    mu_min: float
+    mu_max: float
+
+
+class Options(NamedTuple):
+    """What shapes the program (static: one compilation per combination)."""
+
+    structured: bool
+    second_order: bool
+    max_backtracks: int
+    history_length: int
+    report: bool  # call the Python callback every iteration
+
+
+class History(NamedTuple):
     cost: jnp.ndarray
     merit: jnp.ndarray
     merit_before: jnp.ndarray
+    expected_decrease: jnp.ndarray
     step: jnp.ndarray
+    mu: jnp.ndarray
     accepted: jnp.ndarray
-    backward_ok: jnp.ndarray
-    descent: jnp.ndarray
-    max_feedforward: jnp.ndarray
+    note: jnp.ndarray
+    gradient: jnp.ndarray
+
+
+class SolverState(NamedTuple):
+    xs: jnp.ndarray           # (N+1, n) current nominal
+    us: jnp.ndarray           # (N, p)
+    cost: jnp.ndarray         # its deterministic cost
+    mu: jnp.ndarray           # regularization for the next backward pass
+    iteration: jnp.ndarray    # iterations done (= history entries written)
+    status: jnp.ndarray       # a Status code; RUNNING while the loop goes on
+    last_change: jnp.ndarray  # relative merit change of the last accepted step (inf before any)
+    gradient: jnp.ndarray     # gradient norm at the nominal when last measured
+    history: History
+
+
+def _steps_on(problem):
+    """(N,) bool: the steps that happen (all but a padded horizon's padding, backward.step_mask)."""
+    mask = step_mask(problem)
+    return jnp.ones(problem.horizon, bool) if mask is None else mask
 
 
 def _rollout_terms(problem, xs_nom, us_nom, k, K, Vn, alpha, noise_fn):
     """Closed-loop deterministic rollout u = u_nom + alpha k + K (x - x_nom); cost and 1/2 T terms."""
 
     def step(x, inp):
-        xb, ub, kk, KK, V, idx = inp
+        xb, ub, kk, KK, V, idx, on = inp
         u = problem.clip_control(ub + alpha * kk + KK @ (x - xb))
         F = noise_fn(x, u)
-        return problem.step_mean(x, u), (x, u, problem.stage_cost(x, u, idx), 0.5 * jnp.sum(F * (V @ F)))
+        c, T = problem.stage_cost(x, u, idx), 0.5 * jnp.sum(F * (V @ F))
+        return jnp.where(on, problem.step_mean(x, u), x), (x, u, jnp.where(on, c, 0.0), jnp.where(on, T, 0.0))
 
     idx = jnp.arange(problem.horizon)
-    xN, (xs, us, c, T) = jax.lax.scan(step, problem.initial_state, (xs_nom[:-1], us_nom, k, K, Vn, idx))
+    xN, (xs, us, c, T) = jax.lax.scan(step, problem.initial_state,
+                                      (xs_nom[:-1], us_nom, k, K, Vn, idx, _steps_on(problem)))
     xs = jnp.concatenate([xs, xN[None]])
     cost = jnp.sum(c) + problem.final_cost(xN)
     return xs, us, cost, jnp.sum(T)
@@ -115,69 +222,164 @@ def _rollout_terms(problem, xs_nom, us_nom, k, K, Vn, alpha, noise_fn):
 
 def _nominal_terms(problem, xs, us, Vn, noise_fn):
     """Cost and 1/2 T terms of the current nominal (states known: a vmap, not a rollout)."""
-    idx = jnp.arange(problem.horizon)
-    costs = jax.vmap(problem.stage_cost)(xs[:-1], us, idx)
+    idx, on = jnp.arange(problem.horizon), _steps_on(problem)
+    costs = jnp.where(on, jax.vmap(problem.stage_cost)(xs[:-1], us, idx), 0.0)
     F = jax.vmap(noise_fn)(xs[:-1], us)
-    T = 0.5 * jnp.sum(F * jnp.einsum("kab,kbi->kai", Vn, F))
+    T = 0.5 * jnp.sum(jnp.where(on, jnp.sum(F * jnp.einsum("kab,kbi->kai", Vn, F), axis=(1, 2)), 0.0))
     return jnp.sum(costs) + problem.final_cost(xs[-1]), T
 
 
-def _backward(problem, xs, us, mu, noise_gain, structured, second_order):
-    fn = structured_backward if structured else dense_backward
-    return fn(problem, xs, us, mu, noise_gain, second_order)
-
-
-@partial(jax.jit, static_argnames=("structured", "second_order", "max_backtracks"))
-def _iteration(problem, xs, us, mu, noise_gain, armijo, backtrack, structured, second_order, max_backtracks):
-    bw = _backward(problem, xs, us, mu, noise_gain, structured, second_order)
-    noise_fn = noise_rows(problem, structured, noise_gain)
-    cost0, T0 = _nominal_terms(problem, xs, us, bw.noise_hessian, noise_fn)
-    merit0 = cost0 + T0
-
-    def trial(j):
-        alpha = backtrack**j
-        xs_n, us_n, cost, T = _rollout_terms(problem, xs, us, bw.k, bw.K, bw.noise_hessian, alpha, noise_fn)
-        merit = cost + T
-        ok = jnp.isfinite(merit) & jnp.all(jnp.isfinite(xs_n)) & (merit <= merit0 + armijo * alpha * bw.descent)
-        return xs_n, us_n, cost, merit, ok
-
-    def cond(state):
-        j, accepted = state[0], state[1]
-        return (~accepted) & (j < max_backtracks) & bw.ok & (bw.descent < 0)
-
-    def body(state):
-        j = state[0]
-        xs_n, us_n, cost, merit, ok = trial(j)
-        return (j + 1, ok, xs_n, us_n, cost, merit)
-
-    init = (jnp.array(0), jnp.array(False), xs, us, cost0, merit0)
-    j, accepted, xs_n, us_n, cost, merit = jax.lax.while_loop(cond, body, init)
-    # A rejected iteration keeps the current nominal (and reports its numbers, not the trial's).
-    xs_n, us_n = jnp.where(accepted, xs_n, xs), jnp.where(accepted, us_n, us)
-    cost, merit = jnp.where(accepted, cost, cost0), jnp.where(accepted, merit, merit0)
-    step = jnp.where(accepted, backtrack ** (j - 1), 0.0)
-    max_ff = jnp.max(jnp.abs(bw.k)) / (jnp.max(jnp.abs(us)) + 1.0)
-    return _IterationOut(xs_n, us_n, cost, merit, merit0, step, accepted, bw.ok, bw.descent, max_ff)
-
-
-@partial(jax.jit, static_argnames=("structured", "second_order"))
-def _final_policy(problem, xs, us, mu, noise_gain, structured, second_order):
-    # Gains and V_xx of the same expansion the iterations used, so that expected_cost
-    # is the merit the solver minimized.
-    bw = _backward(problem, xs, us, mu, noise_gain, structured, second_order)
-    cost, T = _nominal_terms(problem, xs, us, bw.noise_hessian, noise_rows(problem, structured, noise_gain))
-    return bw.K, cost, cost + T, bw.ok
-
-
-@jax.jit
-def _open_loop(problem, us):
+def _open_loop_impl(problem, us):
     def step(x, inp):
-        u, idx = inp
-        return problem.step_mean(x, u), (x, problem.stage_cost(x, u, idx))
+        u, idx, on = inp
+        return jnp.where(on, problem.step_mean(x, u), x), (x, jnp.where(on, problem.stage_cost(x, u, idx), 0.0))
 
-    xN, (xs, c) = jax.lax.scan(step, problem.initial_state, (us, jnp.arange(problem.horizon)))
+    xN, (xs, c) = jax.lax.scan(step, problem.initial_state, (us, jnp.arange(problem.horizon), _steps_on(problem)))
     return jnp.concatenate([xs, xN[None]]), jnp.sum(c) + problem.final_cost(xN)
 
+
+_open_loop = jax.jit(_open_loop_impl)
+
+
+def _line_search(problem, xs, us, d, merit0, noise_fn, settings, max_backtracks):
+    """Backtracking from a = 1 until M_new - M_old <= armijo * model(a); returns the trial and a."""
+
+    def trial(alpha):
+        xs_n, us_n, cost, T = _rollout_terms(problem, xs, us, d.k, d.K, d.noise_hessian, alpha, noise_fn)
+        merit = cost + T
+        ok = jnp.isfinite(merit) & jnp.all(jnp.isfinite(xs_n)) & (merit - merit0 <= settings.armijo * d.model(alpha))
+        return xs_n, us_n, cost, merit, ok
+
+    def cond(c):
+        return (~c[1]) & (c[0] < max_backtracks)
+
+    def body(c):
+        j = c[0]
+        alpha = settings.backtrack ** j
+        xs_n, us_n, cost, merit, ok = trial(alpha)
+        return (j + 1, ok, alpha, xs_n, us_n, cost, merit)
+
+    init = (jnp.array(0), jnp.array(False), jnp.array(0.0), xs, us, jnp.array(0.0), merit0)
+    _, accepted, alpha, xs_n, us_n, cost, merit = jax.lax.while_loop(cond, body, init)
+    return accepted, alpha, xs_n, us_n, cost, merit
+
+
+def _report(state, index):
+    """Send history entry ``index`` to the Python callback (runs on every iteration)."""
+    h = jax.tree_util.tree_map(lambda a: a[index], state.history)
+    jax.debug.callback(_dispatch, index + 1, h, ordered=True)
+
+
+_CALLBACKS: list = []
+
+
+def _dispatch(iteration, h):
+    if _CALLBACKS:
+        _CALLBACKS[-1](_record(int(iteration), jax.tree_util.tree_map(np.asarray, h)))
+
+
+def _iterate(problem, state, settings, options):
+    """One iteration: direction, stopping test, trial step, regularization update, history."""
+    d = direction(problem, state.xs, state.us, state.mu, settings.noise_gain, options.structured,
+                  options.second_order)
+    noise_fn = noise_rows(problem, options.structured, settings.noise_gain)
+    cost0, T0 = _nominal_terms(problem, state.xs, state.us, d.noise_hessian, noise_fn)
+    merit0 = jnp.where(d.ok, cost0 + T0, cost0)  # a failed backward pass has no V_xx, hence no noise terms
+    done = stopping.converged(d, merit0, state.mu, state.last_change, settings)
+    searched, alpha, xs_n, us_n, cost_n, merit_n = _line_search(problem, state.xs, state.us, d, merit0, noise_fn,
+                                                                settings, options.max_backtracks)
+    moved = d.ok & searched
+    # No step realizes a decrease the model itself calls negligible: rounding, not a bad model,
+    # so mu is not raised (it would only slow the next steps down).
+    # (at a large mu only once stationary: there a tiny model decrease comes from mu, not from the gradient)
+    small_mu = (state.mu <= settings.mu_min) | stopping.stationary(d, merit0, settings)
+    null = ~moved & small_mu & stopping.nothing_to_gain(d, merit0, settings.decrease_tolerance)
+    accepted = moved | null
+    step = jnp.where(moved, alpha, jnp.where(null, 1.0, 0.0))
+    mu_next = regularization.next_mu(state.mu, accepted, step, settings.mu_min)
+    note = jnp.where(~d.ok, 1, jnp.where(null, 3, jnp.where(moved, 0, 2)))
+    cost = jnp.where(moved, cost_n, state.cost)
+    merit = jnp.where(moved, merit_n, merit0)
+    change = jnp.where(moved, (merit0 - merit_n) / jnp.maximum(jnp.abs(merit0), 1e-300),
+                       jnp.where(null, 0.0, state.last_change))
+    stalled = null & ~stopping.stationary(d, merit0, settings)
+    i = state.iteration
+    entry = (cost, merit, merit0, jnp.where(d.ok, -d.d1, 0.0), step, state.mu, accepted, note, d.gradient_norm)
+    history = History(*(a.at[i].set(v) for a, v in zip(state.history, entry)))
+    status = jnp.where(mu_next >= settings.mu_max, int(Status.REGULARIZATION_LIMIT),
+                       jnp.where(stalled, int(Status.STALLED),
+                                 jnp.where(i + 1 >= settings.max_iterations, int(Status.MAX_ITERATIONS),
+                                           int(Status.RUNNING))))
+    new = SolverState(xs=jnp.where(moved, xs_n, state.xs), us=jnp.where(moved, us_n, state.us), cost=cost,
+                      mu=mu_next, iteration=i + 1, status=status, last_change=change, gradient=d.gradient_norm,
+                      history=history)
+    if options.report:
+        new = jax.lax.cond(done, lambda s: s, lambda s: (_report(s, i), s)[1], new)
+    # A converged nominal is left as it is: the test passed before any step was taken.
+    stopped = state._replace(status=jnp.array(int(Status.CONVERGED)), gradient=d.gradient_norm)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), stopped, new)
+
+
+def _start_impl(problem, us, settings, options):
+    xs, cost = _open_loop_impl(problem, us)
+    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(xs))
+    H = options.history_length
+    zeros = jnp.zeros(H)
+    history = History(zeros, zeros, zeros, zeros, zeros, zeros, jnp.zeros(H, bool), jnp.zeros(H, jnp.int32), zeros)
+    status = jnp.where(~finite, int(Status.NONFINITE_START),
+                       jnp.where(settings.max_iterations <= 0, int(Status.MAX_ITERATIONS), int(Status.RUNNING)))
+    return SolverState(xs=xs, us=us, cost=cost, mu=jnp.asarray(settings.mu_init, float), iteration=jnp.array(0),
+                       status=status, last_change=jnp.array(jnp.inf), gradient=jnp.array(jnp.nan), history=history)
+
+
+def _advance_impl(problem, state, settings, stop_at, options):
+    """Iterate until the status is no longer RUNNING or ``stop_at`` iterations are done."""
+    cond = lambda s: (s.status == int(Status.RUNNING)) & (s.iteration < stop_at)
+    return jax.lax.while_loop(cond, lambda s: _iterate(problem, s, settings, options), state)
+
+
+def _final_policy_impl(problem, state, settings, options):
+    """Gains of the same expansion the iterations used, at mu = 0 if Q_uu is positive definite there,
+    else at the smallest mu_min * 10^j that makes it so; and the predicted expected cost."""
+
+    def gains(mu):
+        return direction(problem, state.xs, state.us, mu, settings.noise_gain, options.structured,
+                         options.second_order)
+
+    def body(c):  # one traced backward pass (compile time grows with every copy)
+        _, mu, _ = c
+        nxt = jnp.where(mu < 0, 0.0, jnp.where(mu == 0.0, settings.mu_min, mu * regularization.FACTOR))
+        return nxt, nxt, gains(nxt)
+
+    blank = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(gains, 0.0))
+    cond = lambda c: ~c[2].ok & (c[1] <= settings.mu_max)
+    _, mu, d = jax.lax.while_loop(cond, body, (0.0, jnp.array(-1.0), blank))
+    cost, T = _nominal_terms(problem, state.xs, state.us, d.noise_hessian,
+                             noise_rows(problem, options.structured, settings.noise_gain))
+    return d.K, cost, cost + T, d.ok, mu
+
+
+_start = jax.jit(_start_impl, static_argnames=("options",))
+_advance = jax.jit(_advance_impl, static_argnames=("options",))
+_final_policy = jax.jit(_final_policy_impl, static_argnames=("options",))
+
+
+@partial(jax.jit, static_argnames=("options",))
+def _start_many(problems, us, settings, options):
+    return jax.vmap(lambda p, u: _start_impl(p, u, settings, options))(problems, us)
+
+
+@partial(jax.jit, static_argnames=("options",))
+def _advance_many(problems, states, settings, stop_at, options):
+    return jax.vmap(lambda p, s: _advance_impl(p, s, settings, stop_at, options))(problems, states)
+
+
+@partial(jax.jit, static_argnames=("options",))
+def _final_many(problems, states, settings, options):
+    return jax.vmap(lambda p, s: _final_policy_impl(p, s, settings, options))(problems, states)
+
+
+# --- the Python side -------------------------------------------------------------------------
 
 def rollout(problem, u):
     """Deterministic (noise-free) rollout of a control sequence ``u`` (N, p).
@@ -190,7 +392,15 @@ def rollout(problem, u):
     return np.asarray(xs), float(cost)
 
 
-def _check_controls(problem, u):
+def _check_float64():
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError("jax_enable_x64 is off: the solver needs float64 (its Riccati-type recursions and "
+                           "tolerances are meaningless in float32). Call jax.config.update('jax_enable_x64', True) "
+                           "before building the problem, and do not turn it off after importing ergodic_sddp.")
+
+
+def _check_controls(problem, u, functions=True):
+    """u_init checked against the problem (and, with ``functions``, the drift and diffusion shapes)."""
     u = as_float_array(u, "u_init", ndim=2)
     if u.shape[0] != problem.horizon:
         raise ValueError(f"u_init: expected shape (horizon={problem.horizon}, p), got {u.shape}")
@@ -202,6 +412,8 @@ def _check_controls(problem, u):
     if bounds is not None and bounds[0].shape[0] != u.shape[1]:
         raise ValueError(f"control_bounds: have {bounds[0].shape[0]} entries but u_init has {u.shape[1]} inputs")
     x0 = problem.initial_state
+    if not functions:
+        return _clip_to_bounds(problem, u)
     try:
         f = jax.eval_shape(problem.drift, x0, jnp.asarray(u[0]))
         F = jax.eval_shape(problem.diffusion, x0, jnp.asarray(u[0]))
@@ -212,6 +424,13 @@ def _check_controls(problem, u):
         raise ValueError(f"drift: f(x, u) must return shape {x0.shape} (the state), got {f.shape}")
     if len(F.shape) != 2 or F.shape[0] != x0.shape[0]:
         raise ValueError(f"diffusion: F(x, u) must return shape ({x0.shape[0]}, m), got {F.shape}")
+    return _clip_to_bounds(problem, u)
+
+
+def _clip_to_bounds(problem, u):
+    if problem.control_bounds is not None:  # start inside the box
+        lo, hi = (np.asarray(b) for b in problem.control_bounds)
+        u = np.clip(u, lo, hi)
     return u
 
 
@@ -224,12 +443,96 @@ def _structured_choice(problem, backward):
     return has if backward == "auto" else backward == "structured"
 
 
+def _history_length(max_iterations):
+    """Fixed history size (at least 1024, else the next power of two), so that solves with
+    different max_iterations share one compilation."""
+    return max(1024, 1 << max(0, int(max_iterations) - 1).bit_length())
+
+
+def _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_tolerance, armijo, backtrack,
+               max_backtracks, mu_init, mu_min, mu_max, second_order, report, structured):
+    choice(method, "method", METHODS)
+    positive_int(max_iterations, "max_iterations", minimum=0)
+    positive_int(max_backtracks, "max_backtracks")
+    for name, value in (("tolerance", tolerance), ("decrease_tolerance", decrease_tolerance),
+                        ("gradient_tolerance", gradient_tolerance), ("mu_min", mu_min), ("mu_max", mu_max)):
+        positive_float(value, name)
+    positive_float(mu_init, "mu_init", allow_zero=True)
+    if not 0 < armijo < 1:
+        raise ValueError(f"armijo: must be in (0, 1), got {armijo}")
+    if not 0 < backtrack < 1:
+        raise ValueError(f"backtrack: must be in (0, 1), got {backtrack}")
+    _check_float64()
+    settings = Settings(noise_gain=1.0 if method == "sddp" else 0.0, max_iterations=int(max_iterations),
+                        tolerance=float(tolerance), decrease_tolerance=float(decrease_tolerance),
+                        gradient_tolerance=float(gradient_tolerance), armijo=float(armijo), backtrack=float(backtrack),
+                        mu_init=float(mu_init), mu_min=float(mu_min), mu_max=float(mu_max))
+    options = Options(structured=bool(structured), second_order=bool(second_order),
+                      max_backtracks=int(max_backtracks), history_length=_history_length(max_iterations),
+                      report=bool(report))
+    return settings, options
+
+
+def _records(history, n):
+    return [_record(i + 1, jax.tree_util.tree_map(lambda a: a[i], history)) for i in range(n)]
+
+
+def _record(iteration, h):
+    return IterationRecord(iteration=iteration, cost=float(h.cost), merit=float(h.merit),
+                           merit_before=float(h.merit_before), expected_decrease=float(h.expected_decrease),
+                           step=float(h.step), regularization=float(h.mu), accepted=bool(h.accepted),
+                           note=_NOTES[int(h.note)], gradient=float(h.gradient))
+
+
+def _status_text(code, state, settings):
+    if code == Status.CONVERGED:
+        return (f"converged: gradient {float(state.gradient):.2e}, mu {float(state.mu):.1e} <= mu_min, "
+                f"relative merit change {float(state.last_change):.2e}")
+    if code == Status.STALLED:
+        return code.message + f" ({float(state.gradient):.2e})"
+    if code == Status.MAX_ITERATIONS:
+        return f"max_iterations={settings.max_iterations} reached before convergence"
+    if code == Status.REGULARIZATION_LIMIT:
+        last = _NOTES[int(state.history.note[int(state.iteration) - 1])] if int(state.iteration) else ""
+        return f"failed: regularization exceeded mu_max={settings.mu_max:g} ({last})"
+    return code.message
+
+
+def _solution(state, final, settings, method, start, interrupted=False):
+    """A Solution from the (numpy) loop state and the final policy."""
+    K, cost, expected, ok, mu_final = final
+    code = Status.INTERRUPTED if interrupted else Status(int(state.status))
+    if code == Status.NONFINITE_START:
+        p, n = state.us.shape[1], state.xs.shape[1]
+        return Solution(x=np.asarray(state.xs), u=np.asarray(state.us), K=np.zeros((state.us.shape[0], p, n)),
+                        cost=float("nan"), expected_cost=float("nan"), iterations=0, converged=False,
+                        status=code.message, history=[], method=method, solve_seconds=time.perf_counter() - start,
+                        result=code)
+    text = _status_text(code, state, settings)
+    if not bool(ok):
+        code, text, K = Status.INDEFINITE_GAINS, Status.INDEFINITE_GAINS.message + f" ({text})", np.zeros_like(K)
+    elif float(mu_final) > 0:  # the exact Q_uu is indefinite here: the gains are regularized, say so
+        code = Status.REGULARIZED_GAINS if code == Status.CONVERGED else code
+        text += f"; Q_uu is not positive definite at mu = 0, the gains use mu = {float(mu_final):.1e}"
+    if code not in (Status.INDEFINITE_GAINS,) and not (np.isfinite(cost) and np.isfinite(expected)
+                                                        and np.all(np.isfinite(K))):
+        code, text = Status.NONFINITE_RESULT, f"failed: non-finite result ({text})"
+    n = int(state.iteration)
+    return Solution(x=np.asarray(state.xs), u=np.asarray(state.us), K=np.asarray(K), cost=float(cost),
+                    expected_cost=float(expected), iterations=n, converged=code == Status.CONVERGED, status=text,
+                    history=_records(state.history, n), method=method, solve_seconds=time.perf_counter() - start,
+                    result=code)
+
+
+def _to_numpy(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
 def solve(problem, u_init, method: str = "sddp", *, max_iterations: int = 500, tolerance: float = 1e-6,
-          decrease_tolerance: float = 1e-12, gradient_tolerance: float = 1e-9, armijo: float = 1e-4,
+          decrease_tolerance: float = 1e-12, gradient_tolerance: float = 1e-6, armijo: float = 1e-4,
           backtrack: float = 0.5, max_backtracks: int = 30, mu_init: float = 0.0, mu_min: float = 1e-6,
           mu_max: float = 1e10, backward: str = "auto", second_order: bool = True,
-          callback: Callable | None = None,
-          verbose: bool = False) -> Solution:
+          callback: Callable | None = None, verbose: bool = False) -> Solution:
     """Solve ``problem`` by S-DDP (``method="sddp"``) or DDP (``"ddp"``) from ``u_init`` (N, p).
 
     Expansion: ``second_order=True`` (default) adds the convexified (|H|)
@@ -239,99 +542,102 @@ def solve(problem, u_init, method: str = "sddp", *, max_iterations: int = 500, t
     literal algorithm, iLQR-like) takes step sizes of 1/16–1/32 and many more iterations.
     For linear dynamics the two are identical.
 
-    Stopping (any one means converged): relative merit change of an accepted step and
-    the relative first-order predicted decrease both below ``tolerance``; first-order expected decrease below ``decrease_tolerance * (1 + |merit|)``;
-    largest feedforward step below ``gradient_tolerance * (1 + max|u|)``. Otherwise the solve
-    ends at ``max_iterations`` or when mu exceeds ``mu_max`` (``status`` says which).
+    Stopping (:mod:`~ergodic_sddp.stopping`; all must hold, each relative to 1 + |merit|):
+    gradient sqrt(sum |Q_u|^2) <= ``gradient_tolerance``, mu <= ``mu_min``, and the last
+    accepted step changed the merit by <= ``tolerance`` or a full step is predicted to change it
+    by <= ``decrease_tolerance``. Otherwise the solve ends at ``max_iterations`` or when mu
+    exceeds ``mu_max``; ``status`` says which, ``result`` is the :class:`Status` code.
+
+    ``callback(record)`` receives an :class:`IterationRecord` after every iteration, accepted
+    or not (``verbose=True`` prints one line per iteration). Ctrl-C raises
+    :class:`SolveInterrupted` carrying the partial solution (status INTERRUPTED).
+    Needs ``jax_enable_x64`` (a RuntimeError says so otherwise).
     """
-    choice(method, "method", METHODS)
-    positive_int(max_iterations, "max_iterations", minimum=0)
-    for name, value in (("tolerance", tolerance), ("decrease_tolerance", decrease_tolerance),
-                        ("gradient_tolerance", gradient_tolerance), ("mu_min", mu_min), ("mu_max", mu_max)):
-        positive_float(value, name)
-    positive_float(mu_init, "mu_init", allow_zero=True)
-    if not 0 < armijo < 1:
-        raise ValueError(f"armijo: must be in (0, 1), got {armijo}")
-    if not 0 < backtrack < 1:
-        raise ValueError(f"backtrack: must be in (0, 1), got {backtrack}")
-    u = _check_controls(problem, u_init)
-    if problem.control_bounds is not None:  # start inside the box
-        lo, hi = (np.asarray(b) for b in problem.control_bounds)
-        u = np.clip(u, lo, hi)
     structured = _structured_choice(problem, backward)
-    noise_gain = 1.0 if method == "sddp" else 0.0
+    settings, options = _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_tolerance,
+                                   armijo, backtrack, max_backtracks, mu_init, mu_min, mu_max, second_order,
+                                   callback is not None or verbose, structured)
+    u = _check_controls(problem, u_init)
     start = time.perf_counter()
+    report = _printer(callback, verbose)
+    if report is not None:
+        _CALLBACKS.append(report)
+    state = None
+    try:
+        state = _start(problem, jnp.asarray(u), settings, options=options)
+        while int(state.status) == Status.RUNNING:
+            state = _advance(problem, state, settings, state.iteration + CHUNK, options=options)
+    except KeyboardInterrupt:
+        if state is None:
+            raise
+        host = _to_numpy(state)
+        final = _to_numpy(_final_policy(problem, state, settings, options=options))
+        raise SolveInterrupted(_solution(host, final, settings, method, start, interrupted=True)) from None
+    finally:
+        if report is not None:
+            _CALLBACKS.remove(report)
+    final = _final_policy(problem, state, settings, options=options)
+    return _solution(_to_numpy(state), _to_numpy(final), settings, method, start)
 
-    xs, cost = _open_loop(problem, jnp.asarray(u))
-    us = jnp.asarray(u)
-    if not (np.isfinite(float(cost)) and bool(jnp.all(jnp.isfinite(xs)))):
-        return _failed(problem, xs, us, method, start, "failed: the rollout of u_init is not finite")
 
-    mu, rho, rho0 = float(mu_init), 1.0, 2.0
-    history, status, converged = [], None, False
-    for it in range(1, max_iterations + 1):
-        out = _iteration(problem, xs, us, mu, noise_gain, armijo, backtrack, structured, bool(second_order),
-                         max_backtracks)
-        descent = float(out.descent)
-        if bool(out.backward_ok) and descent >= -decrease_tolerance * (1 + abs(float(out.merit_before))):
-            status, converged = "converged: expected decrease below tolerance", True
-            break
-        if bool(out.backward_ok) and float(out.max_feedforward) < gradient_tolerance:
-            status, converged = "converged: feedforward step below gradient tolerance", True
-            break
-        if not (bool(out.backward_ok) and bool(out.accepted)):
-            rho = max(rho0, rho * rho0)
-            mu = max(mu_min, mu * rho)
-            history.append(_record(it, out, mu, accepted=False))
-            if mu > mu_max:
-                why = "Q_uu not positive definite" if not bool(out.backward_ok) else "no step size decreased the merit"
-                status = f"failed: regularization exceeded mu_max={mu_max:g} ({why})"
-                break
-            continue
-        record = _record(it, out, mu, accepted=True)
-        history.append(record)
+def _printer(callback, verbose):
+    if not verbose:
+        return callback
+
+    def report(record):
+        print(f"iter {record.iteration:4d}  cost {record.cost:.8e}  merit {record.merit:.8e}  "
+              f"dec {record.expected_decrease:.2e}  grad {record.gradient:.2e}  step {record.step:.3g}  "
+              f"mu {record.regularization:.2e}{'' if record.accepted else '  rejected: ' + record.note}")
         if callback is not None:
             callback(record)
-        if verbose:
-            print(f"iter {it:4d}  cost {record.cost:.8e}  merit {record.merit:.8e}  "
-                  f"dec {record.expected_decrease:.2e}  step {record.step:.3g}  mu {mu:.2e}")
-        rel = (float(out.merit_before) - float(out.merit)) / max(abs(float(out.merit_before)), 1e-300)
-        xs, us = out.xs, out.us
-        rho = min(1.0 / rho0, rho / rho0)
-        mu = mu * rho if mu * rho >= mu_min else 0.0
-        predicted = -descent / max(abs(float(out.merit_before)), 1e-300)
-        if rel < tolerance and predicted < tolerance:
-            status, converged = (f"converged: relative merit change {rel:.2e} and predicted decrease "
-                                 f"{predicted:.2e} < tolerance {tolerance:g}"), True
-            break
-    if status is None:
-        status = f"max_iterations={max_iterations} reached before convergence"
 
-    K, cost, expected, ok = _final_policy(problem, xs, us, 0.0, noise_gain, structured, bool(second_order))
-    if not bool(ok):  # the exact Q_uu is indefinite at the optimum: report the regularized gains
-        K, cost, expected, ok = _final_policy(problem, xs, us, max(mu, mu_min), noise_gain, structured,
-                                               bool(second_order))
-    sol = Solution(x=np.asarray(xs), u=np.asarray(us), K=np.asarray(K), cost=float(cost),
-                   expected_cost=float(expected), iterations=len(history), converged=converged,
-                   status=status, history=history, method=method, solve_seconds=time.perf_counter() - start)
-    if not (np.isfinite(sol.cost) and np.isfinite(sol.expected_cost) and np.all(np.isfinite(sol.K))):
-        return dataclasses.replace(sol, converged=False, status=f"failed: non-finite result ({status})")
-    return sol
+    return report
 
 
-def _record(it, out, mu, accepted):
-    ok = bool(out.backward_ok)
-    note = "" if accepted else ("Q_uu not positive definite" if not ok else "no step size decreased the merit")
-    # a failed backward pass has no V_xx, hence no noise terms: report the cost as the merit
-    merit = float(out.merit) if ok else float(out.cost)
-    before = float(out.merit_before) if ok else float(out.cost)
-    return IterationRecord(iteration=it, cost=float(out.cost), merit=merit, merit_before=before,
-                           expected_decrease=-float(out.descent) if ok else 0.0, step=float(out.step),
-                           regularization=float(mu), accepted=accepted, note=note)
+def stack_problems(problems):
+    """One pytree with a leading batch axis from problems that share shapes and functions."""
+    problems = list(problems)
+    if not problems:
+        raise ValueError("problems: need at least one problem")
+    leaves0, tree0 = jax.tree_util.tree_flatten(problems[0])
+    for i, prob in enumerate(problems[1:], start=1):
+        leaves, tree = jax.tree_util.tree_flatten(prob)
+        if tree != tree0 or any(np.shape(a) != np.shape(b) for a, b in zip(leaves, leaves0)):
+            raise ValueError(f"problems[{i}]: differs from problems[0] in shapes or functions (horizon, basis size, "
+                             "dynamics, explored states, bounds present or not); solve_many batches problems that "
+                             "differ only in numbers")
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *problems)
 
 
-def _failed(problem, xs, us, method, start, status):
-    n, p = xs.shape[1], us.shape[1]
-    return Solution(x=np.asarray(xs), u=np.asarray(us), K=np.zeros((problem.horizon, p, n)),
-                    cost=float("nan"), expected_cost=float("nan"), iterations=0, converged=False, status=status,
-                    history=[], method=method, solve_seconds=time.perf_counter() - start)
+def solve_many(problems, u_inits, method: str = "sddp", *, max_iterations: int = 500, tolerance: float = 1e-6,
+               decrease_tolerance: float = 1e-12, gradient_tolerance: float = 1e-6, armijo: float = 1e-4,
+               backtrack: float = 0.5, max_backtracks: int = 30, mu_init: float = 0.0, mu_min: float = 1e-6,
+               mu_max: float = 1e10, backward: str = "auto", second_order: bool = True) -> list[Solution]:
+    """Solve a batch of problems as one ``vmap``-ed compiled program; a list of Solutions.
+
+    The problems must share shapes and functions (same dynamics, horizon, basis, explored states)
+    and may differ in numbers: noise scale sigma_s, x0, z0, phi, weights, bounds. Each Solution
+    is the one :func:`solve` returns for that problem (same iterates, same status), and
+    ``solve_seconds`` is the wall time of the whole batch. Settings as for :func:`solve`.
+    """
+    problems = list(problems)
+    batch = stack_problems(problems)
+    structured = _structured_choice(problems[0], backward)
+    settings, options = _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_tolerance,
+                                   armijo, backtrack, max_backtracks, mu_init, mu_min, mu_max, second_order,
+                                   False, structured)
+    u_inits = list(u_inits)
+    if len(u_inits) != len(problems):
+        raise ValueError(f"u_inits: need one initial guess per problem ({len(problems)}), got {len(u_inits)}")
+    us = jnp.stack([jnp.asarray(_check_controls(p, u, functions=i == 0))
+                    for i, (p, u) in enumerate(zip(problems, u_inits))])
+    start = time.perf_counter()
+    state, stop_at = _start_many(batch, us, settings, options), 0
+    while bool(np.any(np.asarray(state.status) == Status.RUNNING)):
+        stop_at += CHUNK
+        state = _advance_many(batch, state, settings, stop_at, options)
+    host, final = _to_numpy(state), _to_numpy(_final_many(batch, state, settings, options))
+    pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
+    sols = [_solution(pick(host, i), pick(final, i), settings, method, start) for i in range(len(problems))]
+    wall = time.perf_counter() - start
+    return [dataclasses.replace(s, solve_seconds=wall) for s in sols]

@@ -1,0 +1,59 @@
+"""The search direction of one S-DDP/DDP iteration: one interface over the backward passes.
+
+Whatever backward pass runs (dense, structure-exploiting, with or without the box QP of
+control limits), the solver sees the same :class:`Direction`: the feedforward steps k and
+gains K, the unregularized gradient Q_u, the two coefficients of the quadratic model of the
+merit along the step, and the value Hessian the noise terms of the merit need. The solver
+never looks inside a backward pass, so a new one only has to fill this record.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from .backward import dense_backward, noise_rows, step_mask, structured_backward
+
+__all__ = ["Direction", "direction", "noise_rows", "step_mask"]
+
+
+class Direction(NamedTuple):
+    k: jnp.ndarray              # (N, p) feedforward steps
+    K: jnp.ndarray              # (N, p, n) feedback gains
+    Qu: jnp.ndarray             # (N, p) gradient of the Q-functions in u (not regularized), projected on
+                                # the control limits: zero where an input at a limit is pushed outward
+    d1: jnp.ndarray             # sum_k k^T Q_u: slope of the model along the step (< 0: descent)
+    d2: jnp.ndarray             # sum_k k^T Q_uu k with the unregularized Q_uu: its curvature
+    noise_hessian: jnp.ndarray  # (N, r, r) V_xx(k+1) on the rows the noise reaches
+    ok: jnp.ndarray             # every Q_uu + mu I was positive definite
+
+    def model(self, alpha):
+        """Predicted merit change of the step alpha k: alpha (d1 + alpha d2 / 2) (Crocoddyl's dV_exp)."""
+        return alpha * (self.d1 + 0.5 * alpha * self.d2)
+
+    @property
+    def gradient_norm(self):
+        """sqrt(sum_k |Q_u|^2), the stationarity measure (independent of mu at a stationary point)."""
+        return jnp.sqrt(jnp.sum(self.Qu**2))
+
+
+def _projected(problem, us, Qu):
+    """The gradient with the components that push an input at its limit further out removed: at a
+    solution with binding limits those stay non-zero, so the stopping rule must not read them."""
+    if getattr(problem, "control_bounds", None) is None:
+        return Qu
+    lo, hi = problem.control_bounds
+    scale = 1e-12 * (1.0 + jnp.abs(us))
+    held = ((us <= lo + scale) & (Qu > 0)) | ((us >= hi - scale) & (Qu < 0))
+    return jnp.where(held, 0.0, Qu)
+
+
+def direction(problem, xs, us, mu, noise_gain, structured: bool, second_order: bool) -> Direction:
+    """Backward pass along the nominal (xs, us) with Levenberg–Marquardt regularization mu.
+
+    ``noise_gain`` = 1 for S-DDP, 0 for DDP (the noise columns switched off).
+    """
+    run = structured_backward if structured else dense_backward
+    bw = run(problem, xs, us, mu, noise_gain, second_order)
+    return Direction(k=bw.k, K=bw.K, Qu=_projected(problem, us, bw.Qu), d1=bw.descent, d2=2.0 * bw.curvature,
+                     noise_hessian=bw.noise_hessian, ok=bw.ok)

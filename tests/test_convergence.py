@@ -1,0 +1,168 @@
+"""The solver loop: honest convergence, every path of the regularization, callbacks, interrupts,
+float64, batching and compilation reuse."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ergodic_sddp as es
+from ergodic_sddp import solver
+from helpers import paper_guess, paper_problem
+from test_lq import N as LQ_N, make_problem as lq_problem, p as LQ_P, rel, riccati
+
+
+def test_large_initial_regularization_still_reaches_riccati():
+    # mu_init = 1e6 shrinks the first steps to nothing; the old rule read the step and said
+    # "converged" after one iteration with u unchanged (expected cost 33.80 against 31.39).
+    L, xs, us, value = riccati(True)
+    sol = es.solve(lq_problem(), np.zeros((LQ_N, LQ_P)), mu_init=1e6)
+    assert sol.converged, sol.status
+    assert sol.result == es.Status.CONVERGED
+    assert rel(sol.u, us) < 1e-8 and rel(sol.K, L) < 1e-8
+    assert abs(sol.expected_cost - value) / abs(value) < 1e-8
+
+
+def open_loop_gradient(problem, u):
+    """dJ/du of the noise-free rollout cost, by autodiff through the rollout (independent of the solver)."""
+    def cost(v):
+        def step(x, inp):
+            uk, k = inp
+            return problem.step_mean(x, uk), problem.stage_cost(x, uk, k)
+        xN, c = jax.lax.scan(step, problem.initial_state, (v, jnp.arange(problem.horizon)))
+        return jnp.sum(c) + problem.final_cost(xN)
+    return np.asarray(jax.grad(cost)(jnp.asarray(u))), float(cost(jnp.asarray(u)))
+
+
+@pytest.mark.parametrize("mu_init", [0.0, 1e4])
+def test_converged_means_small_gradient(mu_init):
+    # DDP minimizes the deterministic cost, so at "converged" its true gradient must be small,
+    # whatever mu the solve started from (the old rule stopped at mu_init = 1e4 with a large one).
+    prob = paper_problem(sigma=0.3, horizon=60, dt=0.1, K=4)
+    sol = es.solve(prob, paper_guess(60), method="ddp", mu_init=mu_init, max_iterations=500)
+    grad, cost = open_loop_gradient(prob, sol.u)
+    if sol.converged:
+        assert np.linalg.norm(grad) <= 1e-5 * (1 + abs(cost)), np.linalg.norm(grad)
+        assert sol.history[-1].regularization <= 1e-6
+    else:
+        assert not sol.status.startswith("converged")
+
+
+def nonconvex_problem():
+    """x' = u with the double-well input cost (u^2 - 1)^2: Q_uu < 0 at u = 0."""
+    system = es.StochasticSystem(drift=lambda x, u: u)
+    return es.ControlProblem(system=system, running_cost=lambda x, u, t: x @ x + 5.0 * jnp.sum((u**2 - 1.0) ** 2),
+                             terminal_cost=lambda x: x @ x, x0=[0.5], dt=0.1, horizon=10)
+
+
+def test_indefinite_start_is_rejected_then_converges():
+    records = []
+    sol = es.solve(nonconvex_problem(), np.zeros((10, 1)), method="ddp", callback=records.append)
+    assert sol.converged, sol.status
+    first = sol.history[0]
+    assert not first.accepted and first.note == "Q_uu not positive definite"
+    # the history shows the mu each iteration ran with (the first ran with mu_init = 0)
+    assert first.regularization == 0.0 and sol.history[1].regularization == 1e-6
+    # the callback saw every iteration, the rejected ones too, in order
+    assert [r.iteration for r in records] == list(range(1, sol.iterations + 1))
+    assert [r.accepted for r in records] == [r.accepted for r in sol.history]
+    assert np.all(np.abs(np.abs(sol.u) - 1.0) < 0.2)   # in a well: Q_uu > 0 at the answer
+
+
+def test_mu_max_and_indefinite_gains_are_failures():
+    sol = es.solve(nonconvex_problem(), np.zeros((10, 1)), method="ddp", mu_max=1e-4)
+    assert not sol.converged
+    assert sol.result == es.Status.INDEFINITE_GAINS, sol.status
+    assert "mu_max" in sol.status and np.all(sol.K == 0)
+    assert all(not r.accepted for r in sol.history)
+
+
+def test_fallback_gains_are_regularized_and_said_so():
+    # stopped after one (rejected) iteration at u = 0, where Q_uu < 0: the gains need mu > 0
+    sol = es.solve(nonconvex_problem(), np.zeros((10, 1)), method="ddp", max_iterations=1)
+    assert not sol.converged and sol.result == es.Status.MAX_ITERATIONS
+    assert "gains use mu" in sol.status and np.all(np.isfinite(sol.K)) and np.any(sol.K != 0)
+
+
+def test_rejected_line_search_raises_mu():
+    prob = paper_problem(sigma=0.3, horizon=60, dt=0.1, K=4)
+    sol = es.solve(prob, paper_guess(60), method="ddp", second_order=False, max_backtracks=1, max_iterations=40)
+    rejected = [i for i, r in enumerate(sol.history[:-1]) if r.note == "no step size decreased the merit"]
+    assert rejected
+    for i in rejected:
+        assert sol.history[i + 1].regularization > sol.history[i].regularization
+
+
+def test_float32_is_refused():
+    prob = lq_problem()
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(RuntimeError, match="jax_enable_x64"):
+            es.solve(prob, np.zeros((LQ_N, LQ_P)))
+    finally:
+        jax.config.update("jax_enable_x64", True)
+
+
+def test_interrupt_keeps_the_iterate(monkeypatch):
+    prob = paper_problem(sigma=0.3, horizon=60, dt=0.1, K=4)
+    calls = []
+    real = solver._advance
+
+    def advance(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(solver, "_advance", advance)
+    with pytest.raises(es.SolveInterrupted) as info:
+        es.solve(prob, paper_guess(60), max_iterations=500)
+    partial = info.value.solution
+    monkeypatch.undo()
+    assert partial.result == es.Status.INTERRUPTED and not partial.converged
+    assert partial.iterations == solver.CHUNK
+    ref = es.solve(prob, paper_guess(60), max_iterations=solver.CHUNK)
+    np.testing.assert_array_equal(partial.u, ref.u)
+    np.testing.assert_array_equal(partial.K, ref.K)
+
+
+def small_problem(system, x0=(8.0, 8.0, 0.0, np.pi / 2), horizon=60):
+    prob = paper_problem(sigma=0.3, horizon=horizon, dt=0.1, K=4)
+    return es.ErgodicProblem(system, prob.basis, prob.density, explored=(0, 1), q=prob.q, qf=prob.qf, R=prob.R,
+                             x0=list(x0), dt=prob.dt, horizon=prob.horizon, boundary=prob.boundary)
+
+
+def compiled_programs():
+    return sum(f._cache_size() for f in (solver._start, solver._advance, solver._final_policy))
+
+
+def test_second_problem_of_the_same_shape_does_not_recompile():
+    es.solve(small_problem(es.unicycle(0.3)), paper_guess(60), max_iterations=30)
+    before = compiled_programs()
+    other = small_problem(es.unicycle(0.5), x0=(2.0, 3.0, 0.1, 0.0))   # other sigma, x0 (and so z, phi unchanged)
+    sol = es.solve(other, paper_guess(60) * 1.5, max_iterations=20, tolerance=1e-7, mu_init=1.0)
+    assert sol.iterations > 0 and compiled_programs() == before
+
+
+def test_solve_many_equals_one_by_one():
+    sigmas = [0.0, 0.2, 0.4]
+    starts = [(8.0, 8.0, 0.0, np.pi / 2), (2.0, 3.0, 0.0, 0.0), (1e200, 1.0, 0.1, 1.0)]  # the last cannot start
+    probs = [small_problem(es.unicycle(s), x0) for s, x0 in zip(sigmas, starts)]
+    guesses = [paper_guess(60) * (1 + 0.2 * i) for i in range(3)]
+    many = es.solve_many(probs, guesses, max_iterations=60)
+    for prob, guess, got in zip(probs, guesses, many):
+        one = es.solve(prob, guess, max_iterations=60)
+        assert got.iterations == one.iterations and got.result == one.result and got.status == one.status
+        for a, b in ((got.u, one.u), (got.x[:-1], one.x[:-1]), (got.K, one.K)):
+            assert np.array_equal(np.isfinite(a), np.isfinite(b))
+            ok = np.isfinite(b)
+            assert np.max(np.abs(a[ok] - b[ok]), initial=0) <= 1e-10 * (1 + np.max(np.abs(b[ok]), initial=0))
+        if one.iterations:
+            assert got.expected_cost == pytest.approx(one.expected_cost, rel=1e-10, abs=0)
+    assert [s.iterations for s in many] == [60, 60, 0] and many[2].result == es.Status.NONFINITE_START
+
+
+def test_solve_many_refuses_different_shapes():
+    a = small_problem(es.unicycle(0.3))
+    b = small_problem(es.unicycle(0.3), horizon=50)
+    with pytest.raises(ValueError, match="problems\\[1\\]"):
+        es.solve_many([a, b], [paper_guess(60), paper_guess(50)])
