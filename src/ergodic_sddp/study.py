@@ -32,7 +32,7 @@ from .densities import Gaussian
 from .dynamics import unicycle
 from .problem import ErgodicProblem
 from .simulate import simulate, summarize
-from .solver import Solution, solve
+from .solver import Solution, solve, solve_many
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
@@ -187,6 +187,22 @@ def solve_or_load(out: Path, config: StudyConfig, algorithm: str, sigma: float, 
     return sol
 
 
+def solve_sweep_or_load(out: Path, config: StudyConfig, sigmas, u_init, log=print) -> dict:
+    """S-DDP for every sigma in ``sigmas``: stored ones are loaded, the rest solved as one batch."""
+    paths = {s: _solution_path(out, "sddp", s) for s in sigmas}
+    found = {s: load_solution(paths[s]) for s in sigmas if paths[s].exists()}
+    todo = [s for s in sigmas if s not in found]
+    if todo:
+        sols = solve_many([build_problem(config, s) for s in todo], [u_init] * len(todo), method="sddp",
+                          max_iterations=config.max_iterations, tolerance=config.tolerance)
+        for s, sol in zip(todo, sols):
+            save_solution(paths[s], sol)
+            log(f"solved S-DDP sigma={s:g} (batch of {len(todo)}): {sol.iterations} iterations, "
+                f"{sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, expected {sol.expected_cost:.4f} ({sol.status})")
+        found.update(zip(todo, sols))
+    return {s: found[s] for s in sigmas}
+
+
 # --- cells ----------------------------------------------------------------------------
 def _cell_paths(out: Path, sigma: float, algorithm: str):
     stem = Path(out) / "cells" / f"sigma{_tag(sigma)}_{algorithm}"
@@ -307,16 +323,14 @@ def run_study(config: StudyConfig, out: Path, force: bool = False, progress: boo
     ddp = solve_or_load(out, config, "ddp", 0.0, guess, log=write)
     bar.update()
     nominals = {}
-    for s in sigmas:
-        if s == 0.0:
-            # With sigma = 0 the S-DDP iteration is the DDP iteration, step for step (the noise
-            # columns vanish), so the DDP solution is reused instead of recomputed.
-            nominals[s] = ddp
-            save_solution(_solution_path(out, "sddp", s), ddp)
-        else:
-            u0 = ddp.u if config.warm_start else guess
-            nominals[s] = solve_or_load(out, config, "sddp", s, u0, log=write)
-        bar.update()
+    if 0.0 in sigmas:
+        # With sigma = 0 the S-DDP iteration is the DDP iteration, step for step (the noise
+        # columns vanish), so the DDP solution is reused instead of recomputed.
+        nominals[0.0] = ddp
+        save_solution(_solution_path(out, "sddp", 0.0), ddp)
+    noisy = [s for s in sigmas if s != 0.0]
+    nominals.update(solve_sweep_or_load(out, config, noisy, ddp.u if config.warm_start else guess, log=write))
+    bar.update(len(sigmas))
     bar.close()
     cells = []
     total = 2 * len(sigmas) * config.rollouts
