@@ -28,7 +28,7 @@ import numpy as np
 from . import plots
 from .basis import FourierBasis
 from .montecarlo import simulate
-from .solver import solve
+from .solver import SolveInterrupted, solve
 from .store import Folder, StoreError, check_fits, copy_file, read_json, read_npz, write_json, write_npz
 
 N_PATHS = 50  # sampled closed-loop paths kept for the figure
@@ -65,8 +65,12 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
         copy_file(loaded.path, stage / "problem.toml")
     prob, s = loaded.problem, loaded.solver
     t = time.perf_counter()
-    sol = solve(prob, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
-                tolerance=s.tolerance, second_order=s.second_order, callback=callback)
+    try:
+        sol = solve(prob, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
+                    tolerance=s.tolerance, second_order=s.second_order, callback=callback)
+    except SolveInterrupted as exc:  # Ctrl-C: the best iterate so far becomes the (partial) result
+        sol = exc.solution
+        rollouts = 0  # no Monte Carlo of a partial solution
     wall = time.perf_counter() - t
     times = np.arange(prob.horizon + 1) * prob.dt
     sol.save(stage / "solution.npz", t=times)  # every field of the Solution, plus the time grid
