@@ -105,11 +105,11 @@ def test_second_team_of_the_same_agents_does_not_recompile():
     u = np.zeros((20, 4))
     with compiled_programs() as first:
         es.rollout(build([0.1, 0.2]), u)
-    assert "_open_loop" in first
+    assert any("_open_loop" in name for name in first), first
     with compiled_programs() as again:
         es.rollout(build([0.1, 0.2]), u)
         es.rollout(build([0.3, 0.0]), u)   # other noise intensities: numbers, not a new program
-    assert "_open_loop" not in again, again
+    assert not any("_open_loop" in name for name in again), again
     # each agent's own scale still acts on its own noise columns only
     F = np.asarray(build([0.3, 0.0]).system.diffusion_matrix(jnp.ones(8), jnp.ones(4)))
     own = 0.3 * np.asarray(agent(1.0).diffusion(jnp.ones(4), jnp.ones(2)))
