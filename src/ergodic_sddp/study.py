@@ -401,8 +401,13 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
         # columns vanish), so the DDP solution is reused instead of recomputed.
         nominals[0.0] = ddp
         save_solution(folder.file(_solution_name(config, "sddp", 0.0)), ddp)
-    noisy = [s for s in sigmas if s != 0.0]
-    nominals.update(solve_sweep_or_load(folder, config, noisy, ddp.u if config.warm_start else guess, log=write))
+    # One solve per sigma. solve_sweep_or_load (one solve_many batch) is kept for callers, but
+    # the study does not use it: XLA crashed (segfault) compiling that batch in the test suite
+    # at merge time, and on 2 CPU cores a batch of solves is not faster than solving in turn.
+    for s in sigmas:
+        if s != 0.0:
+            u0 = ddp.u if config.warm_start else guess
+            nominals[s] = solve_or_load(folder, config, "sddp", s, u0, log=write, callback=iteration)
     bar.update(len(sigmas))
     bar.close()
     cells = []

@@ -373,7 +373,6 @@ def run_sweep(sweep, out, workers: int | None = None, scheduler: str | None = No
 
 
 def _run_sweep(sweep, out: Path, workers, scheduler, batch, retry_failed, progress, log) -> dict:
-    import ergodic_sddp as es
     (out / "points").mkdir(parents=True, exist_ok=True)
     _write_manifest(out, sweep)
     done = finished(out, sweep.points, retry_failed)
@@ -382,7 +381,9 @@ def _run_sweep(sweep, out: Path, workers, scheduler, batch, retry_failed, progre
     start = time.perf_counter()
     if todo:
         if batch is None:
-            batch = DEFAULT_BATCH if getattr(es, "solve_many", None) else 1
+            # one point per task unless asked (--batch): a batched solve_many compile crashed XLA
+            # (segfault) in the study's test at merge time; until that is understood, opt-in only
+            batch = 1
         client, cluster = connect(workers, scheduler)
         try:
             n_workers = len(client.scheduler_info().get("workers", {})) or (workers or 1)
@@ -451,7 +452,7 @@ def add_parser(sub):
                    help=f"Monte Carlo rollouts per point (default: the file's [montecarlo] rollouts, else "
                         f"{sweep_file.DEFAULT_ROLLOUTS})")
     p.add_argument("--batch", type=int, default=None,
-                   help=f"problems per task solved together (default {DEFAULT_BATCH} with es.solve_many, else 1)")
+                   help=f"problems per task solved together by es.solve_many (default 1: one by one; e.g. {DEFAULT_BATCH})")
     p.add_argument("--retry-failed", action="store_true", help="run again the points recorded with an error")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
