@@ -125,7 +125,9 @@ def _cli(*args, **kw):
 
 
 def _records(out: Path) -> list:
-    return sorted((out / "points").glob("*.json")) if (out / "points").exists() else []
+    # finished records only: not the hidden temporary files of a write in progress
+    return sorted(p for p in (out / "points").glob("*.json") if not p.name.startswith(".")) \
+        if (out / "points").exists() else []
 
 
 # --- the Dask runs ------------------------------------------------------------------------------

@@ -133,4 +133,7 @@ def load_solution(path):
                 kwargs[f.name] = _default(f)
     for name in ("x", "u", "K"):
         kwargs[name] = np.asarray(kwargs[name], dtype=np.float64)
+    if kwargs.get("result") is not None:  # the status code is stored as its integer
+        from .solver import Status
+        kwargs["result"] = Status(int(kwargs["result"]))
     return Solution(**kwargs)
