@@ -35,7 +35,7 @@ from .densities import Gaussian
 from .dynamics import unicycle
 from .problem import ErgodicProblem
 from .montecarlo import simulate, summarize
-from .solver import Solution, solve, solve_many
+from .solver import Solution, solve
 from .store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
@@ -198,23 +198,6 @@ def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: fl
     log(f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
         f"expected {sol.expected_cost:.4f} ({sol.status})")
     return sol
-
-
-def solve_sweep_or_load(folder: Folder, config: StudyConfig, sigmas, u_init, log=print) -> dict:
-    """S-DDP for every sigma in ``sigmas``: stored ones are loaded, the rest solved as one batch
-    (``solve_many``: one compiled program for all of them)."""
-    names = {s: _solution_name(config, "sddp", s) for s in sigmas}
-    found = {s: load_solution(folder.path / names[s]) for s in sigmas if folder.has(names[s])}
-    todo = [s for s in sigmas if s not in found]
-    if todo:
-        sols = solve_many([build_problem(config, s) for s in todo], [u_init] * len(todo), method="sddp",
-                          max_iterations=config.max_iterations, tolerance=config.tolerance)
-        for s, sol in zip(todo, sols):
-            save_solution(folder.file(names[s]), sol)
-            log(f"solved S-DDP sigma={s:g} (batch of {len(todo)}): {sol.iterations} iterations, "
-                f"{sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, expected {sol.expected_cost:.4f} ({sol.status})")
-        found.update(zip(todo, sols))
-    return {s: found[s] for s in sigmas}
 
 
 # --- cells ----------------------------------------------------------------------------
@@ -401,9 +384,8 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
         # columns vanish), so the DDP solution is reused instead of recomputed.
         nominals[0.0] = ddp
         save_solution(folder.file(_solution_name(config, "sddp", 0.0)), ddp)
-    # One solve per sigma. solve_sweep_or_load (one solve_many batch) is kept for callers, but
-    # the study does not use it: XLA crashed (segfault) compiling that batch in the test suite
-    # at merge time, and on 2 CPU cores a batch of solves is not faster than solving in turn.
+    # One solve per sigma, not one solve_many batch: XLA crashed (segfault) compiling that batch
+    # in the test suite at merge time, and on 2 CPU cores a batch is not faster than solving in turn.
     for s in sigmas:
         if s != 0.0:
             u0 = ddp.u if config.warm_start else guess
