@@ -143,12 +143,13 @@ def test_second_problem_of_the_same_shape_does_not_recompile():
     assert sol.iterations > 0 and compiled_programs() == before
 
 
-def test_solve_many_equals_one_by_one():
+@pytest.mark.parametrize("strategy", ["vmap", "loop"])
+def test_solve_many_equals_one_by_one(strategy):
     sigmas = [0.0, 0.2, 0.4]
     starts = [(8.0, 8.0, 0.0, np.pi / 2), (2.0, 3.0, 0.0, 0.0), (1e200, 1.0, 0.1, 1.0)]  # the last cannot start
     probs = [small_problem(es.unicycle(s), x0) for s, x0 in zip(sigmas, starts)]
     guesses = [paper_guess(60) * (1 + 0.2 * i) for i in range(3)]
-    many = es.solve_many(probs, guesses, max_iterations=60)
+    many = es.solve_many(probs, guesses, max_iterations=60, strategy=strategy)
     for prob, guess, got in zip(probs, guesses, many):
         one = es.solve(prob, guess, max_iterations=60)
         assert got.iterations == one.iterations and got.result == one.result and got.status == one.status
@@ -159,6 +160,34 @@ def test_solve_many_equals_one_by_one():
         if one.iterations:
             assert got.expected_cost == pytest.approx(one.expected_cost, rel=1e-10, abs=0)
     assert [s.iterations for s in many] == [60, 60, 0] and many[2].result == es.Status.NONFINITE_START
+
+
+@pytest.mark.parametrize("strategy,patched", [("vmap", "_advance_many"), ("loop", "_advance")])
+def test_solve_many_interrupt_returns_every_problem(monkeypatch, strategy, patched):
+    """Ctrl-C in a batch: the finished solutions survive and the running ones come back INTERRUPTED."""
+    probs = [small_problem(es.unicycle(s)) for s in (0.2, 0.4)]
+    guesses = [paper_guess(60)] * 2
+    calls, real = [], getattr(solver, patched)
+
+    def advance(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(solver, patched, advance)
+    with pytest.raises(es.SolveInterrupted) as info:
+        es.solve_many(probs, guesses, max_iterations=500, strategy=strategy)
+    monkeypatch.undo()
+    got = info.value.solutions
+    assert len(got) == 2 and info.value.solution.result == es.Status.INTERRUPTED
+    ref = es.solve(probs[0], guesses[0], max_iterations=solver.CHUNK)
+    if strategy == "vmap":   # both were running: both interrupted after one chunk, at the same iterate
+        assert [s.result for s in got] == [es.Status.INTERRUPTED] * 2
+        np.testing.assert_allclose(got[0].u, ref.u, rtol=0, atol=1e-10)
+    else:                    # the first had finished (or run its first chunk), the second had not started
+        assert got[0].result == es.Status.INTERRUPTED and got[0].iterations == solver.CHUNK and got[1] is None
+        np.testing.assert_array_equal(got[0].u, ref.u)
 
 
 def test_solve_many_refuses_different_shapes():

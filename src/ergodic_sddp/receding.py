@@ -114,12 +114,13 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
             break
         t = time.perf_counter()
         remaining = N - k0
-        problems = [_replan_problem(problem, states[r], remaining) for r in range(R)]
-        guesses = [np.concatenate([plan_u[r, k0:], np.repeat(plan_u[r, -1:], k0, 0)]) for r in range(R)]
-        # dead rollouts are solved too (their results are dropped) so that the batch keeps its size
-        sols = solve_many(problems, guesses, method=method, max_iterations=max_iterations, tolerance=tolerance)
+        alive = np.flatnonzero(~dead)
+        problems = [_replan_problem(problem, states[r], remaining) for r in alive]
+        guesses = [np.concatenate([plan_u[r, k0:], np.repeat(plan_u[r, -1:], k0, 0)]) for r in alive]
+        sols = dict(zip(alive, solve_many(problems, guesses, method=method, max_iterations=max_iterations,
+                                          tolerance=tolerance)))
         solve_time += time.perf_counter() - t
-        for r in np.flatnonzero(~dead):
+        for r in alive:
             plan_x[r, k0:] = sols[r].x[:remaining + 1]
             plan_u[r, k0:] = sols[r].u[:remaining]
             plan_K[r, k0:] = sols[r].K[:remaining] * mask

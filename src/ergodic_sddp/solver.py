@@ -46,6 +46,7 @@ from .direction import direction, noise_rows, step_mask
 
 METHODS = ("sddp", "ddp")
 BACKWARDS = ("auto", "structured", "dense")
+STRATEGIES = ("auto", "vmap", "loop")
 CHUNK = 25  # iterations per compiled call: how long a Ctrl-C may wait
 
 
@@ -143,11 +144,16 @@ class Solution:
 
 
 class SolveInterrupted(KeyboardInterrupt):
-    """Ctrl-C during :func:`solve`: ``.solution`` is the partial :class:`Solution` (best iterate so far)."""
+    """Ctrl-C during :func:`solve`: ``.solution`` is the partial :class:`Solution` (best iterate so far).
 
-    def __init__(self, solution):
+    From :func:`solve_many`, ``.solutions`` has one entry per problem: finished ones as they
+    ended, unfinished ones INTERRUPTED, and None for problems a "loop" batch had not started.
+    """
+
+    def __init__(self, solution, solutions=None):
         super().__init__("solve interrupted; the partial solution is in .solution")
         self.solution = solution
+        self.solutions = [solution] if solutions is None else list(solutions)
 
 
 # --- the compiled program --------------------------------------------------------------------
@@ -567,9 +573,18 @@ def solve(problem, u_init, method: str = "sddp", *, max_iterations: int = 500, t
     report = _printer(callback, verbose)
     if report is not None:
         _CALLBACKS.append(report)
+    try:
+        return _run(problem, jnp.asarray(u), settings, options, method, start)
+    finally:
+        if report is not None:
+            _CALLBACKS.remove(report)
+
+
+def _run(problem, u, settings, options, method, start):
+    """The compiled solve from Python, in chunks of CHUNK iterations (so that Ctrl-C is heard)."""
     state = None
     try:
-        state = _start(problem, jnp.asarray(u), settings, options=options)
+        state = _start(problem, u, settings, options=options)
         while int(state.status) == Status.RUNNING:
             state = _advance(problem, state, settings, state.iteration + CHUNK, options=options)
     except KeyboardInterrupt:
@@ -578,9 +593,6 @@ def solve(problem, u_init, method: str = "sddp", *, max_iterations: int = 500, t
         host = _to_numpy(state)
         final = _to_numpy(_final_policy(problem, state, settings, options=options))
         raise SolveInterrupted(_solution(host, final, settings, method, start, interrupted=True)) from None
-    finally:
-        if report is not None:
-            _CALLBACKS.remove(report)
     final = _final_policy(problem, state, settings, options=options)
     return _solution(_to_numpy(state), _to_numpy(final), settings, method, start)
 
@@ -617,14 +629,26 @@ def stack_problems(problems):
 def solve_many(problems, u_inits, method: str = "sddp", *, max_iterations: int = 500, tolerance: float = 1e-6,
                decrease_tolerance: float = 1e-12, gradient_tolerance: float = 1e-6, armijo: float = 1e-4,
                backtrack: float = 0.5, max_backtracks: int = 30, mu_init: float = 0.0, mu_min: float = 1e-6,
-               mu_max: float = 1e10, backward: str = "auto", second_order: bool = True) -> list[Solution]:
-    """Solve a batch of problems as one ``vmap``-ed compiled program; a list of Solutions.
+               mu_max: float = 1e10, backward: str = "auto", second_order: bool = True,
+               strategy: str = "auto") -> list[Solution]:
+    """Solve a batch of problems that share one compilation; a list of Solutions.
 
     The problems must share shapes and functions (same dynamics, horizon, basis, explored states)
     and may differ in numbers: noise scale sigma_s, x0, z0, phi, weights, bounds. Each Solution
     is the one :func:`solve` returns for that problem (same iterates, same status), and
     ``solve_seconds`` is the wall time of the whole batch. Settings as for :func:`solve`.
+
+    ``strategy``: "vmap" runs the batch as one ``vmap``-ed program (every problem iterates until
+    the last one stops); "loop" solves the problems in turn with the one compiled solver;
+    "auto" (default) is "vmap" on an accelerator and "loop" on the CPU, where a batch of 8
+    paper-problem solves ran 0.21x as fast batched as in turn (BENCHMARKS.md: a batched backward
+    step costs 15x an unbatched one there, and the batch waits for its slowest member).
+    Ctrl-C raises :class:`SolveInterrupted` whose ``.solutions`` holds one Solution per problem
+    (status INTERRUPTED for those not finished; None for those not started by "loop").
     """
+    choice(strategy, "strategy", STRATEGIES)
+    if strategy == "auto":
+        strategy = "vmap" if jax.default_backend() != "cpu" else "loop"
     problems = list(problems)
     batch = stack_problems(problems)
     structured = _structured_choice(problems[0], backward)
@@ -637,12 +661,42 @@ def solve_many(problems, u_inits, method: str = "sddp", *, max_iterations: int =
     us = jnp.stack([jnp.asarray(_check_controls(p, u, functions=i == 0))
                     for i, (p, u) in enumerate(zip(problems, u_inits))])
     start = time.perf_counter()
-    state, stop_at = _start_many(batch, us, settings, options), 0
-    while bool(np.any(np.asarray(state.status) == Status.RUNNING)):
-        stop_at += CHUNK
-        state = _advance_many(batch, state, settings, stop_at, options)
-    host, final = _to_numpy(state), _to_numpy(_final_many(batch, state, settings, options))
-    pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
-    sols = [_solution(pick(host, i), pick(final, i), settings, method, start) for i in range(len(problems))]
+    if strategy == "loop":
+        sols = _solve_in_turn(problems, us, settings, options, method)
+    else:
+        sols = _solve_batched(batch, us, settings, options, method, start)
     wall = time.perf_counter() - start
     return [dataclasses.replace(s, solve_seconds=wall) for s in sols]
+
+
+def _solve_in_turn(problems, us, settings, options, method):
+    sols = []
+    for prob, u in zip(problems, us):
+        start = time.perf_counter()
+        try:
+            sols.append(_run(prob, u, settings, options, method, start))
+        except SolveInterrupted as stop:
+            missing = [None] * (len(problems) - len(sols) - 1)
+            raise SolveInterrupted(stop.solution, sols + [stop.solution] + missing) from None
+    return sols
+
+
+def _solve_batched(batch, us, settings, options, method, start):
+    pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
+    solutions = lambda state, interrupted=False: [
+        _solution(pick(host, i), pick(final, i), settings, method, start, interrupted=interrupted)
+        for host, final in [(_to_numpy(state), _to_numpy(_final_many(batch, state, settings, options)))]
+        for i in range(us.shape[0])]
+    state = None
+    try:
+        state, stop_at = _start_many(batch, us, settings, options), 0
+        while bool(np.any(np.asarray(state.status) == Status.RUNNING)):
+            stop_at += CHUNK
+            state = _advance_many(batch, state, settings, stop_at, options)
+    except KeyboardInterrupt:
+        if state is None:
+            raise
+        running = np.asarray(state.status) == Status.RUNNING
+        sols = [a if not r else b for a, b, r in zip(solutions(state), solutions(state, True), running)]
+        raise SolveInterrupted(next(s for s, r in zip(sols, running) if r), sols) from None
+    return solutions(state)
