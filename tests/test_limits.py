@@ -1,6 +1,7 @@
 """Control limits inside the solver: the box-constrained QP and the bounded solves."""
 import itertools
 
+import jax
 import numpy as np
 import jax.numpy as jnp
 import pytest
@@ -93,3 +94,61 @@ def test_bad_bounds():
         small_problem(([1.0, 1.0], [0.0, 2.0]))
     with pytest.raises(ValueError, match="control_bounds"):
         small_problem(([0.0], [1.0]))
+
+
+@pytest.fixture(scope="module")
+def binding(unconstrained):
+    """Limits at half the unconstrained solution's largest inputs: they bind over long stretches."""
+    limit = 0.5 * np.abs(unconstrained.u).max(axis=0)
+    return small_problem((-limit, limit)), limit
+
+
+def limits_example(dt=0.05):
+    """examples/limits_unicycle.toml at a coarser step (N = 200): the same limits bind."""
+    from pathlib import Path
+    from ergodic_sddp.problem_file import load
+    p = load(Path(__file__).resolve().parents[1] / "examples" / "limits_unicycle.toml").problem
+    N = int(round(p.duration / dt))
+    return es.ErgodicProblem(p.system, p.basis, p.density, explored=p.explored, q=p.q, qf=p.qf, R=p.R, x0=p.x0,
+                             dt=dt, horizon=N, boundary=p.boundary, control_bounds=p.control_bounds)
+
+
+def test_sddp_with_binding_limits_converges():
+    """With the clamped-gain value Hessian in its noise terms, S-DDP's merit moved with the active
+    set and this solve ran to max_iterations (600) without converging; with the free-gain one it
+    converges (97 iterations when written)."""
+    from ergodic_sddp.direction import direction
+    prob = limits_example()
+    lo, hi = (np.asarray(b) for b in prob.control_bounds)
+    sol = es.solve(prob, np.tile([0.05, 0.1], (prob.horizon, 1)), max_iterations=600)
+    assert sol.result == es.Status.CONVERGED, sol.status
+    gradient = jax.jit(lambda p, x, u: direction(p, x, u, 0.0, 1.0, True, True, free_noise_hessian=True).gradient_norm)
+    g = gradient(prob, jnp.asarray(sol.x), jnp.asarray(sol.u))
+    assert float(g) <= 1e-6 * (1 + sol.expected_cost)   # projected on the limits, recomputed
+    assert np.all(sol.u >= lo - 1e-12) and np.all(sol.u <= hi + 1e-12)
+    at_limit = np.isclose(sol.u, lo, rtol=0, atol=1e-9) | np.isclose(sol.u, hi, rtol=0, atol=1e-9)
+    assert at_limit.sum() >= 20 and np.all(sol.K[at_limit] == 0.0)
+
+
+def test_free_noise_hessian_is_the_unconstrained_value_hessian(binding):
+    """Its recursion never reads the value gradient, so at any nominal it must equal the value
+    Hessian of the same problem without limits (an independent pass), in both implementations."""
+    from ergodic_sddp.backward import dense_backward, structured_backward
+    prob, limit = binding
+    free = small_problem()
+    rng = np.random.default_rng(3)
+    us = jnp.asarray(np.clip(paper_guess(200) + 0.3 * rng.standard_normal((200, 2)), -limit, limit))
+    xs, _ = es.rollout(free, us)
+    xs = jnp.asarray(xs)
+    ref = jax.jit(lambda p, x, u: structured_backward(p, x, u, 0.0, 1.0, True).noise_hessian)(free, xs, us)
+    scale = np.max(np.abs(ref))
+    for backward in (structured_backward, dense_backward):
+        run = jax.jit(backward, static_argnums=(5, 6))
+        clamped = run(prob, xs, us, 0.0, 1.0, True, False)
+        got = run(prob, xs, us, 0.0, 1.0, True, True)
+        nh = np.asarray(got.noise_hessian)
+        if backward is dense_backward:
+            nh = nh[:, :4, :4]
+        assert np.max(np.abs(nh - np.asarray(ref))) <= 1e-10 * scale
+        assert np.any(np.all(np.asarray(got.K) == 0.0, axis=2))   # the box QP still clamps rows here
+        assert np.max(np.abs(np.asarray(clamped.noise_hessian)[:, :4, :4] - np.asarray(ref))) > 1e-3 * scale

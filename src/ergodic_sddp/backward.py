@@ -21,6 +21,18 @@ With ``second_order=False`` the dynamics are linearized to first order, exactly 
 eq. (4); with ``second_order=True`` (the solver's default) the convexified second-order
 dynamics terms of :func:`second_order_terms` are added to l_xx, l_ux, l_uu first.
 With control limits, k and K come from a box-constrained QP (:func:`box_qp`).
+
+S-DDP with control limits (``free_noise_hessian=True``): the noise terms (S, U, F, Z, L and
+the 1/2 T of the merit) read a second value Hessian, the one of the policy whose gains are
+not clamped, K_f = -(Q_uu + mu I)^-1 Q_ux, carried beside V_xx through the same recursion.
+The clamped-gain V_xx jumps whenever an input enters or leaves a limit, so an S-DDP whose
+noise terms read it changes its own merit from one iteration to the next and cycles (on
+examples/limits_unicycle.toml, 1000 iterations without converging); the free-gain Hessian is
+a continuous function of the nominal, and equals V_xx wherever no limit binds (then the two
+recursions are the same arithmetic, so the result is bitwise the one without limits). Of the
+two pictures of the noise, the clamped one assumes a saturated input cannot respond at all
+and the free one that it responds both ways; a saturated input can still move back inside,
+so the truth lies between. docs/decisions.md ("Control limits in S-DDP") has the measurements.
 Two implementations: ``dense_backward`` for any problem, and ``structured_backward``
 for problems that declare the accumulator :class:`~ergodic_sddp.problem.BlockForm`.
 They give the same gains (tests/test_solver.py, ``ergodic-sddp bench``).
@@ -243,11 +255,12 @@ def _dynamics_derivatives(step_mean, noise_columns, x, u):
     return A, B, F, Fx, Fu
 
 
-def dense_backward(problem, xs, us, mu, noise_gain, second_order=False) -> BackwardResult:
+def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noise_hessian=False) -> BackwardResult:
     """Generic S-DDP backward pass with dense (n, n) value Hessians. O(n^3) per step.
 
     ``second_order=True`` adds the convexified second-order terms of :func:`second_order_terms`
     to Q_xx, Q_ux, Q_uu; ``False`` is the first-order linearization of eq. (4).
+    ``free_noise_hessian``: the noise terms use the free-gain value Hessian (module docstring).
     """
     noise = lambda x, u: noise_gain * problem.noise_columns(x, u)
     steps = jnp.arange(problem.horizon)
@@ -262,27 +275,38 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False) -> Backw
         cost = _add_curvature(cost, second_order_terms(hvp, xs[:-1], us, lam))
     dyn, cost = _skip_padding(step_mask(problem), dyn, cost)
 
+    def second_order_part(V, A, B, nz, lxx, luu, lux):
+        VA, VB = V @ A, V @ B
+        return lxx + A.T @ VA + nz["F"], luu + B.T @ VB + nz["Z"], lux + B.T @ VA + nz["Lt"]
+
+    def value_hessian(Qxx, Quu, Qux, K):
+        return _sym(Qxx + K.T @ (Quu @ K + Qux) + Qux.T @ K)
+
     def step(carry, inputs):
-        vx, Vxx = carry
+        vx, Vxx, V_free = carry
         (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), x, u = inputs
-        nz = _noise_products(Vxx, F, Fx, Fu)
-        VA, VB = Vxx @ A, Vxx @ B
+        V_noise = Vxx if V_free is None else V_free
+        nz = _noise_products(V_noise, F, Fx, Fu)
         Qx = lx + A.T @ vx + nz["S"]
         Qu = lu + B.T @ vx + nz["U"]
-        Qxx = lxx + A.T @ VA + nz["F"]
-        Quu = luu + B.T @ VB + nz["Z"]
-        Qux = lux + B.T @ VA + nz["Lt"]
+        Qxx, Quu, Qux = second_order_part(Vxx, A, B, nz, lxx, luu, lux)
         k, K, ok = _gains(Quu, Qu, Qux, mu, _box(problem, u))
         vx_new = Qx + K.T @ (Quu @ k) + K.T @ Qu + Qux.T @ k
-        Vxx_new = _sym(Qxx + K.T @ (Quu @ K + Qux) + Qux.T @ K)
-        out = (k, K, Vxx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
-        return (vx_new, Vxx_new), out
+        Vxx_new = value_hessian(Qxx, Quu, Qux, K)
+        if V_free is not None:
+            Qxx_f, Quu_f, Qux_f = second_order_part(V_free, A, B, nz, lxx, luu, lux)
+            _, K_f, _ = _gains(Quu_f, Qu, Qux_f, mu)
+            V_free = value_hessian(Qxx_f, Quu_f, Qux_f, K_f)
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
+        return (vx_new, Vxx_new, V_free), out
 
-    (vx0, _), (k, K, Vn, d1, d2, ok, Qu) = jax.lax.scan(step, (vx, Vxx), (dyn, cost, xs[:-1], us), reverse=True)
+    start = (vx, Vxx, Vxx if free_noise_hessian else None)
+    (vx0, _, _), (k, K, Vn, d1, d2, ok, Qu) = jax.lax.scan(step, start, (dyn, cost, xs[:-1], us), reverse=True)
     return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), vx0, Qu)
 
 
-def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> BackwardResult:
+def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
+                        free_noise_hessian=False) -> BackwardResult:
     """S-DDP backward pass exploiting the accumulator block form (problem.BlockForm).
 
     With s = [x; z]: A = I + D with D = [[A_x - I, 0], [G_x, 0]] non-zero only in the n_x
@@ -291,7 +315,7 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> 
     (n, n_x) and E the embedding of the sensor coordinates, and the value update is a
     rank-p correction, so a step costs O(n^2 (n_x + p)) with n = n_x + n_z instead of the
     O(n^3) of :func:`dense_backward`, and a handful of matrix products instead of dozens.
-    Gains equal those of :func:`dense_backward` (to rounding).
+    Gains equal those of :func:`dense_backward` (to rounding). ``free_noise_hessian`` as there.
     """
     bf = problem.block_form()
     nx = bf.n_sensor
@@ -318,21 +342,26 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> 
     w_full = jnp.concatenate([jnp.zeros(nx), wz])
     on_steps = jnp.ones(problem.horizon) if mask is None else mask.astype(w_full.dtype)
 
-    def step(carry, inputs):
-        v, V = carry
-        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, s, u, on = inputs
-        w_step = w_full * on
-        Vx = V[:nx, :nx]
-        nz = _noise_products(Vx, F, Fx, Fu)
-        Dc = jnp.concatenate([A - eye_x, G])            # (n, nx): the non-trivial columns of A
+    def second_order_part(V, Dc, B, nz, lxx, luu, lux):
+        """C = V D_c, the sensor block of Q_ss (less V and diag(w)), Q_us and Q_uu for value Hessian V."""
         C = V @ Dc                                       # (n, nx): the O(n^2 nx) product
         pad_c = jnp.pad(C, ((0, 0), (0, n - nx)))        # C E^T
         VA_x = V[:nx] + pad_c[:nx]                       # the sensor rows of V A
-        Qs = v + w_step * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
-        Qu = lu + vm(v[:nx], B) + nz["U"]
         block = tmm(Dc, C) + lxx + nz["F"]
         Qus = tmm(B, VA_x) + jnp.pad(lux + nz["Lt"], ((0, 0), (0, n - nx)))   # (p, n)
-        Quu = luu + tmm(B, mm(Vx, B)) + nz["Z"]
+        Quu = luu + tmm(B, mm(V[:nx, :nx], B)) + nz["Z"]
+        return C, block, Qus, Quu
+
+    def step(carry, inputs):
+        v, V, V_free = carry
+        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, s, u, on = inputs
+        w_step = w_full * on
+        V_noise = (V if V_free is None else V_free)[:nx, :nx]
+        nz = _noise_products(V_noise, F, Fx, Fu)
+        Dc = jnp.concatenate([A - eye_x, G])            # (n, nx): the non-trivial columns of A
+        Qs = v + w_step * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
+        Qu = lu + vm(v[:nx], B) + nz["U"]
+        C, block, Qus, Quu = second_order_part(V, Dc, B, nz, lxx, luu, lux)
         k, K, ok = _gains(Quu, Qu, Qus, mu, _box(problem, u))
         v_new = Qs + vm(mv(Quu, k), K) + vm(Qu, K) + vm(k, Qus)
         # V_new = Q_ss + K^T Q_uu K + K^T Q_us + Q_us^T K, Q_ss = V + diag(w) + C E^T + E C^T
@@ -340,11 +369,17 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False) -> 
         # n_x sensor rows and columns; the rest is a rank-2p update K^T W + Q_us^T K with
         # W = Q_uu K + Q_us, written as fused outer products (XLA runs it as one loop).
         V_new = _value_update(V, w_step, K, 0.5 * mm(Quu, K) + Qus, C, _sym(block))
-        out = (k, K, Vx, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
-        return (v_new, V_new), out
+        if V_free is not None:
+            C_f, block_f, Qus_f, Quu_f = second_order_part(V_free, Dc, B, nz, lxx, luu, lux)
+            _, K_f, _ = _gains(Quu_f, Qu, Qus_f, mu)
+            V_free = _value_update(V_free, w_step, K_f, 0.5 * mm(Quu_f, K_f) + Qus_f, C_f, _sym(block_f))
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
+        return (v_new, V_new, V_free), out
 
-    (v0, _), (k, K, Vn, d1, d2, ok, Qu) = jax.lax.scan(step, (vN, _sym(VN)), (dyn, cost, Gx, xs[:-1], us, on_steps),
-                                                          reverse=True, unroll=SCAN_UNROLL)
+    VN = _sym(VN)
+    start = (vN, VN, VN if free_noise_hessian else None)
+    (v0, _, _), (k, K, Vn, d1, d2, ok, Qu) = jax.lax.scan(step, start, (dyn, cost, Gx, xs[:-1], us, on_steps),
+                                                             reverse=True, unroll=SCAN_UNROLL)
     return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), v0, Qu)
 
 

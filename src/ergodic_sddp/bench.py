@@ -73,10 +73,13 @@ def bench_solves(repeats, log):
     first = solver.solve(prob, _guess(prob.horizon), max_iterations=1).solve_seconds
     res["compile_seconds"] = first - solver.solve(prob, _guess(prob.horizon), max_iterations=1).solve_seconds
     for method in ("sddp", "ddp"):
-        solver.solve(prob, _guess(prob.horizon), method=method, max_iterations=3)  # warm the cache
+        # warm the cache: max_iterations up to 1024 share one compilation (the history length), so
+        # the timed solves below are not compiled again (with 2000 they were, and the compilation
+        # was counted in the iteration time)
+        solver.solve(prob, _guess(prob.horizon), method=method, max_iterations=3)
         walls, per_it, its = [], [], []
         for _ in range(repeats):
-            sol = solver.solve(prob, _guess(prob.horizon), method=method, max_iterations=2000)
+            sol = solver.solve(prob, _guess(prob.horizon), method=method, max_iterations=1000)
             walls.append(sol.solve_seconds)
             its.append(sol.iterations)
             per_it.append(sol.solve_seconds / max(sol.iterations, 1))
@@ -179,25 +182,32 @@ def bench_scaling(repeats, log):
     return {"table": table, "exponent_N": exp_N, "exponent_state_dim": exp_n}
 
 
-def bench_batch(log):
-    """8 S-DDP solves of the paper problem (sigma = 0 ... 0.7): one solve_many against one by one."""
+def bench_batch(log, strategies=("loop", "vmap")):
+    """8 S-DDP solves of the paper problem (sigma = 0 ... 0.7): solve_many against one by one."""
     from .solver import solve, solve_many
     sigmas = [0.1 * i for i in range(8)]
     probs = [_problem(sigma=s) for s in sigmas]
     guesses = [_guess(probs[0].horizon)] * len(probs)
     solve(probs[0], guesses[0], max_iterations=1)
-    solve_many(probs, guesses, max_iterations=1)  # both compiled before timing
     t = time.perf_counter()
     singles = [solve(p, g, max_iterations=1000) for p, g in zip(probs, guesses)]
     one_by_one = time.perf_counter() - t
-    t = time.perf_counter()
-    batch = solve_many(probs, guesses, max_iterations=1000)
-    batched = time.perf_counter() - t
-    same = max(float(np.max(np.abs(a.u - b.u))) for a, b in zip(singles, batch))
-    log(f"  one by one {one_by_one:.1f} s, batched {batched:.1f} s: {one_by_one / batched:.2f}x "
-        f"(iterations {[s.iterations for s in singles]}, max |u difference| {same:.1e})")
-    return {"one_by_one_seconds": one_by_one, "batched_seconds": batched, "speedup": one_by_one / batched,
-            "iterations": [s.iterations for s in singles], "max_u_difference": same}
+    res = {"one_by_one_seconds": one_by_one, "iterations": [s.iterations for s in singles]}
+    for strategy in strategies:
+        solve_many(probs, guesses, max_iterations=1, strategy=strategy)  # compiled before timing
+        t = time.perf_counter()
+        batch = solve_many(probs, guesses, max_iterations=1000, strategy=strategy)
+        wall = time.perf_counter() - t
+        same = max(float(np.max(np.abs(a.u - b.u))) for a, b in zip(singles, batch))
+        res[strategy] = {"seconds": wall, "speedup": one_by_one / wall, "max_u_difference": same}
+        log(f"  one by one {one_by_one:.1f} s, solve_many strategy={strategy} {wall:.1f} s: "
+            f"{one_by_one / wall:.2f}x (max |u difference| {same:.1e})")
+    log(f"  iterations {res['iterations']}: a batch that iterates together costs at least the slowest member's "
+        f"{max(res['iterations'])} iterations against {sum(res['iterations'])} in turn")
+    default = "vmap" if __import__("jax").default_backend() != "cpu" else "loop"
+    res["speedup"] = res[default]["speedup"] if default in res else None
+    res["default_strategy"] = default
+    return res
 
 
 def bench_receding(log):
@@ -268,7 +278,8 @@ def main(args) -> int:
               "ddp_solve_seconds": solves["ddp"]["wall_seconds"]["median"],
               "compile_seconds": solves["compile_seconds"], "structured_speedup": bw["ratio"],
               "gain_rel_diff": bw["gain_rel_diff"], "mc_rollout_steps_per_s": mc["rollout_steps_per_s"],
-              "reproduce_seconds": reproduce, "batch_speedup": batch["speedup"], "receding_seconds": receding,
+              "reproduce_seconds": reproduce, "batch_speedup": batch["speedup"],
+              "batch_speedup_vmap": batch.get("vmap", {}).get("speedup"), "receding_seconds": receding,
               "scaling": sc, "linesearch": ls, "details": {"solves": solves, "backward": bw, "mc": mc, "batch": batch}}
     if args.json:
         from .store import write_text

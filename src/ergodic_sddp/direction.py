@@ -48,12 +48,14 @@ def _projected(problem, us, Qu):
     return jnp.where(held, 0.0, Qu)
 
 
-def direction(problem, xs, us, mu, noise_gain, structured: bool, second_order: bool) -> Direction:
+def direction(problem, xs, us, mu, noise_gain, structured: bool, second_order: bool,
+              free_noise_hessian: bool = False) -> Direction:
     """Backward pass along the nominal (xs, us) with Levenberg–Marquardt regularization mu.
 
-    ``noise_gain`` = 1 for S-DDP, 0 for DDP (the noise columns switched off).
+    ``noise_gain`` = 1 for S-DDP, 0 for DDP (the noise columns switched off);
+    ``free_noise_hessian``: S-DDP with control limits (backward.py's docstring).
     """
     run = structured_backward if structured else dense_backward
-    bw = run(problem, xs, us, mu, noise_gain, second_order)
+    bw = run(problem, xs, us, mu, noise_gain, second_order, free_noise_hessian)
     return Direction(k=bw.k, K=bw.K, Qu=_projected(problem, us, bw.Qu), d1=bw.descent, d2=2.0 * bw.curvature,
                      noise_hessian=bw.noise_hessian, ok=bw.ok)

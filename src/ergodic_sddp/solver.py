@@ -181,6 +181,7 @@ class Options(NamedTuple):
     max_backtracks: int
     history_length: int
     report: bool  # call the Python callback every iteration
+    free_noise_hessian: bool = False  # S-DDP with control limits (backward.py)
 
 
 class History(NamedTuple):
@@ -292,7 +293,7 @@ def _dispatch(iteration, h):
 def _iterate(problem, state, settings, options):
     """One iteration: direction, stopping test, trial step, regularization update, history."""
     d = direction(problem, state.xs, state.us, state.mu, settings.noise_gain, options.structured,
-                  options.second_order)
+                  options.second_order, options.free_noise_hessian)
     noise_fn = noise_rows(problem, options.structured, settings.noise_gain)
     cost0, T0 = _nominal_terms(problem, state.xs, state.us, d.noise_hessian, noise_fn)
     merit0 = jnp.where(d.ok, cost0 + T0, cost0)  # a failed backward pass has no V_xx, hence no noise terms
@@ -355,7 +356,7 @@ def _final_policy_impl(problem, state, settings, options):
 
     def gains(mu):
         return direction(problem, state.xs, state.us, mu, settings.noise_gain, options.structured,
-                         options.second_order)
+                         options.second_order, options.free_noise_hessian)
 
     def body(c):  # one traced backward pass (compile time grows with every copy)
         _, mu, _ = c
@@ -445,6 +446,10 @@ def _clip_to_bounds(problem, u):
     return u
 
 
+def _limited(problem):
+    return getattr(problem, "control_bounds", None) is not None
+
+
 def _structured_choice(problem, backward):
     choice(backward, "backward", BACKWARDS)
     has = problem.block_form() is not None
@@ -461,7 +466,7 @@ def _history_length(max_iterations):
 
 
 def _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_tolerance, armijo, backtrack,
-               max_backtracks, mu_init, mu_min, mu_max, second_order, report, structured):
+               max_backtracks, mu_init, mu_min, mu_max, second_order, report, structured, limited):
     choice(method, "method", METHODS)
     positive_int(max_iterations, "max_iterations", minimum=0)
     positive_int(max_backtracks, "max_backtracks")
@@ -480,7 +485,7 @@ def _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_t
                         mu_init=float(mu_init), mu_min=float(mu_min), mu_max=float(mu_max))
     options = Options(structured=bool(structured), second_order=bool(second_order),
                       max_backtracks=int(max_backtracks), history_length=_history_length(max_iterations),
-                      report=bool(report))
+                      report=bool(report), free_noise_hessian=bool(limited) and method == "sddp")
     return settings, options
 
 
@@ -567,7 +572,7 @@ def solve(problem, u_init, method: str = "sddp", *, max_iterations: int = 500, t
     structured = _structured_choice(problem, backward)
     settings, options = _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_tolerance,
                                    armijo, backtrack, max_backtracks, mu_init, mu_min, mu_max, second_order,
-                                   callback is not None or verbose, structured)
+                                   callback is not None or verbose, structured, _limited(problem))
     u = _check_controls(problem, u_init)
     start = time.perf_counter()
     report = _printer(callback, verbose)
@@ -654,7 +659,7 @@ def solve_many(problems, u_inits, method: str = "sddp", *, max_iterations: int =
     structured = _structured_choice(problems[0], backward)
     settings, options = _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_tolerance,
                                    armijo, backtrack, max_backtracks, mu_init, mu_min, mu_max, second_order,
-                                   False, structured)
+                                   False, structured, _limited(problems[0]))
     u_inits = list(u_inits)
     if len(u_inits) != len(problems):
         raise ValueError(f"u_inits: need one initial guess per problem ({len(problems)}), got {len(u_inits)}")

@@ -384,8 +384,10 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
         # columns vanish), so the DDP solution is reused instead of recomputed.
         nominals[0.0] = ddp
         save_solution(folder.file(_solution_name(config, "sddp", 0.0)), ddp)
-    # One solve per sigma, not one solve_many batch: XLA crashed (segfault) compiling that batch
-    # in the test suite at merge time, and on 2 CPU cores a batch is not faster than solving in turn.
+    # One solve per sigma, each cached in its own file. solve_many would not be faster on the CPU
+    # (it solves in turn there: a vmapped batch of these solves ran 0.21x as fast, BENCHMARKS.md).
+    # (A segfault seen once when XLA compiled the vmapped batch at merge time did not recur: the
+    # 7-sigma batch compiled and ran on 2026-12-14.)
     for s in sigmas:
         if s != 0.0:
             u0 = ddp.u if config.warm_start else guess

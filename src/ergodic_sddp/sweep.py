@@ -381,8 +381,8 @@ def _run_sweep(sweep, out: Path, workers, scheduler, batch, retry_failed, progre
     start = time.perf_counter()
     if todo:
         if batch is None:
-            # one point per task unless asked (--batch): a batched solve_many compile crashed XLA
-            # (segfault) in the study's test at merge time; until that is understood, opt-in only
+            # one point per task unless asked (--batch): on the CPU solve_many solves in turn anyway,
+            # and one point per task spreads the points over the workers
             batch = 1
         client, cluster = connect(workers, scheduler)
         try:
