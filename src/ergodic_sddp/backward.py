@@ -295,8 +295,8 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noi
         Vxx_new = value_hessian(Qxx, Quu, Qux, K)
         if V_free is not None:
             Qxx_f, Quu_f, Qux_f = second_order_part(V_free, A, B, nz, lxx, luu, lux)
-            _, K_f, _ = _gains(Quu_f, Qu, Qux_f, mu)
-            V_free = value_hessian(Qxx_f, Quu_f, Qux_f, K_f)
+            _, K_f, ok_f = _gains(Quu_f, Qu, Qux_f, mu)
+            V_free, ok = value_hessian(Qxx_f, Quu_f, Qux_f, K_f), ok & ok_f   # both must be PD
         out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
         return (vx_new, Vxx_new, V_free), out
 
@@ -371,8 +371,9 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
         V_new = _value_update(V, w_step, K, 0.5 * mm(Quu, K) + Qus, C, _sym(block))
         if V_free is not None:
             C_f, block_f, Qus_f, Quu_f = second_order_part(V_free, Dc, B, nz, lxx, luu, lux)
-            _, K_f, _ = _gains(Quu_f, Qu, Qus_f, mu)
+            _, K_f, ok_f = _gains(Quu_f, Qu, Qus_f, mu)
             V_free = _value_update(V_free, w_step, K_f, 0.5 * mm(Quu_f, K_f) + Qus_f, C_f, _sym(block_f))
+            ok = ok & ok_f   # both Q_uu + mu I must be positive definite, or mu is raised
         out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
         return (v_new, V_new, V_free), out
 
