@@ -273,3 +273,14 @@ def test_readme_and_help_name_only_accepted_keys(capsys):
         assert f"[{section}]" in help_text, f"solve --help does not mention [{section}]"
         for key in keys:
             assert re.search(rf"\b{key}\b", help_text), f"solve --help does not document {section}.{key}"
+
+
+def test_monte_carlo_log_line_is_rounded_and_says_what_it_averages():
+    """The CLI printed the median unrounded (635.2122289852791) and 'None' when over half the
+    rollouts diverged, without saying that the mean skips diverged rollouts."""
+    from ergodic_sddp.montecarlo import summarize
+    from ergodic_sddp.runs import metric_line
+    line = metric_line(summarize([1.0, 635.2122289852791, 2.5]))
+    assert "median 2.5 " in line and "mean 212.9 (finite rollouts)" in line and "diverged as +inf" in line
+    assert "median inf" in metric_line(summarize([1.0, np.inf, np.inf]))
+    assert "mean n/a" in metric_line(summarize([np.inf, np.inf]))

@@ -50,6 +50,14 @@ def check_resources(loaded, rollouts: int) -> None:
     check_fits("--rollouts", memory=need)
 
 
+def metric_line(stats) -> str:
+    """The metric statistics of a Monte Carlo (``summarize``) in words: the mean is over the finite
+    rollouts, the median counts diverged ones as +inf (None when more than half diverged)."""
+    show = lambda v, missing: missing if v is None else f"{v:.4g}"
+    return (f"metric mean {show(stats['mean'], 'n/a (none finite)')} (finite rollouts), "
+            f"median {show(stats['median'], 'inf')} (diverged as +inf)")
+
+
 def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print, callback=None) -> dict:
     """Solve ``loaded`` and replace the result set in ``out`` with the new one, completely."""
     check_resources(loaded, rollouts)
@@ -91,8 +99,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
         paths = simulate(prob, sol, min(rollouts, N_PATHS), seed=seed).states
         summary["monte_carlo"] = _record_runs(stage / "rollouts.npz", mc, paths, time.perf_counter() - t, seed=seed)
         m = summary["monte_carlo"]["metric"]
-        log(f"Monte Carlo: {rollouts} rollouts, metric mean {m['mean']:.4g}, median {m['median']}, "
-            f"diverged {summary['monte_carlo']['diverged']}")
+        log(f"Monte Carlo: {rollouts} rollouts, {metric_line(m)}, diverged {summary['monte_carlo']['diverged']}")
         if loaded.receding and "replan_every" in loaded.receding:
             from .receding import receding_horizon
             t = time.perf_counter()
@@ -101,8 +108,8 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
             summary["receding_horizon"] = _record_runs(stage / "receding.npz", rh, rh.states[:N_PATHS],
                                                        time.perf_counter() - t, **info)
             r = summary["receding_horizon"]["metric"]
-            log(f"receding horizon (re-plan every {info['replan_every']} steps): metric mean {r['mean']:.4g}, "
-                f"median {r['median']}, {info['replans']} re-plans in {info['solve_seconds']:.1f} s")
+            log(f"receding horizon (re-plan every {info['replan_every']} steps): {metric_line(r)}, "
+                f"{info['replans']} re-plans in {info['solve_seconds']:.1f} s")
     write_json(stage / "summary.json", summary)
     _draw_into(stage, set(p.name for p in stage.iterdir()))
     return summary

@@ -649,7 +649,9 @@ def solve_many(problems, u_inits, method: str = "sddp", *, max_iterations: int =
     paper-problem solves ran 0.21x as fast batched as in turn (BENCHMARKS.md: a batched backward
     step costs 15x an unbatched one there, and the batch waits for its slowest member).
     Ctrl-C raises :class:`SolveInterrupted` whose ``.solutions`` holds one Solution per problem
-    (status INTERRUPTED for those not finished; None for those not started by "loop").
+    (status INTERRUPTED for those not finished; None for those not started by "loop"); it is
+    heard between compiled chunks of CHUNK iterations (with "vmap" on the CPU that can take
+    seconds), and during the very first compilation it is a plain KeyboardInterrupt.
     """
     choice(strategy, "strategy", STRATEGIES)
     if strategy == "auto":
