@@ -616,9 +616,8 @@ def _printer(callback, verbose):
     return report
 
 
-def stack_problems(problems):
-    """One pytree with a leading batch axis from problems that share shapes and functions."""
-    problems = list(problems)
+def _check_batchable(problems):
+    """The problems share shapes and functions (one compiled solver serves them all)."""
     if not problems:
         raise ValueError("problems: need at least one problem")
     leaves0, tree0 = jax.tree_util.tree_flatten(problems[0])
@@ -628,6 +627,12 @@ def stack_problems(problems):
             raise ValueError(f"problems[{i}]: differs from problems[0] in shapes or functions (horizon, basis size, "
                              "dynamics, explored states, bounds present or not); solve_many batches problems that "
                              "differ only in numbers")
+
+
+def stack_problems(problems):
+    """One pytree with a leading batch axis from problems that share shapes and functions."""
+    problems = list(problems)
+    _check_batchable(problems)
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *problems)
 
 
@@ -657,7 +662,7 @@ def solve_many(problems, u_inits, method: str = "sddp", *, max_iterations: int =
     if strategy == "auto":
         strategy = "vmap" if jax.default_backend() != "cpu" else "loop"
     problems = list(problems)
-    batch = stack_problems(problems)
+    _check_batchable(problems)
     structured = _structured_choice(problems[0], backward)
     settings, options = _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_tolerance,
                                    armijo, backtrack, max_backtracks, mu_init, mu_min, mu_max, second_order,
@@ -671,7 +676,7 @@ def solve_many(problems, u_inits, method: str = "sddp", *, max_iterations: int =
     if strategy == "loop":
         sols = _solve_in_turn(problems, us, settings, options, method)
     else:
-        sols = _solve_batched(batch, us, settings, options, method, start)
+        sols = _solve_batched(stack_problems(problems), us, settings, options, method, start)
     wall = time.perf_counter() - start
     return [dataclasses.replace(s, solve_seconds=wall) for s in sols]
 
@@ -689,11 +694,13 @@ def _solve_in_turn(problems, us, settings, options, method):
 
 
 def _solve_batched(batch, us, settings, options, method, start):
-    pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
-    solutions = lambda state, interrupted=False: [
-        _solution(pick(host, i), pick(final, i), settings, method, start, interrupted=interrupted)
-        for host, final in [(_to_numpy(state), _to_numpy(_final_many(batch, state, settings, options)))]
-        for i in range(us.shape[0])]
+    def solutions(state, interrupted):
+        """One Solution per problem; ``interrupted`` (per problem) marks those stopped by Ctrl-C."""
+        host, final = _to_numpy(state), _to_numpy(_final_many(batch, state, settings, options))
+        pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
+        return [_solution(pick(host, i), pick(final, i), settings, method, start, interrupted=bool(interrupted[i]))
+                for i in range(us.shape[0])]
+
     state = None
     try:
         state, stop_at = _start_many(batch, us, settings, options), 0
@@ -704,6 +711,6 @@ def _solve_batched(batch, us, settings, options, method, start):
         if state is None:
             raise
         running = np.asarray(state.status) == Status.RUNNING
-        sols = [a if not r else b for a, b, r in zip(solutions(state), solutions(state, True), running)]
-        raise SolveInterrupted(next(s for s, r in zip(sols, running) if r), sols) from None
-    return solutions(state)
+        sols = solutions(state, running)
+        raise SolveInterrupted(next((s for s, r in zip(sols, running) if r), sols[0]), sols) from None
+    return solutions(state, np.zeros(us.shape[0], bool))
