@@ -204,7 +204,8 @@ def bench_batch(log, strategies=("loop", "vmap")):
             f"{one_by_one / wall:.2f}x (max |u difference| {same:.1e})")
     log(f"  iterations {res['iterations']}: a batch that iterates together costs at least the slowest member's "
         f"{max(res['iterations'])} iterations against {sum(res['iterations'])} in turn")
-    default = "vmap" if __import__("jax").default_backend() != "cpu" else "loop"
+    import jax
+    default = "vmap" if jax.default_backend() != "cpu" else "loop"
     res["speedup"] = res[default]["speedup"] if default in res else None
     res["default_strategy"] = default
     return res
