@@ -26,6 +26,7 @@ import numpy as np
 
 from ._checks import as_float_array, choice, positive_int
 from ._pytree import pytree_dataclass
+from .sizes import check_solver_memory
 
 WEIGHT_KINDS = ("sobolev", "paper")
 NORMALIZATIONS = ("orthonormal", "area")
@@ -84,6 +85,8 @@ class FourierBasis:
         if lengths.size < 1 or np.any(lengths <= 0):
             raise ValueError("lengths: need at least one side length, each > 0")
         K = positive_int(self.K, "K", minimum=1)
+        # (K+1)^N coefficients enter the solver's state: refuse before enumerating them
+        check_solver_memory(0, 0, (K + 1) ** lengths.size, 1)
         kind = self.weights if isinstance(self.weights, str) else self.weight_kind
         object.__setattr__(self, "weight_kind", choice(kind, "weights", WEIGHT_KINDS))
         object.__setattr__(self, "normalization", choice(self.normalization, "normalization", NORMALIZATIONS))

@@ -20,7 +20,7 @@ from .images import load_image
 from .init_template import EXAMPLE
 from .problem import ErgodicProblem
 from .problem_schema import DENSITY_KEYS, ProblemFileError, check_types, err, finite, integers, library, numbers
-from .sizes import check_solver_memory
+from .sizes import check_iterations, check_solver_memory
 from .user_models import agents_team, system_from_table
 
 __all__ = ["EXAMPLE", "LoadedProblem", "ProblemFileError", "SolverSettings", "load", "load_image", "parse"]
@@ -121,6 +121,7 @@ def _solver_settings(s: dict) -> SolverSettings:
     method = s.get("method", "sddp")
     if method not in ("sddp", "ddp"):
         raise err("solver.method", f"must be \"sddp\" or \"ddp\", got {method!r}")
+    library("solver", lambda: check_iterations(s.get("max_iterations", 500)))
     if s.get("max_iterations", 500) < 1:
         raise err("solver.max_iterations", f"must be >= 1, got {s['max_iterations']}")
     if not 0 < s.get("tolerance", 1e-6) < 1:
@@ -164,6 +165,7 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     rec = raw.get("receding", {})
     if "replan_every" in rec and not 1 <= rec["replan_every"] < problem.horizon:
         raise err("receding.replan_every", f"must be in [1, {problem.horizon - 1}], got {rec['replan_every']}")
+    library("receding", lambda: check_iterations(rec.get("max_iterations", 30)))
     loaded = LoadedProblem(problem, _solver_settings(raw.get("solver", {})), raw, None)
     loaded.initial_guess()  # validates the guess size
     return loaded

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import os
 
+from ._checks import positive_int
+
 GIB = 2.0**30
 MEMORY_VARIABLE = "ERGODIC_SDDP_MEMORY_GB"
 
@@ -51,3 +53,77 @@ def check_solver_memory(n_sensor: int, n_controls: int, n_coefficients: int, hor
     source = f"${MEMORY_VARIABLE}" if os.environ.get(MEMORY_VARIABLE) else f"physical memory; set ${MEMORY_VARIABLE}"
     raise ValueError(f"{key}: the solver would need at least {need / GIB:.3g} GiB ({why}); "
                      f"limit {limit / GIB:.3g} GiB ({source} to change it)")
+
+
+# --- bounds on work: every input that sizes work is checked here, before the work starts ----
+# Each limit is far above what the paper's problems use; past it the run would take hours or
+# exhaust memory before saying anything. Every message names the input and states the estimate.
+MAX_ITERATIONS = 1_000_000     # solver.max_iterations / --max-iterations
+HISTORY_BYTES = 600            # one iteration's record: the compiled history arrays and the Python record
+MAX_SWEEP_POINTS = 10_000      # points of one sweep file
+MAX_FRAMES = 5_000             # frames of one animation
+WORKERS_PER_CORE = 4           # local Dask workers per core
+MAX_SEED = 2**63 - 1           # seeds of the random streams (numpy and JAX take 64-bit seeds)
+
+
+def _refuse(option: str, need: float, what: str) -> None:
+    limit = memory_limit_bytes()
+    if need > limit:
+        raise ValueError(f"{option}: {what} would need about {need / GIB:.3g} GiB of memory, more than the "
+                         f"{limit / GIB:.3g} GiB limit (${MEMORY_VARIABLE} changes it); ask for less")
+
+
+def check_iterations(max_iterations, option: str = "max_iterations") -> int:
+    """``max_iterations`` as an int, refused past :data:`MAX_ITERATIONS` or when its history (one
+    record per iteration, allocated up front) would not fit in memory."""
+    n = positive_int(option, max_iterations, 0)
+    if n > MAX_ITERATIONS:
+        raise ValueError(f"{option}: {n} is more than the {MAX_ITERATIONS} iterations allowed (its history alone "
+                         f"would need about {n * HISTORY_BYTES / GIB:.3g} GiB); ask for fewer")
+    _refuse(option, n * HISTORY_BYTES, f"the history of {n} iterations")
+    return n
+
+
+def check_rollouts(rollouts, horizon: int, state_dim: int, control_dim: int, option: str = "--rollouts",
+                   keep_states: int = 0) -> int:
+    """Refuse a Monte Carlo whose memory does not fit: ~250 bytes per rollout (metric, cost, their
+    statistics), one batch of up to 1000 rollouts' states inside the simulation, and
+    ``keep_states`` rollouts whose states and inputs are kept (twice, while they are stacked)."""
+    n = positive_int(option, rollouts, 0)
+    step = (horizon + 1) * (state_dim + control_dim) * 8
+    need = n * 250.0 + min(n, 1000) * step * 2 + keep_states * step * 2
+    _refuse(option, need, f"{n} rollouts of {horizon} steps")
+    return n
+
+
+def check_sweep_points(count: int, shape: str) -> None:
+    """Refuse a sweep of more than :data:`MAX_SWEEP_POINTS` points before any is made."""
+    if count > MAX_SWEEP_POINTS:
+        raise ValueError(f"sweep: {shape} makes {count:.4g} points, more than the {MAX_SWEEP_POINTS} one sweep "
+                         f"may have; split it into several sweep files or use mode = \"list\"")
+
+
+def check_workers(workers, cores: int | None = None, option: str = "--workers") -> int:
+    """Local worker processes: at most :data:`WORKERS_PER_CORE` per core (each holds a JAX runtime
+    of a few hundred MiB); a larger cluster is started apart and given as ``--scheduler``."""
+    n = positive_int(option, workers, 1)
+    cores = cores or os.cpu_count() or 1
+    if n > WORKERS_PER_CORE * cores:
+        raise ValueError(f"{option}: {n} worker processes on {cores} cores (at most {WORKERS_PER_CORE * cores}; "
+                         f"about {n * 0.3:.3g} GiB of memory); start a Dask cluster and give --scheduler instead")
+    return n
+
+
+def check_frames(frames, option: str = "--frames") -> int:
+    n = positive_int(option, frames, 1)
+    if n > MAX_FRAMES:
+        raise ValueError(f"{option}: {n} frames is more than the {MAX_FRAMES} allowed (each is drawn and kept "
+                         f"in the GIF: about {n * 0.2:.3g} s and {n * 50 / 1024:.3g} MiB); ask for fewer")
+    return n
+
+
+def check_seed(seed, option: str = "seed") -> int:
+    n = positive_int(option, seed, 0)
+    if n > MAX_SEED:
+        raise ValueError(f"{option}: must be <= 2**63 - 1, got {n}")
+    return n

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -95,45 +96,139 @@ def _default(f):
         return f.default
     if f.default_factory is not dataclasses.MISSING:
         return f.default_factory()
-    return _MISSING.get(str(f.type).split("|")[0].strip(), None)
+    return _MISSING.get(_kind(f), None)
 
 
-def _history(d) -> list:
+def _kind(f) -> str:
+    return str(f.type).split("|")[0].strip()
+
+
+class _Checker:
+    """The checks of one file's fields; every failure is a ValueError naming the file and field."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def fail(self, name: str, why: str):
+        raise ValueError(f"{self.path}: {name}: {why}; not a valid solution file")
+
+    def scalar(self, name: str, value, kind: str):
+        """A stored number, flag or text of the annotated ``kind`` (a bool is not a number, a string
+        is not a flag), as a plain Python value."""
+        arr = np.asarray(value)
+        if arr.ndim != 0:
+            self.fail(name, f"expected a single value, got an array of shape {arr.shape}")
+        wanted = {"float": "iuf", "int": "iu", "bool": "b", "str": "U"}[kind]
+        if arr.dtype.kind not in wanted:
+            self.fail(name, f"expected {'a number' if kind in ('float', 'int') else 'a ' + kind}, "
+                            f"got {arr.dtype} ({arr.item()!r:.40})")
+        return {"float": float, "int": int, "bool": bool, "str": str}[kind](arr.item())
+
+    def real_array(self, name: str, value, ndim: int) -> np.ndarray:
+        """A finite real array of ``ndim`` dimensions, as float64."""
+        arr = np.asarray(value)
+        if arr.dtype.kind not in "iuf":
+            self.fail(name, f"expected real numbers, got {arr.dtype}")
+        if arr.ndim != ndim:
+            self.fail(name, f"expected {ndim} dimensions, got shape {arr.shape}")
+        arr = arr.astype(np.float64)
+        if not np.isfinite(arr).all():
+            self.fail(name, "holds NaN or infinite values")
+        return arr
+
+    def trajectory(self, x, u, K):
+        """x (N+1, n), u (N, p), K (N, p, n): finite and of matching shapes."""
+        x, u, K = self.real_array("x", x, 2), self.real_array("u", u, 2), self.real_array("K", K, 3)
+        N, n = x.shape[0] - 1, x.shape[1]
+        if N < 1 or n < 1:
+            self.fail("x", f"expected (N+1, n) states with N >= 1, got shape {x.shape}")
+        if u.shape[0] != N or u.shape[1] < 1:
+            self.fail("u", f"expected {N} rows (one per step of x's {N + 1} states), got shape {u.shape}")
+        if K.shape != (N, u.shape[1], n):
+            self.fail("K", f"expected shape {(N, u.shape[1], n)} from x {x.shape} and u {u.shape}, got {K.shape}")
+        return x, u, K
+
+
+def _history(d, check: _Checker) -> list:
+    """The iteration records, every column checked against its annotation and the stored length."""
     from .solver import IterationRecord
     if "history.length" not in d.files:
         return []
-    fields = dataclasses.fields(IterationRecord)
-    columns = {f.name: list(d[f"history.{f.name}"].tolist()) for f in fields if f"history.{f.name}" in d.files}
-    n = int(d["history.length"])
-    return [IterationRecord(**{f.name: columns[f.name][i] if f.name in columns else _default(f) for f in fields})
-            for i in range(n)]
+    n = check.scalar("history.length", d["history.length"], "int")
+    if n < 0:
+        check.fail("history.length", f"must be >= 0, got {n}")
+    columns = {}
+    for f in dataclasses.fields(IterationRecord):
+        name = f"history.{f.name}"
+        if name not in d.files:
+            continue
+        col = d[name]
+        if col.shape != (n,):
+            check.fail(name, f"expected {n} values (history.length), got shape {col.shape}")
+        columns[f.name] = [check.scalar(name, v, _kind(f)) for v in col] if n else []
+    return [IterationRecord(**{f.name: columns[f.name][i] if f.name in columns else _default(f)
+                               for f in dataclasses.fields(IterationRecord)}) for i in range(n)]
 
 
 def load_solution(path):
-    """Read a :class:`~ergodic_sddp.Solution` written by :meth:`Solution.save` (or ``ergodic-sddp solve``)."""
-    from .solver import Solution
+    """Read a :class:`~ergodic_sddp.Solution` written by :meth:`Solution.save` (or ``ergodic-sddp solve``).
+
+    Every field is checked (its type, x, u and K finite and of matching shapes, the history's
+    columns against its length, the format tag) and array sizes are read from the file's
+    headers before anything is inflated; any failure is a ValueError naming the file and the
+    field. A FIFO or other non-regular file is refused without being opened."""
+    from .store import StoreError, npz_members
     path = Path(path)
     try:
+        npz_members(path)
         d = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as exc:
+    except StoreError as exc:
+        raise ValueError(str(exc)) from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path}: cannot read as a solution file ({type(exc).__name__}: {exc})") from None
-    with d:
-        if not hasattr(d, "files") or any(k not in d.files for k in ("x", "u", "K")):
-            raise ValueError(f"{path}: not a solution file (it needs the arrays x, u and K)")
-        none_fields = set(d["none_fields"].tolist()) if "none_fields" in d.files else set()
-        kwargs = {}
-        for f in dataclasses.fields(Solution):
-            if f.name == "history":
-                kwargs["history"] = _history(d)
-            elif f.name in none_fields:
-                kwargs[f.name] = None
-            elif _has(d, f.name):
-                kwargs[f.name] = _value(d, f.name)
-            else:
-                kwargs[f.name] = _default(f)
-    for name in ("x", "u", "K"):
-        kwargs[name] = np.asarray(kwargs[name], dtype=np.float64)
-    if kwargs.get("result") is not None:  # the status code is stored as its integer
-        from .solver import Status
-        kwargs["result"] = Status(int(kwargs["result"]))
+    if not hasattr(d, "files"):
+        raise ValueError(f"{path}: not a solution file (a single .npy array, not an .npz of x, u and K)")
+    try:
+        with d:
+            return _read(d, _Checker(path))
+    except (OSError, EOFError, zipfile.BadZipFile, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: damaged solution file ({type(exc).__name__}: {exc})") from None
+
+
+def _read(d, check: _Checker):
+    from .solver import Solution, Status
+    if any(k not in d.files for k in ("x", "u", "K")):
+        check.fail("x, u, K", "missing (not a solution file: it needs the arrays x, u and K)")
+    if "format" in d.files and (d["format"].dtype.kind != "U" or d["format"].ndim or str(d["format"]) != FORMAT):
+        check.fail("format", f"expected {FORMAT!r}, got {d['format']!r:.60}")
+    none_fields = set()
+    if "none_fields" in d.files:
+        nf = d["none_fields"]
+        if nf.dtype.kind != "U" or nf.ndim != 1:
+            check.fail("none_fields", f"expected a list of field names, got {nf.dtype} of shape {nf.shape}")
+        none_fields = set(nf.tolist())
+    kwargs = {}
+    for f in dataclasses.fields(Solution):
+        if f.name in ("x", "u", "K"):
+            continue
+        if f.name == "history":
+            kwargs["history"] = _history(d, check)
+        elif f.name in none_fields:
+            if f.default is dataclasses.MISSING:
+                check.fail("none_fields", f"names {f.name}, which cannot be None")
+            kwargs[f.name] = None
+        elif not _has(d, f.name):
+            kwargs[f.name] = _default(f)
+        elif f.name == "result":
+            code = check.scalar("result", _value(d, "result"), "int")
+            if code not in {s.value for s in Status}:
+                check.fail("result", f"unknown status code {code}")
+            kwargs["result"] = Status(code)
+        else:
+            kwargs[f.name] = check.scalar(f.name, _value(d, f.name), _kind(f))
+    if kwargs["iterations"] < 0:
+        check.fail("iterations", f"must be >= 0, got {kwargs['iterations']}")
+    if _has(d, "method") and kwargs["method"] not in ("sddp", "ddp"):
+        check.fail("method", f"expected 'sddp' or 'ddp', got {kwargs['method']!r:.40}")
+    kwargs["x"], kwargs["u"], kwargs["K"] = check.trajectory(d["x"], d["u"], d["K"])
     return Solution(**kwargs)

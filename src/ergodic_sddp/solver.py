@@ -43,6 +43,7 @@ import numpy as np
 from . import regularization, stopping
 from ._checks import as_float_array, choice, positive_float, positive_int
 from .direction import direction, noise_rows, step_mask
+from .sizes import check_iterations
 
 METHODS = ("sddp", "ddp")
 BACKWARDS = ("auto", "structured", "dense")
@@ -468,7 +469,7 @@ def _history_length(max_iterations):
 def _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_tolerance, armijo, backtrack,
                max_backtracks, mu_init, mu_min, mu_max, second_order, report, structured, limited):
     choice(method, "method", METHODS)
-    positive_int(max_iterations, "max_iterations", minimum=0)
+    check_iterations(max_iterations)  # bounded: its history is allocated up front
     positive_int(max_backtracks, "max_backtracks")
     for name, value in (("tolerance", tolerance), ("decrease_tolerance", decrease_tolerance),
                         ("gradient_tolerance", gradient_tolerance), ("mu_min", mu_min), ("mu_max", mu_max)):

@@ -6,10 +6,17 @@ one, a run killed while writing leaves only a temporary file, and a symbolic lin
 target is replaced by the new file instead of being followed (the file it pointed to is not
 touched).
 
-A result folder (the study store of ``reproduce``, the folder of ``solve``) carries a
-manifest, ``manifest.json``, listing every file ergodic-sddp wrote there. Only those files are
-ever removed; a folder that is neither new, empty nor ours is refused. A lock file
-(``.lock``, via :mod:`filelock`) keeps a second process out while one works in the folder.
+A result folder (the study store of ``reproduce``, the folder of ``solve``, a sweep) carries a
+manifest, ``manifest.json``, listing every file ergodic-sddp wrote there and every subfolder it
+made. Only those files are ever removed; a folder that is neither new, empty nor ours is refused.
+A lock file (``.lock``, via :mod:`filelock`) keeps a second process out while one works in the
+folder.
+
+Links. Every name the folder reads, writes or removes is checked component by component below
+the folder (``lstat``, which does not follow links): a symbolic link where a subfolder is
+expected, or a link read as a file, is refused with one line, so nothing outside the folder is
+read, written or deleted through one. A link at the very name being written is replaced (the
+rename replaces the link itself); a link being removed is unlinked, never what it points to.
 """
 from __future__ import annotations
 
@@ -20,6 +27,7 @@ import os
 import secrets
 import shutil
 import socket
+import stat
 import zipfile
 from pathlib import Path
 
@@ -86,18 +94,81 @@ def copy_file(source, path) -> None:
 
 
 # --- safe reads -----------------------------------------------------------------------
-def read_json(path):
+def regular_file(path, label: str | None = None) -> Path:
+    """``path`` when it is a regular file (a link to one included); a FIFO, a device or a folder is
+    refused with one line (:class:`StoreError`), so that opening an input never blocks forever or
+    reads without end. ``label`` names the input in the user's terms."""
     path = Path(path)
+    where = f"{label}: {path}" if label else str(path)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise StoreError(f"{where} does not exist") from None
+    except OSError as exc:
+        raise StoreError(f"{where}: {_reason(exc)}") from None
+    if not stat.S_ISREG(mode):
+        kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO (named pipe)" if stat.S_ISFIFO(mode) else \
+            "not a regular file"
+        raise StoreError(f"{where} is {kind}; give a regular file")
+    return path
+
+
+def read_json(path):
+    path = regular_file(path)
     try:
         return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise StoreError(f"{path}: unreadable ({_reason(exc)}); delete it or use another folder") from None
 
 
+# A compressed member may inflate to at most this many times its stored size once it is past
+# INFLATE_FREE bytes: ergodic-sddp writes its arrays uncompressed, and a member that claims more
+# is a decompression bomb or a damaged file.
+INFLATE_RATIO = 100
+INFLATE_FREE = 64 * 2**20
+
+
+def npz_members(path) -> dict:
+    """``{name: (shape, dtype)}`` of an ``.npz`` file's arrays, read from the zip directory and the
+    ``.npy`` headers only, before any array is inflated. Refused (:class:`StoreError`): a member
+    whose header declares more bytes than the member holds, one that inflates past
+    :data:`INFLATE_RATIO` (beyond :data:`INFLATE_FREE`), and arrays that together would not fit in
+    the memory available."""
+    path = regular_file(path)
+    members, total = {}, 0
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            if info.file_size > INFLATE_FREE and info.file_size > INFLATE_RATIO * max(info.compress_size, 1):
+                raise StoreError(f"{path}: {info.filename[:-4]} would inflate from {size_text(info.compress_size)} "
+                                 f"to {size_text(info.file_size)}; refused (not a file ergodic-sddp wrote)")
+            with zf.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                shape, _, dtype = _array_header(fh, version)
+            nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            if nbytes > info.file_size:
+                raise StoreError(f"{path}: {info.filename[:-4]} declares {size_text(nbytes)} but holds "
+                                 f"{size_text(info.file_size)}; the file is damaged")
+            members[info.filename[:-4]] = (shape, dtype)
+            total += nbytes
+    check_fits(str(path), memory=total)
+    return members
+
+
+def _array_header(fh, version):
+    reader = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+    if version not in reader:
+        raise ValueError(f"unsupported .npy version {version}")
+    return reader[version](fh)
+
+
 def read_npz(path, keys=None) -> dict:
-    """All arrays of an ``.npz`` file (or ``keys`` of them), without pickles; a damaged file is one line."""
+    """All arrays of an ``.npz`` file (or ``keys`` of them), without pickles; sizes are checked
+    before inflating (:func:`npz_members`); a damaged file is one line."""
     path = Path(path)
     try:
+        npz_members(path)
         with np.load(path, allow_pickle=False) as d:
             missing = [k for k in (keys or ()) if k not in d.files]
             if missing:
@@ -105,7 +176,7 @@ def read_npz(path, keys=None) -> dict:
             return {k: d[k] for k in (keys or d.files)}
     except StoreError:
         raise
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
         raise StoreError(f"{path}: empty, truncated or not an .npz file ({_reason(exc)}); "
                          "delete it to recompute") from None
 
@@ -178,12 +249,47 @@ def folder_kind(path) -> str | None:
     return m.get("kind") if isinstance(m, dict) else None
 
 
-def _inside(name) -> bool:
-    """A plain relative name below the folder: not absolute, no ``..``, no empty parts."""
-    if not isinstance(name, str) or not name:
+def _relative(name) -> bool:
+    """A plain relative name below a folder: not absolute, no ``..``, no empty name."""
+    if not isinstance(name, str) or not name or "\0" in name:
         return False
     p = Path(name)
-    return not p.is_absolute() and ".." not in p.parts and name not in (".", MANIFEST, LOCK)
+    return not p.is_absolute() and ".." not in p.parts and name != "."
+
+
+def _inside(name) -> bool:
+    """A name a manifest may list: :func:`_relative`, and not the manifest or the lock."""
+    return _relative(name) and name not in (MANIFEST, LOCK)
+
+
+def _link_refused(label: str, path: Path) -> StoreError:
+    return StoreError(f"{label}: {path} is a symbolic link; ergodic-sddp never follows links inside its "
+                      "folders (they could lead outside it): remove the link or choose another folder")
+
+
+def checked_path(root, name: str, label: str = "folder", final_link_ok: bool = False) -> Path:
+    """``root / name`` after checking each component below ``root`` without following links.
+
+    Refused (:class:`StoreError`, one line): a link anywhere on the way, a file where a folder
+    is expected, and a link at the name itself unless ``final_link_ok`` (a writer replaces it,
+    a remover unlinks it). Components that do not exist yet are fine: they are created later
+    as real folders (:meth:`Folder.file`). A name leaving ``root`` (absolute, ``..``) is refused."""
+    if not _relative(name):
+        raise StoreError(f"{label}: {name!r} is not a name inside {root}; nothing was read or written")
+    parts = Path(name).parts
+    path = Path(root)
+    for i, part in enumerate(parts):
+        path = path / part
+        try:
+            mode = os.lstat(path).st_mode
+        except FileNotFoundError:
+            break
+        last = i == len(parts) - 1
+        if stat.S_ISLNK(mode) and not (last and final_link_ok):
+            raise _link_refused(label, path)
+        if not last and not stat.S_ISDIR(mode):
+            raise StoreError(f"{label}: {path} is not a folder; remove it or choose another folder")
+    return Path(root) / name
 
 
 class Folder:
@@ -214,6 +320,8 @@ class Folder:
 
     def _check(self, create: bool) -> None:
         p = self.path
+        if (p / MANIFEST).is_symlink():
+            raise _link_refused(self.label, p / MANIFEST)
         if p.exists() and not p.is_dir():
             raise StoreError(f"{self.label}: {p} is a file, not a folder")
         if not p.exists():
@@ -244,13 +352,14 @@ class Folder:
         path = self.path / MANIFEST
         if not path.exists():
             self._manifest = {"format": "ergodic-sddp", "version": FORMAT, "kind": self.kind, "complete": True,
-                              "files": []}
+                              "files": [], "folders": []}
             self._save()
             return
         m = read_json(path)
         if not isinstance(m, dict) or m.get("format") != "ergodic-sddp" or not isinstance(m.get("files"), list):
             raise StoreError(f"{self.label}: {path} is not an ergodic-sddp manifest; nothing was touched")
-        outside = [n for n in m["files"] if not _inside(n)]
+        m.setdefault("folders", [])
+        outside = [n for n in m["files"] + list(m["folders"]) if not _inside(n)]
         if outside:  # a manifest naming files outside the folder is not ours: never act on it
             raise StoreError(f"{self.label}: {path} names files outside the folder ({outside[0]}); nothing was touched")
         if m.get("kind") != self.kind:
@@ -262,8 +371,15 @@ class Folder:
         self._manifest = m
 
     def _remove_stale(self) -> None:
-        """Temporary files and staging folders of runs that were killed (never those of a live run)."""
-        for p in list(self.path.rglob(f"*{_TMP}*")) + list(self.path.glob(f"{_STAGING}*")):
+        """Temporary files and staging folders of runs that were killed (never those of a live run),
+        in the folder and in the subfolders it made (never through a link)."""
+        found = list(self.path.glob(f"{_STAGING}*")) + [c for c in self.path.iterdir() if _TMP in c.name]
+        for sub in set(self.folders) | {str(Path(n).parent) for n in self.files} - {"."}:
+            with contextlib.suppress(StoreError):
+                where = checked_path(self.path, sub, self.label)
+                if where.is_dir():
+                    found += [c for c in where.iterdir() if _TMP in c.name]
+        for p in found:
             if _owner_alive(p.name):
                 continue
             if p.is_dir() and not p.is_symlink():
@@ -288,6 +404,11 @@ class Folder:
         return list(self._manifest["files"])
 
     @property
+    def folders(self) -> list[str]:
+        """The subfolders this folder's runs made (real folders, never links)."""
+        return list(self._manifest.get("folders", []))
+
+    @property
     def complete(self) -> bool:
         return bool(self._manifest.get("complete", True))
 
@@ -308,12 +429,42 @@ class Folder:
         self.record(*(os.path.relpath(os.path.abspath(p), root) for p in paths))
 
     def has(self, name: str) -> bool:
-        return name in self._manifest["files"] and (self.path / name).exists()
+        """Whether ``name`` is ours and there; a link on its way is refused (:func:`checked_path`)."""
+        return name in self._manifest["files"] and self.path_of(name).exists()
+
+    def path_of(self, name: str) -> Path:
+        """The path of ``name`` for reading: refused if it, or a folder on its way, is a link."""
+        return checked_path(self.path, name, self.label)
+
+    def subfolder(self, name: str) -> Path:
+        """The subfolder ``name``, made here as a real folder and recorded in the manifest; a link or
+        a file in its place is refused."""
+        if not _inside(name):
+            raise StoreError(f"{self.label}: {name!r} is not a name inside the folder")
+        path = checked_path(self.path, name, self.label)
+        parent = str(Path(name).parent)
+        if parent != ".":
+            self.subfolder(parent)
+        if path.exists() and not path.is_dir():
+            raise StoreError(f"{self.label}: {path} is not a folder; remove it or choose another folder")
+        if name not in self._manifest["folders"]:
+            self._manifest["folders"] = sorted(set(self._manifest["folders"]) | {name})
+            self._save()
+        with contextlib.suppress(FileExistsError):
+            path.mkdir()
+        return path
 
     def file(self, name: str) -> Path:
-        """The path of ``name``, recorded first: a run killed after this leaves nothing unlisted."""
+        """The path of ``name`` for writing, recorded first (a run killed after this leaves nothing
+        unlisted); its folders are real subfolders of this one (:meth:`subfolder`)."""
+        if not _inside(name):
+            raise StoreError(f"{self.label}: {name!r} is not a name inside the folder")
+        parent = str(Path(name).parent)
+        if parent != ".":
+            self.subfolder(parent)
+        path = checked_path(self.path, name, self.label, final_link_ok=True)
         self.record(name)
-        return self.path / name
+        return path
 
     # -- writers that record -------------------------------------------------------
     def write_json(self, name: str, data) -> Path:
@@ -329,18 +480,29 @@ class Folder:
         return self.path / name
 
     # -- removing our own files ----------------------------------------------------
-    def remove_all(self) -> None:
-        """Delete every file of the manifest (links themselves, never what they point to), then
-        the folders they leave empty. Nothing unlisted is touched."""
-        for name in self._manifest["files"]:
-            p = self.path / name
+    def _removable(self, names) -> list[Path]:
+        """The paths of ``names`` to remove, every one checked before any is removed: a link on
+        the way refuses the whole removal (nothing is touched)."""
+        return [checked_path(self.path, n, self.label, final_link_ok=True) for n in names]
+
+    @staticmethod
+    def _unlink(paths) -> None:
+        for p in paths:
             if p.is_symlink() or p.is_file():
                 p.unlink()
-        for name in sorted({str(Path(n).parent) for n in self._manifest["files"]}, key=len, reverse=True):
-            if name != ".":
+
+    def remove_all(self) -> None:
+        """Delete every file of the manifest (links themselves, never what they point to), then
+        the folders it made that are left empty. Nothing unlisted is touched."""
+        self._unlink(self._removable(self._manifest["files"]))
+        made = set(self.folders) | {str(Path(n).parent) for n in self._manifest["files"]} - {"."}
+        for name in sorted(made, key=len, reverse=True):
+            p = self.path / name
+            if p.is_dir() and not p.is_symlink():
                 with contextlib.suppress(OSError):  # not empty (a file of the user's): kept
-                    (self.path / name).rmdir()
+                    p.rmdir()
         self._manifest["files"] = []
+        self._manifest["folders"] = []
         self._manifest["complete"] = True
         self._save()
 
@@ -363,15 +525,13 @@ class Folder:
         detected instead of showing a mixed set."""
         new = sorted(str(p.relative_to(stage)) for p in stage.rglob("*") if p.is_file())
         old = self.files
+        gone = self._removable(sorted(set(old) - set(new)))
+        targets = [self.file(name) for name in new]  # checked, recorded, their folders made
         self._manifest.update(files=sorted(set(old) | set(new)), complete=False)
         self._save()
-        for name in new:
-            (self.path / name).parent.mkdir(parents=True, exist_ok=True)
-            os.replace(stage / name, self.path / name)
-        for name in set(old) - set(new):
-            p = self.path / name
-            if p.is_symlink() or p.is_file():
-                p.unlink()
+        for name, target in zip(new, targets):
+            os.replace(stage / name, target)
+        self._unlink(gone)
         self._manifest.update(files=new, complete=True)
         self._save()
 

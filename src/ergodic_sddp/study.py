@@ -22,19 +22,21 @@ used DIR is refused (``force``: its files are removed first). A lock keeps a sec
 from __future__ import annotations
 
 import dataclasses
+import math
 import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
-from ._checks import choice
+from ._checks import choice, positive_int
 from . import compare
 from .basis import NORMALIZATIONS, FourierBasis
 from .densities import Gaussian
 from .dynamics import unicycle
 from .problem import ErgodicProblem
 from .montecarlo import simulate, summarize
+from .sizes import check_iterations, check_rollouts, check_seed
 from .solver import Solution, solve
 from .store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
 
@@ -74,12 +76,16 @@ class StudyConfig:
     def __post_init__(self):
         if not self.sigmas:
             raise ValueError("sigmas: need at least one noise intensity")
-        if any(s < 0 for s in self.sigmas):
-            raise ValueError(f"sigmas: each must be >= 0, got {self.sigmas}")
+        if any(not s >= 0 or not math.isfinite(s) for s in self.sigmas):
+            raise ValueError(f"sigmas: each must be a finite number >= 0, got {list(self.sigmas)}")
         if self.rollouts < 2:
             raise ValueError(f"rollouts: need at least 2, got {self.rollouts}")
-        steps = self.duration / self.dt
-        if self.dt <= 0 or abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+        check_rollouts(self.rollouts, 1, 0, 0, option="rollouts")
+        check_iterations(self.max_iterations)
+        positive_int(self.substeps, "substeps")
+        check_seed(self.seed)
+        steps = self.duration / self.dt if math.isfinite(self.dt) and self.dt > 0 else math.nan
+        if not math.isfinite(steps) or abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ValueError(f"dt: must be > 0 and divide the duration {self.duration} into whole steps, got {self.dt}")
         if self.density_std <= 0:
             raise ValueError(f"density_std: must be > 0, got {self.density_std}")
