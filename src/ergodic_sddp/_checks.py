@@ -12,8 +12,9 @@ def _dtype_kind(value) -> str:
 
 
 def as_float_array(value, name: str, shape: tuple | None = None, ndim: int | None = None) -> np.ndarray:
-    if isinstance(value, (str, bytes)) or _dtype_kind(value) in "USb":
-        # numpy would turn "5" into 5.0 and True into 1.0: neither is a number the user meant
+    if isinstance(value, (str, bytes)) or _dtype_kind(value) in "USbcMmV":
+        # numpy would turn "5" into 5.0, True into 1.0 and 1+2j into 1.0 (dropping the imaginary
+        # part): none is the real number the user meant
         raise TypeError(f"{name}: expected an array of numbers, got {type(value).__name__} {value!r:.60}")
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -66,3 +67,13 @@ def choice(value, name: str, allowed) -> str:
     if value not in allowed:
         raise ValueError(f"{name}: must be one of {sorted(allowed)}, got {value!r}")
     return value
+
+
+def require_float64(what: str) -> None:
+    """RuntimeError unless JAX computes in float64 (``import ergodic_sddp`` turns it on; code that
+    turned it off afterwards would get float32 results that look fine and are not)."""
+    import jax
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(f"{what}: jax_enable_x64 is off, so JAX would compute in float32; the library needs "
+                           "float64 (its recursions and tolerances are meaningless in float32). Call "
+                           "jax.config.update('jax_enable_x64', True) before using ergodic_sddp")

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .problem_schema import ProblemFileError, err
+from .store import StoreError, regular_file
 
 # 4096 x 4096: the map becomes a piecewise-constant density whose Fourier coefficients are
 # computed cell by cell; beyond this the picture, not the problem, would dominate memory and time.
@@ -29,10 +30,12 @@ def _too_large(shape) -> None:
 
 
 def _picture(path: Path, invert: bool) -> np.ndarray:
-    from PIL import Image
+    from PIL import Image, ImageOps
     try:
-        with Image.open(path) as img:
-            _too_large(img.size)  # from the header, before decoding
+        with Image.open(path) as opened:
+            _too_large(opened.size)  # from the header, before decoding
+            # a camera's EXIF orientation says how the picture is shown: the map is what is shown
+            img = ImageOps.exif_transpose(opened)
             if img.mode in ("I", "I;16", "I;16B", "I;16L", "F"):  # high-depth grayscale, no alpha
                 gray, alpha = np.asarray(img, dtype=float), 1.0
                 gray = gray / max(float(gray.max()), 1e-300)
@@ -50,6 +53,8 @@ def _picture(path: Path, invert: bool) -> np.ndarray:
 def _array(path: Path) -> np.ndarray:
     arr = np.load(path, mmap_mode="r", allow_pickle=False)
     _too_large(arr.shape)
+    if arr.dtype.kind not in "iuf":  # complex: which part is the information? bool, text: not numbers
+        raise err(KEY, f"{path} holds {arr.dtype} values; the map needs real numbers")
     return np.asarray(arr, dtype=float)
 
 
@@ -76,8 +81,10 @@ def load_image(path: Path, lengths, blur: float = 0.0, invert: bool = False) -> 
     ``invert``: dark = more information (for a picture: 1 - brightness, still times alpha;
     for an array: max - value). ``blur``: standard deviation of a Gaussian blur in domain units."""
     path = Path(path)
-    if not path.exists():
-        raise err(KEY, f"cannot read {path}: no such file")
+    try:
+        regular_file(path)  # a FIFO would block forever
+    except StoreError as exc:
+        raise err(KEY, f"cannot read {exc}") from None
     try:
         values = _array(path) if path.suffix.lower() == ".npy" else _picture(path, invert)
     except ProblemFileError:

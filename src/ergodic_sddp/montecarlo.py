@@ -29,8 +29,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import choice, positive_float, positive_int
+from ._checks import choice, positive_float, positive_int, require_float64
 from .dynamics import NOISE_READINGS
+from .policy import solution_arrays
+from .sizes import check_seed
 
 FEEDBACK = ("full", "none", "states")
 
@@ -215,12 +217,10 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     positive_float(divergence_bound, "divergence_bound")
     choice(feedback, "feedback", FEEDBACK)
     noise = choice(problem.system.noise if noise is None else noise, "noise", NOISE_READINGS)
-    if not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"seed: expected an integer, got {seed!r}")
+    require_float64("simulate")
+    seed = check_seed(seed)
     n = problem.state_dim
-    K = np.asarray(sol.K, dtype=np.float64)
-    if K.shape[0] != problem.horizon or K.shape[2] != n:
-        raise ValueError(f"sol: gains of shape {K.shape} do not fit the problem (horizon {problem.horizon}, state {n})")
+    x_nom, u_nom, K = solution_arrays(sol, problem, "sol")
     if feedback == "none":
         keep = ()
     elif feedback == "full":
@@ -232,7 +232,7 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     K = jnp.asarray(K[:, :, list(keep)])   # only the gains that act
     n_store = int(getattr(problem, "sensor_dim", n))
     base = jax.random.PRNGKey(int(seed))
-    xs_nom, us_nom = jnp.asarray(sol.x), jnp.asarray(sol.u)
+    xs_nom, us_nom = jnp.asarray(x_nom), jnp.asarray(u_nom)
     shape = batch_shape(n_rollouts, batch_size)
     pieces = []
     for start in range(0, n_rollouts, shape):

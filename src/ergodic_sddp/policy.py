@@ -22,7 +22,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import as_float_array, choice
+from ._checks import as_float_array, choice, require_float64
+
+
+def solution_arrays(solution, problem, name: str = "sol"):
+    """``(x, u, K)`` of a solution as float64, checked against ``problem``: x (N+1, n), u (N, p),
+    K (N, p, n), all real and finite (a ValueError naming ``name`` otherwise), so a tampered or
+    foreign solution never yields meaningless controls."""
+    N, n, p = problem.horizon, problem.state_dim, problem.control_dim
+    arrays = []
+    for field, want in (("x", (N + 1, n)), ("u", (N, p)), ("K", (N, p, n))):
+        value = getattr(solution, field, None)
+        if value is None:
+            raise TypeError(f"{name}: expected a Solution (with x, u and K), got {type(solution).__name__}")
+        arr = as_float_array(value, f"{name}.{field}")
+        if arr.shape != want:
+            raise ValueError(f"{name}.{field}: shape {arr.shape} does not fit the problem (horizon {N}, "
+                             f"state {n}, inputs {p}: expected {want})")
+        arrays.append(arr)
+    return tuple(arrays)
 
 
 class Policy:
@@ -37,11 +55,10 @@ class Policy:
     """
 
     def __init__(self, solution, problem, feedback: str = "states", feedback_states=None):
+        require_float64("Policy")
         choice(feedback, "feedback", ("states", "full", "none"))
-        n, N = problem.state_dim, problem.horizon
-        K = np.asarray(solution.K, dtype=np.float64)
-        if K.shape[0] != N or K.shape[2] != n:
-            raise ValueError(f"solution: gains of shape {K.shape} do not fit the problem (horizon {N}, state {n})")
+        n = problem.state_dim
+        x, u, K = solution_arrays(solution, problem, "solution")
         keep = {"none": (), "full": tuple(range(n))}.get(feedback)
         if keep is None:
             keep = tuple(problem.default_feedback_states if feedback_states is None else feedback_states)
@@ -50,7 +67,7 @@ class Policy:
         mask = np.zeros(n)
         mask[list(keep)] = 1.0
         self.problem, self.feedback_states = problem, keep
-        self._K, self._x, self._u = K * mask, np.asarray(solution.x), np.asarray(solution.u)
+        self._K, self._x, self._u = K * mask, x, u
         self.sensor_dim = int(getattr(problem, "sensor_dim", n))
         rate = getattr(problem, "accumulator_rate", None)
         self._advance = None if rate is None else jax.jit(lambda z, x: z + rate(x) * problem.dt)
@@ -70,7 +87,7 @@ class Policy:
 
     def step_index(self, t) -> int:
         """An integer is a step index; a float is a time in seconds (the step whose interval holds it)."""
-        if isinstance(t, (bool, np.bool_)):
+        if isinstance(t, (bool, np.bool_, str, bytes, complex, np.complexfloating)):
             raise TypeError(f"t: expected a step index (int) or a time (float), got {t!r}")
         if isinstance(t, (int, np.integer)):
             k = int(t)

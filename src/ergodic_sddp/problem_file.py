@@ -21,6 +21,7 @@ from .init_template import EXAMPLE
 from .problem import ErgodicProblem
 from .problem_schema import DENSITY_KEYS, ProblemFileError, check_types, err, finite, integers, library, numbers
 from .sizes import check_iterations, check_solver_memory
+from .store import StoreError, regular_file
 from .user_models import agents_team, system_from_table
 
 __all__ = ["EXAMPLE", "LoadedProblem", "ProblemFileError", "SolverSettings", "load", "load_image", "parse"]
@@ -175,7 +176,9 @@ def load(path) -> LoadedProblem:
     """Read and :func:`parse` a problem file; relative paths in it start from its folder."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = regular_file(path).read_text()  # a FIFO would block forever
+    except StoreError as exc:
+        raise ProblemFileError(str(exc)) from None
     except OSError as exc:
         raise ProblemFileError(f"{path}: cannot read ({exc.strerror})") from None
     except UnicodeDecodeError:

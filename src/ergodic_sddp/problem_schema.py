@@ -192,3 +192,34 @@ def library(key_prefix: str, build):
                 raise err(LIBRARY_KEY[base], rest) from None
             raise err(f"{key_prefix}.{base}" if "." not in name else name, rest) from None
         raise err(key_prefix, msg) from None
+
+
+def input_files(raw: dict, base) -> list:
+    """The files a problem reads besides its own text: the density's image or array, and the
+    source of each user model's module (found on the import path, never imported here).
+
+    Results keyed by a problem (a sweep's points) hash these files' content too, so replacing a
+    picture or editing a model module is a new problem. Only the module's own file is found (or
+    every ``.py`` file of a package): modules it imports in turn are not followed."""
+    import importlib.machinery
+    import sys
+    from pathlib import Path
+    base = Path(base)
+    files = []
+    density = raw.get("density") if isinstance(raw, dict) else None
+    if isinstance(density, dict) and isinstance(density.get("file"), str):
+        files.append((base / density["file"]).expanduser())
+    tables = [raw.get("dynamics")] + list(raw.get("agents") or []) if isinstance(raw, dict) else []
+    for table in tables:
+        model = table.get("model") if isinstance(table, dict) else None
+        if not is_user_model(model):
+            continue
+        top = model.partition(":")[0].split(".")[0]
+        spec = importlib.machinery.PathFinder.find_spec(top, [str(base.resolve())] + sys.path)
+        if spec is None or not spec.origin or not spec.has_location:
+            continue
+        if spec.submodule_search_locations:
+            files += sorted(p for loc in spec.submodule_search_locations for p in Path(loc).rglob("*.py"))
+        else:
+            files.append(Path(spec.origin))
+    return files

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
+
 from ._checks import positive_int
 
 GIB = 2.0**30
@@ -76,7 +78,7 @@ def _refuse(option: str, need: float, what: str) -> None:
 def check_iterations(max_iterations, option: str = "max_iterations") -> int:
     """``max_iterations`` as an int, refused past :data:`MAX_ITERATIONS` or when its history (one
     record per iteration, allocated up front) would not fit in memory."""
-    n = positive_int(option, max_iterations, 0)
+    n = positive_int(max_iterations, option, minimum=0)
     if n > MAX_ITERATIONS:
         raise ValueError(f"{option}: {n} is more than the {MAX_ITERATIONS} iterations allowed (its history alone "
                          f"would need about {n * HISTORY_BYTES / GIB:.3g} GiB); ask for fewer")
@@ -89,7 +91,7 @@ def check_rollouts(rollouts, horizon: int, state_dim: int, control_dim: int, opt
     """Refuse a Monte Carlo whose memory does not fit: ~250 bytes per rollout (metric, cost, their
     statistics), one batch of up to 1000 rollouts' states inside the simulation, and
     ``keep_states`` rollouts whose states and inputs are kept (twice, while they are stacked)."""
-    n = positive_int(option, rollouts, 0)
+    n = positive_int(rollouts, option, minimum=0)
     step = (horizon + 1) * (state_dim + control_dim) * 8
     need = n * 250.0 + min(n, 1000) * step * 2 + keep_states * step * 2
     _refuse(option, need, f"{n} rollouts of {horizon} steps")
@@ -106,7 +108,7 @@ def check_sweep_points(count: int, shape: str) -> None:
 def check_workers(workers, cores: int | None = None, option: str = "--workers") -> int:
     """Local worker processes: at most :data:`WORKERS_PER_CORE` per core (each holds a JAX runtime
     of a few hundred MiB); a larger cluster is started apart and given as ``--scheduler``."""
-    n = positive_int(option, workers, 1)
+    n = positive_int(workers, option, minimum=1)
     cores = cores or os.cpu_count() or 1
     if n > WORKERS_PER_CORE * cores:
         raise ValueError(f"{option}: {n} worker processes on {cores} cores (at most {WORKERS_PER_CORE * cores}; "
@@ -115,7 +117,7 @@ def check_workers(workers, cores: int | None = None, option: str = "--workers") 
 
 
 def check_frames(frames, option: str = "--frames") -> int:
-    n = positive_int(option, frames, 1)
+    n = positive_int(frames, option, minimum=1)
     if n > MAX_FRAMES:
         raise ValueError(f"{option}: {n} frames is more than the {MAX_FRAMES} allowed (each is drawn and kept "
                          f"in the GIF: about {n * 0.2:.3g} s and {n * 50 / 1024:.3g} MiB); ask for fewer")
@@ -123,7 +125,9 @@ def check_frames(frames, option: str = "--frames") -> int:
 
 
 def check_seed(seed, option: str = "seed") -> int:
-    n = positive_int(option, seed, 0)
-    if n > MAX_SEED:
-        raise ValueError(f"{option}: must be <= 2**63 - 1, got {n}")
-    return n
+    """A seed as an int in the 64-bit range JAX's and numpy's generators take."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"{option}: expected an integer, got {seed!r}")
+    if not -2**63 <= int(seed) <= MAX_SEED:
+        raise ValueError(f"{option}: must be an integer in [-2**63, 2**63 - 1], got {seed}")
+    return int(seed)

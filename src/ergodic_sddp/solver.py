@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import regularization, stopping
-from ._checks import as_float_array, choice, positive_float, positive_int
+from ._checks import as_float_array, choice, positive_float, positive_int, require_float64
 from .direction import direction, noise_rows, step_mask
 from .sizes import check_iterations
 
@@ -400,16 +400,14 @@ def rollout(problem, u):
     Returns:
         x: (N+1, n) states and the cost J = sum_k l(x_k, u_k, k dt) dt + h(x_N).
     """
+    require_float64("rollout")
     u = _check_controls(problem, u)
     xs, cost = _open_loop(problem, jnp.asarray(u))
     return np.asarray(xs), float(cost)
 
 
 def _check_float64():
-    if not jax.config.jax_enable_x64:
-        raise RuntimeError("jax_enable_x64 is off: the solver needs float64 (its Riccati-type recursions and "
-                           "tolerances are meaningless in float32). Call jax.config.update('jax_enable_x64', True) "
-                           "before building the problem, and do not turn it off after importing ergodic_sddp.")
+    require_float64("solve")
 
 
 def _check_controls(problem, u, functions=True):

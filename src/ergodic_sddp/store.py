@@ -454,15 +454,19 @@ class Folder:
             path.mkdir()
         return path
 
-    def file(self, name: str) -> Path:
-        """The path of ``name`` for writing, recorded first (a run killed after this leaves nothing
-        unlisted); its folders are real subfolders of this one (:meth:`subfolder`)."""
+    def _target(self, name: str) -> Path:
+        """The checked path of ``name`` for writing, its folders made (:meth:`subfolder`)."""
         if not _inside(name):
             raise StoreError(f"{self.label}: {name!r} is not a name inside the folder")
         parent = str(Path(name).parent)
         if parent != ".":
             self.subfolder(parent)
-        path = checked_path(self.path, name, self.label, final_link_ok=True)
+        return checked_path(self.path, name, self.label, final_link_ok=True)
+
+    def file(self, name: str) -> Path:
+        """The path of ``name`` for writing, recorded first (a run killed after this leaves nothing
+        unlisted); its folders are real subfolders of this one (:meth:`subfolder`)."""
+        path = self._target(name)
         self.record(name)
         return path
 
@@ -526,7 +530,7 @@ class Folder:
         new = sorted(str(p.relative_to(stage)) for p in stage.rglob("*") if p.is_file())
         old = self.files
         gone = self._removable(sorted(set(old) - set(new)))
-        targets = [self.file(name) for name in new]  # checked, recorded, their folders made
+        targets = [self._target(name) for name in new]  # checked, their folders made
         self._manifest.update(files=sorted(set(old) | set(new)), complete=False)
         self._save()
         for name, target in zip(new, targets):

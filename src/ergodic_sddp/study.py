@@ -36,7 +36,7 @@ from .densities import Gaussian
 from .dynamics import unicycle
 from .problem import ErgodicProblem
 from .montecarlo import simulate, summarize
-from .sizes import check_iterations, check_rollouts, check_seed
+from .sizes import check_iterations, check_seed
 from .solver import Solution, solve
 from .store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
 
@@ -80,7 +80,6 @@ class StudyConfig:
             raise ValueError(f"sigmas: each must be a finite number >= 0, got {list(self.sigmas)}")
         if self.rollouts < 2:
             raise ValueError(f"rollouts: need at least 2, got {self.rollouts}")
-        check_rollouts(self.rollouts, 1, 0, 0, option="rollouts")
         check_iterations(self.max_iterations)
         positive_int(self.substeps, "substeps")
         check_seed(self.seed)

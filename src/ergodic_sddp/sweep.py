@@ -30,24 +30,30 @@ three times is recorded as an error.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import math
 import os
+import re
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from . import sweep_file
-from .store import Folder, atomic_write, write_json, write_npz, write_text
+from .sizes import check_workers
+from .store import Folder, StoreError, checked_path, npz_members, read_json
 
 RESULT_COLUMNS = ("point", "status", "error", "converged", "iterations", "solve_seconds", "nominal_metric",
                   "nominal_cost", "expected_cost", "rollouts", "seed", "metric_mean", "metric_std",
                   "metric_median", "cost_mean", "diverged", "worker")
 DEFAULT_BATCH = 8
+CONNECT_TIMEOUT = 30.0  # seconds for a --scheduler to answer
+DEFAULT_POINT_TIMEOUT = 3600.0  # seconds per point: generous (a paper-size solve takes minutes)
 
 
 # --- worker side ----------------------------------------------------------------------------
@@ -214,33 +220,75 @@ def _payload(point) -> dict:
 
 
 # --- client side: files ---------------------------------------------------------------------
-def _record_path(out: Path, key: str) -> Path:
-    return out / "points" / f"{key}.json"
+KEY_PATTERN = re.compile(r"[0-9a-f]{16}")
+
+
+def _record_name(key: str, suffix: str = ".json") -> str:
+    """``points/KEY.json`` (or .npz); a key that is not a point hash is refused: it names a file."""
+    if not isinstance(key, str) or not KEY_PATTERN.fullmatch(key):
+        raise StoreError(f"sweep.json: point key {str(key)[:40]!r} is not a point hash (16 hex digits); "
+                         "the folder was edited: rerun the sweep into a new folder")
+    return f"points/{key}{suffix}"
 
 
 def load_record(out: Path, key: str) -> dict | None:
-    path = _record_path(out, key)
+    """The record of point ``key`` in the sweep folder ``out``, or None when there is none.
+
+    Checked on read (:class:`StoreError`, naming the file): JSON of the record's shape, whose
+    stored key is the one in its file name (a record copied over another is refused), read
+    without following links."""
+    path = checked_path(out, _record_name(key), "--out")
     if not path.exists():
         return None
-    return json.loads(path.read_text())
+    rec = read_json(path)
+    row = rec.get("row") if isinstance(rec, dict) else None
+    if not isinstance(row, dict) or not isinstance(rec.get("problem"), dict) or \
+            not isinstance(rec.get("values"), dict) or any(c not in row for c in ("status", "rollouts")):
+        raise StoreError(f"{path}: not a point record (it needs key, values, problem and a row with status "
+                         "and rollouts); delete it to recompute the point")
+    if rec.get("key") != key or row.get("point") != key:
+        raise StoreError(f"{path}: holds the record of point {str(rec.get('key'))[:40]!r}, not of {key}; "
+                         "delete it to recompute the point")
+    return rec
 
 
-def finished(out: Path, points: list, retry_failed: bool = False) -> set:
+def _arrays_intact(out: Path, key: str, rec: dict) -> bool:
+    """Whether a finished point's arrays are there and whole (read from the headers)."""
+    if rec["row"]["status"] == "error":
+        return True
+    need = {"x", "u", "K"} | ({"mc_metric", "mc_cost", "mc_diverged"} if rec["row"]["rollouts"] else set())
+    try:
+        return need <= set(npz_members(checked_path(out, _record_name(key, ".npz"), "--out")))
+    except (StoreError, OSError, ValueError, zipfile.BadZipFile):
+        return False
+
+
+def finished(out: Path, points: list, retry_failed: bool = False, log=print) -> set:
+    """Keys of the points whose record and arrays are whole; a damaged, mismatched or incomplete
+    point is said in one line and run again (its files are rewritten)."""
     done = set()
     for p in points:
-        rec = load_record(out, p.key)
-        if rec is not None and not (retry_failed and rec["row"]["status"] == "error"):
-            done.add(p.key)
+        try:
+            rec = load_record(out, p.key)
+        except StoreError as exc:
+            log(f"{exc} (recomputing it)".replace("; delete it to recompute the point", ""))
+            continue
+        if rec is None or (retry_failed and rec["row"]["status"] == "error"):
+            continue
+        if not _arrays_intact(out, p.key, rec):
+            log(f"{out / _record_name(p.key, '.npz')}: missing or damaged (recomputing the point)")
+            continue
+        done.add(p.key)
     return done
 
 
-def store_result(out: Path, point, result: dict) -> dict:
+def store_result(folder, point, result: dict) -> dict:
     """Write a point's arrays, then its record (the record marks the point finished)."""
     if result["arrays"] is not None:
-        write_npz(out / "points" / f"{point.key}.npz", **result["arrays"])
+        folder.write_npz(_record_name(point.key, ".npz"), **result["arrays"])
     record = {"key": point.key, "values": point.values, "rollouts": point.rollouts, "seed": point.seed,
               "problem": point.raw, "row": result["row"]}
-    write_json(_record_path(out, point.key), record)
+    folder.write_json(_record_name(point.key), record)
     return record
 
 
@@ -253,25 +301,25 @@ def _cell(value):
 
 
 def table_rows(out: Path, sweep) -> list[dict]:
-    """The table: one row per point of ``sweep`` that has a record, in the file's order."""
+    """The table: one row per point of ``sweep`` that has a whole record, in the file's order."""
     rows = []
     for p in sweep.points:
-        rec = load_record(out, p.key)
-        if rec is not None:
-            rows.append({**p.values, **{c: rec["row"].get(c) for c in RESULT_COLUMNS}})
+        with contextlib.suppress(StoreError):  # a damaged record has no row (finished() said so)
+            rec = load_record(out, p.key)
+            if rec is not None:
+                rows.append({**p.values, **{c: rec["row"].get(c) for c in RESULT_COLUMNS}})
     return rows
 
 
-def write_table(out: Path, sweep) -> list[Path]:
-    rows = table_rows(out, sweep)
+def write_table(folder, sweep) -> list[Path]:
+    rows = table_rows(folder.path, sweep)
     columns = list(sweep.axes) + [c for c in RESULT_COLUMNS if c not in sweep.axes]
     text = io.StringIO()
     writer = csv.writer(text, lineterminator="\n")
     writer.writerow(columns)
     for row in rows:
         writer.writerow([_cell(row.get(c)) for c in columns])
-    write_text(out / "table.csv", text.getvalue())
-    written = [out / "table.csv"]
+    written = [folder.write_with("table.csv", lambda fh: fh.write(text.getvalue().encode()))]
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -279,8 +327,7 @@ def write_table(out: Path, sweep) -> list[Path]:
         return written
     data = {c: [json.dumps(r.get(c)) if isinstance(r.get(c), (list, dict)) else r.get(c) for r in rows]
             for c in columns}
-    atomic_write(out / "table.parquet", lambda fh: pq.write_table(pa.table(data), fh))
-    return written + [out / "table.parquet"]
+    return written + [folder.write_with("table.parquet", lambda fh: pq.write_table(pa.table(data), fh))]
 
 
 def read_table(out: Path) -> list[dict]:
@@ -300,8 +347,8 @@ def _parse_cell(text: str):
         return text
 
 
-def _write_manifest(out: Path, sweep) -> None:
-    write_json(out / "sweep.json", {
+def _write_manifest(folder, sweep) -> None:
+    folder.write_json("sweep.json", {
         "sweep_file": str(sweep.path) if sweep.path else None, "base": str(sweep.base_path), "mode": sweep.mode,
         "axes": sweep.axes, "columns": list(sweep.axes) + list(RESULT_COLUMNS),
         "points": [{"key": p.key, "values": p.values, "rollouts": p.rollouts, "seed": p.seed}
@@ -337,10 +384,38 @@ def local_cluster(n_workers: int, dashboard_address=":0", env: dict | None = Non
 def connect(workers: int | None = None, scheduler: str | None = None):
     """A Dask client: to ``scheduler`` if given, else to a new LocalCluster of ``workers`` processes."""
     from distributed import Client
-    if scheduler:
-        return Client(scheduler, timeout="30s"), None
-    cluster = local_cluster(workers or os.cpu_count() or 1)
+    if scheduler is not None:
+        return _remote_client(scheduler), None
+    cluster = local_cluster(check_workers(workers or os.cpu_count() or 1))
     return Client(cluster), cluster
+
+
+def _remote_client(address: str, timeout: float = CONNECT_TIMEOUT):
+    """A client of the scheduler at ``address``, or a one-line error within ``timeout`` seconds.
+
+    Dask's own connect timeout covers opening the connection, not a peer that accepts it and
+    never answers the handshake (an HTTP server on that port): the client is therefore made in
+    a helper thread that is abandoned when the deadline passes."""
+    import threading
+    from distributed import Client
+    if not isinstance(address, str) or not address.strip():
+        raise ValueError("--scheduler: empty address; give tcp://host:port, or leave --scheduler out for a "
+                         "local cluster")
+    made: dict = {}
+
+    def make():
+        try:
+            made["client"] = Client(address, timeout=f"{timeout:g}s")
+        except BaseException as exc:  # noqa: BLE001  (reported by the caller's thread)
+            made["error"] = exc
+
+    thread = threading.Thread(target=make, daemon=True, name="dask-connect")
+    thread.start()
+    thread.join(timeout + 2.0)
+    if "client" in made:
+        return made["client"]
+    why = _one_line(made["error"]) if "error" in made else "no answer"
+    raise ValueError(f"--scheduler: no Dask scheduler answered at {address} within {timeout:g} s ({why})")
 
 
 def dashboard_link(client, local: bool) -> str | None:
@@ -359,23 +434,19 @@ def dashboard_link(client, local: bool) -> str | None:
 
 
 def run_sweep(sweep, out, workers: int | None = None, scheduler: str | None = None, batch: int | None = None,
-              retry_failed: bool = False, progress: bool = True, log=print) -> dict:
+              retry_failed: bool = False, progress: bool = True, log=print,
+              point_timeout: float = DEFAULT_POINT_TIMEOUT) -> dict:
     """Solve every unfinished point of ``sweep`` on Dask and write DIR (see the module docstring)."""
     # A store folder (store.Folder): only a new, empty or earlier sweep folder is used, one
     # process at a time, and the temporary files of a killed run are removed.
     with Folder.open(out, "sweep", label="--out") as folder:
-        summary = _run_sweep(sweep, folder.path, workers, scheduler, batch, retry_failed, progress, log)
-        folder.record("sweep.json", "table.csv", *(str(p.relative_to(folder.path))
-                                                   for p in sorted((folder.path / "points").iterdir())))
-        if (folder.path / "table.parquet").exists():
-            folder.record("table.parquet")
-    return summary
+        return _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress, log, point_timeout)
 
 
-def _run_sweep(sweep, out: Path, workers, scheduler, batch, retry_failed, progress, log) -> dict:
-    (out / "points").mkdir(parents=True, exist_ok=True)
-    _write_manifest(out, sweep)
-    done = finished(out, sweep.points, retry_failed)
+def _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress, log, point_timeout) -> dict:
+    folder.subfolder("points")
+    _write_manifest(folder, sweep)
+    done = finished(folder.path, sweep.points, retry_failed, log=log)
     todo = [p for p in sweep.points if p.key not in done]
     log(f"{len(sweep.points)} points: {len(done)} finished before, {len(todo)} to run")
     start = time.perf_counter()
@@ -389,51 +460,94 @@ def _run_sweep(sweep, out: Path, workers, scheduler, batch, retry_failed, progre
             n_workers = len(client.scheduler_info().get("workers", {})) or (workers or 1)
             link = dashboard_link(client, local=cluster is not None)
             log(f"Dask: {n_workers} workers" + (f", dashboard {link}" if link else ""))
-            _run_tasks(client, make_tasks(todo, batch, n_workers), sweep, out, progress)
+            _run_tasks(client, make_tasks(todo, batch, n_workers), sweep, folder, progress, point_timeout)
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
-    write_table(out, sweep)
-    rows = table_rows(out, sweep)
+    write_table(folder, sweep)
+    rows = table_rows(folder.path, sweep)
     failed = [r for r in rows if r["status"] == "error"]
     return {"points": len(sweep.points), "ran": len(todo), "failed": len(failed),
             "wall_seconds": time.perf_counter() - start}
 
 
-def _run_tasks(client, tasks: list, sweep, out: Path, progress: bool) -> None:
-    from distributed import as_completed
+def _run_tasks(client, tasks: list, sweep, folder, progress: bool, point_timeout: float) -> None:
+    """Submit the tasks and store each point as its task ends. A task running longer than
+    ``point_timeout`` seconds per point is cancelled, its points are recorded as timed out, and its
+    worker is restarted (a stuck solve holds its thread: only a new process frees it)."""
+    from distributed import wait
     from tqdm import tqdm
     base_dir = str(sweep.base_dir.resolve())
-    pending = {}
+    pending, started = {}, {}
 
     def submit(task):
         fut = client.submit(solve_points, [_payload(p) for p in task], base_dir, pure=False)
         pending[fut] = task
-        return fut
 
-    futures = as_completed([submit(t) for t in tasks])
+    for t in tasks:
+        submit(t)
     bar = tqdm(total=sum(len(t) for t in tasks), unit="point", disable=not progress, file=sys.stderr)
     last_table = time.monotonic()
     try:
-        for fut in futures:
-            task = pending.pop(fut)
+        while pending:
             try:
-                results = fut.result()
-            except Exception as exc:  # noqa: BLE001  (KilledWorker and the like)
-                if len(task) > 1:  # find the point at fault: run each alone
-                    for p in task:
-                        futures.add(submit([p]))
-                    continue
-                results = [_error_result(_payload(task[0]), f"the task failed: {_one_line(exc)}", None)]
-            for p, result in zip(task, results):
-                store_result(out, p, result)
-            bar.update(len(task))
+                done = wait(list(pending), timeout=2.0, return_when="FIRST_COMPLETED").done
+            except TimeoutError:
+                done = set()
+            for fut in done:
+                task = pending.pop(fut)
+                started.pop(fut.key, None)
+                results = _task_results(fut, task, submit)
+                if results is not None:
+                    for p, result in zip(task, results):
+                        store_result(folder, p, result)
+                    bar.update(len(task))
+            for fut, task, worker in _overdue(client, pending, started, point_timeout):
+                pending.pop(fut)
+                fut.cancel()
+                message = f"timed out: still running after {point_timeout:g} s per point (--point-timeout)"
+                for p in task:
+                    store_result(folder, p, _error_result(_payload(p), message, worker))
+                bar.update(len(task))
+                with contextlib.suppress(Exception):  # a worker without a nanny cannot restart: it is left
+                    client.restart_workers([worker], raise_for_error=False)
             if time.monotonic() - last_table > 5.0:
-                write_table(out, sweep)
+                write_table(folder, sweep)
                 last_table = time.monotonic()
     finally:
         bar.close()
+
+
+def _task_results(fut, task, submit):
+    """The results of a finished task; None when it failed as a whole and its points were
+    resubmitted one by one (to find the point at fault)."""
+    try:
+        return fut.result()
+    except Exception as exc:  # noqa: BLE001  (KilledWorker and the like)
+        if len(task) > 1:
+            for p in task:
+                submit([p])
+            return None
+        return [_error_result(_payload(task[0]), f"the task failed: {_one_line(exc)}", None)]
+
+
+def _overdue(client, pending: dict, started: dict, point_timeout: float) -> list:
+    """(future, task, worker) of the tasks running past their time. A task's clock starts when the
+    scheduler first shows it processing on a worker (queued tasks are not charged)."""
+    now = time.monotonic()
+    try:
+        processing = client.processing()
+    except Exception:  # noqa: BLE001  (a scheduler that does not answer: checked again next tick)
+        return []
+    where = {key: worker for worker, keys in processing.items() for key in keys}
+    overdue = []
+    for fut, task in pending.items():
+        if fut.key in where:
+            began = started.setdefault(fut.key, (now, where[fut.key]))
+            if now - began[0] > point_timeout * len(task):
+                overdue.append((fut, task, began[1]))
+    return overdue
 
 
 # --- CLI ------------------------------------------------------------------------------------
@@ -453,6 +567,9 @@ def add_parser(sub):
                         f"{sweep_file.DEFAULT_ROLLOUTS})")
     p.add_argument("--batch", type=int, default=None,
                    help=f"problems per task solved together by es.solve_many (default 1: one by one; e.g. {DEFAULT_BATCH})")
+    p.add_argument("--point-timeout", type=float, default=DEFAULT_POINT_TIMEOUT, metavar="SECONDS",
+                   help=f"a point still running after this is recorded as timed out and its worker restarted "
+                        f"(default {DEFAULT_POINT_TIMEOUT:g})")
     p.add_argument("--retry-failed", action="store_true", help="run again the points recorded with an error")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -463,9 +580,14 @@ def main(args) -> int:
             value = getattr(args, name)
             if value is not None and value < 1:
                 raise ValueError(f"--{name}: must be >= 1, got {value}")
+        if args.workers is not None:
+            check_workers(args.workers)
+        if not args.point_timeout > 0 or not math.isfinite(args.point_timeout):
+            raise ValueError(f"--point-timeout: must be a finite number of seconds > 0, got {args.point_timeout}")
         sweep = sweep_file.load(args.file, rollouts=args.rollouts)
         summary = run_sweep(sweep, args.out, workers=args.workers, scheduler=args.scheduler, batch=args.batch,
-                            retry_failed=args.retry_failed, progress=not args.no_progress)
+                            retry_failed=args.retry_failed, progress=not args.no_progress,
+                            point_timeout=args.point_timeout)
     except (ValueError, OSError) as exc:  # SweepFileError and ProblemFileError are ValueErrors
         print(f"error: {exc}", file=sys.stderr)
         return 2

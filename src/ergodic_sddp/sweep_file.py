@@ -31,10 +31,14 @@ import dataclasses
 import hashlib
 import itertools
 import json
+import math
 import tomllib
 from pathlib import Path
 
 from . import problem_file
+from .problem_schema import input_files, library
+from .sizes import check_rollouts, check_sweep_points
+from .store import StoreError, regular_file
 
 TOP_KEYS = ("base", "mode", "montecarlo", "sweep")
 MODES = ("grid", "list")
@@ -55,10 +59,11 @@ class Point:
     raw: dict             # the merged problem-file dictionary
     rollouts: int
     seed: int
+    inputs: str = ""      # hash of the content of the files the problem reads (input_digest)
 
     @property
     def key(self) -> str:
-        return point_key(self.raw, self.rollouts, self.seed)
+        return point_key(self.raw, self.rollouts, self.seed, self.inputs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,11 +80,29 @@ class Sweep:
         return self.base_path.parent
 
 
-def point_key(raw: dict, rollouts: int, seed: int) -> str:
-    """A 16-hex-digit hash of the canonical JSON of the point's problem, rollouts and seed."""
-    text = json.dumps({"problem": raw, "rollouts": rollouts, "seed": seed}, sort_keys=True,
-                      separators=(",", ":"), allow_nan=False)
+def point_key(raw: dict, rollouts: int, seed: int, inputs: str = "") -> str:
+    """A 16-hex-digit hash of the canonical JSON of the point's problem, rollouts and seed, and of
+    ``inputs``, the hash of the files the problem reads (:func:`input_digest`; none: left out)."""
+    data = {"problem": raw, "rollouts": rollouts, "seed": seed, **({"inputs": inputs} if inputs else {})}
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def input_digest(raw: dict, base_dir: Path, cache: dict | None = None) -> str:
+    """A hash of the names and content of every file the problem reads (the density's picture
+    or array, user model modules: :func:`problem_schema.input_files`); "" when it reads none.
+    A file that cannot be read enters by name only (building the problem reports it)."""
+    cache = {} if cache is None else cache
+    h = hashlib.sha256()
+    files = input_files(raw, base_dir)
+    for path in files:
+        if path not in cache:
+            try:
+                cache[path] = hashlib.sha256(regular_file(path).read_bytes()).hexdigest()
+            except (OSError, ValueError):
+                cache[path] = "unreadable"
+        h.update(f"{path}\0{cache[path]}\0".encode())
+    return h.hexdigest()[:16] if files else ""
 
 
 def _err(key: str, msg: str) -> SweepFileError:
@@ -139,9 +162,11 @@ def _check_montecarlo(key: str, value) -> int:
 
 def _read_toml(path: Path, what: str) -> dict:
     try:
-        text = path.read_text()
-    except OSError as exc:
-        raise _err(what, f"cannot read {path} ({exc.strerror})") from None
+        text = regular_file(path).read_text()
+    except StoreError as exc:
+        raise _err(what, str(exc)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise _err(what, f"cannot read {path} ({getattr(exc, 'strerror', None) or exc})") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -169,7 +194,7 @@ def parse(data: dict, folder: Path, path: Path | None = None, rollouts: int | No
         raise _err("mode", f'must be "grid" or "list", got {mode!r}')
     defaults = _montecarlo_defaults(data.get("montecarlo", {}), rollouts)
     axes = _axes(data.get("sweep"), mode)
-    sweep = Sweep(path, base_path, base_raw, mode, axes, _points(base_raw, axes, mode, defaults))
+    sweep = Sweep(path, base_path, base_raw, mode, axes, _points(base_raw, axes, mode, defaults, base_path.parent))
     _validate(sweep)
     return sweep
 
@@ -217,10 +242,13 @@ def _axes(table, mode: str) -> dict:
     return axes
 
 
-def _points(base_raw: dict, axes: dict, mode: str, defaults: dict) -> list:
+def _points(base_raw: dict, axes: dict, mode: str, defaults: dict, base_dir: Path) -> list:
     names = list(axes)
+    sizes = [len(v) for v in axes.values()]
+    count = math.prod(sizes) if mode == "grid" else sizes[0]
+    check_sweep_points(count, " x ".join(map(str, sizes)) + " values" if mode == "grid" else f"{count} values")
     combos = itertools.product(*axes.values()) if mode == "grid" else zip(*axes.values())
-    points = []
+    points, files = [], {}
     for index, combo in enumerate(combos):
         raw = copy.deepcopy(base_raw)
         mc = dict(defaults)
@@ -229,7 +257,8 @@ def _points(base_raw: dict, axes: dict, mode: str, defaults: dict) -> list:
                 mc[name.split(".", 1)[1]] = value
             else:
                 set_key(raw, name, copy.deepcopy(value))
-        points.append(Point(index, dict(zip(names, combo)), raw, mc["rollouts"], mc["seed"]))
+        points.append(Point(index, dict(zip(names, combo)), raw, mc["rollouts"], mc["seed"],
+                            input_digest(raw, base_dir, files)))
     return points
 
 
@@ -253,10 +282,13 @@ def _validate(sweep: Sweep) -> None:
                                 f"({_describe(p.values)})")
         keys[p.key] = p.index
     built = set()
+    most = max(sweep.points, key=lambda p: p.rollouts)
     for i in _cross_indices(sweep.axes, sweep.mode):
         problem = point_key(sweep.points[i].raw, 0, 0)
         if problem not in built:  # points that differ only in montecarlo.* are one problem
-            check_point(sweep.points[i], sweep.base_dir)
+            prob = check_point(sweep.points[i], sweep.base_dir).problem
+            library("montecarlo", lambda: check_rollouts(most.rollouts, prob.horizon, prob.state_dim,
+                                                         prob.control_dim, option="rollouts"))
             built.add(problem)
 
 

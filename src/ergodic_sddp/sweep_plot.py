@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from . import plots
+from .store import checked_path, read_json, read_npz
 from .sweep import load_record
 
 NOT_PLOTTED = ("solver.method",)
@@ -47,10 +48,9 @@ def _band(out: Path, records: list, which: str):
     """(line, low, high) of the pooled rollouts, or of the nominal values without rollouts."""
     pooled = []
     for rec in records:
-        path = out / "points" / f"{rec['key']}.npz"
+        path = checked_path(out, f"points/{rec['key']}.npz", "dir")
         if rec["row"]["rollouts"] and path.exists():
-            with np.load(path) as d:
-                pooled.append(d[f"mc_{which}"])
+            pooled.append(read_npz(path, (f"mc_{which}",))[f"mc_{which}"])
     if pooled:
         s = plots.box_stats(np.concatenate(pooled))
         return s["med"], s["q1"], s["q3"], True
@@ -62,7 +62,10 @@ def sweep_figure(out) -> list[Path]:
     """Draw DIR/sweep.png|pdf from the sweep folder ``out``."""
     import matplotlib.pyplot as plt
     out = Path(out)
-    manifest = json.loads((out / "sweep.json").read_text())
+    manifest = read_json(checked_path(out, "sweep.json", "dir"))
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("axes"), dict) or \
+            not isinstance(manifest.get("points"), list):
+        raise ValueError(f"dir: {out / 'sweep.json'} is not a sweep manifest (it needs axes and points)")
     plotted = _plotted_axes(manifest["axes"])
     if not plotted:
         raise ValueError(f"dir: the sweep in {out} has no axis to plot against (only solver.method / montecarlo.*)")

@@ -31,6 +31,12 @@ def _first_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
 
 
+def _exit_or_line(exc: BaseException) -> str:
+    if isinstance(exc, SystemExit):  # sys.exit() in a model would end ergodic-sddp without a word
+        return f"SystemExit (it called sys.exit({exc.code!r}); a model must return a system, not exit)"
+    return _first_line(exc)
+
+
 def builtin(d: dict, key: str, sigma: float, reading: str):
     """A built-in model from its table ``d`` (``key``: where the table is, for messages).
 
@@ -71,13 +77,19 @@ def import_function(model: str, base: Path):
     """``module:function`` imported with ``base`` (the problem file's folder) first on sys.path."""
     module_name, _, func_name = model.partition(":")
     folder = str(Path(base).resolve())
+    top = module_name.split(".")[0]
+    if top in sys.stdlib_module_names or top in sys.builtin_module_names:
+        # Python imports its own module of that name (often already loaded), never the user's file
+        mine = [p.name for p in (Path(folder) / f"{top}.py", Path(folder) / top) if p.exists()]
+        raise err("dynamics.model", f"{top!r} is the name of a Python standard module, which is what would be "
+                                    f"imported{' instead of your ' + mine[0] if mine else ''}; rename your module")
     added = folder not in sys.path
     if added:
         sys.path.insert(0, folder)
     try:
         module = importlib.import_module(module_name)
-    except Exception as exc:  # ImportError, SyntaxError, or whatever the module raises at import
-        raise err("dynamics.model", f"cannot import {module_name!r} for {model!r} ({_first_line(exc)})") from None
+    except (Exception, SystemExit) as exc:  # ImportError, SyntaxError, sys.exit(), whatever the module raises
+        raise err("dynamics.model", f"cannot import {module_name!r} for {model!r} ({_exit_or_line(exc)})") from None
     finally:
         if added:
             sys.path.remove(folder)
@@ -122,8 +134,8 @@ def user_model(d: dict, sigma: float, reading: str, noise_table: dict, base: Pat
     kwargs = _arguments(func, model, d, sigma, reading, noise_table)
     try:
         system = func(**kwargs)
-    except Exception as exc:  # the user's code: one line, no traceback, and never a second call
-        raise err("dynamics.model", f"{model}({', '.join(kwargs)}) raised {_first_line(exc)}") from None
+    except (Exception, SystemExit) as exc:  # the user's code: one line, no traceback, never a second call
+        raise err("dynamics.model", f"{model}({', '.join(kwargs)}) raised {_exit_or_line(exc)}") from None
     if not isinstance(system, StochasticSystem):
         raise err("dynamics.model", f"{model} must return an ergodic_sddp.StochasticSystem, got {type(system).__name__}")
     for key in ("state_dim", "control_dim", "explored"):
