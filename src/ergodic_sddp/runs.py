@@ -29,25 +29,22 @@ from . import plots
 from .basis import FourierBasis
 from .montecarlo import simulate
 from .solver import SolveInterrupted, solve
-from .store import Folder, StoreError, check_fits, copy_file, read_json, read_npz, write_json, write_npz
+from .sizes import check_frames, check_rollouts
+from .store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json,
+                    write_npz)
 
 N_PATHS = 50  # sampled closed-loop paths kept for the figure
 
 
 def check_resources(loaded, rollouts: int) -> None:
-    """Refuse, before any work, a Monte Carlo that would not fit in memory.
-
-    Per rollout ~250 bytes (metric, cost terms and their statistics), plus one batch of up to
-    1000 rollouts' states inside the simulation; a receding-horizon run also keeps every
-    rollout's states and inputs (twice, while they are stacked)."""
+    """Refuse, before any work, a Monte Carlo that would not fit in memory (:func:`sizes.check_rollouts`:
+    the drawn paths' states are kept, and a receding-horizon run keeps every rollout's)."""
     if not rollouts:
         return
     prob = loaded.problem
-    N, n, p = prob.horizon, prob.state_dim, prob.control_dim
-    need = rollouts * 250.0 + min(rollouts, 1000) * (N + 1) * (n + p) * 8 * 2 + N_PATHS * (N + 1) * n * 8
-    if loaded.receding and "replan_every" in loaded.receding:
-        need += rollouts * ((N + 1) * prob.sensor_dim + N * p) * 8 * 2
-    check_fits("--rollouts", memory=need)
+    receding = bool(loaded.receding and "replan_every" in loaded.receding)
+    check_rollouts(rollouts, prob.horizon, prob.state_dim, prob.control_dim,
+                   keep_states=N_PATHS + (rollouts if receding else 0))
 
 
 def metric_line(stats) -> str:
@@ -169,14 +166,49 @@ def draw(out: Path) -> list[Path]:
     return written
 
 
+def _figure_data(out: Path, names=("x", "u", "t")):
+    """figure.json and the solution's arrays, checked: a tampered or damaged folder is one line
+    naming the file and field, never a figure of meaningless data."""
+    path = checked_path(out, "figure.json", "dir")
+    info = read_json(path)
+    sol = read_npz(checked_path(out, "solution.npz", "dir"), names)
+    bad = lambda field, why: StoreError(f"{path}: {field}: {why}; run solve again")
+    if not isinstance(info, dict) or any(k not in info for k in ("lengths", "K", "dim", "explored", "sensor_dim")):
+        raise bad("keys", "needs lengths, K, dim, explored and sensor_dim")
+    x = sol["x"]
+    if x.ndim != 2 or x.dtype.kind != "f" or not np.isfinite(x).all() or sol["t"].shape != (x.shape[0],):
+        raise StoreError(f"{out / 'solution.npz'}: x must be finite (N+1, n) numbers with t beside it; run solve again")
+    ints = lambda v: isinstance(v, int) and not isinstance(v, bool)
+    lengths = info["lengths"]
+    if not isinstance(lengths, list) or not lengths or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                                and 0 < v < float("inf") for v in lengths):
+        raise bad("lengths", f"expected positive finite side lengths, got {str(lengths)[:60]}")
+    if not ints(info["dim"]) or info["dim"] != len(lengths):
+        raise bad("dim", f"expected {len(lengths)} (one per side length), got {info['dim']!r}")
+    if not ints(info["sensor_dim"]) or not 1 <= info["sensor_dim"] <= x.shape[1]:
+        raise bad("sensor_dim", f"expected an integer in [1, {x.shape[1]}], got {info['sensor_dim']!r}")
+    groups = info["explored"]
+    if not isinstance(groups, list) or not groups or not all(
+            isinstance(g, list) and g and all(ints(i) and 0 <= i < x.shape[1] for i in g) for g in groups):
+        raise bad("explored", f"expected lists of state indices in [0, {x.shape[1] - 1}]")
+    return info, sol
+
+
+def _density_grid(out: Path) -> np.ndarray:
+    grid = read_npz(checked_path(out, "density.npz", "dir"), ("grid",))["grid"]
+    if grid.ndim != 2 or grid.dtype.kind != "f" or not np.isfinite(grid).all() or grid.min() < 0 or not grid.max() > 0:
+        raise StoreError(f"{out / 'density.npz'}: grid must be a 2-D array of finite numbers >= 0 with some mass; "
+                         "run solve again")
+    return grid
+
+
 def _draw_into(out: Path, files: set) -> list[Path]:
-    info = read_json(out / "figure.json")
-    sol = read_npz(out / "solution.npz", ("x", "u", "t"))
+    info, sol = _figure_data(out)
     x, u, t = sol["x"], sol["u"], sol["t"]
     lengths = np.asarray(info["lengths"])
     groups = [g[:2] for g in info["explored"]]
     ex = groups[0]
-    density = read_npz(out / "density.npz", ("grid",))["grid"] if info["dim"] >= 2 else None
+    density = _density_grid(out) if info["dim"] >= 2 else None
     written = []
     if density is not None:
         named = {"nominal path": x[:, ex]} if len(groups) == 1 else \
@@ -199,12 +231,12 @@ def _draw_into(out: Path, files: set) -> list[Path]:
 
 def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
     """A GIF of the path drawing itself beside the time-averaged distribution from c_k(t)."""
+    check_frames(frames)
     with _open(out) as folder:
-        info = read_json(folder.path / "figure.json")
+        info, sol = _figure_data(folder.path, ("x", "t"))
         if info["dim"] != 2:
             raise ValueError("animate: only 2-D domains can be animated")
-        sol = read_npz(folder.path / "solution.npz", ("x", "t"))
-        density = read_npz(folder.path / "density.npz", ("grid",))["grid"]
+        density = _density_grid(folder.path)
         # figure.json of an older run has no normalization: those were all orthonormal
         basis = FourierBasis(info["lengths"], info["K"], normalization=info.get("normalization", "orthonormal"))
         path = plots.coverage_animation(basis, info["explored"], density, sol["x"], sol["t"],

@@ -369,6 +369,10 @@ class Folder:
             raise StoreError(f"{self.label}: {self.path} was written by another version of ergodic-sddp "
                              f"(store format {m.get('version')}); choose another folder")
         self._manifest = m
+        # refused now, before any work, rather than when the run replaces or removes these files
+        self._removable(m["files"])
+        for name in m["folders"]:
+            checked_path(self.path, name, self.label)
 
     def _remove_stale(self) -> None:
         """Temporary files and staging folders of runs that were killed (never those of a live run),

@@ -38,7 +38,7 @@ from .problem import ErgodicProblem
 from .montecarlo import simulate, summarize
 from .sizes import check_iterations, check_seed
 from .solver import Solution, solve
-from .store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
+from .store import Folder, StoreError, check_fits, checked_path, digest, read_json, read_npz, write_npz
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
@@ -147,6 +147,7 @@ def prepare_directory(out: Path, config: StudyConfig, force: bool) -> Folder:
                     "use another --out or pass --force to discard them")
             folder.remove_all()
         folder.write_json("config.json", cfg)
+        folder.subfolder("cells")  # a real folder of ours: a link in its place is refused before any work
     except BaseException:
         folder.close()
         raise
@@ -449,7 +450,7 @@ def cell_values(out: Path, cells: list[dict], sigma: float) -> dict:
     values = {}
     for cell in cells:
         if cell["sigma"] == sigma and cell["algorithm"] in compare.ALGORITHMS:
-            d = read_npz(Path(out) / cell["file"], compare.QUANTITIES)
+            d = read_npz(checked_path(out, cell["file"], "dir"), compare.QUANTITIES)
             for q in compare.QUANTITIES:
                 values[(cell["algorithm"], q)] = d[q]
     return values
@@ -461,7 +462,7 @@ def write_rollouts_csv(folder: Folder, cells: list[dict]) -> None:
     def write(fh):
         fh.write(b"sigma,algorithm,rollout,metric,cost,diverged\n")
         for cell in cells:
-            d = read_npz(folder.path / cell["file"], ("metric", "cost", "diverged"))
+            d = read_npz(folder.path_of(cell["file"]), ("metric", "cost", "diverged"))
             label = f"{float(cell['sigma']):g},{cell['algorithm']}"
             fh.write("".join(f"{label},{r},{float(m)!r},{float(c)!r},{int(dv)}\n"
                              for r, (m, c, dv) in enumerate(zip(d["metric"].tolist(), d["cost"].tolist(),
@@ -487,9 +488,9 @@ def _draw(folder: Folder) -> list[Path]:
                             for k, v in summary["config"].items() if k in fields})
     metric, cost = {}, {}
     for c in summary["cells"]:
-        d = read_npz(folder.path / c["file"], ("metric", "cost"))
+        d = read_npz(folder.path_of(c["file"]), ("metric", "cost"))
         metric[(c["sigma"], c["algorithm"])], cost[(c["sigma"], c["algorithm"])] = d["metric"], d["cost"]
-    nominal_x = {float(s): load_solution(folder.path / name).x for s, name in summary["nominals"].items()}
+    nominal_x = {float(s): load_solution(folder.path_of(name)).x for s, name in summary["nominals"].items()}
     problem = build_problem(config, 0.0)
     t = np.arange(config.horizon + 1) * config.dt
     written = plots.study_figures(folder.path, metric, cost, nominal_x, t, problem.density.pdf,
