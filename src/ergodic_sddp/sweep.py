@@ -381,11 +381,12 @@ def local_cluster(n_workers: int, dashboard_address=":0", env: dict | None = Non
                             env={**worker_environment(n_workers), **(env or {})})
 
 
-def connect(workers: int | None = None, scheduler: str | None = None):
-    """A Dask client: to ``scheduler`` if given, else to a new LocalCluster of ``workers`` processes."""
+def connect(workers: int | None = None, scheduler: str | None = None, timeout: float = CONNECT_TIMEOUT):
+    """A Dask client: to ``scheduler`` if given (a one-line error when it does not answer within
+    ``timeout`` seconds), else to a new LocalCluster of ``workers`` processes."""
     from distributed import Client
     if scheduler is not None:
-        return _remote_client(scheduler), None
+        return _remote_client(scheduler, timeout), None
     cluster = local_cluster(check_workers(workers or os.cpu_count() or 1))
     return Client(cluster), cluster
 

@@ -1,0 +1,442 @@
+"""Issue 21: no way out of the folder, no unbounded work, no stale or tampered record taken on trust.
+
+Each test reproduces one case of the issue's attack on the code before the fix (it fails there)
+and checks the fixed behaviour: links inside result folders, tampered or hostile solution files,
+inputs that size work past any reason, inputs that block, and records that lie."""
+import json
+import os
+import socket
+import threading
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ergodic_sddp as es
+from ergodic_sddp import store, sweep, sweep_file
+from ergodic_sddp.cli import main
+
+SMALL = """
+[domain]
+lengths = [10.0, 10.0]
+K = 3
+[density]
+type = "gaussian"
+mean = [5.0, 5.0]
+cov = [[1.0, 0.0], [0.0, 1.0]]
+[dynamics]
+model = "unicycle"
+[noise]
+sigma = 0.2
+[horizon]
+T = 1.0
+dt = 0.5
+[initial]
+x0 = [8.0, 8.0, 0.0, 1.57]
+[solver]
+max_iterations = 2
+"""
+
+
+def one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+@pytest.fixture()
+def victim(tmp_path):
+    """A user's folder V with a file that must survive."""
+    v = tmp_path / "V"
+    v.mkdir()
+    (v / "important.txt").write_text("x")
+    return v
+
+
+def _listing(folder: Path) -> dict:
+    return {p.name: p.read_bytes() for p in folder.iterdir()}
+
+
+# --- 1. links inside result folders ------------------------------------------------------------
+def test_solve_refuses_a_linked_subfolder_named_in_the_manifest(tmp_path, victim, capsys):
+    """`solve --out R` with R/sub -> V and "sub/important.txt" in the manifest deleted V's file."""
+    problem = tmp_path / "p.toml"
+    problem.write_text(SMALL)
+    out = tmp_path / "R"
+    with store.Folder.open(out, "solve") as folder:
+        folder.write_json("summary.json", {})
+    (out / "sub").symlink_to(victim)
+    m = json.loads((out / "manifest.json").read_text())
+    m["files"].append("sub/important.txt")
+    (out / "manifest.json").write_text(json.dumps(m))
+    assert main(["solve", str(problem), "--out", str(out), "--no-progress"]) == 2
+    err = one_line_error(capsys)
+    assert "symbolic link" in err and str(out / "sub") in err
+    assert _listing(victim) == {"important.txt": b"x"}
+
+
+def test_study_refuses_cells_linked_elsewhere(tmp_path, victim, capsys):
+    """`reproduce --force` emptied V through cells/ -> V; without the manifest entry it wrote cells into V."""
+    out = tmp_path / "R"
+    store.Folder.open(out, "study").close()
+    (out / "cells").symlink_to(victim)
+    args = ["reproduce", "--out", str(out), "--sigmas", "0", "--rollouts", "4", "--dt", "0.5",
+            "--max-iterations", "2", "--no-progress"]
+    assert main(args) == 2  # no manifest entry: the cells would have been written into V
+    assert "symbolic link" in one_line_error(capsys)
+    m = json.loads((out / "manifest.json").read_text())
+    m["files"] += ["cells/important.txt", "config.json"]
+    (out / "manifest.json").write_text(json.dumps(m))
+    (out / "config.json").write_text('{"study": {"other": true}}')
+    assert main([*args, "--force"]) == 2
+    assert "symbolic link" in one_line_error(capsys)
+    assert _listing(victim) == {"important.txt": b"x"}
+
+
+def test_sweep_refuses_points_linked_elsewhere(tmp_path, victim):
+    """A sweep whose points/ -> V wrote the point files into V and adopted V's files."""
+    (tmp_path / "base.toml").write_text(SMALL)
+    (tmp_path / "s.toml").write_text('base = "base.toml"\n[montecarlo]\nrollouts = 0\n[sweep]\n"noise.sigma" = [0.1]\n')
+    (victim / "user_notes.txt").write_text("mine")
+    out = tmp_path / "R"
+    store.Folder.open(out, "sweep").close()  # an earlier sweep's folder
+    (out / "points").symlink_to(victim)
+    with pytest.raises(store.StoreError, match="symbolic link"):
+        sweep.run_sweep(sweep_file.load(tmp_path / "s.toml"), out, workers=1, progress=False, log=lambda m: None)
+    assert sorted(_listing(victim)) == ["important.txt", "user_notes.txt"]
+    assert json.loads((out / "manifest.json").read_text())["files"] == []
+
+
+def test_folder_checks_every_component_and_records_its_folders(tmp_path, victim):
+    with store.Folder.open(tmp_path / "R", "study") as folder:
+        folder.write_json("cells/a/one.json", 1)
+        assert folder.folders == ["cells", "cells/a"] and folder.files == ["cells/a/one.json"]
+        (folder.path / "cells" / "b").symlink_to(victim)
+        for act in (lambda: folder.write_json("cells/b/x.json", 1), lambda: folder.path_of("cells/b/important.txt"),
+                    lambda: folder.subfolder("cells/b"), lambda: folder.path_of("../V/important.txt")):
+            with pytest.raises(store.StoreError):
+                act()
+        (folder.path / "cells" / "a" / "two.json").symlink_to(victim / "important.txt")
+        with pytest.raises(store.StoreError, match="symbolic link"):
+            folder.path_of("cells/a/two.json")  # read through a link: refused
+        folder.record("cells/b/important.txt")
+        with pytest.raises(store.StoreError, match="symbolic link"):
+            folder.remove_all()  # checked before anything is removed
+        assert (folder.path / "cells" / "a" / "one.json").exists()
+    assert _listing(victim) == {"important.txt": b"x"}
+
+
+# --- 2. solution files -------------------------------------------------------------------------
+def _solution(N=4, n=3, p=2, **change):
+    from ergodic_sddp.solver import IterationRecord, Status
+    rng = np.random.default_rng(0)
+    fields = dict(x=rng.normal(size=(N + 1, n)), u=rng.normal(size=(N, p)), K=rng.normal(size=(N, p, n)),
+                  cost=1.5, expected_cost=1.7, iterations=2, converged=True, status="converged",
+                  history=[IterationRecord(i, 1.0, 1.0, 1.1, 0.1, 1.0, 1e-6, True) for i in (1, 2)],
+                  method="sddp", solve_seconds=0.1, result=Status.CONVERGED)
+    fields.update(change)
+    return es.Solution(**fields)
+
+
+def _tampered(tmp_path, **arrays) -> Path:
+    """A valid solution file with some arrays replaced (None: removed)."""
+    from ergodic_sddp.solution_io import solution_arrays
+    data = solution_arrays(_solution())
+    for k, v in arrays.items():
+        if v is None:
+            data.pop(k)
+        else:
+            data[k] = np.asarray(v)
+    path = tmp_path / "s.npz"
+    np.savez(path, **data)
+    return path
+
+
+def test_a_valid_solution_round_trips(tmp_path):
+    path = tmp_path / "ok.npz"
+    _solution().save(path)
+    back = es.load_solution(path)
+    np.testing.assert_array_equal(back.K, _solution().K)
+    assert back.converged is True and back.history[1].iteration == 2
+
+
+@pytest.mark.parametrize("name, value, field", [
+    ("x", np.zeros(5), "x"), ("x", np.array(1.0), "x"), ("x", np.ones((5, 3), bool), "x"),
+    ("x", np.ones((5, 3), complex), "x"), ("x", np.array(["2020-01-01"] * 15, "datetime64[D]").reshape(5, 3), "x"),
+    ("x", np.full((5, 3), np.nan), "x"), ("u", np.full((4, 2), np.inf), "u"),
+    ("K", np.zeros((3, 2, 3)), "K"), ("u", np.zeros((20, 2)), "u"),
+    ("converged", np.array("False"), "converged"), ("iterations", np.array(True), "iterations"),
+    ("history.cost", np.array(["1.0", "2.0"]), "history.cost"), ("history.length", np.array(10**9), "history"),
+    ("format", np.array("ergodic_sddp.solution/99"), "format"), ("result", np.array(77), "result"),
+    ("method", np.array("magic"), "method"),
+])
+def test_load_solution_refuses_each_tampered_field(tmp_path, name, value, field):
+    with pytest.raises(ValueError, match=f"s.npz: {field}"):
+        es.load_solution(_tampered(tmp_path, **{name: value}))
+
+
+@pytest.mark.parametrize("make", ["truncated", "npy", "text", "zip_of_text"])
+def test_damaged_or_foreign_files_are_value_errors(tmp_path, make):
+    path = tmp_path / "bad.npz"
+    if make == "truncated":
+        _solution().save(path)
+        path.write_bytes(path.read_bytes()[:300])
+    elif make == "npy":
+        np.save(tmp_path / "bad.npy", np.zeros(3))
+        (tmp_path / "bad.npy").rename(path)
+    elif make == "text":
+        path.write_text("hello")
+    else:
+        with zipfile.ZipFile(path, "w") as z:
+            z.writestr("x.npy", "not an array")
+    with pytest.raises(ValueError):
+        es.load_solution(path)
+
+
+def test_a_decompression_bomb_is_refused_before_inflating(tmp_path):
+    """An .npz whose x inflates ~1000x (8 MB -> 8 GiB in the issue; 256 MiB here) was inflated."""
+    path = tmp_path / "bomb.npz"
+    np.savez_compressed(path, x=np.zeros((2**25, 1)), u=np.zeros((1, 1)), K=np.zeros((1, 1, 1)))
+    assert path.stat().st_size < 2**20
+    with pytest.raises(ValueError, match="would inflate from .* to 256.0 MiB"):
+        es.load_solution(path)
+
+
+def test_a_header_larger_than_its_member_is_refused(tmp_path):
+    path = tmp_path / "liar.npz"
+    import io
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "<f8", "fortran_order": False, "shape": (10**9, 3)})
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("x.npy", buf.getvalue() + b"\0" * 64)
+    with pytest.raises(ValueError, match="declares 22.4 GiB"):
+        es.load_solution(path)
+
+
+def test_fifo_inputs_are_refused_without_blocking(tmp_path):
+    fifo = tmp_path / "pipe.npz"
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError, match="FIFO"):
+        es.load_solution(fifo)
+    problem = tmp_path / "p.toml"
+    os.mkfifo(problem)
+    from ergodic_sddp import problem_file
+    with pytest.raises(ValueError, match="FIFO"):
+        problem_file.load(problem)
+    image = tmp_path / "map.png"
+    os.mkfifo(image)
+    text = SMALL.replace('type = "gaussian"\nmean = [5.0, 5.0]\ncov = [[1.0, 0.0], [0.0, 1.0]]',
+                         'type = "image"\nfile = "map.png"')
+    (tmp_path / "q.toml").write_text(text)
+    with pytest.raises(ValueError, match="density.file: .*FIFO"):
+        problem_file.load(tmp_path / "q.toml")
+
+
+# --- the policy, float64 and seeds --------------------------------------------------------------
+@pytest.fixture(scope="module")
+def lq():
+    import tomllib
+    from ergodic_sddp import problem_file
+    return problem_file.parse(tomllib.loads(SMALL), Path(".")).problem
+
+
+def test_policy_refuses_meaningless_solutions_and_inputs(lq):
+    N, n, p = lq.horizon, lq.state_dim, lq.control_dim
+    good = _solution(N, n, p)
+    with pytest.raises(ValueError, match="solution.x"):
+        es.Policy(_solution(N, n, p, x=np.full((N + 1, n), np.nan)), lq)
+    with pytest.raises(ValueError, match="solution.u"):
+        es.Policy(_solution(N, n, p, u=np.zeros((N, p + 1))), lq)
+    policy = es.Policy(good, lq)
+    s = lq.sensor_dim
+    with pytest.raises(TypeError, match="t:"):
+        policy("0", np.zeros(s))
+    with pytest.raises(TypeError, match="x_measured"):
+        policy(0, np.zeros(s) + 1j)
+    with pytest.raises(ValueError, match="sol.K"):
+        es.simulate(lq, _solution(N, n, p, K=np.full((N, p, n), np.inf)), 2)
+
+
+def test_float64_is_required_by_policy_simulate_and_rollout(lq):
+    import jax
+    N, n, p = lq.horizon, lq.state_dim, lq.control_dim
+    sol = _solution(N, n, p)
+    jax.config.update("jax_enable_x64", False)
+    try:
+        for call in (lambda: es.Policy(sol, lq), lambda: es.simulate(lq, sol, 2), lambda: es.rollout(lq, sol.u)):
+            with pytest.raises(RuntimeError, match="jax_enable_x64 is off"):
+                call()
+    finally:
+        jax.config.update("jax_enable_x64", True)
+
+
+def test_seeds_are_range_checked(lq):
+    sol = _solution(lq.horizon, lq.state_dim, lq.control_dim)
+    with pytest.raises(ValueError, match=r"seed: must be an integer in \[-2\*\*63"):
+        es.simulate(lq, sol, 2, seed=2**70)
+
+
+# --- 3. every input that sizes work is bounded before the work ----------------------------------
+def test_fourier_basis_refuses_a_huge_K_from_the_api():
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match="K: the solver would need at least .* GiB"):
+        es.FourierBasis([10.0, 10.0], K=10**5)
+    assert time.perf_counter() - start < 5  # refused before enumerating 10^10 indices
+
+
+def test_max_iterations_is_bounded_with_an_estimate(lq, tmp_path, capsys):
+    with pytest.raises(ValueError, match=r"max_iterations: 100000000 is more than .* \(its history alone would need"):
+        es.solve(lq, np.zeros((lq.horizon, lq.control_dim)), max_iterations=10**8)
+    problem = tmp_path / "p.toml"
+    problem.write_text(SMALL.replace("max_iterations = 2", f"max_iterations = {2**63 - 1}"))
+    assert main(["solve", str(problem), "--out", str(tmp_path / "o")]) == 2
+    assert "solver.max_iterations: 9223372036854775807 is more than" in one_line_error(capsys)
+
+
+def _sweep_file(tmp_path, axes: str, montecarlo="rollouts = 0") -> Path:
+    (tmp_path / "base.toml").write_text(SMALL)
+    path = tmp_path / "s.toml"
+    path.write_text(f'base = "base.toml"\n[montecarlo]\n{montecarlo}\n[sweep]\n{axes}\n')
+    return path
+
+
+def test_a_huge_grid_is_refused_before_enumerating(tmp_path):
+    axes = "\n".join(f'"cost.{k}" = {[1 + i / 100 for i in range(100)]}' for k in ("q", "qf", "boundary")) + \
+        "\n" + "\n".join(f'"noise.sigma{i}" = {list(range(100))}' for i in range(3))
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match=r"100 x 100 x 100 x 100 x 100 x 100 values makes 1e\+12 points"):
+        sweep_file.load(_sweep_file(tmp_path, axes))
+    assert time.perf_counter() - start < 5
+
+
+def test_sweep_rollouts_are_bounded_as_in_solve(tmp_path):
+    with pytest.raises(ValueError, match=r"rollouts: 1000000000000 rollouts of 2 steps would need about .* GiB"):
+        sweep_file.load(_sweep_file(tmp_path, '"noise.sigma" = [0.1]', "rollouts = 1000000000000"))
+
+
+def test_sweep_workers_and_empty_scheduler_are_refused(tmp_path, capsys):
+    path = _sweep_file(tmp_path, '"noise.sigma" = [0.1]')
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--workers", "1000"]) == 2
+    assert "--workers: 1000 worker processes on" in one_line_error(capsys)
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--scheduler", ""]) == 2
+    assert "--scheduler: empty address" in one_line_error(capsys)
+
+
+def test_animate_frames_are_bounded(tmp_path, capsys):
+    assert main(["animate", str(tmp_path), "--frames", "1000000"]) == 2
+    assert "--frames: 1000000 frames is more than" in one_line_error(capsys)
+
+
+# --- 4. nothing blocks forever -------------------------------------------------------------------
+def test_a_scheduler_that_does_not_speak_dask_errors_in_time():
+    """A plain HTTP-like server accepts the connection and never answers the handshake."""
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    accepted = []
+    threading.Thread(target=lambda: accepted.append(server.accept()), daemon=True).start()
+    start = time.perf_counter()
+    try:
+        with pytest.raises(ValueError, match="--scheduler: no Dask scheduler answered"):
+            sweep.connect(scheduler=f"tcp://127.0.0.1:{server.getsockname()[1]}", timeout=2.0)
+    finally:
+        server.close()
+    assert time.perf_counter() - start < 10
+
+
+# --- 5. records carry what produced them -----------------------------------------------------------
+def test_point_keys_hash_the_files_the_problem_reads(tmp_path):
+    """Replacing the image a sweep's base names kept the old points ("6 finished before, 0 to run")."""
+    np.save(tmp_path / "map.npy", np.ones((8, 8)))
+    (tmp_path / "base.toml").write_text(SMALL.replace(
+        'type = "gaussian"\nmean = [5.0, 5.0]\ncov = [[1.0, 0.0], [0.0, 1.0]]', 'type = "image"\nfile = "map.npy"'))
+    path = tmp_path / "s.toml"
+    path.write_text('base = "base.toml"\n[montecarlo]\nrollouts = 0\n[sweep]\n"noise.sigma" = [0.1, 0.2]\n')
+    before = [p.key for p in sweep_file.load(path).points]
+    assert before == [p.key for p in sweep_file.load(path).points]
+    grid = np.ones((8, 8))
+    grid[0, 0] = 5.0
+    np.save(tmp_path / "map.npy", grid)
+    after = [p.key for p in sweep_file.load(path).points]
+    assert not set(before) & set(after)
+
+
+def test_point_keys_hash_user_model_modules(tmp_path):
+    (tmp_path / "robots_h21.py").write_text("import ergodic_sddp as es\ndef bot(sigma=0.0, noise='brownian'):\n"
+                                            "    return es.unicycle(sigma, noise=noise)\n")
+    raw = {"dynamics": {"model": "robots_h21:bot"}}
+    first = sweep_file.input_digest(raw, tmp_path)
+    (tmp_path / "robots_h21.py").write_text((tmp_path / "robots_h21.py").read_text() + "# changed\n")
+    assert first and sweep_file.input_digest(raw, tmp_path) != first
+
+
+def _point(sigma):
+    return sweep_file.Point(0, {"noise.sigma": sigma}, {"noise": {"sigma": sigma}}, 0, 0)
+
+
+def _store(folder, point):
+    row = {c: None for c in sweep.RESULT_COLUMNS}
+    row.update(point=point.key, status="converged", rollouts=0, nominal_cost=point.values["noise.sigma"])
+    arrays = {"x": np.zeros((3, 2)), "u": np.zeros((2, 1)), "K": np.zeros((2, 1, 2))}
+    sweep.store_result(folder, point, {"row": row, "arrays": arrays})
+
+
+def test_records_that_lie_or_are_damaged_are_recomputed(tmp_path):
+    a, b, c, d = (_point(s) for s in (0.1, 0.2, 0.3, 0.4))
+    with store.Folder.open(tmp_path / "R", "sweep") as folder:
+        for p in (a, b, c, d):
+            _store(folder, p)
+    points = tmp_path / "R" / "points"
+    (points / f"{b.key}.json").write_bytes((points / f"{a.key}.json").read_bytes())  # A's record over B's
+    npz = points / f"{c.key}.npz"
+    npz.write_bytes(npz.read_bytes()[:100])                                          # truncated arrays
+    (points / f"{d.key}.json").write_text('{"key": "%s"}' % d.key)                   # a record without row
+    said = []
+    done = sweep.finished(tmp_path / "R", [a, b, c, d], log=said.append)
+    assert done == {a.key}
+    assert any(f"{b.key}.json: holds the record of point {a.key!r}" in m for m in said)
+    assert any(f"{c.key}.npz: missing or damaged" in m for m in said)
+    assert any(f"{d.key}.json: not a point record" in m for m in said)
+
+
+def test_a_key_that_is_not_a_hash_is_refused(tmp_path):
+    with pytest.raises(store.StoreError, match="is not a point hash"):
+        sweep.load_record(tmp_path, "../../etc/evil")
+
+
+# --- 6. user models and images ---------------------------------------------------------------------
+def test_a_user_model_that_exits_is_one_line(tmp_path, capsys):
+    (tmp_path / "quitter_h21.py").write_text("import sys\ndef bot(sigma=0.0):\n    sys.exit(0)\n")
+    text = SMALL.replace('model = "unicycle"', 'model = "quitter_h21:bot"\nstate_dim = 4\ncontrol_dim = 2\n'
+                                               'explored = [0, 1]')
+    (tmp_path / "p.toml").write_text(text)
+    assert main(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "o")]) == 2
+    assert "dynamics.model: quitter_h21:bot(sigma) raised SystemExit (it called sys.exit(0)" in one_line_error(capsys)
+
+
+def test_a_user_module_named_like_the_standard_library_is_named(tmp_path, capsys):
+    (tmp_path / "json.py").write_text("def bot(sigma=0.0):\n    pass\n")
+    text = SMALL.replace('model = "unicycle"', 'model = "json:bot"\nstate_dim = 4\ncontrol_dim = 2\nexplored = [0, 1]')
+    (tmp_path / "p.toml").write_text(text)
+    assert main(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "o")]) == 2
+    assert "'json' is the name of a Python standard module" in one_line_error(capsys)
+
+
+def test_complex_arrays_are_refused_and_exif_orientation_honoured(tmp_path):
+    from PIL import Image
+    from ergodic_sddp.images import load_image
+    np.save(tmp_path / "c.npy", np.ones((4, 4), complex))
+    with pytest.raises(ValueError, match="complex128 values; the map needs real numbers"):
+        load_image(tmp_path / "c.npy", [1.0, 1.0])
+    # a 4 x 2 picture, bright in its top-left pixel, stored with orientation 6 (shown rotated 90 degrees
+    # clockwise): the shown picture is 2 wide and 4 tall, bright at its top right
+    img = Image.new("L", (4, 2), 0)
+    img.putpixel((0, 0), 255)
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    img.save(tmp_path / "o.jpg", exif=exif, quality=100)
+    values = load_image(tmp_path / "o.jpg", [1.0, 1.0])  # values[i_x, i_y], i_y = 0 at the bottom
+    assert values.shape == (2, 4)
+    assert np.unravel_index(values.argmax(), values.shape) == (1, 3)
