@@ -12,7 +12,8 @@ import json
 import time
 from pathlib import Path
 
-from ergodic_sddp import problem_file, runs
+from ergodic_sddp.apps import runs
+from ergodic_sddp.io import problem_file
 
 HERE = Path(__file__).resolve().parent
 

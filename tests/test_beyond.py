@@ -105,11 +105,11 @@ def test_second_team_of_the_same_agents_does_not_recompile():
     u = np.zeros((20, 4))
     with compiled_programs() as first:
         es.rollout(build([0.1, 0.2]), u)
-    assert any("_open_loop" in name for name in first), first
+    assert any("open_loop" in name for name in first), first
     with compiled_programs() as again:
         es.rollout(build([0.1, 0.2]), u)
         es.rollout(build([0.3, 0.0]), u)   # other noise intensities: numbers, not a new program
-    assert not any("_open_loop" in name for name in again), again
+    assert not any("open_loop" in name for name in again), again
     # each agent's own scale still acts on its own noise columns only
     F = np.asarray(build([0.3, 0.0]).system.diffusion_matrix(jnp.ones(8), jnp.ones(4)))
     own = 0.3 * np.asarray(agent(1.0).diffusion(jnp.ones(4), jnp.ones(2)))
@@ -119,11 +119,11 @@ def test_second_team_of_the_same_agents_does_not_recompile():
 
 
 def test_receding_replans_share_one_compilation():
-    from ergodic_sddp import solver
+    from ergodic_sddp.solver import loop
     prob = small_paper(0.3)
     sol = es.solve(prob, paper_guess(120), max_iterations=100)
     es.receding_horizon(prob, sol, replan_every=40, n_rollouts=2, seed=0, max_iterations=5)
-    before = solver._advance_many._cache_size()
+    before = loop.advance_many._cache_size()
     # re-plans over 90, 60 and 30 remaining steps, another batch size would not matter either
     rh, info = es.receding_horizon(prob, sol, replan_every=30, n_rollouts=2, seed=1, max_iterations=5)
-    assert info["replans"] == 6 and solver._advance_many._cache_size() == before
+    assert info["replans"] == 6 and loop.advance_many._cache_size() == before

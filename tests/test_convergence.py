@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import solver
+from ergodic_sddp.solver import driver as solver, loop
 from helpers import paper_guess, paper_problem
 from test_lq import N as LQ_N, make_problem as lq_problem, p as LQ_P, rel, riccati
 
@@ -105,7 +105,7 @@ def test_float32_is_refused():
 def test_interrupt_keeps_the_iterate(monkeypatch):
     prob = paper_problem(sigma=0.3, horizon=60, dt=0.1, K=4)
     calls = []
-    real = solver._advance
+    real = loop.advance
 
     def advance(*args, **kwargs):
         calls.append(1)
@@ -113,7 +113,7 @@ def test_interrupt_keeps_the_iterate(monkeypatch):
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(solver, "_advance", advance)
+    monkeypatch.setattr(loop, "advance", advance)
     with pytest.raises(es.SolveInterrupted) as info:
         es.solve(prob, paper_guess(60), max_iterations=500)
     partial = info.value.solution
@@ -132,7 +132,7 @@ def small_problem(system, x0=(8.0, 8.0, 0.0, np.pi / 2), horizon=60):
 
 
 def compiled_programs():
-    return sum(f._cache_size() for f in (solver._start, solver._advance, solver._final_policy))
+    return sum(f._cache_size() for f in (loop.start, loop.advance, loop.final_policy))
 
 
 def test_second_problem_of_the_same_shape_does_not_recompile():
@@ -162,12 +162,12 @@ def test_solve_many_equals_one_by_one(strategy):
     assert [s.iterations for s in many] == [60, 60, 0] and many[2].result == es.Status.NONFINITE_START
 
 
-@pytest.mark.parametrize("strategy,patched", [("vmap", "_advance_many"), ("loop", "_advance")])
+@pytest.mark.parametrize("strategy,patched", [("vmap", "advance_many"), ("loop", "advance")])
 def test_solve_many_interrupt_returns_every_problem(monkeypatch, strategy, patched):
     """Ctrl-C in a batch: the finished solutions survive and the running ones come back INTERRUPTED."""
     probs = [small_problem(es.unicycle(s)) for s in (0.2, 0.4)]
     guesses = [paper_guess(60)] * 2
-    calls, real = [], getattr(solver, patched)
+    calls, real = [], getattr(loop, patched)
 
     def advance(*args, **kwargs):
         calls.append(1)
@@ -175,7 +175,7 @@ def test_solve_many_interrupt_returns_every_problem(monkeypatch, strategy, patch
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(solver, patched, advance)
+    monkeypatch.setattr(loop, patched, advance)
     with pytest.raises(es.SolveInterrupted) as info:
         es.solve_many(probs, guesses, max_iterations=500, strategy=strategy)
     monkeypatch.undo()

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import ergodic_sddp as es
-from ergodic_sddp.backward import box_qp
+from ergodic_sddp.solver.backward import box_qp
 from helpers import paper_guess, paper_problem
 
 
@@ -106,7 +106,7 @@ def binding(unconstrained):
 def limits_example(dt=0.05):
     """examples/limits_unicycle.toml at a coarser step (N = 200): the same limits bind."""
     from pathlib import Path
-    from ergodic_sddp.problem_file import load
+    from ergodic_sddp.io.problem_file import load
     p = load(Path(__file__).resolve().parents[1] / "examples" / "limits_unicycle.toml").problem
     N = int(round(p.duration / dt))
     return es.ErgodicProblem(p.system, p.basis, p.density, explored=p.explored, q=p.q, qf=p.qf, R=p.R, x0=p.x0,
@@ -117,7 +117,7 @@ def test_sddp_with_binding_limits_converges():
     """With the clamped-gain value Hessian in its noise terms, S-DDP's merit moved with the active
     set and this solve ran to max_iterations (600) without converging; with the free-gain one it
     converges (97 iterations when written)."""
-    from ergodic_sddp.direction import direction
+    from ergodic_sddp.solver.direction import direction
     prob = limits_example()
     lo, hi = (np.asarray(b) for b in prob.control_bounds)
     sol = es.solve(prob, np.tile([0.05, 0.1], (prob.horizon, 1)), max_iterations=600)
@@ -133,7 +133,7 @@ def test_sddp_with_binding_limits_converges():
 def test_free_noise_hessian_is_the_unconstrained_value_hessian(binding):
     """Its recursion never reads the value gradient, so at any nominal it must equal the value
     Hessian of the same problem without limits (an independent pass), in both implementations."""
-    from ergodic_sddp.backward import dense_backward, structured_backward
+    from ergodic_sddp.solver.backward import dense_backward, structured_backward
     prob, limit = binding
     free = small_problem()
     rng = np.random.default_rng(3)

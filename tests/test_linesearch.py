@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ergodic_sddp as es
-from ergodic_sddp import backward, linesearch
+from ergodic_sddp.solver import backward, linesearch
 from helpers import paper_guess, paper_problem
 
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import problem_file
-from ergodic_sddp.cli import main
+from ergodic_sddp.io import problem_file
+from ergodic_sddp.apps.cli import main
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 BASE = tomllib.loads(problem_file.EXAMPLE)
@@ -151,7 +151,7 @@ def reduced(path: Path) -> dict:
 
 @pytest.mark.parametrize("example", sorted(p.name for p in EXAMPLES.glob("*.toml")))
 def test_examples_run_at_reduced_size(example, tmp_path):
-    from ergodic_sddp import runs
+    from ergodic_sddp.apps import runs
     loaded = problem_file.parse(reduced(EXAMPLES / example), EXAMPLES)
     summary = runs.solve_to_directory(loaded, tmp_path / "out", rollouts=16, log=lambda m: None)
     assert np.isfinite(summary["cost"]) and summary["iterations"] >= 1

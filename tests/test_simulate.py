@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp.montecarlo import summarize
+from ergodic_sddp.simulation.montecarlo import summarize
 from helpers import compiled_programs, paper_guess, paper_problem
 
 

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from ergodic_sddp.cli import main
+from ergodic_sddp.apps.cli import main
 
 
 @pytest.mark.slow

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import backward
+from ergodic_sddp.solver import backward
 from helpers import paper_guess, paper_problem
 
 

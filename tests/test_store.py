@@ -1,4 +1,4 @@
-"""Result folders are safe to run, safe to open, and lose nothing (issue 11, items 1-6, 8, 10).
+"""Result folders are safe to run, safe to open, and lose nothing: a folder we did not write is never touched, a killed run resumes bit for bit, a damaged file is one line.
 
 Each test reproduces a way the stores used to fail: deleting foreign files with --force,
 writing through symbolic links, running user code when a folder is opened, mixing files of
@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ergodic_sddp import problem_file
-from ergodic_sddp.cli import main
+from ergodic_sddp.io import problem_file
+from ergodic_sddp.apps.cli import main
 
 TINY = ["--dt", "0.5", "--rollouts", "4", "--max-iterations", "3", "--no-progress"]
 TINY_PROBLEM = problem_file.EXAMPLE.replace("dt = 0.01 ", "dt = 0.5 ").replace("max_iterations = 1000",
@@ -118,7 +118,7 @@ def test_init_force_replaces_a_link(tmp_path):
 
 
 def test_atomic_writers_replace_links(tmp_path):
-    from ergodic_sddp.store import write_json, write_npz
+    from ergodic_sddp.io.store import write_json, write_npz
     victim = tmp_path / "victim"
     victim.write_text("x")
     for name, write in (("a.json", lambda p: write_json(p, {"a": 1})), ("b.npz", lambda p: write_npz(p, a=[1]))):
@@ -176,7 +176,7 @@ def test_resolve_leaves_no_stale_rollouts(problem, tmp_path):
 
 
 def test_failed_solve_keeps_the_previous_result_set(problem, tmp_path, monkeypatch, capsys):
-    from ergodic_sddp import runs
+    from ergodic_sddp.apps import runs
     out = tmp_path / "out"
     assert main(["solve", str(problem), "--out", str(out)]) == 0
     before = tree(out)
@@ -203,7 +203,7 @@ def test_deleted_config_does_not_reuse_cells_of_another_seed(study, tmp_path):
     assert main(["reproduce", "--out", str(clean), *args]) == 0
     a = json.loads((reused / "summary.json").read_text())["cells"]
     b = json.loads((clean / "summary.json").read_text())["cells"]
-    from ergodic_sddp.study import noise_seed
+    from ergodic_sddp.apps.study import noise_seed
     assert [c["seed"] for c in a] == [noise_seed(7, s) for s in (0.0, 0.0, 0.3, 0.3)]
     assert [(c["metric"], c["cost"]) for c in a] == [(c["metric"], c["cost"]) for c in b]
 
@@ -260,7 +260,7 @@ def test_huge_rollouts_are_refused_before_allocating(command, problem, tmp_path,
 
 
 def test_solve_keeps_only_the_drawn_paths_in_memory(problem, tmp_path, monkeypatch):
-    from ergodic_sddp import runs
+    from ergodic_sddp.apps import runs
     calls = []
     real = runs.simulate
 
@@ -329,7 +329,7 @@ def test_damaged_cell_file_is_one_line(study, tmp_path, capsys):
 
 
 def test_unexpected_error_is_one_line_with_a_hint(problem, tmp_path, monkeypatch, capsys):
-    from ergodic_sddp import runs
+    from ergodic_sddp.apps import runs
 
     def crash(*a, **k):
         raise RuntimeError("something nobody foresaw\nsecond line")
@@ -347,14 +347,14 @@ def test_unexpected_error_is_one_line_with_a_hint(problem, tmp_path, monkeypatch
 def test_box_stats_when_most_rollouts_diverge():
     """More than 75 % diverged: the upper quartile is infinite and there is no IQR; the
     whiskers fall back to the finite values (used to raise on an empty array)."""
-    from ergodic_sddp.plots import box_stats
+    from ergodic_sddp.apps.plots import box_stats
     st = box_stats(np.array([2.0, 3.0, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf]))
     assert st["whislo"] == 2.0 and st["whishi"] == 3.0 and st["diverged"] == 7 and st["q3"] == np.inf
 
 
 def test_interrupted_switch_is_detected_not_mixed(tmp_path, monkeypatch, capsys):
     """A kill between the renames of a new result set must not pass for a complete set."""
-    from ergodic_sddp import store
+    from ergodic_sddp.io import store
     with store.Folder.open(tmp_path / "f", "solve") as folder:
         with folder.staging() as stage:
             store.write_json(stage / "a.json", 1)

@@ -9,15 +9,15 @@ import time
 import numpy as np
 import pytest
 
-from ergodic_sddp.cli import main
-from ergodic_sddp.study import cell_values
+from ergodic_sddp.apps.cli import main
+from ergodic_sddp.apps.study import cell_values
 
 SMALL = ["--dt", "0.05", "--rollouts", "48", "--no-progress"]
 FIGURES = ["fig2_metric_low", "fig3_metric_high", "fig4_cost", "fig5_trajectories", "fig6_velocity"]
 
 
 def cli(*args):
-    return subprocess.Popen([sys.executable, "-m", "ergodic_sddp.cli", *args], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "ergodic_sddp.apps.cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
 
 
@@ -136,7 +136,7 @@ def test_sigkill_then_resume_gives_identical_results(tmp_path):
 
 
 def test_help_explains_options():
-    out = subprocess.run([sys.executable, "-m", "ergodic_sddp.cli", "reproduce", "--help"], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "ergodic_sddp.apps.cli", "reproduce", "--help"], capture_output=True,
                          text=True).stdout
     for flag in ("--out", "--rollouts", "--sigmas", "--seed", "--dt", "--quick", "--substeps", "--boundary",
                  "--weights", "--normalization", "--density-std", "--density-var", "--noise", "--force"):

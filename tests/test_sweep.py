@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import problem_file, sweep, sweep_file
+from ergodic_sddp.apps import sweep
+from ergodic_sddp.io import problem_file, sweep_file
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = """
@@ -120,7 +121,7 @@ def _check_against_serial(out: Path, serial: dict) -> None:
 
 def _cli(*args, **kw):
     env = {**os.environ, "PYTHONPATH": f"{ROOT / 'src'}{os.pathsep}{ROOT / 'tests'}"}
-    return subprocess.Popen([sys.executable, "-m", "ergodic_sddp.cli", *args], env=env, stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "ergodic_sddp.apps.cli", *args], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **kw)
 
 
@@ -142,7 +143,7 @@ def test_table_equals_serial_solves_and_failing_points_are_recorded(files, clust
     table = (out / "table.csv").read_text()
     again = sweep.run_sweep(sweep_file.load(files), out, scheduler=cluster, progress=False, log=lambda m: None)
     assert again["ran"] == 0 and (out / "table.csv").read_text() == table
-    from ergodic_sddp.sweep_plot import sweep_figure
+    from ergodic_sddp.apps.sweep_plot import sweep_figure
     assert [p.name for p in sweep_figure(out)] == ["sweep.png", "sweep.pdf"]
 
 

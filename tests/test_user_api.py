@@ -1,12 +1,12 @@
-"""Issue 11 (user API): --version, Solution.save / load_solution, the step-by-step Policy, progress, Ctrl-C."""
+"""The user API: --version, Solution.save / load_solution, the step-by-step Policy, progress, Ctrl-C."""
 import dataclasses
 
 import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import problem_file
-from ergodic_sddp.cli import main
+from ergodic_sddp.io import problem_file
+from ergodic_sddp.apps.cli import main
 
 from helpers import paper_guess, paper_problem
 
@@ -104,8 +104,8 @@ def test_solve_verbose_prints_each_iteration(tmp_path, capsys):
 def test_ctrl_c_is_one_line_and_non_zero(tmp_path, capsys, monkeypatch, argv):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
-    monkeypatch.setattr("ergodic_sddp.runs.solve_to_directory", interrupted)
-    monkeypatch.setattr("ergodic_sddp.study.run_study", interrupted)
+    monkeypatch.setattr("ergodic_sddp.apps.runs.solve_to_directory", interrupted)
+    monkeypatch.setattr("ergodic_sddp.apps.study.run_study", interrupted)
     (tmp_path / "p.toml").write_text(problem_file.EXAMPLE)
     argv = [{"PROBLEM": str(tmp_path / "p.toml"), "OUT": str(tmp_path / "out")}.get(a, a) for a in argv]
     argv.append("--no-progress")

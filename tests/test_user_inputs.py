@@ -1,4 +1,4 @@
-"""Issue 11 (validation half): bad input is refused in the user's terms, before anything large is allocated."""
+"""Bad input is refused in the user's terms, before anything large is allocated."""
 import copy
 import re
 import struct
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import problem_file
-from ergodic_sddp.cli import main
+from ergodic_sddp.io import problem_file
+from ergodic_sddp.apps.cli import main
 
 BASE = tomllib.loads(problem_file.EXAMPLE)
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -66,7 +66,7 @@ def test_decompression_bomb_is_refused_from_the_header(tmp_path, side):
     assert (tmp_path / "bomb.png").stat().st_size < 3000
     raw = edited(density={"type": "image", "file": "bomb.png"})
     text = refused(raw, "density.file", tmp_path)
-    from ergodic_sddp.images import MAX_PIXELS
+    from ergodic_sddp.io.images import MAX_PIXELS
     assert f"{side * side} pixels" in text or f"{side} x {side} pixels" in text
     assert f"the limit is {MAX_PIXELS} pixels" in text
 
@@ -251,7 +251,7 @@ def commented_assignments(text):
 
 
 def test_init_file_parses_and_every_documented_key_is_accepted():
-    from ergodic_sddp.problem_schema import SCHEMA
+    from ergodic_sddp.io.problem_schema import SCHEMA
     assert problem_file.parse(tomllib.loads(problem_file.EXAMPLE)).problem.horizon == 1000
     shown = commented_assignments(problem_file.EXAMPLE)
     assert ("density", "file") in shown and ("dynamics", "dim") in shown
@@ -260,7 +260,7 @@ def test_init_file_parses_and_every_documented_key_is_accepted():
 
 
 def test_readme_and_help_name_only_accepted_keys(capsys):
-    from ergodic_sddp.problem_schema import SCHEMA
+    from ergodic_sddp.io.problem_schema import SCHEMA
     readme = README.read_text()
     part = readme[readme.index("## Your own problems"):readme.index("## Beyond the paper")]
     for section, key in re.findall(r"`\[?(\w+)\]?\.(\w+)", part):
@@ -278,8 +278,8 @@ def test_readme_and_help_name_only_accepted_keys(capsys):
 def test_monte_carlo_log_line_is_rounded_and_says_what_it_averages():
     """The CLI printed the median unrounded (635.2122289852791) and 'None' when over half the
     rollouts diverged, without saying that the mean skips diverged rollouts."""
-    from ergodic_sddp.montecarlo import summarize
-    from ergodic_sddp.runs import metric_line
+    from ergodic_sddp.simulation.montecarlo import summarize
+    from ergodic_sddp.apps.runs import metric_line
     line = metric_line(summarize([1.0, 635.2122289852791, 2.5]))
     assert "median 2.5 " in line and "mean 212.9 (finite rollouts)" in line and "diverged as +inf" in line
     assert "median inf" in metric_line(summarize([1.0, np.inf, np.inf]))

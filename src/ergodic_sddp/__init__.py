@@ -4,28 +4,47 @@ Trajectory optimization by stochastic DDP (S-DDP) and DDP, after De La Torre,
 Flaßkamp, Prabhakar and Murphey, "Ergodic Exploration with Stochastic Sensor
 Dynamics". Importing the package enables JAX float64 (``jax_enable_x64``): the
 solver's Riccati-type recursions and the 1e-8 accuracy targets need it.
+
+The public API, by what a user does with it:
+
+* build a problem: :class:`StochasticSystem`, :func:`unicycle`, :func:`team`, :mod:`models`,
+  :class:`FourierBasis`, the densities (:class:`Gaussian`, :class:`GaussianMixture`,
+  :class:`GridDensity`, :class:`Uniform`), :class:`ErgodicProblem`, :class:`ControlProblem`,
+  :class:`BlockForm`, :func:`ergodic_metric`;
+* solve it: :func:`solve`, :func:`solve_many`, :func:`rollout`, :class:`Solution`,
+  :class:`Status`, :class:`IterationRecord`, :class:`SolveInterrupted`;
+* use the result: :class:`Policy`, :func:`simulate`, :class:`SimulationResult`,
+  :func:`receding_horizon`;
+* files: :meth:`Solution.save`, :func:`load_solution`, and problem files through
+  :func:`ergodic_sddp.io.problem_file.load`.
+
+Everything else lives in its subpackage: ``core`` (argument checks, pytrees, atomic files,
+resource limits), ``problems``, ``solver``, ``simulation``, ``io`` (result folders, problem and
+sweep files) and ``apps`` (the command line and what it runs). Imports run one way:
+core <- problems <- solver <- simulation <- io <- apps.
 """
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from .basis import FourierBasis  # noqa: E402
-from .densities import Gaussian, GaussianMixture, GridDensity, Uniform  # noqa: E402
-from .dynamics import StochasticSystem, team, unicycle  # noqa: E402
-from . import models  # noqa: E402
-from .ergodic import ergodic_metric  # noqa: E402
-from .problem import BlockForm, ControlProblem, ErgodicProblem  # noqa: E402
-from .receding import receding_horizon  # noqa: E402
-from .montecarlo import SimulationResult, simulate  # noqa: E402
-from .solver import IterationRecord, Solution, SolveInterrupted, Status, rollout, solve, solve_many  # noqa: E402
-from .solution_io import load_solution  # noqa: E402
-from .policy import Policy  # noqa: E402
+from .problems import models  # noqa: E402
+from .problems.basis import FourierBasis  # noqa: E402
+from .problems.densities import Gaussian, GaussianMixture, GridDensity, Uniform  # noqa: E402
+from .problems.dynamics import StochasticSystem, team, unicycle  # noqa: E402
+from .problems.metric import ergodic_metric  # noqa: E402
+from .problems.problem import BlockForm, ControlProblem, ErgodicProblem  # noqa: E402
+from .solver.driver import rollout, solve, solve_many  # noqa: E402
+from .solver.options import SolverOptions  # noqa: E402
+from .solver.results import IterationRecord, Solution, SolveInterrupted, Status, load_solution  # noqa: E402
+from .simulation.montecarlo import SimulationResult, simulate  # noqa: E402
+from .simulation.policy import Policy  # noqa: E402
+from .simulation.receding import receding_horizon  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BlockForm", "ControlProblem", "models", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
-    "GridDensity", "IterationRecord", "Policy", "SimulationResult", "Solution", "SolveInterrupted", "Status",
+    "GridDensity", "IterationRecord", "Policy", "SimulationResult", "Solution", "SolveInterrupted", "SolverOptions", "Status",
     "StochasticSystem", "Uniform", "ergodic_metric", "load_solution", "receding_horizon", "rollout", "simulate",
     "solve", "solve_many", "team", "unicycle",
 ]

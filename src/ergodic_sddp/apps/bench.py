@@ -1,0 +1,289 @@
+"""``ergodic-sddp bench``: speed benchmarks (the numbers in BENCHMARKS.md).
+
+Every timing is the median of ``--repeats`` runs in this process, with min and max;
+compilation is timed separately. Parts: (1) the paper problem at sigma = 0.5, S-DDP and
+DDP to convergence; (2) structured versus dense backward pass on one iterate; (3) closed-
+loop Monte Carlo throughput; (3b) one line-search candidate versus a batch of them; (4) scaling of the iteration time in K and N with fitted
+exponents; (5) wall time of the full default ``ergodic-sddp reproduce`` (a subprocess).
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def add_parser(sub):
+    p = sub.add_parser("bench", help="speed benchmarks: solver, backward passes, Monte Carlo, scaling, reproduce")
+    p.add_argument("--json", default=None, help="write the numbers to this JSON file")
+    p.add_argument("--repeats", type=int, default=5, help="repetitions per timing (median, min-max; default 5)")
+    p.add_argument("--solve-repeats", type=int, default=2, help="repetitions of the full solves (default 2)")
+    p.add_argument("--skip-reproduce", action="store_true", help="do not time the full default reproduce")
+    p.add_argument("--sweep", nargs="?", const="examples/sweeps/noise_spread.toml", default=None, metavar="FILE",
+                   help="instead: throughput of `ergodic-sddp sweep` on FILE (default: the example sweep)")
+
+
+def iteration_seconds(problem, u_init, method="sddp", iterations=10):
+    """Time of one solver iteration: (solve of 1 + n iterations - solve of 1) / n, both compiled,
+    so the rollout of u_init and the final gains cancel out."""
+    from ..solver.driver import solve
+    run = lambda n: solve(problem, u_init, method=method, max_iterations=n).solve_seconds
+    run(1)
+    return (run(1 + iterations) - run(1)) / iterations
+
+
+def _stats(samples):
+    a = np.asarray(samples, dtype=float)
+    return {"median": float(np.median(a)), "min": float(a.min()), "max": float(a.max()), "n": int(a.size)}
+
+
+def _time(fn, repeats):
+    import jax
+    jax.block_until_ready(fn())  # warm (compiled)
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        out.append(time.perf_counter() - t)
+    return _stats(out)
+
+
+def _problem(sigma=0.5, K=8, horizon=1000, dt=0.01):
+    from .study import StudyConfig, build_problem
+    cfg = StudyConfig(K=K, dt=dt, duration=horizon * dt)
+    return build_problem(cfg, sigma)
+
+
+def _guess(horizon):
+    u = np.zeros((horizon, 2))
+    u[:, 0], u[:, 1] = 0.05, 0.1
+    return u
+
+
+def bench_solves(repeats, log):
+    from ..solver import driver as solver
+    prob = _problem()
+    res = {}
+    first = solver.solve(prob, _guess(prob.horizon), max_iterations=1).solve_seconds
+    res["compile_seconds"] = first - solver.solve(prob, _guess(prob.horizon), max_iterations=1).solve_seconds
+    for method in ("sddp", "ddp"):
+        # warm the cache: max_iterations up to 1024 share one compilation (the history length), so
+        # the timed solves below are not compiled again (with 2000 they were, and the compilation
+        # was counted in the iteration time)
+        solver.solve(prob, _guess(prob.horizon), method=method, max_iterations=3)
+        walls, per_it, its = [], [], []
+        for _ in range(repeats):
+            sol = solver.solve(prob, _guess(prob.horizon), method=method, max_iterations=1000)
+            walls.append(sol.solve_seconds)
+            its.append(sol.iterations)
+            per_it.append(sol.solve_seconds / max(sol.iterations, 1))
+        res[f"{method}_history"] = sol.history
+        res[method] = {"wall_seconds": _stats(walls), "iteration_ms": _stats(np.array(per_it) * 1e3),
+                       "iterations": int(np.median(its)), "converged": bool(sol.converged), "status": sol.status,
+                       "cost": sol.cost, "expected_cost": sol.expected_cost}
+        log(f"  {method}: {res[method]['iterations']} iterations, {res[method]['wall_seconds']['median']:.2f} s, "
+            f"{res[method]['iteration_ms']['median']:.1f} ms/iteration, cost {sol.cost:.4f}, "
+            f"expected {sol.expected_cost:.4f}")
+    return res
+
+
+def bench_backward(repeats, log):
+    import jax
+    import jax.numpy as jnp
+    from ..solver.backward import dense_backward, structured_backward
+    from ..solver.driver import rollout
+    prob = _problem()
+    u = _guess(prob.horizon)
+    xs, _ = rollout(prob, u)
+    xs, us = jnp.asarray(xs), jnp.asarray(u)
+    fast = jax.jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, True))
+    slow = jax.jit(lambda p, x, v: dense_backward(p, x, v, 0.0, 1.0, True))
+    tf = _time(lambda: fast(prob, xs, us), repeats)
+    ts = _time(lambda: slow(prob, xs, us), max(2, repeats // 2))
+    a, b = fast(prob, xs, us), slow(prob, xs, us)
+    diff = float(jnp.max(jnp.abs(a.K - b.K)) / jnp.max(jnp.abs(b.K)))
+    log(f"  structured {tf['median'] * 1e3:.1f} ms, dense {ts['median'] * 1e3:.1f} ms, "
+        f"ratio {ts['median'] / tf['median']:.1f}x, max rel gain difference {diff:.1e}")
+    return {"structured_ms": {k: (v * 1e3 if k != "n" else v) for k, v in tf.items()},
+            "dense_ms": {k: (v * 1e3 if k != "n" else v) for k, v in ts.items()},
+            "ratio": ts["median"] / tf["median"], "gain_rel_diff": diff}
+
+
+def bench_monte_carlo(repeats, log):
+    from ..simulation.montecarlo import simulate
+    from ..solver.driver import solve
+    prob = _problem()
+    sol = solve(prob, _guess(prob.horizon), max_iterations=5)
+    simulate(prob, sol, 1000, seed=0, store_states=False)
+    times = []
+    for r in range(repeats):
+        t = time.perf_counter()
+        simulate(prob, sol, 1000, seed=r, store_states=False)
+        times.append(time.perf_counter() - t)
+    st = _stats(times)
+    rate = 1000 * prob.horizon / st["median"]
+    log(f"  1000 rollouts x {prob.horizon} steps: {st['median']:.2f} s ({rate:.3g} rollout-steps/s)")
+    return {"seconds": st, "rollout_steps_per_s": rate}
+
+
+def bench_linesearch(repeats, log, history=None):
+    """One trial rollout versus the batched candidates of linesearch.py (4 and 8 step sizes),
+    and the mean number of trials a sequential backtrack made per iteration of a solve."""
+    import jax
+    import jax.numpy as jnp
+    from ..solver.backward import noise_rows, structured_backward
+    from ..solver.linesearch import trial_rollout, trial_rollouts
+    from ..solver.driver import rollout
+    prob = _problem()
+    u = _guess(prob.horizon)
+    xs, _ = rollout(prob, u)
+    xs, us = jnp.asarray(xs), jnp.asarray(u)
+    bw = jax.jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, True))(prob, xs, us)
+    noise_fn = noise_rows(prob, True, 1.0)
+    one = jax.jit(lambda p, a: trial_rollout(p, xs, us, bw.k, bw.K, bw.noise_hessian, a, noise_fn).merit)
+    many = jax.jit(lambda p, a: trial_rollouts(p, xs, us, bw.k, bw.K, bw.noise_hessian, a, noise_fn).merit)
+    res = {"one_ms": _time(lambda: one(prob, 1.0), repeats)["median"] * 1e3}
+    for count in (4, 8):
+        res[f"batch{count}_ms"] = _time(lambda: many(prob, 0.5 ** jnp.arange(float(count))), repeats)["median"] * 1e3
+    if history:
+        trials = [1 - np.log2(r.step) if r.accepted else 30 for r in history]
+        res["mean_sequential_trials"] = float(np.mean(trials))
+    log(f"  one trial rollout {res['one_ms']:.2f} ms; 4 candidates at once {res['batch4_ms']:.2f} ms, "
+        f"8 at once {res['batch8_ms']:.2f} ms; sequential trials per iteration {res.get('mean_sequential_trials', 0):.2f}")
+    return res
+
+
+def bench_scaling(repeats, log):
+    table = []
+
+    def iteration_time(K, N):
+        prob = _problem(K=K, horizon=N, dt=10.0 / N)
+        return _stats([iteration_seconds(prob, _guess(N)) for _ in range(repeats)])
+
+    for K in (4, 8, 12, 16):
+        st = iteration_time(K, 1000)
+        table.append({"K": K, "N": 1000, "n": 4 + (K + 1) ** 2, "iteration_ms": st["median"] * 1e3})
+        log(f"  K={K:2d} N=1000: {st['median'] * 1e3:.1f} ms")
+    for N in (500, 2000, 4000):
+        st = iteration_time(8, N)
+        table.append({"K": 8, "N": N, "n": 85, "iteration_ms": st["median"] * 1e3})
+        log(f"  K= 8 N={N}: {st['median'] * 1e3:.1f} ms")
+    byN = sorted((r["N"], r["iteration_ms"]) for r in table if r["K"] == 8)
+    byK = sorted((r["n"], r["iteration_ms"]) for r in table if r["N"] == 1000)
+    exp_N = float(np.polyfit(np.log([a for a, _ in byN]), np.log([b for _, b in byN]), 1)[0])
+    exp_n = float(np.polyfit(np.log([a for a, _ in byK]), np.log([b for _, b in byK]), 1)[0])
+    log(f"  fitted growth: time ~ N^{exp_N:.2f}, time ~ n^{exp_n:.2f} (n = 4 + (K+1)^2)")
+    return {"table": table, "exponent_N": exp_N, "exponent_state_dim": exp_n}
+
+
+def bench_batch(log, strategies=("loop", "vmap")):
+    """8 S-DDP solves of the paper problem (sigma = 0 ... 0.7): solve_many against one by one."""
+    from ..solver.driver import solve, solve_many
+    sigmas = [0.1 * i for i in range(8)]
+    probs = [_problem(sigma=s) for s in sigmas]
+    guesses = [_guess(probs[0].horizon)] * len(probs)
+    solve(probs[0], guesses[0], max_iterations=1)
+    t = time.perf_counter()
+    singles = [solve(p, g, max_iterations=1000) for p, g in zip(probs, guesses)]
+    one_by_one = time.perf_counter() - t
+    res = {"one_by_one_seconds": one_by_one, "iterations": [s.iterations for s in singles]}
+    for strategy in strategies:
+        solve_many(probs, guesses, max_iterations=1, strategy=strategy)  # compiled before timing
+        t = time.perf_counter()
+        batch = solve_many(probs, guesses, max_iterations=1000, strategy=strategy)
+        wall = time.perf_counter() - t
+        same = max(float(np.max(np.abs(a.u - b.u))) for a, b in zip(singles, batch))
+        res[strategy] = {"seconds": wall, "speedup": one_by_one / wall, "max_u_difference": same}
+        log(f"  one by one {one_by_one:.1f} s, solve_many strategy={strategy} {wall:.1f} s: "
+            f"{one_by_one / wall:.2f}x (max |u difference| {same:.1e})")
+    log(f"  iterations {res['iterations']}: a batch that iterates together costs at least the slowest member's "
+        f"{max(res['iterations'])} iterations against {sum(res['iterations'])} in turn")
+    import jax
+    default = "vmap" if jax.default_backend() != "cpu" else "loop"
+    res["speedup"] = res[default]["speedup"] if default in res else None
+    res["default_strategy"] = default
+    return res
+
+
+def bench_receding(log):
+    """examples/receding_unicycle.toml end to end (solve, Monte Carlo, receding horizon) as the CLI runs it."""
+    from pathlib import Path
+    example = Path(__file__).resolve().parents[2] / "examples" / "receding_unicycle.toml"
+    if not example.exists():
+        log("  examples/receding_unicycle.toml not found (installed package): skipped")
+        return None
+    from ..io.problem_file import load
+    from ..simulation.receding import receding_horizon
+    from ..solver.driver import solve
+    loaded = load(example)
+    prob = loaded.problem
+    sol = solve(prob, loaded.initial_guess(), method=loaded.solver.method, max_iterations=loaded.solver.max_iterations)
+    t = time.perf_counter()
+    _, info = receding_horizon(prob, sol, loaded.receding["replan_every"], 20, seed=0, method=loaded.solver.method,
+                               max_iterations=loaded.receding.get("max_iterations", 30))
+    wall = time.perf_counter() - t
+    log(f"  20 rollouts, {info['replans']} re-plans: {wall:.1f} s (compilation included)")
+    return wall
+
+
+def bench_reproduce(log):
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "ergodic_sddp.apps.cli", "reproduce", "--out", os.path.join(tmp, "r"),
+                        "--no-progress"], check=True, stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - t
+    log(f"  full default reproduce: {wall:.1f} s")
+    return wall
+
+
+def main(args) -> int:
+    if args.sweep:
+        from .sweep_bench import main as sweep_bench
+        return sweep_bench(args)
+    import jax
+    log = lambda m: print(m, flush=True)
+    info = {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "processor": platform.processor(),
+            "cpus": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0])}
+    log(f"machine: {info['machine']}, {info['cpus']} cpus, device {info['device']}")
+    log("1. paper problem, sigma = 0.5 (n = 85, p = 2, N = 1000)")
+    solves = bench_solves(args.solve_repeats, log)
+    log(f"  compile (one iteration function): {solves['compile_seconds']:.2f} s")
+    log("2. structured vs dense backward pass")
+    bw = bench_backward(args.repeats, log)
+    log("3. closed-loop Monte Carlo")
+    mc = bench_monte_carlo(args.repeats, log)
+    log("3b. line search: one candidate versus a batch of candidates")
+    ls = bench_linesearch(args.repeats, log, solves.pop("sddp_history"))
+    solves.pop("ddp_history")
+    log("4. scaling (time of one S-DDP iteration)")
+    sc = bench_scaling(args.repeats, log)
+    log("6. batched solves: 8 S-DDP sigmas, solve_many vs one by one")
+    batch = bench_batch(log)
+    log("7. receding horizon example")
+    receding = bench_receding(log)
+    reproduce = None
+    if not args.skip_reproduce:
+        log("5. full default reproduce (subprocess, compilation included)")
+        reproduce = bench_reproduce(log)
+    result = {**info,
+              "sddp_iteration_ms": solves["sddp"]["iteration_ms"]["median"],
+              "ddp_iteration_ms": solves["ddp"]["iteration_ms"]["median"],
+              "sddp_iterations": solves["sddp"]["iterations"], "ddp_iterations": solves["ddp"]["iterations"],
+              "sddp_solve_seconds": solves["sddp"]["wall_seconds"]["median"],
+              "ddp_solve_seconds": solves["ddp"]["wall_seconds"]["median"],
+              "compile_seconds": solves["compile_seconds"], "structured_speedup": bw["ratio"],
+              "gain_rel_diff": bw["gain_rel_diff"], "mc_rollout_steps_per_s": mc["rollout_steps_per_s"],
+              "reproduce_seconds": reproduce, "batch_speedup": batch["speedup"],
+              "batch_speedup_vmap": batch.get("vmap", {}).get("speedup"), "receding_seconds": receding,
+              "scaling": sc, "linesearch": ls, "details": {"solves": solves, "backward": bw, "mc": mc, "batch": batch}}
+    if args.json:
+        from ..io.store import write_text
+        write_text(args.json, json.dumps(result, indent=2))  # atomic: never half a file, never through a link
+        log(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,262 @@
+"""Command-line interface: ``ergodic-sddp reproduce | bench | ...``. A thin layer over the library."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+MAX_SEED = 2**53  # the study derives per-cell seeds seed * 1000 + i, which must fit in 64 bits
+DEBUG_ENV = "ERGODIC_SDDP_DEBUG"
+
+
+def _sigmas(text: str):
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--sigmas: expected comma-separated numbers, got {text!r}")
+    if not values or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError("--sigmas: need one or more noise intensities >= 0")
+    return values
+
+
+def _count(text: str) -> int:
+    """A whole number of things, also written as 1e6."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not value.is_integer() or value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return int(value)
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= value < MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2^53), got {text}")
+    return value
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage mistakes as one line (argparse would print the whole usage first)."""
+
+    def error(self, message):
+        print(f"error: {message} (see `{self.prog} --help`)", file=sys.stderr)
+        sys.exit(2)
+
+
+def _add_reproduce(sub):
+    p = sub.add_parser("reproduce", help="run the paper's §IV study (DDP vs S-DDP, Figs. 2-6, claims table)",
+                       description="Run the study of §IV end to end. Defaults are the paper's; where the paper "
+                                   "is silent or has typos, docs/decisions.md in the repository says what we chose "
+                                   "and why. Results are resumable: rerun with the same --out to continue "
+                                   "(also after Ctrl-C).")
+    p.add_argument("--out", type=Path, default=Path("results"), help="results directory (default: results/)")
+    p.add_argument("--rollouts", type=_count, default=None, help="Monte Carlo rollouts per (sigma, algorithm) (default 1000)")
+    p.add_argument("--sigmas", type=_sigmas, default=None, help="comma-separated noise intensities (default 0,0.1,...,0.7)")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed of the Monte Carlo, in [0, 2^53) (default 0)")
+    p.add_argument("--dt", type=float, default=0.01, help="time step in s (default 0.01, T = 10 s)")
+    p.add_argument("--substeps", type=int, default=1,
+                   help="Euler-Maruyama steps per control step in the Monte Carlo, input held (default 1)")
+    p.add_argument("--boundary", type=float, default=100.0,
+                   help="weight of the penalty on leaving the domain; 0 gives the paper's cost exactly (default 100)")
+    p.add_argument("--weights", choices=["sobolev", "paper"], default="sobolev",
+                   help="Lambda_k: Sobolev (1+|k|^2)^-s of ref. [5] (default) or the printed 1/(1+|k|^s)")
+    p.add_argument("--normalization", choices=["area", "orthonormal"], default="area",
+                   help="Fourier normaliser h_k: 'area' (h_k = |M|, coefficients are domain averages: the scale "
+                        "of the paper's numbers, default) or 'orthonormal' (the library's default for your own "
+                        "problems); docs/decisions.md")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--density-std", type=_positive, default=None, help="standard deviation of the Gaussian (default 0.5)")
+    g.add_argument("--density-var", type=_positive, default=None, help="variance of the Gaussian (the text's literal 0.5)")
+    p.add_argument("--noise", choices=["brownian", "per-step"], default="brownian",
+                   help="noise reading: Brownian intensity sigma (eq. 1, default) or the literal per-step "
+                        "omega ~ N(0, sigma^2) multiplying dt (§IV)")
+    p.add_argument("--warm-start", action="store_true", help="start every S-DDP solve from the DDP solution")
+    p.add_argument("--max-iterations", type=int, default=1000, help="solver iteration limit (default 1000)")
+    p.add_argument("--quick", action="store_true", help="smoke run: 64 rollouts, sigmas 0, 0.3, 0.6")
+    p.add_argument("--force", action="store_true",
+                   help="discard results of a different configuration in --out (only files the store wrote)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _reproduce(args) -> int:
+    from .study import ConfigMismatch, StudyConfig, run_study
+
+    std = args.density_std if args.density_std is not None else (
+        args.density_var**0.5 if args.density_var is not None else 0.5)
+    rollouts = args.rollouts if args.rollouts is not None else (64 if args.quick else 1000)
+    sigmas = args.sigmas if args.sigmas is not None else ((0.0, 0.3, 0.6) if args.quick else None)
+    kw = dict(rollouts=rollouts, seed=args.seed, dt=args.dt, substeps=args.substeps, boundary=args.boundary,
+              weights=args.weights, normalization=args.normalization, density_std=std, noise=args.noise, warm_start=args.warm_start,
+              max_iterations=args.max_iterations)
+    if sigmas is not None:
+        kw["sigmas"] = sigmas
+    try:
+        config = StudyConfig(**kw)
+        summary = run_study(config, args.out, force=args.force, progress=not args.no_progress)
+    except (ValueError, ConfigMismatch) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"\nresults in {args.out}/ ({summary['wall_seconds']:.1f} s)")
+    return 0
+
+
+def _add_user_commands(sub):
+    from ..io.problem_schema import FILE_HELP
+    p = sub.add_parser("solve", help="solve one ergodic problem described by a TOML file",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=FILE_HELP,
+                       description="Solve the problem in FILE and write the solution, a summary and figures to "
+                                   "--out. Sections: [domain] [density] [dynamics] [noise] [cost] [horizon] "
+                                   "[initial] [solver]; `ergodic-sddp init` writes a commented example. A "
+                                   "dynamics.model = \"module:function\" is imported and called: run only files "
+                                   "you trust. --out must be new, empty or an earlier solve folder. Ctrl-C stops the solve "
+                                   "and keeps the best iterate so far.")
+    p.add_argument("file", type=Path, help="problem file (TOML)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
+    p.add_argument("--rollouts", type=_count, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")
+    p.add_argument("--seed", type=_seed, default=0, help="Monte Carlo seed, in [0, 2^53) (default 0)")
+    p.add_argument("--verbose", action="store_true", help="one line per solver iteration (cost, merit, step, mu)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
+    p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce` or `sweep` folder")
+    p.add_argument("dir", type=Path)
+    p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up")
+    p.add_argument("dir", type=Path)
+    p.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
+
+
+def _user_command(args) -> int:
+    from ..io import problem_file
+    from . import runs
+    from .progress import SolveProgress
+    try:
+        if args.command == "init":
+            if args.file.exists() and not args.force:
+                print(f"error: {args.file} exists (use --force to overwrite)", file=sys.stderr)
+                return 2
+            from ..io.store import write_text
+            write_text(args.file, problem_file.EXAMPLE)  # temporary name, then rename: never through a link
+            print(f"wrote {args.file}; run: ergodic-sddp solve {args.file}")
+            return 0
+        if args.command == "solve":
+            if args.file.suffix != ".toml":
+                raise ValueError(f"file: expected a problem file ending in .toml, got {args.file}")
+            out = args.out or args.file.with_suffix("")
+            if args.file.resolve().parent == out.resolve() or out.resolve() in args.file.resolve().parents:
+                raise ValueError(f"--out: {out} holds the problem file {args.file}; choose a folder beside it")
+            loaded = problem_file.load(args.file)
+            # the bar only on a terminal: in a log or a pipe it would bury the one-line messages
+            bar = not args.no_progress and sys.stderr.isatty()
+            mode = "lines" if args.verbose else ("bar" if bar else "off")
+            with SolveProgress(loaded.solver.max_iterations, loaded.solver.method, mode) as progress:
+                summary = runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed,
+                                                  callback=progress)
+            if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
+                print(f"interrupted: the best iterate so far is in {out}/", file=sys.stderr)
+                return 130
+            print(f"results in {out}/")
+            return 0
+        if args.command == "plot":
+            from ..io.store import MANIFEST, folder_kind
+            kind = folder_kind(args.dir)
+            if (args.dir / "sweep.json").is_file():
+                from .sweep_plot import sweep_figure
+                written = sweep_figure(args.dir)
+            elif kind == "study":
+                from .study import draw_figures
+                written = draw_figures(args.dir)
+            elif kind == "solve":
+                written = runs.draw(args.dir)
+            else:
+                raise ValueError(f"dir: {args.dir} holds no `solve`, `reproduce` or `sweep` result ({MANIFEST})")
+            print("\n".join(str(w) for w in written))
+            return 0
+        if args.command == "animate":
+            if args.frames < 1:
+                raise ValueError(f"--frames: must be >= 1, got {args.frames}")
+            print(runs.animate(args.dir, frames=args.frames))
+            return 0
+    except ValueError as exc:  # ProblemFileError is a ValueError: one line, no traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 2
+
+
+def main(argv=None) -> int:
+    """The CLI: every failure is one line on stderr and a non-zero exit, never a traceback
+    (set ERGODIC_SDDP_DEBUG=1 to see the traceback of an unexpected error)."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("interrupted: files already finished are kept; rerun the same command to resume", file=sys.stderr)
+        return 130
+    except OSError as exc:  # a folder or file the system refuses: say which and why
+        print(f"error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # the catch-all: anything unforeseen is still one line
+        if os.environ.get(DEBUG_ENV):
+            raise
+        text = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"error: {type(exc).__name__}: {text} (unexpected; rerun with {DEBUG_ENV}=1 for the traceback)",
+              file=sys.stderr)
+        return 1
+
+
+def _main(argv=None) -> int:
+    parser = _Parser(prog="ergodic-sddp",
+                                     description="Ergodic exploration under stochastic sensor dynamics (S-DDP / DDP).")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_reproduce(sub)
+    _add_user_commands(sub)
+    from . import bench
+    bench.add_parser(sub)
+    from . import sweep
+    sweep.add_parser(sub)
+    args = parser.parse_args(argv)
+    try:
+        return _dispatch(parser, args)
+    except KeyboardInterrupt:  # Ctrl-C: one line; a study resumes from its finished cells
+        print(f"interrupted: {args.command} stopped (Ctrl-C)", file=sys.stderr)
+        return 130
+
+
+def _version() -> str:
+    from .. import __version__
+    return __version__
+
+
+def _dispatch(parser, args) -> int:
+    if args.command == "reproduce":
+        return _reproduce(args)
+    if args.command == "bench":
+        from . import bench
+        return bench.main(args)
+    if args.command == "sweep":
+        from . import sweep
+        return sweep.main(args)
+    if args.command in ("solve", "init", "plot", "animate"):
+        return _user_command(args)
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

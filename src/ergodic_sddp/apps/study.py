@@ -1,0 +1,486 @@
+"""The §IV study: DDP versus S-DDP on the stochastic unicycle, with a resumable store.
+
+A thin layer over the library: it builds the paper's problem (defaults from §IV and
+docs/decisions.md), solves DDP once and S-DDP once per noise intensity, runs closed-loop
+Monte Carlo with common random numbers, and writes plain files:
+
+    DIR/manifest.json          the files this store wrote (``--force`` removes only those)
+    DIR/config.json            every parameter, the seed and package versions
+    DIR/solutions/*.npz        each nominal x, u, K (+ solve info)
+    DIR/cells/*.json, *.npz    one finished (sigma, algorithm) cell each
+    DIR/summary.json           config, cells, claims, paper_comparison (the paper's values beside
+                               ours) and comparison (every rollout: capped means, paired differences)
+    DIR/rollouts.csv           one row per rollout
+    DIR/fig*.png, fig*.pdf     Figs. 2-6 and fig_paper_vs_ours
+
+Every file is written atomically (``store``), so a run killed at any point resumes from what
+was finished. Solutions and cells are named by a hash of everything that produced them (the
+configuration, sigma exactly, the algorithm, the code's versions), so a changed configuration
+never finds an old file, even if ``config.json`` was deleted. A different configuration in a
+used DIR is refused (``force``: its files are removed first). A lock keeps a second process out.
+"""
+from __future__ import annotations
+
+import dataclasses
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..core.checks import choice
+from . import compare
+from ..problems.basis import NORMALIZATIONS, FourierBasis
+from ..problems.densities import Gaussian
+from ..problems.dynamics import unicycle
+from ..problems.problem import ErgodicProblem
+from ..simulation.montecarlo import simulate, summarize
+from ..solver.driver import solve
+from ..solver.results import Solution, load_solution
+from ..io.store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
+
+PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """Parameters of the study; defaults are the paper's (§IV, docs/decisions.md)."""
+
+    sigmas: tuple = PAPER_SIGMAS
+    rollouts: int = 1000
+    seed: int = 0
+    dt: float = 0.01
+    duration: float = 10.0
+    K: int = 8
+    q: float = 100.0
+    qf: float = 1000.0
+    R: tuple = (0.1, 0.1)
+    x0: tuple = (8.0, 8.0, 0.0, float(np.pi / 2))
+    density_mean: tuple = (5.0, 5.0)
+    density_std: float = 0.5
+    weights: str = "sobolev"
+    # The Fourier normaliser h_k: "area" (h_k = |M|) is the scale of the paper's numbers
+    # (docs/decisions.md, "The Fourier normaliser"); the library's default is "orthonormal".
+    normalization: str = "area"
+    noise: str = "brownian"
+    boundary: float = 100.0
+    substeps: int = 1
+    max_iterations: int = 1000
+    tolerance: float = 1e-6
+    # Initial guess (docs/decisions.md: u = 0 leaves V = 0, where the gradient in u1 vanishes):
+    # constant u1 = 0.05 (a slow turn) and u2 = 0.1 (a slow acceleration).
+    guess: tuple = (0.05, 0.1)
+    warm_start: bool = False  # start S-DDP from the DDP solution instead of the guess
+
+    def __post_init__(self):
+        if not self.sigmas:
+            raise ValueError("sigmas: need at least one noise intensity")
+        if any(s < 0 for s in self.sigmas):
+            raise ValueError(f"sigmas: each must be >= 0, got {self.sigmas}")
+        if self.rollouts < 2:
+            raise ValueError(f"rollouts: need at least 2, got {self.rollouts}")
+        steps = self.duration / self.dt
+        if self.dt <= 0 or abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+            raise ValueError(f"dt: must be > 0 and divide the duration {self.duration} into whole steps, got {self.dt}")
+        if self.density_std <= 0:
+            raise ValueError(f"density_std: must be > 0, got {self.density_std}")
+        choice(self.normalization, "normalization", NORMALIZATIONS)
+
+    @property
+    def horizon(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def build_problem(config: StudyConfig, sigma: float) -> ErgodicProblem:
+    basis = FourierBasis([10.0, 10.0], config.K, weights=config.weights, normalization=config.normalization)
+    density = Gaussian(list(config.density_mean), np.eye(2) * config.density_std**2)
+    return ErgodicProblem(unicycle(sigma, noise=config.noise), basis, density, explored=(0, 1), q=config.q,
+                          qf=config.qf, R=np.diag(config.R), x0=list(config.x0), dt=config.dt,
+                          horizon=config.horizon, boundary=config.boundary)
+
+
+def initial_guess(config: StudyConfig) -> np.ndarray:
+    return np.tile(np.asarray(config.guess, dtype=np.float64), (config.horizon, 1))
+
+
+# --- the store ------------------------------------------------------------------------
+def versions() -> dict:
+    import jax
+    import matplotlib
+    from .. import __version__
+    return {"ergodic_sddp": __version__, "jax": jax.__version__, "numpy": np.__version__,
+            "matplotlib": matplotlib.__version__, "python": platform.python_version()}
+
+
+def _code_versions() -> dict:
+    """The versions that can change a number (not matplotlib's, not Python's)."""
+    v = versions()
+    return {k: v[k] for k in ("ergodic_sddp", "jax", "numpy")}
+
+
+class ConfigMismatch(RuntimeError):
+    pass
+
+
+def prepare_directory(out: Path, config: StudyConfig, force: bool) -> Folder:
+    """Open (and lock) the study store ``out``: new, empty, or one this study wrote.
+
+    A store holding another configuration is refused, or with ``force`` emptied of the files
+    its manifest lists (nothing else). A folder that is not a study store is always refused."""
+    folder = Folder.open(out, "study", label="--out")
+    try:
+        cfg = {"study": config.to_json(), "versions": versions()}
+        old = read_json(folder.path / "config.json") if folder.has("config.json") else None
+        if old is not None and old.get("study") != cfg["study"]:
+            if not force:
+                changed = sorted(k for k in cfg["study"] if old.get("study", {}).get(k) != cfg["study"][k])
+                raise ConfigMismatch(
+                    f"{out} holds results of a different configuration (differs in: {', '.join(changed)}); "
+                    "use another --out or pass --force to discard them")
+            folder.remove_all()
+        folder.write_json("config.json", cfg)
+    except BaseException:
+        folder.close()
+        raise
+    return folder
+
+
+def _tag(sigma: float) -> str:
+    """A readable, exact name for sigma: 0.3 -> 0p3, 0.30001 -> 0p30001 (repr round-trips)."""
+    return repr(float(sigma)).replace(".", "p").replace("-", "m").replace("+", "")
+
+
+# Configuration fields that only the Monte Carlo reads: a solve does not depend on them.
+_MONTE_CARLO_FIELDS = ("sigmas", "rollouts", "seed", "substeps")
+
+
+def _solution_key(config: StudyConfig, algorithm: str, sigma: float | None) -> str:
+    fields = {k: v for k, v in config.to_json().items() if k not in _MONTE_CARLO_FIELDS}
+    return digest({"config": fields, "algorithm": algorithm, "sigma": sigma, "versions": _code_versions()})
+
+
+def _solution_name(config: StudyConfig, algorithm: str, sigma: float | None) -> str:
+    """Named by what produced it, so a changed configuration never finds an old file."""
+    stem = "ddp" if algorithm == "ddp" else f"sddp_sigma{_tag(sigma)}"
+    return f"solutions/{stem}_{_solution_key(config, algorithm, sigma)}.npz"
+
+
+# --- solves ---------------------------------------------------------------------------
+# What a solution file keeps of a Solution (the iteration history stays out).
+def _load_solution(path: Path) -> Solution:
+    """A stored solution; a damaged file is a one-line StoreError (delete it to recompute)."""
+    try:
+        return load_solution(path)
+    except ValueError as exc:
+        raise StoreError(f"{exc}; delete it to recompute") from None
+
+
+def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print,
+                  callback=None) -> Solution:
+    name = _solution_name(config, algorithm, sigma if algorithm == "sddp" else None)
+    if folder.has(name):
+        return _load_solution(folder.path / name)
+    problem = build_problem(config, sigma)
+    sol = solve(problem, u_init, method=algorithm, max_iterations=config.max_iterations, tolerance=config.tolerance,
+                callback=callback)
+    sol.save(folder.file(name))
+    label = "DDP" if algorithm == "ddp" else f"S-DDP sigma={sigma:g}"
+    log(f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
+        f"expected {sol.expected_cost:.4f} ({sol.status})")
+    return sol
+
+
+# --- cells ----------------------------------------------------------------------------
+def _cell_names(config: StudyConfig, sigma: float, seed: int, algorithm: str):
+    """A cell is named by a hash of everything that produced it: the configuration, sigma
+    exactly, the seed it used, the algorithm and the code's versions."""
+    fields = {k: v for k, v in config.to_json().items() if k != "sigmas"}
+    key = digest({"config": fields, "sigma": sigma, "seed": seed, "algorithm": algorithm,
+                  "versions": _code_versions()})
+    stem = f"cells/sigma{_tag(sigma)}_{algorithm}_{key}"
+    return f"{stem}.json", f"{stem}.npz"
+
+
+def nominal_stats(problem: ErgodicProblem, nominal: Solution) -> dict:
+    metric = problem.metric_along(nominal.x)
+    control = 0.5 * problem.dt * np.einsum("ki,ij,kj->", nominal.u, np.asarray(problem.R), nominal.u)
+    speed = np.abs(nominal.x[:, 2])
+    return {"metric": float(metric), "cost": float(metric + control), "max_speed": float(speed.max()),
+            "mean_speed": float(speed.mean()), "iterations": nominal.iterations, "converged": nominal.converged,
+            "status": nominal.status, "solve_seconds": nominal.solve_seconds}
+
+
+def noise_seed(seed: int, sigma: float) -> int:
+    """The Monte Carlo seed of one noise intensity, keyed by the value of sigma (its float64
+    bits), not by its place in ``sigmas``: adding or reordering intensities leaves the noise
+    of the others unchanged. Both algorithms at one sigma share it (common random numbers)."""
+    bits = int(np.float64(float(sigma) + 0.0).view(np.uint64))  # + 0.0 turns -0.0 into 0.0
+    state = np.random.SeedSequence([int(seed), bits & 0xFFFFFFFF, bits >> 32]).generate_state(1)[0]
+    return int(state) & 0x7FFFFFFF
+
+
+def run_cell(folder: Folder, config: StudyConfig, sigma: float, algorithm: str, nominal: Solution,
+             progress=None) -> dict:
+    seed = noise_seed(config.seed, sigma)
+    json_name, npz_name = _cell_names(config, sigma, seed, algorithm)
+    if folder.has(json_name) and folder.has(npz_name):
+        read_npz(folder.path / npz_name, ("metric", "cost", "diverged"))  # a damaged file is reported here
+        return read_json(folder.path / json_name)
+    problem = build_problem(config, sigma)
+    mc = simulate(problem, nominal, config.rollouts, seed=seed, feedback="states", substeps=config.substeps,
+                  store_states=False, batch_size=min(config.rollouts, 1000), progress=progress)
+    metric = mc.terms["metric"]
+    cost = mc.terms["metric"] + mc.terms["control"]  # eq. (22): metric (21) + control cost
+    folder.write_npz(npz_name, metric=metric, cost=cost, diverged=mc.diverged)
+    cell = {"sigma": sigma, "algorithm": algorithm, "rollouts": config.rollouts, "seed": seed, "file": npz_name,
+            "diverged": int(mc.diverged.sum()),
+            "metric": _stats(metric), "cost": _stats(cost), "expected_cost": nominal.expected_cost,
+            "nominal": nominal_stats(problem, nominal)}
+    folder.write_json(json_name, cell)
+    return cell
+
+
+def _stats(values) -> dict:
+    s = summarize(values)
+    return {k: s[k] for k in ("mean", "std", "q1", "median", "q3")}
+
+
+# --- claims ---------------------------------------------------------------------------
+SIMILAR_LOW_NOISE = 0.25  # "similar": S-DDP and DDP mean metrics within 25 % of each other
+
+
+def evaluate_claims(cells: list[dict], config: StudyConfig, comparisons: list[dict] = (),
+                    paper: list[dict] = ()) -> list[dict]:
+    by = {(c["sigma"], c["algorithm"]): c for c in cells}
+    sigmas = sorted(config.sigmas)
+    claims = []
+    for row in paper:
+        claims.append({"claim": f"the {row['quantity']} at sigma = {row['sigma']:g} is the paper's ≈ {row['paper']:g} "
+                                f"({row['source']}) within {compare.PAPER_TOLERANCE:.0%}",
+                       "measured": f"DDP {_fmt(row['ours']['ddp'])}, S-DDP {_fmt(row['ours']['sddp'])}",
+                       "holds": row["within_tolerance"]})
+    low = [s for s in sigmas if s <= 0.1 + 1e-12]
+    if low:
+        diffs = [_rel_diff(by[(s, "sddp")]["metric"]["mean"], by[(s, "ddp")]["metric"]["mean"]) for s in low]
+        claims.append({"claim": f"similar DDP and S-DDP mean metric at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
+                       "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
+                       "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs)})
+        # The same claim on the median, reported beside (not instead of) the mean: a few
+        # rollouts that nearly diverge dominate the means of heavy-tailed metrics.
+        diffs = [_rel_diff(by[(s, "sddp")]["metric"]["median"], by[(s, "ddp")]["metric"]["median"]) for s in low]
+        claims.append({"claim": f"similar DDP and S-DDP median metric at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
+                       "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
+                       "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs)})
+    high = [s for s in sigmas if s >= 0.4 - 1e-12]
+    for quantity in ("metric", "cost"):
+        for stat, word in (("mean", "mean"), ("std", "variance")):
+            if not high:
+                continue
+            pairs = [(s, by[(s, "sddp")][quantity][stat], by[(s, "ddp")][quantity][stat]) for s in high]
+            holds = all(a is not None and b is not None and a < b for _, a, b in pairs)
+            name = "metric (21)" if quantity == "metric" else "closed-loop cost (22)"
+            claims.append({"claim": f"S-DDP has a lower {word} of the {name} at sigma >= 0.4",
+                           "measured": "; ".join(f"sigma={s:g}: S-DDP {_fmt(a)} vs DDP {_fmt(b)}" for s, a, b in pairs),
+                           "holds": holds})
+    claims += _unconditional_claims([c for c in comparisons if c["sigma"] >= 0.4 - 1e-12])
+    if len(sigmas) >= 2:
+        speeds = [by[(s, "sddp")]["nominal"]["mean_speed"] for s in sigmas]
+        steps = np.diff(speeds)
+        holds = bool(speeds[-1] < speeds[0] and np.mean(steps <= 0) >= 0.75)
+        claims.append({"claim": "the S-DDP speed (mean abs V over the horizon) shrinks as sigma grows (Fig. 6)",
+                       "measured": "mean abs V: " + ", ".join(f"{s:g}: {v:.3f}" for s, v in zip(sigmas, speeds)),
+                       "holds": holds})
+    return claims
+
+
+def _unconditional_claims(high: list[dict]) -> list[dict]:
+    """The high-noise claims on every rollout (compare.py): capped means and paired differences."""
+    claims = []
+    for quantity in (compare.QUANTITIES if high else ()):
+        name = "metric (21)" if quantity == "metric" else "closed-loop cost (22)"
+        pairs = [(c["sigma"], c["sddp"][quantity]["mean_capped"], c["ddp"][quantity]["mean_capped"]) for c in high]
+        claims.append({"claim": f"S-DDP has a lower mean of the {name} at sigma >= 0.4, diverged rollouts "
+                                "counted at the cap",
+                       "measured": "; ".join(f"sigma={s:g}: S-DDP {_fmt(a)} vs DDP {_fmt(b)}" for s, a, b in pairs),
+                       "holds": all(a is not None and b is not None and a < b for _, a, b in pairs)})
+        paired = [(c["sigma"], c["paired"][quantity]) for c in high]
+        claims.append({"claim": f"paired on the same noise, S-DDP - DDP of the {name} is < 0 at sigma >= 0.4 "
+                                "(95 % interval below 0)",
+                       "measured": "; ".join(f"sigma={s:g}: {_fmt(p['mean'])} [{_fmt(p['ci95'][0])}, "
+                                             f"{_fmt(p['ci95'][1])}]" for s, p in paired),
+                       "holds": all(p["ci95"][1] is not None and p["ci95"][1] < 0 for _, p in paired)})
+    return claims
+
+
+def _rel_diff(a, b):
+    if a is None or b is None:
+        return None
+    return abs(a - b) / max(abs(b), 1e-300)
+
+
+def _pct(d):
+    return "n/a (diverged)" if d is None else f"{100 * d:.1f} % apart"
+
+
+def _fmt(v):
+    if v is None:
+        return "n/a"
+    return f"{v:.4g}" if abs(v) < 1e3 else f"{v:.3e}"
+
+
+def claims_table(claims: list[dict]) -> str:
+    lines = ["| claim | measured | holds |", "|---|---|---|"]
+    lines += [f"| {c['claim']} | {c['measured']} | {'yes' if c['holds'] else 'NO'} |" for c in claims]
+    return "\n".join(lines)
+
+
+# --- the run --------------------------------------------------------------------------
+def check_resources(config: StudyConfig, out: Path) -> None:
+    """Refuse, before any work, a study whose rollouts would not fit in memory or on disk.
+
+    Per rollout and cell: ~250 bytes of memory while a cell runs (per-rollout terms, their
+    concatenation and the sorted copies of the statistics), 16 bytes per cell kept for the
+    figures, and ~80 bytes of disk (17 in the cell file, ~60 in rollouts.csv)."""
+    cells = 2 * len(config.sigmas)
+    check_fits("--rollouts", memory=config.rollouts * (250 + 16 * cells) + 200e6,
+               disk=config.rollouts * cells * 80, folder=out)
+
+
+def run_study(config: StudyConfig, out: Path, force: bool = False, progress: bool = True, figures: bool = True,
+              log=print) -> dict:
+    """Run (or resume) the study in ``out``; returns the summary dictionary."""
+    check_resources(config, out)
+    with prepare_directory(out, config, force) as folder:
+        return _run(folder, config, progress, figures, log)
+
+
+def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log) -> dict:
+    from tqdm.auto import tqdm
+
+    start = time.perf_counter()
+    sigmas = list(config.sigmas)
+    guess = initial_guess(config)
+    bar = tqdm(total=1 + len(sigmas), desc="solves", unit="solve", disable=not progress)
+    write = bar.write if progress else log
+    # per-iteration progress on the solves bar: iteration, cost, mu, step of the solve under way
+    iteration = (lambda r: bar.set_postfix(it=int(r.iteration), cost=f"{float(r.cost):.5g}",
+                                           mu=f"{float(r.regularization):.1e}", step=f"{float(r.step):.3g}")
+                 ) if progress else None
+    ddp = solve_or_load(folder, config, "ddp", 0.0, guess, log=write, callback=iteration)
+    bar.update()
+    nominals = {}
+    if 0.0 in sigmas:
+        # With sigma = 0 the S-DDP iteration is the DDP iteration, step for step (the noise
+        # columns vanish), so the DDP solution is reused instead of recomputed.
+        nominals[0.0] = ddp
+        ddp.save(folder.file(_solution_name(config, "sddp", 0.0)))
+    # One solve per sigma, each cached in its own file. solve_many would not be faster on the CPU
+    # (it solves in turn there: a vmapped batch of these solves ran 0.21x as fast, BENCHMARKS.md).
+    for s in sigmas:
+        if s != 0.0:
+            u0 = ddp.u if config.warm_start else guess
+            nominals[s] = solve_or_load(folder, config, "sddp", s, u0, log=write, callback=iteration)
+    bar.update(len(sigmas))
+    bar.close()
+    cells = []
+    total = 2 * len(sigmas) * config.rollouts
+    bar = tqdm(total=total, desc="rollouts", unit="rollout", disable=not progress)
+    for s in sigmas:
+        for algorithm, nominal in (("ddp", ddp), ("sddp", nominals[s])):
+            done = [0]
+
+            def tick(d, n, done=done):
+                bar.update(d - done[0])
+                done[0] = d
+
+            cell = run_cell(folder, config, s, algorithm, nominal, progress=tick)
+            bar.update(config.rollouts - done[0])
+            cells.append(cell)
+            m, c = cell["metric"], cell["cost"]
+            write(f"sigma={s:<4g} {algorithm:>4}: metric mean {_fmt(m['mean'])} std {_fmt(m['std'])} "
+                  f"median {_fmt(m['median'])} | cost mean {_fmt(c['mean'])} | diverged {cell['diverged']}/{cell['rollouts']}")
+    bar.close()
+    comparisons = [compare.compare_sigma(s, cell_values(folder.path, cells, s)) for s in sigmas]
+    paper = compare.paper_comparison(cells)
+    claims = evaluate_claims(cells, config, comparisons, paper)
+    config_json = read_json(folder.path / "config.json")
+    summary = {"config": {**config_json["study"], "versions": config_json["versions"],
+                          "horizon": config.horizon, "machine": platform.platform()},
+               "cells": cells, "claims": claims, "paper_comparison": paper,
+               "comparison": {"note": CAP_NOTE, "sigmas": comparisons},
+               "nominals": {repr(float(s)): _solution_name(config, "sddp", s) for s in sigmas}}
+    folder.write_json("summary.json", summary)
+    write_rollouts_csv(folder, cells)
+    if figures:
+        _draw(folder)
+    summary["wall_seconds"] = time.perf_counter() - start
+    log("\nThe paper's numbers beside ours (docs/decisions.md, \"The Fourier normaliser\"):\n"
+        + (compare.paper_table(paper) if paper else "(sigma_s = 0 was not run: nothing to compare)"))
+    log(f"\nDDP and S-DDP on the same rollouts ({CAP_NOTE}):\n" + compare.paired_table(comparisons))
+    log("\n" + claims_table(claims))
+    return summary
+
+
+CAP_NOTE = ("means over all rollouts, a diverged rollout counted at the cap = the worst finite value at that "
+            "sigma_s (either algorithm); medians count diverged rollouts as +inf; S-DDP - DDP is paired per "
+            "rollout on common random numbers, 95 % interval by the normal approximation")
+
+
+def cell_values(out: Path, cells: list[dict], sigma: float) -> dict:
+    """Per-rollout metric and cost of both algorithms at ``sigma``, read from the cell files of
+    the study store ``out`` (``cells``: the summary's cells)."""
+    values = {}
+    for cell in cells:
+        if cell["sigma"] == sigma and cell["algorithm"] in compare.ALGORITHMS:
+            d = read_npz(Path(out) / cell["file"], compare.QUANTITIES)
+            for q in compare.QUANTITIES:
+                values[(cell["algorithm"], q)] = d[q]
+    return values
+
+
+def write_rollouts_csv(folder: Folder, cells: list[dict]) -> None:
+    """One row per rollout, plain decimal numbers (``repr`` of a Python float reads back exactly),
+    written cell by cell so that memory does not grow with the number of rows."""
+    def write(fh):
+        fh.write(b"sigma,algorithm,rollout,metric,cost,diverged\n")
+        for cell in cells:
+            d = read_npz(folder.path / cell["file"], ("metric", "cost", "diverged"))
+            label = f"{float(cell['sigma']):g},{cell['algorithm']}"
+            fh.write("".join(f"{label},{r},{float(m)!r},{float(c)!r},{int(dv)}\n"
+                             for r, (m, c, dv) in enumerate(zip(d["metric"].tolist(), d["cost"].tolist(),
+                                                                 d["diverged"].tolist()))).encode())
+    folder.write_with("rollouts.csv", write)
+
+
+# --- figures --------------------------------------------------------------------------
+def draw_figures(out: Path) -> list[Path]:
+    """Redraw Figs. 2-6 of a finished study store from its files (``ergodic-sddp plot``)."""
+    with Folder.open(out, "study", label="dir", create=False) as folder:
+        return _draw(folder)
+
+
+def _draw(folder: Folder) -> list[Path]:
+    from . import plots
+
+    if not folder.has("summary.json"):
+        raise StoreError(f"dir: {folder.path} holds no finished study (no summary.json); run reproduce first")
+    summary = read_json(folder.path / "summary.json")
+    fields = set(StudyConfig.__dataclass_fields__)
+    config = StudyConfig(**{k: tuple(v) if isinstance(v, list) else v
+                            for k, v in summary["config"].items() if k in fields})
+    metric, cost = {}, {}
+    for c in summary["cells"]:
+        d = read_npz(folder.path / c["file"], ("metric", "cost"))
+        metric[(c["sigma"], c["algorithm"])], cost[(c["sigma"], c["algorithm"])] = d["metric"], d["cost"]
+    nominal_x = {float(s): _load_solution(folder.path / name).x for s, name in summary["nominals"].items()}
+    problem = build_problem(config, 0.0)
+    t = np.arange(config.horizon + 1) * config.dt
+    written = plots.study_figures(folder.path, metric, cost, nominal_x, t, problem.density.pdf,
+                                  np.asarray(problem.basis.lengths), config.density_mean, config.density_std,
+                                  paper_comparison=summary.get("paper_comparison"))
+    folder.adopt(*written)
+    return written

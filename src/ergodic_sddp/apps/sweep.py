@@ -1,0 +1,482 @@
+"""``ergodic-sddp sweep FILE --out DIR``: the points of a sweep file solved on Dask distributed.
+
+The client (this process) validates the sweep file, skips the points already finished in DIR,
+groups the rest into tasks and submits them to a Dask cluster: a ``LocalCluster`` of N worker
+processes by default, or an existing scheduler (``--scheduler tcp://host:8786``). A worker builds
+each point's problem from its TOML dictionary (problems never travel: user functions need not
+pickle), solves it (:func:`solve_points`), runs its Monte Carlo and sends back numbers and arrays;
+the client alone writes files, so workers need no shared file system (only the files the base
+problem names, such as an image map, at the same path).
+
+Tasks. Points that differ only in ``montecarlo.*`` share one solve. Problems whose raw TOML has the
+same shape signature go into one task (up to ``--batch``), and the worker solves those that really
+share shapes and functions together with ``es.solve_many`` when the library has it, else one by one.
+
+Folder layout (all files written atomically, so a kill at any moment leaves only whole files):
+
+    DIR/sweep.json          the axes, the points (key, values, rollouts, seed) in the file's order
+    DIR/points/KEY.npz      x, u, K of the solution; mc_metric, mc_cost, mc_diverged per rollout
+    DIR/points/KEY.json     the point's values, its full problem and its result row (written last:
+                            a point counts as finished when its .json exists)
+    DIR/table.csv           one row per point (swept keys first, named as in the file), + .parquet
+                            when pyarrow is installed
+
+Resume: KEY hashes the point's full problem with its rollouts and seed (sweep_file.point_key), so a
+rerun, even of an edited sweep file, skips every point already in DIR/points. A point that raises is
+recorded with a one-line error (status "error") and the sweep goes on; ``--retry-failed`` runs such
+points again. A worker that dies has its task re-run by the scheduler on another worker; a task
+whose workers keep dying is split into single points, and a single point that kills its worker
+three times is recorded as an error.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..io import sweep_file
+from ..io.store import Folder, atomic_write, write_json, write_npz, write_text
+
+RESULT_COLUMNS = ("point", "status", "error", "converged", "iterations", "solve_seconds", "nominal_metric",
+                  "nominal_cost", "expected_cost", "rollouts", "seed", "metric_mean", "metric_std",
+                  "metric_median", "cost_mean", "diverged", "worker")
+
+
+# --- worker side ----------------------------------------------------------------------------
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or "(no message)"
+    return f"{type(exc).__name__}: {text}"[:500]
+
+
+def _worker_name() -> str:
+    try:
+        from distributed import get_worker
+        return get_worker().address
+    except (ImportError, ValueError):
+        import socket
+        return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _solve_one(loaded):
+    import ergodic_sddp as es
+    s = loaded.solver
+    return es.solve(loaded.problem, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
+                    tolerance=s.tolerance, second_order=s.second_order)
+
+
+def _batch_signature(loaded):
+    """Problems with equal signatures share shapes, functions and solver settings: one batched solve."""
+    import jax
+    leaves, treedef = jax.tree_util.tree_flatten(loaded.problem)
+    shapes = tuple((np.shape(leaf), str(np.asarray(leaf).dtype)) for leaf in leaves)
+    s = loaded.solver
+    return treedef, shapes, (s.method, s.max_iterations, s.tolerance, s.second_order)
+
+
+def solve_all(loadeds: list) -> list:
+    """Solutions of the problems (an exception object in place of a solve that raised).
+
+    Problems sharing a batch signature go to ``es.solve_many``; if it raises, each is solved
+    alone so that one bad problem cannot fail its neighbours."""
+    from ..solver.driver import solve_many
+    groups: dict = {}
+    for i, loaded in enumerate(loadeds):
+        groups.setdefault(_batch_signature(loaded), []).append(i)
+    out = [None] * len(loadeds)
+    for (_, _, (method, max_it, tol, second)), idx in groups.items():
+        if len(idx) > 1:
+            try:
+                sols = solve_many([loadeds[i].problem for i in idx], [loadeds[i].initial_guess() for i in idx],
+                                  method=method, max_iterations=max_it, tolerance=tol, second_order=second)
+                for i, sol in zip(idx, sols):
+                    out[i] = sol
+                continue
+            except Exception:  # noqa: BLE001  (fall back: the single solves say which problem is at fault)
+                pass
+        for i in idx:
+            try:
+                out[i] = _solve_one(loadeds[i])
+            except Exception as exc:  # noqa: BLE001  (recorded as the point's error)
+                out[i] = exc
+    return out
+
+
+def _evaluate(loaded, sol, rollouts: int, seed: int) -> tuple[dict, dict]:
+    """The result row of a solved point and its arrays (Monte Carlo included)."""
+    import ergodic_sddp as es
+    prob = loaded.problem
+    row = {"status": sol.status, "error": None, "converged": bool(sol.converged), "iterations": int(sol.iterations),
+           "solve_seconds": float(sol.solve_seconds), "nominal_metric": _finite(prob.metric_along(sol.x)),
+           "nominal_cost": _finite(sol.cost), "expected_cost": _finite(sol.expected_cost),
+           "rollouts": rollouts, "seed": seed, "metric_mean": None, "metric_std": None, "metric_median": None,
+           "cost_mean": None, "diverged": None}
+    arrays = {"x": np.asarray(sol.x), "u": np.asarray(sol.u), "K": np.asarray(sol.K)}
+    if rollouts:
+        mc = es.simulate(prob, sol, rollouts, seed=seed, store_states=False)
+        metric, cost = mc.summary(mc.metric), mc.summary(mc.cost)
+        row.update(metric_mean=metric["mean"], metric_std=metric["std"], metric_median=metric["median"],
+                   cost_mean=cost["mean"], diverged=int(mc.diverged.sum()))
+        arrays.update(mc_metric=np.asarray(mc.metric), mc_cost=np.asarray(mc.cost),
+                      mc_diverged=np.asarray(mc.diverged))
+    return row, arrays
+
+
+def _finite(v):
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _error_result(item: dict, message: str, worker: str | None) -> dict:
+    row = {c: None for c in RESULT_COLUMNS}
+    row.update(point=item["key"], status="error", error=message, rollouts=item["rollouts"], seed=item["seed"],
+               worker=worker)
+    return {"key": item["key"], "row": row, "arrays": None}
+
+
+def solve_points(items: list, base_dir: str) -> list:
+    """The Dask task: solve and simulate a few points (dicts with key, raw, rollouts, seed).
+
+    Returns one result per point: {"key", "row", "arrays"}; a point that raises gets an error row
+    instead, so a task never fails because of one point."""
+    from ..io import problem_file
+    worker = _worker_name()
+    results, loadeds, where = {}, [], {}
+    for item in items:
+        problem_key = sweep_file.point_key(item["raw"], 0, 0)
+        try:
+            if problem_key not in where:
+                where[problem_key] = len(loadeds)
+                loadeds.append(problem_file.parse(item["raw"], Path(base_dir)))
+        except Exception as exc:  # noqa: BLE001
+            where.pop(problem_key, None)
+            results[item["key"]] = _error_result(item, _one_line(exc), worker)
+    solutions = solve_all(loadeds)
+    for item in items:
+        if item["key"] in results:
+            continue
+        j = where[sweep_file.point_key(item["raw"], 0, 0)]
+        sol = solutions[j]
+        try:
+            if isinstance(sol, BaseException):
+                raise sol
+            row, arrays = _evaluate(loadeds[j], sol, item["rollouts"], item["seed"])
+            row.update(point=item["key"], worker=worker)
+            results[item["key"]] = {"key": item["key"], "row": row, "arrays": arrays}
+        except Exception as exc:  # noqa: BLE001
+            results[item["key"]] = _error_result(item, _one_line(exc), worker)
+    return [results[item["key"]] for item in items]
+
+
+# --- client side: tasks ---------------------------------------------------------------------
+def _shape_signature(value):
+    """The raw TOML with every float replaced by its type and every list by its shape: a cheap
+    guess at which problems share shapes (the worker checks exactly before batching)."""
+    if isinstance(value, dict):
+        return {k: (v if k in ("horizon", "solver") else _shape_signature(v)) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_shape_signature(v) for v in value] if any(isinstance(v, (dict, str)) for v in value) \
+            else list(np.shape(np.asarray(value, dtype=object)))
+    if isinstance(value, float):
+        return "float"
+    return value
+
+
+def make_tasks(points: list, batch: int, n_workers: int) -> list[list]:
+    """Lists of points, one per task. The points of one problem (other seeds or rollouts) always
+    share a task, so it is solved once; problems of one shape share a task up to ``batch`` of them,
+    fewer when that would leave workers idle."""
+    by_problem: dict = {}
+    for p in points:
+        by_problem.setdefault(sweep_file.point_key(p.raw, 0, 0), []).append(p)
+    by_shape: dict = {}
+    for group in by_problem.values():
+        sig = json.dumps(_shape_signature(group[0].raw), sort_keys=True)
+        by_shape.setdefault(sig, []).append(group)
+    tasks = []
+    for groups in by_shape.values():
+        size = max(1, min(batch, math.ceil(len(groups) / max(n_workers, 1))))
+        for start in range(0, len(groups), size):
+            tasks.append([p for g in groups[start:start + size] for p in g])
+    return tasks
+
+
+def _payload(point) -> dict:
+    return {"key": point.key, "raw": point.raw, "rollouts": point.rollouts, "seed": point.seed}
+
+
+# --- client side: files ---------------------------------------------------------------------
+def _record_path(out: Path, key: str) -> Path:
+    return out / "points" / f"{key}.json"
+
+
+def load_record(out: Path, key: str) -> dict | None:
+    path = _record_path(out, key)
+    if not path.exists():
+        return None
+    return json.loads(path.read_text())
+
+
+def finished(out: Path, points: list, retry_failed: bool = False) -> set:
+    done = set()
+    for p in points:
+        rec = load_record(out, p.key)
+        if rec is not None and not (retry_failed and rec["row"]["status"] == "error"):
+            done.add(p.key)
+    return done
+
+
+def store_result(out: Path, point, result: dict) -> dict:
+    """Write a point's arrays, then its record (the record marks the point finished)."""
+    if result["arrays"] is not None:
+        write_npz(out / "points" / f"{point.key}.npz", **result["arrays"])
+    record = {"key": point.key, "values": point.values, "rollouts": point.rollouts, "seed": point.seed,
+              "problem": point.raw, "row": result["row"]}
+    write_json(_record_path(out, point.key), record)
+    return record
+
+
+def _cell(value):
+    if isinstance(value, (list, dict)):
+        return json.dumps(value)
+    if isinstance(value, float):
+        return repr(value)
+    return "" if value is None else value
+
+
+def table_rows(out: Path, sweep) -> list[dict]:
+    """The table: one row per point of ``sweep`` that has a record, in the file's order."""
+    rows = []
+    for p in sweep.points:
+        rec = load_record(out, p.key)
+        if rec is not None:
+            rows.append({**p.values, **{c: rec["row"].get(c) for c in RESULT_COLUMNS}})
+    return rows
+
+
+def write_table(out: Path, sweep) -> list[Path]:
+    rows = table_rows(out, sweep)
+    columns = list(sweep.axes) + [c for c in RESULT_COLUMNS if c not in sweep.axes]
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([_cell(row.get(c)) for c in columns])
+    write_text(out / "table.csv", text.getvalue())
+    written = [out / "table.csv"]
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return written
+    data = {c: [json.dumps(r.get(c)) if isinstance(r.get(c), (list, dict)) else r.get(c) for r in rows]
+            for c in columns}
+    atomic_write(out / "table.parquet", lambda fh: pq.write_table(pa.table(data), fh))
+    return written + [out / "table.parquet"]
+
+
+def read_table(out: Path) -> list[dict]:
+    """table.csv back as dicts of Python values (numbers, booleans, JSON lists, None)."""
+    with open(Path(out) / "table.csv", newline="") as fh:
+        return [{k: _parse_cell(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+def _parse_cell(text: str):
+    if text == "":
+        return None
+    if text in ("True", "False"):
+        return text == "True"
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _write_manifest(out: Path, sweep) -> None:
+    write_json(out / "sweep.json", {
+        "sweep_file": str(sweep.path) if sweep.path else None, "base": str(sweep.base_path), "mode": sweep.mode,
+        "axes": sweep.axes, "columns": list(sweep.axes) + list(RESULT_COLUMNS),
+        "points": [{"key": p.key, "values": p.values, "rollouts": p.rollouts, "seed": p.seed}
+                   for p in sweep.points]})
+
+
+# --- client side: the cluster ---------------------------------------------------------------
+def worker_environment(n_workers: int) -> dict:
+    """Environment of LocalCluster workers: float64 on, few threads each (they share the cores)."""
+    threads = max(1, (os.cpu_count() or 1) // max(n_workers, 1))
+    flags = os.environ.get("XLA_FLAGS", "")
+    if threads == 1 and "xla_cpu_multi_thread_eigen" not in flags:
+        flags = f"{flags} --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1".strip()
+    return {"JAX_ENABLE_X64": "1", "XLA_PYTHON_CLIENT_PREALLOCATE": "false", "XLA_FLAGS": flags,
+            "OMP_NUM_THREADS": str(threads), "OPENBLAS_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+
+
+def local_cluster(n_workers: int, dashboard_address=":0", env: dict | None = None):
+    """A LocalCluster of ``n_workers`` single-threaded worker processes set up for the solver.
+
+    Dask's statistical profiler samples every worker thread each 10 ms, holding the GIL that the
+    solver's Python (tracing, op-by-op dispatch) needs, so it is off in these workers (the
+    dashboard's profile page stays empty). Workers copy the config when they are created."""
+    import dask
+    import logging
+    from distributed import LocalCluster
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                            dashboard_address=dashboard_address, silence_logs=logging.ERROR,
+                            env={**worker_environment(n_workers), **(env or {})})
+
+
+def connect(workers: int | None = None, scheduler: str | None = None):
+    """A Dask client: to ``scheduler`` if given, else to a new LocalCluster of ``workers`` processes."""
+    from distributed import Client
+    if scheduler:
+        return Client(scheduler, timeout="30s"), None
+    cluster = local_cluster(workers or os.cpu_count() or 1)
+    return Client(cluster), cluster
+
+
+def dashboard_link(client, local: bool) -> str | None:
+    """The dashboard's address; a local one only when bokeh is installed (without it the page is empty)."""
+    if local:
+        try:
+            import bokeh  # noqa: F401
+        except ImportError:
+            return None
+    try:
+        if "dashboard" in client.scheduler_info().get("services", {}):
+            return client.dashboard_link
+    except Exception:  # noqa: BLE001  (no dashboard is not an error)
+        pass
+    return None
+
+
+def run_sweep(sweep, out, workers: int | None = None, scheduler: str | None = None, batch: int | None = None,
+              retry_failed: bool = False, progress: bool = True, log=print) -> dict:
+    """Solve every unfinished point of ``sweep`` on Dask and write DIR (see the module docstring)."""
+    # A store folder (store.Folder): only a new, empty or earlier sweep folder is used, one
+    # process at a time, and the temporary files of a killed run are removed.
+    with Folder.open(out, "sweep", label="--out") as folder:
+        summary = _run_sweep(sweep, folder.path, workers, scheduler, batch, retry_failed, progress, log)
+        folder.record("sweep.json", "table.csv", *(str(p.relative_to(folder.path))
+                                                   for p in sorted((folder.path / "points").iterdir())))
+        if (folder.path / "table.parquet").exists():
+            folder.record("table.parquet")
+    return summary
+
+
+def _run_sweep(sweep, out: Path, workers, scheduler, batch, retry_failed, progress, log) -> dict:
+    (out / "points").mkdir(parents=True, exist_ok=True)
+    _write_manifest(out, sweep)
+    done = finished(out, sweep.points, retry_failed)
+    todo = [p for p in sweep.points if p.key not in done]
+    log(f"{len(sweep.points)} points: {len(done)} finished before, {len(todo)} to run")
+    start = time.perf_counter()
+    if todo:
+        if batch is None:
+            # one point per task unless asked (--batch): on the CPU solve_many solves in turn anyway,
+            # and one point per task spreads the points over the workers
+            batch = 1
+        client, cluster = connect(workers, scheduler)
+        try:
+            n_workers = len(client.scheduler_info().get("workers", {})) or (workers or 1)
+            link = dashboard_link(client, local=cluster is not None)
+            log(f"Dask: {n_workers} workers" + (f", dashboard {link}" if link else ""))
+            _run_tasks(client, make_tasks(todo, batch, n_workers), sweep, out, progress)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    write_table(out, sweep)
+    rows = table_rows(out, sweep)
+    failed = [r for r in rows if r["status"] == "error"]
+    return {"points": len(sweep.points), "ran": len(todo), "failed": len(failed),
+            "wall_seconds": time.perf_counter() - start}
+
+
+def _run_tasks(client, tasks: list, sweep, out: Path, progress: bool) -> None:
+    from distributed import as_completed
+    from tqdm import tqdm
+    base_dir = str(sweep.base_dir.resolve())
+    pending = {}
+
+    def submit(task):
+        fut = client.submit(solve_points, [_payload(p) for p in task], base_dir, pure=False)
+        pending[fut] = task
+        return fut
+
+    futures = as_completed([submit(t) for t in tasks])
+    bar = tqdm(total=sum(len(t) for t in tasks), unit="point", disable=not progress, file=sys.stderr)
+    last_table = time.monotonic()
+    try:
+        for fut in futures:
+            task = pending.pop(fut)
+            try:
+                results = fut.result()
+            except Exception as exc:  # noqa: BLE001  (KilledWorker and the like)
+                if len(task) > 1:  # find the point at fault: run each alone
+                    for p in task:
+                        futures.add(submit([p]))
+                    continue
+                results = [_error_result(_payload(task[0]), f"the task failed: {_one_line(exc)}", None)]
+            for p, result in zip(task, results):
+                store_result(out, p, result)
+            bar.update(len(task))
+            if time.monotonic() - last_table > 5.0:
+                write_table(out, sweep)
+                last_table = time.monotonic()
+    finally:
+        bar.close()
+
+
+# --- CLI ------------------------------------------------------------------------------------
+def add_parser(sub):
+    p = sub.add_parser("sweep", help="solve every point of a sweep file on Dask (a LocalCluster or a scheduler)",
+                       description="Solve the points of the sweep FILE (a base problem file and axes over its "
+                                   "keys) on Dask distributed and write DIR/table.csv and DIR/points/. "
+                                   "Resumable: rerun the same command to finish an interrupted sweep.")
+    p.add_argument("file", type=Path, help="sweep file (TOML: base, mode, [montecarlo], [sweep])")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, default=None,
+                   help="worker processes of the local cluster (default: the number of cores)")
+    g.add_argument("--scheduler", default=None, help="address of a running Dask scheduler (tcp://host:8786)")
+    p.add_argument("--rollouts", type=int, default=None,
+                   help=f"Monte Carlo rollouts per point (default: the file's [montecarlo] rollouts, else "
+                        f"{sweep_file.DEFAULT_ROLLOUTS})")
+    p.add_argument("--batch", type=int, default=None,
+                   help=f"problems per task solved together by es.solve_many (default 1: one by one; e.g. 8)")
+    p.add_argument("--retry-failed", action="store_true", help="run again the points recorded with an error")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def main(args) -> int:
+    try:
+        for name in ("workers", "batch"):
+            value = getattr(args, name)
+            if value is not None and value < 1:
+                raise ValueError(f"--{name}: must be >= 1, got {value}")
+        sweep = sweep_file.load(args.file, rollouts=args.rollouts)
+        summary = run_sweep(sweep, args.out, workers=args.workers, scheduler=args.scheduler, batch=args.batch,
+                            retry_failed=args.retry_failed, progress=not args.no_progress)
+    except (ValueError, OSError) as exc:  # SweepFileError and ProblemFileError are ValueErrors
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: finished points are kept in {args.out}/points; rerun to continue", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001  (the cluster went away, a scheduler refused...: one line)
+        print(f"error: the sweep stopped ({_one_line(exc)}); finished points are kept in {args.out}/points, "
+              f"rerun to continue", file=sys.stderr)
+        return 1
+    print(f"results in {args.out}/table.csv ({summary['ran']} points run in {summary['wall_seconds']:.1f} s)")
+    if summary["failed"]:
+        print(f"error: {summary['failed']} of {summary['points']} points failed (their one-line errors are in "
+              f"the error column of {args.out}/table.csv)", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,3 @@
+"""The lowest floor: argument checks, pytree dataclasses, atomic files and resource limits.
+
+Imports nothing from the other subpackages."""

@@ -1,0 +1,169 @@
+"""Target information densities phi on the domain M (§III).
+
+Each density has ``.pdf(points)`` mapping (..., N) to (...). The ergodic problem
+renormalizes the density on M (docs/decisions.md: a Gaussian whose mass leaks past the
+edges is renormalized on M), so ``pdf`` need not integrate to one on M.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
+import numpy as np
+
+from ..core.checks import as_float_array, spd_matrix
+from ..core.pytree import pytree_dataclass
+
+
+def _gaussian_pdf(points, mean, chol):
+    """N(points; mean, chol chol^T) for points of shape (..., N)."""
+    dim = mean.shape[0]
+    diff = points - mean
+    whitened = solve_triangular(chol, diff.reshape(-1, dim).T, lower=True)
+    maha = jnp.sum(whitened**2, axis=0).reshape(diff.shape[:-1])
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diag(chol)))
+    return jnp.exp(-0.5 * maha - 0.5 * (dim * jnp.log(2 * jnp.pi) + logdet))
+
+
+@pytree_dataclass()
+class Gaussian:
+    """A normal density N(mean, cov) with full covariance ``cov`` (N, N)."""
+
+    mean: jnp.ndarray
+    cov: jnp.ndarray
+
+    def __post_init__(self):
+        mean = as_float_array(self.mean, "mean", ndim=1)
+        cov = spd_matrix(self.cov, "cov", size=mean.size)
+        object.__setattr__(self, "mean", jnp.asarray(mean))
+        object.__setattr__(self, "cov", jnp.asarray(cov))
+
+    @property
+    def dim(self) -> int:
+        return int(self.mean.shape[0])
+
+    def pdf(self, points):
+        return _gaussian_pdf(jnp.asarray(points), self.mean, jnp.linalg.cholesky(self.cov))
+
+
+@pytree_dataclass()
+class GaussianMixture:
+    """sum_j w_j N(mean_j, cov_j); weights >= 0 that sum to 1 (within 1e-6; weights that do not
+    are refused rather than silently rescaled, so a typo cannot change the map)."""
+
+    weights: jnp.ndarray
+    means: jnp.ndarray
+    covs: jnp.ndarray
+
+    def __post_init__(self):
+        w = as_float_array(self.weights, "weights", ndim=1)
+        if w.size < 1 or np.any(w < 0) or w.sum() <= 0:
+            raise ValueError("weights: need at least one weight, all >= 0 with a positive sum")
+        if abs(w.sum() - 1.0) > 1e-6:
+            raise ValueError(f"weights: must sum to 1, got {w.sum():.6g}; divide them by their sum")
+        means = as_float_array(self.means, "means", ndim=2)
+        if means.shape[0] != w.size:
+            raise ValueError(f"means: expected {w.size} rows (one per weight), got shape {means.shape}")
+        covs = as_float_array(self.covs, "covs", ndim=3)
+        if covs.shape != (w.size, means.shape[1], means.shape[1]):
+            raise ValueError(f"covs: expected shape {(w.size, means.shape[1], means.shape[1])}, got {covs.shape}")
+        for j in range(w.size):
+            spd_matrix(covs[j], f"covs[{j}]")
+        object.__setattr__(self, "weights", jnp.asarray(w / w.sum()))
+        object.__setattr__(self, "means", jnp.asarray(means))
+        object.__setattr__(self, "covs", jnp.asarray(covs))
+
+    @property
+    def dim(self) -> int:
+        return int(self.means.shape[1])
+
+    def pdf(self, points):
+        points = jnp.asarray(points)
+        chols = jnp.linalg.cholesky(self.covs)
+        total = 0.0
+        for j in range(self.weights.shape[0]):
+            total = total + self.weights[j] * _gaussian_pdf(points, self.means[j], chols[j])
+        return total
+
+
+@pytree_dataclass()
+class Uniform:
+    """The uniform density on the box [0, L_1] x ... x [0, L_N]."""
+
+    lengths: jnp.ndarray
+
+    def __post_init__(self):
+        lengths = as_float_array(self.lengths, "lengths", ndim=1)
+        if np.any(lengths <= 0):
+            raise ValueError("lengths: each side length must be > 0")
+        object.__setattr__(self, "lengths", jnp.asarray(lengths))
+
+    @property
+    def dim(self) -> int:
+        return int(self.lengths.shape[0])
+
+    def pdf(self, points):
+        points = jnp.asarray(points)
+        inside = jnp.all((points >= 0) & (points <= self.lengths), axis=-1)
+        return jnp.where(inside, 1.0 / jnp.prod(self.lengths), 0.0)
+
+
+@pytree_dataclass()
+class GridDensity:
+    """A density given as an array of cell values on a regular grid over the domain.
+
+    ``values[i_1, ..., i_N]`` is the (relative) information in cell (i_1, ..., i_N),
+    axis j spanning [0, lengths[j]] in ``values.shape[j]`` equal cells (so for an
+    image shown with ``imshow(values.T, origin="lower")`` axis 0 is x). The density
+    is piecewise constant and normalized on the domain; its Fourier coefficients are
+    computed exactly, cell by cell (no quadrature error).
+    """
+
+    values: jnp.ndarray
+    lengths: jnp.ndarray
+
+    def __post_init__(self):
+        values = as_float_array(self.values, "values")
+        lengths = as_float_array(self.lengths, "lengths", ndim=1)
+        if values.ndim != lengths.size:
+            raise ValueError(f"values: expected {lengths.size} dimensions (one per side length), got {values.ndim}")
+        if np.any(lengths <= 0):
+            raise ValueError("lengths: each side length must be > 0")
+        if values.min() < 0:
+            raise ValueError("values: a density must be >= 0 everywhere")
+        if values.sum() <= 0:
+            raise ValueError("values: the density has no mass (all cells are zero)")
+        cell_volume = np.prod(lengths / np.array(values.shape))
+        object.__setattr__(self, "values", jnp.asarray(values / (values.sum() * cell_volume)))
+        object.__setattr__(self, "lengths", jnp.asarray(lengths))
+
+    @property
+    def dim(self) -> int:
+        return int(self.lengths.shape[0])
+
+    def pdf(self, points):
+        points = jnp.asarray(points)
+        shape = jnp.array(self.values.shape)
+        cells = jnp.floor(points / self.lengths * shape).astype(int)
+        inside = jnp.all((points >= 0) & (points <= self.lengths), axis=-1)
+        cells = jnp.clip(cells, 0, shape - 1)
+        return jnp.where(inside, self.values[tuple(jnp.moveaxis(cells, -1, 0))], 0.0)
+
+    def coefficients_on(self, basis):
+        """Exact integrals of the piecewise-constant density against each G_k."""
+        lengths = np.asarray(basis.lengths)
+        if not np.allclose(lengths, np.asarray(self.lengths)):
+            raise ValueError(f"lengths: the grid covers {np.asarray(self.lengths).tolist()} but the basis "
+                             f"domain is {lengths.tolist()}; they must agree")
+        values = np.asarray(self.values)
+        tensor = values
+        ks = np.arange(basis.K + 1)
+        for axis, L in enumerate(lengths):
+            edges = np.linspace(0.0, L, values.shape[axis] + 1)
+            freq = ks * np.pi / L
+            with np.errstate(divide="ignore", invalid="ignore"):
+                integ = (np.sin(np.outer(edges[1:], freq)) - np.sin(np.outer(edges[:-1], freq))) / freq
+            integ[:, 0] = np.diff(edges)
+            tensor = np.moveaxis(np.tensordot(tensor, integ, axes=([axis], [0])), -1, axis)
+        mass = float(tensor[(0,) * basis.dim])
+        flat = tensor[tuple(np.asarray(basis.indices).T)]
+        return flat / np.asarray(basis.norms), mass

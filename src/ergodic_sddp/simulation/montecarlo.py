@@ -1,0 +1,242 @@
+"""Closed-loop Monte Carlo: batched Euler–Maruyama rollouts of the noisy system.
+
+The input is eq. (9), held constant over each control interval [k dt, (k+1) dt):
+    v_k = u_k + K_k (x(t_k) - x_k)   (clipped to the problem's control bounds, if any),
+with the columns of K outside ``feedback_states`` set to zero (the paper keeps the gains
+on the sensor states only and drops those on z, §IV). With ``substeps = s`` the SDE is
+integrated on the finer grid h = dt / s while the input is held (the paper's piecewise
+constant input); the cost and the metric are integrated on the same grid.
+
+Noise increments per integration step of length h: ``"brownian"``: F(x, v) xi sqrt(h),
+xi ~ N(0, I) (eq. 1); ``"per-step"``: F(x, v) omega h with one omega ~ N(0, I) per control
+step, held over its substeps (the literal §IV reading; docs/decisions.md typo 5).
+
+Divergence: Euler–Maruyama with a diffusion growing like V^2 can blow up. A rollout whose
+state becomes non-finite or leaves the box |x_i| <= ``divergence_bound`` (default 1e6) is
+marked diverged; its state is frozen at the last good value and its cost and metric are
++inf, so no statistic averages them silently (see :meth:`SimulationResult.summary`).
+
+Random numbers: rollout r uses the key ``fold_in(PRNGKey(seed), r)``, so results do not
+depend on the batch size, and two policies simulated with the same seed see the same
+noise histories (common random numbers).
+"""
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..core.checks import choice, positive_float, positive_int
+from ..problems.dynamics import NOISE_READINGS
+from .feedback import acting_states, checked_gains
+
+
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulationResult:
+    """Monte Carlo rollouts; arrays are numpy.
+
+    Attributes:
+        states: (R, N+1, n_s) states at the control instants (the sensor states for an
+            ergodic problem, the full state otherwise), or None if not stored.
+        controls: (R, N, p) applied inputs, or None.
+        cost: (R,) total cost of each rollout (+inf if diverged).
+        terms: dict of (R,) arrays, the cost split by term (e.g. "metric", "control", "boundary").
+        metric: (R,) the ergodic metric (21) for ergodic problems, else None.
+        diverged: (R,) bool mask.
+    """
+
+    states: np.ndarray | None
+    controls: np.ndarray | None
+    cost: np.ndarray
+    terms: dict
+    metric: np.ndarray | None
+    diverged: np.ndarray
+    seed: int
+    noise: str
+    substeps: int
+    feedback_states: tuple
+
+    @property
+    def n_rollouts(self) -> int:
+        return int(self.cost.shape[0])
+
+    def summary(self, values: np.ndarray | None = None) -> dict:
+        """Statistics of ``values`` (default: cost). Mean and std over the finite rollouts;
+        median and quartiles counting diverged rollouts as +inf (None where infinite)."""
+        return summarize(self.cost if values is None else values)
+
+
+def quantile(sorted_values, q):
+    """Linear-interpolation quantile of an ascending array that treats +inf as a value
+    (numpy's gives NaN there)."""
+    pos = q * (sorted_values.size - 1)
+    lo, frac = int(np.floor(pos)), pos - np.floor(pos)
+    a = sorted_values[lo]
+    if frac == 0.0:
+        return a
+    b = sorted_values[lo + 1]
+    return np.inf if np.isinf(b) else a + frac * (b - a)
+
+
+def summarize(values) -> dict:
+    """Mean and std over the finite values; quartiles with non-finite values counted as +inf."""
+    values = np.asarray(values, dtype=np.float64)
+    finite = values[np.isfinite(values)]
+    ranked = np.sort(np.where(np.isfinite(values), values, np.inf))
+    q1, med, q3 = (quantile(ranked, q) for q in (0.25, 0.5, 0.75))
+    as_json = lambda v: float(v) if np.isfinite(v) else None
+    return {
+        "mean": as_json(finite.mean()) if finite.size else None,
+        "std": as_json(finite.std(ddof=1)) if finite.size > 1 else None,
+        "q1": as_json(q1), "median": as_json(med), "q3": as_json(q3),
+        "finite": int(finite.size), "diverged": int(values.size - finite.size),
+    }
+
+
+def _control_step(problem, noise, substeps, bound, n_store, feedback_states):
+    """One control step of the closed loop for one rollout: ``(carry, inputs) -> (carry, stored)``
+    with carry (state, diverged, accumulated stage terms), for use in a ``lax.scan``."""
+    h = problem.dt / substeps
+    # With a block form the noise reaches the sensor rows only: integrate it there alone.
+    block = problem.block_form()
+    noisy = problem.state_dim if block is None else block.n_sensor
+    if feedback_states is None:
+        read = lambda x: x
+    elif tuple(feedback_states) == tuple(range(len(feedback_states))):
+        read = lambda x: x[: len(feedback_states)]          # a slice, not a gather
+    else:
+        read = lambda x: x[jnp.array(feedback_states, dtype=int)]
+
+    def control_step(carry, inp):
+        x, dead, acc = carry
+        xb, ub, Kk, xik, k = inp
+        u = problem.clip_control(ub + Kk @ read(x - xb))
+
+        def substep(c, j):
+            x, acc = c
+            terms = problem.stage_terms(x, u, k + j / substeps)
+            acc = {n: acc[n] + terms[n] / substeps for n in acc}
+            F = problem.diffusion(x, u)[:noisy]
+            incr = F @ xik[j] * jnp.sqrt(h) if noise == "brownian" else F @ xik[0] * h
+            return ((x + problem.drift(x, u) * h).at[:noisy].add(incr), acc), None
+
+        (x_new, acc_new), _ = jax.lax.scan(substep, (x, acc), jnp.arange(substeps))
+        # one reduction each: NaN fails the comparison, so this also catches non-finite states
+        bad = ~(jnp.max(jnp.abs(x_new)) <= bound) | ~jnp.isfinite(sum(acc_new.values()))
+        dead_new = dead | bad
+        x_keep = jnp.where(dead_new, x, x_new)
+        acc_keep = {n: jnp.where(dead_new, acc[n], acc_new[n]) for n in acc}
+        return (x_keep, dead_new, acc_keep), (x[:n_store], u)
+
+    return control_step
+
+
+def _zero_terms(problem, xs_nom, us_nom):
+    return {n: jnp.zeros(()) for n in problem.stage_terms(xs_nom[0], us_nom[0], 0)}
+
+
+def segment(problem, xs_nom, us_nom, K, s0, xi, k0, noise, substeps, bound, n_store, feedback_states=None):
+    """Closed-loop Euler–Maruyama over len(us_nom) control steps from s0 with noise xi (steps, substeps, m).
+
+    ``K`` is (steps, p, n), or (steps, p, len(feedback_states)) when ``feedback_states`` (a
+    tuple of state indices) is given: the input then reads only those states, which saves
+    the (p, n) product per step when the gains act on a few sensor states (the paper's loop).
+    Returns the end state, the divergence flag, the stage terms accumulated (no final
+    terms), the stored states at the control instants before each step, and the inputs."""
+    step = _control_step(problem, noise, substeps, bound, n_store, feedback_states)
+    idx = k0 + jnp.arange(us_nom.shape[0], dtype=jnp.float64)
+    (s_end, dead, acc), (xs, us) = jax.lax.scan(step, (s0, jnp.array(False), _zero_terms(problem, xs_nom, us_nom)),
+                                                (xs_nom[:-1], us_nom, K, xi, idx))
+    return s_end, dead, acc, xs, us
+
+
+def finish(problem, s_end, dead, acc):
+    """The accumulated stage terms plus the final terms at s_end; +inf for a diverged rollout."""
+    final = problem.final_terms(s_end)
+    acc = {n: acc[n] + final.get(n, 0.0) for n in acc}
+    return {n: jnp.where(dead, jnp.inf, v) for n, v in acc.items()}
+
+
+@partial(jax.jit, static_argnames=("noise", "substeps", "n_store", "store", "keep"))
+def _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, bound, n_store, store, keep):
+    """All rollouts of ``keys`` at once: one scan over time whose body is the control step
+    vmapped over the rollouts. The noise is laid out time-major (steps, rollouts, ...), so that
+    each step reads one contiguous slice instead of one strided element per rollout."""
+    m = problem.diffusion(xs_nom[0], us_nom[0]).shape[1]
+    xi = jax.vmap(lambda key: jax.random.normal(key, (problem.horizon, substeps, m)))(keys)
+    xi = jnp.moveaxis(xi, 0, 1)
+    step = jax.vmap(_control_step(problem, noise, substeps, bound, n_store, keep),
+                    in_axes=(0, (None, None, None, 0, None)))
+    batch = keys.shape[0]
+    s0 = jnp.broadcast_to(problem.initial_state, (batch, problem.state_dim))
+    acc0 = {n: jnp.zeros(batch) for n in _zero_terms(problem, xs_nom, us_nom)}
+    idx = jnp.arange(problem.horizon, dtype=jnp.float64)
+    (s_end, dead, acc), (xs, us) = jax.lax.scan(step, (s0, jnp.zeros(batch, bool), acc0),
+                                                (xs_nom[:-1], us_nom, K, xi, idx))
+    terms = jax.vmap(lambda s, d, a: finish(problem, s, d, a))(s_end, dead, acc)
+    if not store:
+        return None, None, terms, dead
+    xs = jnp.concatenate([jnp.moveaxis(xs, 0, 1), s_end[:, None, :n_store]], axis=1)
+    return xs, jnp.moveaxis(us, 0, 1), terms, dead
+
+
+def batch_shape(n_rollouts: int, batch_size: int) -> int:
+    """Rollouts per compiled batch: ``batch_size``, or for fewer rollouts the next power of two
+    (at least 16). A short last batch is padded to this shape, so one program serves every
+    ``n_rollouts`` of the same power-of-two class and every count beyond ``batch_size``."""
+    return min(batch_size, max(16, 1 << (int(n_rollouts) - 1).bit_length()))
+
+
+def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "states", feedback_states=None,
+             substeps: int = 1, noise: str | None = None, divergence_bound: float = 1e6,
+             batch_size: int = 1000, store_states: bool = True, progress=None) -> SimulationResult:
+    """Closed-loop Monte Carlo of ``sol``'s policy on ``problem``'s noisy system.
+
+    Args:
+        problem: the problem that was solved (its system's ``noise_scale`` sets the noise).
+        sol: a :class:`~ergodic_sddp.Solution` (or anything with ``x``, ``u``, ``K``).
+        n_rollouts: number of rollouts R (>= 1).
+        seed: integer seed; same seed, same numbers.
+        feedback: ``"full"`` (all gains), ``"none"`` (open loop) or ``"states"`` (gains on
+            ``feedback_states`` only; default: the sensor states of an ergodic problem).
+        substeps: integration steps per control step (>= 1).
+        noise: ``"brownian"`` or ``"per-step"``; default: the system's own reading.
+        divergence_bound: a rollout with any |x_i| above this is marked diverged.
+        batch_size: rollouts per compiled batch (see :func:`batch_shape`: no count of rollouts
+            recompiles a batch size once compiled); progress: optional callable(done, total).
+    """
+    n_rollouts = positive_int(n_rollouts, "n_rollouts")
+    substeps = positive_int(substeps, "substeps")
+    batch_size = positive_int(batch_size, "batch_size")
+    positive_float(divergence_bound, "divergence_bound")
+    noise = choice(problem.system.noise if noise is None else noise, "noise", NOISE_READINGS)
+    if not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed: expected an integer, got {seed!r}")
+    n = problem.state_dim
+    K = checked_gains(sol.K, problem, "sol")
+    keep = acting_states(problem, feedback, feedback_states)
+    K = jnp.asarray(K[:, :, list(keep)])   # only the gains that act
+    n_store = int(getattr(problem, "sensor_dim", n))
+    base = jax.random.PRNGKey(int(seed))
+    xs_nom, us_nom = jnp.asarray(sol.x), jnp.asarray(sol.u)
+    shape = batch_shape(n_rollouts, batch_size)
+    pieces = []
+    for start in range(0, n_rollouts, shape):
+        stop = min(start + shape, n_rollouts)
+        # Every batch has the compiled shape; the rollouts past n_rollouts of the last one are dropped.
+        keys = jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.arange(start, start + shape))
+        out = _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, float(divergence_bound), n_store,
+                     bool(store_states), keep)
+        pieces.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: stop - start], out))
+        if progress is not None:
+            progress(stop, n_rollouts)
+    cat = lambda i: None if pieces[0][i] is None else np.concatenate([p[i] for p in pieces])
+    terms = {name: np.concatenate([p[2][name] for p in pieces]) for name in pieces[0][2]}
+    cost = sum(terms.values())
+    return SimulationResult(states=cat(0), controls=cat(1), cost=cost, terms=terms, metric=terms.get("metric"),
+                            diverged=cat(3), seed=int(seed), noise=noise, substeps=substeps, feedback_states=keep)

@@ -1,0 +1,91 @@
+"""The solved policy, one control step at a time, for a robot's loop.
+
+    policy = es.Policy(solution, problem)
+    for k in range(problem.horizon):
+        u = policy(k, x_measured)          # or policy(t, x_measured) with a float time t
+
+u = clip(u_k + K_k (s - s_k)) is eq. (9) with the input held over [k dt, (k+1) dt), exactly as
+:func:`~ergodic_sddp.simulate` applies it: s = [x; z] for an ergodic problem, where the
+auxiliary states z (eq. 20) are integrated by the policy itself from the measured sensor
+states, z_{k+1} = z_k + (G(chi(x_k)) - phi) dt. By default only the gains on the sensor states
+are used (the paper's closed loop, §IV), so z does not change u; ``feedback="full"`` uses
+them all. Control limits of the problem are honoured.
+
+Steps must come in order: 0, 1, 2, ... (asking again for the current step with a newer
+measurement is allowed; it replaces that step's measurement). :meth:`Policy.reset` starts over.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..core.checks import as_float_array, choice
+from .feedback import acting_states, checked_gains
+
+
+class Policy:
+    """Callable ``policy(t_index_or_time, x_measured) -> u`` (see the module docstring).
+
+    Args:
+        solution: a :class:`~ergodic_sddp.Solution` (or anything with ``x``, ``u``, ``K``).
+        problem: the problem it solves.
+        feedback: ``"states"`` (default: the gains on ``feedback_states``, by default the
+            problem's sensor states), ``"full"`` or ``"none"`` (open loop).
+        feedback_states: indices of the (augmented) state whose gains are used, for ``"states"``.
+    """
+
+    def __init__(self, solution, problem, feedback: str = "states", feedback_states=None):
+        n = problem.state_dim
+        K = checked_gains(solution.K, problem, "solution")
+        keep = acting_states(problem, feedback, feedback_states)
+        mask = np.zeros(n)
+        mask[list(keep)] = 1.0
+        self.problem, self.feedback_states = problem, keep
+        self._K, self._x, self._u = K * mask, np.asarray(solution.x), np.asarray(solution.u)
+        self.sensor_dim = int(getattr(problem, "sensor_dim", n))
+        rate = getattr(problem, "accumulator_rate", None)
+        self._advance = None if rate is None else jax.jit(lambda z, x: z + rate(x) * problem.dt)
+        self._control = jax.jit(lambda u, K, s, s_nom: problem.clip_control(u + K @ (s - s_nom)))
+        self.reset()
+
+    def reset(self) -> None:
+        """Start again at step 0 (z back to its initial value)."""
+        s0 = np.asarray(self.problem.initial_state)
+        self._z = jnp.asarray(s0[self.sensor_dim:])
+        self._step, self._last_x = None, None
+
+    @property
+    def z(self) -> np.ndarray:
+        """The auxiliary states z at the current step (empty for a problem without them)."""
+        return np.asarray(self._z)
+
+    def step_index(self, t) -> int:
+        """An integer is a step index; a float is a time in seconds (the step whose interval holds it)."""
+        if isinstance(t, (bool, np.bool_)):
+            raise TypeError(f"t: expected a step index (int) or a time (float), got {t!r}")
+        if isinstance(t, (int, np.integer)):
+            k = int(t)
+        else:
+            t = float(t)
+            if not math.isfinite(t):
+                raise ValueError(f"t: must be finite, got {t}")
+            k = math.floor(t / self.problem.dt + 1e-9)  # zero-order hold; 1e-9 absorbs k*dt round-off
+        if not 0 <= k < self.problem.horizon:
+            raise ValueError(f"t: step {k} is outside the horizon [0, {self.problem.horizon - 1}]")
+        return k
+
+    def __call__(self, t, x_measured) -> np.ndarray:
+        k = self.step_index(t)
+        x = jnp.asarray(as_float_array(x_measured, "x_measured", shape=(self.sensor_dim,)))
+        expected = 0 if self._step is None else self._step + 1
+        if k == expected and self._step is not None and self._advance is not None:
+            self._z = self._advance(self._z, self._last_x)  # z_{k} from the measurement at step k-1
+        elif k != expected and k != self._step:
+            raise ValueError(f"t: steps must come in order; got step {k} after step {self._step} "
+                             "(call reset() to start again)")
+        self._step, self._last_x = k, x
+        s = jnp.concatenate([x, self._z])
+        return np.asarray(self._control(jnp.asarray(self._u[k]), jnp.asarray(self._K[k]), s, jnp.asarray(self._x[k])))

@@ -1,0 +1,124 @@
+"""Receding-horizon replanning under noise: re-solve from the measured state, warm-started.
+
+``receding_horizon`` runs closed-loop rollouts of the noisy system like
+:func:`~ergodic_sddp.simulate`, but every ``replan_every`` control steps it re-solves the
+remaining-horizon problem from the measured state (the sensor state and the auxiliary z
+accumulated so far), warm-started from the rest of the current plan, and continues with the
+new plan's feedforward and gains. With the same seed it sees the same noise as
+``simulate`` (common random numbers), so the two policies compare rollout by rollout.
+
+All rollouts advance together: each segment between re-plans is one ``vmap``-ed simulation,
+and each round of re-plans is one :func:`~ergodic_sddp.solve_many` call over the rollouts.
+A re-plan over the remaining N - k steps is posed on the full horizon N with the last k steps
+marked as padding (``step_mask``: the state is held, no cost, no noise; see
+``backward.step_mask``), so every re-plan has the same shapes and reuses one compiled solver
+instead of compiling once per remaining length. The price is that a re-plan always iterates
+over N steps.
+"""
+from __future__ import annotations
+
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..core.checks import positive_int
+from .feedback import acting_states
+from .montecarlo import SimulationResult, finish, segment
+from ..solver.driver import solve_many
+
+
+@partial(jax.jit, static_argnames=("noise",))
+def _run_segments(problem, xs_nom, us_nom, K, s0, xi, k0, noise):
+    """One segment for every rollout at once (all arrays have a leading rollout axis)."""
+    run = lambda x, u, g, s, e: segment(problem, x, u, g, s, e, k0, noise, 1, 1e6, problem.sensor_dim)
+    return jax.vmap(run)(xs_nom, us_nom, K, s0, xi)
+
+
+@jax.jit
+def _finish_all(problem, states, dead, terms):
+    return jax.vmap(lambda s, d, t: finish(problem, s, d, t))(states, dead, terms)
+
+
+def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int = 0, method: str = "sddp",
+                     max_iterations: int = 30, tolerance: float = 1e-6, feedback_states=None,
+                     progress=None) -> tuple[SimulationResult, dict]:
+    """Monte Carlo of receding-horizon replanning from ``sol`` (the plan at t = 0).
+
+    Args:
+        problem: an :class:`~ergodic_sddp.ErgodicProblem`.
+        sol: its solution (the first plan).
+        replan_every: control steps between re-plans (1 <= replan_every < horizon).
+        n_rollouts, seed: as for :func:`~ergodic_sddp.simulate` (same seed, same noise).
+        method, max_iterations, tolerance: settings of every re-plan.
+        feedback_states: gains used between re-plans (default: the sensor states).
+        progress: optional callable(done, total) called after each round of re-plans (in steps).
+
+    Returns:
+        (result, info): a :class:`~ergodic_sddp.SimulationResult` (states are the sensor
+        states), and counts and timings of the re-plans.
+    """
+    N = problem.horizon
+    replan_every = positive_int(replan_every, "replan_every")
+    if replan_every >= N:
+        raise ValueError(f"replan_every: must be < horizon = {N}, got {replan_every}")
+    R = positive_int(n_rollouts, "n_rollouts")
+    keep = acting_states(problem, "states", feedback_states)
+    mask = np.zeros(problem.state_dim)
+    mask[list(keep)] = 1.0
+    base = jax.random.PRNGKey(int(seed))
+    m = np.asarray(problem.diffusion(jnp.asarray(sol.x[0]), jnp.asarray(sol.u[0]))).shape[1]
+    xi = jax.vmap(lambda r: jax.random.normal(jax.random.fold_in(base, r), (N, 1, m)))(jnp.arange(R))
+    noise = problem.system.noise
+    # every rollout's current plan, in absolute time
+    plan_x = np.repeat(np.asarray(sol.x)[None], R, 0)
+    plan_u = np.repeat(np.asarray(sol.u)[None], R, 0)
+    plan_K = np.repeat((np.asarray(sol.K) * mask)[None], R, 0)
+    states = np.repeat(np.asarray(problem.initial_state)[None], R, 0)
+    dead = np.zeros(R, bool)
+    terms, xs_all, us_all = None, [], []
+    solve_time, replans, not_converged, k0 = 0.0, 0, 0, 0
+    while k0 < N:
+        seg = min(replan_every, N - k0)
+        out = _run_segments(problem, jnp.asarray(plan_x[:, k0:k0 + seg + 1]), jnp.asarray(plan_u[:, k0:k0 + seg]),
+                            jnp.asarray(plan_K[:, k0:k0 + seg]), jnp.asarray(states), xi[:, k0:k0 + seg],
+                            float(k0), noise)
+        s_end, seg_dead, acc, xs, us = jax.tree_util.tree_map(np.asarray, out)
+        terms = acc if terms is None else {n: terms[n] + acc[n] for n in terms}
+        xs_all.append(xs)
+        us_all.append(us)
+        dead, states, k0 = dead | seg_dead, s_end, k0 + seg
+        if k0 >= N or dead.all():
+            break
+        t = time.perf_counter()
+        remaining = N - k0
+        alive = np.flatnonzero(~dead)
+        problems = [problem.restarted(states[r], remaining) for r in alive]
+        guesses = [np.concatenate([plan_u[r, k0:], np.repeat(plan_u[r, -1:], k0, 0)]) for r in alive]
+        sols = dict(zip(alive, solve_many(problems, guesses, method=method, max_iterations=max_iterations,
+                                          tolerance=tolerance)))
+        solve_time += time.perf_counter() - t
+        for r in alive:
+            plan_x[r, k0:] = sols[r].x[:remaining + 1]
+            plan_u[r, k0:] = sols[r].u[:remaining]
+            plan_K[r, k0:] = sols[r].K[:remaining] * mask
+            replans += 1
+            not_converged += int(not sols[r].converged)
+        if progress is not None:
+            progress(k0, N)
+    final = jax.tree_util.tree_map(np.asarray, _finish_all(problem, jnp.asarray(states), jnp.asarray(dead),
+                                                           {n: jnp.asarray(v) for n, v in terms.items()}))
+    nx = problem.sensor_dim
+    paths = np.concatenate(xs_all + [states[:, None, :nx]], axis=1)
+    controls = np.concatenate(us_all, axis=1)
+    if paths.shape[1] < N + 1:  # every rollout diverged before the end: pad with the last state
+        paths = np.concatenate([paths, np.repeat(paths[:, -1:], N + 1 - paths.shape[1], 1)], axis=1)
+        controls = np.concatenate([controls, np.repeat(controls[:, -1:], N - controls.shape[1], 1)], axis=1)
+    result = SimulationResult(states=paths, controls=controls, cost=sum(final.values()), terms=final,
+                              metric=final.get("metric"), diverged=dead, seed=int(seed), noise=noise, substeps=1,
+                              feedback_states=keep)
+    info = {"replans": replans, "replans_not_converged": not_converged, "solve_seconds": solve_time,
+            "replan_every": replan_every}
+    return result, info

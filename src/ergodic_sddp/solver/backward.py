@@ -1,0 +1,411 @@
+"""Backward passes of S-DDP (§II): the Q-function expansion and the value recursion.
+
+Column-vector form of eqs. (6)–(12) with the corrections of docs/decisions.md (typos 1, 2).
+With the discrete noise columns F_i (already multiplied by sqrt(dt) or dt, so the
+dt of the script-letter terms is inside them) and V' = V(x_{k+1}):
+
+    Q_x  = l_x + A^T V'_x + S,        S = sum_i F_ix^T V'_xx F_i
+    Q_u  = l_u + B^T V'_x + U,        U = sum_i F_iu^T V'_xx F_i
+    Q_xx = l_xx + A^T V'_xx A + F,    F = sum_i F_ix^T V'_xx F_ix
+    Q_uu = l_uu + B^T V'_xx B + Z,    Z = sum_i F_iu^T V'_xx F_iu
+    Q_ux = l_ux + B^T V'_xx A + L^T,  L = sum_i F_ix^T V'_xx F_iu
+    T    = sum_i F_i^T V'_xx F_i      (enters the value as 1/2 T, eq. 10)
+
+k = -(Q_uu + mu I)^-1 Q_u and K = -(Q_uu + mu I)^-1 Q_ux (eq. 7), and the value update in
+the expanded form of note 2, which stays right when Q_uu is regularized:
+
+    V_x  = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k
+    V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K   (symmetrized)
+
+With ``second_order=False`` the dynamics are linearized to first order, exactly as in
+eq. (4); with ``second_order=True`` (the solver's default) the convexified second-order
+dynamics terms of :func:`second_order_terms` are added to l_xx, l_ux, l_uu first.
+With control limits, k and K come from a box-constrained QP (:func:`box_qp`).
+
+S-DDP with control limits (``free_noise_hessian=True``): the noise terms (S, U, F, Z, L and
+the 1/2 T of the merit) read a second value Hessian, the one of the policy whose gains are
+not clamped, K_f = -(Q_uu + mu I)^-1 Q_ux, carried beside V_xx through the same recursion.
+The clamped-gain V_xx jumps whenever an input enters or leaves a limit, so an S-DDP whose
+noise terms read it changes its own merit from one iteration to the next and cycles (on
+examples/limits_unicycle.toml, 1000 iterations without converging); the free-gain Hessian is
+a continuous function of the nominal, and equals V_xx wherever no limit binds (then the two
+recursions are the same arithmetic, so the result is bitwise the one without limits). Of the
+two pictures of the noise, the clamped one assumes a saturated input cannot respond at all
+and the free one that it responds both ways; a saturated input can still move back inside,
+so the truth lies between. docs/decisions.md ("Control limits in S-DDP") has the measurements.
+Two implementations: ``dense_backward`` for any problem, and ``structured_backward``
+for problems that declare the accumulator :class:`~ergodic_sddp.problems.problem.BlockForm`.
+They give the same gains (tests/test_solver.py, ``ergodic-sddp bench``).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .linalg import SMALL, cholesky_solve, mm, mv, tmm, vm
+
+
+class BackwardResult(NamedTuple):
+    k: jnp.ndarray          # (N, p) feedforward steps
+    K: jnp.ndarray          # (N, p, n) feedback gains
+    noise_hessian: jnp.ndarray  # (N, r, r) V_xx(k+1) on the rows the noise can reach
+    descent: jnp.ndarray    # sum_k k^T Q_u (first-order change of the merit; < 0 is descent)
+    curvature: jnp.ndarray  # sum_k 1/2 k^T Q_uu k
+    ok: jnp.ndarray         # True when every Q_uu + mu I was positive definite
+    value_gradient: jnp.ndarray  # (n,) V_x at k = 0
+    Qu: jnp.ndarray         # (N, p) Q_u, the gradient of the expansion in u (mu enters only through V_x)
+
+
+def _gains(Quu, Qu, Qux, mu, box=None):
+    """k = -(Q_uu + mu I)^-1 Q_u and K = -(Q_uu + mu I)^-1 Q_ux (eq. 7), and whether it was PD.
+
+    With ``box = (lower, upper)`` on the step du (the control limits minus the nominal input),
+    k solves the box-constrained QP min 1/2 du^T H du + Q_u^T du and the rows of K of the
+    inputs clamped at a limit are zero (Tassa, Mansard & Todorov 2014).
+    """
+    p = Quu.shape[0]
+    H = 0.5 * (Quu + Quu.T) + mu * jnp.eye(p)
+    rhs = jnp.concatenate([Qu[:, None], Qux], axis=1)
+    X, ok = cholesky_solve(H, rhs)
+    if box is None:
+        return -X[:, 0], -X[:, 1:], ok
+    k_free = -X[:, 0]
+    inside = jnp.all((k_free > box[0]) & (k_free < box[1]))
+    k, free = box_qp(H, Qu, box[0], box[1], k_free)
+    Hf = jnp.where(free[:, None] & free[None, :], H, jnp.eye(p))
+    Kf, _ = cholesky_solve(Hf, jnp.where(free[:, None], Qux, 0.0))
+    # Where no limit binds, the unconstrained gains are the QP's solution: return them exactly.
+    return jnp.where(inside, k_free, k), jnp.where(inside, -X[:, 1:], -Kf), ok
+
+
+BOX_QP_ITERATIONS = 20
+
+
+def box_qp(H, g, lower, upper, x0):
+    """min 1/2 x^T H x + g^T x subject to lower <= x <= upper, H positive definite.
+
+    Projected Newton (Bertsekas 1982, as in Tassa et al. 2014) with Bertsekas' epsilon-active
+    set: an input within eps of a limit that the gradient pushes against is held, where eps
+    shrinks with the projected-gradient residual. Without it, the projection of a Newton step
+    that crosses a nearby limit need not descend, and the search can stall at a non-optimal
+    point. Each iteration evaluates, at once, 8 step sizes along the projected Newton arc and 8
+    along the projected gradient arc (which always descends unless x is optimal) and keeps the
+    best; a fixed number of iterations (enough for the few inputs of a robot; exact once the
+    active set is found). Returns x and the mask of free (not clamped) inputs.
+    """
+    p = H.shape[0]
+    Hx = lambda x: jnp.sum(H * x[..., None, :], axis=-1)       # H @ x for x of shape (..., p)
+    f = lambda x: 0.5 * jnp.sum(x * Hx(x), axis=-1) + jnp.sum(g * x, axis=-1)
+    alphas = 0.5 ** jnp.arange(8.0)
+    # gradient steps from 1/L down: L = a bound on the largest eigenvalue of H
+    betas = alphas / jnp.maximum(jnp.max(jnp.sum(jnp.abs(H), axis=1)), 1e-300)
+
+    def clamped_set(x, eps=0.0):
+        grad = g + Hx(x)
+        return ((x <= lower + eps) & (grad > 0)) | ((x >= upper - eps) & (grad < 0)), grad
+
+    def body(_, x):
+        residual = jnp.linalg.norm(x - jnp.clip(x - (g + Hx(x)), lower, upper))
+        clamped, grad = clamped_set(x, jnp.minimum(residual, 1e-3 * jnp.min(upper - lower)))
+        free = ~clamped
+        Hf = jnp.where(free[:, None] & free[None, :], H, jnp.eye(p))
+        step, _ = cholesky_solve(Hf, jnp.where(free, -grad, 0.0))
+        newton = jnp.clip(x[None] + alphas[:, None] * step[None], lower, upper)
+        gradient = jnp.clip(x[None] - betas[:, None] * grad[None], lower, upper)
+        cands = jnp.concatenate([newton, gradient])
+        vals = f(cands)
+        best = jnp.argmin(vals)
+        return jnp.where(vals[best] < f(x), cands[best], x)
+
+    x = jax.lax.fori_loop(0, BOX_QP_ITERATIONS, body, jnp.clip(x0, lower, upper))
+    return x, ~clamped_set(x)[0]
+
+
+def _box(problem, u):
+    """Bounds on the step du at nominal input u, or None."""
+    if getattr(problem, "control_bounds", None) is None:
+        return None
+    lo, hi = problem.control_bounds
+    return lo - u, hi - u
+
+
+def _noise_products(V, F, Fx, Fu):
+    """The script-letter terms of §II for noise columns F (r, m), Fx (r, m, n), Fu (r, m, p)."""
+    if V.shape[0] > SMALL:  # large: library matrix products win
+        VF = V @ F
+        VFx = jnp.einsum("ab,bin->ain", V, Fx)
+        VFu = jnp.einsum("ab,bip->aip", V, Fu)
+        return {
+            "S": jnp.einsum("ain,ai->n", Fx, VF),
+            "U": jnp.einsum("aip,ai->p", Fu, VF),
+            "F": jnp.einsum("aim,ain->mn", Fx, VFx),
+            "Z": jnp.einsum("aip,aiq->pq", Fu, VFu),
+            "Lt": jnp.einsum("aip,ain->pn", Fu, VFx),
+            "T": jnp.sum(F * VF),
+        }
+    VF = mm(V, F)                                              # (r, m)
+    VFx = jnp.sum(V[:, :, None, None] * Fx[None], axis=1)      # (r, m, n)
+    VFu = jnp.sum(V[:, :, None, None] * Fu[None], axis=1)      # (r, m, p)
+    return {
+        "S": jnp.sum(Fx * VF[:, :, None], axis=(0, 1)),
+        "U": jnp.sum(Fu * VF[:, :, None], axis=(0, 1)),
+        "F": jnp.sum(Fx[:, :, :, None] * VFx[:, :, None, :], axis=(0, 1)),
+        "Z": jnp.sum(Fu[:, :, :, None] * VFu[:, :, None, :], axis=(0, 1)),
+        "Lt": jnp.sum(Fu[:, :, :, None] * VFx[:, :, None, :], axis=(0, 1)),
+        "T": jnp.sum(F * VF),
+    }
+
+
+def _convexify(hxx, hux, huu):
+    """|H| for the (x, u) Hessian H = [[hxx, hux^T], [hux, huu]] of the second-order terms.
+
+    The second-order dynamics terms V'_x . f_(xu)(xu) are indefinite in general; with them
+    as they are, Q_uu turns indefinite and the value recursion blows up on the ergodic
+    problem. Replacing H by |H| = Q |w| Q^T (eigenvalues by their absolute values, the
+    "saddle-free Newton" idea of Dauphin et al. 2014) keeps every Q_uu positive definite and
+    V_xx positive semidefinite while keeping the size of the curvature the first-order
+    expansion of eq. (4) misses. Measured on the paper's problem (sigma = 0.3, DDP): 439
+    iterations to a cost of 9.307 with |H|, 667 to 9.454 with max(H, 0), and step sizes
+    of 1/16–1/32 with no second-order term.
+    """
+    n = hxx.shape[0]
+    H = jnp.block([[hxx, hux.T], [hux, huu]])
+    w, Q = jnp.linalg.eigh(0.5 * (H + H.T))
+    Hp = (Q * jnp.abs(w)) @ Q.T
+    return Hp[:n, :n], Hp[n:, :n], Hp[n:, n:]
+
+
+def step_mask(problem):
+    """(N,) bool, False on padding steps (``problem.step_mask``: a re-plan over a shorter horizon
+    padded to a fixed length so that it reuses one compilation, receding.py), or None.
+
+    A padding step is skipped: x_{k+1} = x_k, no cost, no noise (its input has no effect)."""
+    mask = getattr(problem, "step_mask", None)
+    return None if mask is None else mask > 0
+
+
+def _skip_padding(mask, dyn, cost):
+    """Derivatives with the padding steps made inert (identity dynamics, zero cost, Q_uu = I)."""
+    if mask is None:
+        return dyn, cost
+    on = lambda a: jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0.0)
+    A, B, F, Fx, Fu = dyn
+    lx, lu, lxx, luu, lux = cost
+    eye = lambda a: jnp.broadcast_to(jnp.eye(a.shape[-1]), a.shape)
+    A = jnp.where(mask[:, None, None], A, eye(A))
+    luu = jnp.where(mask[:, None, None], luu, eye(luu))
+    return (A, on(B), on(F), on(Fx), on(Fu)), (on(lx), on(lu), on(lxx), luu, on(lux))
+
+
+def costate(problem, xs, us):
+    """lambda_{k+1} for k < N: the gradient of the cost-to-go at x_{k+1} along the nominal with
+    the controls held (the open-loop adjoint: lambda_N = h_x, lambda_k = l_x + A_k^T lambda_{k+1})."""
+    steps = jnp.arange(problem.horizon)
+
+    def step(lam, inputs):
+        x, u, k = inputs
+        _, pullback = jax.vjp(lambda y: problem.step_mean(y, u), x)
+        new = jax.grad(problem.stage_cost)(x, u, k) + pullback(lam)[0]
+        return (new if mask is None else jnp.where(mask[k], new, lam)), lam
+
+    mask = step_mask(problem)
+    _, lam_next = jax.lax.scan(step, jax.grad(problem.final_cost)(xs[-1]), (xs[:-1], us, steps), reverse=True)
+    return lam_next
+
+
+def second_order_terms(hvp, xs, us, lam):
+    """Convexified second-order dynamics terms for every step, computed in one batch.
+
+    Full DDP adds V'_x . f_(xu)(xu) (the second derivatives of the mean step, weighted by the
+    value gradient at the next state) to the Q-function; eq. (4) drops them. We weight them by
+    the costate lambda_{k+1} of the nominal (:func:`costate`), which equals DDP's V'_x at a
+    converged DDP solution (Q_u = 0 there) and lets all N Hessians be formed and convexified
+    outside the sequential backward recursion, and replace the Hessian H by |H|
+    (:func:`_convexify`). ``hvp(x, u, lam)`` is lam . step_mean(x, u) on the relevant rows.
+    """
+    def one(x, u, l):
+        (hxx, _), (hux, huu) = jax.hessian(hvp, argnums=(0, 1))(x, u, l)
+        return _convexify(hxx, hux, huu)
+
+    return jax.vmap(one)(xs, us, lam)
+
+
+def _add_curvature(cost, terms):
+    lx, lu, lxx, luu, lux = cost
+    hxx, hux, huu = terms
+    return lx, lu, lxx + hxx, luu + huu, lux + hux
+
+
+def _sym(M):
+    return 0.5 * (M + M.T)
+
+
+def _stage_derivatives(cost, x, u, k):
+    lx, lu = jax.grad(cost, argnums=(0, 1))(x, u, k)
+    (lxx, _), (lux, luu) = jax.hessian(cost, argnums=(0, 1))(x, u, k)
+    return lx, lu, lxx, luu, lux
+
+
+def _dynamics_derivatives(step_mean, noise_columns, x, u):
+    A, B = jax.jacfwd(step_mean, argnums=(0, 1))(x, u)
+    F = noise_columns(x, u)
+    Fx, Fu = jax.jacfwd(noise_columns, argnums=(0, 1))(x, u)
+    return A, B, F, Fx, Fu
+
+
+def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noise_hessian=False) -> BackwardResult:
+    """Generic S-DDP backward pass with dense (n, n) value Hessians. O(n^3) per step.
+
+    ``second_order=True`` adds the convexified second-order terms of :func:`second_order_terms`
+    to Q_xx, Q_ux, Q_uu; ``False`` is the first-order linearization of eq. (4).
+    ``free_noise_hessian``: the noise terms use the free-gain value Hessian (module docstring).
+    """
+    noise = lambda x, u: noise_gain * problem.noise_columns(x, u)
+    steps = jnp.arange(problem.horizon)
+    dyn = jax.vmap(lambda x, u: _dynamics_derivatives(problem.step_mean, noise, x, u))(xs[:-1], us)
+    cost = jax.vmap(lambda x, u, k: _stage_derivatives(problem.stage_cost, x, u, k))(xs[:-1], us, steps)
+    vx = jax.grad(problem.final_cost)(xs[-1])
+    Vxx = jax.hessian(problem.final_cost)(xs[-1])
+
+    if second_order:
+        lam = costate(problem, xs, us)
+        hvp = lambda x, u, l: l @ problem.step_mean(x, u)
+        cost = _add_curvature(cost, second_order_terms(hvp, xs[:-1], us, lam))
+    dyn, cost = _skip_padding(step_mask(problem), dyn, cost)
+
+    def second_order_part(V, A, B, nz, lxx, luu, lux):
+        VA, VB = V @ A, V @ B
+        return lxx + A.T @ VA + nz["F"], luu + B.T @ VB + nz["Z"], lux + B.T @ VA + nz["Lt"]
+
+    def value_hessian(Qxx, Quu, Qux, K):
+        return _sym(Qxx + K.T @ (Quu @ K + Qux) + Qux.T @ K)
+
+    def step(carry, inputs):
+        vx, Vxx, V_free = carry
+        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), x, u = inputs
+        V_noise = Vxx if V_free is None else V_free
+        nz = _noise_products(V_noise, F, Fx, Fu)
+        Qx = lx + A.T @ vx + nz["S"]
+        Qu = lu + B.T @ vx + nz["U"]
+        Qxx, Quu, Qux = second_order_part(Vxx, A, B, nz, lxx, luu, lux)
+        k, K, ok = _gains(Quu, Qu, Qux, mu, _box(problem, u))
+        vx_new = Qx + K.T @ (Quu @ k) + K.T @ Qu + Qux.T @ k
+        Vxx_new = value_hessian(Qxx, Quu, Qux, K)
+        if V_free is not None:
+            Qxx_f, Quu_f, Qux_f = second_order_part(V_free, A, B, nz, lxx, luu, lux)
+            _, K_f, ok_f = _gains(Quu_f, Qu, Qux_f, mu)
+            V_free, ok = value_hessian(Qxx_f, Quu_f, Qux_f, K_f), ok & ok_f   # both must be PD
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
+        return (vx_new, Vxx_new, V_free), out
+
+    start = (vx, Vxx, Vxx if free_noise_hessian else None)
+    (vx0, _, _), (k, K, Vn, d1, d2, ok, Qu) = jax.lax.scan(step, start, (dyn, cost, xs[:-1], us), reverse=True)
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), vx0, Qu)
+
+
+def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
+                        free_noise_hessian=False) -> BackwardResult:
+    """S-DDP backward pass exploiting the accumulator block form (problem.BlockForm).
+
+    With s = [x; z]: A = I + D with D = [[A_x - I, 0], [G_x, 0]] non-zero only in the n_x
+    sensor columns, B = [[B_x], [0]], noise only on x, and a cost separable in z with a
+    diagonal weight. Then A^T V A = V + C E^T + E C^T + E (D_c^T C) E^T with C = V D_c
+    (n, n_x) and E the embedding of the sensor coordinates, and the value update is a
+    rank-p correction, so a step costs O(n^2 (n_x + p)) with n = n_x + n_z instead of the
+    O(n^3) of :func:`dense_backward`, and a handful of matrix products instead of dozens.
+    Gains equal those of :func:`dense_backward` (to rounding). ``free_noise_hessian`` as there.
+    """
+    bf = problem.block_form()
+    nx = bf.n_sensor
+    noise = lambda x, u: noise_gain * bf.sensor_noise_columns(x, u)
+    steps = jnp.arange(problem.horizon)
+    x_nom, z_nom = xs[:, :nx], xs[:, nx:]
+    dyn = jax.vmap(lambda x, u: _dynamics_derivatives(bf.sensor_step_mean, noise, x, u))(x_nom[:-1], us)
+    cost = jax.vmap(lambda x, u, k: _stage_derivatives(bf.sensor_stage_cost, x, u, k))(x_nom[:-1], us, steps)
+    Gx = jax.vmap(jax.jacfwd(bf.accumulator_step))(x_nom[:-1])
+    if second_order:
+        lam = costate(problem, xs, us)
+        hvp = lambda x, u, l: l[:nx] @ bf.sensor_step_mean(x, u) + l[nx:] @ bf.accumulator_step(x)
+        cost = _add_curvature(cost, second_order_terms(hvp, x_nom[:-1], us, lam))
+    mask = step_mask(problem)
+    dyn, cost = _skip_padding(mask, dyn, cost)
+    if mask is not None:
+        Gx = jnp.where(mask[:, None, None], Gx, 0.0)
+    wz = bf.z_stage_weight
+    n = xs.shape[1]
+    eye_x = jnp.eye(nx)
+    vN = jnp.concatenate([jax.grad(bf.sensor_final_cost)(x_nom[-1]), bf.z_final_weight * z_nom[-1]])
+    VN = jnp.zeros((n, n)).at[:nx, :nx].set(jax.hessian(bf.sensor_final_cost)(x_nom[-1]))
+    VN = VN + jnp.diag(jnp.concatenate([jnp.zeros(nx), bf.z_final_weight]))
+    w_full = jnp.concatenate([jnp.zeros(nx), wz])
+    on_steps = jnp.ones(problem.horizon) if mask is None else mask.astype(w_full.dtype)
+
+    def second_order_part(V, Dc, B, nz, lxx, luu, lux):
+        """C = V D_c, the sensor block of Q_ss (less V and diag(w)), Q_us and Q_uu for value Hessian V."""
+        C = V @ Dc                                       # (n, nx): the O(n^2 nx) product
+        pad_c = jnp.pad(C, ((0, 0), (0, n - nx)))        # C E^T
+        VA_x = V[:nx] + pad_c[:nx]                       # the sensor rows of V A
+        block = tmm(Dc, C) + lxx + nz["F"]
+        Qus = tmm(B, VA_x) + jnp.pad(lux + nz["Lt"], ((0, 0), (0, n - nx)))   # (p, n)
+        Quu = luu + tmm(B, mm(V[:nx, :nx], B)) + nz["Z"]
+        return C, block, Qus, Quu
+
+    def step(carry, inputs):
+        v, V, V_free = carry
+        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, s, u, on = inputs
+        w_step = w_full * on
+        V_noise = (V if V_free is None else V_free)[:nx, :nx]
+        nz = _noise_products(V_noise, F, Fx, Fu)
+        Dc = jnp.concatenate([A - eye_x, G])            # (n, nx): the non-trivial columns of A
+        Qs = v + w_step * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
+        Qu = lu + vm(v[:nx], B) + nz["U"]
+        C, block, Qus, Quu = second_order_part(V, Dc, B, nz, lxx, luu, lux)
+        k, K, ok = _gains(Quu, Qu, Qus, mu, _box(problem, u))
+        v_new = Qs + vm(mv(Quu, k), K) + vm(Qu, K) + vm(k, Qus)
+        # V_new = Q_ss + K^T Q_uu K + K^T Q_us + Q_us^T K, Q_ss = V + diag(w) + C E^T + E C^T
+        # + E block E^T (E embeds the sensor coordinates). The C and block terms touch only the
+        # n_x sensor rows and columns; the rest is a rank-2p update K^T W + Q_us^T K with
+        # W = Q_uu K + Q_us, written as fused outer products (XLA runs it as one loop).
+        V_new = _value_update(V, w_step, K, 0.5 * mm(Quu, K) + Qus, C, _sym(block))
+        if V_free is not None:
+            C_f, block_f, Qus_f, Quu_f = second_order_part(V_free, Dc, B, nz, lxx, luu, lux)
+            _, K_f, ok_f = _gains(Quu_f, Qu, Qus_f, mu)
+            V_free = _value_update(V_free, w_step, K_f, 0.5 * mm(Quu_f, K_f) + Qus_f, C_f, _sym(block_f))
+            ok = ok & ok_f   # both Q_uu + mu I must be positive definite, or mu is raised
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
+        return (v_new, V_new, V_free), out
+
+    VN = _sym(VN)
+    start = (vN, VN, VN if free_noise_hessian else None)
+    (v0, _, _), (k, K, Vn, d1, d2, ok, Qu) = jax.lax.scan(step, start, (dyn, cost, Gx, xs[:-1], us, on_steps),
+                                                             reverse=True)
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), v0, Qu)
+
+
+def _value_update(V, w, K, W, C, block):
+    """V_new = V + diag(w) + K^T W + W^T K + C E^T + E C^T + E block E^T for the structured pass.
+
+    W = 1/2 Q_uu K + Q_us, so that K^T W + W^T K = K^T Q_uu K + K^T Q_us + Q_us^T K; E embeds
+    the n_x sensor coordinates. Every term is exactly symmetric as computed (element (j, i) adds
+    the same products in the same order as (i, j)), so V stays exactly symmetric without a
+    symmetrizing pass (a transposed read of all of V, the slowest pass of a step on the CPU).
+    The rank-2p part is one elementwise loop over V; the C and block terms touch only the n_x
+    sensor rows and columns and are added in place.
+    """
+    nx = C.shape[1]
+    n = V.shape[0]
+    on_diagonal = jnp.arange(n)[:, None] == jnp.arange(n)[None, :]
+    low_rank = sum(K[a][:, None] * W[a][None, :] + W[a][:, None] * K[a][None, :] for a in range(K.shape[0]))
+    V = V + jnp.where(on_diagonal, w[:, None], 0.0) + low_rank
+    corner = C[:nx] + C[:nx].T + block
+    return V.at[nx:, :nx].add(C[nx:]).at[:nx, nx:].add(C[nx:].T).at[:nx, :nx].add(corner)
+
+
+def noise_rows(problem, structured: bool, noise_gain):
+    """The noise columns on the rows that ``noise_hessian`` covers (for the merit)."""
+    if structured:
+        bf = problem.block_form()
+        return lambda x, u: noise_gain * bf.sensor_noise_columns(x[: bf.n_sensor], u)
+    return lambda x, u: noise_gain * problem.noise_columns(x, u)

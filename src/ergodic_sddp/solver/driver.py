@@ -1,0 +1,289 @@
+"""S-DDP and DDP from Python: :func:`solve`, :func:`solve_many` and :func:`rollout`.
+
+The compiled loop (:mod:`~ergodic_sddp.solver.loop`) runs in chunks of CHUNK iterations from
+Python, carrying its state, so that Ctrl-C is heard between chunks: a KeyboardInterrupt raises
+:class:`SolveInterrupted`, which carries the partial :class:`Solution` (status
+``Status.INTERRUPTED``, the last accepted nominal and its gains). The driver checks the inputs,
+turns the loop's final state into a :class:`Solution`, and batches problems for ``solve_many``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import loop
+from ..core.checks import as_float_array, choice
+from .options import SolverOptions, compile_settings
+from .results import NOTES, IterationRecord, Solution, SolveInterrupted, Status  # noqa: F401  (re-exported)
+
+STRATEGIES = ("auto", "vmap", "loop")
+CHUNK = 25  # iterations per compiled call: how long a Ctrl-C may wait
+
+
+def rollout(problem, u):
+    """Deterministic (noise-free) rollout of a control sequence ``u`` (N, p).
+
+    Returns:
+        x: (N+1, n) states and the cost J = sum_k l(x_k, u_k, k dt) dt + h(x_N).
+    """
+    u = _check_controls(problem, u)
+    xs, cost = loop.open_loop(problem, jnp.asarray(u))
+    return np.asarray(xs), float(cost)
+
+
+def _check_controls(problem, u, functions=True):
+    """u_init checked against the problem (and, with ``functions``, the drift and diffusion shapes)."""
+    u = as_float_array(u, "u_init", ndim=2)
+    if u.shape[0] != problem.horizon:
+        raise ValueError(f"u_init: expected shape (horizon={problem.horizon}, p), got {u.shape}")
+    p_expected = getattr(problem, "control_dim", None)
+    if p_expected is not None and u.shape[1] != p_expected:
+        raise ValueError(f"u_init: expected {p_expected} control inputs per step (R is {p_expected}x{p_expected}), "
+                         f"got shape {u.shape}")
+    bounds = getattr(problem, "control_bounds", None)
+    if bounds is not None and bounds[0].shape[0] != u.shape[1]:
+        raise ValueError(f"control_bounds: have {bounds[0].shape[0]} entries but u_init has {u.shape[1]} inputs")
+    x0 = problem.initial_state
+    if not functions:
+        return _clip_to_bounds(problem, u)
+    try:
+        f = jax.eval_shape(problem.drift, x0, jnp.asarray(u[0]))
+        F = jax.eval_shape(problem.diffusion, x0, jnp.asarray(u[0]))
+    except Exception as exc:  # user functions: report which one failed and with which shapes
+        raise ValueError(f"drift/diffusion: evaluating at x of shape {x0.shape} and u of shape {u[0].shape} "
+                         f"failed: {exc}") from exc
+    if f.shape != x0.shape:
+        raise ValueError(f"drift: f(x, u) must return shape {x0.shape} (the state), got {f.shape}")
+    if len(F.shape) != 2 or F.shape[0] != x0.shape[0]:
+        raise ValueError(f"diffusion: F(x, u) must return shape ({x0.shape[0]}, m), got {F.shape}")
+    return _clip_to_bounds(problem, u)
+
+
+def _clip_to_bounds(problem, u):
+    if problem.control_bounds is not None:  # start inside the box
+        lo, hi = (np.asarray(b) for b in problem.control_bounds)
+        u = np.clip(u, lo, hi)
+    return u
+
+
+def _limited(problem):
+    return getattr(problem, "control_bounds", None) is not None
+
+
+def _structured_choice(problem, backward):
+    has = problem.block_form() is not None
+    if backward == "structured" and not has:
+        raise ValueError("backward: 'structured' needs a problem that declares a block form "
+                         "(e.g. ErgodicProblem); use 'dense' or 'auto'")
+    return has if backward == "auto" else backward == "structured"
+
+
+def _status_text(code, state, settings):
+    if code == Status.CONVERGED:
+        return (f"converged: gradient {float(state.gradient):.2e}, mu {float(state.mu):.1e} <= mu_min, "
+                f"relative merit change {float(state.last_change):.2e}")
+    if code == Status.STALLED:
+        return code.message + f" ({float(state.gradient):.2e})"
+    if code == Status.MAX_ITERATIONS:
+        return f"max_iterations={settings.max_iterations} reached before convergence"
+    if code == Status.REGULARIZATION_LIMIT:
+        last = NOTES[int(state.history.note[int(state.iteration) - 1])] if int(state.iteration) else ""
+        return f"failed: regularization exceeded mu_max={settings.mu_max:g} ({last})"
+    return code.message
+
+
+def _solution(state, final, settings, method, start, interrupted=False):
+    """A Solution from the (numpy) loop state and the final policy."""
+    K, cost, expected, ok, mu_final = final
+    code = Status.INTERRUPTED if interrupted else Status(int(state.status))
+    if code == Status.NONFINITE_START:
+        p, n = state.us.shape[1], state.xs.shape[1]
+        return Solution(x=np.asarray(state.xs), u=np.asarray(state.us), K=np.zeros((state.us.shape[0], p, n)),
+                        cost=float("nan"), expected_cost=float("nan"), iterations=0, converged=False,
+                        status=code.message, history=[], method=method, solve_seconds=time.perf_counter() - start,
+                        result=code)
+    text = _status_text(code, state, settings)
+    if not bool(ok):
+        code, text, K = Status.INDEFINITE_GAINS, Status.INDEFINITE_GAINS.message + f" ({text})", np.zeros_like(K)
+    elif float(mu_final) > 0:  # the exact Q_uu is indefinite here: the gains are regularized, say so
+        code = Status.REGULARIZED_GAINS if code == Status.CONVERGED else code
+        text += f"; Q_uu is not positive definite at mu = 0, the gains use mu = {float(mu_final):.1e}"
+    if code not in (Status.INDEFINITE_GAINS,) and not (np.isfinite(cost) and np.isfinite(expected)
+                                                        and np.all(np.isfinite(K))):
+        code, text = Status.NONFINITE_RESULT, f"failed: non-finite result ({text})"
+    n = int(state.iteration)
+    return Solution(x=np.asarray(state.xs), u=np.asarray(state.us), K=np.asarray(K), cost=float(cost),
+                    expected_cost=float(expected), iterations=n, converged=code == Status.CONVERGED, status=text,
+                    history=loop.records(state.history, n), method=method, solve_seconds=time.perf_counter() - start,
+                    result=code)
+
+
+def _to_numpy(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = None, verbose: bool = False,
+          options: SolverOptions | None = None, **settings) -> Solution:
+    """Solve ``problem`` by S-DDP (``method="sddp"``) or DDP (``"ddp"``) from ``u_init`` (N, p).
+
+    Expansion: ``second_order=True`` (default) adds the convexified (|H|)
+    second-order dynamics terms V'_x . f_(xu)(xu) to the Q-function (see
+    ``backward._convexify``); on the ergodic problem the z dynamics G(chi) are strongly
+    curved and the first-order expansion of eq. (4) (``second_order=False``, the paper's
+    literal algorithm, iLQR-like) takes step sizes of 1/16–1/32 and many more iterations.
+    For linear dynamics the two are identical.
+
+    Stopping (:mod:`~ergodic_sddp.solver.stopping`; all must hold, each relative to 1 + |merit|):
+    gradient sqrt(sum |Q_u|^2) <= ``gradient_tolerance``, mu <= ``mu_min``, and the last
+    accepted step changed the merit by <= ``tolerance`` or a full step is predicted to change it
+    by <= ``decrease_tolerance``. Otherwise the solve ends at ``max_iterations`` or when mu
+    exceeds ``mu_max``; ``status`` says which, ``result`` is the :class:`Status` code.
+
+    ``callback(record)`` receives an :class:`IterationRecord` after every iteration, accepted
+    or not (``verbose=True`` prints one line per iteration). Ctrl-C raises
+    :class:`SolveInterrupted` carrying the partial solution (status INTERRUPTED).
+    Needs ``jax_enable_x64`` (a RuntimeError says so otherwise).
+
+    Options: keyword arguments named as the fields of :class:`SolverOptions` (``max_iterations``,
+    ``tolerance``, ``gradient_tolerance``, ``mu_min``, ``backward``, ``second_order``, ...), or a
+    ``SolverOptions`` as ``options=`` (keywords then replace its fields).
+    """
+    options = SolverOptions.build(options, settings)
+    settings, program = compile_settings(options, method, structured=_structured_choice(problem, options.backward),
+                                         limited=_limited(problem), report=callback is not None or verbose)
+    u = _check_controls(problem, u_init)
+    start = time.perf_counter()
+    with loop.reporting(_printer(callback, verbose)):
+        return _run(problem, jnp.asarray(u), settings, program, method, start)
+
+
+def _run(problem, u, settings, program, method, start):
+    """The compiled solve from Python, in chunks of CHUNK iterations (so that Ctrl-C is heard)."""
+    state = None
+    try:
+        state = loop.start(problem, u, settings, program=program)
+        while int(state.status) == Status.RUNNING:
+            state = loop.advance(problem, state, settings, state.iteration + CHUNK, program=program)
+    except KeyboardInterrupt:
+        if state is None:
+            raise
+        host = _to_numpy(state)
+        final = _to_numpy(loop.final_policy(problem, state, settings, program=program))
+        raise SolveInterrupted(_solution(host, final, settings, method, start, interrupted=True)) from None
+    final = loop.final_policy(problem, state, settings, program=program)
+    return _solution(_to_numpy(state), _to_numpy(final), settings, method, start)
+
+
+def _printer(callback, verbose):
+    if not verbose:
+        return callback
+
+    def report(record):
+        print(f"iter {record.iteration:4d}  cost {record.cost:.8e}  merit {record.merit:.8e}  "
+              f"dec {record.expected_decrease:.2e}  grad {record.gradient:.2e}  step {record.step:.3g}  "
+              f"mu {record.regularization:.2e}{'' if record.accepted else '  rejected: ' + record.note}")
+        if callback is not None:
+            callback(record)
+
+    return report
+
+
+def _check_batchable(problems):
+    """The problems share shapes and functions (one compiled solver serves them all)."""
+    if not problems:
+        raise ValueError("problems: need at least one problem")
+    leaves0, tree0 = jax.tree_util.tree_flatten(problems[0])
+    for i, prob in enumerate(problems[1:], start=1):
+        leaves, tree = jax.tree_util.tree_flatten(prob)
+        if tree != tree0 or any(np.shape(a) != np.shape(b) for a, b in zip(leaves, leaves0)):
+            raise ValueError(f"problems[{i}]: differs from problems[0] in shapes or functions (horizon, basis size, "
+                             "dynamics, explored states, bounds present or not); solve_many batches problems that "
+                             "differ only in numbers")
+
+
+def stack_problems(problems):
+    """One pytree with a leading batch axis from problems that share shapes and functions."""
+    problems = list(problems)
+    _check_batchable(problems)
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *problems)
+
+
+def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto",
+               options: SolverOptions | None = None, **settings) -> list[Solution]:
+    """Solve a batch of problems that share one compilation; a list of Solutions.
+
+    The problems must share shapes and functions (same dynamics, horizon, basis, explored states)
+    and may differ in numbers: noise scale sigma_s, x0, z0, phi, weights, bounds. Each Solution
+    is the one :func:`solve` returns for that problem (same iterates, same status), and
+    ``solve_seconds`` is the wall time of the whole batch. Settings as for :func:`solve`.
+
+    ``strategy``: "vmap" runs the batch as one ``vmap``-ed program (every problem iterates until
+    the last one stops); "loop" solves the problems in turn with the one compiled solver;
+    "auto" (default) is "vmap" on an accelerator and "loop" on the CPU, where a batch of 8
+    paper-problem solves ran 0.21x as fast batched as in turn (BENCHMARKS.md: a batched backward
+    step costs 15x an unbatched one there, and the batch waits for its slowest member).
+    Ctrl-C raises :class:`SolveInterrupted` whose ``.solutions`` holds one Solution per problem
+    (status INTERRUPTED for those not finished; None for those not started by "loop"); it is
+    heard between compiled chunks of CHUNK iterations (with "vmap" on the CPU that can take
+    seconds), and during the very first compilation it is a plain KeyboardInterrupt.
+    """
+    choice(strategy, "strategy", STRATEGIES)
+    if strategy == "auto":
+        strategy = "vmap" if jax.default_backend() != "cpu" else "loop"
+    problems = list(problems)
+    _check_batchable(problems)
+    options = SolverOptions.build(options, settings)
+    settings, program = compile_settings(options, method, structured=_structured_choice(problems[0], options.backward),
+                                         limited=_limited(problems[0]), report=False)
+    u_inits = list(u_inits)
+    if len(u_inits) != len(problems):
+        raise ValueError(f"u_inits: need one initial guess per problem ({len(problems)}), got {len(u_inits)}")
+    us = jnp.stack([jnp.asarray(_check_controls(p, u, functions=i == 0))
+                    for i, (p, u) in enumerate(zip(problems, u_inits))])
+    start = time.perf_counter()
+    if strategy == "loop":
+        sols = _solve_in_turn(problems, us, settings, program, method)
+    else:
+        sols = _solve_batched(stack_problems(problems), us, settings, program, method, start)
+    wall = time.perf_counter() - start
+    return [dataclasses.replace(s, solve_seconds=wall) for s in sols]
+
+
+def _solve_in_turn(problems, us, settings, program, method):
+    sols = []
+    for prob, u in zip(problems, us):
+        start = time.perf_counter()
+        try:
+            sols.append(_run(prob, u, settings, program, method, start))
+        except SolveInterrupted as stop:
+            missing = [None] * (len(problems) - len(sols) - 1)
+            raise SolveInterrupted(stop.solution, sols + [stop.solution] + missing) from None
+    return sols
+
+
+def _solve_batched(batch, us, settings, program, method, start):
+    def solutions(state, interrupted):
+        """One Solution per problem; ``interrupted`` (per problem) marks those stopped by Ctrl-C."""
+        host, final = _to_numpy(state), _to_numpy(loop.final_many(batch, state, settings, program))
+        pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
+        return [_solution(pick(host, i), pick(final, i), settings, method, start, interrupted=bool(interrupted[i]))
+                for i in range(us.shape[0])]
+
+    state = None
+    try:
+        state, stop_at = loop.start_many(batch, us, settings, program), 0
+        while bool(np.any(np.asarray(state.status) == Status.RUNNING)):
+            stop_at += CHUNK
+            state = loop.advance_many(batch, state, settings, stop_at, program)
+    except KeyboardInterrupt:
+        if state is None:
+            raise
+        running = np.asarray(state.status) == Status.RUNNING
+        sols = solutions(state, running)
+        raise SolveInterrupted(next((s for s, r in zip(sols, running) if r), sols[0]), sols) from None
+    return solutions(state, np.zeros(us.shape[0], bool))

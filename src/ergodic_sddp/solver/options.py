@@ -1,0 +1,128 @@
+"""The solver's options: one validated record shared by :func:`solve` and :func:`solve_many`.
+
+:class:`SolverOptions` is what a user sets (keyword arguments of ``solve``/``solve_many``, or
+an instance passed as ``options=``); it is checked once, when it is built. The compiled loop
+reads two derived records: :class:`Settings` (numbers, traced: changing them does not
+recompile) and :class:`Program` (what shapes the program, static: one compilation per value).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+
+from ..core.checks import choice, positive_float, positive_int
+
+METHODS = ("sddp", "ddp")
+BACKWARDS = ("auto", "structured", "dense")
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverOptions:
+    """How a solve runs (every field has a default; see :func:`ergodic_sddp.solve`).
+
+    Attributes:
+        max_iterations: iterations before the solve stops with MAX_ITERATIONS (0: evaluate only).
+        tolerance: relative merit change of an accepted step below which the merit has settled.
+        decrease_tolerance: relative predicted decrease of a full step below which nothing is left to gain.
+        gradient_tolerance: sqrt(sum_k |Q_u|^2) / (1 + |merit|) at which the gradient counts as zero.
+        armijo, backtrack, max_backtracks: the backtracking line search (accept when the merit falls by
+            at least ``armijo`` times the model's decrease; shrink the step by ``backtrack``).
+        mu_init, mu_min, mu_max: Levenberg–Marquardt regularization of Q_uu: start, the value below
+            which it is 0, and the value at which the solve fails.
+        backward: "auto", "structured" (needs a problem with a block form) or "dense".
+        second_order: include the second-order dynamics terms in the expansion.
+    """
+
+    max_iterations: int = 500
+    tolerance: float = 1e-6
+    decrease_tolerance: float = 1e-12
+    gradient_tolerance: float = 1e-6
+    armijo: float = 1e-4
+    backtrack: float = 0.5
+    max_backtracks: int = 30
+    mu_init: float = 0.0
+    mu_min: float = 1e-6
+    mu_max: float = 1e10
+    backward: str = "auto"
+    second_order: bool = True
+
+    def __post_init__(self):
+        positive_int(self.max_iterations, "max_iterations", minimum=0)
+        positive_int(self.max_backtracks, "max_backtracks")
+        for name in ("tolerance", "decrease_tolerance", "gradient_tolerance", "mu_min", "mu_max"):
+            positive_float(getattr(self, name), name)
+        positive_float(self.mu_init, "mu_init", allow_zero=True)
+        for name in ("armijo", "backtrack"):
+            if not 0 < getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be in (0, 1), got {getattr(self, name)}")
+        choice(self.backward, "backward", BACKWARDS)
+
+    @classmethod
+    def build(cls, options: "SolverOptions | None", overrides: dict) -> "SolverOptions":
+        """``options`` (or the defaults) with the keyword arguments ``overrides`` replacing fields."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise TypeError(f"{unknown[0]}: not a solver option; the options are {', '.join(sorted(known))}")
+        base = cls() if options is None else options
+        if not isinstance(base, cls):
+            raise TypeError(f"options: expected a SolverOptions, got {type(base).__name__}")
+        return dataclasses.replace(base, **overrides) if overrides else base
+
+
+class Settings(NamedTuple):
+    """The numbers of a solve (traced: changing them does not recompile)."""
+
+    noise_gain: float  # 1 for S-DDP, 0 for DDP: the noise terms' weight
+    max_iterations: int
+    tolerance: float
+    decrease_tolerance: float
+    gradient_tolerance: float
+    armijo: float
+    backtrack: float
+    mu_init: float
+    mu_min: float
+    mu_max: float
+
+
+class Program(NamedTuple):
+    """What shapes the compiled program (static: one compilation per combination)."""
+
+    structured: bool
+    second_order: bool
+    max_backtracks: int
+    history_length: int
+    report: bool  # call the Python callback every iteration
+    free_noise_hessian: bool = False  # S-DDP with control limits (backward.py)
+
+
+def history_length(max_iterations: int) -> int:
+    """Fixed history size (at least 1024, else the next power of two), so that solves with
+    different max_iterations share one compilation."""
+    return max(1024, 1 << max(0, int(max_iterations) - 1).bit_length())
+
+
+def check_float64() -> None:
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError("jax_enable_x64 is off: the solver needs float64 (its Riccati-type recursions and "
+                           "tolerances are meaningless in float32). Call jax.config.update('jax_enable_x64', True) "
+                           "before building the problem, and do not turn it off after importing ergodic_sddp.")
+
+
+def compile_settings(options: SolverOptions, method: str, *, structured: bool, limited: bool,
+                     report: bool) -> tuple[Settings, Program]:
+    """The traced numbers and the static program shape of a solve with ``options``."""
+    choice(method, "method", METHODS)
+    check_float64()
+    o = options
+    settings = Settings(noise_gain=1.0 if method == "sddp" else 0.0, max_iterations=int(o.max_iterations),
+                        tolerance=float(o.tolerance), decrease_tolerance=float(o.decrease_tolerance),
+                        gradient_tolerance=float(o.gradient_tolerance), armijo=float(o.armijo),
+                        backtrack=float(o.backtrack), mu_init=float(o.mu_init), mu_min=float(o.mu_min),
+                        mu_max=float(o.mu_max))
+    program = Program(structured=bool(structured), second_order=bool(o.second_order),
+                      max_backtracks=int(o.max_backtracks), history_length=history_length(o.max_iterations),
+                      report=bool(report), free_noise_hessian=bool(limited) and method == "sddp")
+    return settings, program

@@ -1,0 +1,124 @@
+"""What a solve returns: the :class:`Solution`, its :class:`Status`, the per-iteration
+:class:`IterationRecord`, and :class:`SolveInterrupted` for Ctrl-C.
+
+``Solution.save`` and :func:`load_solution` read and write the one file format of a solution
+(:mod:`~ergodic_sddp.solver.solution_file`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import numpy as np
+
+from . import solution_file
+
+
+class Status(enum.IntEnum):
+    """Why a solve ended (``Solution.result``); ``.message`` says it in words."""
+
+    RUNNING = 0
+    CONVERGED = 1
+    MAX_ITERATIONS = 2
+    REGULARIZATION_LIMIT = 3
+    NONFINITE_START = 4
+    NONFINITE_RESULT = 5
+    INDEFINITE_GAINS = 6
+    INTERRUPTED = 7
+    REGULARIZED_GAINS = 8
+    STALLED = 9
+
+    @property
+    def message(self) -> str:
+        return _MESSAGES[self]
+
+    @property
+    def failed(self) -> bool:
+        return self in (Status.REGULARIZATION_LIMIT, Status.NONFINITE_START, Status.NONFINITE_RESULT,
+                        Status.INDEFINITE_GAINS)
+
+
+_MESSAGES = {
+    Status.RUNNING: "running",
+    Status.CONVERGED: "converged: gradient, regularization and merit change below tolerance",
+    Status.MAX_ITERATIONS: "max_iterations reached before convergence",
+    Status.REGULARIZATION_LIMIT: "failed: regularization exceeded mu_max",
+    Status.NONFINITE_START: "failed: the rollout of u_init is not finite",
+    Status.NONFINITE_RESULT: "failed: non-finite result",
+    Status.INDEFINITE_GAINS: "failed: Q_uu is not positive definite at the returned nominal for any mu <= mu_max",
+    Status.INTERRUPTED: "interrupted: the last accepted iterate is returned",
+    Status.REGULARIZED_GAINS: "stopped where Q_uu is not positive definite: the gains are regularized",
+    Status.STALLED: "stalled: no step decreases the merit (rounding level) but the gradient is above "
+                    "gradient_tolerance",
+}
+
+# why an iteration was rejected (IterationRecord.note)
+NOTES = ("", "Q_uu not positive definite", "no step size decreased the merit", "nothing to gain")
+
+
+@dataclasses.dataclass(frozen=True)
+class IterationRecord:
+    """One solver iteration (Crocoddyl-style log line)."""
+
+    iteration: int
+    cost: float             # deterministic cost of the nominal after the iteration
+    merit: float            # expected-cost merit after the iteration
+    merit_before: float     # merit of the previous nominal, same V_xx (so the two compare)
+    expected_decrease: float  # -sum k^T Q_u (first-order model decrease for a full step)
+    step: float             # accepted step size (0 when rejected)
+    regularization: float   # mu the iteration's backward pass ran with
+    accepted: bool
+    note: str = ""          # why a rejected iteration was rejected
+    gradient: float = float("nan")  # sqrt(sum_k |Q_u|^2) at the nominal the iteration started from
+
+
+@dataclasses.dataclass(frozen=True)
+class Solution:
+    """Result of :func:`solve`. Arrays are numpy.
+
+    Attributes:
+        x: (N+1, n) nominal states; u: (N, p) nominal controls; K: (N, p, n) gains.
+            The policy (eq. 9) is ``u = u[k] + K[k] @ (x - x[k])``.
+        cost: deterministic cost of the nominal.
+        expected_cost: predicted expected cost of the policy: cost + 1/2 sum_k T_k (eq. 10);
+            for DDP the noise-free value (= cost).
+        iterations, converged, status: how the solve ended; ``status`` says why in words.
+        history: list of :class:`IterationRecord`.
+        method: "sddp" or "ddp"; solve_seconds: wall time of the solve (compilation included).
+        result: the :class:`Status` code (None for solutions stored before it existed).
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    K: np.ndarray
+    cost: float
+    expected_cost: float
+    iterations: int
+    converged: bool
+    status: str
+    history: list
+    method: str
+    solve_seconds: float
+    result: Status | None = None
+
+    def save(self, path, **arrays) -> None:
+        """Every field, history included, to ``path`` (.npz, no pickle; ``es.load_solution`` reads it)."""
+        solution_file.save(self, IterationRecord, path, **arrays)
+
+
+class SolveInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`solve`: ``.solution`` is the partial :class:`Solution` (best iterate so far).
+
+    From :func:`solve_many`, ``.solutions`` has one entry per problem: finished ones as they
+    ended, unfinished ones INTERRUPTED, and None for problems a "loop" batch had not started.
+    """
+
+    def __init__(self, solution, solutions=None):
+        super().__init__("solve interrupted; the partial solution is in .solution")
+        self.solution = solution
+        self.solutions = [solution] if solutions is None else list(solutions)
+
+
+def load_solution(path) -> Solution:
+    """Read a :class:`Solution` written by :meth:`Solution.save` (or ``ergodic-sddp solve``)."""
+    return solution_file.load(path, Solution, IterationRecord, Status)
