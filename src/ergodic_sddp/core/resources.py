@@ -1,0 +1,173 @@
+"""What fits on this machine: refuse work that cannot fit before anything large is allocated.
+
+One memory policy for every check: the memory available now (``MemAvailable``), or
+``ERGODIC_SDDP_MEMORY_GB`` (in GiB) when that variable is set.
+
+The solver's memory grows like n^2 (the dense value Hessian V_xx of the augmented state
+[x; z], n = n_x + (K+1)^N, carried through the backward pass) plus N n (1 + p + n_x)
+(states, gains and accumulator Jacobians for each of the N steps). :func:`solver_bytes`
+counts those arrays (a lower bound: XLA adds temporaries). The limit is the machine's
+physical memory, or ``ERGODIC_SDDP_MEMORY_GB`` (in GiB) when that variable is set.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from .checks import positive_int
+
+GIB = 2.0**30
+MEMORY_VARIABLE = "ERGODIC_SDDP_MEMORY_GB"
+
+
+def memory_limit_bytes() -> float:
+    """The memory work may need: ``$ERGODIC_SDDP_MEMORY_GB`` GiB, else the memory available now."""
+    text = os.environ.get(MEMORY_VARIABLE)
+    if text:
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"{MEMORY_VARIABLE}: expected a number of GiB, got {text!r}") from None
+        if not value > 0:
+            raise ValueError(f"{MEMORY_VARIABLE}: must be > 0, got {text!r}")
+        return value * GIB
+    return float(_available_memory())
+
+
+def _available_memory() -> int:
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    try:  # not Linux: half the physical memory
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
+    except (ValueError, OSError, AttributeError):  # not POSIX: assume a laptop
+        return int(8 * GIB)
+
+
+def solver_terms(n_sensor: int, n_controls: int, n_coefficients: int, horizon: int) -> dict:
+    """Bytes of the solver's largest arrays, by what drives them: "value_hessian" (the n x n
+    V_xx and its update, n = sensor states + coefficients) and "per_step" (nominal, trial and
+    rollout states, gains, Jacobians for each of the ``horizon`` steps)."""
+    n = n_sensor + n_coefficients
+    return {"value_hessian": 8.0 * 3 * n * n,
+            "per_step": 8.0 * horizon * (n * (4 + 2 * n_controls + n_sensor) + n_sensor**2)}
+
+
+def check_solver_memory(n_sensor: int, n_controls: int, n_coefficients: int, horizon: int) -> None:
+    """ValueError naming ``K`` or ``horizon`` (the larger term) when the estimate exceeds the limit."""
+    terms = solver_terms(n_sensor, n_controls, n_coefficients, horizon)
+    need, limit = sum(terms.values()), memory_limit_bytes()
+    if need <= limit:
+        return
+    larger = max(terms, key=terms.get)
+    key = "K" if larger == "value_hessian" else "horizon"  # the user's parameter that drives it
+    why = (f"{n_coefficients} Fourier coefficients in the state" if key == "K"
+           else f"{horizon} steps of a state of size {n_sensor + n_coefficients}")
+    source = f"${MEMORY_VARIABLE}" if os.environ.get(MEMORY_VARIABLE) else f"available memory; set ${MEMORY_VARIABLE}"
+    raise ValueError(f"{key}: the solver would need at least {need / GIB:.3g} GiB ({why}); "
+                     f"limit {limit / GIB:.3g} GiB ({source} to change it)")
+
+
+def size_text(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return ""
+
+
+def check_fits(option: str, memory: float, disk: float = 0.0, folder=None) -> None:
+    """Refuse, before allocating anything, work whose estimated memory or disk use does not fit."""
+    free = memory_limit_bytes()
+    if memory > free:
+        raise ValueError(f"{option}: needs about {size_text(memory)} of memory, more than the "
+                         f"{size_text(free)} available; ask for less")
+    if disk and folder is not None:
+        existing = Path(folder)
+        while not existing.exists():
+            existing = existing.parent
+        room = shutil.disk_usage(existing).free
+        if disk > room:
+            raise ValueError(f"{option}: needs about {size_text(disk)} of disk, more than the "
+                             f"{size_text(room)} free at {existing}; ask for less")
+
+
+# --- bounds on work: every input that sizes work is checked here, before the work starts ----
+# Each limit is far above what the paper's problems use; past it the run would take hours or
+# exhaust memory before saying anything. Every message names the input and states the estimate.
+MAX_ITERATIONS = 1_000_000     # solver.max_iterations / --max-iterations
+HISTORY_BYTES = 600            # one iteration's record: the compiled history arrays and the Python record
+MAX_SWEEP_POINTS = 10_000      # points of one sweep file
+MAX_FRAMES = 5_000             # frames of one animation
+WORKERS_PER_CORE = 4           # local Dask workers per core
+MAX_SEED = 2**63 - 1           # seeds of the random streams (numpy and JAX take 64-bit seeds)
+
+
+def _refuse(option: str, need: float, what: str) -> None:
+    limit = memory_limit_bytes()
+    if need > limit:
+        raise ValueError(f"{option}: {what} would need about {need / GIB:.3g} GiB of memory, more than the "
+                         f"{limit / GIB:.3g} GiB limit (${MEMORY_VARIABLE} changes it); ask for less")
+
+
+def check_iterations(max_iterations, option: str = "max_iterations") -> int:
+    """``max_iterations`` as an int, refused past :data:`MAX_ITERATIONS` or when its history (one
+    record per iteration, allocated up front) would not fit in memory."""
+    n = positive_int(max_iterations, option, minimum=0)
+    if n > MAX_ITERATIONS:
+        raise ValueError(f"{option}: {n} is more than the {MAX_ITERATIONS} iterations allowed (its history alone "
+                         f"would need about {n * HISTORY_BYTES / GIB:.3g} GiB); ask for fewer")
+    _refuse(option, n * HISTORY_BYTES, f"the history of {n} iterations")
+    return n
+
+
+def check_rollouts(rollouts, horizon: int, state_dim: int, control_dim: int, option: str = "--rollouts",
+                   keep_states: int = 0) -> int:
+    """Refuse a Monte Carlo whose memory does not fit: ~250 bytes per rollout (metric, cost, their
+    statistics), one batch of up to 1000 rollouts' states inside the simulation, and
+    ``keep_states`` rollouts whose states and inputs are kept (twice, while they are stacked)."""
+    n = positive_int(rollouts, option, minimum=0)
+    step = (horizon + 1) * (state_dim + control_dim) * 8
+    need = n * 250.0 + min(n, 1000) * step * 2 + keep_states * step * 2
+    _refuse(option, need, f"{n} rollouts of {horizon} steps")
+    return n
+
+
+def check_sweep_points(count: int, shape: str) -> None:
+    """Refuse a sweep of more than :data:`MAX_SWEEP_POINTS` points before any is made."""
+    if count > MAX_SWEEP_POINTS:
+        raise ValueError(f"sweep: {shape} makes {count:.4g} points, more than the {MAX_SWEEP_POINTS} one sweep "
+                         f"may have; split it into several sweep files or use mode = \"list\"")
+
+
+def check_workers(workers, cores: int | None = None, option: str = "--workers") -> int:
+    """Local worker processes: at most :data:`WORKERS_PER_CORE` per core (each holds a JAX runtime
+    of a few hundred MiB); a larger cluster is started apart and given as ``--scheduler``."""
+    n = positive_int(workers, option, minimum=1)
+    cores = cores or os.cpu_count() or 1
+    if n > WORKERS_PER_CORE * cores:
+        raise ValueError(f"{option}: {n} worker processes on {cores} cores (at most {WORKERS_PER_CORE * cores}; "
+                         f"about {n * 0.3:.3g} GiB of memory); start a Dask cluster and give --scheduler instead")
+    return n
+
+
+def check_frames(frames, option: str = "--frames") -> int:
+    n = positive_int(frames, option, minimum=1)
+    if n > MAX_FRAMES:
+        raise ValueError(f"{option}: {n} frames is more than the {MAX_FRAMES} allowed (each is drawn and kept "
+                         f"in the GIF: about {n * 0.2:.3g} s and {n * 50 / 1024:.3g} MiB); ask for fewer")
+    return n
+
+
+def check_seed(seed, option: str = "seed") -> int:
+    """A seed as an int in the 64-bit range JAX's and numpy's generators take."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"{option}: expected an integer, got {seed!r}")
+    if not -2**63 <= int(seed) <= MAX_SEED:
+        raise ValueError(f"{option}: must be an integer in [-2**63, 2**63 - 1], got {seed}")
+    return int(seed)
