@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import store, sweep, sweep_file
-from ergodic_sddp.cli import main
+from ergodic_sddp.apps import sweep
+from ergodic_sddp.apps.cli import main
+from ergodic_sddp.io import problem_file, store, sweep_file
 
 SMALL = """
 [domain]
@@ -130,7 +131,7 @@ def test_folder_checks_every_component_and_records_its_folders(tmp_path, victim)
 
 # --- 2. solution files -------------------------------------------------------------------------
 def _solution(N=4, n=3, p=2, **change):
-    from ergodic_sddp.solver import IterationRecord, Status
+    from ergodic_sddp.solver.results import IterationRecord, Status
     rng = np.random.default_rng(0)
     fields = dict(x=rng.normal(size=(N + 1, n)), u=rng.normal(size=(N, p)), K=rng.normal(size=(N, p, n)),
                   cost=1.5, expected_cost=1.7, iterations=2, converged=True, status="converged",
@@ -142,8 +143,9 @@ def _solution(N=4, n=3, p=2, **change):
 
 def _tampered(tmp_path, **arrays) -> Path:
     """A valid solution file with some arrays replaced (None: removed)."""
-    from ergodic_sddp.solution_io import solution_arrays
-    data = solution_arrays(_solution())
+    from ergodic_sddp.solver.results import IterationRecord
+    from ergodic_sddp.solver.solution_file import solution_arrays
+    data = solution_arrays(_solution(), IterationRecord)
     for k, v in arrays.items():
         if v is None:
             data.pop(k)
@@ -222,7 +224,6 @@ def test_fifo_inputs_are_refused_without_blocking(tmp_path):
         es.load_solution(fifo)
     problem = tmp_path / "p.toml"
     os.mkfifo(problem)
-    from ergodic_sddp import problem_file
     with pytest.raises(ValueError, match="FIFO"):
         problem_file.load(problem)
     image = tmp_path / "map.png"
@@ -238,7 +239,6 @@ def test_fifo_inputs_are_refused_without_blocking(tmp_path):
 @pytest.fixture(scope="module")
 def lq():
     import tomllib
-    from ergodic_sddp import problem_file
     return problem_file.parse(tomllib.loads(SMALL), Path(".")).problem
 
 
@@ -426,7 +426,7 @@ def test_a_user_module_named_like_the_standard_library_is_named(tmp_path, capsys
 
 def test_complex_arrays_are_refused_and_exif_orientation_honoured(tmp_path):
     from PIL import Image
-    from ergodic_sddp.images import load_image
+    from ergodic_sddp.io.images import load_image
     np.save(tmp_path / "c.npy", np.ones((4, 4), complex))
     with pytest.raises(ValueError, match="complex128 values; the map needs real numbers"):
         load_image(tmp_path / "c.npy", [1.0, 1.0])
@@ -440,3 +440,49 @@ def test_complex_arrays_are_refused_and_exif_orientation_honoured(tmp_path):
     values = load_image(tmp_path / "o.jpg", [1.0, 1.0])  # values[i_x, i_y], i_y = 0 at the bottom
     assert values.shape == (2, 4)
     assert np.unravel_index(values.argmax(), values.shape) == (1, 3)
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ("T = 1.0\ndt = 0.5", "T = 1e308\ndt = 1e-308", "horizon.dt: T / dt is not a finite number of steps"),
+    ("lengths = [10.0, 10.0]", "lengths = [1e308, 1e308]", "domain.lengths: the domain's size overflows"),
+])
+def test_overflowing_numbers_name_their_key(old, new, message):
+    """T = 1e308, dt = 1e-308 was an OverflowError ("unexpected"); huge lengths blamed the density."""
+    import tomllib
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's overflow warnings used to come first
+        with pytest.raises(ValueError, match=message):
+            problem_file.parse(tomllib.loads(SMALL.replace(old, new)), Path("."))
+
+
+@pytest.mark.parametrize("tamper, message", [
+    (lambda out: _edit_json(out / "figure.json", sensor_dim=-5), "sensor_dim: expected an integer in"),
+    (lambda out: np.savez(out / "density.npz", grid=np.full((4, 4), np.nan)), "density.npz: grid must be"),
+    (lambda out: _edit_npz(out / "solution.npz", x=np.inf), "solution.npz: x must be finite"),
+])
+def test_plot_refuses_tampered_data(tmp_path, capsys, tamper, message):
+    """plot drew a path with sensor_dim = -5, an all-NaN density or an all-inf path, exit 0."""
+    out = tmp_path / "o"
+    with store.Folder.open(out, "solve") as folder:
+        with folder.staging() as stage:
+            store.write_json(stage / "figure.json", {"method": "sddp", "lengths": [10.0, 10.0], "K": 3, "dim": 2,
+                                                     "explored": [[0, 1]], "sensor_dim": 4})
+            np.savez(stage / "solution.npz", x=np.ones((3, 4)), u=np.zeros((2, 2)), t=np.arange(3.0))
+            np.savez(stage / "density.npz", grid=np.ones((4, 4)))
+            tamper(stage)
+            folder.switch(stage)
+    assert main(["plot", str(out)]) == 2
+    assert message in one_line_error(capsys)
+
+
+def _edit_json(path, **change):
+    path.write_text(json.dumps({**json.loads(path.read_text()), **change}))
+
+
+def _edit_npz(path, **fill):
+    with np.load(path) as d:
+        arrays = {k: d[k] for k in d.files}
+    for k, v in fill.items():
+        arrays[k] = np.full_like(arrays[k], v)
+    np.savez(path, **arrays)

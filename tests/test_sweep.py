@@ -252,3 +252,19 @@ def test_tasks_share_a_solve_across_seeds_and_batch_by_shape(files):
     # per method, 4 problems of one shape: 2 per task so that both workers get work
     assert sorted(len(t) for t in batched) == [4, 4, 4, 4]
     assert all(len({p.raw["solver"]["method"] for p in t}) == 1 for t in batched)
+
+
+def test_a_point_past_its_timeout_is_recorded_and_the_sweep_goes_on(cluster, tmp_path):
+    """Issue 21: a model that hangs on a worker hung the whole sweep (no per-point timeout).
+    Last in this file: it restarts the worker that ran the hung point. ~15 s (a 3 s timeout, the
+    2 s poll and the worker's restart)."""
+    text = 'base = "base.toml"\n[montecarlo]\nrollouts = 0\n[sweep]\n"noise.sigma" = [0.2, 0.8]\n'
+    files = _write(tmp_path, text, BASE.replace("sweep_models:fragile", "sweep_models:sleepy"))
+    out = tmp_path / "out"
+    start = time.perf_counter()
+    summary = sweep.run_sweep(sweep_file.load(files), out, scheduler=cluster, progress=False, log=lambda m: None,
+                              point_timeout=3.0)
+    assert time.perf_counter() - start < 120
+    rows = {r["noise.sigma"]: r for r in sweep.read_table(out)}
+    assert summary["failed"] == 1 and rows[0.2]["status"] != "error"
+    assert rows[0.8]["status"] == "error" and "timed out" in rows[0.8]["error"] and "--point-timeout" in rows[0.8]["error"]

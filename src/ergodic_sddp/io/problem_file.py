@@ -9,6 +9,7 @@ by job: the schema and its messages (``problem_schema``), pictures (``images``),
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from pathlib import Path
 
@@ -83,6 +84,8 @@ def _horizon(hor: dict) -> int:
     if dt <= 0 or dt > T:
         raise err("horizon.dt", f"must be in (0, T = {T}], got {dt}")
     steps = T / dt
+    if not math.isfinite(steps):
+        raise err("horizon.dt", f"T / dt is not a finite number of steps (T = {T}, dt = {dt})")
     if abs(steps - round(steps)) > 1e-9:
         raise err("horizon.dt", f"must divide T = {T} into whole steps, got {dt}")
     return int(round(steps))
@@ -138,6 +141,8 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     check_types(raw)
     dom = raw["domain"]
     lengths = numbers("domain.lengths", dom["lengths"], 1)
+    if not math.isfinite(math.prod(lengths.tolist())):  # the area enters every coefficient
+        raise err("domain.lengths", f"the domain's size overflows (the product of {lengths.tolist()} is not finite)")
     horizon = _horizon(raw["horizon"])
     # before the basis is built: (K+1)^N coefficients alone may not fit (ErgodicProblem checks the rest)
     library("domain", lambda: check_solver_memory(0, 0, (dom["K"] + 1) ** lengths.size, 1))
