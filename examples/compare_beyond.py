@@ -21,14 +21,14 @@ def run(raw, out, rollouts, label):
     loaded = problem_file.parse(raw, HERE)
     t = time.perf_counter()
     summary = runs.solve_to_directory(loaded, out, rollouts=rollouts, log=lambda m: None)
-    mc = summary["monte_carlo"]["metric"]
+    mc = summary["monte_carlo"]["ergodic_cost"]
     row = {"run": label, "solve_s": summary["solve_seconds"], "iterations": summary["iterations"],
-           "converged": summary["converged"], "nominal_metric": summary["metric"],
-           "mc_metric_mean": mc["mean"], "mc_metric_median": mc["median"],
+           "converged": summary["converged"], "nominal_ergodic_cost": summary["ergodic_cost"],
+           "mc_ergodic_cost_mean": mc["mean"], "mc_ergodic_cost_median": mc["median"],
            "diverged": summary["monte_carlo"]["diverged"], "wall_s": time.perf_counter() - t}
     if "receding_horizon" in summary:
         rh = summary["receding_horizon"]
-        row.update(rh_metric_mean=rh["metric"]["mean"], rh_metric_median=rh["metric"]["median"],
+        row.update(rh_ergodic_cost_mean=rh["ergodic_cost"]["mean"], rh_ergodic_cost_median=rh["ergodic_cost"]["median"],
                    rh_replans=rh["replans"], rh_solve_s=rh["solve_seconds"], rh_diverged=rh["diverged"])
     print(json.dumps(row), flush=True)
     return row

@@ -47,7 +47,7 @@ def test_team_covers_better_than_one_agent(team_solution):
 def test_team_monte_carlo_runs(team_solution):
     prob, sol = team_solution
     mc = es.simulate(prob, sol, 32, seed=1)
-    assert mc.states.shape == (32, 161, 8) and np.all(np.isfinite(mc.metric))
+    assert mc.states.shape == (32, 161, 8) and np.all(np.isfinite(mc.ergodic_cost))
 
 
 def test_team_validation():
@@ -76,7 +76,7 @@ def test_receding_horizon_without_noise_keeps_the_plan():
     sol = es.solve(prob, paper_guess(120), tolerance=1e-10, max_iterations=400)
     rh, info = es.receding_horizon(prob, sol, replan_every=40, n_rollouts=2, seed=0)
     assert info["replans"] == 4
-    np.testing.assert_allclose(rh.metric, metric21(prob, sol.x), rtol=1e-4)
+    np.testing.assert_allclose(rh.ergodic_cost, metric21(prob, sol.x), rtol=1e-4)
     np.testing.assert_allclose(rh.states[0], sol.x[:, :4], atol=1e-3)
 
 
@@ -88,7 +88,7 @@ def test_receding_horizon_under_noise_matches_simulate_noise():
     assert rh.states.shape == ol.states.shape
     # same noise: before the first re-plan the two runs are the same rollouts
     np.testing.assert_allclose(rh.states[:, :61], ol.states[:, :61], atol=1e-9)
-    assert info["replans"] == 6 and np.all(np.isfinite(rh.metric[~rh.diverged]))
+    assert info["replans"] == 6 and np.all(np.isfinite(rh.ergodic_cost[~rh.diverged]))
     with pytest.raises(ValueError, match="replan_every"):
         es.receding_horizon(prob, sol, replan_every=120, n_rollouts=1)
 

@@ -220,7 +220,7 @@ def test_bolza_metric_equals_eq14(normalization):
                              x0=[7.0, 6.0, 0.5, 1.0], dt=dt, horizon=N, boundary=0.0)
     u = np.stack([0.1 * np.sin(np.linspace(0, 6, N)), 0.3 * np.cos(np.linspace(0, 3, N))], 1)
     xs, _ = es.rollout(prob, u)
-    metric21 = float(prob.final_terms(jnp.asarray(xs[-1]))["metric"])
+    metric21 = float(prob.final_terms(jnp.asarray(xs[-1]))["ergodic_cost"])
     metric14 = es.ergodic_metric(xs[:-1, :2], basis, prob.phi)
     assert metric21 == pytest.approx(metric14, rel=1e-12)
     assert metric14 > (1e-4 if normalization == "orthonormal" else 1e-7)

@@ -26,7 +26,7 @@ def test_same_seed_same_numbers_and_batch_independence(solved):
     c = es.simulate(prob, sol, 50, seed=5)
     assert not np.allclose(a.cost, c.cost)
     assert a.states.shape == (50, 201, 4) and a.controls.shape == (50, 200, 2)
-    np.testing.assert_allclose(a.cost, a.terms["metric"] + a.terms["control"] + a.terms["boundary"])
+    np.testing.assert_allclose(a.cost, a.terms["ergodic_cost"] + a.terms["control"] + a.terms["boundary"])
 
 
 def test_no_rollout_count_recompiles(solved):
@@ -47,7 +47,7 @@ def test_zero_noise_reproduces_the_nominal(solved):
     mc = es.simulate(quiet, sol, 3, seed=0, feedback="full")
     np.testing.assert_allclose(mc.states[0], sol.x[:, :4], atol=1e-10)
     assert mc.cost[0] == pytest.approx(sol.cost, rel=1e-10)
-    assert 0 < mc.metric[0] < mc.cost[0]
+    assert 0 < mc.ergodic_cost[0] < mc.cost[0]
 
 
 def test_feedback_modes_differ_and_sensor_feedback_helps(solved):
@@ -55,7 +55,7 @@ def test_feedback_modes_differ_and_sensor_feedback_helps(solved):
     none = es.simulate(prob, sol, 200, seed=1, feedback="none")
     states = es.simulate(prob, sol, 200, seed=1, feedback="states")
     assert states.feedback_states == (0, 1, 2, 3) and none.feedback_states == ()
-    assert np.median(states.metric) < np.median(none.metric)
+    assert np.median(states.ergodic_cost) < np.median(none.ergodic_cost)
 
 
 def test_divergence_is_marked_and_never_averaged():
@@ -84,7 +84,7 @@ def test_substeps_and_per_step_noise(solved):
     per_step = es.simulate(prob, sol, 400, seed=2, noise="per-step")
     assert fine.substeps == 4 and per_step.noise == "per-step"
     # same noise intensity: finer integration changes the statistics only a little
-    assert np.median(fine.metric) == pytest.approx(np.median(coarse.metric), rel=0.3)
+    assert np.median(fine.ergodic_cost) == pytest.approx(np.median(coarse.ergodic_cost), rel=0.3)
     # the per-step reading has effective intensity sigma sqrt(dt): much less spread
-    assert summarize(per_step.metric)["std"] < summarize(coarse.metric)["std"]
+    assert summarize(per_step.ergodic_cost)["std"] < summarize(coarse.ergodic_cost)["std"]
     assert per_step.diverged.sum() <= coarse.diverged.sum()

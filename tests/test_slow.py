@@ -20,11 +20,11 @@ def test_full_default_study_reproduces_the_papers_numbers_and_claims(tmp_path):
     # the paper's numbers at sigma = 0, read from Figs. 2 and 4: metric ~0.22, cost ~0.40 (within 10 %)
     at0 = {c["algorithm"]: c for c in summary["cells"] if c["sigma"] == 0.0}
     for alg in ("ddp", "sddp"):
-        assert abs(at0[alg]["metric"]["mean"] - 0.22) <= 0.022
+        assert abs(at0[alg]["ergodic_cost"]["mean"] - 0.22) <= 0.022
         assert abs(at0[alg]["cost"]["mean"] - 0.40) <= 0.040
     assert at0["ddp"]["nominal"]["iterations"] < 200  # the orthonormal scale needed 646
-    assert {r["quantity"] for r in summary["paper_comparison"]} == {"metric", "cost"}
+    assert {r["quantity"] for r in summary["paper_comparison"]} == {"ergodic_cost", "cost"}
     # on the same noise S-DDP is better at high noise: paired 95 % intervals below zero
     for c in summary["comparison"]["sigmas"]:
         if c["sigma"] >= 0.4:
-            assert c["paired"]["metric"]["ci95"][1] < 0 and c["paired"]["cost"]["ci95"][1] < 0
+            assert c["paired"]["ergodic_cost"]["ci95"][1] < 0 and c["paired"]["cost"]["ci95"][1] < 0

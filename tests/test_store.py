@@ -205,7 +205,7 @@ def test_deleted_config_does_not_reuse_cells_of_another_seed(study, tmp_path):
     b = json.loads((clean / "summary.json").read_text())["cells"]
     from ergodic_sddp.study import noise_seed
     assert [c["seed"] for c in a] == [noise_seed(7, s) for s in (0.0, 0.0, 0.3, 0.3)]
-    assert [(c["metric"], c["cost"]) for c in a] == [(c["metric"], c["cost"]) for c in b]
+    assert [(c["ergodic_cost"], c["cost"]) for c in a] == [(c["ergodic_cost"], c["cost"]) for c in b]
 
 
 def test_close_sigmas_get_their_own_cells(tmp_path):
@@ -272,13 +272,13 @@ def test_solve_keeps_only_the_drawn_paths_in_memory(problem, tmp_path, monkeypat
     assert main(["solve", str(problem), "--out", str(tmp_path / "o"), "--rollouts", "120"]) == 0
     assert all(n <= 50 or not store for n, store in calls), calls
     with np.load(tmp_path / "o" / "rollouts.npz") as d:
-        assert d["metric"].shape == (120,) and d["paths"].shape[0] == 50
+        assert d["ergodic_cost"].shape == (120,) and d["paths"].shape[0] == 50
 
 
 # --- 8: plain numbers in the CSV --------------------------------------------------------
 def test_rollouts_csv_holds_plain_numbers(study):
     rows = (study / "rollouts.csv").read_text().strip().splitlines()
-    assert rows[0] == "sigma,algorithm,rollout,metric,cost,diverged" and len(rows) == 1 + 4 * 4
+    assert rows[0] == "sigma,algorithm,rollout,ergodic_cost,cost,diverged" and len(rows) == 1 + 4 * 4
     for row in rows[1:]:
         sigma, algorithm, rollout, metric, cost, diverged = row.split(",")
         [float(v) for v in (sigma, metric, cost)]

@@ -46,9 +46,9 @@ def test_outputs_and_schema(finished):
     assert {(c["sigma"], c["algorithm"]) for c in cells} == {(0.0, "ddp"), (0.0, "sddp"), (0.5, "ddp"), (0.5, "sddp")}
     for c in cells:
         assert c["rollouts"] == 48 and 0 <= c["diverged"] <= 48
-        for q in ("metric", "cost"):
+        for q in ("ergodic_cost", "cost"):
             assert set(c[q]) == {"mean", "std", "q1", "median", "q3"}
-        assert set(c["nominal"]) >= {"metric", "cost", "max_speed", "mean_speed", "iterations", "converged",
+        assert set(c["nominal"]) >= {"ergodic_cost", "ergodic_metric", "cost", "max_speed", "mean_speed", "iterations", "converged",
                                      "solve_seconds"}
         assert isinstance(c["expected_cost"], float)
     # DDP's single solution is evaluated at every sigma
@@ -56,7 +56,7 @@ def test_outputs_and_schema(finished):
     assert ddp[0]["nominal"]["cost"] == ddp[1]["nominal"]["cost"]
     assert summary["claims"] and all(set(c) == {"claim", "measured", "holds"} for c in summary["claims"])
     rows = (out / "rollouts.csv").read_text().strip().splitlines()
-    assert rows[0] == "sigma,algorithm,rollout,metric,cost,diverged" and len(rows) == 1 + 4 * 48
+    assert rows[0] == "sigma,algorithm,rollout,ergodic_cost,cost,diverged" and len(rows) == 1 + 4 * 48
     for pattern in ("ddp_*.npz", "sddp_sigma0p0_*.npz", "sddp_sigma0p5_*.npz"):
         [path] = (out / "solutions").glob(pattern)
         with np.load(path) as d:
@@ -68,7 +68,7 @@ def test_outputs_and_schema(finished):
 def test_paper_comparison_and_unconditional_statistics(finished):
     summary = json.loads((finished / "summary.json").read_text())
     rows = {r["quantity"]: r for r in summary["paper_comparison"]}
-    assert rows["metric"]["paper"] == 0.22 and rows["cost"]["paper"] == 0.40
+    assert rows["ergodic_cost"]["paper"] == 0.22 and rows["cost"]["paper"] == 0.40
     for r in rows.values():
         ours = r["ours"]["sddp"]
         assert r["relative_difference"]["sddp"] == pytest.approx((ours - r["paper"]) / r["paper"])
@@ -77,7 +77,7 @@ def test_paper_comparison_and_unconditional_statistics(finished):
     assert set(comp) == {0.0, 0.5} and "cap" in summary["comparison"]["note"]
     # recomputed from the per-rollout values (independently of compare.py): capped means and the paired difference
     values = cell_values(finished, summary["cells"], 0.5)
-    for q in ("metric", "cost"):
+    for q in ("ergodic_cost", "cost"):
         vals = {alg: np.asarray(values[(alg, q)], float) for alg in ("ddp", "sddp")}
         finite = np.concatenate([v[np.isfinite(v)] for v in vals.values()])
         cap = finite.max()
@@ -92,7 +92,7 @@ def test_paper_comparison_and_unconditional_statistics(finished):
         assert c["paired"][q]["mean"] == pytest.approx(d.mean(), rel=1e-12)
         assert hi - lo == pytest.approx(2 * 1.96 * d.std(ddof=1) / np.sqrt(d.size), rel=1e-3)
     # at sigma = 0 both algorithms run the same nominal: paired difference exactly 0
-    assert comp[0.0]["paired"]["metric"]["mean"] == 0.0
+    assert comp[0.0]["paired"]["ergodic_cost"]["mean"] == 0.0
 
 
 def test_adding_a_sigma_leaves_the_noise_of_the_others(finished, tmp_path):

@@ -55,8 +55,8 @@ rollouts = 16
 "noise.sigma" = [0.2, 0.8]
 "montecarlo.seed" = [0, 1]
 """
-COMPARED = ("converged", "iterations", "nominal_metric", "nominal_cost", "expected_cost", "metric_mean",
-            "metric_std", "metric_median", "cost_mean", "diverged")
+COMPARED = ("converged", "iterations", "nominal_ergodic_cost", "nominal_ergodic_metric", "nominal_cost", "expected_cost",
+            "ergodic_cost_mean", "ergodic_cost_std", "ergodic_cost_median", "cost_mean", "diverged")
 N_POINTS, N_FAILING = 16, 8
 
 
@@ -91,11 +91,12 @@ def serial(files):
         sol = es.solve(loaded.problem, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
                        tolerance=s.tolerance, second_order=s.second_order)
         mc = es.simulate(loaded.problem, sol, p.rollouts, seed=p.seed)
-        metric, cost = mc.summary(mc.metric), mc.summary(mc.cost)
+        ergodic, cost = mc.summary(mc.ergodic_cost), mc.summary(mc.cost)
         ref[p.key] = {"converged": sol.converged, "iterations": sol.iterations,
-                      "nominal_metric": loaded.problem.metric_along(sol.x), "nominal_cost": sol.cost,
-                      "expected_cost": sol.expected_cost, "metric_mean": metric["mean"], "metric_std": metric["std"],
-                      "metric_median": metric["median"], "cost_mean": cost["mean"],
+                      "nominal_ergodic_cost": loaded.problem.ergodic_cost_along(sol.x),
+                      "nominal_ergodic_metric": loaded.problem.ergodic_metric_along(sol.x), "nominal_cost": sol.cost,
+                      "expected_cost": sol.expected_cost, "ergodic_cost_mean": ergodic["mean"], "ergodic_cost_std": ergodic["std"],
+                      "ergodic_cost_median": ergodic["median"], "cost_mean": cost["mean"],
                       "diverged": int(mc.diverged.sum()), "x": sol.x, "K": sol.K}
     return ref
 

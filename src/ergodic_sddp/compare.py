@@ -21,13 +21,15 @@ from .montecarlo import summarize
 
 Z95 = 1.959963984540054  # two-sided 95 % quantile of the standard normal
 ALGORITHMS = ("ddp", "sddp")
-QUANTITIES = ("metric", "cost")
+QUANTITIES = ("ergodic_cost", "cost")
+QUANTITY_NAMES = {"ergodic_cost": "ergodic cost (21)", "cost": "closed-loop cost (22)"}
 
 # Values read off the paper's figures (no number is printed in its text), at sigma_s = 0,
-# where every rollout is the nominal: the boxes of Fig. 2 (metric, eq. 21) and Fig. 4
+# where every rollout is the nominal: the boxes of Fig. 2 (the paper's "ergodic metric" axis shows
+# the weighted term of eq. 21, our ergodic cost) and Fig. 4
 # (closed-loop cost, eq. 22) sit at about these values for both algorithms.
 PAPER_READINGS = (
-    {"quantity": "metric", "sigma": 0.0, "paper": 0.22, "source": "Fig. 2, read from the plot"},
+    {"quantity": "ergodic_cost", "sigma": 0.0, "paper": 0.22, "source": "Fig. 2, read from the plot"},
     {"quantity": "cost", "sigma": 0.0, "paper": 0.40, "source": "Fig. 4, read from the plot"},
 )
 PAPER_TOLERANCE = 0.10  # "reproduces the paper's number": within 10 % of the value read from the figure
@@ -109,13 +111,13 @@ def paper_table(rows: list[dict]) -> str:
     for r in rows:
         rel = " / ".join("n/a" if r["relative_difference"][a] is None else f"{100 * r['relative_difference'][a]:+.1f} %"
                          for a in ALGORITHMS)
-        lines.append(f"| {r['quantity']} ({r['sigma']:g}) | ≈ {r['paper']:g} | {_g(r['ours']['ddp'])} | "
+        lines.append(f"| {QUANTITY_NAMES.get(r['quantity'], r['quantity'])} ({r['sigma']:g}) | ≈ {r['paper']:g} | {_g(r['ours']['ddp'])} | "
                      f"{_g(r['ours']['sddp'])} | {rel} | {r['source']} |")
     return "\n".join(lines)
 
 
 def paired_table(comparisons: list[dict]) -> str:
-    """Per sigma: the capped means and the paired difference S-DDP - DDP, metric and cost."""
+    """Per sigma: the capped means and the paired difference S-DDP - DDP, ergodic cost and cost."""
     lines = ["| sigma_s | quantity | DDP mean (capped) | S-DDP mean (capped) | DDP / S-DDP median | diverged DDP / S-DDP "
              "| cap | S-DDP - DDP mean [95 % interval] | S-DDP better in |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -124,7 +126,7 @@ def paired_table(comparisons: list[dict]) -> str:
             d, s, p = c["ddp"][q], c["sddp"][q], c["paired"][q]
             lo, hi = p["ci95"]
             better = "n/a" if p["a_better"] is None else f"{100 * p['a_better']:.0f} %"
-            lines.append(f"| {c['sigma']:g} | {q} | {_g(d['mean_capped'])} | {_g(s['mean_capped'])} | "
+            lines.append(f"| {c['sigma']:g} | {QUANTITY_NAMES[q]} | {_g(d['mean_capped'])} | {_g(s['mean_capped'])} | "
                          f"{_g(d['median'])} / {_g(s['median'])} | {d['diverged']} / {s['diverged']} | "
                          f"{_g(c['cap'][q])} | {_g(p['mean'])} [{_g(lo)}, {_g(hi)}] | {better} |")
     return "\n".join(lines)

@@ -23,6 +23,7 @@ noise histories (common random numbers).
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from functools import partial
 
 import jax
@@ -44,8 +45,9 @@ class SimulationResult:
             ergodic problem, the full state otherwise), or None if not stored.
         controls: (R, N, p) applied inputs, or None.
         cost: (R,) total cost of each rollout (+inf if diverged).
-        terms: dict of (R,) arrays, the cost split by term (e.g. "metric", "control", "boundary").
-        metric: (R,) the ergodic metric (21) for ergodic problems, else None.
+        terms: dict of (R,) arrays, the cost split by term (e.g. "ergodic_cost", "control", "boundary").
+        ergodic_cost: (R,) the weighted ergodic term of eq. (21) for ergodic problems, else None
+            (not the ergodic metric of eq. 14; README, "Two numbers").
         diverged: (R,) bool mask.
     """
 
@@ -53,12 +55,19 @@ class SimulationResult:
     controls: np.ndarray | None
     cost: np.ndarray
     terms: dict
-    metric: np.ndarray | None
+    ergodic_cost: np.ndarray | None
     diverged: np.ndarray
     seed: int
     noise: str
     substeps: int
     feedback_states: tuple
+
+    @property
+    def metric(self) -> np.ndarray | None:
+        """Deprecated name of :attr:`ergodic_cost` (eq. 21)."""
+        warnings.warn("SimulationResult.metric is ergodic_cost (the weighted term of eq. 21)", DeprecationWarning,
+                      stacklevel=2)
+        return self.ergodic_cost
 
     @property
     def n_rollouts(self) -> int:
@@ -247,5 +256,5 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     cat = lambda i: None if pieces[0][i] is None else np.concatenate([p[i] for p in pieces])
     terms = {name: np.concatenate([p[2][name] for p in pieces]) for name in pieces[0][2]}
     cost = sum(terms.values())
-    return SimulationResult(states=cat(0), controls=cat(1), cost=cost, terms=terms, metric=terms.get("metric"),
+    return SimulationResult(states=cat(0), controls=cat(1), cost=cost, terms=terms, ergodic_cost=terms.get("ergodic_cost"),
                             diverged=cat(3), seed=int(seed), noise=noise, substeps=substeps, feedback_states=keep)

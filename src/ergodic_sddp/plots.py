@@ -15,6 +15,7 @@ from .store import atomic_path, atomic_write  # noqa: E402
 
 COLORS = {"ddp": "#4C72B0", "sddp": "#DD8452"}
 LABELS = {"ddp": "DDP", "sddp": "S-DDP"}
+ERGODIC_COST_LABEL = "ergodic cost (21)"  # the weighted term; "ergodic metric" is eq. (14) only
 plt.rcParams.update({"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 11, "legend.fontsize": 10,
                      "figure.dpi": 110, "savefig.dpi": 150})
 
@@ -168,7 +169,7 @@ def paper_figure(rows: list[dict]):
                 ax.annotate(f"{100 * rel:+.1f} %", (bar.get_x() + bar.get_width() / 2, bar.get_height()),
                             xytext=(0, 2), textcoords="offset points", ha="center", va="bottom", fontsize=9)
         ax.axhspan(r["paper"] * 0.9, r["paper"] * 1.1, color="0.85", zorder=0, lw=0)
-        label = "ergodic metric (21)" if r["quantity"] == "metric" else "closed-loop cost (22)"
+        label = "closed-loop cost (22)" if r["quantity"] == "cost" else ERGODIC_COST_LABEL  # "metric": older files
         ax.set_title(rf"{label}, $\sigma_s$ = {r['sigma']:g}", fontsize=10)
         ax.set_ylim(0, max(v for v in values if v is not None) * 1.25)
         ax.grid(axis="y", alpha=0.3)
@@ -184,21 +185,21 @@ def _three(sigmas):
     return [sigmas[0], sigmas[len(sigmas) // 2], sigmas[-1]]
 
 
-def study_figures(out: Path, metric: dict, cost: dict, nominal_x: dict, t, density_pdf, lengths, mean,
+def study_figures(out: Path, ergodic_cost: dict, cost: dict, nominal_x: dict, t, density_pdf, lengths, mean,
                   std, paper_comparison=None) -> list[Path]:
-    """Draw Figs. 2-6 into ``out`` from the study's numbers: per-rollout ``metric`` and ``cost``
+    """Draw Figs. 2-6 into ``out`` from the study's numbers: per-rollout ``ergodic_cost`` (eq. 21) and ``cost``
     keyed by (sigma, algorithm), the S-DDP nominal states ``nominal_x[sigma]`` at times ``t``,
     and the target density (pdf, side lengths, mean and std of the Gaussian); ``paper_comparison``
     (``summary["paper_comparison"]``) adds the paper-vs-ours figure."""
-    sigmas = sorted({s for s, _ in metric})
+    sigmas = sorted({s for s, _ in ergodic_cost})
     written = []
     low = [s for s in sigmas if s <= 0.3 + 1e-12]
     high = [s for s in sigmas if s > 0.3 + 1e-12]
     if low:
-        written += save(box_figure(metric, low, "ergodic metric (21)", r"Ergodic metric, $\sigma_s \leq 0.3$"),
+        written += save(box_figure(ergodic_cost, low, ERGODIC_COST_LABEL, r"Ergodic cost, $\sigma_s \leq 0.3$"),
                         out, "fig2_metric_low")
     if high:
-        written += save(box_figure(metric, high, "ergodic metric (21)", r"Ergodic metric, $\sigma_s \geq 0.4$"),
+        written += save(box_figure(ergodic_cost, high, ERGODIC_COST_LABEL, r"Ergodic cost, $\sigma_s \geq 0.4$"),
                         out, "fig3_metric_high")
     written += save(box_figure(cost, sigmas, "closed-loop cost (22)", "Closed-loop cost with the input of eq. (9)"),
                     out, "fig4_cost")
@@ -233,8 +234,8 @@ def history_figure(t, x, u, state_names=None, control_names=None):
     return fig
 
 
-def rollouts_figure(density_pdf, lengths, nominal_xy, paths_xy, metric):
-    """Sampled closed-loop paths over the density, and the distribution of their metric."""
+def rollouts_figure(density_pdf, lengths, nominal_xy, paths_xy, ergodic_cost):
+    """Sampled closed-loop paths over the density, and the distribution of their ergodic cost (21)."""
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.5, 4.4), gridspec_kw={"width_ratios": [1.25, 1]})
     im = a1.imshow(_grid(density_pdf, lengths, 160), origin="lower",
                    extent=(0, lengths[0], 0, lengths[1]), cmap="Greens", alpha=0.8)
@@ -249,11 +250,11 @@ def rollouts_figure(density_pdf, lengths, nominal_xy, paths_xy, metric):
     a1.set_ylabel("$x_2$ (domain units)")
     a1.legend(loc="lower left")
     a1.set_title(f"{len(paths_xy)} sampled closed-loop paths")
-    finite = metric[np.isfinite(metric)]
+    finite = ergodic_cost[np.isfinite(ergodic_cost)]
     a2.hist(finite, bins=40, color=COLORS["ddp"], alpha=0.85)
-    a2.set_xlabel("ergodic metric (21)")
+    a2.set_xlabel(ERGODIC_COST_LABEL)
     a2.set_ylabel("rollouts")
-    a2.set_title(f"metric over {metric.size} rollouts ({metric.size - finite.size} diverged)")
+    a2.set_title(f"over {ergodic_cost.size} rollouts ({ergodic_cost.size - finite.size} diverged)")
     return fig
 
 

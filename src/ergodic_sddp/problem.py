@@ -12,6 +12,7 @@ Every problem exposes the same small interface to the solver and the simulator:
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from functools import partial
 from typing import Callable
 
@@ -359,19 +360,34 @@ class ErgodicProblem(_ProblemInterface):
     def stage_terms(self, s, u, k):
         x, z = self._split(s)
         control, boundary = self._sensor_stage(x, u)
-        metric = 0.5 * self.q * jnp.sum(self.basis.weights * z**2)
-        return {"metric": metric * self.dt, "control": control * self.dt, "boundary": boundary * self.dt}
+        ergodic = 0.5 * self.q * jnp.sum(self.basis.weights * z**2)
+        return {"ergodic_cost": ergodic * self.dt, "control": control * self.dt, "boundary": boundary * self.dt}
 
     def final_terms(self, s):
         _, z = self._split(s)
-        return {"metric": 0.5 * self.qf * jnp.sum(self.basis.weights * z**2)}
+        return {"ergodic_cost": 0.5 * self.qf * jnp.sum(self.basis.weights * z**2)}
 
-    def metric_along(self, x) -> float:
-        """Eq. (21) along a state trajectory x of shape (N+1, n): qf/2 z_N^T Lambda z_N +
-        q/2 sum_{k<N} z_k^T Lambda z_k dt (the z columns are read from x)."""
+    def ergodic_cost_along(self, x) -> float:
+        """The ergodic cost, eq. (21) with its weights, along a state trajectory x of shape
+        (N+1, n): qf/2 z_N^T Lambda z_N + q/2 sum_{k<N} z_k^T Lambda z_k dt (z read from x)."""
         z = np.asarray(x)[:, self.sensor_dim:]
         w = np.asarray(self.basis.weights)
         return float(0.5 * self.qf * np.sum(w * z[-1] ** 2) + 0.5 * self.q * self.dt * np.sum(w * z[:-1] ** 2))
+
+    def ergodic_metric_along(self, x) -> float:
+        """The ergodic metric, eq. (14), of the whole trajectory x (N+1, n): sum_k Lambda_k
+        (c_k - phi_k)^2 with c_k the time average of G_k over the N steps (and the agents).
+        Read from z_N = T (c - phi) (+ z_0), so it equals ``es.ergodic_metric`` of the path
+        (README, "Two numbers: ergodic metric and ergodic cost")."""
+        z = np.asarray(x)[-1, self.sensor_dim:]
+        T = self.horizon * self.dt
+        return float(np.sum(np.asarray(self.basis.weights) * z**2) / T**2)
+
+    def metric_along(self, x) -> float:
+        """Deprecated name of :meth:`ergodic_cost_along` (eq. 21, not the metric of eq. 14)."""
+        warnings.warn("ErgodicProblem.metric_along is ergodic_cost_along (eq. 21); for eq. (14) use "
+                      "ergodic_metric_along", DeprecationWarning, stacklevel=2)
+        return self.ergodic_cost_along(x)
 
     def block_form(self) -> BlockForm:
         factor = self.system.noise_factor(self.dt)

@@ -137,7 +137,7 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
         paths = np.concatenate([paths, np.repeat(paths[:, -1:], N + 1 - paths.shape[1], 1)], axis=1)
         controls = np.concatenate([controls, np.repeat(controls[:, -1:], N - controls.shape[1], 1)], axis=1)
     result = SimulationResult(states=paths, controls=controls, cost=sum(final.values()), terms=final,
-                              metric=final.get("metric"), diverged=dead, seed=int(seed), noise=noise, substeps=1,
+                              ergodic_cost=final.get("ergodic_cost"), diverged=dead, seed=int(seed), noise=noise, substeps=1,
                               feedback_states=keep)
     info = {"replans": replans, "replans_not_converged": not_converged, "solve_seconds": solve_time,
             "replan_every": replan_every}

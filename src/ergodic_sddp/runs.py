@@ -5,12 +5,13 @@ Written by ``ergodic-sddp solve FILE --out DIR``:
     DIR/manifest.json     the files of the current result set (see ``store``)
     DIR/problem.toml      a copy of the problem file, for the record (never read back)
     DIR/solution.npz      every field of the Solution (es.load_solution reads it) and t (N+1,)
-    DIR/summary.json      cost, expected cost, metric, iterations, status, timings (+ Monte Carlo)
+    DIR/summary.json      cost, expected cost, ergodic_cost (eq. 21), ergodic_metric (eq. 14), iterations,
+                          converged, status, timings (+ Monte Carlo)
     DIR/figure.json, DIR/density.npz   what the figures need, as data: domain, explored
                           coordinates, and the density on a grid over the first two of them
     DIR/path.png|pdf      the path over the density
     DIR/histories.png|pdf the state and control histories
-    DIR/rollouts.npz, DIR/rollouts.png|pdf   with --rollouts: per-rollout metric/cost and sampled paths
+    DIR/rollouts.npz, DIR/rollouts.png|pdf   with --rollouts: per-rollout ergodic_cost/cost and sampled paths
 
 ``solve`` builds the problem from the file, and so imports and calls a ``dynamics.model =
 "module:function"`` it names. ``plot`` and ``animate`` read only the data files above: opening
@@ -32,6 +33,32 @@ from .solver import SolveInterrupted, solve
 from .store import Folder, StoreError, check_fits, copy_file, read_json, read_npz, write_json, write_npz
 
 N_PATHS = 50  # sampled closed-loop paths kept for the figure
+# Files written before issue 20 called the weighted ergodic term of eq. (21) "metric".
+OLD_NAMES = {"ergodic_cost": "metric"}
+
+
+def read_results(path: Path, keys) -> dict:
+    """``keys`` of a results ``.npz`` (``read_npz``), also from a file that has a key's old name."""
+    try:
+        return read_npz(path, keys)
+    except StoreError:
+        old = [OLD_NAMES.get(k, k) for k in keys]
+        if old == list(keys):
+            raise
+        try:
+            d = read_npz(path, old)
+        except StoreError:
+            raise StoreError(f"{path}: lacks {', '.join(keys)}; delete it to recompute") from None
+    return {k: d[o] for k, o in zip(keys, old)}
+
+
+def renamed_summary(summary: dict) -> dict:
+    """A solve's summary.json under today's names (older ones: "metric" for the ergodic cost)."""
+    s = dict(summary)
+    for old_holder in [s] + [s[k] for k in ("monte_carlo", "receding_horizon") if isinstance(s.get(k), dict)]:
+        if "metric" in old_holder and "ergodic_cost" not in old_holder:
+            old_holder["ergodic_cost"] = old_holder.pop("metric")
+    return s
 
 
 def check_resources(loaded, rollouts: int) -> None:
@@ -51,10 +78,10 @@ def check_resources(loaded, rollouts: int) -> None:
 
 
 def metric_line(stats) -> str:
-    """The metric statistics of a Monte Carlo (``summarize``) in words: the mean is over the finite
-    rollouts, the median counts diverged ones as +inf (None when more than half diverged)."""
+    """The ergodic-cost statistics of a Monte Carlo (``summarize``) in words: the mean is over the
+    finite rollouts, the median counts diverged ones as +inf (None when more than half diverged)."""
     show = lambda v, missing: missing if v is None else f"{v:.4g}"
-    return (f"metric mean {show(stats['mean'], 'n/a (none finite)')} (finite rollouts), "
+    return (f"ergodic cost mean {show(stats['mean'], 'n/a (none finite)')} (finite rollouts), "
             f"median {show(stats['median'], 'inf')} (diverged as +inf)")
 
 
@@ -84,13 +111,15 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
     sol.save(stage / "solution.npz", t=times)  # every field of the Solution, plus the time grid
     _write_figure_data(stage, prob, s.method)
     summary = {"method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
-               "metric": prob.metric_along(sol.x), "iterations": sol.iterations, "converged": sol.converged,
+               "ergodic_cost": prob.ergodic_cost_along(sol.x), "ergodic_metric": prob.ergodic_metric_along(sol.x),
+               "iterations": sol.iterations, "converged": sol.converged,
                "status": sol.status, "solve_seconds": wall,
                "history": [{"iteration": r.iteration, "cost": r.cost, "merit": r.merit, "step": r.step,
                             "regularization": r.regularization, "accepted": r.accepted, "note": r.note}
                            for r in sol.history]}
     log(f"{s.method}: {sol.iterations} iterations in {wall:.1f} s, cost {sol.cost:.5g}, "
-        f"expected {sol.expected_cost:.5g}, metric {summary['metric']:.5g} ({sol.status})")
+        f"expected {sol.expected_cost:.5g}, ergodic cost (21) {summary['ergodic_cost']:.5g}, "
+        f"ergodic metric (14) {summary['ergodic_metric']:.3g} ({sol.status})")
     if rollouts:
         t = time.perf_counter()
         # Per-rollout numbers for all rollouts; states only for the few paths that are drawn
@@ -98,7 +127,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
         mc = simulate(prob, sol, rollouts, seed=seed, store_states=False)
         paths = simulate(prob, sol, min(rollouts, N_PATHS), seed=seed).states
         summary["monte_carlo"] = _record_runs(stage / "rollouts.npz", mc, paths, time.perf_counter() - t, seed=seed)
-        m = summary["monte_carlo"]["metric"]
+        m = summary["monte_carlo"]["ergodic_cost"]
         log(f"Monte Carlo: {rollouts} rollouts, {metric_line(m)}, diverged {summary['monte_carlo']['diverged']}")
         if loaded.receding and "replan_every" in loaded.receding:
             from .receding import receding_horizon
@@ -107,7 +136,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
                                         method=s.method, max_iterations=loaded.receding.get("max_iterations", 30))
             summary["receding_horizon"] = _record_runs(stage / "receding.npz", rh, rh.states[:N_PATHS],
                                                        time.perf_counter() - t, **info)
-            r = summary["receding_horizon"]["metric"]
+            r = summary["receding_horizon"]["ergodic_cost"]
             log(f"receding horizon (re-plan every {info['replan_every']} steps): {metric_line(r)}, "
                 f"{info['replans']} re-plans in {info['solve_seconds']:.1f} s")
     write_json(stage / "summary.json", summary)
@@ -116,10 +145,10 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
 
 
 def _record_runs(path: Path, result, paths, seconds: float, **extra) -> dict:
-    """Store a Monte Carlo result (per-rollout metric and cost, a few paths) and summarize it."""
-    write_npz(path, metric=result.metric, cost=result.cost, diverged=result.diverged, paths=paths)
+    """Store a Monte Carlo result (per-rollout ergodic cost and cost, a few paths) and summarize it."""
+    write_npz(path, ergodic_cost=result.ergodic_cost, cost=result.cost, diverged=result.diverged, paths=paths)
     return {**extra, "rollouts": result.n_rollouts, "diverged": int(result.diverged.sum()),
-            "metric": result.summary(result.metric), "cost": result.summary(result.cost), "seconds": seconds}
+            "ergodic_cost": result.summary(result.ergodic_cost), "cost": result.summary(result.cost), "seconds": seconds}
 
 
 def _write_figure_data(stage: Path, prob, method: str) -> None:
@@ -185,13 +214,13 @@ def _draw_into(out: Path, files: set) -> list[Path]:
         written += plots.save(plots.path_figure(density, lengths[:2], named, title=title), out, "path")
     written += plots.save(plots.history_figure(t, x[:, : info["sensor_dim"]], u), out, "histories")
     if "rollouts.npz" in files and density is not None:
-        d = read_npz(out / "rollouts.npz", ("paths", "metric"))
+        d = read_results(out / "rollouts.npz", ("paths", "ergodic_cost"))
         written += plots.save(plots.rollouts_figure(density, lengths[:2], x[:, ex], d["paths"][:, :, ex],
-                                                    d["metric"]), out, "rollouts")
+                                                    d["ergodic_cost"]), out, "rollouts")
     if "receding.npz" in files and "rollouts.npz" in files:
-        data = {(0, "ddp"): read_npz(out / "rollouts.npz", ("metric",))["metric"],
-                (0, "sddp"): read_npz(out / "receding.npz", ("metric",))["metric"]}
-        fig = plots.box_figure(data, [0], "ergodic metric (21)", "Fixed gains vs receding-horizon re-planning",
+        data = {(0, "ddp"): read_results(out / "rollouts.npz", ("ergodic_cost",))["ergodic_cost"],
+                (0, "sddp"): read_results(out / "receding.npz", ("ergodic_cost",))["ergodic_cost"]}
+        fig = plots.box_figure(data, [0], plots.ERGODIC_COST_LABEL, "Fixed gains vs receding-horizon re-planning",
                                labels=("fixed gains", "re-planning"))
         written += plots.save(fig, out, "receding")
     return written
@@ -213,5 +242,5 @@ def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
 
 
 def summary_line(out: Path) -> str:
-    s = read_json(Path(out) / "summary.json")
-    return f"cost {s['cost']:.5g}, metric {s['metric']:.5g}, {s['iterations']} iterations ({s['status']})"
+    s = renamed_summary(read_json(Path(out) / "summary.json"))
+    return f"cost {s['cost']:.5g}, ergodic cost {s['ergodic_cost']:.5g}, {s['iterations']} iterations ({s['status']})"

@@ -10,7 +10,7 @@ Monte Carlo with common random numbers, and writes plain files:
     DIR/cells/*.json, *.npz    one finished (sigma, algorithm) cell each
     DIR/summary.json           config, cells, claims, paper_comparison (the paper's values beside
                                ours) and comparison (every rollout: capped means, paired differences)
-    DIR/rollouts.csv           one row per rollout
+    DIR/rollouts.csv           one row per rollout (ergodic_cost: eq. 21 with its weights; cost: eq. 22)
     DIR/fig*.png, fig*.pdf     Figs. 2-6 and fig_paper_vs_ours
 
 Every file is written atomically (``store``), so a run killed at any point resumes from what
@@ -36,6 +36,7 @@ from .dynamics import unicycle
 from .problem import ErgodicProblem
 from .montecarlo import simulate, summarize
 from .solver import Solution, solve
+from .runs import read_results
 from .store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
@@ -201,21 +202,27 @@ def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: fl
 
 
 # --- cells ----------------------------------------------------------------------------
+# Format 2 (issue 20): the weighted term of eq. (21) is "ergodic_cost" (format 1 called it
+# "metric"); older cells are recomputed rather than read under the old name.
+CELL_FORMAT = 2
+
+
 def _cell_names(config: StudyConfig, sigma: float, seed: int, algorithm: str):
     """A cell is named by a hash of everything that produced it: the configuration, sigma
-    exactly, the seed it used, the algorithm and the code's versions."""
+    exactly, the seed it used, the algorithm, the code's versions and the cell format."""
     fields = {k: v for k, v in config.to_json().items() if k != "sigmas"}
     key = digest({"config": fields, "sigma": sigma, "seed": seed, "algorithm": algorithm,
-                  "versions": _code_versions()})
+                  "versions": _code_versions(), "format": CELL_FORMAT})
     stem = f"cells/sigma{_tag(sigma)}_{algorithm}_{key}"
     return f"{stem}.json", f"{stem}.npz"
 
 
 def nominal_stats(problem: ErgodicProblem, nominal: Solution) -> dict:
-    metric = problem.metric_along(nominal.x)
+    ergodic = problem.ergodic_cost_along(nominal.x)
     control = 0.5 * problem.dt * np.einsum("ki,ij,kj->", nominal.u, np.asarray(problem.R), nominal.u)
     speed = np.abs(nominal.x[:, 2])
-    return {"metric": float(metric), "cost": float(metric + control), "max_speed": float(speed.max()),
+    return {"ergodic_cost": float(ergodic), "ergodic_metric": problem.ergodic_metric_along(nominal.x),
+            "cost": float(ergodic + control), "max_speed": float(speed.max()),
             "mean_speed": float(speed.mean()), "iterations": nominal.iterations, "converged": nominal.converged,
             "status": nominal.status, "solve_seconds": nominal.solve_seconds}
 
@@ -234,17 +241,17 @@ def run_cell(folder: Folder, config: StudyConfig, sigma: float, algorithm: str, 
     seed = noise_seed(config.seed, sigma)
     json_name, npz_name = _cell_names(config, sigma, seed, algorithm)
     if folder.has(json_name) and folder.has(npz_name):
-        read_npz(folder.path / npz_name, ("metric", "cost", "diverged"))  # a damaged file is reported here
+        read_npz(folder.path / npz_name, ("ergodic_cost", "cost", "diverged"))  # a damaged file is reported here
         return read_json(folder.path / json_name)
     problem = build_problem(config, sigma)
     mc = simulate(problem, nominal, config.rollouts, seed=seed, feedback="states", substeps=config.substeps,
                   store_states=False, batch_size=min(config.rollouts, 1000), progress=progress)
-    metric = mc.terms["metric"]
-    cost = mc.terms["metric"] + mc.terms["control"]  # eq. (22): metric (21) + control cost
-    folder.write_npz(npz_name, metric=metric, cost=cost, diverged=mc.diverged)
+    ergodic = mc.terms["ergodic_cost"]
+    cost = ergodic + mc.terms["control"]  # eq. (22): ergodic cost (21) + control cost
+    folder.write_npz(npz_name, ergodic_cost=ergodic, cost=cost, diverged=mc.diverged)
     cell = {"sigma": sigma, "algorithm": algorithm, "rollouts": config.rollouts, "seed": seed, "file": npz_name,
             "diverged": int(mc.diverged.sum()),
-            "metric": _stats(metric), "cost": _stats(cost), "expected_cost": nominal.expected_cost,
+            "ergodic_cost": _stats(ergodic), "cost": _stats(cost), "expected_cost": nominal.expected_cost,
             "nominal": nominal_stats(problem, nominal)}
     folder.write_json(json_name, cell)
     return cell
@@ -256,7 +263,7 @@ def _stats(values) -> dict:
 
 
 # --- claims ---------------------------------------------------------------------------
-SIMILAR_LOW_NOISE = 0.25  # "similar": S-DDP and DDP mean metrics within 25 % of each other
+SIMILAR_LOW_NOISE = 0.25  # "similar": S-DDP and DDP mean ergodic costs within 25 % of each other
 
 
 def evaluate_claims(cells: list[dict], config: StudyConfig, comparisons: list[dict] = (),
@@ -271,24 +278,26 @@ def evaluate_claims(cells: list[dict], config: StudyConfig, comparisons: list[di
                        "holds": row["within_tolerance"]})
     low = [s for s in sigmas if s <= 0.1 + 1e-12]
     if low:
-        diffs = [_rel_diff(by[(s, "sddp")]["metric"]["mean"], by[(s, "ddp")]["metric"]["mean"]) for s in low]
-        claims.append({"claim": f"similar DDP and S-DDP mean metric at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
+        diffs = [_rel_diff(by[(s, "sddp")]["ergodic_cost"]["mean"], by[(s, "ddp")]["ergodic_cost"]["mean"])
+                 for s in low]
+        claims.append({"claim": f"similar DDP and S-DDP mean ergodic cost at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
                        "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
                        "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs)})
         # The same claim on the median, reported beside (not instead of) the mean: a few
-        # rollouts that nearly diverge dominate the means of heavy-tailed metrics.
-        diffs = [_rel_diff(by[(s, "sddp")]["metric"]["median"], by[(s, "ddp")]["metric"]["median"]) for s in low]
-        claims.append({"claim": f"similar DDP and S-DDP median metric at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
+        # rollouts that nearly diverge dominate the means of heavy-tailed costs.
+        diffs = [_rel_diff(by[(s, "sddp")]["ergodic_cost"]["median"], by[(s, "ddp")]["ergodic_cost"]["median"])
+                 for s in low]
+        claims.append({"claim": f"similar DDP and S-DDP median ergodic cost at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
                        "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
                        "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs)})
     high = [s for s in sigmas if s >= 0.4 - 1e-12]
-    for quantity in ("metric", "cost"):
+    for quantity in compare.QUANTITIES:
         for stat, word in (("mean", "mean"), ("std", "variance")):
             if not high:
                 continue
             pairs = [(s, by[(s, "sddp")][quantity][stat], by[(s, "ddp")][quantity][stat]) for s in high]
             holds = all(a is not None and b is not None and a < b for _, a, b in pairs)
-            name = "metric (21)" if quantity == "metric" else "closed-loop cost (22)"
+            name = compare.QUANTITY_NAMES[quantity]
             claims.append({"claim": f"S-DDP has a lower {word} of the {name} at sigma >= 0.4",
                            "measured": "; ".join(f"sigma={s:g}: S-DDP {_fmt(a)} vs DDP {_fmt(b)}" for s, a, b in pairs),
                            "holds": holds})
@@ -307,7 +316,7 @@ def _unconditional_claims(high: list[dict]) -> list[dict]:
     """The high-noise claims on every rollout (compare.py): capped means and paired differences."""
     claims = []
     for quantity in (compare.QUANTITIES if high else ()):
-        name = "metric (21)" if quantity == "metric" else "closed-loop cost (22)"
+        name = compare.QUANTITY_NAMES[quantity]
         pairs = [(c["sigma"], c["sddp"][quantity]["mean_capped"], c["ddp"][quantity]["mean_capped"]) for c in high]
         claims.append({"claim": f"S-DDP has a lower mean of the {name} at sigma >= 0.4, diverged rollouts "
                                 "counted at the cap",
@@ -408,8 +417,8 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
             cell = run_cell(folder, config, s, algorithm, nominal, progress=tick)
             bar.update(config.rollouts - done[0])
             cells.append(cell)
-            m, c = cell["metric"], cell["cost"]
-            write(f"sigma={s:<4g} {algorithm:>4}: metric mean {_fmt(m['mean'])} std {_fmt(m['std'])} "
+            m, c = cell["ergodic_cost"], cell["cost"]
+            write(f"sigma={s:<4g} {algorithm:>4}: ergodic cost mean {_fmt(m['mean'])} std {_fmt(m['std'])} "
                   f"median {_fmt(m['median'])} | cost mean {_fmt(c['mean'])} | diverged {cell['diverged']}/{cell['rollouts']}")
     bar.close()
     comparisons = [compare.compare_sigma(s, cell_values(folder.path, cells, s)) for s in sigmas]
@@ -439,12 +448,12 @@ CAP_NOTE = ("means over all rollouts, a diverged rollout counted at the cap = th
 
 
 def cell_values(out: Path, cells: list[dict], sigma: float) -> dict:
-    """Per-rollout metric and cost of both algorithms at ``sigma``, read from the cell files of
+    """Per-rollout ergodic cost and cost of both algorithms at ``sigma``, read from the cell files of
     the study store ``out`` (``cells``: the summary's cells)."""
     values = {}
     for cell in cells:
         if cell["sigma"] == sigma and cell["algorithm"] in compare.ALGORITHMS:
-            d = read_npz(Path(out) / cell["file"], compare.QUANTITIES)
+            d = read_results(Path(out) / cell["file"], compare.QUANTITIES)
             for q in compare.QUANTITIES:
                 values[(cell["algorithm"], q)] = d[q]
     return values
@@ -454,12 +463,12 @@ def write_rollouts_csv(folder: Folder, cells: list[dict]) -> None:
     """One row per rollout, plain decimal numbers (``repr`` of a Python float reads back exactly),
     written cell by cell so that memory does not grow with the number of rows."""
     def write(fh):
-        fh.write(b"sigma,algorithm,rollout,metric,cost,diverged\n")
+        fh.write(b"sigma,algorithm,rollout,ergodic_cost,cost,diverged\n")
         for cell in cells:
-            d = read_npz(folder.path / cell["file"], ("metric", "cost", "diverged"))
+            d = read_npz(folder.path / cell["file"], ("ergodic_cost", "cost", "diverged"))
             label = f"{float(cell['sigma']):g},{cell['algorithm']}"
             fh.write("".join(f"{label},{r},{float(m)!r},{float(c)!r},{int(dv)}\n"
-                             for r, (m, c, dv) in enumerate(zip(d["metric"].tolist(), d["cost"].tolist(),
+                             for r, (m, c, dv) in enumerate(zip(d["ergodic_cost"].tolist(), d["cost"].tolist(),
                                                                  d["diverged"].tolist()))).encode())
     folder.write_with("rollouts.csv", write)
 
@@ -480,14 +489,14 @@ def _draw(folder: Folder) -> list[Path]:
     fields = set(StudyConfig.__dataclass_fields__)
     config = StudyConfig(**{k: tuple(v) if isinstance(v, list) else v
                             for k, v in summary["config"].items() if k in fields})
-    metric, cost = {}, {}
+    ergodic, cost = {}, {}
     for c in summary["cells"]:
-        d = read_npz(folder.path / c["file"], ("metric", "cost"))
-        metric[(c["sigma"], c["algorithm"])], cost[(c["sigma"], c["algorithm"])] = d["metric"], d["cost"]
+        d = read_results(folder.path / c["file"], ("ergodic_cost", "cost"))
+        ergodic[(c["sigma"], c["algorithm"])], cost[(c["sigma"], c["algorithm"])] = d["ergodic_cost"], d["cost"]
     nominal_x = {float(s): load_solution(folder.path / name).x for s, name in summary["nominals"].items()}
     problem = build_problem(config, 0.0)
     t = np.arange(config.horizon + 1) * config.dt
-    written = plots.study_figures(folder.path, metric, cost, nominal_x, t, problem.density.pdf,
+    written = plots.study_figures(folder.path, ergodic, cost, nominal_x, t, problem.density.pdf,
                                   np.asarray(problem.basis.lengths), config.density_mean, config.density_std,
                                   paper_comparison=summary.get("paper_comparison"))
     folder.adopt(*written)

@@ -15,7 +15,7 @@ share shapes and functions together with ``es.solve_many`` when the library has 
 Folder layout (all files written atomically, so a kill at any moment leaves only whole files):
 
     DIR/sweep.json          the axes, the points (key, values, rollouts, seed) in the file's order
-    DIR/points/KEY.npz      x, u, K of the solution; mc_metric, mc_cost, mc_diverged per rollout
+    DIR/points/KEY.npz      x, u, K of the solution; mc_ergodic_cost, mc_cost, mc_diverged per rollout
     DIR/points/KEY.json     the point's values, its full problem and its result row (written last:
                             a point counts as finished when its .json exists)
     DIR/table.csv           one row per point (swept keys first, named as in the file), + .parquet
@@ -44,9 +44,12 @@ import numpy as np
 from . import sweep_file
 from .store import Folder, atomic_write, write_json, write_npz, write_text
 
-RESULT_COLUMNS = ("point", "status", "error", "converged", "iterations", "solve_seconds", "nominal_metric",
-                  "nominal_cost", "expected_cost", "rollouts", "seed", "metric_mean", "metric_std",
-                  "metric_median", "cost_mean", "diverged", "worker")
+RESULT_COLUMNS = ("point", "status", "error", "converged", "iterations", "solve_seconds", "nominal_ergodic_cost",
+                  "nominal_ergodic_metric", "nominal_cost", "expected_cost", "rollouts", "seed", "ergodic_cost_mean",
+                  "ergodic_cost_std", "ergodic_cost_median", "cost_mean", "diverged", "worker")
+# Records written before issue 20 named the weighted term of eq. (21) "metric"; read under the new names.
+RENAMED_COLUMNS = {"nominal_metric": "nominal_ergodic_cost", "metric_mean": "ergodic_cost_mean",
+                   "metric_std": "ergodic_cost_std", "metric_median": "ergodic_cost_median"}
 DEFAULT_BATCH = 8
 
 
@@ -115,17 +118,20 @@ def _evaluate(loaded, sol, rollouts: int, seed: int) -> tuple[dict, dict]:
     import ergodic_sddp as es
     prob = loaded.problem
     row = {"status": sol.status, "error": None, "converged": bool(sol.converged), "iterations": int(sol.iterations),
-           "solve_seconds": float(sol.solve_seconds), "nominal_metric": _finite(prob.metric_along(sol.x)),
+           "solve_seconds": float(sol.solve_seconds), "nominal_ergodic_cost": _finite(prob.ergodic_cost_along(sol.x)),
+           "nominal_ergodic_metric": _finite(prob.ergodic_metric_along(sol.x)),
            "nominal_cost": _finite(sol.cost), "expected_cost": _finite(sol.expected_cost),
-           "rollouts": rollouts, "seed": seed, "metric_mean": None, "metric_std": None, "metric_median": None,
+           "rollouts": rollouts, "seed": seed, "ergodic_cost_mean": None, "ergodic_cost_std": None,
+           "ergodic_cost_median": None,
            "cost_mean": None, "diverged": None}
     arrays = {"x": np.asarray(sol.x), "u": np.asarray(sol.u), "K": np.asarray(sol.K)}
     if rollouts:
         mc = es.simulate(prob, sol, rollouts, seed=seed, store_states=False)
-        metric, cost = mc.summary(mc.metric), mc.summary(mc.cost)
-        row.update(metric_mean=metric["mean"], metric_std=metric["std"], metric_median=metric["median"],
+        ergodic, cost = mc.summary(mc.ergodic_cost), mc.summary(mc.cost)
+        row.update(ergodic_cost_mean=ergodic["mean"], ergodic_cost_std=ergodic["std"],
+                   ergodic_cost_median=ergodic["median"],
                    cost_mean=cost["mean"], diverged=int(mc.diverged.sum()))
-        arrays.update(mc_metric=np.asarray(mc.metric), mc_cost=np.asarray(mc.cost),
+        arrays.update(mc_ergodic_cost=np.asarray(mc.ergodic_cost), mc_cost=np.asarray(mc.cost),
                       mc_diverged=np.asarray(mc.diverged))
     return row, arrays
 
@@ -222,7 +228,9 @@ def load_record(out: Path, key: str) -> dict | None:
     path = _record_path(out, key)
     if not path.exists():
         return None
-    return json.loads(path.read_text())
+    record = json.loads(path.read_text())
+    record["row"] = {RENAMED_COLUMNS.get(k, k): v for k, v in record["row"].items()}
+    return record
 
 
 def finished(out: Path, points: list, retry_failed: bool = False) -> set:

@@ -1,11 +1,11 @@
 """``ergodic-sddp plot DIR`` on a sweep folder: the headline figure of the sweep.
 
-Top row: the closed-loop Monte Carlo metric (21); bottom row: the Monte Carlo cost; both against the
+Top row: the closed-loop Monte Carlo ergodic cost (21); bottom row: the Monte Carlo cost; both against the
 first swept axis (``solver.method`` and ``montecarlo.*`` are not plotted axes), one line per method,
 one column per value of the second axis. At each x the rollouts of every point that has this x, this
 facet and this method are pooled (over seeds and any further axis): the line is their median and the
 band their interquartile range, a diverged rollout counting as +inf. Without rollouts the nominal
-metric and cost are drawn instead (line: mean over the points, band: min to max). Only the files of
+ergodic cost and cost are drawn instead (line: mean over the points, band: min to max). Only the files of
 DIR are read; nothing is recomputed.
 """
 from __future__ import annotations
@@ -49,8 +49,8 @@ def _band(out: Path, records: list, which: str):
     for rec in records:
         path = out / "points" / f"{rec['key']}.npz"
         if rec["row"]["rollouts"] and path.exists():
-            with np.load(path) as d:
-                pooled.append(d[f"mc_{which}"])
+            with np.load(path) as d:  # points written before issue 20 call it mc_metric
+                pooled.append(d[f"mc_{which}"] if f"mc_{which}" in d.files else d["mc_metric"])
     if pooled:
         s = plots.box_stats(np.concatenate(pooled))
         return s["med"], s["q1"], s["q3"], True
@@ -77,7 +77,7 @@ def sweep_figure(out) -> list[Path]:
     fig, axs = plt.subplots(2, len(facets), figsize=(4.2 * len(facets) + 0.8, 6.4), squeeze=False, sharex=True)
     from_rollouts = False
     for col, f in enumerate(facets):
-        for row, which in enumerate(("metric", "cost")):
+        for row, which in enumerate(("ergodic_cost", "cost")):
             ax = axs[row, col]
             series = {method: [np.array(c) for c in zip(*sorted((xs[lab], *_band(out, recs, which))
                                                                   for lab, recs in by_x.items()))]
@@ -103,7 +103,8 @@ def sweep_figure(out) -> list[Path]:
                 if not numeric:
                     ax.set_xticks(range(len(x_values)), x_values, rotation=20, fontsize=8)
             if col == 0:
-                ax.set_ylabel(f"{'Monte Carlo' if from_rollouts else 'nominal'} {'metric (21)' if which == 'metric' else 'cost'}")
+                ax.set_ylabel(f"{'Monte Carlo' if from_rollouts else 'nominal'} "
+                              f"{plots.ERGODIC_COST_LABEL if which == 'ergodic_cost' else 'cost (22)'}")
     axs[0, 0].legend()
     band = "median, band: quartiles of the pooled rollouts" if from_rollouts else "mean, band: min-max of the points"
     over = f"{x_axis} and {facet}" if facet else x_axis
