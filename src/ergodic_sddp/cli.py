@@ -112,6 +112,9 @@ def _reproduce(args) -> int:
     except (ValueError, ConfigMismatch) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    from .runs import unconverged_warnings
+    for line in unconverged_warnings(summary, "--max-iterations"):
+        print(line, file=sys.stderr)
     print(f"\nresults in {args.out}/ ({summary['wall_seconds']:.1f} s)")
     return 0
 
@@ -170,6 +173,8 @@ def _user_command(args) -> int:
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
                 print(f"interrupted: the best iterate so far is in {out}/", file=sys.stderr)
                 return 130
+            for line in runs.unconverged_warnings(summary, "solver.max_iterations"):
+                print(line, file=sys.stderr)
             print(f"results in {out}/")
             return 0
         if args.command == "plot":

@@ -77,6 +77,21 @@ def check_resources(loaded, rollouts: int) -> None:
     check_fits("--rollouts", memory=need)
 
 
+def unconverged_warnings(summary: dict, limit: str) -> list[str]:
+    """A warning line per solve in ``summary`` (a study's ``solves``, or one solve's summary) that
+    did not converge; ``limit``: the setting that raises its iteration limit, in the user's terms."""
+    solves = summary.get("solves", [summary] if "converged" in summary else [])
+    return [f"warning: {_solve_label(e)} did not converge ({e['status']}, {e['iterations']} iterations): its "
+            f"numbers are those of its last iterate (raise {limit}, or see the README on how a solve ends)"
+            for e in solves if not e["converged"]]
+
+
+def _solve_label(entry: dict) -> str:
+    if "algorithm" not in entry:
+        return f"the {plots.LABELS.get(entry.get('method'), '')} solve".replace("  ", " ")
+    return "DDP" if entry["algorithm"] == "ddp" else f"S-DDP at sigma = {entry['sigma']:g}"
+
+
 def metric_line(stats) -> str:
     """The ergodic-cost statistics of a Monte Carlo (``summarize``) in words: the mean is over the
     finite rollouts, the median counts diverged ones as +inf (None when more than half diverged)."""

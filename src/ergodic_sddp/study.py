@@ -429,7 +429,8 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
                           "horizon": config.horizon, "machine": platform.platform()},
                "cells": cells, "claims": claims, "paper_comparison": paper,
                "comparison": {"note": CAP_NOTE, "sigmas": comparisons},
-               "nominals": {repr(float(s)): _solution_name(config, "sddp", s) for s in sigmas}}
+               "nominals": {repr(float(s)): _solution_name(config, "sddp", s) for s in sigmas},
+               "solves": solve_records(ddp, nominals)}
     folder.write_json("summary.json", summary)
     write_rollouts_csv(folder, cells)
     if figures:
@@ -440,6 +441,13 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
     log(f"\nDDP and S-DDP on the same rollouts ({CAP_NOTE}):\n" + compare.paired_table(comparisons))
     log("\n" + claims_table(claims))
     return summary
+
+
+def solve_records(ddp: Solution, nominals: dict) -> list[dict]:
+    """One entry per solve (DDP, then S-DDP per sigma): did it converge, and why it stopped."""
+    entries = [("ddp", None, ddp)] + [("sddp", s, sol) for s, sol in sorted(nominals.items())]
+    return [{"algorithm": a, "sigma": s, "converged": bool(sol.converged), "status": str(sol.status),
+             "iterations": int(sol.iterations)} for a, s, sol in entries]
 
 
 CAP_NOTE = ("means over all rollouts, a diverged rollout counted at the cap = the worst finite value at that "

@@ -405,7 +405,9 @@ def _run_sweep(sweep, out: Path, workers, scheduler, batch, retry_failed, progre
     write_table(out, sweep)
     rows = table_rows(out, sweep)
     failed = [r for r in rows if r["status"] == "error"]
+    unconverged = [r for r in rows if r["status"] != "error" and not r["converged"]]
     return {"points": len(sweep.points), "ran": len(todo), "failed": len(failed),
+            "unconverged": len(unconverged), "unconverged_statuses": sorted({str(r["status"]) for r in unconverged}),
             "wall_seconds": time.perf_counter() - start}
 
 
@@ -485,6 +487,10 @@ def main(args) -> int:
               f"rerun to continue", file=sys.stderr)
         return 1
     print(f"results in {args.out}/table.csv ({summary['ran']} points run in {summary['wall_seconds']:.1f} s)")
+    if summary["unconverged"]:
+        print(f"warning: {summary['unconverged']} of {summary['points']} points did not converge "
+              f"({', '.join(summary['unconverged_statuses'])}): see the converged and status columns of "
+              f"{args.out}/table.csv; the sweep figure marks them", file=sys.stderr)
     if summary["failed"]:
         print(f"error: {summary['failed']} of {summary['points']} points failed (their one-line errors are in "
               f"the error column of {args.out}/table.csv)", file=sys.stderr)

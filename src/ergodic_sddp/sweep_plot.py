@@ -19,6 +19,7 @@ from . import plots
 from .sweep import load_record
 
 NOT_PLOTTED = ("solver.method",)
+NOT_CONVERGED = "not converged (table.csv: converged)"
 
 
 def _plotted_axes(axes: dict) -> list[str]:
@@ -44,7 +45,9 @@ def _gather(out: Path, manifest: dict, x_axis: str, facet: str | None) -> dict:
 
 
 def _band(out: Path, records: list, which: str):
-    """(line, low, high) of the pooled rollouts, or of the nominal values without rollouts."""
+    """(line, low, high, from rollouts?, any solve not converged?) of the pooled rollouts, or of
+    the nominal values without rollouts."""
+    unconverged = any(not rec["row"].get("converged", True) for rec in records)
     pooled = []
     for rec in records:
         path = out / "points" / f"{rec['key']}.npz"
@@ -53,9 +56,9 @@ def _band(out: Path, records: list, which: str):
                 pooled.append(d[f"mc_{which}"] if f"mc_{which}" in d.files else d["mc_metric"])
     if pooled:
         s = plots.box_stats(np.concatenate(pooled))
-        return s["med"], s["q1"], s["q3"], True
+        return s["med"], s["q1"], s["q3"], True, unconverged
     nominal = np.array([rec["row"][f"nominal_{which}"] for rec in records], dtype=float)
-    return nominal.mean(), nominal.min(), nominal.max(), False
+    return nominal.mean(), nominal.min(), nominal.max(), False, unconverged
 
 
 def sweep_figure(out) -> list[Path]:
@@ -75,7 +78,7 @@ def sweep_figure(out) -> list[Path]:
     if not groups:
         raise ValueError(f"dir: {out} has no finished point to plot yet")
     fig, axs = plt.subplots(2, len(facets), figsize=(4.2 * len(facets) + 0.8, 6.4), squeeze=False, sharex=True)
-    from_rollouts = False
+    from_rollouts = any_unconverged = False
     for col, f in enumerate(facets):
         for row, which in enumerate(("ergodic_cost", "cost")):
             ax = axs[row, col]
@@ -88,12 +91,16 @@ def sweep_figure(out) -> list[Path]:
             finite = np.concatenate([np.concatenate(v[1:4]) for v in series.values()])
             finite = finite[np.isfinite(finite)]
             top = 2.0 * finite.max() if finite.size else 1.0  # where +inf (diverged rollouts) is drawn
-            for method, (x, mid, lo, hi, mc) in series.items():
+            for method, (x, mid, lo, hi, mc, unconverged) in series.items():
                 from_rollouts = from_rollouts or bool(mc.any())
                 color = plots.COLORS.get(method)
                 gone = ~np.isfinite(mid)
                 ax.plot(x, np.where(gone, top, mid), "o-", color=color, label=plots.LABELS.get(method, method))
                 ax.plot(x[gone], np.full(gone.sum(), top), "^", color=color, markersize=11, markerfacecolor="white")
+                bad = unconverged.astype(bool)
+                ax.plot(x[bad], np.where(gone, top, mid)[bad], "x", color="black", markersize=9, mew=1.8,
+                        label=NOT_CONVERGED if (bad.any() and row == 0 and col == 0) else None)
+                any_unconverged = any_unconverged or bool(bad.any())
                 ax.fill_between(x, lo, np.where(np.isfinite(hi), hi, top), color=color, alpha=0.25, linewidth=0)
             _log_if_wide(ax)
             if row == 0 and facet:
@@ -108,7 +115,8 @@ def sweep_figure(out) -> list[Path]:
     axs[0, 0].legend()
     band = "median, band: quartiles of the pooled rollouts" if from_rollouts else "mean, band: min-max of the points"
     over = f"{x_axis} and {facet}" if facet else x_axis
-    fig.suptitle(f"Sweep over {over} (line: {band}; open triangle: median diverged)", fontsize=11)
+    marks = "open triangle: median diverged" + ("; x: a solve did not converge" if any_unconverged else "")
+    fig.suptitle(f"Sweep over {over} (line: {band}; {marks})", fontsize=11)
     fig.tight_layout()
     return plots.save(fig, out, "sweep")
 

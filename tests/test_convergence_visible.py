@@ -1,0 +1,107 @@
+"""Issue 20, item 6: a solve that did not converge says so: in `solve`'s output and summary.json,
+in `reproduce`'s summary and output, and in a sweep's last lines and its figure."""
+import json
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+
+from ergodic_sddp import cli, runs, sweep, sweep_file, sweep_plot, study
+from ergodic_sddp.store import Folder
+
+BASE = """
+[domain]
+lengths = [10.0, 10.0]
+K = 3
+[density]
+type = "gaussian"
+mean = [5.0, 5.0]
+cov = [[1.0, 0.0], [0.0, 1.0]]
+[dynamics]
+model = "unicycle"
+[noise]
+sigma = 0.1
+[horizon]
+T = 1.0
+dt = 0.05
+[initial]
+x0 = [8.0, 8.0, 0.0, 1.57]
+[solver]
+max_iterations = 2
+guess = [0.05, 0.1]
+"""
+SWEEP = """
+base = "base.toml"
+[montecarlo]
+rollouts = 4
+[sweep]
+"noise.sigma" = [0.0, 0.2]
+"solver.max_iterations" = [2, 300]
+"""
+
+
+def test_solve_warns_and_records_when_the_solve_did_not_converge(tmp_path, capsys):
+    (tmp_path / "p.toml").write_text(BASE)
+    assert cli.main(["solve", str(tmp_path / "p.toml"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    summary = json.loads((tmp_path / "p" / "summary.json").read_text())
+    assert summary["converged"] is False and summary["iterations"] == 2
+    assert "warning: the S-DDP solve did not converge (max_iterations" in err
+    assert "solver.max_iterations" in err
+
+
+def test_study_records_every_solve_and_warns_for_the_unconverged():
+    class Sol:
+        def __init__(self, converged, status, iterations):
+            self.converged, self.status, self.iterations = converged, status, iterations
+    records = study.solve_records(Sol(True, "converged", 65), {0.0: Sol(True, "converged", 65),
+                                                                0.3: Sol(False, "max_iterations", 1000)})
+    assert [(r["algorithm"], r["sigma"], r["converged"]) for r in records] == \
+        [("ddp", None, True), ("sddp", 0.0, True), ("sddp", 0.3, False)]
+    lines = runs.unconverged_warnings({"solves": records}, "--max-iterations")
+    assert lines == [lines[0]] and lines[0].startswith("warning: S-DDP at sigma = 0.3 did not converge "
+                                                       "(max_iterations, 1000 iterations)")
+
+
+@pytest.fixture(scope="module")
+def finished_sweep(tmp_path_factory):
+    """A sweep folder whose every point was solved here (no cluster): half of them stop at 2 iterations."""
+    d = tmp_path_factory.mktemp("sweep")
+    (d / "base.toml").write_text(BASE)
+    (d / "sweep.toml").write_text(SWEEP)
+    sw = sweep_file.load(d / "sweep.toml")
+    out = d / "out"
+    with Folder.open(out, "sweep", label="--out") as folder:
+        (folder.path / "points").mkdir()
+        results = sweep.solve_points([{"key": p.key, "raw": p.raw, "rollouts": p.rollouts, "seed": p.seed}
+                                      for p in sw.points], str(d))
+        for p, r in zip(sw.points, results):
+            sweep.store_result(folder.path, p, r)
+    return d, out, sw
+
+
+def test_sweep_ends_with_a_warning_line_for_unconverged_points(finished_sweep, capsys):
+    d, out, sw = finished_sweep
+    rows = {(json.loads((out / "points" / f"{p.key}.json").read_text())["row"]["converged"])
+            for p in sw.points}
+    assert rows == {True, False}
+    assert cli.main(["sweep", str(d / "sweep.toml"), "--out", str(out), "--no-progress"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("warning: 2 of 4 points did not converge (max_iterations=2 reached")
+
+
+def test_sweep_figure_marks_the_unconverged_points(finished_sweep, monkeypatch):
+    d, out, sw = finished_sweep
+    figures = []
+    monkeypatch.setattr(sweep_plot.plots, "save", lambda fig, o, name: figures.append(fig) or [])
+    sweep_plot.sweep_figure(out)
+    fig = figures[0]
+    axes = np.array(fig.axes[: 4]).reshape(2, 2)  # rows: ergodic cost, cost; columns: max_iterations 2, 300
+    assert [ax.get_title() for ax in axes[0]] == ["solver.max_iterations = 2", "solver.max_iterations = 300"]
+    for row in axes:
+        crossed = [sorted(line.get_xdata()) for ax in row for line in ax.get_lines()
+                   if line.get_marker() == "x" and len(line.get_xdata())]
+        assert crossed == [[0.0, 0.2]]  # both sigmas in the first column, nothing in the second
+    assert "x: a solve did not converge" in fig._suptitle.get_text()
+    plt.close(fig)
