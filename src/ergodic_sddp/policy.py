@@ -68,7 +68,12 @@ class Policy:
         """The auxiliary states z at the current step (empty for a problem without them)."""
         return np.asarray(self._z)
 
-    def step_index(self, t) -> int:
+    @property
+    def step_index(self) -> int | None:
+        """The current step: the one of the last call (None before the first call, after reset)."""
+        return self._step
+
+    def index_of(self, t) -> int:
         """An integer is a step index; a float is a time in seconds (the step whose interval holds it)."""
         if isinstance(t, (bool, np.bool_)):
             raise TypeError(f"t: expected a step index (int) or a time (float), got {t!r}")
@@ -84,7 +89,7 @@ class Policy:
         return k
 
     def __call__(self, t, x_measured) -> np.ndarray:
-        k = self.step_index(t)
+        k = self.index_of(t)
         x = jnp.asarray(as_float_array(x_measured, "x_measured", shape=(self.sensor_dim,)))
         expected = 0 if self._step is None else self._step + 1
         if k == expected and self._step is not None and self._advance is not None:

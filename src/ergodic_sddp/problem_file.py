@@ -12,6 +12,8 @@ import dataclasses
 import tomllib
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .basis import FourierBasis
@@ -19,7 +21,8 @@ from .densities import Gaussian, GaussianMixture, GridDensity, Uniform
 from .images import load_image
 from .init_template import EXAMPLE
 from .problem import ErgodicProblem
-from .problem_schema import DENSITY_KEYS, ProblemFileError, check_types, err, finite, integers, library, numbers
+from .problem_schema import (DENSITY_KEYS, ProblemFileError, check_types, err, finite, integers, is_user_model,
+                             library, numbers)
 from .sizes import check_solver_memory
 from .user_models import agents_team, system_from_table
 
@@ -130,6 +133,21 @@ def _solver_settings(s: dict) -> SolverSettings:
                           guess=tuple(numbers("solver.guess", s.get("guess", []))))
 
 
+def _state_size_error(d: dict, system, n_state: int, n_control: int, x0) -> ProblemFileError:
+    """x0 and the model's state size disagree: blame ``dynamics.state_dim`` when the user's model
+    itself takes a state of x0's length, else ``initial.x0``."""
+    if is_user_model(d["model"]):
+        x, u = jnp.asarray(x0), jnp.zeros(n_control)
+        try:
+            shapes = (jax.eval_shape(system.drift, x, u).shape, jax.eval_shape(system.diffusion_matrix, x, u).shape)
+        except Exception:  # noqa: BLE001  (the model refuses x0's length: x0 is the wrong one)
+            shapes = None
+        if shapes is not None and shapes[0] == (x0.size,) and shapes[1][:1] == (x0.size,):
+            return err("dynamics.state_dim", f"is {n_state}, but {d['model']} takes a state of {x0.size} numbers "
+                                             f"(as initial.x0 gives): set state_dim = {x0.size}")
+    return err("initial.x0", f"expected {n_state} numbers (the state of {d['model']}), got {x0.size}")
+
+
 def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     """Build the problem from a parsed TOML dictionary (``problem_schema.FILE_HELP``);
     ``base``: the folder that relative paths (the image, a user model's module) start from."""
@@ -152,8 +170,7 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
             explored = integers("dynamics.explored", raw["dynamics"]["explored"])
         x0 = numbers("initial.x0", raw["initial"]["x0"], 1)
         if x0.size != n_state:
-            raise err("initial.x0", f"expected {n_state} numbers (the state of {raw['dynamics']['model']}), "
-                                    f"got {x0.size}")
+            raise _state_size_error(raw["dynamics"], system, n_state, n_control, x0)
     cost = raw.get("cost", {})
     R = _control_weight(cost, n_control)
     bounds = _bounds(raw, n_control)

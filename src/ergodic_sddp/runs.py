@@ -30,11 +30,23 @@ from . import plots
 from .basis import FourierBasis
 from .montecarlo import simulate
 from .solver import SolveInterrupted, solve
-from .store import Folder, StoreError, check_fits, copy_file, read_json, read_npz, write_json, write_npz
+from .store import Folder, StoreError, check_fits, copy_file, read_json, read_npz, write_json, write_npz, write_text
 
 N_PATHS = 50  # sampled closed-loop paths kept for the figure
 # Files written before issue 20 called the weighted ergodic term of eq. (21) "metric".
 OLD_NAMES = {"ergodic_cost": "metric"}
+
+
+# Every results folder carries this .gitignore, so git leaves a folder written inside a clone alone.
+GITIGNORE = ("# written by ergodic-sddp: results are not for version control (delete this file to track them)\n"
+             "*\n")
+
+
+def mark_untracked(folder: Path) -> Path:
+    """Write ``folder/.gitignore`` (``GITIGNORE``); returns its path."""
+    path = Path(folder) / ".gitignore"
+    write_text(path, GITIGNORE)
+    return path
 
 
 def read_results(path: Path, keys) -> dict:
@@ -111,6 +123,7 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
 
 
 def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) -> dict:
+    mark_untracked(stage)
     if loaded.path is not None:
         copy_file(loaded.path, stage / "problem.toml")
     prob, s = loaded.problem, loaded.solver

@@ -36,7 +36,7 @@ from .dynamics import unicycle
 from .problem import ErgodicProblem
 from .montecarlo import simulate, summarize
 from .solver import Solution, solve
-from .runs import read_results
+from .runs import mark_untracked, read_results
 from .store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
@@ -143,6 +143,7 @@ def prepare_directory(out: Path, config: StudyConfig, force: bool) -> Folder:
                     "use another --out or pass --force to discard them")
             folder.remove_all()
         folder.write_json("config.json", cfg)
+        folder.adopt(mark_untracked(folder.path))
     except BaseException:
         folder.close()
         raise

@@ -373,7 +373,7 @@ def run_sweep(sweep, out, workers: int | None = None, scheduler: str | None = No
     # process at a time, and the temporary files of a killed run are removed.
     with Folder.open(out, "sweep", label="--out") as folder:
         summary = _run_sweep(sweep, folder.path, workers, scheduler, batch, retry_failed, progress, log)
-        folder.record("sweep.json", "table.csv", *(str(p.relative_to(folder.path))
+        folder.record("sweep.json", "table.csv", ".gitignore", *(str(p.relative_to(folder.path))
                                                    for p in sorted((folder.path / "points").iterdir())))
         if (folder.path / "table.parquet").exists():
             folder.record("table.parquet")
@@ -381,8 +381,10 @@ def run_sweep(sweep, out, workers: int | None = None, scheduler: str | None = No
 
 
 def _run_sweep(sweep, out: Path, workers, scheduler, batch, retry_failed, progress, log) -> dict:
+    from .runs import mark_untracked
     (out / "points").mkdir(parents=True, exist_ok=True)
     _write_manifest(out, sweep)
+    mark_untracked(out)
     done = finished(out, sweep.points, retry_failed)
     todo = [p for p in sweep.points if p.key not in done]
     log(f"{len(sweep.points)} points: {len(done)} finished before, {len(todo)} to run")
