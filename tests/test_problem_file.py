@@ -176,10 +176,11 @@ def test_init_solve_plot_animate(tmp_path, monkeypatch):
     assert main(["animate", str(out), "--frames", "5"]) == 0 and (out / "coverage.gif").stat().st_size > 1000
 
 
-def test_init_writes_the_paper_convention_and_the_key_defaults_to_orthonormal():
+def test_init_leaves_the_weights_to_the_rule_and_the_normaliser_defaults_to_orthonormal():
     loaded = problem_file.parse(copy.deepcopy(BASE))
-    assert loaded.problem.basis.normalization == "area"
+    assert loaded.problem.basis.normalization == "orthonormal"
+    assert "q" not in BASE["cost"] and "qf" not in BASE["cost"]
     assert "docs/decisions.md" in problem_file.EXAMPLE.split("normalization =")[0].split("[domain]")[1]
     raw = copy.deepcopy(BASE)
-    raw["domain"].pop("normalization")
-    assert problem_file.parse(raw).problem.basis.normalization == "orthonormal"
+    raw["domain"]["normalization"] = "area"
+    assert problem_file.parse(raw).problem.basis.normalization == "area"

@@ -4,19 +4,19 @@ Every key it shows (set or in a comment) is one the schema accepts (tests/test_u
 """
 
 EXAMPLE = """\
-# ergodic-sddp problem file: the paper's §IV problem (De La Torre et al.), ready to run:
+# ergodic-sddp problem file: the setting of the paper's §IV (De La Torre et al.), ready to run:
 #     ergodic-sddp solve problem.toml --out solution/ --rollouts 200
+# Edit the map ([domain], [density]) and the robot; the weights q, qf follow from them (below).
 # Every section and key is described in `ergodic-sddp solve --help`.
 
 [domain]
 lengths = [10.0, 10.0]   # the box [0, L1] x [0, L2]
 K = 8                    # Fourier modes 0..K per dimension ((K+1)^2 = 81 here)
 weights = "sobolev"      # Lambda_k: "sobolev" (1+|k|^2)^-s, or "paper" 1/(1+|k|^s)
-# The paper's convention: Fourier coefficients are averages over the domain (h_k = |M|).
-# Only at this scale does this problem give the paper's numbers (metric ~0.22, cost ~0.40
-# at sigma 0); "orthonormal" (the default when the key is left out) weighs the metric
-# 100-400x more against R and gives another trajectory. See docs/decisions.md.
-normalization = "area"   # "area" (h_k = |M|) or "orthonormal"
+# The Fourier normaliser h_k: "orthonormal" (the default) or "area" (h_k = |M|, the paper's).
+# With the default weights below the choice hardly matters; with fixed q, qf it sets how much
+# the ergodic cost weighs against R. See docs/decisions.md.
+normalization = "orthonormal"
 
 [density]                # the information map phi, renormalized on the domain
 type = "gaussian"        # "gaussian" | "mixture" | "image" | "uniform"
@@ -33,8 +33,13 @@ sigma = 0.3              # noise intensity sigma_s
 reading = "brownian"     # "brownian" (eq. 1) or "per-step" (omega ~ N(0, sigma^2) per step)
 
 [cost]
-q = 100.0                # running weight of the ergodic metric (21)
-qf = 1000.0              # terminal weight
+# q, qf: running and terminal weights of the ergodic cost (21). Left out, they are balanced for
+# this map and horizon: q = 2000 / (e0 T^3), qf = 2000 / (e0 T^2), e0 = the ergodic metric (14)
+# of a sensor that never moves, averaged over the domain (README, "Weights that cover your map").
+# The paper's own weights (its numbers: metric ~0.22, cost ~0.40 at sigma 0) are
+# q = 100.0 and qf = 1000.0 with normalization = "area"; they are too weak for larger maps.
+# q = 100.0
+# qf = 1000.0
 R = [0.1, 0.1]           # control weight (diagonal, or a full matrix)
 boundary = 100.0         # penalty on leaving the domain (0 = the paper's cost exactly)
 

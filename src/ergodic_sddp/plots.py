@@ -31,6 +31,14 @@ def save(fig, out: Path, name: str) -> list[Path]:
     return paths
 
 
+def colorbar(fig, ax, mappable, label: str):
+    """A colorbar beside ``ax``, exactly as tall as the drawn axes (also for an equal-aspect image
+    of a non-square domain, where ``fig.colorbar(ax=...)`` is as tall as the unshrunk slot)."""
+    from mpl_toolkits.axes_grid1 import make_axes_locatable
+    cax = make_axes_locatable(ax).append_axes("right", size="4%", pad=0.08)
+    return fig.colorbar(mappable, cax=cax, label=label)
+
+
 def density_grid(density_pdf, lengths, n: int = 200) -> np.ndarray:
     """The density on an n x n grid of cell centres over [0, L1] x [0, L2] (rows: y)."""
     gx, gy = np.linspace(0, lengths[0], n), np.linspace(0, lengths[1], n)
@@ -117,13 +125,14 @@ def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | No
     return fig
 
 
-def path_figure(density_pdf, lengths, paths: dict, mean=None, std=None, title="S-DDP trajectories"):
+def path_figure(density_pdf, lengths, paths: dict, mean=None, std=None, title="S-DDP trajectories",
+                axis_labels=("X (m)", "Y (m)")):
     """Paths ``{label: (N, 2) array}`` over the density (a pdf or a grid of its values), with gray
-    discs at 1 and 2 std."""
-    fig, ax = plt.subplots(figsize=(5.6, 4.8))
+    discs at 1 and 2 std; ``axis_labels``: the names of the two drawn coordinates."""
+    fig, ax = plt.subplots(figsize=_map_size(lengths, 5.6))
     pdf = _grid(density_pdf, lengths, 200)
     im = ax.imshow(pdf, origin="lower", extent=(0, lengths[0], 0, lengths[1]), cmap="Greens", alpha=0.8)
-    fig.colorbar(im, ax=ax, label=r"target density $\phi$")
+    colorbar(fig, ax, im, r"target density $\phi$")
     if mean is not None and std is not None:
         for r, a in ((2, 0.25), (1, 0.45)):
             ax.add_patch(Circle(mean, r * std, color="0.5", alpha=a, lw=0))
@@ -133,12 +142,18 @@ def path_figure(density_pdf, lengths, paths: dict, mean=None, std=None, title="S
         ax.plot(xy[0, 0], xy[0, 1], "k^", ms=6)
     ax.set_xlim(0, lengths[0])
     ax.set_ylim(0, lengths[1])
-    ax.set_xlabel("X (m)")
-    ax.set_ylabel("Y (m)")
+    ax.set_xlabel(axis_labels[0])
+    ax.set_ylabel(axis_labels[1])
     ax.set_aspect("equal")
-    ax.legend(loc="lower left", fontsize=9)
-    ax.set_title(title)
+    ax.legend(loc="lower left", fontsize=9, framealpha=0.8)
+    ax.set_title(title, fontsize=11)
     return fig
+
+
+def _map_size(lengths, width: float) -> tuple:
+    """A figure size for one map of the domain's aspect (the colorbar and labels fit beside it)."""
+    aspect = float(lengths[1]) / float(lengths[0])
+    return width, max(3.2, min(2.2 + (width - 1.6) * aspect, 9.0))
 
 
 def velocity_figure(t, speeds: dict):
@@ -215,7 +230,8 @@ def study_figures(out: Path, ergodic_cost: dict, cost: dict, nominal_x: dict, t,
 
 
 def history_figure(t, x, u, state_names=None, control_names=None):
-    """State and control histories of a nominal."""
+    """State and control histories of a nominal; ``state_names``/``control_names``: legend labels
+    (default x_0.., u_1.. as indexed in the problem file)."""
     n, p = x.shape[1], u.shape[1]
     state_names = state_names or [f"$x_{i}$" for i in range(n)]
     control_names = control_names or [f"$u_{i + 1}$" for i in range(p)]
@@ -234,22 +250,25 @@ def history_figure(t, x, u, state_names=None, control_names=None):
     return fig
 
 
-def rollouts_figure(density_pdf, lengths, nominal_xy, paths_xy, ergodic_cost):
+def rollouts_figure(density_pdf, lengths, nominal_xy, paths_xy, ergodic_cost, axis_labels=("$x_0$", "$x_1$"),
+                    title_note=""):
     """Sampled closed-loop paths over the density, and the distribution of their ergodic cost (21)."""
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.5, 4.4), gridspec_kw={"width_ratios": [1.25, 1]})
+    w, h = _map_size(lengths, 5.6)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(w + 5.0, max(h, 4.0)), gridspec_kw={"width_ratios": [1.25, 1],
+                                                                                   "wspace": 0.55})
     im = a1.imshow(_grid(density_pdf, lengths, 160), origin="lower",
                    extent=(0, lengths[0], 0, lengths[1]), cmap="Greens", alpha=0.8)
-    fig.colorbar(im, ax=a1, label=r"target density $\phi$")
+    colorbar(fig, a1, im, r"target density $\phi$")
     for p in paths_xy:
         a1.plot(p[:, 0], p[:, 1], color="0.3", lw=0.5, alpha=0.35)
     a1.plot(nominal_xy[:, 0], nominal_xy[:, 1], color=COLORS["sddp"], lw=1.8, label="nominal")
     a1.set_xlim(0, lengths[0])
     a1.set_ylim(0, lengths[1])
     a1.set_aspect("equal")
-    a1.set_xlabel("$x_1$ (domain units)")
-    a1.set_ylabel("$x_2$ (domain units)")
-    a1.legend(loc="lower left")
-    a1.set_title(f"{len(paths_xy)} sampled closed-loop paths")
+    a1.set_xlabel(axis_labels[0])
+    a1.set_ylabel(axis_labels[1])
+    a1.legend(loc="lower left", framealpha=0.8)
+    a1.set_title(f"{len(paths_xy)} sampled closed-loop paths{title_note}", fontsize=11)
     finite = ergodic_cost[np.isfinite(ergodic_cost)]
     a2.hist(finite, bins=40, color=COLORS["ddp"], alpha=0.85)
     a2.set_xlabel(ERGODIC_COST_LABEL)
@@ -258,13 +277,12 @@ def rollouts_figure(density_pdf, lengths, nominal_xy, paths_xy, ergodic_cost):
     return fig
 
 
-def coverage_animation(basis, explored, phi, x, t, path, frames=60, fps=12):
-    """GIF: the path drawing itself over phi, beside sum_k c_k(t) G_k, c_k(t) = (1/t) int G_k(chi).
+def coverage_figure(basis, explored, phi, x, t, frames=60, axis_labels=("$x_0$", "$x_1$")):
+    """The animation's figure and its ``update(i)`` for frame i < ``frames``: the path drawing itself
+    over phi, beside sum_k c_k(t) G_k, c_k(t) = (1/t) int G_k(chi).
 
     ``basis``: the 2-D FourierBasis; ``explored``: per agent, the state indices of its
     explored coordinates; ``phi``: the density on a grid over the domain (rows: y)."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
-
     lengths = np.asarray(basis.lengths)
     chis = [x[:, list(g)] for g in explored]
     G = np.mean([np.asarray(basis.evaluate(c[:-1])) for c in chis], axis=0)   # (N, M), averaged over agents
@@ -274,19 +292,20 @@ def coverage_animation(basis, explored, phi, x, t, path, frames=60, fps=12):
     Ggrid = np.asarray(basis.evaluate(grid))                    # (90, 90, M)
     squared_norms = np.asarray(basis.squared_norms)
     phi = np.asarray(phi)
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.4, 4.4))
+    w, h = _map_size(lengths, 5.4)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(2 * w, h + 0.3), gridspec_kw={"wspace": 0.6})
     extent = (0, lengths[0], 0, lengths[1])
     im1 = a1.imshow(phi, origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=phi.max())
-    fig.colorbar(im1, ax=a1, label=r"target density $\phi$")
+    colorbar(fig, a1, im1, r"target density $\phi$")
     lines = [a1.plot([], [], lw=1.6)[0] for _ in chis]
     dots = [a1.plot([], [], "ko", ms=4)[0] for _ in chis]
-    a1.set_title(r"path over the target density $\phi$")
+    a1.set_title(r"path over the target density $\phi$", fontsize=11)
     img = a2.imshow(np.zeros(grid.shape[:2]), origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=phi.max())
-    fig.colorbar(img, ax=a2, label=r"$\sum_k c_k(t)\, G_k$")
-    a2.set_title("time average of the path")
+    colorbar(fig, a2, img, r"$\sum_k c_k(t)\, G_k$")
+    a2.set_title("time average of the path", fontsize=11)
     for a in (a1, a2):
-        a.set_xlabel("$x_1$")
-        a.set_ylabel("$x_2$")
+        a.set_xlabel(axis_labels[0])
+        a.set_ylabel(axis_labels[1])
     steps = np.linspace(1, G.shape[0], frames).astype(int)
 
     def update(i):
@@ -299,7 +318,15 @@ def coverage_animation(basis, explored, phi, x, t, path, frames=60, fps=12):
         fig.suptitle(f"t = {t[k]:.2f} s")
         return (*lines, *dots, img)
 
-    anim = FuncAnimation(fig, update, frames=len(steps), blit=False)
+    return fig, update
+
+
+def coverage_animation(basis, explored, phi, x, t, path, frames=60, fps=12, axis_labels=("$x_0$", "$x_1$")):
+    """GIF of :func:`coverage_figure`, ``frames`` frames at ``fps``, written atomically to ``path``."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    fig, update = coverage_figure(basis, explored, phi, x, t, frames, axis_labels)
+    anim = FuncAnimation(fig, update, frames=frames, blit=False)
     with atomic_path(path) as tmp:  # the writer wants a file name: a temporary one, then renamed
         anim.save(tmp, writer=PillowWriter(fps=fps))
     plt.close(fig)

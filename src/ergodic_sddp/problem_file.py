@@ -18,13 +18,14 @@ import numpy as np
 
 from .basis import FourierBasis
 from .densities import Gaussian, GaussianMixture, GridDensity, Uniform
+from .ergodic import balanced_weights
 from .images import load_image
 from .init_template import EXAMPLE
 from .problem import ErgodicProblem
 from .problem_schema import (DENSITY_KEYS, ProblemFileError, check_types, err, finite, integers, is_user_model,
                              library, numbers)
 from .sizes import check_solver_memory
-from .user_models import agents_team, system_from_table
+from .user_models import agents_team, names, system_from_table
 
 __all__ = ["EXAMPLE", "LoadedProblem", "ProblemFileError", "SolverSettings", "load", "load_image", "parse"]
 
@@ -44,6 +45,8 @@ class LoadedProblem:
     solver: SolverSettings
     raw: dict
     path: Path | None
+    state_names: tuple = ()    # of the sensor state, for the figures (the model's, else x_0, x_1, ...)
+    control_names: tuple = ()
 
     @property
     def receding(self) -> dict | None:
@@ -107,6 +110,15 @@ def _control_weight(cost: dict, n_control: int) -> np.ndarray:
     return R
 
 
+def _weights(cost: dict, basis, density, duration: float) -> tuple[float, float]:
+    """[cost] q and qf; a weight left out follows the balanced rule (``ergodic.balanced_weights``:
+    the same ergodic cost for a sensor that stays put, on every map, normaliser and horizon)."""
+    if "q" in cost and "qf" in cost:
+        return cost["q"], cost["qf"]
+    q, qf = library("density", lambda: balanced_weights(basis, basis.coefficients(density), duration))
+    return cost.get("q", q), cost.get("qf", qf)
+
+
 def _bounds(raw: dict, n_control: int):
     if "limits" not in raw:
         return None
@@ -148,6 +160,22 @@ def _state_size_error(d: dict, system, n_state: int, n_control: int, x0) -> Prob
     return err("initial.x0", f"expected {n_state} numbers (the state of {d['model']}), got {x0.size}")
 
 
+def _names(raw: dict, n_state: int, n_control: int) -> tuple[tuple, tuple]:
+    """State and input names; with [[agents]], each agent's names marked with its number."""
+    if "agents" not in raw:
+        states, inputs = names(raw["dynamics"], n_state, n_control)
+        return tuple(states), tuple(inputs)
+    states, inputs = [], []
+    for j, agent in enumerate(raw["agents"]):
+        n, p = len(agent["x0"]), agent.get("control_dim")
+        s, u = names(agent, n, p if p is not None else 0)
+        states += [f"{name} [{j + 1}]" for name in s]
+        inputs += [f"{name} [{j + 1}]" for name in u]
+    if len(inputs) != n_control:  # a user agent without names: number the inputs of the team
+        inputs = [f"$u_{{{i}}}$" for i in range(n_control)]
+    return tuple(states), tuple(inputs)
+
+
 def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     """Build the problem from a parsed TOML dictionary (``problem_schema.FILE_HELP``);
     ``base``: the folder that relative paths (the image, a user model's module) start from."""
@@ -162,7 +190,8 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     density = _density(raw["density"], lengths, base)
     sigma, reading = _noise(raw.get("noise", {}))
     if "agents" in raw:
-        system, n_state, n_control, explored, x0 = agents_team(raw["agents"], sigma, reading)
+        system, n_state, n_control, explored, x0 = agents_team(raw["agents"], sigma, reading, raw.get("noise", {}),
+                                                               base)
     else:
         system, n_state, n_control, explored = system_from_table(raw["dynamics"], sigma, reading,
                                                                  raw.get("noise", {}), base)
@@ -174,14 +203,16 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     cost = raw.get("cost", {})
     R = _control_weight(cost, n_control)
     bounds = _bounds(raw, n_control)
+    q, qf = _weights(cost, basis, density, horizon * float(raw["horizon"]["dt"]))
     problem = library("cost", lambda: ErgodicProblem(
-        system, basis, density, explored=explored, q=cost.get("q", 100.0), qf=cost.get("qf", 1000.0), R=R, x0=x0,
+        system, basis, density, explored=explored, q=q, qf=qf, R=R, x0=x0,
         dt=float(raw["horizon"]["dt"]), horizon=horizon, boundary=cost.get("boundary", 100.0),
         control_bounds=bounds))
     rec = raw.get("receding", {})
     if "replan_every" in rec and not 1 <= rec["replan_every"] < problem.horizon:
         raise err("receding.replan_every", f"must be in [1, {problem.horizon - 1}], got {rec['replan_every']}")
-    loaded = LoadedProblem(problem, _solver_settings(raw.get("solver", {})), raw, None)
+    state_names, control_names = _names(raw, n_state, n_control)
+    loaded = LoadedProblem(problem, _solver_settings(raw.get("solver", {})), raw, None, state_names, control_names)
     loaded.initial_guess()  # validates the guess size
     return loaded
 

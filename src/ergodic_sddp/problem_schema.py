@@ -35,7 +35,8 @@ missing field or an out-of-range value is reported as one line `section.key: wha
              guess (list: a constant input)
   [limits]   lower, upper (lists: box bounds on the input, handled inside the solver)
   [[agents]] several agents covering the density together, instead of [dynamics] and [initial]:
-             one table each with model, x0 and the model's parameters (built-in models only)
+             one table each with model, x0 and the model's parameters; a "module:function"
+             model takes state_dim, control_dim, explored and its own keys, as in [dynamics]
   [receding] replan_every (control steps), max_iterations: with --rollouts, also run a
              receding-horizon Monte Carlo and compare it with the fixed-gains policy
 
@@ -64,7 +65,8 @@ SCHEMA = {
     "limits": {"lower": list, "upper": list},
     "receding": {"replan_every": int, "max_iterations": int},
 }
-AGENT_KEYS = {"model": str, "x0": list, "dim": int, "kind": str, "radius": float, "axle": float}
+AGENT_KEYS = {"model": str, "x0": list, "dim": int, "kind": str, "radius": float, "axle": float,
+              "state_dim": int, "control_dim": int, "explored": list}
 REQUIRED = {"domain": ("lengths", "K"), "density": ("type",), "dynamics": ("model",), "horizon": ("T", "dt"),
             "initial": ("x0",)}
 DENSITY_KEYS = {"gaussian": ("mean", "cov"), "mixture": ("weights", "means", "covs"), "image": ("file",),
@@ -91,10 +93,12 @@ def _check_agents(raw: dict) -> dict:
         if section in raw:
             raise err(section, "not allowed together with [[agents]] (give model and x0 per agent)")
     for j, agent in enumerate(agents):
+        user_model = is_user_model(agent.get("model"))
         for key, v in agent.items():
-            if key not in AGENT_KEYS:
+            if key in AGENT_KEYS:
+                _check_type(f"agents[{j}].{key}", v, AGENT_KEYS[key])
+            elif not user_model:  # a user model's own parameters are checked against its signature
                 raise err(f"agents[{j}].{key}", f"unknown key (allowed: {', '.join(AGENT_KEYS)})")
-            _check_type(f"agents[{j}].{key}", v, AGENT_KEYS[key])
         for key in ("model", "x0"):
             if key not in agent:
                 raise err(f"agents[{j}].{key}", "missing (required)")

@@ -137,7 +137,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
     wall = time.perf_counter() - t
     times = np.arange(prob.horizon + 1) * prob.dt
     sol.save(stage / "solution.npz", t=times)  # every field of the Solution, plus the time grid
-    _write_figure_data(stage, prob, s.method)
+    _write_figure_data(stage, loaded, s.method)
     summary = {"method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
                "ergodic_cost": prob.ergodic_cost_along(sol.x), "ergodic_metric": prob.ergodic_metric_along(sol.x),
                "iterations": sol.iterations, "converged": sol.converged,
@@ -179,13 +179,18 @@ def _record_runs(path: Path, result, paths, seconds: float, **extra) -> dict:
             "ergodic_cost": result.summary(result.ergodic_cost), "cost": result.summary(result.cost), "seconds": seconds}
 
 
-def _write_figure_data(stage: Path, prob, method: str) -> None:
+def _write_figure_data(stage: Path, loaded, method: str) -> None:
     """What drawing needs, as plain data, so that ``plot``/``animate`` never rebuild the problem
     (which would import a user's model module) and need no image file beside the folder."""
+    prob = loaded.problem
     lengths = np.asarray(prob.basis.lengths)
+    first = prob.agent_explored[0]
+    own = [loaded.state_names[i].split(" [")[0] for i in first] if loaded.state_names else []
     info = {"method": method, "lengths": lengths.tolist(), "K": int(prob.basis.K), "dim": int(prob.basis.dim),
             "normalization": str(prob.basis.normalization),
-            "explored": [list(map(int, g)) for g in prob.agent_explored], "sensor_dim": int(prob.sensor_dim)}
+            "explored": [list(map(int, g)) for g in prob.agent_explored], "sensor_dim": int(prob.sensor_dim),
+            "state_names": list(loaded.state_names), "control_names": list(loaded.control_names),
+            "coordinate_names": own or [f"$x_{{{i}}}$" for i in first]}
     write_json(stage / "figure.json", info)
     if prob.basis.dim >= 2:
         write_npz(stage / "density.npz", grid=plots.density_grid(_pdf_2d(prob), lengths[:2]))
@@ -234,17 +239,21 @@ def _draw_into(out: Path, files: set) -> list[Path]:
     groups = [g[:2] for g in info["explored"]]
     ex = groups[0]
     density = read_npz(out / "density.npz", ("grid",))["grid"] if info["dim"] >= 2 else None
+    labels, note = map_labels(info)
     written = []
     if density is not None:
         named = {"nominal path": x[:, ex]} if len(groups) == 1 else \
             {f"agent {j + 1}": x[:, g] for j, g in enumerate(groups)}
-        title = f"{ {'sddp': 'S-DDP', 'ddp': 'DDP'}.get(info['method'], info['method'])} path over the density"
-        written += plots.save(plots.path_figure(density, lengths[:2], named, title=title), out, "path")
-    written += plots.save(plots.history_figure(t, x[:, : info["sensor_dim"]], u), out, "histories")
+        title = f"{plots.LABELS.get(info['method'], info['method'])} path over the density{note}"
+        written += plots.save(plots.path_figure(density, lengths[:2], named, title=title, axis_labels=labels),
+                              out, "path")
+    written += plots.save(plots.history_figure(t, x[:, : info["sensor_dim"]], u, info.get("state_names") or None,
+                                               info.get("control_names") or None), out, "histories")
     if "rollouts.npz" in files and density is not None:
         d = read_results(out / "rollouts.npz", ("paths", "ergodic_cost"))
         written += plots.save(plots.rollouts_figure(density, lengths[:2], x[:, ex], d["paths"][:, :, ex],
-                                                    d["ergodic_cost"]), out, "rollouts")
+                                                    d["ergodic_cost"], axis_labels=labels, title_note=note),
+                              out, "rollouts")
     if "receding.npz" in files and "rollouts.npz" in files:
         data = {(0, "ddp"): read_results(out / "rollouts.npz", ("ergodic_cost",))["ergodic_cost"],
                 (0, "sddp"): read_results(out / "receding.npz", ("ergodic_cost",))["ergodic_cost"]}
@@ -252,6 +261,17 @@ def _draw_into(out: Path, files: set) -> list[Path]:
                                labels=("fixed gains", "re-planning"))
         written += plots.save(fig, out, "receding")
     return written
+
+
+def map_labels(info: dict) -> tuple[tuple, str]:
+    """The two drawn coordinates' axis labels, and a title note when the domain has more than two
+    dimensions (the maps are then a projection, the density a slice at mid-domain)."""
+    names = info.get("coordinate_names") or [f"$x_{{{i}}}$" for i in info["explored"][0]]  # older folders
+    note = ""
+    if info["dim"] > 2:
+        rest = ", ".join(names[2:])
+        note = f"\n({names[0]}-{names[1]} projection; " + r"$\phi$" + f" at mid-{rest})"
+    return (names[0], names[1]), note
 
 
 def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
@@ -265,7 +285,8 @@ def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
         # figure.json of an older run has no normalization: those were all orthonormal
         basis = FourierBasis(info["lengths"], info["K"], normalization=info.get("normalization", "orthonormal"))
         path = plots.coverage_animation(basis, info["explored"], density, sol["x"], sol["t"],
-                                        folder.file("coverage.gif"), frames=frames, fps=fps)
+                                        folder.file("coverage.gif"), frames=frames, fps=fps,
+                                        axis_labels=map_labels(info)[0])
     return path
 
 

@@ -24,6 +24,23 @@ from .models import MODELS
 from .problem_schema import USER_MODEL_KEYS, err, integers, library, numbers
 
 BUILTIN_PARAMETERS = ("dim", "kind", "radius", "axle")
+_AXES, _SPEEDS, _ACCELS = ("$x$", "$y$", "$z$"), ("$v_x$", "$v_y$", "$v_z$"), ("$a_x$", "$a_y$", "$a_z$")
+# built-in model -> (state names, input names) as functions of its parameters, for the figures
+NAMES = {
+    "unicycle": lambda p: (["$X$", "$Y$", "$V$", r"$\theta$"], ["$u_1$", "$u_2$"]),
+    "single_integrator": lambda p: (list(_AXES[: p.get("dim", 2)]), list(_SPEEDS[: p.get("dim", 2)])),
+    "double_integrator": lambda p: (list(_AXES[: p.get("dim", 2)] + _SPEEDS[: p.get("dim", 2)]),
+                                    list(_ACCELS[: p.get("dim", 2)])),
+    "diff_drive": lambda p: (["$X$", "$Y$", r"$\theta$"], [r"$\omega_l$", r"$\omega_r$"]),
+}
+
+
+def names(table: dict, n_state: int, n_control: int) -> tuple[list, list]:
+    """State and input names of a [dynamics] or [[agents]] table: the built-in model's own, else
+    x_i and u_i indexed as in the file (explored = [0, 1] are x_0 and x_1)."""
+    if table.get("model") in NAMES:
+        return NAMES[table["model"]](table)
+    return [f"$x_{{{i}}}$" for i in range(n_state)], [f"$u_{{{i}}}$" for i in range(n_control)]
 
 
 def _first_line(exc: BaseException) -> str:
@@ -45,16 +62,17 @@ def builtin(d: dict, key: str, sigma: float, reading: str):
     return system, n_state(params), n_control(params), explored(params)
 
 
-def agents_team(agents: list, sigma: float, reading: str):
-    """Stack the built-in models of [[agents]] into one team system.
+def agents_team(agents: list, sigma: float, reading: str, noise_table: dict | None = None, base: Path = Path(".")):
+    """Stack the models of [[agents]] (built-in, or ``module:function`` as in [dynamics]) into one
+    team system.
 
     Returns (system, state size, input size, explored indices per agent, stacked x0)."""
     systems, ns, ps, explored, x0s = [], [], [], [], []
     offset = 0
     for j, agent in enumerate(agents):
-        if agent["model"] not in MODELS:
-            raise err(f"agents[{j}].model", f"must be one of {', '.join(MODELS)}, got {agent['model']!r}")
-        system, n, p, expl = builtin(agent, f"agents[{j}]", sigma, reading)
+        key = f"agents[{j}]"
+        table = {k: v for k, v in agent.items() if k != "x0"}
+        system, n, p, expl = table_system(table, key, sigma, reading, noise_table or {}, base)
         x0 = numbers(f"agents[{j}].x0", agent["x0"], 1)
         if x0.size != n:
             raise err(f"agents[{j}].x0", f"expected {n} numbers (the state of {agent['model']}), got {x0.size}")
@@ -67,8 +85,9 @@ def agents_team(agents: list, sigma: float, reading: str):
     return team(systems, ns, ps), offset, sum(ps), tuple(explored), np.concatenate(x0s)
 
 
-def import_function(model: str, base: Path):
-    """``module:function`` imported with ``base`` (the problem file's folder) first on sys.path."""
+def import_function(model: str, base: Path, key: str = "dynamics"):
+    """``module:function`` imported with ``base`` (the problem file's folder) first on sys.path;
+    ``key``: the table it is named in, for messages."""
     module_name, _, func_name = model.partition(":")
     folder = str(Path(base).resolve())
     added = folder not in sys.path
@@ -77,17 +96,17 @@ def import_function(model: str, base: Path):
     try:
         module = importlib.import_module(module_name)
     except Exception as exc:  # ImportError, SyntaxError, or whatever the module raises at import
-        raise err("dynamics.model", f"cannot import {module_name!r} for {model!r} ({_first_line(exc)})") from None
+        raise err(f"{key}.model", f"cannot import {module_name!r} for {model!r} ({_first_line(exc)})") from None
     finally:
         if added:
             sys.path.remove(folder)
     func = getattr(module, func_name, None)
     if not callable(func):
-        raise err("dynamics.model", f"module {module_name!r} has no function {func_name!r}")
+        raise err(f"{key}.model", f"module {module_name!r} has no function {func_name!r}")
     return func
 
 
-def _arguments(func, model: str, d: dict, sigma: float, reading: str, noise_table: dict) -> dict:
+def _arguments(func, model: str, d: dict, sigma: float, reading: str, noise_table: dict, key: str) -> dict:
     """The keyword arguments of the one call: checked against the function's signature first."""
     extras = {k: v for k, v in d.items() if k not in USER_MODEL_KEYS}
     try:
@@ -99,7 +118,7 @@ def _arguments(func, model: str, d: dict, sigma: float, reading: str, noise_tabl
     names = [n for n, p in params.items() if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
     for k in extras:
         if not takes(k):
-            raise err(f"dynamics.{k}", f"not a parameter of {model} (it takes: {', '.join(names) or 'none'})")
+            raise err(f"{key}.{k}", f"not a parameter of {model} (it takes: {', '.join(names) or 'none'})")
     kwargs = dict(extras)
     for name, file_key in (("sigma", "sigma"), ("noise", "reading")):
         if takes(name):
@@ -111,32 +130,38 @@ def _arguments(func, model: str, d: dict, sigma: float, reading: str, noise_tabl
                                                                                     p.KEYWORD_ONLY)
                and n not in kwargs]
     if missing:
-        raise err("dynamics.model", f"{model} needs {', '.join(missing)}: give them in [dynamics]")
+        raise err(f"{key}.model", f"{model} needs {', '.join(missing)}: give them in [{key}]")
     return kwargs
 
 
-def user_model(d: dict, sigma: float, reading: str, noise_table: dict, base: Path):
-    """The user's ``module:function`` model. Returns (system, state size, input size, explored)."""
+def user_model(d: dict, sigma: float, reading: str, noise_table: dict, base: Path, key: str = "dynamics"):
+    """The user's ``module:function`` model of table ``key``. Returns (system, state size, input
+    size, explored)."""
     model = d["model"]
-    func = import_function(model, base)
-    kwargs = _arguments(func, model, d, sigma, reading, noise_table)
+    func = import_function(model, base, key)
+    kwargs = _arguments(func, model, d, sigma, reading, noise_table, key)
     try:
         system = func(**kwargs)
     except Exception as exc:  # the user's code: one line, no traceback, and never a second call
-        raise err("dynamics.model", f"{model}({', '.join(kwargs)}) raised {_first_line(exc)}") from None
+        raise err(f"{key}.model", f"{model}({', '.join(kwargs)}) raised {_first_line(exc)}") from None
     if not isinstance(system, StochasticSystem):
-        raise err("dynamics.model", f"{model} must return an ergodic_sddp.StochasticSystem, got {type(system).__name__}")
-    for key in ("state_dim", "control_dim", "explored"):
-        if key not in d:
-            raise err(f"dynamics.{key}", f"missing (required for a user model {model})")
-    return system, d["state_dim"], d["control_dim"], integers("dynamics.explored", d["explored"])
+        raise err(f"{key}.model", f"{model} must return an ergodic_sddp.StochasticSystem, got {type(system).__name__}")
+    for name in ("state_dim", "control_dim", "explored"):
+        if name not in d:
+            raise err(f"{key}.{name}", f"missing (required for a user model {model})")
+    return system, d["state_dim"], d["control_dim"], integers(f"{key}.explored", d["explored"])
+
+
+def table_system(d: dict, key: str, sigma: float, reading: str, noise_table: dict, base: Path):
+    """[dynamics] or one [[agents]] table (``key``): a built-in model or a user's ``module:function``."""
+    model = d["model"]
+    if model in MODELS:
+        return builtin(d, key, sigma, reading)
+    if ":" not in model:
+        raise err(f"{key}.model", f"must be one of {', '.join(MODELS)} or \"module:function\", got {model!r}")
+    return user_model(d, sigma, reading, noise_table, base, key)
 
 
 def system_from_table(d: dict, sigma: float, reading: str, noise_table: dict, base: Path):
     """[dynamics]: a built-in model or a user's ``module:function``."""
-    model = d["model"]
-    if model in MODELS:
-        return builtin(d, "dynamics", sigma, reading)
-    if ":" not in model:
-        raise err("dynamics.model", f"must be one of {', '.join(MODELS)} or \"module:function\", got {model!r}")
-    return user_model(d, sigma, reading, noise_table, base)
+    return table_system(d, "dynamics", sigma, reading, noise_table, base)
