@@ -7,8 +7,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from ergodic_sddp import cli, runs, sweep, sweep_file, sweep_plot, study
-from ergodic_sddp.store import Folder
+from ergodic_sddp.apps import cli, runs, study, sweep, sweep_plot
+from ergodic_sddp.io import sweep_file
+from ergodic_sddp.io.store import Folder
 
 BASE = """
 [domain]

@@ -14,8 +14,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.text import Text
 
 import ergodic_sddp as es
-from ergodic_sddp import FourierBasis, plots, problem_file, runs
-from ergodic_sddp.store import read_json, read_npz
+from ergodic_sddp import FourierBasis
+from ergodic_sddp.apps import plots, runs
+from ergodic_sddp.io import problem_file
+from ergodic_sddp.io.store import read_json, read_npz
 
 BASE = tomllib.loads("""
 [domain]

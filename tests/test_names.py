@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import problem_file, runs
+from ergodic_sddp.apps import runs
+from ergodic_sddp.io import problem_file
 
 L = (10.0, 6.0)
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import cli, problem_file
+from ergodic_sddp.apps import cli
+from ergodic_sddp.io import problem_file
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = """

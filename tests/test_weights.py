@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import problem_file, study
-from ergodic_sddp.ergodic import RELATIVE_WEIGHT, balanced_weights, still_sensor_metric
+from ergodic_sddp.apps import study
+from ergodic_sddp.io import problem_file
+from ergodic_sddp.problems.metric import RELATIVE_WEIGHT, balanced_weights, still_sensor_metric
 
 
 @pytest.mark.parametrize("normalization", ["orthonormal", "area"])
