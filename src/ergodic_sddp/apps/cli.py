@@ -41,14 +41,22 @@ def _seed(text: str) -> int:
     return value
 
 
-def _positive(text: str) -> float:
+def _number(text: str, zero_allowed: bool) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    if not (value >= 0 if zero_allowed else value > 0) or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number {'>=' if zero_allowed else '>'} 0, got {text}")
     return value
+
+
+def _positive(text: str) -> float:
+    return _number(text, zero_allowed=False)
+
+
+def _nonnegative(text: str) -> float:
+    return _number(text, zero_allowed=True)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -133,6 +141,11 @@ def _add_user_commands(sub):
     p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
     p.add_argument("--rollouts", type=_count, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")
     p.add_argument("--seed", type=_seed, default=0, help="Monte Carlo seed, in [0, 2^53) (default 0)")
+    p.add_argument("--method", choices=["ddp", "sddp"], default=None, help="solver, instead of the file's solver.method")
+    p.add_argument("--sigma", type=_nonnegative, default=None, help="noise intensity, instead of the file's noise.sigma")
+    p.add_argument("--warm-start", type=Path, default=None, metavar="DIR",
+                   help="start from the nominal input of an earlier solve folder (DIR/solution.npz) instead of "
+                        "solver.guess")
     p.add_argument("--verbose", action="store_true", help="one line per solver iteration (cost, merit, step, mu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
@@ -164,13 +177,18 @@ def _user_command(args) -> int:
             out = args.out or args.file.with_suffix("")
             if args.file.resolve().parent == out.resolve() or out.resolve() in args.file.resolve().parents:
                 raise ValueError(f"--out: {out} holds the problem file {args.file}; choose a folder beside it")
-            loaded = problem_file.load(args.file)
+            overrides = {k: v for k, v in (("solver.method", args.method), ("noise.sigma", args.sigma))
+                         if v is not None}
+            loaded = problem_file.load(args.file, overrides)
+            guess = None if args.warm_start is None else runs.warm_start_guess(args.warm_start, loaded)
+            record = {**({"overrides": overrides} if overrides else {}),
+                      **({"warm_start": str(args.warm_start)} if args.warm_start is not None else {})}
             # the bar only on a terminal: in a log or a pipe it would bury the one-line messages
             bar = not args.no_progress and sys.stderr.isatty()
             mode = "lines" if args.verbose else ("bar" if bar else "off")
             with SolveProgress(loaded.solver.max_iterations, loaded.solver.method, mode) as progress:
                 summary = runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed,
-                                                  callback=progress)
+                                                  callback=progress, guess=guess, record=record)
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
                 print(f"interrupted: the best iterate so far is in {out}/", file=sys.stderr)
                 return 130

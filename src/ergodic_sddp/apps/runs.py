@@ -112,24 +112,41 @@ def metric_line(stats) -> str:
             f"median {show(stats['median'], 'inf')} (diverged as +inf)")
 
 
-def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print, callback=None) -> dict:
-    """Solve ``loaded`` and replace the result set in ``out`` with the new one, completely."""
+def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print, callback=None,
+                       guess=None, record=None) -> dict:
+    """Solve ``loaded`` and replace the result set in ``out`` with the new one, completely.
+    ``guess``: (N, p) initial input (default: the file's ``solver.guess``); ``record``: entries
+    added to summary.json (how the run was started: overrides, warm start)."""
     check_resources(loaded, rollouts)
+    guess = loaded.initial_guess() if guess is None else guess
     with Folder.open(out, "solve", label="--out") as folder:
         with folder.staging() as stage:
-            summary = _solve_into(stage, loaded, rollouts, seed, log, callback)
+            summary = _solve_into(stage, loaded, rollouts, seed, log, callback, guess, record or {})
             folder.switch(stage)
     return summary
 
 
-def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) -> dict:
+def warm_start_guess(folder: Path, loaded) -> np.ndarray:
+    """The nominal input u of an earlier solve folder's solution.npz, checked against ``loaded``."""
+    path = Path(folder) / "solution.npz"
+    if not path.is_file():
+        raise StoreError(f"--warm-start: {path} does not exist (give a folder written by `solve`)")
+    u = read_npz(path, ("u",))["u"]
+    want = (loaded.problem.horizon, loaded.problem.control_dim)
+    if u.shape != want or not np.all(np.isfinite(u)):
+        raise StoreError(f"--warm-start: the input u in {path} has shape {u.shape}; this problem needs {want} "
+                         "(horizon T / dt steps, one column per input) and finite values")
+    return u
+
+
+def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, guess, record) -> dict:
     mark_untracked(stage)
     if loaded.path is not None:
         copy_file(loaded.path, stage / "problem.toml")
     prob, s = loaded.problem, loaded.solver
     t = time.perf_counter()
     try:
-        sol = solve(prob, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
+        sol = solve(prob, guess, method=s.method, max_iterations=s.max_iterations,
                     tolerance=s.tolerance, second_order=s.second_order, callback=callback)
     except SolveInterrupted as exc:  # Ctrl-C: the best iterate so far becomes the (partial) result
         sol = exc.solution
@@ -138,7 +155,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
     times = np.arange(prob.horizon + 1) * prob.dt
     sol.save(stage / "solution.npz", t=times)  # every field of the Solution, plus the time grid
     _write_figure_data(stage, loaded, s.method)
-    summary = {"method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
+    summary = {**record, "method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
                "ergodic_cost": prob.ergodic_cost_along(sol.x), "ergodic_metric": prob.ergodic_metric_along(sol.x),
                "iterations": sol.iterations, "converged": sol.converged,
                "status": sol.status, "solve_seconds": wall,

@@ -217,8 +217,10 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     return loaded
 
 
-def load(path) -> LoadedProblem:
-    """Read and :func:`parse` a problem file; relative paths in it start from its folder."""
+def load(path, overrides: dict | None = None) -> LoadedProblem:
+    """Read and :func:`parse` a problem file; relative paths in it start from its folder.
+    ``overrides``: {"section.key": value} set in the file's tables before parsing (the CLI's
+    ``--method`` and ``--sigma``), checked like the file's own keys."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -230,4 +232,7 @@ def load(path) -> LoadedProblem:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemFileError(f"{path}: not valid TOML ({exc})") from None
+    for dotted, value in (overrides or {}).items():
+        section, _, key = dotted.partition(".")
+        raw.setdefault(section, {})[key] = value
     return dataclasses.replace(parse(raw, path.parent), path=path)
