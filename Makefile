@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-all reproduce bench clean
+.PHONY: setup test test-all reproduce bench docs clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,10 @@ reproduce: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/ergodic-sddp bench --json BENCHMARKS.json
+
+# the README's tables from docs/study_summary.json (refreshed from results/ when a study ran) and BENCHMARKS.json
+docs: $(STAMP)
+	$(BIN)/python -m ergodic_sddp.apps.docs_tables $(if $(wildcard results/summary.json),--update-from results)
 
 clean:
 	rm -rf $(VENV) results

@@ -1,0 +1,172 @@
+"""``make docs``: the README's tables of numbers, generated from the files runs write.
+
+Each generated block of README.md sits between two marker comments, e.g.::
+
+    <!-- generated: study_cells (docs/study_summary.json) -->
+    | σ_s | ... |
+    <!-- end generated: study_cells -->
+
+and is rewritten from ``docs/study_summary.json`` (a copy of the ``summary.json`` that
+``ergodic-sddp reproduce`` writes; ``--update-from DIR`` copies DIR/summary.json there first) and
+``BENCHMARKS.json`` (``ergodic-sddp bench --json``). ``--check`` changes nothing and exits 1 when a
+block differs from what the data give (tests/test_docs_tables.py runs it on the committed files).
+Only text between markers is touched.
+
+    python -m ergodic_sddp.apps.docs_tables [--readme README.md] [--update-from results] [--check]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import sys
+from pathlib import Path
+
+from . import compare
+from .study import claims_table
+
+ROOT = Path(__file__).resolve().parents[3]
+SUMMARY = Path("docs/study_summary.json")
+BENCHMARKS = Path("BENCHMARKS.json")
+MARKER = re.compile(r"<!-- generated: (\w+) \(([^)]*)\) -->\n(.*?)<!-- end generated: \1 -->", re.S)
+NAMES = {"ergodic_cost": "ergodic cost (21)", "cost": "closed-loop cost (22)"}
+
+
+def _g(v, digits: int = 3) -> str:
+    """Three significant digits, a minus sign for negatives, n/a for a missing (diverged) value."""
+    if v is None:
+        return "n/a"
+    text = f"{v:.{digits}g}" if v != 0 else "0"
+    return text.replace("-", "−")
+
+
+def _signed(v) -> str:
+    return "n/a" if v is None else ("0" if v == 0 else ("+" if v > 0 else "") + _g(v, 2))
+
+
+def _cells(summary: dict) -> dict:
+    return {(c["sigma"], c["algorithm"]): c for c in summary["cells"]}
+
+
+def paper_table(summary: dict) -> str:
+    lines = ["| quantity (σ_s = 0) | paper | ours, DDP | ours, S-DDP | relative difference (DDP / S-DDP) | source |",
+             "|---|---|---|---|---|---|"]
+    for r in summary["paper_comparison"]:
+        rel = " / ".join("n/a" if r["relative_difference"][a] is None else
+                         f"{100 * r['relative_difference'][a]:+.1f} %".replace("-", "−") for a in compare.ALGORITHMS)
+        lines.append(f"| {NAMES.get(r['quantity'], r['quantity'])} | ≈ {r['paper']:g} | {_g(r['ours']['ddp'])} | "
+                     f"{_g(r['ours']['sddp'])} | {rel} | {r['source']} |")
+    return "\n".join(lines)
+
+
+def cells_table(summary: dict) -> str:
+    by = _cells(summary)
+    lines = ["| σ_s | DDP ergodic cost mean (median) | S-DDP ergodic cost mean (median) | DDP cost mean (median) "
+             "| S-DDP cost mean (median) | diverged DDP / S-DDP |", "|---|---|---|---|---|---|"]
+    for s in sorted({c["sigma"] for c in summary["cells"]}):
+        d, e = by[(s, "ddp")], by[(s, "sddp")]
+        pair = lambda c, q: f"{_g(c[q]['mean'])} ({_g(c[q]['median'])})"
+        lines.append(f"| {s:g} | {pair(d, 'ergodic_cost')} | {pair(e, 'ergodic_cost')} | {pair(d, 'cost')} | "
+                     f"{pair(e, 'cost')} | {d['diverged']} / {e['diverged']} |")
+    return "\n".join(lines)
+
+
+def paired_table(summary: dict) -> str:
+    lines = ["| σ_s | ergodic cost: DDP / S-DDP mean (capped) | ergodic cost: S-DDP − DDP [95 % interval] "
+             "| cost: DDP / S-DDP mean (capped) | cost: S-DDP − DDP [95 % interval] |", "|---|---|---|---|---|"]
+    for c in summary["comparison"]["sigmas"]:
+        cols = []
+        for q in compare.QUANTITIES:
+            p = c["paired"][q]
+            cols.append(f"{_g(c['ddp'][q]['mean_capped'])} / {_g(c['sddp'][q]['mean_capped'])}")
+            cols.append(f"{_signed(p['mean'])} [{_signed(p['ci95'][0])}, {_signed(p['ci95'][1])}]")
+        lines.append(f"| {c['sigma']:g} | " + " | ".join(cols) + " |")
+    return "\n".join(lines)
+
+
+def solves_table(summary: dict) -> str:
+    lines = ["| solve | iterations | converged | status |", "|---|---|---|---|"]
+    for e in summary["solves"]:
+        name = "DDP" if e["algorithm"] == "ddp" else f"S-DDP, σ_s = {e['sigma']:g}"
+        lines.append(f"| {name} | {e['iterations']} | {'yes' if e['converged'] else 'NO'} | {e['status']} |")
+    return "\n".join(lines)
+
+
+BENCH_ROWS = (("sddp_iteration_ms", "S-DDP, paper problem: ms per iteration", "{:.1f}"),
+              ("sddp_iterations", "S-DDP, paper problem: iterations", "{:d}"),
+              ("sddp_solve_seconds", "S-DDP, paper problem: solve (s)", "{:.1f}"),
+              ("ddp_iteration_ms", "DDP, paper problem: ms per iteration", "{:.1f}"),
+              ("compile_seconds", "compilation of one solver (s)", "{:.1f}"),
+              ("structured_speedup", "structured over dense backward pass (×)", "{:.1f}"),
+              ("mc_rollout_steps_per_s", "Monte Carlo rollout-steps per s", "{:.3g}"),
+              ("reproduce_seconds", "`reproduce`, whole study (s)", "{:.0f}"))
+
+
+def benchmarks_table(bench: dict) -> str:
+    lines = [f"| measured ({bench.get('date', '?')}, {bench.get('cpus', '?')} CPUs, {bench.get('device', '?')}) "
+             "| value |", "|---|---|"]
+    for key, label, fmt in BENCH_ROWS:
+        if isinstance(bench.get(key), (int, float)):
+            lines.append(f"| {label} | {fmt.format(bench[key])} |")
+    return "\n".join(lines)
+
+
+STUDY_TABLES = {"study_paper": paper_table, "study_cells": cells_table, "study_paired": paired_table,
+                "study_claims": lambda s: claims_table(s["claims"]), "study_solves": solves_table}
+
+
+def generate(name: str, root: Path) -> str:
+    """The text of block ``name`` from the committed data under ``root``."""
+    if name in STUDY_TABLES:
+        return STUDY_TABLES[name](json.loads((root / SUMMARY).read_text()))
+    if name == "benchmarks":
+        return benchmarks_table(json.loads((root / BENCHMARKS).read_text()))
+    raise ValueError(f"README: unknown generated block {name!r} (known: {', '.join([*STUDY_TABLES, 'benchmarks'])})")
+
+
+def render(readme: str, root: Path) -> str:
+    """``readme`` with every generated block rewritten from the data."""
+    def block(m):
+        return f"<!-- generated: {m.group(1)} ({m.group(2)}) -->\n{generate(m.group(1), root)}\n" \
+               f"<!-- end generated: {m.group(1)} -->"
+    return MARKER.sub(block, readme)
+
+
+def blocks(readme: str) -> dict:
+    """{name: text} of the generated blocks of ``readme``."""
+    return {m.group(1): m.group(3).rstrip("\n") for m in MARKER.finditer(readme)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m ergodic_sddp.apps.docs_tables", description=__doc__.split("\n\n")[0])
+    p.add_argument("--root", type=Path, default=ROOT, help="the repository (default: this checkout)")
+    p.add_argument("--readme", type=Path, default=None, help="default: ROOT/README.md")
+    p.add_argument("--update-from", type=Path, default=None, metavar="DIR",
+                   help="copy DIR/summary.json (a finished reproduce folder) to docs/study_summary.json first")
+    p.add_argument("--check", action="store_true", help="change nothing; exit 1 if a block differs from the data")
+    args = p.parse_args(argv)
+    readme = args.readme or args.root / "README.md"
+    if args.update_from is not None:
+        shutil.copyfile(args.update_from / "summary.json", args.root / SUMMARY)
+    try:
+        old = readme.read_text()
+        new = render(old, args.root)
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.check:
+        stale = [n for n, text in blocks(new).items() if blocks(old).get(n) != text]
+        if stale:
+            print(f"README.md: generated blocks differ from the data: {', '.join(stale)} (run `make docs`)",
+                  file=sys.stderr)
+            return 1
+        return 0
+    if new != old:
+        readme.write_text(new)
+    print(f"{readme}: {len(blocks(new))} generated blocks")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
