@@ -5,12 +5,13 @@ Written by ``ergodic-sddp solve FILE --out DIR``:
     DIR/manifest.json     the files of the current result set (see ``store``)
     DIR/problem.toml      a copy of the problem file, for the record (never read back)
     DIR/solution.npz      every field of the Solution (es.load_solution reads it) and t (N+1,)
-    DIR/summary.json      cost, expected cost, metric, iterations, status, timings (+ Monte Carlo)
+    DIR/summary.json      cost, expected cost, ergodic_cost (eq. 21), ergodic_metric (eq. 14), iterations,
+                          converged, status, timings (+ Monte Carlo)
     DIR/figure.json, DIR/density.npz   what the figures need, as data: domain, explored
                           coordinates, and the density on a grid over the first two of them
     DIR/path.png|pdf      the path over the density
     DIR/histories.png|pdf the state and control histories
-    DIR/rollouts.npz, DIR/rollouts.png|pdf   with --rollouts: per-rollout metric/cost and sampled paths
+    DIR/rollouts.npz, DIR/rollouts.png|pdf   with --rollouts: per-rollout ergodic_cost/cost and sampled paths
 
 ``solve`` builds the problem from the file, and so imports and calls a ``dynamics.model =
 "module:function"`` it names. ``plot`` and ``animate`` read only the data files above: opening
@@ -31,9 +32,47 @@ from ..simulation.montecarlo import simulate
 from ..solver.driver import SolveInterrupted, solve
 from ..core.resources import check_frames, check_rollouts
 from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json,
-                        write_npz)
+                        write_npz, write_text)
 
 N_PATHS = 50  # sampled closed-loop paths kept for the figure
+# Files written before issue 20 called the weighted ergodic term of eq. (21) "metric".
+OLD_NAMES = {"ergodic_cost": "metric"}
+
+
+# Every results folder carries this .gitignore, so git leaves a folder written inside a clone alone.
+GITIGNORE = ("# written by ergodic-sddp: results are not for version control (delete this file to track them)\n"
+             "*\n")
+
+
+def mark_untracked(folder: Path) -> Path:
+    """Write ``folder/.gitignore`` (``GITIGNORE``); returns its path."""
+    path = Path(folder) / ".gitignore"
+    write_text(path, GITIGNORE)
+    return path
+
+
+def read_results(path: Path, keys) -> dict:
+    """``keys`` of a results ``.npz`` (``read_npz``), also from a file that has a key's old name."""
+    try:
+        return read_npz(path, keys)
+    except StoreError:
+        old = [OLD_NAMES.get(k, k) for k in keys]
+        if old == list(keys):
+            raise
+        try:
+            d = read_npz(path, old)
+        except StoreError:
+            raise StoreError(f"{path}: lacks {', '.join(keys)}; delete it to recompute") from None
+    return {k: d[o] for k, o in zip(keys, old)}
+
+
+def renamed_summary(summary: dict) -> dict:
+    """A solve's summary.json under today's names (older ones: "metric" for the ergodic cost)."""
+    s = dict(summary)
+    for old_holder in [s] + [s[k] for k in ("monte_carlo", "receding_horizon") if isinstance(s.get(k), dict)]:
+        if "metric" in old_holder and "ergodic_cost" not in old_holder:
+            old_holder["ergodic_cost"] = old_holder.pop("metric")
+    return s
 
 
 def check_resources(loaded, rollouts: int) -> None:
@@ -47,31 +86,64 @@ def check_resources(loaded, rollouts: int) -> None:
                    keep_states=N_PATHS + (rollouts if receding else 0))
 
 
+def unconverged_warnings(summary: dict, limit: str) -> list[str]:
+    """A warning line per solve in ``summary`` (a study's ``solves``, or one solve's summary) that
+    did not converge; ``limit``: the setting that raises its iteration limit, in the user's terms."""
+    solves = summary.get("solves", [summary] if "converged" in summary else [])
+    return [f"warning: {_solve_label(e)} did not converge ({e['status']}, {e['iterations']} iterations): its "
+            f"numbers are those of its last iterate (raise {limit}, or see the README on how a solve ends)"
+            for e in solves if not e["converged"]]
+
+
+def _solve_label(entry: dict) -> str:
+    if "algorithm" not in entry:
+        return f"the {plots.LABELS.get(entry.get('method'), '')} solve".replace("  ", " ")
+    return "DDP" if entry["algorithm"] == "ddp" else f"S-DDP at sigma = {entry['sigma']:g}"
+
+
 def metric_line(stats) -> str:
-    """The metric statistics of a Monte Carlo (``summarize``) in words: the mean is over the finite
-    rollouts, the median counts diverged ones as +inf (None when more than half diverged)."""
+    """The ergodic-cost statistics of a Monte Carlo (``summarize``) in words: the mean is over the
+    finite rollouts, the median counts diverged ones as +inf (None when more than half diverged)."""
     show = lambda v, missing: missing if v is None else f"{v:.4g}"
-    return (f"metric mean {show(stats['mean'], 'n/a (none finite)')} (finite rollouts), "
+    return (f"ergodic cost mean {show(stats['mean'], 'n/a (none finite)')} (finite rollouts), "
             f"median {show(stats['median'], 'inf')} (diverged as +inf)")
 
 
-def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print, callback=None) -> dict:
-    """Solve ``loaded`` and replace the result set in ``out`` with the new one, completely."""
+def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print, callback=None,
+                       guess=None, record=None) -> dict:
+    """Solve ``loaded`` and replace the result set in ``out`` with the new one, completely.
+    ``guess``: (N, p) initial input (default: the file's ``solver.guess``); ``record``: entries
+    added to summary.json (how the run was started: overrides, warm start)."""
     check_resources(loaded, rollouts)
+    guess = loaded.initial_guess() if guess is None else guess
     with Folder.open(out, "solve", label="--out") as folder:
         with folder.staging() as stage:
-            summary = _solve_into(stage, loaded, rollouts, seed, log, callback)
+            summary = _solve_into(stage, loaded, rollouts, seed, log, callback, guess, record or {})
             folder.switch(stage)
     return summary
 
 
-def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) -> dict:
+def warm_start_guess(folder: Path, loaded) -> np.ndarray:
+    """The nominal input u of an earlier solve folder's solution.npz, checked against ``loaded``."""
+    path = Path(folder) / "solution.npz"
+    if not path.is_file():
+        raise StoreError(f"--warm-start: {path} does not exist (give a folder written by `solve`)")
+    u = read_npz(path, ("u",))["u"]
+    want = (loaded.problem.horizon, loaded.problem.control_dim)
+    if u.shape != want or not np.all(np.isfinite(u)):
+        raise StoreError(f"--warm-start: the input u in {path} has shape {u.shape}; this problem needs {want} "
+                         "(horizon T / dt steps, one column per input) and finite values")
+    return u
+
+
+def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, guess, record) -> dict:
+    mark_untracked(stage)
     if loaded.path is not None:
         copy_file(loaded.path, stage / "problem.toml")
     prob, s = loaded.problem, loaded.solver
     t = time.perf_counter()
     try:
-        sol = solve(prob, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
+        sol = solve(prob, guess, method=s.method, max_iterations=s.max_iterations,
                     tolerance=s.tolerance, second_order=s.second_order, callback=callback)
     except SolveInterrupted as exc:  # Ctrl-C: the best iterate so far becomes the (partial) result
         sol = exc.solution
@@ -79,15 +151,17 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
     wall = time.perf_counter() - t
     times = np.arange(prob.horizon + 1) * prob.dt
     sol.save(stage / "solution.npz", t=times)  # every field of the Solution, plus the time grid
-    _write_figure_data(stage, prob, s.method)
-    summary = {"method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
-               "metric": prob.metric_along(sol.x), "iterations": sol.iterations, "converged": sol.converged,
+    _write_figure_data(stage, loaded, s.method)
+    summary = {**record, "method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
+               "ergodic_cost": prob.ergodic_cost_along(sol.x), "ergodic_metric": prob.ergodic_metric_along(sol.x),
+               "iterations": sol.iterations, "converged": sol.converged,
                "status": sol.status, "solve_seconds": wall,
                "history": [{"iteration": r.iteration, "cost": r.cost, "merit": r.merit, "step": r.step,
                             "regularization": r.regularization, "accepted": r.accepted, "note": r.note}
                            for r in sol.history]}
     log(f"{s.method}: {sol.iterations} iterations in {wall:.1f} s, cost {sol.cost:.5g}, "
-        f"expected {sol.expected_cost:.5g}, metric {summary['metric']:.5g} ({sol.status})")
+        f"expected {sol.expected_cost:.5g}, ergodic cost (21) {summary['ergodic_cost']:.5g}, "
+        f"ergodic metric (14) {summary['ergodic_metric']:.3g} ({sol.status})")
     if rollouts:
         t = time.perf_counter()
         # Per-rollout numbers for all rollouts; states only for the few paths that are drawn
@@ -95,7 +169,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
         mc = simulate(prob, sol, rollouts, seed=seed, store_states=False)
         paths = simulate(prob, sol, min(rollouts, N_PATHS), seed=seed).states
         summary["monte_carlo"] = _record_runs(stage / "rollouts.npz", mc, paths, time.perf_counter() - t, seed=seed)
-        m = summary["monte_carlo"]["metric"]
+        m = summary["monte_carlo"]["ergodic_cost"]
         log(f"Monte Carlo: {rollouts} rollouts, {metric_line(m)}, diverged {summary['monte_carlo']['diverged']}")
         if loaded.receding and "replan_every" in loaded.receding:
             from ..simulation.receding import receding_horizon
@@ -104,7 +178,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
                                         method=s.method, max_iterations=loaded.receding.get("max_iterations", 30))
             summary["receding_horizon"] = _record_runs(stage / "receding.npz", rh, rh.states[:N_PATHS],
                                                        time.perf_counter() - t, **info)
-            r = summary["receding_horizon"]["metric"]
+            r = summary["receding_horizon"]["ergodic_cost"]
             log(f"receding horizon (re-plan every {info['replan_every']} steps): {metric_line(r)}, "
                 f"{info['replans']} re-plans in {info['solve_seconds']:.1f} s")
     write_json(stage / "summary.json", summary)
@@ -113,19 +187,24 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
 
 
 def _record_runs(path: Path, result, paths, seconds: float, **extra) -> dict:
-    """Store a Monte Carlo result (per-rollout metric and cost, a few paths) and summarize it."""
-    write_npz(path, metric=result.metric, cost=result.cost, diverged=result.diverged, paths=paths)
+    """Store a Monte Carlo result (per-rollout ergodic cost and cost, a few paths) and summarize it."""
+    write_npz(path, ergodic_cost=result.ergodic_cost, cost=result.cost, diverged=result.diverged, paths=paths)
     return {**extra, "rollouts": result.n_rollouts, "diverged": int(result.diverged.sum()),
-            "metric": result.summary(result.metric), "cost": result.summary(result.cost), "seconds": seconds}
+            "ergodic_cost": result.summary(result.ergodic_cost), "cost": result.summary(result.cost), "seconds": seconds}
 
 
-def _write_figure_data(stage: Path, prob, method: str) -> None:
+def _write_figure_data(stage: Path, loaded, method: str) -> None:
     """What drawing needs, as plain data, so that ``plot``/``animate`` never rebuild the problem
     (which would import a user's model module) and need no image file beside the folder."""
+    prob = loaded.problem
     lengths = np.asarray(prob.basis.lengths)
+    first = prob.agent_explored[0]
+    own = [loaded.state_names[i].split(" [")[0] for i in first] if loaded.state_names else []
     info = {"method": method, "lengths": lengths.tolist(), "K": int(prob.basis.K), "dim": int(prob.basis.dim),
             "normalization": str(prob.basis.normalization),
-            "explored": [list(map(int, g)) for g in prob.agent_explored], "sensor_dim": int(prob.sensor_dim)}
+            "explored": [list(map(int, g)) for g in prob.agent_explored], "sensor_dim": int(prob.sensor_dim),
+            "state_names": list(loaded.state_names), "control_names": list(loaded.control_names),
+            "coordinate_names": own or [f"$x_{{{i}}}$" for i in first]}
     write_json(stage / "figure.json", info)
     if prob.basis.dim >= 2:
         write_npz(stage / "density.npz", grid=plots.density_grid(_pdf_2d(prob), lengths[:2]))
@@ -209,24 +288,39 @@ def _draw_into(out: Path, files: set) -> list[Path]:
     groups = [g[:2] for g in info["explored"]]
     ex = groups[0]
     density = _density_grid(out) if info["dim"] >= 2 else None
+    labels, note = map_labels(info)
     written = []
     if density is not None:
         named = {"nominal path": x[:, ex]} if len(groups) == 1 else \
             {f"agent {j + 1}": x[:, g] for j, g in enumerate(groups)}
-        title = f"{ {'sddp': 'S-DDP', 'ddp': 'DDP'}.get(info['method'], info['method'])} path over the density"
-        written += plots.save(plots.path_figure(density, lengths[:2], named, title=title), out, "path")
-    written += plots.save(plots.history_figure(t, x[:, : info["sensor_dim"]], u), out, "histories")
+        title = f"{plots.LABELS.get(info['method'], info['method'])} path over the density{note}"
+        written += plots.save(plots.path_figure(density, lengths[:2], named, title=title, axis_labels=labels),
+                              out, "path")
+    written += plots.save(plots.history_figure(t, x[:, : info["sensor_dim"]], u, info.get("state_names") or None,
+                                               info.get("control_names") or None), out, "histories")
     if "rollouts.npz" in files and density is not None:
-        d = read_npz(out / "rollouts.npz", ("paths", "metric"))
+        d = read_results(out / "rollouts.npz", ("paths", "ergodic_cost"))
         written += plots.save(plots.rollouts_figure(density, lengths[:2], x[:, ex], d["paths"][:, :, ex],
-                                                    d["metric"]), out, "rollouts")
+                                                    d["ergodic_cost"], axis_labels=labels, title_note=note),
+                              out, "rollouts")
     if "receding.npz" in files and "rollouts.npz" in files:
-        data = {(0, "ddp"): read_npz(out / "rollouts.npz", ("metric",))["metric"],
-                (0, "sddp"): read_npz(out / "receding.npz", ("metric",))["metric"]}
-        fig = plots.box_figure(data, [0], "ergodic metric (21)", "Fixed gains vs receding-horizon re-planning",
+        data = {(0, "ddp"): read_results(out / "rollouts.npz", ("ergodic_cost",))["ergodic_cost"],
+                (0, "sddp"): read_results(out / "receding.npz", ("ergodic_cost",))["ergodic_cost"]}
+        fig = plots.box_figure(data, [0], plots.ERGODIC_COST_LABEL, "Fixed gains vs receding-horizon re-planning",
                                labels=("fixed gains", "re-planning"))
         written += plots.save(fig, out, "receding")
     return written
+
+
+def map_labels(info: dict) -> tuple[tuple, str]:
+    """The two drawn coordinates' axis labels, and a title note when the domain has more than two
+    dimensions (the maps are then a projection, the density a slice at mid-domain)."""
+    names = info.get("coordinate_names") or [f"$x_{{{i}}}$" for i in info["explored"][0]]  # older folders
+    note = ""
+    if info["dim"] > 2:
+        rest = ", ".join(names[2:])
+        note = f"\n({names[0]}-{names[1]} projection; " + r"$\phi$" + f" at mid-{rest})"
+    return (names[0], names[1]), note
 
 
 def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
@@ -240,5 +334,6 @@ def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
         # figure.json of an older run has no normalization: those were all orthonormal
         basis = FourierBasis(info["lengths"], info["K"], normalization=info.get("normalization", "orthonormal"))
         path = plots.coverage_animation(basis, info["explored"], density, sol["x"], sol["t"],
-                                        folder.file("coverage.gif"), frames=frames, fps=fps)
+                                        folder.file("coverage.gif"), frames=frames, fps=fps,
+                                        axis_labels=map_labels(info)[0])
     return path

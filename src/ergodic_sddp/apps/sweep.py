@@ -15,7 +15,7 @@ share shapes and functions together with ``es.solve_many`` when the library has 
 Folder layout (all files written atomically, so a kill at any moment leaves only whole files):
 
     DIR/sweep.json          the axes, the points (key, values, rollouts, seed) in the file's order
-    DIR/points/KEY.npz      x, u, K of the solution; mc_metric, mc_cost, mc_diverged per rollout
+    DIR/points/KEY.npz      x, u, K of the solution; mc_ergodic_cost, mc_cost, mc_diverged per rollout
     DIR/points/KEY.json     the point's values, its full problem and its result row (written last:
                             a point counts as finished when its .json exists)
     DIR/table.csv           one row per point (swept keys first, named as in the file), + .parquet
@@ -48,9 +48,12 @@ from ..core.resources import check_workers
 from ..io import sweep_file
 from ..io.store import Folder, StoreError, checked_path, npz_members, read_json
 
-RESULT_COLUMNS = ("point", "status", "error", "converged", "iterations", "solve_seconds", "nominal_metric",
-                  "nominal_cost", "expected_cost", "rollouts", "seed", "metric_mean", "metric_std",
-                  "metric_median", "cost_mean", "diverged", "worker")
+RESULT_COLUMNS = ("point", "status", "error", "converged", "iterations", "solve_seconds", "nominal_ergodic_cost",
+                  "nominal_ergodic_metric", "nominal_cost", "expected_cost", "rollouts", "seed", "ergodic_cost_mean",
+                  "ergodic_cost_std", "ergodic_cost_median", "cost_mean", "diverged", "worker")
+# Records written before the ergodic cost had its own name called it "metric"; read under the new names.
+RENAMED_COLUMNS = {"nominal_metric": "nominal_ergodic_cost", "metric_mean": "ergodic_cost_mean",
+                   "metric_std": "ergodic_cost_std", "metric_median": "ergodic_cost_median"}
 CONNECT_TIMEOUT = 30.0  # seconds for a --scheduler to answer
 DEFAULT_POINT_TIMEOUT = 3600.0  # seconds per point: generous (a paper-size solve takes minutes)
 
@@ -119,17 +122,20 @@ def _evaluate(loaded, sol, rollouts: int, seed: int) -> tuple[dict, dict]:
     import ergodic_sddp as es
     prob = loaded.problem
     row = {"status": sol.status, "error": None, "converged": bool(sol.converged), "iterations": int(sol.iterations),
-           "solve_seconds": float(sol.solve_seconds), "nominal_metric": _finite(prob.metric_along(sol.x)),
+           "solve_seconds": float(sol.solve_seconds), "nominal_ergodic_cost": _finite(prob.ergodic_cost_along(sol.x)),
+           "nominal_ergodic_metric": _finite(prob.ergodic_metric_along(sol.x)),
            "nominal_cost": _finite(sol.cost), "expected_cost": _finite(sol.expected_cost),
-           "rollouts": rollouts, "seed": seed, "metric_mean": None, "metric_std": None, "metric_median": None,
+           "rollouts": rollouts, "seed": seed, "ergodic_cost_mean": None, "ergodic_cost_std": None,
+           "ergodic_cost_median": None,
            "cost_mean": None, "diverged": None}
     arrays = {"x": np.asarray(sol.x), "u": np.asarray(sol.u), "K": np.asarray(sol.K)}
     if rollouts:
         mc = es.simulate(prob, sol, rollouts, seed=seed, store_states=False)
-        metric, cost = mc.summary(mc.metric), mc.summary(mc.cost)
-        row.update(metric_mean=metric["mean"], metric_std=metric["std"], metric_median=metric["median"],
+        ergodic, cost = mc.summary(mc.ergodic_cost), mc.summary(mc.cost)
+        row.update(ergodic_cost_mean=ergodic["mean"], ergodic_cost_std=ergodic["std"],
+                   ergodic_cost_median=ergodic["median"],
                    cost_mean=cost["mean"], diverged=int(mc.diverged.sum()))
-        arrays.update(mc_metric=np.asarray(mc.metric), mc_cost=np.asarray(mc.cost),
+        arrays.update(mc_ergodic_cost=np.asarray(mc.ergodic_cost), mc_cost=np.asarray(mc.cost),
                       mc_diverged=np.asarray(mc.diverged))
     return row, arrays
 
@@ -247,6 +253,7 @@ def load_record(out: Path, key: str) -> dict | None:
     if rec.get("key") != key or row.get("point") != key:
         raise StoreError(f"{path}: holds the record of point {str(rec.get('key'))[:40]!r}, not of {key}; "
                          "delete it to recompute the point")
+    rec["row"] = {RENAMED_COLUMNS.get(k, k): v for k, v in row.items()}
     return rec
 
 
@@ -254,11 +261,14 @@ def _arrays_intact(out: Path, key: str, rec: dict) -> bool:
     """Whether a finished point's arrays are there and whole (read from the headers)."""
     if rec["row"]["status"] == "error":
         return True
-    need = {"x", "u", "K"} | ({"mc_metric", "mc_cost", "mc_diverged"} if rec["row"]["rollouts"] else set())
+    need = {"x", "u", "K"} | ({"mc_cost", "mc_diverged"} if rec["row"]["rollouts"] else set())
     try:
-        return need <= set(npz_members(checked_path(out, _record_name(key, ".npz"), "--out")))
+        members = set(npz_members(checked_path(out, _record_name(key, ".npz"), "--out")))
     except (StoreError, OSError, ValueError, zipfile.BadZipFile):
         return False
+    # points written before the rename hold the ergodic cost as mc_metric
+    ergodic = not rec["row"]["rollouts"] or bool(members & {"mc_ergodic_cost", "mc_metric"})
+    return need <= members and ergodic
 
 
 def finished(out: Path, points: list, retry_failed: bool = False, log=print) -> set:
@@ -443,8 +453,10 @@ def run_sweep(sweep, out, workers: int | None = None, scheduler: str | None = No
 
 
 def _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress, log, point_timeout) -> dict:
+    from .runs import mark_untracked
     folder.subfolder("points")
     _write_manifest(folder, sweep)
+    folder.adopt(mark_untracked(folder.path))
     done = finished(folder.path, sweep.points, retry_failed, log=log)
     todo = [p for p in sweep.points if p.key not in done]
     log(f"{len(sweep.points)} points: {len(done)} finished before, {len(todo)} to run")
@@ -467,7 +479,9 @@ def _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress,
     write_table(folder, sweep)
     rows = table_rows(folder.path, sweep)
     failed = [r for r in rows if r["status"] == "error"]
+    unconverged = [r for r in rows if r["status"] != "error" and not r["converged"]]
     return {"points": len(sweep.points), "ran": len(todo), "failed": len(failed),
+            "unconverged": len(unconverged), "unconverged_statuses": sorted({str(r["status"]) for r in unconverged}),
             "wall_seconds": time.perf_counter() - start}
 
 
@@ -598,6 +612,10 @@ def main(args) -> int:
               f"rerun to continue", file=sys.stderr)
         return 1
     print(f"results in {args.out}/table.csv ({summary['ran']} points run in {summary['wall_seconds']:.1f} s)")
+    if summary["unconverged"]:
+        print(f"warning: {summary['unconverged']} of {summary['points']} points did not converge "
+              f"({', '.join(summary['unconverged_statuses'])}): see the converged and status columns of "
+              f"{args.out}/table.csv; the sweep figure marks them", file=sys.stderr)
     if summary["failed"]:
         print(f"error: {summary['failed']} of {summary['points']} points failed (their one-line errors are in "
               f"the error column of {args.out}/table.csv)", file=sys.stderr)
