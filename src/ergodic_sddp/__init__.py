@@ -20,12 +20,14 @@ from .montecarlo import SimulationResult, simulate  # noqa: E402
 from .solver import IterationRecord, Solution, SolveInterrupted, Status, rollout, solve, solve_many  # noqa: E402
 from .solution_io import load_solution  # noqa: E402
 from .policy import Policy  # noqa: E402
+# the search subpackage; ``es.search`` is its search function (the subpackage stays importable by path)
+from .search import SearchResult, Sensor, bearing_sensor, range_detector, search, user_sensor  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BlockForm", "ControlProblem", "models", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
-    "GridDensity", "IterationRecord", "Policy", "SimulationResult", "Solution", "SolveInterrupted", "Status",
-    "StochasticSystem", "Uniform", "ergodic_metric", "load_solution", "receding_horizon", "rollout", "simulate",
-    "solve", "solve_many", "team", "unicycle",
+    "GridDensity", "IterationRecord", "Policy", "SearchResult", "Sensor", "SimulationResult", "Solution", "SolveInterrupted", "Status",
+    "StochasticSystem", "Uniform", "ergodic_metric", "bearing_sensor", "load_solution", "range_detector", "receding_horizon",
+    "rollout", "search", "simulate", "solve", "solve_many", "team", "unicycle", "user_sensor",
 ]

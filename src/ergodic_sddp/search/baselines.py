@@ -1,0 +1,86 @@
+"""Baseline searchers that run on the same robot, targets and noise as the ergodic search.
+
+* ``lawnmower``: a boustrophedon sweep. Lanes parallel to the first axis, ``lane`` apart,
+  the first half a lane from the edge; the robot drives to each waypoint in turn at the speed
+  limit and, after the last lane, sweeps back the way it came.
+* ``greedy``: information-greedy steering: the input points along the gradient of the current
+  EID (its Fourier reconstruction on the problem's basis, so it is smooth), as fast as the
+  speed box allows in that direction.
+* ``ddp``: the ergodic search planned by DDP instead of S-DDP (in ``loop``).
+* ``fixed``: the ergodic search whose phi stays the EID of the prior: re-planned from the
+  measured state, never from the measurements (in ``loop``).
+
+The sweep and the greedy law command a velocity, so they need a robot whose input is the
+velocity of its explored coordinates (the single integrator) and a symmetric box on the input
+whose smallest half-width is the speed limit; other robots are refused with a one-line error.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def speed_limit(problem) -> float:
+    """The largest speed every axis may take: the smallest half-width of a symmetric control box."""
+    if problem.control_bounds is None:
+        raise ValueError("limits: the lawnmower and greedy baselines need a speed limit (a [limits] box)")
+    lo, hi = (np.asarray(b) for b in problem.control_bounds)
+    if not np.allclose(lo, -hi) or not np.all(np.isfinite(hi)):
+        raise ValueError("limits: the baselines need a finite symmetric box, lower = -upper")
+    return float(hi.min())
+
+
+def check_velocity_robot(problem) -> None:
+    """Refuse robots whose input is not the velocity of the explored coordinates."""
+    nx, p = problem.sensor_dim, problem.control_dim
+    explored = problem.agent_explored
+    x = jnp.linspace(0.3, 0.7, nx)
+    u = jnp.linspace(-0.5, 0.4, p)
+    ok = (len(explored) == 1 and p == len(explored[0]) and
+          np.allclose(np.asarray(problem.system.drift(x, u))[list(explored[0])], np.asarray(u)))
+    if not ok:
+        raise ValueError("dynamics.model: the lawnmower and greedy baselines need a velocity-controlled robot "
+                         "(single_integrator); use methods = [\"sddp\", \"ddp\", \"fixed\"] for this one")
+
+
+def lawnmower_waypoints(lengths, lane: float, start) -> np.ndarray:
+    """(W, 2) the sweep's waypoints there and back, starting at the corner nearest ``start``."""
+    Lx, Ly = (float(v) for v in np.asarray(lengths)[:2])
+    n = max(1, int(np.ceil(Ly / lane)))
+    ys = (np.arange(n) + 0.5) * (Ly / n)
+    margin = min(lane / 2, Lx / 4)
+    if start[1] > Ly / 2:
+        ys = ys[::-1]
+    ends = (margin, Lx - margin) if start[0] <= Lx / 2 else (Lx - margin, margin)
+    pts = []
+    for j, y in enumerate(ys):
+        a, b = ends if j % 2 == 0 else ends[::-1]
+        pts += [(a, y), (b, y)]
+    pts = np.asarray(pts)
+    return np.concatenate([pts, pts[-2:0:-1]]) if len(pts) > 2 else pts
+
+
+def lawnmower(problem, params, cstate, x, i):
+    """Drive to waypoint ``cstate`` at the speed limit; the next one once within a step of it."""
+    waypoints, vmax = params
+    explored = jnp.array(problem.agent_explored[0])
+    pos = x[explored]
+    W = waypoints.shape[0]
+    reach = vmax * problem.dt
+    close = jnp.linalg.norm(waypoints[cstate] - pos) <= reach
+    cstate = jnp.where(close, (cstate + 1) % W, cstate)
+    d = waypoints[cstate] - pos
+    dist = jnp.linalg.norm(d)
+    speed = jnp.minimum(vmax, dist / problem.dt)
+    return d / jnp.maximum(dist, 1e-12) * speed, cstate
+
+
+def greedy(problem, params, cstate, x, i):
+    """Steer up the gradient of the EID's Fourier reconstruction sum_k a_k G_k (params = (a, vmax),
+    a = phi_k divided by the squared norms of G_k, as ``FourierBasis.reconstruct`` forms it)."""
+    a, vmax = params
+    explored = jnp.array(problem.agent_explored[0])
+    g = jax.grad(lambda p: jnp.sum(problem.basis.evaluate(p) * a))(x[explored])
+    # the point of the speed box along the gradient: full speed on the steeper axis
+    return vmax * g / jnp.maximum(jnp.max(jnp.abs(g)), 1e-300), cstate
