@@ -183,6 +183,9 @@ def _user_command(args) -> int:
                 written = draw_figures(args.dir)
             elif kind == "solve":
                 written = runs.draw(args.dir)
+            elif kind == "search":
+                from .apps.search_run import draw as draw_search
+                written = draw_search(args.dir)
             else:
                 raise ValueError(f"dir: {args.dir} holds no `solve`, `reproduce` or `sweep` result ({MANIFEST})")
             print("\n".join(str(w) for w in written))
@@ -229,6 +232,8 @@ def _main(argv=None) -> int:
     bench.add_parser(sub)
     from . import sweep
     sweep.add_parser(sub)
+    from .apps import search_run
+    search_run.add_parser(sub)
     args = parser.parse_args(argv)
     try:
         return _dispatch(parser, args)
@@ -251,6 +256,9 @@ def _dispatch(parser, args) -> int:
     if args.command == "sweep":
         from . import sweep
         return sweep.main(args)
+    if args.command == "search":
+        from .apps import search_run
+        return search_run.main(args)
     if args.command in ("solve", "init", "plot", "animate"):
         return _user_command(args)
     parser.error(f"unknown command {args.command}")

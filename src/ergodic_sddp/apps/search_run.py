@@ -1,0 +1,162 @@
+"""``ergodic-sddp search FILE``: one search per method, an optional Monte Carlo, files and figures.
+
+Written into the output folder (a store folder of kind ``search``):
+
+    problem.toml          a copy of the search file (never read back)
+    search.json           settings, one summary per method, and with --trials the Monte Carlo table
+    runs/<method>.npz     the search of each method: path, measurements, entropy, spread, error,
+                          estimates, re-plan steps, belief and EID snapshots, truth, decoy
+    trials.npz, table.md  with --trials: per-trial times to localise and success, and the table
+    search_<method>.png|pdf, curves.png|pdf, and with --gif search.gif   the figures
+
+The single searches face the file's targets (or, with [targets] count, those of trial 0); the
+Monte Carlo draws new placements per trial. ``plot`` redraws the figures from the data files.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..search import trials as mc
+from ..search.loop import Searcher, run
+from ..store import Folder, StoreError, copy_file, read_json, read_npz, write_json, write_npz, write_text
+from . import search_plot
+
+RUN_KEYS = ("states", "controls", "measurements", "entropy", "spread", "error", "estimate", "replan_steps", "beliefs",
+            "eids", "truth", "decoy")
+
+
+def _save_run(path: Path, result, explored) -> None:
+    arrays = {k: getattr(result, "path" if k == "states" else k) for k in RUN_KEYS}
+    arrays["decoy"] = np.zeros(0) if result.decoy is None else result.decoy
+    write_npz(path, explored=np.asarray(explored), **arrays)
+
+
+def _load_run(path: Path, summary: dict) -> dict:
+    run = read_npz(path, RUN_KEYS + ("explored",))
+    run["explored"] = [int(i) for i in run["explored"]]
+    run["path"] = run.pop("states")
+    run["time_to_localise"] = summary.get("time_to_localise")
+    return run
+
+
+def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print) -> dict:
+    """Run the search file ``spec`` (``io.search_file.LoadedSearch``) into ``out``."""
+    s = spec.settings
+    searcher = Searcher(spec.problem, spec.sensor, s, n_targets=spec.n_targets)
+    truth, decoy = (spec.truth, spec.decoy) if spec.truth is not None else mc.trial_world(
+        searcher, spec.seed, 0, spec.decoy is not None)
+    if spec.truth is None and spec.decoy is not None:
+        decoy = spec.decoy
+    explored = list(spec.problem.agent_explored[0])
+    with Folder.open(out, "search", label="--out") as folder:
+        with folder.staging() as stage:
+            if spec.path is not None:
+                copy_file(spec.path, stage / "problem.toml")
+            (stage / "runs").mkdir()
+            summaries = {}
+            for m in spec.methods:
+                t = time.perf_counter()
+                r = run(searcher, m, truth, seed=spec.seed, decoy=decoy, confusion=spec.confusion,
+                        decoy_target=spec.decoy_target)
+                summaries[m] = {**r.summary(), "seconds": time.perf_counter() - t}
+                _save_run(stage / "runs" / f"{m}.npz", r, explored)
+                ttl = "not localised" if r.localised_step is None else f"localised in {r.time_to_localise:.1f} s"
+                log(f"{m}: {ttl}, {'success' if r.success else 'failure'} "
+                    f"({summaries[m]['seconds']:.1f} s, {r.solves} plans)")
+            info = _info(spec, summaries)
+            if trials:
+                info["monte_carlo"] = _monte_carlo(stage, searcher, spec, trials, log)
+            write_json(stage / "search.json", info)
+            _draw_into(stage, info, gif)
+            folder.switch(stage)
+    return info
+
+
+def _info(spec, summaries) -> dict:
+    s, prob = spec.settings, spec.problem
+    return {"lengths": np.asarray(prob.basis.lengths).tolist(), "grid": list(s.grid), "eid_grid": list(s.eid_grid),
+            "dt": prob.dt, "threshold": s.threshold, "success_radius": s.radius, "budget_seconds": s.budget * prob.dt,
+            "replan_every": s.replan_every, "eid": s.eid, "sensor": spec.sensor.name, "seed": spec.seed,
+            "methods": list(spec.methods), "runs": summaries}
+
+
+def _monte_carlo(stage: Path, searcher, spec, trials: int, log) -> dict:
+    t = time.perf_counter()
+
+    def progress(i, m, r):
+        if m == spec.methods[-1] and (i + 1) % max(1, trials // 10) == 0:
+            log(f"  trial {i + 1}/{trials} ({time.perf_counter() - t:.0f} s)")
+
+    out = mc.monte_carlo(searcher, spec.methods, trials, seed=spec.seed, decoy=spec.decoy is not None,
+                         confusion=spec.confusion, decoy_target=spec.decoy_target, progress=progress)
+    budget = spec.settings.budget * spec.problem.dt
+    reference = "sddp" if "sddp" in spec.methods else spec.methods[0]
+    rows = mc.table(out, budget, reference)
+    text = mc.markdown(rows, reference)
+    write_npz(stage / "trials.npz", **{f"time_{m}": v for m, v in out["times"].items()},
+              **{f"success_{m}": v for m, v in out["success"].items()})
+    write_text(stage / "table.md", text + "\n")
+    log(f"Monte Carlo, {trials} trials ({time.perf_counter() - t:.0f} s):\n{text}")
+    return {"trials": trials, "rows": rows, "reference": reference, "seconds": time.perf_counter() - t}
+
+
+def _runs(out: Path, info: dict) -> dict:
+    return {m: _load_run(out / "runs" / f"{m}.npz", info["runs"][m]) for m in info["methods"]}
+
+
+def _draw_into(out: Path, info: dict, gif: bool) -> list[Path]:
+    runs = _runs(out, info)
+    written = search_plot.draw(out, info, runs)
+    if gif:
+        first = info["methods"][0]
+        written.append(search_plot.animation(info, runs[first], first, out / "search.gif"))
+    return written
+
+
+def draw(out: Path) -> list[Path]:
+    """Redraw the figures of a search folder from its data files."""
+    with Folder.open(out, "search", label="dir", create=False) as folder:
+        folder.require_complete()
+        if not folder.has("search.json"):
+            raise StoreError(f"dir: {folder.path} lacks search.json; run search again")
+        info = read_json(folder.path / "search.json")
+        written = _draw_into(folder.path, info, gif=False)
+        folder.adopt(*written)
+    return written
+
+
+def add_parser(sub) -> None:
+    from ..io.search_file import __doc__ as file_help
+    p = sub.add_parser("search", help="search for hidden targets by ergodic exploration of the EID",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=file_help,
+                       description="Run the search in FILE (a problem file with [sensor], [targets] and [search] "
+                                   "sections, no [density]) with every method of search.methods on the same targets "
+                                   "and noise; with --trials also a Monte Carlo over target placements and noise. "
+                                   "Writes data, a table and figures to --out.")
+    p.add_argument("file", type=Path, help="search file (TOML)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
+    p.add_argument("--trials", type=int, default=0, help="Monte Carlo trials (default 0: none)")
+    p.add_argument("--gif", action="store_true", help="also write search.gif (the first method's search)")
+
+
+def main(args) -> int:
+    from ..io.search_file import load_search
+    try:
+        if args.file.suffix != ".toml":
+            raise ValueError(f"file: expected a search file ending in .toml, got {args.file}")
+        if args.trials < 0:
+            raise ValueError(f"--trials: must be >= 0, got {args.trials}")
+        out = args.out or args.file.with_suffix("")
+        if args.file.resolve().parent == out.resolve() or out.resolve() in args.file.resolve().parents:
+            raise ValueError(f"--out: {out} holds the search file {args.file}; choose a folder beside it")
+        run_search(load_search(args.file), out, trials=args.trials, gif=args.gif)
+    except ValueError as exc:  # file errors are one line naming the key
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"results in {out}/")
+    return 0

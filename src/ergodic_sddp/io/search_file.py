@@ -1,0 +1,178 @@
+"""Search files: a problem file with [sensor], [targets] and [search] sections (``ergodic-sddp search FILE``).
+
+The robot, domain, costs, planning horizon, limits and solver settings are the problem file's
+sections, read by ``problem_file.parse``; a search has no [density] (the EID replaces it). The
+three search sections are checked here, key by key, with the same one-line messages:
+
+  [sensor]   type = "range_detector" (range, p_max, false_alarm) | "bearing_sensor" (range, std,
+             p_max, outlier)
+  [targets]  positions (list of [x, y]: the truth to simulate) or count (targets drawn from a
+             uniform prior, per trial); decoy ([x, y]), confusion (probability), decoy_target (index)
+  [search]   replan_every (steps), budget (seconds), threshold, success_radius (domain units),
+             grid, eid_grid (cells per side), eid ("fisher" | "entropy"), methods (list of
+             "sddp", "ddp", "fixed", "lawnmower", "greedy"), seed, lane
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from ..search import loop, sensors
+from ..problem_file import LoadedProblem, parse
+from ..problem_schema import ProblemFileError, err, finite, library, numbers
+
+SEARCH_SCHEMA = {
+    "sensor": {"type": str, "range": float, "p_max": float, "false_alarm": float, "std": float, "outlier": float},
+    "targets": {"positions": list, "count": int, "decoy": list, "confusion": float, "decoy_target": int},
+    "search": {"replan_every": int, "budget": float, "threshold": float, "success_radius": float, "grid": list,
+               "eid_grid": list, "eid": str, "methods": list, "seed": int, "lane": float},
+}
+SENSOR_KEYS = {"range_detector": ("range", "p_max", "false_alarm"),
+               "bearing_sensor": ("range", "std", "p_max", "outlier")}
+SEARCH_SECTIONS = tuple(SEARCH_SCHEMA)
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadedSearch:
+    """A parsed search file: the planning problem, the sensor, the truth (or None: drawn) and settings."""
+
+    loaded: LoadedProblem
+    sensor: sensors.Sensor
+    truth: np.ndarray | None
+    n_targets: int
+    decoy: np.ndarray | None
+    confusion: float
+    decoy_target: int
+    settings: loop.SearchSettings
+    methods: tuple
+    seed: int
+    path: Path | None = None
+
+    @property
+    def problem(self):
+        return self.loaded.problem
+
+
+def _check(raw: dict) -> None:
+    for section in SEARCH_SECTIONS:
+        table = raw.get(section)
+        if not isinstance(table, dict):
+            raise err(section, "missing (a search file needs [sensor], [targets] and [search])" if table is None
+                      else "must be a table ([section])")
+        for key, v in table.items():
+            want = SEARCH_SCHEMA[section].get(key)
+            if want is None:
+                raise err(f"{section}.{key}", f"unknown key (allowed: {', '.join(SEARCH_SCHEMA[section])})")
+            ok = (isinstance(v, (int, float)) if want is float else isinstance(v, want)) and not isinstance(v, bool)
+            if not ok:
+                raise err(f"{section}.{key}", f"expected {want.__name__}, got {type(v).__name__} ({v!r})")
+
+
+def _sensor(table: dict) -> sensors.Sensor:
+    kind = table.get("type")
+    if kind not in SENSOR_KEYS:
+        raise err("sensor.type", f"must be one of {', '.join(SENSOR_KEYS)}, got {kind!r}")
+    extra = [k for k in table if k != "type" and k not in SENSOR_KEYS[kind]]
+    if extra:
+        raise err(f"sensor.{extra[0]}", f"not a parameter of {kind} (allowed: {', '.join(SENSOR_KEYS[kind])})")
+    kw = {k: table[k] for k in SENSOR_KEYS[kind] if k in table}
+    return library("sensor", lambda: sensors.SENSORS[kind](**kw))
+
+
+def _inside(key, pts, lengths):
+    if np.any(pts < 0) or np.any(pts > lengths):
+        raise err(key, f"every position must lie in the domain [0, {lengths.tolist()}]")
+
+
+def _targets(table: dict, lengths):
+    if ("positions" in table) == ("count" in table):
+        raise err("targets", "give either positions (the truth) or count (drawn from a uniform prior)")
+    truth = None
+    if "positions" in table:
+        truth = numbers("targets.positions", table["positions"], 2)
+        if truth.shape[1] != lengths.size or truth.shape[0] < 1:
+            raise err("targets.positions", f"expected a list of [{', '.join(['x', 'y'][:lengths.size])}] positions")
+        _inside("targets.positions", truth, lengths)
+        count = truth.shape[0]
+    else:
+        count = table["count"]
+        if count < 1:
+            raise err("targets.count", f"must be >= 1, got {count}")
+    decoy = None
+    if "decoy" in table:
+        decoy = numbers("targets.decoy", table["decoy"], 1)
+        if decoy.size != lengths.size:
+            raise err("targets.decoy", f"expected {lengths.size} coordinates, got {decoy.size}")
+        _inside("targets.decoy", decoy, lengths)
+    confusion = finite("targets.confusion", table.get("confusion", 0.5 if decoy is not None else 0.0), 0.0, True)
+    if confusion > 1:
+        raise err("targets.confusion", f"must be a probability in [0, 1], got {confusion}")
+    which = table.get("decoy_target", 0)
+    if not 0 <= which < count:
+        raise err("targets.decoy_target", f"must be a target index in [0, {count - 1}], got {which}")
+    return truth, count, decoy, confusion, which
+
+
+def _settings(table: dict, problem, solver) -> tuple:
+    dt = problem.dt
+    replan = table.get("replan_every", max(1, problem.horizon // 4))
+    if not 1 <= replan <= problem.horizon:
+        raise err("search.replan_every", f"must be in [1, {problem.horizon}] (the planning horizon), got {replan}")
+    budget_s = finite("search.budget", table.get("budget", 4 * problem.duration), 0.0)
+    budget = int(round(budget_s / dt))
+    if budget < 1:
+        raise err("search.budget", f"must be at least one step (dt = {dt}), got {budget_s}")
+    for key in ("grid", "eid_grid"):
+        if key in table:
+            cells = table[key]
+            if len(cells) != problem.basis.dim or not all(isinstance(c, int) and c >= 2 for c in cells):
+                raise err(f"search.{key}", f"expected {problem.basis.dim} whole numbers >= 2 (cells per side)")
+    methods = tuple(table.get("methods", loop.METHODS))
+    bad = [m for m in methods if m not in loop.METHODS]
+    if bad or not methods:
+        raise err("search.methods", f"each must be one of {', '.join(loop.METHODS)}, got {bad or methods}")
+    if table.get("eid", "fisher") not in ("fisher", "entropy"):
+        raise err("search.eid", f"must be \"fisher\" or \"entropy\", got {table['eid']!r}")
+    seed = table.get("seed", 0)
+    if seed < 0:
+        raise err("search.seed", f"must be >= 0, got {seed}")
+    kw = dict(replan_every=replan, budget=budget, threshold=table.get("threshold", 0.25),
+              success_radius=table.get("success_radius"), grid=tuple(table.get("grid", (40, 40))),
+              eid_grid=tuple(table.get("eid_grid", (20, 20))), eid=table.get("eid", "fisher"),
+              max_iterations=solver.max_iterations, tolerance=solver.tolerance, lane=table.get("lane"))
+    return library("search", lambda: loop.SearchSettings(**kw)), methods, seed
+
+
+def parse_search(raw: dict, base: Path = Path(".")) -> LoadedSearch:
+    """Build a search from a parsed TOML dictionary (module docstring)."""
+    _check(raw)
+    if "density" in raw:
+        raise err("density", "not used by a search (the EID of the beliefs replaces it); remove the section")
+    rest = {k: v for k, v in raw.items() if k not in SEARCH_SECTIONS}
+    loaded = parse({**rest, "density": {"type": "uniform"}}, base)
+    problem = loaded.problem
+    lengths = np.asarray(problem.basis.lengths)
+    if lengths.size != 2:
+        raise err("domain.lengths", "a search runs on a 2-D domain")
+    sensor = _sensor(raw["sensor"])
+    truth, count, decoy, confusion, which = _targets(raw["targets"], lengths)
+    settings, methods, seed = _settings(raw["search"], problem, loaded.solver)
+    return LoadedSearch(loaded, sensor, truth, count, decoy, confusion, which, settings, methods, seed)
+
+
+def load_search(path) -> LoadedSearch:
+    """Read and :func:`parse_search` a search file; relative paths start from its folder."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ProblemFileError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ProblemFileError(f"{path}: not a text file (TOML expected)") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemFileError(f"{path}: not valid TOML ({exc})") from None
+    out = parse_search(raw, path.parent)
+    return dataclasses.replace(out, loaded=dataclasses.replace(out.loaded, path=path), path=path)
