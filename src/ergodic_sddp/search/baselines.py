@@ -4,8 +4,10 @@
   the first half a lane from the edge; the robot drives to each waypoint in turn at the speed
   limit and, after the last lane, sweeps back the way it came.
 * ``greedy``: information-greedy steering: the input points along the gradient of the current
-  EID (its Fourier reconstruction on the problem's basis, so it is smooth), as fast as the
-  speed box allows in that direction.
+  EID smoothed by a Gaussian kernel of width ``smoothing`` (default a sixth of the shorter
+  side), as fast as the speed box allows in that direction. The EID itself is flat (zero
+  gradient) wherever the belief gives the sensor nothing to learn, and its Fourier
+  reconstruction rings there; the smoothed field points to the nearest information everywhere.
 * ``ddp``: the ergodic search planned by DDP instead of S-DDP (in ``loop``).
 * ``fixed``: the ergodic search whose phi stays the EID of the prior: re-planned from the
   measured state, never from the measurements (in ``loop``).
@@ -62,12 +64,13 @@ def lawnmower_waypoints(lengths, lane: float, start) -> np.ndarray:
 
 
 def lawnmower(problem, params, cstate, x, i):
-    """Drive to waypoint ``cstate`` at the speed limit; the next one once within a step of it."""
+    """Drive to waypoint ``cstate`` at the speed limit, landing on it (the last step is shorter);
+    the next waypoint once within a quarter step of it (the noise may keep it from landing exactly)."""
     waypoints, vmax = params
     explored = jnp.array(problem.agent_explored[0])
     pos = x[explored]
     W = waypoints.shape[0]
-    reach = vmax * problem.dt
+    reach = 0.25 * vmax * problem.dt
     close = jnp.linalg.norm(waypoints[cstate] - pos) <= reach
     cstate = jnp.where(close, (cstate + 1) % W, cstate)
     d = waypoints[cstate] - pos
@@ -76,11 +79,17 @@ def lawnmower(problem, params, cstate, x, i):
     return d / jnp.maximum(dist, 1e-12) * speed, cstate
 
 
+def greedy_params(eid_values, points, lengths, vmax, smoothing=None):
+    """(log EID at the points, points, kernel width, speed limit) for :func:`greedy`."""
+    ell = float(np.min(np.asarray(lengths)) / 6) if smoothing is None else float(smoothing)
+    return (jnp.log(jnp.asarray(eid_values).ravel()), jnp.asarray(points), ell, vmax)
+
+
 def greedy(problem, params, cstate, x, i):
-    """Steer up the gradient of the EID's Fourier reconstruction sum_k a_k G_k (params = (a, vmax),
-    a = phi_k divided by the squared norms of G_k, as ``FourierBasis.reconstruct`` forms it)."""
-    a, vmax = params
+    """Steer up the gradient of log sum_c phi(c) exp(-|p - c|^2 / (2 ell^2)) (module docstring)."""
+    log_phi, points, ell, vmax = params
     explored = jnp.array(problem.agent_explored[0])
-    g = jax.grad(lambda p: jnp.sum(problem.basis.evaluate(p) * a))(x[explored])
+    field = lambda p: jax.scipy.special.logsumexp(log_phi - jnp.sum((p - points) ** 2, axis=-1) / (2 * ell**2))
+    g = jax.grad(field)(x[explored])
     # the point of the speed box along the gradient: full speed on the steeper axis
     return vmax * g / jnp.maximum(jnp.max(jnp.abs(g)), 1e-300), cstate

@@ -26,7 +26,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import as_float_array, choice, positive_float, positive_int
-from ..densities import GridDensity
 from ..solver import solve
 from . import baselines, belief as bel, eid as eidmod
 from .execute import World, plan_feedback, run_segment
@@ -172,8 +171,7 @@ def _controller(method, searcher, values, sol_or_none, lane_state):
         return plan_feedback, (jnp.asarray(sol.x[:, :nx]), jnp.asarray(sol.u), jnp.asarray(sol.K[:, :, :nx]))
     vmax = baselines.speed_limit(prob)
     if method == "greedy":
-        phi = prob.basis.coefficients(GridDensity(values, np.asarray(prob.basis.lengths)))
-        return baselines.greedy, (jnp.asarray(phi) / prob.basis.squared_norms, vmax)
+        return baselines.greedy, baselines.greedy_params(values, searcher.eid_grid.points, prob.basis.lengths, vmax)
     return baselines.lawnmower, (jnp.asarray(lane_state), vmax)
 
 
