@@ -1,0 +1,73 @@
+"""Search files and `ergodic-sddp search`: one-line errors naming the key, the result folder, plot."""
+import json
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ergodic_sddp.io.search_file import parse_search
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def _raw(name="search_one_target.toml"):
+    return tomllib.loads((EXAMPLES / name).read_text())
+
+
+def test_both_shipped_examples_parse():
+    one = parse_search(_raw())
+    assert one.sensor.name == "range_detector" and one.n_targets == 1 and one.decoy is None
+    three = parse_search(_raw("search_three_targets.toml"))
+    assert three.sensor.name == "bearing_sensor" and three.n_targets == 3
+    np.testing.assert_allclose(three.decoy, [3.0, 3.0])
+    assert three.settings.budget == 600 and three.settings.replan_every == 10
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda r: r["sensor"].update(type="sonar"), "sensor.type: must be one of"),
+    (lambda r: r["sensor"].update(std=0.1), "sensor.std: not a parameter of range_detector"),
+    (lambda r: r["sensor"].update(p_max=1.5), "sensor.p_max: must be a probability"),
+    (lambda r: r["targets"].update(positions=[[11.0, 2.0]]), "targets.positions: every position must lie"),
+    (lambda r: r["targets"].update(count=2), "targets: give either positions"),
+    (lambda r: r["targets"].update(decoy_target=3), "targets.decoy_target: must be a target index"),
+    (lambda r: r["search"].update(replan_every=51), "search.replan_every: must be in [1, 50]"),
+    (lambda r: r["search"].update(methods=["sddp", "random"]), "search.methods: each must be one of"),
+    (lambda r: r["search"].update(grid=[40]), "search.grid: expected 2 whole numbers"),
+    (lambda r: r["search"].update(eid="kl"), "search.eid: must be"),
+    (lambda r: r["search"].update(budget="80"), "search.budget: expected float"),
+    (lambda r: r["search"].update(speed=1.0), "search.speed: unknown key"),
+    (lambda r: r.update(density={"type": "uniform"}), "density: not used by a search"),
+    (lambda r: r.pop("sensor"), "sensor: missing"),
+])
+def test_bad_search_files_are_one_line_naming_the_key(edit, message):
+    raw = _raw()
+    edit(raw)
+    with pytest.raises(ValueError) as info:
+        parse_search(raw)
+    assert str(info.value).startswith(message) and "\n" not in str(info.value)
+
+
+def _cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "ergodic_sddp.cli", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_cli_search_writes_the_folder_and_plot_redraws_it(tmp_path):
+    raw = (EXAMPLES / "search_one_target.toml").read_text()
+    raw = raw.replace('methods = ["sddp", "ddp", "fixed", "lawnmower", "greedy"]', 'methods = ["lawnmower"]')
+    raw = raw.replace("budget = 80.0", "budget = 8.0").replace("grid = [40, 40]", "grid = [16, 16]")
+    (tmp_path / "s.toml").write_text(raw.replace("eid_grid = [20, 20]", "eid_grid = [8, 8]"))
+    done = _cli("search", "s.toml", "--out", "out", "--trials", "2", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    info = json.loads((tmp_path / "out" / "search.json").read_text())
+    assert info["runs"]["lawnmower"]["steps"] == 40 and info["monte_carlo"]["trials"] == 2
+    for name in ("runs/lawnmower.npz", "trials.npz", "table.md", "search_lawnmower.png", "curves.png"):
+        assert (tmp_path / "out" / name).is_file()
+    (tmp_path / "out" / "curves.png").unlink()
+    again = _cli("plot", "out", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert (tmp_path / "out" / "curves.png").is_file()
+    bad = _cli("search", "s.toml", "--out", "out", "--trials", "-1", cwd=tmp_path)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--trials" in bad.stderr
