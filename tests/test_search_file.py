@@ -51,7 +51,7 @@ def test_bad_search_files_are_one_line_naming_the_key(edit, message):
 
 
 def _cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "ergodic_sddp.cli", *args], capture_output=True, text=True, cwd=cwd)
+    return subprocess.run([sys.executable, "-m", "ergodic_sddp.apps.cli", *args], capture_output=True, text=True, cwd=cwd)
 
 
 def test_cli_search_writes_the_folder_and_plot_redraws_it(tmp_path):

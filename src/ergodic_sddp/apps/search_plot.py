@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..plots import plt, save
-from ..store import atomic_path
+from .plots import plt, save
+from ..io.store import atomic_path
 
 NAMES = {"sddp": "ergodic S-DDP", "ddp": "ergodic DDP", "fixed": "ergodic, prior EID", "lawnmower": "lawnmower",
          "greedy": "info-greedy"}

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..search import trials as mc
 from ..search.loop import Searcher, run
-from ..store import Folder, StoreError, copy_file, read_json, read_npz, write_json, write_npz, write_text
+from ..io.store import Folder, StoreError, copy_file, read_json, read_npz, write_json, write_npz, write_text
 from . import search_plot
 
 RUN_KEYS = ("states", "controls", "measurements", "entropy", "spread", "error", "estimate", "replan_steps", "beliefs",

@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from ..search import loop, sensors
-from ..problem_file import LoadedProblem, parse
-from ..problem_schema import ProblemFileError, err, finite, library, numbers
+from .problem_file import LoadedProblem, parse
+from .problem_schema import ProblemFileError, err, finite, library, numbers
 
 SEARCH_SCHEMA = {
     "sensor": {"type": str, "range": float, "p_max": float, "false_alarm": float, "std": float, "outlier": float},

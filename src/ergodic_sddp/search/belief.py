@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_float_array, positive_int
-from .._pytree import pytree_dataclass
+from ..core.checks import as_float_array, positive_int
+from ..core.pytree import pytree_dataclass
 
 
 @pytree_dataclass(static=("shape",))

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..densities import GridDensity
+from ..problems.densities import GridDensity
 from . import belief as bel
 
 KINDS = ("fisher", "entropy")

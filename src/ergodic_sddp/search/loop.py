@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_float_array, choice, positive_float, positive_int
-from ..solver import solve
+from ..core.checks import as_float_array, choice, positive_float, positive_int
+from ..solver.driver import solve
 from . import baselines, belief as bel, eid as eidmod
 from .execute import World, plan_feedback, run_segment
 

@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_float_array, positive_float
-from .._pytree import pytree_dataclass
+from ..core.checks import as_float_array, positive_float
+from ..core.pytree import pytree_dataclass
 
 _TINY = 1e-12  # detection probabilities are kept in [TINY, 1 - TINY] inside the logarithms
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..montecarlo import summarize
+from ..simulation.montecarlo import summarize
 from .loop import Searcher, run
 
 SEED_STRIDE = 100003

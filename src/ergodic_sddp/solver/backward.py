@@ -34,7 +34,7 @@ two pictures of the noise, the clamped one assumes a saturated input cannot resp
 and the free one that it responds both ways; a saturated input can still move back inside,
 so the truth lies between. docs/decisions.md ("Control limits in S-DDP") has the measurements.
 Two implementations: ``dense_backward`` for any problem, and ``structured_backward``
-for problems that declare the accumulator :class:`~ergodic_sddp.problem.BlockForm`.
+for problems that declare the accumulator :class:`~ergodic_sddp.problems.problem.BlockForm`.
 They give the same gains (tests/test_solver.py, ``ergodic-sddp bench``).
 """
 from __future__ import annotations
@@ -44,7 +44,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._small import SMALL, cholesky_solve, mm, mv, tmm, vm
+from .linalg import SMALL, cholesky_solve, mm, mv, tmm, vm
 
 
 class BackwardResult(NamedTuple):
@@ -380,11 +380,8 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
     VN = _sym(VN)
     start = (vN, VN, VN if free_noise_hessian else None)
     (v0, _, _), (k, K, Vn, d1, d2, ok, Qu) = jax.lax.scan(step, start, (dyn, cost, Gx, xs[:-1], us, on_steps),
-                                                             reverse=True, unroll=SCAN_UNROLL)
+                                                             reverse=True)
     return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), v0, Qu)
-
-
-SCAN_UNROLL = 1  # steps per loop iteration of the structured pass (BENCHMARKS.md: unrolling did not help)
 
 
 def _value_update(V, w, K, W, C, block):

@@ -19,11 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import as_float_array, positive_float, positive_int, spd_matrix
-from ._pytree import pytree_dataclass
+from ..core.checks import as_float_array, positive_float, positive_int, spd_matrix
+from ..core.pytree import pytree_dataclass, unchecked
 from .basis import FourierBasis
 from .dynamics import StochasticSystem
-from .sizes import check_solver_memory
+from ..core.resources import check_solver_memory
 
 
 @dataclasses.dataclass(frozen=True)
@@ -236,7 +236,7 @@ class ErgodicProblem(_ProblemInterface):
         basis: a :class:`FourierBasis` on the domain.
         density: a density with ``.pdf``; renormalized on the domain.
         explored: indices of x that form chi (one per basis dimension); for a team of agents
-            (:func:`~ergodic_sddp.dynamics.team`) one such tuple per agent.
+            (:func:`~ergodic_sddp.problems.dynamics.team`) one such tuple per agent.
         q, qf: running and terminal weights of eq. (21), >= 0.
         R: (p, p) symmetric positive definite control weight.
         x0: (n_x,) initial sensor state (z starts at 0).
@@ -385,3 +385,24 @@ class ErgodicProblem(_ProblemInterface):
             z_stage_weight=self.q * self.basis.weights * self.dt,
             z_final_weight=self.qf * self.basis.weights,
         )
+
+    def restarted(self, state, remaining: int) -> "PaddedProblem":
+        """This problem from the augmented ``state`` [x; z] over its first ``remaining`` steps.
+
+        The horizon stays the same and the steps past ``remaining`` are padding (no motion, no
+        cost, no noise), so every re-plan of a receding-horizon run shares one compiled solver;
+        nothing is re-validated or re-integrated (the numbers are this checked problem's)."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        nx = self.sensor_dim
+        state = jnp.asarray(state)
+        fields.update(x0=state[:nx], z0=state[nx:],
+                      step_mask=jnp.asarray(np.arange(self.horizon) < remaining, dtype=float))
+        return unchecked(PaddedProblem, **fields)
+
+
+@pytree_dataclass(static=("explored", "horizon"))
+class PaddedProblem(ErgodicProblem):
+    """An :class:`ErgodicProblem` whose last steps are padding (``step_mask`` 0 there): see
+    :meth:`ErgodicProblem.restarted`."""
+
+    step_mask: jnp.ndarray = None

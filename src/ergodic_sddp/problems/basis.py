@@ -24,8 +24,8 @@ import itertools
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import as_float_array, choice, positive_int
-from ._pytree import pytree_dataclass
+from ..core.checks import as_float_array, choice, positive_int
+from ..core.pytree import pytree_dataclass
 
 WEIGHT_KINDS = ("sobolev", "paper")
 NORMALIZATIONS = ("orthonormal", "area")

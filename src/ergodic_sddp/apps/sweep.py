@@ -41,13 +41,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import sweep_file
-from .store import Folder, atomic_write, write_json, write_npz, write_text
+from ..io import sweep_file
+from ..io.store import Folder, atomic_write, write_json, write_npz, write_text
 
 RESULT_COLUMNS = ("point", "status", "error", "converged", "iterations", "solve_seconds", "nominal_metric",
                   "nominal_cost", "expected_cost", "rollouts", "seed", "metric_mean", "metric_std",
                   "metric_median", "cost_mean", "diverged", "worker")
-DEFAULT_BATCH = 8
 
 
 # --- worker side ----------------------------------------------------------------------------
@@ -84,16 +83,15 @@ def _batch_signature(loaded):
 def solve_all(loadeds: list) -> list:
     """Solutions of the problems (an exception object in place of a solve that raised).
 
-    Problems sharing a batch signature go to ``es.solve_many`` when it exists; if it is absent or
-    raises, each is solved alone so that one bad problem cannot fail its neighbours."""
-    import ergodic_sddp as es
-    solve_many = getattr(es, "solve_many", None)
+    Problems sharing a batch signature go to ``es.solve_many``; if it raises, each is solved
+    alone so that one bad problem cannot fail its neighbours."""
+    from ..solver.driver import solve_many
     groups: dict = {}
     for i, loaded in enumerate(loadeds):
         groups.setdefault(_batch_signature(loaded), []).append(i)
     out = [None] * len(loadeds)
     for (_, _, (method, max_it, tol, second)), idx in groups.items():
-        if solve_many is not None and len(idx) > 1:
+        if len(idx) > 1:
             try:
                 sols = solve_many([loadeds[i].problem for i in idx], [loadeds[i].initial_guess() for i in idx],
                                   method=method, max_iterations=max_it, tolerance=tol, second_order=second)
@@ -147,7 +145,7 @@ def solve_points(items: list, base_dir: str) -> list:
 
     Returns one result per point: {"key", "row", "arrays"}; a point that raises gets an error row
     instead, so a task never fails because of one point."""
-    from . import problem_file
+    from ..io import problem_file
     worker = _worker_name()
     results, loadeds, where = {}, [], {}
     for item in items:
@@ -452,7 +450,7 @@ def add_parser(sub):
                    help=f"Monte Carlo rollouts per point (default: the file's [montecarlo] rollouts, else "
                         f"{sweep_file.DEFAULT_ROLLOUTS})")
     p.add_argument("--batch", type=int, default=None,
-                   help=f"problems per task solved together by es.solve_many (default 1: one by one; e.g. {DEFAULT_BATCH})")
+                   help=f"problems per task solved together by es.solve_many (default 1: one by one; e.g. 8)")
     p.add_argument("--retry-failed", action="store_true", help="run again the points recorded with an error")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

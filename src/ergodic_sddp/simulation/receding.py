@@ -24,30 +24,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import positive_int
-from ._pytree import pytree_dataclass
-from .problem import ErgodicProblem
+from ..core.checks import positive_int
+from .feedback import acting_states
 from .montecarlo import SimulationResult, finish, segment
-from .solver import solve_many
-
-
-@pytree_dataclass(static=("explored", "horizon"))
-class _Replan(ErgodicProblem):
-    """An ErgodicProblem whose last steps are padding (step_mask = 0)."""
-
-    step_mask: jnp.ndarray = None
-
-
-def _replan_problem(problem, state, remaining):
-    """The problem from ``state`` over the ``remaining`` first of N steps (no re-validation, no re-quadrature)."""
-    new = object.__new__(_Replan)
-    for field in problem.__dataclass_fields__:
-        object.__setattr__(new, field, getattr(problem, field))
-    nx = problem.sensor_dim
-    object.__setattr__(new, "x0", jnp.asarray(state[:nx]))
-    object.__setattr__(new, "z0", jnp.asarray(state[nx:]))
-    object.__setattr__(new, "step_mask", jnp.asarray(np.arange(problem.horizon) < remaining, dtype=float))
-    return new
+from ..solver.driver import solve_many
 
 
 @partial(jax.jit, static_argnames=("noise",))
@@ -85,7 +65,7 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
     if replan_every >= N:
         raise ValueError(f"replan_every: must be < horizon = {N}, got {replan_every}")
     R = positive_int(n_rollouts, "n_rollouts")
-    keep = tuple(problem.default_feedback_states if feedback_states is None else feedback_states)
+    keep = acting_states(problem, "states", feedback_states)
     mask = np.zeros(problem.state_dim)
     mask[list(keep)] = 1.0
     base = jax.random.PRNGKey(int(seed))
@@ -115,7 +95,7 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
         t = time.perf_counter()
         remaining = N - k0
         alive = np.flatnonzero(~dead)
-        problems = [_replan_problem(problem, states[r], remaining) for r in alive]
+        problems = [problem.restarted(states[r], remaining) for r in alive]
         guesses = [np.concatenate([plan_u[r, k0:], np.repeat(plan_u[r, -1:], k0, 0)]) for r in alive]
         sols = dict(zip(alive, solve_many(problems, guesses, method=method, max_iterations=max_iterations,
                                           tolerance=tolerance)))

@@ -1,163 +1,34 @@
-"""Files on disk, in one place: atomic writes, safe reads, and result folders we own.
+"""Result folders we own: a manifest of what we wrote, a lock, and nothing else touched.
 
-Every file is written under a temporary name in its own folder and then renamed over the
-target (``os.replace``). A reader therefore sees the old file or the new one, never half of
-one, a run killed while writing leaves only a temporary file, and a symbolic link at the
-target is replaced by the new file instead of being followed (the file it pointed to is not
-touched).
-
-A result folder (the study store of ``reproduce``, the folder of ``solve``) carries a
+A result folder (the study store of ``reproduce``, the folder of ``solve``, a sweep) carries a
 manifest, ``manifest.json``, listing every file ergodic-sddp wrote there. Only those files are
 ever removed; a folder that is neither new, empty nor ours is refused. A lock file
 (``.lock``, via :mod:`filelock`) keeps a second process out while one works in the folder.
+Single files are written atomically by :mod:`ergodic_sddp.core.files`, re-exported here so
+that callers of the store need one import.
 """
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import json
 import os
-import secrets
 import shutil
 import socket
-import zipfile
 from pathlib import Path
 
-import numpy as np
+from ..core.files import (TMP_SUFFIX, StoreError, atomic_path, atomic_write, copy_file, digest,  # noqa: F401
+                          owner_token, read_json, read_npz, write_json, write_npz, write_text)
+from ..core.resources import check_fits, size_text  # noqa: F401
 
 MANIFEST = "manifest.json"
 LOCK = ".lock"
-_TMP = ".ergodic-tmp"        # suffix of our temporary files
 _STAGING = ".staging-"       # prefix of our staging folders
-FORMAT = 1
-
-
-class StoreError(ValueError):
-    """A result folder or file that cannot be used; the message is one line for the user."""
-
-
-# --- atomic files ---------------------------------------------------------------------
-def _owner() -> str:
-    """A random token, then who writes: ``token.pid@host`` (parsed by :func:`_owner_alive`)."""
-    return f"{secrets.token_hex(4)}.{os.getpid()}@{socket.gethostname()}"
-
-
-@contextlib.contextmanager
-def atomic_path(path):
-    """Yield a temporary path beside ``path``; on success rename it over ``path``.
-
-    For writers that want a file name (matplotlib's animation writer); on an error the
-    temporary file is removed and ``path`` is left as it was."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # The suffix is kept last: some writers pick the format from it (Pillow for a .gif).
-    tmp = path.with_name(f".{path.stem}.{_owner()}{_TMP}{path.suffix}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-
-
-def atomic_write(path, write) -> None:
-    """Write ``path`` atomically: ``write(fh)`` fills a new binary file, which then replaces it."""
-    with atomic_path(path) as tmp:
-        with open(tmp, "xb") as fh:  # "x": a fresh file, never an existing one or a link's target
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-
-
-def write_text(path, text: str) -> None:
-    atomic_write(path, lambda fh: fh.write(text.encode()))
-
-
-def write_json(path, data) -> None:
-    write_text(path, json.dumps(data, indent=2, allow_nan=False))
-
-
-def write_npz(path, **arrays) -> None:
-    atomic_write(path, lambda fh: np.savez(fh, **arrays))
-
-
-def copy_file(source, path) -> None:
-    atomic_write(path, lambda fh: fh.write(Path(source).read_bytes()))
-
-
-# --- safe reads -----------------------------------------------------------------------
-def read_json(path):
-    path = Path(path)
-    try:
-        return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise StoreError(f"{path}: unreadable ({_reason(exc)}); delete it or use another folder") from None
-
-
-def read_npz(path, keys=None) -> dict:
-    """All arrays of an ``.npz`` file (or ``keys`` of them), without pickles; a damaged file is one line."""
-    path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as d:
-            missing = [k for k in (keys or ()) if k not in d.files]
-            if missing:
-                raise StoreError(f"{path}: lacks {', '.join(missing)}; delete it to recompute")
-            return {k: d[k] for k in (keys or d.files)}
-    except StoreError:
-        raise
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
-        raise StoreError(f"{path}: empty, truncated or not an .npz file ({_reason(exc)}); "
-                         "delete it to recompute") from None
-
-
-def _reason(exc) -> str:
-    text = getattr(exc, "strerror", None) or str(exc)
-    return text.splitlines()[0] if text else type(exc).__name__
-
-
-def digest(data) -> str:
-    """A short hash of JSON-able ``data``: floats enter exactly (0.3 and 0.30001 differ)."""
-    text = json.dumps(data, sort_keys=True, allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-# --- what fits on this machine --------------------------------------------------------
-def _available_memory() -> int:
-    with contextlib.suppress(OSError, ValueError):
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
-
-
-def size_text(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if n < 1024 or unit == "TiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return ""
-
-
-def check_fits(option: str, memory: float, disk: float = 0.0, folder=None) -> None:
-    """Refuse, before allocating anything, work whose estimated memory or disk use does not fit."""
-    free = _available_memory()
-    if memory > free:
-        raise ValueError(f"{option}: needs about {size_text(memory)} of memory, more than the "
-                         f"{size_text(free)} available; ask for less")
-    if disk and folder is not None:
-        existing = Path(folder)
-        while not existing.exists():
-            existing = existing.parent
-        room = shutil.disk_usage(existing).free
-        if disk > room:
-            raise ValueError(f"{option}: needs about {size_text(disk)} of disk, more than the "
-                             f"{size_text(room)} free at {existing}; ask for less")
+FORMAT = 2  # 2: the study stores solutions in the Solution file format (every field, history included)
 
 
 # --- result folders -------------------------------------------------------------------
-def _owner_alive(name: str) -> bool:
+def owner_alive(name: str) -> bool:
     """Our temporary names end in ``pid@host``; one of this host whose process is gone is stale."""
-    stem = name.split(_TMP)[0]
+    stem = name.split(TMP_SUFFIX)[0]
     pid_part, _, host = stem.rpartition("@")
     pid = pid_part.rpartition(".")[2]
     if host != socket.gethostname() or not pid.isdigit():
@@ -225,7 +96,7 @@ class Folder:
             return
         if not create:
             raise StoreError(f"{self.label}: {p} is not an ergodic-sddp {self.kind} folder (no {MANIFEST})")
-        foreign = [c.name for c in p.iterdir() if c.name != LOCK and _TMP not in c.name]
+        foreign = [c.name for c in p.iterdir() if c.name != LOCK and TMP_SUFFIX not in c.name]
         if foreign:
             raise StoreError(f"{self.label}: {p} is not empty and is not an ergodic-sddp {self.kind} folder "
                              f"(no {MANIFEST}); nothing there was touched: choose a new or empty folder")
@@ -263,8 +134,8 @@ class Folder:
 
     def _remove_stale(self) -> None:
         """Temporary files and staging folders of runs that were killed (never those of a live run)."""
-        for p in list(self.path.rglob(f"*{_TMP}*")) + list(self.path.glob(f"{_STAGING}*")):
-            if _owner_alive(p.name):
+        for p in list(self.path.rglob(f"*{TMP_SUFFIX}*")) + list(self.path.glob(f"{_STAGING}*")):
+            if owner_alive(p.name):
                 continue
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
@@ -349,7 +220,7 @@ class Folder:
     def staging(self):
         """A fresh staging folder inside this one; yields its path. Fill it, then :meth:`switch`.
         If the block fails, the staging folder is removed and the current set stays as it was."""
-        stage = self.path / f"{_STAGING}{_owner()}"
+        stage = self.path / f"{_STAGING}{owner_token()}"
         stage.mkdir()
         try:
             yield stage

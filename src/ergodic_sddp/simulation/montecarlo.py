@@ -29,10 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import choice, positive_float, positive_int
-from .dynamics import NOISE_READINGS
+from ..core.checks import choice, positive_float, positive_int
+from ..problems.dynamics import NOISE_READINGS
+from .feedback import acting_states, checked_gains
 
-FEEDBACK = ("full", "none", "states")
+
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,22 +214,12 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     substeps = positive_int(substeps, "substeps")
     batch_size = positive_int(batch_size, "batch_size")
     positive_float(divergence_bound, "divergence_bound")
-    choice(feedback, "feedback", FEEDBACK)
     noise = choice(problem.system.noise if noise is None else noise, "noise", NOISE_READINGS)
     if not isinstance(seed, (int, np.integer)):
         raise TypeError(f"seed: expected an integer, got {seed!r}")
     n = problem.state_dim
-    K = np.asarray(sol.K, dtype=np.float64)
-    if K.shape[0] != problem.horizon or K.shape[2] != n:
-        raise ValueError(f"sol: gains of shape {K.shape} do not fit the problem (horizon {problem.horizon}, state {n})")
-    if feedback == "none":
-        keep = ()
-    elif feedback == "full":
-        keep = tuple(range(n))
-    else:
-        keep = tuple(int(i) for i in (problem.default_feedback_states if feedback_states is None else feedback_states))
-        if any(not 0 <= i < n for i in keep):
-            raise ValueError(f"feedback_states: indices must be in [0, {n - 1}], got {keep}")
+    K = checked_gains(sol.K, problem, "sol")
+    keep = acting_states(problem, feedback, feedback_states)
     K = jnp.asarray(K[:, :, list(keep)])   # only the gains that act
     n_store = int(getattr(problem, "sensor_dim", n))
     base = jax.random.PRNGKey(int(seed))

@@ -1,6 +1,7 @@
 """Solutions on disk: one ``.npz`` file holding every field of a :class:`~ergodic_sddp.Solution`.
 
-Written and read field by field from the dataclass definitions, so a field added to
+The classes come from :mod:`~ergodic_sddp.solver.results` (which calls this module, so this one
+imports none of them). Written and read field by field from the dataclass definitions, so a field added to
 ``Solution`` or ``IterationRecord`` is stored without changing this module. Arrays and
 numbers are stored as arrays, strings as unicode arrays, other values (dicts, lists) as JSON
 text; nothing needs pickle (files are read with ``allow_pickle=False``). The iteration history
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .store import write_npz  # the atomic writer (a temporary name, then os.replace)
+from ..core.files import write_npz  # the atomic writer (a temporary name, then os.replace)
 
 FORMAT = "ergodic_sddp.solution/1"
 _RESERVED = ("format", "none_fields", "history.length")
@@ -53,15 +54,15 @@ def _history_arrays(history, record_type) -> dict:
     return arrays
 
 
-def solution_arrays(sol, **extra) -> dict:
-    """The arrays :func:`save_solution` writes (``extra``: more arrays, e.g. the time grid ``t``)."""
-    from .solver import IterationRecord
+def solution_arrays(sol, record_type, **extra) -> dict:
+    """The arrays :func:`save` writes (``extra``: more arrays, e.g. the time grid ``t``);
+    ``record_type`` is the dataclass of the history's records."""
     arrays = {"format": np.array(FORMAT)}
     none_fields = []
     for f in dataclasses.fields(sol):
         value = getattr(sol, f.name)
         if f.name == "history":
-            arrays.update(_history_arrays(value, IterationRecord))
+            arrays.update(_history_arrays(value, record_type))
         elif value is None:
             none_fields.append(f.name)
         else:
@@ -74,9 +75,9 @@ def solution_arrays(sol, **extra) -> dict:
     return arrays
 
 
-def save_solution(sol, path, **extra) -> None:
+def save(sol, record_type, path, **extra) -> None:
     """Write ``sol`` (every field, the history included) to ``path`` atomically; no pickle."""
-    write_npz(Path(path), **solution_arrays(sol, **extra))
+    write_npz(Path(path), **solution_arrays(sol, record_type, **extra))
 
 
 def _value(d, name):
@@ -98,8 +99,7 @@ def _default(f):
     return _MISSING.get(str(f.type).split("|")[0].strip(), None)
 
 
-def _history(d) -> list:
-    from .solver import IterationRecord
+def _history(d, IterationRecord) -> list:
     if "history.length" not in d.files:
         return []
     fields = dataclasses.fields(IterationRecord)
@@ -109,9 +109,8 @@ def _history(d) -> list:
             for i in range(n)]
 
 
-def load_solution(path):
-    """Read a :class:`~ergodic_sddp.Solution` written by :meth:`Solution.save` (or ``ergodic-sddp solve``)."""
-    from .solver import Solution
+def load(path, Solution, IterationRecord, Status):
+    """Read a solution file into the given classes (:func:`ergodic_sddp.load_solution` names them)."""
     path = Path(path)
     try:
         d = np.load(path, allow_pickle=False)
@@ -124,7 +123,7 @@ def load_solution(path):
         kwargs = {}
         for f in dataclasses.fields(Solution):
             if f.name == "history":
-                kwargs["history"] = _history(d)
+                kwargs["history"] = _history(d, IterationRecord)
             elif f.name in none_fields:
                 kwargs[f.name] = None
             elif _has(d, f.name):
@@ -134,6 +133,5 @@ def load_solution(path):
     for name in ("x", "u", "K"):
         kwargs[name] = np.asarray(kwargs[name], dtype=np.float64)
     if kwargs.get("result") is not None:  # the status code is stored as its integer
-        from .solver import Status
         kwargs["result"] = Status(int(kwargs["result"]))
     return Solution(**kwargs)

@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from . import plots
-from .basis import FourierBasis
-from .montecarlo import simulate
-from .solver import SolveInterrupted, solve
-from .store import Folder, StoreError, check_fits, copy_file, read_json, read_npz, write_json, write_npz
+from ..problems.basis import FourierBasis
+from ..simulation.montecarlo import simulate
+from ..solver.driver import SolveInterrupted, solve
+from ..io.store import Folder, StoreError, check_fits, copy_file, read_json, read_npz, write_json, write_npz
 
 N_PATHS = 50  # sampled closed-loop paths kept for the figure
 
@@ -101,7 +101,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback) ->
         m = summary["monte_carlo"]["metric"]
         log(f"Monte Carlo: {rollouts} rollouts, {metric_line(m)}, diverged {summary['monte_carlo']['diverged']}")
         if loaded.receding and "replan_every" in loaded.receding:
-            from .receding import receding_horizon
+            from ..simulation.receding import receding_horizon
             t = time.perf_counter()
             rh, info = receding_horizon(prob, sol, loaded.receding["replan_every"], rollouts, seed=seed,
                                         method=s.method, max_iterations=loaded.receding.get("max_iterations", 30))
@@ -210,8 +210,3 @@ def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
         path = plots.coverage_animation(basis, info["explored"], density, sol["x"], sol["t"],
                                         folder.file("coverage.gif"), frames=frames, fps=fps)
     return path
-
-
-def summary_line(out: Path) -> str:
-    s = read_json(Path(out) / "summary.json")
-    return f"cost {s['cost']:.5g}, metric {s['metric']:.5g}, {s['iterations']} iterations ({s['status']})"

@@ -21,8 +21,8 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from ._checks import choice, positive_float
-from ._pytree import pytree_dataclass
+from ..core.checks import choice, positive_float
+from ..core.pytree import pytree_dataclass
 
 NOISE_READINGS = ("brownian", "per-step")
 

@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .basis import FourierBasis
-from .densities import Gaussian, GaussianMixture, GridDensity, Uniform
+from ..problems.basis import FourierBasis
+from ..problems.densities import Gaussian, GaussianMixture, GridDensity, Uniform
 from .images import load_image
 from .init_template import EXAMPLE
-from .problem import ErgodicProblem
+from ..problems.problem import ErgodicProblem
 from .problem_schema import DENSITY_KEYS, ProblemFileError, check_types, err, finite, integers, library, numbers
-from .sizes import check_solver_memory
+from ..core.resources import check_solver_memory
 from .user_models import agents_team, system_from_table
 
 __all__ = ["EXAMPLE", "LoadedProblem", "ProblemFileError", "SolverSettings", "load", "load_image", "parse"]

@@ -19,7 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import sweep, sweep_file
+from . import sweep
+
+from ..io import sweep_file
 
 SMALL_POINT = {
     "domain": {"lengths": [10.0, 10.0], "K": 4},

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .dynamics import StochasticSystem, team
-from .models import MODELS
+from ..problems.dynamics import StochasticSystem, team
+from ..problems.models import MODELS
 from .problem_schema import USER_MODEL_KEYS, err, integers, library, numbers
 
 BUILTIN_PARAMETERS = ("dim", "kind", "radius", "axle")

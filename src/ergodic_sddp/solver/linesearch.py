@@ -1,4 +1,8 @@
-"""Line-search candidates evaluated as one batch: the trial rollouts of several step sizes at once.
+"""The trial step of an iteration: closed-loop rollouts and the backtracking line search.
+
+:func:`backtrack` is the solver's search: a = 1, beta, beta^2, ... until the merit passes the
+test against the quadratic model. :func:`trial_rollouts` and :func:`first_accepted` evaluate
+several step sizes as one batch instead (measured in ``bench``; see below).
 
 A backtracking search (Algorithm 1) tries a = 1, beta, beta^2, ... one after the other, each
 a sequential closed-loop rollout of N steps. The rollouts for different step sizes are
@@ -18,6 +22,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .backward import step_mask
+
 
 class Trials(NamedTuple):
     xs: jnp.ndarray     # (A, N+1, n) states of each candidate's rollout
@@ -27,19 +33,54 @@ class Trials(NamedTuple):
     noise: jnp.ndarray  # (A,) the 1/2 T noise terms summed along the rollout
 
 
-def trial_rollout(problem, xs_nom, us_nom, k, K, noise_hessian, alpha, noise_fn):
-    """The closed-loop rollout of one step size ``alpha``: states, inputs, cost and merit."""
+def steps_on(problem):
+    """(N,) bool: the steps that happen (all but a padded horizon's padding, backward.step_mask)."""
+    mask = step_mask(problem)
+    return jnp.ones(problem.horizon, bool) if mask is None else mask
+
+
+def trial_rollout(problem, xs_nom, us_nom, k, K, noise_hessian, alpha, noise_fn) -> Trials:
+    """The closed-loop rollout of one step size ``alpha``: states, inputs, cost and merit.
+
+    Padding steps (a re-plan padded to a fixed horizon) keep the state and cost nothing."""
 
     def step(x, inp):
-        xb, ub, kk, KK, V, idx = inp
+        xb, ub, kk, KK, V, idx, on = inp
         u = problem.clip_control(ub + alpha * kk + KK @ (x - xb))
         F = noise_fn(x, u)
-        return problem.step_mean(x, u), (x, u, problem.stage_cost(x, u, idx), 0.5 * jnp.sum(F * (V @ F)))
+        c, T = problem.stage_cost(x, u, idx), 0.5 * jnp.sum(F * (V @ F))
+        return jnp.where(on, problem.step_mean(x, u), x), (x, u, jnp.where(on, c, 0.0), jnp.where(on, T, 0.0))
 
     idx = jnp.arange(problem.horizon)
-    xN, (xs, us, c, T) = jax.lax.scan(step, problem.initial_state, (xs_nom[:-1], us_nom, k, K, noise_hessian, idx))
+    xN, (xs, us, c, T) = jax.lax.scan(step, problem.initial_state,
+                                      (xs_nom[:-1], us_nom, k, K, noise_hessian, idx, steps_on(problem)))
     cost = jnp.sum(c) + problem.final_cost(xN)
     return Trials(jnp.concatenate([xs, xN[None]]), us, cost, cost + jnp.sum(T), jnp.sum(T))
+
+
+def backtrack(problem, xs, us, d, merit0, noise_fn, armijo, shrink, max_backtracks):
+    """Backtracking from a = 1 until M_new - M_old <= armijo * d.model(a).
+
+    Returns (accepted, a, states, inputs, cost, merit) of the accepted trial (the last one tried
+    when none passed)."""
+
+    def trial(alpha):
+        t = trial_rollout(problem, xs, us, d.k, d.K, d.noise_hessian, alpha, noise_fn)
+        ok = jnp.isfinite(t.merit) & jnp.all(jnp.isfinite(t.xs)) & (t.merit - merit0 <= armijo * d.model(alpha))
+        return t.xs, t.us, t.cost, t.merit, ok
+
+    def cond(c):
+        return (~c[1]) & (c[0] < max_backtracks)
+
+    def body(c):
+        j = c[0]
+        alpha = shrink ** j
+        xs_n, us_n, cost, merit, ok = trial(alpha)
+        return (j + 1, ok, alpha, xs_n, us_n, cost, merit)
+
+    init = (jnp.array(0), jnp.array(False), jnp.array(0.0), xs, us, jnp.array(0.0), merit0)
+    _, accepted, alpha, xs_n, us_n, cost, merit = jax.lax.while_loop(cond, body, init)
+    return accepted, alpha, xs_n, us_n, cost, merit
 
 
 def trial_rollouts(problem, xs_nom, us_nom, k, K, noise_hessian, alphas, noise_fn) -> Trials:

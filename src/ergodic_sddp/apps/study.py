@@ -28,15 +28,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ._checks import choice
+from ..core.checks import choice
 from . import compare
-from .basis import NORMALIZATIONS, FourierBasis
-from .densities import Gaussian
-from .dynamics import unicycle
-from .problem import ErgodicProblem
-from .montecarlo import simulate, summarize
-from .solver import Solution, solve
-from .store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
+from ..problems.basis import NORMALIZATIONS, FourierBasis
+from ..problems.densities import Gaussian
+from ..problems.dynamics import unicycle
+from ..problems.problem import ErgodicProblem
+from ..simulation.montecarlo import simulate, summarize
+from ..solver.driver import solve
+from ..solver.results import Solution, load_solution
+from ..io.store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
@@ -110,7 +111,7 @@ def initial_guess(config: StudyConfig) -> np.ndarray:
 def versions() -> dict:
     import jax
     import matplotlib
-    from . import __version__
+    from .. import __version__
     return {"ergodic_sddp": __version__, "jax": jax.__version__, "numpy": np.__version__,
             "matplotlib": matplotlib.__version__, "python": platform.python_version()}
 
@@ -170,30 +171,23 @@ def _solution_name(config: StudyConfig, algorithm: str, sigma: float | None) -> 
 
 # --- solves ---------------------------------------------------------------------------
 # What a solution file keeps of a Solution (the iteration history stays out).
-_SOLUTION_FIELDS = ("x", "u", "K", "cost", "expected_cost", "iterations", "converged", "status", "method",
-                    "solve_seconds")
-
-
-def save_solution(path: Path, sol: Solution) -> None:
-    write_npz(path, **{k: np.asarray(getattr(sol, k)) for k in _SOLUTION_FIELDS})
-
-
-def load_solution(path: Path) -> Solution:
-    d = read_npz(path, _SOLUTION_FIELDS)
-    return Solution(x=d["x"], u=d["u"], K=d["K"], cost=float(d["cost"]), expected_cost=float(d["expected_cost"]),
-                    iterations=int(d["iterations"]), converged=bool(d["converged"]), status=str(d["status"]),
-                    history=[], method=str(d["method"]), solve_seconds=float(d["solve_seconds"]))
+def _load_solution(path: Path) -> Solution:
+    """A stored solution; a damaged file is a one-line StoreError (delete it to recompute)."""
+    try:
+        return load_solution(path)
+    except ValueError as exc:
+        raise StoreError(f"{exc}; delete it to recompute") from None
 
 
 def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print,
                   callback=None) -> Solution:
     name = _solution_name(config, algorithm, sigma if algorithm == "sddp" else None)
     if folder.has(name):
-        return load_solution(folder.path / name)
+        return _load_solution(folder.path / name)
     problem = build_problem(config, sigma)
     sol = solve(problem, u_init, method=algorithm, max_iterations=config.max_iterations, tolerance=config.tolerance,
                 callback=callback)
-    save_solution(folder.file(name), sol)
+    sol.save(folder.file(name))
     label = "DDP" if algorithm == "ddp" else f"S-DDP sigma={sigma:g}"
     log(f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
         f"expected {sol.expected_cost:.4f} ({sol.status})")
@@ -383,11 +377,9 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
         # With sigma = 0 the S-DDP iteration is the DDP iteration, step for step (the noise
         # columns vanish), so the DDP solution is reused instead of recomputed.
         nominals[0.0] = ddp
-        save_solution(folder.file(_solution_name(config, "sddp", 0.0)), ddp)
+        ddp.save(folder.file(_solution_name(config, "sddp", 0.0)))
     # One solve per sigma, each cached in its own file. solve_many would not be faster on the CPU
     # (it solves in turn there: a vmapped batch of these solves ran 0.21x as fast, BENCHMARKS.md).
-    # (A segfault seen once when XLA compiled the vmapped batch at merge time did not recur: the
-    # 7-sigma batch compiled and ran on 2026-12-14.)
     for s in sigmas:
         if s != 0.0:
             u0 = ddp.u if config.warm_start else guess
@@ -484,7 +476,7 @@ def _draw(folder: Folder) -> list[Path]:
     for c in summary["cells"]:
         d = read_npz(folder.path / c["file"], ("metric", "cost"))
         metric[(c["sigma"], c["algorithm"])], cost[(c["sigma"], c["algorithm"])] = d["metric"], d["cost"]
-    nominal_x = {float(s): load_solution(folder.path / name).x for s, name in summary["nominals"].items()}
+    nominal_x = {float(s): _load_solution(folder.path / name).x for s, name in summary["nominals"].items()}
     problem = build_problem(config, 0.0)
     t = np.arange(config.horizon + 1) * config.dt
     written = plots.study_figures(folder.path, metric, cost, nominal_x, t, problem.density.pdf,

@@ -32,7 +32,7 @@ def add_parser(sub):
 def iteration_seconds(problem, u_init, method="sddp", iterations=10):
     """Time of one solver iteration: (solve of 1 + n iterations - solve of 1) / n, both compiled,
     so the rollout of u_init and the final gains cancel out."""
-    from .solver import solve
+    from ..solver.driver import solve
     run = lambda n: solve(problem, u_init, method=method, max_iterations=n).solve_seconds
     run(1)
     return (run(1 + iterations) - run(1)) / iterations
@@ -67,7 +67,7 @@ def _guess(horizon):
 
 
 def bench_solves(repeats, log):
-    from . import solver
+    from ..solver import driver as solver
     prob = _problem()
     res = {}
     first = solver.solve(prob, _guess(prob.horizon), max_iterations=1).solve_seconds
@@ -96,8 +96,8 @@ def bench_solves(repeats, log):
 def bench_backward(repeats, log):
     import jax
     import jax.numpy as jnp
-    from .backward import dense_backward, structured_backward
-    from .solver import rollout
+    from ..solver.backward import dense_backward, structured_backward
+    from ..solver.driver import rollout
     prob = _problem()
     u = _guess(prob.horizon)
     xs, _ = rollout(prob, u)
@@ -116,8 +116,8 @@ def bench_backward(repeats, log):
 
 
 def bench_monte_carlo(repeats, log):
-    from .montecarlo import simulate
-    from .solver import solve
+    from ..simulation.montecarlo import simulate
+    from ..solver.driver import solve
     prob = _problem()
     sol = solve(prob, _guess(prob.horizon), max_iterations=5)
     simulate(prob, sol, 1000, seed=0, store_states=False)
@@ -137,9 +137,9 @@ def bench_linesearch(repeats, log, history=None):
     and the mean number of trials a sequential backtrack made per iteration of a solve."""
     import jax
     import jax.numpy as jnp
-    from .backward import noise_rows, structured_backward
-    from .linesearch import trial_rollout, trial_rollouts
-    from .solver import rollout
+    from ..solver.backward import noise_rows, structured_backward
+    from ..solver.linesearch import trial_rollout, trial_rollouts
+    from ..solver.driver import rollout
     prob = _problem()
     u = _guess(prob.horizon)
     xs, _ = rollout(prob, u)
@@ -184,7 +184,7 @@ def bench_scaling(repeats, log):
 
 def bench_batch(log, strategies=("loop", "vmap")):
     """8 S-DDP solves of the paper problem (sigma = 0 ... 0.7): solve_many against one by one."""
-    from .solver import solve, solve_many
+    from ..solver.driver import solve, solve_many
     sigmas = [0.1 * i for i in range(8)]
     probs = [_problem(sigma=s) for s in sigmas]
     guesses = [_guess(probs[0].horizon)] * len(probs)
@@ -218,9 +218,9 @@ def bench_receding(log):
     if not example.exists():
         log("  examples/receding_unicycle.toml not found (installed package): skipped")
         return None
-    from .problem_file import load
-    from .receding import receding_horizon
-    from .solver import solve
+    from ..io.problem_file import load
+    from ..simulation.receding import receding_horizon
+    from ..solver.driver import solve
     loaded = load(example)
     prob = loaded.problem
     sol = solve(prob, loaded.initial_guess(), method=loaded.solver.method, max_iterations=loaded.solver.max_iterations)
@@ -235,7 +235,7 @@ def bench_receding(log):
 def bench_reproduce(log):
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "ergodic_sddp.cli", "reproduce", "--out", os.path.join(tmp, "r"),
+        subprocess.run([sys.executable, "-m", "ergodic_sddp.apps.cli", "reproduce", "--out", os.path.join(tmp, "r"),
                         "--no-progress"], check=True, stdout=subprocess.DEVNULL)
         wall = time.perf_counter() - t
     log(f"  full default reproduce: {wall:.1f} s")
@@ -283,7 +283,7 @@ def main(args) -> int:
               "batch_speedup_vmap": batch.get("vmap", {}).get("speedup"), "receding_seconds": receding,
               "scaling": sc, "linesearch": ls, "details": {"solves": solves, "backward": bw, "mc": mc, "batch": batch}}
     if args.json:
-        from .store import write_text
+        from ..io.store import write_text
         write_text(args.json, json.dumps(result, indent=2))  # atomic: never half a file, never through a link
         log(f"wrote {args.json}")
     return 0
