@@ -69,5 +69,8 @@ def test_cli_search_writes_the_folder_and_plot_redraws_it(tmp_path):
     again = _cli("plot", "out", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert (tmp_path / "out" / "curves.png").is_file()
+    gif = _cli("animate", "out", "--frames", "3", cwd=tmp_path)
+    assert gif.returncode == 0, gif.stderr
+    assert (tmp_path / "out" / "search.gif").stat().st_size > 0
     bad = _cli("search", "s.toml", "--out", "out", "--trials", "-1", cwd=tmp_path)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--trials" in bad.stderr

@@ -137,7 +137,8 @@ def _add_user_commands(sub):
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
     p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce` or `sweep` folder")
     p.add_argument("dir", type=Path)
-    p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up")
+    p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up "
+                                            "(a search folder: DIR/search.gif, the belief and EID over time)")
     p.add_argument("dir", type=Path)
     p.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
 
@@ -194,7 +195,12 @@ def _user_command(args) -> int:
         if args.command == "animate":
             if args.frames < 1:
                 raise ValueError(f"--frames: must be >= 1, got {args.frames}")
-            print(runs.animate(args.dir, frames=args.frames))
+            from ..io.store import folder_kind
+            if folder_kind(args.dir) == "search":
+                from .search_run import animate as animate_search
+                print(animate_search(args.dir, frames=args.frames))
+            else:
+                print(runs.animate(args.dir, frames=args.frames))
             return 0
     except ValueError as exc:  # ProblemFileError is a ValueError: one line, no traceback
         print(f"error: {exc}", file=sys.stderr)

@@ -118,16 +118,34 @@ def _draw_into(out: Path, info: dict, gif: bool) -> list[Path]:
     return written
 
 
-def draw(out: Path) -> list[Path]:
-    """Redraw the figures of a search folder from its data files."""
-    with Folder.open(out, "search", label="dir", create=False) as folder:
+def _open(out: Path) -> tuple:
+    folder = Folder.open(out, "search", label="dir", create=False)
+    try:
         folder.require_complete()
         if not folder.has("search.json"):
             raise StoreError(f"dir: {folder.path} lacks search.json; run search again")
-        info = read_json(folder.path / "search.json")
+    except BaseException:
+        folder.close()
+        raise
+    return folder, read_json(folder.path / "search.json")
+
+
+def draw(out: Path) -> list[Path]:
+    """Redraw the figures of a search folder from its data files."""
+    folder, info = _open(out)
+    with folder:
         written = _draw_into(folder.path, info, gif=False)
         folder.adopt(*written)
     return written
+
+
+def animate(out: Path, frames: int = 60) -> Path:
+    """Write DIR/search.gif: the first method's search (belief, EID, path, detections over time)."""
+    folder, info = _open(out)
+    with folder:
+        first = info["methods"][0]
+        run_data = _load_run(folder.path / "runs" / f"{first}.npz", info["runs"][first])
+        return search_plot.animation(info, run_data, first, folder.file("search.gif"), frames=frames)
 
 
 def add_parser(sub) -> None:
