@@ -149,7 +149,8 @@ def reduced(path: Path) -> dict:
     return raw
 
 
-@pytest.mark.parametrize("example", sorted(p.name for p in EXAMPLES.glob("*.toml")))
+# search files (search_*.toml) are `ergodic-sddp search` files: tests/test_search_file.py runs them
+@pytest.mark.parametrize("example", sorted(p.name for p in EXAMPLES.glob("*.toml") if not p.name.startswith("search_")))
 def test_examples_run_at_reduced_size(example, tmp_path):
     from ergodic_sddp.apps import runs
     loaded = problem_file.parse(reduced(EXAMPLES / example), EXAMPLES)
