@@ -117,7 +117,7 @@ class SearchSettings:
 
     @property
     def radius(self) -> float:
-        return 2.0 * self.threshold if self.success_radius is None else self.success_radius
+        return 3.0 * self.threshold if self.success_radius is None else self.success_radius
 
 
 class Searcher:
@@ -275,7 +275,7 @@ def search(problem, sensor, targets_or_prior, replan_every: int, method: str = "
         method: "sddp" (default), "ddp", "fixed" (phi stays the prior's EID), "lawnmower" or "greedy".
         budget: control steps before the search gives up (default 4 horizons).
         threshold: a target is localised when its belief's largest std is below this (domain units).
-        success_radius: the estimate must be this close to the truth (default 2 * threshold).
+        success_radius: the estimate must be this close to the truth (default 3 * threshold).
         grid, eid_grid: cells per axis of the beliefs and of the EID.
         eid: "fisher" or "entropy" (``eid`` module).
         seed: the robot's and the sensor's random numbers.
