@@ -119,8 +119,8 @@ def test_interrupt_keeps_the_iterate(monkeypatch):
     partial = info.value.solution
     monkeypatch.undo()
     assert partial.result == es.Status.INTERRUPTED and not partial.converged
-    assert partial.iterations == solver.CHUNK
-    ref = es.solve(prob, paper_guess(60), max_iterations=solver.CHUNK)
+    assert partial.iterations >= 1  # the first chunk's iterations
+    ref = es.solve(prob, paper_guess(60), max_iterations=partial.iterations)
     np.testing.assert_array_equal(partial.u, ref.u)
     np.testing.assert_array_equal(partial.K, ref.K)
 
@@ -181,12 +181,13 @@ def test_solve_many_interrupt_returns_every_problem(monkeypatch, strategy, patch
     monkeypatch.undo()
     got = info.value.solutions
     assert len(got) == 2 and info.value.solution.result == es.Status.INTERRUPTED
-    ref = es.solve(probs[0], guesses[0], max_iterations=solver.CHUNK)
+    first = got[0].iterations  # the first chunk's
+    ref = es.solve(probs[0], guesses[0], max_iterations=first)
     if strategy == "vmap":   # both were running: both interrupted after one chunk, at the same iterate
         assert [s.result for s in got] == [es.Status.INTERRUPTED] * 2
         np.testing.assert_allclose(got[0].u, ref.u, rtol=0, atol=1e-10)
     else:                    # the first had finished (or run its first chunk), the second had not started
-        assert got[0].result == es.Status.INTERRUPTED and got[0].iterations == solver.CHUNK and got[1] is None
+        assert got[0].result == es.Status.INTERRUPTED and first >= 1 and got[1] is None
         np.testing.assert_array_equal(got[0].u, ref.u)
 
 

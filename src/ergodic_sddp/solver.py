@@ -24,14 +24,19 @@ backward pass (the nominal's merit uses the same V_xx, so the two compare):
 For DDP, M is the deterministic cost. A step size a = backtrack^j is accepted when
 M_new - M_old <= armijo * a (d1 + a d2 / 2), the quadratic model of the backward pass.
 
-Interrupting (Ctrl-C): the loop runs in chunks of iterations from Python, carrying the state; a
-KeyboardInterrupt raises :class:`SolveInterrupted`, a KeyboardInterrupt that carries the partial
-:class:`Solution` (status ``Status.INTERRUPTED``, the last accepted nominal and its gains).
+Driving the loop (Ctrl-C, progress, caching): the compiled loop holds no host callback, so
+JAX's persistent cache can store it (:mod:`~ergodic_sddp.core.compile_cache`). Python runs it in
+chunks of iterations sized by time (about CHUNK_SECONDS each, one iteration per chunk while a
+callback listens), hands the new history entries to the callback after each chunk, and waits
+for a chunk in short sleeps, so Ctrl-C is heard at once: the chunk in progress is finished and
+:class:`SolveInterrupted` carries the partial :class:`Solution` (status ``Status.INTERRUPTED``,
+the last accepted nominal and its gains).
 """
 from __future__ import annotations
 
 import dataclasses
 import enum
+import sys
 import time
 from functools import partial
 from typing import Callable, NamedTuple
@@ -47,7 +52,8 @@ from .direction import direction, noise_rows, step_mask
 METHODS = ("sddp", "ddp")
 BACKWARDS = ("auto", "structured", "dense")
 STRATEGIES = ("auto", "vmap", "loop")
-CHUNK = 25  # iterations per compiled call: how long a Ctrl-C may wait
+CHUNK_SECONDS = 0.5  # target wall time of one compiled chunk: how long Ctrl-C may wait for its end
+SLOW_ITERATION = 5.0  # seconds per iteration from which a solve says how long one takes
 
 
 class Status(enum.IntEnum):
@@ -180,7 +186,6 @@ class Options(NamedTuple):
     second_order: bool
     max_backtracks: int
     history_length: int
-    report: bool  # call the Python callback every iteration
     free_noise_hessian: bool = False  # S-DDP with control limits (backward.py)
 
 
@@ -276,20 +281,6 @@ def _line_search(problem, xs, us, d, merit0, noise_fn, settings, max_backtracks)
     return accepted, alpha, xs_n, us_n, cost, merit
 
 
-def _report(state, index):
-    """Send history entry ``index`` to the Python callback (runs on every iteration)."""
-    h = jax.tree_util.tree_map(lambda a: a[index], state.history)
-    jax.debug.callback(_dispatch, index + 1, h, ordered=True)
-
-
-_CALLBACKS: list = []
-
-
-def _dispatch(iteration, h):
-    if _CALLBACKS:
-        _CALLBACKS[-1](_record(int(iteration), jax.tree_util.tree_map(np.asarray, h)))
-
-
 def _iterate(problem, state, settings, options):
     """One iteration: direction, stopping test, trial step, regularization update, history."""
     d = direction(problem, state.xs, state.us, state.mu, settings.noise_gain, options.structured,
@@ -325,8 +316,6 @@ def _iterate(problem, state, settings, options):
     new = SolverState(xs=jnp.where(moved, xs_n, state.xs), us=jnp.where(moved, us_n, state.us), cost=cost,
                       mu=mu_next, iteration=i + 1, status=status, last_change=change, gradient=d.gradient_norm,
                       history=history)
-    if options.report:
-        new = jax.lax.cond(done, lambda s: s, lambda s: (_report(s, i), s)[1], new)
     # A converged nominal is left as it is: the test passed before any step was taken.
     stopped = state._replace(status=jnp.array(int(Status.CONVERGED)), gradient=d.gradient_norm)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), stopped, new)
@@ -340,8 +329,15 @@ def _start_impl(problem, us, settings, options):
     history = History(zeros, zeros, zeros, zeros, zeros, zeros, jnp.zeros(H, bool), jnp.zeros(H, jnp.int32), zeros)
     status = jnp.where(~finite, int(Status.NONFINITE_START),
                        jnp.where(settings.max_iterations <= 0, int(Status.MAX_ITERATIONS), int(Status.RUNNING)))
-    return SolverState(xs=xs, us=us, cost=cost, mu=jnp.asarray(settings.mu_init, float), iteration=jnp.array(0),
-                       status=status, last_change=jnp.array(jnp.inf), gradient=jnp.array(jnp.nan), history=history)
+    state = SolverState(xs=xs, us=us, cost=cost, mu=settings.mu_init, iteration=0, status=status,
+                        last_change=jnp.inf, gradient=jnp.nan, history=history)
+    return _strong(state)
+
+
+def _strong(state):
+    """Every leaf strongly typed (int64/float64): the types the loop returns, so that the chunk
+    compiled for the start state also serves every later chunk."""
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.result_type(a)), state)
 
 
 def _advance_impl(problem, state, settings, stop_at, options):
@@ -466,7 +462,7 @@ def _history_length(max_iterations):
 
 
 def _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_tolerance, armijo, backtrack,
-               max_backtracks, mu_init, mu_min, mu_max, second_order, report, structured, limited):
+               max_backtracks, mu_init, mu_min, mu_max, second_order, structured, limited):
     choice(method, "method", METHODS)
     positive_int(max_iterations, "max_iterations", minimum=0)
     positive_int(max_backtracks, "max_backtracks")
@@ -485,12 +481,13 @@ def _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_t
                         mu_init=float(mu_init), mu_min=float(mu_min), mu_max=float(mu_max))
     options = Options(structured=bool(structured), second_order=bool(second_order),
                       max_backtracks=int(max_backtracks), history_length=_history_length(max_iterations),
-                      report=bool(report), free_noise_hessian=bool(limited) and method == "sddp")
+                      free_noise_hessian=bool(limited) and method == "sddp")
     return settings, options
 
 
-def _records(history, n):
-    return [_record(i + 1, jax.tree_util.tree_map(lambda a: a[i], history)) for i in range(n)]
+def _records(history, n, first=0):
+    """IterationRecords ``first + 1 .. n`` of a (host) history."""
+    return [_record(i + 1, jax.tree_util.tree_map(lambda a: a[i], history)) for i in range(first, n)]
 
 
 def _record(iteration, h):
@@ -566,40 +563,129 @@ def solve(problem, u_init, method: str = "sddp", *, max_iterations: int = 500, t
 
     ``callback(record)`` receives an :class:`IterationRecord` after every iteration, accepted
     or not (``verbose=True`` prints one line per iteration). Ctrl-C raises
-    :class:`SolveInterrupted` carrying the partial solution (status INTERRUPTED).
+    :class:`SolveInterrupted` carrying the partial solution (status INTERRUPTED): the last
+    accepted iterate and its gains, after the iteration in progress ends (with a callback, the
+    iterate of the last record it received). When one iteration takes more than SLOW_ITERATION
+    seconds, the solve says so on stderr after the first one.
     Needs ``jax_enable_x64`` (a RuntimeError says so otherwise).
     """
     structured = _structured_choice(problem, backward)
     settings, options = _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_tolerance,
                                    armijo, backtrack, max_backtracks, mu_init, mu_min, mu_max, second_order,
-                                   callback is not None or verbose, structured, _limited(problem))
+                                   structured, _limited(problem))
     u = _check_controls(problem, u_init)
     start = time.perf_counter()
-    report = _printer(callback, verbose)
-    if report is not None:
-        _CALLBACKS.append(report)
-    try:
-        return _run(problem, jnp.asarray(u), settings, options, method, start)
-    finally:
-        if report is not None:
-            _CALLBACKS.remove(report)
+    return _run(problem, jnp.asarray(u), settings, options, method, start, _printer(callback, verbose))
 
 
-def _run(problem, u, settings, options, method, start):
-    """The compiled solve from Python, in chunks of CHUNK iterations (so that Ctrl-C is heard)."""
-    state = None
+def _run(problem, u, settings, options, method, start, report=None):
+    """The compiled solve from Python, in chunks (:func:`_drive`); ``report(record)`` gets every iteration."""
+    state = _start(problem, u, settings, options=options)
+    deliver = None if report is None else partial(_deliver, report)
     try:
-        state = _start(problem, u, settings, options=options)
-        while int(state.status) == Status.RUNNING:
-            state = _advance(problem, state, settings, state.iteration + CHUNK, options=options)
-    except KeyboardInterrupt:
-        if state is None:
-            raise
-        host = _to_numpy(state)
-        final = _to_numpy(_final_policy(problem, state, settings, options=options))
-        raise SolveInterrupted(_solution(host, final, settings, method, start, interrupted=True)) from None
+        state = _drive(lambda s, stop: _advance(problem, s, settings, stop, options=options), state, deliver)
+    except _Stopped as stop:
+        final = _to_numpy(_final_policy(problem, stop.state, settings, options=options))
+        raise SolveInterrupted(_solution(_to_numpy(stop.state), final, settings, method, start,
+                                         interrupted=True)) from None
     final = _final_policy(problem, state, settings, options=options)
     return _solution(_to_numpy(state), _to_numpy(final), settings, method, start)
+
+
+def _deliver(report, state, done, now):
+    """Records ``done + 1 .. now`` of the (host) history to ``report``."""
+    history = _to_numpy(state.history)
+    for record in _records(history, now, first=done):
+        report(record)
+
+
+class _Stopped(Exception):
+    """Ctrl-C was heard; ``state`` is the last completed state of the loop."""
+
+    def __init__(self, state):
+        super().__init__("stopped")
+        self.state = state
+
+
+def _drive(advance, state, deliver=None):
+    """``state = advance(state, stop_at)`` in chunks until no problem is RUNNING; the last state.
+
+    Chunks last about CHUNK_SECONDS (one iteration while ``deliver`` listens, so that it sees the
+    iterate the loop holds); ``deliver(state, done, now)`` gets the iterations of each chunk.
+    Ctrl-C raises :class:`_Stopped` with the last completed state: a chunk in progress is finished
+    first (XLA cannot drop it), and a second Ctrl-C during that wait is a plain KeyboardInterrupt.
+    """
+    pace = _Pace(one_at_a_time=deliver is not None)
+    try:
+        _wait(state.status)
+    except KeyboardInterrupt:
+        raise _Stopped(_finish(state, 0.0)) from None
+    while (done := _iterations_of_running(state)) is not None:
+        try:
+            pending = advance(state, np.int64(done + pace.size))  # compiles on the first call
+        except KeyboardInterrupt:
+            raise _Stopped(state) from None
+        began = time.perf_counter()
+        try:
+            _wait(pending.status)
+        except KeyboardInterrupt:
+            raise _Stopped(_finish(pending, pace.expected(began))) from None
+        state = pending
+        now = int(np.max(np.asarray(state.iteration)))
+        pace.measured(time.perf_counter() - began, now - done)
+        try:
+            if deliver is not None:
+                deliver(state, done, now)
+        except KeyboardInterrupt:
+            raise _Stopped(state) from None
+    return state
+
+
+def _iterations_of_running(state):
+    """Iterations done by the problems still RUNNING (they advance together), None when none is."""
+    status, iterations = np.asarray(state.status), np.asarray(state.iteration)
+    running = status == Status.RUNNING
+    return int(np.max(iterations[running])) if np.any(running) else None
+
+
+def _wait(array):
+    """Block until ``array`` is computed, in short sleeps: Python hears Ctrl-C while XLA works."""
+    pause = 1e-5
+    while not array.is_ready():
+        time.sleep(pause)
+        pause = min(2 * pause, 0.02)
+
+
+def _finish(pending, seconds_left):
+    """After Ctrl-C: wait for the chunk in progress (a second Ctrl-C stops at once, losing it)."""
+    if seconds_left > 2.0:
+        print(f"Ctrl-C: finishing the iteration in progress (about {seconds_left:.0f} s more) to keep it; "
+              "Ctrl-C again stops at once without a result", file=sys.stderr, flush=True)
+    _wait(pending.status)
+    return pending
+
+
+class _Pace:
+    """Iterations per chunk from the measured time per iteration (about CHUNK_SECONDS a chunk)."""
+
+    def __init__(self, one_at_a_time):
+        self.size, self.one_at_a_time, self.per_iteration = 1, one_at_a_time, None
+
+    def measured(self, seconds, iterations):
+        if iterations <= 0:
+            return
+        first, self.per_iteration = self.per_iteration is None, seconds / iterations
+        if first and self.per_iteration > SLOW_ITERATION:
+            print(f"solve: one iteration takes about {self.per_iteration:.0f} s at this size "
+                  "(Ctrl-C keeps the last finished one)", file=sys.stderr, flush=True)
+        if not self.one_at_a_time:
+            self.size = int(min(max(CHUNK_SECONDS / max(self.per_iteration, 1e-9), 1), 1 << 30))
+
+    def expected(self, began):
+        """Seconds the chunk started at ``began`` still needs, by the last measurement."""
+        if self.per_iteration is None:
+            return 0.0
+        return max(self.per_iteration * self.size - (time.perf_counter() - began), 0.0)
 
 
 def _printer(callback, verbose):
@@ -655,8 +741,9 @@ def solve_many(problems, u_inits, method: str = "sddp", *, max_iterations: int =
     step costs 15x an unbatched one there, and the batch waits for its slowest member).
     Ctrl-C raises :class:`SolveInterrupted` whose ``.solutions`` holds one Solution per problem
     (status INTERRUPTED for those not finished; None for those not started by "loop"); it is
-    heard between compiled chunks of CHUNK iterations (with "vmap" on the CPU that can take
-    seconds), and during the very first compilation it is a plain KeyboardInterrupt.
+    heard at once and takes effect when the compiled chunk in progress ends (about
+    CHUNK_SECONDS, or one iteration when an iteration takes longer); during the very first
+    compilation it is a plain KeyboardInterrupt.
     """
     choice(strategy, "strategy", STRATEGIES)
     if strategy == "auto":
@@ -666,7 +753,7 @@ def solve_many(problems, u_inits, method: str = "sddp", *, max_iterations: int =
     structured = _structured_choice(problems[0], backward)
     settings, options = _configure(method, max_iterations, tolerance, decrease_tolerance, gradient_tolerance,
                                    armijo, backtrack, max_backtracks, mu_init, mu_min, mu_max, second_order,
-                                   False, structured, _limited(problems[0]))
+                                   structured, _limited(problems[0]))
     u_inits = list(u_inits)
     if len(u_inits) != len(problems):
         raise ValueError(f"u_inits: need one initial guess per problem ({len(problems)}), got {len(u_inits)}")
@@ -701,16 +788,11 @@ def _solve_batched(batch, us, settings, options, method, start):
         return [_solution(pick(host, i), pick(final, i), settings, method, start, interrupted=bool(interrupted[i]))
                 for i in range(us.shape[0])]
 
-    state = None
+    state = _start_many(batch, us, settings, options)
     try:
-        state, stop_at = _start_many(batch, us, settings, options), 0
-        while bool(np.any(np.asarray(state.status) == Status.RUNNING)):
-            stop_at += CHUNK
-            state = _advance_many(batch, state, settings, stop_at, options)
-    except KeyboardInterrupt:
-        if state is None:
-            raise
-        running = np.asarray(state.status) == Status.RUNNING
-        sols = solutions(state, running)
+        state = _drive(lambda s, stop: _advance_many(batch, s, settings, stop, options), state)
+    except _Stopped as stop:
+        running = np.asarray(stop.state.status) == Status.RUNNING
+        sols = solutions(stop.state, running)
         raise SolveInterrupted(next((s for s, r in zip(sols, running) if r), sols[0]), sols) from None
     return solutions(state, np.zeros(us.shape[0], bool))
