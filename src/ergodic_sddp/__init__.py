@@ -10,6 +10,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from .basis import FourierBasis  # noqa: E402
+from .core.compile_cache import enable_compile_cache  # noqa: E402
 from .densities import Gaussian, GaussianMixture, GridDensity, Uniform  # noqa: E402
 from .dynamics import StochasticSystem, team, unicycle  # noqa: E402
 from . import models  # noqa: E402
@@ -26,6 +27,6 @@ __version__ = "0.1.0"
 __all__ = [
     "BlockForm", "ControlProblem", "models", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
     "GridDensity", "IterationRecord", "Policy", "SimulationResult", "Solution", "SolveInterrupted", "Status",
-    "StochasticSystem", "Uniform", "ergodic_metric", "load_solution", "receding_horizon", "rollout", "simulate",
+    "StochasticSystem", "Uniform", "enable_compile_cache", "ergodic_metric", "load_solution", "receding_horizon", "rollout", "simulate",
     "solve", "solve_many", "team", "unicycle",
 ]

@@ -230,6 +230,8 @@ def _main(argv=None) -> int:
     from . import sweep
     sweep.add_parser(sub)
     args = parser.parse_args(argv)
+    from .core.compile_cache import enable_compile_cache
+    enable_compile_cache()  # compile once per machine (ERGODIC_SDDP_CACHE=off disables it)
     try:
         return _dispatch(parser, args)
     except KeyboardInterrupt:  # Ctrl-C: one line; a study resumes from its finished cells

@@ -343,7 +343,7 @@ def _strong(state):
 def _advance_impl(problem, state, settings, stop_at, options):
     """Iterate until the status is no longer RUNNING or ``stop_at`` iterations are done."""
     cond = lambda s: (s.status == int(Status.RUNNING)) & (s.iteration < stop_at)
-    return jax.lax.while_loop(cond, lambda s: _iterate(problem, s, settings, options), state)
+    return _strong(jax.lax.while_loop(cond, lambda s: _iterate(problem, s, settings, options), state))
 
 
 def _final_policy_impl(problem, state, settings, options):

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ._checks import choice
+from .core.compile_cache import enable_compile_cache
 from . import compare
 from .basis import NORMALIZATIONS, FourierBasis
 from .densities import Gaussian
@@ -358,7 +359,9 @@ def check_resources(config: StudyConfig, out: Path) -> None:
 
 def run_study(config: StudyConfig, out: Path, force: bool = False, progress: bool = True, figures: bool = True,
               log=print) -> dict:
-    """Run (or resume) the study in ``out``; returns the summary dictionary."""
+    """Run (or resume) the study in ``out``; returns the summary dictionary (with the persistent
+    compilation cache on, :mod:`~ergodic_sddp.core.compile_cache`)."""
+    enable_compile_cache()
     check_resources(config, out)
     with prepare_directory(out, config, force) as folder:
         return _run(folder, config, progress, figures, log)

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from . import sweep_file
+from .core.compile_cache import enable_compile_cache
 from .store import Folder, atomic_write, write_json, write_npz, write_text
 
 RESULT_COLUMNS = ("point", "status", "error", "converged", "iterations", "solve_seconds", "nominal_metric",
@@ -148,6 +149,7 @@ def solve_points(items: list, base_dir: str) -> list:
     Returns one result per point: {"key", "row", "arrays"}; a point that raises gets an error row
     instead, so a task never fails because of one point."""
     from . import problem_file
+    enable_compile_cache()  # in the worker process: its programs load from the machine's cache
     worker = _worker_name()
     results, loadeds, where = {}, [], {}
     for item in items:

@@ -50,7 +50,7 @@ def enable_compile_cache(path=None) -> Path | None:
         return _enabled["folder"]
     own = jax.config.jax_compilation_cache_dir
     folder = Path(own) if own else (Path(path).expanduser() if path is not None else cache_folder())
-    _enabled["folder"] = folder = _usable(folder)
+    _enabled["folder"] = folder = usable_folder(folder)
     if folder is None:
         return None
     jax.config.update("jax_compilation_cache_dir", str(folder))
@@ -64,7 +64,7 @@ def enable_compile_cache(path=None) -> Path | None:
     return folder
 
 
-def _usable(folder: Path | None) -> Path | None:
+def usable_folder(folder: Path | None) -> Path | None:
     """``folder`` if it exists or can be made and a file can be written in it, else None (warned)."""
     if folder is None:
         return None

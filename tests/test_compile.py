@@ -1,0 +1,124 @@
+"""Issue 17 (compile once) and issue 20 item 1-2 (Ctrl-C keeps the work): the solver's outer driver."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ergodic_sddp as es
+from ergodic_sddp import solver
+from ergodic_sddp.core import compile_cache
+from helpers import compiled_programs, paper_guess, paper_problem
+
+PROBLEM = """
+[domain]
+lengths = [10.0, 10.0]
+K = 2
+[density]
+type = "gaussian"
+mean = [5.0, 5.0]
+cov = [[0.25, 0.0], [0.0, 0.25]]
+[dynamics]
+model = "unicycle"
+[noise]
+sigma = 0.3
+[cost]
+q = 100.0
+qf = 1000.0
+R = [0.1, 0.1]
+[horizon]
+T = 1.3
+dt = 0.1
+[initial]
+x0 = [8.0, 8.0, 0.0, 1.5707963267948966]
+[solver]
+max_iterations = 40
+guess = [0.05, 0.1]
+"""
+
+# Sends SIGINT to its own process from the CLI's progress callback at iteration STOP.
+INTERRUPTER = """
+import os, signal, sys
+from ergodic_sddp import progress
+from ergodic_sddp.cli import main
+stop, real = int(sys.argv[1]), progress.SolveProgress.__call__
+def call(self, record):
+    real(self, record)
+    if record.iteration == stop:
+        os.kill(os.getpid(), signal.SIGINT)
+progress.SolveProgress.__call__ = call
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def cli(*args, env=None, script=None):
+    command = [sys.executable, "-c", script, *args] if script else [sys.executable, "-m", "ergodic_sddp.cli", *args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=300, env={**os.environ, **(env or {})})
+
+
+def test_multi_chunk_solve_compiles_each_program_once(monkeypatch):
+    """_start's state and _advance's must have the same types (weak vs strong scalars recompiled the loop)."""
+    prob = paper_problem(sigma=0.3, horizon=37, dt=0.1, K=3)  # a shape no other test uses
+    chunks, real = [], solver._advance
+    monkeypatch.setattr(solver, "_advance", lambda *a, **k: (chunks.append(1), real(*a, **k))[1])
+    with compiled_programs() as names:
+        sol = es.solve(prob, paper_guess(37), max_iterations=200)
+    assert len(chunks) >= 2 and sol.iterations > 1
+    assert names.count("_advance_impl") == 1 and names.count("_start_impl") == 1, names
+    with compiled_programs() as names:
+        es.solve(prob, paper_guess(37) * 1.1, max_iterations=200)
+    assert names == []
+
+
+def test_ctrl_c_in_solve_keeps_the_iterate_the_callback_saw(tmp_path):
+    """SIGINT at iteration 3 (from the progress callback): the saved result is iteration 3's, with its gains."""
+    (tmp_path / "p.toml").write_text(PROBLEM)
+    out = tmp_path / "out"
+    run = cli("3", "solve", str(tmp_path / "p.toml"), "--out", str(out), "--verbose", script=INTERRUPTER,
+              env={compile_cache.ENV: "off"})
+    assert run.returncode == 130, run.stderr
+    printed = [line.split() for line in run.stderr.splitlines() if line.startswith("iter")]
+    assert [int(p[1]) for p in printed] == [1, 2, 3]
+    sol = es.load_solution(out / "solution.npz")
+    assert sol.result == es.Status.INTERRUPTED and sol.iterations == 3
+    assert sol.cost == sol.history[-1].cost and f"{sol.cost:.6e}" == printed[-1][3]
+    assert np.all(np.isfinite(sol.K)) and np.any(sol.K != 0)
+
+
+def test_second_process_compiles_nothing_and_a_corrupt_cache_still_solves(tmp_path):
+    """Three CLI processes (the only way to see what a second process compiles): fill, reuse, corrupt."""
+    (tmp_path / "p.toml").write_text(PROBLEM)
+    env = {compile_cache.ENV: str(tmp_path / "cache"), "JAX_LOG_COMPILES": "1"}
+    first = cli("solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "a"), env=env)
+    assert first.returncode == 0, first.stderr
+    entries = [p for p in (tmp_path / "cache").iterdir() if p.is_file() and not p.name.startswith(".")]
+    assert any("advance" in p.name for p in entries)
+    second = cli("solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "b"), env=env)
+    assert second.returncode == 0, second.stderr
+    compiling = [line for line in second.stderr.splitlines() if line.startswith("Compiling jit(")]
+    hits = [line for line in second.stderr.splitlines() if "Persistent compilation cache hit" in line]
+    assert any("_advance_impl" in line for line in compiling) and len(hits) == len(compiling)
+    for p in entries:
+        p.write_bytes(b"not a compiled program")
+    third = cli("solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "c"), env=env)
+    assert third.returncode == 0, third.stderr
+    cost = lambda d: json.loads((tmp_path / d / "summary.json").read_text())["cost"]
+    assert cost("c") == cost("a") == cost("b")
+    assert "Error reading persistent compilation cache" in third.stderr
+
+
+def test_cache_folder_follows_the_environment(tmp_path):
+    assert compile_cache.cache_folder({compile_cache.ENV: "off"}) is None
+    assert compile_cache.cache_folder({compile_cache.ENV: str(tmp_path)}) == tmp_path
+    assert compile_cache.cache_folder({"XDG_CACHE_HOME": str(tmp_path)}) == tmp_path / "ergodic_sddp"
+    assert compile_cache.cache_folder({}) == Path.home() / ".cache" / "ergodic_sddp"
+
+
+def test_unusable_cache_folder_warns_and_does_not_enable(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.warns(RuntimeWarning, match="compilation cache: cannot use"):
+        assert compile_cache.usable_folder(blocker / "cache") is None
