@@ -1,6 +1,7 @@
 """Issue 17 (compile once) and issue 20 item 1-2 (Ctrl-C keeps the work): the solver's outer driver."""
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -9,35 +10,18 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import solver
+from ergodic_sddp import problem_file, solver
 from ergodic_sddp.core import compile_cache
 from helpers import compiled_programs, paper_guess, paper_problem
 
-PROBLEM = """
-[domain]
-lengths = [10.0, 10.0]
-K = 2
-[density]
-type = "gaussian"
-mean = [5.0, 5.0]
-cov = [[0.25, 0.0], [0.0, 0.25]]
-[dynamics]
-model = "unicycle"
-[noise]
-sigma = 0.3
-[cost]
-q = 100.0
-qf = 1000.0
-R = [0.1, 0.1]
-[horizon]
-T = 1.3
-dt = 0.1
-[initial]
-x0 = [8.0, 8.0, 0.0, 1.5707963267948966]
-[solver]
-max_iterations = 40
-guess = [0.05, 0.1]
-"""
+def _small(text):
+    """The init template at a tiny size: K = 2, 13 steps of 0.1 s, at most 40 iterations."""
+    for key, value in (("K", "2"), ("T", "1.3"), ("dt", "0.1"), ("max_iterations", "40")):
+        text = re.sub(rf"^{key} = \S+", f"{key} = {value}", text, count=1, flags=re.M)
+    return text
+
+
+PROBLEM = _small(problem_file.EXAMPLE)
 
 # Sends SIGINT to its own process from the CLI's progress callback at iteration STOP.
 INTERRUPTER = """
@@ -122,3 +106,17 @@ def test_unusable_cache_folder_warns_and_does_not_enable(tmp_path):
     blocker.write_text("")
     with pytest.warns(RuntimeWarning, match="compilation cache: cannot use"):
         assert compile_cache.usable_folder(blocker / "cache") is None
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="counts the process's memory maps (Linux)")
+def test_many_shapes_keep_the_memory_maps_bounded(monkeypatch):
+    """At most MAX_SHAPES compiled solver shapes stay mapped (here 1 of 3 horizons)."""
+    monkeypatch.setattr(solver, "MAX_SHAPES", 1)
+    solver._bound_compiled()  # drops whatever earlier tests left
+    maps = [len(Path("/proc/self/maps").read_text().splitlines())]
+    for horizon in (5, 6, 7):
+        es.solve(paper_problem(sigma=0.3, horizon=horizon, dt=0.1, K=2), paper_guess(horizon), max_iterations=2)
+        maps.append(len(Path("/proc/self/maps").read_text().splitlines()))
+        assert solver._advance._cache_size() <= 1
+    per_shape = maps[1] - maps[0]
+    assert per_shape > 100 and maps[3] < maps[1] + per_shape / 2, maps

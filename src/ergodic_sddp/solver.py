@@ -54,6 +54,7 @@ BACKWARDS = ("auto", "structured", "dense")
 STRATEGIES = ("auto", "vmap", "loop")
 CHUNK_SECONDS = 0.5  # target wall time of one compiled chunk: how long Ctrl-C may wait for its end
 SLOW_ITERATION = 5.0  # seconds per iteration from which a solve says how long one takes
+MAX_SHAPES = 16  # compiled solver shapes a process keeps (see _bound_compiled)
 
 
 class Status(enum.IntEnum):
@@ -387,6 +388,23 @@ def _final_many(problems, states, settings, options):
     return jax.vmap(lambda p, s: _final_policy_impl(p, s, settings, options))(problems, states)
 
 
+def _bound_compiled():
+    """Drop the compiled solver programs once they serve MAX_SHAPES problem shapes.
+
+    XLA's CPU backend maps about 900 memory regions per compiled solver shape (its code, section
+    by section) and Linux refuses new maps past vm.max_map_count (65 530 by default): a process
+    that solves many shapes in turn (a sweep worker, a notebook, a test suite) crashed inside
+    XLA after ~60. Dropping the programs unmaps them; the next solve of a dropped shape compiles
+    again, or loads from the persistent cache (:mod:`~ergodic_sddp.core.compile_cache`)."""
+    if sum(program._cache_size() for program in _LOOPS) >= MAX_SHAPES:
+        for program in _PROGRAMS:
+            program.clear_cache()
+
+
+_LOOPS = (_advance, _advance_many)  # one compilation per problem shape (and Options)
+_PROGRAMS = (_open_loop, _start, _final_policy, _start_many, _final_many) + _LOOPS
+
+
 # --- the Python side -------------------------------------------------------------------------
 
 def rollout(problem, u):
@@ -574,6 +592,7 @@ def solve(problem, u_init, method: str = "sddp", *, max_iterations: int = 500, t
                                    armijo, backtrack, max_backtracks, mu_init, mu_min, mu_max, second_order,
                                    structured, _limited(problem))
     u = _check_controls(problem, u_init)
+    _bound_compiled()
     start = time.perf_counter()
     return _run(problem, jnp.asarray(u), settings, options, method, start, _printer(callback, verbose))
 
@@ -759,6 +778,7 @@ def solve_many(problems, u_inits, method: str = "sddp", *, max_iterations: int =
         raise ValueError(f"u_inits: need one initial guess per problem ({len(problems)}), got {len(u_inits)}")
     us = jnp.stack([jnp.asarray(_check_controls(p, u, functions=i == 0))
                     for i, (p, u) in enumerate(zip(problems, u_inits))])
+    _bound_compiled()
     start = time.perf_counter()
     if strategy == "loop":
         sols = _solve_in_turn(problems, us, settings, options, method)
