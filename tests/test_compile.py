@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp import problem_file, solver
+from ergodic_sddp.io import problem_file
+from ergodic_sddp.solver import chunks, loop
 from ergodic_sddp.core import compile_cache
 from helpers import compiled_programs, paper_guess, paper_problem
 
@@ -26,8 +27,8 @@ PROBLEM = _small(problem_file.EXAMPLE)
 # Sends SIGINT to its own process from the CLI's progress callback at iteration STOP.
 INTERRUPTER = """
 import os, signal, sys
-from ergodic_sddp import progress
-from ergodic_sddp.cli import main
+from ergodic_sddp.apps import progress
+from ergodic_sddp.apps.cli import main
 stop, real = int(sys.argv[1]), progress.SolveProgress.__call__
 def call(self, record):
     real(self, record)
@@ -39,19 +40,19 @@ sys.exit(main(sys.argv[2:]))
 
 
 def cli(*args, env=None, script=None):
-    command = [sys.executable, "-c", script, *args] if script else [sys.executable, "-m", "ergodic_sddp.cli", *args]
+    command = [sys.executable, "-c", script, *args] if script else [sys.executable, "-m", "ergodic_sddp.apps.cli", *args]
     return subprocess.run(command, capture_output=True, text=True, timeout=300, env={**os.environ, **(env or {})})
 
 
 def test_multi_chunk_solve_compiles_each_program_once(monkeypatch):
     """_start's state and _advance's must have the same types (weak vs strong scalars recompiled the loop)."""
     prob = paper_problem(sigma=0.3, horizon=37, dt=0.1, K=3)  # a shape no other test uses
-    chunks, real = [], solver._advance
-    monkeypatch.setattr(solver, "_advance", lambda *a, **k: (chunks.append(1), real(*a, **k))[1])
+    calls, real = [], loop.advance
+    monkeypatch.setattr(loop, "advance", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
     with compiled_programs() as names:
         sol = es.solve(prob, paper_guess(37), max_iterations=200)
-    assert len(chunks) >= 2 and sol.iterations > 1
-    assert names.count("_advance_impl") == 1 and names.count("_start_impl") == 1, names
+    assert len(calls) >= 2 and sol.iterations > 1
+    assert names.count("advance_impl") == 1 and names.count("start_impl") == 1, names
     with compiled_programs() as names:
         es.solve(prob, paper_guess(37) * 1.1, max_iterations=200)
     assert names == []
@@ -84,7 +85,7 @@ def test_second_process_compiles_nothing_and_a_corrupt_cache_still_solves(tmp_pa
     assert second.returncode == 0, second.stderr
     compiling = [line for line in second.stderr.splitlines() if line.startswith("Compiling jit(")]
     hits = [line for line in second.stderr.splitlines() if "Persistent compilation cache hit" in line]
-    assert any("_advance_impl" in line for line in compiling) and len(hits) == len(compiling)
+    assert any("advance_impl" in line for line in compiling) and len(hits) == len(compiling)
     for p in entries:
         p.write_bytes(b"not a compiled program")
     third = cli("solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "c"), env=env)
@@ -111,12 +112,12 @@ def test_unusable_cache_folder_warns_and_does_not_enable(tmp_path):
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="counts the process's memory maps (Linux)")
 def test_many_shapes_keep_the_memory_maps_bounded(monkeypatch):
     """At most MAX_SHAPES compiled solver shapes stay mapped (here 1 of 3 horizons)."""
-    monkeypatch.setattr(solver, "MAX_SHAPES", 1)
-    solver._bound_compiled()  # drops whatever earlier tests left
+    monkeypatch.setattr(chunks, "MAX_SHAPES", 1)
+    chunks.bound_compiled()  # drops whatever earlier tests left
     maps = [len(Path("/proc/self/maps").read_text().splitlines())]
     for horizon in (5, 6, 7):
         es.solve(paper_problem(sigma=0.3, horizon=horizon, dt=0.1, K=2), paper_guess(horizon), max_iterations=2)
         maps.append(len(Path("/proc/self/maps").read_text().splitlines()))
-        assert solver._advance._cache_size() <= 1
+        assert loop.advance._cache_size() <= 1
     per_shape = maps[1] - maps[0]
     assert per_shape > 100 and maps[3] < maps[1] + per_shape / 2, maps

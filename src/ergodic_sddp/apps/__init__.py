@@ -1,1 +1,2 @@
-"""What a user runs: the command line and its commands."""
+"""What the command line runs: the CLI, progress display, the paper study, comparisons, figures,
+sweeps and benchmarks. Thin layers over the library."""

@@ -1,1 +1,3 @@
-"""The lowest floor: helpers every other subpackage may import (no imports from them)."""
+"""The lowest floor: argument checks, pytree dataclasses, atomic files and resource limits.
+
+Imports nothing from the other subpackages."""

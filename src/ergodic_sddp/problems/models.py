@@ -9,7 +9,7 @@ from functools import partial
 
 import jax.numpy as jnp
 
-from ._checks import choice, positive_float, positive_int
+from ..core.checks import choice, positive_float, positive_int
 from .dynamics import NOISE_READINGS, StochasticSystem, unicycle
 
 

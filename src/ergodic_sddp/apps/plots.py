@@ -10,8 +10,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
-from .montecarlo import quantile  # noqa: E402
-from .store import atomic_path, atomic_write  # noqa: E402
+from ..simulation.montecarlo import quantile  # noqa: E402
+from ..io.store import atomic_path, atomic_write  # noqa: E402
 
 COLORS = {"ddp": "#4C72B0", "sddp": "#DD8452"}
 LABELS = {"ddp": "DDP", "sddp": "S-DDP"}

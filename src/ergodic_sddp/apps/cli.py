@@ -117,7 +117,7 @@ def _reproduce(args) -> int:
 
 
 def _add_user_commands(sub):
-    from .problem_schema import FILE_HELP
+    from ..io.problem_schema import FILE_HELP
     p = sub.add_parser("solve", help="solve one ergodic problem described by a TOML file",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=FILE_HELP,
                        description="Solve the problem in FILE and write the solution, a summary and figures to "
@@ -143,14 +143,15 @@ def _add_user_commands(sub):
 
 
 def _user_command(args) -> int:
-    from . import problem_file, runs
+    from ..io import problem_file
+    from . import runs
     from .progress import SolveProgress
     try:
         if args.command == "init":
             if args.file.exists() and not args.force:
                 print(f"error: {args.file} exists (use --force to overwrite)", file=sys.stderr)
                 return 2
-            from .store import write_text
+            from ..io.store import write_text
             write_text(args.file, problem_file.EXAMPLE)  # temporary name, then rename: never through a link
             print(f"wrote {args.file}; run: ergodic-sddp solve {args.file}")
             return 0
@@ -173,7 +174,7 @@ def _user_command(args) -> int:
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
-            from .store import MANIFEST, folder_kind
+            from ..io.store import MANIFEST, folder_kind
             kind = folder_kind(args.dir)
             if (args.dir / "sweep.json").is_file():
                 from .sweep_plot import sweep_figure
@@ -230,7 +231,7 @@ def _main(argv=None) -> int:
     from . import sweep
     sweep.add_parser(sub)
     args = parser.parse_args(argv)
-    from .core.compile_cache import enable_compile_cache
+    from ..core.compile_cache import enable_compile_cache
     enable_compile_cache()  # compile once per machine (ERGODIC_SDDP_CACHE=off disables it)
     try:
         return _dispatch(parser, args)
@@ -240,7 +241,7 @@ def _main(argv=None) -> int:
 
 
 def _version() -> str:
-    from . import __version__
+    from .. import __version__
     return __version__
 
 

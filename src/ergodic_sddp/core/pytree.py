@@ -31,12 +31,7 @@ def pytree_dataclass(static: tuple[str, ...] = ()):
             return [getattr(obj, n) for n in data], tuple(getattr(obj, n) for n in static)
 
         def unflatten(aux, children):
-            obj = object.__new__(cls)
-            for n, v in zip(data, children):
-                object.__setattr__(obj, n, v)
-            for n, v in zip(static, aux):
-                object.__setattr__(obj, n, v)
-            return obj
+            return unchecked(cls, **dict(zip(data, children)), **dict(zip(static, aux)))
 
         jax.tree_util.register_pytree_node(cls, flatten, unflatten)
         return cls
@@ -44,6 +39,12 @@ def pytree_dataclass(static: tuple[str, ...] = ()):
     return wrap
 
 
-def replace(obj, **changes):
-    """A copy of a pytree dataclass with some fields changed (validation runs again)."""
-    return dataclasses.replace(obj, **changes)
+def unchecked(cls, **fields):
+    """An instance of the pytree dataclass ``cls`` with ``fields`` set, without ``__post_init__``.
+
+    For values that were validated already (JAX rebuilding an object from its leaves, a re-plan
+    built from a checked problem): their leaves may be tracers, which cannot be validated."""
+    obj = object.__new__(cls)
+    for name, value in fields.items():
+        object.__setattr__(obj, name, value)
+    return obj

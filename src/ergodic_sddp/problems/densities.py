@@ -10,8 +10,8 @@ import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 import numpy as np
 
-from ._checks import as_float_array, spd_matrix
-from ._pytree import pytree_dataclass
+from ..core.checks import as_float_array, spd_matrix
+from ..core.pytree import pytree_dataclass
 
 
 def _gaussian_pdf(points, mean, chol):

@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import as_float_array, choice
+from ..core.checks import as_float_array, choice
+from .feedback import acting_states, checked_gains
 
 
 class Policy:
@@ -37,16 +38,9 @@ class Policy:
     """
 
     def __init__(self, solution, problem, feedback: str = "states", feedback_states=None):
-        choice(feedback, "feedback", ("states", "full", "none"))
-        n, N = problem.state_dim, problem.horizon
-        K = np.asarray(solution.K, dtype=np.float64)
-        if K.shape[0] != N or K.shape[2] != n:
-            raise ValueError(f"solution: gains of shape {K.shape} do not fit the problem (horizon {N}, state {n})")
-        keep = {"none": (), "full": tuple(range(n))}.get(feedback)
-        if keep is None:
-            keep = tuple(problem.default_feedback_states if feedback_states is None else feedback_states)
-        if any(not 0 <= int(i) < n for i in keep):
-            raise ValueError(f"feedback_states: indices must be in [0, {n - 1}], got {keep}")
+        n = problem.state_dim
+        K = checked_gains(solution.K, problem, "solution")
+        keep = acting_states(problem, feedback, feedback_states)
         mask = np.zeros(n)
         mask[list(keep)] = 1.0
         self.problem, self.feedback_states = problem, keep
