@@ -25,6 +25,8 @@ def add_parser(sub):
     p.add_argument("--repeats", type=int, default=5, help="repetitions per timing (median, min-max; default 5)")
     p.add_argument("--solve-repeats", type=int, default=2, help="repetitions of the full solves (default 2)")
     p.add_argument("--skip-reproduce", action="store_true", help="do not time the full default reproduce")
+    p.add_argument("--peers", action="store_true",
+                   help="instead: our DDP against Crocoddyl's on Crocoddyl's unicycle (Crocoddyl: the extra 'peers')")
     p.add_argument("--sweep", nargs="?", const="examples/sweeps/noise_spread.toml", default=None, metavar="FILE",
                    help="instead: throughput of `ergodic-sddp sweep` on FILE (default: the example sweep)")
 
@@ -248,6 +250,8 @@ def main(args) -> int:
         return sweep_bench(args)
     import jax
     log = lambda m: print(m, flush=True)
+    if args.peers:
+        return _peers(args, log)
     info = {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "processor": platform.processor(),
             "cpus": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0])}
     log(f"machine: {info['machine']}, {info['cpus']} cpus, device {info['device']}")
@@ -285,5 +289,17 @@ def main(args) -> int:
     if args.json:
         from ..io.store import write_text
         write_text(args.json, json.dumps(result, indent=2))  # atomic: never half a file, never through a link
+        log(f"wrote {args.json}")
+    return 0
+
+
+def _peers(args, log) -> int:
+    from .peers import bench_peers
+    log("unicycle (Crocoddyl's ActionModelUnicycle), DDP, min of repeats after compilation")
+    result = {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "cpus": os.cpu_count(),
+              **bench_peers(args.repeats, log)}
+    if args.json:
+        from ..io.store import write_text
+        write_text(args.json, json.dumps(result, indent=2))
         log(f"wrote {args.json}")
     return 0

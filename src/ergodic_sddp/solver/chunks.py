@@ -20,6 +20,7 @@ from .results import Status
 
 CHUNK_SECONDS = 0.5  # target wall time of one compiled chunk: how long Ctrl-C may wait for its end
 SLOW_ITERATION = 5.0  # seconds per iteration from which a solve says how long one takes
+SPIN = 0.002  # seconds a wait yields before it sleeps
 SHORT_WAIT = 0.05  # expected seconds below which a wait blocks (a sleep would cost more than it saves)
 MAX_SHAPES = 16  # compiled solver shapes a process keeps (bound_compiled)
 
@@ -77,12 +78,16 @@ def _iterations_of_running(state):
 
 def wait(array, expected=None):
     """Block until ``array`` is computed. Expected to take over SHORT_WAIT seconds (or unknown,
-    None): in short sleeps, so that Python hears Ctrl-C while XLA works."""
+    None): checking in a loop, so that Python hears Ctrl-C while XLA works; the first SPIN
+    seconds only yield (a sleep on a busy machine lasts far longer than a small solve)."""
     if expected is not None and expected < SHORT_WAIT:
         array.block_until_ready()
         return
-    pause = 1e-4
+    began, pause = time.perf_counter(), 1e-3
     while not array.is_ready():
+        if time.perf_counter() - began < SPIN:
+            time.sleep(0)
+            continue
         time.sleep(pause)
         pause = min(2 * pause, 0.02)
 

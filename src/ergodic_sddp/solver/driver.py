@@ -51,8 +51,7 @@ def _check_controls(problem, u, functions=True):
     if not functions:
         return _clip_to_bounds(problem, u)
     try:
-        f = jax.eval_shape(problem.drift, x0, jnp.asarray(u[0]))
-        F = jax.eval_shape(problem.diffusion, x0, jnp.asarray(u[0]))
+        f, F = _function_shapes(problem, u.shape[1])
     except Exception as exc:  # user functions: report which one failed and with which shapes
         raise ValueError(f"drift/diffusion: evaluating at x of shape {x0.shape} and u of shape {u[0].shape} "
                          f"failed: {exc}") from exc
@@ -61,6 +60,29 @@ def _check_controls(problem, u, functions=True):
     if len(F.shape) != 2 or F.shape[0] != x0.shape[0]:
         raise ValueError(f"diffusion: F(x, u) must return shape ({x0.shape[0]}, m), got {F.shape}")
     return _clip_to_bounds(problem, u)
+
+
+_SHAPES: dict = {}  # problem structure -> (drift, diffusion) output shapes: tracing them costs ms a solve
+
+
+def _function_shapes(problem, p):
+    """Output shapes of the drift and diffusion at x0 and p inputs (kept per problem structure)."""
+    leaves, tree = jax.tree_util.tree_flatten(problem)
+    key = (tree, tuple((np.shape(a), np.result_type(a)) for a in leaves), p)
+    try:
+        return _SHAPES[key]
+    except (KeyError, TypeError):  # TypeError: a structure that cannot be a key is traced every time
+        pass
+    u0 = jnp.zeros(p)
+    shapes = (jax.eval_shape(problem.drift, problem.initial_state, u0),
+              jax.eval_shape(problem.diffusion, problem.initial_state, u0))
+    try:
+        if len(_SHAPES) >= 256:
+            _SHAPES.clear()
+        _SHAPES[key] = shapes
+    except TypeError:
+        pass
+    return shapes
 
 
 def _clip_to_bounds(problem, u):
