@@ -50,11 +50,7 @@ def _check_controls(problem, u, functions=True):
     x0 = problem.initial_state
     if not functions:
         return _clip_to_bounds(problem, u)
-    try:
-        f, F = _function_shapes(problem, u.shape[1])
-    except Exception as exc:  # user functions: report which one failed and with which shapes
-        raise ValueError(f"drift/diffusion: evaluating at x of shape {x0.shape} and u of shape {u[0].shape} "
-                         f"failed: {exc}") from exc
+    f, F = _function_shapes(problem, u.shape[1])
     if f.shape != x0.shape:
         raise ValueError(f"drift: f(x, u) must return shape {x0.shape} (the state), got {f.shape}")
     if len(F.shape) != 2 or F.shape[0] != x0.shape[0]:
@@ -68,14 +64,17 @@ _SHAPES: dict = {}  # problem structure -> (drift, diffusion) output shapes: tra
 def _function_shapes(problem, p):
     """Output shapes of the drift and diffusion at x0 and p inputs (kept per problem structure)."""
     leaves, tree = jax.tree_util.tree_flatten(problem)
-    key = (tree, tuple((np.shape(a), np.result_type(a)) for a in leaves), p)
+    key = (tree, tuple((np.shape(a), str(getattr(a, "dtype", type(a).__name__))) for a in leaves), p)
     try:
         return _SHAPES[key]
     except (KeyError, TypeError):  # TypeError: a structure that cannot be a key is traced every time
         pass
-    u0 = jnp.zeros(p)
-    shapes = (jax.eval_shape(problem.drift, problem.initial_state, u0),
-              jax.eval_shape(problem.diffusion, problem.initial_state, u0))
+    x0, u0 = problem.initial_state, jnp.zeros(p)
+    try:
+        shapes = (jax.eval_shape(problem.drift, x0, u0), jax.eval_shape(problem.diffusion, x0, u0))
+    except Exception as exc:  # user functions: report which one failed and with which shapes
+        raise ValueError(f"drift/diffusion: evaluating at x of shape {x0.shape} and u of shape {u0.shape} "
+                         f"failed: {exc}") from exc
     try:
         if len(_SHAPES) >= 256:
             _SHAPES.clear()
