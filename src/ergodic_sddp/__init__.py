@@ -27,6 +27,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from .core.compile_cache import enable_compile_cache  # noqa: E402
 from .problems import models  # noqa: E402
 from .problems.basis import FourierBasis  # noqa: E402
 from .problems.densities import Gaussian, GaussianMixture, GridDensity, Uniform  # noqa: E402
@@ -47,7 +48,7 @@ __version__ = "0.1.0"
 __all__ = [
     "BlockForm", "ControlProblem", "models", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
     "GridDensity", "IterationRecord", "Policy", "SearchResult", "Sensor", "SimulationResult", "Solution",
-    "SolveInterrupted", "SolverOptions", "Status", "StochasticSystem", "Uniform", "bearing_sensor", "ergodic_metric",
-    "load_solution", "range_detector", "receding_horizon", "rollout", "search", "simulate", "solve", "solve_many",
-    "team", "unicycle", "user_sensor",
+    "SolveInterrupted", "SolverOptions", "Status", "StochasticSystem", "Uniform", "bearing_sensor",
+    "enable_compile_cache", "ergodic_metric", "load_solution", "range_detector", "receding_horizon", "rollout",
+    "search", "simulate", "solve", "solve_many", "team", "unicycle", "user_sensor",
 ]

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.checks import choice, positive_int
+from ..core.compile_cache import enable_compile_cache
 from ..core.resources import check_iterations, check_seed
 from . import compare
 from ..problems.basis import NORMALIZATIONS, FourierBasis
@@ -368,7 +369,9 @@ def check_resources(config: StudyConfig, out: Path) -> None:
 
 def run_study(config: StudyConfig, out: Path, force: bool = False, progress: bool = True, figures: bool = True,
               log=print) -> dict:
-    """Run (or resume) the study in ``out``; returns the summary dictionary."""
+    """Run (or resume) the study in ``out``; returns the summary dictionary (with the persistent
+    compilation cache on, :mod:`~ergodic_sddp.core.compile_cache`)."""
+    enable_compile_cache()
     check_resources(config, out)
     with prepare_directory(out, config, force) as folder:
         return _run(folder, config, progress, figures, log)

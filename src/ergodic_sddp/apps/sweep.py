@@ -47,6 +47,7 @@ import numpy as np
 from ..core.resources import check_workers
 from ..io import sweep_file
 from ..io.store import Folder, StoreError, checked_path, npz_members, read_json
+from ..core.compile_cache import enable_compile_cache
 
 RESULT_COLUMNS = ("point", "status", "error", "converged", "iterations", "solve_seconds", "nominal_ergodic_cost",
                   "nominal_ergodic_metric", "nominal_cost", "expected_cost", "rollouts", "seed", "ergodic_cost_mean",
@@ -158,6 +159,7 @@ def solve_points(items: list, base_dir: str) -> list:
     Returns one result per point: {"key", "row", "arrays"}; a point that raises gets an error row
     instead, so a task never fails because of one point."""
     from ..io import problem_file
+    enable_compile_cache()  # in the worker process: its programs load from the machine's cache
     worker = _worker_name()
     results, loadeds, where = {}, [], {}
     for item in items:

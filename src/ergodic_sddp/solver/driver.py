@@ -1,7 +1,7 @@
 """S-DDP and DDP from Python: :func:`solve`, :func:`solve_many` and :func:`rollout`.
 
-The compiled loop (:mod:`~ergodic_sddp.solver.loop`) runs in chunks of CHUNK iterations from
-Python, carrying its state, so that Ctrl-C is heard between chunks: a KeyboardInterrupt raises
+The compiled loop (:mod:`~ergodic_sddp.solver.loop`) runs in timed chunks from Python
+(:mod:`~ergodic_sddp.solver.chunks`), carrying its state, so that Ctrl-C is heard: it raises
 :class:`SolveInterrupted`, which carries the partial :class:`Solution` (status
 ``Status.INTERRUPTED``, the last accepted nominal and its gains). The driver checks the inputs,
 turns the loop's final state into a :class:`Solution`, and batches problems for ``solve_many``.
@@ -16,13 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import loop
+from . import chunks, loop
 from ..core.checks import as_float_array, choice, require_float64
 from .options import SolverOptions, compile_settings
 from .results import NOTES, IterationRecord, Solution, SolveInterrupted, Status  # noqa: F401  (re-exported)
 
 STRATEGIES = ("auto", "vmap", "loop")
-CHUNK = 25  # iterations per compiled call: how long a Ctrl-C may wait
 
 
 def rollout(problem, u):
@@ -52,17 +51,38 @@ def _check_controls(problem, u, functions=True):
     x0 = problem.initial_state
     if not functions:
         return _clip_to_bounds(problem, u)
-    try:
-        f = jax.eval_shape(problem.drift, x0, jnp.asarray(u[0]))
-        F = jax.eval_shape(problem.diffusion, x0, jnp.asarray(u[0]))
-    except Exception as exc:  # user functions: report which one failed and with which shapes
-        raise ValueError(f"drift/diffusion: evaluating at x of shape {x0.shape} and u of shape {u[0].shape} "
-                         f"failed: {exc}") from exc
+    f, F = _function_shapes(problem, u.shape[1])
     if f.shape != x0.shape:
         raise ValueError(f"drift: f(x, u) must return shape {x0.shape} (the state), got {f.shape}")
     if len(F.shape) != 2 or F.shape[0] != x0.shape[0]:
         raise ValueError(f"diffusion: F(x, u) must return shape ({x0.shape[0]}, m), got {F.shape}")
     return _clip_to_bounds(problem, u)
+
+
+_SHAPES: dict = {}  # problem structure -> (drift, diffusion) output shapes: tracing them costs ms a solve
+
+
+def _function_shapes(problem, p):
+    """Output shapes of the drift and diffusion at x0 and p inputs (kept per problem structure)."""
+    leaves, tree = jax.tree_util.tree_flatten(problem)
+    key = (tree, tuple((np.shape(a), str(getattr(a, "dtype", type(a).__name__))) for a in leaves), p)
+    try:
+        return _SHAPES[key]
+    except (KeyError, TypeError):  # TypeError: a structure that cannot be a key is traced every time
+        pass
+    x0, u0 = problem.initial_state, jnp.zeros(p)
+    try:
+        shapes = (jax.eval_shape(problem.drift, x0, u0), jax.eval_shape(problem.diffusion, x0, u0))
+    except Exception as exc:  # user functions: report which one failed and with which shapes
+        raise ValueError(f"drift/diffusion: evaluating at x of shape {x0.shape} and u of shape {u0.shape} "
+                         f"failed: {exc}") from exc
+    try:
+        if len(_SHAPES) >= 256:
+            _SHAPES.clear()
+        _SHAPES[key] = shapes
+    except TypeError:
+        pass
+    return shapes
 
 
 def _clip_to_bounds(problem, u):
@@ -147,7 +167,10 @@ def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = 
 
     ``callback(record)`` receives an :class:`IterationRecord` after every iteration, accepted
     or not (``verbose=True`` prints one line per iteration). Ctrl-C raises
-    :class:`SolveInterrupted` carrying the partial solution (status INTERRUPTED).
+    :class:`SolveInterrupted` carrying the partial solution (status INTERRUPTED): the last
+    accepted iterate and its gains, once the iteration in progress ends (with a callback, the
+    iterate of the last record it received). When one iteration takes more than
+    ``chunks.SLOW_ITERATION`` seconds, the solve says so on stderr after the first one.
     Needs ``jax_enable_x64`` (a RuntimeError says so otherwise).
 
     Options: keyword arguments named as the fields of :class:`SolverOptions` (``max_iterations``,
@@ -156,28 +179,38 @@ def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = 
     """
     options = SolverOptions.build(options, settings)
     settings, program = compile_settings(options, method, structured=_structured_choice(problem, options.backward),
-                                         limited=_limited(problem), report=callback is not None or verbose)
+                                         limited=_limited(problem))
     u = _check_controls(problem, u_init)
+    chunks.bound_compiled()
     start = time.perf_counter()
-    with loop.reporting(_printer(callback, verbose)):
-        return _run(problem, jnp.asarray(u), settings, program, method, start)
+    return _run(problem, jnp.asarray(u), settings, program, method, start, _printer(callback, verbose))
 
 
-def _run(problem, u, settings, program, method, start):
-    """The compiled solve from Python, in chunks of CHUNK iterations (so that Ctrl-C is heard)."""
-    state = None
+def _run(problem, u, settings, program, method, start, report=None):
+    """The compiled solve from Python (:func:`chunks.drive`); ``report(record)`` gets every iteration."""
+    state = loop.start(problem, u, settings, program=program)
+    deliver = None if report is None else (lambda s, done, now: _deliver(report, s, done, now))
+    advance = lambda s, stop_at: loop.advance(problem, s, settings, stop_at, program=program)
     try:
-        state = loop.start(problem, u, settings, program=program)
-        while int(state.status) == Status.RUNNING:
-            state = loop.advance(problem, state, settings, state.iteration + CHUNK, program=program)
-    except KeyboardInterrupt:
-        if state is None:
-            raise
-        host = _to_numpy(state)
-        final = _to_numpy(loop.final_policy(problem, state, settings, program=program))
-        raise SolveInterrupted(_solution(host, final, settings, method, start, interrupted=True)) from None
+        state = chunks.drive(advance, state, deliver)
+    except chunks.Stopped as stop:
+        final = _to_numpy(loop.final_policy(problem, stop.state, settings, program=program))
+        raise SolveInterrupted(_solution(_to_numpy(stop.state), final, settings, method, start,
+                                         interrupted=True)) from None
     final = loop.final_policy(problem, state, settings, program=program)
+    try:
+        chunks.wait(final[1])
+    except KeyboardInterrupt:  # the solve is done: keep all of it
+        chunks.finish(final[1], 0.0)
+        raise SolveInterrupted(_solution(_to_numpy(state), _to_numpy(final), settings, method, start,
+                                         interrupted=True)) from None
     return _solution(_to_numpy(state), _to_numpy(final), settings, method, start)
+
+
+def _deliver(report, state, done, now):
+    """Records ``done + 1 .. now`` of the loop's history to ``report``."""
+    for record in loop.records(_to_numpy(state.history), now, first=done):
+        report(record)
 
 
 def _printer(callback, verbose):
@@ -230,8 +263,9 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     step costs 15x an unbatched one there, and the batch waits for its slowest member).
     Ctrl-C raises :class:`SolveInterrupted` whose ``.solutions`` holds one Solution per problem
     (status INTERRUPTED for those not finished; None for those not started by "loop"); it is
-    heard between compiled chunks of CHUNK iterations (with "vmap" on the CPU that can take
-    seconds), and during the very first compilation it is a plain KeyboardInterrupt.
+    heard at once and takes effect when the compiled chunk in progress ends (about
+    ``chunks.CHUNK_SECONDS``, or one iteration when an iteration takes longer); during the very
+    first compilation it is a plain KeyboardInterrupt.
     """
     choice(strategy, "strategy", STRATEGIES)
     if strategy == "auto":
@@ -240,12 +274,13 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     _check_batchable(problems)
     options = SolverOptions.build(options, settings)
     settings, program = compile_settings(options, method, structured=_structured_choice(problems[0], options.backward),
-                                         limited=_limited(problems[0]), report=False)
+                                         limited=_limited(problems[0]))
     u_inits = list(u_inits)
     if len(u_inits) != len(problems):
         raise ValueError(f"u_inits: need one initial guess per problem ({len(problems)}), got {len(u_inits)}")
     us = jnp.stack([jnp.asarray(_check_controls(p, u, functions=i == 0))
                     for i, (p, u) in enumerate(zip(problems, u_inits))])
+    chunks.bound_compiled()
     start = time.perf_counter()
     if strategy == "loop":
         sols = _solve_in_turn(problems, us, settings, program, method)
@@ -275,16 +310,11 @@ def _solve_batched(batch, us, settings, program, method, start):
         return [_solution(pick(host, i), pick(final, i), settings, method, start, interrupted=bool(interrupted[i]))
                 for i in range(us.shape[0])]
 
-    state = None
+    state = loop.start_many(batch, us, settings, program)
     try:
-        state, stop_at = loop.start_many(batch, us, settings, program), 0
-        while bool(np.any(np.asarray(state.status) == Status.RUNNING)):
-            stop_at += CHUNK
-            state = loop.advance_many(batch, state, settings, stop_at, program)
-    except KeyboardInterrupt:
-        if state is None:
-            raise
-        running = np.asarray(state.status) == Status.RUNNING
-        sols = solutions(state, running)
+        state = chunks.drive(lambda s, stop_at: loop.advance_many(batch, s, settings, stop_at, program), state)
+    except chunks.Stopped as stop:
+        running = np.asarray(stop.state.status) == Status.RUNNING
+        sols = solutions(stop.state, running)
         raise SolveInterrupted(next((s for s, r in zip(sols, running) if r), sols[0]), sols) from None
     return solutions(state, np.zeros(us.shape[0], bool))

@@ -94,7 +94,6 @@ class Program(NamedTuple):
     second_order: bool
     max_backtracks: int
     history_length: int
-    report: bool  # call the Python callback every iteration
     free_noise_hessian: bool = False  # S-DDP with control limits (backward.py)
 
 
@@ -108,8 +107,7 @@ def check_float64() -> None:
     require_float64("solve")
 
 
-def compile_settings(options: SolverOptions, method: str, *, structured: bool, limited: bool,
-                     report: bool) -> tuple[Settings, Program]:
+def compile_settings(options: SolverOptions, method: str, *, structured: bool, limited: bool) -> tuple[Settings, Program]:
     """The traced numbers and the static program shape of a solve with ``options``."""
     choice(method, "method", METHODS)
     check_float64()
@@ -121,5 +119,5 @@ def compile_settings(options: SolverOptions, method: str, *, structured: bool, l
                         mu_max=float(o.mu_max))
     program = Program(structured=bool(structured), second_order=bool(o.second_order),
                       max_backtracks=int(o.max_backtracks), history_length=history_length(o.max_iterations),
-                      report=bool(report), free_noise_hessian=bool(limited) and method == "sddp")
+                      free_noise_hessian=bool(limited) and method == "sddp")
     return settings, program
