@@ -15,11 +15,14 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# Two worker processes (pytest-xdist), each test file whole on one of them (module fixtures stay shared).
+PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(PYTEST)
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -q -m "slow or not slow"
+	$(PYTEST) -m "slow or not slow"
 
 reproduce: $(STAMP)
 	$(BIN)/ergodic-sddp reproduce

@@ -7,14 +7,70 @@ import pytest  # noqa: E402
 
 import ergodic_sddp  # noqa: E402,F401  (enables float64 before any test builds arrays)
 
+# Clear JAX's compiled programs once the process holds this many memory maps (half of Linux's
+# default vm.max_map_count = 65530). XLA's CPU backend maps about 950 regions per compiled solver
+# (measured: 428 -> 4510 maps after four solver shapes, 641 after jax.clear_caches()); past the
+# limit XLA's compiler crashes (SIGSEGV or abort). Clearing only near the limit, not after every
+# module, lets modules that solve problems of the same shape share one compilation.
+MAP_BUDGET = 32_000
 
-@pytest.fixture(autouse=True, scope="module")
-def _release_compiled_programs():
-    """Drop JAX's compiled programs after each test module.
 
-    XLA's CPU backend maps about 950 memory regions per compiled solver (measured: 428 -> 4510
-    maps after four solver shapes, 641 after jax.clear_caches()), and Linux refuses new maps past
-    vm.max_map_count = 65530: the suite, one process compiling a few hundred programs, then
-    crashed inside XLA's compiler (SIGSEGV or abort, in tests/test_sweep.py's serial fixture)."""
+def _memory_maps() -> int:
+    """Memory regions mapped by this process (0 where /proc is absent: no such limit there)."""
+    try:
+        with open("/proc/self/maps", "rb") as maps:
+            return maps.read().count(b"\n")
+    except OSError:
+        return 0
+
+
+@pytest.fixture(autouse=True)
+def _release_compiled_programs_near_the_map_limit():
     yield
-    jax.clear_caches()
+    if _memory_maps() > MAP_BUDGET:
+        jax.clear_caches()
+
+
+# --- where the suite's time goes: XLA compilation per test -------------------------------
+# Compiling dominates the suite (a solver shape compiles for seconds, then solves in milliseconds),
+# so the summary lists the tests that compiled longest beside pytest's --durations.
+_COMPILE_EVENTS = ("/jax/core/compile/backend_compile_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                   "/jax/core/compile/jaxpr_trace_duration")
+_compiling = {"seconds": 0.0, "programs": 0}
+
+
+def _on_duration(event, duration, **_):
+    if event in _COMPILE_EVENTS:
+        _compiling["seconds"] += duration
+        _compiling["programs"] += event == _COMPILE_EVENTS[0]
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
+_compile_start = pytest.StashKey[dict]()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_setup(item):
+    item.stash[_compile_start] = dict(_compiling)
+    yield
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_teardown(item):
+    yield
+    start = item.stash[_compile_start]
+    item.user_properties.append(("compile", (_compiling["seconds"] - start["seconds"],
+                                             _compiling["programs"] - start["programs"])))
+
+
+def pytest_terminal_summary(terminalreporter):
+    rows = [(dict(r.user_properties).get("compile"), r.nodeid) for r in terminalreporter.stats.get("", [])
+            + terminalreporter.stats.get("passed", []) if r.when == "teardown"]
+    rows = sorted(((c, n) for c, n in rows if c), reverse=True)
+    if not rows:
+        return
+    total = sum(c[0] for c, _ in rows)
+    terminalreporter.write_sep("=", f"JAX compilation: {total:.0f} s in {sum(c[1] for c, _ in rows)} programs "
+                                    "(tests that compiled longest; fixtures count in their first test)")
+    for (seconds, programs), nodeid in rows[:15]:
+        terminalreporter.write_line(f"{seconds:8.2f}s {programs:4d} programs  {nodeid}")

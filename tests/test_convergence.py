@@ -47,11 +47,24 @@ def test_converged_means_small_gradient(mu_init):
         assert not sol.status.startswith("converged")
 
 
+def _integrator(x, u):
+    return u
+
+
+def _double_well(x, u, t):
+    return x @ x + 5.0 * jnp.sum((u**2 - 1.0) ** 2)
+
+
+def _squared(x):
+    return x @ x
+
+
 def nonconvex_problem():
-    """x' = u with the double-well input cost (u^2 - 1)^2: Q_uu < 0 at u = 0."""
-    system = es.StochasticSystem(drift=lambda x, u: u)
-    return es.ControlProblem(system=system, running_cost=lambda x, u, t: x @ x + 5.0 * jnp.sum((u**2 - 1.0) ** 2),
-                             terminal_cost=lambda x: x @ x, x0=[0.5], dt=0.1, horizon=10)
+    """x' = u with the double-well input cost (u^2 - 1)^2: Q_uu < 0 at u = 0 (module-level
+    functions, so that every solve of it reuses one compilation)."""
+    system = es.StochasticSystem(drift=_integrator)
+    return es.ControlProblem(system=system, running_cost=_double_well, terminal_cost=_squared, x0=[0.5], dt=0.1,
+                             horizon=10)
 
 
 def test_indefinite_start_is_rejected_then_converges():

@@ -4,6 +4,8 @@ problem with state- and control-dependent noise F_i = C_i x + D_i u + g_i.
 The Riccati recursion below is written from the formulas of the expectation of a
 quadratic value under the discretized dynamics, independently of the solver code.
 """
+import functools
+
 import numpy as np
 import jax.numpy as jnp
 import pytest
@@ -27,15 +29,26 @@ qf = np.array([0.0, 0.3, 0.0])
 X0 = np.array([1.0, -0.5, 0.3])
 
 
+def _drift(x, u):
+    return jnp.asarray(Ac) @ x + jnp.asarray(Bc) @ u + jnp.asarray(cc)
+
+
+def _running(x, u, t):
+    return 0.5 * x @ Q @ x + 0.5 * u @ R @ u + qlin @ x
+
+
+def _terminal(x):
+    return 0.5 * x @ Qf @ x + qf @ x
+
+
+@functools.lru_cache(maxsize=None)
 def make_problem(mult=1.0):
-    """``mult`` scales the state- and control-dependent noise (C_i, D_i)."""
-    drift = lambda x, u: jnp.asarray(Ac) @ x + jnp.asarray(Bc) @ u + jnp.asarray(cc)
+    """``mult`` scales the state- and control-dependent noise (C_i, D_i). One object per ``mult``:
+    the functions are static fields of the problem, so every solve of it reuses one compilation."""
     diffusion = lambda x, u: (mult * jnp.einsum("inm,m->ni", C, x) + mult * jnp.einsum("inp,p->ni", D, u)
                               + jnp.asarray(g).T)
-    system = es.StochasticSystem(drift=drift, diffusion=diffusion)
-    running = lambda x, u, t: 0.5 * x @ Q @ x + 0.5 * u @ R @ u + qlin @ x
-    terminal = lambda x: 0.5 * x @ Qf @ x + qf @ x
-    return es.ControlProblem(system=system, running_cost=running, terminal_cost=terminal, x0=X0, dt=DT, horizon=N)
+    system = es.StochasticSystem(drift=_drift, diffusion=diffusion)
+    return es.ControlProblem(system=system, running_cost=_running, terminal_cost=_terminal, x0=X0, dt=DT, horizon=N)
 
 
 def riccati(noise: bool):

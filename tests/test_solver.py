@@ -47,14 +47,19 @@ def test_ergodic_augmentation_derivatives_match_finite_differences():
     assert abs(grad[0]) > 0.1  # the penalty acts
 
 
+# compiled: the dense second-order pass runs op by op for minutes in eager mode
+STRUCTURED = jax.jit(backward.structured_backward, static_argnums=(5,))
+DENSE = jax.jit(backward.dense_backward, static_argnums=(5,))
+
+
 @pytest.mark.parametrize("normalization", ["orthonormal", "area"])
 @pytest.mark.parametrize("second_order", [False, True])
 def test_structured_backward_equals_dense(second_order, normalization):
     prob = paper_problem(sigma=0.5, horizon=60, dt=0.05, K=4, normalization=normalization)
     xs, _ = es.rollout(prob, paper_guess(60) + 0.3)
     xs, us = jnp.asarray(xs), jnp.asarray(paper_guess(60) + 0.3)
-    fast = backward.structured_backward(prob, xs, us, 1e-4, 1.0, second_order)
-    slow = backward.dense_backward(prob, xs, us, 1e-4, 1.0, second_order)
+    fast = STRUCTURED(prob, xs, us, 1e-4, 1.0, second_order)
+    slow = DENSE(prob, xs, us, 1e-4, 1.0, second_order)
     for a, b in ((fast.K, slow.K), (fast.k, slow.k), (fast.value_gradient, slow.value_gradient)):
         assert np.max(np.abs(a - b)) / np.max(np.abs(b)) < 1e-9
     a, b = np.asarray(fast.noise_hessian), np.asarray(slow.noise_hessian[:, :4, :4])
@@ -62,10 +67,17 @@ def test_structured_backward_equals_dense(second_order, normalization):
     assert float(fast.descent) == pytest.approx(float(slow.descent), rel=1e-9)
 
 
-@pytest.fixture(scope="module")
-def paper_solutions():
-    prob = paper_problem(sigma=0.3)
-    return prob, {m: es.solve(prob, paper_guess(), method=m, max_iterations=1500) for m in ("ddp", "sddp")}
+# The paper problem (N = 1000, K = 8: minutes to compile and solve) is marked slow; its fast twin,
+# the same tests on the problem at N = 200, K = 4 (the shape other modules compile too), fails on
+# the same bugs: no convergence, leaving the domain, an accepted step that raises the merit, a
+# nominal that is not the rollout of its controls, S-DDP not accounting for the noise.
+# (max_iterations <= 1024 keeps the history size, so the twin reuses the other modules' compilation.)
+@pytest.fixture(scope="module", params=[pytest.param((1000, 0.01, 8, 1500), id="paper", marks=pytest.mark.slow),
+                                        pytest.param((200, 0.05, 4, 1000), id="small")])
+def paper_solutions(request):
+    horizon, dt, K, iterations = request.param
+    prob = paper_problem(sigma=0.3, horizon=horizon, dt=dt, K=K)
+    return prob, {m: es.solve(prob, paper_guess(horizon), method=m, max_iterations=iterations) for m in ("ddp", "sddp")}
 
 
 @pytest.mark.parametrize("method", ["ddp", "sddp"])
@@ -74,7 +86,8 @@ def test_paper_problem_converges_inside_domain(paper_solutions, method):
     sol = sols[method]
     assert sol.converged, sol.status
     assert np.all(sol.x[:, :2] > -0.05) and np.all(sol.x[:, :2] < 10.05)
-    assert sol.x.shape == (1001, 85) and sol.u.shape == (1000, 2) and sol.K.shape == (1000, 2, 85)
+    N, n = prob.horizon, 4 + (prob.basis.K + 1) ** 2
+    assert sol.x.shape == (N + 1, n) and sol.u.shape == (N, 2) and sol.K.shape == (N, 2, n)
     # each accepted iteration lowers the merit (both evaluated with the same V_xx)
     accepted = [r for r in sol.history if r.accepted]
     assert accepted and all(r.merit < r.merit_before for r in accepted)
