@@ -31,6 +31,14 @@ def _release_compiled_programs_near_the_map_limit():
         jax.clear_caches()
 
 
+@pytest.fixture()
+def no_figures(monkeypatch):
+    """``reproduce`` without drawing Figs. 2-6 (most of a small study's time once compiled), for the
+    tests of cells, seeds, resumption and temporary files; tests/test_study.py checks the figures."""
+    from ergodic_sddp.apps import plots
+    monkeypatch.setattr(plots, "study_figures", lambda *args, **kwargs: [])
+
+
 # --- where the suite's time goes: XLA compilation per test -------------------------------
 # Compiling dominates the suite (a solver shape compiles for seconds, then solves in milliseconds),
 # so the summary lists the tests that compiled longest beside pytest's --durations.

@@ -202,11 +202,16 @@ def test_basis_cannot_tell_mirror_images(x, y):
         np.testing.assert_allclose(b.evaluate(q), G, atol=1e-9)
 
 
+# three trajectory lengths: every other length compiles the metric's operations anew (seconds each)
 @settings(max_examples=25, deadline=None)
-@given(st.lists(st.tuples(st.floats(0, 10), st.floats(0, 10)), min_size=1, max_size=30))
+@given(st.sampled_from([1, 2, 30]).flatmap(
+    lambda n: st.lists(st.tuples(st.floats(0, 10), st.floats(0, 10)), min_size=n, max_size=n)))
 def test_metric_nonnegative(points):
-    b = es.FourierBasis([10.0, 10.0], 4)
-    assert es.ergodic_metric(np.array(points), b, es.Gaussian([5, 5], np.eye(2))) >= 0.0
+    assert es.ergodic_metric(np.array(points), NONNEGATIVE_BASIS, NONNEGATIVE_PHI) >= 0.0
+
+
+NONNEGATIVE_BASIS = es.FourierBasis([10.0, 10.0], 4)
+NONNEGATIVE_PHI = NONNEGATIVE_BASIS.coefficients(es.Gaussian([5, 5], np.eye(2)))  # once: a quadrature
 
 
 @pytest.mark.parametrize("normalization", NORMALIZATIONS)

@@ -32,6 +32,9 @@ def brute_force_box_qp(H, g, lo, hi):
     return best
 
 
+BOX_QP = jax.jit(box_qp)  # one compilation per size p; op by op it takes about a second per example
+
+
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 10**6), p=st.integers(1, 3))
 def test_box_qp_matches_enumeration(seed, p):
@@ -41,7 +44,7 @@ def test_box_qp_matches_enumeration(seed, p):
     g = 3 * rng.standard_normal(p)
     lo = -rng.uniform(0.1, 2.0, p)
     hi = rng.uniform(0.1, 2.0, p)
-    x, free = box_qp(jnp.asarray(H), jnp.asarray(g), jnp.asarray(lo), jnp.asarray(hi), jnp.zeros(p))
+    x, free = BOX_QP(jnp.asarray(H), jnp.asarray(g), jnp.asarray(lo), jnp.asarray(hi), jnp.zeros(p))
     ref = brute_force_box_qp(H, g, lo, hi)
     f = lambda v: 0.5 * v @ H @ v + g @ v
     assert f(np.asarray(x)) <= f(ref) + 1e-9 * (1 + abs(f(ref)))

@@ -19,15 +19,21 @@ def central_jacobian(f, x, eps=1e-6):
     return np.stack(cols, axis=-1)
 
 
+def assert_jacobians_match_finite_differences(fn, x, u):
+    """Autodiff Jacobians of fn(x, u) against central differences (both compiled: op by op, the
+    2 (n + p) evaluations took minutes)."""
+    f = jax.jit(fn)
+    Jx, Ju = jax.jit(jax.jacfwd(fn, argnums=(0, 1)))(jnp.asarray(x), jnp.asarray(u))
+    np.testing.assert_allclose(Jx, central_jacobian(lambda y: f(jnp.asarray(y), jnp.asarray(u)), x), atol=1e-8)
+    np.testing.assert_allclose(Ju, central_jacobian(lambda v: f(jnp.asarray(x), jnp.asarray(v)), u), atol=1e-8)
+
+
 @pytest.mark.parametrize("sigma", [0.0, 0.4])
 def test_unicycle_derivatives_match_finite_differences(sigma):
     sys_ = es.unicycle(sigma)
     x, u = np.array([3.0, 4.0, 1.3, 0.7]), np.array([0.2, -0.4])
     for fn in (sys_.drift, sys_.diffusion_matrix):
-        Jx = jax.jacfwd(fn, argnums=0)(jnp.asarray(x), jnp.asarray(u))
-        Ju = jax.jacfwd(fn, argnums=1)(jnp.asarray(x), jnp.asarray(u))
-        np.testing.assert_allclose(Jx, central_jacobian(lambda y: fn(jnp.asarray(y), jnp.asarray(u)), x), atol=1e-8)
-        np.testing.assert_allclose(Ju, central_jacobian(lambda v: fn(jnp.asarray(x), jnp.asarray(v)), u), atol=1e-8)
+        assert_jacobians_match_finite_differences(fn, x, u)
 
 
 def test_ergodic_augmentation_derivatives_match_finite_differences():
@@ -35,14 +41,16 @@ def test_ergodic_augmentation_derivatives_match_finite_differences():
     rng = np.random.default_rng(1)
     s = np.concatenate([[4.2, 6.1, 0.8, 0.3], 0.05 * rng.standard_normal(prob.basis.size)])
     u = np.array([0.1, 0.2])
-    A = jax.jacfwd(prob.step_mean, argnums=0)(jnp.asarray(s), jnp.asarray(u))
-    A_fd = central_jacobian(lambda y: prob.step_mean(jnp.asarray(y), jnp.asarray(u)), s)
+    A = jax.jit(jax.jacfwd(prob.step_mean, argnums=0))(jnp.asarray(s), jnp.asarray(u))  # compiled, as below
+    step = jax.jit(prob.step_mean)
+    A_fd = central_jacobian(lambda y: step(jnp.asarray(y), jnp.asarray(u)), s)
     np.testing.assert_allclose(A, A_fd, atol=1e-8)
     # stage cost gradient, including the boundary penalty outside the domain
     s_out = s.copy()
     s_out[0] = -0.7
-    grad = jax.grad(prob.stage_cost)(jnp.asarray(s_out), jnp.asarray(u), 0)
-    grad_fd = central_jacobian(lambda y: np.array(prob.stage_cost(jnp.asarray(y), jnp.asarray(u), 0)), s_out)
+    grad = jax.jit(jax.grad(prob.stage_cost))(jnp.asarray(s_out), jnp.asarray(u), 0)
+    cost = jax.jit(prob.stage_cost)
+    grad_fd = central_jacobian(lambda y: np.array(cost(jnp.asarray(y), jnp.asarray(u), 0)), s_out)
     np.testing.assert_allclose(grad, grad_fd, atol=1e-7)
     assert abs(grad[0]) > 0.1  # the penalty acts
 
@@ -77,7 +85,8 @@ def test_structured_backward_equals_dense(second_order, normalization):
 def paper_solutions(request):
     horizon, dt, K, iterations = request.param
     prob = paper_problem(sigma=0.3, horizon=horizon, dt=dt, K=K)
-    return prob, {m: es.solve(prob, paper_guess(horizon), method=m, max_iterations=iterations) for m in ("ddp", "sddp")}
+    return prob, {m: es.solve(prob, paper_guess(horizon), method=m, max_iterations=iterations)
+                  for m in ("ddp", "sddp")}
 
 
 @pytest.mark.parametrize("method", ["ddp", "sddp"])
@@ -124,8 +133,8 @@ def test_failure_is_reported_not_nan():
 
 
 def test_max_iterations_status():
-    prob = paper_problem(sigma=0.3, horizon=100, dt=0.1, K=3)
-    sol = es.solve(prob, paper_guess(100), max_iterations=2)
+    prob = paper_problem(sigma=0.3, horizon=200, dt=0.05, K=4)   # the shape of the small paper problem above
+    sol = es.solve(prob, paper_guess(200), max_iterations=2)
     assert not sol.converged and "max_iterations" in sol.status and sol.iterations == 2
     assert np.all(np.isfinite(sol.K))
 
@@ -140,7 +149,4 @@ def test_builtin_model_derivatives_match_finite_differences(make, n, p):
     rng = np.random.default_rng(0)
     x, u = rng.standard_normal(n), rng.standard_normal(p)
     for fn in (sys_.drift, sys_.diffusion_matrix):
-        Jx = jax.jacfwd(fn, argnums=0)(jnp.asarray(x), jnp.asarray(u))
-        Ju = jax.jacfwd(fn, argnums=1)(jnp.asarray(x), jnp.asarray(u))
-        np.testing.assert_allclose(Jx, central_jacobian(lambda y: fn(jnp.asarray(y), jnp.asarray(u)), x), atol=1e-8)
-        np.testing.assert_allclose(Ju, central_jacobian(lambda v: fn(jnp.asarray(x), jnp.asarray(v)), u), atol=1e-8)
+        assert_jacobians_match_finite_differences(fn, x, u)

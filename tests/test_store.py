@@ -192,7 +192,7 @@ def test_failed_solve_keeps_the_previous_result_set(problem, tmp_path, monkeypat
 
 
 # --- 5: cells keyed by what produced them; one process at a time ------------------------
-def test_deleted_config_does_not_reuse_cells_of_another_seed(study, tmp_path):
+def test_deleted_config_does_not_reuse_cells_of_another_seed(study, tmp_path, no_figures):
     import shutil
     reused = tmp_path / "reused"
     shutil.copytree(study, reused)
@@ -208,7 +208,7 @@ def test_deleted_config_does_not_reuse_cells_of_another_seed(study, tmp_path):
     assert [(c["metric"], c["cost"]) for c in a] == [(c["metric"], c["cost"]) for c in b]
 
 
-def test_close_sigmas_get_their_own_cells(tmp_path):
+def test_close_sigmas_get_their_own_cells(tmp_path, no_figures):
     out = tmp_path / "close"
     assert main(["reproduce", "--out", str(out), "--sigmas", "0.3,0.30001", *TINY]) == 0
     cells = json.loads((out / "summary.json").read_text())["cells"]
@@ -226,7 +226,7 @@ def test_second_process_on_a_store_is_refused(tmp_path, capsys):
     assert "in use by another" in one_line_error(capsys)
 
 
-def test_start_keeps_temporary_files_of_a_live_run(study, tmp_path):
+def test_start_keeps_temporary_files_of_a_live_run(study, tmp_path, no_figures):
     import shutil
     out = tmp_path / "live"
     shutil.copytree(study, out)

@@ -95,7 +95,7 @@ def test_paper_comparison_and_unconditional_statistics(finished):
     assert comp[0.0]["paired"]["metric"]["mean"] == 0.0
 
 
-def test_adding_a_sigma_leaves_the_noise_of_the_others(finished, tmp_path):
+def test_adding_a_sigma_leaves_the_noise_of_the_others(finished, tmp_path, no_figures):
     """Seeds are keyed by the value of sigma: 0.5 alone (first place) sees the noise it saw second in 0,0.5."""
     out = tmp_path / "alone"
     assert main(["reproduce", "--out", str(out), "--sigmas", "0.5", *SMALL]) == 0
@@ -109,7 +109,7 @@ def test_different_configuration_is_refused(finished, capsys):
     assert "different configuration" in capsys.readouterr().err
 
 
-def test_sigkill_then_resume_gives_identical_results(tmp_path):
+def test_sigkill_then_resume_gives_identical_results(tmp_path, no_figures):
     args = ["--sigmas", "0,0.3,0.6", *SMALL]
     killed = tmp_path / "killed"
     proc = cli("reproduce", "--out", str(killed), *args)
@@ -135,9 +135,11 @@ def test_sigkill_then_resume_gives_identical_results(tmp_path):
     assert not list(killed.rglob("*tmp*"))  # no half-written file is left behind
 
 
-def test_help_explains_options():
-    out = subprocess.run([sys.executable, "-m", "ergodic_sddp.apps.cli", "reproduce", "--help"], capture_output=True,
-                         text=True).stdout
+def test_help_explains_options(capsys):
+    # in this process: the module entry point itself runs in the SIGKILL test above
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--help"])
+    out = capsys.readouterr().out
     for flag in ("--out", "--rollouts", "--sigmas", "--seed", "--dt", "--quick", "--substeps", "--boundary",
                  "--weights", "--normalization", "--density-std", "--density-var", "--noise", "--force"):
         assert flag in out
