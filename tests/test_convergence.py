@@ -30,7 +30,8 @@ def open_loop_gradient(problem, u):
             return problem.step_mean(x, uk), problem.stage_cost(x, uk, k)
         xN, c = jax.lax.scan(step, problem.initial_state, (v, jnp.arange(problem.horizon)))
         return jnp.sum(c) + problem.final_cost(xN)
-    return np.asarray(jax.grad(cost)(jnp.asarray(u))), float(cost(jnp.asarray(u)))
+    value, grad = jax.jit(jax.value_and_grad(cost))(jnp.asarray(u))
+    return np.asarray(grad), float(value)
 
 
 @pytest.mark.parametrize("mu_init", [0.0, 1e4])
