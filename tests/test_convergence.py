@@ -30,7 +30,8 @@ def open_loop_gradient(problem, u):
             return problem.step_mean(x, uk), problem.stage_cost(x, uk, k)
         xN, c = jax.lax.scan(step, problem.initial_state, (v, jnp.arange(problem.horizon)))
         return jnp.sum(c) + problem.final_cost(xN)
-    return np.asarray(jax.grad(cost)(jnp.asarray(u))), float(cost(jnp.asarray(u)))
+    value, grad = jax.jit(jax.value_and_grad(cost))(jnp.asarray(u))
+    return np.asarray(grad), float(value)
 
 
 @pytest.mark.parametrize("mu_init", [0.0, 1e4])
@@ -47,11 +48,24 @@ def test_converged_means_small_gradient(mu_init):
         assert not sol.status.startswith("converged")
 
 
+def _integrator(x, u):
+    return u
+
+
+def _double_well(x, u, t):
+    return x @ x + 5.0 * jnp.sum((u**2 - 1.0) ** 2)
+
+
+def _squared(x):
+    return x @ x
+
+
 def nonconvex_problem():
-    """x' = u with the double-well input cost (u^2 - 1)^2: Q_uu < 0 at u = 0."""
-    system = es.StochasticSystem(drift=lambda x, u: u)
-    return es.ControlProblem(system=system, running_cost=lambda x, u, t: x @ x + 5.0 * jnp.sum((u**2 - 1.0) ** 2),
-                             terminal_cost=lambda x: x @ x, x0=[0.5], dt=0.1, horizon=10)
+    """x' = u with the double-well input cost (u^2 - 1)^2: Q_uu < 0 at u = 0 (module-level
+    functions, so that every solve of it reuses one compilation)."""
+    system = es.StochasticSystem(drift=_integrator)
+    return es.ControlProblem(system=system, running_cost=_double_well, terminal_cost=_squared, x0=[0.5], dt=0.1,
+                             horizon=10)
 
 
 def test_indefinite_start_is_rejected_then_converges():

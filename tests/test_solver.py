@@ -19,15 +19,21 @@ def central_jacobian(f, x, eps=1e-6):
     return np.stack(cols, axis=-1)
 
 
+def assert_jacobians_match_finite_differences(fn, x, u):
+    """Autodiff Jacobians of fn(x, u) against central differences (both compiled: op by op, the
+    2 (n + p) evaluations took minutes)."""
+    f = jax.jit(fn)
+    Jx, Ju = jax.jit(jax.jacfwd(fn, argnums=(0, 1)))(jnp.asarray(x), jnp.asarray(u))
+    np.testing.assert_allclose(Jx, central_jacobian(lambda y: f(jnp.asarray(y), jnp.asarray(u)), x), atol=1e-8)
+    np.testing.assert_allclose(Ju, central_jacobian(lambda v: f(jnp.asarray(x), jnp.asarray(v)), u), atol=1e-8)
+
+
 @pytest.mark.parametrize("sigma", [0.0, 0.4])
 def test_unicycle_derivatives_match_finite_differences(sigma):
     sys_ = es.unicycle(sigma)
     x, u = np.array([3.0, 4.0, 1.3, 0.7]), np.array([0.2, -0.4])
     for fn in (sys_.drift, sys_.diffusion_matrix):
-        Jx = jax.jacfwd(fn, argnums=0)(jnp.asarray(x), jnp.asarray(u))
-        Ju = jax.jacfwd(fn, argnums=1)(jnp.asarray(x), jnp.asarray(u))
-        np.testing.assert_allclose(Jx, central_jacobian(lambda y: fn(jnp.asarray(y), jnp.asarray(u)), x), atol=1e-8)
-        np.testing.assert_allclose(Ju, central_jacobian(lambda v: fn(jnp.asarray(x), jnp.asarray(v)), u), atol=1e-8)
+        assert_jacobians_match_finite_differences(fn, x, u)
 
 
 def test_ergodic_augmentation_derivatives_match_finite_differences():
@@ -35,16 +41,23 @@ def test_ergodic_augmentation_derivatives_match_finite_differences():
     rng = np.random.default_rng(1)
     s = np.concatenate([[4.2, 6.1, 0.8, 0.3], 0.05 * rng.standard_normal(prob.basis.size)])
     u = np.array([0.1, 0.2])
-    A = jax.jacfwd(prob.step_mean, argnums=0)(jnp.asarray(s), jnp.asarray(u))
-    A_fd = central_jacobian(lambda y: prob.step_mean(jnp.asarray(y), jnp.asarray(u)), s)
+    A = jax.jit(jax.jacfwd(prob.step_mean, argnums=0))(jnp.asarray(s), jnp.asarray(u))  # compiled, as below
+    step = jax.jit(prob.step_mean)
+    A_fd = central_jacobian(lambda y: step(jnp.asarray(y), jnp.asarray(u)), s)
     np.testing.assert_allclose(A, A_fd, atol=1e-8)
     # stage cost gradient, including the boundary penalty outside the domain
     s_out = s.copy()
     s_out[0] = -0.7
-    grad = jax.grad(prob.stage_cost)(jnp.asarray(s_out), jnp.asarray(u), 0)
-    grad_fd = central_jacobian(lambda y: np.array(prob.stage_cost(jnp.asarray(y), jnp.asarray(u), 0)), s_out)
+    grad = jax.jit(jax.grad(prob.stage_cost))(jnp.asarray(s_out), jnp.asarray(u), 0)
+    cost = jax.jit(prob.stage_cost)
+    grad_fd = central_jacobian(lambda y: np.array(cost(jnp.asarray(y), jnp.asarray(u), 0)), s_out)
     np.testing.assert_allclose(grad, grad_fd, atol=1e-7)
     assert abs(grad[0]) > 0.1  # the penalty acts
+
+
+# compiled: the dense second-order pass runs op by op for minutes in eager mode
+STRUCTURED = jax.jit(backward.structured_backward, static_argnums=(5,))
+DENSE = jax.jit(backward.dense_backward, static_argnums=(5,))
 
 
 @pytest.mark.parametrize("normalization", ["orthonormal", "area"])
@@ -53,8 +66,8 @@ def test_structured_backward_equals_dense(second_order, normalization):
     prob = paper_problem(sigma=0.5, horizon=60, dt=0.05, K=4, normalization=normalization)
     xs, _ = es.rollout(prob, paper_guess(60) + 0.3)
     xs, us = jnp.asarray(xs), jnp.asarray(paper_guess(60) + 0.3)
-    fast = backward.structured_backward(prob, xs, us, 1e-4, 1.0, second_order)
-    slow = backward.dense_backward(prob, xs, us, 1e-4, 1.0, second_order)
+    fast = STRUCTURED(prob, xs, us, 1e-4, 1.0, second_order)
+    slow = DENSE(prob, xs, us, 1e-4, 1.0, second_order)
     for a, b in ((fast.K, slow.K), (fast.k, slow.k), (fast.value_gradient, slow.value_gradient)):
         assert np.max(np.abs(a - b)) / np.max(np.abs(b)) < 1e-9
     a, b = np.asarray(fast.noise_hessian), np.asarray(slow.noise_hessian[:, :4, :4])
@@ -62,10 +75,18 @@ def test_structured_backward_equals_dense(second_order, normalization):
     assert float(fast.descent) == pytest.approx(float(slow.descent), rel=1e-9)
 
 
-@pytest.fixture(scope="module")
-def paper_solutions():
-    prob = paper_problem(sigma=0.3)
-    return prob, {m: es.solve(prob, paper_guess(), method=m, max_iterations=1500) for m in ("ddp", "sddp")}
+# The paper problem (N = 1000, K = 8: minutes to compile and solve) is marked slow; its fast twin,
+# the same tests on the problem at N = 200, K = 4 (the shape other modules compile too), fails on
+# the same bugs: no convergence, leaving the domain, an accepted step that raises the merit, a
+# nominal that is not the rollout of its controls, S-DDP not accounting for the noise.
+# (max_iterations <= 1024 keeps the history size, so the twin reuses the other modules' compilation.)
+@pytest.fixture(scope="module", params=[pytest.param((1000, 0.01, 8, 1500), id="paper", marks=pytest.mark.slow),
+                                        pytest.param((200, 0.05, 4, 1000), id="small")])
+def paper_solutions(request):
+    horizon, dt, K, iterations = request.param
+    prob = paper_problem(sigma=0.3, horizon=horizon, dt=dt, K=K)
+    return prob, {m: es.solve(prob, paper_guess(horizon), method=m, max_iterations=iterations)
+                  for m in ("ddp", "sddp")}
 
 
 @pytest.mark.parametrize("method", ["ddp", "sddp"])
@@ -74,7 +95,8 @@ def test_paper_problem_converges_inside_domain(paper_solutions, method):
     sol = sols[method]
     assert sol.converged, sol.status
     assert np.all(sol.x[:, :2] > -0.05) and np.all(sol.x[:, :2] < 10.05)
-    assert sol.x.shape == (1001, 85) and sol.u.shape == (1000, 2) and sol.K.shape == (1000, 2, 85)
+    N, n = prob.horizon, 4 + (prob.basis.K + 1) ** 2
+    assert sol.x.shape == (N + 1, n) and sol.u.shape == (N, 2) and sol.K.shape == (N, 2, n)
     # each accepted iteration lowers the merit (both evaluated with the same V_xx)
     accepted = [r for r in sol.history if r.accepted]
     assert accepted and all(r.merit < r.merit_before for r in accepted)
@@ -111,8 +133,8 @@ def test_failure_is_reported_not_nan():
 
 
 def test_max_iterations_status():
-    prob = paper_problem(sigma=0.3, horizon=100, dt=0.1, K=3)
-    sol = es.solve(prob, paper_guess(100), max_iterations=2)
+    prob = paper_problem(sigma=0.3, horizon=200, dt=0.05, K=4)   # the shape of the small paper problem above
+    sol = es.solve(prob, paper_guess(200), max_iterations=2)
     assert not sol.converged and "max_iterations" in sol.status and sol.iterations == 2
     assert np.all(np.isfinite(sol.K))
 
@@ -127,7 +149,4 @@ def test_builtin_model_derivatives_match_finite_differences(make, n, p):
     rng = np.random.default_rng(0)
     x, u = rng.standard_normal(n), rng.standard_normal(p)
     for fn in (sys_.drift, sys_.diffusion_matrix):
-        Jx = jax.jacfwd(fn, argnums=0)(jnp.asarray(x), jnp.asarray(u))
-        Ju = jax.jacfwd(fn, argnums=1)(jnp.asarray(x), jnp.asarray(u))
-        np.testing.assert_allclose(Jx, central_jacobian(lambda y: fn(jnp.asarray(y), jnp.asarray(u)), x), atol=1e-8)
-        np.testing.assert_allclose(Ju, central_jacobian(lambda v: fn(jnp.asarray(x), jnp.asarray(v)), u), atol=1e-8)
+        assert_jacobians_match_finite_differences(fn, x, u)
