@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "ergodic_sddp"
-FLOORS = ["core", "problems", "solver", "simulation", "io", "apps"]
+FLOORS = ["core", "problems", "solver", "simulation", "search", "io", "apps"]
 
 
 def _modules():

@@ -149,9 +149,9 @@ def animate(out: Path, frames: int = 60) -> Path:
 
 
 def add_parser(sub) -> None:
-    from ..io.search_file import __doc__ as file_help
+    from ..io import search_file
     p = sub.add_parser("search", help="search for hidden targets by ergodic exploration of the EID",
-                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=file_help,
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=search_file.__doc__,
                        description="Run the search in FILE (a problem file with [sensor], [targets] and [search] "
                                    "sections, no [density]) with every method of search.methods on the same targets "
                                    "and noise; with --trials also a Monte Carlo over target placements and noise. "
