@@ -254,17 +254,40 @@ def test_tasks_share_a_solve_across_seeds_and_batch_by_shape(files):
     assert all(len({p.raw["solver"]["method"] for p in t}) == 1 for t in batched)
 
 
+@pytest.mark.slow
 def test_a_point_past_its_timeout_is_recorded_and_the_sweep_goes_on(cluster, tmp_path):
     """Issue 21: a model that hangs on a worker hung the whole sweep (no per-point timeout).
-    Last in this file: it restarts the worker that ran the hung point. ~15 s (a 3 s timeout, the
-    2 s poll and the worker's restart)."""
+    Slow (~1 min): the timeout must exceed the good point's solve, compilation on a fresh worker
+    included; its fast twin is test_overdue_tasks_are_found_from_the_scheduler. Last in this
+    file: it restarts the worker that ran the hung point."""
     text = 'base = "base.toml"\n[montecarlo]\nrollouts = 0\n[sweep]\n"noise.sigma" = [0.2, 0.8]\n'
     files = _write(tmp_path, text, BASE.replace("sweep_models:fragile", "sweep_models:sleepy"))
     out = tmp_path / "out"
     start = time.perf_counter()
     summary = sweep.run_sweep(sweep_file.load(files), out, scheduler=cluster, progress=False, log=lambda m: None,
-                              point_timeout=3.0)
-    assert time.perf_counter() - start < 120
+                              point_timeout=40.0)
+    assert time.perf_counter() - start < 300
     rows = {r["noise.sigma"]: r for r in sweep.read_table(out)}
     assert summary["failed"] == 1 and rows[0.2]["status"] != "error"
     assert rows[0.8]["status"] == "error" and "timed out" in rows[0.8]["error"] and "--point-timeout" in rows[0.8]["error"]
+
+
+def test_overdue_tasks_are_found_from_the_scheduler(monkeypatch):
+    """The per-point clock starts when the scheduler shows a task processing, not at submission."""
+    class Future:
+        def __init__(self, key):
+            self.key = key
+
+    class Client:
+        def processing(self):
+            return {"tcp://w1": ["a"], "tcp://w2": []}
+
+    clock = [100.0]
+    monkeypatch.setattr(sweep.time, "monotonic", lambda: clock[0])
+    running, queued = Future("a"), Future("b")
+    pending, started = {running: ["p1", "p2"], queued: ["p3"]}, {}
+    assert sweep._overdue(Client(), pending, started, point_timeout=5.0) == []
+    clock[0] = 109.0  # 9 s < 2 points x 5 s
+    assert sweep._overdue(Client(), pending, started, point_timeout=5.0) == []
+    clock[0] = 111.0
+    assert sweep._overdue(Client(), pending, started, point_timeout=5.0) == [(running, ["p1", "p2"], "tcp://w1")]
