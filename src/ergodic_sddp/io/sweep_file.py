@@ -164,7 +164,7 @@ def _read_toml(path: Path, what: str) -> dict:
     try:
         text = regular_file(path).read_text()
     except StoreError as exc:
-        raise _err(what, str(exc)) from None
+        raise _err(what, f"cannot read {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise _err(what, f"cannot read {path} ({getattr(exc, 'strerror', None) or exc})") from None
     try:
