@@ -121,3 +121,28 @@ def test_many_shapes_keep_the_memory_maps_bounded(monkeypatch):
         assert loop.advance._cache_size() <= 1
     per_shape = maps[1] - maps[0]
     assert per_shape > 100 and maps[3] < maps[1] + per_shape / 2, maps
+
+
+def test_ctrl_c_while_a_chunk_runs_keeps_that_chunk(monkeypatch):
+    """Ctrl-C heard while waiting for a chunk: the chunk is finished and its iterate is the one returned."""
+    prob, calls, real = paper_problem(sigma=0.3, horizon=37, dt=0.1, K=3), [], chunks.wait
+
+    def wait(array, expected=None):
+        calls.append(1)
+        if len(calls) == 2:  # 1: the start state; 2: the first chunk
+            raise KeyboardInterrupt
+        return real(array, expected)
+
+    monkeypatch.setattr(chunks, "wait", wait)
+    with pytest.raises(es.SolveInterrupted) as info:
+        es.solve(prob, paper_guess(37), max_iterations=200)
+    monkeypatch.undo()
+    partial = info.value.solution
+    assert partial.result == es.Status.INTERRUPTED and partial.iterations == 1
+    np.testing.assert_array_equal(partial.u, es.solve(prob, paper_guess(37), max_iterations=1).u)
+
+
+def test_slow_iterations_are_announced(monkeypatch, capsys):
+    monkeypatch.setattr(chunks, "SLOW_ITERATION", 0.0)
+    es.solve(paper_problem(sigma=0.3, horizon=37, dt=0.1, K=3), paper_guess(37), max_iterations=3)
+    assert "solve: one iteration takes about" in capsys.readouterr().err

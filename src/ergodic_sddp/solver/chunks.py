@@ -93,9 +93,11 @@ def wait(array, expected=None):
 
 
 def finish(pending, seconds_left):
-    """After Ctrl-C: wait for the chunk in progress (a second Ctrl-C stops at once, losing it)."""
-    if seconds_left > 2.0:
-        print(f"Ctrl-C: finishing the iteration in progress (about {seconds_left:.0f} s more) to keep it; "
+    """After Ctrl-C: wait for the chunk in progress, ``seconds_left`` by the last measurement (None:
+    unknown, the first chunk); a second Ctrl-C stops at once, losing it."""
+    if seconds_left is None or seconds_left > 2.0:
+        more = "" if seconds_left is None else f" (about {seconds_left:.0f} s more)"
+        print(f"Ctrl-C: finishing the iteration in progress{more} to keep it; "
               "Ctrl-C again stops at once without a result", file=sys.stderr, flush=True)
     wait(pending.status)
     return pending
