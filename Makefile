@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-all reproduce bench clean
+.PHONY: setup test test-all reproduce bench docs clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,17 +15,24 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# Two worker processes (pytest-xdist), each test file whole on one of them (module fixtures stay shared).
+PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(PYTEST)
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -q -m "slow or not slow"
+	$(PYTEST) -m "slow or not slow"
 
 reproduce: $(STAMP)
 	$(BIN)/ergodic-sddp reproduce
 
 bench: $(STAMP)
 	$(BIN)/ergodic-sddp bench --json BENCHMARKS.json
+
+# the README's tables from docs/study_summary.json (refreshed from results/ when a study ran) and BENCHMARKS.json
+docs: $(STAMP)
+	$(BIN)/python -m ergodic_sddp.apps.docs_tables $(if $(wildcard results/summary.json),--update-from results)
 
 clean:
 	rm -rf $(VENV) results

@@ -149,7 +149,8 @@ def reduced(path: Path) -> dict:
     return raw
 
 
-@pytest.mark.parametrize("example", sorted(p.name for p in EXAMPLES.glob("*.toml")))
+# search files (search_*.toml) are `ergodic-sddp search` files: tests/test_search_file.py runs them
+@pytest.mark.parametrize("example", sorted(p.name for p in EXAMPLES.glob("*.toml") if not p.name.startswith("search_")))
 def test_examples_run_at_reduced_size(example, tmp_path):
     from ergodic_sddp.apps import runs
     loaded = problem_file.parse(reduced(EXAMPLES / example), EXAMPLES)
@@ -176,10 +177,11 @@ def test_init_solve_plot_animate(tmp_path, monkeypatch):
     assert main(["animate", str(out), "--frames", "5"]) == 0 and (out / "coverage.gif").stat().st_size > 1000
 
 
-def test_init_writes_the_paper_convention_and_the_key_defaults_to_orthonormal():
+def test_init_leaves_the_weights_to_the_rule_and_the_normaliser_defaults_to_orthonormal():
     loaded = problem_file.parse(copy.deepcopy(BASE))
-    assert loaded.problem.basis.normalization == "area"
+    assert loaded.problem.basis.normalization == "orthonormal"
+    assert "q" not in BASE["cost"] and "qf" not in BASE["cost"]
     assert "docs/decisions.md" in problem_file.EXAMPLE.split("normalization =")[0].split("[domain]")[1]
     raw = copy.deepcopy(BASE)
-    raw["domain"].pop("normalization")
-    assert problem_file.parse(raw).problem.basis.normalization == "orthonormal"
+    raw["domain"]["normalization"] = "area"
+    assert problem_file.parse(raw).problem.basis.normalization == "area"

@@ -56,8 +56,8 @@ rollouts = 16
 "noise.sigma" = [0.2, 0.8]
 "montecarlo.seed" = [0, 1]
 """
-COMPARED = ("converged", "iterations", "nominal_metric", "nominal_cost", "expected_cost", "metric_mean",
-            "metric_std", "metric_median", "cost_mean", "diverged")
+COMPARED = ("converged", "iterations", "nominal_ergodic_cost", "nominal_ergodic_metric", "nominal_cost", "expected_cost",
+            "ergodic_cost_mean", "ergodic_cost_std", "ergodic_cost_median", "cost_mean", "diverged")
 N_POINTS, N_FAILING = 16, 8
 
 
@@ -92,11 +92,12 @@ def serial(files):
         sol = es.solve(loaded.problem, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
                        tolerance=s.tolerance, second_order=s.second_order)
         mc = es.simulate(loaded.problem, sol, p.rollouts, seed=p.seed)
-        metric, cost = mc.summary(mc.metric), mc.summary(mc.cost)
+        ergodic, cost = mc.summary(mc.ergodic_cost), mc.summary(mc.cost)
         ref[p.key] = {"converged": sol.converged, "iterations": sol.iterations,
-                      "nominal_metric": loaded.problem.metric_along(sol.x), "nominal_cost": sol.cost,
-                      "expected_cost": sol.expected_cost, "metric_mean": metric["mean"], "metric_std": metric["std"],
-                      "metric_median": metric["median"], "cost_mean": cost["mean"],
+                      "nominal_ergodic_cost": loaded.problem.ergodic_cost_along(sol.x),
+                      "nominal_ergodic_metric": loaded.problem.ergodic_metric_along(sol.x), "nominal_cost": sol.cost,
+                      "expected_cost": sol.expected_cost, "ergodic_cost_mean": ergodic["mean"], "ergodic_cost_std": ergodic["std"],
+                      "ergodic_cost_median": ergodic["median"], "cost_mean": cost["mean"],
                       "diverged": int(mc.diverged.sum()), "x": sol.x, "K": sol.K}
     return ref
 
@@ -252,3 +253,19 @@ def test_tasks_share_a_solve_across_seeds_and_batch_by_shape(files):
     # per method, 4 problems of one shape: 2 per task so that both workers get work
     assert sorted(len(t) for t in batched) == [4, 4, 4, 4]
     assert all(len({p.raw["solver"]["method"] for p in t}) == 1 for t in batched)
+
+
+def test_a_point_past_its_timeout_is_recorded_and_the_sweep_goes_on(cluster, tmp_path):
+    """Issue 21: a model that hangs on a worker hung the whole sweep (no per-point timeout).
+    Last in this file: it restarts the worker that ran the hung point. ~15 s (a 3 s timeout, the
+    2 s poll and the worker's restart)."""
+    text = 'base = "base.toml"\n[montecarlo]\nrollouts = 0\n[sweep]\n"noise.sigma" = [0.2, 0.8]\n'
+    files = _write(tmp_path, text, BASE.replace("sweep_models:fragile", "sweep_models:sleepy"))
+    out = tmp_path / "out"
+    start = time.perf_counter()
+    summary = sweep.run_sweep(sweep_file.load(files), out, scheduler=cluster, progress=False, log=lambda m: None,
+                              point_timeout=3.0)
+    assert time.perf_counter() - start < 120
+    rows = {r["noise.sigma"]: r for r in sweep.read_table(out)}
+    assert summary["failed"] == 1 and rows[0.2]["status"] != "error"
+    assert rows[0.8]["status"] == "error" and "timed out" in rows[0.8]["error"] and "--point-timeout" in rows[0.8]["error"]

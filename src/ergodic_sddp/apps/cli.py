@@ -41,14 +41,22 @@ def _seed(text: str) -> int:
     return value
 
 
-def _positive(text: str) -> float:
+def _number(text: str, zero_allowed: bool) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    if not (value >= 0 if zero_allowed else value > 0) or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number {'>=' if zero_allowed else '>'} 0, got {text}")
     return value
+
+
+def _positive(text: str) -> float:
+    return _number(text, zero_allowed=False)
+
+
+def _nonnegative(text: str) -> float:
+    return _number(text, zero_allowed=True)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -112,6 +120,9 @@ def _reproduce(args) -> int:
     except (ValueError, ConfigMismatch) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    from .runs import unconverged_warnings
+    for line in unconverged_warnings(summary, "--max-iterations"):
+        print(line, file=sys.stderr)
     print(f"\nresults in {args.out}/ ({summary['wall_seconds']:.1f} s)")
     return 0
 
@@ -130,6 +141,11 @@ def _add_user_commands(sub):
     p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
     p.add_argument("--rollouts", type=_count, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")
     p.add_argument("--seed", type=_seed, default=0, help="Monte Carlo seed, in [0, 2^53) (default 0)")
+    p.add_argument("--method", choices=["ddp", "sddp"], default=None, help="solver, instead of the file's solver.method")
+    p.add_argument("--sigma", type=_nonnegative, default=None, help="noise intensity, instead of the file's noise.sigma")
+    p.add_argument("--warm-start", type=Path, default=None, metavar="DIR",
+                   help="start from the nominal input of an earlier solve folder (DIR/solution.npz) instead of "
+                        "solver.guess")
     p.add_argument("--verbose", action="store_true", help="one line per solver iteration (cost, merit, step, mu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
@@ -137,7 +153,8 @@ def _add_user_commands(sub):
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
     p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce` or `sweep` folder")
     p.add_argument("dir", type=Path)
-    p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up")
+    p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up "
+                                            "(a search folder: DIR/search.gif, the belief and EID over time)")
     p.add_argument("dir", type=Path)
     p.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
 
@@ -161,16 +178,23 @@ def _user_command(args) -> int:
             out = args.out or args.file.with_suffix("")
             if args.file.resolve().parent == out.resolve() or out.resolve() in args.file.resolve().parents:
                 raise ValueError(f"--out: {out} holds the problem file {args.file}; choose a folder beside it")
-            loaded = problem_file.load(args.file)
+            overrides = {k: v for k, v in (("solver.method", args.method), ("noise.sigma", args.sigma))
+                         if v is not None}
+            loaded = problem_file.load(args.file, overrides)
+            guess = None if args.warm_start is None else runs.warm_start_guess(args.warm_start, loaded)
+            record = {**({"overrides": overrides} if overrides else {}),
+                      **({"warm_start": str(args.warm_start)} if args.warm_start is not None else {})}
             # the bar only on a terminal: in a log or a pipe it would bury the one-line messages
             bar = not args.no_progress and sys.stderr.isatty()
             mode = "lines" if args.verbose else ("bar" if bar else "off")
             with SolveProgress(loaded.solver.max_iterations, loaded.solver.method, mode) as progress:
                 summary = runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed,
-                                                  callback=progress)
+                                                  callback=progress, guess=guess, record=record)
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
                 print(f"interrupted: the best iterate so far is in {out}/", file=sys.stderr)
                 return 130
+            for line in runs.unconverged_warnings(summary, "solver.max_iterations"):
+                print(line, file=sys.stderr)
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
@@ -184,6 +208,9 @@ def _user_command(args) -> int:
                 written = draw_figures(args.dir)
             elif kind == "solve":
                 written = runs.draw(args.dir)
+            elif kind == "search":
+                from .search_run import draw as draw_search
+                written = draw_search(args.dir)
             else:
                 raise ValueError(f"dir: {args.dir} holds no `solve`, `reproduce` or `sweep` result ({MANIFEST})")
             print("\n".join(str(w) for w in written))
@@ -191,7 +218,12 @@ def _user_command(args) -> int:
         if args.command == "animate":
             if args.frames < 1:
                 raise ValueError(f"--frames: must be >= 1, got {args.frames}")
-            print(runs.animate(args.dir, frames=args.frames))
+            from ..io.store import folder_kind
+            if folder_kind(args.dir) == "search":
+                from .search_run import animate as animate_search
+                print(animate_search(args.dir, frames=args.frames))
+            else:
+                print(runs.animate(args.dir, frames=args.frames))
             return 0
     except ValueError as exc:  # ProblemFileError is a ValueError: one line, no traceback
         print(f"error: {exc}", file=sys.stderr)
@@ -230,6 +262,8 @@ def _main(argv=None) -> int:
     bench.add_parser(sub)
     from . import sweep
     sweep.add_parser(sub)
+    from . import search_run
+    search_run.add_parser(sub)
     args = parser.parse_args(argv)
     from ..core.compile_cache import enable_compile_cache
     enable_compile_cache()  # compile once per machine (ERGODIC_SDDP_CACHE=off disables it)
@@ -254,6 +288,9 @@ def _dispatch(parser, args) -> int:
     if args.command == "sweep":
         from . import sweep
         return sweep.main(args)
+    if args.command == "search":
+        from . import search_run
+        return search_run.main(args)
     if args.command in ("solve", "init", "plot", "animate"):
         return _user_command(args)
     parser.error(f"unknown command {args.command}")

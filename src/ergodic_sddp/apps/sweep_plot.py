@@ -1,11 +1,11 @@
 """``ergodic-sddp plot DIR`` on a sweep folder: the headline figure of the sweep.
 
-Top row: the closed-loop Monte Carlo metric (21); bottom row: the Monte Carlo cost; both against the
+Top row: the closed-loop Monte Carlo ergodic cost (21); bottom row: the Monte Carlo cost; both against the
 first swept axis (``solver.method`` and ``montecarlo.*`` are not plotted axes), one line per method,
 one column per value of the second axis. At each x the rollouts of every point that has this x, this
 facet and this method are pooled (over seeds and any further axis): the line is their median and the
 band their interquartile range, a diverged rollout counting as +inf. Without rollouts the nominal
-metric and cost are drawn instead (line: mean over the points, band: min to max). Only the files of
+ergodic cost and cost are drawn instead (line: mean over the points, band: min to max). Only the files of
 DIR are read; nothing is recomputed.
 """
 from __future__ import annotations
@@ -16,9 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from . import plots
+from ..io.store import StoreError, checked_path, read_json, read_npz
 from .sweep import load_record
 
 NOT_PLOTTED = ("solver.method",)
+NOT_CONVERGED = "not converged (table.csv: converged)"
 
 
 def _plotted_axes(axes: dict) -> list[str]:
@@ -44,25 +46,32 @@ def _gather(out: Path, manifest: dict, x_axis: str, facet: str | None) -> dict:
 
 
 def _band(out: Path, records: list, which: str):
-    """(line, low, high) of the pooled rollouts, or of the nominal values without rollouts."""
+    """(line, low, high, from rollouts?, any solve not converged?) of the pooled rollouts, or of
+    the nominal values without rollouts."""
+    unconverged = any(not rec["row"].get("converged", True) for rec in records)
     pooled = []
     for rec in records:
-        path = out / "points" / f"{rec['key']}.npz"
+        path = checked_path(out, f"points/{rec['key']}.npz", "dir")
         if rec["row"]["rollouts"] and path.exists():
-            with np.load(path) as d:
-                pooled.append(d[f"mc_{which}"])
+            try:
+                pooled.append(read_npz(path, (f"mc_{which}",))[f"mc_{which}"])
+            except StoreError:  # points written before the rename call the ergodic cost mc_metric
+                pooled.append(read_npz(path, ("mc_metric",))["mc_metric"])
     if pooled:
         s = plots.box_stats(np.concatenate(pooled))
-        return s["med"], s["q1"], s["q3"], True
+        return s["med"], s["q1"], s["q3"], True, unconverged
     nominal = np.array([rec["row"][f"nominal_{which}"] for rec in records], dtype=float)
-    return nominal.mean(), nominal.min(), nominal.max(), False
+    return nominal.mean(), nominal.min(), nominal.max(), False, unconverged
 
 
 def sweep_figure(out) -> list[Path]:
     """Draw DIR/sweep.png|pdf from the sweep folder ``out``."""
     import matplotlib.pyplot as plt
     out = Path(out)
-    manifest = json.loads((out / "sweep.json").read_text())
+    manifest = read_json(checked_path(out, "sweep.json", "dir"))
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("axes"), dict) or \
+            not isinstance(manifest.get("points"), list):
+        raise ValueError(f"dir: {out / 'sweep.json'} is not a sweep manifest (it needs axes and points)")
     plotted = _plotted_axes(manifest["axes"])
     if not plotted:
         raise ValueError(f"dir: the sweep in {out} has no axis to plot against (only solver.method / montecarlo.*)")
@@ -75,9 +84,9 @@ def sweep_figure(out) -> list[Path]:
     if not groups:
         raise ValueError(f"dir: {out} has no finished point to plot yet")
     fig, axs = plt.subplots(2, len(facets), figsize=(4.2 * len(facets) + 0.8, 6.4), squeeze=False, sharex=True)
-    from_rollouts = False
+    from_rollouts = any_unconverged = False
     for col, f in enumerate(facets):
-        for row, which in enumerate(("metric", "cost")):
+        for row, which in enumerate(("ergodic_cost", "cost")):
             ax = axs[row, col]
             series = {method: [np.array(c) for c in zip(*sorted((xs[lab], *_band(out, recs, which))
                                                                   for lab, recs in by_x.items()))]
@@ -88,12 +97,16 @@ def sweep_figure(out) -> list[Path]:
             finite = np.concatenate([np.concatenate(v[1:4]) for v in series.values()])
             finite = finite[np.isfinite(finite)]
             top = 2.0 * finite.max() if finite.size else 1.0  # where +inf (diverged rollouts) is drawn
-            for method, (x, mid, lo, hi, mc) in series.items():
+            for method, (x, mid, lo, hi, mc, unconverged) in series.items():
                 from_rollouts = from_rollouts or bool(mc.any())
                 color = plots.COLORS.get(method)
                 gone = ~np.isfinite(mid)
                 ax.plot(x, np.where(gone, top, mid), "o-", color=color, label=plots.LABELS.get(method, method))
                 ax.plot(x[gone], np.full(gone.sum(), top), "^", color=color, markersize=11, markerfacecolor="white")
+                bad = unconverged.astype(bool)
+                ax.plot(x[bad], np.where(gone, top, mid)[bad], "x", color="black", markersize=9, mew=1.8,
+                        label=NOT_CONVERGED if (bad.any() and row == 0 and col == 0) else None)
+                any_unconverged = any_unconverged or bool(bad.any())
                 ax.fill_between(x, lo, np.where(np.isfinite(hi), hi, top), color=color, alpha=0.25, linewidth=0)
             _log_if_wide(ax)
             if row == 0 and facet:
@@ -103,11 +116,13 @@ def sweep_figure(out) -> list[Path]:
                 if not numeric:
                     ax.set_xticks(range(len(x_values)), x_values, rotation=20, fontsize=8)
             if col == 0:
-                ax.set_ylabel(f"{'Monte Carlo' if from_rollouts else 'nominal'} {'metric (21)' if which == 'metric' else 'cost'}")
+                ax.set_ylabel(f"{'Monte Carlo' if from_rollouts else 'nominal'} "
+                              f"{plots.ERGODIC_COST_LABEL if which == 'ergodic_cost' else 'cost (22)'}")
     axs[0, 0].legend()
     band = "median, band: quartiles of the pooled rollouts" if from_rollouts else "mean, band: min-max of the points"
     over = f"{x_axis} and {facet}" if facet else x_axis
-    fig.suptitle(f"Sweep over {over} (line: {band}; open triangle: median diverged)", fontsize=11)
+    marks = "open triangle: median diverged" + ("; x: a solve did not converge" if any_unconverged else "")
+    fig.suptitle(f"Sweep over {over} (line: {band}; {marks})", fontsize=11)
     fig.tight_layout()
     return plots.save(fig, out, "sweep")
 

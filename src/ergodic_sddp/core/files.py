@@ -14,10 +14,13 @@ import json
 import os
 import secrets
 import socket
+import stat
 import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from .resources import check_fits, size_text
 
 TMP_SUFFIX = ".ergodic-tmp"  # suffix of our temporary files: a folder's owner removes stale ones
 
@@ -76,18 +79,81 @@ def copy_file(source, path) -> None:
 
 
 # --- safe reads -----------------------------------------------------------------------
-def read_json(path):
+def regular_file(path, label: str | None = None) -> Path:
+    """``path`` when it is a regular file (a link to one included); a FIFO, a device or a folder is
+    refused with one line (:class:`StoreError`), so that opening an input never blocks forever or
+    reads without end. ``label`` names the input in the user's terms."""
     path = Path(path)
+    where = f"{label}: {path}" if label else str(path)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise StoreError(f"{where} does not exist") from None
+    except OSError as exc:
+        raise StoreError(f"{where}: {reason(exc)}") from None
+    if not stat.S_ISREG(mode):
+        kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO (named pipe)" if stat.S_ISFIFO(mode) else \
+            "not a regular file"
+        raise StoreError(f"{where} is {kind}; give a regular file")
+    return path
+
+
+def read_json(path):
+    path = regular_file(path)
     try:
         return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise StoreError(f"{path}: unreadable ({reason(exc)}); delete it or use another folder") from None
 
 
+# A compressed member may inflate to at most this many times its stored size once it is past
+# INFLATE_FREE bytes: ergodic-sddp writes its arrays uncompressed, and a member that claims more
+# is a decompression bomb or a damaged file.
+INFLATE_RATIO = 100
+INFLATE_FREE = 64 * 2**20
+
+
+def npz_members(path) -> dict:
+    """``{name: (shape, dtype)}`` of an ``.npz`` file's arrays, read from the zip directory and the
+    ``.npy`` headers only, before any array is inflated. Refused (:class:`StoreError`): a member
+    whose header declares more bytes than the member holds, one that inflates past
+    :data:`INFLATE_RATIO` (beyond :data:`INFLATE_FREE`), and arrays that together would not fit in
+    the memory available."""
+    path = regular_file(path)
+    members, total = {}, 0
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            if info.file_size > INFLATE_FREE and info.file_size > INFLATE_RATIO * max(info.compress_size, 1):
+                raise StoreError(f"{path}: {info.filename[:-4]} would inflate from {size_text(info.compress_size)} "
+                                 f"to {size_text(info.file_size)}; refused (not a file ergodic-sddp wrote)")
+            with zf.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                shape, _, dtype = _array_header(fh, version)
+            nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            if nbytes > info.file_size:
+                raise StoreError(f"{path}: {info.filename[:-4]} declares {size_text(nbytes)} but holds "
+                                 f"{size_text(info.file_size)}; the file is damaged")
+            members[info.filename[:-4]] = (shape, dtype)
+            total += nbytes
+    check_fits(str(path), memory=total)
+    return members
+
+
+def _array_header(fh, version):
+    reader = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+    if version not in reader:
+        raise ValueError(f"unsupported .npy version {version}")
+    return reader[version](fh)
+
+
 def read_npz(path, keys=None) -> dict:
-    """All arrays of an ``.npz`` file (or ``keys`` of them), without pickles; a damaged file is one line."""
+    """All arrays of an ``.npz`` file (or ``keys`` of them), without pickles; sizes are checked
+    before inflating (:func:`npz_members`); a damaged file is one line."""
     path = Path(path)
     try:
+        npz_members(path)
         with np.load(path, allow_pickle=False) as d:
             missing = [k for k in (keys or ()) if k not in d.files]
             if missing:
@@ -95,7 +161,7 @@ def read_npz(path, keys=None) -> dict:
             return {k: d[k] for k in (keys or d.files)}
     except StoreError:
         raise
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
         raise StoreError(f"{path}: empty, truncated or not an .npz file ({reason(exc)}); "
                          "delete it to recompute") from None
 

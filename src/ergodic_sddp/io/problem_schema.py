@@ -35,7 +35,8 @@ missing field or an out-of-range value is reported as one line `section.key: wha
              guess (list: a constant input)
   [limits]   lower, upper (lists: box bounds on the input, handled inside the solver)
   [[agents]] several agents covering the density together, instead of [dynamics] and [initial]:
-             one table each with model, x0 and the model's parameters (built-in models only)
+             one table each with model, x0 and the model's parameters; a "module:function"
+             model takes state_dim, control_dim, explored and its own keys, as in [dynamics]
   [receding] replan_every (control steps), max_iterations: with --rollouts, also run a
              receding-horizon Monte Carlo and compare it with the fixed-gains policy
 
@@ -64,7 +65,8 @@ SCHEMA = {
     "limits": {"lower": list, "upper": list},
     "receding": {"replan_every": int, "max_iterations": int},
 }
-AGENT_KEYS = {"model": str, "x0": list, "dim": int, "kind": str, "radius": float, "axle": float}
+AGENT_KEYS = {"model": str, "x0": list, "dim": int, "kind": str, "radius": float, "axle": float,
+              "state_dim": int, "control_dim": int, "explored": list}
 REQUIRED = {"domain": ("lengths", "K"), "density": ("type",), "dynamics": ("model",), "horizon": ("T", "dt"),
             "initial": ("x0",)}
 DENSITY_KEYS = {"gaussian": ("mean", "cov"), "mixture": ("weights", "means", "covs"), "image": ("file",),
@@ -91,10 +93,12 @@ def _check_agents(raw: dict) -> dict:
         if section in raw:
             raise err(section, "not allowed together with [[agents]] (give model and x0 per agent)")
     for j, agent in enumerate(agents):
+        user_model = is_user_model(agent.get("model"))
         for key, v in agent.items():
-            if key not in AGENT_KEYS:
+            if key in AGENT_KEYS:
+                _check_type(f"agents[{j}].{key}", v, AGENT_KEYS[key])
+            elif not user_model:  # a user model's own parameters are checked against its signature
                 raise err(f"agents[{j}].{key}", f"unknown key (allowed: {', '.join(AGENT_KEYS)})")
-            _check_type(f"agents[{j}].{key}", v, AGENT_KEYS[key])
         for key in ("model", "x0"):
             if key not in agent:
                 raise err(f"agents[{j}].{key}", "missing (required)")
@@ -192,3 +196,34 @@ def library(key_prefix: str, build):
                 raise err(LIBRARY_KEY[base], rest) from None
             raise err(f"{key_prefix}.{base}" if "." not in name else name, rest) from None
         raise err(key_prefix, msg) from None
+
+
+def input_files(raw: dict, base) -> list:
+    """The files a problem reads besides its own text: the density's image or array, and the
+    source of each user model's module (found on the import path, never imported here).
+
+    Results keyed by a problem (a sweep's points) hash these files' content too, so replacing a
+    picture or editing a model module is a new problem. Only the module's own file is found (or
+    every ``.py`` file of a package): modules it imports in turn are not followed."""
+    import importlib.machinery
+    import sys
+    from pathlib import Path
+    base = Path(base)
+    files = []
+    density = raw.get("density") if isinstance(raw, dict) else None
+    if isinstance(density, dict) and isinstance(density.get("file"), str):
+        files.append((base / density["file"]).expanduser())
+    tables = [raw.get("dynamics")] + list(raw.get("agents") or []) if isinstance(raw, dict) else []
+    for table in tables:
+        model = table.get("model") if isinstance(table, dict) else None
+        if not is_user_model(model):
+            continue
+        top = model.partition(":")[0].split(".")[0]
+        spec = importlib.machinery.PathFinder.find_spec(top, [str(base.resolve())] + sys.path)
+        if spec is None or not spec.origin or not spec.has_location:
+            continue
+        if spec.submodule_search_locations:
+            files += sorted(p for loc in spec.submodule_search_locations for p in Path(loc).rglob("*.py"))
+        else:
+            files.append(Path(spec.origin))
+    return files

@@ -1,11 +1,17 @@
 """Result folders we own: a manifest of what we wrote, a lock, and nothing else touched.
 
 A result folder (the study store of ``reproduce``, the folder of ``solve``, a sweep) carries a
-manifest, ``manifest.json``, listing every file ergodic-sddp wrote there. Only those files are
-ever removed; a folder that is neither new, empty nor ours is refused. A lock file
-(``.lock``, via :mod:`filelock`) keeps a second process out while one works in the folder.
-Single files are written atomically by :mod:`ergodic_sddp.core.files`, re-exported here so
-that callers of the store need one import.
+manifest, ``manifest.json``, listing every file ergodic-sddp wrote there and every subfolder it
+made. Only those files are ever removed; a folder that is neither new, empty nor ours is refused.
+A lock file (``.lock``, via :mod:`filelock`) keeps a second process out while one works in the
+folder. Single files are written atomically by :mod:`ergodic_sddp.core.files`, re-exported here
+so that callers of the store need one import.
+
+Links. Every name the folder reads, writes or removes is checked component by component below
+the folder (``lstat``, which does not follow links): a symbolic link where a subfolder is
+expected, or a link read as a file, is refused with one line, so nothing outside the folder is
+read, written or deleted through one. A link at the very name being written is replaced (the
+rename replaces the link itself); a link being removed is unlinked, never what it points to.
 """
 from __future__ import annotations
 
@@ -13,10 +19,12 @@ import contextlib
 import os
 import shutil
 import socket
+import stat
 from pathlib import Path
 
 from ..core.files import (TMP_SUFFIX, StoreError, atomic_path, atomic_write, copy_file, digest,  # noqa: F401
-                          owner_token, read_json, read_npz, write_json, write_npz, write_text)
+                          npz_members, owner_token, read_json, read_npz, regular_file, write_json, write_npz,
+                          write_text)
 from ..core.resources import check_fits, size_text  # noqa: F401
 
 MANIFEST = "manifest.json"
@@ -49,12 +57,47 @@ def folder_kind(path) -> str | None:
     return m.get("kind") if isinstance(m, dict) else None
 
 
-def _inside(name) -> bool:
-    """A plain relative name below the folder: not absolute, no ``..``, no empty parts."""
-    if not isinstance(name, str) or not name:
+def _relative(name) -> bool:
+    """A plain relative name below a folder: not absolute, no ``..``, no empty name."""
+    if not isinstance(name, str) or not name or "\0" in name:
         return False
     p = Path(name)
-    return not p.is_absolute() and ".." not in p.parts and name not in (".", MANIFEST, LOCK)
+    return not p.is_absolute() and ".." not in p.parts and name != "."
+
+
+def _inside(name) -> bool:
+    """A name a manifest may list: :func:`_relative`, and not the manifest or the lock."""
+    return _relative(name) and name not in (MANIFEST, LOCK)
+
+
+def _link_refused(label: str, path: Path) -> StoreError:
+    return StoreError(f"{label}: {path} is a symbolic link; ergodic-sddp never follows links inside its "
+                      "folders (they could lead outside it): remove the link or choose another folder")
+
+
+def checked_path(root, name: str, label: str = "folder", final_link_ok: bool = False) -> Path:
+    """``root / name`` after checking each component below ``root`` without following links.
+
+    Refused (:class:`StoreError`, one line): a link anywhere on the way, a file where a folder
+    is expected, and a link at the name itself unless ``final_link_ok`` (a writer replaces it,
+    a remover unlinks it). Components that do not exist yet are fine: they are created later
+    as real folders (:meth:`Folder.file`). A name leaving ``root`` (absolute, ``..``) is refused."""
+    if not _relative(name):
+        raise StoreError(f"{label}: {name!r} is not a name inside {root}; nothing was read or written")
+    parts = Path(name).parts
+    path = Path(root)
+    for i, part in enumerate(parts):
+        path = path / part
+        try:
+            mode = os.lstat(path).st_mode
+        except FileNotFoundError:
+            break
+        last = i == len(parts) - 1
+        if stat.S_ISLNK(mode) and not (last and final_link_ok):
+            raise _link_refused(label, path)
+        if not last and not stat.S_ISDIR(mode):
+            raise StoreError(f"{label}: {path} is not a folder; remove it or choose another folder")
+    return Path(root) / name
 
 
 class Folder:
@@ -85,6 +128,8 @@ class Folder:
 
     def _check(self, create: bool) -> None:
         p = self.path
+        if (p / MANIFEST).is_symlink():
+            raise _link_refused(self.label, p / MANIFEST)
         if p.exists() and not p.is_dir():
             raise StoreError(f"{self.label}: {p} is a file, not a folder")
         if not p.exists():
@@ -115,13 +160,14 @@ class Folder:
         path = self.path / MANIFEST
         if not path.exists():
             self._manifest = {"format": "ergodic-sddp", "version": FORMAT, "kind": self.kind, "complete": True,
-                              "files": []}
+                              "files": [], "folders": []}
             self._save()
             return
         m = read_json(path)
         if not isinstance(m, dict) or m.get("format") != "ergodic-sddp" or not isinstance(m.get("files"), list):
             raise StoreError(f"{self.label}: {path} is not an ergodic-sddp manifest; nothing was touched")
-        outside = [n for n in m["files"] if not _inside(n)]
+        m.setdefault("folders", [])
+        outside = [n for n in m["files"] + list(m["folders"]) if not _inside(n)]
         if outside:  # a manifest naming files outside the folder is not ours: never act on it
             raise StoreError(f"{self.label}: {path} names files outside the folder ({outside[0]}); nothing was touched")
         if m.get("kind") != self.kind:
@@ -131,10 +177,21 @@ class Folder:
             raise StoreError(f"{self.label}: {self.path} was written by another version of ergodic-sddp "
                              f"(store format {m.get('version')}); choose another folder")
         self._manifest = m
+        # refused now, before any work, rather than when the run replaces or removes these files
+        self._removable(m["files"])
+        for name in m["folders"]:
+            checked_path(self.path, name, self.label)
 
     def _remove_stale(self) -> None:
-        """Temporary files and staging folders of runs that were killed (never those of a live run)."""
-        for p in list(self.path.rglob(f"*{TMP_SUFFIX}*")) + list(self.path.glob(f"{_STAGING}*")):
+        """Temporary files and staging folders of runs that were killed (never those of a live run),
+        in the folder and in the subfolders it made (never through a link)."""
+        found = list(self.path.glob(f"{_STAGING}*")) + [c for c in self.path.iterdir() if TMP_SUFFIX in c.name]
+        for sub in set(self.folders) | {str(Path(n).parent) for n in self.files} - {"."}:
+            with contextlib.suppress(StoreError):
+                where = checked_path(self.path, sub, self.label)
+                if where.is_dir():
+                    found += [c for c in where.iterdir() if TMP_SUFFIX in c.name]
+        for p in found:
             if owner_alive(p.name):
                 continue
             if p.is_dir() and not p.is_symlink():
@@ -159,6 +216,11 @@ class Folder:
         return list(self._manifest["files"])
 
     @property
+    def folders(self) -> list[str]:
+        """The subfolders this folder's runs made (real folders, never links)."""
+        return list(self._manifest.get("folders", []))
+
+    @property
     def complete(self) -> bool:
         return bool(self._manifest.get("complete", True))
 
@@ -179,12 +241,46 @@ class Folder:
         self.record(*(os.path.relpath(os.path.abspath(p), root) for p in paths))
 
     def has(self, name: str) -> bool:
-        return name in self._manifest["files"] and (self.path / name).exists()
+        """Whether ``name`` is ours and there; a link on its way is refused (:func:`checked_path`)."""
+        return name in self._manifest["files"] and self.path_of(name).exists()
+
+    def path_of(self, name: str) -> Path:
+        """The path of ``name`` for reading: refused if it, or a folder on its way, is a link."""
+        return checked_path(self.path, name, self.label)
+
+    def subfolder(self, name: str) -> Path:
+        """The subfolder ``name``, made here as a real folder and recorded in the manifest; a link or
+        a file in its place is refused."""
+        if not _inside(name):
+            raise StoreError(f"{self.label}: {name!r} is not a name inside the folder")
+        path = checked_path(self.path, name, self.label)
+        parent = str(Path(name).parent)
+        if parent != ".":
+            self.subfolder(parent)
+        if path.exists() and not path.is_dir():
+            raise StoreError(f"{self.label}: {path} is not a folder; remove it or choose another folder")
+        if name not in self._manifest["folders"]:
+            self._manifest["folders"] = sorted(set(self._manifest["folders"]) | {name})
+            self._save()
+        with contextlib.suppress(FileExistsError):
+            path.mkdir()
+        return path
+
+    def _target(self, name: str) -> Path:
+        """The checked path of ``name`` for writing, its folders made (:meth:`subfolder`)."""
+        if not _inside(name):
+            raise StoreError(f"{self.label}: {name!r} is not a name inside the folder")
+        parent = str(Path(name).parent)
+        if parent != ".":
+            self.subfolder(parent)
+        return checked_path(self.path, name, self.label, final_link_ok=True)
 
     def file(self, name: str) -> Path:
-        """The path of ``name``, recorded first: a run killed after this leaves nothing unlisted."""
+        """The path of ``name`` for writing, recorded first (a run killed after this leaves nothing
+        unlisted); its folders are real subfolders of this one (:meth:`subfolder`)."""
+        path = self._target(name)
         self.record(name)
-        return self.path / name
+        return path
 
     # -- writers that record -------------------------------------------------------
     def write_json(self, name: str, data) -> Path:
@@ -200,18 +296,29 @@ class Folder:
         return self.path / name
 
     # -- removing our own files ----------------------------------------------------
-    def remove_all(self) -> None:
-        """Delete every file of the manifest (links themselves, never what they point to), then
-        the folders they leave empty. Nothing unlisted is touched."""
-        for name in self._manifest["files"]:
-            p = self.path / name
+    def _removable(self, names) -> list[Path]:
+        """The paths of ``names`` to remove, every one checked before any is removed: a link on
+        the way refuses the whole removal (nothing is touched)."""
+        return [checked_path(self.path, n, self.label, final_link_ok=True) for n in names]
+
+    @staticmethod
+    def _unlink(paths) -> None:
+        for p in paths:
             if p.is_symlink() or p.is_file():
                 p.unlink()
-        for name in sorted({str(Path(n).parent) for n in self._manifest["files"]}, key=len, reverse=True):
-            if name != ".":
+
+    def remove_all(self) -> None:
+        """Delete every file of the manifest (links themselves, never what they point to), then
+        the folders it made that are left empty. Nothing unlisted is touched."""
+        self._unlink(self._removable(self._manifest["files"]))
+        made = set(self.folders) | {str(Path(n).parent) for n in self._manifest["files"]} - {"."}
+        for name in sorted(made, key=len, reverse=True):
+            p = self.path / name
+            if p.is_dir() and not p.is_symlink():
                 with contextlib.suppress(OSError):  # not empty (a file of the user's): kept
-                    (self.path / name).rmdir()
+                    p.rmdir()
         self._manifest["files"] = []
+        self._manifest["folders"] = []
         self._manifest["complete"] = True
         self._save()
 
@@ -234,15 +341,13 @@ class Folder:
         detected instead of showing a mixed set."""
         new = sorted(str(p.relative_to(stage)) for p in stage.rglob("*") if p.is_file())
         old = self.files
+        gone = self._removable(sorted(set(old) - set(new)))
+        targets = [self._target(name) for name in new]  # checked, their folders made
         self._manifest.update(files=sorted(set(old) | set(new)), complete=False)
         self._save()
-        for name in new:
-            (self.path / name).parent.mkdir(parents=True, exist_ok=True)
-            os.replace(stage / name, self.path / name)
-        for name in set(old) - set(new):
-            p = self.path / name
-            if p.is_symlink() or p.is_file():
-                p.unlink()
+        for name, target in zip(new, targets):
+            os.replace(stage / name, target)
+        self._unlink(gone)
         self._manifest.update(files=new, complete=True)
         self._save()
 

@@ -7,9 +7,7 @@ feedback states. ``"full"`` uses every gain, ``"none"`` none (open loop).
 """
 from __future__ import annotations
 
-import numpy as np
-
-from ..core.checks import choice
+from ..core.checks import as_float_array, choice
 
 FEEDBACK = ("states", "full", "none")
 
@@ -28,10 +26,19 @@ def acting_states(problem, feedback: str = "states", feedback_states=None) -> tu
     return keep
 
 
-def checked_gains(K, problem, name: str = "sol") -> np.ndarray:
-    """``K`` as a float64 (N, p, n) array that fits ``problem``; ValueError naming ``name`` otherwise."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.ndim != 3 or K.shape[0] != problem.horizon or K.shape[2] != problem.state_dim:
-        raise ValueError(f"{name}: gains of shape {K.shape} do not fit the problem "
-                         f"(horizon {problem.horizon}, state {problem.state_dim})")
-    return K
+def solution_arrays(solution, problem, name: str = "sol"):
+    """``(x, u, K)`` of a solution as float64, checked against ``problem``: x (N+1, n), u (N, p),
+    K (N, p, n), all real and finite (a ValueError naming ``name`` otherwise), so a tampered or
+    foreign solution never yields meaningless controls."""
+    N, n, p = problem.horizon, problem.state_dim, problem.control_dim
+    arrays = []
+    for field, want in (("x", (N + 1, n)), ("u", (N, p)), ("K", (N, p, n))):
+        value = getattr(solution, field, None)
+        if value is None:
+            raise TypeError(f"{name}: expected a Solution (with x, u and K), got {type(solution).__name__}")
+        arr = as_float_array(value, f"{name}.{field}")
+        if arr.shape != want:
+            raise ValueError(f"{name}.{field}: shape {arr.shape} does not fit the problem (horizon {N}, "
+                             f"state {n}, inputs {p}: expected {want})")
+        arrays.append(arr)
+    return tuple(arrays)

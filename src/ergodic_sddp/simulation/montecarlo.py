@@ -23,15 +23,17 @@ noise histories (common random numbers).
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..core.checks import choice, positive_float, positive_int
+from ..core.checks import choice, positive_float, positive_int, require_float64
+from ..core.resources import check_seed
 from ..problems.dynamics import NOISE_READINGS
-from .feedback import acting_states, checked_gains
+from .feedback import acting_states, solution_arrays
 
 
 
@@ -45,8 +47,9 @@ class SimulationResult:
             ergodic problem, the full state otherwise), or None if not stored.
         controls: (R, N, p) applied inputs, or None.
         cost: (R,) total cost of each rollout (+inf if diverged).
-        terms: dict of (R,) arrays, the cost split by term (e.g. "metric", "control", "boundary").
-        metric: (R,) the ergodic metric (21) for ergodic problems, else None.
+        terms: dict of (R,) arrays, the cost split by term (e.g. "ergodic_cost", "control", "boundary").
+        ergodic_cost: (R,) the weighted ergodic term of eq. (21) for ergodic problems, else None
+            (not the ergodic metric of eq. 14; README, "Two numbers").
         diverged: (R,) bool mask.
     """
 
@@ -54,12 +57,19 @@ class SimulationResult:
     controls: np.ndarray | None
     cost: np.ndarray
     terms: dict
-    metric: np.ndarray | None
+    ergodic_cost: np.ndarray | None
     diverged: np.ndarray
     seed: int
     noise: str
     substeps: int
     feedback_states: tuple
+
+    @property
+    def metric(self) -> np.ndarray | None:
+        """Deprecated name of :attr:`ergodic_cost` (eq. 21)."""
+        warnings.warn("SimulationResult.metric is ergodic_cost (the weighted term of eq. 21)", DeprecationWarning,
+                      stacklevel=2)
+        return self.ergodic_cost
 
     @property
     def n_rollouts(self) -> int:
@@ -215,15 +225,15 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     batch_size = positive_int(batch_size, "batch_size")
     positive_float(divergence_bound, "divergence_bound")
     noise = choice(problem.system.noise if noise is None else noise, "noise", NOISE_READINGS)
-    if not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"seed: expected an integer, got {seed!r}")
+    require_float64("simulate")
+    seed = check_seed(seed)
     n = problem.state_dim
-    K = checked_gains(sol.K, problem, "sol")
+    x_nom, u_nom, K = solution_arrays(sol, problem, "sol")
     keep = acting_states(problem, feedback, feedback_states)
     K = jnp.asarray(K[:, :, list(keep)])   # only the gains that act
     n_store = int(getattr(problem, "sensor_dim", n))
     base = jax.random.PRNGKey(int(seed))
-    xs_nom, us_nom = jnp.asarray(sol.x), jnp.asarray(sol.u)
+    xs_nom, us_nom = jnp.asarray(x_nom), jnp.asarray(u_nom)
     shape = batch_shape(n_rollouts, batch_size)
     pieces = []
     for start in range(0, n_rollouts, shape):
@@ -238,5 +248,5 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     cat = lambda i: None if pieces[0][i] is None else np.concatenate([p[i] for p in pieces])
     terms = {name: np.concatenate([p[2][name] for p in pieces]) for name in pieces[0][2]}
     cost = sum(terms.values())
-    return SimulationResult(states=cat(0), controls=cat(1), cost=cost, terms=terms, metric=terms.get("metric"),
+    return SimulationResult(states=cat(0), controls=cat(1), cost=cost, terms=terms, ergodic_cost=terms.get("ergodic_cost"),
                             diverged=cat(3), seed=int(seed), noise=noise, substeps=substeps, feedback_states=keep)

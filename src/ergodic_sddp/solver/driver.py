@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import chunks, loop
-from ..core.checks import as_float_array, choice
+from ..core.checks import as_float_array, choice, require_float64
 from .options import SolverOptions, compile_settings
 from .results import NOTES, IterationRecord, Solution, SolveInterrupted, Status  # noqa: F401  (re-exported)
 
@@ -30,6 +30,7 @@ def rollout(problem, u):
     Returns:
         x: (N+1, n) states and the cost J = sum_k l(x_k, u_k, k dt) dt + h(x_N).
     """
+    require_float64("rollout")
     u = _check_controls(problem, u)
     xs, cost = loop.open_loop(problem, jnp.asarray(u))
     return np.asarray(xs), float(cost)
