@@ -205,8 +205,8 @@ def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confu
     segments, replans, beliefs, eids = [], [], [logb], []
     solves, solve_seconds, not_converged, localised, k = 0, 0.0, 0, None, 0
     while k < s.budget and localised is None:
-        values = searcher.prior_eid if method == "fixed" else (
-            searcher.eid_values(logb) if method != "lawnmower" else searcher.prior_eid)
+        # the sweep ignores the EID and "fixed" keeps the prior's: both store the prior's for the figures
+        values = searcher.eid_values(logb) if method in ("sddp", "ddp", "greedy") else searcher.prior_eid
         sol = None
         if method in PLANNED:
             t = time.perf_counter()
