@@ -9,8 +9,9 @@ import pytest
 
 from ergodic_sddp.apps import cli, runs
 from ergodic_sddp.io import problem_file
+from helpers import tiny_problem_file
 
-TINY = """
+TINY = tiny_problem_file(sigma=0.3, max_iterations=4)
 [domain]
 lengths = [10.0, 10.0]
 K = 3
