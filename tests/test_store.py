@@ -179,6 +179,7 @@ def test_failed_solve_keeps_the_previous_result_set(problem, tmp_path, monkeypat
     from ergodic_sddp.apps import runs
     out = tmp_path / "out"
     assert main(["solve", str(problem), "--out", str(out)]) == 0
+    capsys.readouterr()  # the first solve's lines (it warns: it stops at its iteration limit)
     before = tree(out)
     problem.write_text(TINY_PROBLEM.replace("sigma = 0.3", "sigma = 0.5"))
 
