@@ -53,14 +53,14 @@ def read_results(path: Path, keys) -> dict:
     """``keys`` of a results ``.npz`` (``read_npz``), also from a file that has a key's old name."""
     try:
         return read_npz(path, keys)
-    except StoreError:
+    except StoreError as first:
         old = [OLD_NAMES.get(k, k) for k in keys]
         if old == list(keys):
             raise
         try:
             d = read_npz(path, old)
         except StoreError:
-            raise StoreError(f"{path}: lacks {', '.join(keys)}; delete it to recompute") from None
+            raise first from None  # damaged, or lacking under both names: the first message says which
     return {k: d[o] for k, o in zip(keys, old)}
 
 
