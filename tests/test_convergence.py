@@ -30,7 +30,8 @@ def open_loop_gradient(problem, u):
             return problem.step_mean(x, uk), problem.stage_cost(x, uk, k)
         xN, c = jax.lax.scan(step, problem.initial_state, (v, jnp.arange(problem.horizon)))
         return jnp.sum(c) + problem.final_cost(xN)
-    return np.asarray(jax.grad(cost)(jnp.asarray(u))), float(cost(jnp.asarray(u)))
+    value, grad = jax.jit(jax.value_and_grad(cost))(jnp.asarray(u))
+    return np.asarray(grad), float(value)
 
 
 @pytest.mark.parametrize("mu_init", [0.0, 1e4])
@@ -47,11 +48,24 @@ def test_converged_means_small_gradient(mu_init):
         assert not sol.status.startswith("converged")
 
 
+def _integrator(x, u):
+    return u
+
+
+def _double_well(x, u, t):
+    return x @ x + 5.0 * jnp.sum((u**2 - 1.0) ** 2)
+
+
+def _squared(x):
+    return x @ x
+
+
 def nonconvex_problem():
-    """x' = u with the double-well input cost (u^2 - 1)^2: Q_uu < 0 at u = 0."""
-    system = es.StochasticSystem(drift=lambda x, u: u)
-    return es.ControlProblem(system=system, running_cost=lambda x, u, t: x @ x + 5.0 * jnp.sum((u**2 - 1.0) ** 2),
-                             terminal_cost=lambda x: x @ x, x0=[0.5], dt=0.1, horizon=10)
+    """x' = u with the double-well input cost (u^2 - 1)^2: Q_uu < 0 at u = 0 (module-level
+    functions, so that every solve of it reuses one compilation)."""
+    system = es.StochasticSystem(drift=_integrator)
+    return es.ControlProblem(system=system, running_cost=_double_well, terminal_cost=_squared, x0=[0.5], dt=0.1,
+                             horizon=10)
 
 
 def test_indefinite_start_is_rejected_then_converges():
@@ -119,8 +133,8 @@ def test_interrupt_keeps_the_iterate(monkeypatch):
     partial = info.value.solution
     monkeypatch.undo()
     assert partial.result == es.Status.INTERRUPTED and not partial.converged
-    assert partial.iterations == solver.CHUNK
-    ref = es.solve(prob, paper_guess(60), max_iterations=solver.CHUNK)
+    assert partial.iterations >= 1  # the first chunk's iterations
+    ref = es.solve(prob, paper_guess(60), max_iterations=partial.iterations)
     np.testing.assert_array_equal(partial.u, ref.u)
     np.testing.assert_array_equal(partial.K, ref.K)
 
@@ -181,12 +195,13 @@ def test_solve_many_interrupt_returns_every_problem(monkeypatch, strategy, patch
     monkeypatch.undo()
     got = info.value.solutions
     assert len(got) == 2 and info.value.solution.result == es.Status.INTERRUPTED
-    ref = es.solve(probs[0], guesses[0], max_iterations=solver.CHUNK)
+    first = got[0].iterations  # the first chunk's
+    ref = es.solve(probs[0], guesses[0], max_iterations=first)
     if strategy == "vmap":   # both were running: both interrupted after one chunk, at the same iterate
         assert [s.result for s in got] == [es.Status.INTERRUPTED] * 2
         np.testing.assert_allclose(got[0].u, ref.u, rtol=0, atol=1e-10)
     else:                    # the first had finished (or run its first chunk), the second had not started
-        assert got[0].result == es.Status.INTERRUPTED and got[0].iterations == solver.CHUNK and got[1] is None
+        assert got[0].result == es.Status.INTERRUPTED and first >= 1 and got[1] is None
         np.testing.assert_array_equal(got[0].u, ref.u)
 
 

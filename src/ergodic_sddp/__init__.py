@@ -27,6 +27,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from .core.compile_cache import enable_compile_cache  # noqa: E402
 from .problems import models  # noqa: E402
 from .problems.basis import FourierBasis  # noqa: E402
 from .problems.densities import Gaussian, GaussianMixture, GridDensity, Uniform  # noqa: E402
@@ -39,12 +40,15 @@ from .solver.results import IterationRecord, Solution, SolveInterrupted, Status,
 from .simulation.montecarlo import SimulationResult, simulate  # noqa: E402
 from .simulation.policy import Policy  # noqa: E402
 from .simulation.receding import receding_horizon  # noqa: E402
+# the search subpackage; ``es.search`` is its search function (the subpackage stays importable by path)
+from .search import SearchResult, Sensor, bearing_sensor, range_detector, search, user_sensor  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BlockForm", "ControlProblem", "models", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
-    "GridDensity", "IterationRecord", "Policy", "SimulationResult", "Solution", "SolveInterrupted", "SolverOptions", "Status",
-    "StochasticSystem", "Uniform", "ergodic_metric", "load_solution", "receding_horizon", "rollout", "simulate",
-    "solve", "solve_many", "team", "unicycle",
+    "GridDensity", "IterationRecord", "Policy", "SearchResult", "Sensor", "SimulationResult", "Solution",
+    "SolveInterrupted", "SolverOptions", "Status", "StochasticSystem", "Uniform", "bearing_sensor",
+    "enable_compile_cache", "ergodic_metric", "load_solution", "range_detector", "receding_horizon", "rollout",
+    "search", "simulate", "solve", "solve_many", "team", "unicycle", "user_sensor",
 ]

@@ -153,7 +153,8 @@ def _add_user_commands(sub):
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
     p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce` or `sweep` folder")
     p.add_argument("dir", type=Path)
-    p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up")
+    p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up "
+                                            "(a search folder: DIR/search.gif, the belief and EID over time)")
     p.add_argument("dir", type=Path)
     p.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
 
@@ -207,6 +208,9 @@ def _user_command(args) -> int:
                 written = draw_figures(args.dir)
             elif kind == "solve":
                 written = runs.draw(args.dir)
+            elif kind == "search":
+                from .search_run import draw as draw_search
+                written = draw_search(args.dir)
             else:
                 raise ValueError(f"dir: {args.dir} holds no `solve`, `reproduce` or `sweep` result ({MANIFEST})")
             print("\n".join(str(w) for w in written))
@@ -214,7 +218,12 @@ def _user_command(args) -> int:
         if args.command == "animate":
             if args.frames < 1:
                 raise ValueError(f"--frames: must be >= 1, got {args.frames}")
-            print(runs.animate(args.dir, frames=args.frames))
+            from ..io.store import folder_kind
+            if folder_kind(args.dir) == "search":
+                from .search_run import animate as animate_search
+                print(animate_search(args.dir, frames=args.frames))
+            else:
+                print(runs.animate(args.dir, frames=args.frames))
             return 0
     except ValueError as exc:  # ProblemFileError is a ValueError: one line, no traceback
         print(f"error: {exc}", file=sys.stderr)
@@ -253,7 +262,11 @@ def _main(argv=None) -> int:
     bench.add_parser(sub)
     from . import sweep
     sweep.add_parser(sub)
+    from . import search_run
+    search_run.add_parser(sub)
     args = parser.parse_args(argv)
+    from ..core.compile_cache import enable_compile_cache
+    enable_compile_cache()  # compile once per machine (ERGODIC_SDDP_CACHE=off disables it)
     try:
         return _dispatch(parser, args)
     except KeyboardInterrupt:  # Ctrl-C: one line; a study resumes from its finished cells
@@ -275,6 +288,9 @@ def _dispatch(parser, args) -> int:
     if args.command == "sweep":
         from . import sweep
         return sweep.main(args)
+    if args.command == "search":
+        from . import search_run
+        return search_run.main(args)
     if args.command in ("solve", "init", "plot", "animate"):
         return _user_command(args)
     parser.error(f"unknown command {args.command}")

@@ -22,13 +22,16 @@ used DIR is refused (``force``: its files are removed first). A lock keeps a sec
 from __future__ import annotations
 
 import dataclasses
+import math
 import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
-from ..core.checks import choice
+from ..core.checks import choice, positive_int
+from ..core.compile_cache import enable_compile_cache
+from ..core.resources import check_iterations, check_seed
 from . import compare
 from ..problems.basis import NORMALIZATIONS, FourierBasis
 from ..problems.densities import Gaussian
@@ -38,7 +41,7 @@ from ..simulation.montecarlo import simulate, summarize
 from ..solver.driver import solve
 from ..solver.results import Solution, load_solution
 from .runs import mark_untracked, read_results
-from ..io.store import Folder, StoreError, check_fits, digest, read_json, read_npz, write_npz
+from ..io.store import Folder, StoreError, check_fits, checked_path, digest, read_json, read_npz, write_npz
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
@@ -76,12 +79,15 @@ class StudyConfig:
     def __post_init__(self):
         if not self.sigmas:
             raise ValueError("sigmas: need at least one noise intensity")
-        if any(s < 0 for s in self.sigmas):
-            raise ValueError(f"sigmas: each must be >= 0, got {self.sigmas}")
+        if any(not s >= 0 or not math.isfinite(s) for s in self.sigmas):
+            raise ValueError(f"sigmas: each must be a finite number >= 0, got {list(self.sigmas)}")
         if self.rollouts < 2:
             raise ValueError(f"rollouts: need at least 2, got {self.rollouts}")
-        steps = self.duration / self.dt
-        if self.dt <= 0 or abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+        check_iterations(self.max_iterations)
+        positive_int(self.substeps, "substeps")
+        check_seed(self.seed)
+        steps = self.duration / self.dt if math.isfinite(self.dt) and self.dt > 0 else math.nan
+        if not math.isfinite(steps) or abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ValueError(f"dt: must be > 0 and divide the duration {self.duration} into whole steps, got {self.dt}")
         if self.density_std <= 0:
             raise ValueError(f"density_std: must be > 0, got {self.density_std}")
@@ -144,6 +150,7 @@ def prepare_directory(out: Path, config: StudyConfig, force: bool) -> Folder:
                     "use another --out or pass --force to discard them")
             folder.remove_all()
         folder.write_json("config.json", cfg)
+        folder.subfolder("cells")  # a real folder of ours: a link in its place is refused before any work
         folder.adopt(mark_untracked(folder.path))
     except BaseException:
         folder.close()
@@ -362,7 +369,9 @@ def check_resources(config: StudyConfig, out: Path) -> None:
 
 def run_study(config: StudyConfig, out: Path, force: bool = False, progress: bool = True, figures: bool = True,
               log=print) -> dict:
-    """Run (or resume) the study in ``out``; returns the summary dictionary."""
+    """Run (or resume) the study in ``out``; returns the summary dictionary (with the persistent
+    compilation cache on, :mod:`~ergodic_sddp.core.compile_cache`)."""
+    enable_compile_cache()
     check_resources(config, out)
     with prepare_directory(out, config, force) as folder:
         return _run(folder, config, progress, figures, log)
@@ -454,7 +463,7 @@ def cell_values(out: Path, cells: list[dict], sigma: float) -> dict:
     values = {}
     for cell in cells:
         if cell["sigma"] == sigma and cell["algorithm"] in compare.ALGORITHMS:
-            d = read_results(Path(out) / cell["file"], compare.QUANTITIES)
+            d = read_results(checked_path(out, cell["file"], "dir"), compare.QUANTITIES)
             for q in compare.QUANTITIES:
                 values[(cell["algorithm"], q)] = d[q]
     return values
@@ -466,7 +475,7 @@ def write_rollouts_csv(folder: Folder, cells: list[dict]) -> None:
     def write(fh):
         fh.write(b"sigma,algorithm,rollout,ergodic_cost,cost,diverged\n")
         for cell in cells:
-            d = read_npz(folder.path / cell["file"], ("ergodic_cost", "cost", "diverged"))
+            d = read_results(folder.path_of(cell["file"]), ("ergodic_cost", "cost", "diverged"))
             label = f"{float(cell['sigma']):g},{cell['algorithm']}"
             fh.write("".join(f"{label},{r},{float(m)!r},{float(c)!r},{int(dv)}\n"
                              for r, (m, c, dv) in enumerate(zip(d["ergodic_cost"].tolist(), d["cost"].tolist(),
@@ -492,9 +501,9 @@ def _draw(folder: Folder) -> list[Path]:
                             for k, v in summary["config"].items() if k in fields})
     ergodic, cost = {}, {}
     for c in summary["cells"]:
-        d = read_results(folder.path / c["file"], ("ergodic_cost", "cost"))
+        d = read_results(folder.path_of(c["file"]), ("ergodic_cost", "cost"))
         ergodic[(c["sigma"], c["algorithm"])], cost[(c["sigma"], c["algorithm"])] = d["ergodic_cost"], d["cost"]
-    nominal_x = {float(s): _load_solution(folder.path / name).x for s, name in summary["nominals"].items()}
+    nominal_x = {float(s): _load_solution(folder.path_of(name)).x for s, name in summary["nominals"].items()}
     problem = build_problem(config, 0.0)
     t = np.arange(config.horizon + 1) * config.dt
     written = plots.study_figures(folder.path, ergodic, cost, nominal_x, t, problem.density.pdf,

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from . import plots
+from ..io.store import StoreError, checked_path, read_json, read_npz
 from .sweep import load_record
 
 NOT_PLOTTED = ("solver.method",)
@@ -50,10 +51,12 @@ def _band(out: Path, records: list, which: str):
     unconverged = any(not rec["row"].get("converged", True) for rec in records)
     pooled = []
     for rec in records:
-        path = out / "points" / f"{rec['key']}.npz"
+        path = checked_path(out, f"points/{rec['key']}.npz", "dir")
         if rec["row"]["rollouts"] and path.exists():
-            with np.load(path) as d:  # points written before issue 20 call it mc_metric
-                pooled.append(d[f"mc_{which}"] if f"mc_{which}" in d.files else d["mc_metric"])
+            try:
+                pooled.append(read_npz(path, (f"mc_{which}",))[f"mc_{which}"])
+            except StoreError:  # points written before the rename call the ergodic cost mc_metric
+                pooled.append(read_npz(path, ("mc_metric",))["mc_metric"])
     if pooled:
         s = plots.box_stats(np.concatenate(pooled))
         return s["med"], s["q1"], s["q3"], True, unconverged
@@ -65,7 +68,10 @@ def sweep_figure(out) -> list[Path]:
     """Draw DIR/sweep.png|pdf from the sweep folder ``out``."""
     import matplotlib.pyplot as plt
     out = Path(out)
-    manifest = json.loads((out / "sweep.json").read_text())
+    manifest = read_json(checked_path(out, "sweep.json", "dir"))
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("axes"), dict) or \
+            not isinstance(manifest.get("points"), list):
+        raise ValueError(f"dir: {out / 'sweep.json'} is not a sweep manifest (it needs axes and points)")
     plotted = _plotted_axes(manifest["axes"])
     if not plotted:
         raise ValueError(f"dir: the sweep in {out} has no axis to plot against (only solver.method / montecarlo.*)")

@@ -9,6 +9,7 @@ by job: the schema and its messages (``problem_schema``), pictures (``images``),
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from pathlib import Path
 
@@ -24,7 +25,8 @@ from .init_template import EXAMPLE
 from ..problems.problem import ErgodicProblem
 from .problem_schema import (DENSITY_KEYS, ProblemFileError, check_types, err, finite, integers, is_user_model,
                              library, numbers)
-from ..core.resources import check_solver_memory
+from ..core.resources import check_iterations, check_solver_memory
+from ..core.files import StoreError, regular_file
 from .user_models import agents_team, names, system_from_table
 
 __all__ = ["EXAMPLE", "LoadedProblem", "ProblemFileError", "SolverSettings", "load", "load_image", "parse"]
@@ -88,6 +90,8 @@ def _horizon(hor: dict) -> int:
     if dt <= 0 or dt > T:
         raise err("horizon.dt", f"must be in (0, T = {T}], got {dt}")
     steps = T / dt
+    if not math.isfinite(steps):
+        raise err("horizon.dt", f"T / dt is not a finite number of steps (T = {T}, dt = {dt})")
     if abs(steps - round(steps)) > 1e-9:
         raise err("horizon.dt", f"must divide T = {T} into whole steps, got {dt}")
     return int(round(steps))
@@ -136,6 +140,7 @@ def _solver_settings(s: dict) -> SolverSettings:
     method = s.get("method", "sddp")
     if method not in ("sddp", "ddp"):
         raise err("solver.method", f"must be \"sddp\" or \"ddp\", got {method!r}")
+    library("solver", lambda: check_iterations(s.get("max_iterations", 500)))
     if s.get("max_iterations", 500) < 1:
         raise err("solver.max_iterations", f"must be >= 1, got {s['max_iterations']}")
     if not 0 < s.get("tolerance", 1e-6) < 1:
@@ -182,6 +187,8 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     check_types(raw)
     dom = raw["domain"]
     lengths = numbers("domain.lengths", dom["lengths"], 1)
+    if not math.isfinite(math.prod(lengths.tolist())):  # the area enters every coefficient
+        raise err("domain.lengths", f"the domain's size overflows (the product of {lengths.tolist()} is not finite)")
     horizon = _horizon(raw["horizon"])
     # before the basis is built: (K+1)^N coefficients alone may not fit (ErgodicProblem checks the rest)
     library("domain", lambda: check_solver_memory(0, 0, (dom["K"] + 1) ** lengths.size, 1))
@@ -211,6 +218,7 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     rec = raw.get("receding", {})
     if "replan_every" in rec and not 1 <= rec["replan_every"] < problem.horizon:
         raise err("receding.replan_every", f"must be in [1, {problem.horizon - 1}], got {rec['replan_every']}")
+    library("receding", lambda: check_iterations(rec.get("max_iterations", 30)))
     state_names, control_names = _names(raw, n_state, n_control)
     loaded = LoadedProblem(problem, _solver_settings(raw.get("solver", {})), raw, None, state_names, control_names)
     loaded.initial_guess()  # validates the guess size
@@ -223,7 +231,9 @@ def load(path, overrides: dict | None = None) -> LoadedProblem:
     ``--method`` and ``--sigma``), checked like the file's own keys."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = regular_file(path).read_text()  # a FIFO would block forever
+    except StoreError as exc:
+        raise ProblemFileError(str(exc)) from None
     except OSError as exc:
         raise ProblemFileError(f"{path}: cannot read ({exc.strerror})") from None
     except UnicodeDecodeError:

@@ -30,9 +30,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..core.checks import choice, positive_float, positive_int
+from ..core.checks import choice, positive_float, positive_int, require_float64
+from ..core.resources import check_seed
 from ..problems.dynamics import NOISE_READINGS
-from .feedback import acting_states, checked_gains
+from .feedback import acting_states, solution_arrays
 
 
 
@@ -224,15 +225,15 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     batch_size = positive_int(batch_size, "batch_size")
     positive_float(divergence_bound, "divergence_bound")
     noise = choice(problem.system.noise if noise is None else noise, "noise", NOISE_READINGS)
-    if not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"seed: expected an integer, got {seed!r}")
+    require_float64("simulate")
+    seed = check_seed(seed)
     n = problem.state_dim
-    K = checked_gains(sol.K, problem, "sol")
+    x_nom, u_nom, K = solution_arrays(sol, problem, "sol")
     keep = acting_states(problem, feedback, feedback_states)
     K = jnp.asarray(K[:, :, list(keep)])   # only the gains that act
     n_store = int(getattr(problem, "sensor_dim", n))
     base = jax.random.PRNGKey(int(seed))
-    xs_nom, us_nom = jnp.asarray(sol.x), jnp.asarray(sol.u)
+    xs_nom, us_nom = jnp.asarray(x_nom), jnp.asarray(u_nom)
     shape = batch_shape(n_rollouts, batch_size)
     pieces = []
     for start in range(0, n_rollouts, shape):

@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..core.checks import as_float_array, choice
-from .feedback import acting_states, checked_gains
+from ..core.checks import as_float_array, require_float64
+from .feedback import acting_states, solution_arrays
 
 
 class Policy:
@@ -38,13 +38,14 @@ class Policy:
     """
 
     def __init__(self, solution, problem, feedback: str = "states", feedback_states=None):
+        require_float64("Policy")
         n = problem.state_dim
-        K = checked_gains(solution.K, problem, "solution")
+        x, u, K = solution_arrays(solution, problem, "solution")
         keep = acting_states(problem, feedback, feedback_states)
         mask = np.zeros(n)
         mask[list(keep)] = 1.0
         self.problem, self.feedback_states = problem, keep
-        self._K, self._x, self._u = K * mask, np.asarray(solution.x), np.asarray(solution.u)
+        self._K, self._x, self._u = K * mask, x, u
         self.sensor_dim = int(getattr(problem, "sensor_dim", n))
         rate = getattr(problem, "accumulator_rate", None)
         self._advance = None if rate is None else jax.jit(lambda z, x: z + rate(x) * problem.dt)
@@ -69,7 +70,7 @@ class Policy:
 
     def index_of(self, t) -> int:
         """An integer is a step index; a float is a time in seconds (the step whose interval holds it)."""
-        if isinstance(t, (bool, np.bool_)):
+        if isinstance(t, (bool, np.bool_, str, bytes, complex, np.complexfloating)):
             raise TypeError(f"t: expected a step index (int) or a time (float), got {t!r}")
         if isinstance(t, (int, np.integer)):
             k = int(t)

@@ -24,17 +24,17 @@ backward pass (the nominal's merit uses the same V_xx, so the two compare):
 For DDP, M is the deterministic cost. A step size a = backtrack^j is accepted when
 M_new - M_old <= armijo * a (d1 + a d2 / 2), the quadratic model of the backward pass.
 
-The Python side (chunks, Ctrl-C, batches) is :mod:`~ergodic_sddp.solver.driver`.
+The loop holds no host callback (a program with one is not stored by JAX's persistent cache,
+:mod:`~ergodic_sddp.core.compile_cache`): the Python side (:mod:`~ergodic_sddp.solver.driver`)
+runs it in chunks and reads the history between them.
 """
 from __future__ import annotations
 
-import contextlib
 from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import linesearch, regularization, stopping
 from .direction import direction, noise_rows
@@ -87,33 +87,6 @@ def open_loop_impl(problem, us):
 open_loop = jax.jit(open_loop_impl)
 
 
-def _report(state, index):
-    """Send history entry ``index`` to the Python callback (runs on every iteration)."""
-    h = jax.tree_util.tree_map(lambda a: a[index], state.history)
-    jax.debug.callback(_dispatch, index + 1, h, ordered=True)
-
-
-_CALLBACKS: list = []
-
-
-@contextlib.contextmanager
-def reporting(report):
-    """Send the records of the iterations compiled with ``Program.report`` to ``report`` inside the block."""
-    if report is None:
-        yield
-        return
-    _CALLBACKS.append(report)
-    try:
-        yield
-    finally:
-        _CALLBACKS.remove(report)
-
-
-def _dispatch(iteration, h):
-    if _CALLBACKS:
-        _CALLBACKS[-1](record(int(iteration), jax.tree_util.tree_map(np.asarray, h)))
-
-
 def _iterate(problem, state, settings, program):
     """One iteration: direction, stopping test, trial step, regularization update, history."""
     d = direction(problem, state.xs, state.us, state.mu, settings.noise_gain, program.structured,
@@ -149,8 +122,6 @@ def _iterate(problem, state, settings, program):
     new = SolverState(xs=jnp.where(moved, xs_n, state.xs), us=jnp.where(moved, us_n, state.us), cost=cost,
                       mu=mu_next, iteration=i + 1, status=status, last_change=change, gradient=d.gradient_norm,
                       history=history)
-    if program.report:
-        new = jax.lax.cond(done, lambda s: s, lambda s: (_report(s, i), s)[1], new)
     # A converged nominal is left as it is: the test passed before any step was taken.
     stopped = state._replace(status=jnp.array(int(Status.CONVERGED)), gradient=d.gradient_norm)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), stopped, new)
@@ -164,14 +135,21 @@ def start_impl(problem, us, settings, program):
     history = History(zeros, zeros, zeros, zeros, zeros, zeros, jnp.zeros(H, bool), jnp.zeros(H, jnp.int32), zeros)
     status = jnp.where(~finite, int(Status.NONFINITE_START),
                        jnp.where(settings.max_iterations <= 0, int(Status.MAX_ITERATIONS), int(Status.RUNNING)))
-    return SolverState(xs=xs, us=us, cost=cost, mu=jnp.asarray(settings.mu_init, float), iteration=jnp.array(0),
-                       status=status, last_change=jnp.array(jnp.inf), gradient=jnp.array(jnp.nan), history=history)
+    state = SolverState(xs=xs, us=us, cost=cost, mu=settings.mu_init, iteration=0, status=status,
+                        last_change=jnp.inf, gradient=jnp.nan, history=history)
+    return _strong(state)
+
+
+def _strong(state):
+    """Every leaf strongly typed (int64/float64): the types the loop returns, so that the chunk
+    compiled for the start state also serves every later chunk."""
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.result_type(a)), state)
 
 
 def advance_impl(problem, state, settings, stop_at, program):
     """Iterate until the status is no longer RUNNING or ``stop_at`` iterations are done."""
     cond = lambda s: (s.status == int(Status.RUNNING)) & (s.iteration < stop_at)
-    return jax.lax.while_loop(cond, lambda s: _iterate(problem, s, settings, program), state)
+    return _strong(jax.lax.while_loop(cond, lambda s: _iterate(problem, s, settings, program), state))
 
 
 def final_policy_impl(problem, state, settings, program):
@@ -215,9 +193,9 @@ def final_many(problems, states, settings, program):
     return jax.vmap(lambda p, s: final_policy_impl(p, s, settings, program))(problems, states)
 
 
-def records(history, n) -> list:
-    """The first ``n`` history entries (numpy) as :class:`IterationRecord` s."""
-    return [record(i + 1, jax.tree_util.tree_map(lambda a: a[i], history)) for i in range(n)]
+def records(history, n, first=0) -> list:
+    """History entries ``first + 1 .. n`` (numpy) as :class:`IterationRecord` s."""
+    return [record(i + 1, jax.tree_util.tree_map(lambda a: a[i], history)) for i in range(first, n)]
 
 
 def record(iteration, h) -> IterationRecord:

@@ -10,9 +10,9 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
-import jax
 
-from ..core.checks import choice, positive_float, positive_int
+from ..core.checks import choice, positive_float, positive_int, require_float64
+from ..core.resources import check_iterations
 
 METHODS = ("sddp", "ddp")
 BACKWARDS = ("auto", "structured", "dense")
@@ -49,7 +49,7 @@ class SolverOptions:
     second_order: bool = True
 
     def __post_init__(self):
-        positive_int(self.max_iterations, "max_iterations", minimum=0)
+        check_iterations(self.max_iterations)  # bounded: its history is allocated up front
         positive_int(self.max_backtracks, "max_backtracks")
         for name in ("tolerance", "decrease_tolerance", "gradient_tolerance", "mu_min", "mu_max"):
             positive_float(getattr(self, name), name)
@@ -94,7 +94,6 @@ class Program(NamedTuple):
     second_order: bool
     max_backtracks: int
     history_length: int
-    report: bool  # call the Python callback every iteration
     free_noise_hessian: bool = False  # S-DDP with control limits (backward.py)
 
 
@@ -105,14 +104,10 @@ def history_length(max_iterations: int) -> int:
 
 
 def check_float64() -> None:
-    if not jax.config.jax_enable_x64:
-        raise RuntimeError("jax_enable_x64 is off: the solver needs float64 (its Riccati-type recursions and "
-                           "tolerances are meaningless in float32). Call jax.config.update('jax_enable_x64', True) "
-                           "before building the problem, and do not turn it off after importing ergodic_sddp.")
+    require_float64("solve")
 
 
-def compile_settings(options: SolverOptions, method: str, *, structured: bool, limited: bool,
-                     report: bool) -> tuple[Settings, Program]:
+def compile_settings(options: SolverOptions, method: str, *, structured: bool, limited: bool) -> tuple[Settings, Program]:
     """The traced numbers and the static program shape of a solve with ``options``."""
     choice(method, "method", METHODS)
     check_float64()
@@ -124,5 +119,5 @@ def compile_settings(options: SolverOptions, method: str, *, structured: bool, l
                         mu_max=float(o.mu_max))
     program = Program(structured=bool(structured), second_order=bool(o.second_order),
                       max_backtracks=int(o.max_backtracks), history_length=history_length(o.max_iterations),
-                      report=bool(report), free_noise_hessian=bool(limited) and method == "sddp")
+                      free_noise_hessian=bool(limited) and method == "sddp")
     return settings, program
