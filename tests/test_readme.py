@@ -1,5 +1,5 @@
-"""Issue 20, item 8: the README's Python runs as it stands (at reduced size), says how to reach the
-command after `make setup`, and its architecture table names every module."""
+"""The README's Python runs as it stands (at reduced size), it says how to reach the command after
+`make setup`, and its architecture tree lists every module under its subpackage."""
 import os
 import re
 from pathlib import Path
@@ -9,7 +9,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 # blocks that need what a test machine does not have: (a text in the block, why)
-NOT_RUN = (("SLURMCluster", "needs a Slurm cluster"),)
+NOT_RUN = (("SLURMCluster", "needs a Slurm cluster"),
+           ("es.search(", "a whole search; tests/test_search.py runs the same calls at a size that takes seconds"))
 # the same code, smaller: horizons, rollouts and modes shrink; nothing else changes
 REDUCE = ((r"horizon=\d+", "horizon=40"), (r"\(\d{3,}, 1\)", "(40, 1)"), (r"n_rollouts=\d+", "n_rollouts=8"),
           (r"K=\d+", "K=3"), (r"range\(problem\.horizon\)", "range(problem.horizon)"))
@@ -46,11 +47,26 @@ def test_readme_says_how_to_run_the_command_after_setup():
     assert "make setup" in README and "source .venv/bin/activate" in README
 
 
-def test_architecture_table_names_every_module():
-    table = README[README.index("### Architecture"):]
-    table = table[: table.index("\n## ")]
+def tree_modules(text: str) -> set[str]:
+    """``sub/module.py`` for every module line of the README's package tree (``  sub/`` opens a
+    subpackage, ``    module.py  what it does`` lists a module in it)."""
+    tree = text[text.index("### Architecture"):]
+    tree = tree[tree.index("```\n") + 4:]
+    tree = tree[: tree.index("```")]
+    listed, sub = set(), ""
+    for line in tree.splitlines():
+        name = line.strip().split(" ")[0]
+        if line.startswith("  ") and not line.startswith("    ") and name.endswith("/"):
+            sub = name
+        elif name.endswith(".py") and not name.startswith("_"):  # __init__.py: the package itself
+            listed.add(sub + name if line.startswith("    ") else name)
+    return listed
+
+
+def test_architecture_tree_lists_every_module():
     package = ROOT / "src" / "ergodic_sddp"
-    modules = sorted(p.relative_to(package).as_posix() for p in package.rglob("*.py")
-                     if not p.name.startswith("_") and "__pycache__" not in p.parts)
-    missing = [m for m in modules if f"`{m}`" not in table and f"`{Path(m).name}`" not in table]
-    assert not missing, f"README architecture table lacks {missing}"
+    modules = {p.relative_to(package).as_posix() for p in package.rglob("*.py")
+               if not p.name.startswith("_") and "__pycache__" not in p.parts}
+    listed = tree_modules(README)
+    assert not modules - listed, f"README architecture tree lacks {sorted(modules - listed)}"
+    assert not listed - modules, f"README architecture tree lists modules that do not exist: {sorted(listed - modules)}"
