@@ -43,29 +43,3 @@ def compiled_programs():
             yield names
     finally:
         logger.removeHandler(handler)
-
-
-def tiny_problem_file(sigma=0.1, max_iterations=3, guess=(0.05, 0.3), lengths=(10.0, 10.0), method="sddp") -> str:
-    """A problem file small enough for CLI tests (K = 3, 20 steps): a unicycle on a Gaussian."""
-    return f"""
-[domain]
-lengths = {list(lengths)}
-K = 3
-[density]
-type = "gaussian"
-mean = [5.0, 5.0]
-cov = [[1.0, 0.0], [0.0, 1.0]]
-[dynamics]
-model = "unicycle"
-[noise]
-sigma = {sigma}
-[horizon]
-T = 1.0
-dt = 0.05
-[initial]
-x0 = [8.0, 8.0, 0.0, 1.57]
-[solver]
-method = "{method}"
-max_iterations = {max_iterations}
-guess = {list(guess)}
-"""

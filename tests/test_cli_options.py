@@ -9,9 +9,8 @@ import pytest
 
 from ergodic_sddp.apps import cli, runs
 from ergodic_sddp.io import problem_file
-from helpers import tiny_problem_file
 
-TINY = tiny_problem_file(sigma=0.3, max_iterations=4)
+TINY = """
 [domain]
 lengths = [10.0, 10.0]
 K = 3

@@ -10,9 +10,8 @@ import pytest
 from ergodic_sddp.apps import cli, runs, study, sweep, sweep_plot
 from ergodic_sddp.io import sweep_file
 from ergodic_sddp.io.store import Folder
-from helpers import tiny_problem_file
 
-BASE = tiny_problem_file(sigma=0.1, max_iterations=2, guess=(0.05, 0.1))
+BASE = """
 [domain]
 lengths = [10.0, 10.0]
 K = 3

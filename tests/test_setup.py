@@ -12,10 +12,9 @@ import pytest
 import ergodic_sddp as es
 from ergodic_sddp.apps import cli
 from ergodic_sddp.io import problem_file
-from helpers import tiny_problem_file
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = tiny_problem_file(sigma=0.0)
+TINY = """
 [domain]
 lengths = [10.0, 10.0]
 K = 3
