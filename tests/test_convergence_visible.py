@@ -74,11 +74,11 @@ def finished_sweep(tmp_path_factory):
     sw = sweep_file.load(d / "sweep.toml")
     out = d / "out"
     with Folder.open(out, "sweep", label="--out") as folder:
-        (folder.path / "points").mkdir()
+        folder.subfolder("points")
         results = sweep.solve_points([{"key": p.key, "raw": p.raw, "rollouts": p.rollouts, "seed": p.seed}
                                       for p in sw.points], str(d))
         for p, r in zip(sw.points, results):
-            sweep.store_result(folder.path, p, r)
+            sweep.store_result(folder, p, r)
     return d, out, sw
 
 

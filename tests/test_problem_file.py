@@ -181,7 +181,7 @@ def test_init_leaves_the_weights_to_the_rule_and_the_normaliser_defaults_to_orth
     loaded = problem_file.parse(copy.deepcopy(BASE))
     assert loaded.problem.basis.normalization == "orthonormal"
     assert "q" not in BASE["cost"] and "qf" not in BASE["cost"]
-    assert "docs/decisions.md" in problem_file.EXAMPLE.split("normalization =")[0].split("[domain]")[1]
+    assert "docs/decisions.md" in problem_file.EXAMPLE.split("normalization =")[0].split("\n[domain]\n")[1]
     raw = copy.deepcopy(BASE)
     raw["domain"]["normalization"] = "area"
     assert problem_file.parse(raw).problem.basis.normalization == "area"

@@ -30,13 +30,18 @@ def solution_arrays(solution, problem, name: str = "sol"):
     """``(x, u, K)`` of a solution as float64, checked against ``problem``: x (N+1, n), u (N, p),
     K (N, p, n), all real and finite (a ValueError naming ``name`` otherwise), so a tampered or
     foreign solution never yields meaningless controls."""
-    N, n, p = problem.horizon, problem.state_dim, problem.control_dim
+    N, n = problem.horizon, problem.state_dim
+    # a ControlProblem does not declare its inputs: the solution's u says how many
+    p = getattr(problem, "control_dim", None)
     arrays = []
-    for field, want in (("x", (N + 1, n)), ("u", (N, p)), ("K", (N, p, n))):
+    for field in ("x", "u", "K"):
         value = getattr(solution, field, None)
         if value is None:
             raise TypeError(f"{name}: expected a Solution (with x, u and K), got {type(solution).__name__}")
         arr = as_float_array(value, f"{name}.{field}")
+        if field == "u" and p is None and arr.ndim == 2:
+            p = arr.shape[1]
+        want = {"x": (N + 1, n), "u": (N, p), "K": (N, p, n)}[field]
         if arr.shape != want:
             raise ValueError(f"{name}.{field}: shape {arr.shape} does not fit the problem (horizon {N}, "
                              f"state {n}, inputs {p}: expected {want})")
