@@ -65,6 +65,7 @@ def test_cli_search_writes_the_folder_and_plot_redraws_it(tmp_path):
     assert info["runs"]["lawnmower"]["steps"] == 40 and info["monte_carlo"]["trials"] == 2
     for name in ("runs/lawnmower.npz", "trials.npz", "table.md", "search_lawnmower.png", "curves.png"):
         assert (tmp_path / "out" / name).is_file()
+    assert (tmp_path / "out" / ".gitignore").read_text().splitlines()[-1] == "*"  # stays out of a clone's git
     (tmp_path / "out" / "curves.png").unlink()
     again = _cli("plot", "out", cwd=tmp_path)
     assert again.returncode == 0, again.stderr

@@ -25,6 +25,7 @@ from ..search import trials as mc
 from ..search.loop import Searcher, run
 from ..io.store import Folder, StoreError, copy_file, read_json, read_npz, write_json, write_npz, write_text
 from . import search_plot
+from .runs import mark_untracked
 
 RUN_KEYS = ("states", "controls", "measurements", "entropy", "spread", "error", "estimate", "replan_steps", "beliefs",
             "eids", "truth", "decoy")
@@ -55,6 +56,7 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print) -
     explored = list(spec.problem.agent_explored[0])
     with Folder.open(out, "search", label="--out") as folder:
         with folder.staging() as stage:
+            mark_untracked(stage)  # a search folder inside a clone stays out of git, as solve's does
             if spec.path is not None:
                 copy_file(spec.path, stage / "problem.toml")
             (stage / "runs").mkdir()
@@ -66,7 +68,8 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print) -
                 summaries[m] = {**r.summary(), "seconds": time.perf_counter() - t}
                 _save_run(stage / "runs" / f"{m}.npz", r, explored)
                 ttl = "not localised" if r.localised_step is None else f"localised in {r.time_to_localise:.1f} s"
-                log(f"{m}: {ttl}, {'success' if r.success else 'failure'} "
+                verdict = "success" if r.success else "failure (the estimate is not within the success radius)"
+                log(f"{m}: {ttl}, {verdict} "
                     f"({summaries[m]['seconds']:.1f} s, {r.solves} plans)")
             info = _info(spec, summaries)
             if trials:
