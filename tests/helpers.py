@@ -43,3 +43,15 @@ def compiled_programs():
             yield names
     finally:
         logger.removeHandler(handler)
+
+
+def tiny_problem_file(sigma=None, dt=0.05, max_iterations=3, method=None, guess=None) -> str:
+    """The text of a problem file small enough for CLI tests: a unicycle on a Gaussian, K = 3, T = 1 s.
+
+    ``sigma=None`` leaves out the [noise] section, ``method``/``guess`` their [solver] keys."""
+    noise = "" if sigma is None else f"[noise]\nsigma = {sigma}\n"
+    solver = (f'method = "{method}"\n' if method else "") + f"max_iterations = {max_iterations}\n" + \
+        (f"guess = [{guess[0]}, {guess[1]}]\n" if guess else "")
+    return ("\n[domain]\nlengths = [10.0, 10.0]\nK = 3\n[density]\ntype = \"gaussian\"\nmean = [5.0, 5.0]\n"
+            "cov = [[1.0, 0.0], [0.0, 1.0]]\n[dynamics]\nmodel = \"unicycle\"\n" + noise +
+            f"[horizon]\nT = 1.0\ndt = {dt}\n[initial]\nx0 = [8.0, 8.0, 0.0, 1.57]\n[solver]\n" + solver)

@@ -9,29 +9,9 @@ import pytest
 
 from ergodic_sddp.apps import cli, runs
 from ergodic_sddp.io import problem_file
+from helpers import tiny_problem_file
 
-TINY = """
-[domain]
-lengths = [10.0, 10.0]
-K = 3
-[density]
-type = "gaussian"
-mean = [5.0, 5.0]
-cov = [[1.0, 0.0], [0.0, 1.0]]
-[dynamics]
-model = "unicycle"
-[noise]
-sigma = 0.3
-[horizon]
-T = 1.0
-dt = 0.05
-[initial]
-x0 = [8.0, 8.0, 0.0, 1.57]
-[solver]
-method = "sddp"
-max_iterations = 4
-guess = [0.05, 0.3]
-"""
+TINY = tiny_problem_file(sigma=0.3, max_iterations=4, method='sddp', guess=(0.05, 0.3))
 
 
 @pytest.fixture

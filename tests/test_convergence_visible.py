@@ -10,28 +10,9 @@ import pytest
 from ergodic_sddp.apps import cli, runs, study, sweep, sweep_plot
 from ergodic_sddp.io import sweep_file
 from ergodic_sddp.io.store import Folder
+from helpers import tiny_problem_file
 
-BASE = """
-[domain]
-lengths = [10.0, 10.0]
-K = 3
-[density]
-type = "gaussian"
-mean = [5.0, 5.0]
-cov = [[1.0, 0.0], [0.0, 1.0]]
-[dynamics]
-model = "unicycle"
-[noise]
-sigma = 0.1
-[horizon]
-T = 1.0
-dt = 0.05
-[initial]
-x0 = [8.0, 8.0, 0.0, 1.57]
-[solver]
-max_iterations = 2
-guess = [0.05, 0.1]
-"""
+BASE = tiny_problem_file(sigma=0.1, max_iterations=2, guess=(0.05, 0.1))
 SWEEP = """
 base = "base.toml"
 [montecarlo]

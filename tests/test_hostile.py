@@ -18,27 +18,9 @@ import ergodic_sddp as es
 from ergodic_sddp.apps import sweep
 from ergodic_sddp.apps.cli import main
 from ergodic_sddp.io import problem_file, store, sweep_file
+from helpers import tiny_problem_file
 
-SMALL = """
-[domain]
-lengths = [10.0, 10.0]
-K = 3
-[density]
-type = "gaussian"
-mean = [5.0, 5.0]
-cov = [[1.0, 0.0], [0.0, 1.0]]
-[dynamics]
-model = "unicycle"
-[noise]
-sigma = 0.2
-[horizon]
-T = 1.0
-dt = 0.5
-[initial]
-x0 = [8.0, 8.0, 0.0, 1.57]
-[solver]
-max_iterations = 2
-"""
+SMALL = tiny_problem_file(sigma=0.2, dt=0.5, max_iterations=2)
 
 
 def one_line_error(capsys) -> str:

@@ -12,26 +12,10 @@ import pytest
 import ergodic_sddp as es
 from ergodic_sddp.apps import cli
 from ergodic_sddp.io import problem_file
+from helpers import tiny_problem_file
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = """
-[domain]
-lengths = [10.0, 10.0]
-K = 3
-[density]
-type = "gaussian"
-mean = [5.0, 5.0]
-cov = [[1.0, 0.0], [0.0, 1.0]]
-[dynamics]
-model = "unicycle"
-[horizon]
-T = 1.0
-dt = 0.05
-[initial]
-x0 = [8.0, 8.0, 0.0, 1.57]
-[solver]
-max_iterations = 3
-"""
+TINY = tiny_problem_file(max_iterations=3)
 
 
 def test_license_is_an_spdx_string_and_the_build_backend_supports_it():

@@ -103,14 +103,10 @@ def history_length(max_iterations: int) -> int:
     return max(1024, 1 << max(0, int(max_iterations) - 1).bit_length())
 
 
-def check_float64() -> None:
-    require_float64("solve")
-
-
 def compile_settings(options: SolverOptions, method: str, *, structured: bool, limited: bool) -> tuple[Settings, Program]:
     """The traced numbers and the static program shape of a solve with ``options``."""
     choice(method, "method", METHODS)
-    check_float64()
+    require_float64("solve")
     o = options
     settings = Settings(noise_gain=1.0 if method == "sddp" else 0.0, max_iterations=int(o.max_iterations),
                         tolerance=float(o.tolerance), decrease_tolerance=float(o.decrease_tolerance),
