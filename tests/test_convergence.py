@@ -75,7 +75,8 @@ def test_indefinite_start_is_rejected_then_converges():
     first = sol.history[0]
     assert not first.accepted and first.note == "Q_uu not positive definite"
     # the history shows the mu each iteration ran with (the first ran with mu_init = 0)
-    assert first.regularization == 0.0 and sol.history[1].regularization == 1e-6
+    # (then at least the Gershgorin bound of the failing Q_uu, not a decade at a time from mu_min)
+    assert first.regularization == 0.0 and sol.history[1].regularization >= 1.0
     # the callback saw every iteration, the rejected ones too, in order
     assert [r.iteration for r in records] == list(range(1, sol.iterations + 1))
     assert [r.accepted for r in records] == [r.accepted for r in sol.history]
@@ -99,7 +100,7 @@ def test_fallback_gains_are_regularized_and_said_so():
 
 def test_rejected_line_search_raises_mu():
     prob = paper_problem(sigma=0.3, horizon=60, dt=0.1, K=4)
-    sol = es.solve(prob, paper_guess(60), method="ddp", second_order=False, max_backtracks=1, max_iterations=40)
+    sol = es.solve(prob, paper_guess(60), method="ddp", expansion="first-order", max_backtracks=1, max_iterations=40)
     rejected = [i for i, r in enumerate(sol.history[:-1]) if r.note == "no step size decreased the merit"]
     assert rejected
     for i in rejected:

@@ -66,9 +66,12 @@ def test_structured_backward_equals_dense(second_order, normalization):
     prob = paper_problem(sigma=0.5, horizon=60, dt=0.05, K=4, normalization=normalization)
     xs, _ = es.rollout(prob, paper_guess(60) + 0.3)
     xs, us = jnp.asarray(xs), jnp.asarray(paper_guess(60) + 0.3)
-    fast = STRUCTURED(prob, xs, us, 1e-4, 1.0, second_order)
-    slow = DENSE(prob, xs, us, 1e-4, 1.0, second_order)
-    for a, b in ((fast.K, slow.K), (fast.k, slow.k), (fast.value_gradient, slow.value_gradient)):
+    # the exact second-order terms make Q_uu indefinite this far from a minimum: compare at a mu that is PD
+    mu = 100.0 if second_order else 1e-4
+    fast = STRUCTURED(prob, xs, us, mu, 1.0, second_order)
+    slow = DENSE(prob, xs, us, mu, 1.0, second_order)
+    assert bool(fast.ok) and bool(slow.ok)
+    for a, b in ((fast.K, slow.K), (fast.k, slow.k), (fast.Qu, slow.Qu)):
         assert np.max(np.abs(a - b)) / np.max(np.abs(b)) < 1e-9
     a, b = np.asarray(fast.noise_hessian), np.asarray(slow.noise_hessian[:, :4, :4])
     assert np.max(np.abs(a - b)) / np.max(np.abs(b)) < 1e-9
@@ -118,7 +121,7 @@ def test_sddp_accounts_for_noise(paper_solutions):
 
 def test_first_order_expansion_also_descends():
     prob = paper_problem(sigma=0.3, horizon=200, dt=0.05, K=4)
-    sol = es.solve(prob, paper_guess(200), method="sddp", second_order=False, max_iterations=30)
+    sol = es.solve(prob, paper_guess(200), method="sddp", expansion="first-order", max_iterations=30)
     accepted = [r for r in sol.history if r.accepted]
     assert len(accepted) >= 10 and all(r.merit < r.merit_before for r in accepted)
     assert accepted[-1].merit < 0.5 * accepted[0].merit_before

@@ -90,7 +90,7 @@ def serial(files):
         loaded = problem_file.parse(p.raw, files.parent)
         s = loaded.solver
         sol = es.solve(loaded.problem, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
-                       tolerance=s.tolerance, second_order=s.second_order)
+                       tolerance=s.tolerance, expansion=s.expansion)
         mc = es.simulate(loaded.problem, sol, p.rollouts, seed=p.seed)
         ergodic, cost = mc.summary(mc.ergodic_cost), mc.summary(mc.cost)
         ref[p.key] = {"converged": sol.converged, "iterations": sol.iterations,

@@ -12,7 +12,8 @@ The public API, by what a user does with it:
   :class:`GridDensity`, :class:`Uniform`), :class:`ErgodicProblem`, :class:`ControlProblem`,
   :class:`BlockForm`, :func:`ergodic_metric`;
 * solve it: :func:`solve`, :func:`solve_many`, :func:`rollout`, :class:`Solution`,
-  :class:`Status`, :class:`IterationRecord`, :class:`SolveInterrupted`;
+  :class:`Status`, :class:`IterationRecord`, :class:`SolveInterrupted`, :func:`stationarity`
+  (certify an answer: the unregularized gradient of the named expansion);
 * use the result: :class:`Policy`, :func:`simulate`, :class:`SimulationResult`,
   :func:`receding_horizon`;
 * files: :meth:`Solution.save`, :func:`load_solution`, and problem files through
@@ -37,6 +38,7 @@ from .problems.problem import BlockForm, ControlProblem, ErgodicProblem  # noqa:
 from .solver.driver import rollout, solve, solve_many  # noqa: E402
 from .solver.options import SolverOptions  # noqa: E402
 from .solver.results import IterationRecord, Solution, SolveInterrupted, Status, load_solution  # noqa: E402
+from .solver.stationarity import Stationarity, stationarity  # noqa: E402
 from .simulation.montecarlo import SimulationResult, simulate  # noqa: E402
 from .simulation.policy import Policy  # noqa: E402
 from .simulation.receding import receding_horizon  # noqa: E402
@@ -48,7 +50,7 @@ __version__ = "0.1.0"
 __all__ = [
     "BlockForm", "ControlProblem", "models", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
     "GridDensity", "IterationRecord", "Policy", "SearchResult", "Sensor", "SimulationResult", "Solution",
-    "SolveInterrupted", "SolverOptions", "Status", "StochasticSystem", "Uniform", "bearing_sensor",
+    "SolveInterrupted", "SolverOptions", "Stationarity", "Status", "StochasticSystem", "Uniform", "bearing_sensor",
     "enable_compile_cache", "ergodic_metric", "load_solution", "range_detector", "receding_horizon", "rollout",
-    "search", "simulate", "solve", "solve_many", "team", "unicycle", "user_sensor",
+    "search", "simulate", "solve", "solve_many", "stationarity", "team", "unicycle", "user_sensor",
 ]

@@ -144,7 +144,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, gu
     t = time.perf_counter()
     try:
         sol = solve(prob, guess, method=s.method, max_iterations=s.max_iterations,
-                    tolerance=s.tolerance, second_order=s.second_order, callback=callback)
+                    tolerance=s.tolerance, expansion=s.expansion, callback=callback)
     except SolveInterrupted as exc:  # Ctrl-C: the best iterate so far becomes the (partial) result
         sol = exc.solution
         rollouts = 0  # no Monte Carlo of a partial solution

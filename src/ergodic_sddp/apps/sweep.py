@@ -78,7 +78,7 @@ def _solve_one(loaded):
     import ergodic_sddp as es
     s = loaded.solver
     return es.solve(loaded.problem, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
-                    tolerance=s.tolerance, second_order=s.second_order)
+                    tolerance=s.tolerance, expansion=s.expansion)
 
 
 def _batch_signature(loaded):
@@ -87,7 +87,7 @@ def _batch_signature(loaded):
     leaves, treedef = jax.tree_util.tree_flatten(loaded.problem)
     shapes = tuple((np.shape(leaf), str(np.asarray(leaf).dtype)) for leaf in leaves)
     s = loaded.solver
-    return treedef, shapes, (s.method, s.max_iterations, s.tolerance, s.second_order)
+    return treedef, shapes, (s.method, s.max_iterations, s.tolerance, s.expansion)
 
 
 def solve_all(loadeds: list) -> list:
@@ -104,7 +104,7 @@ def solve_all(loadeds: list) -> list:
         if len(idx) > 1:
             try:
                 sols = solve_many([loadeds[i].problem for i in idx], [loadeds[i].initial_guess() for i in idx],
-                                  method=method, max_iterations=max_it, tolerance=tol, second_order=second)
+                                  method=method, max_iterations=max_it, tolerance=tol, expansion=second)
                 for i, sol in zip(idx, sols):
                     out[i] = sol
                 continue

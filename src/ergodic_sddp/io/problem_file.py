@@ -37,7 +37,7 @@ class SolverSettings:
     method: str = "sddp"
     max_iterations: int = 500
     tolerance: float = 1e-6
-    second_order: bool = True
+    expansion: str = "second-order"
     guess: tuple = ()
 
 
@@ -146,8 +146,20 @@ def _solver_settings(s: dict) -> SolverSettings:
     if not 0 < s.get("tolerance", 1e-6) < 1:
         raise err("solver.tolerance", f"must be in (0, 1), got {s['tolerance']}")
     return SolverSettings(method=method, max_iterations=s.get("max_iterations", 500),
-                          tolerance=float(s.get("tolerance", 1e-6)), second_order=s.get("second_order", True),
+                          tolerance=float(s.get("tolerance", 1e-6)), expansion=_expansion(s, err),
                           guess=tuple(numbers("solver.guess", s.get("guess", []))))
+
+
+def _expansion(s: dict, err) -> str:
+    """``solver.expansion``; ``solver.second_order`` (a bool) is the older spelling of it."""
+    if "second_order" in s:
+        if "expansion" in s:
+            raise err("solver.second_order", "give solver.expansion or the older solver.second_order, not both")
+        return "second-order" if s["second_order"] else "first-order"
+    expansion = s.get("expansion", "second-order")
+    if expansion not in ("second-order", "first-order"):
+        raise err("solver.expansion", f"must be \"second-order\" or \"first-order\", got {expansion!r}")
+    return expansion
 
 
 def _state_size_error(d: dict, system, n_state: int, n_control: int, x0) -> ProblemFileError:

@@ -31,8 +31,8 @@ missing field or an out-of-range value is reported as one line `section.key: wha
   [cost]     q, qf (>= 0), R (list: diagonal, or matrix; one row per input), boundary (>= 0)
   [horizon]  T (> 0, seconds), dt (> 0, divides T)
   [initial]  x0 (list, the sensor state)
-  [solver]   method ("sddp" | "ddp"), max_iterations, tolerance, second_order (bool),
-             guess (list: a constant input)
+  [solver]   method ("sddp" | "ddp"), max_iterations, tolerance, guess (list: a constant input),
+             expansion ("second-order" | "first-order"; second_order = true/false is its older spelling)
   [limits]   lower, upper (lists: box bounds on the input, handled inside the solver)
   [[agents]] several agents covering the density together, instead of [dynamics] and [initial]:
              one table each with model, x0 and the model's parameters; a "module:function"
@@ -61,7 +61,7 @@ SCHEMA = {
     "cost": {"q": float, "qf": float, "R": list, "boundary": float},
     "horizon": {"T": float, "dt": float},
     "initial": {"x0": list},
-    "solver": {"method": str, "max_iterations": int, "tolerance": float, "second_order": bool, "guess": list},
+    "solver": {"method": str, "max_iterations": int, "tolerance": float, "expansion": str, "second_order": bool, "guess": list},
     "limits": {"lower": list, "upper": list},
     "receding": {"replan_every": int, "max_iterations": int},
 }

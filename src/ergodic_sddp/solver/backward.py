@@ -17,9 +17,18 @@ the expanded form of note 2, which stays right when Q_uu is regularized:
     V_x  = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k
     V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K   (symmetrized)
 
-With ``second_order=False`` the dynamics are linearized to first order, exactly as in
-eq. (4); with ``second_order=True`` (the solver's default) the convexified second-order
-dynamics terms of :func:`second_order_terms` are added to l_xx, l_ux, l_uu first.
+Two expansions (``second_order``), each defining its own fixed point:
+
+* ``True``, "second-order" (the solver's default): the exact second-order expansion of
+  l + V'(f(x, u)) + 1/2 sum_i F_i(x, u)^T V'_xx F_i(x, u) with V' the quadratic value model of
+  this recursion, i.e. the terms above plus V'_x . f_ww + sum_i (V'_xx F_i) . F_i,ww in Q_xx,
+  Q_ux, Q_uu (w = (x, u); :func:`_curvature`). These are indefinite in general; the solver
+  regularizes the step (mu), it does not change the model.
+* ``False``, "first-order": the dynamics and noise columns linearized, exactly eq. (4).
+
+For DDP both have the fixed points of the cost (Q_u = 0 there is the cost's gradient); for
+S-DDP the noise terms read V_xx, which the second-order terms change, so the two expansions
+have different S-DDP answers.
 With control limits, k and K come from a box-constrained QP (:func:`box_qp`).
 
 S-DDP with control limits (``free_noise_hessian=True``): the noise terms (S, U, F, Z, L and
@@ -54,8 +63,21 @@ class BackwardResult(NamedTuple):
     descent: jnp.ndarray    # sum_k k^T Q_u (first-order change of the merit; < 0 is descent)
     curvature: jnp.ndarray  # sum_k 1/2 k^T Q_uu k
     ok: jnp.ndarray         # True when every Q_uu + mu I was positive definite
-    value_gradient: jnp.ndarray  # (n,) V_x at k = 0
     Qu: jnp.ndarray         # (N, p) Q_u, the gradient of the expansion in u (mu enters only through V_x)
+    shift: jnp.ndarray = 0.0  # when not ok: a mu that makes the first failing Q_uu (latest step) PD
+
+
+def _shift_needed(Quu):
+    """A mu with Q_uu + mu I positive definite: Gershgorin's bound on the smallest eigenvalue."""
+    off = jnp.sum(jnp.abs(Quu), axis=1) - jnp.abs(jnp.diag(Quu))
+    return jnp.maximum(0.0, jnp.max(off - jnp.diag(Quu)))
+
+
+def _first_failure_shift(ok, shift):
+    """The shift of the latest failing step: the backward pass meets it first, and the steps before
+    it read a value model that is already meaningless."""
+    latest = ok.shape[0] - 1 - jnp.argmax(~ok[::-1])
+    return jnp.where(jnp.all(ok), 0.0, shift[latest])
 
 
 def _gains(Quu, Qu, Qux, mu, box=None):
@@ -158,25 +180,6 @@ def _noise_products(V, F, Fx, Fu):
     }
 
 
-def _convexify(hxx, hux, huu):
-    """|H| for the (x, u) Hessian H = [[hxx, hux^T], [hux, huu]] of the second-order terms.
-
-    The second-order dynamics terms V'_x . f_(xu)(xu) are indefinite in general; with them
-    as they are, Q_uu turns indefinite and the value recursion blows up on the ergodic
-    problem. Replacing H by |H| = Q |w| Q^T (eigenvalues by their absolute values, the
-    "saddle-free Newton" idea of Dauphin et al. 2014) keeps every Q_uu positive definite and
-    V_xx positive semidefinite while keeping the size of the curvature the first-order
-    expansion of eq. (4) misses. Measured on the paper's problem (sigma = 0.3, DDP): 439
-    iterations to a cost of 9.307 with |H|, 667 to 9.454 with max(H, 0), and step sizes
-    of 1/16–1/32 with no second-order term.
-    """
-    n = hxx.shape[0]
-    H = jnp.block([[hxx, hux.T], [hux, huu]])
-    w, Q = jnp.linalg.eigh(0.5 * (H + H.T))
-    Hp = (Q * jnp.abs(w)) @ Q.T
-    return Hp[:n, :n], Hp[n:, :n], Hp[n:, n:]
-
-
 def step_mask(problem):
     """(N,) bool, False on padding steps (``problem.step_mask``: a re-plan over a shorter horizon
     padded to a fixed length so that it reuses one compilation, receding.py), or None.
@@ -199,45 +202,6 @@ def _skip_padding(mask, dyn, cost):
     return (A, on(B), on(F), on(Fx), on(Fu)), (on(lx), on(lu), on(lxx), luu, on(lux))
 
 
-def costate(problem, xs, us):
-    """lambda_{k+1} for k < N: the gradient of the cost-to-go at x_{k+1} along the nominal with
-    the controls held (the open-loop adjoint: lambda_N = h_x, lambda_k = l_x + A_k^T lambda_{k+1})."""
-    steps = jnp.arange(problem.horizon)
-
-    def step(lam, inputs):
-        x, u, k = inputs
-        _, pullback = jax.vjp(lambda y: problem.step_mean(y, u), x)
-        new = jax.grad(problem.stage_cost)(x, u, k) + pullback(lam)[0]
-        return (new if mask is None else jnp.where(mask[k], new, lam)), lam
-
-    mask = step_mask(problem)
-    _, lam_next = jax.lax.scan(step, jax.grad(problem.final_cost)(xs[-1]), (xs[:-1], us, steps), reverse=True)
-    return lam_next
-
-
-def second_order_terms(hvp, xs, us, lam):
-    """Convexified second-order dynamics terms for every step, computed in one batch.
-
-    Full DDP adds V'_x . f_(xu)(xu) (the second derivatives of the mean step, weighted by the
-    value gradient at the next state) to the Q-function; eq. (4) drops them. We weight them by
-    the costate lambda_{k+1} of the nominal (:func:`costate`), which equals DDP's V'_x at a
-    converged DDP solution (Q_u = 0 there) and lets all N Hessians be formed and convexified
-    outside the sequential backward recursion, and replace the Hessian H by |H|
-    (:func:`_convexify`). ``hvp(x, u, lam)`` is lam . step_mean(x, u) on the relevant rows.
-    """
-    def one(x, u, l):
-        (hxx, _), (hux, huu) = jax.hessian(hvp, argnums=(0, 1))(x, u, l)
-        return _convexify(hxx, hux, huu)
-
-    return jax.vmap(one)(xs, us, lam)
-
-
-def _add_curvature(cost, terms):
-    lx, lu, lxx, luu, lux = cost
-    hxx, hux, huu = terms
-    return lx, lu, lxx + hxx, luu + huu, lux + hux
-
-
 def _sym(M):
     return 0.5 * (M + M.T)
 
@@ -255,25 +219,92 @@ def _dynamics_derivatives(step_mean, noise_columns, x, u):
     return A, B, F, Fx, Fu
 
 
-def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noise_hessian=False) -> BackwardResult:
-    """Generic S-DDP backward pass with dense (n, n) value Hessians. O(n^3) per step.
+class Taylor(NamedTuple):
+    """The derivatives of one nominal that every backward pass along it reads (mu does not enter).
 
-    ``second_order=True`` adds the convexified second-order terms of :func:`second_order_terms`
-    to Q_xx, Q_ux, Q_uu; ``False`` is the first-order linearization of eq. (4).
-    ``free_noise_hessian``: the noise terms use the free-gain value Hessian (module docstring).
-    """
+    Kept by the solver after a rejected iteration (the nominal did not change), so that a retry
+    with a larger mu costs one recursion, not a new differentiation."""
+
+    dyn: tuple                 # A, B, F, Fx, Fu per step (padding steps made inert)
+    cost: tuple                # lx, lu, lxx, luu, lux per step
+    final: tuple               # (V_x, V_xx) of the final cost
+    mean_hessian: object       # (N, rows, d, d) second derivatives of the mean step in w = (x, u); None: first order
+    noise_hessian: object      # (N, r, m, d, d) those of the noise columns; None: first order
+    coupling: object = None    # structured pass: (N, n_z, n_x) accumulator Jacobians G_x
+    accumulator_hessian: object = None  # structured, second order: (N, n_z, n_x, n_x)
+
+
+def _noise_curvature(V, second_order):
+    """The value Hessian the noise terms read: V'_xx itself in the first-order expansion (there it
+    is positive semidefinite wherever the costs are convex), its positive semidefinite part
+    Q max(w, 0) Q^T in the second-order one, where the dynamics' curvature makes V'_xx
+    indefinite far from a minimum. Read as it is, an indefinite V'_xx makes 1/2 F^T V'_xx F
+    negative, so a model whose noise grows with the input promises an unbounded decrease for
+    ever faster motion (measured: the merit ran to -7e9 on the paper's problem at sigma = 0.5);
+    the true expected cost is bounded below. Where V'_xx is positive semidefinite, as near the
+    minima we converge to, the two are the same (docs/decisions.md)."""
+    if not second_order:
+        return V
+    w, Q = jnp.linalg.eigh(_sym(V))
+    return _sym((Q * jnp.maximum(w, 0.0)) @ Q.T)
+
+
+def _w_hessian(fn, x, u):
+    """Second derivatives of fn(x, u) (any output shape) in w = (x, u): shape out + (d, d)."""
+    n = x.shape[0]
+    return jax.hessian(lambda w: fn(w[:n], w[n:]))(jnp.concatenate([x, u]))
+
+
+def _inert(mask, a):
+    """a with its padding steps (mask False) zeroed."""
+    if mask is None or a is None:
+        return a
+    return jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0.0)
+
+
+def _curvature(hessians, vx, VF, n):
+    """The second-order terms of the exact expansion at one step, split as (xx, ux, uu):
+
+        V'_x . f_ww + sum_i (V'_xx F_i) . F_i,ww
+
+    the second derivatives of V'(f(w)) + 1/2 sum_i F_i(w)^T V'_xx F_i(w) that the Gauss–Newton
+    products of the first-order expansion (A^T V' A, F, Z, L) leave out. ``vx`` weights the rows
+    of the mean step's Hessian, ``VF`` (r, m) the noise columns' Hessian."""
+    fww, Fww = hessians
+    H = jnp.tensordot(vx, fww, axes=1) + jnp.tensordot(VF, Fww, axes=2)
+    return H[:n, :n], H[n:, :n], H[n:, n:]
+
+
+def dense_derivatives(problem, xs, us, noise_gain, second_order=False) -> Taylor:
+    """The :class:`Taylor` data of the dense pass along (xs, us)."""
     noise = lambda x, u: noise_gain * problem.noise_columns(x, u)
     steps = jnp.arange(problem.horizon)
     dyn = jax.vmap(lambda x, u: _dynamics_derivatives(problem.step_mean, noise, x, u))(xs[:-1], us)
     cost = jax.vmap(lambda x, u, k: _stage_derivatives(problem.stage_cost, x, u, k))(xs[:-1], us, steps)
-    vx = jax.grad(problem.final_cost)(xs[-1])
-    Vxx = jax.hessian(problem.final_cost)(xs[-1])
-
+    final = (jax.grad(problem.final_cost)(xs[-1]), jax.hessian(problem.final_cost)(xs[-1]))
+    mask = step_mask(problem)
+    dyn, cost = _skip_padding(mask, dyn, cost)
+    fww = Fww = None
     if second_order:
-        lam = costate(problem, xs, us)
-        hvp = lambda x, u, l: l @ problem.step_mean(x, u)
-        cost = _add_curvature(cost, second_order_terms(hvp, xs[:-1], us, lam))
-    dyn, cost = _skip_padding(step_mask(problem), dyn, cost)
+        fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(problem.step_mean, x, u))(xs[:-1], us))
+        Fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(noise, x, u))(xs[:-1], us))
+    return Taylor(dyn, cost, final, fww, Fww)
+
+
+def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noise_hessian=False,
+                   taylor=None) -> BackwardResult:
+    """Generic S-DDP backward pass with dense (n, n) value Hessians. O(n^3) per step.
+
+    ``second_order=True``: the exact second-order expansion (the terms of :func:`_curvature`,
+    weighted by the value gradient and Hessian of this recursion); ``False``: the first-order
+    linearization of eq. (4). ``free_noise_hessian``: the noise terms use the free-gain value
+    Hessian (module docstring). ``taylor``: the derivatives from :func:`dense_derivatives`
+    (computed here when not given).
+    """
+    if taylor is None:
+        taylor = dense_derivatives(problem, xs, us, noise_gain, second_order)
+    n = xs.shape[1]
+    curved = taylor.mean_hessian is not None
 
     def second_order_part(V, A, B, nz, lxx, luu, lux):
         VA, VB = V @ A, V @ B
@@ -284,9 +315,12 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noi
 
     def step(carry, inputs):
         vx, Vxx, V_free = carry
-        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), x, u = inputs
-        V_noise = Vxx if V_free is None else V_free
+        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), hess, x, u = inputs
+        V_noise = _noise_curvature(Vxx if V_free is None else V_free, curved)
         nz = _noise_products(V_noise, F, Fx, Fu)
+        if curved:
+            hxx, hux, huu = _curvature(hess, vx, V_noise @ F, n)
+            lxx, lux, luu = lxx + hxx, lux + hux, luu + huu
         Qx = lx + A.T @ vx + nz["S"]
         Qu = lu + B.T @ vx + nz["U"]
         Qxx, Quu, Qux = second_order_part(Vxx, A, B, nz, lxx, luu, lux)
@@ -297,26 +331,20 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noi
             Qxx_f, Quu_f, Qux_f = second_order_part(V_free, A, B, nz, lxx, luu, lux)
             _, K_f, ok_f = _gains(Quu_f, Qu, Qux_f, mu)
             V_free, ok = value_hessian(Qxx_f, Quu_f, Qux_f, K_f), ok & ok_f   # both must be PD
-        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu, _shift_needed(Quu))
         return (vx_new, Vxx_new, V_free), out
 
+    vx, Vxx = taylor.final
+    hess = (taylor.mean_hessian, taylor.noise_hessian) if curved else (jnp.zeros(problem.horizon),) * 2
     start = (vx, Vxx, Vxx if free_noise_hessian else None)
-    (vx0, _, _), (k, K, Vn, d1, d2, ok, Qu) = jax.lax.scan(step, start, (dyn, cost, xs[:-1], us), reverse=True)
-    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), vx0, Qu)
+    (_, _, _), (k, K, Vn, d1, d2, ok, Qu, shift) = jax.lax.scan(step, start,
+                                                                    (taylor.dyn, taylor.cost, hess, xs[:-1], us),
+                                                                    reverse=True)
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, _first_failure_shift(ok, shift))
 
 
-def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
-                        free_noise_hessian=False) -> BackwardResult:
-    """S-DDP backward pass exploiting the accumulator block form (problem.BlockForm).
-
-    With s = [x; z]: A = I + D with D = [[A_x - I, 0], [G_x, 0]] non-zero only in the n_x
-    sensor columns, B = [[B_x], [0]], noise only on x, and a cost separable in z with a
-    diagonal weight. Then A^T V A = V + C E^T + E C^T + E (D_c^T C) E^T with C = V D_c
-    (n, n_x) and E the embedding of the sensor coordinates, and the value update is a
-    rank-p correction, so a step costs O(n^2 (n_x + p)) with n = n_x + n_z instead of the
-    O(n^3) of :func:`dense_backward`, and a handful of matrix products instead of dozens.
-    Gains equal those of :func:`dense_backward` (to rounding). ``free_noise_hessian`` as there.
-    """
+def structured_derivatives(problem, xs, us, noise_gain, second_order=False) -> Taylor:
+    """The :class:`Taylor` data of the structured pass (sensor coordinates only) along (xs, us)."""
     bf = problem.block_form()
     nx = bf.n_sensor
     noise = lambda x, u: noise_gain * bf.sensor_noise_columns(x, u)
@@ -325,22 +353,45 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
     dyn = jax.vmap(lambda x, u: _dynamics_derivatives(bf.sensor_step_mean, noise, x, u))(x_nom[:-1], us)
     cost = jax.vmap(lambda x, u, k: _stage_derivatives(bf.sensor_stage_cost, x, u, k))(x_nom[:-1], us, steps)
     Gx = jax.vmap(jax.jacfwd(bf.accumulator_step))(x_nom[:-1])
-    if second_order:
-        lam = costate(problem, xs, us)
-        hvp = lambda x, u, l: l[:nx] @ bf.sensor_step_mean(x, u) + l[nx:] @ bf.accumulator_step(x)
-        cost = _add_curvature(cost, second_order_terms(hvp, x_nom[:-1], us, lam))
     mask = step_mask(problem)
     dyn, cost = _skip_padding(mask, dyn, cost)
-    if mask is not None:
-        Gx = jnp.where(mask[:, None, None], Gx, 0.0)
+    n = xs.shape[1]
+    vN = jnp.concatenate([jax.grad(bf.sensor_final_cost)(x_nom[-1]), bf.z_final_weight * z_nom[-1]])
+    VN = jnp.zeros((n, n)).at[:nx, :nx].set(jax.hessian(bf.sensor_final_cost)(x_nom[-1]))
+    VN = _sym(VN + jnp.diag(jnp.concatenate([jnp.zeros(nx), bf.z_final_weight])))
+    fww = Fww = Gxx = None
+    if second_order:
+        fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(bf.sensor_step_mean, x, u))(x_nom[:-1], us))
+        Fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(noise, x, u))(x_nom[:-1], us))
+        Gxx = _inert(mask, jax.vmap(jax.hessian(bf.accumulator_step))(x_nom[:-1]))
+    return Taylor(dyn, cost, (vN, VN), fww, Fww, _inert(mask, Gx), Gxx)
+
+
+def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
+                        free_noise_hessian=False, taylor=None) -> BackwardResult:
+    """S-DDP backward pass exploiting the accumulator block form (problem.BlockForm).
+
+    With s = [x; z]: A = I + D with D = [[A_x - I, 0], [G_x, 0]] non-zero only in the n_x
+    sensor columns, B = [[B_x], [0]], noise only on x, and a cost separable in z with a
+    diagonal weight. Then A^T V A = V + C E^T + E C^T + E (D_c^T C) E^T with C = V D_c
+    (n, n_x) and E the embedding of the sensor coordinates, and the value update is a
+    rank-p correction, so a step costs O(n^2 (n_x + p)) with n = n_x + n_z instead of the
+    O(n^3) of :func:`dense_backward`, and a handful of matrix products instead of dozens.
+    The second-order terms touch only the sensor block (G depends on x alone).
+    Gains equal those of :func:`dense_backward` (to rounding). Arguments as there
+    (``taylor`` from :func:`structured_derivatives`).
+    """
+    if taylor is None:
+        taylor = structured_derivatives(problem, xs, us, noise_gain, second_order)
+    bf = problem.block_form()
+    nx = bf.n_sensor
+    mask = step_mask(problem)
     wz = bf.z_stage_weight
     n = xs.shape[1]
     eye_x = jnp.eye(nx)
-    vN = jnp.concatenate([jax.grad(bf.sensor_final_cost)(x_nom[-1]), bf.z_final_weight * z_nom[-1]])
-    VN = jnp.zeros((n, n)).at[:nx, :nx].set(jax.hessian(bf.sensor_final_cost)(x_nom[-1]))
-    VN = VN + jnp.diag(jnp.concatenate([jnp.zeros(nx), bf.z_final_weight]))
     w_full = jnp.concatenate([jnp.zeros(nx), wz])
     on_steps = jnp.ones(problem.horizon) if mask is None else mask.astype(w_full.dtype)
+    curved = taylor.mean_hessian is not None
 
     def second_order_part(V, Dc, B, nz, lxx, luu, lux):
         """C = V D_c, the sensor block of Q_ss (less V and diag(w)), Q_us and Q_uu for value Hessian V."""
@@ -354,10 +405,14 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
 
     def step(carry, inputs):
         v, V, V_free = carry
-        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, s, u, on = inputs
+        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, hess, s, u, on = inputs
         w_step = w_full * on
-        V_noise = (V if V_free is None else V_free)[:nx, :nx]
+        V_noise = _noise_curvature((V if V_free is None else V_free)[:nx, :nx], curved)
         nz = _noise_products(V_noise, F, Fx, Fu)
+        if curved:
+            fww, Fww, Gxx = hess
+            hxx, hux, huu = _curvature((fww, Fww), v[:nx], mm(V_noise, F), nx)
+            lxx, lux, luu = lxx + hxx + jnp.tensordot(v[nx:], Gxx, axes=1), lux + hux, luu + huu
         Dc = jnp.concatenate([A - eye_x, G])            # (n, nx): the non-trivial columns of A
         Qs = v + w_step * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
         Qu = lu + vm(v[:nx], B) + nz["U"]
@@ -374,14 +429,16 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
             _, K_f, ok_f = _gains(Quu_f, Qu, Qus_f, mu)
             V_free = _value_update(V_free, w_step, K_f, 0.5 * mm(Quu_f, K_f) + Qus_f, C_f, _sym(block_f))
             ok = ok & ok_f   # both Q_uu + mu I must be positive definite, or mu is raised
-        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu)
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu, _shift_needed(Quu))
         return (v_new, V_new, V_free), out
 
-    VN = _sym(VN)
+    vN, VN = taylor.final
+    hess = ((taylor.mean_hessian, taylor.noise_hessian, taylor.accumulator_hessian) if curved
+            else (jnp.zeros(problem.horizon),) * 3)
     start = (vN, VN, VN if free_noise_hessian else None)
-    (v0, _, _), (k, K, Vn, d1, d2, ok, Qu) = jax.lax.scan(step, start, (dyn, cost, Gx, xs[:-1], us, on_steps),
-                                                             reverse=True)
-    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), v0, Qu)
+    inputs = (taylor.dyn, taylor.cost, taylor.coupling, hess, xs[:-1], us, on_steps)
+    (_, _, _), (k, K, Vn, d1, d2, ok, Qu, shift) = jax.lax.scan(step, start, inputs, reverse=True)
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, _first_failure_shift(ok, shift))
 
 
 def _value_update(V, w, K, W, C, block):

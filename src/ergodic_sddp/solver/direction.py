@@ -12,9 +12,14 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .backward import dense_backward, noise_rows, step_mask, structured_backward
+import jax
 
-__all__ = ["Direction", "direction", "noise_rows", "step_mask"]
+from .backward import (Taylor, dense_backward, dense_derivatives, noise_rows, step_mask, structured_backward,
+                       structured_derivatives)
+from .regularization import FACTOR
+
+__all__ = ["Direction", "Taylor", "derivatives", "direction", "exact_direction", "noise_rows", "step_mask"]
+
 
 
 class Direction(NamedTuple):
@@ -26,6 +31,7 @@ class Direction(NamedTuple):
     d2: jnp.ndarray             # sum_k k^T Q_uu k with the unregularized Q_uu: its curvature
     noise_hessian: jnp.ndarray  # (N, r, r) V_xx(k+1) on the rows the noise reaches
     ok: jnp.ndarray             # every Q_uu + mu I was positive definite
+    shift: jnp.ndarray = 0.0    # when not ok: a mu that makes the latest failing step's Q_uu PD
 
     def model(self, alpha):
         """Predicted merit change of the step alpha k: alpha (d1 + alpha d2 / 2) (Crocoddyl's dV_exp)."""
@@ -48,14 +54,51 @@ def _projected(problem, us, Qu):
     return jnp.where(held, 0.0, Qu)
 
 
+def derivatives(problem, xs, us, noise_gain, structured: bool, second_order: bool) -> Taylor:
+    """The derivatives along the nominal that :func:`direction` reads (independent of mu)."""
+    run = structured_derivatives if structured else dense_derivatives
+    return run(problem, xs, us, noise_gain, second_order)
+
+
 def direction(problem, xs, us, mu, noise_gain, structured: bool, second_order: bool,
-              free_noise_hessian: bool = False) -> Direction:
+              free_noise_hessian: bool = False, taylor: Taylor | None = None) -> Direction:
     """Backward pass along the nominal (xs, us) with Levenberg–Marquardt regularization mu.
 
     ``noise_gain`` = 1 for S-DDP, 0 for DDP (the noise columns switched off);
-    ``free_noise_hessian``: S-DDP with control limits (backward.py's docstring).
+    ``second_order``: the exact second-order expansion, else the first-order one of eq. (4);
+    ``free_noise_hessian``: S-DDP with control limits (backward.py's docstring);
+    ``taylor``: :func:`derivatives` of this nominal, if already known.
     """
     run = structured_backward if structured else dense_backward
-    bw = run(problem, xs, us, mu, noise_gain, second_order, free_noise_hessian)
+    bw = run(problem, xs, us, mu, noise_gain, second_order, free_noise_hessian, taylor=taylor)
     return Direction(k=bw.k, K=bw.K, Qu=_projected(problem, us, bw.Qu), d1=bw.descent, d2=2.0 * bw.curvature,
-                     noise_hessian=bw.noise_hessian, ok=bw.ok)
+                     noise_hessian=bw.noise_hessian, ok=bw.ok, shift=bw.shift)
+
+
+def exact_direction(problem, xs, us, noise_gain, structured: bool, second_order: bool, free_noise_hessian: bool,
+                    mu_min, mu_max, taylor: Taylor | None = None, known=None):
+    """The direction at mu = 0 if every Q_uu is positive definite there, else at the smallest
+    mu_min * FACTOR^j (j >= 0, up to mu_max) that makes them so; returns (Direction, mu).
+
+    Its Q_u is the unregularized gradient of the expansion whatever mu it needed (mu enters Q_u
+    only through V_x, by terms that vanish with Q_u). ``known = (direction, valid)``: a direction
+    already computed at mu = 0 on this nominal, used as it is where ``valid``."""
+    if taylor is None:
+        taylor = derivatives(problem, xs, us, noise_gain, structured, second_order)
+
+    def gains(mu):
+        return direction(problem, xs, us, mu, noise_gain, structured, second_order, free_noise_hessian, taylor)
+
+    def body(c):  # one traced backward pass (compile time grows with every copy)
+        _, mu, _ = c
+        nxt = jnp.where(mu < 0, 0.0, jnp.where(mu == 0.0, mu_min, mu * FACTOR))
+        return nxt, nxt, gains(nxt)
+
+    blank = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(gains, 0.0))
+    cond = lambda c: ~c[2].ok & (c[1] <= mu_max)
+    start = (0.0, jnp.array(-1.0), blank)
+    if known is not None:
+        d0, valid = known
+        start = (0.0, jnp.where(valid, 0.0, -1.0), jax.tree_util.tree_map(lambda a, b: jnp.where(valid, a, b), d0, blank))
+    _, mu, d = jax.lax.while_loop(cond, body, start)
+    return d, mu

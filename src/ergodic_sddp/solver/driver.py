@@ -31,12 +31,12 @@ def rollout(problem, u):
         x: (N+1, n) states and the cost J = sum_k l(x_k, u_k, k dt) dt + h(x_N).
     """
     require_float64("rollout")
-    u = _check_controls(problem, u)
+    u = check_controls(problem, u)
     xs, cost = loop.open_loop(problem, jnp.asarray(u))
     return np.asarray(xs), float(cost)
 
 
-def _check_controls(problem, u, functions=True):
+def check_controls(problem, u, functions=True):
     """u_init checked against the problem (and, with ``functions``, the drift and diffusion shapes)."""
     u = as_float_array(u, "u_init", ndim=2)
     if u.shape[0] != problem.horizon:
@@ -92,11 +92,12 @@ def _clip_to_bounds(problem, u):
     return u
 
 
-def _limited(problem):
+def limited(problem):
+    """Whether the problem has control limits (then S-DDP's noise terms read the free-gain V_xx)."""
     return getattr(problem, "control_bounds", None) is not None
 
 
-def _structured_choice(problem, backward):
+def structured_choice(problem, backward):
     has = problem.block_form() is not None
     if backward == "structured" and not has:
         raise ValueError("backward: 'structured' needs a problem that declares a block form "
@@ -104,44 +105,61 @@ def _structured_choice(problem, backward):
     return has if backward == "auto" else backward == "structured"
 
 
-def _status_text(code, state, settings):
+def _status_text(code, state, settings, mu_final):
+    """The words for the final ``code``: decided after the code, so the two cannot disagree."""
+    gradient = f"gradient {float(state.gradient):.2e}"
     if code == Status.CONVERGED:
-        return (f"converged: gradient {float(state.gradient):.2e}, mu {float(state.mu):.1e} <= mu_min, "
+        return (f"converged: {gradient}, mu {float(state.mu):.1e} <= mu_min, "
                 f"relative merit change {float(state.last_change):.2e}")
+    if code == Status.REGULARIZED_GAINS:
+        return (code.message + f" ({gradient}; Q_uu is not positive definite at mu = 0, "
+                f"the gains use mu = {float(mu_final):.1e})")
     if code == Status.STALLED:
         return code.message + f" ({float(state.gradient):.2e})"
     if code == Status.MAX_ITERATIONS:
-        return f"max_iterations={settings.max_iterations} reached before convergence"
+        return f"max_iterations={settings.max_iterations} reached before convergence ({gradient})"
     if code == Status.REGULARIZATION_LIMIT:
         last = NOTES[int(state.history.note[int(state.iteration) - 1])] if int(state.iteration) else ""
         return f"failed: regularization exceeded mu_max={settings.mu_max:g} ({last})"
     return code.message
 
 
+def _final_code(code, ok, mu_final, cost, expected, K):
+    """The loop's status corrected by what the final policy found (one place decides)."""
+    if code == Status.NONFINITE_START:
+        return code
+    if not bool(ok):
+        return Status.INDEFINITE_GAINS
+    if not (np.isfinite(cost) and np.isfinite(expected) and np.all(np.isfinite(K))):
+        return Status.NONFINITE_RESULT
+    if float(mu_final) > 0 and code == Status.CONVERGED:
+        return Status.REGULARIZED_GAINS
+    return code
+
+
 def _solution(state, final, settings, method, start, interrupted=False):
     """A Solution from the (numpy) loop state and the final policy."""
     K, cost, expected, ok, mu_final = final
-    code = Status.INTERRUPTED if interrupted else Status(int(state.status))
+    loop_code = Status.INTERRUPTED if interrupted else Status(int(state.status))
+    code = _final_code(loop_code, ok, mu_final, cost, expected, K)
+    common = dict(x=np.asarray(state.xs), u=np.asarray(state.us), method=method, result=code,
+                  solve_seconds=time.perf_counter() - start, converged=code == Status.CONVERGED)
     if code == Status.NONFINITE_START:
         p, n = state.us.shape[1], state.xs.shape[1]
-        return Solution(x=np.asarray(state.xs), u=np.asarray(state.us), K=np.zeros((state.us.shape[0], p, n)),
-                        cost=float("nan"), expected_cost=float("nan"), iterations=0, converged=False,
-                        status=code.message, history=[], method=method, solve_seconds=time.perf_counter() - start,
-                        result=code)
-    text = _status_text(code, state, settings)
-    if not bool(ok):
-        code, text, K = Status.INDEFINITE_GAINS, Status.INDEFINITE_GAINS.message + f" ({text})", np.zeros_like(K)
-    elif float(mu_final) > 0:  # the exact Q_uu is indefinite here: the gains are regularized, say so
-        code = Status.REGULARIZED_GAINS if code == Status.CONVERGED else code
+        return Solution(K=np.zeros((state.us.shape[0], p, n)), cost=float("nan"), expected_cost=float("nan"),
+                        iterations=0, status=code.message, history=[], **common)
+    text = _status_text(loop_code, state, settings, mu_final)
+    if code == Status.INDEFINITE_GAINS:
+        text, K = code.message + f" ({text})", np.zeros_like(K)
+    elif code == Status.NONFINITE_RESULT:
+        text = f"failed: non-finite result ({text})"
+    elif code == Status.REGULARIZED_GAINS:
+        text = _status_text(code, state, settings, mu_final)
+    elif float(mu_final) > 0:
         text += f"; Q_uu is not positive definite at mu = 0, the gains use mu = {float(mu_final):.1e}"
-    if code not in (Status.INDEFINITE_GAINS,) and not (np.isfinite(cost) and np.isfinite(expected)
-                                                        and np.all(np.isfinite(K))):
-        code, text = Status.NONFINITE_RESULT, f"failed: non-finite result ({text})"
     n = int(state.iteration)
-    return Solution(x=np.asarray(state.xs), u=np.asarray(state.us), K=np.asarray(K), cost=float(cost),
-                    expected_cost=float(expected), iterations=n, converged=code == Status.CONVERGED, status=text,
-                    history=loop.records(state.history, n), method=method, solve_seconds=time.perf_counter() - start,
-                    result=code)
+    return Solution(K=np.asarray(K), cost=float(cost), expected_cost=float(expected), iterations=n, status=text,
+                    history=loop.records(state.history, n), **common)
 
 
 def _to_numpy(tree):
@@ -152,12 +170,14 @@ def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = 
           options: SolverOptions | None = None, **settings) -> Solution:
     """Solve ``problem`` by S-DDP (``method="sddp"``) or DDP (``"ddp"``) from ``u_init`` (N, p).
 
-    Expansion: ``second_order=True`` (default) adds the convexified (|H|)
-    second-order dynamics terms V'_x . f_(xu)(xu) to the Q-function (see
-    ``backward._convexify``); on the ergodic problem the z dynamics G(chi) are strongly
-    curved and the first-order expansion of eq. (4) (``second_order=False``, the paper's
-    literal algorithm, iLQR-like) takes step sizes of 1/16–1/32 and many more iterations.
-    For linear dynamics the two are identical.
+    Expansion (it defines the answer; the step only gets there): ``expansion="second-order"``
+    (default) is the exact second-order expansion of the Q-function, with the second derivatives
+    of the mean step and of the noise columns weighted by this recursion's value gradient and
+    Hessian; ``"first-order"`` linearizes them, exactly the paper's eq. (4). For DDP both have
+    the fixed points of the cost; for S-DDP they differ (the noise terms read V_xx). Where Q_uu
+    is not positive definite the step is regularized (mu, or a Gauss–Newton step), never the
+    model, and :func:`~ergodic_sddp.stationarity` certifies a returned answer. For linear
+    dynamics the two expansions are identical.
 
     Stopping (:mod:`~ergodic_sddp.solver.stopping`; all must hold, each relative to 1 + |merit|):
     gradient sqrt(sum |Q_u|^2) <= ``gradient_tolerance``, mu <= ``mu_min``, and the last
@@ -174,13 +194,13 @@ def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = 
     Needs ``jax_enable_x64`` (a RuntimeError says so otherwise).
 
     Options: keyword arguments named as the fields of :class:`SolverOptions` (``max_iterations``,
-    ``tolerance``, ``gradient_tolerance``, ``mu_min``, ``backward``, ``second_order``, ...), or a
+    ``tolerance``, ``gradient_tolerance``, ``mu_min``, ``backward``, ``expansion``, ...), or a
     ``SolverOptions`` as ``options=`` (keywords then replace its fields).
     """
     options = SolverOptions.build(options, settings)
-    settings, program = compile_settings(options, method, structured=_structured_choice(problem, options.backward),
-                                         limited=_limited(problem))
-    u = _check_controls(problem, u_init)
+    settings, program = compile_settings(options, method, structured=structured_choice(problem, options.backward),
+                                         limited=limited(problem))
+    u = check_controls(problem, u_init)
     chunks.bound_compiled()
     start = time.perf_counter()
     return _run(problem, jnp.asarray(u), settings, program, method, start, _printer(callback, verbose))
@@ -273,12 +293,12 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     problems = list(problems)
     _check_batchable(problems)
     options = SolverOptions.build(options, settings)
-    settings, program = compile_settings(options, method, structured=_structured_choice(problems[0], options.backward),
-                                         limited=_limited(problems[0]))
+    settings, program = compile_settings(options, method, structured=structured_choice(problems[0], options.backward),
+                                         limited=limited(problems[0]))
     u_inits = list(u_inits)
     if len(u_inits) != len(problems):
         raise ValueError(f"u_inits: need one initial guess per problem ({len(problems)}), got {len(u_inits)}")
-    us = jnp.stack([jnp.asarray(_check_controls(p, u, functions=i == 0))
+    us = jnp.stack([jnp.asarray(check_controls(p, u, functions=i == 0))
                     for i, (p, u) in enumerate(zip(problems, u_inits))])
     chunks.bound_compiled()
     start = time.perf_counter()

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from . import linesearch, regularization, stopping
-from .direction import direction, noise_rows
+from .direction import Direction, Taylor, derivatives, direction, exact_direction, noise_rows
 from .linesearch import steps_on
 from .results import NOTES, IterationRecord, Status
 
@@ -59,11 +59,16 @@ class SolverState(NamedTuple):
     us: jnp.ndarray           # (N, p)
     cost: jnp.ndarray         # its deterministic cost
     mu: jnp.ndarray           # regularization for the next backward pass
+    delta: jnp.ndarray        # the adaptive factor of the mu updates (regularization.py)
+    gauss_newton: jnp.ndarray  # Gauss–Newton steps still allowed where Q_uu is indefinite (_step_direction)
     iteration: jnp.ndarray    # iterations done (= history entries written)
     status: jnp.ndarray       # a Status code; RUNNING while the loop goes on
     last_change: jnp.ndarray  # relative merit change of the last accepted step (inf before any)
     gradient: jnp.ndarray     # gradient norm at the nominal when last measured
     history: History
+    taylor: Taylor            # derivatives along the current nominal (kept while it does not move)
+    exact: Direction          # the last direction, when it ran at mu = 0 on the current nominal
+    exact_valid: jnp.ndarray  # whether ``exact`` is that (then the final policy is not recomputed)
 
 
 def nominal_terms(problem, xs, us, Vn, noise_fn):
@@ -87,43 +92,98 @@ def open_loop_impl(problem, us):
 open_loop = jax.jit(open_loop_impl)
 
 
+def _step_direction(problem, state, settings, program):
+    """The direction of the named expansion; where its Q_uu + mu I is not positive definite, the
+    step of the first-order expansion (Gauss–Newton) at the same mu, for as long as those steps
+    keep the model's promise (``state.gauss_newton``). Returns it and whether it is the named
+    expansion's: only a pass of the named expansion may stop the solve."""
+    def run(second, taylor):
+        return direction(problem, state.xs, state.us, state.mu, settings.noise_gain, program.structured, second,
+                         program.free_noise_hessian, taylor=taylor)
+
+    d = run(program.second_order, state.taylor)
+    if not program.second_order:
+        return d, jnp.array(True)
+    first = state.taylor._replace(mean_hessian=None, noise_hessian=None, accumulator_hessian=None)
+    use = d.ok | ~state.gauss_newton
+    return jax.lax.cond(use, lambda: d, lambda: run(False, first)._replace(shift=d.shift)), use
+
+
+def _search_or_skip(problem, state, d, merit0, noise_fn, settings, program, usable):
+    """The line search when the direction is usable (Q_uu PD, a descent direction), else no step."""
+    skip = lambda: (jnp.array(False), jnp.array(0.0), state.xs, state.us, state.cost, merit0)
+    search = lambda: linesearch.backtrack(problem, state.xs, state.us, d, merit0, noise_fn, settings.armijo,
+                                          settings.backtrack, program.max_backtracks)
+    return jax.lax.cond(usable, search, skip)
+
+
+class _Step(NamedTuple):
+    """What the trial step of one iteration did."""
+    moved: jnp.ndarray     # a step was accepted (the nominal changes)
+    null: jnp.ndarray      # no step, but the model itself calls the decrease negligible
+    alpha: jnp.ndarray     # the accepted step length (1 for a null step, 0 when rejected)
+    ratio: jnp.ndarray     # actual / predicted merit decrease of the accepted step (1 otherwise)
+    xs: jnp.ndarray
+    us: jnp.ndarray
+    cost: jnp.ndarray
+    merit: jnp.ndarray
+
+
+def _trial_step(problem, state, d, merit0, noise_fn, settings, program, usable) -> _Step:
+    searched, alpha, xs, us, cost, merit = _search_or_skip(problem, state, d, merit0, noise_fn, settings, program,
+                                                           usable)
+    moved = usable & searched
+    # No step realizes a decrease the model itself calls negligible: rounding, not a bad model,
+    # so mu is not raised (it would only slow the next steps down); at a large mu only once
+    # stationary, since there a tiny model decrease comes from mu, not from the gradient.
+    small_mu = (state.mu <= settings.mu_min) | stopping.stationary(d, merit0, settings)
+    null = ~moved & small_mu & stopping.nothing_to_gain(d, merit0, settings.decrease_tolerance)
+    ratio = regularization.decrease_ratio(merit0 - merit, -d.model(alpha), merit0)
+    return _Step(moved, null, jnp.where(moved, alpha, jnp.where(null, 1.0, 0.0)), jnp.where(moved, ratio, 1.0),
+                 jnp.where(moved, xs, state.xs), jnp.where(moved, us, state.us),
+                 jnp.where(moved, cost, state.cost), jnp.where(moved, merit, merit0))
+
+
+def _status(state, d, merit0, step, mu_next, settings):
+    stalled = step.null & ~stopping.stationary(d, merit0, settings)
+    return jnp.where(mu_next >= settings.mu_max, int(Status.REGULARIZATION_LIMIT),
+                     jnp.where(stalled, int(Status.STALLED),
+                               jnp.where(state.iteration + 1 >= settings.max_iterations, int(Status.MAX_ITERATIONS),
+                                         int(Status.RUNNING))))
+
+
 def _iterate(problem, state, settings, program):
     """One iteration: direction, stopping test, trial step, regularization update, history."""
-    d = direction(problem, state.xs, state.us, state.mu, settings.noise_gain, program.structured,
-                  program.second_order, program.free_noise_hessian)
+    d, named = _step_direction(problem, state, settings, program)
     noise_fn = noise_rows(problem, program.structured, settings.noise_gain)
     cost0, T0 = nominal_terms(problem, state.xs, state.us, d.noise_hessian, noise_fn)
     merit0 = jnp.where(d.ok, cost0 + T0, cost0)  # a failed backward pass has no V_xx, hence no noise terms
-    done = stopping.converged(d, merit0, state.mu, state.last_change, settings)
-    searched, alpha, xs_n, us_n, cost_n, merit_n = linesearch.backtrack(
-        problem, state.xs, state.us, d, merit0, noise_fn, settings.armijo, settings.backtrack, program.max_backtracks)
-    moved = d.ok & searched
-    # No step realizes a decrease the model itself calls negligible: rounding, not a bad model,
-    # so mu is not raised (it would only slow the next steps down).
-    # (at a large mu only once stationary: there a tiny model decrease comes from mu, not from the gradient)
-    small_mu = (state.mu <= settings.mu_min) | stopping.stationary(d, merit0, settings)
-    null = ~moved & small_mu & stopping.nothing_to_gain(d, merit0, settings.decrease_tolerance)
-    accepted = moved | null
-    step = jnp.where(moved, alpha, jnp.where(null, 1.0, 0.0))
-    mu_next = regularization.next_mu(state.mu, accepted, step, settings.mu_min)
-    note = jnp.where(~d.ok, 1, jnp.where(null, 3, jnp.where(moved, 0, 2)))
-    cost = jnp.where(moved, cost_n, state.cost)
-    merit = jnp.where(moved, merit_n, merit0)
-    change = jnp.where(moved, (merit0 - merit_n) / jnp.maximum(jnp.abs(merit0), 1e-300),
-                       jnp.where(null, 0.0, state.last_change))
-    stalled = null & ~stopping.stationary(d, merit0, settings)
+    done = named & stopping.converged(d, merit0, state.mu, state.last_change, settings)
+    step = _trial_step(problem, state, d, merit0, noise_fn, settings, program, d.ok & (d.d1 < 0) & ~done)
+    mu_next, delta = regularization.next_mu(state.mu, state.delta, step.moved | step.null, step.alpha,
+                                            settings.mu_min, step.ratio, jnp.where(d.ok, 0.0, d.shift))
+    note = jnp.where(~d.ok, 1, jnp.where(step.null, 3, jnp.where(step.moved, 0, 2)))
+    change = jnp.where(step.moved, (merit0 - step.merit) / jnp.maximum(jnp.abs(merit0), 1e-300),
+                       jnp.where(step.null, 0.0, state.last_change))
     i = state.iteration
-    entry = (cost, merit, merit0, jnp.where(d.ok, -d.d1, 0.0), step, state.mu, accepted, note, d.gradient_norm)
+    entry = (step.cost, step.merit, merit0, jnp.where(d.ok, -d.d1, 0.0), step.alpha, state.mu,
+             step.moved | step.null, note, d.gradient_norm)
     history = History(*(a.at[i].set(v) for a, v in zip(state.history, entry)))
-    status = jnp.where(mu_next >= settings.mu_max, int(Status.REGULARIZATION_LIMIT),
-                       jnp.where(stalled, int(Status.STALLED),
-                                 jnp.where(i + 1 >= settings.max_iterations, int(Status.MAX_ITERATIONS),
-                                           int(Status.RUNNING))))
-    new = SolverState(xs=jnp.where(moved, xs_n, state.xs), us=jnp.where(moved, us_n, state.us), cost=cost,
-                      mu=mu_next, iteration=i + 1, status=status, last_change=change, gradient=d.gradient_norm,
-                      history=history)
+    # the derivatives of a nominal that did not move are kept: a retry costs one recursion
+    taylor = jax.lax.cond(step.moved, lambda: derivatives(problem, step.xs, step.us, settings.noise_gain,
+                                                          program.structured, program.second_order),
+                          lambda: state.taylor)
+    # a Gauss–Newton step that the model over-promised (or none passed) ends their use: the
+    # neglected curvature is large here, and the regularized exact steps do better
+    gauss_newton = state.gauss_newton & (named | (step.moved & (step.ratio >= regularization.POOR)))
+    exact_valid = named & d.ok & (state.mu == 0.0)
+    new = SolverState(xs=step.xs, us=step.us, cost=step.cost, mu=mu_next, delta=delta, gauss_newton=gauss_newton,
+                      iteration=i + 1, status=_status(state, d, merit0, step, mu_next, settings),
+                      last_change=change, gradient=d.gradient_norm, history=history, taylor=taylor, exact=d,
+                      exact_valid=exact_valid & ~step.moved)
     # A converged nominal is left as it is: the test passed before any step was taken.
-    stopped = state._replace(status=jnp.array(int(Status.CONVERGED)), gradient=d.gradient_norm)
+    stopped = state._replace(status=jnp.array(int(Status.CONVERGED)), gradient=d.gradient_norm, exact=d,
+                             exact_valid=exact_valid)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), stopped, new)
 
 
@@ -135,8 +195,13 @@ def start_impl(problem, us, settings, program):
     history = History(zeros, zeros, zeros, zeros, zeros, zeros, jnp.zeros(H, bool), jnp.zeros(H, jnp.int32), zeros)
     status = jnp.where(~finite, int(Status.NONFINITE_START),
                        jnp.where(settings.max_iterations <= 0, int(Status.MAX_ITERATIONS), int(Status.RUNNING)))
-    state = SolverState(xs=xs, us=us, cost=cost, mu=settings.mu_init, iteration=0, status=status,
-                        last_change=jnp.inf, gradient=jnp.nan, history=history)
+    taylor = derivatives(problem, xs, us, settings.noise_gain, program.structured, program.second_order)
+    probe = lambda: direction(problem, xs, us, 0.0, settings.noise_gain, program.structured, program.second_order,
+                              program.free_noise_hessian, taylor=taylor)
+    blank = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(probe))
+    state = SolverState(xs=xs, us=us, cost=cost, mu=settings.mu_init, delta=1.0, gauss_newton=True, iteration=0,
+                        status=status, last_change=jnp.inf, gradient=jnp.nan, history=history, taylor=taylor,
+                        exact=blank, exact_valid=False)
     return _strong(state)
 
 
@@ -153,21 +218,12 @@ def advance_impl(problem, state, settings, stop_at, program):
 
 
 def final_policy_impl(problem, state, settings, program):
-    """Gains of the same expansion the iterations used, at mu = 0 if Q_uu is positive definite there,
-    else at the smallest mu_min * 10^j that makes it so; and the predicted expected cost."""
-
-    def gains(mu):
-        return direction(problem, state.xs, state.us, mu, settings.noise_gain, program.structured,
-                         program.second_order, program.free_noise_hessian)
-
-    def body(c):  # one traced backward pass (compile time grows with every copy)
-        _, mu, _ = c
-        nxt = jnp.where(mu < 0, 0.0, jnp.where(mu == 0.0, settings.mu_min, mu * regularization.FACTOR))
-        return nxt, nxt, gains(nxt)
-
-    blank = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(gains, 0.0))
-    cond = lambda c: ~c[2].ok & (c[1] <= settings.mu_max)
-    _, mu, d = jax.lax.while_loop(cond, body, (0.0, jnp.array(-1.0), blank))
+    """Gains of the named expansion at mu = 0 if Q_uu is positive definite there, else at the
+    smallest mu_min * 10^j that makes it so, and the predicted expected cost. When the last
+    backward pass ran at mu = 0 on this nominal, its gains are those (no new pass)."""
+    d, mu = exact_direction(problem, state.xs, state.us, settings.noise_gain, program.structured,
+                            program.second_order, program.free_noise_hessian, settings.mu_min, settings.mu_max,
+                            taylor=state.taylor, known=(state.exact, state.exact_valid))
     cost, T = nominal_terms(problem, state.xs, state.us, d.noise_hessian,
                              noise_rows(problem, program.structured, settings.noise_gain))
     return d.K, cost, cost + T, d.ok, mu

@@ -16,6 +16,7 @@ from ..core.resources import check_iterations
 
 METHODS = ("sddp", "ddp")
 BACKWARDS = ("auto", "structured", "dense")
+EXPANSIONS = ("second-order", "first-order")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,7 +33,9 @@ class SolverOptions:
         mu_init, mu_min, mu_max: Levenberg–Marquardt regularization of Q_uu: start, the value below
             which it is 0, and the value at which the solve fails.
         backward: "auto", "structured" (needs a problem with a block form) or "dense".
-        second_order: include the second-order dynamics terms in the expansion.
+        expansion: the model that defines the answer (docs/decisions.md, "The expansion defines the
+            answer"): "second-order" (the exact second-order expansion of the Q-function) or
+            "first-order" (the dynamics and noise linearized, the paper's eq. 4).
     """
 
     max_iterations: int = 500
@@ -46,7 +49,7 @@ class SolverOptions:
     mu_min: float = 1e-6
     mu_max: float = 1e10
     backward: str = "auto"
-    second_order: bool = True
+    expansion: str = "second-order"
 
     def __post_init__(self):
         check_iterations(self.max_iterations)  # bounded: its history is allocated up front
@@ -58,6 +61,7 @@ class SolverOptions:
             if not 0 < getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be in (0, 1), got {getattr(self, name)}")
         choice(self.backward, "backward", BACKWARDS)
+        choice(self.expansion, "expansion", EXPANSIONS)
 
     @classmethod
     def build(cls, options: "SolverOptions | None", overrides: dict) -> "SolverOptions":
@@ -113,7 +117,7 @@ def compile_settings(options: SolverOptions, method: str, *, structured: bool, l
                         gradient_tolerance=float(o.gradient_tolerance), armijo=float(o.armijo),
                         backtrack=float(o.backtrack), mu_init=float(o.mu_init), mu_min=float(o.mu_min),
                         mu_max=float(o.mu_max))
-    program = Program(structured=bool(structured), second_order=bool(o.second_order),
+    program = Program(structured=bool(structured), second_order=o.expansion == "second-order",
                       max_backtracks=int(o.max_backtracks), history_length=history_length(o.max_iterations),
                       free_noise_hessian=bool(limited) and method == "sddp")
     return settings, program

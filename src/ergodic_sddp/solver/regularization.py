@@ -1,42 +1,70 @@
 """The regularization policy: how mu (Levenberg–Marquardt on Q_uu) follows the iterations.
 
-Driven by what the last iteration achieved, as in Crocoddyl's ``ddp.cpp``:
+A trust-region rule driven by how well the quadratic model predicted the step that was taken,
+rho = (actual merit decrease) / (predicted decrease a (d1 + a d2 / 2)):
 
-* Q_uu + mu I not positive definite, or no step size passed the acceptance test:
-  mu <- max(mu_min, factor * mu) (the nominal is kept);
-* accepted with a short step (alpha < ``SHORT_STEP``): the quadratic model is poor far from
-  the nominal, so mu is raised the same way: the next step is shorter but better predicted;
-* accepted with a long step (alpha >= ``LONG_STEP``) or nothing left to gain:
-  mu <- mu / factor, and 0 once it reaches mu_min (the exact Newton step).
+* Q_uu + mu I not positive definite, or no step size passed the acceptance test, or the
+  accepted step was short (alpha < ``SHORT_STEP``) or badly predicted (rho < ``POOR``):
+  mu is raised (:func:`raise_mu`): the next step is shorter and better predicted;
+* accepted with a long step (alpha >= ``LONG_STEP``) that the model predicted well
+  (rho >= ``GOOD``), or nothing left to gain: mu is lowered (:func:`lower_mu`), to 0 once
+  below mu_min (the exact Newton step, whose local rate is quadratic);
+* otherwise mu is kept.
 
-mu is never lowered after a short step (the old policy lowered it after any accepted step,
-even alpha = 2^-29, which kept the model wrong for many iterations). Pure functions of arrays,
-so the policy runs inside the compiled solver loop.
+The factor of a raise or a decrease adapts as in Tassa, Erez & Todorov (2012): runs of
+failures or of successes accelerate, a change of direction starts again gently; this ends the
+raise/lower/raise cycle of a fixed factor, which spent every other iteration on a Q_uu that
+the previous iteration had already found indefinite.
+
+Reading the step length alone (the earlier rule) never noticed a poor model that still
+descended, so it never regularized one. Pure functions of arrays, so the policy runs inside
+the compiled solver loop.
 """
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-FACTOR = 10.0
+FACTOR = 10.0       # the final policy's search for a PD mu (direction.exact_direction)
+GROWTH = 2.0        # Tassa's Delta_0: the factor by which the factor itself grows or shrinks
 SHORT_STEP = 0.01   # Crocoddyl's th_stepinc
 LONG_STEP = 0.5     # Crocoddyl's th_stepdec
+POOR = 0.1          # rho below: the model over-promised by 10x
+GOOD = 0.5          # rho above (with a long step): the model is trusted
 
 
-def raise_mu(mu, mu_min):
-    return jnp.maximum(mu_min, mu * FACTOR)
+def raise_mu(mu, delta, mu_min, shift=0.0):
+    """(mu, delta) after a failure: delta <- max(GROWTH, GROWTH delta), mu <- max(mu_min, mu delta,
+    shift): a run of failures raises mu ever faster, and ``shift`` (a mu that makes the failing
+    Q_uu positive definite, from the backward pass) skips the raises that could not succeed."""
+    delta = jnp.maximum(GROWTH, GROWTH * delta)
+    return jnp.maximum(jnp.maximum(mu_min, mu * delta), shift), delta
 
 
-def lower_mu(mu, mu_min):
-    lowered = mu / FACTOR
-    return jnp.where(lowered <= mu_min * (1 + 1e-9), 0.0, lowered)  # 1e-5 / 10 rounds above 1e-6
+def lower_mu(mu, delta, mu_min):
+    """(mu, delta) after a well-predicted step: delta <- min(1 / GROWTH, delta / GROWTH), mu <- mu
+    delta, and 0 once below mu_min (the exact Newton step). Right after a raise the first decrease
+    is gentle (mu / 2), so mu does not fall back to the value that just failed."""
+    delta = jnp.minimum(1.0 / GROWTH, delta / GROWTH)
+    lowered = mu * delta
+    return jnp.where(lowered <= mu_min * (1 + 1e-9), 0.0, lowered), delta
 
 
-def next_mu(mu, accepted, step, mu_min):
-    """mu for the next iteration after an iteration that ran with ``mu``.
+def decrease_ratio(actual, predicted, scale):
+    """rho = actual / predicted decrease (both > 0 for descent); 1 when the predicted decrease
+    is at the rounding level of ``scale`` (the merit), where the quotient is noise."""
+    tiny = predicted <= 1e-13 * (1.0 + jnp.abs(scale))
+    return jnp.where(tiny, 1.0, actual / jnp.where(tiny, 1.0, predicted))
+
+
+def next_mu(mu, delta, accepted, step, mu_min, ratio=1.0, shift=0.0):
+    """(mu, delta) for the next iteration after an iteration that ran with ``mu``.
 
     ``accepted``: a step was taken (or there was nothing to gain, ``step`` = 1 then);
-    ``step``: its length alpha (ignored when not accepted).
+    ``step``: its length alpha (ignored when not accepted); ``ratio``: rho of the step;
+    ``shift``: a mu that makes the failing Q_uu positive definite (0 when it was).
     """
-    short = ~accepted | (step < SHORT_STEP)
-    long = accepted & (step >= LONG_STEP)
-    return jnp.where(short, raise_mu(mu, mu_min), jnp.where(long, lower_mu(mu, mu_min), mu))
+    short = ~accepted | (step < SHORT_STEP) | ((ratio < POOR) & (step < 1.0))
+    long = accepted & (step >= LONG_STEP) & (ratio >= GOOD)
+    up, down = raise_mu(mu, delta, mu_min, shift), lower_mu(mu, delta, mu_min)
+    pick = lambda i: jnp.where(short, up[i], jnp.where(long, down[i], (mu, delta)[i]))
+    return pick(0), pick(1)

@@ -101,6 +101,11 @@ class Solution:
     solve_seconds: float
     result: Status | None = None
 
+    def __post_init__(self):
+        # one result, one source: ``converged`` is what ``result`` says, never set apart from it
+        if self.result is not None and bool(self.converged) != (self.result == Status.CONVERGED):
+            raise ValueError(f"converged: {self.converged} contradicts result {self.result.name}")
+
     def save(self, path, **arrays) -> None:
         """Every field, history included, to ``path`` (.npz, no pickle; ``es.load_solution`` reads it)."""
         solution_file.save(self, IterationRecord, path, **arrays)

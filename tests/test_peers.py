@@ -1,0 +1,59 @@
+"""A peer's problem: Crocoddyl's unicycle (its ActionModelUnicycle, written here as our ControlProblem),
+solved by our DDP to the optimum in no more than Crocoddyl's iteration count + 2, with Newton's local rate."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ergodic_sddp as es
+
+jax.config.update("jax_enable_x64", True)
+
+DT = 0.1
+WX, WU = 10.0, 1.0      # Crocoddyl's cost weights: residual r = (10 x, 1 u), cost 1/2 |r|^2 per node
+CROCODDYL_ITERATIONS = {20: 8, 200: 9}   # Crocoddyl's DDP from u = 0 (issue 16); T = 1000 (10) in the bench
+
+
+def crocoddyl_unicycle(T):
+    """x = (x, y, theta), u = (v, omega); x' = x + (cos(theta) v, sin(theta) v, omega) dt.
+    Crocoddyl's node cost is not multiplied by dt; ours is (stage_cost = running_cost * dt), hence / DT.
+    Its terminal node is the same model with u = 0: 1/2 |10 x|^2."""
+    drift = lambda x, u: jnp.array([jnp.cos(x[2]) * u[0], jnp.sin(x[2]) * u[0], u[1]])
+    running = lambda x, u, t: 0.5 * (WX**2 * x @ x + WU**2 * u @ u) / DT
+    return es.ControlProblem(system=es.StochasticSystem(drift=drift), running_cost=running,
+                             terminal_cost=lambda x: 0.5 * WX**2 * x @ x, x0=[-1.0, -1.0, 1.0], dt=DT, horizon=T)
+
+
+def open_loop_gradient(problem, u):
+    """dJ/du of the deterministic rollout cost by reverse-mode autodiff of the rollout itself
+    (independent of the backward recursions)."""
+    def cost(u):
+        def step(x, inp):
+            uk, k = inp
+            return problem.step_mean(x, uk), problem.stage_cost(x, uk, k)
+        xN, c = jax.lax.scan(step, problem.initial_state, (u, jnp.arange(problem.horizon)))
+        return jnp.sum(c) + problem.final_cost(xN)
+    return np.asarray(jax.grad(cost)(jnp.asarray(u)))
+
+
+@pytest.mark.parametrize("T", [20, 200])
+def test_crocoddyl_unicycle_in_crocoddyls_iterations(T):
+    prob = crocoddyl_unicycle(T)
+    sol = es.solve(prob, np.zeros((T, 2)), method="ddp")
+    assert sol.result == es.Status.CONVERGED, sol.status
+    assert sol.iterations <= CROCODDYL_ITERATIONS[T] + 2, [h.gradient for h in sol.history]
+    # the optimum: the gradient of the cost itself vanishes (relative to the cost, as the stopping rule)
+    assert np.linalg.norm(open_loop_gradient(prob, sol.u)) <= 1e-5 * (1 + sol.cost)
+    assert es.stationarity(prob, sol, method="ddp", expansion="first-order").relative <= 1e-6
+
+
+def test_newton_rate_near_the_solution():
+    """g_{i+1} <= C g_i^2 over at least three successive iterations (the earlier solver, |H|-convexified,
+    contracted the gradient linearly here: 28 iterations at T = 20)."""
+    prob = crocoddyl_unicycle(20)
+    sol = es.solve(prob, np.zeros((20, 2)), method="ddp", gradient_tolerance=1e-12, tolerance=1e-14)
+    g = [h.gradient for h in sol.history if np.isfinite(h.gradient)]
+    g.append(es.stationarity(prob, sol, method="ddp").gradient)
+    quadratic = [b <= 0.1 * a**2 for a, b in zip(g, g[1:]) if a < 1.0]
+    run = max((len(s) for s in "".join("q" if q else " " for q in quadratic).split()), default=0)
+    assert run >= 3, g
