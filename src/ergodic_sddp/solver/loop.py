@@ -159,7 +159,7 @@ def _iterate(problem, state, settings, program):
     cost0, T0 = nominal_terms(problem, state.xs, state.us, d.noise_hessian, noise_fn)
     merit0 = jnp.where(d.ok, cost0 + T0, cost0)  # a failed backward pass has no V_xx, hence no noise terms
     done = named & stopping.converged(d, merit0, state.mu, state.last_change, settings)
-    step = _trial_step(problem, state, d, merit0, noise_fn, settings, program, d.ok & (d.d1 < 0) & ~done)
+    step = _trial_step(problem, state, d, merit0, noise_fn, settings, program, d.ok & (d.d1 < 0))
     mu_next, delta = regularization.next_mu(state.mu, state.delta, step.moved | step.null, step.alpha,
                                             settings.mu_min, step.ratio, jnp.where(d.ok, 0.0, d.shift))
     note = jnp.where(~d.ok, 1, jnp.where(step.null, 3, jnp.where(step.moved, 0, 2)))
@@ -181,9 +181,13 @@ def _iterate(problem, state, settings, program):
                       iteration=i + 1, status=_status(state, d, merit0, step, mu_next, settings),
                       last_change=change, gradient=d.gradient_norm, history=history, taylor=taylor, exact=d,
                       exact_valid=exact_valid & ~step.moved)
-    # A converged nominal is left as it is: the test passed before any step was taken.
-    stopped = state._replace(status=jnp.array(int(Status.CONVERGED)), gradient=d.gradient_norm, exact=d,
-                             exact_valid=exact_valid)
+    # The test passed at this nominal. Its Newton step is already computed, so it is taken when
+    # the line search accepts it (near a solution it squares the error for free; an LQ problem
+    # lands on its Riccati solution); otherwise the nominal is returned as it is.
+    converged = jnp.array(int(Status.CONVERGED))
+    stopped = jax.tree_util.tree_map(
+        lambda a, b: jnp.where(step.moved, a, b), new._replace(status=converged),
+        state._replace(status=converged, gradient=d.gradient_norm, exact=d, exact_valid=exact_valid))
     return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), stopped, new)
 
 
