@@ -293,6 +293,26 @@ def test_a_huge_grid_is_refused_before_enumerating(tmp_path):
     assert time.perf_counter() - start < 5
 
 
+@pytest.mark.parametrize("mode", ["grid", "list"])
+def test_a_long_axis_is_counted_before_its_values_are_looked_at(tmp_path, mode):
+    """One axis of 200 000 values: the grid's repeat check compared every value with every earlier one
+    (2e10 comparisons, minutes) before the count was checked; the count comes from the lengths first."""
+    values = [0.1 + i * 1e-6 for i in range(200_000)]
+    path = _sweep_file(tmp_path, f'"noise.sigma" = {values}\n"cost.q" = {values}')
+    path.write_text(f'mode = "{mode}"\n' + path.read_text())
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match="200000 (x 200000 )?values makes (4e\\+10|2e\\+05) points"):
+        sweep_file.load(path)
+    assert time.perf_counter() - start < 5
+
+
+def test_grid_axes_still_refuse_a_repeated_value(tmp_path):
+    with pytest.raises(ValueError, match='sweep."noise.sigma": the value 0.2 appears twice'):
+        sweep_file.load(_sweep_file(tmp_path, '"noise.sigma" = [0.1, 0.2, 0.3, 0.2]'))
+    with pytest.raises(ValueError, match='sweep."noise.sigma": the value 1.0 appears twice'):
+        sweep_file.load(_sweep_file(tmp_path, '"noise.sigma" = [1, 0.5, 1.0]'))
+
+
 def test_sweep_rollouts_are_bounded_as_in_solve(tmp_path):
     with pytest.raises(ValueError, match=r"rollouts: 1000000000000 rollouts of 2 steps would need about .* GiB"):
         sweep_file.load(_sweep_file(tmp_path, '"noise.sigma" = [0.1]', "rollouts = 1000000000000"))
@@ -304,6 +324,16 @@ def test_sweep_workers_and_empty_scheduler_are_refused(tmp_path, capsys):
     assert "--workers: 1000 worker processes on" in one_line_error(capsys)
     assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--scheduler", ""]) == 2
     assert "--scheduler: empty address" in one_line_error(capsys)
+
+
+@pytest.mark.parametrize("flag, value", [("--sigmas", "0,nan"), ("--dt", "nan"), ("--dt", "0"), ("--substeps", "0"),
+                                         ("--rollouts", "1"), ("--max-iterations", "2000000"), ("--boundary", "nan")])
+def test_reproduce_names_its_flags_as_typed(tmp_path, capsys, flag, value):
+    """StudyConfig's checks named its fields ("sigmas:", "dt:"); --boundary nan failed writing JSON."""
+    assert main(["reproduce", "--out", str(tmp_path / "o"), "--quick", "--no-progress", flag, value]) == 2
+    err = one_line_error(capsys)
+    assert err.startswith(f"error: {flag}: "), err
+    assert not (tmp_path / "o").exists()
 
 
 def test_animate_frames_are_bounded(tmp_path, capsys):

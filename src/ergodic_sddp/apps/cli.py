@@ -102,7 +102,14 @@ def _add_reproduce(sub):
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _flags(args) -> dict:
+    """``{option dest: "--option-name"}`` for the options of ``args``: argparse names the dest of
+    ``--max-iterations`` ``max_iterations``, as the config field it sets."""
+    return {dest: "--" + dest.replace("_", "-") for dest in vars(args)}
+
+
 def _reproduce(args) -> int:
+    from ..core.checks import ParameterError
     from .study import ConfigMismatch, StudyConfig, run_study
 
     std = args.density_std if args.density_std is not None else (
@@ -117,6 +124,9 @@ def _reproduce(args) -> int:
     try:
         config = StudyConfig(**kw)
         summary = run_study(config, args.out, force=args.force, progress=not args.no_progress)
+    except ParameterError as exc:  # a StudyConfig field, named by the flag that set it
+        print(f"error: {exc.named(_flags(args))}", file=sys.stderr)
+        return 2
     except (ValueError, ConfigMismatch) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.checks import choice, positive_int
+from ..core.checks import ParameterError, choice, positive_float, positive_int
 from ..core.compile_cache import enable_compile_cache
 from ..core.resources import check_iterations, check_seed
 from . import compare
@@ -78,19 +78,21 @@ class StudyConfig:
 
     def __post_init__(self):
         if not self.sigmas:
-            raise ValueError("sigmas: need at least one noise intensity")
+            raise ParameterError("sigmas", "need at least one noise intensity")
         if any(not s >= 0 or not math.isfinite(s) for s in self.sigmas):
-            raise ValueError(f"sigmas: each must be a finite number >= 0, got {list(self.sigmas)}")
+            raise ParameterError("sigmas", f"each must be a finite number >= 0, got {list(self.sigmas)}")
         if self.rollouts < 2:
-            raise ValueError(f"rollouts: need at least 2, got {self.rollouts}")
+            raise ParameterError("rollouts", f"need at least 2, got {self.rollouts}")
         check_iterations(self.max_iterations)
         positive_int(self.substeps, "substeps")
+        positive_float(self.boundary, "boundary", allow_zero=True)  # also hashed into the cells' names
         check_seed(self.seed)
         steps = self.duration / self.dt if math.isfinite(self.dt) and self.dt > 0 else math.nan
         if not math.isfinite(steps) or abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
-            raise ValueError(f"dt: must be > 0 and divide the duration {self.duration} into whole steps, got {self.dt}")
-        if self.density_std <= 0:
-            raise ValueError(f"density_std: must be > 0, got {self.density_std}")
+            raise ParameterError("dt", f"must be > 0 and divide the duration {self.duration} into whole steps, "
+                                       f"got {self.dt}")
+        if not self.density_std > 0:
+            raise ParameterError("density_std", f"must be > 0, got {self.density_std}")
         choice(self.normalization, "normalization", NORMALIZATIONS)
 
     @property

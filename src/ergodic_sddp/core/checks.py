@@ -4,6 +4,21 @@ from __future__ import annotations
 import numpy as np
 
 
+class ParameterError(ValueError):
+    """A value of one named parameter that is refused; the message is ``"name: why"``.
+
+    ``named(names)`` is the same error under the name the user typed: a command-line tool
+    that fills a config's fields from its flags maps ``"max_iterations"`` to
+    ``"--max-iterations"``, so the message names the flag."""
+
+    def __init__(self, name: str, why: str):
+        super().__init__(f"{name}: {why}")
+        self.name, self.why = name, why
+
+    def named(self, names: dict) -> "ParameterError":
+        return ParameterError(names.get(self.name, self.name), self.why)
+
+
 def _dtype_kind(value) -> str:
     try:
         return np.asarray(value).dtype.kind
@@ -39,7 +54,7 @@ def positive_float(value, name: str, allow_zero: bool = False) -> float:
     ok = v >= 0 if allow_zero else v > 0
     if not np.isfinite(v) or not ok:
         bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{name}: must be a finite number {bound}, got {value!r}")
+        raise ParameterError(name, f"must be a finite number {bound}, got {value!r}")
     return v
 
 
@@ -47,7 +62,7 @@ def positive_int(value, name: str, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name}: expected an integer >= {minimum}, got {value!r}")
     if value < minimum:
-        raise ValueError(f"{name}: must be an integer >= {minimum}, got {value}")
+        raise ParameterError(name, f"must be an integer >= {minimum}, got {value}")
     return int(value)
 
 
@@ -65,7 +80,7 @@ def spd_matrix(value, name: str, size: int | None = None) -> np.ndarray:
 
 def choice(value, name: str, allowed) -> str:
     if value not in allowed:
-        raise ValueError(f"{name}: must be one of {sorted(allowed)}, got {value!r}")
+        raise ParameterError(name, f"must be one of {sorted(allowed)}, got {value!r}")
     return value
 
 

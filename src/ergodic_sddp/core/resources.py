@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .checks import positive_int
+from .checks import ParameterError, positive_int
 
 GIB = 2.0**30
 MEMORY_VARIABLE = "ERGODIC_SDDP_MEMORY_GB"
@@ -85,8 +85,8 @@ def check_fits(option: str, memory: float, disk: float = 0.0, folder=None) -> No
     """Refuse, before allocating anything, work whose estimated memory or disk use does not fit."""
     free = memory_limit_bytes()
     if memory > free:
-        raise ValueError(f"{option}: needs about {size_text(memory)} of memory, more than the "
-                         f"{size_text(free)} available; ask for less")
+        raise ParameterError(option, f"needs about {size_text(memory)} of memory, more than the "
+                                     f"{size_text(free)} available; ask for less")
     if disk and folder is not None:
         existing = Path(folder)
         while not existing.exists():
@@ -111,8 +111,8 @@ MAX_SEED = 2**63 - 1           # seeds of the random streams (numpy and JAX take
 def _refuse(option: str, need: float, what: str) -> None:
     limit = memory_limit_bytes()
     if need > limit:
-        raise ValueError(f"{option}: {what} would need about {need / GIB:.3g} GiB of memory, more than the "
-                         f"{limit / GIB:.3g} GiB limit (${MEMORY_VARIABLE} changes it); ask for less")
+        raise ParameterError(option, f"{what} would need about {need / GIB:.3g} GiB of memory, more than the "
+                                     f"{limit / GIB:.3g} GiB limit (${MEMORY_VARIABLE} changes it); ask for less")
 
 
 def check_iterations(max_iterations, option: str = "max_iterations") -> int:
@@ -120,8 +120,8 @@ def check_iterations(max_iterations, option: str = "max_iterations") -> int:
     record per iteration, allocated up front) would not fit in memory."""
     n = positive_int(max_iterations, option, minimum=0)
     if n > MAX_ITERATIONS:
-        raise ValueError(f"{option}: {n} is more than the {MAX_ITERATIONS} iterations allowed (its history alone "
-                         f"would need about {n * HISTORY_BYTES / GIB:.3g} GiB); ask for fewer")
+        raise ParameterError(option, f"{n} is more than the {MAX_ITERATIONS} iterations allowed (its history alone "
+                                     f"would need about {n * HISTORY_BYTES / GIB:.3g} GiB); ask for fewer")
     _refuse(option, n * HISTORY_BYTES, f"the history of {n} iterations")
     return n
 
@@ -169,5 +169,5 @@ def check_seed(seed, option: str = "seed") -> int:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise TypeError(f"{option}: expected an integer, got {seed!r}")
     if not -2**63 <= int(seed) <= MAX_SEED:
-        raise ValueError(f"{option}: must be an integer in [-2**63, 2**63 - 1], got {seed}")
+        raise ParameterError(option, f"must be an integer in [-2**63, 2**63 - 1], got {seed}")
     return int(seed)

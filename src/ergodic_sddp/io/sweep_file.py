@@ -222,31 +222,47 @@ def _axes(table, mode: str) -> dict:
         raise _err("sweep", "has no axis (give at least one: \"section.key\" = [values])")
     for name, values in axes.items():
         if not isinstance(values, list) or not values:
-            raise _err(_axis(name), f"must be a non-empty list of values, got {values!r}")
-        seen = []
-        for v in values:
-            if v in seen and mode == "grid":
-                raise _err(_axis(name), f"the value {v!r} appears twice")
-            seen.append(v)
+            raise _err(_axis(name), f"must be a non-empty list of values, got {str(values)[:60]}")
+    _check_count(axes, mode)  # from the axes' lengths alone, before any value is looked at
+    for name, values in axes.items():
+        if mode == "grid":
+            _refuse_repeats(name, values)
         if name.startswith("montecarlo."):
             if name[len("montecarlo."):] not in MONTECARLO_KEYS:
                 raise _err(_axis(name), f"unknown key (montecarlo allows: {', '.join(MONTECARLO_KEYS)})")
             for v in values:
                 _check_montecarlo(_axis(name), v)
-    if mode == "list":
-        first, n = next(iter(axes.items()))[0], len(next(iter(axes.values())))
-        for name, values in axes.items():
-            if len(values) != n:
-                raise _err(_axis(name), f'has {len(values)} values but "{first}" has {n} '
-                                         f'(mode = "list" needs one value per point on every axis)')
     return axes
 
 
-def _points(base_raw: dict, axes: dict, mode: str, defaults: dict, base_dir: Path) -> list:
-    names = list(axes)
+def _check_count(axes: dict, mode: str) -> None:
+    """Refuse a sweep of too many points (:func:`check_sweep_points`), counted from the lengths of
+    the axes: a grid has their product, a list the common length (unequal lengths are refused)."""
     sizes = [len(v) for v in axes.values()]
-    count = math.prod(sizes) if mode == "grid" else sizes[0]
-    check_sweep_points(count, " x ".join(map(str, sizes)) + " values" if mode == "grid" else f"{count} values")
+    if mode == "list":
+        first = next(iter(axes))
+        for name, size in zip(axes, sizes):
+            if size != sizes[0]:
+                raise _err(_axis(name), f'has {size} values but "{first}" has {sizes[0]} '
+                                         f'(mode = "list" needs one value per point on every axis)')
+        check_sweep_points(sizes[0], f"{sizes[0]} values")
+    else:
+        check_sweep_points(math.prod(sizes), " x ".join(map(str, sizes)) + " values")
+
+
+def _refuse_repeats(name: str, values: list) -> None:
+    """A grid axis lists each value once; one pass over the values (1 and 1.0 are the same value)."""
+    seen = set()
+    for v in values:
+        same = ("number", float(v)) if isinstance(v, (int, float)) and not isinstance(v, bool) else \
+            ("other", json.dumps(v, sort_keys=True, default=str))
+        if same in seen:
+            raise _err(_axis(name), f"the value {v!r} appears twice")
+        seen.add(same)
+
+
+def _points(base_raw: dict, axes: dict, mode: str, defaults: dict, base_dir: Path) -> list:
+    names = list(axes)  # their number was checked from the axes' lengths (_check_count)
     combos = itertools.product(*axes.values()) if mode == "grid" else zip(*axes.values())
     points, files = [], {}
     for index, combo in enumerate(combos):
