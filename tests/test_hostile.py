@@ -111,6 +111,63 @@ def test_folder_checks_every_component_and_records_its_folders(tmp_path, victim)
     assert _listing(victim) == {"important.txt": b"x"}
 
 
+# --- the lock: held while a process works, gone when it is done ----------------------------------
+def test_a_finished_folder_holds_no_lock_file(tmp_path, capsys):
+    """An empty .lock stayed in every finished folder (solve, plot, ...)."""
+    problem = tmp_path / "p.toml"
+    problem.write_text(SMALL)
+    assert main(["solve", str(problem), "--out", str(tmp_path / "o")]) == 0
+    assert not (tmp_path / "o" / store.LOCK).exists()
+    assert main(["plot", str(tmp_path / "o")]) == 0
+    assert not (tmp_path / "o" / store.LOCK).exists()
+    with pytest.raises(store.StoreError):
+        with store.Folder.open(tmp_path / "o", "solve"):
+            raise store.StoreError("a run that fails")
+    assert not (tmp_path / "o" / store.LOCK).exists()
+
+
+def test_the_lock_keeps_other_takers_out_while_held(tmp_path, capsys):
+    from filelock import FileLock
+    out = tmp_path / "o"
+    with store.Folder.open(out, "solve"):
+        assert not store.FolderLock(out / store.LOCK).acquire()
+        with pytest.raises(store.StoreError, match="in use by another"):
+            store.Folder.open(out, "solve")
+    with FileLock(str(out / store.LOCK)):  # a process holding filelock's lock on it keeps us out too
+        with pytest.raises(store.StoreError, match="in use by another"):
+            store.Folder.open(out, "solve")
+    (out / store.LOCK).unlink()
+    (out / store.LOCK).symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(store.StoreError, match="symbolic link"):
+        store.Folder.open(out, "solve")
+    assert not (tmp_path / "elsewhere").exists()
+
+
+def test_a_lock_file_removed_after_it_was_opened_is_not_trusted(tmp_path, monkeypatch):
+    """Removing the lock file on release must not let two processes hold the lock: a taker that
+    opened the old file, then locks it after its holder removed it and a third process made and
+    locked a new one, has to find that out and stay out."""
+    out = tmp_path / "o"
+    first = store.Folder.open(out, "solve")
+    real_open, third = os.open, []
+
+    def open_and_lose_the_race(path, *args, **kwargs):
+        fd = real_open(path, *args, **kwargs)
+        if str(path).endswith(store.LOCK) and not third:
+            third.append(None)
+            first.close()  # removes the file this taker has just opened
+            third[0] = store.Folder.open(out, "solve")  # makes a new .lock and holds it
+        return fd
+
+    monkeypatch.setattr(os, "open", open_and_lose_the_race)
+    with pytest.raises(store.StoreError, match="in use by another"):
+        store.Folder.open(out, "solve")
+    monkeypatch.undo()
+    third[0].close()
+    with store.Folder.open(out, "solve"):  # free again
+        pass
+
+
 # --- 2. solution files -------------------------------------------------------------------------
 def _solution(N=4, n=3, p=2, **change):
     from ergodic_sddp.solver.results import IterationRecord, Status
@@ -466,6 +523,16 @@ def test_overflowing_numbers_name_their_key(old, new, message):
         warnings.simplefilter("error")  # numpy's overflow warnings used to come first
         with pytest.raises(ValueError, match=message):
             problem_file.parse(tomllib.loads(SMALL.replace(old, new)), Path("."))
+
+
+def test_a_guess_whose_rollout_overflows_is_named(tmp_path, capsys):
+    """solver.guess = [1e308, 1e308] failed when summary.json was written ("Out of range float values
+    are not JSON compliant: nan"): the solve's start is refused with one line naming the key."""
+    problem = tmp_path / "p.toml"
+    problem.write_text(tiny_problem_file(sigma=0.2, dt=0.5, max_iterations=2, guess=[1e308, 1e308]))
+    assert main(["solve", str(problem), "--out", str(tmp_path / "o")]) == 2
+    assert "error: solver.guess: the rollout of this initial input is not finite" in one_line_error(capsys)
+    assert not (tmp_path / "o" / "summary.json").exists() and not (tmp_path / "o" / "solution.npz").exists()
 
 
 @pytest.mark.parametrize("tamper, message", [

@@ -30,6 +30,8 @@ from . import plots
 from ..problems.basis import FourierBasis
 from ..simulation.montecarlo import simulate
 from ..solver.driver import SolveInterrupted, solve
+from ..solver.results import Status
+from ..core.checks import ParameterError
 from ..core.resources import check_frames, check_rollouts
 from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json,
                         write_npz, write_text)
@@ -115,10 +117,11 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
     ``guess``: (N, p) initial input (default: the file's ``solver.guess``); ``record``: entries
     added to summary.json (how the run was started: overrides, warm start)."""
     check_resources(loaded, rollouts)
+    source = "solver.guess" if guess is None else "--warm-start"  # where the initial input came from
     guess = loaded.initial_guess() if guess is None else guess
     with Folder.open(out, "solve", label="--out") as folder:
         with folder.staging() as stage:
-            summary = _solve_into(stage, loaded, rollouts, seed, log, callback, guess, record or {})
+            summary = _solve_into(stage, loaded, rollouts, seed, log, callback, (guess, source), record or {})
             folder.switch(stage)
     return summary
 
@@ -136,7 +139,9 @@ def warm_start_guess(folder: Path, loaded) -> np.ndarray:
     return u
 
 
-def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, guess, record) -> dict:
+def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, start, record) -> dict:
+    """The result set of one solve in ``stage``; ``start``: (initial input, the setting it came from)."""
+    guess, source = start
     mark_untracked(stage)
     if loaded.path is not None:
         copy_file(loaded.path, stage / "problem.toml")
@@ -148,6 +153,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, gu
     except SolveInterrupted as exc:  # Ctrl-C: the best iterate so far becomes the (partial) result
         sol = exc.solution
         rollouts = 0  # no Monte Carlo of a partial solution
+    _refuse_unusable(sol, source)
     wall = time.perf_counter() - t
     times = np.arange(prob.horizon + 1) * prob.dt
     sol.save(stage / "solution.npz", t=times)  # every field of the Solution, plus the time grid
@@ -184,6 +190,17 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, gu
     write_json(stage / "summary.json", summary)
     _draw_into(stage, set(p.name for p in stage.iterdir()))
     return summary
+
+
+def _refuse_unusable(sol, source: str) -> None:
+    """A solve without a finite cost has nothing to keep (and JSON has no NaN): one line instead of a
+    result, naming the initial input when its own rollout was not finite."""
+    if np.isfinite(sol.cost):
+        return
+    if sol.result == Status.NONFINITE_START:
+        raise ParameterError(source, "the rollout of this initial input is not finite (the states overflow or "
+                                     "become NaN); give a smaller input; no result was written")
+    raise ValueError(f"solve: {sol.status}; no result was written")
 
 
 def _record_runs(path: Path, result, paths, seconds: float, **extra) -> dict:

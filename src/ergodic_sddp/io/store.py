@@ -3,8 +3,8 @@
 A result folder (the study store of ``reproduce``, the folder of ``solve``, a sweep) carries a
 manifest, ``manifest.json``, listing every file ergodic-sddp wrote there and every subfolder it
 made. Only those files are ever removed; a folder that is neither new, empty nor ours is refused.
-A lock file (``.lock``, via :mod:`filelock`) keeps a second process out while one works in the
-folder. Single files are written atomically by :mod:`ergodic_sddp.core.files`, re-exported here
+A lock (:class:`FolderLock`, an exclusive ``flock`` on ``.lock``) keeps a second process out
+while one works in the folder; the lock file is removed when the lock is released. Single files are written atomically by :mod:`ergodic_sddp.core.files`, re-exported here
 so that callers of the store need one import.
 
 Links. Every name the folder reads, writes or removes is checked component by component below
@@ -16,6 +16,7 @@ rename replaces the link itself); a link being removed is unlinked, never what i
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import socket
@@ -27,10 +28,84 @@ from ..core.files import (TMP_SUFFIX, StoreError, atomic_path, atomic_write, cop
                           write_text)
 from ..core.resources import check_fits, size_text  # noqa: F401
 
+try:
+    import fcntl
+except ImportError:  # not POSIX: FolderLock falls back to filelock's lock
+    fcntl = None
+
 MANIFEST = "manifest.json"
 LOCK = ".lock"
 _STAGING = ".staging-"       # prefix of our staging folders
 FORMAT = 2  # 2: the study stores solutions in the Solution file format (every field, history included)
+
+
+# --- the lock -------------------------------------------------------------------------
+class FolderLock:
+    """An exclusive lock on the file ``path``, taken without waiting; its file is removed on release.
+
+    Removing a lock file is safe here because every taker checks, once it holds the lock, that
+    ``path`` still names the file it locked. A process that opened the file before the holder
+    removed it, and locks it after, finds the name gone (or naming a newer file) and tries again
+    with the file there now; the holder removes the name while it still holds the lock, so no one
+    can take the removed file's lock while the name still leads to it. The lock is ``flock``'s,
+    the one :mod:`filelock` takes on POSIX systems, so a process holding filelock's lock on the
+    same file keeps this one out too. Without ``flock`` (Windows, a file system that lacks it) it
+    is filelock's own lock, and its file stays: the folder's ``.gitignore`` covers it."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self._fd = None
+        self._other = None  # filelock's lock, where flock is missing
+
+    def acquire(self) -> bool:
+        """Take the lock: True, or False when another process holds it."""
+        while fcntl is not None:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                os.close(fd)
+                if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EACCES):
+                    return False
+                if exc.errno not in (errno.ENOSYS, errno.ENOLCK, errno.EOPNOTSUPP):
+                    raise
+                break  # no flock on this file system
+            if self._names(fd):
+                self._fd = fd
+                return True
+            os.close(fd)  # its holder removed this file after we opened it: lock the one there now
+        return self._acquire_other()
+
+    def _acquire_other(self) -> bool:
+        from filelock import FileLock, Timeout
+        lock = FileLock(str(self.path))
+        try:
+            lock.acquire(timeout=0)
+        except Timeout:
+            return False
+        self._other = lock
+        return True
+
+    def _names(self, fd: int) -> bool:
+        """Whether ``path`` names the file open as ``fd`` (not removed, not replaced)."""
+        try:
+            now = os.lstat(self.path)
+        except FileNotFoundError:
+            return False
+        held = os.fstat(fd)
+        return (now.st_dev, now.st_ino) == (held.st_dev, held.st_ino)
+
+    def release(self) -> None:
+        """Remove the lock file, then unlock (in that order: see the class)."""
+        if self._fd is not None:
+            if self._names(self._fd):
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.path)
+            os.close(self._fd)  # closing the only descriptor unlocks
+            self._fd = None
+        if self._other is not None:
+            self._other.release()
+            self._other = None
 
 
 # --- result folders -------------------------------------------------------------------
@@ -147,13 +222,16 @@ class Folder:
                              f"(no {MANIFEST}); nothing there was touched: choose a new or empty folder")
 
     def _acquire(self) -> None:
-        from filelock import FileLock, Timeout
-        lock = FileLock(str(self.path / LOCK))
+        lock = FolderLock(self.path / LOCK)
         try:
-            lock.acquire(timeout=0)
-        except Timeout:
+            held = lock.acquire()
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:  # O_NOFOLLOW met a link at .lock
+                raise _link_refused(self.label, self.path / LOCK) from None
+            raise
+        if not held:
             raise StoreError(f"{self.label}: {self.path} is in use by another ergodic-sddp process; "
-                             "wait for it to finish or choose another folder") from None
+                             "wait for it to finish or choose another folder")
         self._lock = lock
 
     def _load_or_create(self) -> None:
