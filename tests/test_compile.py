@@ -73,6 +73,29 @@ def test_ctrl_c_in_solve_keeps_the_iterate_the_callback_saw(tmp_path):
     assert np.all(np.isfinite(sol.K)) and np.any(sol.K != 0)
 
 
+def test_ctrl_c_while_a_chunk_runs_keeps_the_iterate_last_printed(monkeypatch):
+    """Ctrl-C while the chunk of iteration 3 ran: the chunk was finished and kept, but its record never
+    reached the callback, so --verbose's last line was iteration 2 where iteration 3 was saved."""
+    import io
+    from ergodic_sddp.apps.progress import SolveProgress
+    real, calls = chunks.wait, []
+
+    def wait(array, expected=None):  # call 1: the start; calls 2, 3, 4: the chunks of iterations 1, 2, 3
+        calls.append(expected)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(array, expected)
+
+    monkeypatch.setattr(chunks, "wait", wait)
+    lines = io.StringIO()
+    with pytest.raises(es.SolveInterrupted) as stop:
+        es.solve(paper_problem(sigma=0.3, horizon=37, dt=0.1, K=3), paper_guess(37), max_iterations=200,
+                 callback=SolveProgress(200, mode="lines", stream=lines))
+    sol, printed = stop.value.solution, lines.getvalue().splitlines()
+    assert sol.iterations == 3 and [int(line.split()[1]) for line in printed] == [1, 2, 3]
+    assert f"{sol.cost:.6e}" == printed[-1].split()[3]
+
+
 def test_second_process_compiles_nothing_and_a_corrupt_cache_still_solves(tmp_path):
     """Three CLI processes (the only way to see what a second process compiles): fill, reuse, corrupt."""
     (tmp_path / "p.toml").write_text(PROBLEM)

@@ -41,7 +41,7 @@ def drive(advance, state, deliver=None):
 
     ``deliver(state, done, now)`` receives each chunk's iterations ``done + 1 .. now`` (chunks
     are then one iteration long). Ctrl-C raises :class:`Stopped` with the last completed state,
-    after the chunk in progress ends; a second Ctrl-C during that wait is a plain KeyboardInterrupt.
+    after the chunk in progress ends and its iterations are delivered; a second Ctrl-C during that wait is a plain KeyboardInterrupt.
     """
     pace = _Pace(one_at_a_time=deliver is not None)
     try:
@@ -57,7 +57,7 @@ def drive(advance, state, deliver=None):
         try:
             wait(pending.status, pace.expected(began))
         except KeyboardInterrupt:
-            raise Stopped(finish(pending, pace.expected(began))) from None
+            raise Stopped(_delivered(finish(pending, pace.expected(began)), done, deliver)) from None
         state = pending
         now = int(np.max(np.asarray(state.iteration)))
         pace.measured(time.perf_counter() - began, now - done)
@@ -66,6 +66,17 @@ def drive(advance, state, deliver=None):
                 deliver(state, done, now)
         except KeyboardInterrupt:
             raise Stopped(state) from None
+    return state
+
+
+def _delivered(state, done, deliver):
+    """``state``, its iterations after ``done`` handed to ``deliver`` first: the chunk finished after
+    Ctrl-C is kept, so its records are the last ones delivered (a second Ctrl-C skips them)."""
+    if deliver is not None:
+        try:
+            deliver(state, done, int(np.max(np.asarray(state.iteration))))
+        except KeyboardInterrupt:
+            pass
     return state
 
 
