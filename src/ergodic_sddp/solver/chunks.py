@@ -41,7 +41,8 @@ def drive(advance, state, deliver=None):
 
     ``deliver(state, done, now)`` receives each chunk's iterations ``done + 1 .. now`` (chunks
     are then one iteration long). Ctrl-C raises :class:`Stopped` with the last completed state,
-    after the chunk in progress ends and its iterations are delivered; a second Ctrl-C during that wait is a plain KeyboardInterrupt.
+    after the chunk in progress ends and its iterations are delivered; a second Ctrl-C during
+    that wait is a plain KeyboardInterrupt.
     """
     pace = _Pace(one_at_a_time=deliver is not None)
     try:
