@@ -535,28 +535,76 @@ def test_a_guess_whose_rollout_overflows_is_named(tmp_path, capsys):
     assert not (tmp_path / "o" / "summary.json").exists() and not (tmp_path / "o" / "solution.npz").exists()
 
 
-@pytest.mark.parametrize("tamper, message", [
-    (lambda out: _edit_json(out / "figure.json", sensor_dim=-5), "sensor_dim: expected an integer in"),
-    (lambda out: np.savez(out / "density.npz", grid=np.full((4, 4), np.nan)), "density.npz: grid must be"),
-    (lambda out: _edit_npz(out / "solution.npz", x=np.inf), "solution.npz: x must be finite"),
-])
-def test_plot_refuses_tampered_data(tmp_path, capsys, tamper, message):
-    """plot drew a path with sensor_dim = -5, an all-NaN density or an all-inf path, exit 0."""
+def _drawable(tmp_path, tamper=lambda stage: None) -> Path:
+    """A small solve folder that plot draws, after ``tamper(folder)`` changed its files."""
     out = tmp_path / "o"
     with store.Folder.open(out, "solve") as folder:
         with folder.staging() as stage:
             store.write_json(stage / "figure.json", {"method": "sddp", "lengths": [10.0, 10.0], "K": 3, "dim": 2,
                                                      "explored": [[0, 1]], "sensor_dim": 4})
-            np.savez(stage / "solution.npz", x=np.ones((3, 4)), u=np.zeros((2, 2)), t=np.arange(3.0))
+            x = np.array([[8.0, 8.0, 0.0, 1.5], [7.5, 8.2, 0.5, 1.6], [7.0, 8.5, 0.6, 1.7]])
+            np.savez(stage / "solution.npz", x=x, u=np.full((2, 2), 0.1), K=np.zeros((2, 2, 4)), t=np.arange(3.0))
             np.savez(stage / "density.npz", grid=np.ones((4, 4)))
             tamper(stage)
             folder.switch(stage)
+    return out
+
+
+def test_plot_draws_the_untampered_folder(tmp_path):
+    assert main(["plot", str(_drawable(tmp_path))]) == 0  # so that each refusal below is the tampering's
+
+
+@pytest.mark.parametrize("tamper, message", [
+    (lambda out: _edit_json(out / "figure.json", sensor_dim=-5), "figure.json: sensor_dim: expected an integer in"),
+    (lambda out: np.savez(out / "density.npz", grid=np.full((4, 4), np.nan)), "density.npz: grid must be"),
+    (lambda out: _edit_npz(out / "solution.npz", x=np.inf), "solution.npz: x: holds NaN or infinite values"),
+    (lambda out: _edit_npz(out / "solution.npz", u=np.nan), "solution.npz: u: holds NaN or infinite values"),
+    # x lost columns: figure.json's sensor_dim = 4 was blamed; the solution disagrees with its own gains
+    (lambda out: _transform_npz(out / "solution.npz", x=lambda x: x[:, :2]), "solution.npz: K: expected shape"),
+    (lambda out: _transform_npz(out / "solution.npz", t=lambda t: t[::-1]), "solution.npz: t: the times must"),
+    (lambda out: _transform_npz(out / "solution.npz", t=lambda t: 0 * t), "solution.npz: t: the times must"),
+    (lambda out: _transform_npz(out / "solution.npz", x=lambda x: 1e300 * x),
+     "solution.npz: x: holds values as large as 8.5e+300"),
+    (lambda out: _edit_json(out / "figure.json", state_names=["X"]), "figure.json: state_names: expected a list"),
+])
+def test_plot_refuses_tampered_data(tmp_path, capsys, tamper, message):
+    """plot drew a path with sensor_dim = -5, an all-NaN density, an all-inf path, a reversed t, an x
+    scaled by 1e300 or NaN inputs with exit 0, and blamed figure.json for x's lost columns."""
+    out = _drawable(tmp_path, tamper)
     assert main(["plot", str(out)]) == 2
-    assert message in one_line_error(capsys)
+    err = one_line_error(capsys)
+    assert message in err, err
+    assert err.endswith(f"run `ergodic-sddp solve FILE --out {out}` again to rewrite the folder"), err
+
+
+@pytest.mark.parametrize("damaged", ["solution.npz", "density.npz", "figure.json"])
+def test_plot_says_what_to_run_about_a_damaged_file(tmp_path, capsys, damaged):
+    """"delete it to recompute" was advised by plot, which cannot recompute."""
+    out = _drawable(tmp_path, lambda stage: (stage / damaged).write_bytes((stage / damaged).read_bytes()[:40]))
+    assert main(["plot", str(out)]) == 2
+    err = one_line_error(capsys)
+    assert f"{damaged}: " in err and "delete it" not in err, err
+    assert err.endswith(f"run `ergodic-sddp solve FILE --out {out}` again to rewrite the folder"), err
+
+
+def test_plot_names_every_kind_of_folder_it_draws(tmp_path, capsys):
+    """"holds no `solve`, `reproduce` or `sweep` result" left out search folders."""
+    assert main(["plot", str(tmp_path)]) == 2
+    assert "is not a result folder of `solve`, `reproduce`, `sweep` or `search`" in one_line_error(capsys)
+    with store.Folder.open(tmp_path / "study", "study"):
+        pass
+    assert main(["animate", str(tmp_path / "study")]) == 2
+    assert "holds a `reproduce` result; give a result folder of `solve` or `search`" in one_line_error(capsys)
 
 
 def _edit_json(path, **change):
     path.write_text(json.dumps({**json.loads(path.read_text()), **change}))
+
+
+def _transform_npz(path, **change):
+    with np.load(path) as d:
+        arrays = {k: d[k] for k in d.files}
+    np.savez(path, **{**arrays, **{k: f(arrays[k]) for k, f in change.items()}})
 
 
 def _edit_npz(path, **fill):

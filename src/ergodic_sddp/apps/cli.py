@@ -161,7 +161,7 @@ def _add_user_commands(sub):
     p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
     p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
-    p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce` or `sweep` folder")
+    p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce`, `sweep` or `search` folder")
     p.add_argument("dir", type=Path)
     p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up "
                                             "(a search folder: DIR/search.gif, the belief and EID over time)")
@@ -208,37 +208,68 @@ def _user_command(args) -> int:
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
-            from ..io.store import MANIFEST, folder_kind
-            kind = folder_kind(args.dir)
-            if (args.dir / "sweep.json").is_file():
-                from .sweep_plot import sweep_figure
-                written = sweep_figure(args.dir)
-            elif kind == "study":
-                from .study import draw_figures
-                written = draw_figures(args.dir)
-            elif kind == "solve":
-                written = runs.draw(args.dir)
-            elif kind == "search":
-                from .search_run import draw as draw_search
-                written = draw_search(args.dir)
-            else:
-                raise ValueError(f"dir: {args.dir} holds no `solve`, `reproduce` or `sweep` result ({MANIFEST})")
+            from ..io.store import advising
+            kind = _result_kind(args.dir)
+            with advising(REDRAW_ADVICE[kind].format(dir=args.dir)):
+                written = _redraw(kind, args.dir)
             print("\n".join(str(w) for w in written))
             return 0
         if args.command == "animate":
+            from ..io.store import advising
             if args.frames < 1:
                 raise ValueError(f"--frames: must be >= 1, got {args.frames}")
-            from ..io.store import folder_kind
-            if folder_kind(args.dir) == "search":
-                from .search_run import animate as animate_search
-                print(animate_search(args.dir, frames=args.frames))
-            else:
-                print(runs.animate(args.dir, frames=args.frames))
+            kind = _result_kind(args.dir, ("solve", "search"))
+            with advising(REDRAW_ADVICE[kind].format(dir=args.dir)):
+                if kind == "search":
+                    from .search_run import animate as animate_search
+                    print(animate_search(args.dir, frames=args.frames))
+                else:
+                    print(runs.animate(args.dir, frames=args.frames))
             return 0
     except ValueError as exc:  # ProblemFileError is a ValueError: one line, no traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return 2
+
+
+# What to run about a damaged file of each kind of result folder (plot and animate cannot recompute).
+REDRAW_ADVICE = {
+    "solve": "run `ergodic-sddp solve FILE --out {dir}` again to rewrite the folder",
+    "study": "delete it, then rerun `ergodic-sddp reproduce --out {dir}` with the same options to recompute it",
+    "sweep": "rerun `ergodic-sddp sweep FILE --out {dir}`: it recomputes damaged and missing points",
+    "search": "run `ergodic-sddp search FILE --out {dir}` again to rewrite the folder",
+}
+WRITTEN_BY = {"solve": "solve", "study": "reproduce", "sweep": "sweep", "search": "search"}
+
+
+def _result_kind(folder: Path, kinds=tuple(WRITTEN_BY)) -> str:
+    """The kind of result ``folder`` holds, one of ``kinds``; else a one-line ValueError naming
+    every command whose folders are accepted."""
+    from ..io.store import MANIFEST, folder_kind
+    kind = "sweep" if (folder / "sweep.json").is_file() else folder_kind(folder)
+    if kind in kinds:
+        return kind
+    commands = [f"`{WRITTEN_BY[k]}`" for k in kinds]
+    accepted = ", ".join(commands[:-1]) + f" or {commands[-1]}"
+    if not folder.is_dir():
+        raise ValueError(f"dir: {folder} is not a folder; give a result folder of {accepted}")
+    if kind is None:
+        raise ValueError(f"dir: {folder} is not a result folder of {accepted} (it has no {MANIFEST} of one)")
+    raise ValueError(f"dir: {folder} holds a `{WRITTEN_BY.get(kind, kind)}` result; give a result folder of {accepted}")
+
+
+def _redraw(kind: str, folder: Path) -> list:
+    if kind == "sweep":
+        from .sweep_plot import sweep_figure
+        return sweep_figure(folder)
+    if kind == "study":
+        from .study import draw_figures
+        return draw_figures(folder)
+    if kind == "search":
+        from .search_run import draw as draw_search
+        return draw_search(folder)
+    from . import runs
+    return runs.draw(folder)
 
 
 def main(argv=None) -> int:

@@ -247,7 +247,7 @@ def _open(out: Path) -> Folder:
         folder.require_complete()
         for name in ("solution.npz", "figure.json"):
             if not folder.has(name):
-                raise StoreError(f"dir: {folder.path} lacks {name}; run solve again")
+                raise StoreError(f"dir: {folder.path} lacks {name}", SOLVE_AGAIN)
     except BaseException:
         folder.close()
         raise
@@ -262,18 +262,24 @@ def draw(out: Path) -> list[Path]:
     return written
 
 
-def _figure_data(out: Path, names=("x", "u", "t")):
-    """figure.json and the solution's arrays, checked: a tampered or damaged folder is one line
-    naming the file and field, never a figure of meaningless data."""
+# A drawn value past this is refused: its square overflows float64, so no solve with a finite
+# cost wrote it (and matplotlib's transforms would overflow drawing it).
+MAX_DRAWN = 1e150
+SOLVE_AGAIN = "run `ergodic-sddp solve FILE --out DIR` again to rewrite the folder"
+
+
+def _figure_data(out: Path):
+    """figure.json and the solution's x, u and t, checked: a tampered or damaged folder is one line
+    naming the file at fault and its field, never a figure of meaningless data. The solution is
+    checked on its own first (every field, as :func:`load_solution` does, and t), so that
+    figure.json is blamed only for what disagrees with a sound solution."""
+    sol = _solution_data(out)
     path = checked_path(out, "figure.json", "dir")
     info = read_json(path)
-    sol = read_npz(checked_path(out, "solution.npz", "dir"), names)
-    bad = lambda field, why: StoreError(f"{path}: {field}: {why}; run solve again")
+    bad = lambda field, why: StoreError(f"{path}: {field}: {why}", SOLVE_AGAIN)
     if not isinstance(info, dict) or any(k not in info for k in ("lengths", "K", "dim", "explored", "sensor_dim")):
         raise bad("keys", "needs lengths, K, dim, explored and sensor_dim")
-    x = sol["x"]
-    if x.ndim != 2 or x.dtype.kind != "f" or not np.isfinite(x).all() or sol["t"].shape != (x.shape[0],):
-        raise StoreError(f"{out / 'solution.npz'}: x must be finite (N+1, n) numbers with t beside it; run solve again")
+    n, p = sol["x"].shape[1], sol["u"].shape[1]
     ints = lambda v: isinstance(v, int) and not isinstance(v, bool)
     lengths = info["lengths"]
     if not isinstance(lengths, list) or not lengths or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
@@ -281,20 +287,49 @@ def _figure_data(out: Path, names=("x", "u", "t")):
         raise bad("lengths", f"expected positive finite side lengths, got {str(lengths)[:60]}")
     if not ints(info["dim"]) or info["dim"] != len(lengths):
         raise bad("dim", f"expected {len(lengths)} (one per side length), got {info['dim']!r}")
-    if not ints(info["sensor_dim"]) or not 1 <= info["sensor_dim"] <= x.shape[1]:
-        raise bad("sensor_dim", f"expected an integer in [1, {x.shape[1]}], got {info['sensor_dim']!r}")
+    if not ints(info["sensor_dim"]) or not 1 <= info["sensor_dim"] <= n:
+        raise bad("sensor_dim", f"expected an integer in [1, {n}] (x in solution.npz has {n} states), "
+                                f"got {info['sensor_dim']!r}")
     groups = info["explored"]
     if not isinstance(groups, list) or not groups or not all(
-            isinstance(g, list) and g and all(ints(i) and 0 <= i < x.shape[1] for i in g) for g in groups):
-        raise bad("explored", f"expected lists of state indices in [0, {x.shape[1] - 1}]")
+            isinstance(g, list) and g and all(ints(i) and 0 <= i < n for i in g) for g in groups):
+        raise bad("explored", f"expected lists of state indices in [0, {n - 1}] (x in solution.npz has {n} states)")
+    for field, least in (("state_names", info["sensor_dim"]), ("control_names", p), ("coordinate_names", 2)):
+        names = info.get(field)
+        if names and (not isinstance(names, list) or len(names) < least or not all(isinstance(v, str) for v in names)):
+            raise bad(field, f"expected a list of at least {least} names, got {str(names)[:60]}")
     return info, sol
+
+
+def _solution_data(out: Path) -> dict:
+    """x, u and t of ``out/solution.npz``, every field checked (:func:`load_solution`), t increasing
+    and the drawn values below :data:`MAX_DRAWN`; refused in one line naming the field."""
+    from ..solver.results import load_solution
+    path = checked_path(out, "solution.npz", "dir")
+    try:
+        sol = load_solution(path)
+    except StoreError as exc:
+        raise exc.advised(SOLVE_AGAIN) from None
+    except ValueError as exc:  # it names the file and the field
+        raise StoreError(str(exc), SOLVE_AGAIN) from None
+    t = read_npz(path, ("t",))["t"]
+    bad = lambda field, why: StoreError(f"{path}: {field}: {why}", SOLVE_AGAIN)
+    if t.dtype.kind not in "iuf" or t.shape != (sol.x.shape[0],):
+        raise bad("t", f"expected {sol.x.shape[0]} times (one per row of x), got {t.dtype} of shape {t.shape}")
+    if not np.isfinite(t).all() or not np.all(np.diff(t) > 0):
+        raise bad("t", "the times must be finite and increase from each row of x to the next")
+    for field, values in (("x", sol.x), ("u", sol.u)):
+        if np.abs(values).max() > MAX_DRAWN:
+            raise bad(field, f"holds values as large as {np.abs(values).max():.3g}, past the {MAX_DRAWN:.0e} no solve "
+                             "with a finite cost writes")
+    return {"x": sol.x, "u": sol.u, "t": t.astype(np.float64)}
 
 
 def _density_grid(out: Path) -> np.ndarray:
     grid = read_npz(checked_path(out, "density.npz", "dir"), ("grid",))["grid"]
     if grid.ndim != 2 or grid.dtype.kind != "f" or not np.isfinite(grid).all() or grid.min() < 0 or not grid.max() > 0:
-        raise StoreError(f"{out / 'density.npz'}: grid must be a 2-D array of finite numbers >= 0 with some mass; "
-                         "run solve again")
+        raise StoreError(f"{out / 'density.npz'}: grid must be a 2-D array of finite numbers >= 0 with some mass",
+                         SOLVE_AGAIN)
     return grid
 
 
@@ -344,7 +379,7 @@ def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
     """A GIF of the path drawing itself beside the time-averaged distribution from c_k(t)."""
     check_frames(frames)
     with _open(out) as folder:
-        info, sol = _figure_data(folder.path, ("x", "t"))
+        info, sol = _figure_data(folder.path)
         if info["dim"] != 2:
             raise ValueError("animate: only 2-D domains can be animated")
         density = _density_grid(folder.path)

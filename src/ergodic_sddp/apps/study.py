@@ -41,7 +41,7 @@ from ..simulation.montecarlo import simulate, summarize
 from ..solver.driver import solve
 from ..solver.results import Solution, load_solution
 from .runs import mark_untracked, read_results
-from ..io.store import Folder, StoreError, check_fits, checked_path, digest, read_json, read_npz, write_npz
+from ..io.store import RECOMPUTE, Folder, StoreError, check_fits, checked_path, digest, read_json, read_npz, write_npz
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
@@ -183,11 +183,11 @@ def _solution_name(config: StudyConfig, algorithm: str, sigma: float | None) -> 
 # --- solves ---------------------------------------------------------------------------
 # What a solution file keeps of a Solution (the iteration history stays out).
 def _load_solution(path: Path) -> Solution:
-    """A stored solution; a damaged file is a one-line StoreError (delete it to recompute)."""
+    """A stored solution; a damaged file is a one-line StoreError (advice: delete it to recompute)."""
     try:
         return load_solution(path)
     except ValueError as exc:
-        raise StoreError(f"{exc}; delete it to recompute") from None
+        raise StoreError(str(exc), RECOMPUTE) from None
 
 
 def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print,

@@ -237,6 +237,9 @@ def _record_name(key: str, suffix: str = ".json") -> str:
     return f"points/{key}{suffix}"
 
 
+RECOMPUTE_POINT = "delete it to recompute the point"
+
+
 def load_record(out: Path, key: str) -> dict | None:
     """The record of point ``key`` in the sweep folder ``out``, or None when there is none.
 
@@ -251,10 +254,10 @@ def load_record(out: Path, key: str) -> dict | None:
     if not isinstance(row, dict) or not isinstance(rec.get("problem"), dict) or \
             not isinstance(rec.get("values"), dict) or any(c not in row for c in ("status", "rollouts")):
         raise StoreError(f"{path}: not a point record (it needs key, values, problem and a row with status "
-                         "and rollouts); delete it to recompute the point")
+                         "and rollouts)", RECOMPUTE_POINT)
     if rec.get("key") != key or row.get("point") != key:
-        raise StoreError(f"{path}: holds the record of point {str(rec.get('key'))[:40]!r}, not of {key}; "
-                         "delete it to recompute the point")
+        raise StoreError(f"{path}: holds the record of point {str(rec.get('key'))[:40]!r}, not of {key}",
+                         RECOMPUTE_POINT)
     rec["row"] = {RENAMED_COLUMNS.get(k, k): v for k, v in row.items()}
     return rec
 
@@ -281,7 +284,7 @@ def finished(out: Path, points: list, retry_failed: bool = False, log=print) -> 
         try:
             rec = load_record(out, p.key)
         except StoreError as exc:
-            log(f"{exc} (recomputing it)".replace("; delete it to recompute the point", ""))
+            log(f"{exc.problem} (recomputing it)")
             continue
         if rec is None or (retry_failed and rec["row"]["status"] == "error"):
             continue

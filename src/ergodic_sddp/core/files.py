@@ -26,7 +26,17 @@ TMP_SUFFIX = ".ergodic-tmp"  # suffix of our temporary files: a folder's owner r
 
 
 class StoreError(ValueError):
-    """A result folder or file that cannot be used; the message is one line for the user."""
+    """A result folder or file that cannot be used; the message is one line for the user: the
+    ``problem``, then the ``advice`` (what to do about it), when there is one."""
+
+    def __init__(self, problem: str, advice: str = ""):
+        super().__init__(f"{problem}; {advice}" if advice else problem)
+        self.problem, self.advice = problem, advice
+
+    def advised(self, advice: str) -> "StoreError":
+        """The same problem with other advice (for a caller that can do something else about it, as
+        ``plot``, which cannot recompute); an error without advice is returned as it is."""
+        return StoreError(self.problem, advice) if self.advice else self
 
 
 # --- atomic files ---------------------------------------------------------------------
@@ -103,7 +113,7 @@ def read_json(path):
     try:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise StoreError(f"{path}: unreadable ({reason(exc)}); delete it or use another folder") from None
+        raise StoreError(f"{path}: unreadable ({reason(exc)})", "delete it or use another folder") from None
 
 
 # A compressed member may inflate to at most this many times its stored size once it is past
@@ -148,6 +158,9 @@ def _array_header(fh, version):
     return reader[version](fh)
 
 
+RECOMPUTE = "delete it to recompute"  # the advice of a damaged file of a run that recomputes what is missing
+
+
 def read_npz(path, keys=None) -> dict:
     """All arrays of an ``.npz`` file (or ``keys`` of them), without pickles; sizes are checked
     before inflating (:func:`npz_members`); a damaged file is one line."""
@@ -157,13 +170,12 @@ def read_npz(path, keys=None) -> dict:
         with np.load(path, allow_pickle=False) as d:
             missing = [k for k in (keys or ()) if k not in d.files]
             if missing:
-                raise StoreError(f"{path}: lacks {', '.join(missing)}; delete it to recompute")
+                raise StoreError(f"{path}: lacks {', '.join(missing)}", RECOMPUTE)
             return {k: d[k] for k in (keys or d.files)}
     except StoreError:
         raise
     except (OSError, EOFError, ValueError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
-        raise StoreError(f"{path}: empty, truncated or not an .npz file ({reason(exc)}); "
-                         "delete it to recompute") from None
+        raise StoreError(f"{path}: empty, truncated or not an .npz file ({reason(exc)})", RECOMPUTE) from None
 
 
 def reason(exc) -> str:

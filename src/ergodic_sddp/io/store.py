@@ -23,7 +23,7 @@ import socket
 import stat
 from pathlib import Path
 
-from ..core.files import (TMP_SUFFIX, StoreError, atomic_path, atomic_write, copy_file, digest,  # noqa: F401
+from ..core.files import (RECOMPUTE, TMP_SUFFIX, StoreError, atomic_path, atomic_write, copy_file, digest,  # noqa: F401
                           npz_members, owner_token, read_json, read_npz, regular_file, write_json, write_npz,
                           write_text)
 from ..core.resources import check_fits, size_text  # noqa: F401
@@ -37,6 +37,16 @@ MANIFEST = "manifest.json"
 LOCK = ".lock"
 _STAGING = ".staging-"       # prefix of our staging folders
 FORMAT = 2  # 2: the study stores solutions in the Solution file format (every field, history included)
+
+
+@contextlib.contextmanager
+def advising(advice: str):
+    """Inside the block, a :class:`StoreError` that gives advice gives ``advice`` instead: what the
+    user can do from where the caller stands (``plot`` cannot recompute a damaged file)."""
+    try:
+        yield
+    except StoreError as exc:
+        raise exc.advised(advice) from None
 
 
 # --- the lock -------------------------------------------------------------------------
