@@ -191,3 +191,29 @@ def test_the_animation_frame_fits(drawn):
     assert overlaps(fig) == [] and colorbar_mismatch(fig) == []
     assert fig.axes[0].get_xlabel() == "$X$"
     matplotlib.pyplot.close(fig)
+
+
+def test_the_rollout_histogram_counts_in_whole_numbers(drawn):
+    """6 rollouts: the histogram's count axis read 0, 0.25, 0.5, ..."""
+    _, _, figures = drawn
+    (hist,) = [ax for ax in figures["rollouts"].axes if ax.get_ylabel() == "rollouts"]
+    low, high = hist.get_ylim()
+    ticks = [v for v in hist.get_yticks() if low <= v <= high]
+    assert len(ticks) >= 2 and all(float(v).is_integer() for v in ticks), ticks
+
+
+def test_a_search_curve_equal_to_another_stays_visible_and_is_named():
+    """S-DDP's line hid under DDP's identical one, drawn alike in width and style."""
+    from ergodic_sddp.apps import search_plot
+    rng = np.random.default_rng(0)
+    entropy, error = np.cumsum(rng.random((30, 2)), 0)[::-1], np.abs(rng.standard_normal((30, 2)))
+    runs_ = {"sddp": {"entropy": entropy, "error": error}, "ddp": {"entropy": entropy.copy(), "error": error.copy()},
+             "lawnmower": {"entropy": entropy + 1, "error": error}}
+    fig = search_plot.curves_figure({"dt": 0.5, "success_radius": 1.0}, runs_)
+    lines = {line.get_label(): line for line in fig.axes[0].get_lines()}
+    sddp, ddp = lines["ergodic S-DDP"], lines["ergodic DDP (same as ergodic S-DDP)"]
+    assert "ergodic lawnmower" not in lines and "lawnmower" in lines  # not equal: no note
+    assert (sddp.get_linestyle(), sddp.get_marker()) != (ddp.get_linestyle(), ddp.get_marker())
+    assert ddp.get_linewidth() < sddp.get_linewidth() and ddp.get_zorder() > sddp.get_zorder()  # on top, thinner
+    assert overlaps(fig) == []
+    matplotlib.pyplot.close(fig)

@@ -9,6 +9,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from ..simulation.montecarlo import quantile  # noqa: E402
 from ..io.store import atomic_path, atomic_write  # noqa: E402
@@ -271,6 +272,7 @@ def rollouts_figure(density_pdf, lengths, nominal_xy, paths_xy, ergodic_cost, ax
     a1.set_title(f"{len(paths_xy)} sampled closed-loop paths{title_note}", fontsize=11)
     finite = ergodic_cost[np.isfinite(ergodic_cost)]
     a2.hist(finite, bins=40, color=COLORS["ddp"], alpha=0.85)
+    a2.yaxis.set_major_locator(MaxNLocator(integer=True))  # counts of rollouts: whole numbers only
     a2.set_xlabel(ERGODIC_COST_LABEL)
     a2.set_ylabel("rollouts")
     a2.set_title(f"over {ergodic_cost.size} rollouts ({ergodic_cost.size - finite.size} diverged)")

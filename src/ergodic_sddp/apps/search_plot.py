@@ -70,14 +70,27 @@ def search_figure(info: dict, run: dict, method: str):
     return fig
 
 
+# Each method its own line style and marker as well as its colour, so that a line drawn exactly over
+# another (S-DDP and DDP plan alike under additive noise) still shows beneath it.
+STYLES = {"sddp": ("-", "o"), "ddp": ("--", "s"), "fixed": ("-.", "^"), "lawnmower": (":", "v"),
+          "greedy": ((0, (3, 1, 1, 1)), "D")}
+
+
 def curves_figure(info: dict, runs: dict):
-    """Total entropy and the largest estimation error over time, one line per method."""
+    """Total entropy and the largest estimation error over time, one line per method; a method
+    whose curves equal an earlier method's is drawn thinner on top and its legend entry says so."""
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
     dt = info["dt"]
-    for m, run in runs.items():
-        t = np.arange(run["entropy"].shape[0]) * dt
-        a1.plot(t, run["entropy"].sum(axis=1), color=COLORS.get(m), label=NAMES.get(m, m))
-        a2.plot(t, run["error"].max(axis=1), color=COLORS.get(m), label=NAMES.get(m, m))
+    curves = {m: (run["entropy"].sum(axis=1), run["error"].max(axis=1)) for m, run in runs.items()}
+    same = coinciding(curves)
+    for i, (m, (entropy, error)) in enumerate(curves.items()):
+        t = np.arange(entropy.shape[0]) * dt
+        style, marker = STYLES.get(m, ("-", "o"))
+        label = NAMES.get(m, m) + (f" (same as {NAMES.get(same[m], same[m])})" if m in same else "")
+        kw = dict(color=COLORS.get(m), ls=style, marker=marker, markevery=(i * 3 % 17, 17), ms=5,
+                  lw=1.3 if m in same else 2.2, zorder=3 if m in same else 2, label=label)
+        a1.plot(t, entropy, **kw)
+        a2.plot(t, error, **kw)
     a1.set_ylabel("belief entropy, all targets (nats)")
     a2.set_ylabel("largest estimation error (domain units)")
     a2.axhline(info["success_radius"], color="0.5", ls=":", lw=1)
@@ -86,6 +99,17 @@ def curves_figure(info: dict, runs: dict):
     a1.legend(fontsize=9)
     fig.suptitle("one search per method on the same targets and noise")
     return fig
+
+
+def coinciding(curves: dict) -> dict:
+    """``{method: earlier method}`` for each method whose curves equal an earlier one's exactly."""
+    same = {}
+    for i, (m, mine) in enumerate(curves.items()):
+        for earlier, theirs in list(curves.items())[:i]:
+            if earlier not in same and all(np.array_equal(a, b) for a, b in zip(mine, theirs)):
+                same[m] = earlier
+                break
+    return same
 
 
 def draw(out: Path, info: dict, runs: dict) -> list[Path]:
