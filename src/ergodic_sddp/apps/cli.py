@@ -139,16 +139,15 @@ def _reproduce(args) -> int:
 
 def _add_user_commands(sub):
     from ..io.problem_schema import FILE_HELP
-    p = sub.add_parser("solve", help="solve one ergodic problem described by a TOML file",
-                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=FILE_HELP,
-                       description="Solve the problem in FILE and write the solution, a summary and figures to "
-                                   "--out. Sections: [domain] [density] [dynamics] [noise] [cost] [horizon] "
-                                   "[initial] [solver]; `ergodic-sddp init` writes a commented example. A "
-                                   "dynamics.model = \"module:function\" is imported and called: run only files "
-                                   "you trust. --out must be new, empty or an earlier solve folder. Ctrl-C stops the solve "
-                                   "and keeps the best iterate so far.")
-    p.add_argument("file", type=Path, help="problem file (TOML)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
+    from .runs import add_file_command
+    p = add_file_command(sub, "solve", "problem", help="solve one ergodic problem described by a TOML file",
+                         epilog=FILE_HELP,
+                         description="Solve the problem in FILE and write the solution, a summary and figures to "
+                                     "--out. Sections: [domain] [density] [dynamics] [noise] [cost] [horizon] "
+                                     "[initial] [solver]; `ergodic-sddp init` writes a commented example. A "
+                                     "dynamics.model = \"module:function\" is imported and called: run only files "
+                                     "you trust. --out must be new, empty or an earlier solve folder. Ctrl-C stops "
+                                     "the solve and keeps the best iterate so far.")
     p.add_argument("--rollouts", type=_count, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")
     p.add_argument("--seed", type=_seed, default=0, help="Monte Carlo seed, in [0, 2^53) (default 0)")
     p.add_argument("--method", choices=["ddp", "sddp"], default=None, help="solver, instead of the file's solver.method")
@@ -183,11 +182,7 @@ def _user_command(args) -> int:
             print(f"wrote {args.file}; run: ergodic-sddp solve {args.file}")
             return 0
         if args.command == "solve":
-            if args.file.suffix != ".toml":
-                raise ValueError(f"file: expected a problem file ending in .toml, got {args.file}")
-            out = args.out or args.file.with_suffix("")
-            if args.file.resolve().parent == out.resolve() or out.resolve() in args.file.resolve().parents:
-                raise ValueError(f"--out: {out} holds the problem file {args.file}; choose a folder beside it")
+            out = runs.output_folder(args.file, args.out, "problem")
             overrides = {k: v for k, v in (("solver.method", args.method), ("noise.sigma", args.sigma))
                          if v is not None}
             loaded = problem_file.load(args.file, overrides)

@@ -46,6 +46,30 @@ GITIGNORE = ("# written by ergodic-sddp: results are not for version control (de
              "*\n")
 
 
+# --- the commands that read one TOML file and write a folder (solve, search) ----------------
+def add_file_command(sub, name: str, what: str, help: str, description: str, epilog: str):
+    """The subparser of command ``name``: FILE (a TOML ``what`` file) and ``--out`` (default: FILE's
+    name without .toml); the caller adds its own options."""
+    import argparse
+    p = sub.add_parser(name, help=help, formatter_class=argparse.RawDescriptionHelpFormatter, epilog=epilog,
+                       description=description)
+    p.add_argument("file", type=Path, help=f"{what} file (TOML)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
+    return p
+
+
+def output_folder(file: Path, out: Path | None, what: str) -> Path:
+    """The folder a command writes for ``file``: ``out``, or FILE's name without .toml. Refused (one
+    line): a file not ending in .toml, and a folder that holds the file (writing it would replace
+    the user's input)."""
+    if file.suffix != ".toml":
+        raise ValueError(f"file: expected a {what} file ending in .toml, got {file}")
+    out = out or file.with_suffix("")
+    if file.resolve().parent == out.resolve() or out.resolve() in file.resolve().parents:
+        raise ValueError(f"--out: {out} holds the {what} file {file}; choose a folder beside it")
+    return out
+
+
 def mark_untracked(folder: Path) -> Path:
     """Write ``folder/.gitignore`` (``GITIGNORE``); returns its path."""
     path = Path(folder) / ".gitignore"

@@ -14,7 +14,6 @@ Monte Carlo draws new placements per trial. ``plot`` redraws the figures from th
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -25,7 +24,7 @@ from ..search import trials as mc
 from ..search.loop import Searcher, run
 from ..io.store import Folder, StoreError, copy_file, read_json, read_npz, write_json, write_npz, write_text
 from . import search_plot
-from .runs import mark_untracked
+from .runs import add_file_command, mark_untracked, output_folder
 
 RUN_KEYS = ("states", "controls", "measurements", "entropy", "spread", "error", "estimate", "replan_steps", "beliefs",
             "eids", "truth", "decoy")
@@ -153,14 +152,12 @@ def animate(out: Path, frames: int = 60) -> Path:
 
 def add_parser(sub) -> None:
     from ..io import search_file
-    p = sub.add_parser("search", help="search for hidden targets by ergodic exploration of the EID",
-                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=search_file.__doc__,
-                       description="Run the search in FILE (a problem file with [sensor], [targets] and [search] "
-                                   "sections, no [density]) with every method of search.methods on the same targets "
-                                   "and noise; with --trials also a Monte Carlo over target placements and noise. "
-                                   "Writes data, a table and figures to --out.")
-    p.add_argument("file", type=Path, help="search file (TOML)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
+    p = add_file_command(sub, "search", "search", help="search for hidden targets by ergodic exploration of the EID",
+                         epilog=search_file.__doc__,
+                         description="Run the search in FILE (a problem file with [sensor], [targets] and [search] "
+                                     "sections, no [density]) with every method of search.methods on the same "
+                                     "targets and noise; with --trials also a Monte Carlo over target placements and "
+                                     "noise. Writes data, a table and figures to --out.")
     p.add_argument("--trials", type=int, default=0, help="Monte Carlo trials (default 0: none)")
     p.add_argument("--gif", action="store_true", help="also write search.gif (the first method's search)")
 
@@ -168,13 +165,9 @@ def add_parser(sub) -> None:
 def main(args) -> int:
     from ..io.search_file import load_search
     try:
-        if args.file.suffix != ".toml":
-            raise ValueError(f"file: expected a search file ending in .toml, got {args.file}")
+        out = output_folder(args.file, args.out, "search")
         if args.trials < 0:
             raise ValueError(f"--trials: must be >= 0, got {args.trials}")
-        out = args.out or args.file.with_suffix("")
-        if args.file.resolve().parent == out.resolve() or out.resolve() in args.file.resolve().parents:
-            raise ValueError(f"--out: {out} holds the search file {args.file}; choose a folder beside it")
         run_search(load_search(args.file), out, trials=args.trials, gif=args.gif)
     except ValueError as exc:  # file errors are one line naming the key
         print(f"error: {exc}", file=sys.stderr)
