@@ -375,6 +375,16 @@ def test_sweep_rollouts_are_bounded_as_in_solve(tmp_path):
         sweep_file.load(_sweep_file(tmp_path, '"noise.sigma" = [0.1]', "rollouts = 1000000000000"))
 
 
+def test_sweep_rollouts_name_where_they_were_set(tmp_path, capsys):
+    """sweep --rollouts 1e12 was blamed on montecarlo.rollouts, a key the file did not set."""
+    path = _sweep_file(tmp_path, '"noise.sigma" = [0.1]')
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--rollouts", "1000000000000"]) == 2
+    assert one_line_error(capsys).startswith("error: --rollouts: 1000000000000 rollouts of 2 steps would need")
+    path = _sweep_file(tmp_path, '"montecarlo.rollouts" = [2, 1000000000000]')
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--rollouts", "5"]) == 2
+    assert one_line_error(capsys).startswith('error: sweep."montecarlo.rollouts": 1000000000000 rollouts')
+
+
 def test_sweep_workers_and_empty_scheduler_are_refused(tmp_path, capsys):
     path = _sweep_file(tmp_path, '"noise.sigma" = [0.1]')
     assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--workers", "1000"]) == 2

@@ -36,7 +36,7 @@ import tomllib
 from pathlib import Path
 
 from . import problem_file
-from .problem_schema import input_files, library
+from .problem_schema import input_files
 from ..core.files import StoreError, regular_file
 from ..core.resources import check_rollouts, check_sweep_points
 
@@ -195,7 +195,10 @@ def parse(data: dict, folder: Path, path: Path | None = None, rollouts: int | No
     defaults = _montecarlo_defaults(data.get("montecarlo", {}), rollouts)
     axes = _axes(data.get("sweep"), mode)
     sweep = Sweep(path, base_path, base_raw, mode, axes, _points(base_raw, axes, mode, defaults, base_path.parent))
-    _validate(sweep)
+    # the setting the points' rollouts come from, in the user's terms: an axis, else --rollouts, else the file's
+    source = _axis("montecarlo.rollouts") if "montecarlo.rollouts" in axes else \
+        "--rollouts" if rollouts is not None else "montecarlo.rollouts"
+    _validate(sweep, source)
     return sweep
 
 
@@ -290,7 +293,7 @@ def _cross_indices(axes: dict, mode: str) -> list[int]:
     return [0] + [j * strides[i] for i in problem_axes for j in range(1, sizes[i])]
 
 
-def _validate(sweep: Sweep) -> None:
+def _validate(sweep: Sweep, rollouts_source: str = "montecarlo.rollouts") -> None:
     keys = {}
     for p in sweep.points:
         if p.key in keys:
@@ -303,8 +306,10 @@ def _validate(sweep: Sweep) -> None:
         problem = point_key(sweep.points[i].raw, 0, 0)
         if problem not in built:  # points that differ only in montecarlo.* are one problem
             prob = check_point(sweep.points[i], sweep.base_dir).problem
-            library("montecarlo", lambda: check_rollouts(most.rollouts, prob.horizon, prob.state_dim,
-                                                         prob.control_dim, option="rollouts"))
+            try:
+                check_rollouts(most.rollouts, prob.horizon, prob.state_dim, prob.control_dim, option=rollouts_source)
+            except ValueError as exc:
+                raise SweepFileError(str(exc)) from None
             built.add(problem)
 
 
