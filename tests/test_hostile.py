@@ -597,6 +597,15 @@ def test_plot_says_what_to_run_about_a_damaged_file(tmp_path, capsys, damaged):
     assert err.endswith(f"run `ergodic-sddp solve FILE --out {out}` again to rewrite the folder"), err
 
 
+def test_a_damaged_manifest_is_not_advised_away(tmp_path, capsys):
+    """"delete it or use another folder" for manifest.json: without it the folder is no run's to take."""
+    out = _drawable(tmp_path)
+    (out / store.MANIFEST).write_text("{")
+    assert main(["plot", str(out)]) == 2
+    err = one_line_error(capsys)
+    assert "manifest.json: unreadable" in err and err.endswith(store.LOST_MANIFEST), err
+
+
 def test_plot_names_every_kind_of_folder_it_draws(tmp_path, capsys):
     """"holds no `solve`, `reproduce` or `sweep` result" left out search folders."""
     assert main(["plot", str(tmp_path)]) == 2

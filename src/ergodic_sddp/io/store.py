@@ -138,8 +138,18 @@ def owner_alive(name: str) -> bool:
 def folder_kind(path) -> str | None:
     """``"study"``, ``"solve"``, or None for a folder that is not one of ours."""
     manifest = Path(path) / MANIFEST
-    m = read_json(manifest) if manifest.is_file() else None
+    m = _read_manifest(manifest) if manifest.is_file() else None
     return m.get("kind") if isinstance(m, dict) else None
+
+
+# The manifest is how a folder knows its files: deleting a damaged one leaves a folder no run takes.
+LOST_MANIFEST = "the folder's record of its files is lost: delete the whole folder (after saving what you need) " \
+                "or use another"
+
+
+def _read_manifest(path: Path):
+    with advising(LOST_MANIFEST):
+        return read_json(path)
 
 
 def _relative(name) -> bool:
@@ -251,7 +261,7 @@ class Folder:
                               "files": [], "folders": []}
             self._save()
             return
-        m = read_json(path)
+        m = _read_manifest(path)
         if not isinstance(m, dict) or m.get("format") != "ergodic-sddp" or not isinstance(m.get("files"), list):
             raise StoreError(f"{self.label}: {path} is not an ergodic-sddp manifest; nothing was touched")
         m.setdefault("folders", [])
