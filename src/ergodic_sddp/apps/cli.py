@@ -210,9 +210,9 @@ def _user_command(args) -> int:
             print("\n".join(str(w) for w in written))
             return 0
         if args.command == "animate":
+            from ..core.resources import check_frames
             from ..io.store import advising
-            if args.frames < 1:
-                raise ValueError(f"--frames: must be >= 1, got {args.frames}")
+            check_frames(args.frames)  # before the folder is looked at: bounds come first
             kind = _result_kind(args.dir, ("solve", "search"))
             with advising(REDRAW_ADVICE[kind].format(dir=args.dir)):
                 if kind == "search":
