@@ -632,3 +632,14 @@ def _edit_npz(path, **fill):
     for k, v in fill.items():
         arrays[k] = np.full_like(arrays[k], v)
     np.savez(path, **arrays)
+
+
+def test_errors_with_parts_survive_pickling():
+    """A sweep worker's error reaches the client pickled: ParameterError(name, why) and
+    StoreError(problem, advice) must come back whole (an __init__ of two arguments does not by itself)."""
+    import pickle
+    from ergodic_sddp.core.checks import ParameterError
+    back = pickle.loads(pickle.dumps(ParameterError("dt", "must be > 0")))
+    assert (str(back), back.name, back.why) == ("dt: must be > 0", "dt", "must be > 0")
+    back = pickle.loads(pickle.dumps(store.StoreError("f.npz: damaged", "delete it")))
+    assert (str(back), back.problem, back.advice) == ("f.npz: damaged; delete it", "f.npz: damaged", "delete it")

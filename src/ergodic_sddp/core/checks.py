@@ -15,6 +15,9 @@ class ParameterError(ValueError):
         super().__init__(f"{name}: {why}")
         self.name, self.why = name, why
 
+    def __reduce__(self):  # rebuilt from its parts (a sweep worker's error crosses to the client)
+        return type(self), (self.name, self.why)
+
     def named(self, names: dict) -> "ParameterError":
         return ParameterError(names.get(self.name, self.name), self.why)
 
