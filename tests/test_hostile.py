@@ -111,6 +111,63 @@ def test_folder_checks_every_component_and_records_its_folders(tmp_path, victim)
     assert _listing(victim) == {"important.txt": b"x"}
 
 
+# --- the lock: held while a process works, gone when it is done ----------------------------------
+def test_a_finished_folder_holds_no_lock_file(tmp_path, capsys):
+    """An empty .lock stayed in every finished folder (solve, plot, ...)."""
+    problem = tmp_path / "p.toml"
+    problem.write_text(SMALL)
+    assert main(["solve", str(problem), "--out", str(tmp_path / "o")]) == 0
+    assert not (tmp_path / "o" / store.LOCK).exists()
+    assert main(["plot", str(tmp_path / "o")]) == 0
+    assert not (tmp_path / "o" / store.LOCK).exists()
+    with pytest.raises(store.StoreError):
+        with store.Folder.open(tmp_path / "o", "solve"):
+            raise store.StoreError("a run that fails")
+    assert not (tmp_path / "o" / store.LOCK).exists()
+
+
+def test_the_lock_keeps_other_takers_out_while_held(tmp_path, capsys):
+    from filelock import FileLock
+    out = tmp_path / "o"
+    with store.Folder.open(out, "solve"):
+        assert not store.FolderLock(out / store.LOCK).acquire()
+        with pytest.raises(store.StoreError, match="in use by another"):
+            store.Folder.open(out, "solve")
+    with FileLock(str(out / store.LOCK)):  # a process holding filelock's lock on it keeps us out too
+        with pytest.raises(store.StoreError, match="in use by another"):
+            store.Folder.open(out, "solve")
+    (out / store.LOCK).unlink()
+    (out / store.LOCK).symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(store.StoreError, match="symbolic link"):
+        store.Folder.open(out, "solve")
+    assert not (tmp_path / "elsewhere").exists()
+
+
+def test_a_lock_file_removed_after_it_was_opened_is_not_trusted(tmp_path, monkeypatch):
+    """Removing the lock file on release must not let two processes hold the lock: a taker that
+    opened the old file, then locks it after its holder removed it and a third process made and
+    locked a new one, has to find that out and stay out."""
+    out = tmp_path / "o"
+    first = store.Folder.open(out, "solve")
+    real_open, third = os.open, []
+
+    def open_and_lose_the_race(path, *args, **kwargs):
+        fd = real_open(path, *args, **kwargs)
+        if str(path).endswith(store.LOCK) and not third:
+            third.append(None)
+            first.close()  # removes the file this taker has just opened
+            third[0] = store.Folder.open(out, "solve")  # makes a new .lock and holds it
+        return fd
+
+    monkeypatch.setattr(os, "open", open_and_lose_the_race)
+    with pytest.raises(store.StoreError, match="in use by another"):
+        store.Folder.open(out, "solve")
+    monkeypatch.undo()
+    third[0].close()
+    with store.Folder.open(out, "solve"):  # free again
+        pass
+
+
 # --- 2. solution files -------------------------------------------------------------------------
 def _solution(N=4, n=3, p=2, **change):
     from ergodic_sddp.solver.results import IterationRecord, Status
@@ -293,9 +350,39 @@ def test_a_huge_grid_is_refused_before_enumerating(tmp_path):
     assert time.perf_counter() - start < 5
 
 
+@pytest.mark.parametrize("mode", ["grid", "list"])
+def test_a_long_axis_is_counted_before_its_values_are_looked_at(tmp_path, mode):
+    """One axis of 200 000 values: the grid's repeat check compared every value with every earlier one
+    (2e10 comparisons, minutes) before the count was checked; the count comes from the lengths first."""
+    values = [0.1 + i * 1e-6 for i in range(200_000)]
+    path = _sweep_file(tmp_path, f'"noise.sigma" = {values}\n"cost.q" = {values}')
+    path.write_text(f'mode = "{mode}"\n' + path.read_text())
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match="200000 (x 200000 )?values makes (4e\\+10|2e\\+05) points"):
+        sweep_file.load(path)
+    assert time.perf_counter() - start < 5
+
+
+def test_grid_axes_still_refuse_a_repeated_value(tmp_path):
+    with pytest.raises(ValueError, match='sweep."noise.sigma": the value 0.2 appears twice'):
+        sweep_file.load(_sweep_file(tmp_path, '"noise.sigma" = [0.1, 0.2, 0.3, 0.2]'))
+    with pytest.raises(ValueError, match='sweep."noise.sigma": the value 1.0 appears twice'):
+        sweep_file.load(_sweep_file(tmp_path, '"noise.sigma" = [1, 0.5, 1.0]'))
+
+
 def test_sweep_rollouts_are_bounded_as_in_solve(tmp_path):
     with pytest.raises(ValueError, match=r"rollouts: 1000000000000 rollouts of 2 steps would need about .* GiB"):
         sweep_file.load(_sweep_file(tmp_path, '"noise.sigma" = [0.1]', "rollouts = 1000000000000"))
+
+
+def test_sweep_rollouts_name_where_they_were_set(tmp_path, capsys):
+    """sweep --rollouts 1e12 was blamed on montecarlo.rollouts, a key the file did not set."""
+    path = _sweep_file(tmp_path, '"noise.sigma" = [0.1]')
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--rollouts", "1000000000000"]) == 2
+    assert one_line_error(capsys).startswith("error: --rollouts: 1000000000000 rollouts of 2 steps would need")
+    path = _sweep_file(tmp_path, '"montecarlo.rollouts" = [2, 1000000000000]')
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--rollouts", "5"]) == 2
+    assert one_line_error(capsys).startswith('error: sweep."montecarlo.rollouts": 1000000000000 rollouts')
 
 
 def test_sweep_workers_and_empty_scheduler_are_refused(tmp_path, capsys):
@@ -304,6 +391,16 @@ def test_sweep_workers_and_empty_scheduler_are_refused(tmp_path, capsys):
     assert "--workers: 1000 worker processes on" in one_line_error(capsys)
     assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--scheduler", ""]) == 2
     assert "--scheduler: empty address" in one_line_error(capsys)
+
+
+@pytest.mark.parametrize("flag, value", [("--sigmas", "0,nan"), ("--dt", "nan"), ("--dt", "0"), ("--substeps", "0"),
+                                         ("--rollouts", "1"), ("--max-iterations", "2000000"), ("--boundary", "nan")])
+def test_reproduce_names_its_flags_as_typed(tmp_path, capsys, flag, value):
+    """StudyConfig's checks named its fields ("sigmas:", "dt:"); --boundary nan failed writing JSON."""
+    assert main(["reproduce", "--out", str(tmp_path / "o"), "--quick", "--no-progress", flag, value]) == 2
+    err = one_line_error(capsys)
+    assert err.startswith(f"error: {flag}: "), err
+    assert not (tmp_path / "o").exists()
 
 
 def test_animate_frames_are_bounded(tmp_path, capsys):
@@ -438,28 +535,95 @@ def test_overflowing_numbers_name_their_key(old, new, message):
             problem_file.parse(tomllib.loads(SMALL.replace(old, new)), Path("."))
 
 
-@pytest.mark.parametrize("tamper, message", [
-    (lambda out: _edit_json(out / "figure.json", sensor_dim=-5), "sensor_dim: expected an integer in"),
-    (lambda out: np.savez(out / "density.npz", grid=np.full((4, 4), np.nan)), "density.npz: grid must be"),
-    (lambda out: _edit_npz(out / "solution.npz", x=np.inf), "solution.npz: x must be finite"),
-])
-def test_plot_refuses_tampered_data(tmp_path, capsys, tamper, message):
-    """plot drew a path with sensor_dim = -5, an all-NaN density or an all-inf path, exit 0."""
+def test_a_guess_whose_rollout_overflows_is_named(tmp_path, capsys):
+    """solver.guess = [1e308, 1e308] failed when summary.json was written ("Out of range float values
+    are not JSON compliant: nan"): the solve's start is refused with one line naming the key."""
+    problem = tmp_path / "p.toml"
+    problem.write_text(tiny_problem_file(sigma=0.2, dt=0.5, max_iterations=2, guess=[1e308, 1e308]))
+    assert main(["solve", str(problem), "--out", str(tmp_path / "o")]) == 2
+    assert "error: solver.guess: the rollout of this initial input is not finite" in one_line_error(capsys)
+    assert not (tmp_path / "o" / "summary.json").exists() and not (tmp_path / "o" / "solution.npz").exists()
+
+
+def _drawable(tmp_path, tamper=lambda stage: None) -> Path:
+    """A small solve folder that plot draws, after ``tamper(folder)`` changed its files."""
     out = tmp_path / "o"
     with store.Folder.open(out, "solve") as folder:
         with folder.staging() as stage:
             store.write_json(stage / "figure.json", {"method": "sddp", "lengths": [10.0, 10.0], "K": 3, "dim": 2,
                                                      "explored": [[0, 1]], "sensor_dim": 4})
-            np.savez(stage / "solution.npz", x=np.ones((3, 4)), u=np.zeros((2, 2)), t=np.arange(3.0))
+            x = np.array([[8.0, 8.0, 0.0, 1.5], [7.5, 8.2, 0.5, 1.6], [7.0, 8.5, 0.6, 1.7]])
+            np.savez(stage / "solution.npz", x=x, u=np.full((2, 2), 0.1), K=np.zeros((2, 2, 4)), t=np.arange(3.0))
             np.savez(stage / "density.npz", grid=np.ones((4, 4)))
             tamper(stage)
             folder.switch(stage)
+    return out
+
+
+def test_plot_draws_the_untampered_folder(tmp_path):
+    assert main(["plot", str(_drawable(tmp_path))]) == 0  # so that each refusal below is the tampering's
+
+
+@pytest.mark.parametrize("tamper, message", [
+    (lambda out: _edit_json(out / "figure.json", sensor_dim=-5), "figure.json: sensor_dim: expected an integer in"),
+    (lambda out: np.savez(out / "density.npz", grid=np.full((4, 4), np.nan)), "density.npz: grid must be"),
+    (lambda out: _edit_npz(out / "solution.npz", x=np.inf), "solution.npz: x: holds NaN or infinite values"),
+    (lambda out: _edit_npz(out / "solution.npz", u=np.nan), "solution.npz: u: holds NaN or infinite values"),
+    # x lost columns: figure.json's sensor_dim = 4 was blamed; the solution disagrees with its own gains
+    (lambda out: _transform_npz(out / "solution.npz", x=lambda x: x[:, :2]), "solution.npz: K: expected shape"),
+    (lambda out: _transform_npz(out / "solution.npz", t=lambda t: t[::-1]), "solution.npz: t: the times must"),
+    (lambda out: _transform_npz(out / "solution.npz", t=lambda t: 0 * t), "solution.npz: t: the times must"),
+    (lambda out: _transform_npz(out / "solution.npz", x=lambda x: 1e300 * x),
+     "solution.npz: x: holds values as large as 8.5e+300"),
+    (lambda out: _edit_json(out / "figure.json", state_names=["X"]), "figure.json: state_names: expected a list"),
+])
+def test_plot_refuses_tampered_data(tmp_path, capsys, tamper, message):
+    """plot drew a path with sensor_dim = -5, an all-NaN density, an all-inf path, a reversed t, an x
+    scaled by 1e300 or NaN inputs with exit 0, and blamed figure.json for x's lost columns."""
+    out = _drawable(tmp_path, tamper)
     assert main(["plot", str(out)]) == 2
-    assert message in one_line_error(capsys)
+    err = one_line_error(capsys)
+    assert message in err, err
+    assert err.endswith(f"run `ergodic-sddp solve FILE --out {out}` again to rewrite the folder"), err
+
+
+@pytest.mark.parametrize("damaged", ["solution.npz", "density.npz", "figure.json"])
+def test_plot_says_what_to_run_about_a_damaged_file(tmp_path, capsys, damaged):
+    """"delete it to recompute" was advised by plot, which cannot recompute."""
+    out = _drawable(tmp_path, lambda stage: (stage / damaged).write_bytes((stage / damaged).read_bytes()[:40]))
+    assert main(["plot", str(out)]) == 2
+    err = one_line_error(capsys)
+    assert f"{damaged}: " in err and "delete it" not in err, err
+    assert err.endswith(f"run `ergodic-sddp solve FILE --out {out}` again to rewrite the folder"), err
+
+
+def test_a_damaged_manifest_is_not_advised_away(tmp_path, capsys):
+    """"delete it or use another folder" for manifest.json: without it the folder is no run's to take."""
+    out = _drawable(tmp_path)
+    (out / store.MANIFEST).write_text("{")
+    assert main(["plot", str(out)]) == 2
+    err = one_line_error(capsys)
+    assert "manifest.json: unreadable" in err and err.endswith(store.LOST_MANIFEST), err
+
+
+def test_plot_names_every_kind_of_folder_it_draws(tmp_path, capsys):
+    """"holds no `solve`, `reproduce` or `sweep` result" left out search folders."""
+    assert main(["plot", str(tmp_path)]) == 2
+    assert "is not a result folder of `solve`, `reproduce`, `sweep` or `search`" in one_line_error(capsys)
+    with store.Folder.open(tmp_path / "study", "study"):
+        pass
+    assert main(["animate", str(tmp_path / "study")]) == 2
+    assert "holds a `reproduce` result; give a result folder of `solve` or `search`" in one_line_error(capsys)
 
 
 def _edit_json(path, **change):
     path.write_text(json.dumps({**json.loads(path.read_text()), **change}))
+
+
+def _transform_npz(path, **change):
+    with np.load(path) as d:
+        arrays = {k: d[k] for k in d.files}
+    np.savez(path, **{**arrays, **{k: f(arrays[k]) for k, f in change.items()}})
 
 
 def _edit_npz(path, **fill):
@@ -468,3 +632,14 @@ def _edit_npz(path, **fill):
     for k, v in fill.items():
         arrays[k] = np.full_like(arrays[k], v)
     np.savez(path, **arrays)
+
+
+def test_errors_with_parts_survive_pickling():
+    """A sweep worker's error reaches the client pickled: ParameterError(name, why) and
+    StoreError(problem, advice) must come back whole (an __init__ of two arguments does not by itself)."""
+    import pickle
+    from ergodic_sddp.core.checks import ParameterError
+    back = pickle.loads(pickle.dumps(ParameterError("dt", "must be > 0")))
+    assert (str(back), back.name, back.why) == ("dt: must be > 0", "dt", "must be > 0")
+    back = pickle.loads(pickle.dumps(store.StoreError("f.npz: damaged", "delete it")))
+    assert (str(back), back.problem, back.advice) == ("f.npz: damaged; delete it", "f.npz: damaged", "delete it")

@@ -102,7 +102,14 @@ def _add_reproduce(sub):
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _flags(args) -> dict:
+    """``{option dest: "--option-name"}`` for the options of ``args``: argparse names the dest of
+    ``--max-iterations`` ``max_iterations``, as the config field it sets."""
+    return {dest: "--" + dest.replace("_", "-") for dest in vars(args)}
+
+
 def _reproduce(args) -> int:
+    from ..core.checks import ParameterError
     from .study import ConfigMismatch, StudyConfig, run_study
 
     std = args.density_std if args.density_std is not None else (
@@ -117,6 +124,9 @@ def _reproduce(args) -> int:
     try:
         config = StudyConfig(**kw)
         summary = run_study(config, args.out, force=args.force, progress=not args.no_progress)
+    except ParameterError as exc:  # a StudyConfig field, named by the flag that set it
+        print(f"error: {exc.named(_flags(args))}", file=sys.stderr)
+        return 2
     except (ValueError, ConfigMismatch) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -129,16 +139,15 @@ def _reproduce(args) -> int:
 
 def _add_user_commands(sub):
     from ..io.problem_schema import FILE_HELP
-    p = sub.add_parser("solve", help="solve one ergodic problem described by a TOML file",
-                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=FILE_HELP,
-                       description="Solve the problem in FILE and write the solution, a summary and figures to "
-                                   "--out. Sections: [domain] [density] [dynamics] [noise] [cost] [horizon] "
-                                   "[initial] [solver]; `ergodic-sddp init` writes a commented example. A "
-                                   "dynamics.model = \"module:function\" is imported and called: run only files "
-                                   "you trust. --out must be new, empty or an earlier solve folder. Ctrl-C stops the solve "
-                                   "and keeps the best iterate so far.")
-    p.add_argument("file", type=Path, help="problem file (TOML)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
+    from .runs import add_file_command
+    p = add_file_command(sub, "solve", "problem", help="solve one ergodic problem described by a TOML file",
+                         epilog=FILE_HELP,
+                         description="Solve the problem in FILE and write the solution, a summary and figures to "
+                                     "--out. Sections: [domain] [density] [dynamics] [noise] [cost] [horizon] "
+                                     "[initial] [solver]; `ergodic-sddp init` writes a commented example. A "
+                                     "dynamics.model = \"module:function\" is imported and called: run only files "
+                                     "you trust. --out must be new, empty or an earlier solve folder. Ctrl-C stops "
+                                     "the solve and keeps the best iterate so far.")
     p.add_argument("--rollouts", type=_count, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")
     p.add_argument("--seed", type=_seed, default=0, help="Monte Carlo seed, in [0, 2^53) (default 0)")
     p.add_argument("--method", choices=["ddp", "sddp"], default=None, help="solver, instead of the file's solver.method")
@@ -151,7 +160,7 @@ def _add_user_commands(sub):
     p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
     p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
-    p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce` or `sweep` folder")
+    p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce`, `sweep` or `search` folder")
     p.add_argument("dir", type=Path)
     p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up "
                                             "(a search folder: DIR/search.gif, the belief and EID over time)")
@@ -173,11 +182,7 @@ def _user_command(args) -> int:
             print(f"wrote {args.file}; run: ergodic-sddp solve {args.file}")
             return 0
         if args.command == "solve":
-            if args.file.suffix != ".toml":
-                raise ValueError(f"file: expected a problem file ending in .toml, got {args.file}")
-            out = args.out or args.file.with_suffix("")
-            if args.file.resolve().parent == out.resolve() or out.resolve() in args.file.resolve().parents:
-                raise ValueError(f"--out: {out} holds the problem file {args.file}; choose a folder beside it")
+            out = runs.output_folder(args.file, args.out, "problem")
             overrides = {k: v for k, v in (("solver.method", args.method), ("noise.sigma", args.sigma))
                          if v is not None}
             loaded = problem_file.load(args.file, overrides)
@@ -198,37 +203,68 @@ def _user_command(args) -> int:
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
-            from ..io.store import MANIFEST, folder_kind
-            kind = folder_kind(args.dir)
-            if (args.dir / "sweep.json").is_file():
-                from .sweep_plot import sweep_figure
-                written = sweep_figure(args.dir)
-            elif kind == "study":
-                from .study import draw_figures
-                written = draw_figures(args.dir)
-            elif kind == "solve":
-                written = runs.draw(args.dir)
-            elif kind == "search":
-                from .search_run import draw as draw_search
-                written = draw_search(args.dir)
-            else:
-                raise ValueError(f"dir: {args.dir} holds no `solve`, `reproduce` or `sweep` result ({MANIFEST})")
+            from ..io.store import advising
+            kind = _result_kind(args.dir)
+            with advising(REDRAW_ADVICE[kind].format(dir=args.dir)):
+                written = _redraw(kind, args.dir)
             print("\n".join(str(w) for w in written))
             return 0
         if args.command == "animate":
-            if args.frames < 1:
-                raise ValueError(f"--frames: must be >= 1, got {args.frames}")
-            from ..io.store import folder_kind
-            if folder_kind(args.dir) == "search":
-                from .search_run import animate as animate_search
-                print(animate_search(args.dir, frames=args.frames))
-            else:
-                print(runs.animate(args.dir, frames=args.frames))
+            from ..core.resources import check_frames
+            from ..io.store import advising
+            check_frames(args.frames)  # before the folder is looked at: bounds come first
+            kind = _result_kind(args.dir, ("solve", "search"))
+            with advising(REDRAW_ADVICE[kind].format(dir=args.dir)):
+                if kind == "search":
+                    from .search_run import animate as animate_search
+                    print(animate_search(args.dir, frames=args.frames))
+                else:
+                    print(runs.animate(args.dir, frames=args.frames))
             return 0
     except ValueError as exc:  # ProblemFileError is a ValueError: one line, no traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return 2
+
+
+# What to run about a damaged file of each kind of result folder (plot and animate cannot recompute).
+REDRAW_ADVICE = {
+    "solve": "run `ergodic-sddp solve FILE --out {dir}` again to rewrite the folder",
+    "study": "delete it, then rerun `ergodic-sddp reproduce --out {dir}` with the same options to recompute it",
+    "sweep": "rerun `ergodic-sddp sweep FILE --out {dir}`: it recomputes damaged and missing points",
+    "search": "run `ergodic-sddp search FILE --out {dir}` again to rewrite the folder",
+}
+WRITTEN_BY = {"solve": "solve", "study": "reproduce", "sweep": "sweep", "search": "search"}
+
+
+def _result_kind(folder: Path, kinds=tuple(WRITTEN_BY)) -> str:
+    """The kind of result ``folder`` holds, one of ``kinds``; else a one-line ValueError naming
+    every command whose folders are accepted."""
+    from ..io.store import MANIFEST, folder_kind
+    kind = "sweep" if (folder / "sweep.json").is_file() else folder_kind(folder)
+    if kind in kinds:
+        return kind
+    commands = [f"`{WRITTEN_BY[k]}`" for k in kinds]
+    accepted = ", ".join(commands[:-1]) + f" or {commands[-1]}"
+    if not folder.is_dir():
+        raise ValueError(f"dir: {folder} is not a folder; give a result folder of {accepted}")
+    if kind is None:
+        raise ValueError(f"dir: {folder} is not a result folder of {accepted} (it has no {MANIFEST} of one)")
+    raise ValueError(f"dir: {folder} holds a `{WRITTEN_BY.get(kind, kind)}` result; give a result folder of {accepted}")
+
+
+def _redraw(kind: str, folder: Path) -> list:
+    if kind == "sweep":
+        from .sweep_plot import sweep_figure
+        return sweep_figure(folder)
+    if kind == "study":
+        from .study import draw_figures
+        return draw_figures(folder)
+    if kind == "search":
+        from .search_run import draw as draw_search
+        return draw_search(folder)
+    from . import runs
+    return runs.draw(folder)
 
 
 def main(argv=None) -> int:

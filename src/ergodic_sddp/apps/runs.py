@@ -30,6 +30,8 @@ from . import plots
 from ..problems.basis import FourierBasis
 from ..simulation.montecarlo import simulate
 from ..solver.driver import SolveInterrupted, solve
+from ..solver.results import Status
+from ..core.checks import ParameterError
 from ..core.resources import check_frames, check_rollouts
 from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json,
                         write_npz, write_text)
@@ -42,6 +44,30 @@ OLD_NAMES = {"ergodic_cost": "metric"}
 # Every results folder carries this .gitignore, so git leaves a folder written inside a clone alone.
 GITIGNORE = ("# written by ergodic-sddp: results are not for version control (delete this file to track them)\n"
              "*\n")
+
+
+# --- the commands that read one TOML file and write a folder (solve, search) ----------------
+def add_file_command(sub, name: str, what: str, help: str, description: str, epilog: str):
+    """The subparser of command ``name``: FILE (a TOML ``what`` file) and ``--out`` (default: FILE's
+    name without .toml); the caller adds its own options."""
+    import argparse
+    p = sub.add_parser(name, help=help, formatter_class=argparse.RawDescriptionHelpFormatter, epilog=epilog,
+                       description=description)
+    p.add_argument("file", type=Path, help=f"{what} file (TOML)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
+    return p
+
+
+def output_folder(file: Path, out: Path | None, what: str) -> Path:
+    """The folder a command writes for ``file``: ``out``, or FILE's name without .toml. Refused (one
+    line): a file not ending in .toml, and a folder that holds the file (writing it would replace
+    the user's input)."""
+    if file.suffix != ".toml":
+        raise ValueError(f"file: expected a {what} file ending in .toml, got {file}")
+    out = out or file.with_suffix("")
+    if file.resolve().parent == out.resolve() or out.resolve() in file.resolve().parents:
+        raise ValueError(f"--out: {out} holds the {what} file {file}; choose a folder beside it")
+    return out
 
 
 def mark_untracked(folder: Path) -> Path:
@@ -115,10 +141,11 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
     ``guess``: (N, p) initial input (default: the file's ``solver.guess``); ``record``: entries
     added to summary.json (how the run was started: overrides, warm start)."""
     check_resources(loaded, rollouts)
+    source = "solver.guess" if guess is None else "--warm-start"  # where the initial input came from
     guess = loaded.initial_guess() if guess is None else guess
     with Folder.open(out, "solve", label="--out") as folder:
         with folder.staging() as stage:
-            summary = _solve_into(stage, loaded, rollouts, seed, log, callback, guess, record or {})
+            summary = _solve_into(stage, loaded, rollouts, seed, log, callback, (guess, source), record or {})
             folder.switch(stage)
     return summary
 
@@ -136,7 +163,9 @@ def warm_start_guess(folder: Path, loaded) -> np.ndarray:
     return u
 
 
-def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, guess, record) -> dict:
+def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, start, record) -> dict:
+    """The result set of one solve in ``stage``; ``start``: (initial input, the setting it came from)."""
+    guess, source = start
     mark_untracked(stage)
     if loaded.path is not None:
         copy_file(loaded.path, stage / "problem.toml")
@@ -148,6 +177,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, gu
     except SolveInterrupted as exc:  # Ctrl-C: the best iterate so far becomes the (partial) result
         sol = exc.solution
         rollouts = 0  # no Monte Carlo of a partial solution
+    _refuse_unusable(sol, source)
     wall = time.perf_counter() - t
     times = np.arange(prob.horizon + 1) * prob.dt
     sol.save(stage / "solution.npz", t=times)  # every field of the Solution, plus the time grid
@@ -184,6 +214,17 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, gu
     write_json(stage / "summary.json", summary)
     _draw_into(stage, set(p.name for p in stage.iterdir()))
     return summary
+
+
+def _refuse_unusable(sol, source: str) -> None:
+    """A solve without a finite cost has nothing to keep (and JSON has no NaN): one line instead of a
+    result, naming the initial input when its own rollout was not finite."""
+    if np.isfinite(sol.cost):
+        return
+    if sol.result == Status.NONFINITE_START:
+        raise ParameterError(source, "the rollout of this initial input is not finite (the states overflow or "
+                                     "become NaN); give a smaller input; no result was written")
+    raise ValueError(f"solve: {sol.status}; no result was written")
 
 
 def _record_runs(path: Path, result, paths, seconds: float, **extra) -> dict:
@@ -230,7 +271,7 @@ def _open(out: Path) -> Folder:
         folder.require_complete()
         for name in ("solution.npz", "figure.json"):
             if not folder.has(name):
-                raise StoreError(f"dir: {folder.path} lacks {name}; run solve again")
+                raise StoreError(f"dir: {folder.path} lacks {name}", SOLVE_AGAIN)
     except BaseException:
         folder.close()
         raise
@@ -245,18 +286,24 @@ def draw(out: Path) -> list[Path]:
     return written
 
 
-def _figure_data(out: Path, names=("x", "u", "t")):
-    """figure.json and the solution's arrays, checked: a tampered or damaged folder is one line
-    naming the file and field, never a figure of meaningless data."""
+# A drawn value past this is refused: its square overflows float64, so no solve with a finite
+# cost wrote it (and matplotlib's transforms would overflow drawing it).
+MAX_DRAWN = 1e150
+SOLVE_AGAIN = "run `ergodic-sddp solve FILE --out DIR` again to rewrite the folder"
+
+
+def _figure_data(out: Path):
+    """figure.json and the solution's x, u and t, checked: a tampered or damaged folder is one line
+    naming the file at fault and its field, never a figure of meaningless data. The solution is
+    checked on its own first (every field, as :func:`load_solution` does, and t), so that
+    figure.json is blamed only for what disagrees with a sound solution."""
+    sol = _solution_data(out)
     path = checked_path(out, "figure.json", "dir")
     info = read_json(path)
-    sol = read_npz(checked_path(out, "solution.npz", "dir"), names)
-    bad = lambda field, why: StoreError(f"{path}: {field}: {why}; run solve again")
+    bad = lambda field, why: StoreError(f"{path}: {field}: {why}", SOLVE_AGAIN)
     if not isinstance(info, dict) or any(k not in info for k in ("lengths", "K", "dim", "explored", "sensor_dim")):
         raise bad("keys", "needs lengths, K, dim, explored and sensor_dim")
-    x = sol["x"]
-    if x.ndim != 2 or x.dtype.kind != "f" or not np.isfinite(x).all() or sol["t"].shape != (x.shape[0],):
-        raise StoreError(f"{out / 'solution.npz'}: x must be finite (N+1, n) numbers with t beside it; run solve again")
+    n, p = sol["x"].shape[1], sol["u"].shape[1]
     ints = lambda v: isinstance(v, int) and not isinstance(v, bool)
     lengths = info["lengths"]
     if not isinstance(lengths, list) or not lengths or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
@@ -264,20 +311,49 @@ def _figure_data(out: Path, names=("x", "u", "t")):
         raise bad("lengths", f"expected positive finite side lengths, got {str(lengths)[:60]}")
     if not ints(info["dim"]) or info["dim"] != len(lengths):
         raise bad("dim", f"expected {len(lengths)} (one per side length), got {info['dim']!r}")
-    if not ints(info["sensor_dim"]) or not 1 <= info["sensor_dim"] <= x.shape[1]:
-        raise bad("sensor_dim", f"expected an integer in [1, {x.shape[1]}], got {info['sensor_dim']!r}")
+    if not ints(info["sensor_dim"]) or not 1 <= info["sensor_dim"] <= n:
+        raise bad("sensor_dim", f"expected an integer in [1, {n}] (x in solution.npz has {n} states), "
+                                f"got {info['sensor_dim']!r}")
     groups = info["explored"]
     if not isinstance(groups, list) or not groups or not all(
-            isinstance(g, list) and g and all(ints(i) and 0 <= i < x.shape[1] for i in g) for g in groups):
-        raise bad("explored", f"expected lists of state indices in [0, {x.shape[1] - 1}]")
+            isinstance(g, list) and g and all(ints(i) and 0 <= i < n for i in g) for g in groups):
+        raise bad("explored", f"expected lists of state indices in [0, {n - 1}] (x in solution.npz has {n} states)")
+    for field, least in (("state_names", info["sensor_dim"]), ("control_names", p), ("coordinate_names", 2)):
+        names = info.get(field)
+        if names and (not isinstance(names, list) or len(names) < least or not all(isinstance(v, str) for v in names)):
+            raise bad(field, f"expected a list of at least {least} names, got {str(names)[:60]}")
     return info, sol
+
+
+def _solution_data(out: Path) -> dict:
+    """x, u and t of ``out/solution.npz``, every field checked (:func:`load_solution`), t increasing
+    and the drawn values below :data:`MAX_DRAWN`; refused in one line naming the field."""
+    from ..solver.results import load_solution
+    path = checked_path(out, "solution.npz", "dir")
+    try:
+        sol = load_solution(path)
+    except StoreError as exc:
+        raise exc.advised(SOLVE_AGAIN) from None
+    except ValueError as exc:  # it names the file and the field
+        raise StoreError(str(exc), SOLVE_AGAIN) from None
+    t = read_npz(path, ("t",))["t"]
+    bad = lambda field, why: StoreError(f"{path}: {field}: {why}", SOLVE_AGAIN)
+    if t.dtype.kind not in "iuf" or t.shape != (sol.x.shape[0],):
+        raise bad("t", f"expected {sol.x.shape[0]} times (one per row of x), got {t.dtype} of shape {t.shape}")
+    if not np.isfinite(t).all() or not np.all(np.diff(t) > 0):
+        raise bad("t", "the times must be finite and increase from each row of x to the next")
+    for field, values in (("x", sol.x), ("u", sol.u)):
+        if np.abs(values).max() > MAX_DRAWN:
+            raise bad(field, f"holds values as large as {np.abs(values).max():.3g}, past the {MAX_DRAWN:.0e} no solve "
+                             "with a finite cost writes")
+    return {"x": sol.x, "u": sol.u, "t": t.astype(np.float64)}
 
 
 def _density_grid(out: Path) -> np.ndarray:
     grid = read_npz(checked_path(out, "density.npz", "dir"), ("grid",))["grid"]
     if grid.ndim != 2 or grid.dtype.kind != "f" or not np.isfinite(grid).all() or grid.min() < 0 or not grid.max() > 0:
-        raise StoreError(f"{out / 'density.npz'}: grid must be a 2-D array of finite numbers >= 0 with some mass; "
-                         "run solve again")
+        raise StoreError(f"{out / 'density.npz'}: grid must be a 2-D array of finite numbers >= 0 with some mass",
+                         SOLVE_AGAIN)
     return grid
 
 
@@ -327,7 +403,7 @@ def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
     """A GIF of the path drawing itself beside the time-averaged distribution from c_k(t)."""
     check_frames(frames)
     with _open(out) as folder:
-        info, sol = _figure_data(folder.path, ("x", "t"))
+        info, sol = _figure_data(folder.path)
         if info["dim"] != 2:
             raise ValueError("animate: only 2-D domains can be animated")
         density = _density_grid(folder.path)

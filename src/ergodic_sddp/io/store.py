@@ -3,8 +3,8 @@
 A result folder (the study store of ``reproduce``, the folder of ``solve``, a sweep) carries a
 manifest, ``manifest.json``, listing every file ergodic-sddp wrote there and every subfolder it
 made. Only those files are ever removed; a folder that is neither new, empty nor ours is refused.
-A lock file (``.lock``, via :mod:`filelock`) keeps a second process out while one works in the
-folder. Single files are written atomically by :mod:`ergodic_sddp.core.files`, re-exported here
+A lock (:class:`FolderLock`, an exclusive ``flock`` on ``.lock``) keeps a second process out
+while one works in the folder; the lock file is removed when the lock is released. Single files are written atomically by :mod:`ergodic_sddp.core.files`, re-exported here
 so that callers of the store need one import.
 
 Links. Every name the folder reads, writes or removes is checked component by component below
@@ -16,21 +16,106 @@ rename replaces the link itself); a link being removed is unlinked, never what i
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import socket
 import stat
 from pathlib import Path
 
-from ..core.files import (TMP_SUFFIX, StoreError, atomic_path, atomic_write, copy_file, digest,  # noqa: F401
+from ..core.files import (RECOMPUTE, TMP_SUFFIX, StoreError, atomic_path, atomic_write, copy_file, digest,  # noqa: F401
                           npz_members, owner_token, read_json, read_npz, regular_file, write_json, write_npz,
                           write_text)
 from ..core.resources import check_fits, size_text  # noqa: F401
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: FolderLock falls back to filelock's lock
+    fcntl = None
 
 MANIFEST = "manifest.json"
 LOCK = ".lock"
 _STAGING = ".staging-"       # prefix of our staging folders
 FORMAT = 2  # 2: the study stores solutions in the Solution file format (every field, history included)
+
+
+@contextlib.contextmanager
+def advising(advice: str):
+    """Inside the block, a :class:`StoreError` that gives advice gives ``advice`` instead: what the
+    user can do from where the caller stands (``plot`` cannot recompute a damaged file)."""
+    try:
+        yield
+    except StoreError as exc:
+        raise exc.advised(advice) from None
+
+
+# --- the lock -------------------------------------------------------------------------
+class FolderLock:
+    """An exclusive lock on the file ``path``, taken without waiting; its file is removed on release.
+
+    Removing a lock file is safe here because every taker checks, once it holds the lock, that
+    ``path`` still names the file it locked. A process that opened the file before the holder
+    removed it, and locks it after, finds the name gone (or naming a newer file) and tries again
+    with the file there now; the holder removes the name while it still holds the lock, so no one
+    can take the removed file's lock while the name still leads to it. The lock is ``flock``'s,
+    the one :mod:`filelock` takes on POSIX systems, so a process holding filelock's lock on the
+    same file keeps this one out too. Without ``flock`` (Windows, a file system that lacks it) it
+    is filelock's own lock, and its file stays: the folder's ``.gitignore`` covers it."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self._fd = None
+        self._other = None  # filelock's lock, where flock is missing
+
+    def acquire(self) -> bool:
+        """Take the lock: True, or False when another process holds it."""
+        while fcntl is not None:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                os.close(fd)
+                if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EACCES):
+                    return False
+                if exc.errno not in (errno.ENOSYS, errno.ENOLCK, errno.EOPNOTSUPP):
+                    raise
+                break  # no flock on this file system
+            if self._names(fd):
+                self._fd = fd
+                return True
+            os.close(fd)  # its holder removed this file after we opened it: lock the one there now
+        return self._acquire_other()
+
+    def _acquire_other(self) -> bool:
+        from filelock import FileLock, Timeout
+        lock = FileLock(str(self.path))
+        try:
+            lock.acquire(timeout=0)
+        except Timeout:
+            return False
+        self._other = lock
+        return True
+
+    def _names(self, fd: int) -> bool:
+        """Whether ``path`` names the file open as ``fd`` (not removed, not replaced)."""
+        try:
+            now = os.lstat(self.path)
+        except FileNotFoundError:
+            return False
+        held = os.fstat(fd)
+        return (now.st_dev, now.st_ino) == (held.st_dev, held.st_ino)
+
+    def release(self) -> None:
+        """Remove the lock file, then unlock (in that order: see the class)."""
+        if self._fd is not None:
+            if self._names(self._fd):
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.path)
+            os.close(self._fd)  # closing the only descriptor unlocks
+            self._fd = None
+        if self._other is not None:
+            self._other.release()
+            self._other = None
 
 
 # --- result folders -------------------------------------------------------------------
@@ -53,8 +138,18 @@ def owner_alive(name: str) -> bool:
 def folder_kind(path) -> str | None:
     """``"study"``, ``"solve"``, or None for a folder that is not one of ours."""
     manifest = Path(path) / MANIFEST
-    m = read_json(manifest) if manifest.is_file() else None
+    m = _read_manifest(manifest) if manifest.is_file() else None
     return m.get("kind") if isinstance(m, dict) else None
+
+
+# The manifest is how a folder knows its files: deleting a damaged one leaves a folder no run takes.
+LOST_MANIFEST = "the folder's record of its files is lost: delete the whole folder (after saving what you need) " \
+                "or use another"
+
+
+def _read_manifest(path: Path):
+    with advising(LOST_MANIFEST):
+        return read_json(path)
 
 
 def _relative(name) -> bool:
@@ -147,13 +242,16 @@ class Folder:
                              f"(no {MANIFEST}); nothing there was touched: choose a new or empty folder")
 
     def _acquire(self) -> None:
-        from filelock import FileLock, Timeout
-        lock = FileLock(str(self.path / LOCK))
+        lock = FolderLock(self.path / LOCK)
         try:
-            lock.acquire(timeout=0)
-        except Timeout:
+            held = lock.acquire()
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:  # O_NOFOLLOW met a link at .lock
+                raise _link_refused(self.label, self.path / LOCK) from None
+            raise
+        if not held:
             raise StoreError(f"{self.label}: {self.path} is in use by another ergodic-sddp process; "
-                             "wait for it to finish or choose another folder") from None
+                             "wait for it to finish or choose another folder")
         self._lock = lock
 
     def _load_or_create(self) -> None:
@@ -163,7 +261,7 @@ class Folder:
                               "files": [], "folders": []}
             self._save()
             return
-        m = read_json(path)
+        m = _read_manifest(path)
         if not isinstance(m, dict) or m.get("format") != "ergodic-sddp" or not isinstance(m.get("files"), list):
             raise StoreError(f"{self.label}: {path} is not an ergodic-sddp manifest; nothing was touched")
         m.setdefault("folders", [])
