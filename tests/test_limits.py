@@ -134,8 +134,10 @@ def test_sddp_with_binding_limits_converges():
 
 
 def test_free_noise_hessian_is_the_unconstrained_value_hessian(binding):
-    """Its recursion never reads the value gradient, so at any nominal it must equal the value
-    Hessian of the same problem without limits (an independent pass), in both implementations."""
+    """In the first-order expansion its recursion never reads the value gradient, so at any nominal
+    it must equal the value Hessian of the same problem without limits (an independent pass), in
+    both implementations. (The second-order terms weight the dynamics' curvature by V_x, which
+    the clamped steps change; and far from a minimum their exact Q_uu is not positive definite.)"""
     from ergodic_sddp.solver.backward import dense_backward, structured_backward
     prob, limit = binding
     free = small_problem()
@@ -143,12 +145,12 @@ def test_free_noise_hessian_is_the_unconstrained_value_hessian(binding):
     us = jnp.asarray(np.clip(paper_guess(200) + 0.3 * rng.standard_normal((200, 2)), -limit, limit))
     xs, _ = es.rollout(free, us)
     xs = jnp.asarray(xs)
-    ref = jax.jit(lambda p, x, u: structured_backward(p, x, u, 0.0, 1.0, True).noise_hessian)(free, xs, us)
+    ref = jax.jit(lambda p, x, u: structured_backward(p, x, u, 0.0, 1.0, False).noise_hessian)(free, xs, us)
     scale = np.max(np.abs(ref))
     for backward in (structured_backward, dense_backward):
         run = jax.jit(backward, static_argnums=(5, 6))
-        clamped = run(prob, xs, us, 0.0, 1.0, True, False)
-        got = run(prob, xs, us, 0.0, 1.0, True, True)
+        clamped = run(prob, xs, us, 0.0, 1.0, False, False)
+        got = run(prob, xs, us, 0.0, 1.0, False, True)
         nh = np.asarray(got.noise_hessian)
         if backward is dense_backward:
             nh = nh[:, :4, :4]

@@ -21,7 +21,8 @@ def _setup():
     u = paper_guess(60) + 0.2
     xs, cost = es.rollout(prob, u)
     xs, us = jnp.asarray(xs), jnp.asarray(u)
-    bw = jax.jit(backward.structured_backward, static_argnames=("second_order",))(prob, xs, us, 1e-4, 1.0, True)
+    # first-order: its Q_uu is positive definite at this far-from-optimal nominal (the exact one is not)
+    bw = jax.jit(backward.structured_backward, static_argnames=("second_order",))(prob, xs, us, 1e-4, 1.0, False)
     return prob, xs, us, cost, bw, backward.noise_rows(prob, True, 1.0)
 
 

@@ -234,21 +234,6 @@ class Taylor(NamedTuple):
     accumulator_hessian: object = None  # structured, second order: (N, n_z, n_x, n_x)
 
 
-def _noise_curvature(V, second_order):
-    """The value Hessian the noise terms read: V'_xx itself in the first-order expansion (there it
-    is positive semidefinite wherever the costs are convex), its positive semidefinite part
-    Q max(w, 0) Q^T in the second-order one, where the dynamics' curvature makes V'_xx
-    indefinite far from a minimum. Read as it is, an indefinite V'_xx makes 1/2 F^T V'_xx F
-    negative, so a model whose noise grows with the input promises an unbounded decrease for
-    ever faster motion (measured: the merit ran to -7e9 on the paper's problem at sigma = 0.5);
-    the true expected cost is bounded below. Where V'_xx is positive semidefinite, as near the
-    minima we converge to, the two are the same (docs/decisions.md)."""
-    if not second_order:
-        return V
-    w, Q = jnp.linalg.eigh(_sym(V))
-    return _sym((Q * jnp.maximum(w, 0.0)) @ Q.T)
-
-
 def _w_hessian(fn, x, u):
     """Second derivatives of fn(x, u) (any output shape) in w = (x, u): shape out + (d, d)."""
     n = x.shape[0]
@@ -316,8 +301,9 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noi
     def step(carry, inputs):
         vx, Vxx, V_free = carry
         (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), hess, x, u = inputs
-        V_noise = _noise_curvature(Vxx if V_free is None else V_free, curved)
+        V_noise = Vxx if V_free is None else V_free
         nz = _noise_products(V_noise, F, Fx, Fu)
+        linear = (lxx, luu, lux)     # the first-order expansion's costs, for the model recursion
         if curved:
             hxx, hux, huu = _curvature(hess, vx, V_noise @ F, n)
             lxx, lux, luu = lxx + hxx, lux + hux, luu + huu
@@ -328,8 +314,8 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noi
         vx_new = Qx + K.T @ (Quu @ k) + K.T @ Qu + Qux.T @ k
         Vxx_new = value_hessian(Qxx, Quu, Qux, K)
         if V_free is not None:
-            Qxx_f, Quu_f, Qux_f = second_order_part(V_free, A, B, nz, lxx, luu, lux)
-            _, K_f, ok_f = _gains(Quu_f, Qu, Qux_f, mu)
+            Qxx_f, Quu_f, Qux_f = second_order_part(V_free, A, B, nz, *linear)
+            _, K_f, ok_f = _gains(Quu_f, Qu, Qux_f, 0.0)
             V_free, ok = value_hessian(Qxx_f, Quu_f, Qux_f, K_f), ok & ok_f   # both must be PD
         out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu, _shift_needed(Quu))
         return (vx_new, Vxx_new, V_free), out
@@ -407,8 +393,9 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
         v, V, V_free = carry
         (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, hess, s, u, on = inputs
         w_step = w_full * on
-        V_noise = _noise_curvature((V if V_free is None else V_free)[:nx, :nx], curved)
+        V_noise = (V if V_free is None else V_free)[:nx, :nx]
         nz = _noise_products(V_noise, F, Fx, Fu)
+        linear = (lxx, luu, lux)     # the first-order expansion's costs, for the model recursion
         if curved:
             fww, Fww, Gxx = hess
             hxx, hux, huu = _curvature((fww, Fww), v[:nx], mm(V_noise, F), nx)
@@ -425,8 +412,8 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
         # W = Q_uu K + Q_us, written as fused outer products (XLA runs it as one loop).
         V_new = _value_update(V, w_step, K, 0.5 * mm(Quu, K) + Qus, C, _sym(block))
         if V_free is not None:
-            C_f, block_f, Qus_f, Quu_f = second_order_part(V_free, Dc, B, nz, lxx, luu, lux)
-            _, K_f, ok_f = _gains(Quu_f, Qu, Qus_f, mu)
+            C_f, block_f, Qus_f, Quu_f = second_order_part(V_free, Dc, B, nz, *linear)
+            _, K_f, ok_f = _gains(Quu_f, Qu, Qus_f, 0.0)
             V_free = _value_update(V_free, w_step, K_f, 0.5 * mm(Quu_f, K_f) + Qus_f, C_f, _sym(block_f))
             ok = ok & ok_f   # both Q_uu + mu I must be positive definite, or mu is raised
         out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu, _shift_needed(Quu))

@@ -119,5 +119,5 @@ def compile_settings(options: SolverOptions, method: str, *, structured: bool, l
                         mu_max=float(o.mu_max))
     program = Program(structured=bool(structured), second_order=o.expansion == "second-order",
                       max_backtracks=int(o.max_backtracks), history_length=history_length(o.max_iterations),
-                      free_noise_hessian=bool(limited) and method == "sddp")
+                      free_noise_hessian=method == "sddp")
     return settings, program

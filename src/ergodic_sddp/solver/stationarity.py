@@ -50,7 +50,7 @@ def stationarity(problem, solution, method: str = "sddp", expansion: str = "seco
     u = jnp.asarray(check_controls(problem, np.asarray(getattr(solution, "u", solution))))
     structured = structured_choice(problem, backward)
     gain = 1.0 if method == "sddp" else 0.0
-    free = limited(problem) and method == "sddp"
+    free = method == "sddp"
     d, mu, merit = _certify(problem, u, gain, float(mu_max), structured=structured,
                             second=expansion == "second-order", free=free)
     g, merit = float(d.gradient_norm), float(merit)
