@@ -67,14 +67,16 @@ def small_problem(bounds=None, sigma=0.3):
 
 @pytest.fixture(scope="module")
 def unconstrained():
-    return es.solve(small_problem(), paper_guess(200), max_iterations=200)
+    sol = es.solve(small_problem(), paper_guess(200), max_iterations=600)
+    assert sol.result == es.Status.CONVERGED, sol.status
+    return sol
 
 
 def test_bounds_hold_and_bind(unconstrained):
     umax = np.abs(unconstrained.u).max(axis=0)
     limit = 0.5 * umax
     prob = small_problem((-limit, limit))
-    sol = es.solve(prob, paper_guess(200), max_iterations=200)
+    sol = es.solve(prob, paper_guess(200), max_iterations=600)
     assert np.all(sol.u <= limit + 1e-12) and np.all(sol.u >= -limit - 1e-12)
     assert np.any(np.isclose(np.abs(sol.u), limit, rtol=0, atol=1e-9))   # the limits are active
     assert sol.expected_cost > unconstrained.expected_cost                # and cost something
@@ -85,11 +87,17 @@ def test_bounds_hold_and_bind(unconstrained):
 
 
 def test_loose_bounds_recover_the_unconstrained_solution(unconstrained):
+    """Limits that do not bind leave the solution and its gains as they are. (Started from the
+    guess they may bind on the way, since the early Newton steps are long, and a saturated path
+    can end elsewhere; started from the solution they never bind.)"""
     loose = 10 * np.abs(unconstrained.u).max(axis=0)
-    sol = es.solve(small_problem((-loose, loose)), paper_guess(200), max_iterations=200)
-    np.testing.assert_allclose(sol.u, unconstrained.u, atol=1e-9)
-    np.testing.assert_allclose(sol.K, unconstrained.K, atol=1e-9)
-    assert sol.expected_cost == pytest.approx(unconstrained.expected_cost, rel=1e-12)
+    sol = es.solve(small_problem((-loose, loose)), unconstrained.u, max_iterations=50)
+    free = es.solve(small_problem(), unconstrained.u, max_iterations=50)   # the same steps without limits
+    assert sol.result == free.result == es.Status.CONVERGED, sol.status
+    np.testing.assert_allclose(sol.u, free.u, atol=1e-9 * np.abs(free.u).max())
+    np.testing.assert_allclose(sol.K, free.K, atol=1e-9 * np.abs(free.K).max())
+    assert sol.expected_cost == pytest.approx(free.expected_cost, rel=1e-10)
+    np.testing.assert_allclose(sol.u, unconstrained.u, atol=1e-4 * np.abs(unconstrained.u).max())
 
 
 def test_bad_bounds():

@@ -36,7 +36,11 @@ def _fd_hess(fn, w, h=1e-4):
 
 
 def dense_reference(problem, u, method, expansion):
-    """Q_u of every step: eqs. (6)-(12) at mu = 0, column-vector form, dense, finite differences."""
+    """Q_u of every step: eqs. (6)-(12) at mu = 0, column-vector form, dense, finite differences.
+
+    Two value Hessians run backwards: V, the recursion of the named expansion, and W, the model's
+    (the first-order recursion of eq. 4 with its unregularized gains), which the noise terms read
+    (S, U, F, Z, L and, in the second-order expansion, the noise columns' curvature)."""
     dt, n, p = problem.dt, 2, 1
     gain = 1.0 if method == "sddp" else 0.0
     mean = lambda w: np.asarray(problem.step_mean(jnp.asarray(w[:n]), jnp.asarray(w[n:])))
@@ -47,24 +51,29 @@ def dense_reference(problem, u, method, expansion):
         xs.append(mean(np.concatenate([xs[-1], u[k]])))
     final = lambda x: float(problem.final_cost(jnp.asarray(x)))
     v, V = _fd_jac(final, xs[-1]), _fd_hess(final, xs[-1])
+    W = V.copy()
+
+    def value(g, H):
+        Qx, Qu, Qxx, Qux, Quu = g[:n], g[n:], H[:n, :n], H[n:, :n], H[n:, n:]
+        kk, KK = -np.linalg.solve(Quu, Qu), -np.linalg.solve(Quu, Qux)
+        Vn = Qxx + KK.T @ Quu @ KK + KK.T @ Qux + Qux.T @ KK
+        return Qx + KK.T @ Quu @ kk + KK.T @ Qu + Qux.T @ kk, 0.5 * (Vn + Vn.T)
+
     Qus = np.zeros((N, p))
     for k in reversed(range(N)):
         w = np.concatenate([xs[k], u[k]])
         J, F, dF = _fd_jac(mean, w), cols(w), _fd_jac(cols, w)       # (n, d), (n, m), (n, m, d)
         lw, lww = _fd_jac(lambda z: stage(z, k), w), _fd_hess(lambda z: stage(z, k), w)
-        A, B = J[:, :n], J[:, n:]
-        # the noise terms S, U (gradient) and F, Z, L (Hessian) of eqs. (6)-(12): sum over columns i
-        g_noise = np.einsum("aid,ab,bi->d", dF, V, F)
-        H = lww + J.T @ V @ J + np.einsum("aid,ab,bie->de", dF, V, dF)
+        # the noise terms S, U (gradient) and F, Z, L (Hessian) of eqs. (6)-(12), read from W
+        g_noise = np.einsum("aid,ab,bi->d", dF, W, F)
+        H_noise = np.einsum("aid,ab,bie->de", dF, W, dF)
+        H = lww + J.T @ V @ J + H_noise
         if expansion == "second-order":
-            H = H + np.einsum("a,ade->de", v, _fd_hess(mean, w)) + np.einsum("ab,bi,aide->de", V, F, _fd_hess(cols, w))
+            H = H + np.einsum("a,ade->de", v, _fd_hess(mean, w)) + np.einsum("ab,bi,aide->de", W, F, _fd_hess(cols, w))
         g = lw + J.T @ v + g_noise
-        Qx, Qu, Qxx, Qux, Quu = g[:n], g[n:], H[:n, :n], H[n:, :n], H[n:, n:]
-        kk, KK = -np.linalg.solve(Quu, Qu), -np.linalg.solve(Quu, Qux)
-        v = Qx + KK.T @ Quu @ kk + KK.T @ Qu + Qux.T @ kk
-        V = Qxx + KK.T @ Quu @ KK + KK.T @ Qux + Qux.T @ KK
-        V = 0.5 * (V + V.T)
-        Qus[k] = Qu
+        _, W = value(np.zeros(n + p), lww + J.T @ W @ J + H_noise)
+        v, V = value(g, H)
+        Qus[k] = g[n:]
     return Qus
 
 
