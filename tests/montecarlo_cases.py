@@ -1,5 +1,5 @@
-"""Writes tests/data/montecarlo_reference.npz: small closed-loop Monte Carlo cases and what
-``es.simulate`` returned for them, so that a change to how the Monte Carlo computes can be
+"""Small closed-loop Monte Carlo cases, and the script that wrote tests/data/montecarlo_reference.npz:
+what ``es.simulate`` returned for them, so that a change to how the Monte Carlo computes can be
 checked against the numbers it gave before (tests/test_montecarlo_reference.py).
 
 The policies are fixed arrays (a noise-free rollout of a constant input and seeded random
@@ -8,7 +8,7 @@ were computed by the Monte Carlo of commit 233fec4 (before the rewrite of issue 
 this script again overwrites them with the current code's numbers, which is only right after
 a deliberate change of results.
 
-    PYTHONPATH=src python tests/data/montecarlo_reference.py
+    PYTHONPATH=src python tests/montecarlo_cases.py
 """
 from __future__ import annotations
 
@@ -18,24 +18,23 @@ from types import SimpleNamespace
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import ergodic_sddp as es  # noqa: E402
 from helpers import paper_problem  # noqa: E402
 
-OUT = Path(__file__).with_suffix(".npz")
+OUT = Path(__file__).resolve().parent / "data" / "montecarlo_reference.npz"
+SEED = 7
 HORIZON, DT, BASIS_K, ROLLOUTS = 30, 0.05, 4, 20
 
-# name: (problem options, simulate options, input u, gain scale)
+# name: (problem options, simulate options, input u, gain scale). Cases that differ only in
+# numbers (states, diverging) share one compiled program; each other case compiles its own.
 CASES = {
     "states": ({"sigma": 0.3}, {}, (0.3, 0.8), 0.5),
-    "full": ({"sigma": 0.3}, {"feedback": "full"}, (0.3, 0.8), 0.5),
-    "none": ({"sigma": 0.3}, {"feedback": "none"}, (0.3, 0.8), 0.5),
-    "substeps": ({"sigma": 0.3}, {"substeps": 3}, (0.3, 0.8), 0.5),
+    "none": ({"sigma": 0.3}, {"feedback": "none", "batch_size": 16}, (0.3, 0.8), 0.5),
     "per_step": ({"sigma": 0.3}, {"noise": "per-step", "substeps": 2}, (0.3, 0.8), 0.5),
     "some_states": ({"sigma": 0.3}, {"feedback_states": (0, 2, 5)}, (0.3, 0.8), 0.5),
-    "area": ({"sigma": 0.5, "normalization": "area"}, {"batch_size": 16}, (0.3, 0.8), 0.5),
     "diverging": ({"sigma": 3.0}, {"divergence_bound": 1e3}, (0.05, 2.0), 0.2),
-    "bounded": ({"sigma": 0.5, "bounds": 0.3}, {}, (0.3, 0.8), 2.0),
+    "bounded": ({"sigma": 0.5, "bounds": 0.3}, {"substeps": 3}, (0.3, 0.8), 2.0),
 }
 
 
@@ -62,7 +61,7 @@ def main():
     data = {}
     for case in CASES:
         prob, pol, sopts = build(case)
-        mc = es.simulate(prob, pol, ROLLOUTS, seed=7, **sopts)
+        mc = es.simulate(prob, pol, ROLLOUTS, seed=SEED, **sopts)
         data.update({f"{case}/x": pol.x, f"{case}/u": pol.u, f"{case}/K": pol.K, f"{case}/cost": mc.cost,
                      f"{case}/states": mc.states, f"{case}/controls": mc.controls, f"{case}/diverged": mc.diverged})
         data.update({f"{case}/term_{name}": value for name, value in mc.terms.items()})

@@ -1,0 +1,134 @@
+"""The closed-loop Monte Carlo gives the numbers it gave before, and those of an independent
+plain-numpy simulation of the same rollouts.
+
+tests/data/montecarlo_reference.npz holds six small cases (written by tests/montecarlo_cases.py
+with the Monte Carlo of commit 233fec4): any change to how `simulate` computes must reproduce them
+to 1e-12. The numpy reference below re-derives the closed loop from the paper's equations (the
+unicycle of eqs. 24-27, G_k as a product of cosines, eq. 20 for z, the cost of eq. 22 plus the
+boundary penalty), one rollout and one step at a time, with the same normal draws (rollout r:
+``normal(fold_in(PRNGKey(seed), r), (N, substeps, m))``), so that the stored numbers are
+themselves checked against something that shares no code with the simulator.
+"""
+from types import SimpleNamespace
+
+import jax
+import numpy as np
+import pytest
+
+import ergodic_sddp as es
+from montecarlo_cases import CASES, OUT, ROLLOUTS, SEED, build
+
+REFERENCE = np.load(OUT)
+RTOL = 1e-12
+
+
+def stored(case):
+    return {key.split("/", 1)[1]: REFERENCE[key] for key in REFERENCE.files if key.startswith(case + "/")}
+
+
+def basis_tables(prob):
+    """Normalizers and Sobolev weights of the cosine basis, from their definitions (README)."""
+    k = np.asarray(prob.basis.indices)
+    L = np.asarray(prob.basis.lengths)
+    if prob.basis.normalization == "area":
+        norms = np.full(k.shape[0], np.prod(L))
+    else:
+        norms = np.sqrt(np.prod(np.where(k == 0, 1.0, 0.5) * L, axis=1))
+    weights = (1.0 + np.sum(k**2, axis=1)) ** (-(k.shape[1] + 1) / 2)
+    return k, L, norms, weights
+
+
+def numpy_rollouts(prob, policy, n, seed, feedback="states", feedback_states=None, substeps=1, noise=None,
+                   divergence_bound=1e6, batch_size=None):
+    """Plain loops over rollouts, control steps and substeps (Euler–Maruyama, input held)."""
+    noise = noise or prob.system.noise
+    k_idx, L, norms, w = basis_tables(prob)
+    phi, R, sigma = np.asarray(prob.phi), np.asarray(prob.R), float(prob.system.noise_scale)
+    N, dt, nx = prob.horizon, prob.dt, prob.sensor_dim
+    h = dt / substeps
+    keep = {"none": [], "full": list(range(prob.state_dim))}.get(feedback, list(feedback_states or range(nx)))
+    gains = np.zeros_like(policy.K)
+    gains[:, :, keep] = policy.K[:, :, keep]
+    bounds = None if prob.control_bounds is None else [np.asarray(b) for b in prob.control_bounds]
+    out = {"cost": [], "ergodic_cost": [], "control": [], "boundary": [], "states": [], "controls": [], "diverged": []}
+    for r in range(n):
+        xi = np.asarray(jax.random.normal(jax.random.fold_in(jax.random.PRNGKey(seed), r), (N, substeps, 2)))
+        s = np.concatenate([np.asarray(prob.x0), np.zeros(k_idx.shape[0])])
+        acc = np.zeros(3)  # ergodic, control, boundary
+        dead, states, controls = False, [], []
+        for k in range(N):
+            u = policy.u[k] + gains[k] @ (s - policy.x[k])
+            if bounds is not None:
+                u = np.minimum(np.maximum(u, bounds[0]), bounds[1])
+            states.append(s[:nx].copy())
+            controls.append(u)
+            s_new, acc_new = s.copy(), acc.copy()
+            for j in range(substeps):
+                X, Y, V, theta = s_new[:nx]
+                z, chi = s_new[nx:], s_new[:2]
+                outside = np.maximum(-chi, 0.0) ** 2 + np.maximum(chi - L, 0.0) ** 2
+                acc_new += np.array([0.5 * prob.q * np.sum(w * z**2), 0.5 * u @ R @ u,
+                                     0.5 * prob.boundary * np.sum(outside)]) * dt / substeps
+                G = np.prod(np.cos(k_idx * np.pi * chi / L), axis=1) / norms
+                drift = np.concatenate([[V * np.cos(theta), V * np.sin(theta), u[1], 10.0 * u[0]], G - phi])
+                omega = xi[k, j] * np.sqrt(h) if noise == "brownian" else xi[k, 0] * h
+                s_new = s_new + drift * h
+                s_new[2] += sigma * V**2 * omega[1]   # eq. (27): dV
+                s_new[3] += sigma * V**2 * omega[0]   # eq. (26): d(theta)
+            dead = dead or not (np.max(np.abs(s_new)) <= divergence_bound and np.isfinite(acc_new.sum()))
+            if not dead:
+                s, acc = s_new, acc_new
+        states.append(s[:nx].copy())
+        acc[0] += 0.5 * prob.qf * np.sum(w * s[nx:] ** 2)
+        acc = np.full(3, np.inf) if dead else acc
+        for name, value in zip(("ergodic_cost", "control", "boundary"), acc):
+            out[name].append(value)
+        out["cost"].append(acc.sum())
+        out["states"].append(states)
+        out["controls"].append(controls)
+        out["diverged"].append(dead)
+    return {key: np.asarray(value) for key, value in out.items()}
+
+
+def as_arrays(mc):
+    return {"cost": mc.cost, "states": mc.states, "controls": mc.controls, "diverged": mc.diverged,
+            **{f"term_{name}": value for name, value in mc.terms.items()}}
+
+
+@pytest.fixture(scope="module", params=sorted(CASES))
+def case(request):
+    """One case: its problem, the stored policy and results, what simulate returns now and the numpy loop."""
+    prob, _, options = build(request.param)
+    ref = stored(request.param)
+    policy = SimpleNamespace(x=ref["x"], u=ref["u"], K=ref["K"])
+    now = as_arrays(es.simulate(prob, policy, ROLLOUTS, seed=SEED, **options))
+    slow = numpy_rollouts(prob, policy, ROLLOUTS, SEED, **options)
+    return request.param, ref, now, slow
+
+
+def test_simulate_reproduces_the_stored_results(case):
+    name, ref, now, _ = case
+    for key, value in now.items():
+        if key == "diverged":
+            np.testing.assert_array_equal(value, ref[key], err_msg=f"{name}: {key}")
+        else:
+            np.testing.assert_allclose(value, ref[key], rtol=RTOL, atol=RTOL, err_msg=f"{name}: {key}")
+
+
+def test_numpy_loop_reproduces_the_stored_results(case):
+    name, ref, _, slow = case
+    np.testing.assert_array_equal(slow["diverged"], ref["diverged"], err_msg=name)
+    for key in ("cost", "states", "controls"):
+        np.testing.assert_allclose(slow[key], ref[key], rtol=RTOL, atol=RTOL, err_msg=f"{name}: {key}")
+    for term in ("ergodic_cost", "control", "boundary"):
+        np.testing.assert_allclose(slow[term], ref[f"term_{term}"], rtol=RTOL, atol=RTOL, err_msg=f"{name}: {term}")
+
+
+def test_the_cases_exercise_what_they_name():
+    """Guards the reference data itself: a case that no longer diverges, clips or feeds back
+    would make its comparison weaker without failing it."""
+    diverged = stored("diverging")["diverged"]
+    assert 0 < diverged.sum() < diverged.size
+    assert np.mean(np.abs(stored("bounded")["controls"]) >= 0.3 - 1e-12) > 0.5
+    for other in ("none", "some_states"):
+        assert not np.allclose(stored(other)["cost"], stored("states")["cost"], rtol=1e-9), other
