@@ -117,7 +117,13 @@ def bench_backward(repeats, log):
             "ratio": ts["median"] / tf["median"], "gain_rel_diff": diff}
 
 
+MC_TARGET = 5e6  # rollout-steps/s (issue 17)
+
+
 def bench_monte_carlo(repeats, log):
+    """1000 rollouts x N steps of the paper problem (gains on the sensor states), and in the same
+    run the two pieces that bound it from below: the normal draws alone and the accumulator
+    rate G(chi) - phi alone, evaluated as the loop does (one step of all rollouts at a time)."""
     from ..simulation.montecarlo import simulate
     from ..solver.driver import solve
     prob = _problem()
@@ -129,9 +135,34 @@ def bench_monte_carlo(repeats, log):
         simulate(prob, sol, 1000, seed=r, store_states=False)
         times.append(time.perf_counter() - t)
     st = _stats(times)
-    rate = 1000 * prob.horizon / st["median"]
-    log(f"  1000 rollouts x {prob.horizon} steps: {st['median']:.2f} s ({rate:.3g} rollout-steps/s)")
-    return {"seconds": st, "rollout_steps_per_s": rate}
+    steps = 1000 * prob.horizon
+    rate = steps / st["median"]
+    pieces = _monte_carlo_pieces(prob, np.asarray(sol.x), repeats)
+    log(f"  1000 rollouts x {prob.horizon} steps: {st['median']:.2f} s ({rate:.3g} rollout-steps/s; "
+        f"best {steps / st['min']:.3g}; target {MC_TARGET:.0e} = {steps / MC_TARGET:.2f} s)")
+    log(f"  alone, same run: normal draws {pieces['draws_seconds']:.3f} s, accumulator G(chi) - phi "
+        f"{pieces['accumulator_seconds']:.3f} s (min of {repeats})")
+    return {"seconds": st, "rollout_steps_per_s": rate, "best_rollout_steps_per_s": steps / st["min"], **pieces}
+
+
+def _monte_carlo_pieces(prob, x_nominal, repeats, rollouts=1000):
+    """Seconds (min of repeats) of the Monte Carlo's normal draws and of its accumulator-rate
+    evaluations (at the nominal sensor path, the same for every rollout) for ``rollouts`` x N steps."""
+    import jax
+    import jax.numpy as jnp
+    from ..simulation.montecarlo import normal_draws, rollout_keys
+    keys = rollout_keys(0, 0, rollouts)
+    m = prob.diffusion(jnp.asarray(x_nominal[0]), jnp.zeros(prob.control_dim)).shape[1]
+    draws = jax.jit(lambda k: normal_draws(prob, k, 1, m))
+    path = jnp.broadcast_to(jnp.asarray(x_nominal[:-1, None, :prob.sensor_dim]),
+                            (prob.horizon, rollouts, prob.sensor_dim))
+
+    @jax.jit
+    def rates(p, xs):
+        step = lambda z, x: (z + jax.vmap(p.accumulator_rate)(x), None)
+        return jax.lax.scan(step, jnp.zeros((rollouts, p.basis.size)), xs)[0]
+    return {"draws_seconds": _time(lambda: draws(keys), repeats)["min"],
+            "accumulator_seconds": _time(lambda: rates(prob, path), repeats)["min"]}
 
 
 def bench_linesearch(repeats, log, history=None):
@@ -283,6 +314,7 @@ def main(args) -> int:
               "ddp_solve_seconds": solves["ddp"]["wall_seconds"]["median"],
               "compile_seconds": solves["compile_seconds"], "structured_speedup": bw["ratio"],
               "gain_rel_diff": bw["gain_rel_diff"], "mc_rollout_steps_per_s": mc["rollout_steps_per_s"],
+              "mc_best_rollout_steps_per_s": mc["best_rollout_steps_per_s"],
               "reproduce_seconds": reproduce, "batch_speedup": batch["speedup"],
               "batch_speedup_vmap": batch.get("vmap", {}).get("speedup"), "receding_seconds": receding,
               "scaling": sc, "linesearch": ls, "details": {"solves": solves, "backward": bw, "mc": mc, "batch": batch}}

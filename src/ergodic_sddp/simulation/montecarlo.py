@@ -172,14 +172,25 @@ def finish(problem, s_end, dead, acc):
     return {n: jnp.where(dead, jnp.inf, v) for n, v in acc.items()}
 
 
+def rollout_keys(seed: int, start: int, count: int):
+    """The keys of rollouts start, ..., start + count - 1: ``fold_in(PRNGKey(seed), r)``."""
+    base = jax.random.PRNGKey(int(seed))
+    return jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.arange(start, start + count))
+
+
+def normal_draws(problem, keys, substeps: int, m: int):
+    """The standard normals of the rollouts of ``keys``, time-major (steps, rollouts, substeps, m):
+    rollout r draws ``normal(keys[r], (horizon, substeps, m))`` (see the module docstring)."""
+    xi = jax.vmap(lambda key: jax.random.normal(key, (problem.horizon, substeps, m)))(keys)
+    return jnp.moveaxis(xi, 0, 1)
+
+
 @partial(jax.jit, static_argnames=("noise", "substeps", "n_store", "store", "keep"))
 def _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, bound, n_store, store, keep):
     """All rollouts of ``keys`` at once: one scan over time whose body is the control step
     vmapped over the rollouts. The noise is laid out time-major (steps, rollouts, ...), so that
     each step reads one contiguous slice instead of one strided element per rollout."""
-    m = problem.diffusion(xs_nom[0], us_nom[0]).shape[1]
-    xi = jax.vmap(lambda key: jax.random.normal(key, (problem.horizon, substeps, m)))(keys)
-    xi = jnp.moveaxis(xi, 0, 1)
+    xi = normal_draws(problem, keys, substeps, problem.diffusion(xs_nom[0], us_nom[0]).shape[1])
     step = jax.vmap(_control_step(problem, noise, substeps, bound, n_store, keep),
                     in_axes=(0, (None, None, None, 0, None)))
     batch = keys.shape[0]
@@ -232,14 +243,13 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     keep = acting_states(problem, feedback, feedback_states)
     K = jnp.asarray(K[:, :, list(keep)])   # only the gains that act
     n_store = int(getattr(problem, "sensor_dim", n))
-    base = jax.random.PRNGKey(int(seed))
     xs_nom, us_nom = jnp.asarray(x_nom), jnp.asarray(u_nom)
     shape = batch_shape(n_rollouts, batch_size)
     pieces = []
     for start in range(0, n_rollouts, shape):
         stop = min(start + shape, n_rollouts)
         # Every batch has the compiled shape; the rollouts past n_rollouts of the last one are dropped.
-        keys = jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.arange(start, start + shape))
+        keys = rollout_keys(seed, start, shape)
         out = _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, float(divergence_bound), n_store,
                      bool(store_states), keep)
         pieces.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: stop - start], out))
