@@ -8,6 +8,9 @@ unicycle of eqs. 24-27, G_k as a product of cosines, eq. 20 for z, the cost of e
 boundary penalty), one rollout and one step at a time, with the same normal draws (rollout r:
 ``normal(fold_in(PRNGKey(seed), r), (N, substeps, m))``), so that the stored numbers are
 themselves checked against something that shares no code with the simulator.
+
+About 15 s on the 2-core machine, nearly all of it compiling: each case but one takes its own path
+through the simulator (feedback read, noise reading, substeps, clipping), hence its own program.
 """
 from types import SimpleNamespace
 
