@@ -69,7 +69,8 @@ def test_ctrl_c_in_solve_keeps_the_iterate_the_callback_saw(tmp_path):
     assert [int(p[1]) for p in printed] == [1, 2, 3]
     sol = es.load_solution(out / "solution.npz")
     assert sol.result == es.Status.INTERRUPTED and sol.iterations == 3
-    assert sol.cost == sol.history[-1].cost and f"{sol.cost:.6e}" == printed[-1][3]
+    # (the record's cost comes from the rollout, the solution's from the final policy: rounding apart)
+    assert sol.cost == pytest.approx(sol.history[-1].cost, rel=1e-13) and f"{sol.cost:.6e}" == printed[-1][3]
     assert np.all(np.isfinite(sol.K)) and np.any(sol.K != 0)
 
 

@@ -34,6 +34,9 @@ def test_solution_round_trips_every_field(solved, tmp_path):
         a, b = getattr(sol, f.name), getattr(back, f.name)
         if isinstance(a, np.ndarray):
             np.testing.assert_array_equal(a, b)
+        elif f.name == "history":   # records of failed passes carry gradient = nan, which == cannot compare
+            assert [type(r) for r in a] == [type(r) for r in b]
+            np.testing.assert_equal([dataclasses.astuple(r) for r in a], [dataclasses.astuple(r) for r in b])
         else:
             assert a == b and type(a) is type(b), f.name
     with np.load(tmp_path / "sol.npz", allow_pickle=False) as d:  # readable without pickle

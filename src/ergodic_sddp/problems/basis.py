@@ -110,7 +110,9 @@ class FourierBasis:
         # cos(k t) for k = 0..K by the Chebyshev recurrence cos(k t) = 2 cos(t) cos((k-1) t) - cos((k-2) t):
         # one cosine per coordinate instead of K+1 (float64 cosines dominate the cost of the
         # Monte Carlo); the recurrence's rounding error grows like k * eps (< 1e-14 for K <= 64).
-        c1 = jnp.cos(points * (jnp.pi / self.lengths))
+        # The product with the identity leaves c1 as it is; it stops XLA from fusing (recomputing) the
+        # cosine into each term of the recurrence below, 8 cosines per coordinate at K = 8 otherwise.
+        c1 = jnp.cos(points * (jnp.pi / self.lengths)) @ jnp.eye(self.dim)
         terms = [jnp.ones_like(c1), c1]
         for _ in range(2, self.K + 1):
             terms.append(2.0 * c1 * terms[-1] - terms[-2])

@@ -166,8 +166,10 @@ def _iterate(problem, state, settings, program):
     change = jnp.where(step.moved, (merit0 - step.merit) / jnp.maximum(jnp.abs(merit0), 1e-300),
                        jnp.where(step.null, 0.0, state.last_change))
     i = state.iteration
+    # a failed pass (Q_uu + mu I not positive definite) measured nothing: its Q_u is not reported
+    gradient = jnp.where(d.ok, d.gradient_norm, jnp.nan)
     entry = (step.cost, step.merit, merit0, jnp.where(d.ok, -d.d1, 0.0), step.alpha, state.mu,
-             step.moved | step.null, note, d.gradient_norm)
+             step.moved | step.null, note, gradient)
     history = History(*(a.at[i].set(v) for a, v in zip(state.history, entry)))
     # the derivatives of a nominal that did not move are kept: a retry costs one recursion
     taylor = jax.lax.cond(step.moved, lambda: derivatives(problem, step.xs, step.us, settings.noise_gain,
@@ -179,7 +181,8 @@ def _iterate(problem, state, settings, program):
     exact_valid = named & d.ok & (state.mu == 0.0)
     new = SolverState(xs=step.xs, us=step.us, cost=step.cost, mu=mu_next, delta=delta, gauss_newton=gauss_newton,
                       iteration=i + 1, status=_status(state, d, merit0, step, mu_next, settings),
-                      last_change=change, gradient=d.gradient_norm, history=history, taylor=taylor, exact=d,
+                      last_change=change, gradient=jnp.where(d.ok, d.gradient_norm, state.gradient),
+                      history=history, taylor=taylor, exact=d,
                       exact_valid=exact_valid & ~step.moved)
     # The test passed at this nominal. Its Newton step is already computed, so it is taken when
     # the line search accepts it (near a solution it squares the error for free; an LQ problem
