@@ -62,9 +62,10 @@ class BackwardResult(NamedTuple):
     noise_hessian: jnp.ndarray  # (N, r, r) V_xx(k+1) on the rows the noise can reach
     descent: jnp.ndarray    # sum_k k^T Q_u (first-order change of the merit; < 0 is descent)
     curvature: jnp.ndarray  # sum_k 1/2 k^T Q_uu k
-    ok: jnp.ndarray         # True when every Q_uu + mu I was positive definite
+    ok: jnp.ndarray         # True when every step's system (|Q_uu| + mu I) could be solved
     Qu: jnp.ndarray         # (N, p) Q_u, the gradient of the expansion in u (mu enters only through V_x)
-    shift: jnp.ndarray = 0.0  # when not ok: a mu that makes the first failing Q_uu (latest step) PD
+    shift: jnp.ndarray = 0.0  # when not exact_pd: a mu that makes the first failing Q_uu (latest step) PD
+    exact_pd: jnp.ndarray = True  # every exact Q_uu + mu I was positive definite (a Newton step)
 
 
 def _shift_needed(Quu):
@@ -81,25 +82,34 @@ def _first_failure_shift(ok, shift):
 
 
 def _gains(Quu, Qu, Qux, mu, box=None):
-    """k = -(Q_uu + mu I)^-1 Q_u and K = -(Q_uu + mu I)^-1 Q_ux (eq. 7), and whether it was PD.
+    """k = -(|Q_uu| + mu I)^-1 Q_u and K = -(|Q_uu| + mu I)^-1 Q_ux (eq. 7), whether that system
+    was solvable, and whether the exact Q_uu + mu I is positive definite.
 
+    |Q_uu| is Q_uu with its eigenvalues by their absolute values (floored at rounding level): where
+    Q_uu + mu I is positive definite it changes nothing (the Newton step); where the exact
+    expansion's Q_uu is indefinite far from a minimum, it turns the step into a descent step that
+    still follows the curvature's size (saddle-free Newton, Dauphin et al. 2014) instead of a
+    rejected iteration. Only the step changes: Q_u, which defines the answer, does not contain it.
     With ``box = (lower, upper)`` on the step du (the control limits minus the nominal input),
     k solves the box-constrained QP min 1/2 du^T H du + Q_u^T du and the rows of K of the
     inputs clamped at a limit are zero (Tassa, Mansard & Todorov 2014).
     """
     p = Quu.shape[0]
-    H = 0.5 * (Quu + Quu.T) + mu * jnp.eye(p)
+    w, Q = jnp.linalg.eigh(_sym(Quu))
+    exact_pd = jnp.min(w) + mu > 0
+    w = jnp.maximum(jnp.abs(w), 1e-12 * (1.0 + jnp.max(jnp.abs(w))))
+    H = jnp.where(exact_pd, _sym(Quu), (Q * w) @ Q.T) + mu * jnp.eye(p)
     rhs = jnp.concatenate([Qu[:, None], Qux], axis=1)
     X, ok = cholesky_solve(H, rhs)
     if box is None:
-        return -X[:, 0], -X[:, 1:], ok
+        return -X[:, 0], -X[:, 1:], ok, exact_pd
     k_free = -X[:, 0]
     inside = jnp.all((k_free > box[0]) & (k_free < box[1]))
     k, free = box_qp(H, Qu, box[0], box[1], k_free)
     Hf = jnp.where(free[:, None] & free[None, :], H, jnp.eye(p))
     Kf, _ = cholesky_solve(Hf, jnp.where(free[:, None], Qux, 0.0))
     # Where no limit binds, the unconstrained gains are the QP's solution: return them exactly.
-    return jnp.where(inside, k_free, k), jnp.where(inside, -X[:, 1:], -Kf), ok
+    return jnp.where(inside, k_free, k), jnp.where(inside, -X[:, 1:], -Kf), ok, exact_pd
 
 
 BOX_QP_ITERATIONS = 20
@@ -310,23 +320,23 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noi
         Qx = lx + A.T @ vx + nz["S"]
         Qu = lu + B.T @ vx + nz["U"]
         Qxx, Quu, Qux = second_order_part(Vxx, A, B, nz, lxx, luu, lux)
-        k, K, ok = _gains(Quu, Qu, Qux, mu, _box(problem, u))
+        k, K, ok, pd = _gains(Quu, Qu, Qux, mu, _box(problem, u))
         vx_new = Qx + K.T @ (Quu @ k) + K.T @ Qu + Qux.T @ k
         Vxx_new = value_hessian(Qxx, Quu, Qux, K)
         if V_free is not None:
             Qxx_f, Quu_f, Qux_f = second_order_part(V_free, A, B, nz, *linear)
-            _, K_f, ok_f = _gains(Quu_f, Qu, Qux_f, 0.0)
+            _, K_f, ok_f, _ = _gains(Quu_f, Qu, Qux_f, 0.0)
             V_free, ok = value_hessian(Qxx_f, Quu_f, Qux_f, K_f), ok & ok_f   # both must be PD
-        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu, _shift_needed(Quu))
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, pd, Qu, _shift_needed(Quu))
         return (vx_new, Vxx_new, V_free), out
 
     vx, Vxx = taylor.final
     hess = (taylor.mean_hessian, taylor.noise_hessian) if curved else (jnp.zeros(problem.horizon),) * 2
     start = (vx, Vxx, Vxx if free_noise_hessian else None)
-    (_, _, _), (k, K, Vn, d1, d2, ok, Qu, shift) = jax.lax.scan(step, start,
+    (_, _, _), (k, K, Vn, d1, d2, ok, pd, Qu, shift) = jax.lax.scan(step, start,
                                                                     (taylor.dyn, taylor.cost, hess, xs[:-1], us),
                                                                     reverse=True)
-    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, _first_failure_shift(ok, shift))
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, _first_failure_shift(pd, shift), jnp.all(pd))
 
 
 def structured_derivatives(problem, xs, us, noise_gain, second_order=False) -> Taylor:
@@ -404,7 +414,7 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
         Qs = v + w_step * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
         Qu = lu + vm(v[:nx], B) + nz["U"]
         C, block, Qus, Quu = second_order_part(V, Dc, B, nz, lxx, luu, lux)
-        k, K, ok = _gains(Quu, Qu, Qus, mu, _box(problem, u))
+        k, K, ok, pd = _gains(Quu, Qu, Qus, mu, _box(problem, u))
         v_new = Qs + vm(mv(Quu, k), K) + vm(Qu, K) + vm(k, Qus)
         # V_new = Q_ss + K^T Q_uu K + K^T Q_us + Q_us^T K, Q_ss = V + diag(w) + C E^T + E C^T
         # + E block E^T (E embeds the sensor coordinates). The C and block terms touch only the
@@ -413,10 +423,10 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
         V_new = _value_update(V, w_step, K, 0.5 * mm(Quu, K) + Qus, C, _sym(block))
         if V_free is not None:
             C_f, block_f, Qus_f, Quu_f = second_order_part(V_free, Dc, B, nz, *linear)
-            _, K_f, ok_f = _gains(Quu_f, Qu, Qus_f, 0.0)
+            _, K_f, ok_f, _ = _gains(Quu_f, Qu, Qus_f, 0.0)
             V_free = _value_update(V_free, w_step, K_f, 0.5 * mm(Quu_f, K_f) + Qus_f, C_f, _sym(block_f))
             ok = ok & ok_f   # both Q_uu + mu I must be positive definite, or mu is raised
-        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, Qu, _shift_needed(Quu))
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, pd, Qu, _shift_needed(Quu))
         return (v_new, V_new, V_free), out
 
     vN, VN = taylor.final
@@ -424,8 +434,8 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
             else (jnp.zeros(problem.horizon),) * 3)
     start = (vN, VN, VN if free_noise_hessian else None)
     inputs = (taylor.dyn, taylor.cost, taylor.coupling, hess, xs[:-1], us, on_steps)
-    (_, _, _), (k, K, Vn, d1, d2, ok, Qu, shift) = jax.lax.scan(step, start, inputs, reverse=True)
-    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, _first_failure_shift(ok, shift))
+    (_, _, _), (k, K, Vn, d1, d2, ok, pd, Qu, shift) = jax.lax.scan(step, start, inputs, reverse=True)
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, _first_failure_shift(pd, shift), jnp.all(pd))
 
 
 def _value_update(V, w, K, W, C, block):

@@ -30,8 +30,9 @@ class Direction(NamedTuple):
     d1: jnp.ndarray             # sum_k k^T Q_u: slope of the model along the step (< 0: descent)
     d2: jnp.ndarray             # sum_k k^T Q_uu k with the unregularized Q_uu: its curvature
     noise_hessian: jnp.ndarray  # (N, r, r) V_xx(k+1) on the rows the noise reaches
-    ok: jnp.ndarray             # every Q_uu + mu I was positive definite
-    shift: jnp.ndarray = 0.0    # when not ok: a mu that makes the latest failing step's Q_uu PD
+    ok: jnp.ndarray             # every step's system could be solved (the direction exists)
+    shift: jnp.ndarray = 0.0    # when not exact_pd: a mu that makes the latest failing step's Q_uu PD
+    exact_pd: jnp.ndarray = True  # every exact Q_uu + mu I was positive definite (a Newton step)
 
     def model(self, alpha):
         """Predicted merit change of the step alpha k: alpha (d1 + alpha d2 / 2) (Crocoddyl's dV_exp)."""
@@ -72,7 +73,8 @@ def direction(problem, xs, us, mu, noise_gain, structured: bool, second_order: b
     run = structured_backward if structured else dense_backward
     bw = run(problem, xs, us, mu, noise_gain, second_order, free_noise_hessian, taylor=taylor)
     return Direction(k=bw.k, K=bw.K, Qu=_projected(problem, us, bw.Qu), d1=bw.descent, d2=2.0 * bw.curvature,
-                     noise_hessian=bw.noise_hessian, ok=bw.ok, shift=bw.shift)
+                     noise_hessian=bw.noise_hessian, ok=bw.ok, shift=bw.shift,
+                     exact_pd=bw.exact_pd)
 
 
 def exact_direction(problem, xs, us, noise_gain, structured: bool, second_order: bool, free_noise_hessian: bool,
@@ -95,7 +97,7 @@ def exact_direction(problem, xs, us, noise_gain, structured: bool, second_order:
         return nxt, nxt, gains(nxt)
 
     blank = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(gains, 0.0))
-    cond = lambda c: ~c[2].ok & (c[1] <= mu_max)
+    cond = lambda c: ~(c[2].ok & c[2].exact_pd) & (c[1] <= mu_max)
     start = (0.0, jnp.array(-1.0), blank)
     if known is not None:
         d0, valid = known

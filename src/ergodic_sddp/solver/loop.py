@@ -105,7 +105,7 @@ def _step_direction(problem, state, settings, program):
     if not program.second_order:
         return d, jnp.array(True)
     first = state.taylor._replace(mean_hessian=None, noise_hessian=None, accumulator_hessian=None)
-    use = d.ok | ~state.gauss_newton
+    use = d.exact_pd | ~state.gauss_newton
     return jax.lax.cond(use, lambda: d, lambda: run(False, first)._replace(shift=d.shift)), use
 
 
@@ -162,7 +162,7 @@ def _iterate(problem, state, settings, program):
     step = _trial_step(problem, state, d, merit0, noise_fn, settings, program, d.ok & (d.d1 < 0))
     mu_next, delta = regularization.next_mu(state.mu, state.delta, step.moved | step.null, step.alpha,
                                             settings.mu_min, step.ratio, jnp.where(d.ok, 0.0, d.shift))
-    note = jnp.where(~d.ok, 1, jnp.where(step.null, 3, jnp.where(step.moved, 0, 2)))
+    note = jnp.where(~d.ok, 1, jnp.where(step.null, 3, jnp.where(step.moved, jnp.where(d.exact_pd, 0, 4), 2)))
     change = jnp.where(step.moved, (merit0 - step.merit) / jnp.maximum(jnp.abs(merit0), 1e-300),
                        jnp.where(step.null, 0.0, state.last_change))
     i = state.iteration
@@ -178,7 +178,7 @@ def _iterate(problem, state, settings, program):
     # a Gauss–Newton step that the model over-promised (or none passed) ends their use: the
     # neglected curvature is large here, and the regularized exact steps do better
     gauss_newton = state.gauss_newton & (named | (step.moved & (step.ratio >= regularization.POOR)))
-    exact_valid = named & d.ok & (state.mu == 0.0)
+    exact_valid = named & d.ok & d.exact_pd & (state.mu == 0.0)
     new = SolverState(xs=step.xs, us=step.us, cost=step.cost, mu=mu_next, delta=delta, gauss_newton=gauss_newton,
                       iteration=i + 1, status=_status(state, d, merit0, step, mu_next, settings),
                       last_change=change, gradient=jnp.where(d.ok, d.gradient_norm, state.gradient),
@@ -233,7 +233,7 @@ def final_policy_impl(problem, state, settings, program):
                             taylor=state.taylor, known=(state.exact, state.exact_valid))
     cost, T = nominal_terms(problem, state.xs, state.us, d.noise_hessian,
                              noise_rows(problem, program.structured, settings.noise_gain))
-    return d.K, cost, cost + T, d.ok, mu
+    return d.K, cost, cost + T, d.ok & d.exact_pd, mu
 
 
 start = jax.jit(start_impl, static_argnames=("program",))

@@ -52,8 +52,9 @@ _MESSAGES = {
                     "gradient_tolerance",
 }
 
-# why an iteration was rejected (IterationRecord.note)
-NOTES = ("", "Q_uu not positive definite", "no step size decreased the merit", "nothing to gain")
+# IterationRecord.note: why an iteration was rejected, or (the last) how an accepted step was made
+NOTES = ("", "Q_uu not positive definite", "no step size decreased the merit", "nothing to gain",
+         "Q_uu indefinite: a |Q_uu| step")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -30,4 +30,5 @@ def stationary(direction, merit, settings):
 
 def converged(direction, merit, mu, last_change, settings):
     settled = (last_change <= settings.tolerance) | nothing_to_gain(direction, merit, settings.decrease_tolerance)
-    return stationary(direction, merit, settings) & (mu <= settings.mu_min) & settled
+    # a saddle of the model (Q_u = 0 with an indefinite Q_uu) is not an answer
+    return stationary(direction, merit, settings) & direction.exact_pd & (mu <= settings.mu_min) & settled
