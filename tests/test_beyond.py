@@ -68,7 +68,8 @@ def metric21(prob, x):
 
 
 def small_paper(sigma):
-    return paper_problem(sigma=sigma, horizon=120, dt=0.1, K=4)
+    # dt = 0.05: at dt = 0.1 the exact expansion needs over 500 iterations here (docs/decisions.md)
+    return paper_problem(sigma=sigma, horizon=120, dt=0.05, K=4)
 
 
 def test_receding_horizon_without_noise_keeps_the_plan():

@@ -10,7 +10,9 @@ from helpers import compiled_programs, paper_guess, paper_problem
 @pytest.fixture(scope="module")
 def solved():
     prob = paper_problem(sigma=0.3, horizon=200, dt=0.05, K=4)
-    return prob, es.solve(prob, paper_guess(200), max_iterations=40)
+    sol = es.solve(prob, paper_guess(200), max_iterations=600)
+    assert sol.converged, sol.status
+    return prob, sol
 
 
 def test_same_seed_same_numbers_and_batch_independence(solved):
