@@ -114,6 +114,9 @@ def _check_against_serial(out: Path, serial: dict) -> None:
             continue
         ref = serial[r["point"]]
         for col in COMPARED:
+            if ref[col] is None:   # a summary over no finite rollout (every rollout diverged)
+                assert r[col] is None, col
+                continue
             assert r[col] == pytest.approx(ref[col], rel=1e-10, abs=1e-12), col
         with np.load(out / "points" / f"{r['point']}.npz") as d:
             np.testing.assert_allclose(d["x"], ref["x"], rtol=1e-10, atol=1e-12)
