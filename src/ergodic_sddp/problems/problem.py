@@ -51,6 +51,8 @@ class BlockForm:
 class _ProblemInterface:
     """Shared discrete-time interface; subclasses supply the continuous-time pieces."""
 
+    step_mask = None  # (N,) 0 on the padding steps of a re-plan problem (PaddedProblem); None: every step
+
     def noise_columns(self, x, u):
         """The discrete noise columns F(x, u) c, shape (n, m) (module docstring)."""
         return self.diffusion(x, u) * self.system.noise_factor(self.dt)

@@ -157,7 +157,7 @@ def box_qp(H, g, lower, upper, x0):
 
 def _box(problem, u):
     """Bounds on the step du at nominal input u, or None."""
-    if getattr(problem, "control_bounds", None) is None:
+    if problem.control_bounds is None:
         return None
     lo, hi = problem.control_bounds
     return lo - u, hi - u
@@ -195,7 +195,7 @@ def step_mask(problem):
     padded to a fixed length so that it reuses one compilation, receding.py), or None.
 
     A padding step is skipped: x_{k+1} = x_k, no cost, no noise (its input has no effect)."""
-    mask = getattr(problem, "step_mask", None)
+    mask = problem.step_mask
     return None if mask is None else mask > 0
 
 

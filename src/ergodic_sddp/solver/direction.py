@@ -47,7 +47,7 @@ class Direction(NamedTuple):
 def _projected(problem, us, Qu):
     """The gradient with the components that push an input at its limit further out removed: at a
     solution with binding limits those stay non-zero, so the stopping rule must not read them."""
-    if getattr(problem, "control_bounds", None) is None:
+    if problem.control_bounds is None:
         return Qu
     lo, hi = problem.control_bounds
     scale = 1e-12 * (1.0 + jnp.abs(us))

@@ -37,7 +37,15 @@ def rollout(problem, u):
 
 
 def check_controls(problem, u, functions=True):
-    """u_init checked against the problem (and, with ``functions``, the drift and diffusion shapes)."""
+    """u_init checked against the problem (and, with ``functions``, the drift and diffusion shapes).
+
+    The problem is any :class:`~ergodic_sddp.solver.problem_view.SolverProblem`; one without its
+    members is refused here with their names, not deep inside a compiled program."""
+    missing = [m for m in ("horizon", "initial_state", "control_bounds", "step_mask", "step_mean", "noise_columns",
+                           "stage_cost", "final_cost", "clip_control", "block_form") if not hasattr(problem, m)]
+    if missing:
+        raise TypeError(f"problem: a {type(problem).__name__} lacks {', '.join(missing)} "
+                        "(see ergodic_sddp.solver.problem_view.SolverProblem)")
     u = as_float_array(u, "u_init", ndim=2)
     if u.shape[0] != problem.horizon:
         raise ValueError(f"u_init: expected shape (horizon={problem.horizon}, p), got {u.shape}")
@@ -45,7 +53,7 @@ def check_controls(problem, u, functions=True):
     if p_expected is not None and u.shape[1] != p_expected:
         raise ValueError(f"u_init: expected {p_expected} control inputs per step (R is {p_expected}x{p_expected}), "
                          f"got shape {u.shape}")
-    bounds = getattr(problem, "control_bounds", None)
+    bounds = problem.control_bounds
     if bounds is not None and bounds[0].shape[0] != u.shape[1]:
         raise ValueError(f"control_bounds: have {bounds[0].shape[0]} entries but u_init has {u.shape[1]} inputs")
     x0 = problem.initial_state
@@ -94,7 +102,7 @@ def _clip_to_bounds(problem, u):
 
 def limited(problem):
     """Whether the problem has control limits (then S-DDP's noise terms read the free-gain V_xx)."""
-    return getattr(problem, "control_bounds", None) is not None
+    return problem.control_bounds is not None
 
 
 def structured_choice(problem, backward):

@@ -1,0 +1,33 @@
+"""The solver's view of a problem: the one interface every backward pass, rollout and line search reads.
+
+:class:`~ergodic_sddp.problems.problem.ControlProblem`, :class:`~ergodic_sddp.problems.problem.ErgodicProblem`
+and the padded re-plan problems of the receding horizon satisfy it; a user's own problem class
+needs exactly these members. The solver reads them and nothing else (no ``getattr`` guesses):
+an optional member is present and ``None`` when unused.
+"""
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import jax.numpy as jnp
+
+from ..problems.problem import BlockForm
+
+
+@runtime_checkable
+class SolverProblem(Protocol):
+    """Shapes: n states, p inputs, m noise columns, N steps."""
+
+    horizon: int                          # N
+    control_bounds: tuple | None          # (lower, upper), each (p,), or None: no limits
+    step_mask: jnp.ndarray | None         # (N,), 0 on padding steps of a re-plan, or None: every step happens
+
+    @property
+    def initial_state(self) -> jnp.ndarray: ...           # (n,)
+
+    def step_mean(self, x, u) -> jnp.ndarray: ...         # (n,) the mean of x_{k+1}
+    def noise_columns(self, x, u) -> jnp.ndarray: ...     # (n, m) the discrete noise columns
+    def stage_cost(self, x, u, k) -> jnp.ndarray: ...     # () l(x_k, u_k) dt
+    def final_cost(self, x) -> jnp.ndarray: ...           # () h(x_N)
+    def clip_control(self, u) -> jnp.ndarray: ...         # (p,) the input the actuator applies
+    def block_form(self) -> BlockForm | None: ...         # the accumulator structure, or None
