@@ -643,3 +643,13 @@ def test_errors_with_parts_survive_pickling():
     assert (str(back), back.name, back.why) == ("dt: must be > 0", "dt", "must be > 0")
     back = pickle.loads(pickle.dumps(store.StoreError("f.npz: damaged", "delete it")))
     assert (str(back), back.problem, back.advice) == ("f.npz: damaged; delete it", "f.npz: damaged", "delete it")
+
+
+@pytest.mark.parametrize("text", ["0,,0.1", "0,0.1,", "0;0.1"])
+def test_sigmas_with_an_empty_or_bad_item_are_refused_naming_the_flag_once(text, capsys):
+    """`--sigmas 0,,0.1` used to drop the empty item and start a real study."""
+    with pytest.raises(SystemExit) as info:
+        main(["reproduce", "--sigmas", text, "--out", "unused"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("error: --sigmas: ") and err.count("--sigmas") == 1, err

@@ -11,12 +11,16 @@ DEBUG_ENV = "ERGODIC_SDDP_DEBUG"
 
 
 def _sigmas(text: str):
+    # argparse prefixes "argument --sigmas:", so the messages do not name the flag again
+    items = [v.strip() for v in text.split(",")]
+    if not all(items):
+        raise argparse.ArgumentTypeError(f"an empty item in {text!r}: give comma-separated numbers, e.g. 0,0.3,0.6")
     try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
+        values = tuple(float(v) for v in items)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--sigmas: expected comma-separated numbers, got {text!r}")
-    if not values or any(v < 0 for v in values):
-        raise argparse.ArgumentTypeError("--sigmas: need one or more noise intensities >= 0")
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
+    if not values:
+        raise argparse.ArgumentTypeError("need one or more noise intensities >= 0")
     return values
 
 
@@ -63,6 +67,8 @@ class _Parser(argparse.ArgumentParser):
     """Usage mistakes as one line (argparse would print the whole usage first)."""
 
     def error(self, message):
+        # "argument --dt: ..." -> "--dt: ...", the form every other refusal of a flag takes
+        message = message[len("argument "):] if message.startswith("argument --") else message
         print(f"error: {message} (see `{self.prog} --help`)", file=sys.stderr)
         sys.exit(2)
 
