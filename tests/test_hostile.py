@@ -543,6 +543,9 @@ def test_a_guess_whose_rollout_overflows_is_named(tmp_path, capsys):
     assert main(["solve", str(problem), "--out", str(tmp_path / "o")]) == 2
     assert "error: solver.guess: the rollout of this initial input is not finite" in one_line_error(capsys)
     assert not (tmp_path / "o" / "summary.json").exists() and not (tmp_path / "o" / "solution.npz").exists()
+    # the folder the failed run made stays out of git like a finished one (found by a fresh-clone tryout)
+    from ergodic_sddp.apps.runs import GITIGNORE
+    assert (tmp_path / "o" / ".gitignore").read_text() == GITIGNORE
 
 
 def _drawable(tmp_path, tamper=lambda stage: None) -> Path:

@@ -144,6 +144,7 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
     source = "solver.guess" if guess is None else "--warm-start"  # where the initial input came from
     guess = loaded.initial_guess() if guess is None else guess
     with Folder.open(out, "solve", label="--out") as folder:
+        folder.adopt(mark_untracked(folder.path))   # out of git from the start, also if the solve fails
         with folder.staging() as stage:
             summary = _solve_into(stage, loaded, rollouts, seed, log, callback, (guess, source), record or {})
             folder.switch(stage)

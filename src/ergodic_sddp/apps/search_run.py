@@ -54,6 +54,7 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print) -
         decoy = spec.decoy
     explored = list(spec.problem.agent_explored[0])
     with Folder.open(out, "search", label="--out") as folder:
+        folder.adopt(mark_untracked(folder.path))   # out of git from the start, also if the search fails
         with folder.staging() as stage:
             mark_untracked(stage)  # a search folder inside a clone stays out of git, as solve's does
             if spec.path is not None:
