@@ -4,6 +4,7 @@ import logging
 import re
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import ergodic_sddp as es
@@ -55,3 +56,15 @@ def tiny_problem_file(sigma=None, dt=0.05, max_iterations=3, method=None, guess=
     return ("\n[domain]\nlengths = [10.0, 10.0]\nK = 3\n[density]\ntype = \"gaussian\"\nmean = [5.0, 5.0]\n"
             "cov = [[1.0, 0.0], [0.0, 1.0]]\n[dynamics]\nmodel = \"unicycle\"\n" + noise +
             f"[horizon]\nT = 1.0\ndt = {dt}\n[initial]\nx0 = [8.0, 8.0, 0.0, 1.57]\n[solver]\n" + solver)
+
+
+def open_loop_gradient(problem, u):
+    """dJ/du of the noise-free rollout cost, by autodiff through the rollout (independent of the solver)."""
+    def cost(v):
+        def step(x, inp):
+            uk, k = inp
+            return problem.step_mean(x, uk), problem.stage_cost(x, uk, k)
+        xN, c = jax.lax.scan(step, problem.initial_state, (v, jnp.arange(problem.horizon)))
+        return jnp.sum(c) + problem.final_cost(xN)
+    value, grad = jax.jit(jax.value_and_grad(cost))(jnp.asarray(u))
+    return np.asarray(grad), float(value)

@@ -7,7 +7,7 @@ import pytest
 
 import ergodic_sddp as es
 from ergodic_sddp.solver import driver as solver, loop
-from helpers import paper_guess, paper_problem
+from helpers import open_loop_gradient, paper_guess, paper_problem
 from test_lq import N as LQ_N, make_problem as lq_problem, p as LQ_P, rel, riccati
 
 
@@ -20,18 +20,6 @@ def test_large_initial_regularization_still_reaches_riccati():
     assert sol.result == es.Status.CONVERGED
     assert rel(sol.u, us) < 1e-8 and rel(sol.K, L) < 1e-8
     assert abs(sol.expected_cost - value) / abs(value) < 1e-8
-
-
-def open_loop_gradient(problem, u):
-    """dJ/du of the noise-free rollout cost, by autodiff through the rollout (independent of the solver)."""
-    def cost(v):
-        def step(x, inp):
-            uk, k = inp
-            return problem.step_mean(x, uk), problem.stage_cost(x, uk, k)
-        xN, c = jax.lax.scan(step, problem.initial_state, (v, jnp.arange(problem.horizon)))
-        return jnp.sum(c) + problem.final_cost(xN)
-    value, grad = jax.jit(jax.value_and_grad(cost))(jnp.asarray(u))
-    return np.asarray(grad), float(value)
 
 
 @pytest.mark.parametrize("mu_init", [0.0, 1e4])

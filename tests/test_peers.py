@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
+from helpers import open_loop_gradient
 
 jax.config.update("jax_enable_x64", True)
 
@@ -24,18 +25,6 @@ def crocoddyl_unicycle(T):
                              terminal_cost=lambda x: 0.5 * WX**2 * x @ x, x0=[-1.0, -1.0, 1.0], dt=DT, horizon=T)
 
 
-def open_loop_gradient(problem, u):
-    """dJ/du of the deterministic rollout cost by reverse-mode autodiff of the rollout itself
-    (independent of the backward recursions)."""
-    def cost(u):
-        def step(x, inp):
-            uk, k = inp
-            return problem.step_mean(x, uk), problem.stage_cost(x, uk, k)
-        xN, c = jax.lax.scan(step, problem.initial_state, (u, jnp.arange(problem.horizon)))
-        return jnp.sum(c) + problem.final_cost(xN)
-    return np.asarray(jax.grad(cost)(jnp.asarray(u)))
-
-
 @pytest.mark.parametrize("T", [20, 200])
 def test_crocoddyl_unicycle_in_crocoddyls_iterations(T):
     prob = crocoddyl_unicycle(T)
@@ -43,7 +32,7 @@ def test_crocoddyl_unicycle_in_crocoddyls_iterations(T):
     assert sol.result == es.Status.CONVERGED, sol.status
     assert sol.iterations <= CROCODDYL_ITERATIONS[T] + 2, [h.gradient for h in sol.history]
     # the optimum: the gradient of the cost itself vanishes (relative to the cost, as the stopping rule)
-    assert np.linalg.norm(open_loop_gradient(prob, sol.u)) <= 1e-5 * (1 + sol.cost)
+    assert np.linalg.norm(open_loop_gradient(prob, sol.u)[0]) <= 1e-5 * (1 + sol.cost)
     assert es.stationarity(prob, sol, method="ddp", expansion="first-order").relative <= 1e-6
 
 

@@ -115,3 +115,25 @@ def test_ctrl_c_is_one_line_and_non_zero(tmp_path, capsys, monkeypatch, argv):
     assert main(argv) == 130
     err = capsys.readouterr().err.strip()
     assert err.startswith("interrupted") and "\n" not in err
+
+
+def test_a_problem_without_the_solver_view_is_refused_by_name():
+    """The solver reads problems through solver.problem_view.SolverProblem; its member list is the Protocol's."""
+    import typing
+    from ergodic_sddp.solver.problem_view import MEMBERS, SolverProblem
+    declared = set(typing.get_type_hints(SolverProblem)) | {
+        k for k, v in vars(SolverProblem).items() if not k.startswith("_") and (callable(v) or isinstance(v, property))}
+    assert declared == set(MEMBERS)
+
+    class Partial:   # a user's problem class that forgot two members
+        def __init__(self, problem):
+            self._p = problem
+
+        def __getattr__(self, name):
+            if name in ("step_mask", "clip_control"):
+                raise AttributeError(name)
+            return getattr(self._p, name)
+
+    problem = paper_problem(sigma=0.3, horizon=20, dt=0.1, K=3)
+    with pytest.raises(TypeError, match="lacks step_mask, clip_control"):
+        es.solve(Partial(problem), paper_guess(20))

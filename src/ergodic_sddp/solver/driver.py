@@ -19,6 +19,7 @@ import numpy as np
 from . import chunks, loop
 from ..core.checks import as_float_array, choice, require_float64
 from .options import SolverOptions, compile_settings
+from .problem_view import missing_members
 from .results import NOTES, IterationRecord, Solution, SolveInterrupted, Status  # noqa: F401  (re-exported)
 
 STRATEGIES = ("auto", "vmap", "loop")
@@ -41,8 +42,7 @@ def check_controls(problem, u, functions=True):
 
     The problem is any :class:`~ergodic_sddp.solver.problem_view.SolverProblem`; one without its
     members is refused here with their names, not deep inside a compiled program."""
-    missing = [m for m in ("horizon", "initial_state", "control_bounds", "step_mask", "step_mean", "noise_columns",
-                           "stage_cost", "final_cost", "clip_control", "block_form") if not hasattr(problem, m)]
+    missing = missing_members(problem)
     if missing:
         raise TypeError(f"problem: a {type(problem).__name__} lacks {', '.join(missing)} "
                         "(see ergodic_sddp.solver.problem_view.SolverProblem)")

@@ -31,3 +31,12 @@ class SolverProblem(Protocol):
     def final_cost(self, x) -> jnp.ndarray: ...           # () h(x_N)
     def clip_control(self, u) -> jnp.ndarray: ...         # (p,) the input the actuator applies
     def block_form(self) -> BlockForm | None: ...         # the accumulator structure, or None
+
+
+MEMBERS = ("horizon", "initial_state", "control_bounds", "step_mask", "step_mean", "noise_columns", "stage_cost",
+           "final_cost", "clip_control", "block_form")  # SolverProblem's members, for the check below
+
+
+def missing_members(problem) -> list:
+    """The members of :class:`SolverProblem` that ``problem`` lacks (empty when it has them all)."""
+    return [m for m in MEMBERS if not hasattr(problem, m)]
