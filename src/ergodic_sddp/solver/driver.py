@@ -120,8 +120,7 @@ def _status_text(code, state, settings, mu_final):
         return (f"converged: {gradient}, mu {float(state.mu):.1e} <= mu_min, "
                 f"relative merit change {float(state.last_change):.2e}")
     if code == Status.REGULARIZED_GAINS:
-        return (code.message + f" ({gradient}; Q_uu is not positive definite at mu = 0, "
-                f"the gains use mu = {float(mu_final):.1e})")
+        return code.message + f" ({gradient}; {_regularized(mu_final)})"
     if code == Status.STALLED:
         return code.message + f" ({float(state.gradient):.2e})"
     if code == Status.MAX_ITERATIONS:
@@ -130,6 +129,22 @@ def _status_text(code, state, settings, mu_final):
         last = NOTES[int(state.history.note[int(state.iteration) - 1])] if int(state.iteration) else ""
         return f"failed: regularization exceeded mu_max={settings.mu_max:g} ({last})"
     return code.message
+
+
+def _regularized(mu_final):
+    return f"Q_uu is not positive definite at mu = 0, the gains use mu = {float(mu_final):.1e}"
+
+
+def _final_text(code, loop_code, state, settings, mu_final):
+    """The status words of a solve whose loop ended with ``loop_code`` and whose result is ``code``."""
+    if code == Status.REGULARIZED_GAINS:
+        return _status_text(code, state, settings, mu_final)
+    text = _status_text(loop_code, state, settings, mu_final)
+    if code == Status.INDEFINITE_GAINS:
+        return code.message + f" ({text})"
+    if code == Status.NONFINITE_RESULT:
+        return f"failed: non-finite result ({text})"
+    return text + (f"; {_regularized(mu_final)}" if float(mu_final) > 0 else "")
 
 
 def _final_code(code, ok, mu_final, cost, expected, K):
@@ -156,15 +171,9 @@ def _solution(state, final, settings, method, start, interrupted=False):
         p, n = state.us.shape[1], state.xs.shape[1]
         return Solution(K=np.zeros((state.us.shape[0], p, n)), cost=float("nan"), expected_cost=float("nan"),
                         iterations=0, status=code.message, history=[], **common)
-    text = _status_text(loop_code, state, settings, mu_final)
+    text = _final_text(code, loop_code, state, settings, mu_final)
     if code == Status.INDEFINITE_GAINS:
-        text, K = code.message + f" ({text})", np.zeros_like(K)
-    elif code == Status.NONFINITE_RESULT:
-        text = f"failed: non-finite result ({text})"
-    elif code == Status.REGULARIZED_GAINS:
-        text = _status_text(code, state, settings, mu_final)
-    elif float(mu_final) > 0:
-        text += f"; Q_uu is not positive definite at mu = 0, the gains use mu = {float(mu_final):.1e}"
+        K = np.zeros_like(K)
     n = int(state.iteration)
     return Solution(K=np.asarray(K), cost=float(cost), expected_cost=float(expected), iterations=n, status=text,
                     history=loop.records(state.history, n), **common)
