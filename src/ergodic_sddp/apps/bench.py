@@ -4,7 +4,10 @@ Every timing is the median of ``--repeats`` runs in this process, with min and m
 compilation is timed separately. Parts: (1) the paper problem at sigma = 0.5, S-DDP and
 DDP to convergence; (2) structured versus dense backward pass on one iterate; (3) closed-
 loop Monte Carlo throughput; (3b) one line-search candidate versus a batch of them; (4) scaling of the iteration time in K and N with fitted
-exponents; (5) wall time of the full default ``ergodic-sddp reproduce`` (a subprocess).
+exponents; (5) wall time of the full default ``ergodic-sddp reproduce`` (a subprocess, with an
+empty and a filled compilation cache); (8) compilation in a new process, kernels per scan step
+and the arithmetic floor (bench_limits.py); (9) Crocoddyl's unicycle when Crocoddyl is installed;
+and at the end every speed target with its number, met or not.
 """
 from __future__ import annotations
 
@@ -54,15 +57,16 @@ def _time(fn, repeats):
         jax.block_until_ready(fn())
         out.append(time.perf_counter() - t)
     return _stats(out)
+# The paper problem of the benchmarks (sigma = 0.5, K = 8, N = 1000) and its initial input.
 
 
-def _problem(sigma=0.5, K=8, horizon=1000, dt=0.01):
+def bench_problem(sigma=0.5, K=8, horizon=1000, dt=0.01):
     from .study import StudyConfig, build_problem
     cfg = StudyConfig(K=K, dt=dt, duration=horizon * dt)
     return build_problem(cfg, sigma)
 
 
-def _guess(horizon):
+def bench_guess(horizon):
     u = np.zeros((horizon, 2))
     u[:, 0], u[:, 1] = 0.05, 0.1
     return u
@@ -70,18 +74,18 @@ def _guess(horizon):
 
 def bench_solves(repeats, log):
     from ..solver import driver as solver
-    prob = _problem()
+    prob = bench_problem()
     res = {}
-    first = solver.solve(prob, _guess(prob.horizon), max_iterations=1).solve_seconds
-    res["compile_seconds"] = first - solver.solve(prob, _guess(prob.horizon), max_iterations=1).solve_seconds
+    first = solver.solve(prob, bench_guess(prob.horizon), max_iterations=1).solve_seconds
+    res["compile_seconds"] = first - solver.solve(prob, bench_guess(prob.horizon), max_iterations=1).solve_seconds
     for method in ("sddp", "ddp"):
         # warm the cache: max_iterations up to 1024 share one compilation (the history length), so
         # the timed solves below are not compiled again (with 2000 they were, and the compilation
         # was counted in the iteration time)
-        solver.solve(prob, _guess(prob.horizon), method=method, max_iterations=3)
+        solver.solve(prob, bench_guess(prob.horizon), method=method, max_iterations=3)
         walls, per_it, its = [], [], []
         for _ in range(repeats):
-            sol = solver.solve(prob, _guess(prob.horizon), method=method, max_iterations=1000)
+            sol = solver.solve(prob, bench_guess(prob.horizon), method=method, max_iterations=1000)
             walls.append(sol.solve_seconds)
             its.append(sol.iterations)
             per_it.append(sol.solve_seconds / max(sol.iterations, 1))
@@ -100,8 +104,8 @@ def bench_backward(repeats, log):
     import jax.numpy as jnp
     from ..solver.backward import dense_backward, structured_backward
     from ..solver.driver import rollout
-    prob = _problem()
-    u = _guess(prob.horizon)
+    prob = bench_problem()
+    u = bench_guess(prob.horizon)
     xs, _ = rollout(prob, u)
     xs, us = jnp.asarray(xs), jnp.asarray(u)
     fast = jax.jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, True))
@@ -126,8 +130,8 @@ def bench_monte_carlo(repeats, log):
     rate G(chi) - phi alone, evaluated as the loop does (one step of all rollouts at a time)."""
     from ..simulation.montecarlo import simulate
     from ..solver.driver import solve
-    prob = _problem()
-    sol = solve(prob, _guess(prob.horizon), max_iterations=5)
+    prob = bench_problem()
+    sol = solve(prob, bench_guess(prob.horizon), max_iterations=5)
     simulate(prob, sol, 1000, seed=0, store_states=False)
     times = []
     for r in range(repeats):
@@ -173,8 +177,8 @@ def bench_linesearch(repeats, log, history=None):
     from ..solver.backward import noise_rows, structured_backward
     from ..solver.linesearch import trial_rollout, trial_rollouts
     from ..solver.driver import rollout
-    prob = _problem()
-    u = _guess(prob.horizon)
+    prob = bench_problem()
+    u = bench_guess(prob.horizon)
     xs, _ = rollout(prob, u)
     xs, us = jnp.asarray(xs), jnp.asarray(u)
     bw = jax.jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, True))(prob, xs, us)
@@ -196,8 +200,8 @@ def bench_scaling(repeats, log):
     table = []
 
     def iteration_time(K, N):
-        prob = _problem(K=K, horizon=N, dt=10.0 / N)
-        return _stats([iteration_seconds(prob, _guess(N)) for _ in range(repeats)])
+        prob = bench_problem(K=K, horizon=N, dt=10.0 / N)
+        return _stats([iteration_seconds(prob, bench_guess(N)) for _ in range(repeats)])
 
     for K in (4, 8, 12, 16):
         st = iteration_time(K, 1000)
@@ -219,8 +223,8 @@ def bench_batch(log, strategies=("loop", "vmap")):
     """8 S-DDP solves of the paper problem (sigma = 0 ... 0.7): solve_many against one by one."""
     from ..solver.driver import solve, solve_many
     sigmas = [0.1 * i for i in range(8)]
-    probs = [_problem(sigma=s) for s in sigmas]
-    guesses = [_guess(probs[0].horizon)] * len(probs)
+    probs = [bench_problem(sigma=s) for s in sigmas]
+    guesses = [bench_guess(probs[0].horizon)] * len(probs)
     solve(probs[0], guesses[0], max_iterations=1)
     t = time.perf_counter()
     singles = [solve(p, g, max_iterations=1000) for p, g in zip(probs, guesses)]
@@ -266,13 +270,48 @@ def bench_receding(log):
 
 
 def bench_reproduce(log):
+    """The full default ``reproduce`` in a subprocess, twice with one new cache folder: first empty
+    (every program compiled), then filled (what a second run on the same machine waits for)."""
+    walls = []
     with tempfile.TemporaryDirectory() as tmp:
-        t = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "ergodic_sddp.apps.cli", "reproduce", "--out", os.path.join(tmp, "r"),
-                        "--no-progress"], check=True, stdout=subprocess.DEVNULL)
-        wall = time.perf_counter() - t
-    log(f"  full default reproduce: {wall:.1f} s")
-    return wall
+        env = {**os.environ, "ERGODIC_SDDP_CACHE": os.path.join(tmp, "cache")}
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        for run in ("cold", "warm"):
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "ergodic_sddp.apps.cli", "reproduce", "--out",
+                            os.path.join(tmp, run), "--no-progress"], check=True, stdout=subprocess.DEVNULL, env=env)
+            walls.append(time.perf_counter() - t)
+    log(f"  full default reproduce: {walls[0]:.1f} s with an empty compilation cache, {walls[1]:.1f} s with it filled")
+    return walls
+
+
+# (JSON key, bound, "max" or "min", what it measures): the targets of the speed work, checked at the end of a run
+TARGETS = [("reproduce_seconds", 30.0, "max", "default reproduce, empty cache"),
+           ("reproduce_warm_seconds", 20.0, "max", "default reproduce, filled cache"),
+           ("compile_seconds_cached", 1.5, "max", "paper solver's first solve in a second process"),
+           ("sddp_iteration_ms", 15.0, "max", "one S-DDP iteration of the paper problem"),
+           ("mc_rollout_steps_per_s", MC_TARGET, "min", "closed-loop Monte Carlo, 1000 x 1000"),
+           ("receding_seconds", 30.0, "max", "examples/receding_unicycle.toml"),
+           ("unicycle_ratio_T200", 5.0, "max", "per solve, ours / Crocoddyl's, T = 200"),
+           ("unicycle_ratio_T1000", 5.0, "max", "per solve, ours / Crocoddyl's, T = 1000"),
+           ("unicycle_batch_ratio_T200", 2.0, "max", "solve_many of 64 / Crocoddyl's loop, T = 200")]
+
+
+def target_lines(result) -> list[str]:
+    """One line per target: the measured number, the bound, met or not (or not measured)."""
+    lines = []
+    for key, bound, kind, what in TARGETS:
+        value = result.get(key)
+        if value is None:
+            verdict, shown = "not measured", "-"
+        else:
+            met = value <= bound if kind == "max" else value >= bound
+            verdict, shown = ("met" if met else "NOT met"), f"{value:.4g}"
+        sign = "<=" if kind == "max" else ">="
+        lines.append(f"  {key:28s} {shown:>10s}  (target {sign} {bound:g}: {verdict}; {what})")
+    if result.get("floor_ratio") is not None:
+        lines.append(f"  {'floor_ratio':28s} {result['floor_ratio']:10.3g}  (reported: sddp_iteration_ms / floor_ms)")
+    return lines
 
 
 def main(args) -> int:
@@ -302,7 +341,19 @@ def main(args) -> int:
     batch = bench_batch(log)
     log("7. receding horizon example")
     receding = bench_receding(log)
-    reproduce = None
+    log("8. compilation in a new process; kernels per scan step; the arithmetic floor")
+    from .bench_limits import compile_in_new_process, kernels_and_floor
+    limits = {**compile_in_new_process(log),
+              **kernels_and_floor(log, bench_problem, bench_guess, solves["sddp"]["iteration_ms"]["median"], args.repeats)}
+    peers = {}
+    from .peers import crocoddyl_available
+    if crocoddyl_available():
+        log("9. Crocoddyl's unicycle, DDP, both solvers in this process")
+        from .peers import bench_peers
+        peers = bench_peers(args.repeats, log)
+    else:
+        log("9. Crocoddyl's unicycle: skipped (install the extra 'peers' to compare)")
+    reproduce = [None, None]
     if not args.skip_reproduce:
         log("5. full default reproduce (subprocess, compilation included)")
         reproduce = bench_reproduce(log)
@@ -315,9 +366,13 @@ def main(args) -> int:
               "compile_seconds": solves["compile_seconds"], "structured_speedup": bw["ratio"],
               "gain_rel_diff": bw["gain_rel_diff"], "mc_rollout_steps_per_s": mc["rollout_steps_per_s"],
               "mc_best_rollout_steps_per_s": mc["best_rollout_steps_per_s"],
-              "reproduce_seconds": reproduce, "batch_speedup": batch["speedup"],
+              "reproduce_seconds": reproduce[0], "reproduce_warm_seconds": reproduce[1], **limits, **peers,
+              "batch_speedup": batch["speedup"],
               "batch_speedup_vmap": batch.get("vmap", {}).get("speedup"), "receding_seconds": receding,
               "scaling": sc, "linesearch": ls, "details": {"solves": solves, "backward": bw, "mc": mc, "batch": batch}}
+    log("targets (this run):")
+    for line in target_lines(result):
+        log(line)
     if args.json:
         from ..io.store import write_text
         write_text(args.json, json.dumps(result, indent=2))  # atomic: never half a file, never through a link

@@ -95,12 +95,19 @@ def _gains(Quu, Qu, Qux, mu, box=None):
     inputs clamped at a limit are zero (Tassa, Mansard & Todorov 2014).
     """
     p = Quu.shape[0]
-    w, Q = jnp.linalg.eigh(_sym(Quu))
-    exact_pd = jnp.min(w) + mu > 0
-    w = jnp.maximum(jnp.abs(w), 1e-12 * (1.0 + jnp.max(jnp.abs(w))))
-    H = jnp.where(exact_pd, _sym(Quu), (Q * w) @ Q.T) + mu * jnp.eye(p)
     rhs = jnp.concatenate([Qu[:, None], Qux], axis=1)
-    X, ok = cholesky_solve(H, rhs)
+    H_exact = _sym(Quu) + mu * jnp.eye(p)
+    X_exact, exact_pd = cholesky_solve(H_exact, rhs)
+
+    def saddle_free():
+        # An eigendecomposition per step costs more than the whole Cholesky solve, and it is
+        # needed only where the exact system is indefinite: a branch, not a select.
+        w, Q = jnp.linalg.eigh(_sym(Quu))
+        w = jnp.maximum(jnp.abs(w), 1e-12 * (1.0 + jnp.max(jnp.abs(w))))
+        H = (Q * w) @ Q.T + mu * jnp.eye(p)
+        return (H, *cholesky_solve(H, rhs))
+
+    H, X, ok = jax.lax.cond(exact_pd, lambda: (H_exact, X_exact, exact_pd), saddle_free)
     if box is None:
         return -X[:, 0], -X[:, 1:], ok, exact_pd
     k_free = -X[:, 0]

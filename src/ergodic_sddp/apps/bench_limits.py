@@ -1,0 +1,152 @@
+"""How far from the machine's limits: compilation in a new process, kernels per scan step, and
+the arithmetic floor of one S-DDP iteration (parts of ``ergodic-sddp bench``).
+
+- **Compilation in a new process.** JAX's persistent cache skips XLA's compilation but not
+  JAX's tracing and lowering, so the time a second process spends before its first iteration is
+  what a user of the command line waits for. Measured in two fresh subprocesses sharing one
+  empty cache folder: the first fills it, the second reads it.
+- **Kernels per scan step.** XLA on the CPU runs each instruction left after fusion in a
+  ``while`` body as its own kernel, once per step, and the steps run one after the other: the
+  count in the backward and forward bodies is the per-step overhead to cut.
+- **The floor.** The floating-point operations of one iteration (XLA's cost analysis of one
+  step of the backward pass and of the closed-loop rollout, times the horizon) divided by the
+  rate this machine reaches on large batched matrix products, measured in the same run. The
+  ratio ``sddp_iteration_ms / floor_ms`` says how much of an iteration is arithmetic.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+# The child of compile_in_new_process: build the paper problem, time its first solve of one
+# iteration (tracing, lowering, compilation or cache reads, the run) and print it as JSON.
+_FIRST_SOLVE = """
+import json, time
+t0 = time.perf_counter()
+import ergodic_sddp as es
+from ergodic_sddp.apps.bench import bench_guess, bench_problem
+es.enable_compile_cache()
+prob = bench_problem()
+t1 = time.perf_counter()
+es.solve(prob, bench_guess(prob.horizon), max_iterations=1)
+t2 = time.perf_counter()
+print(json.dumps({"import_build_seconds": t1 - t0, "first_solve_seconds": t2 - t1}))
+"""
+
+
+def compile_in_new_process(log) -> dict:
+    """First solve (1 iteration) of the paper problem in a new process: empty cache, then filled."""
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "ERGODIC_SDDP_CACHE": cache}
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        runs = []
+        for _ in range(2):
+            out = subprocess.run([sys.executable, "-c", _FIRST_SOLVE], env=env, check=True,
+                                 capture_output=True, text=True).stdout
+            runs.append(json.loads(out.strip().splitlines()[-1]))
+    cold, warm = runs[0]["first_solve_seconds"], runs[1]["first_solve_seconds"]
+    log(f"  first solve in a new process: {cold:.2f} s with an empty cache, {warm:.2f} s with it filled "
+        f"(import and problem building {runs[1]['import_build_seconds']:.2f} s besides)")
+    return {"compile_seconds_new_process": cold, "compile_seconds_cached": warm,
+            "import_build_seconds": runs[1]["import_build_seconds"]}
+
+
+def _body_kernels(hlo_text: str) -> list[int]:
+    """Instructions that run as kernels in each ``while`` body of optimized HLO text (free ones
+    excluded: parameters, constants, tuples, tuple reads, bitcasts)."""
+    bodies = set()
+    for line in hlo_text.splitlines():
+        if " while(" in line and "body=" in line:
+            bodies.add(line.split("body=")[1].split(",")[0].split(")")[0].strip().lstrip("%"))
+    free = ("parameter(", "constant(", "tuple(", "get-tuple-element(", "bitcast(")
+    counts, current, n = [], None, 0
+    for line in hlo_text.splitlines():
+        head = line.strip()
+        if current is None:
+            name = head.split(" ")[0].lstrip("%")
+            if head.endswith("{") and name in bodies:
+                current, n = name, 0
+        elif head == "}":
+            counts.append(n)
+            current = None
+        elif "=" in head and not any(f in head for f in free):
+            n += 1
+    return counts
+
+
+def _compiled(fn, *args):
+    import jax
+    return jax.jit(fn).lower(*args).compile()
+
+
+def _flops(compiled) -> float:
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float(cost.get("flops", 0.0))
+
+
+def _passes(prob, xs, us):
+    """The backward pass (S-DDP, second-order, W recursion) and one closed-loop trial rollout."""
+    import jax.numpy as jnp
+    from ..solver.backward import noise_rows, structured_backward
+    from ..solver.linesearch import trial_rollout
+    backward = lambda p, x, v: structured_backward(p, x, v, 1e-6, 1.0, True, True)
+    bw = backward(prob, xs, us)
+    noise_fn = noise_rows(prob, True, 1.0)
+    forward = lambda p, x, v: trial_rollout(p, x, v, bw.k, bw.K, bw.noise_hessian, jnp.asarray(1.0), noise_fn).merit
+    return backward, forward
+
+
+def kernels_and_floor(log, bench_problem, bench_guess, sddp_iteration_ms=None, repeats=5) -> dict:
+    """Kernels per step of the two scans and the arithmetic floor of one iteration of the problem
+    ``bench_problem(horizon=...)`` from the input ``bench_guess(horizon)``."""
+    import jax.numpy as jnp
+    from ..solver.driver import rollout
+
+    def along(prob):
+        u = bench_guess(prob.horizon)
+        xs, _ = rollout(prob, u)
+        return jnp.asarray(xs), jnp.asarray(u)
+
+    prob = bench_problem()
+    xs, us = along(prob)
+    backward, forward = _passes(prob, xs, us)
+    kernels = {"backward": _body_kernels(_compiled(backward, prob, xs, us).as_text()),
+               "forward": _body_kernels(_compiled(forward, prob, xs, us).as_text())}
+    # one step (a horizon of 1 has no loop left) times the horizon: cost analysis counts a loop body once
+    one = bench_problem(horizon=1)
+    xs1, us1 = along(one)
+    b1, f1 = _passes(one, xs1, us1)
+    flops = prob.horizon * (_flops(_compiled(b1, one, xs1, us1)) + _flops(_compiled(f1, one, xs1, us1)))
+    rate = matmul_rate(repeats)
+    floor_ms = flops / rate * 1e3
+    res = {"backward_kernels_per_step": max(kernels["backward"], default=0),
+           "forward_kernels_per_step": max(kernels["forward"], default=0),
+           "sddp_iteration_flops": flops, "matmul_flops_per_s": rate, "floor_ms": floor_ms}
+    line = (f"  kernels per step: backward {res['backward_kernels_per_step']}, forward "
+            f"{res['forward_kernels_per_step']}; one S-DDP iteration {flops / 1e6:.0f} Mflop, at the "
+            f"{rate / 1e9:.1f} Gflop/s of large batched products {floor_ms:.2f} ms")
+    if sddp_iteration_ms:
+        res["floor_ratio"] = sddp_iteration_ms / floor_ms
+        line += f"; measured {sddp_iteration_ms:.1f} ms = {res['floor_ratio']:.1f}x the floor"
+    log(line)
+    return res
+
+
+def matmul_rate(repeats=5, batch=8, size=384) -> float:
+    """Flop/s of float64 batched (batch, size, size) products on this device (best of repeats)."""
+    import jax
+    import jax.numpy as jnp
+    a = jax.random.normal(jax.random.PRNGKey(0), (batch, size, size), dtype=jnp.float64)
+    f = jax.jit(lambda m: m @ m)
+    jax.block_until_ready(f(a))
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(f(a))
+        best = min(best, time.perf_counter() - t)
+    return 2.0 * batch * size ** 3 / best

@@ -1,0 +1,61 @@
+"""The speed benchmark's own arithmetic: the kernel count read from optimized HLO text, and the
+targets' verdicts (a bound is met, missed or not measured)."""
+import jax
+import jax.numpy as jnp
+
+from ergodic_sddp.apps.bench import TARGETS, target_lines
+from ergodic_sddp.apps.bench_limits import _body_kernels
+
+HLO = """
+HloModule m
+
+%body.7 (p: (s64[], f64[3])) -> (s64[], f64[3]) {
+  %p = (s64[], f64[3]) parameter(0)
+  %i = s64[] get-tuple-element(%p), index=0
+  %x = f64[3] get-tuple-element(%p), index=1
+  %one = s64[] constant(1)
+  %next = s64[] add(%i, %one)
+  %f = f64[3] fusion(%x), kind=kLoop, calls=%fused
+  %c = f64[3] custom-call(%f), custom_call_target="lapack"
+  ROOT %t = (s64[], f64[3]) tuple(%next, %c)
+}
+
+%cond.8 (p: (s64[], f64[3])) -> pred[] {
+  %p = (s64[], f64[3]) parameter(0)
+  %i = s64[] get-tuple-element(%p), index=0
+  %n = s64[] constant(5)
+  ROOT %lt = pred[] compare(%i, %n), direction=LT
+}
+
+ENTRY %main (a: f64[3]) -> f64[3] {
+  %a = f64[3] parameter(0)
+  %w = (s64[], f64[3]) while(%t0), condition=%cond.8, body=%body.7
+}
+"""
+
+
+def test_kernels_are_counted_in_loop_bodies_only():
+    # add, fusion and custom-call run per step; parameter, constants, tuples and tuple reads are
+    # free, and the loop condition is not a body
+    assert _body_kernels(HLO) == [3]
+
+
+def test_a_real_scan_body_counts_more_kernels_when_it_has_more_unfusable_work():
+    def scan_of(body):
+        f = lambda x, m: jax.lax.scan(lambda c, _: (body(c, m), None), x, None, length=10)[0]
+        return _body_kernels(jax.jit(f).lower(jnp.ones(4), jnp.eye(4)).compile().as_text())
+    light = scan_of(lambda c, m: c * 2.0 + 1.0)
+    heavy = scan_of(lambda c, m: jnp.linalg.solve(m + jnp.outer(c, c), jnp.sin(m @ c)) @ m)
+    # (the solve brings a loop of its own, a second body: the loop of the scan is the larger)
+    assert len(light) == 1 and len(heavy) == 2 and max(heavy) > light[0] >= 1
+
+
+def test_targets_report_met_missed_and_unmeasured():
+    result = {"reproduce_seconds": 29.0, "reproduce_warm_seconds": 25.0, "mc_rollout_steps_per_s": 6e6,
+              "floor_ratio": 3.0}
+    lines = {line.split()[0]: line for line in target_lines(result)}
+    assert "met;" in lines["reproduce_seconds"] and "NOT" not in lines["reproduce_seconds"]
+    assert "NOT met" in lines["reproduce_warm_seconds"]
+    assert "met;" in lines["mc_rollout_steps_per_s"] and "NOT" not in lines["mc_rollout_steps_per_s"]
+    assert "not measured" in lines["sddp_iteration_ms"]
+    assert "floor_ratio" in lines and len(lines) == len(TARGETS) + 1
