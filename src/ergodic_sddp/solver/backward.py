@@ -64,21 +64,7 @@ class BackwardResult(NamedTuple):
     curvature: jnp.ndarray  # sum_k 1/2 k^T Q_uu k
     ok: jnp.ndarray         # True when every step's system (|Q_uu| + mu I) could be solved
     Qu: jnp.ndarray         # (N, p) Q_u, the gradient of the expansion in u (mu enters only through V_x)
-    shift: jnp.ndarray = 0.0  # when not exact_pd: a mu that makes the first failing Q_uu (latest step) PD
     exact_pd: jnp.ndarray = True  # every exact Q_uu + mu I was positive definite (a Newton step)
-
-
-def _shift_needed(Quu):
-    """A mu with Q_uu + mu I positive definite: Gershgorin's bound on the smallest eigenvalue."""
-    off = jnp.sum(jnp.abs(Quu), axis=1) - jnp.abs(jnp.diag(Quu))
-    return jnp.maximum(0.0, jnp.max(off - jnp.diag(Quu)))
-
-
-def _first_failure_shift(ok, shift):
-    """The shift of the latest failing step: the backward pass meets it first, and the steps before
-    it read a value model that is already meaningless."""
-    latest = ok.shape[0] - 1 - jnp.argmax(~ok[::-1])
-    return jnp.where(jnp.all(ok), 0.0, shift[latest])
 
 
 def _gains(Quu, Qu, Qux, mu, box=None):
@@ -334,16 +320,16 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noi
             Qxx_f, Quu_f, Qux_f = second_order_part(V_free, A, B, nz, *linear)
             _, K_f, ok_f, _ = _gains(Quu_f, Qu, Qux_f, 0.0)
             V_free, ok = value_hessian(Qxx_f, Quu_f, Qux_f, K_f), ok & ok_f   # both must be PD
-        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, pd, Qu, _shift_needed(Quu))
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, pd, Qu)
         return (vx_new, Vxx_new, V_free), out
 
     vx, Vxx = taylor.final
     hess = (taylor.mean_hessian, taylor.noise_hessian) if curved else (jnp.zeros(problem.horizon),) * 2
     start = (vx, Vxx, Vxx if free_noise_hessian else None)
-    (_, _, _), (k, K, Vn, d1, d2, ok, pd, Qu, shift) = jax.lax.scan(step, start,
+    (_, _, _), (k, K, Vn, d1, d2, ok, pd, Qu) = jax.lax.scan(step, start,
                                                                     (taylor.dyn, taylor.cost, hess, xs[:-1], us),
                                                                     reverse=True)
-    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, _first_failure_shift(pd, shift), jnp.all(pd))
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, jnp.all(pd))
 
 
 def structured_derivatives(problem, xs, us, noise_gain, second_order=False) -> Taylor:
@@ -433,7 +419,7 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
             _, K_f, ok_f, _ = _gains(Quu_f, Qu, Qus_f, 0.0)
             V_free = _value_update(V_free, w_step, K_f, 0.5 * mm(Quu_f, K_f) + Qus_f, C_f, _sym(block_f))
             ok = ok & ok_f   # both Q_uu + mu I must be positive definite, or mu is raised
-        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, pd, Qu, _shift_needed(Quu))
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, pd, Qu)
         return (v_new, V_new, V_free), out
 
     vN, VN = taylor.final
@@ -441,8 +427,8 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
             else (jnp.zeros(problem.horizon),) * 3)
     start = (vN, VN, VN if free_noise_hessian else None)
     inputs = (taylor.dyn, taylor.cost, taylor.coupling, hess, xs[:-1], us, on_steps)
-    (_, _, _), (k, K, Vn, d1, d2, ok, pd, Qu, shift) = jax.lax.scan(step, start, inputs, reverse=True)
-    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, _first_failure_shift(pd, shift), jnp.all(pd))
+    (_, _, _), (k, K, Vn, d1, d2, ok, pd, Qu) = jax.lax.scan(step, start, inputs, reverse=True)
+    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, jnp.all(pd))
 
 
 def _value_update(V, w, K, W, C, block):

@@ -31,7 +31,6 @@ class Direction(NamedTuple):
     d2: jnp.ndarray             # sum_k k^T Q_uu k with the unregularized Q_uu: its curvature
     noise_hessian: jnp.ndarray  # (N, r, r) V_xx(k+1) on the rows the noise reaches
     ok: jnp.ndarray             # every step's system could be solved (the direction exists)
-    shift: jnp.ndarray = 0.0    # when not exact_pd: a mu that makes the latest failing step's Q_uu PD
     exact_pd: jnp.ndarray = True  # every exact Q_uu + mu I was positive definite (a Newton step)
 
     def model(self, alpha):
@@ -73,7 +72,7 @@ def direction(problem, xs, us, mu, noise_gain, structured: bool, second_order: b
     run = structured_backward if structured else dense_backward
     bw = run(problem, xs, us, mu, noise_gain, second_order, free_noise_hessian, taylor=taylor)
     return Direction(k=bw.k, K=bw.K, Qu=_projected(problem, us, bw.Qu), d1=bw.descent, d2=2.0 * bw.curvature,
-                     noise_hessian=bw.noise_hessian, ok=bw.ok, shift=bw.shift,
+                     noise_hessian=bw.noise_hessian, ok=bw.ok,
                      exact_pd=bw.exact_pd)
 
 

@@ -106,7 +106,7 @@ def _step_direction(problem, state, settings, program):
         return d, jnp.array(True)
     first = state.taylor._replace(mean_hessian=None, noise_hessian=None, accumulator_hessian=None)
     use = d.exact_pd | ~state.gauss_newton
-    return jax.lax.cond(use, lambda: d, lambda: run(False, first)._replace(shift=d.shift)), use
+    return jax.lax.cond(use, lambda: d, lambda: run(False, first)), use
 
 
 def _search_or_skip(problem, state, d, merit0, noise_fn, settings, program, usable):
@@ -161,7 +161,7 @@ def _iterate(problem, state, settings, program):
     done = named & stopping.converged(d, merit0, state.mu, state.last_change, settings)
     step = _trial_step(problem, state, d, merit0, noise_fn, settings, program, d.ok & (d.d1 < 0))
     mu_next, delta = regularization.next_mu(state.mu, state.delta, step.moved | step.null, step.alpha,
-                                            settings.mu_min, step.ratio, jnp.where(d.ok, 0.0, d.shift))
+                                            settings.mu_min, step.ratio)
     note = jnp.where(~d.ok, 1, jnp.where(step.null, 3, jnp.where(step.moved, jnp.where(d.exact_pd, 0, 4), 2)))
     change = jnp.where(step.moved, (merit0 - step.merit) / jnp.maximum(jnp.abs(merit0), 1e-300),
                        jnp.where(step.null, 0.0, state.last_change))

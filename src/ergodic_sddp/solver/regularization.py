@@ -32,12 +32,11 @@ POOR = 0.1          # rho below: the model over-promised by 10x
 GOOD = 0.5          # rho above (with a long step): the model is trusted
 
 
-def raise_mu(mu, delta, mu_min, shift=0.0):
-    """(mu, delta) after a failure: delta <- max(GROWTH, GROWTH delta), mu <- max(mu_min, mu delta,
-    shift): a run of failures raises mu ever faster, and ``shift`` (a mu that makes the failing
-    Q_uu positive definite, from the backward pass) skips the raises that could not succeed."""
+def raise_mu(mu, delta, mu_min):
+    """(mu, delta) after a failure: delta <- max(GROWTH, GROWTH delta), mu <- max(mu_min, mu delta):
+    a run of failures raises mu ever faster."""
     delta = jnp.maximum(GROWTH, GROWTH * delta)
-    return jnp.maximum(jnp.maximum(mu_min, mu * delta), shift), delta
+    return jnp.maximum(mu_min, mu * delta), delta
 
 
 def lower_mu(mu, delta, mu_min):
@@ -56,15 +55,15 @@ def decrease_ratio(actual, predicted, scale):
     return jnp.where(tiny, 1.0, actual / jnp.where(tiny, 1.0, predicted))
 
 
-def next_mu(mu, delta, accepted, step, mu_min, ratio=1.0, shift=0.0):
+def next_mu(mu, delta, accepted, step, mu_min, ratio=1.0):
     """(mu, delta) for the next iteration after an iteration that ran with ``mu``.
 
     ``accepted``: a step was taken (or there was nothing to gain, ``step`` = 1 then);
-    ``step``: its length alpha (ignored when not accepted); ``ratio``: rho of the step;
-    ``shift``: a mu that makes the failing Q_uu positive definite (0 when it was).
+    ``step``: its length alpha (ignored when not accepted); ``ratio``: rho of the step. An
+    indefinite Q_uu needs no jump in mu: the step then uses |Q_uu| (backward._gains).
     """
     short = ~accepted | (step < SHORT_STEP) | ((ratio < POOR) & (step < 1.0))
     long = accepted & (step >= LONG_STEP) & (ratio >= GOOD)
-    up, down = raise_mu(mu, delta, mu_min, shift), lower_mu(mu, delta, mu_min)
+    up, down = raise_mu(mu, delta, mu_min), lower_mu(mu, delta, mu_min)
     pick = lambda i: jnp.where(short, up[i], jnp.where(long, down[i], (mu, delta)[i]))
     return pick(0), pick(1)
