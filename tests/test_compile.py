@@ -170,3 +170,22 @@ def test_slow_iterations_are_announced(monkeypatch, capsys):
     monkeypatch.setattr(chunks, "SLOW_ITERATION", 0.0)
     es.solve(paper_problem(sigma=0.3, horizon=37, dt=0.1, K=3), paper_guess(37), max_iterations=3)
     assert "solve: one iteration takes about" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("structured", [True, False])
+@pytest.mark.parametrize("second_order", [True, False])
+@pytest.mark.parametrize("noise_gain", [1.0, 0.0])
+def test_the_start_placeholder_has_the_shapes_of_a_real_pass(structured, second_order, noise_gain):
+    """The start state's direction is built from shapes instead of tracing a pass: it must match
+    what the pass returns in every variant, or the loop's state changes type and recompiles."""
+    import jax
+    import jax.numpy as jnp
+    from ergodic_sddp.solver.direction import blank_direction, derivatives, direction
+    problem = paper_problem(sigma=0.3, horizon=6, dt=0.1, K=2)
+    us = jnp.asarray(paper_guess(6))
+    xs = jnp.asarray(es.rollout(problem, us)[0])
+    taylor = derivatives(problem, xs, us, noise_gain, structured, second_order)
+    real = jax.eval_shape(lambda: direction(problem, xs, us, 0.0, noise_gain, structured, second_order,
+                                            noise_gain > 0, taylor=taylor))
+    blank = blank_direction(xs, us, taylor)
+    assert [(a.shape, a.dtype) for a in blank] == [(a.shape, a.dtype) for a in real]

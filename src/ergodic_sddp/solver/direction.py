@@ -18,7 +18,7 @@ from .backward import (Taylor, dense_backward, dense_derivatives, noise_rows, st
                        structured_derivatives)
 from .regularization import FACTOR
 
-__all__ = ["Direction", "Taylor", "derivatives", "direction", "exact_direction", "noise_rows", "step_mask"]
+__all__ = ["Direction", "Taylor", "blank_direction", "derivatives", "direction", "exact_direction", "noise_rows", "step_mask"]
 
 
 
@@ -74,6 +74,18 @@ def direction(problem, xs, us, mu, noise_gain, structured: bool, second_order: b
     return Direction(k=bw.k, K=bw.K, Qu=_projected(problem, us, bw.Qu), d1=bw.descent, d2=2.0 * bw.curvature,
                      noise_hessian=bw.noise_hessian, ok=bw.ok,
                      exact_pd=bw.exact_pd)
+
+
+def blank_direction(xs, us, taylor: Taylor) -> Direction:
+    """Zeros in the shapes and types :func:`direction` returns along (xs, us): the placeholder of
+    the solver's state before its first pass. Built from the shapes, because asking JAX for them
+    (``eval_shape``) traces a whole backward pass, about a tenth of a new process's first solve.
+    K acts on the full state (n); V_xx(k+1) lives on the rows of the derivatives' A (the sensor
+    coordinates in the structured pass, all n in the dense one)."""
+    (N, p), n, r = us.shape, xs.shape[1], taylor.dyn[0].shape[1]
+    zero, no = jnp.zeros((), xs.dtype), jnp.zeros((), bool)
+    return Direction(k=jnp.zeros((N, p), us.dtype), K=jnp.zeros((N, p, n), xs.dtype), Qu=jnp.zeros((N, p), us.dtype),
+                     d1=zero, d2=zero, noise_hessian=jnp.zeros((N, r, r), xs.dtype), ok=no, exact_pd=no)
 
 
 def exact_direction(problem, xs, us, noise_gain, structured: bool, second_order: bool, free_noise_hessian: bool,

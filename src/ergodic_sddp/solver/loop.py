@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from . import linesearch, regularization, stopping
-from .direction import Direction, Taylor, derivatives, direction, exact_direction, noise_rows
+from .direction import Direction, Taylor, blank_direction, derivatives, direction, exact_direction, noise_rows
 from .linesearch import steps_on
 from .results import NOTES, IterationRecord, Status
 
@@ -203,9 +203,7 @@ def start_impl(problem, us, settings, program):
     status = jnp.where(~finite, int(Status.NONFINITE_START),
                        jnp.where(settings.max_iterations <= 0, int(Status.MAX_ITERATIONS), int(Status.RUNNING)))
     taylor = derivatives(problem, xs, us, settings.noise_gain, program.structured, program.second_order)
-    probe = lambda: direction(problem, xs, us, 0.0, settings.noise_gain, program.structured, program.second_order,
-                              program.free_noise_hessian, taylor=taylor)
-    blank = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(probe))
+    blank = blank_direction(xs, us, taylor)
     state = SolverState(xs=xs, us=us, cost=cost, mu=settings.mu_init, delta=1.0, gauss_newton=True, iteration=0,
                         status=status, last_change=jnp.inf, gradient=jnp.nan, history=history, taylor=taylor,
                         exact=blank, exact_valid=False)
