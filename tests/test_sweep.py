@@ -88,9 +88,7 @@ def serial(files):
         if p.values["noise.sigma"] > 0.5:
             continue
         loaded = problem_file.parse(p.raw, files.parent)
-        s = loaded.solver
-        sol = es.solve(loaded.problem, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
-                       tolerance=s.tolerance, expansion=s.expansion)
+        sol = es.solve(loaded.problem, loaded.initial_guess(), method=loaded.method, options=loaded.options)
         mc = es.simulate(loaded.problem, sol, p.rollouts, seed=p.seed)
         ergodic, cost = mc.summary(mc.ergodic_cost), mc.summary(mc.cost)
         ref[p.key] = {"converged": sol.converged, "iterations": sol.iterations,

@@ -256,9 +256,9 @@ def bench_receding(log):
     from ..solver.driver import solve
     loaded = load(example)
     prob = loaded.problem
-    sol = solve(prob, loaded.initial_guess(), method=loaded.solver.method, max_iterations=loaded.solver.max_iterations)
+    sol = solve(prob, loaded.initial_guess(), method=loaded.method, max_iterations=loaded.options.max_iterations)
     t = time.perf_counter()
-    _, info = receding_horizon(prob, sol, loaded.receding["replan_every"], 20, seed=0, method=loaded.solver.method,
+    _, info = receding_horizon(prob, sol, loaded.receding["replan_every"], 20, seed=0, method=loaded.method,
                                max_iterations=loaded.receding.get("max_iterations", 30))
     wall = time.perf_counter() - t
     log(f"  20 rollouts, {info['replans']} re-plans: {wall:.1f} s (compilation included)")

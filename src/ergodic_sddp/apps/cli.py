@@ -198,7 +198,7 @@ def _user_command(args) -> int:
             # the bar only on a terminal: in a log or a pipe it would bury the one-line messages
             bar = not args.no_progress and sys.stderr.isatty()
             mode = "lines" if args.verbose else ("bar" if bar else "off")
-            with SolveProgress(loaded.solver.max_iterations, loaded.solver.method, mode) as progress:
+            with SolveProgress(loaded.options.max_iterations, loaded.method, mode) as progress:
                 summary = runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed,
                                                   callback=progress, guess=guess, record=record)
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate

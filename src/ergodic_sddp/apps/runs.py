@@ -170,11 +170,10 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
     mark_untracked(stage)
     if loaded.path is not None:
         copy_file(loaded.path, stage / "problem.toml")
-    prob, s = loaded.problem, loaded.solver
+    prob, method = loaded.problem, loaded.method
     t = time.perf_counter()
     try:
-        sol = solve(prob, guess, method=s.method, max_iterations=s.max_iterations,
-                    tolerance=s.tolerance, expansion=s.expansion, callback=callback)
+        sol = solve(prob, guess, method=method, options=loaded.options, callback=callback)
     except SolveInterrupted as exc:  # Ctrl-C: the best iterate so far becomes the (partial) result
         sol = exc.solution
         rollouts = 0  # no Monte Carlo of a partial solution
@@ -182,15 +181,15 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
     wall = time.perf_counter() - t
     times = np.arange(prob.horizon + 1) * prob.dt
     sol.save(stage / "solution.npz", t=times)  # every field of the Solution, plus the time grid
-    _write_figure_data(stage, loaded, s.method)
-    summary = {**record, "method": s.method, "cost": sol.cost, "expected_cost": sol.expected_cost,
+    _write_figure_data(stage, loaded, method)
+    summary = {**record, "method": method, "cost": sol.cost, "expected_cost": sol.expected_cost,
                "ergodic_cost": prob.ergodic_cost_along(sol.x), "ergodic_metric": prob.ergodic_metric_along(sol.x),
                "iterations": sol.iterations, "converged": sol.converged,
                "status": sol.status, "solve_seconds": wall,
                "history": [{"iteration": r.iteration, "cost": r.cost, "merit": r.merit, "step": r.step,
                             "regularization": r.regularization, "accepted": r.accepted, "note": r.note}
                            for r in sol.history]}
-    log(f"{s.method}: {sol.iterations} iterations in {wall:.1f} s, cost {sol.cost:.5g}, "
+    log(f"{method}: {sol.iterations} iterations in {wall:.1f} s, cost {sol.cost:.5g}, "
         f"expected {sol.expected_cost:.5g}, ergodic cost (21) {summary['ergodic_cost']:.5g}, "
         f"ergodic metric (14) {summary['ergodic_metric']:.3g} ({sol.status})")
     if rollouts:
@@ -206,7 +205,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
             from ..simulation.receding import receding_horizon
             t = time.perf_counter()
             rh, info = receding_horizon(prob, sol, loaded.receding["replan_every"], rollouts, seed=seed,
-                                        method=s.method, max_iterations=loaded.receding.get("max_iterations", 30))
+                                        method=method, max_iterations=loaded.receding.get("max_iterations", 30))
             summary["receding_horizon"] = _record_runs(stage / "receding.npz", rh, rh.states[:N_PATHS],
                                                        time.perf_counter() - t, **info)
             r = summary["receding_horizon"]["ergodic_cost"]

@@ -76,9 +76,7 @@ def _worker_name() -> str:
 
 def _solve_one(loaded):
     import ergodic_sddp as es
-    s = loaded.solver
-    return es.solve(loaded.problem, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
-                    tolerance=s.tolerance, expansion=s.expansion)
+    return es.solve(loaded.problem, loaded.initial_guess(), method=loaded.method, options=loaded.options)
 
 
 def _batch_signature(loaded):
@@ -86,8 +84,7 @@ def _batch_signature(loaded):
     import jax
     leaves, treedef = jax.tree_util.tree_flatten(loaded.problem)
     shapes = tuple((np.shape(leaf), str(np.asarray(leaf).dtype)) for leaf in leaves)
-    s = loaded.solver
-    return treedef, shapes, (s.method, s.max_iterations, s.tolerance, s.expansion)
+    return treedef, shapes, (loaded.method, loaded.options)
 
 
 def solve_all(loadeds: list) -> list:
@@ -100,11 +97,11 @@ def solve_all(loadeds: list) -> list:
     for i, loaded in enumerate(loadeds):
         groups.setdefault(_batch_signature(loaded), []).append(i)
     out = [None] * len(loadeds)
-    for (_, _, (method, max_it, tol, second)), idx in groups.items():
+    for (_, _, (method, options)), idx in groups.items():
         if len(idx) > 1:
             try:
                 sols = solve_many([loadeds[i].problem for i in idx], [loadeds[i].initial_guess() for i in idx],
-                                  method=method, max_iterations=max_it, tolerance=tol, expansion=second)
+                                  method=method, options=options)
                 for i, sol in zip(idx, sols):
                     out[i] = sol
                 continue

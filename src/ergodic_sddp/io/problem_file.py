@@ -1,15 +1,15 @@
 """Problem files: a TOML description of one ergodic problem (``ergodic-sddp solve FILE``).
 
-Public entry points: :func:`parse` (a parsed TOML dictionary), :func:`load` (a file) and
-:class:`ProblemFileError` (one line naming the key). The sections and keys are listed in
-``problem_schema.FILE_HELP`` (also shown by ``ergodic-sddp solve --help``). The work is split
-by job: the schema and its messages (``problem_schema``), pictures (``images``), models
-(``user_models``) and the ``init`` example (``init_template``); this module assembles them.
+Public entry points: :func:`load` (a file), :func:`parse` (a parsed TOML dictionary),
+:func:`describe` and :func:`build` (the two halves of ``parse``) and :class:`ProblemFileError`
+(one line naming the key). A file is checked once, whole, into a typed description
+(``problem_description``; the sections and keys are listed in ``problem_schema.FILE_HELP``,
+also shown by ``ergodic-sddp solve --help``); this module builds the problem from that
+description, with pictures from ``images`` and models from ``user_models``.
 """
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 from pathlib import Path
 
@@ -23,90 +23,65 @@ from ..problems.metric import balanced_weights
 from .images import load_image
 from .init_template import EXAMPLE
 from ..problems.problem import ErgodicProblem
-from .problem_schema import (DENSITY_KEYS, ProblemFileError, check_types, err, finite, integers, is_user_model,
-                             library, numbers)
-from ..core.resources import check_iterations, check_solver_memory
+from .problem_description import Cost, Density, Model, ProblemDescription, describe
+from .problem_schema import ProblemFileError, err, library
+from ..core.resources import check_solver_memory
 from ..core.files import StoreError, regular_file
-from .user_models import agents_team, names, system_from_table
+from ..solver.options import SolverOptions
+from .user_models import agents_team, names, table_system
 
-__all__ = ["EXAMPLE", "LoadedProblem", "ProblemFileError", "SolverSettings", "load", "load_image", "parse"]
-
-
-@dataclasses.dataclass(frozen=True)
-class SolverSettings:
-    method: str = "sddp"
-    max_iterations: int = 500
-    tolerance: float = 1e-6
-    expansion: str = "second-order"
-    guess: tuple = ()
+__all__ = ["EXAMPLE", "LoadedProblem", "ProblemFileError", "build", "describe", "load", "load_image", "parse"]
 
 
 @dataclasses.dataclass(frozen=True)
 class LoadedProblem:
+    """A built problem file: the problem, the checked description it came from, and its names."""
+
     problem: ErgodicProblem
-    solver: SolverSettings
-    raw: dict
+    description: ProblemDescription
     path: Path | None
     state_names: tuple = ()    # of the sensor state, for the figures (the model's, else x_0, x_1, ...)
     control_names: tuple = ()
 
     @property
+    def method(self) -> str:
+        return self.description.method
+
+    @property
+    def options(self) -> SolverOptions:
+        """The solver options the file sets (max_iterations, tolerance, expansion)."""
+        return self.description.options
+
+    @property
     def receding(self) -> dict | None:
-        return self.raw.get("receding")
+        """[receding] as {"replan_every": steps (when given), "max_iterations": n}; None without it."""
+        r = self.description.receding
+        if r is None:
+            return None
+        return {**({"replan_every": r.replan_every} if r.replan_every is not None else {}),
+                "max_iterations": r.max_iterations}
 
     def initial_guess(self) -> np.ndarray:
         p = self.problem.control_dim
-        guess = np.asarray(self.solver.guess, dtype=float) if self.solver.guess else np.full(p, 0.05)
+        guess = self.description.guess if self.description.guess is not None else np.full(p, 0.05)
         if guess.shape != (p,):
             raise ProblemFileError(f"solver.guess: expected {p} numbers (one per input), got {guess.size}")
         return np.tile(guess, (self.problem.horizon, 1))
 
 
-def _density(d: dict, lengths, base: Path):
-    kind = d["type"]
-    if kind not in DENSITY_KEYS:
-        raise err("density.type", f"must be one of {', '.join(DENSITY_KEYS)}, got {kind!r}")
-    for key in DENSITY_KEYS[kind]:
-        if key not in d:
-            raise err(f"density.{key}", f"missing (required for type = \"{kind}\")")
-    if kind == "gaussian":
-        mean = numbers("density.mean", d["mean"], 1)
-        cov = numbers("density.cov", d["cov"], 2)
-        return library("density", lambda: Gaussian(mean, cov))
-    if kind == "mixture":
-        args = (numbers("density.weights", d["weights"], 1), numbers("density.means", d["means"], 2),
-                numbers("density.covs", d["covs"], 3))
-        return library("density", lambda: GaussianMixture(*args))
-    if kind == "uniform":
+def _density(d: Density, lengths, base: Path):
+    if d.type == "gaussian":
+        return library("density", lambda: Gaussian(d.mean, d.cov))
+    if d.type == "mixture":
+        return library("density", lambda: GaussianMixture(d.weights, d.means, d.covs))
+    if d.type == "uniform":
         return Uniform(lengths)
-    blur = finite("density.blur", d.get("blur", 0.0), 0.0, allow_equal=True)
-    values = load_image((base / d["file"]).expanduser(), lengths, blur, bool(d.get("invert", False)))
+    values = load_image((base / d.file).expanduser(), lengths, d.blur, d.invert)
     return library("density", lambda: GridDensity(values, lengths))
 
 
-def _horizon(hor: dict) -> int:
-    T = finite("horizon.T", hor["T"], 0.0)
-    dt = finite("horizon.dt", hor["dt"])
-    if dt <= 0 or dt > T:
-        raise err("horizon.dt", f"must be in (0, T = {T}], got {dt}")
-    steps = T / dt
-    if not math.isfinite(steps):
-        raise err("horizon.dt", f"T / dt is not a finite number of steps (T = {T}, dt = {dt})")
-    if abs(steps - round(steps)) > 1e-9:
-        raise err("horizon.dt", f"must divide T = {T} into whole steps, got {dt}")
-    return int(round(steps))
-
-
-def _noise(noise: dict):
-    sigma = finite("noise.sigma", noise.get("sigma", 0.0), 0.0, allow_equal=True)
-    reading = noise.get("reading", "brownian")
-    if reading not in ("brownian", "per-step"):
-        raise err("noise.reading", f"must be \"brownian\" or \"per-step\", got {reading!r}")
-    return sigma, reading
-
-
-def _control_weight(cost: dict, n_control: int) -> np.ndarray:
-    R = numbers("cost.R", cost.get("R", [0.1] * n_control))
+def _control_weight(cost: Cost, n_control: int) -> np.ndarray:
+    R = np.full(n_control, 0.1) if cost.R is None else cost.R
     R = np.diag(R) if R.ndim == 1 else R
     if R.shape != (n_control, n_control):
         raise err("cost.R", f"expected {n_control} diagonal entries or a {n_control}x{n_control} matrix (one row "
@@ -114,78 +89,44 @@ def _control_weight(cost: dict, n_control: int) -> np.ndarray:
     return R
 
 
-def _weights(cost: dict, basis, density, duration: float) -> tuple[float, float]:
-    """[cost] q and qf; a weight left out follows the balanced rule (``ergodic.balanced_weights``:
+def _weights(cost: Cost, basis, density, duration: float) -> tuple[float, float]:
+    """[cost] q and qf; a weight left out follows the balanced rule (``metric.balanced_weights``:
     the same ergodic cost for a sensor that stays put, on every map, normaliser and horizon)."""
-    if "q" in cost and "qf" in cost:
-        return cost["q"], cost["qf"]
+    if cost.q is not None and cost.qf is not None:
+        return cost.q, cost.qf
     q, qf = library("density", lambda: balanced_weights(basis, basis.coefficients(density), duration))
-    return cost.get("q", q), cost.get("qf", qf)
+    return (q if cost.q is None else cost.q), (qf if cost.qf is None else cost.qf)
 
 
-def _bounds(raw: dict, n_control: int):
-    if "limits" not in raw:
-        return None
-    lim = raw["limits"]
-    for key in ("lower", "upper"):
-        if key not in lim:
-            raise err(f"limits.{key}", "missing (give both lower and upper)")
-    bounds = (numbers("limits.lower", lim["lower"], 1), numbers("limits.upper", lim["upper"], 1))
-    if bounds[0].size != n_control or bounds[1].size != n_control:
+def _bounds(limits, n_control: int):
+    if limits is not None and (limits[0].size != n_control or limits[1].size != n_control):
         raise err("limits", f"lower and upper need {n_control} entries (one per input)")
-    return bounds
+    return limits
 
 
-def _solver_settings(s: dict) -> SolverSettings:
-    method = s.get("method", "sddp")
-    if method not in ("sddp", "ddp"):
-        raise err("solver.method", f"must be \"sddp\" or \"ddp\", got {method!r}")
-    library("solver", lambda: check_iterations(s.get("max_iterations", 500)))
-    if s.get("max_iterations", 500) < 1:
-        raise err("solver.max_iterations", f"must be >= 1, got {s['max_iterations']}")
-    if not 0 < s.get("tolerance", 1e-6) < 1:
-        raise err("solver.tolerance", f"must be in (0, 1), got {s['tolerance']}")
-    return SolverSettings(method=method, max_iterations=s.get("max_iterations", 500),
-                          tolerance=float(s.get("tolerance", 1e-6)), expansion=_expansion(s, err),
-                          guess=tuple(numbers("solver.guess", s.get("guess", []))))
-
-
-def _expansion(s: dict, err) -> str:
-    """``solver.expansion``; ``solver.second_order`` (a bool) is the older spelling of it."""
-    if "second_order" in s:
-        if "expansion" in s:
-            raise err("solver.second_order", "give solver.expansion or the older solver.second_order, not both")
-        return "second-order" if s["second_order"] else "first-order"
-    expansion = s.get("expansion", "second-order")
-    if expansion not in ("second-order", "first-order"):
-        raise err("solver.expansion", f"must be \"second-order\" or \"first-order\", got {expansion!r}")
-    return expansion
-
-
-def _state_size_error(d: dict, system, n_state: int, n_control: int, x0) -> ProblemFileError:
+def _state_size_error(m: Model, system, n_state: int, n_control: int, x0) -> ProblemFileError:
     """x0 and the model's state size disagree: blame ``dynamics.state_dim`` when the user's model
     itself takes a state of x0's length, else ``initial.x0``."""
-    if is_user_model(d["model"]):
+    if m.is_user_model:
         x, u = jnp.asarray(x0), jnp.zeros(n_control)
         try:
             shapes = (jax.eval_shape(system.drift, x, u).shape, jax.eval_shape(system.diffusion_matrix, x, u).shape)
         except Exception:  # noqa: BLE001  (the model refuses x0's length: x0 is the wrong one)
             shapes = None
         if shapes is not None and shapes[0] == (x0.size,) and shapes[1][:1] == (x0.size,):
-            return err("dynamics.state_dim", f"is {n_state}, but {d['model']} takes a state of {x0.size} numbers "
+            return err("dynamics.state_dim", f"is {n_state}, but {m.model} takes a state of {x0.size} numbers "
                                              f"(as initial.x0 gives): set state_dim = {x0.size}")
-    return err("initial.x0", f"expected {n_state} numbers (the state of {d['model']}), got {x0.size}")
+    return err("initial.x0", f"expected {n_state} numbers (the state of {m.model}), got {x0.size}")
 
 
-def _names(raw: dict, n_state: int, n_control: int) -> tuple[tuple, tuple]:
+def _names(d: ProblemDescription, n_state: int, n_control: int) -> tuple[tuple, tuple]:
     """State and input names; with [[agents]], each agent's names marked with its number."""
-    if "agents" not in raw:
-        states, inputs = names(raw["dynamics"], n_state, n_control)
+    if not d.team:
+        states, inputs = names(d.models[0], n_state, n_control)
         return tuple(states), tuple(inputs)
     states, inputs = [], []
-    for j, agent in enumerate(raw["agents"]):
-        n, p = len(agent["x0"]), agent.get("control_dim")
-        s, u = names(agent, n, p if p is not None else 0)
+    for j, m in enumerate(d.models):
+        s, u = names(m, m.x0.size, m.control_dim if m.control_dim is not None else 0)
         states += [f"{name} [{j + 1}]" for name in s]
         inputs += [f"{name} [{j + 1}]" for name in u]
     if len(inputs) != n_control:  # a user agent without names: number the inputs of the team
@@ -193,48 +134,45 @@ def _names(raw: dict, n_state: int, n_control: int) -> tuple[tuple, tuple]:
     return tuple(states), tuple(inputs)
 
 
-def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
-    """Build the problem from a parsed TOML dictionary (``problem_schema.FILE_HELP``);
-    ``base``: the folder that relative paths (the image, a user model's module) start from."""
-    check_types(raw)
-    dom = raw["domain"]
-    lengths = numbers("domain.lengths", dom["lengths"], 1)
-    if not math.isfinite(math.prod(lengths.tolist())):  # the area enters every coefficient
-        raise err("domain.lengths", f"the domain's size overflows (the product of {lengths.tolist()} is not finite)")
-    horizon = _horizon(raw["horizon"])
+def _system(d: ProblemDescription, base: Path):
+    """The sensor system of [dynamics] or the team of [[agents]]: (system, state size, input size,
+    explored, x0)."""
+    if d.team:
+        return agents_team(d.models, d.noise, base)
+    m = d.models[0]
+    system, n_state, n_control, explored = table_system(m, d.noise, base)
+    explored = m.explored if m.explored is not None else explored
+    if d.x0.size != n_state:
+        raise _state_size_error(m, system, n_state, n_control, d.x0)
+    return system, n_state, n_control, explored, d.x0
+
+
+def build(d: ProblemDescription, base: Path = Path(".")) -> LoadedProblem:
+    """The problem of a checked description; ``base``: the folder that relative paths (the
+    image, a user model's module) start from. Runs a user model's function."""
+    lengths, K, hor = d.domain.lengths, d.domain.K, d.horizon
     # before the basis is built: (K+1)^N coefficients alone may not fit (ErgodicProblem checks the rest)
-    library("domain", lambda: check_solver_memory(0, 0, (dom["K"] + 1) ** lengths.size, 1))
-    basis = library("domain", lambda: FourierBasis(lengths, dom["K"], weights=dom.get("weights", "sobolev"),
-                                                   normalization=dom.get("normalization", "orthonormal")))
-    density = _density(raw["density"], lengths, base)
-    sigma, reading = _noise(raw.get("noise", {}))
-    if "agents" in raw:
-        system, n_state, n_control, explored, x0 = agents_team(raw["agents"], sigma, reading, raw.get("noise", {}),
-                                                               base)
-    else:
-        system, n_state, n_control, explored = system_from_table(raw["dynamics"], sigma, reading,
-                                                                 raw.get("noise", {}), base)
-        if "explored" in raw["dynamics"]:
-            explored = integers("dynamics.explored", raw["dynamics"]["explored"])
-        x0 = numbers("initial.x0", raw["initial"]["x0"], 1)
-        if x0.size != n_state:
-            raise _state_size_error(raw["dynamics"], system, n_state, n_control, x0)
-    cost = raw.get("cost", {})
-    R = _control_weight(cost, n_control)
-    bounds = _bounds(raw, n_control)
-    q, qf = _weights(cost, basis, density, horizon * float(raw["horizon"]["dt"]))
+    library("domain", lambda: check_solver_memory(0, 0, (K + 1) ** lengths.size, 1))
+    basis = library("domain", lambda: FourierBasis(lengths, K, weights=d.domain.weights,
+                                                   normalization=d.domain.normalization))
+    density = _density(d.density, lengths, base)
+    system, n_state, n_control, explored, x0 = _system(d, base)
+    R = _control_weight(d.cost, n_control)
+    bounds = _bounds(d.limits, n_control)
+    q, qf = _weights(d.cost, basis, density, hor.steps * hor.dt)
     problem = library("cost", lambda: ErgodicProblem(
-        system, basis, density, explored=explored, q=q, qf=qf, R=R, x0=x0,
-        dt=float(raw["horizon"]["dt"]), horizon=horizon, boundary=cost.get("boundary", 100.0),
-        control_bounds=bounds))
-    rec = raw.get("receding", {})
-    if "replan_every" in rec and not 1 <= rec["replan_every"] < problem.horizon:
-        raise err("receding.replan_every", f"must be in [1, {problem.horizon - 1}], got {rec['replan_every']}")
-    library("receding", lambda: check_iterations(rec.get("max_iterations", 30)))
-    state_names, control_names = _names(raw, n_state, n_control)
-    loaded = LoadedProblem(problem, _solver_settings(raw.get("solver", {})), raw, None, state_names, control_names)
+        system, basis, density, explored=explored, q=q, qf=qf, R=R, x0=x0, dt=hor.dt, horizon=hor.steps,
+        boundary=d.cost.boundary, control_bounds=bounds))
+    state_names, control_names = _names(d, n_state, n_control)
+    loaded = LoadedProblem(problem, d, None, state_names, control_names)
     loaded.initial_guess()  # validates the guess size
     return loaded
+
+
+def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
+    """Check a parsed TOML dictionary (``problem_schema.FILE_HELP``) into its description, then
+    build the problem from it; ``base``: the folder relative paths start from."""
+    return build(describe(raw), base)
 
 
 def load(path, overrides: dict | None = None) -> LoadedProblem:

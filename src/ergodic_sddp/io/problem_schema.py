@@ -84,58 +84,6 @@ def is_user_model(model) -> bool:
     return isinstance(model, str) and ":" in model
 
 
-def _check_agents(raw: dict) -> dict:
-    """Check [[agents]]; return ``raw`` with them replaced by stand-in [dynamics]/[initial] tables."""
-    agents = raw["agents"]
-    if not isinstance(agents, list) or not agents or not all(isinstance(a, dict) for a in agents):
-        raise err("agents", "must be an array of tables ([[agents]]), one per agent")
-    for section in ("dynamics", "initial"):
-        if section in raw:
-            raise err(section, "not allowed together with [[agents]] (give model and x0 per agent)")
-    for j, agent in enumerate(agents):
-        user_model = is_user_model(agent.get("model"))
-        for key, v in agent.items():
-            if key in AGENT_KEYS:
-                _check_type(f"agents[{j}].{key}", v, AGENT_KEYS[key])
-            elif not user_model:  # a user model's own parameters are checked against its signature
-                raise err(f"agents[{j}].{key}", f"unknown key (allowed: {', '.join(AGENT_KEYS)})")
-        for key in ("model", "x0"):
-            if key not in agent:
-                raise err(f"agents[{j}].{key}", "missing (required)")
-    raw = {k: v for k, v in raw.items() if k != "agents"}
-    return {**raw, "dynamics": {"model": "team"}, "initial": {"x0": []}}
-
-
-def _check_type(key, v, want) -> None:
-    if want is float:
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool)
-    else:
-        ok = isinstance(v, want) and not (want is int and isinstance(v, bool))
-    if not ok:
-        raise err(key, f"expected {want.__name__}, got {type(v).__name__} ({v!r})")
-
-
-def check_types(raw: dict) -> None:
-    """Sections, keys and value types; required keys present."""
-    if "agents" in raw:
-        raw = _check_agents(raw)
-    for section, value in raw.items():
-        if section not in SCHEMA:
-            raise err(section, f"unknown section (allowed: {', '.join(SCHEMA)})")
-        if not isinstance(value, dict):
-            raise err(section, "must be a table ([section])")
-        user_model = section == "dynamics" and is_user_model(value.get("model"))
-        for key, v in value.items():
-            if key in SCHEMA[section]:
-                _check_type(f"{section}.{key}", v, SCHEMA[section][key])
-            elif not user_model:  # a user model's own parameters are checked against its signature
-                raise err(f"{section}.{key}", f"unknown key (allowed: {', '.join(SCHEMA[section])})")
-    for section, keys in REQUIRED.items():
-        for key in keys:
-            if key not in raw.get(section, {}):
-                raise err(f"{section}.{key}", "missing (required)")
-
-
 def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 

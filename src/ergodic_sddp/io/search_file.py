@@ -1,8 +1,9 @@
 """Search files: a problem file with [sensor], [targets] and [search] sections (``ergodic-sddp search FILE``).
 
 The robot, domain, costs, planning horizon, limits and solver settings are the problem file's
-sections, read by ``problem_file.parse``; a search has no [density] (the EID replaces it). The
-three search sections are checked here, key by key, with the same one-line messages:
+sections, checked by ``problem_description.describe``; a search has no [density] (the EID
+replaces it). The three search sections are checked here, key by key, with the same one-line
+messages, into a :class:`SearchDescription` before anything is built:
 
   [sensor]   type = "range_detector" (range, p_max, false_alarm) | "bearing_sensor" (range, std,
              p_max, outlier)
@@ -21,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from ..search import loop, sensors
-from .problem_file import LoadedProblem, parse
+from .problem_description import ProblemDescription, describe
+from .problem_file import LoadedProblem, build
 from .problem_schema import ProblemFileError, err, finite, library, numbers
 
 SEARCH_SCHEMA = {
@@ -33,6 +35,31 @@ SEARCH_SCHEMA = {
 SENSOR_KEYS = {"range_detector": ("range", "p_max", "false_alarm"),
                "bearing_sensor": ("range", "std", "p_max", "outlier")}
 SEARCH_SECTIONS = tuple(SEARCH_SCHEMA)
+
+
+@dataclasses.dataclass(frozen=True)
+class Targets:
+    """[targets], checked: the truth (None: ``count`` targets drawn per trial), the decoy."""
+
+    truth: np.ndarray | None
+    count: int
+    decoy: np.ndarray | None
+    confusion: float
+    decoy_target: int
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchDescription:
+    """A search file, checked: the planning problem's description (with a uniform stand-in
+    density), the sensor's type and parameters, the targets and the [search] settings."""
+
+    problem: ProblemDescription
+    sensor: str
+    sensor_parameters: dict
+    targets: Targets
+    settings: dict        # keyword arguments of loop.SearchSettings, solver ones included
+    methods: tuple
+    seed: int
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,15 +98,14 @@ def _check(raw: dict) -> None:
                 raise err(f"{section}.{key}", f"expected {want.__name__}, got {type(v).__name__} ({v!r})")
 
 
-def _sensor(table: dict) -> sensors.Sensor:
+def _sensor(table: dict) -> tuple[str, dict]:
     kind = table.get("type")
     if kind not in SENSOR_KEYS:
         raise err("sensor.type", f"must be one of {', '.join(SENSOR_KEYS)}, got {kind!r}")
     extra = [k for k in table if k != "type" and k not in SENSOR_KEYS[kind]]
     if extra:
         raise err(f"sensor.{extra[0]}", f"not a parameter of {kind} (allowed: {', '.join(SENSOR_KEYS[kind])})")
-    kw = {k: table[k] for k in SENSOR_KEYS[kind] if k in table}
-    return library("sensor", lambda: sensors.SENSORS[kind](**kw))
+    return kind, {k: table[k] for k in SENSOR_KEYS[kind] if k in table}
 
 
 def _inside(key, pts, lengths):
@@ -87,7 +113,7 @@ def _inside(key, pts, lengths):
         raise err(key, f"every position must lie in the domain [0, {lengths.tolist()}]")
 
 
-def _targets(table: dict, lengths):
+def _targets(table: dict, lengths) -> Targets:
     if ("positions" in table) == ("count" in table):
         raise err("targets", "give either positions (the truth) or count (drawn from a uniform prior)")
     truth = None
@@ -113,23 +139,23 @@ def _targets(table: dict, lengths):
     which = table.get("decoy_target", 0)
     if not 0 <= which < count:
         raise err("targets.decoy_target", f"must be a target index in [0, {count - 1}], got {which}")
-    return truth, count, decoy, confusion, which
+    return Targets(truth, count, decoy, confusion, which)
 
 
-def _settings(table: dict, problem, solver) -> tuple:
-    dt = problem.dt
-    replan = table.get("replan_every", max(1, problem.horizon // 4))
-    if not 1 <= replan <= problem.horizon:
-        raise err("search.replan_every", f"must be in [1, {problem.horizon}] (the planning horizon), got {replan}")
-    budget_s = finite("search.budget", table.get("budget", 4 * problem.duration), 0.0)
-    budget = int(round(budget_s / dt))
+def _settings(table: dict, problem: ProblemDescription) -> tuple:
+    hor, dim = problem.horizon, problem.domain.lengths.size
+    replan = table.get("replan_every", max(1, hor.steps // 4))
+    if not 1 <= replan <= hor.steps:
+        raise err("search.replan_every", f"must be in [1, {hor.steps}] (the planning horizon), got {replan}")
+    budget_s = finite("search.budget", table.get("budget", 4 * (hor.steps * hor.dt)), 0.0)
+    budget = int(round(budget_s / hor.dt))
     if budget < 1:
-        raise err("search.budget", f"must be at least one step (dt = {dt}), got {budget_s}")
+        raise err("search.budget", f"must be at least one step (dt = {hor.dt}), got {budget_s}")
     for key in ("grid", "eid_grid"):
         if key in table:
             cells = table[key]
-            if len(cells) != problem.basis.dim or not all(isinstance(c, int) and c >= 2 for c in cells):
-                raise err(f"search.{key}", f"expected {problem.basis.dim} whole numbers >= 2 (cells per side)")
+            if len(cells) != dim or not all(isinstance(c, int) and c >= 2 for c in cells):
+                raise err(f"search.{key}", f"expected {dim} whole numbers >= 2 (cells per side)")
     methods = tuple(table.get("methods", loop.METHODS))
     bad = [m for m in methods if m not in loop.METHODS]
     if bad or not methods:
@@ -142,25 +168,40 @@ def _settings(table: dict, problem, solver) -> tuple:
     kw = dict(replan_every=replan, budget=budget, threshold=table.get("threshold", 0.25),
               success_radius=table.get("success_radius"), grid=tuple(table.get("grid", (40, 40))),
               eid_grid=tuple(table.get("eid_grid", (20, 20))), eid=table.get("eid", "fisher"),
-              max_iterations=solver.max_iterations, tolerance=solver.tolerance, lane=table.get("lane"))
-    return library("search", lambda: loop.SearchSettings(**kw)), methods, seed
+              max_iterations=problem.options.max_iterations, tolerance=problem.options.tolerance,
+              lane=table.get("lane"))
+    return kw, methods, seed
 
 
-def parse_search(raw: dict, base: Path = Path(".")) -> LoadedSearch:
-    """Build a search from a parsed TOML dictionary (module docstring)."""
+def describe_search(raw: dict) -> SearchDescription:
+    """Check a parsed search file (module docstring) into its description; builds nothing."""
     _check(raw)
     if "density" in raw:
         raise err("density", "not used by a search (the EID of the beliefs replaces it); remove the section")
     rest = {k: v for k, v in raw.items() if k not in SEARCH_SECTIONS}
-    loaded = parse({**rest, "density": {"type": "uniform"}}, base)
-    problem = loaded.problem
-    lengths = np.asarray(problem.basis.lengths)
+    problem = describe({**rest, "density": {"type": "uniform"}})
+    lengths = problem.domain.lengths
     if lengths.size != 2:
         raise err("domain.lengths", "a search runs on a 2-D domain")
-    sensor = _sensor(raw["sensor"])
-    truth, count, decoy, confusion, which = _targets(raw["targets"], lengths)
-    settings, methods, seed = _settings(raw["search"], problem, loaded.solver)
-    return LoadedSearch(loaded, sensor, truth, count, decoy, confusion, which, settings, methods, seed)
+    kind, parameters = _sensor(raw["sensor"])
+    targets = _targets(raw["targets"], lengths)
+    settings, methods, seed = _settings(raw["search"], problem)
+    return SearchDescription(problem, kind, parameters, targets, settings, methods, seed)
+
+
+def build_search(d: SearchDescription, base: Path = Path(".")) -> LoadedSearch:
+    """The planning problem, sensor and settings of a checked search description."""
+    loaded = build(d.problem, base)
+    sensor = library("sensor", lambda: sensors.SENSORS[d.sensor](**d.sensor_parameters))
+    settings = library("search", lambda: loop.SearchSettings(**d.settings))
+    t = d.targets
+    return LoadedSearch(loaded, sensor, t.truth, t.count, t.decoy, t.confusion, t.decoy_target, settings, d.methods,
+                        d.seed)
+
+
+def parse_search(raw: dict, base: Path = Path(".")) -> LoadedSearch:
+    """Build a search from a parsed TOML dictionary: :func:`describe_search`, then :func:`build_search`."""
+    return build_search(describe_search(raw), base)
 
 
 def load_search(path) -> LoadedSearch:

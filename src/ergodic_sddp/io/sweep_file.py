@@ -17,9 +17,12 @@ that are not in a problem file. Unquoted dotted names (``noise.sigma = [...]``) 
 
 Validation is as strict as for problem files and every message is one line naming the key: unknown
 top-level keys, an axis that is not a non-empty list, unequal lengths in list mode, a value that
-appears twice, and any value the problem file would reject. The last one is checked by building the
-problems of the points where one axis moves from the first point (every value of every axis is
-built at least once); a point that is invalid only in combination fails alone when the sweep runs.
+appears twice, and any value the problem file would reject. The sweep file's own keys are checked
+first (:func:`describe`); then every point's merged problem goes through the problem file's own
+checks (``problem_file.describe``, which builds nothing), and the problems of the points where one
+axis moves from the first point are built too (every value of every axis is built at least once),
+for the rules that need the model (x0's length, R's shape). A point whose build fails only in
+combination fails alone when the sweep runs.
 
 Each point is keyed by :func:`point_key`: a hash of its whole problem (the merged TOML), its rollouts
 and its seed, so a rerun finds the points it has already finished whatever the order of the file.
@@ -179,7 +182,20 @@ def load(path, rollouts: int | None = None) -> Sweep:
     return parse(_read_toml(path, str(path)), path.parent, path=path, rollouts=rollouts)
 
 
-def parse(data: dict, folder: Path, path: Path | None = None, rollouts: int | None = None) -> Sweep:
+@dataclasses.dataclass(frozen=True)
+class SweepDescription:
+    """A sweep file's own keys, checked: the base problem's path (as written), the mode, the Monte
+    Carlo defaults ({"rollouts", "seed"}, --rollouts applied) and the axes (name -> values)."""
+
+    base: str
+    mode: str
+    montecarlo: dict
+    axes: dict
+
+
+def describe(data: dict, rollouts: int | None = None) -> SweepDescription:
+    """Check a parsed sweep file's keys (the values an axis gives are checked per point, by the
+    problem file's own :func:`problem_file.describe`)."""
     for key in data:
         if key not in TOP_KEYS:
             raise _err(key, f"unknown key (allowed: {', '.join(TOP_KEYS)})")
@@ -187,16 +203,23 @@ def parse(data: dict, folder: Path, path: Path | None = None, rollouts: int | No
         raise _err("base", "missing (required: the problem file the axes change)")
     if not isinstance(data["base"], str):
         raise _err("base", f"expected a path (string), got {data['base']!r}")
-    base_path = (Path(folder) / data["base"]).expanduser()
-    base_raw = _read_toml(base_path, "base")
     mode = data.get("mode", "grid")
     if mode not in MODES:
         raise _err("mode", f'must be "grid" or "list", got {mode!r}')
     defaults = _montecarlo_defaults(data.get("montecarlo", {}), rollouts)
-    axes = _axes(data.get("sweep"), mode)
-    sweep = Sweep(path, base_path, base_raw, mode, axes, _points(base_raw, axes, mode, defaults, base_path.parent))
+    return SweepDescription(data["base"], mode, defaults, _axes(data.get("sweep"), mode))
+
+
+def parse(data: dict, folder: Path, path: Path | None = None, rollouts: int | None = None) -> Sweep:
+    """The sweep of a parsed sweep file: its description, the base problem it reads and its points,
+    each point checked (module docstring)."""
+    d = describe(data, rollouts)
+    base_path = (Path(folder) / d.base).expanduser()
+    base_raw = _read_toml(base_path, "base")
+    sweep = Sweep(path, base_path, base_raw, d.mode, d.axes,
+                  _points(base_raw, d.axes, d.mode, d.montecarlo, base_path.parent))
     # the setting the points' rollouts come from, in the user's terms: an axis, else --rollouts, else the file's
-    source = _axis("montecarlo.rollouts") if "montecarlo.rollouts" in axes else \
+    source = _axis("montecarlo.rollouts") if "montecarlo.rollouts" in d.axes else \
         "--rollouts" if rollouts is not None else "montecarlo.rollouts"
     _validate(sweep, source)
     return sweep
@@ -300,6 +323,12 @@ def _validate(sweep: Sweep, rollouts_source: str = "montecarlo.rollouts") -> Non
             raise _err("sweep", f"points {keys[p.key]} and {p.index} are the same problem "
                                 f"({_describe(p.values)})")
         keys[p.key] = p.index
+    described = set()
+    for p in sweep.points:  # every point through the problem file's checks (cheap: nothing is built)
+        problem = point_key(p.raw, 0, 0)
+        if problem not in described:
+            describe_point(p)
+            described.add(problem)
     built = set()
     most = max(sweep.points, key=lambda p: p.rollouts)
     for i in _cross_indices(sweep.axes, sweep.mode):
@@ -313,10 +342,21 @@ def _validate(sweep: Sweep, rollouts_source: str = "montecarlo.rollouts") -> Non
             built.add(problem)
 
 
-def check_point(point: Point, base_dir: Path):
-    """Build the point's problem (a LoadedProblem); a rejection names the swept key it comes from."""
+def describe_point(point: Point):
+    """The checked description of the point's problem (a ``ProblemDescription``); a rejection
+    names the swept key it comes from."""
     try:
-        return problem_file.parse(copy.deepcopy(point.raw), base_dir)
+        return problem_file.describe(copy.deepcopy(point.raw))
+    except problem_file.ProblemFileError as exc:
+        raise SweepFileError(_blame(str(exc), point.values)) from None
+
+
+def check_point(point: Point, base_dir: Path):
+    """Build the point's problem (a LoadedProblem) from its description; a rejection names the
+    swept key it comes from."""
+    description = describe_point(point)
+    try:
+        return problem_file.build(description, base_dir)
     except problem_file.ProblemFileError as exc:
         raise SweepFileError(_blame(str(exc), point.values)) from None
 

@@ -21,9 +21,8 @@ import numpy as np
 
 from ..problems.dynamics import StochasticSystem, team
 from ..problems.models import MODELS
-from .problem_schema import USER_MODEL_KEYS, err, integers, library, numbers
+from .problem_schema import err, library
 
-BUILTIN_PARAMETERS = ("dim", "kind", "radius", "axle")
 _AXES, _SPEEDS, _ACCELS = ("$x$", "$y$", "$z$"), ("$v_x$", "$v_y$", "$v_z$"), ("$a_x$", "$a_y$", "$a_z$")
 # built-in model -> (state names, input names) as functions of its parameters, for the figures
 NAMES = {
@@ -35,11 +34,11 @@ NAMES = {
 }
 
 
-def names(table: dict, n_state: int, n_control: int) -> tuple[list, list]:
-    """State and input names of a [dynamics] or [[agents]] table: the built-in model's own, else
-    x_i and u_i indexed as in the file (explored = [0, 1] are x_0 and x_1)."""
-    if table.get("model") in NAMES:
-        return NAMES[table["model"]](table)
+def names(model, n_state: int, n_control: int) -> tuple[list, list]:
+    """State and input names of a [dynamics] or [[agents]] table (a ``problem_description.Model``):
+    the built-in model's own, else x_i and u_i indexed as in the file (explored = [0, 1] are x_0 and x_1)."""
+    if model.model in NAMES:
+        return NAMES[model.model](model.params)
     return [f"$x_{{{i}}}$" for i in range(n_state)], [f"$u_{{{i}}}$" for i in range(n_control)]
 
 
@@ -54,38 +53,30 @@ def _exit_or_line(exc: BaseException) -> str:
     return _first_line(exc)
 
 
-def builtin(d: dict, key: str, sigma: float, reading: str):
-    """A built-in model from its table ``d`` (``key``: where the table is, for messages).
+def builtin(m, sigma: float, reading: str):
+    """A built-in model from its description ``m`` (its parameters were checked against the model).
 
     Returns (system, state size, input size, default explored indices)."""
-    model = d["model"]
-    make, accepted, n_state, n_control, explored = MODELS[model]
-    params = {k: d[k] for k in BUILTIN_PARAMETERS if k in d}
-    for k in params:
-        if k not in accepted:
-            raise err(f"{key}.{k}", f"not a parameter of model \"{model}\" (it takes: {', '.join(accepted) or 'none'})")
-    system = library(key, lambda: make(sigma=sigma, noise=reading, **params))
-    return system, n_state(params), n_control(params), explored(params)
+    make, _, n_state, n_control, explored = MODELS[m.model]
+    system = library(m.key, lambda: make(sigma=sigma, noise=reading, **m.params))
+    return system, n_state(m.params), n_control(m.params), explored(m.params)
 
 
-def agents_team(agents: list, sigma: float, reading: str, noise_table: dict | None = None, base: Path = Path(".")):
+def agents_team(models, noise, base: Path = Path(".")):
     """Stack the models of [[agents]] (built-in, or ``module:function`` as in [dynamics]) into one
-    team system.
+    team system; ``noise``: the file's ``problem_description.Noise``.
 
     Returns (system, state size, input size, explored indices per agent, stacked x0)."""
     systems, ns, ps, explored, x0s = [], [], [], [], []
     offset = 0
-    for j, agent in enumerate(agents):
-        key = f"agents[{j}]"
-        table = {k: v for k, v in agent.items() if k != "x0"}
-        system, n, p, expl = table_system(table, key, sigma, reading, noise_table or {}, base)
-        x0 = numbers(f"agents[{j}].x0", agent["x0"], 1)
-        if x0.size != n:
-            raise err(f"agents[{j}].x0", f"expected {n} numbers (the state of {agent['model']}), got {x0.size}")
+    for m in models:
+        system, n, p, expl = table_system(m, noise, base)
+        if m.x0.size != n:
+            raise err(f"{m.key}.x0", f"expected {n} numbers (the state of {m.model}), got {m.x0.size}")
         systems.append(system)
         ns.append(n)
         ps.append(p)
-        x0s.append(x0)
+        x0s.append(m.x0)
         explored.append(tuple(offset + i for i in expl))
         offset += n
     return team(systems, ns, ps), offset, sum(ps), tuple(explored), np.concatenate(x0s)
@@ -118,62 +109,54 @@ def import_function(model: str, base: Path, key: str = "dynamics"):
     return func
 
 
-def _arguments(func, model: str, d: dict, sigma: float, reading: str, noise_table: dict, key: str) -> dict:
+def _arguments(func, m, noise) -> dict:
     """The keyword arguments of the one call: checked against the function's signature first."""
-    extras = {k: v for k, v in d.items() if k not in USER_MODEL_KEYS}
+    extras = dict(m.params)
     try:
         params = inspect.signature(func).parameters
     except (TypeError, ValueError):  # no signature to check (a C function): pass everything
-        return {"sigma": sigma, "noise": reading, **extras}
+        return {"sigma": noise.sigma, "noise": noise.reading, **extras}
     takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
     takes = lambda name: takes_any or (name in params and params[name].kind is not inspect.Parameter.POSITIONAL_ONLY)
     names = [n for n, p in params.items() if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
     for k in extras:
         if not takes(k):
-            raise err(f"{key}.{k}", f"not a parameter of {model} (it takes: {', '.join(names) or 'none'})")
+            raise err(f"{m.key}.{k}", f"not a parameter of {m.model} (it takes: {', '.join(names) or 'none'})")
     kwargs = dict(extras)
     for name, file_key in (("sigma", "sigma"), ("noise", "reading")):
         if takes(name):
-            kwargs[name] = sigma if name == "sigma" else reading
-        elif file_key in noise_table:
-            raise err(f"noise.{file_key}", f"{model} has no parameter {name!r}, so this setting would be ignored; "
+            kwargs[name] = noise.sigma if name == "sigma" else noise.reading
+        elif file_key in noise.given:
+            raise err(f"noise.{file_key}", f"{m.model} has no parameter {name!r}, so this setting would be ignored; "
                                            f"remove it or add the parameter")
     missing = [n for n, p in params.items() if p.default is p.empty and p.kind in (p.POSITIONAL_OR_KEYWORD,
                                                                                     p.KEYWORD_ONLY)
                and n not in kwargs]
     if missing:
-        raise err(f"{key}.model", f"{model} needs {', '.join(missing)}: give them in [{key}]")
+        raise err(f"{m.key}.model", f"{m.model} needs {', '.join(missing)}: give them in [{m.key}]")
     return kwargs
 
 
-def user_model(d: dict, sigma: float, reading: str, noise_table: dict, base: Path, key: str = "dynamics"):
-    """The user's ``module:function`` model of table ``key``. Returns (system, state size, input
-    size, explored)."""
-    model = d["model"]
-    func = import_function(model, base, key)
-    kwargs = _arguments(func, model, d, sigma, reading, noise_table, key)
+def user_model(m, noise, base: Path):
+    """The user's ``module:function`` model described by ``m``. Returns (system, state size,
+    input size, explored)."""
+    func = import_function(m.model, base, m.key)
+    kwargs = _arguments(func, m, noise)
     try:
         system = func(**kwargs)
     except (Exception, SystemExit) as exc:  # the user's code: one line, no traceback, never a second call
-        raise err(f"{key}.model", f"{model}({', '.join(kwargs)}) raised {_exit_or_line(exc)}") from None
+        raise err(f"{m.key}.model", f"{m.model}({', '.join(kwargs)}) raised {_exit_or_line(exc)}") from None
     if not isinstance(system, StochasticSystem):
-        raise err(f"{key}.model", f"{model} must return an ergodic_sddp.StochasticSystem, got {type(system).__name__}")
+        raise err(f"{m.key}.model", f"{m.model} must return an ergodic_sddp.StochasticSystem, got {type(system).__name__}")
     for name in ("state_dim", "control_dim", "explored"):
-        if name not in d:
-            raise err(f"{key}.{name}", f"missing (required for a user model {model})")
-    return system, d["state_dim"], d["control_dim"], integers(f"{key}.explored", d["explored"])
+        if getattr(m, name) is None:
+            raise err(f"{m.key}.{name}", f"missing (required for a user model {m.model})")
+    return system, m.state_dim, m.control_dim, m.explored
 
 
-def table_system(d: dict, key: str, sigma: float, reading: str, noise_table: dict, base: Path):
-    """[dynamics] or one [[agents]] table (``key``): a built-in model or a user's ``module:function``."""
-    model = d["model"]
-    if model in MODELS:
-        return builtin(d, key, sigma, reading)
-    if ":" not in model:
-        raise err(f"{key}.model", f"must be one of {', '.join(MODELS)} or \"module:function\", got {model!r}")
-    return user_model(d, sigma, reading, noise_table, base, key)
-
-
-def system_from_table(d: dict, sigma: float, reading: str, noise_table: dict, base: Path):
-    """[dynamics]: a built-in model or a user's ``module:function``."""
-    return table_system(d, "dynamics", sigma, reading, noise_table, base)
+def table_system(m, noise, base: Path):
+    """[dynamics] or one [[agents]] table (a ``problem_description.Model``): a built-in model or
+    a user's ``module:function``; ``noise``: the file's ``problem_description.Noise``."""
+    if m.is_user_model:
+        return user_model(m, noise, base)
+    return builtin(m, noise.sigma, noise.reading)

@@ -1,0 +1,311 @@
+"""A problem file read once into a typed, validated description; the build starts from it.
+
+:func:`describe` takes a parsed TOML table and checks every section and key: the keys and
+their types (``problem_schema.SCHEMA``), then the rules the file itself sets (choices, ranges,
+required keys, whole steps of the horizon, which parameters a built-in model takes). It returns
+a :class:`ProblemDescription` of frozen dataclasses and builds nothing: no model is imported,
+no picture read. Two kinds of rule are left to the build (``problem_file.build``), which reports
+them in the same one-line ``section.key: why`` form: the rules a library constructor owns (K >= 1,
+a covariance that is positive definite, the boundary weight), so that each rule is written once,
+and the checks that need the model (the length of x0, the shape of R, the size of the limits).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ..core.resources import check_iterations
+from ..problems.models import MODELS
+from ..solver.options import EXPANSIONS, METHODS, SolverOptions
+from .problem_schema import (AGENT_KEYS, DENSITY_KEYS, REQUIRED, SCHEMA, USER_MODEL_KEYS, err, finite, integers,
+                             is_user_model, library, numbers)
+
+READINGS = ("brownian", "per-step")
+DEFAULTS = {"weights": "sobolev", "normalization": "orthonormal", "sigma": 0.0, "reading": "brownian",
+            "boundary": 100.0, "receding_iterations": 30}
+
+
+@dataclasses.dataclass(frozen=True)
+class Domain:
+    lengths: np.ndarray
+    K: int
+    weights: str = DEFAULTS["weights"]
+    normalization: str = DEFAULTS["normalization"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Density:
+    """[density]: ``type`` and the arrays (or the picture) that type needs; None where not given."""
+
+    type: str
+    mean: np.ndarray | None = None
+    cov: np.ndarray | None = None
+    weights: np.ndarray | None = None
+    means: np.ndarray | None = None
+    covs: np.ndarray | None = None
+    file: str | None = None
+    blur: float = 0.0
+    invert: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """[dynamics] or one [[agents]] table; ``key`` is where it is in the file, for messages.
+
+    ``params``: a built-in model's parameters, or every key of a user model's table besides
+    model, state_dim, control_dim, explored (and x0), passed to its function as keywords."""
+
+    key: str
+    model: str
+    params: dict
+    state_dim: int | None = None
+    control_dim: int | None = None
+    explored: tuple | None = None
+    x0: np.ndarray | None = None
+
+    @property
+    def is_user_model(self) -> bool:
+        return is_user_model(self.model)
+
+
+@dataclasses.dataclass(frozen=True)
+class Noise:
+    """[noise]; ``given``: the keys the file sets (a user model must take what the file sets)."""
+
+    sigma: float = DEFAULTS["sigma"]
+    reading: str = DEFAULTS["reading"]
+    given: tuple = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class Cost:
+    """[cost]; q or qf None: the balanced weight (``metric.balanced_weights``); R None: 0.1 per input."""
+
+    q: float | None = None
+    qf: float | None = None
+    R: np.ndarray | None = None
+    boundary: float = DEFAULTS["boundary"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Horizon:
+    T: float
+    dt: float
+    steps: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Receding:
+    replan_every: int | None = None
+    max_iterations: int = DEFAULTS["receding_iterations"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ProblemDescription:
+    """Everything a problem file says, checked. ``models``: the one [dynamics] table, or the
+    [[agents]] (``team`` True); ``x0`` is [initial] x0 (None with agents: each has its own)."""
+
+    domain: Domain
+    density: Density
+    models: tuple
+    team: bool
+    x0: np.ndarray | None
+    noise: Noise
+    cost: Cost
+    horizon: Horizon
+    limits: tuple | None        # (lower, upper) arrays
+    method: str
+    options: SolverOptions      # max_iterations, tolerance, expansion
+    guess: np.ndarray | None    # one constant input; None: 0.05 per input
+    receding: Receding | None
+
+
+def _check_type(key, v, want) -> None:
+    if want is float:
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+    else:
+        ok = isinstance(v, want) and not (want is int and isinstance(v, bool))
+    if not ok:
+        raise err(key, f"expected {want.__name__}, got {type(v).__name__} ({v!r})")
+
+
+def _check_table(key: str, table: dict, schema: dict, user_model: bool) -> None:
+    for name, v in table.items():
+        if name in schema:
+            _check_type(f"{key}.{name}", v, schema[name])
+        elif not user_model:  # a user model's own parameters are checked against its signature
+            raise err(f"{key}.{name}", f"unknown key (allowed: {', '.join(schema)})")
+
+
+def _check_agents(raw: dict) -> None:
+    agents = raw["agents"]
+    if not isinstance(agents, list) or not agents or not all(isinstance(a, dict) for a in agents):
+        raise err("agents", "must be an array of tables ([[agents]]), one per agent")
+    for section in ("dynamics", "initial"):
+        if section in raw:
+            raise err(section, "not allowed together with [[agents]] (give model and x0 per agent)")
+    for j, agent in enumerate(agents):
+        _check_table(f"agents[{j}]", agent, AGENT_KEYS, is_user_model(agent.get("model")))
+        for key in ("model", "x0"):
+            if key not in agent:
+                raise err(f"agents[{j}].{key}", "missing (required)")
+
+
+def check_types(raw: dict) -> None:
+    """Sections, keys and value types; required keys present."""
+    team = "agents" in raw
+    if team:
+        _check_agents(raw)
+    for section, value in raw.items():
+        if section == "agents":
+            continue
+        if section not in SCHEMA:
+            raise err(section, f"unknown section (allowed: {', '.join(SCHEMA)})")
+        if not isinstance(value, dict):
+            raise err(section, "must be a table ([section])")
+        _check_table(section, value, SCHEMA[section], section == "dynamics" and is_user_model(value.get("model")))
+    for section, keys in REQUIRED.items():
+        if team and section in ("dynamics", "initial"):
+            continue
+        for key in keys:
+            if key not in raw.get(section, {}):
+                raise err(f"{section}.{key}", "missing (required)")
+
+
+def _domain(d: dict) -> Domain:
+    lengths = numbers("domain.lengths", d["lengths"], 1)
+    if not math.isfinite(math.prod(lengths.tolist())):  # the area enters every coefficient
+        raise err("domain.lengths", f"the domain's size overflows (the product of {lengths.tolist()} is not finite)")
+    return Domain(lengths, d["K"], d.get("weights", DEFAULTS["weights"]),
+                  d.get("normalization", DEFAULTS["normalization"]))
+
+
+def _horizon(hor: dict) -> Horizon:
+    T = finite("horizon.T", hor["T"], 0.0)
+    dt = finite("horizon.dt", hor["dt"])
+    if dt <= 0 or dt > T:
+        raise err("horizon.dt", f"must be in (0, T = {T}], got {dt}")
+    steps = T / dt
+    if not math.isfinite(steps):
+        raise err("horizon.dt", f"T / dt is not a finite number of steps (T = {T}, dt = {dt})")
+    if abs(steps - round(steps)) > 1e-9:
+        raise err("horizon.dt", f"must divide T = {T} into whole steps, got {dt}")
+    return Horizon(T, dt, int(round(steps)))
+
+
+DENSITY_ARRAYS = {"mean": 1, "cov": 2, "weights": 1, "means": 2, "covs": 3}  # key -> dimensions
+
+
+def _density(d: dict) -> Density:
+    kind = d["type"]
+    if kind not in DENSITY_KEYS:
+        raise err("density.type", f"must be one of {', '.join(DENSITY_KEYS)}, got {kind!r}")
+    for key in DENSITY_KEYS[kind]:
+        if key not in d:
+            raise err(f"density.{key}", f"missing (required for type = \"{kind}\")")
+    arrays = {key: numbers(f"density.{key}", d[key], DENSITY_ARRAYS[key]) for key in DENSITY_KEYS[kind]
+              if key in DENSITY_ARRAYS}
+    if kind != "image":
+        return Density(kind, **arrays)
+    return Density(kind, file=d["file"], blur=finite("density.blur", d.get("blur", 0.0), 0.0, allow_equal=True),
+                   invert=bool(d.get("invert", False)))
+
+
+def _noise(noise: dict) -> Noise:
+    sigma = finite("noise.sigma", noise.get("sigma", DEFAULTS["sigma"]), 0.0, allow_equal=True)
+    reading = noise.get("reading", DEFAULTS["reading"])
+    if reading not in READINGS:
+        raise err("noise.reading", f"must be \"brownian\" or \"per-step\", got {reading!r}")
+    return Noise(sigma, reading, tuple(noise))
+
+
+def _model(table: dict, key: str) -> Model:
+    """A [dynamics] or [[agents]] table: the model's name and the parameters it takes."""
+    model = table["model"]
+    user = is_user_model(model)
+    if not user and model not in MODELS:
+        raise err(f"{key}.model", f"must be one of {', '.join(MODELS)} or \"module:function\", got {model!r}")
+    params = {k: v for k, v in table.items() if k not in USER_MODEL_KEYS and k != "x0"}
+    if not user:
+        accepted = MODELS[model][1]
+        for k in params:
+            if k not in accepted:
+                raise err(f"{key}.{k}", f"not a parameter of model \"{model}\" (it takes: {', '.join(accepted) or 'none'})")
+    explored = integers(f"{key}.explored", table["explored"]) if "explored" in table else None
+    x0 = numbers(f"{key}.x0", table["x0"], 1) if "x0" in table else None
+    return Model(key, model, params, table.get("state_dim"), table.get("control_dim"), explored, x0)
+
+
+def _cost(cost: dict) -> Cost:
+    R = numbers("cost.R", cost["R"]) if "R" in cost else None
+    return Cost(cost.get("q"), cost.get("qf"), R, cost.get("boundary", DEFAULTS["boundary"]))
+
+
+def _limits(lim: dict | None):
+    if lim is None:
+        return None
+    for key in ("lower", "upper"):
+        if key not in lim:
+            raise err(f"limits.{key}", "missing (give both lower and upper)")
+    return numbers("limits.lower", lim["lower"], 1), numbers("limits.upper", lim["upper"], 1)
+
+
+def _expansion(s: dict) -> str:
+    """``solver.expansion``; ``solver.second_order`` (a bool) is the older spelling of it."""
+    if "second_order" in s:
+        if "expansion" in s:
+            raise err("solver.second_order", "give solver.expansion or the older solver.second_order, not both")
+        return "second-order" if s["second_order"] else "first-order"
+    expansion = s.get("expansion", "second-order")
+    if expansion not in EXPANSIONS:
+        raise err("solver.expansion", f"must be \"second-order\" or \"first-order\", got {expansion!r}")
+    return expansion
+
+
+def _solver(s: dict) -> tuple[str, SolverOptions, np.ndarray | None]:
+    method = s.get("method", "sddp")
+    if method not in METHODS:
+        raise err("solver.method", f"must be \"sddp\" or \"ddp\", got {method!r}")
+    iterations = s.get("max_iterations", SolverOptions.max_iterations)
+    library("solver", lambda: check_iterations(iterations))
+    if iterations < 1:
+        raise err("solver.max_iterations", f"must be >= 1, got {iterations}")
+    tolerance = s.get("tolerance", SolverOptions.tolerance)
+    if not 0 < tolerance < 1:
+        raise err("solver.tolerance", f"must be in (0, 1), got {tolerance}")
+    options = library("solver", lambda: SolverOptions(max_iterations=iterations, tolerance=float(tolerance),
+                                                      expansion=_expansion(s)))
+    guess = numbers("solver.guess", s["guess"]) if s.get("guess") else None
+    return method, options, guess
+
+
+def _receding(rec: dict | None, steps: int) -> Receding | None:
+    if rec is None:
+        return None
+    if "replan_every" in rec and not 1 <= rec["replan_every"] < steps:
+        raise err("receding.replan_every", f"must be in [1, {steps - 1}], got {rec['replan_every']}")
+    iterations = library("receding", lambda: check_iterations(rec.get("max_iterations", DEFAULTS["receding_iterations"])))
+    return Receding(rec.get("replan_every"), iterations)
+
+
+def describe(raw: dict) -> ProblemDescription:
+    """The checked description of a parsed problem file (``problem_schema.FILE_HELP``); the first
+    broken rule is raised as a ``ProblemFileError`` of one line naming the key."""
+    check_types(raw)
+    domain = _domain(raw["domain"])
+    horizon = _horizon(raw["horizon"])
+    density = _density(raw["density"])
+    noise = _noise(raw.get("noise", {}))
+    team = "agents" in raw
+    if team:
+        models, x0 = tuple(_model(a, f"agents[{j}]") for j, a in enumerate(raw["agents"])), None
+    else:
+        models, x0 = (_model(raw["dynamics"], "dynamics"),), numbers("initial.x0", raw["initial"]["x0"], 1)
+    cost = _cost(raw.get("cost", {}))
+    limits = _limits(raw.get("limits"))
+    receding = _receding(raw.get("receding"), horizon.steps)
+    method, options, guess = _solver(raw.get("solver", {}))
+    return ProblemDescription(domain, density, models, team, x0, noise, cost, horizon, limits, method, options,
+                              guess, receding)
