@@ -30,8 +30,10 @@ reproduce: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/ergodic-sddp bench --json BENCHMARKS.json
 
-# the README's tables from docs/study_summary.json (refreshed from results/ when a study ran) and BENCHMARKS.json
+# the README's tables from docs/study_summary.json (refreshed from results/ when a study ran) and BENCHMARKS.json;
+# the editors' JSON Schemas (docs/*.schema.json) from the file schema
 docs: $(STAMP)
+	$(BIN)/python -m ergodic_sddp.io.json_schema
 	$(BIN)/python -m ergodic_sddp.apps.docs_tables $(if $(wildcard results/summary.json),--update-from results)
 
 clean:

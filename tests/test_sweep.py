@@ -221,6 +221,16 @@ def test_bad_sweep_file_is_one_line_naming_the_key(tmp_path, text, message):
     assert message in str(info.value) and "\n" not in str(info.value)
 
 
+def test_a_point_invalid_only_in_combination_is_refused_when_the_file_is_read(tmp_path):
+    """Every point's problem goes through the problem file's checks at load, not only the points
+    where one axis moves: replan_every = 15 fits the 20 steps of dt = 0.05 but not the 10 of dt = 0.1."""
+    text = ('base = "base.toml"\n[sweep]\n"receding.replan_every" = [5, 15]\n"horizon.dt" = [0.05, 0.1]\n'
+            '"noise.sigma" = [0.1, 0.2]')
+    with pytest.raises(sweep_file.SweepFileError) as info:
+        sweep_file.load(_write(tmp_path, text, BASE.replace("sweep_models:fragile", "unicycle")))
+    assert str(info.value).startswith('sweep."receding.replan_every" = 15: receding.replan_every: must be in [1, 9]')
+
+
 def test_bad_sweep_file_through_the_cli(tmp_path):
     path = _write(tmp_path, 'base = "base.toml"\n[sweep]\n"noise.sigma" = [-0.5]')
     proc = _cli("sweep", str(path), "--out", str(tmp_path / "out"))
