@@ -10,11 +10,11 @@ import numpy as np
 import ergodic_sddp as es
 
 
-def paper_problem(sigma=0.3, horizon=1000, dt=0.01, K=8, boundary=100.0, noise="brownian",
+def paper_problem(sigma=0.3, horizon=1000, dt=0.01, K=8, boundary=100.0, noise_reading="brownian",
                   normalization="orthonormal"):
     basis = es.FourierBasis([10.0, 10.0], K, normalization=normalization)
     density = es.Gaussian([5.0, 5.0], np.eye(2) * 0.25)
-    return es.ErgodicProblem(es.unicycle(sigma, noise=noise), basis, density, explored=(0, 1), q=100.0, qf=1000.0,
+    return es.ErgodicProblem(es.unicycle(sigma, noise_reading=noise_reading), basis, density, explored=(0, 1), q=100.0, qf=1000.0,
                              R=np.diag([0.1, 0.1]), x0=[8.0, 8.0, 0.0, np.pi / 2], dt=dt, horizon=horizon,
                              boundary=boundary)
 

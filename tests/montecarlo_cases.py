@@ -31,7 +31,7 @@ HORIZON, DT, BASIS_K, ROLLOUTS = 30, 0.05, 4, 20
 CASES = {
     "states": ({"sigma": 0.3}, {}, (0.3, 0.8), 0.5),
     "none": ({"sigma": 0.3}, {"feedback": "none", "batch_size": 16}, (0.3, 0.8), 0.5),
-    "per_step": ({"sigma": 0.3}, {"noise": "per-step", "substeps": 2}, (0.3, 0.8), 0.5),
+    "per_step": ({"sigma": 0.3}, {"noise_reading": "per-step", "substeps": 2}, (0.3, 0.8), 0.5),
     "some_states": ({"sigma": 0.3}, {"feedback_states": (0, 2, 5)}, (0.3, 0.8), 0.5),
     "diverging": ({"sigma": 3.0}, {"divergence_bound": 1e3}, (0.05, 2.0), 0.2),
     "bounded": ({"sigma": 0.5, "bounds": 0.3}, {"substeps": 3}, (0.3, 0.8), 2.0),

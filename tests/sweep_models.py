@@ -9,7 +9,7 @@ import ergodic_sddp as es
 def fragile(sigma=0.0, noise="brownian"):
     if sigma > 0.5 and multiprocessing.current_process().name != "MainProcess":
         raise ValueError(f"fragile model: no drift for sigma = {sigma}")
-    return es.unicycle(sigma, noise=noise)
+    return es.unicycle(sigma, noise_reading=noise)
 
 
 def sleepy(sigma=0.0, noise="brownian"):
@@ -18,4 +18,4 @@ def sleepy(sigma=0.0, noise="brownian"):
     import time
     if sigma > 0.5 and multiprocessing.current_process().name != "MainProcess":
         time.sleep(600)
-    return es.unicycle(sigma, noise=noise)
+    return es.unicycle(sigma, noise_reading=noise)

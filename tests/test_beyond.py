@@ -54,7 +54,7 @@ def test_team_validation():
     with pytest.raises(ValueError, match="state_dims"):
         es.team([es.unicycle(0.1)], [4, 4], [2])
     with pytest.raises(ValueError, match="noise reading"):
-        es.team([es.unicycle(0.1), es.unicycle(0.1, noise="per-step")], [4, 4], [2, 2])
+        es.team([es.unicycle(0.1), es.unicycle(0.1, noise_reading="per-step")], [4, 4], [2, 2])
     with pytest.raises(ValueError, match="explored"):
         es.ErgodicProblem(es.team([es.unicycle(0.1)] * 2, [4, 4], [2, 2]), BASIS, TWO_PEAKS,
                           explored=((0, 1), (0, 5)), R=np.eye(4), x0=np.zeros(8))

@@ -34,7 +34,7 @@ def test_method_and_sigma_override_the_file_and_are_recorded(tmp_path, spy):
     summary = json.loads((tmp_path / "p" / "summary.json").read_text())
     assert summary["method"] == "ddp" and spy[0]["method"] == "ddp"
     assert summary["overrides"] == {"solver.method": "ddp", "noise.sigma": 0.05}
-    assert float(spy[0]["problem"].system.noise_scale) == 0.05
+    assert float(spy[0]["problem"].system.noise_intensity) == 0.05
     assert "sigma = 0.3" in (tmp_path / "p" / "problem.toml").read_text()  # the file itself is kept as it was
 
 
@@ -59,9 +59,9 @@ def test_warm_start_starts_from_the_earlier_solution(tmp_path, spy, capsys):
 
 
 ROBOTS = ("import jax.numpy as jnp\nimport ergodic_sddp as es\n"
-          "def glider(sigma=0.0, noise='brownian', drag=0.0):\n"
+          "def glider(sigma=0.0, noise_reading='brownian', drag=0.0):\n"
           "    return es.StochasticSystem(drift=lambda x, u: u - drag * x, diffusion=lambda x, u: jnp.eye(2),\n"
-          "                               noise_scale=sigma, noise=noise)\n")
+          "                               noise_intensity=sigma, noise_reading=noise_reading)\n")
 
 
 def test_agents_take_user_models_as_dynamics_does(tmp_path):

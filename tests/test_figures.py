@@ -132,7 +132,7 @@ def _sampled(prob, sol, n, seed=0, store_states=True, **_):
     values = np.abs(rng.standard_normal(n)) + 1.0
     return es.SimulationResult(states=xs if store_states else None, controls=None, cost=2 * values,
                                terms={"ergodic_cost": values}, ergodic_cost=values, diverged=np.zeros(n, bool),
-                               seed=seed, noise="brownian", substeps=1, feedback_states=())
+                               seed=seed, noise_reading="brownian", substeps=1, feedback_states=())
 
 
 @pytest.fixture(scope="module", params=["2to1", "3d", "agents"])

@@ -444,7 +444,7 @@ def test_point_keys_hash_the_files_the_problem_reads(tmp_path):
 
 def test_point_keys_hash_user_model_modules(tmp_path):
     (tmp_path / "robots_h21.py").write_text("import ergodic_sddp as es\ndef bot(sigma=0.0, noise='brownian'):\n"
-                                            "    return es.unicycle(sigma, noise=noise)\n")
+                                            "    return es.unicycle(sigma, noise_reading=noise)\n")
     raw = {"dynamics": {"model": "robots_h21:bot"}}
     first = sweep_file.input_digest(raw, tmp_path)
     (tmp_path / "robots_h21.py").write_text((tmp_path / "robots_h21.py").read_text() + "# changed\n")

@@ -47,7 +47,7 @@ CASES = [
     ("q", lambda: ergodic(q=-1.0)),
     ("boundary", lambda: ergodic(boundary=-5.0)),
     ("sigma", lambda: es.unicycle(-0.1)),
-    ("noise", lambda: es.unicycle(0.1, noise="white")),
+    ("noise_reading", lambda: es.unicycle(0.1, noise_reading="white")),
     ("drift", lambda: es.StochasticSystem(drift=3.0)),
 ]
 

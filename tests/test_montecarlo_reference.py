@@ -41,12 +41,12 @@ def basis_tables(prob):
     return k, L, norms, weights
 
 
-def numpy_rollouts(prob, policy, n, seed, feedback="states", feedback_states=None, substeps=1, noise=None,
+def numpy_rollouts(prob, policy, n, seed, feedback="states", feedback_states=None, substeps=1, noise_reading=None,
                    divergence_bound=1e6, batch_size=None):
     """Plain loops over rollouts, control steps and substeps (Euler–Maruyama, input held)."""
-    noise = noise or prob.system.noise
+    reading = noise_reading or prob.system.noise_reading
     k_idx, L, norms, w = basis_tables(prob)
-    phi, R, sigma = np.asarray(prob.phi), np.asarray(prob.R), float(prob.system.noise_scale)
+    phi, R, sigma = np.asarray(prob.phi), np.asarray(prob.R), float(prob.system.noise_intensity)
     N, dt, nx = prob.horizon, prob.dt, prob.sensor_dim
     h = dt / substeps
     keep = {"none": [], "full": list(range(prob.state_dim))}.get(feedback, list(feedback_states or range(nx)))
@@ -74,7 +74,7 @@ def numpy_rollouts(prob, policy, n, seed, feedback="states", feedback_states=Non
                                      0.5 * prob.boundary * np.sum(outside)]) * dt / substeps
                 G = np.prod(np.cos(k_idx * np.pi * chi / L), axis=1) / norms
                 drift = np.concatenate([[V * np.cos(theta), V * np.sin(theta), u[1], 10.0 * u[0]], G - phi])
-                omega = xi[k, j] * np.sqrt(h) if noise == "brownian" else xi[k, 0] * h
+                omega = xi[k, j] * np.sqrt(h) if reading == "brownian" else xi[k, 0] * h
                 s_new = s_new + drift * h
                 s_new[2] += sigma * V**2 * omega[1]   # eq. (27): dV
                 s_new[3] += sigma * V**2 * omega[0]   # eq. (26): d(theta)

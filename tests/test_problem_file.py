@@ -128,9 +128,9 @@ def test_image_density_orientation(tmp_path):
 def test_user_model_from_module(tmp_path, monkeypatch):
     (tmp_path / "my_robot.py").write_text(
         "import jax.numpy as jnp\nimport ergodic_sddp as es\n"
-        "def robot(sigma=0.0, noise='brownian'):\n"
-        "    return es.StochasticSystem(drift=lambda x, u: u, diffusion=lambda x, u: jnp.eye(2), noise_scale=sigma,"
-        " noise=noise)\n")
+        "def robot(sigma=0.0, noise_reading='brownian'):\n"
+        "    return es.StochasticSystem(drift=lambda x, u: u, diffusion=lambda x, u: jnp.eye(2), noise_intensity=sigma,"
+        " noise_reading=noise_reading)\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     raw = broken(**{"dynamics.model": "my_robot:robot", "initial.x0": [1.0, 1.0]})
     with pytest.raises(problem_file.ProblemFileError, match="dynamics.state_dim: missing"):

@@ -42,9 +42,9 @@ def test_a_solve_inside_a_clone_leaves_git_status_clean(tmp_path):
 
 
 MODEL = ("import jax.numpy as jnp\nimport ergodic_sddp as es\n"
-         "def car(sigma=0.0, noise='brownian'):\n"
+         "def car(sigma=0.0, noise_reading='brownian'):\n"
          "    return es.StochasticSystem(drift=lambda x, u: jnp.concatenate([x[2:] , u]),\n"
-         "                               diffusion=lambda x, u: jnp.eye(4)[:, 2:], noise_scale=sigma, noise=noise)\n")
+         "                               diffusion=lambda x, u: jnp.eye(4)[:, 2:], noise_intensity=sigma, noise_reading=noise_reading)\n")
 
 
 @pytest.mark.parametrize("state_dim, x0, key", [(3, [1.0, 1.0, 0.0, 0.0], "dynamics.state_dim"),

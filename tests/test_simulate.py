@@ -83,8 +83,8 @@ def test_substeps_and_per_step_noise(solved):
     prob, sol = solved
     fine = es.simulate(prob, sol, 400, seed=2, substeps=4)
     coarse = es.simulate(prob, sol, 400, seed=2)
-    per_step = es.simulate(prob, sol, 400, seed=2, noise="per-step")
-    assert fine.substeps == 4 and per_step.noise == "per-step"
+    per_step = es.simulate(prob, sol, 400, seed=2, noise_reading="per-step")
+    assert fine.substeps == 4 and per_step.noise_reading == "per-step"
     # same noise intensity: finer integration changes the statistics only a little
     assert np.median(fine.ergodic_cost) == pytest.approx(np.median(coarse.ergodic_cost), rel=0.3)
     # the per-step reading has effective intensity sigma sqrt(dt): much less spread

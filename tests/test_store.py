@@ -133,10 +133,10 @@ def test_plot_and_animate_never_call_user_code(tmp_path, monkeypatch):
     marker = tmp_path / "called"
     (tmp_path / "spy_robot.py").write_text(
         "import pathlib\nimport jax.numpy as jnp\nimport ergodic_sddp as es\n"
-        "def robot(sigma=0.0, noise='brownian'):\n"
+        "def robot(sigma=0.0, noise_reading='brownian'):\n"
         f"    pathlib.Path({str(marker)!r}).write_text('called')\n"
         "    return es.StochasticSystem(drift=lambda x, u: u, diffusion=lambda x, u: jnp.eye(2),"
-        " noise_scale=sigma, noise=noise)\n")
+        " noise_intensity=sigma, noise_reading=noise_reading)\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     text = TINY_PROBLEM.replace('model = "unicycle"', 'model = "spy_robot:robot"\nstate_dim = 2\ncontrol_dim = 2\n'
                                 'explored = [0, 1]').replace("x0 = [8.0, 8.0, 0.0, 1.5707963267948966]",

@@ -79,7 +79,7 @@ CALLS = []
 def car(sigma=0.3, drag=0.0):
     CALLS.append((sigma, drag))
     return es.StochasticSystem(drift=lambda x, u: u - drag * x, diffusion=lambda x, u: jnp.eye(2),
-                               noise_scale=sigma)
+                               noise_intensity=sigma)
 """
 
 
@@ -114,7 +114,7 @@ def test_user_model_gets_the_files_sigma_and_extra_keys_once(tmp_path, monkeypat
     monkeypatch.chdir("/")  # the module is found next to the problem file, not in the working directory
     path = robot_problem(tmp_path, name="robots_i11a", drag=0.2)
     loaded = problem_file.load(path)
-    assert float(loaded.problem.system.noise_scale) == 0.0  # [noise] sigma = 0, not the default 0.3
+    assert float(loaded.problem.system.noise_intensity) == 0.0  # [noise] sigma = 0, not the default 0.3
     assert sys.modules["robots_i11a"].CALLS == [(0.0, 0.2)]  # called once, with drag
     drift = loaded.problem.system.drift(np.array([1.0, 2.0]), np.zeros(2))
     np.testing.assert_allclose(drift, [-0.2, -0.4])

@@ -22,7 +22,7 @@ def unicycle(x0=X0, horizon=200):
     that every problem of one horizon shares one compilation)."""
     import jax.numpy as jnp
     import ergodic_sddp as es
-    system = es.StochasticSystem(drift=_drift, diffusion=None, noise_scale=0.0, name="unicycle (Crocoddyl)")
+    system = es.StochasticSystem(drift=_drift, diffusion=None, noise_intensity=0.0, name="unicycle (Crocoddyl)")
     return es.ControlProblem(system, running_cost=_running, terminal_cost=_terminal, x0=jnp.asarray(x0, float),
                              dt=DT, horizon=horizon)
 

@@ -107,7 +107,7 @@ class StudyConfig:
 def build_problem(config: StudyConfig, sigma: float) -> ErgodicProblem:
     basis = FourierBasis([10.0, 10.0], config.K, weights=config.weights, normalization=config.normalization)
     density = Gaussian(list(config.density_mean), np.eye(2) * config.density_std**2)
-    return ErgodicProblem(unicycle(sigma, noise=config.noise), basis, density, explored=(0, 1), q=config.q,
+    return ErgodicProblem(unicycle(sigma, noise_reading=config.noise), basis, density, explored=(0, 1), q=config.q,
                           qf=config.qf, R=np.diag(config.R), x0=list(config.x0), dt=config.dt,
                           horizon=config.horizon, boundary=config.boundary)
 

@@ -22,8 +22,9 @@ missing field or an out-of-range value is reported as one line `section.key: wha
              domain units; invert: bool; brightness times opacity = information) | "uniform"
   [dynamics] model = "unicycle" | "single_integrator" (dim, kind) | "double_integrator" (dim, kind)
              | "diff_drive" (radius, axle) | "module:function": your own model, imported with the
-             problem file's folder first on the import path and called once with sigma and noise
-             (if it takes them) and every other key of [dynamics] as keyword arguments, e.g.
+             problem file's folder first on the import path and called once with sigma and
+             noise_reading (or the older noise; if it takes them) and every other key of
+             [dynamics] as keyword arguments, e.g.
              drag = 0.2; it returns an ergodic_sddp.StochasticSystem; then also state_dim,
              control_dim, explored. explored: indices of the state that are explored.
              Solving the file runs this function: solve only files whose code you trust.
@@ -125,7 +126,8 @@ def finite(key, value, low=None, allow_equal=False) -> float:
 LIBRARY_KEY = {"explored": "dynamics.explored", "x0": "initial.x0", "control_bounds": "limits", "R": "cost.R",
                "q": "cost.q", "qf": "cost.qf", "boundary": "cost.boundary", "dt": "horizon.dt",
                "horizon": "horizon.T", "K": "domain.K", "density": "density", "drift": "dynamics.model",
-               "diffusion": "dynamics.model", "sigma": "noise.sigma", "noise": "noise.reading"}
+               "diffusion": "dynamics.model", "sigma": "noise.sigma", "noise": "noise.reading",
+               "noise_reading": "noise.reading"}
 
 
 def library(key_prefix: str, build):

@@ -2,8 +2,9 @@
 
 A user model is imported with the problem file's folder first on the import path (so a
 ``robots.py`` next to ``problem.toml`` is found wherever ``ergodic-sddp`` runs) and called
-exactly once, with keyword arguments: ``sigma`` ([noise] sigma) and ``noise`` ([noise] reading)
-if the function takes them, and every other key of ``[dynamics]`` (besides model, state_dim,
+exactly once, with keyword arguments: ``sigma`` ([noise] sigma) and ``noise_reading`` ([noise]
+reading; ``noise`` for a function that takes that older name instead) if the function takes them,
+and every other key of ``[dynamics]`` (besides model, state_dim,
 control_dim, explored), e.g. ``drag = 0.2``. A key the function does not take, a required
 parameter the file does not give, or a noise setting the function could not receive is an
 error naming the key; anything the function raises is reported as one line naming
@@ -58,7 +59,7 @@ def builtin(m, sigma: float, reading: str):
 
     Returns (system, state size, input size, default explored indices)."""
     make, _, n_state, n_control, explored = MODELS[m.model]
-    system = library(m.key, lambda: make(sigma=sigma, noise=reading, **m.params))
+    system = library(m.key, lambda: make(sigma=sigma, noise_reading=reading, **m.params))
     return system, n_state(m.params), n_control(m.params), explored(m.params)
 
 
@@ -115,7 +116,7 @@ def _arguments(func, m, noise) -> dict:
     try:
         params = inspect.signature(func).parameters
     except (TypeError, ValueError):  # no signature to check (a C function): pass everything
-        return {"sigma": noise.sigma, "noise": noise.reading, **extras}
+        return {"sigma": noise.sigma, "noise_reading": noise.reading, **extras}
     takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
     takes = lambda name: takes_any or (name in params and params[name].kind is not inspect.Parameter.POSITIONAL_ONLY)
     names = [n for n, p in params.items() if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
@@ -123,9 +124,11 @@ def _arguments(func, m, noise) -> dict:
         if not takes(k):
             raise err(f"{m.key}.{k}", f"not a parameter of {m.model} (it takes: {', '.join(names) or 'none'})")
     kwargs = dict(extras)
-    for name, file_key in (("sigma", "sigma"), ("noise", "reading")):
+    # the reading under its name, else under the older name "noise" that user models were written with
+    reading_name = "noise" if takes("noise") and not takes("noise_reading") else "noise_reading"
+    for name, file_key, value in (("sigma", "sigma", noise.sigma), (reading_name, "reading", noise.reading)):
         if takes(name):
-            kwargs[name] = noise.sigma if name == "sigma" else noise.reading
+            kwargs[name] = value
         elif file_key in noise.given:
             raise err(f"noise.{file_key}", f"{m.model} has no parameter {name!r}, so this setting would be ignored; "
                                            f"remove it or add the parameter")

@@ -2,15 +2,15 @@
 
 A :class:`StochasticSystem` holds the drift ``f(x, u) -> (n,)`` and the diffusion
 ``F(x, u) -> (n, m)`` whose columns are the F_i of eq. (1), written as plain
-``jax.numpy`` functions. ``noise_scale`` multiplies every F_i (it is a pytree leaf,
+``jax.numpy`` functions. ``noise_intensity`` multiplies every F_i (it is a pytree leaf,
 so systems that differ only in noise intensity share one compiled solver).
 
 Discretization (docs/decisions.md, "Discretization"), Euler–Maruyama as in eq. (4):
 
     x_{k+1} = x_k + f(x_k, u_k) dt + sum_i F_i(x_k, u_k) xi_i * c,   xi ~ N(0, I_m)
 
-with ``c = sqrt(dt)`` for ``noise="brownian"`` (Brownian motions of intensity F,
-consistent with eqs. (1) and (4)) and ``c = dt`` for ``noise="per-step"`` (the
+with ``c = sqrt(dt)`` for ``noise_reading="brownian"`` (Brownian motions of intensity F,
+consistent with eqs. (1) and (4)) and ``c = dt`` for ``noise_reading="per-step"`` (the
 literal reading of §IV: a fresh omega ~ N(0, sigma^2) each step multiplying dt;
 see docs/decisions.md, typo 5).
 """
@@ -18,54 +18,75 @@ from __future__ import annotations
 
 from typing import Callable
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 
 from ..core.checks import choice, positive_float
 from ..core.pytree import pytree_dataclass
+from ..core.renames import renamed_attribute, renamed_keywords
 
 NOISE_READINGS = ("brownian", "per-step")
 
 
-@pytree_dataclass(static=("drift", "diffusion", "noise", "name"))
+@pytree_dataclass(static=("drift", "diffusion", "noise_reading", "name"))
 class StochasticSystem:
     """A controlled SDE, eq. (1).
 
     Args:
         drift: ``f(x, u) -> (n,)``.
         diffusion: ``F(x, u) -> (n, m)``; column i is F_i. ``None`` means deterministic.
-        noise_scale: scalar multiplying F (e.g. the sigma_s of §IV); >= 0. A vector of
+        noise_intensity: scalar multiplying F (e.g. the sigma_s of §IV); >= 0. A vector of
             length m scales each column of F (a :func:`team`: one entry per agent's column).
-        noise: ``"brownian"`` or ``"per-step"`` (see the module docstring).
+        noise_reading: ``"brownian"`` or ``"per-step"``: how a step's noise scales with dt
+            (see the module docstring and :meth:`increment_factor`).
         name: a label used in reports.
+
+    The older keywords ``noise_scale`` and ``noise`` (and attributes of those names) still work
+    and warn (DeprecationWarning).
     """
 
     drift: Callable
     diffusion: Callable | None = None
-    noise_scale: float = 1.0
-    noise: str = "brownian"
+    noise_intensity: float = 1.0
+    noise_reading: str = "brownian"
     name: str = "system"
+
+    noise_scale = renamed_attribute("noise_scale", "noise_intensity", "StochasticSystem")
+    noise = renamed_attribute("noise", "noise_reading", "StochasticSystem")
 
     def __post_init__(self):
         if not callable(self.drift):
             raise TypeError("drift: expected a function f(x, u) -> (n,)")
         if self.diffusion is not None and not callable(self.diffusion):
             raise TypeError("diffusion: expected a function F(x, u) -> (n, m) or None")
-        if jnp.ndim(self.noise_scale) == 0:
-            positive_float(self.noise_scale, "noise_scale", allow_zero=True)
-        elif not bool(jnp.all(jnp.asarray(self.noise_scale) >= 0)):  # a team: one scale per noise column
-            raise ValueError("noise_scale: every entry must be >= 0")
-        choice(self.noise, "noise", NOISE_READINGS)
+        if jnp.ndim(self.noise_intensity) == 0:
+            positive_float(self.noise_intensity, "noise_intensity", allow_zero=True)
+        elif not bool(jnp.all(jnp.asarray(self.noise_intensity) >= 0)):  # a team: one intensity per noise column
+            raise ValueError("noise_intensity: every entry must be >= 0")
+        choice(self.noise_reading, "noise_reading", NOISE_READINGS)
 
     def diffusion_matrix(self, x, u):
-        """``noise_scale * F(x, u)``, shape (n, m); a zero (n, 1) column if deterministic."""
+        """``noise_intensity * F(x, u)``, shape (n, m); a zero (n, 1) column if deterministic."""
         if self.diffusion is None:
             return jnp.zeros((x.shape[0], 1))
-        return self.noise_scale * jnp.asarray(self.diffusion(x, u))
+        return self.noise_intensity * jnp.asarray(self.diffusion(x, u))
+
+    def increment_factor(self, dt):
+        """The factor c of the module docstring that multiplies a step's standard normal draw:
+        sqrt(dt) for the Brownian reading, dt for the per-step one."""
+        return jnp.sqrt(dt) if self.noise_reading == "brownian" else dt
 
     def noise_factor(self, dt):
-        """The factor c of the module docstring: sqrt(dt) or dt."""
-        return jnp.sqrt(dt) if self.noise == "brownian" else dt
+        """Deprecated name of :meth:`increment_factor`."""
+        warnings.warn("StochasticSystem: 'noise_factor' is now called 'increment_factor'; the old name will be "
+                      "removed", DeprecationWarning, stacklevel=2)
+        return self.increment_factor(dt)
+
+
+StochasticSystem.__init__ = renamed_keywords("StochasticSystem", noise_scale="noise_intensity",
+                                             noise="noise_reading")(StochasticSystem.__init__)
 
 
 # --- the §IV sensor, eqs. (24)-(27) -------------------------------------------------
@@ -90,18 +111,19 @@ def _unicycle_diffusion(x, u):
     ])
 
 
-def unicycle(sigma: float = 0.0, noise: str = "brownian") -> StochasticSystem:
+@renamed_keywords("unicycle", noise="noise_reading")
+def unicycle(sigma: float = 0.0, noise_reading: str = "brownian") -> StochasticSystem:
     """The stochastic unicycle of §IV, eqs. (24)–(27), with noise intensity ``sigma``.
 
     dX = V cos(theta) dt, dY = V sin(theta) dt, d(theta) = 10 u1 dt + sigma V^2 dw1,
     dV = u2 dt + sigma V^2 dw2. State [X, Y, V, theta], input [u1, u2].
-    ``noise`` selects the reading of the noise (module docstring; docs/decisions.md typo 5).
+    ``noise_reading`` selects the reading of the noise (module docstring; docs/decisions.md typo 5).
     """
     return StochasticSystem(
         drift=_unicycle_drift,
         diffusion=_unicycle_diffusion,
-        noise_scale=positive_float(sigma, "sigma", allow_zero=True),
-        noise=choice(noise, "noise", NOISE_READINGS),
+        noise_intensity=positive_float(sigma, "sigma", allow_zero=True),
+        noise_reading=choice(noise_reading, "noise_reading", NOISE_READINGS),
         name="unicycle",
     )
 
@@ -128,8 +150,8 @@ class _TeamDrift:
 
 
 class _TeamDiffusion(_TeamDrift):
-    """Block-diagonal diffusion of a team, *unscaled*: the agents' noise scales are the team's
-    ``noise_scale`` vector (one entry per noise column), a pytree leaf, so teams that differ only
+    """Block-diagonal diffusion of a team, *unscaled*: the agents' noise intensities are the team's
+    ``noise_intensity`` vector (one entry per noise column), a pytree leaf, so teams that differ only
     in their agents' noise intensities share one compiled solver."""
 
     def __init__(self, diffusions, x_offsets, u_offsets, widths):
@@ -151,15 +173,15 @@ def team(systems, state_dims, control_dims) -> StochasticSystem:
     """Several agents as one system: stacked states and inputs, block-diagonal noise.
 
     Agent j has state size ``state_dims[j]``, input size ``control_dims[j]`` and its own
-    dynamics and noise (its own ``noise_scale``); all agents must share one noise reading.
+    dynamics and noise (its own ``noise_intensity``); all agents must share one noise reading.
     Use it with :class:`~ergodic_sddp.ErgodicProblem` and ``explored`` given per agent
     (indices into the stacked state), so that the time average covers all agents together.
-    The team's ``noise_scale`` is the vector of the agents' scales, one per noise column.
+    The team's ``noise_intensity`` is the vector of the agents' intensities, one per noise column.
     """
     systems = list(systems)
     if not systems or len(systems) != len(state_dims) or len(systems) != len(control_dims):
         raise ValueError("systems: need one state_dims and one control_dims entry per system (at least one system)")
-    readings = {s.noise for s in systems}
+    readings = {s.noise_reading for s in systems}
     if len(readings) != 1:
         raise ValueError(f"systems: all agents must use one noise reading, got {sorted(readings)}")
     xs = [0]
@@ -169,9 +191,9 @@ def team(systems, state_dims, control_dims) -> StochasticSystem:
         us.append(us[-1] + int(p))
     widths = [jax.eval_shape(s.diffusion_matrix, jnp.zeros(xs[j + 1] - xs[j]), jnp.zeros(us[j + 1] - us[j])).shape[1]
               for j, s in enumerate(systems)]
-    scales = jnp.concatenate([jnp.full(w, s.noise_scale if s.diffusion is not None else 0.0)
-                              for w, s in zip(widths, systems)])
+    intensities = jnp.concatenate([jnp.full(w, s.noise_intensity if s.diffusion is not None else 0.0)
+                                   for w, s in zip(widths, systems)])
     return StochasticSystem(drift=_TeamDrift([s.drift for s in systems], xs, us),
                             diffusion=_TeamDiffusion([s.diffusion for s in systems], xs, us, widths),
-                            noise_scale=scales, noise=readings.pop(),
+                            noise_intensity=intensities, noise_reading=readings.pop(),
                             name="team(" + ", ".join(s.name for s in systems) + ")")

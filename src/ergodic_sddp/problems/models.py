@@ -10,6 +10,7 @@ from functools import partial
 import jax.numpy as jnp
 
 from ..core.checks import choice, positive_float, positive_int
+from ..core.renames import renamed_keywords
 from .dynamics import NOISE_READINGS, StochasticSystem, unicycle
 
 
@@ -33,7 +34,8 @@ def _single_control(x, u):
     return jnp.diag(u)
 
 
-def single_integrator(dim: int = 2, sigma: float = 0.0, kind: str = "additive", noise: str = "brownian"):
+@renamed_keywords("single_integrator", noise="noise_reading")
+def single_integrator(dim: int = 2, sigma: float = 0.0, kind: str = "additive", noise_reading: str = "brownian"):
     """dp = u dt + sigma F dw in ``dim`` = 2 or 3 dimensions; state p, input u (both of size dim).
 
     kind ``"additive"``: F = I; ``"control"``: F = diag(u) (noise grows with the commanded speed).
@@ -41,8 +43,9 @@ def single_integrator(dim: int = 2, sigma: float = 0.0, kind: str = "additive", 
     _check_dim(dim)
     kinds = {"additive": _single_additive, "control": _single_control}
     choice(kind, "kind", tuple(kinds))
-    return StochasticSystem(drift=_single_drift, diffusion=kinds[kind], noise_scale=positive_float(sigma, "sigma", True),
-                            noise=choice(noise, "noise", NOISE_READINGS), name=f"single_integrator_{dim}d")
+    return StochasticSystem(drift=_single_drift, diffusion=kinds[kind],
+                            noise_intensity=positive_float(sigma, "sigma", True),
+                            noise_reading=choice(noise_reading, "noise_reading", NOISE_READINGS), name=f"single_integrator_{dim}d")
 
 
 def _double_drift(x, u):
@@ -62,7 +65,8 @@ def _double_state(x, u):
     return jnp.concatenate([jnp.zeros((d, d)), speed2 * jnp.eye(d)])
 
 
-def double_integrator(dim: int = 2, sigma: float = 0.0, kind: str = "additive", noise: str = "brownian"):
+@renamed_keywords("double_integrator", noise="noise_reading")
+def double_integrator(dim: int = 2, sigma: float = 0.0, kind: str = "additive", noise_reading: str = "brownian"):
     """dp = v dt, dv = u dt + sigma F dw; state [p, v] (2 dim), input u (dim).
 
     kind ``"additive"``: unit noise on the velocity; ``"state"``: velocity noise times |v|^2.
@@ -70,8 +74,9 @@ def double_integrator(dim: int = 2, sigma: float = 0.0, kind: str = "additive", 
     _check_dim(dim)
     kinds = {"additive": _double_additive, "state": _double_state}
     choice(kind, "kind", tuple(kinds))
-    return StochasticSystem(drift=_double_drift, diffusion=kinds[kind], noise_scale=positive_float(sigma, "sigma", True),
-                            noise=choice(noise, "noise", NOISE_READINGS), name=f"double_integrator_{dim}d")
+    return StochasticSystem(drift=_double_drift, diffusion=kinds[kind],
+                            noise_intensity=positive_float(sigma, "sigma", True),
+                            noise_reading=choice(noise_reading, "noise_reading", NOISE_READINGS), name=f"double_integrator_{dim}d")
 
 
 def _diff_drive_drift(x, u, radius, axle):
@@ -90,7 +95,8 @@ def _diff_drive_slip(x, u, radius, axle):
 _DIFF_DRIVE_CACHE: dict = {}
 
 
-def diff_drive(radius: float = 0.1, axle: float = 0.5, sigma: float = 0.0, noise: str = "brownian"):
+@renamed_keywords("diff_drive", noise="noise_reading")
+def diff_drive(radius: float = 0.1, axle: float = 0.5, sigma: float = 0.0, noise_reading: str = "brownian"):
     """A differential-drive robot: state [X, Y, theta], input the wheel speeds [w_left, w_right].
 
     X' = r (w_l + w_r)/2 cos(theta), Y' = r (w_l + w_r)/2 sin(theta), theta' = r (w_r - w_l)/b;
@@ -102,12 +108,12 @@ def diff_drive(radius: float = 0.1, axle: float = 0.5, sigma: float = 0.0, noise
         _DIFF_DRIVE_CACHE[key] = (partial(_diff_drive_drift, radius=radius, axle=axle),
                                   partial(_diff_drive_slip, radius=radius, axle=axle))
     drift, slip = _DIFF_DRIVE_CACHE[key]
-    return StochasticSystem(drift=drift, diffusion=slip, noise_scale=positive_float(sigma, "sigma", True),
-                            noise=choice(noise, "noise", NOISE_READINGS), name="diff_drive")
+    return StochasticSystem(drift=drift, diffusion=slip, noise_intensity=positive_float(sigma, "sigma", True),
+                            noise_reading=choice(noise_reading, "noise_reading", NOISE_READINGS), name="diff_drive")
 
 
-def _unicycle_model(sigma=0.0, noise="brownian"):
-    return unicycle(sigma, noise=noise)
+def _unicycle_model(sigma=0.0, noise_reading="brownian"):
+    return unicycle(sigma, noise_reading=noise_reading)
 
 
 # name -> (constructor, parameters it takes besides sigma/noise, state size(params), controls(params), explored(params))

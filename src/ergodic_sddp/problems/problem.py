@@ -40,7 +40,7 @@ class BlockForm:
 
     n_sensor: int
     sensor_step_mean: Callable      # (x, u) -> (n_x,)
-    sensor_noise_columns: Callable  # (x, u) -> (n_x, m), already scaled by the noise factor
+    sensor_noise_columns: Callable  # (x, u) -> (n_x, m), already scaled by the increment factor
     sensor_stage_cost: Callable     # (x, u, k) -> scalar, already multiplied by dt
     sensor_final_cost: Callable     # x -> scalar
     accumulator_step: Callable      # x -> (n_z,)
@@ -55,7 +55,7 @@ class _ProblemInterface:
 
     def noise_columns(self, x, u):
         """The discrete noise columns F(x, u) c, shape (n, m) (module docstring)."""
-        return self.diffusion(x, u) * self.system.noise_factor(self.dt)
+        return self.diffusion(x, u) * self.system.increment_factor(self.dt)
 
     def step_mean(self, x, u):
         return x + self.drift(x, u) * self.dt
@@ -392,7 +392,7 @@ class ErgodicProblem(_ProblemInterface):
         return self.ergodic_cost_along(x)
 
     def block_form(self) -> BlockForm:
-        factor = self.system.noise_factor(self.dt)
+        factor = self.system.increment_factor(self.dt)
         return BlockForm(
             n_sensor=self.sensor_dim,
             sensor_step_mean=lambda x, u: x + self.system.drift(x, u) * self.dt,

@@ -60,7 +60,7 @@ def run_segment(problem, sensor, grid, world, controller, params, cstate, x0, lo
     Returns (end state, end beliefs, end controller state, :class:`Segment`)."""
     system, dt = problem.system, problem.dt
     explored = jnp.array(problem.agent_explored[0])
-    factor = system.noise_factor(dt)
+    factor = system.increment_factor(dt)
 
     def step(carry, i):
         x, logb, cs = carry

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core.checks import choice, positive_float, positive_int, require_float64
+from ..core.renames import renamed_attribute, renamed_keywords
 from ..core.resources import check_seed
 from ..problems.dynamics import NOISE_READINGS
 from .feedback import acting_states, solution_arrays
@@ -60,9 +61,11 @@ class SimulationResult:
     ergodic_cost: np.ndarray | None
     diverged: np.ndarray
     seed: int
-    noise: str
+    noise_reading: str
     substeps: int
     feedback_states: tuple
+
+    noise = renamed_attribute("noise", "noise_reading", "SimulationResult")
 
     @property
     def metric(self) -> np.ndarray | None:
@@ -108,7 +111,7 @@ def summarize(values) -> dict:
     }
 
 
-def _control_step(problem, noise, substeps, bound, n_store, feedback_states):
+def _control_step(problem, reading, substeps, bound, n_store, feedback_states):
     """One control step of the closed loop for one rollout: ``(carry, inputs) -> (carry, stored)``
     with carry (state, diverged, accumulated stage terms), for use in a ``lax.scan``."""
     h = problem.dt / substeps
@@ -132,7 +135,7 @@ def _control_step(problem, noise, substeps, bound, n_store, feedback_states):
             terms = problem.stage_terms(x, u, k + j / substeps)
             acc = {n: acc[n] + terms[n] / substeps for n in acc}
             F = problem.diffusion(x, u)[:noisy]
-            incr = F @ xik[j] * jnp.sqrt(h) if noise == "brownian" else F @ xik[0] * h
+            incr = F @ xik[j] * jnp.sqrt(h) if reading == "brownian" else F @ xik[0] * h
             return ((x + problem.drift(x, u) * h).at[:noisy].add(incr), acc), None
 
         (x_new, acc_new), _ = jax.lax.scan(substep, (x, acc), jnp.arange(substeps))
@@ -150,7 +153,7 @@ def _zero_terms(problem, xs_nom, us_nom):
     return {n: jnp.zeros(()) for n in problem.stage_terms(xs_nom[0], us_nom[0], 0)}
 
 
-def segment(problem, xs_nom, us_nom, K, s0, xi, k0, noise, substeps, bound, n_store, feedback_states=None):
+def segment(problem, xs_nom, us_nom, K, s0, xi, k0, reading, substeps, bound, n_store, feedback_states=None):
     """Closed-loop Euler–Maruyama over len(us_nom) control steps from s0 with noise xi (steps, substeps, m).
 
     ``K`` is (steps, p, n), or (steps, p, len(feedback_states)) when ``feedback_states`` (a
@@ -158,7 +161,7 @@ def segment(problem, xs_nom, us_nom, K, s0, xi, k0, noise, substeps, bound, n_st
     the (p, n) product per step when the gains act on a few sensor states (the paper's loop).
     Returns the end state, the divergence flag, the stage terms accumulated (no final
     terms), the stored states at the control instants before each step, and the inputs."""
-    step = _control_step(problem, noise, substeps, bound, n_store, feedback_states)
+    step = _control_step(problem, reading, substeps, bound, n_store, feedback_states)
     idx = k0 + jnp.arange(us_nom.shape[0], dtype=jnp.float64)
     (s_end, dead, acc), (xs, us) = jax.lax.scan(step, (s0, jnp.array(False), _zero_terms(problem, xs_nom, us_nom)),
                                                 (xs_nom[:-1], us_nom, K, xi, idx))
@@ -185,13 +188,13 @@ def normal_draws(problem, keys, substeps: int, m: int):
     return jnp.moveaxis(xi, 0, 1)
 
 
-@partial(jax.jit, static_argnames=("noise", "substeps", "n_store", "store", "keep"))
-def _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, bound, n_store, store, keep):
+@partial(jax.jit, static_argnames=("reading", "substeps", "n_store", "store", "keep"))
+def _batch(problem, xs_nom, us_nom, K, keys, reading, substeps, bound, n_store, store, keep):
     """All rollouts of ``keys`` at once: one scan over time whose body is the control step
     vmapped over the rollouts. The noise is laid out time-major (steps, rollouts, ...), so that
     each step reads one contiguous slice instead of one strided element per rollout."""
     xi = normal_draws(problem, keys, substeps, problem.diffusion(xs_nom[0], us_nom[0]).shape[1])
-    step = jax.vmap(_control_step(problem, noise, substeps, bound, n_store, keep),
+    step = jax.vmap(_control_step(problem, reading, substeps, bound, n_store, keep),
                     in_axes=(0, (None, None, None, 0, None)))
     batch = keys.shape[0]
     s0 = jnp.broadcast_to(problem.initial_state, (batch, problem.state_dim))
@@ -213,20 +216,22 @@ def batch_shape(n_rollouts: int, batch_size: int) -> int:
     return min(batch_size, max(16, 1 << (int(n_rollouts) - 1).bit_length()))
 
 
+@renamed_keywords("simulate", noise="noise_reading")
 def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "states", feedback_states=None,
-             substeps: int = 1, noise: str | None = None, divergence_bound: float = 1e6,
+             substeps: int = 1, noise_reading: str | None = None, divergence_bound: float = 1e6,
              batch_size: int = 1000, store_states: bool = True, progress=None) -> SimulationResult:
     """Closed-loop Monte Carlo of ``sol``'s policy on ``problem``'s noisy system.
 
     Args:
-        problem: the problem that was solved (its system's ``noise_scale`` sets the noise).
+        problem: the problem that was solved (its system's ``noise_intensity`` sets the noise).
         sol: a :class:`~ergodic_sddp.Solution` (or anything with ``x``, ``u``, ``K``).
         n_rollouts: number of rollouts R (>= 1).
         seed: integer seed; same seed, same numbers.
         feedback: ``"full"`` (all gains), ``"none"`` (open loop) or ``"states"`` (gains on
             ``feedback_states`` only; default: the sensor states of an ergodic problem).
         substeps: integration steps per control step (>= 1).
-        noise: ``"brownian"`` or ``"per-step"``; default: the system's own reading.
+        noise_reading: ``"brownian"`` or ``"per-step"``; default: the system's own reading
+            (``noise``, the older name of this keyword, still works and warns).
         divergence_bound: a rollout with any |x_i| above this is marked diverged.
         batch_size: rollouts per compiled batch (see :func:`batch_shape`: no count of rollouts
             recompiles a batch size once compiled); progress: optional callable(done, total).
@@ -235,7 +240,8 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     substeps = positive_int(substeps, "substeps")
     batch_size = positive_int(batch_size, "batch_size")
     positive_float(divergence_bound, "divergence_bound")
-    noise = choice(problem.system.noise if noise is None else noise, "noise", NOISE_READINGS)
+    reading = choice(problem.system.noise_reading if noise_reading is None else noise_reading, "noise_reading",
+                     NOISE_READINGS)
     require_float64("simulate")
     seed = check_seed(seed)
     n = problem.state_dim
@@ -250,7 +256,7 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
         stop = min(start + shape, n_rollouts)
         # Every batch has the compiled shape; the rollouts past n_rollouts of the last one are dropped.
         keys = rollout_keys(seed, start, shape)
-        out = _batch(problem, xs_nom, us_nom, K, keys, noise, substeps, float(divergence_bound), n_store,
+        out = _batch(problem, xs_nom, us_nom, K, keys, reading, substeps, float(divergence_bound), n_store,
                      bool(store_states), keep)
         pieces.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: stop - start], out))
         if progress is not None:
@@ -259,4 +265,5 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     terms = {name: np.concatenate([p[2][name] for p in pieces]) for name in pieces[0][2]}
     cost = sum(terms.values())
     return SimulationResult(states=cat(0), controls=cat(1), cost=cost, terms=terms, ergodic_cost=terms.get("ergodic_cost"),
-                            diverged=cat(3), seed=int(seed), noise=noise, substeps=substeps, feedback_states=keep)
+                            diverged=cat(3), seed=int(seed), noise_reading=reading,
+                            substeps=substeps, feedback_states=keep)

@@ -30,10 +30,10 @@ from .montecarlo import SimulationResult, finish, segment
 from ..solver.driver import solve_many
 
 
-@partial(jax.jit, static_argnames=("noise",))
-def _run_segments(problem, xs_nom, us_nom, K, s0, xi, k0, noise):
+@partial(jax.jit, static_argnames=("reading",))
+def _run_segments(problem, xs_nom, us_nom, K, s0, xi, k0, reading):
     """One segment for every rollout at once (all arrays have a leading rollout axis)."""
-    run = lambda x, u, g, s, e: segment(problem, x, u, g, s, e, k0, noise, 1, 1e6, problem.sensor_dim)
+    run = lambda x, u, g, s, e: segment(problem, x, u, g, s, e, k0, reading, 1, 1e6, problem.sensor_dim)
     return jax.vmap(run)(xs_nom, us_nom, K, s0, xi)
 
 
@@ -71,7 +71,7 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
     base = jax.random.PRNGKey(int(seed))
     m = np.asarray(problem.diffusion(jnp.asarray(sol.x[0]), jnp.asarray(sol.u[0]))).shape[1]
     xi = jax.vmap(lambda r: jax.random.normal(jax.random.fold_in(base, r), (N, 1, m)))(jnp.arange(R))
-    noise = problem.system.noise
+    reading = problem.system.noise_reading
     # every rollout's current plan, in absolute time
     plan_x = np.repeat(np.asarray(sol.x)[None], R, 0)
     plan_u = np.repeat(np.asarray(sol.u)[None], R, 0)
@@ -84,7 +84,7 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
         seg = min(replan_every, N - k0)
         out = _run_segments(problem, jnp.asarray(plan_x[:, k0:k0 + seg + 1]), jnp.asarray(plan_u[:, k0:k0 + seg]),
                             jnp.asarray(plan_K[:, k0:k0 + seg]), jnp.asarray(states), xi[:, k0:k0 + seg],
-                            float(k0), noise)
+                            float(k0), reading)
         s_end, seg_dead, acc, xs, us = jax.tree_util.tree_map(np.asarray, out)
         terms = acc if terms is None else {n: terms[n] + acc[n] for n in terms}
         xs_all.append(xs)
@@ -117,7 +117,8 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
         paths = np.concatenate([paths, np.repeat(paths[:, -1:], N + 1 - paths.shape[1], 1)], axis=1)
         controls = np.concatenate([controls, np.repeat(controls[:, -1:], N - controls.shape[1], 1)], axis=1)
     result = SimulationResult(states=paths, controls=controls, cost=sum(final.values()), terms=final,
-                              ergodic_cost=final.get("ergodic_cost"), diverged=dead, seed=int(seed), noise=noise, substeps=1,
+                              ergodic_cost=final.get("ergodic_cost"), diverged=dead, seed=int(seed), noise_reading=reading,
+                              substeps=1,
                               feedback_states=keep)
     info = {"replans": replans, "replans_not_converged": not_converged, "solve_seconds": solve_time,
             "replan_every": replan_every}
