@@ -4,7 +4,7 @@ checked against the numbers it gave before (tests/test_montecarlo_reference.py).
 
 The policies are fixed arrays (a noise-free rollout of a constant input and seeded random
 gains), not solver output, so the file does not depend on the solver. The stored results
-were computed by the Monte Carlo of commit 233fec4 (before the rewrite of issue 17); running
+were computed by an independent earlier implementation of the Monte Carlo (commit 233fec4); running
 this script again overwrites them with the current code's numbers, which is only right after
 a deliberate change of results.
 

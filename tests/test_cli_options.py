@@ -1,4 +1,4 @@
-"""Issue 20, item 8 (conveniences): `solve FILE --method --sigma --warm-start DIR`, and [[agents]]
+"""The conveniences of `solve FILE`: `solve FILE --method --sigma --warm-start DIR`, and [[agents]]
 with the user's own models as [dynamics] takes them."""
 import copy
 import json

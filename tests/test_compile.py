@@ -1,4 +1,4 @@
-"""Issue 17 (compile once) and issue 20 item 1-2 (Ctrl-C keeps the work): the solver's outer driver."""
+"""The solver's outer driver: one compilation serves every solve of a shape, and Ctrl-C keeps the work done."""
 import json
 import os
 import re

@@ -12,8 +12,8 @@ from test_lq import N as LQ_N, make_problem as lq_problem, p as LQ_P, rel, ricca
 
 
 def test_large_initial_regularization_still_reaches_riccati():
-    # mu_init = 1e6 shrinks the first steps to nothing; the old rule read the step and said
-    # "converged" after one iteration with u unchanged (expected cost 33.80 against 31.39).
+    # mu_init = 1e6 shrinks the first steps to nothing: a stopping rule that read the step size
+    # would say "converged" after one iteration with u unchanged (expected cost 33.80, not 31.39).
     L, xs, us, value = riccati(True)
     sol = es.solve(lq_problem(), np.zeros((LQ_N, LQ_P)), mu_init=1e6)
     assert sol.converged, sol.status
@@ -25,7 +25,7 @@ def test_large_initial_regularization_still_reaches_riccati():
 @pytest.mark.parametrize("mu_init", [0.0, 1e4])
 def test_converged_means_small_gradient(mu_init):
     # DDP minimizes the deterministic cost, so at "converged" its true gradient must be small,
-    # whatever mu the solve started from (the old rule stopped at mu_init = 1e4 with a large one).
+    # whatever mu the solve started from (a large mu_init = 1e4 shrinks the steps, not the gradient).
     prob = paper_problem(sigma=0.3, horizon=60, dt=0.1, K=4)
     sol = es.solve(prob, paper_guess(60), method="ddp", mu_init=mu_init, max_iterations=500)
     grad, cost = open_loop_gradient(prob, sol.u)

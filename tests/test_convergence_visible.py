@@ -1,4 +1,4 @@
-"""Issue 20, item 6: a solve that did not converge says so: in `solve`'s output and summary.json,
+"""A solve that did not converge says so: in `solve`'s output and summary.json,
 in `reproduce`'s summary and output, and in a sweep's last lines and its figure."""
 import json
 from pathlib import Path

@@ -1,4 +1,4 @@
-"""Issue 20, item 5: the README's tables of numbers are generated from committed data files
+"""The README's tables of numbers are generated from committed data files
 (docs/study_summary.json, BENCHMARKS.json) by `make docs`, and agree with them."""
 import json
 import shutil

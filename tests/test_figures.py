@@ -1,4 +1,4 @@
-"""Issue 20, item 7: the figures of a solve folder on a 2:1 domain, a 3-D problem and two agents.
+"""The figures of a solve folder on a 2:1 domain, a 3-D problem and two agents.
 
 Every figure is rendered and its text boxes (titles, labels, drawn tick labels, legends, colorbar
 labels) are measured with matplotlib's renderer: none may overlap another, each colorbar is as

@@ -1,8 +1,8 @@
-"""Issue 21: no way out of the folder, no unbounded work, no stale or tampered record taken on trust.
+"""No way out of the folder, no unbounded work, no stale or tampered record taken on trust.
 
-Each test reproduces one case of the issue's attack on the code before the fix (it fails there)
-and checks the fixed behaviour: links inside result folders, tampered or hostile solution files,
-inputs that size work past any reason, inputs that block, and records that lie."""
+Each test is one hostile input and the behaviour it must meet: links inside result folders,
+tampered or hostile solution files, inputs that size work past any reason, inputs that block,
+and records that lie."""
 import json
 import os
 import socket
@@ -427,7 +427,8 @@ def test_a_scheduler_that_does_not_speak_dask_errors_in_time():
 
 # --- 5. records carry what produced them -----------------------------------------------------------
 def test_point_keys_hash_the_files_the_problem_reads(tmp_path):
-    """Replacing the image a sweep's base names kept the old points ("6 finished before, 0 to run")."""
+    """Replacing the image a sweep's base names is a new problem: its points are solved again,
+    not taken from the finished ones."""
     np.save(tmp_path / "map.npy", np.ones((8, 8)))
     (tmp_path / "base.toml").write_text(SMALL.replace(
         'type = "gaussian"\nmean = [5.0, 5.0]\ncov = [[1.0, 0.0], [0.0, 1.0]]', 'type = "image"\nfile = "map.npy"'))
@@ -530,7 +531,7 @@ def test_overflowing_numbers_name_their_key(old, new, message):
     import tomllib
     import warnings
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # numpy's overflow warnings used to come first
+        warnings.simplefilter("error")  # the one-line error must come before any numpy overflow warning
         with pytest.raises(ValueError, match=message):
             problem_file.parse(tomllib.loads(SMALL.replace(old, new)), Path("."))
 
@@ -650,7 +651,7 @@ def test_errors_with_parts_survive_pickling():
 
 @pytest.mark.parametrize("text", ["0,,0.1", "0,0.1,", "0;0.1"])
 def test_sigmas_with_an_empty_or_bad_item_are_refused_naming_the_flag_once(text, capsys):
-    """`--sigmas 0,,0.1` used to drop the empty item and start a real study."""
+    """`--sigmas 0,,0.1` is refused naming the flag, not read as 0, 0.1 (a real study)."""
     with pytest.raises(SystemExit) as info:
         main(["reproduce", "--sigmas", text, "--out", "unused"])
     assert info.value.code == 2

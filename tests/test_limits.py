@@ -53,8 +53,8 @@ def test_box_qp_matches_enumeration(seed, p):
 
 @pytest.mark.parametrize("seed,p", [(79543, 3), (2871, 2), (2966, 3)])
 def test_box_qp_does_not_stall_when_a_newton_step_crosses_a_near_limit(seed, p):
-    """Cases where the old projected Newton stalled away from the optimum (the projection of a
-    Newton step over a nearby limit did not descend): found by the random test above."""
+    """Cases where a plain projected Newton stalls away from the optimum (the projection of a
+    Newton step over a nearby limit does not descend): found by the random test above."""
     test_box_qp_matches_enumeration.hypothesis.inner_test(seed=seed, p=p)
 
 

@@ -1,4 +1,4 @@
-"""Issue 20, item 3: the ergodic metric (eq. 14) and the ergodic cost (eq. 21) have distinct names,
+"""The ergodic metric (eq. 14) and the ergodic cost (eq. 21) have distinct names,
 and the relation between them holds, computed here by hand from a trajectory and the basis."""
 import copy
 import json

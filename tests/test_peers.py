@@ -12,7 +12,7 @@ jax.config.update("jax_enable_x64", True)
 
 DT = 0.1
 WX, WU = 10.0, 1.0      # Crocoddyl's cost weights: residual r = (10 x, 1 u), cost 1/2 |r|^2 per node
-CROCODDYL_ITERATIONS = {20: 8, 200: 9}   # Crocoddyl's DDP from u = 0 (issue 16); T = 1000 (10) in the bench
+CROCODDYL_ITERATIONS = {20: 8, 200: 9}   # Crocoddyl's DDP from u = 0; T = 1000 (10) in the bench
 
 
 def crocoddyl_unicycle(T):

@@ -1,4 +1,4 @@
-"""Target search (issue 19) against independent truths: conjugate posterior, finite differences,
+"""Target search against independent truths: conjugate posterior, finite differences,
 closed-form EID, a search that localises, the baselines' geometry, one compiled solver."""
 import jax
 import jax.numpy as jnp

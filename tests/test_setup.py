@@ -1,4 +1,4 @@
-"""Issue 20, item 8: what a new user meets first (install, where results go, messages, the Policy)."""
+"""What a new user meets first: the install, where results go, the messages, the Policy."""
 import copy
 import re
 import shutil

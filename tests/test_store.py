@@ -1,8 +1,8 @@
 """Result folders are safe to run, safe to open, and lose nothing: a folder we did not write is never touched, a killed run resumes bit for bit, a damaged file is one line.
 
-Each test reproduces a way the stores used to fail: deleting foreign files with --force,
-writing through symbolic links, running user code when a folder is opened, mixing files of
-two solves, reusing cells of another configuration, memory blow-ups and tracebacks."""
+Each test is one way a store can fail and the behaviour it must meet instead: deleting foreign
+files with --force, writing through symbolic links, running user code when a folder is opened,
+mixing files of two solves, reusing cells of another configuration, memory blow-ups and tracebacks."""
 import json
 import os
 import subprocess
@@ -347,7 +347,7 @@ def test_unexpected_error_is_one_line_with_a_hint(problem, tmp_path, monkeypatch
 
 def test_box_stats_when_most_rollouts_diverge():
     """More than 75 % diverged: the upper quartile is infinite and there is no IQR; the
-    whiskers fall back to the finite values (used to raise on an empty array)."""
+    whiskers fall back to the finite values instead of reducing an empty array."""
     from ergodic_sddp.apps.plots import box_stats
     st = box_stats(np.array([2.0, 3.0, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf]))
     assert st["whislo"] == 2.0 and st["whishi"] == 3.0 and st["diverged"] == 7 and st["q3"] == np.inf

@@ -268,7 +268,8 @@ def test_tasks_share_a_solve_across_seeds_and_batch_by_shape(files):
 
 @pytest.mark.slow
 def test_a_point_past_its_timeout_is_recorded_and_the_sweep_goes_on(cluster, tmp_path):
-    """Issue 21: a model that hangs on a worker hung the whole sweep (no per-point timeout).
+    """A point whose model hangs on a worker is stopped at its timeout and recorded as failed,
+    and the rest of the sweep finishes.
     Slow (~1 min): the timeout must exceed the good point's solve, compilation on a fresh worker
     included; its fast twin is test_overdue_tasks_are_found_from_the_scheduler. Last in this
     file: it restarts the worker that ran the hung point."""

@@ -276,8 +276,8 @@ def test_readme_and_help_name_only_accepted_keys(capsys):
 
 
 def test_monte_carlo_log_line_is_rounded_and_says_what_it_averages():
-    """The CLI printed the median unrounded (635.2122289852791) and 'None' when over half the
-    rollouts diverged, without saying that the mean skips diverged rollouts."""
+    """The Monte Carlo line is rounded (no 635.2122289852791), says n/a rather than 'None' when
+    over half the rollouts diverged, and says that the mean skips diverged rollouts."""
     from ergodic_sddp.simulation.montecarlo import summarize
     from ergodic_sddp.apps.runs import metric_line
     line = metric_line(summarize([1.0, 635.2122289852791, 2.5]))

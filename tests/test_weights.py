@@ -1,4 +1,4 @@
-"""Issue 20, item 4: default weights that follow the map and the horizon (README, "Weights that
+"""Default weights that follow the map and the horizon (README, "Weights that
 cover your map"), used by `init` and by problem files that leave q or qf out."""
 import copy
 import tomllib

@@ -206,8 +206,8 @@ def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: fl
 
 
 # --- cells ----------------------------------------------------------------------------
-# Format 2 (issue 20): the weighted term of eq. (21) is "ergodic_cost" (format 1 called it
-# "metric"); older cells are recomputed rather than read under the old name.
+# Format 2: the weighted term of eq. (21) is stored as "ergodic_cost" (format 1 called it "metric");
+# a format-1 cell is recomputed rather than read, so a cell never holds a number under the wrong name.
 CELL_FORMAT = 2
 
 

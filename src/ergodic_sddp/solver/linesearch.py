@@ -96,7 +96,7 @@ def first_accepted(trials: Trials, alphas, merit0, descent, armijo, curvature=0.
 
     predicted = a descent + a^2 curvature: with the default ``curvature=0`` the first-order
     Armijo test of Algorithm 1; with ``curvature`` = BackwardResult.curvature (1/2 sum k^T Q_uu k)
-    the quadratic model a (d1 + a d2 / 2) that Crocoddyl accepts against.
+    the quadratic model of the backward pass (``Direction.model``), which Crocoddyl accepts against.
     """
     a = jnp.asarray(alphas)
     finite = jnp.isfinite(trials.merit) & jnp.all(jnp.isfinite(trials.xs), axis=(1, 2))
