@@ -1,5 +1,6 @@
 """Shared problem builders for the tests."""
 import contextlib
+import json
 import logging
 import re
 
@@ -17,6 +18,17 @@ def paper_problem(sigma=0.3, horizon=1000, dt=0.01, K=8, boundary=100.0, noise_r
     return es.ErgodicProblem(es.unicycle(sigma, noise_reading=noise_reading), basis, density, explored=(0, 1), q=100.0, qf=1000.0,
                              R=np.diag([0.1, 0.1]), x0=[8.0, 8.0, 0.0, np.pi / 2], dt=dt, horizon=horizon,
                              boundary=boundary)
+
+
+# The noise, horizon and start of the small unicycle problems the file tests solve (20 steps of 0.05 s).
+SMALL_RUN = {"noise": {"sigma": 0.2}, "horizon": {"T": 1.0, "dt": 0.05}, "initial": {"x0": [8.0, 8.0, 0.0, 1.57]}}
+
+
+def toml_text(tables: dict) -> str:
+    """The TOML text of {section: {key: value}} (numbers, strings, booleans and lists of them:
+    their JSON spelling is TOML's)."""
+    return "".join(f"[{section}]\n" + "".join(f"{key} = {json.dumps(value)}\n" for key, value in table.items())
+                   for section, table in tables.items())
 
 
 def paper_guess(horizon=1000):

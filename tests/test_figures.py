@@ -5,7 +5,6 @@ labels) are measured with matplotlib's renderer: none may overlap another, each 
 tall as its image, a 3-D problem's maps say they are a projection, built-in models' states are
 named, and the maps of one folder label their axes alike."""
 import copy
-import tomllib
 
 import matplotlib
 import numpy as np
@@ -18,29 +17,12 @@ from ergodic_sddp import FourierBasis
 from ergodic_sddp.apps import plots, runs
 from ergodic_sddp.io import problem_file
 from ergodic_sddp.io.store import read_json, read_npz
+from helpers import SMALL_RUN
 
-BASE = tomllib.loads("""
-[domain]
-lengths = [20.0, 10.0]
-K = 3
-[density]
-type = "mixture"
-weights = [0.6, 0.4]
-means = [[5.0, 5.0], [15.0, 6.0]]
-covs = [[[1.0, 0.0], [0.0, 1.0]], [[0.5, 0.0], [0.0, 0.5]]]
-[dynamics]
-model = "unicycle"
-[noise]
-sigma = 0.2
-[horizon]
-T = 1.0
-dt = 0.05
-[initial]
-x0 = [8.0, 8.0, 0.0, 1.57]
-[solver]
-max_iterations = 3
-guess = [0.05, 0.5]
-""")
+BASE = {"domain": {"lengths": [20.0, 10.0], "K": 3},
+        "density": {"type": "mixture", "weights": [0.6, 0.4], "means": [[5.0, 5.0], [15.0, 6.0]],
+                    "covs": [[[1.0, 0.0], [0.0, 1.0]], [[0.5, 0.0], [0.0, 0.5]]]},
+        "dynamics": {"model": "unicycle"}, **SMALL_RUN, "solver": {"max_iterations": 3, "guess": [0.05, 0.5]}}
 
 
 def _variant(name):

@@ -98,8 +98,9 @@ def test_expansions_differ_for_sddp_not_for_ddp():
     u = 0.5 * np.sin(np.arange(N) / 4.0)[:, None] - 0.3
     second, first = (dense_reference(prob, u, "sddp", e) for e in ("second-order", "first-order"))
     assert np.linalg.norm(second - first) > 1e-3 * np.linalg.norm(second)   # the test above can tell them apart
-    d2, d1 = (es.stationarity(prob, _U(u), method="ddp", expansion=e).gradient for e in ("second-order", "first-order"))
-    assert d2 != d1   # away from a solution the two DDP recursions differ too (they share only fixed points)
+    second, first = (es.stationarity(prob, _U(u), method="ddp", expansion=e).gradient
+                     for e in ("second-order", "first-order"))
+    assert second != first   # away from a solution the two DDP recursions differ too (they share only fixed points)
 
 
 def test_converged_sddp_is_stationary_for_its_expansion_and_not_the_convexified_answer():

@@ -19,32 +19,13 @@ import pytest
 import ergodic_sddp as es
 from ergodic_sddp.apps import sweep
 from ergodic_sddp.io import problem_file, sweep_file
+from helpers import SMALL_RUN, toml_text
 
 ROOT = Path(__file__).resolve().parents[1]
-BASE = """
-[domain]
-lengths = [10.0, 10.0]
-K = 4
-[density]
-type = "gaussian"
-mean = [5.0, 5.0]
-cov = [[1.0, 0.0], [0.0, 1.0]]
-[dynamics]
-model = "sweep_models:fragile"
-state_dim = 4
-control_dim = 2
-explored = [0, 1]
-[noise]
-sigma = 0.2
-[horizon]
-T = 1.0
-dt = 0.05
-[initial]
-x0 = [8.0, 8.0, 0.0, 1.57]
-[solver]
-max_iterations = 40
-guess = [0.05, 0.1]
-"""
+BASE = toml_text({"domain": {"lengths": [10.0, 10.0], "K": 4},
+                  "density": {"type": "gaussian", "mean": [5.0, 5.0], "cov": [[1.0, 0.0], [0.0, 1.0]]},
+                  "dynamics": {"model": "sweep_models:fragile", "state_dim": 4, "control_dim": 2, "explored": [0, 1]},
+                  **SMALL_RUN, "solver": {"max_iterations": 40, "guess": [0.05, 0.1]}})
 # sigma = 0.8 makes the fragile model raise inside the worker: 8 of the 16 points fail
 SWEEP = """
 base = "base.toml"
