@@ -265,6 +265,11 @@ def test_fifo_inputs_are_refused_without_blocking(tmp_path):
     os.mkfifo(problem)
     with pytest.raises(ValueError, match="FIFO"):
         problem_file.load(problem)
+    from ergodic_sddp.io.search_file import load_search
+    search = tmp_path / "s.toml"
+    os.mkfifo(search)
+    with pytest.raises(ValueError, match="FIFO"):
+        load_search(search)
     image = tmp_path / "map.png"
     os.mkfifo(image)
     text = SMALL.replace('type = "gaussian"\nmean = [5.0, 5.0]\ncov = [[1.0, 0.0], [0.0, 1.0]]',

@@ -131,7 +131,9 @@ def _check_type(key, v, want) -> None:
         raise err(key, f"expected {want.__name__}, got {type(v).__name__} ({v!r})")
 
 
-def _check_table(key: str, table: dict, schema: dict, user_model: bool) -> None:
+def check_table(key: str, table: dict, schema: dict, user_model: bool = False) -> None:
+    """Every key of ``table`` (at ``key`` in the file) is in ``schema`` with its type; with
+    ``user_model``, other keys pass (a user model's own parameters, checked against its signature)."""
     for name, v in table.items():
         if name in schema:
             _check_type(f"{key}.{name}", v, schema[name])
@@ -147,7 +149,7 @@ def _check_agents(raw: dict) -> None:
         if section in raw:
             raise err(section, "not allowed together with [[agents]] (give model and x0 per agent)")
     for j, agent in enumerate(agents):
-        _check_table(f"agents[{j}]", agent, AGENT_KEYS, is_user_model(agent.get("model")))
+        check_table(f"agents[{j}]", agent, AGENT_KEYS, is_user_model(agent.get("model")))
         for key in ("model", "x0"):
             if key not in agent:
                 raise err(f"agents[{j}].{key}", "missing (required)")
@@ -165,7 +167,7 @@ def check_types(raw: dict) -> None:
             raise err(section, f"unknown section (allowed: {', '.join(SCHEMA)})")
         if not isinstance(value, dict):
             raise err(section, "must be a table ([section])")
-        _check_table(section, value, SCHEMA[section], section == "dynamics" and is_user_model(value.get("model")))
+        check_table(section, value, SCHEMA[section], section == "dynamics" and is_user_model(value.get("model")))
     for section, keys in REQUIRED.items():
         if team and section in ("dynamics", "initial"):
             continue

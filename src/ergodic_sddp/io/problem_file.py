@@ -175,11 +175,8 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     return build(describe(raw), base)
 
 
-def load(path, overrides: dict | None = None) -> LoadedProblem:
-    """Read and :func:`parse` a problem file; relative paths in it start from its folder.
-    ``overrides``: {"section.key": value} set in the file's tables before parsing (the CLI's
-    ``--method`` and ``--sigma``), checked like the file's own keys."""
-    path = Path(path)
+def read_toml(path: Path) -> dict:
+    """The parsed TOML of a problem or search file; what cannot be read is one line naming the path."""
     try:
         text = regular_file(path).read_text()  # a FIFO would block forever
     except StoreError as exc:
@@ -189,9 +186,17 @@ def load(path, overrides: dict | None = None) -> LoadedProblem:
     except UnicodeDecodeError:
         raise ProblemFileError(f"{path}: not a text file (TOML expected)") from None
     try:
-        raw = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemFileError(f"{path}: not valid TOML ({exc})") from None
+
+
+def load(path, overrides: dict | None = None) -> LoadedProblem:
+    """Read and :func:`parse` a problem file; relative paths in it start from its folder.
+    ``overrides``: {"section.key": value} set in the file's tables before parsing (the CLI's
+    ``--method`` and ``--sigma``), checked like the file's own keys."""
+    path = Path(path)
+    raw = read_toml(path)
     for dotted, value in (overrides or {}).items():
         section, _, key = dotted.partition(".")
         raw.setdefault(section, {})[key] = value

@@ -16,15 +16,14 @@ messages, into a :class:`SearchDescription` before anything is built:
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
 from ..search import loop, sensors
-from .problem_description import ProblemDescription, describe
-from .problem_file import LoadedProblem, build
-from .problem_schema import ProblemFileError, err, finite, library, numbers
+from .problem_description import ProblemDescription, check_table, describe
+from .problem_file import LoadedProblem, build, read_toml
+from .problem_schema import err, finite, library, numbers
 
 SEARCH_SCHEMA = {
     "sensor": {"type": str, "range": float, "p_max": float, "false_alarm": float, "std": float, "outlier": float},
@@ -89,13 +88,7 @@ def _check(raw: dict) -> None:
         if not isinstance(table, dict):
             raise err(section, "missing (a search file needs [sensor], [targets] and [search])" if table is None
                       else "must be a table ([section])")
-        for key, v in table.items():
-            want = SEARCH_SCHEMA[section].get(key)
-            if want is None:
-                raise err(f"{section}.{key}", f"unknown key (allowed: {', '.join(SEARCH_SCHEMA[section])})")
-            ok = (isinstance(v, (int, float)) if want is float else isinstance(v, want)) and not isinstance(v, bool)
-            if not ok:
-                raise err(f"{section}.{key}", f"expected {want.__name__}, got {type(v).__name__} ({v!r})")
+        check_table(section, table, SEARCH_SCHEMA[section])
 
 
 def _sensor(table: dict) -> tuple[str, dict]:
@@ -207,13 +200,5 @@ def parse_search(raw: dict, base: Path = Path(".")) -> LoadedSearch:
 def load_search(path) -> LoadedSearch:
     """Read and :func:`parse_search` a search file; relative paths start from its folder."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ProblemFileError(f"{path}: cannot read ({exc.strerror})") from None
-    except UnicodeDecodeError:
-        raise ProblemFileError(f"{path}: not a text file (TOML expected)") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ProblemFileError(f"{path}: not valid TOML ({exc})") from None
-    out = parse_search(raw, path.parent)
+    out = parse_search(read_toml(path), path.parent)
     return dataclasses.replace(out, loaded=dataclasses.replace(out.loaded, path=path), path=path)
