@@ -185,3 +185,30 @@ def test_init_leaves_the_weights_to_the_rule_and_the_normaliser_defaults_to_orth
     raw = copy.deepcopy(BASE)
     raw["domain"]["normalization"] = "area"
     assert problem_file.parse(raw).problem.basis.normalization == "area"
+
+
+def test_describe_checks_the_file_without_building_or_importing_anything(tmp_path):
+    """The description is the whole checked file; the user's module is imported and the picture
+    read only by the build."""
+    import sys
+    raw = copy.deepcopy(BASE)
+    raw["dynamics"] = {"model": "robots_never_imported:car", "state_dim": 4, "control_dim": 2, "explored": [0, 1],
+                       "drag": 0.2}
+    raw["density"] = {"type": "image", "file": "missing.png", "blur": 0.5}
+    raw["solver"]["expansion"] = "first-order"
+    d = problem_file.describe(raw)
+    assert "robots_never_imported" not in sys.modules
+    assert d.models[0].params == {"drag": 0.2} and d.models[0].explored == (0, 1)
+    assert d.density.file == "missing.png" and d.horizon.steps == 1000 and d.method == "sddp"
+    assert d.options == es.SolverOptions(max_iterations=1000, tolerance=1e-6, expansion="first-order")
+    with pytest.raises(problem_file.ProblemFileError, match=r"^density\.file: "):
+        problem_file.build(d, tmp_path)
+    with pytest.raises(problem_file.ProblemFileError, match=r"^solver\.tolerance: must be in \(0, 1\)"):
+        problem_file.describe(broken(**{"solver.tolerance": 2.0}))
+
+
+def test_a_file_gives_one_solver_options_object_shared_by_solve():
+    loaded = problem_file.parse(broken(**{"solver.max_iterations": 7, "solver.method": "ddp"}))
+    assert loaded.method == "ddp" and isinstance(loaded.options, es.SolverOptions)
+    assert loaded.options == es.SolverOptions(max_iterations=7)
+    assert not hasattr(problem_file, "SolverSettings")
