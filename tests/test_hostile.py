@@ -237,7 +237,8 @@ def test_damaged_or_foreign_files_are_value_errors(tmp_path, make):
 
 
 def test_a_decompression_bomb_is_refused_before_inflating(tmp_path):
-    """An .npz whose x inflates ~1000x (8 MB -> 8 GiB in the issue; 256 MiB here) was inflated."""
+    """An .npz whose x inflates ~1000x (8 MB -> 8 GiB is possible; 256 MiB here) is refused from
+    its headers, before anything is inflated."""
     path = tmp_path / "bomb.npz"
     np.savez_compressed(path, x=np.zeros((2**25, 1)), u=np.zeros((1, 1)), K=np.zeros((1, 1, 1)))
     assert path.stat().st_size < 2**20
