@@ -39,9 +39,12 @@ def _errors(schema_name, raw):
 
 @pytest.mark.parametrize("path", sorted(EXAMPLES.glob("*.toml")) + sorted(EXAMPLES.rglob("sweeps/*.toml")),
                          ids=lambda p: p.name)
-def test_every_shipped_example_satisfies_its_schema(path):
+def test_every_shipped_example_names_and_satisfies_its_schema(path):
     raw = tomllib.loads(path.read_text())
     kind = "search" if "sensor" in raw else "sweep" if "sweep" in raw else "problem"
+    first = path.read_text().splitlines()[0]   # the line Taplo / Even Better TOML read the schema from
+    assert first.startswith("#:schema ") and (path.parent / first.split()[1]).resolve() == \
+        (ROOT / "docs" / f"{kind}.schema.json").resolve()
     assert _errors(kind, raw) == []
 
 
