@@ -4,7 +4,7 @@ checked against the numbers it gave before (tests/test_montecarlo_reference.py).
 
 The policies are fixed arrays (a noise-free rollout of a constant input and seeded random
 gains), not solver output, so the file does not depend on the solver. The stored results
-were computed by the Monte Carlo of commit 233fec4 (before the rewrite of issue 17); running
+were computed by an independent earlier implementation of the Monte Carlo (commit 233fec4); running
 this script again overwrites them with the current code's numbers, which is only right after
 a deliberate change of results.
 
@@ -31,7 +31,7 @@ HORIZON, DT, BASIS_K, ROLLOUTS = 30, 0.05, 4, 20
 CASES = {
     "states": ({"sigma": 0.3}, {}, (0.3, 0.8), 0.5),
     "none": ({"sigma": 0.3}, {"feedback": "none", "batch_size": 16}, (0.3, 0.8), 0.5),
-    "per_step": ({"sigma": 0.3}, {"noise": "per-step", "substeps": 2}, (0.3, 0.8), 0.5),
+    "per_step": ({"sigma": 0.3}, {"noise_reading": "per-step", "substeps": 2}, (0.3, 0.8), 0.5),
     "some_states": ({"sigma": 0.3}, {"feedback_states": (0, 2, 5)}, (0.3, 0.8), 0.5),
     "diverging": ({"sigma": 3.0}, {"divergence_bound": 1e3}, (0.05, 2.0), 0.2),
     "bounded": ({"sigma": 0.5, "bounds": 0.3}, {"substeps": 3}, (0.3, 0.8), 2.0),

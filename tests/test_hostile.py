@@ -1,8 +1,8 @@
-"""Issue 21: no way out of the folder, no unbounded work, no stale or tampered record taken on trust.
+"""No way out of the folder, no unbounded work, no stale or tampered record taken on trust.
 
-Each test reproduces one case of the issue's attack on the code before the fix (it fails there)
-and checks the fixed behaviour: links inside result folders, tampered or hostile solution files,
-inputs that size work past any reason, inputs that block, and records that lie."""
+Each test is one hostile input and the behaviour it must meet: links inside result folders,
+tampered or hostile solution files, inputs that size work past any reason, inputs that block,
+and records that lie."""
 import json
 import os
 import socket
@@ -237,7 +237,8 @@ def test_damaged_or_foreign_files_are_value_errors(tmp_path, make):
 
 
 def test_a_decompression_bomb_is_refused_before_inflating(tmp_path):
-    """An .npz whose x inflates ~1000x (8 MB -> 8 GiB in the issue; 256 MiB here) was inflated."""
+    """An .npz whose x inflates ~1000x (8 MB -> 8 GiB is possible; 256 MiB here) is refused from
+    its headers, before anything is inflated."""
     path = tmp_path / "bomb.npz"
     np.savez_compressed(path, x=np.zeros((2**25, 1)), u=np.zeros((1, 1)), K=np.zeros((1, 1, 1)))
     assert path.stat().st_size < 2**20
@@ -265,6 +266,11 @@ def test_fifo_inputs_are_refused_without_blocking(tmp_path):
     os.mkfifo(problem)
     with pytest.raises(ValueError, match="FIFO"):
         problem_file.load(problem)
+    from ergodic_sddp.io.search_file import load_search
+    search = tmp_path / "s.toml"
+    os.mkfifo(search)
+    with pytest.raises(ValueError, match="FIFO"):
+        load_search(search)
     image = tmp_path / "map.png"
     os.mkfifo(image)
     text = SMALL.replace('type = "gaussian"\nmean = [5.0, 5.0]\ncov = [[1.0, 0.0], [0.0, 1.0]]',
@@ -427,7 +433,8 @@ def test_a_scheduler_that_does_not_speak_dask_errors_in_time():
 
 # --- 5. records carry what produced them -----------------------------------------------------------
 def test_point_keys_hash_the_files_the_problem_reads(tmp_path):
-    """Replacing the image a sweep's base names kept the old points ("6 finished before, 0 to run")."""
+    """Replacing the image a sweep's base names is a new problem: its points are solved again,
+    not taken from the finished ones."""
     np.save(tmp_path / "map.npy", np.ones((8, 8)))
     (tmp_path / "base.toml").write_text(SMALL.replace(
         'type = "gaussian"\nmean = [5.0, 5.0]\ncov = [[1.0, 0.0], [0.0, 1.0]]', 'type = "image"\nfile = "map.npy"'))
@@ -444,7 +451,7 @@ def test_point_keys_hash_the_files_the_problem_reads(tmp_path):
 
 def test_point_keys_hash_user_model_modules(tmp_path):
     (tmp_path / "robots_h21.py").write_text("import ergodic_sddp as es\ndef bot(sigma=0.0, noise='brownian'):\n"
-                                            "    return es.unicycle(sigma, noise=noise)\n")
+                                            "    return es.unicycle(sigma, noise_reading=noise)\n")
     raw = {"dynamics": {"model": "robots_h21:bot"}}
     first = sweep_file.input_digest(raw, tmp_path)
     (tmp_path / "robots_h21.py").write_text((tmp_path / "robots_h21.py").read_text() + "# changed\n")
@@ -530,7 +537,7 @@ def test_overflowing_numbers_name_their_key(old, new, message):
     import tomllib
     import warnings
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # numpy's overflow warnings used to come first
+        warnings.simplefilter("error")  # the one-line error must come before any numpy overflow warning
         with pytest.raises(ValueError, match=message):
             problem_file.parse(tomllib.loads(SMALL.replace(old, new)), Path("."))
 
@@ -650,7 +657,7 @@ def test_errors_with_parts_survive_pickling():
 
 @pytest.mark.parametrize("text", ["0,,0.1", "0,0.1,", "0;0.1"])
 def test_sigmas_with_an_empty_or_bad_item_are_refused_naming_the_flag_once(text, capsys):
-    """`--sigmas 0,,0.1` used to drop the empty item and start a real study."""
+    """`--sigmas 0,,0.1` is refused naming the flag, not read as 0, 0.1 (a real study)."""
     with pytest.raises(SystemExit) as info:
         main(["reproduce", "--sigmas", text, "--out", "unused"])
     assert info.value.code == 2

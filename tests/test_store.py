@@ -1,8 +1,8 @@
 """Result folders are safe to run, safe to open, and lose nothing: a folder we did not write is never touched, a killed run resumes bit for bit, a damaged file is one line.
 
-Each test reproduces a way the stores used to fail: deleting foreign files with --force,
-writing through symbolic links, running user code when a folder is opened, mixing files of
-two solves, reusing cells of another configuration, memory blow-ups and tracebacks."""
+Each test is one way a store can fail and the behaviour it must meet instead: deleting foreign
+files with --force, writing through symbolic links, running user code when a folder is opened,
+mixing files of two solves, reusing cells of another configuration, memory blow-ups and tracebacks."""
 import json
 import os
 import subprocess
@@ -133,10 +133,10 @@ def test_plot_and_animate_never_call_user_code(tmp_path, monkeypatch):
     marker = tmp_path / "called"
     (tmp_path / "spy_robot.py").write_text(
         "import pathlib\nimport jax.numpy as jnp\nimport ergodic_sddp as es\n"
-        "def robot(sigma=0.0, noise='brownian'):\n"
+        "def robot(sigma=0.0, noise_reading='brownian'):\n"
         f"    pathlib.Path({str(marker)!r}).write_text('called')\n"
         "    return es.StochasticSystem(drift=lambda x, u: u, diffusion=lambda x, u: jnp.eye(2),"
-        " noise_scale=sigma, noise=noise)\n")
+        " noise_intensity=sigma, noise_reading=noise_reading)\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     text = TINY_PROBLEM.replace('model = "unicycle"', 'model = "spy_robot:robot"\nstate_dim = 2\ncontrol_dim = 2\n'
                                 'explored = [0, 1]').replace("x0 = [8.0, 8.0, 0.0, 1.5707963267948966]",
@@ -347,7 +347,7 @@ def test_unexpected_error_is_one_line_with_a_hint(problem, tmp_path, monkeypatch
 
 def test_box_stats_when_most_rollouts_diverge():
     """More than 75 % diverged: the upper quartile is infinite and there is no IQR; the
-    whiskers fall back to the finite values (used to raise on an empty array)."""
+    whiskers fall back to the finite values instead of reducing an empty array."""
     from ergodic_sddp.apps.plots import box_stats
     st = box_stats(np.array([2.0, 3.0, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf]))
     assert st["whislo"] == 2.0 and st["whishi"] == 3.0 and st["diverged"] == 7 and st["q3"] == np.inf

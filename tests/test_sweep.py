@@ -19,32 +19,13 @@ import pytest
 import ergodic_sddp as es
 from ergodic_sddp.apps import sweep
 from ergodic_sddp.io import problem_file, sweep_file
+from helpers import SMALL_RUN, toml_text
 
 ROOT = Path(__file__).resolve().parents[1]
-BASE = """
-[domain]
-lengths = [10.0, 10.0]
-K = 4
-[density]
-type = "gaussian"
-mean = [5.0, 5.0]
-cov = [[1.0, 0.0], [0.0, 1.0]]
-[dynamics]
-model = "sweep_models:fragile"
-state_dim = 4
-control_dim = 2
-explored = [0, 1]
-[noise]
-sigma = 0.2
-[horizon]
-T = 1.0
-dt = 0.05
-[initial]
-x0 = [8.0, 8.0, 0.0, 1.57]
-[solver]
-max_iterations = 40
-guess = [0.05, 0.1]
-"""
+BASE = toml_text({"domain": {"lengths": [10.0, 10.0], "K": 4},
+                  "density": {"type": "gaussian", "mean": [5.0, 5.0], "cov": [[1.0, 0.0], [0.0, 1.0]]},
+                  "dynamics": {"model": "sweep_models:fragile", "state_dim": 4, "control_dim": 2, "explored": [0, 1]},
+                  **SMALL_RUN, "solver": {"max_iterations": 40, "guess": [0.05, 0.1]}})
 # sigma = 0.8 makes the fragile model raise inside the worker: 8 of the 16 points fail
 SWEEP = """
 base = "base.toml"
@@ -88,9 +69,7 @@ def serial(files):
         if p.values["noise.sigma"] > 0.5:
             continue
         loaded = problem_file.parse(p.raw, files.parent)
-        s = loaded.solver
-        sol = es.solve(loaded.problem, loaded.initial_guess(), method=s.method, max_iterations=s.max_iterations,
-                       tolerance=s.tolerance, expansion=s.expansion)
+        sol = es.solve(loaded.problem, loaded.initial_guess(), method=loaded.method, options=loaded.options)
         mc = es.simulate(loaded.problem, sol, p.rollouts, seed=p.seed)
         ergodic, cost = mc.summary(mc.ergodic_cost), mc.summary(mc.cost)
         ref[p.key] = {"converged": sol.converged, "iterations": sol.iterations,
@@ -223,6 +202,16 @@ def test_bad_sweep_file_is_one_line_naming_the_key(tmp_path, text, message):
     assert message in str(info.value) and "\n" not in str(info.value)
 
 
+def test_a_point_invalid_only_in_combination_is_refused_when_the_file_is_read(tmp_path):
+    """Every point's problem goes through the problem file's checks at load, not only the points
+    where one axis moves: replan_every = 15 fits the 20 steps of dt = 0.05 but not the 10 of dt = 0.1."""
+    text = ('base = "base.toml"\n[sweep]\n"receding.replan_every" = [5, 15]\n"horizon.dt" = [0.05, 0.1]\n'
+            '"noise.sigma" = [0.1, 0.2]')
+    with pytest.raises(sweep_file.SweepFileError) as info:
+        sweep_file.load(_write(tmp_path, text, BASE.replace("sweep_models:fragile", "unicycle")))
+    assert str(info.value).startswith('sweep."receding.replan_every" = 15: receding.replan_every: must be in [1, 9]')
+
+
 def test_bad_sweep_file_through_the_cli(tmp_path):
     path = _write(tmp_path, 'base = "base.toml"\n[sweep]\n"noise.sigma" = [-0.5]')
     proc = _cli("sweep", str(path), "--out", str(tmp_path / "out"))
@@ -260,7 +249,8 @@ def test_tasks_share_a_solve_across_seeds_and_batch_by_shape(files):
 
 @pytest.mark.slow
 def test_a_point_past_its_timeout_is_recorded_and_the_sweep_goes_on(cluster, tmp_path):
-    """Issue 21: a model that hangs on a worker hung the whole sweep (no per-point timeout).
+    """A point whose model hangs on a worker is stopped at its timeout and recorded as failed,
+    and the rest of the sweep finishes.
     Slow (~1 min): the timeout must exceed the good point's solve, compilation on a fresh worker
     included; its fast twin is test_overdue_tasks_are_found_from_the_scheduler. Last in this
     file: it restarts the worker that ran the hung point."""

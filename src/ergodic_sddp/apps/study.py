@@ -107,7 +107,7 @@ class StudyConfig:
 def build_problem(config: StudyConfig, sigma: float) -> ErgodicProblem:
     basis = FourierBasis([10.0, 10.0], config.K, weights=config.weights, normalization=config.normalization)
     density = Gaussian(list(config.density_mean), np.eye(2) * config.density_std**2)
-    return ErgodicProblem(unicycle(sigma, noise=config.noise), basis, density, explored=(0, 1), q=config.q,
+    return ErgodicProblem(unicycle(sigma, noise_reading=config.noise), basis, density, explored=(0, 1), q=config.q,
                           qf=config.qf, R=np.diag(config.R), x0=list(config.x0), dt=config.dt,
                           horizon=config.horizon, boundary=config.boundary)
 
@@ -206,8 +206,8 @@ def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: fl
 
 
 # --- cells ----------------------------------------------------------------------------
-# Format 2 (issue 20): the weighted term of eq. (21) is "ergodic_cost" (format 1 called it
-# "metric"); older cells are recomputed rather than read under the old name.
+# Format 2: the weighted term of eq. (21) is stored as "ergodic_cost" (format 1 called it "metric");
+# a format-1 cell is recomputed rather than read, so a cell never holds a number under the wrong name.
 CELL_FORMAT = 2
 
 
