@@ -174,8 +174,8 @@ def test_slow_iterations_are_announced(monkeypatch, capsys):
 
 @pytest.mark.parametrize("structured", [True, False])
 @pytest.mark.parametrize("second_order", [True, False])
-@pytest.mark.parametrize("noise_gain", [1.0, 0.0])
-def test_the_start_placeholder_has_the_shapes_of_a_real_pass(structured, second_order, noise_gain):
+@pytest.mark.parametrize("noise_in_expansion", [1.0, 0.0])
+def test_the_start_placeholder_has_the_shapes_of_a_real_pass(structured, second_order, noise_in_expansion):
     """The start state's direction is built from shapes instead of tracing a pass: it must match
     what the pass returns in every variant, or the loop's state changes type and recompiles."""
     import jax
@@ -184,8 +184,8 @@ def test_the_start_placeholder_has_the_shapes_of_a_real_pass(structured, second_
     problem = paper_problem(sigma=0.3, horizon=6, dt=0.1, K=2)
     us = jnp.asarray(paper_guess(6))
     xs = jnp.asarray(es.rollout(problem, us)[0])
-    taylor = derivatives(problem, xs, us, noise_gain, structured, second_order)
-    real = jax.eval_shape(lambda: direction(problem, xs, us, 0.0, noise_gain, structured, second_order,
-                                            noise_gain > 0, taylor=taylor))
+    taylor = derivatives(problem, xs, us, noise_in_expansion, structured, second_order)
+    real = jax.eval_shape(lambda: direction(problem, xs, us, 0.0, noise_in_expansion, structured, second_order,
+                                            noise_in_expansion > 0, taylor=taylor))
     blank = blank_direction(xs, us, taylor)
     assert [(a.shape, a.dtype) for a in blank] == [(a.shape, a.dtype) for a in real]

@@ -22,7 +22,7 @@ Two expansions (``second_order``), each defining its own fixed point:
 * ``True``, "second-order" (the solver's default): the exact second-order expansion of
   l + V'(f(x, u)) + 1/2 sum_i F_i(x, u)^T V'_xx F_i(x, u) with V' the quadratic value model of
   this recursion, i.e. the terms above plus V'_x . f_ww + sum_i (V'_xx F_i) . F_i,ww in Q_xx,
-  Q_ux, Q_uu (w = (x, u); :func:`_curvature`). These are indefinite in general; the solver
+  Q_ux, Q_uu (w = (x, u); :func:`_second_order_terms`). These are indefinite in general; the solver
   regularizes the step (mu), it does not change the model.
 * ``False``, "first-order": the dynamics and noise columns linearized, exactly eq. (4).
 
@@ -61,7 +61,7 @@ class BackwardResult(NamedTuple):
     K: jnp.ndarray          # (N, p, n) feedback gains
     noise_hessian: jnp.ndarray  # (N, r, r) V_xx(k+1) on the rows the noise can reach
     descent: jnp.ndarray    # sum_k k^T Q_u (first-order change of the merit; < 0 is descent)
-    curvature: jnp.ndarray  # sum_k 1/2 k^T Q_uu k
+    curvature: jnp.ndarray  # sum_k 1/2 k^T Q_uu k: the model is a descent + a^2 curvature
     ok: jnp.ndarray         # True when every step's system (|Q_uu| + mu I) could be solved
     Qu: jnp.ndarray         # (N, p) Q_u, the gradient of the expansion in u (mu enters only through V_x)
     exact_pd: jnp.ndarray = True  # every exact Q_uu + mu I was positive definite (a Newton step)
@@ -250,7 +250,7 @@ def _inert(mask, a):
     return jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0.0)
 
 
-def _curvature(hessians, vx, VF, n):
+def _second_order_terms(hessians, vx, VF, n):
     """The second-order terms of the exact expansion at one step, split as (xx, ux, uu):
 
         V'_x . f_ww + sum_i (V'_xx F_i) . F_i,ww
@@ -263,9 +263,9 @@ def _curvature(hessians, vx, VF, n):
     return H[:n, :n], H[n:, :n], H[n:, n:]
 
 
-def dense_derivatives(problem, xs, us, noise_gain, second_order=False) -> Taylor:
+def dense_derivatives(problem, xs, us, noise_in_expansion, second_order=False) -> Taylor:
     """The :class:`Taylor` data of the dense pass along (xs, us)."""
-    noise = lambda x, u: noise_gain * problem.noise_columns(x, u)
+    noise = lambda x, u: noise_in_expansion * problem.noise_columns(x, u)
     steps = jnp.arange(problem.horizon)
     dyn = jax.vmap(lambda x, u: _dynamics_derivatives(problem.step_mean, noise, x, u))(xs[:-1], us)
     cost = jax.vmap(lambda x, u, k: _stage_derivatives(problem.stage_cost, x, u, k))(xs[:-1], us, steps)
@@ -279,18 +279,18 @@ def dense_derivatives(problem, xs, us, noise_gain, second_order=False) -> Taylor
     return Taylor(dyn, cost, final, fww, Fww)
 
 
-def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noise_hessian=False,
+def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, free_noise_hessian=False,
                    taylor=None) -> BackwardResult:
     """Generic S-DDP backward pass with dense (n, n) value Hessians. O(n^3) per step.
 
-    ``second_order=True``: the exact second-order expansion (the terms of :func:`_curvature`,
+    ``second_order=True``: the exact second-order expansion (the terms of :func:`_second_order_terms`,
     weighted by the value gradient and Hessian of this recursion); ``False``: the first-order
     linearization of eq. (4). ``free_noise_hessian``: the noise terms use the free-gain value
     Hessian (module docstring). ``taylor``: the derivatives from :func:`dense_derivatives`
     (computed here when not given).
     """
     if taylor is None:
-        taylor = dense_derivatives(problem, xs, us, noise_gain, second_order)
+        taylor = dense_derivatives(problem, xs, us, noise_in_expansion, second_order)
     n = xs.shape[1]
     curved = taylor.mean_hessian is not None
 
@@ -308,7 +308,7 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noi
         nz = _noise_products(V_noise, F, Fx, Fu)
         linear = (lxx, luu, lux)     # the first-order expansion's costs, for the model recursion
         if curved:
-            hxx, hux, huu = _curvature(hess, vx, V_noise @ F, n)
+            hxx, hux, huu = _second_order_terms(hess, vx, V_noise @ F, n)
             lxx, lux, luu = lxx + hxx, lux + hux, luu + huu
         Qx = lx + A.T @ vx + nz["S"]
         Qu = lu + B.T @ vx + nz["U"]
@@ -326,17 +326,17 @@ def dense_backward(problem, xs, us, mu, noise_gain, second_order=False, free_noi
     vx, Vxx = taylor.final
     hess = (taylor.mean_hessian, taylor.noise_hessian) if curved else (jnp.zeros(problem.horizon),) * 2
     start = (vx, Vxx, Vxx if free_noise_hessian else None)
-    (_, _, _), (k, K, Vn, d1, d2, ok, pd, Qu) = jax.lax.scan(step, start,
+    (_, _, _), (k, K, Vn, descent, curvature, ok, pd, Qu) = jax.lax.scan(step, start,
                                                                     (taylor.dyn, taylor.cost, hess, xs[:-1], us),
                                                                     reverse=True)
-    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, jnp.all(pd))
+    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(ok), Qu, jnp.all(pd))
 
 
-def structured_derivatives(problem, xs, us, noise_gain, second_order=False) -> Taylor:
+def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=False) -> Taylor:
     """The :class:`Taylor` data of the structured pass (sensor coordinates only) along (xs, us)."""
     bf = problem.block_form()
     nx = bf.n_sensor
-    noise = lambda x, u: noise_gain * bf.sensor_noise_columns(x, u)
+    noise = lambda x, u: noise_in_expansion * bf.sensor_noise_columns(x, u)
     steps = jnp.arange(problem.horizon)
     x_nom, z_nom = xs[:, :nx], xs[:, nx:]
     dyn = jax.vmap(lambda x, u: _dynamics_derivatives(bf.sensor_step_mean, noise, x, u))(x_nom[:-1], us)
@@ -356,7 +356,7 @@ def structured_derivatives(problem, xs, us, noise_gain, second_order=False) -> T
     return Taylor(dyn, cost, (vN, VN), fww, Fww, _inert(mask, Gx), Gxx)
 
 
-def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
+def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=False,
                         free_noise_hessian=False, taylor=None) -> BackwardResult:
     """S-DDP backward pass exploiting the accumulator block form (problem.BlockForm).
 
@@ -371,7 +371,7 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
     (``taylor`` from :func:`structured_derivatives`).
     """
     if taylor is None:
-        taylor = structured_derivatives(problem, xs, us, noise_gain, second_order)
+        taylor = structured_derivatives(problem, xs, us, noise_in_expansion, second_order)
     bf = problem.block_form()
     nx = bf.n_sensor
     mask = step_mask(problem)
@@ -401,7 +401,7 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
         linear = (lxx, luu, lux)     # the first-order expansion's costs, for the model recursion
         if curved:
             fww, Fww, Gxx = hess
-            hxx, hux, huu = _curvature((fww, Fww), v[:nx], mm(V_noise, F), nx)
+            hxx, hux, huu = _second_order_terms((fww, Fww), v[:nx], mm(V_noise, F), nx)
             lxx, lux, luu = lxx + hxx + jnp.tensordot(v[nx:], Gxx, axes=1), lux + hux, luu + huu
         Dc = jnp.concatenate([A - eye_x, G])            # (n, nx): the non-trivial columns of A
         Qs = v + w_step * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
@@ -427,8 +427,8 @@ def structured_backward(problem, xs, us, mu, noise_gain, second_order=False,
             else (jnp.zeros(problem.horizon),) * 3)
     start = (vN, VN, VN if free_noise_hessian else None)
     inputs = (taylor.dyn, taylor.cost, taylor.coupling, hess, xs[:-1], us, on_steps)
-    (_, _, _), (k, K, Vn, d1, d2, ok, pd, Qu) = jax.lax.scan(step, start, inputs, reverse=True)
-    return BackwardResult(k, K, Vn, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), Qu, jnp.all(pd))
+    (_, _, _), (k, K, Vn, descent, curvature, ok, pd, Qu) = jax.lax.scan(step, start, inputs, reverse=True)
+    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(ok), Qu, jnp.all(pd))
 
 
 def _value_update(V, w, K, W, C, block):
@@ -450,9 +450,9 @@ def _value_update(V, w, K, W, C, block):
     return V.at[nx:, :nx].add(C[nx:]).at[:nx, nx:].add(C[nx:].T).at[:nx, :nx].add(corner)
 
 
-def noise_rows(problem, structured: bool, noise_gain):
+def noise_rows(problem, structured: bool, noise_in_expansion):
     """The noise columns on the rows that ``noise_hessian`` covers (for the merit)."""
     if structured:
         bf = problem.block_form()
-        return lambda x, u: noise_gain * bf.sensor_noise_columns(x[: bf.n_sensor], u)
-    return lambda x, u: noise_gain * problem.noise_columns(x, u)
+        return lambda x, u: noise_in_expansion * bf.sensor_noise_columns(x[: bf.n_sensor], u)
+    return lambda x, u: noise_in_expansion * problem.noise_columns(x, u)

@@ -27,15 +27,15 @@ class Direction(NamedTuple):
     K: jnp.ndarray              # (N, p, n) feedback gains
     Qu: jnp.ndarray             # (N, p) gradient of the Q-functions in u (not regularized), projected on
                                 # the control limits: zero where an input at a limit is pushed outward
-    d1: jnp.ndarray             # sum_k k^T Q_u: slope of the model along the step (< 0: descent)
-    d2: jnp.ndarray             # sum_k k^T Q_uu k with the unregularized Q_uu: its curvature
+    descent: jnp.ndarray        # sum_k k^T Q_u: slope of the model along the step (< 0: descent)
+    curvature: jnp.ndarray      # 1/2 sum_k k^T Q_uu k with the unregularized Q_uu (BackwardResult.curvature)
     noise_hessian: jnp.ndarray  # (N, r, r) V_xx(k+1) on the rows the noise reaches
     ok: jnp.ndarray             # every step's system could be solved (the direction exists)
     exact_pd: jnp.ndarray = True  # every exact Q_uu + mu I was positive definite (a Newton step)
 
     def model(self, alpha):
-        """Predicted merit change of the step alpha k: alpha (d1 + alpha d2 / 2) (Crocoddyl's dV_exp)."""
-        return alpha * (self.d1 + 0.5 * alpha * self.d2)
+        """Predicted merit change of the step alpha k: alpha descent + alpha^2 curvature (Crocoddyl's dV_exp)."""
+        return alpha * (self.descent + alpha * self.curvature)
 
     @property
     def gradient_norm(self):
@@ -54,24 +54,24 @@ def _projected(problem, us, Qu):
     return jnp.where(held, 0.0, Qu)
 
 
-def derivatives(problem, xs, us, noise_gain, structured: bool, second_order: bool) -> Taylor:
+def derivatives(problem, xs, us, noise_in_expansion, structured: bool, second_order: bool) -> Taylor:
     """The derivatives along the nominal that :func:`direction` reads (independent of mu)."""
     run = structured_derivatives if structured else dense_derivatives
-    return run(problem, xs, us, noise_gain, second_order)
+    return run(problem, xs, us, noise_in_expansion, second_order)
 
 
-def direction(problem, xs, us, mu, noise_gain, structured: bool, second_order: bool,
+def direction(problem, xs, us, mu, noise_in_expansion, structured: bool, second_order: bool,
               free_noise_hessian: bool = False, taylor: Taylor | None = None) -> Direction:
     """Backward pass along the nominal (xs, us) with Levenberg–Marquardt regularization mu.
 
-    ``noise_gain`` = 1 for S-DDP, 0 for DDP (the noise columns switched off);
+    ``noise_in_expansion`` = 1 for S-DDP, 0 for DDP (the noise columns switched off);
     ``second_order``: the exact second-order expansion, else the first-order one of eq. (4);
     ``free_noise_hessian``: S-DDP with control limits (backward.py's docstring);
     ``taylor``: :func:`derivatives` of this nominal, if already known.
     """
     run = structured_backward if structured else dense_backward
-    bw = run(problem, xs, us, mu, noise_gain, second_order, free_noise_hessian, taylor=taylor)
-    return Direction(k=bw.k, K=bw.K, Qu=_projected(problem, us, bw.Qu), d1=bw.descent, d2=2.0 * bw.curvature,
+    bw = run(problem, xs, us, mu, noise_in_expansion, second_order, free_noise_hessian, taylor=taylor)
+    return Direction(k=bw.k, K=bw.K, Qu=_projected(problem, us, bw.Qu), descent=bw.descent, curvature=bw.curvature,
                      noise_hessian=bw.noise_hessian, ok=bw.ok,
                      exact_pd=bw.exact_pd)
 
@@ -85,10 +85,10 @@ def blank_direction(xs, us, taylor: Taylor) -> Direction:
     (N, p), n, r = us.shape, xs.shape[1], taylor.dyn[0].shape[1]
     zero, no = jnp.zeros((), xs.dtype), jnp.zeros((), bool)
     return Direction(k=jnp.zeros((N, p), us.dtype), K=jnp.zeros((N, p, n), xs.dtype), Qu=jnp.zeros((N, p), us.dtype),
-                     d1=zero, d2=zero, noise_hessian=jnp.zeros((N, r, r), xs.dtype), ok=no, exact_pd=no)
+                     descent=zero, curvature=zero, noise_hessian=jnp.zeros((N, r, r), xs.dtype), ok=no, exact_pd=no)
 
 
-def exact_direction(problem, xs, us, noise_gain, structured: bool, second_order: bool, free_noise_hessian: bool,
+def exact_direction(problem, xs, us, noise_in_expansion, structured: bool, second_order: bool, free_noise_hessian: bool,
                     mu_min, mu_max, taylor: Taylor | None = None, known=None):
     """The direction at mu = 0 if every Q_uu is positive definite there, else at the smallest
     mu_min * FACTOR^j (j >= 0, up to mu_max) that makes them so; returns (Direction, mu).
@@ -97,10 +97,10 @@ def exact_direction(problem, xs, us, noise_gain, structured: bool, second_order:
     only through V_x, by terms that vanish with Q_u). ``known = (direction, valid)``: a direction
     already computed at mu = 0 on this nominal, used as it is where ``valid``."""
     if taylor is None:
-        taylor = derivatives(problem, xs, us, noise_gain, structured, second_order)
+        taylor = derivatives(problem, xs, us, noise_in_expansion, structured, second_order)
 
     def gains(mu):
-        return direction(problem, xs, us, mu, noise_gain, structured, second_order, free_noise_hessian, taylor)
+        return direction(problem, xs, us, mu, noise_in_expansion, structured, second_order, free_noise_hessian, taylor)
 
     def body(c):  # one traced backward pass (compile time grows with every copy)
         _, mu, _ = c

@@ -4,9 +4,9 @@ A solve is a ``lax.while_loop`` over a :class:`SolverState` (the nominal, mu, co
 status code and the history in fixed-length arrays). Each pass of the loop is one iteration,
 built from pieces with one job each (as Crocoddyl splits its solver):
 
-* the *direction* (:mod:`~ergodic_sddp.solver.direction`): backward pass -> k, K, Q_u, d1, d2, V_xx;
+* the *direction* (:mod:`~ergodic_sddp.solver.direction`): backward pass -> k, K, Q_u, descent, curvature, V_xx;
 * the *trial step* (:func:`~ergodic_sddp.solver.linesearch.backtrack`): closed-loop rollouts u = u_nom + a k + K (x - x_nom)
-  judged by the merit below against the model a (d1 + a d2 / 2);
+  judged by the merit below against the model a descent + a^2 curvature;
 * the *regularization policy* (:mod:`~ergodic_sddp.solver.regularization`), driven by the step length;
 * the *stopping rule* (:mod:`~ergodic_sddp.solver.stopping`): unregularized gradient, mu <= mu_min and
   a settled merit.
@@ -22,7 +22,7 @@ backward pass (the nominal's merit uses the same V_xx, so the two compare):
     M(x, u) = sum_k l(x_k, u_k) dt + h(x_N) + 1/2 sum_k sum_i F_i(x_k, u_k)^T V_xx(k+1) F_i(x_k, u_k).
 
 For DDP, M is the deterministic cost. A step size a = backtrack^j is accepted when
-M_new - M_old <= armijo * a (d1 + a d2 / 2), the quadratic model of the backward pass.
+M_new - M_old <= armijo * (a descent + a^2 curvature), the quadratic model of the backward pass.
 
 The loop holds no host callback (a program with one is not stored by JAX's persistent cache,
 :mod:`~ergodic_sddp.core.compile_cache`): the Python side (:mod:`~ergodic_sddp.solver.driver`)
@@ -98,7 +98,7 @@ def _step_direction(problem, state, settings, program):
     keep the model's promise (``state.gauss_newton``). Returns it and whether it is the named
     expansion's: only a pass of the named expansion may stop the solve."""
     def run(second, taylor):
-        return direction(problem, state.xs, state.us, state.mu, settings.noise_gain, program.structured, second,
+        return direction(problem, state.xs, state.us, state.mu, settings.noise_in_expansion, program.structured, second,
                          program.free_noise_hessian, taylor=taylor)
 
     d = run(program.second_order, state.taylor)
@@ -155,11 +155,11 @@ def _status(state, d, merit0, step, mu_next, settings):
 def _iterate(problem, state, settings, program):
     """One iteration: direction, stopping test, trial step, regularization update, history."""
     d, named = _step_direction(problem, state, settings, program)
-    noise_fn = noise_rows(problem, program.structured, settings.noise_gain)
+    noise_fn = noise_rows(problem, program.structured, settings.noise_in_expansion)
     cost0, T0 = nominal_terms(problem, state.xs, state.us, d.noise_hessian, noise_fn)
     merit0 = jnp.where(d.ok, cost0 + T0, cost0)  # a failed backward pass has no V_xx, hence no noise terms
     done = named & stopping.converged(d, merit0, state.mu, state.last_change, settings)
-    step = _trial_step(problem, state, d, merit0, noise_fn, settings, program, d.ok & (d.d1 < 0))
+    step = _trial_step(problem, state, d, merit0, noise_fn, settings, program, d.ok & (d.descent < 0))
     mu_next, delta = regularization.next_mu(state.mu, state.delta, step.moved | step.null, step.alpha,
                                             settings.mu_min, step.ratio)
     note = jnp.where(~d.ok, 1, jnp.where(step.null, 3, jnp.where(step.moved, jnp.where(d.exact_pd, 0, 4), 2)))
@@ -168,11 +168,11 @@ def _iterate(problem, state, settings, program):
     i = state.iteration
     # a failed pass (Q_uu + mu I not positive definite) measured nothing: its Q_u is not reported
     gradient = jnp.where(d.ok, d.gradient_norm, jnp.nan)
-    entry = (step.cost, step.merit, merit0, jnp.where(d.ok, -d.d1, 0.0), step.alpha, state.mu,
+    entry = (step.cost, step.merit, merit0, jnp.where(d.ok, -d.descent, 0.0), step.alpha, state.mu,
              step.moved | step.null, note, gradient)
     history = History(*(a.at[i].set(v) for a, v in zip(state.history, entry)))
     # the derivatives of a nominal that did not move are kept: a retry costs one recursion
-    taylor = jax.lax.cond(step.moved, lambda: derivatives(problem, step.xs, step.us, settings.noise_gain,
+    taylor = jax.lax.cond(step.moved, lambda: derivatives(problem, step.xs, step.us, settings.noise_in_expansion,
                                                           program.structured, program.second_order),
                           lambda: state.taylor)
     # a Gauss–Newton step that the model over-promised (or none passed) ends their use: the
@@ -202,7 +202,7 @@ def start_impl(problem, us, settings, program):
     history = History(zeros, zeros, zeros, zeros, zeros, zeros, jnp.zeros(H, bool), jnp.zeros(H, jnp.int32), zeros)
     status = jnp.where(~finite, int(Status.NONFINITE_START),
                        jnp.where(settings.max_iterations <= 0, int(Status.MAX_ITERATIONS), int(Status.RUNNING)))
-    taylor = derivatives(problem, xs, us, settings.noise_gain, program.structured, program.second_order)
+    taylor = derivatives(problem, xs, us, settings.noise_in_expansion, program.structured, program.second_order)
     blank = blank_direction(xs, us, taylor)
     state = SolverState(xs=xs, us=us, cost=cost, mu=settings.mu_init, delta=1.0, gauss_newton=True, iteration=0,
                         status=status, last_change=jnp.inf, gradient=jnp.nan, history=history, taylor=taylor,
@@ -226,11 +226,11 @@ def final_policy_impl(problem, state, settings, program):
     """Gains of the named expansion at mu = 0 if Q_uu is positive definite there, else at the
     smallest mu_min * 10^j that makes it so, and the predicted expected cost. When the last
     backward pass ran at mu = 0 on this nominal, its gains are those (no new pass)."""
-    d, mu = exact_direction(problem, state.xs, state.us, settings.noise_gain, program.structured,
+    d, mu = exact_direction(problem, state.xs, state.us, settings.noise_in_expansion, program.structured,
                             program.second_order, program.free_noise_hessian, settings.mu_min, settings.mu_max,
                             taylor=state.taylor, known=(state.exact, state.exact_valid))
     cost, T = nominal_terms(problem, state.xs, state.us, d.noise_hessian,
-                             noise_rows(problem, program.structured, settings.noise_gain))
+                             noise_rows(problem, program.structured, settings.noise_in_expansion))
     return d.K, cost, cost + T, d.ok & d.exact_pd, mu
 
 

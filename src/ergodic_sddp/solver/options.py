@@ -79,7 +79,7 @@ class SolverOptions:
 class Settings(NamedTuple):
     """The numbers of a solve (traced: changing them does not recompile)."""
 
-    noise_gain: float  # 1 for S-DDP, 0 for DDP: the noise terms' weight
+    noise_in_expansion: float  # 1.0 for S-DDP, 0.0 for DDP: whether the noise terms enter the expansion
     max_iterations: int
     tolerance: float
     decrease_tolerance: float
@@ -112,7 +112,7 @@ def compile_settings(options: SolverOptions, method: str, *, structured: bool, l
     choice(method, "method", METHODS)
     require_float64("solve")
     o = options
-    settings = Settings(noise_gain=1.0 if method == "sddp" else 0.0, max_iterations=int(o.max_iterations),
+    settings = Settings(noise_in_expansion=1.0 if method == "sddp" else 0.0, max_iterations=int(o.max_iterations),
                         tolerance=float(o.tolerance), decrease_tolerance=float(o.decrease_tolerance),
                         gradient_tolerance=float(o.gradient_tolerance), armijo=float(o.armijo),
                         backtrack=float(o.backtrack), mu_init=float(o.mu_init), mu_min=float(o.mu_min),

@@ -1,7 +1,7 @@
 """The regularization policy: how mu (Levenberg–Marquardt on Q_uu) follows the iterations.
 
 A trust-region rule driven by how well the quadratic model predicted the step that was taken,
-rho = (actual merit decrease) / (predicted decrease a (d1 + a d2 / 2)):
+rho = (actual merit decrease) / (predicted decrease -(a descent + a^2 curvature), ``Direction.model``):
 
 * Q_uu + mu I not positive definite, or no step size passed the acceptance test, or the
   accepted step was short (alpha < ``SHORT_STEP``) or badly predicted (rho < ``POOR``):

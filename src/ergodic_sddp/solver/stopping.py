@@ -4,8 +4,8 @@ All three must hold at the current nominal (each scaled by 1 + |M|, M the merit)
 
 1. **stationary**: the unregularized gradient sqrt(sum_k |Q_u|^2) <= ``gradient_tolerance``.
    Q_u does not contain mu (mu enters the backward pass only through the value gradient,
-   by terms that vanish with Q_u), so a large mu cannot fake it; the old rule read the
-   regularized step k, which mu shrinks to zero, and "converged" after one iteration at
+   by terms that vanish with Q_u), so a large mu cannot fake it; a rule that read the
+   regularized step k, which mu shrinks to zero, would say "converged" after one iteration at
    mu = 1e6 with u unchanged;
 2. **unregularized**: mu <= mu_min, so the step the model proposes is the Newton step;
 3. **settled**: the merit has stopped moving: the last accepted step changed it by at most
