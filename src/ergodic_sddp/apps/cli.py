@@ -273,13 +273,16 @@ def _redraw(kind: str, folder: Path) -> list:
     return runs.draw(folder)
 
 
-def main(argv=None) -> int:
+def main(argv=None, started=None) -> int:
     """The CLI: every failure is one line on stderr and a non-zero exit, never a traceback
-    (set ERGODIC_SDDP_DEBUG=1 to see the traceback of an unexpected error)."""
+    (set ERGODIC_SDDP_DEBUG=1 to see the traceback of an unexpected error). Ctrl-C is exit status
+    130 and one line saying what it left (:data:`INTERRUPTED_TEXT`). ``started()``, when given, is
+    called once the command line is read and before the command does anything (the console
+    script's :mod:`ergodic_sddp_entry` then lets Ctrl-C raise KeyboardInterrupt)."""
     try:
-        return _main(argv)
+        return _main(argv, started)
     except KeyboardInterrupt:
-        print("interrupted: files already finished are kept; rerun the same command to resume", file=sys.stderr)
+        print("interrupted: stopped before the command started; nothing was read or written", file=sys.stderr)
         return 130
     except OSError as exc:  # a folder or file the system refuses: say which and why
         print(f"error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
@@ -293,7 +296,7 @@ def main(argv=None) -> int:
         return 1
 
 
-def _main(argv=None) -> int:
+def _main(argv=None, started=None) -> int:
     parser = _Parser(prog="ergodic-sddp",
                                      description="Ergodic exploration under stochastic sensor dynamics (S-DDP / DDP).")
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
@@ -309,11 +312,36 @@ def _main(argv=None) -> int:
     args = parser.parse_args(argv)
     from ..core.compile_cache import enable_compile_cache
     enable_compile_cache()  # compile once per machine (ERGODIC_SDDP_CACHE=off disables it)
+    if started is not None:
+        started()
     try:
         return _dispatch(parser, args)
-    except KeyboardInterrupt:  # Ctrl-C: one line; a study resumes from its finished cells
-        print(f"interrupted: {args.command} stopped (Ctrl-C)", file=sys.stderr)
+    except KeyboardInterrupt:  # Ctrl-C: one line saying what this command leaves behind
+        print(interrupted_text(args), file=sys.stderr)
         return 130
+
+
+# What a Ctrl-C leaves, per command (a sweep says it itself: it knows whether its folder exists yet;
+# a solve stopped while it iterates keeps its best iterate and says so where it writes it).
+INTERRUPTED_TEXT = {
+    "reproduce": "interrupted: finished cells are kept in {out}/; rerun the same command to resume",
+    "solve": "interrupted: solve stopped before its result set was written; any result set {out} held before is unchanged",
+    "search": "interrupted: search stopped before its result set was written; any result set {out} held before is unchanged",
+    "plot": "interrupted: plot stopped; every figure in {dir} is whole (old or redrawn), the data files are as they were",
+    "animate": "interrupted: animate stopped; {dir} is as it was (a GIF is written whole or not at all)",
+    "init": "interrupted: init stopped; {file} is written whole or not at all",
+    "bench": "interrupted: bench stopped; a --json file is written whole or not at all",
+}
+
+
+def interrupted_text(args) -> str:
+    """The one line a Ctrl-C prints for the command of ``args`` (true of what it leaves)."""
+    fields = vars(args)
+    out = fields.get("out")
+    if out is None and fields.get("file") is not None:  # solve and search default to FILE without .toml
+        out = Path(fields["file"]).with_suffix("")
+    text = INTERRUPTED_TEXT.get(args.command, "interrupted: {command} stopped (Ctrl-C)")
+    return text.format(out=out, dir=fields.get("dir"), file=fields.get("file"), command=args.command)
 
 
 def _version() -> str:

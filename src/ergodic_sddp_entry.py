@@ -1,0 +1,83 @@
+"""The ``ergodic-sddp`` console script: Ctrl-C is safe from the first instant.
+
+This module lives outside the ``ergodic_sddp`` package on purpose: importing anything inside the
+package runs ``ergodic_sddp/__init__.py``, which imports JAX, and that takes about two seconds.
+A KeyboardInterrupt raised during that import either prints a traceback from inside JAX or,
+when it lands in JAX's garbage-collection callback, is ignored by Python, and the command then
+runs to its end. So :func:`main` installs its SIGINT handler (:class:`Interrupts`) before any
+heavy import:
+
+* while the command starts (imports, parsing the command line) a Ctrl-C prints one line and ends
+  the process with exit status 130 at once: nothing has been read or written yet;
+* once the command's work begins it raises KeyboardInterrupt as Python's own handler does (the
+  commands turn it into their own one-line message and exit status 130), except inside a
+  garbage-collection callback or a ``__del__``, where Python would ignore it: there it is
+  delivered again a moment later, outside them.
+
+A SIGINT handler that is not Python's default (SIGINT ignored, as for a background job, or one a
+host program set) is left alone.
+"""
+from __future__ import annotations
+
+import gc
+import os
+import signal
+import sys
+import threading
+
+INTERRUPTED = 130  # exit status of a command stopped by Ctrl-C (128 + SIGINT)
+REDELIVER_SECONDS = 0.05  # how soon a Ctrl-C heard inside a finalizer is delivered again
+
+
+class Interrupts:
+    """The SIGINT handler of the console script: exit at once while starting, KeyboardInterrupt after."""
+
+    def __init__(self):
+        self.starting = True
+
+    def __call__(self, signum, frame):
+        if self.starting:
+            sys.stderr.write("interrupted: stopped while starting (Ctrl-C); nothing was read or written\n")
+            sys.stderr.flush()
+            os._exit(INTERRUPTED)
+        if in_finalizer(frame):  # Python would print "Exception ignored" and go on
+            timer = threading.Timer(REDELIVER_SECONDS, os.kill, (os.getpid(), signal.SIGINT))
+            timer.daemon = True
+            timer.start()
+            return
+        raise KeyboardInterrupt
+
+    def started(self) -> None:
+        """The command's work begins: from now on Ctrl-C raises KeyboardInterrupt."""
+        self.starting = False
+
+
+def in_finalizer(frame) -> bool:
+    """Whether ``frame`` runs inside a garbage-collection callback or a ``__del__`` method, where an
+    exception is reported as ignored instead of propagating."""
+    callbacks = {getattr(cb, "__code__", None) for cb in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in callbacks or frame.f_code.co_name == "__del__":
+            return True
+        frame = frame.f_back
+    return False
+
+
+def install() -> Interrupts | None:
+    """Install :class:`Interrupts` as the SIGINT handler, unless SIGINT is not Python's default."""
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        return None
+    handler = Interrupts()
+    signal.signal(signal.SIGINT, handler)
+    return handler
+
+
+def main(argv=None) -> int:
+    """``ergodic-sddp``: the command line of :mod:`ergodic_sddp.apps.cli`, with :func:`install` first."""
+    handler = install()
+    from ergodic_sddp.apps import cli  # the heavy import (JAX), under the handler
+    return cli.main(argv, started=None if handler is None else handler.started)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
