@@ -111,3 +111,52 @@ def _stderr_of(function, argv):
     with contextlib.redirect_stderr(buffer):
         rc = function(argv)
     return _Result(rc, buffer.getvalue())
+
+
+# --- 2. the history a chunk carries does not grow with max_iterations ---------------------------
+def _tiny_loaded(tmp_path, max_iterations=1000):
+    from ergodic_sddp.io import problem_file
+    path = tmp_path / "p.toml"
+    path.write_text(tiny_problem_file(max_iterations=max_iterations))
+    return problem_file.load(path)
+
+
+def _state_bytes(loaded, max_iterations):
+    """Bytes of the loop state a chunk takes in and gives back (traced, not compiled)."""
+    import jax
+    import numpy as np
+    from ergodic_sddp.solver import loop
+    from ergodic_sddp.solver.options import SolverOptions, compile_settings
+    settings, program = compile_settings(SolverOptions.build(None, {"max_iterations": max_iterations}), "sddp",
+                                         structured=True, limited=False)
+    shapes = jax.eval_shape(lambda p, u, s: loop.start(p, u, s, program=program), loaded.problem,
+                            np.asarray(loaded.initial_guess()), settings)
+    return sum(np.prod(a.shape) * a.dtype.itemsize for a in jax.tree_util.tree_leaves(shapes))
+
+
+def test_the_state_a_chunk_carries_does_not_grow_with_max_iterations(tmp_path):
+    """Before: the history was preallocated for max_iterations on the device and copied with every
+    chunk (a chunk per iteration while a callback listens): at max_iterations = 1e6, 72 MB an
+    iteration, each iteration ~40x slower."""
+    loaded = _tiny_loaded(tmp_path)
+    assert _state_bytes(loaded, 10) == _state_bytes(loaded, 10**6)
+
+
+def test_a_history_longer_than_the_device_ring_is_kept_whole(tmp_path, monkeypatch):
+    """With a ring of 8 entries the solve's history (and what a callback hears) is the history of
+    the same solve with a ring longer than it: every entry copied to the host between chunks.
+    (About 15 s on a busy 2-core machine: a ring of 8 is a program shape of its own, compiled here.)"""
+    import dataclasses
+    import ergodic_sddp as es
+    from ergodic_sddp.solver import options
+    loaded = _tiny_loaded(tmp_path)
+    run = lambda callback=None: es.solve(loaded.problem, loaded.initial_guess(), max_iterations=40,
+                                         callback=callback)
+    whole = run()
+    assert whole.iterations > 20
+    monkeypatch.setattr(options, "HISTORY_LENGTH", 8)
+    heard = []
+    for sol in (run(), run(heard.append)):
+        assert sol.iterations == whole.iterations and sol.status == whole.status
+        assert [dataclasses.astuple(r) for r in sol.history] == [dataclasses.astuple(r) for r in whole.history]
+    assert [dataclasses.astuple(r) for r in heard] == [dataclasses.astuple(r) for r in whole.history]

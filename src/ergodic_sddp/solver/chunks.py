@@ -36,15 +36,16 @@ class Stopped(Exception):
         self.state = state
 
 
-def drive(advance, state, deliver=None):
+def drive(advance, state, deliver=None, one_at_a_time=None, longest=1 << 30):
     """``state = advance(state, stop_at)`` in chunks until no problem is RUNNING; the last state.
 
-    ``deliver(state, done, now)`` receives each chunk's iterations ``done + 1 .. now`` (chunks
-    are then one iteration long). Ctrl-C raises :class:`Stopped` with the last completed state,
-    after the chunk in progress ends and its iterations are delivered; a second Ctrl-C during
-    that wait is a plain KeyboardInterrupt.
+    ``deliver(state, done, now)`` receives each chunk's iterations ``done + 1 .. now``; chunks are
+    one iteration long with ``one_at_a_time`` (default: when there is a ``deliver``), and never
+    longer than ``longest`` iterations (the history the loop holds). Ctrl-C raises
+    :class:`Stopped` with the last completed state, after the chunk in progress ends and its
+    iterations are delivered; a second Ctrl-C during that wait is a plain KeyboardInterrupt.
     """
-    pace = _Pace(one_at_a_time=deliver is not None)
+    pace = _Pace(one_at_a_time=deliver is not None if one_at_a_time is None else one_at_a_time, longest=longest)
     try:
         wait(state.status, 0.0)
     except KeyboardInterrupt:
@@ -118,8 +119,8 @@ def finish(pending, seconds_left):
 class _Pace:
     """Iterations per chunk from the measured time per iteration (about CHUNK_SECONDS a chunk)."""
 
-    def __init__(self, one_at_a_time):
-        self.size, self.one_at_a_time, self.per_iteration = 1, one_at_a_time, None
+    def __init__(self, one_at_a_time, longest):
+        self.size, self.one_at_a_time, self.per_iteration, self.longest = 1, one_at_a_time, None, longest
 
     def measured(self, seconds, iterations):
         if iterations <= 0:
@@ -129,7 +130,7 @@ class _Pace:
             print(f"solve: one iteration takes about {self.per_iteration:.0f} s at this size "
                   "(Ctrl-C keeps the last finished one)", file=sys.stderr, flush=True)
         if not self.one_at_a_time:
-            self.size = int(min(max(CHUNK_SECONDS / max(self.per_iteration, 1e-9), 1), 1 << 30))
+            self.size = int(min(max(CHUNK_SECONDS / max(self.per_iteration, 1e-9), 1), self.longest))
 
     def expected(self, began):
         """Seconds the chunk started at ``began`` still needs by the last measurement (None: unknown)."""

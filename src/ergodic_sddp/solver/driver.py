@@ -126,7 +126,8 @@ def _status_text(code, state, settings, mu_final):
     if code == Status.MAX_ITERATIONS:
         return f"max_iterations={settings.max_iterations} reached before convergence ({gradient})"
     if code == Status.REGULARIZATION_LIMIT:
-        last = NOTES[int(state.history.note[int(state.iteration) - 1])] if int(state.iteration) else ""
+        notes = state.history.note  # a ring of the last entries (loop.py)
+        last = NOTES[int(notes[(int(state.iteration) - 1) % len(notes)])] if int(state.iteration) else ""
         return f"failed: regularization exceeded mu_max={settings.mu_max:g} ({last})"
     return code.message
 
@@ -160,8 +161,8 @@ def _final_code(code, ok, mu_final, cost, expected, K):
     return code
 
 
-def _solution(state, final, settings, method, start, interrupted=False):
-    """A Solution from the (numpy) loop state and the final policy."""
+def _solution(state, final, settings, method, start, history, interrupted=False):
+    """A Solution from the (numpy) loop state, the final policy and the host-side ``history``."""
     K, cost, expected, ok, mu_final = final
     loop_code = Status.INTERRUPTED if interrupted else Status(int(state.status))
     code = _final_code(loop_code, ok, mu_final, cost, expected, K)
@@ -176,11 +177,31 @@ def _solution(state, final, settings, method, start, interrupted=False):
         K = np.zeros_like(K)
     n = int(state.iteration)
     return Solution(K=np.asarray(K), cost=float(cost), expected_cost=float(expected), iterations=n, status=text,
-                    history=loop.records(state.history, n), **common)
+                    history=list(history[:n]), **common)
 
 
 def _to_numpy(tree):
     return jax.tree_util.tree_map(np.asarray, tree)
+
+
+class _History:
+    """The records of each problem of a solve, on the host. The loop's own history is a ring of
+    its last ``Program.history_length`` entries (so that an iteration's cost does not grow with
+    max_iterations); chunks are never longer than that, and :meth:`take` copies each chunk's
+    entries here."""
+
+    def __init__(self, batch=None):
+        self.batch, self.kept = batch, [[] for _ in range(batch or 1)]
+
+    def take(self, state) -> list:
+        """The records each problem made since the last call, also appended to ``kept``."""
+        history, iterations = _to_numpy(state.history), np.atleast_1d(np.asarray(state.iteration))
+        fresh = []
+        for j, kept in enumerate(self.kept):
+            own = history if self.batch is None else jax.tree_util.tree_map(lambda a: a[j], history)
+            fresh.append(loop.records(own, int(iterations[j]), first=len(kept)))
+            kept.extend(fresh[-1])
+        return fresh
 
 
 def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = None, verbose: bool = False,
@@ -226,13 +247,21 @@ def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = 
 def _run(problem, u, settings, program, method, start, report=None):
     """The compiled solve from Python (:func:`chunks.drive`); ``report(record)`` gets every iteration."""
     state = loop.start(problem, u, settings, program=program)
-    deliver = None if report is None else (lambda s, done, now: _deliver(report, s, done, now))
+    history = _History()
+
+    def deliver(s, done, now):
+        for record in history.take(s)[0]:
+            if report is not None:
+                report(record)
+
     advance = lambda s, stop_at: loop.advance(problem, s, settings, stop_at, program=program)
     try:
-        state = chunks.drive(advance, state, deliver)
+        state = chunks.drive(advance, state, deliver, one_at_a_time=report is not None,
+                             longest=program.history_length)
     except chunks.Stopped as stop:
+        history.take(stop.state)  # entries a second Ctrl-C kept from being copied
         final = _to_numpy(loop.final_policy(problem, stop.state, settings, program=program))
-        raise SolveInterrupted(_solution(_to_numpy(stop.state), final, settings, method, start,
+        raise SolveInterrupted(_solution(_to_numpy(stop.state), final, settings, method, start, history.kept[0],
                                          interrupted=True)) from None
     final = loop.final_policy(problem, state, settings, program=program)
     try:
@@ -240,14 +269,8 @@ def _run(problem, u, settings, program, method, start, report=None):
     except KeyboardInterrupt:  # the solve is done: keep all of it
         chunks.finish(final[1], 0.0)
         raise SolveInterrupted(_solution(_to_numpy(state), _to_numpy(final), settings, method, start,
-                                         interrupted=True)) from None
-    return _solution(_to_numpy(state), _to_numpy(final), settings, method, start)
-
-
-def _deliver(report, state, done, now):
-    """Records ``done + 1 .. now`` of the loop's history to ``report``."""
-    for record in loop.records(_to_numpy(state.history), now, first=done):
-        report(record)
+                                         history.kept[0], interrupted=True)) from None
+    return _solution(_to_numpy(state), _to_numpy(final), settings, method, start, history.kept[0])
 
 
 def _printer(callback, verbose):
@@ -340,16 +363,21 @@ def _solve_in_turn(problems, us, settings, program, method):
 
 
 def _solve_batched(batch, us, settings, program, method, start):
+    history = _History(batch=us.shape[0])
+
     def solutions(state, interrupted):
         """One Solution per problem; ``interrupted`` (per problem) marks those stopped by Ctrl-C."""
+        history.take(state)
         host, final = _to_numpy(state), _to_numpy(loop.final_many(batch, state, settings, program))
         pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
-        return [_solution(pick(host, i), pick(final, i), settings, method, start, interrupted=bool(interrupted[i]))
-                for i in range(us.shape[0])]
+        return [_solution(pick(host, i), pick(final, i), settings, method, start, history.kept[i],
+                          interrupted=bool(interrupted[i])) for i in range(us.shape[0])]
 
     state = loop.start_many(batch, us, settings, program)
     try:
-        state = chunks.drive(lambda s, stop_at: loop.advance_many(batch, s, settings, stop_at, program), state)
+        state = chunks.drive(lambda s, stop_at: loop.advance_many(batch, s, settings, stop_at, program), state,
+                             lambda s, done, now: history.take(s), one_at_a_time=False,
+                             longest=program.history_length)
     except chunks.Stopped as stop:
         running = np.asarray(stop.state.status) == Status.RUNNING
         sols = solutions(stop.state, running)

@@ -170,7 +170,7 @@ def _iterate(problem, state, settings, program):
     gradient = jnp.where(d.ok, d.gradient_norm, jnp.nan)
     entry = (step.cost, step.merit, merit0, jnp.where(d.ok, -d.d1, 0.0), step.alpha, state.mu,
              step.moved | step.null, note, gradient)
-    history = History(*(a.at[i].set(v) for a, v in zip(state.history, entry)))
+    history = History(*(a.at[i % a.shape[0]].set(v) for a, v in zip(state.history, entry)))  # a ring
     # the derivatives of a nominal that did not move are kept: a retry costs one recursion
     taylor = jax.lax.cond(step.moved, lambda: derivatives(problem, step.xs, step.us, settings.noise_gain,
                                                           program.structured, program.second_order),
@@ -257,8 +257,9 @@ def final_many(problems, states, settings, program):
 
 
 def records(history, n, first=0) -> list:
-    """History entries ``first + 1 .. n`` (numpy) as :class:`IterationRecord` s."""
-    return [record(i + 1, jax.tree_util.tree_map(lambda a: a[i], history)) for i in range(first, n)]
+    """History entries ``first + 1 .. n`` (numpy) as :class:`IterationRecord` s; the ring holds the
+    last ``len(history.cost)`` of them."""
+    return [record(i + 1, jax.tree_util.tree_map(lambda a: a[i % a.shape[0]], history)) for i in range(first, n)]
 
 
 def record(iteration, h) -> IterationRecord:

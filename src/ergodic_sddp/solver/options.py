@@ -101,10 +101,15 @@ class Program(NamedTuple):
     free_noise_hessian: bool = False  # S-DDP with control limits (backward.py)
 
 
+HISTORY_LENGTH = 1024  # history entries the compiled loop holds: the last ones, a ring (loop.py)
+
+
 def history_length(max_iterations: int) -> int:
-    """Fixed history size (at least 1024, else the next power of two), so that solves with
-    different max_iterations share one compilation."""
-    return max(1024, 1 << max(0, int(max_iterations) - 1).bit_length())
+    """The device-side history's fixed length, whatever ``max_iterations``: the loop keeps its last
+    HISTORY_LENGTH entries and the driver copies them to the host between chunks of at most that
+    many iterations, so an iteration costs the same under any iteration limit and every limit
+    shares one compilation."""
+    return HISTORY_LENGTH
 
 
 def compile_settings(options: SolverOptions, method: str, *, structured: bool, limited: bool) -> tuple[Settings, Program]:
