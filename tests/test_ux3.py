@@ -109,7 +109,10 @@ def _stderr_of(function, argv):
     import io
     buffer = io.StringIO()
     with contextlib.redirect_stderr(buffer):
-        rc = function(argv)
+        try:
+            rc = function(argv)
+        except SystemExit as exc:  # a usage mistake (argparse)
+            rc = exc.code
     return _Result(rc, buffer.getvalue())
 
 
@@ -160,3 +163,140 @@ def test_a_history_longer_than_the_device_ring_is_kept_whole(tmp_path, monkeypat
         assert sol.iterations == whole.iterations and sol.status == whole.status
         assert [dataclasses.astuple(r) for r in sol.history] == [dataclasses.astuple(r) for r in whole.history]
     assert [dataclasses.astuple(r) for r in heard] == [dataclasses.astuple(r) for r in whole.history]
+
+
+# --- 5, 6, 7: damaged folders and files, in the words of the command that reads them -----------
+@pytest.fixture(scope="module")
+def solved(tmp_path_factory):
+    """A finished `solve` folder of the tiny problem (3 iterations), copied by each test that tampers."""
+    from ergodic_sddp.apps import cli
+    root = tmp_path_factory.mktemp("solved")
+    (root / "p.toml").write_text(tiny_problem_file())
+    assert cli.main([
+        "solve", str(root / "p.toml"), "--out", str(root / "R"), "--no-progress"]) == 0
+    return root
+
+
+def _copy(solved, tmp_path, name="D"):
+    import shutil
+    return Path(shutil.copytree(solved / "R", tmp_path / name))
+
+
+def _tamper(path, **changes):
+    """Rewrite the .npz ``path`` with some arrays changed (``f(array) -> array``)."""
+    import numpy as np
+    with np.load(path) as d:
+        arrays = {k: d[k] for k in d.files}
+    arrays.update({k: f(arrays[k]) for k, f in changes.items()})
+    np.savez(path, **arrays)
+
+
+def _cli(argv):
+    from ergodic_sddp.apps import cli
+    return _stderr_of(cli.main, argv)
+
+
+def test_plot_without_density_npz_says_what_to_run(solved, tmp_path):
+    """Before: "D/density.npz does not exist" and nothing about what to do."""
+    d = _copy(solved, tmp_path)
+    (d / "density.npz").unlink()
+    result = _cli(["plot", str(d)])
+    assert result.rc == 2 and "density.npz" in result.text
+    assert f"ergodic-sddp solve FILE --out {d}` again" in result.text, result.text
+
+
+def test_plot_calls_a_manifest_that_is_not_an_object_invalid(solved, tmp_path):
+    """Before: "D has no manifest.json" for a manifest.json that is there but is `[1, 2]`."""
+    d = _copy(solved, tmp_path)
+    (d / "manifest.json").write_text("[1, 2]")
+    result = _cli(["plot", str(d)])
+    assert result.rc == 2 and "not a valid manifest" in result.text and "has no" not in result.text, result.text
+
+
+def test_plot_of_a_path_that_does_not_exist_says_so(tmp_path):
+    result = _cli(["plot", str(tmp_path / "nowhere")])
+    assert result.rc == 2 and "does not exist" in result.text, result.text
+
+
+@pytest.mark.parametrize("damage,says", [
+    ({"x": lambda x: x * float("nan")}, "x: holds NaN"),
+    ({"x": lambda x: x[:10]}, "expected"),
+    ({"x": lambda x: x * 1e300}, "x: holds values as large as"),
+    ({"u": lambda u: u * float("nan")}, "u: holds NaN"),
+    ("truncate", "cannot read"),
+])
+def test_a_warm_start_is_checked_as_plot_checks_it(solved, tmp_path, damage, says):
+    """Before: a solution.npz whose x is broken was accepted as a warm start (only u was read); a NaN
+    u was reported as a shape mismatch; a truncated file got "delete it to recompute"."""
+    d = _copy(solved, tmp_path)
+    if damage == "truncate":
+        data = (d / "solution.npz").read_bytes()
+        (d / "solution.npz").write_bytes(data[: len(data) // 2])
+    else:
+        _tamper(d / "solution.npz", **damage)
+    (tmp_path / "p.toml").write_text(tiny_problem_file())
+    result = _cli(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "W"), "--warm-start", str(d),
+                   "--no-progress"])
+    assert result.rc == 2 and result.text.startswith("error: --warm-start:"), result.text
+    assert says in result.text and "delete it" not in result.text, result.text
+    assert not (tmp_path / "W" / "solution.npz").exists()
+    assert _cli(["plot", str(d)]).rc == 2  # the same file, refused by plot too
+
+
+def test_load_solution_of_a_missing_file_is_file_not_found(tmp_path):
+    """Before: ValueError only. Now a FileNotFoundError, still a ValueError (the documented type)."""
+    import ergodic_sddp as es
+    with pytest.raises(FileNotFoundError) as caught:
+        es.load_solution(tmp_path / "missing.npz")
+    assert isinstance(caught.value, ValueError) and "does not exist" in str(caught.value)
+
+
+def test_load_solution_and_plot_refuse_huge_values_alike(solved, tmp_path):
+    """Before: x * 1e300 loaded through the API while `plot` refused it (past 1e150)."""
+    import ergodic_sddp as es
+    d = _copy(solved, tmp_path)
+    _tamper(d / "solution.npz", x=lambda x: x * 1e300)
+    with pytest.raises(ValueError, match="x: holds values as large as"):
+        es.load_solution(d / "solution.npz")
+    result = _cli(["plot", str(d)])
+    assert result.rc == 2 and "x: holds values as large as" in result.text
+
+
+# --- 9. reproduce --max-iterations 0 -----------------------------------------------------------
+@pytest.mark.parametrize("value", ["0", "-1"])
+def test_reproduce_needs_at_least_one_iteration(tmp_path, value):
+    result = _cli(["reproduce", "--out", str(tmp_path / "r"), "--max-iterations", value, "--quick"])
+    assert result.rc == 2 and "--max-iterations" in result.text and ">= 1" in result.text, result.text
+    assert not (tmp_path / "r").exists()
+
+
+# --- 4. the sweep's point cap and its interrupt message ----------------------------------------
+def test_the_point_cap_suggests_list_mode_only_to_a_grid():
+    from ergodic_sddp.core.resources import MAX_SWEEP_POINTS, check_sweep_points
+    with pytest.raises(ValueError) as grid:
+        check_sweep_points(MAX_SWEEP_POINTS + 1, "a grid", mode="grid")
+    with pytest.raises(ValueError) as listed:
+        check_sweep_points(MAX_SWEEP_POINTS + 1, "a list", mode="list")
+    assert 'mode = "list"' in str(grid.value) and 'mode = "list"' not in str(listed.value)
+
+
+def test_the_point_cap_is_in_sweep_help_and_the_readme():
+    from ergodic_sddp.apps import cli
+    from ergodic_sddp.core.resources import MAX_SWEEP_POINTS
+    import contextlib
+    import io
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
+        cli.main(["sweep", "--help"])
+    assert f"at most {MAX_SWEEP_POINTS} points" in " ".join(out.getvalue().split())
+    section = (ROOT / "README.md").read_text().split("## Sweeps on Dask")[1].split("\n## ")[0]
+    assert f"{MAX_SWEEP_POINTS:,}".replace(",", " ") + " points" in section
+
+
+def test_a_sweep_stopped_while_it_checks_its_points_does_not_claim_kept_points(tmp_path, monkeypatch):
+    """Before: "finished points are kept in OUT/points" while OUT did not exist yet."""
+    from ergodic_sddp.io import sweep_file
+    monkeypatch.setattr(sweep_file, "load", _stop)
+    (tmp_path / "s.toml").write_text("")
+    result = _cli(["sweep", str(tmp_path / "s.toml"), "--out", str(tmp_path / "S"), "--no-progress"])
+    assert result.rc == 130 and "are kept" not in result.text and "does not exist" in result.text, result.text

@@ -24,15 +24,20 @@ def _sigmas(text: str):
     return values
 
 
-def _count(text: str) -> int:
-    """A whole number of things, also written as 1e6."""
+def _count(text: str, least: int = 0) -> int:
+    """A whole number of things (at least ``least``), also written as 1e6."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if not value.is_integer() or value < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    if not value.is_integer() or value < least:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= {least}, got {text!r}")
     return int(value)
+
+
+def _iterations(text: str) -> int:
+    """An iteration limit: a whole number >= 1 (0 iterations would report the initial guess as a solve)."""
+    return _count(text, least=1)
 
 
 def _seed(text: str) -> int:
@@ -101,7 +106,8 @@ def _add_reproduce(sub):
                    help="noise reading: Brownian intensity sigma (eq. 1, default) or the literal per-step "
                         "omega ~ N(0, sigma^2) multiplying dt (§IV)")
     p.add_argument("--warm-start", action="store_true", help="start every S-DDP solve from the DDP solution")
-    p.add_argument("--max-iterations", type=int, default=1000, help="solver iteration limit (default 1000)")
+    p.add_argument("--max-iterations", type=_iterations, default=1000,
+                   help="solver iteration limit, at least 1 (default 1000)")
     p.add_argument("--quick", action="store_true", help="smoke run: 64 rollouts, sigmas 0, 0.3, 0.6")
     p.add_argument("--force", action="store_true",
                    help="discard results of a different configuration in --out (only files the store wrote)")
@@ -246,14 +252,19 @@ WRITTEN_BY = {"solve": "solve", "study": "reproduce", "sweep": "sweep", "search"
 def _result_kind(folder: Path, kinds=tuple(WRITTEN_BY)) -> str:
     """The kind of result ``folder`` holds, one of ``kinds``; else a one-line ValueError naming
     every command whose folders are accepted."""
-    from ..io.store import MANIFEST, folder_kind
+    from ..io.store import LOST_MANIFEST, MANIFEST, folder_kind
     kind = "sweep" if (folder / "sweep.json").is_file() else folder_kind(folder)
     if kind in kinds:
         return kind
     commands = [f"`{WRITTEN_BY[k]}`" for k in kinds]
     accepted = ", ".join(commands[:-1]) + f" or {commands[-1]}"
+    if not os.path.lexists(folder):
+        raise ValueError(f"dir: {folder} does not exist; give a result folder of {accepted}")
     if not folder.is_dir():
         raise ValueError(f"dir: {folder} is not a folder; give a result folder of {accepted}")
+    if kind is None and (folder / MANIFEST).is_file():
+        raise ValueError(f"dir: {folder / MANIFEST} is not a valid manifest (a JSON object naming the folder's "
+                         f"kind and files); {LOST_MANIFEST}")
     if kind is None:
         raise ValueError(f"dir: {folder} is not a result folder of {accepted} (it has no {MANIFEST} of one)")
     raise ValueError(f"dir: {folder} holds a `{WRITTEN_BY.get(kind, kind)}` result; give a result folder of {accepted}")

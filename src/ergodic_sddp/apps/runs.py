@@ -152,15 +152,21 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
 
 
 def warm_start_guess(folder: Path, loaded) -> np.ndarray:
-    """The nominal input u of an earlier solve folder's solution.npz, checked against ``loaded``."""
-    path = Path(folder) / "solution.npz"
-    if not path.is_file():
-        raise StoreError(f"--warm-start: {path} does not exist (give a folder written by `solve`)")
-    u = read_npz(path, ("u",))["u"]
+    """The nominal input u of an earlier solve folder's solution.npz, checked against ``loaded``:
+    the whole file as :func:`~ergodic_sddp.load_solution` checks it (as ``plot`` does), then u's
+    shape against the problem."""
+    from ..solver.results import load_solution
+    path = checked_path(folder, "solution.npz", "--warm-start")
+    try:
+        u = load_solution(path).u
+    except FileNotFoundError:
+        raise StoreError(f"--warm-start: {path} does not exist (give a folder written by `solve`)") from None
+    except ValueError as exc:  # it names the file and the field
+        raise StoreError(f"--warm-start: {exc}") from None
     want = (loaded.problem.horizon, loaded.problem.control_dim)
-    if u.shape != want or not np.all(np.isfinite(u)):
+    if u.shape != want:
         raise StoreError(f"--warm-start: the input u in {path} has shape {u.shape}; this problem needs {want} "
-                         "(horizon T / dt steps, one column per input) and finite values")
+                         "(horizon T / dt steps, one column per input)")
     return u
 
 
@@ -287,9 +293,6 @@ def draw(out: Path) -> list[Path]:
     return written
 
 
-# A drawn value past this is refused: its square overflows float64, so no solve with a finite
-# cost wrote it (and matplotlib's transforms would overflow drawing it).
-MAX_DRAWN = 1e150
 SOLVE_AGAIN = "run `ergodic-sddp solve FILE --out DIR` again to rewrite the folder"
 
 
@@ -327,8 +330,9 @@ def _figure_data(out: Path):
 
 
 def _solution_data(out: Path) -> dict:
-    """x, u and t of ``out/solution.npz``, every field checked (:func:`load_solution`), t increasing
-    and the drawn values below :data:`MAX_DRAWN`; refused in one line naming the field."""
+    """x, u and t of ``out/solution.npz``, every field checked (:func:`load_solution`: also the
+    bound on values that matplotlib's transforms need) and t increasing; refused in one line
+    naming the field."""
     from ..solver.results import load_solution
     path = checked_path(out, "solution.npz", "dir")
     try:
@@ -343,15 +347,20 @@ def _solution_data(out: Path) -> dict:
         raise bad("t", f"expected {sol.x.shape[0]} times (one per row of x), got {t.dtype} of shape {t.shape}")
     if not np.isfinite(t).all() or not np.all(np.diff(t) > 0):
         raise bad("t", "the times must be finite and increase from each row of x to the next")
-    for field, values in (("x", sol.x), ("u", sol.u)):
-        if np.abs(values).max() > MAX_DRAWN:
-            raise bad(field, f"holds values as large as {np.abs(values).max():.3g}, past the {MAX_DRAWN:.0e} no solve "
-                             "with a finite cost writes")
     return {"x": sol.x, "u": sol.u, "t": t.astype(np.float64)}
 
 
+def _data(out: Path, name: str, keys) -> dict:
+    """``keys`` of the folder's data file ``name``; missing or damaged, one line saying what to run."""
+    path = checked_path(out, name, "dir")
+    try:
+        return read_results(path, keys)
+    except StoreError as exc:
+        raise StoreError(exc.problem, SOLVE_AGAIN) from None
+
+
 def _density_grid(out: Path) -> np.ndarray:
-    grid = read_npz(checked_path(out, "density.npz", "dir"), ("grid",))["grid"]
+    grid = _data(out, "density.npz", ("grid",))["grid"]
     if grid.ndim != 2 or grid.dtype.kind != "f" or not np.isfinite(grid).all() or grid.min() < 0 or not grid.max() > 0:
         raise StoreError(f"{out / 'density.npz'}: grid must be a 2-D array of finite numbers >= 0 with some mass",
                          SOLVE_AGAIN)
@@ -376,13 +385,13 @@ def _draw_into(out: Path, files: set) -> list[Path]:
     written += plots.save(plots.history_figure(t, x[:, : info["sensor_dim"]], u, info.get("state_names") or None,
                                                info.get("control_names") or None), out, "histories")
     if "rollouts.npz" in files and density is not None:
-        d = read_results(out / "rollouts.npz", ("paths", "ergodic_cost"))
+        d = _data(out, "rollouts.npz", ("paths", "ergodic_cost"))
         written += plots.save(plots.rollouts_figure(density, lengths[:2], x[:, ex], d["paths"][:, :, ex],
                                                     d["ergodic_cost"], axis_labels=labels, title_note=note),
                               out, "rollouts")
     if "receding.npz" in files and "rollouts.npz" in files:
-        data = {(0, "ddp"): read_results(out / "rollouts.npz", ("ergodic_cost",))["ergodic_cost"],
-                (0, "sddp"): read_results(out / "receding.npz", ("ergodic_cost",))["ergodic_cost"]}
+        data = {(0, "ddp"): _data(out, "rollouts.npz", ("ergodic_cost",))["ergodic_cost"],
+                (0, "sddp"): _data(out, "receding.npz", ("ergodic_cost",))["ergodic_cost"]}
         fig = plots.box_figure(data, [0], plots.ERGODIC_COST_LABEL, "Fixed gains vs receding-horizon re-planning",
                                labels=("fixed gains", "re-planning"))
         written += plots.save(fig, out, "receding")

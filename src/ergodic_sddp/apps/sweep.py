@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.resources import check_workers
+from ..core.resources import MAX_SWEEP_POINTS, check_workers
 from ..io import sweep_file
 from ..io.store import Folder, StoreError, checked_path, npz_members, read_json
 from ..core.compile_cache import enable_compile_cache
@@ -573,6 +573,8 @@ def add_parser(sub):
     p = sub.add_parser("sweep", help="solve every point of a sweep file on Dask (a LocalCluster or a scheduler)",
                        description="Solve the points of the sweep FILE (a base problem file and axes over its "
                                    "keys) on Dask distributed and write DIR/table.csv and DIR/points/. "
+                                   f"A sweep file may have at most {MAX_SWEEP_POINTS} points (a grid: the "
+                                   "product of its axes' lengths); split a larger one into several files. "
                                    "Resumable: rerun the same command to finish an interrupted sweep.")
     p.add_argument("file", type=Path, help="sweep file (TOML: base, mode, [montecarlo], [sweep])")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
@@ -590,6 +592,15 @@ def add_parser(sub):
                         f"(default {DEFAULT_POINT_TIMEOUT:g})")
     p.add_argument("--retry-failed", action="store_true", help="run again the points recorded with an error")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def what_is_kept(out: Path) -> str:
+    """What a stopped sweep leaves in ``out``, in words that are true: it may have stopped while
+    it still read and checked its points, before the folder existed."""
+    points = Path(out) / "points"
+    if points.is_dir() and not points.is_symlink():
+        return f"finished points are kept in {points}; rerun the same command to continue"
+    return f"no point was solved ({points} does not exist yet); rerun the same command to start"
 
 
 def main(args) -> int:
@@ -610,11 +621,10 @@ def main(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"\ninterrupted: finished points are kept in {args.out}/points; rerun to continue", file=sys.stderr)
+        print(f"\ninterrupted: {what_is_kept(args.out)}", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001  (the cluster went away, a scheduler refused...: one line)
-        print(f"error: the sweep stopped ({_one_line(exc)}); finished points are kept in {args.out}/points, "
-              f"rerun to continue", file=sys.stderr)
+        print(f"error: the sweep stopped ({_one_line(exc)}); {what_is_kept(args.out)}", file=sys.stderr)
         return 1
     print(f"results in {args.out}/table.csv ({summary['ran']} points run in {summary['wall_seconds']:.1f} s)")
     if summary["unconverged"]:

@@ -138,11 +138,13 @@ def check_rollouts(rollouts, horizon: int, state_dim: int, control_dim: int, opt
     return n
 
 
-def check_sweep_points(count: int, shape: str) -> None:
-    """Refuse a sweep of more than :data:`MAX_SWEEP_POINTS` points before any is made."""
+def check_sweep_points(count: int, shape: str, mode: str = "grid") -> None:
+    """Refuse a sweep of more than :data:`MAX_SWEEP_POINTS` points before any is made; ``mode``: the
+    file's (a grid may list just the points it needs instead)."""
     if count > MAX_SWEEP_POINTS:
+        instead = " or list only the points you need with mode = \"list\"" if mode == "grid" else ""
         raise ValueError(f"sweep: {shape} makes {count:.4g} points, more than the {MAX_SWEEP_POINTS} one sweep "
-                         f"may have; split it into several sweep files or use mode = \"list\"")
+                         f"may have; split it into several sweep files{instead}")
 
 
 def check_workers(workers, cores: int | None = None, option: str = "--workers") -> int:

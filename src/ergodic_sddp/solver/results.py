@@ -126,5 +126,11 @@ class SolveInterrupted(KeyboardInterrupt):
 
 
 def load_solution(path) -> Solution:
-    """Read a :class:`Solution` written by :meth:`Solution.save` (or ``ergodic-sddp solve``)."""
+    """Read a :class:`Solution` written by :meth:`Solution.save` (or ``ergodic-sddp solve``).
+
+    Raises FileNotFoundError when ``path`` does not exist (it is also a ValueError), and
+    ValueError naming the file and the field for anything else that is not a sound solution file:
+    unreadable, damaged or not an ``.npz``, a field of the wrong type or shape, NaN or infinite
+    values, x or u past 1e150 (:data:`~ergodic_sddp.solver.solution_file.MAX_VALUE`: no solve
+    with a finite cost writes them), an unknown format tag."""
     return solution_file.load(path, Solution, IterationRecord, Status)

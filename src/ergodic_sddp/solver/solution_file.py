@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import zipfile
 from pathlib import Path
 
@@ -23,6 +24,21 @@ import numpy as np
 from ..core.files import StoreError, npz_members, write_npz  # write_npz: atomic (a temporary name, then os.replace)
 
 FORMAT = "ergodic_sddp.solution/1"
+# x or u past this is refused: its square overflows float64, so no solve with a finite cost wrote
+# it and no use of it (a rollout, a figure) is finite. The one rule for every reader of a file.
+MAX_VALUE = 1e150
+
+
+class MissingSolutionFile(FileNotFoundError, ValueError):
+    """The solution file does not exist: a FileNotFoundError (what Python's own readers raise) that
+    is also the ValueError every other refusal of :func:`load` is."""
+
+    def __init__(self, path):
+        super().__init__(2, "does not exist", str(path))
+
+    def __str__(self):
+        return f"{self.filename} does not exist"
+
 _RESERVED = ("format", "none_fields", "history.length")
 # what a field of an old, partial file reads as, by its annotation
 _MISSING = {"float": float("nan"), "int": 0, "bool": False, "str": "unknown (not stored in this file)", "list": []}
@@ -140,6 +156,10 @@ class _Checker:
     def trajectory(self, x, u, K):
         """x (N+1, n), u (N, p), K (N, p, n): finite and of matching shapes."""
         x, u, K = self.real_array("x", x, 2), self.real_array("u", u, 2), self.real_array("K", K, 3)
+        for name, values in (("x", x), ("u", u)):
+            if values.size and np.abs(values).max() > MAX_VALUE:
+                self.fail(name, f"holds values as large as {np.abs(values).max():.3g}, past the {MAX_VALUE:.0e} "
+                                "that no solve with a finite cost writes")
         N, n = x.shape[0] - 1, x.shape[1]
         if N < 1 or n < 1:
             self.fail("x", f"expected (N+1, n) states with N >= 1, got shape {x.shape}")
@@ -173,16 +193,20 @@ def _history(d, check: _Checker, IterationRecord) -> list:
 def load(path, Solution, IterationRecord, Status):
     """Read a solution file into the given classes (:func:`ergodic_sddp.load_solution` names them).
 
-    Every field is checked (its type, x, u and K finite and of matching shapes, the history's
-    columns against its length, the format tag) and array sizes are read from the file's
-    headers before anything is inflated; any failure is a ValueError naming the file and the
-    field. A FIFO or other non-regular file is refused without being opened."""
+    Every field is checked (its type, x, u and K finite and of matching shapes, x and u below
+    :data:`MAX_VALUE`, the history's columns against its length, the format tag) and array
+    sizes are read from the file's headers before anything is inflated; any failure is a
+    ValueError naming the file and the field. A path that does not exist raises
+    :class:`MissingSolutionFile`, a FileNotFoundError that is also a ValueError. A FIFO or other
+    non-regular file is refused without being opened."""
     path = Path(path)
+    if not os.path.lexists(path):
+        raise MissingSolutionFile(path)
     try:
         npz_members(path)
         d = np.load(path, allow_pickle=False)
     except StoreError as exc:
-        raise ValueError(str(exc)) from None
+        raise ValueError(exc.problem) from None  # the file's problem; what to do is the caller's to say
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path}: cannot read as a solution file ({type(exc).__name__}: {exc})") from None
     if not hasattr(d, "files"):
