@@ -159,10 +159,27 @@ def test_a_history_longer_than_the_device_ring_is_kept_whole(tmp_path, monkeypat
     assert whole.iterations > 20
     monkeypatch.setattr(options, "HISTORY_LENGTH", 8)
     heard = []
+    as_text = lambda records: [repr(dataclasses.astuple(r)) for r in records]  # NaN equals NaN here
     for sol in (run(), run(heard.append)):
         assert sol.iterations == whole.iterations and sol.status == whole.status
-        assert [dataclasses.astuple(r) for r in sol.history] == [dataclasses.astuple(r) for r in whole.history]
-    assert [dataclasses.astuple(r) for r in heard] == [dataclasses.astuple(r) for r in whole.history]
+        assert as_text(sol.history) == as_text(whole.history)
+    assert as_text(heard) == as_text(whole.history)
+
+
+# --- 8. what a rejected iteration records -------------------------------------------------------
+def test_a_rejected_iteration_records_no_gradient_of_its_failed_model(tmp_path):
+    """Before: rejected iterations recorded the gradient of their failed pass, ~1e18 (tryout 2), at a
+    nominal whose accepted neighbours measured ~1. Now NaN (IterationRecord says why)."""
+    import math
+    import ergodic_sddp as es
+    loaded = _tiny_loaded(tmp_path)
+    sol = es.solve(loaded.problem, loaded.initial_guess(), max_iterations=40)
+    rejected = [r for r in sol.history if not r.accepted]
+    accepted = [r for r in sol.history if r.accepted]
+    assert rejected and accepted
+    assert all(math.isnan(r.gradient) for r in rejected), [r.gradient for r in rejected]
+    assert all(math.isfinite(r.gradient) for r in accepted)
+    assert all(r.merit == r.merit_before and r.step == 0 for r in rejected)  # the nominal did not move
 
 
 # --- 5, 6, 7: damaged folders and files, in the words of the command that reads them -----------

@@ -199,7 +199,8 @@ class _History:
         fresh = []
         for j, kept in enumerate(self.kept):
             own = history if self.batch is None else jax.tree_util.tree_map(lambda a: a[j], history)
-            fresh.append(loop.records(own, int(iterations[j]), first=len(kept)))
+            fresh.append([r if r.accepted else dataclasses.replace(r, gradient=float("nan"))  # IterationRecord
+                          for r in loop.records(own, int(iterations[j]), first=len(kept))])
             kept.extend(fresh[-1])
         return fresh
 

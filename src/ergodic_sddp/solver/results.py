@@ -65,12 +65,20 @@ class IterationRecord:
     cost: float             # deterministic cost of the nominal after the iteration
     merit: float            # expected-cost merit after the iteration
     merit_before: float     # merit of the previous nominal, same V_xx (so the two compare)
-    expected_decrease: float  # -sum k^T Q_u (first-order model decrease for a full step)
+    # -sum k^T Q_u, the model's decrease for a full step: of a rejected iteration, what the model
+    # promised and the line search did not find (often ~1e16: a nearly singular Q_uu + mu I)
+    expected_decrease: float
     step: float             # accepted step size (0 when rejected)
     regularization: float   # mu the iteration's backward pass ran with
     accepted: bool
     note: str = ""          # why a rejected iteration was rejected
-    gradient: float = float("nan")  # sqrt(sum_k |Q_u|^2) at the nominal the iteration started from
+    # sqrt(sum_k |Q_u|^2) of the iteration's backward pass at the nominal it started from. Q_u
+    # carries the pass's own steps k (through V_x), so it depends on mu and equals the cost's
+    # gradient where k = 0, at a solution (the stopping test reads it there). NaN for a rejected
+    # iteration: its pass's model failed (a nearly singular Q_uu + mu I gives steps and a Q_u of
+    # ~1e18) and says nothing of the nominal, which did not move; the last accepted iteration's
+    # number is the nominal's. NaN also when the pass failed (Q_uu + mu I not positive definite).
+    gradient: float = float("nan")
 
 
 @dataclasses.dataclass(frozen=True)
