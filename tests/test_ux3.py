@@ -317,3 +317,23 @@ def test_a_sweep_stopped_while_it_checks_its_points_does_not_claim_kept_points(t
     (tmp_path / "s.toml").write_text("")
     result = _cli(["sweep", str(tmp_path / "s.toml"), "--out", str(tmp_path / "S"), "--no-progress"])
     assert result.rc == 130 and "are kept" not in result.text and "does not exist" in result.text, result.text
+
+
+def test_ctrl_c_in_the_monte_carlo_keeps_the_finished_solve(tmp_path, monkeypatch):
+    """Found by trying it (ux3): Ctrl-C during `solve --rollouts N`'s Monte Carlo discarded the whole
+    finished solve. Now the solve is kept (exit 130, summary.json says so), without rollouts.npz."""
+    import json
+    from ergodic_sddp.apps import runs
+    (tmp_path / "p.toml").write_text(tiny_problem_file())
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runs, "simulate", stopped)
+    result = _cli(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "R"), "--rollouts", "50",
+                   "--no-progress"])
+    assert result.rc == 130 and "kept" in result.text and len(result.text.strip().splitlines()) == 1, result.text
+    summary = json.loads((tmp_path / "R" / "summary.json").read_text())
+    assert summary["interrupted"] and "monte_carlo" not in summary and summary["iterations"] == 3
+    assert not (tmp_path / "R" / "rollouts.npz").exists()
+    assert _cli(["plot", str(tmp_path / "R")]).rc == 0

@@ -210,6 +210,9 @@ def _user_command(args) -> int:
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
                 print(f"interrupted: the best iterate so far is in {out}/", file=sys.stderr)
                 return 130
+            if summary.get("interrupted"):  # the solve finished; its Monte Carlo did not
+                print(f"interrupted: {summary['interrupted']}; the result is in {out}/", file=sys.stderr)
+                return 130
             for line in runs.unconverged_warnings(summary, "solver.max_iterations"):
                 print(line, file=sys.stderr)
             print(f"results in {out}/")

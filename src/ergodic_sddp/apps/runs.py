@@ -200,27 +200,44 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
         f"expected {sol.expected_cost:.5g}, ergodic cost (21) {summary['ergodic_cost']:.5g}, "
         f"ergodic metric (14) {summary['ergodic_metric']:.3g} ({sol.status})")
     if rollouts:
-        t = time.perf_counter()
-        # Per-rollout numbers for all rollouts; states only for the few paths that are drawn
-        # (rollout r uses the same random numbers in both calls).
-        mc = simulate(prob, sol, rollouts, seed=seed, store_states=False)
-        paths = simulate(prob, sol, min(rollouts, N_PATHS), seed=seed).states
-        summary["monte_carlo"] = _record_runs(stage / "rollouts.npz", mc, paths, time.perf_counter() - t, seed=seed)
-        m = summary["monte_carlo"]["ergodic_cost"]
-        log(f"Monte Carlo: {rollouts} rollouts, {metric_line(m)}, diverged {summary['monte_carlo']['diverged']}")
-        if loaded.receding and "replan_every" in loaded.receding:
-            from ..simulation.receding import receding_horizon
-            t = time.perf_counter()
-            rh, info = receding_horizon(prob, sol, loaded.receding["replan_every"], rollouts, seed=seed,
-                                        method=s.method, max_iterations=loaded.receding.get("max_iterations", 30))
-            summary["receding_horizon"] = _record_runs(stage / "receding.npz", rh, rh.states[:N_PATHS],
-                                                       time.perf_counter() - t, **info)
-            r = summary["receding_horizon"]["ergodic_cost"]
-            log(f"receding horizon (re-plan every {info['replan_every']} steps): {metric_line(r)}, "
-                f"{info['replans']} re-plans in {info['solve_seconds']:.1f} s")
+        try:
+            _monte_carlo(stage, loaded, sol, rollouts, seed, log, summary)
+        except KeyboardInterrupt:  # the solve is done: keep it, and the simulations that finished
+            for key, name in (("monte_carlo", "rollouts.npz"), ("receding_horizon", "receding.npz")):
+                if key not in summary:  # set once its file is whole
+                    (stage / name).unlink(missing_ok=True)
+            summary["interrupted"] = MONTE_CARLO_STOPPED
     write_json(stage / "summary.json", summary)
     _draw_into(stage, set(p.name for p in stage.iterdir()))
     return summary
+
+
+# summary.json's "interrupted" of a solve whose Monte Carlo Ctrl-C stopped
+MONTE_CARLO_STOPPED = "Ctrl-C stopped the Monte Carlo: the finished solve is kept, without the rollouts not finished"
+
+
+def _monte_carlo(stage: Path, loaded, sol, rollouts: int, seed: int, log, summary: dict) -> None:
+    """The closed-loop Monte Carlo of ``sol`` (and the receding-horizon one the file asks for) into
+    ``stage`` and ``summary``."""
+    prob, s = loaded.problem, loaded.solver
+    t = time.perf_counter()
+    # Per-rollout numbers for all rollouts; states only for the few paths that are drawn
+    # (rollout r uses the same random numbers in both calls).
+    mc = simulate(prob, sol, rollouts, seed=seed, store_states=False)
+    paths = simulate(prob, sol, min(rollouts, N_PATHS), seed=seed).states
+    summary["monte_carlo"] = _record_runs(stage / "rollouts.npz", mc, paths, time.perf_counter() - t, seed=seed)
+    m = summary["monte_carlo"]["ergodic_cost"]
+    log(f"Monte Carlo: {rollouts} rollouts, {metric_line(m)}, diverged {summary['monte_carlo']['diverged']}")
+    if loaded.receding and "replan_every" in loaded.receding:
+        from ..simulation.receding import receding_horizon
+        t = time.perf_counter()
+        rh, info = receding_horizon(prob, sol, loaded.receding["replan_every"], rollouts, seed=seed,
+                                    method=s.method, max_iterations=loaded.receding.get("max_iterations", 30))
+        summary["receding_horizon"] = _record_runs(stage / "receding.npz", rh, rh.states[:N_PATHS],
+                                                   time.perf_counter() - t, **info)
+        r = summary["receding_horizon"]["ergodic_cost"]
+        log(f"receding horizon (re-plan every {info['replan_every']} steps): {metric_line(r)}, "
+            f"{info['replans']} re-plans in {info['solve_seconds']:.1f} s")
 
 
 def _refuse_unusable(sol, source: str) -> None:
