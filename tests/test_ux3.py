@@ -337,3 +337,24 @@ def test_ctrl_c_in_the_monte_carlo_keeps_the_finished_solve(tmp_path, monkeypatc
     assert summary["interrupted"] and "monte_carlo" not in summary and summary["iterations"] == 3
     assert not (tmp_path / "R" / "rollouts.npz").exists()
     assert _cli(["plot", str(tmp_path / "R")]).rc == 0
+
+
+def test_a_solve_with_a_nan_expected_cost_writes_null_not_a_json_error(tmp_path):
+    """Found by trying it (ux3): `--sigma 1e308` ended in "error: Out of range float values are not
+    JSON compliant: nan" after the solve; the result (the nominal, its status) is now kept with
+    null where a number is not finite."""
+    import json
+    (tmp_path / "p.toml").write_text(tiny_problem_file())
+    result = _cli(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "R"), "--sigma", "1e308",
+                   "--no-progress"])
+    assert result.rc == 0 and "JSON" not in result.text, result.text
+    summary = json.loads((tmp_path / "R" / "summary.json").read_text())
+    assert summary["expected_cost"] is None and summary["cost"] > 0 and not summary["converged"]
+
+
+def test_a_warm_start_that_is_a_file_is_named(tmp_path):
+    """Found by trying it (ux3): `--warm-start problem.toml` said "problem.toml/solution.npz: Not a directory"."""
+    (tmp_path / "p.toml").write_text(tiny_problem_file())
+    result = _cli(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "R"), "--warm-start",
+                   str(tmp_path / "p.toml"), "--no-progress"])
+    assert result.rc == 2 and result.text.startswith("error: --warm-start:") and "not a folder" in result.text

@@ -5,7 +5,8 @@ Written by ``ergodic-sddp solve FILE --out DIR``:
     DIR/manifest.json     the files of the current result set (see ``store``)
     DIR/problem.toml      a copy of the problem file, for the record (never read back)
     DIR/solution.npz      every field of the Solution (es.load_solution reads it) and t (N+1,)
-    DIR/summary.json      cost, expected cost, ergodic_cost (eq. 21), ergodic_metric (eq. 14), iterations,
+    DIR/summary.json      (numbers that are not finite are null) cost, expected cost, ergodic_cost (eq. 21),
+                          ergodic_metric (eq. 14), iterations,
                           converged, status, timings (+ Monte Carlo)
     DIR/figure.json, DIR/density.npz   what the figures need, as data: domain, explored
                           coordinates, and the density on a grid over the first two of them
@@ -156,6 +157,9 @@ def warm_start_guess(folder: Path, loaded) -> np.ndarray:
     the whole file as :func:`~ergodic_sddp.load_solution` checks it (as ``plot`` does), then u's
     shape against the problem."""
     from ..solver.results import load_solution
+    if not Path(folder).is_dir():
+        what = "does not exist" if not Path(folder).exists() else "is not a folder"
+        raise StoreError(f"--warm-start: {folder} {what} (give a folder written by `solve`)")
     path = checked_path(folder, "solution.npz", "--warm-start")
     try:
         u = load_solution(path).u
@@ -207,9 +211,22 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
                 if key not in summary:  # set once its file is whole
                     (stage / name).unlink(missing_ok=True)
             summary["interrupted"] = MONTE_CARLO_STOPPED
+    summary = json_numbers(summary)
     write_json(stage / "summary.json", summary)
     _draw_into(stage, set(p.name for p in stage.iterdir()))
     return summary
+
+
+def json_numbers(value):
+    """``value`` with every NaN or infinite float as None (JSON's null: JSON has no NaN), e.g. the
+    expected cost of a solve whose gains failed, or a merit that overflowed."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_numbers(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_numbers(v) for v in value]
+    return value
 
 
 # summary.json's "interrupted" of a solve whose Monte Carlo Ctrl-C stopped
