@@ -358,3 +358,18 @@ def test_a_warm_start_that_is_a_file_is_named(tmp_path):
     result = _cli(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "R"), "--warm-start",
                    str(tmp_path / "p.toml"), "--no-progress"])
     assert result.rc == 2 and result.text.startswith("error: --warm-start:") and "not a folder" in result.text
+
+
+@pytest.mark.parametrize("argv,flag", [
+    (["reproduce", "--substeps", "1.5"], "--substeps"),
+    (["animate", "nowhere", "--frames", "2.5"], "--frames"),
+])
+def test_whole_number_flags_say_so_in_one_style(argv, flag):
+    """Found by trying it (ux3): `--substeps 1.5` gave argparse's "invalid int value"."""
+    result = _cli(argv)
+    assert result.rc == 2 and f"{flag}: expected a whole number" in result.text, result.text
+
+
+def test_whole_number_flags_take_the_e_notation(tmp_path):
+    from ergodic_sddp.apps import cli
+    assert cli._at_least_one("1e3") == 1000 and cli._count("2e1") == 20

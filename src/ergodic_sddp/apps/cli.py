@@ -35,8 +35,9 @@ def _count(text: str, least: int = 0) -> int:
     return int(value)
 
 
-def _iterations(text: str) -> int:
-    """An iteration limit: a whole number >= 1 (0 iterations would report the initial guess as a solve)."""
+def _at_least_one(text: str) -> int:
+    """A whole number >= 1, also written as 1e3: an iteration limit (0 iterations would report the
+    initial guess as a solve)."""
     return _count(text, least=1)
 
 
@@ -89,7 +90,7 @@ def _add_reproduce(sub):
     p.add_argument("--sigmas", type=_sigmas, default=None, help="comma-separated noise intensities (default 0,0.1,...,0.7)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed of the Monte Carlo, in [0, 2^53) (default 0)")
     p.add_argument("--dt", type=float, default=0.01, help="time step in s (default 0.01, T = 10 s)")
-    p.add_argument("--substeps", type=int, default=1,
+    p.add_argument("--substeps", type=_count, default=1,  # >= 1: StudyConfig says so, naming the flag
                    help="Euler-Maruyama steps per control step in the Monte Carlo, input held (default 1)")
     p.add_argument("--boundary", type=float, default=100.0,
                    help="weight of the penalty on leaving the domain; 0 gives the paper's cost exactly (default 100)")
@@ -106,7 +107,7 @@ def _add_reproduce(sub):
                    help="noise reading: Brownian intensity sigma (eq. 1, default) or the literal per-step "
                         "omega ~ N(0, sigma^2) multiplying dt (§IV)")
     p.add_argument("--warm-start", action="store_true", help="start every S-DDP solve from the DDP solution")
-    p.add_argument("--max-iterations", type=_iterations, default=1000,
+    p.add_argument("--max-iterations", type=_at_least_one, default=1000,
                    help="solver iteration limit, at least 1 (default 1000)")
     p.add_argument("--quick", action="store_true", help="smoke run: 64 rollouts, sigmas 0, 0.3, 0.6")
     p.add_argument("--force", action="store_true",
@@ -177,7 +178,8 @@ def _add_user_commands(sub):
     p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up "
                                             "(a search folder: DIR/search.gif, the belief and EID over time)")
     p.add_argument("dir", type=Path)
-    p.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
+    # the bounds: resources.check_frames
+    p.add_argument("--frames", type=_count, default=60, help="number of frames (default 60)")
 
 
 def _user_command(args) -> int:
