@@ -348,6 +348,7 @@ def test_a_solve_with_a_nan_expected_cost_writes_null_not_a_json_error(tmp_path)
     result = _cli(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "R"), "--sigma", "1e308",
                    "--no-progress"])
     assert result.rc == 0 and "JSON" not in result.text, result.text
+    assert "did not converge" in result.text and "raise solver.max_iterations" not in result.text  # it failed
     summary = json.loads((tmp_path / "R" / "summary.json").read_text())
     assert summary["expected_cost"] is None and summary["cost"] > 0 and not summary["converged"]
 

@@ -117,9 +117,11 @@ def unconverged_warnings(summary: dict, limit: str) -> list[str]:
     """A warning line per solve in ``summary`` (a study's ``solves``, or one solve's summary) that
     did not converge; ``limit``: the setting that raises its iteration limit, in the user's terms."""
     solves = summary.get("solves", [summary] if "converged" in summary else [])
+    # more iterations help only a solve that ran out of them (the status then starts with the limit)
+    advice = lambda e: (f"raise {limit}, or " if str(e["status"]).startswith("max_iterations=") else "") + \
+        "see the README on how a solve ends"
     return [f"warning: {_solve_label(e)} did not converge ({e['status']}, {e['iterations']} iterations): its "
-            f"numbers are those of its last iterate (raise {limit}, or see the README on how a solve ends)"
-            for e in solves if not e["converged"]]
+            f"numbers are those of its last iterate ({advice(e)})" for e in solves if not e["converged"]]
 
 
 def _solve_label(entry: dict) -> str:
