@@ -12,7 +12,10 @@ heavy import:
 * once the command's work begins it raises KeyboardInterrupt as Python's own handler does (the
   commands turn it into their own one-line message and exit status 130), except inside a
   garbage-collection callback or a ``__del__``, where Python would ignore it: there it is
-  delivered again a moment later, outside them.
+  delivered again a moment later, outside them;
+* once the command has returned (it has printed its last line), a Ctrl-C during the interpreter's
+  clean-up (libraries' ``atexit`` functions, such as Dask closing a cluster) ends the process at
+  once with the command's exit status, instead of a traceback from inside that clean-up.
 
 A SIGINT handler that is not Python's default (SIGINT ignored, as for a background job, or one a
 host program set) is left alone.
@@ -30,16 +33,20 @@ REDELIVER_SECONDS = 0.05  # how soon a Ctrl-C heard inside a finalizer is delive
 
 
 class Interrupts:
-    """The SIGINT handler of the console script: exit at once while starting, KeyboardInterrupt after."""
+    """The SIGINT handler of the console script: exit at once while starting, KeyboardInterrupt
+    while working, exit at once (silently, with the command's status) once it has returned."""
 
     def __init__(self):
-        self.starting = True
+        self.starting, self.finished_with = True, None
 
     def __call__(self, signum, frame):
         if self.starting:
             sys.stderr.write("interrupted: stopped while starting (Ctrl-C); nothing was read or written\n")
             sys.stderr.flush()
             os._exit(INTERRUPTED)
+        if self.finished_with is not None:
+            sys.stderr.flush()
+            os._exit(self.finished_with)
         if in_finalizer(frame):  # Python would print "Exception ignored" and go on
             timer = threading.Timer(REDELIVER_SECONDS, os.kill, (os.getpid(), signal.SIGINT))
             timer.daemon = True
@@ -50,6 +57,10 @@ class Interrupts:
     def started(self) -> None:
         """The command's work begins: from now on Ctrl-C raises KeyboardInterrupt."""
         self.starting = False
+
+    def finished(self, status: int) -> None:
+        """The command returned ``status``: from now on Ctrl-C ends the process with it."""
+        self.finished_with = status if isinstance(status, int) else INTERRUPTED
 
 
 def in_finalizer(frame) -> bool:
@@ -76,7 +87,13 @@ def main(argv=None) -> int:
     """``ergodic-sddp``: the command line of :mod:`ergodic_sddp.apps.cli`, with :func:`install` first."""
     handler = install()
     from ergodic_sddp.apps import cli  # the heavy import (JAX), under the handler
-    return cli.main(argv, started=None if handler is None else handler.started)
+    status = INTERRUPTED
+    try:
+        status = cli.main(argv, started=None if handler is None else handler.started)
+        return status
+    finally:
+        if handler is not None:
+            handler.finished(status)
 
 
 if __name__ == "__main__":

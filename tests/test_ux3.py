@@ -374,3 +374,33 @@ def test_whole_number_flags_say_so_in_one_style(argv, flag):
 def test_whole_number_flags_take_the_e_notation(tmp_path):
     from ergodic_sddp.apps import cli
     assert cli._at_least_one("1e3") == 1000 and cli._count("2e1") == 20
+
+
+def test_ctrl_c_after_the_command_returned_ends_with_its_status():
+    """Found by trying it (ux3): a second Ctrl-C while Dask's atexit function closed the cluster
+    printed a traceback from inside Dask. Once the command has returned, Ctrl-C ends the process
+    at once with the command's exit status."""
+    code = ("import atexit, os, signal, time, ergodic_sddp_entry as entry\n"
+            "handler = entry.install()\n"
+            "handler.started()\n"
+            "handler.finished(3)\n"
+            "atexit.register(lambda: (os.kill(os.getpid(), signal.SIGINT), time.sleep(5)))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 3 and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_a_local_clusters_processes_are_started_deaf_to_ctrl_c():
+    """Found by trying it (ux3): Ctrl-C during a sweep printed a traceback from a Dask worker process
+    (the terminal's SIGINT reaches the whole process group). Threads and processes started while a
+    local cluster is made inherit a blocked SIGINT; the client's main thread gets it back after."""
+    import threading
+    from ergodic_sddp.apps.sweep import ctrl_c_for_this_process_only
+    child = [sys.executable, "-c", "import signal; print(signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []))"]
+    seen = {}
+    with ctrl_c_for_this_process_only():
+        thread = threading.Thread(target=lambda: seen.update(out=subprocess.run(child, capture_output=True,
+                                                                               text=True).stdout.strip()))
+        thread.start()
+        thread.join()
+    assert seen["out"] == "True"
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])

@@ -389,8 +389,10 @@ def local_cluster(n_workers: int, dashboard_address=":0", env: dict | None = Non
     import logging
     from distributed import LocalCluster
     with dask.config.set({"distributed.worker.profile.enabled": False}):
+        # the workers' own log lines are CRITICAL only: a point's error is in its row, and a worker
+        # still solving when the client stops (Ctrl-C) logs its lost scheduler as errors
         return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                            dashboard_address=dashboard_address, silence_logs=logging.ERROR,
+                            dashboard_address=dashboard_address, silence_logs=logging.CRITICAL,
                             env={**worker_environment(n_workers), **(env or {})})
 
 
@@ -400,8 +402,40 @@ def connect(workers: int | None = None, scheduler: str | None = None, timeout: f
     from distributed import Client
     if scheduler is not None:
         return _remote_client(scheduler, timeout), None
-    cluster = local_cluster(check_workers(workers or os.cpu_count() or 1))
-    return Client(cluster), cluster
+    with ctrl_c_for_this_process_only():
+        cluster = local_cluster(check_workers(workers or os.cpu_count() or 1))
+        return Client(cluster), cluster
+
+
+@contextlib.contextmanager
+def ctrl_c_for_this_process_only():
+    """SIGINT blocked in this (the main) thread while the block runs, so that the threads and the
+    processes started inside inherit the block: a local cluster's event-loop thread, its worker
+    processes and the ones it restarts later. A Ctrl-C in the terminal reaches every process of
+    the foreground group; the client alone should answer it (one line, exit 130, the cluster
+    closed), where a worker printed a traceback from inside Dask. A Ctrl-C that comes while the
+    block runs waits, and is delivered to this thread when it ends."""
+    import signal
+    import threading
+    from multiprocessing import resource_tracker
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    # started here first: starting it unblocks SIGINT in the thread that does (CPython's own code)
+    resource_tracker.ensure_running()
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def quiet_dask() -> None:
+    """Dask's and Tornado's loggers in this process to CRITICAL: for a cluster closed after Ctrl-C,
+    whose tasks in flight end in errors that only say so (the command's own line says what was kept)."""
+    import logging
+    for name in ("distributed", "tornado"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
 def _remote_client(address: str, timeout: float = CONNECT_TIMEOUT):
@@ -477,6 +511,9 @@ def _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress,
             link = dashboard_link(client, local=cluster is not None)
             log(f"Dask: {n_workers} workers" + (f", dashboard {link}" if link else ""))
             _run_tasks(client, make_tasks(todo, batch, n_workers), sweep, folder, progress, point_timeout)
+        except KeyboardInterrupt:
+            quiet_dask()  # the cluster is closed under running work: Dask logs that as errors
+            raise
         finally:
             client.close()
             if cluster is not None:
