@@ -404,3 +404,24 @@ def test_a_local_clusters_processes_are_started_deaf_to_ctrl_c():
         thread.join()
     assert seen["out"] == "True"
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+
+
+def test_plot_of_a_sweep_without_sweep_json_says_what_to_run(tmp_path):
+    """Found by trying it (ux3): "error: S/sweep.json does not exist", no advice."""
+    (tmp_path / "S").mkdir()
+    (tmp_path / "S" / "manifest.json").write_text('{"kind": "sweep", "files": [], "complete": true}')
+    result = _cli(["plot", str(tmp_path / "S")])
+    assert result.rc == 2 and "lacks sweep.json" in result.text and "ergodic-sddp sweep FILE --out" in result.text, \
+        result.text
+
+
+@pytest.mark.parametrize("method", ["sddp", "../../outside"])
+def test_plot_of_a_search_reads_its_runs_inside_the_folder_and_says_what_to_run(tmp_path, method):
+    """Found by trying it (ux3): a deleted runs/sddp.npz was "does not exist" with no advice, and a method
+    name in search.json was joined to the folder's path unchecked."""
+    from ergodic_sddp.apps import search_run
+    (tmp_path / "outside.npz").write_bytes(b"")
+    with pytest.raises(ValueError) as caught:
+        search_run._runs(tmp_path, {"methods": [method], "runs": {method: {}}})
+    text = str(caught.value)
+    assert ("ergodic-sddp search FILE --out DIR` again" in text) if method == "sddp" else ("not a name inside" in text)

@@ -277,7 +277,10 @@ def _result_kind(folder: Path, kinds=tuple(WRITTEN_BY)) -> str:
 
 def _redraw(kind: str, folder: Path) -> list:
     if kind == "sweep":
+        from ..io.store import StoreError
         from .sweep_plot import sweep_figure
+        if not (folder / "sweep.json").is_file():  # the manifest says sweep, its record of the points is gone
+            raise StoreError(f"dir: {folder} lacks sweep.json", "rerun the sweep")  # advice: REDRAW_ADVICE
         return sweep_figure(folder)
     if kind == "study":
         from .study import draw_figures

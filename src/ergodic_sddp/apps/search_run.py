@@ -22,7 +22,8 @@ import numpy as np
 
 from ..search import trials as mc
 from ..search.loop import Searcher, run
-from ..io.store import Folder, StoreError, copy_file, read_json, read_npz, write_json, write_npz, write_text
+from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json, write_npz,
+                        write_text)
 from . import search_plot
 from .runs import add_file_command, mark_untracked, output_folder
 
@@ -36,8 +37,17 @@ def _save_run(path: Path, result, explored) -> None:
     write_npz(path, explored=np.asarray(explored), **arrays)
 
 
-def _load_run(path: Path, summary: dict) -> dict:
-    run = read_npz(path, RUN_KEYS + ("explored",))
+# what to do about a damaged or missing file of a search folder (``plot`` and ``animate`` say it in their words)
+SEARCH_AGAIN = "run `ergodic-sddp search FILE --out DIR` again to rewrite the folder"
+
+
+def _load_run(out: Path, method, summary: dict) -> dict:
+    """The run of ``method`` (a name search.json gives: checked to stay inside ``out``)."""
+    path = checked_path(out, f"runs/{method}.npz", "dir")
+    try:
+        run = read_npz(path, RUN_KEYS + ("explored",))
+    except StoreError as exc:
+        raise StoreError(exc.problem, SEARCH_AGAIN) from None
     run["explored"] = [int(i) for i in run["explored"]]
     run["path"] = run.pop("states")
     run["time_to_localise"] = summary.get("time_to_localise")
@@ -109,7 +119,7 @@ def _monte_carlo(stage: Path, searcher, spec, trials: int, log) -> dict:
 
 
 def _runs(out: Path, info: dict) -> dict:
-    return {m: _load_run(out / "runs" / f"{m}.npz", info["runs"][m]) for m in info["methods"]}
+    return {m: _load_run(out, m, info["runs"][m]) for m in info["methods"]}
 
 
 def _draw_into(out: Path, info: dict, gif: bool) -> list[Path]:
@@ -126,7 +136,7 @@ def _open(out: Path) -> tuple:
     try:
         folder.require_complete()
         if not folder.has("search.json"):
-            raise StoreError(f"dir: {folder.path} lacks search.json; run search again")
+            raise StoreError(f"dir: {folder.path} lacks search.json", SEARCH_AGAIN)
     except BaseException:
         folder.close()
         raise
@@ -147,7 +157,7 @@ def animate(out: Path, frames: int = 60) -> Path:
     folder, info = _open(out)
     with folder:
         first = info["methods"][0]
-        run_data = _load_run(folder.path / "runs" / f"{first}.npz", info["runs"][first])
+        run_data = _load_run(folder.path, first, info["runs"][first])
         return search_plot.animation(info, run_data, first, folder.file("search.gif"), frames=frames)
 
 
