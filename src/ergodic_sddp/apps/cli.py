@@ -24,15 +24,21 @@ def _sigmas(text: str):
     return values
 
 
-def _count(text: str) -> int:
-    """A whole number of things, also written as 1e6."""
+def _count(text: str, least: int = 0) -> int:
+    """A whole number of things (at least ``least``), also written as 1e6."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if not value.is_integer() or value < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    if not value.is_integer() or value < least:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= {least}, got {text!r}")
     return int(value)
+
+
+def _at_least_one(text: str) -> int:
+    """A whole number >= 1, also written as 1e3: an iteration limit (0 iterations would report the
+    initial guess as a solve)."""
+    return _count(text, least=1)
 
 
 def _seed(text: str) -> int:
@@ -84,7 +90,7 @@ def _add_reproduce(sub):
     p.add_argument("--sigmas", type=_sigmas, default=None, help="comma-separated noise intensities (default 0,0.1,...,0.7)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed of the Monte Carlo, in [0, 2^53) (default 0)")
     p.add_argument("--dt", type=float, default=0.01, help="time step in s (default 0.01, T = 10 s)")
-    p.add_argument("--substeps", type=int, default=1,
+    p.add_argument("--substeps", type=_count, default=1,  # >= 1: StudyConfig says so, naming the flag
                    help="Euler-Maruyama steps per control step in the Monte Carlo, input held (default 1)")
     p.add_argument("--boundary", type=float, default=100.0,
                    help="weight of the penalty on leaving the domain; 0 gives the paper's cost exactly (default 100)")
@@ -101,7 +107,8 @@ def _add_reproduce(sub):
                    help="noise reading: Brownian intensity sigma (eq. 1, default) or the literal per-step "
                         "omega ~ N(0, sigma^2) multiplying dt (§IV)")
     p.add_argument("--warm-start", action="store_true", help="start every S-DDP solve from the DDP solution")
-    p.add_argument("--max-iterations", type=int, default=1000, help="solver iteration limit (default 1000)")
+    p.add_argument("--max-iterations", type=_at_least_one, default=1000,
+                   help="solver iteration limit, at least 1 (default 1000)")
     p.add_argument("--quick", action="store_true", help="smoke run: 64 rollouts, sigmas 0, 0.3, 0.6")
     p.add_argument("--force", action="store_true",
                    help="discard results of a different configuration in --out (only files the store wrote)")
@@ -171,7 +178,8 @@ def _add_user_commands(sub):
     p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up "
                                             "(a search folder: DIR/search.gif, the belief and EID over time)")
     p.add_argument("dir", type=Path)
-    p.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
+    # the bounds: resources.check_frames
+    p.add_argument("--frames", type=_count, default=60, help="number of frames (default 60)")
 
 
 def _user_command(args) -> int:
@@ -203,6 +211,9 @@ def _user_command(args) -> int:
                                                   callback=progress, guess=guess, record=record)
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
                 print(f"interrupted: the best iterate so far is in {out}/", file=sys.stderr)
+                return 130
+            if summary.get("interrupted"):  # the solve finished; its Monte Carlo did not
+                print(f"interrupted: {summary['interrupted']}; the result is in {out}/", file=sys.stderr)
                 return 130
             for line in runs.unconverged_warnings(summary, "solver.max_iterations"):
                 print(line, file=sys.stderr)
@@ -246,14 +257,19 @@ WRITTEN_BY = {"solve": "solve", "study": "reproduce", "sweep": "sweep", "search"
 def _result_kind(folder: Path, kinds=tuple(WRITTEN_BY)) -> str:
     """The kind of result ``folder`` holds, one of ``kinds``; else a one-line ValueError naming
     every command whose folders are accepted."""
-    from ..io.store import MANIFEST, folder_kind
+    from ..io.store import LOST_MANIFEST, MANIFEST, folder_kind
     kind = "sweep" if (folder / "sweep.json").is_file() else folder_kind(folder)
     if kind in kinds:
         return kind
     commands = [f"`{WRITTEN_BY[k]}`" for k in kinds]
     accepted = ", ".join(commands[:-1]) + f" or {commands[-1]}"
+    if not os.path.lexists(folder):
+        raise ValueError(f"dir: {folder} does not exist; give a result folder of {accepted}")
     if not folder.is_dir():
         raise ValueError(f"dir: {folder} is not a folder; give a result folder of {accepted}")
+    if kind is None and (folder / MANIFEST).is_file():
+        raise ValueError(f"dir: {folder / MANIFEST} is not a valid manifest (a JSON object naming the folder's "
+                         f"kind and files); {LOST_MANIFEST}")
     if kind is None:
         raise ValueError(f"dir: {folder} is not a result folder of {accepted} (it has no {MANIFEST} of one)")
     raise ValueError(f"dir: {folder} holds a `{WRITTEN_BY.get(kind, kind)}` result; give a result folder of {accepted}")
@@ -261,7 +277,10 @@ def _result_kind(folder: Path, kinds=tuple(WRITTEN_BY)) -> str:
 
 def _redraw(kind: str, folder: Path) -> list:
     if kind == "sweep":
+        from ..io.store import StoreError
         from .sweep_plot import sweep_figure
+        if not (folder / "sweep.json").is_file():  # the manifest says sweep, its record of the points is gone
+            raise StoreError(f"dir: {folder} lacks sweep.json", "rerun the sweep")  # advice: REDRAW_ADVICE
         return sweep_figure(folder)
     if kind == "study":
         from .study import draw_figures
@@ -273,13 +292,16 @@ def _redraw(kind: str, folder: Path) -> list:
     return runs.draw(folder)
 
 
-def main(argv=None) -> int:
+def main(argv=None, started=None) -> int:
     """The CLI: every failure is one line on stderr and a non-zero exit, never a traceback
-    (set ERGODIC_SDDP_DEBUG=1 to see the traceback of an unexpected error)."""
+    (set ERGODIC_SDDP_DEBUG=1 to see the traceback of an unexpected error). Ctrl-C is exit status
+    130 and one line saying what it left (:data:`INTERRUPTED_TEXT`). ``started()``, when given, is
+    called once the command line is read and before the command does anything (the console
+    script's :mod:`ergodic_sddp_entry` then lets Ctrl-C raise KeyboardInterrupt)."""
     try:
-        return _main(argv)
+        return _main(argv, started)
     except KeyboardInterrupt:
-        print("interrupted: files already finished are kept; rerun the same command to resume", file=sys.stderr)
+        print("interrupted: stopped before the command started; nothing was read or written", file=sys.stderr)
         return 130
     except OSError as exc:  # a folder or file the system refuses: say which and why
         print(f"error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
@@ -293,7 +315,7 @@ def main(argv=None) -> int:
         return 1
 
 
-def _main(argv=None) -> int:
+def _main(argv=None, started=None) -> int:
     parser = _Parser(prog="ergodic-sddp",
                                      description="Ergodic exploration under stochastic sensor dynamics (S-DDP / DDP).")
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
@@ -309,11 +331,36 @@ def _main(argv=None) -> int:
     args = parser.parse_args(argv)
     from ..core.compile_cache import enable_compile_cache
     enable_compile_cache()  # compile once per machine (ERGODIC_SDDP_CACHE=off disables it)
+    if started is not None:
+        started()
     try:
         return _dispatch(parser, args)
-    except KeyboardInterrupt:  # Ctrl-C: one line; a study resumes from its finished cells
-        print(f"interrupted: {args.command} stopped (Ctrl-C)", file=sys.stderr)
+    except KeyboardInterrupt:  # Ctrl-C: one line saying what this command leaves behind
+        print(interrupted_text(args), file=sys.stderr)
         return 130
+
+
+# What a Ctrl-C leaves, per command (a sweep says it itself: it knows whether its folder exists yet;
+# a solve stopped while it iterates keeps its best iterate and says so where it writes it).
+INTERRUPTED_TEXT = {
+    "reproduce": "interrupted: finished cells are kept in {out}/; rerun the same command to resume",
+    "solve": "interrupted: solve stopped before its result set was written; any result set {out} held before is unchanged",
+    "search": "interrupted: search stopped before its result set was written; any result set {out} held before is unchanged",
+    "plot": "interrupted: plot stopped; every figure in {dir} is whole (old or redrawn), the data files are as they were",
+    "animate": "interrupted: animate stopped; {dir} is as it was (a GIF is written whole or not at all)",
+    "init": "interrupted: init stopped; {file} is written whole or not at all",
+    "bench": "interrupted: bench stopped; a --json file is written whole or not at all",
+}
+
+
+def interrupted_text(args) -> str:
+    """The one line a Ctrl-C prints for the command of ``args`` (true of what it leaves)."""
+    fields = vars(args)
+    out = fields.get("out")
+    if out is None and fields.get("file") is not None:  # solve and search default to FILE without .toml
+        out = Path(fields["file"]).with_suffix("")
+    text = INTERRUPTED_TEXT.get(args.command, "interrupted: {command} stopped (Ctrl-C)")
+    return text.format(out=out, dir=fields.get("dir"), file=fields.get("file"), command=args.command)
 
 
 def _version() -> str:

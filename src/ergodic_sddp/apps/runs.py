@@ -5,7 +5,8 @@ Written by ``ergodic-sddp solve FILE --out DIR``:
     DIR/manifest.json     the files of the current result set (see ``store``)
     DIR/problem.toml      a copy of the problem file, for the record (never read back)
     DIR/solution.npz      every field of the Solution (es.load_solution reads it) and t (N+1,)
-    DIR/summary.json      cost, expected cost, ergodic_cost (eq. 21), ergodic_metric (eq. 14), iterations,
+    DIR/summary.json      (numbers that are not finite are null) cost, expected cost, ergodic_cost (eq. 21),
+                          ergodic_metric (eq. 14), iterations,
                           converged, status, timings (+ Monte Carlo)
     DIR/figure.json, DIR/density.npz   what the figures need, as data: domain, explored
                           coordinates, and the density on a grid over the first two of them
@@ -116,9 +117,11 @@ def unconverged_warnings(summary: dict, limit: str) -> list[str]:
     """A warning line per solve in ``summary`` (a study's ``solves``, or one solve's summary) that
     did not converge; ``limit``: the setting that raises its iteration limit, in the user's terms."""
     solves = summary.get("solves", [summary] if "converged" in summary else [])
+    # more iterations help only a solve that ran out of them (the status then starts with the limit)
+    advice = lambda e: (f"raise {limit}, or " if str(e["status"]).startswith("max_iterations=") else "") + \
+        "see the README on how a solve ends"
     return [f"warning: {_solve_label(e)} did not converge ({e['status']}, {e['iterations']} iterations): its "
-            f"numbers are those of its last iterate (raise {limit}, or see the README on how a solve ends)"
-            for e in solves if not e["converged"]]
+            f"numbers are those of its last iterate ({advice(e)})" for e in solves if not e["converged"]]
 
 
 def _solve_label(entry: dict) -> str:
@@ -152,15 +155,24 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
 
 
 def warm_start_guess(folder: Path, loaded) -> np.ndarray:
-    """The nominal input u of an earlier solve folder's solution.npz, checked against ``loaded``."""
-    path = Path(folder) / "solution.npz"
-    if not path.is_file():
-        raise StoreError(f"--warm-start: {path} does not exist (give a folder written by `solve`)")
-    u = read_npz(path, ("u",))["u"]
+    """The nominal input u of an earlier solve folder's solution.npz, checked against ``loaded``:
+    the whole file as :func:`~ergodic_sddp.load_solution` checks it (as ``plot`` does), then u's
+    shape against the problem."""
+    from ..solver.results import load_solution
+    if not Path(folder).is_dir():
+        what = "does not exist" if not Path(folder).exists() else "is not a folder"
+        raise StoreError(f"--warm-start: {folder} {what} (give a folder written by `solve`)")
+    path = checked_path(folder, "solution.npz", "--warm-start")
+    try:
+        u = load_solution(path).u
+    except FileNotFoundError:
+        raise StoreError(f"--warm-start: {path} does not exist (give a folder written by `solve`)") from None
+    except ValueError as exc:  # it names the file and the field
+        raise StoreError(f"--warm-start: {exc}") from None
     want = (loaded.problem.horizon, loaded.problem.control_dim)
-    if u.shape != want or not np.all(np.isfinite(u)):
+    if u.shape != want:
         raise StoreError(f"--warm-start: the input u in {path} has shape {u.shape}; this problem needs {want} "
-                         "(horizon T / dt steps, one column per input) and finite values")
+                         "(horizon T / dt steps, one column per input)")
     return u
 
 
@@ -193,27 +205,57 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
         f"expected {sol.expected_cost:.5g}, ergodic cost (21) {summary['ergodic_cost']:.5g}, "
         f"ergodic metric (14) {summary['ergodic_metric']:.3g} ({sol.status})")
     if rollouts:
-        t = time.perf_counter()
-        # Per-rollout numbers for all rollouts; states only for the few paths that are drawn
-        # (rollout r uses the same random numbers in both calls).
-        mc = simulate(prob, sol, rollouts, seed=seed, store_states=False)
-        paths = simulate(prob, sol, min(rollouts, N_PATHS), seed=seed).states
-        summary["monte_carlo"] = _record_runs(stage / "rollouts.npz", mc, paths, time.perf_counter() - t, seed=seed)
-        m = summary["monte_carlo"]["ergodic_cost"]
-        log(f"Monte Carlo: {rollouts} rollouts, {metric_line(m)}, diverged {summary['monte_carlo']['diverged']}")
-        if loaded.receding and "replan_every" in loaded.receding:
-            from ..simulation.receding import receding_horizon
-            t = time.perf_counter()
-            rh, info = receding_horizon(prob, sol, loaded.receding["replan_every"], rollouts, seed=seed,
-                                        method=method, max_iterations=loaded.receding.get("max_iterations", 30))
-            summary["receding_horizon"] = _record_runs(stage / "receding.npz", rh, rh.states[:N_PATHS],
-                                                       time.perf_counter() - t, **info)
-            r = summary["receding_horizon"]["ergodic_cost"]
-            log(f"receding horizon (re-plan every {info['replan_every']} steps): {metric_line(r)}, "
-                f"{info['replans']} re-plans in {info['solve_seconds']:.1f} s")
+        try:
+            _monte_carlo(stage, loaded, sol, rollouts, seed, log, summary)
+        except KeyboardInterrupt:  # the solve is done: keep it, and the simulations that finished
+            for key, name in (("monte_carlo", "rollouts.npz"), ("receding_horizon", "receding.npz")):
+                if key not in summary:  # set once its file is whole
+                    (stage / name).unlink(missing_ok=True)
+            summary["interrupted"] = MONTE_CARLO_STOPPED
+    summary = json_numbers(summary)
     write_json(stage / "summary.json", summary)
     _draw_into(stage, set(p.name for p in stage.iterdir()))
     return summary
+
+
+def json_numbers(value):
+    """``value`` with every NaN or infinite float as None (JSON's null: JSON has no NaN), e.g. the
+    expected cost of a solve whose gains failed, or a merit that overflowed."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_numbers(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_numbers(v) for v in value]
+    return value
+
+
+# summary.json's "interrupted" of a solve whose Monte Carlo Ctrl-C stopped
+MONTE_CARLO_STOPPED = "Ctrl-C stopped the Monte Carlo: the finished solve is kept, without the rollouts not finished"
+
+
+def _monte_carlo(stage: Path, loaded, sol, rollouts: int, seed: int, log, summary: dict) -> None:
+    """The closed-loop Monte Carlo of ``sol`` (and the receding-horizon one the file asks for) into
+    ``stage`` and ``summary``."""
+    prob = loaded.problem
+    t = time.perf_counter()
+    # Per-rollout numbers for all rollouts; states only for the few paths that are drawn
+    # (rollout r uses the same random numbers in both calls).
+    mc = simulate(prob, sol, rollouts, seed=seed, store_states=False)
+    paths = simulate(prob, sol, min(rollouts, N_PATHS), seed=seed).states
+    summary["monte_carlo"] = _record_runs(stage / "rollouts.npz", mc, paths, time.perf_counter() - t, seed=seed)
+    m = summary["monte_carlo"]["ergodic_cost"]
+    log(f"Monte Carlo: {rollouts} rollouts, {metric_line(m)}, diverged {summary['monte_carlo']['diverged']}")
+    if loaded.receding and "replan_every" in loaded.receding:
+        from ..simulation.receding import receding_horizon
+        t = time.perf_counter()
+        rh, info = receding_horizon(prob, sol, loaded.receding["replan_every"], rollouts, seed=seed,
+                                    method=loaded.method, max_iterations=loaded.receding.get("max_iterations", 30))
+        summary["receding_horizon"] = _record_runs(stage / "receding.npz", rh, rh.states[:N_PATHS],
+                                                   time.perf_counter() - t, **info)
+        r = summary["receding_horizon"]["ergodic_cost"]
+        log(f"receding horizon (re-plan every {info['replan_every']} steps): {metric_line(r)}, "
+            f"{info['replans']} re-plans in {info['solve_seconds']:.1f} s")
 
 
 def _refuse_unusable(sol, source: str) -> None:
@@ -286,9 +328,6 @@ def draw(out: Path) -> list[Path]:
     return written
 
 
-# A drawn value past this is refused: its square overflows float64, so no solve with a finite
-# cost wrote it (and matplotlib's transforms would overflow drawing it).
-MAX_DRAWN = 1e150
 SOLVE_AGAIN = "run `ergodic-sddp solve FILE --out DIR` again to rewrite the folder"
 
 
@@ -326,8 +365,9 @@ def _figure_data(out: Path):
 
 
 def _solution_data(out: Path) -> dict:
-    """x, u and t of ``out/solution.npz``, every field checked (:func:`load_solution`), t increasing
-    and the drawn values below :data:`MAX_DRAWN`; refused in one line naming the field."""
+    """x, u and t of ``out/solution.npz``, every field checked (:func:`load_solution`: also the
+    bound on values that matplotlib's transforms need) and t increasing; refused in one line
+    naming the field."""
     from ..solver.results import load_solution
     path = checked_path(out, "solution.npz", "dir")
     try:
@@ -342,15 +382,20 @@ def _solution_data(out: Path) -> dict:
         raise bad("t", f"expected {sol.x.shape[0]} times (one per row of x), got {t.dtype} of shape {t.shape}")
     if not np.isfinite(t).all() or not np.all(np.diff(t) > 0):
         raise bad("t", "the times must be finite and increase from each row of x to the next")
-    for field, values in (("x", sol.x), ("u", sol.u)):
-        if np.abs(values).max() > MAX_DRAWN:
-            raise bad(field, f"holds values as large as {np.abs(values).max():.3g}, past the {MAX_DRAWN:.0e} no solve "
-                             "with a finite cost writes")
     return {"x": sol.x, "u": sol.u, "t": t.astype(np.float64)}
 
 
+def _data(out: Path, name: str, keys) -> dict:
+    """``keys`` of the folder's data file ``name``; missing or damaged, one line saying what to run."""
+    path = checked_path(out, name, "dir")
+    try:
+        return read_results(path, keys)
+    except StoreError as exc:
+        raise StoreError(exc.problem, SOLVE_AGAIN) from None
+
+
 def _density_grid(out: Path) -> np.ndarray:
-    grid = read_npz(checked_path(out, "density.npz", "dir"), ("grid",))["grid"]
+    grid = _data(out, "density.npz", ("grid",))["grid"]
     if grid.ndim != 2 or grid.dtype.kind != "f" or not np.isfinite(grid).all() or grid.min() < 0 or not grid.max() > 0:
         raise StoreError(f"{out / 'density.npz'}: grid must be a 2-D array of finite numbers >= 0 with some mass",
                          SOLVE_AGAIN)
@@ -375,13 +420,13 @@ def _draw_into(out: Path, files: set) -> list[Path]:
     written += plots.save(plots.history_figure(t, x[:, : info["sensor_dim"]], u, info.get("state_names") or None,
                                                info.get("control_names") or None), out, "histories")
     if "rollouts.npz" in files and density is not None:
-        d = read_results(out / "rollouts.npz", ("paths", "ergodic_cost"))
+        d = _data(out, "rollouts.npz", ("paths", "ergodic_cost"))
         written += plots.save(plots.rollouts_figure(density, lengths[:2], x[:, ex], d["paths"][:, :, ex],
                                                     d["ergodic_cost"], axis_labels=labels, title_note=note),
                               out, "rollouts")
     if "receding.npz" in files and "rollouts.npz" in files:
-        data = {(0, "ddp"): read_results(out / "rollouts.npz", ("ergodic_cost",))["ergodic_cost"],
-                (0, "sddp"): read_results(out / "receding.npz", ("ergodic_cost",))["ergodic_cost"]}
+        data = {(0, "ddp"): _data(out, "rollouts.npz", ("ergodic_cost",))["ergodic_cost"],
+                (0, "sddp"): _data(out, "receding.npz", ("ergodic_cost",))["ergodic_cost"]}
         fig = plots.box_figure(data, [0], plots.ERGODIC_COST_LABEL, "Fixed gains vs receding-horizon re-planning",
                                labels=("fixed gains", "re-planning"))
         written += plots.save(fig, out, "receding")

@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.resources import check_workers
+from ..core.resources import MAX_SWEEP_POINTS, check_workers
 from ..io import sweep_file
 from ..io.store import Folder, StoreError, checked_path, npz_members, read_json
 from ..core.compile_cache import enable_compile_cache
@@ -386,8 +386,10 @@ def local_cluster(n_workers: int, dashboard_address=":0", env: dict | None = Non
     import logging
     from distributed import LocalCluster
     with dask.config.set({"distributed.worker.profile.enabled": False}):
+        # the workers' own log lines are CRITICAL only: a point's error is in its row, and a worker
+        # still solving when the client stops (Ctrl-C) logs its lost scheduler as errors
         return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                            dashboard_address=dashboard_address, silence_logs=logging.ERROR,
+                            dashboard_address=dashboard_address, silence_logs=logging.CRITICAL,
                             env={**worker_environment(n_workers), **(env or {})})
 
 
@@ -397,8 +399,40 @@ def connect(workers: int | None = None, scheduler: str | None = None, timeout: f
     from distributed import Client
     if scheduler is not None:
         return _remote_client(scheduler, timeout), None
-    cluster = local_cluster(check_workers(workers or os.cpu_count() or 1))
-    return Client(cluster), cluster
+    with ctrl_c_for_this_process_only():
+        cluster = local_cluster(check_workers(workers or os.cpu_count() or 1))
+        return Client(cluster), cluster
+
+
+@contextlib.contextmanager
+def ctrl_c_for_this_process_only():
+    """SIGINT blocked in this (the main) thread while the block runs, so that the threads and the
+    processes started inside inherit the block: a local cluster's event-loop thread, its worker
+    processes and the ones it restarts later. A Ctrl-C in the terminal reaches every process of
+    the foreground group; the client alone should answer it (one line, exit 130, the cluster
+    closed), where a worker printed a traceback from inside Dask. A Ctrl-C that comes while the
+    block runs waits, and is delivered to this thread when it ends."""
+    import signal
+    import threading
+    from multiprocessing import resource_tracker
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    # started here first: starting it unblocks SIGINT in the thread that does (CPython's own code)
+    resource_tracker.ensure_running()
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def quiet_dask() -> None:
+    """Dask's and Tornado's loggers in this process to CRITICAL: for a cluster closed after Ctrl-C,
+    whose tasks in flight end in errors that only say so (the command's own line says what was kept)."""
+    import logging
+    for name in ("distributed", "tornado"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
 def _remote_client(address: str, timeout: float = CONNECT_TIMEOUT):
@@ -474,6 +508,9 @@ def _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress,
             link = dashboard_link(client, local=cluster is not None)
             log(f"Dask: {n_workers} workers" + (f", dashboard {link}" if link else ""))
             _run_tasks(client, make_tasks(todo, batch, n_workers), sweep, folder, progress, point_timeout)
+        except KeyboardInterrupt:
+            quiet_dask()  # the cluster is closed under running work: Dask logs that as errors
+            raise
         finally:
             client.close()
             if cluster is not None:
@@ -570,6 +607,8 @@ def add_parser(sub):
     p = sub.add_parser("sweep", help="solve every point of a sweep file on Dask (a LocalCluster or a scheduler)",
                        description="Solve the points of the sweep FILE (a base problem file and axes over its "
                                    "keys) on Dask distributed and write DIR/table.csv and DIR/points/. "
+                                   f"A sweep file may have at most {MAX_SWEEP_POINTS} points (a grid: the "
+                                   "product of its axes' lengths); split a larger one into several files. "
                                    "Resumable: rerun the same command to finish an interrupted sweep.")
     p.add_argument("file", type=Path, help="sweep file (TOML: base, mode, [montecarlo], [sweep])")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
@@ -587,6 +626,15 @@ def add_parser(sub):
                         f"(default {DEFAULT_POINT_TIMEOUT:g})")
     p.add_argument("--retry-failed", action="store_true", help="run again the points recorded with an error")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def what_is_kept(out: Path) -> str:
+    """What a stopped sweep leaves in ``out``, in words that are true: it may have stopped while
+    it still read and checked its points, before the folder existed."""
+    points = Path(out) / "points"
+    if points.is_dir() and not points.is_symlink():
+        return f"finished points are kept in {points}; rerun the same command to continue"
+    return f"no point was solved ({points} does not exist yet); rerun the same command to start"
 
 
 def main(args) -> int:
@@ -607,11 +655,10 @@ def main(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"\ninterrupted: finished points are kept in {args.out}/points; rerun to continue", file=sys.stderr)
+        print(f"\ninterrupted: {what_is_kept(args.out)}", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001  (the cluster went away, a scheduler refused...: one line)
-        print(f"error: the sweep stopped ({_one_line(exc)}); finished points are kept in {args.out}/points, "
-              f"rerun to continue", file=sys.stderr)
+        print(f"error: the sweep stopped ({_one_line(exc)}); {what_is_kept(args.out)}", file=sys.stderr)
         return 1
     print(f"results in {args.out}/table.csv ({summary['ran']} points run in {summary['wall_seconds']:.1f} s)")
     if summary["unconverged"]:

@@ -271,7 +271,7 @@ def _check_count(axes: dict, mode: str) -> None:
             if size != sizes[0]:
                 raise _err(_axis(name), f'has {size} values but "{first}" has {sizes[0]} '
                                          f'(mode = "list" needs one value per point on every axis)')
-        check_sweep_points(sizes[0], f"{sizes[0]} values")
+        check_sweep_points(sizes[0], f"{sizes[0]} values", mode="list")
     else:
         check_sweep_points(math.prod(sizes), " x ".join(map(str, sizes)) + " values")
 

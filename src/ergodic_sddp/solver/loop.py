@@ -170,7 +170,7 @@ def _iterate(problem, state, settings, program):
     gradient = jnp.where(d.ok, d.gradient_norm, jnp.nan)
     entry = (step.cost, step.merit, merit0, jnp.where(d.ok, -d.descent, 0.0), step.alpha, state.mu,
              step.moved | step.null, note, gradient)
-    history = History(*(a.at[i].set(v) for a, v in zip(state.history, entry)))
+    history = History(*(a.at[i % a.shape[0]].set(v) for a, v in zip(state.history, entry)))  # a ring
     # the derivatives of a nominal that did not move are kept: a retry costs one recursion
     taylor = jax.lax.cond(step.moved, lambda: derivatives(problem, step.xs, step.us, settings.noise_in_expansion,
                                                           program.structured, program.second_order),
@@ -179,9 +179,12 @@ def _iterate(problem, state, settings, program):
     # neglected curvature is large here, and the regularized exact steps do better
     gauss_newton = state.gauss_newton & (named | (step.moved & (step.ratio >= regularization.POOR)))
     exact_valid = named & d.ok & d.exact_pd & (state.mu == 0.0)
+    # a rejected step's pass says nothing about the nominal (its V_x carried the huge steps that
+    # failed): the gradient reported in the status stays the last one measured by a usable pass
+    measured = d.ok & (step.moved | step.null)
     new = SolverState(xs=step.xs, us=step.us, cost=step.cost, mu=mu_next, delta=delta, gauss_newton=gauss_newton,
                       iteration=i + 1, status=_status(state, d, merit0, step, mu_next, settings),
-                      last_change=change, gradient=jnp.where(d.ok, d.gradient_norm, state.gradient),
+                      last_change=change, gradient=jnp.where(measured, d.gradient_norm, state.gradient),
                       history=history, taylor=taylor, exact=d,
                       exact_valid=exact_valid & ~step.moved)
     # The test passed at this nominal. Its Newton step is already computed, so it is taken when
@@ -255,8 +258,9 @@ def final_many(problems, states, settings, program):
 
 
 def records(history, n, first=0) -> list:
-    """History entries ``first + 1 .. n`` (numpy) as :class:`IterationRecord` s."""
-    return [record(i + 1, jax.tree_util.tree_map(lambda a: a[i], history)) for i in range(first, n)]
+    """History entries ``first + 1 .. n`` (numpy) as :class:`IterationRecord` s; the ring holds the
+    last ``len(history.cost)`` of them."""
+    return [record(i + 1, jax.tree_util.tree_map(lambda a: a[i % a.shape[0]], history)) for i in range(first, n)]
 
 
 def record(iteration, h) -> IterationRecord:
