@@ -436,3 +436,15 @@ def test_a_list_mode_sweep_file_past_the_cap_is_not_told_to_use_list_mode():
     with pytest.raises(ValueError) as refused:
         sweep_file.parse(data, examples)
     assert "points" in str(refused.value) and 'mode = "list"' not in str(refused.value)
+
+
+def test_simulate_refuses_a_monte_carlo_that_cannot_fit_before_any_work():
+    import numpy as np
+    import ergodic_sddp as es
+    from helpers import paper_guess, paper_problem
+    problem = paper_problem(sigma=0.3, horizon=6, dt=0.1, K=2)
+    solution = es.solve(problem, paper_guess(6), max_iterations=1)
+    with pytest.raises(ValueError) as refused:   # (before the check: minutes of work, then killed for memory)
+        es.simulate(problem, solution, 10**12)
+    assert "n_rollouts" in str(refused.value) and "1000000000000 rollouts" in str(refused.value)
+    assert np.isfinite(es.simulate(problem, solution, 4).ergodic_cost).all()

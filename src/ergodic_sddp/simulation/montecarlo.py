@@ -32,7 +32,7 @@ import numpy as np
 
 from ..core.checks import choice, positive_float, positive_int, require_float64
 from ..core.renames import renamed_attribute, renamed_keywords
-from ..core.resources import check_seed
+from ..core.resources import check_rollouts, check_seed
 from ..problems.dynamics import NOISE_READINGS
 from .feedback import acting_states, solution_arrays
 
@@ -245,6 +245,9 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     require_float64("simulate")
     seed = check_seed(seed)
     n = problem.state_dim
+    # before any work: a count whose per-rollout numbers (or states) cannot fit is refused with the estimate
+    check_rollouts(n_rollouts, problem.horizon, n, problem.control_dim, option="n_rollouts",
+                   keep_states=n_rollouts if store_states else 0)
     x_nom, u_nom, K = solution_arrays(sol, problem, "sol")
     keep = acting_states(problem, feedback, feedback_states)
     K = jnp.asarray(K[:, :, list(keep)])   # only the gains that act
