@@ -448,3 +448,13 @@ def test_simulate_refuses_a_monte_carlo_that_cannot_fit_before_any_work():
         es.simulate(problem, solution, 10**12)
     assert "n_rollouts" in str(refused.value) and "1000000000000 rollouts" in str(refused.value)
     assert np.isfinite(es.simulate(problem, solution, 4).ergodic_cost).all()
+
+
+def test_a_huge_time_is_named_in_a_short_line():
+    import ergodic_sddp as es
+    from helpers import paper_guess, paper_problem
+    problem = paper_problem(sigma=0.3, horizon=6, dt=0.1, K=2)
+    policy = es.Policy(es.solve(problem, paper_guess(6), max_iterations=1), problem)
+    with pytest.raises(ValueError) as refused:
+        policy(1e300, problem.x0[:problem.sensor_dim])
+    assert "t: step 1e+301 is outside the horizon [0, 5]" in str(refused.value) and len(str(refused.value)) < 80

@@ -80,7 +80,8 @@ class Policy:
                 raise ValueError(f"t: must be finite, got {t}")
             k = math.floor(t / self.problem.dt + 1e-9)  # zero-order hold; 1e-9 absorbs k*dt round-off
         if not 0 <= k < self.problem.horizon:
-            raise ValueError(f"t: step {k} is outside the horizon [0, {self.problem.horizon - 1}]")
+            given = f"{k}" if abs(k) < 10**15 else f"{k:.3g}"   # not a 300-digit integer for t = 1e300
+            raise ValueError(f"t: step {given} is outside the horizon [0, {self.problem.horizon - 1}]")
         return k
 
     def __call__(self, t, x_measured) -> np.ndarray:
