@@ -59,3 +59,9 @@ def test_targets_report_met_missed_and_unmeasured():
     assert "met;" in lines["mc_rollout_steps_per_s"] and "NOT" not in lines["mc_rollout_steps_per_s"]
     assert "not measured" in lines["sddp_iteration_ms"]
     assert "floor_ratio" in lines and len(lines) == len(TARGETS) + 1
+
+
+def test_the_receding_benchmark_finds_its_example_in_the_repository():
+    # it looked one folder too high after the package moved under src/ergodic_sddp/apps/ and skipped itself
+    from ergodic_sddp.apps.bench import RECEDING_EXAMPLE
+    assert RECEDING_EXAMPLE.is_file() and RECEDING_EXAMPLE.parent.name == "examples"

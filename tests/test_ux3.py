@@ -458,3 +458,64 @@ def test_a_huge_time_is_named_in_a_short_line():
     with pytest.raises(ValueError) as refused:
         policy(1e300, problem.x0[:problem.sensor_dim])
     assert "t: step 1e+301 is outside the horizon [0, 5]" in str(refused.value) and len(str(refused.value)) < 80
+
+
+# --- the fresh-clone tryout of the merged tree ---------------------------------------------------
+def test_bench_refuses_repeat_counts_below_one_and_a_missing_sweep_file(tmp_path):
+    """--solve-repeats 0 crashed (UnboundLocalError), --repeats 0 or -1 started benchmarking, and a
+    missing --sweep file printed two header lines then an 'unexpected' error."""
+    for flag in ("--repeats", "--solve-repeats"):
+        for value in ("0", "-1", "1.5"):
+            result = _cli(["bench", flag, value, "--json", str(tmp_path / "b.json")])
+            assert result.rc == 2 and flag in result.text and ">= 1" in result.text, result.text
+    result = _cli(["bench", "--sweep", str(tmp_path / "none.toml")])
+    assert result.rc == 2 and result.text.startswith("error: --sweep:") and "unexpected" not in result.text
+    assert len(result.text.strip().splitlines()) == 1, result.text
+    assert not (tmp_path / "b.json").exists()
+
+
+def test_search_refuses_trials_and_grids_that_cannot_fit_before_running(tmp_path):
+    """--trials 1e11 ran every method, then died of a MemoryError; grid = [100000, 100000] of an XLA
+    out-of-memory error: both 'unexpected'."""
+    from ergodic_sddp.io.search_file import parse_search
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    raw = tomllib.loads((examples / "search_one_target.toml").read_text())
+    raw["search"]["grid"] = [100000, 100000]
+    with pytest.raises(ValueError) as refused:
+        parse_search(raw, examples)
+    assert "search.grid" in str(refused.value) and "100000 x 100000 cells" in str(refused.value)
+    result = _cli(["search", str(examples / "search_one_target.toml"), "--out", str(tmp_path / "s"),
+                   "--trials", "100000000000"])
+    assert result.rc == 2 and "--trials" in result.text and "unexpected" not in result.text, result.text
+    assert not (tmp_path / "s" / "search.json").exists()
+
+
+def test_reproduce_refuses_a_repeated_sigma(tmp_path):
+    result = _cli(["reproduce", "--out", str(tmp_path / "r"), "--sigmas", "0,0.3,0", "--quick"])
+    assert result.rc == 2 and "--sigmas" in result.text and "more than once" in result.text, result.text
+
+
+def test_interrupt_lines_claim_kept_work_only_when_there_is_some(tmp_path):
+    """An interrupted sweep said 'finished points are kept' over an empty points/ folder, an
+    interrupted reproduce 'finished cells are kept' before any cell had finished."""
+    import argparse
+    from ergodic_sddp.apps import cli, sweep
+    (tmp_path / "points").mkdir()
+    assert "no point had finished" in sweep.what_is_kept(tmp_path)
+    (tmp_path / "points" / "0123456789abcdef.json").write_text("{}")
+    assert "finished points are kept" in sweep.what_is_kept(tmp_path)
+    args = argparse.Namespace(command="reproduce", out=str(tmp_path / "r"))
+    (tmp_path / "r" / "cells").mkdir(parents=True)
+    assert "no cell of the study had finished" in cli.interrupted_text(args)
+    (tmp_path / "r" / "cells" / "ddp.json").write_text("{}")
+    assert "finished cells are kept" in cli.interrupted_text(args)
+
+
+def test_the_first_policy_call_is_told_to_be_step_zero():
+    import ergodic_sddp as es
+    from helpers import paper_guess, paper_problem
+    problem = paper_problem(sigma=0.3, horizon=6, dt=0.1, K=2)
+    policy = es.Policy(es.solve(problem, paper_guess(6), max_iterations=1), problem)
+    with pytest.raises(ValueError) as refused:
+        policy(3, problem.x0[:problem.sensor_dim])
+    assert "as the first call (the first is step 0" in str(refused.value) and "None" not in str(refused.value)

@@ -18,15 +18,28 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
+
+
+def _repeats(text: str) -> int:
+    """A count of repetitions: a whole number >= 1 (a median of nothing is not a timing)."""
+    import argparse
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value.is_integer() and value >= 1):
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return int(value)
 
 
 def add_parser(sub):
     p = sub.add_parser("bench", help="speed benchmarks: solver, backward passes, Monte Carlo, scaling, reproduce")
     p.add_argument("--json", default=None, help="write the numbers to this JSON file")
-    p.add_argument("--repeats", type=int, default=5, help="repetitions per timing (median, min-max; default 5)")
-    p.add_argument("--solve-repeats", type=int, default=2, help="repetitions of the full solves (default 2)")
+    p.add_argument("--repeats", type=_repeats, default=5, help="repetitions per timing (median, min-max; default 5)")
+    p.add_argument("--solve-repeats", type=_repeats, default=2, help="repetitions of the full solves (default 2)")
     p.add_argument("--skip-reproduce", action="store_true", help="do not time the full default reproduce")
     p.add_argument("--peers", action="store_true",
                    help="instead: our DDP against Crocoddyl's on Crocoddyl's unicycle (Crocoddyl: the extra 'peers')")
@@ -108,8 +121,11 @@ def bench_backward(repeats, log):
     u = bench_guess(prob.horizon)
     xs, _ = rollout(prob, u)
     xs, us = jnp.asarray(xs), jnp.asarray(u)
-    fast = jax.jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, True))
-    slow = jax.jit(lambda p, x, v: dense_backward(p, x, v, 0.0, 1.0, True))
+    # The first-order expansion: the dense pass's exact second-order data would hold the (n, n + p,
+    # n + p) Hessian of every state row at every step, 10 GB at n = 85, N = 1000 (the structured pass
+    # keeps only the sensor rows'), so the dense one is compared where it can run.
+    fast = jax.jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, False))
+    slow = jax.jit(lambda p, x, v: dense_backward(p, x, v, 0.0, 1.0, False))
     tf = _time(lambda: fast(prob, xs, us), repeats)
     ts = _time(lambda: slow(prob, xs, us), max(2, repeats // 2))
     a, b = fast(prob, xs, us), slow(prob, xs, us)
@@ -248,10 +264,13 @@ def bench_batch(log, strategies=("loop", "vmap")):
     return res
 
 
+# src/ergodic_sddp/apps/bench.py -> the repository's examples/ (absent from an installed package)
+RECEDING_EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "receding_unicycle.toml"
+
+
 def bench_receding(log):
     """examples/receding_unicycle.toml end to end (solve, Monte Carlo, receding horizon) as the CLI runs it."""
-    from pathlib import Path
-    example = Path(__file__).resolve().parents[2] / "examples" / "receding_unicycle.toml"
+    example = RECEDING_EXAMPLE
     if not example.exists():
         log("  examples/receding_unicycle.toml not found (installed package): skipped")
         return None

@@ -360,7 +360,14 @@ def interrupted_text(args) -> str:
     if out is None and fields.get("file") is not None:  # solve and search default to FILE without .toml
         out = Path(fields["file"]).with_suffix("")
     text = INTERRUPTED_TEXT.get(args.command, "interrupted: {command} stopped (Ctrl-C)")
+    if args.command == "reproduce" and not _has_files(Path(out or "results") / "cells"):
+        text = "interrupted: no cell of the study had finished; rerun the same command to start"
     return text.format(out=out, dir=fields.get("dir"), file=fields.get("file"), command=args.command)
+
+
+def _has_files(folder: Path) -> bool:
+    """Whether ``folder`` is a real folder holding at least one file (never through a link)."""
+    return folder.is_dir() and not folder.is_symlink() and any(p.is_file() for p in folder.iterdir())
 
 
 def _version() -> str:
@@ -372,8 +379,13 @@ def _dispatch(parser, args) -> int:
     if args.command == "reproduce":
         return _reproduce(args)
     if args.command == "bench":
+        from ..core.checks import ParameterError
         from . import bench
-        return bench.main(args)
+        try:
+            return bench.main(args)
+        except ParameterError as exc:  # a flag's value refused before any benchmark ran
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     if args.command == "sweep":
         from . import sweep
         return sweep.main(args)

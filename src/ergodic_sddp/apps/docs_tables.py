@@ -98,9 +98,16 @@ BENCH_ROWS = (("sddp_iteration_ms", "S-DDP, paper problem: ms per iteration", "{
               ("sddp_solve_seconds", "S-DDP, paper problem: solve (s)", "{:.1f}"),
               ("ddp_iteration_ms", "DDP, paper problem: ms per iteration", "{:.1f}"),
               ("compile_seconds", "compilation of one solver (s)", "{:.1f}"),
-              ("structured_speedup", "structured over dense backward pass (×)", "{:.1f}"),
+              ("compile_seconds_cached", "first solve in a second process, compilation cache filled (s)", "{:.1f}"),
+              ("floor_ratio", "S-DDP iteration over its arithmetic floor (×)", "{:.1f}"),
+              ("structured_speedup", "structured over dense backward pass, first-order expansion (×)", "{:.1f}"),
               ("mc_rollout_steps_per_s", "Monte Carlo rollout-steps per s", "{:.3g}"),
-              ("reproduce_seconds", "`reproduce`, whole study (s)", "{:.0f}"))
+              ("receding_seconds", "`examples/receding_unicycle.toml`, 20 rollouts (s)", "{:.0f}"),
+              ("unicycle_ratio_T200", "Crocoddyl's unicycle T = 200, ours / Crocoddyl's time", "{:.1f}"),
+              ("unicycle_ratio_T1000", "Crocoddyl's unicycle T = 1000, ours / Crocoddyl's time", "{:.1f}"),
+              ("unicycle_batch_ratio_T200", "64 unicycles T = 200, solve_many / Crocoddyl's loop", "{:.1f}"),
+              ("reproduce_seconds", "`reproduce`, whole study, empty compilation cache (s)", "{:.0f}"),
+              ("reproduce_warm_seconds", "`reproduce`, whole study, filled compilation cache (s)", "{:.0f}"))
 
 
 def benchmarks_table(bench: dict) -> str:

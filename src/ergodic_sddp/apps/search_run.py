@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.resources import check_trials
 from ..search import trials as mc
 from ..search.loop import Searcher, run
 from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json, write_npz,
@@ -177,9 +178,9 @@ def main(args) -> int:
     from ..io.search_file import load_search
     try:
         out = output_folder(args.file, args.out, "search")
-        if args.trials < 0:
-            raise ValueError(f"--trials: must be >= 0, got {args.trials}")
-        run_search(load_search(args.file), out, trials=args.trials, gif=args.gif)
+        spec = load_search(args.file)
+        trials = check_trials(args.trials, len(spec.methods))   # before any method runs
+        run_search(spec, out, trials=trials, gif=args.gif)
     except ValueError as exc:  # file errors are one line naming the key
         print(f"error: {exc}", file=sys.stderr)
         return 2

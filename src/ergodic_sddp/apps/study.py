@@ -81,6 +81,9 @@ class StudyConfig:
             raise ParameterError("sigmas", "need at least one noise intensity")
         if any(not s >= 0 or not math.isfinite(s) for s in self.sigmas):
             raise ParameterError("sigmas", f"each must be a finite number >= 0, got {list(self.sigmas)}")
+        repeated = sorted({s for s in self.sigmas if list(self.sigmas).count(s) > 1})
+        if repeated:  # each sigma is one cell of the study and one row of its claims
+            raise ParameterError("sigmas", f"each noise intensity once, got {repeated[0]:g} more than once")
         if self.rollouts < 2:
             raise ParameterError("rollouts", f"need at least 2, got {self.rollouts}")
         check_iterations(self.max_iterations)

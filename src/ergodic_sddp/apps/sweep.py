@@ -632,9 +632,11 @@ def what_is_kept(out: Path) -> str:
     """What a stopped sweep leaves in ``out``, in words that are true: it may have stopped while
     it still read and checked its points, before the folder existed."""
     points = Path(out) / "points"
-    if points.is_dir() and not points.is_symlink():
-        return f"finished points are kept in {points}; rerun the same command to continue"
-    return f"no point was solved ({points} does not exist yet); rerun the same command to start"
+    if not points.is_dir() or points.is_symlink():
+        return f"no point was solved ({points} does not exist yet); rerun the same command to start"
+    if not any(points.glob("*.json")):  # a point is kept once its record is written
+        return f"no point had finished ({points} holds none yet); rerun the same command to start"
+    return f"finished points are kept in {points}; rerun the same command to continue"
 
 
 def main(args) -> int:

@@ -21,6 +21,7 @@ import numpy as np
 
 from . import sweep
 
+from ..core.checks import ParameterError
 from ..io import sweep_file
 
 SMALL_POINT = {
@@ -75,8 +76,12 @@ def dask_overhead(tasks: int, rounds: int, log) -> dict:
 
 def main(args) -> int:
     log = lambda m: print(m, flush=True)
-    log(f"sweep benchmarks ({os.cpu_count()} cpus)")
     example = Path(args.sweep)
+    try:  # a file that cannot be a sweep is refused in one line before anything is printed or started
+        sweep_file.load(example)
+    except ValueError as exc:
+        raise ParameterError("--sweep", str(exc)) from None
+    log(f"sweep benchmarks ({os.cpu_count()} cpus)")
     log(f"1. {example}: fresh cluster and folder each run, compilation included")
     runs = [points_per_minute(example, w, b, log) for w, b in ((1, 1), (2, 1), (2, 8))]
     log("2. Dask overhead per task")

@@ -12,6 +12,7 @@ physical memory, or ``ERGODIC_SDDP_MEMORY_GB`` (in GiB) when that variable is se
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import shutil
 from pathlib import Path
@@ -106,6 +107,8 @@ MAX_SWEEP_POINTS = 10_000      # points of one sweep file
 MAX_FRAMES = 5_000             # frames of one animation
 WORKERS_PER_CORE = 4           # local Dask workers per core
 MAX_SEED = 2**63 - 1           # seeds of the random streams (numpy and JAX take 64-bit seeds)
+MAX_TRIALS = 1_000_000         # search --trials: each trial is a whole simulated search (seconds)
+GRID_CELL_BYTES = 8 * 32       # a search grid cell: the belief, the information map and their work arrays
 
 
 def _refuse(option: str, need: float, what: str) -> None:
@@ -136,6 +139,24 @@ def check_rollouts(rollouts, horizon: int, state_dim: int, control_dim: int, opt
     need = n * 250.0 + min(n, 1000) * step * 2 + keep_states * step * 2
     _refuse(option, need, f"{n} rollouts of {horizon} steps")
     return n
+
+
+def check_trials(trials, methods: int, option: str = "--trials") -> int:
+    """Search Monte Carlo trials, refused past :data:`MAX_TRIALS` or when the per-trial table of
+    every method (a few numbers each) would not fit in memory; 0 means none."""
+    n = positive_int(trials, option, minimum=0)
+    if n > MAX_TRIALS:
+        raise ParameterError(option, f"{n} is more than the {MAX_TRIALS} trials allowed (each is a whole simulated "
+                                     f"search); ask for fewer")
+    _refuse(option, n * methods * 8.0 * 4, f"{n} trials of {methods} methods")
+    return n
+
+
+def check_search_grid(cells, option: str) -> None:
+    """A search grid (cells per side) whose belief and information maps would not fit in memory is
+    refused before any is allocated."""
+    count = math.prod(int(c) for c in cells)
+    _refuse(option, count * GRID_CELL_BYTES, " x ".join(str(int(c)) for c in cells) + " cells")
 
 
 def check_sweep_points(count: int, shape: str, mode: str = "grid") -> None:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.resources import check_search_grid
 from ..search import loop, sensors
 from .problem_description import ProblemDescription, check_table, describe
 from .problem_file import LoadedProblem, build, read_toml
@@ -149,6 +150,7 @@ def _settings(table: dict, problem: ProblemDescription) -> tuple:
             cells = table[key]
             if len(cells) != dim or not all(isinstance(c, int) and c >= 2 for c in cells):
                 raise err(f"search.{key}", f"expected {dim} whole numbers >= 2 (cells per side)")
+            check_search_grid(cells, f"search.{key}")
     methods = tuple(table.get("methods", loop.METHODS))
     bad = [m for m in methods if m not in loop.METHODS]
     if bad or not methods:

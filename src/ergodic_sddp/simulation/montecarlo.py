@@ -245,10 +245,10 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     require_float64("simulate")
     seed = check_seed(seed)
     n = problem.state_dim
-    # before any work: a count whose per-rollout numbers (or states) cannot fit is refused with the estimate
-    check_rollouts(n_rollouts, problem.horizon, n, problem.control_dim, option="n_rollouts",
-                   keep_states=n_rollouts if store_states else 0)
     x_nom, u_nom, K = solution_arrays(sol, problem, "sol")
+    # before any work: a count whose per-rollout numbers (or states) cannot fit is refused with the estimate
+    check_rollouts(n_rollouts, problem.horizon, n, u_nom.shape[1], option="n_rollouts",
+                   keep_states=n_rollouts if store_states else 0)
     keep = acting_states(problem, feedback, feedback_states)
     K = jnp.asarray(K[:, :, list(keep)])   # only the gains that act
     n_store = int(getattr(problem, "sensor_dim", n))

@@ -91,7 +91,10 @@ class Policy:
         if k == expected and self._step is not None and self._advance is not None:
             self._z = self._advance(self._z, self._last_x)  # z_{k} from the measurement at step k-1
         elif k != expected and k != self._step:
-            raise ValueError(f"t: steps must come in order; got step {k} after step {self._step} "
+            # the policy feeds back on z, the coverage accumulated from every earlier measurement:
+            # a skipped step would leave z without it
+            after = "as the first call (the first is step 0, t < dt)" if self._step is None else f"after step {self._step}"
+            raise ValueError(f"t: steps must come in order, one per call; got step {k} {after} "
                              "(call reset() to start again)")
         self._step, self._last_x = k, x
         s = jnp.concatenate([x, self._z])

@@ -352,7 +352,10 @@ def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=Fal
     if second_order:
         fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(bf.sensor_step_mean, x, u))(x_nom[:-1], us))
         Fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(noise, x, u))(x_nom[:-1], us))
-        Gxx = _inert(mask, jax.vmap(jax.hessian(bf.accumulator_step))(x_nom[:-1]))
+        # forward over forward: the accumulator has few inputs (the sensor state) and many outputs
+        # (one per basis function); jax.hessian's reverse pass per output took 155 ms of a 214 ms
+        # iteration on the paper problem (81 functions, N = 1000), this takes 3.5 ms
+        Gxx = _inert(mask, jax.vmap(jax.jacfwd(jax.jacfwd(bf.accumulator_step)))(x_nom[:-1]))
     return Taylor(dyn, cost, (vN, VN), fww, Fww, _inert(mask, Gx), Gxx)
 
 

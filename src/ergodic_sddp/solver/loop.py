@@ -109,6 +109,22 @@ def _step_direction(problem, state, settings, program):
     return jax.lax.cond(use, lambda: d, lambda: run(False, first)), use
 
 
+# A direction whose model promises more than this many times the merit (plus one) cannot pass the
+# line search even at its shortest step (2^-29 of it still promises 1e3 times the merit): its
+# trials would only be computed to be refused.
+INCREDIBLE = 1e12
+
+
+def _usable(d, merit0):
+    """Whether the line search is worth running: a solvable pass, a descent direction, and a
+    predicted decrease that is not absurd. Far from a minimum the exact expansion's value Hessian
+    can run away backwards along the horizon (predicted decreases of 1e+40 to 1e+283 were seen on
+    the two-agent example); such an iteration is rejected and mu raised either way, and skipping
+    its 30 trial rollouts changes nothing but the time."""
+    credible = jnp.abs(d.descent) <= INCREDIBLE * (1.0 + jnp.abs(merit0))
+    return d.ok & (d.descent < 0) & credible
+
+
 def _search_or_skip(problem, state, d, merit0, noise_fn, settings, program, usable):
     """The line search when the direction is usable (Q_uu PD, a descent direction), else no step."""
     skip = lambda: (jnp.array(False), jnp.array(0.0), state.xs, state.us, state.cost, merit0)
@@ -159,7 +175,7 @@ def _iterate(problem, state, settings, program):
     cost0, T0 = nominal_terms(problem, state.xs, state.us, d.noise_hessian, noise_fn)
     merit0 = jnp.where(d.ok, cost0 + T0, cost0)  # a failed backward pass has no V_xx, hence no noise terms
     done = named & stopping.converged(d, merit0, state.mu, state.last_change, settings)
-    step = _trial_step(problem, state, d, merit0, noise_fn, settings, program, d.ok & (d.descent < 0))
+    step = _trial_step(problem, state, d, merit0, noise_fn, settings, program, _usable(d, merit0))
     mu_next, delta = regularization.next_mu(state.mu, state.delta, step.moved | step.null, step.alpha,
                                             settings.mu_min, step.ratio)
     note = jnp.where(~d.ok, 1, jnp.where(step.null, 3, jnp.where(step.moved, jnp.where(d.exact_pd, 0, 4), 2)))
