@@ -1,6 +1,7 @@
 """What the third fresh-clone tryout found: Ctrl-C from the first instant, the history of a solve
 with a huge iteration limit, messages that say what is true (issues 20 and 21)."""
 import gc
+import os
 import signal
 import subprocess
 import sys
@@ -46,27 +47,31 @@ def test_ctrl_c_while_the_command_starts_is_exit_130_and_one_line(tmp_path, dela
 
 def test_ctrl_c_inside_a_gc_callback_is_delivered_after_it():
     """Python ignores an exception raised in a gc callback; the console script's handler delivers
-    the Ctrl-C again once the callback has returned."""
-    import ergodic_sddp_entry as entry
-    handler = entry.Interrupts()
-    handler.started()
-    fired = []
-
-    def callback(phase, info):
-        if phase == "start" and not fired:
-            fired.append(True)
-            signal.raise_signal(signal.SIGINT)  # the handler runs here, inside the callback
-
-    previous = signal.signal(signal.SIGINT, handler)
-    gc.callbacks.append(callback)
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            gc.collect()
-            time.sleep(5)  # the redelivered SIGINT ends this sleep after REDELIVER_SECONDS
-    finally:
-        gc.callbacks.remove(callback)
-        signal.signal(signal.SIGINT, previous)
-    assert fired
+    the Ctrl-C again once the callback has returned. Run in a fresh interpreter: a test worker's
+    own SIGINT disposition (pytest-xdist's) must not decide the outcome."""
+    script = """
+import gc, signal, time
+import ergodic_sddp_entry as entry
+handler = entry.Interrupts()
+handler.started()
+fired = []
+def callback(phase, info):
+    if phase == "start" and not fired:
+        fired.append(True)
+        signal.raise_signal(signal.SIGINT)  # the handler runs here, inside the callback
+signal.signal(signal.SIGINT, handler)
+gc.callbacks.append(callback)
+try:
+    gc.collect()
+    time.sleep(5)  # the redelivered SIGINT ends this sleep after REDELIVER_SECONDS
+    print("not delivered")
+except KeyboardInterrupt:
+    print("delivered" if fired else "no callback")
+"""
+    env = {k: v for k, v in os.environ.items()}
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, env=env,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert out.stdout.strip() == "delivered", (out.stdout, out.stderr)
 
 
 def test_the_console_script_leaves_an_ignored_sigint_alone():
