@@ -23,23 +23,12 @@ from pathlib import Path
 import numpy as np
 
 
-def _repeats(text: str) -> int:
-    """A count of repetitions: a whole number >= 1 (a median of nothing is not a timing)."""
-    import argparse
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (value.is_integer() and value >= 1):
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
-    return int(value)
-
-
-def add_parser(sub):
+def add_parser(sub, count):
+    """``count``: the command line's type of a whole number >= 1 (shared with the other count flags)."""
     p = sub.add_parser("bench", help="speed benchmarks: solver, backward passes, Monte Carlo, scaling, reproduce")
     p.add_argument("--json", default=None, help="write the numbers to this JSON file")
-    p.add_argument("--repeats", type=_repeats, default=5, help="repetitions per timing (median, min-max; default 5)")
-    p.add_argument("--solve-repeats", type=_repeats, default=2, help="repetitions of the full solves (default 2)")
+    p.add_argument("--repeats", type=count, default=5, help="repetitions per timing (median, min-max; default 5)")
+    p.add_argument("--solve-repeats", type=count, default=2, help="repetitions of the full solves (default 2)")
     p.add_argument("--skip-reproduce", action="store_true", help="do not time the full default reproduce")
     p.add_argument("--peers", action="store_true",
                    help="instead: our DDP against Crocoddyl's on Crocoddyl's unicycle (Crocoddyl: the extra 'peers')")

@@ -323,7 +323,7 @@ def _main(argv=None, started=None) -> int:
     _add_reproduce(sub)
     _add_user_commands(sub)
     from . import bench
-    bench.add_parser(sub)
+    bench.add_parser(sub, _at_least_one)
     from . import sweep
     sweep.add_parser(sub)
     from . import search_run
