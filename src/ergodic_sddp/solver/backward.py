@@ -52,6 +52,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .linalg import SMALL, cholesky_solve, mm, mv, tmm, vm
 
@@ -84,16 +85,9 @@ def _gains(Quu, Qu, Qux, mu, box=None):
     rhs = jnp.concatenate([Qu[:, None], Qux], axis=1)
     H_exact = _sym(Quu) + mu * jnp.eye(p)
     X_exact, exact_pd = cholesky_solve(H_exact, rhs)
-
-    def saddle_free():
-        # An eigendecomposition per step costs more than the whole Cholesky solve, and it is
-        # needed only where the exact system is indefinite: a branch, not a select.
-        w, Q = jnp.linalg.eigh(_sym(Quu))
-        w = jnp.maximum(jnp.abs(w), 1e-12 * (1.0 + jnp.max(jnp.abs(w))))
-        H = (Q * w) @ Q.T + mu * jnp.eye(p)
-        return (H, *cholesky_solve(H, rhs))
-
-    H, X, ok = jax.lax.cond(exact_pd, lambda: (H_exact, X_exact, exact_pd), saddle_free)
+    # An eigendecomposition per step costs more than the whole Cholesky solve, and it is
+    # needed only where the exact system is indefinite: a branch, not a select.
+    H, X, ok = jax.lax.cond(exact_pd, lambda: (H_exact, X_exact, exact_pd), lambda: _saddle_free(Quu, mu, rhs))
     if box is None:
         return -X[:, 0], -X[:, 1:], ok, exact_pd
     k_free = -X[:, 0]
@@ -103,6 +97,33 @@ def _gains(Quu, Qu, Qux, mu, box=None):
     Kf, _ = cholesky_solve(Hf, jnp.where(free[:, None], Qux, 0.0))
     # Where no limit binds, the unconstrained gains are the QP's solution: return them exactly.
     return jnp.where(inside, k_free, k), jnp.where(inside, -X[:, 1:], -Kf), ok, exact_pd
+
+
+def _saddle_free(Quu, mu, rhs):
+    """(H, X, ok) with H = |Q_uu| + mu I (eigenvalues by their absolute values, floored at rounding
+    level) and X = H^-1 rhs: the step where the exact Q_uu + mu I is not positive definite."""
+    w, Q = jnp.linalg.eigh(_sym(Quu))
+    w = jnp.maximum(jnp.abs(w), 1e-12 * (1.0 + jnp.max(jnp.abs(w))))
+    H = (Q * w) @ Q.T + mu * jnp.eye(Quu.shape[0])
+    return (H, *cholesky_solve(H, rhs))
+
+
+def _stacked_gains(Quu, Qu, Qux, mus):
+    """:func:`_gains` without control limits for a stack of systems sharing Q_u: Quu (b, p, p),
+    Qux (b, p, n), mus (b,). Returns K (b, p, n), k (b, p), ok (b,), exact_pd (b,). One Cholesky
+    solve for the stack and one branch to the eigendecompositions, taken when any system is
+    indefinite (each system's answer is the one :func:`_gains` gives it alone)."""
+    b, p = Quu.shape[:2]
+    rhs = jnp.concatenate([jnp.broadcast_to(Qu[None, :, None], (b, p, 1)), Qux], axis=2)
+    H = jax.vmap(_sym)(Quu) + mus[:, None, None] * jnp.eye(p)
+    X_exact, exact_pd = jax.vmap(cholesky_solve)(H, rhs)
+
+    def saddle_free():
+        _, X_sf, ok_sf = jax.vmap(_saddle_free)(Quu, mus, rhs)
+        return jnp.where(exact_pd[:, None, None], X_exact, X_sf), exact_pd | ok_sf
+
+    X, ok = jax.lax.cond(jnp.all(exact_pd), lambda: (X_exact, exact_pd), saddle_free)
+    return -X[:, :, 0], -X[:, :, 1:], ok, exact_pd
 
 
 BOX_QP_ITERATIONS = 20
@@ -395,11 +416,19 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
         Quu = luu + tmm(B, mm(V[:nx, :nx], B)) + nz["Z"]
         return C, block, Qus, Quu
 
+    # The value Hessians the recursion carries, stacked as one (b, n, n) array: V_xx, and with
+    # ``free_noise_hessian`` the model's W beside it. Both go through the same products with the
+    # same D_c, B and noise terms, so each product runs once on the stack: on the CPU every
+    # operation of a scan step is a kernel of its own, and a second recursion written out again
+    # cost a third of the pass. The gains stay apart (W's are unregularized and unclamped).
+    stacked = jax.vmap(second_order_part, in_axes=(0, None, None, None, 0, 0, 0))
+    update = jax.vmap(_value_update, in_axes=(0, None, 0, 0, 0, 0))
+
     def step(carry, inputs):
-        v, V, V_free = carry
+        v, Vs = carry
         (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, hess, s, u, on = inputs
         w_step = w_full * on
-        V_noise = (V if V_free is None else V_free)[:nx, :nx]
+        V_noise = Vs[-1, :nx, :nx]   # W when carried, else V itself
         nz = _noise_products(V_noise, F, Fx, Fu)
         linear = (lxx, luu, lux)     # the first-order expansion's costs, for the model recursion
         if curved:
@@ -409,29 +438,55 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
         Dc = jnp.concatenate([A - eye_x, G])            # (n, nx): the non-trivial columns of A
         Qs = v + w_step * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
         Qu = lu + vm(v[:nx], B) + nz["U"]
-        C, block, Qus, Quu = second_order_part(V, Dc, B, nz, lxx, luu, lux)
-        k, K, ok, pd = _gains(Quu, Qu, Qus, mu, _box(problem, u))
-        v_new = Qs + vm(mv(Quu, k), K) + vm(Qu, K) + vm(k, Qus)
+        costs = [(lxx, luu, lux)] + ([linear] if free_noise_hessian else [])
+        C, block, Qus, Quu = stacked(Vs, Dc, B, nz, *(jnp.stack(c) for c in zip(*costs)))
+        box = _box(problem, u)
+        if free_noise_hessian and box is None:   # W's gains: unregularized and unclamped
+            ks, Ks, oks, pds = _stacked_gains(Quu, Qu, Qus, jnp.stack([mu, jnp.zeros_like(mu)]))
+            k, K, ok, pd = ks[0], Ks[0], jnp.all(oks), pds[0]   # both must be solvable, or mu is raised
+        else:
+            k, K, ok, pd = _gains(Quu[0], Qu, Qus[0], mu, box)
+            Ks = K[None]
+            if free_noise_hessian:
+                _, K_f, ok_f, _ = _gains(Quu[1], Qu, Qus[1], 0.0)
+                Ks, ok = jnp.stack([K, K_f]), ok & ok_f
+        v_new = Qs + vm(mv(Quu[0], k), K) + vm(Qu, K) + vm(k, Qus[0])
         # V_new = Q_ss + K^T Q_uu K + K^T Q_us + Q_us^T K, Q_ss = V + diag(w) + C E^T + E C^T
         # + E block E^T (E embeds the sensor coordinates). The C and block terms touch only the
         # n_x sensor rows and columns; the rest is a rank-2p update K^T W + Q_us^T K with
         # W = Q_uu K + Q_us, written as fused outer products (XLA runs it as one loop).
-        V_new = _value_update(V, w_step, K, 0.5 * mm(Quu, K) + Qus, C, _sym(block))
-        if V_free is not None:
-            C_f, block_f, Qus_f, Quu_f = second_order_part(V_free, Dc, B, nz, *linear)
-            _, K_f, ok_f, _ = _gains(Quu_f, Qu, Qus_f, 0.0)
-            V_free = _value_update(V_free, w_step, K_f, 0.5 * mm(Quu_f, K_f) + Qus_f, C_f, _sym(block_f))
-            ok = ok & ok_f   # both Q_uu + mu I must be positive definite, or mu is raised
-        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, pd, Qu)
-        return (v_new, V_new, V_free), out
+        half = jax.vmap(lambda Q, G, S: 0.5 * mm(Q, G) + S)(Quu, Ks, Qus)
+        Vs_new = update(Vs, w_step, Ks, half, C, jax.vmap(_sym)(block))
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu[0], k)), ok, pd, Qu)
+        return (v_new, Vs_new), _pack(out)
 
     vN, VN = taylor.final
     hess = ((taylor.mean_hessian, taylor.noise_hessian, taylor.accumulator_hessian) if curved
             else (jnp.zeros(problem.horizon),) * 3)
-    start = (vN, VN, VN if free_noise_hessian else None)
+    start = (vN, jnp.stack([VN] * (2 if free_noise_hessian else 1)))
     inputs = (taylor.dyn, taylor.cost, taylor.coupling, hess, xs[:-1], us, on_steps)
-    (_, _, _), (k, K, Vn, descent, curvature, ok, pd, Qu) = jax.lax.scan(step, start, inputs, reverse=True)
-    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(ok), Qu, jnp.all(pd))
+    p = us.shape[1]
+    shapes = ((p,), (p, n), (nx, nx), (), (), (), (), (p,))
+    (_, _), packed = jax.lax.scan(step, start, inputs, reverse=True)
+    k, K, Vn, descent, curvature, ok, pd, Qu = _unpack(packed, shapes)
+    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(ok > 0), Qu, jnp.all(pd > 0))
+
+
+def _pack(arrays):
+    """One step's outputs as one flat float vector (booleans as 0/1): a scan writes each output
+    array of every step with a kernel of its own, so eight outputs cost eight kernels a step."""
+    dtype = jnp.result_type(arrays[0])
+    return jnp.concatenate([jnp.ravel(jnp.asarray(a, dtype)) for a in arrays])
+
+
+def _unpack(packed, shapes):
+    """The arrays of :func:`_pack` back, stacked over the steps: packed (N, total) -> (N,) + shape each."""
+    out, start = [], 0
+    for shape in shapes:
+        size = int(np.prod(shape, dtype=int))
+        out.append(packed[:, start:start + size].reshape((packed.shape[0],) + shape))
+        start += size
+    return out
 
 
 def _value_update(V, w, K, W, C, block):
@@ -441,16 +496,19 @@ def _value_update(V, w, K, W, C, block):
     the n_x sensor coordinates. Every term is exactly symmetric as computed (element (j, i) adds
     the same products in the same order as (i, j)), so V stays exactly symmetric without a
     symmetrizing pass (a transposed read of all of V, the slowest pass of a step on the CPU).
-    The rank-2p part is one elementwise loop over V; the C and block terms touch only the n_x
-    sensor rows and columns and are added in place.
+    The C and block terms live in the n_x sensor rows and columns; they are laid out as one
+    (n, n) matrix that is zero elsewhere (built from the small pieces inside the same loop), so
+    the whole update is one elementwise pass over V instead of a pass plus three in-place
+    additions (under ``vmap`` those became scatters).
     """
     nx = C.shape[1]
     n = V.shape[0]
     on_diagonal = jnp.arange(n)[:, None] == jnp.arange(n)[None, :]
     low_rank = sum(K[a][:, None] * W[a][None, :] + W[a][:, None] * K[a][None, :] for a in range(K.shape[0]))
-    V = V + jnp.where(on_diagonal, w[:, None], 0.0) + low_rank
     corner = C[:nx] + C[:nx].T + block
-    return V.at[nx:, :nx].add(C[nx:]).at[:nx, nx:].add(C[nx:].T).at[:nx, :nx].add(corner)
+    sensor = jnp.concatenate([jnp.concatenate([corner, C[nx:].T], axis=1),
+                              jnp.concatenate([C[nx:], jnp.zeros((n - nx, n - nx), V.dtype)], axis=1)])
+    return V + jnp.where(on_diagonal, w[:, None], 0.0) + low_rank + sensor
 
 
 def noise_rows(problem, structured: bool, noise_in_expansion):
