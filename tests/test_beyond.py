@@ -128,3 +128,34 @@ def test_receding_replans_share_one_compilation():
     # re-plans over 90, 60 and 30 remaining steps, another batch size would not matter either
     rh, info = es.receding_horizon(prob, sol, replan_every=30, n_rollouts=2, seed=1, max_iterations=5)
     assert info["replans"] == 6 and loop.advance_many._cache_size() == before
+
+
+@pytest.mark.parametrize("method", ["sddp", "ddp"])
+def test_a_padded_replan_is_the_short_problem(method):
+    """A re-plan over the first 70 of 120 steps (the rest padding) gives the backward pass and the
+    trial rollout of the 70-step problem from the same state: the padding steps change nothing
+    (k = 0, K = 0 there), whichever way the compiled pass handles them."""
+    import dataclasses
+    from ergodic_sddp.solver import direction, linesearch
+    prob = small_paper(0.3)
+    sol = es.solve(prob, paper_guess(120), max_iterations=3)
+    state, remaining, noise = jnp.asarray(sol.x[50]), 70, 1.0 if method == "sddp" else 0.0
+    padded = prob.restarted(state, remaining)
+    short = dataclasses.replace(prob, x0=state[:4], z0=state[4:], horizon=remaining)
+    us = jnp.asarray(sol.u[50:])
+    us_padded = jnp.concatenate([us, jnp.repeat(us[-1:], 50, 0)])
+    xs_short, _ = es.rollout(short, us)
+    xs_padded, _ = es.rollout(padded, us_padded)
+    np.testing.assert_array_equal(xs_padded[remaining:], np.repeat(xs_short[-1:], 51, 0))
+    run = lambda p, x, u: direction.direction(p, jnp.asarray(x), u, 1e-3, noise, True, True, method == "sddp")
+    d_short, d_padded = run(short, xs_short, us), run(padded, xs_padded, us_padded)
+    for a, b in ((d_short.k, d_padded.k[:remaining]), (d_short.K, d_padded.K[:remaining]),
+                 (d_short.noise_hessian, d_padded.noise_hessian[:remaining])):
+        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12)
+    assert np.all(np.asarray(d_padded.k[remaining:]) == 0) and np.all(np.asarray(d_padded.K[remaining:]) == 0)
+    np.testing.assert_allclose(d_padded.descent, d_short.descent, rtol=1e-9)
+    noise_fn = direction.noise_rows(short, True, noise)
+    trial = lambda p, x, u, d: linesearch.trial_rollout(p, jnp.asarray(x), u, d.k, d.K, d.noise_hessian, 0.5, noise_fn)
+    t_short, t_padded = trial(short, xs_short, us, d_short), trial(padded, xs_padded, us_padded, d_padded)
+    np.testing.assert_allclose(t_padded.merit, t_short.merit, rtol=1e-12)
+    np.testing.assert_allclose(t_padded.xs[:remaining + 1], t_short.xs, rtol=1e-12, atol=1e-12)

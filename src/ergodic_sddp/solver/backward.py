@@ -467,9 +467,24 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
     inputs = (taylor.dyn, taylor.cost, taylor.coupling, hess, xs[:-1], us, on_steps)
     p = us.shape[1]
     shapes = ((p,), (p, n), (nx, nx), (), (), (), (), (p,))
+    if mask is not None:
+        step = _skipping_padding(step, shapes, nx)
     (_, _), packed = jax.lax.scan(step, start, inputs, reverse=True)
     k, K, Vn, descent, curvature, ok, pd, Qu = _unpack(packed, shapes)
     return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(ok > 0), Qu, jnp.all(pd > 0))
+
+
+def _skipping_padding(step, shapes, nx):
+    """The scan step with its padding steps (the last input, 0) branched past: a padding step is
+    inert (identity dynamics, no cost, no noise, Q_uu = I), so the full step would return v and the
+    value Hessians unchanged with k = 0 and K = 0. A re-plan padded to the full horizon spends
+    most of its steps there (receding.py), and a branch is a few kernels where the step is dozens."""
+    def hold(carry, inputs):
+        zeros = [jnp.zeros(shape) for shape in shapes]
+        zeros[2], zeros[5], zeros[6] = carry[1][-1, :nx, :nx], jnp.ones(()), jnp.ones(())  # V_noise, ok, pd
+        return carry, _pack(zeros)
+
+    return lambda carry, inputs: jax.lax.cond(inputs[-1] > 0, step, hold, carry, inputs)
 
 
 def _pack(arrays):

@@ -51,6 +51,13 @@ def trial_rollout(problem, xs_nom, us_nom, k, K, noise_hessian, alpha, noise_fn)
         c, T = problem.stage_cost(x, u, idx), 0.5 * jnp.sum(F * (V @ F))
         return jnp.where(on, problem.step_mean(x, u), x), (x, u, jnp.where(on, c, 0.0), jnp.where(on, T, 0.0))
 
+    if step_mask(problem) is not None:  # padding steps branched past (k = 0 and K = 0 there)
+        full = step
+
+        def step(x, inp):
+            hold = lambda x, inp: (x, (x, problem.clip_control(inp[1]), jnp.zeros(()), jnp.zeros(())))
+            return jax.lax.cond(inp[-1], full, hold, x, inp)
+
     idx = jnp.arange(problem.horizon)
     xN, (xs, us, c, T) = jax.lax.scan(step, problem.initial_state,
                                       (xs_nom[:-1], us_nom, k, K, noise_hessian, idx, steps_on(problem)))
