@@ -5,7 +5,14 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-import ergodic_sddp  # noqa: E402,F401  (enables float64 before any test builds arrays)
+import ergodic_sddp  # noqa: E402  (enables float64 before any test builds arrays)
+
+# The suite uses the persistent compilation cache as the command line does (ERGODIC_SDDP_CACHE, else
+# ~/.cache/ergodic_sddp): most of its time is compiling, and the two xdist workers, the CLI
+# subprocesses and a worker that dropped its programs near the map limit (below) compile many of
+# the same programs; each is then compiled once and read by the others. A cold run sets
+# ERGODIC_SDDP_CACHE to an empty folder (BENCHMARKS.md); ERGODIC_SDDP_CACHE=off compiles everything.
+ergodic_sddp.enable_compile_cache()
 
 # Clear JAX's compiled programs once the process holds this many memory maps (half of Linux's
 # default vm.max_map_count = 65530). XLA's CPU backend maps about 950 regions per compiled solver
