@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linalg import SMALL, cholesky_solve, mm, mv, tmm, vm
+from .linalg import SMALL, SMALL_STATE, cholesky_solve, mm, mv, small_dot, tmm, vm
 
 
 class BackwardResult(NamedTuple):
@@ -315,12 +315,18 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
     n = xs.shape[1]
     curved = taylor.mean_hessian is not None
 
+    # Small systems (a robot's few states): products as fusible broadcasts, which XLA merges into
+    # the elementwise work around them, instead of a library call (one kernel) each; on the CPU a
+    # step's time is mostly its count of kernels (BENCHMARKS.md). Large ones: library products.
+    dot = small_dot if n <= SMALL_STATE else jnp.matmul
+    T = lambda M: jnp.swapaxes(M, -1, -2)
+
     def second_order_part(V, A, B, nz, lxx, luu, lux):
-        VA, VB = V @ A, V @ B
-        return lxx + A.T @ VA + nz["F"], luu + B.T @ VB + nz["Z"], lux + B.T @ VA + nz["Lt"]
+        VA, VB = dot(V, A), dot(V, B)
+        return lxx + dot(T(A), VA) + nz["F"], luu + dot(T(B), VB) + nz["Z"], lux + dot(T(B), VA) + nz["Lt"]
 
     def value_hessian(Qxx, Quu, Qux, K):
-        return _sym(Qxx + K.T @ (Quu @ K + Qux) + Qux.T @ K)
+        return _sym(Qxx + dot(T(K), dot(Quu, K) + Qux) + dot(T(Qux), K))
 
     def step(carry, inputs):
         vx, Vxx, V_free = carry
@@ -329,27 +335,29 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
         nz = _noise_products(V_noise, F, Fx, Fu)
         linear = (lxx, luu, lux)     # the first-order expansion's costs, for the model recursion
         if curved:
-            hxx, hux, huu = _second_order_terms(hess, vx, V_noise @ F, n)
+            hxx, hux, huu = _second_order_terms(hess, vx, dot(V_noise, F), n)
             lxx, lux, luu = lxx + hxx, lux + hux, luu + huu
-        Qx = lx + A.T @ vx + nz["S"]
-        Qu = lu + B.T @ vx + nz["U"]
+        Qx = lx + dot(vx, A) + nz["S"]
+        Qu = lu + dot(vx, B) + nz["U"]
         Qxx, Quu, Qux = second_order_part(Vxx, A, B, nz, lxx, luu, lux)
         k, K, ok, pd = _gains(Quu, Qu, Qux, mu, _box(problem, u))
-        vx_new = Qx + K.T @ (Quu @ k) + K.T @ Qu + Qux.T @ k
+        vx_new = Qx + dot(dot(Quu, k), K) + dot(Qu, K) + dot(k, Qux)
         Vxx_new = value_hessian(Qxx, Quu, Qux, K)
         if V_free is not None:
             Qxx_f, Quu_f, Qux_f = second_order_part(V_free, A, B, nz, *linear)
             _, K_f, ok_f, _ = _gains(Quu_f, Qu, Qux_f, 0.0)
             V_free, ok = value_hessian(Qxx_f, Quu_f, Qux_f, K_f), ok & ok_f   # both must be PD
         out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, pd, Qu)
-        return (vx_new, Vxx_new, V_free), out
+        return (vx_new, Vxx_new, V_free), _pack(out)
 
     vx, Vxx = taylor.final
     hess = (taylor.mean_hessian, taylor.noise_hessian) if curved else (jnp.zeros(problem.horizon),) * 2
     start = (vx, Vxx, Vxx if free_noise_hessian else None)
-    (_, _, _), (k, K, Vn, descent, curvature, ok, pd, Qu) = jax.lax.scan(step, start,
-                                                                    (taylor.dyn, taylor.cost, hess, xs[:-1], us),
-                                                                    reverse=True)
+    p, r = us.shape[1], Vxx.shape[0]
+    shapes = ((p,), (p, n), (r, r), (), (), (), (), (p,))
+    (_, _, _), packed = jax.lax.scan(step, start, (taylor.dyn, taylor.cost, hess, xs[:-1], us), reverse=True)
+    k, K, Vn, descent, curvature, ok, pd, Qu = _unpack(packed, shapes)
+    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(ok > 0), Qu, jnp.all(pd > 0))
     return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(ok), Qu, jnp.all(pd))
 
 

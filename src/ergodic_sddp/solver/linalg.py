@@ -14,6 +14,17 @@ from jax.scipy.linalg import cho_solve
 SMALL = 6  # unrolled Cholesky up to this size; LAPACK beyond
 
 
+SMALL_STATE = 12  # state sizes up to which the passes write their products as broadcasts (small_dot)
+
+
+def small_dot(a, b):
+    """a @ b for 1-D or 2-D a and b as a broadcast and a sum: XLA fuses it into the elementwise
+    work around it, where a library product is a kernel of its own (for small sizes only)."""
+    if a.ndim == 1:
+        return jnp.sum(a[:, None] * b, axis=0) if b.ndim == 2 else jnp.sum(a * b)
+    return mm(a, b) if b.ndim == 2 else mv(a, b)
+
+
 def mm(a, b):
     """a @ b for 2-D arrays, as a fusible broadcast."""
     return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from .backward import step_mask
+from .linalg import SMALL_STATE, small_dot
 
 
 class Trials(NamedTuple):
@@ -44,11 +45,14 @@ def trial_rollout(problem, xs_nom, us_nom, k, K, noise_hessian, alpha, noise_fn)
 
     Padding steps (a re-plan padded to a fixed horizon) keep the state and cost nothing."""
 
+    small = lambda size: small_dot if size <= SMALL_STATE else jnp.matmul
+    dot, dot_noise = small(xs_nom.shape[1]), small(noise_hessian.shape[1])
+
     def step(x, inp):
         xb, ub, kk, KK, V, idx, on = inp
-        u = problem.clip_control(ub + alpha * kk + KK @ (x - xb))
+        u = problem.clip_control(ub + alpha * kk + dot(KK, x - xb))
         F = noise_fn(x, u)
-        c, T = problem.stage_cost(x, u, idx), 0.5 * jnp.sum(F * (V @ F))
+        c, T = problem.stage_cost(x, u, idx), 0.5 * jnp.sum(F * dot_noise(V, F))
         return jnp.where(on, problem.step_mean(x, u), x), (x, u, jnp.where(on, c, 0.0), jnp.where(on, T, 0.0))
 
     if step_mask(problem) is not None:  # padding steps branched past (k = 0 and K = 0 there)
