@@ -12,8 +12,9 @@ and each round of re-plans is one :func:`~ergodic_sddp.solve_many` call over the
 A re-plan over the remaining N - k steps is posed on the full horizon N with the last k steps
 marked as padding (``step_mask``: the state is held, no cost, no noise; see
 ``backward.step_mask``), so every re-plan has the same shapes and reuses one compiled solver
-instead of compiling once per remaining length. The price is that a re-plan always iterates
-over N steps.
+instead of compiling once per remaining length. The backward pass and the trial rollouts branch
+past the padding steps (a few kernels each instead of a full step), so a re-plan costs about its
+remaining steps; the derivatives are still taken at all N steps at once (one batched evaluation).
 """
 from __future__ import annotations
 
