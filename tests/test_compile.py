@@ -49,6 +49,7 @@ def test_multi_chunk_solve_compiles_each_program_once(monkeypatch):
     prob = paper_problem(sigma=0.3, horizon=37, dt=0.1, K=3)  # a shape no other test uses
     calls, real = [], loop.advance
     monkeypatch.setattr(loop, "advance", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
+    monkeypatch.setattr(chunks, "CHUNK_SECONDS", 0.0)  # one iteration per chunk: several chunks
     with compiled_programs() as names:
         sol = es.solve(prob, paper_guess(37), max_iterations=200)
     assert len(calls) >= 2 and sol.iterations > 1
@@ -158,6 +159,7 @@ def test_ctrl_c_while_a_chunk_runs_keeps_that_chunk(monkeypatch):
         return real(array, expected)
 
     monkeypatch.setattr(chunks, "wait", wait)
+    monkeypatch.setattr(chunks, "CHUNK_SECONDS", 0.0)  # chunks of one iteration
     with pytest.raises(es.SolveInterrupted) as info:
         es.solve(prob, paper_guess(37), max_iterations=200)
     monkeypatch.undo()
@@ -189,3 +191,19 @@ def test_the_start_placeholder_has_the_shapes_of_a_real_pass(structured, second_
                                             noise_in_expansion > 0, taylor=taylor))
     blank = blank_direction(xs, us, taylor)
     assert [(a.shape, a.dtype) for a in blank] == [(a.shape, a.dtype) for a in real]
+
+
+def test_the_first_chunk_is_sized_from_the_start_program():
+    """Without a callback the first chunk is as long as the start program's time allows (an iteration
+    at most START_SHARE times the start): a small solve is one chunk, not a one-iteration chunk and
+    the rest; a slow start, a callback or the history ring keep it short."""
+    pace = chunks._Pace(one_at_a_time=False, longest=1024)
+    pace.started(1e-3)
+    assert pace.size == int(chunks.CHUNK_SECONDS / (chunks.START_SHARE * 1e-3))
+    pace.started(1.0)
+    assert pace.size == 1
+    pace.started(1e-9)
+    assert pace.size == 1024   # never past the history ring
+    listened = chunks._Pace(one_at_a_time=True, longest=1024)
+    listened.started(1e-3)
+    assert listened.size == 1

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp.solver import driver as solver, loop
+from ergodic_sddp.solver import chunks, driver as solver, loop
 from helpers import open_loop_gradient, paper_guess, paper_problem
 from test_lq import N as LQ_N, make_problem as lq_problem, p as LQ_P, rel, riccati
 
@@ -118,6 +118,7 @@ def test_interrupt_keeps_the_iterate(monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(loop, "advance", advance)
+    monkeypatch.setattr(chunks, "CHUNK_SECONDS", 0.0)  # chunks of one iteration: the interrupt lands mid-solve
     with pytest.raises(es.SolveInterrupted) as info:
         es.solve(prob, paper_guess(60), max_iterations=500)
     partial = info.value.solution
@@ -185,6 +186,7 @@ def test_solve_many_interrupt_returns_every_problem(monkeypatch, strategy, patch
         return real(*args, **kwargs)
 
     monkeypatch.setattr(loop, patched, advance)
+    monkeypatch.setattr(chunks, "CHUNK_SECONDS", 0.0)  # chunks of one iteration: the interrupt lands mid-solve
     with pytest.raises(es.SolveInterrupted) as info:
         es.solve_many(probs, guesses, max_iterations=500, strategy=strategy)
     monkeypatch.undo()

@@ -280,7 +280,10 @@ def _second_order_terms(hessians, vx, VF, n):
     products of the first-order expansion (A^T V' A, F, Z, L) leave out. ``vx`` weights the rows
     of the mean step's Hessian, ``VF`` (r, m) the noise columns' Hessian."""
     fww, Fww = hessians
-    H = jnp.tensordot(vx, fww, axes=1) + jnp.tensordot(VF, Fww, axes=2)
+    if fww.shape[-1] <= SMALL_STATE + 4:   # a few states and inputs: fusible sums, not two library calls
+        H = jnp.sum(vx[:, None, None] * fww, axis=0) + jnp.sum(VF[:, :, None, None] * Fww, axis=(0, 1))
+    else:
+        H = jnp.tensordot(vx, fww, axes=1) + jnp.tensordot(VF, Fww, axes=2)
     return H[:n, :n], H[n:, :n], H[n:, n:]
 
 

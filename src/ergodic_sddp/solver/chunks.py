@@ -22,6 +22,7 @@ CHUNK_SECONDS = 0.5  # target wall time of one compiled chunk: how long Ctrl-C m
 SLOW_ITERATION = 5.0  # seconds per iteration from which a solve says how long one takes
 SPIN = 0.002  # seconds a wait yields before it sleeps
 SHORT_WAIT = 0.05  # expected seconds below which a wait blocks (a sleep would cost more than it saves)
+START_SHARE = 30  # an iteration over the start program's time, at most (for the first chunk's length)
 MAX_SHAPES = 16  # compiled solver shapes a process keeps (bound_compiled)
 
 _LOOPS = (loop.advance, loop.advance_many)  # one compilation per problem shape (and Program)
@@ -46,10 +47,12 @@ def drive(advance, state, deliver=None, one_at_a_time=None, longest=1 << 30):
     iterations are delivered; a second Ctrl-C during that wait is a plain KeyboardInterrupt.
     """
     pace = _Pace(one_at_a_time=deliver is not None if one_at_a_time is None else one_at_a_time, longest=longest)
+    began = time.perf_counter()
     try:
         wait(state.status, 0.0)
     except KeyboardInterrupt:
         raise Stopped(finish(state, 0.0)) from None
+    pace.started(time.perf_counter() - began)
     while (done := _iterations_of_running(state)) is not None:
         try:
             pending = advance(state, np.int64(done + pace.size))  # compiles on the first call
@@ -121,6 +124,15 @@ class _Pace:
 
     def __init__(self, one_at_a_time, longest):
         self.size, self.one_at_a_time, self.per_iteration, self.longest = 1, one_at_a_time, None, longest
+
+    def started(self, seconds):
+        """Size the first chunk from the start program's ``seconds`` (a rollout and the derivatives;
+        an iteration costs at most about START_SHARE times as much: a backward pass and up to its
+        line search's trial rollouts). Without it the first chunk is one iteration long, which for a
+        small problem is a dispatch and a wait that cost more than its iterations."""
+        if not self.one_at_a_time:
+            guess = START_SHARE * max(seconds, 1e-6)
+            self.size = int(min(max(CHUNK_SECONDS / guess, 1), self.longest))
 
     def measured(self, seconds, iterations):
         if iterations <= 0:

@@ -184,6 +184,17 @@ def _to_numpy(tree):
     return jax.tree_util.tree_map(np.asarray, tree)
 
 
+# Leaves of the loop state that no Solution reads (the derivatives along the nominal and the last
+# direction, most of the state's bytes): copying them to the host cost more than the rest of a
+# small solve's epilogue.
+_DEVICE_ONLY = ("taylor", "exact")
+
+
+def _host_state(state):
+    """The loop state on the host, without the leaves only the device needs."""
+    return _to_numpy(state._replace(**{name: None for name in _DEVICE_ONLY}))
+
+
 class _History:
     """The records of each problem of a solve, on the host. The loop's own history is a ring of
     its last ``Program.history_length`` entries (so that an iteration's cost does not grow with
@@ -262,16 +273,16 @@ def _run(problem, u, settings, program, method, start, report=None):
     except chunks.Stopped as stop:
         history.take(stop.state)  # entries a second Ctrl-C kept from being copied
         final = _to_numpy(loop.final_policy(problem, stop.state, settings, program=program))
-        raise SolveInterrupted(_solution(_to_numpy(stop.state), final, settings, method, start, history.kept[0],
+        raise SolveInterrupted(_solution(_host_state(stop.state), final, settings, method, start, history.kept[0],
                                          interrupted=True)) from None
     final = loop.final_policy(problem, state, settings, program=program)
     try:
         chunks.wait(final[1])
     except KeyboardInterrupt:  # the solve is done: keep all of it
         chunks.finish(final[1], 0.0)
-        raise SolveInterrupted(_solution(_to_numpy(state), _to_numpy(final), settings, method, start,
+        raise SolveInterrupted(_solution(_host_state(state), _to_numpy(final), settings, method, start,
                                          history.kept[0], interrupted=True)) from None
-    return _solution(_to_numpy(state), _to_numpy(final), settings, method, start, history.kept[0])
+    return _solution(_host_state(state), _to_numpy(final), settings, method, start, history.kept[0])
 
 
 def _printer(callback, verbose):
@@ -369,7 +380,7 @@ def _solve_batched(batch, us, settings, program, method, start):
     def solutions(state, interrupted):
         """One Solution per problem; ``interrupted`` (per problem) marks those stopped by Ctrl-C."""
         history.take(state)
-        host, final = _to_numpy(state), _to_numpy(loop.final_many(batch, state, settings, program))
+        host, final = _host_state(state), _to_numpy(loop.final_many(batch, state, settings, program))
         pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
         return [_solution(pick(host, i), pick(final, i), settings, method, start, history.kept[i],
                           interrupted=bool(interrupted[i])) for i in range(us.shape[0])]
