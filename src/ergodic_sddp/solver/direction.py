@@ -113,7 +113,7 @@ def exact_direction(problem, xs, us, noise_in_expansion, structured: bool, secon
         nxt = jnp.where(mu < 0, 0.0, jnp.where(mu == 0.0, mu_min, mu * FACTOR))
         return nxt, nxt, gains(nxt)
 
-    blank = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(gains, 0.0))
+    blank = blank_direction(xs, us, taylor)  # from the shapes: eval_shape would trace a whole pass
     cond = lambda c: ~(c[2].ok & c[2].exact_pd) & (c[1] <= mu_max)
     start = (0.0, jnp.array(-1.0), blank)
     if known is not None:
