@@ -280,7 +280,7 @@ def _second_order_terms(hessians, vx, VF, n):
     products of the first-order expansion (A^T V' A, F, Z, L) leave out. ``vx`` weights the rows
     of the mean step's Hessian, ``VF`` (r, m) the noise columns' Hessian."""
     fww, Fww = hessians
-    if fww.shape[-1] <= SMALL_STATE + 4:   # a few states and inputs: fusible sums, not two library calls
+    if n <= SMALL_STATE:   # a few states: fusible sums, not two library calls
         H = jnp.sum(vx[:, None, None] * fww, axis=0) + jnp.sum(VF[:, :, None, None] * Fww, axis=(0, 1))
     else:
         H = jnp.tensordot(vx, fww, axes=1) + jnp.tensordot(VF, Fww, axes=2)
@@ -361,7 +361,6 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
     (_, _, _), packed = jax.lax.scan(step, start, (taylor.dyn, taylor.cost, hess, xs[:-1], us), reverse=True)
     k, K, Vn, descent, curvature, ok, pd, Qu = _unpack(packed, shapes)
     return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(ok > 0), Qu, jnp.all(pd > 0))
-    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(ok), Qu, jnp.all(pd))
 
 
 def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=False) -> Taylor:

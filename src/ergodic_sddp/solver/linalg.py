@@ -21,7 +21,7 @@ def small_dot(a, b):
     """a @ b for 1-D or 2-D a and b as a broadcast and a sum: XLA fuses it into the elementwise
     work around it, where a library product is a kernel of its own (for small sizes only)."""
     if a.ndim == 1:
-        return jnp.sum(a[:, None] * b, axis=0) if b.ndim == 2 else jnp.sum(a * b)
+        return vm(a, b) if b.ndim == 2 else jnp.sum(a * b)
     return mm(a, b) if b.ndim == 2 else mv(a, b)
 
 

@@ -208,22 +208,22 @@ def _iterate(problem, state, settings, program):
     # lands on its Riccati solution); otherwise the nominal is returned as it is.
     converged = jnp.array(int(Status.CONVERGED))
     stopped = _select(step.moved, new._replace(status=converged),
-                      state._replace(status=converged, gradient=d.gradient_norm, exact_valid=exact_valid), new)
-    return _select(done, stopped, new, new)
+                      state._replace(status=converged, gradient=d.gradient_norm, exact_valid=exact_valid))
+    return _select(done, stopped, new)
 
 
 # The leaves that every candidate state of one iteration shares (the nominal after the trial step,
-# its derivatives, the last direction): they are taken from the new state, not selected.
+# its derivatives, the last direction): equal in the two states wherever the second one is picked.
 _SHARED = ("xs", "us", "cost", "taylor", "exact")
 
 
-def _select(pick, a: SolverState, b: SolverState, new: SolverState) -> SolverState:
-    """a where ``pick``, else b, for the leaves that differ between them; the shared leaves come from
-    ``new``. Selecting those too would read and write all of their ~20 MB (the paper problem) for
-    equal values, twice per iteration: a quarter of a rejected iteration's time."""
+def _select(pick, a: SolverState, b: SolverState) -> SolverState:
+    """a where ``pick``, else b, for the leaves that differ; the shared leaves are a's (b's are equal
+    wherever b is picked). Selecting those too would read and write all of their ~20 MB (the paper
+    problem) for equal values, twice per iteration: a quarter of a rejected iteration's time."""
     strip = lambda s: s._replace(**{name: None for name in _SHARED})
     small = jax.tree_util.tree_map(lambda x, y: jnp.where(pick, x, y), strip(a), strip(b))
-    return small._replace(**{name: getattr(new, name) for name in _SHARED})
+    return small._replace(**{name: getattr(a, name) for name in _SHARED})
 
 
 def start_impl(problem, us, settings, program):
