@@ -52,12 +52,14 @@ def no_figures(monkeypatch):
 _COMPILE_EVENTS = ("/jax/core/compile/backend_compile_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
                    "/jax/core/compile/jaxpr_trace_duration")
 _compiling = {"seconds": 0.0, "programs": 0}
+_by_phase = dict.fromkeys(_COMPILE_EVENTS, 0.0)  # XLA's compiler, lowering to MLIR, tracing
 
 
 def _on_duration(event, duration, **_):
     if event in _COMPILE_EVENTS:
         _compiling["seconds"] += duration
         _compiling["programs"] += event == _COMPILE_EVENTS[0]
+        _by_phase[event] += duration
 
 
 jax.monitoring.register_event_duration_secs_listener(_on_duration)
@@ -87,5 +89,8 @@ def pytest_terminal_summary(terminalreporter):
     total = sum(c[0] for c, _ in rows)
     terminalreporter.write_sep("=", f"JAX compilation: {total:.0f} s in {sum(c[1] for c, _ in rows)} programs "
                                     "(tests that compiled longest; fixtures count in their first test)")
+    if sum(_by_phase.values()):  # in the controlling process of -n 2 the workers' events are not seen
+        xla, lowering, tracing = _by_phase.values()
+        terminalreporter.write_line(f"XLA {xla:.0f} s, lowering {lowering:.0f} s, tracing {tracing:.0f} s")
     for (seconds, programs), nodeid in rows[:15]:
         terminalreporter.write_line(f"{seconds:8.2f}s {programs:4d} programs  {nodeid}")

@@ -207,3 +207,23 @@ def test_solve_many_refuses_different_shapes():
     b = small_problem(es.unicycle(0.3), horizon=50)
     with pytest.raises(ValueError, match="problems\\[1\\]"):
         es.solve_many([a, b], [paper_guess(60), paper_guess(50)])
+
+
+def test_a_failing_exact_pass_is_retried_after_one_then_two_iterations():
+    """Far from the solution the exact pass fails on iterate after iterate; after a failure the
+    solver goes straight to Gauss–Newton for 1, then 2, ... iterations instead of paying for a pass
+    that fails again. Independently of the solver's bookkeeping: at each iterate where it skipped,
+    the exact pass does fail (so the step taken is the one the solver takes when it tries), and the
+    first exact success is taken as a Newton step."""
+    from ergodic_sddp.apps.bench import bench_guess, bench_problem
+    from ergodic_sddp.solver.direction import direction
+    from ergodic_sddp.solver.results import NOTES
+    prob, guess = bench_problem(sigma=0.5, K=4, horizon=200), bench_guess(200)
+    sol = es.solve(prob, guess, max_iterations=6)
+    failed, later = NOTES[5], NOTES[6]
+    assert [r.note for r in sol.history] == [failed, later, failed, later, later, ""]
+    for skipped in (2, 4, 5):
+        start = es.solve(prob, guess, max_iterations=skipped - 1)
+        mu = sol.history[skipped - 1].regularization
+        d = direction(prob, jnp.asarray(start.x), jnp.asarray(start.u), mu, 1.0, True, True, False)
+        assert not bool(d.exact_pd), f"the exact pass succeeds at iterate {skipped}: skipping it changed the step"

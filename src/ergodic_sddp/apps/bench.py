@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from ..core.programs import jit
 
 
 def add_parser(sub, count):
@@ -113,8 +114,8 @@ def bench_backward(repeats, log):
     # The first-order expansion: the dense pass's exact second-order data would hold the (n, n + p,
     # n + p) Hessian of every state row at every step, 10 GB at n = 85, N = 1000 (the structured pass
     # keeps only the sensor rows'), so the dense one is compared where it can run.
-    fast = jax.jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, False))
-    slow = jax.jit(lambda p, x, v: dense_backward(p, x, v, 0.0, 1.0, False))
+    fast = jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, False))
+    slow = jit(lambda p, x, v: dense_backward(p, x, v, 0.0, 1.0, False))
     tf = _time(lambda: fast(prob, xs, us), repeats)
     ts = _time(lambda: slow(prob, xs, us), max(2, repeats // 2))
     a, b = fast(prob, xs, us), slow(prob, xs, us)
@@ -162,11 +163,11 @@ def _monte_carlo_pieces(prob, x_nominal, repeats, rollouts=1000):
     from ..simulation.montecarlo import normal_draws, rollout_keys
     keys = rollout_keys(0, 0, rollouts)
     m = prob.diffusion(jnp.asarray(x_nominal[0]), jnp.zeros(prob.control_dim)).shape[1]
-    draws = jax.jit(lambda k: normal_draws(prob, k, 1, m))
+    draws = jit(lambda k: normal_draws(prob, k, 1, m))
     path = jnp.broadcast_to(jnp.asarray(x_nominal[:-1, None, :prob.sensor_dim]),
                             (prob.horizon, rollouts, prob.sensor_dim))
 
-    @jax.jit
+    @jit
     def rates(p, xs):
         step = lambda z, x: (z + jax.vmap(p.accumulator_rate)(x), None)
         return jax.lax.scan(step, jnp.zeros((rollouts, p.basis.size)), xs)[0]
@@ -186,10 +187,10 @@ def bench_linesearch(repeats, log, history=None):
     u = bench_guess(prob.horizon)
     xs, _ = rollout(prob, u)
     xs, us = jnp.asarray(xs), jnp.asarray(u)
-    bw = jax.jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, True))(prob, xs, us)
+    bw = jit(lambda p, x, v: structured_backward(p, x, v, 0.0, 1.0, True))(prob, xs, us)
     noise_fn = noise_rows(prob, True, 1.0)
-    one = jax.jit(lambda p, a: trial_rollout(p, xs, us, bw.k, bw.K, bw.noise_hessian, a, noise_fn).merit)
-    many = jax.jit(lambda p, a: trial_rollouts(p, xs, us, bw.k, bw.K, bw.noise_hessian, a, noise_fn).merit)
+    one = jit(lambda p, a: trial_rollout(p, xs, us, bw.k, bw.K, bw.noise_hessian, a, noise_fn).merit)
+    many = jit(lambda p, a: trial_rollouts(p, xs, us, bw.k, bw.K, bw.noise_hessian, a, noise_fn).merit)
     res = {"one_ms": _time(lambda: one(prob, 1.0), repeats)["median"] * 1e3}
     for count in (4, 8):
         res[f"batch{count}_ms"] = _time(lambda: many(prob, 0.5 ** jnp.arange(float(count))), repeats)["median"] * 1e3

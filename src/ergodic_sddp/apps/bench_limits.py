@@ -29,6 +29,7 @@ import json, time
 t0 = time.perf_counter()
 import ergodic_sddp as es
 from ergodic_sddp.apps.bench import bench_guess, bench_problem
+from ..core.programs import jit
 es.enable_compile_cache()
 prob = bench_problem()
 t1 = time.perf_counter()
@@ -80,7 +81,7 @@ def _body_kernels(hlo_text: str) -> list[int]:
 
 def _compiled(fn, *args):
     import jax
-    return jax.jit(fn).lower(*args).compile()
+    return jit(fn).lower(*args).compile()
 
 
 def _flops(compiled) -> float:

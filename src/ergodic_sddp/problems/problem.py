@@ -25,6 +25,7 @@ from ..core.pytree import pytree_dataclass, unchecked
 from .basis import FourierBasis
 from .dynamics import StochasticSystem
 from ..core.resources import check_solver_memory
+from ..core.programs import jit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,7 +114,7 @@ def _check_explored(explored, dim, n):
     return tuple(groups) if multi else groups[0]
 
 
-@partial(jax.jit, static_argnums=(0, 1))
+@partial(jit, static_argnums=(0, 1))
 def _inputs_moved(drift, diffusion, xs, us):
     """(points, p): which inputs change f or F at each (x, u); compiled once per pair of functions."""
     def moves(x, u):

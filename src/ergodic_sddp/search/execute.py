@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from . import belief as bel
+from ..core.programs import jit
 
 
 class World(NamedTuple):
@@ -52,7 +53,7 @@ class Segment(NamedTuple):
     mean: jnp.ndarray       # (steps, T, dim)
 
 
-@partial(jax.jit, static_argnames=("controller", "steps"))
+@partial(jit, static_argnames=("controller", "steps"))
 def run_segment(problem, sensor, grid, world, controller, params, cstate, x0, logb, key, k0, steps):
     """``steps`` control steps from robot state ``x0`` and beliefs ``logb``, starting at step ``k0``.
 

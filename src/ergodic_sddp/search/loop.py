@@ -29,10 +29,11 @@ from ..core.checks import as_float_array, choice, positive_float, positive_int
 from ..solver.driver import solve
 from . import baselines, belief as bel, eid as eidmod
 from .execute import World, plan_feedback, run_segment
+from ..core.programs import jit
 
 METHODS = ("sddp", "ddp", "fixed", "lawnmower", "greedy")
 PLANNED = ("sddp", "ddp", "fixed")
-_eid_jit = jax.jit(eidmod.eid, static_argnames=("kind",))
+_eid_jit = jit(eidmod.eid, static_argnames=("kind",))
 
 
 @dataclasses.dataclass(frozen=True)

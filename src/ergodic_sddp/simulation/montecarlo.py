@@ -35,6 +35,7 @@ from ..core.renames import renamed_attribute, renamed_keywords
 from ..core.resources import check_rollouts, check_seed
 from ..problems.dynamics import NOISE_READINGS
 from .feedback import acting_states, solution_arrays
+from ..core.programs import jit
 
 
 
@@ -188,7 +189,7 @@ def normal_draws(problem, keys, substeps: int, m: int):
     return jnp.moveaxis(xi, 0, 1)
 
 
-@partial(jax.jit, static_argnames=("reading", "substeps", "n_store", "store", "keep"))
+@partial(jit, static_argnames=("reading", "substeps", "n_store", "store", "keep"))
 def _batch(problem, xs_nom, us_nom, K, keys, reading, substeps, bound, n_store, store, keep):
     """All rollouts of ``keys`` at once: one scan over time whose body is the control step
     vmapped over the rollouts. The noise is laid out time-major (steps, rollouts, ...), so that

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..core.checks import as_float_array, require_float64
 from .feedback import acting_states, solution_arrays
+from ..core.programs import jit
 
 
 class Policy:
@@ -48,8 +49,8 @@ class Policy:
         self._K, self._x, self._u = K * mask, x, u
         self.sensor_dim = int(getattr(problem, "sensor_dim", n))
         rate = getattr(problem, "accumulator_rate", None)
-        self._advance = None if rate is None else jax.jit(lambda z, x: z + rate(x) * problem.dt)
-        self._control = jax.jit(lambda u, K, s, s_nom: problem.clip_control(u + K @ (s - s_nom)))
+        self._advance = None if rate is None else jit(lambda z, x: z + rate(x) * problem.dt)
+        self._control = jit(lambda u, K, s, s_nom: problem.clip_control(u + K @ (s - s_nom)))
         self.reset()
 
     def reset(self) -> None:

@@ -29,16 +29,17 @@ from ..core.checks import positive_int
 from .feedback import acting_states
 from .montecarlo import SimulationResult, finish, segment
 from ..solver.driver import solve_many
+from ..core.programs import jit
 
 
-@partial(jax.jit, static_argnames=("reading",))
+@partial(jit, static_argnames=("reading",))
 def _run_segments(problem, xs_nom, us_nom, K, s0, xi, k0, reading):
     """One segment for every rollout at once (all arrays have a leading rollout axis)."""
     run = lambda x, u, g, s, e: segment(problem, x, u, g, s, e, k0, reading, 1, 1e6, problem.sensor_dim)
     return jax.vmap(run)(xs_nom, us_nom, K, s0, xi)
 
 
-@jax.jit
+@jit
 def _finish_all(problem, states, dead, terms):
     return jax.vmap(lambda s, d, t: finish(problem, s, d, t))(states, dead, terms)
 

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from .backward import (Taylor, dense_backward, dense_derivatives, noise_rows, step_mask, structured_backward,
                        structured_derivatives)
 from .regularization import FACTOR
+from ..core.programs import jit
 
 __all__ = ["Direction", "Taylor", "blank_direction", "derivatives", "direction", "exact_direction", "noise_rows", "step_mask"]
 
@@ -58,14 +59,14 @@ def _projected(problem, us, Qu):
 # every program that calls them (the start, the iteration, the final policy) reuses that trace:
 # tracing them again in each program was about half of a second process's first solve, which the
 # persistent compilation cache does not skip (BENCHMARKS.md). XLA inlines the calls.
-@partial(jax.jit, static_argnames=("structured", "second_order"))
+@partial(jit, static_argnames=("structured", "second_order"))
 def derivatives(problem, xs, us, noise_in_expansion, structured: bool, second_order: bool) -> Taylor:
     """The derivatives along the nominal that :func:`direction` reads (independent of mu)."""
     run = structured_derivatives if structured else dense_derivatives
     return run(problem, xs, us, noise_in_expansion, second_order)
 
 
-@partial(jax.jit, static_argnames=("structured", "second_order", "free_noise_hessian"))
+@partial(jit, static_argnames=("structured", "second_order", "free_noise_hessian"))
 def direction(problem, xs, us, mu, noise_in_expansion, structured: bool, second_order: bool,
               free_noise_hessian: bool = False, taylor: Taylor | None = None) -> Direction:
     """Backward pass along the nominal (xs, us) with Levenberg–Marquardt regularization mu.

@@ -40,6 +40,7 @@ from . import linesearch, regularization, stopping
 from .direction import Direction, Taylor, blank_direction, derivatives, direction, exact_direction, noise_rows
 from .linesearch import steps_on
 from .results import NOTES, IterationRecord, Status
+from ..core.programs import jit
 
 
 class History(NamedTuple):
@@ -61,6 +62,8 @@ class SolverState(NamedTuple):
     mu: jnp.ndarray           # regularization for the next backward pass
     delta: jnp.ndarray        # the adaptive factor of the mu updates (regularization.py)
     gauss_newton: jnp.ndarray  # Gauss–Newton steps still allowed where Q_uu is indefinite (_step_direction)
+    exact_wait: jnp.ndarray   # iterations that go straight to Gauss–Newton before the exact pass is retried
+    exact_backoff: jnp.ndarray  # the wait after the next failed exact pass (doubles, up to MAX_EXACT_WAIT)
     iteration: jnp.ndarray    # iterations done (= history entries written)
     status: jnp.ndarray       # a Status code; RUNNING while the loop goes on
     last_change: jnp.ndarray  # relative merit change of the last accepted step (inf before any)
@@ -89,24 +92,45 @@ def open_loop_impl(problem, us):
     return jnp.concatenate([xs, xN[None]]), jnp.sum(c) + problem.final_cost(xN)
 
 
-open_loop = jax.jit(open_loop_impl)
+open_loop = jit(open_loop_impl)
+
+
+# Far from a solution the exact expansion's pass fails on iterate after iterate (its value Hessian
+# runs away backward along the horizon: on the benchmark problem at each of the first 12 iterates),
+# and each failure cost a whole pass before the Gauss–Newton pass that is then taken. After a
+# failure the next 1, 2, 4, ... (at most MAX_EXACT_WAIT) iterations go straight to Gauss–Newton;
+# they take the step the solver would have taken wherever the exact pass would have failed again,
+# and once it succeeds it runs every iteration until it fails again.
+MAX_EXACT_WAIT = 8
 
 
 def _step_direction(problem, state, settings, program):
     """The direction of the named expansion; where its Q_uu + mu I is not positive definite, the
     step of the first-order expansion (Gauss–Newton) at the same mu, for as long as those steps
-    keep the model's promise (``state.gauss_newton``). Returns it and whether it is the named
-    expansion's: only a pass of the named expansion may stop the solve."""
+    keep the model's promise (``state.gauss_newton``); while ``state.exact_wait`` > 0 that step
+    without trying the named one. Returns it, whether it is the named expansion's (only a pass
+    of the named expansion may stop the solve), whether the named pass ran, and the next
+    (exact_wait, exact_backoff)."""
     def run(second, taylor):
         return direction(problem, state.xs, state.us, state.mu, settings.noise_in_expansion, program.structured, second,
                          program.free_noise_hessian, taylor=taylor)
 
-    d = run(program.second_order, state.taylor)
     if not program.second_order:
-        return d, jnp.array(True)
+        return run(False, state.taylor), jnp.array(True), jnp.array(True), (state.exact_wait, state.exact_backoff)
     first = state.taylor._replace(mean_hessian=None, noise_hessian=None, accumulator_hessian=None)
-    use = d.exact_pd | ~state.gauss_newton
-    return jax.lax.cond(use, lambda: d, lambda: run(False, first)), use
+
+    def named_first():
+        d = run(True, state.taylor)
+        use = d.exact_pd | ~state.gauss_newton
+        failed = (state.exact_backoff, jnp.minimum(2 * state.exact_backoff, MAX_EXACT_WAIT))
+        wait = jax.tree_util.tree_map(lambda a, b: jnp.where(d.exact_pd, a, b), (jnp.zeros_like(state.exact_wait),
+                                                                                jnp.ones_like(state.exact_backoff)), failed)
+        return jax.lax.cond(use, lambda: d, lambda: run(False, first)), use, jnp.array(True), wait
+
+    def gauss_newton_only():
+        return run(False, first), jnp.array(False), jnp.array(False), (state.exact_wait - 1, state.exact_backoff)
+
+    return jax.lax.cond(state.gauss_newton & (state.exact_wait > 0), gauss_newton_only, named_first)
 
 
 # A direction whose model promises more than this many times the merit (plus one) cannot pass the
@@ -170,7 +194,7 @@ def _status(state, d, merit0, step, mu_next, settings):
 
 def _iterate(problem, state, settings, program):
     """One iteration: direction, stopping test, trial step, regularization update, history."""
-    d, named = _step_direction(problem, state, settings, program)
+    d, named, tried, (exact_wait, exact_backoff) = _step_direction(problem, state, settings, program)
     noise_fn = noise_rows(problem, program.structured, settings.noise_in_expansion)
     cost0, T0 = nominal_terms(problem, state.xs, state.us, d.noise_hessian, noise_fn)
     merit0 = jnp.where(d.ok, cost0 + T0, cost0)  # a failed backward pass has no V_xx, hence no noise terms
@@ -178,7 +202,8 @@ def _iterate(problem, state, settings, program):
     step = _trial_step(problem, state, d, merit0, noise_fn, settings, program, _usable(d, merit0))
     mu_next, delta = regularization.next_mu(state.mu, state.delta, step.moved | step.null, step.alpha,
                                             settings.mu_min, step.ratio)
-    note = jnp.where(~d.ok, 1, jnp.where(step.null, 3, jnp.where(step.moved, jnp.where(d.exact_pd, 0, 4), 2)))
+    how = jnp.where(named, jnp.where(d.exact_pd, 0, 4), jnp.where(tried, 5, 6))  # the kind of step (NOTES)
+    note = jnp.where(~d.ok, 1, jnp.where(step.null, 3, jnp.where(step.moved, how, 2)))
     change = jnp.where(step.moved, (merit0 - step.merit) / jnp.maximum(jnp.abs(merit0), 1e-300),
                        jnp.where(step.null, 0.0, state.last_change))
     i = state.iteration
@@ -199,6 +224,7 @@ def _iterate(problem, state, settings, program):
     # failed): the gradient reported in the status stays the last one measured by a usable pass
     measured = d.ok & (step.moved | step.null)
     new = SolverState(xs=step.xs, us=step.us, cost=step.cost, mu=mu_next, delta=delta, gauss_newton=gauss_newton,
+                      exact_wait=exact_wait, exact_backoff=exact_backoff,
                       iteration=i + 1, status=_status(state, d, merit0, step, mu_next, settings),
                       last_change=change, gradient=jnp.where(measured, d.gradient_norm, state.gradient),
                       history=history, taylor=taylor, exact=d,
@@ -236,7 +262,8 @@ def start_impl(problem, us, settings, program):
                        jnp.where(settings.max_iterations <= 0, int(Status.MAX_ITERATIONS), int(Status.RUNNING)))
     taylor = derivatives(problem, xs, us, settings.noise_in_expansion, program.structured, program.second_order)
     blank = blank_direction(xs, us, taylor)
-    state = SolverState(xs=xs, us=us, cost=cost, mu=settings.mu_init, delta=1.0, gauss_newton=True, iteration=0,
+    state = SolverState(xs=xs, us=us, cost=cost, mu=settings.mu_init, delta=1.0, gauss_newton=True, exact_wait=0,
+                        exact_backoff=min(1, MAX_EXACT_WAIT), iteration=0,
                         status=status, last_change=jnp.inf, gradient=jnp.nan, history=history, taylor=taylor,
                         exact=blank, exact_valid=False)
     return _strong(state)
@@ -266,22 +293,22 @@ def final_policy_impl(problem, state, settings, program):
     return d.K, cost, cost + T, d.ok & d.exact_pd, mu
 
 
-start = jax.jit(start_impl, static_argnames=("program",))
-advance = jax.jit(advance_impl, static_argnames=("program",))
-final_policy = jax.jit(final_policy_impl, static_argnames=("program",))
+start = jit(start_impl, static_argnames=("program",))
+advance = jit(advance_impl, static_argnames=("program",))
+final_policy = jit(final_policy_impl, static_argnames=("program",))
 
 
-@partial(jax.jit, static_argnames=("program",))
+@partial(jit, static_argnames=("program",))
 def start_many(problems, us, settings, program):
     return jax.vmap(lambda p, u: start_impl(p, u, settings, program))(problems, us)
 
 
-@partial(jax.jit, static_argnames=("program",))
+@partial(jit, static_argnames=("program",))
 def advance_many(problems, states, settings, stop_at, program):
     return jax.vmap(lambda p, s: advance_impl(p, s, settings, stop_at, program))(problems, states)
 
 
-@partial(jax.jit, static_argnames=("program",))
+@partial(jit, static_argnames=("program",))
 def final_many(problems, states, settings, program):
     return jax.vmap(lambda p, s: final_policy_impl(p, s, settings, program))(problems, states)
 

@@ -54,7 +54,8 @@ _MESSAGES = {
 
 # IterationRecord.note: why an iteration was rejected, or (the last) how an accepted step was made
 NOTES = ("", "Q_uu not positive definite", "no step size decreased the merit", "nothing to gain",
-         "Q_uu indefinite: a |Q_uu| step")
+         "Q_uu indefinite: a |Q_uu| step", "Gauss–Newton step: the exact pass failed here",
+         "Gauss–Newton step: the exact pass failed recently and is retried later")
 
 
 @dataclasses.dataclass(frozen=True)

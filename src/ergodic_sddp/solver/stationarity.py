@@ -22,6 +22,7 @@ from . import loop
 from .direction import exact_direction, noise_rows
 from .driver import check_controls, limited, structured_choice
 from .options import EXPANSIONS, METHODS
+from ..core.programs import jit
 
 __all__ = ["Stationarity", "stationarity"]
 
@@ -58,7 +59,7 @@ def stationarity(problem, solution, method: str = "sddp", expansion: str = "seco
                         regularization=float(mu))
 
 
-@partial(jax.jit, static_argnames=("structured", "second", "free"))
+@partial(jit, static_argnames=("structured", "second", "free"))
 def _certify(problem, us, gain, mu_max, *, structured, second, free):
     xs, _ = loop.open_loop_impl(problem, us)
     d, mu = exact_direction(problem, xs, us, gain, structured, second, free, 1e-6, mu_max)

@@ -1,0 +1,86 @@
+"""How the library's programs are compiled: ``jax.jit`` with the XLA options of :data:`OPTIONS`.
+
+XLA's CPU backend has two code generators for fused operations. The newer one (MLIR "fusion
+emitters", the default since 2025) took twice as long to compile the solver's programs as the
+older one, for the same run time and the same numbers (BENCHMARKS.md, "Compiling with the older
+CPU emitters"): 6.7 s against 3.4 s of XLA's compiler for the paper problem's first solve,
+iterations of 65-79 ms either way, costs equal to the last bit or one ulp. Compilation is most of
+a first solve, of a cold ``reproduce`` and of the test suite, so the library's own programs ask
+for the older generator. It is a per-program option, not a process-wide flag: a user's own
+programs in the same process compile as they would without us. GPU backends ignore it.
+
+An option this jaxlib does not know would make every compilation fail, so :func:`options` asks
+once, by compiling a one-line program with them, and uses none if that fails (older or newer
+jaxlib). ``ERGODIC_SDDP_XLA_OPTIONS=default`` switches them off (XLA's defaults).
+"""
+from __future__ import annotations
+
+import os
+
+import jax
+
+ENV = "ERGODIC_SDDP_XLA_OPTIONS"
+OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+_decided: dict = {}
+
+
+def options() -> dict:
+    """The options our programs compile with: :data:`OPTIONS` if this jaxlib accepts them, else {}."""
+    if "options" not in _decided:
+        _decided["options"] = _accepted(OPTIONS) if os.environ.get(ENV, "").strip().lower() != "default" else {}
+    return _decided["options"]
+
+
+def _accepted(opts: dict) -> dict:
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=opts)(0)
+    except Exception:  # noqa: BLE001  (an unknown option, or a jax.jit without compiler_options)
+        return {}
+    return dict(opts)
+
+
+class Program:
+    """``jax.jit(fun, **kwargs)`` with :func:`options`, built at the first call: deciding the options
+    compiles a program, which importing the library must not do. JAX takes compiler options only
+    on the outermost jit, so a call inside another traced function (a tracer among the arguments,
+    or JAX's refusal where all arguments are constants) goes to the plain jit, which XLA inlines
+    into the caller's program. Attributes (``lower``,
+    ``clear_cache``, ``_cache_size``, ...) are the top-level jitted function's."""
+
+    def __init__(self, fun, **jit_kwargs):
+        self.__wrapped__ = fun
+        self.__name__ = getattr(fun, "__name__", "program")
+        self.__doc__ = getattr(fun, "__doc__", None)
+        self._kwargs = jit_kwargs
+        self._top = self._nested = None
+
+    def _get(self):
+        if self._top is None:
+            extra = {"compiler_options": options()} if options() else {}
+            self._top = jax.jit(self.__wrapped__, **self._kwargs, **extra)
+            self._nested = jax.jit(self.__wrapped__, **self._kwargs) if extra else self._top
+        return self._top
+
+    def __call__(self, *args, **kwargs):
+        top = self._get()
+        traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((args, kwargs)))
+        if traced or top is self._nested:
+            return self._nested(*args, **kwargs)
+        try:
+            return top(*args, **kwargs)
+        except ValueError as exc:  # traced with constant arguments only (jax.eval_shape of a closure)
+            if "top-level" not in str(exc):
+                raise
+            return self._nested(*args, **kwargs)
+
+    def __getattr__(self, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self._get(), name)
+
+
+def jit(fun=None, **jit_kwargs):
+    """``jax.jit`` for the library's programs (same arguments; usable as ``@partial(jit, ...)``)."""
+    if fun is None:
+        return lambda f: Program(f, **jit_kwargs)
+    return Program(fun, **jit_kwargs)

@@ -1,0 +1,45 @@
+"""core/programs.py: the library's jit with its XLA options, nested calls, and jaxlibs without the option."""
+import jax
+import jax.numpy as jnp
+import pytest
+
+from ergodic_sddp.core import programs
+
+
+@pytest.fixture()
+def undecided(monkeypatch):
+    """Forget the process's decision, so that a test decides again (and restores it afterwards)."""
+    monkeypatch.setattr(programs, "_decided", {})
+
+
+def test_this_jaxlib_takes_the_options():
+    if programs.options() != programs.OPTIONS:
+        pytest.skip(f"jax {jax.__version__} refuses {programs.OPTIONS}: the library compiles with XLA's defaults")
+    # and a program compiled with them computes what the plain jit computes
+    f = programs.jit(lambda x: jnp.cos(x) * jnp.exp(-x) + x**3)
+    x = jnp.linspace(-2.0, 2.0, 7)
+    assert jnp.allclose(f(x), jax.jit(lambda x: jnp.cos(x) * jnp.exp(-x) + x**3)(x), rtol=1e-15, atol=0)
+
+
+def test_an_option_the_jaxlib_does_not_know_is_dropped(undecided, monkeypatch):
+    monkeypatch.setattr(programs, "OPTIONS", {"xla_cpu_no_such_option_anywhere": False})
+    assert programs.options() == {}
+    assert float(programs.jit(lambda x: 2 * x)(3.0)) == 6.0
+
+
+def test_the_environment_switches_them_off(undecided, monkeypatch):
+    monkeypatch.setenv(programs.ENV, "default")
+    assert programs.options() == {}
+
+
+def test_a_program_called_inside_another_traced_function():
+    """JAX refuses compiler options on an inner jit: the call inside a trace (with tracers, and with
+    constants only, as jax.eval_shape of a closure does) must take the plain jit."""
+    inner = programs.jit(lambda x, n: x * n, static_argnames=("n",))
+    outer = programs.jit(lambda x: inner(x, n=3) + 1)
+    assert float(outer(2.0)) == 7.0
+    assert float(jax.grad(lambda x: inner(x, n=3))(2.0)) == 3.0
+    const = jnp.ones(4)
+    shape = jax.eval_shape(lambda: inner(const, n=2))
+    assert shape.shape == (4,) and shape.dtype == const.dtype
+    assert inner._cache_size() >= 1  # the jitted function's attributes are reachable
