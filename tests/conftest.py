@@ -1,6 +1,30 @@
 import os
+import subprocess
+import sys
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+# The suite compiles ~1600 programs and runs most of them on tiny problems for milliseconds, so the
+# whole suite (every worker and every CLI subprocess it starts, which inherit the variable) compiles
+# without LLVM's optimizations and with XLA's older CPU emitters: XLA's compiler takes about half
+# the time of the library's own options, the programs run slower, the operations are the same (no
+# fast-math at any level; results differ in the last bits, e.g. 4e-16 relative in a solve's cost,
+# where optimized code fuses a multiply and an add). An XLA flag this jaxlib does not know would abort every process, so the
+# first process (the xdist controller, or the only one) tries them in a child before setting them.
+# A user's own XLA_FLAGS are left as they are.
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+
+
+def _compile_fast():
+    if "XLA_FLAGS" in os.environ or os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.jit(lambda x: x + 1)(0)"],
+                           env={**os.environ, "XLA_FLAGS": TEST_XLA_FLAGS}, capture_output=True, timeout=300)
+    if probe.returncode == 0:
+        os.environ["XLA_FLAGS"] = TEST_XLA_FLAGS
+
+
+_compile_fast()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -134,7 +134,9 @@ def test_receding_replans_share_one_compilation():
 def test_a_padded_replan_is_the_short_problem(method):
     """A re-plan over the first 70 of 120 steps (the rest padding) gives the backward pass and the
     trial rollout of the 70-step problem from the same state: the padding steps change nothing
-    (k = 0, K = 0 there), whichever way the compiled pass handles them."""
+    (k = 0, K = 0 there), whichever way the compiled pass handles them. The pass is the Gauss–Newton
+    one: from this iterate the exact expansion's value Hessian runs away (descent ~1e40, trial merits
+    ~1e76), numbers whose last digits follow the compiler's rounding, not the padding."""
     import dataclasses
     from ergodic_sddp.solver import direction, linesearch
     prob = small_paper(0.3)
@@ -147,7 +149,7 @@ def test_a_padded_replan_is_the_short_problem(method):
     xs_short, _ = es.rollout(short, us)
     xs_padded, _ = es.rollout(padded, us_padded)
     np.testing.assert_array_equal(xs_padded[remaining:], np.repeat(xs_short[-1:], 51, 0))
-    run = lambda p, x, u: direction.direction(p, jnp.asarray(x), u, 1e-3, noise, True, True, method == "sddp")
+    run = lambda p, x, u: direction.direction(p, jnp.asarray(x), u, 1e-3, noise, True, False, method == "sddp")
     d_short, d_padded = run(short, xs_short, us), run(padded, xs_padded, us_padded)
     for a, b in ((d_short.k, d_padded.k[:remaining]), (d_short.K, d_padded.K[:remaining]),
                  (d_short.noise_hessian, d_padded.noise_hessian[:remaining])):

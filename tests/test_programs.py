@@ -12,7 +12,8 @@ def undecided(monkeypatch):
     monkeypatch.setattr(programs, "_decided", {})
 
 
-def test_this_jaxlib_takes_the_options():
+def test_this_jaxlib_takes_the_options(undecided, monkeypatch):
+    monkeypatch.delenv(programs.ENV, raising=False)
     if programs.options() != programs.OPTIONS:
         pytest.skip(f"jax {jax.__version__} refuses {programs.OPTIONS}: the library compiles with XLA's defaults")
     # and a program compiled with them computes what the plain jit computes
@@ -43,3 +44,9 @@ def test_a_program_called_inside_another_traced_function():
     shape = jax.eval_shape(lambda: inner(const, n=2))
     assert shape.shape == (4,) and shape.dtype == const.dtype
     assert inner._cache_size() >= 1  # the jitted function's attributes are reachable
+
+
+def test_an_unknown_choice_names_the_variable(undecided, monkeypatch):
+    monkeypatch.setenv(programs.ENV, "fastest")
+    with pytest.raises(ValueError, match="ERGODIC_SDDP_XLA_OPTIONS='fastest': expected 'default'"):
+        programs.options()

@@ -25,9 +25,13 @@ _decided: dict = {}
 
 
 def options() -> dict:
-    """The options our programs compile with: :data:`OPTIONS` if this jaxlib accepts them, else {}."""
+    """The options our programs compile with: :data:`OPTIONS` if this jaxlib accepts them, else {}
+    (and {} with ``ERGODIC_SDDP_XLA_OPTIONS=default``)."""
     if "options" not in _decided:
-        _decided["options"] = _accepted(OPTIONS) if os.environ.get(ENV, "").strip().lower() != "default" else {}
+        choice = os.environ.get(ENV, "").strip().lower()
+        if choice not in ("", "default"):
+            raise ValueError(f"{ENV}={choice!r}: expected 'default' (XLA's own options) or unset")
+        _decided["options"] = _accepted(OPTIONS) if not choice else {}
     return _decided["options"]
 
 

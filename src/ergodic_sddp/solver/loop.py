@@ -202,7 +202,8 @@ def _iterate(problem, state, settings, program):
     step = _trial_step(problem, state, d, merit0, noise_fn, settings, program, _usable(d, merit0))
     mu_next, delta = regularization.next_mu(state.mu, state.delta, step.moved | step.null, step.alpha,
                                             settings.mu_min, step.ratio)
-    how = jnp.where(named, jnp.where(d.exact_pd, 0, 4), jnp.where(tried, 5, 6))  # the kind of step (NOTES)
+    # the kind of step (NOTES): a Newton step, a |Q_uu| step (of either pass), or one of the two Gauss–Newton cases
+    how = jnp.where(~d.exact_pd, 4, jnp.where(named, 0, jnp.where(tried, 5, 6)))
     note = jnp.where(~d.ok, 1, jnp.where(step.null, 3, jnp.where(step.moved, how, 2)))
     change = jnp.where(step.moved, (merit0 - step.merit) / jnp.maximum(jnp.abs(merit0), 1e-300),
                        jnp.where(step.null, 0.0, state.last_change))
