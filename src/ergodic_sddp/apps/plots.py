@@ -22,11 +22,19 @@ plt.rcParams.update({"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 11
 
 
 def save(fig, out: Path, name: str) -> list[Path]:
-    """Write ``out/name.png`` and ``.pdf`` atomically (a link at either name is replaced, not followed)."""
+    """Write ``out/name.png`` and ``.pdf`` atomically (a link at either name is replaced, not followed).
+
+    Both are cropped to the figure's tight box, measured once at the saving resolution:
+    ``bbox_inches="tight"`` draws the whole figure an extra time per file to measure it (4 draws
+    for the pair, 3 here; drawing is most of a small solve's figures)."""
     paths = []
+    dpi = plt.rcParams["savefig.dpi"]
+    fig.set_dpi(dpi)
+    fig.canvas.draw()
+    box = fig.get_tightbbox(fig.canvas.get_renderer()).padded(plt.rcParams["savefig.pad_inches"])
     for ext in ("png", "pdf"):
         path = Path(out) / f"{name}.{ext}"
-        atomic_write(path, lambda fh, ext=ext: fig.savefig(fh, format=ext, bbox_inches="tight"))
+        atomic_write(path, lambda fh, ext=ext: fig.savefig(fh, format=ext, dpi=dpi, bbox_inches=box))
         paths.append(path)
     plt.close(fig)
     return paths
