@@ -65,3 +65,12 @@ def test_the_receding_benchmark_finds_its_example_in_the_repository():
     # it looked one folder too high after the package moved under src/ergodic_sddp/apps/ and skipped itself
     from ergodic_sddp.apps.bench import RECEDING_EXAMPLE
     assert RECEDING_EXAMPLE.is_file() and RECEDING_EXAMPLE.parent.name == "examples"
+
+
+def test_the_new_process_script_is_runnable_as_a_top_level_program():
+    """bench's compile-in-a-new-process child runs as ``python -c``: no relative import can work there
+    (one slipped in once and the whole bench stopped at part 8)."""
+    import ast
+    from ergodic_sddp.apps import bench_limits
+    tree = ast.parse(bench_limits._FIRST_SOLVE)
+    assert not [node for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.level > 0]

@@ -22,6 +22,8 @@ import sys
 import tempfile
 import time
 
+from ..core.programs import jit
+
 # The child of compile_in_new_process: build the paper problem, time its first solve of one
 # iteration (tracing, lowering, compilation or cache reads, the run) and print it as JSON.
 _FIRST_SOLVE = """
@@ -29,7 +31,6 @@ import json, time
 t0 = time.perf_counter()
 import ergodic_sddp as es
 from ergodic_sddp.apps.bench import bench_guess, bench_problem
-from ..core.programs import jit
 es.enable_compile_cache()
 prob = bench_problem()
 t1 = time.perf_counter()

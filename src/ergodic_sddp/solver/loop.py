@@ -118,19 +118,18 @@ def _step_direction(problem, state, settings, program):
     if not program.second_order:
         return run(False, state.taylor), jnp.array(True), jnp.array(True), (state.exact_wait, state.exact_backoff)
     first = state.taylor._replace(mean_hessian=None, noise_hessian=None, accumulator_hessian=None)
-
-    def named_first():
-        d = run(True, state.taylor)
-        use = d.exact_pd | ~state.gauss_newton
-        failed = (state.exact_backoff, jnp.minimum(2 * state.exact_backoff, MAX_EXACT_WAIT))
-        wait = jax.tree_util.tree_map(lambda a, b: jnp.where(d.exact_pd, a, b), (jnp.zeros_like(state.exact_wait),
-                                                                                jnp.ones_like(state.exact_backoff)), failed)
-        return jax.lax.cond(use, lambda: d, lambda: run(False, first)), use, jnp.array(True), wait
-
-    def gauss_newton_only():
-        return run(False, first), jnp.array(False), jnp.array(False), (state.exact_wait - 1, state.exact_backoff)
-
-    return jax.lax.cond(state.gauss_newton & (state.exact_wait > 0), gauss_newton_only, named_first)
+    # Two conditionals in a row, not one nested in the other: under vmap (solve_many) a conditional
+    # on a batched predicate runs both branches, and this order runs two passes, as without the wait.
+    skip = state.gauss_newton & (state.exact_wait > 0)
+    named = jax.lax.cond(skip, lambda: blank_direction(state.xs, state.us, state.taylor),
+                         lambda: run(True, state.taylor))
+    use = ~skip & (named.exact_pd | ~state.gauss_newton)
+    d = jax.lax.cond(use, lambda: named, lambda: run(False, first))
+    after_failure = (state.exact_backoff, jnp.minimum(2 * state.exact_backoff, MAX_EXACT_WAIT))
+    after_success = (jnp.zeros_like(state.exact_wait), jnp.ones_like(state.exact_backoff))
+    wait = jax.tree_util.tree_map(lambda w, ok, bad: jnp.where(skip, w, jnp.where(named.exact_pd, ok, bad)),
+                                  (state.exact_wait - 1, state.exact_backoff), after_success, after_failure)
+    return d, use, ~skip, wait
 
 
 # A direction whose model promises more than this many times the merit (plus one) cannot pass the
