@@ -17,8 +17,11 @@ heavy import:
   clean-up (libraries' ``atexit`` functions, such as Dask closing a cluster) ends the process at
   once with the command's exit status, instead of a traceback from inside that clean-up.
 
-A SIGINT handler that is not Python's default (SIGINT ignored, as for a background job, or one a
-host program set) is left alone.
+SIGTERM (``kill``, ``timeout``, a batch scheduler ending a job) is handled the same way, so that a
+terminated solve also keeps its last accepted iterate and leaves no lock or temporary file behind;
+such a command ends with exit status 143 (128 + SIGTERM). A SIGINT handler that is not Python's
+default (SIGINT ignored, as for a background job, or one a host program set), and a SIGTERM
+handler other than the default, are left alone.
 """
 from __future__ import annotations
 
@@ -29,6 +32,7 @@ import sys
 import threading
 
 INTERRUPTED = 130  # exit status of a command stopped by Ctrl-C (128 + SIGINT)
+TERMINATED = 128 + signal.SIGTERM  # ... and by SIGTERM (143)
 REDELIVER_SECONDS = 0.05  # how soon a Ctrl-C heard inside a finalizer is delivered again
 
 
@@ -37,18 +41,20 @@ class Interrupts:
     while working, exit at once (silently, with the command's status) once it has returned."""
 
     def __init__(self):
-        self.starting, self.finished_with = True, None
+        self.starting, self.finished_with, self.signum = True, None, None
 
     def __call__(self, signum, frame):
+        self.signum = signum
         if self.starting:
-            sys.stderr.write("interrupted: stopped while starting (Ctrl-C); nothing was read or written\n")
+            name = "SIGTERM" if signum == signal.SIGTERM else "Ctrl-C"
+            sys.stderr.write(f"interrupted: stopped while starting ({name}); nothing was read or written\n")
             sys.stderr.flush()
-            os._exit(INTERRUPTED)
+            os._exit(128 + signum)
         if self.finished_with is not None:
             sys.stderr.flush()
             os._exit(self.finished_with)
         if in_finalizer(frame):  # Python would print "Exception ignored" and go on
-            timer = threading.Timer(REDELIVER_SECONDS, os.kill, (os.getpid(), signal.SIGINT))
+            timer = threading.Timer(REDELIVER_SECONDS, os.kill, (os.getpid(), signum))
             timer.daemon = True
             timer.start()
             return
@@ -75,12 +81,16 @@ def in_finalizer(frame) -> bool:
 
 
 def install() -> Interrupts | None:
-    """Install :class:`Interrupts` as the SIGINT handler, unless SIGINT is not Python's default."""
-    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        return None
-    handler = Interrupts()
-    signal.signal(signal.SIGINT, handler)
-    return handler
+    """Install :class:`Interrupts` as the handler of SIGINT where it is Python's default and of
+    SIGTERM where it is the system's default; None when neither is."""
+    handler, installed = Interrupts(), False
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, handler)
+        installed = True
+    if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, handler)
+        installed = True
+    return handler if installed else None
 
 
 def main(argv=None) -> int:
@@ -90,6 +100,8 @@ def main(argv=None) -> int:
     status = INTERRUPTED
     try:
         status = cli.main(argv, started=None if handler is None else handler.started)
+        if status == INTERRUPTED and handler is not None and handler.signum == signal.SIGTERM:
+            status = TERMINATED
         return status
     finally:
         if handler is not None:

@@ -207,3 +207,34 @@ def test_the_first_chunk_is_sized_from_the_start_program():
     listened = chunks._Pace(one_at_a_time=True, longest=1024)
     listened.started(1e-3)
     assert listened.size == 1
+
+
+# The console script (its signal handlers), with SIGTERM sent to itself at iteration STOP.
+TERMINATOR = """
+import os, signal, sys
+from ergodic_sddp.apps import progress
+import ergodic_sddp_entry
+stop, real = int(sys.argv[1]), progress.SolveProgress.__call__
+def call(self, record):
+    real(self, record)
+    if record.iteration == stop:
+        os.kill(os.getpid(), signal.SIGTERM)
+progress.SolveProgress.__call__ = call
+sys.exit(ergodic_sddp_entry.main(sys.argv[2:]))
+"""
+
+
+def test_sigterm_in_solve_keeps_the_iterate_and_leaves_no_lock(tmp_path):
+    """`kill` (or a scheduler's SIGTERM) at iteration 3 is Ctrl-C's path: iteration 3 saved with its
+    gains, no lock or temporary file left, exit status 143. Before, the process died on the spot
+    (status -15) with nothing saved and the folder's lock file left behind."""
+    (tmp_path / "p.toml").write_text(PROBLEM)
+    out = tmp_path / "out"
+    run = cli("3", "solve", str(tmp_path / "p.toml"), "--out", str(out), "--verbose", script=TERMINATOR,
+              env={compile_cache.ENV: "off"})
+    assert run.returncode == 143, (run.returncode, run.stderr)
+    sol = es.load_solution(out / "solution.npz")
+    assert sol.result == es.Status.INTERRUPTED and sol.iterations == 3
+    assert np.all(np.isfinite(sol.K)) and np.any(sol.K != 0)
+    leftovers = [p.name for p in out.iterdir() if p.name.startswith(".") and p.name != ".gitignore"]
+    assert not leftovers and "Traceback" not in run.stderr, (leftovers, run.stderr)

@@ -75,12 +75,20 @@ except KeyboardInterrupt:
 
 
 def test_the_console_script_leaves_an_ignored_sigint_alone():
+    """An ignored SIGINT (a background job) and a SIGTERM handler set by a host program stay theirs;
+    with SIGTERM at its default only SIGTERM is taken."""
     import ergodic_sddp_entry as entry
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    host = lambda signum, frame: None
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN), signal.signal(signal.SIGTERM, host)
     try:
-        assert entry.install() is None and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        assert entry.install() is None
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN and signal.getsignal(signal.SIGTERM) is host
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        handler = entry.install()
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN and signal.getsignal(signal.SIGTERM) is handler
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGINT, previous[0])
+        signal.signal(signal.SIGTERM, previous[1])
 
 
 # --- 3. each command's interrupt text is its own ------------------------------------------------
