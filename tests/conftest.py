@@ -37,6 +37,12 @@ import ergodic_sddp  # noqa: E402  (enables float64 before any test builds array
 # the same programs; each is then compiled once and read by the others. A cold run sets
 # ERGODIC_SDDP_CACHE to an empty folder (BENCHMARKS.md); ERGODIC_SDDP_CACHE=off compiles everything.
 ergodic_sddp.enable_compile_cache()
+# ... but only for programs that took a while to compile: the library stores every program (a second
+# process then compiles nothing), and in the suite that meant writing some 2 900 entries of eager
+# operations and small helpers that compile in milliseconds (474 are left); storing only those over 0.3 s made
+# tests/test_solver.py + test_limits.py + test_stationarity.py 7 % faster (64.4 / 66.3 -> 59.6 / 61.6 s).
+# CLI subprocesses of the suite enable the cache themselves and store everything, as users' runs do.
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
 
 # Clear JAX's compiled programs once the process holds this many memory maps (half of Linux's
 # default vm.max_map_count = 65530). XLA's CPU backend maps about 950 regions per compiled solver
