@@ -2,8 +2,8 @@
 
 XLA's CPU backend has two code generators for fused operations. The newer one (MLIR "fusion
 emitters", the default since 2025) took twice as long to compile the solver's programs as the
-older one, for the same run time and the same numbers (BENCHMARKS.md, "Compiling with the older
-CPU emitters"): 6.7 s against 3.4 s of XLA's compiler for the paper problem's first solve,
+older one, for the same run time and the same numbers (BENCHMARKS.md, "Issue 17, third
+session"): 6.7 s against 3.4 s of XLA's compiler for the paper problem's first solve,
 iterations of 65-79 ms either way, costs equal to the last bit or one ulp. Compilation is most of
 a first solve, of a cold ``reproduce`` and of the test suite, so the library's own programs ask
 for the older generator. It is a per-program option, not a process-wide flag: a user's own
@@ -48,8 +48,8 @@ class Program:
     compiles a program, which importing the library must not do. JAX takes compiler options only
     on the outermost jit, so a call inside another traced function (a tracer among the arguments,
     or JAX's refusal where all arguments are constants) goes to the plain jit, which XLA inlines
-    into the caller's program. Attributes (``lower``,
-    ``clear_cache``, ``_cache_size``, ...) are the top-level jitted function's."""
+    into the caller's program. Attributes (``lower``, ``clear_cache``, ``_cache_size``, ...) are the
+    top-level jitted function's."""
 
     def __init__(self, fun, **jit_kwargs):
         self.__wrapped__ = fun
