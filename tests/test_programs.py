@@ -47,6 +47,15 @@ def test_a_program_called_inside_another_traced_function():
 
 
 def test_an_unknown_choice_names_the_variable(undecided, monkeypatch):
-    monkeypatch.setenv(programs.ENV, "fastest")
-    with pytest.raises(ValueError, match="ERGODIC_SDDP_XLA_OPTIONS='fastest': expected 'default'"):
+    monkeypatch.setenv(programs.ENV, "Fastest")
+    with pytest.raises(ValueError, match="ERGODIC_SDDP_XLA_OPTIONS='Fastest': expected 'default'"):
         programs.options()
+
+
+def test_the_command_line_refuses_an_unknown_choice_before_making_a_folder(monkeypatch, tmp_path, capsys):
+    from ergodic_sddp.apps.cli import main
+    monkeypatch.setenv(programs.ENV, "fast")
+    assert main(["reproduce", "--quick", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "error: ERGODIC_SDDP_XLA_OPTIONS='fast': expected 'default' (XLA's own options) or unset"
+    assert not (tmp_path / "r").exists()

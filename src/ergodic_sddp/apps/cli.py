@@ -329,6 +329,12 @@ def _main(argv=None, started=None) -> int:
     from . import search_run
     search_run.add_parser(sub)
     args = parser.parse_args(argv)
+    from ..core import programs
+    try:
+        programs.choice()  # before any folder is made
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     from ..core.compile_cache import enable_compile_cache
     enable_compile_cache()  # compile once per machine (ERGODIC_SDDP_CACHE=off disables it)
     if started is not None:

@@ -231,7 +231,8 @@ def json_numbers(value):
 
 
 # summary.json's "interrupted" of a solve whose Monte Carlo Ctrl-C stopped
-MONTE_CARLO_STOPPED = "Ctrl-C stopped the Monte Carlo: the finished solve is kept, without the rollouts not finished"
+MONTE_CARLO_STOPPED = ("an interrupt (Ctrl-C or SIGTERM) stopped the Monte Carlo: the finished solve is kept, "
+                       "without the rollouts not finished")
 
 
 def _monte_carlo(stage: Path, loaded, sol, rollouts: int, seed: int, log, summary: dict) -> None:

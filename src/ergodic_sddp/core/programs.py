@@ -4,7 +4,8 @@ XLA's CPU backend has two code generators for fused operations. The newer one (M
 emitters", the default since 2025) took twice as long to compile the solver's programs as the
 older one, for the same run time and the same numbers (BENCHMARKS.md, "Issue 17, third
 session"): 6.7 s against 3.4 s of XLA's compiler for the paper problem's first solve,
-iterations of 65-79 ms either way, costs equal to the last bit or one ulp. Compilation is most of
+iterations of 65-79 ms either way, the converged cost equal to one ulp (the rounding differs, so
+a solve stopped far from its solution can end at another iterate). Compilation is most of
 a first solve, of a cold ``reproduce`` and of the test suite, so the library's own programs ask
 for the older generator. It is a per-program option, not a process-wide flag: a user's own
 programs in the same process compile as they would without us. GPU backends ignore it.
@@ -24,14 +25,20 @@ OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 _decided: dict = {}
 
 
+def choice() -> str:
+    """``ERGODIC_SDDP_XLA_OPTIONS`` as given: "" (unset or empty) or "default"; anything else is a
+    ValueError naming the variable (the command line checks it before any work)."""
+    raw = os.environ.get(ENV, "")
+    if raw.strip().lower() not in ("", "default"):
+        raise ValueError(f"{ENV}={raw!r}: expected 'default' (XLA's own options) or unset")
+    return raw.strip().lower()
+
+
 def options() -> dict:
     """The options our programs compile with: :data:`OPTIONS` if this jaxlib accepts them, else {}
     (and {} with ``ERGODIC_SDDP_XLA_OPTIONS=default``)."""
     if "options" not in _decided:
-        choice = os.environ.get(ENV, "").strip().lower()
-        if choice not in ("", "default"):
-            raise ValueError(f"{ENV}={choice!r}: expected 'default' (XLA's own options) or unset")
-        _decided["options"] = _accepted(OPTIONS) if not choice else {}
+        _decided["options"] = _accepted(OPTIONS) if not choice() else {}
     return _decided["options"]
 
 
