@@ -24,19 +24,26 @@ def _small(text):
 
 PROBLEM = _small(problem_file.EXAMPLE)
 
-# Sends SIGINT to its own process from the CLI's progress callback at iteration STOP.
-INTERRUPTER = """
+def self_signalling(signum: str, main: str) -> str:
+    """A ``python -c`` script that runs ``main`` (``module:function``) on the command line and sends
+    ``signal.<signum>`` to its own process from the CLI's progress callback at iteration argv[1]."""
+    module, function = main.split(":")
+    return f"""
 import os, signal, sys
 from ergodic_sddp.apps import progress
-from ergodic_sddp.apps.cli import main
+from {module} import {function} as main
 stop, real = int(sys.argv[1]), progress.SolveProgress.__call__
 def call(self, record):
     real(self, record)
     if record.iteration == stop:
-        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.{signum})
 progress.SolveProgress.__call__ = call
 sys.exit(main(sys.argv[2:]))
 """
+
+
+# SIGINT through the CLI's own main (Python's default SIGINT handler).
+INTERRUPTER = self_signalling("SIGINT", "ergodic_sddp.apps.cli:main")
 
 
 def cli(*args, env=None, script=None):
@@ -209,19 +216,8 @@ def test_the_first_chunk_is_sized_from_the_start_program():
     assert listened.size == 1
 
 
-# The console script (its signal handlers), with SIGTERM sent to itself at iteration STOP.
-TERMINATOR = """
-import os, signal, sys
-from ergodic_sddp.apps import progress
-import ergodic_sddp_entry
-stop, real = int(sys.argv[1]), progress.SolveProgress.__call__
-def call(self, record):
-    real(self, record)
-    if record.iteration == stop:
-        os.kill(os.getpid(), signal.SIGTERM)
-progress.SolveProgress.__call__ = call
-sys.exit(ergodic_sddp_entry.main(sys.argv[2:]))
-"""
+# SIGTERM through the console script (its signal handlers).
+TERMINATOR = self_signalling("SIGTERM", "ergodic_sddp_entry:main")
 
 
 def test_sigterm_in_solve_keeps_the_iterate_and_leaves_no_lock(tmp_path):
