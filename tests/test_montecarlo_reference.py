@@ -135,3 +135,64 @@ def test_the_cases_exercise_what_they_name():
     assert np.mean(np.abs(stored("bounded")["controls"]) >= 0.3 - 1e-12) > 0.5
     for other in ("none", "some_states"):
         assert not np.allclose(stored(other)["cost"], stored("states")["cost"], rtol=1e-9), other
+
+
+# --- the two paths of the simulator -------------------------------------------------------------
+# With gains on the sensor states only, a batch moves the sensor alone and integrates z after it
+# (montecarlo.coverage_after); otherwise the whole augmented state steps. The stored cases must
+# exercise both, or the comparison above would not check the one they skip.
+
+def test_the_stored_cases_exercise_both_paths():
+    from ergodic_sddp.simulation import montecarlo
+    from ergodic_sddp.simulation.feedback import acting_states
+    taken = {}
+    for case in CASES:
+        prob, _, opts = build(case)
+        keep = acting_states(prob, opts.get("feedback", "states"), opts.get("feedback_states"))
+        taken[case] = montecarlo.coverage_after(prob, keep, opts.get("substeps", 1),
+                                                opts.get("divergence_bound", 1e6), ROLLOUTS)
+    assert taken == {"states": True, "none": True, "per_step": True, "some_states": False, "diverging": True,
+                     "bounded": True}
+
+
+def test_z_above_the_divergence_bound_still_stops_a_rollout():
+    """The divergence rule reads the whole state, z included: a z that starts above the bound marks
+    every rollout diverged at its first step, as the rule says, though the sensor stays inside."""
+    prob = es.ErgodicProblem(**{**_fields(build("states")[0]), "z0": np.r_[0.0, 50.0, np.zeros(23)]})
+    _, policy, _ = build("states")
+    mc = es.simulate(prob, policy, 8, seed=SEED, divergence_bound=20.0)
+    assert mc.diverged.all() and np.isinf(mc.cost).all()
+    # the frozen state is the first one: every stored state is x0
+    np.testing.assert_array_equal(mc.states, np.broadcast_to(np.asarray(prob.x0), mc.states.shape))
+    # and with the bound above z the same rollouts finish
+    assert not es.simulate(prob, policy, 8, seed=SEED, divergence_bound=100.0).diverged.any()
+
+
+def _fields(prob):
+    names = ("system", "basis", "density", "explored", "q", "qf", "R", "x0", "dt", "horizon", "boundary",
+             "control_bounds")
+    return {name: getattr(prob, name) for name in names}
+
+
+@pytest.mark.parametrize("substeps, reading", [(1, "brownian"), (2, "per-step")])
+def test_two_agents_give_the_general_paths_numbers(monkeypatch, substeps, reading):
+    """A team (the mean of G over agents), substeps and both noise readings: the sensor-alone path
+    gives the numbers of the whole-state path (forced by switching the choice off) to 1e-12."""
+    from ergodic_sddp.simulation import montecarlo
+    basis = es.FourierBasis([10.0, 10.0], 3)
+    density = es.Gaussian([5.0, 5.0], np.eye(2))
+    system = es.team([es.unicycle(0.3, noise_reading=reading)] * 2, [4, 4], [2, 2])
+    prob = es.ErgodicProblem(system, basis, density, explored=((0, 1), (4, 5)), R=np.eye(4) * 0.1,
+                             x0=[3.0, 4.0, 0.4, 0.5, 6.0, 5.0, 0.4, 2.0], dt=0.05, horizon=25)
+    rng = np.random.default_rng(3)
+    policy = SimpleNamespace(u=np.full((25, 4), 0.2), K=rng.normal(size=(25, 4, prob.state_dim)) * 0.3,
+                             x=np.tile(np.asarray(prob.initial_state), (26, 1)))
+    fast = es.simulate(prob, policy, 12, seed=2, substeps=substeps)
+    assert montecarlo.coverage_after(prob, fast.feedback_states, substeps, 1e6, 16)
+    monkeypatch.setattr(montecarlo, "coverage_after", lambda *args: False)
+    whole = es.simulate(prob, policy, 12, seed=2, substeps=substeps)
+    assert not whole.diverged.any()
+    for name in whole.terms:
+        np.testing.assert_allclose(fast.terms[name], whole.terms[name], rtol=RTOL, atol=RTOL, err_msg=name)
+    np.testing.assert_allclose(fast.states, whole.states, rtol=RTOL, atol=RTOL)
+    np.testing.assert_allclose(fast.controls, whole.controls, rtol=RTOL, atol=RTOL)

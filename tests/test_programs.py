@@ -28,9 +28,21 @@ def test_an_option_the_jaxlib_does_not_know_is_dropped(undecided, monkeypatch):
     assert float(programs.jit(lambda x: 2 * x)(3.0)) == 6.0
 
 
+def test_a_programs_own_option_the_jaxlib_does_not_know_keeps_the_common_ones(undecided, monkeypatch):
+    monkeypatch.delenv(programs.ENV, raising=False)
+    common = programs.options()
+    assert programs.options({"xla_cpu_no_such_option_anywhere": True}) == common
+    f = programs.jit(lambda x: 2 * x, extra_options={"xla_cpu_no_such_option_anywhere": True})
+    assert float(f(3.0)) == 6.0
+    if common:   # a known one (the Monte Carlo's, on this jaxlib) is added to them
+        wanted = {**common, "xla_cpu_experimental_ynn_fusion_type": ""}
+        assert programs.options({"xla_cpu_experimental_ynn_fusion_type": ""}) == wanted
+
+
 def test_the_environment_switches_them_off(undecided, monkeypatch):
     monkeypatch.setenv(programs.ENV, "default")
     assert programs.options() == {}
+    assert programs.options({"xla_cpu_experimental_ynn_fusion_type": ""}) == {}
 
 
 def test_a_program_called_inside_another_traced_function():

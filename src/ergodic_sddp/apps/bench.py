@@ -132,8 +132,8 @@ MC_TARGET = 5e6  # rollout-steps/s (issue 17)
 
 def bench_monte_carlo(repeats, log):
     """1000 rollouts x N steps of the paper problem (gains on the sensor states), and in the same
-    run the two pieces that bound it from below: the normal draws alone and the accumulator
-    rate G(chi) - phi alone, evaluated as the loop does (one step of all rollouts at a time)."""
+    run two of its pieces alone: the normal draws and the coverage (z and its cost integrated
+    from a path of chi, in blocks of steps, as the Monte Carlo does after moving the sensor)."""
     from ..simulation.montecarlo import simulate
     from ..solver.driver import solve
     prob = bench_problem()
@@ -150,29 +150,24 @@ def bench_monte_carlo(repeats, log):
     pieces = _monte_carlo_pieces(prob, np.asarray(sol.x), repeats)
     log(f"  1000 rollouts x {prob.horizon} steps: {st['median']:.2f} s ({rate:.3g} rollout-steps/s; "
         f"best {steps / st['min']:.3g}; target {MC_TARGET:.0e} = {steps / MC_TARGET:.2f} s)")
-    log(f"  alone, same run: normal draws {pieces['draws_seconds']:.3f} s, accumulator G(chi) - phi "
-        f"{pieces['accumulator_seconds']:.3f} s (min of {repeats})")
+    log(f"  alone, same run: normal draws {pieces['draws_seconds']:.3f} s, coverage z and its cost "
+        f"{pieces['coverage_seconds']:.3f} s (min of {repeats})")
     return {"seconds": st, "rollout_steps_per_s": rate, "best_rollout_steps_per_s": steps / st["min"], **pieces}
 
 
 def _monte_carlo_pieces(prob, x_nominal, repeats, rollouts=1000):
-    """Seconds (min of repeats) of the Monte Carlo's normal draws and of its accumulator-rate
-    evaluations (at the nominal sensor path, the same for every rollout) for ``rollouts`` x N steps."""
-    import jax
+    """Seconds (min of repeats) of the Monte Carlo's normal draws and of its coverage integration
+    (at the nominal sensor path, the same for every rollout) for ``rollouts`` x N steps."""
     import jax.numpy as jnp
-    from ..simulation.montecarlo import normal_draws, rollout_keys
+    from ..simulation.montecarlo import coverage_terms, normal_draws, rollout_keys
     keys = rollout_keys(0, 0, rollouts)
     m = prob.diffusion(jnp.asarray(x_nominal[0]), jnp.zeros(prob.control_dim)).shape[1]
     draws = jit(lambda k: normal_draws(prob, k, 1, m))
-    path = jnp.broadcast_to(jnp.asarray(x_nominal[:-1, None, :prob.sensor_dim]),
-                            (prob.horizon, rollouts, prob.sensor_dim))
-
-    @jit
-    def rates(p, xs):
-        step = lambda z, x: (z + jax.vmap(p.accumulator_rate)(x), None)
-        return jax.lax.scan(step, jnp.zeros((rollouts, p.basis.size)), xs)[0]
+    chis = prob.chi(jnp.asarray(x_nominal[:-1, :prob.sensor_dim]))
+    chis = jnp.broadcast_to(chis[:, None], (prob.horizon, rollouts) + chis.shape[1:])
+    coverage = jit(lambda p, c: coverage_terms(p, c, 1))
     return {"draws_seconds": _time(lambda: draws(keys), repeats)["min"],
-            "accumulator_seconds": _time(lambda: rates(prob, path), repeats)["min"]}
+            "coverage_seconds": _time(lambda: coverage(prob, chis), repeats)["min"]}
 
 
 def bench_linesearch(repeats, log, history=None):

@@ -34,12 +34,18 @@ def choice() -> str:
     return raw.strip().lower()
 
 
-def options() -> dict:
-    """The options our programs compile with: :data:`OPTIONS` if this jaxlib accepts them, else {}
-    (and {} with ``ERGODIC_SDDP_XLA_OPTIONS=default``)."""
-    if "options" not in _decided:
-        _decided["options"] = _accepted(OPTIONS) if not choice() else {}
-    return _decided["options"]
+def options(extra: dict | None = None) -> dict:
+    """The options our programs compile with: :data:`OPTIONS` and a program's own ``extra`` if this
+    jaxlib accepts them; else :data:`OPTIONS` alone if it accepts those, else {} (and {} with
+    ``ERGODIC_SDDP_XLA_OPTIONS=default``)."""
+    wanted = {**OPTIONS, **(extra or {})}
+    key = tuple(sorted(wanted.items()))
+    if key not in _decided:
+        if choice():
+            _decided[key] = {}
+        else:
+            _decided[key] = _accepted(wanted) or (options() if extra else {})
+    return _decided[key]
 
 
 def _accepted(opts: dict) -> dict:
@@ -58,8 +64,9 @@ class Program:
     into the caller's program. Attributes (``lower``, ``clear_cache``, ``_cache_size``, ...) are the
     top-level jitted function's."""
 
-    def __init__(self, fun, **jit_kwargs):
+    def __init__(self, fun, extra_options=None, **jit_kwargs):
         self.__wrapped__ = fun
+        self._extra = dict(extra_options or {})
         self.__name__ = getattr(fun, "__name__", "program")
         self.__doc__ = getattr(fun, "__doc__", None)
         self._kwargs = jit_kwargs
@@ -67,7 +74,8 @@ class Program:
 
     def _get(self):
         if self._top is None:
-            extra = {"compiler_options": options()} if options() else {}
+            chosen = options(self._extra)
+            extra = {"compiler_options": chosen} if chosen else {}
             self._top = jax.jit(self.__wrapped__, **self._kwargs, **extra)
             self._nested = jax.jit(self.__wrapped__, **self._kwargs) if extra else self._top
         return self._top
@@ -90,8 +98,9 @@ class Program:
         return getattr(self._get(), name)
 
 
-def jit(fun=None, **jit_kwargs):
-    """``jax.jit`` for the library's programs (same arguments; usable as ``@partial(jit, ...)``)."""
+def jit(fun=None, *, extra_options=None, **jit_kwargs):
+    """``jax.jit`` for the library's programs (same arguments; usable as ``@partial(jit, ...)``);
+    ``extra_options``: XLA options of this program on top of :data:`OPTIONS`."""
     if fun is None:
-        return lambda f: Program(f, **jit_kwargs)
-    return Program(fun, **jit_kwargs)
+        return lambda f: Program(f, extra_options, **jit_kwargs)
+    return Program(fun, extra_options, **jit_kwargs)

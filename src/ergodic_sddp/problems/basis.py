@@ -106,6 +106,13 @@ class FourierBasis:
 
     def evaluate(self, points):
         """G_k at ``points`` of shape (..., N); returns (..., (K+1)^N)."""
+        return self.from_tables(self.cosine_tables(points))
+
+    def cosine_tables(self, points):
+        """cos(k pi x_i / L_i) for k = 0..K at ``points`` (..., N); returns (..., N, K+1).
+        :meth:`from_tables` turns them into G; the two are split so that a caller can build the
+        tables of many points in one batched operation and combine them one point set at a time
+        (the Monte Carlo does)."""
         points = jnp.asarray(points)
         # cos(k t) for k = 0..K by the Chebyshev recurrence cos(k t) = 2 cos(t) cos((k-1) t) - cos((k-2) t):
         # one cosine per coordinate instead of K+1 (float64 cosines dominate the cost of the
@@ -116,13 +123,21 @@ class FourierBasis:
         terms = [jnp.ones_like(c1), c1]
         for _ in range(2, self.K + 1):
             terms.append(2.0 * c1 * terms[-1] - terms[-2])
-        cos = jnp.stack(terms[: self.K + 1], axis=-1)                      # (..., N, K+1)
+        return jnp.stack(terms[: self.K + 1], axis=-1)
+
+    def from_tables(self, cos):
+        """G_k from :meth:`cosine_tables`' (..., N, K+1) tables; returns (..., (K+1)^N)."""
         # Outer products axis by axis (first axis slowest) give the lexicographic order of
         # ``indices`` without gathers, which are slow on the CPU.
         out = cos[..., 0, :]
         for axis in range(1, self.dim):
             out = (out[..., :, None] * cos[..., axis, None, :]).reshape(out.shape[:-1] + (-1,))
         return out / self.norms
+
+    @property
+    def max_abs(self) -> float:
+        """An upper bound of |G_k| on the whole real line: 1 / min_k h_k (|cos| <= 1)."""
+        return float(1.0 / np.min(np.asarray(self.norms)))
 
     @property
     def squared_norms(self) -> jnp.ndarray:

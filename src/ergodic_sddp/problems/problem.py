@@ -342,7 +342,32 @@ class ErgodicProblem(_ProblemInterface):
     def accumulator_rate(self, x):
         """dz/dt = G(chi) - phi, eq. (20); with several agents the time average is over all of
         them: (1/M) sum_j G(chi_j) - phi."""
-        return jnp.mean(self.basis.evaluate(self.chi(x)), axis=-2) - self.phi
+        return self.accumulator_rate_from_tables(self.basis.cosine_tables(self.chi(x)))
+
+    def accumulator_rate_from_tables(self, tables):
+        """dz/dt from the cosine tables (..., agents, dim, K+1) of every agent's chi
+        (:meth:`FourierBasis.cosine_tables`); the same numbers as :meth:`accumulator_rate`."""
+        return jnp.mean(self.basis.from_tables(tables), axis=-2) - self.phi
+
+    def ergodic_rate(self, z_squared):
+        """q/2 sum_k Lambda_k z_k^2, the running ergodic term of eq. (21) per unit time, of
+        ``z_squared`` = z**2 (..., (K+1)^N); linear in it, so a sum of squares gives the sum."""
+        return 0.5 * self.q * jnp.sum(self.basis.weights * z_squared, axis=-1)
+
+    def ergodic_final(self, z_squared):
+        """qf/2 sum_k Lambda_k z_k^2, the terminal ergodic term of eq. (21), of ``z_squared`` = z**2."""
+        return 0.5 * self.qf * jnp.sum(self.basis.weights * z_squared, axis=-1)
+
+    def sensor_view(self) -> "SensorView":
+        """The sensor on its own, for closed loops whose input reads the sensor states only (see
+        :class:`SensorView`)."""
+        return SensorView(self)
+
+    @property
+    def accumulator_bound(self) -> float:
+        """An upper bound of |z_k| along any path: |z0_k| + T (max |G| + max |phi|) (eq. 20)."""
+        z0 = np.abs(np.asarray(self.initial_state[self.sensor_dim:]))
+        return float(np.max(z0) + self.horizon * self.dt * (self.basis.max_abs + np.max(np.abs(np.asarray(self.phi)))))
 
     def _split(self, s):
         return s[: self.sensor_dim], s[self.sensor_dim:]
@@ -363,12 +388,12 @@ class ErgodicProblem(_ProblemInterface):
     def stage_terms(self, s, u, k):
         x, z = self._split(s)
         control, boundary = self._sensor_stage(x, u)
-        ergodic = 0.5 * self.q * jnp.sum(self.basis.weights * z**2)
-        return {"ergodic_cost": ergodic * self.dt, "control": control * self.dt, "boundary": boundary * self.dt}
+        return {"ergodic_cost": self.ergodic_rate(z**2) * self.dt, "control": control * self.dt,
+                "boundary": boundary * self.dt}
 
     def final_terms(self, s):
         _, z = self._split(s)
-        return {"ergodic_cost": 0.5 * self.qf * jnp.sum(self.basis.weights * z**2)}
+        return {"ergodic_cost": self.ergodic_final(z**2)}
 
     def ergodic_cost_along(self, x) -> float:
         """The ergodic cost, eq. (21) with its weights, along a state trajectory x of shape
@@ -417,6 +442,42 @@ class ErgodicProblem(_ProblemInterface):
         fields.update(x0=state[:nx], z0=state[nx:],
                       step_mask=jnp.asarray(np.arange(self.horizon) < remaining, dtype=float))
         return unchecked(PaddedProblem, **fields)
+
+
+class SensorView:
+    """The sensor of an :class:`ErgodicProblem` without the coverage state z.
+
+    When the input reads the sensor states only (the paper's closed loop, §IV), z never acts on
+    the motion: it is a function of the path of chi (eq. 20). A simulation can then move the
+    sensor alone and integrate z afterwards, many steps at a time
+    (:mod:`ergodic_sddp.simulation.montecarlo`). The view offers what the Monte Carlo's control
+    step reads of a problem, for the sensor state: ``dt``, ``state_dim``, ``drift``,
+    ``diffusion``, ``clip_control``, ``block_form``, ``stage_terms`` (the control and boundary
+    terms; the ergodic term needs z) and ``final_terms`` (none)."""
+
+    def __init__(self, problem: ErgodicProblem):
+        self.problem = problem
+        self.dt = problem.dt
+        self.state_dim = problem.sensor_dim
+
+    def block_form(self):
+        return None
+
+    def clip_control(self, u):
+        return self.problem.clip_control(u)
+
+    def drift(self, x, u):
+        return self.problem.system.drift(x, u)
+
+    def diffusion(self, x, u):
+        return self.problem.system.diffusion_matrix(x, u)
+
+    def stage_terms(self, x, u, k):
+        control, boundary = self.problem._sensor_stage(x, u)
+        return {"control": control * self.dt, "boundary": boundary * self.dt}
+
+    def final_terms(self, x):
+        return {}
 
 
 @pytree_dataclass(static=("explored", "horizon"))

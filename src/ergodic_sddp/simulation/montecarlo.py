@@ -112,9 +112,10 @@ def summarize(values) -> dict:
     }
 
 
-def _control_step(problem, reading, substeps, bound, n_store, feedback_states):
+def _control_step(problem, reading, substeps, bound, n_store, feedback_states, record=None):
     """One control step of the closed loop for one rollout: ``(carry, inputs) -> (carry, stored)``
-    with carry (state, diverged, accumulated stage terms), for use in a ``lax.scan``."""
+    with carry (state, diverged, accumulated stage terms), for use in a ``lax.scan``; stored is
+    (state[:n_store], input) and, with ``record``, record(state) at the start of every substep."""
     h = problem.dt / substeps
     # With a block form the noise reaches the sensor rows only: integrate it there alone.
     block = problem.block_form()
@@ -137,15 +138,15 @@ def _control_step(problem, reading, substeps, bound, n_store, feedback_states):
             acc = {n: acc[n] + terms[n] / substeps for n in acc}
             F = problem.diffusion(x, u)[:noisy]
             incr = F @ xik[j] * jnp.sqrt(h) if reading == "brownian" else F @ xik[0] * h
-            return ((x + problem.drift(x, u) * h).at[:noisy].add(incr), acc), None
+            return ((x + problem.drift(x, u) * h).at[:noisy].add(incr), acc), None if record is None else record(x)
 
-        (x_new, acc_new), _ = jax.lax.scan(substep, (x, acc), jnp.arange(substeps))
+        (x_new, acc_new), seen = jax.lax.scan(substep, (x, acc), jnp.arange(substeps))
         # one reduction each: NaN fails the comparison, so this also catches non-finite states
         bad = ~(jnp.max(jnp.abs(x_new)) <= bound) | ~jnp.isfinite(sum(acc_new.values()))
         dead_new = dead | bad
         x_keep = jnp.where(dead_new, x, x_new)
         acc_keep = {n: jnp.where(dead_new, acc[n], acc_new[n]) for n in acc}
-        return (x_keep, dead_new, acc_keep), (x[:n_store], u)
+        return (x_keep, dead_new, acc_keep), (x[:n_store], u) if record is None else (x[:n_store], u, seen)
 
     return control_step
 
@@ -189,25 +190,93 @@ def normal_draws(problem, keys, substeps: int, m: int):
     return jnp.moveaxis(xi, 0, 1)
 
 
-@partial(jit, static_argnames=("reading", "substeps", "n_store", "store", "keep"))
-def _batch(problem, xs_nom, us_nom, K, keys, reading, substeps, bound, n_store, store, keep):
+# XLA's CPU backend hands small dots and reductions to the YNNPACK library by default; in the
+# Monte Carlo's time loop, on (rollouts, a few) arrays, that costs more than XLA's own loops
+# (0.44 -> 0.32 s for 1000 x 1000 rollout-steps; the solver's programs are faster with it:
+# BENCHMARKS.md, "Issue 17, fourth session").
+_NO_YNNPACK = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@partial(jit, extra_options=_NO_YNNPACK,
+         static_argnames=("reading", "substeps", "n_store", "store", "keep", "coverage_after"))
+def _batch(problem, xs_nom, us_nom, K, keys, reading, substeps, bound, n_store, store, keep, coverage_after=False):
     """All rollouts of ``keys`` at once: one scan over time whose body is the control step
     vmapped over the rollouts. The noise is laid out time-major (steps, rollouts, ...), so that
-    each step reads one contiguous slice instead of one strided element per rollout."""
+    each step reads one contiguous slice instead of one strided element per rollout.
+
+    With ``coverage_after`` (see :func:`coverage_after`) the scan moves the sensor alone
+    (:class:`~ergodic_sddp.problems.problem.SensorView`) and records chi at every integration
+    step; :func:`coverage_terms` then integrates z and its cost over blocks of steps."""
     xi = normal_draws(problem, keys, substeps, problem.diffusion(xs_nom[0], us_nom[0]).shape[1])
-    step = jax.vmap(_control_step(problem, reading, substeps, bound, n_store, keep),
+    moving = problem.sensor_view() if coverage_after else problem
+    record = problem.chi if coverage_after else None
+    step = jax.vmap(_control_step(moving, reading, substeps, bound, n_store, keep, record),
                     in_axes=(0, (None, None, None, 0, None)))
     batch = keys.shape[0]
-    s0 = jnp.broadcast_to(problem.initial_state, (batch, problem.state_dim))
-    acc0 = {n: jnp.zeros(batch) for n in _zero_terms(problem, xs_nom, us_nom)}
+    s0 = jnp.broadcast_to(problem.initial_state[:moving.state_dim], (batch, moving.state_dim))
+    acc0 = {n: jnp.zeros(batch) for n in _zero_terms(moving, xs_nom[:, :moving.state_dim], us_nom)}
     idx = jnp.arange(problem.horizon, dtype=jnp.float64)
-    (s_end, dead, acc), (xs, us) = jax.lax.scan(step, (s0, jnp.zeros(batch, bool), acc0),
-                                                (xs_nom[:-1], us_nom, K, xi, idx))
-    terms = jax.vmap(lambda s, d, a: finish(problem, s, d, a))(s_end, dead, acc)
+    (s_end, dead, acc), stored = jax.lax.scan(step, (s0, jnp.zeros(batch, bool), acc0),
+                                              (xs_nom[:-1, :moving.state_dim], us_nom, K, xi, idx))
+    xs, us = stored[0], stored[1]
+    terms = jax.vmap(lambda s, d, a: finish(moving, s, d, a))(s_end, dead, acc)
+    if coverage_after:
+        # (steps, rollouts, substeps, agents, dim) -> (steps * substeps, rollouts, agents, dim)
+        chis = jnp.swapaxes(stored[2], 1, 2).reshape((-1, batch) + stored[2].shape[3:])
+        ergodic = jnp.where(dead, jnp.inf, coverage_terms(problem, chis, substeps))
+        terms = {"ergodic_cost": ergodic, **terms}   # the general path's order (the total sums in it)
     if not store:
         return None, None, terms, dead
     xs = jnp.concatenate([jnp.moveaxis(xs, 0, 1), s_end[:, None, :n_store]], axis=1)
     return xs, jnp.moveaxis(us, 0, 1), terms, dead
+
+
+# Integration steps per block of coverage_terms: the block's cosine tables are one batched
+# evaluation and its steps one pass over z (unrolled; XLA fuses them). 10-40 measured alike.
+COVERAGE_BLOCK = 20
+# The chi record of one batch (steps * substeps * rollouts * agents * dim floats) is kept whole;
+# past this many bytes the general path runs instead.
+COVERAGE_RECORD_BYTES = 1 << 28
+
+
+def coverage_after(problem, keep, substeps: int, bound: float, batch: int) -> bool:
+    """Whether a batch can move the sensor alone and integrate z afterwards, with the numbers of the
+    general path: an ergodic problem (a ``sensor_view``), gains on sensor states only (so z never
+    acts on the input), z unable to reach the divergence bound (it is bounded: eq. 20; the
+    general path would stop a rollout there), and a chi record that fits
+    :data:`COVERAGE_RECORD_BYTES`."""
+    if not hasattr(problem, "sensor_view") or any(i >= problem.sensor_dim for i in keep):
+        return False
+    record = problem.horizon * substeps * batch * problem.agents * problem.basis.dim * 8
+    return problem.accumulator_bound <= bound and record <= COVERAGE_RECORD_BYTES
+
+
+def coverage_terms(problem, chis, substeps: int):
+    """The ergodic term of eq. (21) of every rollout, from chi at the start of each of its integration
+    steps: ``chis`` (steps * substeps, rollouts, agents, dim). z and the running term are integrated
+    as the general path does (z += (G - phi) h, running term q/2 z^T Lambda z dt / substeps per
+    step), the running term summed over steps before the weights (rounding-level differences)."""
+    steps, rollouts = chis.shape[:2]
+    z0 = problem.initial_state[problem.sensor_dim:]
+    carry = (jnp.broadcast_to(z0, (rollouts, z0.size)), jnp.zeros((rollouts, z0.size)))
+    advance = partial(_coverage_block, problem, problem.dt / substeps)
+    size = min(COVERAGE_BLOCK, steps)
+    full = steps // size
+    carry, _ = jax.lax.scan(advance, carry, chis[: full * size].reshape((full, size) + chis.shape[1:]))
+    if steps % size:
+        carry, _ = advance(carry, chis[full * size:])
+    z, squares = carry
+    return problem.ergodic_rate(squares) * problem.dt / substeps + problem.ergodic_final(z**2)
+
+
+def _coverage_block(problem, h, carry, chis):
+    """z and the sum of z**2 over a block of integration steps; chis (steps, rollouts, agents, dim)."""
+    z, squares = carry
+    tables = problem.basis.cosine_tables(chis)
+    for i in range(chis.shape[0]):
+        squares = squares + z * z
+        z = z + problem.accumulator_rate_from_tables(tables[i]) * h
+    return (z, squares), None
 
 
 def batch_shape(n_rollouts: int, batch_size: int) -> int:
@@ -255,13 +324,14 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     n_store = int(getattr(problem, "sensor_dim", n))
     xs_nom, us_nom = jnp.asarray(x_nom), jnp.asarray(u_nom)
     shape = batch_shape(n_rollouts, batch_size)
+    split = coverage_after(problem, keep, substeps, float(divergence_bound), shape)
     pieces = []
     for start in range(0, n_rollouts, shape):
         stop = min(start + shape, n_rollouts)
         # Every batch has the compiled shape; the rollouts past n_rollouts of the last one are dropped.
         keys = rollout_keys(seed, start, shape)
         out = _batch(problem, xs_nom, us_nom, K, keys, reading, substeps, float(divergence_bound), n_store,
-                     bool(store_states), keep)
+                     bool(store_states), keep, split)
         pieces.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: stop - start], out))
         if progress is not None:
             progress(stop, n_rollouts)
