@@ -180,7 +180,7 @@ def test_two_agents_give_the_general_paths_numbers(monkeypatch, substeps, readin
     gives the numbers of the whole-state path (forced by switching the choice off) to 1e-12."""
     from ergodic_sddp.simulation import montecarlo
     basis = es.FourierBasis([10.0, 10.0], 3)
-    density = es.Gaussian([5.0, 5.0], np.eye(2))
+    density = es.Gaussian([4.0, 6.5], np.diag([1.0, 2.0]))   # no symmetry that would hide a transposed grid
     system = es.team([es.unicycle(0.3, noise_reading=reading)] * 2, [4, 4], [2, 2])
     prob = es.ErgodicProblem(system, basis, density, explored=((0, 1), (4, 5)), R=np.eye(4) * 0.1,
                              x0=[3.0, 4.0, 0.4, 0.5, 6.0, 5.0, 0.4, 2.0], dt=0.05, horizon=25)
@@ -196,3 +196,21 @@ def test_two_agents_give_the_general_paths_numbers(monkeypatch, substeps, readin
         np.testing.assert_allclose(fast.terms[name], whole.terms[name], rtol=RTOL, atol=RTOL, err_msg=name)
     np.testing.assert_allclose(fast.states, whole.states, rtol=RTOL, atol=RTOL)
     np.testing.assert_allclose(fast.controls, whole.controls, rtol=RTOL, atol=RTOL)
+
+
+def test_a_three_dimensional_domain_gives_the_general_paths_numbers(monkeypatch):
+    """The coverage grid in 3-D (z as (rollouts, K+1, K+1, K+1)): same numbers as the whole-state path."""
+    from ergodic_sddp.simulation import montecarlo
+    basis = es.FourierBasis([4.0, 4.0, 2.0], 2)
+    density = es.Gaussian([2.0, 2.5, 1.0], np.eye(3) * 0.5)
+    prob = es.ErgodicProblem(es.models.single_integrator(3, 0.2), basis, density, explored=(0, 1, 2),
+                             R=np.eye(3) * 0.1, x0=[1.0, 1.0, 0.5], dt=0.05, horizon=30)
+    rng = np.random.default_rng(5)
+    policy = SimpleNamespace(u=rng.normal(size=(30, 3)) * 0.5, K=rng.normal(size=(30, 3, prob.state_dim)) * 0.3,
+                             x=np.tile(np.asarray(prob.initial_state), (31, 1)))
+    fast = es.simulate(prob, policy, 10, seed=1)
+    monkeypatch.setattr(montecarlo, "coverage_after", lambda *args: False)
+    whole = es.simulate(prob, policy, 10, seed=1)
+    assert not whole.diverged.any()
+    np.testing.assert_allclose(fast.cost, whole.cost, rtol=RTOL, atol=RTOL)
+    np.testing.assert_allclose(fast.ergodic_cost, whole.ergodic_cost, rtol=RTOL, atol=RTOL)

@@ -125,14 +125,23 @@ class FourierBasis:
             terms.append(2.0 * c1 * terms[-1] - terms[-2])
         return jnp.stack(terms[: self.K + 1], axis=-1)
 
-    def from_tables(self, cos):
-        """G_k from :meth:`cosine_tables`' (..., N, K+1) tables; returns (..., (K+1)^N)."""
+    def from_tables(self, cos, flat: bool = True):
+        """G_k from :meth:`cosine_tables`' (..., N, K+1) tables; returns (..., (K+1)^N), or with
+        ``flat=False`` the same numbers as a grid (..., K+1, ..., K+1) indexed by k_1, ..., k_N."""
         # Outer products axis by axis (first axis slowest) give the lexicographic order of
         # ``indices`` without gathers, which are slow on the CPU.
         out = cos[..., 0, :]
         for axis in range(1, self.dim):
-            out = (out[..., :, None] * cos[..., axis, None, :]).reshape(out.shape[:-1] + (-1,))
-        return out / self.norms
+            # the new axis's table against every axis before it (one of them once flattened)
+            table = cos[(Ellipsis, axis) + (None,) * (1 if flat else axis) + (slice(None),)]
+            out = out[..., None] * table
+            if flat:
+                out = out.reshape(out.shape[:-2] + (-1,))
+        return out / (self.norms if flat else self.as_grid(self.norms))
+
+    def as_grid(self, values):
+        """(..., (K+1)^N) coefficient values as a grid (..., K+1, ..., K+1) (the order of ``indices``)."""
+        return jnp.reshape(values, jnp.shape(values)[:-1] + (self.K + 1,) * self.dim)
 
     @property
     def max_abs(self) -> float:

@@ -344,10 +344,14 @@ class ErgodicProblem(_ProblemInterface):
         them: (1/M) sum_j G(chi_j) - phi."""
         return self.accumulator_rate_from_tables(self.basis.cosine_tables(self.chi(x)))
 
-    def accumulator_rate_from_tables(self, tables):
+    def accumulator_rate_from_tables(self, tables, flat: bool = True):
         """dz/dt from the cosine tables (..., agents, dim, K+1) of every agent's chi
-        (:meth:`FourierBasis.cosine_tables`); the same numbers as :meth:`accumulator_rate`."""
-        return jnp.mean(self.basis.from_tables(tables), axis=-2) - self.phi
+        (:meth:`FourierBasis.cosine_tables`); the same numbers as :meth:`accumulator_rate`, with
+        ``flat=False`` as a grid (..., K+1, ..., K+1) (:meth:`FourierBasis.as_grid`)."""
+        if flat:
+            return jnp.mean(self.basis.from_tables(tables), axis=-2) - self.phi
+        grid = self.basis.from_tables(tables, flat=False)
+        return jnp.mean(grid, axis=-1 - self.basis.dim) - self.basis.as_grid(self.phi)
 
     def ergodic_rate(self, z_squared):
         """q/2 sum_k Lambda_k z_k^2, the running ergodic term of eq. (21) per unit time, of

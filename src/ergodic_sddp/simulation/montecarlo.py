@@ -257,15 +257,17 @@ def coverage_terms(problem, chis, substeps: int):
     as the general path does (z += (G - phi) h, running term q/2 z^T Lambda z dt / substeps per
     step), the running term summed over steps before the weights (rounding-level differences)."""
     steps, rollouts = chis.shape[:2]
-    z0 = problem.initial_state[problem.sensor_dim:]
-    carry = (jnp.broadcast_to(z0, (rollouts, z0.size)), jnp.zeros((rollouts, z0.size)))
+    # z as a grid (rollouts, K+1, ..., K+1): the outer product of the tables needs no index
+    # arithmetic then (the flat layout's reshape cost a division per element and step)
+    z0 = problem.basis.as_grid(problem.initial_state[problem.sensor_dim:])
+    carry = (jnp.broadcast_to(z0, (rollouts,) + z0.shape), jnp.zeros((rollouts,) + z0.shape))
     advance = partial(_coverage_block, problem, problem.dt / substeps)
     size = min(COVERAGE_BLOCK, steps)
     full = steps // size
     carry, _ = jax.lax.scan(advance, carry, chis[: full * size].reshape((full, size) + chis.shape[1:]))
     if steps % size:
         carry, _ = advance(carry, chis[full * size:])
-    z, squares = carry
+    z, squares = (a.reshape(rollouts, -1) for a in carry)
     return problem.ergodic_rate(squares) * problem.dt / substeps + problem.ergodic_final(z**2)
 
 
@@ -275,7 +277,7 @@ def _coverage_block(problem, h, carry, chis):
     tables = problem.basis.cosine_tables(chis)
     for i in range(chis.shape[0]):
         squares = squares + z * z
-        z = z + problem.accumulator_rate_from_tables(tables[i]) * h
+        z = z + problem.accumulator_rate_from_tables(tables[i], flat=False) * h
     return (z, squares), None
 
 
