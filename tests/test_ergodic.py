@@ -252,3 +252,21 @@ def test_team_accumulator_rate_averages_the_area_basis_over_agents():
     G = [np.cos(ks[:, 0] * np.pi * px / 10) * np.cos(ks[:, 1] * np.pi * py / 10) / 100.0 for px, py in ((2, 3), (7.5, 6))]
     phi = gaussian_closed_form(basis, np.array([5.0, 5.0]), np.eye(2) * 0.25)
     np.testing.assert_allclose(prob.accumulator_rate(jnp.asarray(x)), 0.5 * (G[0] + G[1]) - phi, atol=1e-9)
+
+
+def test_with_system_is_the_problem_built_with_that_system():
+    """A problem rebuilt with another system (the study's sigma sweep) equals one built from scratch
+    with it, leaf by leaf, and a system of other sizes is refused as at construction."""
+    import jax
+    basis = es.FourierBasis([10.0, 10.0], 4)
+    density = es.Gaussian([4.0, 6.0], np.eye(2))
+    build = lambda system: es.ErgodicProblem(system, basis, density, R=np.eye(2) * 0.1, x0=[3.0, 4.0, 0.5, 0.2],
+                                             dt=0.05, horizon=20)
+    rebuilt = build(es.unicycle(0.0)).with_system(es.unicycle(0.4))
+    fresh = build(es.unicycle(0.4))
+    a, b = jax.tree_util.tree_flatten(rebuilt), jax.tree_util.tree_flatten(fresh)
+    assert a[1] == b[1]
+    for x, y in zip(a[0], b[0]):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(ValueError, match="x0"):
+        rebuilt.with_system(es.models.single_integrator(3, 0.1))

@@ -153,14 +153,10 @@ def reduced(path: Path) -> dict:
 @pytest.mark.parametrize("example", sorted(p.name for p in EXAMPLES.glob("*.toml") if not p.name.startswith("search_")))
 def test_examples_run_at_reduced_size(example, tmp_path):
     from ergodic_sddp.apps import runs
-    from ergodic_sddp.simulation.montecarlo import _batch
     loaded = problem_file.parse(reduced(EXAMPLES / example), EXAMPLES)
-    programs_before = _batch._cache_size()
     summary = runs.solve_to_directory(loaded, tmp_path / "out", rollouts=16, log=lambda m: None)
     assert np.isfinite(summary["cost"]) and summary["iterations"] >= 1
     assert summary["monte_carlo"]["rollouts"] == 16
-    # the rollouts and the drawn paths come from one compiled Monte Carlo, not two
-    assert _batch._cache_size() - programs_before <= 1
     for name in ("solution.npz", "summary.json", "path.png", "histories.png", "rollouts.png"):
         assert (tmp_path / "out" / name).exists()
 

@@ -38,7 +38,6 @@ from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, 
                         write_npz, write_text)
 
 N_PATHS = 50  # sampled closed-loop paths kept for the figure
-ONE_RUN_ROLLOUTS = 1000  # rollouts up to which one Monte Carlo run also gives the paths (simulate's batch)
 # Files written before issue 20 called the weighted ergodic term of eq. (21) "metric".
 OLD_NAMES = {"ergodic_cost": "metric"}
 
@@ -241,15 +240,10 @@ def _monte_carlo(stage: Path, loaded, sol, rollouts: int, seed: int, log, summar
     ``stage`` and ``summary``."""
     prob = loaded.problem
     t = time.perf_counter()
-    # The drawn paths are the first N_PATHS rollouts (rollout r draws the same numbers in any call).
-    # Up to one batch of rollouts one run keeps them all (one compiled program, not two; the
-    # simulation holds that batch's states anyway); beyond it a second, small run gives the paths.
-    if rollouts <= ONE_RUN_ROLLOUTS:
-        mc = simulate(prob, sol, rollouts, seed=seed)
-        paths = mc.states[:N_PATHS]
-    else:
-        mc = simulate(prob, sol, rollouts, seed=seed, store_states=False)
-        paths = simulate(prob, sol, N_PATHS, seed=seed).states
+    # Per-rollout numbers for all rollouts; states only for the few paths that are drawn
+    # (rollout r uses the same random numbers in both calls).
+    mc = simulate(prob, sol, rollouts, seed=seed, store_states=False)
+    paths = simulate(prob, sol, min(rollouts, N_PATHS), seed=seed).states
     summary["monte_carlo"] = _record_runs(stage / "rollouts.npz", mc, paths, time.perf_counter() - t, seed=seed)
     m = summary["monte_carlo"]["ergodic_cost"]
     log(f"Monte Carlo: {rollouts} rollouts, {metric_line(m)}, diverged {summary['monte_carlo']['diverged']}")

@@ -22,6 +22,7 @@ used DIR is refused (``force``: its files are removed first). A lock keeps a sec
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import platform
 import time
@@ -107,12 +108,30 @@ class StudyConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
+# the configuration fields the problem depends on (not sigma, rollouts, seeds or solver settings)
+_PROBLEM_FIELDS = ("K", "weights", "normalization", "density_mean", "density_std", "noise", "q", "qf", "R", "x0",
+                   "dt", "duration", "boundary")
+
+
 def build_problem(config: StudyConfig, sigma: float) -> ErgodicProblem:
-    basis = FourierBasis([10.0, 10.0], config.K, weights=config.weights, normalization=config.normalization)
-    density = Gaussian(list(config.density_mean), np.eye(2) * config.density_std**2)
-    return ErgodicProblem(unicycle(sigma, noise_reading=config.noise), basis, density, explored=(0, 1), q=config.q,
-                          qf=config.qf, R=np.diag(config.R), x0=list(config.x0), dt=config.dt,
-                          horizon=config.horizon, boundary=config.boundary)
+    key = tuple((name, _hashable(getattr(config, name))) for name in _PROBLEM_FIELDS)
+    return _noise_free_problem(key).with_system(unicycle(sigma, noise_reading=config.noise))
+
+
+def _hashable(value):
+    return tuple(value) if isinstance(value, (list, tuple)) else value
+
+
+@functools.lru_cache(maxsize=4)
+def _noise_free_problem(key: tuple) -> ErgodicProblem:
+    """The study's problem at sigma_s = 0, built (phi by quadrature, 0.1 s) once per configuration:
+    every solve and Monte Carlo cell of a run builds its sigma's problem from it."""
+    c = dict(key)
+    basis = FourierBasis([10.0, 10.0], c["K"], weights=c["weights"], normalization=c["normalization"])
+    density = Gaussian(list(c["density_mean"]), np.eye(2) * c["density_std"] ** 2)
+    return ErgodicProblem(unicycle(0.0, noise_reading=c["noise"]), basis, density, explored=(0, 1), q=c["q"],
+                          qf=c["qf"], R=np.diag(c["R"]), x0=list(c["x0"]), dt=c["dt"],
+                          horizon=int(round(c["duration"] / c["dt"])), boundary=c["boundary"])
 
 
 def initial_guess(config: StudyConfig) -> np.ndarray:

@@ -362,6 +362,16 @@ class ErgodicProblem(_ProblemInterface):
         """qf/2 sum_k Lambda_k z_k^2, the terminal ergodic term of eq. (21), of ``z_squared`` = z**2."""
         return 0.5 * self.qf * jnp.sum(self.basis.weights * z_squared, axis=-1)
 
+    def with_system(self, system: StochasticSystem) -> "ErgodicProblem":
+        """This problem with another sensor system of the same sizes (its noise, say), every other
+        checked number kept: phi by quadrature is most of building a problem, and a sweep over the
+        noise (the study) needs it once."""
+        if not isinstance(system, StochasticSystem):
+            raise TypeError("system: expected an ergodic_sddp.StochasticSystem")
+        _check_sensor_system(system, np.asarray(self.x0), self.control_dim)
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return unchecked(type(self), **{**fields, "system": system})
+
     def sensor_view(self) -> "SensorView":
         """The sensor on its own, for closed loops whose input reads the sensor states only (see
         :class:`SensorView`)."""
