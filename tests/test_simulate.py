@@ -90,3 +90,13 @@ def test_substeps_and_per_step_noise(solved):
     # the per-step reading has effective intensity sigma sqrt(dt): much less spread
     assert summarize(per_step.ergodic_cost)["std"] < summarize(coarse.ergodic_cost)["std"]
     assert per_step.diverged.sum() <= coarse.diverged.sum()
+
+
+def test_a_repeated_feedback_state_is_refused_everywhere(solved):
+    """feedback_states=[1, 1, 1] applied the gain on state 1 three times in the Monte Carlo (and once
+    in Policy): one line naming the option instead, in both."""
+    prob, sol = solved
+    with pytest.raises(ValueError, match="feedback_states: each index once, got 1 more than once"):
+        es.simulate(prob, sol, 4, feedback_states=[1, 1, 1])
+    with pytest.raises(ValueError, match="feedback_states: each index once"):
+        es.Policy(sol, prob, feedback_states=[0, 2, 2])

@@ -23,6 +23,9 @@ def acting_states(problem, feedback: str = "states", feedback_states=None) -> tu
     keep = tuple(int(i) for i in (problem.default_feedback_states if feedback_states is None else feedback_states))
     if any(not 0 <= i < n for i in keep):
         raise ValueError(f"feedback_states: indices must be in [0, {n - 1}], got {keep}")
+    repeated = sorted({i for i in keep if keep.count(i) > 1})
+    if repeated:  # the Monte Carlo reads x[keep]: a repeated index would apply its gain twice
+        raise ValueError(f"feedback_states: each index once, got {repeated[0]} more than once")
     return keep
 
 

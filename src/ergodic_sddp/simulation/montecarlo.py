@@ -304,7 +304,8 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
         substeps: integration steps per control step (>= 1).
         noise_reading: ``"brownian"`` or ``"per-step"``; default: the system's own reading
             (``noise``, the older name of this keyword, still works and warns).
-        divergence_bound: a rollout with any |x_i| above this is marked diverged.
+        divergence_bound: a rollout with any |x_i| above this is marked diverged: every entry of the
+            augmented state, an unwrapped heading and the coverage z included.
         batch_size: rollouts per compiled batch (see :func:`batch_shape`: no count of rollouts
             recompiles a batch size once compiled); progress: optional callable(done, total).
     """
