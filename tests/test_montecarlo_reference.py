@@ -12,6 +12,7 @@ themselves checked against something that shares no code with the simulator.
 About 15 s on the 2-core machine, nearly all of it compiling: each case but one takes its own path
 through the simulator (feedback read, noise reading, substeps, clipping), hence its own program.
 """
+import dataclasses
 from types import SimpleNamespace
 
 import jax
@@ -158,7 +159,7 @@ def test_the_stored_cases_exercise_both_paths():
 def test_z_above_the_divergence_bound_still_stops_a_rollout():
     """The divergence rule reads the whole state, z included: a z that starts above the bound marks
     every rollout diverged at its first step, as the rule says, though the sensor stays inside."""
-    prob = es.ErgodicProblem(**{**_fields(build("states")[0]), "z0": np.r_[0.0, 50.0, np.zeros(23)]})
+    prob = dataclasses.replace(build("states")[0], z0=np.r_[0.0, 50.0, np.zeros(23)])
     _, policy, _ = build("states")
     mc = es.simulate(prob, policy, 8, seed=SEED, divergence_bound=20.0)
     assert mc.diverged.all() and np.isinf(mc.cost).all()
@@ -166,12 +167,6 @@ def test_z_above_the_divergence_bound_still_stops_a_rollout():
     np.testing.assert_array_equal(mc.states, np.broadcast_to(np.asarray(prob.x0), mc.states.shape))
     # and with the bound above z the same rollouts finish
     assert not es.simulate(prob, policy, 8, seed=SEED, divergence_bound=100.0).diverged.any()
-
-
-def _fields(prob):
-    names = ("system", "basis", "density", "explored", "q", "qf", "R", "x0", "dt", "horizon", "boundary",
-             "control_bounds")
-    return {name: getattr(prob, name) for name in names}
 
 
 @pytest.mark.parametrize("substeps, reading", [(1, "brownian"), (2, "per-step")])

@@ -110,7 +110,7 @@ class StudyConfig:
 
 # the configuration fields the problem depends on (not sigma, rollouts, seeds or solver settings)
 _PROBLEM_FIELDS = ("K", "weights", "normalization", "density_mean", "density_std", "noise", "q", "qf", "R", "x0",
-                   "dt", "duration", "boundary")
+                   "dt", "horizon", "boundary")
 
 
 def build_problem(config: StudyConfig, sigma: float) -> ErgodicProblem:
@@ -131,7 +131,7 @@ def _noise_free_problem(key: tuple) -> ErgodicProblem:
     density = Gaussian(list(c["density_mean"]), np.eye(2) * c["density_std"] ** 2)
     return ErgodicProblem(unicycle(0.0, noise_reading=c["noise"]), basis, density, explored=(0, 1), q=c["q"],
                           qf=c["qf"], R=np.diag(c["R"]), x0=list(c["x0"]), dt=c["dt"],
-                          horizon=int(round(c["duration"] / c["dt"])), boundary=c["boundary"])
+                          horizon=c["horizon"], boundary=c["boundary"])
 
 
 def initial_guess(config: StudyConfig) -> np.ndarray:

@@ -369,8 +369,12 @@ class ErgodicProblem(_ProblemInterface):
         if not isinstance(system, StochasticSystem):
             raise TypeError("system: expected an ergodic_sddp.StochasticSystem")
         _check_sensor_system(system, np.asarray(self.x0), self.control_dim)
+        return self._copy(type(self), system=system)
+
+    def _copy(self, cls, **changes):
+        """This checked problem as a ``cls`` with ``changes``, nothing validated or recomputed again."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return unchecked(type(self), **{**fields, "system": system})
+        return unchecked(cls, **{**fields, **changes})
 
     def sensor_view(self) -> "SensorView":
         """The sensor on its own, for closed loops whose input reads the sensor states only (see
@@ -450,12 +454,10 @@ class ErgodicProblem(_ProblemInterface):
         The horizon stays the same and the steps past ``remaining`` are padding (no motion, no
         cost, no noise), so every re-plan of a receding-horizon run shares one compiled solver;
         nothing is re-validated or re-integrated (the numbers are this checked problem's)."""
-        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         nx = self.sensor_dim
         state = jnp.asarray(state)
-        fields.update(x0=state[:nx], z0=state[nx:],
-                      step_mask=jnp.asarray(np.arange(self.horizon) < remaining, dtype=float))
-        return unchecked(PaddedProblem, **fields)
+        return self._copy(PaddedProblem, x0=state[:nx], z0=state[nx:],
+                          step_mask=jnp.asarray(np.arange(self.horizon) < remaining, dtype=float))
 
 
 class SensorView:
