@@ -94,6 +94,30 @@ def test_receding_horizon_under_noise_matches_simulate_noise():
         es.receding_horizon(prob, sol, replan_every=120, n_rollouts=1)
 
 
+def test_a_replan_starts_from_the_policys_noise_free_closed_loop(monkeypatch):
+    """The warm start of a re-plan is what the policy in force would do from the measured state
+    without noise: u_k = u_plan_k + K_k (x_k - x_plan_k) with the acting gains, x_{k+1} the mean
+    step. (The plan's own inputs, shifted, drift away open loop from a measured state that is off
+    the plan; 30 iterations did not recover them on examples/receding_unicycle.toml: median
+    ergodic cost 332 against 20 for the fixed gains.) Checked against a step-by-step loop."""
+    from ergodic_sddp.simulation import receding
+    prob = small_paper(0.3)
+    sol = es.solve(prob, paper_guess(120), max_iterations=100)
+    seen, real = [], receding.solve_many
+    monkeypatch.setattr(receding, "solve_many", lambda ps, us, **kw: seen.append((ps, us)) or real(ps, us, **kw))
+    es.receding_horizon(prob, sol, replan_every=80, n_rollouts=2, seed=0, max_iterations=1)
+    (problems, guesses), = seen
+    nx, K = prob.sensor_dim, np.asarray(sol.K).copy()
+    K[:, :, nx:] = 0.0  # the rollouts act on the sensor states only (the default feedback)
+    for p, guess in zip(problems, guesses):
+        x = np.asarray(p.initial_state)
+        assert np.abs(x[:nx] - sol.x[80, :nx]).max() > 1e-2  # the noise moved it off the plan
+        for j, k in enumerate(range(80, 120)):
+            u = sol.u[k] + K[k] @ (x - sol.x[k])
+            np.testing.assert_allclose(guess[j], u, rtol=1e-9, atol=1e-12)
+            x = np.asarray(p.step_mean(jnp.asarray(x), jnp.asarray(u)))
+
+
 def test_second_team_of_the_same_agents_does_not_recompile():
     def agent(sigma):
         return es.models.double_integrator(2, sigma)

@@ -28,3 +28,24 @@ def test_full_default_study_reproduces_the_papers_numbers_and_claims(tmp_path):
     for c in summary["comparison"]["sigmas"]:
         if c["sigma"] >= 0.4:
             assert c["paired"]["ergodic_cost"]["ci95"][1] < 0 and c["paired"]["cost"]["ci95"][1] < 0
+
+
+@pytest.mark.slow
+def test_receding_example_replans_beat_the_fixed_gains():
+    """examples/receding_unicycle.toml: re-planning from the measured state must do better than the
+    fixed gains on the same noise (with the plan's shifted inputs as the warm start its 30-iteration
+    re-plans did far worse: median ergodic cost 332 against 20). Fast twin:
+    tests/test_beyond.py::test_a_replan_starts_from_the_policys_noise_free_closed_loop."""
+    from pathlib import Path
+
+    import numpy as np
+
+    import ergodic_sddp as es
+    from ergodic_sddp.io.problem_file import load
+    loaded = load(Path(__file__).resolve().parents[1] / "examples" / "receding_unicycle.toml")
+    prob = loaded.problem
+    sol = es.solve(prob, loaded.initial_guess(), method=loaded.method, max_iterations=loaded.options.max_iterations)
+    fixed = es.simulate(prob, sol, 8, seed=0)
+    rh, _ = es.receding_horizon(prob, sol, loaded.receding["replan_every"], 8, seed=0, method=loaded.method,
+                                max_iterations=loaded.receding["max_iterations"])
+    assert np.median(rh.ergodic_cost) < np.median(fixed.ergodic_cost)

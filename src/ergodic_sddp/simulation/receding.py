@@ -3,8 +3,14 @@
 ``receding_horizon`` runs closed-loop rollouts of the noisy system like
 :func:`~ergodic_sddp.simulate`, but every ``replan_every`` control steps it re-solves the
 remaining-horizon problem from the measured state (the sensor state and the auxiliary z
-accumulated so far), warm-started from the rest of the current plan, and continues with the
-new plan's feedforward and gains. With the same seed it sees the same noise as
+accumulated so far), and continues with the new plan's feedforward and gains. The warm start
+is the current policy's noise-free closed loop from the measured state, u = u_plan + K (x -
+x_plan) with the gains the rollouts act with. The plan's own inputs, shifted, would run open
+loop from a state off the plan and drift away from it: on examples/receding_unicycle.toml the
+30-iteration re-plans from that start ended far from any optimum (median ergodic cost 332 over
+20 rollouts, against 20 for the fixed gains on the same noise and 13.6 from the closed loop).
+With every gain acting (z's too) the closed loop is the re-plan's solution to first order in
+the deviation, but there more re-plans stopped at the cap (61 against 36 of 173). With the same seed it sees the same noise as
 ``simulate`` (common random numbers), so the two policies compare rollout by rollout.
 
 All rollouts advance together: each segment between re-plans is one ``vmap``-ed simulation,
@@ -29,6 +35,7 @@ from ..core.checks import positive_int
 from .feedback import acting_states
 from .montecarlo import SimulationResult, finish, segment
 from ..solver.driver import solve_many
+from ..solver.linesearch import trial_rollout
 from ..core.programs import jit
 
 
@@ -37,6 +44,21 @@ def _run_segments(problem, xs_nom, us_nom, K, s0, xi, k0, reading):
     """One segment for every rollout at once (all arrays have a leading rollout axis)."""
     run = lambda x, u, g, s, e: segment(problem, x, u, g, s, e, k0, reading, 1, 1e6, problem.sensor_dim)
     return jax.vmap(run)(xs_nom, us_nom, K, s0, xi)
+
+
+@jit
+def _closed_loop_guess(problem, xs_plan, us_plan, gains):
+    """The inputs of the current policy's noise-free closed loop u = u_plan + K (x - x_plan) from
+    ``problem``'s start (the measured state): a trial rollout of step size 0 along the plan."""
+    N = us_plan.shape[0]
+    none = lambda x, u: jnp.zeros((1, 1))
+    return trial_rollout(problem, xs_plan, us_plan, jnp.zeros_like(us_plan), gains, jnp.zeros((N, 1, 1)), 0.0,
+                         none).us
+
+
+def _shifted(a, k0, fill):
+    """``a`` from step k0 on, padded back to its length with ``fill`` (a re-plan's padded horizon)."""
+    return np.concatenate([a[k0:], np.repeat(fill[None], k0, 0)])
 
 
 @jit
@@ -77,7 +99,7 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
     # every rollout's current plan, in absolute time
     plan_x = np.repeat(np.asarray(sol.x)[None], R, 0)
     plan_u = np.repeat(np.asarray(sol.u)[None], R, 0)
-    plan_K = np.repeat((np.asarray(sol.K) * mask)[None], R, 0)
+    plan_K = np.repeat((np.asarray(sol.K) * mask)[None], R, 0)  # the gains the rollouts act with
     states = np.repeat(np.asarray(problem.initial_state)[None], R, 0)
     dead = np.zeros(R, bool)
     terms, xs_all, us_all = None, [], []
@@ -98,7 +120,9 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
         remaining = N - k0
         alive = np.flatnonzero(~dead)
         problems = [problem.restarted(states[r], remaining) for r in alive]
-        guesses = [np.concatenate([plan_u[r, k0:], np.repeat(plan_u[r, -1:], k0, 0)]) for r in alive]
+        guesses = [_closed_loop_guess(p, _shifted(plan_x[r], k0, plan_x[r, -1]), _shifted(plan_u[r], k0, plan_u[r, -1]),
+                                      _shifted(plan_K[r], k0, np.zeros_like(plan_K[r, 0])))
+                   for p, r in zip(problems, alive)]
         sols = dict(zip(alive, solve_many(problems, guesses, method=method, max_iterations=max_iterations,
                                           tolerance=tolerance)))
         solve_time += time.perf_counter() - t
