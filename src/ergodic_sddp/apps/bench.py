@@ -292,7 +292,7 @@ def bench_reproduce(log):
 # (JSON key, bound, "max" or "min", what it measures): the targets of the speed work, checked at the end of a run
 TARGETS = [("reproduce_seconds", 30.0, "max", "default reproduce, empty cache"),
            ("reproduce_warm_seconds", 20.0, "max", "default reproduce, filled cache"),
-           ("compile_seconds_cached", 1.5, "max", "paper solver's first solve in a second process"),
+           ("compile_seconds_cached", 1.5, "max", "paper solver's compilation in a second process (first solve minus its repeat)"),
            ("sddp_iteration_ms", 15.0, "max", "one S-DDP iteration of the paper problem"),
            ("mc_rollout_steps_per_s", MC_TARGET, "min", "closed-loop Monte Carlo, 1000 x 1000"),
            ("receding_seconds", 30.0, "max", "examples/receding_unicycle.toml"),

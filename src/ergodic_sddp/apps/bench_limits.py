@@ -4,7 +4,10 @@ the arithmetic floor of one S-DDP iteration (parts of ``ergodic-sddp bench``).
 - **Compilation in a new process.** JAX's persistent cache skips XLA's compilation but not
   JAX's tracing and lowering, so the time a second process spends before its first iteration is
   what a user of the command line waits for. Measured in two fresh subprocesses sharing one
-  empty cache folder: the first fills it, the second reads it.
+  empty cache folder: the first fills it, the second reads it. Each times its first solve of one
+  iteration and then the same solve again; the difference is the compilation (tracing, lowering,
+  compiling or reading the cache), the repeat is the solve itself (0.35 s on the paper problem:
+  its first iterate's exact pass fails, and the final policy raises mu pass by pass).
 - **Kernels per scan step.** XLA on the CPU runs each instruction left after fusion in a
   ``while`` body as its own kernel, once per step, and the steps run one after the other: the
   count in the backward and forward bodies is the per-step overhead to cut.
@@ -25,7 +28,8 @@ import time
 from ..core.programs import jit
 
 # The child of compile_in_new_process: build the paper problem, time its first solve of one
-# iteration (tracing, lowering, compilation or cache reads, the run) and print it as JSON.
+# iteration (tracing, lowering, compilation or cache reads, the run), then the same solve again
+# (the run alone), and print them as JSON.
 _FIRST_SOLVE = """
 import json, time
 t0 = time.perf_counter()
@@ -36,7 +40,9 @@ prob = bench_problem()
 t1 = time.perf_counter()
 es.solve(prob, bench_guess(prob.horizon), max_iterations=1)
 t2 = time.perf_counter()
-print(json.dumps({"import_build_seconds": t1 - t0, "first_solve_seconds": t2 - t1}))
+es.solve(prob, bench_guess(prob.horizon), max_iterations=1)
+t3 = time.perf_counter()
+print(json.dumps({"import_build_seconds": t1 - t0, "first_solve_seconds": t2 - t1, "solve_seconds": t3 - t2}))
 """
 
 
@@ -50,10 +56,12 @@ def compile_in_new_process(log) -> dict:
             out = subprocess.run([sys.executable, "-c", _FIRST_SOLVE], env=env, check=True,
                                  capture_output=True, text=True).stdout
             runs.append(json.loads(out.strip().splitlines()[-1]))
-    cold, warm = runs[0]["first_solve_seconds"], runs[1]["first_solve_seconds"]
-    log(f"  first solve in a new process: {cold:.2f} s with an empty cache, {warm:.2f} s with it filled "
-        f"(import and problem building {runs[1]['import_build_seconds']:.2f} s besides)")
+    cold, warm = (run["first_solve_seconds"] - run["solve_seconds"] for run in runs)
+    log(f"  compilation in a new process: {cold:.2f} s with an empty cache, {warm:.2f} s with it filled "
+        f"(first solve {runs[1]['first_solve_seconds']:.2f} s, the same solve again {runs[1]['solve_seconds']:.2f} s; "
+        f"import and problem building {runs[1]['import_build_seconds']:.2f} s besides)")
     return {"compile_seconds_new_process": cold, "compile_seconds_cached": warm,
+            "first_solve_seconds_cached": runs[1]["first_solve_seconds"],
             "import_build_seconds": runs[1]["import_build_seconds"]}
 
 

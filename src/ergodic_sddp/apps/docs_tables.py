@@ -98,7 +98,7 @@ BENCH_ROWS = (("sddp_iteration_ms", "S-DDP, paper problem: ms per iteration", "{
               ("sddp_solve_seconds", "S-DDP, paper problem: solve (s)", "{:.1f}"),
               ("ddp_iteration_ms", "DDP, paper problem: ms per iteration", "{:.1f}"),
               ("compile_seconds", "compilation of one solver (s)", "{:.1f}"),
-              ("compile_seconds_cached", "first solve in a second process, compilation cache filled (s)", "{:.1f}"),
+              ("compile_seconds_cached", "compilation in a second process, cache filled: first solve minus its repeat (s)", "{:.1f}"),
               ("floor_ratio", "S-DDP iteration over its arithmetic floor (×)", "{:.1f}"),
               ("structured_speedup", "structured over dense backward pass, first-order expansion (×)", "{:.1f}"),
               ("mc_rollout_steps_per_s", "Monte Carlo rollout-steps per s", "{:.3g}"),

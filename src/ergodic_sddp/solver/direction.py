@@ -107,11 +107,13 @@ def exact_direction(problem, xs, us, noise_in_expansion, structured: bool, secon
         taylor = derivatives(problem, xs, us, noise_in_expansion, structured, second_order)
 
     def gains(mu):
-        return direction(problem, xs, us, mu, noise_in_expansion, structured, second_order, free_noise_hessian, taylor)
+        return direction(problem, xs, us, mu, noise_in_expansion, structured, second_order, free_noise_hessian,
+                         taylor=taylor)  # called as the iteration calls it (a keyword is another trace)
 
     def body(c):  # one traced backward pass (compile time grows with every copy)
         _, mu, _ = c
         nxt = jnp.where(mu < 0, 0.0, jnp.where(mu == 0.0, mu_min, mu * FACTOR))
+        nxt = jnp.asarray(nxt, xs.dtype)  # strongly typed, as the iteration's mu: one trace of the pass serves both
         return nxt, nxt, gains(nxt)
 
     blank = blank_direction(xs, us, taylor)  # from the shapes: eval_shape would trace a whole pass
