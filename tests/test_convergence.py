@@ -148,7 +148,7 @@ def test_second_problem_of_the_same_shape_does_not_recompile():
     assert sol.iterations > 0 and compiled_programs() == before
 
 
-@pytest.mark.parametrize("strategy", ["vmap", "loop"])
+@pytest.mark.parametrize("strategy", ["vmap", "loop", "threads"])
 def test_solve_many_equals_one_by_one(strategy):
     """A batch solves each problem as a solve of its own would. The solver's decisions (the trust
     region's ratio tests) can flip on a rounding difference, and a vmapped program rounds
@@ -158,7 +158,7 @@ def test_solve_many_equals_one_by_one(strategy):
     starts = [(8.0, 8.0, 0.0, np.pi / 2), (2.0, 3.0, 0.0, 0.0), (1e200, 1.0, 0.1, 1.0)]  # the last cannot start
     probs = [small_problem(es.unicycle(s), x0) for s, x0 in zip(sigmas, starts)]
     guesses = [paper_guess(60) * (1 + 0.2 * i) for i in range(3)]
-    its, tol = (4, 1e-5) if strategy == "vmap" else (60, 1e-10)
+    its, tol = (4, 1e-5) if strategy == "vmap" else (60, 1e-10)  # "threads" solves each as "loop" does
     many = es.solve_many(probs, guesses, max_iterations=its, strategy=strategy)
     for prob, guess, got in zip(probs, guesses, many):
         one = es.solve(prob, guess, max_iterations=its)
@@ -200,6 +200,37 @@ def test_solve_many_interrupt_returns_every_problem(monkeypatch, strategy, patch
     else:                    # the first had finished (or run its first chunk), the second had not started
         assert got[0].result == es.Status.INTERRUPTED and first >= 1 and got[1] is None
         np.testing.assert_array_equal(got[0].u, ref.u)
+
+
+def test_ctrl_c_in_a_threaded_batch_keeps_every_running_solve(monkeypatch):
+    """strategy="threads": Ctrl-C reaches the main thread only (a real SIGINT here, sent from a
+    worker's second chunk); every solve running then ends with its chunk in progress, INTERRUPTED,
+    at the iterate a solve of its own reaches in as many iterations; none is lost, none finishes."""
+    import os
+    import signal
+    from ergodic_sddp.solver import driver
+    probs = [small_problem(es.unicycle(s)) for s in (0.2, 0.4)]
+    guesses = [paper_guess(60)] * 2
+    calls, real = [], loop.advance
+
+    def advance(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(driver, "cpu_cores", lambda: 2)  # two workers whatever this machine has
+    monkeypatch.setattr(loop, "advance", advance)
+    monkeypatch.setattr(chunks, "CHUNK_SECONDS", 0.0)  # chunks of one iteration: the interrupt lands mid-solve
+    with pytest.raises(es.SolveInterrupted) as info:
+        es.solve_many(probs, guesses, max_iterations=500, strategy="threads")
+    monkeypatch.undo()
+    got = info.value.solutions
+    assert [s.result for s in got] == [es.Status.INTERRUPTED] * 2, [s and s.status for s in got]
+    for prob, guess, sol in zip(probs, guesses, got):
+        ref = es.solve(prob, guess, max_iterations=sol.iterations)
+        assert sol.iterations >= 1
+        np.testing.assert_array_equal(sol.u, ref.u)
 
 
 def test_solve_many_refuses_different_shapes():

@@ -17,12 +17,14 @@ jaxlib). ``ERGODIC_SDDP_XLA_OPTIONS=default`` switches them off (XLA's defaults)
 from __future__ import annotations
 
 import os
+import threading
 
 import jax
 
 ENV = "ERGODIC_SDDP_XLA_OPTIONS"
 OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 _decided: dict = {}
+_BUILDING = threading.RLock()  # one thread builds a program's jit (and decides the options) at a time
 
 
 def choice() -> str:
@@ -74,11 +76,16 @@ class Program:
 
     def _get(self):
         if self._top is None:
+            with _BUILDING:  # solve_many's worker threads may make the first call together
+                self._build()
+        return self._top
+
+    def _build(self):
+        if self._top is None:
             chosen = options(self._extra)
             extra = {"compiler_options": chosen} if chosen else {}
             self._top = jax.jit(self.__wrapped__, **self._kwargs, **extra)
             self._nested = jax.jit(self.__wrapped__, **self._kwargs) if extra else self._top
-        return self._top
 
     def __call__(self, *args, **kwargs):
         top = self._get()

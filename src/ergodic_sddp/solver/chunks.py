@@ -37,7 +37,7 @@ class Stopped(Exception):
         self.state = state
 
 
-def drive(advance, state, deliver=None, one_at_a_time=None, longest=1 << 30):
+def drive(advance, state, deliver=None, one_at_a_time=None, longest=1 << 30, stop=None):
     """``state = advance(state, stop_at)`` in chunks until no problem is RUNNING; the last state.
 
     ``deliver(state, done, now)`` receives each chunk's iterations ``done + 1 .. now``; chunks are
@@ -45,6 +45,8 @@ def drive(advance, state, deliver=None, one_at_a_time=None, longest=1 << 30):
     longer than ``longest`` iterations (the history the loop holds). Ctrl-C raises
     :class:`Stopped` with the last completed state, after the chunk in progress ends and its
     iterations are delivered; a second Ctrl-C during that wait is a plain KeyboardInterrupt.
+    ``stop``: a ``threading.Event`` that, once set, does what Ctrl-C does at the end of the chunk
+    in progress (a solve in a worker thread, where Python delivers no KeyboardInterrupt).
     """
     pace = _Pace(one_at_a_time=deliver is not None if one_at_a_time is None else one_at_a_time, longest=longest)
     began = time.perf_counter()
@@ -71,6 +73,8 @@ def drive(advance, state, deliver=None, one_at_a_time=None, longest=1 << 30):
                 deliver(state, done, now)
         except KeyboardInterrupt:
             raise Stopped(state) from None
+        if stop is not None and stop.is_set():
+            raise Stopped(state)
     return state
 
 

@@ -9,7 +9,11 @@ turns the loop's final state into a :class:`Solution`, and batches problems for 
 from __future__ import annotations
 
 import dataclasses
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import wait as futures_wait
 from typing import Callable
 
 import jax
@@ -22,7 +26,7 @@ from .options import SolverOptions, compile_settings
 from .problem_view import missing_members
 from .results import NOTES, IterationRecord, Solution, SolveInterrupted, Status  # noqa: F401  (re-exported)
 
-STRATEGIES = ("auto", "vmap", "loop")
+STRATEGIES = ("auto", "vmap", "loop", "threads")
 
 
 def rollout(problem, u):
@@ -256,8 +260,9 @@ def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = 
     return _run(problem, jnp.asarray(u), settings, program, method, start, _printer(callback, verbose))
 
 
-def _run(problem, u, settings, program, method, start, report=None):
-    """The compiled solve from Python (:func:`chunks.drive`); ``report(record)`` gets every iteration."""
+def _run(problem, u, settings, program, method, start, report=None, stop=None):
+    """The compiled solve from Python (:func:`chunks.drive`); ``report(record)`` gets every iteration;
+    ``stop`` (a threading.Event) set: interrupted as by Ctrl-C."""
     state = loop.start(problem, u, settings, program=program)
     history = _History()
 
@@ -269,7 +274,7 @@ def _run(problem, u, settings, program, method, start, report=None):
     advance = lambda s, stop_at: loop.advance(problem, s, settings, stop_at, program=program)
     try:
         state = chunks.drive(advance, state, deliver, one_at_a_time=report is not None,
-                             longest=program.history_length)
+                             longest=program.history_length, stop=stop)
     except chunks.Stopped as stop:
         history.take(stop.state)  # entries a second Ctrl-C kept from being copied
         final = _to_numpy(loop.final_policy(problem, stop.state, settings, program=program))
@@ -330,18 +335,22 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
 
     ``strategy``: "vmap" runs the batch as one ``vmap``-ed program (every problem iterates until
     the last one stops); "loop" solves the problems in turn with the one compiled solver;
-    "auto" (default) is "vmap" on an accelerator and "loop" on the CPU, where a batch of 8
+    "threads" solves them in turn in one worker thread per CPU core (:func:`cpu_cores`), each
+    problem exactly as "loop" does (XLA releases Python's lock while a program runs, and a
+    solve's loop runs on one core); "auto" (default) is "vmap" on an accelerator and, on the CPU,
+    "threads" where there are two cores or more, else "loop". On the CPU a batch of 8
     paper-problem solves ran 0.21x as fast batched as in turn (BENCHMARKS.md: a batched backward
-    step costs 15x an unbatched one there, and the batch waits for its slowest member).
+    step costs 15x an unbatched one there, and the batch waits for its slowest member), and two
+    threads on two cores ran 1.7-2x as fast as in turn.
     Ctrl-C raises :class:`SolveInterrupted` whose ``.solutions`` holds one Solution per problem
-    (status INTERRUPTED for those not finished; None for those not started by "loop"); it is
-    heard at once and takes effect when the compiled chunk in progress ends (about
-    ``chunks.CHUNK_SECONDS``, or one iteration when an iteration takes longer); during the very
-    first compilation it is a plain KeyboardInterrupt.
+    (status INTERRUPTED for those not finished; None for those not started by "loop" or
+    "threads"); it is heard at once and takes effect when the compiled chunks in progress end
+    (about ``chunks.CHUNK_SECONDS``, or one iteration when an iteration takes longer); during the
+    very first compilation it is a plain KeyboardInterrupt.
     """
     choice(strategy, "strategy", STRATEGIES)
     if strategy == "auto":
-        strategy = "vmap" if jax.default_backend() != "cpu" else "loop"
+        strategy = "vmap" if jax.default_backend() != "cpu" else ("threads" if cpu_cores() > 1 else "loop")
     problems = list(problems)
     _check_batchable(problems)
     options = SolverOptions.build(options, settings)
@@ -354,8 +363,10 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
                     for i, (p, u) in enumerate(zip(problems, u_inits))])
     chunks.bound_compiled()
     start = time.perf_counter()
-    if strategy == "loop":
+    if strategy == "loop" or (strategy == "threads" and len(problems) == 1):
         sols = _solve_in_turn(problems, us, settings, program, method)
+    elif strategy == "threads":
+        sols = _solve_in_threads(problems, us, settings, program, method)
     else:
         sols = _solve_batched(stack_problems(problems), us, settings, program, method, start)
     wall = time.perf_counter() - start
@@ -372,6 +383,45 @@ def _solve_in_turn(problems, us, settings, program, method):
             missing = [None] * (len(problems) - len(sols) - 1)
             raise SolveInterrupted(stop.solution, sols + [stop.solution] + missing) from None
     return sols
+
+
+def cpu_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the system tells it)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _solve_in_threads(problems, us, settings, program, method):
+    """Each problem solved as by "loop", in ``cpu_cores()`` worker threads. Ctrl-C (heard by this,
+    the main thread) sets ``stop``: each running solve ends with its chunk in progress, as
+    INTERRUPTED, and those not started are None."""
+    stop = threading.Event()
+
+    def one(prob, u):
+        if stop.is_set():
+            return None
+        try:
+            return _run(prob, u, settings, program, method, time.perf_counter(), stop=stop)
+        except SolveInterrupted as interrupted:
+            return interrupted.solution
+
+    pool = ThreadPoolExecutor(max_workers=min(cpu_cores(), len(problems)), thread_name_prefix="ergodic-sddp-solve")
+    futures = []
+    try:
+        futures += [pool.submit(one, prob, u) for prob, u in zip(problems, us)]
+        while not all(f.done() for f in futures):  # in short waits, so that Ctrl-C is heard at once
+            futures_wait(futures, timeout=0.05)
+    except KeyboardInterrupt:
+        stop.set()
+        pool.shutdown(wait=False, cancel_futures=True)
+        sols = [None if f.cancelled() else f.result() for f in futures]  # a second Ctrl-C: plain, at once
+        sols += [None] * (len(problems) - len(sols))
+        stopped = [s for s in sols if s is not None and s.result == Status.INTERRUPTED]
+        raise SolveInterrupted(stopped[0] if stopped else None, sols) from None
+    pool.shutdown(wait=True)
+    return [f.result() for f in futures]
 
 
 def _solve_batched(batch, us, settings, program, method, start):
