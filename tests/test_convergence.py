@@ -233,6 +233,22 @@ def test_ctrl_c_in_a_threaded_batch_keeps_every_running_solve(monkeypatch):
         np.testing.assert_array_equal(sol.u, ref.u)
 
 
+@pytest.mark.parametrize("strategy", ["loop", "threads", "vmap"])
+def test_on_solved_reports_each_problem_once_in_the_calling_thread(strategy):
+    """The study saves each sigma's solution through on_solved as soon as it ends: every problem
+    is reported once, in the caller's thread (file writes and progress bars need no lock), with
+    the solution solve_many returns for it."""
+    import threading
+    probs = [small_problem(es.unicycle(s)) for s in (0.0, 0.2, 0.4)]
+    seen = []
+    many = es.solve_many(probs, [paper_guess(60)] * 3, max_iterations=3, strategy=strategy,
+                         on_solved=lambda i, sol: seen.append((i, sol, threading.current_thread())))
+    assert sorted(i for i, _, _ in seen) == [0, 1, 2]
+    assert all(thread is threading.main_thread() for _, _, thread in seen)
+    for i, sol, _ in seen:
+        np.testing.assert_array_equal(sol.u, many[i].u)
+
+
 def test_solve_many_refuses_different_shapes():
     a = small_problem(es.unicycle(0.3))
     b = small_problem(es.unicycle(0.3), horizon=50)

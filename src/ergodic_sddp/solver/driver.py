@@ -324,7 +324,7 @@ def stack_problems(problems):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *problems)
 
 
-def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto",
+def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto", on_solved: Callable | None = None,
                options: SolverOptions | None = None, **settings) -> list[Solution]:
     """Solve a batch of problems that share one compilation; a list of Solutions.
 
@@ -342,6 +342,8 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     paper-problem solves ran 0.21x as fast batched as in turn (BENCHMARKS.md: a batched backward
     step costs 15x an unbatched one there, and the batch waits for its slowest member), and two
     threads on two cores ran 1.7-2x as fast as in turn.
+    ``on_solved(i, solution)`` is called in the calling thread as each problem ``i`` finishes
+    (with "vmap", at the end), e.g. to save each result as soon as it exists.
     Ctrl-C raises :class:`SolveInterrupted` whose ``.solutions`` holds one Solution per problem
     (status INTERRUPTED for those not finished; None for those not started by "loop" or
     "threads"); it is heard at once and takes effect when the compiled chunks in progress end
@@ -364,16 +366,19 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     chunks.bound_compiled()
     start = time.perf_counter()
     if strategy == "loop" or (strategy == "threads" and len(problems) == 1):
-        sols = _solve_in_turn(problems, us, settings, program, method)
+        sols = _solve_in_turn(problems, us, settings, program, method, on_solved)
     elif strategy == "threads":
-        sols = _solve_in_threads(problems, us, settings, program, method)
+        sols = _solve_in_threads(problems, us, settings, program, method, on_solved)
     else:
         sols = _solve_batched(stack_problems(problems), us, settings, program, method, start)
+        for i, sol in enumerate(sols):
+            if on_solved is not None:
+                on_solved(i, sol)
     wall = time.perf_counter() - start
     return [dataclasses.replace(s, solve_seconds=wall) for s in sols]
 
 
-def _solve_in_turn(problems, us, settings, program, method):
+def _solve_in_turn(problems, us, settings, program, method, on_solved=None):
     sols = []
     for prob, u in zip(problems, us):
         start = time.perf_counter()
@@ -382,6 +387,8 @@ def _solve_in_turn(problems, us, settings, program, method):
         except SolveInterrupted as stop:
             missing = [None] * (len(problems) - len(sols) - 1)
             raise SolveInterrupted(stop.solution, sols + [stop.solution] + missing) from None
+        if on_solved is not None:
+            on_solved(len(sols) - 1, sols[-1])
     return sols
 
 
@@ -393,7 +400,7 @@ def cpu_cores() -> int:
         return os.cpu_count() or 1
 
 
-def _solve_in_threads(problems, us, settings, program, method):
+def _solve_in_threads(problems, us, settings, program, method, on_solved=None):
     """Each problem solved as by "loop", in ``cpu_cores()`` worker threads. Ctrl-C (heard by this,
     the main thread) sets ``stop``: each running solve ends with its chunk in progress, as
     INTERRUPTED, and those not started are None."""
@@ -408,11 +415,15 @@ def _solve_in_threads(problems, us, settings, program, method):
             return interrupted.solution
 
     pool = ThreadPoolExecutor(max_workers=min(cpu_cores(), len(problems)), thread_name_prefix="ergodic-sddp-solve")
-    futures = []
+    futures, reported = [], set()
     try:
         futures += [pool.submit(one, prob, u) for prob, u in zip(problems, us)]
-        while not all(f.done() for f in futures):  # in short waits, so that Ctrl-C is heard at once
+        while len(reported) < len(futures):  # in short waits, so that Ctrl-C is heard at once
             futures_wait(futures, timeout=0.05)
+            for i in [i for i, f in enumerate(futures) if f.done() and i not in reported]:
+                reported.add(i)
+                if on_solved is not None:
+                    on_solved(i, futures[i].result())
     except KeyboardInterrupt:
         stop.set()
         pool.shutdown(wait=False, cancel_futures=True)
