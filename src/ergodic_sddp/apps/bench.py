@@ -220,7 +220,7 @@ def bench_scaling(repeats, log):
     return {"table": table, "exponent_N": exp_N, "exponent_state_dim": exp_n}
 
 
-def bench_batch(log, strategies=("loop", "vmap")):
+def bench_batch(log, strategies=("loop", "threads", "vmap")):
     """8 S-DDP solves of the paper problem (sigma = 0 ... 0.7): solve_many against one by one."""
     from ..solver.driver import solve, solve_many
     sigmas = [0.1 * i for i in range(8)]
@@ -243,7 +243,8 @@ def bench_batch(log, strategies=("loop", "vmap")):
     log(f"  iterations {res['iterations']}: a batch that iterates together costs at least the slowest member's "
         f"{max(res['iterations'])} iterations against {sum(res['iterations'])} in turn")
     import jax
-    default = "vmap" if jax.default_backend() != "cpu" else "loop"
+    from ..solver.driver import cpu_cores
+    default = "vmap" if jax.default_backend() != "cpu" else ("threads" if cpu_cores() > 1 else "loop")
     res["speedup"] = res[default]["speedup"] if default in res else None
     res["default_strategy"] = default
     return res
