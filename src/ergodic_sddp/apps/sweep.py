@@ -92,6 +92,7 @@ def solve_all(loadeds: list) -> list:
 
     Problems sharing a batch signature go to ``es.solve_many``; if it raises, each is solved
     alone so that one bad problem cannot fail its neighbours."""
+    import jax
     from ..solver.driver import solve_many
     groups: dict = {}
     for i, loaded in enumerate(loadeds):
@@ -100,8 +101,10 @@ def solve_all(loadeds: list) -> list:
     for (_, _, (method, options)), idx in groups.items():
         if len(idx) > 1:
             try:
+                # in turn: the cluster's workers already share the cores (threads would oversubscribe them)
                 sols = solve_many([loadeds[i].problem for i in idx], [loadeds[i].initial_guess() for i in idx],
-                                  method=method, options=options)
+                                  method=method, options=options,
+                                  strategy="loop" if jax.default_backend() == "cpu" else "auto")
                 for i, sol in zip(idx, sols):
                     out[i] = sol
                 continue
