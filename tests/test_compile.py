@@ -248,3 +248,20 @@ def test_sigterm_in_solve_keeps_the_iterate_and_leaves_no_lock(tmp_path):
     assert np.all(np.isfinite(sol.K)) and np.any(sol.K != 0)
     leftovers = [p.name for p in out.iterdir() if p.name.startswith(".") and p.name != ".gitignore"]
     assert not leftovers and "Traceback" not in run.stderr, (leftovers, run.stderr)
+
+
+@pytest.mark.parametrize("ready_at", [0.003, 0.0125, 0.025, 0.4, 3.0])
+def test_a_wait_ends_soon_after_the_result_is_ready(monkeypatch, ready_at):
+    """wait() polls so that Ctrl-C is heard, and ends up to one sleep after the result is ready:
+    that sleep must stay a small share of the wait. On a fake clock: a result ready after 25 ms
+    was seen at 33 ms when the sleeps only doubled (a small solve's chunk, 30 % longer)."""
+    clock = [0.0]
+    monkeypatch.setattr(chunks.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(chunks.time, "sleep", lambda s: clock.__setitem__(0, clock[0] + max(s, 1e-6)))
+
+    class Pending:
+        def is_ready(self):
+            return clock[0] >= ready_at
+
+    chunks.wait(Pending())
+    assert ready_at <= clock[0] <= ready_at * (1 + chunks.OVERSHOOT) + chunks.MIN_PAUSE

@@ -22,6 +22,8 @@ CHUNK_SECONDS = 0.5  # target wall time of one compiled chunk: how long Ctrl-C m
 SLOW_ITERATION = 5.0  # seconds per iteration from which a solve says how long one takes
 SPIN = 0.002  # seconds a wait yields before it sleeps
 SHORT_WAIT = 0.05  # expected seconds below which a wait blocks (a sleep would cost more than it saves)
+MIN_PAUSE, MAX_PAUSE = 1e-4, 0.02  # seconds of one sleep of a wait (next_pause)
+OVERSHOOT = 0.05  # a sleep of a wait at most this share of the time waited so far
 START_SHARE = 30  # an iteration over the start program's time, at most (for the first chunk's length)
 MAX_SHAPES = 16  # compiled solver shapes a process keeps (bound_compiled)
 
@@ -105,11 +107,20 @@ def wait(array, expected=None):
         return
     began, pause = time.perf_counter(), 1e-3
     while not array.is_ready():
-        if time.perf_counter() - began < SPIN:
+        elapsed = time.perf_counter() - began
+        if elapsed < SPIN:
             time.sleep(0)
             continue
+        pause = next_pause(pause, elapsed)
         time.sleep(pause)
-        pause = min(2 * pause, 0.02)
+
+
+def next_pause(pause, elapsed):
+    """The next sleep of a wait that has lasted ``elapsed`` seconds: doubling from ``pause``, at most
+    MAX_PAUSE and at most OVERSHOOT times the time waited so far. A wait ends up to one sleep
+    after the result is ready, so that sleep is bounded by a share of the wait: doubling alone
+    slept 16 ms at 17 ms, turning a 25 ms chunk (a small solve) into 33 ms."""
+    return max(MIN_PAUSE, min(2 * pause, MAX_PAUSE, OVERSHOOT * elapsed))
 
 
 def finish(pending, seconds_left):
