@@ -99,7 +99,7 @@ def test_a_replan_starts_from_the_policys_noise_free_closed_loop(monkeypatch):
     without noise: u_k = u_plan_k + K_k (x_k - x_plan_k) with the acting gains, x_{k+1} the mean
     step. (The plan's own inputs, shifted, drift away open loop from a measured state that is off
     the plan; 30 iterations did not recover them on examples/receding_unicycle.toml: median
-    ergodic cost 332 against 20 for the fixed gains.) Checked against a step-by-step loop."""
+    ergodic cost 332 against 22.3 for the fixed gains.) Checked against a step-by-step loop."""
     from ergodic_sddp.simulation import receding
     prob = small_paper(0.3)
     sol = es.solve(prob, paper_guess(120), max_iterations=100)

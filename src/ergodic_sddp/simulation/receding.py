@@ -8,7 +8,7 @@ is the current policy's noise-free closed loop from the measured state, u = u_pl
 x_plan) with the gains the rollouts act with. The plan's own inputs, shifted, would run open
 loop from a state off the plan and drift away from it: on examples/receding_unicycle.toml the
 30-iteration re-plans from that start ended far from any optimum (median ergodic cost 332 over
-20 rollouts, against 20 for the fixed gains on the same noise and 13.6 from the closed loop).
+20 rollouts, against 22.3 for the fixed gains on the same noise and 13.6 from the closed loop).
 With every gain acting (z's too) the closed loop is the re-plan's solution to first order in
 the deviation, but there more re-plans stopped at the cap (61 against 36 of 173). With the same seed it sees the same noise as
 ``simulate`` (common random numbers), so the two policies compare rollout by rollout.
