@@ -148,7 +148,7 @@ def test_second_problem_of_the_same_shape_does_not_recompile():
     assert sol.iterations > 0 and compiled_programs() == before
 
 
-@pytest.mark.parametrize("strategy", ["vmap", "loop", "threads"])
+@pytest.mark.parametrize("strategy", ["vmap", "loop"])
 def test_solve_many_equals_one_by_one(strategy):
     """A batch solves each problem as a solve of its own would. The solver's decisions (the trust
     region's ratio tests) can flip on a rounding difference, and a vmapped program rounds
@@ -158,7 +158,7 @@ def test_solve_many_equals_one_by_one(strategy):
     starts = [(8.0, 8.0, 0.0, np.pi / 2), (2.0, 3.0, 0.0, 0.0), (1e200, 1.0, 0.1, 1.0)]  # the last cannot start
     probs = [small_problem(es.unicycle(s), x0) for s, x0 in zip(sigmas, starts)]
     guesses = [paper_guess(60) * (1 + 0.2 * i) for i in range(3)]
-    its, tol = (4, 1e-5) if strategy == "vmap" else (60, 1e-10)  # "threads" solves each as "loop" does
+    its, tol = (4, 1e-5) if strategy == "vmap" else (60, 1e-10)  # "threads": test_on_solved_... below
     many = es.solve_many(probs, guesses, max_iterations=its, strategy=strategy)
     for prob, guess, got in zip(probs, guesses, many):
         one = es.solve(prob, guess, max_iterations=its)
@@ -233,20 +233,28 @@ def test_ctrl_c_in_a_threaded_batch_keeps_every_running_solve(monkeypatch):
         np.testing.assert_array_equal(sol.u, ref.u)
 
 
-@pytest.mark.parametrize("strategy", ["loop", "threads", "vmap"])
-def test_on_solved_reports_each_problem_once_in_the_calling_thread(strategy):
-    """The study saves each sigma's solution through on_solved as soon as it ends: every problem
-    is reported once, in the caller's thread (file writes and progress bars need no lock), with
-    the solution solve_many returns for it."""
+def test_threads_solve_as_loop_and_report_each_problem_once_in_the_calling_thread(monkeypatch):
+    """strategy="threads" gives each problem the solve "loop" gives it (to the last bit: the same
+    programs on the same inputs); on_solved, through which the study saves each sigma's solution
+    as soon as it ends, reports every problem once, in the caller's thread (file writes and
+    progress bars need no lock), with the solution solve_many returns for it."""
     import threading
+    from ergodic_sddp.solver import driver
+    monkeypatch.setattr(driver, "cpu_cores", lambda: 2)  # two workers whatever this machine has
     probs = [small_problem(es.unicycle(s)) for s in (0.0, 0.2, 0.4)]
-    seen = []
-    many = es.solve_many(probs, [paper_guess(60)] * 3, max_iterations=3, strategy=strategy,
-                         on_solved=lambda i, sol: seen.append((i, sol, threading.current_thread())))
-    assert sorted(i for i, _, _ in seen) == [0, 1, 2]
-    assert all(thread is threading.main_thread() for _, _, thread in seen)
-    for i, sol, _ in seen:
-        np.testing.assert_array_equal(sol.u, many[i].u)
+    guesses = [paper_guess(60) * (1 + 0.2 * i) for i in range(3)]
+    in_turn = es.solve_many(probs, guesses, max_iterations=60, strategy="loop")
+    for strategy in ("threads", "loop"):
+        seen = []
+        many = es.solve_many(probs, guesses, max_iterations=60, strategy=strategy,
+                             on_solved=lambda i, sol: seen.append((i, sol, threading.current_thread())))
+        assert sorted(i for i, _, _ in seen) == [0, 1, 2]
+        assert all(thread is threading.main_thread() for _, _, thread in seen)
+        for i, sol, _ in seen:
+            assert sol is many[i] or np.array_equal(sol.u, many[i].u)
+            assert many[i].iterations == in_turn[i].iterations and many[i].result == in_turn[i].result
+            for a, b in ((many[i].u, in_turn[i].u), (many[i].x, in_turn[i].x), (many[i].K, in_turn[i].K)):
+                np.testing.assert_array_equal(a, b)
 
 
 def test_solve_many_refuses_different_shapes():

@@ -31,6 +31,23 @@ def test_same_seed_same_numbers_and_batch_independence(solved):
     np.testing.assert_allclose(a.cost, a.terms["ergodic_cost"] + a.terms["control"] + a.terms["boundary"])
 
 
+def test_threads_split_the_rollouts_without_changing_them(solved, monkeypatch):
+    """On several cores the rollouts run in one batch per core, side by side: the same rollouts
+    (each has its own key), in order, with the progress reported in order, as on one core."""
+    from ergodic_sddp.simulation import montecarlo
+    prob, sol = solved
+    runs = {}
+    for cores in (1, 3):
+        monkeypatch.setattr(montecarlo, "cpu_cores", lambda cores=cores: cores)
+        ticks = []
+        runs[cores] = es.simulate(prob, sol, 200, seed=7, progress=lambda d, n: ticks.append(d))
+        assert ticks == sorted(ticks) and ticks[-1] == 200 and (len(ticks) == 1) == (cores == 1)
+    one, three = runs[1], runs[3]
+    np.testing.assert_allclose(three.cost, one.cost, rtol=1e-12)
+    np.testing.assert_allclose(three.states, one.states, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(three.diverged, one.diverged)
+
+
 def test_no_rollout_count_recompiles(solved):
     prob, sol = solved
     es.simulate(prob, sol, 64, seed=0, batch_size=32)

@@ -243,7 +243,7 @@ def bench_batch(log, strategies=("loop", "threads", "vmap")):
     log(f"  iterations {res['iterations']}: a batch that iterates together costs at least the slowest member's "
         f"{max(res['iterations'])} iterations against {sum(res['iterations'])} in turn")
     import jax
-    from ..solver.driver import cpu_cores
+    from ..core.resources import cpu_cores
     default = "vmap" if jax.default_backend() != "cpu" else ("threads" if cpu_cores() > 1 else "loop")
     res["speedup"] = res[default]["speedup"] if default in res else None
     res["default_strategy"] = default

@@ -227,16 +227,19 @@ def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: fl
     return sol
 
 
-def _sddp_solves(folder: Folder, config: StudyConfig, sigmas: list, u_init, log) -> dict:
+def _sddp_solves(folder: Folder, config: StudyConfig, sigmas: list, u_init, log, done=lambda: None) -> dict:
     """The S-DDP solution of each sigma: read where the folder has it, else solved (all together,
-    :func:`~ergodic_sddp.solve_many`) and saved as each one ends."""
+    :func:`~ergodic_sddp.solve_many`) and saved as each one ends; ``done()`` after each."""
     names = {s: _solution_name(config, "sddp", s) for s in sigmas}
     found = {s: _load_solution(folder.path / names[s]) for s in sigmas if folder.has(names[s])}
     todo = [s for s in sigmas if s not in found]
+    for _ in found:
+        done()
 
     def save(i, sol):
         found[todo[i]] = sol
         sol.save(folder.file(names[todo[i]]))
+        done()
         log(f"solved S-DDP sigma={todo[i]:g}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, "
             f"cost {sol.cost:.4f}, expected {sol.expected_cost:.4f} ({sol.status})")
 
@@ -442,9 +445,9 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
         ddp.save(folder.file(_solution_name(config, "sddp", 0.0)))
     # One solve per sigma, each saved in its own file as soon as it ends (solve_many solves them on
     # every CPU core at once: the default study's seven took 12.3 s in turn, 6.0 s in two threads).
+    bar.update(1 if 0.0 in sigmas else 0)
     nominals.update(_sddp_solves(folder, config, [s for s in sigmas if s != 0.0],
-                                 ddp.u if config.warm_start else guess, write))
-    bar.update(len(sigmas))
+                                 ddp.u if config.warm_start else guess, write, done=bar.update))
     bar.close()
     cells = []
     total = 2 * len(sigmas) * config.rollouts

@@ -168,6 +168,15 @@ def check_sweep_points(count: int, shape: str, mode: str = "grid") -> None:
                          f"may have; split it into several sweep files{instead}")
 
 
+def cpu_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the system tells it): the worker
+    threads of ``solve_many`` and ``simulate`` on the CPU."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def check_workers(workers, cores: int | None = None, option: str = "--workers") -> int:
     """Local worker processes: at most :data:`WORKERS_PER_CORE` per core (each holds a JAX runtime
     of a few hundred MiB); a larger cluster is started apart and given as ``--scheduler``."""

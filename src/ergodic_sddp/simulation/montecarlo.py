@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import wait as futures_wait
 from functools import partial
 
 import jax
@@ -32,7 +34,7 @@ import numpy as np
 
 from ..core.checks import choice, positive_float, positive_int, require_float64
 from ..core.renames import renamed_attribute, renamed_keywords
-from ..core.resources import check_rollouts, check_seed
+from ..core.resources import check_rollouts, check_seed, cpu_cores
 from ..problems.dynamics import NOISE_READINGS
 from .feedback import acting_states, solution_arrays
 from ..core.programs import jit
@@ -288,6 +290,45 @@ def batch_shape(n_rollouts: int, batch_size: int) -> int:
     return min(batch_size, max(16, 1 << (int(n_rollouts) - 1).bit_length()))
 
 
+# On a CPU with several cores the rollouts are split into one batch per core, run in worker
+# threads (XLA releases Python's lock while a program runs): 1.4x on 2 cores for the bench
+# problem. Below MIN_ROLLOUTS_PER_THREAD rollouts per core a batch is too small to be worth a
+# thread; at most MAX_THREADS batches are in memory at once (each holds its own work arrays).
+MIN_ROLLOUTS_PER_THREAD = 64
+MAX_THREADS = 8
+
+
+def _threads(n_rollouts: int) -> int:
+    if jax.default_backend() != "cpu":
+        return 1
+    return max(1, min(cpu_cores(), MAX_THREADS, n_rollouts // MIN_ROLLOUTS_PER_THREAD))
+
+
+def _in_threads(work, starts, threads, done=None):
+    """``[work(s) for s in starts]``, in ``threads`` worker threads; ``done(s)`` in this thread as each
+    ends, in order. Ctrl-C (heard here) cancels the batches not started."""
+    if threads <= 1 or len(starts) <= 1:
+        out = []
+        for s in starts:
+            out.append(work(s))
+            if done is not None:
+                done(s)
+        return out
+    pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="ergodic-sddp-simulate")
+    try:
+        futures = [pool.submit(work, s) for s in starts]
+        out = []
+        for s, future in zip(starts, futures):
+            while not future.done():  # short waits: Ctrl-C is heard at once
+                futures_wait([future], timeout=0.05)
+            out.append(future.result())
+            if done is not None:
+                done(s)
+        return out
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
 @renamed_keywords("simulate", noise="noise_reading")
 def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "states", feedback_states=None,
              substeps: int = 1, noise_reading: str | None = None, divergence_bound: float = 1e6,
@@ -307,7 +348,10 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
         divergence_bound: a rollout with any |x_i| above this is marked diverged: every entry of the
             augmented state, an unwrapped heading and the coverage z included.
         batch_size: rollouts per compiled batch (see :func:`batch_shape`: no count of rollouts
-            recompiles a batch size once compiled); progress: optional callable(done, total).
+            recompiles a batch size once compiled); on a CPU with several cores the rollouts are
+            split into one batch per core (at most ``MAX_THREADS``), run side by side in threads;
+            each rollout's numbers do not depend on the batch it runs in (its own key, ``fold_in``
+            of the seed and its index). progress: optional callable(done, total).
     """
     n_rollouts = positive_int(n_rollouts, "n_rollouts")
     substeps = positive_int(substeps, "substeps")
@@ -326,18 +370,20 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     K = jnp.asarray(K[:, :, list(keep)])   # only the gains that act
     n_store = int(getattr(problem, "sensor_dim", n))
     xs_nom, us_nom = jnp.asarray(x_nom), jnp.asarray(u_nom)
-    shape = batch_shape(n_rollouts, batch_size)
+    threads = _threads(n_rollouts)
+    shape = batch_shape(-(-n_rollouts // threads), batch_size)
     split = coverage_after(problem, keep, substeps, float(divergence_bound), shape)
-    pieces = []
-    for start in range(0, n_rollouts, shape):
-        stop = min(start + shape, n_rollouts)
+
+    def piece(start):
         # Every batch has the compiled shape; the rollouts past n_rollouts of the last one are dropped.
         keys = rollout_keys(seed, start, shape)
         out = _batch(problem, xs_nom, us_nom, K, keys, reading, substeps, float(divergence_bound), n_store,
                      bool(store_states), keep, split)
-        pieces.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: stop - start], out))
-        if progress is not None:
-            progress(stop, n_rollouts)
+        return jax.tree_util.tree_map(lambda a: np.asarray(a)[: min(shape, n_rollouts - start)], out)
+
+    pieces = _in_threads(piece, list(range(0, n_rollouts, shape)), threads,
+                         None if progress is None else lambda start: progress(min(start + shape, n_rollouts),
+                                                                               n_rollouts))
     cat = lambda i: None if pieces[0][i] is None else np.concatenate([p[i] for p in pieces])
     terms = {name: np.concatenate([p[2][name] for p in pieces]) for name in pieces[0][2]}
     cost = sum(terms.values())

@@ -9,7 +9,6 @@ turns the loop's final state into a :class:`Solution`, and batches problems for 
 from __future__ import annotations
 
 import dataclasses
-import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -22,6 +21,7 @@ import numpy as np
 
 from . import chunks, loop
 from ..core.checks import as_float_array, choice, require_float64
+from ..core.resources import cpu_cores
 from .options import SolverOptions, compile_settings
 from .problem_view import missing_members
 from .results import NOTES, IterationRecord, Solution, SolveInterrupted, Status  # noqa: F401  (re-exported)
@@ -390,14 +390,6 @@ def _solve_in_turn(problems, us, settings, program, method, on_solved=None):
         if on_solved is not None:
             on_solved(len(sols) - 1, sols[-1])
     return sols
-
-
-def cpu_cores() -> int:
-    """The CPU cores this process may run on (its affinity where the system tells it)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 def _solve_in_threads(problems, us, settings, program, method, on_solved=None):
