@@ -208,14 +208,20 @@ def test_ctrl_c_in_a_threaded_batch_keeps_every_running_solve(monkeypatch):
     at the iterate a solve of its own reaches in as many iterations; none is lost, none finishes."""
     import os
     import signal
+    import threading
     from ergodic_sddp.solver import driver
     probs = [small_problem(es.unicycle(s)) for s in (0.2, 0.4)]
     guesses = [paper_guess(60)] * 2
-    calls, real = [], loop.advance
+    calls, real, lock = [], loop.advance, threading.Lock()
+    both_started = threading.Barrier(2, timeout=60)  # on a busy machine one worker may start late
 
     def advance(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 3:
+        with lock:
+            calls.append(threading.get_ident())
+            first, count = calls.count(calls[-1]) == 1, len(calls)
+        if first:
+            both_started.wait()
+        if count == 3:
             os.kill(os.getpid(), signal.SIGINT)
         return real(*args, **kwargs)
 
