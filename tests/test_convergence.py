@@ -263,6 +263,32 @@ def test_threads_solve_as_loop_and_report_each_problem_once_in_the_calling_threa
                 np.testing.assert_array_equal(a, b)
 
 
+def test_an_error_in_one_threaded_solve_stops_the_others(monkeypatch):
+    """A solve that raises in a worker thread ends the batch with its error, and the other running
+    solves stop at their chunk's end instead of running on unseen in the background."""
+    import threading
+    import time as clock
+    from ergodic_sddp.solver import driver
+    probs = [small_problem(es.unicycle(s)) for s in (0.2, 0.4)]
+    calls, real = [], loop.advance
+
+    def advance(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("a broken solve")
+        clock.sleep(0.05)  # slow chunks: the other solve is surely still running when this one fails
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(driver, "cpu_cores", lambda: 2)
+    monkeypatch.setattr(loop, "advance", advance)
+    monkeypatch.setattr(chunks, "CHUNK_SECONDS", 0.0)
+    with pytest.raises(RuntimeError, match="a broken solve"):
+        es.solve_many(probs, [paper_guess(60)] * 2, max_iterations=500, strategy="threads")
+    for thread in [t for t in threading.enumerate() if t.name.startswith("ergodic-sddp-solve")]:
+        thread.join(timeout=60.0)
+    assert len(calls) < 10, len(calls)  # the other solve stopped after a chunk or two, not 500
+
+
 def test_solve_many_refuses_different_shapes():
     a = small_problem(es.unicycle(0.3))
     b = small_problem(es.unicycle(0.3), horizon=50)

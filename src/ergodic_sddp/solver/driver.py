@@ -414,8 +414,9 @@ def _solve_in_threads(problems, us, settings, program, method, on_solved=None):
             futures_wait(futures, timeout=0.05)
             for i in [i for i, f in enumerate(futures) if f.done() and i not in reported]:
                 reported.add(i)
+                solution = futures[i].result()  # a solve that raised raises here, stopping the others
                 if on_solved is not None:
-                    on_solved(i, futures[i].result())
+                    on_solved(i, solution)
     except KeyboardInterrupt:
         stop.set()
         pool.shutdown(wait=False, cancel_futures=True)
@@ -423,6 +424,10 @@ def _solve_in_threads(problems, us, settings, program, method, on_solved=None):
         sols += [None] * (len(problems) - len(sols))
         stopped = [s for s in sols if s is not None and s.result == Status.INTERRUPTED]
         raise SolveInterrupted(stopped[0] if stopped else None, sols) from None
+    except BaseException:  # a solve or on_solved raised: the other solves stop at their chunk's end
+        stop.set()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
     pool.shutdown(wait=True)
     return [f.result() for f in futures]
 
