@@ -343,7 +343,9 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     step costs 15x an unbatched one there, and the batch waits for its slowest member), and two
     threads on two cores ran 1.7-2x as fast as in turn.
     ``on_solved(i, solution)`` is called in the calling thread as each problem ``i`` finishes
-    (with "vmap", at the end), e.g. to save each result as soon as it exists.
+    (with "vmap", at the end), e.g. to save each result as soon as it exists; its
+    ``solve_seconds`` is that solve's own time (the returned list's is the batch's); if it raises,
+    the running solves stop at their chunk's end and the error propagates.
     Ctrl-C raises :class:`SolveInterrupted` whose ``.solutions`` holds one Solution per problem
     (status INTERRUPTED for those not finished; None for those not started by "loop" or
     "threads"); it is heard at once and takes effect when the compiled chunks in progress end
