@@ -265,3 +265,28 @@ def test_a_wait_ends_soon_after_the_result_is_ready(monkeypatch, ready_at):
 
     chunks.wait(Pending())
     assert ready_at <= clock[0] <= ready_at * (1 + chunks.OVERSHOOT) + chunks.MIN_PAUSE
+
+
+def test_a_stop_after_the_last_chunk_keeps_the_solve_as_it_ended():
+    """solve_many's threads stop their solves through an event read between chunks: a solve whose
+    last chunk ended it (converged, or at max_iterations) is returned as it ended, not relabelled
+    INTERRUPTED (a fresh-clone tryout saw a finished 500-iteration solve come back INTERRUPTED)."""
+    import threading
+    from typing import Any, NamedTuple
+
+    import jax.numpy as jnp
+
+    class State(NamedTuple):
+        status: Any
+        iteration: Any
+
+    stop = threading.Event()
+
+    def advance(state, stop_at):  # the chunk that ends the solve; Ctrl-C arrives while it runs
+        stop.set()
+        return State(jnp.asarray(int(es.Status.MAX_ITERATIONS)), jnp.asarray(500))
+
+    end = chunks.drive(advance, State(jnp.asarray(int(es.Status.RUNNING)), jnp.asarray(0)), stop=stop)
+    assert int(end.status) == es.Status.MAX_ITERATIONS
+    with pytest.raises(chunks.Stopped):  # a solve still running when the event is set is stopped
+        chunks.drive(advance, State(jnp.asarray(int(es.Status.RUNNING)), jnp.asarray(0)), stop=stop)

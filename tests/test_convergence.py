@@ -314,3 +314,9 @@ def test_a_failing_exact_pass_is_retried_after_one_then_two_iterations():
         mu = sol.history[skipped - 1].regularization
         d = direction(prob, jnp.asarray(start.x), jnp.asarray(start.u), mu, 1.0, True, True, False)
         assert not bool(d.exact_pd), f"the exact pass succeeds at iterate {skipped}: skipping it changed the step"
+
+
+def test_on_solved_must_be_a_function():
+    probs = [small_problem(es.unicycle(s)) for s in (0.2, 0.4)]
+    with pytest.raises(TypeError, match="on_solved: expected a function"):
+        es.solve_many(probs, [paper_guess(60)] * 2, on_solved=3)

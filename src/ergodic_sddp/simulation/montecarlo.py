@@ -349,9 +349,12 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
             augmented state, an unwrapped heading and the coverage z included.
         batch_size: rollouts per compiled batch (see :func:`batch_shape`: no count of rollouts
             recompiles a batch size once compiled); on a CPU with several cores the rollouts are
-            split into one batch per core (at most ``MAX_THREADS``), run side by side in threads;
-            each rollout's numbers do not depend on the batch it runs in (its own key, ``fold_in``
-            of the seed and its index). progress: optional callable(done, total).
+            split into one batch per core (at most ``MAX_THREADS``), run side by side in threads.
+            Each rollout draws its own noise (its key is ``fold_in`` of the seed and its index), so
+            its numbers do not depend on the batch it runs in: to the last bit in every comparison
+            we ran with batches of 8 rollouts or more (batch sizes 8-1000, the thread splits), to
+            rounding (~1e-14) with batches of 1-3, which XLA vectorizes differently.
+            progress: optional callable(done, total).
     """
     n_rollouts = positive_int(n_rollouts, "n_rollouts")
     substeps = positive_int(substeps, "substeps")

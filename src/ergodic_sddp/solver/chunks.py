@@ -58,6 +58,8 @@ def drive(advance, state, deliver=None, one_at_a_time=None, longest=1 << 30, sto
         raise Stopped(finish(state, 0.0)) from None
     pace.started(time.perf_counter() - began)
     while (done := _iterations_of_running(state)) is not None:
+        if stop is not None and stop.is_set():  # only a solve still running is stopped: a finished one is kept as it ended
+            raise Stopped(state)
         try:
             pending = advance(state, np.int64(done + pace.size))  # compiles on the first call
         except KeyboardInterrupt:
@@ -75,8 +77,6 @@ def drive(advance, state, deliver=None, one_at_a_time=None, longest=1 << 30, sto
                 deliver(state, done, now)
         except KeyboardInterrupt:
             raise Stopped(state) from None
-        if stop is not None and stop.is_set():
-            raise Stopped(state)
     return state
 
 

@@ -329,9 +329,12 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     """Solve a batch of problems that share one compilation; a list of Solutions.
 
     The problems must share shapes and functions (same dynamics, horizon, basis, explored states)
-    and may differ in numbers: noise scale sigma_s, x0, z0, phi, weights, bounds. Each Solution
-    is the one :func:`solve` returns for that problem (same iterates, same status), and
-    ``solve_seconds`` is the wall time of the whole batch. Settings as for :func:`solve`.
+    and may differ in numbers: noise scale sigma_s, x0, z0, phi, weights, bounds. With "loop" and
+    "threads" each Solution is the one :func:`solve` returns for that problem, to the last bit;
+    with "vmap" it is the same up to rounding (a batched program rounds differently, and on a
+    problem that needs many iterations a rounding difference can flip a trust-region decision:
+    iteration counts can then differ by a few). ``solve_seconds`` is the wall time of the whole
+    batch. Settings as for :func:`solve`.
 
     ``strategy``: "vmap" runs the batch as one ``vmap``-ed program (every problem iterates until
     the last one stops); "loop" solves the problems in turn with the one compiled solver;
@@ -350,9 +353,13 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     (status INTERRUPTED for those not finished; None for those not started by "loop" or
     "threads"); it is heard at once and takes effect when the compiled chunks in progress end
     (about ``chunks.CHUNK_SECONDS``, or one iteration when an iteration takes longer); during the
-    very first compilation it is a plain KeyboardInterrupt.
+    very first compilation it is a plain KeyboardInterrupt with "loop", while "threads" and "vmap"
+    wait for that compilation to end (XLA's compiler cannot be stopped; it runs in a worker thread
+    or before the first chunk) and then return every problem as above.
     """
     choice(strategy, "strategy", STRATEGIES)
+    if on_solved is not None and not callable(on_solved):
+        raise TypeError(f"on_solved: expected a function of (index, solution), got {on_solved!r}")
     if strategy == "auto":
         strategy = "vmap" if jax.default_backend() != "cpu" else ("threads" if cpu_cores() > 1 else "loop")
     problems = list(problems)

@@ -129,7 +129,8 @@ class SolveInterrupted(KeyboardInterrupt):
     """
 
     def __init__(self, solution, solutions=None):
-        super().__init__("solve interrupted; the partial solution is in .solution")
+        super().__init__("solve interrupted; the partial solution is in .solution"
+                         + ("" if solutions is None else ", every problem's in .solutions"))
         self.solution = solution
         self.solutions = [solution] if solutions is None else list(solutions)
 
