@@ -112,6 +112,25 @@ def test_an_interrupted_solve_does_not_promise_a_resume(tmp_path, monkeypatch, w
     assert len(result.text.strip().splitlines()) == 1, result.text
 
 
+def test_a_solve_interrupted_while_drawing_keeps_its_results(tmp_path, monkeypatch):
+    """Before: Ctrl-C while the figures were drawn, after the solve (and its simulations) had
+    finished and been printed, discarded the whole result set (found by a fresh-clone tryout);
+    now the results are kept, the summary says so, and `plot` draws the figures."""
+    import json
+    from ergodic_sddp.apps import cli, runs
+    (tmp_path / "p.toml").write_text(tiny_problem_file())
+    monkeypatch.setattr(runs, "_draw_into", _stop)
+    monkeypatch.chdir(tmp_path)
+    result = _stderr_of(cli.main, ["solve", "p.toml", "--out", "o", "--no-progress"])
+    assert result.rc == 130 and "draws the figures" in result.text, result.text
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["interrupted"] == runs.FIGURES_STOPPED and summary["iterations"] > 0
+    assert (tmp_path / "o" / "solution.npz").is_file()
+    monkeypatch.undo()
+    assert cli.main(["plot", str(tmp_path / "o")]) == 0
+    assert list((tmp_path / "o").glob("*.png"))
+
+
 class _Result:
     def __init__(self, rc, text):
         self.rc, self.text = rc, text
@@ -520,6 +539,11 @@ def test_interrupt_lines_claim_kept_work_only_when_there_is_some(tmp_path):
     args = argparse.Namespace(command="reproduce", out=str(tmp_path / "r"))
     (tmp_path / "r" / "cells").mkdir(parents=True)
     assert "no cell of the study had finished" in cli.interrupted_text(args)
+    assert "to start" in cli.interrupted_text(args)
+    # finished solves but no cell yet (a tryout saw "no cell had finished; rerun to start" over kept solves)
+    (tmp_path / "r" / "solutions").mkdir()
+    (tmp_path / "r" / "solutions" / "ddp.npz").write_bytes(b"")
+    assert "finished solves are kept" in cli.interrupted_text(args) and "to resume" in cli.interrupted_text(args)
     (tmp_path / "r" / "cells" / "ddp.json").write_text("{}")
     assert "finished cells are kept" in cli.interrupted_text(args)
 

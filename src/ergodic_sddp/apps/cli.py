@@ -367,7 +367,9 @@ def interrupted_text(args) -> str:
         out = Path(fields["file"]).with_suffix("")
     text = INTERRUPTED_TEXT.get(args.command, "interrupted: {command} stopped (Ctrl-C)")
     if args.command == "reproduce" and not _has_files(Path(out or "results") / "cells"):
-        text = "interrupted: no cell of the study had finished; rerun the same command to start"
+        text = ("interrupted: no cell of the study had finished, its finished solves are kept in {out}/solutions; "
+                "rerun the same command to resume" if _has_files(Path(out or "results") / "solutions") else
+                "interrupted: no cell of the study had finished; rerun the same command to start")
     return text.format(out=out, dir=fields.get("dir"), file=fields.get("file"), command=args.command)
 
 

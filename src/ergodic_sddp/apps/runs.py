@@ -214,7 +214,11 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
             summary["interrupted"] = MONTE_CARLO_STOPPED
     summary = json_numbers(summary)
     write_json(stage / "summary.json", summary)
-    _draw_into(stage, set(p.name for p in stage.iterdir()))
+    try:
+        _draw_into(stage, set(p.name for p in stage.iterdir()))
+    except KeyboardInterrupt:  # the results are whole: keep them, and say how to draw what is missing
+        summary["interrupted"] = FIGURES_STOPPED
+        write_json(stage / "summary.json", summary)
     return summary
 
 
@@ -229,6 +233,10 @@ def json_numbers(value):
         return [json_numbers(v) for v in value]
     return value
 
+
+# summary.json's "interrupted" of a solve whose figures Ctrl-C stopped (every result file is whole)
+FIGURES_STOPPED = ("an interrupt (Ctrl-C or SIGTERM) stopped the figures: the solve and its simulations are kept; "
+                   "`ergodic-sddp plot DIR` draws the figures")
 
 # summary.json's "interrupted" of a solve whose Monte Carlo Ctrl-C stopped
 MONTE_CARLO_STOPPED = ("an interrupt (Ctrl-C or SIGTERM) stopped the Monte Carlo: the finished solve is kept, "
