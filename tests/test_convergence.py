@@ -320,3 +320,10 @@ def test_on_solved_must_be_a_function():
     probs = [small_problem(es.unicycle(s)) for s in (0.2, 0.4)]
     with pytest.raises(TypeError, match="on_solved: expected a function"):
         es.solve_many(probs, [paper_guess(60)] * 2, on_solved=3)
+
+
+def test_a_wrong_guess_in_a_batch_is_named_by_its_index():
+    probs = [small_problem(es.unicycle(s)) for s in (0.2, 0.4, 0.6)]
+    guesses = [paper_guess(60), paper_guess(60), paper_guess(60)[:-1]]
+    with pytest.raises(ValueError, match=r"^u_inits\[2\]: expected shape \(horizon=60, p\), got \(59, 2\)"):
+        es.solve_many(probs, guesses)

@@ -370,8 +370,7 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     u_inits = list(u_inits)
     if len(u_inits) != len(problems):
         raise ValueError(f"u_inits: need one initial guess per problem ({len(problems)}), got {len(u_inits)}")
-    us = jnp.stack([jnp.asarray(check_controls(p, u, functions=i == 0))
-                    for i, (p, u) in enumerate(zip(problems, u_inits))])
+    us = jnp.stack([_checked_guess(i, p, u) for i, (p, u) in enumerate(zip(problems, u_inits))])
     chunks.bound_compiled()
     start = time.perf_counter()
     if strategy == "loop" or (strategy == "threads" and len(problems) == 1):
@@ -385,6 +384,16 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
                 on_solved(i, sol)
     wall = time.perf_counter() - start
     return [dataclasses.replace(s, solve_seconds=wall) for s in sols]
+
+
+def _checked_guess(i, problem, u):
+    """u_inits[i] checked against problems[i]; a refusal names which guess it is."""
+    try:
+        return jnp.asarray(check_controls(problem, u, functions=i == 0))
+    except ValueError as exc:
+        if type(exc) is not ValueError:
+            raise
+        raise ValueError(f"u_inits[{i}]: {str(exc).removeprefix('u_init: ')}") from None
 
 
 def _solve_in_turn(problems, us, settings, program, method, on_solved=None):
