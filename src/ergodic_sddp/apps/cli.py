@@ -366,9 +366,10 @@ def interrupted_text(args) -> str:
     if out is None and fields.get("file") is not None:  # solve and search default to FILE without .toml
         out = Path(fields["file"]).with_suffix("")
     text = INTERRUPTED_TEXT.get(args.command, "interrupted: {command} stopped (Ctrl-C)")
-    if args.command == "reproduce" and not _has_files(Path(out or "results") / "cells"):
+    study = Path(out or "results")
+    if args.command == "reproduce" and not _has_files(study / "cells"):
         text = ("interrupted: no cell of the study had finished, its finished solves are kept in {out}/solutions; "
-                "rerun the same command to resume" if _has_files(Path(out or "results") / "solutions") else
+                "rerun the same command to resume" if _has_files(study / "solutions") else
                 "interrupted: no cell of the study had finished; rerun the same command to start")
     return text.format(out=out, dir=fields.get("dir"), file=fields.get("file"), command=args.command)
 

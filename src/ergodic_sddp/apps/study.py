@@ -221,10 +221,13 @@ def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: fl
     sol = solve(problem, u_init, method=algorithm, max_iterations=config.max_iterations, tolerance=config.tolerance,
                 callback=callback)
     sol.save(folder.file(name))
-    label = "DDP" if algorithm == "ddp" else f"S-DDP sigma={sigma:g}"
-    log(f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
-        f"expected {sol.expected_cost:.4f} ({sol.status})")
+    log(_solved_line("DDP" if algorithm == "ddp" else f"S-DDP sigma={sigma:g}", sol))
     return sol
+
+
+def _solved_line(label: str, sol: Solution) -> str:
+    return (f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
+            f"expected {sol.expected_cost:.4f} ({sol.status})")
 
 
 def _sddp_solves(folder: Folder, config: StudyConfig, sigmas: list, u_init, log, done=lambda: None) -> dict:
@@ -240,8 +243,7 @@ def _sddp_solves(folder: Folder, config: StudyConfig, sigmas: list, u_init, log,
         found[todo[i]] = sol
         sol.save(folder.file(names[todo[i]]))
         done()
-        log(f"solved S-DDP sigma={todo[i]:g}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, "
-            f"cost {sol.cost:.4f}, expected {sol.expected_cost:.4f} ({sol.status})")
+        log(_solved_line(f"S-DDP sigma={todo[i]:g}", sol))
 
     if todo:
         solve_many([build_problem(config, s) for s in todo], [u_init] * len(todo), method="sddp", on_solved=save,
