@@ -18,8 +18,10 @@ def _gaussian_pdf(points, mean, chol):
     """N(points; mean, chol chol^T) for points of shape (..., N)."""
     dim = mean.shape[0]
     diff = points - mean
-    whitened = solve_triangular(chol, diff.reshape(-1, dim).T, lower=True)
-    maha = jnp.sum(whitened**2, axis=0).reshape(diff.shape[:-1])
+    # whitened by the (dim, dim) inverse factor, one product: XLA's triangular solve with a million
+    # right-hand sides (the quadrature grid) took 6x as long
+    inverse = solve_triangular(chol, jnp.eye(dim, dtype=chol.dtype), lower=True)
+    maha = jnp.sum((diff @ inverse.T) ** 2, axis=-1)
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diag(chol)))
     return jnp.exp(-0.5 * maha - 0.5 * (dim * jnp.log(2 * jnp.pi) + logdet))
 
