@@ -29,6 +29,7 @@ import numpy as np
 
 from . import plots
 from ..problems.basis import FourierBasis
+from ..problems.densities import values_on
 from ..simulation.montecarlo import simulate
 from ..solver.driver import SolveInterrupted, solve
 from ..solver.results import Status
@@ -309,9 +310,9 @@ def _pdf_2d(prob):
 
     def pdf(points):
         if prob.basis.dim == 2:
-            return prob.density.pdf(points)
+            return values_on(prob.density, points)
         rest = np.broadcast_to(lengths[2:] / 2, points.shape[:-1] + (lengths.size - 2,))
-        return prob.density.pdf(jnp.concatenate([jnp.asarray(points), jnp.asarray(rest)], -1))
+        return values_on(prob.density, jnp.concatenate([jnp.asarray(points), jnp.asarray(rest)], -1))
 
     return pdf
 

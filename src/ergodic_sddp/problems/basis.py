@@ -25,10 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core.checks import as_float_array, choice, positive_int
-from ..core.programs import jit
 from ..core.pytree import pytree_dataclass
 from ..core.resources import check_solver_memory
-from .densities import Gaussian, GaussianMixture, Uniform
+from .densities import values_on_grid
 
 WEIGHT_KINDS = ("sobolev", "paper")
 NORMALIZATIONS = ("orthonormal", "area")
@@ -197,8 +196,7 @@ class FourierBasis:
             half = np.diff(edges)[:, None] / 2.0
             axes_nodes.append(((edges[:-1, None] + half) + half * g).ravel())
             axes_weights.append((half * w).ravel())
-        mesh = np.stack(np.meshgrid(*axes_nodes, indexing="ij"), axis=-1)
-        values = np.asarray(_pdf_on_grid(density, jnp.asarray(mesh)), dtype=np.float64)
+        values = np.asarray(values_on_grid(density, axes_nodes), dtype=np.float64)
         if not np.all(np.isfinite(values)) or values.min() < 0:
             raise ValueError("density: pdf must be finite and >= 0 everywhere on the domain")
         return self._contract(values, axes_nodes, axes_weights)
@@ -213,22 +211,3 @@ class FourierBasis:
         mass = float(tensor[(0,) * self.dim])
         flat = tensor[tuple(np.asarray(self.indices).T)]
         return flat / np.asarray(self.norms), mass
-
-
-# The library's own densities are pytrees with traceable pdfs: one compiled program evaluates them
-# on the quadrature grid (a million points in 2-D). Op by op, each of the pdf's operations wrote its
-# own 8 MB array and, in a new process, compiled or read its own program: 0.3-0.7 s per problem built,
-# twice for a problem file (its balanced weights and the problem), against ~0.03 s compiled.
-# Anything else (a user's density object, which may compute with numpy) is called as it is.
-_COMPILED_PDFS = (Gaussian, GaussianMixture, Uniform)
-
-
-@jit
-def _compiled_pdf(density, points):
-    return density.pdf(points)
-
-
-def _pdf_on_grid(density, points):
-    if type(density) in _COMPILED_PDFS:
-        return _compiled_pdf(density, points)
-    return density.pdf(points)

@@ -11,6 +11,7 @@ from jax.scipy.linalg import solve_triangular
 import numpy as np
 
 from ..core.checks import as_float_array, spd_matrix
+from ..core.programs import jit
 from ..core.pytree import pytree_dataclass
 
 
@@ -169,3 +170,42 @@ class GridDensity:
         mass = float(tensor[(0,) * basis.dim])
         flat = tensor[tuple(np.asarray(basis.indices).T)]
         return flat / np.asarray(basis.norms), mass
+
+
+# The library's own densities are pytrees with traceable pdfs, so one compiled program evaluates
+# them on many points (and forms a tensor grid from its axes itself). Op by op, each of the pdf's
+# operations wrote its own array and, in a new process, compiled or read its own program: 0.3-0.7 s
+# per 2-D problem built (twice for a problem file: its balanced weights and the problem), and the
+# 3-D quadrature grid alone (16.7 M points) took 2.7 s to build on the host. Any other density (a
+# user's object, which may compute with numpy) is called as it is.
+_COMPILED = (Gaussian, GaussianMixture, Uniform)
+
+
+def _grid(axes):
+    xp = jnp if isinstance(axes[0], jnp.ndarray) else np
+    return xp.stack(xp.meshgrid(*axes, indexing="ij"), axis=-1)
+
+
+@jit
+def _compiled_values(density, points):
+    return density.pdf(points)
+
+
+@jit
+def _compiled_grid_values(density, axes):
+    return density.pdf(_grid(axes))
+
+
+def values_on(density, points):
+    """``density.pdf(points)`` for points (..., N), compiled for the library's densities."""
+    if type(density) in _COMPILED:
+        return _compiled_values(density, jnp.asarray(points))
+    return density.pdf(jnp.asarray(points))
+
+
+def values_on_grid(density, axes):
+    """The density at every point of the tensor grid of ``axes`` (one 1-D array per axis), shape
+    (len(axes[0]), ..., len(axes[-1])); the grid is formed inside the compiled program."""
+    if type(density) in _COMPILED:
+        return _compiled_grid_values(density, tuple(jnp.asarray(a) for a in axes))
+    return density.pdf(jnp.asarray(_grid(axes)))

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..core.checks import as_float_array, positive_int
 from ..core.pytree import pytree_dataclass
+from ..problems.densities import values_on
 
 
 @pytree_dataclass(static=("shape",))
@@ -73,7 +74,7 @@ def from_density(grid: Grid, pdfs):
     """(targets, cells) beliefs from one density per target (anything with ``.pdf``), by cell-center values."""
     rows = []
     for j, density in enumerate(pdfs):
-        values = np.asarray(density.pdf(grid.points), dtype=np.float64)
+        values = np.asarray(values_on(density, grid.points), dtype=np.float64)
         if not np.all(np.isfinite(values)) or values.min() < 0 or values.sum() <= 0:
             raise ValueError(f"prior[{j}]: must be finite, >= 0 and have mass on the domain")
         rows.append(np.log(np.maximum(values / values.sum(), 1e-300)))
