@@ -155,14 +155,28 @@ def test_unusable_cache_folder_warns_and_does_not_enable(tmp_path):
         assert compile_cache.usable_folder(blocker / "cache") is None
 
 
+def _quadratic_stage(x, u, t):
+    return x @ x + u @ u
+
+
+def _quadratic_end(x):
+    return x @ x
+
+
+def _lq_problem(horizon):
+    system = es.StochasticSystem(drift=lambda x, u: u, diffusion=lambda x, u: np.eye(2), noise_intensity=0.1)
+    return es.ControlProblem(system, running_cost=_quadratic_stage, terminal_cost=_quadratic_end, x0=np.ones(2),
+                             dt=0.1, horizon=horizon)
+
+
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="counts the process's memory maps (Linux)")
 def test_many_shapes_keep_the_memory_maps_bounded(monkeypatch):
     """At most MAX_SHAPES compiled solver shapes stay mapped (here 1 of 3 horizons)."""
     monkeypatch.setattr(chunks, "MAX_SHAPES", 1)
     chunks.bound_compiled()  # drops whatever earlier tests left
     maps = [len(Path("/proc/self/maps").read_text().splitlines())]
-    for horizon in (5, 6, 7):
-        es.solve(paper_problem(sigma=0.3, horizon=horizon, dt=0.1, K=2), paper_guess(horizon), max_iterations=2)
+    for horizon in (5, 6, 7):  # a small LQ problem: its solver compiles in a third of the paper problem's time
+        es.solve(_lq_problem(horizon), np.zeros((horizon, 2)), max_iterations=2)
         maps.append(len(Path("/proc/self/maps").read_text().splitlines()))
         assert loop.advance._cache_size() <= 1
     per_shape = maps[1] - maps[0]
