@@ -3,8 +3,9 @@ the arithmetic floor of one S-DDP iteration (parts of ``ergodic-sddp bench``).
 
 - **Compilation in a new process.** JAX's persistent cache skips XLA's compilation but not
   JAX's tracing and lowering, so the time a second process spends before its first iteration is
-  what a user of the command line waits for. Measured in two fresh subprocesses sharing one
-  empty cache folder: the first fills it, the second reads it. Each times its first solve of one
+  what a user of the command line waits for. Measured in fresh subprocesses sharing one empty
+  cache folder: the first fills it, the next three read it (their median is reported: one such
+  process varies by ±20 % on a small VM). Each times its first solve of one
   iteration and then the same solve again; the difference is the compilation (tracing, lowering,
   compiling or reading the cache), the repeat is the solve itself (0.35 s on the paper problem:
   its first iterate's exact pass fails, and the final policy raises mu pass by pass).
@@ -24,6 +25,8 @@ import subprocess
 import sys
 import tempfile
 import time
+
+import numpy as np
 
 from ..core.programs import jit
 
@@ -46,23 +49,31 @@ print(json.dumps({"import_build_seconds": t1 - t0, "first_solve_seconds": t2 - t
 """
 
 
-def compile_in_new_process(log) -> dict:
-    """First solve (1 iteration) of the paper problem in a new process: empty cache, then filled."""
+def compile_in_new_process(log, warm_children: int = 3) -> dict:
+    """First solve (1 iteration) of the paper problem in a new process: empty cache, then filled.
+
+    The filled-cache number is the median over ``warm_children`` processes: on this 2-core VM one
+    process measured anywhere in 1.2-1.9 s from one minute to the next (BENCHMARKS.md)."""
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "ERGODIC_SDDP_CACHE": cache}
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
         runs = []
-        for _ in range(2):
+        for _ in range(1 + warm_children):
             out = subprocess.run([sys.executable, "-c", _FIRST_SOLVE], env=env, check=True,
                                  capture_output=True, text=True).stdout
             runs.append(json.loads(out.strip().splitlines()[-1]))
-    cold, warm = (run["first_solve_seconds"] - run["solve_seconds"] for run in runs)
+    compile_seconds = [run["first_solve_seconds"] - run["solve_seconds"] for run in runs]
+    cold, warms = compile_seconds[0], compile_seconds[1:]
+    middle = runs[1 + int(np.argsort(warms)[len(warms) // 2])]
+    warm = middle["first_solve_seconds"] - middle["solve_seconds"]
     log(f"  compilation in a new process: {cold:.2f} s with an empty cache, {warm:.2f} s with it filled "
-        f"(first solve {runs[1]['first_solve_seconds']:.2f} s, the same solve again {runs[1]['solve_seconds']:.2f} s; "
-        f"import and problem building {runs[1]['import_build_seconds']:.2f} s besides)")
+        f"(median of {len(warms)} processes: {', '.join(f'{w:.2f}' for w in warms)}; in that one the first solve "
+        f"{middle['first_solve_seconds']:.2f} s, the same solve again {middle['solve_seconds']:.2f} s; "
+        f"import and problem building {middle['import_build_seconds']:.2f} s besides)")
     return {"compile_seconds_new_process": cold, "compile_seconds_cached": warm,
-            "first_solve_seconds_cached": runs[1]["first_solve_seconds"],
-            "import_build_seconds": runs[1]["import_build_seconds"]}
+            "compile_seconds_cached_all": warms,
+            "first_solve_seconds_cached": middle["first_solve_seconds"],
+            "import_build_seconds": middle["import_build_seconds"]}
 
 
 def _body_kernels(hlo_text: str) -> list[int]:
