@@ -284,3 +284,56 @@ def test_monte_carlo_log_line_is_rounded_and_says_what_it_averages():
     assert "median 2.5 " in line and "mean 212.9 (finite rollouts)" in line and "diverged as +inf" in line
     assert "median inf" in metric_line(summarize([1.0, np.inf, np.inf]))
     assert "mean n/a" in metric_line(summarize([np.inf, np.inf]))
+
+
+class _NumpyGaussian:
+    """A user's own information map: a plain object whose pdf computes with numpy (not a JAX pytree)."""
+
+    def __init__(self, mean, var):
+        self.mean, self.var = np.asarray(mean, float), float(var)
+
+    def pdf(self, points):
+        d = np.asarray(points) - self.mean
+        return np.exp(-0.5 * np.sum(d * d, axis=-1) / self.var) / (2 * np.pi * self.var)
+
+
+class _GaussianSubclass(es.Gaussian):
+    """A subclass of the library's Gaussian (JAX registers pytrees by exact class, not by subclass)."""
+
+
+def _small_problem(density):
+    system = es.unicycle(sigma=0.2)
+    return es.ErgodicProblem(system, es.FourierBasis([10.0, 10.0], 2), density, x0=[7.0, 7.0, 0.0, 1.57],
+                             R=np.eye(2) * 0.1, dt=0.1, horizon=12)
+
+
+@pytest.mark.parametrize("density", [_NumpyGaussian([5.0, 5.0], 0.25), _GaussianSubclass([5.0, 5.0], np.eye(2) * 0.25)],
+                         ids=["numpy-object", "subclass"])
+def test_a_users_own_density_object_solves_like_the_librarys(density):
+    """Old code: ErgodicProblem accepted the object and the solver failed inside JAX ("Error interpreting
+    argument to start_impl as an abstract array ... at path problem[2]")."""
+    guess = np.tile([0.05, 0.1], (12, 1))
+    ours = es.solve(_small_problem(es.Gaussian([5.0, 5.0], np.eye(2) * 0.25)), guess, max_iterations=3)
+    problem = _small_problem(density)
+    theirs = es.solve(problem, guess, max_iterations=3)
+    assert problem.density.pdf is not None and np.isfinite(theirs.cost)
+    assert theirs.cost == pytest.approx(ours.cost, rel=1e-9)
+    np.testing.assert_allclose(theirs.u, ours.u, rtol=1e-7, atol=1e-9)
+
+
+class _BadShapeDensity:
+    def __init__(self, out):
+        self.out = out
+
+    def pdf(self, points):
+        return self.out(np.asarray(points))
+
+
+@pytest.mark.parametrize("out", [lambda p: np.ones(p.shape[:-1]).ravel(), lambda p: np.ones(p.shape[:-1] + (2,)),
+                                 lambda p: 1.0, lambda p: np.ones(p.shape[:-1]) * (1 + 1j)],
+                         ids=["flattened", "extra-axis", "scalar", "complex"])
+def test_a_density_whose_pdf_gives_the_wrong_shape_or_kind_is_named(out):
+    """Old code: 'shape-mismatch for sum', 'only 0-dimensional arrays ...', 'tuple index out of range', or a
+    complex pdf accepted with its imaginary part dropped."""
+    with pytest.raises(ValueError, match=r"^density: pdf\(points\) must return"):
+        es.FourierBasis([10.0, 10.0], 2).coefficients(_BadShapeDensity(out))

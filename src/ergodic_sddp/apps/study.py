@@ -35,7 +35,7 @@ from ..core.compile_cache import enable_compile_cache
 from ..core.resources import check_iterations, check_seed
 from . import compare
 from ..problems.basis import NORMALIZATIONS, FourierBasis
-from ..problems.densities import Gaussian
+from ..problems.densities import Gaussian, values_on
 from ..problems.dynamics import unicycle
 from ..problems.problem import ErgodicProblem
 from ..simulation.montecarlo import simulate, summarize
@@ -552,7 +552,8 @@ def _draw(folder: Folder) -> list[Path]:
     nominal_x = {float(s): _load_solution(folder.path_of(name)).x for s, name in summary["nominals"].items()}
     problem = build_problem(config, 0.0)
     t = np.arange(config.horizon + 1) * config.dt
-    written = plots.study_figures(folder.path, ergodic, cost, nominal_x, t, problem.density.pdf,
+    written = plots.study_figures(folder.path, ergodic, cost, nominal_x, t,
+                                  lambda points: values_on(problem.density, points),
                                   np.asarray(problem.basis.lengths), config.density_mean, config.density_std,
                                   paper_comparison=summary.get("paper_comparison"))
     folder.adopt(*written)

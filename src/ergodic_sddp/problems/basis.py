@@ -196,7 +196,7 @@ class FourierBasis:
             half = np.diff(edges)[:, None] / 2.0
             axes_nodes.append(((edges[:-1, None] + half) + half * g).ravel())
             axes_weights.append((half * w).ravel())
-        values = np.asarray(values_on_grid(density, axes_nodes), dtype=np.float64)
+        values = _real_values(values_on_grid(density, axes_nodes), tuple(a.size for a in axes_nodes))
         if not np.all(np.isfinite(values)) or values.min() < 0:
             raise ValueError("density: pdf must be finite and >= 0 everywhere on the domain")
         return self._contract(values, axes_nodes, axes_weights)
@@ -211,3 +211,14 @@ class FourierBasis:
         mass = float(tensor[(0,) * self.dim])
         flat = tensor[tuple(np.asarray(self.indices).T)]
         return flat / np.asarray(self.norms), mass
+
+
+def _real_values(values, shape):
+    """A pdf's values on the quadrature grid as float64, refused in the user's terms unless there is one
+    real number per point (a flattened, scalar, complex or extra-axis result failed later with numpy's
+    words, or lost its imaginary part silently)."""
+    values = np.asarray(values)
+    if values.shape != shape or not (np.issubdtype(values.dtype, np.floating) or np.issubdtype(values.dtype, np.integer)):
+        raise ValueError(f"density: pdf(points) must return one real value per point: shape {shape} for points of "
+                         f"shape {shape + (len(shape),)}; it returned shape {values.shape} of {values.dtype}")
+    return values.astype(np.float64)
