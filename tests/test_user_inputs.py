@@ -3,6 +3,7 @@ import copy
 import re
 import struct
 import tomllib
+import typing
 import zlib
 from pathlib import Path
 
@@ -316,7 +317,7 @@ def test_a_users_own_density_object_solves_like_the_librarys(density):
     ours = es.solve(_small_problem(es.Gaussian([5.0, 5.0], np.eye(2) * 0.25)), guess, max_iterations=3)
     problem = _small_problem(density)
     theirs = es.solve(problem, guess, max_iterations=3)
-    assert problem.density.pdf is not None and np.isfinite(theirs.cost)
+    assert problem.density is density and np.isfinite(theirs.cost)
     assert theirs.cost == pytest.approx(ours.cost, rel=1e-9)
     np.testing.assert_allclose(theirs.u, ours.u, rtol=1e-7, atol=1e-9)
 
@@ -337,3 +338,28 @@ def test_a_density_whose_pdf_gives_the_wrong_shape_or_kind_is_named(out):
     complex pdf accepted with its imaginary part dropped."""
     with pytest.raises(ValueError, match=r"^density: pdf\(points\) must return"):
         es.FourierBasis([10.0, 10.0], 2).coefficients(_BadShapeDensity(out))
+
+
+def test_problems_that_differ_only_in_their_density_objects_share_one_compiled_solver():
+    """Old code (the density a pytree leaf, or held by identity): a new density object traced and
+    compiled the solver again (0.8-1.2 s a solve), solve_many refused two such problems ('differs from
+    problems[0] in shapes or functions'), and a density with a string field failed inside JAX."""
+    from ergodic_sddp.solver import loop
+    guess = np.tile([0.05, 0.1], (12, 1))
+    first = es.solve(_small_problem(_NumpyGaussian([5.0, 5.0], 0.25)), guess, max_iterations=2)
+    compiled = loop.advance._cache_size()
+    others = [_small_problem(_NumpyGaussian([5.0, 5.0], 0.25)), _small_problem(_NumpyGaussian([4.0, 6.0], 0.3))]
+    many = es.solve_many(others, [guess, guess], max_iterations=2, strategy="loop")
+    assert loop.advance._cache_size() == compiled
+    assert many[0].cost == first.cost and many[1].cost != first.cost
+
+    named = _NamedDensity("my map", 0.25)  # a pytree (a NamedTuple) with a leaf that is no array
+    assert es.solve(_small_problem(named), guess, max_iterations=2).cost == first.cost
+
+
+class _NamedDensity(typing.NamedTuple):
+    name: str
+    var: float
+
+    def pdf(self, points):
+        return _NumpyGaussian([5.0, 5.0], self.var).pdf(points)

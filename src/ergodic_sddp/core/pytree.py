@@ -11,27 +11,46 @@ import dataclasses
 import jax
 
 
-def pytree_dataclass(static: tuple[str, ...] = ()):
+class NotCarried:
+    """What a field that is not carried through JAX reads in an object JAX rebuilt from its leaves
+    (inside a compiled program, or a result of ``tree_map``): any attribute is an error saying so."""
+
+    def __init__(self, owner: str, name: str):
+        object.__setattr__(self, "_where", f"{owner}.{name}")
+
+    def __getattr__(self, attribute):
+        raise AttributeError(f"{self._where} is not carried into JAX programs or through tree_map (the problem's "
+                             f"compiled programs do not read it); use the object you built")
+
+    def __repr__(self):
+        return f"<{self._where}: not carried through JAX>"
+
+
+def pytree_dataclass(static: tuple[str, ...] = (), not_carried: tuple[str, ...] = ()):
     """Decorator: a frozen dataclass registered as a pytree.
 
     ``__post_init__`` validation runs only when users construct objects; JAX
     rebuilds objects from leaves without calling ``__init__`` (the leaves may be
-    tracers, which cannot be validated).
+    tracers, which cannot be validated). Fields in ``not_carried`` are neither leaves nor
+    structure: values that no compiled program reads, of any kind (a user's own object), which
+    must not make two otherwise equal objects compile twice; a rebuilt object holds a
+    :class:`NotCarried` there.
     """
 
     def wrap(cls):
         cls = dataclasses.dataclass(frozen=True, eq=False)(cls)
         names = [f.name for f in dataclasses.fields(cls)]
-        unknown = set(static) - set(names)
+        unknown = (set(static) | set(not_carried)) - set(names)
         if unknown:
             raise TypeError(f"static fields {sorted(unknown)} are not fields of {cls.__name__}")
-        data = [n for n in names if n not in static]
+        data = [n for n in names if n not in static and n not in not_carried]
+        absent = {n: NotCarried(cls.__name__, n) for n in not_carried}
 
         def flatten(obj):
             return [getattr(obj, n) for n in data], tuple(getattr(obj, n) for n in static)
 
         def unflatten(aux, children):
-            return unchecked(cls, **dict(zip(data, children)), **dict(zip(static, aux)))
+            return unchecked(cls, **dict(zip(data, children)), **dict(zip(static, aux)), **absent)
 
         jax.tree_util.register_pytree_node(cls, flatten, unflatten)
         return cls

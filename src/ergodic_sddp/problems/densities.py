@@ -6,7 +6,6 @@ edges is renormalized on M), so ``pdf`` need not integrate to one on M.
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 import numpy as np
@@ -198,10 +197,11 @@ def _compiled_grid_values(density, axes):
 
 
 def values_on(density, points):
-    """``density.pdf(points)`` for points (..., N), compiled for the library's densities."""
+    """``density.pdf(points)`` for points (..., N), compiled for the library's densities (any other
+    density gets the points as a numpy array of its own, which it may change in place)."""
     if type(density) in _COMPILED:
         return _compiled_values(density, jnp.asarray(points))
-    return density.pdf(jnp.asarray(points))
+    return density.pdf(np.array(points, dtype=np.float64))
 
 
 def values_on_grid(density, axes):
@@ -209,44 +209,5 @@ def values_on_grid(density, axes):
     (len(axes[0]), ..., len(axes[-1])); the grid is formed inside the compiled program."""
     if type(density) in _COMPILED:
         return _compiled_grid_values(density, tuple(jnp.asarray(a) for a in axes))
-    return density.pdf(jnp.asarray(_grid(axes)))
+    return density.pdf(_grid([np.asarray(a, dtype=np.float64) for a in axes]))
 
-
-class HeldDensity:
-    """A density that is not a JAX pytree (a user's own object, or a subclass of one of ours: JAX
-    registers pytrees by exact class), held by a problem as part of its tree structure. The solver
-    never evaluates the density (it reads the coefficients phi), so JAX need not see inside it;
-    without this, the first solve failed inside JAX on the unknown object. ``pdf`` and every other
-    attribute are the object's; ``held`` is the object itself. Two holders are equal when they hold
-    the same object (a compiled solver is reused for the same problem object, not across objects)."""
-
-    def __init__(self, density):
-        object.__setattr__(self, "held", density)
-
-    def pdf(self, points):
-        return self.held.pdf(points)
-
-    def __getattr__(self, name):
-        if name == "held":  # not set yet (copy, pickle): no recursion
-            raise AttributeError(name)
-        return getattr(self.held, name)
-
-    def __eq__(self, other):
-        return isinstance(other, HeldDensity) and other.held is self.held
-
-    def __hash__(self):
-        return id(self.held)
-
-    def __repr__(self):
-        return f"HeldDensity({self.held!r})"
-
-
-jax.tree_util.register_pytree_node(HeldDensity, lambda h: ((), h), lambda held, _: held)
-
-
-def held_if_foreign(density):
-    """``density`` itself if it is a JAX pytree of arrays, else a :class:`HeldDensity` of it."""
-    if isinstance(density, HeldDensity):
-        return density
-    leaves = jax.tree_util.tree_leaves(density)
-    return HeldDensity(density) if len(leaves) == 1 and leaves[0] is density else density

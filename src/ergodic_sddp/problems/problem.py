@@ -23,7 +23,6 @@ import numpy as np
 from ..core.checks import as_float_array, positive_float, positive_int, spd_matrix
 from ..core.pytree import pytree_dataclass, unchecked
 from .basis import FourierBasis
-from .densities import held_if_foreign
 from .dynamics import StochasticSystem
 from ..core.resources import check_solver_memory
 from ..core.programs import jit
@@ -222,7 +221,7 @@ class ControlProblem(_ProblemInterface):
         return tuple(range(self.state_dim))
 
 
-@pytree_dataclass(static=("explored", "horizon"))
+@pytree_dataclass(static=("explored", "horizon"), not_carried=("density",))
 class ErgodicProblem(_ProblemInterface):
     """The ergodic exploration problem of eqs. (18)–(23) on the augmented state [x; z].
 
@@ -239,9 +238,11 @@ class ErgodicProblem(_ProblemInterface):
     Args:
         system: the sensor's :class:`StochasticSystem` (state x of size n_x).
         basis: a :class:`FourierBasis` on the domain.
-        density: a density with ``.pdf``; renormalized on the domain. One that is not a JAX pytree
-            (your own object) is kept as a :class:`~ergodic_sddp.problems.densities.HeldDensity`,
-            which forwards ``pdf`` and its other attributes to it (``.held`` is the object).
+        density: a density with ``.pdf``: one of the library's or your own object (numpy or JAX);
+            renormalized on the domain. The compiled programs read only its coefficients phi, so
+            the density is not carried into them: problems that differ only in their density
+            objects share one compiled solver (a problem JAX rebuilds from its leaves holds a
+            placeholder there).
         explored: indices of x that form chi (one per basis dimension); for a team of agents
             (:func:`~ergodic_sddp.problems.dynamics.team`) one such tuple per agent.
         q, qf: running and terminal weights of eq. (21), >= 0.
@@ -293,7 +294,6 @@ class ErgodicProblem(_ProblemInterface):
         qf = positive_float(self.qf, "qf", allow_zero=True)
         boundary = positive_float(self.boundary, "boundary", allow_zero=True)
         phi = self.basis.coefficients(self.density)
-        object.__setattr__(self, "density", held_if_foreign(self.density))
         object.__setattr__(self, "control_bounds", _check_bounds(self.control_bounds, R.shape[0]))
         if self.z0 is not None:
             object.__setattr__(self, "z0", jnp.asarray(as_float_array(self.z0, "z0", shape=(self.basis.size,))))
@@ -500,7 +500,7 @@ class SensorView:
         return {}
 
 
-@pytree_dataclass(static=("explored", "horizon"))
+@pytree_dataclass(static=("explored", "horizon"), not_carried=("density",))
 class PaddedProblem(ErgodicProblem):
     """An :class:`ErgodicProblem` whose last steps are padding (``step_mask`` 0 there): see
     :meth:`ErgodicProblem.restarted`."""
