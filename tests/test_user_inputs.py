@@ -363,3 +363,34 @@ class _NamedDensity(typing.NamedTuple):
 
     def pdf(self, points):
         return _NumpyGaussian([5.0, 5.0], self.var).pdf(points)
+
+
+class _Coefficients:
+    def __init__(self, values):
+        self.values = values
+
+    def pdf(self, points):
+        return np.ones(np.shape(points)[:-1])
+
+    def coefficients_on(self, basis):
+        return self.values, 1.0
+
+
+@pytest.mark.parametrize("density, message", [
+    (_Coefficients(np.zeros(3)), r"density: coefficients_on\(basis\) must return 9 finite coefficients"),
+    (_Coefficients(np.full(9, np.nan)), r"density: coefficients_on\(basis\) must return 9 .* non-finite"),
+    (type("NotAFunction", (), {"pdf": 5})(), r"density: expected a density with a \.pdf\(points\) method"),
+], ids=["wrong-length", "nan", "pdf-not-callable"])
+def test_a_densitys_own_coefficients_and_pdf_are_checked(density, message):
+    """Old code: a wrong-length coefficients_on built and failed inside the solve ('incompatible shapes for
+    broadcasting'), NaN coefficients solved to a NaN cost, and pdf = 5 failed with "'int' object is not callable"."""
+    with pytest.raises((ValueError, TypeError), match=message):
+        _small_problem(density)
+
+
+def test_an_indicator_pdf_may_return_booleans():
+    """Old code: refused as not real, while the same values as integers were accepted."""
+    inside = type("Disc", (), {"pdf": lambda self, p: np.sum((np.asarray(p) - 5.0) ** 2, -1) < 4.0})()
+    disc = es.FourierBasis([10.0, 10.0], 2).coefficients(inside)
+    as_ints = type("Disc", (), {"pdf": lambda self, p: (np.sum((np.asarray(p) - 5.0) ** 2, -1) < 4.0).astype(int)})()
+    np.testing.assert_array_equal(disc, es.FourierBasis([10.0, 10.0], 2).coefficients(as_ints))

@@ -179,6 +179,11 @@ class FourierBasis:
         raw = getattr(density, "coefficients_on", None)
         if raw is not None:
             unnormalized, mass = raw(self)
+            unnormalized = np.asarray(unnormalized)
+            if unnormalized.shape != (self.size,) or not np.all(np.isfinite(unnormalized)):
+                raise ValueError(f"density: coefficients_on(basis) must return {self.size} finite coefficients (one "
+                                 f"per basis function) and the mass; got shape {unnormalized.shape}"
+                                 + ("" if unnormalized.shape != (self.size,) else " with non-finite entries"))
         else:
             unnormalized, mass = self._quadrature(density)
         if not np.isfinite(mass) or mass <= 1e-300:
@@ -218,7 +223,8 @@ def _real_values(values, shape):
     real number per point (a flattened, scalar, complex or extra-axis result failed later with numpy's
     words, or lost its imaginary part silently)."""
     values = np.asarray(values)
-    if values.shape != shape or not (np.issubdtype(values.dtype, np.floating) or np.issubdtype(values.dtype, np.integer)):
+    real = any(np.issubdtype(values.dtype, kind) for kind in (np.floating, np.integer, np.bool_))
+    if values.shape != shape or not real:
         raise ValueError(f"density: pdf(points) must return one real value per point: shape {shape} for points of "
                          f"shape {shape + (len(shape),)}; it returned shape {values.shape} of {values.dtype}")
     return values.astype(np.float64)

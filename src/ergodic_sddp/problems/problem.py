@@ -275,7 +275,7 @@ class ErgodicProblem(_ProblemInterface):
             raise TypeError("system: expected an ergodic_sddp.StochasticSystem")
         if not isinstance(self.basis, FourierBasis):
             raise TypeError("basis: expected an ergodic_sddp.FourierBasis")
-        if not hasattr(self.density, "pdf"):
+        if not callable(getattr(self.density, "pdf", None)):
             raise TypeError("density: expected a density with a .pdf(points) method")
         if self.x0 is None:
             raise ValueError("x0: the initial sensor state is required")
