@@ -394,3 +394,23 @@ def test_an_indicator_pdf_may_return_booleans():
     disc = es.FourierBasis([10.0, 10.0], 2).coefficients(inside)
     as_ints = type("Disc", (), {"pdf": lambda self, p: (np.sum((np.asarray(p) - 5.0) ** 2, -1) < 4.0).astype(int)})()
     np.testing.assert_array_equal(disc, es.FourierBasis([10.0, 10.0], 2).coefficients(as_ints))
+
+
+def test_a_problem_jax_rebuilt_copies_pickles_and_says_what_it_lacks():
+    """Old code (the placeholder of the uncarried density): pickle.loads and copy.deepcopy of a rebuilt
+    problem raised RecursionError, and dataclasses.replace(rebuilt, q=...) said 'density: expected a
+    density with a .pdf(points) method' though the user passed no density."""
+    import copy
+    import dataclasses
+    import pickle
+    import jax
+    problem = _small_problem(_NumpyGaussian([5.0, 5.0], 0.25))
+    rebuilt = jax.tree_util.tree_map(lambda a: a, problem)
+    for twin in (pickle.loads(pickle.dumps(rebuilt)), copy.deepcopy(rebuilt)):
+        np.testing.assert_array_equal(twin.phi, problem.phi)
+        with pytest.raises(AttributeError, match="density: this ErgodicProblem was rebuilt by JAX"):
+            twin.density.pdf
+    with pytest.raises(TypeError, match=r"pass density= to dataclasses.replace"):
+        dataclasses.replace(rebuilt, q=50.0)
+    again = dataclasses.replace(rebuilt, density=problem.density)
+    np.testing.assert_allclose(again.phi, problem.phi, rtol=0, atol=1e-15)

@@ -16,14 +16,24 @@ class NotCarried:
     (inside a compiled program, or a result of ``tree_map``): any attribute is an error saying so."""
 
     def __init__(self, owner: str, name: str):
-        object.__setattr__(self, "_where", f"{owner}.{name}")
+        object.__setattr__(self, "_where", (owner, name))
 
     def __getattr__(self, attribute):
-        raise AttributeError(f"{self._where} is not carried into JAX programs or through tree_map (the problem's "
-                             f"compiled programs do not read it); use the object you built")
+        if attribute.startswith("__") or attribute == "_where":  # copy and pickle probe before _where is set
+            raise AttributeError(attribute)
+        raise AttributeError(self.message())
+
+    def message(self) -> str:
+        owner, name = self._where
+        return (f"{name}: this {owner} was rebuilt by JAX (a compiled program's output or a tree_map) and does not "
+                f"carry its {name} (its programs do not read it); use the {owner} you built, or pass {name}= to "
+                "dataclasses.replace")
+
+    def __reduce__(self):
+        return NotCarried, self._where
 
     def __repr__(self):
-        return f"<{self._where}: not carried through JAX>"
+        return f"<{'.'.join(self._where)}: not carried through JAX>"
 
 
 def pytree_dataclass(static: tuple[str, ...] = (), not_carried: tuple[str, ...] = ()):

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core.checks import as_float_array, positive_float, positive_int, spd_matrix
-from ..core.pytree import pytree_dataclass, unchecked
+from ..core.pytree import NotCarried, pytree_dataclass, unchecked
 from .basis import FourierBasis
 from .dynamics import StochasticSystem
 from ..core.resources import check_solver_memory
@@ -275,6 +275,8 @@ class ErgodicProblem(_ProblemInterface):
             raise TypeError("system: expected an ergodic_sddp.StochasticSystem")
         if not isinstance(self.basis, FourierBasis):
             raise TypeError("basis: expected an ergodic_sddp.FourierBasis")
+        if isinstance(self.density, NotCarried):
+            raise TypeError(self.density.message())
         if not callable(getattr(self.density, "pdf", None)):
             raise TypeError("density: expected a density with a .pdf(points) method")
         if self.x0 is None:
