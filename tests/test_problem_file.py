@@ -1,5 +1,6 @@
 """Problem files: validation messages, built-in models, images, and the user commands."""
 import copy
+import re
 import tomllib
 from pathlib import Path
 
@@ -38,7 +39,8 @@ CASES = [
     ({"density.cov": [[1.0, 2.0], [2.0, 1.0]]}, "density.cov: must be symmetric positive definite"),
     ({"density.type": "cloud"}, "density.type: must be one of"),
     ({"density.mean": [50.0, 50.0], "density.cov": [[0.01, 0], [0, 0.01]]}, "density: has no mass on the domain"),
-    ({"density.type": "image", "density.file": "missing.png"}, "density.file: cannot read"),
+    ({"density.type": "image", "density.mean": DELETE, "density.cov": DELETE, "density.file": "missing.png"},
+     "density.file: cannot read"),
     ({"density.type": "mixture"}, "density.weights: missing"),
     ({"dynamics.model": "boat"}, "dynamics.model: must be one of"),
     ({"dynamics.model": "nosuchmodule:robot"}, "dynamics.model: cannot import"),
@@ -103,7 +105,7 @@ def test_cli_reports_errors_without_traceback(tmp_path, capsys):
     garbage = tmp_path / "garbage.png"
     garbage.write_bytes(b"not a png")
     img = tmp_path / "img.toml"
-    img.write_text(problem_file.EXAMPLE.replace('type = "gaussian"', 'type = "image"\nfile = "garbage.png"'))
+    img.write_text(re.sub(r"^(mean|cov) = .*\n", "", problem_file.EXAMPLE.replace('type = "gaussian"', 'type = "image"\nfile = "garbage.png"'), flags=re.M))
     assert main(["solve", str(img)]) == 2
     assert "density.file: cannot read" in capsys.readouterr().err
 

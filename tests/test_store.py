@@ -157,7 +157,9 @@ def test_plot_image_density_after_solve(tmp_path):
     pic = np.zeros((30, 30))
     pic[5:12, 18:25] = 1.0
     plt.imsave(tmp_path / "map.png", pic, cmap="gray")
-    (tmp_path / "img.toml").write_text(TINY_PROBLEM.replace('type = "gaussian"', 'type = "image"\nfile = "map.png"'))
+    gaussian_keys = ("mean =", "cov =")  # refused with type = "image"
+    text = "\n".join(line for line in TINY_PROBLEM.splitlines() if not line.startswith(gaussian_keys))
+    (tmp_path / "img.toml").write_text(text.replace('type = "gaussian"', 'type = "image"\nfile = "map.png"'))
     out = tmp_path / "results" / "img"
     assert main(["solve", str(tmp_path / "img.toml"), "--out", str(out)]) == 0
     (out / "path.png").unlink()

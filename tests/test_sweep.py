@@ -285,3 +285,15 @@ def test_overdue_tasks_are_found_from_the_scheduler(monkeypatch):
     assert sweep._overdue(Client(), pending, started, point_timeout=5.0) == []
     clock[0] = 111.0
     assert sweep._overdue(Client(), pending, started, point_timeout=5.0) == [(running, ["p1", "p2"], "tcp://w1")]
+
+
+def test_a_local_cluster_leaves_nothing_in_the_temporary_folder(tmp_path, monkeypatch):
+    """Old code: Dask's dask-scratch-space/{global,purge}.lock stayed in the system's temporary folder."""
+    import gc
+    import tempfile
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    with sweep.local_cluster(1, dashboard_address=None) as c:
+        assert c.scheduler_address
+    del c
+    gc.collect()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

@@ -19,8 +19,12 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 
 def edited(**sections):
+    """BASE with tables updated; a [density] with a type of its own replaces the base's Gaussian
+    (whose mean and cov another type refuses)."""
     raw = copy.deepcopy(BASE)
     for section, values in sections.items():
+        if section == "density" and "type" in values:
+            raw[section] = {}
         raw.setdefault(section, {}).update(values)
     return raw
 
@@ -414,3 +418,16 @@ def test_a_problem_jax_rebuilt_copies_pickles_and_says_what_it_lacks():
         dataclasses.replace(rebuilt, q=50.0)
     again = dataclasses.replace(rebuilt, density=problem.density)
     np.testing.assert_allclose(again.phi, problem.phi, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("density, key", [
+    ({"type": "gaussian", "mean": [5.0, 5.0], "cov": [[0.25, 0.0], [0.0, 0.25]], "file": "map.png"}, "density.file"),
+    ({"type": "gaussian", "mean": [5.0, 5.0], "cov": [[0.25, 0.0], [0.0, 0.25]], "blur": 0.5}, "density.blur"),
+    ({"type": "uniform", "mean": [5.0, 5.0]}, "density.mean"),
+], ids=["gaussian-with-file", "gaussian-with-blur", "uniform-with-mean"])
+def test_a_density_key_of_another_type_is_refused_not_ignored(density, key):
+    """Old code: solved the Gaussian (or the uniform map) and ignored the key, so a sweep over density.file on a
+    Gaussian base labelled its rows by images it never used."""
+    raw = copy.deepcopy(BASE)
+    raw["density"] = density
+    assert key + ": not used by type" in refused(raw, key)

@@ -387,13 +387,21 @@ def local_cluster(n_workers: int, dashboard_address=":0", env: dict | None = Non
     dashboard's profile page stays empty). Workers copy the config when they are created."""
     import dask
     import logging
+    import shutil
+    import tempfile
+    import weakref
     from distributed import LocalCluster
-    with dask.config.set({"distributed.worker.profile.enabled": False}):
+    # The workers' scratch space in a folder of this cluster's own, removed with it: Dask's default
+    # (the system's dask-scratch-space) kept its lock files after every sweep.
+    scratch = tempfile.mkdtemp(prefix="ergodic-sddp-dask-")
+    with dask.config.set({"distributed.worker.profile.enabled": False, "temporary-directory": scratch}):
         # the workers' own log lines are CRITICAL only: a point's error is in its row, and a worker
         # still solving when the client stops (Ctrl-C) logs its lost scheduler as errors
-        return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                            dashboard_address=dashboard_address, silence_logs=logging.CRITICAL,
-                            env={**worker_environment(n_workers), **(env or {})})
+        cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                               dashboard_address=dashboard_address, silence_logs=logging.CRITICAL,
+                               local_directory=scratch, env={**worker_environment(n_workers), **(env or {})})
+    weakref.finalize(cluster, shutil.rmtree, scratch, True)
+    return cluster
 
 
 def connect(workers: int | None = None, scheduler: str | None = None, timeout: float = CONNECT_TIMEOUT):

@@ -19,7 +19,7 @@ import numpy as np
 from ..core.resources import check_iterations
 from ..problems.models import MODELS
 from ..solver.options import EXPANSIONS, METHODS, SolverOptions
-from .problem_schema import (AGENT_KEYS, DENSITY_KEYS, REQUIRED, SCHEMA, USER_MODEL_KEYS, err, finite, integers,
+from .problem_schema import (AGENT_KEYS, DENSITY_KEYS, DENSITY_OPTIONAL, REQUIRED, SCHEMA, USER_MODEL_KEYS, err, finite, integers,
                              is_user_model, library, numbers)
 
 READINGS = ("brownian", "per-step")
@@ -207,6 +207,13 @@ def _density(d: dict) -> Density:
     for key in DENSITY_KEYS[kind]:
         if key not in d:
             raise err(f"density.{key}", f"missing (required for type = \"{kind}\")")
+    # A key of another type would be ignored: the map solved would not be the one the file (or a
+    # sweep's axis over that key) names.
+    takes = ("type", *DENSITY_KEYS[kind], *DENSITY_OPTIONAL.get(kind, ()))
+    for key in d:
+        if key not in takes:
+            raise err(f"density.{key}", f"not used by type = \"{kind}\" (it takes {', '.join(takes[1:]) or 'no other key'}); "
+                                        "remove it or change density.type")
     arrays = {key: numbers(f"density.{key}", d[key], DENSITY_ARRAYS[key]) for key in DENSITY_KEYS[kind]
               if key in DENSITY_ARRAYS}
     if kind != "image":

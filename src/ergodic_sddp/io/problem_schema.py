@@ -72,6 +72,7 @@ REQUIRED = {"domain": ("lengths", "K"), "density": ("type",), "dynamics": ("mode
             "initial": ("x0",)}
 DENSITY_KEYS = {"gaussian": ("mean", "cov"), "mixture": ("weights", "means", "covs"), "image": ("file",),
                 "uniform": ()}
+DENSITY_OPTIONAL = {"image": ("blur", "invert")}  # a key of another type is refused, not ignored
 # Keys of [dynamics] that the file itself reads; any other key of a user model's table is passed to
 # its function as a keyword argument.
 USER_MODEL_KEYS = ("model", "state_dim", "control_dim", "explored")
