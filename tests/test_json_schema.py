@@ -54,6 +54,7 @@ def test_every_shipped_example_names_and_satisfies_its_schema(path):
     ("dynamics", {"drag": 1.0}, "'drag' was unexpected"),       # a built-in model takes no such key
     ("noise", {"reading": "white"}, "is not one of"),
     ("solver", {"method": "ilqr"}, "is not one of"),
+    ("density", {"file": "map.png"}, "False schema does not allow"),  # a Gaussian takes no image file
 ])
 def test_schema_refuses_what_the_problem_file_refuses(section, change, word):
     from ergodic_sddp.io import problem_file

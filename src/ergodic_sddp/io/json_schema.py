@@ -28,7 +28,7 @@ from ..search.eid import KINDS as EID_KINDS
 from ..solver.options import EXPANSIONS, METHODS
 from . import search_file, sweep_file
 from .problem_description import READINGS
-from .problem_schema import AGENT_KEYS, DENSITY_KEYS, FILE_HELP, REQUIRED, SCHEMA
+from .problem_schema import AGENT_KEYS, DENSITY_KEYS, DENSITY_OPTIONAL, FILE_HELP, REQUIRED, SCHEMA
 
 DRAFT = "http://json-schema.org/draft-07/schema#"
 TYPES = {int: "integer", float: "number", str: "string", bool: "boolean", list: "array"}
@@ -77,9 +77,14 @@ def _table(section: str, keys: dict, description: str | None = None, required=()
 
 
 def _density(description: str) -> dict:
+    """Each type requires its keys and refuses the other types' (the problem file does the same)."""
     out = _table("density", SCHEMA["density"], description, REQUIRED["density"])
-    out["allOf"] = [{"if": {"properties": {"type": {"const": kind}}, "required": ["type"]},
-                     "then": {"required": list(keys)}} for kind, keys in DENSITY_KEYS.items() if keys]
+    out["allOf"] = []
+    for kind, keys in DENSITY_KEYS.items():
+        takes = {"type", *keys, *DENSITY_OPTIONAL.get(kind, ())}
+        refused = {key: False for key in SCHEMA["density"] if key not in takes}
+        out["allOf"].append({"if": {"properties": {"type": {"const": kind}}, "required": ["type"]},
+                             "then": {"required": list(keys), "properties": refused}})
     return out
 
 
