@@ -242,9 +242,8 @@ def bench_batch(log, strategies=("loop", "threads", "vmap")):
             f"{one_by_one / wall:.2f}x (max |u difference| {same:.1e})")
     log(f"  iterations {res['iterations']}: a batch that iterates together costs at least the slowest member's "
         f"{max(res['iterations'])} iterations against {sum(res['iterations'])} in turn")
-    import jax
-    from ..core.resources import cpu_cores
-    default = "vmap" if jax.default_backend() != "cpu" else ("threads" if cpu_cores() > 1 else "loop")
+    from ..solver.driver import auto_strategy
+    default = auto_strategy()
     res["speedup"] = res[default]["speedup"] if default in res else None
     res["default_strategy"] = default
     return res

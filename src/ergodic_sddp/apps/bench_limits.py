@@ -64,8 +64,8 @@ def compile_in_new_process(log, warm_children: int = 3) -> dict:
             runs.append(json.loads(out.strip().splitlines()[-1]))
     compile_seconds = [run["first_solve_seconds"] - run["solve_seconds"] for run in runs]
     cold, warms = compile_seconds[0], compile_seconds[1:]
-    middle = runs[1 + int(np.argsort(warms)[len(warms) // 2])]
-    warm = middle["first_solve_seconds"] - middle["solve_seconds"]
+    median = int(np.argsort(warms)[len(warms) // 2])
+    warm, middle = warms[median], runs[1 + median]
     log(f"  compilation in a new process: {cold:.2f} s with an empty cache, {warm:.2f} s with it filled "
         f"(median of {len(warms)} processes: {', '.join(f'{w:.2f}' for w in warms)}; in that one the first solve "
         f"{middle['first_solve_seconds']:.2f} s, the same solve again {middle['solve_seconds']:.2f} s; "

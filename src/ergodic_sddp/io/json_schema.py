@@ -28,7 +28,7 @@ from ..search.eid import KINDS as EID_KINDS
 from ..solver.options import EXPANSIONS, METHODS
 from . import search_file, sweep_file
 from .problem_description import READINGS
-from .problem_schema import AGENT_KEYS, DENSITY_KEYS, DENSITY_OPTIONAL, FILE_HELP, REQUIRED, SCHEMA
+from .problem_schema import AGENT_KEYS, DENSITY_KEYS, FILE_HELP, REQUIRED, SCHEMA, density_keys
 
 DRAFT = "http://json-schema.org/draft-07/schema#"
 TYPES = {int: "integer", float: "number", str: "string", bool: "boolean", list: "array"}
@@ -81,8 +81,7 @@ def _density(description: str) -> dict:
     out = _table("density", SCHEMA["density"], description, REQUIRED["density"])
     out["allOf"] = []
     for kind, keys in DENSITY_KEYS.items():
-        takes = {"type", *keys, *DENSITY_OPTIONAL.get(kind, ())}
-        refused = {key: False for key in SCHEMA["density"] if key not in takes}
+        refused = {key: False for key in SCHEMA["density"] if key not in density_keys(kind)}
         out["allOf"].append({"if": {"properties": {"type": {"const": kind}}, "required": ["type"]},
                              "then": {"required": list(keys), "properties": refused}})
     return out

@@ -19,8 +19,8 @@ import numpy as np
 from ..core.resources import check_iterations
 from ..problems.models import MODELS
 from ..solver.options import EXPANSIONS, METHODS, SolverOptions
-from .problem_schema import (AGENT_KEYS, DENSITY_KEYS, DENSITY_OPTIONAL, REQUIRED, SCHEMA, USER_MODEL_KEYS, err, finite, integers,
-                             is_user_model, library, numbers)
+from .problem_schema import (AGENT_KEYS, DENSITY_KEYS, REQUIRED, SCHEMA, USER_MODEL_KEYS, density_keys, err, finite,
+                             integers, is_user_model, library, numbers)
 
 READINGS = ("brownian", "per-step")
 DEFAULTS = {"weights": "sobolev", "normalization": "orthonormal", "sigma": 0.0, "reading": "brownian",
@@ -209,7 +209,7 @@ def _density(d: dict) -> Density:
             raise err(f"density.{key}", f"missing (required for type = \"{kind}\")")
     # A key of another type would be ignored: the map solved would not be the one the file (or a
     # sweep's axis over that key) names.
-    takes = ("type", *DENSITY_KEYS[kind], *DENSITY_OPTIONAL.get(kind, ()))
+    takes = density_keys(kind)
     for key in d:
         if key not in takes:
             raise err(f"density.{key}", f"not used by type = \"{kind}\" (it takes {', '.join(takes[1:]) or 'no other key'}); "

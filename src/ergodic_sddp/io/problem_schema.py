@@ -72,7 +72,13 @@ REQUIRED = {"domain": ("lengths", "K"), "density": ("type",), "dynamics": ("mode
             "initial": ("x0",)}
 DENSITY_KEYS = {"gaussian": ("mean", "cov"), "mixture": ("weights", "means", "covs"), "image": ("file",),
                 "uniform": ()}
-DENSITY_OPTIONAL = {"image": ("blur", "invert")}  # a key of another type is refused, not ignored
+DENSITY_OPTIONAL = {"image": ("blur", "invert")}
+
+
+def density_keys(kind: str) -> tuple:
+    """Every key a [density] of ``kind`` takes (type first); a key of another type is refused, not
+    ignored (the problem file and the editors' JSON schema both read this)."""
+    return ("type", *DENSITY_KEYS[kind], *DENSITY_OPTIONAL.get(kind, ()))
 # Keys of [dynamics] that the file itself reads; any other key of a user model's table is passed to
 # its function as a keyword argument.
 USER_MODEL_KEYS = ("model", "state_dim", "control_dim", "explored")

@@ -361,7 +361,7 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     if on_solved is not None and not callable(on_solved):
         raise TypeError(f"on_solved: expected a function of (index, solution), got {on_solved!r}")
     if strategy == "auto":
-        strategy = "vmap" if jax.default_backend() != "cpu" else ("threads" if cpu_cores() > 1 else "loop")
+        strategy = auto_strategy()
     problems = list(problems)
     _check_batchable(problems)
     options = SolverOptions.build(options, settings)
@@ -384,6 +384,12 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
                 on_solved(i, sol)
     wall = time.perf_counter() - start
     return [dataclasses.replace(s, solve_seconds=wall) for s in sols]
+
+
+def auto_strategy() -> str:
+    """What ``strategy="auto"`` means here: "vmap" on an accelerator; on the CPU "threads" with two
+    cores or more, else "loop"."""
+    return "vmap" if jax.default_backend() != "cpu" else ("threads" if cpu_cores() > 1 else "loop")
 
 
 def _checked_guess(i, problem, u):
