@@ -10,7 +10,8 @@ loop from a state off the plan and drift away from it: on examples/receding_unic
 30-iteration re-plans from that start ended far from any optimum (median ergodic cost 332 over
 20 rollouts, against 22.3 for the fixed gains on the same noise and 13.6 from the closed loop).
 With every gain acting (z's too) the closed loop is the re-plan's solution to first order in
-the deviation, but there more re-plans stopped at the cap (61 against 36 of 173). With the same
+the deviation, but there more re-plans stopped at the cap (61 against 36 of 173; numbers of the
+2026-12-16 comparison, docs/decisions.md has today's). With the same
 seed it sees the same noise as ``simulate`` (common random numbers), so the two policies
 compare rollout by rollout.
 
