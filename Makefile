@@ -28,13 +28,13 @@ reproduce: $(STAMP)
 	$(BIN)/ergodic-sddp reproduce
 
 bench: $(STAMP)
-	$(BIN)/ergodic-sddp bench --json BENCHMARKS.json
+	$(BIN)/python -m benchmarks.bench --json BENCHMARKS.json
 
 # the README's tables from docs/study_summary.json (refreshed from results/ when a study ran) and BENCHMARKS.json;
 # the editors' JSON Schemas (docs/*.schema.json) from the file schema
 docs: $(STAMP)
 	$(BIN)/python -m ergodic_sddp.io.json_schema
-	$(BIN)/python -m ergodic_sddp.apps.docs_tables $(if $(wildcard results/summary.json),--update-from results)
+	$(BIN)/python -m tools.docs_tables $(if $(wildcard results/summary.json),--update-from results)
 
 clean:
 	rm -rf $(VENV) results

@@ -80,3 +80,36 @@ def open_loop_gradient(problem, u):
         return jnp.sum(c) + problem.final_cost(xN)
     value, grad = jax.jit(jax.value_and_grad(cost))(jnp.asarray(u))
     return np.asarray(grad), float(value)
+
+
+class CommandResult:
+    """A command's exit status ``rc`` and what it wrote to stderr, ``text``."""
+
+    def __init__(self, rc, text):
+        self.rc, self.text = rc, text
+
+
+def stderr_of(function, argv) -> CommandResult:
+    """Run ``function(argv)`` (a command's ``main``) with its stderr captured; a usage mistake's
+    SystemExit (argparse) gives its code."""
+    import io
+    buffer = io.StringIO()
+    with contextlib.redirect_stderr(buffer):
+        try:
+            rc = function(argv)
+        except SystemExit as exc:
+            rc = exc.code
+    return CommandResult(rc, buffer.getvalue())
+
+
+def run_cli(argv) -> CommandResult:
+    """``ergodic-sddp ARGV`` in this process: its exit status and its stderr."""
+    from ergodic_sddp.apps import cli
+    return stderr_of(cli.main, argv)
+
+
+def ergodic_cost_eq21(prob, x):
+    """Eq. (21) along a nominal: qf/2 z_N^T Lambda z_N + q/2 sum_k z_k^T Lambda z_k dt."""
+    w = np.asarray(prob.basis.weights)
+    z = x[:, prob.sensor_dim:]
+    return 0.5 * prob.qf * np.sum(w * z[-1] ** 2) + 0.5 * prob.q * prob.dt * np.sum(w * z[:-1] ** 2)

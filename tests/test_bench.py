@@ -1,10 +1,16 @@
 """The speed benchmark's own arithmetic: the kernel count read from optimized HLO text, and the
 targets' verdicts (a bound is met, missed or not measured)."""
+import sys
+import types
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ergodic_sddp.apps.bench import TARGETS, target_lines
-from ergodic_sddp.apps.bench_limits import _body_kernels
+from benchmarks import bench, peers
+from benchmarks.bench import TARGETS, target_lines
+from benchmarks.bench_limits import _body_kernels
+from helpers import stderr_of
 
 HLO = """
 HloModule m
@@ -63,7 +69,7 @@ def test_targets_report_met_missed_and_unmeasured():
 
 def test_the_receding_benchmark_finds_its_example_in_the_repository():
     # it looked one folder too high after the package moved under src/ergodic_sddp/apps/ and skipped itself
-    from ergodic_sddp.apps.bench import RECEDING_EXAMPLE
+    from benchmarks.bench import RECEDING_EXAMPLE
     assert RECEDING_EXAMPLE.is_file() and RECEDING_EXAMPLE.parent.name == "examples"
 
 
@@ -71,6 +77,49 @@ def test_the_new_process_script_is_runnable_as_a_top_level_program():
     """bench's compile-in-a-new-process child runs as ``python -c``: no relative import can work there
     (one slipped in once and the whole bench stopped at part 8)."""
     import ast
-    from ergodic_sddp.apps import bench_limits
+    from benchmarks import bench_limits
     tree = ast.parse(bench_limits._FIRST_SOLVE)
     assert not [node for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.level > 0]
+
+
+def test_bench_refuses_repeat_counts_below_one_and_a_missing_sweep_file(tmp_path):
+    """--solve-repeats 0 crashed (UnboundLocalError), --repeats 0 or -1 started benchmarking, and a
+    missing --sweep file printed two header lines then an 'unexpected' error."""
+    for flag in ("--repeats", "--solve-repeats"):
+        for value in ("0", "-1", "1.5"):
+            result = stderr_of(bench.main, [flag, value, "--json", str(tmp_path / "b.json")])
+            assert result.rc == 2 and flag in result.text and ">= 1" in result.text, result.text
+    result = stderr_of(bench.main, ["--sweep", str(tmp_path / "none.toml")])
+    assert result.rc == 2 and result.text.startswith("error: --sweep:") and "unexpected" not in result.text
+    assert len(result.text.strip().splitlines()) == 1, result.text
+    assert not (tmp_path / "b.json").exists()
+
+
+
+def test_the_peer_benchmark_runs_crocoddyl_on_one_thread(monkeypatch):
+    """Crocoddyl's ShootingProblem defaults to nthreads = 2 (also where the wheel has no threads), which
+    in a process that has run JAX adds seconds to each of its solves and made the ratio look many
+    times better than it is (issue 35). Checked on a stand-in for crocoddyl (it need not be installed):
+    the problem the benchmark builds, and what the benchmark's solver is given."""
+    class ShootingProblem:
+        def __init__(self, x0, running, terminal):
+            self.x0, self.running, self.terminal, self.nthreads = x0, running, terminal, 2
+
+    class SolverDDP:
+        solved = []
+
+        def __init__(self, problem):
+            self.problem, self.cost = problem, 0.0
+
+        def solve(self, xs, us, iterations):
+            SolverDDP.solved.append(self.problem)
+
+    stand_in = types.SimpleNamespace(ActionModelUnicycle=types.SimpleNamespace, ShootingProblem=ShootingProblem,
+                                     SolverDDP=SolverDDP)
+    problem = peers.crocoddyl_problem(stand_in, peers.X0, 5)
+    assert problem.nthreads == 1 and len(problem.running) == 5
+    np.testing.assert_array_equal(problem.x0, peers.X0)
+    assert problem.running[0].dt == peers.DT and list(problem.running[0].costWeights) == list(peers.WEIGHTS)
+    monkeypatch.setitem(sys.modules, "crocoddyl", stand_in)
+    peers.theirs(5, 1)
+    assert SolverDDP.solved and all(p.nthreads == 1 for p in SolverDDP.solved)

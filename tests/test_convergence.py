@@ -302,7 +302,7 @@ def test_a_failing_exact_pass_is_retried_after_one_then_two_iterations():
     that fails again. Independently of the solver's bookkeeping: at each iterate where it skipped,
     the exact pass does fail (so the step taken is the one the solver takes when it tries), and the
     first exact success is taken as a Newton step."""
-    from ergodic_sddp.apps.bench import bench_guess, bench_problem
+    from benchmarks.bench import bench_guess, bench_problem
     from ergodic_sddp.solver.direction import direction
     from ergodic_sddp.solver.results import NOTES
     prob, guess = bench_problem(sigma=0.5, K=4, horizon=200), bench_guess(200)

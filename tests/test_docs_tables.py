@@ -4,7 +4,7 @@ import json
 import shutil
 from pathlib import Path
 
-from ergodic_sddp.apps import docs_tables
+from tools import docs_tables
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPECTED = {*docs_tables.STUDY_TABLES, "benchmarks"}

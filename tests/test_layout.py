@@ -1,5 +1,5 @@
-"""The package's import graph runs one way (core <- problems <- solver <- simulation <- io <- apps)
-and no module imports another module's private names."""
+"""The package's import graph runs one way (core <- problems <- solver <- simulation <- io <- apps),
+no module imports another module's private names, and the package holds no developer tools."""
 import ast
 from pathlib import Path
 
@@ -50,3 +50,18 @@ def test_no_module_pair_imports_each_other():
                 edges.add((me, module))
     circles = sorted((a, b) for a, b in edges if (b, a) in edges and a < b)
     assert not circles, circles
+
+
+DEVELOPER_TOOLS = {"bench", "bench_limits", "peers", "sweep_bench", "docs_tables"}
+
+
+def test_the_package_holds_no_developer_tools():
+    """The benchmarks and the documentation tools live in benchmarks/ and tools/ at the repository's
+    top, outside what `pip install` ships; nothing in the package imports them."""
+    shipped = {path.stem for path in PACKAGE.rglob("*.py")}
+    assert not shipped & DEVELOPER_TOOLS, sorted(shipped & DEVELOPER_TOOLS)
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []
+            assert not any(n.split(".")[0] in ("benchmarks", "tools") for n in names), (path, names)

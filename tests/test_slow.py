@@ -35,7 +35,7 @@ def test_receding_example_replans_beat_the_fixed_gains():
     """examples/receding_unicycle.toml: re-planning from the measured state must do better than the
     fixed gains on the same noise (with the plan's shifted inputs as the warm start its 30-iteration
     re-plans did far worse: median ergodic cost 332 against 22.3). Fast twin:
-    tests/test_beyond.py::test_a_replan_starts_from_the_policys_noise_free_closed_loop."""
+    tests/test_receding.py::test_a_replan_starts_from_the_policys_noise_free_closed_loop."""
     from pathlib import Path
 
     import numpy as np

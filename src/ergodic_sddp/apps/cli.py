@@ -1,4 +1,4 @@
-"""Command-line interface: ``ergodic-sddp reproduce | bench | ...``. A thin layer over the library."""
+"""Command-line interface: ``ergodic-sddp reproduce | solve | sweep | search | ...``. A thin layer over the library."""
 from __future__ import annotations
 
 import argparse
@@ -322,8 +322,6 @@ def _main(argv=None, started=None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_reproduce(sub)
     _add_user_commands(sub)
-    from . import bench
-    bench.add_parser(sub, _at_least_one)
     from . import sweep
     sweep.add_parser(sub)
     from . import search_run
@@ -355,7 +353,6 @@ INTERRUPTED_TEXT = {
     "plot": "interrupted: plot stopped; every figure in {dir} is whole (old or redrawn), the data files are as they were",
     "animate": "interrupted: animate stopped; {dir} is as it was (a GIF is written whole or not at all)",
     "init": "interrupted: init stopped; {file} is written whole or not at all",
-    "bench": "interrupted: bench stopped; a --json file is written whole or not at all",
 }
 
 
@@ -387,14 +384,6 @@ def _version() -> str:
 def _dispatch(parser, args) -> int:
     if args.command == "reproduce":
         return _reproduce(args)
-    if args.command == "bench":
-        from ..core.checks import ParameterError
-        from . import bench
-        try:
-            return bench.main(args)
-        except ParameterError as exc:  # a flag's value refused before any benchmark ran
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
     if args.command == "sweep":
         from . import sweep
         return sweep.main(args)

@@ -44,7 +44,7 @@ and the free one that it responds both ways; a saturated input can still move ba
 so the truth lies between. docs/decisions.md ("Control limits in S-DDP") has the measurements.
 Two implementations: ``dense_backward`` for any problem, and ``structured_backward``
 for problems that declare the accumulator :class:`~ergodic_sddp.problems.problem.BlockForm`.
-They give the same gains (tests/test_solver.py, ``ergodic-sddp bench``).
+They give the same gains (tests/test_solver.py, ``make bench``).
 """
 from __future__ import annotations
 

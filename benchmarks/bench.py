@@ -1,4 +1,4 @@
-"""``ergodic-sddp bench``: speed benchmarks (the numbers in BENCHMARKS.md).
+"""``python -m benchmarks.bench`` (``make bench``): speed benchmarks (the numbers in BENCHMARKS.md).
 
 Every timing is the median of ``--repeats`` runs in this process, with min and max;
 compilation is timed separately. Parts: (1) the paper problem at sigma = 0.5, S-DDP and
@@ -11,6 +11,7 @@ and at the end every speed target with its number, met or not.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -21,26 +22,69 @@ import time
 from pathlib import Path
 
 import numpy as np
-from ..core.programs import jit
+from ergodic_sddp.core.programs import jit
 
 
-def add_parser(sub, count):
-    """``count``: the command line's type of a whole number >= 1 (shared with the other count flags)."""
-    p = sub.add_parser("bench", help="speed benchmarks: solver, backward passes, Monte Carlo, scaling, reproduce")
+class _OneLineParser(argparse.ArgumentParser):
+    """Usage mistakes as one line naming the flag, exit 2 (the command line's convention)."""
+
+    def error(self, message):
+        message = message[len("argument "):] if message.startswith("argument --") else message
+        print(f"error: {message} (see `{self.prog} --help`)", file=sys.stderr)
+        sys.exit(2)
+
+
+def _at_least_one(text: str) -> int:
+    """A whole number >= 1, also written as 1e3."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if not value.is_integer() or value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return int(value)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = _OneLineParser(prog="python -m benchmarks.bench",
+                       description="speed benchmarks: solver, backward passes, Monte Carlo, scaling, reproduce")
     p.add_argument("--json", default=None, help="write the numbers to this JSON file")
-    p.add_argument("--repeats", type=count, default=5, help="repetitions per timing (median, min-max; default 5)")
-    p.add_argument("--solve-repeats", type=count, default=2, help="repetitions of the full solves (default 2)")
+    p.add_argument("--repeats", type=_at_least_one, default=5, help="repetitions per timing (median, min-max; default 5)")
+    p.add_argument("--solve-repeats", type=_at_least_one, default=2, help="repetitions of the full solves (default 2)")
     p.add_argument("--skip-reproduce", action="store_true", help="do not time the full default reproduce")
     p.add_argument("--peers", action="store_true",
                    help="instead: our DDP against Crocoddyl's on Crocoddyl's unicycle (Crocoddyl: the extra 'peers')")
     p.add_argument("--sweep", nargs="?", const="examples/sweeps/noise_spread.toml", default=None, metavar="FILE",
                    help="instead: throughput of `ergodic-sddp sweep` on FILE (default: the example sweep)")
+    return p
+
+
+def main(argv=None) -> int:
+    """Run the benchmarks of ``argv``: a refused flag is one line and exit 2, Ctrl-C one line and 130."""
+    args = parser().parse_args(argv)
+    from ergodic_sddp.core import programs
+    from ergodic_sddp.core.checks import ParameterError
+    from ergodic_sddp.core.compile_cache import enable_compile_cache
+    try:
+        programs.choice()  # the XLA options variable, checked before any work
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    enable_compile_cache()  # as the command line does: what its users' second runs read
+    try:
+        return run(args)
+    except ParameterError as exc:  # a flag's value refused before any benchmark ran
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: bench stopped; a --json file is written whole or not at all", file=sys.stderr)
+        return 130
 
 
 def iteration_seconds(problem, u_init, method="sddp", iterations=10):
     """Time of one solver iteration: (solve of 1 + n iterations - solve of 1) / n, both compiled,
     so the rollout of u_init and the final gains cancel out."""
-    from ..solver.driver import solve
+    from ergodic_sddp.solver.driver import solve
     run = lambda n: solve(problem, u_init, method=method, max_iterations=n).solve_seconds
     run(1)
     return (run(1 + iterations) - run(1)) / iterations
@@ -64,7 +108,7 @@ def _time(fn, repeats):
 
 
 def bench_problem(sigma=0.5, K=8, horizon=1000, dt=0.01):
-    from .study import StudyConfig, build_problem
+    from ergodic_sddp.apps.study import StudyConfig, build_problem
     cfg = StudyConfig(K=K, dt=dt, duration=horizon * dt)
     return build_problem(cfg, sigma)
 
@@ -76,7 +120,7 @@ def bench_guess(horizon):
 
 
 def bench_solves(repeats, log):
-    from ..solver import driver as solver
+    from ergodic_sddp.solver import driver as solver
     prob = bench_problem()
     res = {}
     first = solver.solve(prob, bench_guess(prob.horizon), max_iterations=1).solve_seconds
@@ -105,8 +149,8 @@ def bench_solves(repeats, log):
 def bench_backward(repeats, log):
     import jax
     import jax.numpy as jnp
-    from ..solver.backward import dense_backward, structured_backward
-    from ..solver.driver import rollout
+    from ergodic_sddp.solver.backward import dense_backward, structured_backward
+    from ergodic_sddp.solver.driver import rollout
     prob = bench_problem()
     u = bench_guess(prob.horizon)
     xs, _ = rollout(prob, u)
@@ -134,8 +178,8 @@ def bench_monte_carlo(repeats, log):
     """1000 rollouts x N steps of the paper problem (gains on the sensor states), and in the same
     run two of its pieces alone: the normal draws and the coverage (z and its cost integrated
     from a path of chi, in blocks of steps, as the Monte Carlo does after moving the sensor)."""
-    from ..simulation.montecarlo import simulate
-    from ..solver.driver import solve
+    from ergodic_sddp.simulation.montecarlo import simulate
+    from ergodic_sddp.solver.driver import solve
     prob = bench_problem()
     sol = solve(prob, bench_guess(prob.horizon), max_iterations=5)
     simulate(prob, sol, 1000, seed=0, store_states=False)
@@ -159,7 +203,7 @@ def _monte_carlo_pieces(prob, x_nominal, repeats, rollouts=1000):
     """Seconds (min of repeats) of the Monte Carlo's normal draws and of its coverage integration
     (at the nominal sensor path, the same for every rollout) for ``rollouts`` x N steps."""
     import jax.numpy as jnp
-    from ..simulation.montecarlo import coverage_terms, normal_draws, rollout_keys
+    from ergodic_sddp.simulation.montecarlo import coverage_terms, normal_draws, rollout_keys
     keys = rollout_keys(0, 0, rollouts)
     m = prob.diffusion(jnp.asarray(x_nominal[0]), jnp.zeros(prob.control_dim)).shape[1]
     draws = jit(lambda k: normal_draws(prob, k, 1, m))
@@ -175,9 +219,9 @@ def bench_linesearch(repeats, log, history=None):
     and the mean number of trials a sequential backtrack made per iteration of a solve."""
     import jax
     import jax.numpy as jnp
-    from ..solver.backward import noise_rows, structured_backward
-    from ..solver.linesearch import trial_rollout, trial_rollouts
-    from ..solver.driver import rollout
+    from ergodic_sddp.solver.backward import noise_rows, structured_backward
+    from ergodic_sddp.solver.linesearch import trial_rollout, trial_rollouts
+    from ergodic_sddp.solver.driver import rollout
     prob = bench_problem()
     u = bench_guess(prob.horizon)
     xs, _ = rollout(prob, u)
@@ -222,7 +266,7 @@ def bench_scaling(repeats, log):
 
 def bench_batch(log, strategies=("loop", "threads", "vmap")):
     """8 S-DDP solves of the paper problem (sigma = 0 ... 0.7): solve_many against one by one."""
-    from ..solver.driver import solve, solve_many
+    from ergodic_sddp.solver.driver import solve, solve_many
     sigmas = [0.1 * i for i in range(8)]
     probs = [bench_problem(sigma=s) for s in sigmas]
     guesses = [bench_guess(probs[0].horizon)] * len(probs)
@@ -242,15 +286,15 @@ def bench_batch(log, strategies=("loop", "threads", "vmap")):
             f"{one_by_one / wall:.2f}x (max |u difference| {same:.1e})")
     log(f"  iterations {res['iterations']}: a batch that iterates together costs at least the slowest member's "
         f"{max(res['iterations'])} iterations against {sum(res['iterations'])} in turn")
-    from ..solver.driver import auto_strategy
+    from ergodic_sddp.solver.driver import auto_strategy
     default = auto_strategy()
     res["speedup"] = res[default]["speedup"] if default in res else None
     res["default_strategy"] = default
     return res
 
 
-# src/ergodic_sddp/apps/bench.py -> the repository's examples/ (absent from an installed package)
-RECEDING_EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "receding_unicycle.toml"
+# benchmarks/bench.py -> the repository's examples/
+RECEDING_EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "receding_unicycle.toml"
 
 
 def bench_receding(log):
@@ -259,9 +303,9 @@ def bench_receding(log):
     if not example.exists():
         log("  examples/receding_unicycle.toml not found (installed package): skipped")
         return None
-    from ..io.problem_file import load
-    from ..simulation.receding import receding_horizon
-    from ..solver.driver import solve
+    from ergodic_sddp.io.problem_file import load
+    from ergodic_sddp.simulation.receding import receding_horizon
+    from ergodic_sddp.solver.driver import solve
     loaded = load(example)
     prob = loaded.problem
     sol = solve(prob, loaded.initial_guess(), method=loaded.method, max_iterations=loaded.options.max_iterations)
@@ -318,7 +362,8 @@ def target_lines(result) -> list[str]:
     return lines
 
 
-def main(args) -> int:
+def run(args) -> int:
+    """The benchmarks ``args`` (parsed by :func:`parser`) choose; the numbers printed, and written to ``--json``."""
     if args.sweep:
         from .sweep_bench import main as sweep_bench
         return sweep_bench(args)
@@ -378,7 +423,7 @@ def main(args) -> int:
     for line in target_lines(result):
         log(line)
     if args.json:
-        from ..io.store import write_text
+        from ergodic_sddp.io.store import write_text
         write_text(args.json, json.dumps(result, indent=2))  # atomic: never half a file, never through a link
         log(f"wrote {args.json}")
     return 0
@@ -390,7 +435,11 @@ def _peers(args, log) -> int:
     result = {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "cpus": os.cpu_count(),
               **bench_peers(args.repeats, log)}
     if args.json:
-        from ..io.store import write_text
+        from ergodic_sddp.io.store import write_text
         write_text(args.json, json.dumps(result, indent=2))
         log(f"wrote {args.json}")
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

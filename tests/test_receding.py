@@ -1,71 +1,11 @@
-"""Beyond the paper: several agents on one density, and receding-horizon replanning."""
+"""Receding-horizon replanning (es.receding_horizon): the plan kept without noise, the rollouts of
+simulate under the same noise, warm starts from the policy's closed loop, one compilation, padding that changes nothing."""
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from helpers import compiled_programs, paper_guess, paper_problem
-
-BASIS = es.FourierBasis([10.0, 10.0], 6)
-TWO_PEAKS = es.GaussianMixture([0.5, 0.5], [[3.0, 6.0], [7.0, 6.0]], [np.eye(2) * 0.4] * 2)
-
-
-def team_problem(starts, sigma=0.1):
-    agents = [es.models.double_integrator(2, sigma) for _ in starts]
-    system = es.team(agents, [4] * len(starts), [2] * len(starts))
-    explored = tuple((4 * j, 4 * j + 1) for j in range(len(starts))) if len(starts) > 1 else (0, 1)
-    x0 = np.concatenate([[x, y, 0.0, 0.0] for x, y in starts])
-    return es.ErgodicProblem(system, BASIS, TWO_PEAKS, explored=explored, q=100.0, qf=1000.0,
-                             R=np.eye(2 * len(starts)) * 0.05, x0=x0, dt=0.05, horizon=160)
-
-
-@pytest.fixture(scope="module")
-def team_solution():
-    prob = team_problem([(4.0, 1.0), (6.0, 1.0)])
-    u0 = np.tile([-0.05, 0.1, 0.05, 0.1], (160, 1))   # mirror-symmetric guess
-    return prob, es.solve(prob, u0, max_iterations=300)
-
-
-def test_two_agents_split_the_work(team_solution):
-    prob, sol = team_solution
-    assert sol.converged, sol.status
-    left, right = sol.x[:, 0], sol.x[:, 4]
-    # each agent spends most of its time on its own side of the symmetry line x = 5
-    assert np.mean(left < 5.0) > 0.8 and np.mean(right > 5.0) > 0.8
-    # the mirror symmetry of the problem is kept by the solution
-    np.testing.assert_allclose(left, 10.0 - right, atol=1e-4)
-    np.testing.assert_allclose(sol.x[:, 1], sol.x[:, 5], atol=1e-4)
-
-
-def test_team_covers_better_than_one_agent(team_solution):
-    prob, sol = team_solution
-    single = team_problem([(5.0, 1.0)])
-    one = es.solve(single, np.tile([0.05, 0.1], (160, 1)), max_iterations=300)
-    assert metric21(prob, sol.x) < metric21(single, one.x)
-
-
-def test_team_monte_carlo_runs(team_solution):
-    prob, sol = team_solution
-    mc = es.simulate(prob, sol, 32, seed=1)
-    assert mc.states.shape == (32, 161, 8) and np.all(np.isfinite(mc.ergodic_cost))
-
-
-def test_team_validation():
-    with pytest.raises(ValueError, match="state_dims"):
-        es.team([es.unicycle(0.1)], [4, 4], [2])
-    with pytest.raises(ValueError, match="noise reading"):
-        es.team([es.unicycle(0.1), es.unicycle(0.1, noise_reading="per-step")], [4, 4], [2, 2])
-    with pytest.raises(ValueError, match="explored"):
-        es.ErgodicProblem(es.team([es.unicycle(0.1)] * 2, [4, 4], [2, 2]), BASIS, TWO_PEAKS,
-                          explored=((0, 1), (0, 5)), R=np.eye(4), x0=np.zeros(8))
-
-
-def metric21(prob, x):
-    """Eq. (21) along a nominal: qf/2 z_N^T Lambda z_N + q/2 sum_k z_k^T Lambda z_k dt."""
-    w = np.asarray(prob.basis.weights)
-    z = x[:, prob.sensor_dim:]
-    return 0.5 * prob.qf * np.sum(w * z[-1] ** 2) + 0.5 * prob.q * prob.dt * np.sum(w * z[:-1] ** 2)
-
+from helpers import ergodic_cost_eq21, paper_guess, paper_problem
 
 def small_paper(sigma):
     # dt = 0.05: at dt = 0.1 the exact expansion needs over 500 iterations here (docs/decisions.md)
@@ -77,7 +17,7 @@ def test_receding_horizon_without_noise_keeps_the_plan():
     sol = es.solve(prob, paper_guess(120), tolerance=1e-10, max_iterations=400)
     rh, info = es.receding_horizon(prob, sol, replan_every=40, n_rollouts=2, seed=0)
     assert info["replans"] == 4
-    np.testing.assert_allclose(rh.ergodic_cost, metric21(prob, sol.x), rtol=1e-4)
+    np.testing.assert_allclose(rh.ergodic_cost, ergodic_cost_eq21(prob, sol.x), rtol=1e-4)
     np.testing.assert_allclose(rh.states[0], sol.x[:, :4], atol=1e-3)
 
 
@@ -116,31 +56,6 @@ def test_a_replan_starts_from_the_policys_noise_free_closed_loop(monkeypatch):
             u = sol.u[k] + K[k] @ (x - sol.x[k])
             np.testing.assert_allclose(guess[j], u, rtol=1e-9, atol=1e-12)
             x = np.asarray(p.step_mean(jnp.asarray(x), jnp.asarray(u)))
-
-
-def test_second_team_of_the_same_agents_does_not_recompile():
-    def agent(sigma):
-        return es.models.double_integrator(2, sigma)
-
-    def build(sigmas):
-        system = es.team([agent(s) for s in sigmas], [4, 4], [2, 2])
-        return es.ErgodicProblem(system, BASIS, TWO_PEAKS, explored=((0, 1), (4, 5)), R=np.eye(4),
-                                 x0=[3.0, 6.0, 0.0, 0.0, 7.0, 6.0, 0.0, 0.0], dt=0.05, horizon=20)
-
-    u = np.zeros((20, 4))
-    with compiled_programs() as first:
-        es.rollout(build([0.1, 0.2]), u)
-    assert any("open_loop" in name for name in first), first
-    with compiled_programs() as again:
-        es.rollout(build([0.1, 0.2]), u)
-        es.rollout(build([0.3, 0.0]), u)   # other noise intensities: numbers, not a new program
-    assert not any("open_loop" in name for name in again), again
-    # each agent's own scale still acts on its own noise columns only
-    F = np.asarray(build([0.3, 0.0]).system.diffusion_matrix(jnp.ones(8), jnp.ones(4)))
-    own = 0.3 * np.asarray(agent(1.0).diffusion(jnp.ones(4), jnp.ones(2)))
-    m = own.shape[1]
-    assert np.any(own != 0) and np.all(F[:4, :m] == own)
-    assert np.all(F[:4, m:] == 0.0) and np.all(F[4:] == 0.0)
 
 
 def test_receding_replans_share_one_compilation():
@@ -185,3 +100,4 @@ def test_a_padded_replan_is_the_short_problem(method):
     t_short, t_padded = trial(short, xs_short, us, d_short), trial(padded, xs_padded, us_padded, d_padded)
     np.testing.assert_allclose(t_padded.merit, t_short.merit, rtol=1e-12)
     np.testing.assert_allclose(t_padded.xs[:remaining + 1], t_short.xs, rtol=1e-12, atol=1e-12)
+

@@ -1,5 +1,5 @@
 """How far from the machine's limits: compilation in a new process, kernels per scan step, and
-the arithmetic floor of one S-DDP iteration (parts of ``ergodic-sddp bench``).
+the arithmetic floor of one S-DDP iteration (parts of ``python -m benchmarks.bench``).
 
 - **Compilation in a new process.** JAX's persistent cache skips XLA's compilation but not
   JAX's tracing and lowering, so the time a second process spends before its first iteration is
@@ -25,10 +25,13 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
-from ..core.programs import jit
+from ergodic_sddp.core.programs import jit
+
+REPOSITORY = Path(__file__).resolve().parents[1]  # the child imports benchmarks/ from there
 
 # The child of compile_in_new_process: build the paper problem, time its first solve of one
 # iteration (tracing, lowering, compilation or cache reads, the run), then the same solve again
@@ -37,7 +40,7 @@ _FIRST_SOLVE = """
 import json, time
 t0 = time.perf_counter()
 import ergodic_sddp as es
-from ergodic_sddp.apps.bench import bench_guess, bench_problem
+from benchmarks.bench import bench_guess, bench_problem
 es.enable_compile_cache()
 prob = bench_problem()
 t1 = time.perf_counter()
@@ -59,7 +62,7 @@ def compile_in_new_process(log, warm_children: int = 3) -> dict:
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
         runs = []
         for _ in range(1 + warm_children):
-            out = subprocess.run([sys.executable, "-c", _FIRST_SOLVE], env=env, check=True,
+            out = subprocess.run([sys.executable, "-c", _FIRST_SOLVE], env=env, check=True, cwd=REPOSITORY,
                                  capture_output=True, text=True).stdout
             runs.append(json.loads(out.strip().splitlines()[-1]))
     compile_seconds = [run["first_solve_seconds"] - run["solve_seconds"] for run in runs]
@@ -113,8 +116,8 @@ def _flops(compiled) -> float:
 def _passes(prob, xs, us):
     """The backward pass (S-DDP, second-order, W recursion) and one closed-loop trial rollout."""
     import jax.numpy as jnp
-    from ..solver.backward import noise_rows, structured_backward
-    from ..solver.linesearch import trial_rollout
+    from ergodic_sddp.solver.backward import noise_rows, structured_backward
+    from ergodic_sddp.solver.linesearch import trial_rollout
     backward = lambda p, x, v: structured_backward(p, x, v, 1e-6, 1.0, True, True)
     bw = backward(prob, xs, us)
     noise_fn = noise_rows(prob, True, 1.0)
@@ -126,7 +129,7 @@ def kernels_and_floor(log, bench_problem, bench_guess, sddp_iteration_ms=None, r
     """Kernels per step of the two scans and the arithmetic floor of one iteration of the problem
     ``bench_problem(horizon=...)`` from the input ``bench_guess(horizon)``."""
     import jax.numpy as jnp
-    from ..solver.driver import rollout
+    from ergodic_sddp.solver.driver import rollout
 
     def along(prob):
         u = bench_guess(prob.horizon)

@@ -1,4 +1,4 @@
-"""``ergodic-sddp bench --peers``: our DDP against Crocoddyl's on Crocoddyl's unicycle.
+"""``python -m benchmarks.bench --peers``: our DDP against Crocoddyl's on Crocoddyl's unicycle.
 
 The problem is Crocoddyl's ``ActionModelUnicycle``: state (x, y, theta), input (v, w), Euler
 step x' = x + (v cos theta, v sin theta, w) dt with dt = 0.1, stage cost 1/2 (10^2 |x|^2 +
@@ -66,16 +66,27 @@ def crocoddyl_available() -> bool:
     return True
 
 
+def crocoddyl_problem(crocoddyl, x0, horizon):
+    """Crocoddyl's ShootingProblem of its unicycle from ``x0`` over ``horizon`` nodes, on one thread.
+
+    ``nthreads = 1``: the default is 2 even in wheels built without multithreading, and in a process
+    that has run JAX it then adds a fixed delay to every Crocoddyl solve (0.3-3 s under load, issue 35),
+    which made the ratio ours / Crocoddyl's look many times better than it is. Our solves run on one
+    process's threads too; the comparison is of one solver against one solver."""
+    model = crocoddyl.ActionModelUnicycle()
+    model.costWeights = np.asarray(WEIGHTS)
+    model.dt = DT
+    problem = crocoddyl.ShootingProblem(np.asarray(x0, float), [model] * horizon, model)
+    problem.nthreads = 1
+    return problem
+
+
 def theirs(horizon, repeats, x0s=None):
     """(seconds, cost) of Crocoddyl's SolverDDP (C++ model), one problem or a Python loop over ``x0s``."""
     import crocoddyl
 
     def one(x0):
-        model = crocoddyl.ActionModelUnicycle()
-        model.costWeights = np.asarray(WEIGHTS)
-        model.dt = DT
-        problem = crocoddyl.ShootingProblem(np.asarray(x0, float), [model] * horizon, model)
-        solver = crocoddyl.SolverDDP(problem)
+        solver = crocoddyl.SolverDDP(crocoddyl_problem(crocoddyl, x0, horizon))
         solver.solve([], [], 1000)
         return solver.cost
 

@@ -8,11 +8,11 @@ Each generated block of README.md sits between two marker comments, e.g.::
 
 and is rewritten from ``docs/study_summary.json`` (a copy of the ``summary.json`` that
 ``ergodic-sddp reproduce`` writes; ``--update-from DIR`` copies DIR/summary.json there first) and
-``BENCHMARKS.json`` (``ergodic-sddp bench --json``). ``--check`` changes nothing and exits 1 when a
+``BENCHMARKS.json`` (``make bench``). ``--check`` changes nothing and exits 1 when a
 block differs from what the data give (tests/test_docs_tables.py runs it on the committed files).
 Only text between markers is touched.
 
-    python -m ergodic_sddp.apps.docs_tables [--readme README.md] [--update-from results] [--check]
+    python -m tools.docs_tables [--readme README.md] [--update-from results] [--check]
 """
 from __future__ import annotations
 
@@ -23,10 +23,10 @@ import shutil
 import sys
 from pathlib import Path
 
-from . import compare
-from .study import claims_table
+from ergodic_sddp.apps import compare
+from ergodic_sddp.apps.study import claims_table
 
-ROOT = Path(__file__).resolve().parents[3]
+ROOT = Path(__file__).resolve().parents[1]
 SUMMARY = Path("docs/study_summary.json")
 BENCHMARKS = Path("BENCHMARKS.json")
 MARKER = re.compile(r"<!-- generated: (\w+) \(([^)]*)\) -->\n(.*?)<!-- end generated: \1 -->", re.S)
@@ -146,7 +146,7 @@ def blocks(readme: str) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m ergodic_sddp.apps.docs_tables", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.docs_tables", description=__doc__.split("\n\n")[0])
     p.add_argument("--root", type=Path, default=ROOT, help="the repository (default: this checkout)")
     p.add_argument("--readme", type=Path, default=None, help="default: ROOT/README.md")
     p.add_argument("--update-from", type=Path, default=None, metavar="DIR",

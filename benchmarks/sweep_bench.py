@@ -1,4 +1,4 @@
-"""``ergodic-sddp bench --sweep``: throughput of ``ergodic-sddp sweep`` (the numbers in BENCHMARKS.md).
+"""``python -m benchmarks.bench --sweep``: throughput of ``ergodic-sddp sweep`` (the numbers in BENCHMARKS.md).
 
 1. Points per minute for the sweep file given to ``--sweep`` (default ``examples/sweeps/noise_spread.toml``,
    48 points, 16 solves; run from the repository root), each run in a
@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import sweep
+from ergodic_sddp.apps import sweep
 
-from ..core.checks import ParameterError
-from ..io import sweep_file
+from ergodic_sddp.core.checks import ParameterError
+from ergodic_sddp.io import sweep_file
 
 SMALL_POINT = {
     "domain": {"lengths": [10.0, 10.0], "K": 4},

@@ -1,0 +1,1 @@
+"""Developer benchmarks (``make bench``, ``python -m benchmarks.bench``): not part of the installed package."""

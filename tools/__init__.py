@@ -1,0 +1,1 @@
+"""Developer tools (``make docs``): not part of the installed package."""
