@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.resources import check_trials
-from ..search import trials as mc
+from ..search import statistics, trials as mc
 from ..search.loop import Searcher, run
 from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json, write_npz,
                         write_text)
@@ -30,10 +30,12 @@ from .runs import add_file_command, mark_untracked, output_folder
 
 RUN_KEYS = ("states", "controls", "measurements", "entropy", "spread", "error", "estimate", "replan_steps", "beliefs",
             "eids", "truth", "decoy")
+# each plan's Status code and iterations, the z it started from and the whole-path metric it predicted
+PLAN_KEYS = ("plan_status", "plan_iterations", "plan_z0", "plan_metric")
 
 
 def _save_run(path: Path, result, explored) -> None:
-    arrays = {k: getattr(result, "path" if k == "states" else k) for k in RUN_KEYS}
+    arrays = {k: getattr(result, "path" if k == "states" else k) for k in RUN_KEYS + PLAN_KEYS}
     arrays["decoy"] = np.zeros(0) if result.decoy is None else result.decoy
     write_npz(path, explored=np.asarray(explored), **arrays)
 
@@ -78,10 +80,7 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print) -
                         decoy_target=spec.decoy_target)
                 summaries[m] = {**r.summary(), "seconds": time.perf_counter() - t}
                 _save_run(stage / "runs" / f"{m}.npz", r, explored)
-                ttl = "not localised" if r.localised_step is None else f"localised in {r.time_to_localise:.1f} s"
-                verdict = "success" if r.success else "failure (the estimate is not within the success radius)"
-                log(f"{m}: {ttl}, {verdict} "
-                    f"({summaries[m]['seconds']:.1f} s, {r.solves} plans)")
+                log(_verdict(r, summaries[m]["seconds"]))
             info = _info(spec, summaries)
             if trials:
                 info["monte_carlo"] = _monte_carlo(stage, searcher, spec, trials, log)
@@ -89,6 +88,14 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print) -
             _draw_into(stage, info, gif)
             folder.switch(stage)
     return info
+
+
+def _verdict(r, seconds: float) -> str:
+    """One line: the time to localise, success or the failure's reason, and the plans' convergence."""
+    ttl = "not localised" if r.localised_step is None else f"localised in {r.time_to_localise:.1f} s"
+    verdict = "success" if r.success else f"failure ({r.failure})"
+    plans = "" if not r.solves else f", plans converged: {100 * r.plans_converged:.0f} % of {r.solves}"
+    return f"{r.method}: {ttl}, {verdict} ({seconds:.1f} s{plans}; whole-path ergodic metric {r.ergodic_metric:.3g})"
 
 
 def _info(spec, summaries) -> dict:
@@ -111,12 +118,24 @@ def _monte_carlo(stage: Path, searcher, spec, trials: int, log) -> dict:
     budget = spec.settings.budget * spec.problem.dt
     reference = "sddp" if "sddp" in spec.methods else spec.methods[0]
     rows = mc.table(out, budget, reference)
-    text = mc.markdown(rows, reference)
-    write_npz(stage / "trials.npz", **{f"time_{m}": v for m, v in out["times"].items()},
-              **{f"success_{m}": v for m, v in out["success"].items()})
+    decision = mc.decision(out, budget)
+    text = mc.markdown(rows, reference) + "\n\n" + statistics.describe(decision)
+    write_npz(stage / "trials.npz", **_trial_arrays(out))
     write_text(stage / "table.md", text + "\n")
     log(f"Monte Carlo, {trials} trials ({time.perf_counter() - t:.0f} s):\n{text}")
-    return {"trials": trials, "rows": rows, "reference": reference, "seconds": time.perf_counter() - t}
+    return {"trials": trials, "rows": rows, "reference": reference, "best": decision,
+            "failure_codes": list(mc.FAILURES), "seconds": time.perf_counter() - t}
+
+
+def _trial_arrays(out: dict) -> dict:
+    """trials.npz: per method the times, successes and failure codes (index into FAILURES) per trial,
+    and one entry per plan of every trial: its trial, Status code and iterations."""
+    arrays = {}
+    for m in out["times"]:
+        arrays.update({f"time_{m}": out["times"][m], f"success_{m}": out["success"][m],
+                       f"failure_{m}": out["failure"][m]})
+        arrays.update({f"plan_{key}_{m}": v for key, v in out["plans"][m].items()})
+    return arrays
 
 
 def _runs(out: Path, info: dict) -> dict:

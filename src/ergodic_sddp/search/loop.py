@@ -4,9 +4,11 @@
 or the time budget is spent:
 
 1. compute the EID of the current beliefs (``eid``) and write it into the problem's phi_k;
-2. plan: solve the ergodic problem from the measured robot state with S-DDP (or DDP), warm-
-   started from the rest of the previous plan; the planning horizon is the problem's horizon
-   and every plan starts with z = 0, so each plan spreads its time over the *current* EID;
+2. plan: solve the ergodic problem from the measured robot state with S-DDP (or DDP) over the
+   problem's horizon, with memory (``memory``): z starts from the executed path's coverage
+   against the current EID and the weights carry the metric's normalisation over the whole
+   search, so a plan spreads the *whole path's* time over the current EID. Warm start: the
+   previous plan's closed loop from the measured state, shifted by the executed steps;
 3. execute the plan's closed-loop policy for ``replan_every`` steps on the noisy robot,
    measuring every target each step and updating the beliefs (``execute``).
 
@@ -14,7 +16,9 @@ Every plan has the shapes of the first, so one compiled solver serves the whole 
 every trial of a Monte Carlo). A target is localised when the largest standard deviation of
 its belief is below ``threshold``; the search succeeds when all targets are localised and every
 posterior mean is then within ``success_radius`` of the truth. The baselines (``baselines``)
-run through the same loop with another controller.
+run through the same loop with another controller. Every plan's status and iteration count are
+kept (``SearchResult.plan_status``, ``plan_iterations``), and the reported ergodic metric is the
+whole executed path's.
 """
 from __future__ import annotations
 
@@ -26,8 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core.checks import as_float_array, choice, positive_float, positive_int
+from ..simulation.receding import closed_loop_guess, shifted
 from ..solver.driver import solve
-from . import baselines, belief as bel, eid as eidmod
+from ..solver.results import Status
+from . import baselines, belief as bel, eid as eidmod, memory
 from .execute import World, plan_feedback, run_segment
 from ..core.programs import jit
 
@@ -55,6 +61,12 @@ class SearchResult:
         success: localised with every estimate within ``success_radius`` of its target.
         time_to_localise: localised_step * dt (inf if never).
         solves: number of plans; solve_seconds: their wall time; not_converged: plans that did not converge.
+        plan_status, plan_iterations: (solves,) each plan's ``Status`` code and iteration count.
+        plan_z0: (solves, (K+1)^N) the z each plan started from (the executed path's coverage,
+            ``memory``); plan_metric: (solves,) the whole-path metric each plan predicted.
+        ergodic_metric: eq. (14) of the whole executed path against the last round's EID (the
+            density the last plan aimed at); prior_metric: the same against the prior's EID (one
+            reference for every method). NaN for an empty path.
     """
 
     method: str
@@ -77,13 +89,39 @@ class SearchResult:
     solves: int
     solve_seconds: float
     not_converged: int
+    plan_status: np.ndarray
+    plan_iterations: np.ndarray
+    plan_z0: np.ndarray
+    plan_metric: np.ndarray
+    ergodic_metric: float
+    prior_metric: float
+
+    @property
+    def failure(self) -> str | None:
+        """Why the search failed, in words (None on success)."""
+        if self.success:
+            return None
+        if self.localised_step is None:
+            return "budget spent before localising"
+        return "estimate outside the success radius"
+
+    @property
+    def plans_converged(self) -> float | None:
+        """The fraction of plans that converged (None without plans: the sweep, greedy)."""
+        return float(np.mean(self.plan_status == Status.CONVERGED)) if self.solves else None
 
     def summary(self) -> dict:
-        return {"method": self.method, "success": bool(self.success), "time_to_localise": _json(self.time_to_localise),
+        statuses = [Status(int(c)).name.lower() for c in self.plan_status]
+        return {"method": self.method, "success": bool(self.success), "failure": self.failure,
+                "time_to_localise": _json(self.time_to_localise),
                 "localised_step": self.localised_step, "steps": int(self.controls.shape[0]),
                 "final_error": [float(e) for e in self.error[-1]], "final_spread": [float(s) for s in self.spread[-1]],
                 "final_entropy": [float(h) for h in self.entropy[-1]], "solves": self.solves,
-                "solve_seconds": self.solve_seconds, "not_converged": self.not_converged}
+                "solve_seconds": self.solve_seconds, "not_converged": self.not_converged,
+                "plans_converged": self.plans_converged,
+                "plan_status": {name: statuses.count(name) for name in sorted(set(statuses))},
+                "plan_iterations": [int(i) for i in self.plan_iterations],
+                "ergodic_metric": _json(self.ergodic_metric), "prior_metric": _json(self.prior_metric)}
 
 
 def _json(v):
@@ -204,24 +242,28 @@ def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confu
         waypoints = baselines.lawnmower_waypoints(prob.basis.lengths, lane, np.asarray(x)[list(prob.agent_explored[0])])
     cstate = jnp.asarray(0)
     segments, replans, beliefs, eids = [], [], [logb], []
-    solves, solve_seconds, not_converged, localised, k = 0, 0.0, 0, None, 0
+    plans = _Plans(prob.basis.size)
+    executed = np.zeros(prob.basis.size)   # sum of G(chi) dt along the executed path (``memory``)
+    visits = []                            # G(chi) of every executed step, segment by segment
+    explored = list(prob.agent_explored[0])
+    localised, k, sol = None, 0, None
     while k < s.budget and localised is None:
         # the sweep ignores the EID and "fixed" keeps the prior's: both store the prior's for the figures
         values = searcher.eid_values(logb) if method in ("sddp", "ddp", "greedy") else searcher.prior_eid
-        sol = None
         if method in PLANNED:
+            planning = memory.with_memory(eidmod.with_density(prob, values, x), executed, k * prob.dt)
+            guess = u_guess if sol is None else _warm_start(planning, sol, R)
             t = time.perf_counter()
-            sol = solve(eidmod.with_density(prob, values, x), u_guess, method="ddp" if method == "ddp" else "sddp",
+            sol = solve(planning, guess, method="ddp" if method == "ddp" else "sddp",
                         max_iterations=s.max_iterations, tolerance=s.tolerance)
-            solve_seconds += time.perf_counter() - t
-            solves += 1
-            not_converged += int(not sol.converged)
-            u_guess = np.concatenate([sol.u[R:], np.repeat(sol.u[-1:], min(R, N), 0)])[:N]
+            plans.add(sol, planning, k * prob.dt, time.perf_counter() - t)
             cstate = jnp.asarray(0)
         controller, params = _controller(method, searcher, values, sol, waypoints)
         x, logb, cstate, seg = run_segment(prob, searcher.sensor, searcher.grid, world, controller, params, cstate,
                                            x, logb, key, k, R)
         seg = jax.tree_util.tree_map(np.asarray, seg)
+        visits.append(memory.basis_values(prob.basis, seg.states[:, explored]))
+        executed = executed + visits[-1].sum(axis=0) * prob.dt
         replans.append(k)
         eids.append(values.ravel())
         beliefs.append(logb)
@@ -230,12 +272,46 @@ def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confu
         if done.size:
             localised = k + int(done[0]) + 1
         k += R
-    return _result(searcher, method, truth, decoy, segments, x, replans, beliefs, eids, localised,
-                   solves, solve_seconds, not_converged)
+    return _result(searcher, method, truth, decoy, segments, x, replans, beliefs, eids, localised, plans,
+                   np.concatenate(visits))
 
 
-def _result(searcher, method, truth, decoy, segments, x_end, replans, beliefs, eids, localised, solves,
-            solve_seconds, not_converged) -> SearchResult:
+def _warm_start(planning, previous, executed_steps: int):
+    """The previous plan's closed loop (gains on the sensor states) from the measured state,
+    shifted by the executed steps and padded with its last input."""
+    nx = planning.sensor_dim
+    K = np.asarray(previous.K).copy()
+    K[:, :, nx:] = 0.0   # the policy the robot ran reads the sensor states only
+    xs, us = np.asarray(previous.x), np.asarray(previous.u)
+    return np.asarray(closed_loop_guess(planning, shifted(xs, executed_steps, xs[-1]),
+                                        shifted(us, executed_steps, us[-1]),
+                                        shifted(K, executed_steps, np.zeros_like(K[0]))))
+
+
+class _Plans:
+    """Every plan's status, iterations, starting z and predicted whole-path metric."""
+
+    def __init__(self, size: int):
+        self.size, self.status, self.iterations, self.z0, self.metric = size, [], [], [], []
+        self.seconds = 0.0
+
+    def add(self, sol, planning, elapsed: float, seconds: float) -> None:
+        self.status.append(int(sol.result if sol.result is not None else
+                               (Status.CONVERGED if sol.converged else Status.MAX_ITERATIONS)))
+        self.iterations.append(int(sol.iterations))
+        self.z0.append(np.asarray(planning.initial_state)[planning.sensor_dim:])
+        self.metric.append(memory.planned_metric(planning, sol.x[-1], elapsed))
+        self.seconds += seconds
+
+    def arrays(self) -> dict:
+        return {"plan_status": np.asarray(self.status, dtype=np.int64),
+                "plan_iterations": np.asarray(self.iterations, dtype=np.int64),
+                "plan_z0": np.asarray(self.z0, dtype=float).reshape(-1, self.size),
+                "plan_metric": np.asarray(self.metric, dtype=float)}
+
+
+def _result(searcher, method, truth, decoy, segments, x_end, replans, beliefs, eids, localised, plans,
+            visits) -> SearchResult:
     s, prob = searcher.settings, searcher.base
     cat = lambda name: np.concatenate([getattr(seg, name) for seg in segments])
     steps = min(localised if localised is not None else s.budget, sum(seg.controls.shape[0] for seg in segments))
@@ -250,13 +326,17 @@ def _result(searcher, method, truth, decoy, segments, x_end, replans, beliefs, e
     error = np.linalg.norm(estimate - truth[None], axis=-1)
     success = localised is not None and localised <= s.budget and bool(np.all(error[localised] < s.radius))
     ttl = localised * prob.dt if localised is not None and localised <= s.budget else np.inf
+    visits, last_eid = visits[:steps], eids[-1].reshape(s.eid_grid)   # the steps the search spent
     return SearchResult(method=method, truth=np.asarray(truth), decoy=None if decoy is None else np.asarray(decoy),
                         path=path, controls=cat("controls")[:steps], measurements=cat("z")[:steps], entropy=entropy,
                         spread=spread, error=error, estimate=estimate, replan_steps=np.asarray(replans),
                         beliefs=np.stack([np.asarray(b) for b in beliefs]), eids=np.stack(eids),
                         localised_step=localised if localised is not None and localised <= s.budget else None,
-                        success=success, time_to_localise=float(ttl), dt=prob.dt, solves=solves,
-                        solve_seconds=solve_seconds, not_converged=not_converged)
+                        success=success, time_to_localise=float(ttl), dt=prob.dt, solves=len(plans.status),
+                        solve_seconds=plans.seconds,
+                        not_converged=int(sum(c != Status.CONVERGED for c in plans.status)), **plans.arrays(),
+                        ergodic_metric=memory.path_metric(prob.basis, visits, memory.phi_of(prob.basis, last_eid)),
+                        prior_metric=memory.path_metric(prob.basis, visits, np.asarray(prob.phi)))
 
 
 def search(problem, sensor, targets_or_prior, replan_every: int, method: str = "sddp", *, budget: int | None = None,

@@ -6,18 +6,22 @@ search seed ``seed * 100003 + t``: the methods of one trial face the same target
 noise and the same random draws behind the measurements (common random numbers), so the
 per-trial difference of two methods is a paired comparison.
 
-Statistics per method: the success rate and the quartiles of the time to localise, failures
-counted as +inf (``montecarlo.summarize``); paired against the reference method (S-DDP by
-default): the mean per-trial difference of the time to localise with failures counted at the
-budget (a lower bound on what a failure costs): its median, and the numbers of trials where the
-reference was strictly faster and strictly slower (a sign test's counts; ties are trials where
-both failed or both took the same time).
+Statistics per method: the success rate and why the failures failed (budget spent before
+localising, or an estimate outside the success radius), the quartiles of the time to localise,
+failures counted as +inf (``montecarlo.summarize``), and the fraction of plans that converged;
+paired against the reference method (S-DDP by default), with failures counted at the budget:
+the median per-trial difference of the time to localise with its 95 % interval, the success
+difference with its interval, and the numbers of trials where the reference was strictly faster
+and strictly slower. ``statistics.best`` names the best method with the same intervals
+against every other.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from ..simulation.montecarlo import summarize
+from ..solver.results import Status
+from . import statistics
 from .loop import Searcher, run
 
 SEED_STRIDE = 100003
@@ -31,12 +35,20 @@ def trial_world(searcher: Searcher, seed: int, trial: int, decoy: bool):
     return truth, spot
 
 
+FAILURES = ("success", "budget spent before localising", "estimate outside the success radius")
+
+
 def monte_carlo(searcher: Searcher, methods, trials: int, seed: int = 0, decoy: bool = False,
                 confusion: float = 0.0, decoy_target: int = 0, progress=None, keep=None) -> dict:
-    """Run ``methods`` on ``trials`` trials; returns {"times": {method: (trials,)}, "success": ...,
-    "results": {method: [SearchResult of the first ``keep`` trials]}}."""
+    """Run ``methods`` on ``trials`` trials.
+
+    Returns {"times": {method: (trials,)}, "success": ..., "failure": {method: (trials,) index into
+    FAILURES}, "plans": {method: {"trial", "status", "iterations"}: one entry per plan of every
+    trial}, "results": {method: [SearchResult of the first ``keep`` trials]}}."""
     times = {m: np.full(trials, np.inf) for m in methods}
     success = {m: np.zeros(trials, bool) for m in methods}
+    failure = {m: np.zeros(trials, np.int64) for m in methods}
+    plans = {m: {"trial": [], "status": [], "iterations": []} for m in methods}
     kept = {m: [] for m in methods}
     for t in range(trials):
         truth, spot = trial_world(searcher, seed, t, decoy)
@@ -45,42 +57,72 @@ def monte_carlo(searcher: Searcher, methods, trials: int, seed: int = 0, decoy: 
                     decoy_target=decoy_target)
             times[m][t] = r.time_to_localise if r.success else np.inf
             success[m][t] = r.success
+            failure[m][t] = FAILURES.index(r.failure or "success")
+            plans[m]["trial"] += [t] * r.solves
+            plans[m]["status"] += [int(c) for c in r.plan_status]
+            plans[m]["iterations"] += [int(i) for i in r.plan_iterations]
             if keep is not None and t < keep:
                 kept[m].append(r)
             if progress is not None:
                 progress(t, m, r)
-    return {"times": times, "success": success, "results": kept}
+    plans = {m: {k: np.asarray(v, dtype=np.int64) for k, v in p.items()} for m, p in plans.items()}
+    return {"times": times, "success": success, "failure": failure, "plans": plans, "results": kept}
+
+
+def plans_converged(mc: dict, method: str) -> float | None:
+    """The fraction of ``method``'s plans, over every trial, that converged (None: it plans nothing)."""
+    status = mc["plans"][method]["status"]
+    return float(np.mean(status == int(Status.CONVERGED))) if status.size else None
 
 
 def table(mc: dict, budget_seconds: float, reference: str = "sddp") -> list[dict]:
-    """One row per method: success rate, quartiles of the time to localise and the paired difference."""
+    """One row per method: success rate, failure reasons, quartiles of the time to localise, plans
+    converged, and the paired comparison with ``reference`` (``statistics.compare``)."""
     rows = []
-    ref = mc["times"].get(reference)
     for m, times in mc["times"].items():
         stats = summarize(times)
+        reasons = np.bincount(mc["failure"][m], minlength=len(FAILURES))
         row = {"method": m, "trials": int(times.size), "success_rate": float(np.mean(mc["success"][m])),
-               "q1": stats["q1"], "median": stats["median"], "q3": stats["q3"]}
-        if ref is not None and m != reference:
-            d = np.minimum(ref, budget_seconds) - np.minimum(times, budget_seconds)
-            row["paired"] = {"median": float(np.median(d)), "reference_faster": int(np.sum(d < 0)),
-                             "reference_slower": int(np.sum(d > 0)), "n": int(d.size)}
+               "failures": {FAILURES[i]: int(reasons[i]) for i in (1, 2)},
+               "q1": stats["q1"], "median": stats["median"], "q3": stats["q3"],
+               "plans": int(mc["plans"][m]["status"].size), "plans_converged": plans_converged(mc, m)}
+        if reference in mc["times"] and m != reference:
+            row["paired"] = statistics.compare(mc["times"][reference], mc["success"][reference], times,
+                                               mc["success"][m], budget_seconds)
         rows.append(row)
     return rows
 
 
+def decision(mc: dict, budget_seconds: float) -> dict:
+    """The best method and its intervals against every other (``statistics.best``)."""
+    return statistics.best(mc["times"], mc["success"], budget_seconds)
+
+
 def _fmt(v, digits=1):
-    return "inf" if v is None else f"{v:.{digits}f}"
+    return "inf" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
+
+
+def _interval(low, high, digits=1, scale=1.0, sign=""):
+    """"[low, high]"; a missing end (None: too few trials for one) is -inf or inf."""
+    fmt = lambda v, missing: missing if v is None else f"{scale * v:{sign}.{digits}f}"
+    return f"[{fmt(low, '-inf')}, {fmt(high, 'inf')}]"
 
 
 def markdown(rows: list[dict], reference: str = "sddp") -> str:
-    """The table as Markdown (times in seconds)."""
-    head = (f"| method | success | time to localise: median [q1, q3] (s) | {reference} - method, paired "
-            f"median (s) | trials {reference} faster / slower |\n|---|---|---|---|---|")
+    """The table as Markdown (times in seconds, intervals 95 %)."""
+    head = (f"| method | success | failures: budget / radius | time to localise: median [q1, q3] (s) | "
+            f"method - {reference}, paired median [95 %] (s) | success {reference} - method [95 %] | "
+            f"trials {reference} faster / slower | plans converged |\n|---|---|---|---|---|---|---|---|")
     lines = [head]
     for r in rows:
         p = r.get("paired")
-        pair = "—" if p is None else _fmt(p["median"])
-        faster = "—" if p is None else f"{p['reference_faster']} / {p['reference_slower']} of {p['n']}"
-        lines.append(f"| {r['method']} | {100 * r['success_rate']:.0f} % | {_fmt(r['median'])} "
-                     f"[{_fmt(r['q1'])}, {_fmt(r['q3'])}] | {pair} | {faster} |")
+        pair = "—" if p is None else f"{_fmt(p['median'])} {_interval(p['low'], p['high'])}"
+        succ = "—" if p is None else (f"{100 * p['success']:+.0f} % "
+                                      f"{_interval(p['success_low'], p['success_high'], 0, 100, '+')}")
+        faster = "—" if p is None else f"{p['faster']} / {p['slower']} of {p['n']}"
+        fails = r["failures"]
+        conv = "—" if r["plans_converged"] is None else f"{100 * r['plans_converged']:.0f} % of {r['plans']}"
+        lines.append(f"| {r['method']} | {100 * r['success_rate']:.0f} % | {fails[FAILURES[1]]} / {fails[FAILURES[2]]} "
+                     f"| {_fmt(r['median'])} [{_fmt(r['q1'])}, {_fmt(r['q3'])}] | {pair} | {succ} | {faster} | "
+                     f"{conv} |")
     return "\n".join(lines)

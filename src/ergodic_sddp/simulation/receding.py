@@ -49,16 +49,18 @@ def _run_segments(problem, xs_nom, us_nom, K, s0, xi, k0, reading):
 
 
 @jit
-def _closed_loop_guess(problem, xs_plan, us_plan, gains):
-    """The inputs of the current policy's noise-free closed loop u = u_plan + K (x - x_plan) from
-    ``problem``'s start (the measured state): a trial rollout of step size 0 along the plan."""
+def closed_loop_guess(problem, xs_plan, us_plan, gains):
+    """(N, p) the inputs of the current policy's noise-free closed loop u = u_plan + K (x - x_plan)
+    from ``problem``'s start (the measured state): a trial rollout of step size 0 along the plan
+    ``xs_plan`` (N+1, n), ``us_plan`` (N, p), ``gains`` (N, p, n). A re-plan's warm start (also
+    the search's, ``search.loop``)."""
     N = us_plan.shape[0]
     none = lambda x, u: jnp.zeros((1, 1))
     return trial_rollout(problem, xs_plan, us_plan, jnp.zeros_like(us_plan), gains, jnp.zeros((N, 1, 1)), 0.0,
                          none).us
 
 
-def _shifted(a, k0, fill):
+def shifted(a, k0, fill):
     """``a`` from step k0 on, padded back to its length with ``fill`` (a re-plan's padded horizon)."""
     return np.concatenate([a[k0:], np.repeat(fill[None], k0, 0)])
 
@@ -122,8 +124,8 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
         remaining = N - k0
         alive = np.flatnonzero(~dead)
         problems = [problem.restarted(states[r], remaining) for r in alive]
-        guesses = [_closed_loop_guess(p, _shifted(plan_x[r], k0, plan_x[r, -1]), _shifted(plan_u[r], k0, plan_u[r, -1]),
-                                      _shifted(plan_K[r], k0, np.zeros_like(plan_K[r, 0])))
+        guesses = [closed_loop_guess(p, shifted(plan_x[r], k0, plan_x[r, -1]), shifted(plan_u[r], k0, plan_u[r, -1]),
+                                     shifted(plan_K[r], k0, np.zeros_like(plan_K[r, 0])))
                    for p, r in zip(problems, alive)]
         sols = dict(zip(alive, solve_many(problems, guesses, method=method, max_iterations=max_iterations,
                                           tolerance=tolerance)))
