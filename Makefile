@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-all reproduce bench docs clean
+.PHONY: setup lint test test-all reproduce bench docs clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,6 +14,13 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 setup: $(STAMP)
+
+# lint, format and types (pyproject.toml's [tool.ruff] and [tool.mypy]); .ci/run runs it before the tests
+LINTED := src benchmarks tools
+lint: $(STAMP)
+	$(BIN)/ruff check $(LINTED)
+	$(BIN)/ruff format --check $(LINTED)
+	$(BIN)/mypy
 
 # Two worker processes (pytest-xdist), each test file whole on one of them (module fixtures stay shared).
 PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15

@@ -9,6 +9,7 @@ empty and a filled compilation cache); (8) compilation in a new process, kernels
 and the arithmetic floor (bench_limits.py); (9) Crocoddyl's unicycle when Crocoddyl is installed;
 and at the end every speed target with its number, met or not.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,7 +30,7 @@ class _OneLineParser(argparse.ArgumentParser):
     """Usage mistakes as one line naming the flag, exit 2 (the command line's convention)."""
 
     def error(self, message):
-        message = message[len("argument "):] if message.startswith("argument --") else message
+        message = message[len("argument ") :] if message.startswith("argument --") else message
         print(f"error: {message} (see `{self.prog} --help`)", file=sys.stderr)
         sys.exit(2)
 
@@ -46,16 +47,29 @@ def _at_least_one(text: str) -> int:
 
 
 def parser() -> argparse.ArgumentParser:
-    p = _OneLineParser(prog="python -m benchmarks.bench",
-                       description="speed benchmarks: solver, backward passes, Monte Carlo, scaling, reproduce")
+    p = _OneLineParser(
+        prog="python -m benchmarks.bench",
+        description="speed benchmarks: solver, backward passes, Monte Carlo, scaling, reproduce",
+    )
     p.add_argument("--json", default=None, help="write the numbers to this JSON file")
-    p.add_argument("--repeats", type=_at_least_one, default=5, help="repetitions per timing (median, min-max; default 5)")
+    p.add_argument(
+        "--repeats", type=_at_least_one, default=5, help="repetitions per timing (median, min-max; default 5)"
+    )
     p.add_argument("--solve-repeats", type=_at_least_one, default=2, help="repetitions of the full solves (default 2)")
     p.add_argument("--skip-reproduce", action="store_true", help="do not time the full default reproduce")
-    p.add_argument("--peers", action="store_true",
-                   help="instead: our DDP against Crocoddyl's on Crocoddyl's unicycle (Crocoddyl: the extra 'peers')")
-    p.add_argument("--sweep", nargs="?", const="examples/sweeps/noise_spread.toml", default=None, metavar="FILE",
-                   help="instead: throughput of `ergodic-sddp sweep` on FILE (default: the example sweep)")
+    p.add_argument(
+        "--peers",
+        action="store_true",
+        help="instead: our DDP against Crocoddyl's on Crocoddyl's unicycle (Crocoddyl: the extra 'peers')",
+    )
+    p.add_argument(
+        "--sweep",
+        nargs="?",
+        const="examples/sweeps/noise_spread.toml",
+        default=None,
+        metavar="FILE",
+        help="instead: throughput of `ergodic-sddp sweep` on FILE (default: the example sweep)",
+    )
     return p
 
 
@@ -65,6 +79,7 @@ def main(argv=None) -> int:
     from ergodic_sddp.core import programs
     from ergodic_sddp.core.checks import ParameterError
     from ergodic_sddp.core.compile_cache import enable_compile_cache
+
     try:
         programs.choice()  # the XLA options variable, checked before any work
     except ValueError as exc:
@@ -85,6 +100,7 @@ def iteration_seconds(problem, u_init, method="sddp", iterations=10):
     """Time of one solver iteration: (solve of 1 + n iterations - solve of 1) / n, both compiled,
     so the rollout of u_init and the final gains cancel out."""
     from ergodic_sddp.solver.driver import solve
+
     run = lambda n: solve(problem, u_init, method=method, max_iterations=n).solve_seconds
     run(1)
     return (run(1 + iterations) - run(1)) / iterations
@@ -97,6 +113,7 @@ def _stats(samples):
 
 def _time(fn, repeats):
     import jax
+
     jax.block_until_ready(fn())  # warm (compiled)
     out = []
     for _ in range(repeats):
@@ -104,11 +121,14 @@ def _time(fn, repeats):
         jax.block_until_ready(fn())
         out.append(time.perf_counter() - t)
     return _stats(out)
+
+
 # The paper problem of the benchmarks (sigma = 0.5, K = 8, N = 1000) and its initial input.
 
 
 def bench_problem(sigma=0.5, K=8, horizon=1000, dt=0.01):
     from ergodic_sddp.apps.study import StudyConfig, build_problem
+
     cfg = StudyConfig(K=K, dt=dt, duration=horizon * dt)
     return build_problem(cfg, sigma)
 
@@ -121,6 +141,7 @@ def bench_guess(horizon):
 
 def bench_solves(repeats, log):
     from ergodic_sddp.solver import driver as solver
+
     prob = bench_problem()
     res = {}
     first = solver.solve(prob, bench_guess(prob.horizon), max_iterations=1).solve_seconds
@@ -137,20 +158,28 @@ def bench_solves(repeats, log):
             its.append(sol.iterations)
             per_it.append(sol.solve_seconds / max(sol.iterations, 1))
         res[f"{method}_history"] = sol.history
-        res[method] = {"wall_seconds": _stats(walls), "iteration_ms": _stats(np.array(per_it) * 1e3),
-                       "iterations": int(np.median(its)), "converged": bool(sol.converged), "status": sol.status,
-                       "cost": sol.cost, "expected_cost": sol.expected_cost}
-        log(f"  {method}: {res[method]['iterations']} iterations, {res[method]['wall_seconds']['median']:.2f} s, "
+        res[method] = {
+            "wall_seconds": _stats(walls),
+            "iteration_ms": _stats(np.array(per_it) * 1e3),
+            "iterations": int(np.median(its)),
+            "converged": bool(sol.converged),
+            "status": sol.status,
+            "cost": sol.cost,
+            "expected_cost": sol.expected_cost,
+        }
+        log(
+            f"  {method}: {res[method]['iterations']} iterations, {res[method]['wall_seconds']['median']:.2f} s, "
             f"{res[method]['iteration_ms']['median']:.1f} ms/iteration, cost {sol.cost:.4f}, "
-            f"expected {sol.expected_cost:.4f}")
+            f"expected {sol.expected_cost:.4f}"
+        )
     return res
 
 
 def bench_backward(repeats, log):
-    import jax
     import jax.numpy as jnp
     from ergodic_sddp.solver.backward import dense_backward, structured_backward
     from ergodic_sddp.solver.driver import rollout
+
     prob = bench_problem()
     u = bench_guess(prob.horizon)
     xs, _ = rollout(prob, u)
@@ -164,11 +193,16 @@ def bench_backward(repeats, log):
     ts = _time(lambda: slow(prob, xs, us), max(2, repeats // 2))
     a, b = fast(prob, xs, us), slow(prob, xs, us)
     diff = float(jnp.max(jnp.abs(a.K - b.K)) / jnp.max(jnp.abs(b.K)))
-    log(f"  structured {tf['median'] * 1e3:.1f} ms, dense {ts['median'] * 1e3:.1f} ms, "
-        f"ratio {ts['median'] / tf['median']:.1f}x, max rel gain difference {diff:.1e}")
-    return {"structured_ms": {k: (v * 1e3 if k != "n" else v) for k, v in tf.items()},
-            "dense_ms": {k: (v * 1e3 if k != "n" else v) for k, v in ts.items()},
-            "ratio": ts["median"] / tf["median"], "gain_rel_diff": diff}
+    log(
+        f"  structured {tf['median'] * 1e3:.1f} ms, dense {ts['median'] * 1e3:.1f} ms, "
+        f"ratio {ts['median'] / tf['median']:.1f}x, max rel gain difference {diff:.1e}"
+    )
+    return {
+        "structured_ms": {k: (v * 1e3 if k != "n" else v) for k, v in tf.items()},
+        "dense_ms": {k: (v * 1e3 if k != "n" else v) for k, v in ts.items()},
+        "ratio": ts["median"] / tf["median"],
+        "gain_rel_diff": diff,
+    }
 
 
 MC_TARGET = 5e6  # rollout-steps/s (issue 17)
@@ -180,6 +214,7 @@ def bench_monte_carlo(repeats, log):
     from a path of chi, in blocks of steps, as the Monte Carlo does after moving the sensor)."""
     from ergodic_sddp.simulation.montecarlo import simulate
     from ergodic_sddp.solver.driver import solve
+
     prob = bench_problem()
     sol = solve(prob, bench_guess(prob.horizon), max_iterations=5)
     simulate(prob, sol, 1000, seed=0, store_states=False)
@@ -192,10 +227,14 @@ def bench_monte_carlo(repeats, log):
     steps = 1000 * prob.horizon
     rate = steps / st["median"]
     pieces = _monte_carlo_pieces(prob, np.asarray(sol.x), repeats)
-    log(f"  1000 rollouts x {prob.horizon} steps: {st['median']:.2f} s ({rate:.3g} rollout-steps/s; "
-        f"best {steps / st['min']:.3g}; target {MC_TARGET:.0e} = {steps / MC_TARGET:.2f} s)")
-    log(f"  alone, same run: normal draws {pieces['draws_seconds']:.3f} s, coverage z and its cost "
-        f"{pieces['coverage_seconds']:.3f} s (min of {repeats})")
+    log(
+        f"  1000 rollouts x {prob.horizon} steps: {st['median']:.2f} s ({rate:.3g} rollout-steps/s; "
+        f"best {steps / st['min']:.3g}; target {MC_TARGET:.0e} = {steps / MC_TARGET:.2f} s)"
+    )
+    log(
+        f"  alone, same run: normal draws {pieces['draws_seconds']:.3f} s, coverage z and its cost "
+        f"{pieces['coverage_seconds']:.3f} s (min of {repeats})"
+    )
     return {"seconds": st, "rollout_steps_per_s": rate, "best_rollout_steps_per_s": steps / st["min"], **pieces}
 
 
@@ -204,24 +243,27 @@ def _monte_carlo_pieces(prob, x_nominal, repeats, rollouts=1000):
     (at the nominal sensor path, the same for every rollout) for ``rollouts`` x N steps."""
     import jax.numpy as jnp
     from ergodic_sddp.simulation.montecarlo import coverage_terms, normal_draws, rollout_keys
+
     keys = rollout_keys(0, 0, rollouts)
     m = prob.diffusion(jnp.asarray(x_nominal[0]), jnp.zeros(prob.control_dim)).shape[1]
     draws = jit(lambda k: normal_draws(prob, k, 1, m))
-    chis = prob.chi(jnp.asarray(x_nominal[:-1, :prob.sensor_dim]))
+    chis = prob.chi(jnp.asarray(x_nominal[:-1, : prob.sensor_dim]))
     chis = jnp.broadcast_to(chis[:, None], (prob.horizon, rollouts) + chis.shape[1:])
     coverage = jit(lambda p, c: coverage_terms(p, c, 1))
-    return {"draws_seconds": _time(lambda: draws(keys), repeats)["min"],
-            "coverage_seconds": _time(lambda: coverage(prob, chis), repeats)["min"]}
+    return {
+        "draws_seconds": _time(lambda: draws(keys), repeats)["min"],
+        "coverage_seconds": _time(lambda: coverage(prob, chis), repeats)["min"],
+    }
 
 
 def bench_linesearch(repeats, log, history=None):
     """One trial rollout versus the batched candidates of linesearch.py (4 and 8 step sizes),
     and the mean number of trials a sequential backtrack made per iteration of a solve."""
-    import jax
     import jax.numpy as jnp
     from ergodic_sddp.solver.backward import noise_rows, structured_backward
     from ergodic_sddp.solver.linesearch import trial_rollout, trial_rollouts
     from ergodic_sddp.solver.driver import rollout
+
     prob = bench_problem()
     u = bench_guess(prob.horizon)
     xs, _ = rollout(prob, u)
@@ -236,8 +278,10 @@ def bench_linesearch(repeats, log, history=None):
     if history:
         trials = [1 - np.log2(r.step) if r.accepted else 30 for r in history]
         res["mean_sequential_trials"] = float(np.mean(trials))
-    log(f"  one trial rollout {res['one_ms']:.2f} ms; 4 candidates at once {res['batch4_ms']:.2f} ms, "
-        f"8 at once {res['batch8_ms']:.2f} ms; sequential trials per iteration {res.get('mean_sequential_trials', 0):.2f}")
+    log(
+        f"  one trial rollout {res['one_ms']:.2f} ms; 4 candidates at once {res['batch4_ms']:.2f} ms, "
+        f"8 at once {res['batch8_ms']:.2f} ms; sequential trials per iteration {res.get('mean_sequential_trials', 0):.2f}"
+    )
     return res
 
 
@@ -267,6 +311,7 @@ def bench_scaling(repeats, log):
 def bench_batch(log, strategies=("loop", "threads", "vmap")):
     """8 S-DDP solves of the paper problem (sigma = 0 ... 0.7): solve_many against one by one."""
     from ergodic_sddp.solver.driver import solve, solve_many
+
     sigmas = [0.1 * i for i in range(8)]
     probs = [bench_problem(sigma=s) for s in sigmas]
     guesses = [bench_guess(probs[0].horizon)] * len(probs)
@@ -282,11 +327,16 @@ def bench_batch(log, strategies=("loop", "threads", "vmap")):
         wall = time.perf_counter() - t
         same = max(float(np.max(np.abs(a.u - b.u))) for a, b in zip(singles, batch))
         res[strategy] = {"seconds": wall, "speedup": one_by_one / wall, "max_u_difference": same}
-        log(f"  one by one {one_by_one:.1f} s, solve_many strategy={strategy} {wall:.1f} s: "
-            f"{one_by_one / wall:.2f}x (max |u difference| {same:.1e})")
-    log(f"  iterations {res['iterations']}: a batch that iterates together costs at least the slowest member's "
-        f"{max(res['iterations'])} iterations against {sum(res['iterations'])} in turn")
+        log(
+            f"  one by one {one_by_one:.1f} s, solve_many strategy={strategy} {wall:.1f} s: "
+            f"{one_by_one / wall:.2f}x (max |u difference| {same:.1e})"
+        )
+    log(
+        f"  iterations {res['iterations']}: a batch that iterates together costs at least the slowest member's "
+        f"{max(res['iterations'])} iterations against {sum(res['iterations'])} in turn"
+    )
     from ergodic_sddp.solver.driver import auto_strategy
+
     default = auto_strategy()
     res["speedup"] = res[default]["speedup"] if default in res else None
     res["default_strategy"] = default
@@ -306,12 +356,20 @@ def bench_receding(log):
     from ergodic_sddp.io.problem_file import load
     from ergodic_sddp.simulation.receding import receding_horizon
     from ergodic_sddp.solver.driver import solve
+
     loaded = load(example)
     prob = loaded.problem
     sol = solve(prob, loaded.initial_guess(), method=loaded.method, max_iterations=loaded.options.max_iterations)
     t = time.perf_counter()
-    _, info = receding_horizon(prob, sol, loaded.receding["replan_every"], 20, seed=0, method=loaded.method,
-                               max_iterations=loaded.receding.get("max_iterations", 30))
+    _, info = receding_horizon(
+        prob,
+        sol,
+        loaded.receding["replan_every"],
+        20,
+        seed=0,
+        method=loaded.method,
+        max_iterations=loaded.receding.get("max_iterations", 30),
+    )
     wall = time.perf_counter() - t
     log(f"  20 rollouts, {info['replans']} re-plans: {wall:.1f} s (compilation included)")
     return wall
@@ -326,23 +384,42 @@ def bench_reproduce(log):
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
         for run in ("cold", "warm"):
             t = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "ergodic_sddp.apps.cli", "reproduce", "--out",
-                            os.path.join(tmp, run), "--no-progress"], check=True, stdout=subprocess.DEVNULL, env=env)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "ergodic_sddp.apps.cli",
+                    "reproduce",
+                    "--out",
+                    os.path.join(tmp, run),
+                    "--no-progress",
+                ],
+                check=True,
+                stdout=subprocess.DEVNULL,
+                env=env,
+            )
             walls.append(time.perf_counter() - t)
     log(f"  full default reproduce: {walls[0]:.1f} s with an empty compilation cache, {walls[1]:.1f} s with it filled")
     return walls
 
 
 # (JSON key, bound, "max" or "min", what it measures): the targets of the speed work, checked at the end of a run
-TARGETS = [("reproduce_seconds", 30.0, "max", "default reproduce, empty cache"),
-           ("reproduce_warm_seconds", 20.0, "max", "default reproduce, filled cache"),
-           ("compile_seconds_cached", 1.5, "max", "paper solver's compilation in a second process (first solve minus its repeat)"),
-           ("sddp_iteration_ms", 15.0, "max", "one S-DDP iteration of the paper problem"),
-           ("mc_rollout_steps_per_s", MC_TARGET, "min", "closed-loop Monte Carlo, 1000 x 1000"),
-           ("receding_seconds", 30.0, "max", "examples/receding_unicycle.toml"),
-           ("unicycle_ratio_T200", 5.0, "max", "per solve, ours / Crocoddyl's, T = 200"),
-           ("unicycle_ratio_T1000", 5.0, "max", "per solve, ours / Crocoddyl's, T = 1000"),
-           ("unicycle_batch_ratio_T200", 2.0, "max", "solve_many of 64 / Crocoddyl's loop, T = 200")]
+TARGETS = [
+    ("reproduce_seconds", 30.0, "max", "default reproduce, empty cache"),
+    ("reproduce_warm_seconds", 20.0, "max", "default reproduce, filled cache"),
+    (
+        "compile_seconds_cached",
+        1.5,
+        "max",
+        "paper solver's compilation in a second process (first solve minus its repeat)",
+    ),
+    ("sddp_iteration_ms", 15.0, "max", "one S-DDP iteration of the paper problem"),
+    ("mc_rollout_steps_per_s", MC_TARGET, "min", "closed-loop Monte Carlo, 1000 x 1000"),
+    ("receding_seconds", 30.0, "max", "examples/receding_unicycle.toml"),
+    ("unicycle_ratio_T200", 5.0, "max", "per solve, ours / Crocoddyl's, T = 200"),
+    ("unicycle_ratio_T1000", 5.0, "max", "per solve, ours / Crocoddyl's, T = 1000"),
+    ("unicycle_batch_ratio_T200", 2.0, "max", "solve_many of 64 / Crocoddyl's loop, T = 200"),
+]
 
 
 def target_lines(result) -> list[str]:
@@ -366,13 +443,21 @@ def run(args) -> int:
     """The benchmarks ``args`` (parsed by :func:`parser`) choose; the numbers printed, and written to ``--json``."""
     if args.sweep:
         from .sweep_bench import main as sweep_bench
+
         return sweep_bench(args)
     import jax
+
     log = lambda m: print(m, flush=True)
     if args.peers:
         return _peers(args, log)
-    info = {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "processor": platform.processor(),
-            "cpus": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0])}
+    info = {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": platform.platform(),
+        "processor": platform.processor(),
+        "cpus": os.cpu_count(),
+        "jax": jax.__version__,
+        "device": str(jax.devices()[0]),
+    }
     log(f"machine: {info['machine']}, {info['cpus']} cpus, device {info['device']}")
     log("1. paper problem, sigma = 0.5 (n = 85, p = 2, N = 1000)")
     solves = bench_solves(args.solve_repeats, log)
@@ -392,13 +477,18 @@ def run(args) -> int:
     receding = bench_receding(log)
     log("8. compilation in a new process; kernels per scan step; the arithmetic floor")
     from .bench_limits import compile_in_new_process, kernels_and_floor
-    limits = {**compile_in_new_process(log),
-              **kernels_and_floor(log, bench_problem, bench_guess, solves["sddp"]["iteration_ms"]["median"], args.repeats)}
+
+    limits = {
+        **compile_in_new_process(log),
+        **kernels_and_floor(log, bench_problem, bench_guess, solves["sddp"]["iteration_ms"]["median"], args.repeats),
+    }
     peers = {}
     from .peers import crocoddyl_available
+
     if crocoddyl_available():
         log("9. Crocoddyl's unicycle, DDP, both solvers in this process")
         from .peers import bench_peers
+
         peers = bench_peers(args.repeats, log)
     else:
         log("9. Crocoddyl's unicycle: skipped (install the extra 'peers' to compare)")
@@ -406,24 +496,36 @@ def run(args) -> int:
     if not args.skip_reproduce:
         log("5. full default reproduce (subprocess, compilation included)")
         reproduce = bench_reproduce(log)
-    result = {**info,
-              "sddp_iteration_ms": solves["sddp"]["iteration_ms"]["median"],
-              "ddp_iteration_ms": solves["ddp"]["iteration_ms"]["median"],
-              "sddp_iterations": solves["sddp"]["iterations"], "ddp_iterations": solves["ddp"]["iterations"],
-              "sddp_solve_seconds": solves["sddp"]["wall_seconds"]["median"],
-              "ddp_solve_seconds": solves["ddp"]["wall_seconds"]["median"],
-              "compile_seconds": solves["compile_seconds"], "structured_speedup": bw["ratio"],
-              "gain_rel_diff": bw["gain_rel_diff"], "mc_rollout_steps_per_s": mc["rollout_steps_per_s"],
-              "mc_best_rollout_steps_per_s": mc["best_rollout_steps_per_s"],
-              "reproduce_seconds": reproduce[0], "reproduce_warm_seconds": reproduce[1], **limits, **peers,
-              "batch_speedup": batch["speedup"],
-              "batch_speedup_vmap": batch.get("vmap", {}).get("speedup"), "receding_seconds": receding,
-              "scaling": sc, "linesearch": ls, "details": {"solves": solves, "backward": bw, "mc": mc, "batch": batch}}
+    result = {
+        **info,
+        "sddp_iteration_ms": solves["sddp"]["iteration_ms"]["median"],
+        "ddp_iteration_ms": solves["ddp"]["iteration_ms"]["median"],
+        "sddp_iterations": solves["sddp"]["iterations"],
+        "ddp_iterations": solves["ddp"]["iterations"],
+        "sddp_solve_seconds": solves["sddp"]["wall_seconds"]["median"],
+        "ddp_solve_seconds": solves["ddp"]["wall_seconds"]["median"],
+        "compile_seconds": solves["compile_seconds"],
+        "structured_speedup": bw["ratio"],
+        "gain_rel_diff": bw["gain_rel_diff"],
+        "mc_rollout_steps_per_s": mc["rollout_steps_per_s"],
+        "mc_best_rollout_steps_per_s": mc["best_rollout_steps_per_s"],
+        "reproduce_seconds": reproduce[0],
+        "reproduce_warm_seconds": reproduce[1],
+        **limits,
+        **peers,
+        "batch_speedup": batch["speedup"],
+        "batch_speedup_vmap": batch.get("vmap", {}).get("speedup"),
+        "receding_seconds": receding,
+        "scaling": sc,
+        "linesearch": ls,
+        "details": {"solves": solves, "backward": bw, "mc": mc, "batch": batch},
+    }
     log("targets (this run):")
     for line in target_lines(result):
         log(line)
     if args.json:
         from ergodic_sddp.io.store import write_text
+
         write_text(args.json, json.dumps(result, indent=2))  # atomic: never half a file, never through a link
         log(f"wrote {args.json}")
     return 0
@@ -431,11 +533,17 @@ def run(args) -> int:
 
 def _peers(args, log) -> int:
     from .peers import bench_peers
+
     log("unicycle (Crocoddyl's ActionModelUnicycle), DDP, min of repeats after compilation")
-    result = {"date": time.strftime("%Y-%m-%d"), "machine": platform.platform(), "cpus": os.cpu_count(),
-              **bench_peers(args.repeats, log)}
+    result = {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": platform.platform(),
+        "cpus": os.cpu_count(),
+        **bench_peers(args.repeats, log),
+    }
     if args.json:
         from ergodic_sddp.io.store import write_text
+
         write_text(args.json, json.dumps(result, indent=2))
         log(f"wrote {args.json}")
     return 0

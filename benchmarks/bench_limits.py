@@ -17,6 +17,7 @@ the arithmetic floor of one S-DDP iteration (parts of ``python -m benchmarks.ben
   rate this machine reaches on large batched matrix products, measured in the same run. The
   ratio ``sddp_iteration_ms / floor_ms`` says how much of an iteration is arithmetic.
 """
+
 from __future__ import annotations
 
 import json
@@ -62,21 +63,32 @@ def compile_in_new_process(log, warm_children: int = 3) -> dict:
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
         runs = []
         for _ in range(1 + warm_children):
-            out = subprocess.run([sys.executable, "-c", _FIRST_SOLVE], env=env, check=True, cwd=REPOSITORY,
-                                 capture_output=True, text=True).stdout
+            out = subprocess.run(
+                [sys.executable, "-c", _FIRST_SOLVE],
+                env=env,
+                check=True,
+                cwd=REPOSITORY,
+                capture_output=True,
+                text=True,
+            ).stdout
             runs.append(json.loads(out.strip().splitlines()[-1]))
     compile_seconds = [run["first_solve_seconds"] - run["solve_seconds"] for run in runs]
     cold, warms = compile_seconds[0], compile_seconds[1:]
     median = int(np.argsort(warms)[len(warms) // 2])
     warm, middle = warms[median], runs[1 + median]
-    log(f"  compilation in a new process: {cold:.2f} s with an empty cache, {warm:.2f} s with it filled "
+    log(
+        f"  compilation in a new process: {cold:.2f} s with an empty cache, {warm:.2f} s with it filled "
         f"(median of {len(warms)} processes: {', '.join(f'{w:.2f}' for w in warms)}; in that one the first solve "
         f"{middle['first_solve_seconds']:.2f} s, the same solve again {middle['solve_seconds']:.2f} s; "
-        f"import and problem building {middle['import_build_seconds']:.2f} s besides)")
-    return {"compile_seconds_new_process": cold, "compile_seconds_cached": warm,
-            "compile_seconds_cached_all": warms,
-            "first_solve_seconds_cached": middle["first_solve_seconds"],
-            "import_build_seconds": middle["import_build_seconds"]}
+        f"import and problem building {middle['import_build_seconds']:.2f} s besides)"
+    )
+    return {
+        "compile_seconds_new_process": cold,
+        "compile_seconds_cached": warm,
+        "compile_seconds_cached_all": warms,
+        "first_solve_seconds_cached": middle["first_solve_seconds"],
+        "import_build_seconds": middle["import_build_seconds"],
+    }
 
 
 def _body_kernels(hlo_text: str) -> list[int]:
@@ -103,7 +115,6 @@ def _body_kernels(hlo_text: str) -> list[int]:
 
 
 def _compiled(fn, *args):
-    import jax
     return jit(fn).lower(*args).compile()
 
 
@@ -118,6 +129,7 @@ def _passes(prob, xs, us):
     import jax.numpy as jnp
     from ergodic_sddp.solver.backward import noise_rows, structured_backward
     from ergodic_sddp.solver.linesearch import trial_rollout
+
     backward = lambda p, x, v: structured_backward(p, x, v, 1e-6, 1.0, True, True)
     bw = backward(prob, xs, us)
     noise_fn = noise_rows(prob, True, 1.0)
@@ -139,8 +151,10 @@ def kernels_and_floor(log, bench_problem, bench_guess, sddp_iteration_ms=None, r
     prob = bench_problem()
     xs, us = along(prob)
     backward, forward = _passes(prob, xs, us)
-    kernels = {"backward": _body_kernels(_compiled(backward, prob, xs, us).as_text()),
-               "forward": _body_kernels(_compiled(forward, prob, xs, us).as_text())}
+    kernels = {
+        "backward": _body_kernels(_compiled(backward, prob, xs, us).as_text()),
+        "forward": _body_kernels(_compiled(forward, prob, xs, us).as_text()),
+    }
     # one step (a horizon of 1 has no loop left) times the horizon: cost analysis counts a loop body once
     one = bench_problem(horizon=1)
     xs1, us1 = along(one)
@@ -148,12 +162,18 @@ def kernels_and_floor(log, bench_problem, bench_guess, sddp_iteration_ms=None, r
     flops = prob.horizon * (_flops(_compiled(b1, one, xs1, us1)) + _flops(_compiled(f1, one, xs1, us1)))
     rate = matmul_rate(repeats)
     floor_ms = flops / rate * 1e3
-    res = {"backward_kernels_per_step": max(kernels["backward"], default=0),
-           "forward_kernels_per_step": max(kernels["forward"], default=0),
-           "sddp_iteration_flops": flops, "matmul_flops_per_s": rate, "floor_ms": floor_ms}
-    line = (f"  kernels per step: backward {res['backward_kernels_per_step']}, forward "
-            f"{res['forward_kernels_per_step']}; one S-DDP iteration {flops / 1e6:.0f} Mflop, at the "
-            f"{rate / 1e9:.1f} Gflop/s of large batched products {floor_ms:.2f} ms")
+    res = {
+        "backward_kernels_per_step": max(kernels["backward"], default=0),
+        "forward_kernels_per_step": max(kernels["forward"], default=0),
+        "sddp_iteration_flops": flops,
+        "matmul_flops_per_s": rate,
+        "floor_ms": floor_ms,
+    }
+    line = (
+        f"  kernels per step: backward {res['backward_kernels_per_step']}, forward "
+        f"{res['forward_kernels_per_step']}; one S-DDP iteration {flops / 1e6:.0f} Mflop, at the "
+        f"{rate / 1e9:.1f} Gflop/s of large batched products {floor_ms:.2f} ms"
+    )
     if sddp_iteration_ms:
         res["floor_ratio"] = sddp_iteration_ms / floor_ms
         line += f"; measured {sddp_iteration_ms:.1f} ms = {res['floor_ratio']:.1f}x the floor"
@@ -165,6 +185,7 @@ def matmul_rate(repeats=5, batch=8, size=384) -> float:
     """Flop/s of float64 batched (batch, size, size) products on this device (best of repeats)."""
     import jax
     import jax.numpy as jnp
+
     a = jax.random.normal(jax.random.PRNGKey(0), (batch, size, size), dtype=jnp.float64)
     f = jax.jit(lambda m: m @ m)
     jax.block_until_ready(f(a))
@@ -173,4 +194,4 @@ def matmul_rate(repeats=5, batch=8, size=384) -> float:
         t = time.perf_counter()
         jax.block_until_ready(f(a))
         best = min(best, time.perf_counter() - t)
-    return 2.0 * batch * size ** 3 / best
+    return 2.0 * batch * size**3 / best

@@ -7,6 +7,7 @@ running cost is divided by it), from x0 = (-1, -1, 1) and u = 0. Both solvers re
 optimum (the costs are printed). Crocoddyl is the optional extra ``peers``; without it only our
 numbers are reported. Times are the minimum over repeats, after compilation.
 """
+
 from __future__ import annotations
 
 import time
@@ -22,24 +23,29 @@ def unicycle(x0=X0, horizon=200):
     that every problem of one horizon shares one compilation)."""
     import jax.numpy as jnp
     import ergodic_sddp as es
+
     system = es.StochasticSystem(drift=_drift, diffusion=None, noise_intensity=0.0, name="unicycle (Crocoddyl)")
-    return es.ControlProblem(system, running_cost=_running, terminal_cost=_terminal, x0=jnp.asarray(x0, float),
-                             dt=DT, horizon=horizon)
+    return es.ControlProblem(
+        system, running_cost=_running, terminal_cost=_terminal, x0=jnp.asarray(x0, float), dt=DT, horizon=horizon
+    )
 
 
 def _drift(x, u):
     import jax.numpy as jnp
+
     return jnp.stack([u[0] * jnp.cos(x[2]), u[0] * jnp.sin(x[2]), u[1]])
 
 
 def _running(x, u, t):
     import jax.numpy as jnp
-    return 0.5 * (WEIGHTS[0] ** 2 * jnp.sum(x ** 2) + WEIGHTS[1] ** 2 * jnp.sum(u ** 2)) / DT
+
+    return 0.5 * (WEIGHTS[0] ** 2 * jnp.sum(x**2) + WEIGHTS[1] ** 2 * jnp.sum(u**2)) / DT
 
 
 def _terminal(x):
     import jax.numpy as jnp
-    return 0.5 * WEIGHTS[0] ** 2 * jnp.sum(x ** 2)
+
+    return 0.5 * WEIGHTS[0] ** 2 * jnp.sum(x**2)
 
 
 def starts(n, seed=0):
@@ -50,6 +56,7 @@ def starts(n, seed=0):
 def ours(horizon, repeats, x0s=None):
     """(seconds, cost) of our DDP on one problem; with ``x0s``, of ``solve_many`` over them."""
     import ergodic_sddp as es
+
     if x0s is None:
         run = lambda: [es.solve(unicycle(X0, horizon), np.zeros((horizon, 2)), method="ddp")]
     else:

@@ -14,6 +14,7 @@ Only text between markers is touched.
 
     python -m tools.docs_tables [--readme README.md] [--update-from results] [--check]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -50,31 +51,47 @@ def _cells(summary: dict) -> dict:
 
 
 def paper_table(summary: dict) -> str:
-    lines = ["| quantity (σ_s = 0) | paper | ours, DDP | ours, S-DDP | relative difference (DDP / S-DDP) | source |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| quantity (σ_s = 0) | paper | ours, DDP | ours, S-DDP | relative difference (DDP / S-DDP) | source |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in summary["paper_comparison"]:
-        rel = " / ".join("n/a" if r["relative_difference"][a] is None else
-                         f"{100 * r['relative_difference'][a]:+.1f} %".replace("-", "−") for a in compare.ALGORITHMS)
-        lines.append(f"| {NAMES.get(r['quantity'], r['quantity'])} | ≈ {r['paper']:g} | {_g(r['ours']['ddp'])} | "
-                     f"{_g(r['ours']['sddp'])} | {rel} | {r['source']} |")
+        rel = " / ".join(
+            "n/a"
+            if r["relative_difference"][a] is None
+            else f"{100 * r['relative_difference'][a]:+.1f} %".replace("-", "−")
+            for a in compare.ALGORITHMS
+        )
+        lines.append(
+            f"| {NAMES.get(r['quantity'], r['quantity'])} | ≈ {r['paper']:g} | {_g(r['ours']['ddp'])} | "
+            f"{_g(r['ours']['sddp'])} | {rel} | {r['source']} |"
+        )
     return "\n".join(lines)
 
 
 def cells_table(summary: dict) -> str:
     by = _cells(summary)
-    lines = ["| σ_s | DDP ergodic cost mean (median) | S-DDP ergodic cost mean (median) | DDP cost mean (median) "
-             "| S-DDP cost mean (median) | diverged DDP / S-DDP |", "|---|---|---|---|---|---|"]
+    lines = [
+        "| σ_s | DDP ergodic cost mean (median) | S-DDP ergodic cost mean (median) | DDP cost mean (median) "
+        "| S-DDP cost mean (median) | diverged DDP / S-DDP |",
+        "|---|---|---|---|---|---|",
+    ]
     for s in sorted({c["sigma"] for c in summary["cells"]}):
         d, e = by[(s, "ddp")], by[(s, "sddp")]
         pair = lambda c, q: f"{_g(c[q]['mean'])} ({_g(c[q]['median'])})"
-        lines.append(f"| {s:g} | {pair(d, 'ergodic_cost')} | {pair(e, 'ergodic_cost')} | {pair(d, 'cost')} | "
-                     f"{pair(e, 'cost')} | {d['diverged']} / {e['diverged']} |")
+        lines.append(
+            f"| {s:g} | {pair(d, 'ergodic_cost')} | {pair(e, 'ergodic_cost')} | {pair(d, 'cost')} | "
+            f"{pair(e, 'cost')} | {d['diverged']} / {e['diverged']} |"
+        )
     return "\n".join(lines)
 
 
 def paired_table(summary: dict) -> str:
-    lines = ["| σ_s | ergodic cost: DDP / S-DDP mean (capped) | ergodic cost: S-DDP − DDP [95 % interval] "
-             "| cost: DDP / S-DDP mean (capped) | cost: S-DDP − DDP [95 % interval] |", "|---|---|---|---|---|"]
+    lines = [
+        "| σ_s | ergodic cost: DDP / S-DDP mean (capped) | ergodic cost: S-DDP − DDP [95 % interval] "
+        "| cost: DDP / S-DDP mean (capped) | cost: S-DDP − DDP [95 % interval] |",
+        "|---|---|---|---|---|",
+    ]
     for c in summary["comparison"]["sigmas"]:
         cols = []
         for q in compare.QUANTITIES:
@@ -93,34 +110,47 @@ def solves_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-BENCH_ROWS = (("sddp_iteration_ms", "S-DDP, paper problem: ms per iteration", "{:.1f}"),
-              ("sddp_iterations", "S-DDP, paper problem: iterations", "{:d}"),
-              ("sddp_solve_seconds", "S-DDP, paper problem: solve (s)", "{:.1f}"),
-              ("ddp_iteration_ms", "DDP, paper problem: ms per iteration", "{:.1f}"),
-              ("compile_seconds", "compilation of one solver (s)", "{:.1f}"),
-              ("compile_seconds_cached", "compilation in a second process, cache filled: first solve minus its repeat (s)", "{:.1f}"),
-              ("floor_ratio", "S-DDP iteration over its arithmetic floor (×)", "{:.1f}"),
-              ("structured_speedup", "structured over dense backward pass, first-order expansion (×)", "{:.1f}"),
-              ("mc_rollout_steps_per_s", "Monte Carlo rollout-steps per s", "{:.3g}"),
-              ("receding_seconds", "`examples/receding_unicycle.toml`, 20 rollouts (s)", "{:.0f}"),
-              ("unicycle_ratio_T200", "Crocoddyl's unicycle T = 200, ours / Crocoddyl's time", "{:.1f}"),
-              ("unicycle_ratio_T1000", "Crocoddyl's unicycle T = 1000, ours / Crocoddyl's time", "{:.1f}"),
-              ("unicycle_batch_ratio_T200", "64 unicycles T = 200, solve_many / Crocoddyl's loop", "{:.1f}"),
-              ("reproduce_seconds", "`reproduce`, whole study, empty compilation cache (s)", "{:.0f}"),
-              ("reproduce_warm_seconds", "`reproduce`, whole study, filled compilation cache (s)", "{:.0f}"))
+BENCH_ROWS = (
+    ("sddp_iteration_ms", "S-DDP, paper problem: ms per iteration", "{:.1f}"),
+    ("sddp_iterations", "S-DDP, paper problem: iterations", "{:d}"),
+    ("sddp_solve_seconds", "S-DDP, paper problem: solve (s)", "{:.1f}"),
+    ("ddp_iteration_ms", "DDP, paper problem: ms per iteration", "{:.1f}"),
+    ("compile_seconds", "compilation of one solver (s)", "{:.1f}"),
+    (
+        "compile_seconds_cached",
+        "compilation in a second process, cache filled: first solve minus its repeat (s)",
+        "{:.1f}",
+    ),
+    ("floor_ratio", "S-DDP iteration over its arithmetic floor (×)", "{:.1f}"),
+    ("structured_speedup", "structured over dense backward pass, first-order expansion (×)", "{:.1f}"),
+    ("mc_rollout_steps_per_s", "Monte Carlo rollout-steps per s", "{:.3g}"),
+    ("receding_seconds", "`examples/receding_unicycle.toml`, 20 rollouts (s)", "{:.0f}"),
+    ("unicycle_ratio_T200", "Crocoddyl's unicycle T = 200, ours / Crocoddyl's time", "{:.1f}"),
+    ("unicycle_ratio_T1000", "Crocoddyl's unicycle T = 1000, ours / Crocoddyl's time", "{:.1f}"),
+    ("unicycle_batch_ratio_T200", "64 unicycles T = 200, solve_many / Crocoddyl's loop", "{:.1f}"),
+    ("reproduce_seconds", "`reproduce`, whole study, empty compilation cache (s)", "{:.0f}"),
+    ("reproduce_warm_seconds", "`reproduce`, whole study, filled compilation cache (s)", "{:.0f}"),
+)
 
 
 def benchmarks_table(bench: dict) -> str:
-    lines = [f"| measured ({bench.get('date', '?')}, {bench.get('cpus', '?')} CPUs, {bench.get('device', '?')}) "
-             "| value |", "|---|---|"]
+    lines = [
+        f"| measured ({bench.get('date', '?')}, {bench.get('cpus', '?')} CPUs, {bench.get('device', '?')}) | value |",
+        "|---|---|",
+    ]
     for key, label, fmt in BENCH_ROWS:
         if isinstance(bench.get(key), (int, float)):
             lines.append(f"| {label} | {fmt.format(bench[key])} |")
     return "\n".join(lines)
 
 
-STUDY_TABLES = {"study_paper": paper_table, "study_cells": cells_table, "study_paired": paired_table,
-                "study_claims": lambda s: claims_table(s["claims"]), "study_solves": solves_table}
+STUDY_TABLES = {
+    "study_paper": paper_table,
+    "study_cells": cells_table,
+    "study_paired": paired_table,
+    "study_claims": lambda s: claims_table(s["claims"]),
+    "study_solves": solves_table,
+}
 
 
 def generate(name: str, root: Path) -> str:
@@ -134,9 +164,13 @@ def generate(name: str, root: Path) -> str:
 
 def render(readme: str, root: Path) -> str:
     """``readme`` with every generated block rewritten from the data."""
+
     def block(m):
-        return f"<!-- generated: {m.group(1)} ({m.group(2)}) -->\n{generate(m.group(1), root)}\n" \
-               f"<!-- end generated: {m.group(1)} -->"
+        return (
+            f"<!-- generated: {m.group(1)} ({m.group(2)}) -->\n{generate(m.group(1), root)}\n"
+            f"<!-- end generated: {m.group(1)} -->"
+        )
+
     return MARKER.sub(block, readme)
 
 
@@ -149,8 +183,13 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m tools.docs_tables", description=__doc__.split("\n\n")[0])
     p.add_argument("--root", type=Path, default=ROOT, help="the repository (default: this checkout)")
     p.add_argument("--readme", type=Path, default=None, help="default: ROOT/README.md")
-    p.add_argument("--update-from", type=Path, default=None, metavar="DIR",
-                   help="copy DIR/summary.json (a finished reproduce folder) to docs/study_summary.json first")
+    p.add_argument(
+        "--update-from",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="copy DIR/summary.json (a finished reproduce folder) to docs/study_summary.json first",
+    )
     p.add_argument("--check", action="store_true", help="change nothing; exit 1 if a block differs from the data")
     args = p.parse_args(argv)
     readme = args.readme or args.root / "README.md"
@@ -165,8 +204,10 @@ def main(argv=None) -> int:
     if args.check:
         stale = [n for n, text in blocks(new).items() if blocks(old).get(n) != text]
         if stale:
-            print(f"README.md: generated blocks differ from the data: {', '.join(stale)} (run `make docs`)",
-                  file=sys.stderr)
+            print(
+                f"README.md: generated blocks differ from the data: {', '.join(stale)} (run `make docs`)",
+                file=sys.stderr,
+            )
             return 1
         return 0
     if new != old:

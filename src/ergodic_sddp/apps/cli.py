@@ -18,7 +18,7 @@ def _sigmas(text: str):
     try:
         values = tuple(float(v) for v in items)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
     if not values:
         raise argparse.ArgumentTypeError("need one or more noise intensities >= 0")
     return values

@@ -42,7 +42,7 @@ from ..simulation.montecarlo import simulate, summarize
 from ..solver.driver import solve, solve_many
 from ..solver.results import Solution, load_solution
 from .runs import mark_untracked, read_results
-from ..io.store import RECOMPUTE, Folder, StoreError, check_fits, checked_path, digest, read_json, read_npz, write_npz
+from ..io.store import RECOMPUTE, Folder, StoreError, check_fits, checked_path, digest, read_json, read_npz
 
 PAPER_SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 

@@ -631,7 +631,7 @@ def add_parser(sub):
                    help=f"Monte Carlo rollouts per point (default: the file's [montecarlo] rollouts, else "
                         f"{sweep_file.DEFAULT_ROLLOUTS})")
     p.add_argument("--batch", type=int, default=None,
-                   help=f"problems per task solved together by es.solve_many (default 1: one by one; e.g. 8)")
+                   help="problems per task solved together by es.solve_many (default 1: one by one; e.g. 8)")
     p.add_argument("--point-timeout", type=float, default=DEFAULT_POINT_TIMEOUT, metavar="SECONDS",
                    help=f"a point still running after this is recorded as timed out and its worker restarted "
                         f"(default {DEFAULT_POINT_TIMEOUT:g})")

@@ -7,6 +7,7 @@ structure, so two problems that differ only in numbers share one compiled solver
 from __future__ import annotations
 
 import dataclasses
+from typing import dataclass_transform
 
 import jax
 
@@ -36,6 +37,8 @@ class NotCarried:
         return f"<{'.'.join(self._where)}: not carried through JAX>"
 
 
+# dataclass_transform: type checkers read the decorated class's fields as its constructor's arguments
+@dataclass_transform(frozen_default=True)
 def pytree_dataclass(static: tuple[str, ...] = (), not_carried: tuple[str, ...] = ()):
     """Decorator: a frozen dataclass registered as a pytree.
 
