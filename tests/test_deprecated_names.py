@@ -1,5 +1,6 @@
 """Renamed public names: the noise intensity, the noise reading and the increment factor under
-their names, and the older spellings still working with a DeprecationWarning that names the new one."""
+their names, the older spellings still working with a DeprecationWarning that names the new one, until
+the release the warning announces."""
 import tomllib
 
 import jax.numpy as jnp
@@ -66,3 +67,28 @@ def test_a_user_model_receives_the_reading_under_either_name(tmp_path, parameter
     raw["noise"] = {"sigma": 0.2, "reading": "per-step"}
     raw["horizon"] = {"T": 1.0, "dt": 0.5}
     assert problem_file.parse(raw, tmp_path).problem.system.noise_reading == "per-step"
+
+
+def _release(text: str) -> tuple:
+    """(major, minor, patch) of a version string such as "0.1.0" or "0.2.0.dev1"."""
+    return tuple(int(part) for part in text.split("+")[0].split(".")[:3])
+
+
+def test_the_old_names_end_at_the_announced_release():
+    """The warnings promise removal in renames.REMOVED_IN: a package of that version (or later) that
+    still carries the shims breaks the promise; remove core/renames.py and its uses then."""
+    from ergodic_sddp.core import renames
+    assert _release(es.__version__) < _release(renames.REMOVED_IN), \
+        f"version {es.__version__} still carries the renames announced for removal in {renames.REMOVED_IN}"
+    with pytest.warns(DeprecationWarning, match=f"removed in {renames.REMOVED_IN}"):
+        es.StochasticSystem(drift=lambda x, u: u, noise_scale=0.3)
+
+
+def test_the_version_is_pyprojects_read_from_the_package_metadata():
+    """One version: pyproject.toml's, as installed, not a second copy written in the package."""
+    from importlib.metadata import version
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    declared = tomllib.loads((root / "pyproject.toml").read_text())["project"]["version"]
+    assert es.__version__ == version("ergodic_sddp") == declared
+    assert f'"{declared}"' not in (root / "src" / "ergodic_sddp" / "__init__.py").read_text()

@@ -1,12 +1,12 @@
-"""The package's import graph runs one way (core <- problems <- solver <- simulation <- io <- apps),
-no module imports another module's private names, and the package holds no developer tools."""
+"""The package's import graph runs one way (core <- problems <- solver <- simulation <- target_search <- io
+<- apps), no module imports another module's private names, and the package holds no developer tools."""
 import ast
 from pathlib import Path
 
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "ergodic_sddp"
-FLOORS = ["core", "problems", "solver", "simulation", "search", "io", "apps"]
+FLOORS = ["core", "problems", "solver", "simulation", "target_search", "io", "apps"]
 
 
 def _modules():

@@ -7,7 +7,7 @@ import pytest
 from scipy.special import spence
 
 import ergodic_sddp as es
-from ergodic_sddp.search import belief, eid, loop
+from ergodic_sddp.target_search import belief, eid, loop
 
 
 def _position_sensor(std):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp.search import memory
+from ergodic_sddp.target_search import memory
 
 L, K, DT, N = 6.0, 4, 0.25, 20
 INDICES = np.array(list(itertools.product(range(K + 1), repeat=2)))          # last axis fastest

@@ -3,7 +3,7 @@ method named, a warning below 30 trials, the right failure reason, plans converg
 import numpy as np
 
 import ergodic_sddp as es
-from ergodic_sddp.search import statistics, trials
+from ergodic_sddp.target_search import statistics, trials
 from ergodic_sddp.solver.results import Status
 
 

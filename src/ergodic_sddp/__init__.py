@@ -20,9 +20,9 @@ The public API, by what a user does with it:
   :func:`ergodic_sddp.io.problem_file.load`.
 
 Everything else lives in its subpackage: ``core`` (argument checks, pytrees, atomic files,
-resource limits), ``problems``, ``solver``, ``simulation``, ``io`` (result folders, problem and
+resource limits), ``problems``, ``solver``, ``simulation``, ``target_search``, ``io`` (result folders, problem and
 sweep files) and ``apps`` (the command line and what it runs). Imports run one way:
-core <- problems <- solver <- simulation <- io <- apps.
+core <- problems <- solver <- simulation <- target_search <- io <- apps.
 """
 import jax
 
@@ -42,10 +42,15 @@ from .solver.stationarity import Stationarity, stationarity  # noqa: E402
 from .simulation.montecarlo import SimulationResult, simulate  # noqa: E402
 from .simulation.policy import Policy  # noqa: E402
 from .simulation.receding import receding_horizon  # noqa: E402
-# the search subpackage; ``es.search`` is its search function (the subpackage stays importable by path)
-from .search import SearchResult, Sensor, bearing_sensor, range_detector, search, user_sensor  # noqa: E402
+# ``es.search``: the search function of the target_search subpackage (named apart so that it is one thing)
+from .target_search import SearchResult, Sensor, bearing_sensor, range_detector, search, user_sensor  # noqa: E402
 
-__version__ = "0.1.0"
+from importlib.metadata import PackageNotFoundError, version as _installed_version  # noqa: E402
+
+try:  # one version, pyproject.toml's, read from the installed package's metadata
+    __version__ = _installed_version("ergodic_sddp")
+except PackageNotFoundError:  # a source tree on sys.path that was never installed
+    __version__ = "0+unknown"
 
 __all__ = [
     "BlockForm", "ControlProblem", "models", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",

@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from ..core.resources import check_trials
-from ..search import statistics, trials as mc
-from ..search.loop import Searcher, run
+from ..target_search import statistics, trials as mc
+from ..target_search.loop import Searcher, run
 from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json, write_npz,
                         write_text)
 from . import search_plot

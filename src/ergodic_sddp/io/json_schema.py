@@ -23,8 +23,8 @@ from pathlib import Path
 
 from ..problems.basis import NORMALIZATIONS, WEIGHT_KINDS
 from ..problems.models import MODELS
-from ..search import loop
-from ..search.eid import KINDS as EID_KINDS
+from ..target_search import loop
+from ..target_search.eid import KINDS as EID_KINDS
 from ..solver.options import EXPANSIONS, METHODS
 from . import search_file, sweep_file
 from .problem_description import READINGS

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.resources import check_search_grid
-from ..search import loop, sensors
+from ..target_search import loop, sensors
 from .problem_description import ProblemDescription, check_table, describe
 from .problem_file import LoadedProblem, build, read_toml
 from .problem_schema import err, finite, library, numbers

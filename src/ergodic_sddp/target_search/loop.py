@@ -348,7 +348,7 @@ def search(problem, sensor, targets_or_prior, replan_every: int, method: str = "
     Args:
         problem: an :class:`~ergodic_sddp.ErgodicProblem`: the robot, the domain and basis, the
             costs, the planning horizon (its density is replaced by the EID).
-        sensor: a :class:`~ergodic_sddp.search.Sensor`.
+        sensor: a :class:`~ergodic_sddp.target_search.Sensor`.
         targets_or_prior: (T, dim) true target positions (the prior is then uniform), or a list
             of T densities (anything with ``.pdf``), the prior per target, from which the true
             positions are drawn with ``seed``.
