@@ -90,3 +90,26 @@ def test_the_reported_metric_is_the_whole_executed_path_s(searched):
     assert summary["ergodic_metric"] == r.ergodic_metric
     assert summary["failure"] == "budget spent before localising"
     assert len(summary["plan_iterations"]) == 3 and sum(summary["plan_status"].values()) == 3
+
+
+def test_a_replan_is_warm_started_from_the_previous_plan_s_closed_loop_shifted(monkeypatch):
+    """The guess of plan 2 is what plan 1's policy (gains on the sensor states) does from the measured
+    state without noise, over the steps plan 1 had left, then its last input: a step-by-step loop."""
+    from ergodic_sddp.search import loop
+    seen, real = [], loop.solve
+    monkeypatch.setattr(loop, "solve", lambda p, u, **kw: seen.append((p, np.asarray(u), real(p, u, **kw)))
+                        or seen[-1][2])
+    problem = es.ErgodicProblem(es.models.single_integrator(2, sigma=0.3), es.FourierBasis([L, L], K),
+                                es.Uniform([L, L]), q=0.0, qf=100.0, R=0.01 * np.eye(2), x0=[1.0, 1.0], dt=DT,
+                                horizon=N, control_bounds=([-1.0, -1.0], [1.0, 1.0]))
+    es.search(problem, es.range_detector(range=0.5), [[5.5, 5.5]], replan_every=5, budget=10, threshold=0.05,
+              grid=(24, 24), eid_grid=(12, 12), max_iterations=8, seed=2)
+    (_, _, first), (second, guess, _) = seen
+    x = np.asarray(second.initial_state)
+    nx = 2
+    assert np.abs(x[:nx] - first.x[5, :nx]).max() > 1e-2          # the noise moved the robot off the plan
+    for j, k in enumerate(range(5, N)):
+        u = first.u[k] + first.K[k][:, :nx] @ (x[:nx] - first.x[k, :nx])
+        np.testing.assert_allclose(guess[j], u, rtol=1e-9, atol=1e-12)
+        x = np.asarray(second.step_mean(x, u))
+    np.testing.assert_allclose(guess[N - 5:], np.repeat(first.u[-1:], 5, 0), rtol=1e-9, atol=1e-12)
