@@ -7,7 +7,7 @@ import pytest
 from scipy.special import spence
 
 import ergodic_sddp as es
-from ergodic_sddp.target_search import belief, eid, loop
+from ergodic_sddp.target_search import baselines, belief, eid, loop
 
 
 def _position_sensor(std):
@@ -114,9 +114,9 @@ def test_search_localises_one_target_from_a_known_start_with_one_compiled_solver
 
 def test_lawnmower_sweeps_lanes_that_cover_the_domain_at_the_speed_limit():
     problem = _problem(sigma=0.0, x0=(0.5, 0.5))
-    sensor = es.range_detector(range=0.5, p_max=0.9, false_alarm=0.01)
-    lane = 1.0
-    r = es.search(problem, sensor, [[3.0, 3.0]], method="lawnmower", lane=lane, **{**SEARCH, "threshold": 1e-3})
+    sensor = es.range_detector(range=0.5, p_max=0.9, false_alarm=0.0)
+    lane = 1.0   # a target out of the sensor's reach: never detected, so the sweep never stops to localise
+    r = es.search(problem, sensor, [[30.0, 30.0]], method="lawnmower", lane=lane, **{**SEARCH, "threshold": 1e-3})
     xy = r.path
     assert np.all(np.abs(np.diff(xy, axis=0)) <= 1.0 * problem.dt + 1e-9)         # the speed box
     assert np.all((xy >= 0) & (xy <= 6.0))
@@ -141,3 +141,28 @@ def test_greedy_climbs_to_the_information_around_a_confident_prior():
 def test_search_refuses_a_replanning_period_longer_than_the_horizon():
     with pytest.raises(ValueError, match="replan_every"):
         es.search(_problem(), es.range_detector(), [[3.0, 3.0]], **{**SEARCH, "replan_every": 21})
+
+
+def test_lawnmower_localises_what_it_finds_then_resumes_its_sweep():
+    """Target 0 lies half a lane off the first lane: the sweep detects it in passing, localises it
+    (a plain sweep on the same noise localised it only on its way back, at step 181) and goes on
+    to find target 1 near the far side."""
+    problem = _problem(sigma=0.0, x0=(0.5, 0.5))
+    sensor = es.range_detector(range=0.5, p_max=0.9, false_alarm=0.01)
+    r = es.search(problem, sensor, [[3.0, 1.0], [2.0, 5.0]], method="lawnmower", lane=1.0, seed=1,
+                  **{**SEARCH, "budget": 200})
+    first_detection = int(np.argmax(r.measurements[:, 0, 0] > 0.5))
+    found_0 = int(np.argmax(r.spread[:, 0] < SEARCH["threshold"]))
+    assert first_detection < 15 and found_0 - first_detection < 30 and r.localising_rounds > 0
+    assert r.success and np.max(r.path[found_0:, 1]) > 4.5       # the sweep went on to the far lanes
+
+
+def test_finds_localise_from_a_detection_until_localised_or_a_round_without_one():
+    finds = baselines.Finds(2, patience=1)
+    no, yes = [False, False], [True, False]
+    assert list(finds.update(no, no)) == [False, False]           # nothing seen: sweep
+    assert list(finds.update(yes, no)) == [True, False]           # target 0 detected: localise it
+    assert list(finds.update(no, no)) == [True, False]            # one round without: keep trying
+    assert list(finds.update(no, no)) == [False, False]           # a second: resume the sweep
+    assert list(finds.update(yes, no)) == [True, False]
+    assert list(finds.update(yes, yes)) == [False, False]         # localised: done with it

@@ -26,6 +26,26 @@ def test_both_shipped_examples_parse():
     assert three.settings.budget == 600 and three.settings.replan_every == 10
 
 
+@pytest.mark.parametrize("name, sensor_range, lengths, K", [
+    ("search_one_target.toml", 1.0, [10.0, 10.0], 10),    # 10 / 1: the finest half-wave is the range
+    ("search_one_target.toml", 0.7, [20.0, 10.0], 24),    # 28.6 -> the upper limit
+    ("search_three_targets.toml", 2.5, [10.0, 10.0], 4),  # 10 / 2.5
+    ("search_three_targets.toml", None, [7.0, 3.0], 4),   # the bearing sensor's default range 2: 3.5 -> 4
+])
+def test_a_search_file_without_K_resolves_the_sensor_range(name, sensor_range, lengths, K):
+    raw = _raw(name)
+    raw["domain"] = {"lengths": lengths}
+    raw["targets"].pop("decoy", None)
+    raw["targets"]["positions"] = [[1.0, 1.0]] * len(raw["targets"]["positions"])
+    raw["initial"]["x0"] = [0.5, 0.5]
+    raw["sensor"].pop("range")
+    if sensor_range is not None:
+        raw["sensor"]["range"] = sensor_range
+    assert parse_search(raw).problem.basis.K == K
+    raw["domain"]["K"] = 5
+    assert parse_search(raw).problem.basis.K == 5                 # the file's own K wins
+
+
 @pytest.mark.parametrize("edit, message", [
     (lambda r: r["sensor"].update(type="sonar"), "sensor.type: must be one of"),
     (lambda r: r["sensor"].update(std=0.1), "sensor.std: not a parameter of range_detector"),

@@ -95,7 +95,7 @@ def test_the_reported_metric_is_the_whole_executed_path_s(searched):
 def test_a_replan_is_warm_started_from_the_previous_plan_s_closed_loop_shifted(monkeypatch):
     """The guess of plan 2 is what plan 1's policy (gains on the sensor states) does from the measured
     state without noise, over the steps plan 1 had left, then its last input: a step-by-step loop."""
-    from ergodic_sddp.search import loop
+    from ergodic_sddp.target_search import loop
     seen, real = [], loop.solve
     monkeypatch.setattr(loop, "solve", lambda p, u, **kw: seen.append((p, np.asarray(u), real(p, u, **kw)))
                         or seen[-1][2])

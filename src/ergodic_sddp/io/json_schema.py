@@ -108,6 +108,7 @@ def search_schema() -> dict:
     out = problem_schema()
     del out["properties"]["density"]
     out["required"] = ["domain", "horizon", *search_file.SEARCH_SECTIONS]
+    out["properties"]["domain"]["required"] = ["lengths"]   # a search chooses K from the sensor's range
     out["title"] = "ergodic-sddp search file"
     out["description"] = "ergodic-sddp search FILE: a problem file without [density], with these three sections"
     for section, keys in search_file.SEARCH_SCHEMA.items():

@@ -5,6 +5,8 @@ sections, checked by ``problem_description.describe``; a search has no [density]
 replaces it). The three search sections are checked here, key by key, with the same one-line
 messages, into a :class:`SearchDescription` before anything is built:
 
+  [domain]   K may be left out: the search chooses it from the domain and the sensor's range
+             (K = ceil(longest side / range), within 4..24; docs/search.md)
   [sensor]   type = "range_detector" (range, p_max, false_alarm) | "bearing_sensor" (range, std,
              p_max, outlier)
   [targets]  positions (list of [x, y]: the truth to simulate) or count (targets drawn from a
@@ -16,12 +18,13 @@ messages, into a :class:`SearchDescription` before anything is built:
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from pathlib import Path
 
 import numpy as np
 
 from ..core.resources import check_search_grid
-from ..target_search import loop, sensors
+from ..target_search import eid, loop, sensors
 from .problem_description import ProblemDescription, check_table, describe
 from .problem_file import LoadedProblem, build, read_toml
 from .problem_schema import err, finite, library, numbers
@@ -102,6 +105,15 @@ def _sensor(table: dict) -> tuple[str, dict]:
     return kind, {k: table[k] for k in SENSOR_KEYS[kind] if k in table}
 
 
+def _default_K(lengths, kind: str, parameters: dict) -> int:
+    """[domain] K when the search file leaves it out: ``eid.default_K`` from the sensor's range."""
+    sensor_range = parameters.get("range", inspect.signature(sensors.SENSORS[kind]).parameters["range"].default)
+    try:
+        return eid.default_K(np.asarray(lengths, dtype=float), float(sensor_range))
+    except (TypeError, ValueError):
+        return 1   # lengths or range are wrong: their own checks name them
+
+
 def _inside(key, pts, lengths):
     if np.any(pts < 0) or np.any(pts > lengths):
         raise err(key, f"every position must lie in the domain [0, {lengths.tolist()}]")
@@ -174,11 +186,13 @@ def describe_search(raw: dict) -> SearchDescription:
     if "density" in raw:
         raise err("density", "not used by a search (the EID of the beliefs replaces it); remove the section")
     rest = {k: v for k, v in raw.items() if k not in SEARCH_SECTIONS}
+    kind, parameters = _sensor(raw["sensor"])
+    if isinstance(rest.get("domain"), dict) and "K" not in rest["domain"] and "lengths" in rest["domain"]:
+        rest["domain"] = {**rest["domain"], "K": _default_K(rest["domain"]["lengths"], kind, parameters)}
     problem = describe({**rest, "density": {"type": "uniform"}})
     lengths = problem.domain.lengths
     if lengths.size != 2:
         raise err("domain.lengths", "a search runs on a 2-D domain")
-    kind, parameters = _sensor(raw["sensor"])
     targets = _targets(raw["targets"], lengths)
     settings, methods, seed = _settings(raw["search"], problem)
     return SearchDescription(problem, kind, parameters, targets, settings, methods, seed)

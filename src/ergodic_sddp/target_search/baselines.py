@@ -2,7 +2,10 @@
 
 * ``lawnmower``: a boustrophedon sweep. Lanes parallel to the first axis, ``lane`` apart,
   the first half a lane from the edge; the robot drives to each waypoint in turn at the speed
-  limit and, after the last lane, sweeps back the way it came.
+  limit and, after the last lane, sweeps back the way it came. When it has found something
+  (:class:`Finds`: a round with a detection of a target not yet localised) it localises as
+  ``greedy`` does, on the EID of what it found, and then resumes the sweep at the waypoint it
+  was heading to.
 * ``greedy``: information-greedy steering: the input points along the gradient of the current
   EID smoothed by a Gaussian kernel of width ``smoothing`` (default a sixth of the shorter
   side), as fast as the speed box allows in that direction. The EID itself is flat (zero
@@ -93,3 +96,25 @@ def greedy(problem, params, cstate, x, i):
     g = jax.grad(field)(x[explored])
     # the point of the speed box along the gradient: full speed on the steeper axis
     return vmax * g / jnp.maximum(jnp.max(jnp.abs(g)), 1e-300), cstate
+
+
+class Finds:
+    """The targets the lawnmower is localising, decided once a round (as every method adapts).
+
+    A round with a detection of target j that is not yet localised starts (or continues) its
+    localisation; a round without one counts as a miss, and after ``patience`` such rounds in a
+    row the sweep resumes (a false alarm, or a target the robot lost); a localised target is done.
+    """
+
+    def __init__(self, targets: int, patience: int = 1):
+        self.misses = np.full(int(targets), -1)   # -1: not being localised
+        self.patience = int(patience)
+
+    def update(self, detected, localised) -> np.ndarray:
+        """(targets,) booleans: the targets to localise in the next round, from this round's
+        ``detected`` (targets,) and ``localised`` (targets,) booleans."""
+        detected, localised = np.asarray(detected, bool), np.asarray(localised, bool)
+        hunting = self.misses >= 0
+        self.misses = np.where(detected, 0, np.where(hunting, self.misses + 1, -1))
+        self.misses = np.where(localised | (self.misses > self.patience), -1, self.misses)
+        return self.misses >= 0

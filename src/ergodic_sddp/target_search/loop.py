@@ -64,6 +64,7 @@ class SearchResult:
         plan_status, plan_iterations: (solves,) each plan's ``Status`` code and iteration count.
         plan_z0: (solves, (K+1)^N) the z each plan started from (the executed path's coverage,
             ``memory``); plan_metric: (solves,) the whole-path metric each plan predicted.
+        localising_rounds: the lawnmower's rounds spent localising what it found (0 for the others).
         ergodic_metric: eq. (14) of the whole executed path against the last round's EID (the
             density the last plan aimed at); prior_metric: the same against the prior's EID (one
             reference for every method). NaN for an empty path.
@@ -95,6 +96,7 @@ class SearchResult:
     plan_metric: np.ndarray
     ergodic_metric: float
     prior_metric: float
+    localising_rounds: int = 0
 
     @property
     def failure(self) -> str | None:
@@ -121,7 +123,8 @@ class SearchResult:
                 "plans_converged": self.plans_converged,
                 "plan_status": {name: statuses.count(name) for name in sorted(set(statuses))},
                 "plan_iterations": [int(i) for i in self.plan_iterations],
-                "ergodic_metric": _json(self.ergodic_metric), "prior_metric": _json(self.prior_metric)}
+                "ergodic_metric": _json(self.ergodic_metric), "prior_metric": _json(self.prior_metric),
+                "localising_rounds": self.localising_rounds}
 
 
 def _json(v):
@@ -181,9 +184,11 @@ class Searcher:
         self.prior_eid = self.eid_values(self.prior)
         self.base = eidmod.with_density(problem, self.prior_eid, problem.x0)
 
-    def eid_values(self, logb):
-        """The EID of ``logb`` on the EID grid, shaped as the grid (localised targets left out)."""
-        active = np.asarray(bel.spread(logb, self.grid)) >= self.settings.threshold
+    def eid_values(self, logb, active=None):
+        """The EID of ``logb`` on the EID grid, shaped as the grid; ``active`` (targets,) booleans: the
+        targets that count (default the unlocalised ones)."""
+        if active is None:
+            active = np.asarray(bel.spread(logb, self.grid)) >= self.settings.threshold
         values = _eid_jit(logb, self.sensor, self.grid, self.eid_grid.points, kind=self.settings.eid,
                           active=jnp.asarray(active))
         return np.asarray(values).reshape(self.settings.eid_grid)
@@ -202,16 +207,34 @@ def _world(truth, decoy, confusion, decoy_target, dim):
 
 
 def _controller(method, searcher, values, sol_or_none, lane_state):
-    """(controller, params) for one round."""
+    """(controller, params) for one round; the lawnmower's localising rounds steer as greedy does."""
     prob = searcher.base
     if method in PLANNED:
         nx = prob.sensor_dim
         sol = sol_or_none
         return plan_feedback, (jnp.asarray(sol.x[:, :nx]), jnp.asarray(sol.u), jnp.asarray(sol.K[:, :, :nx]))
     vmax = baselines.speed_limit(prob)
-    if method == "greedy":
+    if method == "greedy" or method == LOCALISING:
         return baselines.greedy, baselines.greedy_params(values, searcher.eid_grid.points, prob.basis.lengths, vmax)
     return baselines.lawnmower, (jnp.asarray(lane_state), vmax)
+
+
+LOCALISING = "lawnmower, localising"   # the lawnmower's rounds after something was found
+
+
+def _round_values(method, searcher, logb, finds=None, seg=None):
+    """(controller name, EID values) of a round. The sweep ignores the EID and "fixed" keeps the
+    prior's (both store the prior's for the figures); the lawnmower localises, steering up the EID
+    of the targets it has found and not yet localised, while there are any (``baselines.Finds``,
+    from the last round's measurements ``seg``)."""
+    if method in ("sddp", "ddp", "greedy"):
+        return method, searcher.eid_values(logb)
+    if method == "lawnmower" and seg is not None:
+        localised = np.asarray(bel.spread(logb, searcher.grid)) < searcher.settings.threshold
+        active = finds.update(np.any(seg.z[:, :, 0] > 0.5, axis=0), localised)
+        if active.any():
+            return LOCALISING, searcher.eid_values(logb, active=active)
+    return method, searcher.prior_eid
 
 
 def _default_lane(sensor, problem) -> float:
@@ -246,10 +269,10 @@ def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confu
     executed = np.zeros(prob.basis.size)   # sum of G(chi) dt along the executed path (``memory``)
     visits = []                            # G(chi) of every executed step, segment by segment
     explored = list(prob.agent_explored[0])
-    localised, k, sol = None, 0, None
+    localised, k, sol, localising = None, 0, None, 0
+    finds = baselines.Finds(searcher.n_targets)
     while k < s.budget and localised is None:
-        # the sweep ignores the EID and "fixed" keeps the prior's: both store the prior's for the figures
-        values = searcher.eid_values(logb) if method in ("sddp", "ddp", "greedy") else searcher.prior_eid
+        steering, values = _round_values(method, searcher, logb, finds, segments[-1] if segments else None)
         if method in PLANNED:
             planning = memory.with_memory(eidmod.with_density(prob, values, x), executed, k * prob.dt)
             guess = u_guess if sol is None else _warm_start(planning, sol, R)
@@ -258,7 +281,8 @@ def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confu
                         max_iterations=s.max_iterations, tolerance=s.tolerance)
             plans.add(sol, planning, k * prob.dt, time.perf_counter() - t)
             cstate = jnp.asarray(0)
-        controller, params = _controller(method, searcher, values, sol, waypoints)
+        controller, params = _controller(steering, searcher, values, sol, waypoints)
+        localising += steering == LOCALISING
         x, logb, cstate, seg = run_segment(prob, searcher.sensor, searcher.grid, world, controller, params, cstate,
                                            x, logb, key, k, R)
         seg = jax.tree_util.tree_map(np.asarray, seg)
@@ -272,8 +296,9 @@ def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confu
         if done.size:
             localised = k + int(done[0]) + 1
         k += R
-    return _result(searcher, method, truth, decoy, segments, x, replans, beliefs, eids, localised, plans,
-                   np.concatenate(visits))
+    result = _result(searcher, method, truth, decoy, segments, x, replans, beliefs, eids, localised, plans,
+                     np.concatenate(visits))
+    return dataclasses.replace(result, localising_rounds=int(localising))
 
 
 def _warm_start(planning, previous, executed_steps: int):
