@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -107,7 +108,7 @@ def _sensor(table: dict) -> tuple[str, dict]:
 
 def _default_K(lengths, kind: str, parameters: dict) -> int:
     """[domain] K when the search file leaves it out: ``eid.default_K`` from the sensor's range."""
-    sensor_range = parameters.get("range", inspect.signature(sensors.SENSORS[kind]).parameters["range"].default)
+    sensor_range: Any = parameters.get("range", inspect.signature(sensors.SENSORS[kind]).parameters["range"].default)
     try:
         return eid.default_K(np.asarray(lengths, dtype=float), float(sensor_range))
     except (TypeError, ValueError):

@@ -206,4 +206,4 @@ def user_sensor(detect, mean=None, std=None, wrap=(), outlier: float = 0.0, name
     return Sensor(detect=d, mean=m, std=std, wrap=wrap, outlier=outlier, name=name)
 
 
-SENSORS = {"range_detector": range_detector, "bearing_sensor": bearing_sensor}
+SENSORS: dict[str, Callable[..., Sensor]] = {"range_detector": range_detector, "bearing_sensor": bearing_sensor}
