@@ -26,6 +26,18 @@ def test_both_shipped_examples_parse():
     assert three.settings.budget == 600 and three.settings.replan_every == 10
 
 
+def test_the_scenario_examples_parse_with_the_default_K_and_a_two_mode_prior():
+    from ergodic_sddp.target_search.loop import Searcher
+    bearing, large, modes = (parse_search(_raw(f"search_{n}.toml")) for n in ("bearing", "large_map", "two_modes"))
+    assert bearing.sensor.name == "bearing_sensor" and bearing.problem.basis.K == 5
+    assert large.n_targets == 3 and large.problem.basis.K == 20
+    assert modes.prior is not None and modes.problem.basis.K == 10
+    searcher = Searcher(modes.problem, modes.sensor, modes.settings, prior=modes.prior, n_targets=1)
+    pts = np.asarray(searcher.grid.points)
+    by_hand = sum(np.exp(-np.sum((pts - m) ** 2, axis=1) / 2.0) for m in ([2.5, 2.5], [7.5, 7.5]))  # std 1
+    np.testing.assert_allclose(np.exp(np.asarray(searcher.prior[0])), by_hand / by_hand.sum(), rtol=1e-9)
+
+
 @pytest.mark.parametrize("name, sensor_range, lengths, K", [
     ("search_one_target.toml", 1.0, [10.0, 10.0], 10),    # 10 / 1: the finest half-wave is the range
     ("search_one_target.toml", 0.7, [20.0, 10.0], 24),    # 28.6 -> the upper limit
@@ -61,6 +73,9 @@ def test_a_search_file_without_K_resolves_the_sensor_range(name, sensor_range, l
     (lambda r: r["search"].update(speed=1.0), "search.speed: unknown key"),
     (lambda r: r.update(density={"type": "uniform"}), "density: not used by a search"),
     (lambda r: r.pop("sensor"), "sensor: missing"),
+    (lambda r: r["targets"].update(mode_std=1.0), "targets.mode_std: given without modes"),
+    (lambda r: r["targets"].update(modes=[[2.0, 12.0]]), "targets.modes: every position must lie"),
+    (lambda r: r["targets"].update(modes=[[2.0, 2.0]], mode_std=-1.0), "targets.mode_std: must be > 0"),
 ])
 def test_bad_search_files_are_one_line_naming_the_key(edit, message):
     raw = _raw()

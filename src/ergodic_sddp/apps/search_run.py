@@ -60,7 +60,7 @@ def _load_run(out: Path, method, summary: dict) -> dict:
 def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print) -> dict:
     """Run the search file ``spec`` (``io.search_file.LoadedSearch``) into ``out``."""
     s = spec.settings
-    searcher = Searcher(spec.problem, spec.sensor, s, n_targets=spec.n_targets)
+    searcher = Searcher(spec.problem, spec.sensor, s, prior=spec.prior, n_targets=spec.n_targets)
     truth, decoy = (spec.truth, spec.decoy) if spec.truth is not None else mc.trial_world(
         searcher, spec.seed, 0, spec.decoy is not None)
     if spec.truth is None and spec.decoy is not None:

@@ -10,7 +10,8 @@ messages, into a :class:`SearchDescription` before anything is built:
   [sensor]   type = "range_detector" (range, p_max, false_alarm) | "bearing_sensor" (range, std,
              p_max, outlier)
   [targets]  positions (list of [x, y]: the truth to simulate) or count (targets drawn from a
-             uniform prior, per trial); decoy ([x, y]), confusion (probability), decoy_target (index)
+             uniform prior, per trial); decoy ([x, y]), confusion (probability), decoy_target (index);
+             modes (list of [x, y]) and mode_std: every target's prior is equal Gaussians there
   [search]   replan_every (steps), budget (seconds), threshold, success_radius (domain units),
              grid, eid_grid (cells per side), eid ("fisher" | "entropy"), methods (list of
              "sddp", "ddp", "fixed", "lawnmower", "greedy"), seed, lane
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..core.resources import check_search_grid
+from ..problems.densities import GaussianMixture
 from ..target_search import eid, loop, sensors
 from .problem_description import ProblemDescription, check_table, describe
 from .problem_file import LoadedProblem, build, read_toml
@@ -32,7 +34,8 @@ from .problem_schema import err, finite, library, numbers
 
 SEARCH_SCHEMA = {
     "sensor": {"type": str, "range": float, "p_max": float, "false_alarm": float, "std": float, "outlier": float},
-    "targets": {"positions": list, "count": int, "decoy": list, "confusion": float, "decoy_target": int},
+    "targets": {"positions": list, "count": int, "decoy": list, "confusion": float, "decoy_target": int,
+                "modes": list, "mode_std": float},
     "search": {"replan_every": int, "budget": float, "threshold": float, "success_radius": float, "grid": list,
                "eid_grid": list, "eid": str, "methods": list, "seed": int, "lane": float},
 }
@@ -50,6 +53,8 @@ class Targets:
     decoy: np.ndarray | None
     confusion: float
     decoy_target: int
+    modes: np.ndarray | None = None   # the prior of every target: equal Gaussians at these modes
+    mode_std: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +86,7 @@ class LoadedSearch:
     methods: tuple
     seed: int
     path: Path | None = None
+    prior: list | None = None   # one density per target (None: uniform)
 
     @property
     def problem(self):
@@ -146,7 +152,20 @@ def _targets(table: dict, lengths) -> Targets:
     which = table.get("decoy_target", 0)
     if not 0 <= which < count:
         raise err("targets.decoy_target", f"must be a target index in [0, {count - 1}], got {which}")
-    return Targets(truth, count, decoy, confusion, which)
+    return Targets(truth, count, decoy, confusion, which, *_modes(table, lengths))
+
+
+def _modes(table: dict, lengths) -> tuple:
+    """[targets] modes and mode_std: a prior with separated modes (equal isotropic Gaussians)."""
+    if "modes" not in table:
+        if "mode_std" in table:
+            raise err("targets.mode_std", "given without modes (the prior's mode centres)")
+        return None, 1.0
+    modes = numbers("targets.modes", table["modes"], 2)
+    if modes.shape[1] != lengths.size or modes.shape[0] < 1:
+        raise err("targets.modes", f"expected a list of [{', '.join(['x', 'y'][:lengths.size])}] mode centres")
+    _inside("targets.modes", modes, lengths)
+    return modes, finite("targets.mode_std", table.get("mode_std", float(np.min(lengths)) / 10), 0.0)
 
 
 def _settings(table: dict, problem: ProblemDescription) -> tuple:
@@ -205,8 +224,13 @@ def build_search(d: SearchDescription, base: Path = Path(".")) -> LoadedSearch:
     sensor = library("sensor", lambda: sensors.SENSORS[d.sensor](**d.sensor_parameters))
     settings = library("search", lambda: loop.SearchSettings(**d.settings))
     t = d.targets
+    prior = None
+    if t.modes is not None:
+        n, dim = t.modes.shape
+        covs = np.repeat((t.mode_std**2 * np.eye(dim))[None], n, axis=0)
+        prior = [library("targets", lambda: GaussianMixture(np.full(n, 1.0 / n), t.modes, covs))] * t.count
     return LoadedSearch(loaded, sensor, t.truth, t.count, t.decoy, t.confusion, t.decoy_target, settings, d.methods,
-                        d.seed)
+                        d.seed, prior=prior)
 
 
 def parse_search(raw: dict, base: Path = Path(".")) -> LoadedSearch:
