@@ -23,6 +23,7 @@ import inspect
 from pathlib import Path
 from typing import Any
 
+import jax.numpy as jnp
 import numpy as np
 
 from ..core.resources import check_search_grid
@@ -228,7 +229,8 @@ def build_search(d: SearchDescription, base: Path = Path(".")) -> LoadedSearch:
     if t.modes is not None:
         n, dim = t.modes.shape
         covs = np.repeat((t.mode_std**2 * np.eye(dim))[None], n, axis=0)
-        prior = [library("targets", lambda: GaussianMixture(np.full(n, 1.0 / n), t.modes, covs))] * t.count
+        weights, means = jnp.full(n, 1.0 / n), jnp.asarray(t.modes)
+        prior = [library("targets", lambda: GaussianMixture(weights, means, jnp.asarray(covs)))] * t.count
     return LoadedSearch(loaded, sensor, t.truth, t.count, t.decoy, t.confusion, t.decoy_target, settings, d.methods,
                         d.seed, prior=prior)
 
