@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip >/dev/null
-	$(BIN)/python -m pip install -e ".[test]"
+	$(BIN)/python -m pip install -e ".[test,docs]"
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -37,11 +37,13 @@ reproduce: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench --json BENCHMARKS.json
 
-# the README's tables from docs/study_summary.json (refreshed from results/ when a study ran) and BENCHMARKS.json;
-# the editors' JSON Schemas (docs/*.schema.json) from the file schema
+# the tables of README.md, BENCHMARKS.md and the site's pages from docs/study_summary.json (refreshed from
+# results/ when a study ran) and BENCHMARKS.json; the editors' JSON Schemas (docs/*.schema.json) from the
+# file schema; then the documentation site (mkdocs.yml) into site/, strictly: a broken link or reference fails
 docs: $(STAMP)
 	$(BIN)/python -m ergodic_sddp.io.json_schema
 	$(BIN)/python -m tools.docs_tables $(if $(wildcard results/summary.json),--update-from results)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 
 clean:
-	rm -rf $(VENV) results
+	rm -rf $(VENV) results site

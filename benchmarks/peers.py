@@ -116,7 +116,7 @@ def bench_peers(repeats, log) -> dict:
     have = crocoddyl_available()
     if not have:
         log("  Crocoddyl not installed (pip install 'ergodic-sddp[peers]'): our numbers only")
-    result = {}
+    result = {"crocoddyl_nthreads": 1} if have else {}  # (crocoddyl_problem: the docs tables read it)
     cases = [(20, None), (200, None), (1000, None), (200, starts(BATCH))]
     for horizon, x0s in cases:
         key = f"T{horizon}" if x0s is None else f"batch_T{horizon}"

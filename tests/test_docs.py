@@ -1,13 +1,15 @@
-"""What the repository tells its users: the decisions document ships with it and is the one cited."""
+"""What the repository tells its users: the decisions document ships with it and is the one cited,
+and the documentation site builds from its pages."""
 import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_code_and_readme_cite_the_shipped_decisions_document():
+def test_code_readme_and_site_cite_the_shipped_decisions_document():
     decisions = (ROOT / "docs" / "decisions.md").read_text()
-    sources = [ROOT / "README.md", *sorted((ROOT / "src" / "ergodic_sddp").glob("*.py"))]
+    pages = [p for p in sorted((ROOT / "docs").glob("*.md")) if p.name != "decisions.md"]
+    sources = [ROOT / "README.md", *pages, *sorted((ROOT / "src" / "ergodic_sddp").rglob("*.py"))]
     for path in sources:
         assert "paper-notes" not in path.read_text(), f"{path.name} cites a file users do not have"
     headings = {h.strip().lower() for h in re.findall(r"^#{2,3} (.+)$", decisions, flags=re.M)}

@@ -1,6 +1,6 @@
-"""The README's Python runs as it stands (at reduced size), it says how to reach the command after
-`make setup`, and its architecture tree lists every module under its subpackage."""
-import os
+"""The README is short and true, and the documentation site's pages hold the rest: its Python (and
+the pages') runs as it stands (at reduced size), it says how to reach the command after `make setup`,
+every file it names exists, and the architecture page lists every module under its subpackage."""
 import re
 from pathlib import Path
 
@@ -8,6 +8,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
+PAGES = sorted((ROOT / "docs").glob("*.md"))
+README_LIMIT = 12 * 1024  # bytes: what a newcomer reads in five minutes; the rest is on the site
 # blocks that need what a test machine does not have: (a text in the block, why)
 NOT_RUN = (("SLURMCluster", "needs a Slurm cluster"),
            ("es.search(", "a whole search; tests/test_search.py runs the same calls at a size that takes seconds"))
@@ -26,32 +28,47 @@ def reduced(code: str) -> str:
     return code
 
 
-BLOCKS = python_blocks(README)
+BLOCKS = [("README.md", i, code) for i, code in enumerate(python_blocks(README))] + \
+    [(f"docs/{page.name}", i, code) for page in PAGES for i, code in enumerate(python_blocks(page.read_text()))]
 
 
-def test_the_readme_has_python_blocks():
-    assert len(BLOCKS) >= 2
+def test_the_readme_is_short_and_has_its_example():
+    assert len(README.encode()) <= README_LIMIT, f"README.md is {len(README.encode())} bytes"
+    example, = python_blocks(README)
+    assert len(example.strip().splitlines()) <= 16 and "es.solve(" in example and "es.simulate(" in example
 
 
-@pytest.mark.parametrize("index", range(len(BLOCKS)))
-def test_readme_python_block_runs_as_it_stands(index, tmp_path, monkeypatch):
-    code = BLOCKS[index]
+@pytest.mark.parametrize("where,index,code", BLOCKS, ids=[f"{w}:{i + 1}" for w, i, _ in BLOCKS])
+def test_python_block_runs_as_it_stands(where, index, code, tmp_path, monkeypatch):
     for marker, why in NOT_RUN:
         if marker in code:
             pytest.skip(why)
     monkeypatch.chdir(tmp_path)  # files a block writes (sol.npz) land here
-    exec(compile(reduced(code), f"README.md python block {index + 1}", "exec"), {"__name__": "__readme__"})
+    exec(compile(reduced(code), f"{where} python block {index + 1}", "exec"), {"__name__": "__readme__"})
 
 
 def test_readme_says_how_to_run_the_command_after_setup():
     assert "make setup" in README and "source .venv/bin/activate" in README
 
 
+def test_every_file_the_readme_names_or_links_exists():
+    named = set(re.findall(r"\]\(([^)#]+)\)", README)) | set(re.findall(r"`((?:tests|docs|examples)/[\w./-]+)`", README))
+    assert named, "the README links nothing"
+    missing = sorted(n for n in named if not n.startswith("http") and not (ROOT / n).exists())
+    assert not missing, f"README.md names files that do not exist: {missing}"
+
+
+def test_the_readme_links_every_page_of_the_site():
+    nav = set(re.findall(r":\s*([\w-]+\.md)\s*$", (ROOT / "mkdocs.yml").read_text(), flags=re.M))
+    assert nav == {p.name for p in PAGES}, "mkdocs.yml's nav and docs/*.md differ"
+    linked = {Path(n).name for n in re.findall(r"\]\(docs/([\w-]+\.md)\)", README)}
+    assert nav - {"index.md"} <= linked, f"README.md does not link {sorted(nav - {'index.md'} - linked)}"
+
+
 def tree_modules(text: str) -> set[str]:
-    """``sub/module.py`` for every module line of the README's package tree (``  sub/`` opens a
-    subpackage, ``    module.py  what it does`` lists a module in it)."""
-    tree = text[text.index("### Architecture"):]
-    tree = tree[tree.index("```\n") + 4:]
+    """``sub/module.py`` for every module line of the architecture page's package tree (``  sub/``
+    opens a subpackage, ``    module.py  what it does`` lists a module in it)."""
+    tree = text[text.index("```\n") + 4:]
     tree = tree[: tree.index("```")]
     listed, sub = set(), ""
     for line in tree.splitlines():
@@ -67,6 +84,6 @@ def test_architecture_tree_lists_every_module():
     package = ROOT / "src" / "ergodic_sddp"
     modules = {p.relative_to(package).as_posix() for p in package.rglob("*.py")
                if not p.name.startswith("_") and "__pycache__" not in p.parts}
-    listed = tree_modules(README)
-    assert not modules - listed, f"README architecture tree lacks {sorted(modules - listed)}"
-    assert not listed - modules, f"README architecture tree lists modules that do not exist: {sorted(listed - modules)}"
+    listed = tree_modules((ROOT / "docs" / "architecture.md").read_text())
+    assert not modules - listed, f"docs/architecture.md's tree lacks {sorted(modules - listed)}"
+    assert not listed - modules, f"docs/architecture.md's tree lists modules that do not exist: {sorted(listed - modules)}"

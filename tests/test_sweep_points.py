@@ -16,7 +16,7 @@ def test_the_point_cap_suggests_list_mode_only_to_a_grid():
     assert 'mode = "list"' in str(grid.value) and 'mode = "list"' not in str(listed.value)
 
 
-def test_the_point_cap_is_in_sweep_help_and_the_readme():
+def test_the_point_cap_is_in_sweep_help_and_the_sweeps_page():
     from ergodic_sddp.apps import cli
     from ergodic_sddp.core.resources import MAX_SWEEP_POINTS
     import contextlib
@@ -25,7 +25,7 @@ def test_the_point_cap_is_in_sweep_help_and_the_readme():
     with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
         cli.main(["sweep", "--help"])
     assert f"at most {MAX_SWEEP_POINTS} points" in " ".join(out.getvalue().split())
-    section = (ROOT / "README.md").read_text().split("## Sweeps on Dask")[1].split("\n## ")[0]
+    section = (ROOT / "docs" / "sweeps.md").read_text()
     assert f"{MAX_SWEEP_POINTS:,}".replace(",", " ") + " points" in section
 
 

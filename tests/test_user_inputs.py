@@ -15,7 +15,7 @@ from ergodic_sddp.io import problem_file
 from ergodic_sddp.apps.cli import main
 
 BASE = tomllib.loads(problem_file.EXAMPLE)
-README = Path(__file__).resolve().parents[1] / "README.md"
+PROBLEMS_PAGE = Path(__file__).resolve().parents[1] / "docs" / "problems.md"  # the site's problem-file page
 
 
 def edited(**sections):
@@ -239,7 +239,7 @@ def test_cli_reports_user_module_errors_in_one_line(tmp_path, capsys, monkeypatc
     assert err.startswith("error: dynamics.model:") and "\n" not in err
 
 
-# --- item 15: the init file, --help and the README agree with the schema -----------------------
+# --- item 15: the init file, --help and docs/problems.md agree with the schema ----------------
 def commented_assignments(text):
     """(section, key) of every `key = value` shown in a comment of the init file."""
     found, section = [], None
@@ -264,13 +264,12 @@ def test_init_file_parses_and_every_documented_key_is_accepted():
         assert key in SCHEMA[section], f"the init file documents {section}.{key}, which the schema refuses"
 
 
-def test_readme_and_help_name_only_accepted_keys(capsys):
+def test_the_problems_page_and_help_name_only_accepted_keys(capsys):
     from ergodic_sddp.io.problem_schema import SCHEMA
-    readme = README.read_text()
-    part = readme[readme.index("## Your own problems"):readme.index("## Beyond the paper")]
+    part = PROBLEMS_PAGE.read_text()
     for section, key in re.findall(r"`\[?(\w+)\]?\.(\w+)", part):
         if section in SCHEMA and key not in ("npz", "json", "toml", "png", "csv"):  # file names, not keys
-            assert key in SCHEMA[section] or section == "dynamics", f"README names {section}.{key}"
+            assert key in SCHEMA[section] or section == "dynamics", f"docs/problems.md names {section}.{key}"
     with pytest.raises(SystemExit):
         main(["solve", "--help"])
     help_text = capsys.readouterr().out

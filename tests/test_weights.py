@@ -1,5 +1,5 @@
-"""Default weights that follow the map and the horizon (README, "Weights that
-cover your map"), used by `init` and by problem files that leave q or qf out."""
+"""Default weights that follow the map and the horizon (docs/problems.md, "Weights
+that cover your map"), used by `init` and by problem files that leave q or qf out."""
 import copy
 import tomllib
 

@@ -1,6 +1,7 @@
-"""``make docs``: the README's tables of numbers, generated from the files runs write.
+"""``make docs``: the tables of numbers in README.md, BENCHMARKS.md and the site's pages (docs/*.md),
+generated from the files runs write.
 
-Each generated block of README.md sits between two marker comments, e.g.::
+Each generated block sits between two marker comments, e.g.::
 
     <!-- generated: study_cells (docs/study_summary.json) -->
     | σ_s | ... |
@@ -8,11 +9,11 @@ Each generated block of README.md sits between two marker comments, e.g.::
 
 and is rewritten from ``docs/study_summary.json`` (a copy of the ``summary.json`` that
 ``ergodic-sddp reproduce`` writes; ``--update-from DIR`` copies DIR/summary.json there first) and
-``BENCHMARKS.json`` (``make bench``). ``--check`` changes nothing and exits 1 when a
-block differs from what the data give (tests/test_docs_tables.py runs it on the committed files).
-Only text between markers is touched.
+``BENCHMARKS.json`` (``make bench``). A block may appear in more than one document. ``--check``
+changes nothing and exits 1 when a block differs from what the data give (tests/test_docs_tables.py
+runs it on the committed files). Only text between markers is touched.
 
-    python -m tools.docs_tables [--readme README.md] [--update-from results] [--check]
+    python -m tools.docs_tables [--root .] [--update-from results] [--check]
 """
 
 from __future__ import annotations
@@ -133,16 +134,34 @@ BENCH_ROWS = (
 )
 
 
+# the rows of Crocoddyl's ratios: a run that did not record Crocoddyl on one thread gave them too small
+CROCODDYL_ROWS = ("unicycle_ratio_T200", "unicycle_ratio_T1000", "unicycle_batch_ratio_T200")
+CROCODDYL_CAVEAT = " (Crocoddyl on its default 2 threads: too small, see the history)"
+
+
 def benchmarks_table(bench: dict) -> str:
     lines = [
         f"| measured ({bench.get('date', '?')}, {bench.get('cpus', '?')} CPUs, {bench.get('device', '?')}) | value |",
         "|---|---|",
     ]
+    one_thread = bench.get("crocoddyl_nthreads") == 1
     for key, label, fmt in BENCH_ROWS:
         if isinstance(bench.get(key), (int, float)):
-            lines.append(f"| {label} | {fmt.format(bench[key])} |")
+            caveat = CROCODDYL_CAVEAT if key in CROCODDYL_ROWS and not one_thread else ""
+            lines.append(f"| {label}{caveat} | {fmt.format(bench[key])} |")
     return "\n".join(lines)
 
+
+def benchmark_run(bench: dict) -> str:
+    """The command, machine and date of the run BENCHMARKS.json holds."""
+    return (
+        f"Command: `make bench` (`python -m benchmarks.bench --json BENCHMARKS.json`), run on "
+        f"{bench.get('date', '?')}. Machine: {bench.get('machine', '?')}, {bench.get('cpus', '?')} CPUs, "
+        f"device {bench.get('device', '?')}, JAX {bench.get('jax', '?')}, float64."
+    )
+
+
+BENCH_BLOCKS = {"benchmarks": benchmarks_table, "benchmark_run": benchmark_run}
 
 STUDY_TABLES = {
     "study_paper": paper_table,
@@ -157,13 +176,18 @@ def generate(name: str, root: Path) -> str:
     """The text of block ``name`` from the committed data under ``root``."""
     if name in STUDY_TABLES:
         return STUDY_TABLES[name](json.loads((root / SUMMARY).read_text()))
-    if name == "benchmarks":
-        return benchmarks_table(json.loads((root / BENCHMARKS).read_text()))
-    raise ValueError(f"README: unknown generated block {name!r} (known: {', '.join([*STUDY_TABLES, 'benchmarks'])})")
+    if name in BENCH_BLOCKS:
+        return BENCH_BLOCKS[name](json.loads((root / BENCHMARKS).read_text()))
+    raise ValueError(f"unknown generated block {name!r} (known: {', '.join([*STUDY_TABLES, *BENCH_BLOCKS])})")
 
 
-def render(readme: str, root: Path) -> str:
-    """``readme`` with every generated block rewritten from the data."""
+def documents(root: Path) -> list[Path]:
+    """The files that may hold generated blocks: README.md, BENCHMARKS.md and the site's pages."""
+    return [root / "README.md", root / "BENCHMARKS.md", *sorted((root / "docs").glob("*.md"))]
+
+
+def render(text: str, root: Path) -> str:
+    """``text`` (a document) with every generated block rewritten from the data."""
 
     def block(m):
         return (
@@ -171,18 +195,17 @@ def render(readme: str, root: Path) -> str:
             f"<!-- end generated: {m.group(1)} -->"
         )
 
-    return MARKER.sub(block, readme)
+    return MARKER.sub(block, text)
 
 
-def blocks(readme: str) -> dict:
-    """{name: text} of the generated blocks of ``readme``."""
-    return {m.group(1): m.group(3).rstrip("\n") for m in MARKER.finditer(readme)}
+def blocks(text: str) -> dict:
+    """{name: text} of the generated blocks of the document ``text``."""
+    return {m.group(1): m.group(3).rstrip("\n") for m in MARKER.finditer(text)}
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m tools.docs_tables", description=__doc__.split("\n\n")[0])
     p.add_argument("--root", type=Path, default=ROOT, help="the repository (default: this checkout)")
-    p.add_argument("--readme", type=Path, default=None, help="default: ROOT/README.md")
     p.add_argument(
         "--update-from",
         type=Path,
@@ -192,27 +215,27 @@ def main(argv=None) -> int:
     )
     p.add_argument("--check", action="store_true", help="change nothing; exit 1 if a block differs from the data")
     args = p.parse_args(argv)
-    readme = args.readme or args.root / "README.md"
     if args.update_from is not None:
         shutil.copyfile(args.update_from / "summary.json", args.root / SUMMARY)
-    try:
-        old = readme.read_text()
-        new = render(old, args.root)
-    except (OSError, ValueError, KeyError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    stale, written = [], 0
+    for path in documents(args.root):
+        try:
+            old = path.read_text() if path.exists() else ""
+            new = render(old, args.root)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"error: {path.name}: {exc}", file=sys.stderr)
+            return 2
+        changed = [n for n, text in blocks(new).items() if blocks(old).get(n) != text]
+        stale += [f"{path.relative_to(args.root)}: {name}" for name in changed]
+        written += len(blocks(new))
+        if new != old and not args.check:
+            path.write_text(new)
     if args.check:
-        stale = [n for n, text in blocks(new).items() if blocks(old).get(n) != text]
         if stale:
-            print(
-                f"README.md: generated blocks differ from the data: {', '.join(stale)} (run `make docs`)",
-                file=sys.stderr,
-            )
+            print(f"generated blocks differ from the data: {', '.join(stale)} (run `make docs`)", file=sys.stderr)
             return 1
         return 0
-    if new != old:
-        readme.write_text(new)
-    print(f"{readme}: {len(blocks(new))} generated blocks")
+    print(f"{written} generated blocks in {len(documents(args.root))} documents")
     return 0
 
 

@@ -120,7 +120,7 @@ def unconverged_warnings(summary: dict, limit: str) -> list[str]:
     solves = summary.get("solves", [summary] if "converged" in summary else [])
     # more iterations help only a solve that ran out of them (the status then starts with the limit)
     advice = lambda e: (f"raise {limit}, or " if str(e["status"]).startswith("max_iterations=") else "") + \
-        "see the README on how a solve ends"
+        "see docs/getting-started.md, \"How a solve ends\""
     return [f"warning: {_solve_label(e)} did not converge ({e['status']}, {e['iterations']} iterations): its "
             f"numbers are those of its last iterate ({advice(e)})" for e in solves if not e["converged"]]
 

@@ -35,7 +35,7 @@ reading = "brownian"     # "brownian" (eq. 1) or "per-step" (omega ~ N(0, sigma^
 [cost]
 # q, qf: running and terminal weights of the ergodic cost (21). Left out, they are balanced for
 # this map and horizon: q = 2000 / (e0 T^3), qf = 2000 / (e0 T^2), e0 = the ergodic metric (14)
-# of a sensor that never moves, averaged over the domain (README, "Weights that cover your map").
+# of a sensor that never moves, averaged over the domain (docs/problems.md, "Weights that cover your map").
 # The paper's own weights (its numbers: ergodic cost (21) ~0.22, closed-loop cost ~0.40 at sigma 0) are
 # q = 100.0 and qf = 1000.0 with normalization = "area"; they are too weak for larger maps.
 # q = 100.0

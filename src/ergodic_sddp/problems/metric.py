@@ -24,7 +24,7 @@ def ergodic_metric(chi, basis, phi):
     return float(jnp.sum(basis.weights * (c - coeffs) ** 2))
 
 
-# The relative weight of the balanced defaults (README, "Weights that cover your map"): about the
+# The relative weight of the balanced defaults (docs/problems.md, "Weights that cover your map"): about the
 # balance of the shipped examples (1900-3300: q = 100, qf = 1000 with the orthonormal normaliser);
 # the paper's weights on its own problem are 9.1 in these units, too weak to reach a second blob.
 RELATIVE_WEIGHT = 2000.0

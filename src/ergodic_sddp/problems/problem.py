@@ -430,7 +430,7 @@ class ErgodicProblem(_ProblemInterface):
         """The ergodic metric, eq. (14), of the whole trajectory x (N+1, n): sum_k Lambda_k
         (c_k - phi_k)^2 with c_k the time average of G_k over the N steps (and the agents).
         Read from z_N = T (c - phi) (+ z_0), so it equals ``es.ergodic_metric`` of the path
-        (README, "Two numbers: ergodic metric and ergodic cost")."""
+        (docs/getting-started.md, "Two numbers: ergodic metric and ergodic cost")."""
         z = np.asarray(x)[-1, self.sensor_dim:]
         T = self.horizon * self.dt
         return float(np.sum(np.asarray(self.basis.weights) * z**2) / T**2)

@@ -53,7 +53,7 @@ class SimulationResult:
         cost: (R,) total cost of each rollout (+inf if diverged).
         terms: dict of (R,) arrays, the cost split by term (e.g. "ergodic_cost", "control", "boundary").
         ergodic_cost: (R,) the weighted ergodic term of eq. (21) for ergodic problems, else None
-            (not the ergodic metric of eq. 14; README, "Two numbers").
+            (not the ergodic metric of eq. 14; docs/getting-started.md, "Two numbers").
         diverged: (R,) bool mask.
     """
 

@@ -1,0 +1,51 @@
+site_name: ergodic_sddp
+site_description: Ergodic exploration under stochastic sensor dynamics, S-DDP and DDP on JAX
+docs_dir: docs
+site_dir: site
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+    - search.suggest
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - The paper's study: paper-study.md
+  - Your own problems: problems.md
+  - Beyond the paper: beyond.md
+  - Search:
+      - Searching for targets: searching.md
+      - The choices: search.md
+  - Sweeps on Dask: sweeps.md
+  - Decisions: decisions.md
+  - Benchmarks:
+      - Today: benchmarks.md
+      - History: benchmarks-history.md
+  - Reference:
+      - Architecture: architecture.md
+      - API: api.md
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [src]
+          options:
+            docstring_style: sphinx
+            show_source: false
+            show_root_heading: true
+            members_order: source
+            filters: ["!^_"]
+validation:
+  links:
+    not_found: warn
+    anchors: warn
