@@ -40,7 +40,13 @@ plugins:
         python:
           paths: [src]
           options:
-            docstring_style: sphinx
+            docstring_style: google
+            # the pytree dataclasses' fields are their constructor's arguments, which griffe does not
+            # see through the decorator; arrays are typed by shape in the prose, not annotations
+            docstring_options:
+              warn_unknown_params: false
+              warn_missing_types: false
+            merge_init_into_class: true
             show_source: false
             show_root_heading: true
             members_order: source
