@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup lint test test-all reproduce bench docs clean
+.PHONY: setup lint test test-all reproduce bench docs search-tables clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -36,6 +36,17 @@ reproduce: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench --json BENCHMARKS.json
+
+# the README's search Monte Carlo tables: every search scenario with TRIALS trials of its five methods
+# (common random numbers, seed 0), each table.md copied to docs/search_tables/ (hours on 2 cores at 100)
+SEARCH_SCENARIOS := search_one_target search_bearing search_large_map search_two_modes
+TRIALS ?= 100
+search-tables: $(STAMP)
+	mkdir -p docs/search_tables
+	for s in $(SEARCH_SCENARIOS); do \
+	  $(BIN)/ergodic-sddp search examples/$$s.toml --trials $(TRIALS) --out results/$$s && \
+	  cp results/$$s/table.md docs/search_tables/$$s.md || exit 1; \
+	done
 
 # the tables of README.md, BENCHMARKS.md and the site's pages from docs/study_summary.json (refreshed from
 # results/ when a study ran) and BENCHMARKS.json; the editors' JSON Schemas (docs/*.schema.json) from the
