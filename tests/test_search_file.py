@@ -115,3 +115,14 @@ def test_cli_search_writes_the_folder_and_plot_redraws_it(tmp_path):
     assert (tmp_path / "out" / "search.gif").stat().st_size > 0
     bad = _cli("search", "s.toml", "--out", "out", "--trials", "-1", cwd=tmp_path)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--trials" in bad.stderr
+
+
+def test_search_help_names_every_key_without_markup(tmp_path):
+    from ergodic_sddp.io.search_file import SEARCH_SCHEMA
+    shown = _cli("search", "--help", cwd=tmp_path)
+    assert shown.returncode == 0, shown.stderr
+    text = shown.stdout
+    assert "``" not in text and ":class:" not in text and "problem_description" not in text
+    for section, keys in SEARCH_SCHEMA.items():
+        for key in keys:
+            assert key in text, f"search --help does not name {section}.{key}"

@@ -14,6 +14,7 @@ Monte Carlo draws new placements per trial. ``plot`` redraws the figures from th
 """
 from __future__ import annotations
 
+import re
 import sys
 import time
 from pathlib import Path
@@ -181,10 +182,21 @@ def animate(out: Path, frames: int = 60) -> Path:
         return search_plot.animation(info, run_data, first, folder.file("search.gif"), frames=frames)
 
 
+def search_file_help(doc: str) -> str:
+    """--help's words on search files: the sections list of ``doc`` (the search_file module's
+    docstring, from its first "  [section]" line) without reST markup (:class:`~a.B` as B, no ``)."""
+    lines = doc.splitlines()
+    start = next((i for i, line in enumerate(lines) if line.startswith("  [")), len(lines))
+    text = "\n".join(lines[start:]).rstrip()
+    text = re.sub(r":\w+:`~?([^`]+)`", lambda m: m.group(1).rsplit(".", 1)[-1], text).replace("``", "")
+    return ("A search file is a problem file (see ergodic-sddp solve --help) without [density], with these "
+            "sections:\n\n" + text)
+
+
 def add_parser(sub) -> None:
     from ..io import search_file
     p = add_file_command(sub, "search", "search", help="search for hidden targets by ergodic exploration of the EID",
-                         epilog=search_file.__doc__,
+                         epilog=search_file_help(search_file.__doc__ or ""),
                          description="Run the search in FILE (a problem file with [sensor], [targets] and [search] "
                                      "sections, no [density]) with every method of search.methods on the same "
                                      "targets and noise; with --trials also a Monte Carlo over target placements and "
