@@ -191,7 +191,7 @@ def test_resume_after_client_sigkill(files, cluster, serial, tmp_path):
     ('base = "base.toml"\n[sweep]\n"noise.sigma" = [0.1]\n"initial.x0" = [[1.0, 2.0]]',
      'sweep."initial.x0" = [1.0, 2.0]: initial.x0: expected 4 numbers'),
     ('base = "base.toml"\n[sweep]\n"montecarlo.seeds" = [1]', 'sweep."montecarlo.seeds": unknown key'),
-    ('base = "base.toml"\n[sweep]\n"montecarlo.seed" = [-1]', 'sweep."montecarlo.seed": must be an integer >= 0'),
+    ('base = "base.toml"\n[sweep]\n"montecarlo.seed" = [-1]', 'sweep."montecarlo.seed": must be an integer in [0, 2^53)'),
     ('base = "base.toml"\n[montecarlo]\nrolouts = 3\n[sweep]\n"noise.sigma" = [0.1]', "montecarlo.rolouts: unknown key"),
     ('base = "base.toml"\nmode = "list"\n[sweep]\n"noise.sigma" = [0.1, 0.1]', "points 0 and 1 are the same problem"),
 ])

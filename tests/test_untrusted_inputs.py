@@ -319,7 +319,7 @@ def test_float64_is_required_by_policy_simulate_and_rollout(lq):
 
 def test_seeds_are_range_checked(lq):
     sol = _solution(lq.horizon, lq.state_dim, lq.control_dim)
-    with pytest.raises(ValueError, match=r"seed: must be an integer in \[-2\*\*63"):
+    with pytest.raises(ValueError, match=r"seed: must be an integer in \[0, 2\^53\)"):
         es.simulate(lq, sol, 2, seed=2**70)
 
 

@@ -46,12 +46,14 @@ def test_huge_basis_is_refused_naming_domain_K_and_the_estimate(monkeypatch):
 
 def test_long_horizon_is_refused_naming_horizon_T(monkeypatch):
     monkeypatch.setenv("ERGODIC_SDDP_MEMORY_GB", "4")
+    monkeypatch.setenv("ERGODIC_SDDP_MAX_STEPS", "1e8")  # past the steps limit: the memory estimate refuses it
     text = refused(edited(horizon={"T": 1e5}), "horizon.T")
     assert "GiB" in text
 
 
 def test_library_constructor_refuses_before_allocating(monkeypatch):
     monkeypatch.setenv("ERGODIC_SDDP_MEMORY_GB", "4")
+    monkeypatch.setenv("ERGODIC_SDDP_MAX_STEPS", "1e10")  # past the steps limit: the memory estimate refuses it
     basis = es.FourierBasis([10.0, 10.0], 4)
     with pytest.raises(ValueError, match=r"^horizon: .*GiB"):
         es.ErgodicProblem(es.unicycle(0.1), basis, es.Gaussian([5.0, 5.0], np.eye(2)), R=np.eye(2) * 0.1,

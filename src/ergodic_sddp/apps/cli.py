@@ -4,9 +4,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 from pathlib import Path
 
-MAX_SEED = 2**53  # the study derives per-cell seeds seed * 1000 + i, which must fit in 64 bits
 DEBUG_ENV = "ERGODIC_SDDP_DEBUG"
 
 
@@ -42,13 +42,12 @@ def _at_least_one(text: str) -> int:
 
 
 def _seed(text: str) -> int:
+    """A seed in the one range of every file and flag (resources.check_seed)."""
+    from ..core.resources import SEED_RANGE, check_seed
     try:
-        value = int(text)
+        return check_seed(int(text))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not 0 <= value < MAX_SEED:
-        raise argparse.ArgumentTypeError(f"must be in [0, 2^53), got {text}")
-    return value
+        raise argparse.ArgumentTypeError(f"expected an integer in {SEED_RANGE}, got {text!r:.60}") from None
 
 
 def _number(text: str, zero_allowed: bool) -> float:
@@ -315,6 +314,11 @@ def main(argv=None, started=None) -> int:
         return 1
 
 
+def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
+    text = str(message).splitlines()[0] if str(message) else category.__name__
+    print(f"warning: {text}", file=sys.stderr if file is None else file)
+
+
 def _main(argv=None, started=None) -> int:
     parser = _Parser(prog="ergodic-sddp",
                                      description="Ergodic exploration under stochastic sensor dynamics (S-DDP / DDP).")
@@ -327,6 +331,7 @@ def _main(argv=None, started=None) -> int:
     from . import search_run
     search_run.add_parser(sub)
     args = parser.parse_args(argv)
+    warnings.showwarning = _warning_line  # a library's warning is one line too
     from ..core import programs
     try:
         programs.choice()  # before any folder is made

@@ -27,6 +27,7 @@ from ..target_search.loop import Searcher, run
 from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json, write_npz,
                         write_text)
 from . import search_plot
+from .search_records import check_info, check_run
 from .runs import add_file_command, mark_untracked, output_folder
 
 RUN_KEYS = ("states", "controls", "measurements", "entropy", "spread", "error", "estimate", "replan_steps", "beliefs",
@@ -45,13 +46,16 @@ def _save_run(path: Path, result, explored) -> None:
 SEARCH_AGAIN = "run `ergodic-sddp search FILE --out DIR` again to rewrite the folder"
 
 
-def _load_run(out: Path, method, summary: dict) -> dict:
-    """The run of ``method`` (a name search.json gives: checked to stay inside ``out``)."""
+def _load_run(out: Path, method, info: dict) -> dict:
+    """The run of ``method`` (a name search.json gives, checked against the known methods), every
+    array checked against the others and ``info`` (``search_records.check_run``)."""
     path = checked_path(out, f"runs/{method}.npz", "dir")
     try:
         run = read_npz(path, RUN_KEYS + ("explored",))
     except StoreError as exc:
         raise StoreError(exc.problem, SEARCH_AGAIN) from None
+    check_run(path, run, info, SEARCH_AGAIN)
+    summary = info["runs"][method]
     run["explored"] = [int(i) for i in run["explored"]]
     run["path"] = run.pop("states")
     run["time_to_localise"] = summary.get("time_to_localise")
@@ -140,7 +144,7 @@ def _trial_arrays(out: dict) -> dict:
 
 
 def _runs(out: Path, info: dict) -> dict:
-    return {m: _load_run(out, m, info["runs"][m]) for m in info["methods"]}
+    return {m: _load_run(out, m, info) for m in info["methods"]}
 
 
 def _draw_into(out: Path, info: dict, gif: bool) -> list[Path]:
@@ -153,15 +157,17 @@ def _draw_into(out: Path, info: dict, gif: bool) -> list[Path]:
 
 
 def _open(out: Path) -> tuple:
+    """The search folder ``out``, open, and its search.json checked (``search_records.check_info``)."""
     folder = Folder.open(out, "search", label="dir", create=False)
     try:
         folder.require_complete()
         if not folder.has("search.json"):
             raise StoreError(f"dir: {folder.path} lacks search.json", SEARCH_AGAIN)
+        path = folder.path / "search.json"
+        return folder, check_info(path, read_json(path), SEARCH_AGAIN)
     except BaseException:
         folder.close()
         raise
-    return folder, read_json(folder.path / "search.json")
 
 
 def draw(out: Path) -> list[Path]:
@@ -178,7 +184,7 @@ def animate(out: Path, frames: int = 60) -> Path:
     folder, info = _open(out)
     with folder:
         first = info["methods"][0]
-        run_data = _load_run(folder.path, first, info["runs"][first])
+        run_data = _load_run(folder.path, first, info)
         return search_plot.animation(info, run_data, first, folder.file("search.gif"), frames=frames)
 
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..core.checks import ParameterError, choice, positive_float, positive_int
 from ..core.compile_cache import enable_compile_cache
-from ..core.resources import check_iterations, check_seed
+from ..core.resources import check_iterations, check_seed, check_work, estimate
 from . import compare
 from ..problems.basis import NORMALIZATIONS, FourierBasis
 from ..problems.densities import Gaussian, values_on
@@ -95,9 +95,18 @@ class StudyConfig:
         if not math.isfinite(steps) or abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ParameterError("dt", f"must be > 0 and divide the duration {self.duration} into whole steps, "
                                        f"got {self.dt}")
+        self._check_work()
         if not self.density_std > 0:
             raise ParameterError("density_std", f"must be > 0, got {self.density_std}")
         choice(self.normalization, "normalization", NORMALIZATIONS)
+
+    def _check_work(self) -> None:
+        """Refuse a study whose solves or Monte Carlo exceed the limits before any array is made:
+        the horizon names dt, the simulated steps substeps, the solver's memory dt or K."""
+        solver = dict(horizon=self.horizon, sensor_states=len(self.x0), controls=len(self.R),
+                      coefficients=(self.K + 1) ** len(self.density_mean))
+        check_work(estimate(**solver), {"steps": "dt", "per_step": "dt", "value_hessian": "K"})
+        check_work(estimate(horizon=self.horizon, substeps=self.substeps), {"steps": "substeps"})
 
     @property
     def horizon(self) -> int:
@@ -530,6 +539,33 @@ def write_rollouts_csv(folder: Folder, cells: list[dict]) -> None:
 
 
 # --- figures --------------------------------------------------------------------------
+REDO_STUDY = "delete the folder, then rerun `ergodic-sddp reproduce` with the same options to recompute it"
+
+
+def _study_summary(path: Path) -> tuple[dict, StudyConfig]:
+    """A study's summary.json and its configuration, checked before anything is drawn: a folder of
+    another command under a study's manifest, or an edited summary, is one line naming the field."""
+    summary = read_json(path)
+    bad = lambda field, why: StoreError(f"{path}: {field}: {why}", REDO_STUDY)
+    if not isinstance(summary, dict) or not isinstance(summary.get("config"), dict):
+        raise bad("config", "missing: not the summary of a study (the folder's manifest says `reproduce` wrote it)")
+    cells, nominals = summary.get("cells"), summary.get("nominals")
+    if not isinstance(cells, list) or not all(
+            isinstance(c, dict) and isinstance(c.get("file"), str) and c.get("algorithm") in ("ddp", "sddp")
+            and isinstance(c.get("sigma"), (int, float)) and not isinstance(c.get("sigma"), bool) for c in cells):
+        raise bad("cells", "expected a list of cells, each with its file, sigma and algorithm")
+    if not isinstance(nominals, dict) or not all(isinstance(v, str) for v in nominals.values()):
+        raise bad("nominals", "expected {sigma: solution file}")
+    fields = set(StudyConfig.__dataclass_fields__)
+    try:
+        [float(s) for s in nominals]
+        config = StudyConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                for k, v in summary["config"].items() if k in fields})
+    except (TypeError, ValueError) as exc:
+        raise bad("config", str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+    return summary, config
+
+
 def draw_figures(out: Path) -> list[Path]:
     """Redraw Figs. 2-6 of a finished study store from its files (``ergodic-sddp plot``)."""
     with Folder.open(out, "study", label="dir", create=False) as folder:
@@ -541,10 +577,7 @@ def _draw(folder: Folder) -> list[Path]:
 
     if not folder.has("summary.json"):
         raise StoreError(f"dir: {folder.path} holds no finished study (no summary.json); run reproduce first")
-    summary = read_json(folder.path / "summary.json")
-    fields = set(StudyConfig.__dataclass_fields__)
-    config = StudyConfig(**{k: tuple(v) if isinstance(v, list) else v
-                            for k, v in summary["config"].items() if k in fields})
+    summary, config = _study_summary(folder.path / "summary.json")
     ergodic, cost = {}, {}
     for c in summary["cells"]:
         d = read_results(folder.path_of(c["file"]), ("ergodic_cost", "cost"))

@@ -12,6 +12,7 @@ physical memory, or ``ERGODIC_SDDP_MEMORY_GB`` (in GiB) when that variable is se
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import shutil
@@ -27,16 +28,22 @@ MEMORY_VARIABLE = "ERGODIC_SDDP_MEMORY_GB"
 
 def memory_limit_bytes() -> float:
     """The memory work may need: ``$ERGODIC_SDDP_MEMORY_GB`` GiB, else the memory available now."""
-    text = os.environ.get(MEMORY_VARIABLE)
-    if text:
-        try:
-            value = float(text)
-        except ValueError:
-            raise ValueError(f"{MEMORY_VARIABLE}: expected a number of GiB, got {text!r}") from None
-        if not value > 0:
-            raise ValueError(f"{MEMORY_VARIABLE}: must be > 0, got {text!r}")
-        return value * GIB
-    return float(_available_memory())
+    gib = _variable(MEMORY_VARIABLE, "a number of GiB")
+    return gib * GIB if gib is not None else float(_available_memory())
+
+
+def _variable(name: str, what: str = "a number") -> float | None:
+    """The number > 0 the environment variable ``name`` holds, None when it is unset or empty."""
+    text = os.environ.get(name)
+    if not text:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{name}: expected {what}, got {text!r}") from None
+    if not value > 0:
+        raise ValueError(f"{name}: must be > 0, got {text!r}")
+    return value
 
 
 def _available_memory() -> int:
@@ -106,7 +113,10 @@ HISTORY_BYTES = 600            # one iteration's record: the compiled history ar
 MAX_SWEEP_POINTS = 10_000      # points of one sweep file
 MAX_FRAMES = 5_000             # frames of one animation
 WORKERS_PER_CORE = 4           # local Dask workers per core
-MAX_SEED = 2**63 - 1           # seeds of the random streams (numpy and JAX take 64-bit seeds)
+# seeds of every file, flag and function: [0, 2**53). Streams are derived from a seed (the study's
+# cells seed * 1000 + i, the search's trials seed * 100003 + t) and must stay in the 64 bits numpy's
+# and JAX's generators take; 2**53 is also the largest integer a JSON reader keeps exactly.
+MAX_SEED = 2**53 - 1
 MAX_TRIALS = 1_000_000         # search --trials: each trial is a whole simulated search (seconds)
 GRID_CELL_BYTES = 8 * 32       # a search grid cell: the belief, the information map and their work arrays
 
@@ -196,10 +206,102 @@ def check_frames(frames, option: str = "--frames") -> int:
     return n
 
 
+SEED_RANGE = "[0, 2^53)"
+
+
 def check_seed(seed, option: str = "seed") -> int:
-    """A seed as an int in the 64-bit range JAX's and numpy's generators take."""
+    """A seed as an int in [0, 2**53) (:data:`MAX_SEED`), the one range of every file, flag and
+    function; TypeError for what is not an integer, ParameterError outside the range."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"{option}: expected an integer, got {seed!r}")
-    if not -2**63 <= int(seed) <= MAX_SEED:
-        raise ParameterError(option, f"must be an integer in [-2**63, 2**63 - 1], got {seed}")
+        raise TypeError(f"{option}: expected an integer in {SEED_RANGE}, got {seed!r:.60}")
+    if not 0 <= int(seed) <= MAX_SEED:
+        raise ParameterError(option, f"must be an integer in {SEED_RANGE}, got {seed}")
     return int(seed)
+
+
+def derived_seed(seed: int, stride: int, index: int) -> int:
+    """The seed of stream ``index`` of ``seed``: ``seed * stride + index``, wrapped into the
+    64-bit range (unchanged for every seed below 2**63 / stride, so results of earlier runs hold)."""
+    return (int(seed) * int(stride) + int(index)) % 2**63
+
+
+# --- the work of a command, estimated from its inputs before anything is allocated ----------
+# Memory is bounded by the machine (memory_limit_bytes); time has no such bound, so the inputs that
+# multiply it have documented limits, each raised by its variable. The paper's problem uses 1000
+# steps and its search examples about 5e5 belief updates: the limits are 100 times above them.
+STEPS_VARIABLE = "ERGODIC_SDDP_MAX_STEPS"
+MAX_STEPS = 100_000            # time steps of one trajectory: horizon (T / dt) x substeps
+SEARCH_VARIABLE = "ERGODIC_SDDP_MAX_SEARCH_WORK"
+MAX_SEARCH_WORK = 5e9          # cell evaluations of one search (steps x targets x cells, and the EID's)
+MAX_TARGETS = 100              # targets of a search: the EID program holds one map per target, unrolled
+BELIEF_CELL_BYTES = 8 * 6      # one target's belief on one cell: the log-belief, its update and likelihoods
+
+
+@dataclasses.dataclass(frozen=True)
+class Work:
+    """A command's work, estimated from its inputs (:func:`estimate`).
+
+    ``steps``: time steps of one trajectory (horizon x substeps); ``targets``: targets of a
+    search; ``search``: cell evaluations of one search (each step updates every target's belief
+    on every cell, each re-plan evaluates the EID at every EID cell against every belief cell);
+    ``memory``: bytes, by what drives them (a lower bound: the arrays counted, not XLA's
+    temporaries)."""
+
+    steps: int = 0
+    targets: int = 0
+    search: float = 0.0
+    memory: dict = dataclasses.field(default_factory=dict)
+
+
+def estimate(*, horizon: int = 0, substeps: int = 1, sensor_states: int = 0, controls: int = 0,
+             coefficients: int = 0, rollouts: int = 0, targets: int = 0, cells: int = 0, eid_cells: int = 0,
+             search_steps: int = 0, replans: int = 0) -> Work:
+    """The work of a command from the sizes of its inputs, before anything is built.
+
+    ``horizon`` steps of a state of ``sensor_states`` with ``controls`` inputs and ``coefficients``
+    Fourier coefficients (the solver), ``rollouts`` Monte Carlo rollouts of ``substeps`` per step;
+    a search of ``search_steps`` steps and ``replans`` plans with ``targets`` beliefs on ``cells``
+    cells and an EID on ``eid_cells``. Python integers throughout, so that no size wraps around
+    (a count of 2**62 is refused, not overflowed)."""
+    horizon, substeps, rollouts, targets, cells, eid_cells, search_steps, replans = (
+        int(v) for v in (horizon, substeps, rollouts, targets, cells, eid_cells, search_steps, replans))
+    memory = {}
+    if coefficients or sensor_states:
+        memory.update(solver_terms(sensor_states, controls, coefficients, horizon))
+    if rollouts:
+        step = (horizon + 1) * (sensor_states + controls) * 8
+        memory["rollouts"] = rollouts * 250.0 + min(rollouts, 1000) * step * 2
+    if targets and cells:  # the beliefs in the loop and the one kept per plan for the figures
+        memory["beliefs"] = float(targets * cells * (BELIEF_CELL_BYTES + 8 * (replans + 1)))
+    search = targets * cells * (search_steps + replans * eid_cells)
+    return Work(steps=horizon * substeps, targets=targets, search=float(search), memory=memory)
+
+
+def _limit(variable: str, default: float) -> float:
+    value = _variable(variable)
+    return default if value is None else value
+
+
+def check_work(work: Work, names: dict) -> None:
+    """Refuse ``work`` past a limit in one line naming the input that drives it: ``names`` maps
+    "steps", "targets", "search" and each memory term ("value_hessian", "per_step", "rollouts",
+    "beliefs") to the user's name of that input (a flag or a file key)."""
+    def refuse(term: str, why: str):
+        raise ParameterError(names.get(term, term), why)
+
+    steps, search = _limit(STEPS_VARIABLE, MAX_STEPS), _limit(SEARCH_VARIABLE, MAX_SEARCH_WORK)
+    if work.steps > steps:
+        refuse("steps", f"{work.steps:,} time steps per trajectory, more than the {steps:,.0f} allowed "
+                        f"(${STEPS_VARIABLE} raises it); ask for fewer (a longer dt, a shorter T, fewer substeps)")
+    if work.targets > MAX_TARGETS:
+        refuse("targets", f"{work.targets:,} targets, more than the {MAX_TARGETS} a search may have (the EID holds "
+                          f"one map per target)")
+    if work.search > search:
+        refuse("search", f"{work.search:.3g} cell evaluations per search (steps x targets x cells, and the EID's at "
+                         f"each plan), more than the {search:.3g} allowed (${SEARCH_VARIABLE} raises it); ask for a "
+                         f"coarser grid or a shorter budget")
+    need, limit = sum(work.memory.values()), memory_limit_bytes()
+    if need > limit:
+        refuse(max(work.memory, key=work.memory.get), f"would need about {need / GIB:.3g} GiB of memory, more than "
+                                                      f"the {limit / GIB:.3g} GiB limit (${MEMORY_VARIABLE} changes "
+                                                      f"it); ask for less")

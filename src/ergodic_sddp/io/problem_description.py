@@ -16,7 +16,8 @@ import math
 
 import numpy as np
 
-from ..core.resources import check_iterations
+from ..core.checks import ParameterError
+from ..core.resources import check_iterations, check_work, estimate
 from ..problems.models import MODELS
 from ..solver.options import EXPANSIONS, METHODS, SolverOptions
 from .problem_schema import (AGENT_KEYS, DENSITY_KEYS, REQUIRED, SCHEMA, USER_MODEL_KEYS, density_keys, err, finite,
@@ -194,6 +195,10 @@ def _horizon(hor: dict) -> Horizon:
         raise err("horizon.dt", f"T / dt is not a finite number of steps (T = {T}, dt = {dt})")
     if abs(steps - round(steps)) > 1e-9:
         raise err("horizon.dt", f"must divide T = {T} into whole steps, got {dt}")
+    try:  # T = 30000 with dt = 0.05 (milliseconds meant as seconds) would run for hours
+        check_work(estimate(horizon=round(steps)), {"steps": "horizon"})
+    except ParameterError as exc:
+        raise err("horizon.T", f"T / dt = {T:g} / {dt:g} gives {exc.why}") from None
     return Horizon(T, dt, int(round(steps)))
 
 

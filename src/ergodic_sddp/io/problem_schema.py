@@ -6,9 +6,11 @@ parameter name or the solver's augmented [x; z] sizes).
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 
+from ..problems.problem import OutsideDomainWarning
 
 FILE_HELP = """\
 Sections and keys of a problem file (every key is checked; an unknown key, a wrong type, a
@@ -141,9 +143,19 @@ def library(key_prefix: str, build):
     """Run a library constructor; re-raise its error as one line in the file's terms.
 
     A message ``name: text`` becomes ``<file key of name>: text`` when ``name`` is a known
-    constructor parameter (``LIBRARY_KEY``), else ``key_prefix.name: text``."""
+    constructor parameter (``LIBRARY_KEY``), else ``key_prefix.name: text``. An
+    :class:`~ergodic_sddp.problems.problem.OutsideDomainWarning` is warned again in the file's terms."""
     try:
-        return build()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", OutsideDomainWarning)
+            result = build()
+        for w in caught:
+            if issubclass(w.category, OutsideDomainWarning):
+                name, _, rest = str(w.message).partition(": ")
+                warnings.warn(f"{LIBRARY_KEY.get(name, name)}: {rest}", OutsideDomainWarning, stacklevel=2)
+            else:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        return result
     except (ValueError, TypeError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         name, _, rest = msg.partition(": ")

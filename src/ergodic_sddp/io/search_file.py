@@ -26,7 +26,8 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from ..core.resources import check_search_grid
+from ..core.checks import ParameterError
+from ..core.resources import MAX_TARGETS, check_search_grid, check_seed, check_work, estimate
 from ..problems.densities import GaussianMixture
 from ..target_search import eid, loop, sensors
 from .problem_description import ProblemDescription, check_table, describe
@@ -127,6 +128,12 @@ def _inside(key, pts, lengths):
         raise err(key, f"every position must lie in the domain [0, {lengths.tolist()}]")
 
 
+def _check_targets(key: str, count: int) -> None:
+    if count > MAX_TARGETS:
+        raise err(key, f"{count:,} targets, more than the {MAX_TARGETS} a search may have (the EID holds one map "
+                       f"per target)")
+
+
 def _targets(table: dict, lengths) -> Targets:
     if ("positions" in table) == ("count" in table):
         raise err("targets", "give either positions (the truth) or count (drawn from a uniform prior)")
@@ -135,12 +142,14 @@ def _targets(table: dict, lengths) -> Targets:
         truth = numbers("targets.positions", table["positions"], 2)
         if truth.shape[1] != lengths.size or truth.shape[0] < 1:
             raise err("targets.positions", f"expected a list of [{', '.join(['x', 'y'][:lengths.size])}] positions")
-        _inside("targets.positions", truth, lengths)
         count = truth.shape[0]
+        _check_targets("targets.positions", count)
+        _inside("targets.positions", truth, lengths)
     else:
         count = table["count"]
         if count < 1:
             raise err("targets.count", f"must be >= 1, got {count}")
+        _check_targets("targets.count", count)
     decoy = None
     if "decoy" in table:
         decoy = numbers("targets.decoy", table["decoy"], 1)
@@ -175,9 +184,13 @@ def _settings(table: dict, problem: ProblemDescription) -> tuple:
     if not 1 <= replan <= hor.steps:
         raise err("search.replan_every", f"must be in [1, {hor.steps}] (the planning horizon), got {replan}")
     budget_s = finite("search.budget", table.get("budget", 4 * (hor.steps * hor.dt)), 0.0)
-    budget = int(round(budget_s / hor.dt))
+    budget = round(min(budget_s / hor.dt, 1e18))  # a huge budget is refused below, not overflowed
     if budget < 1:
         raise err("search.budget", f"must be at least one step (dt = {hor.dt}), got {budget_s}")
+    try:
+        check_work(estimate(horizon=budget), {"steps": "search.budget"})
+    except ParameterError as exc:
+        raise err("search.budget", f"{budget_s:g} s at dt = {hor.dt:g} gives {exc.why}") from None
     for key in ("grid", "eid_grid"):
         if key in table:
             cells = table[key]
@@ -190,9 +203,7 @@ def _settings(table: dict, problem: ProblemDescription) -> tuple:
         raise err("search.methods", f"each must be one of {', '.join(loop.METHODS)}, got {bad or methods}")
     if table.get("eid", "fisher") not in ("fisher", "entropy"):
         raise err("search.eid", f"must be \"fisher\" or \"entropy\", got {table['eid']!r}")
-    seed = table.get("seed", 0)
-    if seed < 0:
-        raise err("search.seed", f"must be >= 0, got {seed}")
+    seed = library("search", lambda: check_seed(table.get("seed", 0), "search.seed"))
     kw = dict(replan_every=replan, budget=budget, threshold=table.get("threshold", 0.25),
               success_radius=table.get("success_radius"), grid=tuple(table.get("grid", (40, 40))),
               eid_grid=tuple(table.get("eid_grid", (20, 20))), eid=table.get("eid", "fisher"),
@@ -216,6 +227,9 @@ def describe_search(raw: dict) -> SearchDescription:
         raise err("domain.lengths", "a search runs on a 2-D domain")
     targets = _targets(raw["targets"], lengths)
     settings, methods, seed = _settings(raw["search"], problem)
+    work = loop.search_work(settings["grid"], settings["eid_grid"], settings["budget"], settings["replan_every"],
+                            targets.count)
+    library("search", lambda: check_work(work, {"search": "search.grid", "beliefs": "search.grid"}))
     return SearchDescription(problem, kind, parameters, targets, settings, methods, seed)
 
 

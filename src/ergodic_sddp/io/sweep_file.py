@@ -41,7 +41,7 @@ from pathlib import Path
 from . import problem_file
 from .problem_schema import input_files
 from ..core.files import StoreError, regular_file
-from ..core.resources import check_rollouts, check_sweep_points
+from ..core.resources import check_rollouts, check_seed, check_sweep_points
 
 TOP_KEYS = ("base", "mode", "montecarlo", "sweep")
 MODES = ("grid", "list")
@@ -158,8 +158,13 @@ def _list_item(node: list, part: str, where: str):
 
 
 def _check_montecarlo(key: str, value) -> int:
+    if key.rstrip('"').endswith("seed"):  # the one range of every seed (also as a sweep axis)
+        try:
+            return check_seed(value, key)
+        except (TypeError, ValueError) as exc:
+            raise _err(key, str(exc).partition(": ")[2]) from None
     if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-        raise _err(key, f"must be an integer >= 0, got {value!r}")
+        raise _err(key, f"must be an integer >= 0, got {value!r:.60}")
     return value
 
 

@@ -24,7 +24,7 @@ from ..core.checks import as_float_array, positive_float, positive_int, spd_matr
 from ..core.pytree import NotCarried, pytree_dataclass, unchecked
 from .basis import FourierBasis
 from .dynamics import StochasticSystem
-from ..core.resources import check_solver_memory
+from ..core.resources import check_solver_memory, check_work, estimate
 from ..core.programs import jit
 
 
@@ -114,6 +114,23 @@ def _check_explored(explored, dim, n):
     return tuple(groups) if multi else groups[0]
 
 
+class OutsideDomainWarning(UserWarning):
+    """x0 puts a sensor outside the domain [0, L_1] x ... x [0, L_N]: accepted (a sensor may
+    start outside and enter), but its coverage counts nothing until it enters and the boundary
+    penalty's gradient dominates, so a solve from there often stops where it started."""
+
+
+def _warn_outside(x0, explored, lengths) -> None:
+    groups = explored if explored and isinstance(explored[0], tuple) else (explored,)
+    for group in groups:
+        position = x0[list(group)]
+        if np.any(position < 0) or np.any(position > lengths):
+            warnings.warn(f"x0: puts the sensor at {position.tolist()}, outside the domain [0, L] with L = "
+                          f"{lengths.tolist()}; the solve may stop where it starts (its coverage counts only time "
+                          f"inside): start it inside", OutsideDomainWarning, stacklevel=4)
+            return
+
+
 @partial(jit, static_argnums=(0, 1))
 def _inputs_moved(drift, diffusion, xs, us):
     """(points, p): which inputs change f or F at each (x, u); compiled once per pair of functions."""
@@ -160,6 +177,7 @@ def _check_sensor_system(system, x0, n_controls):
 def _check_dt_horizon(dt, horizon):
     positive_float(dt, "dt")
     positive_int(horizon, "horizon", minimum=1)
+    check_work(estimate(horizon=horizon), {"steps": "horizon"})  # before any per-step array is made
 
 
 @pytree_dataclass(static=("running_cost", "terminal_cost", "horizon"))
@@ -283,6 +301,7 @@ class ErgodicProblem(_ProblemInterface):
             raise ValueError("x0: the initial sensor state is required")
         x0 = as_float_array(self.x0, "x0", ndim=1)
         explored = _check_explored(self.explored, self.basis.dim, x0.size)
+        _warn_outside(x0, explored, np.asarray(self.basis.lengths))
         if self.R is None:
             raise ValueError("R: the control weight matrix is required")
         R = spd_matrix(self.R, "R")

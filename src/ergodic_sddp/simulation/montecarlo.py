@@ -34,7 +34,7 @@ import numpy as np
 
 from ..core.checks import choice, positive_float, positive_int, require_float64
 from ..core.renames import renamed_attribute, renamed_keywords
-from ..core.resources import check_rollouts, check_seed, cpu_cores
+from ..core.resources import check_rollouts, check_seed, check_work, cpu_cores, estimate
 from ..problems.dynamics import NOISE_READINGS
 from .feedback import acting_states, solution_arrays
 from ..core.programs import jit
@@ -358,6 +358,7 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     """
     n_rollouts = positive_int(n_rollouts, "n_rollouts")
     substeps = positive_int(substeps, "substeps")
+    check_work(estimate(horizon=problem.horizon, substeps=substeps), {"steps": "substeps"})
     batch_size = positive_int(batch_size, "batch_size")
     positive_float(divergence_bound, "divergence_bound")
     reading = choice(problem.system.noise_reading if noise_reading is None else noise_reading, "noise_reading",

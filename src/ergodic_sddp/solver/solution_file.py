@@ -170,13 +170,17 @@ class _Checker:
         return x, u, K
 
 
-def _history(d, check: _Checker, IterationRecord) -> list:
-    """The iteration records, every column checked against its annotation and the stored length."""
+def _history(d, check: _Checker, IterationRecord, iterations: int) -> list:
+    """The iteration records, every column checked against its annotation and the stored length;
+    the length checked against ``iterations`` (one record per iteration at most) and against the
+    columns present before any record is made, so a file declaring 1e9 records is refused at once."""
     if "history.length" not in d.files:
         return []
     n = check.scalar("history.length", d["history.length"], "int")
-    if n < 0:
-        check.fail("history.length", f"must be >= 0, got {n}")
+    if not 0 <= n <= iterations + 1:
+        check.fail("history.length", f"must be in [0, {iterations + 1}] (iterations is {iterations}), got {n}")
+    if n and not any(f"history.{f.name}" in d.files for f in dataclasses.fields(IterationRecord)):
+        check.fail("history.length", f"declares {n} records, but the file holds no history column")
     columns = {}
     for f in dataclasses.fields(IterationRecord):
         name = f"history.{f.name}"
@@ -229,13 +233,13 @@ def _read(d, check: _Checker, Solution, IterationRecord, Status):
         if nf.dtype.kind != "U" or nf.ndim != 1:
             check.fail("none_fields", f"expected a list of field names, got {nf.dtype} of shape {nf.shape}")
         none_fields = set(nf.tolist())
-    kwargs = {}
+    kwargs: dict = {}
     for f in dataclasses.fields(Solution):
         if f.name in ("x", "u", "K"):
             continue
         if f.name == "history":
-            kwargs["history"] = _history(d, check, IterationRecord)
-        elif f.name in none_fields:
+            continue  # read last, against iterations
+        if f.name in none_fields:
             if f.default is dataclasses.MISSING:
                 check.fail("none_fields", f"names {f.name}, which cannot be None")
             kwargs[f.name] = None
@@ -250,6 +254,7 @@ def _read(d, check: _Checker, Solution, IterationRecord, Status):
             kwargs[f.name] = check.scalar(f.name, _value(d, f.name), _kind(f))
     if kwargs["iterations"] < 0:
         check.fail("iterations", f"must be >= 0, got {kwargs['iterations']}")
+    kwargs["history"] = _history(d, check, IterationRecord, kwargs["iterations"])
     if _has(d, "method") and kwargs["method"] not in ("sddp", "ddp"):
         check.fail("method", f"expected 'sddp' or 'ddp', got {kwargs['method']!r:.40}")
     kwargs["x"], kwargs["u"], kwargs["K"] = check.trajectory(d["x"], d["u"], d["K"])

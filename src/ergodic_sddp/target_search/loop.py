@@ -23,6 +23,7 @@ whole executed path's.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import jax
@@ -30,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core.checks import as_float_array, choice, positive_float, positive_int
+from ..core.resources import Work, check_work, estimate
 from ..simulation.receding import closed_loop_guess, shifted
 from ..solver.driver import solve
 from ..solver.results import Status
@@ -162,6 +164,14 @@ class SearchSettings:
         return 3.0 * self.threshold if self.success_radius is None else self.success_radius
 
 
+def search_work(grid, eid_grid, budget: int, replan_every: int, n_targets: int) -> Work:
+    """The work of one search (``resources.estimate``): ``budget`` steps updating ``n_targets``
+    beliefs on the cells of ``grid``, and an EID on ``eid_grid`` at each of the plans."""
+    return estimate(targets=n_targets, cells=math.prod(int(c) for c in grid),
+                    eid_cells=math.prod(int(c) for c in eid_grid), search_steps=budget,
+                    replans=-(-int(budget) // int(replan_every)))
+
+
 class Searcher:
     """The pieces a search needs, built once and shared by every method and trial: the grids,
     the problem with a grid density of the EID's shape (so every plan has its structure)."""
@@ -179,6 +189,8 @@ class Searcher:
         self.grid = bel.Grid(lengths, settings.grid)
         self.eid_grid = bel.Grid(lengths, settings.eid_grid)
         self.n_targets = positive_int(n_targets if prior is None else len(prior), "targets")
+        check_work(search_work(self.grid.shape, self.eid_grid.shape, settings.budget, settings.replan_every,
+                               self.n_targets), {"targets": "targets", "search": "grid", "beliefs": "grid"})
         self.prior = (bel.uniform(self.grid, self.n_targets) if prior is None
                       else bel.from_density(self.grid, prior))
         self.prior_eid = self.eid_values(self.prior)

@@ -2,9 +2,10 @@
 
 Trial t draws the target positions from the prior (and a decoy position uniformly, when the
 scenario has one) with ``numpy.random.default_rng([seed, t])`` and runs every method with the
-search seed ``seed * 100003 + t``: the methods of one trial face the same targets, the same robot
-noise and the same random draws behind the measurements (common random numbers), so the
-per-trial difference of two methods is a paired comparison.
+search seed ``seed * 100003 + t`` (wrapped into 64 bits, ``resources.derived_seed``): the methods
+of one trial face the same targets, the same robot noise and the same random draws behind the
+measurements (common random numbers), so the per-trial difference of two methods is a paired
+comparison.
 
 Statistics per method: the success rate and why the failures failed (budget spent before
 localising, or an estimate outside the success radius), the quartiles of the time to localise,
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core.resources import derived_seed
 from ..simulation.montecarlo import summarize
 from ..solver.results import Status
 from . import statistics
@@ -53,7 +55,7 @@ def monte_carlo(searcher: Searcher, methods, trials: int, seed: int = 0, decoy: 
     for t in range(trials):
         truth, spot = trial_world(searcher, seed, t, decoy)
         for m in methods:
-            r = run(searcher, m, truth, seed=int(seed) * SEED_STRIDE + t, decoy=spot, confusion=confusion,
+            r = run(searcher, m, truth, seed=derived_seed(seed, SEED_STRIDE, t), decoy=spot, confusion=confusion,
                     decoy_target=decoy_target)
             times[m][t] = r.time_to_localise if r.success else np.inf
             success[m][t] = r.success
