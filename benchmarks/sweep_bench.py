@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ergodic_sddp.apps import sweep
+from ergodic_sddp.apps import dask_cluster, sweep
+from ergodic_sddp.apps.sweep_worker import solve_points
 
 from ergodic_sddp.core.checks import ParameterError
 from ergodic_sddp.io import sweep_file
@@ -62,17 +63,17 @@ def dask_overhead(tasks: int, rounds: int, log) -> dict:
     from distributed import Client
 
     item = {"key": "bench", "raw": SMALL_POINT, "rollouts": 16, "seed": 0}
-    sweep.solve_points([item], ".")  # compile here
+    solve_points([item], ".")  # compile here
     loop, dask = [], []
-    with sweep.local_cluster(1, dashboard_address=None) as cluster, Client(cluster) as client:
-        client.submit(sweep.solve_points, [item], ".", pure=False).result()  # compile there
+    with dask_cluster.local_cluster(1, dashboard_address=None) as cluster, Client(cluster) as client:
+        client.submit(solve_points, [item], ".", pure=False).result()  # compile there
         for _ in range(rounds):
             t = time.perf_counter()
             for _ in range(tasks):
-                sweep.solve_points([item], ".")
+                solve_points([item], ".")
             loop.append((time.perf_counter() - t) / tasks)
             t = time.perf_counter()
-            client.gather([client.submit(sweep.solve_points, [item], ".", pure=False) for _ in range(tasks)])
+            client.gather([client.submit(solve_points, [item], ".", pure=False) for _ in range(tasks)])
             dask.append((time.perf_counter() - t) / tasks)
         t = time.perf_counter()
         client.gather(client.map(len, [[i] for i in range(200)], pure=False))

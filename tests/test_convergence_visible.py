@@ -7,7 +7,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from ergodic_sddp.apps import cli, runs, study, sweep, sweep_plot
+from ergodic_sddp.apps import cli, runs, study, sweep_plot, sweep_worker
+from ergodic_sddp.io import sweep_records
 from ergodic_sddp.io import sweep_file
 from ergodic_sddp.io.store import Folder
 from helpers import tiny_problem_file
@@ -56,10 +57,10 @@ def finished_sweep(tmp_path_factory):
     out = d / "out"
     with Folder.open(out, "sweep", label="--out") as folder:
         folder.subfolder("points")
-        results = sweep.solve_points([{"key": p.key, "raw": p.raw, "rollouts": p.rollouts, "seed": p.seed}
+        results = sweep_worker.solve_points([{"key": p.key, "raw": p.raw, "rollouts": p.rollouts, "seed": p.seed}
                                       for p in sw.points], str(d))
         for p, r in zip(sw.points, results):
-            sweep.store_result(folder, p, r)
+            sweep_records.store_result(folder, p, r)
     return d, out, sw
 
 

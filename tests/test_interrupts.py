@@ -175,7 +175,7 @@ def test_a_local_clusters_processes_are_started_deaf_to_ctrl_c():
     (the terminal's SIGINT reaches the whole process group). Threads and processes started while a
     local cluster is made inherit a blocked SIGINT; the client's main thread gets it back after."""
     import threading
-    from ergodic_sddp.apps.sweep import ctrl_c_for_this_process_only
+    from ergodic_sddp.apps.dask_cluster import ctrl_c_for_this_process_only
     child = [sys.executable, "-c", "import signal; print(signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []))"]
     seen = {}
     with ctrl_c_for_this_process_only():

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp.apps import sweep
-from ergodic_sddp.io import problem_file, sweep_file
+from ergodic_sddp.apps import dask_cluster, sweep, sweep_tasks
+from ergodic_sddp.io import problem_file, sweep_file, sweep_records
 from helpers import SMALL_RUN, toml_text
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +57,7 @@ def files(tmp_path_factory):
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     env = {"JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("jaxcache"))}
-    with sweep.local_cluster(2, dashboard_address=None, env=env) as c:
+    with dask_cluster.local_cluster(2, dashboard_address=None, env=env) as c:
         yield c.scheduler_address
 
 
@@ -82,7 +82,7 @@ def serial(files):
 
 
 def _check_against_serial(out: Path, serial: dict) -> None:
-    rows = sweep.read_table(out)
+    rows = sweep_records.read_table(out)
     assert len(rows) == N_POINTS
     failing = [r for r in rows if r["status"] == "error"]
     assert len(failing) == N_FAILING and all(r["noise.sigma"] == 0.8 for r in failing)
@@ -238,10 +238,10 @@ def test_points_grid_list_and_unquoted_keys(tmp_path):
 
 def test_tasks_share_a_solve_across_seeds_and_batch_by_shape(files):
     points = sweep_file.load(files).points
-    tasks = sweep.make_tasks(points, batch=1, n_workers=2)
+    tasks = sweep_tasks.make_tasks(points, batch=1, n_workers=2)
     assert sorted(len(t) for t in tasks) == [2] * 8  # one task per problem, its two seeds together
     assert all(len({sweep_file.point_key(p.raw, 0, 0) for p in t}) == 1 for t in tasks)
-    batched = sweep.make_tasks(points, batch=8, n_workers=2)
+    batched = sweep_tasks.make_tasks(points, batch=8, n_workers=2)
     # per method, 4 problems of one shape: 2 per task so that both workers get work
     assert sorted(len(t) for t in batched) == [4, 4, 4, 4]
     assert all(len({p.raw["solver"]["method"] for p in t}) == 1 for t in batched)
@@ -261,7 +261,7 @@ def test_a_point_past_its_timeout_is_recorded_and_the_sweep_goes_on(cluster, tmp
     summary = sweep.run_sweep(sweep_file.load(files), out, scheduler=cluster, progress=False, log=lambda m: None,
                               point_timeout=40.0)
     assert time.perf_counter() - start < 300
-    rows = {r["noise.sigma"]: r for r in sweep.read_table(out)}
+    rows = {r["noise.sigma"]: r for r in sweep_records.read_table(out)}
     assert summary["failed"] == 1 and rows[0.2]["status"] != "error"
     assert rows[0.8]["status"] == "error" and "timed out" in rows[0.8]["error"] and "--point-timeout" in rows[0.8]["error"]
 
@@ -292,7 +292,7 @@ def test_a_local_cluster_leaves_nothing_in_the_temporary_folder(tmp_path, monkey
     import gc
     import tempfile
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
-    with sweep.local_cluster(1, dashboard_address=None) as c:
+    with dask_cluster.local_cluster(1, dashboard_address=None) as c:
         assert c.scheduler_address
     del c
     gc.collect()

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 import ergodic_sddp as es
-from ergodic_sddp.apps import sweep
+from ergodic_sddp.apps import dask_cluster, sweep
 from ergodic_sddp.apps.cli import main
-from ergodic_sddp.io import problem_file, store, sweep_file
+from ergodic_sddp.io import problem_file, store, sweep_file, sweep_records
 from helpers import tiny_problem_file
 
 SMALL = tiny_problem_file(sigma=0.2, dt=0.5, max_iterations=2)
@@ -425,7 +425,7 @@ def test_a_scheduler_that_does_not_speak_dask_errors_in_time():
     start = time.perf_counter()
     try:
         with pytest.raises(ValueError, match="--scheduler: no Dask scheduler answered"):
-            sweep.connect(scheduler=f"tcp://127.0.0.1:{server.getsockname()[1]}", timeout=2.0)
+            dask_cluster.connect(scheduler=f"tcp://127.0.0.1:{server.getsockname()[1]}", timeout=2.0)
     finally:
         server.close()
     assert time.perf_counter() - start < 10
@@ -463,10 +463,10 @@ def _point(sigma):
 
 
 def _store(folder, point):
-    row = {c: None for c in sweep.RESULT_COLUMNS}
+    row = {c: None for c in sweep_records.RESULT_COLUMNS}
     row.update(point=point.key, status="converged", rollouts=0, nominal_cost=point.values["noise.sigma"])
     arrays = {"x": np.zeros((3, 2)), "u": np.zeros((2, 1)), "K": np.zeros((2, 1, 2))}
-    sweep.store_result(folder, point, {"row": row, "arrays": arrays})
+    sweep_records.store_result(folder, point, {"row": row, "arrays": arrays})
 
 
 def test_records_that_lie_or_are_damaged_are_recomputed(tmp_path):
@@ -480,7 +480,7 @@ def test_records_that_lie_or_are_damaged_are_recomputed(tmp_path):
     npz.write_bytes(npz.read_bytes()[:100])                                          # truncated arrays
     (points / f"{d.key}.json").write_text('{"key": "%s"}' % d.key)                   # a record without row
     said = []
-    done = sweep.finished(tmp_path / "R", [a, b, c, d], log=said.append)
+    done = sweep_records.finished(tmp_path / "R", [a, b, c, d], log=said.append)
     assert done == {a.key}
     assert any(f"{b.key}.json: holds the record of point {a.key!r}" in m for m in said)
     assert any(f"{c.key}.npz: missing or damaged" in m for m in said)
@@ -489,7 +489,7 @@ def test_records_that_lie_or_are_damaged_are_recomputed(tmp_path):
 
 def test_a_key_that_is_not_a_hash_is_refused(tmp_path):
     with pytest.raises(store.StoreError, match="is not a point hash"):
-        sweep.load_record(tmp_path, "../../etc/evil")
+        sweep_records.load_record(tmp_path, "../../etc/evil")
 
 
 # --- 6. user models and images ---------------------------------------------------------------------

@@ -17,7 +17,7 @@ import numpy as np
 
 from . import plots
 from ..io.store import StoreError, checked_path, read_json, read_npz
-from .sweep import load_record
+from ..io.sweep_records import load_record
 
 NOT_PLOTTED = ("solver.method",)
 NOT_CONVERGED = "not converged (table.csv: converged)"

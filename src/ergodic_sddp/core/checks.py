@@ -95,3 +95,9 @@ def require_float64(what: str) -> None:
         raise RuntimeError(f"{what}: jax_enable_x64 is off, so JAX would compute in float32; the library needs "
                            "float64 (its recursions and tolerances are meaningless in float32). Call "
                            "jax.config.update('jax_enable_x64', True) before using ergodic_sddp")
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception as one line of at most 500 characters (``Type: message``), for a record or a terminal."""
+    text = " ".join(str(exc).split()) or "(no message)"
+    return f"{type(exc).__name__}: {text}"[:500]
