@@ -111,6 +111,7 @@ def test_search_count_of_2_to_the_62_is_one_line_from_the_cli(tmp_path, capsys):
 
 def test_searcher_bounds_the_library_search_too():
     raw = _search_raw()
+    raw["domain"].setdefault("K", 10)  # a search file may leave K to the sensor's range; a problem file may not
     loaded = problem_file.parse({k: v for k, v in raw.items() if k not in ("sensor", "targets", "search")}
                                 | {"density": {"type": "uniform"}})
     settings = SearchSettings(replan_every=10, budget=20, grid=(4096, 4096))
