@@ -1,5 +1,6 @@
 """What the repository tells its users: the decisions document ships with it and is the one cited,
 and the documentation site builds from its pages."""
+import ast
 import re
 from pathlib import Path
 
@@ -19,3 +20,58 @@ def test_code_readme_and_site_cite_the_shipped_decisions_document():
     assert cited, "no section of docs/decisions.md is cited by name"
     for name in cited:
         assert any(h.startswith(name) for h in headings), f'docs/decisions.md has no section "{name}"'
+
+
+PACKAGE = ROOT / "src" / "ergodic_sddp"
+# A measurement in a docstring: a date, a session of work, a time in seconds or milliseconds, a speed-up.
+# (A duration that is a setting is written in words: "timeout in seconds".)
+MEASUREMENT = re.compile(r"\b20\d\d-\d\d-\d\d\b|\bsession\b|\b\d+(\.\d+)? ?(s|ms|µs)\b(?![_(=])|\b\d+(\.\d+)?x (as|faster)")
+# Modules whose docstrings still hold measurements, each to leave this list once they are rewritten
+# (the solver is being rewritten in issue 31; its docstrings follow it).
+MEASUREMENTS_PENDING = {"solver/chunks.py", "solver/driver.py"}
+
+
+def _docstrings(path):
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.Module, ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            text = ast.get_docstring(node, clean=False)
+            if text:
+                yield node.body[0].lineno, text
+
+
+def test_docstrings_are_reference_text_without_measurements():
+    """What a function does, its shapes, units and errors: the API reference is built from them. The
+    numbers that justified a choice, with their dates, are on the site's pages (decisions, benchmark
+    history), where they can be dated and rerun."""
+    found, pending_clean = [], []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        name = path.relative_to(PACKAGE).as_posix()
+        hits = [f"{name}:{line + text[: m.start()].count(chr(10))}: {m.group(0)!r}"
+                for line, text in _docstrings(path) for m in MEASUREMENT.finditer(text)]
+        if name in MEASUREMENTS_PENDING:
+            pending_clean += [] if hits else [name]
+        else:
+            found += hits
+    assert not found, "measurements in docstrings (move them to a docs/ page): " + "; ".join(found)
+    assert not pending_clean, f"{pending_clean}: no measurement left, take them off MEASUREMENTS_PENDING"
+
+
+def test_the_code_cites_pages_and_sections_that_exist():
+    """A comment or docstring that sends the reader to a page's section ('docs/decisions.md, "Leaving
+    the domain"') names a page the repository has and a heading (or a bold paragraph opening) of it. BENCHMARKS.md is today's
+    table only: the sessions of past attempts are sections of docs/benchmarks-history.md."""
+    cite = re.compile(r'\b((?:docs/)?[A-Za-z_-]+\.md),? "([^"]+)"')
+    missing = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for page, section in cite.findall(path.read_text()):
+            where = ROOT / page if (ROOT / page).exists() or page.startswith("docs/") else ROOT / "docs" / page
+            if not where.exists():
+                missing.append(f"{path.name}: {page} does not exist")
+                continue
+            # a section: a heading, or a paragraph's bold opening ("**Weights that cover your map.** ...")
+            titles = re.findall(r"^#+ (.+)$|^\*\*(.+?)\*\*", where.read_text(), flags=re.M)
+            headings = [" ".join((h or b).lower().split()) for h, b in titles]
+            want = " ".join(section.replace("#", " ").lower().split())  # a citation may wrap across comment lines
+            if not any(h.startswith(want) for h in headings):
+                missing.append(f'{path.name}: {page} has no section "{section}"')
+    assert not missing, missing

@@ -35,7 +35,7 @@ def worker_environment(n_workers: int) -> dict:
 def local_cluster(n_workers: int, dashboard_address=":0", env: dict | None = None):
     """A LocalCluster of ``n_workers`` single-threaded worker processes set up for the solver.
 
-    Dask's statistical profiler samples every worker thread each 10 ms, holding the GIL that the
+    Dask's statistical profiler samples every worker thread many times a second, holding the GIL that the
     solver's Python (tracing, op-by-op dispatch) needs, so it is off in these workers (the
     dashboard's profile page stays empty). Workers copy the config when they are created."""
     import dask

@@ -133,7 +133,7 @@ def _hashable(value):
 
 @functools.lru_cache(maxsize=4)
 def _noise_free_problem(key: tuple) -> ErgodicProblem:
-    """The study's problem at sigma_s = 0, built (phi by quadrature, 0.1 s) once per configuration:
+    """The study's problem at sigma_s = 0, built (phi by quadrature) once per configuration:
     every solve and Monte Carlo cell of a run builds its sigma's problem from it."""
     c = dict(key)
     basis = FourierBasis([10.0, 10.0], c["K"], weights=c["weights"], normalization=c["normalization"])
@@ -455,7 +455,7 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
         nominals[0.0] = ddp
         ddp.save(folder.file(_solution_name(config, "sddp", 0.0)))
     # One solve per sigma, each saved in its own file as soon as it ends (solve_many solves them on
-    # every CPU core at once: the default study's seven took 12.3 s in turn, 6.0 s in two threads).
+    # every CPU core at once: docs/decisions.md, "A batch of solves on the CPU runs in threads").
     bar.update(1 if 0.0 in sigmas else 0)
     nominals.update(_sddp_solves(folder, config, [s for s in sigmas if s != 0.0],
                                  ddp.u if config.warm_start else guess, write, done=bar.update))

@@ -1,13 +1,11 @@
 """How the library's programs are compiled: ``jax.jit`` with the XLA options of :data:`OPTIONS`.
 
 XLA's CPU backend has two code generators for fused operations. The newer one (MLIR "fusion
-emitters", the default since 2025) took twice as long to compile the solver's programs as the
-older one, for the same run time and the same numbers (BENCHMARKS.md, "Issue 17, third
-session"): 6.7 s against 3.4 s of XLA's compiler for the paper problem's first solve,
-iterations of 65-79 ms either way, the converged cost equal to one ulp (the rounding differs, so
-a solve stopped far from its solution can end at another iterate). Compilation is most of
-a first solve, of a cold ``reproduce`` and of the test suite, so the library's own programs ask
-for the older generator. It is a per-program option, not a process-wide flag: a user's own
+emitters", XLA's default) compiles the solver's programs about twice as slowly as the older one,
+for the same run time and the same numbers to rounding (a solve stopped far from its solution can
+end at another iterate). Compilation is most of a first solve, of a cold ``reproduce`` and of the
+test suite, so the library's own programs ask for the older generator (the measurements are on
+the site's benchmark history page, docs/benchmarks-history.md). It is a per-program option, not a process-wide flag: a user's own
 programs in the same process compile as they would without us. GPU backends ignore it.
 
 An option this jaxlib does not know would make every compilation fail, so :func:`options` asks

@@ -174,10 +174,10 @@ class GridDensity:
 
 # The library's own densities are pytrees with traceable pdfs, so one compiled program evaluates
 # them on many points (and forms a tensor grid from its axes itself). Op by op, each of the pdf's
-# operations wrote its own array and, in a new process, compiled or read its own program: 0.3-0.7 s
-# per 2-D problem built (twice for a problem file: its balanced weights and the problem), and the
-# 3-D quadrature grid alone (16.7 M points) took 2.7 s to build on the host. Any other density (a
-# user's object, which may compute with numpy) is called as it is.
+# operations would write its own array and, in a new process, compile or read its own program, and
+# a 3-D quadrature grid would be built on the host (docs/benchmarks-history.md, "Issue 17, sixth
+# session", has the times). Any other density (a user's object, which may compute with numpy) is
+# called as it is.
 _COMPILED = (Gaussian, GaussianMixture, Uniform)
 
 

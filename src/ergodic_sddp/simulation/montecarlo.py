@@ -194,8 +194,7 @@ def normal_draws(problem, keys, substeps: int, m: int):
 
 # XLA's CPU backend hands small dots and reductions to the YNNPACK library by default; in the
 # Monte Carlo's time loop, on (rollouts, a few) arrays, that costs more than XLA's own loops
-# (0.44 -> 0.32 s for 1000 x 1000 rollout-steps; the solver's programs are faster with it:
-# BENCHMARKS.md, "Issue 17, fourth session").
+# (the solver's programs are faster with it; docs/benchmarks-history.md, "Issue 17, fourth session").
 _NO_YNNPACK = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 

@@ -5,15 +5,10 @@
 remaining-horizon problem from the measured state (the sensor state and the auxiliary z
 accumulated so far), and continues with the new plan's feedforward and gains. The warm start
 is the current policy's noise-free closed loop from the measured state, u = u_plan + K (x -
-x_plan) with the gains the rollouts act with. The plan's own inputs, shifted, would run open
-loop from a state off the plan and drift away from it: on examples/receding_unicycle.toml the
-30-iteration re-plans from that start ended far from any optimum (median ergodic cost 332 over
-20 rollouts, against 22.3 for the fixed gains on the same noise and 13.6 from the closed loop).
-With every gain acting (z's too) the closed loop is the re-plan's solution to first order in
-the deviation, but there more re-plans stopped at the cap (61 against 36 of 173; numbers of the
-2026-12-16 comparison, docs/decisions.md has today's). With the same
-seed it sees the same noise as ``simulate`` (common random numbers), so the two policies
-compare rollout by rollout.
+x_plan) with the gains the rollouts act with; the plan's own inputs, shifted, would run open
+loop from a state off the plan and drift away from it (docs/decisions.md, "A re-plan starts from
+the policy's noise-free closed loop", has the comparison). With the same seed it sees the same
+noise as ``simulate`` (common random numbers), so the two policies compare rollout by rollout.
 
 All rollouts advance together: each segment between re-plans is one ``vmap``-ed simulation,
 and each round of re-plans is one :func:`~ergodic_sddp.solve_many` call over the rollouts.
