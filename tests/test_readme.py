@@ -87,3 +87,45 @@ def test_architecture_tree_lists_every_module():
     listed = tree_modules((ROOT / "docs" / "architecture.md").read_text())
     assert not modules - listed, f"docs/architecture.md's tree lacks {sorted(modules - listed)}"
     assert not listed - modules, f"docs/architecture.md's tree lists modules that do not exist: {sorted(listed - modules)}"
+
+
+NUMBER_WORDS = {"Fifteen": 15, "Sixteen": 16, "Fourteen": 14, "Twelve": 12, "Ten": 10}
+
+
+def _prose(text: str) -> str:
+    """The README without its code blocks and link targets: the text a reader takes as claims."""
+    text = re.sub(r"^```.*?^```", "", text, flags=re.S | re.M)
+    return re.sub(r"\]\([^)]*\)", "]", text)
+
+
+def test_every_number_in_the_readme_is_checked():
+    """Each number the README states outside its code is checked here against what it describes, and a
+    number this test does not know fails it (a new claim gets its check, or is generated)."""
+    import tomllib
+
+    import jax
+
+    import ergodic_sddp  # noqa: F401  (the import is what turns float64 on)
+
+    requires = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["requires-python"]
+    checks = {"3.11": requires == ">=3.11" and "Python ≥ 3.11" in README,
+              "64": bool(jax.config.read("jax_enable_x64")) and _prose(README).count("64") == _prose(README).count("float64")}
+    found = set(re.findall(r"\d+(?:\.\d+)?", _prose(README)))
+    assert found <= set(checks), f"numbers in README.md that no test checks: {sorted(found - set(checks))}"
+    assert all(checks[n] for n in found), {n: checks[n] for n in found}
+    example, = python_blocks(README)
+    heading, = re.findall(r"^## (\w+) lines of Python$", README, flags=re.M)
+    assert NUMBER_WORDS[heading] == len(example.strip().splitlines()), "the example's heading counts its lines"
+
+
+def test_the_readme_example_says_its_domain_and_shapes_truly():
+    """The comments of the example: the domain's size, and the shapes of x, u and K (run at reduced size)."""
+    example, = python_blocks(README)
+    sides = re.search(r"FourierBasis\(\[([\d.]+), ([\d.]+)\].*# cosine basis on a (\d+) m x (\d+) m domain", example)
+    assert sides and float(sides[1]) == float(sides[3]) and float(sides[2]) == float(sides[4])
+    assert "sol.x (N+1, n), sol.u (N, p), sol.K (N, p, n)" in example
+    scope: dict = {"__name__": "__readme__"}
+    exec(compile(reduced(example), "README.md python block", "exec"), scope)
+    problem, sol = scope["problem"], scope["sol"]
+    N, n, p = problem.horizon, problem.state_dim, 2  # n: the unicycle's 4 states and the basis's z; p: u1, u2
+    assert (sol.x.shape, sol.u.shape, sol.K.shape) == ((N + 1, n), (N, p), (N, p, n))

@@ -1,4 +1,5 @@
-"""Full-scale study (marked slow: `make test-all` or `pytest -m slow`, a few minutes on 2 cores)."""
+"""The paper study at full scale, end to end (marked slow: `make test-all` or `pytest -m slow`, a few
+minutes on 2 cores)."""
 import json
 
 import pytest
