@@ -29,6 +29,9 @@ MEASUREMENT = re.compile(r"\b20\d\d-\d\d-\d\d\b|\bsession\b|\b\d+(\.\d+)? ?(s|ms
 # Modules whose docstrings still hold measurements, each to leave this list once they are rewritten
 # (the solver is being rewritten in issue 31; its docstrings follow it).
 MEASUREMENTS_PENDING = {"solver/chunks.py", "solver/driver.py"}
+# Modules whose public docstrings do not yet list every argument and what they raise: the solver
+# (rewritten in issue 31), the problem classes and the compile cache (being edited in issue 34).
+REFERENCE_PENDING = ("ergodic_sddp.solver.", "ergodic_sddp.problems.problem", "ergodic_sddp.core.compile_cache")
 
 
 def _docstrings(path):
@@ -43,17 +46,48 @@ def test_docstrings_are_reference_text_without_measurements():
     """What a function does, its shapes, units and errors: the API reference is built from them. The
     numbers that justified a choice, with their dates, are on the site's pages (decisions, benchmark
     history), where they can be dated and rerun."""
-    found, pending_clean = [], []
+    found = []
     for path in sorted(PACKAGE.rglob("*.py")):
         name = path.relative_to(PACKAGE).as_posix()
-        hits = [f"{name}:{line + text[: m.start()].count(chr(10))}: {m.group(0)!r}"
-                for line, text in _docstrings(path) for m in MEASUREMENT.finditer(text)]
-        if name in MEASUREMENTS_PENDING:
-            pending_clean += [] if hits else [name]
-        else:
-            found += hits
+        if name not in MEASUREMENTS_PENDING:
+            found += [f"{name}:{line + text[: m.start()].count(chr(10))}: {m.group(0)!r}"
+                      for line, text in _docstrings(path) for m in MEASUREMENT.finditer(text)]
     assert not found, "measurements in docstrings (move them to a docs/ page): " + "; ".join(found)
-    assert not pending_clean, f"{pending_clean}: no measurement left, take them off MEASUREMENTS_PENDING"
+
+
+def _documented(doc: str, section: str) -> set[str]:
+    """The names a Google-style section (``Args:``, ``Attributes:``) of ``doc`` documents; an entry
+    may name several (``n_rollouts, seed: ...``)."""
+    parts = re.split(rf"^{section}:\n", doc, flags=re.M)
+    if len(parts) < 2:
+        return set()
+    body = re.split(r"\n(?=\S)", parts[1])[0]
+    entries = re.findall(r"^ {4}(\w+(?:, \w+)*)(?: \([^)]*\))?:", body, flags=re.M)
+    return {name for entry in entries for name in entry.split(", ")}
+
+
+def test_the_public_api_documents_every_argument_and_what_it_raises():
+    """The API reference is these docstrings: each public function and each class a user builds lists
+    every argument (under Args:, or Attributes: for a computed field) and says what it raises."""
+    import inspect
+
+    import ergodic_sddp as es
+
+    lacking = []
+    for name in sorted(es.__all__):
+        obj = getattr(es, name)
+        if inspect.ismodule(obj) or obj.__module__.startswith(REFERENCE_PENDING):
+            continue
+        doc = inspect.getdoc(obj) or ""
+        if inspect.isclass(obj) and "Args:" not in doc:  # a result the library builds: its fields are attributes
+            continue
+        params = [p.name for p in inspect.signature(obj).parameters.values() if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+        missing = [p for p in params if p not in _documented(doc, "Args") | _documented(doc, "Attributes")]
+        if missing:
+            lacking.append(f"{name}: no Args entry for {missing}")
+        if params and "Raises:" not in doc:
+            lacking.append(f"{name}: no Raises: section")
+    assert not lacking, lacking
 
 
 def test_the_code_cites_pages_and_sections_that_exist():

@@ -143,6 +143,13 @@ def test_search_refuses_a_replanning_period_longer_than_the_horizon():
         es.search(_problem(), es.range_detector(), [[3.0, 3.0]], **{**SEARCH, "replan_every": 21})
 
 
+def test_search_names_a_problem_that_is_not_an_ergodic_problem():
+    """Its docstring says TypeError naming problem; it was an AttributeError ('int' object has no
+    attribute 'horizon') from the default budget, computed before the problem was checked."""
+    with pytest.raises(TypeError, match="^problem: expected an ergodic_sddp.ErgodicProblem"):
+        es.search(1, es.range_detector(), [[3.0, 3.0]], replan_every=5)
+
+
 def test_lawnmower_localises_what_it_finds_then_resumes_its_sweep():
     """Target 0 lies half a lane off the first lane: the sweep detects it in passing, localises it
     (a plain sweep on the same noise localised it only on its way back, at step 181) and goes on

@@ -71,6 +71,12 @@ class FourierBasis:
         weights: ((K+1)^N,) the Lambda_k of eq. (14).
         norms: ((K+1)^N,) the normalizers h_k.
         squared_norms: ((K+1)^N,) int_M G_k^2 (all ones when orthonormal).
+
+    Raises:
+        TypeError: ``lengths`` is not an array of numbers, or ``K`` not an integer.
+        ValueError: no side length or one <= 0, ``K`` < 1, an unknown ``weights`` or
+            ``normalization``, or (K+1)^N coefficients whose solver would not fit in this machine's
+            memory (the message gives the estimate).
     """
 
     lengths: jnp.ndarray

@@ -29,7 +29,16 @@ def _gaussian_pdf(points, mean, chol):
 
 @pytree_dataclass()
 class Gaussian:
-    """A normal density N(mean, cov) with full covariance ``cov`` (N, N)."""
+    """A normal density N(mean, cov) on the N explored coordinates.
+
+    Args:
+        mean: (N,) the mean, in the domain's units.
+        cov: (N, N) the covariance, symmetric positive definite (units squared).
+
+    Raises:
+        TypeError: ``mean`` or ``cov`` is not an array of numbers.
+        ValueError: a wrong shape, a non-finite entry, or a ``cov`` that is not symmetric positive definite.
+    """
 
     mean: jnp.ndarray
     cov: jnp.ndarray
@@ -50,8 +59,19 @@ class Gaussian:
 
 @pytree_dataclass()
 class GaussianMixture:
-    """sum_j w_j N(mean_j, cov_j); weights >= 0 that sum to 1 (within 1e-6; weights that do not
-    are refused rather than silently rescaled, so a typo cannot change the map)."""
+    """A mixture of J normal densities, sum_j w_j N(mean_j, cov_j).
+
+    Args:
+        weights: (J,) the w_j, >= 0 and summing to 1 (within 1e-6; weights that do not are refused
+            rather than silently rescaled, so a typo cannot change the map).
+        means: (J, N) one mean per row.
+        covs: (J, N, N) one symmetric positive definite covariance per component.
+
+    Raises:
+        TypeError: an argument that is not an array of numbers.
+        ValueError: weights that are negative or do not sum to 1, shapes that disagree, a non-finite
+            entry, or a covariance that is not symmetric positive definite (``covs[j]`` named).
+    """
 
     weights: jnp.ndarray
     means: jnp.ndarray
@@ -90,7 +110,15 @@ class GaussianMixture:
 
 @pytree_dataclass()
 class Uniform:
-    """The uniform density on the box [0, L_1] x ... x [0, L_N]."""
+    """The uniform density on the box [0, L_1] x ... x [0, L_N].
+
+    Args:
+        lengths: (N,) the side lengths L_i, each > 0.
+
+    Raises:
+        TypeError: ``lengths`` is not an array of numbers.
+        ValueError: not one dimension, a side length <= 0, or a non-finite entry.
+    """
 
     lengths: jnp.ndarray
 
@@ -119,6 +147,15 @@ class GridDensity:
     image shown with ``imshow(values.T, origin="lower")`` axis 0 is x). The density
     is piecewise constant and normalized on the domain; its Fourier coefficients are
     computed exactly, cell by cell (no quadrature error).
+
+    Args:
+        values: (M_1, ..., M_N) cell values, >= 0 with a positive sum (only their ratios matter).
+        lengths: (N,) the domain's side lengths, each > 0 (those of the basis it is used with).
+
+    Raises:
+        TypeError: an argument that is not an array of numbers.
+        ValueError: ``values`` with another number of dimensions than ``lengths`` has entries, a
+            negative or non-finite value, no mass, or a side length <= 0.
     """
 
     values: jnp.ndarray

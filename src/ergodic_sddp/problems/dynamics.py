@@ -43,6 +43,11 @@ class StochasticSystem:
             (see the module docstring and :meth:`increment_factor`).
         name: a label used in reports.
 
+    Raises:
+        TypeError: ``drift`` or ``diffusion`` is not a function, or ``noise_intensity`` not a number.
+        ValueError: a negative or non-finite ``noise_intensity``, or an unknown ``noise_reading``
+            (each message names the parameter).
+
     The older keywords ``noise_scale`` and ``noise`` (and attributes of those names) still work
     and warn (DeprecationWarning).
     """
@@ -116,8 +121,20 @@ def unicycle(sigma: float = 0.0, noise_reading: str = "brownian") -> StochasticS
     """The stochastic unicycle of §IV, eqs. (24)–(27), with noise intensity ``sigma``.
 
     dX = V cos(theta) dt, dY = V sin(theta) dt, d(theta) = 10 u1 dt + sigma V^2 dw1,
-    dV = u2 dt + sigma V^2 dw2. State [X, Y, V, theta], input [u1, u2].
-    ``noise_reading`` selects the reading of the noise (module docstring; docs/decisions.md typo 5).
+    dV = u2 dt + sigma V^2 dw2. State [X, Y, V, theta] (metres, metres per second, radians),
+    input [u1, u2].
+
+    Args:
+        sigma: the noise intensity sigma_s of §IV (>= 0; 0 is the deterministic unicycle).
+        noise_reading: ``"brownian"`` or ``"per-step"``, the reading of the noise (module docstring;
+            docs/decisions.md typo 5).
+
+    Returns:
+        a :class:`StochasticSystem` with n = 4 states, p = 2 inputs and m = 2 noise columns.
+
+    Raises:
+        TypeError: ``sigma`` is not a number.
+        ValueError: a negative or non-finite ``sigma``, or an unknown ``noise_reading``.
     """
     return StochasticSystem(
         drift=_unicycle_drift,
@@ -172,11 +189,22 @@ class _TeamDiffusion(_TeamDrift):
 def team(systems, state_dims, control_dims) -> StochasticSystem:
     """Several agents as one system: stacked states and inputs, block-diagonal noise.
 
-    Agent j has state size ``state_dims[j]``, input size ``control_dims[j]`` and its own
-    dynamics and noise (its own ``noise_intensity``); all agents must share one noise reading.
     Use it with :class:`~ergodic_sddp.ErgodicProblem` and ``explored`` given per agent
     (indices into the stacked state), so that the time average covers all agents together.
-    The team's ``noise_intensity`` is the vector of the agents' intensities, one per noise column.
+
+    Args:
+        systems: the agents' :class:`StochasticSystem` s, each with its own dynamics and noise
+            (its own ``noise_intensity``); all must share one noise reading.
+        state_dims: agent j's state size n_j, one entry per system.
+        control_dims: agent j's input size p_j, one entry per system.
+
+    Returns:
+        one :class:`StochasticSystem` on the stacked state (sum n_j,) and input (sum p_j,), whose
+        ``noise_intensity`` is the vector of the agents' intensities, one per noise column.
+
+    Raises:
+        ValueError: ``systems``, ``state_dims`` and ``control_dims`` differ in length or are empty,
+            or the agents use different noise readings.
     """
     systems = list(systems)
     if not systems or len(systems) != len(state_dims) or len(systems) != len(control_dims):

@@ -13,6 +13,13 @@ def ergodic_metric(chi, basis, phi):
             (the discrete form of eq. 17, docs/decisions.md "Discretization").
         basis: a :class:`~ergodic_sddp.FourierBasis`.
         phi: a density (with ``.pdf``) or its coefficient vector ((K+1)^dim,).
+
+    Returns:
+        the metric, a float >= 0 (0 when the path's time average matches phi in every coefficient).
+
+    Raises:
+        ValueError: ``chi`` not of shape (N, dim) for the basis's dim, or ``phi``'s coefficients
+            not (K+1)^dim of them.
     """
     chi = jnp.asarray(chi)
     if chi.ndim != 2 or chi.shape[1] != basis.dim:

@@ -340,7 +340,9 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
         n_rollouts: number of rollouts R (>= 1).
         seed: integer seed; same seed, same numbers.
         feedback: ``"full"`` (all gains), ``"none"`` (open loop) or ``"states"`` (gains on
-            ``feedback_states`` only; default: the sensor states of an ergodic problem).
+            ``feedback_states`` only).
+        feedback_states: indices of the (augmented) state whose gains act under ``"states"``
+            (default: the sensor states of an ergodic problem, the whole state otherwise).
         substeps: integration steps per control step (>= 1).
         noise_reading: ``"brownian"`` or ``"per-step"``; default: the system's own reading
             (``noise``, the older name of this keyword, still works and warns).
@@ -350,10 +352,21 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
             recompiles a batch size once compiled); on a CPU with several cores the rollouts are
             split into one batch per core (at most ``MAX_THREADS``), run side by side in threads.
             Each rollout draws its own noise (its key is ``fold_in`` of the seed and its index), so
-            its numbers do not depend on the batch it runs in: to the last bit in every comparison
-            we ran with batches of 8 rollouts or more (batch sizes 8-1000, the thread splits), to
-            rounding (~1e-14) with batches of 1-3, which XLA vectorizes differently.
-            progress: optional callable(done, total).
+            its numbers do not depend on the batch it runs in (to rounding, ~1e-14, for batches of
+            1-3 rollouts, which XLA vectorizes differently).
+        store_states: keep every rollout's states and inputs (``states``, ``controls``); False keeps
+            only the per-rollout numbers (no (R, N+1, n_s) states or (R, N, p) inputs in memory).
+        progress: optional callable(done, total), called as batches of rollouts finish.
+
+    Returns:
+        a :class:`SimulationResult` of the R rollouts.
+
+    Raises:
+        TypeError: a count or the seed that is not an integer, or ``sol`` without ``x``, ``u`` and ``K``.
+        ValueError: a count, bound or seed out of range, an unknown ``feedback`` or ``noise_reading``,
+            ``sol``'s arrays that do not fit ``problem``, or work or memory beyond this machine's bounds
+            (``core.resources``: the message names the parameter and the estimate).
+        RuntimeError: JAX's float64 was switched off after the package turned it on.
     """
     n_rollouts = positive_int(n_rollouts, "n_rollouts")
     substeps = positive_int(substeps, "substeps")

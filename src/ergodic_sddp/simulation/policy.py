@@ -35,6 +35,19 @@ class Policy:
         feedback: ``"states"`` (default: the gains on ``feedback_states``, by default the
             problem's sensor states), ``"full"`` or ``"none"`` (open loop).
         feedback_states: indices of the (augmented) state whose gains are used, for ``"states"``.
+
+    Calling it: ``policy(k, x_measured)`` with the step index k (or a time t in seconds, step
+    floor(t / dt)) and the measured sensor state (n_s,) returns the input u (p,), clipped to the
+    problem's control limits. Steps come in order, one per call (the policy integrates the coverage
+    z from the measurements itself); ``reset()`` starts again at step 0.
+
+    Raises:
+        TypeError: ``solution`` has no ``x``, ``u`` and ``K``; at a call, a ``t`` that is neither a step
+            index nor a time.
+        ValueError: arrays of ``solution`` that do not fit ``problem``, an unknown ``feedback``,
+            ``feedback_states`` out of range or repeated; at a call, an ``x_measured`` of another shape,
+            a step outside the horizon or out of order.
+        RuntimeError: JAX's float64 was switched off after the package turned it on.
     """
 
     def __init__(self, solution, problem, feedback: str = "states", feedback_states=None):

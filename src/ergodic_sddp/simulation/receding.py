@@ -82,6 +82,12 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
     Returns:
         (result, info): a :class:`~ergodic_sddp.SimulationResult` (states are the sensor
         states), and counts and timings of the re-plans.
+
+    Raises:
+        TypeError: ``replan_every`` or ``n_rollouts`` is not an integer.
+        ValueError: ``replan_every`` not in [1, horizon), ``n_rollouts`` < 1, ``feedback_states`` out of
+            range, or a re-plan setting that :func:`~ergodic_sddp.solve_many` refuses (each message
+            names the parameter).
     """
     N = problem.horizon
     replan_every = positive_int(replan_every, "replan_every")

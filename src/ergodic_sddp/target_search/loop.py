@@ -399,12 +399,23 @@ def search(problem, sensor, targets_or_prior, replan_every: int, method: str = "
         seed: the robot's and the sensor's random numbers.
         decoy, confusion, decoy_target: a decoy position that target ``decoy_target``'s
             measurements come from with probability ``confusion`` each step.
-        max_iterations, tolerance: settings of every plan; lane: the lawnmower's lane spacing
-            (default twice the sensor's range); u_init: the first plan's initial guess.
+        max_iterations, tolerance: settings of every plan.
+        lane: the lawnmower's lane spacing (domain units; default twice the sensor's range).
+        u_init: (N, p) the first plan's initial guess (default: the library's own).
 
     Returns:
         a :class:`SearchResult`.
+
+    Raises:
+        TypeError: ``problem`` is not an :class:`~ergodic_sddp.ErgodicProblem`, or a setting of the
+            wrong type.
+        ValueError: a problem with several agents, ``replan_every`` beyond the planning horizon, a
+            setting out of range (budget, threshold, grids, ``eid``, ``method``, ...), or a search whose
+            work (steps x targets x cells) passes the bounds of ``core.resources``; each message names
+            the parameter.
     """
+    if not hasattr(problem, "basis"):  # before the default budget reads its horizon
+        raise TypeError("problem: expected an ergodic_sddp.ErgodicProblem")
     if budget is None:
         budget = 4 * problem.horizon
     settings = SearchSettings(replan_every=replan_every, budget=budget, threshold=threshold,

@@ -53,6 +53,11 @@ class Sensor:
         outlier_density: the clutter density per reading (default 1 / (2 pi)).
         params: numbers the functions read (pytree leaves: changing them does not recompile).
         name: a label for files and figures.
+
+    Raises:
+        TypeError: ``detect`` is not a function.
+        ValueError: ``std`` without a reading or not one value > 0 per reading, ``wrap`` not one flag
+            per reading, ``outlier`` not in [0, 1), or ``outlier_density`` <= 0.
     """
 
     detect: Callable
@@ -168,8 +173,16 @@ def _probability_param(value, name):
 def range_detector(range: float = 1.0, p_max: float = 0.9, false_alarm: float = 0.01) -> Sensor:
     """Binary detector: q = pf + (1 - pf) p_max exp(-r^2 / (2 range^2)), r the distance to the target.
 
-    Detection becomes unlikely beyond about 2 * ``range``; ``false_alarm`` is the probability pf of
-    a detection when the target is far away."""
+    Args:
+        range: the distance scale of detection (domain units, > 0): detection becomes unlikely beyond
+            about 2 * ``range``.
+        p_max: the probability of a detection at the target, in (0, 1).
+        false_alarm: the probability pf of a detection when the target is far away, in [0, 1).
+
+    Raises:
+        TypeError: a parameter that is not a number.
+        ValueError: ``range`` <= 0, or a probability out of its range.
+    """
     params = {"range": positive_float(range, "range"), "p_max": _probability_param(p_max, "p_max"),
               "false_alarm": _probability_param(false_alarm, "false_alarm")}
     if params["p_max"] <= 0:
@@ -180,7 +193,18 @@ def range_detector(range: float = 1.0, p_max: float = 0.9, false_alarm: float = 
 def bearing_sensor(range: float = 2.0, std: float = 0.1, p_max: float = 0.9, outlier: float = 0.05) -> Sensor:
     """A bearing (direction) sensor with a range limit: it sees the target with probability
     p_max exp(-r^2 / (2 range^2)) and then reads atan2 of the direction to it plus N(0, std^2)
-    radians; a fraction ``outlier`` of its readings are clutter, uniform over the circle."""
+    radians; a fraction ``outlier`` of its readings are clutter, uniform over the circle.
+
+    Args:
+        range: the distance scale of detection (domain units, > 0).
+        std: the bearing noise's standard deviation (radians, > 0).
+        p_max: the probability of a detection at the target, in (0, 1).
+        outlier: the fraction of readings that are clutter, in [0, 1).
+
+    Raises:
+        TypeError: a parameter that is not a number.
+        ValueError: ``range`` or ``std`` <= 0, or a probability out of its range.
+    """
     params = {"range": positive_float(range, "range"), "p_max": _probability_param(p_max, "p_max")}
     if params["p_max"] <= 0:
         raise ValueError("p_max: must be > 0 (the sensor would never see the target)")
@@ -194,7 +218,18 @@ _USER_CACHE: dict = {}
 def user_sensor(detect, mean=None, std=None, wrap=(), outlier: float = 0.0, name: str = "user_sensor") -> Sensor:
     """A sensor from plain ``jax.numpy`` functions ``detect(x, theta)`` and ``mean(x, theta)``.
 
-    The same functions give the same compiled programs (the wrappers are cached per function)."""
+    The same functions give the same compiled programs (the wrappers are cached per function).
+
+    Args:
+        detect: ``detect(x, theta) -> q``, the detection probability of a sensor at ``x`` for a target
+            at ``theta`` (both (dim,) in domain units).
+        mean: ``mean(x, theta) -> (m,)``, the noise-free reading, or None (a detector only).
+        std, wrap, outlier, name: as for :class:`Sensor`.
+
+    Raises:
+        TypeError: ``detect`` or ``mean`` is not a function.
+        ValueError: as for :class:`Sensor`.
+    """
     for label, fn in (("detect", detect), ("mean", mean)):
         if fn is not None and not callable(fn):
             raise TypeError(f"{label}: expected a function (x, theta) -> ...")
