@@ -129,3 +129,27 @@ def test_the_readme_example_says_its_domain_and_shapes_truly():
     problem, sol = scope["problem"], scope["sol"]
     N, n, p = problem.horizon, problem.state_dim, 2  # n: the unicycle's 4 states and the basis's z; p: u1, u2
     assert (sol.x.shape, sol.u.shape, sol.K.shape) == ((N + 1, n), (N, p), (N, p, n))
+
+
+TOML_BLOCKS = [(f"docs/{page.name}", i, code) for page in PAGES
+               for i, code in enumerate(re.findall(r"^```toml\n(.*?)^```", page.read_text(), flags=re.S | re.M))]
+
+
+@pytest.mark.parametrize("where,index,code", TOML_BLOCKS, ids=[f"{w}:{i + 1}" for w, i, _ in TOML_BLOCKS])
+def test_a_pages_toml_block_is_the_file_it_shows(where, index, code):
+    """A problem file shown on a page builds as it stands; a sweep file shown is, key for key, the
+    example it names (the page quotes it), whose base is then a problem file that builds."""
+    import tomllib
+
+    from ergodic_sddp.io import problem_file
+
+    raw = tomllib.loads(code)
+    if "sweep" in raw:
+        named = re.search(r"\(`(examples/sweeps/[\w.]+\.toml)`\)", (ROOT / where).read_text())
+        assert named, f"{where}: a sweep file block says which example it is"
+        assert raw == tomllib.loads((ROOT / named[1]).read_text()), f"{where} differs from {named[1]}"
+        return
+    loaded = problem_file.parse(raw, ROOT / "examples")
+    horizon = raw["horizon"]
+    assert loaded.problem.horizon == round(horizon["T"] / horizon["dt"])
+    assert loaded.method == raw.get("solver", {}).get("method", "sddp")
