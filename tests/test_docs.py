@@ -1,6 +1,7 @@
 """What the repository tells its users: the decisions document ships with it and is the one cited,
 and the documentation site builds from its pages."""
 import ast
+import dataclasses
 import re
 from pathlib import Path
 
@@ -68,7 +69,8 @@ def _documented(doc: str, section: str) -> set[str]:
 
 def test_the_public_api_documents_every_argument_and_what_it_raises():
     """The API reference is these docstrings: each public function and each class a user builds lists
-    every argument (under Args:, or Attributes: for a computed field) and says what it raises."""
+    every argument (under Args:, or Attributes: for a computed field) and says what it raises; each
+    result the library builds lists its fields under Attributes:."""
     import inspect
 
     import ergodic_sddp as es
@@ -80,6 +82,9 @@ def test_the_public_api_documents_every_argument_and_what_it_raises():
             continue
         doc = inspect.getdoc(obj) or ""
         if inspect.isclass(obj) and "Args:" not in doc:  # a result the library builds: its fields are attributes
+            fields = [f.name for f in dataclasses.fields(obj)] if dataclasses.is_dataclass(obj) else []
+            missing = [f for f in fields if f not in _documented(doc, "Attributes")]
+            lacking += [f"{name}: no Attributes entry for {missing}"] if missing else []
             continue
         params = [p.name for p in inspect.signature(obj).parameters.values() if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
         missing = [p for p in params if p not in _documented(doc, "Args") | _documented(doc, "Attributes")]

@@ -55,6 +55,10 @@ class SimulationResult:
         ergodic_cost: (R,) the weighted ergodic term of eq. (21) for ergodic problems, else None
             (not the ergodic metric of eq. 14; docs/getting-started.md, "Two numbers").
         diverged: (R,) bool mask.
+        seed: the seed the rollouts drew their noise from.
+        noise_reading: the reading of the noise they ran under (``"brownian"`` or ``"per-step"``).
+        substeps: integration steps per control step.
+        feedback_states: indices of the (augmented) state whose gains acted.
     """
 
     states: np.ndarray | None

@@ -50,26 +50,33 @@ class SearchResult:
 
     Attributes:
         method: "sddp", "ddp", "fixed", "lawnmower" or "greedy".
-        truth: (T, dim) target positions; decoy: (dim,) or None.
-        path: (steps + 1, n) robot states; controls: (steps, p); measurements: (steps, T, 1 + m),
-            taken at path[k] before step k.
+        truth: (T, dim) target positions.
+        decoy: (dim,) the decoy's position, or None.
+        path: (steps + 1, n) robot states.
+        controls: (steps, p) the inputs applied.
+        measurements: (steps, T, 1 + m) the measurement of each target taken at path[k] before step k.
         entropy, spread, error: (steps + 1, T) belief entropy (nats), largest posterior std and
-            distance of the posterior mean to the truth, before the first and after each measurement.
+            distance of the posterior mean to the truth (domain units), before the first and after
+            each measurement.
         estimate: (steps + 1, T, dim) posterior means.
         replan_steps: (rounds,) the steps at which plans (or EIDs) were made.
         beliefs: (rounds + 1, T, cells) log-beliefs at each re-plan and at the end.
         eids: (rounds, eid cells) the EID of each round.
         localised_step: first step after which every target is localised, or None.
         success: localised with every estimate within ``success_radius`` of its target.
-        time_to_localise: localised_step * dt (inf if never).
-        solves: number of plans; solve_seconds: their wall time; not_converged: plans that did not converge.
+        time_to_localise: localised_step * dt in seconds (inf if never).
+        dt: the control step (seconds).
+        solves: the number of plans.
+        solve_seconds: the plans' wall time (seconds).
+        not_converged: the number of plans that did not converge.
         plan_status, plan_iterations: (solves,) each plan's ``Status`` code and iteration count.
         plan_z0: (solves, (K+1)^N) the z each plan started from (the executed path's coverage,
-            ``memory``); plan_metric: (solves,) the whole-path metric each plan predicted.
+            ``memory``).
+        plan_metric: (solves,) the whole-path metric each plan predicted.
         localising_rounds: the lawnmower's rounds spent localising what it found (0 for the others).
         ergodic_metric: eq. (14) of the whole executed path against the last round's EID (the
-            density the last plan aimed at); prior_metric: the same against the prior's EID (one
-            reference for every method). NaN for an empty path.
+            density the last plan aimed at); NaN for an empty path.
+        prior_metric: the same against the prior's EID (one reference for every method).
     """
 
     method: str
