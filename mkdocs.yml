@@ -40,6 +40,9 @@ plugins:
         python:
           paths: [src]
           options:
+            # the docstrings' reST roles (:class:`Solution`) as links to this reference or as code
+            extensions:
+              - tools/griffe_roles.py:ReSTRoles
             docstring_style: google
             # the pytree dataclasses' fields are their constructor's arguments, which griffe does not
             # see through the decorator; arrays are typed by shape in the prose, not annotations

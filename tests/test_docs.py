@@ -114,3 +114,22 @@ def test_the_code_cites_pages_and_sections_that_exist():
             if not any(h.startswith(want) for h in headings):
                 missing.append(f'{path.name}: {page} has no section "{section}"')
     assert not missing, missing
+
+
+def test_the_api_reference_shows_roles_as_links_or_code():
+    """mkdocstrings renders docstrings as Markdown, where ``:class:`Solution``` stays as written: the
+    Griffe extension of mkdocs.yml (tools/griffe_roles.py) links the names the API page renders and
+    writes the others as code."""
+    from tools.griffe_roles import api_names, convert
+
+    linked = api_names()
+    assert {"solve", "Solution", "simulate", "ErgodicProblem"} <= linked
+    assert convert("a :class:`~ergodic_sddp.Solution` and :func:`solve`", linked) == \
+        "a [`Solution`][ergodic_sddp.Solution] and [`solve`][ergodic_sddp.solve]"
+    assert convert(":func:`~ergodic_sddp.core.compile_cache.enable_compile_cache`", linked) == "`enable_compile_cache`"
+    assert convert(":mod:`ergodic_sddp.io.sweep_records` :meth:`Solution.save` :data:`OPTIONS`", linked) == \
+        "`ergodic_sddp.io.sweep_records` `Solution.save` `OPTIONS`"
+    assert convert(":py:func:`batch_shape()`", linked) == "`batch_shape()`"
+    assert "tools/griffe_roles.py:ReSTRoles" in (ROOT / "mkdocs.yml").read_text()
+    every = "".join(text for path in sorted(PACKAGE.rglob("*.py")) for _, text in _docstrings(path))
+    assert not re.search(r":\w+:`", convert(every, linked)), "a role the extension does not rewrite"
