@@ -133,3 +133,17 @@ def test_the_api_reference_shows_roles_as_links_or_code():
     assert "tools/griffe_roles.py:ReSTRoles" in (ROOT / "mkdocs.yml").read_text()
     every = "".join(text for path in sorted(PACKAGE.rglob("*.py")) for _, text in _docstrings(path))
     assert not re.search(r":\w+:`", convert(every, linked)), "a role the extension does not rewrite"
+
+
+def test_the_pages_name_modules_that_exist():
+    """A page that names a module by its path (`target_search/sensors.py`, `core/checks.py`,
+    `tests/test_sweep.py`) names one the repository has, under its root or the package (the history
+    page names the files of its day, and is left as it was)."""
+    missing = []
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        if page.name == "benchmarks-history.md":
+            continue
+        for path in sorted(set(re.findall(r"`((?:[\w-]+/)+[\w-]+\.py)`", page.read_text()))):
+            if not any((base / path).exists() for base in (ROOT, PACKAGE, ROOT / "src")):
+                missing.append(f"{page.name}: {path}")
+    assert not missing, missing
