@@ -153,3 +153,18 @@ def test_a_pages_toml_block_is_the_file_it_shows(where, index, code):
     horizon = raw["horizon"]
     assert loaded.problem.horizon == round(horizon["T"] / horizon["dt"])
     assert loaded.method == raw.get("solver", {}).get("method", "sddp")
+
+
+def test_each_beyond_the_paper_row_is_checked_by_the_test_file_it_names():
+    """The README's table says which test checks each feature: that file exists and exercises it
+    (calls one of the row's Python names, or uses its command-line section or command)."""
+    table = README[README.index("## Beyond the paper"):]
+    rows = [line.split("|")[1:-1] for line in table.splitlines()[4:] if line.startswith("| ")]
+    assert len(rows) >= 5
+    for what, python, command, checked in rows:
+        path, = re.findall(r"`(tests/[\w.]+)`", checked)
+        text = (ROOT / path).read_text()
+        names = {n.split("(")[0].split("=")[0].removeprefix("es.").strip("[]") for n in re.findall(r"`([^`]+)`", python)}
+        names |= {c.split()[-1].strip("[]") for c in re.findall(r"`([^`]+)`", command)}
+        names.discard("")
+        assert any(re.search(rf"\b{re.escape(n)}\b", text) for n in names), f"{path} does not exercise {what.strip()}: {names}"
