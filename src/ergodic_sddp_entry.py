@@ -22,18 +22,34 @@ terminated solve also keeps its last accepted iterate and leaves no lock or temp
 such a command ends with exit status 143 (128 + SIGTERM). A SIGINT handler that is not Python's
 default (SIGINT ignored, as for a background job, or one a host program set), and a SIGTERM
 handler other than the default, are left alone.
+
+Python runs a signal handler only between two steps of Python code: a main thread inside compiled
+code (XLA compiling or running a program, a long allocation, a C library's loop) hears nothing
+until that call returns, which can be minutes. So a :class:`Watchdog` thread is woken by every
+signal (``signal.set_wakeup_fd``): when the command has not heard it within
+:data:`UNHEARD_SECONDS`, or a second Ctrl-C comes, or a command that heard it is still stopping
+after :data:`STOPPING_SECONDS` (longer while a local Dask cluster closes its workers, or while
+the solver finishes an iteration whose length it announced: ``ergodic_sddp.core.cleanup``), it
+removes the locks, staging folders and temporary files the command holds, prints one line and
+ends the process with the same exit status. Files the command had finished are kept; what it
+was writing is not.
+
+The handlers are installed by the first lines of :func:`main`, with the C module ``_signal``
+alone: ``signal`` and ``threading`` import about 30 ms of Python modules, and a Ctrl-C during
+those imports would print a traceback. Only the interpreter's own start before that (about 20 ms
+of ``site``) is Python's.
 """
 from __future__ import annotations
 
-import gc
+import _signal  # the C module: the handlers go in before any Python module is imported
 import os
-import signal
 import sys
-import threading
 
 INTERRUPTED = 130  # exit status of a command stopped by Ctrl-C (128 + SIGINT)
-TERMINATED = 128 + signal.SIGTERM  # ... and by SIGTERM (143)
+TERMINATED = 128 + _signal.SIGTERM  # ... and by SIGTERM (143)
 REDELIVER_SECONDS = 0.05  # how soon a Ctrl-C heard inside a finalizer is delivered again
+UNHEARD_SECONDS = 1.5  # a signal the command has not heard by then: it is inside compiled code
+STOPPING_SECONDS = 2.0  # a command that heard it and is still stopping (core.cleanup may allow more)
 
 
 class Interrupts:
@@ -42,11 +58,13 @@ class Interrupts:
 
     def __init__(self):
         self.starting, self.finished_with, self.signum = True, None, None
+        self.heard = 0  # KeyboardInterrupts this handler raised (the command heard them)
+        self.redelivered = 0  # signals it sent itself again (a Watchdog counts them as no new one)
 
     def __call__(self, signum, frame):
         self.signum = signum
         if self.starting:
-            name = "SIGTERM" if signum == signal.SIGTERM else "Ctrl-C"
+            name = "SIGTERM" if signum == _signal.SIGTERM else "Ctrl-C"
             sys.stderr.write(f"interrupted: stopped while starting ({name}); nothing was read or written\n")
             sys.stderr.flush()
             os._exit(128 + signum)
@@ -54,10 +72,14 @@ class Interrupts:
             sys.stderr.flush()
             os._exit(self.finished_with)
         if in_finalizer(frame):  # Python would print "Exception ignored" and go on
+            import threading
+
+            self.redelivered += 1
             timer = threading.Timer(REDELIVER_SECONDS, os.kill, (os.getpid(), signum))
             timer.daemon = True
             timer.start()
             return
+        self.heard += 1
         raise KeyboardInterrupt
 
     def started(self) -> None:
@@ -68,10 +90,16 @@ class Interrupts:
         """The command returned ``status``: from now on Ctrl-C ends the process with it."""
         self.finished_with = status if isinstance(status, int) else INTERRUPTED
 
+    def status(self, signum: int) -> int:
+        """The exit status of a process ended after ``signum``."""
+        return self.finished_with if self.finished_with is not None else 128 + signum
+
 
 def in_finalizer(frame) -> bool:
     """Whether ``frame`` runs inside a garbage-collection callback or a ``__del__`` method, where an
     exception is reported as ignored instead of propagating."""
+    import gc
+
     callbacks = {getattr(cb, "__code__", None) for cb in gc.callbacks}
     while frame is not None:
         if frame.f_code in callbacks or frame.f_code.co_name == "__del__":
@@ -80,27 +108,102 @@ def in_finalizer(frame) -> bool:
     return False
 
 
+class Watchdog:
+    """Ends a command that does not stop in time after SIGINT or SIGTERM (module docstring).
+
+    Python's C-level signal handler writes each signal's number to the socket given to
+    ``signal.set_wakeup_fd``, from whichever thread the signal interrupted, even while the main
+    thread is inside compiled code; this thread reads it."""
+
+    def __init__(self, handler: Interrupts):
+        import socket
+        import threading
+
+        self.handler = handler
+        self._read, self._write = socket.socketpair()
+        self._write.setblocking(False)
+        _signal.set_wakeup_fd(self._write.fileno(), warn_on_full_buffer=False)
+        threading.Thread(target=self._watch, name="ergodic-sddp signals", daemon=True).start()
+
+    def _signals(self, timeout: float | None) -> list[int]:
+        """The numbers of the SIGINTs and SIGTERMs that came within ``timeout`` seconds (None: wait)."""
+        self._read.settimeout(timeout)
+        try:
+            data = self._read.recv(64)
+        except TimeoutError:
+            return []
+        return [n for n in data if n in (_signal.SIGINT, _signal.SIGTERM)]
+
+    def _watch(self) -> None:
+        import time
+
+        while not (came := self._signals(None)):
+            pass
+        signum, since, count = came[0], time.monotonic(), len(came)
+        while True:
+            if count - self.handler.redelivered > 1:
+                self.end(signum, "a second signal")
+            # heard: the command is stopping (its handler ran); unheard: it is inside compiled code
+            heard = self.handler.heard > 0
+            limit = stopping_seconds() if heard else UNHEARD_SECONDS
+            wait = limit - (time.monotonic() - since)
+            if wait <= 0:
+                self.end(signum, f"still stopping after {limit:g} s" if heard else
+                         f"not heard within {limit:g} s: inside compiled code")
+            count += len(self._signals(min(wait, 0.1)))
+
+    def end(self, signum: int, why: str) -> None:
+        """Remove what the command holds, say so in one line (unless it has returned), exit."""
+        cleanup = sys.modules.get("ergodic_sddp.core.cleanup")
+        removed = cleanup.remove_all() if cleanup is not None else 0
+        if self.handler.finished_with is None:
+            name = "SIGTERM" if signum == _signal.SIGTERM else "Ctrl-C"
+            held = (f"the {removed} lock, staging and temporary files it held were removed" if removed else
+                    "it held no lock, staging or temporary file")
+            os.write(2, f"interrupted: ended ({name}, {why}); {held}, files it had finished are kept\n".encode())
+        os._exit(self.handler.status(signum))
+
+
+def stopping_seconds() -> float:
+    """How long a command that heard the signal may take to stop (``core.cleanup``, once imported)."""
+    cleanup = sys.modules.get("ergodic_sddp.core.cleanup")
+    return STOPPING_SECONDS if cleanup is None else cleanup.stopping_seconds()
+
+
 def install() -> Interrupts | None:
     """Install :class:`Interrupts` as the handler of SIGINT where it is Python's default and of
-    SIGTERM where it is the system's default; None when neither is."""
+    SIGTERM where it is the system's default; None when neither is. Imports nothing."""
     handler, installed = Interrupts(), False
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-        signal.signal(signal.SIGINT, handler)
+    if _signal.getsignal(_signal.SIGINT) is _signal.default_int_handler:
+        _signal.signal(_signal.SIGINT, handler)
         installed = True
-    if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
-        signal.signal(signal.SIGTERM, handler)
+    if _signal.getsignal(_signal.SIGTERM) == _signal.SIG_DFL:
+        _signal.signal(_signal.SIGTERM, handler)
         installed = True
     return handler if installed else None
+
+
+def watch(handler: Interrupts) -> Watchdog | None:
+    """Start the :class:`Watchdog` of ``handler``; None where it cannot run (not the main thread)."""
+    try:
+        return Watchdog(handler)
+    except (ValueError, OSError):
+        return None
 
 
 def main(argv=None) -> int:
     """``ergodic-sddp``: the command line of :mod:`ergodic_sddp.apps.cli`, with :func:`install` first."""
     handler = install()
+    watched = handler is not None and watch(handler) is not None
     from ergodic_sddp.apps import cli  # the heavy import (JAX), under the handler
+    from ergodic_sddp.core import cleanup
+
+    cleanup.watched = watched
+
     status = INTERRUPTED
     try:
         status = cli.main(argv, started=None if handler is None else handler.started)
-        if status == INTERRUPTED and handler is not None and handler.signum == signal.SIGTERM:
+        if status == INTERRUPTED and handler is not None and handler.signum == _signal.SIGTERM:
             status = TERMINATED
         return status
     finally:

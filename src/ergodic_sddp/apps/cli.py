@@ -209,7 +209,8 @@ def _user_command(args) -> int:
                 summary = runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed,
                                                   callback=progress, guess=guess, record=record)
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
-                print(f"interrupted: the best iterate so far is in {out}/", file=sys.stderr)
+                print(f"interrupted: the best iterate so far is in {out}/ (`ergodic-sddp plot {out}` draws its "
+                      "figures)", file=sys.stderr)
                 return 130
             if summary.get("interrupted"):  # the solve finished; its Monte Carlo did not
                 print(f"interrupted: {summary['interrupted']}; the result is in {out}/", file=sys.stderr)

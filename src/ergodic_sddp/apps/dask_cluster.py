@@ -10,10 +10,12 @@ from __future__ import annotations
 import contextlib
 import os
 
+from ..core import cleanup
 from ..core.checks import one_line
 from ..core.resources import check_workers
 
 CONNECT_TIMEOUT = 30.0  # seconds for a --scheduler to answer
+CLUSTER_STOPPING_SECONDS = 30.0  # seconds a Ctrl-C waits for a local cluster's workers to close
 
 
 def worker_environment(n_workers: int) -> dict:
@@ -61,6 +63,10 @@ def local_cluster(n_workers: int, dashboard_address=":0", env: dict | None = Non
             env={**worker_environment(n_workers), **(env or {})},
         )
     weakref.finalize(cluster, shutil.rmtree, scratch, True)
+    # while it lives, a Ctrl-C ends the client only after it has closed its worker processes (or
+    # after CLUSTER_STOPPING_SECONDS), and a process ended from outside removes the scratch folder
+    weakref.finalize(cluster, cleanup.end_allowance, cleanup.allow_stopping(CLUSTER_STOPPING_SECONDS))
+    weakref.finalize(cluster, cleanup.forget, cleanup.register(lambda: shutil.rmtree(scratch, True)))
     return cluster
 
 

@@ -190,6 +190,9 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
     except SolveInterrupted as exc:  # Ctrl-C: the best iterate so far becomes the (partial) result
         sol = exc.solution
         rollouts = 0  # no Monte Carlo of a partial solution
+        draw = False  # nor figures: a stop must end within seconds (ergodic_sddp_entry); `plot` draws them
+    else:
+        draw = True
     _refuse_unusable(sol, source)
     wall = time.perf_counter() - t
     times = np.arange(prob.horizon + 1) * prob.dt
@@ -214,9 +217,12 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
                     (stage / name).unlink(missing_ok=True)
             summary["interrupted"] = MONTE_CARLO_STOPPED
     summary = json_numbers(summary)
+    if not draw:
+        summary["figures"] = FIGURES_LEFT
     write_json(stage / "summary.json", summary)
     try:
-        _draw_into(stage, set(p.name for p in stage.iterdir()))
+        if draw:
+            _draw_into(stage, set(p.name for p in stage.iterdir()))
     except KeyboardInterrupt:  # the results are whole: keep them, and say how to draw what is missing
         summary["interrupted"] = FIGURES_STOPPED
         write_json(stage / "summary.json", summary)
@@ -238,6 +244,9 @@ def json_numbers(value):
 # summary.json's "interrupted" of a solve whose figures Ctrl-C stopped (every result file is whole)
 FIGURES_STOPPED = ("an interrupt (Ctrl-C or SIGTERM) stopped the figures: the solve and its simulations are kept; "
                    "`ergodic-sddp plot DIR` draws the figures")
+
+# summary.json's "figures" of a solve that Ctrl-C stopped while it iterated (its best iterate is kept)
+FIGURES_LEFT = "not drawn: an interrupt (Ctrl-C or SIGTERM) stopped the solve; `ergodic-sddp plot DIR` draws them"
 
 # summary.json's "interrupted" of a solve whose Monte Carlo Ctrl-C stopped
 MONTE_CARLO_STOPPED = ("an interrupt (Ctrl-C or SIGTERM) stopped the Monte Carlo: the finished solve is kept, "

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cleanup import removed_on_abort
 from .resources import check_fits, size_text
 
 TMP_SUFFIX = ".ergodic-tmp"  # suffix of our temporary files: a folder's owner removes stale ones
@@ -55,12 +56,13 @@ def atomic_path(path):
     path.parent.mkdir(parents=True, exist_ok=True)
     # The suffix is kept last: some writers pick the format from it (Pillow for a .gif).
     tmp = path.with_name(f".{path.stem}.{owner_token()}{TMP_SUFFIX}{path.suffix}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+    with removed_on_abort(tmp):  # also by a process ended before this block's end (core.cleanup)
+        try:
+            yield tmp
+            os.replace(tmp, path)
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
 
 
 def atomic_write(path, write) -> None:

@@ -26,6 +26,7 @@ from pathlib import Path
 from ..core.files import (RECOMPUTE, TMP_SUFFIX, StoreError, atomic_path, atomic_write, copy_file, digest,  # noqa: F401
                           npz_members, owner_token, read_json, read_npz, regular_file, write_json, write_npz,
                           write_text)
+from ..core.cleanup import forget, register, removed_on_abort
 from ..core.resources import check_fits, size_text  # noqa: F401
 
 try:
@@ -66,6 +67,7 @@ class FolderLock:
         self.path = Path(path)
         self._fd = None
         self._other = None  # filelock's lock, where flock is missing
+        self._abort: int | None = None  # its number in core.cleanup while held
 
     def acquire(self) -> bool:
         """Take the lock: True, or False when another process holds it."""
@@ -82,6 +84,7 @@ class FolderLock:
                 break  # no flock on this file system
             if self._names(fd):
                 self._fd = fd
+                self._abort = register(self._remove_file)
                 return True
             os.close(fd)  # its holder removed this file after we opened it: lock the one there now
         return self._acquire_other()
@@ -105,8 +108,18 @@ class FolderLock:
         held = os.fstat(fd)
         return (now.st_dev, now.st_ino) == (held.st_dev, held.st_ino)
 
+    def _remove_file(self) -> None:
+        """Remove the lock file while still holding the lock: what a process ended from another
+        thread does (core.cleanup); the lock itself ends with the process."""
+        fd = self._fd
+        if fd is not None and self._names(fd):
+            os.unlink(self.path)
+
     def release(self) -> None:
         """Remove the lock file, then unlock (in that order: see the class)."""
+        if self._abort is not None:
+            forget(self._abort)
+            self._abort = None
         if self._fd is not None:
             if self._names(self._fd):
                 with contextlib.suppress(FileNotFoundError):
@@ -426,12 +439,13 @@ class Folder:
         """A fresh staging folder inside this one; yields its path. Fill it, then :meth:`switch`.
         If the block fails, the staging folder is removed and the current set stays as it was."""
         stage = self.path / f"{_STAGING}{owner_token()}"
-        stage.mkdir()
-        try:
-            yield stage
-        finally:
-            if stage.exists():
-                shutil.rmtree(stage)
+        with removed_on_abort(stage):  # also by a process ended before this block's end (core.cleanup)
+            stage.mkdir()
+            try:
+                yield stage
+            finally:
+                if stage.exists():
+                    shutil.rmtree(stage)
 
     def switch(self, stage: Path) -> None:
         """Make the files of ``stage`` the folder's result set; files of the old set not in the

@@ -15,10 +15,12 @@ import time
 
 import numpy as np
 
+from ..core import cleanup
 from . import loop
 from .results import Status
 
 CHUNK_SECONDS = 0.5  # target wall time of one compiled chunk: how long Ctrl-C may wait for its end
+KEEP_SECONDS = 20.0  # seconds from Ctrl-C that keeping the last iterate may take (Stopped)
 SLOW_ITERATION = 5.0  # seconds per iteration from which a solve says how long one takes
 SPIN = 0.002  # seconds a wait yields before it sleeps
 SHORT_WAIT = 0.05  # expected seconds below which a wait blocks (a sleep would cost more than it saves)
@@ -32,11 +34,16 @@ _PROGRAMS = (loop.open_loop, loop.start, loop.final_policy, loop.start_many, loo
 
 
 class Stopped(Exception):
-    """Ctrl-C was heard; ``state`` is the last completed state of the loop."""
+    """Ctrl-C was heard; ``state`` is the last completed state of the loop.
+
+    Made, it gives the console script's watchdog (``core.cleanup``) KEEP_SECONDS more for what
+    keeping that state takes: the final gains' program (compiled on first use) and the result's
+    files; a second Ctrl-C still ends the process at once."""
 
     def __init__(self, state):
         super().__init__("stopped by Ctrl-C")
         self.state = state
+        cleanup.allow_stopping(KEEP_SECONDS)
 
 
 def drive(advance, state, deliver=None, one_at_a_time=None, longest=1 << 30, stop=None):
@@ -126,8 +133,12 @@ def next_pause(pause, elapsed):
 def finish(pending, seconds_left):
     """After Ctrl-C: wait for the chunk in progress, ``seconds_left`` by the last measurement (None:
     unknown, the first chunk); a second Ctrl-C stops at once, losing it."""
+    if seconds_left is not None:  # the console script waits that long before it ends the process (core.cleanup)
+        cleanup.allow_stopping(seconds_left * 1.5 + KEEP_SECONDS)
     if seconds_left is None or seconds_left > 2.0:
         more = "" if seconds_left is None else f" (about {seconds_left:.0f} s more)"
+        if seconds_left is None and cleanup.watched:
+            more = f" (its length is not known yet: if it ends within {cleanup.STOPPING_SECONDS:g} s)"
         print(f"Ctrl-C: finishing the iteration in progress{more} to keep it; "
               "Ctrl-C again stops at once without a result", file=sys.stderr, flush=True)
     wait(pending.status)
