@@ -137,17 +137,19 @@ TOML_BLOCKS = [(f"docs/{page.name}", i, code) for page in PAGES
 
 @pytest.mark.parametrize("where,index,code", TOML_BLOCKS, ids=[f"{w}:{i + 1}" for w, i, _ in TOML_BLOCKS])
 def test_a_pages_toml_block_is_the_file_it_shows(where, index, code):
-    """A problem file shown on a page builds as it stands; a sweep file shown is, key for key, the
-    example it names (the page quotes it), whose base is then a problem file that builds."""
+    """A file shown on a page is, key for key, the example the paragraph before it names (the tests
+    solve every example at reduced size), and a problem file shown builds as it stands."""
     import tomllib
 
     from ergodic_sddp.io import problem_file
 
     raw = tomllib.loads(code)
+    text = (ROOT / where).read_text()
+    before = text[: text.index(code)].rsplit("\n\n", 2)[-2]  # the paragraph that introduces the block
+    named = re.findall(r"`(examples/[\w/]+\.toml)`", before)
+    assert named, f"{where}: the paragraph before TOML block {index + 1} names the example it shows"
+    assert raw == tomllib.loads((ROOT / named[0]).read_text()), f"{where}: block {index + 1} differs from {named[0]}"
     if "sweep" in raw:
-        named = re.search(r"\(`(examples/sweeps/[\w.]+\.toml)`\)", (ROOT / where).read_text())
-        assert named, f"{where}: a sweep file block says which example it is"
-        assert raw == tomllib.loads((ROOT / named[1]).read_text()), f"{where} differs from {named[1]}"
         return
     loaded = problem_file.parse(raw, ROOT / "examples")
     horizon = raw["horizon"]
