@@ -28,8 +28,8 @@ def test_whole_number_flags_say_so_in_one_style(argv, flag):
 
 
 def test_whole_number_flags_take_the_e_notation(tmp_path):
-    from ergodic_sddp.apps import cli
-    assert cli._at_least_one("1e3") == 1000 and cli._count("2e1") == 20
+    from ergodic_sddp.apps import commands
+    assert commands.at_least_one("1e3") == 1000 and commands.count("2e1") == 20
 
 
 def test_simulate_refuses_a_monte_carlo_that_cannot_fit_before_any_work():

@@ -48,7 +48,7 @@ CASES = [
     ({"noise.sigma": -1.0}, "noise.sigma: must be >= 0"),
     ({"noise.reading": "white"}, "noise.reading: must be"),
     ({"cost.R": [0.1, -0.1]}, "cost.R: must be symmetric positive definite"),
-    ({"cost.R": [0.1, 0.1, 0.1]}, "cost.R: expected 2 diagonal entries"),
+    ({"cost.R": [0.1, 0.1, 0.1]}, "cost.R: this robot has 2 inputs, so R takes 2 numbers (one weight per input, e.g. R = [0.1, 0.1]) or a 2 x 2 matrix; got 3 numbers"),
     ({"cost.q": -3.0}, "cost.q: must be a finite number >= 0"),
     ({"horizon.dt": 0.0}, "horizon.dt: must be in (0, T"),
     ({"horizon.dt": 0.03}, "horizon.dt: must divide T"),

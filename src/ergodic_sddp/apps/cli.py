@@ -1,117 +1,14 @@
 """Command-line interface: ``ergodic-sddp reproduce | solve | sweep | search | ...``. A thin layer over the library."""
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import warnings
 from pathlib import Path
 
+from .commands import build_parser
+
 DEBUG_ENV = "ERGODIC_SDDP_DEBUG"
-
-
-def _sigmas(text: str):
-    # argparse prefixes "argument --sigmas:", so the messages do not name the flag again
-    items = [v.strip() for v in text.split(",")]
-    if not all(items):
-        raise argparse.ArgumentTypeError(f"an empty item in {text!r}: give comma-separated numbers, e.g. 0,0.3,0.6")
-    try:
-        values = tuple(float(v) for v in items)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not values:
-        raise argparse.ArgumentTypeError("need one or more noise intensities >= 0")
-    return values
-
-
-def _count(text: str, least: int = 0) -> int:
-    """A whole number of things (at least ``least``), also written as 1e6."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if not value.is_integer() or value < least:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= {least}, got {text!r}")
-    return int(value)
-
-
-def _at_least_one(text: str) -> int:
-    """A whole number >= 1, also written as 1e3: an iteration limit (0 iterations would report the
-    initial guess as a solve)."""
-    return _count(text, least=1)
-
-
-def _seed(text: str) -> int:
-    """A seed in the one range of every file and flag (resources.check_seed)."""
-    from ..core.resources import SEED_RANGE, check_seed
-    try:
-        return check_seed(int(text))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer in {SEED_RANGE}, got {text!r:.60}") from None
-
-
-def _number(text: str, zero_allowed: bool) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (value >= 0 if zero_allowed else value > 0) or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number {'>=' if zero_allowed else '>'} 0, got {text}")
-    return value
-
-
-def _positive(text: str) -> float:
-    return _number(text, zero_allowed=False)
-
-
-def _nonnegative(text: str) -> float:
-    return _number(text, zero_allowed=True)
-
-
-class _Parser(argparse.ArgumentParser):
-    """Usage mistakes as one line (argparse would print the whole usage first)."""
-
-    def error(self, message):
-        # "argument --dt: ..." -> "--dt: ...", the form every other refusal of a flag takes
-        message = message[len("argument "):] if message.startswith("argument --") else message
-        print(f"error: {message} (see `{self.prog} --help`)", file=sys.stderr)
-        sys.exit(2)
-
-
-def _add_reproduce(sub):
-    p = sub.add_parser("reproduce", help="run the paper's §IV study (DDP vs S-DDP, Figs. 2-6, claims table)",
-                       description="Run the study of §IV end to end. Defaults are the paper's; where the paper "
-                                   "is silent or has typos, docs/decisions.md in the repository says what we chose "
-                                   "and why. Results are resumable: rerun with the same --out to continue "
-                                   "(also after Ctrl-C).")
-    p.add_argument("--out", type=Path, default=Path("results"), help="results directory (default: results/)")
-    p.add_argument("--rollouts", type=_count, default=None, help="Monte Carlo rollouts per (sigma, algorithm) (default 1000)")
-    p.add_argument("--sigmas", type=_sigmas, default=None, help="comma-separated noise intensities (default 0,0.1,...,0.7)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed of the Monte Carlo, in [0, 2^53) (default 0)")
-    p.add_argument("--dt", type=float, default=0.01, help="time step in s (default 0.01, T = 10 s)")
-    p.add_argument("--substeps", type=_count, default=1,  # >= 1: StudyConfig says so, naming the flag
-                   help="Euler-Maruyama steps per control step in the Monte Carlo, input held (default 1)")
-    p.add_argument("--boundary", type=float, default=100.0,
-                   help="weight of the penalty on leaving the domain; 0 gives the paper's cost exactly (default 100)")
-    p.add_argument("--weights", choices=["sobolev", "paper"], default="sobolev",
-                   help="Lambda_k: Sobolev (1+|k|^2)^-s of ref. [5] (default) or the printed 1/(1+|k|^s)")
-    p.add_argument("--normalization", choices=["area", "orthonormal"], default="area",
-                   help="Fourier normaliser h_k: 'area' (h_k = |M|, coefficients are domain averages: the scale "
-                        "of the paper's numbers, default) or 'orthonormal' (the library's default for your own "
-                        "problems); docs/decisions.md")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--density-std", type=_positive, default=None, help="standard deviation of the Gaussian (default 0.5)")
-    g.add_argument("--density-var", type=_positive, default=None, help="variance of the Gaussian (the text's literal 0.5)")
-    p.add_argument("--noise", choices=["brownian", "per-step"], default="brownian",
-                   help="noise reading: Brownian intensity sigma (eq. 1, default) or the literal per-step "
-                        "omega ~ N(0, sigma^2) multiplying dt (§IV)")
-    p.add_argument("--warm-start", action="store_true", help="start every S-DDP solve from the DDP solution")
-    p.add_argument("--max-iterations", type=_at_least_one, default=1000,
-                   help="solver iteration limit, at least 1 (default 1000)")
-    p.add_argument("--quick", action="store_true", help="smoke run: 64 rollouts, sigmas 0, 0.3, 0.6")
-    p.add_argument("--force", action="store_true",
-                   help="discard results of a different configuration in --out (only files the store wrote)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def _flags(args) -> dict:
@@ -149,65 +46,36 @@ def _reproduce(args) -> int:
     return 0
 
 
-def _add_user_commands(sub):
-    from ..io.problem_schema import FILE_HELP
-    from .runs import add_file_command
-    p = add_file_command(sub, "solve", "problem", help="solve one ergodic problem described by a TOML file",
-                         epilog=FILE_HELP,
-                         description="Solve the problem in FILE and write the solution, a summary and figures to "
-                                     "--out. Sections: [domain] [density] [dynamics] [noise] [cost] [horizon] "
-                                     "[initial] [solver]; `ergodic-sddp init` writes a commented example. A "
-                                     "dynamics.model = \"module:function\" is imported and called: run only files "
-                                     "you trust. --out must be new, empty or an earlier solve folder. Ctrl-C stops "
-                                     "the solve and keeps the best iterate so far.")
-    p.add_argument("--rollouts", type=_count, default=0, help="closed-loop Monte Carlo rollouts (default 0: none)")
-    p.add_argument("--seed", type=_seed, default=0, help="Monte Carlo seed, in [0, 2^53) (default 0)")
-    p.add_argument("--method", choices=["ddp", "sddp"], default=None, help="solver, instead of the file's solver.method")
-    p.add_argument("--sigma", type=_nonnegative, default=None, help="noise intensity, instead of the file's noise.sigma")
-    p.add_argument("--warm-start", type=Path, default=None, metavar="DIR",
-                   help="start from the nominal input of an earlier solve folder (DIR/solution.npz) instead of "
-                        "solver.guess")
-    p.add_argument("--verbose", action="store_true", help="one line per solver iteration (cost, merit, step, mu)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
-    p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing file")
-    p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce`, `sweep` or `search` folder")
-    p.add_argument("dir", type=Path)
-    p = sub.add_parser("animate", help="write DIR/coverage.gif: the path and the coverage building up "
-                                            "(a search folder: DIR/search.gif, the belief and EID over time)")
-    p.add_argument("dir", type=Path)
-    # the bounds: resources.check_frames
-    p.add_argument("--frames", type=_count, default=60, help="number of frames (default 60)")
+def _init(args) -> int:
+    from ..io.init_template import EXAMPLE
+    from ..io.store import write_text
+    if args.file.exists() and not args.force:
+        print(f"error: {args.file} exists (use --force to overwrite)", file=sys.stderr)
+        return 2
+    write_text(args.file, EXAMPLE)  # temporary name, then rename: never through a link
+    print(f"wrote {args.file}; run: ergodic-sddp solve {args.file}")
+    return 0
 
 
 def _user_command(args) -> int:
     from ..io import problem_file
     from . import runs
+    from . import startup
     from .progress import SolveProgress
     try:
-        if args.command == "init":
-            if args.file.exists() and not args.force:
-                print(f"error: {args.file} exists (use --force to overwrite)", file=sys.stderr)
-                return 2
-            from ..io.store import write_text
-            write_text(args.file, problem_file.EXAMPLE)  # temporary name, then rename: never through a link
-            print(f"wrote {args.file}; run: ergodic-sddp solve {args.file}")
-            return 0
         if args.command == "solve":
             out = runs.output_folder(args.file, args.out, "problem")
-            overrides = {k: v for k, v in (("solver.method", args.method), ("noise.sigma", args.sigma))
-                         if v is not None}
+            overrides = _solve_overrides(args)
             loaded = problem_file.load(args.file, overrides)
             guess = None if args.warm_start is None else runs.warm_start_guess(args.warm_start, loaded)
             record = {**({"overrides": overrides} if overrides else {}),
                       **({"warm_start": str(args.warm_start)} if args.warm_start is not None else {})}
-            # the bar only on a terminal: in a log or a pipe it would bury the one-line messages
-            bar = not args.no_progress and sys.stderr.isatty()
-            mode = "lines" if args.verbose else ("bar" if bar else "off")
+            # a bar only on a terminal; in a log or a pipe a line now and then (a bar would bury the messages)
+            mode = "lines" if args.verbose else "off" if args.no_progress else "bar" if sys.stderr.isatty() else "log"
             with SolveProgress(loaded.options.max_iterations, loaded.method, mode) as progress:
                 summary = runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed,
                                                   callback=progress, guess=guess, record=record)
+            startup.remember(loaded.description, progress.start_seconds)
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
                 print(f"interrupted: the best iterate so far is in {out}/ (`ergodic-sddp plot {out}` draws its "
                       "figures)", file=sys.stderr)
@@ -238,8 +106,9 @@ def _user_command(args) -> int:
                 else:
                     print(runs.animate(args.dir, frames=args.frames))
             return 0
-    except ValueError as exc:  # ProblemFileError is a ValueError: one line, no traceback
-        print(f"error: {exc}", file=sys.stderr)
+    except ValueError as exc:  # ProblemFileError is a ValueError: one line (per broken rule), no traceback
+        from .check import report
+        report(exc)
         return 2
     return 2
 
@@ -320,27 +189,25 @@ def _warning_line(message, category, filename, lineno, file=None, line=None) -> 
     print(f"warning: {text}", file=sys.stderr if file is None else file)
 
 
+# Commands that compute nothing: they never import JAX (they answer at once).
+LIGHT_COMMANDS = ("init", "check")
+
+
 def _main(argv=None, started=None) -> int:
-    parser = _Parser(prog="ergodic-sddp",
-                                     description="Ergodic exploration under stochastic sensor dynamics (S-DDP / DDP).")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
-    sub = parser.add_subparsers(dest="command", required=True)
-    _add_reproduce(sub)
-    _add_user_commands(sub)
-    from . import sweep
-    sweep.add_parser(sub)
-    from . import search_run
-    search_run.add_parser(sub)
+    parser = build_parser()
     args = parser.parse_args(argv)
     warnings.showwarning = _warning_line  # a library's warning is one line too
-    from ..core import programs
-    try:
-        programs.choice()  # before any folder is made
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    if args.command == "solve" and not _announced_solve(args):
         return 2
-    from ..core.compile_cache import enable_compile_cache
-    enable_compile_cache()  # compile once per machine (ERGODIC_SDDP_CACHE=off disables it)
+    if args.command not in LIGHT_COMMANDS:
+        from ..core import programs
+        try:
+            programs.choice()  # before any folder is made
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        from ..core.compile_cache import enable_compile_cache
+        enable_compile_cache()  # compile once per machine (ERGODIC_SDDP_CACHE=off disables it)
     if started is not None:
         started()
     try:
@@ -348,6 +215,31 @@ def _main(argv=None, started=None) -> int:
     except KeyboardInterrupt:  # Ctrl-C: one line saying what this command leaves behind
         print(interrupted_text(args), file=sys.stderr)
         return 130
+
+
+def _solve_overrides(args) -> dict:
+    """The file's keys that solve's flags set: {"section.key": value}."""
+    return {k: v for k, v in (("solver.method", args.method), ("noise.sigma", args.sigma)) if v is not None}
+
+
+def _announced_solve(args) -> bool:
+    """Check solve's problem file (every error, no JAX) and, on a terminal, print the solve's first
+    line (the compile notice, :mod:`~ergodic_sddp.apps.startup`; a log gets the progress lines
+    instead, and a refusal stays its one line), then the horizon advice; False when the file is
+    refused (its errors printed)."""
+    from .check import checked_problem, report
+    from .coverage import horizon_advice
+    from .startup import announce
+    try:
+        description = checked_problem(args.file, _solve_overrides(args))
+    except ValueError as exc:
+        report(exc)
+        return False
+    if sys.stderr.isatty():
+        announce(description)
+    for line in horizon_advice(description):
+        print(f"warning: {line}", file=sys.stderr)
+    return True
 
 
 # What a Ctrl-C leaves, per command (a sweep says it itself: it knows whether its folder exists yet;
@@ -382,11 +274,6 @@ def _has_files(folder: Path) -> bool:
     return folder.is_dir() and not folder.is_symlink() and any(p.is_file() for p in folder.iterdir())
 
 
-def _version() -> str:
-    from .. import __version__
-    return __version__
-
-
 def _dispatch(parser, args) -> int:
     if args.command == "reproduce":
         return _reproduce(args)
@@ -396,7 +283,12 @@ def _dispatch(parser, args) -> int:
     if args.command == "search":
         from . import search_run
         return search_run.main(args)
-    if args.command in ("solve", "init", "plot", "animate"):
+    if args.command == "init":
+        return _init(args)
+    if args.command == "check":
+        from . import check
+        return check.main(args)
+    if args.command in ("solve", "plot", "animate"):
         return _user_command(args)
     parser.error(f"unknown command {args.command}")
     return 2

@@ -17,6 +17,9 @@ from ..io.store import atomic_path, atomic_write  # noqa: E402
 COLORS = {"ddp": "#4C72B0", "sddp": "#DD8452"}
 LABELS = {"ddp": "DDP", "sddp": "S-DDP"}
 ERGODIC_COST_LABEL = "ergodic cost (21)"  # the weighted term; "ergodic metric" is eq. (14) only
+# Why the axis is not the paper's: its Figs. 2-3 plot the weighted term and call it "ergodic metric".
+ERGODIC_COST_NOTE = ("ergodic cost (21): the q-weighted ergodic term of the cost, which the paper's axis calls "
+                     "\"ergodic metric\"; the metric itself is eq. (14)")
 plt.rcParams.update({"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 11, "legend.fontsize": 10,
                      "figure.dpi": 110, "savefig.dpi": 150})
 
@@ -80,8 +83,10 @@ def box_stats(values: np.ndarray) -> dict:
 
 
 def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | None = None,
-               labels=("DDP", "S-DDP")):
-    """``data[(sigma, algorithm)]`` -> per-rollout values. DDP beside S-DDP at each sigma."""
+               labels=("DDP", "S-DDP"), note: str | None = None):
+    """``data[(sigma, algorithm)]`` -> per-rollout values. DDP beside S-DDP at each sigma. A linear
+    axis starts at 0 when no drawn value is negative (a cost cannot be); ``note``: a line under the
+    axes saying what the quantity is."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     stats, positions, colors = [], [], []
     for i, s in enumerate(sigmas):
@@ -122,8 +127,11 @@ def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | No
     ax.set_ylabel(ylabel)
     if log:
         ax.set_yscale("log")
-    ax.set_ylim(top=cap)
+    nonnegative = all(st["whislo"] >= 0 for st in stats if np.isfinite(st["whislo"]))
+    ax.set_ylim(bottom=0.0 if nonnegative and not log else None, top=cap)
     ax.set_title(title)
+    if note:
+        fig.text(0.01, 0.01, note, ha="left", va="bottom", fontsize=7, color="0.3", wrap=True)
     if any(st["diverged"] for st in stats):
         ax.text(1.0, -0.16, "n div.: rollouts that diverged (counted as +inf in the quartiles)",
                 transform=ax.transAxes, ha="right", va="top", fontsize=8, color="0.3")
@@ -220,10 +228,12 @@ def study_figures(out: Path, ergodic_cost: dict, cost: dict, nominal_x: dict, t,
     low = [s for s in sigmas if s <= 0.3 + 1e-12]
     high = [s for s in sigmas if s > 0.3 + 1e-12]
     if low:
-        written += save(box_figure(ergodic_cost, low, ERGODIC_COST_LABEL, r"Ergodic cost, $\sigma_s \leq 0.3$"),
+        written += save(box_figure(ergodic_cost, low, ERGODIC_COST_LABEL, r"Ergodic cost, $\sigma_s \leq 0.3$",
+                                   note=ERGODIC_COST_NOTE),
                         out, "fig2_metric_low")
     if high:
-        written += save(box_figure(ergodic_cost, high, ERGODIC_COST_LABEL, r"Ergodic cost, $\sigma_s \geq 0.4$"),
+        written += save(box_figure(ergodic_cost, high, ERGODIC_COST_LABEL, r"Ergodic cost, $\sigma_s \geq 0.4$",
+                                   note=ERGODIC_COST_NOTE),
                         out, "fig3_metric_high")
     written += save(box_figure(cost, sigmas, "closed-loop cost (22)", "Closed-loop cost with the input of eq. (9)"),
                     out, "fig4_cost")

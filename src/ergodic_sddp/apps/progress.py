@@ -6,7 +6,14 @@ it works whichever way the solver loop is written.
 """
 from __future__ import annotations
 
+import os
 import sys
+import time
+
+LOG_SECONDS = 10.0  # a "log" progress line at most this often (a log file stays readable)
+# A terminal that reports no size (a bare pseudo-terminal reports 0 x 0): tqdm would draw nothing in
+# 0 columns and hide every bar below row 0, so it is given this size instead.
+FALLBACK_SIZE = {"ncols": 100, "nrows": 24}
 
 
 def describe(record) -> str:
@@ -16,24 +23,44 @@ def describe(record) -> str:
             + ("" if bool(record.accepted) else f"  rejected ({record.note})"))
 
 
+def terminal_size(stream) -> dict:
+    """tqdm's size options for ``stream``: {} (tqdm asks the terminal) unless the terminal reports
+    no size, then FALLBACK_SIZE."""
+    try:
+        size = os.get_terminal_size(stream.fileno())
+    except (OSError, AttributeError, ValueError):
+        return {}
+    return {} if size.columns > 0 and size.lines > 0 else dict(FALLBACK_SIZE)
+
+
 class SolveProgress:
-    """``mode="bar"``: a tqdm bar over ``total`` iterations with cost/mu/step; ``"lines"``: one
-    line per iteration on ``stream`` (``--verbose``); ``"off"``: nothing."""
+    """``mode="bar"``: a tqdm bar over ``total`` iterations with cost/mu/step (it reads "compiling"
+    until the first iteration); ``"lines"``: one line per iteration on ``stream`` (``--verbose``);
+    ``"log"``: the first iteration's line, then one every LOG_SECONDS (not a terminal);
+    ``"off"``: nothing. ``start_seconds``: from creation to the first iteration's record (the
+    compilation and one iteration), None before it."""
 
     def __init__(self, total: int, desc: str = "solve", mode: str = "bar", stream=None):
         self.mode, self.stream = mode, stream or sys.stderr
-        self.bar = None
+        self.bar, self.began = None, time.perf_counter()
+        self.start_seconds: float | None = None
+        self.logged: float | None = None
         if mode == "bar":
             from tqdm.auto import tqdm
-            self.bar = tqdm(total=int(total), desc=desc, unit="it", file=self.stream, leave=False)
+            self.bar = tqdm(total=int(total), desc=desc, unit="it", file=self.stream, leave=False,
+                            postfix="compiling", **terminal_size(self.stream))
 
     def __call__(self, record) -> None:
-        if self.mode == "lines":
+        now = time.perf_counter()
+        if self.start_seconds is None:
+            self.start_seconds = now - self.began
+        if self.mode == "lines" or (self.mode == "log" and (self.logged is None or now - self.logged >= LOG_SECONDS)):
+            self.logged = now
             print(describe(record), file=self.stream, flush=True)
         elif self.bar is not None:
-            self.bar.update(max(int(record.iteration) - self.bar.n, 0))
             self.bar.set_postfix(cost=f"{float(record.cost):.5g}", mu=f"{float(record.regularization):.1e}",
                                  step=f"{float(record.step):.3g}", refresh=False)
+            self.bar.update(max(int(record.iteration) - self.bar.n, 0))
 
     def close(self) -> None:
         if self.bar is not None:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import plots
+from . import coverage, plots
 from ..problems.basis import FourierBasis
 from ..problems.densities import values_on
 from ..simulation.montecarlo import simulate
@@ -39,6 +39,7 @@ from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, 
                         write_npz, write_text)
 
 N_PATHS = 50  # sampled closed-loop paths kept for the figure
+MAX_COVERAGE_DIM = 3  # the coverage report's grid is 4^d cells and more: a 2-D or 3-D map
 # Files written before issue 20 called the weighted ergodic term of eq. (21) "metric".
 OLD_NAMES = {"ergodic_cost": "metric"}
 
@@ -49,17 +50,6 @@ GITIGNORE = ("# written by ergodic-sddp: results are not for version control (de
 
 
 # --- the commands that read one TOML file and write a folder (solve, search) ----------------
-def add_file_command(sub, name: str, what: str, help: str, description: str, epilog: str):
-    """The subparser of command ``name``: FILE (a TOML ``what`` file) and ``--out`` (default: FILE's
-    name without .toml); the caller adds its own options."""
-    import argparse
-    p = sub.add_parser(name, help=help, formatter_class=argparse.RawDescriptionHelpFormatter, epilog=epilog,
-                       description=description)
-    p.add_argument("file", type=Path, help=f"{what} file (TOML)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: FILE's name without .toml)")
-    return p
-
-
 def output_folder(file: Path, out: Path | None, what: str) -> Path:
     """The folder a command writes for ``file``: ``out``, or FILE's name without .toml. Refused (one
     line): a file not ending in .toml, and a folder that holds the file (writing it would replace
@@ -208,6 +198,9 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
     log(f"{method}: {sol.iterations} iterations in {wall:.1f} s, cost {sol.cost:.5g}, "
         f"expected {sol.expected_cost:.5g}, ergodic cost (21) {summary['ergodic_cost']:.5g}, "
         f"ergodic metric (14) {summary['ergodic_metric']:.3g} ({sol.status})")
+    if prob.basis.dim <= MAX_COVERAGE_DIM:  # how the time was shared over the map, in the user's terms
+        summary["coverage"] = coverage.coverage(prob, sol.x)
+        log(coverage.describe(summary["coverage"], prob.basis.lengths))
     if rollouts:
         try:
             _monte_carlo(stage, loaded, sol, rollouts, seed, log, summary)

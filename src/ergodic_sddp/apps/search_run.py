@@ -14,7 +14,6 @@ Monte Carlo draws new placements per trial. ``plot`` redraws the figures from th
 """
 from __future__ import annotations
 
-import re
 import sys
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, 
                         write_text)
 from . import search_plot
 from .search_records import check_info, check_run
-from .runs import add_file_command, mark_untracked, output_folder
+from .runs import mark_untracked, output_folder
 
 RUN_KEYS = ("states", "controls", "measurements", "entropy", "spread", "error", "estimate", "replan_steps", "beliefs",
             "eids", "truth", "decoy")
@@ -186,29 +185,6 @@ def animate(out: Path, frames: int = 60) -> Path:
         first = info["methods"][0]
         run_data = _load_run(folder.path, first, info)
         return search_plot.animation(info, run_data, first, folder.file("search.gif"), frames=frames)
-
-
-def search_file_help(doc: str) -> str:
-    """--help's words on search files: the sections list of ``doc`` (the search_file module's
-    docstring, from its first "  [section]" line) without reST markup (:class:`~a.B` as B, no ``)."""
-    lines = doc.splitlines()
-    start = next((i for i, line in enumerate(lines) if line.startswith("  [")), len(lines))
-    text = "\n".join(lines[start:]).rstrip()
-    text = re.sub(r":\w+:`~?([^`]+)`", lambda m: m.group(1).rsplit(".", 1)[-1], text).replace("``", "")
-    return ("A search file is a problem file (see ergodic-sddp solve --help) without [density], with these "
-            "sections:\n\n" + text)
-
-
-def add_parser(sub) -> None:
-    from ..io import search_file
-    p = add_file_command(sub, "search", "search", help="search for hidden targets by ergodic exploration of the EID",
-                         epilog=search_file_help(search_file.__doc__ or ""),
-                         description="Run the search in FILE (a problem file with [sensor], [targets] and [search] "
-                                     "sections, no [density]) with every method of search.methods on the same "
-                                     "targets and noise; with --trials also a Monte Carlo over target placements and "
-                                     "noise. Writes data, a table and figures to --out.")
-    p.add_argument("--trials", type=int, default=0, help="Monte Carlo trials (default 0: none)")
-    p.add_argument("--gif", action="store_true", help="also write search.gif (the first method's search)")
 
 
 def main(args) -> int:

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from ..core.checks import one_line
-from ..core.resources import MAX_SWEEP_POINTS, check_workers
+from ..core.resources import check_workers
 from ..io import sweep_file
 from ..io.store import Folder
 from ..io.sweep_records import error_result, finished, store_result, table_rows, write_manifest, write_table
@@ -29,12 +29,11 @@ from .dask_cluster import connect, dashboard_link, quiet_dask
 from .sweep_tasks import make_tasks, payload
 from .sweep_worker import solve_points
 
-DEFAULT_POINT_TIMEOUT = 3600.0  # seconds per point: generous (a paper-size solve takes minutes)
 
 
 def run_sweep(sweep, out, workers: int | None = None, scheduler: str | None = None, batch: int | None = None,
               retry_failed: bool = False, progress: bool = True, log=print,
-              point_timeout: float = DEFAULT_POINT_TIMEOUT) -> dict:
+              point_timeout: float = sweep_file.DEFAULT_POINT_TIMEOUT) -> dict:
     """Solve every unfinished point of ``sweep`` on Dask and write DIR (see the module docstring)."""
     # A store folder (store.Folder): only a new, empty or earlier sweep folder is used, one
     # process at a time, and the temporary files of a killed run are removed.
@@ -158,31 +157,6 @@ def _overdue(client, pending: dict, started: dict, point_timeout: float) -> list
 
 
 # --- CLI ------------------------------------------------------------------------------------
-def add_parser(sub):
-    p = sub.add_parser("sweep", help="solve every point of a sweep file on Dask (a LocalCluster or a scheduler)",
-                       description="Solve the points of the sweep FILE (a base problem file and axes over its "
-                                   "keys) on Dask distributed and write DIR/table.csv and DIR/points/. "
-                                   f"A sweep file may have at most {MAX_SWEEP_POINTS} points (a grid: the "
-                                   "product of its axes' lengths); split a larger one into several files. "
-                                   "Resumable: rerun the same command to finish an interrupted sweep.")
-    p.add_argument("file", type=Path, help="sweep file (TOML: base, mode, [montecarlo], [sweep])")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=int, default=None,
-                   help="worker processes of the local cluster (default: the number of cores)")
-    g.add_argument("--scheduler", default=None, help="address of a running Dask scheduler (tcp://host:8786)")
-    p.add_argument("--rollouts", type=int, default=None,
-                   help=f"Monte Carlo rollouts per point (default: the file's [montecarlo] rollouts, else "
-                        f"{sweep_file.DEFAULT_ROLLOUTS})")
-    p.add_argument("--batch", type=int, default=None,
-                   help="problems per task solved together by es.solve_many (default 1: one by one; e.g. 8)")
-    p.add_argument("--point-timeout", type=float, default=DEFAULT_POINT_TIMEOUT, metavar="SECONDS",
-                   help=f"a point still running after this is recorded as timed out and its worker restarted "
-                        f"(default {DEFAULT_POINT_TIMEOUT:g})")
-    p.add_argument("--retry-failed", action="store_true", help="run again the points recorded with an error")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
 def what_is_kept(out: Path) -> str:
     """What a stopped sweep leaves in ``out``, in words that are true: it may have stopped while
     it still read and checked its points, before the folder existed."""

@@ -12,15 +12,19 @@ Where: ``$ERGODIC_SDDP_CACHE`` if set (``off`` disables the cache), else
 ``$XDG_CACHE_HOME/ergodic_sddp``, else ``~/.cache/ergodic_sddp``. A cache problem never fails a
 run: an unusable folder gives one warning and every program is compiled as without a cache;
 an unreadable or corrupt entry is compiled again (JAX warns and rewrites it).
+
+Beside JAX's entries the command line keeps a note per solver shape it has compiled
+(:func:`compiled_before`, :func:`note_compiled`): JAX's own keys hash the traced program, so
+only a note says, before JAX is even imported, whether a solve will compile first and for about
+how long.
 """
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 import warnings
 from pathlib import Path
-
-import jax
 
 ENV = "ERGODIC_SDDP_CACHE"
 MAX_BYTES = 2 << 30  # least recently used entries go beyond this
@@ -46,6 +50,7 @@ def enable_compile_cache(path=None) -> Path | None:
     warning says why; nothing fails). Calling it again returns the first call's answer. A folder
     set by the user through ``JAX_COMPILATION_CACHE_DIR`` is kept.
     """
+    import jax  # here: the command line reads cache_folder and the notes before JAX is imported
     if "folder" in _enabled:
         return _enabled["folder"]
     own = jax.config.jax_compilation_cache_dir
@@ -78,3 +83,44 @@ def usable_folder(folder: Path | None) -> Path | None:
                       stacklevel=3)
         return None
     return folder
+
+
+NOTES = "shapes"  # the cache's subfolder of notes, one JSON file per solver shape
+
+
+def _note_path(shape: str) -> Path | None:
+    folder = cache_folder()
+    return None if folder is None else folder / NOTES / f"{shape}.json"
+
+
+def compiled_before(shape: str) -> bool:
+    """Whether this machine noted compiling solver shape ``shape`` (a hex digest) into the cache."""
+    path = _note_path(shape)
+    return path is not None and path.is_file()
+
+
+def typical_compile_seconds() -> float | None:
+    """The longest start (compile and first iteration) this machine noted, None before any."""
+    folder = cache_folder()
+    seconds = []
+    for path in (folder / NOTES).glob("*.json") if folder is not None and (folder / NOTES).is_dir() else ():
+        try:
+            seconds.append(float(json.loads(path.read_text())["start_seconds"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # a damaged note is no measurement
+    return max(seconds) if seconds else None
+
+
+def note_compiled(shape: str, start_seconds: float) -> None:
+    """Note that shape ``shape`` is compiled, its first start having taken ``start_seconds``; a
+    folder that cannot be written is skipped silently (the note only improves a message)."""
+    path = _note_path(shape)
+    if path is None or path.is_file():
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"start_seconds": round(float(start_seconds), 3)}))
+        os.replace(tmp, path)
+    except OSError:
+        pass

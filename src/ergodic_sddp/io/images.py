@@ -75,16 +75,28 @@ def gaussian_blur(values: np.ndarray, sigmas_px) -> np.ndarray:
     return out
 
 
+def unreadable(path: Path) -> str | None:
+    """Why the map file ``path`` cannot be read, in one clause naming its resolved path (None when
+    it is a regular file): a FIFO would block forever, a folder is no map."""
+    path = Path(path)
+    if not path.exists() and not path.is_symlink():
+        return (f"cannot read {path.name}: there is no file {path.resolve()} (a relative path starts from the "
+                "problem file's folder)")
+    try:
+        regular_file(path.resolve())
+    except StoreError as exc:
+        return f"cannot read {path.name}: {exc}"
+    return None
+
+
 def load_image(path: Path, lengths, blur: float = 0.0, invert: bool = False) -> np.ndarray:
     """A map as GridDensity values[i_x, i_y]; brighter (and more opaque) = more information.
 
     ``invert``: dark = more information (for a picture: 1 - brightness, still times alpha;
     for an array: max - value). ``blur``: standard deviation of a Gaussian blur in domain units."""
     path = Path(path)
-    try:
-        regular_file(path)  # a FIFO would block forever
-    except StoreError as exc:
-        raise err(KEY, f"cannot read {exc}") from None
+    if (problem := unreadable(path)) is not None:
+        raise err(KEY, problem)
     try:
         values = _array(path) if path.suffix.lower() == ".npy" else _picture(path, invert)
     except ProblemFileError:

@@ -13,15 +13,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
+from pathlib import Path
 
 import numpy as np
 
 from ..core.checks import ParameterError
+from ..core.files import StoreError, regular_file
 from ..core.resources import check_iterations, check_work, estimate
-from ..problems.models import MODELS
+from ..problems.model_shapes import MODEL_SHAPES
 from ..solver.options import EXPANSIONS, METHODS, SolverOptions
-from .problem_schema import (AGENT_KEYS, DENSITY_KEYS, REQUIRED, SCHEMA, USER_MODEL_KEYS, density_keys, err, finite,
-                             integers, is_user_model, library, numbers)
+from .problem_schema import (AGENT_KEYS, DENSITY_KEYS, REQUIRED, SCHEMA, USER_MODEL_KEYS, ProblemFileError, closest,
+                             closest_name, density_keys, err, finite, integers, is_user_model, library, numbers, raise_all)
 
 READINGS = ("brownian", "per-step")
 DEFAULTS = {"weights": "sobolev", "normalization": "orthonormal", "sigma": 0.0, "reading": "brownian",
@@ -123,58 +126,77 @@ class ProblemDescription:
     receding: Receding | None
 
 
-def _check_type(key, v, want) -> None:
+def _type_error(key, v, want):
+    """The error of value ``v`` at ``key`` that should have type ``want``; None when it has it."""
     if want is float:
         ok = isinstance(v, (int, float)) and not isinstance(v, bool)
     else:
         ok = isinstance(v, want) and not (want is int and isinstance(v, bool))
-    if not ok:
-        raise err(key, f"expected {want.__name__}, got {type(v).__name__} ({v!r})")
+    return None if ok else err(key, f"expected {want.__name__}, got {type(v).__name__} ({v!r})")
 
 
-def check_table(key: str, table: dict, schema: dict, user_model: bool = False) -> None:
-    """Every key of ``table`` (at ``key`` in the file) is in ``schema`` with its type; with
-    ``user_model``, other keys pass (a user model's own parameters, checked against its signature)."""
+def table_errors(key: str, table: dict, schema: dict, user_model: bool = False):
+    """The errors of ``table`` (at ``key`` in the file): keys not in ``schema`` (with the closest
+    known key) and values of the wrong type; with ``user_model``, other keys pass (a user model's
+    own parameters, checked against its signature)."""
     for name, v in table.items():
         if name in schema:
-            _check_type(f"{key}.{name}", v, schema[name])
-        elif not user_model:  # a user model's own parameters are checked against its signature
-            raise err(f"{key}.{name}", f"unknown key (allowed: {', '.join(schema)})")
+            if (error := _type_error(f"{key}.{name}", v, schema[name])) is not None:
+                yield error
+        elif not user_model:
+            error = err(f"{key}.{name}", f"unknown key{closest(name, schema)} (allowed: {', '.join(schema)})")
+            error.meant = closest_name(name, schema)
+            yield error
 
 
-def _check_agents(raw: dict) -> None:
+def _agents_errors(raw: dict):
     agents = raw["agents"]
     if not isinstance(agents, list) or not agents or not all(isinstance(a, dict) for a in agents):
-        raise err("agents", "must be an array of tables ([[agents]]), one per agent")
+        yield err("agents", "must be an array of tables ([[agents]]), one per agent")
+        return
     for section in ("dynamics", "initial"):
         if section in raw:
-            raise err(section, "not allowed together with [[agents]] (give model and x0 per agent)")
+            yield err(section, "not allowed together with [[agents]] (give model and x0 per agent)")
     for j, agent in enumerate(agents):
-        check_table(f"agents[{j}]", agent, AGENT_KEYS, is_user_model(agent.get("model")))
+        yield from table_errors(f"agents[{j}]", agent, AGENT_KEYS, is_user_model(agent.get("model")))
         for key in ("model", "x0"):
             if key not in agent:
-                raise err(f"agents[{j}].{key}", "missing (required)")
+                yield err(f"agents[{j}].{key}", "missing (required)")
 
 
-def check_types(raw: dict) -> None:
-    """Sections, keys and value types; required keys present."""
+def type_errors(raw: dict) -> list:
+    """The errors of sections, keys and value types, and of required keys not given; every one
+    (a required key is not reported missing where a misspelt key was taken for it)."""
+    errors = list(_type_errors(raw))
+    meant = {e.key.rpartition(".")[0] + "." + e.meant for e in errors if getattr(e, "meant", None)}
+    return [e for e in errors if not (str(e).endswith("missing (required)") and e.key in meant)]
+
+
+def _type_errors(raw: dict):
     team = "agents" in raw
     if team:
-        _check_agents(raw)
+        yield from _agents_errors(raw)
     for section, value in raw.items():
         if section == "agents":
             continue
         if section not in SCHEMA:
-            raise err(section, f"unknown section (allowed: {', '.join(SCHEMA)})")
-        if not isinstance(value, dict):
-            raise err(section, "must be a table ([section])")
-        check_table(section, value, SCHEMA[section], section == "dynamics" and is_user_model(value.get("model")))
+            yield err(section, f"unknown section{closest(section, SCHEMA)} (allowed: {', '.join(SCHEMA)})")
+        elif not isinstance(value, dict):
+            yield err(section, "must be a table ([section])")
+        else:
+            yield from table_errors(section, value, SCHEMA[section],
+                                    section == "dynamics" and is_user_model(value.get("model")))
     for section, keys in REQUIRED.items():
         if team and section in ("dynamics", "initial"):
             continue
         for key in keys:
-            if key not in raw.get(section, {}):
-                raise err(f"{section}.{key}", "missing (required)")
+            if isinstance(raw.get(section, {}), dict) and key not in raw.get(section, {}):
+                yield err(f"{section}.{key}", "missing (required)")
+
+
+def check_types(raw: dict) -> None:
+    """Sections, keys and value types; required keys present (every error, :func:`raise_all`)."""
+    raise_all(list(type_errors(raw)))
 
 
 def _domain(d: dict) -> Domain:
@@ -239,11 +261,11 @@ def _model(table: dict, key: str) -> Model:
     """A [dynamics] or [[agents]] table: the model's name and the parameters it takes."""
     model = table["model"]
     user = is_user_model(model)
-    if not user and model not in MODELS:
-        raise err(f"{key}.model", f"must be one of {', '.join(MODELS)} or \"module:function\", got {model!r}")
+    if not user and model not in MODEL_SHAPES:
+        raise err(f"{key}.model", f"must be one of {', '.join(MODEL_SHAPES)} or \"module:function\", got {model!r}")
     params = {k: v for k, v in table.items() if k not in USER_MODEL_KEYS and k != "x0"}
     if not user:
-        accepted = MODELS[model][1]
+        accepted = MODEL_SHAPES[model][0]
         for k in params:
             if k not in accepted:
                 raise err(f"{key}.{k}", f"not a parameter of model \"{model}\" (it takes: {', '.join(accepted) or 'none'})")
@@ -303,23 +325,76 @@ def _receding(rec: dict | None, steps: int) -> Receding | None:
     iterations = library("receding", lambda: check_iterations(rec.get("max_iterations", DEFAULTS["receding_iterations"])))
     return Receding(rec.get("replan_every"), iterations)
 
+def control_weight(cost: Cost, n_control: int) -> np.ndarray:
+    """The (n_control, n_control) input weight R of [cost] (default 0.1 per input), in the robot's terms
+    when its size is wrong (the build and `check` share this rule)."""
+    given = np.full(n_control, 0.1) if cost.R is None else cost.R
+    R = np.diag(given) if given.ndim == 1 else given
+    if R.shape != (n_control, n_control):
+        got = (f"{given.size} numbers" if given.ndim == 1 else
+               f"a {' x '.join(str(n) for n in given.shape)} {'matrix' if given.ndim == 2 else 'array'}")
+        example = ", ".join(["0.1"] * n_control)
+        raise err("cost.R", f"this robot has {n_control} inputs, so R takes {n_control} numbers (one weight per "
+                            f"input, e.g. R = [{example}]) or a {n_control} x {n_control} matrix; got {got}")
+    return R
+
+
+def read_toml(path: Path) -> dict:
+    """The parsed TOML of a problem or search file; what cannot be read is one line naming the path."""
+    try:
+        text = regular_file(path).read_text()  # a FIFO would block forever
+    except StoreError as exc:
+        raise ProblemFileError(str(exc)) from None
+    except OSError as exc:
+        raise ProblemFileError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ProblemFileError(f"{path}: not a text file (TOML expected)") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemFileError(f"{path}: not valid TOML ({exc})") from None
+
+
+def _section(error: ProblemFileError) -> str:
+    """The section an error is in: "domain" of "domain.K", "agents" of "agents[1].x0"."""
+    return (error.key or "").split(".")[0].split("[")[0]
+
 
 def describe(raw: dict) -> ProblemDescription:
-    """The checked description of a parsed problem file (``problem_schema.FILE_HELP``); the first
-    broken rule is raised as a ``ProblemFileError`` of one line naming the key."""
-    check_types(raw)
-    domain = _domain(raw["domain"])
-    horizon = _horizon(raw["horizon"])
-    density = _density(raw["density"])
-    noise = _noise(raw.get("noise", {}))
+    """The checked description of a parsed problem file (``problem_schema.FILE_HELP``).
+
+    Raises every broken rule at once (``problem_schema.raise_all``): a ``ProblemFileError`` of one
+    line naming the key, or a ``ProblemFileErrors`` of one such line each. A section whose keys or
+    types are wrong is not checked further (its rules would only repeat the error)."""
+    errors = list(type_errors(raw))
+    broken = {_section(e) for e in errors}
+
+    def checked(section, read):
+        if section in broken:
+            return None
+        try:
+            return read()
+        except ProblemFileError as exc:
+            errors.append(exc)
+            broken.add(section)
+            return None
+
+    domain = checked("domain", lambda: _domain(raw["domain"]))
+    horizon = checked("horizon", lambda: _horizon(raw["horizon"]))
+    density = checked("density", lambda: _density(raw["density"]))
+    noise = checked("noise", lambda: _noise(raw.get("noise", {})))
     team = "agents" in raw
     if team:
-        models, x0 = tuple(_model(a, f"agents[{j}]") for j, a in enumerate(raw["agents"])), None
+        models = checked("agents", lambda: tuple(_model(a, f"agents[{j}]") for j, a in enumerate(raw["agents"])))
+        x0 = None
     else:
-        models, x0 = (_model(raw["dynamics"], "dynamics"),), numbers("initial.x0", raw["initial"]["x0"], 1)
-    cost = _cost(raw.get("cost", {}))
-    limits = _limits(raw.get("limits"))
-    receding = _receding(raw.get("receding"), horizon.steps)
-    method, options, guess = _solver(raw.get("solver", {}))
+        models = checked("dynamics", lambda: (_model(raw["dynamics"], "dynamics"),))
+        x0 = checked("initial", lambda: numbers("initial.x0", raw["initial"]["x0"], 1))
+    cost = checked("cost", lambda: _cost(raw.get("cost", {})))
+    limits = checked("limits", lambda: _limits(raw.get("limits")))
+    receding = checked("receding", lambda: _receding(raw.get("receding"), horizon.steps)) if horizon else None
+    solver = checked("solver", lambda: _solver(raw.get("solver", {})))
+    raise_all(errors)
+    method, options, guess = solver
     return ProblemDescription(domain, density, models, team, x0, noise, cost, horizon, limits, method, options,
                               guess, receding)

@@ -10,7 +10,6 @@ description, with pictures from ``images`` and models from ``user_models``.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from pathlib import Path
 
 import jax
@@ -19,18 +18,17 @@ import numpy as np
 
 from ..problems.basis import FourierBasis
 from ..problems.densities import Gaussian, GaussianMixture, GridDensity, Uniform
-from ..problems.metric import balanced_weights
 from .images import load_image
 from .init_template import EXAMPLE
 from ..problems.problem import ErgodicProblem
-from .problem_description import Cost, Density, Model, ProblemDescription, describe
+from .problem_description import Density, Model, ProblemDescription, control_weight, describe, read_toml
 from .problem_schema import ProblemFileError, err, library
 from ..core.resources import check_solver_memory
-from ..core.files import StoreError, regular_file
 from ..solver.options import SolverOptions
 from .user_models import agents_team, names, table_system
 
-__all__ = ["EXAMPLE", "LoadedProblem", "ProblemFileError", "build", "describe", "load", "load_image", "parse"]
+__all__ = ["EXAMPLE", "LoadedProblem", "ProblemFileError", "build", "describe", "load", "load_image", "load_problem",
+           "parse"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +59,13 @@ class LoadedProblem:
         return {**({"replan_every": r.replan_every} if r.replan_every is not None else {}),
                 "max_iterations": r.max_iterations}
 
+    def solve(self, guess=None, callback=None):
+        """Solve as ``ergodic-sddp solve`` does: the file's solver.method and options, from
+        ``guess`` ((N, p); default: :meth:`initial_guess`); a :class:`~ergodic_sddp.Solution`."""
+        from ..solver.driver import solve
+        return solve(self.problem, self.initial_guess() if guess is None else guess, method=self.method,
+                     options=self.options, callback=callback)
+
     def initial_guess(self) -> np.ndarray:
         p = self.problem.control_dim
         guess = self.description.guess if self.description.guess is not None else np.full(p, 0.05)
@@ -78,24 +83,6 @@ def _density(d: Density, lengths, base: Path):
         return Uniform(lengths)
     values = load_image((base / d.file).expanduser(), lengths, d.blur, d.invert)
     return library("density", lambda: GridDensity(values, lengths))
-
-
-def _control_weight(cost: Cost, n_control: int) -> np.ndarray:
-    R = np.full(n_control, 0.1) if cost.R is None else cost.R
-    R = np.diag(R) if R.ndim == 1 else R
-    if R.shape != (n_control, n_control):
-        raise err("cost.R", f"expected {n_control} diagonal entries or a {n_control}x{n_control} matrix (one row "
-                            f"per input), got shape {R.shape}")
-    return R
-
-
-def _weights(cost: Cost, basis, density, duration: float) -> tuple[float, float]:
-    """[cost] q and qf; a weight left out follows the balanced rule (``metric.balanced_weights``:
-    the same ergodic cost for a sensor that stays put, on every map, normaliser and horizon)."""
-    if cost.q is not None and cost.qf is not None:
-        return cost.q, cost.qf
-    q, qf = library("density", lambda: balanced_weights(basis, basis.coefficients(density), duration))
-    return (q if cost.q is None else cost.q), (qf if cost.qf is None else cost.qf)
 
 
 def _bounds(limits, n_control: int):
@@ -157,11 +144,10 @@ def build(d: ProblemDescription, base: Path = Path(".")) -> LoadedProblem:
                                                    normalization=d.domain.normalization))
     density = _density(d.density, lengths, base)
     system, n_state, n_control, explored, x0 = _system(d, base)
-    R = _control_weight(d.cost, n_control)
+    R = control_weight(d.cost, n_control)
     bounds = _bounds(d.limits, n_control)
-    q, qf = _weights(d.cost, basis, density, hor.steps * hor.dt)
     problem = library("cost", lambda: ErgodicProblem(
-        system, basis, density, explored=explored, q=q, qf=qf, R=R, x0=x0, dt=hor.dt, horizon=hor.steps,
+        system, basis, density, explored=explored, q=d.cost.q, qf=d.cost.qf, R=R, x0=x0, dt=hor.dt, horizon=hor.steps,
         boundary=d.cost.boundary, control_bounds=bounds))
     state_names, control_names = _names(d, n_state, n_control)
     loaded = LoadedProblem(problem, d, None, state_names, control_names)
@@ -175,20 +161,16 @@ def parse(raw: dict, base: Path = Path(".")) -> LoadedProblem:
     return build(describe(raw), base)
 
 
-def read_toml(path: Path) -> dict:
-    """The parsed TOML of a problem or search file; what cannot be read is one line naming the path."""
-    try:
-        text = regular_file(path).read_text()  # a FIFO would block forever
-    except StoreError as exc:
-        raise ProblemFileError(str(exc)) from None
-    except OSError as exc:
-        raise ProblemFileError(f"{path}: cannot read ({exc.strerror})") from None
-    except UnicodeDecodeError:
-        raise ProblemFileError(f"{path}: not a text file (TOML expected)") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ProblemFileError(f"{path}: not valid TOML ({exc})") from None
+def load_problem(path) -> LoadedProblem:
+    """The problem file at ``path``, as ``ergodic-sddp solve`` reads it: the same checks, the same
+    defaults (weights q, qf left out are balanced for the map and horizon, as
+    :class:`~ergodic_sddp.ErgodicProblem` balances them; R 0.1 per input; guess 0.05 per input).
+
+    Returns a :class:`LoadedProblem`: ``.problem`` (the ErgodicProblem), ``.method``,
+    ``.options``, ``.initial_guess()``; ``.solve()`` solves it as the command does. Relative paths
+    in the file (a map picture, a model's module) start from its folder. Raises ProblemFileError
+    (a ValueError) naming every broken key at once."""
+    return load(path)
 
 
 def load(path, overrides: dict | None = None) -> LoadedProblem:

@@ -51,7 +51,42 @@ Paths in the file (the image) are relative to the file's folder.
 
 
 class ProblemFileError(ValueError):
-    """A problem file is invalid; the message is one line naming the key."""
+    """A problem file is invalid; the message is one line naming the key (``key``, when known)."""
+
+    key: str | None = None
+    meant: str | None = None  # an unknown key's closest known name (the key it was probably meant as)
+
+
+class ProblemFileErrors(ProblemFileError):
+    """Several broken rules of one file: ``errors``, one ProblemFileError (one line) each, in the
+    file's order; the message is their lines."""
+
+    def __init__(self, errors):
+        self.errors = list(errors)
+        super().__init__("\n".join(str(e) for e in self.errors))
+
+
+def raise_all(errors) -> None:
+    """Raise ``errors`` (ProblemFileErrors): the one error itself, or all of them together."""
+    if len(errors) == 1:
+        raise errors[0]
+    if errors:
+        raise ProblemFileErrors(errors)
+
+
+def closest_name(name: str, known) -> str | None:
+    """The known name closest to a misspelt ``name`` (difflib's, or the same name in another
+    case), None when none is close."""
+    import difflib
+    match = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.6)
+    match = match or [k for k in known if k.lower() == str(name).lower()]
+    return match[0] if match else None
+
+
+def closest(name: str, known) -> str:
+    """"; did you mean 'lengths'?" for the known name closest to a misspelt ``name``, else ""."""
+    match = closest_name(name, known)
+    return f"; did you mean {match!r}?" if match else ""
 
 
 SCHEMA = {
@@ -87,7 +122,9 @@ USER_MODEL_KEYS = ("model", "state_dim", "control_dim", "explored")
 
 
 def err(key, msg) -> ProblemFileError:
-    return ProblemFileError(f"{key}: {msg}")
+    error = ProblemFileError(f"{key}: {msg}")
+    error.key = str(key)
+    return error
 
 
 def is_user_model(model) -> bool:

@@ -30,9 +30,9 @@ from ..core.checks import ParameterError
 from ..core.resources import MAX_TARGETS, check_search_grid, check_seed, check_work, estimate
 from ..problems.densities import GaussianMixture
 from ..target_search import eid, loop, sensors
-from .problem_description import ProblemDescription, check_table, describe
+from .problem_description import ProblemDescription, describe, table_errors
 from .problem_file import LoadedProblem, build, read_toml
-from .problem_schema import err, finite, library, numbers
+from .problem_schema import ProblemFileError, ProblemFileErrors, err, finite, library, numbers, raise_all
 
 SEARCH_SCHEMA = {
     "sensor": {"type": str, "range": float, "p_max": float, "false_alarm": float, "std": float, "outlier": float},
@@ -95,13 +95,14 @@ class LoadedSearch:
         return self.loaded.problem
 
 
-def _check(raw: dict) -> None:
+def _search_table_errors(raw: dict):
     for section in SEARCH_SECTIONS:
         table = raw.get(section)
         if not isinstance(table, dict):
-            raise err(section, "missing (a search file needs [sensor], [targets] and [search])" if table is None
+            yield err(section, "missing (a search file needs [sensor], [targets] and [search])" if table is None
                       else "must be a table ([section])")
-        check_table(section, table, SEARCH_SCHEMA[section])
+        else:
+            yield from table_errors(section, table, SEARCH_SCHEMA[section])
 
 
 def _sensor(table: dict) -> tuple[str, dict]:
@@ -213,19 +214,37 @@ def _settings(table: dict, problem: ProblemDescription) -> tuple:
 
 
 def describe_search(raw: dict) -> SearchDescription:
-    """Check a parsed search file (module docstring) into its description; builds nothing."""
-    _check(raw)
+    """Check a parsed search file (module docstring) into its description; builds nothing. Every
+    broken rule is raised at once (as ``problem_description.describe`` does)."""
+    errors = list(_search_table_errors(raw))
     if "density" in raw:
-        raise err("density", "not used by a search (the EID of the beliefs replaces it); remove the section")
-    rest = {k: v for k, v in raw.items() if k not in SEARCH_SECTIONS}
-    kind, parameters = _sensor(raw["sensor"])
+        errors.append(err("density", "not used by a search (the EID of the beliefs replaces it); remove the section"))
+    rest = {k: v for k, v in raw.items() if k not in SEARCH_SECTIONS and k != "density"}
+    sensor = None
+    if isinstance(raw.get("sensor"), dict):
+        try:
+            sensor = _sensor(raw["sensor"])
+        except ProblemFileError as exc:
+            errors.append(exc)
     if isinstance(rest.get("domain"), dict) and "K" not in rest["domain"] and "lengths" in rest["domain"]:
-        rest["domain"] = {**rest["domain"], "K": _default_K(rest["domain"]["lengths"], kind, parameters)}
-    problem = describe({**rest, "density": {"type": "uniform"}})
-    lengths = problem.domain.lengths
-    if lengths.size != 2:
-        raise err("domain.lengths", "a search runs on a 2-D domain")
-    targets = _targets(raw["targets"], lengths)
+        # K left out: the default rule needs the sensor's range (a broken sensor is reported; K's stand-in is the
+        # rule's floor, so that the rest is still checked)
+        K = 4 if sensor is None else _default_K(rest["domain"]["lengths"], *sensor)
+        rest["domain"] = {**rest["domain"], "K": K}
+    try:
+        problem = describe({**rest, "density": {"type": "uniform"}})
+    except ProblemFileErrors as exc:
+        raise_all(errors + exc.errors)
+        raise
+    except ProblemFileError as exc:
+        raise_all(errors + [exc])
+        raise
+    if problem.domain.lengths.size != 2:
+        errors.append(err("domain.lengths", "a search runs on a 2-D domain"))
+    raise_all(errors)
+    assert sensor is not None  # a broken sensor is in errors
+    kind, parameters = sensor
+    targets = _targets(raw["targets"], problem.domain.lengths)
     settings, methods, seed = _settings(raw["search"], problem)
     work = loop.search_work(settings["grid"], settings["eid_grid"], settings["budget"], settings["replan_every"],
                             targets.count)

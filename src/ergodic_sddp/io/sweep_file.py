@@ -19,7 +19,7 @@ Validation is as strict as for problem files and every message is one line namin
 top-level keys, an axis that is not a non-empty list, unequal lengths in list mode, a value that
 appears twice, and any value the problem file would reject. The sweep file's own keys are checked
 first (:func:`describe`); then every point's merged problem goes through the problem file's own
-checks (``problem_file.describe``, which builds nothing), and the problems of the points where one
+checks (``problem_description.describe``, which builds nothing), and the problems of the points where one
 axis moves from the first point are built too (every value of every axis is built at least once),
 for the rules that need the model (x0's length, R's shape). A point whose build fails only in
 combination fails alone when the sweep runs.
@@ -38,8 +38,8 @@ import math
 import tomllib
 from pathlib import Path
 
-from . import problem_file
-from .problem_schema import input_files
+from . import problem_description
+from .problem_schema import ProblemFileError, closest, input_files
 from ..core.files import StoreError, regular_file
 from ..core.resources import check_rollouts, check_seed, check_sweep_points
 
@@ -47,6 +47,7 @@ TOP_KEYS = ("base", "mode", "montecarlo", "sweep")
 MODES = ("grid", "list")
 MONTECARLO_KEYS = ("rollouts", "seed")
 DEFAULT_ROLLOUTS = 200
+DEFAULT_POINT_TIMEOUT = 3600.0  # seconds per point: generous (a paper-size solve takes minutes)
 
 
 class SweepFileError(ValueError):
@@ -181,10 +182,11 @@ def _read_toml(path: Path, what: str) -> dict:
         raise _err(what, f"{path} is not valid TOML ({exc})") from None
 
 
-def load(path, rollouts: int | None = None) -> Sweep:
-    """Read and validate a sweep file; ``rollouts`` (the CLI's --rollouts) overrides the file's."""
+def load(path, rollouts: int | None = None, build: bool = True) -> Sweep:
+    """Read and validate a sweep file; ``rollouts`` (the CLI's --rollouts) overrides the file's;
+    ``build``: as for :func:`parse`."""
     path = Path(path)
-    return parse(_read_toml(path, str(path)), path.parent, path=path, rollouts=rollouts)
+    return parse(_read_toml(path, str(path)), path.parent, path=path, rollouts=rollouts, build=build)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,10 +202,10 @@ class SweepDescription:
 
 def describe(data: dict, rollouts: int | None = None) -> SweepDescription:
     """Check a parsed sweep file's keys (the values an axis gives are checked per point, by the
-    problem file's own :func:`problem_file.describe`)."""
+    problem file's own ``problem_description.describe``)."""
     for key in data:
         if key not in TOP_KEYS:
-            raise _err(key, f"unknown key (allowed: {', '.join(TOP_KEYS)})")
+            raise _err(key, f"unknown key{closest(key, TOP_KEYS)} (allowed: {', '.join(TOP_KEYS)})")
     if "base" not in data:
         raise _err("base", "missing (required: the problem file the axes change)")
     if not isinstance(data["base"], str):
@@ -215,9 +217,11 @@ def describe(data: dict, rollouts: int | None = None) -> SweepDescription:
     return SweepDescription(data["base"], mode, defaults, _axes(data.get("sweep"), mode))
 
 
-def parse(data: dict, folder: Path, path: Path | None = None, rollouts: int | None = None) -> Sweep:
+def parse(data: dict, folder: Path, path: Path | None = None, rollouts: int | None = None,
+          build: bool = True) -> Sweep:
     """The sweep of a parsed sweep file: its description, the base problem it reads and its points,
-    each point checked (module docstring)."""
+    each point checked (module docstring); ``build=False``: the points are described, not built
+    (no JAX: ``ergodic-sddp check``)."""
     d = describe(data, rollouts)
     base_path = (Path(folder) / d.base).expanduser()
     base_raw = _read_toml(base_path, "base")
@@ -226,7 +230,7 @@ def parse(data: dict, folder: Path, path: Path | None = None, rollouts: int | No
     # the setting the points' rollouts come from, in the user's terms: an axis, else --rollouts, else the file's
     source = _axis("montecarlo.rollouts") if "montecarlo.rollouts" in d.axes else \
         "--rollouts" if rollouts is not None else "montecarlo.rollouts"
-    _validate(sweep, source)
+    _validate(sweep, source, build)
     return sweep
 
 
@@ -235,7 +239,7 @@ def _montecarlo_defaults(table, rollouts) -> dict:
         raise _err("montecarlo", "must be a table ([montecarlo])")
     for key in table:
         if key not in MONTECARLO_KEYS:
-            raise _err(f"montecarlo.{key}", f"unknown key (allowed: {', '.join(MONTECARLO_KEYS)})")
+            raise _err(f"montecarlo.{key}", f"unknown key{closest(key, MONTECARLO_KEYS)} (allowed: {', '.join(MONTECARLO_KEYS)})")
     out = {"rollouts": DEFAULT_ROLLOUTS, "seed": 0}
     out.update({k: _check_montecarlo(f"montecarlo.{k}", v) for k, v in table.items()})
     if rollouts is not None:
@@ -321,7 +325,7 @@ def _cross_indices(axes: dict, mode: str) -> list[int]:
     return [0] + [j * strides[i] for i in problem_axes for j in range(1, sizes[i])]
 
 
-def _validate(sweep: Sweep, rollouts_source: str = "montecarlo.rollouts") -> None:
+def _validate(sweep: Sweep, rollouts_source: str = "montecarlo.rollouts", build: bool = True) -> None:
     keys = {}
     for p in sweep.points:
         if p.key in keys:
@@ -334,6 +338,8 @@ def _validate(sweep: Sweep, rollouts_source: str = "montecarlo.rollouts") -> Non
         if problem not in described:
             describe_point(p)
             described.add(problem)
+    if not build:
+        return
     built = set()
     most = max(sweep.points, key=lambda p: p.rollouts)
     for i in _cross_indices(sweep.axes, sweep.mode):
@@ -351,18 +357,19 @@ def describe_point(point: Point):
     """The checked description of the point's problem (a ``ProblemDescription``); a rejection
     names the swept key it comes from."""
     try:
-        return problem_file.describe(copy.deepcopy(point.raw))
-    except problem_file.ProblemFileError as exc:
+        return problem_description.describe(copy.deepcopy(point.raw))
+    except ProblemFileError as exc:
         raise SweepFileError(_blame(str(exc), point.values)) from None
 
 
 def check_point(point: Point, base_dir: Path):
     """Build the point's problem (a LoadedProblem) from its description; a rejection names the
     swept key it comes from."""
+    from . import problem_file  # the build imports JAX: describing a point (`check`) does not
     description = describe_point(point)
     try:
         return problem_file.build(description, base_dir)
-    except problem_file.ProblemFileError as exc:
+    except ProblemFileError as exc:
         raise SweepFileError(_blame(str(exc), point.values)) from None
 
 

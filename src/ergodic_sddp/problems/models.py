@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from ..core.checks import choice, positive_float, positive_int
 from ..core.renames import renamed_keywords
 from .dynamics import NOISE_READINGS, StochasticSystem, unicycle
+from .model_shapes import MODEL_SHAPES
 
 
 def _check_dim(dim):
@@ -117,11 +118,6 @@ def _unicycle_model(sigma=0.0, noise_reading="brownian"):
 
 
 # name -> (constructor, parameters it takes besides sigma/noise, state size(params), controls(params), explored(params))
-MODELS = {
-    "unicycle": (_unicycle_model, (), lambda p: 4, lambda p: 2, lambda p: (0, 1)),
-    "single_integrator": (single_integrator, ("dim", "kind"), lambda p: p.get("dim", 2), lambda p: p.get("dim", 2),
-                          lambda p: tuple(range(p.get("dim", 2)))),
-    "double_integrator": (double_integrator, ("dim", "kind"), lambda p: 2 * p.get("dim", 2), lambda p: p.get("dim", 2),
-                          lambda p: tuple(range(p.get("dim", 2)))),
-    "diff_drive": (diff_drive, ("radius", "axle"), lambda p: 3, lambda p: 2, lambda p: (0, 1)),
-}
+MODEL_MAKERS = {"unicycle": _unicycle_model, "single_integrator": single_integrator,
+                "double_integrator": double_integrator, "diff_drive": diff_drive}
+MODELS = {name: (MODEL_MAKERS[name], *shape) for name, shape in MODEL_SHAPES.items()}

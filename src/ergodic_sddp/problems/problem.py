@@ -24,6 +24,7 @@ from ..core.checks import as_float_array, positive_float, positive_int, spd_matr
 from ..core.pytree import NotCarried, pytree_dataclass, unchecked
 from .basis import FourierBasis
 from .dynamics import StochasticSystem
+from .metric import balanced_weights
 from ..core.resources import check_solver_memory, check_work, estimate
 from ..core.programs import jit
 
@@ -263,7 +264,12 @@ class ErgodicProblem(_ProblemInterface):
             placeholder there).
         explored: indices of x that form chi (one per basis dimension); for a team of agents
             (:func:`~ergodic_sddp.problems.dynamics.team`) one such tuple per agent.
-        q, qf: running and terminal weights of eq. (21), >= 0.
+        q, qf: running and terminal weights of eq. (21), >= 0. Left out (None, the default), each
+            is the balanced weight for this map and horizon T (:func:`~ergodic_sddp.problems.metric.
+            balanced_weights`: q = 2000 / (e0 T^3), qf = 2000 / (e0 T^2), e0 the metric of a sensor
+            that never moves), the rule a problem file's left-out [cost] q, qf follow too, so the
+            API and ``ergodic-sddp solve`` build the same problem. The paper's own weights are
+            q = 100, qf = 1000 with ``FourierBasis(..., normalization="area")``.
         R: (p, p) symmetric positive definite control weight.
         x0: (n_x,) initial sensor state (z starts at 0).
         dt, horizon: step and number of steps (T = horizon * dt).
@@ -277,8 +283,8 @@ class ErgodicProblem(_ProblemInterface):
     basis: FourierBasis
     density: object
     explored: tuple = (0, 1)  # or, for several agents, one such tuple per agent
-    q: float = 100.0
-    qf: float = 1000.0
+    q: float | None = None  # None: balanced for the map and horizon (docstring)
+    qf: float | None = None
     R: jnp.ndarray = None
     x0: jnp.ndarray = None
     dt: float = 0.01
@@ -311,16 +317,23 @@ class ErgodicProblem(_ProblemInterface):
         _check_dt_horizon(self.dt, self.horizon)
         check_solver_memory(x0.size, R.shape[0], self.basis.size, self.horizon)
         _check_sensor_system(self.system, x0, R.shape[0])
-        q = positive_float(self.q, "q", allow_zero=True)
-        qf = positive_float(self.qf, "qf", allow_zero=True)
-        boundary = positive_float(self.boundary, "boundary", allow_zero=True)
         phi = self.basis.coefficients(self.density)
+        q, qf = self._weights(phi)
+        boundary = positive_float(self.boundary, "boundary", allow_zero=True)
         object.__setattr__(self, "control_bounds", _check_bounds(self.control_bounds, R.shape[0]))
         if self.z0 is not None:
             object.__setattr__(self, "z0", jnp.asarray(as_float_array(self.z0, "z0", shape=(self.basis.size,))))
         for name, value in (("x0", jnp.asarray(x0)), ("explored", explored), ("R", jnp.asarray(R)), ("q", q),
                             ("qf", qf), ("boundary", boundary), ("dt", float(self.dt)), ("phi", phi)):
             object.__setattr__(self, name, value)
+
+    def _weights(self, phi) -> tuple[float, float]:
+        """(q, qf) as given, a left-out one balanced (``metric.balanced_weights``)."""
+        q, qf = self.q, self.qf
+        if q is None or qf is None:
+            balanced = balanced_weights(self.basis, phi, self.horizon * float(self.dt))
+            q, qf = (balanced[0] if q is None else q), (balanced[1] if qf is None else qf)
+        return positive_float(q, "q", allow_zero=True), positive_float(qf, "qf", allow_zero=True)
 
     # --- sizes -------------------------------------------------------------------
     @property

@@ -1,0 +1,108 @@
+"""``ergodic-sddp check FILE``: a problem, sweep or search file checked without solving it.
+
+Every broken rule is reported at once, one line each naming the key (an unknown key with the
+closest known one); then advice that is no error (a horizon short for the map, ``apps.coverage``).
+A problem or sweep file is checked without importing JAX, so the answer comes at once; solve runs
+the same checks (:func:`checked_problem`) before it imports anything slow, and sweep and search
+run them when they read their file. What only the build can check (a user model's sizes, the
+library's own rules such as a positive definite covariance) is left to the solve.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from ..io.images import unreadable
+from ..io.problem_description import control_weight, describe, read_toml
+from ..io.problem_schema import ProblemFileError, ProblemFileErrors, err, raise_all
+from ..problems.model_shapes import MODEL_SHAPES
+
+SEARCH_SECTIONS = ("sensor", "targets", "search")  # a file with one of them is a search file
+
+
+def file_kind(raw: dict) -> str:
+    """ "sweep" (it names a base problem), "search" (it has a search section) or "problem"."""
+    if "base" in raw or "sweep" in raw:
+        return "sweep"
+    return "search" if any(s in raw for s in SEARCH_SECTIONS) else "problem"
+
+
+def errors_of(exc: ValueError) -> list[str]:
+    """The lines of a refusal: one per broken rule."""
+    return [str(e) for e in exc.errors] if isinstance(exc, ProblemFileErrors) else str(exc).splitlines() or [str(exc)]
+
+
+def checked_problem(path: Path, overrides: dict | None = None):
+    """The checked description of the problem file ``path`` (``overrides``: {"section.key": value}
+    as solve's --method and --sigma set them), with what a built-in model's sizes and the map's
+    file allow to check before the build; raises every broken rule at once."""
+    raw = read_toml(path)
+    for dotted, value in (overrides or {}).items():
+        section, _, key = dotted.partition(".")
+        raw.setdefault(section, {})[key] = value
+    description = describe(raw)
+    raise_all(list(_sizes_errors(description, Path(path).parent)))
+    return description
+
+
+def _sizes_errors(d, base: Path):
+    """The errors the build would raise that a built-in model's table (sizes) and the file system
+    show already: x0's length, R's shape, the limits' length, a map file that cannot be read."""
+    if d.density.type == "image" and (problem := unreadable((base / d.density.file).expanduser())) is not None:
+        yield err("density.file", problem)
+    if d.team or d.models[0].is_user_model:
+        return
+    model = d.models[0]
+    _, n_state, n_control, _ = MODEL_SHAPES[model.model]
+    n_state, n_control = n_state(model.params), n_control(model.params)
+    if d.x0.size != n_state:
+        yield err("initial.x0", f"expected {n_state} numbers (the state of {model.model}), got {d.x0.size}")
+    try:
+        control_weight(d.cost, n_control)
+    except ProblemFileError as exc:
+        yield exc
+    if d.limits is not None and (d.limits[0].size != n_control or d.limits[1].size != n_control):
+        yield err("limits", f"lower and upper need {n_control} entries (one per input)")
+
+
+def check_file(path: Path) -> tuple[str, list[str]]:
+    """(kind of file, advice lines) of a file that passes; a ValueError lists what does not."""
+    raw = read_toml(path)
+    kind = file_kind(raw)
+    if kind == "sweep":
+        from ..io import sweep_file
+
+        sweep_file.load(path, build=False)
+        return kind, []
+    if kind == "search":
+        from ..io.search_file import describe_search  # imports JAX (the search's methods)
+
+        describe_search(raw)
+        return kind, []
+    from .coverage import horizon_advice
+
+    return kind, horizon_advice(checked_problem(path))
+
+
+def report(exc: ValueError, stream=None) -> None:
+    """Print a refusal as one ``error:`` line per broken rule."""
+    for line in errors_of(exc):
+        print(f"error: {line}", file=stream or sys.stderr)
+
+
+def main(args) -> int:
+    try:
+        kind, advice = check_file(args.file)
+    except ValueError as exc:
+        report(exc)
+        count = len(errors_of(exc))
+        print(f"{args.file}: {count} error{'s' if count != 1 else ''}", file=sys.stderr)
+        return 2
+    for line in advice:
+        print(f"warning: {line}", file=sys.stderr)
+    print(
+        f"{args.file}: a valid {kind} file"
+        + (f" ({len(advice)} warning{'s' if len(advice) != 1 else ''})" if advice else "")
+    )
+    return 0

@@ -1,0 +1,276 @@
+"""Issue 34: the first hour of a new user: an answer within a second (no JAX for --help, init and
+check; the solve's first line before JAX is imported; progress on any terminal), and `check` that
+reports every error of a file at once, each naming the key."""
+import os
+import pty
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from helpers import tiny_problem_file, toml_text
+
+from ergodic_sddp.apps import check, progress, startup
+from ergodic_sddp.io.init_template import EXAMPLE
+from ergodic_sddp.io.problem_description import describe
+from ergodic_sddp.io.problem_file import read_toml
+
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+COMMANDS = ["reproduce", "solve", "init", "check", "plot", "animate", "sweep", "search"]
+
+# Runs the CLI in a fresh interpreter and says on stderr when JAX is first imported, so that the
+# order of the command's lines and JAX's import can be read from one stream.
+WATCH_JAX = textwrap.dedent("""
+    import importlib.abc, sys
+    class Watch(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name == "jax":
+                sys.stderr.write("<jax imported>\\n"); sys.stderr.flush(); sys.meta_path.remove(self)
+    sys.meta_path.insert(0, Watch())
+    from ergodic_sddp_entry import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def _run(args, cwd, env=None, timeout=300):
+    env = {**os.environ, "PYTHONPATH": SRC, **(env or {})}
+    return subprocess.run([sys.executable, "-c", WATCH_JAX, *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("argv", [["--help"]] + [[c, "--help"] for c in COMMANDS], ids=" ".join)
+def test_help_imports_no_jax(argv, tmp_path):
+    """Found by trying it (issue 34): every --help imported JAX (3 s of CPU, 13-39 s on a busy machine)."""
+    result = _run(argv, tmp_path)
+    assert result.returncode == 0 and "usage: ergodic-sddp" in result.stdout, result.stderr
+    assert "<jax imported>" not in result.stderr
+
+
+def test_init_and_check_import_no_jax(tmp_path):
+    made = _run(["init", "problem.toml"], tmp_path)
+    assert made.returncode == 0 and (tmp_path / "problem.toml").read_text() == EXAMPLE
+    checked = _run(["check", "problem.toml"], tmp_path)
+    assert checked.returncode == 0 and "a valid problem file" in checked.stdout, checked.stderr
+    assert "<jax imported>" not in made.stderr + checked.stderr
+
+
+def test_help_costs_under_half_a_second_of_cpu(tmp_path):
+    """The bound of the issue (0.5 s of CPU); importing JAX alone costs over a second."""
+    import resource
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    subprocess.run([sys.executable, "-c", "from ergodic_sddp_entry import main; main(['solve', '--help'])"],
+                   cwd=tmp_path, env={**os.environ, "PYTHONPATH": SRC}, capture_output=True, check=True)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    assert cpu <= 0.5, f"solve --help took {cpu:.2f} s of CPU"
+
+
+def test_search_help_has_no_docstring_markup(tmp_path):
+    result = _run(["search", "--help"], tmp_path)
+    assert "[sensor]" in result.stdout and "``" not in result.stdout and ":class:" not in result.stdout
+
+
+def _run_on_a_terminal(args, cwd, env):
+    """(exit status, stderr) of the CLI with stderr on a pseudo-terminal (as a user's shell has it)."""
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-c", WATCH_JAX, *args], cwd=cwd, stdout=subprocess.PIPE, stderr=slave,
+                            env={**os.environ, "PYTHONPATH": SRC, **env})
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        chunks.append(chunk)
+    os.close(master)
+    return proc.wait(timeout=300), b"".join(chunks).decode().replace("\r\n", "\n")
+
+
+def test_the_solve_says_it_compiles_before_jax_is_imported(tmp_path):
+    """Found by trying it (issue 34): `solve` printed nothing for 90 s. Its first line comes before
+    JAX's import (which alone takes over a second); a file the build refuses still shows the order."""
+    (tmp_path / "p.toml").write_text(EXAMPLE.replace("K = 8", "K = -2"))  # refused by the build, after the line
+    rc, err = _run_on_a_terminal(["solve", "p.toml"], tmp_path, {"ERGODIC_SDDP_CACHE": str(tmp_path / "cache")})
+    lines = err.splitlines()
+    assert rc == 2 and lines[0].startswith("compiling the solver for these shapes — first time on this machine, "
+                                           "about "), err
+    assert lines[1] == "<jax imported>" and lines[-1] == "error: domain.K: must be an integer >= 1, got -2"
+
+
+def test_a_noted_shape_is_announced_as_cached_and_another_shape_compiles(tmp_path, monkeypatch):
+    monkeypatch.setenv("ERGODIC_SDDP_CACHE", str(tmp_path / "cache"))
+    (tmp_path / "p.toml").write_text(EXAMPLE)
+    paper = describe(read_toml(tmp_path / "p.toml"))
+    longer = describe(read_toml(tmp_path / "p.toml") | {"horizon": {"T": 20.0, "dt": 0.01}})
+    assert startup.first_line(paper).startswith("compiling")
+    startup.remember(paper, 7.4)
+    assert "cached" in startup.first_line(paper)
+    assert startup.first_line(longer) == ("compiling the solver for these shapes — first time on this machine, "
+                                          "about 7 s")  # this machine's noted time, not the default
+
+
+def test_the_compile_notice_says_when_the_cache_is_off(tmp_path, monkeypatch):
+    monkeypatch.setenv("ERGODIC_SDDP_CACHE", "off")
+    (tmp_path / "p.toml").write_text(EXAMPLE)
+    paper = describe(read_toml(tmp_path / "p.toml"))
+    startup.remember(paper, 3.0)  # nowhere to note it
+    assert "the compile cache is off" in startup.first_line(paper)
+
+
+class _Record:
+    def __init__(self, i):
+        self.iteration, self.cost, self.merit, self.step, self.regularization, self.accepted = i, 1.0, 1.0, 1.0, 0.0, True
+
+
+def test_the_bar_draws_on_a_terminal_that_reports_no_size():
+    """Found by trying it (issue 34): on a pseudo-terminal of size 0 x 0 tqdm drew nothing (0 columns,
+    and every bar below row 0 hidden), so a solve looked silent."""
+    master, slave = pty.openpty()
+    with os.fdopen(slave, "w") as stream:
+        assert os.get_terminal_size(stream.fileno()).columns == 0  # a fresh pty reports no size
+        with progress.SolveProgress(10, "sddp", "bar", stream=stream) as bar:
+            bar(_Record(3))
+            bar.bar.refresh()
+            shown = os.read(master, 4096).decode()
+    os.close(master)
+    assert "3/10" in shown and "sddp" in shown
+
+
+def test_a_log_gets_the_first_iteration_then_a_line_now_and_then(capsys, monkeypatch):
+    clock = iter([0.0, 1.0, 2.0, 3.0, 20.0])
+    monkeypatch.setattr(progress.time, "perf_counter", lambda: next(clock))
+    p = progress.SolveProgress(100, "sddp", "log", stream=sys.stderr)  # t = 0
+    for i in (1, 2, 3, 4):  # at t = 1, 2, 3, 20: logged at 1 (the first) and 20 (LOG_SECONDS later)
+        p(_Record(i))
+    lines = capsys.readouterr().err.splitlines()
+    assert [line.split()[1] for line in lines] == ["1", "4"] and p.start_seconds == 1.0
+
+
+# --- check ------------------------------------------------------------------------------------
+def test_check_reports_every_error_at_once_with_the_closest_key(tmp_path, capsys):
+    """Found by trying it (issue 34): a typo cost a full start-up, one error at a time, and an
+    unknown key got no "did you mean"."""
+    text = (EXAMPLE.replace("lengths = [10.0, 10.0]", "lenghts = [10.0, 10.0]").replace("[noise]", "[nosie]")
+            .replace('model = "unicycle"', 'model = "unicycel"').replace("T = 10.0", 'T = "10"'))
+    (tmp_path / "bad.toml").write_text(text)
+    assert check.main(type("Args", (), {"file": tmp_path / "bad.toml"})) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == [
+        "error: domain.lenghts: unknown key; did you mean 'lengths'? (allowed: lengths, K, weights, normalization)",
+        "error: nosie: unknown section; did you mean 'noise'? (allowed: domain, density, dynamics, noise, cost, "
+        "horizon, initial, solver, limits, receding)",
+        "error: horizon.T: expected float, got str ('10')",
+        'error: dynamics.model: must be one of unicycle, single_integrator, double_integrator, diff_drive or '
+        '"module:function", got \'unicycel\'',
+        f"{tmp_path / 'bad.toml'}: 4 errors"]
+
+
+def test_check_reports_sizes_and_a_missing_map_with_its_resolved_path(tmp_path, capsys):
+    """Found by trying it (issue 34): a missing picture said "cannot read two_blob.png does not exist",
+    and R = [a, b, c] for a 2-input robot "got shape (3, 3)"."""
+    tables = {"domain": {"lengths": [20.0, 10.0], "K": 8}, "density": {"type": "image", "file": "two_blob.png"},
+              "dynamics": {"model": "diff_drive"}, "cost": {"R": [0.1, 0.1, 0.1]}, "horizon": {"T": 30.0, "dt": 0.05},
+              "initial": {"x0": [1.0, 1.0, 0.0, 0.0]}}
+    (tmp_path / "maps").mkdir()
+    (tmp_path / "maps" / "p.toml").write_text(toml_text(tables))
+    assert check.main(type("Args", (), {"file": tmp_path / "maps" / "p.toml"})) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[:3] == [
+        f"error: density.file: cannot read two_blob.png: there is no file {tmp_path / 'maps' / 'two_blob.png'} "
+        "(a relative path starts from the problem file's folder)",
+        "error: initial.x0: expected 3 numbers (the state of diff_drive), got 4",
+        "error: cost.R: this robot has 2 inputs, so R takes 2 numbers (one weight per input, e.g. R = [0.1, 0.1]) "
+        "or a 2 x 2 matrix; got 3 numbers"]
+
+
+def test_check_tells_a_sweep_file_and_its_typos(tmp_path, capsys):
+    (tmp_path / "base.toml").write_text(EXAMPLE)
+    (tmp_path / "s.toml").write_text('base = "base.toml"\nmodes = "grid"\n[sweep]\n"noise.sigma" = [0.1, 0.2]\n')
+    assert check.main(type("Args", (), {"file": tmp_path / "s.toml"})) == 2
+    assert "modes: unknown key; did you mean 'mode'?" in capsys.readouterr().err
+    (tmp_path / "s.toml").write_text('base = "base.toml"\n[sweep]\n"noise.sigma" = [0.1, 0.2]\n')
+    assert check.main(type("Args", (), {"file": tmp_path / "s.toml"})) == 0
+    assert "a valid sweep file" in capsys.readouterr().out
+
+
+def test_solve_runs_the_same_check_first(tmp_path):
+    (tmp_path / "bad.toml").write_text(EXAMPLE.replace("K = 8", "k = 8").replace("[noise]", "[nosie]"))
+    result = _run(["solve", "bad.toml"], tmp_path)
+    assert result.returncode == 2 and "<jax imported>" not in result.stderr
+    assert result.stderr.splitlines() == [
+        "error: domain.k: unknown key; did you mean 'K'? (allowed: lengths, K, weights, normalization)",
+        "error: nosie: unknown section; did you mean 'noise'? (allowed: domain, density, dynamics, noise, cost, "
+        "horizon, initial, solver, limits, receding)"]
+
+
+# --- one problem from the API and the CLI -------------------------------------------------------
+def test_the_api_builds_the_problem_the_cli_solves(tmp_path):
+    """Found by trying it (issue 34): ErgodicProblem defaulted to q = 100, qf = 1000 while the CLI
+    balanced the weights for the map, so the same problem gave different answers."""
+    import json
+
+    import numpy as np
+
+    import ergodic_sddp as es
+    from ergodic_sddp.apps import cli
+    path = tmp_path / "tiny.toml"
+    path.write_text(tiny_problem_file())  # the CLI tests' problem: its programs are compiled once for all
+    loaded = es.load_problem(path)
+    by_hand = es.ErgodicProblem(es.unicycle(), es.FourierBasis([10.0, 10.0], 3), es.Gaussian([5.0, 5.0], np.eye(2)),
+                                explored=(0, 1), R=np.eye(2) * 0.1, x0=[8.0, 8.0, 0.0, 1.57], dt=0.05,
+                                horizon=20)  # q, qf left out, as in the file
+    assert (float(by_hand.q), float(by_hand.qf)) == (float(loaded.problem.q), float(loaded.problem.qf))
+    assert float(by_hand.q) != 100.0  # the old default
+    assert cli.main(["solve", str(path), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert loaded.solve().cost == summary["cost"]
+    assert es.solve(by_hand, loaded.initial_guess(), method=loaded.method, options=loaded.options).cost == summary["cost"]
+
+
+# --- coverage the user can check ----------------------------------------------------------------
+def test_information_shares_follow_the_map():
+    """Independent truths: a uniform map gives every cell the same share; a mixture of two equal
+    blobs placed symmetrically gives each half of the map half the information."""
+    import numpy as np
+
+    import ergodic_sddp as es
+    from ergodic_sddp.apps import coverage
+    from ergodic_sddp.problems.densities import values_on
+    lengths = np.array([20.0, 10.0])
+    cells = coverage.coarse_cells(lengths)
+    assert cells == (8, 4)
+    flat = coverage.information_shares(lambda p: np.ones(p.shape[:-1]), lengths, cells)
+    assert np.allclose(flat, 1 / 32)
+    blobs = es.GaussianMixture([0.5, 0.5], [[5.0, 5.0], [15.0, 5.0]], [np.eye(2), np.eye(2)])
+    info = coverage.information_shares(lambda p: values_on(blobs, p), lengths, cells)
+    assert abs(info[:4].sum() - 0.5) < 1e-9 and info[1:3, 1:3].sum() > 0.45 and info[5:7, 1:3].sum() > 0.45
+
+
+def test_time_shares_and_their_distance_from_the_information():
+    import numpy as np
+
+    from ergodic_sddp.apps import coverage
+    lengths, cells = np.array([20.0, 10.0]), (8, 4)
+    info = np.full(cells, 1 / 32)
+    still = np.tile([[1.0, 1.0]], (100, 1))  # a sensor that never leaves cell (0, 0)
+    time, outside = coverage.time_shares(still, lengths, cells)
+    assert time[0, 0] == 1.0 and outside == 0.0
+    assert abs(coverage.distance(time, info) - 31 / 32) < 1e-12
+    half_out = np.concatenate([still, np.tile([[-1.0, 1.0]], (100, 1))])  # half the time outside the map
+    time, outside = coverage.time_shares(half_out, lengths, cells)
+    assert outside == 0.5 and abs(coverage.distance(time, info, outside) - (0.5 * (0.5 - 1 / 32 + 31 / 32) + 0.25)) < 1e-12
+
+
+def test_the_solve_summary_reports_the_coverage(tmp_path, capsys):
+    import json
+
+    from ergodic_sddp.apps import cli
+    (tmp_path / "tiny.toml").write_text(tiny_problem_file())
+    assert cli.main(["solve", str(tmp_path / "tiny.toml"), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    report = json.loads((tmp_path / "out" / "summary.json").read_text())["coverage"]
+    assert report["cells"] == [4, 4] and abs(sum(map(sum, report["time"])) + report["outside"] - 1) < 1e-12
+    assert "coverage: time against information over a 4 x 4 grid of the map: distance" in capsys.readouterr().out
