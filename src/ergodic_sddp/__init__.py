@@ -31,14 +31,7 @@ core <- problems <- solver <- simulation <- target_search <- io <- apps.
 import importlib
 import os
 import sys
-from importlib.metadata import PackageNotFoundError
-from importlib.metadata import version as _installed_version
 from typing import TYPE_CHECKING
-
-try:  # one version, pyproject.toml's, read from the installed package's metadata
-    __version__ = _installed_version("ergodic_sddp")
-except PackageNotFoundError:  # a source tree on sys.path that was never installed
-    __version__ = "0+unknown"
 
 if TYPE_CHECKING:  # what type checkers and the API reference read; at run time each name loads on first use
     from .core.compile_cache import enable_compile_cache
@@ -102,7 +95,21 @@ def _enable_x64() -> None:
         os.environ["JAX_ENABLE_X64"] = "1"
 
 
+def _version() -> str:
+    """One version, pyproject.toml's, read from the installed package's metadata (on first use:
+    reading it costs a tenth of a second that --help need not spend)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ergodic_sddp")
+    except PackageNotFoundError:  # a source tree on sys.path that was never installed
+        return "0+unknown"
+
+
 def __getattr__(name: str):
+    if name == "__version__":
+        globals()[name] = _version()
+        return globals()[name]
     if name not in _HOMES:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     home = _HOMES[name]

@@ -82,7 +82,7 @@ def check_file(path: Path) -> tuple[str, list[str]]:
         return kind, []
     from .coverage import horizon_advice
 
-    return kind, horizon_advice(checked_problem(path))
+    return kind, horizon_advice(checked_problem(path), Path(path).parent)
 
 
 def report(exc: ValueError, stream=None) -> None:

@@ -237,7 +237,7 @@ def _announced_solve(args) -> bool:
         return False
     if sys.stderr.isatty():
         announce(description)
-    for line in horizon_advice(description):
+    for line in horizon_advice(description, Path(args.file).parent):
         print(f"warning: {line}", file=sys.stderr)
     return True
 

@@ -311,7 +311,7 @@ def build_parser() -> Parser:
     parser = Parser(
         prog="ergodic-sddp", description="Ergodic exploration under stochastic sensor dynamics (S-DDP / DDP)."
     )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
+    parser.add_argument("--version", action=VersionAction)
     sub = parser.add_subparsers(dest="command", required=True)
     add_reproduce(sub)
     add_user_commands(sub)
@@ -325,3 +325,14 @@ def version() -> str:
     from .. import __version__
 
     return __version__
+
+
+class VersionAction(argparse.Action):
+    """``--version``: the package's version, read only when asked (reading it costs a tenth of a second)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest, nargs=0, default=default, help="show program's version number and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"{parser.prog} {version()}")
+        parser.exit()

@@ -11,6 +11,9 @@ the user's terms: "this region holds 30 % of the information and got 12 % of the
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 
 CELLS_ON_SHORT_SIDE = 4
@@ -89,6 +92,121 @@ def describe(report: dict, lengths) -> str:
     )
 
 
-def horizon_advice(description) -> list[str]:
-    """Advice lines about the horizon of a checked problem description (none yet)."""
-    return []
+# The horizon rule (docs/problems.md, "How long a horizon, how many modes"): the robot should be able
+# to pass over every informative region VISITS times: T >= VISITS * (A / w + E) / v, where A is the
+# area of the map's features (where the information is at least half its peak), w the width of the
+# smallest feature (a Gaussian's full width at half maximum), A / w the path that sweeps the features
+# at that spacing, E the extent of the information (the largest distance across it: the travel between
+# features) and v the robot's typical speed ([horizon] speed). And K >= L_max / w: the finest cosine's
+# half-wavelength L_max / K is no wider than the smallest feature.
+VISITS = 4
+FWHM = 2.0 * math.sqrt(2.0 * math.log(2.0))  # a Gaussian's full width at half maximum, in standard deviations
+MIN_K = 4
+ASSUMED_SPEED = 1.0  # domain units per second, where [horizon] gives no speed
+T_STEP = 5.0  # the suggested T is rounded up to a multiple of this many seconds
+
+
+@dataclasses.dataclass(frozen=True)
+class Features:
+    """What the horizon rule reads of a map: the features' area, the smallest one's width, the
+    information's extent (domain units)."""
+
+    area: float
+    width: float
+    extent: float
+    gaussian: bool  # the widths are a Gaussian's (the K rule applies); else the basis's resolution
+
+
+def _gaussian_features(means, covs) -> Features:
+    """Features of Gaussians (mixture components): half-maximum ellipses."""
+    means, covs = np.atleast_2d(means), np.asarray(covs).reshape(len(np.atleast_2d(means)), *np.shape(covs)[-2:])
+    stds = [np.sqrt(np.clip(np.linalg.eigvalsh(c), 0.0, None)) for c in covs]
+    half = FWHM / 2.0
+    dim = means.shape[1]
+    # the half-maximum ellipsoid's volume: the unit ball's times the semi-axes (2-D: pi a b)
+    ball = math.pi ** (dim / 2) / math.gamma(dim / 2 + 1)
+    area = float(sum(ball * np.prod(half * s) for s in stds))
+    width = float(min(FWHM * s.min() for s in stds))
+    apart = max((float(np.linalg.norm(a - b)) for a in means for b in means), default=0.0)
+    extent = apart + float(max(FWHM * s.max() for s in stds))
+    return Features(area, width, extent, True)
+
+
+def _grid_features(values: np.ndarray, lengths: np.ndarray, K: int) -> Features:
+    """Features of a map given on a grid (a picture, a uniform map): the cells at half the peak or
+    more; the smallest width is the basis's resolution L_max / K."""
+    values = np.asarray(values, dtype=float)
+    rich = values >= 0.5 * values.max() if values.max() > 0 else np.ones(values.shape, bool)
+    cell = lengths / np.asarray(values.shape)
+    area = float(rich.mean() * np.prod(lengths))
+    where = np.argwhere(rich) * cell
+    extent = float(np.linalg.norm(where.max(axis=0) - where.min(axis=0) + cell))
+    return Features(area, float(lengths.max() / K), extent, False)
+
+
+def map_features(description, base=None) -> Features | None:
+    """The features of a checked problem description's map (None where the map cannot be read
+    without building it: a picture that does not load)."""
+    d = description
+    lengths = np.asarray(d.domain.lengths, dtype=float)
+    kind = d.density.type
+    if kind == "gaussian":
+        return _gaussian_features(d.density.mean, d.density.cov)
+    if kind == "mixture":
+        return _gaussian_features(d.density.means, d.density.covs)
+    if kind == "uniform":
+        return _grid_features(np.ones((2,) * lengths.size), lengths, d.domain.K)
+    from pathlib import Path
+
+    from ..io.images import load_image
+    from ..io.problem_schema import ProblemFileError
+
+    try:
+        values = load_image(Path(base or ".") / d.density.file, lengths, d.density.blur, d.density.invert)
+    except (ProblemFileError, OSError):
+        return None
+    return _grid_features(values, lengths, d.domain.K)
+
+
+def suggested_T(features: Features, speed: float, agents: int = 1) -> float:
+    """The horizon rule's T (seconds), rounded up to a multiple of T_STEP; ``agents`` robots share
+    the path."""
+    T = VISITS * (features.area / features.width + features.extent) / (speed * agents)
+    return T_STEP * math.ceil(T / T_STEP - 1e-9)
+
+
+def suggested_K(features: Features, lengths) -> int | None:
+    """The K rule's K (None where the map's widths are not a Gaussian's)."""
+    if not features.gaussian:
+        return None
+    return max(MIN_K, int(round(float(np.max(lengths)) / features.width)))
+
+
+def horizon_advice(description, base=None) -> list[str]:
+    """Advice lines about a checked problem's horizon and K against the rules above (none when they
+    hold); ``base``: the problem file's folder (a picture's path starts there)."""
+    d = description
+    features = map_features(d, base)
+    if features is None:
+        return []
+    lengths = np.asarray(d.domain.lengths, dtype=float)
+    lines = []
+    speed = ASSUMED_SPEED if d.horizon.speed is None else d.horizon.speed
+    agents = len(d.models) if d.team else 1
+    T = suggested_T(features, speed, agents)
+    assumed = "" if d.horizon.speed is not None else ", assumed: set horizon.speed to your robot's"
+    if d.horizon.T < T:
+        lines.append(
+            f"horizon.T = {d.horizon.T:g} s is short for this map: the rule T >= {VISITS} (A / w + E) / "
+            f"{'v' if agents == 1 else f'({agents} v)'} gives "
+            f"T = {T:g} s (features' area A = {features.area:.3g}, smallest feature w = {features.width:.3g}, "
+            f"extent E = {features.extent:.3g}, speed v = {speed:g} per s"
+            f"{assumed}); docs/problems.md"
+        )
+    K = suggested_K(features, lengths)
+    if K is not None and d.domain.K < K:
+        lines.append(
+            f"domain.K = {d.domain.K} resolves {lengths.max() / d.domain.K:.3g} (L_max / K), coarser than the "
+            f"smallest feature ({features.width:.3g} wide): the rule K >= L_max / w gives K = {K}"
+        )
+    return lines

@@ -351,3 +351,46 @@ def coverage_animation(basis, explored, phi, x, t, path, frames=60, fps=12, axis
         anim.save(tmp, writer=PillowWriter(fps=fps))
     plt.close(fig)
     return Path(path)
+
+
+def coverage_shares_figure(density, lengths, report: dict, axis_labels=("$x_0$", "$x_1$")):
+    """How the time was shared against the information (``apps.coverage``'s report of a 2-D map):
+    the map with each coarse cell's information and time shares, and every cell's time share
+    against its information share (the diagonal: time shared as the information; the band: within
+    a factor 1.5)."""
+    info, time = np.asarray(report["information"], float), np.asarray(report["time"], float)
+    cells = info.shape
+    w, h = _map_size(lengths, 5.6)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(w + 4.6, max(h, 4.0)), gridspec_kw={"width_ratios": [1.25, 1],
+                                                                                   "wspace": 0.45})
+    a1.imshow(_grid(density, lengths, 160), origin="lower", extent=(0, lengths[0], 0, lengths[1]), cmap="Greens",
+              alpha=0.6)
+    size = np.asarray(lengths[:2], float) / np.asarray(cells)
+    for i in range(cells[0] + 1):
+        a1.axvline(i * size[0], color="0.6", lw=0.5)
+    for j in range(cells[1] + 1):
+        a1.axhline(j * size[1], color="0.6", lw=0.5)
+    rich = info >= 0.02  # label the cells that hold information (the others read 0 / 0)
+    for i, j in zip(*np.nonzero(rich | (time >= 0.02))):
+        a1.text((i + 0.5) * size[0], (j + 0.5) * size[1], f"{100 * info[i, j]:.0f}\n{100 * time[i, j]:.0f}",
+                ha="center", va="center", fontsize=7, color="black" if rich[i, j] else "0.45")
+    a1.set_xlim(0, lengths[0])
+    a1.set_ylim(0, lengths[1])
+    a1.set_aspect("equal")
+    a1.set_xlabel(axis_labels[0])
+    a1.set_ylabel(axis_labels[1])
+    a1.set_title("per cell: % of the information (top), % of the time (below)", fontsize=10)
+    top = max(float(info.max()), float(time.max())) * 1.1
+    line = np.array([0.0, top])
+    a2.fill_between(line, line / 1.5, np.minimum(line * 1.5, top), color="0.9", label="within a factor 1.5")
+    a2.plot(line, line, color="0.4", lw=1.0, label="time = information")
+    a2.scatter(info.ravel(), time.ravel(), s=18, color=COLORS["sddp"], zorder=3)
+    a2.set_xlim(0, top)
+    a2.set_ylim(0, top)
+    a2.set_xlabel("share of the information")
+    a2.set_ylabel("share of the time")
+    a2.legend(loc="upper left", fontsize=8, framealpha=0.8)
+    outside = f", {100 * report['outside']:.0f} % outside the map" if report.get("outside", 0) > 0.005 else ""
+    a2.set_title(f"distance {report['distance']:.2f} (0: as the information, 1: none where it is){outside}",
+                 fontsize=9)
+    return fig

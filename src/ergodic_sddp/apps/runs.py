@@ -429,6 +429,10 @@ def _draw_into(out: Path, files: set) -> list[Path]:
         title = f"{plots.LABELS.get(info['method'], info['method'])} path over the density{note}"
         written += plots.save(plots.path_figure(density, lengths[:2], named, title=title, axis_labels=labels),
                               out, "path")
+    report = _coverage_report(out, files, lengths) if density is not None and info["dim"] == 2 else None
+    if report is not None:
+        written += plots.save(plots.coverage_shares_figure(density, lengths[:2], report, axis_labels=labels), out,
+                              "coverage")
     written += plots.save(plots.history_figure(t, x[:, : info["sensor_dim"]], u, info.get("state_names") or None,
                                                info.get("control_names") or None), out, "histories")
     if "rollouts.npz" in files and density is not None:
@@ -443,6 +447,26 @@ def _draw_into(out: Path, files: set) -> list[Path]:
                                labels=("fixed gains", "re-planning"))
         written += plots.save(fig, out, "receding")
     return written
+
+
+def _coverage_report(out: Path, files: set, lengths) -> dict | None:
+    """summary.json's coverage report of a 2-D map, checked (None in a folder written before it)."""
+    if "summary.json" not in files:
+        return None
+    path = checked_path(out, "summary.json", "dir")
+    report = read_json(path).get("coverage") if isinstance(read_json(path), dict) else None
+    if report is None:
+        return None
+    try:
+        info, time = np.asarray(report["information"], float), np.asarray(report["time"], float)
+        ok = (info.ndim == 2 and info.shape == time.shape and list(info.shape) == list(report["cells"])
+              and np.all(np.isfinite(info)) and np.all(np.isfinite(time)) and np.isfinite(float(report["distance"])))
+    except (KeyError, TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise StoreError(f"{path}: coverage: expected cells, information and time shares of one shape and a "
+                         "distance", SOLVE_AGAIN)
+    return report
 
 
 def map_labels(info: dict) -> tuple[tuple, str]:

@@ -11,7 +11,8 @@ EXAMPLE = """\
 
 [domain]
 lengths = [10.0, 10.0]   # the box [0, L1] x [0, L2]
-K = 8                    # Fourier modes 0..K per dimension ((K+1)^2 = 81 here)
+K = 8                    # Fourier modes 0..K per dimension ((K+1)^2 = 81 here); K >= L_max / (the smallest
+                         # feature's width): 10 / 1.18 for the Gaussian below
 weights = "sobolev"      # Lambda_k: "sobolev" (1+|k|^2)^-s, or "paper" 1/(1+|k|^s)
 # The Fourier normaliser h_k: "orthonormal" (the default) or "area" (h_k = |M|, the paper's).
 # With the default weights below the choice hardly matters; with fixed q, qf it sets how much
@@ -44,8 +45,10 @@ R = [0.1, 0.1]           # control weight (diagonal, or a full matrix)
 boundary = 100.0         # penalty on leaving the domain (0 = the paper's cost exactly)
 
 [horizon]
-T = 10.0                 # seconds
+T = 10.0                 # seconds: long enough to pass over every feature of the map about 4 times,
+                         # T >= 4 (A / w + E) / speed (docs/problems.md); `ergodic-sddp check` says when not
 dt = 0.01                # time step
+# speed = 1.0            # the robot's typical speed (domain units per second) the horizon advice assumes
 
 [initial]
 x0 = [8.0, 8.0, 0.0, 1.5707963267948966]

@@ -98,6 +98,7 @@ class Horizon:
     T: float
     dt: float
     steps: int
+    speed: float | None = None  # the robot's typical speed (domain units per second; None: not given)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,6 +204,10 @@ def _domain(d: dict) -> Domain:
     lengths = numbers("domain.lengths", d["lengths"], 1)
     if not math.isfinite(math.prod(lengths.tolist())):  # the area enters every coefficient
         raise err("domain.lengths", f"the domain's size overflows (the product of {lengths.tolist()} is not finite)")
+    if lengths.size < 1 or np.any(lengths <= 0):  # the build's rules, here so that `check` sees them
+        raise err("domain.lengths", "need at least one side length, each > 0")
+    if d["K"] < 1:
+        raise err("domain.K", f"must be an integer >= 1, got {d['K']}")
     return Domain(lengths, d["K"], d.get("weights", DEFAULTS["weights"]),
                   d.get("normalization", DEFAULTS["normalization"]))
 
@@ -221,7 +226,8 @@ def _horizon(hor: dict) -> Horizon:
         check_work(estimate(horizon=round(steps)), {"steps": "horizon"})
     except ParameterError as exc:
         raise err("horizon.T", f"T / dt = {T:g} / {dt:g} gives {exc.why}") from None
-    return Horizon(T, dt, int(round(steps)))
+    speed = None if "speed" not in hor else finite("horizon.speed", hor["speed"], 0.0)
+    return Horizon(T, dt, int(round(steps)), speed)
 
 
 DENSITY_ARRAYS = {"mean": 1, "cov": 2, "weights": 1, "means": 2, "covs": 3}  # key -> dimensions

@@ -32,7 +32,8 @@ missing field or an out-of-range value is reported as one line `section.key: wha
              Solving the file runs this function: solve only files whose code you trust.
   [noise]    sigma (>= 0), reading ("brownian" | "per-step")
   [cost]     q, qf (>= 0), R (list: diagonal, or matrix; one row per input), boundary (>= 0)
-  [horizon]  T (> 0, seconds), dt (> 0, divides T)
+  [horizon]  T (> 0, seconds), dt (> 0, divides T), speed (> 0, optional: the robot's typical
+             speed in domain units per second, default 1; only the horizon advice reads it)
   [initial]  x0 (list, the sensor state)
   [solver]   method ("sddp" | "ddp"), max_iterations, tolerance, guess (list: a constant input),
              expansion ("second-order" | "first-order"; second_order = true/false is its older spelling)
@@ -97,7 +98,7 @@ SCHEMA = {
                  "state_dim": int, "control_dim": int},
     "noise": {"sigma": float, "reading": str},
     "cost": {"q": float, "qf": float, "R": list, "boundary": float},
-    "horizon": {"T": float, "dt": float},
+    "horizon": {"T": float, "dt": float, "speed": float},
     "initial": {"x0": list},
     "solver": {"method": str, "max_iterations": int, "tolerance": float, "expansion": str, "second_order": bool, "guess": list},
     "limits": {"lower": list, "upper": list},

@@ -93,12 +93,15 @@ def _run_on_a_terminal(args, cwd, env):
 def test_the_solve_says_it_compiles_before_jax_is_imported(tmp_path):
     """Found by trying it (issue 34): `solve` printed nothing for 90 s. Its first line comes before
     JAX's import (which alone takes over a second); a file the build refuses still shows the order."""
-    (tmp_path / "p.toml").write_text(EXAMPLE.replace("K = 8", "K = -2"))  # refused by the build, after the line
+    # a model module that cannot be imported: refused by the build, after the line
+    text = EXAMPLE.replace('model = "unicycle"', 'model = "no_such_module_34:car"\nstate_dim = 4\ncontrol_dim = 2\n'
+                           'explored = [0, 1]')
+    (tmp_path / "p.toml").write_text(text)
     rc, err = _run_on_a_terminal(["solve", "p.toml"], tmp_path, {"ERGODIC_SDDP_CACHE": str(tmp_path / "cache")})
     lines = err.splitlines()
     assert rc == 2 and lines[0].startswith("compiling the solver for these shapes — first time on this machine, "
                                            "about "), err
-    assert lines[1] == "<jax imported>" and lines[-1] == "error: domain.K: must be an integer >= 1, got -2"
+    assert lines[1] == "<jax imported>" and lines[-1].startswith("error: dynamics.model: cannot import"), err
 
 
 def test_a_noted_shape_is_announced_as_cached_and_another_shape_compiles(tmp_path, monkeypatch):
@@ -229,48 +232,3 @@ def test_the_api_builds_the_problem_the_cli_solves(tmp_path):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert loaded.solve().cost == summary["cost"]
     assert es.solve(by_hand, loaded.initial_guess(), method=loaded.method, options=loaded.options).cost == summary["cost"]
-
-
-# --- coverage the user can check ----------------------------------------------------------------
-def test_information_shares_follow_the_map():
-    """Independent truths: a uniform map gives every cell the same share; a mixture of two equal
-    blobs placed symmetrically gives each half of the map half the information."""
-    import numpy as np
-
-    import ergodic_sddp as es
-    from ergodic_sddp.apps import coverage
-    from ergodic_sddp.problems.densities import values_on
-    lengths = np.array([20.0, 10.0])
-    cells = coverage.coarse_cells(lengths)
-    assert cells == (8, 4)
-    flat = coverage.information_shares(lambda p: np.ones(p.shape[:-1]), lengths, cells)
-    assert np.allclose(flat, 1 / 32)
-    blobs = es.GaussianMixture([0.5, 0.5], [[5.0, 5.0], [15.0, 5.0]], [np.eye(2), np.eye(2)])
-    info = coverage.information_shares(lambda p: values_on(blobs, p), lengths, cells)
-    assert abs(info[:4].sum() - 0.5) < 1e-9 and info[1:3, 1:3].sum() > 0.45 and info[5:7, 1:3].sum() > 0.45
-
-
-def test_time_shares_and_their_distance_from_the_information():
-    import numpy as np
-
-    from ergodic_sddp.apps import coverage
-    lengths, cells = np.array([20.0, 10.0]), (8, 4)
-    info = np.full(cells, 1 / 32)
-    still = np.tile([[1.0, 1.0]], (100, 1))  # a sensor that never leaves cell (0, 0)
-    time, outside = coverage.time_shares(still, lengths, cells)
-    assert time[0, 0] == 1.0 and outside == 0.0
-    assert abs(coverage.distance(time, info) - 31 / 32) < 1e-12
-    half_out = np.concatenate([still, np.tile([[-1.0, 1.0]], (100, 1))])  # half the time outside the map
-    time, outside = coverage.time_shares(half_out, lengths, cells)
-    assert outside == 0.5 and abs(coverage.distance(time, info, outside) - (0.5 * (0.5 - 1 / 32 + 31 / 32) + 0.25)) < 1e-12
-
-
-def test_the_solve_summary_reports_the_coverage(tmp_path, capsys):
-    import json
-
-    from ergodic_sddp.apps import cli
-    (tmp_path / "tiny.toml").write_text(tiny_problem_file())
-    assert cli.main(["solve", str(tmp_path / "tiny.toml"), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
-    report = json.loads((tmp_path / "out" / "summary.json").read_text())["coverage"]
-    assert report["cells"] == [4, 4] and abs(sum(map(sum, report["time"])) + report["outside"] - 1) < 1e-12
-    assert "coverage: time against information over a 4 x 4 grid of the map: distance" in capsys.readouterr().out

@@ -1,0 +1,109 @@
+"""Coverage the user can check (issue 34): how a solve shared its time over the map against how the
+map shares its information, and the rules for T and K from the map, the robot's speed and the
+smallest feature."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import tiny_problem_file
+
+from ergodic_sddp.apps import check, coverage
+from ergodic_sddp.io.init_template import EXAMPLE
+from ergodic_sddp.io.problem_description import describe, read_toml
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def test_information_shares_follow_the_map():
+    """Independent truths: a uniform map gives every cell the same share; a mixture of two equal
+    blobs placed symmetrically gives each half of the map half the information."""
+    import ergodic_sddp as es
+    from ergodic_sddp.problems.densities import values_on
+    lengths = np.array([20.0, 10.0])
+    cells = coverage.coarse_cells(lengths)
+    assert cells == (8, 4)
+    flat = coverage.information_shares(lambda p: np.ones(p.shape[:-1]), lengths, cells)
+    assert np.allclose(flat, 1 / 32)
+    blobs = es.GaussianMixture([0.5, 0.5], [[5.0, 5.0], [15.0, 5.0]], [np.eye(2), np.eye(2)])
+    info = coverage.information_shares(lambda p: values_on(blobs, p), lengths, cells)
+    assert abs(info[:4].sum() - 0.5) < 1e-9 and info[1:3, 1:3].sum() > 0.45 and info[5:7, 1:3].sum() > 0.45
+
+
+def test_time_shares_and_their_distance_from_the_information():
+    lengths, cells = np.array([20.0, 10.0]), (8, 4)
+    info = np.full(cells, 1 / 32)
+    still = np.tile([[1.0, 1.0]], (100, 1))  # a sensor that never leaves cell (0, 0)
+    time, outside = coverage.time_shares(still, lengths, cells)
+    assert time[0, 0] == 1.0 and outside == 0.0
+    assert abs(coverage.distance(time, info) - 31 / 32) < 1e-12
+    half_out = np.concatenate([still, np.tile([[-1.0, 1.0]], (100, 1))])  # half the time outside the map
+    time, outside = coverage.time_shares(half_out, lengths, cells)
+    assert outside == 0.5 and abs(coverage.distance(time, info, outside) - (0.5 * (0.5 - 1 / 32 + 31 / 32) + 0.25)) < 1e-12
+
+
+def test_the_solve_summary_reports_the_coverage(tmp_path, capsys):
+    from ergodic_sddp.apps import cli
+
+    (tmp_path / "tiny.toml").write_text(tiny_problem_file())
+    assert cli.main(["solve", str(tmp_path / "tiny.toml"), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    report = json.loads((tmp_path / "out" / "summary.json").read_text())["coverage"]
+    assert report["cells"] == [4, 4] and abs(sum(map(sum, report["time"])) + report["outside"] - 1) < 1e-12
+    assert "coverage: time against information over a 4 x 4 grid of the map: distance" in capsys.readouterr().out
+    assert (tmp_path / "out" / "coverage.png").is_file()  # the figure of the same report
+
+
+def _two_blobs(T: float) -> dict:
+    raw = read_toml(EXAMPLES / "two_blobs.toml")
+    raw["horizon"]["T"] = T
+    return raw
+
+
+def test_the_rules_give_T_and_K_for_the_two_blob_map():
+    """Found by trying it (issue 34): on a 20 x 10 map with two equal blobs, T = 30 s gave the blobs
+    12.6 % and 29 % of the time; nothing said the horizon was short. The rule's numbers by hand:
+    A = 2 pi (1.1774)^2 = 8.71, w = 2.3548, E = 10 + 2.3548; 4 (A / w + E) / 1 = 64.2 -> 65 s;
+    K = round(20 / 2.3548) = 8."""
+    d = describe(_two_blobs(30.0))
+    f = coverage.map_features(d)
+    assert abs(f.area - 2 * np.pi * (np.sqrt(2 * np.log(2))) ** 2) < 1e-9 and abs(f.width - 2.3548) < 1e-4
+    assert abs(f.extent - 12.3548) < 1e-4
+    assert coverage.suggested_T(f, 1.0) == 65.0 and coverage.suggested_K(f, d.domain.lengths) == 8
+    assert coverage.suggested_T(f, 0.5) == 130.0 and coverage.suggested_T(f, 1.0, agents=2) == 35.0
+    (advice,) = coverage.horizon_advice(d)
+    assert advice.startswith("horizon.T = 30 s is short for this map: the rule T >= 4 (A / w + E) / v gives T = 65 s")
+    assert coverage.horizon_advice(describe(_two_blobs(65.0))) == []
+
+
+def test_check_says_the_horizon_is_short_and_the_template_follows_the_rule(tmp_path, capsys):
+    raw = (EXAMPLES / "two_blobs.toml").read_text().replace("T = 65.0", "T = 30.0")
+    (tmp_path / "short.toml").write_text(raw)
+    assert check.main(type("Args", (), {"file": tmp_path / "short.toml"})) == 0
+    out = capsys.readouterr()
+    assert "warning: horizon.T = 30 s is short for this map" in out.err and "gives T = 65 s" in out.err
+    assert "(1 warning)" in out.out
+    (tmp_path / "p.toml").write_text(EXAMPLE)  # what `init` writes: its T and K follow the rules
+    assert coverage.horizon_advice(describe(read_toml(tmp_path / "p.toml"))) == []
+
+
+def test_a_thin_feature_asks_for_more_modes():
+    raw = _two_blobs(200.0)
+    raw["density"]["covs"] = [[[0.09, 0.0], [0.0, 0.09]]] * 2  # std 0.3: 0.71 wide, K >= 20 / 0.71 = 28
+    (line,) = coverage.horizon_advice(describe(raw))
+    assert line.startswith("domain.K = 8 resolves 2.5 (L_max / K), coarser than the smallest feature (0.706 wide)")
+    assert line.endswith("K = 28")
+
+
+@pytest.mark.slow
+def test_the_two_blob_map_at_the_rules_horizon_shares_the_time_as_the_information(tmp_path):
+    """The issue's measured target: examples/two_blobs.toml (T = 65 s, the rule's) gives each blob a
+    share of the time within 1.5 m of it within a factor 1.5 of its share of the information there
+    (measured: 26.4 % and 37.4 % against 33.8 %; T = 30 s: 27.5 % and 15.1 %)."""
+    from ergodic_sddp.apps import cli
+
+    assert cli.main(["solve", str(EXAMPLES / "two_blobs.toml"), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    xy = np.load(tmp_path / "o" / "solution.npz")["x"][:, :2]
+    share = 0.5 * (1 - np.exp(-(1.5**2) / 2))  # each blob's information within 1.5 m of its centre
+    for centre in ([5.0, 5.0], [15.0, 5.0]):
+        time = np.mean(np.linalg.norm(xy - centre, axis=1) <= 1.5)
+        assert share / 1.5 <= time <= share * 1.5, (centre, time, share)
