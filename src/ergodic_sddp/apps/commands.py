@@ -19,6 +19,7 @@ from ..core.resources import MAX_SWEEP_POINTS
 from ..io.problem_schema import FILE_HELP as PROBLEM_FILE_HELP
 from ..io.sweep_file import DEFAULT_POINT_TIMEOUT, DEFAULT_ROLLOUTS
 
+
 def sigmas(text: str):
     # argparse prefixes "argument --sigmas:", so the messages do not name the flag again
     items = [v.strip() for v in text.split(",")]

@@ -17,7 +17,7 @@ from importlib import metadata
 
 from ..core import compile_cache
 
-# Seconds a first compile takes on a machine that has noted none (a laptop of 2024, the paper's size).
+# Seconds the notice says before this machine noted any compile (docs/getting-started.md has measured ones).
 DEFAULT_COMPILE_SECONDS = 20
 
 

@@ -101,3 +101,11 @@ def one_line(exc: BaseException) -> str:
     """An exception as one line of at most 500 characters (``Type: message``), for a record or a terminal."""
     text = " ".join(str(exc).split()) or "(no message)"
     return f"{type(exc).__name__}: {text}"[:500]
+
+
+class OutsideDomainWarning(UserWarning):
+    """x0 puts a sensor outside the domain [0, L_1] x ... x [0, L_N]: accepted (a sensor may
+    start outside and enter), but its coverage counts nothing until it enters and the boundary
+    penalty's gradient dominates, so a solve from there often stops where it started. (Defined
+    here, with the checks, so that the problem file's schema reads it without importing JAX;
+    ``problems.problem`` warns it.)"""

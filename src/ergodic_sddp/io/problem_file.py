@@ -166,10 +166,17 @@ def load_problem(path) -> LoadedProblem:
     defaults (weights q, qf left out are balanced for the map and horizon, as
     :class:`~ergodic_sddp.ErgodicProblem` balances them; R 0.1 per input; guess 0.05 per input).
 
-    Returns a :class:`LoadedProblem`: ``.problem`` (the ErgodicProblem), ``.method``,
-    ``.options``, ``.initial_guess()``; ``.solve()`` solves it as the command does. Relative paths
-    in the file (a map picture, a model's module) start from its folder. Raises ProblemFileError
-    (a ValueError) naming every broken key at once."""
+    Args:
+        path: the problem file (TOML); relative paths in it (a map picture, a model's module)
+            start from its folder.
+
+    Returns:
+        A :class:`LoadedProblem`: ``.problem`` (the ErgodicProblem), ``.method``, ``.options``,
+        ``.initial_guess()``; ``.solve()`` solves it as the command does.
+
+    Raises:
+        ProblemFileError: (a ValueError) every broken key of the file at once, one line each.
+    """
     return load(path)
 
 

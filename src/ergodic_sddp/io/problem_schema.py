@@ -10,7 +10,7 @@ import warnings
 
 import numpy as np
 
-from ..problems.problem import OutsideDomainWarning
+from ..core.checks import OutsideDomainWarning
 
 FILE_HELP = """\
 Sections and keys of a problem file (every key is checked; an unknown key, a wrong type, a

@@ -274,7 +274,18 @@ def parse_search(raw: dict, base: Path = Path(".")) -> LoadedSearch:
 
 
 def load_search(path) -> LoadedSearch:
-    """Read and :func:`parse_search` a search file; relative paths start from its folder."""
+    """A search file, as ``ergodic-sddp search`` reads it: :func:`parse_search` of its TOML.
+
+    Args:
+        path: the search file (TOML); relative paths in it start from its folder.
+
+    Returns:
+        A :class:`LoadedSearch`: the planning problem (``.problem``), the sensor, the targets and
+        the settings ``es.search`` takes.
+
+    Raises:
+        ProblemFileError: (a ValueError) every broken key of the file at once, one line each.
+    """
     path = Path(path)
     out = parse_search(read_toml(path), path.parent)
     return dataclasses.replace(out, loaded=dataclasses.replace(out.loaded, path=path), path=path)

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core.checks import as_float_array, positive_float, positive_int, spd_matrix
+from ..core.checks import OutsideDomainWarning  # noqa: F401 (defined with the checks: read without JAX)
 from ..core.pytree import NotCarried, pytree_dataclass, unchecked
 from .basis import FourierBasis
 from .dynamics import StochasticSystem
@@ -113,12 +114,6 @@ def _check_explored(explored, dim, n):
     if any(i < 0 or i >= n for i in flat) or len(set(flat)) != len(flat):
         raise ValueError(f"explored: indices must be distinct and in [0, {n - 1}], got {explored}")
     return tuple(groups) if multi else groups[0]
-
-
-class OutsideDomainWarning(UserWarning):
-    """x0 puts a sensor outside the domain [0, L_1] x ... x [0, L_N]: accepted (a sensor may
-    start outside and enter), but its coverage counts nothing until it enters and the boundary
-    penalty's gradient dominates, so a solve from there often stops where it started."""
 
 
 def _warn_outside(x0, explored, lengths) -> None:
@@ -265,9 +260,9 @@ class ErgodicProblem(_ProblemInterface):
         explored: indices of x that form chi (one per basis dimension); for a team of agents
             (:func:`~ergodic_sddp.problems.dynamics.team`) one such tuple per agent.
         q, qf: running and terminal weights of eq. (21), >= 0. Left out (None, the default), each
-            is the balanced weight for this map and horizon T (:func:`~ergodic_sddp.problems.metric.
-            balanced_weights`: q = 2000 / (e0 T^3), qf = 2000 / (e0 T^2), e0 the metric of a sensor
-            that never moves), the rule a problem file's left-out [cost] q, qf follow too, so the
+            is the balanced weight for this map and horizon T
+            (:func:`~ergodic_sddp.problems.metric.balanced_weights`: q = 2000 / (e0 T^3),
+            qf = 2000 / (e0 T^2), e0 the metric of a sensor that never moves), the rule a problem file's left-out [cost] q, qf follow too, so the
             API and ``ergodic-sddp solve`` build the same problem. The paper's own weights are
             q = 100, qf = 1000 with ``FourierBasis(..., normalization="area")``.
         R: (p, p) symmetric positive definite control weight.
