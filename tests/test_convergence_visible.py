@@ -88,3 +88,28 @@ def test_sweep_figure_marks_the_unconverged_points(finished_sweep, monkeypatch):
         assert crossed == [[0.0, 0.2]]  # both sigmas in the first column, nothing in the second
     assert "x: a solve did not converge" in fig._suptitle.get_text()
     plt.close(fig)
+
+
+def test_a_sweep_over_q_compares_the_unweighted_metric(tmp_path, monkeypatch):
+    """Found by trying it (issue 34): across q the sweep figure compared the weighted ergodic cost
+    (21), which grows with q by construction; there the top row is the nominal ergodic metric (14)."""
+    (tmp_path / "base.toml").write_text(tiny_problem_file(max_iterations=2))
+    (tmp_path / "sweep.toml").write_text('base = "base.toml"\n[sweep]\n"cost.q" = [1.0, 1000.0]\n')
+    sw = sweep_file.load(tmp_path / "sweep.toml")
+    out = tmp_path / "out"
+    with Folder.open(out, "sweep", label="--out") as folder:
+        folder.subfolder("points")
+        results = sweep_worker.solve_points([{"key": p.key, "raw": p.raw, "rollouts": 0, "seed": p.seed}
+                                             for p in sw.points], str(tmp_path))
+        for p, r in zip(sw.points, results):
+            sweep_records.store_result(folder, p, r)
+        sweep_records.write_manifest(folder, sw)
+    figures = []
+    monkeypatch.setattr(sweep_plot.plots, "save", lambda fig, o, name: figures.append(fig) or [])
+    sweep_plot.sweep_figure(out)
+    top = figures[0].axes[0]
+    assert top.get_ylabel() == sweep_plot.METRIC_LABEL
+    drawn = sorted(top.get_lines()[0].get_ydata())
+    rows = sorted(r["row"]["nominal_ergodic_metric"] for r in (sweep_records.load_record(out, p.key) for p in sw.points))
+    assert np.allclose(drawn, rows)
+    plt.close(figures[0])

@@ -107,3 +107,17 @@ def test_the_two_blob_map_at_the_rules_horizon_shares_the_time_as_the_informatio
     for centre in ([5.0, 5.0], [15.0, 5.0]):
         time = np.mean(np.linalg.norm(xy - centre, axis=1) <= 1.5)
         assert share / 1.5 <= time <= share * 1.5, (centre, time, share)
+
+
+def test_solve_ends_with_the_horizon_advice_and_a_refusal_stays_one_line(tmp_path, capsys):
+    from ergodic_sddp.apps import cli
+
+    (tmp_path / "tiny.toml").write_text(tiny_problem_file())  # T = 1 s on 10 x 10: short for its Gaussian
+    assert cli.main(["solve", str(tmp_path / "tiny.toml"), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: horizon.T = 1 s is short for this map" in err and "gives T = 20 s" in err
+    bad = tiny_problem_file().replace("x0 = [", "x0 = [1.0, ")  # five numbers for the unicycle's four
+    (tmp_path / "bad.toml").write_text(bad)
+    assert cli.main(["solve", str(tmp_path / "bad.toml"), "--out", str(tmp_path / "b"), "--no-progress"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "error: initial.x0: expected 4 numbers (the state of unicycle), got 5"]

@@ -173,3 +173,25 @@ def test_finds_localise_from_a_detection_until_localised_or_a_round_without_one(
     assert list(finds.update(no, no)) == [False, False]           # a second: resume the sweep
     assert list(finds.update(yes, no)) == [True, False]
     assert list(finds.update(yes, yes)) == [False, False]         # localised: done with it
+
+
+def test_a_search_reports_every_round_and_its_plan():
+    """Found by trying it (issue 34): a search printed nothing for minutes. ``run``'s progress is
+    called once per round, with the round's plan (its first includes compiling); the command's
+    line names the round, the time spent of the budget and the plan."""
+    from ergodic_sddp.apps.search_run import _round_line
+    sensor = es.range_detector(range=0.8, p_max=0.9, false_alarm=0.01)
+    searcher = loop.Searcher(_problem(), sensor, loop.SearchSettings(**{**SEARCH, "budget": 15}))
+    rounds = []
+    r = loop.run(searcher, "sddp", [[4.0, 4.5]], seed=3, progress=rounds.append)
+    assert [p["round"] for p in rounds] == [1, 2, 3] == list(range(1, r.solves + 1))
+    assert [p["step"] for p in rounds] == [5, 10, 15] and all(p["budget"] == 15 for p in rounds)
+    assert [p["iterations"] for p in rounds] == list(r.plan_iterations)
+    lines, first = [], {}
+    _round_line(lines.append, 0.25, first)(rounds[0])
+    assert lines == [f"  sddp round 1: 1.2 of 3.8 s: plan 1, {rounds[0]['iterations']} iterations, "
+                     f"{'converged' if rounds[0]['converged'] else 'not converged'}, {rounds[0]['seconds']:.1f} s "
+                     "(compiling included)"] and first == {"seconds": rounds[0]["seconds"]}
+    lawn = []
+    loop.run(searcher, "lawnmower", [[4.0, 4.5]], seed=3, progress=lawn.append)
+    assert lawn and "iterations" not in lawn[0]  # a method that plans nothing reports its rounds only

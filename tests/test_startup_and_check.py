@@ -232,3 +232,26 @@ def test_the_api_builds_the_problem_the_cli_solves(tmp_path):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert loaded.solve().cost == summary["cost"]
     assert es.solve(by_hand, loaded.initial_guess(), method=loaded.method, options=loaded.options).cost == summary["cost"]
+
+
+def test_check_reads_a_search_file_without_jax(tmp_path):
+    """Found by trying it (issue 34): checking a search file imported JAX (2 s of CPU); the rules its
+    check needs (problems/search_rules.py) are the search's own objects."""
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    result = _run(["check", str(examples / "search_one_target.toml")], tmp_path)
+    assert result.returncode == 0 and "a valid search file" in result.stdout, result.stderr
+    assert "<jax imported>" not in result.stderr
+    text = (examples / "search_one_target.toml").read_text().replace("[search]", "[search]\nreplan_evry = 3")
+    (tmp_path / "s.toml").write_text(text)
+    result = _run(["check", str(tmp_path / "s.toml")], tmp_path)
+    assert result.returncode == 2 and "search.replan_evry: unknown key; did you mean 'replan_every'?" in result.stderr
+
+
+def test_the_search_rules_are_the_searchs_own():
+    import inspect
+
+    from ergodic_sddp.problems import search_rules
+    from ergodic_sddp.target_search import eid, loop, sensors
+    assert loop.METHODS is search_rules.METHODS and eid.default_K is search_rules.default_K
+    for kind, default in search_rules.SENSOR_RANGES.items():
+        assert inspect.signature(sensors.SENSORS[kind]).parameters["range"].default == default

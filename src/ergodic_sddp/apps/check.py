@@ -76,7 +76,7 @@ def check_file(path: Path) -> tuple[str, list[str]]:
         sweep_file.load(path, build=False)
         return kind, []
     if kind == "search":
-        from ..io.search_file import describe_search  # imports JAX (the search's methods)
+        from ..io.search_file import describe_search
 
         describe_search(raw)
         return kind, []

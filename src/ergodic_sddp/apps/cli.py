@@ -85,6 +85,9 @@ def _user_command(args) -> int:
                 return 130
             for line in runs.unconverged_warnings(summary, "solver.max_iterations"):
                 print(line, file=sys.stderr)
+            from .coverage import horizon_advice
+            for line in horizon_advice(loaded.description, Path(args.file).parent):  # with the coverage it explains
+                print(f"warning: {line}", file=sys.stderr)
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
@@ -225,10 +228,9 @@ def _solve_overrides(args) -> dict:
 def _announced_solve(args) -> bool:
     """Check solve's problem file (every error, no JAX) and, on a terminal, print the solve's first
     line (the compile notice, :mod:`~ergodic_sddp.apps.startup`; a log gets the progress lines
-    instead, and a refusal stays its one line), then the horizon advice; False when the file is
-    refused (its errors printed)."""
+    instead, and a refusal stays its one line); False when the file is refused (its errors
+    printed). The horizon advice comes after the solve, beside the coverage it explains."""
     from .check import checked_problem, report
-    from .coverage import horizon_advice
     from .startup import announce
     try:
         description = checked_problem(args.file, _solve_overrides(args))
@@ -237,8 +239,6 @@ def _announced_solve(args) -> bool:
         return False
     if sys.stderr.isatty():
         announce(description)
-    for line in horizon_advice(description, Path(args.file).parent):
-        print(f"warning: {line}", file=sys.stderr)
     return True
 
 

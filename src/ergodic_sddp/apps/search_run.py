@@ -14,7 +14,6 @@ Monte Carlo draws new placements per trial. ``plot`` redraws the figures from th
 """
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -25,7 +24,7 @@ from ..target_search import statistics, trials as mc
 from ..target_search.loop import Searcher, run
 from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json, write_npz,
                         write_text)
-from . import search_plot
+from . import search_plot, startup
 from .search_records import check_info, check_run
 from .runs import mark_untracked, output_folder
 
@@ -78,13 +77,19 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print) -
                 copy_file(spec.path, stage / "problem.toml")
             (stage / "runs").mkdir()
             summaries = {}
+            description = spec.loaded.description
+            first_plan: dict = {}
+            if description is not None:  # the plans compile the solver first: say so, and about how long
+                log(startup.first_line(description))
             for m in spec.methods:
                 t = time.perf_counter()
                 r = run(searcher, m, truth, seed=spec.seed, decoy=decoy, confusion=spec.confusion,
-                        decoy_target=spec.decoy_target)
+                        decoy_target=spec.decoy_target, progress=_round_line(log, spec.problem.dt, first_plan))
                 summaries[m] = {**r.summary(), "seconds": time.perf_counter() - t}
                 _save_run(stage / "runs" / f"{m}.npz", r, explored)
                 log(_verdict(r, summaries[m]["seconds"]))
+                if description is not None and "seconds" in first_plan:
+                    startup.remember(description, first_plan["seconds"])
             info = _info(spec, summaries)
             if trials:
                 info["monte_carlo"] = _monte_carlo(stage, searcher, spec, trials, log)
@@ -92,6 +97,24 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print) -
             _draw_into(stage, info, gif)
             folder.switch(stage)
     return info
+
+
+def _round_line(log, dt: float, first_plan: dict):
+    """A search's progress: one line per round (its plan's iterations, whether it converged and how
+    long it took; the first plan of a method includes compiling the solver for its shapes, and its
+    seconds are kept in ``first_plan``)."""
+
+    def line(p: dict) -> None:
+        plan = ""
+        if "iterations" in p:
+            if p["round"] == 1:
+                first_plan.setdefault("seconds", p["seconds"])
+            first = " (compiling included)" if p["round"] == 1 else ""
+            plan = (f": plan {p['round']}, {p['iterations']} iterations, "
+                    f"{'converged' if p['converged'] else 'not converged'}, {p['seconds']:.1f} s{first}")
+        log(f"  {p['method']} round {p['round']}: {p['step'] * dt:.1f} of {p['budget'] * dt:.1f} s{plan}")
+
+    return line
 
 
 def _verdict(r, seconds: float) -> str:
@@ -194,8 +217,9 @@ def main(args) -> int:
         spec = load_search(args.file)
         trials = check_trials(args.trials, len(spec.methods))   # before any method runs
         run_search(spec, out, trials=trials, gif=args.gif)
-    except ValueError as exc:  # file errors are one line naming the key
-        print(f"error: {exc}", file=sys.stderr)
+    except ValueError as exc:  # file errors are one line naming the key (one per broken rule)
+        from .check import report
+        report(exc)
         return 2
     print(f"results in {out}/")
     return 0

@@ -50,6 +50,8 @@ def _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress,
     todo = [p for p in sweep.points if p.key not in done]
     log(f"{len(sweep.points)} points: {len(done)} finished before, {len(todo)} to run")
     start = time.perf_counter()
+    if todo and (notice := compile_notice(todo)):
+        log(notice)
     if todo:
         if batch is None:
             # one point per task unless asked (--batch): on the CPU solve_many solves in turn anyway,
@@ -60,7 +62,10 @@ def _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress,
             n_workers = len(client.scheduler_info().get("workers", {})) or (workers or 1)
             link = dashboard_link(client, local=cluster is not None)
             log(f"Dask: {n_workers} workers" + (f", dashboard {link}" if link else ""))
-            _run_tasks(client, make_tasks(todo, batch, n_workers), sweep, folder, progress, point_timeout)
+            first = _run_tasks(client, make_tasks(todo, batch, n_workers), sweep, folder, progress, point_timeout)
+            from . import startup
+            for d in point_shapes(todo).values():  # compiled now: the next sweep's notice says cached
+                startup.remember(d, first)
         except KeyboardInterrupt:
             quiet_dask()  # the cluster is closed under running work: Dask logs that as errors
             raise
@@ -77,8 +82,40 @@ def _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress,
             "wall_seconds": time.perf_counter() - start}
 
 
-def _run_tasks(client, tasks: list, sweep, folder, progress: bool, point_timeout: float) -> None:
-    """Submit the tasks and store each point as its task ends. A task running longer than
+def point_shapes(points) -> dict:
+    """{solver shape key: a checked description of that shape} of the sweep's points."""
+    from ..io.problem_description import describe
+    from . import startup
+
+    shapes: dict = {}
+    for p in points:
+        try:
+            d = describe(p.raw)
+        except ValueError:  # the point's own error is recorded when it runs
+            continue
+        shapes.setdefault(startup.shape_key(d), d)
+    return shapes
+
+
+def compile_notice(points) -> str | None:
+    """What the workers do before the first point finishes: compile the solver for each shape of
+    the points that this machine has not compiled (``startup``), None when every shape is cached."""
+    from ..core import compile_cache
+    from . import startup
+
+    shapes = point_shapes(points)
+    new = [d for key, d in shapes.items() if not compile_cache.compiled_before(key)]
+    if not new:
+        return None
+    first = startup.first_line(new[0])
+    count = f"{len(new)} shapes" if len(new) > 1 else "these shapes"
+    return (first.replace("for these shapes", f"for {count}", 1) + " per worker, before its first point finishes "
+            "(the bar counts finished points)")
+
+
+def _run_tasks(client, tasks: list, sweep, folder, progress: bool, point_timeout: float) -> float | None:
+    """Submit the tasks and store each point as its task ends; the seconds until the first task
+    finished (compile included; None when none did). A task running longer than
     ``point_timeout`` seconds per point is cancelled, its points are recorded as timed out, and its
     worker is restarted (a stuck solve holds its thread: only a new process frees it)."""
     from distributed import wait
@@ -93,8 +130,10 @@ def _run_tasks(client, tasks: list, sweep, folder, progress: bool, point_timeout
 
     for t in tasks:
         submit(t)
-    bar = tqdm(total=sum(len(t) for t in tasks), unit="point", disable=not progress, file=sys.stderr)
-    last_table = time.monotonic()
+    bar = tqdm(total=sum(len(t) for t in tasks), unit="point", disable=not progress, file=sys.stderr,
+               postfix="compiling, solving")
+    last_table = submitted = time.monotonic()
+    first = None
     try:
         while pending:
             try:
@@ -109,6 +148,9 @@ def _run_tasks(client, tasks: list, sweep, folder, progress: bool, point_timeout
                     for p, result in zip(task, results):
                         store_result(folder, p, result)
                     bar.update(len(task))
+                    if first is None:
+                        first = time.monotonic() - submitted
+                        bar.set_postfix_str("solving")
             for fut, task, worker in _overdue(client, pending, started, point_timeout):
                 pending.pop(fut)
                 fut.cancel()
@@ -123,6 +165,7 @@ def _run_tasks(client, tasks: list, sweep, folder, progress: bool, point_timeout
                 last_table = time.monotonic()
     finally:
         bar.close()
+    return first
 
 
 def _task_results(fut, task, submit):

@@ -1,6 +1,8 @@
 """``ergodic-sddp plot DIR`` on a sweep folder: the headline figure of the sweep.
 
-Top row: the closed-loop Monte Carlo ergodic cost (21); bottom row: the Monte Carlo cost; both against the
+Top row: the closed-loop Monte Carlo ergodic cost (21) (across a swept cost.q or cost.qf, which scale
+it by construction, the unweighted ergodic metric (14) of the nominal paths); bottom row: the Monte
+Carlo cost; both against the
 first swept axis (``solver.method`` and ``montecarlo.*`` are not plotted axes), one line per method,
 one column per value of the second axis. At each x the rollouts of every point that has this x, this
 facet and this method are pooled (over seeds and any further axis): the line is their median and the
@@ -20,6 +22,11 @@ from ..io.store import StoreError, checked_path, read_json, read_npz
 from ..io.sweep_records import load_record
 
 NOT_PLOTTED = ("solver.method",)
+ROLLOUT_ARRAYS = ("ergodic_cost", "cost")  # what a point's npz holds per rollout (the metric only for the nominal)
+# Axes that scale the weighted ergodic cost (21) by construction: across them the top row compares the
+# unweighted ergodic metric (14) of the nominal paths instead, the fair comparison.
+WEIGHT_AXES = ("cost.q", "cost.qf")
+METRIC_LABEL = "nominal ergodic metric (14), unweighted"
 NOT_CONVERGED = "not converged (table.csv: converged)"
 
 
@@ -52,7 +59,7 @@ def _band(out: Path, records: list, which: str):
     pooled = []
     for rec in records:
         path = checked_path(out, f"points/{rec['key']}.npz", "dir")
-        if rec["row"]["rollouts"] and path.exists():
+        if which in ROLLOUT_ARRAYS and rec["row"]["rollouts"] and path.exists():
             try:
                 pooled.append(read_npz(path, (f"mc_{which}",))[f"mc_{which}"])
             except StoreError:  # points written before the rename call the ergodic cost mc_metric
@@ -85,8 +92,9 @@ def sweep_figure(out) -> list[Path]:
         raise ValueError(f"dir: {out} has no finished point to plot yet")
     fig, axs = plt.subplots(2, len(facets), figsize=(4.2 * len(facets) + 0.8, 6.4), squeeze=False, sharex=True)
     from_rollouts = any_unconverged = False
+    top_row = "ergodic_metric" if any(a in WEIGHT_AXES for a in (x_axis, facet)) else "ergodic_cost"
     for col, f in enumerate(facets):
-        for row, which in enumerate(("ergodic_cost", "cost")):
+        for row, which in enumerate((top_row, "cost")):
             ax = axs[row, col]
             series = {method: [np.array(c) for c in zip(*sorted((xs[lab], *_band(out, recs, which))
                                                                   for lab, recs in by_x.items()))]
@@ -115,7 +123,9 @@ def sweep_figure(out) -> list[Path]:
                 ax.set_xlabel(x_axis)
                 if not numeric:
                     ax.set_xticks(range(len(x_values)), x_values, rotation=20, fontsize=8)
-            if col == 0:
+            if col == 0 and which == "ergodic_metric":
+                ax.set_ylabel(METRIC_LABEL)
+            elif col == 0:
                 ax.set_ylabel(f"{'Monte Carlo' if from_rollouts else 'nominal'} "
                               f"{plots.ERGODIC_COST_LABEL if which == 'ergodic_cost' else 'cost (22)'}")
     axs[0, 0].legend()

@@ -19,19 +19,19 @@ messages, into a :class:`SearchDescription` before anything is built:
 from __future__ import annotations
 
 import dataclasses
-import inspect
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import jax.numpy as jnp
 import numpy as np
 
 from ..core.checks import ParameterError
 from ..core.resources import MAX_TARGETS, check_search_grid, check_seed, check_work, estimate
-from ..problems.densities import GaussianMixture
-from ..target_search import eid, loop, sensors
-from .problem_description import ProblemDescription, describe, table_errors
-from .problem_file import LoadedProblem, build, read_toml
+from ..problems import search_rules
+from .problem_description import ProblemDescription, describe, read_toml, table_errors
+
+if TYPE_CHECKING:  # the build's types; a search file is read and checked without JAX (`ergodic-sddp check`)
+    from ..target_search import loop, sensors
+    from .problem_file import LoadedProblem
 from .problem_schema import ProblemFileError, ProblemFileErrors, err, finite, library, numbers, raise_all
 
 SEARCH_SCHEMA = {
@@ -117,9 +117,9 @@ def _sensor(table: dict) -> tuple[str, dict]:
 
 def _default_K(lengths, kind: str, parameters: dict) -> int:
     """[domain] K when the search file leaves it out: ``eid.default_K`` from the sensor's range."""
-    sensor_range: Any = parameters.get("range", inspect.signature(sensors.SENSORS[kind]).parameters["range"].default)
+    sensor_range: Any = parameters.get("range", search_rules.SENSOR_RANGES[kind])
     try:
-        return eid.default_K(np.asarray(lengths, dtype=float), float(sensor_range))
+        return search_rules.default_K(np.asarray(lengths, dtype=float), float(sensor_range))
     except (TypeError, ValueError):
         return 1   # lengths or range are wrong: their own checks name them
 
@@ -198,10 +198,10 @@ def _settings(table: dict, problem: ProblemDescription) -> tuple:
             if len(cells) != dim or not all(isinstance(c, int) and c >= 2 for c in cells):
                 raise err(f"search.{key}", f"expected {dim} whole numbers >= 2 (cells per side)")
             check_search_grid(cells, f"search.{key}")
-    methods = tuple(table.get("methods", loop.METHODS))
-    bad = [m for m in methods if m not in loop.METHODS]
+    methods = tuple(table.get("methods", search_rules.METHODS))
+    bad = [m for m in methods if m not in search_rules.METHODS]
     if bad or not methods:
-        raise err("search.methods", f"each must be one of {', '.join(loop.METHODS)}, got {bad or methods}")
+        raise err("search.methods", f"each must be one of {', '.join(search_rules.METHODS)}, got {bad or methods}")
     if table.get("eid", "fisher") not in ("fisher", "entropy"):
         raise err("search.eid", f"must be \"fisher\" or \"entropy\", got {table['eid']!r}")
     seed = library("search", lambda: check_seed(table.get("seed", 0), "search.seed"))
@@ -246,7 +246,7 @@ def describe_search(raw: dict) -> SearchDescription:
     kind, parameters = sensor
     targets = _targets(raw["targets"], problem.domain.lengths)
     settings, methods, seed = _settings(raw["search"], problem)
-    work = loop.search_work(settings["grid"], settings["eid_grid"], settings["budget"], settings["replan_every"],
+    work = search_rules.search_work(settings["grid"], settings["eid_grid"], settings["budget"], settings["replan_every"],
                             targets.count)
     library("search", lambda: check_work(work, {"search": "search.grid", "beliefs": "search.grid"}))
     return SearchDescription(problem, kind, parameters, targets, settings, methods, seed)
@@ -254,6 +254,12 @@ def describe_search(raw: dict) -> SearchDescription:
 
 def build_search(d: SearchDescription, base: Path = Path(".")) -> LoadedSearch:
     """The planning problem, sensor and settings of a checked search description."""
+    import jax.numpy as jnp
+
+    from ..problems.densities import GaussianMixture
+    from ..target_search import loop, sensors
+    from .problem_file import build
+
     loaded = build(d.problem, base)
     sensor = library("sensor", lambda: sensors.SENSORS[d.sensor](**d.sensor_parameters))
     settings = library("search", lambda: loop.SearchSettings(**d.settings))

@@ -31,22 +31,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..problems.densities import GridDensity
+from ..problems.search_rules import K_LIMITS, default_K  # noqa: F401 (the search reads them here)
 from . import belief as bel
 
 KINDS = ("fisher", "entropy")
 FLOOR = 1e-3
-K_LIMITS = (4, 24)   # the default K's range: below 4 nothing is resolved; above 24, (K+1)^2 > 625 states
-
-
-def default_K(lengths, sensor_range: float) -> int:
-    """The default basis order of a search: the smallest K whose finest cosine's half-wavelength
-    L / K on the longest side is at most the sensor's range (``K = ceil(L_max / range)``), kept
-    within ``K_LIMITS``. A coarser basis cannot put the EID's structure, a footprint's width
-    apart, into phi_k: K = 6 on a 10-unit side resolves 1.7 units against a range of 1."""
-    L = float(np.max(np.asarray(lengths, dtype=float)))
-    if not sensor_range > 0:
-        raise ValueError(f"range: must be > 0, got {sensor_range}")
-    return int(np.clip(np.ceil(L / float(sensor_range) - 1e-9), *K_LIMITS))
 
 
 def _binary_entropy(p):

@@ -23,7 +23,6 @@ whole executed path's.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 
 import jax
@@ -31,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core.checks import as_float_array, choice, positive_float, positive_int
-from ..core.resources import Work, check_work, estimate
+from ..core.resources import check_work
+from ..problems.search_rules import METHODS, PLANNED, search_work  # noqa: F401 (the search reads them here)
 from ..simulation.receding import closed_loop_guess, shifted
 from ..solver.driver import solve
 from ..solver.results import Status
@@ -39,8 +39,6 @@ from . import baselines, belief as bel, eid as eidmod, memory
 from .execute import World, plan_feedback, run_segment
 from ..core.programs import jit
 
-METHODS = ("sddp", "ddp", "fixed", "lawnmower", "greedy")
-PLANNED = ("sddp", "ddp", "fixed")
 _eid_jit = jit(eidmod.eid, static_argnames=("kind",))
 
 
@@ -171,14 +169,6 @@ class SearchSettings:
         return 3.0 * self.threshold if self.success_radius is None else self.success_radius
 
 
-def search_work(grid, eid_grid, budget: int, replan_every: int, n_targets: int) -> Work:
-    """The work of one search (``resources.estimate``): ``budget`` steps updating ``n_targets``
-    beliefs on the cells of ``grid``, and an EID on ``eid_grid`` at each of the plans."""
-    return estimate(targets=n_targets, cells=math.prod(int(c) for c in grid),
-                    eid_cells=math.prod(int(c) for c in eid_grid), search_steps=budget,
-                    replans=-(-int(budget) // int(replan_every)))
-
-
 class Searcher:
     """The pieces a search needs, built once and shared by every method and trial: the grids,
     the problem with a grid density of the EID's shape (so every plan has its structure)."""
@@ -262,8 +252,12 @@ def _default_lane(sensor, problem) -> float:
 
 
 def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confusion: float = 0.0,
-        decoy_target: int = 0, u_init=None) -> SearchResult:
-    """One search by ``method`` against targets at ``truth`` (T, dim) (module docstring)."""
+        decoy_target: int = 0, u_init=None, progress=None) -> SearchResult:
+    """One search by ``method`` against targets at ``truth`` (T, dim) (module docstring).
+
+    ``progress``, when given, is called after every round with a dict: "method", "round" (from 1),
+    "step" and "budget" (control steps executed and allowed), and for a planned method the round's
+    plan: "iterations", "converged" and "seconds" (the first plan's include the compilation)."""
     choice(method, "method", METHODS)
     s, prob = searcher.settings, searcher.base
     truth = as_float_array(truth, "targets", ndim=2)
@@ -315,6 +309,12 @@ def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confu
         if done.size:
             localised = k + int(done[0]) + 1
         k += R
+        if progress is not None:
+            planned = {} if method not in PLANNED else {
+                "iterations": plans.iterations[-1], "converged": plans.status[-1] == int(Status.CONVERGED),
+                "seconds": plans.last_seconds}
+            progress({"method": method, "round": len(replans), "step": min(k, s.budget), "budget": s.budget,
+                      **planned})
     result = _result(searcher, method, truth, decoy, segments, x, replans, beliefs, eids, localised, plans,
                      np.concatenate(visits))
     return dataclasses.replace(result, localising_rounds=int(localising))
@@ -337,7 +337,7 @@ class _Plans:
 
     def __init__(self, size: int):
         self.size, self.status, self.iterations, self.z0, self.metric = size, [], [], [], []
-        self.seconds = 0.0
+        self.seconds = self.last_seconds = 0.0
 
     def add(self, sol, planning, elapsed: float, seconds: float) -> None:
         self.status.append(int(sol.result if sol.result is not None else
@@ -346,6 +346,7 @@ class _Plans:
         self.z0.append(np.asarray(planning.initial_state)[planning.sensor_dim:])
         self.metric.append(memory.planned_metric(planning, sol.x[-1], elapsed))
         self.seconds += seconds
+        self.last_seconds = seconds
 
     def arrays(self) -> dict:
         return {"plan_status": np.asarray(self.status, dtype=np.int64),
