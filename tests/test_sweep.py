@@ -175,7 +175,7 @@ def test_resume_after_client_sigkill(files, cluster, serial, tmp_path):
 
 # --- sweep files ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("text, message", [
-    ('bse = "base.toml"\n[sweep]\n"noise.sigma" = [0.1]', "bse: unknown key (allowed: base, mode, montecarlo, sweep)"),
+    ('bse = "base.toml"\n[sweep]\n"noise.sigma" = [0.1]', "bse: unknown key; did you mean 'base'? (allowed: base, mode, montecarlo, sweep)"),
     ('[sweep]\n"noise.sigma" = [0.1]', "base: missing"),
     ('base = "nothere.toml"\n[sweep]\n"noise.sigma" = [0.1]', "base: cannot read"),
     ('base = "base.toml"\nmode = "random"\n[sweep]\n"noise.sigma" = [0.1]', 'mode: must be "grid" or "list"'),
