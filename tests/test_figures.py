@@ -199,3 +199,29 @@ def test_a_search_curve_equal_to_another_stays_visible_and_is_named():
     assert ddp.get_linewidth() < sddp.get_linewidth() and ddp.get_zorder() > sddp.get_zorder()  # on top, thinner
     assert overlaps(fig) == []
     matplotlib.pyplot.close(fig)
+
+
+def test_a_cost_that_cannot_be_negative_is_drawn_from_zero_and_fig2_says_what_it_plots():
+    """Found by trying it (issue 34): fig4's axis ran below zero for a cost that cannot be negative,
+    and "ergodic cost (21)" stood where the paper's axis says "ergodic metric" without saying why."""
+    import matplotlib.pyplot as plt
+    rng = np.random.default_rng(0)
+    data = {(0.0, "ddp"): 0.4 + 0.01 * rng.standard_normal(50), (0.0, "sddp"): 0.4 + 0.01 * rng.standard_normal(50)}
+    fig = plots.box_figure(data, [0.0], "closed-loop cost (22)", "t")
+    assert fig.axes[0].get_ylim()[0] == 0.0
+    plt.close(fig)
+    fig = plots.box_figure(data, [0.0], plots.ERGODIC_COST_LABEL, "t", note=plots.ERGODIC_COST_NOTE)
+    assert any("the paper's axis calls \"ergodic metric\"" in t.get_text() for t in fig.texts)
+    plt.close(fig)
+
+
+def test_the_animation_of_a_wide_map_is_as_tall_as_its_maps():
+    """Found by trying it (issue 34): the GIF of a 2:1 map was mostly white space (a figure sized for
+    a square map) and drawn at the print resolution."""
+    import matplotlib.pyplot as plt
+    basis = FourierBasis([20.0, 10.0], 3)
+    x = np.stack([np.linspace(1, 19, 41), np.full(41, 5.0)], axis=1)
+    fig, _ = plots.coverage_figure(basis, [(0, 1)], np.ones((90, 90)), x, np.linspace(0, 4, 41), frames=4)
+    width, height = fig.get_size_inches()
+    assert height / width < 0.33 and plots.GIF_DPI < 100  # was 4.4 / 10.8 = 0.41; two 2:1 maps and titles: 0.31
+    plt.close(fig)

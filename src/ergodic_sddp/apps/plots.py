@@ -16,6 +16,7 @@ from ..io.store import atomic_path, atomic_write  # noqa: E402
 
 COLORS = {"ddp": "#4C72B0", "sddp": "#DD8452"}
 LABELS = {"ddp": "DDP", "sddp": "S-DDP"}
+GIF_DPI = 90  # an animation's resolution: a frame is drawn and quantised for each of its pixels
 ERGODIC_COST_LABEL = "ergodic cost (21)"  # the weighted term; "ergodic metric" is eq. (14) only
 # Why the axis is not the paper's: its Figs. 2-3 plot the weighted term and call it "ergodic metric".
 ERGODIC_COST_NOTE = ("ergodic cost (21): the q-weighted ergodic term of the cost, which the paper's axis calls "
@@ -312,8 +313,12 @@ def coverage_figure(basis, explored, phi, x, t, frames=60, axis_labels=("$x_0$",
     Ggrid = np.asarray(basis.evaluate(grid))                    # (90, 90, M)
     squared_norms = np.asarray(basis.squared_norms)
     phi = np.asarray(phi)
-    w, h = _map_size(lengths, 5.4)
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(2 * w, h + 0.3), gridspec_kw={"wspace": 0.6})
+    w = 5.4
+    # as tall as the maps (their width less the colorbar and labels, times the domain's aspect) plus the
+    # titles: a 2:1 map in a figure sized for a square one was mostly white space
+    h = float(np.clip(1.5 + (w - 1.6) * float(lengths[1]) / float(lengths[0]), 2.6, 9.0))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(2 * w, h), gridspec_kw={"wspace": 0.45})
+    fig.subplots_adjust(left=0.06, right=0.9, bottom=0.13, top=0.85)
     extent = (0, lengths[0], 0, lengths[1])
     im1 = a1.imshow(phi, origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=phi.max())
     colorbar(fig, a1, im1, r"target density $\phi$")
@@ -348,7 +353,7 @@ def coverage_animation(basis, explored, phi, x, t, path, frames=60, fps=12, axis
     fig, update = coverage_figure(basis, explored, phi, x, t, frames, axis_labels)
     anim = FuncAnimation(fig, update, frames=frames, blit=False)
     with atomic_path(path) as tmp:  # the writer wants a file name: a temporary one, then renamed
-        anim.save(tmp, writer=PillowWriter(fps=fps))
+        anim.save(tmp, writer=PillowWriter(fps=fps), dpi=GIF_DPI)
     plt.close(fig)
     return Path(path)
 
@@ -361,8 +366,8 @@ def coverage_shares_figure(density, lengths, report: dict, axis_labels=("$x_0$",
     info, time = np.asarray(report["information"], float), np.asarray(report["time"], float)
     cells = info.shape
     w, h = _map_size(lengths, 5.6)
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(w + 4.6, max(h, 4.0)), gridspec_kw={"width_ratios": [1.25, 1],
-                                                                                   "wspace": 0.45})
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(w + 4.0, max(h, 3.6)), gridspec_kw={"width_ratios": [1.4, 1],
+                                                                                   "wspace": 0.35})
     a1.imshow(_grid(density, lengths, 160), origin="lower", extent=(0, lengths[0], 0, lengths[1]), cmap="Greens",
               alpha=0.6)
     size = np.asarray(lengths[:2], float) / np.asarray(cells)
@@ -381,7 +386,7 @@ def coverage_shares_figure(density, lengths, report: dict, axis_labels=("$x_0$",
     a1.set_ylabel(axis_labels[1])
     a1.set_title("per cell: % of the information (top), % of the time (below)", fontsize=10)
     top = max(float(info.max()), float(time.max())) * 1.1
-    line = np.array([0.0, top])
+    line = np.linspace(0.0, top, 50)
     a2.fill_between(line, line / 1.5, np.minimum(line * 1.5, top), color="0.9", label="within a factor 1.5")
     a2.plot(line, line, color="0.4", lw=1.0, label="time = information")
     a2.scatter(info.ravel(), time.ravel(), s=18, color=COLORS["sddp"], zorder=3)
