@@ -195,3 +195,29 @@ def test_a_search_reports_every_round_and_its_plan():
     lawn = []
     loop.run(searcher, "lawnmower", [[4.0, 4.5]], seed=3, progress=lawn.append)
     assert lawn and "iterations" not in lawn[0]  # a method that plans nothing reports its rounds only
+
+
+def test_monte_carlo_in_threads_gives_each_trial_the_numbers_it_gets_alone_and_compiles_nothing_new():
+    """workers = 2: trial 0 alone (compiling), then the others in two threads on the same programs."""
+    from ergodic_sddp.target_search import trials
+    sensor = es.range_detector(range=0.8, p_max=0.9, false_alarm=0.01)
+    settings = loop.SearchSettings(**{**SEARCH, "budget": 30})
+    searcher = loop.Searcher(_problem(), sensor, settings)
+    alone = trials.monte_carlo(searcher, ("sddp", "greedy"), 4, seed=1)
+    compiles, order = [], []
+    listener = lambda event, duration, **kw: compiles.append(event) if "backend_compile" in event else None
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        threaded = trials.monte_carlo(searcher, ("sddp", "greedy"), 4, seed=1, workers=2,
+                                      progress=lambda t, m, r: order.append((t, m)))
+    finally:
+        jax.monitoring.clear_event_listeners()
+    assert compiles == [] and order == [(t, m) for t in range(4) for m in ("sddp", "greedy")]
+    for key in ("times", "success", "failure"):
+        for m in ("sddp", "greedy"):
+            np.testing.assert_array_equal(threaded[key][m], alone[key][m])
+    for part in ("trial", "status", "iterations"):
+        np.testing.assert_array_equal(threaded["plans"]["sddp"][part], alone["plans"]["sddp"][part])
+    assert alone["plans"]["sddp"]["status"].size > 4
+    with pytest.raises(ValueError, match="workers"):
+        trials.monte_carlo(searcher, ("greedy",), 2, workers=0)

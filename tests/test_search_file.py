@@ -94,10 +94,13 @@ def test_cli_search_writes_the_folder_and_plot_redraws_it(tmp_path):
     raw = raw.replace('methods = ["sddp", "ddp", "fixed", "lawnmower", "greedy"]', 'methods = ["lawnmower", "greedy"]')
     raw = raw.replace("budget = 80.0", "budget = 8.0").replace("grid = [40, 40]", "grid = [16, 16]")
     (tmp_path / "s.toml").write_text(raw.replace("eid_grid = [20, 20]", "eid_grid = [8, 8]"))
-    done = _cli("search", "s.toml", "--out", "out", "--trials", "2", cwd=tmp_path)
+    refused = _cli("search", "s.toml", "--out", "out", "--trials", "2", "--workers", "0", cwd=tmp_path)
+    assert refused.returncode == 2 and refused.stderr.startswith("error: --workers") and "Traceback" not in refused.stderr
+    done = _cli("search", "s.toml", "--out", "out", "--trials", "2", "--workers", "2", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     info = json.loads((tmp_path / "out" / "search.json").read_text())
     assert info["runs"]["lawnmower"]["steps"] == 40 and info["monte_carlo"]["trials"] == 2
+    assert info["monte_carlo"]["workers"] == 2
     # 8 s cannot localise: the reason printed is the budget, and the table decides with a warning
     assert "lawnmower: not localised, failure (budget spent before localising)" in done.stdout
     assert "| plans converged |" in done.stdout and "best: " in done.stdout

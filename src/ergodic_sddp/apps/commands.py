@@ -283,6 +283,13 @@ def add_search(sub):
         "noise. Writes data, a table and figures to --out.",
     )
     p.add_argument("--trials", type=int, default=0, help="Monte Carlo trials (default 0: none)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="trials run at once, in threads sharing the compiled programs (default: one per CPU core); "
+        "each trial's numbers are the same for any count",
+    )
     p.add_argument("--gif", action="store_true", help="also write search.gif (the first method's search)")
 
 

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.resources import check_trials
+from ..core.checks import positive_int
+from ..core.resources import check_trials, cpu_cores
 from ..target_search import statistics, trials as mc
 from ..target_search.loop import Searcher, run
 from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json, write_npz,
@@ -60,8 +61,9 @@ def _load_run(out: Path, method, info: dict) -> dict:
     return run
 
 
-def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print) -> dict:
-    """Run the search file ``spec`` (``io.search_file.LoadedSearch``) into ``out``."""
+def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, workers: int = 1) -> dict:
+    """Run the search file ``spec`` (``io.search_file.LoadedSearch``) into ``out``; the Monte Carlo's
+    trials in ``workers`` threads (``trials.monte_carlo``)."""
     s = spec.settings
     searcher = Searcher(spec.problem, spec.sensor, s, prior=spec.prior, n_targets=spec.n_targets)
     truth, decoy = (spec.truth, spec.decoy) if spec.truth is not None else mc.trial_world(
@@ -92,7 +94,7 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print) -
                     startup.remember(description, first_plan["seconds"])
             info = _info(spec, summaries)
             if trials:
-                info["monte_carlo"] = _monte_carlo(stage, searcher, spec, trials, log)
+                info["monte_carlo"] = _monte_carlo(stage, searcher, spec, trials, log, workers)
             write_json(stage / "search.json", info)
             _draw_into(stage, info, gif)
             folder.switch(stage)
@@ -133,7 +135,7 @@ def _info(spec, summaries) -> dict:
             "methods": list(spec.methods), "runs": summaries}
 
 
-def _monte_carlo(stage: Path, searcher, spec, trials: int, log) -> dict:
+def _monte_carlo(stage: Path, searcher, spec, trials: int, log, workers: int = 1) -> dict:
     t = time.perf_counter()
 
     def progress(i, m, r):
@@ -141,7 +143,8 @@ def _monte_carlo(stage: Path, searcher, spec, trials: int, log) -> dict:
             log(f"  trial {i + 1}/{trials} ({time.perf_counter() - t:.0f} s)")
 
     out = mc.monte_carlo(searcher, spec.methods, trials, seed=spec.seed, decoy=spec.decoy is not None,
-                         confusion=spec.confusion, decoy_target=spec.decoy_target, progress=progress)
+                         confusion=spec.confusion, decoy_target=spec.decoy_target, progress=progress,
+                         workers=workers)
     budget = spec.settings.budget * spec.problem.dt
     reference = "sddp" if "sddp" in spec.methods else spec.methods[0]
     rows = mc.table(out, budget, reference)
@@ -151,7 +154,7 @@ def _monte_carlo(stage: Path, searcher, spec, trials: int, log) -> dict:
     write_text(stage / "table.md", text + "\n")
     log(f"Monte Carlo, {trials} trials ({time.perf_counter() - t:.0f} s):\n{text}")
     return {"trials": trials, "rows": rows, "reference": reference, "best": decision,
-            "failure_codes": list(mc.FAILURES), "seconds": time.perf_counter() - t}
+            "failure_codes": list(mc.FAILURES), "seconds": time.perf_counter() - t, "workers": workers}
 
 
 def _trial_arrays(out: dict) -> dict:
@@ -216,7 +219,8 @@ def main(args) -> int:
         out = output_folder(args.file, args.out, "search")
         spec = load_search(args.file)
         trials = check_trials(args.trials, len(spec.methods))   # before any method runs
-        run_search(spec, out, trials=trials, gif=args.gif)
+        workers = cpu_cores() if args.workers is None else positive_int(args.workers, "--workers")
+        run_search(spec, out, trials=trials, gif=args.gif, workers=workers)
     except ValueError as exc:  # file errors are one line naming the key (one per broken rule)
         from .check import report
         report(exc)

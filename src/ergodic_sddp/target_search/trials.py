@@ -18,8 +18,13 @@ against every other.
 """
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import wait as futures_wait
+
 import numpy as np
 
+from ..core.checks import positive_int
 from ..core.resources import derived_seed
 from ..simulation.montecarlo import summarize
 from ..solver.results import Status
@@ -41,22 +46,36 @@ FAILURES = ("success", "budget spent before localising", "estimate outside the s
 
 
 def monte_carlo(searcher: Searcher, methods, trials: int, seed: int = 0, decoy: bool = False,
-                confusion: float = 0.0, decoy_target: int = 0, progress=None, keep=None) -> dict:
+                confusion: float = 0.0, decoy_target: int = 0, progress=None, keep=None, workers: int = 1) -> dict:
     """Run ``methods`` on ``trials`` trials.
+
+    ``workers`` > 1: trial 0 first (every method's programs compiled once), then the other trials
+    in that many threads sharing the compiled programs (XLA runs outside Python's lock, as
+    ``solve_many``'s "threads" do). Each trial's numbers do not depend on the threads: its
+    targets and random numbers are keyed by its index. ``progress(t, method, result)`` is called
+    in the calling thread, in trial order. Ctrl-C: the trials in progress end, the rest are not
+    started, and KeyboardInterrupt propagates.
 
     Returns {"times": {method: (trials,)}, "success": ..., "failure": {method: (trials,) index into
     FAILURES}, "plans": {method: {"trial", "status", "iterations"}: one entry per plan of every
     trial}, "results": {method: [SearchResult of the first ``keep`` trials]}}."""
+    workers = positive_int(workers, "workers")
     times = {m: np.full(trials, np.inf) for m in methods}
     success = {m: np.zeros(trials, bool) for m in methods}
     failure = {m: np.zeros(trials, np.int64) for m in methods}
     plans = {m: {"trial": [], "status": [], "iterations": []} for m in methods}
     kept = {m: [] for m in methods}
-    for t in range(trials):
+    stop = threading.Event()
+
+    def one(t):
+        if stop.is_set():
+            return None
         truth, spot = trial_world(searcher, seed, t, decoy)
-        for m in methods:
-            r = run(searcher, m, truth, seed=derived_seed(seed, SEED_STRIDE, t), decoy=spot, confusion=confusion,
-                    decoy_target=decoy_target)
+        return [run(searcher, m, truth, seed=derived_seed(seed, SEED_STRIDE, t), decoy=spot,
+                    confusion=confusion, decoy_target=decoy_target) for m in methods]
+
+    def record(t, results):
+        for m, r in zip(methods, results):
             times[m][t] = r.time_to_localise if r.success else np.inf
             success[m][t] = r.success
             failure[m][t] = FAILURES.index(r.failure or "success")
@@ -67,6 +86,24 @@ def monte_carlo(searcher: Searcher, methods, trials: int, seed: int = 0, decoy: 
                 kept[m].append(r)
             if progress is not None:
                 progress(t, m, r)
+
+    if workers == 1 or trials <= 1:
+        for t in range(trials):
+            record(t, one(t))
+    else:
+        record(0, one(0))   # compiles every method's programs, once
+        pool = ThreadPoolExecutor(max_workers=min(workers, trials - 1), thread_name_prefix="ergodic-sddp-trial")
+        try:
+            futures = [pool.submit(one, t) for t in range(1, trials)]
+            for t, future in enumerate(futures, start=1):
+                while not future.done():   # short waits, so that Ctrl-C is heard at once
+                    futures_wait([future], timeout=0.05)
+                record(t, future.result())
+        except BaseException:
+            stop.set()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
     plans = {m: {k: np.asarray(v, dtype=np.int64) for k, v in p.items()} for m, p in plans.items()}
     return {"times": times, "success": success, "failure": failure, "plans": plans, "results": kept}
 
