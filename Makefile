@@ -37,16 +37,20 @@ reproduce: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.bench --json BENCHMARKS.json
 
-# the README's search Monte Carlo tables: every search scenario with TRIALS trials of its five methods
-# (common random numbers, seed 0), each table.md copied to docs/search_tables/ (hours on 2 cores at 100)
-SEARCH_SCENARIOS := search_one_target search_bearing search_large_map search_two_modes
+# the search pages' Monte Carlo tables (docs/searching.md): every search scenario with TRIALS trials of its
+# five methods (common random numbers, seed 0) in WORKERS threads (default: one per core), each table.md
+# copied to docs/search_tables/ and written into the page's generated blocks (tools/docs_tables)
+SEARCH_SCENARIOS := search_one_target search_bearing search_two_modes search_large_map
 TRIALS ?= 100
+WORKERS ?=
 search-tables: $(STAMP)
 	mkdir -p docs/search_tables
 	for s in $(SEARCH_SCENARIOS); do \
-	  $(BIN)/ergodic-sddp search examples/$$s.toml --trials $(TRIALS) --out results/$$s && \
+	  $(BIN)/ergodic-sddp search examples/$$s.toml --trials $(TRIALS) $(if $(WORKERS),--workers $(WORKERS)) \
+	    --out results/$$s && \
 	  cp results/$$s/table.md docs/search_tables/$$s.md || exit 1; \
 	done
+	$(BIN)/python -m tools.docs_tables
 
 # the tables of README.md, BENCHMARKS.md and the site's pages from docs/study_summary.json (refreshed from
 # results/ when a study ran) and BENCHMARKS.json; the editors' JSON Schemas (docs/*.schema.json) from the

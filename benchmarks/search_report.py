@@ -1,11 +1,12 @@
 """Tables from the files ``benchmarks.search_speed --json`` writes.
 
-``python -m benchmarks.search_report table RUN.json [OUT.md]``: the Monte Carlo table and the best
+``python -m benchmarks.search_report table RUN.json [RUN2.json ...] [OUT.md]``: the Monte Carlo table and the best
 method, exactly as ``ergodic-sddp search FILE --trials N`` prints them (the same trials, seeds and
 functions: ``trials.table``, ``trials.markdown``, ``statistics.describe``), from the trials the
-run finished.
+run finished (several files: consecutive runs, ``--first``, merged in trial order).
 
-``python -m benchmarks.search_report eid FISHER.json ENTROPY.json``: per method that both runs
+``python -m benchmarks.search_report eid FISHER.json [...] ENTROPY.json [...]`` (the entropy runs'
+names contain "entropy"): per method that both runs
 have, the EID "entropy" against "fisher" on the same trials: success rates, median times, and the
 paired comparison (``statistics.compare``: the paired median of fisher's time minus entropy's,
 positive when the entropy EID was faster, failures at the budget, and the success difference),
@@ -24,9 +25,26 @@ from ergodic_sddp.target_search import statistics
 from ergodic_sddp.target_search import trials as mc
 
 
-def load(path: str) -> dict:
-    with open(path) as fh:
-        return json.load(fh)
+def load(*paths: str) -> dict:
+    """One run from the files of consecutive runs (``--first``): their trials in order."""
+    runs = []
+    for path in paths:
+        with open(path) as fh:
+            runs.append(json.load(fh))
+    runs.sort(key=lambda r: r["first"])
+    merged = dict(runs[0])
+    merged["methods"] = {m: {k: [] for k in row} for m, row in runs[0]["methods"].items()}
+    expected = runs[0]["first"]
+    for r in runs:
+        if r["first"] != expected or r["file"] != runs[0]["file"] or r["eid"] != runs[0]["eid"]:
+            raise SystemExit(f"error: {paths}: not consecutive runs of one file and EID")
+        n = r["trials"]
+        for m, row in r["methods"].items():
+            for k, v in row.items():
+                merged["methods"][m][k] += v[:n]
+        expected += n
+    merged["trials"] = expected - runs[0]["first"]
+    return merged
 
 
 def as_monte_carlo(run: dict) -> dict:
@@ -84,14 +102,17 @@ def eid(fisher: dict, entropy: dict) -> str:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) >= 2 and argv[0] == "table":
-        text = table(load(argv[1]))
-        if len(argv) > 2:
-            with open(argv[2], "w") as fh:
+        inputs = [a for a in argv[1:] if a.endswith(".json")]
+        text = table(load(*inputs))
+        for out in [a for a in argv[1:] if not a.endswith(".json")]:
+            with open(out, "w") as fh:
                 fh.write(text + "\n")
         print(text)
         return 0
-    if len(argv) == 3 and argv[0] == "eid":
-        print(eid(load(argv[1]), load(argv[2])))
+    if len(argv) >= 3 and argv[0] == "eid":
+        fisher = [a for a in argv[1:] if "entropy" not in a]
+        entropy = [a for a in argv[1:] if "entropy" in a]
+        print(eid(load(*fisher), load(*entropy)))
         return 0
     print(__doc__, file=sys.stderr)
     return 2

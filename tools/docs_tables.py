@@ -9,7 +9,8 @@ Each generated block sits between two marker comments, e.g.::
 
 and is rewritten from ``docs/study_summary.json`` (a copy of the ``summary.json`` that
 ``ergodic-sddp reproduce`` writes; ``--update-from DIR`` copies DIR/summary.json there first) and
-``BENCHMARKS.json`` (``make bench``). A block may appear in more than one document. ``--check``
+``BENCHMARKS.json`` (``make bench``), and the search pages' Monte Carlo tables from
+``docs/search_tables/<scenario>.md`` (``make search-tables``). A block may appear in more than one document. ``--check``
 changes nothing and exits 1 when a block differs from what the data give (tests/test_docs_tables.py
 runs it on the committed files). Only text between markers is touched.
 
@@ -172,13 +173,28 @@ STUDY_TABLES = {
 }
 
 
+# the search Monte Carlo tables: docs/search_tables/<scenario>.md, the table.md that
+# `ergodic-sddp search examples/<scenario>.toml --trials N` writes (`make search-tables` copies them)
+SEARCH_TABLES = Path("docs/search_tables")
+SEARCH_SCENARIOS = ("search_one_target", "search_bearing", "search_two_modes", "search_large_map")
+
+
+def search_table(text: str) -> str:
+    """A search's table.md for a page: the table, then the best-method lines as they were printed."""
+    table, _, words = text.strip("\n").partition("\n\n")
+    return table if not words else f"{table}\n\n```text\n{words}\n```"
+
+
 def generate(name: str, root: Path) -> str:
     """The text of block ``name`` from the committed data under ``root``."""
+    if name in SEARCH_SCENARIOS:
+        return search_table((root / SEARCH_TABLES / f"{name}.md").read_text())
     if name in STUDY_TABLES:
         return STUDY_TABLES[name](json.loads((root / SUMMARY).read_text()))
     if name in BENCH_BLOCKS:
         return BENCH_BLOCKS[name](json.loads((root / BENCHMARKS).read_text()))
-    raise ValueError(f"unknown generated block {name!r} (known: {', '.join([*STUDY_TABLES, *BENCH_BLOCKS])})")
+    known = [*STUDY_TABLES, *BENCH_BLOCKS, *SEARCH_SCENARIOS]
+    raise ValueError(f"unknown generated block {name!r} (known: {', '.join(known)})")
 
 
 def documents(root: Path) -> list[Path]:
