@@ -9,6 +9,7 @@ from tools import docs_tables
 ROOT = Path(__file__).resolve().parents[1]
 # where each generated block lives now that the README is short: the study's page, the benchmarks
 WHERE = {**dict.fromkeys(docs_tables.STUDY_TABLES, {"docs/paper-study.md"}),
+         **dict.fromkeys(docs_tables.SEARCH_SCENARIOS, {"docs/searching.md"}),
          "benchmarks": {"BENCHMARKS.md", "docs/benchmarks.md"}, "benchmark_run": {"BENCHMARKS.md"}}
 
 
@@ -72,3 +73,10 @@ def test_crocoddyl_ratios_are_marked_unless_the_run_put_crocoddyl_on_one_thread(
     assert docs_tables.CROCODDYL_CAVEAT in docs_tables.benchmarks_table(bench)
     one_thread = docs_tables.benchmarks_table({**bench, "crocoddyl_nthreads": 1})
     assert docs_tables.CROCODDYL_CAVEAT not in one_thread and "| 2.9 |" in one_thread
+
+
+def test_a_search_table_keeps_its_best_method_lines_as_printed():
+    """table.md is the table, a blank line, then lines a page would run together into one paragraph."""
+    text = "| method |\n|---|\n| sddp |\n\nbest: sddp (...)\n  against ddp: ...\n"
+    assert docs_tables.search_table(text) == "| method |\n|---|\n| sddp |\n\n```text\nbest: sddp (...)\n  against ddp: ...\n```"
+    assert docs_tables.search_table("Not measured yet.\n") == "Not measured yet."
