@@ -164,3 +164,62 @@ def test_x0_warning_is_one_line_from_the_cli(tmp_path, capsys):
         main(["solve", str(path), "--out", str(tmp_path / "out"), "--no-progress"])
     lines = [line for line in capsys.readouterr().err.splitlines() if "outside the domain" in line]
     assert lines and lines[0].startswith("warning: initial.x0: puts the sensor at [-3.0, 8.0]"), lines
+
+
+# --- values nested deeper than any key takes, and a model that raises inside the solve ---------------------
+@pytest.mark.parametrize("depth, says", [
+    (500, "lists nested too deeply to read"),      # RecursionError from the TOML reader, "rerun" advice, exit 1
+    (30, 'sweep.noise.sigma: nested more than 16 levels deep'),
+])
+def test_a_sweep_axis_nested_hundreds_of_levels_deep_is_one_line(tmp_path, capsys, depth, says):
+    (tmp_path / "base.toml").write_text(tiny_problem_file(sigma=0.1))
+    value = "[" * depth + "0.1" + "]" * depth
+    (tmp_path / "s.toml").write_text(f'base = "base.toml"\n[sweep]\n"noise.sigma" = [{value}]\n')
+    assert main(["sweep", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    assert says in _one_line(capsys)
+
+
+def test_a_problem_file_nested_hundreds_of_levels_deep_is_one_line(tmp_path, capsys):
+    path = tmp_path / "p.toml"
+    path.write_text(tiny_problem_file().replace("x0 = [8.0, 8.0, 0.0, 1.57]", "x0 = " + "[" * 500 + "]" * 500))
+    assert main(["solve", str(path), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    assert "lists nested too deeply to read" in _one_line(capsys)
+
+
+RAISING_MODEL = '''
+import dataclasses
+import jax
+import ergodic_sddp as es
+
+calls = [0]
+
+
+def _host(x):
+    calls[0] += 1
+    if calls[0] > 200:
+        raise ValueError("raising_model: no drift here")
+
+
+def model(sigma=0.0):
+    base = es.unicycle(sigma)
+    f = base.drift
+
+    def drift(x, u):
+        jax.debug.callback(_host, x)
+        return f(x, u)
+    return dataclasses.replace(base, drift=drift)
+'''
+
+
+def test_a_model_that_raises_inside_the_solve_is_one_line(tmp_path, monkeypatch, capsys):
+    """Ended in "JaxRuntimeError: INTERNAL: CpuCallback error ... (unexpected)", exit 1, after JAX
+    printed the model's traceback."""
+    (tmp_path / "raising_model.py").write_text(RAISING_MODEL)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    text = tiny_problem_file(max_iterations=20).replace(
+        'model = "unicycle"', 'model = "raising_model:model"\nstate_dim = 4\ncontrol_dim = 2\nexplored = [0, 1]')
+    (tmp_path / "p.toml").write_text(text)
+    assert main(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = _one_line(capsys)
+    assert "the problem's model raised while the command ran: ValueError: raising_model: no drift here" in err
+    assert not (tmp_path / "o" / "solution.npz").exists()

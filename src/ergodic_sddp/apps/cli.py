@@ -11,6 +11,12 @@ from .commands import build_parser
 DEBUG_ENV = "ERGODIC_SDDP_DEBUG"
 
 
+def printable(text: str) -> str:
+    """``core.checks.printable`` (imported when needed: this module is read before JAX is)."""
+    from ..core.checks import printable as one_line_text
+    return one_line_text(text)
+
+
 def _flags(args) -> dict:
     """``{option dest: "--option-name"}`` for the options of ``args``: argparse names the dest of
     ``--max-iterations`` ``max_iterations``, as the config field it sets."""
@@ -176,15 +182,38 @@ def main(argv=None, started=None) -> int:
         print("interrupted: stopped before the command started; nothing was read or written", file=sys.stderr)
         return 130
     except OSError as exc:  # a folder or file the system refuses: say which and why
-        print(f"error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        print(printable(f"error: {exc.filename or ''}: {exc.strerror or exc}"), file=sys.stderr)
         return 2
     except Exception as exc:  # the catch-all: anything unforeseen is still one line
         if os.environ.get(DEBUG_ENV):
             raise
+        raised = _raised_in_callback(exc)
+        if raised:  # the user's own code (a model's host callback) raised inside a compiled program
+            print(printable(f"error: the problem's model raised while the command ran: {raised}; fix the model "
+                            f"(rerun with {DEBUG_ENV}=1 for its traceback)"), file=sys.stderr)
+            return 2
         text = str(exc).splitlines()[0] if str(exc) else ""
         print(f"error: {type(exc).__name__}: {text} (unexpected; rerun with {DEBUG_ENV}=1 for the traceback)",
               file=sys.stderr)
         return 1
+
+
+def _raised_in_callback(exc: BaseException) -> str | None:
+    """``Type: message`` of the exception a Python callback raised inside a compiled program (JAX
+    reports it as a JaxRuntimeError whose message ends with that callback's traceback), else None."""
+    if type(exc).__name__ != "JaxRuntimeError" or "allback" not in str(exc):
+        return None
+    import re
+    lines = [line for line in str(exc).splitlines() if re.match(r"[A-Za-z_][\w.]*: ", line)]
+    return lines[-1].strip() if lines else None
+
+
+def _quiet_callbacks() -> None:
+    """JAX logs a failing callback's traceback before it raises; the one line above says it instead."""
+    import logging
+    if not os.environ.get(DEBUG_ENV):
+        for name in ("jax._src.debugging", "jax._src.callback"):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
 def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
@@ -200,6 +229,7 @@ def _main(argv=None, started=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     warnings.showwarning = _warning_line  # a library's warning is one line too
+    _quiet_callbacks()
     if args.command == "solve" and not _announced_solve(args):
         return 2
     if args.command not in LIGHT_COMMANDS:

@@ -1,6 +1,8 @@
 """Input validation helpers: every message names the parameter and what is allowed."""
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 
@@ -12,7 +14,7 @@ class ParameterError(ValueError):
     ``"--max-iterations"``, so the message names the flag."""
 
     def __init__(self, name: str, why: str):
-        super().__init__(f"{name}: {why}")
+        super().__init__(printable(f"{name}: {why}"))
         self.name, self.why = name, why
 
     def __reduce__(self):  # rebuilt from its parts (a sweep worker's error crosses to the client)
@@ -95,6 +97,35 @@ def require_float64(what: str) -> None:
         raise RuntimeError(f"{what}: jax_enable_x64 is off, so JAX would compute in float32; the library needs "
                            "float64 (its recursions and tolerances are meaningless in float32). Call "
                            "jax.config.update('jax_enable_x64', True) before using ergodic_sddp")
+
+
+# what str.splitlines() breaks a line at, and every other control character: a key, a value or a
+# path from a file that holds one is shown escaped, so that a message stays one line
+_BREAKS = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+
+def printable(text: str) -> str:
+    """``text`` with its control characters and line breaks written as escapes (``\\n``): one line."""
+    return _BREAKS.sub(lambda m: repr(m.group())[1:-1], str(text))
+
+
+MAX_NESTING = 16  # levels of lists and tables a file's value may have (the deepest any key takes is 3)
+
+
+def nesting_error(data, limit: int = MAX_NESTING) -> str | None:
+    """Where ``data`` (parsed TOML or JSON) holds lists or tables nested more than ``limit`` levels
+    deep, ``"key: why"`` naming the first such key; None when none does. Iterative: a value nested
+    thousands of levels deep is measured without recursion."""
+    stack = [(data, "", 0)]
+    while stack:
+        value, where, depth = stack.pop()
+        if depth > limit:
+            return f"{where or 'file'}: nested more than {limit} levels deep (lists of lists ...); no key takes that"
+        if isinstance(value, dict):
+            stack += [(v, f"{where}.{k}" if where else str(k), depth + 1) for k, v in value.items()]
+        elif isinstance(value, list):
+            stack += [(v, where, depth + 1) for v in value]
+    return None
 
 
 def one_line(exc: BaseException) -> str:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .checks import printable
 from .cleanup import removed_on_abort
 from .resources import check_fits, size_text
 
@@ -31,6 +32,7 @@ class StoreError(ValueError):
     ``problem``, then the ``advice`` (what to do about it), when there is one."""
 
     def __init__(self, problem: str, advice: str = ""):
+        problem, advice = printable(problem), printable(advice)  # a path or value with a line break: one line
         super().__init__(f"{problem}; {advice}" if advice else problem)
         self.problem, self.advice = problem, advice
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.checks import ParameterError
+from ..core.checks import ParameterError, nesting_error
 from ..core.files import StoreError, regular_file
 from ..core.resources import check_iterations, check_work, estimate
 from ..problems.model_shapes import MODEL_SHAPES
@@ -356,9 +356,15 @@ def read_toml(path: Path) -> dict:
     except UnicodeDecodeError:
         raise ProblemFileError(f"{path}: not a text file (TOML expected)") from None
     try:
-        return tomllib.loads(text)
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemFileError(f"{path}: not valid TOML ({exc})") from None
+    except RecursionError:  # Python's TOML reader recurses once per level of nesting
+        raise ProblemFileError(f"{path}: lists nested too deeply to read (no key takes more than 3 levels)") from None
+    deep = nesting_error(data)
+    if deep:
+        raise ProblemFileError(deep)
+    return data
 
 
 def _section(error: ProblemFileError) -> str:

@@ -10,7 +10,7 @@ import warnings
 
 import numpy as np
 
-from ..core.checks import OutsideDomainWarning
+from ..core.checks import OutsideDomainWarning, printable
 
 FILE_HELP = """\
 Sections and keys of a problem file (every key is checked; an unknown key, a wrong type, a
@@ -57,6 +57,9 @@ class ProblemFileError(ValueError):
     key: str | None = None
     meant: str | None = None  # an unknown key's closest known name (the key it was probably meant as)
 
+    def __init__(self, message: str = ""):
+        super().__init__(printable(message))  # a key or value holding a line break stays one line
+
 
 class ProblemFileErrors(ProblemFileError):
     """Several broken rules of one file: ``errors``, one ProblemFileError (one line) each, in the
@@ -64,7 +67,7 @@ class ProblemFileErrors(ProblemFileError):
 
     def __init__(self, errors):
         self.errors = list(errors)
-        super().__init__("\n".join(str(e) for e in self.errors))
+        ValueError.__init__(self, "\n".join(str(e) for e in self.errors))  # one line each (each escaped)
 
 
 def raise_all(errors) -> None:

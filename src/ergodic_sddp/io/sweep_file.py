@@ -40,6 +40,7 @@ from pathlib import Path
 
 from . import problem_description
 from .problem_schema import ProblemFileError, closest, input_files
+from ..core.checks import nesting_error, printable
 from ..core.files import StoreError, regular_file
 from ..core.resources import check_rollouts, check_seed, check_sweep_points
 
@@ -52,6 +53,9 @@ DEFAULT_POINT_TIMEOUT = 3600.0  # seconds per point: generous (a paper-size solv
 
 class SweepFileError(ValueError):
     """A sweep file is invalid; the message is one line naming the key."""
+
+    def __init__(self, message: str):
+        super().__init__(printable(message))  # a key or value holding a line break stays one line
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,9 +181,15 @@ def _read_toml(path: Path, what: str) -> dict:
     except (OSError, UnicodeDecodeError) as exc:
         raise _err(what, f"cannot read {path} ({getattr(exc, 'strerror', None) or exc})") from None
     try:
-        return tomllib.loads(text)
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise _err(what, f"{path} is not valid TOML ({exc})") from None
+    except RecursionError:  # Python's TOML reader recurses once per level of nesting
+        raise _err(what, "lists nested too deeply to read (no key takes more than 3 levels)") from None
+    deep = nesting_error(data)
+    if deep:
+        raise SweepFileError(deep)
+    return data
 
 
 def load(path, rollouts: int | None = None, build: bool = True) -> Sweep:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.checks import printable
 from ..core.files import StoreError, npz_members, write_npz  # write_npz: atomic (a temporary name, then os.replace)
 
 FORMAT = "ergodic_sddp.solution/1"
@@ -127,7 +128,8 @@ class _Checker:
         self.path = path
 
     def fail(self, name: str, why: str):
-        raise ValueError(f"{self.path}: {name}: {why}; not a valid solution file")
+        why = " ".join(str(why).split())  # an array's repr spans lines: one line
+        raise ValueError(printable(f"{self.path}: {name}: {why}; not a valid solution file"))
 
     def scalar(self, name: str, value, kind: str):
         """A stored number, flag or text of the annotated ``kind`` (a bool is not a number, a string
