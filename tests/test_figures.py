@@ -225,3 +225,14 @@ def test_the_animation_of_a_wide_map_is_as_tall_as_its_maps():
     width, height = fig.get_size_inches()
     assert height / width < 0.33 and plots.GIF_DPI < 100  # was 4.4 / 10.8 = 0.41; two 2:1 maps and titles: 0.31
     plt.close(fig)
+
+
+def test_paths_that_coincide_stay_visible():
+    """Found by trying it (issue 34): fig5's three S-DDP paths overlapped into one line. Each is drawn
+    thinner than the one beneath it, so the one on top leaves the others' edges showing."""
+    import matplotlib.pyplot as plt
+    xy = np.stack([np.linspace(1, 9, 50), np.linspace(1, 9, 50)], axis=1)
+    fig = plots.path_figure(lambda p: np.ones(p.shape[:-1]), [10.0, 10.0], {"a": xy, "b": xy, "c": xy})
+    widths = [line.get_linewidth() for line in fig.axes[0].get_lines() if line.get_label() in "abc"]
+    assert len(widths) == 3 and widths[0] > widths[1] > widths[2]
+    plt.close(fig)

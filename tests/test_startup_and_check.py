@@ -255,3 +255,4 @@ def test_the_search_rules_are_the_searchs_own():
     assert loop.METHODS is search_rules.METHODS and eid.default_K is search_rules.default_K
     for kind, default in search_rules.SENSOR_RANGES.items():
         assert inspect.signature(sensors.SENSORS[kind]).parameters["range"].default == default
+

@@ -155,8 +155,11 @@ def path_figure(density_pdf, lengths, paths: dict, mean=None, std=None, title="S
         for r, a in ((2, 0.25), (1, 0.45)):
             ax.add_patch(Circle(mean, r * std, color="0.5", alpha=a, lw=0))
     styles = ["-", "--", ":", "-."]
+    # paths that nearly coincide (the study's S-DDP paths at three noise levels) stay apart: each drawn
+    # thinner than the one under it, so a path on top of another leaves the wider one's edges visible
+    widths = np.linspace(3.4, 1.3, len(paths)) if len(paths) > 1 else [1.6]
     for i, (label, xy) in enumerate(paths.items()):
-        ax.plot(xy[:, 0], xy[:, 1], styles[i % 4], lw=1.6, label=label)
+        ax.plot(xy[:, 0], xy[:, 1], styles[i % 4], lw=widths[i], alpha=0.9, label=label)
         ax.plot(xy[0, 0], xy[0, 1], "k^", ms=6)
     ax.set_xlim(0, lengths[0])
     ax.set_ylim(0, lengths[1])
