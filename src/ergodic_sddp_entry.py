@@ -36,8 +36,8 @@ was writing is not.
 
 The handlers are installed by the first lines of :func:`main`, with the C module ``_signal``
 alone: ``signal`` and ``threading`` import about 30 ms of Python modules, and a Ctrl-C during
-those imports would print a traceback. Only the interpreter's own start before that (about 20 ms
-of ``site``) is Python's.
+those imports would print a traceback. Only the interpreter's own start before that (``site``,
+other packages' ``.pth`` files, finding this module: tens of milliseconds) is Python's.
 """
 from __future__ import annotations
 
