@@ -256,3 +256,21 @@ def test_the_search_rules_are_the_searchs_own():
     for kind, default in search_rules.SENSOR_RANGES.items():
         assert inspect.signature(sensors.SENSORS[kind]).parameters["range"].default == default
 
+
+
+def test_a_sweep_says_its_workers_compile_first(tmp_path, monkeypatch):
+    """Found by trying it (issue 34): a sweep's bar sat at 0/4 for six minutes while the workers
+    compiled. It now says so first, per shape the machine has not compiled (two horizons: two)."""
+    from ergodic_sddp.apps import sweep
+    from ergodic_sddp.io import sweep_file
+
+    monkeypatch.setenv("ERGODIC_SDDP_CACHE", str(tmp_path / "cache"))
+    (tmp_path / "base.toml").write_text(tiny_problem_file())
+    (tmp_path / "s.toml").write_text('base = "base.toml"\n[sweep]\n"noise.sigma" = [0.1, 0.2]\n"horizon.T" = [1.0, 2.0]\n')
+    points = sweep_file.load(tmp_path / "s.toml", build=False).points
+    notice = sweep.compile_notice(points)
+    assert notice is not None and notice.startswith("compiling the solver for 2 shapes — first time on this machine")
+    assert "per worker, before its first point finishes" in notice
+    for d in sweep.point_shapes(points).values():
+        startup.remember(d, 5.0)
+    assert sweep.compile_notice(points) is None  # every shape compiled: nothing to wait for
