@@ -121,3 +121,22 @@ def test_solve_ends_with_the_horizon_advice_and_a_refusal_stays_one_line(tmp_pat
     assert cli.main(["solve", str(tmp_path / "bad.toml"), "--out", str(tmp_path / "b"), "--no-progress"]) == 2
     assert capsys.readouterr().err.strip().splitlines() == [
         "error: initial.x0: expected 4 numbers (the state of unicycle), got 5"]
+
+
+def test_the_docs_numbers_of_the_rules_are_the_codes():
+    """docs/problems.md's numbers of the rules are computed here, not copied: the paper's T and K,
+    the two-blob map's T and each blob's share of the information within 1.5 m."""
+    text = " ".join((Path(__file__).resolve().parents[1] / "docs" / "problems.md").read_text().split())
+    paper = describe(read_toml_text(EXAMPLE))
+    f = coverage.map_features(paper)
+    T, K = coverage.suggested_T(f, 1.0), coverage.suggested_K(f, paper.domain.lengths)
+    assert f"gives T = {T:g} s and K = {K}, its own numbers" in text and (T, K) == (10.0, 8)
+    blobs = coverage.map_features(describe(_two_blobs(30.0)))
+    assert f"with the rule's T = {coverage.suggested_T(blobs, 1.0):g} s" in text
+    assert f"each holds {100 * 0.5 * (1 - np.exp(-(1.5**2) / 2)):.1f} % of the information" in text
+
+
+def read_toml_text(text: str) -> dict:
+    import tomllib
+
+    return tomllib.loads(text)
