@@ -236,3 +236,17 @@ def test_paths_that_coincide_stay_visible():
     widths = [line.get_linewidth() for line in fig.axes[0].get_lines() if line.get_label() in "abc"]
     assert len(widths) == 3 and widths[0] > widths[1] > widths[2]
     plt.close(fig)
+
+
+def test_a_gif_draws_each_frame_once(tmp_path, monkeypatch):
+    """Found by trying it (issue 34): a GIF took minutes; FuncAnimation.save drew every frame twice
+    (a redraw, then the grab), and drawing is most of the time."""
+    import matplotlib.pyplot as plt
+    draws = []
+    real = FigureCanvasAgg.draw
+    monkeypatch.setattr(FigureCanvasAgg, "draw", lambda self, *a, **k: draws.append(1) or real(self, *a, **k))
+    fig, ax = plt.subplots()
+    line, = ax.plot([], [])
+    plots.write_gif(fig, lambda i: line.set_data([0, i], [0, i]), 3, tmp_path / "a.gif", fps=5)
+    plt.close(fig)
+    assert len(draws) == 3 and (tmp_path / "a.gif").stat().st_size > 0

@@ -351,14 +351,23 @@ def coverage_figure(basis, explored, phi, x, t, frames=60, axis_labels=("$x_0$",
 
 def coverage_animation(basis, explored, phi, x, t, path, frames=60, fps=12, axis_labels=("$x_0$", "$x_1$")):
     """GIF of :func:`coverage_figure`, ``frames`` frames at ``fps``, written atomically to ``path``."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
-
     fig, update = coverage_figure(basis, explored, phi, x, t, frames, axis_labels)
-    anim = FuncAnimation(fig, update, frames=frames, blit=False)
     with atomic_path(path) as tmp:  # the writer wants a file name: a temporary one, then renamed
-        anim.save(tmp, writer=PillowWriter(fps=fps), dpi=GIF_DPI)
+        write_gif(fig, update, frames, tmp, fps)
     plt.close(fig)
     return Path(path)
+
+
+def write_gif(fig, update, frames: int, path, fps: int) -> None:
+    """``frames`` frames of ``fig`` (``update(i)`` before frame i) as a GIF at ``path``, each frame
+    drawn once (FuncAnimation.save draws every frame twice: a redraw, then the grab)."""
+    from matplotlib.animation import PillowWriter
+
+    writer = PillowWriter(fps=fps)
+    with writer.saving(fig, path, dpi=GIF_DPI):
+        for i in range(frames):
+            update(i)
+            writer.grab_frame()
 
 
 def coverage_shares_figure(density, lengths, report: dict, axis_labels=("$x_0$", "$x_1$")):

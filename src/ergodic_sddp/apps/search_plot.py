@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .plots import plt, save
+from .plots import plt, save, write_gif
 from ..io.store import atomic_path
 
 NAMES = {"sddp": "ergodic S-DDP", "ddp": "ergodic DDP", "fixed": "ergodic, prior EID", "lawnmower": "lawnmower",
@@ -122,7 +122,6 @@ def draw(out: Path, info: dict, runs: dict) -> list[Path]:
 
 def animation(info: dict, run: dict, method: str, path: Path, frames: int = 60, fps: int = 10) -> Path:
     """GIF: the belief sharpening as the robot moves, with its detections and the current EID."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
 
     L = np.asarray(info["lengths"])
     extent = (0, L[0], 0, L[1])
@@ -158,8 +157,7 @@ def animation(info: dict, run: dict, method: str, path: Path, frames: int = 60, 
         fig.suptitle(f"{NAMES.get(method, method)}   t = {k * info['dt']:.1f} s")
         return (im_eid, im_bel, *lines, *dots)
 
-    anim = FuncAnimation(fig, update, frames=len(steps), blit=False)
     with atomic_path(path) as tmp:
-        anim.save(tmp, writer=PillowWriter(fps=fps))
+        write_gif(fig, update, len(steps), tmp, fps)
     plt.close(fig)
     return Path(path)
