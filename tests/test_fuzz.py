@@ -297,3 +297,14 @@ def test_a_solution_file_field_of_the_wrong_shape_is_one_line(tmp_path):
     np.savez(tmp_path / "s.npz", **arrays)
     with pytest.raises(ValueError, match=r"format: expected 'ergodic_sddp.solution/1', got array\(\[\[0.\], \[0.\]\]\)"):
         es.load_solution(tmp_path / "s.npz")
+
+
+def test_a_sensor_type_that_is_a_list_is_one_line():
+    """Found by the deep profile once every broken rule was reported at once: `type = [[1.0]]`
+    reached the sensor lookup and raised "TypeError: unhashable type: 'list'"."""
+    raw = copy.deepcopy(SEARCH)
+    raw["sensor"]["type"] = [[1.0]]
+    with pytest.raises(ValueError) as caught:
+        search_file.describe_search(raw)
+    errors = caught.value.errors if isinstance(caught.value, ProblemFileErrors) else [caught.value]
+    assert any(str(e).startswith("sensor.type: must be one of") for e in errors), caught.value

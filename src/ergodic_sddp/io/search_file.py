@@ -107,7 +107,7 @@ def _search_table_errors(raw: dict):
 
 def _sensor(table: dict) -> tuple[str, dict]:
     kind = table.get("type")
-    if kind not in SENSOR_KEYS:
+    if not isinstance(kind, str) or kind not in SENSOR_KEYS:  # a list is not hashable: checked first
         raise err("sensor.type", f"must be one of {', '.join(SENSOR_KEYS)}, got {kind!r}")
     extra = [k for k in table if k != "type" and k not in SENSOR_KEYS[kind]]
     if extra:
