@@ -56,14 +56,19 @@ def test_init_and_check_import_no_jax(tmp_path):
 
 
 def test_help_costs_under_half_a_second_of_cpu(tmp_path):
-    """The bound of the issue (0.5 s of CPU); importing JAX alone costs over a second."""
+    """The bound of the issue (0.5 s of CPU); importing JAX alone costs over a second. The least of
+    three runs: a machine shared with other work inflates a run's CPU time (caches, clock)."""
     import resource
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    subprocess.run([sys.executable, "-c", "from ergodic_sddp_entry import main; main(['solve', '--help'])"],
-                   cwd=tmp_path, env={**os.environ, "PYTHONPATH": SRC}, capture_output=True, check=True)
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    assert cpu <= 0.5, f"solve --help took {cpu:.2f} s of CPU"
+
+    def cpu() -> float:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        subprocess.run([sys.executable, "-c", "from ergodic_sddp_entry import main; main(['solve', '--help'])"],
+                       cwd=tmp_path, env={**os.environ, "PYTHONPATH": SRC}, capture_output=True, check=True)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+    least = min(cpu() for _ in range(3))
+    assert least <= 0.5, f"solve --help took {least:.2f} s of CPU"
 
 
 def test_search_help_has_no_docstring_markup(tmp_path):
