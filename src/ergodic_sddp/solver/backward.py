@@ -11,37 +11,35 @@ dt of the script-letter terms is inside them) and V' = V(x_{k+1}):
     Q_ux = l_ux + B^T V'_xx A + L^T,  L = sum_i F_ix^T V'_xx F_iu
     T    = sum_i F_i^T V'_xx F_i      (enters the value as 1/2 T, eq. 10)
 
-k = -(Q_uu + mu I)^-1 Q_u and K = -(Q_uu + mu I)^-1 Q_ux (eq. 7), and the value update in
-the expanded form of note 2, which stays right when Q_uu is regularized:
+For S-DDP, V'_xx in the script-letter terms is the noise model W(k+1) of the nominal
+(:func:`with_noise_model`): the value Hessians of the Gauss–Newton recursion at mu = 0 with the
+free (unclamped) gains, whose own noise terms read W. W depends on the nominal alone, so every
+pass along a nominal reads the same W, and the merit M(u; W) = J(u) + 1/2 sum_k T_k is one
+function of the controls for that nominal. An S-DDP answer is a point where the gradient of
+M(u; W) with W held fixed vanishes (eq. 4's fixed point, self-consistent as in iLQG); W moves
+with the nominal, so the local rate is linear whatever the Hessian (docs/decisions.md). For DDP
+the noise columns are zero and the answer is a stationary point of J.
+
+Regularization (Tassa, Erez & Todorov 2012): the gains use V' + mu I in place of V',
+
+    k = -Q~_uu^-1 Q_u,  K = -Q~_uu^-1 Q~_ux,  Q~_uu = Q_uu + mu B^T B,  Q~_ux = Q_ux + mu B^T A,
+
+and the value update runs on the unregularized Q's in the expanded form of note 2:
 
     V_x  = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k
-    V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K   (symmetrized)
+    V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
 
-Two expansions (``second_order``), each defining its own fixed point:
+A pass reports whether every Q~_uu was positive definite (``pd``) and every V finite
+(``bounded``); the solver retries a pass that is neither with a larger mu. Beside the value
+gradient the pass carries the adjoint of the open-loop merit, so it also returns dM/du_k, the
+gradient the stopping rule reads (the closed-loop Q_u is smaller than it away from a solution).
 
-* ``True``, "second-order" (the solver's default): the exact second-order expansion of
-  l + V'(f(x, u)) + 1/2 sum_i F_i(x, u)^T V'_xx F_i(x, u) with V' the quadratic value model of
-  this recursion, i.e. the terms above plus V'_x . f_ww + sum_i (V'_xx F_i) . F_i,ww in Q_xx,
-  Q_ux, Q_uu (w = (x, u); :func:`_second_order_terms`). These are indefinite in general; the solver
-  regularizes the step (mu), it does not change the model.
-* ``False``, "first-order": the dynamics and noise columns linearized, exactly eq. (4).
-
-For DDP both have the fixed points of the cost (Q_u = 0 there is the cost's gradient); for
-S-DDP the noise terms read V_xx, which the second-order terms change, so the two expansions
-have different S-DDP answers.
-With control limits, k and K come from a box-constrained QP (:func:`box_qp`).
-
-S-DDP with control limits (``free_noise_hessian=True``): the noise terms (S, U, F, Z, L and
-the 1/2 T of the merit) read a second value Hessian, the one of the policy whose gains are
-not clamped, K_f = -(Q_uu + mu I)^-1 Q_ux, carried beside V_xx through the same recursion.
-The clamped-gain V_xx jumps whenever an input enters or leaves a limit, so an S-DDP whose
-noise terms read it changes its own merit from one iteration to the next and cycles (on
-examples/limits_unicycle.toml, 1000 iterations without converging); the free-gain Hessian is
-a continuous function of the nominal, and equals V_xx wherever no limit binds (then the two
-recursions are the same arithmetic, so the result is bitwise the one without limits). Of the
-two pictures of the noise, the clamped one assumes a saturated input cannot respond at all
-and the free one that it responds both ways; a saturated input can still move back inside,
-so the truth lies between. docs/decisions.md ("Control limits in S-DDP") has the measurements.
+``second_order`` chooses the Hessian of the step, not the answer: ``True`` ("exact") adds
+V'_x . f_ww + sum_i (W F_i) . F_i,ww to Q_xx, Q_ux, Q_uu (w = (x, u); :func:`_second_order_terms`),
+``False`` is Gauss–Newton (the dynamics and noise linearized, the paper's eq. 4). At a point where
+the gradient vanishes both have the same fixed points; they differ in the steps that get there.
+With control limits, k and K come from a box-constrained QP (:func:`box_qp`); W keeps the free
+gains, a continuous function of the nominal (docs/decisions.md, "Control limits in S-DDP").
 Two implementations: ``dense_backward`` for any problem, and ``structured_backward``
 for problems that declare the accumulator :class:`~ergodic_sddp.problems.problem.BlockForm`.
 They give the same gains (tests/test_solver.py, ``make bench``).
@@ -60,70 +58,36 @@ from .linalg import SMALL, SMALL_STATE, cholesky_solve, mm, mv, small_dot, tmm, 
 class BackwardResult(NamedTuple):
     k: jnp.ndarray          # (N, p) feedforward steps
     K: jnp.ndarray          # (N, p, n) feedback gains
-    noise_hessian: jnp.ndarray  # (N, r, r) V_xx(k+1) on the rows the noise can reach
+    noise_hessian: jnp.ndarray  # (N, r, r) the value Hessian the noise terms read at k+1, on the rows the noise reaches
     descent: jnp.ndarray    # sum_k k^T Q_u (first-order change of the merit; < 0 is descent)
     curvature: jnp.ndarray  # sum_k 1/2 k^T Q_uu k: the model is a descent + a^2 curvature
-    ok: jnp.ndarray         # True when every step's system (|Q_uu| + mu I) could be solved
-    Qu: jnp.ndarray         # (N, p) Q_u, the gradient of the expansion in u (mu enters only through V_x)
-    exact_pd: jnp.ndarray = True  # every exact Q_uu + mu I was positive definite (a Newton step)
+    pd: jnp.ndarray         # every regularized Q_uu was positive definite
+    bounded: jnp.ndarray    # every value gradient and Hessian of the recursion is finite
+    gradient: jnp.ndarray   # (N, p) dM/du_k of the open-loop merit (the adjoint, not the closed-loop Q_u)
 
 
-def _gains(Quu, Qu, Qux, mu, box=None):
-    """k = -(|Q_uu| + mu I)^-1 Q_u and K = -(|Q_uu| + mu I)^-1 Q_ux (eq. 7), whether that system
-    was solvable, and whether the exact Q_uu + mu I is positive definite.
+def _gains(Quu, Qu, Qux, box=None):
+    """k = -Quu^-1 Q_u and K = -Quu^-1 Q_ux (eq. 7) for an already regularized Quu, and whether
+    Quu is positive definite (when it is not, k and K are finite garbage).
 
-    |Q_uu| is Q_uu with its eigenvalues by their absolute values (floored at rounding level): where
-    Q_uu + mu I is positive definite it changes nothing (the Newton step); where the exact
-    expansion's Q_uu is indefinite far from a minimum, it turns the step into a descent step that
-    still follows the curvature's size (saddle-free Newton, Dauphin et al. 2014) instead of a
-    rejected iteration. Only the step changes: Q_u, which defines the answer, does not contain it.
     With ``box = (lower, upper)`` on the step du (the control limits minus the nominal input),
-    k solves the box-constrained QP min 1/2 du^T H du + Q_u^T du and the rows of K of the
+    k solves the box-constrained QP min 1/2 du^T Quu du + Q_u^T du and the rows of K of the
     inputs clamped at a limit are zero (Tassa, Mansard & Todorov 2014).
     """
-    p = Quu.shape[0]
+    H = _sym(Quu)
     rhs = jnp.concatenate([Qu[:, None], Qux], axis=1)
-    H_exact = _sym(Quu) + mu * jnp.eye(p)
-    X_exact, exact_pd = cholesky_solve(H_exact, rhs)
-    # An eigendecomposition per step costs more than the whole Cholesky solve, and it is
-    # needed only where the exact system is indefinite: a branch, not a select.
-    H, X, ok = jax.lax.cond(exact_pd, lambda: (H_exact, X_exact, exact_pd), lambda: _saddle_free(Quu, mu, rhs))
+    X, pd = cholesky_solve(H, rhs)
     if box is None:
-        return -X[:, 0], -X[:, 1:], ok, exact_pd
+        return -X[:, 0], -X[:, 1:], pd
+    p = Quu.shape[0]
+    H = jnp.where(pd, H, jnp.eye(p))  # the QP needs a convex model; a failed pass is retried anyway
     k_free = -X[:, 0]
     inside = jnp.all((k_free > box[0]) & (k_free < box[1]))
     k, free = box_qp(H, Qu, box[0], box[1], k_free)
     Hf = jnp.where(free[:, None] & free[None, :], H, jnp.eye(p))
     Kf, _ = cholesky_solve(Hf, jnp.where(free[:, None], Qux, 0.0))
     # Where no limit binds, the unconstrained gains are the QP's solution: return them exactly.
-    return jnp.where(inside, k_free, k), jnp.where(inside, -X[:, 1:], -Kf), ok, exact_pd
-
-
-def _saddle_free(Quu, mu, rhs):
-    """(H, X, ok) with H = |Q_uu| + mu I (eigenvalues by their absolute values, floored at rounding
-    level) and X = H^-1 rhs: the step where the exact Q_uu + mu I is not positive definite."""
-    w, Q = jnp.linalg.eigh(_sym(Quu))
-    w = jnp.maximum(jnp.abs(w), 1e-12 * (1.0 + jnp.max(jnp.abs(w))))
-    H = (Q * w) @ Q.T + mu * jnp.eye(Quu.shape[0])
-    return (H, *cholesky_solve(H, rhs))
-
-
-def _stacked_gains(Quu, Qu, Qux, mus):
-    """:func:`_gains` without control limits for a stack of systems sharing Q_u: Quu (b, p, p),
-    Qux (b, p, n), mus (b,). Returns K (b, p, n), k (b, p), ok (b,), exact_pd (b,). One Cholesky
-    solve for the stack and one branch to the eigendecompositions, taken when any system is
-    indefinite (each system's answer is the one :func:`_gains` gives it alone)."""
-    b, p = Quu.shape[:2]
-    rhs = jnp.concatenate([jnp.broadcast_to(Qu[None, :, None], (b, p, 1)), Qux], axis=2)
-    H = jax.vmap(_sym)(Quu) + mus[:, None, None] * jnp.eye(p)
-    X_exact, exact_pd = jax.vmap(cholesky_solve)(H, rhs)
-
-    def saddle_free():
-        _, X_sf, ok_sf = jax.vmap(_saddle_free)(Quu, mus, rhs)
-        return jnp.where(exact_pd[:, None, None], X_exact, X_sf), exact_pd | ok_sf
-
-    X, ok = jax.lax.cond(jnp.all(exact_pd), lambda: (X_exact, exact_pd), saddle_free)
-    return -X[:, :, 0], -X[:, :, 1:], ok, exact_pd
+    return jnp.where(inside, k_free, k), jnp.where(inside, -X[:, 1:], -Kf), pd
 
 
 BOX_QP_ITERATIONS = 20
@@ -244,18 +208,33 @@ def _dynamics_derivatives(step_mean, noise_columns, x, u):
 
 
 class Taylor(NamedTuple):
-    """The derivatives of one nominal that every backward pass along it reads (mu does not enter).
-
-    Kept by the solver after a rejected iteration (the nominal did not change), so that a retry
-    with a larger mu costs one recursion, not a new differentiation."""
+    """What every backward pass along one nominal reads: its derivatives and, for S-DDP, the noise
+    model W (mu does not enter any of it, so a retried pass reuses all of it)."""
 
     dyn: tuple                 # A, B, F, Fx, Fu per step (padding steps made inert)
     cost: tuple                # lx, lu, lxx, luu, lux per step
     final: tuple               # (V_x, V_xx) of the final cost
-    mean_hessian: object       # (N, rows, d, d) second derivatives of the mean step in w = (x, u); None: first order
-    noise_hessian: object      # (N, r, m, d, d) those of the noise columns; None: first order
+    mean_hessian: object       # (N, rows, d, d) second derivatives of the mean step in w = (x, u); None: Gauss–Newton
+    noise_hessian: object      # (N, r, m, d, d) those of the noise columns; None: Gauss–Newton
     coupling: object = None    # structured pass: (N, n_z, n_x) accumulator Jacobians G_x
-    accumulator_hessian: object = None  # structured, second order: (N, n_z, n_x, n_x)
+    accumulator_hessian: object = None  # structured, exact Hessian: (N, n_z, n_x, n_x)
+    noise_model: object = None  # S-DDP: (N, r, r) W(k+1), the value Hessian the noise terms read (noise_model)
+    noise_model_ok: object = True  # whether W's recursion was positive definite at every step
+
+
+def gauss_newton(taylor: Taylor) -> Taylor:
+    """The same derivatives without the second-order terms of the dynamics (Gauss–Newton)."""
+    return taylor._replace(mean_hessian=None, noise_hessian=None, accumulator_hessian=None)
+
+
+def with_noise_model(problem, xs, us, taylor: Taylor, backward) -> Taylor:
+    """``taylor`` with S-DDP's noise model W: the value Hessians of the Gauss–Newton recursion at
+    mu = 0 whose noise terms read the recursion's own value Hessian, with the free (unclamped)
+    gains. W is a function of the nominal alone, so each nominal computes it once; the passes of
+    every retry and the merit of every trial step read it as data (docs/decisions.md, "What the
+    S-DDP answer is")."""
+    w = backward(problem, xs, us, 0.0, 1.0, taylor=gauss_newton(taylor), box=False)
+    return taylor._replace(noise_model=w.noise_hessian, noise_model_ok=w.pd & w.bounded)
 
 
 def _w_hessian(fn, x, u):
@@ -287,8 +266,8 @@ def _second_order_terms(hessians, vx, VF, n):
     return H[:n, :n], H[n:, :n], H[n:, n:]
 
 
-def dense_derivatives(problem, xs, us, noise_in_expansion, second_order=False) -> Taylor:
-    """The :class:`Taylor` data of the dense pass along (xs, us)."""
+def dense_derivatives(problem, xs, us, noise_in_expansion, second_order=False, noisy=False) -> Taylor:
+    """The :class:`Taylor` data of the dense pass along (xs, us); ``noisy``: with S-DDP's noise model."""
     noise = lambda x, u: noise_in_expansion * problem.noise_columns(x, u)
     steps = jnp.arange(problem.horizon)
     dyn = jax.vmap(lambda x, u: _dynamics_derivatives(problem.step_mean, noise, x, u))(xs[:-1], us)
@@ -300,23 +279,32 @@ def dense_derivatives(problem, xs, us, noise_in_expansion, second_order=False) -
     if second_order:
         fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(problem.step_mean, x, u))(xs[:-1], us))
         Fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(noise, x, u))(xs[:-1], us))
-    return Taylor(dyn, cost, final, fww, Fww)
+    taylor = Taylor(dyn, cost, final, fww, Fww)
+    return with_noise_model(problem, xs, us, taylor, dense_backward) if noisy else taylor
 
 
-def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, free_noise_hessian=False,
-                   taylor=None) -> BackwardResult:
+def _regularized(Quu, Qux, A, B, mu):
+    """Q_uu and Q_ux with the value Hessian V' + mu I in place of V' (Tassa, Erez & Todorov 2012):
+    a large mu keeps the step close to the nominal's states, not only its inputs, so the gains
+    stay stabilizing while the value update runs on the unregularized Q's."""
+    return Quu + mu * (B.T @ B), Qux + mu * (B.T @ A)
+
+
+def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, noisy=False, taylor=None,
+                   box=True) -> BackwardResult:
     """Generic S-DDP backward pass with dense (n, n) value Hessians. O(n^3) per step.
 
-    ``second_order=True``: the exact second-order expansion (the terms of :func:`_second_order_terms`,
-    weighted by the value gradient and Hessian of this recursion); ``False``: the first-order
-    linearization of eq. (4). ``free_noise_hessian``: the noise terms use the free-gain value
-    Hessian (module docstring). ``taylor``: the derivatives from :func:`dense_derivatives`
-    (computed here when not given).
+    ``second_order=True``: the exact Hessian (the terms of :func:`_second_order_terms`, weighted by
+    the value gradient and by the noise model); ``False``: Gauss–Newton. ``noisy``: the noise terms
+    read S-DDP's noise model W of the nominal (:func:`with_noise_model`), else the recursion's own
+    value Hessian. ``mu``: the value-Hessian regularization (:func:`_regularized`). ``box=False``:
+    control limits ignored. ``taylor``: from :func:`dense_derivatives` (computed here if None).
     """
     if taylor is None:
-        taylor = dense_derivatives(problem, xs, us, noise_in_expansion, second_order)
+        taylor = dense_derivatives(problem, xs, us, noise_in_expansion, second_order, noisy)
     n = xs.shape[1]
     curved = taylor.mean_hessian is not None
+    given = taylor.noise_model is not None
 
     # Small systems (a robot's few states): products as fusible broadcasts, which XLA merges into
     # the elementwise work around them, instead of a library call (one kernel) each; on the CPU a
@@ -324,46 +312,45 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
     dot = small_dot if n <= SMALL_STATE else jnp.matmul
     T = lambda M: jnp.swapaxes(M, -1, -2)
 
-    def second_order_part(V, A, B, nz, lxx, luu, lux):
-        VA, VB = dot(V, A), dot(V, B)
-        return lxx + dot(T(A), VA) + nz["F"], luu + dot(T(B), VB) + nz["Z"], lux + dot(T(B), VA) + nz["Lt"]
-
-    def value_hessian(Qxx, Quu, Qux, K):
-        return _sym(Qxx + dot(T(K), dot(Quu, K) + Qux) + dot(T(Qux), K))
-
     def step(carry, inputs):
-        vx, Vxx, V_free = carry
-        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), hess, x, u = inputs
-        V_noise = Vxx if V_free is None else V_free
+        vx, lam, Vxx = carry
+        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), hess, W, u = inputs
+        V_noise = W if given else Vxx
         nz = _noise_products(V_noise, F, Fx, Fu)
-        linear = (lxx, luu, lux)     # the first-order expansion's costs, for the model recursion
         if curved:
             hxx, hux, huu = _second_order_terms(hess, vx, dot(V_noise, F), n)
             lxx, lux, luu = lxx + hxx, lux + hux, luu + huu
         Qx = lx + dot(vx, A) + nz["S"]
         Qu = lu + dot(vx, B) + nz["U"]
-        Qxx, Quu, Qux = second_order_part(Vxx, A, B, nz, lxx, luu, lux)
-        k, K, ok, pd = _gains(Quu, Qu, Qux, mu, _box(problem, u))
+        VA, VB = dot(Vxx, A), dot(Vxx, B)
+        Qxx, Quu, Qux = lxx + dot(T(A), VA) + nz["F"], luu + dot(T(B), VB) + nz["Z"], lux + dot(T(B), VA) + nz["Lt"]
+        Quu_reg, Qux_reg = _regularized(Quu, Qux, A, B, mu)
+        k, K, pd = _gains(Quu_reg, Qu, Qux_reg, _box(problem, u) if box else None)
         vx_new = Qx + dot(dot(Quu, k), K) + dot(Qu, K) + dot(k, Qux)
-        Vxx_new = value_hessian(Qxx, Quu, Qux, K)
-        if V_free is not None:
-            Qxx_f, Quu_f, Qux_f = second_order_part(V_free, A, B, nz, *linear)
-            _, K_f, ok_f, _ = _gains(Quu_f, Qu, Qux_f, 0.0)
-            V_free, ok = value_hessian(Qxx_f, Quu_f, Qux_f, K_f), ok & ok_f   # both must be PD
-        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), ok, pd, Qu)
-        return (vx_new, Vxx_new, V_free), _pack(out)
+        Vxx_new = _sym(Qxx + dot(T(K), dot(Quu, K) + Qux) + dot(T(Qux), K))
+        gradient = lu + dot(lam, B) + nz["U"]        # the adjoint of the open-loop merit
+        lam_new = lx + dot(lam, A) + nz["S"]
+        bounded = jnp.all(jnp.isfinite(vx_new)) & jnp.all(jnp.isfinite(Vxx_new))
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), pd, bounded, gradient)
+        return (vx_new, lam_new, Vxx_new), _pack(out)
 
     vx, Vxx = taylor.final
-    hess = (taylor.mean_hessian, taylor.noise_hessian) if curved else (jnp.zeros(problem.horizon),) * 2
-    start = (vx, Vxx, Vxx if free_noise_hessian else None)
+    N = problem.horizon
+    hess = (taylor.mean_hessian, taylor.noise_hessian) if curved else (jnp.zeros(N),) * 2
+    W = taylor.noise_model if given else jnp.zeros(N)
     p, r = us.shape[1], Vxx.shape[0]
     shapes = ((p,), (p, n), (r, r), (), (), (), (), (p,))
-    (_, _, _), packed = jax.lax.scan(step, start, (taylor.dyn, taylor.cost, hess, xs[:-1], us), reverse=True)
-    k, K, Vn, descent, curvature, ok, pd, Qu = _unpack(packed, shapes)
-    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(ok > 0), Qu, jnp.all(pd > 0))
+    _, packed = jax.lax.scan(step, (vx, vx, Vxx), (taylor.dyn, taylor.cost, hess, W, us), reverse=True)
+    return _result(_unpack(packed, shapes))
 
 
-def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=False) -> Taylor:
+def _result(arrays) -> BackwardResult:
+    k, K, Vn, descent, curvature, pd, bounded, gradient = arrays
+    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(pd > 0), jnp.all(bounded > 0),
+                          gradient)
+
+
+def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=False, noisy=False) -> Taylor:
     """The :class:`Taylor` data of the structured pass (sensor coordinates only) along (xs, us)."""
     bf = problem.block_form()
     nx = bf.n_sensor
@@ -384,14 +371,14 @@ def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=Fal
         fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(bf.sensor_step_mean, x, u))(x_nom[:-1], us))
         Fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(noise, x, u))(x_nom[:-1], us))
         # forward over forward: the accumulator has few inputs (the sensor state) and many outputs
-        # (one per basis function); jax.hessian's reverse pass per output took 155 ms of a 214 ms
-        # iteration on the paper problem (81 functions, N = 1000), this takes 3.5 ms
+        # (one per basis function); jax.hessian's reverse pass per output is far slower here
         Gxx = _inert(mask, jax.vmap(jax.jacfwd(jax.jacfwd(bf.accumulator_step)))(x_nom[:-1]))
-    return Taylor(dyn, cost, (vN, VN), fww, Fww, _inert(mask, Gx), Gxx)
+    taylor = Taylor(dyn, cost, (vN, VN), fww, Fww, _inert(mask, Gx), Gxx)
+    return with_noise_model(problem, xs, us, taylor, structured_backward) if noisy else taylor
 
 
-def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=False,
-                        free_noise_hessian=False, taylor=None) -> BackwardResult:
+def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, noisy=False, taylor=None,
+                        box=True) -> BackwardResult:
     """S-DDP backward pass exploiting the accumulator block form (problem.BlockForm).
 
     With s = [x; z]: A = I + D with D = [[A_x - I, 0], [G_x, 0]] non-zero only in the n_x
@@ -400,12 +387,13 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
     (n, n_x) and E the embedding of the sensor coordinates, and the value update is a
     rank-p correction, so a step costs O(n^2 (n_x + p)) with n = n_x + n_z instead of the
     O(n^3) of :func:`dense_backward`, and a handful of matrix products instead of dozens.
-    The second-order terms touch only the sensor block (G depends on x alone).
-    Gains equal those of :func:`dense_backward` (to rounding). Arguments as there
-    (``taylor`` from :func:`structured_derivatives`).
+    The second-order terms touch only the sensor block (G depends on x alone), and so does the
+    regularization (B is zero on the accumulator rows). Gains equal those of
+    :func:`dense_backward` (to rounding). Arguments as there (``taylor`` from
+    :func:`structured_derivatives`).
     """
     if taylor is None:
-        taylor = structured_derivatives(problem, xs, us, noise_in_expansion, second_order)
+        taylor = structured_derivatives(problem, xs, us, noise_in_expansion, second_order, noisy)
     bf = problem.block_form()
     nx = bf.n_sensor
     mask = step_mask(problem)
@@ -415,32 +403,15 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
     w_full = jnp.concatenate([jnp.zeros(nx), wz])
     on_steps = jnp.ones(problem.horizon) if mask is None else mask.astype(w_full.dtype)
     curved = taylor.mean_hessian is not None
-
-    def second_order_part(V, Dc, B, nz, lxx, luu, lux):
-        """C = V D_c, the sensor block of Q_ss (less V and diag(w)), Q_us and Q_uu for value Hessian V."""
-        C = V @ Dc                                       # (n, nx): the O(n^2 nx) product
-        pad_c = jnp.pad(C, ((0, 0), (0, n - nx)))        # C E^T
-        VA_x = V[:nx] + pad_c[:nx]                       # the sensor rows of V A
-        block = tmm(Dc, C) + lxx + nz["F"]
-        Qus = tmm(B, VA_x) + jnp.pad(lux + nz["Lt"], ((0, 0), (0, n - nx)))   # (p, n)
-        Quu = luu + tmm(B, mm(V[:nx, :nx], B)) + nz["Z"]
-        return C, block, Qus, Quu
-
-    # The value Hessians the recursion carries, stacked as one (b, n, n) array: V_xx, and with
-    # ``free_noise_hessian`` the model's W beside it. Both go through the same products with the
-    # same D_c, B and noise terms, so each product runs once on the stack: on the CPU every
-    # operation of a scan step is a kernel of its own, and a second recursion written out again
-    # cost a third of the pass. The gains stay apart (W's are unregularized and unclamped).
-    stacked = jax.vmap(second_order_part, in_axes=(0, None, None, None, 0, 0, 0))
-    update = jax.vmap(_value_update, in_axes=(0, None, 0, 0, 0, 0))
+    given = taylor.noise_model is not None
+    pad = lambda M: jnp.pad(M, ((0, 0), (0, n - nx)))    # sensor columns to all n columns
 
     def step(carry, inputs):
-        v, Vs = carry
-        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, hess, s, u, on = inputs
+        v, lam, V = carry
+        (A, B, F, Fx, Fu), (lx, lu, lxx, luu, lux), G, hess, W, s, u, on = inputs
         w_step = w_full * on
-        V_noise = Vs[-1, :nx, :nx]   # W when carried, else V itself
+        V_noise = W if given else V[:nx, :nx]
         nz = _noise_products(V_noise, F, Fx, Fu)
-        linear = (lxx, luu, lux)     # the first-order expansion's costs, for the model recursion
         if curved:
             fww, Fww, Gxx = hess
             hxx, hux, huu = _second_order_terms((fww, Fww), v[:nx], mm(V_noise, F), nx)
@@ -448,50 +419,46 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
         Dc = jnp.concatenate([A - eye_x, G])            # (n, nx): the non-trivial columns of A
         Qs = v + w_step * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
         Qu = lu + vm(v[:nx], B) + nz["U"]
-        costs = [(lxx, luu, lux)] + ([linear] if free_noise_hessian else [])
-        C, block, Qus, Quu = stacked(Vs, Dc, B, nz, *(jnp.stack(c) for c in zip(*costs)))
-        box = _box(problem, u)
-        if free_noise_hessian and box is None:   # W's gains: unregularized and unclamped
-            ks, Ks, oks, pds = _stacked_gains(Quu, Qu, Qus, jnp.stack([mu, jnp.zeros_like(mu)]))
-            k, K, ok, pd = ks[0], Ks[0], jnp.all(oks), pds[0]   # both must be solvable, or mu is raised
-        else:
-            k, K, ok, pd = _gains(Quu[0], Qu, Qus[0], mu, box)
-            Ks = K[None]
-            if free_noise_hessian:
-                _, K_f, ok_f, _ = _gains(Quu[1], Qu, Qus[1], 0.0)
-                Ks, ok = jnp.stack([K, K_f]), ok & ok_f
-        v_new = Qs + vm(mv(Quu[0], k), K) + vm(Qu, K) + vm(k, Qus[0])
+        C = V @ Dc                                       # (n, nx): the O(n^2 nx) product
+        VA_x = V[:nx] + pad(C)[:nx]                      # the sensor rows of V A
+        block = tmm(Dc, C) + lxx + nz["F"]
+        Qus = tmm(B, VA_x) + pad(lux + nz["Lt"])         # (p, n)
+        Quu = luu + tmm(B, mm(V[:nx, :nx], B)) + nz["Z"]
+        # V' + mu I: B is zero on the accumulator rows, and A's sensor rows are [A_x, 0]
+        k, K, pd = _gains(Quu + mu * tmm(B, B), Qu, Qus + mu * pad(tmm(B, A)), _box(problem, u) if box else None)
+        v_new = Qs + vm(mv(Quu, k), K) + vm(Qu, K) + vm(k, Qus)
         # V_new = Q_ss + K^T Q_uu K + K^T Q_us + Q_us^T K, Q_ss = V + diag(w) + C E^T + E C^T
-        # + E block E^T (E embeds the sensor coordinates). The C and block terms touch only the
-        # n_x sensor rows and columns; the rest is a rank-2p update K^T W + Q_us^T K with
-        # W = Q_uu K + Q_us, written as fused outer products (XLA runs it as one loop).
-        half = jax.vmap(lambda Q, G, S: 0.5 * mm(Q, G) + S)(Quu, Ks, Qus)
-        Vs_new = update(Vs, w_step, Ks, half, C, jax.vmap(_sym)(block))
-        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu[0], k)), ok, pd, Qu)
-        return (v_new, Vs_new), _pack(out)
+        # + E block E^T (E embeds the sensor coordinates): _value_update
+        V_new = _value_update(V, w_step, K, 0.5 * mm(Quu, K) + Qus, C, _sym(block))
+        gradient = lu + vm(lam[:nx], B) + nz["U"]     # the adjoint of the open-loop merit
+        lam_new = lam + w_step * s + jnp.pad(lx + vm(lam, Dc) + nz["S"], (0, n - nx))
+        bounded = jnp.all(jnp.isfinite(v_new)) & jnp.all(jnp.isfinite(V_new))
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), pd, bounded, gradient)
+        return (v_new, lam_new, V_new), _pack(out)
 
     vN, VN = taylor.final
+    N = problem.horizon
     hess = ((taylor.mean_hessian, taylor.noise_hessian, taylor.accumulator_hessian) if curved
-            else (jnp.zeros(problem.horizon),) * 3)
-    start = (vN, jnp.stack([VN] * (2 if free_noise_hessian else 1)))
-    inputs = (taylor.dyn, taylor.cost, taylor.coupling, hess, xs[:-1], us, on_steps)
+            else (jnp.zeros(N),) * 3)
+    W = taylor.noise_model if given else jnp.zeros(N)
+    inputs = (taylor.dyn, taylor.cost, taylor.coupling, hess, W, xs[:-1], us, on_steps)
     p = us.shape[1]
     shapes = ((p,), (p, n), (nx, nx), (), (), (), (), (p,))
     if mask is not None:
-        step = _skipping_padding(step, shapes, nx)
-    (_, _), packed = jax.lax.scan(step, start, inputs, reverse=True)
-    k, K, Vn, descent, curvature, ok, pd, Qu = _unpack(packed, shapes)
-    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(ok > 0), Qu, jnp.all(pd > 0))
+        step = _skipping_padding(step, shapes, nx, given)
+    _, packed = jax.lax.scan(step, (vN, vN, VN), inputs, reverse=True)
+    return _result(_unpack(packed, shapes))
 
 
-def _skipping_padding(step, shapes, nx):
+def _skipping_padding(step, shapes, nx, given):
     """The scan step with its padding steps (the last input, 0) branched past: a padding step is
-    inert (identity dynamics, no cost, no noise, Q_uu = I), so the full step would return v and the
-    value Hessians unchanged with k = 0 and K = 0. A re-plan padded to the full horizon spends
-    most of its steps there (receding.py), and a branch is a few kernels where the step is dozens."""
+    inert (identity dynamics, no cost, no noise, Q_uu = I), so the full step would return the
+    carry unchanged with k = 0 and K = 0. A re-plan padded to the full horizon spends most of its
+    steps there (receding.py), and a branch is a few kernels where the step is dozens."""
     def hold(carry, inputs):
         zeros = [jnp.zeros(shape) for shape in shapes]
-        zeros[2], zeros[5], zeros[6] = carry[1][-1, :nx, :nx], jnp.ones(()), jnp.ones(())  # V_noise, ok, pd
+        zeros[2] = inputs[4] if given else carry[2][:nx, :nx]       # the noise model's V
+        zeros[5], zeros[6] = jnp.ones(()), jnp.ones(())                # pd, bounded
         return carry, _pack(zeros)
 
     return lambda carry, inputs: jax.lax.cond(inputs[-1] > 0, step, hold, carry, inputs)

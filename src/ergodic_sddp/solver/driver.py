@@ -24,7 +24,7 @@ from ..core.checks import as_float_array, choice, require_float64
 from ..core.resources import cpu_cores
 from .options import SolverOptions, compile_settings
 from .problem_view import missing_members
-from .results import NOTES, IterationRecord, Solution, SolveInterrupted, Status  # noqa: F401  (re-exported)
+from .results import IterationRecord, Outcome, Solution, SolveInterrupted, Status  # noqa: F401  (re-exported)
 
 STRATEGIES = ("auto", "vmap", "loop", "threads")
 
@@ -130,9 +130,8 @@ def _status_text(code, state, settings, mu_final):
     if code == Status.MAX_ITERATIONS:
         return f"max_iterations={settings.max_iterations} reached before convergence ({gradient})"
     if code == Status.REGULARIZATION_LIMIT:
-        notes = state.history.note  # a ring of the last entries (loop.py)
-        last = NOTES[int(notes[(int(state.iteration) - 1) % len(notes)])] if int(state.iteration) else ""
-        return f"failed: regularization exceeded mu_max={settings.mu_max:g} ({last})"
+        return (f"failed: regularization exceeded mu_max={settings.mu_max:g} "
+                f"({Outcome.PASS_FAILED.message}; {gradient})")
     return code.message
 
 
@@ -191,7 +190,7 @@ def _to_numpy(tree):
 # Leaves of the loop state that no Solution reads (the derivatives along the nominal and the last
 # direction, most of the state's bytes): copying them to the host cost more than the rest of a
 # small solve's epilogue.
-_DEVICE_ONLY = ("taylor", "exact")
+_DEVICE_ONLY = ("taylor",)
 
 
 def _host_state(state):

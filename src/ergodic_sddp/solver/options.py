@@ -8,6 +8,7 @@ recompile) and :class:`Program` (what shapes the program, static: one compilatio
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import NamedTuple
 
 
@@ -16,7 +17,9 @@ from ..core.resources import check_iterations
 
 METHODS = ("sddp", "ddp")
 BACKWARDS = ("auto", "structured", "dense")
-EXPANSIONS = ("second-order", "first-order")
+HESSIANS = ("exact", "gauss-newton")
+EXPANSIONS = ("second-order", "first-order")  # the older names of HESSIANS, still read (with a warning)
+_HESSIAN_OF_EXPANSION = dict(zip(EXPANSIONS, HESSIANS))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,12 +33,15 @@ class SolverOptions:
         gradient_tolerance: sqrt(sum_k |Q_u|^2) / (1 + |merit|) at which the gradient counts as zero.
         armijo, backtrack, max_backtracks: the backtracking line search (accept when the merit falls by
             at least ``armijo`` times the model's decrease; shrink the step by ``backtrack``).
-        mu_init, mu_min, mu_max: Levenberg–Marquardt regularization of Q_uu: start, the value below
-            which it is 0, and the value at which the solve fails.
+        mu_init, mu_min, mu_max: regularization of the value Hessian (V' + mu I, Tassa et al. 2012):
+            start, the value below which it is 0, and the value at which the solve fails.
         backward: "auto", "structured" (needs a problem with a block form) or "dense".
-        expansion: the model that defines the answer (docs/decisions.md, "The expansion defines the
-            answer"): "second-order" (the exact second-order expansion of the Q-function) or
-            "first-order" (the dynamics and noise linearized, the paper's eq. 4).
+        hessian: the Hessian of the step: "exact" (the second derivatives of the dynamics and
+            noise columns included: Newton steps) or "gauss-newton" (the dynamics and noise
+            linearized, the paper's eq. 4). It changes the steps, not the answer: both stop where
+            the merit's gradient vanishes (docs/decisions.md, "What the S-DDP answer is").
+        expansion: the older name of ``hessian`` ("second-order" = "exact", "first-order" =
+            "gauss-newton"); still read, with a DeprecationWarning.
     """
 
     max_iterations: int = 500
@@ -49,9 +55,16 @@ class SolverOptions:
     mu_min: float = 1e-6
     mu_max: float = 1e10
     backward: str = "auto"
-    expansion: str = "second-order"
+    hessian: str = "exact"
+    expansion: str | None = None
 
     def __post_init__(self):
+        if self.expansion is not None:
+            choice(self.hessian, "hessian", HESSIANS)
+            warnings.warn("expansion is now called hessian: expansion='second-order' is hessian='exact', "
+                          "'first-order' is 'gauss-newton'", DeprecationWarning, stacklevel=4)
+            object.__setattr__(self, "hessian", _HESSIAN_OF_EXPANSION[self.expansion])
+            object.__setattr__(self, "expansion", None)
         check_iterations(self.max_iterations)  # bounded: its history is allocated up front
         positive_int(self.max_backtracks, "max_backtracks")
         for name in ("tolerance", "decrease_tolerance", "gradient_tolerance", "mu_min", "mu_max"):
@@ -61,7 +74,7 @@ class SolverOptions:
             if not 0 < getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be in (0, 1), got {getattr(self, name)}")
         choice(self.backward, "backward", BACKWARDS)
-        choice(self.expansion, "expansion", EXPANSIONS)
+        choice(self.hessian, "hessian", HESSIANS)
 
     @classmethod
     def build(cls, options: "SolverOptions | None", overrides: dict) -> "SolverOptions":
@@ -98,7 +111,7 @@ class Program(NamedTuple):
     second_order: bool
     max_backtracks: int
     history_length: int
-    free_noise_hessian: bool = False  # S-DDP with control limits (backward.py)
+    noisy: bool = False  # S-DDP: the noise terms read the nominal's noise model W (backward.with_noise_model)
 
 
 HISTORY_LENGTH = 1024  # history entries the compiled loop holds: the last ones, a ring (loop.py)
@@ -122,7 +135,7 @@ def compile_settings(options: SolverOptions, method: str, *, structured: bool, l
                         gradient_tolerance=float(o.gradient_tolerance), armijo=float(o.armijo),
                         backtrack=float(o.backtrack), mu_init=float(o.mu_init), mu_min=float(o.mu_min),
                         mu_max=float(o.mu_max))
-    program = Program(structured=bool(structured), second_order=o.expansion == "second-order",
+    program = Program(structured=bool(structured), second_order=o.hessian == "exact",
                       max_backtracks=int(o.max_backtracks), history_length=history_length(o.max_iterations),
-                      free_noise_hessian=method == "sddp")
+                      noisy=method == "sddp")
     return settings, program

@@ -27,6 +27,7 @@ class Status(enum.IntEnum):
     INTERRUPTED = 7
     REGULARIZED_GAINS = 8
     STALLED = 9
+    NOISE_MODEL = 10
 
     @property
     def message(self) -> str:
@@ -35,7 +36,7 @@ class Status(enum.IntEnum):
     @property
     def failed(self) -> bool:
         return self in (Status.REGULARIZATION_LIMIT, Status.NONFINITE_START, Status.NONFINITE_RESULT,
-                        Status.INDEFINITE_GAINS)
+                        Status.INDEFINITE_GAINS, Status.NOISE_MODEL)
 
 
 _MESSAGES = {
@@ -48,14 +49,37 @@ _MESSAGES = {
     Status.INDEFINITE_GAINS: "failed: Q_uu is not positive definite at the returned nominal for any mu <= mu_max",
     Status.INTERRUPTED: "interrupted: the last accepted iterate is returned",
     Status.REGULARIZED_GAINS: "stopped where Q_uu is not positive definite: the gains are regularized",
+    Status.NOISE_MODEL: "failed: the noise model's recursion (W) is not positive definite at this nominal "
+                        "(a stage cost that is not convex in the inputs?)",
     Status.STALLED: "stalled: no step decreases the merit (rounding level) but the gradient is above "
                     "gradient_tolerance",
 }
 
-# IterationRecord.note: why an iteration was rejected, or (the last) how an accepted step was made
-NOTES = ("", "Q_uu not positive definite", "no step size decreased the merit", "nothing to gain",
-         "Q_uu indefinite: a |Q_uu| step", "Gauss–Newton step: the exact pass failed here",
-         "Gauss–Newton step: the exact pass failed recently and is retried later")
+class Outcome(enum.IntEnum):
+    """What one iteration did (``IterationRecord.outcome``); ``.message`` says it in words."""
+
+    NEWTON_STEP = 0       # accepted, the pass ran at mu = 0
+    REGULARIZED_STEP = 1  # accepted, the pass needed mu > 0
+    NO_DECREASE = 2       # no step size passed the line search
+    NOTHING_TO_GAIN = 3   # the model's decrease is at rounding level: no step, nothing lost
+    PASS_FAILED = 4       # no mu <= mu_max gave a positive definite, bounded pass
+
+    @property
+    def message(self) -> str:
+        return _OUTCOMES[self]
+
+    @property
+    def accepted(self) -> bool:
+        return self in (Outcome.NEWTON_STEP, Outcome.REGULARIZED_STEP, Outcome.NOTHING_TO_GAIN)
+
+
+_OUTCOMES = {
+    Outcome.NEWTON_STEP: "",
+    Outcome.REGULARIZED_STEP: "regularized step",
+    Outcome.NO_DECREASE: "no step size decreased the merit",
+    Outcome.NOTHING_TO_GAIN: "nothing to gain",
+    Outcome.PASS_FAILED: "no mu <= mu_max gave a positive definite, bounded backward pass",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,14 +96,11 @@ class IterationRecord:
     step: float             # accepted step size (0 when rejected)
     regularization: float   # mu the iteration's backward pass ran with
     accepted: bool
-    note: str = ""          # why a rejected iteration was rejected
-    # sqrt(sum_k |Q_u|^2) of the iteration's backward pass at the nominal it started from. Q_u
-    # carries the pass's own steps k (through V_x), so it depends on mu and equals the cost's
-    # gradient where k = 0, at a solution (the stopping test reads it there). NaN for a rejected
-    # iteration: its pass's model failed (a nearly singular Q_uu + mu I gives steps and a Q_u of
-    # ~1e18) and says nothing of the nominal, which did not move; the last accepted iteration's
-    # number is the nominal's. NaN also when the pass failed (Q_uu + mu I not positive definite).
+    note: str = ""          # Outcome.message: why a rejected iteration was rejected, or how a step was made
+    # sqrt(sum_k |dM/du_k|^2) at the nominal the iteration started from (M the merit with the
+    # noise model held fixed; for DDP the cost): the number the stopping test reads
     gradient: float = float("nan")
+    passes: int = 1         # backward passes the iteration ran (retries with a larger mu included)
 
 
 @dataclasses.dataclass(frozen=True)
