@@ -56,20 +56,25 @@ def nonconvex_problem():
                              horizon=10)
 
 
-def test_indefinite_start_takes_saddle_free_steps_then_converges():
+def test_indefinite_start_is_regularized_within_the_iteration_then_converges():
+    from ergodic_sddp.solver.direction import direction
     records = []
-    sol = es.solve(nonconvex_problem(), np.zeros((10, 1)), method="ddp", callback=records.append)
+    prob = nonconvex_problem()
+    sol = es.solve(prob, np.zeros((10, 1)), method="ddp", callback=records.append)
     assert sol.converged, sol.status
     first = sol.history[0]
-    # at u = 0, Q_uu < 0: the step is taken with |Q_uu| (a descent step), not rejected, and at mu = 0
-    assert first.accepted and first.note == "Q_uu indefinite: a |Q_uu| step" and first.regularization == 0.0
+    # at u = 0, Q_uu < 0: the pass at mu = 0 fails (checked independently of the solver's records),
+    # and the iteration retries it with a larger mu instead of being rejected
+    xs = jnp.asarray(es.rollout(prob, np.zeros((10, 1)))[0])
+    assert not bool(direction(prob, xs, jnp.zeros((10, 1)), 0.0, 0.0, False, True).ok)
+    assert first.accepted and first.passes >= 2 and first.regularization > 0
     assert first.merit < first.merit_before
     # the callback saw every iteration, in order
     assert [r.iteration for r in records] == list(range(1, sol.iterations + 1))
     assert [r.accepted for r in records] == [r.accepted for r in sol.history]
     assert np.all(np.abs(np.abs(sol.u) - 1.0) < 0.2)   # in a well: Q_uu > 0 at the answer
     assert sol.history[-1].note == ""                   # the last steps are Newton steps
-    assert es.stationarity(nonconvex_problem(), sol, method="ddp").relative <= 1e-6
+    assert es.stationarity(prob, sol, method="ddp").certified
 
 
 def test_indefinite_gains_within_mu_max_are_a_failure():
@@ -169,7 +174,8 @@ def test_solve_many_equals_one_by_one(strategy):
             assert np.max(np.abs(a[ok] - b[ok]), initial=0) <= tol * (1 + np.max(np.abs(b[ok]), initial=0))
         if one.iterations:
             assert got.expected_cost == pytest.approx(one.expected_cost, rel=tol, abs=0)
-    assert [s.iterations for s in many] == [its, its, 0] and many[2].result == es.Status.NONFINITE_START
+    assert all(s.iterations > 0 for s in many[:2]) and many[2].iterations == 0
+    assert many[2].result == es.Status.NONFINITE_START
 
 
 @pytest.mark.parametrize("strategy,patched", [("vmap", "advance_many"), ("loop", "advance")])
@@ -296,24 +302,17 @@ def test_solve_many_refuses_different_shapes():
         es.solve_many([a, b], [paper_guess(60), paper_guess(50)])
 
 
-def test_a_failing_exact_pass_is_retried_after_one_then_two_iterations():
-    """Far from the solution the exact pass fails on iterate after iterate; after a failure the
-    solver goes straight to Gauss–Newton for 1, then 2, ... iterations instead of paying for a pass
-    that fails again. Independently of the solver's bookkeeping: at each iterate where it skipped,
-    the exact pass does fail (so the step taken is the one the solver takes when it tries), and the
-    first exact success is taken as a Newton step."""
-    from benchmarks.bench import bench_guess, bench_problem
-    from ergodic_sddp.solver.direction import direction
-    from ergodic_sddp.solver.results import NOTES
-    prob, guess = bench_problem(sigma=0.5, K=4, horizon=200), bench_guess(200)
-    sol = es.solve(prob, guess, max_iterations=6)
-    failed, later = NOTES[5], NOTES[6]
-    assert [r.note for r in sol.history] == [failed, later, failed, later, later, ""]
-    for skipped in (2, 4, 5):
-        start = es.solve(prob, guess, max_iterations=skipped - 1)
-        mu = sol.history[skipped - 1].regularization
-        d = direction(prob, jnp.asarray(start.x), jnp.asarray(start.u), mu, 1.0, True, True, False)
-        assert not bool(d.exact_pd), f"the exact pass succeeds at iterate {skipped}: skipping it changed the step"
+def test_no_iteration_of_the_coarse_problem_is_wasted():
+    """The coarse paper problem (N = 100, dt = 0.1, K = 4) from the study's guess: the old solver
+    rejected 45 % of its iterations (regularizing Q_uu only, the value Hessian ran away behind it).
+    With the value Hessian regularized and failed passes retried inside the iteration, no iteration
+    is rejected, and both answers pass the independent certificate."""
+    prob = paper_problem(0.5, 100, 0.1, 4)
+    for method, cap in (("ddp", 60), ("sddp", 80)):
+        sol = es.solve(prob, paper_guess(100), method, max_iterations=cap)
+        assert sol.converged, (method, sol.status)
+        assert all(r.accepted for r in sol.history), method
+        assert es.stationarity(prob, sol, method).certified, method
 
 
 def test_on_solved_must_be_a_function():

@@ -56,8 +56,8 @@ def test_ergodic_augmentation_derivatives_match_finite_differences():
 
 
 # compiled: the dense second-order pass runs op by op for minutes in eager mode
-STRUCTURED = jax.jit(backward.structured_backward, static_argnums=(5,))
-DENSE = jax.jit(backward.dense_backward, static_argnums=(5,))
+STRUCTURED = jax.jit(backward.structured_backward, static_argnums=(5, 6))
+DENSE = jax.jit(backward.dense_backward, static_argnums=(5, 6))
 
 
 @pytest.mark.parametrize("normalization", ["orthonormal", "area"])
@@ -66,12 +66,13 @@ def test_structured_backward_equals_dense(second_order, normalization):
     prob = paper_problem(sigma=0.5, horizon=60, dt=0.05, K=4, normalization=normalization)
     xs, _ = es.rollout(prob, paper_guess(60) + 0.3)
     xs, us = jnp.asarray(xs), jnp.asarray(paper_guess(60) + 0.3)
-    # the exact second-order terms make Q_uu indefinite this far from a minimum: compare at a mu that is PD
+    # the exact second-order terms make Q_uu indefinite this far from a minimum: compare at a mu that is PD;
+    # noisy: the noise terms read the noise model W (computed by each pass's own recursion)
     mu = 100.0 if second_order else 1e-4
-    fast = STRUCTURED(prob, xs, us, mu, 1.0, second_order)
-    slow = DENSE(prob, xs, us, mu, 1.0, second_order)
-    assert bool(fast.ok) and bool(slow.ok)
-    for a, b in ((fast.K, slow.K), (fast.k, slow.k), (fast.Qu, slow.Qu)):
+    fast = STRUCTURED(prob, xs, us, mu, 1.0, second_order, True)
+    slow = DENSE(prob, xs, us, mu, 1.0, second_order, True)
+    assert bool(fast.pd & fast.bounded) and bool(slow.pd & slow.bounded)
+    for a, b in ((fast.K, slow.K), (fast.k, slow.k), (fast.gradient, slow.gradient)):
         assert np.max(np.abs(a - b)) / np.max(np.abs(b)) < 1e-9
     a, b = np.asarray(fast.noise_hessian), np.asarray(slow.noise_hessian[:, :4, :4])
     assert np.max(np.abs(a - b)) / np.max(np.abs(b)) < 1e-9

@@ -1,7 +1,6 @@
-"""es.stationarity against an independent dense S-DDP recursion written from eqs. (6)-(12), with every
-derivative of the dynamics, the diffusion and the costs taken by central finite differences (no autodiff,
-none of the solver's derivative code); and the fixed points of the two expansions."""
-from pathlib import Path
+"""es.stationarity against independent truths: the gradient of the merit M(U; W) by central finite
+differences of a numpy rollout, with W from a finite-difference recursion (no autodiff, none of the
+library's code); a perturbed answer, a saddle and the answer of a deliberately broken solver are refused."""
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +11,6 @@ import ergodic_sddp as es
 
 jax.config.update("jax_enable_x64", True)
 
-DATA = Path(__file__).parent / "data" / "convexified_sddp_pendulum.npz"
 N = 30
 
 
@@ -35,46 +33,53 @@ def _fd_hess(fn, w, h=1e-4):
     return _fd_jac(lambda v: _fd_jac(fn, v, h), w, h)
 
 
-def dense_reference(problem, u, method, expansion):
-    """Q_u of every step: eqs. (6)-(12) at mu = 0, column-vector form, dense, finite differences.
-
-    Two value Hessians run backwards: V, the recursion of the named expansion, and W, the model's
-    (the first-order recursion of eq. 4 with its unregularized gains), which the noise terms read
-    (S, U, F, Z, L and, in the second-order expansion, the noise columns' curvature)."""
-    dt, n, p = problem.dt, 2, 1
-    gain = 1.0 if method == "sddp" else 0.0
+def numpy_noise_model(problem, u):
+    """W(k+1) of every step by finite differences (no autodiff, none of the library's code): the
+    Gauss–Newton value recursion at mu = 0 with free gains whose noise terms read its own W."""
+    n = 2
     mean = lambda w: np.asarray(problem.step_mean(jnp.asarray(w[:n]), jnp.asarray(w[n:])))
-    cols = lambda w: gain * np.asarray(problem.noise_columns(jnp.asarray(w[:n]), jnp.asarray(w[n:])))
+    cols = lambda w: np.asarray(problem.noise_columns(jnp.asarray(w[:n]), jnp.asarray(w[n:])))
     stage = lambda w, k: float(problem.stage_cost(jnp.asarray(w[:n]), jnp.asarray(w[n:]), k))
-    xs = [np.asarray(problem.x0, float)]
-    for k in range(N):
-        xs.append(mean(np.concatenate([xs[-1], u[k]])))
-    final = lambda x: float(problem.final_cost(jnp.asarray(x)))
-    v, V = _fd_jac(final, xs[-1]), _fd_hess(final, xs[-1])
-    W = V.copy()
-
-    def value(g, H):
-        Qx, Qu, Qxx, Qux, Quu = g[:n], g[n:], H[:n, :n], H[n:, :n], H[n:, n:]
-        kk, KK = -np.linalg.solve(Quu, Qu), -np.linalg.solve(Quu, Qux)
-        Vn = Qxx + KK.T @ Quu @ KK + KK.T @ Qux + Qux.T @ KK
-        return Qx + KK.T @ Quu @ kk + KK.T @ Qu + Qux.T @ kk, 0.5 * (Vn + Vn.T)
-
-    Qus = np.zeros((N, p))
+    xs = rollout_numpy(problem, u)
+    W = _fd_hess(lambda x: float(problem.final_cost(jnp.asarray(x))), xs[-1])
+    Ws = [None] * N
     for k in reversed(range(N)):
+        Ws[k] = W
         w = np.concatenate([xs[k], u[k]])
-        J, F, dF = _fd_jac(mean, w), cols(w), _fd_jac(cols, w)       # (n, d), (n, m), (n, m, d)
-        lw, lww = _fd_jac(lambda z: stage(z, k), w), _fd_hess(lambda z: stage(z, k), w)
-        # the noise terms S, U (gradient) and F, Z, L (Hessian) of eqs. (6)-(12), read from W
-        g_noise = np.einsum("aid,ab,bi->d", dF, W, F)
-        H_noise = np.einsum("aid,ab,bie->de", dF, W, dF)
-        H = lww + J.T @ V @ J + H_noise
-        if expansion == "second-order":
-            H = H + np.einsum("a,ade->de", v, _fd_hess(mean, w)) + np.einsum("ab,bi,aide->de", W, F, _fd_hess(cols, w))
-        g = lw + J.T @ v + g_noise
-        _, W = value(np.zeros(n + p), lww + J.T @ W @ J + H_noise)
-        v, V = value(g, H)
-        Qus[k] = g[n:]
-    return Qus
+        J, dF = _fd_jac(mean, w), _fd_jac(cols, w)
+        H = _fd_hess(lambda z: stage(z, k), w) + J.T @ W @ J + np.einsum("aid,ab,bie->de", dF, W, dF)
+        Qxx, Qux, Quu = H[:n, :n], H[n:, :n], H[n:, n:]
+        W = Qxx - Qux.T @ np.linalg.solve(Quu, Qux)
+        W = 0.5 * (W + W.T)
+    return np.stack(Ws)
+
+
+def rollout_numpy(problem, u):
+    xs = [np.asarray(problem.x0, float)]
+    for k in range(len(u)):
+        xs.append(np.asarray(problem.step_mean(jnp.asarray(xs[-1]), jnp.asarray(u[k]))))
+    return xs
+
+
+def numpy_merit(problem, u, W):
+    """M(U; W) = J(U) + 1/2 sum_k sum_i F_i^T W(k+1) F_i along the noise-free rollout (W None: J)."""
+    xs = rollout_numpy(problem, u)
+    total = float(problem.final_cost(jnp.asarray(xs[-1])))
+    for k in range(len(u)):
+        total += float(problem.stage_cost(jnp.asarray(xs[k]), jnp.asarray(u[k]), k))
+        if W is not None:
+            F = np.asarray(problem.noise_columns(jnp.asarray(xs[k]), jnp.asarray(u[k])))
+            total += 0.5 * float(np.sum(F * (W[k] @ F)))
+    return total
+
+
+def fd_gradient(problem, u, W, h=1e-6):
+    g = np.zeros_like(u)
+    for idx in np.ndindex(u.shape):
+        e = np.zeros_like(u)
+        e[idx] = h
+        g[idx] = (numpy_merit(problem, u + e, W) - numpy_merit(problem, u - e, W)) / (2 * h)
+    return g
 
 
 class _U:
@@ -82,52 +87,86 @@ class _U:
         self.u = u
 
 
-@pytest.mark.parametrize("expansion", ["second-order", "first-order"])
-def test_stationarity_matches_finite_difference_recursion(expansion):
+U_TEST = 0.5 * np.sin(np.arange(N) / 4.0)[:, None] - 0.3     # not a solution: a gradient of order 1
+
+
+@pytest.mark.parametrize("method", ["sddp", "ddp"])
+def test_certificate_gradient_matches_finite_differences(method):
     prob = noisy_pendulum()
-    u = 0.5 * np.sin(np.arange(N) / 4.0)[:, None] - 0.3     # not a solution: Q_u of order 1
-    got = es.stationarity(prob, _U(u), method="sddp", expansion=expansion)
-    ref = dense_reference(prob, u, "sddp", expansion)
-    assert got.regularization == 0.0
-    assert np.max(np.abs(got.Qu - ref)) <= 1e-6 * np.max(np.abs(ref)), (got.Qu - ref)
-    assert got.gradient == pytest.approx(np.linalg.norm(ref), rel=1e-6)
+    got = es.stationarity(prob, _U(U_TEST), method=method)
+    W = numpy_noise_model(prob, U_TEST) if method == "sddp" else None
+    ref = fd_gradient(prob, U_TEST, W)
+    assert np.max(np.abs(got.per_step - ref)) <= 1e-5 * np.max(np.abs(ref)), got.per_step - ref
+    assert got.merit == pytest.approx(numpy_merit(prob, U_TEST, W), rel=1e-7)  # W by finite differences
+    assert not got.certified   # far from an answer
 
 
-def test_expansions_differ_for_sddp_not_for_ddp():
+def test_noise_model_is_the_one_of_the_merit():
+    """A wrong W (the final cost's Hessian everywhere) gives another gradient: the test above can tell."""
     prob = noisy_pendulum()
-    u = 0.5 * np.sin(np.arange(N) / 4.0)[:, None] - 0.3
-    second, first = (dense_reference(prob, u, "sddp", e) for e in ("second-order", "first-order"))
-    assert np.linalg.norm(second - first) > 1e-3 * np.linalg.norm(second)   # the test above can tell them apart
-    second, first = (es.stationarity(prob, _U(u), method="ddp", expansion=e).gradient
-                     for e in ("second-order", "first-order"))
-    assert second != first   # away from a solution the two DDP recursions differ too (they share only fixed points)
+    W = numpy_noise_model(prob, U_TEST)
+    wrong = np.broadcast_to(W[-1], W.shape)
+    assert np.max(np.abs(fd_gradient(prob, U_TEST, W) - fd_gradient(prob, U_TEST, wrong))) > 1e-2
 
 
-def test_converged_sddp_is_stationary_for_its_expansion_and_not_the_convexified_answer():
+@pytest.mark.parametrize("method", ["sddp", "ddp"])
+def test_converged_answer_is_certified_and_a_perturbed_one_is_not(method):
     prob = noisy_pendulum()
-    sol = es.solve(prob, np.zeros((N, 1)), method="sddp")
+    sol = es.solve(prob, np.zeros((N, 1)), method=method)
     assert sol.result == es.Status.CONVERGED, sol.status
-    now = es.stationarity(prob, sol, method="sddp", expansion="second-order")
-    assert now.relative <= 1e-6 and now.regularization == 0.0
-    # The answer of the earlier solver (|H|-convexified second-order terms in the model; stored from its
-    # CONVERGED solve of this problem from u = 0, with gradient 1.35e-5 by its own measure, expected cost 13.45 where this one predicts 16.10) is not a fixed
-    # point of the exact expansion:
-    old = np.load(DATA)
-    before = es.stationarity(prob, _U(old["u"]), method="sddp", expansion="second-order")
-    assert before.relative > 100 * 1e-6, before.relative
-    assert np.max(np.abs(old["u"] - sol.u)) > 1e-3
+    cert = es.stationarity(prob, sol, method=method)
+    assert cert.certified and cert.regularization == 0.0 and cert.min_curvature > 0, cert
+    bumped = sol.u + 1e-6 * np.cos(np.arange(N))[:, None]
+    assert not es.stationarity(prob, _U(bumped), method=method, tolerance=1e-8).certified
+    assert es.stationarity(prob, _U(bumped), method=method, tolerance=1e-8).relative > 10 * cert.relative
 
 
-def test_stationarity_of_a_loaded_solution(tmp_path):
+def test_ddp_answer_is_not_certified_as_sddp():
     prob = noisy_pendulum()
     sol = es.solve(prob, np.zeros((N, 1)), method="ddp")
-    sol.save(tmp_path / "s.npz")
-    loaded = es.load_solution(tmp_path / "s.npz")
-    for expansion in ("second-order", "first-order"):   # DDP: one fixed point for both expansions
-        assert es.stationarity(prob, loaded, method="ddp", expansion=expansion).relative <= 1e-6
-    assert es.stationarity(prob, loaded, method="sddp").relative > 1e-4   # DDP's answer is not S-DDP's
+    assert es.stationarity(prob, sol, method="ddp").certified
+    assert not es.stationarity(prob, sol, method="sddp").certified
+    assert es.stationarity(prob, sol, method="sddp").relative > 1e-4
 
 
-def test_stationarity_rejects_an_unknown_expansion():
-    with pytest.raises(ValueError, match="expansion"):
-        es.stationarity(noisy_pendulum(), _U(np.zeros((N, 1))), expansion="third-order")
+def test_a_saddle_with_zero_gradient_is_not_certified():
+    """x' = u from x0 = 0 with the double-well input cost (u^2 - 1)^2: u = 0 has a zero gradient
+    and a negative curvature in every input."""
+    system = es.StochasticSystem(drift=lambda x, u: u)
+    prob = es.ControlProblem(system=system, running_cost=lambda x, u, t: x @ x + 5.0 * jnp.sum((u**2 - 1.0) ** 2),
+                             terminal_cost=lambda x: x @ x, x0=[0.0], dt=0.1, horizon=10)
+    cert = es.stationarity(prob, _U(np.zeros((10, 1))), method="ddp")
+    assert cert.relative <= 1e-12 and cert.min_curvature < 0 and cert.regularization > 0
+    assert not cert.certified
+
+
+def test_an_answer_of_a_solver_missing_a_noise_term_is_rejected(monkeypatch):
+    """The solver with the noise terms dropped from its noise model's recursion (a monkeypatched
+    pass) converges by its own measure to a point the certificate, which shares none of its code,
+    rejects."""
+    from ergodic_sddp.solver import backward
+    prob = noisy_pendulum()
+    real = backward.with_noise_model
+
+    def quiet_noise_model(problem, xs, us, taylor, run):
+        A, B, F, Fx, Fu = taylor.dyn
+        quiet = taylor._replace(dyn=(A, B, 0 * F, 0 * Fx, 0 * Fu))
+        return taylor._replace(noise_model=real(problem, xs, us, quiet, run).noise_model)
+
+    jax.clear_caches()
+    monkeypatch.setattr(backward, "with_noise_model", quiet_noise_model)
+    try:
+        wrong = es.solve(prob, np.zeros((N, 1)), method="sddp")
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()
+    assert wrong.converged, wrong.status   # by the broken solver's own measure
+    cert = es.stationarity(prob, wrong, method="sddp")
+    assert not cert.certified and cert.relative > 1e-4, cert.relative
+
+
+@pytest.mark.parametrize("kwargs,match", [({"method": "ilqr"}, "method"), ({"tolerance": float("nan")}, "tolerance"),
+                                          ({"tolerance": -1.0}, "tolerance"), ({"tolerance": "tight"}, "tolerance")])
+def test_stationarity_checks_its_arguments(kwargs, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        es.stationarity(noisy_pendulum(), _U(np.zeros((N, 1))), **kwargs)

@@ -25,7 +25,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 FACTOR = 10.0       # the final policy's search for a PD mu (direction.exact_direction)
-GROWTH = 2.0        # Tassa's Delta_0: the factor by which the factor itself grows or shrinks
+GROWTH = 1.6        # Tassa's Delta_0 (1.6 in his iLQG reference code): how fast the factor itself grows or shrinks
 SHORT_STEP = 0.01   # Crocoddyl's th_stepinc
 LONG_STEP = 0.5     # Crocoddyl's th_stepdec
 POOR = 0.1          # rho below: the model over-promised by 10x
