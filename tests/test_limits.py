@@ -133,9 +133,10 @@ def test_sddp_with_binding_limits_converges():
     lo, hi = (np.asarray(b) for b in prob.control_bounds)
     sol = es.solve(prob, np.tile([0.05, 0.1], (prob.horizon, 1)), max_iterations=600)
     assert sol.result == es.Status.CONVERGED, sol.status
-    gradient = jax.jit(lambda p, x, u: direction(p, x, u, 0.0, 1.0, True, True, free_noise_hessian=True).gradient_norm)
+    gradient = jax.jit(lambda p, x, u: direction(p, x, u, 0.0, 1.0, True, True, True).gradient_norm)
     g = gradient(prob, jnp.asarray(sol.x), jnp.asarray(sol.u))
     assert float(g) <= 1e-6 * (1 + sol.expected_cost)   # projected on the limits, recomputed
+    assert es.stationarity(prob, sol, "sddp").certified  # and by the independent certificate
     assert np.all(sol.u >= lo - 1e-12) and np.all(sol.u <= hi + 1e-12)
     at_limit = np.isclose(sol.u, lo, rtol=0, atol=1e-9) | np.isclose(sol.u, hi, rtol=0, atol=1e-9)
     assert at_limit.sum() >= 20 and np.all(sol.K[at_limit] == 0.0)

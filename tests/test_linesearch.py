@@ -71,17 +71,17 @@ def test_first_accepted_is_the_sequential_backtrack():
     assert not bool(found)
 
 
-def test_an_absurd_promise_skips_the_line_search():
+def test_an_absurd_promise_counts_as_a_failed_pass():
     """A pass whose model promises a decrease of 1e20 on a merit of 1 cannot pass even the shortest
-    trial step: the iteration is rejected without computing its 30 trial rollouts."""
+    trial step: its value recursion ran away, so it counts as failed (and is retried with a larger mu)."""
     import jax.numpy as jnp
     from ergodic_sddp.solver.direction import Direction
-    from ergodic_sddp.solver.loop import _usable
+    from ergodic_sddp.solver.loop import _credible
     z = jnp.zeros((3, 1))
-    make = lambda descent, ok=True: Direction(k=z, K=jnp.zeros((3, 1, 2)), Qu=z, descent=jnp.asarray(descent),
+    make = lambda descent, ok=True: Direction(k=z, K=jnp.zeros((3, 1, 2)), gradient=z, descent=jnp.asarray(descent),
                                               curvature=jnp.asarray(1.0), noise_hessian=jnp.zeros((3, 2, 2)),
                                               ok=jnp.asarray(ok))
     merit = jnp.asarray(1.0)
-    assert bool(_usable(make(-1.0), merit)) and bool(_usable(make(-1e11), merit))
-    assert not bool(_usable(make(-1e20), merit)) and not bool(_usable(make(jnp.nan), merit))
-    assert not bool(_usable(make(1.0), merit)) and not bool(_usable(make(-1.0, ok=False), merit))
+    usable = lambda d: bool(_credible(d, merit).ok)
+    assert usable(make(-1.0)) and usable(make(-1e11))
+    assert not usable(make(-1e20)) and not usable(make(jnp.nan)) and not usable(make(-1.0, ok=False))
