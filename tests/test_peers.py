@@ -33,7 +33,7 @@ def test_crocoddyl_unicycle_in_crocoddyls_iterations(T):
     assert sol.iterations <= CROCODDYL_ITERATIONS[T] + 2, [h.gradient for h in sol.history]
     # the optimum: the gradient of the cost itself vanishes (relative to the cost, as the stopping rule)
     assert np.linalg.norm(open_loop_gradient(prob, sol.u)[0]) <= 1e-5 * (1 + sol.cost)
-    assert es.stationarity(prob, sol, method="ddp", expansion="first-order").relative <= 1e-6
+    assert es.stationarity(prob, sol, method="ddp").certified
 
 
 def test_newton_rate_near_the_solution():

@@ -57,6 +57,6 @@ x0 = [8.0, 8.0, 0.0, 1.5707963267948966]
 method = "sddp"          # "sddp" or "ddp"
 max_iterations = 1000
 tolerance = 1e-6         # relative change of the expected-cost merit
-expansion = "second-order"   # the exact second-order model ("first-order": the paper's eq. 4)
+hessian = "exact"   # the Hessian of the steps ("gauss-newton": the paper's eq. 4); the answer is the same
 guess = [0.05, 0.1]      # constant initial input (u = 0 would leave V = 0 where the gradient vanishes)
 """

@@ -25,7 +25,7 @@ from ..problems.basis import NORMALIZATIONS, WEIGHT_KINDS
 from ..problems.models import MODELS
 from ..target_search import loop
 from ..target_search.eid import KINDS as EID_KINDS
-from ..solver.options import EXPANSIONS, METHODS
+from ..solver.options import EXPANSIONS, HESSIANS, METHODS
 from . import search_file, sweep_file
 from .problem_description import READINGS
 from .problem_schema import AGENT_KEYS, DENSITY_KEYS, FILE_HELP, REQUIRED, SCHEMA, density_keys
@@ -35,7 +35,7 @@ TYPES = {int: "integer", float: "number", str: "string", bool: "boolean", list: 
 USER_MODEL = {"type": "string", "pattern": "^[^:]+:[^:]+$", "description": "your own model: module:function"}
 CHOICES = {("domain", "weights"): WEIGHT_KINDS, ("domain", "normalization"): NORMALIZATIONS,
            ("density", "type"): tuple(DENSITY_KEYS), ("noise", "reading"): READINGS,
-           ("solver", "method"): METHODS, ("solver", "expansion"): EXPANSIONS,
+           ("solver", "method"): METHODS, ("solver", "expansion"): EXPANSIONS, ("solver", "hessian"): HESSIANS,
            ("sensor", "type"): tuple(search_file.SENSOR_KEYS), ("search", "eid"): EID_KINDS}
 
 

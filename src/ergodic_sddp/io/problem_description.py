@@ -22,7 +22,7 @@ from ..core.checks import ParameterError, nesting_error
 from ..core.files import StoreError, regular_file
 from ..core.resources import check_iterations, check_work, estimate
 from ..problems.model_shapes import MODEL_SHAPES
-from ..solver.options import EXPANSIONS, METHODS, SolverOptions
+from ..solver.options import EXPANSIONS, HESSIANS, METHODS, SolverOptions
 from .problem_schema import (AGENT_KEYS, DENSITY_KEYS, REQUIRED, SCHEMA, USER_MODEL_KEYS, ProblemFileError, closest,
                              closest_name, density_keys, err, finite, integers, is_user_model, library, numbers, raise_all)
 
@@ -122,7 +122,7 @@ class ProblemDescription:
     horizon: Horizon
     limits: tuple | None        # (lower, upper) arrays
     method: str
-    options: SolverOptions      # max_iterations, tolerance, expansion
+    options: SolverOptions      # max_iterations, tolerance, hessian
     guess: np.ndarray | None    # one constant input; None: 0.05 per input
     receding: Receding | None
 
@@ -294,16 +294,22 @@ def _limits(lim: dict | None):
     return numbers("limits.lower", lim["lower"], 1), numbers("limits.upper", lim["upper"], 1)
 
 
-def _expansion(s: dict) -> str:
-    """``solver.expansion``; ``solver.second_order`` (a bool) is the older spelling of it."""
+def _hessian(s: dict) -> str:
+    """``solver.hessian``; ``solver.expansion`` and ``solver.second_order`` (a bool) are its older spellings."""
+    given = [key for key in ("hessian", "expansion", "second_order") if key in s]
+    if len(given) > 1:
+        raise err(f"solver.{given[1]}", f"give one of solver.hessian, solver.expansion (older), "
+                                         f"solver.second_order (older), not {' and '.join(given)}")
     if "second_order" in s:
-        if "expansion" in s:
-            raise err("solver.second_order", "give solver.expansion or the older solver.second_order, not both")
-        return "second-order" if s["second_order"] else "first-order"
-    expansion = s.get("expansion", "second-order")
-    if expansion not in EXPANSIONS:
-        raise err("solver.expansion", f"must be \"second-order\" or \"first-order\", got {expansion!r}")
-    return expansion
+        return "exact" if s["second_order"] else "gauss-newton"
+    if "expansion" in s:
+        if s["expansion"] not in EXPANSIONS:
+            raise err("solver.expansion", f"must be \"second-order\" or \"first-order\", got {s['expansion']!r}")
+        return dict(zip(EXPANSIONS, HESSIANS))[s["expansion"]]
+    hessian = s.get("hessian", "exact")
+    if hessian not in HESSIANS:
+        raise err("solver.hessian", f"must be \"exact\" or \"gauss-newton\", got {hessian!r}")
+    return hessian
 
 
 def _solver(s: dict) -> tuple[str, SolverOptions, np.ndarray | None]:
@@ -318,7 +324,7 @@ def _solver(s: dict) -> tuple[str, SolverOptions, np.ndarray | None]:
     if not 0 < tolerance < 1:
         raise err("solver.tolerance", f"must be in (0, 1), got {tolerance}")
     options = library("solver", lambda: SolverOptions(max_iterations=iterations, tolerance=float(tolerance),
-                                                      expansion=_expansion(s)))
+                                                      hessian=_hessian(s)))
     guess = numbers("solver.guess", s["guess"]) if s.get("guess") else None
     return method, options, guess
 

@@ -47,7 +47,7 @@ class LoadedProblem:
 
     @property
     def options(self) -> SolverOptions:
-        """The solver options the file sets (max_iterations, tolerance, expansion)."""
+        """The solver options the file sets (max_iterations, tolerance, hessian)."""
         return self.description.options
 
     @property

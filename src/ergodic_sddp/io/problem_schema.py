@@ -36,7 +36,8 @@ missing field or an out-of-range value is reported as one line `section.key: wha
              speed in domain units per second, default 1; only the horizon advice reads it)
   [initial]  x0 (list, the sensor state)
   [solver]   method ("sddp" | "ddp"), max_iterations, tolerance, guess (list: a constant input),
-             expansion ("second-order" | "first-order"; second_order = true/false is its older spelling)
+             hessian ("exact" | "gauss-newton"; expansion = "second-order" / "first-order" and
+             second_order = true/false are its older spellings)
   [limits]   lower, upper (lists: box bounds on the input, handled inside the solver)
   [[agents]] several agents covering the density together, instead of [dynamics] and [initial]:
              one table each with model, x0 and the model's parameters; a "module:function"
@@ -103,7 +104,7 @@ SCHEMA = {
     "cost": {"q": float, "qf": float, "R": list, "boundary": float},
     "horizon": {"T": float, "dt": float, "speed": float},
     "initial": {"x0": list},
-    "solver": {"method": str, "max_iterations": int, "tolerance": float, "expansion": str, "second_order": bool, "guess": list},
+    "solver": {"method": str, "max_iterations": int, "tolerance": float, "hessian": str, "expansion": str, "second_order": bool, "guess": list},
     "limits": {"lower": list, "upper": list},
     "receding": {"replan_every": int, "max_iterations": int},
 }
