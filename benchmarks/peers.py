@@ -5,7 +5,9 @@ step x' = x + (v cos theta, v sin theta, w) dt with dt = 0.1, stage cost 1/2 (10
 1^2 |u|^2) and terminal cost 1/2 10^2 |x|^2 (Crocoddyl does not multiply costs by dt, so our
 running cost is divided by it), from x0 = (-1, -1, 1) and u = 0. Both solvers reach the same
 optimum (the costs are printed). Crocoddyl is the optional extra ``peers``; without it only our
-numbers are reported. Times are the minimum over repeats, after compilation.
+numbers are reported. Times are the minimum over repeats, after compilation. Ours runs with
+Crocoddyl's own model of the step (``hessian="gauss-newton"``: its action model gives no second
+derivatives of the dynamics), so the two solvers take the same kind of iteration.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 
 DT, WEIGHTS, X0 = 0.1, (10.0, 1.0), (-1.0, -1.0, 1.0)
 BATCH = 64
+HESSIAN = "gauss-newton"  # Crocoddyl's model of the step
 
 
 def unicycle(x0=X0, horizon=200):
@@ -58,10 +61,11 @@ def ours(horizon, repeats, x0s=None):
     import ergodic_sddp as es
 
     if x0s is None:
-        run = lambda: [es.solve(unicycle(X0, horizon), np.zeros((horizon, 2)), method="ddp")]
+        run = lambda: [es.solve(unicycle(X0, horizon), np.zeros((horizon, 2)), method="ddp", hessian=HESSIAN)]
     else:
         problems = [unicycle(x, horizon) for x in x0s]
-        run = lambda: es.solve_many(problems, [np.zeros((horizon, 2))] * len(problems), method="ddp")
+        run = lambda: es.solve_many(problems, [np.zeros((horizon, 2))] * len(problems), method="ddp",
+                                       hessian=HESSIAN)
     return _best(run, repeats, lambda sols: sols[0].cost)
 
 

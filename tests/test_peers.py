@@ -1,5 +1,7 @@
-"""A peer's problem: Crocoddyl's unicycle (its ActionModelUnicycle, written here as our ControlProblem),
-solved by our DDP to the optimum in no more than Crocoddyl's iteration count + 2, with Newton's local rate."""
+"""A peer's problem: Crocoddyl's unicycle (its ActionModelUnicycle, written here as our ControlProblem).
+With Crocoddyl's own model of the step (Gauss–Newton: the dynamics' second derivatives left out) our DDP
+reaches the optimum in no more than Crocoddyl's iteration count; with the exact Hessian (the default),
+in more iterations far from it but with Newton's local rate near it."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +14,7 @@ jax.config.update("jax_enable_x64", True)
 
 DT = 0.1
 WX, WU = 10.0, 1.0      # Crocoddyl's cost weights: residual r = (10 x, 1 u), cost 1/2 |r|^2 per node
-CROCODDYL_ITERATIONS = {20: 8, 200: 9}   # Crocoddyl's DDP from u = 0; T = 1000 (10) in the bench
+CROCODDYL_ITERATIONS = {20: 7, 200: 8}   # Crocoddyl's DDP from u = 0; T = 1000 (9) in the bench
 
 
 def crocoddyl_unicycle(T):
@@ -28,9 +30,9 @@ def crocoddyl_unicycle(T):
 @pytest.mark.parametrize("T", [20, 200])
 def test_crocoddyl_unicycle_in_crocoddyls_iterations(T):
     prob = crocoddyl_unicycle(T)
-    sol = es.solve(prob, np.zeros((T, 2)), method="ddp")
+    sol = es.solve(prob, np.zeros((T, 2)), method="ddp", hessian="gauss-newton")
     assert sol.result == es.Status.CONVERGED, sol.status
-    assert sol.iterations <= CROCODDYL_ITERATIONS[T] + 2, [h.gradient for h in sol.history]
+    assert sol.iterations <= CROCODDYL_ITERATIONS[T], [h.gradient for h in sol.history]
     # the optimum: the gradient of the cost itself vanishes (relative to the cost, as the stopping rule)
     assert np.linalg.norm(open_loop_gradient(prob, sol.u)[0]) <= 1e-5 * (1 + sol.cost)
     assert es.stationarity(prob, sol, method="ddp").certified

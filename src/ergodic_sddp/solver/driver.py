@@ -223,14 +223,14 @@ def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = 
           options: SolverOptions | None = None, **settings) -> Solution:
     """Solve ``problem`` by S-DDP (``method="sddp"``) or DDP (``"ddp"``) from ``u_init`` (N, p).
 
-    Expansion (it defines the answer; the step only gets there): ``expansion="second-order"``
-    (default) is the exact second-order expansion of the Q-function, with the second derivatives
-    of the mean step and of the noise columns weighted by this recursion's value gradient and
-    Hessian; ``"first-order"`` linearizes them, exactly the paper's eq. (4). For DDP both have
-    the fixed points of the cost; for S-DDP they differ (the noise terms read V_xx). Where Q_uu
-    is not positive definite the step is regularized (mu, or a Gauss–Newton step), never the
-    model, and :func:`~ergodic_sddp.stationarity` certifies a returned answer. For linear
-    dynamics the two expansions are identical.
+    The answer: for DDP the controls where the cost's gradient vanishes; for S-DDP where the
+    gradient of the merit J + (1/2) sum_k tr(W_k Sigma_k) vanishes, W_k the value Hessian of the
+    Gauss–Newton recursion along the nominal (docs/decisions.md). ``hessian="exact"`` (default)
+    uses the exact second derivatives of the dynamics and the noise columns in the step,
+    ``"gauss-newton"`` drops them; both reach the same answer, the exact one in fewer
+    iterations near it. Where the step's Q_uu is not positive definite the pass is repeated
+    with a larger value-Hessian regularization mu inside the same iteration;
+    :func:`~ergodic_sddp.stationarity` certifies a returned answer independently.
 
     Stopping (:mod:`~ergodic_sddp.solver.stopping`; all must hold, each relative to 1 + |merit|):
     gradient sqrt(sum |Q_u|^2) <= ``gradient_tolerance``, mu <= ``mu_min``, and the last
@@ -247,7 +247,7 @@ def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = 
     Needs ``jax_enable_x64`` (a RuntimeError says so otherwise).
 
     Options: keyword arguments named as the fields of :class:`SolverOptions` (``max_iterations``,
-    ``tolerance``, ``gradient_tolerance``, ``mu_min``, ``backward``, ``expansion``, ...), or a
+    ``tolerance``, ``gradient_tolerance``, ``mu_min``, ``backward``, ``hessian``, ...), or a
     ``SolverOptions`` as ``options=`` (keywords then replace its fields).
     """
     options = SolverOptions.build(options, settings)

@@ -91,7 +91,7 @@ class IterationRecord:
     merit: float            # expected-cost merit after the iteration
     merit_before: float     # merit of the previous nominal, same V_xx (so the two compare)
     # -sum k^T Q_u, the model's decrease for a full step: of a rejected iteration, what the model
-    # promised and the line search did not find (often ~1e16: a nearly singular Q_uu + mu I)
+    # promised and the line search did not find
     expected_decrease: float
     step: float             # accepted step size (0 when rejected)
     regularization: float   # mu the iteration's backward pass ran with
