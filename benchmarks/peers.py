@@ -64,8 +64,7 @@ def ours(horizon, repeats, x0s=None):
         run = lambda: [es.solve(unicycle(X0, horizon), np.zeros((horizon, 2)), method="ddp", hessian=HESSIAN)]
     else:
         problems = [unicycle(x, horizon) for x in x0s]
-        run = lambda: es.solve_many(problems, [np.zeros((horizon, 2))] * len(problems), method="ddp",
-                                       hessian=HESSIAN)
+        run = lambda: es.solve_many(problems, [np.zeros((horizon, 2))] * len(problems), method="ddp", hessian=HESSIAN)
     return _best(run, repeats, lambda sols: sols[0].cost)
 
 

@@ -73,7 +73,8 @@ def test_indefinite_start_is_regularized_within_the_iteration_then_converges():
     assert [r.iteration for r in records] == list(range(1, sol.iterations + 1))
     assert [r.accepted for r in records] == [r.accepted for r in sol.history]
     assert np.all(np.abs(np.abs(sol.u) - 1.0) < 0.2)   # in a well: Q_uu > 0 at the answer
-    assert sol.history[-1].regularization <= 1e-6      # the last steps are (nearly) Newton steps
+    # at the answer the exact pass needs no regularization (the stopping rule's Newton step exists)
+    assert bool(direction(prob, jnp.asarray(sol.x), jnp.asarray(sol.u), 0.0, 0.0, False, True).ok)
     assert es.stationarity(prob, sol, method="ddp").certified
 
 

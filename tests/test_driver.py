@@ -68,16 +68,16 @@ def test_multi_chunk_solve_compiles_each_program_once(monkeypatch):
 
 def test_a_solve_traces_each_backward_pass_once(monkeypatch):
     """Tracing is not skipped by the persistent cache, so a second process pays it on every first
-    solve: the exact pass (the iteration's and the final policy's) and the Gauss–Newton pass are
-    each traced once. The final policy's mu was weakly typed where the iteration's is not, which
-    traced the exact pass a second time (~0.1 s of a new process's first solve)."""
+    solve: the exact pass (the iteration's, its retries' and the final policy's) is traced once.
+    The final policy's mu was weakly typed where the iteration's is not, which traced the exact
+    pass a second time (~0.1 s of a new process's first solve)."""
     from ergodic_sddp.solver import direction as direction_module
     traced, real = [], direction_module.structured_backward
     monkeypatch.setattr(direction_module, "structured_backward",
                         lambda *a, **k: (traced.append(a[5]), real(*a, **k))[1])
     prob = paper_problem(sigma=0.3, horizon=23, dt=0.1, K=2)  # a shape no other test uses: every trace is new
     es.solve(prob, paper_guess(23), max_iterations=3)
-    assert sorted(traced) == [False, True], traced  # second_order: Gauss–Newton, exact
+    assert traced == [True], traced  # second_order: the exact pass
 
 
 def test_ctrl_c_in_solve_keeps_the_iterate_the_callback_saw(tmp_path):

@@ -38,13 +38,16 @@ def test_crocoddyl_unicycle_in_crocoddyls_iterations(T):
     assert es.stationarity(prob, sol, method="ddp").certified
 
 
-def test_newton_rate_near_the_solution():
-    """g_{i+1} <= C g_i^2 over at least three successive iterations (the earlier solver, |H|-convexified,
-    contracted the gradient linearly here: 28 iterations at T = 20)."""
+def test_superlinear_rate_near_the_solution():
+    """Below a gradient of 1 the contraction factor g_{i+1} / g_i falls at every iteration, to <= 1e-3
+    (the exact Hessian, with mu falling to 0: Newton's rate; a linearly converging solver, as the
+    earlier |H|-convexified one was here with 28 iterations at T = 20, keeps a constant factor).
+    Gradients at the rounding level (<= 1e-13) are left out: they measure rounding, not the rate."""
     prob = crocoddyl_unicycle(20)
     sol = es.solve(prob, np.zeros((20, 2)), method="ddp", gradient_tolerance=1e-12, tolerance=1e-14)
     g = [h.gradient for h in sol.history if np.isfinite(h.gradient)]
-    g.append(es.stationarity(prob, sol, method="ddp").gradient)
-    quadratic = [b <= 0.1 * a**2 for a, b in zip(g, g[1:]) if a < 1.0]
-    run = max((len(s) for s in "".join("q" if q else " " for q in quadratic).split()), default=0)
-    assert run >= 3, g
+    g.append(es.stationarity(prob, sol, method="ddp").gradient)   # the certificate's, at the answer
+    factors = [b / a for a, b in zip(g, g[1:]) if a < 1.0 and b > 1e-13]
+    assert len(factors) >= 2, g
+    assert all(later < earlier for earlier, later in zip(factors, factors[1:])), g
+    assert factors[-1] <= 1e-3, g

@@ -59,11 +59,12 @@ def test_a_history_longer_than_the_device_ring_is_kept_whole(tmp_path, monkeypat
 
 def test_a_rejected_iteration_records_no_gradient_of_its_failed_model(tmp_path):
     """Before: rejected iterations recorded the gradient of their failed pass, ~1e18 (tryout 2), at a
-    nominal whose accepted neighbours measured ~1. Now NaN (IterationRecord says why)."""
+    nominal whose accepted neighbours measured ~1. Now NaN (IterationRecord says why). A strict
+    Armijo constant (0.9: 90 % of the model's decrease) makes the line search reject some steps."""
     import math
     import ergodic_sddp as es
     loaded = _tiny_loaded(tmp_path)
-    sol = es.solve(loaded.problem, loaded.initial_guess(), max_iterations=40)
+    sol = es.solve(loaded.problem, loaded.initial_guess(), max_iterations=40, armijo=0.9)
     rejected = [r for r in sol.history if not r.accepted]
     accepted = [r for r in sol.history if r.accepted]
     assert rejected and accepted

@@ -1,11 +1,11 @@
-"""The regularization policy: how mu (Levenberg–Marquardt on Q_uu) follows the iterations.
+"""The regularization policy: how mu (added to the value Hessian, V' + mu I, as in Tassa, Erez &
+Todorov 2012) follows the iterations.
 
 A trust-region rule driven by how well the quadratic model predicted the step that was taken,
 rho = (actual merit decrease) / (predicted decrease -(a descent + a^2 curvature), ``Direction.model``):
 
-* Q_uu + mu I not positive definite, or no step size passed the acceptance test, or the
-  accepted step was short (alpha < ``SHORT_STEP``) or badly predicted (rho < ``POOR``):
-  mu is raised (:func:`raise_mu`): the next step is shorter and better predicted;
+* no step size passed the acceptance test, or the accepted step was short
+  (alpha < ``SHORT_STEP``) or badly predicted (rho < ``POOR``): mu is raised (:func:`raise_mu`): the next step is shorter and better predicted;
 * accepted with a long step (alpha >= ``LONG_STEP``) that the model predicted well
   (rho >= ``GOOD``), or nothing left to gain: mu is lowered (:func:`lower_mu`), to 0 once
   below mu_min (the exact Newton step, whose local rate is quadratic);
@@ -13,11 +13,12 @@ rho = (actual merit decrease) / (predicted decrease -(a descent + a^2 curvature)
 
 The factor of a raise or a decrease adapts as in Tassa, Erez & Todorov (2012): runs of
 failures or of successes accelerate, a change of direction starts again gently; this ends the
-raise/lower/raise cycle of a fixed factor, which spent every other iteration on a Q_uu that
-the previous iteration had already found indefinite.
+raise/lower/raise cycle of a fixed factor.
 
-Reading the step length alone (the earlier rule) never noticed a poor model that still
-descended, so it never regularized one. Pure functions of arrays, so the policy runs inside
+A pass that is not positive definite at mu never reaches this rule: it is retried with a raised
+mu inside the iteration (``direction.regularized_direction``), so no iteration is spent on it.
+Reading the step length alone (an earlier rule) never noticed a poor model that still descended,
+so it never regularized one. Pure functions of arrays, so the policy runs inside
 the compiled solver loop.
 """
 from __future__ import annotations
@@ -59,8 +60,7 @@ def next_mu(mu, delta, accepted, step, mu_min, ratio=1.0):
     """(mu, delta) for the next iteration after an iteration that ran with ``mu``.
 
     ``accepted``: a step was taken (or there was nothing to gain, ``step`` = 1 then);
-    ``step``: its length alpha (ignored when not accepted); ``ratio``: rho of the step. An
-    indefinite Q_uu needs no jump in mu: the step then uses |Q_uu| (backward._gains).
+    ``step``: its length alpha (ignored when not accepted); ``ratio``: rho of the step.
     """
     short = ~accepted | (step < SHORT_STEP) | ((ratio < POOR) & (step < 1.0))
     long = accepted & (step >= LONG_STEP) & (ratio >= GOOD)

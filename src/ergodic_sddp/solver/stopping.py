@@ -2,12 +2,12 @@
 
 All three must hold at the current nominal (each scaled by 1 + |M|, M the merit):
 
-1. **stationary**: the unregularized gradient sqrt(sum_k |Q_u|^2) <= ``gradient_tolerance``.
-   Q_u does not contain mu (mu enters the backward pass only through the value gradient,
-   by terms that vanish with Q_u), so a large mu cannot fake it; a rule that read the
-   regularized step k, which mu shrinks to zero, would say "converged" after one iteration at
-   mu = 1e6 with u unchanged;
-2. **unregularized**: mu <= mu_min, so the step the model proposes is the Newton step;
+1. **stationary**: the gradient of the merit with the noise model held fixed,
+   sqrt(sum_k |dM/du_k|^2) <= ``gradient_tolerance`` (for DDP, of the cost). The backward pass
+   carries the open-loop adjoint beside the value gradient for it; mu does not enter it, so a
+   large mu cannot fake it (the closed-loop Q_u, which mu shrinks, is not read);
+2. **a Newton step exists**: the pass at mu = 0 is positive definite and bounded, and mu <=
+   mu_min: a zero gradient with an indefinite Q_uu (a saddle of the model) is not an answer;
 3. **settled**: the merit has stopped moving: the last accepted step changed it by at most
    ``tolerance`` (relative), or the model predicts a full step would change it by at most
    ``decrease_tolerance``.
