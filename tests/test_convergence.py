@@ -95,7 +95,8 @@ def test_fallback_gains_are_regularized_and_said_so():
 
 def test_rejected_line_search_raises_mu():
     prob = paper_problem(sigma=0.3, horizon=60, dt=0.1, K=4)
-    sol = es.solve(prob, paper_guess(60), method="ddp", expansion="first-order", max_backtracks=1, max_iterations=40)
+    sol = es.solve(prob, paper_guess(60), method="ddp", hessian="gauss-newton", max_backtracks=1,
+                   max_iterations=40)
     rejected = [i for i, r in enumerate(sol.history[:-1]) if r.note == "no step size decreased the merit"]
     assert rejected
     for i in rejected:

@@ -92,3 +92,14 @@ def test_the_version_is_pyprojects_read_from_the_package_metadata():
     declared = tomllib.loads((root / "pyproject.toml").read_text())["project"]["version"]
     assert es.__version__ == version("ergodic_sddp") == declared
     assert f'"{declared}"' not in (root / "src" / "ergodic_sddp" / "__init__.py").read_text()
+
+
+def test_the_older_expansion_option_is_read_as_the_hessian_with_a_warning():
+    with pytest.warns(DeprecationWarning, match="expansion is now called hessian"):
+        assert es.SolverOptions(expansion="first-order").hessian == "gauss-newton"
+    with pytest.warns(DeprecationWarning, match="expansion is now called hessian"):
+        assert es.SolverOptions(expansion="second-order").hessian == "exact"
+    with pytest.raises(ValueError, match="expansion"):
+        es.SolverOptions(expansion="third-order")
+    with pytest.raises(ValueError, match="hessian"):
+        es.SolverOptions(hessian="newton")

@@ -29,7 +29,7 @@ PACKAGE = ROOT / "src" / "ergodic_sddp"
 MEASUREMENT = re.compile(r"\b20\d\d-\d\d-\d\d\b|\bsession\b|\b\d+(\.\d+)? ?(s|ms|µs)\b(?![_(=])|\b\d+(\.\d+)?x (as|faster)")
 # Modules whose docstrings still hold measurements, each to leave this list once they are rewritten
 # (the solver is being rewritten in issue 31; its docstrings follow it).
-MEASUREMENTS_PENDING = {"solver/chunks.py", "solver/driver.py"}
+MEASUREMENTS_PENDING: set[str] = set()
 # Modules whose public docstrings do not yet list every argument and what they raise: the solver
 # (rewritten in issue 31), the problem classes and the compile cache (being edited in issue 34).
 REFERENCE_PENDING = ("ergodic_sddp.solver.", "ergodic_sddp.problems.problem", "ergodic_sddp.core.compile_cache")

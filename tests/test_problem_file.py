@@ -197,12 +197,12 @@ def test_describe_checks_the_file_without_building_or_importing_anything(tmp_pat
     raw["dynamics"] = {"model": "robots_never_imported:car", "state_dim": 4, "control_dim": 2, "explored": [0, 1],
                        "drag": 0.2}
     raw["density"] = {"type": "image", "file": "missing.png", "blur": 0.5}
-    raw["solver"]["expansion"] = "first-order"
+    raw["solver"]["hessian"] = "gauss-newton"
     d = problem_file.describe(raw)
     assert "robots_never_imported" not in sys.modules
     assert d.models[0].params == {"drag": 0.2} and d.models[0].explored == (0, 1)
     assert d.density.file == "missing.png" and d.horizon.steps == 1000 and d.method == "sddp"
-    assert d.options == es.SolverOptions(max_iterations=1000, tolerance=1e-6, expansion="first-order")
+    assert d.options == es.SolverOptions(max_iterations=1000, tolerance=1e-6, hessian="gauss-newton")
     with pytest.raises(problem_file.ProblemFileError, match=r"^density\.file: "):
         problem_file.build(d, tmp_path)
     with pytest.raises(problem_file.ProblemFileError, match=r"^solver\.tolerance: must be in \(0, 1\)"):

@@ -120,12 +120,17 @@ def test_sddp_accounts_for_noise(paper_solutions):
     assert np.mean(np.abs(sddp.x[:, 2])) < np.mean(np.abs(ddp.x[:, 2]))
 
 
-def test_first_order_expansion_also_descends():
-    prob = paper_problem(sigma=0.3, horizon=200, dt=0.05, K=4)
-    sol = es.solve(prob, paper_guess(200), method="sddp", expansion="first-order", max_iterations=30)
-    accepted = [r for r in sol.history if r.accepted]
-    assert len(accepted) >= 10 and all(r.merit < r.merit_before for r in accepted)
-    assert accepted[-1].merit < 0.5 * accepted[0].merit_before
+def test_the_hessian_changes_the_path_not_the_answer():
+    """S-DDP's answer is where dM/du vanishes with the noise model W fixed; no second derivative of
+    the dynamics enters that condition, so the Gauss–Newton solver started at the exact solver's
+    answer stops there at once, on the same controls, and the certificate accepts it."""
+    prob = paper_problem(sigma=0.3, horizon=60, dt=0.1, K=4)
+    exact = es.solve(prob, paper_guess(60), method="sddp", max_iterations=300)
+    assert exact.converged, exact.status
+    gn = es.solve(prob, exact.u, method="sddp", hessian="gauss-newton", max_iterations=5)
+    assert gn.converged and gn.iterations <= 2, gn.status
+    assert np.max(np.abs(gn.u - exact.u)) <= 1e-5 * (1 + np.max(np.abs(exact.u)))
+    assert es.stationarity(prob, gn, method="sddp").certified
 
 
 def test_failure_is_reported_not_nan():

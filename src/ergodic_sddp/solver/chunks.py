@@ -125,8 +125,8 @@ def wait(array, expected=None):
 def next_pause(pause, elapsed):
     """The next sleep of a wait that has lasted ``elapsed`` seconds: doubling from ``pause``, at most
     MAX_PAUSE and at most OVERSHOOT times the time waited so far. A wait ends up to one sleep
-    after the result is ready, so that sleep is bounded by a share of the wait: doubling alone
-    slept 16 ms at 17 ms, turning a 25 ms chunk (a small solve) into 33 ms."""
+    after the result is ready, so that sleep is bounded by a share of the wait (doubling alone can
+    sleep nearly as long again as a short chunk takes; docs/benchmarks-history.md)."""
     return max(MIN_PAUSE, min(2 * pause, MAX_PAUSE, OVERSHOOT * elapsed))
 
 

@@ -340,10 +340,10 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     "threads" solves them in turn in one worker thread per CPU core (:func:`cpu_cores`), each
     problem exactly as "loop" does (XLA releases Python's lock while a program runs, and a
     solve's loop runs on one core); "auto" (default) is "vmap" on an accelerator and, on the CPU,
-    "threads" where there are two cores or more, else "loop". On the CPU a batch of 8
-    paper-problem solves ran 0.21x as fast batched as in turn (BENCHMARKS.md: a batched backward
-    step costs 15x an unbatched one there, and the batch waits for its slowest member), and two
-    threads on two cores ran 1.7-2x as fast as in turn.
+    "threads" where there are two cores or more, else "loop": on the CPU a batched backward step
+    costs far more than an unbatched one and the batch waits for its slowest member, while the
+    threads keep every core busy (docs/decisions.md, "A batch of solves on the CPU runs in
+    threads, one per core", has the measurements).
     ``on_solved(i, solution)`` is called in the calling thread as each problem ``i`` finishes
     (with "vmap", at the end), e.g. to save each result as soon as it exists; its
     ``solve_seconds`` is that solve's own time (the returned list's is the batch's); if it raises,

@@ -59,8 +59,9 @@ class SolverOptions:
     expansion: str | None = None
 
     def __post_init__(self):
+        choice(self.hessian, "hessian", HESSIANS)
         if self.expansion is not None:
-            choice(self.hessian, "hessian", HESSIANS)
+            choice(self.expansion, "expansion", EXPANSIONS)
             warnings.warn("expansion is now called hessian: expansion='second-order' is hessian='exact', "
                           "'first-order' is 'gauss-newton'", DeprecationWarning, stacklevel=4)
             object.__setattr__(self, "hessian", _HESSIAN_OF_EXPANSION[self.expansion])
