@@ -137,3 +137,15 @@ def test_a_problem_without_the_solver_view_is_refused_by_name():
     problem = paper_problem(sigma=0.3, horizon=20, dt=0.1, K=3)
     with pytest.raises(TypeError, match="lacks step_mask, clip_control"):
         es.solve(Partial(problem), paper_guess(20))
+
+
+def test_every_public_name_is_the_object_its_module_defines():
+    """The names load lazily; es.stationarity (a function in a module of the same name) resolved to
+    the module, so every call of it failed with "'module' object is not callable"."""
+    import subprocess
+    import sys
+    code = ("import types, ergodic_sddp as es; "
+            "bad = [n for n in es.__all__ if isinstance(getattr(es, n), types.ModuleType) != (n == 'models')]; "
+            "assert not bad, bad; assert callable(es.stationarity) and callable(es.solve)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-600:]

@@ -76,6 +76,7 @@ _HOMES = {
     "load_problem": "io.problem_file",
     "load_search": "io.search_file",
 }
+_MODULES = {"models"}  # public names that are modules themselves (es.stationarity is a function in a same-named module)
 __all__ = [
     "BlockForm", "ControlProblem", "models", "ErgodicProblem", "FourierBasis", "Gaussian", "GaussianMixture",
     "GridDensity", "IterationRecord", "Policy", "SearchResult", "Sensor", "SimulationResult", "Solution",
@@ -114,7 +115,7 @@ def __getattr__(name: str):
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     home = _HOMES[name]
     module = importlib.import_module(f"{__name__}.{home}")
-    value = module if home.endswith("." + name) else getattr(module, name)
+    value = module if name in _MODULES else getattr(module, name)
     globals()[name] = value
     return value
 
