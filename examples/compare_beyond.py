@@ -10,6 +10,7 @@ import argparse
 import copy
 import json
 import time
+import tomllib
 from pathlib import Path
 
 from ergodic_sddp.apps import runs
@@ -42,7 +43,7 @@ def main():
     ap.add_argument("--out", type=Path, default=Path("examples_out"))
     ap.add_argument("--only", default="", help="comma-separated subset: limits,agents,receding")
     args = ap.parse_args()
-    load = lambda name: problem_file.tomllib.loads((HERE / name).read_text())
+    load = lambda name: tomllib.loads((HERE / name).read_text())
     rows = []
     only = set(args.only.split(",")) if args.only else None
     limits = load("limits_unicycle.toml")
