@@ -416,9 +416,12 @@ TARGETS = [
     ("sddp_iteration_ms", 15.0, "max", "one S-DDP iteration of the paper problem"),
     ("mc_rollout_steps_per_s", MC_TARGET, "min", "closed-loop Monte Carlo, 1000 x 1000"),
     ("receding_seconds", 30.0, "max", "examples/receding_unicycle.toml"),
-    ("unicycle_ratio_T200", 5.0, "max", "per solve, ours / Crocoddyl's, T = 200"),
-    ("unicycle_ratio_T1000", 5.0, "max", "per solve, ours / Crocoddyl's, T = 1000"),
-    ("unicycle_batch_ratio_T200", 2.0, "max", "solve_many of 64 / Crocoddyl's loop, T = 200"),
+    # issue 35's table: Crocoddyl on one thread, both solvers alternated in one process (peers.py)
+    ("unicycle_ratio_T20", 5.0, "max", "per solve, ours / Crocoddyl's, T = 20"),
+    ("unicycle_ratio_T200", 3.0, "max", "per solve, ours / Crocoddyl's, T = 200"),
+    ("unicycle_ratio_T1000", 2.0, "max", "per solve, ours / Crocoddyl's, T = 1000"),
+    ("unicycle_batch_ratio_T20", 2.0, "max", "solve_many of 64 / Crocoddyl's loop, T = 20"),
+    ("unicycle_batch_ratio_T200", 1.5, "max", "solve_many of 64 / Crocoddyl's loop, T = 200"),
 ]
 
 
@@ -534,13 +537,20 @@ def run(args) -> int:
 def _peers(args, log) -> int:
     from .peers import bench_peers
 
-    log("unicycle (Crocoddyl's ActionModelUnicycle), DDP, min of repeats after compilation")
+    log(
+        "unicycle (Crocoddyl's ActionModelUnicycle), DDP, Crocoddyl on one thread; after compilation the two"
+        " solvers alternate, min / median of repeats"
+    )
     result = {
         "date": time.strftime("%Y-%m-%d"),
         "machine": platform.platform(),
         "cpus": os.cpu_count(),
         **bench_peers(args.repeats, log),
     }
+    log("targets (this run):")
+    for line in target_lines(result):
+        if line.split()[0].startswith("unicycle_"):
+            log(line)
     if args.json:
         from ergodic_sddp.io.store import write_text
 

@@ -109,10 +109,11 @@ def test_the_peer_benchmark_runs_crocoddyl_on_one_thread(monkeypatch):
         solved = []
 
         def __init__(self, problem):
-            self.problem, self.cost = problem, 0.0
+            self.problem, self.cost, self.iter = problem, 0.0, 0
 
         def solve(self, xs, us, iterations):
             SolverDDP.solved.append(self.problem)
+            self.iter = 3
 
     stand_in = types.SimpleNamespace(ActionModelUnicycle=types.SimpleNamespace, ShootingProblem=ShootingProblem,
                                      SolverDDP=SolverDDP)
@@ -121,5 +122,30 @@ def test_the_peer_benchmark_runs_crocoddyl_on_one_thread(monkeypatch):
     np.testing.assert_array_equal(problem.x0, peers.X0)
     assert problem.running[0].dt == peers.DT and list(problem.running[0].costWeights) == list(peers.WEIGHTS)
     monkeypatch.setitem(sys.modules, "crocoddyl", stand_in)
-    peers.theirs(5, 1)
-    assert SolverDDP.solved and all(p.nthreads == 1 for p in SolverDDP.solved)
+    assert peers.theirs(5, [peers.X0, peers.X0])() == (0.0, 6)  # (cost of the first, iterations summed)
+    assert len(SolverDDP.solved) == 2 and all(p.nthreads == 1 for p in SolverDDP.solved)
+
+
+def test_the_peer_benchmark_alternates_the_solvers_and_reads_ratios_per_solve_and_per_iteration():
+    """Both solvers run in turns, the order reversed each round (load falls on both alike), after one
+    untimed call each (compilation); the ratio per iteration divides out the iteration counts."""
+    calls = []
+
+    def run_of(name, iterations):
+        def run():
+            calls.append(name)
+            return 1.0, iterations
+        return run
+
+    timings = peers.alternate({"ours": run_of("ours", 5), "crocoddyl": run_of("crocoddyl", 10)}, 3)
+    assert calls == ["ours", "crocoddyl"] + ["ours", "crocoddyl", "crocoddyl", "ours", "ours", "crocoddyl"]
+    assert len(timings["ours"]["wall"]) == len(timings["ours"]["cpu"]) == 3
+    timings = {"ours": {"cost": 1.0, "iterations": 5, "wall": [0.004, 0.002, 0.003], "cpu": [0.004, 0.003, 0.005]},
+               "crocoddyl": {"cost": 1.0, "iterations": 10, "wall": [0.001, 0.002, 0.004], "cpu": [0.001] * 3}}
+    fields = peers.summarize("T20", timings)
+    assert fields["unicycle_ratio_T20"] == 2.0 and fields["unicycle_median_ratio_T20"] == 1.5
+    assert fields["unicycle_iteration_ratio_T20"] == 4.0 and fields["unicycle_cpu_ratio_T20"] == 3.0
+    assert fields["unicycle_ours_ms_T20"] == 2.0 and fields["unicycle_ours_median_ms_T20"] == 3.0
+    assert fields["unicycle_ours_iterations_T20"] == 5 and fields["unicycle_crocoddyl_iterations_T20"] == 10
+    assert "unicycle_batch_ratio_T200" in peers.summarize("batch_T200", timings)
+    assert "unicycle_ratio_T20" not in peers.summarize("T20", {"ours": timings["ours"]})

@@ -127,8 +127,17 @@ BENCH_ROWS = (
     ("structured_speedup", "structured over dense backward pass, first-order expansion (×)", "{:.1f}"),
     ("mc_rollout_steps_per_s", "Monte Carlo rollout-steps per s", "{:.3g}"),
     ("receding_seconds", "`examples/receding_unicycle.toml`, 20 rollouts (s)", "{:.0f}"),
-    ("unicycle_ratio_T200", "Crocoddyl's unicycle T = 200, ours / Crocoddyl's time", "{:.1f}"),
-    ("unicycle_ratio_T1000", "Crocoddyl's unicycle T = 1000, ours / Crocoddyl's time", "{:.1f}"),
+    ("unicycle_ratio_T20", "Crocoddyl's unicycle T = 20, ours / Crocoddyl's time per solve", "{:.1f}"),
+    ("unicycle_iteration_ratio_T20", "Crocoddyl's unicycle T = 20, ours / Crocoddyl's time per iteration", "{:.1f}"),
+    ("unicycle_ratio_T200", "Crocoddyl's unicycle T = 200, ours / Crocoddyl's time per solve", "{:.1f}"),
+    ("unicycle_iteration_ratio_T200", "Crocoddyl's unicycle T = 200, ours / Crocoddyl's time per iteration", "{:.1f}"),
+    ("unicycle_ratio_T1000", "Crocoddyl's unicycle T = 1000, ours / Crocoddyl's time per solve", "{:.1f}"),
+    (
+        "unicycle_iteration_ratio_T1000",
+        "Crocoddyl's unicycle T = 1000, ours / Crocoddyl's time per iteration",
+        "{:.1f}",
+    ),
+    ("unicycle_batch_ratio_T20", "64 unicycles T = 20, solve_many / Crocoddyl's loop", "{:.1f}"),
     ("unicycle_batch_ratio_T200", "64 unicycles T = 200, solve_many / Crocoddyl's loop", "{:.1f}"),
     ("reproduce_seconds", "`reproduce`, whole study, empty compilation cache (s)", "{:.0f}"),
     ("reproduce_warm_seconds", "`reproduce`, whole study, filled compilation cache (s)", "{:.0f}"),
@@ -136,7 +145,7 @@ BENCH_ROWS = (
 
 
 # the rows of Crocoddyl's ratios: a run that did not record Crocoddyl on one thread gave them too small
-CROCODDYL_ROWS = ("unicycle_ratio_T200", "unicycle_ratio_T1000", "unicycle_batch_ratio_T200")
+CROCODDYL_ROWS = tuple(key for key, _, _ in BENCH_ROWS if key.startswith("unicycle_"))
 CROCODDYL_CAVEAT = " (Crocoddyl on its default 2 threads: too small, see the history)"
 
 
