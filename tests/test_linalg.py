@@ -1,0 +1,69 @@
+"""Definiteness from the Cholesky factorisation (solver/linalg.py, backward._gains): the backward
+pass takes Q_uu + mu's positive definiteness from whether its Cholesky factorisation exists, with
+no eigendecomposition (issue 35). Checked against numpy's eigvalsh on random positive definite and
+indefinite matrices of the sizes of the unrolled factorisation (p <= linalg.SMALL) and of LAPACK's."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ergodic_sddp.solver import backward, linalg
+
+SIZES = (1, 2, 3, linalg.SMALL, linalg.SMALL + 2)
+
+
+def _matrices(p, rng, count=40):
+    """Symmetric (p, p) matrices with eigenvalues drawn well away from 0, half of them with a
+    negative one (so that rounding cannot decide the answer), and their smallest eigenvalue."""
+    out = []
+    for i in range(count):
+        Q, _ = np.linalg.qr(rng.normal(size=(p, p)))
+        w = rng.uniform(0.1, 10.0, p) * 10.0 ** rng.uniform(-3, 3)
+        if i % 2:
+            w[rng.integers(p)] *= -1.0
+        M = (Q * w) @ Q.T
+        out.append((0.5 * (M + M.T), np.linalg.eigvalsh(M).min()))
+    return out
+
+
+@pytest.mark.parametrize("p", SIZES)
+def test_cholesky_says_positive_definite_exactly_where_eigvalsh_does(p):
+    rng = np.random.default_rng(p)
+    solve = jax.jit(linalg.cholesky_solve)
+    seen = set()
+    for M, smallest in _matrices(p, rng):
+        rhs = rng.normal(size=(p, 3))
+        X, ok = solve(jnp.asarray(M), jnp.asarray(rhs))
+        assert bool(ok) == (smallest > 0), (M, smallest)
+        seen.add(bool(ok))
+        assert np.all(np.isfinite(np.asarray(X)))  # garbage where not PD, but finite
+        if smallest > 0:
+            np.testing.assert_allclose(M @ np.asarray(X), rhs, rtol=1e-8, atol=1e-8 * np.abs(M).max())
+    assert seen == {True, False}  # both kinds were drawn
+
+
+@pytest.mark.parametrize("p", (2, linalg.SMALL + 2))
+def test_the_gains_are_refused_where_the_regularized_q_uu_is_indefinite(p):
+    """_gains reads definiteness from the factorisation: pd False where eigvalsh has a negative
+    eigenvalue; where positive definite, k = -Q_uu^-1 Q_u and K = -Q_uu^-1 Q_ux."""
+    rng = np.random.default_rng(10 + p)
+    gains = jax.jit(backward._gains)
+    for M, smallest in _matrices(p, rng, count=12):
+        Qu, Qux = rng.normal(size=p), rng.normal(size=(p, 4))
+        k, K, pd = gains(jnp.asarray(M), jnp.asarray(Qu), jnp.asarray(Qux))
+        assert bool(pd) == (smallest > 0)
+        if smallest > 0:
+            np.testing.assert_allclose(np.asarray(k), -np.linalg.solve(M, Qu), rtol=1e-7, atol=1e-10)
+            np.testing.assert_allclose(np.asarray(K), -np.linalg.solve(M, Qux), rtol=1e-7, atol=1e-10)
+
+
+def test_no_eigendecomposition_is_traced_in_a_backward_pass():
+    """Issue 35: the pass had an eigh of Q_uu at each step (a branch for the indefinite case); the
+    regularized pass retries with a larger mu instead, so no eigendecomposition is left in it."""
+    from benchmarks.peers import unicycle
+
+    problem = unicycle(horizon=5)
+    xs, us = jnp.zeros((6, 3)), jnp.zeros((5, 2))
+    for second_order in (False, True):
+        text = str(jax.make_jaxpr(lambda mu: backward.dense_backward(problem, xs, us, mu, 0.0, second_order))(1.0))
+        assert "eigh" not in text and ("cholesky" in text or "sqrt" in text)
