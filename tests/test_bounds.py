@@ -223,3 +223,27 @@ def test_a_model_that_raises_inside_the_solve_is_one_line(tmp_path, monkeypatch,
     err = _one_line(capsys)
     assert "the problem's model raised while the command ran: ValueError: raising_model: no drift here" in err
     assert not (tmp_path / "o" / "solution.npz").exists()
+
+
+def test_one_reading_of_the_available_memory_serves_for_a_second_then_is_read_again(monkeypatch):
+    """A small solve checked /proc/meminfo two or three times (options, problem); one reading now
+    serves MEMINFO_SECONDS (issue 35). The limit variable is still read at every check."""
+    reads, clock = [], [100.0]
+
+    class Meminfo:
+        def __init__(self, path):
+            pass
+
+        def read_text(self):
+            reads.append(1)
+            return f"MemTotal: 1 kB\nMemAvailable: {len(reads)} kB\n"
+
+    monkeypatch.setattr(resources, "Path", Meminfo)
+    monkeypatch.setattr(resources.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(resources, "_MEMINFO", [None, -float("inf")])
+    monkeypatch.delenv(resources.MEMORY_VARIABLE, raising=False)
+    assert resources.memory_limit_bytes() == 1024 and resources.memory_limit_bytes() == 1024 and len(reads) == 1
+    clock[0] += resources.MEMINFO_SECONDS
+    assert resources.memory_limit_bytes() == 2048 and len(reads) == 2
+    monkeypatch.setenv(resources.MEMORY_VARIABLE, "3")
+    assert resources.memory_limit_bytes() == 3 * resources.GIB

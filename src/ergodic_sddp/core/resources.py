@@ -16,6 +16,7 @@ import dataclasses
 import math
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -46,11 +47,19 @@ def _variable(name: str, what: str = "a number") -> float | None:
     return value
 
 
+MEMINFO_SECONDS = 1.0  # how long one reading of /proc/meminfo serves (a read costs ~0.1 ms; a small solve checks it twice)
+_MEMINFO: list = [None, -math.inf]  # the last reading of MemAvailable (bytes) and its time.monotonic()
+
+
 def _available_memory() -> int:
+    value, read_at = _MEMINFO
+    if value is not None and time.monotonic() - read_at < MEMINFO_SECONDS:
+        return value
     with contextlib.suppress(OSError, ValueError):
         for line in Path("/proc/meminfo").read_text().splitlines():
             if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
+                _MEMINFO[:] = [int(line.split()[1]) * 1024, time.monotonic()]
+                return _MEMINFO[0]
     try:  # not Linux: half the physical memory
         return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
     except (ValueError, OSError, AttributeError):  # not POSIX: assume a laptop

@@ -256,7 +256,8 @@ def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = 
     u = check_controls(problem, u_init)
     chunks.bound_compiled()
     start = time.perf_counter()
-    return _run(problem, jnp.asarray(u), settings, program, method, start, _printer(callback, verbose))
+    # u as numpy: the compiled start takes it as it is; jnp.asarray first is a dispatch of its own
+    return _run(problem, u, settings, program, method, start, _printer(callback, verbose))
 
 
 def _run(problem, u, settings, program, method, start, report=None, stop=None):
@@ -369,7 +370,7 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     u_inits = list(u_inits)
     if len(u_inits) != len(problems):
         raise ValueError(f"u_inits: need one initial guess per problem ({len(problems)}), got {len(u_inits)}")
-    us = jnp.stack([_checked_guess(i, p, u) for i, (p, u) in enumerate(zip(problems, u_inits))])
+    us = np.stack([_checked_guess(i, p, u) for i, (p, u) in enumerate(zip(problems, u_inits))])
     chunks.bound_compiled()
     start = time.perf_counter()
     if strategy == "loop" or (strategy == "threads" and len(problems) == 1):
@@ -394,7 +395,7 @@ def auto_strategy() -> str:
 def _checked_guess(i, problem, u):
     """u_inits[i] checked against problems[i]; a refusal names which guess it is."""
     try:
-        return jnp.asarray(check_controls(problem, u, functions=i == 0))
+        return np.asarray(check_controls(problem, u, functions=i == 0))
     except ValueError as exc:
         if type(exc) is not ValueError:
             raise

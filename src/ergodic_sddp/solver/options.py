@@ -84,10 +84,11 @@ class SolverOptions:
         unknown = sorted(set(overrides) - known)
         if unknown:
             raise TypeError(f"{unknown[0]}: not a solver option; the options are {', '.join(sorted(known))}")
-        base = cls() if options is None else options
-        if not isinstance(base, cls):
-            raise TypeError(f"options: expected a SolverOptions, got {type(base).__name__}")
-        return dataclasses.replace(base, **overrides) if overrides else base
+        if options is None:
+            return cls(**overrides)  # checked once (the defaults and then the overrides would be twice)
+        if not isinstance(options, cls):
+            raise TypeError(f"options: expected a SolverOptions, got {type(options).__name__}")
+        return dataclasses.replace(options, **overrides) if overrides else options
 
 
 class Settings(NamedTuple):
