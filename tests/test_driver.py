@@ -66,6 +66,20 @@ def test_multi_chunk_solve_compiles_each_program_once(monkeypatch):
     assert names == []
 
 
+def test_a_new_horizon_compiles_the_solver_and_the_rollout_and_nothing_else():
+    """Issue 35 (the cold suite compiles ~1400 programs): the initial guess went through jnp.asarray,
+    a program of its own for every new shape, and simulate's nominal and gains three more."""
+    warm = paper_problem(sigma=0.3, horizon=6, dt=0.1, K=2)  # the process's one-time programs, K = 2's
+    es.simulate(warm, es.solve(warm, paper_guess(6), max_iterations=2), 2, seed=0)
+    es.rollout(warm, paper_guess(6))
+    prob = paper_problem(sigma=0.3, horizon=29, dt=0.1, K=2)  # a horizon no other test uses
+    with compiled_programs() as names:
+        sol = es.solve(prob, paper_guess(29), max_iterations=2)
+        es.simulate(prob, sol, 2, seed=0)
+        es.rollout(prob, paper_guess(29))
+    assert sorted(names) == ["_batch", "advance_impl", "final_policy_impl", "open_loop_impl", "start_impl"], names
+
+
 def test_a_solve_traces_each_backward_pass_once(monkeypatch):
     """Tracing is not skipped by the persistent cache, so a second process pays it on every first
     solve: the exact pass (the iteration's, its retries' and the final policy's) is traced once.

@@ -387,9 +387,10 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     check_rollouts(n_rollouts, problem.horizon, n, u_nom.shape[1], option="n_rollouts",
                    keep_states=n_rollouts if store_states else 0)
     keep = acting_states(problem, feedback, feedback_states)
-    K = jnp.asarray(K[:, :, list(keep)])   # only the gains that act
+    # device_put, not jnp.asarray: the latter compiles a program of its own for every new shape (horizon)
+    K = jax.device_put(np.asarray(K)[:, :, list(keep)])   # only the gains that act
     n_store = int(getattr(problem, "sensor_dim", n))
-    xs_nom, us_nom = jnp.asarray(x_nom), jnp.asarray(u_nom)
+    xs_nom, us_nom = jax.device_put(np.asarray(x_nom)), jax.device_put(np.asarray(u_nom))
     threads = _threads(n_rollouts)
     shape = batch_shape(-(-n_rollouts // threads), batch_size)
     split = coverage_after(problem, keep, substeps, float(divergence_bound), shape)

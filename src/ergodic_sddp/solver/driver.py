@@ -37,7 +37,7 @@ def rollout(problem, u):
     """
     require_float64("rollout")
     u = check_controls(problem, u)
-    xs, cost = loop.open_loop(problem, jnp.asarray(u))
+    xs, cost = loop.open_loop(problem, u)  # numpy as it is: jnp.asarray would compile a program per shape
     return np.asarray(xs), float(cost)
 
 
