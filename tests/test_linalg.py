@@ -67,3 +67,16 @@ def test_no_eigendecomposition_is_traced_in_a_backward_pass():
     for second_order in (False, True):
         text = str(jax.make_jaxpr(lambda mu: backward.dense_backward(problem, xs, us, mu, 0.0, second_order))(1.0))
         assert "eigh" not in text and ("cholesky" in text or "sqrt" in text)
+
+
+def test_a_small_states_dense_pass_has_no_library_product():
+    """On the CPU each library product (dot_general) is a kernel of its own, where the broadcast
+    products fuse with the work around them; the regularization's B^T B and B^T A were written
+    with ``@`` (35 kernels per step of the unicycle's pass, 32 without them; issue 35)."""
+    from benchmarks.peers import unicycle
+
+    problem = unicycle(horizon=5)
+    xs, us = jnp.zeros((6, 3)), jnp.zeros((5, 2))
+    for second_order in (False, True):
+        text = str(jax.make_jaxpr(lambda mu: backward.dense_backward(problem, xs, us, mu, 0.0, second_order))(1.0))
+        assert "scan[" in text and "dot_general" not in text, second_order  # (the derivatives have none either)

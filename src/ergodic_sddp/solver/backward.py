@@ -283,11 +283,14 @@ def dense_derivatives(problem, xs, us, noise_in_expansion, second_order=False, n
     return with_noise_model(problem, xs, us, taylor, dense_backward) if noisy else taylor
 
 
-def _regularized(Quu, Qux, A, B, mu):
+def _regularized(Quu, Qux, A, B, mu, dot=jnp.matmul):
     """Q_uu and Q_ux with the value Hessian V' + mu I in place of V' (Tassa, Erez & Todorov 2012):
     a large mu keeps the step close to the nominal's states, not only its inputs, so the gains
-    stay stabilizing while the value update runs on the unregularized Q's."""
-    return Quu + mu * (B.T @ B), Qux + mu * (B.T @ A)
+    stay stabilizing while the value update runs on the unregularized Q's. ``dot``: the pass's
+    product (small_dot for small states: the two products fuse with the work around them, where
+    ``@`` made each a library call, two of the 35 kernels of a unicycle's step)."""
+    Bt = B.T
+    return Quu + mu * dot(Bt, B), Qux + mu * dot(Bt, A)
 
 
 def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, noisy=False, taylor=None,
@@ -324,7 +327,7 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
         Qu = lu + dot(vx, B) + nz["U"]
         VA, VB = dot(Vxx, A), dot(Vxx, B)
         Qxx, Quu, Qux = lxx + dot(T(A), VA) + nz["F"], luu + dot(T(B), VB) + nz["Z"], lux + dot(T(B), VA) + nz["Lt"]
-        Quu_reg, Qux_reg = _regularized(Quu, Qux, A, B, mu)
+        Quu_reg, Qux_reg = _regularized(Quu, Qux, A, B, mu, dot)
         k, K, pd = _gains(Quu_reg, Qu, Qux_reg, _box(problem, u) if box else None)
         vx_new = Qx + dot(dot(Quu, k), K) + dot(Qu, K) + dot(k, Qux)
         Vxx_new = _sym(Qxx + dot(T(K), dot(Quu, K) + Qux) + dot(T(Qux), K))
