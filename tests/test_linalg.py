@@ -80,3 +80,35 @@ def test_a_small_states_dense_pass_has_no_library_product():
     for second_order in (False, True):
         text = str(jax.make_jaxpr(lambda mu: backward.dense_backward(problem, xs, us, mu, 0.0, second_order))(1.0))
         assert "scan[" in text and "dot_general" not in text, second_order  # (the derivatives have none either)
+
+
+@pytest.mark.parametrize("bad", (np.inf, -np.inf, np.nan))
+@pytest.mark.parametrize("structured", (False, True))
+def test_a_value_hessian_that_runs_away_at_any_step_makes_the_pass_unbounded(structured, bad):
+    """``bounded`` is read from the pass's last carry (issue 35: the check of every step's V cost four
+    kernels a step): a non-finite entry that enters the value Hessian through l_xx, whatever its
+    sign, at the first step (the pass's last: no Q_uu reads it, only ``bounded`` can tell) or
+    midway (it must still be in the last carry)."""
+    import sys
+
+    sys.path.insert(0, "tests")
+    from helpers import paper_guess, paper_problem
+
+    problem = paper_problem(sigma=0.3, horizon=6, dt=0.1, K=2)
+    xs, us = jnp.asarray(es_rollout(problem, paper_guess(6))), jnp.asarray(paper_guess(6))
+    run, derivatives = ((backward.structured_backward, backward.structured_derivatives) if structured
+                        else (backward.dense_backward, backward.dense_derivatives))
+    taylor = derivatives(problem, xs, us, 1.0)
+    assert bool(run(problem, xs, us, 0.0, 1.0, taylor=taylor).bounded)
+    lx, lu, lxx, luu, lux = taylor.cost
+    for step in (0, 3):
+        spoiled = taylor._replace(cost=(lx, lu, lxx.at[step, 0, 0].set(bad), luu, lux))
+        result = run(problem, xs, us, 0.0, 1.0, taylor=spoiled)
+        assert not bool(result.bounded), step
+        assert bool(result.pd) or step > 0  # at step 0 the definiteness test cannot see it
+
+
+def es_rollout(problem, u):
+    import ergodic_sddp as es
+
+    return es.rollout(problem, u)[0]

@@ -333,8 +333,7 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
         Vxx_new = _sym(Qxx + dot(T(K), dot(Quu, K) + Qux) + dot(T(Qux), K))
         gradient = lu + dot(lam, B) + nz["U"]        # the adjoint of the open-loop merit
         lam_new = lx + dot(lam, A) + nz["S"]
-        bounded = jnp.all(jnp.isfinite(vx_new)) & jnp.all(jnp.isfinite(Vxx_new))
-        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), pd, bounded, gradient)
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), pd, gradient)
         return (vx_new, lam_new, Vxx_new), _pack(out)
 
     vx, Vxx = taylor.final
@@ -342,14 +341,22 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
     hess = (taylor.mean_hessian, taylor.noise_hessian) if curved else (jnp.zeros(N),) * 2
     W = taylor.noise_model if given else jnp.zeros(N)
     p, r = us.shape[1], Vxx.shape[0]
-    shapes = ((p,), (p, n), (r, r), (), (), (), (), (p,))
-    _, packed = jax.lax.scan(step, (vx, vx, Vxx), (taylor.dyn, taylor.cost, hess, W, us), reverse=True)
-    return _result(_unpack(packed, shapes))
+    shapes = ((p,), (p, n), (r, r), (), (), (), (p,))
+    last, packed = jax.lax.scan(step, (vx, vx, Vxx), (taylor.dyn, taylor.cost, hess, W, us), reverse=True)
+    return _result(_unpack(packed, shapes), last)
 
 
-def _result(arrays) -> BackwardResult:
-    k, K, Vn, descent, curvature, pd, bounded, gradient = arrays
-    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(pd > 0), jnp.all(bounded > 0),
+def _result(arrays, last) -> BackwardResult:
+    """The pass's record from its per-step outputs and its last carry (v, lambda, V at step 0).
+
+    ``bounded`` reads that last carry only: each step's V and v are the next one's plus further
+    terms (sums of products), and a non-finite number never turns finite in a sum or a product
+    (inf * 0 is NaN), so one that appears at any step is still in the last carry. Checking every
+    step's V in the scan cost four kernels a step (issue 35)."""
+    k, K, Vn, descent, curvature, pd, gradient = arrays
+    v, _, V = last
+    bounded = jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(V))
+    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(pd > 0), bounded,
                           gradient)
 
 
@@ -435,8 +442,7 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
         V_new = _value_update(V, w_step, K, 0.5 * mm(Quu, K) + Qus, C, _sym(block))
         gradient = lu + vm(lam[:nx], B) + nz["U"]     # the adjoint of the open-loop merit
         lam_new = lam + w_step * s + jnp.pad(lx + vm(lam, Dc) + nz["S"], (0, n - nx))
-        bounded = jnp.all(jnp.isfinite(v_new)) & jnp.all(jnp.isfinite(V_new))
-        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), pd, bounded, gradient)
+        out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), pd, gradient)
         return (v_new, lam_new, V_new), _pack(out)
 
     vN, VN = taylor.final
@@ -446,11 +452,11 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
     W = taylor.noise_model if given else jnp.zeros(N)
     inputs = (taylor.dyn, taylor.cost, taylor.coupling, hess, W, xs[:-1], us, on_steps)
     p = us.shape[1]
-    shapes = ((p,), (p, n), (nx, nx), (), (), (), (), (p,))
+    shapes = ((p,), (p, n), (nx, nx), (), (), (), (p,))
     if mask is not None:
         step = _skipping_padding(step, shapes, nx, given)
-    _, packed = jax.lax.scan(step, (vN, vN, VN), inputs, reverse=True)
-    return _result(_unpack(packed, shapes))
+    last, packed = jax.lax.scan(step, (vN, vN, VN), inputs, reverse=True)
+    return _result(_unpack(packed, shapes), last)
 
 
 def _skipping_padding(step, shapes, nx, given):
@@ -461,7 +467,7 @@ def _skipping_padding(step, shapes, nx, given):
     def hold(carry, inputs):
         zeros = [jnp.zeros(shape) for shape in shapes]
         zeros[2] = inputs[4] if given else carry[2][:nx, :nx]       # the noise model's V
-        zeros[5], zeros[6] = jnp.ones(()), jnp.ones(())                # pd, bounded
+        zeros[5] = jnp.ones(())                                      # pd
         return carry, _pack(zeros)
 
     return lambda carry, inputs: jax.lax.cond(inputs[-1] > 0, step, hold, carry, inputs)
