@@ -134,6 +134,15 @@ class _Record:
         self.iteration, self.cost, self.merit, self.step, self.regularization, self.accepted = i, 1.0, 1.0, 1.0, 0.0, True
 
 
+def _read_all(fd, wait=0.5) -> str:
+    """Everything written to the pty so far (one read may return only the first of several writes)."""
+    import select
+    chunks = []
+    while select.select([fd], [], [], wait)[0]:
+        chunks.append(os.read(fd, 4096))
+    return b"".join(chunks).decode()
+
+
 def test_the_bar_draws_on_a_terminal_that_reports_no_size():
     """Found by trying it (issue 34): on a pseudo-terminal of size 0 x 0 tqdm drew nothing (0 columns,
     and every bar below row 0 hidden), so a solve looked silent."""
@@ -143,7 +152,8 @@ def test_the_bar_draws_on_a_terminal_that_reports_no_size():
         with progress.SolveProgress(10, "sddp", "bar", stream=stream) as bar:
             bar(_Record(3))
             bar.bar.refresh()
-            shown = os.read(master, 4096).decode()
+            stream.flush()
+            shown = _read_all(master)
     os.close(master)
     assert "3/10" in shown and "sddp" in shown
 
