@@ -22,7 +22,7 @@ from ..core.checks import ParameterError, nesting_error
 from ..core.files import StoreError, regular_file
 from ..core.resources import check_iterations, check_work, estimate
 from ..problems.model_shapes import MODEL_SHAPES
-from ..solver.options import EXPANSIONS, HESSIANS, METHODS, SolverOptions
+from ..solver.options import EXPANSIONS, HESSIAN_OF_EXPANSION, HESSIANS, METHODS, SolverOptions
 from .problem_schema import (AGENT_KEYS, DENSITY_KEYS, REQUIRED, SCHEMA, USER_MODEL_KEYS, ProblemFileError, closest,
                              closest_name, density_keys, err, finite, integers, is_user_model, library, numbers, raise_all)
 
@@ -305,7 +305,7 @@ def _hessian(s: dict) -> str:
     if "expansion" in s:
         if s["expansion"] not in EXPANSIONS:
             raise err("solver.expansion", f"must be \"second-order\" or \"first-order\", got {s['expansion']!r}")
-        return dict(zip(EXPANSIONS, HESSIANS))[s["expansion"]]
+        return HESSIAN_OF_EXPANSION[s["expansion"]]
     hessian = s.get("hessian", "exact")
     if hessian not in HESSIANS:
         raise err("solver.hessian", f"must be \"exact\" or \"gauss-newton\", got {hessian!r}")

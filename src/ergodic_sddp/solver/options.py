@@ -19,7 +19,7 @@ METHODS = ("sddp", "ddp")
 BACKWARDS = ("auto", "structured", "dense")
 HESSIANS = ("exact", "gauss-newton")
 EXPANSIONS = ("second-order", "first-order")  # the older names of HESSIANS, still read (with a warning)
-_HESSIAN_OF_EXPANSION = dict(zip(EXPANSIONS, HESSIANS))
+HESSIAN_OF_EXPANSION = dict(zip(EXPANSIONS, HESSIANS))  # older name -> hessian
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,7 +64,7 @@ class SolverOptions:
             choice(self.expansion, "expansion", EXPANSIONS)
             warnings.warn("expansion is now called hessian: expansion='second-order' is hessian='exact', "
                           "'first-order' is 'gauss-newton'", DeprecationWarning, stacklevel=4)
-            object.__setattr__(self, "hessian", _HESSIAN_OF_EXPANSION[self.expansion])
+            object.__setattr__(self, "hessian", HESSIAN_OF_EXPANSION[self.expansion])
             object.__setattr__(self, "expansion", None)
         check_iterations(self.max_iterations)  # bounded: its history is allocated up front
         positive_int(self.max_backtracks, "max_backtracks")
