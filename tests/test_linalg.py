@@ -79,7 +79,7 @@ def test_a_small_states_dense_pass_has_no_library_product():
     xs, us = jnp.zeros((6, 3)), jnp.zeros((5, 2))
     for second_order in (False, True):
         text = str(jax.make_jaxpr(lambda mu: backward.dense_backward(problem, xs, us, mu, 0.0, second_order))(1.0))
-        assert "scan[" in text and "dot_general" not in text, second_order  # (the derivatives have none either)
+        assert "while[" in text and "dot_general" not in text, second_order  # (the derivatives have none either)
 
 
 @pytest.mark.parametrize("bad", (np.inf, -np.inf, np.nan))
@@ -112,3 +112,31 @@ def es_rollout(problem, u):
     import ergodic_sddp as es
 
     return es.rollout(problem, u)[0]
+
+
+@pytest.mark.parametrize("structured", (False, True))
+def test_a_failing_pass_stops_at_its_first_indefinite_step(structured):
+    """A pass that meets an indefinite Q_uu at step 3 runs no step before it: the solver retries a
+    failed pass at a larger mu, so the rest of it was wasted work (a retry cost a whole pass;
+    issue 35). The steps after it ran as in the pass without the defect, and under vmap
+    (``batched``, where the pass scans every step) the pass fails the same way."""
+    import sys
+
+    sys.path.insert(0, "tests")
+    from helpers import paper_guess, paper_problem
+
+    problem = paper_problem(sigma=0.3, horizon=6, dt=0.1, K=2)
+    xs, us = jnp.asarray(es_rollout(problem, paper_guess(6))), jnp.asarray(paper_guess(6))
+    run, derivatives = ((backward.structured_backward, backward.structured_derivatives) if structured
+                        else (backward.dense_backward, backward.dense_derivatives))
+    taylor = derivatives(problem, xs, us, 1.0)
+    lx, lu, lxx, luu, lux = taylor.cost
+    spoiled = taylor._replace(cost=(lx, lu, lxx, luu.at[3].set(-1e6 * jnp.eye(2)), lux))
+    good = run(problem, xs, us, 0.0, 1.0, taylor=taylor)
+    bad = run(problem, xs, us, 0.0, 1.0, taylor=spoiled)
+    assert bool(good.pd) and not bool(bad.pd)
+    assert np.array_equal(bad.k[4:], good.k[4:]) and np.all(bad.k[4:] != 0)
+    assert np.all(bad.k[:3] == 0) and np.all(bad.K[:3] == 0)
+    batched = jax.vmap(lambda t: run(problem, xs, us, 0.0, 1.0, taylor=t, batched=True))(
+        jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], spoiled))
+    assert not bool(batched.pd[0]) and np.allclose(batched.k[0, 4:], good.k[4:], rtol=1e-12, atol=0)

@@ -148,10 +148,10 @@ def test_an_answer_of_a_solver_missing_a_noise_term_is_rejected(monkeypatch):
     prob = noisy_pendulum()
     real = backward.with_noise_model
 
-    def quiet_noise_model(problem, xs, us, taylor, run):
+    def quiet_noise_model(problem, xs, us, taylor, run, *args):
         A, B, F, Fx, Fu = taylor.dyn
         quiet = taylor._replace(dyn=(A, B, 0 * F, 0 * Fx, 0 * Fu))
-        return taylor._replace(noise_model=real(problem, xs, us, quiet, run).noise_model)
+        return taylor._replace(noise_model=real(problem, xs, us, quiet, run, *args).noise_model)
 
     jax.clear_caches()
     monkeypatch.setattr(backward, "with_noise_model", quiet_noise_model)

@@ -227,13 +227,13 @@ def gauss_newton(taylor: Taylor) -> Taylor:
     return taylor._replace(mean_hessian=None, noise_hessian=None, accumulator_hessian=None)
 
 
-def with_noise_model(problem, xs, us, taylor: Taylor, backward) -> Taylor:
+def with_noise_model(problem, xs, us, taylor: Taylor, backward, batched=False) -> Taylor:
     """``taylor`` with S-DDP's noise model W: the value Hessians of the Gauss–Newton recursion at
     mu = 0 whose noise terms read the recursion's own value Hessian, with the free (unclamped)
     gains. W is a function of the nominal alone, so each nominal computes it once; the passes of
     every retry and the merit of every trial step read it as data (docs/decisions.md, "What the
     S-DDP answer is")."""
-    w = backward(problem, xs, us, 0.0, 1.0, taylor=gauss_newton(taylor), box=False)
+    w = backward(problem, xs, us, 0.0, 1.0, taylor=gauss_newton(taylor), box=False, batched=batched)
     return taylor._replace(noise_model=w.noise_hessian, noise_model_ok=w.pd & w.bounded)
 
 
@@ -266,8 +266,9 @@ def _second_order_terms(hessians, vx, VF, n):
     return H[:n, :n], H[n:, :n], H[n:, n:]
 
 
-def dense_derivatives(problem, xs, us, noise_in_expansion, second_order=False, noisy=False) -> Taylor:
-    """The :class:`Taylor` data of the dense pass along (xs, us); ``noisy``: with S-DDP's noise model."""
+def dense_derivatives(problem, xs, us, noise_in_expansion, second_order=False, noisy=False, batched=False) -> Taylor:
+    """The :class:`Taylor` data of the dense pass along (xs, us); ``noisy``: with S-DDP's noise model
+    (``batched``: as in :func:`dense_backward`)."""
     noise = lambda x, u: noise_in_expansion * problem.noise_columns(x, u)
     steps = jnp.arange(problem.horizon)
     dyn = jax.vmap(lambda x, u: _dynamics_derivatives(problem.step_mean, noise, x, u))(xs[:-1], us)
@@ -280,7 +281,7 @@ def dense_derivatives(problem, xs, us, noise_in_expansion, second_order=False, n
         fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(problem.step_mean, x, u))(xs[:-1], us))
         Fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(noise, x, u))(xs[:-1], us))
     taylor = Taylor(dyn, cost, final, fww, Fww)
-    return with_noise_model(problem, xs, us, taylor, dense_backward) if noisy else taylor
+    return with_noise_model(problem, xs, us, taylor, dense_backward, batched) if noisy else taylor
 
 
 def _regularized(Quu, Qux, A, B, mu, dot=jnp.matmul):
@@ -294,7 +295,7 @@ def _regularized(Quu, Qux, A, B, mu, dot=jnp.matmul):
 
 
 def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, noisy=False, taylor=None,
-                   box=True) -> BackwardResult:
+                   box=True, batched=False) -> BackwardResult:
     """Generic S-DDP backward pass with dense (n, n) value Hessians. O(n^3) per step.
 
     ``second_order=True``: the exact Hessian (the terms of :func:`_second_order_terms`, weighted by
@@ -302,9 +303,10 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
     read S-DDP's noise model W of the nominal (:func:`with_noise_model`), else the recursion's own
     value Hessian. ``mu``: the value-Hessian regularization (:func:`_regularized`). ``box=False``:
     control limits ignored. ``taylor``: from :func:`dense_derivatives` (computed here if None).
+    ``batched``: the pass runs under ``vmap`` (:func:`_scan_until_failure`).
     """
     if taylor is None:
-        taylor = dense_derivatives(problem, xs, us, noise_in_expansion, second_order, noisy)
+        taylor = dense_derivatives(problem, xs, us, noise_in_expansion, second_order, noisy, batched)
     n = xs.shape[1]
     curved = taylor.mean_hessian is not None
     given = taylor.noise_model is not None
@@ -342,7 +344,9 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
     W = taylor.noise_model if given else jnp.zeros(N)
     p, r = us.shape[1], Vxx.shape[0]
     shapes = ((p,), (p, n), (r, r), (), (), (), (p,))
-    last, packed = jax.lax.scan(step, (vx, vx, Vxx), (taylor.dyn, taylor.cost, hess, W, us), reverse=True)
+    held_noise = lambda carry, inputs: inputs[3] if given else carry[2]
+    last, packed = _scan_until_failure(step, (vx, vx, Vxx), (taylor.dyn, taylor.cost, hess, W, us), shapes,
+                                       held_noise, batched=batched)
     return _result(_unpack(packed, shapes), last)
 
 
@@ -360,7 +364,8 @@ def _result(arrays, last) -> BackwardResult:
                           gradient)
 
 
-def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=False, noisy=False) -> Taylor:
+def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=False, noisy=False,
+                           batched=False) -> Taylor:
     """The :class:`Taylor` data of the structured pass (sensor coordinates only) along (xs, us)."""
     bf = problem.block_form()
     nx = bf.n_sensor
@@ -384,11 +389,11 @@ def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=Fal
         # (one per basis function); jax.hessian's reverse pass per output is far slower here
         Gxx = _inert(mask, jax.vmap(jax.jacfwd(jax.jacfwd(bf.accumulator_step)))(x_nom[:-1]))
     taylor = Taylor(dyn, cost, (vN, VN), fww, Fww, _inert(mask, Gx), Gxx)
-    return with_noise_model(problem, xs, us, taylor, structured_backward) if noisy else taylor
+    return with_noise_model(problem, xs, us, taylor, structured_backward, batched) if noisy else taylor
 
 
 def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, noisy=False, taylor=None,
-                        box=True) -> BackwardResult:
+                        box=True, batched=False) -> BackwardResult:
     """S-DDP backward pass exploiting the accumulator block form (problem.BlockForm).
 
     With s = [x; z]: A = I + D with D = [[A_x - I, 0], [G_x, 0]] non-zero only in the n_x
@@ -403,7 +408,7 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
     :func:`structured_derivatives`).
     """
     if taylor is None:
-        taylor = structured_derivatives(problem, xs, us, noise_in_expansion, second_order, noisy)
+        taylor = structured_derivatives(problem, xs, us, noise_in_expansion, second_order, noisy, batched)
     bf = problem.block_form()
     nx = bf.n_sensor
     mask = step_mask(problem)
@@ -453,24 +458,59 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
     inputs = (taylor.dyn, taylor.cost, taylor.coupling, hess, W, xs[:-1], us, on_steps)
     p = us.shape[1]
     shapes = ((p,), (p, n), (nx, nx), (), (), (), (p,))
-    if mask is not None:
-        step = _skipping_padding(step, shapes, nx, given)
-    last, packed = jax.lax.scan(step, (vN, vN, VN), inputs, reverse=True)
+    held_noise = lambda carry, inputs: inputs[4] if given else carry[2][:nx, :nx]
+    padding = None if mask is None else (lambda inputs: inputs[-1] <= 0)
+    last, packed = _scan_until_failure(step, (vN, vN, VN), inputs, shapes, held_noise, padding, batched)
     return _result(_unpack(packed, shapes), last)
 
 
-def _skipping_padding(step, shapes, nx, given):
-    """The scan step with its padding steps (the last input, 0) branched past: a padding step is
-    inert (identity dynamics, no cost, no noise, Q_uu = I), so the full step would return the
-    carry unchanged with k = 0 and K = 0. A re-plan padded to the full horizon spends most of its
-    steps there (receding.py), and a branch is a few kernels where the step is dozens."""
-    def hold(carry, inputs):
-        zeros = [jnp.zeros(shape) for shape in shapes]
-        zeros[2] = inputs[4] if given else carry[2][:nx, :nx]       # the noise model's V
-        zeros[5] = jnp.ones(())                                      # pd
-        return carry, _pack(zeros)
+_PD = 5  # the slot of ``pd`` among a step's outputs (k, K, V_noise, descent, curvature, pd, gradient)
 
-    return lambda carry, inputs: jax.lax.cond(inputs[-1] > 0, step, hold, carry, inputs)
+
+def _scan_until_failure(step, carry, inputs, shapes, held_noise, padding=None, batched=False):
+    """``lax.scan(step, carry, inputs, reverse=True)``, (last carry, packed outputs), stopped after the
+    first step whose regularized Q_uu is not positive definite.
+
+    Once one step fails the pass has failed, whatever follows: the solver retries it at a larger
+    mu, and the value recursion past an indefinite Q_uu means nothing. A failing pass usually
+    fails within its first steps backward, so a retried pass costs a fraction of a full one. The
+    steps not run keep zero outputs (pd = 0). The loop is a ``lax.while_loop`` over the steps,
+    which costs what the scan does per step (a branch in every step of a scan cost more).
+
+    ``batched``: the pass runs under ``vmap``, where a while loop whose end differs between the
+    problems selects its whole carry, output buffer included, at every step; there it is the
+    plain scan. ``padding(inputs)``: True on a padding step (a re-plan padded to a fixed horizon,
+    receding.py), branched past with k = 0, K = 0, pd = 1 and ``held_noise(carry, inputs)`` as its
+    noise-model output: a padding step is inert (identity dynamics, no cost, no noise, Q_uu = I),
+    and a branch is a few kernels where the step is dozens.
+    """
+    sizes = [int(np.prod(shape, dtype=int)) for shape in shapes]
+    if padding is not None:
+        step = _skipping_padding(step, shapes, held_noise, padding)
+    if batched:
+        return jax.lax.scan(step, carry, inputs, reverse=True)
+    slot, length = sum(sizes[:_PD]), jax.tree_util.tree_leaves(inputs)[0].shape[0]
+
+    def body(c):
+        k, inner, out, _ = c
+        new, o = step(inner, jax.tree_util.tree_map(lambda a: a[k], inputs))
+        return k - 1, new, out.at[k].set(o), o[slot] > 0
+
+    dtype = jax.tree_util.tree_leaves(carry)[0].dtype
+    start = (jnp.asarray(length - 1), carry, jnp.zeros((length, sum(sizes)), dtype), jnp.ones((), bool))
+    _, last, packed, _ = jax.lax.while_loop(lambda c: (c[0] >= 0) & c[3], body, start)
+    return last, packed
+
+
+def _skipping_padding(step, shapes, held_noise, padding):
+    """The step with its padding steps branched past (:func:`_scan_until_failure`)."""
+    def hold(carry, inputs):
+        outputs = [jnp.zeros(shape) for shape in shapes]
+        outputs[2] = held_noise(carry, inputs)
+        outputs[_PD] = jnp.ones(())
+        return carry, _pack(outputs)
+
+    return lambda carry, inputs: jax.lax.cond(padding(inputs), hold, step, carry, inputs)
 
 
 def _pack(arrays):

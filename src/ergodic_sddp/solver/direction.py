@@ -60,26 +60,28 @@ def _projected(problem, us, g):
 # derivatives and direction are jitted so that JAX traces each once per process and signature and
 # every program that calls them (the start, the iteration, the final policy) reuses that trace:
 # the persistent compilation cache does not skip tracing. XLA inlines the calls.
-@partial(jit, static_argnames=("structured", "second_order", "noisy"))
+@partial(jit, static_argnames=("structured", "second_order", "noisy", "batched"))
 def derivatives(problem, xs, us, noise_in_expansion, structured: bool, second_order: bool,
-                noisy: bool = False) -> Taylor:
+                noisy: bool = False, batched: bool = False) -> Taylor:
     """The derivatives along the nominal that :func:`direction` reads (independent of mu), and
-    with ``noisy`` (S-DDP) the nominal's noise model W (backward.with_noise_model)."""
+    with ``noisy`` (S-DDP) the nominal's noise model W (backward.with_noise_model). ``batched``:
+    called under ``vmap`` (the backward passes then scan every step, backward._scan_until_failure)."""
     run = structured_derivatives if structured else dense_derivatives
-    return run(problem, xs, us, noise_in_expansion, second_order, noisy)
+    return run(problem, xs, us, noise_in_expansion, second_order, noisy, batched)
 
 
-@partial(jit, static_argnames=("structured", "second_order", "noisy"))
+@partial(jit, static_argnames=("structured", "second_order", "noisy", "batched"))
 def direction(problem, xs, us, mu, noise_in_expansion, structured: bool, second_order: bool,
-              noisy: bool = False, taylor: Taylor | None = None) -> Direction:
+              noisy: bool = False, batched: bool = False, taylor: Taylor | None = None) -> Direction:
     """One backward pass along the nominal (xs, us) with value-Hessian regularization mu.
 
     ``noise_in_expansion`` = 1 for S-DDP, 0 for DDP (the noise columns switched off);
     ``second_order``: the exact Hessian, else Gauss–Newton; ``noisy``: the noise terms read the
-    nominal's noise model W (S-DDP); ``taylor``: :func:`derivatives` of this nominal, if known.
+    nominal's noise model W (S-DDP); ``batched``: as in :func:`derivatives`; ``taylor``:
+    :func:`derivatives` of this nominal, if known.
     """
     run = structured_backward if structured else dense_backward
-    bw = run(problem, xs, us, mu, noise_in_expansion, second_order, noisy, taylor=taylor)
+    bw = run(problem, xs, us, mu, noise_in_expansion, second_order, noisy, taylor=taylor, batched=batched)
     ok = bw.pd & bw.bounded & jnp.isfinite(bw.descent)
     return Direction(k=bw.k, K=bw.K, gradient=_projected(problem, us, bw.gradient), descent=bw.descent,
                      curvature=bw.curvature, noise_hessian=bw.noise_hessian, ok=ok, exact_pd=ok & (mu == 0.0))
@@ -126,14 +128,14 @@ def regularized_direction(pass_at, mu, delta, mu_min, mu_max) -> Regularized:
 
 
 def exact_direction(problem, xs, us, noise_in_expansion, structured: bool, second_order: bool, noisy: bool,
-                    mu_min, mu_max, taylor: Taylor | None = None):
+                    batched: bool, mu_min, mu_max, taylor: Taylor | None = None):
     """The direction at mu = 0 if that pass succeeds, else at the smallest mu_min * FACTOR^j
     (j >= 0, up to mu_max) at which it does; returns (Direction, mu). The final policy's gains."""
     if taylor is None:
-        taylor = derivatives(problem, xs, us, noise_in_expansion, structured, second_order, noisy)
+        taylor = derivatives(problem, xs, us, noise_in_expansion, structured, second_order, noisy, batched)
 
     def gains(mu):
-        return direction(problem, xs, us, mu, noise_in_expansion, structured, second_order, noisy,
+        return direction(problem, xs, us, mu, noise_in_expansion, structured, second_order, noisy, batched,
                          taylor=taylor)  # called as the iteration calls it (a keyword is another trace)
 
     def body(c):  # one traced backward pass (compile time grows with every copy)

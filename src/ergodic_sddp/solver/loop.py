@@ -155,7 +155,7 @@ def _iterate(problem, state, settings, program):
     merit0 = _merit(problem, state, settings, program)
     pass_at = lambda mu: _credible(direction(problem, state.xs, state.us, mu, settings.noise_in_expansion,
                                              program.structured, program.second_order, program.noisy,
-                                             taylor=state.taylor), merit0)
+                                             program.batched, taylor=state.taylor), merit0)
     found = regularized_direction(pass_at, state.mu, state.delta, settings.mu_min, settings.mu_max)
     d, mu = found.direction, found.mu
     done = stopping.converged(d, merit0, mu, state.last_change, settings)
@@ -183,7 +183,7 @@ def _iterate(problem, state, settings, program):
 
 def _derivatives(problem, xs, us, settings, program):
     return derivatives(problem, xs, us, settings.noise_in_expansion, program.structured, program.second_order,
-                       program.noisy)
+                       program.noisy, program.batched)
 
 
 # The leaves that every candidate state of one iteration shares (the nominal after the trial step
@@ -207,8 +207,7 @@ def start_impl(problem, us, settings, program):
     zeros = jnp.zeros(H)
     ints = jnp.zeros(H, jnp.int32)
     history = History(zeros, zeros, zeros, zeros, zeros, zeros, ints, zeros, ints)
-    taylor = derivatives(problem, xs, us, settings.noise_in_expansion, program.structured, program.second_order,
-                         program.noisy)
+    taylor = _derivatives(problem, xs, us, settings, program)
     status = jnp.where(settings.max_iterations <= 0, int(Status.MAX_ITERATIONS), int(Status.RUNNING))
     status = jnp.where(jnp.asarray(taylor.noise_model_ok), status, int(Status.NOISE_MODEL))
     status = jnp.where(finite, status, int(Status.NONFINITE_START))
@@ -233,8 +232,8 @@ def final_policy_impl(problem, state, settings, program):
     """Gains at mu = 0 if that pass succeeds, else at the smallest mu_min * 10^j that does, and
     the predicted expected cost (eq. 10, with the value Hessian the noise terms read)."""
     d, mu = exact_direction(problem, state.xs, state.us, settings.noise_in_expansion, program.structured,
-                            program.second_order, program.noisy, settings.mu_min, settings.mu_max,
-                            taylor=state.taylor)
+                            program.second_order, program.noisy, program.batched, settings.mu_min,
+                            settings.mu_max, taylor=state.taylor)
     cost, T = nominal_terms(problem, state.xs, state.us, d.noise_hessian,
                              noise_rows(problem, program.structured, settings.noise_in_expansion))
     return d.K, cost, cost + T, d.ok, mu
@@ -247,16 +246,19 @@ final_policy = jit(final_policy_impl, static_argnames=("program",))
 
 @partial(jit, static_argnames=("program",))
 def start_many(problems, us, settings, program):
+    program = program._replace(batched=True)
     return jax.vmap(lambda p, u: start_impl(p, u, settings, program))(problems, us)
 
 
 @partial(jit, static_argnames=("program",))
 def advance_many(problems, states, settings, stop_at, program):
+    program = program._replace(batched=True)
     return jax.vmap(lambda p, s: advance_impl(p, s, settings, stop_at, program))(problems, states)
 
 
 @partial(jit, static_argnames=("program",))
 def final_many(problems, states, settings, program):
+    program = program._replace(batched=True)
     return jax.vmap(lambda p, s: final_policy_impl(p, s, settings, program))(problems, states)
 
 

@@ -114,6 +114,7 @@ class Program(NamedTuple):
     max_backtracks: int
     history_length: int
     noisy: bool = False  # S-DDP: the noise terms read the nominal's noise model W (backward.with_noise_model)
+    batched: bool = False  # run under vmap (solve_many's one program): the backward passes scan every step
 
 
 HISTORY_LENGTH = 1024  # history entries the compiled loop holds: the last ones, a ring (loop.py)
