@@ -227,14 +227,51 @@ def gauss_newton(taylor: Taylor) -> Taylor:
     return taylor._replace(mean_hessian=None, noise_hessian=None, accumulator_hessian=None)
 
 
-def with_noise_model(problem, xs, us, taylor: Taylor, backward, batched=False) -> Taylor:
+def with_noise_model(problem, xs, us, taylor: Taylor, recursion, batched=False) -> Taylor:
     """``taylor`` with S-DDP's noise model W: the value Hessians of the Gauss–Newton recursion at
     mu = 0 whose noise terms read the recursion's own value Hessian, with the free (unclamped)
     gains. W is a function of the nominal alone, so each nominal computes it once; the passes of
     every retry and the merit of every trial step read it as data (docs/decisions.md, "What the
-    S-DDP answer is")."""
-    w = backward(problem, xs, us, 0.0, 1.0, taylor=gauss_newton(taylor), box=False, batched=batched)
-    return taylor._replace(noise_model=w.noise_hessian, noise_model_ok=w.pd & w.bounded)
+    S-DDP answer is"). ``recursion``: :func:`dense_noise_model` or :func:`structured_noise_model`.
+    """
+    W, ok = recursion(problem, xs, us, gauss_newton(taylor), batched)
+    return taylor._replace(noise_model=W, noise_model_ok=ok)
+
+
+def dense_noise_model(problem, xs, us, taylor: Taylor, batched=False):
+    """W of :func:`with_noise_model` for the dense pass: (N, n, n) and whether every Q_uu was
+    positive definite and the recursion finite. The value-Hessian half of :func:`dense_backward`
+    at mu = 0 with its own V in the noise terms (the Gauss–Newton V_xx does not read V_x), so
+    none of the pass's vector recursions, gains k or sums are computed."""
+    dot = small_dot if xs.shape[1] <= SMALL_STATE else jnp.matmul
+
+    def step(Vxx, inputs):
+        (A, B, F, Fx, Fu), (_, _, lxx, luu, lux) = inputs
+        Qxx, Quu, Qux = _dense_hessians(Vxx, A, B, lxx, luu, lux, _noise_products(Vxx, F, Fx, Fu), dot)
+        X, pd = cholesky_solve(_sym(Quu), Qux)
+        return _dense_value_hessian(Qxx, Quu, Qux, -X, dot), _pack((Vxx, pd))
+
+    VN = taylor.final[1]
+    shapes = (VN.shape, ())
+    last, packed = _scan_until_failure(step, VN, (taylor.dyn, taylor.cost), shapes, lambda V, _: V,
+                                       batched=batched, slots=(0, 1))
+    W, pd = _unpack(packed, shapes)
+    return W, jnp.all(pd > 0) & jnp.all(jnp.isfinite(last))
+
+
+def _dense_hessians(Vxx, A, B, lxx, luu, lux, nz, dot):
+    """Q_xx, Q_uu, Q_ux of the dense pass from V' = Vxx and the noise products ``nz``."""
+    VA, VB = dot(Vxx, A), dot(Vxx, B)
+    return (lxx + dot(_t(A), VA) + nz["F"], luu + dot(_t(B), VB) + nz["Z"], lux + dot(_t(B), VA) + nz["Lt"])
+
+
+def _dense_value_hessian(Qxx, Quu, Qux, K, dot):
+    """V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K (note 2's expanded form), symmetrized."""
+    return _sym(Qxx + dot(_t(K), dot(Quu, K) + Qux) + dot(_t(Qux), K))
+
+
+def _t(M):
+    return jnp.swapaxes(M, -1, -2)
 
 
 def _w_hessian(fn, x, u):
@@ -281,7 +318,7 @@ def dense_derivatives(problem, xs, us, noise_in_expansion, second_order=False, n
         fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(problem.step_mean, x, u))(xs[:-1], us))
         Fww = _inert(mask, jax.vmap(lambda x, u: _w_hessian(noise, x, u))(xs[:-1], us))
     taylor = Taylor(dyn, cost, final, fww, Fww)
-    return with_noise_model(problem, xs, us, taylor, dense_backward, batched) if noisy else taylor
+    return with_noise_model(problem, xs, us, taylor, dense_noise_model, batched) if noisy else taylor
 
 
 def _regularized(Quu, Qux, A, B, mu, dot=jnp.matmul):
@@ -315,7 +352,6 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
     # the elementwise work around them, instead of a library call (one kernel) each; on the CPU a
     # step's time is mostly its count of kernels (BENCHMARKS.md). Large ones: library products.
     dot = small_dot if n <= SMALL_STATE else jnp.matmul
-    T = lambda M: jnp.swapaxes(M, -1, -2)
 
     def step(carry, inputs):
         vx, lam, Vxx = carry
@@ -327,12 +363,11 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
             lxx, lux, luu = lxx + hxx, lux + hux, luu + huu
         Qx = lx + dot(vx, A) + nz["S"]
         Qu = lu + dot(vx, B) + nz["U"]
-        VA, VB = dot(Vxx, A), dot(Vxx, B)
-        Qxx, Quu, Qux = lxx + dot(T(A), VA) + nz["F"], luu + dot(T(B), VB) + nz["Z"], lux + dot(T(B), VA) + nz["Lt"]
+        Qxx, Quu, Qux = _dense_hessians(Vxx, A, B, lxx, luu, lux, nz, dot)
         Quu_reg, Qux_reg = _regularized(Quu, Qux, A, B, mu, dot)
         k, K, pd = _gains(Quu_reg, Qu, Qux_reg, _box(problem, u) if box else None)
         vx_new = Qx + dot(dot(Quu, k), K) + dot(Qu, K) + dot(k, Qux)
-        Vxx_new = _sym(Qxx + dot(T(K), dot(Quu, K) + Qux) + dot(T(Qux), K))
+        Vxx_new = _dense_value_hessian(Qxx, Quu, Qux, K, dot)
         gradient = lu + dot(lam, B) + nz["U"]        # the adjoint of the open-loop merit
         lam_new = lx + dot(lam, A) + nz["S"]
         out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), pd, gradient)
@@ -389,7 +424,7 @@ def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=Fal
         # (one per basis function); jax.hessian's reverse pass per output is far slower here
         Gxx = _inert(mask, jax.vmap(jax.jacfwd(jax.jacfwd(bf.accumulator_step)))(x_nom[:-1]))
     taylor = Taylor(dyn, cost, (vN, VN), fww, Fww, _inert(mask, Gx), Gxx)
-    return with_noise_model(problem, xs, us, taylor, structured_backward, batched) if noisy else taylor
+    return with_noise_model(problem, xs, us, taylor, structured_noise_model, batched) if noisy else taylor
 
 
 def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, noisy=False, taylor=None,
@@ -434,11 +469,7 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
         Dc = jnp.concatenate([A - eye_x, G])            # (n, nx): the non-trivial columns of A
         Qs = v + w_step * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
         Qu = lu + vm(v[:nx], B) + nz["U"]
-        C = V @ Dc                                       # (n, nx): the O(n^2 nx) product
-        VA_x = V[:nx] + pad(C)[:nx]                      # the sensor rows of V A
-        block = tmm(Dc, C) + lxx + nz["F"]
-        Qus = tmm(B, VA_x) + pad(lux + nz["Lt"])         # (p, n)
-        Quu = luu + tmm(B, mm(V[:nx, :nx], B)) + nz["Z"]
+        C, block, Qus, Quu = _structured_hessians(V, Dc, B, lxx, luu, lux, nz)
         # V' + mu I: B is zero on the accumulator rows, and A's sensor rows are [A_x, 0]
         k, K, pd = _gains(Quu + mu * tmm(B, B), Qu, Qus + mu * pad(tmm(B, A)), _box(problem, u) if box else None)
         v_new = Qs + vm(mv(Quu, k), K) + vm(Qu, K) + vm(k, Qus)
@@ -464,10 +495,52 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
     return _result(_unpack(packed, shapes), last)
 
 
-_PD = 5  # the slot of ``pd`` among a step's outputs (k, K, V_noise, descent, curvature, pd, gradient)
+def _structured_hessians(V, Dc, B, lxx, luu, lux, nz):
+    """The pieces of the structured step's second-order Q's from V' = V: C = V D_c (n, n_x), the
+    sensor block D_c^T C + l_xx + F (n_x, n_x), Q_us (p, n) and Q_uu (p, p)."""
+    n, nx = V.shape[0], Dc.shape[1]
+    pad = lambda M: jnp.pad(M, ((0, 0), (0, n - nx)))    # sensor columns to all n columns
+    C = V @ Dc                                           # the O(n^2 nx) product
+    VA_x = V[:nx] + pad(C)[:nx]                          # the sensor rows of V A
+    block = tmm(Dc, C) + lxx + nz["F"]
+    Qus = tmm(B, VA_x) + pad(lux + nz["Lt"])
+    Quu = luu + tmm(B, mm(V[:nx, :nx], B)) + nz["Z"]
+    return C, block, Qus, Quu
 
 
-def _scan_until_failure(step, carry, inputs, shapes, held_noise, padding=None, batched=False):
+def structured_noise_model(problem, xs, us, taylor: Taylor, batched=False):
+    """W of :func:`with_noise_model` for the structured pass: (N, n_x, n_x) and whether every Q_uu
+    was positive definite and the recursion finite. The value-Hessian half of
+    :func:`structured_backward` at mu = 0 with its own V in the noise terms (the Gauss–Newton V
+    does not read the value gradient), so none of the pass's vector recursions, gains k or sums
+    are computed."""
+    bf = problem.block_form()
+    nx = bf.n_sensor
+    mask = step_mask(problem)
+    w_full = jnp.concatenate([jnp.zeros(nx), bf.z_stage_weight])
+    on_steps = jnp.ones(problem.horizon) if mask is None else mask.astype(w_full.dtype)
+    eye_x = jnp.eye(nx)
+
+    def step(V, inputs):
+        (A, B, F, Fx, Fu), (_, _, lxx, luu, lux), G, on = inputs
+        Dc = jnp.concatenate([A - eye_x, G])
+        C, block, Qus, Quu = _structured_hessians(V, Dc, B, lxx, luu, lux, _noise_products(V[:nx, :nx], F, Fx, Fu))
+        X, pd = cholesky_solve(_sym(Quu), Qus)
+        V_new = _value_update(V, w_full * on, -X, 0.5 * mm(Quu, -X) + Qus, C, _sym(block))
+        return V_new, _pack((V[:nx, :nx], pd))
+
+    shapes = ((nx, nx), ())
+    padding = None if mask is None else (lambda inputs: inputs[-1] <= 0)
+    last, packed = _scan_until_failure(step, taylor.final[1], (taylor.dyn, taylor.cost, taylor.coupling, on_steps),
+                                       shapes, lambda V, _: V[:nx, :nx], padding, batched, slots=(0, 1))
+    W, pd = _unpack(packed, shapes)
+    return W, jnp.all(pd > 0) & jnp.all(jnp.isfinite(last))
+
+
+_SLOTS = (2, 5)  # where a pass's step puts V_noise and pd among (k, K, V_noise, descent, curvature, pd, gradient)
+
+
+def _scan_until_failure(step, carry, inputs, shapes, held_noise, padding=None, batched=False, slots=_SLOTS):
     """``lax.scan(step, carry, inputs, reverse=True)``, (last carry, packed outputs), stopped after the
     first step whose regularized Q_uu is not positive definite.
 
@@ -477,6 +550,7 @@ def _scan_until_failure(step, carry, inputs, shapes, held_noise, padding=None, b
     steps not run keep zero outputs (pd = 0). The loop is a ``lax.while_loop`` over the steps,
     which costs what the scan does per step (a branch in every step of a scan cost more).
 
+    ``slots``: the places of the noise-model output and of pd among the step's outputs.
     ``batched``: the pass runs under ``vmap``, where a while loop whose end differs between the
     problems selects its whole carry, output buffer included, at every step; there it is the
     plain scan. ``padding(inputs)``: True on a padding step (a re-plan padded to a fixed horizon,
@@ -486,10 +560,10 @@ def _scan_until_failure(step, carry, inputs, shapes, held_noise, padding=None, b
     """
     sizes = [int(np.prod(shape, dtype=int)) for shape in shapes]
     if padding is not None:
-        step = _skipping_padding(step, shapes, held_noise, padding)
+        step = _skipping_padding(step, shapes, held_noise, padding, slots)
     if batched:
         return jax.lax.scan(step, carry, inputs, reverse=True)
-    slot, length = sum(sizes[:_PD]), jax.tree_util.tree_leaves(inputs)[0].shape[0]
+    slot, length = sum(sizes[:slots[1]]), jax.tree_util.tree_leaves(inputs)[0].shape[0]
 
     def body(c):
         k, inner, out, _ = c
@@ -502,12 +576,12 @@ def _scan_until_failure(step, carry, inputs, shapes, held_noise, padding=None, b
     return last, packed
 
 
-def _skipping_padding(step, shapes, held_noise, padding):
+def _skipping_padding(step, shapes, held_noise, padding, slots):
     """The step with its padding steps branched past (:func:`_scan_until_failure`)."""
     def hold(carry, inputs):
         outputs = [jnp.zeros(shape) for shape in shapes]
-        outputs[2] = held_noise(carry, inputs)
-        outputs[_PD] = jnp.ones(())
+        outputs[slots[0]] = held_noise(carry, inputs)
+        outputs[slots[1]] = jnp.ones(())
         return carry, _pack(outputs)
 
     return lambda carry, inputs: jax.lax.cond(padding(inputs), hold, step, carry, inputs)
