@@ -565,10 +565,10 @@ def _scan_until_failure(step, carry, inputs, shapes, held_noise, padding=None, b
         return jax.lax.scan(step, carry, inputs, reverse=True)
     slot, length = sum(sizes[:slots[1]]), jax.tree_util.tree_leaves(inputs)[0].shape[0]
 
-    def body(c):
+    def body(c):  # lax's dynamic indexing: ``a[k]`` adds a wrap-around of negative k per input, per step
         k, inner, out, _ = c
-        new, o = step(inner, jax.tree_util.tree_map(lambda a: a[k], inputs))
-        return k - 1, new, out.at[k].set(o), o[slot] > 0
+        new, o = step(inner, jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, k, 0, False), inputs))
+        return k - 1, new, jax.lax.dynamic_update_index_in_dim(out, o, k, 0), o[slot] > 0
 
     dtype = jax.tree_util.tree_leaves(carry)[0].dtype
     start = (jnp.asarray(length - 1), carry, jnp.zeros((length, sum(sizes)), dtype), jnp.ones((), bool))
