@@ -39,6 +39,7 @@ alone: ``signal`` and ``threading`` import about 30 ms of Python modules, and a 
 those imports would print a traceback. Only the interpreter's own start before that (``site``,
 other packages' ``.pth`` files, finding this module: tens of milliseconds) is Python's.
 """
+
 from __future__ import annotations
 
 import _signal  # the C module: the handlers go in before any Python module is imported
@@ -148,8 +149,12 @@ class Watchdog:
             limit = stopping_seconds() if heard else UNHEARD_SECONDS
             wait = limit - (time.monotonic() - since)
             if wait <= 0:
-                self.end(signum, f"still stopping after {limit:g} s" if heard else
-                         f"not heard within {limit:g} s: inside compiled code")
+                self.end(
+                    signum,
+                    f"still stopping after {limit:g} s"
+                    if heard
+                    else f"not heard within {limit:g} s: inside compiled code",
+                )
             count += len(self._signals(min(wait, 0.1)))
 
     def end(self, signum: int, why: str) -> None:
@@ -158,8 +163,11 @@ class Watchdog:
         removed = cleanup.remove_all() if cleanup is not None else 0
         if self.handler.finished_with is None:
             name = "SIGTERM" if signum == _signal.SIGTERM else "Ctrl-C"
-            held = (f"the {removed} lock, staging and temporary files it held were removed" if removed else
-                    "it held no lock, staging or temporary file")
+            held = (
+                f"the {removed} lock, staging and temporary files it held were removed"
+                if removed
+                else "it held no lock, staging or temporary file"
+            )
             os.write(2, f"interrupted: ended ({name}, {why}); {held}, files it had finished are kept\n".encode())
         os._exit(self.handler.status(signum))
 

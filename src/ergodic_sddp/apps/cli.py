@@ -1,4 +1,5 @@
 """Command-line interface: ``ergodic-sddp reproduce | solve | sweep | search | ...``. A thin layer over the library."""
+
 from __future__ import annotations
 
 import os
@@ -14,6 +15,7 @@ DEBUG_ENV = "ERGODIC_SDDP_DEBUG"
 def printable(text: str) -> str:
     """``core.checks.printable`` (imported when needed: this module is read before JAX is)."""
     from ..core.checks import printable as one_line_text
+
     return one_line_text(text)
 
 
@@ -27,13 +29,26 @@ def _reproduce(args) -> int:
     from ..core.checks import ParameterError
     from .study import ConfigMismatch, StudyConfig, run_study
 
-    std = args.density_std if args.density_std is not None else (
-        args.density_var**0.5 if args.density_var is not None else 0.5)
+    std = (
+        args.density_std
+        if args.density_std is not None
+        else (args.density_var**0.5 if args.density_var is not None else 0.5)
+    )
     rollouts = args.rollouts if args.rollouts is not None else (64 if args.quick else 1000)
     sigmas = args.sigmas if args.sigmas is not None else ((0.0, 0.3, 0.6) if args.quick else None)
-    kw = dict(rollouts=rollouts, seed=args.seed, dt=args.dt, substeps=args.substeps, boundary=args.boundary,
-              weights=args.weights, normalization=args.normalization, density_std=std, noise=args.noise, warm_start=args.warm_start,
-              max_iterations=args.max_iterations)
+    kw = dict(
+        rollouts=rollouts,
+        seed=args.seed,
+        dt=args.dt,
+        substeps=args.substeps,
+        boundary=args.boundary,
+        weights=args.weights,
+        normalization=args.normalization,
+        density_std=std,
+        noise=args.noise,
+        warm_start=args.warm_start,
+        max_iterations=args.max_iterations,
+    )
     if sigmas is not None:
         kw["sigmas"] = sigmas
     try:
@@ -46,6 +61,7 @@ def _reproduce(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     from .runs import unconverged_warnings
+
     for line in unconverged_warnings(summary, "--max-iterations"):
         print(line, file=sys.stderr)
     print(f"\nresults in {args.out}/ ({summary['wall_seconds']:.1f} s)")
@@ -55,6 +71,7 @@ def _reproduce(args) -> int:
 def _init(args) -> int:
     from ..io.init_template import EXAMPLE
     from ..io.store import write_text
+
     if args.file.exists() and not args.force:
         print(f"error: {args.file} exists (use --force to overwrite)", file=sys.stderr)
         return 2
@@ -68,23 +85,29 @@ def _user_command(args) -> int:
     from . import runs
     from . import startup
     from .progress import SolveProgress
+
     try:
         if args.command == "solve":
             out = runs.output_folder(args.file, args.out, "problem")
             overrides = _solve_overrides(args)
             loaded = problem_file.load(args.file, overrides)
             guess = None if args.warm_start is None else runs.warm_start_guess(args.warm_start, loaded)
-            record = {**({"overrides": overrides} if overrides else {}),
-                      **({"warm_start": str(args.warm_start)} if args.warm_start is not None else {})}
+            record = {
+                **({"overrides": overrides} if overrides else {}),
+                **({"warm_start": str(args.warm_start)} if args.warm_start is not None else {}),
+            }
             # a bar only on a terminal; in a log or a pipe a line now and then (a bar would bury the messages)
             mode = "lines" if args.verbose else "off" if args.no_progress else "bar" if sys.stderr.isatty() else "log"
             with SolveProgress(loaded.options.max_iterations, loaded.method, mode) as progress:
-                summary = runs.solve_to_directory(loaded, out, rollouts=args.rollouts, seed=args.seed,
-                                                  callback=progress, guess=guess, record=record)
+                summary = runs.solve_to_directory(
+                    loaded, out, rollouts=args.rollouts, seed=args.seed, callback=progress, guess=guess, record=record
+                )
             startup.remember(loaded.description, progress.start_seconds)
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
-                print(f"interrupted: the best iterate so far is in {out}/ (`ergodic-sddp plot {out}` draws its "
-                      "figures)", file=sys.stderr)
+                print(
+                    f"interrupted: the best iterate so far is in {out}/ (`ergodic-sddp plot {out}` draws its figures)",
+                    file=sys.stderr,
+                )
                 return 130
             if summary.get("interrupted"):  # the solve finished; its Monte Carlo did not
                 print(f"interrupted: {summary['interrupted']}; the result is in {out}/", file=sys.stderr)
@@ -92,12 +115,14 @@ def _user_command(args) -> int:
             for line in runs.unconverged_warnings(summary, "solver.max_iterations"):
                 print(line, file=sys.stderr)
             from .coverage import horizon_advice
+
             for line in horizon_advice(loaded.description, Path(args.file).parent):  # with the coverage it explains
                 print(f"warning: {line}", file=sys.stderr)
             print(f"results in {out}/")
             return 0
         if args.command == "plot":
             from ..io.store import advising
+
             kind = _result_kind(args.dir)
             with advising(REDRAW_ADVICE[kind].format(dir=args.dir)):
                 written = _redraw(kind, args.dir)
@@ -106,17 +131,20 @@ def _user_command(args) -> int:
         if args.command == "animate":
             from ..core.resources import check_frames
             from ..io.store import advising
+
             check_frames(args.frames)  # before the folder is looked at: bounds come first
             kind = _result_kind(args.dir, ("solve", "search"))
             with advising(REDRAW_ADVICE[kind].format(dir=args.dir)):
                 if kind == "search":
                     from .search_run import animate as animate_search
+
                     print(animate_search(args.dir, frames=args.frames))
                 else:
                     print(runs.animate(args.dir, frames=args.frames))
             return 0
     except ValueError as exc:  # ProblemFileError is a ValueError: one line (per broken rule), no traceback
         from .check import report
+
         report(exc)
         return 2
     return 2
@@ -136,6 +164,7 @@ def _result_kind(folder: Path, kinds=tuple(WRITTEN_BY)) -> str:
     """The kind of result ``folder`` holds, one of ``kinds``; else a one-line ValueError naming
     every command whose folders are accepted."""
     from ..io.store import LOST_MANIFEST, MANIFEST, folder_kind
+
     kind = "sweep" if (folder / "sweep.json").is_file() else folder_kind(folder)
     if kind in kinds:
         return kind
@@ -146,8 +175,10 @@ def _result_kind(folder: Path, kinds=tuple(WRITTEN_BY)) -> str:
     if not folder.is_dir():
         raise ValueError(f"dir: {folder} is not a folder; give a result folder of {accepted}")
     if kind is None and (folder / MANIFEST).is_file():
-        raise ValueError(f"dir: {folder / MANIFEST} is not a valid manifest (a JSON object naming the folder's "
-                         f"kind and files); {LOST_MANIFEST}")
+        raise ValueError(
+            f"dir: {folder / MANIFEST} is not a valid manifest (a JSON object naming the folder's "
+            f"kind and files); {LOST_MANIFEST}"
+        )
     if kind is None:
         raise ValueError(f"dir: {folder} is not a result folder of {accepted} (it has no {MANIFEST} of one)")
     raise ValueError(f"dir: {folder} holds a `{WRITTEN_BY.get(kind, kind)}` result; give a result folder of {accepted}")
@@ -157,16 +188,20 @@ def _redraw(kind: str, folder: Path) -> list:
     if kind == "sweep":
         from ..io.store import StoreError
         from .sweep_plot import sweep_figure
+
         if not (folder / "sweep.json").is_file():  # the manifest says sweep, its record of the points is gone
             raise StoreError(f"dir: {folder} lacks sweep.json", "rerun the sweep")  # advice: REDRAW_ADVICE
         return sweep_figure(folder)
     if kind == "study":
         from .study import draw_figures
+
         return draw_figures(folder)
     if kind == "search":
         from .search_run import draw as draw_search
+
         return draw_search(folder)
     from . import runs
+
     return runs.draw(folder)
 
 
@@ -189,12 +224,19 @@ def main(argv=None, started=None) -> int:
             raise
         raised = _raised_in_callback(exc)
         if raised:  # the user's own code (a model's host callback) raised inside a compiled program
-            print(printable(f"error: the problem's model raised while the command ran: {raised}; fix the model "
-                            f"(rerun with {DEBUG_ENV}=1 for its traceback)"), file=sys.stderr)
+            print(
+                printable(
+                    f"error: the problem's model raised while the command ran: {raised}; fix the model "
+                    f"(rerun with {DEBUG_ENV}=1 for its traceback)"
+                ),
+                file=sys.stderr,
+            )
             return 2
         text = str(exc).splitlines()[0] if str(exc) else ""
-        print(f"error: {type(exc).__name__}: {text} (unexpected; rerun with {DEBUG_ENV}=1 for the traceback)",
-              file=sys.stderr)
+        print(
+            f"error: {type(exc).__name__}: {text} (unexpected; rerun with {DEBUG_ENV}=1 for the traceback)",
+            file=sys.stderr,
+        )
         return 1
 
 
@@ -204,6 +246,7 @@ def _raised_in_callback(exc: BaseException) -> str | None:
     if type(exc).__name__ != "JaxRuntimeError" or "allback" not in str(exc):
         return None
     import re
+
     lines = [line for line in str(exc).splitlines() if re.match(r"[A-Za-z_][\w.]*: ", line)]
     return lines[-1].strip() if lines else None
 
@@ -211,6 +254,7 @@ def _raised_in_callback(exc: BaseException) -> str | None:
 def _quiet_callbacks() -> None:
     """JAX logs a failing callback's traceback before it raises; the one line above says it instead."""
     import logging
+
     if not os.environ.get(DEBUG_ENV):
         for name in ("jax._src.debugging", "jax._src.callback"):
             logging.getLogger(name).setLevel(logging.CRITICAL)
@@ -234,12 +278,14 @@ def _main(argv=None, started=None) -> int:
         return 2
     if args.command not in LIGHT_COMMANDS:
         from ..core import programs
+
         try:
             programs.choice()  # before any folder is made
         except ValueError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         from ..core.compile_cache import enable_compile_cache
+
         enable_compile_cache()  # compile once per machine (ERGODIC_SDDP_CACHE=off disables it)
     if started is not None:
         started()
@@ -262,6 +308,7 @@ def _announced_solve(args) -> bool:
     printed). The horizon advice comes after the solve, beside the coverage it explains."""
     from .check import checked_problem, report
     from .startup import announce
+
     try:
         description = checked_problem(args.file, _solve_overrides(args))
     except ValueError as exc:
@@ -293,9 +340,12 @@ def interrupted_text(args) -> str:
     text = INTERRUPTED_TEXT.get(args.command, "interrupted: {command} stopped (Ctrl-C)")
     study = Path(out or "results")
     if args.command == "reproduce" and not _has_files(study / "cells"):
-        text = ("interrupted: no cell of the study had finished, its finished solves are kept in {out}/solutions; "
-                "rerun the same command to resume" if _has_files(study / "solutions") else
-                "interrupted: no cell of the study had finished; rerun the same command to start")
+        text = (
+            "interrupted: no cell of the study had finished, its finished solves are kept in {out}/solutions; "
+            "rerun the same command to resume"
+            if _has_files(study / "solutions")
+            else "interrupted: no cell of the study had finished; rerun the same command to start"
+        )
     return text.format(out=out, dir=fields.get("dir"), file=fields.get("file"), command=args.command)
 
 
@@ -309,14 +359,17 @@ def _dispatch(parser, args) -> int:
         return _reproduce(args)
     if args.command == "sweep":
         from . import sweep
+
         return sweep.main(args)
     if args.command == "search":
         from . import search_run
+
         return search_run.main(args)
     if args.command == "init":
         return _init(args)
     if args.command == "check":
         from . import check
+
         return check.main(args)
     if args.command in ("solve", "plot", "animate"):
         return _user_command(args)

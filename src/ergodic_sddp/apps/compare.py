@@ -13,6 +13,7 @@ badly. The statistics here use every rollout:
   per-rollout difference S-DDP - DDP (capped values) with a 95 % interval (normal
   approximation, mean +- 1.96 std / sqrt(n)) says whether S-DDP is better on the same noise.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -55,8 +56,14 @@ def capped_stats(values, cap) -> dict:
     """Mean and std over all rollouts, diverged ones counted at ``cap``; the median counting
     them as +inf; the finite-only mean beside them for reference."""
     plain = summarize(values)
-    out = {"mean_finite": plain["mean"], "std_finite": plain["std"], "median": plain["median"],
-           "diverged": plain["diverged"], "mean_capped": None, "std_capped": None}
+    out = {
+        "mean_finite": plain["mean"],
+        "std_finite": plain["std"],
+        "median": plain["median"],
+        "diverged": plain["diverged"],
+        "mean_capped": None,
+        "std_capped": None,
+    }
     if cap is not None:
         v = capped(values, cap)
         out.update(mean_capped=_json(v.mean()), std_capped=_json(v.std(ddof=1)))
@@ -69,8 +76,12 @@ def paired_difference(a, b, cap) -> dict:
         return {"mean": None, "ci95": [None, None], "n": int(np.size(a)), "a_better": None}
     d = capped(a, cap) - capped(b, cap)
     half = Z95 * d.std(ddof=1) / np.sqrt(d.size)
-    return {"mean": _json(d.mean()), "ci95": [_json(d.mean() - half), _json(d.mean() + half)], "n": int(d.size),
-            "a_better": float(np.mean(d < 0))}
+    return {
+        "mean": _json(d.mean()),
+        "ci95": [_json(d.mean() - half), _json(d.mean() + half)],
+        "n": int(d.size),
+        "a_better": float(np.mean(d < 0)),
+    }
 
 
 def compare_sigma(sigma: float, values: dict) -> dict:
@@ -96,8 +107,14 @@ def paper_comparison(cells: list[dict]) -> list[dict]:
             continue
         ours = {alg: by[(s, alg)][q]["mean"] for alg in ALGORITHMS}
         rel = {alg: None if v is None else (v - reading["paper"]) / reading["paper"] for alg, v in ours.items()}
-        rows.append({**reading, "ours": ours, "relative_difference": rel,
-                     "within_tolerance": all(r is not None and abs(r) <= PAPER_TOLERANCE for r in rel.values())})
+        rows.append(
+            {
+                **reading,
+                "ours": ours,
+                "relative_difference": rel,
+                "within_tolerance": all(r is not None and abs(r) <= PAPER_TOLERANCE for r in rel.values()),
+            }
+        )
     return rows
 
 
@@ -106,27 +123,37 @@ def _g(v, digits=3):
 
 
 def paper_table(rows: list[dict]) -> str:
-    lines = ["| quantity (sigma_s) | paper | ours DDP | ours S-DDP | relative difference (DDP / S-DDP) | source |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| quantity (sigma_s) | paper | ours DDP | ours S-DDP | relative difference (DDP / S-DDP) | source |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        rel = " / ".join("n/a" if r["relative_difference"][a] is None else f"{100 * r['relative_difference'][a]:+.1f} %"
-                         for a in ALGORITHMS)
-        lines.append(f"| {QUANTITY_NAMES.get(r['quantity'], r['quantity'])} ({r['sigma']:g}) | ≈ {r['paper']:g} | {_g(r['ours']['ddp'])} | "
-                     f"{_g(r['ours']['sddp'])} | {rel} | {r['source']} |")
+        rel = " / ".join(
+            "n/a" if r["relative_difference"][a] is None else f"{100 * r['relative_difference'][a]:+.1f} %"
+            for a in ALGORITHMS
+        )
+        lines.append(
+            f"| {QUANTITY_NAMES.get(r['quantity'], r['quantity'])} ({r['sigma']:g}) | ≈ {r['paper']:g} | {_g(r['ours']['ddp'])} | "
+            f"{_g(r['ours']['sddp'])} | {rel} | {r['source']} |"
+        )
     return "\n".join(lines)
 
 
 def paired_table(comparisons: list[dict]) -> str:
     """Per sigma: the capped means and the paired difference S-DDP - DDP, ergodic cost and cost."""
-    lines = ["| sigma_s | quantity | DDP mean (capped) | S-DDP mean (capped) | DDP / S-DDP median | diverged DDP / S-DDP "
-             "| cap | S-DDP - DDP mean [95 % interval] | S-DDP better in |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| sigma_s | quantity | DDP mean (capped) | S-DDP mean (capped) | DDP / S-DDP median | diverged DDP / S-DDP "
+        "| cap | S-DDP - DDP mean [95 % interval] | S-DDP better in |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for c in comparisons:
         for q in QUANTITIES:
             d, s, p = c["ddp"][q], c["sddp"][q], c["paired"][q]
             lo, hi = p["ci95"]
             better = "n/a" if p["a_better"] is None else f"{100 * p['a_better']:.0f} %"
-            lines.append(f"| {c['sigma']:g} | {QUANTITY_NAMES[q]} | {_g(d['mean_capped'])} | {_g(s['mean_capped'])} | "
-                         f"{_g(d['median'])} / {_g(s['median'])} | {d['diverged']} / {s['diverged']} | "
-                         f"{_g(c['cap'][q])} | {_g(p['mean'])} [{_g(lo)}, {_g(hi)}] | {better} |")
+            lines.append(
+                f"| {c['sigma']:g} | {QUANTITY_NAMES[q]} | {_g(d['mean_capped'])} | {_g(s['mean_capped'])} | "
+                f"{_g(d['median'])} / {_g(s['median'])} | {d['diverged']} / {s['diverged']} | "
+                f"{_g(c['cap'][q])} | {_g(p['mean'])} [{_g(lo)}, {_g(hi)}] | {better} |"
+            )
     return "\n".join(lines)

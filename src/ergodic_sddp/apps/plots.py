@@ -1,4 +1,5 @@
 """Figures. Every function reads finished results (arrays or files) and recomputes nothing."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -19,10 +20,20 @@ LABELS = {"ddp": "DDP", "sddp": "S-DDP"}
 GIF_DPI = 90  # an animation's resolution: a frame is drawn and quantised for each of its pixels
 ERGODIC_COST_LABEL = "ergodic cost (21)"  # the weighted term; "ergodic metric" is eq. (14) only
 # Why the axis is not the paper's: its Figs. 2-3 plot the weighted term and call it "ergodic metric".
-ERGODIC_COST_NOTE = ("ergodic cost (21): the q-weighted ergodic term of the cost, which the paper's axis calls "
-                     "\"ergodic metric\"; the metric itself is eq. (14)")
-plt.rcParams.update({"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 11, "legend.fontsize": 10,
-                     "figure.dpi": 110, "savefig.dpi": 150})
+ERGODIC_COST_NOTE = (
+    "ergodic cost (21): the q-weighted ergodic term of the cost, which the paper's axis calls "
+    "\"ergodic metric\"; the metric itself is eq. (14)"
+)
+plt.rcParams.update(
+    {
+        "font.size": 11,
+        "axes.titlesize": 12,
+        "axes.labelsize": 11,
+        "legend.fontsize": 10,
+        "figure.dpi": 110,
+        "savefig.dpi": 150,
+    }
+)
 
 
 def save(fig, out: Path, name: str) -> list[Path]:
@@ -48,6 +59,7 @@ def colorbar(fig, ax, mappable, label: str):
     """A colorbar beside ``ax``, exactly as tall as the drawn axes (also for an equal-aspect image
     of a non-square domain, where ``fig.colorbar(ax=...)`` is as tall as the unshrunk slot)."""
     from mpl_toolkits.axes_grid1 import make_axes_locatable
+
     cax = make_axes_locatable(ax).append_axes("right", size="4%", pad=0.08)
     return fig.colorbar(mappable, cax=cax, label=label)
 
@@ -79,12 +91,26 @@ def box_stats(values: np.ndarray) -> dict:
     lo = lo_pool.min() if lo_pool.size else np.nan
     hi_pool = finite[finite <= q3 + 1.5 * iqr] if np.isfinite(iqr) else finite
     hi = hi_pool.max() if hi_pool.size else np.nan
-    return {"med": med, "q1": q1, "q3": q3, "whislo": lo, "whishi": hi,
-            "mean": finite.mean() if finite.size else np.nan, "diverged": int(v.size - finite.size)}
+    return {
+        "med": med,
+        "q1": q1,
+        "q3": q3,
+        "whislo": lo,
+        "whishi": hi,
+        "mean": finite.mean() if finite.size else np.nan,
+        "diverged": int(v.size - finite.size),
+    }
 
 
-def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | None = None,
-               labels=("DDP", "S-DDP"), note: str | None = None):
+def box_figure(
+    data: dict,
+    sigmas: list,
+    ylabel: str,
+    title: str,
+    log: bool | None = None,
+    labels=("DDP", "S-DDP"),
+    note: str | None = None,
+):
     """``data[(sigma, algorithm)]`` -> per-rollout values. DDP beside S-DDP at each sigma. A linear
     axis starts at 0 when no drawn value is negative (a cost cannot be); ``note``: a line under the
     axes saying what the quantity is."""
@@ -104,22 +130,49 @@ def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | No
     cap = top * (3.0 if log else 1.15)
     drawn = []
     for st in stats:  # an infinite quartile is drawn up to the top of the axes
-        drawn.append({k: (min(st[k], cap) if k in ("med", "q1", "q3", "whislo", "whishi") else st[k])
-                      for k in ("med", "q1", "q3", "whislo", "whishi", "mean")})
-    parts = ax.bxp(drawn, positions=positions, widths=0.3, showfliers=False, showmeans=True, patch_artist=True,
-                   meanprops={"marker": "o", "markerfacecolor": "white", "markeredgecolor": "black", "markersize": 5},
-                   medianprops={"color": "black"})
+        drawn.append(
+            {
+                k: (min(st[k], cap) if k in ("med", "q1", "q3", "whislo", "whishi") else st[k])
+                for k in ("med", "q1", "q3", "whislo", "whishi", "mean")
+            }
+        )
+    parts = ax.bxp(
+        drawn,
+        positions=positions,
+        widths=0.3,
+        showfliers=False,
+        showmeans=True,
+        patch_artist=True,
+        meanprops={"marker": "o", "markerfacecolor": "white", "markeredgecolor": "black", "markersize": 5},
+        medianprops={"color": "black"},
+    )
     for patch, c in zip(parts["boxes"], colors):
         patch.set_facecolor(c)
         patch.set_alpha(0.85)
     for st, x in zip(stats, positions):
         if np.isfinite(st["mean"]) and st["mean"] > cap:  # a mean beyond the axes is written, not hidden
-            ax.annotate(f"mean\n{st['mean']:.3g} ↑", (x, cap), xytext=(0, -3 if not st["diverged"] else -24),
-                        textcoords="offset points", ha="center", va="top", fontsize=7, color="0.2")
+            ax.annotate(
+                f"mean\n{st['mean']:.3g} ↑",
+                (x, cap),
+                xytext=(0, -3 if not st["diverged"] else -24),
+                textcoords="offset points",
+                ha="center",
+                va="top",
+                fontsize=7,
+                color="0.2",
+            )
         if st["diverged"]:
-            ax.annotate(f"{st['diverged']}\ndiv.", (x, cap), xytext=(0, -3), textcoords="offset points",
-                        ha="center", va="top", fontsize=7, color="0.2",
-                        bbox={"fc": "white", "ec": "none", "alpha": 0.8, "pad": 0.5})
+            ax.annotate(
+                f"{st['diverged']}\ndiv.",
+                (x, cap),
+                xytext=(0, -3),
+                textcoords="offset points",
+                ha="center",
+                va="top",
+                fontsize=7,
+                color="0.2",
+                bbox={"fc": "white", "ec": "none", "alpha": 0.8, "pad": 0.5},
+            )
     if labels == ("DDP", "S-DDP"):
         ax.set_xticks(range(len(sigmas)), [f"{s:g}" for s in sigmas])
         ax.set_xlabel(r"noise intensity $\sigma_s$")
@@ -134,8 +187,16 @@ def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | No
     if note:
         fig.text(0.01, 0.01, note, ha="left", va="bottom", fontsize=7, color="0.3", wrap=True)
     if any(st["diverged"] for st in stats):
-        ax.text(1.0, -0.16, "n div.: rollouts that diverged (counted as +inf in the quartiles)",
-                transform=ax.transAxes, ha="right", va="top", fontsize=8, color="0.3")
+        ax.text(
+            1.0,
+            -0.16,
+            "n div.: rollouts that diverged (counted as +inf in the quartiles)",
+            transform=ax.transAxes,
+            ha="right",
+            va="top",
+            fontsize=8,
+            color="0.3",
+        )
     handles = [plt.Rectangle((0, 0), 1, 1, color=COLORS[a]) for a in ("ddp", "sddp")]
     handles.append(plt.Line2D([], [], marker="o", ls="", markerfacecolor="white", markeredgecolor="black"))
     ax.legend(handles, [*labels, "mean"], loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
@@ -143,8 +204,9 @@ def box_figure(data: dict, sigmas: list, ylabel: str, title: str, log: bool | No
     return fig
 
 
-def path_figure(density_pdf, lengths, paths: dict, mean=None, std=None, title="S-DDP trajectories",
-                axis_labels=("X (m)", "Y (m)")):
+def path_figure(
+    density_pdf, lengths, paths: dict, mean=None, std=None, title="S-DDP trajectories", axis_labels=("X (m)", "Y (m)")
+):
     """Paths ``{label: (N, 2) array}`` over the density (a pdf or a grid of its values), with gray
     discs at 1 and 2 std; ``axis_labels``: the names of the two drawn coordinates."""
     fig, ax = plt.subplots(figsize=_map_size(lengths, 5.6))
@@ -202,8 +264,15 @@ def paper_figure(rows: list[dict]):
         for bar, key in zip(bars[1:], ("ddp", "sddp")):
             rel = r["relative_difference"][key]
             if rel is not None:
-                ax.annotate(f"{100 * rel:+.1f} %", (bar.get_x() + bar.get_width() / 2, bar.get_height()),
-                            xytext=(0, 2), textcoords="offset points", ha="center", va="bottom", fontsize=9)
+                ax.annotate(
+                    f"{100 * rel:+.1f} %",
+                    (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                    xytext=(0, 2),
+                    textcoords="offset points",
+                    ha="center",
+                    va="bottom",
+                    fontsize=9,
+                )
         ax.axhspan(r["paper"] * 0.9, r["paper"] * 1.1, color="0.85", zorder=0, lw=0)
         label = "closed-loop cost (22)" if r["quantity"] == "cost" else ERGODIC_COST_LABEL  # "metric": older files
         ax.set_title(rf"{label}, $\sigma_s$ = {r['sigma']:g}", fontsize=10)
@@ -221,8 +290,18 @@ def _three(sigmas):
     return [sigmas[0], sigmas[len(sigmas) // 2], sigmas[-1]]
 
 
-def study_figures(out: Path, ergodic_cost: dict, cost: dict, nominal_x: dict, t, density_pdf, lengths, mean,
-                  std, paper_comparison=None) -> list[Path]:
+def study_figures(
+    out: Path,
+    ergodic_cost: dict,
+    cost: dict,
+    nominal_x: dict,
+    t,
+    density_pdf,
+    lengths,
+    mean,
+    std,
+    paper_comparison=None,
+) -> list[Path]:
     """Draw Figs. 2-6 into ``out`` from the study's numbers: per-rollout ``ergodic_cost`` (eq. 21) and ``cost``
     keyed by (sigma, algorithm), the S-DDP nominal states ``nominal_x[sigma]`` at times ``t``,
     and the target density (pdf, side lengths, mean and std of the Gaussian); ``paper_comparison``
@@ -232,21 +311,38 @@ def study_figures(out: Path, ergodic_cost: dict, cost: dict, nominal_x: dict, t,
     low = [s for s in sigmas if s <= 0.3 + 1e-12]
     high = [s for s in sigmas if s > 0.3 + 1e-12]
     if low:
-        written += save(box_figure(ergodic_cost, low, ERGODIC_COST_LABEL, r"Ergodic cost, $\sigma_s \leq 0.3$",
-                                   note=ERGODIC_COST_NOTE),
-                        out, "fig2_metric_low")
+        written += save(
+            box_figure(
+                ergodic_cost, low, ERGODIC_COST_LABEL, r"Ergodic cost, $\sigma_s \leq 0.3$", note=ERGODIC_COST_NOTE
+            ),
+            out,
+            "fig2_metric_low",
+        )
     if high:
-        written += save(box_figure(ergodic_cost, high, ERGODIC_COST_LABEL, r"Ergodic cost, $\sigma_s \geq 0.4$",
-                                   note=ERGODIC_COST_NOTE),
-                        out, "fig3_metric_high")
-    written += save(box_figure(cost, sigmas, "closed-loop cost (22)", "Closed-loop cost with the input of eq. (9)"),
-                    out, "fig4_cost")
+        written += save(
+            box_figure(
+                ergodic_cost, high, ERGODIC_COST_LABEL, r"Ergodic cost, $\sigma_s \geq 0.4$", note=ERGODIC_COST_NOTE
+            ),
+            out,
+            "fig3_metric_high",
+        )
+    written += save(
+        box_figure(cost, sigmas, "closed-loop cost (22)", "Closed-loop cost with the input of eq. (9)"),
+        out,
+        "fig4_cost",
+    )
     chosen = _three(sigmas)
     paths = {rf"$\sigma_s$ = {s:g}": nominal_x[s][:, :2] for s in chosen}
-    written += save(path_figure(density_pdf, lengths, paths, mean=mean, std=std,
-                                title="S-DDP trajectories (discs: 1 and 2 std of $\\phi$)"), out, "fig5_trajectories")
-    written += save(velocity_figure(t, {rf"$\sigma_s$ = {s:g}": nominal_x[s][:, 2] for s in chosen}),
-                    out, "fig6_velocity")
+    written += save(
+        path_figure(
+            density_pdf, lengths, paths, mean=mean, std=std, title="S-DDP trajectories (discs: 1 and 2 std of $\\phi$)"
+        ),
+        out,
+        "fig5_trajectories",
+    )
+    written += save(
+        velocity_figure(t, {rf"$\sigma_s$ = {s:g}": nominal_x[s][:, 2] for s in chosen}), out, "fig6_velocity"
+    )
     if paper_comparison:
         written += save(paper_figure(paper_comparison), out, "fig_paper_vs_ours")
     return written
@@ -273,14 +369,21 @@ def history_figure(t, x, u, state_names=None, control_names=None):
     return fig
 
 
-def rollouts_figure(density_pdf, lengths, nominal_xy, paths_xy, ergodic_cost, axis_labels=("$x_0$", "$x_1$"),
-                    title_note=""):
+def rollouts_figure(
+    density_pdf, lengths, nominal_xy, paths_xy, ergodic_cost, axis_labels=("$x_0$", "$x_1$"), title_note=""
+):
     """Sampled closed-loop paths over the density, and the distribution of their ergodic cost (21)."""
     w, h = _map_size(lengths, 5.6)
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(w + 5.0, max(h, 4.0)), gridspec_kw={"width_ratios": [1.25, 1],
-                                                                                   "wspace": 0.55})
-    im = a1.imshow(_grid(density_pdf, lengths, 160), origin="lower",
-                   extent=(0, lengths[0], 0, lengths[1]), cmap="Greens", alpha=0.8)
+    fig, (a1, a2) = plt.subplots(
+        1, 2, figsize=(w + 5.0, max(h, 4.0)), gridspec_kw={"width_ratios": [1.25, 1], "wspace": 0.55}
+    )
+    im = a1.imshow(
+        _grid(density_pdf, lengths, 160),
+        origin="lower",
+        extent=(0, lengths[0], 0, lengths[1]),
+        cmap="Greens",
+        alpha=0.8,
+    )
     colorbar(fig, a1, im, r"target density $\phi$")
     for p in paths_xy:
         a1.plot(p[:, 0], p[:, 1], color="0.3", lw=0.5, alpha=0.35)
@@ -309,11 +412,11 @@ def coverage_figure(basis, explored, phi, x, t, frames=60, axis_labels=("$x_0$",
     explored coordinates; ``phi``: the density on a grid over the domain (rows: y)."""
     lengths = np.asarray(basis.lengths)
     chis = [x[:, list(g)] for g in explored]
-    G = np.mean([np.asarray(basis.evaluate(c[:-1])) for c in chis], axis=0)   # (N, M), averaged over agents
+    G = np.mean([np.asarray(basis.evaluate(c[:-1])) for c in chis], axis=0)  # (N, M), averaged over agents
     running = np.cumsum(G, axis=0) / np.arange(1, G.shape[0] + 1)[:, None]
     gx, gy = np.linspace(0, lengths[0], 90), np.linspace(0, lengths[1], 90)
     grid = np.stack(np.meshgrid(gx, gy, indexing="xy"), -1)
-    Ggrid = np.asarray(basis.evaluate(grid))                    # (90, 90, M)
+    Ggrid = np.asarray(basis.evaluate(grid))  # (90, 90, M)
     squared_norms = np.asarray(basis.squared_norms)
     phi = np.asarray(phi)
     w = 5.4
@@ -378,10 +481,12 @@ def coverage_shares_figure(density, lengths, report: dict, axis_labels=("$x_0$",
     info, time = np.asarray(report["information"], float), np.asarray(report["time"], float)
     cells = info.shape
     w, h = _map_size(lengths, 5.6)
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(w + 4.0, max(h, 3.6)), gridspec_kw={"width_ratios": [1.4, 1],
-                                                                                   "wspace": 0.35})
-    a1.imshow(_grid(density, lengths, 160), origin="lower", extent=(0, lengths[0], 0, lengths[1]), cmap="Greens",
-              alpha=0.6)
+    fig, (a1, a2) = plt.subplots(
+        1, 2, figsize=(w + 4.0, max(h, 3.6)), gridspec_kw={"width_ratios": [1.4, 1], "wspace": 0.35}
+    )
+    a1.imshow(
+        _grid(density, lengths, 160), origin="lower", extent=(0, lengths[0], 0, lengths[1]), cmap="Greens", alpha=0.6
+    )
     size = np.asarray(lengths[:2], float) / np.asarray(cells)
     for i in range(cells[0] + 1):
         a1.axvline(i * size[0], color="0.6", lw=0.5)
@@ -389,8 +494,15 @@ def coverage_shares_figure(density, lengths, report: dict, axis_labels=("$x_0$",
         a1.axhline(j * size[1], color="0.6", lw=0.5)
     rich = info >= 0.02  # label the cells that hold information (the others read 0 / 0)
     for i, j in zip(*np.nonzero(rich | (time >= 0.02))):
-        a1.text((i + 0.5) * size[0], (j + 0.5) * size[1], f"{100 * info[i, j]:.0f}\n{100 * time[i, j]:.0f}",
-                ha="center", va="center", fontsize=7, color="black" if rich[i, j] else "0.45")
+        a1.text(
+            (i + 0.5) * size[0],
+            (j + 0.5) * size[1],
+            f"{100 * info[i, j]:.0f}\n{100 * time[i, j]:.0f}",
+            ha="center",
+            va="center",
+            fontsize=7,
+            color="black" if rich[i, j] else "0.45",
+        )
     a1.set_xlim(0, lengths[0])
     a1.set_ylim(0, lengths[1])
     a1.set_aspect("equal")
@@ -408,6 +520,5 @@ def coverage_shares_figure(density, lengths, report: dict, axis_labels=("$x_0$",
     a2.set_ylabel("share of the time")
     a2.legend(loc="upper left", fontsize=8, framealpha=0.8)
     outside = f", {100 * report['outside']:.0f} % outside the map" if report.get("outside", 0) > 0.005 else ""
-    a2.set_title(f"distance {report['distance']:.2f} (0: as the information, 1: none where it is){outside}",
-                 fontsize=9)
+    a2.set_title(f"distance {report['distance']:.2f} (0: as the information, 1: none where it is){outside}", fontsize=9)
     return fig

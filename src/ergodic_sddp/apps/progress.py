@@ -4,6 +4,7 @@ The callback receives each :class:`~ergodic_sddp.IterationRecord` (the solver ma
 for accepted iterations only, or for every iteration); it only reads the record's fields, so
 it works whichever way the solver loop is written.
 """
+
 from __future__ import annotations
 
 import os
@@ -18,9 +19,11 @@ FALLBACK_SIZE = {"ncols": 100, "nrows": 24}
 
 def describe(record) -> str:
     """One line: iteration, cost, merit, step size and regularization mu."""
-    return (f"iter {int(record.iteration):4d}  cost {float(record.cost):.6e}  merit {float(record.merit):.6e}  "
-            f"step {float(record.step):.3g}  mu {float(record.regularization):.2e}"
-            + ("" if bool(record.accepted) else f"  rejected ({record.note})"))
+    return (
+        f"iter {int(record.iteration):4d}  cost {float(record.cost):.6e}  merit {float(record.merit):.6e}  "
+        f"step {float(record.step):.3g}  mu {float(record.regularization):.2e}"
+        + ("" if bool(record.accepted) else f"  rejected ({record.note})")
+    )
 
 
 def terminal_size(stream) -> dict:
@@ -47,8 +50,16 @@ class SolveProgress:
         self.logged: float | None = None
         if mode == "bar":
             from tqdm.auto import tqdm
-            self.bar = tqdm(total=int(total), desc=desc, unit="it", file=self.stream, leave=False,
-                            postfix="compiling", **terminal_size(self.stream))
+
+            self.bar = tqdm(
+                total=int(total),
+                desc=desc,
+                unit="it",
+                file=self.stream,
+                leave=False,
+                postfix="compiling",
+                **terminal_size(self.stream),
+            )
 
     def __call__(self, record) -> None:
         now = time.perf_counter()
@@ -58,8 +69,12 @@ class SolveProgress:
             self.logged = now
             print(describe(record), file=self.stream, flush=True)
         elif self.bar is not None:
-            self.bar.set_postfix(cost=f"{float(record.cost):.5g}", mu=f"{float(record.regularization):.1e}",
-                                 step=f"{float(record.step):.3g}", refresh=False)
+            self.bar.set_postfix(
+                cost=f"{float(record.cost):.5g}",
+                mu=f"{float(record.regularization):.1e}",
+                step=f"{float(record.step):.3g}",
+                refresh=False,
+            )
             self.bar.update(max(int(record.iteration) - self.bar.n, 0))
 
     def close(self) -> None:

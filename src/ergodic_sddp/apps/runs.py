@@ -20,6 +20,7 @@ a results folder never imports or runs user code. A new solve writes its whole r
 a staging folder and then switches to it, so a failed solve leaves the previous set intact and
 no file of an earlier run (rollouts, re-planning) survives beside a new solution.
 """
+
 from __future__ import annotations
 
 import time
@@ -35,8 +36,17 @@ from ..solver.driver import SolveInterrupted, solve
 from ..solver.results import Status
 from ..core.checks import ParameterError
 from ..core.resources import check_frames, check_rollouts
-from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json,
-                        write_npz, write_text)
+from ..io.store import (
+    Folder,
+    StoreError,
+    checked_path,
+    copy_file,
+    read_json,
+    read_npz,
+    write_json,
+    write_npz,
+    write_text,
+)
 
 N_PATHS = 50  # sampled closed-loop paths kept for the figure
 MAX_COVERAGE_DIM = 3  # the coverage report's grid is 4^d cells and more: a 2-D or 3-D map
@@ -45,8 +55,7 @@ OLD_NAMES = {"ergodic_cost": "metric"}
 
 
 # Every results folder carries this .gitignore, so git leaves a folder written inside a clone alone.
-GITIGNORE = ("# written by ergodic-sddp: results are not for version control (delete this file to track them)\n"
-             "*\n")
+GITIGNORE = "# written by ergodic-sddp: results are not for version control (delete this file to track them)\n*\n"
 
 
 # --- the commands that read one TOML file and write a folder (solve, search) ----------------
@@ -100,8 +109,9 @@ def check_resources(loaded, rollouts: int) -> None:
         return
     prob = loaded.problem
     receding = bool(loaded.receding and "replan_every" in loaded.receding)
-    check_rollouts(rollouts, prob.horizon, prob.state_dim, prob.control_dim,
-                   keep_states=N_PATHS + (rollouts if receding else 0))
+    check_rollouts(
+        rollouts, prob.horizon, prob.state_dim, prob.control_dim, keep_states=N_PATHS + (rollouts if receding else 0)
+    )
 
 
 def unconverged_warnings(summary: dict, limit: str) -> list[str]:
@@ -109,10 +119,16 @@ def unconverged_warnings(summary: dict, limit: str) -> list[str]:
     did not converge; ``limit``: the setting that raises its iteration limit, in the user's terms."""
     solves = summary.get("solves", [summary] if "converged" in summary else [])
     # more iterations help only a solve that ran out of them (the status then starts with the limit)
-    advice = lambda e: (f"raise {limit}, or " if str(e["status"]).startswith("max_iterations=") else "") + \
-        "see docs/getting-started.md, \"How a solve ends\""
-    return [f"warning: {_solve_label(e)} did not converge ({e['status']}, {e['iterations']} iterations): its "
-            f"numbers are those of its last iterate ({advice(e)})" for e in solves if not e["converged"]]
+    advice = lambda e: (
+        (f"raise {limit}, or " if str(e["status"]).startswith("max_iterations=") else "")
+        + "see docs/getting-started.md, \"How a solve ends\""
+    )
+    return [
+        f"warning: {_solve_label(e)} did not converge ({e['status']}, {e['iterations']} iterations): its "
+        f"numbers are those of its last iterate ({advice(e)})"
+        for e in solves
+        if not e["converged"]
+    ]
 
 
 def _solve_label(entry: dict) -> str:
@@ -125,12 +141,15 @@ def metric_line(stats) -> str:
     """The ergodic-cost statistics of a Monte Carlo (``summarize``) in words: the mean is over the
     finite rollouts, the median counts diverged ones as +inf (None when more than half diverged)."""
     show = lambda v, missing: missing if v is None else f"{v:.4g}"
-    return (f"ergodic cost mean {show(stats['mean'], 'n/a (none finite)')} (finite rollouts), "
-            f"median {show(stats['median'], 'inf')} (diverged as +inf)")
+    return (
+        f"ergodic cost mean {show(stats['mean'], 'n/a (none finite)')} (finite rollouts), "
+        f"median {show(stats['median'], 'inf')} (diverged as +inf)"
+    )
 
 
-def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print, callback=None,
-                       guess=None, record=None) -> dict:
+def solve_to_directory(
+    loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print, callback=None, guess=None, record=None
+) -> dict:
     """Solve ``loaded`` and replace the result set in ``out`` with the new one, completely.
     ``guess``: (N, p) initial input (default: the file's ``solver.guess``); ``record``: entries
     added to summary.json (how the run was started: overrides, warm start)."""
@@ -138,7 +157,7 @@ def solve_to_directory(loaded, out: Path, rollouts: int = 0, seed: int = 0, log=
     source = "solver.guess" if guess is None else "--warm-start"  # where the initial input came from
     guess = loaded.initial_guess() if guess is None else guess
     with Folder.open(out, "solve", label="--out") as folder:
-        folder.adopt(mark_untracked(folder.path))   # out of git from the start, also if the solve fails
+        folder.adopt(mark_untracked(folder.path))  # out of git from the start, also if the solve fails
         with folder.staging() as stage:
             summary = _solve_into(stage, loaded, rollouts, seed, log, callback, (guess, source), record or {})
             folder.switch(stage)
@@ -150,6 +169,7 @@ def warm_start_guess(folder: Path, loaded) -> np.ndarray:
     the whole file as :func:`~ergodic_sddp.load_solution` checks it (as ``plot`` does), then u's
     shape against the problem."""
     from ..solver.results import load_solution
+
     if not Path(folder).is_dir():
         what = "does not exist" if not Path(folder).exists() else "is not a folder"
         raise StoreError(f"--warm-start: {folder} {what} (give a folder written by `solve`)")
@@ -162,8 +182,10 @@ def warm_start_guess(folder: Path, loaded) -> np.ndarray:
         raise StoreError(f"--warm-start: {exc}") from None
     want = (loaded.problem.horizon, loaded.problem.control_dim)
     if u.shape != want:
-        raise StoreError(f"--warm-start: the input u in {path} has shape {u.shape}; this problem needs {want} "
-                         "(horizon T / dt steps, one column per input)")
+        raise StoreError(
+            f"--warm-start: the input u in {path} has shape {u.shape}; this problem needs {want} "
+            "(horizon T / dt steps, one column per input)"
+        )
     return u
 
 
@@ -188,16 +210,35 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
     times = np.arange(prob.horizon + 1) * prob.dt
     sol.save(stage / "solution.npz", t=times)  # every field of the Solution, plus the time grid
     _write_figure_data(stage, loaded, method)
-    summary = {**record, "method": method, "cost": sol.cost, "expected_cost": sol.expected_cost,
-               "ergodic_cost": prob.ergodic_cost_along(sol.x), "ergodic_metric": prob.ergodic_metric_along(sol.x),
-               "iterations": sol.iterations, "converged": sol.converged,
-               "status": sol.status, "solve_seconds": wall,
-               "history": [{"iteration": r.iteration, "cost": r.cost, "merit": r.merit, "step": r.step,
-                            "regularization": r.regularization, "accepted": r.accepted, "note": r.note}
-                           for r in sol.history]}
-    log(f"{method}: {sol.iterations} iterations in {wall:.1f} s, cost {sol.cost:.5g}, "
+    summary = {
+        **record,
+        "method": method,
+        "cost": sol.cost,
+        "expected_cost": sol.expected_cost,
+        "ergodic_cost": prob.ergodic_cost_along(sol.x),
+        "ergodic_metric": prob.ergodic_metric_along(sol.x),
+        "iterations": sol.iterations,
+        "converged": sol.converged,
+        "status": sol.status,
+        "solve_seconds": wall,
+        "history": [
+            {
+                "iteration": r.iteration,
+                "cost": r.cost,
+                "merit": r.merit,
+                "step": r.step,
+                "regularization": r.regularization,
+                "accepted": r.accepted,
+                "note": r.note,
+            }
+            for r in sol.history
+        ],
+    }
+    log(
+        f"{method}: {sol.iterations} iterations in {wall:.1f} s, cost {sol.cost:.5g}, "
         f"expected {sol.expected_cost:.5g}, ergodic cost (21) {summary['ergodic_cost']:.5g}, "
-        f"ergodic metric (14) {summary['ergodic_metric']:.3g} ({sol.status})")
+        f"ergodic metric (14) {summary['ergodic_metric']:.3g} ({sol.status})"
+    )
     if prob.basis.dim <= MAX_COVERAGE_DIM:  # how the time was shared over the map, in the user's terms
         summary["coverage"] = coverage.coverage(prob, sol.x)
         log(coverage.describe(summary["coverage"], prob.basis.lengths))
@@ -235,15 +276,19 @@ def json_numbers(value):
 
 
 # summary.json's "interrupted" of a solve whose figures Ctrl-C stopped (every result file is whole)
-FIGURES_STOPPED = ("an interrupt (Ctrl-C or SIGTERM) stopped the figures: the solve and its simulations are kept; "
-                   "`ergodic-sddp plot DIR` draws the figures")
+FIGURES_STOPPED = (
+    "an interrupt (Ctrl-C or SIGTERM) stopped the figures: the solve and its simulations are kept; "
+    "`ergodic-sddp plot DIR` draws the figures"
+)
 
 # summary.json's "figures" of a solve that Ctrl-C stopped while it iterated (its best iterate is kept)
 FIGURES_LEFT = "not drawn: an interrupt (Ctrl-C or SIGTERM) stopped the solve; `ergodic-sddp plot DIR` draws them"
 
 # summary.json's "interrupted" of a solve whose Monte Carlo Ctrl-C stopped
-MONTE_CARLO_STOPPED = ("an interrupt (Ctrl-C or SIGTERM) stopped the Monte Carlo: the finished solve is kept, "
-                       "without the rollouts not finished")
+MONTE_CARLO_STOPPED = (
+    "an interrupt (Ctrl-C or SIGTERM) stopped the Monte Carlo: the finished solve is kept, "
+    "without the rollouts not finished"
+)
 
 
 def _monte_carlo(stage: Path, loaded, sol, rollouts: int, seed: int, log, summary: dict) -> None:
@@ -260,14 +305,25 @@ def _monte_carlo(stage: Path, loaded, sol, rollouts: int, seed: int, log, summar
     log(f"Monte Carlo: {rollouts} rollouts, {metric_line(m)}, diverged {summary['monte_carlo']['diverged']}")
     if loaded.receding and "replan_every" in loaded.receding:
         from ..simulation.receding import receding_horizon
+
         t = time.perf_counter()
-        rh, info = receding_horizon(prob, sol, loaded.receding["replan_every"], rollouts, seed=seed,
-                                    method=loaded.method, max_iterations=loaded.receding.get("max_iterations", 30))
-        summary["receding_horizon"] = _record_runs(stage / "receding.npz", rh, rh.states[:N_PATHS],
-                                                   time.perf_counter() - t, **info)
+        rh, info = receding_horizon(
+            prob,
+            sol,
+            loaded.receding["replan_every"],
+            rollouts,
+            seed=seed,
+            method=loaded.method,
+            max_iterations=loaded.receding.get("max_iterations", 30),
+        )
+        summary["receding_horizon"] = _record_runs(
+            stage / "receding.npz", rh, rh.states[:N_PATHS], time.perf_counter() - t, **info
+        )
         r = summary["receding_horizon"]["ergodic_cost"]
-        log(f"receding horizon (re-plan every {info['replan_every']} steps): {metric_line(r)}, "
-            f"{info['replans']} re-plans in {info['solve_seconds']:.1f} s")
+        log(
+            f"receding horizon (re-plan every {info['replan_every']} steps): {metric_line(r)}, "
+            f"{info['replans']} re-plans in {info['solve_seconds']:.1f} s"
+        )
 
 
 def _refuse_unusable(sol, source: str) -> None:
@@ -276,16 +332,25 @@ def _refuse_unusable(sol, source: str) -> None:
     if np.isfinite(sol.cost):
         return
     if sol.result == Status.NONFINITE_START:
-        raise ParameterError(source, "the rollout of this initial input is not finite (the states overflow or "
-                                     "become NaN); give a smaller input; no result was written")
+        raise ParameterError(
+            source,
+            "the rollout of this initial input is not finite (the states overflow or "
+            "become NaN); give a smaller input; no result was written",
+        )
     raise ValueError(f"solve: {sol.status}; no result was written")
 
 
 def _record_runs(path: Path, result, paths, seconds: float, **extra) -> dict:
     """Store a Monte Carlo result (per-rollout ergodic cost and cost, a few paths) and summarize it."""
     write_npz(path, ergodic_cost=result.ergodic_cost, cost=result.cost, diverged=result.diverged, paths=paths)
-    return {**extra, "rollouts": result.n_rollouts, "diverged": int(result.diverged.sum()),
-            "ergodic_cost": result.summary(result.ergodic_cost), "cost": result.summary(result.cost), "seconds": seconds}
+    return {
+        **extra,
+        "rollouts": result.n_rollouts,
+        "diverged": int(result.diverged.sum()),
+        "ergodic_cost": result.summary(result.ergodic_cost),
+        "cost": result.summary(result.cost),
+        "seconds": seconds,
+    }
 
 
 def _write_figure_data(stage: Path, loaded, method: str) -> None:
@@ -295,11 +360,18 @@ def _write_figure_data(stage: Path, loaded, method: str) -> None:
     lengths = np.asarray(prob.basis.lengths)
     first = prob.agent_explored[0]
     own = [loaded.state_names[i].split(" [")[0] for i in first] if loaded.state_names else []
-    info = {"method": method, "lengths": lengths.tolist(), "K": int(prob.basis.K), "dim": int(prob.basis.dim),
-            "normalization": str(prob.basis.normalization),
-            "explored": [list(map(int, g)) for g in prob.agent_explored], "sensor_dim": int(prob.sensor_dim),
-            "state_names": list(loaded.state_names), "control_names": list(loaded.control_names),
-            "coordinate_names": own or [f"$x_{{{i}}}$" for i in first]}
+    info = {
+        "method": method,
+        "lengths": lengths.tolist(),
+        "K": int(prob.basis.K),
+        "dim": int(prob.basis.dim),
+        "normalization": str(prob.basis.normalization),
+        "explored": [list(map(int, g)) for g in prob.agent_explored],
+        "sensor_dim": int(prob.sensor_dim),
+        "state_names": list(loaded.state_names),
+        "control_names": list(loaded.control_names),
+        "coordinate_names": own or [f"$x_{{{i}}}$" for i in first],
+    }
     write_json(stage / "figure.json", info)
     if prob.basis.dim >= 2:
         write_npz(stage / "density.npz", grid=plots.density_grid(_pdf_2d(prob), lengths[:2]))
@@ -308,6 +380,7 @@ def _write_figure_data(stage: Path, loaded, method: str) -> None:
 def _pdf_2d(prob):
     """The density on the first two explored coordinates (other coordinates at mid-domain)."""
     import jax.numpy as jnp
+
     lengths = np.asarray(prob.basis.lengths)
 
     def pdf(points):
@@ -357,17 +430,25 @@ def _figure_data(out: Path):
     n, p = sol["x"].shape[1], sol["u"].shape[1]
     ints = lambda v: isinstance(v, int) and not isinstance(v, bool)
     lengths = info["lengths"]
-    if not isinstance(lengths, list) or not lengths or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                                and 0 < v < float("inf") for v in lengths):
+    if (
+        not isinstance(lengths, list)
+        or not lengths
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < float("inf") for v in lengths)
+    ):
         raise bad("lengths", f"expected positive finite side lengths, got {str(lengths)[:60]}")
     if not ints(info["dim"]) or info["dim"] != len(lengths):
         raise bad("dim", f"expected {len(lengths)} (one per side length), got {info['dim']!r}")
     if not ints(info["sensor_dim"]) or not 1 <= info["sensor_dim"] <= n:
-        raise bad("sensor_dim", f"expected an integer in [1, {n}] (x in solution.npz has {n} states), "
-                                f"got {info['sensor_dim']!r}")
+        raise bad(
+            "sensor_dim",
+            f"expected an integer in [1, {n}] (x in solution.npz has {n} states), got {info['sensor_dim']!r}",
+        )
     groups = info["explored"]
-    if not isinstance(groups, list) or not groups or not all(
-            isinstance(g, list) and g and all(ints(i) and 0 <= i < n for i in g) for g in groups):
+    if (
+        not isinstance(groups, list)
+        or not groups
+        or not all(isinstance(g, list) and g and all(ints(i) and 0 <= i < n for i in g) for g in groups)
+    ):
         raise bad("explored", f"expected lists of state indices in [0, {n - 1}] (x in solution.npz has {n} states)")
     for field, least in (("state_names", info["sensor_dim"]), ("control_names", p), ("coordinate_names", 2)):
         names = info.get(field)
@@ -381,6 +462,7 @@ def _solution_data(out: Path) -> dict:
     bound on values that matplotlib's transforms need) and t increasing; refused in one line
     naming the field."""
     from ..solver.results import load_solution
+
     path = checked_path(out, "solution.npz", "dir")
     try:
         sol = load_solution(path)
@@ -409,8 +491,9 @@ def _data(out: Path, name: str, keys) -> dict:
 def _density_grid(out: Path) -> np.ndarray:
     grid = _data(out, "density.npz", ("grid",))["grid"]
     if grid.ndim != 2 or grid.dtype.kind != "f" or not np.isfinite(grid).all() or grid.min() < 0 or not grid.max() > 0:
-        raise StoreError(f"{out / 'density.npz'}: grid must be a 2-D array of finite numbers >= 0 with some mass",
-                         SOLVE_AGAIN)
+        raise StoreError(
+            f"{out / 'density.npz'}: grid must be a 2-D array of finite numbers >= 0 with some mass", SOLVE_AGAIN
+        )
     return grid
 
 
@@ -424,27 +507,54 @@ def _draw_into(out: Path, files: set) -> list[Path]:
     labels, note = map_labels(info)
     written = []
     if density is not None:
-        named = {"nominal path": x[:, ex]} if len(groups) == 1 else \
-            {f"agent {j + 1}": x[:, g] for j, g in enumerate(groups)}
+        named = (
+            {"nominal path": x[:, ex]}
+            if len(groups) == 1
+            else {f"agent {j + 1}": x[:, g] for j, g in enumerate(groups)}
+        )
         title = f"{plots.LABELS.get(info['method'], info['method'])} path over the density{note}"
-        written += plots.save(plots.path_figure(density, lengths[:2], named, title=title, axis_labels=labels),
-                              out, "path")
+        written += plots.save(
+            plots.path_figure(density, lengths[:2], named, title=title, axis_labels=labels), out, "path"
+        )
     report = _coverage_report(out, files, lengths) if density is not None and info["dim"] == 2 else None
     if report is not None:
-        written += plots.save(plots.coverage_shares_figure(density, lengths[:2], report, axis_labels=labels), out,
-                              "coverage")
-    written += plots.save(plots.history_figure(t, x[:, : info["sensor_dim"]], u, info.get("state_names") or None,
-                                               info.get("control_names") or None), out, "histories")
+        written += plots.save(
+            plots.coverage_shares_figure(density, lengths[:2], report, axis_labels=labels), out, "coverage"
+        )
+    written += plots.save(
+        plots.history_figure(
+            t, x[:, : info["sensor_dim"]], u, info.get("state_names") or None, info.get("control_names") or None
+        ),
+        out,
+        "histories",
+    )
     if "rollouts.npz" in files and density is not None:
         d = _data(out, "rollouts.npz", ("paths", "ergodic_cost"))
-        written += plots.save(plots.rollouts_figure(density, lengths[:2], x[:, ex], d["paths"][:, :, ex],
-                                                    d["ergodic_cost"], axis_labels=labels, title_note=note),
-                              out, "rollouts")
+        written += plots.save(
+            plots.rollouts_figure(
+                density,
+                lengths[:2],
+                x[:, ex],
+                d["paths"][:, :, ex],
+                d["ergodic_cost"],
+                axis_labels=labels,
+                title_note=note,
+            ),
+            out,
+            "rollouts",
+        )
     if "receding.npz" in files and "rollouts.npz" in files:
-        data = {(0, "ddp"): _data(out, "rollouts.npz", ("ergodic_cost",))["ergodic_cost"],
-                (0, "sddp"): _data(out, "receding.npz", ("ergodic_cost",))["ergodic_cost"]}
-        fig = plots.box_figure(data, [0], plots.ERGODIC_COST_LABEL, "Fixed gains vs receding-horizon re-planning",
-                               labels=("fixed gains", "re-planning"))
+        data = {
+            (0, "ddp"): _data(out, "rollouts.npz", ("ergodic_cost",))["ergodic_cost"],
+            (0, "sddp"): _data(out, "receding.npz", ("ergodic_cost",))["ergodic_cost"],
+        }
+        fig = plots.box_figure(
+            data,
+            [0],
+            plots.ERGODIC_COST_LABEL,
+            "Fixed gains vs receding-horizon re-planning",
+            labels=("fixed gains", "re-planning"),
+        )
         written += plots.save(fig, out, "receding")
     return written
 
@@ -459,13 +569,20 @@ def _coverage_report(out: Path, files: set, lengths) -> dict | None:
         return None
     try:
         info, time = np.asarray(report["information"], float), np.asarray(report["time"], float)
-        ok = (info.ndim == 2 and info.shape == time.shape and list(info.shape) == list(report["cells"])
-              and np.all(np.isfinite(info)) and np.all(np.isfinite(time)) and np.isfinite(float(report["distance"])))
+        ok = (
+            info.ndim == 2
+            and info.shape == time.shape
+            and list(info.shape) == list(report["cells"])
+            and np.all(np.isfinite(info))
+            and np.all(np.isfinite(time))
+            and np.isfinite(float(report["distance"]))
+        )
     except (KeyError, TypeError, ValueError):
         ok = False
     if not ok:
-        raise StoreError(f"{path}: coverage: expected cells, information and time shares of one shape and a "
-                         "distance", SOLVE_AGAIN)
+        raise StoreError(
+            f"{path}: coverage: expected cells, information and time shares of one shape and a distance", SOLVE_AGAIN
+        )
     return report
 
 
@@ -490,7 +607,15 @@ def animate(out: Path, frames: int = 60, fps: int = 12) -> Path:
         density = _density_grid(folder.path)
         # figure.json of an older run has no normalization: those were all orthonormal
         basis = FourierBasis(info["lengths"], info["K"], normalization=info.get("normalization", "orthonormal"))
-        path = plots.coverage_animation(basis, info["explored"], density, sol["x"], sol["t"],
-                                        folder.file("coverage.gif"), frames=frames, fps=fps,
-                                        axis_labels=map_labels(info)[0])
+        path = plots.coverage_animation(
+            basis,
+            info["explored"],
+            density,
+            sol["x"],
+            sol["t"],
+            folder.file("coverage.gif"),
+            frames=frames,
+            fps=fps,
+            axis_labels=map_labels(info)[0],
+        )
     return path

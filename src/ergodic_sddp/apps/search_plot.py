@@ -3,6 +3,7 @@
 Everything is drawn from the folder's data files (``search.json`` and ``runs/<method>.npz``);
 nothing is recomputed and no user code runs.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -12,8 +13,13 @@ import numpy as np
 from .plots import plt, save, write_gif
 from ..io.store import atomic_path
 
-NAMES = {"sddp": "ergodic S-DDP", "ddp": "ergodic DDP", "fixed": "ergodic, prior EID", "lawnmower": "lawnmower",
-         "greedy": "info-greedy"}
+NAMES = {
+    "sddp": "ergodic S-DDP",
+    "ddp": "ergodic DDP",
+    "fixed": "ergodic, prior EID",
+    "lawnmower": "lawnmower",
+    "greedy": "info-greedy",
+}
 COLORS = {"sddp": "#DD8452", "ddp": "#4C72B0", "fixed": "#55A868", "lawnmower": "#8172B3", "greedy": "#C44E52"}
 
 
@@ -72,8 +78,13 @@ def search_figure(info: dict, run: dict, method: str):
 
 # Each method its own line style and marker as well as its colour, so that a line drawn exactly over
 # another (S-DDP and DDP plan alike under additive noise) still shows beneath it.
-STYLES = {"sddp": ("-", "o"), "ddp": ("--", "s"), "fixed": ("-.", "^"), "lawnmower": (":", "v"),
-          "greedy": ((0, (3, 1, 1, 1)), "D")}
+STYLES = {
+    "sddp": ("-", "o"),
+    "ddp": ("--", "s"),
+    "fixed": ("-.", "^"),
+    "lawnmower": (":", "v"),
+    "greedy": ((0, (3, 1, 1, 1)), "D"),
+}
 
 
 def curves_figure(info: dict, runs: dict):
@@ -87,8 +98,16 @@ def curves_figure(info: dict, runs: dict):
         t = np.arange(entropy.shape[0]) * dt
         style, marker = STYLES.get(m, ("-", "o"))
         label = NAMES.get(m, m) + (f" (same as {NAMES.get(same[m], same[m])})" if m in same else "")
-        kw = dict(color=COLORS.get(m), ls=style, marker=marker, markevery=(i * 3 % 17, 17), ms=5,
-                  lw=1.3 if m in same else 2.2, zorder=3 if m in same else 2, label=label)
+        kw = dict(
+            color=COLORS.get(m),
+            ls=style,
+            marker=marker,
+            markevery=(i * 3 % 17, 17),
+            ms=5,
+            lw=1.3 if m in same else 2.2,
+            zorder=3 if m in same else 2,
+            label=label,
+        )
         a1.plot(t, entropy, **kw)
         a2.plot(t, error, **kw)
     a1.set_ylabel("belief entropy, all targets (nats)")
@@ -152,7 +171,7 @@ def animation(info: dict, run: dict, method: str, path: Path, frames: int = 60, 
         im_bel.autoscale()
         det = xy[:k][hits[:k]]
         for line, dot in zip(lines, dots):
-            line.set_data(xy[:k + 1, 0], xy[:k + 1, 1])
+            line.set_data(xy[: k + 1, 0], xy[: k + 1, 1])
             dot.set_data(det[:, 0], det[:, 1])
         fig.suptitle(f"{NAMES.get(method, method)}   t = {k * info['dt']:.1f} s")
         return (im_eid, im_bel, *lines, *dots)

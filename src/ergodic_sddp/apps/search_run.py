@@ -12,6 +12,7 @@ Written into the output folder (a store folder of kind ``search``):
 The single searches face the file's targets (or, with [targets] count, those of trial 0); the
 Monte Carlo draws new placements per trial. ``plot`` redraws the figures from the data files.
 """
+
 from __future__ import annotations
 
 import time
@@ -23,14 +24,35 @@ from ..core.checks import positive_int
 from ..core.resources import check_trials, cpu_cores
 from ..target_search import statistics, trials as mc
 from ..target_search.loop import Searcher, run
-from ..io.store import (Folder, StoreError, checked_path, copy_file, read_json, read_npz, write_json, write_npz,
-                        write_text)
+from ..io.store import (
+    Folder,
+    StoreError,
+    checked_path,
+    copy_file,
+    read_json,
+    read_npz,
+    write_json,
+    write_npz,
+    write_text,
+)
 from . import search_plot, startup
 from .search_records import check_info, check_run
 from .runs import mark_untracked, output_folder
 
-RUN_KEYS = ("states", "controls", "measurements", "entropy", "spread", "error", "estimate", "replan_steps", "beliefs",
-            "eids", "truth", "decoy")
+RUN_KEYS = (
+    "states",
+    "controls",
+    "measurements",
+    "entropy",
+    "spread",
+    "error",
+    "estimate",
+    "replan_steps",
+    "beliefs",
+    "eids",
+    "truth",
+    "decoy",
+)
 # each plan's Status code and iterations, the z it started from and the whole-path metric it predicted
 PLAN_KEYS = ("plan_status", "plan_iterations", "plan_z0", "plan_metric")
 
@@ -66,13 +88,16 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
     trials in ``workers`` threads (``trials.monte_carlo``)."""
     s = spec.settings
     searcher = Searcher(spec.problem, spec.sensor, s, prior=spec.prior, n_targets=spec.n_targets)
-    truth, decoy = (spec.truth, spec.decoy) if spec.truth is not None else mc.trial_world(
-        searcher, spec.seed, 0, spec.decoy is not None)
+    truth, decoy = (
+        (spec.truth, spec.decoy)
+        if spec.truth is not None
+        else mc.trial_world(searcher, spec.seed, 0, spec.decoy is not None)
+    )
     if spec.truth is None and spec.decoy is not None:
         decoy = spec.decoy
     explored = list(spec.problem.agent_explored[0])
     with Folder.open(out, "search", label="--out") as folder:
-        folder.adopt(mark_untracked(folder.path))   # out of git from the start, also if the search fails
+        folder.adopt(mark_untracked(folder.path))  # out of git from the start, also if the search fails
         with folder.staging() as stage:
             mark_untracked(stage)  # a search folder inside a clone stays out of git, as solve's does
             if spec.path is not None:
@@ -85,8 +110,16 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
                 log(startup.first_line(description))
             for m in spec.methods:
                 t = time.perf_counter()
-                r = run(searcher, m, truth, seed=spec.seed, decoy=decoy, confusion=spec.confusion,
-                        decoy_target=spec.decoy_target, progress=_round_line(log, spec.problem.dt, first_plan))
+                r = run(
+                    searcher,
+                    m,
+                    truth,
+                    seed=spec.seed,
+                    decoy=decoy,
+                    confusion=spec.confusion,
+                    decoy_target=spec.decoy_target,
+                    progress=_round_line(log, spec.problem.dt, first_plan),
+                )
                 summaries[m] = {**r.summary(), "seconds": time.perf_counter() - t}
                 _save_run(stage / "runs" / f"{m}.npz", r, explored)
                 log(_verdict(r, summaries[m]["seconds"]))
@@ -112,8 +145,10 @@ def _round_line(log, dt: float, first_plan: dict):
             if p["round"] == 1:
                 first_plan.setdefault("seconds", p["seconds"])
             first = " (compiling included)" if p["round"] == 1 else ""
-            plan = (f": plan {p['round']}, {p['iterations']} iterations, "
-                    f"{'converged' if p['converged'] else 'not converged'}, {p['seconds']:.1f} s{first}")
+            plan = (
+                f": plan {p['round']}, {p['iterations']} iterations, "
+                f"{'converged' if p['converged'] else 'not converged'}, {p['seconds']:.1f} s{first}"
+            )
         log(f"  {p['method']} round {p['round']}: {p['step'] * dt:.1f} of {p['budget'] * dt:.1f} s{plan}")
 
     return line
@@ -129,10 +164,21 @@ def _verdict(r, seconds: float) -> str:
 
 def _info(spec, summaries) -> dict:
     s, prob = spec.settings, spec.problem
-    return {"lengths": np.asarray(prob.basis.lengths).tolist(), "grid": list(s.grid), "eid_grid": list(s.eid_grid),
-            "dt": prob.dt, "threshold": s.threshold, "success_radius": s.radius, "budget_seconds": s.budget * prob.dt,
-            "replan_every": s.replan_every, "eid": s.eid, "sensor": spec.sensor.name, "seed": spec.seed,
-            "methods": list(spec.methods), "runs": summaries}
+    return {
+        "lengths": np.asarray(prob.basis.lengths).tolist(),
+        "grid": list(s.grid),
+        "eid_grid": list(s.eid_grid),
+        "dt": prob.dt,
+        "threshold": s.threshold,
+        "success_radius": s.radius,
+        "budget_seconds": s.budget * prob.dt,
+        "replan_every": s.replan_every,
+        "eid": s.eid,
+        "sensor": spec.sensor.name,
+        "seed": spec.seed,
+        "methods": list(spec.methods),
+        "runs": summaries,
+    }
 
 
 def _monte_carlo(stage: Path, searcher, spec, trials: int, log, workers: int = 1) -> dict:
@@ -142,9 +188,17 @@ def _monte_carlo(stage: Path, searcher, spec, trials: int, log, workers: int = 1
         if m == spec.methods[-1] and (i + 1) % max(1, trials // 10) == 0:
             log(f"  trial {i + 1}/{trials} ({time.perf_counter() - t:.0f} s)")
 
-    out = mc.monte_carlo(searcher, spec.methods, trials, seed=spec.seed, decoy=spec.decoy is not None,
-                         confusion=spec.confusion, decoy_target=spec.decoy_target, progress=progress,
-                         workers=workers)
+    out = mc.monte_carlo(
+        searcher,
+        spec.methods,
+        trials,
+        seed=spec.seed,
+        decoy=spec.decoy is not None,
+        confusion=spec.confusion,
+        decoy_target=spec.decoy_target,
+        progress=progress,
+        workers=workers,
+    )
     budget = spec.settings.budget * spec.problem.dt
     reference = "sddp" if "sddp" in spec.methods else spec.methods[0]
     rows = mc.table(out, budget, reference)
@@ -153,8 +207,15 @@ def _monte_carlo(stage: Path, searcher, spec, trials: int, log, workers: int = 1
     write_npz(stage / "trials.npz", **_trial_arrays(out))
     write_text(stage / "table.md", text + "\n")
     log(f"Monte Carlo, {trials} trials ({time.perf_counter() - t:.0f} s):\n{text}")
-    return {"trials": trials, "rows": rows, "reference": reference, "best": decision,
-            "failure_codes": list(mc.FAILURES), "seconds": time.perf_counter() - t, "workers": workers}
+    return {
+        "trials": trials,
+        "rows": rows,
+        "reference": reference,
+        "best": decision,
+        "failure_codes": list(mc.FAILURES),
+        "seconds": time.perf_counter() - t,
+        "workers": workers,
+    }
 
 
 def _trial_arrays(out: dict) -> dict:
@@ -162,8 +223,9 @@ def _trial_arrays(out: dict) -> dict:
     and one entry per plan of every trial: its trial, Status code and iterations."""
     arrays = {}
     for m in out["times"]:
-        arrays.update({f"time_{m}": out["times"][m], f"success_{m}": out["success"][m],
-                       f"failure_{m}": out["failure"][m]})
+        arrays.update(
+            {f"time_{m}": out["times"][m], f"success_{m}": out["success"][m], f"failure_{m}": out["failure"][m]}
+        )
         arrays.update({f"plan_{key}_{m}": v for key, v in out["plans"][m].items()})
     return arrays
 
@@ -215,14 +277,16 @@ def animate(out: Path, frames: int = 60) -> Path:
 
 def main(args) -> int:
     from ..io.search_file import load_search
+
     try:
         out = output_folder(args.file, args.out, "search")
         spec = load_search(args.file)
-        trials = check_trials(args.trials, len(spec.methods))   # before any method runs
+        trials = check_trials(args.trials, len(spec.methods))  # before any method runs
         workers = cpu_cores() if args.workers is None else positive_int(args.workers, "--workers")
         run_search(spec, out, trials=trials, gif=args.gif, workers=workers)
     except ValueError as exc:  # file errors are one line naming the key (one per broken rule)
         from .check import report
+
         report(exc)
         return 2
     print(f"results in {out}/")

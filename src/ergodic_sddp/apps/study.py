@@ -19,6 +19,7 @@ configuration, sigma exactly, the algorithm, the code's versions), so a changed 
 never finds an old file, even if ``config.json`` was deleted. A different configuration in a
 used DIR is refused (``force``: its files are removed first). A lock keeps a second process out.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -93,8 +94,9 @@ class StudyConfig:
         check_seed(self.seed)
         steps = self.duration / self.dt if math.isfinite(self.dt) and self.dt > 0 else math.nan
         if not math.isfinite(steps) or abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
-            raise ParameterError("dt", f"must be > 0 and divide the duration {self.duration} into whole steps, "
-                                       f"got {self.dt}")
+            raise ParameterError(
+                "dt", f"must be > 0 and divide the duration {self.duration} into whole steps, got {self.dt}"
+            )
         self._check_work()
         if not self.density_std > 0:
             raise ParameterError("density_std", f"must be > 0, got {self.density_std}")
@@ -103,8 +105,12 @@ class StudyConfig:
     def _check_work(self) -> None:
         """Refuse a study whose solves or Monte Carlo exceed the limits before any array is made:
         the horizon names dt, the simulated steps substeps, the solver's memory dt or K."""
-        solver = dict(horizon=self.horizon, sensor_states=len(self.x0), controls=len(self.R),
-                      coefficients=(self.K + 1) ** len(self.density_mean))
+        solver = dict(
+            horizon=self.horizon,
+            sensor_states=len(self.x0),
+            controls=len(self.R),
+            coefficients=(self.K + 1) ** len(self.density_mean),
+        )
         check_work(estimate(**solver), {"steps": "dt", "per_step": "dt", "value_hessian": "K"})
         check_work(estimate(horizon=self.horizon, substeps=self.substeps), {"steps": "substeps"})
 
@@ -118,8 +124,21 @@ class StudyConfig:
 
 
 # the configuration fields the problem depends on (not sigma, rollouts, seeds or solver settings)
-_PROBLEM_FIELDS = ("K", "weights", "normalization", "density_mean", "density_std", "noise", "q", "qf", "R", "x0",
-                   "dt", "horizon", "boundary")
+_PROBLEM_FIELDS = (
+    "K",
+    "weights",
+    "normalization",
+    "density_mean",
+    "density_std",
+    "noise",
+    "q",
+    "qf",
+    "R",
+    "x0",
+    "dt",
+    "horizon",
+    "boundary",
+)
 
 
 def build_problem(config: StudyConfig, sigma: float) -> ErgodicProblem:
@@ -138,9 +157,19 @@ def _noise_free_problem(key: tuple) -> ErgodicProblem:
     c = dict(key)
     basis = FourierBasis([10.0, 10.0], c["K"], weights=c["weights"], normalization=c["normalization"])
     density = Gaussian(list(c["density_mean"]), np.eye(2) * c["density_std"] ** 2)
-    return ErgodicProblem(unicycle(0.0, noise_reading=c["noise"]), basis, density, explored=(0, 1), q=c["q"],
-                          qf=c["qf"], R=np.diag(c["R"]), x0=list(c["x0"]), dt=c["dt"],
-                          horizon=c["horizon"], boundary=c["boundary"])
+    return ErgodicProblem(
+        unicycle(0.0, noise_reading=c["noise"]),
+        basis,
+        density,
+        explored=(0, 1),
+        q=c["q"],
+        qf=c["qf"],
+        R=np.diag(c["R"]),
+        x0=list(c["x0"]),
+        dt=c["dt"],
+        horizon=c["horizon"],
+        boundary=c["boundary"],
+    )
 
 
 def initial_guess(config: StudyConfig) -> np.ndarray:
@@ -152,8 +181,14 @@ def versions() -> dict:
     import jax
     import matplotlib
     from .. import __version__
-    return {"ergodic_sddp": __version__, "jax": jax.__version__, "numpy": np.__version__,
-            "matplotlib": matplotlib.__version__, "python": platform.python_version()}
+
+    return {
+        "ergodic_sddp": __version__,
+        "jax": jax.__version__,
+        "numpy": np.__version__,
+        "matplotlib": matplotlib.__version__,
+        "python": platform.python_version(),
+    }
 
 
 def _code_versions() -> dict:
@@ -180,7 +215,8 @@ def prepare_directory(out: Path, config: StudyConfig, force: bool) -> Folder:
                 changed = sorted(k for k in cfg["study"] if old.get("study", {}).get(k) != cfg["study"][k])
                 raise ConfigMismatch(
                     f"{out} holds results of a different configuration (differs in: {', '.join(changed)}); "
-                    "use another --out or pass --force to discard them")
+                    "use another --out or pass --force to discard them"
+                )
             folder.remove_all()
         folder.write_json("config.json", cfg)
         folder.subfolder("cells")  # a real folder of ours: a link in its place is refused before any work
@@ -221,22 +257,31 @@ def _load_solution(path: Path) -> Solution:
         raise StoreError(str(exc), RECOMPUTE) from None
 
 
-def solve_or_load(folder: Folder, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print,
-                  callback=None) -> Solution:
+def solve_or_load(
+    folder: Folder, config: StudyConfig, algorithm: str, sigma: float, u_init, log=print, callback=None
+) -> Solution:
     name = _solution_name(config, algorithm, sigma if algorithm == "sddp" else None)
     if folder.has(name):
         return _load_solution(folder.path / name)
     problem = build_problem(config, sigma)
-    sol = solve(problem, u_init, method=algorithm, max_iterations=config.max_iterations, tolerance=config.tolerance,
-                callback=callback)
+    sol = solve(
+        problem,
+        u_init,
+        method=algorithm,
+        max_iterations=config.max_iterations,
+        tolerance=config.tolerance,
+        callback=callback,
+    )
     sol.save(folder.file(name))
     log(_solved_line("DDP" if algorithm == "ddp" else f"S-DDP sigma={sigma:g}", sol))
     return sol
 
 
 def _solved_line(label: str, sol: Solution) -> str:
-    return (f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
-            f"expected {sol.expected_cost:.4f} ({sol.status})")
+    return (
+        f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
+        f"expected {sol.expected_cost:.4f} ({sol.status})"
+    )
 
 
 def _sddp_solves(folder: Folder, config: StudyConfig, sigmas: list, u_init, log, done=lambda: None) -> dict:
@@ -255,8 +300,14 @@ def _sddp_solves(folder: Folder, config: StudyConfig, sigmas: list, u_init, log,
         log(_solved_line(f"S-DDP sigma={todo[i]:g}", sol))
 
     if todo:
-        solve_many([build_problem(config, s) for s in todo], [u_init] * len(todo), method="sddp", on_solved=save,
-                   max_iterations=config.max_iterations, tolerance=config.tolerance)
+        solve_many(
+            [build_problem(config, s) for s in todo],
+            [u_init] * len(todo),
+            method="sddp",
+            on_solved=save,
+            max_iterations=config.max_iterations,
+            tolerance=config.tolerance,
+        )
     return found
 
 
@@ -270,8 +321,16 @@ def _cell_names(config: StudyConfig, sigma: float, seed: int, algorithm: str):
     """A cell is named by a hash of everything that produced it: the configuration, sigma
     exactly, the seed it used, the algorithm, the code's versions and the cell format."""
     fields = {k: v for k, v in config.to_json().items() if k != "sigmas"}
-    key = digest({"config": fields, "sigma": sigma, "seed": seed, "algorithm": algorithm,
-                  "versions": _code_versions(), "format": CELL_FORMAT})
+    key = digest(
+        {
+            "config": fields,
+            "sigma": sigma,
+            "seed": seed,
+            "algorithm": algorithm,
+            "versions": _code_versions(),
+            "format": CELL_FORMAT,
+        }
+    )
     stem = f"cells/sigma{_tag(sigma)}_{algorithm}_{key}"
     return f"{stem}.json", f"{stem}.npz"
 
@@ -280,10 +339,17 @@ def nominal_stats(problem: ErgodicProblem, nominal: Solution) -> dict:
     ergodic = problem.ergodic_cost_along(nominal.x)
     control = 0.5 * problem.dt * np.einsum("ki,ij,kj->", nominal.u, np.asarray(problem.R), nominal.u)
     speed = np.abs(nominal.x[:, 2])
-    return {"ergodic_cost": float(ergodic), "ergodic_metric": problem.ergodic_metric_along(nominal.x),
-            "cost": float(ergodic + control), "max_speed": float(speed.max()),
-            "mean_speed": float(speed.mean()), "iterations": nominal.iterations, "converged": nominal.converged,
-            "status": nominal.status, "solve_seconds": nominal.solve_seconds}
+    return {
+        "ergodic_cost": float(ergodic),
+        "ergodic_metric": problem.ergodic_metric_along(nominal.x),
+        "cost": float(ergodic + control),
+        "max_speed": float(speed.max()),
+        "mean_speed": float(speed.mean()),
+        "iterations": nominal.iterations,
+        "converged": nominal.converged,
+        "status": nominal.status,
+        "solve_seconds": nominal.solve_seconds,
+    }
 
 
 def noise_seed(seed: int, sigma: float) -> int:
@@ -295,23 +361,41 @@ def noise_seed(seed: int, sigma: float) -> int:
     return int(state) & 0x7FFFFFFF
 
 
-def run_cell(folder: Folder, config: StudyConfig, sigma: float, algorithm: str, nominal: Solution,
-             progress=None) -> dict:
+def run_cell(
+    folder: Folder, config: StudyConfig, sigma: float, algorithm: str, nominal: Solution, progress=None
+) -> dict:
     seed = noise_seed(config.seed, sigma)
     json_name, npz_name = _cell_names(config, sigma, seed, algorithm)
     if folder.has(json_name) and folder.has(npz_name):
         read_npz(folder.path / npz_name, ("ergodic_cost", "cost", "diverged"))  # a damaged file is reported here
         return read_json(folder.path / json_name)
     problem = build_problem(config, sigma)
-    mc = simulate(problem, nominal, config.rollouts, seed=seed, feedback="states", substeps=config.substeps,
-                  store_states=False, batch_size=min(config.rollouts, 1000), progress=progress)
+    mc = simulate(
+        problem,
+        nominal,
+        config.rollouts,
+        seed=seed,
+        feedback="states",
+        substeps=config.substeps,
+        store_states=False,
+        batch_size=min(config.rollouts, 1000),
+        progress=progress,
+    )
     ergodic = mc.terms["ergodic_cost"]
     cost = ergodic + mc.terms["control"]  # eq. (22): ergodic cost (21) + control cost
     folder.write_npz(npz_name, ergodic_cost=ergodic, cost=cost, diverged=mc.diverged)
-    cell = {"sigma": sigma, "algorithm": algorithm, "rollouts": config.rollouts, "seed": seed, "file": npz_name,
-            "diverged": int(mc.diverged.sum()),
-            "ergodic_cost": _stats(ergodic), "cost": _stats(cost), "expected_cost": nominal.expected_cost,
-            "nominal": nominal_stats(problem, nominal)}
+    cell = {
+        "sigma": sigma,
+        "algorithm": algorithm,
+        "rollouts": config.rollouts,
+        "seed": seed,
+        "file": npz_name,
+        "diverged": int(mc.diverged.sum()),
+        "ergodic_cost": _stats(ergodic),
+        "cost": _stats(cost),
+        "expected_cost": nominal.expected_cost,
+        "nominal": nominal_stats(problem, nominal),
+    }
     folder.write_json(json_name, cell)
     return cell
 
@@ -325,30 +409,45 @@ def _stats(values) -> dict:
 SIMILAR_LOW_NOISE = 0.25  # "similar": S-DDP and DDP mean ergodic costs within 25 % of each other
 
 
-def evaluate_claims(cells: list[dict], config: StudyConfig, comparisons: list[dict] = (),
-                    paper: list[dict] = ()) -> list[dict]:
+def evaluate_claims(
+    cells: list[dict], config: StudyConfig, comparisons: list[dict] = (), paper: list[dict] = ()
+) -> list[dict]:
     by = {(c["sigma"], c["algorithm"]): c for c in cells}
     sigmas = sorted(config.sigmas)
     claims = []
     for row in paper:
-        claims.append({"claim": f"the {row['quantity']} at sigma = {row['sigma']:g} is the paper's ≈ {row['paper']:g} "
-                                f"({row['source']}) within {compare.PAPER_TOLERANCE:.0%}",
-                       "measured": f"DDP {_fmt(row['ours']['ddp'])}, S-DDP {_fmt(row['ours']['sddp'])}",
-                       "holds": row["within_tolerance"]})
+        claims.append(
+            {
+                "claim": f"the {row['quantity']} at sigma = {row['sigma']:g} is the paper's ≈ {row['paper']:g} "
+                f"({row['source']}) within {compare.PAPER_TOLERANCE:.0%}",
+                "measured": f"DDP {_fmt(row['ours']['ddp'])}, S-DDP {_fmt(row['ours']['sddp'])}",
+                "holds": row["within_tolerance"],
+            }
+        )
     low = [s for s in sigmas if s <= 0.1 + 1e-12]
     if low:
-        diffs = [_rel_diff(by[(s, "sddp")]["ergodic_cost"]["mean"], by[(s, "ddp")]["ergodic_cost"]["mean"])
-                 for s in low]
-        claims.append({"claim": f"similar DDP and S-DDP mean ergodic cost at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
-                       "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
-                       "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs)})
+        diffs = [
+            _rel_diff(by[(s, "sddp")]["ergodic_cost"]["mean"], by[(s, "ddp")]["ergodic_cost"]["mean"]) for s in low
+        ]
+        claims.append(
+            {
+                "claim": f"similar DDP and S-DDP mean ergodic cost at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
+                "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
+                "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs),
+            }
+        )
         # The same claim on the median, reported beside (not instead of) the mean: a few
         # rollouts that nearly diverge dominate the means of heavy-tailed costs.
-        diffs = [_rel_diff(by[(s, "sddp")]["ergodic_cost"]["median"], by[(s, "ddp")]["ergodic_cost"]["median"])
-                 for s in low]
-        claims.append({"claim": f"similar DDP and S-DDP median ergodic cost at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
-                       "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
-                       "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs)})
+        diffs = [
+            _rel_diff(by[(s, "sddp")]["ergodic_cost"]["median"], by[(s, "ddp")]["ergodic_cost"]["median"]) for s in low
+        ]
+        claims.append(
+            {
+                "claim": f"similar DDP and S-DDP median ergodic cost at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
+                "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
+                "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs),
+            }
+        )
     high = [s for s in sigmas if s >= 0.4 - 1e-12]
     for quantity in compare.QUANTITIES:
         for stat, word in (("mean", "mean"), ("std", "variance")):
@@ -357,36 +456,52 @@ def evaluate_claims(cells: list[dict], config: StudyConfig, comparisons: list[di
             pairs = [(s, by[(s, "sddp")][quantity][stat], by[(s, "ddp")][quantity][stat]) for s in high]
             holds = all(a is not None and b is not None and a < b for _, a, b in pairs)
             name = compare.QUANTITY_NAMES[quantity]
-            claims.append({"claim": f"S-DDP has a lower {word} of the {name} at sigma >= 0.4",
-                           "measured": "; ".join(f"sigma={s:g}: S-DDP {_fmt(a)} vs DDP {_fmt(b)}" for s, a, b in pairs),
-                           "holds": holds})
+            claims.append(
+                {
+                    "claim": f"S-DDP has a lower {word} of the {name} at sigma >= 0.4",
+                    "measured": "; ".join(f"sigma={s:g}: S-DDP {_fmt(a)} vs DDP {_fmt(b)}" for s, a, b in pairs),
+                    "holds": holds,
+                }
+            )
     claims += _unconditional_claims([c for c in comparisons if c["sigma"] >= 0.4 - 1e-12])
     if len(sigmas) >= 2:
         speeds = [by[(s, "sddp")]["nominal"]["mean_speed"] for s in sigmas]
         steps = np.diff(speeds)
         holds = bool(speeds[-1] < speeds[0] and np.mean(steps <= 0) >= 0.75)
-        claims.append({"claim": "the S-DDP speed (mean abs V over the horizon) shrinks as sigma grows (Fig. 6)",
-                       "measured": "mean abs V: " + ", ".join(f"{s:g}: {v:.3f}" for s, v in zip(sigmas, speeds)),
-                       "holds": holds})
+        claims.append(
+            {
+                "claim": "the S-DDP speed (mean abs V over the horizon) shrinks as sigma grows (Fig. 6)",
+                "measured": "mean abs V: " + ", ".join(f"{s:g}: {v:.3f}" for s, v in zip(sigmas, speeds)),
+                "holds": holds,
+            }
+        )
     return claims
 
 
 def _unconditional_claims(high: list[dict]) -> list[dict]:
     """The high-noise claims on every rollout (compare.py): capped means and paired differences."""
     claims = []
-    for quantity in (compare.QUANTITIES if high else ()):
+    for quantity in compare.QUANTITIES if high else ():
         name = compare.QUANTITY_NAMES[quantity]
         pairs = [(c["sigma"], c["sddp"][quantity]["mean_capped"], c["ddp"][quantity]["mean_capped"]) for c in high]
-        claims.append({"claim": f"S-DDP has a lower mean of the {name} at sigma >= 0.4, diverged rollouts "
-                                "counted at the cap",
-                       "measured": "; ".join(f"sigma={s:g}: S-DDP {_fmt(a)} vs DDP {_fmt(b)}" for s, a, b in pairs),
-                       "holds": all(a is not None and b is not None and a < b for _, a, b in pairs)})
+        claims.append(
+            {
+                "claim": f"S-DDP has a lower mean of the {name} at sigma >= 0.4, diverged rollouts counted at the cap",
+                "measured": "; ".join(f"sigma={s:g}: S-DDP {_fmt(a)} vs DDP {_fmt(b)}" for s, a, b in pairs),
+                "holds": all(a is not None and b is not None and a < b for _, a, b in pairs),
+            }
+        )
         paired = [(c["sigma"], c["paired"][quantity]) for c in high]
-        claims.append({"claim": f"paired on the same noise, S-DDP - DDP of the {name} is < 0 at sigma >= 0.4 "
-                                "(95 % interval below 0)",
-                       "measured": "; ".join(f"sigma={s:g}: {_fmt(p['mean'])} [{_fmt(p['ci95'][0])}, "
-                                             f"{_fmt(p['ci95'][1])}]" for s, p in paired),
-                       "holds": all(p["ci95"][1] is not None and p["ci95"][1] < 0 for _, p in paired)})
+        claims.append(
+            {
+                "claim": f"paired on the same noise, S-DDP - DDP of the {name} is < 0 at sigma >= 0.4 "
+                "(95 % interval below 0)",
+                "measured": "; ".join(
+                    f"sigma={s:g}: {_fmt(p['mean'])} [{_fmt(p['ci95'][0])}, {_fmt(p['ci95'][1])}]" for s, p in paired
+                ),
+                "holds": all(p["ci95"][1] is not None and p["ci95"][1] < 0 for _, p in paired),
+            }
+        )
     return claims
 
 
@@ -420,12 +535,14 @@ def check_resources(config: StudyConfig, out: Path) -> None:
     concatenation and the sorted copies of the statistics), 16 bytes per cell kept for the
     figures, and ~80 bytes of disk (17 in the cell file, ~60 in rollouts.csv)."""
     cells = 2 * len(config.sigmas)
-    check_fits("--rollouts", memory=config.rollouts * (250 + 16 * cells) + 200e6,
-               disk=config.rollouts * cells * 80, folder=out)
+    check_fits(
+        "--rollouts", memory=config.rollouts * (250 + 16 * cells) + 200e6, disk=config.rollouts * cells * 80, folder=out
+    )
 
 
-def run_study(config: StudyConfig, out: Path, force: bool = False, progress: bool = True, figures: bool = True,
-              log=print) -> dict:
+def run_study(
+    config: StudyConfig, out: Path, force: bool = False, progress: bool = True, figures: bool = True, log=print
+) -> dict:
     """Run (or resume) the study in ``out``; returns the summary dictionary (with the persistent
     compilation cache on, :mod:`~ergodic_sddp.core.compile_cache`)."""
     enable_compile_cache()
@@ -443,9 +560,18 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
     bar = tqdm(total=1 + len(sigmas), desc="solves", unit="solve", disable=not progress)
     write = bar.write if progress else log
     # per-iteration progress on the solves bar: iteration, cost, mu, step of the solve under way
-    iteration = (lambda r: bar.set_postfix(it=int(r.iteration), cost=f"{float(r.cost):.5g}",
-                                           mu=f"{float(r.regularization):.1e}", step=f"{float(r.step):.3g}")
-                 ) if progress else None
+    iteration = (
+        (
+            lambda r: bar.set_postfix(
+                it=int(r.iteration),
+                cost=f"{float(r.cost):.5g}",
+                mu=f"{float(r.regularization):.1e}",
+                step=f"{float(r.step):.3g}",
+            )
+        )
+        if progress
+        else None
+    )
     ddp = solve_or_load(folder, config, "ddp", 0.0, guess, log=write, callback=iteration)
     bar.update()
     nominals = {}
@@ -457,8 +583,16 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
     # One solve per sigma, each saved in its own file as soon as it ends (solve_many solves them on
     # every CPU core at once: docs/decisions.md, "A batch of solves on the CPU runs in threads").
     bar.update(1 if 0.0 in sigmas else 0)
-    nominals.update(_sddp_solves(folder, config, [s for s in sigmas if s != 0.0],
-                                 ddp.u if config.warm_start else guess, write, done=bar.update))
+    nominals.update(
+        _sddp_solves(
+            folder,
+            config,
+            [s for s in sigmas if s != 0.0],
+            ddp.u if config.warm_start else guess,
+            write,
+            done=bar.update,
+        )
+    )
     bar.close()
     cells = []
     total = 2 * len(sigmas) * config.rollouts
@@ -475,26 +609,38 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
             bar.update(config.rollouts - done[0])
             cells.append(cell)
             m, c = cell["ergodic_cost"], cell["cost"]
-            write(f"sigma={s:<4g} {algorithm:>4}: ergodic cost mean {_fmt(m['mean'])} std {_fmt(m['std'])} "
-                  f"median {_fmt(m['median'])} | cost mean {_fmt(c['mean'])} | diverged {cell['diverged']}/{cell['rollouts']}")
+            write(
+                f"sigma={s:<4g} {algorithm:>4}: ergodic cost mean {_fmt(m['mean'])} std {_fmt(m['std'])} "
+                f"median {_fmt(m['median'])} | cost mean {_fmt(c['mean'])} | diverged {cell['diverged']}/{cell['rollouts']}"
+            )
     bar.close()
     comparisons = [compare.compare_sigma(s, cell_values(folder.path, cells, s)) for s in sigmas]
     paper = compare.paper_comparison(cells)
     claims = evaluate_claims(cells, config, comparisons, paper)
     config_json = read_json(folder.path / "config.json")
-    summary = {"config": {**config_json["study"], "versions": config_json["versions"],
-                          "horizon": config.horizon, "machine": platform.platform()},
-               "cells": cells, "claims": claims, "paper_comparison": paper,
-               "comparison": {"note": CAP_NOTE, "sigmas": comparisons},
-               "nominals": {repr(float(s)): _solution_name(config, "sddp", s) for s in sigmas},
-               "solves": solve_records(ddp, nominals)}
+    summary = {
+        "config": {
+            **config_json["study"],
+            "versions": config_json["versions"],
+            "horizon": config.horizon,
+            "machine": platform.platform(),
+        },
+        "cells": cells,
+        "claims": claims,
+        "paper_comparison": paper,
+        "comparison": {"note": CAP_NOTE, "sigmas": comparisons},
+        "nominals": {repr(float(s)): _solution_name(config, "sddp", s) for s in sigmas},
+        "solves": solve_records(ddp, nominals),
+    }
     folder.write_json("summary.json", summary)
     write_rollouts_csv(folder, cells)
     if figures:
         _draw(folder)
     summary["wall_seconds"] = time.perf_counter() - start
-    log("\nThe paper's numbers beside ours (docs/decisions.md, \"The Fourier normaliser\"):\n"
-        + (compare.paper_table(paper) if paper else "(sigma_s = 0 was not run: nothing to compare)"))
+    log(
+        "\nThe paper's numbers beside ours (docs/decisions.md, \"The Fourier normaliser\"):\n"
+        + (compare.paper_table(paper) if paper else "(sigma_s = 0 was not run: nothing to compare)")
+    )
     log(f"\nDDP and S-DDP on the same rollouts ({CAP_NOTE}):\n" + compare.paired_table(comparisons))
     log("\n" + claims_table(claims))
     return summary
@@ -503,13 +649,23 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
 def solve_records(ddp: Solution, nominals: dict) -> list[dict]:
     """One entry per solve (DDP, then S-DDP per sigma): did it converge, and why it stopped."""
     entries = [("ddp", None, ddp)] + [("sddp", s, sol) for s, sol in sorted(nominals.items())]
-    return [{"algorithm": a, "sigma": s, "converged": bool(sol.converged), "status": str(sol.status),
-             "iterations": int(sol.iterations)} for a, s, sol in entries]
+    return [
+        {
+            "algorithm": a,
+            "sigma": s,
+            "converged": bool(sol.converged),
+            "status": str(sol.status),
+            "iterations": int(sol.iterations),
+        }
+        for a, s, sol in entries
+    ]
 
 
-CAP_NOTE = ("means over all rollouts, a diverged rollout counted at the cap = the worst finite value at that "
-            "sigma_s (either algorithm); medians count diverged rollouts as +inf; S-DDP - DDP is paired per "
-            "rollout on common random numbers, 95 % interval by the normal approximation")
+CAP_NOTE = (
+    "means over all rollouts, a diverged rollout counted at the cap = the worst finite value at that "
+    "sigma_s (either algorithm); medians count diverged rollouts as +inf; S-DDP - DDP is paired per "
+    "rollout on common random numbers, 95 % interval by the normal approximation"
+)
 
 
 def cell_values(out: Path, cells: list[dict], sigma: float) -> dict:
@@ -527,14 +683,21 @@ def cell_values(out: Path, cells: list[dict], sigma: float) -> dict:
 def write_rollouts_csv(folder: Folder, cells: list[dict]) -> None:
     """One row per rollout, plain decimal numbers (``repr`` of a Python float reads back exactly),
     written cell by cell so that memory does not grow with the number of rows."""
+
     def write(fh):
         fh.write(b"sigma,algorithm,rollout,ergodic_cost,cost,diverged\n")
         for cell in cells:
             d = read_results(folder.path_of(cell["file"]), ("ergodic_cost", "cost", "diverged"))
             label = f"{float(cell['sigma']):g},{cell['algorithm']}"
-            fh.write("".join(f"{label},{r},{float(m)!r},{float(c)!r},{int(dv)}\n"
-                             for r, (m, c, dv) in enumerate(zip(d["ergodic_cost"].tolist(), d["cost"].tolist(),
-                                                                 d["diverged"].tolist()))).encode())
+            fh.write(
+                "".join(
+                    f"{label},{r},{float(m)!r},{float(c)!r},{int(dv)}\n"
+                    for r, (m, c, dv) in enumerate(
+                        zip(d["ergodic_cost"].tolist(), d["cost"].tolist(), d["diverged"].tolist())
+                    )
+                ).encode()
+            )
+
     folder.write_with("rollouts.csv", write)
 
 
@@ -551,16 +714,22 @@ def _study_summary(path: Path) -> tuple[dict, StudyConfig]:
         raise bad("config", "missing: not the summary of a study (the folder's manifest says `reproduce` wrote it)")
     cells, nominals = summary.get("cells"), summary.get("nominals")
     if not isinstance(cells, list) or not all(
-            isinstance(c, dict) and isinstance(c.get("file"), str) and c.get("algorithm") in ("ddp", "sddp")
-            and isinstance(c.get("sigma"), (int, float)) and not isinstance(c.get("sigma"), bool) for c in cells):
+        isinstance(c, dict)
+        and isinstance(c.get("file"), str)
+        and c.get("algorithm") in ("ddp", "sddp")
+        and isinstance(c.get("sigma"), (int, float))
+        and not isinstance(c.get("sigma"), bool)
+        for c in cells
+    ):
         raise bad("cells", "expected a list of cells, each with its file, sigma and algorithm")
     if not isinstance(nominals, dict) or not all(isinstance(v, str) for v in nominals.values()):
         raise bad("nominals", "expected {sigma: solution file}")
     fields = set(StudyConfig.__dataclass_fields__)
     try:
         [float(s) for s in nominals]
-        config = StudyConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                for k, v in summary["config"].items() if k in fields})
+        config = StudyConfig(
+            **{k: tuple(v) if isinstance(v, list) else v for k, v in summary["config"].items() if k in fields}
+        )
     except (TypeError, ValueError) as exc:
         raise bad("config", str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
     return summary, config
@@ -585,9 +754,17 @@ def _draw(folder: Folder) -> list[Path]:
     nominal_x = {float(s): _load_solution(folder.path_of(name)).x for s, name in summary["nominals"].items()}
     problem = build_problem(config, 0.0)
     t = np.arange(config.horizon + 1) * config.dt
-    written = plots.study_figures(folder.path, ergodic, cost, nominal_x, t,
-                                  lambda points: values_on(problem.density, points),
-                                  np.asarray(problem.basis.lengths), config.density_mean, config.density_std,
-                                  paper_comparison=summary.get("paper_comparison"))
+    written = plots.study_figures(
+        folder.path,
+        ergodic,
+        cost,
+        nominal_x,
+        t,
+        lambda points: values_on(problem.density, points),
+        np.asarray(problem.basis.lengths),
+        config.density_mean,
+        config.density_std,
+        paper_comparison=summary.get("paper_comparison"),
+    )
     folder.adopt(*written)
     return written

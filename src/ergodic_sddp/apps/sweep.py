@@ -12,6 +12,7 @@ that raises is recorded with a one-line error (status "error") and the sweep goe
 scheduler on another worker; a task whose workers keep dying is split into single points, and a
 single point that kills its worker three times is recorded as an error.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -30,10 +31,17 @@ from .sweep_tasks import make_tasks, payload
 from .sweep_worker import solve_points
 
 
-
-def run_sweep(sweep, out, workers: int | None = None, scheduler: str | None = None, batch: int | None = None,
-              retry_failed: bool = False, progress: bool = True, log=print,
-              point_timeout: float = sweep_file.DEFAULT_POINT_TIMEOUT) -> dict:
+def run_sweep(
+    sweep,
+    out,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    batch: int | None = None,
+    retry_failed: bool = False,
+    progress: bool = True,
+    log=print,
+    point_timeout: float = sweep_file.DEFAULT_POINT_TIMEOUT,
+) -> dict:
     """Solve every unfinished point of ``sweep`` on Dask and write DIR (see the module docstring)."""
     # A store folder (store.Folder): only a new, empty or earlier sweep folder is used, one
     # process at a time, and the temporary files of a killed run are removed.
@@ -43,6 +51,7 @@ def run_sweep(sweep, out, workers: int | None = None, scheduler: str | None = No
 
 def _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress, log, point_timeout) -> dict:
     from .runs import mark_untracked
+
     folder.subfolder("points")
     write_manifest(folder, sweep)
     folder.adopt(mark_untracked(folder.path))
@@ -64,6 +73,7 @@ def _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress,
             log(f"Dask: {n_workers} workers" + (f", dashboard {link}" if link else ""))
             first = _run_tasks(client, make_tasks(todo, batch, n_workers), sweep, folder, progress, point_timeout)
             from . import startup
+
             for d in point_shapes(todo).values():  # compiled now: the next sweep's notice says cached
                 startup.remember(d, first)
         except KeyboardInterrupt:
@@ -77,9 +87,14 @@ def _run_sweep(sweep, folder, workers, scheduler, batch, retry_failed, progress,
     rows = table_rows(folder.path, sweep)
     failed = [r for r in rows if r["status"] == "error"]
     unconverged = [r for r in rows if r["status"] != "error" and not r["converged"]]
-    return {"points": len(sweep.points), "ran": len(todo), "failed": len(failed),
-            "unconverged": len(unconverged), "unconverged_statuses": sorted({str(r["status"]) for r in unconverged}),
-            "wall_seconds": time.perf_counter() - start}
+    return {
+        "points": len(sweep.points),
+        "ran": len(todo),
+        "failed": len(failed),
+        "unconverged": len(unconverged),
+        "unconverged_statuses": sorted({str(r["status"]) for r in unconverged}),
+        "wall_seconds": time.perf_counter() - start,
+    }
 
 
 def point_shapes(points) -> dict:
@@ -109,8 +124,10 @@ def compile_notice(points) -> str | None:
         return None
     first = startup.first_line(new[0])
     count = f"{len(new)} shapes" if len(new) > 1 else "these shapes"
-    return (first.replace("for these shapes", f"for {count}", 1) + " per worker, before its first point finishes "
-            "(the bar counts finished points)")
+    return (
+        first.replace("for these shapes", f"for {count}", 1) + " per worker, before its first point finishes "
+        "(the bar counts finished points)"
+    )
 
 
 def _run_tasks(client, tasks: list, sweep, folder, progress: bool, point_timeout: float) -> float | None:
@@ -120,6 +137,7 @@ def _run_tasks(client, tasks: list, sweep, folder, progress: bool, point_timeout
     worker is restarted (a stuck solve holds its thread: only a new process frees it)."""
     from distributed import wait
     from tqdm import tqdm
+
     base_dir = str(sweep.base_dir.resolve())
     pending: dict = {}
     started: dict = {}
@@ -130,8 +148,13 @@ def _run_tasks(client, tasks: list, sweep, folder, progress: bool, point_timeout
 
     for t in tasks:
         submit(t)
-    bar = tqdm(total=sum(len(t) for t in tasks), unit="point", disable=not progress, file=sys.stderr,
-               postfix="compiling, solving")
+    bar = tqdm(
+        total=sum(len(t) for t in tasks),
+        unit="point",
+        disable=not progress,
+        file=sys.stderr,
+        postfix="compiling, solving",
+    )
     last_table = submitted = time.monotonic()
     first = None
     try:
@@ -222,9 +245,16 @@ def main(args) -> int:
         if not args.point_timeout > 0 or not math.isfinite(args.point_timeout):
             raise ValueError(f"--point-timeout: must be a finite number of seconds > 0, got {args.point_timeout}")
         sweep = sweep_file.load(args.file, rollouts=args.rollouts)
-        summary = run_sweep(sweep, args.out, workers=args.workers, scheduler=args.scheduler, batch=args.batch,
-                            retry_failed=args.retry_failed, progress=not args.no_progress,
-                            point_timeout=args.point_timeout)
+        summary = run_sweep(
+            sweep,
+            args.out,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            batch=args.batch,
+            retry_failed=args.retry_failed,
+            progress=not args.no_progress,
+            point_timeout=args.point_timeout,
+        )
     except (ValueError, OSError) as exc:  # SweepFileError and ProblemFileError are ValueErrors
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -236,11 +266,17 @@ def main(args) -> int:
         return 1
     print(f"results in {args.out}/table.csv ({summary['ran']} points run in {summary['wall_seconds']:.1f} s)")
     if summary["unconverged"]:
-        print(f"warning: {summary['unconverged']} of {summary['points']} points did not converge "
-              f"({', '.join(summary['unconverged_statuses'])}): see the converged and status columns of "
-              f"{args.out}/table.csv; the sweep figure marks them", file=sys.stderr)
+        print(
+            f"warning: {summary['unconverged']} of {summary['points']} points did not converge "
+            f"({', '.join(summary['unconverged_statuses'])}): see the converged and status columns of "
+            f"{args.out}/table.csv; the sweep figure marks them",
+            file=sys.stderr,
+        )
     if summary["failed"]:
-        print(f"error: {summary['failed']} of {summary['points']} points failed (their one-line errors are in "
-              f"the error column of {args.out}/table.csv)", file=sys.stderr)
+        print(
+            f"error: {summary['failed']} of {summary['points']} points failed (their one-line errors are in "
+            f"the error column of {args.out}/table.csv)",
+            file=sys.stderr,
+        )
         return 1
     return 0

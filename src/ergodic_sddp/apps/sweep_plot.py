@@ -10,6 +10,7 @@ band their interquartile range, a diverged rollout counting as +inf. Without rol
 ergodic cost and cost are drawn instead (line: mean over the points, band: min to max). Only the files of
 DIR are read; nothing is recomputed.
 """
+
 from __future__ import annotations
 
 import json
@@ -35,8 +36,13 @@ def _plotted_axes(axes: dict) -> list[str]:
 
 
 def _label(value) -> str:
-    return json.dumps(value) if isinstance(value, (list, dict)) else f"{value:g}" if isinstance(value, float) \
+    return (
+        json.dumps(value)
+        if isinstance(value, (list, dict))
+        else f"{value:g}"
+        if isinstance(value, float)
         else str(value)
+    )
 
 
 def _gather(out: Path, manifest: dict, x_axis: str, facet: str | None) -> dict:
@@ -74,10 +80,14 @@ def _band(out: Path, records: list, which: str):
 def sweep_figure(out) -> list[Path]:
     """Draw DIR/sweep.png|pdf from the sweep folder ``out``."""
     import matplotlib.pyplot as plt
+
     out = Path(out)
     manifest = read_json(checked_path(out, "sweep.json", "dir"))
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("axes"), dict) or \
-            not isinstance(manifest.get("points"), list):
+    if (
+        not isinstance(manifest, dict)
+        or not isinstance(manifest.get("axes"), dict)
+        or not isinstance(manifest.get("points"), list)
+    ):
         raise ValueError(f"dir: {out / 'sweep.json'} is not a sweep manifest (it needs axes and points)")
     plotted = _plotted_axes(manifest["axes"])
     if not plotted:
@@ -96,9 +106,13 @@ def sweep_figure(out) -> list[Path]:
     for col, f in enumerate(facets):
         for row, which in enumerate((top_row, "cost")):
             ax = axs[row, col]
-            series = {method: [np.array(c) for c in zip(*sorted((xs[lab], *_band(out, recs, which))
-                                                                  for lab, recs in by_x.items()))]
-                      for (gf, method), by_x in sorted(groups.items()) if gf == f}
+            series = {
+                method: [
+                    np.array(c) for c in zip(*sorted((xs[lab], *_band(out, recs, which)) for lab, recs in by_x.items()))
+                ]
+                for (gf, method), by_x in sorted(groups.items())
+                if gf == f
+            }
             if not series:  # every point of this facet failed or is not done yet
                 ax.text(0.5, 0.5, "no finished point", ha="center", va="center", transform=ax.transAxes)
                 continue
@@ -112,8 +126,15 @@ def sweep_figure(out) -> list[Path]:
                 ax.plot(x, np.where(gone, top, mid), "o-", color=color, label=plots.LABELS.get(method, method))
                 ax.plot(x[gone], np.full(gone.sum(), top), "^", color=color, markersize=11, markerfacecolor="white")
                 bad = unconverged.astype(bool)
-                ax.plot(x[bad], np.where(gone, top, mid)[bad], "x", color="black", markersize=9, mew=1.8,
-                        label=NOT_CONVERGED if (bad.any() and row == 0 and col == 0) else None)
+                ax.plot(
+                    x[bad],
+                    np.where(gone, top, mid)[bad],
+                    "x",
+                    color="black",
+                    markersize=9,
+                    mew=1.8,
+                    label=NOT_CONVERGED if (bad.any() and row == 0 and col == 0) else None,
+                )
                 any_unconverged = any_unconverged or bool(bad.any())
                 ax.fill_between(x, lo, np.where(np.isfinite(hi), hi, top), color=color, alpha=0.25, linewidth=0)
             _log_if_wide(ax)
@@ -126,8 +147,10 @@ def sweep_figure(out) -> list[Path]:
             if col == 0 and which == "ergodic_metric":
                 ax.set_ylabel(METRIC_LABEL)
             elif col == 0:
-                ax.set_ylabel(f"{'Monte Carlo' if from_rollouts else 'nominal'} "
-                              f"{plots.ERGODIC_COST_LABEL if which == 'ergodic_cost' else 'cost (22)'}")
+                ax.set_ylabel(
+                    f"{'Monte Carlo' if from_rollouts else 'nominal'} "
+                    f"{plots.ERGODIC_COST_LABEL if which == 'ergodic_cost' else 'cost (22)'}"
+                )
     axs[0, 0].legend()
     band = "median, band: quartiles of the pooled rollouts" if from_rollouts else "mean, band: min-max of the points"
     over = f"{x_axis} and {facet}" if facet else x_axis

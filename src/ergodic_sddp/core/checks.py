@@ -1,4 +1,5 @@
 """Input validation helpers: every message names the parameter and what is allowed."""
+
 from __future__ import annotations
 
 import re
@@ -93,10 +94,13 @@ def require_float64(what: str) -> None:
     """RuntimeError unless JAX computes in float64 (``import ergodic_sddp`` turns it on; code that
     turned it off afterwards would get float32 results that look fine and are not)."""
     import jax
+
     if not jax.config.jax_enable_x64:
-        raise RuntimeError(f"{what}: jax_enable_x64 is off, so JAX would compute in float32; the library needs "
-                           "float64 (its recursions and tolerances are meaningless in float32). Call "
-                           "jax.config.update('jax_enable_x64', True) before using ergodic_sddp")
+        raise RuntimeError(
+            f"{what}: jax_enable_x64 is off, so JAX would compute in float32; the library needs "
+            "float64 (its recursions and tolerances are meaningless in float32). Call "
+            "jax.config.update('jax_enable_x64', True) before using ergodic_sddp"
+        )
 
 
 # what str.splitlines() breaks a line at, and every other control character: a key, a value or a

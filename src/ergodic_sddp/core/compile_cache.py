@@ -18,6 +18,7 @@ Beside JAX's entries the command line keeps a note per solver shape it has compi
 only a note says, before JAX is even imported, whether a solve will compile first and for about
 how long.
 """
+
 from __future__ import annotations
 
 import json
@@ -51,6 +52,7 @@ def enable_compile_cache(path=None) -> Path | None:
     set by the user through ``JAX_COMPILATION_CACHE_DIR`` is kept.
     """
     import jax  # here: the command line reads cache_folder and the notes before JAX is imported
+
     if "folder" in _enabled:
         return _enabled["folder"]
     own = jax.config.jax_compilation_cache_dir
@@ -78,9 +80,12 @@ def usable_folder(folder: Path | None) -> Path | None:
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".probe-"):
             pass
     except OSError as exc:
-        warnings.warn(f"compilation cache: cannot use {folder} ({exc.strerror or exc}); compiling every "
-                      f"program in this process (set {ENV}=off or to another folder)", RuntimeWarning,
-                      stacklevel=3)
+        warnings.warn(
+            f"compilation cache: cannot use {folder} ({exc.strerror or exc}); compiling every "
+            f"program in this process (set {ENV}=off or to another folder)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return None
     return folder
 

@@ -6,6 +6,7 @@ one, a run killed while writing leaves only a temporary file, and a symbolic lin
 target is replaced by the new file instead of being followed (the file it pointed to is not
 touched). Result folders built from these files live in :mod:`ergodic_sddp.io.store`.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -106,8 +107,9 @@ def regular_file(path, label: str | None = None) -> Path:
     except OSError as exc:
         raise StoreError(f"{where}: {reason(exc)}") from None
     if not stat.S_ISREG(mode):
-        kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO (named pipe)" if stat.S_ISFIFO(mode) else \
-            "not a regular file"
+        kind = (
+            "a folder" if stat.S_ISDIR(mode) else "a FIFO (named pipe)" if stat.S_ISFIFO(mode) else "not a regular file"
+        )
         raise StoreError(f"{where} is {kind}; give a regular file")
     return path
 
@@ -140,15 +142,19 @@ def npz_members(path) -> dict:
             if not info.filename.endswith(".npy"):
                 continue
             if info.file_size > INFLATE_FREE and info.file_size > INFLATE_RATIO * max(info.compress_size, 1):
-                raise StoreError(f"{path}: {info.filename[:-4]} would inflate from {size_text(info.compress_size)} "
-                                 f"to {size_text(info.file_size)}; refused (not a file ergodic-sddp wrote)")
+                raise StoreError(
+                    f"{path}: {info.filename[:-4]} would inflate from {size_text(info.compress_size)} "
+                    f"to {size_text(info.file_size)}; refused (not a file ergodic-sddp wrote)"
+                )
             with zf.open(info) as fh:
                 version = np.lib.format.read_magic(fh)
                 shape, _, dtype = _array_header(fh, version)
             nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
             if nbytes > info.file_size:
-                raise StoreError(f"{path}: {info.filename[:-4]} declares {size_text(nbytes)} but holds "
-                                 f"{size_text(info.file_size)}; the file is damaged")
+                raise StoreError(
+                    f"{path}: {info.filename[:-4]} declares {size_text(nbytes)} but holds "
+                    f"{size_text(info.file_size)}; the file is damaged"
+                )
             members[info.filename[:-4]] = (shape, dtype)
             total += nbytes
     check_fits(str(path), memory=total)

@@ -12,6 +12,7 @@ An option this jaxlib does not know would make every compilation fail, so :func:
 once, by compiling a one-line program with them, and uses none if that fails (older or newer
 jaxlib). ``ERGODIC_SDDP_XLA_OPTIONS=default`` switches them off (XLA's defaults).
 """
+
 from __future__ import annotations
 
 import os

@@ -4,6 +4,7 @@ Array-valued fields are pytree leaves (traced under ``jit``); the fields named
 ``static`` (functions, integers that fix shapes, option strings) form the tree
 structure, so two problems that differ only in numbers share one compiled solver.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -26,9 +27,11 @@ class NotCarried:
 
     def message(self) -> str:
         owner, name = self._where
-        return (f"{name}: this {owner} was rebuilt by JAX (a compiled program's output or a tree_map) and does not "
-                f"carry its {name} (its programs do not read it); use the {owner} you built, or pass {name}= to "
-                "dataclasses.replace")
+        return (
+            f"{name}: this {owner} was rebuilt by JAX (a compiled program's output or a tree_map) and does not "
+            f"carry its {name} (its programs do not read it); use the {owner} you built, or pass {name}= to "
+            "dataclasses.replace"
+        )
 
     def __reduce__(self):
         return NotCarried, self._where

@@ -7,6 +7,7 @@ old name. Both say which name to use instead, so a user's code tells them what t
 The old names go in version :data:`REMOVED_IN` (tests/test_deprecated_names.py fails once the
 package's version reaches it while this module is still imported).
 """
+
 from __future__ import annotations
 
 import functools
@@ -16,8 +17,11 @@ REMOVED_IN = "0.2.0"  # the first release after the renames; the old spellings e
 
 
 def _warn(old: str, new: str, where: str) -> None:
-    warnings.warn(f"{where}: {old!r} is now called {new!r}; the old name will be removed in {REMOVED_IN}",
-                  DeprecationWarning, stacklevel=3)
+    warnings.warn(
+        f"{where}: {old!r} is now called {new!r}; the old name will be removed in {REMOVED_IN}",
+        DeprecationWarning,
+        stacklevel=3,
+    )
 
 
 def renamed_keywords(where: str, **renames: str):
@@ -33,7 +37,9 @@ def renamed_keywords(where: str, **renames: str):
                     _warn(old, new, where)
                     kwargs[new] = kwargs.pop(old)
             return func(*args, **kwargs)
+
         return call
+
     return wrap
 
 
@@ -43,5 +49,6 @@ def renamed_attribute(old: str, new: str, where: str) -> property:
     def read(self):
         _warn(old, new, where)
         return getattr(self, new)
+
     read.__doc__ = f"Deprecated name of :attr:`{new}`."
     return property(read)

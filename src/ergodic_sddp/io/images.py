@@ -6,6 +6,7 @@ Pictures are read with Pillow. The size is read from the file's header and check
 alpha channel, so transparent pixels carry no information whatever their colour. ``.npy``
 arrays are opened memory-mapped (no pickle) so that their size too is checked before loading.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -25,12 +26,16 @@ def _too_large(shape) -> None:
     pixels = int(np.prod(shape, dtype=np.float64))
     if pixels > MAX_PIXELS:
         size = " x ".join(str(int(s)) for s in shape)
-        raise err(KEY, f"the map has {size} pixels ({pixels * 8 / 2**30:.3g} GiB as numbers); the limit is "
-                       f"{MAX_PIXELS} pixels (e.g. 4096 x 4096): scale the picture down")
+        raise err(
+            KEY,
+            f"the map has {size} pixels ({pixels * 8 / 2**30:.3g} GiB as numbers); the limit is "
+            f"{MAX_PIXELS} pixels (e.g. 4096 x 4096): scale the picture down",
+        )
 
 
 def _picture(path: Path, invert: bool) -> np.ndarray:
     from PIL import Image, ImageOps
+
     try:
         with Image.open(path) as opened:
             _too_large(opened.size)  # from the header, before decoding
@@ -43,8 +48,11 @@ def _picture(path: Path, invert: bool) -> np.ndarray:
                 rgba = np.asarray(img.convert("RGBA"), dtype=float) / 255.0
                 gray, alpha = rgba[..., :3].mean(axis=-1), rgba[..., 3]
     except Image.DecompressionBombError as exc:  # Pillow refuses to even open pictures this large
-        raise err(KEY, f"{path} claims a picture too large to decode ({str(exc).split(',')[0]}); the limit is "
-                       f"{MAX_PIXELS} pixels (e.g. 4096 x 4096): scale the picture down") from None
+        raise err(
+            KEY,
+            f"{path} claims a picture too large to decode ({str(exc).split(',')[0]}); the limit is "
+            f"{MAX_PIXELS} pixels (e.g. 4096 x 4096): scale the picture down",
+        ) from None
     if invert:
         gray = 1.0 - gray
     return np.flipud(gray * alpha).T  # row 0 is the top of the picture; values[i_x, i_y]
@@ -80,8 +88,10 @@ def unreadable(path: Path) -> str | None:
     it is a regular file): a FIFO would block forever, a folder is no map."""
     path = Path(path)
     if not path.exists() and not path.is_symlink():
-        return (f"cannot read {path.name}: there is no file {path.resolve()} (a relative path starts from the "
-                "problem file's folder)")
+        return (
+            f"cannot read {path.name}: there is no file {path.resolve()} (a relative path starts from the "
+            "problem file's folder)"
+        )
     try:
         regular_file(path.resolve())
     except StoreError as exc:

@@ -13,6 +13,7 @@ Taplo and Even Better TOML pick a schema up from a first line such as
 writes ``docs/problem.schema.json``, ``docs/sweep.schema.json`` and ``docs/search.schema.json``
 (``--check``: changes nothing, exits 1 when a committed file differs from what the tables give).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,10 +34,17 @@ from .problem_schema import AGENT_KEYS, DENSITY_KEYS, FILE_HELP, REQUIRED, SCHEM
 DRAFT = "http://json-schema.org/draft-07/schema#"
 TYPES = {int: "integer", float: "number", str: "string", bool: "boolean", list: "array"}
 USER_MODEL = {"type": "string", "pattern": "^[^:]+:[^:]+$", "description": "your own model: module:function"}
-CHOICES = {("domain", "weights"): WEIGHT_KINDS, ("domain", "normalization"): NORMALIZATIONS,
-           ("density", "type"): tuple(DENSITY_KEYS), ("noise", "reading"): READINGS,
-           ("solver", "method"): METHODS, ("solver", "expansion"): EXPANSIONS, ("solver", "hessian"): HESSIANS,
-           ("sensor", "type"): tuple(search_file.SENSOR_KEYS), ("search", "eid"): EID_KINDS}
+CHOICES = {
+    ("domain", "weights"): WEIGHT_KINDS,
+    ("domain", "normalization"): NORMALIZATIONS,
+    ("density", "type"): tuple(DENSITY_KEYS),
+    ("noise", "reading"): READINGS,
+    ("solver", "method"): METHODS,
+    ("solver", "expansion"): EXPANSIONS,
+    ("solver", "hessian"): HESSIANS,
+    ("sensor", "type"): tuple(search_file.SENSOR_KEYS),
+    ("search", "eid"): EID_KINDS,
+}
 
 
 def section_help(text: str = FILE_HELP) -> dict:
@@ -82,8 +90,12 @@ def _density(description: str) -> dict:
     out["allOf"] = []
     for kind, keys in DENSITY_KEYS.items():
         refused = {key: False for key in SCHEMA["density"] if key not in density_keys(kind)}
-        out["allOf"].append({"if": {"properties": {"type": {"const": kind}}, "required": ["type"]},
-                             "then": {"required": list(keys), "properties": refused}})
+        out["allOf"].append(
+            {
+                "if": {"properties": {"type": {"const": kind}}, "required": ["type"]},
+                "then": {"required": list(keys), "properties": refused},
+            }
+        )
     return out
 
 
@@ -94,21 +106,32 @@ def problem_schema() -> dict:
         if section == "density":
             properties[section] = _density(helps.get(section))
         else:
-            properties[section] = _table(section, keys, helps.get(section), REQUIRED.get(section, ()),
-                                         user_keys=section == "dynamics")
-    properties["agents"] = {"type": "array", "minItems": 1, "description": helps.get("agents"),
-                            "items": _table("agents", AGENT_KEYS, None, ("model", "x0"), user_keys=True)}
-    return {"$schema": DRAFT, "title": "ergodic-sddp problem file", "type": "object",
-            "description": "ergodic-sddp solve FILE; every key is checked (ergodic-sddp solve --help)",
-            "properties": properties, "additionalProperties": False, "required": ["domain", "density", "horizon"],
-            "oneOf": [{"required": ["agents"]}, {"required": ["dynamics", "initial"]}]}
+            properties[section] = _table(
+                section, keys, helps.get(section), REQUIRED.get(section, ()), user_keys=section == "dynamics"
+            )
+    properties["agents"] = {
+        "type": "array",
+        "minItems": 1,
+        "description": helps.get("agents"),
+        "items": _table("agents", AGENT_KEYS, None, ("model", "x0"), user_keys=True),
+    }
+    return {
+        "$schema": DRAFT,
+        "title": "ergodic-sddp problem file",
+        "type": "object",
+        "description": "ergodic-sddp solve FILE; every key is checked (ergodic-sddp solve --help)",
+        "properties": properties,
+        "additionalProperties": False,
+        "required": ["domain", "density", "horizon"],
+        "oneOf": [{"required": ["agents"]}, {"required": ["dynamics", "initial"]}],
+    }
 
 
 def search_schema() -> dict:
     out = problem_schema()
     del out["properties"]["density"]
     out["required"] = ["domain", "horizon", *search_file.SEARCH_SECTIONS]
-    out["properties"]["domain"]["required"] = ["lengths"]   # a search chooses K from the sensor's range
+    out["properties"]["domain"]["required"] = ["lengths"]  # a search chooses K from the sensor's range
     out["title"] = "ergodic-sddp search file"
     out["description"] = "ergodic-sddp search FILE: a problem file without [density], with these three sections"
     for section, keys in search_file.SEARCH_SCHEMA.items():
@@ -119,19 +142,32 @@ def search_schema() -> dict:
 
 def sweep_schema() -> dict:
     mc = {key: {"type": "integer", "minimum": 0} for key in sweep_file.MONTECARLO_KEYS}
-    return {"$schema": DRAFT, "title": "ergodic-sddp sweep file", "type": "object",
-            "description": "ergodic-sddp sweep FILE: a base problem file and axes over its keys",
-            "properties": {
-                "base": {"type": "string", "description": "the problem file, relative to this file"},
-                "mode": {"enum": list(sweep_file.MODES)},
-                "montecarlo": {"type": "object", "properties": mc, "additionalProperties": False},
-                "sweep": {"type": "object", "description": 'axis "section.key" = [values]', "minProperties": 1,
-                          "additionalProperties": {"anyOf": [{"type": "array", "minItems": 1}, {"type": "object"}]}}},
-            "additionalProperties": False, "required": ["base", "sweep"]}
+    return {
+        "$schema": DRAFT,
+        "title": "ergodic-sddp sweep file",
+        "type": "object",
+        "description": "ergodic-sddp sweep FILE: a base problem file and axes over its keys",
+        "properties": {
+            "base": {"type": "string", "description": "the problem file, relative to this file"},
+            "mode": {"enum": list(sweep_file.MODES)},
+            "montecarlo": {"type": "object", "properties": mc, "additionalProperties": False},
+            "sweep": {
+                "type": "object",
+                "description": 'axis "section.key" = [values]',
+                "minProperties": 1,
+                "additionalProperties": {"anyOf": [{"type": "array", "minItems": 1}, {"type": "object"}]},
+            },
+        },
+        "additionalProperties": False,
+        "required": ["base", "sweep"],
+    }
 
 
-FILES = {"docs/problem.schema.json": problem_schema, "docs/sweep.schema.json": sweep_schema,
-         "docs/search.schema.json": search_schema}
+FILES = {
+    "docs/problem.schema.json": problem_schema,
+    "docs/sweep.schema.json": sweep_schema,
+    "docs/search.schema.json": search_schema,
+}
 
 
 def text(make) -> str:
@@ -153,8 +189,10 @@ def main(argv=None) -> int:
         elif not path.is_file() or path.read_text() != new:
             path.write_text(new)
     if stale:
-        print(f"{', '.join(stale)}: differ from the schema tables (run python -m ergodic_sddp.io.json_schema)",
-              file=sys.stderr)
+        print(
+            f"{', '.join(stale)}: differ from the schema tables (run python -m ergodic_sddp.io.json_schema)",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

@@ -9,6 +9,7 @@ them in the same one-line ``section.key: why`` form: the rules a library constru
 a covariance that is positive definite, the boundary weight), so that each rule is written once,
 and the checks that need the model (the length of x0, the shape of R, the size of the limits).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,12 +24,34 @@ from ..core.files import StoreError, regular_file
 from ..core.resources import check_iterations, check_work, estimate
 from ..problems.model_shapes import MODEL_SHAPES
 from ..solver.options import EXPANSIONS, HESSIAN_OF_EXPANSION, HESSIANS, METHODS, SolverOptions
-from .problem_schema import (AGENT_KEYS, DENSITY_KEYS, REQUIRED, SCHEMA, USER_MODEL_KEYS, ProblemFileError, closest,
-                             closest_name, density_keys, err, finite, integers, is_user_model, library, numbers, raise_all)
+from .problem_schema import (
+    AGENT_KEYS,
+    DENSITY_KEYS,
+    REQUIRED,
+    SCHEMA,
+    USER_MODEL_KEYS,
+    ProblemFileError,
+    closest,
+    closest_name,
+    density_keys,
+    err,
+    finite,
+    integers,
+    is_user_model,
+    library,
+    numbers,
+    raise_all,
+)
 
 READINGS = ("brownian", "per-step")
-DEFAULTS = {"weights": "sobolev", "normalization": "orthonormal", "sigma": 0.0, "reading": "brownian",
-            "boundary": 100.0, "receding_iterations": 30}
+DEFAULTS = {
+    "weights": "sobolev",
+    "normalization": "orthonormal",
+    "sigma": 0.0,
+    "reading": "brownian",
+    "boundary": 100.0,
+    "receding_iterations": 30,
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,10 +143,10 @@ class ProblemDescription:
     noise: Noise
     cost: Cost
     horizon: Horizon
-    limits: tuple | None        # (lower, upper) arrays
+    limits: tuple | None  # (lower, upper) arrays
     method: str
-    options: SolverOptions      # max_iterations, tolerance, hessian
-    guess: np.ndarray | None    # one constant input; None: 0.05 per input
+    options: SolverOptions  # max_iterations, tolerance, hessian
+    guess: np.ndarray | None  # one constant input; None: 0.05 per input
     receding: Receding | None
 
 
@@ -185,8 +208,9 @@ def _type_errors(raw: dict):
         elif not isinstance(value, dict):
             yield err(section, "must be a table ([section])")
         else:
-            yield from table_errors(section, value, SCHEMA[section],
-                                    section == "dynamics" and is_user_model(value.get("model")))
+            yield from table_errors(
+                section, value, SCHEMA[section], section == "dynamics" and is_user_model(value.get("model"))
+            )
     for section, keys in REQUIRED.items():
         if team and section in ("dynamics", "initial"):
             continue
@@ -208,8 +232,9 @@ def _domain(d: dict) -> Domain:
         raise err("domain.lengths", "need at least one side length, each > 0")
     if d["K"] < 1:
         raise err("domain.K", f"must be an integer >= 1, got {d['K']}")
-    return Domain(lengths, d["K"], d.get("weights", DEFAULTS["weights"]),
-                  d.get("normalization", DEFAULTS["normalization"]))
+    return Domain(
+        lengths, d["K"], d.get("weights", DEFAULTS["weights"]), d.get("normalization", DEFAULTS["normalization"])
+    )
 
 
 def _horizon(hor: dict) -> Horizon:
@@ -245,14 +270,24 @@ def _density(d: dict) -> Density:
     takes = density_keys(kind)
     for key in d:
         if key not in takes:
-            raise err(f"density.{key}", f"not used by type = \"{kind}\" (it takes {', '.join(takes[1:]) or 'no other key'}); "
-                                        "remove it or change density.type")
-    arrays = {key: numbers(f"density.{key}", d[key], DENSITY_ARRAYS[key]) for key in DENSITY_KEYS[kind]
-              if key in DENSITY_ARRAYS}
+            raise err(
+                f"density.{key}",
+                f"not used by type = \"{kind}\" (it takes {', '.join(takes[1:]) or 'no other key'}); "
+                "remove it or change density.type",
+            )
+    arrays = {
+        key: numbers(f"density.{key}", d[key], DENSITY_ARRAYS[key])
+        for key in DENSITY_KEYS[kind]
+        if key in DENSITY_ARRAYS
+    }
     if kind != "image":
         return Density(kind, **arrays)
-    return Density(kind, file=d["file"], blur=finite("density.blur", d.get("blur", 0.0), 0.0, allow_equal=True),
-                   invert=bool(d.get("invert", False)))
+    return Density(
+        kind,
+        file=d["file"],
+        blur=finite("density.blur", d.get("blur", 0.0), 0.0, allow_equal=True),
+        invert=bool(d.get("invert", False)),
+    )
 
 
 def _noise(noise: dict) -> Noise:
@@ -274,7 +309,9 @@ def _model(table: dict, key: str) -> Model:
         accepted = MODEL_SHAPES[model][0]
         for k in params:
             if k not in accepted:
-                raise err(f"{key}.{k}", f"not a parameter of model \"{model}\" (it takes: {', '.join(accepted) or 'none'})")
+                raise err(
+                    f"{key}.{k}", f"not a parameter of model \"{model}\" (it takes: {', '.join(accepted) or 'none'})"
+                )
     explored = integers(f"{key}.explored", table["explored"]) if "explored" in table else None
     x0 = numbers(f"{key}.x0", table["x0"], 1) if "x0" in table else None
     return Model(key, model, params, table.get("state_dim"), table.get("control_dim"), explored, x0)
@@ -298,8 +335,11 @@ def _hessian(s: dict) -> str:
     """``solver.hessian``; ``solver.expansion`` and ``solver.second_order`` (a bool) are its older spellings."""
     given = [key for key in ("hessian", "expansion", "second_order") if key in s]
     if len(given) > 1:
-        raise err(f"solver.{given[1]}", f"give one of solver.hessian, solver.expansion (older), "
-                                         f"solver.second_order (older), not {' and '.join(given)}")
+        raise err(
+            f"solver.{given[1]}",
+            f"give one of solver.hessian, solver.expansion (older), "
+            f"solver.second_order (older), not {' and '.join(given)}",
+        )
     if "second_order" in s:
         return "exact" if s["second_order"] else "gauss-newton"
     if "expansion" in s:
@@ -323,8 +363,9 @@ def _solver(s: dict) -> tuple[str, SolverOptions, np.ndarray | None]:
     tolerance = s.get("tolerance", SolverOptions.tolerance)
     if not 0 < tolerance < 1:
         raise err("solver.tolerance", f"must be in (0, 1), got {tolerance}")
-    options = library("solver", lambda: SolverOptions(max_iterations=iterations, tolerance=float(tolerance),
-                                                      hessian=_hessian(s)))
+    options = library(
+        "solver", lambda: SolverOptions(max_iterations=iterations, tolerance=float(tolerance), hessian=_hessian(s))
+    )
     guess = numbers("solver.guess", s["guess"]) if s.get("guess") else None
     return method, options, guess
 
@@ -334,8 +375,11 @@ def _receding(rec: dict | None, steps: int) -> Receding | None:
         return None
     if "replan_every" in rec and not 1 <= rec["replan_every"] < steps:
         raise err("receding.replan_every", f"must be in [1, {steps - 1}], got {rec['replan_every']}")
-    iterations = library("receding", lambda: check_iterations(rec.get("max_iterations", DEFAULTS["receding_iterations"])))
+    iterations = library(
+        "receding", lambda: check_iterations(rec.get("max_iterations", DEFAULTS["receding_iterations"]))
+    )
     return Receding(rec.get("replan_every"), iterations)
+
 
 def control_weight(cost: Cost, n_control: int) -> np.ndarray:
     """The (n_control, n_control) input weight R of [cost] (default 0.1 per input), in the robot's terms
@@ -343,11 +387,17 @@ def control_weight(cost: Cost, n_control: int) -> np.ndarray:
     given = np.full(n_control, 0.1) if cost.R is None else cost.R
     R = np.diag(given) if given.ndim == 1 else given
     if R.shape != (n_control, n_control):
-        got = (f"{given.size} numbers" if given.ndim == 1 else
-               f"a {' x '.join(str(n) for n in given.shape)} {'matrix' if given.ndim == 2 else 'array'}")
+        got = (
+            f"{given.size} numbers"
+            if given.ndim == 1
+            else f"a {' x '.join(str(n) for n in given.shape)} {'matrix' if given.ndim == 2 else 'array'}"
+        )
         example = ", ".join(["0.1"] * n_control)
-        raise err("cost.R", f"this robot has {n_control} inputs, so R takes {n_control} numbers (one weight per "
-                            f"input, e.g. R = [{example}]) or a {n_control} x {n_control} matrix; got {got}")
+        raise err(
+            "cost.R",
+            f"this robot has {n_control} inputs, so R takes {n_control} numbers (one weight per "
+            f"input, e.g. R = [{example}]) or a {n_control} x {n_control} matrix; got {got}",
+        )
     return R
 
 
@@ -414,5 +464,6 @@ def describe(raw: dict) -> ProblemDescription:
     solver = checked("solver", lambda: _solver(raw.get("solver", {})))
     raise_all(errors)
     method, options, guess = solver
-    return ProblemDescription(domain, density, models, team, x0, noise, cost, horizon, limits, method, options,
-                              guess, receding)
+    return ProblemDescription(
+        domain, density, models, team, x0, noise, cost, horizon, limits, method, options, guess, receding
+    )

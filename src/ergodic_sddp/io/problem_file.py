@@ -7,6 +7,7 @@ Public entry points: :func:`load` (a file), :func:`parse` (a parsed TOML diction
 also shown by ``ergodic-sddp solve --help``); this module builds the problem from that
 description, with pictures from ``images`` and models from ``user_models``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -27,8 +28,17 @@ from ..core.resources import check_solver_memory
 from ..solver.options import SolverOptions
 from .user_models import agents_team, names, table_system
 
-__all__ = ["EXAMPLE", "LoadedProblem", "ProblemFileError", "build", "describe", "load", "load_image", "load_problem",
-           "parse"]
+__all__ = [
+    "EXAMPLE",
+    "LoadedProblem",
+    "ProblemFileError",
+    "build",
+    "describe",
+    "load",
+    "load_image",
+    "load_problem",
+    "parse",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,7 +48,7 @@ class LoadedProblem:
     problem: ErgodicProblem
     description: ProblemDescription
     path: Path | None
-    state_names: tuple = ()    # of the sensor state, for the figures (the model's, else x_0, x_1, ...)
+    state_names: tuple = ()  # of the sensor state, for the figures (the model's, else x_0, x_1, ...)
     control_names: tuple = ()
 
     @property
@@ -56,15 +66,23 @@ class LoadedProblem:
         r = self.description.receding
         if r is None:
             return None
-        return {**({"replan_every": r.replan_every} if r.replan_every is not None else {}),
-                "max_iterations": r.max_iterations}
+        return {
+            **({"replan_every": r.replan_every} if r.replan_every is not None else {}),
+            "max_iterations": r.max_iterations,
+        }
 
     def solve(self, guess=None, callback=None):
         """Solve as ``ergodic-sddp solve`` does: the file's solver.method and options, from
         ``guess`` ((N, p); default: :meth:`initial_guess`); a :class:`~ergodic_sddp.Solution`."""
         from ..solver.driver import solve
-        return solve(self.problem, self.initial_guess() if guess is None else guess, method=self.method,
-                     options=self.options, callback=callback)
+
+        return solve(
+            self.problem,
+            self.initial_guess() if guess is None else guess,
+            method=self.method,
+            options=self.options,
+            callback=callback,
+        )
 
     def initial_guess(self) -> np.ndarray:
         p = self.problem.control_dim
@@ -101,8 +119,11 @@ def _state_size_error(m: Model, system, n_state: int, n_control: int, x0) -> Pro
         except Exception:  # noqa: BLE001  (the model refuses x0's length: x0 is the wrong one)
             shapes = None
         if shapes is not None and shapes[0] == (x0.size,) and shapes[1][:1] == (x0.size,):
-            return err("dynamics.state_dim", f"is {n_state}, but {m.model} takes a state of {x0.size} numbers "
-                                             f"(as initial.x0 gives): set state_dim = {x0.size}")
+            return err(
+                "dynamics.state_dim",
+                f"is {n_state}, but {m.model} takes a state of {x0.size} numbers "
+                f"(as initial.x0 gives): set state_dim = {x0.size}",
+            )
     return err("initial.x0", f"expected {n_state} numbers (the state of {m.model}), got {x0.size}")
 
 
@@ -140,15 +161,30 @@ def build(d: ProblemDescription, base: Path = Path(".")) -> LoadedProblem:
     lengths, K, hor = d.domain.lengths, d.domain.K, d.horizon
     # before the basis is built: (K+1)^N coefficients alone may not fit (ErgodicProblem checks the rest)
     library("domain", lambda: check_solver_memory(0, 0, (K + 1) ** lengths.size, 1))
-    basis = library("domain", lambda: FourierBasis(lengths, K, weights=d.domain.weights,
-                                                   normalization=d.domain.normalization))
+    basis = library(
+        "domain", lambda: FourierBasis(lengths, K, weights=d.domain.weights, normalization=d.domain.normalization)
+    )
     density = _density(d.density, lengths, base)
     system, n_state, n_control, explored, x0 = _system(d, base)
     R = control_weight(d.cost, n_control)
     bounds = _bounds(d.limits, n_control)
-    problem = library("cost", lambda: ErgodicProblem(
-        system, basis, density, explored=explored, q=d.cost.q, qf=d.cost.qf, R=R, x0=x0, dt=hor.dt, horizon=hor.steps,
-        boundary=d.cost.boundary, control_bounds=bounds))
+    problem = library(
+        "cost",
+        lambda: ErgodicProblem(
+            system,
+            basis,
+            density,
+            explored=explored,
+            q=d.cost.q,
+            qf=d.cost.qf,
+            R=R,
+            x0=x0,
+            dt=hor.dt,
+            horizon=hor.steps,
+            boundary=d.cost.boundary,
+            control_bounds=bounds,
+        ),
+    )
     state_names, control_names = _names(d, n_state, n_control)
     loaded = LoadedProblem(problem, d, None, state_names, control_names)
     loaded.initial_guess()  # validates the guess size

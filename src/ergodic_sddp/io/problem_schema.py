@@ -3,6 +3,7 @@
 Every message is ``section.key: what is wrong``, in the file's terms (never a library
 parameter name or the solver's augmented [x; z] sizes).
 """
+
 from __future__ import annotations
 
 import math
@@ -83,37 +84,76 @@ def closest_name(name: str, known) -> str | None:
     """The known name closest to a misspelt ``name`` (difflib's, or the same name in another
     case), None when none is close."""
     import difflib
+
     match = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.6)
     match = match or [k for k in known if k.lower() == str(name).lower()]
     return match[0] if match else None
 
 
 def closest(name: str, known) -> str:
-    """"; did you mean 'lengths'?" for the known name closest to a misspelt ``name``, else ""."""
+    """ "; did you mean 'lengths'?" for the known name closest to a misspelt ``name``, else ""."""
     match = closest_name(name, known)
     return f"; did you mean {match!r}?" if match else ""
 
 
 SCHEMA = {
     "domain": {"lengths": list, "K": int, "weights": str, "normalization": str},
-    "density": {"type": str, "mean": list, "cov": list, "weights": list, "means": list, "covs": list,
-                "file": str, "blur": float, "invert": bool},
-    "dynamics": {"model": str, "explored": list, "dim": int, "kind": str, "radius": float, "axle": float,
-                 "state_dim": int, "control_dim": int},
+    "density": {
+        "type": str,
+        "mean": list,
+        "cov": list,
+        "weights": list,
+        "means": list,
+        "covs": list,
+        "file": str,
+        "blur": float,
+        "invert": bool,
+    },
+    "dynamics": {
+        "model": str,
+        "explored": list,
+        "dim": int,
+        "kind": str,
+        "radius": float,
+        "axle": float,
+        "state_dim": int,
+        "control_dim": int,
+    },
     "noise": {"sigma": float, "reading": str},
     "cost": {"q": float, "qf": float, "R": list, "boundary": float},
     "horizon": {"T": float, "dt": float, "speed": float},
     "initial": {"x0": list},
-    "solver": {"method": str, "max_iterations": int, "tolerance": float, "hessian": str, "expansion": str, "second_order": bool, "guess": list},
+    "solver": {
+        "method": str,
+        "max_iterations": int,
+        "tolerance": float,
+        "hessian": str,
+        "expansion": str,
+        "second_order": bool,
+        "guess": list,
+    },
     "limits": {"lower": list, "upper": list},
     "receding": {"replan_every": int, "max_iterations": int},
 }
-AGENT_KEYS = {"model": str, "x0": list, "dim": int, "kind": str, "radius": float, "axle": float,
-              "state_dim": int, "control_dim": int, "explored": list}
-REQUIRED = {"domain": ("lengths", "K"), "density": ("type",), "dynamics": ("model",), "horizon": ("T", "dt"),
-            "initial": ("x0",)}
-DENSITY_KEYS = {"gaussian": ("mean", "cov"), "mixture": ("weights", "means", "covs"), "image": ("file",),
-                "uniform": ()}
+AGENT_KEYS = {
+    "model": str,
+    "x0": list,
+    "dim": int,
+    "kind": str,
+    "radius": float,
+    "axle": float,
+    "state_dim": int,
+    "control_dim": int,
+    "explored": list,
+}
+REQUIRED = {
+    "domain": ("lengths", "K"),
+    "density": ("type",),
+    "dynamics": ("model",),
+    "horizon": ("T", "dt"),
+    "initial": ("x0",),
+}
+DENSITY_KEYS = {"gaussian": ("mean", "cov"), "mixture": ("weights", "means", "covs"), "image": ("file",), "uniform": ()}
 DENSITY_OPTIONAL = {"image": ("blur", "invert")}
 
 
@@ -121,6 +161,8 @@ def density_keys(kind: str) -> tuple:
     """Every key a [density] of ``kind`` takes (type first); a key of another type is refused, not
     ignored (the problem file and the editors' JSON schema both read this)."""
     return ("type", *DENSITY_KEYS[kind], *DENSITY_OPTIONAL.get(kind, ()))
+
+
 # Keys of [dynamics] that the file itself reads; any other key of a user model's table is passed to
 # its function as a keyword argument.
 USER_MODEL_KEYS = ("model", "state_dim", "control_dim", "explored")
@@ -143,8 +185,10 @@ def _is_number(v) -> bool:
 def numbers(key, value, ndim=None) -> np.ndarray:
     """A list (of lists) of numbers as a float array; booleans and strings are refused
     (numpy would read True as 1 and "5" as 5)."""
+
     def leaves(v):
         return [x for e in v for x in leaves(e)] if isinstance(v, list) else [v]
+
     if not isinstance(value, list) or not all(_is_number(v) for v in leaves(value)):
         raise err(key, f"must be a list of numbers (no strings or booleans), got {value!r:.80}")
     try:
@@ -174,11 +218,24 @@ def finite(key, value, low=None, allow_equal=False) -> float:
 
 
 # where a parameter of a library constructor lives in the file
-LIBRARY_KEY = {"explored": "dynamics.explored", "x0": "initial.x0", "control_bounds": "limits", "R": "cost.R",
-               "q": "cost.q", "qf": "cost.qf", "boundary": "cost.boundary", "dt": "horizon.dt",
-               "horizon": "horizon.T", "K": "domain.K", "density": "density", "drift": "dynamics.model",
-               "diffusion": "dynamics.model", "sigma": "noise.sigma", "noise": "noise.reading",
-               "noise_reading": "noise.reading"}
+LIBRARY_KEY = {
+    "explored": "dynamics.explored",
+    "x0": "initial.x0",
+    "control_bounds": "limits",
+    "R": "cost.R",
+    "q": "cost.q",
+    "qf": "cost.qf",
+    "boundary": "cost.boundary",
+    "dt": "horizon.dt",
+    "horizon": "horizon.T",
+    "K": "domain.K",
+    "density": "density",
+    "drift": "dynamics.model",
+    "diffusion": "dynamics.model",
+    "sigma": "noise.sigma",
+    "noise": "noise.reading",
+    "noise_reading": "noise.reading",
+}
 
 
 def library(key_prefix: str, build):
@@ -219,6 +276,7 @@ def input_files(raw: dict, base) -> list:
     import importlib.machinery
     import sys
     from pathlib import Path
+
     base = Path(base)
     files = []
     density = raw.get("density") if isinstance(raw, dict) else None

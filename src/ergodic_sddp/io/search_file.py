@@ -16,6 +16,7 @@ messages, into a :class:`SearchDescription` before anything is built:
              grid, eid_grid (cells per side), eid ("fisher" | "entropy"), methods (list of
              "sddp", "ddp", "fixed", "lawnmower", "greedy"), seed, lane
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -36,13 +37,32 @@ from .problem_schema import ProblemFileError, ProblemFileErrors, err, finite, li
 
 SEARCH_SCHEMA = {
     "sensor": {"type": str, "range": float, "p_max": float, "false_alarm": float, "std": float, "outlier": float},
-    "targets": {"positions": list, "count": int, "decoy": list, "confusion": float, "decoy_target": int,
-                "modes": list, "mode_std": float},
-    "search": {"replan_every": int, "budget": float, "threshold": float, "success_radius": float, "grid": list,
-               "eid_grid": list, "eid": str, "methods": list, "seed": int, "lane": float},
+    "targets": {
+        "positions": list,
+        "count": int,
+        "decoy": list,
+        "confusion": float,
+        "decoy_target": int,
+        "modes": list,
+        "mode_std": float,
+    },
+    "search": {
+        "replan_every": int,
+        "budget": float,
+        "threshold": float,
+        "success_radius": float,
+        "grid": list,
+        "eid_grid": list,
+        "eid": str,
+        "methods": list,
+        "seed": int,
+        "lane": float,
+    },
 }
-SENSOR_KEYS = {"range_detector": ("range", "p_max", "false_alarm"),
-               "bearing_sensor": ("range", "std", "p_max", "outlier")}
+SENSOR_KEYS = {
+    "range_detector": ("range", "p_max", "false_alarm"),
+    "bearing_sensor": ("range", "std", "p_max", "outlier"),
+}
 SEARCH_SECTIONS = tuple(SEARCH_SCHEMA)
 
 
@@ -55,7 +75,7 @@ class Targets:
     decoy: np.ndarray | None
     confusion: float
     decoy_target: int
-    modes: np.ndarray | None = None   # the prior of every target: equal Gaussians at these modes
+    modes: np.ndarray | None = None  # the prior of every target: equal Gaussians at these modes
     mode_std: float = 1.0
 
 
@@ -68,7 +88,7 @@ class SearchDescription:
     sensor: str
     sensor_parameters: dict
     targets: Targets
-    settings: dict        # keyword arguments of loop.SearchSettings, solver ones included
+    settings: dict  # keyword arguments of loop.SearchSettings, solver ones included
     methods: tuple
     seed: int
 
@@ -88,7 +108,7 @@ class LoadedSearch:
     methods: tuple
     seed: int
     path: Path | None = None
-    prior: list | None = None   # one density per target (None: uniform)
+    prior: list | None = None  # one density per target (None: uniform)
 
     @property
     def problem(self):
@@ -99,8 +119,12 @@ def _search_table_errors(raw: dict):
     for section in SEARCH_SECTIONS:
         table = raw.get(section)
         if not isinstance(table, dict):
-            yield err(section, "missing (a search file needs [sensor], [targets] and [search])" if table is None
-                      else "must be a table ([section])")
+            yield err(
+                section,
+                "missing (a search file needs [sensor], [targets] and [search])"
+                if table is None
+                else "must be a table ([section])",
+            )
         else:
             yield from table_errors(section, table, SEARCH_SCHEMA[section])
 
@@ -121,7 +145,7 @@ def _default_K(lengths, kind: str, parameters: dict) -> int:
     try:
         return search_rules.default_K(np.asarray(lengths, dtype=float), float(sensor_range))
     except (TypeError, ValueError):
-        return 1   # lengths or range are wrong: their own checks name them
+        return 1  # lengths or range are wrong: their own checks name them
 
 
 def _inside(key, pts, lengths):
@@ -131,8 +155,9 @@ def _inside(key, pts, lengths):
 
 def _check_targets(key: str, count: int) -> None:
     if count > MAX_TARGETS:
-        raise err(key, f"{count:,} targets, more than the {MAX_TARGETS} a search may have (the EID holds one map "
-                       f"per target)")
+        raise err(
+            key, f"{count:,} targets, more than the {MAX_TARGETS} a search may have (the EID holds one map per target)"
+        )
 
 
 def _targets(table: dict, lengths) -> Targets:
@@ -142,7 +167,7 @@ def _targets(table: dict, lengths) -> Targets:
     if "positions" in table:
         truth = numbers("targets.positions", table["positions"], 2)
         if truth.shape[1] != lengths.size or truth.shape[0] < 1:
-            raise err("targets.positions", f"expected a list of [{', '.join(['x', 'y'][:lengths.size])}] positions")
+            raise err("targets.positions", f"expected a list of [{', '.join(['x', 'y'][: lengths.size])}] positions")
         count = truth.shape[0]
         _check_targets("targets.positions", count)
         _inside("targets.positions", truth, lengths)
@@ -174,7 +199,7 @@ def _modes(table: dict, lengths) -> tuple:
         return None, 1.0
     modes = numbers("targets.modes", table["modes"], 2)
     if modes.shape[1] != lengths.size or modes.shape[0] < 1:
-        raise err("targets.modes", f"expected a list of [{', '.join(['x', 'y'][:lengths.size])}] mode centres")
+        raise err("targets.modes", f"expected a list of [{', '.join(['x', 'y'][: lengths.size])}] mode centres")
     _inside("targets.modes", modes, lengths)
     return modes, finite("targets.mode_std", table.get("mode_std", float(np.min(lengths)) / 10), 0.0)
 
@@ -205,11 +230,18 @@ def _settings(table: dict, problem: ProblemDescription) -> tuple:
     if table.get("eid", "fisher") not in ("fisher", "entropy"):
         raise err("search.eid", f"must be \"fisher\" or \"entropy\", got {table['eid']!r}")
     seed = library("search", lambda: check_seed(table.get("seed", 0), "search.seed"))
-    kw = dict(replan_every=replan, budget=budget, threshold=table.get("threshold", 0.25),
-              success_radius=table.get("success_radius"), grid=tuple(table.get("grid", (40, 40))),
-              eid_grid=tuple(table.get("eid_grid", (20, 20))), eid=table.get("eid", "fisher"),
-              max_iterations=problem.options.max_iterations, tolerance=problem.options.tolerance,
-              lane=table.get("lane"))
+    kw = dict(
+        replan_every=replan,
+        budget=budget,
+        threshold=table.get("threshold", 0.25),
+        success_radius=table.get("success_radius"),
+        grid=tuple(table.get("grid", (40, 40))),
+        eid_grid=tuple(table.get("eid_grid", (20, 20))),
+        eid=table.get("eid", "fisher"),
+        max_iterations=problem.options.max_iterations,
+        tolerance=problem.options.tolerance,
+        lane=table.get("lane"),
+    )
     return kw, methods, seed
 
 
@@ -246,8 +278,9 @@ def describe_search(raw: dict) -> SearchDescription:
     kind, parameters = sensor
     targets = _targets(raw["targets"], problem.domain.lengths)
     settings, methods, seed = _settings(raw["search"], problem)
-    work = search_rules.search_work(settings["grid"], settings["eid_grid"], settings["budget"], settings["replan_every"],
-                            targets.count)
+    work = search_rules.search_work(
+        settings["grid"], settings["eid_grid"], settings["budget"], settings["replan_every"], targets.count
+    )
     library("search", lambda: check_work(work, {"search": "search.grid", "beliefs": "search.grid"}))
     return SearchDescription(problem, kind, parameters, targets, settings, methods, seed)
 
@@ -270,8 +303,9 @@ def build_search(d: SearchDescription, base: Path = Path(".")) -> LoadedSearch:
         covs = np.repeat((t.mode_std**2 * np.eye(dim))[None], n, axis=0)
         weights, means = jnp.full(n, 1.0 / n), jnp.asarray(t.modes)
         prior = [library("targets", lambda: GaussianMixture(weights, means, jnp.asarray(covs)))] * t.count
-    return LoadedSearch(loaded, sensor, t.truth, t.count, t.decoy, t.confusion, t.decoy_target, settings, d.methods,
-                        d.seed, prior=prior)
+    return LoadedSearch(
+        loaded, sensor, t.truth, t.count, t.decoy, t.confusion, t.decoy_target, settings, d.methods, d.seed, prior=prior
+    )
 
 
 def parse_search(raw: dict, base: Path = Path(".")) -> LoadedSearch:

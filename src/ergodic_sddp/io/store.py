@@ -13,6 +13,7 @@ expected, or a link read as a file, is refused with one line, so nothing outside
 read, written or deleted through one. A link at the very name being written is replaced (the
 rename replaces the link itself); a link being removed is unlinked, never what it points to.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -23,9 +24,23 @@ import socket
 import stat
 from pathlib import Path
 
-from ..core.files import (RECOMPUTE, TMP_SUFFIX, StoreError, atomic_path, atomic_write, copy_file, digest,  # noqa: F401
-                          npz_members, owner_token, read_json, read_npz, regular_file, write_json, write_npz,
-                          write_text)
+from ..core.files import (
+    RECOMPUTE,  # noqa: F401  (re-exported)
+    TMP_SUFFIX,
+    StoreError,
+    atomic_path,  # noqa: F401  (re-exported)
+    atomic_write,
+    copy_file,  # noqa: F401  (re-exported)
+    digest,  # noqa: F401  (re-exported)
+    npz_members,  # noqa: F401  (re-exported)
+    owner_token,
+    read_json,
+    read_npz,  # noqa: F401  (re-exported)
+    regular_file,  # noqa: F401  (re-exported)
+    write_json,
+    write_npz,
+    write_text,  # noqa: F401  (re-exported)
+)
 from ..core.cleanup import forget, register, removed_on_abort
 from ..core.resources import check_fits, size_text  # noqa: F401
 
@@ -36,7 +51,7 @@ except ImportError:  # not POSIX: FolderLock falls back to filelock's lock
 
 MANIFEST = "manifest.json"
 LOCK = ".lock"
-_STAGING = ".staging-"       # prefix of our staging folders
+_STAGING = ".staging-"  # prefix of our staging folders
 FORMAT = 2  # 2: the study stores solutions in the Solution file format (every field, history included)
 
 
@@ -91,6 +106,7 @@ class FolderLock:
 
     def _acquire_other(self) -> bool:
         from filelock import FileLock, Timeout
+
         lock = FileLock(str(self.path))
         try:
             lock.acquire(timeout=0)
@@ -156,8 +172,9 @@ def folder_kind(path) -> str | None:
 
 
 # The manifest is how a folder knows its files: deleting a damaged one leaves a folder no run takes.
-LOST_MANIFEST = "the folder's record of its files is lost: delete the whole folder (after saving what you need) " \
-                "or use another"
+LOST_MANIFEST = (
+    "the folder's record of its files is lost: delete the whole folder (after saving what you need) or use another"
+)
 
 
 def _read_manifest(path: Path):
@@ -179,8 +196,10 @@ def _inside(name) -> bool:
 
 
 def _link_refused(label: str, path: Path) -> StoreError:
-    return StoreError(f"{label}: {path} is a symbolic link; ergodic-sddp never follows links inside its "
-                      "folders (they could lead outside it): remove the link or choose another folder")
+    return StoreError(
+        f"{label}: {path} is a symbolic link; ergodic-sddp never follows links inside its "
+        "folders (they could lead outside it): remove the link or choose another folder"
+    )
 
 
 def checked_path(root, name: str, label: str = "folder", final_link_ok: bool = False) -> Path:
@@ -251,8 +270,10 @@ class Folder:
             raise StoreError(f"{self.label}: {p} is not an ergodic-sddp {self.kind} folder (no {MANIFEST})")
         foreign = [c.name for c in p.iterdir() if c.name != LOCK and TMP_SUFFIX not in c.name]
         if foreign:
-            raise StoreError(f"{self.label}: {p} is not empty and is not an ergodic-sddp {self.kind} folder "
-                             f"(no {MANIFEST}); nothing there was touched: choose a new or empty folder")
+            raise StoreError(
+                f"{self.label}: {p} is not empty and is not an ergodic-sddp {self.kind} folder "
+                f"(no {MANIFEST}); nothing there was touched: choose a new or empty folder"
+            )
 
     def _acquire(self) -> None:
         lock = FolderLock(self.path / LOCK)
@@ -263,15 +284,23 @@ class Folder:
                 raise _link_refused(self.label, self.path / LOCK) from None
             raise
         if not held:
-            raise StoreError(f"{self.label}: {self.path} is in use by another ergodic-sddp process; "
-                             "wait for it to finish or choose another folder")
+            raise StoreError(
+                f"{self.label}: {self.path} is in use by another ergodic-sddp process; "
+                "wait for it to finish or choose another folder"
+            )
         self._lock = lock
 
     def _load_or_create(self) -> None:
         path = self.path / MANIFEST
         if not path.exists():
-            self._manifest = {"format": "ergodic-sddp", "version": FORMAT, "kind": self.kind, "complete": True,
-                              "files": [], "folders": []}
+            self._manifest = {
+                "format": "ergodic-sddp",
+                "version": FORMAT,
+                "kind": self.kind,
+                "complete": True,
+                "files": [],
+                "folders": [],
+            }
             self._save()
             return
         m = _read_manifest(path)
@@ -282,11 +311,15 @@ class Folder:
         if outside:  # a manifest naming files outside the folder is not ours: never act on it
             raise StoreError(f"{self.label}: {path} names files outside the folder ({outside[0]}); nothing was touched")
         if m.get("kind") != self.kind:
-            raise StoreError(f"{self.label}: {self.path} holds a `{m.get('kind')}` result, not a `{self.kind}` one; "
-                             "choose another folder")
+            raise StoreError(
+                f"{self.label}: {self.path} holds a `{m.get('kind')}` result, not a `{self.kind}` one; "
+                "choose another folder"
+            )
         if m.get("version") != FORMAT:
-            raise StoreError(f"{self.label}: {self.path} was written by another version of ergodic-sddp "
-                             f"(store format {m.get('version')}); choose another folder")
+            raise StoreError(
+                f"{self.label}: {self.path} was written by another version of ergodic-sddp "
+                f"(store format {m.get('version')}); choose another folder"
+            )
         self._manifest = m
         # refused now, before any work, rather than when the run replaces or removes these files
         self._removable(m["files"])
@@ -465,5 +498,7 @@ class Folder:
 
     def require_complete(self) -> None:
         if not self.complete:
-            raise StoreError(f"{self.label}: {self.path} holds an incomplete result set (a run was interrupted "
-                             "while replacing it); run it again")
+            raise StoreError(
+                f"{self.label}: {self.path} holds an incomplete result set (a run was interrupted "
+                "while replacing it); run it again"
+            )

@@ -27,6 +27,7 @@ combination fails alone when the sweep runs.
 Each point is keyed by :func:`point_key`: a hash of its whole problem (the merged TOML), its rollouts
 and its seed, so a rerun finds the points it has already finished whatever the order of the file.
 """
+
 from __future__ import annotations
 
 import copy
@@ -63,11 +64,11 @@ class Point:
     """One point of a sweep: its swept values, its full problem (TOML dictionary) and its Monte Carlo."""
 
     index: int
-    values: dict          # axis name -> value, in the file's order
-    raw: dict             # the merged problem-file dictionary
+    values: dict  # axis name -> value, in the file's order
+    raw: dict  # the merged problem-file dictionary
     rollouts: int
     seed: int
-    inputs: str = ""      # hash of the content of the files the problem reads (input_digest)
+    inputs: str = ""  # hash of the content of the files the problem reads (input_digest)
 
     @property
     def key(self) -> str:
@@ -80,7 +81,7 @@ class Sweep:
     base_path: Path
     base_raw: dict
     mode: str
-    axes: dict            # axis name -> list of values, in the file's order
+    axes: dict  # axis name -> list of values, in the file's order
     points: list
 
     @property
@@ -227,19 +228,24 @@ def describe(data: dict, rollouts: int | None = None) -> SweepDescription:
     return SweepDescription(data["base"], mode, defaults, _axes(data.get("sweep"), mode))
 
 
-def parse(data: dict, folder: Path, path: Path | None = None, rollouts: int | None = None,
-          build: bool = True) -> Sweep:
+def parse(data: dict, folder: Path, path: Path | None = None, rollouts: int | None = None, build: bool = True) -> Sweep:
     """The sweep of a parsed sweep file: its description, the base problem it reads and its points,
     each point checked (module docstring); ``build=False``: the points are described, not built
     (no JAX: ``ergodic-sddp check``)."""
     d = describe(data, rollouts)
     base_path = (Path(folder) / d.base).expanduser()
     base_raw = _read_toml(base_path, "base")
-    sweep = Sweep(path, base_path, base_raw, d.mode, d.axes,
-                  _points(base_raw, d.axes, d.mode, d.montecarlo, base_path.parent))
+    sweep = Sweep(
+        path, base_path, base_raw, d.mode, d.axes, _points(base_raw, d.axes, d.mode, d.montecarlo, base_path.parent)
+    )
     # the setting the points' rollouts come from, in the user's terms: an axis, else --rollouts, else the file's
-    source = _axis("montecarlo.rollouts") if "montecarlo.rollouts" in d.axes else \
-        "--rollouts" if rollouts is not None else "montecarlo.rollouts"
+    source = (
+        _axis("montecarlo.rollouts")
+        if "montecarlo.rollouts" in d.axes
+        else "--rollouts"
+        if rollouts is not None
+        else "montecarlo.rollouts"
+    )
     _validate(sweep, source, build)
     return sweep
 
@@ -249,7 +255,10 @@ def _montecarlo_defaults(table, rollouts) -> dict:
         raise _err("montecarlo", "must be a table ([montecarlo])")
     for key in table:
         if key not in MONTECARLO_KEYS:
-            raise _err(f"montecarlo.{key}", f"unknown key{closest(key, MONTECARLO_KEYS)} (allowed: {', '.join(MONTECARLO_KEYS)})")
+            raise _err(
+                f"montecarlo.{key}",
+                f"unknown key{closest(key, MONTECARLO_KEYS)} (allowed: {', '.join(MONTECARLO_KEYS)})",
+            )
     out = {"rollouts": DEFAULT_ROLLOUTS, "seed": 0}
     out.update({k: _check_montecarlo(f"montecarlo.{k}", v) for k, v in table.items()})
     if rollouts is not None:
@@ -273,7 +282,7 @@ def _axes(table, mode: str) -> dict:
         if mode == "grid":
             _refuse_repeats(name, values)
         if name.startswith("montecarlo."):
-            if name[len("montecarlo."):] not in MONTECARLO_KEYS:
+            if name[len("montecarlo.") :] not in MONTECARLO_KEYS:
                 raise _err(_axis(name), f"unknown key (montecarlo allows: {', '.join(MONTECARLO_KEYS)})")
             for v in values:
                 _check_montecarlo(_axis(name), v)
@@ -288,8 +297,11 @@ def _check_count(axes: dict, mode: str) -> None:
         first = next(iter(axes))
         for name, size in zip(axes, sizes):
             if size != sizes[0]:
-                raise _err(_axis(name), f'has {size} values but "{first}" has {sizes[0]} '
-                                         f'(mode = "list" needs one value per point on every axis)')
+                raise _err(
+                    _axis(name),
+                    f'has {size} values but "{first}" has {sizes[0]} '
+                    f'(mode = "list" needs one value per point on every axis)',
+                )
         check_sweep_points(sizes[0], f"{sizes[0]} values", mode="list")
     else:
         check_sweep_points(math.prod(sizes), " x ".join(map(str, sizes)) + " values")
@@ -299,8 +311,11 @@ def _refuse_repeats(name: str, values: list) -> None:
     """A grid axis lists each value once; one pass over the values (1 and 1.0 are the same value)."""
     seen = set()
     for v in values:
-        same = ("number", float(v)) if isinstance(v, (int, float)) and not isinstance(v, bool) else \
-            ("other", json.dumps(v, sort_keys=True, default=str))
+        same = (
+            ("number", float(v))
+            if isinstance(v, (int, float)) and not isinstance(v, bool)
+            else ("other", json.dumps(v, sort_keys=True, default=str))
+        )
         if same in seen:
             raise _err(_axis(name), f"the value {v!r} appears twice")
         seen.add(same)
@@ -318,8 +333,9 @@ def _points(base_raw: dict, axes: dict, mode: str, defaults: dict, base_dir: Pat
                 mc[name.split(".", 1)[1]] = value
             else:
                 set_key(raw, name, copy.deepcopy(value))
-        points.append(Point(index, dict(zip(names, combo)), raw, mc["rollouts"], mc["seed"],
-                            input_digest(raw, base_dir, files)))
+        points.append(
+            Point(index, dict(zip(names, combo)), raw, mc["rollouts"], mc["seed"], input_digest(raw, base_dir, files))
+        )
     return points
 
 
@@ -339,8 +355,7 @@ def _validate(sweep: Sweep, rollouts_source: str = "montecarlo.rollouts", build:
     keys = {}
     for p in sweep.points:
         if p.key in keys:
-            raise _err("sweep", f"points {keys[p.key]} and {p.index} are the same problem "
-                                f"({_describe(p.values)})")
+            raise _err("sweep", f"points {keys[p.key]} and {p.index} are the same problem ({_describe(p.values)})")
         keys[p.key] = p.index
     described = set()
     for p in sweep.points:  # every point through the problem file's checks (cheap: nothing is built)
@@ -376,6 +391,7 @@ def check_point(point: Point, base_dir: Path):
     """Build the point's problem (a LoadedProblem) from its description; a rejection names the
     swept key it comes from."""
     from . import problem_file  # the build imports JAX: describing a point (`check`) does not
+
     description = describe_point(point)
     try:
         return problem_file.build(description, base_dir)

@@ -11,6 +11,7 @@ error naming the key; anything the function raises is reported as one line namin
 ``dynamics.model``. Running a problem file therefore runs the named function (``solve``
 does; opening a results folder does not).
 """
+
 from __future__ import annotations
 
 import importlib
@@ -29,8 +30,10 @@ _AXES, _SPEEDS, _ACCELS = ("$x$", "$y$", "$z$"), ("$v_x$", "$v_y$", "$v_z$"), ("
 NAMES = {
     "unicycle": lambda p: (["$X$", "$Y$", "$V$", r"$\theta$"], ["$u_1$", "$u_2$"]),
     "single_integrator": lambda p: (list(_AXES[: p.get("dim", 2)]), list(_SPEEDS[: p.get("dim", 2)])),
-    "double_integrator": lambda p: (list(_AXES[: p.get("dim", 2)] + _SPEEDS[: p.get("dim", 2)]),
-                                    list(_ACCELS[: p.get("dim", 2)])),
+    "double_integrator": lambda p: (
+        list(_AXES[: p.get("dim", 2)] + _SPEEDS[: p.get("dim", 2)]),
+        list(_ACCELS[: p.get("dim", 2)]),
+    ),
     "diff_drive": lambda p: (["$X$", "$Y$", r"$\theta$"], [r"$\omega_l$", r"$\omega_r$"]),
 }
 
@@ -92,8 +95,11 @@ def import_function(model: str, base: Path, key: str = "dynamics"):
     if top in sys.stdlib_module_names or top in sys.builtin_module_names:
         # Python imports its own module of that name (often already loaded), never the user's file
         mine = [p.name for p in (Path(folder) / f"{top}.py", Path(folder) / top) if p.exists()]
-        raise err("dynamics.model", f"{top!r} is the name of a Python standard module, which is what would be "
-                                    f"imported{' instead of your ' + mine[0] if mine else ''}; rename your module")
+        raise err(
+            "dynamics.model",
+            f"{top!r} is the name of a Python standard module, which is what would be "
+            f"imported{' instead of your ' + mine[0] if mine else ''}; rename your module",
+        )
     added = folder not in sys.path
     if added:
         sys.path.insert(0, folder)
@@ -130,11 +136,16 @@ def _arguments(func, m, noise) -> dict:
         if takes(name):
             kwargs[name] = value
         elif file_key in noise.given:
-            raise err(f"noise.{file_key}", f"{m.model} has no parameter {name!r}, so this setting would be ignored; "
-                                           f"remove it or add the parameter")
-    missing = [n for n, p in params.items() if p.default is p.empty and p.kind in (p.POSITIONAL_OR_KEYWORD,
-                                                                                    p.KEYWORD_ONLY)
-               and n not in kwargs]
+            raise err(
+                f"noise.{file_key}",
+                f"{m.model} has no parameter {name!r}, so this setting would be ignored; "
+                f"remove it or add the parameter",
+            )
+    missing = [
+        n
+        for n, p in params.items()
+        if p.default is p.empty and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and n not in kwargs
+    ]
     if missing:
         raise err(f"{m.key}.model", f"{m.model} needs {', '.join(missing)}: give them in [{m.key}]")
     return kwargs
@@ -150,7 +161,9 @@ def user_model(m, noise, base: Path):
     except (Exception, SystemExit) as exc:  # the user's code: one line, no traceback, never a second call
         raise err(f"{m.key}.model", f"{m.model}({', '.join(kwargs)}) raised {_exit_or_line(exc)}") from None
     if not isinstance(system, StochasticSystem):
-        raise err(f"{m.key}.model", f"{m.model} must return an ergodic_sddp.StochasticSystem, got {type(system).__name__}")
+        raise err(
+            f"{m.key}.model", f"{m.model} must return an ergodic_sddp.StochasticSystem, got {type(system).__name__}"
+        )
     for name in ("state_dim", "control_dim", "explored"):
         if getattr(m, name) is None:
             raise err(f"{m.key}.{name}", f"missing (required for a user model {m.model})")

@@ -17,6 +17,7 @@ lexicographically with the last dimension fastest.
 Weights Lambda_k (eq. 14): ``"sobolev"`` (default) is (1 + |k|^2)^(-s) of Mathew & Mezić
 (the paper's reference [5]); ``"paper"`` is the printed 1 / (1 + |k|^s); s = (N+1)/2.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -187,15 +188,18 @@ class FourierBasis:
             unnormalized, mass = raw(self)
             unnormalized = np.asarray(unnormalized)
             if unnormalized.shape != (self.size,) or not np.all(np.isfinite(unnormalized)):
-                raise ValueError(f"density: coefficients_on(basis) must return {self.size} finite coefficients (one "
-                                 f"per basis function) and the mass; got shape {unnormalized.shape}"
-                                 + ("" if unnormalized.shape != (self.size,) else " with non-finite entries"))
+                raise ValueError(
+                    f"density: coefficients_on(basis) must return {self.size} finite coefficients (one "
+                    f"per basis function) and the mass; got shape {unnormalized.shape}"
+                    + ("" if unnormalized.shape != (self.size,) else " with non-finite entries")
+                )
         else:
             unnormalized, mass = self._quadrature(density)
         if not np.isfinite(mass) or mass <= 1e-300:
             raise ValueError(
                 f"density: has no mass on the domain [0, L] with L = {np.asarray(self.lengths).tolist()}; "
-                "move it inside the domain or enlarge the domain")
+                "move it inside the domain or enlarge the domain"
+            )
         return jnp.asarray(unnormalized / mass)
 
     def _quadrature(self, density):
@@ -231,6 +235,8 @@ def _real_values(values, shape):
     values = np.asarray(values)
     real = any(np.issubdtype(values.dtype, kind) for kind in (np.floating, np.integer, np.bool_))
     if values.shape != shape or not real:
-        raise ValueError(f"density: pdf(points) must return one real value per point: shape {shape} for points of "
-                         f"shape {shape + (len(shape),)}; it returned shape {values.shape} of {values.dtype}")
+        raise ValueError(
+            f"density: pdf(points) must return one real value per point: shape {shape} for points of "
+            f"shape {shape + (len(shape),)}; it returned shape {values.shape} of {values.dtype}"
+        )
     return values.astype(np.float64)

@@ -4,6 +4,7 @@ Each density has ``.pdf(points)`` mapping (..., N) to (...). The ergodic problem
 renormalizes the density on M (docs/decisions.md: a Gaussian whose mass leaks past the
 edges is renormalized on M), so ``pdf`` need not integrate to one on M.
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -192,8 +193,10 @@ class GridDensity:
         """Exact integrals of the piecewise-constant density against each G_k."""
         lengths = np.asarray(basis.lengths)
         if not np.allclose(lengths, np.asarray(self.lengths)):
-            raise ValueError(f"lengths: the grid covers {np.asarray(self.lengths).tolist()} but the basis "
-                             f"domain is {lengths.tolist()}; they must agree")
+            raise ValueError(
+                f"lengths: the grid covers {np.asarray(self.lengths).tolist()} but the basis "
+                f"domain is {lengths.tolist()}; they must agree"
+            )
         values = np.asarray(self.values)
         tensor = values
         ks = np.arange(basis.K + 1)
@@ -247,4 +250,3 @@ def values_on_grid(density, axes):
     if type(density) in _COMPILED:
         return _compiled_grid_values(density, tuple(jnp.asarray(a) for a in axes))
     return density.pdf(_grid([np.asarray(a, dtype=np.float64) for a in axes]))
-

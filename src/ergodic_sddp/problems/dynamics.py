@@ -14,6 +14,7 @@ consistent with eqs. (1) and (4)) and ``c = dt`` for ``noise_reading="per-step"`
 literal reading of §IV: a fresh omega ~ N(0, sigma^2) each step multiplying dt;
 see docs/decisions.md, typo 5).
 """
+
 from __future__ import annotations
 
 from typing import Callable
@@ -85,13 +86,17 @@ class StochasticSystem:
 
     def noise_factor(self, dt):
         """Deprecated name of :meth:`increment_factor`."""
-        warnings.warn("StochasticSystem: 'noise_factor' is now called 'increment_factor'; the old name will be "
-                      "removed", DeprecationWarning, stacklevel=2)
+        warnings.warn(
+            "StochasticSystem: 'noise_factor' is now called 'increment_factor'; the old name will be removed",
+            DeprecationWarning,
+            stacklevel=2,
+        )
         return self.increment_factor(dt)
 
 
-StochasticSystem.__init__ = renamed_keywords("StochasticSystem", noise_scale="noise_intensity",
-                                             noise="noise_reading")(StochasticSystem.__init__)
+StochasticSystem.__init__ = renamed_keywords("StochasticSystem", noise_scale="noise_intensity", noise="noise_reading")(
+    StochasticSystem.__init__
+)
 
 
 # --- the §IV sensor, eqs. (24)-(27) -------------------------------------------------
@@ -108,12 +113,14 @@ def _unicycle_diffusion(x, u):
     # F_1 = V^2 e_theta (eq. 26, with d(omega) read as d(theta), typo 3); F_2 = V^2 e_V (eq. 27).
     v2 = x[2] ** 2
     zero = jnp.zeros_like(v2)
-    return jnp.stack([
-        jnp.stack([zero, zero]),
-        jnp.stack([zero, zero]),
-        jnp.stack([zero, v2]),
-        jnp.stack([v2, zero]),
-    ])
+    return jnp.stack(
+        [
+            jnp.stack([zero, zero]),
+            jnp.stack([zero, zero]),
+            jnp.stack([zero, v2]),
+            jnp.stack([v2, zero]),
+        ]
+    )
 
 
 @renamed_keywords("unicycle", noise="noise_reading")
@@ -160,7 +167,7 @@ class _TeamDrift:
 
     def pieces(self, x, u):
         xo, uo = self.key[1], self.key[2]
-        return [(x[xo[j]:xo[j + 1]], u[uo[j]:uo[j + 1]]) for j in range(len(xo) - 1)]
+        return [(x[xo[j] : xo[j + 1]], u[uo[j] : uo[j + 1]]) for j in range(len(xo) - 1)]
 
     def __call__(self, x, u):
         return jnp.concatenate([f(*xu) for f, xu in zip(self.key[0], self.pieces(x, u))])
@@ -181,7 +188,7 @@ class _TeamDiffusion(_TeamDrift):
         col = 0
         for j, (F, xu) in enumerate(zip(diffusions, self.pieces(x, u))):
             block = jnp.zeros((xo[j + 1] - xo[j], 1)) if F is None else jnp.asarray(F(*xu))
-            out = out.at[xo[j]:xo[j + 1], col:col + widths[j]].set(block)
+            out = out.at[xo[j] : xo[j + 1], col : col + widths[j]].set(block)
             col += widths[j]
         return out
 
@@ -217,11 +224,17 @@ def team(systems, state_dims, control_dims) -> StochasticSystem:
     for n, p in zip(state_dims, control_dims):
         xs.append(xs[-1] + int(n))
         us.append(us[-1] + int(p))
-    widths = [jax.eval_shape(s.diffusion_matrix, jnp.zeros(xs[j + 1] - xs[j]), jnp.zeros(us[j + 1] - us[j])).shape[1]
-              for j, s in enumerate(systems)]
-    intensities = jnp.concatenate([jnp.full(w, s.noise_intensity if s.diffusion is not None else 0.0)
-                                   for w, s in zip(widths, systems)])
-    return StochasticSystem(drift=_TeamDrift([s.drift for s in systems], xs, us),
-                            diffusion=_TeamDiffusion([s.diffusion for s in systems], xs, us, widths),
-                            noise_intensity=intensities, noise_reading=readings.pop(),
-                            name="team(" + ", ".join(s.name for s in systems) + ")")
+    widths = [
+        jax.eval_shape(s.diffusion_matrix, jnp.zeros(xs[j + 1] - xs[j]), jnp.zeros(us[j + 1] - us[j])).shape[1]
+        for j, s in enumerate(systems)
+    ]
+    intensities = jnp.concatenate(
+        [jnp.full(w, s.noise_intensity if s.diffusion is not None else 0.0) for w, s in zip(widths, systems)]
+    )
+    return StochasticSystem(
+        drift=_TeamDrift([s.drift for s in systems], xs, us),
+        diffusion=_TeamDiffusion([s.diffusion for s in systems], xs, us, widths),
+        noise_intensity=intensities,
+        noise_reading=readings.pop(),
+        name="team(" + ", ".join(s.name for s in systems) + ")",
+    )

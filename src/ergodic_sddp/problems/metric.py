@@ -1,4 +1,5 @@
 """The ergodic metric of eq. (14) for a sampled trajectory."""
+
 from __future__ import annotations
 
 import jax.numpy as jnp

@@ -3,6 +3,7 @@
 Each returns a :class:`StochasticSystem`; ``MODELS`` maps the names used in problem files
 to (constructor, default explored indices as a function of the parameters, state names).
 """
+
 from __future__ import annotations
 
 from functools import partial
@@ -44,9 +45,13 @@ def single_integrator(dim: int = 2, sigma: float = 0.0, kind: str = "additive", 
     _check_dim(dim)
     kinds = {"additive": _single_additive, "control": _single_control}
     choice(kind, "kind", tuple(kinds))
-    return StochasticSystem(drift=_single_drift, diffusion=kinds[kind],
-                            noise_intensity=positive_float(sigma, "sigma", True),
-                            noise_reading=choice(noise_reading, "noise_reading", NOISE_READINGS), name=f"single_integrator_{dim}d")
+    return StochasticSystem(
+        drift=_single_drift,
+        diffusion=kinds[kind],
+        noise_intensity=positive_float(sigma, "sigma", True),
+        noise_reading=choice(noise_reading, "noise_reading", NOISE_READINGS),
+        name=f"single_integrator_{dim}d",
+    )
 
 
 def _double_drift(x, u):
@@ -75,9 +80,13 @@ def double_integrator(dim: int = 2, sigma: float = 0.0, kind: str = "additive", 
     _check_dim(dim)
     kinds = {"additive": _double_additive, "state": _double_state}
     choice(kind, "kind", tuple(kinds))
-    return StochasticSystem(drift=_double_drift, diffusion=kinds[kind],
-                            noise_intensity=positive_float(sigma, "sigma", True),
-                            noise_reading=choice(noise_reading, "noise_reading", NOISE_READINGS), name=f"double_integrator_{dim}d")
+    return StochasticSystem(
+        drift=_double_drift,
+        diffusion=kinds[kind],
+        noise_intensity=positive_float(sigma, "sigma", True),
+        noise_reading=choice(noise_reading, "noise_reading", NOISE_READINGS),
+        name=f"double_integrator_{dim}d",
+    )
 
 
 def _diff_drive_drift(x, u, radius, axle):
@@ -106,11 +115,18 @@ def diff_drive(radius: float = 0.1, axle: float = 0.5, sigma: float = 0.0, noise
     radius, axle = positive_float(radius, "radius"), positive_float(axle, "axle")
     key = (radius, axle)  # one function object per geometry, so solves of one robot share a compile
     if key not in _DIFF_DRIVE_CACHE:
-        _DIFF_DRIVE_CACHE[key] = (partial(_diff_drive_drift, radius=radius, axle=axle),
-                                  partial(_diff_drive_slip, radius=radius, axle=axle))
+        _DIFF_DRIVE_CACHE[key] = (
+            partial(_diff_drive_drift, radius=radius, axle=axle),
+            partial(_diff_drive_slip, radius=radius, axle=axle),
+        )
     drift, slip = _DIFF_DRIVE_CACHE[key]
-    return StochasticSystem(drift=drift, diffusion=slip, noise_intensity=positive_float(sigma, "sigma", True),
-                            noise_reading=choice(noise_reading, "noise_reading", NOISE_READINGS), name="diff_drive")
+    return StochasticSystem(
+        drift=drift,
+        diffusion=slip,
+        noise_intensity=positive_float(sigma, "sigma", True),
+        noise_reading=choice(noise_reading, "noise_reading", NOISE_READINGS),
+        name="diff_drive",
+    )
 
 
 def _unicycle_model(sigma=0.0, noise_reading="brownian"):
@@ -118,6 +134,10 @@ def _unicycle_model(sigma=0.0, noise_reading="brownian"):
 
 
 # name -> (constructor, parameters it takes besides sigma/noise, state size(params), controls(params), explored(params))
-MODEL_MAKERS = {"unicycle": _unicycle_model, "single_integrator": single_integrator,
-                "double_integrator": double_integrator, "diff_drive": diff_drive}
+MODEL_MAKERS = {
+    "unicycle": _unicycle_model,
+    "single_integrator": single_integrator,
+    "double_integrator": double_integrator,
+    "diff_drive": diff_drive,
+}
 MODELS = {name: (MODEL_MAKERS[name], *shape) for name, shape in MODEL_SHAPES.items()}

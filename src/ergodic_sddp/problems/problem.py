@@ -9,6 +9,7 @@ Every problem exposes the same small interface to the solver and the simulator:
 ``step_mean``, ``noise_columns``, ``stage_cost``, ``final_cost``, ``stage_terms``,
 ``final_terms``, ``initial_state``, ``horizon``, ``dt`` and ``block_form()``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -42,13 +43,13 @@ class BlockForm:
     """
 
     n_sensor: int
-    sensor_step_mean: Callable      # (x, u) -> (n_x,)
+    sensor_step_mean: Callable  # (x, u) -> (n_x,)
     sensor_noise_columns: Callable  # (x, u) -> (n_x, m), already scaled by the increment factor
-    sensor_stage_cost: Callable     # (x, u, k) -> scalar, already multiplied by dt
-    sensor_final_cost: Callable     # x -> scalar
-    accumulator_step: Callable      # x -> (n_z,)
-    z_stage_weight: jnp.ndarray     # (n_z,), already multiplied by dt
-    z_final_weight: jnp.ndarray     # (n_z,)
+    sensor_stage_cost: Callable  # (x, u, k) -> scalar, already multiplied by dt
+    sensor_final_cost: Callable  # x -> scalar
+    accumulator_step: Callable  # x -> (n_z,)
+    z_stage_weight: jnp.ndarray  # (n_z,), already multiplied by dt
+    z_final_weight: jnp.ndarray  # (n_z,)
 
 
 class _ProblemInterface:
@@ -106,8 +107,11 @@ def _check_explored(explored, dim, n):
     leaves = [i for e in explored for i in np.atleast_1d(e)] if multi else list(np.atleast_1d(explored))
     if any(isinstance(i, (bool, np.bool_)) or not float(i).is_integer() for i in leaves):
         raise ValueError(f"explored: expected integer state indices (not booleans or fractions), got {explored}")
-    groups = [tuple(int(i) for i in np.atleast_1d(e)) for e in explored] if multi else \
-        [tuple(int(i) for i in np.atleast_1d(explored))]
+    groups = (
+        [tuple(int(i) for i in np.atleast_1d(e)) for e in explored]
+        if multi
+        else [tuple(int(i) for i in np.atleast_1d(explored))]
+    )
     flat = [i for g in groups for i in g]
     if any(len(g) != dim for g in groups):
         raise ValueError(f"explored: need {dim} state indices (one per basis dimension) per agent, got {explored}")
@@ -121,21 +125,27 @@ def _warn_outside(x0, explored, lengths) -> None:
     for group in groups:
         position = x0[list(group)]
         if np.any(position < 0) or np.any(position > lengths):
-            warnings.warn(f"x0: puts the sensor at {position.tolist()}, outside the domain [0, L] with L = "
-                          f"{lengths.tolist()}; the solve may stop where it starts (its coverage counts only time "
-                          f"inside): start it inside", OutsideDomainWarning, stacklevel=4)
+            warnings.warn(
+                f"x0: puts the sensor at {position.tolist()}, outside the domain [0, L] with L = "
+                f"{lengths.tolist()}; the solve may stop where it starts (its coverage counts only time "
+                f"inside): start it inside",
+                OutsideDomainWarning,
+                stacklevel=4,
+            )
             return
 
 
 @partial(jit, static_argnums=(0, 1))
 def _inputs_moved(drift, diffusion, xs, us):
     """(points, p): which inputs change f or F at each (x, u); compiled once per pair of functions."""
+
     def moves(x, u):
         jf = jax.jacfwd(drift, argnums=1)(x, u)
         if diffusion is None:
             return jnp.any(jf != 0, axis=0)
         jF = jax.jacfwd(lambda x, u: jnp.asarray(diffusion(x, u)), argnums=1)(x, u)
         return jnp.any(jf != 0, axis=0) | jnp.any(jF.reshape(-1, u.shape[0]) != 0, axis=0)
+
     return jax.vmap(moves)(xs, us)
 
 
@@ -150,24 +160,30 @@ def _check_sensor_system(system, x0, n_controls):
         f = jax.eval_shape(system.drift, jnp.asarray(x0), u0)
         F = jax.eval_shape(system.diffusion_matrix, jnp.asarray(x0), u0)
     except Exception as exc:  # user functions: name the sizes they were given
-        raise ValueError(f"x0: the system could not be evaluated at x0 of length {n} and u of length {n_controls} "
-                         f"(the size of R): {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-                         ) from None
+        raise ValueError(
+            f"x0: the system could not be evaluated at x0 of length {n} and u of length {n_controls} "
+            f"(the size of R): {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        ) from None
     if f.shape != (n,):
-        raise ValueError(f"drift: f(x, u) returned shape {f.shape}; it must be ({n},), the length of x0 "
-                         f"(u has {n_controls} entries)")
+        raise ValueError(
+            f"drift: f(x, u) returned shape {f.shape}; it must be ({n},), the length of x0 (u has {n_controls} entries)"
+        )
     if len(F.shape) != 2 or F.shape[0] != n:
-        raise ValueError(f"diffusion: F(x, u) returned shape {F.shape}; it needs {n} rows (one per entry of x0) "
-                         "and one column per noise input")
+        raise ValueError(
+            f"diffusion: F(x, u) returned shape {F.shape}; it needs {n} rows (one per entry of x0) "
+            "and one column per noise input"
+        )
     rng = np.random.default_rng(0)
     xs = np.stack([x0, x0 + rng.normal(size=n), x0 + rng.normal(size=n)])
     us = np.stack([np.full(n_controls, 0.1), rng.normal(size=n_controls), rng.normal(size=n_controls)])
     moved = np.asarray(_inputs_moved(system.drift, system.diffusion, jnp.asarray(xs), jnp.asarray(us))).any(axis=0)
     if not moved.all():
         idle = [int(j) for j in np.flatnonzero(~moved)]
-        raise ValueError(f"R: is {n_controls}x{n_controls}, so the system would have {n_controls} inputs, but "
-                         f"input {', '.join(map(str, idle))} (counting from 0) moves neither the drift nor the "
-                         "diffusion; give R the size of the model's input")
+        raise ValueError(
+            f"R: is {n_controls}x{n_controls}, so the system would have {n_controls} inputs, but "
+            f"input {', '.join(map(str, idle))} (counting from 0) moves neither the drift nor the "
+            "diffusion; give R the size of the model's input"
+        )
 
 
 def _check_dt_horizon(dt, horizon):
@@ -318,8 +334,16 @@ class ErgodicProblem(_ProblemInterface):
         object.__setattr__(self, "control_bounds", _check_bounds(self.control_bounds, R.shape[0]))
         if self.z0 is not None:
             object.__setattr__(self, "z0", jnp.asarray(as_float_array(self.z0, "z0", shape=(self.basis.size,))))
-        for name, value in (("x0", jnp.asarray(x0)), ("explored", explored), ("R", jnp.asarray(R)), ("q", q),
-                            ("qf", qf), ("boundary", boundary), ("dt", float(self.dt)), ("phi", phi)):
+        for name, value in (
+            ("x0", jnp.asarray(x0)),
+            ("explored", explored),
+            ("R", jnp.asarray(R)),
+            ("q", q),
+            ("qf", qf),
+            ("boundary", boundary),
+            ("dt", float(self.dt)),
+            ("phi", phi),
+        ):
             object.__setattr__(self, name, value)
 
     def _weights(self, phi) -> tuple[float, float]:
@@ -417,11 +441,11 @@ class ErgodicProblem(_ProblemInterface):
     @property
     def accumulator_bound(self) -> float:
         """An upper bound of |z_k| along any path: |z0_k| + T (max |G| + max |phi|) (eq. 20)."""
-        z0 = np.abs(np.asarray(self.initial_state[self.sensor_dim:]))
+        z0 = np.abs(np.asarray(self.initial_state[self.sensor_dim :]))
         return float(np.max(z0) + self.horizon * self.dt * (self.basis.max_abs + np.max(np.abs(np.asarray(self.phi)))))
 
     def _split(self, s):
-        return s[: self.sensor_dim], s[self.sensor_dim:]
+        return s[: self.sensor_dim], s[self.sensor_dim :]
 
     def drift(self, s, u):
         x, _ = self._split(s)
@@ -439,8 +463,11 @@ class ErgodicProblem(_ProblemInterface):
     def stage_terms(self, s, u, k):
         x, z = self._split(s)
         control, boundary = self._sensor_stage(x, u)
-        return {"ergodic_cost": self.ergodic_rate(z**2) * self.dt, "control": control * self.dt,
-                "boundary": boundary * self.dt}
+        return {
+            "ergodic_cost": self.ergodic_rate(z**2) * self.dt,
+            "control": control * self.dt,
+            "boundary": boundary * self.dt,
+        }
 
     def final_terms(self, s):
         _, z = self._split(s)
@@ -449,7 +476,7 @@ class ErgodicProblem(_ProblemInterface):
     def ergodic_cost_along(self, x) -> float:
         """The ergodic cost, eq. (21) with its weights, along a state trajectory x of shape
         (N+1, n): qf/2 z_N^T Lambda z_N + q/2 sum_{k<N} z_k^T Lambda z_k dt (z read from x)."""
-        z = np.asarray(x)[:, self.sensor_dim:]
+        z = np.asarray(x)[:, self.sensor_dim :]
         w = np.asarray(self.basis.weights)
         return float(0.5 * self.qf * np.sum(w * z[-1] ** 2) + 0.5 * self.q * self.dt * np.sum(w * z[:-1] ** 2))
 
@@ -458,14 +485,17 @@ class ErgodicProblem(_ProblemInterface):
         (c_k - phi_k)^2 with c_k the time average of G_k over the N steps (and the agents).
         Read from z_N = T (c - phi) (+ z_0), so it equals ``es.ergodic_metric`` of the path
         (docs/getting-started.md, "Two numbers: ergodic metric and ergodic cost")."""
-        z = np.asarray(x)[-1, self.sensor_dim:]
+        z = np.asarray(x)[-1, self.sensor_dim :]
         T = self.horizon * self.dt
         return float(np.sum(np.asarray(self.basis.weights) * z**2) / T**2)
 
     def metric_along(self, x) -> float:
         """Deprecated name of :meth:`ergodic_cost_along` (eq. 21, not the metric of eq. 14)."""
-        warnings.warn("ErgodicProblem.metric_along is ergodic_cost_along (eq. 21); for eq. (14) use "
-                      "ergodic_metric_along", DeprecationWarning, stacklevel=2)
+        warnings.warn(
+            "ErgodicProblem.metric_along is ergodic_cost_along (eq. 21); for eq. (14) use ergodic_metric_along",
+            DeprecationWarning,
+            stacklevel=2,
+        )
         return self.ergodic_cost_along(x)
 
     def block_form(self) -> BlockForm:
@@ -489,8 +519,12 @@ class ErgodicProblem(_ProblemInterface):
         nothing is re-validated or re-integrated (the numbers are this checked problem's)."""
         nx = self.sensor_dim
         state = jnp.asarray(state)
-        return self._copy(PaddedProblem, x0=state[:nx], z0=state[nx:],
-                          step_mask=jnp.asarray(np.arange(self.horizon) < remaining, dtype=float))
+        return self._copy(
+            PaddedProblem,
+            x0=state[:nx],
+            z0=state[nx:],
+            step_mask=jnp.asarray(np.arange(self.horizon) < remaining, dtype=float),
+        )
 
 
 class SensorView:

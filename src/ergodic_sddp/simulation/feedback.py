@@ -5,6 +5,7 @@ The paper's closed loop (§IV) uses the gains on the sensor states only, so the 
 coverage z does not change the input: ``feedback="states"`` with the problem's default
 feedback states. ``"full"`` uses every gain, ``"none"`` none (open loop).
 """
+
 from __future__ import annotations
 
 from ..core.checks import as_float_array, choice
@@ -46,7 +47,9 @@ def solution_arrays(solution, problem, name: str = "sol"):
             p = arr.shape[1]
         want = {"x": (N + 1, n), "u": (N, p), "K": (N, p, n)}[field]
         if arr.shape != want:
-            raise ValueError(f"{name}.{field}: shape {arr.shape} does not fit the problem (horizon {N}, "
-                             f"state {n}, inputs {p}: expected {want})")
+            raise ValueError(
+                f"{name}.{field}: shape {arr.shape} does not fit the problem (horizon {N}, "
+                f"state {n}, inputs {p}: expected {want})"
+            )
         arrays.append(arr)
     return tuple(arrays)

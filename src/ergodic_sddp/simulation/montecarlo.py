@@ -20,6 +20,7 @@ Random numbers: rollout r uses the key ``fold_in(PRNGKey(seed), r)``, so results
 depend on the batch size, and two policies simulated with the same seed see the same
 noise histories (common random numbers).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -38,8 +39,6 @@ from ..core.resources import check_rollouts, check_seed, check_work, cpu_cores, 
 from ..problems.dynamics import NOISE_READINGS
 from .feedback import acting_states, solution_arrays
 from ..core.programs import jit
-
-
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,8 +76,9 @@ class SimulationResult:
     @property
     def metric(self) -> np.ndarray | None:
         """Deprecated name of :attr:`ergodic_cost` (eq. 21)."""
-        warnings.warn("SimulationResult.metric is ergodic_cost (the weighted term of eq. 21)", DeprecationWarning,
-                      stacklevel=2)
+        warnings.warn(
+            "SimulationResult.metric is ergodic_cost (the weighted term of eq. 21)", DeprecationWarning, stacklevel=2
+        )
         return self.ergodic_cost
 
     @property
@@ -113,8 +113,11 @@ def summarize(values) -> dict:
     return {
         "mean": as_json(finite.mean()) if finite.size else None,
         "std": as_json(finite.std(ddof=1)) if finite.size > 1 else None,
-        "q1": as_json(q1), "median": as_json(med), "q3": as_json(q3),
-        "finite": int(finite.size), "diverged": int(values.size - finite.size),
+        "q1": as_json(q1),
+        "median": as_json(med),
+        "q3": as_json(q3),
+        "finite": int(finite.size),
+        "diverged": int(values.size - finite.size),
     }
 
 
@@ -129,7 +132,7 @@ def _control_step(problem, reading, substeps, bound, n_store, feedback_states, r
     if feedback_states is None:
         read = lambda x: x
     elif tuple(feedback_states) == tuple(range(len(feedback_states))):
-        read = lambda x: x[: len(feedback_states)]          # a slice, not a gather
+        read = lambda x: x[: len(feedback_states)]  # a slice, not a gather
     else:
         read = lambda x: x[jnp.array(feedback_states, dtype=int)]
 
@@ -171,8 +174,9 @@ def segment(problem, xs_nom, us_nom, K, s0, xi, k0, reading, substeps, bound, n_
     terms), the stored states at the control instants before each step, and the inputs."""
     step = _control_step(problem, reading, substeps, bound, n_store, feedback_states)
     idx = k0 + jnp.arange(us_nom.shape[0], dtype=jnp.float64)
-    (s_end, dead, acc), (xs, us) = jax.lax.scan(step, (s0, jnp.array(False), _zero_terms(problem, xs_nom, us_nom)),
-                                                (xs_nom[:-1], us_nom, K, xi, idx))
+    (s_end, dead, acc), (xs, us) = jax.lax.scan(
+        step, (s0, jnp.array(False), _zero_terms(problem, xs_nom, us_nom)), (xs_nom[:-1], us_nom, K, xi, idx)
+    )
     return s_end, dead, acc, xs, us
 
 
@@ -202,8 +206,11 @@ def normal_draws(problem, keys, substeps: int, m: int):
 _NO_YNNPACK = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
-@partial(jit, extra_options=_NO_YNNPACK,
-         static_argnames=("reading", "substeps", "n_store", "store", "keep", "coverage_after"))
+@partial(
+    jit,
+    extra_options=_NO_YNNPACK,
+    static_argnames=("reading", "substeps", "n_store", "store", "keep", "coverage_after"),
+)
 def _batch(problem, xs_nom, us_nom, K, keys, reading, substeps, bound, n_store, store, keep, coverage_after=False):
     """All rollouts of ``keys`` at once: one scan over time whose body is the control step
     vmapped over the rollouts. The noise is laid out time-major (steps, rollouts, ...), so that
@@ -215,21 +222,23 @@ def _batch(problem, xs_nom, us_nom, K, keys, reading, substeps, bound, n_store, 
     xi = normal_draws(problem, keys, substeps, problem.diffusion(xs_nom[0], us_nom[0]).shape[1])
     moving = problem.sensor_view() if coverage_after else problem
     record = problem.chi if coverage_after else None
-    step = jax.vmap(_control_step(moving, reading, substeps, bound, n_store, keep, record),
-                    in_axes=(0, (None, None, None, 0, None)))
+    step = jax.vmap(
+        _control_step(moving, reading, substeps, bound, n_store, keep, record), in_axes=(0, (None, None, None, 0, None))
+    )
     batch = keys.shape[0]
-    s0 = jnp.broadcast_to(problem.initial_state[:moving.state_dim], (batch, moving.state_dim))
-    acc0 = {n: jnp.zeros(batch) for n in _zero_terms(moving, xs_nom[:, :moving.state_dim], us_nom)}
+    s0 = jnp.broadcast_to(problem.initial_state[: moving.state_dim], (batch, moving.state_dim))
+    acc0 = {n: jnp.zeros(batch) for n in _zero_terms(moving, xs_nom[:, : moving.state_dim], us_nom)}
     idx = jnp.arange(problem.horizon, dtype=jnp.float64)
-    (s_end, dead, acc), stored = jax.lax.scan(step, (s0, jnp.zeros(batch, bool), acc0),
-                                              (xs_nom[:-1, :moving.state_dim], us_nom, K, xi, idx))
+    (s_end, dead, acc), stored = jax.lax.scan(
+        step, (s0, jnp.zeros(batch, bool), acc0), (xs_nom[:-1, : moving.state_dim], us_nom, K, xi, idx)
+    )
     xs, us = stored[0], stored[1]
     terms = jax.vmap(lambda s, d, a: finish(moving, s, d, a))(s_end, dead, acc)
     if coverage_after:
         # (steps, rollouts, substeps, agents, dim) -> (steps * substeps, rollouts, agents, dim)
         chis = jnp.swapaxes(stored[2], 1, 2).reshape((-1, batch) + stored[2].shape[3:])
         ergodic = jnp.where(dead, jnp.inf, coverage_terms(problem, chis, substeps))
-        terms = {"ergodic_cost": ergodic, **terms}   # the general path's order (the total sums in it)
+        terms = {"ergodic_cost": ergodic, **terms}  # the general path's order (the total sums in it)
     if not store:
         return None, None, terms, dead
     xs = jnp.concatenate([jnp.moveaxis(xs, 0, 1), s_end[:, None, :n_store]], axis=1)
@@ -264,14 +273,14 @@ def coverage_terms(problem, chis, substeps: int):
     steps, rollouts = chis.shape[:2]
     # z as a grid (rollouts, K+1, ..., K+1): the outer product of the tables needs no index
     # arithmetic then (the flat layout's reshape cost a division per element and step)
-    z0 = problem.basis.as_grid(problem.initial_state[problem.sensor_dim:])
+    z0 = problem.basis.as_grid(problem.initial_state[problem.sensor_dim :])
     carry = (jnp.broadcast_to(z0, (rollouts,) + z0.shape), jnp.zeros((rollouts,) + z0.shape))
     advance = partial(_coverage_block, problem, problem.dt / substeps)
     size = min(COVERAGE_BLOCK, steps)
     full = steps // size
     carry, _ = jax.lax.scan(advance, carry, chis[: full * size].reshape((full, size) + chis.shape[1:]))
     if steps % size:
-        carry, _ = advance(carry, chis[full * size:])
+        carry, _ = advance(carry, chis[full * size :])
     z, squares = (a.reshape(rollouts, -1) for a in carry)
     return problem.ergodic_rate(squares) * problem.dt / substeps + problem.ergodic_final(z**2)
 
@@ -333,9 +342,20 @@ def _in_threads(work, starts, threads, done=None):
 
 
 @renamed_keywords("simulate", noise="noise_reading")
-def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "states", feedback_states=None,
-             substeps: int = 1, noise_reading: str | None = None, divergence_bound: float = 1e6,
-             batch_size: int = 1000, store_states: bool = True, progress=None) -> SimulationResult:
+def simulate(
+    problem,
+    sol,
+    n_rollouts: int,
+    seed: int = 0,
+    feedback: str = "states",
+    feedback_states=None,
+    substeps: int = 1,
+    noise_reading: str | None = None,
+    divergence_bound: float = 1e6,
+    batch_size: int = 1000,
+    store_states: bool = True,
+    progress=None,
+) -> SimulationResult:
     """Closed-loop Monte Carlo of ``sol``'s policy on ``problem``'s noisy system.
 
     Args:
@@ -377,18 +397,25 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     check_work(estimate(horizon=problem.horizon, substeps=substeps), {"steps": "substeps"})
     batch_size = positive_int(batch_size, "batch_size")
     positive_float(divergence_bound, "divergence_bound")
-    reading = choice(problem.system.noise_reading if noise_reading is None else noise_reading, "noise_reading",
-                     NOISE_READINGS)
+    reading = choice(
+        problem.system.noise_reading if noise_reading is None else noise_reading, "noise_reading", NOISE_READINGS
+    )
     require_float64("simulate")
     seed = check_seed(seed)
     n = problem.state_dim
     x_nom, u_nom, K = solution_arrays(sol, problem, "sol")
     # before any work: a count whose per-rollout numbers (or states) cannot fit is refused with the estimate
-    check_rollouts(n_rollouts, problem.horizon, n, u_nom.shape[1], option="n_rollouts",
-                   keep_states=n_rollouts if store_states else 0)
+    check_rollouts(
+        n_rollouts,
+        problem.horizon,
+        n,
+        u_nom.shape[1],
+        option="n_rollouts",
+        keep_states=n_rollouts if store_states else 0,
+    )
     keep = acting_states(problem, feedback, feedback_states)
     # device_put, not jnp.asarray: the latter compiles a program of its own for every new shape (horizon)
-    K = jax.device_put(np.asarray(K)[:, :, list(keep)])   # only the gains that act
+    K = jax.device_put(np.asarray(K)[:, :, list(keep)])  # only the gains that act
     n_store = int(getattr(problem, "sensor_dim", n))
     xs_nom, us_nom = jax.device_put(np.asarray(x_nom)), jax.device_put(np.asarray(u_nom))
     threads = _threads(n_rollouts)
@@ -398,16 +425,40 @@ def simulate(problem, sol, n_rollouts: int, seed: int = 0, feedback: str = "stat
     def piece(start):
         # Every batch has the compiled shape; the rollouts past n_rollouts of the last one are dropped.
         keys = rollout_keys(seed, start, shape)
-        out = _batch(problem, xs_nom, us_nom, K, keys, reading, substeps, float(divergence_bound), n_store,
-                     bool(store_states), keep, split)
+        out = _batch(
+            problem,
+            xs_nom,
+            us_nom,
+            K,
+            keys,
+            reading,
+            substeps,
+            float(divergence_bound),
+            n_store,
+            bool(store_states),
+            keep,
+            split,
+        )
         return jax.tree_util.tree_map(lambda a: np.asarray(a)[: min(shape, n_rollouts - start)], out)
 
-    pieces = _in_threads(piece, list(range(0, n_rollouts, shape)), threads,
-                         None if progress is None else lambda start: progress(min(start + shape, n_rollouts),
-                                                                               n_rollouts))
+    pieces = _in_threads(
+        piece,
+        list(range(0, n_rollouts, shape)),
+        threads,
+        None if progress is None else lambda start: progress(min(start + shape, n_rollouts), n_rollouts),
+    )
     cat = lambda i: None if pieces[0][i] is None else np.concatenate([p[i] for p in pieces])
     terms = {name: np.concatenate([p[2][name] for p in pieces]) for name in pieces[0][2]}
     cost = sum(terms.values())
-    return SimulationResult(states=cat(0), controls=cat(1), cost=cost, terms=terms, ergodic_cost=terms.get("ergodic_cost"),
-                            diverged=cat(3), seed=int(seed), noise_reading=reading,
-                            substeps=substeps, feedback_states=keep)
+    return SimulationResult(
+        states=cat(0),
+        controls=cat(1),
+        cost=cost,
+        terms=terms,
+        ergodic_cost=terms.get("ergodic_cost"),
+        diverged=cat(3),
+        seed=int(seed),
+        noise_reading=reading,
+        substeps=substeps,
+        feedback_states=keep,
+    )

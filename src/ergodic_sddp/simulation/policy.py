@@ -14,6 +14,7 @@ them all. Control limits of the problem are honoured.
 Steps must come in order: 0, 1, 2, ... (asking again for the current step with a newer
 measurement is allowed; it replaces that step's measurement). :meth:`Policy.reset` starts over.
 """
+
 from __future__ import annotations
 
 import math
@@ -68,7 +69,7 @@ class Policy:
     def reset(self) -> None:
         """Start again at step 0 (z back to its initial value)."""
         s0 = np.asarray(self.problem.initial_state)
-        self._z = jnp.asarray(s0[self.sensor_dim:])
+        self._z = jnp.asarray(s0[self.sensor_dim :])
         self._step, self._last_x = None, None
 
     @property
@@ -93,7 +94,7 @@ class Policy:
                 raise ValueError(f"t: must be finite, got {t}")
             k = math.floor(t / self.problem.dt + 1e-9)  # zero-order hold; 1e-9 absorbs k*dt round-off
         if not 0 <= k < self.problem.horizon:
-            given = f"{k}" if abs(k) < 10**15 else f"{k:.3g}"   # not a 300-digit integer for t = 1e300
+            given = f"{k}" if abs(k) < 10**15 else f"{k:.3g}"  # not a 300-digit integer for t = 1e300
             raise ValueError(f"t: step {given} is outside the horizon [0, {self.problem.horizon - 1}]")
         return k
 
@@ -106,9 +107,12 @@ class Policy:
         elif k != expected and k != self._step:
             # the policy feeds back on z, the coverage accumulated from every earlier measurement:
             # a skipped step would leave z without it
-            after = "as the first call (the first is step 0, t < dt)" if self._step is None else f"after step {self._step}"
-            raise ValueError(f"t: steps must come in order, one per call; got step {k} {after} "
-                             "(call reset() to start again)")
+            after = (
+                "as the first call (the first is step 0, t < dt)" if self._step is None else f"after step {self._step}"
+            )
+            raise ValueError(
+                f"t: steps must come in order, one per call; got step {k} {after} (call reset() to start again)"
+            )
         self._step, self._last_x = k, x
         s = jnp.concatenate([x, self._z])
         return np.asarray(self._control(jnp.asarray(self._u[k]), jnp.asarray(self._K[k]), s, jnp.asarray(self._x[k])))

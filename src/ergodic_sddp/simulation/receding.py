@@ -19,6 +19,7 @@ instead of compiling once per remaining length. The backward pass and the trial 
 past the padding steps (a few kernels each instead of a full step), so a re-plan costs about its
 remaining steps; the derivatives are still taken at all N steps at once (one batched evaluation).
 """
+
 from __future__ import annotations
 
 import time
@@ -51,8 +52,7 @@ def closed_loop_guess(problem, xs_plan, us_plan, gains):
     the search's, ``search.loop``)."""
     N = us_plan.shape[0]
     none = lambda x, u: jnp.zeros((1, 1))
-    return trial_rollout(problem, xs_plan, us_plan, jnp.zeros_like(us_plan), gains, jnp.zeros((N, 1, 1)), 0.0,
-                         none).us
+    return trial_rollout(problem, xs_plan, us_plan, jnp.zeros_like(us_plan), gains, jnp.zeros((N, 1, 1)), 0.0, none).us
 
 
 def shifted(a, k0, fill):
@@ -65,9 +65,18 @@ def _finish_all(problem, states, dead, terms):
     return jax.vmap(lambda s, d, t: finish(problem, s, d, t))(states, dead, terms)
 
 
-def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int = 0, method: str = "sddp",
-                     max_iterations: int = 30, tolerance: float = 1e-6, feedback_states=None,
-                     progress=None) -> tuple[SimulationResult, dict]:
+def receding_horizon(
+    problem,
+    sol,
+    replan_every: int,
+    n_rollouts: int,
+    seed: int = 0,
+    method: str = "sddp",
+    max_iterations: int = 30,
+    tolerance: float = 1e-6,
+    feedback_states=None,
+    progress=None,
+) -> tuple[SimulationResult, dict]:
     """Monte Carlo of receding-horizon replanning from ``sol`` (the plan at t = 0).
 
     Args:
@@ -111,9 +120,16 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
     solve_time, replans, not_converged, k0 = 0.0, 0, 0, 0
     while k0 < N:
         seg = min(replan_every, N - k0)
-        out = _run_segments(problem, jnp.asarray(plan_x[:, k0:k0 + seg + 1]), jnp.asarray(plan_u[:, k0:k0 + seg]),
-                            jnp.asarray(plan_K[:, k0:k0 + seg]), jnp.asarray(states), xi[:, k0:k0 + seg],
-                            float(k0), reading)
+        out = _run_segments(
+            problem,
+            jnp.asarray(plan_x[:, k0 : k0 + seg + 1]),
+            jnp.asarray(plan_u[:, k0 : k0 + seg]),
+            jnp.asarray(plan_K[:, k0 : k0 + seg]),
+            jnp.asarray(states),
+            xi[:, k0 : k0 + seg],
+            float(k0),
+            reading,
+        )
         s_end, seg_dead, acc, xs, us = jax.tree_util.tree_map(np.asarray, out)
         terms = acc if terms is None else {n: terms[n] + acc[n] for n in terms}
         xs_all.append(xs)
@@ -125,32 +141,53 @@ def receding_horizon(problem, sol, replan_every: int, n_rollouts: int, seed: int
         remaining = N - k0
         alive = np.flatnonzero(~dead)
         problems = [problem.restarted(states[r], remaining) for r in alive]
-        guesses = [closed_loop_guess(p, shifted(plan_x[r], k0, plan_x[r, -1]), shifted(plan_u[r], k0, plan_u[r, -1]),
-                                     shifted(plan_K[r], k0, np.zeros_like(plan_K[r, 0])))
-                   for p, r in zip(problems, alive)]
-        sols = dict(zip(alive, solve_many(problems, guesses, method=method, max_iterations=max_iterations,
-                                          tolerance=tolerance)))
+        guesses = [
+            closed_loop_guess(
+                p,
+                shifted(plan_x[r], k0, plan_x[r, -1]),
+                shifted(plan_u[r], k0, plan_u[r, -1]),
+                shifted(plan_K[r], k0, np.zeros_like(plan_K[r, 0])),
+            )
+            for p, r in zip(problems, alive)
+        ]
+        sols = dict(
+            zip(alive, solve_many(problems, guesses, method=method, max_iterations=max_iterations, tolerance=tolerance))
+        )
         solve_time += time.perf_counter() - t
         for r in alive:
-            plan_x[r, k0:] = sols[r].x[:remaining + 1]
+            plan_x[r, k0:] = sols[r].x[: remaining + 1]
             plan_u[r, k0:] = sols[r].u[:remaining]
             plan_K[r, k0:] = sols[r].K[:remaining] * mask
             replans += 1
             not_converged += int(not sols[r].converged)
         if progress is not None:
             progress(k0, N)
-    final = jax.tree_util.tree_map(np.asarray, _finish_all(problem, jnp.asarray(states), jnp.asarray(dead),
-                                                           {n: jnp.asarray(v) for n, v in terms.items()}))
+    final = jax.tree_util.tree_map(
+        np.asarray,
+        _finish_all(problem, jnp.asarray(states), jnp.asarray(dead), {n: jnp.asarray(v) for n, v in terms.items()}),
+    )
     nx = problem.sensor_dim
     paths = np.concatenate(xs_all + [states[:, None, :nx]], axis=1)
     controls = np.concatenate(us_all, axis=1)
     if paths.shape[1] < N + 1:  # every rollout diverged before the end: pad with the last state
         paths = np.concatenate([paths, np.repeat(paths[:, -1:], N + 1 - paths.shape[1], 1)], axis=1)
         controls = np.concatenate([controls, np.repeat(controls[:, -1:], N - controls.shape[1], 1)], axis=1)
-    result = SimulationResult(states=paths, controls=controls, cost=sum(final.values()), terms=final,
-                              ergodic_cost=final.get("ergodic_cost"), diverged=dead, seed=int(seed), noise_reading=reading,
-                              substeps=1,
-                              feedback_states=keep)
-    info = {"replans": replans, "replans_not_converged": not_converged, "solve_seconds": solve_time,
-            "replan_every": replan_every}
+    result = SimulationResult(
+        states=paths,
+        controls=controls,
+        cost=sum(final.values()),
+        terms=final,
+        ergodic_cost=final.get("ergodic_cost"),
+        diverged=dead,
+        seed=int(seed),
+        noise_reading=reading,
+        substeps=1,
+        feedback_states=keep,
+    )
+    info = {
+        "replans": replans,
+        "replans_not_converged": not_converged,
+        "solve_seconds": solve_time,
+        "replan_every": replan_every,
+    }
     return result, info

@@ -44,6 +44,7 @@ Two implementations: ``dense_backward`` for any problem, and ``structured_backwa
 for problems that declare the accumulator :class:`~ergodic_sddp.problems.problem.BlockForm`.
 They give the same gains (tests/test_solver.py, ``make bench``).
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -56,14 +57,14 @@ from .linalg import SMALL, SMALL_STATE, cholesky_solve, mm, mv, small_dot, tmm, 
 
 
 class BackwardResult(NamedTuple):
-    k: jnp.ndarray          # (N, p) feedforward steps
-    K: jnp.ndarray          # (N, p, n) feedback gains
+    k: jnp.ndarray  # (N, p) feedforward steps
+    K: jnp.ndarray  # (N, p, n) feedback gains
     noise_hessian: jnp.ndarray  # (N, r, r) the value Hessian the noise terms read at k+1, on the rows the noise reaches
-    descent: jnp.ndarray    # sum_k k^T Q_u (first-order change of the merit; < 0 is descent)
+    descent: jnp.ndarray  # sum_k k^T Q_u (first-order change of the merit; < 0 is descent)
     curvature: jnp.ndarray  # sum_k 1/2 k^T Q_uu k: the model is a descent + a^2 curvature
-    pd: jnp.ndarray         # every regularized Q_uu was positive definite
-    bounded: jnp.ndarray    # every value gradient and Hessian of the recursion is finite
-    gradient: jnp.ndarray   # (N, p) dM/du_k of the open-loop merit (the adjoint, not the closed-loop Q_u)
+    pd: jnp.ndarray  # every regularized Q_uu was positive definite
+    bounded: jnp.ndarray  # every value gradient and Hessian of the recursion is finite
+    gradient: jnp.ndarray  # (N, p) dM/du_k of the open-loop merit (the adjoint, not the closed-loop Q_u)
 
 
 def _gains(Quu, Qu, Qux, box=None):
@@ -106,7 +107,7 @@ def box_qp(H, g, lower, upper, x0):
     active set is found). Returns x and the mask of free (not clamped) inputs.
     """
     p = H.shape[0]
-    Hx = lambda x: jnp.sum(H * x[..., None, :], axis=-1)       # H @ x for x of shape (..., p)
+    Hx = lambda x: jnp.sum(H * x[..., None, :], axis=-1)  # H @ x for x of shape (..., p)
     f = lambda x: 0.5 * jnp.sum(x * Hx(x), axis=-1) + jnp.sum(g * x, axis=-1)
     alphas = 0.5 ** jnp.arange(8.0)
     # gradient steps from 1/L down: L = a bound on the largest eigenvalue of H
@@ -155,9 +156,9 @@ def _noise_products(V, F, Fx, Fu):
             "Lt": jnp.einsum("aip,ain->pn", Fu, VFx),
             "T": jnp.sum(F * VF),
         }
-    VF = mm(V, F)                                              # (r, m)
-    VFx = jnp.sum(V[:, :, None, None] * Fx[None], axis=1)      # (r, m, n)
-    VFu = jnp.sum(V[:, :, None, None] * Fu[None], axis=1)      # (r, m, p)
+    VF = mm(V, F)  # (r, m)
+    VFx = jnp.sum(V[:, :, None, None] * Fx[None], axis=1)  # (r, m, n)
+    VFu = jnp.sum(V[:, :, None, None] * Fu[None], axis=1)  # (r, m, p)
     return {
         "S": jnp.sum(Fx * VF[:, :, None], axis=(0, 1)),
         "U": jnp.sum(Fu * VF[:, :, None], axis=(0, 1)),
@@ -211,12 +212,12 @@ class Taylor(NamedTuple):
     """What every backward pass along one nominal reads: its derivatives and, for S-DDP, the noise
     model W (mu does not enter any of it, so a retried pass reuses all of it)."""
 
-    dyn: tuple                 # A, B, F, Fx, Fu per step (padding steps made inert)
-    cost: tuple                # lx, lu, lxx, luu, lux per step
-    final: tuple               # (V_x, V_xx) of the final cost
-    mean_hessian: object       # (N, rows, d, d) second derivatives of the mean step in w = (x, u); None: Gauss–Newton
-    noise_hessian: object      # (N, r, m, d, d) those of the noise columns; None: Gauss–Newton
-    coupling: object = None    # structured pass: (N, n_z, n_x) accumulator Jacobians G_x
+    dyn: tuple  # A, B, F, Fx, Fu per step (padding steps made inert)
+    cost: tuple  # lx, lu, lxx, luu, lux per step
+    final: tuple  # (V_x, V_xx) of the final cost
+    mean_hessian: object  # (N, rows, d, d) second derivatives of the mean step in w = (x, u); None: Gauss–Newton
+    noise_hessian: object  # (N, r, m, d, d) those of the noise columns; None: Gauss–Newton
+    coupling: object = None  # structured pass: (N, n_z, n_x) accumulator Jacobians G_x
     accumulator_hessian: object = None  # structured, exact Hessian: (N, n_z, n_x, n_x)
     noise_model: object = None  # S-DDP: (N, r, r) W(k+1), the value Hessian the noise terms read (noise_model)
     noise_model_ok: object = True  # whether W's recursion was positive definite at every step
@@ -253,8 +254,9 @@ def dense_noise_model(problem, xs, us, taylor: Taylor, batched=False):
 
     VN = taylor.final[1]
     shapes = (VN.shape, ())
-    last, packed = _scan_until_failure(step, VN, (taylor.dyn, taylor.cost), shapes, lambda V, _: V,
-                                       batched=batched, slots=(0, 1))
+    last, packed = _scan_until_failure(
+        step, VN, (taylor.dyn, taylor.cost), shapes, lambda V, _: V, batched=batched, slots=(0, 1)
+    )
     W, pd = _unpack(packed, shapes)
     return W, jnp.all(pd > 0) & jnp.all(jnp.isfinite(last))
 
@@ -296,7 +298,7 @@ def _second_order_terms(hessians, vx, VF, n):
     products of the first-order expansion (A^T V' A, F, Z, L) leave out. ``vx`` weights the rows
     of the mean step's Hessian, ``VF`` (r, m) the noise columns' Hessian."""
     fww, Fww = hessians
-    if n <= SMALL_STATE:   # a few states: fusible sums, not two library calls
+    if n <= SMALL_STATE:  # a few states: fusible sums, not two library calls
         H = jnp.sum(vx[:, None, None] * fww, axis=0) + jnp.sum(VF[:, :, None, None] * Fww, axis=(0, 1))
     else:
         H = jnp.tensordot(vx, fww, axes=1) + jnp.tensordot(VF, Fww, axes=2)
@@ -331,8 +333,9 @@ def _regularized(Quu, Qux, A, B, mu, dot=jnp.matmul):
     return Quu + mu * dot(Bt, B), Qux + mu * dot(Bt, A)
 
 
-def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, noisy=False, taylor=None,
-                   box=True, batched=False) -> BackwardResult:
+def dense_backward(
+    problem, xs, us, mu, noise_in_expansion, second_order=False, noisy=False, taylor=None, box=True, batched=False
+) -> BackwardResult:
     """Generic S-DDP backward pass with dense (n, n) value Hessians. O(n^3) per step.
 
     ``second_order=True``: the exact Hessian (the terms of :func:`_second_order_terms`, weighted by
@@ -368,7 +371,7 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
         k, K, pd = _gains(Quu_reg, Qu, Qux_reg, _box(problem, u) if box else None)
         vx_new = Qx + dot(dot(Quu, k), K) + dot(Qu, K) + dot(k, Qux)
         Vxx_new = _dense_value_hessian(Qxx, Quu, Qux, K, dot)
-        gradient = lu + dot(lam, B) + nz["U"]        # the adjoint of the open-loop merit
+        gradient = lu + dot(lam, B) + nz["U"]  # the adjoint of the open-loop merit
         lam_new = lx + dot(lam, A) + nz["S"]
         out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), pd, gradient)
         return (vx_new, lam_new, Vxx_new), _pack(out)
@@ -380,8 +383,9 @@ def dense_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, 
     p, r = us.shape[1], Vxx.shape[0]
     shapes = ((p,), (p, n), (r, r), (), (), (), (p,))
     held_noise = lambda carry, inputs: inputs[3] if given else carry[2]
-    last, packed = _scan_until_failure(step, (vx, vx, Vxx), (taylor.dyn, taylor.cost, hess, W, us), shapes,
-                                       held_noise, batched=batched)
+    last, packed = _scan_until_failure(
+        step, (vx, vx, Vxx), (taylor.dyn, taylor.cost, hess, W, us), shapes, held_noise, batched=batched
+    )
     return _result(_unpack(packed, shapes), last)
 
 
@@ -395,12 +399,12 @@ def _result(arrays, last) -> BackwardResult:
     k, K, Vn, descent, curvature, pd, gradient = arrays
     v, _, V = last
     bounded = jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(V))
-    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(pd > 0), bounded,
-                          gradient)
+    return BackwardResult(k, K, Vn, jnp.sum(descent), jnp.sum(curvature), jnp.all(pd > 0), bounded, gradient)
 
 
-def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=False, noisy=False,
-                           batched=False) -> Taylor:
+def structured_derivatives(
+    problem, xs, us, noise_in_expansion, second_order=False, noisy=False, batched=False
+) -> Taylor:
     """The :class:`Taylor` data of the structured pass (sensor coordinates only) along (xs, us)."""
     bf = problem.block_form()
     nx = bf.n_sensor
@@ -427,8 +431,9 @@ def structured_derivatives(problem, xs, us, noise_in_expansion, second_order=Fal
     return with_noise_model(problem, xs, us, taylor, structured_noise_model, batched) if noisy else taylor
 
 
-def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=False, noisy=False, taylor=None,
-                        box=True, batched=False) -> BackwardResult:
+def structured_backward(
+    problem, xs, us, mu, noise_in_expansion, second_order=False, noisy=False, taylor=None, box=True, batched=False
+) -> BackwardResult:
     """S-DDP backward pass exploiting the accumulator block form (problem.BlockForm).
 
     With s = [x; z]: A = I + D with D = [[A_x - I, 0], [G_x, 0]] non-zero only in the n_x
@@ -454,7 +459,7 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
     on_steps = jnp.ones(problem.horizon) if mask is None else mask.astype(w_full.dtype)
     curved = taylor.mean_hessian is not None
     given = taylor.noise_model is not None
-    pad = lambda M: jnp.pad(M, ((0, 0), (0, n - nx)))    # sensor columns to all n columns
+    pad = lambda M: jnp.pad(M, ((0, 0), (0, n - nx)))  # sensor columns to all n columns
 
     def step(carry, inputs):
         v, lam, V = carry
@@ -466,7 +471,7 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
             fww, Fww, Gxx = hess
             hxx, hux, huu = _second_order_terms((fww, Fww), v[:nx], mm(V_noise, F), nx)
             lxx, lux, luu = lxx + hxx + jnp.tensordot(v[nx:], Gxx, axes=1), lux + hux, luu + huu
-        Dc = jnp.concatenate([A - eye_x, G])            # (n, nx): the non-trivial columns of A
+        Dc = jnp.concatenate([A - eye_x, G])  # (n, nx): the non-trivial columns of A
         Qs = v + w_step * s + jnp.pad(lx + vm(v, Dc) + nz["S"], (0, n - nx))
         Qu = lu + vm(v[:nx], B) + nz["U"]
         C, block, Qus, Quu = _structured_hessians(V, Dc, B, lxx, luu, lux, nz)
@@ -476,15 +481,14 @@ def structured_backward(problem, xs, us, mu, noise_in_expansion, second_order=Fa
         # V_new = Q_ss + K^T Q_uu K + K^T Q_us + Q_us^T K, Q_ss = V + diag(w) + C E^T + E C^T
         # + E block E^T (E embeds the sensor coordinates): _value_update
         V_new = _value_update(V, w_step, K, 0.5 * mm(Quu, K) + Qus, C, _sym(block))
-        gradient = lu + vm(lam[:nx], B) + nz["U"]     # the adjoint of the open-loop merit
+        gradient = lu + vm(lam[:nx], B) + nz["U"]  # the adjoint of the open-loop merit
         lam_new = lam + w_step * s + jnp.pad(lx + vm(lam, Dc) + nz["S"], (0, n - nx))
         out = (k, K, V_noise, jnp.sum(k * Qu), 0.5 * jnp.sum(k * mv(Quu, k)), pd, gradient)
         return (v_new, lam_new, V_new), _pack(out)
 
     vN, VN = taylor.final
     N = problem.horizon
-    hess = ((taylor.mean_hessian, taylor.noise_hessian, taylor.accumulator_hessian) if curved
-            else (jnp.zeros(N),) * 3)
+    hess = (taylor.mean_hessian, taylor.noise_hessian, taylor.accumulator_hessian) if curved else (jnp.zeros(N),) * 3
     W = taylor.noise_model if given else jnp.zeros(N)
     inputs = (taylor.dyn, taylor.cost, taylor.coupling, hess, W, xs[:-1], us, on_steps)
     p = us.shape[1]
@@ -499,9 +503,9 @@ def _structured_hessians(V, Dc, B, lxx, luu, lux, nz):
     """The pieces of the structured step's second-order Q's from V' = V: C = V D_c (n, n_x), the
     sensor block D_c^T C + l_xx + F (n_x, n_x), Q_us (p, n) and Q_uu (p, p)."""
     n, nx = V.shape[0], Dc.shape[1]
-    pad = lambda M: jnp.pad(M, ((0, 0), (0, n - nx)))    # sensor columns to all n columns
-    C = V @ Dc                                           # the O(n^2 nx) product
-    VA_x = V[:nx] + pad(C)[:nx]                          # the sensor rows of V A
+    pad = lambda M: jnp.pad(M, ((0, 0), (0, n - nx)))  # sensor columns to all n columns
+    C = V @ Dc  # the O(n^2 nx) product
+    VA_x = V[:nx] + pad(C)[:nx]  # the sensor rows of V A
     block = tmm(Dc, C) + lxx + nz["F"]
     Qus = tmm(B, VA_x) + pad(lux + nz["Lt"])
     Quu = luu + tmm(B, mm(V[:nx, :nx], B)) + nz["Z"]
@@ -531,8 +535,16 @@ def structured_noise_model(problem, xs, us, taylor: Taylor, batched=False):
 
     shapes = ((nx, nx), ())
     padding = None if mask is None else (lambda inputs: inputs[-1] <= 0)
-    last, packed = _scan_until_failure(step, taylor.final[1], (taylor.dyn, taylor.cost, taylor.coupling, on_steps),
-                                       shapes, lambda V, _: V[:nx, :nx], padding, batched, slots=(0, 1))
+    last, packed = _scan_until_failure(
+        step,
+        taylor.final[1],
+        (taylor.dyn, taylor.cost, taylor.coupling, on_steps),
+        shapes,
+        lambda V, _: V[:nx, :nx],
+        padding,
+        batched,
+        slots=(0, 1),
+    )
     W, pd = _unpack(packed, shapes)
     return W, jnp.all(pd > 0) & jnp.all(jnp.isfinite(last))
 
@@ -563,7 +575,7 @@ def _scan_until_failure(step, carry, inputs, shapes, held_noise, padding=None, b
         step = _skipping_padding(step, shapes, held_noise, padding, slots)
     if batched:
         return jax.lax.scan(step, carry, inputs, reverse=True)
-    slot, length = sum(sizes[:slots[1]]), jax.tree_util.tree_leaves(inputs)[0].shape[0]
+    slot, length = sum(sizes[: slots[1]]), jax.tree_util.tree_leaves(inputs)[0].shape[0]
 
     def body(c):  # lax's dynamic indexing: ``a[k]`` adds a wrap-around of negative k per input, per step
         k, inner, out, _ = c
@@ -578,6 +590,7 @@ def _scan_until_failure(step, carry, inputs, shapes, held_noise, padding=None, b
 
 def _skipping_padding(step, shapes, held_noise, padding, slots):
     """The step with its padding steps branched past (:func:`_scan_until_failure`)."""
+
     def hold(carry, inputs):
         outputs = [jnp.zeros(shape) for shape in shapes]
         outputs[slots[0]] = held_noise(carry, inputs)
@@ -599,7 +612,7 @@ def _unpack(packed, shapes):
     out, start = [], 0
     for shape in shapes:
         size = int(np.prod(shape, dtype=int))
-        out.append(packed[:, start:start + size].reshape((packed.shape[0],) + shape))
+        out.append(packed[:, start : start + size].reshape((packed.shape[0],) + shape))
         start += size
     return out
 
@@ -621,8 +634,12 @@ def _value_update(V, w, K, W, C, block):
     on_diagonal = jnp.arange(n)[:, None] == jnp.arange(n)[None, :]
     low_rank = sum(K[a][:, None] * W[a][None, :] + W[a][:, None] * K[a][None, :] for a in range(K.shape[0]))
     corner = C[:nx] + C[:nx].T + block
-    sensor = jnp.concatenate([jnp.concatenate([corner, C[nx:].T], axis=1),
-                              jnp.concatenate([C[nx:], jnp.zeros((n - nx, n - nx), V.dtype)], axis=1)])
+    sensor = jnp.concatenate(
+        [
+            jnp.concatenate([corner, C[nx:].T], axis=1),
+            jnp.concatenate([C[nx:], jnp.zeros((n - nx, n - nx), V.dtype)], axis=1),
+        ]
+    )
     return V + jnp.where(on_diagonal, w[:, None], 0.0) + low_rank + sensor
 
 

@@ -8,6 +8,7 @@ so that the callback's last record is the iterate kept), and the time one iterat
 printed when it exceeds SLOW_ITERATION seconds. The chunk's length is a traced number: every
 size reuses one compilation.
 """
+
 from __future__ import annotations
 
 import sys
@@ -65,7 +66,9 @@ def drive(advance, state, deliver=None, one_at_a_time=None, longest=1 << 30, sto
         raise Stopped(finish(state, 0.0)) from None
     pace.started(time.perf_counter() - began)
     while (done := _iterations_of_running(state)) is not None:
-        if stop is not None and stop.is_set():  # only a solve still running is stopped: a finished one is kept as it ended
+        if (
+            stop is not None and stop.is_set()
+        ):  # only a solve still running is stopped: a finished one is kept as it ended
             raise Stopped(state)
         try:
             pending = advance(state, np.int64(done + pace.size))  # compiles on the first call
@@ -139,8 +142,12 @@ def finish(pending, seconds_left):
         more = "" if seconds_left is None else f" (about {seconds_left:.0f} s more)"
         if seconds_left is None and cleanup.watched:
             more = f" (its length is not known yet: if it ends within {cleanup.STOPPING_SECONDS:g} s)"
-        print(f"Ctrl-C: finishing the iteration in progress{more} to keep it; "
-              "Ctrl-C again stops at once without a result", file=sys.stderr, flush=True)
+        print(
+            f"Ctrl-C: finishing the iteration in progress{more} to keep it; "
+            "Ctrl-C again stops at once without a result",
+            file=sys.stderr,
+            flush=True,
+        )
     wait(pending.status)
     return pending
 
@@ -165,8 +172,12 @@ class _Pace:
             return
         first, self.per_iteration = self.per_iteration is None, seconds / iterations
         if first and self.per_iteration > SLOW_ITERATION:
-            print(f"solve: one iteration takes about {self.per_iteration:.0f} s at this size "
-                  "(Ctrl-C keeps the last finished one)", file=sys.stderr, flush=True)
+            print(
+                f"solve: one iteration takes about {self.per_iteration:.0f} s at this size "
+                "(Ctrl-C keeps the last finished one)",
+                file=sys.stderr,
+                flush=True,
+            )
         if not self.one_at_a_time:
             self.size = int(min(max(CHUNK_SECONDS / max(self.per_iteration, 1e-9), 1), self.longest))
 

@@ -6,6 +6,7 @@ gains K, the gradient of the merit, the two coefficients of the quadratic model 
 merit along the step, and the value Hessian the noise terms of the merit need. The solver
 never looks inside a backward pass, so a new one only has to fill this record.
 """
+
 from __future__ import annotations
 
 from functools import partial
@@ -14,26 +15,42 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .backward import (Taylor, dense_backward, dense_derivatives, noise_rows, step_mask, structured_backward,
-                       structured_derivatives)
+from .backward import (
+    Taylor,
+    dense_backward,
+    dense_derivatives,
+    noise_rows,
+    step_mask,
+    structured_backward,
+    structured_derivatives,
+)
 from . import regularization
 from .regularization import FACTOR
 from ..core.programs import jit
 
-__all__ = ["Direction", "Regularized", "Taylor", "blank_direction", "derivatives", "direction", "exact_direction",
-           "noise_rows", "regularized_direction", "step_mask"]
-
+__all__ = [
+    "Direction",
+    "Regularized",
+    "Taylor",
+    "blank_direction",
+    "derivatives",
+    "direction",
+    "exact_direction",
+    "noise_rows",
+    "regularized_direction",
+    "step_mask",
+]
 
 
 class Direction(NamedTuple):
-    k: jnp.ndarray              # (N, p) feedforward steps
-    K: jnp.ndarray              # (N, p, n) feedback gains
-    gradient: jnp.ndarray       # (N, p) dM/du_k of the merit with the noise model held fixed, projected on
-                                # the control limits: zero where an input at a limit is pushed outward
-    descent: jnp.ndarray        # sum_k k^T Q_u: slope of the model along the step (< 0: descent)
-    curvature: jnp.ndarray      # 1/2 sum_k k^T Q_uu k with the unregularized Q_uu (BackwardResult.curvature)
+    k: jnp.ndarray  # (N, p) feedforward steps
+    K: jnp.ndarray  # (N, p, n) feedback gains
+    gradient: jnp.ndarray  # (N, p) dM/du_k of the merit with the noise model held fixed, projected on
+    # the control limits: zero where an input at a limit is pushed outward
+    descent: jnp.ndarray  # sum_k k^T Q_u: slope of the model along the step (< 0: descent)
+    curvature: jnp.ndarray  # 1/2 sum_k k^T Q_uu k with the unregularized Q_uu (BackwardResult.curvature)
     noise_hessian: jnp.ndarray  # (N, r, r) the value Hessian the noise terms read at k+1 (S-DDP: the noise model W)
-    ok: jnp.ndarray             # every regularized Q_uu positive definite and every V finite: the direction exists
+    ok: jnp.ndarray  # every regularized Q_uu positive definite and every V finite: the direction exists
     exact_pd: jnp.ndarray = True  # ok, and at mu = 0 (the exact Hessian needed no regularization)
 
     def model(self, alpha):
@@ -61,8 +78,16 @@ def _projected(problem, us, g):
 # every program that calls them (the start, the iteration, the final policy) reuses that trace:
 # the persistent compilation cache does not skip tracing. XLA inlines the calls.
 @partial(jit, static_argnames=("structured", "second_order", "noisy", "batched"))
-def derivatives(problem, xs, us, noise_in_expansion, structured: bool, second_order: bool,
-                noisy: bool = False, batched: bool = False) -> Taylor:
+def derivatives(
+    problem,
+    xs,
+    us,
+    noise_in_expansion,
+    structured: bool,
+    second_order: bool,
+    noisy: bool = False,
+    batched: bool = False,
+) -> Taylor:
     """The derivatives along the nominal that :func:`direction` reads (independent of mu), and
     with ``noisy`` (S-DDP) the nominal's noise model W (backward.with_noise_model). ``batched``:
     called under ``vmap`` (the backward passes then scan every step, backward._scan_until_failure)."""
@@ -71,8 +96,18 @@ def derivatives(problem, xs, us, noise_in_expansion, structured: bool, second_or
 
 
 @partial(jit, static_argnames=("structured", "second_order", "noisy", "batched"))
-def direction(problem, xs, us, mu, noise_in_expansion, structured: bool, second_order: bool,
-              noisy: bool = False, batched: bool = False, taylor: Taylor | None = None) -> Direction:
+def direction(
+    problem,
+    xs,
+    us,
+    mu,
+    noise_in_expansion,
+    structured: bool,
+    second_order: bool,
+    noisy: bool = False,
+    batched: bool = False,
+    taylor: Taylor | None = None,
+) -> Direction:
     """One backward pass along the nominal (xs, us) with value-Hessian regularization mu.
 
     ``noise_in_expansion`` = 1 for S-DDP, 0 for DDP (the noise columns switched off);
@@ -83,8 +118,16 @@ def direction(problem, xs, us, mu, noise_in_expansion, structured: bool, second_
     run = structured_backward if structured else dense_backward
     bw = run(problem, xs, us, mu, noise_in_expansion, second_order, noisy, taylor=taylor, batched=batched)
     ok = bw.pd & bw.bounded & jnp.isfinite(bw.descent)
-    return Direction(k=bw.k, K=bw.K, gradient=_projected(problem, us, bw.gradient), descent=bw.descent,
-                     curvature=bw.curvature, noise_hessian=bw.noise_hessian, ok=ok, exact_pd=ok & (mu == 0.0))
+    return Direction(
+        k=bw.k,
+        K=bw.K,
+        gradient=_projected(problem, us, bw.gradient),
+        descent=bw.descent,
+        curvature=bw.curvature,
+        noise_hessian=bw.noise_hessian,
+        ok=ok,
+        exact_pd=ok & (mu == 0.0),
+    )
 
 
 def blank_direction(xs, us, taylor: Taylor) -> Direction:
@@ -94,9 +137,16 @@ def blank_direction(xs, us, taylor: Taylor) -> Direction:
     pass, all n in the dense one)."""
     (N, p), n, r = us.shape, xs.shape[1], taylor.dyn[0].shape[1]
     zero, no = jnp.zeros((), xs.dtype), jnp.zeros((), bool)
-    return Direction(k=jnp.zeros((N, p), us.dtype), K=jnp.zeros((N, p, n), xs.dtype),
-                     gradient=jnp.zeros((N, p), us.dtype), descent=zero, curvature=zero,
-                     noise_hessian=jnp.zeros((N, r, r), xs.dtype), ok=no, exact_pd=no)
+    return Direction(
+        k=jnp.zeros((N, p), us.dtype),
+        K=jnp.zeros((N, p, n), xs.dtype),
+        gradient=jnp.zeros((N, p), us.dtype),
+        descent=zero,
+        curvature=zero,
+        noise_hessian=jnp.zeros((N, r, r), xs.dtype),
+        ok=no,
+        exact_pd=no,
+    )
 
 
 class Regularized(NamedTuple):
@@ -127,16 +177,28 @@ def regularized_direction(pass_at, mu, delta, mu_min, mu_max) -> Regularized:
     return jax.lax.while_loop(failing, retry, start)
 
 
-def exact_direction(problem, xs, us, noise_in_expansion, structured: bool, second_order: bool, noisy: bool,
-                    batched: bool, mu_min, mu_max, taylor: Taylor | None = None):
+def exact_direction(
+    problem,
+    xs,
+    us,
+    noise_in_expansion,
+    structured: bool,
+    second_order: bool,
+    noisy: bool,
+    batched: bool,
+    mu_min,
+    mu_max,
+    taylor: Taylor | None = None,
+):
     """The direction at mu = 0 if that pass succeeds, else at the smallest mu_min * FACTOR^j
     (j >= 0, up to mu_max) at which it does; returns (Direction, mu). The final policy's gains."""
     if taylor is None:
         taylor = derivatives(problem, xs, us, noise_in_expansion, structured, second_order, noisy, batched)
 
     def gains(mu):
-        return direction(problem, xs, us, mu, noise_in_expansion, structured, second_order, noisy, batched,
-                         taylor=taylor)  # called as the iteration calls it (a keyword is another trace)
+        return direction(
+            problem, xs, us, mu, noise_in_expansion, structured, second_order, noisy, batched, taylor=taylor
+        )  # called as the iteration calls it (a keyword is another trace)
 
     def body(c):  # one traced backward pass (compile time grows with every copy)
         _, mu, _ = c

@@ -6,6 +6,7 @@ The compiled loop (:mod:`~ergodic_sddp.solver.loop`) runs in timed chunks from P
 ``Status.INTERRUPTED``, the last accepted nominal and its gains). The driver checks the inputs,
 turns the loop's final state into a :class:`Solution`, and batches problems for ``solve_many``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -48,15 +49,19 @@ def check_controls(problem, u, functions=True):
     members is refused here with their names, not deep inside a compiled program."""
     missing = missing_members(problem)
     if missing:
-        raise TypeError(f"problem: a {type(problem).__name__} lacks {', '.join(missing)} "
-                        "(see ergodic_sddp.solver.problem_view.SolverProblem)")
+        raise TypeError(
+            f"problem: a {type(problem).__name__} lacks {', '.join(missing)} "
+            "(see ergodic_sddp.solver.problem_view.SolverProblem)"
+        )
     u = as_float_array(u, "u_init", ndim=2)
     if u.shape[0] != problem.horizon:
         raise ValueError(f"u_init: expected shape (horizon={problem.horizon}, p), got {u.shape}")
     p_expected = getattr(problem, "control_dim", None)
     if p_expected is not None and u.shape[1] != p_expected:
-        raise ValueError(f"u_init: expected {p_expected} control inputs per step (R is {p_expected}x{p_expected}), "
-                         f"got shape {u.shape}")
+        raise ValueError(
+            f"u_init: expected {p_expected} control inputs per step (R is {p_expected}x{p_expected}), "
+            f"got shape {u.shape}"
+        )
     bounds = problem.control_bounds
     if bounds is not None and bounds[0].shape[0] != u.shape[1]:
         raise ValueError(f"control_bounds: have {bounds[0].shape[0]} entries but u_init has {u.shape[1]} inputs")
@@ -86,8 +91,9 @@ def _function_shapes(problem, p):
     try:
         shapes = (jax.eval_shape(problem.drift, x0, u0), jax.eval_shape(problem.diffusion, x0, u0))
     except Exception as exc:  # user functions: report which one failed and with which shapes
-        raise ValueError(f"drift/diffusion: evaluating at x of shape {x0.shape} and u of shape {u0.shape} "
-                         f"failed: {exc}") from exc
+        raise ValueError(
+            f"drift/diffusion: evaluating at x of shape {x0.shape} and u of shape {u0.shape} failed: {exc}"
+        ) from exc
     try:
         if len(_SHAPES) >= 256:
             _SHAPES.clear()
@@ -112,8 +118,10 @@ def limited(problem):
 def structured_choice(problem, backward):
     has = problem.block_form() is not None
     if backward == "structured" and not has:
-        raise ValueError("backward: 'structured' needs a problem that declares a block form "
-                         "(e.g. ErgodicProblem); use 'dense' or 'auto'")
+        raise ValueError(
+            "backward: 'structured' needs a problem that declares a block form "
+            "(e.g. ErgodicProblem); use 'dense' or 'auto'"
+        )
     return has if backward == "auto" else backward == "structured"
 
 
@@ -121,8 +129,10 @@ def _status_text(code, state, settings, mu_final):
     """The words for the final ``code``: decided after the code, so the two cannot disagree."""
     gradient = f"gradient {float(state.gradient):.2e}"
     if code == Status.CONVERGED:
-        return (f"converged: {gradient}, mu {float(state.mu):.1e} <= mu_min, "
-                f"relative merit change {float(state.last_change):.2e}")
+        return (
+            f"converged: {gradient}, mu {float(state.mu):.1e} <= mu_min, "
+            f"relative merit change {float(state.last_change):.2e}"
+        )
     if code == Status.REGULARIZED_GAINS:
         return code.message + f" ({gradient}; {_regularized(mu_final)})"
     if code == Status.STALLED:
@@ -130,8 +140,7 @@ def _status_text(code, state, settings, mu_final):
     if code == Status.MAX_ITERATIONS:
         return f"max_iterations={settings.max_iterations} reached before convergence ({gradient})"
     if code == Status.REGULARIZATION_LIMIT:
-        return (f"failed: regularization exceeded mu_max={settings.mu_max:g} "
-                f"({Outcome.PASS_FAILED.message}; {gradient})")
+        return f"failed: regularization exceeded mu_max={settings.mu_max:g} ({Outcome.PASS_FAILED.message}; {gradient})"
     return code.message
 
 
@@ -169,18 +178,38 @@ def _solution(state, final, settings, method, start, history, interrupted=False)
     K, cost, expected, ok, mu_final = final
     loop_code = Status.INTERRUPTED if interrupted else Status(int(state.status))
     code = _final_code(loop_code, ok, mu_final, cost, expected, K)
-    common = dict(x=np.asarray(state.xs), u=np.asarray(state.us), method=method, result=code,
-                  solve_seconds=time.perf_counter() - start, converged=code == Status.CONVERGED)
+    common = dict(
+        x=np.asarray(state.xs),
+        u=np.asarray(state.us),
+        method=method,
+        result=code,
+        solve_seconds=time.perf_counter() - start,
+        converged=code == Status.CONVERGED,
+    )
     if code == Status.NONFINITE_START:
         p, n = state.us.shape[1], state.xs.shape[1]
-        return Solution(K=np.zeros((state.us.shape[0], p, n)), cost=float("nan"), expected_cost=float("nan"),
-                        iterations=0, status=code.message, history=[], **common)
+        return Solution(
+            K=np.zeros((state.us.shape[0], p, n)),
+            cost=float("nan"),
+            expected_cost=float("nan"),
+            iterations=0,
+            status=code.message,
+            history=[],
+            **common,
+        )
     text = _final_text(code, loop_code, state, settings, mu_final)
     if code == Status.INDEFINITE_GAINS:
         K = np.zeros_like(K)
     n = int(state.iteration)
-    return Solution(K=np.asarray(K), cost=float(cost), expected_cost=float(expected), iterations=n, status=text,
-                    history=list(history[:n]), **common)
+    return Solution(
+        K=np.asarray(K),
+        cost=float(cost),
+        expected_cost=float(expected),
+        iterations=n,
+        status=text,
+        history=list(history[:n]),
+        **common,
+    )
 
 
 def _to_numpy(tree):
@@ -213,14 +242,26 @@ class _History:
         fresh = []
         for j, kept in enumerate(self.kept):
             own = history if self.batch is None else jax.tree_util.tree_map(lambda a: a[j], history)
-            fresh.append([r if r.accepted else dataclasses.replace(r, gradient=float("nan"))  # IterationRecord
-                          for r in loop.records(own, int(iterations[j]), first=len(kept))])
+            fresh.append(
+                [
+                    r if r.accepted else dataclasses.replace(r, gradient=float("nan"))  # IterationRecord
+                    for r in loop.records(own, int(iterations[j]), first=len(kept))
+                ]
+            )
             kept.extend(fresh[-1])
         return fresh
 
 
-def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = None, verbose: bool = False,
-          options: SolverOptions | None = None, **settings) -> Solution:
+def solve(
+    problem,
+    u_init,
+    method: str = "sddp",
+    *,
+    callback: Callable | None = None,
+    verbose: bool = False,
+    options: SolverOptions | None = None,
+    **settings,
+) -> Solution:
     """Solve ``problem`` by S-DDP (``method="sddp"``) or DDP (``"ddp"``) from ``u_init`` (N, p).
 
     The answer: for DDP the controls where the cost's gradient vanishes; for S-DDP where the
@@ -251,8 +292,9 @@ def solve(problem, u_init, method: str = "sddp", *, callback: Callable | None = 
     ``SolverOptions`` as ``options=`` (keywords then replace its fields).
     """
     options = SolverOptions.build(options, settings)
-    settings, program = compile_settings(options, method, structured=structured_choice(problem, options.backward),
-                                         limited=limited(problem))
+    settings, program = compile_settings(
+        options, method, structured=structured_choice(problem, options.backward), limited=limited(problem)
+    )
     u = check_controls(problem, u_init)
     chunks.bound_compiled()
     start = time.perf_counter()
@@ -273,20 +315,23 @@ def _run(problem, u, settings, program, method, start, report=None, stop=None):
 
     advance = lambda s, stop_at: loop.advance(problem, s, settings, stop_at, program=program)
     try:
-        state = chunks.drive(advance, state, deliver, one_at_a_time=report is not None,
-                             longest=program.history_length, stop=stop)
+        state = chunks.drive(
+            advance, state, deliver, one_at_a_time=report is not None, longest=program.history_length, stop=stop
+        )
     except chunks.Stopped as stop:
         history.take(stop.state)  # entries a second Ctrl-C kept from being copied
         final = _to_numpy(loop.final_policy(problem, stop.state, settings, program=program))
-        raise SolveInterrupted(_solution(_host_state(stop.state), final, settings, method, start, history.kept[0],
-                                         interrupted=True)) from None
+        raise SolveInterrupted(
+            _solution(_host_state(stop.state), final, settings, method, start, history.kept[0], interrupted=True)
+        ) from None
     final = loop.final_policy(problem, state, settings, program=program)
     try:
         chunks.wait(final[1])
     except KeyboardInterrupt:  # the solve is done: keep all of it
         chunks.finish(final[1], 0.0)
-        raise SolveInterrupted(_solution(_host_state(state), _to_numpy(final), settings, method, start,
-                                         history.kept[0], interrupted=True)) from None
+        raise SolveInterrupted(
+            _solution(_host_state(state), _to_numpy(final), settings, method, start, history.kept[0], interrupted=True)
+        ) from None
     return _solution(_host_state(state), _to_numpy(final), settings, method, start, history.kept[0])
 
 
@@ -295,9 +340,11 @@ def _printer(callback, verbose):
         return callback
 
     def report(record):
-        print(f"iter {record.iteration:4d}  cost {record.cost:.8e}  merit {record.merit:.8e}  "
-              f"dec {record.expected_decrease:.2e}  grad {record.gradient:.2e}  step {record.step:.3g}  "
-              f"mu {record.regularization:.2e}{'' if record.accepted else '  rejected: ' + record.note}")
+        print(
+            f"iter {record.iteration:4d}  cost {record.cost:.8e}  merit {record.merit:.8e}  "
+            f"dec {record.expected_decrease:.2e}  grad {record.gradient:.2e}  step {record.step:.3g}  "
+            f"mu {record.regularization:.2e}{'' if record.accepted else '  rejected: ' + record.note}"
+        )
         if callback is not None:
             callback(record)
 
@@ -312,9 +359,11 @@ def _check_batchable(problems):
     for i, prob in enumerate(problems[1:], start=1):
         leaves, tree = jax.tree_util.tree_flatten(prob)
         if tree != tree0 or any(np.shape(a) != np.shape(b) for a, b in zip(leaves, leaves0)):
-            raise ValueError(f"problems[{i}]: differs from problems[0] in shapes or functions (horizon, basis size, "
-                             "dynamics, explored states, bounds present or not); solve_many batches problems that "
-                             "differ only in numbers")
+            raise ValueError(
+                f"problems[{i}]: differs from problems[0] in shapes or functions (horizon, basis size, "
+                "dynamics, explored states, bounds present or not); solve_many batches problems that "
+                "differ only in numbers"
+            )
 
 
 def stack_problems(problems):
@@ -324,8 +373,16 @@ def stack_problems(problems):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *problems)
 
 
-def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto", on_solved: Callable | None = None,
-               options: SolverOptions | None = None, **settings) -> list[Solution]:
+def solve_many(
+    problems,
+    u_inits,
+    method: str = "sddp",
+    *,
+    strategy: str = "auto",
+    on_solved: Callable | None = None,
+    options: SolverOptions | None = None,
+    **settings,
+) -> list[Solution]:
     """Solve a batch of problems that share one compilation; a list of Solutions.
 
     The problems must share shapes and functions (same dynamics, horizon, basis, explored states)
@@ -365,8 +422,9 @@ def solve_many(problems, u_inits, method: str = "sddp", *, strategy: str = "auto
     problems = list(problems)
     _check_batchable(problems)
     options = SolverOptions.build(options, settings)
-    settings, program = compile_settings(options, method, structured=structured_choice(problems[0], options.backward),
-                                         limited=limited(problems[0]))
+    settings, program = compile_settings(
+        options, method, structured=structured_choice(problems[0], options.backward), limited=limited(problems[0])
+    )
     u_inits = list(u_inits)
     if len(u_inits) != len(problems):
         raise ValueError(f"u_inits: need one initial guess per problem ({len(problems)}), got {len(u_inits)}")
@@ -464,14 +522,28 @@ def _solve_batched(batch, us, settings, program, method, start):
         history.take(state)
         host, final = _host_state(state), _to_numpy(loop.final_many(batch, state, settings, program))
         pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
-        return [_solution(pick(host, i), pick(final, i), settings, method, start, history.kept[i],
-                          interrupted=bool(interrupted[i])) for i in range(us.shape[0])]
+        return [
+            _solution(
+                pick(host, i),
+                pick(final, i),
+                settings,
+                method,
+                start,
+                history.kept[i],
+                interrupted=bool(interrupted[i]),
+            )
+            for i in range(us.shape[0])
+        ]
 
     state = loop.start_many(batch, us, settings, program)
     try:
-        state = chunks.drive(lambda s, stop_at: loop.advance_many(batch, s, settings, stop_at, program), state,
-                             lambda s, done, now: history.take(s), one_at_a_time=False,
-                             longest=program.history_length)
+        state = chunks.drive(
+            lambda s, stop_at: loop.advance_many(batch, s, settings, stop_at, program),
+            state,
+            lambda s, done, now: history.take(s),
+            one_at_a_time=False,
+            longest=program.history_length,
+        )
     except chunks.Stopped as stop:
         running = np.asarray(stop.state.status) == Status.RUNNING
         sols = solutions(stop.state, running)

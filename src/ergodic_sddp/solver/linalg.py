@@ -6,6 +6,7 @@ The per-step matrices of DDP are tiny (n_x = 4, p = 2), so writing their product
 as broadcasts makes a backward step several times faster. Results are identical up to
 rounding order.
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp

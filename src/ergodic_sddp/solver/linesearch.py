@@ -15,6 +15,7 @@ The trial step (the same as the solver's): u = clip(u_nom + a k + K (x - x_nom))
 step_mean(x, u), and the merit cost + 1/2 sum_k sum_i F_i(x_k, u_k)^T V_xx(k+1) F_i(x_k, u_k)
 with ``noise_hessian`` from the backward pass on the rows ``noise_fn`` covers.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -27,9 +28,9 @@ from .linalg import SMALL_STATE, small_dot
 
 
 class Trials(NamedTuple):
-    xs: jnp.ndarray     # (A, N+1, n) states of each candidate's rollout
-    us: jnp.ndarray     # (A, N, p) its applied inputs
-    cost: jnp.ndarray   # (A,) deterministic cost
+    xs: jnp.ndarray  # (A, N+1, n) states of each candidate's rollout
+    us: jnp.ndarray  # (A, N, p) its applied inputs
+    cost: jnp.ndarray  # (A,) deterministic cost
     merit: jnp.ndarray  # (A,) cost + noise
     noise: jnp.ndarray  # (A,) the 1/2 T noise terms summed along the rollout
 
@@ -63,8 +64,9 @@ def trial_rollout(problem, xs_nom, us_nom, k, K, noise_hessian, alpha, noise_fn)
             return jax.lax.cond(inp[-1], full, hold, x, inp)
 
     idx = jnp.arange(problem.horizon)
-    xN, (xs, us, c, T) = jax.lax.scan(step, problem.initial_state,
-                                      (xs_nom[:-1], us_nom, k, K, noise_hessian, idx, steps_on(problem)))
+    xN, (xs, us, c, T) = jax.lax.scan(
+        step, problem.initial_state, (xs_nom[:-1], us_nom, k, K, noise_hessian, idx, steps_on(problem))
+    )
     cost = jnp.sum(c) + problem.final_cost(xN)
     return Trials(jnp.concatenate([xs, xN[None]]), us, cost, cost + jnp.sum(T), jnp.sum(T))
 
@@ -85,7 +87,7 @@ def backtrack(problem, xs, us, d, merit0, noise_fn, armijo, shrink, max_backtrac
 
     def body(c):
         j = c[0]
-        alpha = shrink ** j
+        alpha = shrink**j
         xs_n, us_n, cost, merit, ok = trial(alpha)
         return (j + 1, ok, alpha, xs_n, us_n, cost, merit)
 

@@ -24,6 +24,7 @@ problem's numbers, problems that share shapes and functions share one compilatio
 (a program with one is not stored by JAX's persistent cache): the Python side
 (:mod:`~ergodic_sddp.solver.driver`) runs it in chunks and reads the history between them.
 """
+
 from __future__ import annotations
 
 from functools import partial
@@ -52,17 +53,17 @@ class History(NamedTuple):
 
 
 class SolverState(NamedTuple):
-    xs: jnp.ndarray           # (N+1, n) current nominal
-    us: jnp.ndarray           # (N, p)
-    cost: jnp.ndarray         # its deterministic cost
-    mu: jnp.ndarray           # regularization the next backward pass starts from
-    delta: jnp.ndarray        # the adaptive factor of the mu updates (regularization.py)
-    iteration: jnp.ndarray    # iterations done (= history entries written)
-    status: jnp.ndarray       # a Status code; RUNNING while the loop goes on
+    xs: jnp.ndarray  # (N+1, n) current nominal
+    us: jnp.ndarray  # (N, p)
+    cost: jnp.ndarray  # its deterministic cost
+    mu: jnp.ndarray  # regularization the next backward pass starts from
+    delta: jnp.ndarray  # the adaptive factor of the mu updates (regularization.py)
+    iteration: jnp.ndarray  # iterations done (= history entries written)
+    status: jnp.ndarray  # a Status code; RUNNING while the loop goes on
     last_change: jnp.ndarray  # relative merit change of the last accepted step (inf before any)
-    gradient: jnp.ndarray     # the merit's gradient norm at the nominal (NaN before the first pass)
-    history: History          # a ring of the last Program.history_length iterations
-    taylor: Taylor            # derivatives (and noise model) along the nominal
+    gradient: jnp.ndarray  # the merit's gradient norm at the nominal (NaN before the first pass)
+    history: History  # a ring of the last Program.history_length iterations
+    taylor: Taylor  # derivatives (and noise model) along the nominal
 
 
 def nominal_terms(problem, xs, us, Vn, noise_fn):
@@ -104,10 +105,11 @@ def _credible(d: Direction, merit) -> Direction:
 
 class _Step(NamedTuple):
     """What the trial step of one iteration did."""
-    moved: jnp.ndarray     # a step was accepted (the nominal changes)
-    null: jnp.ndarray      # no step, but the model itself calls the decrease negligible
-    alpha: jnp.ndarray     # the accepted step length (1 for a null step, 0 when rejected)
-    ratio: jnp.ndarray     # actual / predicted merit decrease of the accepted step (1 otherwise)
+
+    moved: jnp.ndarray  # a step was accepted (the nominal changes)
+    null: jnp.ndarray  # no step, but the model itself calls the decrease negligible
+    alpha: jnp.ndarray  # the accepted step length (1 for a null step, 0 when rejected)
+    ratio: jnp.ndarray  # actual / predicted merit decrease of the accepted step (1 otherwise)
     xs: jnp.ndarray
     us: jnp.ndarray
     cost: jnp.ndarray
@@ -119,8 +121,9 @@ def _try_step(problem, state, d, merit0, mu, settings, program) -> _Step:
     noise_fn = noise_rows(problem, program.structured, settings.noise_in_expansion)
     usable = d.ok & (d.descent < 0)
     skip = lambda: (jnp.array(False), jnp.array(0.0), state.xs, state.us, state.cost, merit0)
-    search = lambda: linesearch.backtrack(problem, state.xs, state.us, d, merit0, noise_fn, settings.armijo,
-                                          settings.backtrack, program.max_backtracks)
+    search = lambda: linesearch.backtrack(
+        problem, state.xs, state.us, d, merit0, noise_fn, settings.armijo, settings.backtrack, program.max_backtracks
+    )
     searched, alpha, xs, us, cost, merit = jax.lax.cond(usable, search, skip)
     moved = usable & searched
     # No step realizes a decrease the model itself calls negligible: rounding, not a bad model,
@@ -129,17 +132,32 @@ def _try_step(problem, state, d, merit0, mu, settings, program) -> _Step:
     small_mu = (mu <= settings.mu_min) | stopping.stationary(d, merit0, settings)
     null = ~moved & small_mu & stopping.nothing_to_gain(d, merit0, settings.decrease_tolerance)
     ratio = regularization.decrease_ratio(merit0 - merit, -d.model(alpha), merit0)
-    return _Step(moved, null, jnp.where(moved, alpha, jnp.where(null, 1.0, 0.0)), jnp.where(moved, ratio, 1.0),
-                 jnp.where(moved, xs, state.xs), jnp.where(moved, us, state.us),
-                 jnp.where(moved, cost, state.cost), jnp.where(moved, merit, merit0))
+    return _Step(
+        moved,
+        null,
+        jnp.where(moved, alpha, jnp.where(null, 1.0, 0.0)),
+        jnp.where(moved, ratio, 1.0),
+        jnp.where(moved, xs, state.xs),
+        jnp.where(moved, us, state.us),
+        jnp.where(moved, cost, state.cost),
+        jnp.where(moved, merit, merit0),
+    )
 
 
 def _outcome(d, mu, step):
-    return jnp.where(~d.ok, int(Outcome.PASS_FAILED),
-                     jnp.where(step.null, int(Outcome.NOTHING_TO_GAIN),
-                               jnp.where(~step.moved, int(Outcome.NO_DECREASE),
-                                         jnp.where(mu == 0.0, int(Outcome.NEWTON_STEP),
-                                                   int(Outcome.REGULARIZED_STEP)))))
+    return jnp.where(
+        ~d.ok,
+        int(Outcome.PASS_FAILED),
+        jnp.where(
+            step.null,
+            int(Outcome.NOTHING_TO_GAIN),
+            jnp.where(
+                ~step.moved,
+                int(Outcome.NO_DECREASE),
+                jnp.where(mu == 0.0, int(Outcome.NEWTON_STEP), int(Outcome.REGULARIZED_STEP)),
+            ),
+        ),
+    )
 
 
 def _status(state, d, merit0, step, taylor, settings):
@@ -153,26 +171,62 @@ def _status(state, d, merit0, step, taylor, settings):
 def _iterate(problem, state, settings, program):
     """One iteration: direction (with its retries), stopping test, trial step, mu update, history."""
     merit0 = _merit(problem, state, settings, program)
-    pass_at = lambda mu: _credible(direction(problem, state.xs, state.us, mu, settings.noise_in_expansion,
-                                             program.structured, program.second_order, program.noisy,
-                                             program.batched, taylor=state.taylor), merit0)
+    pass_at = lambda mu: _credible(
+        direction(
+            problem,
+            state.xs,
+            state.us,
+            mu,
+            settings.noise_in_expansion,
+            program.structured,
+            program.second_order,
+            program.noisy,
+            program.batched,
+            taylor=state.taylor,
+        ),
+        merit0,
+    )
     found = regularized_direction(pass_at, state.mu, state.delta, settings.mu_min, settings.mu_max)
     d, mu = found.direction, found.mu
     done = stopping.converged(d, merit0, mu, state.last_change, settings)
     step = _try_step(problem, state, d, merit0, mu, settings, program)
-    mu_next, delta = regularization.next_mu(mu, found.delta, step.moved | step.null, step.alpha,
-                                            settings.mu_min, step.ratio)
-    change = jnp.where(step.moved, (merit0 - step.merit) / jnp.maximum(jnp.abs(merit0), 1e-300),
-                       jnp.where(step.null, 0.0, state.last_change))
+    mu_next, delta = regularization.next_mu(
+        mu, found.delta, step.moved | step.null, step.alpha, settings.mu_min, step.ratio
+    )
+    change = jnp.where(
+        step.moved,
+        (merit0 - step.merit) / jnp.maximum(jnp.abs(merit0), 1e-300),
+        jnp.where(step.null, 0.0, state.last_change),
+    )
     i = state.iteration
-    entry = History(step.cost, step.merit, merit0, jnp.where(d.ok, -d.descent, 0.0), step.alpha, mu,
-                    _outcome(d, mu, step), d.gradient_norm, found.passes)
+    entry = History(
+        step.cost,
+        step.merit,
+        merit0,
+        jnp.where(d.ok, -d.descent, 0.0),
+        step.alpha,
+        mu,
+        _outcome(d, mu, step),
+        d.gradient_norm,
+        found.passes,
+    )
     history = jax.tree_util.tree_map(lambda a, v: a.at[i % a.shape[0]].set(v), state.history, entry)  # a ring
-    taylor = jax.lax.cond(step.moved, lambda: _derivatives(problem, step.xs, step.us, settings, program),
-                          lambda: state.taylor)
-    new = SolverState(xs=step.xs, us=step.us, cost=step.cost, mu=mu_next, delta=delta, iteration=i + 1,
-                      status=_status(state, d, merit0, step, taylor, settings), last_change=change,
-                      gradient=d.gradient_norm, history=history, taylor=taylor)
+    taylor = jax.lax.cond(
+        step.moved, lambda: _derivatives(problem, step.xs, step.us, settings, program), lambda: state.taylor
+    )
+    new = SolverState(
+        xs=step.xs,
+        us=step.us,
+        cost=step.cost,
+        mu=mu_next,
+        delta=delta,
+        iteration=i + 1,
+        status=_status(state, d, merit0, step, taylor, settings),
+        last_change=change,
+        gradient=d.gradient_norm,
+        history=history,
+        taylor=taylor,
+    )
     # The test passed at this nominal. Its Newton step is already computed, so it is taken when
     # the line search accepts it (near a solution it squares the error for free; an LQ problem
     # lands on its Riccati solution); otherwise the nominal is returned as it is.
@@ -182,8 +236,16 @@ def _iterate(problem, state, settings, program):
 
 
 def _derivatives(problem, xs, us, settings, program):
-    return derivatives(problem, xs, us, settings.noise_in_expansion, program.structured, program.second_order,
-                       program.noisy, program.batched)
+    return derivatives(
+        problem,
+        xs,
+        us,
+        settings.noise_in_expansion,
+        program.structured,
+        program.second_order,
+        program.noisy,
+        program.batched,
+    )
 
 
 # The leaves that every candidate state of one iteration shares (the nominal after the trial step
@@ -211,8 +273,19 @@ def start_impl(problem, us, settings, program):
     status = jnp.where(settings.max_iterations <= 0, int(Status.MAX_ITERATIONS), int(Status.RUNNING))
     status = jnp.where(jnp.asarray(taylor.noise_model_ok), status, int(Status.NOISE_MODEL))
     status = jnp.where(finite, status, int(Status.NONFINITE_START))
-    state = SolverState(xs=xs, us=us, cost=cost, mu=settings.mu_init, delta=1.0, iteration=0, status=status,
-                        last_change=jnp.inf, gradient=jnp.nan, history=history, taylor=taylor)
+    state = SolverState(
+        xs=xs,
+        us=us,
+        cost=cost,
+        mu=settings.mu_init,
+        delta=1.0,
+        iteration=0,
+        status=status,
+        last_change=jnp.inf,
+        gradient=jnp.nan,
+        history=history,
+        taylor=taylor,
+    )
     return _strong(state)
 
 
@@ -231,11 +304,26 @@ def advance_impl(problem, state, settings, stop_at, program):
 def final_policy_impl(problem, state, settings, program):
     """Gains at mu = 0 if that pass succeeds, else at the smallest mu_min * 10^j that does, and
     the predicted expected cost (eq. 10, with the value Hessian the noise terms read)."""
-    d, mu = exact_direction(problem, state.xs, state.us, settings.noise_in_expansion, program.structured,
-                            program.second_order, program.noisy, program.batched, settings.mu_min,
-                            settings.mu_max, taylor=state.taylor)
-    cost, T = nominal_terms(problem, state.xs, state.us, d.noise_hessian,
-                             noise_rows(problem, program.structured, settings.noise_in_expansion))
+    d, mu = exact_direction(
+        problem,
+        state.xs,
+        state.us,
+        settings.noise_in_expansion,
+        program.structured,
+        program.second_order,
+        program.noisy,
+        program.batched,
+        settings.mu_min,
+        settings.mu_max,
+        taylor=state.taylor,
+    )
+    cost, T = nominal_terms(
+        problem,
+        state.xs,
+        state.us,
+        d.noise_hessian,
+        noise_rows(problem, program.structured, settings.noise_in_expansion),
+    )
     return d.K, cost, cost + T, d.ok, mu
 
 
@@ -270,7 +358,16 @@ def records(history, n, first=0) -> list:
 
 def record(iteration, h) -> IterationRecord:
     outcome = Outcome(int(h.outcome))
-    return IterationRecord(iteration=iteration, cost=float(h.cost), merit=float(h.merit),
-                           merit_before=float(h.merit_before), expected_decrease=float(h.expected_decrease),
-                           step=float(h.step), regularization=float(h.mu), accepted=outcome.accepted,
-                           note=outcome.message, gradient=float(h.gradient), passes=int(h.passes))
+    return IterationRecord(
+        iteration=iteration,
+        cost=float(h.cost),
+        merit=float(h.merit),
+        merit_before=float(h.merit_before),
+        expected_decrease=float(h.expected_decrease),
+        step=float(h.step),
+        regularization=float(h.mu),
+        accepted=outcome.accepted,
+        note=outcome.message,
+        gradient=float(h.gradient),
+        passes=int(h.passes),
+    )

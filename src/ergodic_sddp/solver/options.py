@@ -5,6 +5,7 @@ an instance passed as ``options=``); it is checked once, when it is built. The c
 reads two derived records: :class:`Settings` (numbers, traced: changing them does not
 recompile) and :class:`Program` (what shapes the program, static: one compilation per value).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -62,8 +63,12 @@ class SolverOptions:
         choice(self.hessian, "hessian", HESSIANS)
         if self.expansion is not None:
             choice(self.expansion, "expansion", EXPANSIONS)
-            warnings.warn("expansion is now called hessian: expansion='second-order' is hessian='exact', "
-                          "'first-order' is 'gauss-newton'", DeprecationWarning, stacklevel=4)
+            warnings.warn(
+                "expansion is now called hessian: expansion='second-order' is hessian='exact', "
+                "'first-order' is 'gauss-newton'",
+                DeprecationWarning,
+                stacklevel=4,
+            )
             object.__setattr__(self, "hessian", HESSIAN_OF_EXPANSION[self.expansion])
             object.__setattr__(self, "expansion", None)
         check_iterations(self.max_iterations)  # bounded: its history is allocated up front
@@ -128,17 +133,30 @@ def history_length(max_iterations: int) -> int:
     return HISTORY_LENGTH
 
 
-def compile_settings(options: SolverOptions, method: str, *, structured: bool, limited: bool) -> tuple[Settings, Program]:
+def compile_settings(
+    options: SolverOptions, method: str, *, structured: bool, limited: bool
+) -> tuple[Settings, Program]:
     """The traced numbers and the static program shape of a solve with ``options``."""
     choice(method, "method", METHODS)
     require_float64("solve")
     o = options
-    settings = Settings(noise_in_expansion=1.0 if method == "sddp" else 0.0, max_iterations=int(o.max_iterations),
-                        tolerance=float(o.tolerance), decrease_tolerance=float(o.decrease_tolerance),
-                        gradient_tolerance=float(o.gradient_tolerance), armijo=float(o.armijo),
-                        backtrack=float(o.backtrack), mu_init=float(o.mu_init), mu_min=float(o.mu_min),
-                        mu_max=float(o.mu_max))
-    program = Program(structured=bool(structured), second_order=o.hessian == "exact",
-                      max_backtracks=int(o.max_backtracks), history_length=history_length(o.max_iterations),
-                      noisy=method == "sddp")
+    settings = Settings(
+        noise_in_expansion=1.0 if method == "sddp" else 0.0,
+        max_iterations=int(o.max_iterations),
+        tolerance=float(o.tolerance),
+        decrease_tolerance=float(o.decrease_tolerance),
+        gradient_tolerance=float(o.gradient_tolerance),
+        armijo=float(o.armijo),
+        backtrack=float(o.backtrack),
+        mu_init=float(o.mu_init),
+        mu_min=float(o.mu_min),
+        mu_max=float(o.mu_max),
+    )
+    program = Program(
+        structured=bool(structured),
+        second_order=o.hessian == "exact",
+        max_backtracks=int(o.max_backtracks),
+        history_length=history_length(o.max_iterations),
+        noisy=method == "sddp",
+    )
     return settings, program

@@ -21,16 +21,17 @@ Reading the step length alone (an earlier rule) never noticed a poor model that 
 so it never regularized one. Pure functions of arrays, so the policy runs inside
 the compiled solver loop.
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-FACTOR = 10.0       # the final policy's search for a PD mu (direction.exact_direction)
-GROWTH = 1.6        # Tassa's Delta_0 (1.6 in his iLQG reference code): how fast the factor itself grows or shrinks
-SHORT_STEP = 0.01   # Crocoddyl's th_stepinc
-LONG_STEP = 0.5     # Crocoddyl's th_stepdec
-POOR = 0.1          # rho below: the model over-promised by 10x
-GOOD = 0.5          # rho above (with a long step): the model is trusted
+FACTOR = 10.0  # the final policy's search for a PD mu (direction.exact_direction)
+GROWTH = 1.6  # Tassa's Delta_0 (1.6 in his iLQG reference code): how fast the factor itself grows or shrinks
+SHORT_STEP = 0.01  # Crocoddyl's th_stepinc
+LONG_STEP = 0.5  # Crocoddyl's th_stepdec
+POOR = 0.1  # rho below: the model over-promised by 10x
+GOOD = 0.5  # rho above (with a long step): the model is trusted
 
 
 def raise_mu(mu, delta, mu_min):

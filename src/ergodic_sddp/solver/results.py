@@ -4,6 +4,7 @@
 ``Solution.save`` and :func:`load_solution` read and write the one file format of a solution
 (:mod:`~ergodic_sddp.solver.solution_file`).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -35,8 +36,13 @@ class Status(enum.IntEnum):
 
     @property
     def failed(self) -> bool:
-        return self in (Status.REGULARIZATION_LIMIT, Status.NONFINITE_START, Status.NONFINITE_RESULT,
-                        Status.INDEFINITE_GAINS, Status.NOISE_MODEL)
+        return self in (
+            Status.REGULARIZATION_LIMIT,
+            Status.NONFINITE_START,
+            Status.NONFINITE_RESULT,
+            Status.INDEFINITE_GAINS,
+            Status.NOISE_MODEL,
+        )
 
 
 _MESSAGES = {
@@ -50,19 +56,20 @@ _MESSAGES = {
     Status.INTERRUPTED: "interrupted: the last accepted iterate is returned",
     Status.REGULARIZED_GAINS: "stopped where Q_uu is not positive definite: the gains are regularized",
     Status.NOISE_MODEL: "failed: the noise model's recursion (W) is not positive definite at this nominal "
-                        "(a stage cost that is not convex in the inputs?)",
+    "(a stage cost that is not convex in the inputs?)",
     Status.STALLED: "stalled: no step decreases the merit (rounding level) but the gradient is above "
-                    "gradient_tolerance",
+    "gradient_tolerance",
 }
+
 
 class Outcome(enum.IntEnum):
     """What one iteration did (``IterationRecord.outcome``); ``.message`` says it in words."""
 
-    NEWTON_STEP = 0       # accepted, the pass ran at mu = 0
+    NEWTON_STEP = 0  # accepted, the pass ran at mu = 0
     REGULARIZED_STEP = 1  # accepted, the pass needed mu > 0
-    NO_DECREASE = 2       # no step size passed the line search
-    NOTHING_TO_GAIN = 3   # the model's decrease is at rounding level: no step, nothing lost
-    PASS_FAILED = 4       # no mu <= mu_max gave a positive definite, bounded pass
+    NO_DECREASE = 2  # no step size passed the line search
+    NOTHING_TO_GAIN = 3  # the model's decrease is at rounding level: no step, nothing lost
+    PASS_FAILED = 4  # no mu <= mu_max gave a positive definite, bounded pass
 
     @property
     def message(self) -> str:
@@ -87,20 +94,20 @@ class IterationRecord:
     """One solver iteration (Crocoddyl-style log line)."""
 
     iteration: int
-    cost: float             # deterministic cost of the nominal after the iteration
-    merit: float            # expected-cost merit after the iteration
-    merit_before: float     # merit of the previous nominal, same V_xx (so the two compare)
+    cost: float  # deterministic cost of the nominal after the iteration
+    merit: float  # expected-cost merit after the iteration
+    merit_before: float  # merit of the previous nominal, same V_xx (so the two compare)
     # -sum k^T Q_u, the model's decrease for a full step: of a rejected iteration, what the model
     # promised and the line search did not find
     expected_decrease: float
-    step: float             # accepted step size (0 when rejected)
-    regularization: float   # mu the iteration's backward pass ran with
+    step: float  # accepted step size (0 when rejected)
+    regularization: float  # mu the iteration's backward pass ran with
     accepted: bool
-    note: str = ""          # Outcome.message: why a rejected iteration was rejected, or how a step was made
+    note: str = ""  # Outcome.message: why a rejected iteration was rejected, or how a step was made
     # sqrt(sum_k |dM/du_k|^2) at the nominal the iteration started from (M the merit with the
     # noise model held fixed; for DDP the cost): the number the stopping test reads
     gradient: float = float("nan")
-    passes: int = 1         # backward passes the iteration ran (retries with a larger mu included)
+    passes: int = 1  # backward passes the iteration ran (retries with a larger mu included)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,8 +157,10 @@ class SolveInterrupted(KeyboardInterrupt):
     """
 
     def __init__(self, solution, solutions=None):
-        super().__init__("solve interrupted; the partial solution is in .solution"
-                         + ("" if solutions is None else ", every problem's in .solutions"))
+        super().__init__(
+            "solve interrupted; the partial solution is in .solution"
+            + ("" if solutions is None else ", every problem's in .solutions")
+        )
         self.solution = solution
         self.solutions = [solution] if solutions is None else list(solutions)
 

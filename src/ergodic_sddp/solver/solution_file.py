@@ -11,6 +11,7 @@ A file written by ``ergodic-sddp solve`` (``DIR/solution.npz``) is such a file; 
 with only ``x``, ``u``, ``K`` also load (the numbers they lack read as NaN, the status as
 "unknown").
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -40,6 +41,7 @@ class MissingSolutionFile(FileNotFoundError, ValueError):
     def __str__(self):
         return f"{self.filename} does not exist"
 
+
 _RESERVED = ("format", "none_fields", "history.length")
 # what a field of an old, partial file reads as, by its annotation
 _MISSING = {"float": float("nan"), "int": 0, "bool": False, "str": "unknown (not stored in this file)", "list": []}
@@ -67,8 +69,9 @@ def _history_arrays(history, record_type) -> dict:
     arrays = {"history.length": np.array(len(history))}
     for f in dataclasses.fields(record_type):
         column = [getattr(r, f.name) for r in history]
-        arrays[f"history.{f.name}"] = np.array(column, dtype=str) if all(isinstance(v, str) for v in column) \
-            and column else np.array(column)
+        arrays[f"history.{f.name}"] = (
+            np.array(column, dtype=str) if all(isinstance(v, str) for v in column) and column else np.array(column)
+        )
     return arrays
 
 
@@ -139,8 +142,11 @@ class _Checker:
             self.fail(name, f"expected a single value, got an array of shape {arr.shape}")
         wanted = {"float": "iuf", "int": "iu", "bool": "b", "str": "U"}[kind]
         if arr.dtype.kind not in wanted:
-            self.fail(name, f"expected {'a number' if kind in ('float', 'int') else 'a ' + kind}, "
-                            f"got {arr.dtype} ({arr.item()!r:.40})")
+            self.fail(
+                name,
+                f"expected {'a number' if kind in ('float', 'int') else 'a ' + kind}, "
+                f"got {arr.dtype} ({arr.item()!r:.40})",
+            )
         return {"float": float, "int": int, "bool": bool, "str": str}[kind](arr.item())
 
     def real_array(self, name: str, value, ndim: int) -> np.ndarray:
@@ -160,8 +166,11 @@ class _Checker:
         x, u, K = self.real_array("x", x, 2), self.real_array("u", u, 2), self.real_array("K", K, 3)
         for name, values in (("x", x), ("u", u)):
             if values.size and np.abs(values).max() > MAX_VALUE:
-                self.fail(name, f"holds values as large as {np.abs(values).max():.3g}, past the {MAX_VALUE:.0e} "
-                                "that no solve with a finite cost writes")
+                self.fail(
+                    name,
+                    f"holds values as large as {np.abs(values).max():.3g}, past the {MAX_VALUE:.0e} "
+                    "that no solve with a finite cost writes",
+                )
         N, n = x.shape[0] - 1, x.shape[1]
         if N < 1 or n < 1:
             self.fail("x", f"expected (N+1, n) states with N >= 1, got shape {x.shape}")
@@ -192,8 +201,15 @@ def _history(d, check: _Checker, IterationRecord, iterations: int) -> list:
         if col.shape != (n,):
             check.fail(name, f"expected {n} values (history.length), got shape {col.shape}")
         columns[f.name] = [check.scalar(name, v, _kind(f)) for v in col] if n else []
-    return [IterationRecord(**{f.name: columns[f.name][i] if f.name in columns else _default(f)
-                               for f in dataclasses.fields(IterationRecord)}) for i in range(n)]
+    return [
+        IterationRecord(
+            **{
+                f.name: columns[f.name][i] if f.name in columns else _default(f)
+                for f in dataclasses.fields(IterationRecord)
+            }
+        )
+        for i in range(n)
+    ]
 
 
 def load(path, Solution, IterationRecord, Status):

@@ -14,6 +14,7 @@ limit, by forward-over-reverse differentiation, and reports its smallest eigenva
 is ``certified`` when the gradient is small relative to the merit (``tolerance``) *and* that
 Hessian is positive definite: a saddle or a maximum with a zero gradient is not an answer.
 """
+
 from __future__ import annotations
 
 from functools import partial
@@ -37,13 +38,13 @@ HESSIAN_BATCH = 64
 class Stationarity(NamedTuple):
     """How far a control sequence is from an answer of the named method."""
 
-    gradient: float        # sqrt(sum_k |dM/du_k|^2), inputs held at a limit and pushed outward excluded
-    relative: float        # gradient / (1 + |merit|): compared with ``tolerance``
-    per_step: np.ndarray   # (N, p) dM/du_k (zero where an input at a limit is pushed outward)
-    merit: float           # M at the controls: cost + 1/2 sum_k T_k (DDP: the cost)
-    min_curvature: float   # smallest eigenvalue of the merit's Hessian in the free inputs
+    gradient: float  # sqrt(sum_k |dM/du_k|^2), inputs held at a limit and pushed outward excluded
+    relative: float  # gradient / (1 + |merit|): compared with ``tolerance``
+    per_step: np.ndarray  # (N, p) dM/du_k (zero where an input at a limit is pushed outward)
+    merit: float  # M at the controls: cost + 1/2 sum_k T_k (DDP: the cost)
+    min_curvature: float  # smallest eigenvalue of the merit's Hessian in the free inputs
     regularization: float  # the shift that Hessian needs to be positive definite (0: none)
-    certified: bool        # relative <= tolerance and the Hessian positive definite
+    certified: bool  # relative <= tolerance and the Hessian positive definite
 
 
 def stationarity(problem, solution, method: str = "sddp", tolerance: float = 1e-6) -> Stationarity:
@@ -66,9 +67,15 @@ def stationarity(problem, solution, method: str = "sddp", tolerance: float = 1e-
     relative = norm / (1.0 + abs(merit))
     lowest = float(eigenvalues.min())
     positive = lowest > 1e-12 * float(np.abs(eigenvalues).max())
-    return Stationarity(gradient=norm, relative=relative, per_step=g, merit=merit, min_curvature=lowest,
-                        regularization=0.0 if positive else float(-lowest + 1e-12 * np.abs(eigenvalues).max()),
-                        certified=bool(relative <= tolerance and positive))
+    return Stationarity(
+        gradient=norm,
+        relative=relative,
+        per_step=g,
+        merit=merit,
+        min_curvature=lowest,
+        regularization=0.0 if positive else float(-lowest + 1e-12 * np.abs(eigenvalues).max()),
+        certified=bool(relative <= tolerance and positive),
+    )
 
 
 def _steps_on(problem):
@@ -78,6 +85,7 @@ def _steps_on(problem):
 
 def _rollout(problem, us):
     """(N+1, n) noise-free states of ``us`` (padding steps keep the state)."""
+
     def step(x, inp):
         u, on = inp
         return jnp.where(on, problem.step_mean(x, u), x), x
@@ -97,7 +105,7 @@ def _noise_model(problem, xs, us):
     multiplicative noise, free gains, mu = 0. Dense and direct: the certificate's own code."""
     on = _steps_on(problem)
     A, B = jax.vmap(jax.jacfwd(problem.step_mean, argnums=(0, 1)))(xs[:-1], us)
-    F = jax.vmap(problem.noise_columns)(xs[:-1], us)                                  # (N, n, m)
+    F = jax.vmap(problem.noise_columns)(xs[:-1], us)  # (N, n, m)
     Fx, Fu = jax.vmap(jax.jacfwd(problem.noise_columns, argnums=(0, 1)))(xs[:-1], us)  # (N, n, m, n|p)
     hess = jax.vmap(jax.hessian(problem.stage_cost, argnums=(0, 1)), in_axes=(0, 0, 0))
     (lxx, _), (lux, luu) = hess(xs[:-1], us, jnp.arange(problem.horizon))

@@ -14,6 +14,7 @@ All three must hold at the current nominal (each scaled by 1 + |M|, M the merit)
 
 Pure functions of arrays, evaluated inside the compiled loop.
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp

@@ -7,6 +7,7 @@ target placements and noise). Its ``search`` function is the package's ``es.sear
 (``import ergodic_sddp as es; es.search(...)``): the subpackage has a name of its own, so that
 ``ergodic_sddp.search`` is one thing. docs/search.md explains the choices.
 """
+
 from .loop import METHODS, SearchResult, search
 from .sensors import Sensor, bearing_sensor, range_detector, user_sensor
 

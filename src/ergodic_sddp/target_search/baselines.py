@@ -19,6 +19,7 @@ The sweep and the greedy law command a velocity, so they need a robot whose inpu
 velocity of its explored coordinates (the single integrator) and a symmetric box on the input
 whose smallest half-width is the speed limit; other robots are refused with a one-line error.
 """
+
 from __future__ import annotations
 
 import jax
@@ -42,11 +43,16 @@ def check_velocity_robot(problem) -> None:
     explored = problem.agent_explored
     x = jnp.linspace(0.3, 0.7, nx)
     u = jnp.linspace(-0.5, 0.4, p)
-    ok = (len(explored) == 1 and p == len(explored[0]) and
-          np.allclose(np.asarray(problem.system.drift(x, u))[list(explored[0])], np.asarray(u)))
+    ok = (
+        len(explored) == 1
+        and p == len(explored[0])
+        and np.allclose(np.asarray(problem.system.drift(x, u))[list(explored[0])], np.asarray(u))
+    )
     if not ok:
-        raise ValueError("dynamics.model: the lawnmower and greedy baselines need a velocity-controlled robot "
-                         "(single_integrator); use methods = [\"sddp\", \"ddp\", \"fixed\"] for this one")
+        raise ValueError(
+            "dynamics.model: the lawnmower and greedy baselines need a velocity-controlled robot "
+            "(single_integrator); use methods = [\"sddp\", \"ddp\", \"fixed\"] for this one"
+        )
 
 
 def lawnmower_waypoints(lengths, lane: float, start) -> np.ndarray:
@@ -107,7 +113,7 @@ class Finds:
     """
 
     def __init__(self, targets: int, patience: int = 1):
-        self.misses = np.full(int(targets), -1)   # -1: not being localised
+        self.misses = np.full(int(targets), -1)  # -1: not being localised
         self.patience = int(patience)
 
     def update(self, detected, localised) -> np.ndarray:

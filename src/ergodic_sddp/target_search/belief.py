@@ -18,6 +18,7 @@ Summaries (all per target): the entropy of the cell probabilities (nats; the dif
 entropy of the piecewise-constant density is this plus log(cell area)), the MAP cell center,
 the mean and the covariance.
 """
+
 from __future__ import annotations
 
 import jax

@@ -22,6 +22,7 @@ constant, exact Fourier coefficients) and a copy of the problem gets the new den
 start state. The copy has the same shapes and the same functions, so the solver compiled for
 the first plan serves every re-plan (the fields are pytree leaves; see ``_pytree``).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -45,24 +46,30 @@ def _binary_entropy(p):
 
 def fisher_map(sensor, positions, points, probs):
     """(positions,) det of the expected Fisher information for one target's cell probabilities."""
+
     def at(x):
         info = jnp.einsum("c,cij->ij", probs, jax.vmap(lambda t: sensor.fisher(x, t))(points))
         return jnp.linalg.det(info)
+
     return jax.lax.map(at, positions)
 
 
 def entropy_map(sensor, positions, points, probs, cov):
     """(positions,) mutual information I(z; theta) of one measurement (module docstring)."""
+
     def at(x):
         q = jax.vmap(lambda t: sensor.probability(x, t))(points)
         gain = _binary_entropy(probs @ q) - probs @ _binary_entropy(q)
         if sensor.mean is None:
             return gain
+
         def reading(t):
             J = jax.jacfwd(lambda th: sensor.mean(sensor.params, x, th))(t)
             S = (J @ cov @ J.T) / jnp.outer(sensor.std, sensor.std)
             return 0.5 * jnp.linalg.slogdet(jnp.eye(sensor.readings) + S)[1]
+
         return gain + probs @ (q * jax.vmap(reading)(points))
+
     return jax.lax.map(at, positions)
 
 

@@ -9,6 +9,7 @@ Random numbers are keyed by (seed, absolute step): two methods run with the same
 same robot noise and the same uniform draws behind the measurements (common random numbers),
 so their difference on a trial is the method's, not the luck's.
 """
+
 from __future__ import annotations
 
 from functools import partial
@@ -45,12 +46,12 @@ def measure(sensor, world: World, key, pos):
 
 
 class Segment(NamedTuple):
-    states: jnp.ndarray     # (steps, n) robot states before each step
-    controls: jnp.ndarray   # (steps, p)
-    z: jnp.ndarray          # (steps, T, 1 + m)
-    entropy: jnp.ndarray    # (steps, T) after each step's update
-    spread: jnp.ndarray     # (steps, T)
-    mean: jnp.ndarray       # (steps, T, dim)
+    states: jnp.ndarray  # (steps, n) robot states before each step
+    controls: jnp.ndarray  # (steps, p)
+    z: jnp.ndarray  # (steps, T, 1 + m)
+    entropy: jnp.ndarray  # (steps, T) after each step's update
+    spread: jnp.ndarray  # (steps, T)
+    mean: jnp.ndarray  # (steps, T, dim)
 
 
 @partial(jit, static_argnames=("controller", "steps"))
@@ -83,6 +84,7 @@ def run_segment(problem, sensor, grid, world, controller, params, cstate, x0, lo
 
 
 # --- controllers: (problem, params, cstate, x, i) -> (u, cstate) ---------------------------
+
 
 def plan_feedback(problem, params, cstate, x, i):
     """The plan's policy u = u_k + K_k (x - x_k) on the sensor states (params = (xs, us, K))."""

@@ -20,6 +20,7 @@ run through the same loop with another controller. Every plan's status and itera
 kept (``SearchResult.plan_status``, ``plan_iterations``), and the reported ergodic metric is the
 whole executed path's.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -121,17 +122,26 @@ class SearchResult:
 
     def summary(self) -> dict:
         statuses = [Status(int(c)).name.lower() for c in self.plan_status]
-        return {"method": self.method, "success": bool(self.success), "failure": self.failure,
-                "time_to_localise": _json(self.time_to_localise),
-                "localised_step": self.localised_step, "steps": int(self.controls.shape[0]),
-                "final_error": [float(e) for e in self.error[-1]], "final_spread": [float(s) for s in self.spread[-1]],
-                "final_entropy": [float(h) for h in self.entropy[-1]], "solves": self.solves,
-                "solve_seconds": self.solve_seconds, "not_converged": self.not_converged,
-                "plans_converged": self.plans_converged,
-                "plan_status": {name: statuses.count(name) for name in sorted(set(statuses))},
-                "plan_iterations": [int(i) for i in self.plan_iterations],
-                "ergodic_metric": _json(self.ergodic_metric), "prior_metric": _json(self.prior_metric),
-                "localising_rounds": self.localising_rounds}
+        return {
+            "method": self.method,
+            "success": bool(self.success),
+            "failure": self.failure,
+            "time_to_localise": _json(self.time_to_localise),
+            "localised_step": self.localised_step,
+            "steps": int(self.controls.shape[0]),
+            "final_error": [float(e) for e in self.error[-1]],
+            "final_spread": [float(s) for s in self.spread[-1]],
+            "final_entropy": [float(h) for h in self.entropy[-1]],
+            "solves": self.solves,
+            "solve_seconds": self.solve_seconds,
+            "not_converged": self.not_converged,
+            "plans_converged": self.plans_converged,
+            "plan_status": {name: statuses.count(name) for name in sorted(set(statuses))},
+            "plan_iterations": [int(i) for i in self.plan_iterations],
+            "ergodic_metric": _json(self.ergodic_metric),
+            "prior_metric": _json(self.prior_metric),
+            "localising_rounds": self.localising_rounds,
+        }
 
 
 def _json(v):
@@ -179,17 +189,19 @@ class Searcher:
         if problem.agents != 1:
             raise ValueError("problem: search plans for one robot (the problem has several agents)")
         if settings.replan_every > problem.horizon:
-            raise ValueError(f"replan_every: must be <= the planning horizon ({problem.horizon} steps), "
-                             f"got {settings.replan_every}")
+            raise ValueError(
+                f"replan_every: must be <= the planning horizon ({problem.horizon} steps), got {settings.replan_every}"
+            )
         lengths = np.asarray(problem.basis.lengths)
         self.problem0, self.sensor, self.settings = problem, sensor, settings
         self.grid = bel.Grid(lengths, settings.grid)
         self.eid_grid = bel.Grid(lengths, settings.eid_grid)
         self.n_targets = positive_int(n_targets if prior is None else len(prior), "targets")
-        check_work(search_work(self.grid.shape, self.eid_grid.shape, settings.budget, settings.replan_every,
-                               self.n_targets), {"targets": "targets", "search": "grid", "beliefs": "grid"})
-        self.prior = (bel.uniform(self.grid, self.n_targets) if prior is None
-                      else bel.from_density(self.grid, prior))
+        check_work(
+            search_work(self.grid.shape, self.eid_grid.shape, settings.budget, settings.replan_every, self.n_targets),
+            {"targets": "targets", "search": "grid", "beliefs": "grid"},
+        )
+        self.prior = bel.uniform(self.grid, self.n_targets) if prior is None else bel.from_density(self.grid, prior)
         self.prior_eid = self.eid_values(self.prior)
         self.base = eidmod.with_density(problem, self.prior_eid, problem.x0)
 
@@ -198,8 +210,9 @@ class Searcher:
         targets that count (default the unlocalised ones)."""
         if active is None:
             active = np.asarray(bel.spread(logb, self.grid)) >= self.settings.threshold
-        values = _eid_jit(logb, self.sensor, self.grid, self.eid_grid.points, kind=self.settings.eid,
-                          active=jnp.asarray(active))
+        values = _eid_jit(
+            logb, self.sensor, self.grid, self.eid_grid.points, kind=self.settings.eid, active=jnp.asarray(active)
+        )
         return np.asarray(values).reshape(self.settings.eid_grid)
 
     def draw_truth(self, rng) -> np.ndarray:
@@ -228,7 +241,7 @@ def _controller(method, searcher, values, sol_or_none, lane_state):
     return baselines.lawnmower, (jnp.asarray(lane_state), vmax)
 
 
-LOCALISING = "lawnmower, localising"   # the lawnmower's rounds after something was found
+LOCALISING = "lawnmower, localising"  # the lawnmower's rounds after something was found
 
 
 def _round_values(method, searcher, logb, finds=None, seg=None):
@@ -251,8 +264,17 @@ def _default_lane(sensor, problem) -> float:
     return float(2.0 * r) if r is not None else float(np.min(np.asarray(problem.basis.lengths)) / 8)
 
 
-def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confusion: float = 0.0,
-        decoy_target: int = 0, u_init=None, progress=None) -> SearchResult:
+def run(
+    searcher: Searcher,
+    method: str,
+    truth,
+    seed: int = 0,
+    decoy=None,
+    confusion: float = 0.0,
+    decoy_target: int = 0,
+    u_init=None,
+    progress=None,
+) -> SearchResult:
     """One search by ``method`` against targets at ``truth`` (T, dim) (module docstring).
 
     ``progress``, when given, is called after every round with a dict: "method", "round" (from 1),
@@ -262,8 +284,10 @@ def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confu
     s, prob = searcher.settings, searcher.base
     truth = as_float_array(truth, "targets", ndim=2)
     if truth.shape != (searcher.n_targets, searcher.grid.lengths.shape[0]):
-        raise ValueError(f"targets: expected {searcher.n_targets} positions of {searcher.grid.lengths.shape[0]} "
-                         f"coordinates, got shape {truth.shape}")
+        raise ValueError(
+            f"targets: expected {searcher.n_targets} positions of {searcher.grid.lengths.shape[0]} "
+            f"coordinates, got shape {truth.shape}"
+        )
     if method in ("lawnmower", "greedy"):
         baselines.check_velocity_robot(prob)
     world = _world(truth, decoy, confusion, decoy_target, truth.shape[1])
@@ -279,8 +303,8 @@ def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confu
     cstate = jnp.asarray(0)
     segments, replans, beliefs, eids = [], [], [logb], []
     plans = _Plans(prob.basis.size)
-    executed = np.zeros(prob.basis.size)   # sum of G(chi) dt along the executed path (``memory``)
-    visits = []                            # G(chi) of every executed step, segment by segment
+    executed = np.zeros(prob.basis.size)  # sum of G(chi) dt along the executed path (``memory``)
+    visits = []  # G(chi) of every executed step, segment by segment
     explored = list(prob.agent_explored[0])
     localised, k, sol, localising = None, 0, None, 0
     finds = baselines.Finds(searcher.n_targets)
@@ -290,14 +314,20 @@ def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confu
             planning = memory.with_memory(eidmod.with_density(prob, values, x), executed, k * prob.dt)
             guess = u_guess if sol is None else _warm_start(planning, sol, R)
             t = time.perf_counter()
-            sol = solve(planning, guess, method="ddp" if method == "ddp" else "sddp",
-                        max_iterations=s.max_iterations, tolerance=s.tolerance)
+            sol = solve(
+                planning,
+                guess,
+                method="ddp" if method == "ddp" else "sddp",
+                max_iterations=s.max_iterations,
+                tolerance=s.tolerance,
+            )
             plans.add(sol, planning, k * prob.dt, time.perf_counter() - t)
             cstate = jnp.asarray(0)
         controller, params = _controller(steering, searcher, values, sol, waypoints)
         localising += steering == LOCALISING
-        x, logb, cstate, seg = run_segment(prob, searcher.sensor, searcher.grid, world, controller, params, cstate,
-                                           x, logb, key, k, R)
+        x, logb, cstate, seg = run_segment(
+            prob, searcher.sensor, searcher.grid, world, controller, params, cstate, x, logb, key, k, R
+        )
         seg = jax.tree_util.tree_map(np.asarray, seg)
         visits.append(memory.basis_values(prob.basis, seg.states[:, explored]))
         executed = executed + visits[-1].sum(axis=0) * prob.dt
@@ -310,13 +340,19 @@ def run(searcher: Searcher, method: str, truth, seed: int = 0, decoy=None, confu
             localised = k + int(done[0]) + 1
         k += R
         if progress is not None:
-            planned = {} if method not in PLANNED else {
-                "iterations": plans.iterations[-1], "converged": plans.status[-1] == int(Status.CONVERGED),
-                "seconds": plans.last_seconds}
-            progress({"method": method, "round": len(replans), "step": min(k, s.budget), "budget": s.budget,
-                      **planned})
-    result = _result(searcher, method, truth, decoy, segments, x, replans, beliefs, eids, localised, plans,
-                     np.concatenate(visits))
+            planned = (
+                {}
+                if method not in PLANNED
+                else {
+                    "iterations": plans.iterations[-1],
+                    "converged": plans.status[-1] == int(Status.CONVERGED),
+                    "seconds": plans.last_seconds,
+                }
+            )
+            progress({"method": method, "round": len(replans), "step": min(k, s.budget), "budget": s.budget, **planned})
+    result = _result(
+        searcher, method, truth, decoy, segments, x, replans, beliefs, eids, localised, plans, np.concatenate(visits)
+    )
     return dataclasses.replace(result, localising_rounds=int(localising))
 
 
@@ -325,11 +361,16 @@ def _warm_start(planning, previous, executed_steps: int):
     shifted by the executed steps and padded with its last input."""
     nx = planning.sensor_dim
     K = np.asarray(previous.K).copy()
-    K[:, :, nx:] = 0.0   # the policy the robot ran reads the sensor states only
+    K[:, :, nx:] = 0.0  # the policy the robot ran reads the sensor states only
     xs, us = np.asarray(previous.x), np.asarray(previous.u)
-    return np.asarray(closed_loop_guess(planning, shifted(xs, executed_steps, xs[-1]),
-                                        shifted(us, executed_steps, us[-1]),
-                                        shifted(K, executed_steps, np.zeros_like(K[0]))))
+    return np.asarray(
+        closed_loop_guess(
+            planning,
+            shifted(xs, executed_steps, xs[-1]),
+            shifted(us, executed_steps, us[-1]),
+            shifted(K, executed_steps, np.zeros_like(K[0])),
+        )
+    )
 
 
 class _Plans:
@@ -340,23 +381,29 @@ class _Plans:
         self.seconds = self.last_seconds = 0.0
 
     def add(self, sol, planning, elapsed: float, seconds: float) -> None:
-        self.status.append(int(sol.result if sol.result is not None else
-                               (Status.CONVERGED if sol.converged else Status.MAX_ITERATIONS)))
+        self.status.append(
+            int(
+                sol.result if sol.result is not None else (Status.CONVERGED if sol.converged else Status.MAX_ITERATIONS)
+            )
+        )
         self.iterations.append(int(sol.iterations))
-        self.z0.append(np.asarray(planning.initial_state)[planning.sensor_dim:])
+        self.z0.append(np.asarray(planning.initial_state)[planning.sensor_dim :])
         self.metric.append(memory.planned_metric(planning, sol.x[-1], elapsed))
         self.seconds += seconds
         self.last_seconds = seconds
 
     def arrays(self) -> dict:
-        return {"plan_status": np.asarray(self.status, dtype=np.int64),
-                "plan_iterations": np.asarray(self.iterations, dtype=np.int64),
-                "plan_z0": np.asarray(self.z0, dtype=float).reshape(-1, self.size),
-                "plan_metric": np.asarray(self.metric, dtype=float)}
+        return {
+            "plan_status": np.asarray(self.status, dtype=np.int64),
+            "plan_iterations": np.asarray(self.iterations, dtype=np.int64),
+            "plan_z0": np.asarray(self.z0, dtype=float).reshape(-1, self.size),
+            "plan_metric": np.asarray(self.metric, dtype=float),
+        }
 
 
-def _result(searcher, method, truth, decoy, segments, x_end, replans, beliefs, eids, localised, plans,
-            visits) -> SearchResult:
+def _result(
+    searcher, method, truth, decoy, segments, x_end, replans, beliefs, eids, localised, plans, visits
+) -> SearchResult:
     s, prob = searcher.settings, searcher.base
     cat = lambda name: np.concatenate([getattr(seg, name) for seg in segments])
     steps = min(localised if localised is not None else s.budget, sum(seg.controls.shape[0] for seg in segments))
@@ -371,23 +418,56 @@ def _result(searcher, method, truth, decoy, segments, x_end, replans, beliefs, e
     error = np.linalg.norm(estimate - truth[None], axis=-1)
     success = localised is not None and localised <= s.budget and bool(np.all(error[localised] < s.radius))
     ttl = localised * prob.dt if localised is not None and localised <= s.budget else np.inf
-    visits, last_eid = visits[:steps], eids[-1].reshape(s.eid_grid)   # the steps the search spent
-    return SearchResult(method=method, truth=np.asarray(truth), decoy=None if decoy is None else np.asarray(decoy),
-                        path=path, controls=cat("controls")[:steps], measurements=cat("z")[:steps], entropy=entropy,
-                        spread=spread, error=error, estimate=estimate, replan_steps=np.asarray(replans),
-                        beliefs=np.stack([np.asarray(b) for b in beliefs]), eids=np.stack(eids),
-                        localised_step=localised if localised is not None and localised <= s.budget else None,
-                        success=success, time_to_localise=float(ttl), dt=prob.dt, solves=len(plans.status),
-                        solve_seconds=plans.seconds,
-                        not_converged=int(sum(c != Status.CONVERGED for c in plans.status)), **plans.arrays(),
-                        ergodic_metric=memory.path_metric(prob.basis, visits, memory.phi_of(prob.basis, last_eid)),
-                        prior_metric=memory.path_metric(prob.basis, visits, np.asarray(prob.phi)))
+    visits, last_eid = visits[:steps], eids[-1].reshape(s.eid_grid)  # the steps the search spent
+    return SearchResult(
+        method=method,
+        truth=np.asarray(truth),
+        decoy=None if decoy is None else np.asarray(decoy),
+        path=path,
+        controls=cat("controls")[:steps],
+        measurements=cat("z")[:steps],
+        entropy=entropy,
+        spread=spread,
+        error=error,
+        estimate=estimate,
+        replan_steps=np.asarray(replans),
+        beliefs=np.stack([np.asarray(b) for b in beliefs]),
+        eids=np.stack(eids),
+        localised_step=localised if localised is not None and localised <= s.budget else None,
+        success=success,
+        time_to_localise=float(ttl),
+        dt=prob.dt,
+        solves=len(plans.status),
+        solve_seconds=plans.seconds,
+        not_converged=int(sum(c != Status.CONVERGED for c in plans.status)),
+        **plans.arrays(),
+        ergodic_metric=memory.path_metric(prob.basis, visits, memory.phi_of(prob.basis, last_eid)),
+        prior_metric=memory.path_metric(prob.basis, visits, np.asarray(prob.phi)),
+    )
 
 
-def search(problem, sensor, targets_or_prior, replan_every: int, method: str = "sddp", *, budget: int | None = None,
-           threshold: float = 0.25, success_radius: float | None = None, grid=(40, 40), eid_grid=(20, 20),
-           eid: str = "fisher", seed: int = 0, decoy=None, confusion: float = 0.0, decoy_target: int = 0,
-           max_iterations: int = 50, tolerance: float = 1e-6, lane: float | None = None, u_init=None) -> SearchResult:
+def search(
+    problem,
+    sensor,
+    targets_or_prior,
+    replan_every: int,
+    method: str = "sddp",
+    *,
+    budget: int | None = None,
+    threshold: float = 0.25,
+    success_radius: float | None = None,
+    grid=(40, 40),
+    eid_grid=(20, 20),
+    eid: str = "fisher",
+    seed: int = 0,
+    decoy=None,
+    confusion: float = 0.0,
+    decoy_target: int = 0,
+    max_iterations: int = 50,
+    tolerance: float = 1e-6,
+    lane: float | None = None,
+    u_init=None,
+) -> SearchResult:
     """Search for hidden targets with ``sensor`` by ergodic exploration of the EID, re-planned from measurements.
 
     Args:
@@ -426,14 +506,29 @@ def search(problem, sensor, targets_or_prior, replan_every: int, method: str = "
         raise TypeError("problem: expected an ergodic_sddp.ErgodicProblem")
     if budget is None:
         budget = 4 * problem.horizon
-    settings = SearchSettings(replan_every=replan_every, budget=budget, threshold=threshold,
-                              success_radius=success_radius, grid=tuple(grid), eid_grid=tuple(eid_grid), eid=eid,
-                              max_iterations=max_iterations, tolerance=tolerance, lane=lane)
+    settings = SearchSettings(
+        replan_every=replan_every,
+        budget=budget,
+        threshold=threshold,
+        success_radius=success_radius,
+        grid=tuple(grid),
+        eid_grid=tuple(eid_grid),
+        eid=eid,
+        max_iterations=max_iterations,
+        tolerance=tolerance,
+        lane=lane,
+    )
     prior = None
     if isinstance(targets_or_prior, (list, tuple)) and targets_or_prior and hasattr(targets_or_prior[0], "pdf"):
         prior = list(targets_or_prior)
-    searcher = Searcher(problem, sensor, settings, prior=prior,
-                        n_targets=1 if prior is not None else len(np.atleast_2d(targets_or_prior)))
+    searcher = Searcher(
+        problem,
+        sensor,
+        settings,
+        prior=prior,
+        n_targets=1 if prior is not None else len(np.atleast_2d(targets_or_prior)),
+    )
     truth = searcher.draw_truth(np.random.default_rng(int(seed))) if prior is not None else targets_or_prior
-    return run(searcher, method, truth, seed=seed, decoy=decoy, confusion=confusion, decoy_target=decoy_target,
-               u_init=u_init)
+    return run(
+        searcher, method, truth, seed=seed, decoy=decoy, confusion=confusion, decoy_target=decoy_target, u_init=u_init
+    )

@@ -19,6 +19,7 @@ The metric of the whole path, eq. (14) with c over every executed step, is what 
 reports (:func:`path_metric`). The coverage of the executed path is sum_j G(chi_j) dt over its
 steps (:func:`basis_values`), each position held for one step as z integrates it.
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -44,14 +45,15 @@ def with_memory(problem, executed_coverage, elapsed: float):
     scale = (T / (float(elapsed) + T)) ** 2
     z0 = jnp.asarray(np.asarray(executed_coverage, dtype=float) - float(elapsed) * np.asarray(problem.phi))
     fields = {name: getattr(problem, name) for name in problem.__dataclass_fields__}
-    return unchecked(type(problem), **{**fields, "z0": z0, "q": float(problem.q) * scale,
-                                       "qf": float(problem.qf) * scale})
+    return unchecked(
+        type(problem), **{**fields, "z0": z0, "q": float(problem.q) * scale, "qf": float(problem.qf) * scale}
+    )
 
 
 def planned_metric(problem, final_state, elapsed: float) -> float:
     """The metric of the whole path a plan predicts (executed, then planned): sum_k Lambda_k z_N^2 /
     (elapsed + T)^2, from the plan's final augmented state."""
-    z = np.asarray(final_state)[problem.sensor_dim:]
+    z = np.asarray(final_state)[problem.sensor_dim :]
     total = float(elapsed) + problem.horizon * problem.dt
     return float(np.sum(np.asarray(problem.basis.weights) * z**2) / total**2)
 

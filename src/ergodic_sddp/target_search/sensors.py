@@ -22,6 +22,7 @@ that planning uses as a shape (docs/search.md).
 User models are plain ``jax.numpy`` functions ``detect(x, theta) -> probability`` and
 ``mean(x, theta) -> (m,)``, like user dynamics; gradients come from autodiff.
 """
+
 from __future__ import annotations
 
 from typing import Callable
@@ -87,8 +88,11 @@ class Sensor:
         object.__setattr__(self, "wrap", wrap)
         object.__setattr__(self, "outlier", eps)
         object.__setattr__(self, "outlier_density", positive_float(self.outlier_density, "outlier_density"))
-        object.__setattr__(self, "params", {} if self.params is None else
-                           {k: jnp.asarray(v, dtype=float) for k, v in self.params.items()})
+        object.__setattr__(
+            self,
+            "params",
+            {} if self.params is None else {k: jnp.asarray(v, dtype=float) for k, v in self.params.items()},
+        )
 
     # --- sizes ---------------------------------------------------------------------
     @property
@@ -119,8 +123,7 @@ class Sensor:
         r = self._residual(z[1:], x, theta) / self.std
         gauss = jnp.sum(-0.5 * r**2 - jnp.log(self.std) - 0.5 * jnp.log(2 * jnp.pi))
         rho = self.readings * jnp.log(self.outlier_density)
-        reading = jnp.logaddexp(jnp.log1p(-self.outlier) + gauss,
-                                jnp.log(jnp.maximum(self.outlier, 1e-300)) + rho)
+        reading = jnp.logaddexp(jnp.log1p(-self.outlier) + gauss, jnp.log(jnp.maximum(self.outlier, 1e-300)) + rho)
         return out + d * reading
 
     def sample(self, key, x, theta):
@@ -147,6 +150,7 @@ class Sensor:
 
 
 # --- built-in models --------------------------------------------------------------------
+
 
 def _gaussian_falloff(params, x, theta):
     r2 = jnp.sum((theta - x) ** 2)
@@ -183,8 +187,11 @@ def range_detector(range: float = 1.0, p_max: float = 0.9, false_alarm: float = 
         TypeError: a parameter that is not a number.
         ValueError: ``range`` <= 0, or a probability out of its range.
     """
-    params = {"range": positive_float(range, "range"), "p_max": _probability_param(p_max, "p_max"),
-              "false_alarm": _probability_param(false_alarm, "false_alarm")}
+    params = {
+        "range": positive_float(range, "range"),
+        "p_max": _probability_param(p_max, "p_max"),
+        "false_alarm": _probability_param(false_alarm, "false_alarm"),
+    }
     if params["p_max"] <= 0:
         raise ValueError("p_max: must be > 0 (the detector would never see the target)")
     return Sensor(detect=_detector_probability, params=params, name="range_detector")
@@ -208,8 +215,15 @@ def bearing_sensor(range: float = 2.0, std: float = 0.1, p_max: float = 0.9, out
     params = {"range": positive_float(range, "range"), "p_max": _probability_param(p_max, "p_max")}
     if params["p_max"] <= 0:
         raise ValueError("p_max: must be > 0 (the sensor would never see the target)")
-    return Sensor(detect=_gaussian_falloff, mean=_bearing, std=[positive_float(std, "std")], wrap=(True,),
-                  outlier=outlier, params=params, name="bearing_sensor")
+    return Sensor(
+        detect=_gaussian_falloff,
+        mean=_bearing,
+        std=[positive_float(std, "std")],
+        wrap=(True,),
+        outlier=outlier,
+        params=params,
+        name="bearing_sensor",
+    )
 
 
 _USER_CACHE: dict = {}
@@ -235,8 +249,10 @@ def user_sensor(detect, mean=None, std=None, wrap=(), outlier: float = 0.0, name
             raise TypeError(f"{label}: expected a function (x, theta) -> ...")
     key = (detect, mean)
     if key not in _USER_CACHE:
-        _USER_CACHE[key] = (lambda p, x, t: detect(x, t),
-                            None if mean is None else (lambda p, x, t: jnp.atleast_1d(mean(x, t))))
+        _USER_CACHE[key] = (
+            lambda p, x, t: detect(x, t),
+            None if mean is None else (lambda p, x, t: jnp.atleast_1d(mean(x, t))),
+        )
     d, m = _USER_CACHE[key]
     return Sensor(detect=d, mean=m, std=std, wrap=wrap, outlier=outlier, name=name)
 

@@ -17,6 +17,7 @@ failure costs: the search had not finished when it was stopped).
   broken by the success rate; it is compared with every other method, and "separated" from one
   when an interval of the comparison excludes zero in its favour.
 """
+
 from __future__ import annotations
 
 from math import comb, sqrt
@@ -24,8 +25,8 @@ from math import comb, sqrt
 import numpy as np
 
 LEVEL = 0.95
-Z95 = 1.959963984540054   # the standard normal's 97.5 % quantile
-FEW_TRIALS = 30           # fewer trials than this decide little: the summary warns
+Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
+FEW_TRIALS = 30  # fewer trials than this decide little: the summary warns
 
 
 def capped(times, budget: float) -> np.ndarray:
@@ -38,7 +39,7 @@ def median_interval(d) -> tuple[float, float]:
     d = np.sort(np.asarray(d, dtype=float))
     n = d.size
     alpha = (1.0 - LEVEL) / 2
-    cdf, l = 0.0, 0          # l: ranks 1..l below the interval have total probability <= alpha
+    cdf, l = 0.0, 0  # l: ranks 1..l below the interval have total probability <= alpha
     for k in range(n + 1):
         cdf += comb(n, k) / 2.0**n
         if cdf > alpha:
@@ -71,9 +72,17 @@ def compare(times_a, success_a, times_b, success_b, budget: float) -> dict:
     s, s_lo, s_hi = success_interval(success_a, success_b)
     # an interval's end that does not exist (fewer than 6 trials) is None: the files are strict JSON
     end = lambda v: float(v) if np.isfinite(v) else None
-    return {"median": float(np.median(d)) if d.size else None, "low": end(lo), "high": end(hi),
-            "faster": int(np.sum(d > 0)), "slower": int(np.sum(d < 0)), "n": int(d.size),
-            "success": s, "success_low": s_lo, "success_high": s_hi}
+    return {
+        "median": float(np.median(d)) if d.size else None,
+        "low": end(lo),
+        "high": end(hi),
+        "faster": int(np.sum(d > 0)),
+        "slower": int(np.sum(d < 0)),
+        "n": int(d.size),
+        "success": s,
+        "success_low": s_lo,
+        "success_high": s_hi,
+    }
 
 
 def separated(c: dict) -> bool:
@@ -84,14 +93,20 @@ def separated(c: dict) -> bool:
 
 def best(times: dict, success: dict, budget: float) -> dict:
     """The best method and its comparison with every other (module docstring)."""
+
     def rank(m):
         return float(np.median(capped(times[m], budget))), -float(np.mean(success[m]))
+
     winner = min(times, key=rank)
-    against = {m: compare(times[winner], success[winner], times[m], success[m], budget)
-               for m in times if m != winner}
+    against = {m: compare(times[winner], success[winner], times[m], success[m], budget) for m in times if m != winner}
     trials = min(np.asarray(v).size for v in times.values())
-    return {"method": winner, "trials": int(trials), "few_trials": bool(trials < FEW_TRIALS),
-            "against": against, "separated_from": [m for m, c in against.items() if separated(c)]}
+    return {
+        "method": winner,
+        "trials": int(trials),
+        "few_trials": bool(trials < FEW_TRIALS),
+        "against": against,
+        "separated_from": [m for m, c in against.items() if separated(c)],
+    }
 
 
 def _num(v, digits=1, sign=False, missing="inf"):
@@ -106,11 +121,15 @@ def describe(decision: dict) -> str:
     lines = [f"best: {m} (smallest median time to localise, failures at the budget)"]
     for other, c in decision["against"].items():
         verdict = "separated" if other in decision["separated_from"] else "not separated"
-        lines.append(f"  against {other}: {other} - {m} paired median {_num(c['median'])} s "
-                     f"[95 % {_num(c['low'], missing='-inf')}, {_num(c['high'])}], success {m} - {other} "
-                     f"{_num(100 * c['success'], 0, True)} % [{_num(100 * c['success_low'], 0, True)}, "
-                     f"{_num(100 * c['success_high'], 0, True)}] ({verdict})")
+        lines.append(
+            f"  against {other}: {other} - {m} paired median {_num(c['median'])} s "
+            f"[95 % {_num(c['low'], missing='-inf')}, {_num(c['high'])}], success {m} - {other} "
+            f"{_num(100 * c['success'], 0, True)} % [{_num(100 * c['success_low'], 0, True)}, "
+            f"{_num(100 * c['success_high'], 0, True)}] ({verdict})"
+        )
     if decision["few_trials"]:
-        lines.append(f"warning: {decision['trials']} trials (fewer than {FEW_TRIALS}): the intervals are wide "
-                     "and the ranking can change with more trials; run --trials 100")
+        lines.append(
+            f"warning: {decision['trials']} trials (fewer than {FEW_TRIALS}): the intervals are wide "
+            "and the ranking can change with more trials; run --trials 100"
+        )
     return "\n".join(lines)

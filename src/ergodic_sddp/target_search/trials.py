@@ -16,6 +16,7 @@ difference with its interval, and the numbers of trials where the reference was 
 and strictly slower. ``statistics.best`` names the best method with the same intervals
 against every other.
 """
+
 from __future__ import annotations
 
 import threading
@@ -45,8 +46,18 @@ def trial_world(searcher: Searcher, seed: int, trial: int, decoy: bool):
 FAILURES = ("success", "budget spent before localising", "estimate outside the success radius")
 
 
-def monte_carlo(searcher: Searcher, methods, trials: int, seed: int = 0, decoy: bool = False,
-                confusion: float = 0.0, decoy_target: int = 0, progress=None, keep=None, workers: int = 1) -> dict:
+def monte_carlo(
+    searcher: Searcher,
+    methods,
+    trials: int,
+    seed: int = 0,
+    decoy: bool = False,
+    confusion: float = 0.0,
+    decoy_target: int = 0,
+    progress=None,
+    keep=None,
+    workers: int = 1,
+) -> dict:
     """Run ``methods`` on ``trials`` trials.
 
     ``workers`` > 1: trial 0 first (every method's programs compiled once), then the other trials
@@ -71,8 +82,18 @@ def monte_carlo(searcher: Searcher, methods, trials: int, seed: int = 0, decoy: 
         if stop.is_set():
             return None
         truth, spot = trial_world(searcher, seed, t, decoy)
-        return [run(searcher, m, truth, seed=derived_seed(seed, SEED_STRIDE, t), decoy=spot,
-                    confusion=confusion, decoy_target=decoy_target) for m in methods]
+        return [
+            run(
+                searcher,
+                m,
+                truth,
+                seed=derived_seed(seed, SEED_STRIDE, t),
+                decoy=spot,
+                confusion=confusion,
+                decoy_target=decoy_target,
+            )
+            for m in methods
+        ]
 
     def record(t, results):
         for m, r in zip(methods, results):
@@ -91,12 +112,12 @@ def monte_carlo(searcher: Searcher, methods, trials: int, seed: int = 0, decoy: 
         for t in range(trials):
             record(t, one(t))
     else:
-        record(0, one(0))   # compiles every method's programs, once
+        record(0, one(0))  # compiles every method's programs, once
         pool = ThreadPoolExecutor(max_workers=min(workers, trials - 1), thread_name_prefix="ergodic-sddp-trial")
         try:
             futures = [pool.submit(one, t) for t in range(1, trials)]
             for t, future in enumerate(futures, start=1):
-                while not future.done():   # short waits, so that Ctrl-C is heard at once
+                while not future.done():  # short waits, so that Ctrl-C is heard at once
                     futures_wait([future], timeout=0.05)
                 record(t, future.result())
         except BaseException:
@@ -121,13 +142,21 @@ def table(mc: dict, budget_seconds: float, reference: str = "sddp") -> list[dict
     for m, times in mc["times"].items():
         stats = summarize(times)
         reasons = np.bincount(mc["failure"][m], minlength=len(FAILURES))
-        row = {"method": m, "trials": int(times.size), "success_rate": float(np.mean(mc["success"][m])),
-               "failures": {FAILURES[i]: int(reasons[i]) for i in (1, 2)},
-               "q1": stats["q1"], "median": stats["median"], "q3": stats["q3"],
-               "plans": int(mc["plans"][m]["status"].size), "plans_converged": plans_converged(mc, m)}
+        row = {
+            "method": m,
+            "trials": int(times.size),
+            "success_rate": float(np.mean(mc["success"][m])),
+            "failures": {FAILURES[i]: int(reasons[i]) for i in (1, 2)},
+            "q1": stats["q1"],
+            "median": stats["median"],
+            "q3": stats["q3"],
+            "plans": int(mc["plans"][m]["status"].size),
+            "plans_converged": plans_converged(mc, m),
+        }
         if reference in mc["times"] and m != reference:
-            row["paired"] = statistics.compare(mc["times"][reference], mc["success"][reference], times,
-                                               mc["success"][m], budget_seconds)
+            row["paired"] = statistics.compare(
+                mc["times"][reference], mc["success"][reference], times, mc["success"][m], budget_seconds
+            )
         rows.append(row)
     return rows
 
@@ -142,26 +171,33 @@ def _fmt(v, digits=1):
 
 
 def _interval(low, high, digits=1, scale=1.0, sign=""):
-    """"[low, high]"; a missing end (None: too few trials for one) is -inf or inf."""
+    """ "[low, high]"; a missing end (None: too few trials for one) is -inf or inf."""
     fmt = lambda v, missing: missing if v is None else f"{scale * v:{sign}.{digits}f}"
     return f"[{fmt(low, '-inf')}, {fmt(high, 'inf')}]"
 
 
 def markdown(rows: list[dict], reference: str = "sddp") -> str:
     """The table as Markdown (times in seconds, intervals 95 %)."""
-    head = (f"| method | success | failures: budget / radius | time to localise: median [q1, q3] (s) | "
-            f"method - {reference}, paired median [95 %] (s) | success {reference} - method [95 %] | "
-            f"trials {reference} faster / slower | plans converged |\n|---|---|---|---|---|---|---|---|")
+    head = (
+        f"| method | success | failures: budget / radius | time to localise: median [q1, q3] (s) | "
+        f"method - {reference}, paired median [95 %] (s) | success {reference} - method [95 %] | "
+        f"trials {reference} faster / slower | plans converged |\n|---|---|---|---|---|---|---|---|"
+    )
     lines = [head]
     for r in rows:
         p = r.get("paired")
         pair = "—" if p is None else f"{_fmt(p['median'])} {_interval(p['low'], p['high'])}"
-        succ = "—" if p is None else (f"{100 * p['success']:+.0f} % "
-                                      f"{_interval(p['success_low'], p['success_high'], 0, 100, '+')}")
+        succ = (
+            "—"
+            if p is None
+            else (f"{100 * p['success']:+.0f} % {_interval(p['success_low'], p['success_high'], 0, 100, '+')}")
+        )
         faster = "—" if p is None else f"{p['faster']} / {p['slower']} of {p['n']}"
         fails = r["failures"]
         conv = "—" if r["plans_converged"] is None else f"{100 * r['plans_converged']:.0f} % of {r['plans']}"
-        lines.append(f"| {r['method']} | {100 * r['success_rate']:.0f} % | {fails[FAILURES[1]]} / {fails[FAILURES[2]]} "
-                     f"| {_fmt(r['median'])} [{_fmt(r['q1'])}, {_fmt(r['q3'])}] | {pair} | {succ} | {faster} | "
-                     f"{conv} |")
+        lines.append(
+            f"| {r['method']} | {100 * r['success_rate']:.0f} % | {fails[FAILURES[1]]} / {fails[FAILURES[2]]} "
+            f"| {_fmt(r['median'])} [{_fmt(r['q1'])}, {_fmt(r['q3'])}] | {pair} | {succ} | {faster} | "
+            f"{conv} |"
+        )
     return "\n".join(lines)
