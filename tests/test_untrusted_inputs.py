@@ -8,6 +8,7 @@ import os
 import socket
 import threading
 import time
+import types
 import zipfile
 from pathlib import Path
 
@@ -324,11 +325,22 @@ def test_seeds_are_range_checked(lq):
 
 
 # --- 3. every input that sizes work is bounded before the work ----------------------------------
-def test_fourier_basis_refuses_a_huge_K_from_the_api():
-    start = time.perf_counter()
+def _never(what):
+    """A stand-in for the work that the check must refuse before: it fails the test if it runs (a
+    work count, not a wall-clock bound, which a loaded machine can break)."""
+
+    def run(*args, **kwargs):
+        raise AssertionError(f"{what} ran before the size was checked")
+
+    return run
+
+
+def test_fourier_basis_refuses_a_huge_K_from_the_api(monkeypatch):
+    from ergodic_sddp.problems import basis
+
+    monkeypatch.setattr(basis, "itertools", types.SimpleNamespace(product=_never("the enumeration of 10^10 indices")))
     with pytest.raises(ValueError, match="K: the solver would need at least .* GiB"):
         es.FourierBasis([10.0, 10.0], K=10**5)
-    assert time.perf_counter() - start < 5  # refused before enumerating 10^10 indices
 
 
 def test_max_iterations_is_bounded_with_an_estimate(lq, tmp_path, capsys):
@@ -347,26 +359,25 @@ def _sweep_file(tmp_path, axes: str, montecarlo="rollouts = 0") -> Path:
     return path
 
 
-def test_a_huge_grid_is_refused_before_enumerating(tmp_path):
+def test_a_huge_grid_is_refused_before_enumerating(tmp_path, monkeypatch):
     axes = "\n".join(f'"cost.{k}" = {[1 + i / 100 for i in range(100)]}' for k in ("q", "qf", "boundary")) + \
         "\n" + "\n".join(f'"noise.sigma{i}" = {list(range(100))}' for i in range(3))
-    start = time.perf_counter()
+    monkeypatch.setattr(sweep_file, "_points", _never("the enumeration of the grid's points"))
     with pytest.raises(ValueError, match=r"100 x 100 x 100 x 100 x 100 x 100 values makes 1e\+12 points"):
         sweep_file.load(_sweep_file(tmp_path, axes))
-    assert time.perf_counter() - start < 5
 
 
 @pytest.mark.parametrize("mode", ["grid", "list"])
-def test_a_long_axis_is_counted_before_its_values_are_looked_at(tmp_path, mode):
+def test_a_long_axis_is_counted_before_its_values_are_looked_at(tmp_path, mode, monkeypatch):
     """One axis of 200 000 values: the grid's repeat check compared every value with every earlier one
     (2e10 comparisons, minutes) before the count was checked; the count comes from the lengths first."""
     values = [0.1 + i * 1e-6 for i in range(200_000)]
     path = _sweep_file(tmp_path, f'"noise.sigma" = {values}\n"cost.q" = {values}')
     path.write_text(f'mode = "{mode}"\n' + path.read_text())
-    start = time.perf_counter()
+    monkeypatch.setattr(sweep_file, "_refuse_repeats", _never("the repeat check of 200 000 values"))
+    monkeypatch.setattr(sweep_file, "_points", _never("the enumeration of the points"))
     with pytest.raises(ValueError, match="200000 (x 200000 )?values makes (4e\\+10|2e\\+05) points"):
         sweep_file.load(path)
-    assert time.perf_counter() - start < 5
 
 
 def test_grid_axes_still_refuse_a_repeated_value(tmp_path):
