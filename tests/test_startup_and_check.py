@@ -205,6 +205,27 @@ def test_check_reports_sizes_and_a_missing_map_with_its_resolved_path(tmp_path, 
         "or a 2 x 2 matrix; got 3 numbers"]
 
 
+def test_check_refuses_what_solve_refuses_and_warns_what_solve_warns(tmp_path, capsys):
+    """Found by a new user's tryout (issue 34): a covariance that is not positive definite crashed
+    check with a ZeroDivisionError (the horizon advice divided by its zero width), a guess of the
+    wrong size and an x0 outside the domain passed check, and solve then refused or warned."""
+    bad = (EXAMPLE.replace("cov = [[0.25, 0.0], [0.0, 0.25]]", "cov = [[0.25, 0.3], [0.3, 0.25]]")
+           .replace("guess = [0.05, 0.1]", "guess = [0.05]"))
+    assert bad.count("[0.3, 0.25]") == 1 and "guess = [0.05] " in bad
+    (tmp_path / "bad.toml").write_text(bad)
+    assert check.main(type("Args", (), {"file": tmp_path / "bad.toml"})) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "error: density.cov: must be symmetric positive definite (smallest eigenvalue <= 0)",
+        "error: solver.guess: expected 2 numbers (one per input), got 1",
+        f"{tmp_path / 'bad.toml'}: 2 errors"]
+    x0 = next(line for line in EXAMPLE.splitlines() if line.startswith("x0 = ["))
+    (tmp_path / "out.toml").write_text(EXAMPLE.replace(x0, "x0 = [80.0, 8.0, 0.0, 0.0]"))
+    assert check.main(type("Args", (), {"file": tmp_path / "out.toml"})) == 0
+    assert capsys.readouterr().err.splitlines()[0] == (
+        "warning: initial.x0: puts the sensor at [80.0, 8.0], outside the domain [0, L] with L = [10.0, 10.0]; "
+        "the solve may stop where it starts (its coverage counts only time inside): start it inside")
+
+
 def test_check_tells_a_sweep_file_and_its_typos(tmp_path, capsys):
     (tmp_path / "base.toml").write_text(EXAMPLE)
     (tmp_path / "s.toml").write_text('base = "base.toml"\nmodes = "grid"\n[sweep]\n"noise.sigma" = [0.1, 0.2]\n')

@@ -5,13 +5,16 @@ closest known one); then advice that is no error (a horizon short for the map, `
 A problem or sweep file is checked without importing JAX, so the answer comes at once; solve runs
 the same checks (:func:`checked_problem`) before it imports anything slow, and sweep and search
 run them when they read their file. What only the build can check (a user model's sizes, the
-library's own rules such as a positive definite covariance) is left to the solve.
+library's rules that need the built map or model) is left to the solve; the covariance's
+definiteness, the guess's length and an x0 outside the domain (a warning) are checked here too.
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from ..io.images import unreadable
 from ..io.problem_description import control_weight, describe, read_toml
@@ -47,10 +50,12 @@ def checked_problem(path: Path, overrides: dict | None = None):
 
 
 def _sizes_errors(d, base: Path):
-    """The errors the build would raise that a built-in model's table (sizes) and the file system
-    show already: x0's length, R's shape, the limits' length, a map file that cannot be read."""
+    """The errors the build would raise that a built-in model's table (sizes), numpy and the file
+    system show already: x0's length, R's shape, the limits' and the guess's lengths, a covariance
+    that is not positive definite, a map file that cannot be read."""
     if d.density.type == "image" and (problem := unreadable((base / d.density.file).expanduser())) is not None:
         yield err("density.file", problem)
+    yield from _covariance_errors(d.density)
     if d.team or d.models[0].is_user_model:
         return
     model = d.models[0]
@@ -64,6 +69,46 @@ def _sizes_errors(d, base: Path):
         yield exc
     if d.limits is not None and (d.limits[0].size != n_control or d.limits[1].size != n_control):
         yield err("limits", f"lower and upper need {n_control} entries (one per input)")
+    if d.guess is not None and d.guess.size != n_control:
+        yield err("solver.guess", f"expected {n_control} numbers (one per input), got {d.guess.size}")
+
+
+def _covariance_errors(density):
+    """density.cov (gaussian) or each of density.covs (mixture) not symmetric positive definite:
+    the solve's own check (core.checks.spd_matrix), in numpy."""
+    from ..core.checks import spd_matrix
+
+    covs = {"density.cov": density.cov} if density.type == "gaussian" else {}
+    if density.type == "mixture" and density.covs is not None:
+        many = np.asarray(density.covs, dtype=float)
+        covs = {f"density.covs[{i}]": c for i, c in enumerate(many.reshape(-1, *many.shape[-2:]))}
+    for key, cov in covs.items():
+        if cov is None:
+            continue
+        try:
+            spd_matrix(cov, key)
+        except ValueError as exc:
+            yield err(key, str(exc).partition(": ")[2])
+
+
+def outside_domain(d) -> str | None:
+    """The warning line of an x0 that puts a built-in model's sensor outside the domain (the
+    solve's OutsideDomainWarning, in the file's terms), or None."""
+    if d.team or d.models[0].is_user_model:
+        return None
+    model = d.models[0]
+    explored = model.explored or MODEL_SHAPES[model.model][3](model.params)
+    lengths = np.asarray(d.domain.lengths, dtype=float)
+    if len(explored) != lengths.size or max(explored) >= d.x0.size:
+        return None
+    position = d.x0[list(explored)]
+    if np.all(position >= 0) and np.all(position <= lengths):
+        return None
+    return (
+        f"initial.x0: puts the sensor at {position.tolist()}, outside the domain [0, L] with L = "
+        f"{lengths.tolist()}; the solve may stop where it starts (its coverage counts only time inside): "
+        "start it inside"
+    )
 
 
 def check_file(path: Path) -> tuple[str, list[str]]:
@@ -82,7 +127,9 @@ def check_file(path: Path) -> tuple[str, list[str]]:
         return kind, []
     from .coverage import horizon_advice
 
-    return kind, horizon_advice(checked_problem(path), Path(path).parent)
+    description = checked_problem(path)
+    outside = outside_domain(description)
+    return kind, ([outside] if outside else []) + horizon_advice(description, Path(path).parent)
 
 
 def report(exc: ValueError, stream=None) -> None:
