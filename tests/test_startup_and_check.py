@@ -226,6 +226,25 @@ def test_check_refuses_what_solve_refuses_and_warns_what_solve_warns(tmp_path, c
         "the solve may stop where it starts (its coverage counts only time inside): start it inside")
 
 
+def test_a_sweep_points_broken_rules_are_a_line_each_and_counted(tmp_path, capsys):
+    """Found by a new user's tryout (issue 34): two typos in a sweep's keys were one error line with
+    a literal \\n between them ("1 error"), and a missing base said "cannot read nope.toml does not
+    exist"."""
+    (tmp_path / "base.toml").write_text(EXAMPLE)
+    (tmp_path / "s.toml").write_text('base = "base.toml"\n[sweep]\n"cost.RR" = [[0.1, 0.1]]\n'
+                                     '"solver.metod" = ["ddp"]\n')
+    assert check.main(type("Args", (), {"file": tmp_path / "s.toml"})) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("error: sweep.\"cost.RR\" = [0.1, 0.1]: cost.RR: unknown key; did you mean 'R'?")
+    assert err[1].startswith("error: sweep.\"solver.metod\" = \"ddp\": solver.metod: unknown key; did you mean "
+                             "'method'?")
+    assert err[2:] == [f"{tmp_path / 's.toml'}: 2 errors"]
+    (tmp_path / "s.toml").write_text('base = "nope.toml"\n[sweep]\n"noise.sigma" = [0.1]\n')
+    assert check.main(type("Args", (), {"file": tmp_path / "s.toml"})) == 2
+    assert capsys.readouterr().err.splitlines()[0] == (
+        f"error: base: cannot read nope.toml: there is no file {tmp_path / 'nope.toml'}")
+
+
 def test_check_tells_a_sweep_file_and_its_typos(tmp_path, capsys):
     (tmp_path / "base.toml").write_text(EXAMPLE)
     (tmp_path / "s.toml").write_text('base = "base.toml"\nmodes = "grid"\n[sweep]\n"noise.sigma" = [0.1, 0.2]\n')

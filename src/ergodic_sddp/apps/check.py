@@ -18,7 +18,7 @@ import numpy as np
 
 from ..io.images import unreadable
 from ..io.problem_description import control_weight, describe, read_toml
-from ..io.problem_schema import ProblemFileError, ProblemFileErrors, err, raise_all
+from ..io.problem_schema import ProblemFileError, err, raise_all
 from ..problems.model_shapes import MODEL_SHAPES
 
 SEARCH_SECTIONS = ("sensor", "targets", "search")  # a file with one of them is a search file
@@ -33,7 +33,8 @@ def file_kind(raw: dict) -> str:
 
 def errors_of(exc: ValueError) -> list[str]:
     """The lines of a refusal: one per broken rule."""
-    return [str(e) for e in exc.errors] if isinstance(exc, ProblemFileErrors) else str(exc).splitlines() or [str(exc)]
+    many = getattr(exc, "errors", None)  # ProblemFileErrors, sweep_file.SweepFileErrors: a list
+    return [str(e) for e in many] if isinstance(many, list) else str(exc).splitlines() or [str(exc)]
 
 
 def checked_problem(path: Path, overrides: dict | None = None):

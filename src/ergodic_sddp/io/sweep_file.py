@@ -59,6 +59,15 @@ class SweepFileError(ValueError):
         super().__init__(printable(message))  # a key or value holding a line break stays one line
 
 
+class SweepFileErrors(SweepFileError):
+    """Several broken rules of one point of a sweep: ``errors``, one SweepFileError (one line)
+    each; the message is their lines."""
+
+    def __init__(self, errors):
+        self.errors = list(errors)
+        ValueError.__init__(self, "\n".join(str(e) for e in self.errors))
+
+
 @dataclasses.dataclass(frozen=True)
 class Point:
     """One point of a sweep: its swept values, its full problem (TOML dictionary) and its Monte Carlo."""
@@ -178,7 +187,9 @@ def _read_toml(path: Path, what: str) -> dict:
     try:
         text = regular_file(path).read_text()
     except StoreError as exc:
-        raise _err(what, f"cannot read {exc}") from None
+        if not path.exists() and not path.is_symlink():
+            raise _err(what, f"cannot read {path.name}: there is no file {path.resolve()}") from None
+        raise _err(what, f"cannot read {path.name}: {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise _err(what, f"cannot read {path} ({getattr(exc, 'strerror', None) or exc})") from None
     try:
@@ -384,7 +395,7 @@ def describe_point(point: Point):
     try:
         return problem_description.describe(copy.deepcopy(point.raw))
     except ProblemFileError as exc:
-        raise SweepFileError(_blame(str(exc), point.values)) from None
+        raise _blamed(exc, point.values) from None
 
 
 def check_point(point: Point, base_dir: Path):
@@ -396,7 +407,14 @@ def check_point(point: Point, base_dir: Path):
     try:
         return problem_file.build(description, base_dir)
     except ProblemFileError as exc:
-        raise SweepFileError(_blame(str(exc), point.values)) from None
+        raise _blamed(exc, point.values) from None
+
+
+def _blamed(exc: ProblemFileError, values: dict) -> SweepFileError:
+    """The problem file's refusal of a point, each of its broken rules (one line each) naming the
+    swept key it comes from."""
+    errors = [SweepFileError(_blame(str(e), values)) for e in getattr(exc, "errors", [exc])]
+    return errors[0] if len(errors) == 1 else SweepFileErrors(errors)
 
 
 def _blame(message: str, values: dict) -> str:
