@@ -169,6 +169,20 @@ def test_a_log_gets_the_first_iteration_then_a_line_now_and_then(capsys, monkeyp
 
 
 # --- check ------------------------------------------------------------------------------------
+def test_a_log_gets_the_compile_notice_once_the_problem_is_built(tmp_path, capsys, monkeypatch):
+    """Found by a new user's tryout (issue 34): piped into a log, solve was silent for 15 s on an
+    empty cache (the notice went to terminals only); it comes before the first iteration now, after
+    the build, so that a refusal stays its one line."""
+    from ergodic_sddp.apps.cli import main
+
+    monkeypatch.setenv("ERGODIC_SDDP_CACHE", str(tmp_path / "cache"))
+    (tmp_path / "p.toml").write_text(tiny_problem_file(max_iterations=1))
+    assert main(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "o"), "--rollouts", "0"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("compiling the solver for these shapes — first time on this machine, about "), err
+    assert err[1].startswith("iter    1 "), err
+
+
 def test_check_reports_every_error_at_once_with_the_closest_key(tmp_path, capsys):
     """Found by trying it (issue 34): a typo cost a full start-up, one error at a time, and an
     unknown key got no "did you mean"."""

@@ -98,6 +98,8 @@ def _user_command(args) -> int:
             }
             # a bar only on a terminal; in a log or a pipe a line now and then (a bar would bury the messages)
             mode = "lines" if args.verbose else "off" if args.no_progress else "bar" if sys.stderr.isatty() else "log"
+            if mode == "log":  # the notice a terminal got at once, now that the file is built (a refusal stays one line)
+                startup.announce(loaded.description)
             with SolveProgress(loaded.options.max_iterations, loaded.method, mode) as progress:
                 summary = runs.solve_to_directory(
                     loaded, out, rollouts=args.rollouts, seed=args.seed, callback=progress, guess=guess, record=record
@@ -303,8 +305,8 @@ def _solve_overrides(args) -> dict:
 
 def _announced_solve(args) -> bool:
     """Check solve's problem file (every error, no JAX) and, on a terminal, print the solve's first
-    line (the compile notice, :mod:`~ergodic_sddp.apps.startup`; a log gets the progress lines
-    instead, and a refusal stays its one line); False when the file is refused (its errors
+    line (the compile notice, :mod:`~ergodic_sddp.apps.startup`; a log gets it once the problem is
+    built, so that a refusal stays its one line); False when the file is refused (its errors
     printed). The horizon advice comes after the solve, beside the coverage it explains."""
     from .check import checked_problem, report
     from .startup import announce
