@@ -98,7 +98,9 @@ def _user_command(args) -> int:
             }
             # a bar only on a terminal; in a log or a pipe a line now and then (a bar would bury the messages)
             mode = "lines" if args.verbose else "off" if args.no_progress else "bar" if sys.stderr.isatty() else "log"
-            if mode == "log":  # the notice a terminal got at once, now that the file is built (a refusal stays one line)
+            if (
+                mode == "log"
+            ):  # the notice a terminal got at once, now that the file is built (a refusal stays one line)
                 startup.announce(loaded.description)
             with SolveProgress(loaded.options.max_iterations, loaded.method, mode) as progress:
                 summary = runs.solve_to_directory(
