@@ -4,6 +4,7 @@ every file it names exists, and the architecture page lists every module under i
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -129,6 +130,22 @@ def test_the_readme_example_says_its_domain_and_shapes_truly():
     problem, sol = scope["problem"], scope["sol"]
     N, n, p = problem.horizon, problem.state_dim, 2  # n: the unicycle's 4 states and the basis's z; p: u1, u2
     assert (sol.x.shape, sol.u.shape, sol.K.shape) == ((N + 1, n), (N, p), (N, p, n))
+
+
+def test_the_readme_example_is_the_papers_problem():
+    """Found by a new user's tryout (issue 34): the example left out the basis's "area" normalization
+    that the paper's weights q = 100, qf = 1000 are for, and gave a cost of 15.5 against the paper's
+    0.39. Its problem is the study's at sigma_s = 0.5, field for field (the study reproduces the paper)."""
+    from ergodic_sddp.apps.study import StudyConfig, build_problem
+
+    example, = python_blocks(README)
+    scope: dict = {"__name__": "__readme__"}
+    exec(compile(example.split("\nsol = ")[0], "README.md python block", "exec"), scope)
+    ours, paper = scope["problem"], build_problem(StudyConfig(), 0.5)
+    for field in ("q", "qf", "R", "dt", "horizon", "x0", "boundary"):
+        assert np.allclose(getattr(ours, field), getattr(paper, field)), field
+    assert (ours.basis.K, ours.basis.normalization) == (paper.basis.K, paper.basis.normalization)
+    assert np.allclose(ours.basis.coefficients(ours.density), paper.basis.coefficients(paper.density))
 
 
 TOML_BLOCKS = [(f"docs/{page.name}", i, code) for page in PAGES
