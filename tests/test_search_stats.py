@@ -49,6 +49,18 @@ def test_the_table_names_the_best_method_with_its_intervals_and_plans_converged(
     assert "warning: 12 trials (fewer than 30)" in statistics.describe(trials.decision(_mc(12), 80.0))
 
 
+def test_an_exact_tie_is_called_a_tie():
+    """Found by a new user's tryout (issue 34): S-DDP and DDP equal in every trial, and the summary
+    said "best: sddp" (the first method in the file's order)."""
+    times = {"sddp": np.array([12.0, 20.0, 31.0]), "ddp": np.array([12.0, 20.0, 31.0]),
+             "greedy": np.array([15.0, 25.0, 40.0])}
+    success = {m: np.ones(3, bool) for m in times}
+    words = statistics.describe(statistics.best(times, success, 80.0))
+    assert words.splitlines()[0].startswith("best: sddp, ddp, tied (the same median time to localise and success")
+    times["ddp"] = times["ddp"] + 0.5
+    assert statistics.describe(statistics.best(times, success, 80.0)).splitlines()[0].startswith("best: sddp (")
+
+
 def test_a_search_that_localises_off_target_says_so_and_one_out_of_time_says_that():
     problem = es.ErgodicProblem(es.models.single_integrator(2, sigma=0.0), es.FourierBasis([6.0, 6.0], 4),
                                 es.Uniform([6.0, 6.0]), q=0.0, qf=100.0, R=0.01 * np.eye(2), x0=[0.5, 0.5], dt=0.25,

@@ -102,6 +102,7 @@ def best(times: dict, success: dict, budget: float) -> dict:
     trials = min(np.asarray(v).size for v in times.values())
     return {
         "method": winner,
+        "tied_with": [m for m in times if m != winner and rank(m) == rank(winner)],  # the order is no verdict
         "trials": int(trials),
         "few_trials": bool(trials < FEW_TRIALS),
         "against": against,
@@ -117,8 +118,14 @@ def _num(v, digits=1, sign=False, missing="inf"):
 
 def describe(decision: dict) -> str:
     """The decision in words: the best method, each comparison's intervals, and the warning."""
-    m = decision["method"]
-    lines = [f"best: {m} (smallest median time to localise, failures at the budget)"]
+    m, tied = decision["method"], decision.get("tied_with", [])
+    if tied:
+        lines = [
+            f"best: {', '.join([m, *tied])}, tied (the same median time to localise and success rate, "
+            "failures at the budget); compared with the others as the first"
+        ]
+    else:
+        lines = [f"best: {m} (smallest median time to localise, failures at the budget)"]
     for other, c in decision["against"].items():
         verdict = "separated" if other in decision["separated_from"] else "not separated"
         lines.append(
