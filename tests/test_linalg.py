@@ -89,6 +89,18 @@ def test_a_value_hessian_that_runs_away_at_any_step_makes_the_pass_unbounded(str
     kernels a step): a non-finite entry that enters the value Hessian through l_xx, whatever its
     sign, at the first step (the pass's last: no Q_uu reads it, only ``bounded`` can tell) or
     midway (it must still be in the last carry)."""
+    problem, xs, us, run, taylor = _small_paper_pass(structured)
+    assert bool(run(problem, xs, us, 0.0, 1.0, taylor=taylor).bounded)
+    lx, lu, lxx, luu, lux = taylor.cost
+    for step in (0, 3):
+        spoiled = taylor._replace(cost=(lx, lu, lxx.at[step, 0, 0].set(bad), luu, lux))
+        result = run(problem, xs, us, 0.0, 1.0, taylor=spoiled)
+        assert not bool(result.bounded), step
+        assert bool(result.pd) or step > 0  # at step 0 the definiteness test cannot see it
+
+
+def _small_paper_pass(structured):
+    """A paper problem of 6 steps along its guess: (problem, xs, us, the pass, its derivatives)."""
     import sys
 
     sys.path.insert(0, "tests")
@@ -98,14 +110,7 @@ def test_a_value_hessian_that_runs_away_at_any_step_makes_the_pass_unbounded(str
     xs, us = jnp.asarray(es_rollout(problem, paper_guess(6))), jnp.asarray(paper_guess(6))
     run, derivatives = ((backward.structured_backward, backward.structured_derivatives) if structured
                         else (backward.dense_backward, backward.dense_derivatives))
-    taylor = derivatives(problem, xs, us, 1.0)
-    assert bool(run(problem, xs, us, 0.0, 1.0, taylor=taylor).bounded)
-    lx, lu, lxx, luu, lux = taylor.cost
-    for step in (0, 3):
-        spoiled = taylor._replace(cost=(lx, lu, lxx.at[step, 0, 0].set(bad), luu, lux))
-        result = run(problem, xs, us, 0.0, 1.0, taylor=spoiled)
-        assert not bool(result.bounded), step
-        assert bool(result.pd) or step > 0  # at step 0 the definiteness test cannot see it
+    return problem, xs, us, run, derivatives(problem, xs, us, 1.0)
 
 
 def es_rollout(problem, u):
@@ -120,16 +125,7 @@ def test_a_failing_pass_stops_at_its_first_indefinite_step(structured):
     failed pass at a larger mu, so the rest of it was wasted work (a retry cost a whole pass;
     issue 35). The steps after it ran as in the pass without the defect, and under vmap
     (``batched``, where the pass scans every step) the pass fails the same way."""
-    import sys
-
-    sys.path.insert(0, "tests")
-    from helpers import paper_guess, paper_problem
-
-    problem = paper_problem(sigma=0.3, horizon=6, dt=0.1, K=2)
-    xs, us = jnp.asarray(es_rollout(problem, paper_guess(6))), jnp.asarray(paper_guess(6))
-    run, derivatives = ((backward.structured_backward, backward.structured_derivatives) if structured
-                        else (backward.dense_backward, backward.dense_derivatives))
-    taylor = derivatives(problem, xs, us, 1.0)
+    problem, xs, us, run, taylor = _small_paper_pass(structured)
     lx, lu, lxx, luu, lux = taylor.cost
     spoiled = taylor._replace(cost=(lx, lu, lxx, luu.at[3].set(-1e6 * jnp.eye(2)), lux))
     good = run(problem, xs, us, 0.0, 1.0, taylor=taylor)
