@@ -42,6 +42,18 @@ def test_time_shares_and_their_distance_from_the_information():
     assert outside == 0.5 and abs(coverage.distance(time, info, outside) - (0.5 * (0.5 - 1 / 32 + 31 / 32) + 0.25)) < 1e-12
 
 
+def test_the_coverage_line_names_the_cell_that_got_least_of_its_share():
+    """Found by a new user's tryout (issue 34): a plan that never visited a region holding 25 % of
+    the information (four cells of 6-7 % each) got a line naming an over-visited cell (19 % of the
+    information, 28 % of the time): only cells of at least half the richest's share were read."""
+    info = np.array([[0.19, 0.06], [0.19, 0.07], [0.19, 0.06], [0.18, 0.06]])
+    time = np.array([[0.28, 0.0], [0.25, 0.0], [0.24, 0.0], [0.23, 0.0]])
+    report = {"cells": [4, 2], "information": info.tolist(), "time": time.tolist(), "outside": 0.0,
+              "distance": coverage.distance(time, info)}
+    line = coverage.describe(report, [20.0, 10.0])
+    assert line.endswith("the cell x 5-10, y 5-10 holds 7 % of the information and got 0 % of the time"), line
+
+
 def test_the_solve_summary_reports_the_coverage(tmp_path, capsys):
     from ergodic_sddp.apps import cli
 

@@ -73,12 +73,12 @@ def distance(time, information, outside: float = 0.0) -> float:
 
 
 def describe(report: dict, lengths) -> str:
-    """One line: the distance, and the informative cell whose time is furthest from its share."""
+    """One line: the distance, and the cell whose time falls furthest short of its share of the
+    information (the region a user must look at: a cell visited more than its share says less,
+    and one left out says it loudest)."""
     info, time = np.asarray(report["information"]), np.asarray(report["time"])
     cells = tuple(report["cells"])
-    rich = info >= 0.5 * info.max()  # the cells that hold much of the information
-    gap = np.where(rich, np.abs(time - info), -1.0)
-    worst = np.unravel_index(int(np.argmax(gap)), cells)
+    worst = np.unravel_index(int(np.argmax(info - time)), cells)
     size = np.asarray(lengths, dtype=float) / np.asarray(cells)
     where = ", ".join(
         f"{'xyz'[i] if i < 3 else f'x{i}'} {worst[i] * size[i]:g}-{(worst[i] + 1) * size[i]:g}"
