@@ -55,6 +55,18 @@ def test_init_and_check_import_no_jax(tmp_path):
     assert "<jax imported>" not in made.stderr + checked.stderr
 
 
+def test_init_names_the_file_it_wrote_and_says_it_is_not_the_study(tmp_path, capsys):
+    """Found by a new user's tryout (issue 34): the header said `solve problem.toml` whatever the
+    file's name, and `init --help` called it "the paper's problem" (its balanced weights and
+    orthonormal basis give a cost of 10.7, not the study's 0.39)."""
+    from ergodic_sddp.apps.cli import main
+
+    assert main(["init", str(tmp_path / "mine.toml")]) == 0
+    header = (tmp_path / "mine.toml").read_text().splitlines()[:3]
+    assert f"#     ergodic-sddp solve {tmp_path / 'mine.toml'} --out solution/ --rollouts 200" in header
+    assert "not the study's numbers" in " ".join(header)
+
+
 def test_help_costs_under_half_a_second_of_cpu(tmp_path):
     """The bound of the issue (0.5 s of CPU); importing JAX alone costs over a second. The least of
     three runs: a machine shared with other work inflates a run's CPU time (caches, clock)."""

@@ -75,7 +75,8 @@ def _init(args) -> int:
     if args.file.exists() and not args.force:
         print(f"error: {args.file} exists (use --force to overwrite)", file=sys.stderr)
         return 2
-    write_text(args.file, EXAMPLE)  # temporary name, then rename: never through a link
+    # the header's command names the file written (temporary name, then rename: never through a link)
+    write_text(args.file, EXAMPLE.replace("ergodic-sddp solve problem.toml", f"ergodic-sddp solve {args.file}", 1))
     print(f"wrote {args.file}; run: ergodic-sddp solve {args.file}")
     return 0
 

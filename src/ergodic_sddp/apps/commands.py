@@ -191,7 +191,13 @@ def add_user_commands(sub):
     )
     p.add_argument("--verbose", action="store_true", help="one line per solver iteration (cost, merit, step, mu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p = sub.add_parser("init", help="write problem.toml, a commented example (the paper's problem)")
+    p = sub.add_parser(
+        "init",
+        help="write problem.toml, a commented example (the paper's robot, noise and map)",
+        description="Write a commented problem file to start from: the robot, noise and map of the paper's "
+        "section IV, with the weights balanced for the map (not the study's numbers: `ergodic-sddp reproduce` "
+        "runs the paper's study).",
+    )
     p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
     p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce`, `sweep` or `search` folder")

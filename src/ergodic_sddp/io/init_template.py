@@ -1,10 +1,11 @@
-"""The file that ``ergodic-sddp init`` writes: the paper's problem, commented, ready to run.
+"""The file that ``ergodic-sddp init`` writes: the paper's robot, noise and map, commented, ready to run.
 
 Every key it shows (set or in a comment) is one the schema accepts (tests/test_user_inputs.py).
 """
 
 EXAMPLE = """\
-# ergodic-sddp problem file: the setting of the paper's §IV (De La Torre et al.), ready to run:
+# ergodic-sddp problem file: the robot, noise and map of the paper's §IV (De La Torre et al.), with
+# weights balanced for the map (not the study's numbers: `ergodic-sddp reproduce` runs those). To run:
 #     ergodic-sddp solve problem.toml --out solution/ --rollouts 200
 # Edit the map ([domain], [density]) and the robot; the weights q, qf follow from them (below).
 # Every section and key is described in `ergodic-sddp solve --help`.
