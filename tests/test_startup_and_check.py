@@ -181,12 +181,14 @@ def test_a_log_gets_the_first_iteration_then_a_line_now_and_then(capsys, monkeyp
 
 
 # --- check ------------------------------------------------------------------------------------
-def test_a_log_gets_the_compile_notice_once_the_problem_is_built(tmp_path, capsys, monkeypatch):
+def test_a_log_gets_the_compile_notice_when_the_solve_is_slow_to_start(tmp_path, capsys, monkeypatch):
     """Found by a new user's tryout (issue 34): piped into a log, solve was silent for 15 s on an
     empty cache (the notice went to terminals only); it comes before the first iteration now, after
-    the build, so that a refusal stays its one line."""
+    the build and a moment (LOG_NOTICE_AFTER) without an iteration, so that a solve that fails at
+    once keeps its one error line."""
     from ergodic_sddp.apps.cli import main
 
+    monkeypatch.setattr(startup, "LOG_NOTICE_AFTER", 0.0)
     monkeypatch.setenv("ERGODIC_SDDP_CACHE", str(tmp_path / "cache"))
     (tmp_path / "p.toml").write_text(tiny_problem_file(max_iterations=1))
     assert main(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "o"), "--rollouts", "0"]) == 0

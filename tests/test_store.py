@@ -5,6 +5,7 @@ files with --force, writing through symbolic links, running user code when a fol
 mixing files of two solves, reusing cells of another configuration, memory blow-ups and tracebacks."""
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -21,8 +22,12 @@ TINY_PROBLEM = problem_file.EXAMPLE.replace("dt = 0.01 ", "dt = 0.5 ").replace("
                                                                               "max_iterations = 3")
 
 
+
+NOTICE = re.compile(r"^(compiling the solver for these shapes|\w+: the solver for these shapes is compiled)")
 def one_line_error(capsys) -> str:
-    err = capsys.readouterr().err.strip()
+    """The one error line of a refused command (a log's compile notice, printed when the solve is
+    slow to start, is progress, not part of the error)."""
+    err = "\n".join(line for line in capsys.readouterr().err.strip().splitlines() if not NOTICE.match(line))
     assert len(err.splitlines()) == 1 and "Traceback" not in err, err
     return err
 

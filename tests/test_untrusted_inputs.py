@@ -5,6 +5,7 @@ tampered or hostile solution files, inputs that size work past any reason, input
 and records that lie."""
 import json
 import os
+import re
 import socket
 import threading
 import time
@@ -24,8 +25,12 @@ from helpers import tiny_problem_file
 SMALL = tiny_problem_file(sigma=0.2, dt=0.5, max_iterations=2)
 
 
+
+NOTICE = re.compile(r"^(compiling the solver for these shapes|\w+: the solver for these shapes is compiled)")
 def one_line_error(capsys) -> str:
-    err = capsys.readouterr().err.strip()
+    """The one error line of a refused command (a log's compile notice, printed when the solve is
+    slow to start, is progress, not part of the error)."""
+    err = "\n".join(line for line in capsys.readouterr().err.strip().splitlines() if not NOTICE.match(line))
     assert len(err.splitlines()) == 1 and "Traceback" not in err, err
     return err
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import warnings
 from pathlib import Path
 
@@ -99,14 +100,20 @@ def _user_command(args) -> int:
             }
             # a bar only on a terminal; in a log or a pipe a line now and then (a bar would bury the messages)
             mode = "lines" if args.verbose else "off" if args.no_progress else "bar" if sys.stderr.isatty() else "log"
-            if (
-                mode == "log"
-            ):  # the notice a terminal got at once, now that the file is built (a refusal stays one line)
-                startup.announce(loaded.description)
-            with SolveProgress(loaded.options.max_iterations, loaded.method, mode) as progress:
-                summary = runs.solve_to_directory(
-                    loaded, out, rollouts=args.rollouts, seed=args.seed, callback=progress, guess=guess, record=record
-                )
+            # a log gets the notice a terminal got at once when the solve is still starting a moment after
+            # the build: a solve that fails or runs at once keeps its output as it was (one error line)
+            notice = threading.Timer(startup.LOG_NOTICE_AFTER, startup.announce, (loaded.description,))
+            notice.daemon = True
+            if mode == "log":
+                notice.start()
+            try:
+                with SolveProgress(loaded.options.max_iterations, loaded.method, mode) as progress:
+                    first = lambda record: (notice.cancel(), progress(record))
+                    summary = runs.solve_to_directory(
+                        loaded, out, rollouts=args.rollouts, seed=args.seed, callback=first, guess=guess, record=record
+                    )
+            finally:
+                notice.cancel()
             startup.remember(loaded.description, progress.start_seconds)
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
                 print(

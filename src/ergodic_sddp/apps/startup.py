@@ -55,6 +55,9 @@ def _version(package: str) -> str:
         return "?"
 
 
+LOG_NOTICE_AFTER = 2.0  # seconds after the build: a log gets the compile notice if no iteration came by then
+
+
 def first_line(description) -> str:
     """The line a solve of ``description`` prints before anything slow."""
     if compile_cache.compiled_before(shape_key(description)):
