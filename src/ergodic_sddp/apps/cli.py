@@ -108,7 +108,11 @@ def _user_command(args) -> int:
                 notice.start()
             try:
                 with SolveProgress(loaded.options.max_iterations, loaded.method, mode) as progress:
-                    first = lambda record: (notice.cancel(), progress(record))
+
+                    def first(record):  # the first iteration came: no notice needed any more
+                        notice.cancel()
+                        progress(record)
+
                     summary = runs.solve_to_directory(
                         loaded, out, rollouts=args.rollouts, seed=args.seed, callback=first, guess=guess, record=record
                     )
