@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core import checks
 from ..io.images import unreadable
 from ..io.problem_description import control_weight, describe, read_toml
 from ..io.problem_schema import ProblemFileError, err, raise_all
@@ -31,7 +32,7 @@ def file_kind(raw: dict) -> str:
     return "search" if any(s in raw for s in SEARCH_SECTIONS) else "problem"
 
 
-def errors_of(exc: ValueError) -> list[str]:
+def errors_of(exc: Exception) -> list[str]:
     """The lines of a refusal: one per broken rule."""
     many = getattr(exc, "errors", None)  # ProblemFileErrors, sweep_file.SweepFileErrors: a list
     return [str(e) for e in many] if isinstance(many, list) else str(exc).splitlines() or [str(exc)]
@@ -77,8 +78,6 @@ def _sizes_errors(d, base: Path):
 def _covariance_errors(density):
     """density.cov (gaussian) or each of density.covs (mixture) not symmetric positive definite:
     the solve's own check (core.checks.spd_matrix), in numpy."""
-    from ..core.checks import spd_matrix
-
     covs = {"density.cov": density.cov} if density.type == "gaussian" else {}
     if density.type == "mixture" and density.covs is not None:
         many = np.asarray(density.covs, dtype=float)
@@ -87,29 +86,22 @@ def _covariance_errors(density):
         if cov is None:
             continue
         try:
-            spd_matrix(cov, key)
+            checks.spd_matrix(cov, key)
         except ValueError as exc:
             yield err(key, str(exc).partition(": ")[2])
 
 
 def outside_domain(d) -> str | None:
     """The warning line of an x0 that puts a built-in model's sensor outside the domain (the
-    solve's OutsideDomainWarning, in the file's terms), or None."""
+    solve's OutsideDomainWarning, core.checks.outside_domain, in the file's terms), or None."""
     if d.team or d.models[0].is_user_model:
         return None
     model = d.models[0]
     explored = model.explored or MODEL_SHAPES[model.model][3](model.params)
-    lengths = np.asarray(d.domain.lengths, dtype=float)
-    if len(explored) != lengths.size or max(explored) >= d.x0.size:
+    if len(explored) != len(d.domain.lengths) or max(explored) >= d.x0.size:
         return None
-    position = d.x0[list(explored)]
-    if np.all(position >= 0) and np.all(position <= lengths):
-        return None
-    return (
-        f"initial.x0: puts the sensor at {position.tolist()}, outside the domain [0, L] with L = "
-        f"{lengths.tolist()}; the solve may stop where it starts (its coverage counts only time inside): "
-        "start it inside"
-    )
+    text = checks.outside_domain(d.x0, tuple(explored), d.domain.lengths)
+    return None if text is None else "initial." + text
 
 
 def check_file(path: Path) -> tuple[str, list[str]]:
@@ -133,7 +125,7 @@ def check_file(path: Path) -> tuple[str, list[str]]:
     return kind, ([outside] if outside else []) + horizon_advice(description, Path(path).parent)
 
 
-def report(exc: ValueError, stream=None) -> None:
+def report(exc: Exception, stream=None) -> None:
     """Print a refusal as one ``error:`` line per broken rule."""
     for line in errors_of(exc):
         print(f"error: {line}", file=stream or sys.stderr)

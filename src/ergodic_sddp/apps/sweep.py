@@ -256,8 +256,9 @@ def main(args) -> int:
             point_timeout=args.point_timeout,
         )
     except (ValueError, OSError) as exc:  # SweepFileError and ProblemFileError are ValueErrors
-        for line in str(exc).splitlines() or [str(exc)]:  # several broken rules: a line each
-            print(f"error: {line}", file=sys.stderr)
+        from .check import report
+
+        report(exc)  # several broken rules: a line each, as check prints them
         return 2
     except KeyboardInterrupt:
         print(f"\ninterrupted: {what_is_kept(args.out)}", file=sys.stderr)

@@ -138,6 +138,23 @@ def one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}"[:500]
 
 
+def outside_domain(x0, explored, lengths) -> str | None:
+    """The warning text (key ``x0``) when x0 puts a sensor outside the domain [0, L_1] x ... x
+    [0, L_N], else None. ``explored``: the state indices of one sensor, or a tuple of such tuples
+    for a team. Numpy only: the problem file's checks read it without JAX."""
+    groups = explored if explored and isinstance(explored[0], tuple) else (explored,)
+    x0, lengths = np.asarray(x0, dtype=float), np.asarray(lengths, dtype=float)
+    for group in groups:
+        position = x0[list(group)]
+        if np.any(position < 0) or np.any(position > lengths):
+            return (
+                f"x0: puts the sensor at {position.tolist()}, outside the domain [0, L] with L = "
+                f"{lengths.tolist()}; the solve may stop where it starts (its coverage counts only time "
+                "inside): start it inside"
+            )
+    return None
+
+
 class OutsideDomainWarning(UserWarning):
     """x0 puts a sensor outside the domain [0, L_1] x ... x [0, L_N]: accepted (a sensor may
     start outside and enter), but its coverage counts nothing until it enters and the boundary

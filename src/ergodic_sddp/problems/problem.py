@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..core.checks import as_float_array, positive_float, positive_int, spd_matrix
+from ..core.checks import as_float_array, outside_domain, positive_float, positive_int, spd_matrix
 from ..core.checks import OutsideDomainWarning  # noqa: F401 (defined with the checks: read without JAX)
 from ..core.pytree import NotCarried, pytree_dataclass, unchecked
 from .basis import FourierBasis
@@ -121,18 +121,9 @@ def _check_explored(explored, dim, n):
 
 
 def _warn_outside(x0, explored, lengths) -> None:
-    groups = explored if explored and isinstance(explored[0], tuple) else (explored,)
-    for group in groups:
-        position = x0[list(group)]
-        if np.any(position < 0) or np.any(position > lengths):
-            warnings.warn(
-                f"x0: puts the sensor at {position.tolist()}, outside the domain [0, L] with L = "
-                f"{lengths.tolist()}; the solve may stop where it starts (its coverage counts only time "
-                f"inside): start it inside",
-                OutsideDomainWarning,
-                stacklevel=4,
-            )
-            return
+    text = outside_domain(x0, explored, lengths)
+    if text is not None:
+        warnings.warn(text, OutsideDomainWarning, stacklevel=4)
 
 
 @partial(jit, static_argnums=(0, 1))
