@@ -113,3 +113,15 @@ def ergodic_cost_eq21(prob, x):
     w = np.asarray(prob.basis.weights)
     z = x[:, prob.sensor_dim:]
     return 0.5 * prob.qf * np.sum(w * z[-1] ** 2) + 0.5 * prob.q * prob.dt * np.sum(w * z[:-1] ** 2)
+
+
+# A log's compile notice (apps.startup), printed when a solve is slow to start: progress, not an error.
+NOTICE = re.compile(r"^(compiling the solver for these shapes|\w+: the solver for these shapes is compiled)")
+
+
+def one_line_error(capsys) -> str:
+    """The one error line of a refused command (a log's compile notice before it is progress, not
+    part of the error)."""
+    err = "\n".join(line for line in capsys.readouterr().err.strip().splitlines() if not NOTICE.match(line))
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err

@@ -5,7 +5,6 @@ files with --force, writing through symbolic links, running user code when a fol
 mixing files of two solves, reusing cells of another configuration, memory blow-ups and tracebacks."""
 import json
 import os
-import re
 import subprocess
 import sys
 import time
@@ -16,20 +15,11 @@ import pytest
 
 from ergodic_sddp.io import problem_file
 from ergodic_sddp.apps.cli import main
+from helpers import one_line_error
 
 TINY = ["--dt", "0.5", "--rollouts", "4", "--max-iterations", "3", "--no-progress"]
 TINY_PROBLEM = problem_file.EXAMPLE.replace("dt = 0.01 ", "dt = 0.5 ").replace("max_iterations = 1000",
                                                                               "max_iterations = 3")
-
-
-
-NOTICE = re.compile(r"^(compiling the solver for these shapes|\w+: the solver for these shapes is compiled)")
-def one_line_error(capsys) -> str:
-    """The one error line of a refused command (a log's compile notice, printed when the solve is
-    slow to start, is progress, not part of the error)."""
-    err = "\n".join(line for line in capsys.readouterr().err.strip().splitlines() if not NOTICE.match(line))
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    return err
 
 
 def tree(folder: Path) -> dict:

@@ -5,7 +5,6 @@ tampered or hostile solution files, inputs that size work past any reason, input
 and records that lie."""
 import json
 import os
-import re
 import socket
 import threading
 import time
@@ -20,19 +19,9 @@ import ergodic_sddp as es
 from ergodic_sddp.apps import dask_cluster, sweep
 from ergodic_sddp.apps.cli import main
 from ergodic_sddp.io import problem_file, store, sweep_file, sweep_records
-from helpers import tiny_problem_file
+from helpers import one_line_error, tiny_problem_file
 
 SMALL = tiny_problem_file(sigma=0.2, dt=0.5, max_iterations=2)
-
-
-
-NOTICE = re.compile(r"^(compiling the solver for these shapes|\w+: the solver for these shapes is compiled)")
-def one_line_error(capsys) -> str:
-    """The one error line of a refused command (a log's compile notice, printed when the solve is
-    slow to start, is progress, not part of the error)."""
-    err = "\n".join(line for line in capsys.readouterr().err.strip().splitlines() if not NOTICE.match(line))
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    return err
 
 
 @pytest.fixture()
