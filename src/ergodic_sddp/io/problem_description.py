@@ -170,6 +170,7 @@ def table_errors(key: str, table: dict, schema: dict, user_model: bool = False):
         elif not user_model:
             error = err(f"{key}.{name}", f"unknown key{closest(name, schema)} (allowed: {', '.join(schema)})")
             error.meant = closest_name(name, schema)
+            error.unknown_key = name
             yield error
 
 
@@ -428,42 +429,94 @@ def _section(error: ProblemFileError) -> str:
     return (error.key or "").split(".")[0].split("[")[0]
 
 
+@dataclasses.dataclass(frozen=True)
+class Sections:
+    """What :func:`read_sections` could read of a file: each section's reading, None where it is
+    broken (or, for ``limits`` and ``receding``, not given)."""
+
+    domain: Domain | None
+    horizon: Horizon | None
+    density: Density | None
+    noise: Noise | None
+    team: bool
+    models: tuple | None
+    x0: np.ndarray | None
+    cost: Cost | None
+    limits: tuple | None
+    receding: Receding | None
+    solver: tuple | None  # (method, SolverOptions, guess)
+
+    def description(self) -> ProblemDescription:
+        """The whole description (only when every section was read: :func:`describe` raised otherwise)."""
+        if self.solver is None:
+            raise ValueError("Sections.description: a section was not read")
+        method, options, guess = self.solver
+        return ProblemDescription(
+            self.domain, self.density, self.models, self.team, self.x0, self.noise, self.cost,
+            self.horizon, self.limits, method, options, guess, self.receding,
+        )  # fmt: skip
+
+
+def _readable(raw: dict, errors: list) -> tuple[dict, set]:
+    """(tables, skipped): the sections to read, and those not to. A section with errors is skipped
+    (its rules would only repeat them), unless its only errors are unknown keys: it is read without
+    them (an R of the wrong size beside a misspelt key is still reported), except where one was
+    probably meant as a required key (the reading would only say that key is missing)."""
+    tables = dict(raw)
+    skipped = set()
+    for section in {_section(e) for e in errors}:
+        mine = [e for e in errors if _section(e) == section]
+        unknown = [e for e in mine if getattr(e, "unknown_key", None) is not None and e.key.count(".") == 1]
+        meant_required = any(e.meant in REQUIRED.get(section, ()) for e in unknown)
+        if len(unknown) < len(mine) or meant_required or not isinstance(raw.get(section), dict):
+            skipped.add(section)
+        else:
+            dropped = {e.unknown_key for e in unknown}
+            tables[section] = {k: v for k, v in raw[section].items() if k not in dropped}
+    return tables, skipped
+
+
+def read_sections(raw: dict) -> tuple[Sections, list]:
+    """Every section of a parsed problem file that can be read, and every broken rule found
+    (``ProblemFileError`` each); :func:`describe` raises them."""
+    errors = list(type_errors(raw))
+    tables, skipped = _readable(raw, errors)
+
+    def checked(section, read):
+        if section in skipped:
+            return None
+        try:
+            return read(tables.get(section))
+        except ProblemFileError as exc:
+            errors.append(exc)
+            return None
+
+    domain = checked("domain", _domain)
+    horizon = checked("horizon", _horizon)
+    density = checked("density", _density)
+    noise = checked("noise", lambda table: _noise(table or {}))
+    team = "agents" in raw
+    if team:
+        models = checked("agents", lambda agents: tuple(_model(a, f"agents[{j}]") for j, a in enumerate(agents)))
+        x0 = None
+    else:
+        models = checked("dynamics", lambda table: (_model(table, "dynamics"),))
+        x0 = checked("initial", lambda table: numbers("initial.x0", table["x0"], 1))
+    cost = checked("cost", lambda table: _cost(table or {}))
+    limits = checked("limits", _limits)
+    receding = checked("receding", lambda table: _receding(table, horizon.steps)) if horizon else None
+    solver = checked("solver", lambda table: _solver(table or {}))
+    parts = Sections(domain, horizon, density, noise, team, models, x0, cost, limits, receding, solver)
+    return parts, errors
+
+
 def describe(raw: dict) -> ProblemDescription:
     """The checked description of a parsed problem file (``problem_schema.FILE_HELP``).
 
     Raises every broken rule at once (``problem_schema.raise_all``): a ``ProblemFileError`` of one
     line naming the key, or a ``ProblemFileErrors`` of one such line each. A section whose keys or
-    types are wrong is not checked further (its rules would only repeat the error)."""
-    errors = list(type_errors(raw))
-    broken = {_section(e) for e in errors}
-
-    def checked(section, read):
-        if section in broken:
-            return None
-        try:
-            return read()
-        except ProblemFileError as exc:
-            errors.append(exc)
-            broken.add(section)
-            return None
-
-    domain = checked("domain", lambda: _domain(raw["domain"]))
-    horizon = checked("horizon", lambda: _horizon(raw["horizon"]))
-    density = checked("density", lambda: _density(raw["density"]))
-    noise = checked("noise", lambda: _noise(raw.get("noise", {})))
-    team = "agents" in raw
-    if team:
-        models = checked("agents", lambda: tuple(_model(a, f"agents[{j}]") for j, a in enumerate(raw["agents"])))
-        x0 = None
-    else:
-        models = checked("dynamics", lambda: (_model(raw["dynamics"], "dynamics"),))
-        x0 = checked("initial", lambda: numbers("initial.x0", raw["initial"]["x0"], 1))
-    cost = checked("cost", lambda: _cost(raw.get("cost", {})))
-    limits = checked("limits", lambda: _limits(raw.get("limits")))
-    receding = checked("receding", lambda: _receding(raw.get("receding"), horizon.steps)) if horizon else None
-    solver = checked("solver", lambda: _solver(raw.get("solver", {})))
+    types are wrong is not checked further (its rules would only repeat the error), except that
+    a misspelt key does not hide the rules of its section's other keys."""
+    parts, errors = read_sections(raw)
     raise_all(errors)
-    method, options, guess = solver
-    return ProblemDescription(
-        domain, density, models, team, x0, noise, cost, horizon, limits, method, options, guess, receding
-    )
+    return parts.description()

@@ -58,6 +58,7 @@ class ProblemFileError(ValueError):
 
     key: str | None = None
     meant: str | None = None  # an unknown key's closest known name (the key it was probably meant as)
+    unknown_key: str | None = None  # an unknown key's own name, as the file spells it
 
     def __init__(self, message: str = ""):
         super().__init__(printable(message))  # a key or value holding a line break stays one line
