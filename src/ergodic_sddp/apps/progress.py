@@ -38,7 +38,8 @@ def terminal_size(stream) -> dict:
 
 class SolveProgress:
     """``mode="bar"``: a tqdm bar over ``total`` iterations with cost/mu/step (it reads "compiling"
-    until the first iteration); ``"lines"``: one line per iteration on ``stream`` (``--verbose``);
+    until the first iteration, and its clock starts there, so that its rate and time left are the
+    iterations'); ``"lines"``: one line per iteration on ``stream`` (``--verbose``);
     ``"log"``: the first iteration's line, then one every LOG_SECONDS (not a terminal);
     ``"off"``: nothing. ``start_seconds``: from creation to the first iteration's record (the
     compilation and one iteration), None before it."""
@@ -65,6 +66,8 @@ class SolveProgress:
         now = time.perf_counter()
         if self.start_seconds is None:
             self.start_seconds = now - self.began
+            if self.bar is not None:  # the rate and the time left count iterations, not the compilation
+                self.bar.reset(total=self.bar.total)
         if self.mode == "lines" or (self.mode == "log" and (self.logged is None or now - self.logged >= LOG_SECONDS)):
             self.logged = now
             print(describe(record), file=self.stream, flush=True)
