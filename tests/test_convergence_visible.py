@@ -47,6 +47,34 @@ def test_study_records_every_solve_and_warns_for_the_unconverged():
                                                        "(max_iterations, 1000 iterations)")
 
 
+def test_a_closed_loop_far_from_its_prediction_is_flagged():
+    """Found by a new user's tryout (issue 34): examples/sweep_base.toml at sigma_s = 0.2 printed
+    "converged ... expected 10.494" and a Monte Carlo median of 99.8, and nothing said that the closed
+    loop was ten times its prediction. The paper's problem at sigma_s = 0.4 (a mean 4.3 times the
+    prediction from 3 far rollouts of 1000, a median 1.03 times) is no such case."""
+    sweep_case = {"mean": 94.1, "median": 105.9, "finite": 197, "diverged": 3}
+    ratios, warning = runs.prediction_check("sddp", 10.494, sweep_case)
+    assert ratios["median_over_expected"] == pytest.approx(10.09, abs=0.01)
+    assert warning.startswith("the closed loop disagrees with the solve's prediction: its median cost is 105.9, "
+                              "10.1 times the expected cost 10.49, 3 of 200 rollouts diverged; "), warning
+    assert "horizon.dt" in warning
+    paper = {"mean": 2.1783, "median": 0.5186, "finite": 997, "diverged": 3}
+    assert runs.prediction_check("sddp", 0.5043, paper)[1] is None
+    many_diverged = {"mean": 0.6, "median": 0.6, "finite": 90, "diverged": 10}  # 10 % of the rollouts
+    assert "10 of 100 rollouts diverged" in runs.prediction_check("sddp", 0.5, many_diverged)[1]
+    half = {"mean": 1.0, "median": None, "finite": 40, "diverged": 60}
+    assert "--method sddp" in runs.prediction_check("ddp", 0.5, half)[1]
+
+
+def test_solve_says_when_its_closed_loop_disagrees_with_the_prediction(tmp_path, capsys):
+    (tmp_path / "p.toml").write_text(tiny_problem_file(sigma=1.0, max_iterations=50, method="ddp", guess=(0.5, 1.0)))
+    assert cli.main(["solve", str(tmp_path / "p.toml"), "--no-progress", "--rollouts", "16"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: the closed loop disagrees with the solve's prediction" in err and "--method sddp" in err, err
+    summary = json.loads((tmp_path / "p" / "summary.json").read_text())
+    assert "disagrees" in summary["monte_carlo"]["prediction_warning"]
+
+
 @pytest.fixture(scope="module")
 def finished_sweep(tmp_path_factory):
     """A sweep folder whose every point was solved here (no cluster): half of them stop at 2 iterations."""

@@ -10,7 +10,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # where each generated block lives now that the README is short: the study's page, the benchmarks
 WHERE = {**dict.fromkeys(docs_tables.STUDY_TABLES, {"docs/paper-study.md"}),
          **dict.fromkeys(docs_tables.SEARCH_SCENARIOS, {"docs/searching.md"}),
-         "benchmarks": {"BENCHMARKS.md", "docs/benchmarks.md"}, "benchmark_run": {"BENCHMARKS.md"}}
+         "benchmarks": {"BENCHMARKS.md", "docs/benchmarks.md"}, "benchmark_run": {"BENCHMARKS.md"},
+         "study_verdict": {"README.md", "docs/paper-study.md"}}  # the README's count of claims that hold
 
 
 def _blocks_by_document(root):

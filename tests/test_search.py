@@ -188,13 +188,20 @@ def test_a_search_reports_every_round_and_its_plan():
     assert [p["step"] for p in rounds] == [5, 10, 15] and all(p["budget"] == 15 for p in rounds)
     assert [p["iterations"] for p in rounds] == list(r.plan_iterations)
     lines, first = [], {}
-    _round_line(lines.append, 0.25, first)(rounds[0])
-    assert lines == [f"  sddp round 1: 1.2 of 3.8 s: plan 1, {rounds[0]['iterations']} iterations, "
+    report = _round_line(lines.append, 0.25, first)
+    for p in rounds:
+        report(p)
+    # the first plan, then (found by a new user's tryout: 96 lines, the lawnmower 31 of them, one per
+    # round) a line at most every ROUND_LINE_SECONDS: these three rounds take less
+    assert lines == [f"  sddp at 1.2 of 3.8 s: plan 1, {rounds[0]['iterations']} iterations, "
                      f"{'converged' if rounds[0]['converged'] else 'not converged'}, {rounds[0]['seconds']:.1f} s "
                      "(compiling included)"] and first == {"seconds": rounds[0]["seconds"]}
     lawn = []
     loop.run(searcher, "lawnmower", [[4.0, 4.5]], seed=3, progress=lawn.append)
-    assert lawn and "iterations" not in lawn[0]  # a method that plans nothing reports its rounds only
+    assert lawn and "iterations" not in lawn[0]  # a method that plans nothing reports its rounds
+    for p in lawn:
+        report(p)
+    assert len(lines) == 1  # and they print nothing: its verdict line says how it ended
 
 
 def test_monte_carlo_in_threads_gives_each_trial_the_numbers_it_gets_alone_and_compiles_nothing_new():

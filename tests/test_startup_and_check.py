@@ -1,6 +1,7 @@
 """Issue 34: the first hour of a new user: an answer within a second (no JAX for --help, init and
 check; the solve's first line before JAX is imported; progress on any terminal), and `check` that
 reports every error of a file at once, each naming the key."""
+import io
 import os
 import pty
 import subprocess
@@ -170,6 +171,25 @@ def test_the_bar_draws_on_a_terminal_that_reports_no_size():
     assert "3/10" in shown and "sddp" in shown
 
 
+def test_the_bars_rate_and_time_left_leave_out_the_compilation(monkeypatch):
+    """Found by a new user's tryout (issue 34): after 14 s of compilation the bar's first line read
+    "1/1000 [00:14<3:56:04, 14.18s/it]": the compilation counted as the first iteration's time."""
+    clock = [100.0]
+    import tqdm.std
+
+    monkeypatch.setattr(tqdm.std, "time", lambda: clock[0])
+    stream = io.StringIO()
+    with progress.SolveProgress(100, "sddp", "bar", stream=stream) as bar:
+        bar.bar._time = lambda: clock[0]
+        clock[0] = 114.0  # 14 s of compilation
+        bar(_Record(1))
+        clock[0] = 115.0  # then 4 iterations in 1 s
+        bar(_Record(5))
+        rate = bar.bar.format_dict["rate"] or bar.bar.n / (clock[0] - bar.bar.start_t)
+        elapsed = clock[0] - bar.bar.start_t
+    assert elapsed == pytest.approx(1.0) and rate > 2.0, (elapsed, rate)
+
+
 def test_a_log_gets_the_first_iteration_then_a_line_now_and_then(capsys, monkeypatch):
     clock = iter([0.0, 1.0, 2.0, 3.0, 20.0])
     monkeypatch.setattr(progress.time, "perf_counter", lambda: next(clock))
@@ -252,6 +272,46 @@ def test_check_refuses_what_solve_refuses_and_warns_what_solve_warns(tmp_path, c
     assert capsys.readouterr().err.splitlines()[0] == (
         "warning: initial.x0: puts the sensor at [80.0, 8.0], outside the domain [0, L] with L = [10.0, 10.0]; "
         "the solve may stop where it starts (its coverage counts only time inside): start it inside")
+
+
+def test_a_misspelt_key_hides_no_other_rule_of_the_file(tmp_path, capsys):
+    """Found by a new user's tryout (issue 34): with the typos cost.bondary and
+    solver.max_iteration, an R of three numbers for a 2-input robot was reported only once the
+    typos were fixed; an x0 of three numbers only once the other sections' errors were."""
+    R_line = next(line for line in EXAMPLE.splitlines() if line.startswith("R = "))
+    bad = (EXAMPLE.replace(R_line, "R = [0.1, 0.1, 0.1]\nbondary = 10.0")
+           .replace("max_iterations =", "max_iteration ="))
+    (tmp_path / "typos.toml").write_text(bad)
+    assert check.main(type("Args", (), {"file": tmp_path / "typos.toml"})) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("error: cost.bondary: unknown key; did you mean 'boundary'?"), err
+    assert err[1].startswith("error: solver.max_iteration: unknown key; did you mean 'max_iterations'?"), err
+    assert err[2:] == [
+        "error: cost.R: this robot has 2 inputs, so R takes 2 numbers (one weight per input, e.g. R = [0.1, 0.1]) "
+        "or a 2 x 2 matrix; got 3 numbers",
+        f"{tmp_path / 'typos.toml'}: 3 errors"]
+    x0 = next(line for line in EXAMPLE.splitlines() if line.startswith("x0 = ["))
+    bad = (EXAMPLE.replace(x0, "x0 = [8.0, 8.0, 0.0]").replace("K = 8 ", 'K = "8" ')
+           .replace("dt = 0.01", "dt = 0.03").replace("sigma = 0.3 ", "sigma = -0.3 "))
+    assert 'K = "8"' in bad and "dt = 0.03" in bad and "sigma = -0.3" in bad
+    (tmp_path / "sizes.toml").write_text(bad)
+    assert check.main(type("Args", (), {"file": tmp_path / "sizes.toml"})) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert "error: initial.x0: expected 4 numbers (the state of unicycle), got 3" in err, err
+    assert err[-1] == f"{tmp_path / 'sizes.toml'}: 4 errors", err
+
+
+def test_every_shipped_example_follows_checks_advice_or_says_why_not():
+    """Found by a new user's tryout (issue 34): check warned a short horizon (or a coarse K) for 5 of
+    the 11 example problem files, and only one said why: whom to trust, the examples or the advice?"""
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    silent = []
+    for path in sorted(examples.glob("*.toml")):
+        kind, advice = check.check_file(path)
+        header = "".join(line for line in path.read_text().splitlines(keepends=True) if line.startswith("#"))
+        if kind == "problem" and advice and "`ergodic-sddp check` warns" not in header:
+            silent.append(f"{path.name}: {advice[0][:60]}")
+    assert silent == []
 
 
 def test_a_sweep_points_broken_rules_are_a_line_each_and_counted(tmp_path, capsys):

@@ -27,7 +27,7 @@ import sys
 from pathlib import Path
 
 from ergodic_sddp.apps import compare
-from ergodic_sddp.apps.study import claims_table
+from ergodic_sddp.apps.study import claims_table, claims_verdict
 
 ROOT = Path(__file__).resolve().parents[1]
 SUMMARY = Path("docs/study_summary.json")
@@ -178,6 +178,7 @@ STUDY_TABLES = {
     "study_cells": cells_table,
     "study_paired": paired_table,
     "study_claims": lambda s: claims_table(s["claims"]),
+    "study_verdict": lambda s: claims_verdict(s["claims"]),
     "study_solves": solves_table,
 }
 

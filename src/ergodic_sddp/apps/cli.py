@@ -130,6 +130,8 @@ def _user_command(args) -> int:
                 return 130
             for line in runs.unconverged_warnings(summary, "solver.max_iterations"):
                 print(line, file=sys.stderr)
+            if "prediction_warning" in summary.get("monte_carlo", {}):
+                print(f"warning: {summary['monte_carlo']['prediction_warning']}", file=sys.stderr)
             from .coverage import horizon_advice
 
             for line in horizon_advice(loaded.description, Path(args.file).parent):  # with the coverage it explains

@@ -13,11 +13,14 @@ import ast
 import importlib.util
 import re
 import sys
+import textwrap
 from pathlib import Path
 
 from ..core.resources import MAX_SWEEP_POINTS
 from ..io.problem_schema import FILE_HELP as PROBLEM_FILE_HELP
 from ..io.sweep_file import DEFAULT_POINT_TIMEOUT, DEFAULT_ROLLOUTS
+
+HELP_WIDTH = 79  # a wrapped description's width (argparse's own for the rest)
 
 
 def sigmas(text: str):
@@ -215,6 +218,8 @@ def add_user_commands(sub):
 def add_file_command(sub, name: str, what: str, help: str, description: str, epilog: str):
     """The subparser of command ``name``: FILE (a TOML ``what`` file) and ``--out`` (default: FILE's
     name without .toml); the caller adds its own options."""
+    # the raw formatter keeps the epilog's layout (the file's sections); the description is wrapped here
+    description = "\n\n".join(textwrap.fill(part, HELP_WIDTH) for part in description.split("\n\n"))
     p = sub.add_parser(
         name, help=help, formatter_class=argparse.RawDescriptionHelpFormatter, epilog=epilog, description=description
     )

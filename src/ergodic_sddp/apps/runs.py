@@ -137,6 +137,44 @@ def _solve_label(entry: dict) -> str:
     return "DDP" if entry["algorithm"] == "ddp" else f"S-DDP at sigma = {entry['sigma']:g}"
 
 
+# The closed loop "disagrees with the prediction" when its median cost is this many times the solve's
+# expected cost, or when more than this share of rollouts diverged. The median, because the prediction
+# is local: a few rollouts far out (the paper's problem at sigma_s = 0.4: mean 4.3x, median 1.03x) say
+# less about the plan than the middle of the distribution does.
+FAR_FROM_PREDICTION = 2.0
+DIVERGED_SHARE = 0.05
+
+
+def prediction_check(method: str, expected: float, stats: dict) -> tuple[dict, str | None]:
+    """The closed loop's cost against the solve's expected cost: ({"mean_over_expected",
+    "median_over_expected"}, the warning (without "warning: ") or None). ``stats``: summary.json's monte_carlo "cost"
+    (``summarize``: the mean over finite rollouts, the median counting diverged ones as +inf)."""
+    ratio = lambda v: None if v is None or not np.isfinite(expected) or expected <= 0 else v / expected
+    ratios = {"mean_over_expected": ratio(stats["mean"]), "median_over_expected": ratio(stats["median"])}
+    total = stats["finite"] + stats["diverged"]
+    median = ratios["median_over_expected"]
+    far = stats["median"] is None or (median is not None and median > FAR_FROM_PREDICTION)
+    if not far and stats["diverged"] <= DIVERGED_SHARE * total:
+        return ratios, None
+    how = (
+        f"infinite (more than half of the rollouts diverged) against the expected cost {expected:.4g}"
+        if stats["median"] is None
+        else f"{stats['median']:.4g}, {median:.3g} times the expected cost {expected:.4g}"
+    )
+    why = (
+        "DDP plans without the noise (its expected cost is the noise-free one): --method sddp plans for it"
+        if method == "ddp"
+        else "the expected cost is the plan's local, second-order model of the noise, and the noisy paths "
+        "leave the region where it holds: a smaller horizon.dt (the gains then act more often) or a lower "
+        "noise.sigma brings them closer"
+    )
+    return ratios, (
+        f"the closed loop disagrees with the solve's prediction: its median cost is {how}, "
+        f"{stats['diverged']} of {total} rollouts diverged; {why} "
+        '(docs/getting-started.md, "When the closed loop disagrees with the prediction")'
+    )
+
+
 def metric_line(stats) -> str:
     """The ergodic-cost statistics of a Monte Carlo (``summarize``) in words: the mean is over the
     finite rollouts, the median counts diverged ones as +inf (None when more than half diverged)."""
@@ -303,6 +341,8 @@ def _monte_carlo(stage: Path, loaded, sol, rollouts: int, seed: int, log, summar
     summary["monte_carlo"] = _record_runs(stage / "rollouts.npz", mc, paths, time.perf_counter() - t, seed=seed)
     m = summary["monte_carlo"]["ergodic_cost"]
     log(f"Monte Carlo: {rollouts} rollouts, {metric_line(m)}, diverged {summary['monte_carlo']['diverged']}")
+    ratios, warning = prediction_check(sol.method, sol.expected_cost, summary["monte_carlo"]["cost"])
+    summary["monte_carlo"].update(ratios, **({"prediction_warning": warning} if warning else {}))
     if loaded.receding and "replan_every" in loaded.receding:
         from ..simulation.receding import receding_horizon
 

@@ -108,6 +108,12 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
             first_plan: dict = {}
             if description is not None:  # the plans compile the solver first: say so, and about how long
                 log(startup.first_line(description))
+            targets = "the file's targets" if spec.truth is not None else "the targets of trial 1"
+            log(
+                f"one search per method, on {targets} with noise seed {spec.seed}"
+                + (" (each Monte Carlo trial below draws its own noise)" if trials else "")
+                + ":"
+            )
             for m in spec.methods:
                 t = time.perf_counter()
                 r = run(
@@ -134,22 +140,31 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
     return info
 
 
+ROUND_LINE_SECONDS = 10.0  # a method's re-plan line at most this often, after its first plan's
+
+
 def _round_line(log, dt: float, first_plan: dict):
-    """A search's progress: one line per round (its plan's iterations, whether it converged and how
-    long it took; the first plan of a method includes compiling the solver for its shapes, and its
-    seconds are kept in ``first_plan``)."""
+    """A search's progress: a line for a method's first plan (its iterations, whether it converged
+    and how long it took, compiling the solver for its shapes included: those seconds are kept in
+    ``first_plan``), then one at most every ROUND_LINE_SECONDS; rounds without a plan (a method that
+    does not plan) print nothing, the method's verdict line says how it ended."""
+    last: dict = {}
 
     def line(p: dict) -> None:
-        plan = ""
-        if "iterations" in p:
-            if p["round"] == 1:
-                first_plan.setdefault("seconds", p["seconds"])
-            first = " (compiling included)" if p["round"] == 1 else ""
-            plan = (
-                f": plan {p['round']}, {p['iterations']} iterations, "
-                f"{'converged' if p['converged'] else 'not converged'}, {p['seconds']:.1f} s{first}"
-            )
-        log(f"  {p['method']} round {p['round']}: {p['step'] * dt:.1f} of {p['budget'] * dt:.1f} s{plan}")
+        if "iterations" not in p:
+            return
+        now = time.perf_counter()
+        if p["round"] == 1:
+            first_plan.setdefault("seconds", p["seconds"])
+        elif now - last.get(p["method"], -np.inf) < ROUND_LINE_SECONDS:
+            return
+        last[p["method"]] = now
+        first = " (compiling included)" if p["round"] == 1 else ""
+        log(
+            f"  {p['method']} at {p['step'] * dt:.1f} of {p['budget'] * dt:.1f} s: plan {p['round']}, "
+            f"{p['iterations']} iterations, {'converged' if p['converged'] else 'not converged'}, "
+            f"{p['seconds']:.1f} s{first}"
+        )
 
     return line
 

@@ -262,7 +262,9 @@ def solve_or_load(
 ) -> Solution:
     name = _solution_name(config, algorithm, sigma if algorithm == "sddp" else None)
     if folder.has(name):
-        return _load_solution(folder.path / name)
+        sol = _load_solution(folder.path / name)
+        log(_solved_line("DDP" if algorithm == "ddp" else f"S-DDP sigma={sigma:g}", sol, "read from an earlier run"))
+        return sol
     problem = build_problem(config, sigma)
     sol = solve(
         problem,
@@ -277,11 +279,14 @@ def solve_or_load(
     return sol
 
 
-def _solved_line(label: str, sol: Solution) -> str:
-    return (
-        f"solved {label}: {sol.iterations} iterations, {sol.solve_seconds:.1f} s, cost {sol.cost:.4f}, "
-        f"expected {sol.expected_cost:.4f} ({sol.status})"
+def _solved_line(label: str, sol: Solution, source: str | None = None) -> str:
+    """``solved LABEL: ...``; ``source``: where a solution that was not solved now came from."""
+    how = (
+        f"{sol.iterations} iterations, {sol.solve_seconds:.1f} s"
+        if source is None
+        else f"{sol.iterations} iterations, {source}"
     )
+    return f"solved {label}: {how}, cost {sol.cost:.4f}, expected {sol.expected_cost:.4f} ({sol.status})"
 
 
 def _sddp_solves(folder: Folder, config: StudyConfig, sigmas: list, u_init, log, done=lambda: None) -> dict:
@@ -290,8 +295,9 @@ def _sddp_solves(folder: Folder, config: StudyConfig, sigmas: list, u_init, log,
     names = {s: _solution_name(config, "sddp", s) for s in sigmas}
     found = {s: _load_solution(folder.path / names[s]) for s in sigmas if folder.has(names[s])}
     todo = [s for s in sigmas if s not in found]
-    for _ in found:
+    for s, sol in found.items():
         done()
+        log(_solved_line(f"S-DDP sigma={s:g}", sol, "read from an earlier run"))
 
     def save(i, sol):
         found[todo[i]] = sol
@@ -527,6 +533,15 @@ def claims_table(claims: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def claims_verdict(claims: list[dict]) -> str:
+    """One line under the claims table: how many hold, and the ones that do not."""
+    failed = [c["claim"] for c in claims if not c["holds"]]
+    line = f"{len(claims) - len(failed)} of {len(claims)} claims hold"
+    if not failed:
+        return line
+    return line + "; not: " + "; ".join(failed) + ' (docs/paper-study.md says why)'
+
+
 # --- the run --------------------------------------------------------------------------
 def check_resources(config: StudyConfig, out: Path) -> None:
     """Refuse, before any work, a study whose rollouts would not fit in memory or on disk.
@@ -580,9 +595,12 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
         # columns vanish), so the DDP solution is reused instead of recomputed.
         nominals[0.0] = ddp
         ddp.save(folder.file(_solution_name(config, "sddp", 0.0)))
+        write(_solved_line("S-DDP sigma=0", ddp, "DDP's solution (at sigma = 0 S-DDP iterates as DDP does)"))
     # One solve per sigma, each saved in its own file as soon as it ends (solve_many solves them on
     # every CPU core at once: docs/decisions.md, "A batch of solves on the CPU runs in threads").
     bar.update(1 if 0.0 in sigmas else 0)
+    if progress:  # the S-DDP solves run together (no one iteration to show): say what runs
+        bar.set_postfix_str(f"S-DDP for sigma_s = {', '.join(f'{x:g}' for x in sigmas if x != 0.0)}")
     nominals.update(
         _sddp_solves(
             folder,
@@ -642,7 +660,7 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
         + (compare.paper_table(paper) if paper else "(sigma_s = 0 was not run: nothing to compare)")
     )
     log(f"\nDDP and S-DDP on the same rollouts ({CAP_NOTE}):\n" + compare.paired_table(comparisons))
-    log("\n" + claims_table(claims))
+    log("\n" + claims_table(claims) + "\n" + claims_verdict(claims))
     return summary
 
 
