@@ -54,6 +54,25 @@ def test_the_coverage_line_names_the_cell_that_got_least_of_its_share():
     assert line.endswith("the cell x 5-10, y 5-10 holds 7 % of the information and got 0 % of the time"), line
 
 
+def test_a_plan_that_leaves_a_rich_region_out_is_warned():
+    """Found by a new user's tryout (issue 34): a converged plan on the user's own map gave a region
+    of four cells (25 % of the information) no time, and only the figure showed it."""
+    info = np.array([[0.19, 0.06], [0.19, 0.07], [0.19, 0.06], [0.18, 0.06]])
+    time = np.array([[0.28, 0.0], [0.25, 0.0], [0.24, 0.0], [0.23, 0.0]])
+    report = {"cells": [4, 2], "information": info.tolist(), "time": time.tolist()}
+    warning = coverage.missed_region(report, [20.0, 10.0])
+    assert warning.startswith("coverage: 4 cells of the 4 x 2 grid holding 25 % of the information got 0 % of "
+                              "the time (the least served: x 5-10, y 5-10)"), warning
+    # the paper's problem's plan (sweep_base at sigma_s = 0.2): its poorest cell got 18 % of the time for
+    # 25 % of the information; the cells it leaves out are nearly empty
+    info = np.full((4, 4), 0.005)
+    info[1:3, 1:3] = 0.2375
+    time = np.zeros((4, 4))
+    time[1:3, 1:3] = [[0.18, 0.30], [0.26, 0.26]]
+    report = {"cells": [4, 4], "information": info.tolist(), "time": time.tolist()}
+    assert coverage.missed_region(report, [10.0, 10.0]) is None
+
+
 def test_the_solve_summary_reports_the_coverage(tmp_path, capsys):
     from ergodic_sddp.apps import cli
 

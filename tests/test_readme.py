@@ -96,6 +96,8 @@ NUMBER_WORDS = {"Fifteen": 15, "Sixteen": 16, "Fourteen": 14, "Twelve": 12, "Ten
 def _prose(text: str) -> str:
     """The README without its code blocks and link targets: the text a reader takes as claims."""
     text = re.sub(r"^```.*?^```", "", text, flags=re.S | re.M)
+    # a generated block is the committed data's (tests/test_docs_tables.py checks it against them)
+    text = re.sub(r"^<!-- generated: (\w+).*?^<!-- end generated: \1 -->", "", text, flags=re.S | re.M)
     return re.sub(r"\]\([^)]*\)", "]", text)
 
 

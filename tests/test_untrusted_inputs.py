@@ -346,6 +346,30 @@ def test_max_iterations_is_bounded_with_an_estimate(lq, tmp_path, capsys):
     assert "solver.max_iterations: 9223372036854775807 is more than" in one_line_error(capsys)
 
 
+def test_a_search_monte_carlo_is_bounded_as_a_whole_before_any_search_runs(tmp_path, monkeypatch, capsys):
+    """Each search was bounded, the trials' count too (1e6), but not their product: 20 000 trials of
+    the large map's five methods (3.7e13 cell evaluations, thousands of CPU-hours) were accepted."""
+    from ergodic_sddp.apps import search_run
+
+    monkeypatch.setattr(search_run, "run_search", _never("the search"))
+    large_map = Path(__file__).resolve().parents[1] / "examples" / "search_large_map.toml"
+    assert main(["search", str(large_map), "--trials", "20000", "--out", str(tmp_path / "o")]) == 2
+    line = one_line_error(capsys)
+    assert line.startswith("error: --trials: 20000 trials of 5 methods are 3.73e+13 cell evaluations, more than "
+                           "the 2e+13 a search Monte Carlo may have ($ERGODIC_SDDP_MAX_SEARCH_MC_WORK raises it)"), line
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_long_search_monte_carlo_says_how_long_it_will_take():
+    from ergodic_sddp.apps import search_run
+
+    assert search_run.trials_estimate(2.0, 20, workers=2) is None  # 20 s: no line
+    line = search_run.trials_estimate(30.0, 100, workers=1)  # 3000 s
+    assert line.startswith("Monte Carlo: 100 trials, about 50 min on this machine (the single searches above "
+                           "took 30 s, compilation included; 1 at a time)"), line
+    assert "about 8.3 h" in search_run.trials_estimate(300.0, 100, workers=1)
+
+
 def _sweep_file(tmp_path, axes: str, montecarlo="rollouts = 0") -> Path:
     (tmp_path / "base.toml").write_text(SMALL)
     path = tmp_path / "s.toml"

@@ -130,6 +130,11 @@ def _user_command(args) -> int:
                 return 130
             for line in runs.unconverged_warnings(summary, "solver.max_iterations"):
                 print(line, file=sys.stderr)
+            from .coverage import missed_region
+
+            lengths = loaded.problem.basis.lengths
+            if "coverage" in summary and (missed := missed_region(summary["coverage"], lengths)):
+                print(f"warning: {missed}", file=sys.stderr)
             if "prediction_warning" in summary.get("monte_carlo", {}):
                 print(f"warning: {summary['monte_carlo']['prediction_warning']}", file=sys.stderr)
             from .coverage import horizon_advice

@@ -72,10 +72,10 @@ def distance(time, information, outside: float = 0.0) -> float:
     return 0.5 * (float(np.abs(np.asarray(time) - np.asarray(information)).sum()) + outside)
 
 
-def describe(report: dict, lengths) -> str:
-    """One line: the distance, and the cell whose time falls furthest short of its share of the
-    information (the region a user must look at: a cell visited more than its share says less,
-    and one left out says it loudest)."""
+def _worst_cell(report: dict, lengths) -> tuple[str, float, float]:
+    """(where, its share of the information, its share of the time) of the cell whose time falls
+    furthest short of its share of the information (the region a user must look at: a cell visited
+    more than its share says less, and one left out says it loudest)."""
     info, time = np.asarray(report["information"]), np.asarray(report["time"])
     cells = tuple(report["cells"])
     worst = np.unravel_index(int(np.argmax(info - time)), cells)
@@ -84,11 +84,41 @@ def describe(report: dict, lengths) -> str:
         f"{'xyz'[i] if i < 3 else f'x{i}'} {worst[i] * size[i]:g}-{(worst[i] + 1) * size[i]:g}"
         for i in range(len(cells))
     )
-    shape = " x ".join(str(c) for c in cells)
+    return where, float(info[worst]), float(time[worst])
+
+
+def describe(report: dict, lengths) -> str:
+    """One line: the distance, and the cell whose time falls furthest short of its information."""
+    where, info, time = _worst_cell(report, lengths)
+    shape = " x ".join(str(c) for c in report["cells"])
     return (
         f"coverage: time against information over a {shape} grid of the map: distance "
         f"{report['distance']:.2f} (0: time shared as the information, 1: none where it is); the cell "
-        f"{where} holds {100 * info[worst]:.0f} % of the information and got {100 * time[worst]:.0f} % of the time"
+        f"{where} holds {100 * info:.0f} % of the information and got {100 * time:.0f} % of the time"
+    )
+
+
+# A region "missed": the cells that got less than MISSED_FRACTION of their share of the time hold
+# MISSED_INFORMATION of the information or more together (a tryout's map: four cells of 6-7 % each,
+# 25 % in all, got no time).
+MISSED_INFORMATION = 0.10
+MISSED_FRACTION = 0.25
+
+
+def missed_region(report: dict, lengths) -> str | None:
+    """The warning (without "warning: ") of a plan that leaves rich cells almost unvisited, or None."""
+    info, time = np.asarray(report["information"]), np.asarray(report["time"])
+    starved = time < MISSED_FRACTION * info
+    if info[starved].sum() < MISSED_INFORMATION:
+        return None
+    where, _, _ = _worst_cell(report, lengths)
+    count = int(starved.sum())
+    return (
+        f"coverage: {count} cell{'s' if count != 1 else ''} of the {' x '.join(str(c) for c in report['cells'])} "
+        f"grid holding {100 * info[starved].sum():.0f} % of the information got {100 * time[starved].sum():.0f} % "
+        f"of the time (the least served: {where}): the plan, converged or not, is a local minimum "
+        "that leaves them out; a start or guess that heads there (initial.x0, solver.guess, solve --warm-start) "
+        'or a longer horizon.T may reach them (docs/problems.md, "How long a horizon, how many modes")'
     )
 
 

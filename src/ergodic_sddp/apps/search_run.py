@@ -22,6 +22,7 @@ import numpy as np
 
 from ..core.checks import positive_int
 from ..core.resources import check_trials, cpu_cores
+from ..problems.search_rules import search_work
 from ..target_search import statistics, trials as mc
 from ..target_search.loop import Searcher, run
 from ..io.store import (
@@ -133,7 +134,8 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
                     startup.remember(description, first_plan["seconds"])
             info = _info(spec, summaries)
             if trials:
-                info["monte_carlo"] = _monte_carlo(stage, searcher, spec, trials, log, workers)
+                single = sum(summary["seconds"] for summary in summaries.values())
+                info["monte_carlo"] = _monte_carlo(stage, searcher, spec, trials, log, workers, single)
             write_json(stage / "search.json", info)
             _draw_into(stage, info, gif)
             folder.switch(stage)
@@ -196,7 +198,32 @@ def _info(spec, summaries) -> dict:
     }
 
 
-def _monte_carlo(stage: Path, searcher, spec, trials: int, log, workers: int = 1) -> dict:
+LONG_RUN_SECONDS = 60.0  # a Monte Carlo expected to take longer says how long first
+
+
+def duration_text(seconds: float) -> str:
+    """A duration in words: in seconds below 90 of them, in minutes below 90 of them, else in hours."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.0f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
+
+
+def trials_estimate(single_seconds: float, trials: int, workers: int) -> str | None:
+    """The line that says how long ``trials`` trials will take, from the single searches of every
+    method just run (``single_seconds`` in all, compilation included: an upper estimate), on
+    ``workers`` threads; None when that is under LONG_RUN_SECONDS."""
+    seconds = single_seconds * trials / max(1, min(workers, cpu_cores(), trials))
+    if seconds < LONG_RUN_SECONDS:
+        return None
+    return (
+        f"Monte Carlo: {trials} trials, about {duration_text(seconds)} on this machine (the single searches "
+        f"above took {single_seconds:.0f} s, compilation included; {min(workers, cpu_cores(), trials)} at a time)"
+    )
+
+
+def _monte_carlo(stage: Path, searcher, spec, trials: int, log, workers: int = 1, single_seconds: float = 0.0) -> dict:
+    if (line := trials_estimate(single_seconds, trials, workers)) is not None:
+        log(line)
     t = time.perf_counter()
 
     def progress(i, m, r):
@@ -296,7 +323,9 @@ def main(args) -> int:
     try:
         out = output_folder(args.file, args.out, "search")
         spec = load_search(args.file)
-        trials = check_trials(args.trials, len(spec.methods))  # before any method runs
+        s = spec.settings
+        one = search_work(s.grid, s.eid_grid, s.budget, s.replan_every, spec.n_targets).search
+        trials = check_trials(args.trials, len(spec.methods), search_work=one)  # before any method runs
         workers = cpu_cores() if args.workers is None else positive_int(args.workers, "--workers")
         run_search(spec, out, trials=trials, gif=args.gif, workers=workers)
     except ValueError as exc:  # file errors are one line naming the key (one per broken rule)

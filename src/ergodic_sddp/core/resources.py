@@ -181,9 +181,11 @@ def check_rollouts(
     return n
 
 
-def check_trials(trials, methods: int, option: str = "--trials") -> int:
-    """Search Monte Carlo trials, refused past :data:`MAX_TRIALS` or when the per-trial table of
-    every method (a few numbers each) would not fit in memory; 0 means none."""
+def check_trials(trials, methods: int, option: str = "--trials", search_work: float = 0.0) -> int:
+    """Search Monte Carlo trials, refused past :data:`MAX_TRIALS`, when the per-trial table of
+    every method (a few numbers each) would not fit in memory, or when the whole Monte Carlo
+    (trials x methods x ``search_work``, the cell evaluations of one search: :func:`estimate`)
+    exceeds :data:`MAX_SEARCH_MC_WORK`; 0 means none."""
     n = positive_int(trials, option, minimum=0)
     if n > MAX_TRIALS:
         raise ParameterError(
@@ -191,6 +193,13 @@ def check_trials(trials, methods: int, option: str = "--trials") -> int:
             f"{n} is more than the {MAX_TRIALS} trials allowed (each is a whole simulated search); ask for fewer",
         )
     _refuse(option, n * methods * 8.0 * 4, f"{n} trials of {methods} methods")
+    limit = _limit(SEARCH_MC_VARIABLE, MAX_SEARCH_MC_WORK)
+    if n * methods * search_work > limit:
+        raise ParameterError(
+            option,
+            f"{n} trials of {methods} methods are {n * methods * search_work:.3g} cell evaluations, more than the "
+            f"{limit:.3g} a search Monte Carlo may have (${SEARCH_MC_VARIABLE} raises it); ask for fewer trials",
+        )
     return n
 
 
@@ -272,6 +281,10 @@ MAX_STEPS = 100_000  # time steps of one trajectory: horizon (T / dt) x substeps
 SEARCH_VARIABLE = "ERGODIC_SDDP_MAX_SEARCH_WORK"
 MAX_SEARCH_WORK = 5e9  # cell evaluations of one search (steps x targets x cells, and the EID's)
 MAX_TARGETS = 100  # targets of a search: the EID program holds one map per target, unrolled
+SEARCH_MC_VARIABLE = "ERGODIC_SDDP_MAX_SEARCH_MC_WORK"
+# cell evaluations of a whole search Monte Carlo: 100 times examples/search_large_map.toml's 100 trials
+# of 5 methods (1.9e11, about 20 CPU-hours on a 2-core laptop)
+MAX_SEARCH_MC_WORK = 2e13
 BELIEF_CELL_BYTES = 8 * 6  # one target's belief on one cell: the log-belief, its update and likelihoods
 
 
