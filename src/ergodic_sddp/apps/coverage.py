@@ -116,9 +116,9 @@ def missed_region(report: dict, lengths) -> str | None:
     return (
         f"coverage: {count} cell{'s' if count != 1 else ''} of the {' x '.join(str(c) for c in report['cells'])} "
         f"grid holding {100 * info[starved].sum():.0f} % of the information got {100 * time[starved].sum():.0f} % "
-        f"of the time (the least served: {where}): the plan, converged or not, is a local minimum "
-        "that leaves them out; a start or guess that heads there (initial.x0, solver.guess, solve --warm-start) "
-        'or a longer horizon.T may reach them (docs/problems.md, "How long a horizon, how many modes")'
+        f"of the time (the least served: {where}): the plan leaves them out, converged or not (a horizon too "
+        "short to reach them, or a local minimum); a longer horizon.T, or an initial.x0, solver.guess or "
+        '--warm-start that heads there, may reach them (docs/problems.md, "How long a horizon, how many modes")'
     )
 
 
