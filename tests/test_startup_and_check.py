@@ -200,6 +200,21 @@ def test_a_log_gets_the_first_iteration_then_a_line_now_and_then(capsys, monkeyp
     assert [line.split()[1] for line in lines] == ["1", "4"] and p.start_seconds == 1.0
 
 
+def test_a_long_monte_carlo_says_how_far_it_is_and_how_long_is_left(capsys, monkeypatch):
+    """solve --rollouts 1000000 ran minutes without a word; a log now gets a line every LOG_SECONDS
+    with the rollouts done and the time left (batches may finish out of order: the largest counts)."""
+    clock = iter([0.0, 0.0, 10.0, 12.0, 13.0, 30.0])
+    monkeypatch.setattr(progress.time, "perf_counter", lambda: next(clock))
+    p = progress.CountProgress("Monte Carlo", "rollout", "log", stream=sys.stderr)  # t = 0
+    p(1000, 100_000)  # t = 10: the first batch, compilation included: no rate yet
+    p(3000, 100_000)  # t = 12: too soon after the last line
+    p(2000, 100_000)  # t = 13: an earlier batch finishing late
+    p(9000, 100_000)  # t = 30: 8000 in the 20 s after the first batch, 91 000 left: about 228 s
+    lines = capsys.readouterr().err.splitlines()
+    assert lines == ["Monte Carlo: 1000 of 100000 rollouts (10 s)",
+                     "Monte Carlo: 9000 of 100000 rollouts (30 s; about 228 s left)"], lines
+
+
 # --- check ------------------------------------------------------------------------------------
 def test_a_log_gets_the_compile_notice_when_the_solve_is_slow_to_start(tmp_path, capsys, monkeypatch):
     """Found by a new user's tryout (issue 34): piped into a log, solve was silent for 15 s on an

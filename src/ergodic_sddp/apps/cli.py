@@ -86,7 +86,7 @@ def _user_command(args) -> int:
     from ..io import problem_file
     from . import runs
     from . import startup
-    from .progress import SolveProgress
+    from .progress import CountProgress, SolveProgress
 
     try:
         if args.command == "solve":
@@ -107,6 +107,7 @@ def _user_command(args) -> int:
             if mode == "log":
                 notice.start()
             try:
+                rollout_progress = CountProgress("Monte Carlo", "rollout", "log" if mode == "lines" else mode)
                 with SolveProgress(loaded.options.max_iterations, loaded.method, mode) as progress:
 
                     def first(record):  # the first iteration came: no notice needed any more
@@ -114,10 +115,18 @@ def _user_command(args) -> int:
                         progress(record)
 
                     summary = runs.solve_to_directory(
-                        loaded, out, rollouts=args.rollouts, seed=args.seed, callback=first, guess=guess, record=record
+                        loaded,
+                        out,
+                        rollouts=args.rollouts,
+                        seed=args.seed,
+                        callback=first,
+                        guess=guess,
+                        record=record,
+                        rollout_progress=rollout_progress,
                     )
             finally:
                 notice.cancel()
+                rollout_progress.close()
             startup.remember(loaded.description, progress.start_seconds)
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
                 print(

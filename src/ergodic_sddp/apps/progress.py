@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from typing import Any
 
 LOG_SECONDS = 10.0  # a "log" progress line at most this often (a log file stays readable)
 # A terminal that reports no size (a bare pseudo-terminal reports 0 x 0): tqdm would draw nothing in
@@ -91,3 +92,50 @@ class SolveProgress:
     def __exit__(self, *exc):
         self.close()
         return False
+
+
+class CountProgress:
+    """Progress of a count of work items (a Monte Carlo's rollouts), as ``callable(done, total)``:
+    ``mode="bar"`` a tqdm bar (its time left on a terminal), ``"log"`` a line at most every
+    LOG_SECONDS with the time left, after the first LOG_SECONDS (a short run prints nothing),
+    ``"off"`` nothing. ``done`` may come out of order (batches finishing in threads): the
+    largest seen counts. The time left is read from the batches after the first (which carries
+    the compilation)."""
+
+    def __init__(self, desc: str, unit: str, mode: str = "log", stream=None):
+        self.desc, self.unit, self.mode, self.stream = desc, unit, mode, stream or sys.stderr
+        self.began, self.logged, self.done = time.perf_counter(), time.perf_counter(), 0
+        self.bar: Any = None
+        self.first: tuple | None = None  # (time, done) at the first finished batch
+
+    def __call__(self, done: int, total: int) -> None:
+        self.done = max(self.done, int(done))
+        if self.mode == "bar":
+            if self.bar is None:
+                from tqdm.auto import tqdm
+
+                self.bar = tqdm(
+                    total=int(total), desc=self.desc, unit=self.unit, file=self.stream, leave=False,
+                    **terminal_size(self.stream),
+                )  # fmt: skip
+            self.bar.update(self.done - self.bar.n)
+        elif self.mode == "log":
+            now = time.perf_counter()
+            if self.first is None:  # the first batch carries the compilation: the rate starts after it
+                self.first = (now, self.done)
+            if now - self.logged < LOG_SECONDS or self.done >= total:
+                return
+            self.logged = now
+            (t0, done0), rate = self.first, ""
+            if self.done > done0 and now > t0:
+                rate = f"; about {(now - t0) * (total - self.done) / (self.done - done0):.0f} s left"
+            print(
+                f"{self.desc}: {self.done} of {total} {self.unit}s ({now - self.began:.0f} s{rate})",
+                file=self.stream,
+                flush=True,
+            )
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None

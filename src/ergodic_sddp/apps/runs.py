@@ -186,18 +186,29 @@ def metric_line(stats) -> str:
 
 
 def solve_to_directory(
-    loaded, out: Path, rollouts: int = 0, seed: int = 0, log=print, callback=None, guess=None, record=None
+    loaded,
+    out: Path,
+    rollouts: int = 0,
+    seed: int = 0,
+    log=print,
+    callback=None,
+    guess=None,
+    record=None,
+    rollout_progress=None,
 ) -> dict:
     """Solve ``loaded`` and replace the result set in ``out`` with the new one, completely.
     ``guess``: (N, p) initial input (default: the file's ``solver.guess``); ``record``: entries
-    added to summary.json (how the run was started: overrides, warm start)."""
+    added to summary.json (how the run was started: overrides, warm start); ``rollout_progress``:
+    ``callable(done, total)`` as the Monte Carlo's batches finish."""
     check_resources(loaded, rollouts)
     source = "solver.guess" if guess is None else "--warm-start"  # where the initial input came from
     guess = loaded.initial_guess() if guess is None else guess
     with Folder.open(out, "solve", label="--out") as folder:
         folder.adopt(mark_untracked(folder.path))  # out of git from the start, also if the solve fails
         with folder.staging() as stage:
-            summary = _solve_into(stage, loaded, rollouts, seed, log, callback, (guess, source), record or {})
+            summary = _solve_into(
+                stage, loaded, rollouts, seed, log, callback, (guess, source), record or {}, rollout_progress
+            )
             folder.switch(stage)
     return summary
 
@@ -227,7 +238,9 @@ def warm_start_guess(folder: Path, loaded) -> np.ndarray:
     return u
 
 
-def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, start, record) -> dict:
+def _solve_into(
+    stage: Path, loaded, rollouts: int, seed: int, log, callback, start, record, rollout_progress=None
+) -> dict:
     """The result set of one solve in ``stage``; ``start``: (initial input, the setting it came from)."""
     guess, source = start
     mark_untracked(stage)
@@ -282,7 +295,7 @@ def _solve_into(stage: Path, loaded, rollouts: int, seed: int, log, callback, st
         log(coverage.describe(summary["coverage"], prob.basis.lengths))
     if rollouts:
         try:
-            _monte_carlo(stage, loaded, sol, rollouts, seed, log, summary)
+            _monte_carlo(stage, loaded, sol, rollouts, seed, log, summary, rollout_progress)
         except KeyboardInterrupt:  # the solve is done: keep it, and the simulations that finished
             for key, name in (("monte_carlo", "rollouts.npz"), ("receding_horizon", "receding.npz")):
                 if key not in summary:  # set once its file is whole
@@ -329,14 +342,14 @@ MONTE_CARLO_STOPPED = (
 )
 
 
-def _monte_carlo(stage: Path, loaded, sol, rollouts: int, seed: int, log, summary: dict) -> None:
+def _monte_carlo(stage: Path, loaded, sol, rollouts: int, seed: int, log, summary: dict, progress=None) -> None:
     """The closed-loop Monte Carlo of ``sol`` (and the receding-horizon one the file asks for) into
     ``stage`` and ``summary``."""
     prob = loaded.problem
     t = time.perf_counter()
     # Per-rollout numbers for all rollouts; states only for the few paths that are drawn
     # (rollout r uses the same random numbers in both calls).
-    mc = simulate(prob, sol, rollouts, seed=seed, store_states=False)
+    mc = simulate(prob, sol, rollouts, seed=seed, store_states=False, progress=progress)
     paths = simulate(prob, sol, min(rollouts, N_PATHS), seed=seed).states
     summary["monte_carlo"] = _record_runs(stage / "rollouts.npz", mc, paths, time.perf_counter() - t, seed=seed)
     m = summary["monte_carlo"]["ergodic_cost"]
