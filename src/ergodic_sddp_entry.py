@@ -34,8 +34,12 @@ removes the locks, staging folders and temporary files the command holds, prints
 ends the process with the same exit status. Files the command had finished are kept; what it
 was writing is not.
 
+A second signal within :data:`DUPLICATE_SECONDS` of the first is taken for the same one delivered
+twice (GNU ``timeout -s INT`` signals the command and then its process group): it neither raises
+again nor counts as a second Ctrl-C.
+
 The handlers are installed by the first lines of :func:`main`, with the C module ``_signal``
-alone: ``signal`` and ``threading`` import about 30 ms of Python modules, and a Ctrl-C during
+(and ``time``, also built into the interpreter) alone: ``signal`` and ``threading`` import about 30 ms of Python modules, and a Ctrl-C during
 those imports would print a traceback. Only the interpreter's own start before that (``site``,
 other packages' ``.pth`` files, finding this module: tens of milliseconds) is Python's.
 """
@@ -45,11 +49,16 @@ from __future__ import annotations
 import _signal  # the C module: the handlers go in before any Python module is imported
 import os
 import sys
+import time  # a built-in module too (no Python file to import)
 
 INTERRUPTED = 130  # exit status of a command stopped by Ctrl-C (128 + SIGINT)
 TERMINATED = 128 + _signal.SIGTERM  # ... and by SIGTERM (143)
 REDELIVER_SECONDS = 0.05  # how soon a Ctrl-C heard inside a finalizer is delivered again
 UNHEARD_SECONDS = 1.5  # a signal the command has not heard by then: it is inside compiled code
+# One signal delivered twice: GNU ``timeout -s INT`` signals the command and then its whole process
+# group, so the command gets two SIGINTs microseconds apart. A second signal this soon after the first
+# is that one again, not a second Ctrl-C (a person's two presses are further apart).
+DUPLICATE_SECONDS = 0.2
 STOPPING_SECONDS = 2.0  # a command that heard it and is still stopping (core.cleanup may allow more)
 
 
@@ -61,6 +70,7 @@ class Interrupts:
         self.starting, self.finished_with, self.signum = True, None, None
         self.heard = 0  # KeyboardInterrupts this handler raised (the command heard them)
         self.redelivered = 0  # signals it sent itself again (a Watchdog counts them as no new one)
+        self.last: tuple | None = None  # (signal number, time.monotonic()) of the last one raised
 
     def __call__(self, signum, frame):
         self.signum = signum
@@ -80,6 +90,10 @@ class Interrupts:
             timer.daemon = True
             timer.start()
             return
+        now = time.monotonic()
+        if self.last is not None and self.last[0] == signum and now - self.last[1] < DUPLICATE_SECONDS:
+            return  # the same signal delivered twice: the command is already stopping
+        self.last = (signum, now)
         self.heard += 1
         raise KeyboardInterrupt
 
@@ -136,11 +150,10 @@ class Watchdog:
         return [n for n in data if n in (_signal.SIGINT, _signal.SIGTERM)]
 
     def _watch(self) -> None:
-        import time
-
         while not (came := self._signals(None)):
             pass
-        signum, since, count = came[0], time.monotonic(), len(came)
+        # the signals within DUPLICATE_SECONDS of the first are that one delivered again
+        signum, since, count = came[0], time.monotonic(), 1
         while True:
             if count - self.handler.redelivered > 1:
                 self.end(signum, "a second signal")
@@ -155,7 +168,9 @@ class Watchdog:
                     if heard
                     else f"not heard within {limit:g} s: inside compiled code",
                 )
-            count += len(self._signals(min(wait, 0.1)))
+            more = self._signals(min(wait, 0.1))
+            if time.monotonic() - since >= DUPLICATE_SECONDS:
+                count += len(more)
 
     def end(self, signum: int, why: str) -> None:
         """Remove what the command holds, say so in one line (unless it has returned), exit."""

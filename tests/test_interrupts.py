@@ -147,13 +147,22 @@ def test_ctrl_c_in_the_monte_carlo_keeps_the_finished_solve(tmp_path, monkeypatc
     def stopped(*args, **kwargs):
         raise KeyboardInterrupt
 
+    def drawn(*args, **kwargs):
+        # found by a new user's tryout (issue 34): the figures were still drawn after the interrupt, which
+        # took longer than the 2 s the console script allows a stopping command, so in 2 of 6 tries it
+        # ended the process and removed the staging folder: the finished solve was lost
+        raise AssertionError("figures drawn after the Monte Carlo was interrupted")
+
     monkeypatch.setattr(runs, "simulate", stopped)
+    monkeypatch.setattr(runs, "_draw_into", drawn)
     result = run_cli(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "R"), "--rollouts", "50",
                    "--no-progress"])
     assert result.rc == 130 and "kept" in result.text and len(result.text.strip().splitlines()) == 1, result.text
     summary = json.loads((tmp_path / "R" / "summary.json").read_text())
     assert summary["interrupted"] and "monte_carlo" not in summary and summary["iterations"] == 3
+    assert "ergodic-sddp plot" in summary["figures"]
     assert not (tmp_path / "R" / "rollouts.npz").exists()
+    monkeypatch.undo()
     assert run_cli(["plot", str(tmp_path / "R")]).rc == 0
 
 

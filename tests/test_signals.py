@@ -85,6 +85,15 @@ def test_a_second_ctrl_c_ends_at_once(tmp_path):
     assert left == ["manifest.json"] and "a second signal" in err, (left, err)
 
 
+def test_one_signal_delivered_twice_is_one_ctrl_c(tmp_path):
+    """Found by a new user's tryout (issue 34): `timeout -s INT 12 ergodic-sddp solve ...` ended 2 of 5
+    solves with "a second signal" and kept nothing: GNU timeout signals the command and then its process
+    group, so one SIGINT arrives twice, microseconds apart. Two that close are one; the command then
+    stops as for one Ctrl-C (here it does not stop, so it is ended after 2 s, not at once)."""
+    rc, seconds, err, left = _run(tmp_path, "heard", [signal.SIGINT, signal.SIGINT])
+    assert rc == 130 and 1.9 < seconds < 3.0 and "still stopping after 2 s" in err, (rc, seconds, err)
+
+
 def test_the_console_script_takes_the_signals_before_importing_python_modules():
     """Before: a Ctrl-C 30-50 ms after the start printed a KeyboardInterrupt traceback from importlib
     (signal.py and threading import enum, collections, ... before the handler was in). The entry
@@ -92,7 +101,8 @@ def test_the_console_script_takes_the_signals_before_importing_python_modules():
     tree = ast.parse((ROOT / "src" / "ergodic_sddp_entry.py").read_text())
     top = {a.name for node in tree.body if isinstance(node, ast.Import) for a in node.names}
     top |= {node.module for node in tree.body if isinstance(node, ast.ImportFrom)}
-    assert top == {"__future__", "_signal", "os", "sys"}, top
+    assert top == {"__future__", "_signal", "os", "sys", "time"}, top
+    assert "time" in sys.builtin_module_names  # compiled into the interpreter: no Python file to import
     main = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "main")
     assert ast.unparse(main.body[1]).startswith("handler = install()")  # the first statement after the docstring
 

@@ -301,6 +301,7 @@ def _solve_into(
                 if key not in summary:  # set once its file is whole
                     (stage / name).unlink(missing_ok=True)
             summary["interrupted"] = MONTE_CARLO_STOPPED
+            draw = False  # a stop must end within seconds (ergodic_sddp_entry): `plot` draws them
     summary = json_numbers(summary)
     if not draw:
         summary["figures"] = FIGURES_LEFT
@@ -333,12 +334,12 @@ FIGURES_STOPPED = (
 )
 
 # summary.json's "figures" of a solve that Ctrl-C stopped while it iterated (its best iterate is kept)
-FIGURES_LEFT = "not drawn: an interrupt (Ctrl-C or SIGTERM) stopped the solve; `ergodic-sddp plot DIR` draws them"
+FIGURES_LEFT = "not drawn: an interrupt (Ctrl-C or SIGTERM) stopped the solve or its Monte Carlo; `ergodic-sddp plot DIR` draws them"
 
 # summary.json's "interrupted" of a solve whose Monte Carlo Ctrl-C stopped
 MONTE_CARLO_STOPPED = (
     "an interrupt (Ctrl-C or SIGTERM) stopped the Monte Carlo: the finished solve is kept, "
-    "without the rollouts not finished"
+    "without the rollouts not finished and without figures (`ergodic-sddp plot DIR` draws them)"
 )
 
 
