@@ -117,6 +117,31 @@ def test_check_says_the_horizon_is_short_and_the_template_follows_the_rule(tmp_p
     assert coverage.horizon_advice(describe(read_toml(tmp_path / "p.toml"))) == []
 
 
+def test_a_pictures_features_have_their_own_widths(tmp_path):
+    """Found by a new user's tryout (issue 34): on a picture the smallest feature was always L_max / K
+    (w = 10 at K = 2 on a 20 m map holding a 2 m disc), so the K rule never spoke for a picture and the
+    suggested T grew with K. The widths are the features' own now: a disc's diameter (counted along
+    the picture's cells: pi / 4 of it, on the cautious side), a rectangle's 2ab / (a + b)."""
+    from PIL import Image
+
+    pixels = np.zeros((100, 200), np.uint8)  # rows are y (10 m), columns x (20 m): 0.1 m a pixel
+    yy, xx = np.mgrid[0:100, 0:200]
+    pixels[(xx - 50) ** 2 + (yy - 50) ** 2 <= 10**2] = 255  # a 2 m disc at (5, 5)
+    pixels[20:45, 120:150] = 255  # a 3 m x 2.5 m rectangle
+    Image.fromarray(pixels).save(tmp_path / "map.png")
+    raw = {"domain": {"lengths": [20.0, 10.0], "K": 2}, "density": {"type": "image", "file": "map.png"},
+           "dynamics": {"model": "diff_drive"}, "horizon": {"T": 200.0, "dt": 0.1},
+           "initial": {"x0": [1.0, 1.0, 0.0]}}
+    advice = {K: coverage.horizon_advice(describe({**raw, "domain": {"lengths": [20.0, 10.0], "K": K}}), tmp_path)
+              for K in (2, 16)}
+    widths = {K: coverage.map_features(describe({**raw, "domain": {"lengths": [20.0, 10.0], "K": K}}), tmp_path).width
+              for K in (2, 16)}
+    assert widths[2] == widths[16] and np.pi / 4 * 2.0 - 0.1 < widths[2] < 2.0, widths  # the disc's, whatever K
+    (line,) = advice[2]
+    assert line.startswith("domain.K = 2 resolves 10 (L_max / K), coarser than the smallest feature (1.5"), line
+    assert advice[16] == []
+
+
 def test_a_thin_feature_asks_for_more_modes():
     raw = _two_blobs(200.0)
     raw["density"]["covs"] = [[[0.09, 0.0], [0.0, 0.09]]] * 2  # std 0.3: 0.71 wide, K >= 20 / 0.71 = 28

@@ -144,7 +144,7 @@ class Features:
     area: float
     width: float
     extent: float
-    gaussian: bool  # the widths are a Gaussian's (the K rule applies); else the basis's resolution
+    gaussian: bool  # the features have widths of their own (the K rule applies); else only the resolution
 
 
 def _gaussian_features(means, covs) -> Features:
@@ -162,16 +162,71 @@ def _gaussian_features(means, covs) -> Features:
     return Features(area, width, extent, True)
 
 
+GRID_CELLS = 128  # a picture is read at most this many cells per side for its features (coarser than any K)
+SPECK = 0.01  # a feature holding less than this share of the rich area is a speck: no width of its own
+
+
+def _coarse(values: np.ndarray) -> np.ndarray:
+    """``values`` averaged over blocks, so that no side has more than GRID_CELLS cells."""
+    for axis, n in enumerate(values.shape):
+        step = -(-n // GRID_CELLS)
+        if step > 1:
+            cut = (n // step) * step
+            values = np.take(values, np.arange(cut), axis=axis)
+            shape = values.shape[:axis] + (cut // step, step) + values.shape[axis + 1 :]
+            values = values.reshape(shape).mean(axis=axis + 1)
+    return values
+
+
+def _components(mask: np.ndarray) -> list[np.ndarray]:
+    """The face-connected components of a boolean grid, each as a boolean grid."""
+    labels = np.zeros(mask.shape, int)
+    found = []
+    for start in map(tuple, np.argwhere(mask)):
+        if labels[start]:
+            continue
+        label = len(found) + 1
+        labels[start], stack = label, [start]
+        while stack:
+            cell = stack.pop()
+            for axis in range(mask.ndim):
+                for step in (-1, 1):
+                    nb = list(cell)
+                    nb[axis] += step
+                    nb = tuple(nb)
+                    if 0 <= nb[axis] < mask.shape[axis] and mask[nb] and not labels[nb]:
+                        labels[nb] = label
+                        stack.append(nb)
+        found.append(labels == label)
+    return found
+
+
+def _width(component: np.ndarray, cell: np.ndarray) -> float:
+    """A feature's width: 2 d V / S, V its area (volume) and S its boundary (a disc's diameter, a
+    rectangle's 2ab / (a + b)), the boundary counted along the grid's faces (a disc's comes out
+    4 / pi times too long: its width a little small, the advice a little cautious)."""
+    volume = component.sum() * np.prod(cell)
+    padded = np.pad(component, 1)
+    faces = sum(
+        np.abs(np.diff(padded.astype(int), axis=axis)).sum() * np.prod(cell) / cell[axis]
+        for axis in range(component.ndim)
+    )
+    return float(2 * component.ndim * volume / faces)
+
+
 def _grid_features(values: np.ndarray, lengths: np.ndarray, K: int) -> Features:
     """Features of a map given on a grid (a picture, a uniform map): the cells at half the peak or
-    more; the smallest width is the basis's resolution L_max / K."""
-    values = np.asarray(values, dtype=float)
+    more; the smallest width is that of the narrowest connected feature (specks aside), and never
+    finer than the picture's cells."""
+    values = _coarse(np.asarray(values, dtype=float))
     rich = values >= 0.5 * values.max() if values.max() > 0 else np.ones(values.shape, bool)
     cell = lengths / np.asarray(values.shape)
     area = float(rich.mean() * np.prod(lengths))
     where = np.argwhere(rich) * cell
     extent = float(np.linalg.norm(where.max(axis=0) - where.min(axis=0) + cell))
-    return Features(area, float(lengths.max() / K), extent, False)
+    parts = [c for c in _components(rich) if c.sum() >= SPECK * rich.sum()]
+    width = max(min(_width(c, cell) for c in parts), float(cell.max()))
+    return Features(area, width, extent, True)
 
 
 def map_features(description, base=None) -> Features | None:
@@ -206,7 +261,7 @@ def suggested_T(features: Features, speed: float, agents: int = 1) -> float:
 
 
 def suggested_K(features: Features, lengths) -> int | None:
-    """The K rule's K (None where the map's widths are not a Gaussian's)."""
+    """The K rule's K (None where the features have no width of their own)."""
     if not features.gaussian:
         return None
     return max(MIN_K, int(round(float(np.max(lengths)) / features.width)))
