@@ -142,6 +142,19 @@ def test_a_pictures_features_have_their_own_widths(tmp_path):
     assert advice[16] == []
 
 
+def test_a_gaussian_centred_outside_the_map_is_warned(tmp_path, capsys):
+    """Found by a new user's tryout (issue 34): mean = [15, 5] on a 10 x 10 map passed check without a
+    word (an x0 outside gets a warning), and solve covered the right edge."""
+    (tmp_path / "p.toml").write_text(EXAMPLE.replace("mean = [5.0, 5.0]", "mean = [15.0, 5.0]"))
+    assert "mean = [15.0, 5.0]" in (tmp_path / "p.toml").read_text()
+    assert check.main(type("Args", (), {"file": tmp_path / "p.toml"})) == 0
+    assert ("warning: density.mean: [15.0, 5.0] is outside the domain [0, L] with L = [10.0, 10.0]"
+            in capsys.readouterr().err)
+    raw = _two_blobs(65.0)
+    raw["density"]["means"] = [[5.0, 5.0], [25.0, 5.0]]
+    assert coverage.horizon_advice(describe(raw))[0].startswith("density.means[1]: [25.0, 5.0] is outside the domain")
+
+
 def test_a_thin_feature_asks_for_more_modes():
     raw = _two_blobs(200.0)
     raw["density"]["covs"] = [[[0.09, 0.0], [0.0, 0.09]]] * 2  # std 0.3: 0.71 wide, K >= 20 / 0.71 = 28

@@ -267,15 +267,31 @@ def suggested_K(features: Features, lengths) -> int | None:
     return max(MIN_K, int(round(float(np.max(lengths)) / features.width)))
 
 
+def outside_means(density, lengths) -> list[str]:
+    """A line per Gaussian mean (``density.mean``, ``density.means[i]``) outside the domain [0, L]:
+    the information there is cut off at the border (a unit or a typo, more often than not)."""
+    if density.type not in ("gaussian", "mixture"):
+        return []
+    means = np.atleast_2d(density.mean if density.type == "gaussian" else density.means)
+    keys = ["density.mean"] if density.type == "gaussian" else [f"density.means[{i}]" for i in range(len(means))]
+    return [
+        f"{key}: {[float(v) for v in m]} is outside the domain [0, L] with L = {[float(v) for v in lengths]}: "
+        "the information around it is cut off at the border; put it inside"
+        for key, m in zip(keys, means)
+        if m.shape == lengths.shape and (np.any(m < 0) or np.any(m > lengths))
+    ]
+
+
 def horizon_advice(description, base=None) -> list[str]:
-    """Advice lines about a checked problem's horizon and K against the rules above (none when they
-    hold); ``base``: the problem file's folder (a picture's path starts there)."""
+    """Advice lines about a checked problem's map (a Gaussian centred outside it), horizon and K
+    against the rules above (none when they hold); ``base``: the problem file's folder (a picture's
+    path starts there)."""
     d = description
+    lengths = np.asarray(d.domain.lengths, dtype=float)
+    lines = outside_means(d.density, lengths)
     features = map_features(d, base)
     if features is None:
-        return []
-    lengths = np.asarray(d.domain.lengths, dtype=float)
-    lines = []
+        return lines
     speed = ASSUMED_SPEED if d.horizon.speed is None else d.horizon.speed
     agents = len(d.models) if d.team else 1
     T = suggested_T(features, speed, agents)
