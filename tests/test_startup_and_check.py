@@ -127,9 +127,11 @@ def test_a_noted_shape_is_announced_as_cached_and_another_shape_compiles(tmp_pat
     (tmp_path / "p.toml").write_text(EXAMPLE)
     paper = describe(read_toml(tmp_path / "p.toml"))
     longer = describe(read_toml(tmp_path / "p.toml") | {"horizon": {"T": 20.0, "dt": 0.01}})
-    assert startup.first_line(paper).startswith("compiling")
+    assert startup.first_line(paper).startswith("compiling") and startup.bar_state(paper) == "compiling"
     startup.remember(paper, 7.4)
     assert "cached" in startup.first_line(paper)
+    # found by a new user's tryout (issue 34): with the solver compiled before, the bar still read "compiling"
+    assert startup.bar_state(paper) == "starting (compiled before)" and startup.bar_state(longer) == "compiling"
     assert startup.first_line(longer) == ("compiling the solver for these shapes — first time on this machine, "
                                           "about 7 s")  # this machine's noted time, not the default
 

@@ -108,7 +108,8 @@ def _user_command(args) -> int:
                 notice.start()
             try:
                 rollout_progress = CountProgress("Monte Carlo", "rollout", "log" if mode == "lines" else mode)
-                with SolveProgress(loaded.options.max_iterations, loaded.method, mode) as progress:
+                starting = startup.bar_state(loaded.description) if mode == "bar" else "compiling"
+                with SolveProgress(loaded.options.max_iterations, loaded.method, mode, starting=starting) as progress:
 
                     def first(record):  # the first iteration came: no notice needed any more
                         notice.cancel()

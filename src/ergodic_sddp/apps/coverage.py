@@ -181,7 +181,7 @@ def _coarse(values: np.ndarray) -> np.ndarray:
 def _components(mask: np.ndarray) -> list[np.ndarray]:
     """The face-connected components of a boolean grid, each as a boolean grid."""
     labels = np.zeros(mask.shape, int)
-    found = []
+    found: list[np.ndarray] = []
     for start in map(tuple, np.argwhere(mask)):
         if labels[start]:
             continue
@@ -191,9 +191,7 @@ def _components(mask: np.ndarray) -> list[np.ndarray]:
             cell = stack.pop()
             for axis in range(mask.ndim):
                 for step in (-1, 1):
-                    nb = list(cell)
-                    nb[axis] += step
-                    nb = tuple(nb)
+                    nb = cell[:axis] + (cell[axis] + step,) + cell[axis + 1 :]
                     if 0 <= nb[axis] < mask.shape[axis] and mask[nb] and not labels[nb]:
                         labels[nb] = label
                         stack.append(nb)

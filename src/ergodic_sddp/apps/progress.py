@@ -38,14 +38,14 @@ def terminal_size(stream) -> dict:
 
 
 class SolveProgress:
-    """``mode="bar"``: a tqdm bar over ``total`` iterations with cost/mu/step (it reads "compiling"
-    until the first iteration, and its clock starts there, so that its rate and time left are the
+    """``mode="bar"``: a tqdm bar over ``total`` iterations with cost/mu/step (it reads ``starting``,
+    "compiling" or "starting (compiled before)", until the first iteration, and its clock starts there, so that its rate and time left are the
     iterations'); ``"lines"``: one line per iteration on ``stream`` (``--verbose``);
     ``"log"``: the first iteration's line, then one every LOG_SECONDS (not a terminal);
     ``"off"``: nothing. ``start_seconds``: from creation to the first iteration's record (the
     compilation and one iteration), None before it."""
 
-    def __init__(self, total: int, desc: str = "solve", mode: str = "bar", stream=None):
+    def __init__(self, total: int, desc: str = "solve", mode: str = "bar", stream=None, starting: str = "compiling"):
         self.mode, self.stream = mode, stream or sys.stderr
         self.bar, self.began = None, time.perf_counter()
         self.start_seconds: float | None = None
@@ -59,7 +59,7 @@ class SolveProgress:
                 unit="it",
                 file=self.stream,
                 leave=False,
-                postfix="compiling",
+                postfix=starting,
                 **terminal_size(self.stream),
             )
 

@@ -58,6 +58,12 @@ def _version(package: str) -> str:
 LOG_NOTICE_AFTER = 2.0  # seconds after the build: a log gets the compile notice if no iteration came by then
 
 
+def bar_state(description) -> str:
+    """What a solve's bar reads before its first iteration: "compiling", or "starting (compiled
+    before)" where this machine has compiled its shapes."""
+    return "starting (compiled before)" if compile_cache.compiled_before(shape_key(description)) else "compiling"
+
+
 def first_line(description) -> str:
     """The line a solve of ``description`` prints before anything slow."""
     if compile_cache.compiled_before(shape_key(description)):
