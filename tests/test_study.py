@@ -104,6 +104,20 @@ def test_adding_a_sigma_leaves_the_noise_of_the_others(finished, tmp_path, no_fi
     assert strip_timing(alone) == strip_timing(both)
 
 
+def test_a_rerun_says_what_it_read_and_a_reduced_run_says_its_verdict_is_not_the_studys(finished, capsys, no_figures):
+    """Found by new users' tryouts (issue 34): a rerun resumed silently ("says nothing about reusing
+    finished results"), S-DDP at sigma = 0 had no line, and `reproduce --quick` ended with "13 of 13
+    claims hold" beside the full run's 11 of 13, nothing saying that its claims are a smoke run's."""
+    assert main(["reproduce", "--out", str(finished), "--sigmas", "0,0.5", *SMALL]) == 0
+    out = capsys.readouterr().out
+    assert "solved DDP: 26 iterations" not in out  # not solved again
+    read = [line for line in out.splitlines() if "read from an earlier run" in line]
+    assert [line.split(":")[0] for line in read] == ["solved DDP", "solved S-DDP sigma=0.5"], out
+    assert "solved S-DDP sigma=0: " in out and "DDP's solution" in out
+    verdict = next(line for line in out.splitlines() if " claims hold" in line)
+    assert verdict.endswith("(this run's dt, rollouts, sigmas are not the study's: docs/paper-study.md is the full run)")
+
+
 def test_different_configuration_is_refused(finished, capsys):
     assert main(["reproduce", "--out", str(finished), "--sigmas", "0,0.5", "--seed", "3", *SMALL]) == 2
     assert "different configuration" in capsys.readouterr().err

@@ -203,14 +203,27 @@ def add_user_commands(sub):
     )
     p.add_argument("file", type=Path, nargs="?", default=Path("problem.toml"), help="where (default problem.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
-    p = sub.add_parser("plot", help="redraw the figures of a finished `solve`, `reproduce`, `sweep` or `search` folder")
-    p.add_argument("dir", type=Path)
+    plot_help = "redraw the figures of a finished `solve`, `reproduce`, `sweep` or `search` folder"
+    p = sub.add_parser(
+        "plot",
+        help=plot_help,
+        description="Redraw the figures (PNG and PDF) of the folder DIR that `solve`, `reproduce`, `sweep` or "
+        "`search` wrote, from its data files alone: no solve runs and no code of the problem file (a "
+        "user model) is imported. Figures an interrupted run did not draw are drawn.",
+    )
+    p.add_argument("dir", type=Path, help="a folder written by solve, reproduce, sweep or search")
+    animate_help = (
+        "write DIR/coverage.gif: the path and the coverage building up "
+        "(a search folder: DIR/search.gif, the belief and EID over time)"
+    )
     p = sub.add_parser(
         "animate",
-        help="write DIR/coverage.gif: the path and the coverage building up "
-        "(a search folder: DIR/search.gif, the belief and EID over time)",
+        help=animate_help,
+        description="Write DIR/coverage.gif from a `solve` folder (the path and its coverage building up "
+        "against the map) or DIR/search.gif from a `search` folder (the belief and the EID over time), "
+        "from the folder's data files alone, as `plot` does.",
     )
-    p.add_argument("dir", type=Path)
+    p.add_argument("dir", type=Path, help="a folder written by solve or search")
     # the bounds: resources.check_frames
     p.add_argument("--frames", type=count, default=60, help="number of frames (default 60)")
 

@@ -660,7 +660,9 @@ def _run(folder: Folder, config: StudyConfig, progress: bool, figures: bool, log
         + (compare.paper_table(paper) if paper else "(sigma_s = 0 was not run: nothing to compare)")
     )
     log(f"\nDDP and S-DDP on the same rollouts ({CAP_NOTE}):\n" + compare.paired_table(comparisons))
-    log("\n" + claims_table(claims) + "\n" + claims_verdict(claims))
+    differs = sorted(f.name for f in dataclasses.fields(config) if getattr(config, f.name) != f.default)
+    note = f" (this run's {', '.join(differs)} are not the study's: docs/paper-study.md is the full run)"
+    log("\n" + claims_table(claims) + "\n" + claims_verdict(claims) + (note if differs else ""))
     return summary
 
 
