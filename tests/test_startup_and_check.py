@@ -318,6 +318,30 @@ def test_a_misspelt_key_hides_no_other_rule_of_the_file(tmp_path, capsys):
     assert err[-1] == f"{tmp_path / 'sizes.toml'}: 4 errors", err
 
 
+def test_check_refuses_a_mixture_and_a_search_as_their_commands_do(tmp_path, capsys):
+    """Found by a new user's tryout (issue 34): mixture weights summing to 1.1 (or 3 weights for 2
+    means), and a search's p_max = 1.9 and threshold = -0.3, passed check; solve and search refused
+    them (the rules lived in the constructors, behind JAX). Both search errors come at once."""
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    blobs = (examples / "two_blobs.toml").read_text()
+    assert blobs.count("weights = [0.5, 0.5]") == 1
+    (tmp_path / "w.toml").write_text(blobs.replace("weights = [0.5, 0.5]", "weights = [0.5, 0.6]"))
+    assert check.main(type("Args", (), {"file": tmp_path / "w.toml"})) == 2
+    assert capsys.readouterr().err.splitlines()[0] == "error: density.weights: must sum to 1, got 1.1; divide them by their sum"
+    (tmp_path / "w3.toml").write_text(blobs.replace("weights = [0.5, 0.5]", "weights = [0.3, 0.3, 0.4]"))
+    assert check.main(type("Args", (), {"file": tmp_path / "w3.toml"})) == 2
+    assert "error: density.means: expected 3 rows (one per weight), got shape (2, 2)" in capsys.readouterr().err
+    search = (examples / "search_one_target.toml").read_text()
+    p_max = next(line for line in search.splitlines() if line.startswith("p_max = "))
+    threshold = next(line for line in search.splitlines() if line.startswith("threshold = "))
+    (tmp_path / "s.toml").write_text(search.replace(p_max, "p_max = 1.9").replace(threshold, "threshold = -0.3"))
+    assert check.main(type("Args", (), {"file": tmp_path / "s.toml"})) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "error: sensor.p_max: must be a probability in [0, 1), got 1.9",
+        "error: search.threshold: must be a finite number > 0, got -0.3",
+        f"{tmp_path / 's.toml'}: 2 errors"]
+
+
 def test_every_shipped_example_follows_checks_advice_or_says_why_not():
     """Found by a new user's tryout (issue 34): check warned a short horizon (or a coarse K) for 5 of
     the 11 example problem files, and only one said why: whom to trust, the examples or the advice?"""

@@ -14,7 +14,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from ..core import checks
 from ..io.images import unreadable
@@ -81,19 +80,16 @@ def _sizes_errors(d, base: Path):
 
 
 def _covariance_errors(density):
-    """density.cov (gaussian) or each of density.covs (mixture) not symmetric positive definite:
-    the solve's own check (core.checks.spd_matrix), in numpy."""
-    covs = {"density.cov": density.cov} if density.type == "gaussian" else {}
-    if density.type == "mixture" and density.covs is not None:
-        many = np.asarray(density.covs, dtype=float)
-        covs = {f"density.covs[{i}]": c for i, c in enumerate(many.reshape(-1, *many.shape[-2:]))}
-    for key, cov in covs.items():
-        if cov is None:
-            continue
-        try:
-            checks.spd_matrix(cov, key)
-        except ValueError as exc:
-            yield err(key, str(exc).partition(": ")[2])
+    """The solve's own rules of a Gaussian (density.cov symmetric positive definite) or a mixture
+    (weights, means and covariances: core.checks.mixture_arrays), in numpy."""
+    try:
+        if density.type == "gaussian" and density.cov is not None:
+            checks.spd_matrix(density.cov, "cov")
+        elif density.type == "mixture" and all(v is not None for v in (density.weights, density.means, density.covs)):
+            checks.mixture_arrays(density.weights, density.means, density.covs)
+    except (TypeError, ValueError) as exc:
+        name, _, why = str(exc).partition(": ")
+        yield err(f"density.{name}", why)
 
 
 def outside_domain(d) -> str | None:

@@ -84,6 +84,26 @@ def spd_matrix(value, name: str, size: int | None = None) -> np.ndarray:
     return arr
 
 
+def mixture_arrays(weights, means, covs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A Gaussian mixture's (J,) weights (normalized), (J, d) means and (J, d, d) covariances,
+    checked: weights >= 0 summing to 1 (within 1e-6), one mean and one symmetric positive definite
+    covariance per weight. Raises ValueError naming ``weights``, ``means``, ``covs`` or ``covs[j]``."""
+    w = as_float_array(weights, "weights", ndim=1)
+    if w.size < 1 or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError("weights: need at least one weight, all >= 0 with a positive sum")
+    if abs(w.sum() - 1.0) > 1e-6:
+        raise ValueError(f"weights: must sum to 1, got {w.sum():.6g}; divide them by their sum")
+    means = as_float_array(means, "means", ndim=2)
+    if means.shape[0] != w.size:
+        raise ValueError(f"means: expected {w.size} rows (one per weight), got shape {means.shape}")
+    covs = as_float_array(covs, "covs", ndim=3)
+    if covs.shape != (w.size, means.shape[1], means.shape[1]):
+        raise ValueError(f"covs: expected shape {(w.size, means.shape[1], means.shape[1])}, got {covs.shape}")
+    for j in range(w.size):
+        spd_matrix(covs[j], f"covs[{j}]")
+    return w / w.sum(), means, covs
+
+
 def choice(value, name: str, allowed) -> str:
     if value not in allowed:
         raise ParameterError(name, f"must be one of {sorted(allowed)}, got {value!r}")

@@ -136,7 +136,13 @@ def _sensor(table: dict) -> tuple[str, dict]:
     extra = [k for k in table if k != "type" and k not in SENSOR_KEYS[kind]]
     if extra:
         raise err(f"sensor.{extra[0]}", f"not a parameter of {kind} (allowed: {', '.join(SENSOR_KEYS[kind])})")
-    return kind, {k: table[k] for k in SENSOR_KEYS[kind] if k in table}
+    given = {k: table[k] for k in SENSOR_KEYS[kind] if k in table}
+    try:  # the constructor's own rules (target_search.sensors reads the same function)
+        search_rules.sensor_parameters(kind, given)
+    except (TypeError, ValueError) as exc:
+        name, _, why = str(exc).partition(": ")
+        raise err(f"sensor.{name}", why) from None
+    return kind, given
 
 
 def _default_K(lengths, kind: str, parameters: dict) -> int:
@@ -242,7 +248,23 @@ def _settings(table: dict, problem: ProblemDescription) -> tuple:
         tolerance=problem.options.tolerance,
         lane=table.get("lane"),
     )
+    try:  # SearchSettings' own rules, without its JAX
+        search_rules.check_settings(kw["threshold"], kw["success_radius"], kw["lane"], kw["max_iterations"])
+    except (TypeError, ValueError) as exc:
+        name, _, why = str(exc).partition(": ")
+        raise err(f"search.{name}", why) from None
     return kw, methods, seed
+
+
+def _collected(errors: list, read):
+    """``read()``, or None with its ProblemFileError (or each of its ProblemFileErrors) added to ``errors``."""
+    try:
+        return read()
+    except ProblemFileErrors as exc:
+        errors.extend(exc.errors)
+    except ProblemFileError as exc:
+        errors.append(exc)
+    return None
 
 
 def describe_search(raw: dict) -> SearchDescription:
@@ -273,11 +295,14 @@ def describe_search(raw: dict) -> SearchDescription:
         raise
     if problem.domain.lengths.size != 2:
         errors.append(err("domain.lengths", "a search runs on a 2-D domain"))
+        raise_all(errors)
+    # the targets and the settings are checked beside a broken sensor: every error at once
+    targets = _collected(errors, lambda: _targets(raw["targets"], problem.domain.lengths))
+    read = _collected(errors, lambda: _settings(raw["search"], problem))
     raise_all(errors)
-    assert sensor is not None  # a broken sensor is in errors
+    assert sensor is not None and targets is not None and read is not None  # else an error was raised
     kind, parameters = sensor
-    targets = _targets(raw["targets"], problem.domain.lengths)
-    settings, methods, seed = _settings(raw["search"], problem)
+    settings, methods, seed = read
     work = search_rules.search_work(
         settings["grid"], settings["eid_grid"], settings["budget"], settings["replan_every"], targets.count
     )

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 import numpy as np
 
-from ..core.checks import as_float_array, spd_matrix
+from ..core.checks import as_float_array, mixture_arrays, spd_matrix
 from ..core.programs import jit
 from ..core.pytree import pytree_dataclass
 
@@ -79,20 +79,8 @@ class GaussianMixture:
     covs: jnp.ndarray
 
     def __post_init__(self):
-        w = as_float_array(self.weights, "weights", ndim=1)
-        if w.size < 1 or np.any(w < 0) or w.sum() <= 0:
-            raise ValueError("weights: need at least one weight, all >= 0 with a positive sum")
-        if abs(w.sum() - 1.0) > 1e-6:
-            raise ValueError(f"weights: must sum to 1, got {w.sum():.6g}; divide them by their sum")
-        means = as_float_array(self.means, "means", ndim=2)
-        if means.shape[0] != w.size:
-            raise ValueError(f"means: expected {w.size} rows (one per weight), got shape {means.shape}")
-        covs = as_float_array(self.covs, "covs", ndim=3)
-        if covs.shape != (w.size, means.shape[1], means.shape[1]):
-            raise ValueError(f"covs: expected shape {(w.size, means.shape[1], means.shape[1])}, got {covs.shape}")
-        for j in range(w.size):
-            spd_matrix(covs[j], f"covs[{j}]")
-        object.__setattr__(self, "weights", jnp.asarray(w / w.sum()))
+        w, means, covs = mixture_arrays(self.weights, self.means, self.covs)
+        object.__setattr__(self, "weights", jnp.asarray(w))
         object.__setattr__(self, "means", jnp.asarray(means))
         object.__setattr__(self, "covs", jnp.asarray(covs))
 

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from ..core.checks import positive_float, positive_int
 from ..core.resources import Work, estimate
 
 METHODS = ("sddp", "ddp", "fixed", "lawnmower", "greedy")
@@ -42,3 +43,41 @@ def search_work(grid, eid_grid, budget: int, replan_every: int, n_targets: int) 
         search_steps=budget,
         replans=-(-int(budget) // int(replan_every)),
     )
+
+
+def probability(value, name: str) -> float:
+    """A probability in [0, 1) (ValueError naming ``name`` otherwise)."""
+    v = positive_float(value, name, allow_zero=True)
+    if v >= 1:
+        raise ValueError(f"{name}: must be a probability in [0, 1), got {value}")
+    return v
+
+
+def sensor_parameters(kind: str, given: dict) -> dict:
+    """The numbers of a built-in sensor (``range_detector`` or ``bearing_sensor``, the keywords of
+    its constructor), checked: ``range`` and ``std`` > 0, ``p_max`` in (0, 1), ``false_alarm`` and
+    ``outlier`` in [0, 1). Raises TypeError or ValueError naming the parameter."""
+    checks = {
+        "range": lambda v, n: positive_float(v, n),
+        "std": lambda v, n: positive_float(v, n),
+        "p_max": probability,
+        "false_alarm": probability,
+        "outlier": probability,
+    }
+    out = {name: checks[name](value, name) for name, value in given.items() if name in checks}
+    if "p_max" in out and out["p_max"] <= 0:
+        raise ValueError(
+            f"p_max: must be > 0 (the {'detector' if kind == 'range_detector' else 'sensor'} would never see the target)"
+        )
+    return out
+
+
+def check_settings(threshold, success_radius=None, lane=None, max_iterations: int = 50) -> None:
+    """The numbers of a search's settings that need no grid or model: ``threshold``, ``success_radius``
+    and ``lane`` > 0 (domain units), ``max_iterations`` >= 1. Raises TypeError or ValueError naming it."""
+    positive_float(threshold, "threshold")
+    if success_radius is not None:
+        positive_float(success_radius, "success_radius")
+    if lane is not None:
+        positive_float(lane, "lane")
+    positive_int(max_iterations, "max_iterations")

@@ -30,9 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..core.checks import as_float_array, choice, positive_float, positive_int
+from ..core.checks import as_float_array, choice, positive_int
 from ..core.resources import check_work
-from ..problems.search_rules import METHODS, PLANNED, search_work  # noqa: F401 (the search reads them here)
+from ..problems.search_rules import METHODS, PLANNED, check_settings, search_work  # noqa: F401 (the search reads them here)
 from ..simulation.receding import closed_loop_guess, shifted
 from ..solver.driver import solve
 from ..solver.results import Status
@@ -166,13 +166,8 @@ class SearchSettings:
     def __post_init__(self):
         positive_int(self.replan_every, "replan_every")
         positive_int(self.budget, "budget")
-        positive_float(self.threshold, "threshold")
-        if self.success_radius is not None:
-            positive_float(self.success_radius, "success_radius")
-        if self.lane is not None:
-            positive_float(self.lane, "lane")
+        check_settings(self.threshold, self.success_radius, self.lane, self.max_iterations)
         choice(self.eid, "eid", eidmod.KINDS)
-        positive_int(self.max_iterations, "max_iterations")
 
     @property
     def radius(self) -> float:

@@ -33,6 +33,7 @@ import numpy as np
 
 from ..core.checks import as_float_array, positive_float
 from ..core.pytree import pytree_dataclass
+from ..problems.search_rules import sensor_parameters
 
 _TINY = 1e-12  # detection probabilities are kept in [TINY, 1 - TINY] inside the logarithms
 
@@ -167,13 +168,6 @@ def _bearing(params, x, theta):
     return jnp.arctan2(d[1], d[0])[None]
 
 
-def _probability_param(value, name):
-    v = positive_float(value, name, allow_zero=True)
-    if v >= 1:
-        raise ValueError(f"{name}: must be a probability in [0, 1), got {value}")
-    return v
-
-
 def range_detector(range: float = 1.0, p_max: float = 0.9, false_alarm: float = 0.01) -> Sensor:
     """Binary detector: q = pf + (1 - pf) p_max exp(-r^2 / (2 range^2)), r the distance to the target.
 
@@ -187,13 +181,7 @@ def range_detector(range: float = 1.0, p_max: float = 0.9, false_alarm: float = 
         TypeError: a parameter that is not a number.
         ValueError: ``range`` <= 0, or a probability out of its range.
     """
-    params = {
-        "range": positive_float(range, "range"),
-        "p_max": _probability_param(p_max, "p_max"),
-        "false_alarm": _probability_param(false_alarm, "false_alarm"),
-    }
-    if params["p_max"] <= 0:
-        raise ValueError("p_max: must be > 0 (the detector would never see the target)")
+    params = sensor_parameters("range_detector", {"range": range, "p_max": p_max, "false_alarm": false_alarm})
     return Sensor(detect=_detector_probability, params=params, name="range_detector")
 
 
@@ -212,13 +200,12 @@ def bearing_sensor(range: float = 2.0, std: float = 0.1, p_max: float = 0.9, out
         TypeError: a parameter that is not a number.
         ValueError: ``range`` or ``std`` <= 0, or a probability out of its range.
     """
-    params = {"range": positive_float(range, "range"), "p_max": _probability_param(p_max, "p_max")}
-    if params["p_max"] <= 0:
-        raise ValueError("p_max: must be > 0 (the sensor would never see the target)")
+    checked = sensor_parameters("bearing_sensor", {"range": range, "p_max": p_max, "std": std, "outlier": outlier})
+    params = {"range": checked["range"], "p_max": checked["p_max"]}
     return Sensor(
         detect=_gaussian_falloff,
         mean=_bearing,
-        std=[positive_float(std, "std")],
+        std=[checked["std"]],
         wrap=(True,),
         outlier=outlier,
         params=params,
