@@ -342,6 +342,24 @@ def test_check_refuses_a_mixture_and_a_search_as_their_commands_do(tmp_path, cap
         f"{tmp_path / 's.toml'}: 2 errors"]
 
 
+def test_every_broken_solver_key_is_reported_at_once_in_one_words(tmp_path, capsys):
+    """Found by a new user's tryout (issue 34): method = "sdp", max_iterations = -5 and tolerance = -1
+    gave only the method's line; and -5 said "must be an integer >= 0" where 0 says "must be >= 1"."""
+    bad = (EXAMPLE.replace('method = "sddp"', 'method = "sdp"').replace("max_iterations = 1000", "max_iterations = -5")
+           .replace("tolerance = 1e-6 ", "tolerance = -1.0 "))
+    assert 'method = "sdp"' in bad and "max_iterations = -5" in bad and "tolerance = -1.0" in bad
+    (tmp_path / "s.toml").write_text(bad)
+    assert check.main(type("Args", (), {"file": tmp_path / "s.toml"})) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        'error: solver.method: must be "sddp" or "ddp", got \'sdp\'',
+        "error: solver.max_iterations: must be >= 1, got -5",
+        "error: solver.tolerance: must be in (0, 1), got -1.0",
+        f"{tmp_path / 's.toml'}: 3 errors"]
+    (tmp_path / "z.toml").write_text(EXAMPLE.replace("max_iterations = 1000", "max_iterations = 0"))
+    assert check.main(type("Args", (), {"file": tmp_path / "z.toml"})) == 2
+    assert "error: solver.max_iterations: must be >= 1, got 0" in capsys.readouterr().err
+
+
 def test_every_shipped_example_follows_checks_advice_or_says_why_not():
     """Found by a new user's tryout (issue 34): check warned a short horizon (or a coarse K) for 5 of
     the 11 example problem files, and only one said why: whom to trust, the examples or the advice?"""

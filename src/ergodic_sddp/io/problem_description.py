@@ -31,6 +31,7 @@ from .problem_schema import (
     SCHEMA,
     USER_MODEL_KEYS,
     ProblemFileError,
+    ProblemFileErrors,
     closest,
     closest_name,
     density_keys,
@@ -354,20 +355,33 @@ def _hessian(s: dict) -> str:
 
 
 def _solver(s: dict) -> tuple[str, SolverOptions, np.ndarray | None]:
+    """[solver]: every broken key at once (``raise_all``)."""
+    errors: list = []
+
+    def rule(read):
+        try:
+            return read()
+        except ProblemFileError as exc:
+            errors.append(exc)
+            return None
+
     method = s.get("method", "sddp")
     if method not in METHODS:
-        raise err("solver.method", f"must be \"sddp\" or \"ddp\", got {method!r}")
+        errors.append(err("solver.method", f"must be \"sddp\" or \"ddp\", got {method!r}"))
     iterations = s.get("max_iterations", SolverOptions.max_iterations)
-    library("solver", lambda: check_iterations(iterations))
-    if iterations < 1:
-        raise err("solver.max_iterations", f"must be >= 1, got {iterations}")
+    if iterations < 1:  # one message for 0 and -5 (a file's solve needs an iteration)
+        errors.append(err("solver.max_iterations", f"must be >= 1, got {iterations}"))
+    else:
+        rule(lambda: library("solver", lambda: check_iterations(iterations)))
     tolerance = s.get("tolerance", SolverOptions.tolerance)
     if not 0 < tolerance < 1:
-        raise err("solver.tolerance", f"must be in (0, 1), got {tolerance}")
+        errors.append(err("solver.tolerance", f"must be in (0, 1), got {tolerance}"))
+    hessian = rule(lambda: _hessian(s))
+    guess = rule(lambda: numbers("solver.guess", s["guess"]) if s.get("guess") else None)
+    raise_all(errors)
     options = library(
-        "solver", lambda: SolverOptions(max_iterations=iterations, tolerance=float(tolerance), hessian=_hessian(s))
+        "solver", lambda: SolverOptions(max_iterations=iterations, tolerance=float(tolerance), hessian=hessian)
     )
-    guess = numbers("solver.guess", s["guess"]) if s.get("guess") else None
     return method, options, guess
 
 
@@ -487,6 +501,9 @@ def read_sections(raw: dict) -> tuple[Sections, list]:
             return None
         try:
             return read(tables.get(section))
+        except ProblemFileErrors as exc:  # a section's several broken rules (solver's)
+            errors.extend(exc.errors)
+            return None
         except ProblemFileError as exc:
             errors.append(exc)
             return None
