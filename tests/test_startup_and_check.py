@@ -392,6 +392,21 @@ def test_a_sweep_points_broken_rules_are_a_line_each_and_counted(tmp_path, capsy
         f"error: base: cannot read nope.toml: there is no file {tmp_path / 'nope.toml'}")
 
 
+def test_a_sweeps_broken_points_are_all_reported_with_the_builds_size_rules(tmp_path, capsys):
+    """Found by a new user's tryout (issue 34): a list sweep whose point 0 had a misspelt axis and an R
+    of 3 numbers, and whose point 1 had sigma = -0.5, reported only the misspelt key: the first broken
+    point stopped the check, and R's size (a build rule) was never looked at."""
+    (tmp_path / "base.toml").write_text(tiny_problem_file())
+    (tmp_path / "s.toml").write_text('base = "base.toml"\nmode = "list"\n[sweep]\n'
+                                     '"noise.sigma" = [0.0, -0.5]\n"noise.sigmaa" = [0.0, 0.2]\n'
+                                     '"cost.R" = [[0.1, 0.1, 0.1], [0.1, 0.1]]\n')
+    assert check.main(type("Args", (), {"file": tmp_path / "s.toml"})) == 2
+    err = capsys.readouterr().err
+    assert 'error: sweep."noise.sigmaa" = 0.0: noise.sigmaa: unknown key' in err, err
+    assert 'error: sweep."cost.R" = [0.1, 0.1, 0.1]: cost.R: this robot has 2 inputs' in err, err
+    assert 'error: sweep."noise.sigma" = -0.5: noise.sigma: must be >= 0, got -0.5' in err, err
+
+
 def test_check_tells_a_sweep_file_and_its_typos(tmp_path, capsys):
     (tmp_path / "base.toml").write_text(EXAMPLE)
     (tmp_path / "s.toml").write_text('base = "base.toml"\nmodes = "grid"\n[sweep]\n"noise.sigma" = [0.1, 0.2]\n')

@@ -16,9 +16,8 @@ from pathlib import Path
 
 
 from ..core import checks
-from ..io.images import unreadable
-from ..io.problem_description import control_weight, read_sections, read_toml
-from ..io.problem_schema import ProblemFileError, err, raise_all
+from ..io.problem_description import build_errors, read_sections, read_toml
+from ..io.problem_schema import raise_all
 from ..problems.model_shapes import MODEL_SHAPES
 
 SEARCH_SECTIONS = ("sensor", "targets", "search")  # a file with one of them is a search file
@@ -46,50 +45,8 @@ def checked_problem(path: Path, overrides: dict | None = None):
         section, _, key = dotted.partition(".")
         raw.setdefault(section, {})[key] = value
     sections, errors = read_sections(raw)
-    raise_all(errors + list(_sizes_errors(sections, Path(path).parent)))
+    raise_all(errors + list(build_errors(sections, Path(path).parent)))
     return sections.description()
-
-
-def _sizes_errors(d, base: Path):
-    """The errors the build would raise that a built-in model's table (sizes), numpy and the file
-    system show already: x0's length, R's shape, the limits' and the guess's lengths, a covariance
-    that is not positive definite, a map file that cannot be read. ``d``: the sections that could
-    be read (``problem_description.Sections``; None where broken), so that these errors come
-    together with the others of the file."""
-    if d.density is not None:
-        if d.density.type == "image" and (problem := unreadable((base / d.density.file).expanduser())) is not None:
-            yield err("density.file", problem)
-        yield from _covariance_errors(d.density)
-    if d.models is None or d.team or d.models[0].is_user_model:
-        return
-    model = d.models[0]
-    _, n_state, n_control, _ = MODEL_SHAPES[model.model]
-    n_state, n_control = n_state(model.params), n_control(model.params)
-    if d.x0 is not None and d.x0.size != n_state:
-        yield err("initial.x0", f"expected {n_state} numbers (the state of {model.model}), got {d.x0.size}")
-    if d.cost is not None:
-        try:
-            control_weight(d.cost, n_control)
-        except ProblemFileError as exc:
-            yield exc
-    if d.limits is not None and (d.limits[0].size != n_control or d.limits[1].size != n_control):
-        yield err("limits", f"lower and upper need {n_control} entries (one per input)")
-    guess = None if d.solver is None else d.solver[2]
-    if guess is not None and guess.size != n_control:
-        yield err("solver.guess", f"expected {n_control} numbers (one per input), got {guess.size}")
-
-
-def _covariance_errors(density):
-    """The solve's own rules of a Gaussian (density.cov symmetric positive definite) or a mixture
-    (weights, means and covariances: core.checks.mixture_arrays), in numpy."""
-    try:
-        if density.type == "gaussian" and density.cov is not None:
-            checks.spd_matrix(density.cov, "cov")
-        elif density.type == "mixture" and all(v is not None for v in (density.weights, density.means, density.covs)):
-            checks.mixture_arrays(density.weights, density.means, density.covs)
-    except (TypeError, ValueError) as exc:
-        name, _, why = str(exc).partition(": ")
-        yield err(f"density.{name}", why)
 
 
 def outside_domain(d) -> str | None:

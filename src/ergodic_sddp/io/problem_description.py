@@ -19,11 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core import checks
 from ..core.checks import ParameterError, nesting_error
 from ..core.files import StoreError, regular_file
 from ..core.resources import check_iterations, check_work, estimate
 from ..problems.model_shapes import MODEL_SHAPES
 from ..solver.options import EXPANSIONS, HESSIAN_OF_EXPANSION, HESSIANS, METHODS, SolverOptions
+from .images import unreadable
 from .problem_schema import (
     AGENT_KEYS,
     DENSITY_KEYS,
@@ -525,6 +527,49 @@ def read_sections(raw: dict) -> tuple[Sections, list]:
     solver = checked("solver", lambda table: _solver(table or {}))
     parts = Sections(domain, horizon, density, noise, team, models, x0, cost, limits, receding, solver)
     return parts, errors
+
+
+def build_errors(d: Sections, base: Path):
+    """The errors the build would raise that a built-in model's table (sizes), numpy and the file
+    system show already: x0's length, R's shape, the limits' and the guess's lengths, a covariance
+    that is not positive definite, a map file that cannot be read. ``d``: the sections that could
+    be read (``problem_description.Sections``; None where broken), so that these errors come
+    together with the others of the file."""
+    if d.density is not None:
+        image = d.density.file if d.density.type == "image" else None
+        if image is not None and (problem := unreadable((base / image).expanduser())) is not None:
+            yield err("density.file", problem)
+        yield from _density_rule_errors(d.density)
+    if d.models is None or d.team or d.models[0].is_user_model:
+        return
+    model = d.models[0]
+    _, n_state, n_control, _ = MODEL_SHAPES[model.model]
+    n_state, n_control = n_state(model.params), n_control(model.params)
+    if d.x0 is not None and d.x0.size != n_state:
+        yield err("initial.x0", f"expected {n_state} numbers (the state of {model.model}), got {d.x0.size}")
+    if d.cost is not None:
+        try:
+            control_weight(d.cost, n_control)
+        except ProblemFileError as exc:
+            yield exc
+    if d.limits is not None and (d.limits[0].size != n_control or d.limits[1].size != n_control):
+        yield err("limits", f"lower and upper need {n_control} entries (one per input)")
+    guess = None if d.solver is None else d.solver[2]
+    if guess is not None and guess.size != n_control:
+        yield err("solver.guess", f"expected {n_control} numbers (one per input), got {guess.size}")
+
+
+def _density_rule_errors(density):
+    """The solve's own rules of a Gaussian (density.cov symmetric positive definite) or a mixture
+    (weights, means and covariances: core.checks.mixture_arrays), in numpy."""
+    try:
+        if density.type == "gaussian" and density.cov is not None:
+            checks.spd_matrix(density.cov, "cov")
+        elif density.type == "mixture" and all(v is not None for v in (density.weights, density.means, density.covs)):
+            checks.mixture_arrays(density.weights, density.means, density.covs)
+    except (TypeError, ValueError) as exc:
+        name, _, why = str(exc).partition(": ")
+        yield err(f"density.{name}", why)
 
 
 def describe(raw: dict) -> ProblemDescription:

@@ -368,12 +368,22 @@ def _validate(sweep: Sweep, rollouts_source: str = "montecarlo.rollouts", build:
         if p.key in keys:
             raise _err("sweep", f"points {keys[p.key]} and {p.index} are the same problem ({_describe(p.values)})")
         keys[p.key] = p.index
-    described = set()
+    described, broken = set(), {}
     for p in sweep.points:  # every point through the problem file's checks (cheap: nothing is built)
         problem = point_key(p.raw, 0, 0)
         if problem not in described:
-            describe_point(p)
+            for line in point_errors(p, sweep.base_dir):
+                broken.setdefault(line, None)  # each broken rule once, in the points' order
             described.add(problem)
+    if broken:
+        lines = list(broken)
+        shown = lines[:MAX_ERROR_LINES] + (
+            [f"... and {len(lines) - MAX_ERROR_LINES} more broken rules of other points"]
+            if len(lines) > MAX_ERROR_LINES
+            else []
+        )
+        errors = [SweepFileError(line) for line in shown]
+        raise errors[0] if len(errors) == 1 else SweepFileErrors(errors)
     if not build:
         return
     built = set()
@@ -387,6 +397,18 @@ def _validate(sweep: Sweep, rollouts_source: str = "montecarlo.rollouts", build:
             except ValueError as exc:
                 raise SweepFileError(str(exc)) from None
             built.add(problem)
+
+
+MAX_ERROR_LINES = 20  # a sweep's broken rules printed; the rest are counted
+
+
+def point_errors(point: Point, base_dir: Path) -> list[str]:
+    """Every broken rule of the point's problem that the file shows without building it (the
+    problem file's checks and the build's size rules, ``problem_description.build_errors``), one
+    line each naming the swept key it comes from."""
+    sections, errors = problem_description.read_sections(copy.deepcopy(point.raw))
+    errors += list(problem_description.build_errors(sections, base_dir))
+    return [_blame(str(e), point.values) for e in errors]
 
 
 def describe_point(point: Point):
