@@ -62,7 +62,11 @@ def test_a_plan_that_leaves_a_rich_region_out_is_warned():
     report = {"cells": [4, 2], "information": info.tolist(), "time": time.tolist()}
     warning = coverage.missed_region(report, [20.0, 10.0])
     assert warning.startswith("coverage: 4 cells of the 4 x 2 grid holding 25 % of the information got 0 % of "
-                              "the time (the least served: x 5-10, y 5-10)"), warning
+                              "the time (the richest of them: x 5-10, y 5-10, 7 % of the information)"), warning
+    assert "cost.R" not in warning
+    # found by the second tryout: the lever on a map the robot crossed at 0.14 m/s was a lower R
+    slow = coverage.missed_region(report, [20.0, 10.0], mean_speed=0.14, speed=1.0)
+    assert "the path's mean speed is 0.14 per s, under half the 1 the horizon advice assumes: a lower cost.R" in slow
     # the paper's problem's plan (sweep_base at sigma_s = 0.2): its poorest cell got 18 % of the time for
     # 25 % of the information; the cells it leaves out are nearly empty
     info = np.full((4, 4), 0.005)

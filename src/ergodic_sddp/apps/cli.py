@@ -140,11 +140,13 @@ def _user_command(args) -> int:
                 return 130
             for line in runs.unconverged_warnings(summary, "solver.max_iterations"):
                 print(line, file=sys.stderr)
-            from .coverage import missed_region
+            from .coverage import ASSUMED_SPEED, missed_region
 
-            lengths = loaded.problem.basis.lengths
-            if "coverage" in summary and (missed := missed_region(summary["coverage"], lengths)):
-                print(f"warning: {missed}", file=sys.stderr)
+            if "coverage" in summary:
+                report, speed = summary["coverage"], loaded.description.horizon.speed or ASSUMED_SPEED
+                missed = missed_region(report, loaded.problem.basis.lengths, report.get("mean_speed"), speed)
+                if missed:
+                    print(f"warning: {missed}", file=sys.stderr)
             if "prediction_warning" in summary.get("monte_carlo", {}):
                 print(f"warning: {summary['monte_carlo']['prediction_warning']}", file=sys.stderr)
             from .coverage import horizon_advice

@@ -49,7 +49,8 @@ def time_shares(points, lengths, cells) -> tuple[np.ndarray, float]:
 def coverage(problem, x) -> dict:
     """The time against the information over the coarse cells of ``problem``'s map, for the
     states ``x`` (N+1, n) of a solve: {"cells", "information", "time" (nested lists, one number per
-    cell, x index first), "outside", "distance"}."""
+    cell, x index first), "outside", "distance", "mean_speed" (the explored coordinates' path length
+    over the horizon, per agent, averaged)}."""
     from ..problems.densities import values_on
 
     lengths = np.asarray(problem.basis.lengths, dtype=float)
@@ -57,12 +58,14 @@ def coverage(problem, x) -> dict:
     explored = np.asarray(x)[:, np.asarray(problem.agent_explored)]  # (N+1, agents, d)
     info = information_shares(lambda p: values_on(problem.density, p), lengths, cells)
     time, outside = time_shares(explored.reshape(-1, lengths.size), lengths, cells)
+    travelled = np.linalg.norm(np.diff(explored, axis=0), axis=-1).sum(axis=0)  # (agents,) path lengths
     return {
         "cells": list(cells),
         "information": info.tolist(),
         "time": time.tolist(),
         "outside": outside,
         "distance": distance(time, info, outside),
+        "mean_speed": float(travelled.mean() / (problem.dt * problem.horizon)),
     }
 
 
@@ -79,12 +82,7 @@ def _worst_cell(report: dict, lengths) -> tuple[str, float, float]:
     info, time = np.asarray(report["information"]), np.asarray(report["time"])
     cells = tuple(report["cells"])
     worst = np.unravel_index(int(np.argmax(info - time)), cells)
-    size = np.asarray(lengths, dtype=float) / np.asarray(cells)
-    where = ", ".join(
-        f"{'xyz'[i] if i < 3 else f'x{i}'} {worst[i] * size[i]:g}-{(worst[i] + 1) * size[i]:g}"
-        for i in range(len(cells))
-    )
-    return where, float(info[worst]), float(time[worst])
+    return _cell_name(worst, lengths, cells), float(info[worst]), float(time[worst])
 
 
 def describe(report: dict, lengths) -> str:
@@ -105,20 +103,41 @@ MISSED_INFORMATION = 0.10
 MISSED_FRACTION = 0.25
 
 
-def missed_region(report: dict, lengths) -> str | None:
-    """The warning (without "warning: ") of a plan that leaves rich cells almost unvisited, or None."""
+SLOW_PATH = 0.5  # a path whose mean speed is below this fraction of the speed the advice assumes is slow
+
+
+def _cell_name(index, lengths, cells) -> str:
+    size = np.asarray(lengths, dtype=float) / np.asarray(cells)
+    return ", ".join(
+        f"{'xyz'[i] if i < 3 else f'x{i}'} {index[i] * size[i]:g}-{(index[i] + 1) * size[i]:g}"
+        for i in range(len(cells))
+    )
+
+
+def missed_region(report: dict, lengths, mean_speed: float | None = None, speed: float = 1.0) -> str | None:
+    """The warning (without "warning: ") of a plan that leaves rich cells almost unvisited, or None.
+    ``mean_speed``: the path's (domain units per second), said with the advice to lower cost.R when
+    it is under SLOW_PATH times ``speed``, the speed the horizon advice assumes."""
     info, time = np.asarray(report["information"]), np.asarray(report["time"])
     starved = time < MISSED_FRACTION * info
     if info[starved].sum() < MISSED_INFORMATION:
         return None
-    where, _, _ = _worst_cell(report, lengths)
+    richest = np.unravel_index(int(np.argmax(np.where(starved, info, -1.0))), info.shape)
     count = int(starved.sum())
+    slow = (
+        f"; the path's mean speed is {mean_speed:.2g} per s, under half the {speed:g} the horizon advice "
+        "assumes: a lower cost.R (the inputs' price) lets it move more"
+        if mean_speed is not None and mean_speed < SLOW_PATH * speed
+        else ""
+    )
     return (
         f"coverage: {count} cell{'s' if count != 1 else ''} of the {' x '.join(str(c) for c in report['cells'])} "
         f"grid holding {100 * info[starved].sum():.0f} % of the information got {100 * time[starved].sum():.0f} % "
-        f"of the time (the least served: {where}): the plan leaves them out, converged or not (a horizon too "
-        "short to reach them, or a local minimum); a longer horizon.T, or an initial.x0, solver.guess or "
-        '--warm-start that heads there, may reach them (docs/problems.md, "How long a horizon, how many modes")'
+        f"of the time (the richest of them: {_cell_name(richest, lengths, report['cells'])}, "
+        f"{100 * info[richest]:.0f} % of the information): the plan leaves them out, converged or not (a horizon "
+        "too short to reach them, or a local minimum); a longer horizon.T, or an initial.x0, solver.guess or "
+        f"--warm-start that heads there, may reach them{slow} "
+        '(docs/problems.md, "How long a horizon, how many modes")'
     )
 
 
