@@ -130,6 +130,11 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
                 summaries[m] = {**r.summary(), "seconds": time.perf_counter() - t}
                 _save_run(stage / "runs" / f"{m}.npz", r, explored)
                 log(_verdict(r, summaries[m]["seconds"]))
+                if trials and len(summaries) == 1 and len(spec.methods) > 1:  # the earliest a pace is known
+                    seconds = summaries[m]["seconds"]
+                    basis = f"{m}'s search above took {seconds:.0f} s, compilation included, for each of the {len(spec.methods)} methods"
+                    if (line := trials_estimate(seconds * len(spec.methods), trials, workers, basis)) is not None:
+                        log(line)
                 if description is not None and "seconds" in first_plan:
                     startup.remember(description, first_plan["seconds"])
             info = _info(spec, summaries)
@@ -208,16 +213,18 @@ def duration_text(seconds: float) -> str:
     return f"{seconds / 60:.0f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
 
 
-def trials_estimate(single_seconds: float, trials: int, workers: int) -> str | None:
+def trials_estimate(single_seconds: float, trials: int, workers: int, basis: str | None = None) -> str | None:
     """The line that says how long ``trials`` trials will take, from the single searches of every
-    method just run (``single_seconds`` in all, compilation included: an upper estimate), on
-    ``workers`` threads; None when that is under LONG_RUN_SECONDS."""
+    method (``single_seconds`` in all, compilation included: an upper estimate; ``basis`` says where
+    the number came from when it is not those searches), on ``workers`` threads; None when that is
+    under LONG_RUN_SECONDS."""
     seconds = single_seconds * trials / max(1, min(workers, cpu_cores(), trials))
     if seconds < LONG_RUN_SECONDS:
         return None
+    basis = basis or f"the single searches above took {single_seconds:.0f} s, compilation included"
     return (
-        f"Monte Carlo: {trials} trials, about {duration_text(seconds)} on this machine (the single searches "
-        f"above took {single_seconds:.0f} s, compilation included; {min(workers, cpu_cores(), trials)} at a time)"
+        f"Monte Carlo: {trials} trials, about {duration_text(seconds)} on this machine ({basis}; "
+        f"{min(workers, cpu_cores(), trials)} at a time)"
     )
 
 
