@@ -369,8 +369,8 @@ def test_a_long_search_monte_carlo_says_how_long_it_will_take():
                            "took 30 s, compilation included; 1 at a time)"), line
     assert "about 8.3 h" in search_run.trials_estimate(300.0, 100, workers=1)
     # the second tryout: on the large map the line came only after five single searches; it comes after the first
-    early = search_run.trials_estimate(5 * 60.0, 1000, workers=2, basis="sddp's search above took 60 s")
-    assert early.startswith("Monte Carlo: 1000 trials, about 41.7 h on this machine (sddp's search above took 60 s; "), early
+    early = search_run.trials_estimate(5 * 60.0, 1000, workers=1, basis="sddp's search above took 60 s")
+    assert early == "Monte Carlo: 1000 trials, about 83.3 h on this machine (sddp's search above took 60 s; 1 at a time)"
 
 
 def _sweep_file(tmp_path, axes: str, montecarlo="rollouts = 0") -> Path:
