@@ -218,20 +218,25 @@ def test_a_long_monte_carlo_says_how_far_it_is_and_how_long_is_left(capsys, monk
 
 
 # --- check ------------------------------------------------------------------------------------
-def test_a_log_gets_the_compile_notice_when_the_solve_is_slow_to_start(tmp_path, capsys, monkeypatch):
-    """Found by a new user's tryout (issue 34): piped into a log, solve was silent for 15 s on an
-    empty cache (the notice went to terminals only); it comes before the first iteration now, after
-    the build and a moment (LOG_NOTICE_AFTER) without an iteration, so that a solve that fails at
-    once keeps its one error line."""
+def test_a_log_gets_the_compile_notice_first(tmp_path, capsys, monkeypatch):
+    """Found by new users' tryouts (issue 34): piped into a log, solve was silent for 15 s on an empty
+    cache (the notice went to terminals only); then, with the notice 2 s after the build, for 4-6 s.
+    A log gets it first, as a terminal does, before JAX is imported."""
     from ergodic_sddp.apps.cli import main
+    from ergodic_sddp.io import problem_file
 
-    monkeypatch.setattr(startup, "LOG_NOTICE_AFTER", 0.0)
+    built = problem_file.load
+
+    def solve_then(*args, **kwargs):  # the notice is out before the problem is built
+        assert "compiling the solver" in capsys.readouterr().err
+        return built(*args, **kwargs)
+
+    monkeypatch.setattr(problem_file, "load", solve_then)
     monkeypatch.setenv("ERGODIC_SDDP_CACHE", str(tmp_path / "cache"))
     (tmp_path / "p.toml").write_text(tiny_problem_file(max_iterations=1))
     assert main(["solve", str(tmp_path / "p.toml"), "--out", str(tmp_path / "o"), "--rollouts", "0"]) == 0
     err = capsys.readouterr().err.splitlines()
-    assert err[0].startswith("compiling the solver for these shapes — first time on this machine, about "), err
-    assert err[1].startswith("iter    1 "), err
+    assert err[0].startswith("iter    1 "), err  # after the notice, which solve_then read
 
 
 def test_check_reports_every_error_at_once_with_the_closest_key(tmp_path, capsys):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import sys
-import threading
 import warnings
 from pathlib import Path
 
@@ -100,33 +99,21 @@ def _user_command(args) -> int:
             }
             # a bar only on a terminal; in a log or a pipe a line now and then (a bar would bury the messages)
             mode = "lines" if args.verbose else "off" if args.no_progress else "bar" if sys.stderr.isatty() else "log"
-            # a log gets the notice a terminal got at once when the solve is still starting a moment after
-            # the build: a solve that fails or runs at once keeps its output as it was (one error line)
-            notice = threading.Timer(startup.LOG_NOTICE_AFTER, startup.announce, (loaded.description,))
-            notice.daemon = True
-            if mode == "log":
-                notice.start()
             try:
                 rollout_progress = CountProgress("Monte Carlo", "rollout", "log" if mode == "lines" else mode)
                 starting = startup.bar_state(loaded.description) if mode == "bar" else "compiling"
                 with SolveProgress(loaded.options.max_iterations, loaded.method, mode, starting=starting) as progress:
-
-                    def first(record):  # the first iteration came: no notice needed any more
-                        notice.cancel()
-                        progress(record)
-
                     summary = runs.solve_to_directory(
                         loaded,
                         out,
                         rollouts=args.rollouts,
                         seed=args.seed,
-                        callback=first,
+                        callback=progress,
                         guess=guess,
                         record=record,
                         rollout_progress=rollout_progress,
                     )
             finally:
-                notice.cancel()
                 rollout_progress.close()
             startup.remember(loaded.description, progress.start_seconds)
             if str(summary.get("status", "")).startswith("interrupted"):  # the solver kept its best iterate
@@ -337,10 +324,11 @@ def _solve_overrides(args) -> dict:
 
 
 def _announced_solve(args) -> bool:
-    """Check solve's problem file (every error, no JAX) and, on a terminal, print the solve's first
-    line (the compile notice, :mod:`~ergodic_sddp.apps.startup`; a log gets it once the problem is
-    built, so that a refusal stays its one line); False when the file is refused (its errors
-    printed). The horizon advice comes after the solve, beside the coverage it explains."""
+    """Check solve's problem file (every error, no JAX) and print the solve's first line (the
+    compile notice, :mod:`~ergodic_sddp.apps.startup`; in a log too, unless --no-progress); False
+    when the file is refused (its errors printed). A refusal only the build finds (a user model's,
+    a rule of the library) comes after the notice. The horizon advice comes after the solve,
+    beside the coverage it explains."""
     from .check import checked_problem, report
     from .startup import announce
 
@@ -349,7 +337,7 @@ def _announced_solve(args) -> bool:
     except ValueError as exc:
         report(exc)
         return False
-    if sys.stderr.isatty():
+    if sys.stderr.isatty() or not args.no_progress:  # a log too: its first line within a second
         announce(description)
     return True
 

@@ -55,9 +55,6 @@ def _version(package: str) -> str:
         return "?"
 
 
-LOG_NOTICE_AFTER = 2.0  # seconds after the build: a log gets the compile notice if no iteration came by then
-
-
 def bar_state(description) -> str:
     """What a solve's bar reads before its first iteration: "compiling", or "starting (compiled
     before)" where this machine has compiled its shapes."""
