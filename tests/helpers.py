@@ -115,13 +115,13 @@ def ergodic_cost_eq21(prob, x):
     return 0.5 * prob.qf * np.sum(w * z[-1] ** 2) + 0.5 * prob.q * prob.dt * np.sum(w * z[:-1] ** 2)
 
 
-# A log's compile notice (apps.startup), printed when a solve is slow to start: progress, not an error.
+# A solve's compile notice (apps.startup), its first line: progress, not an error.
 NOTICE = re.compile(r"^(compiling the solver for these shapes|\w+: the solver for these shapes is compiled)")
 
 
 def one_line_error(capsys) -> str:
-    """The one error line of a refused command (a log's compile notice before it is progress, not
-    part of the error)."""
+    """The one error line of a refused command (a compile notice before it is progress, not part of
+    the error)."""
     err = "\n".join(line for line in capsys.readouterr().err.strip().splitlines() if not NOTICE.match(line))
     assert len(err.splitlines()) == 1 and "Traceback" not in err, err
     return err

@@ -13,6 +13,7 @@ import pytest
 import ergodic_sddp as es
 from ergodic_sddp.io import problem_file
 from ergodic_sddp.apps.cli import main
+from helpers import one_line_error
 
 BASE = tomllib.loads(problem_file.EXAMPLE)
 PROBLEMS_PAGE = Path(__file__).resolve().parents[1] / "docs" / "problems.md"  # the site's problem-file page
@@ -237,8 +238,8 @@ def test_cli_reports_user_module_errors_in_one_line(tmp_path, capsys, monkeypatc
     monkeypatch.syspath_prepend(str(tmp_path))
     path = robot_problem(tmp_path, module_text="raise RuntimeError('broken')\n", name="robots_cli_i11")
     assert main(["solve", str(path), "--out", str(tmp_path / "out")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: dynamics.model:") and "\n" not in err
+    # the compile notice comes first (progress, printed before the build imports the module)
+    assert one_line_error(capsys).startswith("error: dynamics.model:")
 
 
 # --- item 15: the init file, --help and docs/problems.md agree with the schema ----------------
