@@ -118,6 +118,17 @@ def test_a_rerun_says_what_it_read_and_a_reduced_run_says_its_verdict_is_not_the
     assert verdict.endswith("(this run's dt, rollouts, sigmas are not the study's: docs/paper-study.md is the full run)")
 
 
+def test_a_variance_claim_says_that_its_numbers_are_standard_deviations(finished):
+    """Found by a new user's tryout (issue 34): "S-DDP has a lower variance of the ergodic cost" showed
+    "S-DDP 0.166 vs DDP 0.9804", the standard deviations of the cells table, under the word variance."""
+    claims = json.loads((finished / "summary.json").read_text())["claims"]
+    cells = {(c["sigma"], c["algorithm"]): c for c in json.loads((finished / "summary.json").read_text())["cells"]}
+    variance = [c for c in claims if "lower variance" in c["claim"]]
+    assert variance and all(c["measured"].startswith("sigma=0.5: std S-DDP ") for c in variance), variance
+    std = cells[(0.5, "sddp")]["ergodic_cost"]["std"]
+    assert f"std S-DDP {std:.4g} vs" in next(c["measured"] for c in variance if "ergodic cost" in c["claim"])
+
+
 def test_different_configuration_is_refused(finished, capsys):
     assert main(["reproduce", "--out", str(finished), "--sigmas", "0,0.5", "--seed", "3", *SMALL]) == 2
     assert "different configuration" in capsys.readouterr().err

@@ -329,7 +329,7 @@ def json_numbers(value):
 
 # summary.json's "interrupted" of a solve whose figures Ctrl-C stopped (every result file is whole)
 FIGURES_STOPPED = (
-    "an interrupt (Ctrl-C or SIGTERM) stopped the figures: the solve and its simulations are kept; "
+    "an interrupt (Ctrl-C or SIGTERM) stopped the figures: the solve (and its Monte Carlo, if it ran) is kept; "
     "`ergodic-sddp plot DIR` draws the figures"
 )
 
@@ -339,7 +339,7 @@ FIGURES_LEFT = "not drawn: an interrupt (Ctrl-C or SIGTERM) stopped the solve or
 # summary.json's "interrupted" of a solve whose Monte Carlo Ctrl-C stopped
 MONTE_CARLO_STOPPED = (
     "an interrupt (Ctrl-C or SIGTERM) stopped the Monte Carlo: the finished solve is kept, "
-    "without the rollouts not finished and without figures (`ergodic-sddp plot DIR` draws them)"
+    "without any of its rollouts and without figures (`ergodic-sddp plot DIR` draws them)"
 )
 
 

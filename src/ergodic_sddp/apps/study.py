@@ -465,7 +465,11 @@ def evaluate_claims(
             claims.append(
                 {
                     "claim": f"S-DDP has a lower {word} of the {name} at sigma >= 0.4",
-                    "measured": "; ".join(f"sigma={s:g}: S-DDP {_fmt(a)} vs DDP {_fmt(b)}" for s, a, b in pairs),
+                    # the variance's order is the standard deviation's, which the cells table prints
+                    "measured": "; ".join(
+                        f"sigma={s:g}: {'' if stat == 'mean' else 'std '}S-DDP {_fmt(a)} vs DDP {_fmt(b)}"
+                        for s, a, b in pairs
+                    ),
                     "holds": holds,
                 }
             )
