@@ -387,8 +387,8 @@ def test_a_sweep_points_broken_rules_are_a_line_each_and_counted(tmp_path, capsy
                                      '"solver.metod" = ["ddp"]\n')
     assert check.main(type("Args", (), {"file": tmp_path / "s.toml"})) == 2
     err = capsys.readouterr().err.splitlines()
-    assert err[0].startswith("error: sweep.\"cost.RR\" = [0.1, 0.1]: cost.RR: unknown key; did you mean 'R'?")
-    assert err[1].startswith("error: sweep.\"solver.metod\" = \"ddp\": solver.metod: unknown key; did you mean "
+    assert err[0].startswith("error: sweep.\"cost.RR\": cost.RR: unknown key; did you mean 'R'?")
+    assert err[1].startswith("error: sweep.\"solver.metod\": solver.metod: unknown key; did you mean "
                              "'method'?")
     assert err[2:] == [f"{tmp_path / 's.toml'}: 2 errors"]
     (tmp_path / "s.toml").write_text('base = "nope.toml"\n[sweep]\n"noise.sigma" = [0.1]\n')
@@ -407,7 +407,7 @@ def test_a_sweeps_broken_points_are_all_reported_with_the_builds_size_rules(tmp_
                                      '"cost.R" = [[0.1, 0.1, 0.1], [0.1, 0.1]]\n')
     assert check.main(type("Args", (), {"file": tmp_path / "s.toml"})) == 2
     err = capsys.readouterr().err
-    assert 'error: sweep."noise.sigmaa" = 0.0: noise.sigmaa: unknown key' in err, err
+    assert err.count('error: sweep."noise.sigmaa": noise.sigmaa: unknown key') == 1, err  # once, not per value
     assert 'error: sweep."cost.R" = [0.1, 0.1, 0.1]: cost.R: this robot has 2 inputs' in err, err
     assert 'error: sweep."noise.sigma" = -0.5: noise.sigma: must be >= 0, got -0.5' in err, err
 

@@ -184,7 +184,7 @@ def test_resume_after_client_sigkill(files, cluster, serial, tmp_path):
     ('base = "base.toml"\n[sweep]\n"noise.sigma" = [0.1, 0.1]', 'sweep."noise.sigma": the value 0.1 appears twice'),
     ('base = "base.toml"\nmode = "list"\n[sweep]\n"noise.sigma" = [0.1, 0.2, 0.3]\n"solver.method" = ["ddp", "sddp"]',
      'sweep."solver.method": has 2 values but "noise.sigma" has 3 (mode = "list"'),
-    ('base = "base.toml"\n[sweep]\n"noise.sigmaa" = [0.1]', 'sweep."noise.sigmaa" = 0.1: noise.sigmaa: unknown key'),
+    ('base = "base.toml"\n[sweep]\n"noise.sigmaa" = [0.1]', 'sweep."noise.sigmaa": noise.sigmaa: unknown key'),
     ('base = "base.toml"\n[sweep]\n"nose.sigma" = [0.1]', 'sweep."nose.sigma" = 0.1: nose: unknown section'),
     ('base = "base.toml"\n[sweep]\n"noise.sigma" = [0.1, -1.0]', 'sweep."noise.sigma" = -1.0: noise.sigma: must be >= 0'),
     ('base = "base.toml"\n[sweep]\n"solver.method" = ["ddp", "ilqr"]', 'sweep."solver.method" = "ilqr": solver.method'),

@@ -408,7 +408,9 @@ def point_errors(point: Point, base_dir: Path) -> list[str]:
     line each naming the swept key it comes from."""
     sections, errors = problem_description.read_sections(copy.deepcopy(point.raw))
     errors += list(problem_description.build_errors(sections, base_dir))
-    return [_blame(str(e), point.values) for e in errors]
+    # a misspelt axis is wrong whatever its value: one line for the axis, not one per value
+    misspelt = lambda e: getattr(e, "unknown_key", None) is not None and e.key in point.values
+    return [f"{_axis(e.key)}: {e}" if misspelt(e) else _blame(str(e), point.values) for e in errors]
 
 
 def describe_point(point: Point):
