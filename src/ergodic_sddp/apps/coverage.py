@@ -163,7 +163,6 @@ class Features:
     area: float
     width: float
     extent: float
-    gaussian: bool  # the features have widths of their own (the K rule applies); else only the resolution
 
 
 def _gaussian_features(means, covs) -> Features:
@@ -178,7 +177,7 @@ def _gaussian_features(means, covs) -> Features:
     width = float(min(FWHM * s.min() for s in stds))
     apart = max((float(np.linalg.norm(a - b)) for a in means for b in means), default=0.0)
     extent = apart + float(max(FWHM * s.max() for s in stds))
-    return Features(area, width, extent, True)
+    return Features(area, width, extent)
 
 
 GRID_CELLS = 128  # a picture is read at most this many cells per side for its features (coarser than any K)
@@ -231,7 +230,7 @@ def _width(component: np.ndarray, cell: np.ndarray) -> float:
     return float(2 * component.ndim * volume / faces)
 
 
-def _grid_features(values: np.ndarray, lengths: np.ndarray, K: int) -> Features:
+def _grid_features(values: np.ndarray, lengths: np.ndarray) -> Features:
     """Features of a map given on a grid (a picture, a uniform map): the cells at half the peak or
     more; the smallest width is that of the narrowest connected feature (specks aside), and never
     finer than the picture's cells."""
@@ -243,7 +242,7 @@ def _grid_features(values: np.ndarray, lengths: np.ndarray, K: int) -> Features:
     extent = float(np.linalg.norm(where.max(axis=0) - where.min(axis=0) + cell))
     parts = [c for c in _components(rich) if c.sum() >= SPECK * rich.sum()]
     width = max(min(_width(c, cell) for c in parts), float(cell.max()))
-    return Features(area, width, extent, True)
+    return Features(area, width, extent)
 
 
 def map_features(description, base=None) -> Features | None:
@@ -257,7 +256,7 @@ def map_features(description, base=None) -> Features | None:
     if kind == "mixture":
         return _gaussian_features(d.density.means, d.density.covs)
     if kind == "uniform":
-        return _grid_features(np.ones((2,) * lengths.size), lengths, d.domain.K)
+        return _grid_features(np.ones((2,) * lengths.size), lengths)
     from pathlib import Path
 
     from ..io.images import load_image
@@ -267,7 +266,7 @@ def map_features(description, base=None) -> Features | None:
         values = load_image(Path(base or ".") / d.density.file, lengths, d.density.blur, d.density.invert)
     except (ProblemFileError, OSError):
         return None
-    return _grid_features(values, lengths, d.domain.K)
+    return _grid_features(values, lengths)
 
 
 def suggested_T(features: Features, speed: float, agents: int = 1) -> float:
@@ -277,10 +276,8 @@ def suggested_T(features: Features, speed: float, agents: int = 1) -> float:
     return T_STEP * math.ceil(T / T_STEP - 1e-9)
 
 
-def suggested_K(features: Features, lengths) -> int | None:
-    """The K rule's K (None where the features have no width of their own)."""
-    if not features.gaussian:
-        return None
+def suggested_K(features: Features, lengths) -> int:
+    """The K rule's K."""
     return max(MIN_K, int(round(float(np.max(lengths)) / features.width)))
 
 
@@ -322,7 +319,7 @@ def horizon_advice(description, base=None) -> list[str]:
             f"{assumed}); docs/problems.md"
         )
     K = suggested_K(features, lengths)
-    if K is not None and d.domain.K < K:
+    if d.domain.K < K:
         lines.append(
             f"domain.K = {d.domain.K} resolves {lengths.max() / d.domain.K:.3g} (L_max / K), coarser than the "
             f"smallest feature ({features.width:.3g} wide): the rule K >= L_max / w gives K = {K}"

@@ -431,25 +431,13 @@ def evaluate_claims(
             }
         )
     low = [s for s in sigmas if s <= 0.1 + 1e-12]
-    if low:
-        diffs = [
-            _rel_diff(by[(s, "sddp")]["ergodic_cost"]["mean"], by[(s, "ddp")]["ergodic_cost"]["mean"]) for s in low
-        ]
+    # the median's claim is reported beside (not instead of) the mean's: a few rollouts that nearly
+    # diverge dominate the means of heavy-tailed costs
+    for stat in ("mean", "median") if low else ():
+        diffs = [_rel_diff(by[(s, "sddp")]["ergodic_cost"][stat], by[(s, "ddp")]["ergodic_cost"][stat]) for s in low]
         claims.append(
             {
-                "claim": f"similar DDP and S-DDP mean ergodic cost at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
-                "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
-                "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs),
-            }
-        )
-        # The same claim on the median, reported beside (not instead of) the mean: a few
-        # rollouts that nearly diverge dominate the means of heavy-tailed costs.
-        diffs = [
-            _rel_diff(by[(s, "sddp")]["ergodic_cost"]["median"], by[(s, "ddp")]["ergodic_cost"]["median"]) for s in low
-        ]
-        claims.append(
-            {
-                "claim": f"similar DDP and S-DDP median ergodic cost at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
+                "claim": f"similar DDP and S-DDP {stat} ergodic cost at sigma <= 0.1 (within {SIMILAR_LOW_NOISE:.0%})",
                 "measured": ", ".join(f"sigma={s:g}: {_pct(d)}" for s, d in zip(low, diffs)),
                 "holds": all(d is not None and d <= SIMILAR_LOW_NOISE for d in diffs),
             }

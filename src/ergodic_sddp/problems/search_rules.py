@@ -58,8 +58,8 @@ def sensor_parameters(kind: str, given: dict) -> dict:
     its constructor), checked: ``range`` and ``std`` > 0, ``p_max`` in (0, 1), ``false_alarm`` and
     ``outlier`` in [0, 1). Raises TypeError or ValueError naming the parameter."""
     checks = {
-        "range": lambda v, n: positive_float(v, n),
-        "std": lambda v, n: positive_float(v, n),
+        "range": positive_float,
+        "std": positive_float,
         "p_max": probability,
         "false_alarm": probability,
         "outlier": probability,
