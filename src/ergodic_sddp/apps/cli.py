@@ -127,10 +127,10 @@ def _user_command(args) -> int:
                 return 130
             for line in runs.unconverged_warnings(summary, "solver.max_iterations"):
                 print(line, file=sys.stderr)
-            from .coverage import ASSUMED_SPEED, missed_region
+            from .coverage import missed_region, robot_speed
 
             if "coverage" in summary:
-                report, speed = summary["coverage"], loaded.description.horizon.speed or ASSUMED_SPEED
+                report, speed = summary["coverage"], robot_speed(loaded.description)
                 missed = missed_region(report, loaded.problem.basis.lengths, report.get("mean_speed"), speed)
                 if missed:
                     print(f"warning: {missed}", file=sys.stderr)

@@ -296,6 +296,11 @@ def outside_means(density, lengths) -> list[str]:
     ]
 
 
+def robot_speed(description) -> float:
+    """The robot's typical speed the advice reads: [horizon] speed, else ASSUMED_SPEED."""
+    return ASSUMED_SPEED if description.horizon.speed is None else description.horizon.speed
+
+
 def horizon_advice(description, base=None) -> list[str]:
     """Advice lines about a checked problem's map (a Gaussian centred outside it), horizon and K
     against the rules above (none when they hold); ``base``: the problem file's folder (a picture's
@@ -306,7 +311,7 @@ def horizon_advice(description, base=None) -> list[str]:
     features = map_features(d, base)
     if features is None:
         return lines
-    speed = ASSUMED_SPEED if d.horizon.speed is None else d.horizon.speed
+    speed = robot_speed(d)
     agents = len(d.models) if d.team else 1
     T = suggested_T(features, speed, agents)
     assumed = "" if d.horizon.speed is not None else ", assumed: set horizon.speed to your robot's"

@@ -39,8 +39,9 @@ def terminal_size(stream) -> dict:
 
 class SolveProgress:
     """``mode="bar"``: a tqdm bar over ``total`` iterations with cost/mu/step (it reads ``starting``,
-    "compiling" or "starting (compiled before)", until the first iteration, and its clock starts there, so that its rate and time left are the
-    iterations'); ``"lines"``: one line per iteration on ``stream`` (``--verbose``);
+    "compiling" or "starting (compiled before)", until the first iteration, and its clock starts
+    there, so that its rate and time left are the iterations'); ``"lines"``: one line per iteration
+    on ``stream`` (``--verbose``);
     ``"log"``: the first iteration's line, then one every LOG_SECONDS (not a terminal);
     ``"off"``: nothing. ``start_seconds``: from creation to the first iteration's record (the
     compilation and one iteration), None before it."""

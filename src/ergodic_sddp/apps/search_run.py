@@ -218,13 +218,13 @@ def trials_estimate(single_seconds: float, trials: int, workers: int, basis: str
     method (``single_seconds`` in all, compilation included: an upper estimate; ``basis`` says where
     the number came from when it is not those searches), on ``workers`` threads; None when that is
     under LONG_RUN_SECONDS."""
-    seconds = single_seconds * trials / max(1, min(workers, cpu_cores(), trials))
+    at_once = max(1, min(workers, cpu_cores(), trials))
+    seconds = single_seconds * trials / at_once
     if seconds < LONG_RUN_SECONDS:
         return None
     basis = basis or f"the single searches above took {single_seconds:.0f} s, compilation included"
     return (
-        f"Monte Carlo: {trials} trials, about {duration_text(seconds)} on this machine ({basis}; "
-        f"{min(workers, cpu_cores(), trials)} at a time)"
+        f"Monte Carlo: {trials} trials, about {duration_text(seconds)} on this machine ({basis}; {at_once} at a time)"
     )
 
 

@@ -6,14 +6,18 @@ required keys, whole steps of the horizon, which parameters a built-in model tak
 a :class:`ProblemDescription` of frozen dataclasses and builds nothing: no model is imported,
 no picture read. Two kinds of rule are left to the build (``problem_file.build``), which reports
 them in the same one-line ``section.key: why`` form: the rules a library constructor owns (K >= 1,
-a covariance that is positive definite, the boundary weight), so that each rule is written once,
-and the checks that need the model (the length of x0, the shape of R, the size of the limits).
+the boundary weight), so that each rule is written once, and the checks that need the model (the
+length of x0, the shape of R, the size of the limits). :func:`build_errors` runs those of them that
+a built-in model's sizes, numpy and the file system show before the build (a covariance, a mixture's
+arrays, the sizes, a picture that cannot be read), so that ``check`` and a sweep report them with
+the file's other errors.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from functools import partial
 import tomllib
 from pathlib import Path
 
@@ -33,9 +37,9 @@ from .problem_schema import (
     SCHEMA,
     USER_MODEL_KEYS,
     ProblemFileError,
-    ProblemFileErrors,
     closest,
     closest_name,
+    collected,
     density_keys,
     err,
     finite,
@@ -359,14 +363,7 @@ def _hessian(s: dict) -> str:
 def _solver(s: dict) -> tuple[str, SolverOptions, np.ndarray | None]:
     """[solver]: every broken key at once (``raise_all``)."""
     errors: list = []
-
-    def rule(read):
-        try:
-            return read()
-        except ProblemFileError as exc:
-            errors.append(exc)
-            return None
-
+    rule = partial(collected, errors)
     method = s.get("method", "sddp")
     if method not in METHODS:
         errors.append(err("solver.method", f"must be \"sddp\" or \"ddp\", got {method!r}"))
@@ -501,14 +498,7 @@ def read_sections(raw: dict) -> tuple[Sections, list]:
     def checked(section, read):
         if section in skipped:
             return None
-        try:
-            return read(tables.get(section))
-        except ProblemFileErrors as exc:  # a section's several broken rules (solver's)
-            errors.extend(exc.errors)
-            return None
-        except ProblemFileError as exc:
-            errors.append(exc)
-            return None
+        return collected(errors, lambda: read(tables.get(section)))
 
     domain = checked("domain", _domain)
     horizon = checked("horizon", _horizon)

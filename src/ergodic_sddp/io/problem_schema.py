@@ -81,6 +81,18 @@ def raise_all(errors) -> None:
         raise ProblemFileErrors(errors)
 
 
+def collected(errors: list, read):
+    """``read()``, or None with its broken rules (a ProblemFileError, or each of a ProblemFileErrors)
+    added to ``errors``: the rules after it are still checked, and :func:`raise_all` raises them all."""
+    try:
+        return read()
+    except ProblemFileErrors as exc:
+        errors.extend(exc.errors)
+    except ProblemFileError as exc:
+        errors.append(exc)
+    return None
+
+
 def closest_name(name: str, known) -> str | None:
     """The known name closest to a misspelt ``name`` (difflib's, or the same name in another
     case), None when none is close."""

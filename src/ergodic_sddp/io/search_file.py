@@ -33,7 +33,7 @@ from .problem_description import ProblemDescription, describe, read_toml, table_
 if TYPE_CHECKING:  # the build's types; a search file is read and checked without JAX (`ergodic-sddp check`)
     from ..target_search import loop, sensors
     from .problem_file import LoadedProblem
-from .problem_schema import ProblemFileError, ProblemFileErrors, err, finite, library, numbers, raise_all
+from .problem_schema import ProblemFileError, ProblemFileErrors, collected, err, finite, library, numbers, raise_all
 
 SEARCH_SCHEMA = {
     "sensor": {"type": str, "range": float, "p_max": float, "false_alarm": float, "std": float, "outlier": float},
@@ -256,17 +256,6 @@ def _settings(table: dict, problem: ProblemDescription) -> tuple:
     return kw, methods, seed
 
 
-def _collected(errors: list, read):
-    """``read()``, or None with its ProblemFileError (or each of its ProblemFileErrors) added to ``errors``."""
-    try:
-        return read()
-    except ProblemFileErrors as exc:
-        errors.extend(exc.errors)
-    except ProblemFileError as exc:
-        errors.append(exc)
-    return None
-
-
 def describe_search(raw: dict) -> SearchDescription:
     """Check a parsed search file (module docstring) into its description; builds nothing. Every
     broken rule is raised at once (as ``problem_description.describe`` does)."""
@@ -297,8 +286,8 @@ def describe_search(raw: dict) -> SearchDescription:
         errors.append(err("domain.lengths", "a search runs on a 2-D domain"))
         raise_all(errors)
     # the targets and the settings are checked beside a broken sensor: every error at once
-    targets = _collected(errors, lambda: _targets(raw["targets"], problem.domain.lengths))
-    read = _collected(errors, lambda: _settings(raw["search"], problem))
+    targets = collected(errors, lambda: _targets(raw["targets"], problem.domain.lengths))
+    read = collected(errors, lambda: _settings(raw["search"], problem))
     raise_all(errors)
     assert sensor is not None and targets is not None and read is not None  # else an error was raised
     kind, parameters = sensor
