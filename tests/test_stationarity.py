@@ -170,3 +170,24 @@ def test_an_answer_of_a_solver_missing_a_noise_term_is_rejected(monkeypatch):
 def test_stationarity_checks_its_arguments(kwargs, match):
     with pytest.raises((ValueError, TypeError), match=match):
         es.stationarity(noisy_pendulum(), _U(np.zeros((N, 1))), **kwargs)
+
+
+def test_total_merit_differentiates_through_the_noise_model():
+    """total_merit(U) = M(U; W(U)), W recomputed from U: its slope along a direction is the central
+    difference of the numpy merit with the numpy noise model rebuilt at each end (a W held fixed
+    would give another slope), and at S-DDP's answer (a zero gradient with W fixed) it is not zero."""
+    from ergodic_sddp.solver.stationarity import total_merit
+
+    prob = noisy_pendulum()
+    merit = total_merit(prob)
+    v, h = np.cos(np.arange(N) / 3.0)[:, None], 3e-3  # the numpy W is itself differences: a wide step
+    ends = [U_TEST + s * h * v for s in (1, -1)]
+    reference = (numpy_merit(prob, ends[0], numpy_noise_model(prob, ends[0]))
+                 - numpy_merit(prob, ends[1], numpy_noise_model(prob, ends[1]))) / (2 * h)
+    slope = float(jnp.sum(jax.grad(merit)(jnp.asarray(U_TEST)) * v))
+    held = float(np.sum(fd_gradient(prob, U_TEST, numpy_noise_model(prob, U_TEST)) * v))
+    assert slope == pytest.approx(reference, rel=1e-4) and abs(slope - held) > 1e-3 * abs(slope), (slope, held)
+    sol = es.solve(prob, np.zeros((N, 1)), method="sddp")
+    fixed = es.stationarity(prob, sol).gradient
+    total = float(jnp.linalg.norm(jax.grad(merit)(jnp.asarray(sol.u))))
+    assert fixed < 1e-6 and total > 1e3 * fixed, (fixed, total)

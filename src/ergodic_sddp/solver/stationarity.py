@@ -29,7 +29,7 @@ from ..core.programs import jit
 from .driver import check_controls
 from .options import METHODS
 
-__all__ = ["Stationarity", "stationarity"]
+__all__ = ["Stationarity", "stationarity", "total_merit"]
 
 # Hessian columns formed per batch: bounds the memory of the forward-over-reverse products.
 HESSIAN_BATCH = 64
@@ -76,6 +76,21 @@ def stationarity(problem, solution, method: str = "sddp", tolerance: float = 1e-
         regularization=0.0 if positive else float(-lowest + 1e-12 * np.abs(eigenvalues).max()),
         certified=bool(relative <= tolerance and positive),
     )
+
+
+def total_merit(problem):
+    """The function us (N, p) -> M(us; W(us)): S-DDP's merit with its noise model recomputed from
+    ``us`` and differentiated through (not held fixed as in :func:`stationarity`).
+
+    Its stationary points are not S-DDP's answers (those are eq. (4)'s self-consistent points, a
+    zero gradient with W held fixed); ``benchmarks/total_merit.py`` minimizes it from them and
+    compares the two in the study (docs/decisions.md, "S-DDP on the total merit"). Jittable.
+    """
+
+    def merit(us):
+        return _merit_fn(problem, _noise_model(problem, _rollout(problem, us), us))(us.reshape(-1))
+
+    return merit
 
 
 def _steps_on(problem):
