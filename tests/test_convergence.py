@@ -57,7 +57,7 @@ def nonconvex_problem():
 
 
 def test_indefinite_start_is_regularized_within_the_iteration_then_converges():
-    from ergodic_sddp.solver.direction import direction
+    from ergodic_sddp.solver.direction import PassShape, direction
     records = []
     prob = nonconvex_problem()
     sol = es.solve(prob, np.zeros((10, 1)), method="ddp", callback=records.append)
@@ -66,7 +66,7 @@ def test_indefinite_start_is_regularized_within_the_iteration_then_converges():
     # at u = 0, Q_uu < 0: the pass at mu = 0 fails (checked independently of the solver's records),
     # and the iteration retries it with a larger mu instead of being rejected
     xs = jnp.asarray(es.rollout(prob, np.zeros((10, 1)))[0])
-    assert not bool(direction(prob, xs, jnp.zeros((10, 1)), 0.0, 0.0, False, True).ok)
+    assert not bool(direction(prob, xs, jnp.zeros((10, 1)), 0.0, 0.0, PassShape(False, True)).ok)
     assert first.accepted and first.passes >= 2 and first.regularization > 0
     assert first.merit < first.merit_before
     # the callback saw every iteration, in order
@@ -74,7 +74,7 @@ def test_indefinite_start_is_regularized_within_the_iteration_then_converges():
     assert [r.accepted for r in records] == [r.accepted for r in sol.history]
     assert np.all(np.abs(np.abs(sol.u) - 1.0) < 0.2)   # in a well: Q_uu > 0 at the answer
     # at the answer the exact pass needs no regularization (the stopping rule's Newton step exists)
-    assert bool(direction(prob, jnp.asarray(sol.x), jnp.asarray(sol.u), 0.0, 0.0, False, True).ok)
+    assert bool(direction(prob, jnp.asarray(sol.x), jnp.asarray(sol.u), 0.0, 0.0, PassShape(False, True)).ok)
     assert es.stationarity(prob, sol, method="ddp").certified
 
 

@@ -231,13 +231,13 @@ def test_the_start_placeholder_has_the_shapes_of_a_real_pass(structured, second_
     what the pass returns in every variant, or the loop's state changes type and recompiles."""
     import jax
     import jax.numpy as jnp
-    from ergodic_sddp.solver.direction import blank_direction, derivatives, direction
+    from ergodic_sddp.solver.direction import PassShape, blank_direction, derivatives, direction
     problem = paper_problem(sigma=0.3, horizon=6, dt=0.1, K=2)
     us = jnp.asarray(paper_guess(6))
     xs = jnp.asarray(es.rollout(problem, us)[0])
-    taylor = derivatives(problem, xs, us, noise_in_expansion, structured, second_order)
-    real = jax.eval_shape(lambda: direction(problem, xs, us, 0.0, noise_in_expansion, structured, second_order,
-                                            noise_in_expansion > 0, taylor=taylor))
+    taylor = derivatives(problem, xs, us, noise_in_expansion, PassShape(structured, second_order))
+    shape = PassShape(structured, second_order, noise_in_expansion > 0)
+    real = jax.eval_shape(lambda: direction(problem, xs, us, 0.0, noise_in_expansion, shape, taylor=taylor))
     blank = blank_direction(xs, us, taylor)
     assert [(a.shape, a.dtype) for a in blank] == [(a.shape, a.dtype) for a in real]
 

@@ -128,12 +128,12 @@ def test_sddp_with_binding_limits_converges():
     """With the clamped-gain value Hessian in its noise terms, S-DDP's merit moved with the active
     set and this solve ran to max_iterations (600) without converging; with the free-gain one it
     converges (97 iterations when written)."""
-    from ergodic_sddp.solver.direction import direction
+    from ergodic_sddp.solver.direction import PassShape, direction
     prob = limits_example()
     lo, hi = (np.asarray(b) for b in prob.control_bounds)
     sol = es.solve(prob, np.tile([0.05, 0.1], (prob.horizon, 1)), max_iterations=600)
     assert sol.result == es.Status.CONVERGED, sol.status
-    gradient = jax.jit(lambda p, x, u: direction(p, x, u, 0.0, 1.0, True, True, True).gradient_norm)
+    gradient = jax.jit(lambda p, x, u: direction(p, x, u, 0.0, 1.0, PassShape(True, True, True)).gradient_norm)
     g = gradient(prob, jnp.asarray(sol.x), jnp.asarray(sol.u))
     assert float(g) <= 1e-6 * (1 + sol.expected_cost)   # projected on the limits, recomputed
     assert es.stationarity(prob, sol, "sddp").certified  # and by the independent certificate

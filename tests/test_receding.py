@@ -88,7 +88,8 @@ def test_a_padded_replan_is_the_short_problem(method):
     xs_short, _ = es.rollout(short, us)
     xs_padded, _ = es.rollout(padded, us_padded)
     np.testing.assert_array_equal(xs_padded[remaining:], np.repeat(xs_short[-1:], 51, 0))
-    run = lambda p, x, u: direction.direction(p, jnp.asarray(x), u, 1e-3, noise, True, False, method == "sddp")
+    shape = direction.PassShape(structured=True, second_order=False, noisy=method == "sddp")
+    run = lambda p, x, u: direction.direction(p, jnp.asarray(x), u, 1e-3, noise, shape)
     d_short, d_padded = run(short, xs_short, us), run(padded, xs_padded, us_padded)
     for a, b in ((d_short.k, d_padded.k[:remaining]), (d_short.K, d_padded.K[:remaining]),
                  (d_short.noise_hessian, d_padded.noise_hessian[:remaining])):

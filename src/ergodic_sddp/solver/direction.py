@@ -25,11 +25,13 @@ from .backward import (
     structured_derivatives,
 )
 from . import regularization
+from .options import PassShape
 from .regularization import FACTOR
 from ..core.programs import jit
 
 __all__ = [
     "Direction",
+    "PassShape",
     "Regularized",
     "Taylor",
     "blank_direction",
@@ -77,46 +79,29 @@ def _projected(problem, us, g):
 # derivatives and direction are jitted so that JAX traces each once per process and signature and
 # every program that calls them (the start, the iteration, the final policy) reuses that trace:
 # the persistent compilation cache does not skip tracing. XLA inlines the calls.
-@partial(jit, static_argnames=("structured", "second_order", "noisy", "batched"))
-def derivatives(
-    problem,
-    xs,
-    us,
-    noise_in_expansion,
-    structured: bool,
-    second_order: bool,
-    noisy: bool = False,
-    batched: bool = False,
-) -> Taylor:
+@partial(jit, static_argnames=("shape",))
+def derivatives(problem, xs, us, noise_in_expansion, shape: PassShape) -> Taylor:
     """The derivatives along the nominal that :func:`direction` reads (independent of mu), and
-    with ``noisy`` (S-DDP) the nominal's noise model W (backward.with_noise_model). ``batched``:
-    called under ``vmap`` (the backward passes then scan every step, backward._scan_until_failure)."""
-    run = structured_derivatives if structured else dense_derivatives
-    return run(problem, xs, us, noise_in_expansion, second_order, noisy, batched)
+    with ``shape.noisy`` (S-DDP) the nominal's noise model W (backward.with_noise_model);
+    ``shape.batched``: called under ``vmap`` (the backward passes then scan every step,
+    backward._scan_until_failure)."""
+    run = structured_derivatives if shape.structured else dense_derivatives
+    return run(problem, xs, us, noise_in_expansion, shape.second_order, shape.noisy, shape.batched)
 
 
-@partial(jit, static_argnames=("structured", "second_order", "noisy", "batched"))
-def direction(
-    problem,
-    xs,
-    us,
-    mu,
-    noise_in_expansion,
-    structured: bool,
-    second_order: bool,
-    noisy: bool = False,
-    batched: bool = False,
-    taylor: Taylor | None = None,
-) -> Direction:
+@partial(jit, static_argnames=("shape",))
+def direction(problem, xs, us, mu, noise_in_expansion, shape: PassShape, taylor: Taylor | None = None) -> Direction:
     """One backward pass along the nominal (xs, us) with value-Hessian regularization mu.
 
-    ``noise_in_expansion`` = 1 for S-DDP, 0 for DDP (the noise columns switched off);
-    ``second_order``: the exact Hessian, else Gauss–Newton; ``noisy``: the noise terms read the
-    nominal's noise model W (S-DDP); ``batched``: as in :func:`derivatives`; ``taylor``:
+    ``noise_in_expansion`` = 1 for S-DDP, 0 for DDP (the noise columns switched off); ``shape``:
+    which pass (:class:`~ergodic_sddp.solver.options.PassShape`: structured or dense, exact or
+    Gauss–Newton Hessian, the noise model read or not, under ``vmap`` or not); ``taylor``:
     :func:`derivatives` of this nominal, if known.
     """
-    run = structured_backward if structured else dense_backward
-    bw = run(problem, xs, us, mu, noise_in_expansion, second_order, noisy, taylor=taylor, batched=batched)
+    run = structured_backward if shape.structured else dense_backward
+    bw = run(
+        problem, xs, us, mu, noise_in_expansion, shape.second_order, shape.noisy, taylor=taylor, batched=shape.batched
+    )
     ok = bw.pd & bw.bounded & jnp.isfinite(bw.descent)
     return Direction(
         k=bw.k,
@@ -178,27 +163,15 @@ def regularized_direction(pass_at, mu, delta, mu_min, mu_max) -> Regularized:
 
 
 def exact_direction(
-    problem,
-    xs,
-    us,
-    noise_in_expansion,
-    structured: bool,
-    second_order: bool,
-    noisy: bool,
-    batched: bool,
-    mu_min,
-    mu_max,
-    taylor: Taylor | None = None,
+    problem, xs, us, noise_in_expansion, shape: PassShape, mu_min, mu_max, taylor: Taylor | None = None
 ):
     """The direction at mu = 0 if that pass succeeds, else at the smallest mu_min * FACTOR^j
     (j >= 0, up to mu_max) at which it does; returns (Direction, mu). The final policy's gains."""
     if taylor is None:
-        taylor = derivatives(problem, xs, us, noise_in_expansion, structured, second_order, noisy, batched)
+        taylor = derivatives(problem, xs, us, noise_in_expansion, shape)
 
     def gains(mu):
-        return direction(
-            problem, xs, us, mu, noise_in_expansion, structured, second_order, noisy, batched, taylor=taylor
-        )  # called as the iteration calls it (a keyword is another trace)
+        return direction(problem, xs, us, mu, noise_in_expansion, shape, taylor=taylor)  # as the iteration calls it
 
     def body(c):  # one traced backward pass (compile time grows with every copy)
         _, mu, _ = c

@@ -173,16 +173,7 @@ def _iterate(problem, state, settings, program):
     merit0 = _merit(problem, state, settings, program)
     pass_at = lambda mu: _credible(
         direction(
-            problem,
-            state.xs,
-            state.us,
-            mu,
-            settings.noise_in_expansion,
-            program.structured,
-            program.second_order,
-            program.noisy,
-            program.batched,
-            taylor=state.taylor,
+            problem, state.xs, state.us, mu, settings.noise_in_expansion, program.pass_shape, taylor=state.taylor
         ),
         merit0,
     )
@@ -236,16 +227,7 @@ def _iterate(problem, state, settings, program):
 
 
 def _derivatives(problem, xs, us, settings, program):
-    return derivatives(
-        problem,
-        xs,
-        us,
-        settings.noise_in_expansion,
-        program.structured,
-        program.second_order,
-        program.noisy,
-        program.batched,
-    )
+    return derivatives(problem, xs, us, settings.noise_in_expansion, program.pass_shape)
 
 
 # The leaves that every candidate state of one iteration shares (the nominal after the trial step
@@ -309,10 +291,7 @@ def final_policy_impl(problem, state, settings, program):
         state.xs,
         state.us,
         settings.noise_in_expansion,
-        program.structured,
-        program.second_order,
-        program.noisy,
-        program.batched,
+        program.pass_shape,
         settings.mu_min,
         settings.mu_max,
         taylor=state.taylor,

@@ -111,6 +111,16 @@ class Settings(NamedTuple):
     mu_max: float
 
 
+class PassShape(NamedTuple):
+    """What shapes a backward pass and its derivatives (static), the part of :class:`Program` the
+    direction reads: programs that differ only in the loop's own sizes share the pass's trace."""
+
+    structured: bool  # the structure-exploiting pass (ergodic problems), else the dense one
+    second_order: bool  # the exact Hessian, else Gauss–Newton
+    noisy: bool = False  # S-DDP: the noise terms read the nominal's noise model W (backward.with_noise_model)
+    batched: bool = False  # run under vmap (solve_many's one program): the backward passes scan every step
+
+
 class Program(NamedTuple):
     """What shapes the compiled program (static: one compilation per combination)."""
 
@@ -120,6 +130,10 @@ class Program(NamedTuple):
     history_length: int
     noisy: bool = False  # S-DDP: the noise terms read the nominal's noise model W (backward.with_noise_model)
     batched: bool = False  # run under vmap (solve_many's one program): the backward passes scan every step
+
+    @property
+    def pass_shape(self) -> PassShape:
+        return PassShape(self.structured, self.second_order, self.noisy, self.batched)
 
 
 HISTORY_LENGTH = 1024  # history entries the compiled loop holds: the last ones, a ring (loop.py)
