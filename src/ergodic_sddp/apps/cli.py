@@ -347,7 +347,6 @@ def _announced_solve(args) -> bool:
 INTERRUPTED_TEXT = {
     "reproduce": "interrupted: finished cells are kept in {out}/; rerun the same command to resume",
     "solve": "interrupted: solve stopped before its result set was written; any result set {out} held before is unchanged",
-    "search": "interrupted: search stopped before its result set was written; any result set {out} held before is unchanged",
     "plot": "interrupted: plot stopped; every figure in {dir} is whole (old or redrawn), the data files are as they were",
     "animate": "interrupted: animate stopped; {dir} is as it was (a GIF is written whole or not at all)",
     "init": "interrupted: init stopped; {file} is written whole or not at all",
@@ -362,6 +361,8 @@ def interrupted_text(args) -> str:
         out = Path(fields["file"]).with_suffix("")
     text = INTERRUPTED_TEXT.get(args.command, "interrupted: {command} stopped (Ctrl-C)")
     study = Path(out or "results")
+    if args.command == "search":
+        text = search_interrupted_text(Path(out))
     if args.command == "reproduce" and not _has_files(study / "cells"):
         text = (
             "interrupted: no cell of the study had finished, its finished solves are kept in {out}/solutions; "
@@ -370,6 +371,26 @@ def interrupted_text(args) -> str:
             else "interrupted: no cell of the study had finished; rerun the same command to start"
         )
     return text.format(out=out, dir=fields.get("dir"), file=fields.get("file"), command=args.command)
+
+
+def search_interrupted_text(out: Path) -> str:
+    """What a stopped search leaves in ``out``, read from its manifest (never raises): the result set
+    the folder held before, or none (the folder is marked incomplete until a search finishes)."""
+    from ..io.store import MANIFEST, read_json
+
+    try:
+        manifest = read_json(out / MANIFEST)
+    except (ValueError, OSError):  # no folder yet, or not one of ours
+        manifest = None
+    whole = (
+        isinstance(manifest, dict)
+        and manifest.get("complete", True) is not False
+        and "search.json" in (manifest.get("files") or [])
+        and (out / "search.json").is_file()
+    )
+    if whole:
+        return "interrupted: search stopped before its result set was written; the result set {out} held before is unchanged"
+    return "interrupted: search stopped before its result set was written; {out} holds no finished search; rerun the same command to start"
 
 
 def _has_files(folder: Path) -> bool:

@@ -99,6 +99,8 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
     explored = list(spec.problem.agent_explored[0])
     with Folder.open(out, "search", label="--out") as folder:
         folder.adopt(mark_untracked(folder.path))  # out of git from the start, also if the search fails
+        if not finished_search(folder):  # nothing to keep as it was: incomplete until the switch below
+            folder.mark_incomplete()
         with folder.staging() as stage:
             mark_untracked(stage)  # a search folder inside a clone stays out of git, as solve's does
             if spec.path is not None:
@@ -292,11 +294,22 @@ def _draw_into(out: Path, info: dict, gif: bool) -> list[Path]:
     return written
 
 
+def finished_search(folder: Folder) -> bool:
+    """Whether ``folder`` holds the whole result set of a search (a search into it that is interrupted
+    leaves that set as it was)."""
+    return folder.complete and folder.has("search.json")
+
+
 def _open(out: Path) -> tuple:
     """The search folder ``out``, open, and its search.json checked (``search_records.check_info``)."""
     folder = Folder.open(out, "search", label="dir", create=False)
     try:
-        folder.require_complete()
+        if not folder.complete:
+            raise StoreError(
+                f"dir: {folder.path} holds no finished search (a search into it was interrupted before "
+                "its result set was written)",
+                SEARCH_AGAIN,
+            )
         if not folder.has("search.json"):
             raise StoreError(f"dir: {folder.path} lacks search.json", SEARCH_AGAIN)
         path = folder.path / "search.json"

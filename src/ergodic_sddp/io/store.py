@@ -371,6 +371,13 @@ class Folder:
     def _save(self) -> None:
         write_json(self.path / MANIFEST, self._manifest)
 
+    def mark_incomplete(self) -> None:
+        """The folder holds no whole result set until the next :meth:`switch` (its first run is under
+        way, or was interrupted): :meth:`require_complete` refuses it, and the manifest says so."""
+        if self.complete:
+            self._manifest["complete"] = False
+            self._save()
+
     def record(self, *names) -> None:
         """Add files, named relative to the folder, to the manifest: they are ours."""
         known = set(self._manifest["files"])
