@@ -15,7 +15,12 @@ heavy import:
   delivered again a moment later, outside them;
 * once the command has returned (it has printed its last line), a Ctrl-C during the interpreter's
   clean-up (libraries' ``atexit`` functions, such as Dask closing a cluster) ends the process at
-  once with the command's exit status, instead of a traceback from inside that clean-up.
+  once with the command's exit status, instead of a traceback from inside that clean-up; after a
+  command that succeeded it first prints one line saying where its results are (the command's
+  ``finished`` text, :func:`ergodic_sddp.apps.cli.finished_text`: nothing it wrote is undone). The
+  last ``atexit`` function ends the process (:func:`end_now`): Python would go on tearing its
+  modules down (half a second after a search) with the signals back at the system's defaults, and
+  a Ctrl-C then killed the process without a word.
 
 SIGTERM (``kill``, ``timeout``, a batch scheduler ending a job) is handled the same way, so that a
 terminated solve also keeps its last accepted iterate and leaves no lock or temporary file behind;
@@ -68,6 +73,7 @@ class Interrupts:
 
     def __init__(self):
         self.starting, self.finished_with, self.signum = True, None, None
+        self.finished_text: str | None = None  # what a signal after the command returned prints
         self.heard = 0  # KeyboardInterrupts this handler raised (the command heard them)
         self.redelivered = 0  # signals it sent itself again (a Watchdog counts them as no new one)
         self.last: tuple | None = None  # (signal number, time.monotonic()) of the last one raised
@@ -80,7 +86,7 @@ class Interrupts:
             sys.stderr.flush()
             os._exit(128 + signum)
         if self.finished_with is not None:
-            sys.stderr.flush()
+            self.say_finished()
             os._exit(self.finished_with)
         if in_finalizer(frame):  # Python would print "Exception ignored" and go on
             import threading
@@ -104,6 +110,20 @@ class Interrupts:
     def finished(self, status: int) -> None:
         """The command returned ``status``: from now on Ctrl-C ends the process with it."""
         self.finished_with = status if isinstance(status, int) else INTERRUPTED
+
+    def ending(self, text: str | None) -> None:
+        """The command is returning; ``text`` (one line, or None: its own last line says it all) is
+        what a signal from then on prints before the process ends."""
+        self.finished_text = text
+
+    def say_finished(self) -> None:
+        """Print the command's finished text (if any), after what it printed itself."""
+        flush_output()
+        if self.finished_text:
+            try:
+                os.write(2, f"{self.finished_text}\n".encode())
+            except OSError:
+                pass
 
     def status(self, signum: int) -> int:
         """The exit status of a process ended after ``signum``."""
@@ -176,7 +196,9 @@ class Watchdog:
         """Remove what the command holds, say so in one line (unless it has returned), exit."""
         cleanup = sys.modules.get("ergodic_sddp.core.cleanup")
         removed = cleanup.remove_all() if cleanup is not None else 0
-        if self.handler.finished_with is None:
+        if self.handler.finished_with is not None:
+            self.handler.say_finished()
+        else:
             name = "SIGTERM" if signum == _signal.SIGTERM else "Ctrl-C"
             held = (
                 f"the {removed} lock, staging and temporary files it held were removed"
@@ -214,10 +236,42 @@ def watch(handler: Interrupts) -> Watchdog | None:
         return None
 
 
+def end_now(handler: Interrupts) -> None:
+    """The last ``atexit`` function (registered first): once every other one has run, end the process
+    with the command's status. What Python does after it (collect garbage, tear the modules down) it
+    does with SIGINT and SIGTERM back at the system's defaults, where a signal kills the process
+    without a word; nothing of it matters to a command that has returned (its files are closed and
+    written, :meth:`Interrupts.say_finished` flushes what it printed)."""
+    if handler.finished_with is None:  # main did not return: Python ends the process as it would
+        return
+    flush_output()
+    os._exit(handler.finished_with)
+
+
+def flush_output() -> None:
+    """Flush stdout and stderr (a closed pipe: what it would have taken is dropped)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def exit_status(code) -> int:
+    """The exit status of ``SystemExit(code)``, as Python gives it (None: 0; a message: 1)."""
+    if code is None:
+        return 0
+    return code if isinstance(code, int) else 1
+
+
 def main(argv=None) -> int:
     """``ergodic-sddp``: the command line of :mod:`ergodic_sddp.apps.cli`, with :func:`install` first."""
     handler = install()
     watched = handler is not None and watch(handler) is not None
+    if handler is not None:
+        import atexit  # built into the interpreter, as _signal is
+
+        atexit.register(end_now, handler)  # before the heavy import's: the last to run
     from ergodic_sddp.apps import cli  # the heavy import (JAX), under the handler
     from ergodic_sddp.core import cleanup
 
@@ -225,10 +279,17 @@ def main(argv=None) -> int:
 
     status = INTERRUPTED
     try:
-        status = cli.main(argv, started=None if handler is None else handler.started)
+        status = cli.main(
+            argv,
+            started=None if handler is None else handler.started,
+            ending=None if handler is None else handler.ending,
+        )
         if status == INTERRUPTED and handler is not None and handler.signum == _signal.SIGTERM:
             status = TERMINATED
         return status
+    except SystemExit as exc:  # argparse: --help, --version, a usage mistake (its own line printed)
+        status = exit_status(exc.code)
+        raise
     finally:
         if handler is not None:
             handler.finished(status)

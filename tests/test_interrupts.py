@@ -216,3 +216,14 @@ def test_interrupt_lines_claim_kept_work_only_when_there_is_some(tmp_path):
     (tmp_path / "r" / "cells" / "ddp.json").write_text("{}")
     assert "finished cells are kept" in cli.interrupted_text(args)
 
+
+
+def test_the_line_after_a_command_returned_names_its_results_only_after_a_success():
+    """Once a command has returned, a Ctrl-C prints where its results are (0), or nothing more after a
+    command that failed or was interrupted: its own last line said what it left."""
+    import argparse
+    from ergodic_sddp.apps import cli
+    search = argparse.Namespace(command="search", file=Path("runs/s.toml"), out=None)
+    assert cli.finished_text(search, 0) == "interrupted: search had finished; its results are kept in runs/s/"
+    assert cli.finished_text(search, 2) is None and cli.finished_text(search, 130) is None
+    assert "p.toml is written" in cli.finished_text(argparse.Namespace(command="init", file="p.toml"), 0)

@@ -56,3 +56,45 @@ def test_a_search_interrupted_over_a_finished_one_leaves_that_one_as_it_was(tmp_
     assert _manifest(out)["complete"] is True and (out / "search.json").read_bytes() == before
     monkeypatch.undo()
     assert run_cli(["plot", str(out)]).rc == 0
+
+
+# The console script running `search` (its work replaced by nothing), then a Ctrl-C once the command has
+# returned: from an atexit function (Python's handlers still run), or from a __del__ of a global of
+# __main__, which runs while the interpreter tears its modules down, after it has put the signals back
+# to the system's defaults.
+AFTER_RETURN = """
+import atexit, os, signal, sys, time
+import ergodic_sddp_entry as entry
+from ergodic_sddp.apps import search_run
+search_run.run_search = lambda *args, **kwargs: {}
+
+class Late:
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(3)
+
+if sys.argv[1] == "teardown":
+    late = Late()
+status = entry.main(sys.argv[2:])
+if sys.argv[1] == "atexit":
+    atexit.register(lambda: (os.kill(os.getpid(), signal.SIGINT), time.sleep(3)))
+sys.exit(status)
+"""
+
+
+@pytest.mark.parametrize("when", ["atexit", "teardown"])
+def test_ctrl_c_after_results_in_is_one_line_saying_where_the_results_are(tmp_path, when):
+    """Before: a Ctrl-C after "results in DIR/" ended the process without a word, with exit status 0
+    while atexit functions ran, and killed by SIGINT (the shell's 130) while the interpreter tore its
+    modules down (about half a second after a search)."""
+    import subprocess
+    import sys
+    file = tiny_search(tmp_path)
+    proc = subprocess.run([sys.executable, "-c", AFTER_RETURN, when, "search", str(file), "--out", "o"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert "results in o/" in proc.stdout, (proc.stdout, proc.stderr)
+    assert proc.returncode == 0, (proc.returncode, proc.stderr)
+    err = proc.stderr.strip().splitlines()
+    if when == "atexit":
+        assert err and err[-1] == "interrupted: search had finished; its results are kept in o/", proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr

@@ -227,14 +227,15 @@ def _redraw(kind: str, folder: Path) -> list:
     return runs.draw(folder)
 
 
-def main(argv=None, started=None) -> int:
+def main(argv=None, started=None, ending=None) -> int:
     """The CLI: every failure is one line on stderr and a non-zero exit, never a traceback
     (set ERGODIC_SDDP_DEBUG=1 to see the traceback of an unexpected error). Ctrl-C is exit status
     130 and one line saying what it left (:data:`INTERRUPTED_TEXT`). ``started()``, when given, is
     called once the command line is read and before the command does anything (the console
-    script's :mod:`ergodic_sddp_entry` then lets Ctrl-C raise KeyboardInterrupt)."""
+    script's :mod:`ergodic_sddp_entry` then lets Ctrl-C raise KeyboardInterrupt); ``ending(text)``
+    once the command has returned, with the line a Ctrl-C from then on prints (:func:`finished_text`)."""
     try:
-        return _main(argv, started)
+        return _main(argv, started, ending)
     except KeyboardInterrupt:
         print("interrupted: stopped before the command started; nothing was read or written", file=sys.stderr)
         return 130
@@ -291,7 +292,7 @@ def _warning_line(message, category, filename, lineno, file=None, line=None) -> 
 LIGHT_COMMANDS = ("init", "check")
 
 
-def _main(argv=None, started=None) -> int:
+def _main(argv=None, started=None, ending=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     warnings.showwarning = _warning_line  # a library's warning is one line too
@@ -312,7 +313,10 @@ def _main(argv=None, started=None) -> int:
     if started is not None:
         started()
     try:
-        return _dispatch(parser, args)
+        status = _dispatch(parser, args)
+        if ending is not None:
+            ending(finished_text(args, status))
+        return status
     except KeyboardInterrupt:  # Ctrl-C: one line saying what this command leaves behind
         print(interrupted_text(args), file=sys.stderr)
         return 130
@@ -353,12 +357,41 @@ INTERRUPTED_TEXT = {
 }
 
 
+# What a Ctrl-C after a command succeeded prints (it has returned: nothing it wrote is undone, and the
+# process ends with the command's status).
+FINISHED_TEXT = {
+    "reproduce": "interrupted: reproduce had finished; its results are kept in {out}/",
+    "solve": "interrupted: solve had finished; its results are kept in {out}/",
+    "sweep": "interrupted: sweep had finished; its results are kept in {out}/",
+    "search": "interrupted: search had finished; its results are kept in {out}/",
+    "plot": "interrupted: plot had finished; the figures it named are written",
+    "animate": "interrupted: animate had finished; the GIF it named is written",
+    "init": "interrupted: init had finished; {file} is written",
+    "check": "interrupted: check had finished (it writes nothing)",
+}
+
+
+def finished_text(args, status: int) -> str | None:
+    """The one line a Ctrl-C prints once the command of ``args`` has returned ``status``; None when it
+    failed or was interrupted (its own last line says what it left)."""
+    if status != 0 or args.command not in FINISHED_TEXT:
+        return None
+    return FINISHED_TEXT[args.command].format(out=_out_of(args), file=getattr(args, "file", None))
+
+
+def _out_of(args):
+    """The folder the command of ``args`` writes: --out, else (solve, search) FILE without .toml."""
+    fields = vars(args)
+    out = fields.get("out")
+    if out is None and fields.get("file") is not None:
+        out = Path(fields["file"]).with_suffix("")
+    return out
+
+
 def interrupted_text(args) -> str:
     """The one line a Ctrl-C prints for the command of ``args`` (true of what it leaves)."""
     fields = vars(args)
-    out = fields.get("out")
-    if out is None and fields.get("file") is not None:  # solve and search default to FILE without .toml
-        out = Path(fields["file"]).with_suffix("")
+    out = _out_of(args)  # solve and search default to FILE without .toml
     text = INTERRUPTED_TEXT.get(args.command, "interrupted: {command} stopped (Ctrl-C)")
     study = Path(out or "results")
     if args.command == "search":
@@ -378,6 +411,9 @@ def search_interrupted_text(out: Path) -> str:
     the folder held before, or none (the folder is marked incomplete until a search finishes)."""
     from ..io.store import MANIFEST, read_json
 
+    search_run = sys.modules.get("ergodic_sddp.apps.search_run")
+    if search_run is not None and out.resolve() in search_run.FINISHED:  # stopped on its way out
+        return FINISHED_TEXT["search"]
     try:
         manifest = read_json(out / MANIFEST)
     except (ValueError, OSError):  # no folder yet, or not one of ours

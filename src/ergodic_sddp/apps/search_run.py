@@ -98,6 +98,7 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
         decoy = spec.decoy
     explored = list(spec.problem.agent_explored[0])
     with Folder.open(out, "search", label="--out") as folder:
+        FINISHED.discard(folder.path.resolve())  # this search has not finished (an earlier one may have)
         folder.adopt(mark_untracked(folder.path))  # out of git from the start, also if the search fails
         if not finished_search(folder):  # nothing to keep as it was: incomplete until the switch below
             folder.mark_incomplete()
@@ -146,7 +147,13 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
             write_json(stage / "search.json", info)
             _draw_into(stage, info, gif)
             folder.switch(stage)
+            FINISHED.add(folder.path.resolve())
     return info
+
+
+# The folders this process switched a search's whole result set into (a Ctrl-C after that, before the
+# command returns, says that the search had finished: cli.search_interrupted_text).
+FINISHED: set[Path] = set()
 
 
 ROUND_LINE_SECONDS = 10.0  # a method's re-plan line at most this often, after its first plan's
