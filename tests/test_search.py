@@ -226,5 +226,17 @@ def test_monte_carlo_in_threads_gives_each_trial_the_numbers_it_gets_alone_and_c
     for part in ("trial", "status", "iterations"):
         np.testing.assert_array_equal(threaded["plans"]["sddp"][part], alone["plans"]["sddp"][part])
     assert alone["plans"]["sddp"]["status"].size > 4
+    # trials 2 and 3 alone (a Monte Carlo resumed after trial 1), joined to trials 0 and 1: the same numbers
+    rest = trials.monte_carlo(searcher, ("sddp", "greedy"), 4, seed=1, workers=2, first=2,
+                              finished=lambda t, part: order.append((t, "finished")))
+    assert order[-2:] == [(2, "finished"), (3, "finished")] and rest["times"]["sddp"].shape == (2,)
+    head = {key: {m: alone[key][m][:2] for m in ("sddp", "greedy")} for key in ("times", "success", "failure")}
+    head["plans"] = {m: {k: v[alone["plans"][m]["trial"] < 2] for k, v in alone["plans"][m].items()}
+                     for m in ("sddp", "greedy")}
+    joined = trials.concatenate([head, rest], ("sddp", "greedy"))
+    for key in ("times", "success", "failure"):
+        np.testing.assert_array_equal(joined[key]["sddp"], alone[key]["sddp"])
+    for part in ("trial", "status", "iterations"):
+        np.testing.assert_array_equal(joined["plans"]["sddp"][part], alone["plans"]["sddp"][part])
     with pytest.raises(ValueError, match="workers"):
         trials.monte_carlo(searcher, ("greedy",), 2, workers=0)

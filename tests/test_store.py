@@ -375,3 +375,18 @@ def test_interrupted_switch_is_detected_not_mixed(tmp_path, monkeypatch, capsys)
             monkeypatch.setattr(store.os, "replace", real)
     assert main(["plot", str(tmp_path / "f")]) == 2
     assert "incomplete result set" in one_line_error(capsys)
+
+
+def test_remove_under_removes_the_stores_files_of_one_subfolder_only(tmp_path):
+    """What an interrupted search keeps (unfinished/) is discarded with the files the store wrote there
+    and the folders it made; a file of the user's there, and everything outside, stay."""
+    from ergodic_sddp.io import store
+    with store.Folder.open(tmp_path / "f", "search") as folder:
+        folder.write_json("unfinished/runs/a.json", 1)
+        folder.write_json("unfinished/trials/0-1.json", 1)
+        folder.write_json("search.json", 1)
+        (tmp_path / "f" / "unfinished" / "runs" / "mine.txt").write_text("the user's")
+        folder.remove_under("unfinished")
+        assert folder.files == ["search.json"] and folder.folders == ["unfinished", "unfinished/runs"]
+    assert sorted(p.name for p in (tmp_path / "f" / "unfinished").rglob("*")) == ["mine.txt", "runs"]
+    assert (tmp_path / "f" / "search.json").is_file()

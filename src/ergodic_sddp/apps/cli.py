@@ -395,7 +395,7 @@ def interrupted_text(args) -> str:
     text = INTERRUPTED_TEXT.get(args.command, "interrupted: {command} stopped (Ctrl-C)")
     study = Path(out or "results")
     if args.command == "search":
-        text = search_interrupted_text(Path(out))
+        text = search_interrupted_text(Path(out), fields.get("trials"))
     if args.command == "reproduce" and not _has_files(study / "cells"):
         text = (
             "interrupted: no cell of the study had finished, its finished solves are kept in {out}/solutions; "
@@ -406,9 +406,10 @@ def interrupted_text(args) -> str:
     return text.format(out=out, dir=fields.get("dir"), file=fields.get("file"), command=args.command)
 
 
-def search_interrupted_text(out: Path) -> str:
-    """What a stopped search leaves in ``out``, read from its manifest (never raises): the result set
-    the folder held before, or none (the folder is marked incomplete until a search finishes)."""
+def search_interrupted_text(out: Path, trials: int | None = None) -> str:
+    """What a stopped search leaves in ``out``, read from its manifest (never raises): what it had
+    finished (kept in unfinished/ for the rerun: ``search_unfinished``), and the result set the
+    folder held before, or none (the folder is marked incomplete until a search finishes)."""
     from ..io.store import MANIFEST, read_json
 
     search_run = sys.modules.get("ergodic_sddp.apps.search_run")
@@ -416,17 +417,57 @@ def search_interrupted_text(out: Path) -> str:
         return FINISHED_TEXT["search"]
     try:
         manifest = read_json(out / MANIFEST)
-    except (ValueError, OSError):  # no folder yet, or not one of ours
-        manifest = None
+        files = [n for n in manifest["files"] if isinstance(n, str)]
+    except (ValueError, OSError, KeyError, TypeError):  # no folder yet, or not one of ours
+        manifest, files = None, []
     whole = (
         isinstance(manifest, dict)
         and manifest.get("complete", True) is not False
-        and "search.json" in (manifest.get("files") or [])
+        and "search.json" in files
         and (out / "search.json").is_file()
     )
-    if whole:
-        return "interrupted: search stopped before its result set was written; the result set {out} held before is unchanged"
-    return "interrupted: search stopped before its result set was written; {out} holds no finished search; rerun the same command to start"
+    before = "the result set {out} held before is unchanged" if whole else "{out} holds no finished search"
+    kept = _search_kept(out, files, trials)
+    if not kept:
+        return (
+            f"interrupted: search stopped before its result set was written; {before}; rerun the same command to start"
+        )
+    verb = "is" if len(kept) == 1 and kept[0].startswith("the search of") else "are"
+    return (
+        f"interrupted: search stopped before its result set was written; {' and '.join(kept)} {verb} kept in "
+        f"{{out}}/unfinished ({before}); rerun the same command to continue"
+    )
+
+
+def _search_kept(out: Path, files: list, trials: int | None) -> list[str]:
+    """The single searches and the trials (from trial 1 on) that ``out/unfinished`` keeps, in words
+    (none: an empty list)."""
+    import re
+
+    methods = [
+        n[len("unfinished/runs/") : -len(".json")]
+        for n in files
+        if re.fullmatch(r"unfinished/runs/\w+\.json", n) and (out / n).is_file()
+    ]
+    ends: dict[int, int] = {}
+    for n in files:
+        match = re.fullmatch(r"unfinished/trials/(\d+)-(\d+)\.npz", n)
+        if match and (out / n).is_file():
+            ends[int(match.group(1))] = max(ends.get(int(match.group(1)), 0), int(match.group(2)))
+    done = 0
+    while done in ends and ends[done] > done:
+        done = ends[done]
+    said = []
+    if methods:
+        names = sorted(methods)
+        said.append(
+            f"the search of {names[0]}"
+            if len(names) == 1
+            else f"the searches of {', '.join(names[:-1])} and {names[-1]}"
+        )
+    if done:
+        said.append(f"{done} of {trials} trials" if trials else f"{done} trials")
+    return said
 
 
 def _has_files(folder: Path) -> bool:

@@ -304,7 +304,8 @@ def add_search(sub):
         description="Run the search in FILE (a problem file with [sensor], [targets] and [search] "
         "sections, no [density]) with every method of search.methods on the same "
         "targets and noise; with --trials also a Monte Carlo over target placements and "
-        "noise. Writes data, a table and figures to --out.",
+        "noise. Writes data, a table and figures to --out. Resumable: after Ctrl-C, rerun "
+        "the same command to continue from the searches and trials that had finished.",
     )
     p.add_argument("--trials", type=int, default=0, help="Monte Carlo trials (default 0: none)")
     p.add_argument(
@@ -315,6 +316,11 @@ def add_search(sub):
         "each trial's numbers are the same for any count",
     )
     p.add_argument("--gif", action="store_true", help="also write search.gif (the first method's search)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="discard what an interrupted search of other inputs left in --out (only files the store wrote)",
+    )
 
 
 def module_docstring(name: str) -> str:

@@ -8,6 +8,8 @@ Written into the output folder (a store folder of kind ``search``):
                           estimates, re-plan steps, belief and EID snapshots, truth, decoy
     trials.npz, table.md  with --trials: per-trial times to localise and success, and the table
     search_<method>.png|pdf, curves.png|pdf, and with --gif search.gif   the figures
+    unfinished/           while a search runs, and after Ctrl-C: the single searches and trials it
+                          finished, which a rerun of the same command reads (``search_unfinished``)
 
 The single searches face the file's targets (or, with [targets] count, those of trial 0); the
 Monte Carlo draws new placements per trial. ``plot`` redraws the figures from the data files.
@@ -38,6 +40,7 @@ from ..io.store import (
 )
 from . import search_plot, startup
 from .search_records import check_info, check_run
+from .search_unfinished import Unfinished, inputs as search_inputs, to_arrays
 from .runs import mark_untracked, output_folder
 
 RUN_KEYS = (
@@ -84,9 +87,13 @@ def _load_run(out: Path, method, info: dict) -> dict:
     return run
 
 
-def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, workers: int = 1) -> dict:
+def run_search(
+    spec, out: Path, trials: int = 0, gif: bool = False, log=print, workers: int = 1, force: bool = False
+) -> dict:
     """Run the search file ``spec`` (``io.search_file.LoadedSearch``) into ``out``; the Monte Carlo's
-    trials in ``workers`` threads (``trials.monte_carlo``)."""
+    trials in ``workers`` threads (``trials.monte_carlo``). What an interrupted run of the same inputs
+    finished in ``out`` is read instead of run again; ``force`` discards that of other inputs
+    (``search_unfinished``)."""
     s = spec.settings
     searcher = Searcher(spec.problem, spec.sensor, s, prior=spec.prior, n_targets=spec.n_targets)
     truth, decoy = (
@@ -102,15 +109,19 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
         folder.adopt(mark_untracked(folder.path))  # out of git from the start, also if the search fails
         if not finished_search(folder):  # nothing to keep as it was: incomplete until the switch below
             folder.mark_incomplete()
+        unfinished = Unfinished(folder, search_inputs(spec, trials), force=force, log=log)
         with folder.staging() as stage:
             mark_untracked(stage)  # a search folder inside a clone stays out of git, as solve's does
             if spec.path is not None:
                 copy_file(spec.path, stage / "problem.toml")
             (stage / "runs").mkdir()
             summaries = {}
+            read = {m: unfinished.run(m, _info(spec, {})) for m in spec.methods}
+            kept_trials = unfinished.trials(spec.methods, trials) if trials else (None, 0)
             description = spec.loaded.description
             first_plan: dict = {}
-            if description is not None:  # the plans compile the solver first: say so, and about how long
+            runs_now = any(v is None for v in read.values()) or kept_trials[1] < trials
+            if description is not None and runs_now:  # the plans compile the solver first: say so, and how long
                 log(startup.first_line(description))
             targets = "the file's targets" if spec.truth is not None else "the targets of trial 1"
             log(
@@ -119,6 +130,11 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
                 + ":"
             )
             for m in spec.methods:
+                if (earlier := read[m]) is not None:  # finished before an interrupt: the same numbers
+                    summaries[m], path = earlier
+                    copy_file(path, stage / "runs" / f"{m}.npz")
+                    log(_verdict(summaries[m]) + " (kept from the interrupted search)")
+                    continue
                 t = time.perf_counter()
                 r = run(
                     searcher,
@@ -132,21 +148,26 @@ def run_search(spec, out: Path, trials: int = 0, gif: bool = False, log=print, w
                 )
                 summaries[m] = {**r.summary(), "seconds": time.perf_counter() - t}
                 _save_run(stage / "runs" / f"{m}.npz", r, explored)
-                log(_verdict(r, summaries[m]["seconds"]))
-                if trials and len(summaries) == 1 and len(spec.methods) > 1:  # the earliest a pace is known
+                unfinished.keep_run(m, summaries[m], stage / "runs" / f"{m}.npz")
+                log(_verdict(summaries[m]))
+                left = trials - kept_trials[1]
+                if left and len(summaries) == 1 and len(spec.methods) > 1:  # the earliest a pace is known
                     seconds = summaries[m]["seconds"]
                     basis = f"{m}'s search above took {seconds:.0f} s, compilation included, for each of the {len(spec.methods)} methods"
-                    if (line := trials_estimate(seconds * len(spec.methods), trials, workers, basis)) is not None:
+                    if (line := trials_estimate(seconds * len(spec.methods), left, workers, basis)) is not None:
                         log(line)
                 if description is not None and "seconds" in first_plan:
                     startup.remember(description, first_plan["seconds"])
             info = _info(spec, summaries)
             if trials:
                 single = sum(summary["seconds"] for summary in summaries.values())
-                info["monte_carlo"] = _monte_carlo(stage, searcher, spec, trials, log, workers, single)
+                info["monte_carlo"] = _monte_carlo(
+                    stage, searcher, spec, trials, log, workers, single, unfinished, kept_trials
+                )
             write_json(stage / "search.json", info)
             _draw_into(stage, info, gif)
-            folder.switch(stage)
+            folder.switch(stage)  # the whole set: what unfinished/ kept is removed with the old set
+            unfinished.discard()
             FINISHED.add(folder.path.resolve())
     return info
 
@@ -185,12 +206,15 @@ def _round_line(log, dt: float, first_plan: dict):
     return line
 
 
-def _verdict(r, seconds: float) -> str:
-    """One line: the time to localise, success or the failure's reason, and the plans' convergence."""
-    ttl = "not localised" if r.localised_step is None else f"localised in {r.time_to_localise:.1f} s"
-    verdict = "success" if r.success else f"failure ({r.failure})"
-    plans = "" if not r.solves else f", plans converged: {100 * r.plans_converged:.0f} % of {r.solves}"
-    return f"{r.method}: {ttl}, {verdict} ({seconds:.1f} s{plans}; whole-path ergodic metric {r.ergodic_metric:.3g})"
+def _verdict(summary: dict) -> str:
+    """One line of a method's summary (``SearchResult.summary`` and its seconds): the time to localise,
+    success or the failure's reason, and the plans' convergence."""
+    r = summary
+    ttl = "not localised" if r["localised_step"] is None else f"localised in {r['time_to_localise']:.1f} s"
+    verdict = "success" if r["success"] else f"failure ({r['failure']})"
+    plans = "" if not r["solves"] else f", plans converged: {100 * r['plans_converged']:.0f} % of {r['solves']}"
+    metric = float("nan") if r["ergodic_metric"] is None else r["ergodic_metric"]
+    return f"{r['method']}: {ttl}, {verdict} ({r['seconds']:.1f} s{plans}; whole-path ergodic metric {metric:.3g})"
 
 
 def _info(spec, summaries) -> dict:
@@ -237,8 +261,24 @@ def trials_estimate(single_seconds: float, trials: int, workers: int, basis: str
     )
 
 
-def _monte_carlo(stage: Path, searcher, spec, trials: int, log, workers: int = 1, single_seconds: float = 0.0) -> dict:
-    if (line := trials_estimate(single_seconds, trials, workers)) is not None:
+def _monte_carlo(
+    stage: Path,
+    searcher,
+    spec,
+    trials: int,
+    log,
+    workers: int = 1,
+    single_seconds: float = 0.0,
+    unfinished: Unfinished | None = None,
+    kept: tuple = (None, 0),
+) -> dict:
+    """The Monte Carlo's table, trials.npz and table.md in ``stage``: the trials an interrupted run of
+    the same inputs finished (``kept``: their monte_carlo dict and count, from ``unfinished``) and
+    the rest, each written to ``unfinished`` as it finishes (also when Ctrl-C stops the rest)."""
+    earlier, first = kept
+    if first:
+        log(f"Monte Carlo: trials 1 to {first} of {trials} kept from the interrupted search")
+    if first < trials and (line := trials_estimate(single_seconds, trials - first, workers)) is not None:
         log(line)
     t = time.perf_counter()
 
@@ -246,23 +286,30 @@ def _monte_carlo(stage: Path, searcher, spec, trials: int, log, workers: int = 1
         if m == spec.methods[-1] and (i + 1) % max(1, trials // 10) == 0:
             log(f"  trial {i + 1}/{trials} ({time.perf_counter() - t:.0f} s)")
 
-    out = mc.monte_carlo(
-        searcher,
-        spec.methods,
-        trials,
-        seed=spec.seed,
-        decoy=spec.decoy is not None,
-        confusion=spec.confusion,
-        decoy_target=spec.decoy_target,
-        progress=progress,
-        workers=workers,
-    )
+    try:
+        new = mc.monte_carlo(
+            searcher,
+            spec.methods,
+            trials,
+            seed=spec.seed,
+            decoy=spec.decoy is not None,
+            confusion=spec.confusion,
+            decoy_target=spec.decoy_target,
+            progress=progress,
+            workers=workers,
+            first=first,
+            finished=None if unfinished is None else unfinished.trial_done,
+        )
+    finally:  # finished trials are kept, interrupted or not, until the result set is switched in
+        if unfinished is not None:
+            unfinished.write_trials()
+    out = mc.concatenate([p for p in (earlier, new) if p is not None], spec.methods)
     budget = spec.settings.budget * spec.problem.dt
     reference = "sddp" if "sddp" in spec.methods else spec.methods[0]
     rows = mc.table(out, budget, reference)
     decision = mc.decision(out, budget)
     text = mc.markdown(rows, reference) + "\n\n" + statistics.describe(decision)
-    write_npz(stage / "trials.npz", **_trial_arrays(out))
+    write_npz(stage / "trials.npz", **to_arrays(out))
     write_text(stage / "table.md", text + "\n")
     log(f"Monte Carlo, {trials} trials ({time.perf_counter() - t:.0f} s):\n{text}")
     return {
@@ -273,19 +320,8 @@ def _monte_carlo(stage: Path, searcher, spec, trials: int, log, workers: int = 1
         "failure_codes": list(mc.FAILURES),
         "seconds": time.perf_counter() - t,
         "workers": workers,
+        **({"kept_trials": first} if first else {}),
     }
-
-
-def _trial_arrays(out: dict) -> dict:
-    """trials.npz: per method the times, successes and failure codes (index into FAILURES) per trial,
-    and one entry per plan of every trial: its trial, Status code and iterations."""
-    arrays = {}
-    for m in out["times"]:
-        arrays.update(
-            {f"time_{m}": out["times"][m], f"success_{m}": out["success"][m], f"failure_{m}": out["failure"][m]}
-        )
-        arrays.update({f"plan_{key}_{m}": v for key, v in out["plans"][m].items()})
-    return arrays
 
 
 def _runs(out: Path, info: dict) -> dict:
@@ -312,10 +348,10 @@ def _open(out: Path) -> tuple:
     folder = Folder.open(out, "search", label="dir", create=False)
     try:
         if not folder.complete:
-            raise StoreError(
-                f"dir: {folder.path} holds no finished search (a search into it was interrupted before "
-                "its result set was written)",
-                SEARCH_AGAIN,
+            raise StoreError(  # no advice to replace (cli's): this one is the only one that helps
+                f"dir: {folder.path} holds no finished search (a search into it was interrupted before its "
+                f"result set was written); rerun it, `ergodic-sddp search FILE --out {folder.path}`, to continue "
+                "from what it had finished"
             )
         if not folder.has("search.json"):
             raise StoreError(f"dir: {folder.path} lacks search.json", SEARCH_AGAIN)
@@ -354,7 +390,7 @@ def main(args) -> int:
         one = search_work(s.grid, s.eid_grid, s.budget, s.replan_every, spec.n_targets).search
         trials = check_trials(args.trials, len(spec.methods), search_work=one)  # before any method runs
         workers = cpu_cores() if args.workers is None else positive_int(args.workers, "--workers")
-        run_search(spec, out, trials=trials, gif=args.gif, workers=workers)
+        run_search(spec, out, trials=trials, gif=args.gif, workers=workers, force=args.force)
     except ValueError as exc:  # file errors are one line naming the key (one per broken rule)
         from .check import report
 

@@ -19,6 +19,7 @@ messages, into a :class:`SearchDescription` before anything is built:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -109,6 +110,7 @@ class LoadedSearch:
     seed: int
     path: Path | None = None
     prior: list | None = None  # one density per target (None: uniform)
+    raw: dict | None = None  # the file as parsed (an interrupted search's rerun compares it: apps.search_unfinished)
 
     @property
     def problem(self):
@@ -324,7 +326,7 @@ def build_search(d: SearchDescription, base: Path = Path(".")) -> LoadedSearch:
 
 def parse_search(raw: dict, base: Path = Path(".")) -> LoadedSearch:
     """Build a search from a parsed TOML dictionary: :func:`describe_search`, then :func:`build_search`."""
-    return build_search(describe_search(raw), base)
+    return dataclasses.replace(build_search(describe_search(raw), base), raw=copy.deepcopy(raw))
 
 
 def load_search(path) -> LoadedSearch:

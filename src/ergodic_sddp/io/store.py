@@ -473,6 +473,26 @@ class Folder:
         self._manifest["complete"] = True
         self._save()
 
+    def remove_under(self, name: str) -> None:
+        """Delete the files of the manifest inside the subfolder ``name`` (links themselves, never
+        what they point to), then the folders this folder made there that are left empty. Nothing
+        unlisted is touched; the rest of the manifest stays as it is."""
+        prefix = f"{name}/"
+        inside = [n for n in self._manifest["files"] if n.startswith(prefix)]
+        self._unlink(self._removable(inside))
+        made = [f for f in self.folders if f == name or f.startswith(prefix)]
+        kept = []
+        for f in sorted(made, key=len, reverse=True):
+            p = checked_path(self.path, f, self.label, final_link_ok=True)
+            if p.is_dir() and not p.is_symlink():
+                try:
+                    p.rmdir()
+                except OSError:  # not empty (a file of the user's): kept
+                    kept.append(f)
+        self._manifest["files"] = [n for n in self._manifest["files"] if not n.startswith(prefix)]
+        self._manifest["folders"] = sorted(set(self.folders) - set(made) | set(kept))
+        self._save()
+
     # -- replacing a whole result set ----------------------------------------------
     @contextlib.contextmanager
     def staging(self):

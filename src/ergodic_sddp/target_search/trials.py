@@ -57,24 +57,30 @@ def monte_carlo(
     progress=None,
     keep=None,
     workers: int = 1,
+    first: int = 0,
+    finished=None,
 ) -> dict:
-    """Run ``methods`` on ``trials`` trials.
+    """Run ``methods`` on the trials ``first`` to ``trials - 1`` (all of them by default).
 
-    ``workers`` > 1: trial 0 first (every method's programs compiled once), then the other trials
-    in that many threads sharing the compiled programs (XLA runs outside Python's lock, as
-    ``solve_many``'s "threads" do). Each trial's numbers do not depend on the threads: its
-    targets and random numbers are keyed by its index. ``progress(t, method, result)`` is called
-    in the calling thread, in trial order. Ctrl-C: the trials in progress end, the rest are not
-    started, and KeyboardInterrupt propagates.
+    ``workers`` > 1: trial ``first`` first (every method's programs compiled once), then the other
+    trials in that many threads sharing the compiled programs (XLA runs outside Python's lock, as
+    ``solve_many``'s "threads" do). Each trial's numbers do not depend on the threads, nor on the
+    trials run before it: its targets and random numbers are keyed by its index, so trials run in
+    two calls (``first``) and joined (:func:`concatenate`) are those of one call. ``progress(t,
+    method, result)`` is called in the calling thread, in trial order, and ``finished(t, part)``
+    after each trial with :func:`one_trial`'s dict of it. Ctrl-C: the trials in progress end, the rest
+    are not started, and KeyboardInterrupt propagates.
 
-    Returns {"times": {method: (trials,)}, "success": ..., "failure": {method: (trials,) index into
-    FAILURES}, "plans": {method: {"trial", "status", "iterations"}: one entry per plan of every
-    trial}, "results": {method: [SearchResult of the first ``keep`` trials]}}."""
+    Returns {"times": {method: (trials - first,)}, "success": ..., "failure": {method: (trials -
+    first,) index into FAILURES}, "plans": {method: {"trial", "status", "iterations"}: one entry per
+    plan of every trial}, "results": {method: [SearchResult of the trials below ``keep``]}}."""
     workers = positive_int(workers, "workers")
-    times = {m: np.full(trials, np.inf) for m in methods}
-    success = {m: np.zeros(trials, bool) for m in methods}
-    failure = {m: np.zeros(trials, np.int64) for m in methods}
-    plans = {m: {"trial": [], "status": [], "iterations": []} for m in methods}
+    first = positive_int(first, "first", minimum=0)
+    n = max(0, trials - first)
+    times = {m: np.full(n, np.inf) for m in methods}
+    success = {m: np.zeros(n, bool) for m in methods}
+    failure = {m: np.zeros(n, np.int64) for m in methods}
+    plans: dict = {m: {"trial": [], "status": [], "iterations": []} for m in methods}
     kept = {m: [] for m in methods}
     stop = threading.Event()
 
@@ -96,27 +102,29 @@ def monte_carlo(
         ]
 
     def record(t, results):
+        part = one_trial(methods, t, results)
         for m, r in zip(methods, results):
-            times[m][t] = r.time_to_localise if r.success else np.inf
-            success[m][t] = r.success
-            failure[m][t] = FAILURES.index(r.failure or "success")
-            plans[m]["trial"] += [t] * r.solves
-            plans[m]["status"] += [int(c) for c in r.plan_status]
-            plans[m]["iterations"] += [int(i) for i in r.plan_iterations]
+            times[m][t - first] = part["times"][m][0]
+            success[m][t - first] = part["success"][m][0]
+            failure[m][t - first] = part["failure"][m][0]
+            for key, values in part["plans"][m].items():
+                plans[m][key] += values.tolist()
             if keep is not None and t < keep:
                 kept[m].append(r)
             if progress is not None:
                 progress(t, m, r)
+        if finished is not None:
+            finished(t, part)
 
-    if workers == 1 or trials <= 1:
-        for t in range(trials):
+    if workers == 1 or trials - first <= 1:
+        for t in range(first, trials):
             record(t, one(t))
     else:
-        record(0, one(0))  # compiles every method's programs, once
-        pool = ThreadPoolExecutor(max_workers=min(workers, trials - 1), thread_name_prefix="ergodic-sddp-trial")
+        record(first, one(first))  # compiles every method's programs, once
+        pool = ThreadPoolExecutor(max_workers=min(workers, trials - first - 1), thread_name_prefix="ergodic-sddp-trial")
         try:
-            futures = [pool.submit(one, t) for t in range(1, trials)]
-            for t, future in enumerate(futures, start=1):
+            futures = [pool.submit(one, t) for t in range(first + 1, trials)]
+            for t, future in enumerate(futures, start=first + 1):
                 while not future.done():  # short waits, so that Ctrl-C is heard at once
                     futures_wait([future], timeout=0.05)
                 record(t, future.result())
@@ -127,6 +135,36 @@ def monte_carlo(
         pool.shutdown(wait=True)
     plans = {m: {k: np.asarray(v, dtype=np.int64) for k, v in p.items()} for m, p in plans.items()}
     return {"times": times, "success": success, "failure": failure, "plans": plans, "results": kept}
+
+
+def one_trial(methods, t: int, results) -> dict:
+    """The :func:`monte_carlo` dict of trial ``t`` alone (``results``: its SearchResult per method),
+    without "results"."""
+    out: dict = {"times": {}, "success": {}, "failure": {}, "plans": {}}
+    for m, r in zip(methods, results):
+        out["times"][m] = np.array([r.time_to_localise if r.success else np.inf], dtype=float)
+        out["success"][m] = np.array([r.success], dtype=bool)
+        out["failure"][m] = np.array([FAILURES.index(r.failure or "success")], dtype=np.int64)
+        out["plans"][m] = {
+            "trial": np.full(r.solves, t, dtype=np.int64),
+            "status": np.asarray([int(c) for c in r.plan_status], dtype=np.int64),
+            "iterations": np.asarray([int(i) for i in r.plan_iterations], dtype=np.int64),
+        }
+    return out
+
+
+def concatenate(parts, methods) -> dict:
+    """The :func:`monte_carlo` dicts (without "results") of consecutive runs of trials, as one."""
+    joined = lambda arrays, dtype: np.concatenate([np.asarray(a, dtype=dtype) for a in arrays] or [np.zeros(0, dtype)])
+    return {
+        "times": {m: joined([p["times"][m] for p in parts], float) for m in methods},
+        "success": {m: joined([p["success"][m] for p in parts], bool) for m in methods},
+        "failure": {m: joined([p["failure"][m] for p in parts], np.int64) for m in methods},
+        "plans": {
+            m: {k: joined([p["plans"][m][k] for p in parts], np.int64) for k in ("trial", "status", "iterations")}
+            for m in methods
+        },
+    }
 
 
 def plans_converged(mc: dict, method: str) -> float | None:
