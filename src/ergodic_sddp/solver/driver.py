@@ -268,8 +268,8 @@ def solve(
     gradient of the merit J + (1/2) sum_k tr(W_k Sigma_k) vanishes, W_k the value Hessian of the
     Gauss–Newton recursion along the nominal (docs/decisions.md). ``hessian="exact"`` (default)
     uses the exact second derivatives of the dynamics and the noise columns in the step,
-    ``"gauss-newton"`` drops them; both reach the same answer, the exact one in fewer
-    iterations near it. Where the step's Q_uu is not positive definite the pass is repeated
+    ``"gauss-newton"`` drops them; both stop at the same kind of answer, the exact one in far
+    fewer iterations on ergodic problems (docs/decisions.md). Where the step's Q_uu is not positive definite the pass is repeated
     with a larger value-Hessian regularization mu inside the same iteration;
     :func:`~ergodic_sddp.stationarity` certifies a returned answer independently.
 

@@ -40,7 +40,9 @@ class SolverOptions:
         hessian: the Hessian of the step: "exact" (the second derivatives of the dynamics and
             noise columns included: Newton steps) or "gauss-newton" (the dynamics and noise
             linearized, the paper's eq. 4). It changes the steps, not the answer: both stop where
-            the merit's gradient vanishes (docs/decisions.md, "What the S-DDP answer is").
+            the merit's gradient vanishes (docs/decisions.md, "What the S-DDP answer is"). On
+            ergodic problems Gauss–Newton converges slowly (often not within 1000 iterations);
+            on sums of squares, such as Crocoddyl's unicycle, it can take fewer iterations.
         expansion: the older name of ``hessian`` ("second-order" = "exact", "first-order" =
             "gauss-newton"); still read, with a DeprecationWarning.
     """
