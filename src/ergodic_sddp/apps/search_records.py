@@ -17,6 +17,23 @@ import numpy as np
 from ..io.store import StoreError
 from ..target_search.loop import METHODS
 
+# the arrays of one runs/<method>.npz besides "explored" (search_run writes them, check_run reads them)
+RUN_KEYS = (
+    "states",
+    "controls",
+    "measurements",
+    "entropy",
+    "spread",
+    "error",
+    "estimate",
+    "replan_steps",
+    "beliefs",
+    "eids",
+    "truth",
+    "decoy",
+)
+
+
 # keys of search.json that plot and animate read, with what each must be
 _POSITIVE = ("dt", "threshold", "success_radius", "budget_seconds")
 
@@ -67,7 +84,7 @@ def check_info(path: Path, info, advice: str) -> dict:
 
 
 def check_run(path: Path, run: dict, info: dict, advice: str) -> dict:
-    """The arrays of one ``runs/<method>.npz`` (``search_run.RUN_KEYS`` and ``explored``), checked
+    """The arrays of one ``runs/<method>.npz`` (``RUN_KEYS`` and ``explored``), checked
     against each other and against ``info`` (already :func:`check_info`-ed): shapes, dtypes and
     finiteness; StoreError naming ``path`` and the array."""
 

@@ -39,24 +39,10 @@ from ..io.store import (
     write_text,
 )
 from . import search_plot, startup
-from .search_records import check_info, check_run
+from .search_records import RUN_KEYS, check_info, check_run
 from .search_unfinished import Unfinished, inputs as search_inputs, to_arrays
 from .runs import mark_untracked, output_folder
 
-RUN_KEYS = (
-    "states",
-    "controls",
-    "measurements",
-    "entropy",
-    "spread",
-    "error",
-    "estimate",
-    "replan_steps",
-    "beliefs",
-    "eids",
-    "truth",
-    "decoy",
-)
 # each plan's Status code and iterations, the z it started from and the whole-path metric it predicted
 PLAN_KEYS = ("plan_status", "plan_iterations", "plan_z0", "plan_metric")
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..io.store import Folder, StoreError, read_json, read_npz
 from ..target_search import trials as mc
-from .search_records import check_run
+from .search_records import RUN_KEYS, check_run
 
 FOLDER = "unfinished"
 FORMAT = 1
@@ -46,9 +46,9 @@ def inputs(spec, trials: int) -> dict:
     """Everything a search's numbers depend on: the file as read (``spec.raw``), --trials and the
     versions of the code that computes them (not --workers: a trial's numbers are the same for any),
     as JSON reads them back."""
-    from .study import _code_versions
+    from .study import code_versions
 
-    record = {"format": FORMAT, "file": _plain(spec.raw), "trials": int(trials), "versions": _code_versions()}
+    record = {"format": FORMAT, "file": _plain(spec.raw), "trials": int(trials), "versions": code_versions()}
     return json.loads(json.dumps(record))
 
 
@@ -136,8 +136,6 @@ class Unfinished:
         if summary is None or not self.folder.has(f"{stem}.npz"):
             return None
         path = self.folder.path_of(f"{stem}.npz")
-        from .search_run import RUN_KEYS
-
         try:
             if not (isinstance(summary, dict) and _SUMMARY <= summary.keys() and summary["method"] == method):
                 raise StoreError(f"{self.folder.path_of(f'{stem}.json')}: not the summary of {method}'s search")

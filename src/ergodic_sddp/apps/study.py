@@ -191,7 +191,7 @@ def versions() -> dict:
     }
 
 
-def _code_versions() -> dict:
+def code_versions() -> dict:
     """The versions that can change a number (not matplotlib's, not Python's)."""
     v = versions()
     return {k: v[k] for k in ("ergodic_sddp", "jax", "numpy")}
@@ -238,7 +238,7 @@ _MONTE_CARLO_FIELDS = ("sigmas", "rollouts", "seed", "substeps")
 
 def _solution_key(config: StudyConfig, algorithm: str, sigma: float | None) -> str:
     fields = {k: v for k, v in config.to_json().items() if k not in _MONTE_CARLO_FIELDS}
-    return digest({"config": fields, "algorithm": algorithm, "sigma": sigma, "versions": _code_versions()})
+    return digest({"config": fields, "algorithm": algorithm, "sigma": sigma, "versions": code_versions()})
 
 
 def _solution_name(config: StudyConfig, algorithm: str, sigma: float | None) -> str:
@@ -333,7 +333,7 @@ def _cell_names(config: StudyConfig, sigma: float, seed: int, algorithm: str):
             "sigma": sigma,
             "seed": seed,
             "algorithm": algorithm,
-            "versions": _code_versions(),
+            "versions": code_versions(),
             "format": CELL_FORMAT,
         }
     )
