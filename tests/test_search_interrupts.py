@@ -213,3 +213,19 @@ def test_trials_are_written_as_they_finish_and_a_damaged_file_is_run_again(tmp_p
         assert run_cli(args).rc == 0
     assert "000001-000002.npz: damaged" in shown.getvalue() and "trials 1 to 1 of 4 kept" in shown.getvalue()
     assert json.loads((out / "search.json").read_text())["monte_carlo"]["kept_trials"] == 1
+
+
+def test_a_changed_map_picture_is_a_changed_input(tmp_path):
+    """The resume compares the content of the files a search file reads, not only its keys: a map
+    redrawn under the same name would otherwise mix trials of two maps."""
+    from types import SimpleNamespace
+
+    from ergodic_sddp.apps.search_unfinished import differences, inputs
+
+    (tmp_path / "map.png").write_bytes(b"first picture")
+    spec = SimpleNamespace(raw={"density": {"type": "image", "file": "map.png"}}, path=tmp_path / "s.toml")
+    before = inputs(spec, 4)
+    (tmp_path / "map.png").write_bytes(b"another picture")
+    after = inputs(spec, 4)
+    assert differences(before, after) == ["the content of a file it reads (an information map, a user model)"]
+    assert differences(after, inputs(spec, 4)) == []

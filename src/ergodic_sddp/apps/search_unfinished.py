@@ -43,12 +43,16 @@ _SUMMARY |= {"ergodic_metric", "seconds"}
 
 
 def inputs(spec, trials: int) -> dict:
-    """Everything a search's numbers depend on: the file as read (``spec.raw``), --trials and the
-    versions of the code that computes them (not --workers: a trial's numbers are the same for any),
-    as JSON reads them back."""
+    """Everything a search's numbers depend on: the file as read (``spec.raw``), the content of the
+    files it reads (an information map's picture, a user model's module: ``sweep_file.input_digest``),
+    --trials and the versions of the code that computes them (not --workers: a trial's numbers are
+    the same for any), as JSON reads them back."""
+    from ..io.sweep_file import input_digest
     from .study import code_versions
 
-    record = {"format": FORMAT, "file": _plain(spec.raw), "trials": int(trials), "versions": code_versions()}
+    files = input_digest(spec.raw, Path(spec.path).parent) if spec.path is not None else ""
+    record = {"format": FORMAT, "file": _plain(spec.raw), "files": files, "trials": int(trials)}
+    record["versions"] = code_versions()
     return json.loads(json.dumps(record))
 
 
@@ -82,6 +86,8 @@ def differences(old: dict, new: dict) -> list[str]:
     changed = sorted(k for k in set(before) | set(after) if before.get(k) != after.get(k))
     if old.get("trials") != new["trials"]:
         changed.append(f"--trials ({old.get('trials')} then, {new['trials']} now)")
+    if old.get("files") != new["files"]:
+        changed.append("the content of a file it reads (an information map, a user model)")
     if old.get("versions") != new["versions"]:
         changed.append("the versions of ergodic_sddp, jax or numpy")
     if old.get("format") != new["format"]:
