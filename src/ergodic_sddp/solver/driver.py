@@ -327,8 +327,8 @@ def _run(problem, u, settings, program, method, start, report=None, stop=None):
     final = loop.final_policy(problem, state, settings, program=program)
     try:
         chunks.wait(final[1])
-    except KeyboardInterrupt:  # the solve is done: keep all of it
-        chunks.finish(final[1], 0.0)
+    except KeyboardInterrupt:  # the solve is done: keep all of it (the final pass, a moment more)
+        jax.block_until_ready(final)
         raise SolveInterrupted(
             _solution(_host_state(state), _to_numpy(final), settings, method, start, history.kept[0], interrupted=True)
         ) from None
