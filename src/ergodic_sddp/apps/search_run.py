@@ -102,7 +102,8 @@ def run_search(
                 copy_file(spec.path, stage / "problem.toml")
             (stage / "runs").mkdir()
             summaries = {}
-            read = {m: unfinished.run(m, _info(spec, {})) for m in spec.methods}
+            bare = _info(spec, {})  # what a kept run is checked against (the runs' own fields empty)
+            read = {m: unfinished.run(m, bare) for m in spec.methods}
             kept_trials = unfinished.trials(spec.methods, trials) if trials else (None, 0)
             description = spec.loaded.description
             first_plan: dict = {}
